@@ -1,0 +1,1 @@
+"""Photon Gather (stub until the add-on lands)."""

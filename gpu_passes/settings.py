@@ -1,0 +1,78 @@
+"""``BakeSettings``: every setting of one bake, frozen, validated, built once from the
+Scene's PropertyGroup (``operators/properties.py``) or from batch arguments."""
+from dataclasses import dataclass, fields, replace
+
+from .errors import BakeError
+
+RESOLUTION_RANGE = (16, 8192)
+KERNEL_RADIUS_RANGE = (0, 32)
+PHOTONS_RANGE = (1, 1_000_000_000)
+MAX_BOUNCES_RANGE = (1, 128)
+
+ATLAS_MODES = ("SCENE", "OBJECT")
+UV_SOURCES = ("GENERATE", "EXISTING")
+LIGHTING_MODES = ("INDIRECT", "FULL")
+KERNEL_SHAPES = ("EPANECHNIKOV", "GAUSSIAN", "BOX")
+GATHER_METHODS = ("LOOP", "BLEND", "NUMPY")
+
+
+@dataclass(frozen=True)
+class BakeSettings:
+    photons: int = 500_000
+    resolution: int = 256
+    atlas: str = "SCENE"
+    uv_source: str = "GENERATE"
+    uv_map: str = "PhotonLightmap"
+    kernel_radius: int = 2
+    normal_threshold: float = 0.9
+    max_bounces: int = 8
+    seed: int = 0
+    lighting: str = "INDIRECT"
+    kernel_shape: str = "EPANECHNIKOV"
+    gather_method: str = "LOOP"
+    direct_samples: int = 16
+    padding: int = 0  # texels between charts; 0 = automatic (kernel_radius + 2)
+    keep_debug_maps: bool = False
+    output_dir: str = "//photon_gather"
+
+    @property
+    def chart_padding(self):
+        """Texels between charts: at least the gather radius plus one texel (so no
+        kernel reaches another chart), plus one for bilinear dilation."""
+        return max(self.padding, self.kernel_radius + 2)
+
+    def validated(self):
+        """Return self, or raise BakeError naming the first setting out of range."""
+        def in_range(name, value, lo, hi):
+            if not (lo <= value <= hi):
+                raise BakeError(f"Setting '{name}' is {value}; it must be between {lo} and {hi}")
+
+        in_range("resolution", self.resolution, *RESOLUTION_RANGE)
+        in_range("kernel_radius", self.kernel_radius, *KERNEL_RADIUS_RANGE)
+        in_range("photons", self.photons, *PHOTONS_RANGE)
+        in_range("max_bounces", self.max_bounces, *MAX_BOUNCES_RANGE)
+        in_range("direct_samples", self.direct_samples, 1, 4096)
+        if not (-1.0 <= self.normal_threshold <= 1.0):
+            raise BakeError(
+                f"Setting 'normal_threshold' is {self.normal_threshold}; it is a cosine "
+                "and must be between -1 and 1")
+        for name, allowed in (("atlas", ATLAS_MODES), ("uv_source", UV_SOURCES),
+                              ("lighting", LIGHTING_MODES), ("kernel_shape", KERNEL_SHAPES),
+                              ("gather_method", GATHER_METHODS)):
+            value = getattr(self, name)
+            if value not in allowed:
+                raise BakeError(f"Setting '{name}' is '{value}'; choose one of {', '.join(allowed)}")
+        if not self.uv_map.strip():
+            raise BakeError("Setting 'uv_map' is empty; name the lightmap UV layer")
+        if 2 * self.kernel_radius + 1 > self.resolution:
+            raise BakeError(
+                f"Kernel radius {self.kernel_radius} is wider than the {self.resolution}-texel "
+                "lightmap; lower 'kernel_radius' or raise 'resolution'")
+        return self
+
+    def with_changes(self, **changes):
+        return replace(self, **changes)
+
+    @classmethod
+    def field_names(cls):
+        return [f.name for f in fields(cls)]
