@@ -1,1 +1,26 @@
-"""Photon Gather (stub until the add-on lands)."""
+"""Photon Gather: bakes global illumination into lightmaps with the photon-map gather of
+Czuczor, Szirmay-Kalos, Szecsi and Neumann, "Photon Map Gathering on the GPU" (2005).
+
+The package has three rings: ``gpu_passes/`` (the engine: numpy and moderngl, never
+bpy), ``operators/`` (the Blender adapter and the operators) and ``ui/`` (the N-panel).
+"""
+import bpy
+
+from .operators import properties, unwrap, bake, clear, batch
+from .ui import panel
+
+_modules = (properties, unwrap, bake, clear, panel)
+
+
+def register():
+    for module in _modules:
+        module.register()
+    batch.register()
+
+
+def unregister():
+    batch.unregister()
+    for module in reversed(_modules):
+        module.unregister()
+    from .gpu_passes import gl_context
+    gl_context.release()

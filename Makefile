@@ -1,0 +1,35 @@
+# Developer and CI entry points. `make test` is the README's test command.
+#   make deps   Debian packages for headless EGL OpenGL and the bpy module (root only)
+#   make venv   .venv from requirements.txt (re-made only when requirements.txt changes)
+#   make test   the whole test suite
+#   make demo   bake the bundled Cornell box and render a preview into out/demo/
+PYTHON ?= python3
+VENV := .venv
+VPY := $(VENV)/bin/python
+STAMP := $(VENV)/.requirements-installed
+
+.PHONY: deps venv test demo
+
+deps:
+	bash .ci/install-deps
+
+venv: $(STAMP)
+
+# The stamp records that requirements.txt was installed; pip runs again only when the
+# file is newer than the stamp (or the venv is gone).
+$(STAMP): requirements.txt
+	test -x $(VPY) || $(PYTHON) -m venv $(VENV)
+	$(VPY) -m pip install -r requirements.txt
+	touch $(STAMP)
+
+test: deps venv
+	$(VPY) -m pytest tests -q
+
+# Built only where missing: the .blend is committed, so an existing file is used as it is
+# (delete it to rebuild after changing tests/support/scenes.py).
+demo/cornell_box.blend: | deps venv
+	$(VPY) demo/make_cornell_box.py $@
+
+demo: deps venv | demo/cornell_box.blend
+	$(VPY) batch.py demo/cornell_box.blend bake --output out/demo
+	$(VPY) demo/render_preview.py out/demo/cornell_box_baked.blend out/demo/preview.png

@@ -1,0 +1,56 @@
+"""Build the bundled demo scene: the Cornell box of tests/support/scenes.py, saved as a
+small .blend (no packed images, no lightmap UVs: the add-on generates those).
+
+    .venv/bin/python demo/make_cornell_box.py demo/cornell_box.blend
+"""
+import argparse
+import importlib.util
+import pathlib
+import sys
+
+import bpy
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+
+
+def _load_scenes():
+    # By path: tests/support is not an installed package and demo/ is not on sys.path.
+    spec = importlib.util.spec_from_file_location(
+        "photon_gather_demo_scenes", ROOT / "tests" / "support" / "scenes.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def build(path):
+    scenes = _load_scenes()
+    scenes.reset()
+    made = scenes.cornell_box()
+    scene = bpy.context.scene
+    scene.render.engine = "CYCLES"
+    scene.cycles.device = "CPU"
+    scene.render.resolution_x = 400
+    scene.render.resolution_y = 400
+    scene.render.resolution_percentage = 100
+    # Bake only the box itself by default: select its meshes, one of them active.
+    for ob in scene.objects:
+        ob.select_set(ob.type == "MESH")
+    bpy.context.view_layer.objects.active = made["Floor"]
+    path = pathlib.Path(path).resolve()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    bpy.context.preferences.filepaths.save_version = 0  # no .blend1 backup beside it
+    bpy.ops.wm.save_as_mainfile(filepath=str(path), compress=True, check_existing=False)
+    return path
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("output", help="the .blend to write")
+    args = parser.parse_args(argv)
+    path = build(args.output)
+    print(f"wrote {path} ({path.stat().st_size} bytes)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

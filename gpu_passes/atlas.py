@@ -1,0 +1,249 @@
+"""The UV atlas: lightmap UVs made with xatlas, UV islands, and checks of existing layers.
+
+Owns ``pack`` (all meshes of a bake into ONE xatlas atlas of resolution x resolution
+texels, charts at least ``padding`` texels apart), ``chart_ids`` (UV islands of a UV
+layer, vectorised union-find) and ``check_layout`` (warnings for a user's own layer).
+
+UVs are (T, 3, 2) float32 per triangle corner in [0, 1]; texel (x, y) covers UV
+((x + 0.5) / W, (y + 0.5) / H) with y = 0 at v = 0. xatlas' texel coordinates use the same
+orientation (its chart image row y is v = y / height), so no flip is needed.
+"""
+import numpy as np
+
+from .errors import BakeError
+
+UV_MATCH = 1e-6  # corner UVs closer than this are the same (chart_ids)
+SHRINK = 0.95  # texels_per_unit factor per repack while charts spill into a second atlas
+MAX_TRIES = 40  # 0.95^40 = 0.13: far beyond any overshoot seen
+
+
+def _generate(meshes, resolution, padding, texels_per_unit, input_uvs=None):
+    """One xatlas run. With input_uvs (per mesh (V, 2) UVs of an earlier run, meshes then
+    being that run's split-at-seams output), xatlas keeps those charts and only packs
+    them: about 100x faster than finding charts again."""
+    import xatlas
+
+    atlas = xatlas.Atlas()
+    for k, (positions, triangles) in enumerate(meshes):
+        extra = {}
+        if input_uvs is not None:
+            extra["uvs"] = np.ascontiguousarray(input_uvs[k], dtype=np.float32)
+        atlas.add_mesh(np.ascontiguousarray(positions, dtype=np.float32),
+                       np.ascontiguousarray(triangles, dtype=np.uint32), **extra)
+    chart = xatlas.ChartOptions()
+    chart.use_input_mesh_uvs = input_uvs is not None
+    pack_opts = xatlas.PackOptions()
+    pack_opts.resolution = int(resolution)
+    pack_opts.padding = int(padding)
+    pack_opts.bilinear = True  # one more texel around charts for bilinear lookups
+    pack_opts.rotate_charts = True  # tighter packing; lightmaps have no orientation
+    pack_opts.texels_per_unit = float(texels_per_unit)
+    atlas.generate(chart, pack_opts)
+    return atlas
+
+
+def _corner_uvs(triangles, vmapping, indices, uvs_texels, resolution):
+    """Per input corner UV from xatlas' output mesh, matched face by face.
+
+    xatlas keeps its faces in input order, but the match is made by vertex triples anyway,
+    so a dropped or reordered face cannot shift all later ones. Faces without a match, or
+    degenerate ones, get a point UV (at a UV of one of their vertices), which covers no
+    texel."""
+    triangles = np.asarray(triangles, dtype=np.int64)
+    t = triangles.shape[0]
+    out_faces = vmapping[indices].astype(np.int64)  # (F, 3) input vertex per output corner
+    out_uv = uvs_texels[indices]  # (F, 3, 2)
+    result = np.full((t, 3, 2), np.nan)
+
+    fast = (out_faces.shape[0] == t) and np.array_equal(out_faces, triangles)
+    if fast:
+        result[:] = out_uv
+    else:
+        key_in = np.sort(triangles, axis=1)
+        key_out = np.sort(out_faces, axis=1)
+        both = np.concatenate([key_out, key_in])
+        _, inv = np.unique(both, axis=0, return_inverse=True)
+        inv = inv.reshape(-1)
+        inv_out, inv_in = inv[:len(key_out)], inv[len(key_out):]
+        first_out = np.full(inv.max() + 1 if inv.size else 0, -1, dtype=np.int64)
+        first_out[inv_out[::-1]] = np.arange(len(inv_out))[::-1]
+        match = first_out[inv_in]
+        ok = match >= 0
+        for k in range(3):  # the input corner k is the output corner with the same vertex
+            for j in range(3):
+                same = ok & (out_faces[np.maximum(match, 0), j] == triangles[:, k])
+                sel = same & np.isnan(result[:, k, 0])
+                result[sel, k] = out_uv[match[sel], j]
+
+    # Degenerate in UV (xatlas' way of skipping zero-area faces) or unmatched: a point.
+    e1 = result[:, 1] - result[:, 0]
+    e2 = result[:, 2] - result[:, 0]
+    uv_area = np.abs(e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0])
+    bad = ~np.isfinite(result).all(axis=(1, 2)) | ~(uv_area > 0)
+    if bad.any():
+        # A UV any good corner of the same vertex has; else the centre of texel (0, 0).
+        vert_uv = np.full((int(triangles.max()) + 1, 2), 0.5)
+        good = ~bad
+        vert_uv[triangles[good].reshape(-1)] = result[good].reshape(-1, 2)
+        result[bad] = vert_uv[triangles[bad, 0]][:, None, :]
+    return result / float(resolution)
+
+
+def pack(meshes, resolution, padding):
+    """All meshes into one xatlas atlas of resolution x resolution texels.
+
+    meshes: list of (positions (V, 3) world-space, triangles (T, 3) int), one per object.
+    Returns per mesh the corner UVs (T, 3, 2) float32 in [0, 1]. Charts never overlap and
+    are at least ``padding`` texels apart. Every triangle gets UVs; degenerate ones a
+    single point. Raises BakeError where the charts cannot fit one atlas."""
+    resolution = int(resolution)
+    padding = int(padding)
+    results = [np.zeros((0, 3, 2), dtype=np.float32) for _ in meshes]
+    live = [i for i, (_, tris) in enumerate(meshes) if len(tris)]
+    if not live:
+        return results
+    todo = [(np.asarray(meshes[i][0], dtype=np.float64).reshape(-1, 3),
+             np.asarray(meshes[i][1], dtype=np.int64).reshape(-1, 3)) for i in live]
+    for positions, tris in todo:
+        if tris.min() < 0 or tris.max() >= len(positions):
+            raise BakeError("A mesh has a triangle index outside its vertex list")
+
+    # First let xatlas find the charts and estimate the scale for the resolution. Its
+    # estimate can overshoot (the atlas comes back larger than asked), so then repack
+    # those same charts at a pinned, smaller scale until they fit one atlas.
+    atlas = _generate(todo, resolution, padding, 0.0)
+    # Per mesh: original vertex of each output vertex, and the output triangles.
+    vmaps, faces = [], []
+    for slot in range(len(todo)):
+        vmapping, indices, _ = atlas[slot]
+        vmaps.append(vmapping.astype(np.int64))
+        faces.append(indices.reshape(-1, 3))
+    size = max(atlas.width, atlas.height)
+    if atlas.atlas_count != 1 or size > resolution:
+        charts = [(todo[k][0][vmaps[k]], faces[k]) for k in range(len(todo))]
+        chart_uvs = [atlas[k][2] for k in range(len(todo))]
+        tpu = atlas.texels_per_unit * min(1.0, resolution / size)
+        for _ in range(MAX_TRIES):
+            atlas = _generate(charts, resolution, padding, tpu, input_uvs=chart_uvs)
+            if atlas.atlas_count == 1 and max(atlas.width, atlas.height) <= resolution:
+                break
+            tpu *= SHRINK
+        else:
+            raise BakeError(
+                f"The lightmap UVs do not fit one {resolution} x {resolution} atlas with "
+                f"{padding} texels padding; raise 'resolution' or lower 'kernel_radius'")
+        for k in range(len(todo)):
+            vmapping, indices, _ = atlas[k]
+            vmaps[k] = vmaps[k][vmapping.astype(np.int64)]
+            faces[k] = indices.reshape(-1, 3)
+
+    scale = np.array([atlas.width, atlas.height], dtype=np.float64)
+    for slot, (i, (positions, tris)) in enumerate(zip(live, todo)):
+        uvs = atlas[slot][2]
+        # The binding divides by the atlas' own width/height; back to texels, then to
+        # our resolution (the atlas can be smaller than the image: it sits at (0, 0)).
+        texels = uvs.astype(np.float64) * scale
+        results[i] = np.clip(_corner_uvs(tris, vmaps[slot], faces[slot], texels, resolution),
+                             0.0, 1.0).astype(np.float32)
+    return results
+
+
+def _edge_pairs(triangles, uvs):
+    """Pairs of triangles that share an edge whose UVs match at both ends."""
+    triangles = np.asarray(triangles, dtype=np.int64).reshape(-1, 3)
+    uvs = np.asarray(uvs, dtype=np.float64).reshape(-1, 3, 2)
+    t = triangles.shape[0]
+    k0 = np.array([0, 1, 2])
+    k1 = np.array([1, 2, 0])
+    va, vb = triangles[:, k0].reshape(-1), triangles[:, k1].reshape(-1)
+    ua, ub = uvs[:, k0].reshape(-1, 2), uvs[:, k1].reshape(-1, 2)
+    face = np.repeat(np.arange(t), 3)
+    swap = va > vb  # order each edge by vertex index so both half-edges agree
+    lo = np.where(swap, vb, va)
+    hi = np.where(swap, va, vb)
+    ulo = np.where(swap[:, None], ub, ua)
+    uhi = np.where(swap[:, None], ua, ub)
+    keep = lo != hi
+    lo, hi, ulo, uhi, face = lo[keep], hi[keep], ulo[keep], uhi[keep], face[keep]
+    order = np.lexsort((uhi[:, 1], uhi[:, 0], ulo[:, 1], ulo[:, 0], hi, lo))
+    lo, hi, ulo, uhi, face = lo[order], hi[order], ulo[order], uhi[order], face[order]
+    # Sorted, equal edges sit next to each other; neighbours with matching UVs connect.
+    same = ((lo[1:] == lo[:-1]) & (hi[1:] == hi[:-1])
+            & (np.abs(ulo[1:] - ulo[:-1]) <= UV_MATCH).all(axis=1)
+            & (np.abs(uhi[1:] - uhi[:-1]) <= UV_MATCH).all(axis=1))
+    return face[:-1][same], face[1:][same]
+
+
+def connected_components(n, a, b):
+    """Labels (n,) of the graph with edges (a[i], b[i]): hook roots to the smaller root,
+    then compress paths fully; repeat until every edge joins equal labels."""
+    parent = np.arange(n, dtype=np.int64)
+    a = np.asarray(a, dtype=np.int64)
+    b = np.asarray(b, dtype=np.int64)
+    while a.size:
+        pa, pb = parent[a], parent[b]
+        differ = pa != pb
+        if not differ.any():
+            break
+        a, b, pa, pb = a[differ], b[differ], pa[differ], pb[differ]
+        np.minimum.at(parent, np.maximum(pa, pb), np.minimum(pa, pb))
+        while True:
+            grand = parent[parent]
+            if np.array_equal(grand, parent):
+                break
+            parent = grand
+    return parent
+
+
+def chart_ids(triangles, uvs):
+    """UV island per triangle, (T,) int32 >= 1, numbered in order of first triangle."""
+    triangles = np.asarray(triangles).reshape(-1, 3)
+    t = triangles.shape[0]
+    if t == 0:
+        return np.zeros(0, dtype=np.int32)
+    a, b = _edge_pairs(triangles, uvs)
+    roots = connected_components(t, a, b)
+    _, labels = np.unique(roots, return_inverse=True)
+    return (labels.reshape(-1) + 1).astype(np.int32)
+
+
+def chart_texels(uvs, charts, resolution):
+    """(flat texel index, chart id) pairs, unique, for every texel centre inside a
+    triangle (each centre in exactly one triangle of a watertight chart: top-left rule)."""
+    from .texel_maps import iter_samples
+
+    uvs = np.asarray(uvs, dtype=np.float64).reshape(-1, 3, 2)
+    charts = np.asarray(charts, dtype=np.int64).reshape(-1)
+    pts = uvs * float(resolution)
+    e1 = pts[:, 1] - pts[:, 0]
+    e2 = pts[:, 2] - pts[:, 0]
+    signed = e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]
+    ok = np.isfinite(pts).all(axis=(1, 2)) & (signed != 0)
+    pts, charts, signed = pts[ok], charts[ok], signed[ok]
+    cw = signed < 0
+    pts[cw, 1], pts[cw, 2] = pts[cw, 2].copy(), pts[cw, 1].copy()
+    texel, chart = [], []
+    for tri, sx, sy, _ in iter_samples(pts, resolution, resolution):
+        texel.append(sy * resolution + sx)
+        chart.append(charts[tri])
+    if not texel:
+        return np.zeros((0, 2), dtype=np.int64)
+    pairs = np.stack([np.concatenate(texel), np.concatenate(chart)], axis=1)
+    return np.unique(pairs, axis=0)
+
+
+def check_layout(triangles, uvs, resolution):
+    """Warnings (without the object name) for an existing lightmap UV layer."""
+    uvs = np.asarray(uvs, dtype=np.float64).reshape(-1, 3, 2)
+    warnings = []
+    outside = (~np.isfinite(uvs) | (uvs < 0.0) | (uvs > 1.0)).any(axis=(1, 2))
+    if outside.any():
+        warnings.append(f"{int(outside.sum())} triangles have UVs outside [0, 1]")
+    pairs = chart_texels(uvs, chart_ids(triangles, uvs), int(resolution))
+    if len(pairs):
+        per_texel = np.bincount(pairs[:, 0])
+        shared = int((per_texel > 1).sum())
+        if shared:
+            warnings.append(
+                f"{shared} texels are covered by more than one chart (overlapping UVs)")
+    return warnings

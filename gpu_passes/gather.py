@@ -1,0 +1,335 @@
+"""The gather: the paper's GPU filter that turns photon textures into irradiance.
+
+For one atlas image, every texel p on a surface (surface_id != 0) gets
+
+    E(p) = sum_q w(q - p) a(p, q) Phi(q) / sum_q w(q - p) a(p, q) A(q)
+
+over the (2N+1)^2 texels q around p that lie inside the image, where a(p, q) = 1 iff q
+has p's surface id and dot(n(p), n(q)) >= normal_threshold (identical normals always
+pass; a threshold >= 1 accepts identical normals only). Phi is the photon flux summed
+per texel (``photon_textures``) and A the world-space area of the texel (``texel_maps``),
+so E is in W/m^2. E = 0 where there is no surface or nothing was accepted.
+
+Three implementations of the one estimator:
+- ``gather_numpy``: float64 reference and fallback, vectorised over texels, one shifted
+  slice per kernel offset.
+- ``gather_loop``: the paper's first form, one full-screen fragment pass whose shader
+  loops over the neighbourhood (``gather_loop.frag.glsl``).
+- ``gather_blend``: the paper's second form, one additively blended full-screen pass per
+  kernel offset (``gather_blend.frag.glsl``), then rgb / alpha.
+
+GL programs are compiled per call and every GL object is released before returning, so
+a bake loop cannot leak and there is no cache to free (llvmpipe compiles these in a few
+milliseconds; the passes dominate).
+"""
+import pathlib
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from . import gl_context
+
+KERNEL_SHAPES = ("EPANECHNIKOV", "GAUSSIAN", "BOX")
+METHODS = ("LOOP", "BLEND", "NUMPY")
+_HERE = pathlib.Path(__file__).resolve().parent
+
+
+@dataclass
+class GatherResult:
+    irradiance: np.ndarray  # (H, W, 3) float32, W/m^2
+    method_used: str        # 'LOOP', 'BLEND' or 'NUMPY'
+    warning: str = None     # set when the asked-for GPU method fell back to numpy
+
+
+def kernel_weights(radius, shape):
+    """(2N+1, 2N+1) float32 weights, centre at [N, N], radial in texels.
+
+    EPANECHNIKOV: max(0, 1 - r^2 / (N + 0.5)^2); GAUSSIAN: exp(-r^2 / (2 sigma^2)) with
+    sigma = (N + 0.5) / 2, cut at the square; BOX: ones. The centre is 1 (N = 0 gives
+    [[1]]); the estimator is a ratio, so the weights need no normalisation.
+    """
+    radius = int(radius)
+    if radius < 0:
+        raise ValueError(f"kernel radius {radius} < 0")
+    if shape not in KERNEL_SHAPES:
+        raise ValueError(f"kernel shape '{shape}' is not one of {', '.join(KERNEL_SHAPES)}")
+    offsets = np.arange(-radius, radius + 1, dtype=np.float64)
+    r2 = offsets[None, :] ** 2 + offsets[:, None] ** 2
+    reach = radius + 0.5  # the half-texel keeps the axis texels at distance N inside
+    if shape == "EPANECHNIKOV":
+        weights = np.maximum(0.0, 1.0 - r2 / reach ** 2)
+    elif shape == "GAUSSIAN":
+        sigma = reach / 2.0
+        weights = np.exp(-r2 / (2.0 * sigma ** 2))
+    else:
+        weights = np.ones_like(r2)
+    return weights.astype(np.float32)
+
+
+def _check_inputs(flux, area, surface_id, normal, radius, normal_threshold, kernel_shape):
+    flux = np.asarray(flux)
+    height, width = flux.shape[:2]
+    if flux.shape != (height, width, 3):
+        raise ValueError(f"flux must be (H, W, 3), got {flux.shape}")
+    area = np.asarray(area)
+    surface_id = np.asarray(surface_id)
+    normal = np.asarray(normal)
+    if area.shape != (height, width) or surface_id.shape != (height, width):
+        raise ValueError(f"area {area.shape} / surface_id {surface_id.shape} must be ({height}, {width})")
+    if normal.shape != (height, width, 3):
+        raise ValueError(f"normal must be ({height}, {width}, 3), got {normal.shape}")
+    if int(radius) < 0:
+        raise ValueError(f"kernel radius {radius} < 0")
+    if kernel_shape not in KERNEL_SHAPES:
+        raise ValueError(f"kernel shape '{kernel_shape}' is not one of {', '.join(KERNEL_SHAPES)}")
+    if not (-1.0 <= float(normal_threshold) <= 1.0):
+        raise ValueError(f"normal_threshold {normal_threshold} is not a cosine in [-1, 1]")
+    return flux, area, surface_id, normal
+
+
+def _live_offsets(radius, shape, height, width):
+    """(dx, dy, w) for every offset with w > 0 that can reach inside the image."""
+    kernel = kernel_weights(radius, shape)
+    out = []
+    for dy in range(-radius, radius + 1):
+        if abs(dy) >= height:
+            continue
+        for dx in range(-radius, radius + 1):
+            w = float(kernel[dy + radius, dx + radius])
+            if w > 0.0 and abs(dx) < width:
+                out.append((dx, dy, w))
+    return out
+
+
+def gather_numpy(flux, area, surface_id, normal, radius, normal_threshold,
+                 kernel_shape="EPANECHNIKOV"):
+    """The float64 reference of the estimator; returns (H, W, 3) float32 W/m^2."""
+    flux, area, surface_id, normal = _check_inputs(
+        flux, area, surface_id, normal, radius, normal_threshold, kernel_shape)
+    height, width = surface_id.shape
+    flux = flux.astype(np.float64)
+    area = area.astype(np.float64)
+    normal = normal.astype(np.float64)
+    sid = surface_id.astype(np.int64)
+    strict = float(normal_threshold) >= 1.0
+    num = np.zeros((height, width, 3))
+    den = np.zeros((height, width))
+    for dx, dy, w in _live_offsets(int(radius), kernel_shape, height, width):
+        # p runs over the rows/columns whose q = p + d stays in the image.
+        py = slice(max(0, -dy), min(height, height - dy))
+        px = slice(max(0, -dx), min(width, width - dx))
+        qy = slice(py.start + dy, py.stop + dy)
+        qx = slice(px.start + dx, px.stop + dx)
+        n_p, n_q = normal[py, px], normal[qy, qx]
+        same = np.all(n_p == n_q, axis=-1)
+        if strict:
+            similar = same
+        else:
+            similar = same | (np.einsum("ijk,ijk->ij", n_p, n_q) >= normal_threshold)
+        accept = (sid[py, px] == sid[qy, qx]) & similar
+        weight = np.where(accept, w, 0.0)
+        num[py, px] += weight[..., None] * flux[qy, qx]
+        den[py, px] += weight * area[qy, qx]
+    ok = (den > 0.0) & (sid != 0)
+    irradiance = np.zeros((height, width, 3))
+    irradiance[ok] = num[ok] / den[ok][:, None]
+    return irradiance.astype(np.float32)
+
+
+def _shader(name):
+    return (_HERE / name).read_text()
+
+
+class _GLInputs:
+    """The input textures of one gather call; release() frees all of them."""
+
+    def __init__(self, ctx, flux, area, surface_id, normal):
+        import moderngl
+
+        height, width = surface_id.shape
+        self.size = (width, height)
+        self.objects = []
+        flux_area = np.empty((height, width, 4), dtype=np.float32)
+        flux_area[..., :3] = flux
+        flux_area[..., 3] = area
+        self.flux_area = self._texture(ctx, 4, flux_area, "f4")
+        self.surface_id = self._texture(
+            ctx, 1, np.ascontiguousarray(surface_id, dtype=np.int32), "i4")
+        self.normals = self._texture(
+            ctx, 3, np.ascontiguousarray(normal, dtype=np.float32), "f4")
+        for texture in self.objects:
+            # Integer textures are incomplete (texelFetch returns 0) with a linear filter.
+            texture.filter = (moderngl.NEAREST, moderngl.NEAREST)
+            texture.repeat_x = texture.repeat_y = False
+
+    def _texture(self, ctx, components, data, dtype, size=None):
+        texture = ctx.texture(size or self.size, components, data.tobytes(), dtype=dtype, alignment=4)
+        self.objects.append(texture)
+        return texture
+
+    def bind(self, program, units):
+        for unit, (name, texture) in enumerate(units):
+            texture.use(location=unit)
+            if name in program:
+                program[name].value = unit
+
+    def release(self):
+        for obj in reversed(self.objects):
+            obj.release()
+        self.objects = []
+
+
+def _bind_default_framebuffer(ctx):
+    """Bind framebuffer 0. moderngl re-binds "the last framebuffer used" after creating
+    one; if that one was released meanwhile, the re-bind raises GL_INVALID_OPERATION. So
+    every pass binds 0 before creating its target and before releasing it."""
+    default = ctx.detect_framebuffer(0)
+    default.use()
+    default.release()  # name 0 is never deleted; this only drops the wrapper
+
+
+def _target(ctx, size, objects):
+    _bind_default_framebuffer(ctx)
+    texture = ctx.texture(size, 4, dtype="f4")
+    objects.append(texture)
+    fbo = ctx.framebuffer(color_attachments=[texture])
+    objects.append(fbo)
+    return fbo
+
+
+def _program(ctx, fragment, objects):
+    program = ctx.program(vertex_shader=_shader("gather_fullscreen.vert.glsl"),
+                          fragment_shader=_shader(fragment))
+    objects.append(program)
+    vao = ctx.vertex_array(program, [])
+    objects.append(vao)
+    return program, vao
+
+
+def _read(fbo, size):
+    width, height = size
+    data = fbo.read(components=4, dtype="f4")
+    # glReadPixels returns rows bottom first: row 0 is y = 0 = v = 0, our layout.
+    return np.frombuffer(data, dtype=np.float32).reshape(height, width, 4).copy()
+
+
+def _uniforms(program, values):
+    for name, value in values.items():
+        if name in program:
+            program[name].value = value
+
+
+def gather_loop(ctx, flux, area, surface_id, normal, radius, normal_threshold,
+                kernel_shape="EPANECHNIKOV"):
+    """The paper's loop form on ``ctx``; returns (H, W, 3) float32 W/m^2."""
+    import moderngl
+
+    flux, area, surface_id, normal = _check_inputs(
+        flux, area, surface_id, normal, radius, normal_threshold, kernel_shape)
+    radius = int(radius)
+    objects = []
+    inputs = _GLInputs(ctx, flux, area, surface_id, normal)
+    try:
+        side = 2 * radius + 1
+        kernel = inputs._texture(ctx, 1, kernel_weights(radius, kernel_shape), "f4", (side, side))
+        kernel.filter = (moderngl.NEAREST, moderngl.NEAREST)
+        program, vao = _program(ctx, "gather_loop.frag.glsl", objects)
+        fbo = _target(ctx, inputs.size, objects)
+        inputs.bind(program, [("flux_area", inputs.flux_area), ("surface_id", inputs.surface_id),
+                              ("normals", inputs.normals), ("kernel", kernel)])
+        _uniforms(program, {"radius": radius, "normal_threshold": float(normal_threshold),
+                            "strict_normals": float(normal_threshold) >= 1.0})
+        ctx.disable(moderngl.BLEND | moderngl.DEPTH_TEST | moderngl.CULL_FACE)
+        fbo.use()
+        fbo.clear(0.0, 0.0, 0.0, 0.0)
+        vao.render(moderngl.TRIANGLES, vertices=3)
+        result = _read(fbo, inputs.size)
+    finally:
+        _bind_default_framebuffer(ctx)
+        for obj in reversed(objects):
+            obj.release()
+        inputs.release()
+    return np.ascontiguousarray(result[..., :3])
+
+
+def gather_blend(ctx, flux, area, surface_id, normal, radius, normal_threshold,
+                 kernel_shape="EPANECHNIKOV"):
+    """The paper's blend form on ``ctx``; returns (H, W, 3) float32 W/m^2."""
+    import moderngl
+
+    flux, area, surface_id, normal = _check_inputs(
+        flux, area, surface_id, normal, radius, normal_threshold, kernel_shape)
+    height, width = surface_id.shape
+    objects = []
+    inputs = _GLInputs(ctx, flux, area, surface_id, normal)
+    try:
+        program, vao = _program(ctx, "gather_blend.frag.glsl", objects)
+        fbo = _target(ctx, inputs.size, objects)
+        inputs.bind(program, [("flux_area", inputs.flux_area), ("surface_id", inputs.surface_id),
+                              ("normals", inputs.normals)])
+        _uniforms(program, {"normal_threshold": float(normal_threshold),
+                            "strict_normals": float(normal_threshold) >= 1.0})
+        ctx.disable(moderngl.DEPTH_TEST | moderngl.CULL_FACE)
+        fbo.use()
+        fbo.clear(0.0, 0.0, 0.0, 0.0)
+        ctx.enable(moderngl.BLEND)
+        ctx.blend_func = moderngl.ONE, moderngl.ONE
+        for dx, dy, w in _live_offsets(int(radius), kernel_shape, height, width):
+            program["offset"].value = (dx, dy)
+            program["weight"].value = w
+            vao.render(moderngl.TRIANGLES, vertices=3)
+        summed = _read(fbo, inputs.size)
+    finally:
+        # The context is shared: leave blending off and at moderngl's default function
+        # (moderngl cannot read the current blend function back).
+        ctx.disable(moderngl.BLEND)
+        ctx.blend_func = moderngl.DEFAULT_BLENDING
+        _bind_default_framebuffer(ctx)
+        for obj in reversed(objects):
+            obj.release()
+        inputs.release()
+    irradiance = np.zeros((height, width, 3), dtype=np.float32)
+    ok = summed[..., 3] > 0.0
+    irradiance[ok] = summed[ok, :3] / summed[ok, 3:4]
+    return irradiance
+
+
+def gather(flux, area, surface_id, normal, radius, normal_threshold,
+           kernel_shape="EPANECHNIKOV", method="LOOP"):
+    """Gather one atlas image with ``method`` ('LOOP', 'BLEND' or 'NUMPY').
+
+    A GPU method without a GL context falls back to numpy and says so in ``warning``.
+    """
+    if method not in METHODS:
+        raise ValueError(f"gather method '{method}' is not one of {', '.join(METHODS)}")
+    args = (flux, area, surface_id, normal, radius, normal_threshold, kernel_shape)
+    if method == "NUMPY":
+        return GatherResult(gather_numpy(*args), "NUMPY", None)
+    ctx = gl_context.get_context()
+    if ctx is None:
+        warning = (f"OpenGL unavailable ({gl_context.failure_reason()}): "
+                   "used the numpy gather")
+        return GatherResult(gather_numpy(*args), "NUMPY", warning)
+    run = gather_loop if method == "LOOP" else gather_blend
+    return GatherResult(run(ctx, *args), method, None)
+
+
+def benchmark(size=512, radius=3):
+    """Print (and return) seconds per method on a random size^2 map, radius N."""
+    rng = np.random.default_rng(0)
+    flux = rng.uniform(0.0, 1.0, (size, size, 3))
+    area = rng.uniform(0.5, 1.5, (size, size))
+    surface_id = rng.integers(0, 4, (size, size)).astype(np.int32)
+    normal = np.zeros((size, size, 3))
+    normal[..., 2] = 1.0
+    times = {}
+    for method in METHODS:
+        gather(flux, area, surface_id, normal, radius, 0.9, method=method)  # warm up
+        start = time.perf_counter()
+        result = gather(flux, area, surface_id, normal, radius, 0.9, method=method)
+        times[result.method_used if result.warning is None else method + "->NUMPY"] = (
+            time.perf_counter() - start)
+    for method, seconds in times.items():
+        print(f"gather {method:6s} {size}x{size} N={radius}: {seconds * 1000:.1f} ms")
+    return times

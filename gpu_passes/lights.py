@@ -1,0 +1,495 @@
+"""Light sources: how much flux each Blender light emits, photons sampled from it, and
+its direct irradiance at surface points (next-event estimation). Pure numpy.
+
+Conventions (PHYSICS.md, measured against Cycles): a point light of power P emits P
+watts isotropically (a radius r > 0 makes it a uniform-radiance sphere, still P in
+total); a spot is that point light masked by Cycles' cone attenuation; an area light
+emits P one-sided, Lambertian, towards its local -Z; a sun of strength S gives S W/m^2
+on a plane facing it; an emitting mesh triangle of radiance L emits 2 pi L A (both
+sides). Colour multiplies the flux per RGB channel.
+
+The spot attenuation is Cycles' (intern/cycles/kernel/light/spot.h and
+scene/light.cpp, Blender 4.x-5.0):
+    att = smoothstep((cos_theta - cos(size/2)) * spot_smooth),
+    spot_smooth = 1 / ((1 - cos(size/2)) * blend),  smoothstep(f) = 3f^2 - 2f^3 on [0, 1].
+Cycles evaluates it on the direction in the light's (scaled) frame; we use the
+unscaled frame (an object scale that squashes the cone is ignored).
+"""
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+LUMINANCE = np.array([0.2126, 0.7152, 0.0722])
+KINDS = ("POINT", "SPOT", "AREA", "SUN")
+SHAPES = ("SQUARE", "RECTANGLE", "DISK", "ELLIPSE")
+_IDENTITY = tuple(float(v) for v in np.eye(4).reshape(-1))
+# Direct lighting evaluates points x samples rays at once; this bounds the arrays.
+_RAYS_PER_BLOCK = 1 << 20
+
+
+@dataclass(frozen=True)
+class Light:
+    """One Blender light, read out of bpy by the adapter.
+
+    color_power: POINT/SPOT/AREA: power in W times colour; SUN: strength times colour
+    (W/m^2). matrix_world: 16 floats, row-major 4x4 (position = translation, the light
+    shines along local -Z). radius: point/spot soft size. spot_size: full cone angle
+    (radians). size/size_y: area extents (DISK/ELLIPSE: diameters). angle: sun's full
+    angular diameter (radians).
+    """
+    name: str
+    kind: str
+    color_power: tuple
+    matrix_world: tuple = _IDENTITY
+    radius: float = 0.0
+    spot_size: float = math.pi / 4
+    spot_blend: float = 0.0
+    shape: str = "SQUARE"
+    size: float = 1.0
+    size_y: float = 1.0
+    angle: float = 0.0
+
+
+@dataclass
+class MeshEmitter:
+    """Emissive mesh triangles: (T, 3, 3) world positions, (T, 3) radiance
+    (emission strength times colour, W/(m^2 sr))."""
+    name: str
+    triangles: np.ndarray
+    radiance: np.ndarray
+
+
+# --------------------------------------------------------------------------- helpers
+
+def luminance(rgb):
+    return float(np.dot(np.asarray(rgb, dtype=np.float64), LUMINANCE))
+
+
+def _matrix(light):
+    return np.asarray(light.matrix_world, dtype=np.float64).reshape(4, 4)
+
+
+def _frame(light):
+    """Position and the unit rotation axes (x, y, z) of the light (scale removed)."""
+    m = _matrix(light)
+    axes = m[:3, :3]
+    norms = np.linalg.norm(axes, axis=0)
+    norms[norms == 0] = 1.0
+    return m[:3, 3].copy(), axes / norms
+
+
+def _normalize(v):
+    n = np.linalg.norm(v, axis=-1, keepdims=True)
+    return v / np.where(n > 0, n, 1.0)
+
+
+def _orthonormal_basis(n):
+    """Two unit tangents per unit normal (m, 3) (Duff et al. 2017, branchless)."""
+    sign = np.where(n[:, 2] >= 0, 1.0, -1.0)
+    a = -1.0 / (sign + n[:, 2])
+    b = n[:, 0] * n[:, 1] * a
+    t = np.stack([1 + sign * n[:, 0] ** 2 * a, sign * b, -sign * n[:, 0]], axis=1)
+    s = np.stack([b, sign + n[:, 1] ** 2 * a, -n[:, 1]], axis=1)
+    return t, s
+
+
+def _local_to_world(local, n):
+    t, s = _orthonormal_basis(n)
+    return local[:, :1] * t + local[:, 1:2] * s + local[:, 2:3] * n
+
+
+def uniform_sphere(n, rng):
+    z = rng.uniform(-1.0, 1.0, n)
+    phi = rng.uniform(0.0, 2 * math.pi, n)
+    r = np.sqrt(np.maximum(0.0, 1 - z * z))
+    return np.stack([r * np.cos(phi), r * np.sin(phi), z], axis=1)
+
+
+def cosine_hemisphere(normals, rng):
+    """Cosine-weighted unit directions around each unit normal (m, 3)."""
+    m = normals.shape[0]
+    u1, u2 = rng.random(m), rng.random(m)
+    r = np.sqrt(u1)
+    phi = 2 * math.pi * u2
+    local = np.stack([r * np.cos(phi), r * np.sin(phi), np.sqrt(np.maximum(0.0, 1 - u1))], axis=1)
+    return _local_to_world(local, normals)
+
+
+def _cone_directions(axis, cos_max, u1, u2):
+    """Directions uniform in solid angle within a cone of half-angle acos(cos_max)
+    around unit axes (m, 3) (or one axis (3,))."""
+    axis = np.broadcast_to(axis, (u1.shape[0], 3))
+    cos_t = 1 - u1 * (1 - cos_max)
+    sin_t = np.sqrt(np.maximum(0.0, 1 - cos_t * cos_t))
+    phi = 2 * math.pi * u2
+    local = np.stack([sin_t * np.cos(phi), sin_t * np.sin(phi), cos_t], axis=1)
+    return _local_to_world(local, np.ascontiguousarray(axis))
+
+
+def _concentric_disk(u1, u2):
+    """Shirley-Chiu map of the unit square onto the unit disk (keeps stratification)."""
+    a, b = 2 * u1 - 1, 2 * u2 - 1
+    r = np.where(np.abs(a) > np.abs(b), a, b)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        phi = np.where(np.abs(a) > np.abs(b), (math.pi / 4) * (b / a),
+                       math.pi / 2 - (math.pi / 4) * (a / b))
+    phi = np.where((a == 0) & (b == 0), 0.0, phi)
+    return r * np.cos(phi), r * np.sin(phi)
+
+
+def _stratified(m, s, dims, rng):
+    """Latin-hypercube samples (m, s, dims) in [0, 1): each dimension stratified into
+    s strata per point, strata paired by independent random permutations."""
+    out = np.empty((m, s, dims))
+    for d in range(dims):
+        strata = np.argsort(rng.random((m, s)), axis=1) if d else np.broadcast_to(np.arange(s), (m, s))
+        out[:, :, d] = (strata + rng.random((m, s))) / s
+    return out
+
+
+def smoothstep(f):
+    f = np.clip(f, 0.0, 1.0)
+    return f * f * (3 - 2 * f)
+
+
+def spot_attenuation(light, cos_theta):
+    """Cycles' spot cone attenuation for cosines to the spot axis."""
+    c = math.cos(light.spot_size / 2)
+    cos_theta = np.asarray(cos_theta, dtype=np.float64)
+    if light.spot_blend <= 0:
+        return (cos_theta > c).astype(np.float64)
+    smooth = 1.0 / ((1 - c) * light.spot_blend)
+    return smoothstep((cos_theta - c) * smooth)
+
+
+def spot_fraction(light):
+    """Fraction of the isotropic point-light flux a spot lets through:
+    (1/2) * integral over cos_theta in [c, 1] of the attenuation."""
+    c = math.cos(light.spot_size / 2)
+    if light.spot_blend <= 0:
+        return (1 - c) / 2
+    w = (1 - c) * light.spot_blend  # width of the smoothstep ramp in cos_theta
+    a = min(1.0, (1 - c) / w)       # how much of the ramp fits below cos_theta = 1
+    ramp = w * (a ** 3 - a ** 4 / 2)  # integral of 3t^2 - 2t^3 from 0 to a, times w
+    plateau = max(0.0, (1 - c) - w)
+    return (ramp + plateau) / 2
+
+
+def _area_geometry(light):
+    """Centre, world half-extent vectors (u, v) incl. object scale, unit emitting
+    normal (-Z) and area."""
+    m = _matrix(light)
+    size_y = light.size_y if light.shape in ("RECTANGLE", "ELLIPSE") else light.size
+    u = m[:3, 0] * (light.size / 2)
+    v = m[:3, 1] * (size_y / 2)
+    n = -_normalize(np.cross(m[:3, 0], m[:3, 1]))
+    area = np.linalg.norm(np.cross(u, v)) * 4
+    if light.shape in ("DISK", "ELLIPSE"):
+        area *= math.pi / 4
+    return m[:3, 3].copy(), u, v, n, area
+
+
+def _area_points(light, u1, u2):
+    centre, u, v, _, _ = _area_geometry(light)
+    if light.shape in ("DISK", "ELLIPSE"):
+        a, b = _concentric_disk(u1, u2)
+    else:
+        a, b = 2 * u1 - 1, 2 * u2 - 1
+    return centre + a[:, None] * u + b[:, None] * v
+
+
+def _sun_axis(light):
+    return -_frame(light)[1][:, 2]
+
+
+# --------------------------------------------------------------------------- flux
+
+def emitted_flux(light, scene_center=None, scene_radius=1.0):
+    """Total flux (3,) in watts the light emits into the scene. SUN: S pi R^2 through
+    the disc of radius R = scene_radius perpendicular to the sun, centred on the scene."""
+    cp = np.asarray(light.color_power, dtype=np.float64)
+    if light.kind == "POINT" or light.kind == "AREA":
+        return cp.copy()
+    if light.kind == "SPOT":
+        return cp * spot_fraction(light)
+    if light.kind == "SUN":
+        return cp * (math.pi * float(scene_radius) ** 2)
+    raise ValueError(f"unknown light kind {light.kind!r}")
+
+
+def _sphere_origins(centre, radius, directions, rng):
+    """Emission points of a uniform-radiance sphere for given directions: uniform over
+    the disc the sphere projects perpendicular to each direction, lifted onto the
+    hemisphere facing it (exactly the sphere's emission distribution)."""
+    n = directions.shape[0]
+    if radius <= 0:
+        return np.broadcast_to(centre, (n, 3)).copy()
+    a, b = _concentric_disk(rng.random(n), rng.random(n))
+    h = np.sqrt(np.maximum(0.0, 1 - a * a - b * b))
+    local = np.stack([a, b, h], axis=1)
+    return centre + radius * _local_to_world(local, directions)
+
+
+def sample_photons(light, n, rng, scene_center=None, scene_radius=1.0):
+    """n photons of the light: origins (n, 3), unit directions (n, 3), flux (n, 3) with
+    every photon carrying emitted_flux / n."""
+    n = int(n)
+    flux = np.broadcast_to(emitted_flux(light, scene_center, scene_radius) / max(n, 1), (n, 3)).copy()
+    pos, axes = _frame(light)
+    if light.kind == "POINT":
+        d = uniform_sphere(n, rng)
+        return _sphere_origins(pos, light.radius, d, rng), d, flux
+    if light.kind == "SPOT":
+        # Rejection on the cone: directions uniform in the cone, kept with probability
+        # att, so every survivor carries the same flux (the attenuation is importance
+        # sampled exactly).
+        c = math.cos(light.spot_size / 2)
+        axis = -axes[:, 2]
+        kept = []
+        total = 0
+        while total < n:
+            k = max(64, int((n - total) * 1.3))
+            cos_t = 1 - rng.random(k) * (1 - c)
+            keep = rng.random(k) < spot_attenuation(light, cos_t)
+            kept.append(cos_t[keep])
+            total += int(keep.sum())
+        cos_t = np.concatenate(kept)[:n]
+        u1 = (1 - cos_t) / (1 - c) if c < 1 else np.zeros(n)
+        d = _cone_directions(axis, c, u1, rng.random(n))
+        return _sphere_origins(pos, light.radius, d, rng), d, flux
+    if light.kind == "AREA":
+        origins = _area_points(light, rng.random(n), rng.random(n))
+        normal = _area_geometry(light)[3]
+        d = cosine_hemisphere(np.broadcast_to(normal, (n, 3)).copy(), rng)
+        return origins, d, flux
+    if light.kind == "SUN":
+        centre = np.zeros(3) if scene_center is None else np.asarray(scene_center, dtype=np.float64)
+        radius = float(scene_radius)
+        axis = _sun_axis(light)
+        if light.angle > 0:
+            d = _cone_directions(axis, math.cos(light.angle / 2), rng.random(n), rng.random(n))
+        else:
+            d = np.broadcast_to(axis, (n, 3)).copy()
+        a, b = _concentric_disk(rng.random(n), rng.random(n))
+        disc = _local_to_world(np.stack([a, b, np.zeros(n)], axis=1) * radius, d)
+        # 2R upstream of the centre: outside the bounding sphere for any disc offset.
+        return centre + disc - 2 * radius * d, d, flux
+    raise ValueError(f"unknown light kind {light.kind!r}")
+
+
+def _emitter_arrays(emitter):
+    tri = np.asarray(emitter.triangles, dtype=np.float64).reshape(-1, 3, 3)
+    rad = np.asarray(emitter.radiance, dtype=np.float64).reshape(-1, 3)
+    cross = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    area = 0.5 * np.linalg.norm(cross, axis=1)
+    normal = _normalize(cross)
+    return tri, rad, area, normal
+
+
+def emitter_flux(emitter):
+    """Total flux (3,) of an emitting mesh: 2 pi sum L A (Lambertian, both sides)."""
+    _, rad, area, _ = _emitter_arrays(emitter)
+    return 2 * math.pi * (rad * area[:, None]).sum(axis=0)
+
+
+def _emitter_pdf(rad, area):
+    weight = area * (rad @ LUMINANCE)
+    total = weight.sum()
+    return weight / total if total > 0 else None
+
+
+def _triangle_points(tri, u1, u2):
+    su = np.sqrt(u1)
+    b0, b1 = 1 - su, u2 * su
+    return tri[:, 0] * b0[:, None] + tri[:, 1] * b1[:, None] + tri[:, 2] * (1 - b0 - b1)[:, None]
+
+
+def sample_emitter_photons(emitter, n, rng, offset=0.0):
+    """n photons of an emitting mesh: triangle chosen by area * luminance, uniform point,
+    cosine direction on a random side. Photon flux = 2 pi L_t A_t / (n p_t), which sums
+    to emitter_flux in expectation (exactly where all triangles share one colour).
+    offset: origins are pushed this far along the emitting side's normal (the tracer's
+    eps, so a photon does not hit its own triangle)."""
+    n = int(n)
+    tri, rad, area, normal = _emitter_arrays(emitter)
+    pdf = _emitter_pdf(rad, area)
+    if pdf is None or n == 0:
+        z = np.zeros((0, 3))
+        return z, z.copy(), z.copy()
+    t = np.minimum(np.searchsorted(np.cumsum(pdf), rng.random(n) * pdf.sum(), side="right"), len(pdf) - 1)
+    origins = _triangle_points(tri[t], rng.random(n), rng.random(n))
+    side = np.where(rng.random(n) < 0.5, 1.0, -1.0)[:, None]
+    d = cosine_hemisphere(normal[t] * side, rng)
+    origins = origins + normal[t] * side * offset
+    flux = 2 * math.pi * rad[t] * (area[t] / (n * pdf[t]))[:, None]
+    return origins, d, flux
+
+
+def allocate(fluxes, n_total):
+    """Photons per source, proportional to the luminance of its flux (largest-remainder
+    rounding, so they sum to n_total). Sources of zero luminance get 0; every other
+    source gets at least one photon where n_total allows, so no light goes missing."""
+    lum = np.array([max(0.0, luminance(f)) for f in fluxes], dtype=np.float64)
+    counts = np.zeros(len(lum), dtype=np.int64)
+    total = lum.sum()
+    n_total = int(n_total)
+    if total <= 0 or n_total <= 0:
+        return counts.tolist()
+    share = lum / total * n_total
+    counts = np.floor(share).astype(np.int64)
+    rest = n_total - counts.sum()
+    order = np.argsort(-(share - counts), kind="stable")
+    counts[order[:rest]] += 1
+    for i in np.flatnonzero((lum > 0) & (counts == 0)):
+        donor = int(np.argmax(counts))
+        if counts[donor] > 1:
+            counts[donor] -= 1
+            counts[i] = 1
+    return counts.tolist()
+
+
+# --------------------------------------------------------------------------- direct
+
+def _blocks(m, samples):
+    step = max(1, _RAYS_PER_BLOCK // max(1, samples))
+    for start in range(0, m, step):
+        yield slice(start, min(m, start + step))
+
+
+def _point_like(light, p, n, visible, rng, samples):
+    """Point / spot light: exact for radius 0, cone sampling of the sphere otherwise."""
+    pos, axes = _frame(light)
+    power = np.asarray(light.color_power, dtype=np.float64)
+    to_light = pos - p
+    dist = np.linalg.norm(to_light, axis=1)
+    m = p.shape[0]
+    if light.radius <= 0:
+        l = to_light / np.maximum(dist, 1e-300)[:, None]
+        cos = np.einsum("ij,ij->i", l, n)
+        e = power / (4 * math.pi) * (np.maximum(cos, 0) / np.maximum(dist, 1e-300) ** 2)[:, None]
+        if light.kind == "SPOT":
+            # cos to the spot axis (-Z) of the direction light -> point (-l).
+            e *= spot_attenuation(light, l @ axes[:, 2])[:, None]
+        active = cos > 0
+        vis = np.zeros(m, dtype=bool)
+        if active.any():
+            vis[active] = visible(p[active], l[active], dist[active])
+        return e * vis[:, None]
+    r = light.radius
+    # Uniform-radiance sphere: L = P / (4 pi^2 r^2); sample the cone it subtends.
+    radiance = power / (4 * math.pi ** 2 * r * r)
+    inside = dist <= r
+    sin_a = np.minimum(1.0, r / np.maximum(dist, 1e-300))
+    cos_a = np.sqrt(np.maximum(0.0, 1 - sin_a ** 2))
+    axis = to_light / np.maximum(dist, 1e-300)[:, None]
+    u = _stratified(m, samples, 2, rng)
+    idx = np.repeat(np.arange(m), samples)
+    d = _cone_directions(axis[idx], np.repeat(cos_a, samples), u[:, :, 0].ravel(), u[:, :, 1].ravel())
+    cos = np.einsum("ij,ij->i", d, n[idx])
+    # Distance to the near side of the sphere along d.
+    dc = np.einsum("ij,ij->i", d, axis[idx]) * dist[idx]
+    disc = np.maximum(0.0, r * r - (dist[idx] ** 2 - dc ** 2))
+    t = np.maximum(0.0, dc - np.sqrt(disc))
+    w = np.maximum(cos, 0.0)
+    if light.kind == "SPOT":
+        # Cycles attenuates by the direction from the light centre to the point.
+        w = w * np.repeat(spot_attenuation(light, axis @ axes[:, 2]), samples)
+    active = (w > 0) & ~inside[idx]
+    vis = np.zeros(w.shape[0], dtype=bool)
+    if active.any():
+        vis[active] = visible(p[idx][active], d[active], t[active])
+    solid = 2 * math.pi * (1 - cos_a)
+    mean = (w * vis).reshape(m, samples).mean(axis=1)
+    return radiance * (solid * mean)[:, None]
+
+
+def _area(light, p, n, visible, rng, samples):
+    _, _, _, ln, area = _area_geometry(light)
+    radiance = np.asarray(light.color_power, dtype=np.float64) / (math.pi * area)
+    m = p.shape[0]
+    u = _stratified(m, samples, 2, rng)
+    x = _area_points(light, u[:, :, 0].ravel(), u[:, :, 1].ravel())
+    idx = np.repeat(np.arange(m), samples)
+    to = x - p[idx]
+    d2 = np.einsum("ij,ij->i", to, to)
+    dist = np.sqrt(d2)
+    l = to / np.maximum(dist, 1e-300)[:, None]
+    cos = np.einsum("ij,ij->i", l, n[idx])
+    cos_l = -(l @ ln)
+    w = np.where((cos > 0) & (cos_l > 0), cos * cos_l / np.maximum(d2, 1e-300), 0.0)
+    vis = np.zeros(w.shape[0], dtype=bool)
+    active = w > 0
+    if active.any():
+        vis[active] = visible(p[idx][active], l[active], dist[active])
+    mean = (w * vis).reshape(m, samples).mean(axis=1)
+    return radiance * (area * mean)[:, None]
+
+
+def _sun(light, p, n, visible, rng, samples):
+    strength = np.asarray(light.color_power, dtype=np.float64)
+    axis = -_sun_axis(light)  # towards the sun
+    m = p.shape[0]
+    if light.angle > 0:
+        u = _stratified(m, samples, 2, rng)
+        d = _cone_directions(axis, math.cos(light.angle / 2), u[:, :, 0].ravel(), u[:, :, 1].ravel())
+        idx = np.repeat(np.arange(m), samples)
+    else:
+        d = np.broadcast_to(axis, (m, 3)).copy()
+        idx = np.arange(m)
+    cos = np.einsum("ij,ij->i", d, n[idx])
+    vis = np.zeros(cos.shape[0], dtype=bool)
+    active = cos > 0
+    if active.any():
+        vis[active] = visible(p[idx][active], d[active], np.full(int(active.sum()), np.inf))
+    mean = (np.maximum(cos, 0) * vis).reshape(m, -1).mean(axis=1)
+    return strength * mean[:, None]
+
+
+def direct_irradiance(light, points, normals, visible, rng, samples=16):
+    """Irradiance E (m, 3) in W/m^2 from the light at points, on the side each unit
+    normal faces. visible(origins, directions, max_dist) -> bool is the caller's shadow
+    test (origins already offset off the surface by the caller)."""
+    p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    n = np.asarray(normals, dtype=np.float64).reshape(-1, 3)
+    out = np.zeros((p.shape[0], 3))
+    samples = max(1, int(samples))
+    fn = {"POINT": _point_like, "SPOT": _point_like, "AREA": _area, "SUN": _sun}[light.kind]
+    for block in _blocks(p.shape[0], samples):
+        out[block] = fn(light, p[block], n[block], visible, rng, samples)
+    return out
+
+
+def emitter_direct_irradiance(emitter, points, normals, visible, rng, samples=16):
+    """Irradiance (m, 3) from an emitting mesh at points: `samples` stratified samples
+    per point, triangle by area * luminance, uniform point on it, both sides emitting."""
+    p_all = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    n_all = np.asarray(normals, dtype=np.float64).reshape(-1, 3)
+    out = np.zeros((p_all.shape[0], 3))
+    tri, rad, area, tn = _emitter_arrays(emitter)
+    pdf = _emitter_pdf(rad, area)
+    if pdf is None:
+        return out
+    cdf = np.cumsum(pdf)
+    samples = max(1, int(samples))
+    for block in _blocks(p_all.shape[0], samples):
+        p, n = p_all[block], n_all[block]
+        m = p.shape[0]
+        u = _stratified(m, samples, 3, rng).reshape(-1, 3)
+        t = np.minimum(np.searchsorted(cdf, u[:, 0] * cdf[-1], side="right"), len(pdf) - 1)
+        x = _triangle_points(tri[t], u[:, 1], u[:, 2])
+        idx = np.repeat(np.arange(m), samples)
+        to = x - p[idx]
+        d2 = np.einsum("ij,ij->i", to, to)
+        dist = np.sqrt(d2)
+        l = to / np.maximum(dist, 1e-300)[:, None]
+        cos = np.einsum("ij,ij->i", l, n[idx])
+        cos_l = np.abs(np.einsum("ij,ij->i", l, tn[t]))
+        w = np.where(cos > 0, cos * cos_l / np.maximum(d2, 1e-300), 0.0) * (area[t] / pdf[t])
+        vis = np.zeros(w.shape[0], dtype=bool)
+        active = w > 0
+        if active.any():
+            vis[active] = visible(p[idx][active], l[active], dist[active])
+        contrib = rad[t] * (w * vis)[:, None]
+        out[block] = contrib.reshape(m, samples, 3).mean(axis=1)
+    return out

@@ -1,0 +1,287 @@
+"""Photon tracing on the CPU: photons from every light and emitting mesh, traced through
+the scene's mathutils BVHTree, diffusely reflected with Russian roulette, and binned
+into the texels of the lightmap images they land on (the paper's first pass).
+
+Also the direct term for the 'FULL' lighting mode (next-event estimation at texel
+positions with BVH shadow rays).
+
+The caller (the Blender adapter) builds the BVHTree and passes it in; this module never
+imports bpy. The hot loop is one Python ray_cast per live photon per bounce, everything
+else is vectorised numpy per batch.
+"""
+import gc
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from . import lights as _lights
+from .errors import BakeCancelled
+
+CHUNK = 1 << 16
+# Ray origins are pushed off the surface by this fraction of the scene radius: relative,
+# so a scene modelled at 1e-4 m behaves like one at 1e5 m (float32 BVH precision is
+# ~6e-8 of the coordinates, well below it).
+EPS_RELATIVE = 1e-6
+
+
+@dataclass
+class TraceScene:
+    """Everything the tracer needs, as arrays over ALL visible triangles (T of them;
+    bvh.ray_cast's index is the row). tri_normals: unit geometric normals (the front
+    side is the side they point to). tri_texture: -1 or an index into textures ((h, w, 3)
+    float32 linear albedo images, row 0 at v = 0) sampled nearest with wrap at
+    tri_texture_uv; albedo = texture * tri_albedo. tri_image: lightmap image index or -1
+    (not baked); image_sizes: (W, H) per lightmap image."""
+    bvh: object
+    tri_positions: np.ndarray
+    tri_normals: np.ndarray
+    tri_albedo: np.ndarray
+    tri_image: np.ndarray
+    tri_lightmap_uv: np.ndarray
+    image_sizes: list
+    scene_center: np.ndarray
+    scene_radius: float
+    tri_texture: np.ndarray = None
+    textures: list = field(default_factory=list)
+    tri_texture_uv: np.ndarray = None
+
+
+@dataclass
+class TraceResult:
+    flux: list             # (H, W, 3) float64 per lightmap image: summed photon flux per texel
+    photons_emitted: int
+    rays_cast: int
+    deposits: int
+    emitted_flux: np.ndarray  # (3,) total flux of all sources, watts
+    skipped: list          # names of sources with zero flux
+    seconds: float
+
+
+def _accumulate(texel_index, flux, width, height, out):
+    try:
+        from .photon_textures import accumulate
+    except ImportError:  # the photon-textures stage is not installed: same bincount
+        flat = out.reshape(-1, 3)
+        for c in range(3):
+            flat[:, c] += np.bincount(texel_index, weights=flux[:, c], minlength=width * height)
+        return out
+    return accumulate(texel_index, flux, width, height, out)
+
+
+def _barycentric(tri, p):
+    """Barycentric coordinates (k, 3) of points p (k, 3) projected onto triangles
+    (k, 3, 3), clamped into the triangle (hits land a float32 hair outside)."""
+    v0 = tri[:, 1] - tri[:, 0]
+    v1 = tri[:, 2] - tri[:, 0]
+    v2 = p - tri[:, 0]
+    d00 = np.einsum("ij,ij->i", v0, v0)
+    d01 = np.einsum("ij,ij->i", v0, v1)
+    d11 = np.einsum("ij,ij->i", v1, v1)
+    d20 = np.einsum("ij,ij->i", v2, v0)
+    d21 = np.einsum("ij,ij->i", v2, v1)
+    den = d00 * d11 - d01 * d01
+    den = np.where(den != 0, den, 1.0)
+    b1 = (d11 * d20 - d01 * d21) / den
+    b2 = (d00 * d21 - d01 * d20) / den
+    b = np.stack([1 - b1 - b2, b1, b2], axis=1)
+    b = np.clip(b, 0.0, None)
+    s = b.sum(axis=1, keepdims=True)
+    return b / np.where(s > 0, s, 1.0)
+
+
+def _texel_index(uv, width, height):
+    x = np.clip(np.floor(uv[:, 0] * width), 0, width - 1).astype(np.int64)
+    y = np.clip(np.floor(uv[:, 1] * height), 0, height - 1).astype(np.int64)
+    return y * width + x
+
+
+def _albedo(scene, tri, bary):
+    albedo = np.asarray(scene.tri_albedo, dtype=np.float64)[tri]
+    if scene.tri_texture is None or not scene.textures:
+        return albedo
+    tex = np.asarray(scene.tri_texture)[tri]
+    for ti in np.unique(tex[tex >= 0]):
+        sel = tex == ti
+        image = scene.textures[int(ti)]
+        h, w = image.shape[:2]
+        uv = np.einsum("ij,ijk->ik", bary[sel], np.asarray(scene.tri_texture_uv, dtype=np.float64)[tri[sel]])
+        uv = uv - np.floor(uv)  # wrap (REPEAT), like Blender's image texture default
+        x = np.minimum((uv[:, 0] * w).astype(np.int64), w - 1)
+        y = np.minimum((uv[:, 1] * h).astype(np.int64), h - 1)
+        albedo[sel] *= image[y, x, :3]
+    return albedo
+
+
+def _cast_all(bvh, origins, directions):
+    """The hot loop: one ray_cast per ray. Returns hit triangle (-1 = miss) and distance.
+
+    The cyclic garbage collector is paused meanwhile: the loop allocates millions of
+    small acyclic lists/tuples, which otherwise trigger collections that cost as much as
+    the ray casts themselves (measured: 280k -> 545k rays/s)."""
+    rc = bvh.ray_cast
+    was_enabled = gc.isenabled()
+    gc.disable()
+    try:
+        hits = [rc(o, d)[2:] for o, d in zip(origins.tolist(), directions.tolist())]
+        idx = np.fromiter((-1 if h[0] is None else h[0] for h in hits), dtype=np.int64, count=len(hits))
+        dist = np.fromiter((0.0 if h[1] is None else h[1] for h in hits), dtype=np.float64, count=len(hits))
+    finally:
+        if was_enabled:
+            gc.enable()
+    return idx, dist
+
+
+def _sources(scene, lights, emitters):
+    """(name, flux (3,), sampler(n, rng)) per light and emitter."""
+    eps = EPS_RELATIVE * float(scene.scene_radius)
+    center = np.asarray(scene.scene_center, dtype=np.float64)
+    radius = float(scene.scene_radius)
+    out = []
+    for light in lights:
+        out.append((light.name, _lights.emitted_flux(light, center, radius),
+                    lambda n, rng, l=light: _lights.sample_photons(l, n, rng, center, radius)))
+    for em in emitters:
+        out.append((em.name, _lights.emitter_flux(em),
+                    lambda n, rng, e=em: _lights.sample_emitter_photons(e, n, rng, eps)))
+    return out
+
+
+def _emit_chunk(sources, counts, starts, lo, hi, rng):
+    """Photons with global indices [lo, hi): each source emits its share of that range,
+    scaled so a source's photons together carry its flux."""
+    o, d, f = [], [], []
+    for (name, _, sampler), count, start in zip(sources, counts, starts):
+        a, b = max(lo, start), min(hi, start + count)
+        if b <= a:
+            continue
+        oo, dd, ff = sampler(b - a, rng)
+        o.append(oo)
+        d.append(dd)
+        f.append(ff * ((b - a) / count))
+    if not o:
+        z = np.zeros((0, 3))
+        return z, z, z
+    return np.concatenate(o), np.concatenate(d), np.concatenate(f)
+
+
+def _trace_chunk(scene, origins, directions, flux, max_bounces, store_first_hit, rng, maps, eps, stats):
+    positions = np.asarray(scene.tri_positions, dtype=np.float64)
+    normals = np.asarray(scene.tri_normals, dtype=np.float64)
+    tri_image = np.asarray(scene.tri_image)
+    lm_uv = np.asarray(scene.tri_lightmap_uv, dtype=np.float64)
+    bounces = 0
+    while origins.shape[0]:
+        tri, dist = _cast_all(scene.bvh, origins, directions)
+        stats["rays"] += origins.shape[0]
+        hit = tri >= 0
+        origins, directions, flux, tri, dist = (origins[hit], directions[hit], flux[hit], tri[hit], dist[hit])
+        if not tri.size:
+            break
+        p = origins + directions * dist[:, None]
+        n = normals[tri]
+        cos_in = np.einsum("ij,ij->i", directions, n)
+        bary = _barycentric(positions[tri], p)
+        if store_first_hit or bounces >= 1:
+            # Deposit only from the front side: Cycles bakes on the side the normal faces.
+            dep = (cos_in < 0) & (tri_image[tri] >= 0)
+            if dep.any():
+                img = tri_image[tri[dep]]
+                uv = np.einsum("ij,ijk->ik", bary[dep], lm_uv[tri[dep]])
+                for ii in np.unique(img):
+                    sel = img == ii
+                    w, h = scene.image_sizes[int(ii)]
+                    _accumulate(_texel_index(uv[sel], w, h), flux[dep][sel], w, h, maps[int(ii)])
+                stats["deposits"] += int(dep.sum())
+        if bounces >= max_bounces:
+            break
+        albedo = _albedo(scene, tri, bary)
+        survive_p = np.minimum(1.0, albedo.max(axis=1))
+        live = rng.random(tri.shape[0]) < survive_p
+        if not live.any():
+            break
+        # Two-sided diffuse: reflect into the hemisphere the photon came from.
+        side = np.where(cos_in[live] < 0, 1.0, -1.0)[:, None] * n[live]
+        flux = flux[live] * (albedo[live] / survive_p[live, None])
+        directions = _lights.cosine_hemisphere(side, rng)
+        origins = p[live] + side * eps
+        bounces += 1
+
+
+def trace(scene, lights, emitters, photons, max_bounces, seed, store_first_hit,
+          progress=None, should_cancel=None):
+    """Trace `photons` photons (shared between sources by luminance) and return the
+    per-texel flux of every lightmap image. Photons are processed in chunks of 2^16 with
+    generators keyed by chunk index (SeedSequence(seed, spawn_key=(chunk,)), the same
+    stream as SeedSequence(seed).spawn(n)[chunk]), so a seed
+    gives the same result however chunks are later spread over workers."""
+    start_time = time.perf_counter()
+    sources = _sources(scene, lights, emitters or ())
+    fluxes = [s[1] for s in sources]
+    counts = _lights.allocate(fluxes, photons)
+    skipped = [s[0] for s, f in zip(sources, fluxes) if _lights.luminance(f) <= 0]
+    starts = np.concatenate([[0], np.cumsum(counts)])[:-1].astype(np.int64).tolist()
+    total = int(sum(counts))
+    maps = [np.zeros((int(h), int(w), 3), dtype=np.float64) for (w, h) in scene.image_sizes]
+    eps = EPS_RELATIVE * float(scene.scene_radius)
+    stats = {"rays": 0, "deposits": 0}
+    n_chunks = (total + CHUNK - 1) // CHUNK
+    for k in range(n_chunks):
+        if should_cancel is not None and should_cancel():
+            raise BakeCancelled("Bake cancelled while tracing photons")
+        rng = np.random.default_rng(np.random.SeedSequence(int(seed), spawn_key=(k,)))
+        lo, hi = k * CHUNK, min(total, (k + 1) * CHUNK)
+        o, d, f = _emit_chunk(sources, counts, starts, lo, hi, rng)
+        _trace_chunk(scene, o, d, f, int(max_bounces), store_first_hit, rng, maps, eps, stats)
+        if progress is not None:
+            progress((k + 1) / n_chunks)
+    emitted = np.sum(fluxes, axis=0) if fluxes else np.zeros(3)
+    return TraceResult(flux=maps, photons_emitted=total, rays_cast=stats["rays"],
+                       deposits=stats["deposits"], emitted_flux=np.asarray(emitted, dtype=np.float64),
+                       skipped=skipped, seconds=time.perf_counter() - start_time)
+
+
+def make_visibility(scene):
+    """Shadow-ray test on scene.bvh: True where a ray reaches max_dist unblocked (no hit,
+    or the first hit at >= max_dist less a relative/eps margin, so the target surface
+    itself, e.g. an emitting triangle, does not count as a blocker)."""
+    eps = EPS_RELATIVE * float(scene.scene_radius)
+    big = 1e30
+    rc = scene.bvh.ray_cast
+
+    def visible(origins, directions, max_dist):
+        md = np.minimum(np.asarray(max_dist, dtype=np.float64), big)
+        reach = md - np.maximum(md * 1e-6, 4 * eps)
+        was_enabled = gc.isenabled()
+        gc.disable()  # see _cast_all
+        try:
+            dist = [rc(o, d, m)[3] for o, d, m in zip(origins.tolist(), directions.tolist(), md.tolist())]
+        finally:
+            if was_enabled:
+                gc.enable()
+        dist = np.fromiter((np.inf if x is None else x for x in dist), dtype=np.float64, count=len(dist))
+        return dist >= reach
+
+    return visible
+
+
+def direct_lighting(scene, lights, emitters, points, normals, samples, seed):
+    """Direct irradiance E (m, 3) in W/m^2 at points (m, 3) on the side of their unit
+    normals (m, 3) from all lights and emitters, with BVH shadow rays. Points are pushed
+    eps along their normal first so the shadow rays do not hit their own surface."""
+    p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    n = np.asarray(normals, dtype=np.float64).reshape(-1, 3)
+    eps = EPS_RELATIVE * float(scene.scene_radius)
+    origins = p + n * eps
+    visible = make_visibility(scene)
+    out = np.zeros((p.shape[0], 3))
+    key = 0
+    for light in lights:
+        rng = np.random.default_rng(np.random.SeedSequence(int(seed), spawn_key=(1 << 20, key)))
+        out += _lights.direct_irradiance(light, origins, n, visible, rng, samples)
+        key += 1
+    for em in emitters or ():
+        rng = np.random.default_rng(np.random.SeedSequence(int(seed), spawn_key=(1 << 20, key)))
+        out += _lights.emitter_direct_irradiance(em, origins, n, visible, rng, samples)
+        key += 1
+    return out

@@ -1,0 +1,333 @@
+"""Texel maps: what each lightmap texel *is* in the world, rasterised in UV space.
+
+Owns ``TexelMaps`` (surface id, shading normal, world position, world area, coverage per
+texel) and ``rasterize``, which builds them on the GPU (moderngl, supersampled, additive
+blending) or, where no GL context exists, with the numpy reference ``rasterize_numpy``.
+The gather divides kernel-weighted flux by kernel-weighted ``area``, so ``area`` must be
+the world-space m^2 each texel stands for: per triangle, covered fraction of the texel
+times (triangle world area / triangle UV area in texels).
+
+Both paths sample S x S points per texel at the sample centres ((i + 0.5) / (S W)) with a
+top-left style edge rule (a sample exactly on an edge shared by two triangles belongs to
+exactly one of them), then sum the S x S block. Surface id of a texel is the largest id
+among the triangles that cover any of its samples (GPU: MAX blending); where charts do not
+overlap, that is the one id covering the texel.
+
+Image arrays are (H, W, ...) with row y = 0 at v = 0, like Blender's ``Image.pixels``.
+"""
+import math
+import pathlib
+from dataclasses import dataclass
+
+import numpy as np
+
+_HERE = pathlib.Path(__file__).resolve().parent
+
+MAX_SUPERSAMPLE = 4
+MAX_SUPERSAMPLED_SIDE = 4096  # S * W stays at or below this (the spec's bound)
+TILE_SAMPLES = 2048  # GPU framebuffer side; larger images are rendered in tiles
+MIN_UV_AREA_TEXELS = 1e-12  # triangles smaller than this (texel^2) are skipped
+MAX_FLOAT_ID = 1 << 24  # ids travel as float32 through MAX blending: exact up to 2^24
+_NUMPY_CHUNK = 1 << 21  # bounding-box samples processed per numpy batch (memory bound)
+
+
+@dataclass
+class TexelMaps:
+    surface_id: np.ndarray  # (H, W) int32, 0 = no surface
+    normal: np.ndarray  # (H, W, 3) float32, unit, 0 where empty
+    position: np.ndarray  # (H, W, 3) float64, area-weighted mean world position
+    area: np.ndarray  # (H, W) float64, world m^2 the texel covers
+    coverage: np.ndarray  # (H, W) float32 in [0, 1], covered fraction of the texel
+    method_used: str  # 'GPU' or 'NUMPY'
+    warning: str = None  # set when the GPU was asked for and numpy had to be used
+    supersample: int = 1  # S: samples per texel side that were used
+
+    @property
+    def width(self):
+        return self.area.shape[1]
+
+    @property
+    def height(self):
+        return self.area.shape[0]
+
+
+def choose_supersample(width, height):
+    """S = 4 where 4 * side <= 4096, else the largest S >= 1 that stays within it."""
+    side = max(int(width), int(height), 1)
+    return max(1, min(MAX_SUPERSAMPLE, MAX_SUPERSAMPLED_SIDE // side))
+
+
+# ----------------------------------------------------------------------------- input prep
+
+def _prepare(uvs, positions, normals, surface_ids, width, height, supersample):
+    """Validate, drop unusable triangles, orient every triangle counter-clockwise in UV
+    and compute its density (world m^2 per supersample). Returns a dict of float64
+    arrays for the triangles that remain (corner order swapped where needed)."""
+    uvs = np.asarray(uvs, dtype=np.float64).reshape(-1, 3, 2)
+    t = uvs.shape[0]
+    positions = np.asarray(positions, dtype=np.float64).reshape(t, 3, 3)
+    normals = np.asarray(normals, dtype=np.float64).reshape(t, 3, 3)
+    ids = np.asarray(surface_ids).reshape(t).astype(np.int64)
+    if t and ids.min() < 1:
+        raise ValueError("surface_ids must be >= 1 (0 means 'no surface')")
+    if t and ids.max() >= MAX_FLOAT_ID:
+        raise ValueError(f"surface_ids must be below {MAX_FLOAT_ID}")
+
+    s = int(supersample)
+    scale = np.array([width * s, height * s], dtype=np.float64)
+    pts = uvs * scale  # supersample units
+    e1 = pts[:, 1] - pts[:, 0]
+    e2 = pts[:, 2] - pts[:, 0]
+    twice_area = e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]  # signed, in samples^2
+    world = 0.5 * np.linalg.norm(
+        np.cross(positions[:, 1] - positions[:, 0], positions[:, 2] - positions[:, 0]), axis=1)
+
+    finite = (np.isfinite(pts).all(axis=(1, 2)) & np.isfinite(positions).all(axis=(1, 2))
+              & np.isfinite(normals).all(axis=(1, 2)) & np.isfinite(world))
+    # The area test is in texel^2 (not samples^2) so the threshold does not depend on S.
+    big_enough = np.abs(twice_area) * 0.5 / (s * s) >= MIN_UV_AREA_TEXELS
+    keep = finite & big_enough
+    pts, positions, normals, ids = pts[keep], positions[keep], normals[keep], ids[keep]
+    twice_area, world = twice_area[keep], world[keep]
+
+    # Counter-clockwise everywhere, so one edge rule serves both paths' inside tests.
+    cw = twice_area < 0
+    for arr in (pts, positions, normals):
+        arr[cw, 1], arr[cw, 2] = arr[cw, 2].copy(), arr[cw, 1].copy()
+    twice_area = np.abs(twice_area)
+    density = world / (0.5 * twice_area)
+    return {"pts": pts, "positions": positions, "normals": normals, "ids": ids,
+            "density": density, "twice_area": twice_area, "skipped": int(t - keep.sum())}
+
+
+def _finish(width, height, s, acc_density, acc_normal, acc_position, acc_coverage, ids,
+            method, warning=None):
+    """Turn per-texel sums into TexelMaps: normalise by density, clamp coverage."""
+    area = acc_density
+    filled = area > 0
+    position = np.zeros((height, width, 3))
+    position[filled] = acc_position[filled] / area[filled, None]
+    nlen = np.linalg.norm(acc_normal, axis=2)
+    good = nlen > 0
+    normal = np.zeros((height, width, 3), dtype=np.float32)
+    normal[good] = (acc_normal[good] / nlen[good, None]).astype(np.float32)
+    # Overlapping UVs can cover a sample twice; coverage is a fraction, so clamp.
+    coverage = np.clip(acc_coverage / float(s * s), 0.0, 1.0).astype(np.float32)
+    return TexelMaps(surface_id=ids.astype(np.int32), normal=normal, position=position,
+                     area=area, coverage=coverage, method_used=method, warning=warning,
+                     supersample=s)
+
+
+# ----------------------------------------------------------------------------- numpy path
+
+def iter_samples(pts, width_samples, height_samples, chunk=_NUMPY_CHUNK):
+    """Yield (triangle index, sample x, sample y, barycentrics (n, 3)) for every sample
+    centre inside a counter-clockwise triangle (pts (T, 3, 2) in sample units), in batches.
+
+    Edge rule: a sample on an edge belongs to the triangle when the edge, walked
+    counter-clockwise, points down (dy < 0) or exactly right (dy == 0, dx > 0). A shared
+    edge is walked in opposite directions by its two triangles, so exactly one owns it.
+    """
+    pts = np.asarray(pts, dtype=np.float64)
+    if pts.shape[0] == 0:
+        return
+    lo = pts.min(axis=1)
+    hi = pts.max(axis=1)
+    # Sample i sits at i + 0.5: the first one at or after lo, the last one at or before hi.
+    x0 = np.maximum(np.ceil(lo[:, 0] - 0.5), 0).astype(np.int64)
+    y0 = np.maximum(np.ceil(lo[:, 1] - 0.5), 0).astype(np.int64)
+    x1 = np.minimum(np.floor(hi[:, 0] - 0.5), width_samples - 1).astype(np.int64)
+    y1 = np.minimum(np.floor(hi[:, 1] - 0.5), height_samples - 1).astype(np.int64)
+    nx = np.maximum(x1 - x0 + 1, 0)
+    ny = np.maximum(y1 - y0 + 1, 0)
+    counts = nx * ny
+    starts = np.concatenate(([0], np.cumsum(counts)))
+    total = int(starts[-1])
+
+    a, b, c = pts[:, 0], pts[:, 1], pts[:, 2]
+    edges = np.stack([c - b, a - c, b - a], axis=1)  # edge opposite corner k, CCW
+    origins = np.stack([b, c, a], axis=1)
+    owns_zero = (edges[..., 1] < 0) | ((edges[..., 1] == 0) & (edges[..., 0] > 0))
+    twice_area = edges[:, 2, 0] * (-edges[:, 1, 1]) - edges[:, 2, 1] * (-edges[:, 1, 0])
+
+    for g0 in range(0, total, chunk):
+        g = np.arange(g0, min(g0 + chunk, total), dtype=np.int64)
+        tri = np.searchsorted(starts, g, side="right") - 1
+        local = g - starts[tri]
+        sx = x0[tri] + local % nx[tri]
+        sy = y0[tri] + local // nx[tri]
+        px = sx + 0.5
+        py = sy + 0.5
+        e = edges[tri]
+        o = origins[tri]
+        # Edge function of edge k at the sample: > 0 inside for a CCW triangle.
+        w = e[..., 0] * (py[:, None] - o[..., 1]) - e[..., 1] * (px[:, None] - o[..., 0])
+        inside = ((w > 0) | ((w == 0) & owns_zero[tri])).all(axis=1)
+        if not inside.any():
+            continue
+        tri, sx, sy, w = tri[inside], sx[inside], sy[inside], w[inside]
+        yield tri, sx, sy, w / twice_area[tri, None]
+
+
+def rasterize_numpy(uvs, positions, normals, surface_ids, width, height, supersample=None,
+                    warning=None):
+    """The reference (and no-GL fallback) of ``rasterize``: same samples, same sums."""
+    width, height = int(width), int(height)
+    s = int(supersample) if supersample else choose_supersample(width, height)
+    prep = _prepare(uvs, positions, normals, surface_ids, width, height, s)
+    n = width * height
+    acc_d = np.zeros(n)
+    acc_n = np.zeros((n, 3))
+    acc_p = np.zeros((n, 3))
+    acc_c = np.zeros(n)
+    ids = np.zeros(n, dtype=np.int64)
+    dens = prep["density"]
+    for tri, sx, sy, bary in iter_samples(prep["pts"], width * s, height * s):
+        texel = (sy // s) * width + (sx // s)
+        d = dens[tri]
+        nrm = np.einsum("ik,ikj->ij", bary, prep["normals"][tri])
+        pos = np.einsum("ik,ikj->ij", bary, prep["positions"][tri])
+        acc_d += np.bincount(texel, weights=d, minlength=n)
+        acc_c += np.bincount(texel, minlength=n)
+        for k in range(3):
+            acc_n[:, k] += np.bincount(texel, weights=d * nrm[:, k], minlength=n)
+            acc_p[:, k] += np.bincount(texel, weights=d * pos[:, k], minlength=n)
+        np.maximum.at(ids, texel, prep["ids"][tri])
+    shape = (height, width)
+    return _finish(width, height, s, acc_d.reshape(shape), acc_n.reshape(shape + (3,)),
+                   acc_p.reshape(shape + (3,)), acc_c.reshape(shape), ids.reshape(shape),
+                   "NUMPY", warning)
+
+
+# ----------------------------------------------------------------------------- GPU path
+
+def _shader(name):
+    return (_HERE / name).read_text(encoding="utf-8")
+
+
+def _rasterize_gl(ctx, prep, width, height, s):
+    import moderngl
+
+    t = prep["pts"].shape[0]
+    # Positions relative to their mean: float32 keeps more digits of small offsets.
+    origin = prep["positions"].reshape(-1, 3).mean(axis=0) if t else np.zeros(3)
+    vert = np.zeros((t, 3, 10), dtype=np.float32)
+    vert[..., 0:2] = prep["pts"]
+    vert[..., 2:5] = prep["normals"]
+    vert[..., 5:8] = prep["positions"] - origin
+    vert[..., 8] = prep["density"][:, None]
+    vert[..., 9] = prep["ids"][:, None]
+
+    sw, sh = width * s, height * s
+    tile = max(s, (TILE_SAMPLES // s) * s)  # whole texels per tile
+    acc_d = np.zeros((height, width))
+    acc_n = np.zeros((height, width, 3))
+    acc_p = np.zeros((height, width, 3))
+    acc_c = np.zeros((height, width))
+    ids = np.zeros((height, width), dtype=np.int64)
+
+    resources = []
+    # Re-bound before releasing ours: a framebuffer left bound after its release makes
+    # the next framebuffer creation (moderngl rebinds the last one used) fail with
+    # GL_INVALID_OPERATION. A headless context has no ctx.fbo; then bind name 0.
+    previous_fbo = ctx.fbo if ctx.fbo is not None else ctx.detect_framebuffer(0)
+    try:
+        vs = _shader("texel_maps.vert.glsl")
+        prog_acc = ctx.program(vertex_shader=vs, fragment_shader=_shader("texel_maps.frag.glsl"))
+        resources.append(prog_acc)
+        prog_id = ctx.program(vertex_shader=vs, fragment_shader=_shader("texel_ids.frag.glsl"))
+        resources.append(prog_id)
+        if t == 0:
+            return acc_d, acc_n, acc_p, acc_c, ids
+        vbo = ctx.buffer(vert.tobytes())
+        resources.append(vbo)
+        # The id is not read by pass 1 (the linker drops it), so skip its 4 bytes.
+        fmt = "2f 3f 3f 1f 4x"
+        names = ("in_pt", "in_normal", "in_position", "in_density")
+        vao_acc = ctx.vertex_array(prog_acc, [(vbo, fmt, *names)])
+        resources.append(vao_acc)
+        vao_id = ctx.vertex_array(prog_id, [(vbo, "2f 12x 12x 4x 1f", "in_pt", "in_id")])
+        resources.append(vao_id)
+        tex_a = ctx.texture((tile, tile), 4, dtype="f4")
+        tex_b = ctx.texture((tile, tile), 4, dtype="f4")
+        tex_i = ctx.texture((tile, tile), 1, dtype="f4")
+        resources += [tex_a, tex_b, tex_i]
+        fbo_acc = ctx.framebuffer(color_attachments=[tex_a, tex_b])
+        fbo_id = ctx.framebuffer(color_attachments=[tex_i])
+        resources += [fbo_acc, fbo_id]
+
+        ctx.disable(moderngl.DEPTH_TEST | moderngl.CULL_FACE)
+        ctx.enable(moderngl.BLEND)
+        ctx.blend_func = moderngl.ONE, moderngl.ONE
+        for ty in range(0, sh, tile):
+            for tx in range(0, sw, tile):
+                th_, tw_ = min(tile, sh - ty), min(tile, sw - tx)
+                for prog in (prog_acc, prog_id):
+                    prog["u_tile"].value = (float(tx), float(ty), float(tile), float(tile))
+                # Pass 1: additive sums of density, density*normal, density*position, 1.
+                ctx.blend_equation = moderngl.FUNC_ADD
+                fbo_acc.use()
+                ctx.viewport = (0, 0, tile, tile)
+                fbo_acc.clear(0.0, 0.0, 0.0, 0.0)
+                vao_acc.render(moderngl.TRIANGLES)
+                a = np.frombuffer(fbo_acc.read(viewport=(0, 0, tw_, th_), components=4,
+                                               attachment=0, dtype="f4"), dtype=np.float32)
+                b = np.frombuffer(fbo_acc.read(viewport=(0, 0, tw_, th_), components=4,
+                                               attachment=1, dtype="f4"), dtype=np.float32)
+                # Pass 2: the largest id covering each sample.
+                ctx.blend_equation = moderngl.MAX
+                fbo_id.use()
+                ctx.viewport = (0, 0, tile, tile)
+                fbo_id.clear(0.0)
+                vao_id.render(moderngl.TRIANGLES)
+                i = np.frombuffer(fbo_id.read(viewport=(0, 0, tw_, th_), components=1,
+                                              dtype="f4"), dtype=np.float32)
+                bh, bw = th_ // s, tw_ // s
+                ys, xs = slice(ty // s, ty // s + bh), slice(tx // s, tx // s + bw)
+                a = a.reshape(bh, s, bw, s, 4).astype(np.float64).sum(axis=(1, 3))
+                b = b.reshape(bh, s, bw, s, 4).astype(np.float64).sum(axis=(1, 3))
+                i = i.reshape(bh, s, bw, s).max(axis=(1, 3))
+                acc_d[ys, xs] = a[..., 0]
+                acc_n[ys, xs] = a[..., 1:4]
+                acc_p[ys, xs] = b[..., 0:3]
+                acc_c[ys, xs] = b[..., 3]
+                ids[ys, xs] = np.rint(i).astype(np.int64)
+    finally:
+        # Leave the shared context as other passes expect it.
+        ctx.blend_equation = moderngl.FUNC_ADD
+        ctx.blend_func = moderngl.DEFAULT_BLENDING
+        ctx.disable(moderngl.BLEND)
+        previous_fbo.use()
+        for r in reversed(resources):
+            r.release()
+    acc_p += origin * acc_d[..., None]
+    return acc_d, acc_n, acc_p, acc_c, ids
+
+
+def rasterize(uvs, positions, normals, surface_ids, width, height, method="GPU",
+              supersample=None):
+    """Rasterise triangles into TexelMaps of width x height texels.
+
+    uvs (T, 3, 2) corner UVs in [0, 1]; positions (T, 3, 3) world corner positions;
+    normals (T, 3, 3) corner shading normals; surface_ids (T,) ints >= 1. method 'GPU'
+    (moderngl) or 'NUMPY'; 'GPU' falls back to numpy where no GL context can be made and
+    says so in ``warning``. Triangles with (almost) zero UV area or non-finite data are
+    skipped. supersample: S (None = ``choose_supersample``).
+    """
+    width, height = int(width), int(height)
+    s = int(supersample) if supersample else choose_supersample(width, height)
+    if method == "NUMPY":
+        return rasterize_numpy(uvs, positions, normals, surface_ids, width, height, s)
+    if method != "GPU":
+        raise ValueError(f"method must be 'GPU' or 'NUMPY', not {method!r}")
+    from . import gl_context
+
+    ctx = gl_context.get_context()
+    if ctx is None:
+        return rasterize_numpy(
+            uvs, positions, normals, surface_ids, width, height, s,
+            warning="Texel maps were rasterised with numpy (no GPU): "
+                    + gl_context.failure_reason())
+    prep = _prepare(uvs, positions, normals, surface_ids, width, height, s)
+    sums = _rasterize_gl(ctx, prep, width, height, s)
+    return _finish(width, height, s, *sums, "GPU")

@@ -1,0 +1,111 @@
+"""``photon_gather.bake``: modal in the UI (progress, Esc cancels), synchronous under
+``--background`` and the bpy module. Wires the settings to ``pipeline.BakeJob``; errors
+become one report, and a failed bake has changed nothing."""
+import bpy
+
+from ..gpu_passes.errors import BakeError
+from . import pipeline
+from .properties import to_settings
+
+
+def report_result(operator, report):
+    for message in report.warnings:
+        operator.report({"WARNING"}, message)
+    operator.report({"INFO"}, report.summary())
+
+
+def _bake_poll(cls, context):
+    if context.scene is None or not hasattr(context.scene, "photon_gather"):
+        return False
+    if not any(ob.type == "MESH" for ob in context.selected_objects):
+        cls.poll_message_set("Select one or more mesh objects to bake")
+        return False
+    return True
+
+
+class PHOTON_GATHER_OT_bake(bpy.types.Operator):
+    bl_idname = "photon_gather.bake"
+    bl_label = "Bake Photon Lightmaps"
+    bl_description = ("Trace photons from the scene's lights, gather them on the GPU and "
+                      "assign the lightmap to the selected objects' materials")
+    bl_options = {"REGISTER"}
+
+    poll = classmethod(_bake_poll)
+
+    def _make_job(self, context, **kwargs):
+        settings = to_settings(context.scene.photon_gather)
+        return pipeline.BakeJob(context, settings, **kwargs)
+
+    def execute(self, context):
+        try:
+            report = self._make_job(context).run()
+        except BakeError as exc:
+            self.report({"ERROR"}, str(exc))
+            return {"CANCELLED"}
+        except Exception as exc:  # noqa: BLE001 - never crash Blender; nothing changed
+            self.report({"ERROR"}, f"Bake failed ({type(exc).__name__}: {exc}); nothing was changed")
+            return {"CANCELLED"}
+        report_result(self, report)
+        return {"FINISHED"}
+
+    def invoke(self, context, event):
+        if bpy.app.background or context.window is None:
+            return self.execute(context)
+        self._cancel = False
+        try:
+            self._job = self._make_job(context, should_cancel=lambda: self._cancel,
+                                       threaded=True)
+        except BakeError as exc:
+            self.report({"ERROR"}, str(exc))
+            return {"CANCELLED"}
+        self._steps = self._job.steps()
+        wm = context.window_manager
+        wm.progress_begin(0, 100)
+        self._timer = wm.event_timer_add(0.05, window=context.window)
+        wm.modal_handler_add(self)
+        return {"RUNNING_MODAL"}
+
+    def _finish(self, context):
+        wm = context.window_manager
+        wm.event_timer_remove(self._timer)
+        wm.progress_end()
+        if context.workspace is not None:
+            context.workspace.status_text_set(None)
+
+    def modal(self, context, event):
+        if event.type == "ESC":
+            self._cancel = True
+            return {"RUNNING_MODAL"}
+        if event.type != "TIMER":
+            return {"PASS_THROUGH"}
+        try:
+            fraction, message = next(self._steps)
+        except StopIteration:
+            self._finish(context)
+            report_result(self, self._job.report)
+            return {"FINISHED"}
+        except BakeError as exc:
+            self._finish(context)
+            self.report({"ERROR"}, str(exc))
+            return {"CANCELLED"}
+        except Exception as exc:  # noqa: BLE001
+            self._finish(context)
+            self.report({"ERROR"}, f"Bake failed ({type(exc).__name__}: {exc}); nothing was changed")
+            return {"CANCELLED"}
+        context.window_manager.progress_update(100 * fraction)
+        if context.workspace is not None:
+            context.workspace.status_text_set(f"Photon Gather: {message} (Esc to cancel)")
+        return {"RUNNING_MODAL"}
+
+
+classes = (PHOTON_GATHER_OT_bake,)
+
+
+def register():
+    for cls in classes:
+        bpy.utils.register_class(cls)
+
+
+def unregister():
+    for cls in reversed(classes):
+        bpy.utils.unregister_class(cls)

@@ -1,0 +1,534 @@
+"""Plans and runs one bake: reads the scene, runs the engine's stages in the paper's
+order, and only then changes Blender (UV layers, images, materials) inside a
+``Transaction`` that puts everything back if any step fails or is cancelled.
+
+``BakeJob.steps()`` is a generator: each ``next()`` runs one stage and yields
+``(fraction, message)``, so the modal operator can show progress and cancel between
+stages (and inside the photon trace, which polls ``should_cancel``)."""
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..gpu_passes.errors import BakeCancelled, BakeError, Warnings
+from . import scene_data
+
+IMAGE_PREFIX = "PhotonGather"
+
+
+@dataclass
+class AtlasGroup:
+    """One lightmap image and the objects baked into it."""
+    image_name: str
+    records: list
+    uvs: list = field(default_factory=list)       # per record (T, 3, 2) corner UVs
+    chart_ids: list = field(default_factory=list)  # per record (T,) surface ids
+    maps: object = None
+    flux: object = None
+    irradiance: object = None
+    rgba: object = None
+
+
+@dataclass
+class BakeReport:
+    objects: int = 0
+    images: int = 0
+    photons: int = 0
+    seconds: float = 0.0
+    stage_seconds: dict = field(default_factory=dict)
+    skipped: list = field(default_factory=list)
+    warnings: list = field(default_factory=list)
+    paths: list = field(default_factory=list)
+    gather_method: str = ""
+
+    def summary(self):
+        text = (f"Baked {self.objects} object{'s' * (self.objects != 1)} into "
+                f"{self.images} lightmap{'s' * (self.images != 1)}, "
+                f"{self.photons / 1e6:.2f} M photons, {self.seconds:.1f} s")
+        if self.skipped:
+            text += "; skipped: " + "; ".join(self.skipped)
+        return text
+
+
+class Transaction:
+    """Undo actions recorded while the bake changes Blender; ``rollback()`` runs them in
+    reverse, so a failed or cancelled bake leaves the file as it was."""
+
+    def __init__(self):
+        self._undo = []
+
+    def record(self, undo):
+        self._undo.append(undo)
+
+    def rollback(self):
+        errors = []
+        for undo in reversed(self._undo):
+            try:
+                undo()
+            except Exception as exc:  # noqa: BLE001 - keep undoing the rest
+                errors.append(str(exc))
+        self._undo.clear()
+        return errors
+
+    def commit(self):
+        self._undo.clear()
+
+
+def selected_bake_objects(context, warnings, skipped):
+    objects = [ob for ob in context.selected_objects if ob.type == "MESH"]
+    if not objects:
+        raise BakeError("Nothing to bake: select one or more mesh objects")
+    return objects
+
+
+class BakeJob:
+    def __init__(self, context, settings, objects=None, should_cancel=None, threaded=False):
+        self.context = context
+        self.scene = context.scene
+        self.view_layer = context.view_layer
+        self.settings = settings.validated()
+        self.warnings = Warnings()
+        self.report = BakeReport()
+        self._objects = objects
+        self._should_cancel = should_cancel or (lambda: False)
+        self.transaction = Transaction()
+        self.threaded = threaded
+
+    # -- helpers -----------------------------------------------------------------
+    def _check_cancel(self):
+        if self._should_cancel():
+            raise BakeCancelled("Bake cancelled; nothing was changed")
+
+    def _timed(self, name, start):
+        self.report.stage_seconds[name] = self.report.stage_seconds.get(name, 0.0) + \
+            time.perf_counter() - start
+
+    # -- the stages ----------------------------------------------------------------
+    def steps(self):
+        """Run the bake stage by stage; yields (fraction, message). On any exception,
+        everything already changed is rolled back before the exception propagates."""
+        t0 = time.perf_counter()
+        try:
+            yield 0.0, "Reading the scene"
+            self._read_scene()
+            self._check_cancel()
+            yield 0.1, "Building lightmap UVs"
+            self._build_uvs()
+            self._check_cancel()
+            yield 0.2, "Rasterising texel maps"
+            self._texel_maps()
+            self._check_cancel()
+            yield 0.3, "Tracing photons"
+            yield from self._trace()
+            self._check_cancel()
+            yield 0.8, "Gathering on the GPU"
+            self._gather()
+            self._check_cancel()
+            yield 0.95, "Writing lightmaps and materials"
+            self._commit()
+            self.transaction.commit()
+        except BaseException:
+            self.transaction.rollback()
+            raise
+        self.report.seconds = time.perf_counter() - t0
+        self.report.warnings = list(self.warnings)
+        yield 1.0, self.report.summary()
+
+    def run(self):
+        """Run to the end (background / batch) and return the BakeReport."""
+        for _ in self.steps():
+            pass
+        return self.report
+
+    def unwrap(self):
+        """Only build and write the lightmap UV layer (the unwrap operator)."""
+        try:
+            self._read_scene(need_lights=False)
+            self._build_uvs()
+            for group in self.groups:
+                for r, uv in zip(group.records, group.uvs):
+                    self._write_uv_layer(r.ob.data, uv, r.loops)
+            self.transaction.commit()
+        except BaseException:
+            self.transaction.rollback()
+            raise
+        return len(self.bake_records)
+
+    def _read_scene(self, need_lights=True):
+        start = time.perf_counter()
+        s = self.settings
+        self.view_layer.update()  # objects linked since the last update join the layer
+        objects = self._objects if self._objects is not None else \
+            selected_bake_objects(self.context, self.warnings, self.report.skipped)
+        if not objects:
+            raise BakeError("Nothing to bake: select one or more mesh objects")
+        depsgraph = self.context.evaluated_depsgraph_get()
+        self.materials = scene_data.MaterialTable(self.warnings)
+        uv_names = (s.uv_map,) if s.uv_source == "EXISTING" else ()
+        bake_names = {ob.name for ob in objects}
+        self.records = []      # every visible mesh (casts shadows, bounces light)
+        self.bake_records = []
+        seen_meshes = {}
+        for ob in scene_data.visible_meshes(self.view_layer) + \
+                [ob for ob in objects if not ob.visible_get()]:
+            if any(r.ob == ob for r in self.records):
+                continue
+            record = scene_data.read_mesh(ob, depsgraph, self.materials, uv_names)
+            if record is None:
+                if ob.name in bake_names:
+                    self.report.skipped.append(f"'{ob.name}' (mesh has no faces)")
+                continue
+            self.records.append(record)
+            if ob.name in bake_names:
+                if s.uv_source == "GENERATE" and s.atlas == "SCENE":
+                    other = seen_meshes.get(ob.data.name)
+                    if other is not None and ob.data.users > 1:
+                        raise BakeError(
+                            f"Objects '{other}' and '{ob.name}' share the mesh "
+                            f"'{ob.data.name}', so they would share one lightmap UV layer in "
+                            "the scene atlas; make them single-user (Object > Relations) or "
+                            "use the per-object atlas")
+                    seen_meshes[ob.data.name] = ob.name
+                self.bake_records.append(record)
+        for ob in objects:
+            if ob.type == "MESH" and not ob.material_slots:
+                self.warnings.add(f"Object '{ob.name}' has no material: its lightmap is baked "
+                                  "but cannot be shown until it has one")
+        if not self.bake_records:
+            raise BakeError("Nothing to bake: the selected objects have no faces")
+        if scene_data.world_emits(self.scene):
+            self.warnings.add("The World's background light is not traced; only lights and "
+                              "emitting materials light the lightmap")
+        if need_lights:
+            self._read_lights()
+        self._timed("read scene", start)
+
+    def _read_lights(self):
+        from ..gpu_passes import lights as lights_mod
+
+        all_pos = np.concatenate([r.positions for r in self.records])
+        lo, hi = all_pos.min(axis=0), all_pos.max(axis=0)
+        self.scene_center = (lo + hi) / 2
+        self.scene_radius = max(float(np.linalg.norm(hi - lo)) / 2, 1e-12)
+        self.lights = []
+        for light in scene_data.read_lights(self.view_layer, self.warnings):
+            flux = lights_mod.emitted_flux(light, self.scene_center, self.scene_radius)
+            if scene_data.luminance(flux) <= 0:
+                self.report.skipped.append(f"light '{light.name}' (emits no power)")
+                continue
+            self.lights.append(light)
+        self.emitters = []
+        for record in self.records:
+            radiance = np.array([self.materials.infos[m].emission for m in range(
+                len(self.materials.infos))])[record.material]
+            emitting = radiance.max(axis=1) > 0
+            if emitting.any():
+                emitter = lights_mod.MeshEmitter(
+                    name=record.name, triangles=record.corner_positions[emitting],
+                    radiance=radiance[emitting])
+                if scene_data.luminance(lights_mod.emitter_flux(emitter)) > 0:
+                    self.emitters.append(emitter)
+        if not self.lights and not self.emitters:
+            raise BakeError("The scene has no light to bake: add a light with power, or an "
+                            "emitting material (Emission strength above 0)")
+
+    def _groups(self):
+        s = self.settings
+        if s.atlas == "SCENE":
+            return [AtlasGroup(f"{IMAGE_PREFIX}_{self.scene.name}", list(self.bake_records))]
+        return [AtlasGroup(f"{IMAGE_PREFIX}_{r.name}", [r]) for r in self.bake_records]
+
+    def _build_uvs(self):
+        from ..gpu_passes import atlas
+
+        start = time.perf_counter()
+        s = self.settings
+        self.groups = self._groups()
+        for group in self.groups:
+            if s.uv_source == "GENERATE":
+                for r in group.records:
+                    if r.n_loops != len(r.ob.data.loops) or r.n_polygons != len(r.ob.data.polygons):
+                        raise BakeError(
+                            f"Object '{r.name}': its modifiers change the mesh's topology, so "
+                            "a generated lightmap UV layer cannot be stored on it; apply the "
+                            "modifiers, or unwrap the base mesh and bake with UV source Existing")
+                group.uvs = atlas.pack([(r.positions, r.triangles) for r in group.records],
+                                       s.resolution, s.chart_padding)
+            else:
+                for r in group.records:
+                    if s.uv_map not in r.uv_layers:
+                        raise BakeError(
+                            f"Object '{r.name}' has no UV layer '{s.uv_map}'; set UV source "
+                            "to Generate, or name its lightmap layer in 'UV Map'")
+                    uv = r.uv_layers[s.uv_map][r.loops]
+                    group.uvs.append(uv)
+                    for message in atlas.check_layout(r.triangles, uv, s.resolution):
+                        self.warnings.add(f"Object '{r.name}': {message}")
+            offset = 0
+            for r, uv in zip(group.records, group.uvs):
+                ids = atlas.chart_ids(r.triangles, uv).astype(np.int64) + offset
+                group.chart_ids.append(ids)
+                offset = int(ids.max())
+        self._timed("atlas", start)
+
+    def _texel_maps(self):
+        from ..gpu_passes import texel_maps
+
+        start = time.perf_counter()
+        res = self.settings.resolution
+        for group in self.groups:
+            group.maps = texel_maps.rasterize(
+                np.concatenate(group.uvs).astype(np.float32),
+                np.concatenate([r.corner_positions for r in group.records]),
+                np.concatenate([r.corner_normals for r in group.records]),
+                np.concatenate(group.chart_ids).astype(np.int32), res, res)
+            if getattr(group.maps, "warning", None):
+                self.warnings.add(group.maps.warning)
+        self._timed("texel maps", start)
+
+    def trace_scene(self):
+        """The engine's TraceScene over every visible mesh (baked or not)."""
+        from mathutils.bvhtree import BVHTree
+
+        from ..gpu_passes import photon_tracing
+
+        positions, normals, albedo, texture, texture_uv, image, lm_uv = [], [], [], [], [], [], []
+        textures, texture_index = [], {}
+        group_of = {}
+        for gi, group in enumerate(self.groups):
+            for r, uv in zip(group.records, group.uvs):
+                group_of[r.name] = (gi, uv)
+        verts, tris, base = [], [], 0
+        for r in self.records:
+            corners = r.corner_positions
+            geo = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
+            length = np.linalg.norm(geo, axis=1, keepdims=True)
+            normals.append(np.divide(geo, length, out=np.zeros_like(geo), where=length > 0))
+            positions.append(corners)
+            verts.append(r.positions)
+            tris.append(r.triangles + base)
+            base += len(r.positions)
+            infos = self.materials.infos
+            albedo.append(np.array([infos[m].albedo for m in range(len(infos))])[r.material])
+            tex = np.full(len(r.triangles), -1, dtype=np.int32)
+            tuv = np.zeros((len(r.triangles), 3, 2), dtype=np.float32)
+            for m in np.unique(r.material):
+                info = infos[m]
+                if info.texture is None or info.texture_uv_map not in r.uv_layers:
+                    continue
+                key = id(info.texture)
+                if key not in texture_index:
+                    texture_index[key] = len(textures)
+                    textures.append(info.texture)
+                mask = r.material == m
+                tex[mask] = texture_index[key]
+                tuv[mask] = r.uv_layers[info.texture_uv_map][r.loops[mask]]
+            texture.append(tex)
+            texture_uv.append(tuv)
+            gi, uv = group_of.get(r.name, (-1, None))
+            image.append(np.full(len(r.triangles), gi, dtype=np.int32))
+            lm_uv.append(uv.astype(np.float32) if uv is not None else
+                         np.zeros((len(r.triangles), 3, 2), dtype=np.float32))
+        all_verts = np.concatenate(verts)
+        all_tris = np.concatenate(tris)
+        bvh = BVHTree.FromPolygons(all_verts.tolist(), all_tris.tolist(), all_triangles=True)
+        res = self.settings.resolution
+        return photon_tracing.TraceScene(
+            bvh=bvh, tri_positions=np.concatenate(positions),
+            tri_normals=np.concatenate(normals), tri_albedo=np.concatenate(albedo),
+            tri_texture=np.concatenate(texture), textures=textures,
+            tri_texture_uv=np.concatenate(texture_uv), tri_image=np.concatenate(image),
+            tri_lightmap_uv=np.concatenate(lm_uv),
+            image_sizes=[(res, res)] * len(self.groups),
+            scene_center=self.scene_center, scene_radius=self.scene_radius)
+
+    def _trace(self):
+        from ..gpu_passes import photon_tracing
+
+        start = time.perf_counter()
+        s = self.settings
+        self.tscene = self.trace_scene()
+        progress = [0.0]
+        outcome = {}
+
+        def run():
+            try:
+                outcome["result"] = photon_tracing.trace(
+                    self.tscene, self.lights, self.emitters, s.photons, s.max_bounces,
+                    s.seed, store_first_hit=False,
+                    progress=lambda f: progress.__setitem__(0, f),
+                    should_cancel=self._should_cancel)
+            except BaseException as exc:  # noqa: BLE001 - re-raised in the main thread
+                outcome["error"] = exc
+
+        if self.threaded:
+            # The UI stays responsive (progress, Esc) while the tracer works; the tracer
+            # touches only numpy arrays and the BVHTree, never bpy data.
+            import threading
+            worker = threading.Thread(target=run, name="photon_gather_trace", daemon=True)
+            worker.start()
+            while worker.is_alive():
+                worker.join(0.05)
+                yield 0.3 + 0.5 * progress[0], f"Tracing photons ({progress[0]:.0%})"
+        else:
+            run()
+        if "error" in outcome:
+            raise outcome["error"]
+        result = outcome["result"]
+        for group, flux in zip(self.groups, result.flux):
+            group.flux = flux
+        self.report.photons = result.photons_emitted
+        self.trace_result = result
+        self._timed("photons", start)
+        if s.lighting == "INDIRECT":
+            self.report.skipped.append("direct term (Indirect lighting: the renderer adds it)")
+
+    def _gather(self):
+        from ..gpu_passes import gather, lightmap
+
+        start = time.perf_counter()
+        s = self.settings
+        for group in self.groups:
+            maps = group.maps
+            result = gather.gather(group.flux, maps.area, maps.surface_id, maps.normal,
+                                   s.kernel_radius, s.normal_threshold, s.kernel_shape,
+                                   s.gather_method)
+            if result.warning:
+                self.warnings.add(result.warning)
+            self.report.gather_method = result.method_used
+            irradiance = result.irradiance.astype(np.float64)
+            if s.lighting == "FULL":
+                from ..gpu_passes import photon_tracing
+                covered = maps.surface_id > 0
+                direct = photon_tracing.direct_lighting(
+                    self.tscene, self.lights, self.emitters, maps.position[covered],
+                    maps.normal[covered], s.direct_samples, s.seed)
+                irradiance[covered] += direct
+            group.irradiance = irradiance
+            group.rgba = lightmap.finish(irradiance, maps.surface_id, s.chart_padding)
+        self._timed("gather", start)
+
+    # -- the only stage that changes Blender ------------------------------------------
+    def _commit(self):
+        from . import images, material as material_mod
+
+        start = time.perf_counter()
+        s = self.settings
+        tx = self.transaction
+        by_material = {}
+        for group in self.groups:
+            image = self._write_image(group)
+            for r, uv in zip(group.records, group.uvs):
+                ob = r.ob
+                if s.uv_source == "GENERATE":
+                    self._write_uv_layer(ob.data, uv, r.loops)
+                old = ob.photon_gather.lightmap
+                tx.record(lambda ob=ob, old=old: setattr(ob.photon_gather, "lightmap", old))
+                ob.photon_gather.lightmap = image
+                for slot in ob.material_slots:
+                    if slot.material is not None:
+                        by_material.setdefault(slot.material.name, (slot.material, []))[1].append(ob)
+            if s.keep_debug_maps:
+                self._write_debug_maps(group)
+        for mat, obs in by_material.values():
+            lightmaps = []
+            for ob in obs:
+                if ob.photon_gather.lightmap not in lightmaps:
+                    lightmaps.append(ob.photon_gather.lightmap)
+            snapshot = material_mod.snapshot_material(mat)
+            tx.record(lambda mat=mat, snap=snapshot: material_mod.restore_material(mat, snap))
+            material_mod.ensure_lightmap_nodes(mat, s.uv_map, lightmaps)
+            if len(lightmaps) > 1:
+                for ob in obs:
+                    old = ob.get(material_mod.INDEX_PROPERTY)
+                    tx.record(lambda ob=ob, old=old: _restore_prop(ob, material_mod.INDEX_PROPERTY, old))
+                    material_mod.set_object_lightmap_index(ob, lightmaps.index(ob.photon_gather.lightmap))
+        self.report.objects = len(self.bake_records)
+        self.report.images = len(self.groups)
+        self._timed("write", start)
+
+    def _write_image(self, group):
+        import bpy
+
+        from . import images
+
+        tx = self.transaction
+        existing = bpy.data.images.get(group.image_name)
+        if existing is not None:
+            old_pixels = images.read_pixels(existing)
+            old_path = existing.filepath_raw
+            old_packed = existing.packed_file is not None
+
+            def undo(image=existing, pixels=old_pixels, path=old_path):
+                if tuple(image.size) != (pixels.shape[1], pixels.shape[0]):
+                    image.scale(pixels.shape[1], pixels.shape[0])
+                image.pixels.foreach_set(pixels.reshape(-1))
+                image.filepath_raw = path
+                image.update()
+            tx.record(undo)
+        image = images.make_lightmap_image(group.image_name, group.rgba, existing=existing)
+        if existing is None:
+            tx.record(lambda image=image: bpy.data.images.remove(image))
+        path = images.save_lightmap(image, self.settings.output_dir)
+        if path:
+            self.report.paths.append(path)
+        return image
+
+    def _write_uv_layer(self, mesh, uv, loops):
+        name = self.settings.uv_map
+        layer = mesh.uv_layers.get(name)
+        loop_uv = np.zeros((len(mesh.loops), 2), dtype=np.float32)
+        loop_uv[loops.reshape(-1)] = uv.reshape(-1, 2)
+        if layer is None:
+            active = mesh.uv_layers.active.name if mesh.uv_layers.active else None
+            render = next((l.name for l in mesh.uv_layers if l.active_render), None)
+            layer = mesh.uv_layers.new(name=name, do_init=False)
+            if layer is None:
+                raise BakeError(f"Mesh '{mesh.name}' cannot take another UV layer (Blender "
+                                "allows 8); remove one or use UV source Existing")
+            if active is not None:
+                mesh.uv_layers.active = mesh.uv_layers[active]
+            if render is not None:
+                mesh.uv_layers[render].active_render = True
+
+            def undo(mesh=mesh, name=name):
+                if name in mesh.uv_layers:
+                    mesh.uv_layers.remove(mesh.uv_layers[name])
+            self.transaction.record(undo)
+        else:
+            old = np.empty(len(mesh.loops) * 2, dtype=np.float32)
+            layer.uv.foreach_get("vector", old)
+            self.transaction.record(
+                lambda mesh=mesh, name=name, old=old: mesh.uv_layers[name].uv.foreach_set("vector", old))
+        layer.uv.foreach_set("vector", loop_uv.reshape(-1))
+        mesh.update()
+
+    def _write_debug_maps(self, group):
+        import bpy
+
+        from . import images
+
+        maps = group.maps
+        h, w = maps.area.shape
+        layers = {
+            "area": np.repeat(maps.area[..., None], 3, axis=2),
+            "normal": maps.normal * 0.5 + 0.5 * (maps.surface_id > 0)[..., None],
+            "position": maps.position,
+            "surface_id": np.repeat(maps.surface_id[..., None].astype(np.float64), 3, axis=2),
+            "photon_flux": group.flux,
+        }
+        for key, rgb in layers.items():
+            rgba = np.concatenate([rgb, np.ones((h, w, 1))], axis=2).astype(np.float32)
+            name = f"{group.image_name}_{key}"
+            existing = bpy.data.images.get(name)
+            image = images.make_lightmap_image(name, rgba, existing=existing)
+            if existing is None:
+                self.transaction.record(lambda image=image: bpy.data.images.remove(image))
+
+
+def _restore_prop(ob, key, old):
+    if old is None:
+        if key in ob:
+            del ob[key]
+    else:
+        ob[key] = old

@@ -1,0 +1,262 @@
+"""Reads what the bake needs out of Blender into numpy arrays: evaluated world-space
+triangles of every visible mesh, their corner normals and UV layers, the materials'
+albedo and emission, and the lights. Bulk data crosses with ``foreach_get``."""
+from dataclasses import dataclass, field
+
+import bpy
+import numpy as np
+
+from ..gpu_passes.errors import BakeError
+
+DEFAULT_ALBEDO = (0.8, 0.8, 0.8)  # what Blender renders an object without material with
+_LUMA = np.array([0.2126, 0.7152, 0.0722])
+
+
+@dataclass
+class MeshRecord:
+    """One evaluated mesh object, triangulated, in world space."""
+    ob: object
+    name: str
+    positions: np.ndarray        # (V, 3) float64 world
+    triangles: np.ndarray        # (T, 3) int64 vertex indices
+    loops: np.ndarray            # (T, 3) int64 loop (corner) indices
+    corner_normals: np.ndarray   # (T, 3, 3) float64 world, unit
+    material: np.ndarray         # (T,) int64 index into SceneData.materials
+    n_loops: int
+    n_polygons: int
+    uv_layers: dict = field(default_factory=dict)  # name -> (L, 2) float32 loop UVs
+
+    @property
+    def corner_positions(self):
+        return self.positions[self.triangles]
+
+
+@dataclass
+class MaterialInfo:
+    name: str
+    albedo: tuple                # linear RGB
+    texture: object = None       # (h, w, 3) float32 linear, or None
+    texture_uv_map: str = ""     # "" = the mesh's active render UV layer
+    emission: tuple = (0.0, 0.0, 0.0)  # radiance (strength x colour)
+
+
+def _finite_or_raise(name, array):
+    if not np.all(np.isfinite(array)):
+        raise BakeError(f"Object '{name}' has NaN or infinite vertex coordinates; "
+                        "fix the mesh (or its modifiers) before baking")
+
+
+def _socket_value(socket):
+    value = socket.default_value
+    try:
+        return tuple(float(v) for v in value[:3])
+    except TypeError:
+        return (float(value),) * 3
+
+
+def _srgb_to_linear(c):
+    return np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4)
+
+
+def _image_array(image):
+    w, h = image.size
+    if w == 0 or h == 0:
+        return None
+    buf = np.empty(w * h * image.channels, dtype=np.float32)
+    image.pixels.foreach_get(buf)
+    rgb = buf.reshape(h, w, image.channels)[..., :3].astype(np.float32)
+    if not image.is_float and image.colorspace_settings.name in ("sRGB", "sRGB OETF"):
+        rgb = _srgb_to_linear(rgb).astype(np.float32)
+    return rgb
+
+
+def analyse_material(material, warnings):
+    """Albedo (constant or image texture) and emission of a material, as the photon
+    tracer models it: a diffuse surface."""
+    if material is None:
+        return MaterialInfo("(none)", DEFAULT_ALBEDO)
+    from .material import original_surface_shader
+    shader = original_surface_shader(material)  # behind the add-on's own nodes, if baked
+    info = MaterialInfo(material.name, tuple(material.diffuse_color[:3]))
+    if shader is None:
+        return info
+    color_socket = None
+    if shader.type == "BSDF_PRINCIPLED":
+        color_socket = shader.inputs["Base Color"]
+        strength = shader.inputs["Emission Strength"].default_value
+        emission = np.array(_socket_value(shader.inputs["Emission Color"])) * strength
+        info.emission = tuple(float(v) for v in emission)
+    elif shader.type == "BSDF_DIFFUSE":
+        color_socket = shader.inputs["Color"]
+    elif shader.type == "EMISSION":
+        info.albedo = (0.0, 0.0, 0.0)
+        emission = (np.array(_socket_value(shader.inputs["Color"]))
+                    * shader.inputs["Strength"].default_value)
+        info.emission = tuple(float(v) for v in emission)
+        return info
+    else:
+        color_socket = shader.inputs.get("Color")
+        warnings.add(f"Material '{material.name}': shader '{shader.name}' is baked as a "
+                     "diffuse surface of its colour")
+    if color_socket is None:
+        return info
+    info.albedo = _socket_value(color_socket)
+    if color_socket.is_linked:
+        source = color_socket.links[0].from_node
+        if source.type == "TEX_IMAGE" and source.image is not None:
+            info.texture = _image_array(source.image)
+            info.albedo = (1.0, 1.0, 1.0)
+            vector = source.inputs["Vector"]
+            if vector.is_linked and vector.links[0].from_node.type == "UVMAP":
+                info.texture_uv_map = vector.links[0].from_node.uv_map
+        else:
+            warnings.add(f"Material '{material.name}': its base colour comes from "
+                         f"'{source.name}', which is not an image texture; its default "
+                         "colour is used for the bounces")
+    return info
+
+
+class MaterialTable:
+    """Materials of the scene, each analysed once."""
+
+    def __init__(self, warnings):
+        self.warnings = warnings
+        self.infos = []
+        self._index = {}
+
+    def index(self, material):
+        key = material.name if material is not None else None
+        if key not in self._index:
+            self._index[key] = len(self.infos)
+            self.infos.append(analyse_material(material, self.warnings))
+        return self._index[key]
+
+
+def read_mesh(ob, depsgraph, materials, uv_names=()):
+    """Evaluate ``ob`` (modifiers applied) and read it into a MeshRecord, or None when it
+    has no faces."""
+    ob_eval = ob.evaluated_get(depsgraph)
+    mesh = ob_eval.to_mesh()
+    try:
+        mesh.calc_loop_triangles()
+        n_tri = len(mesh.loop_triangles)
+        if n_tri == 0:
+            return None
+        n_vert = len(mesh.vertices)
+        co = np.empty(n_vert * 3, dtype=np.float32)
+        mesh.vertices.foreach_get("co", co)
+        co = co.reshape(-1, 3).astype(np.float64)
+        matrix = np.array(ob_eval.matrix_world, dtype=np.float64)
+        positions = co @ matrix[:3, :3].T + matrix[:3, 3]
+        _finite_or_raise(ob.name, positions)
+        tri_v = np.empty(n_tri * 3, dtype=np.int32)
+        mesh.loop_triangles.foreach_get("vertices", tri_v)
+        tri_l = np.empty(n_tri * 3, dtype=np.int32)
+        mesh.loop_triangles.foreach_get("loops", tri_l)
+        tri_m = np.empty(n_tri, dtype=np.int32)
+        mesh.loop_triangles.foreach_get("material_index", tri_m)
+        n_loops = len(mesh.loops)
+        cn = np.empty(n_loops * 3, dtype=np.float32)
+        mesh.corner_normals.foreach_get("vector", cn)
+        normal_matrix = np.linalg.inv(matrix[:3, :3]).T
+        cn = cn.reshape(-1, 3).astype(np.float64) @ normal_matrix.T
+        length = np.linalg.norm(cn, axis=1, keepdims=True)
+        cn = np.divide(cn, length, out=np.zeros_like(cn), where=length > 0)
+        slots = [materials.index(slot.material) for slot in ob_eval.material_slots] or \
+            [materials.index(None)]
+        slot_map = np.array(slots, dtype=np.int64)
+        tri_m = slot_map[np.clip(tri_m, 0, len(slots) - 1)]
+        uv_layers = {}
+        wanted = set(uv_names)
+        render_layer = next((l for l in mesh.uv_layers if l.active_render), None)
+        if render_layer is not None:
+            wanted.add("")  # the active render layer, for image textures without a UV node
+        for name in wanted:
+            layer = mesh.uv_layers.get(name) if name else render_layer
+            if layer is None:
+                continue
+            uv = np.empty(n_loops * 2, dtype=np.float32)
+            layer.uv.foreach_get("vector", uv)
+            uv_layers[name] = uv.reshape(-1, 2)
+        triangles = tri_v.reshape(-1, 3).astype(np.int64)
+        loops = tri_l.reshape(-1, 3).astype(np.int64)
+        return MeshRecord(ob=ob, name=ob.name, positions=positions, triangles=triangles,
+                          loops=loops, corner_normals=cn[loops], material=tri_m,
+                          n_loops=n_loops, n_polygons=len(mesh.polygons),
+                          uv_layers=uv_layers)
+    finally:
+        ob_eval.to_mesh_clear()
+
+
+def visible_meshes(view_layer):
+    return [ob for ob in view_layer.objects if ob.type == "MESH" and ob.visible_get()]
+
+
+def _light_color(light):
+    color = np.array(light.color[:3], dtype=np.float64)
+    if getattr(light, "use_temperature", False):
+        color = color * np.array(light.temperature_color[:3])
+    color = color * 2.0 ** getattr(light, "exposure", 0.0)
+    color = color * getattr(light, "diffuse_factor", 1.0)
+    return color
+
+
+def read_lights(view_layer, warnings):
+    """Every visible light object as the engine's ``lights.Light``."""
+    from ..gpu_passes.lights import Light
+
+    result = []
+    for ob in view_layer.objects:
+        if ob.type != "LIGHT" or not ob.visible_get():
+            continue
+        light = ob.data
+        matrix = np.array(ob.matrix_world, dtype=np.float64)
+        scale = np.linalg.norm(matrix[:3, :3], axis=0)
+        rotation = matrix.copy()
+        rotation[:3, :3] = matrix[:3, :3] / np.where(scale > 0, scale, 1.0)
+        power = _light_color(light) * light.energy
+        size = size_y = 0.0
+        shape = "SQUARE"
+        if light.type == "AREA":
+            shape = light.shape
+            size = light.size * scale[0]
+            size_y = (light.size_y if shape in ("RECTANGLE", "ELLIPSE") else light.size) * scale[1]
+            if not getattr(light, "normalize", True):
+                area = size * size_y * (np.pi / 4 if shape in ("DISK", "ELLIPSE") else 1.0)
+                power = power * area
+            if getattr(light, "spread", np.pi) < np.pi - 1e-6:
+                warnings.add(f"Light '{ob.name}': spread below 180 degrees is baked as 180")
+        if light.type == "SPOT" and getattr(light, "use_square", False):
+            warnings.add(f"Light '{ob.name}': square spot cone is baked as a round cone")
+        result.append(Light(
+            name=ob.name, kind=light.type,
+            color_power=tuple(float(v) for v in power),
+            matrix_world=tuple(float(v) for v in rotation.reshape(-1)),
+            radius=float(getattr(light, "shadow_soft_size", 0.0)) if light.type in ("POINT", "SPOT") else 0.0,
+            spot_size=float(getattr(light, "spot_size", 0.0)),
+            spot_blend=float(getattr(light, "spot_blend", 0.0)),
+            shape=shape, size=float(size), size_y=float(size_y),
+            angle=float(getattr(light, "angle", 0.0))))
+    return result
+
+
+def world_emits(scene):
+    """True when the World's background would light the scene (not traced: warn)."""
+    world = scene.world
+    if world is None:
+        return False
+    tree = world.node_tree
+    if tree is None:
+        return max(world.color[:3]) > 0
+    for node in tree.nodes:
+        if node.type == "BACKGROUND":
+            strength = node.inputs["Strength"].default_value
+            color = node.inputs["Color"]
+            if strength > 0 and (color.is_linked or max(color.default_value[:3]) > 0):
+                if any(link.to_node.type == "OUTPUT_WORLD" for link in node.outputs[0].links):
+                    return True
+    return False
+
+
+def luminance(rgb):
+    return float(np.dot(_LUMA, np.asarray(rgb, dtype=np.float64)))

@@ -1,0 +1,423 @@
+"""The whole bake through the operators on real Blender scenes (bpy module): the closed
+sphere's exact level, agreement with Cycles for every light type, re-bake, clear, cancel,
+failure, bad input and the batch command."""
+import math
+import pathlib
+import subprocess
+import sys
+
+import bmesh
+import bpy
+import numpy as np
+import pytest
+
+import photon_gather
+from photon_gather.gpu_passes import gather as gather_mod
+from photon_gather.gpu_passes.errors import BakeCancelled, BakeError
+from photon_gather.operators import images as images_mod
+from photon_gather.operators import material as material_mod
+from photon_gather.operators import pipeline
+from photon_gather.operators.properties import to_settings
+from support import scenes
+from support.cycles_bake import cycles_bake
+
+ROOT = pathlib.Path(photon_gather.__file__).resolve().parent
+
+
+@pytest.fixture(autouse=True)
+def fresh_scene():
+    if not hasattr(bpy.types.Scene, "photon_gather"):
+        photon_gather.register()
+    scenes.reset()
+    yield
+    scenes.reset()
+
+
+def configure(**values):
+    props = bpy.context.scene.photon_gather
+    for key, value in values.items():
+        setattr(props, key, value)
+    return props
+
+
+def select_only(objects):
+    bpy.context.view_layer.update()  # new objects reach view_layer.objects on update
+    for ob in bpy.context.view_layer.objects:
+        ob.select_set(ob in objects)
+    bpy.context.view_layer.objects.active = objects[0]
+
+
+def lightmap_and_maps(ob):
+    """The baked lightmap of ``ob`` as (H, W, 3) and the debug surface-id / area maps."""
+    image = ob.photon_gather.lightmap
+    rgb = images_mod.read_pixels(image)[..., :3]
+    ids = images_mod.read_pixels(bpy.data.images[image.name + "_surface_id"])[..., 0]
+    area = images_mod.read_pixels(bpy.data.images[image.name + "_area"])[..., 0]
+    return rgb, ids, area
+
+
+def file_state():
+    """Everything a bake may change: materials (full node snapshot), UV layers, images,
+    object pointers and custom properties."""
+    return {
+        "materials": {m.name: material_mod.snapshot_material(m) for m in bpy.data.materials},
+        "uv_layers": {m.name: [l.name for l in m.uv_layers] for m in bpy.data.meshes},
+        "images": sorted(i.name for i in bpy.data.images),
+        "lightmaps": {o.name: (o.photon_gather.lightmap.name if o.photon_gather.lightmap else None)
+                      for o in bpy.data.objects},
+        "props": {o.name: sorted(o.keys()) for o in bpy.data.objects},
+    }
+
+
+def effective_texel_count(radius, shape):
+    """How many texels' worth of independent photons one gathered texel averages:
+    (sum w)^2 / sum w^2 of the kernel (the effective sample size of a weighted mean)."""
+    w = gather_mod.kernel_weights(radius, shape).astype(np.float64)
+    return w.sum() ** 2 / (w ** 2).sum()
+
+
+# --------------------------------------------------------------------------------------
+# Physics: the closed sphere (PHYSICS.md), exact
+
+def test_closed_sphere_level_is_exact_and_uniform():
+    rho, power = 0.5, 100.0
+    sphere, _, mesh_area = scenes.closed_sphere(radius=1.0, albedo=rho, subdivisions=3,
+                                                power=power)
+    photons, radius = 400_000, 2
+    configure(photons=photons, resolution=96, kernel_radius=radius, max_bounces=24,
+              keep_debug_maps=True, seed=3)
+    select_only([sphere])
+    assert bpy.ops.photon_gather.bake() == {"FINISHED"}
+    rgb, ids, area = lightmap_and_maps(sphere)
+    covered = ids > 0
+    # Truncating at 24 bounces leaves rho^25 / (1 - rho) ~ 3e-8 of the series: exact.
+    expected = power / mesh_area * rho / (1 - rho) / math.pi
+    level = rgb[covered].mean(axis=0)
+    # Level: mean over ~thousands of texels of ~N photons: Monte Carlo error of the mean
+    # is ~1/sqrt(deposits) = 0.16 %; 2 % is the issue's bound and leaves room for the
+    # area map's edge error (< 0.5 %, tests/test_texel_maps.py).
+    np.testing.assert_allclose(level, expected, rtol=0.02)
+    # Uniformity: each texel gathers photons from (sum w)^2/sum w^2 texels' worth of area;
+    # deposits are equal-flux (rho / p = 1 under roulette), so the relative std per texel
+    # is 1/sqrt(photons landing in that effective area). Allow 1.5x for texels at chart
+    # borders, whose neighbourhood is cut by the chart edge.
+    deposits = photons * rho / (1 - rho)
+    texel_area = area[covered].mean()
+    n_eff = deposits * effective_texel_count(radius, "EPANECHNIKOV") * texel_area / mesh_area
+    predicted = 1 / math.sqrt(n_eff)
+    measured = rgb[covered][:, 0].std() / rgb[covered][:, 0].mean()
+    assert measured < 1.5 * predicted, (measured, predicted)
+    assert np.isfinite(rgb).all()
+
+
+# --------------------------------------------------------------------------------------
+# Every light type against Cycles, same UV layout
+
+def closed_room(albedo=0.5, open_top=False):
+    """A 2 m cube room, normals inward (the side Cycles bakes), one object per wall pair
+    so the atlas holds several objects; with a 0.6 m box standing inside."""
+    mat = scenes.make_material("Room", albedo)
+    bm = bmesh.new()
+    bmesh.ops.create_cube(bm, size=2.0)
+    if open_top:
+        bmesh.ops.delete(bm, geom=[f for f in bm.faces if f.normal.z > 0.5], context="FACES")
+    bmesh.ops.reverse_faces(bm, faces=bm.faces[:])
+    bmesh.ops.translate(bm, vec=(0, 0, 1), verts=bm.verts)
+    room = scenes._object_from_bmesh("Room", bm, mat)
+    bm = bmesh.new()
+    bmesh.ops.create_cube(bm, size=0.6)
+    bmesh.ops.translate(bm, vec=(0.4, 0.3, 0.3), verts=bm.verts)
+    block = scenes._object_from_bmesh("Block", bm, scenes.make_material("Block", 0.7))
+    return [room, block]
+
+
+def _light(kind, **kw):
+    ob = scenes.add_light(kind, **{k: v for k, v in kw.items() if k in (
+        "location", "power", "size", "spot_size", "spot_blend", "rotation")})
+    data = ob.data
+    if "radius" in kw:
+        data.shadow_soft_size = kw["radius"]
+    if "shape" in kw:
+        data.shape = kw["shape"]
+        data.size_y = kw.get("size_y", data.size)
+    if "angle" in kw:
+        data.angle = kw["angle"]
+    if "color" in kw:
+        data.color = kw["color"]
+    return ob
+
+
+def _emitter(strength):
+    mat = bpy.data.materials.new("Glow")
+    tree = mat.node_tree
+    for node in list(tree.nodes):
+        if node.type != "OUTPUT_MATERIAL":
+            tree.nodes.remove(node)
+    out = next(n for n in tree.nodes if n.type == "OUTPUT_MATERIAL")
+    em = tree.nodes.new("ShaderNodeEmission")
+    em.inputs["Strength"].default_value = strength
+    tree.links.new(em.outputs[0], out.inputs["Surface"])
+    bm = bmesh.new()
+    bmesh.ops.create_grid(bm, x_segments=1, y_segments=1, size=0.2)
+    bmesh.ops.translate(bm, vec=(-0.3, -0.2, 1.2), verts=bm.verts)
+    return scenes._object_from_bmesh("Glow", bm, mat)
+
+
+LIGHT_CASES = {
+    "point": lambda: _light("POINT", location=(-0.3, -0.2, 1.4), power=200.0),
+    "point_radius": lambda: _light("POINT", location=(-0.3, -0.2, 1.4), power=200.0, radius=0.2),
+    "spot_blend": lambda: _light("SPOT", location=(-0.2, 0.0, 1.9), power=500.0,
+                                 spot_size=math.radians(70), spot_blend=0.4),
+    "area_square": lambda: _light("AREA", location=(0.0, 0.0, 1.95), power=200.0, size=0.5),
+    "area_rectangle": lambda: _light("AREA", location=(0.0, 0.0, 1.95), power=200.0, size=0.6,
+                                     shape="RECTANGLE", size_y=0.2),
+    "area_disk": lambda: _light("AREA", location=(0.0, 0.0, 1.95), power=200.0, size=0.5,
+                                shape="DISK"),
+    "area_ellipse": lambda: _light("AREA", location=(0.0, 0.0, 1.95), power=200.0, size=0.6,
+                                   shape="ELLIPSE", size_y=0.3),
+    "sun": lambda: _light("SUN", power=3.0, rotation=(math.radians(35), 0, math.radians(20)),
+                          angle=math.radians(5)),
+    "emission": lambda: _emitter(40.0),
+}
+
+
+def unwrap_then_cycles(objects, res, pass_filter):
+    """Build our lightmap UV layer, bake Cycles through it (before our bake: the baked
+    emission would otherwise light Cycles' scene), then set the bake to reuse that exact
+    layer (uv_source EXISTING), so both bakers see one UV layout."""
+    configure(resolution=res, uv_source="GENERATE")
+    select_only(objects)
+    assert bpy.ops.photon_gather.unwrap() == {"FINISHED"}
+    ref = cycles_bake(objects, "PhotonLightmap", res, res, samples=96,
+                      pass_filter=pass_filter, diffuse_bounces=12, max_bounces=12)
+    configure(uv_source="EXISTING")
+    return ref
+
+
+@pytest.mark.parametrize("case", sorted(LIGHT_CASES))
+def test_light_type_matches_cycles(case):
+    objects = closed_room(open_top=(case == "sun"))
+    LIGHT_CASES[case]()
+    res = 64
+    ref, covered = unwrap_then_cycles(objects, res, ("INDIRECT",))
+    configure(photons=300_000, kernel_radius=2, max_bounces=12, keep_debug_maps=True, seed=1)
+    assert bpy.ops.photon_gather.bake() == {"FINISHED"}
+    ours, ids, area = lightmap_and_maps(objects[0])
+    # Compare interior texels only: a texel cut by a chart edge is an area average for
+    # us and a centre sample for Cycles.
+    full = (ids > 0) & covered
+    interior = full.copy()
+    for dy in (-1, 0, 1):
+        for dx in (-1, 0, 1):
+            interior &= np.roll(np.roll(ids, dy, 0), dx, 1) == ids
+    w = area[interior]
+    ours_e = (ours[interior] * w[:, None]).sum(axis=0)
+    ref_e = (ref[interior] * w[:, None]).sum(axis=0)
+    # Total energy: both estimates average ~1e5 photons / ~2e5 Cycles paths over the
+    # surface, so the Monte Carlo error of the totals is below 1 %; 3 % is the issue's bound.
+    lum = lambda a: a @ np.array([0.2126, 0.7152, 0.0722])
+    diff = lum(ours[interior]) - lum(ref[interior])
+    rel_rmse = math.sqrt(np.mean(diff ** 2)) / lum(ref[interior]).mean()
+    print(f"{case}: energy ratio {ours_e[0] / ref_e[0]:.4f}, per-texel relative RMSE {rel_rmse:.3f}")
+    np.testing.assert_allclose(ours_e, ref_e, rtol=0.03, err_msg=case)
+    # Per texel: relative RMSE of the luminance over interior texels. Cycles at 96
+    # samples has ~10-15 % noise per texel on this indirect-only scene, ours ~5 %; 25 %
+    # bounds their sum with room, and a wrong light shape or direction gives > 40 %.
+    lum = lambda a: a @ np.array([0.2126, 0.7152, 0.0722])
+    diff = lum(ours[interior]) - lum(ref[interior])
+    rel_rmse = math.sqrt(np.mean(diff ** 2)) / lum(ref[interior]).mean()
+    print(f"{case}: energy ratio {ours_e[0] / ref_e[0]:.4f}, per-texel relative RMSE {rel_rmse:.3f}")
+    assert rel_rmse < 0.25, (case, rel_rmse)
+
+
+def test_full_lighting_matches_cycles_direct_plus_indirect():
+    objects = closed_room()
+    _light("AREA", location=(0.0, 0.0, 1.95), power=200.0, size=0.5)
+    res = 64
+    ref, covered = unwrap_then_cycles(objects, res, ("DIRECT", "INDIRECT"))
+    configure(photons=200_000, kernel_radius=2, max_bounces=12, keep_debug_maps=True,
+              lighting="FULL", direct_samples=16, seed=2)
+    assert bpy.ops.photon_gather.bake() == {"FINISHED"}
+    ours, ids, area = lightmap_and_maps(objects[0])
+    full = (ids > 0) & covered
+    w = area[full]
+    # Same reasoning as the INDIRECT comparison: < 1 % noise on the totals.
+    np.testing.assert_allclose((ours[full] * w[:, None]).sum(0), (ref[full] * w[:, None]).sum(0),
+                               rtol=0.03)
+
+
+# --------------------------------------------------------------------------------------
+# Product behaviour: re-bake, clear, cancel, failure, only what is needed
+
+def small_scene():
+    objects = closed_room()
+    _light("POINT", location=(-0.3, -0.2, 1.4), power=100.0)
+    configure(photons=20_000, resolution=32, kernel_radius=1)
+    select_only(objects)
+    return objects
+
+
+def test_rebake_reuses_nodes_images_and_uvs_and_is_reproducible():
+    objects = small_scene()
+    assert bpy.ops.photon_gather.bake() == {"FINISHED"}
+    first = file_state()
+    pixels = images_mod.read_pixels(objects[0].photon_gather.lightmap).copy()
+    assert bpy.ops.photon_gather.bake() == {"FINISHED"}
+    assert file_state() == first
+    # Same seed, same scene, same settings: the same lightmap, bit for bit.
+    np.testing.assert_array_equal(images_mod.read_pixels(objects[0].photon_gather.lightmap), pixels)
+
+
+def test_clear_restores_materials_exactly():
+    objects = small_scene()
+    before = {m.name: material_mod.snapshot_material(m) for m in bpy.data.materials}
+    assert bpy.ops.photon_gather.bake() == {"FINISHED"}
+    assert {m.name: material_mod.snapshot_material(m) for m in bpy.data.materials} != before
+    assert bpy.ops.photon_gather.clear() == {"FINISHED"}
+    assert {m.name: material_mod.snapshot_material(m) for m in bpy.data.materials} == before
+    assert all(ob.photon_gather.lightmap is None for ob in objects)
+
+
+@pytest.mark.parametrize("cancel_after", [1, 2, 3, 5])
+def test_cancel_at_any_stage_changes_nothing(cancel_after):
+    small_scene()
+    before = file_state()
+    calls = [0]
+
+    def should_cancel():
+        calls[0] += 1
+        return calls[0] >= cancel_after
+
+    settings = to_settings(bpy.context.scene.photon_gather)
+    job = pipeline.BakeJob(bpy.context, settings, should_cancel=should_cancel)
+    with pytest.raises(BakeCancelled):
+        job.run()
+    assert file_state() == before
+
+
+def test_cancel_after_rebake_keeps_the_previous_bake():
+    small_scene()
+    assert bpy.ops.photon_gather.bake() == {"FINISHED"}
+    before = file_state()
+    job = pipeline.BakeJob(bpy.context, to_settings(bpy.context.scene.photon_gather,
+                                                    photons=10_000),
+                           should_cancel=lambda: True)
+    with pytest.raises(BakeCancelled):
+        job.run()
+    assert file_state() == before
+
+
+def test_failure_while_writing_changes_nothing(monkeypatch):
+    small_scene()
+    bpy.context.scene.photon_gather.atlas = "OBJECT"
+    before = file_state()
+    calls = [0]
+    real_save = images_mod.save_lightmap
+
+    def failing_save(image, directory):
+        calls[0] += 1
+        if calls[0] == 2:  # the first image is already written: the rollback must undo it
+            raise BakeError("disk full (simulated)")
+        return real_save(image, directory)
+
+    monkeypatch.setattr(images_mod, "save_lightmap", failing_save)
+    # The operator reports the error (bpy.ops raises it as RuntimeError) and cancels.
+    with pytest.raises(RuntimeError, match="disk full"):
+        bpy.ops.photon_gather.bake()
+    assert file_state() == before
+
+
+def test_report_names_what_was_skipped():
+    objects = small_scene()
+    dark = _light("POINT", location=(0.5, 0.5, 1.0), power=0.0)
+    dark.name = "DarkLamp"
+    empty = bpy.data.objects.new("NoFaces", bpy.data.meshes.new("NoFaces"))
+    bpy.context.scene.collection.objects.link(empty)
+    select_only(objects + [empty])
+    job = pipeline.BakeJob(bpy.context, to_settings(bpy.context.scene.photon_gather))
+    report = job.run()
+    skipped = " ".join(report.skipped)
+    assert "DarkLamp" in skipped and "emits no power" in skipped
+    assert "NoFaces" in skipped
+    assert "direct term" in skipped
+    assert report.objects == 2 and report.images == 1
+
+
+# --------------------------------------------------------------------------------------
+# Bad input: a clear message, nothing changed
+
+def _bake_error(**settings):
+    before = file_state()
+    props = bpy.context.scene.photon_gather
+    with pytest.raises(BakeError) as info:
+        pipeline.BakeJob(bpy.context, to_settings(props, **settings)).run()
+    assert file_state() == before
+    return str(info.value)
+
+
+def test_nothing_selected():
+    small_scene()
+    for ob in bpy.context.view_layer.objects:
+        ob.select_set(False)
+    assert "select one or more mesh objects" in _bake_error()
+
+
+def test_no_light_in_scene():
+    objects = closed_room()
+    select_only(objects)
+    assert "no light to bake" in _bake_error()
+
+
+def test_missing_existing_uv_layer_names_the_object():
+    small_scene()
+    message = _bake_error(uv_source="EXISTING", uv_map="NoSuchLayer")
+    assert "Room" in message and "NoSuchLayer" in message
+
+
+def test_nan_coordinates_name_the_object():
+    objects = small_scene()
+    objects[1].data.vertices[0].co = (float("nan"), 0.0, 0.0)
+    assert "'Block'" in _bake_error() and "NaN" in _bake_error()
+
+
+def test_degenerate_triangles_and_no_material_still_bake():
+    objects = small_scene()
+    mesh = bpy.data.meshes.new("Sliver")
+    mesh.from_pydata([(0, 0, 0.5), (0.5, 0, 0.5), (0.25, 0, 0.5), (0, 0.5, 0.5)], [],
+                     [(0, 1, 2), (0, 1, 3)])  # the first triangle has zero area
+    sliver = bpy.data.objects.new("Sliver", mesh)
+    bpy.context.scene.collection.objects.link(sliver)
+    select_only(objects + [sliver])
+    report = pipeline.BakeJob(bpy.context, to_settings(bpy.context.scene.photon_gather)).run()
+    assert any("Sliver" in w and "no material" in w for w in report.warnings)
+    pixels = images_mod.read_pixels(sliver.photon_gather.lightmap)
+    assert np.isfinite(pixels).all()
+
+
+# --------------------------------------------------------------------------------------
+# Batch
+
+def test_batch_command_bakes_a_saved_blend(tmp_path):
+    small_scene()
+    blend = tmp_path / "room.blend"
+    bpy.ops.wm.save_as_mainfile(filepath=str(blend))
+    out = tmp_path / "out"
+    proc = subprocess.run([sys.executable, str(ROOT / "batch.py"), str(blend), "bake",
+                           "--photons", "20000", "--resolution", "32", "--output", str(out)],
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert (out / "room_baked.blend").is_file()
+    exrs = list(out.glob("*.exr"))
+    assert len(exrs) == 1 and exrs[0].stat().st_size > 0
+    assert "Baked 2 objects" in proc.stdout
+
+
+def test_batch_command_fails_with_one_line(tmp_path):
+    small_scene()
+    blend = tmp_path / "room.blend"
+    bpy.ops.wm.save_as_mainfile(filepath=str(blend))
+    proc = subprocess.run([sys.executable, str(ROOT / "batch.py"), str(blend), "bake",
+                           "--objects", "Nope"], capture_output=True, text=True, timeout=300)
+    assert proc.returncode != 0
+    errors = [l for l in proc.stderr.splitlines() if l.startswith("photon_gather: error")]
+    assert errors == ["photon_gather: error: There is no object 'Nope' in the file"]

@@ -1,0 +1,274 @@
+"""Light sources (gpu_passes/lights.py): flux conventions of PHYSICS.md, photon sampling
+distributions and direct irradiance against analytic values. Pure numpy.
+
+Tolerances: exact identities are checked to float64 rounding (1e-12 relative); Monte
+Carlo means are checked within k standard errors computed from the sample count and
+the known variance of the sampled quantity (k = 4 unless stated).
+"""
+import math
+
+import numpy as np
+import pytest
+
+from photon_gather.gpu_passes import lights as L
+
+
+def rot_x(angle, translation=(0, 0, 0)):
+    """Row-major 4x4 world matrix: rotation about X, then translation."""
+    c, s = math.cos(angle), math.sin(angle)
+    m = np.array([[1, 0, 0, 0], [0, c, -s, 0], [0, s, c, 0], [0, 0, 0, 1]], float)
+    m[:3, 3] = translation
+    return tuple(m.reshape(-1))
+
+
+def always(o, d, m):
+    return np.ones(len(o), dtype=bool)
+
+
+def cycles_spot_att(cos_t, size, blend):
+    """Cycles 4.x/5.0 spot_light_attenuation, written out independently of lights.py:
+    smoothstepf((cos - cos_half) * 1 / ((1 - cos_half) * blend))."""
+    ch = math.cos(size / 2)
+    if blend == 0:
+        return (cos_t > ch).astype(float)
+    f = np.clip((cos_t - ch) / ((1 - ch) * blend), 0, 1)
+    return 3 * f * f - 2 * f ** 3
+
+
+COLOR = np.array([1.0, 0.5, 0.25])
+
+
+@pytest.mark.parametrize("kind", ["POINT", "SPOT", "AREA", "SUN"])
+def test_emitted_flux_conventions_and_photon_sum(kind):
+    P = 100.0
+    light = L.Light("l", kind, tuple(P * COLOR), spot_size=math.radians(60), shape="DISK", size=0.5)
+    center, radius = np.array([1.0, 2.0, 3.0]), 7.0
+    expected = {
+        "POINT": P * COLOR,
+        "SPOT": P * COLOR * (1 - math.cos(math.radians(30))) / 2,  # PHYSICS.md: 0.0670 P at 60 deg
+        "AREA": P * COLOR,
+        "SUN": P * COLOR * math.pi * radius ** 2,
+    }[kind]
+    flux = L.emitted_flux(light, center, radius)
+    np.testing.assert_allclose(flux, expected, rtol=1e-12)  # exact formula, float rounding only
+    o, d, f = L.sample_photons(light, 5000, np.random.default_rng(1), center, radius)
+    assert o.shape == d.shape == f.shape == (5000, 3)
+    np.testing.assert_allclose(np.linalg.norm(d, axis=1), 1.0, atol=1e-12)
+    np.testing.assert_allclose(f.sum(axis=0), expected, rtol=1e-12)  # 5000 equal shares
+
+
+def test_spot_blend_flux_matches_cycles_formula():
+    # Quadrature of the Cycles attenuation over the sphere (independent of the closed
+    # form in lights.py); 2e6 midpoint nodes in cos theta: error ~1e-12, we allow 1e-9.
+    mu = (np.arange(2_000_000) + 0.5) / 2_000_000 * 2 - 1
+    for size, blend in [(math.radians(60), 0.15), (math.radians(120), 1.0), (math.radians(10), 0.5)]:
+        light = L.Light("s", "SPOT", (1.0, 1.0, 1.0), spot_size=size, spot_blend=blend)
+        numeric = 0.5 * cycles_spot_att(mu, size, blend).sum() * (2 / mu.size)  # (1/2) int d mu
+        assert L.emitted_flux(light)[0] == pytest.approx(numeric, rel=1e-9)
+        assert L.emitted_flux(light)[0] < (1 - math.cos(size / 2)) / 2  # blend only removes light
+
+
+def test_spot_photons_inside_cone_with_cycles_distribution():
+    size = math.radians(60)
+    m = rot_x(math.radians(30), (0.5, -1, 2))
+    axis = -np.array(m).reshape(4, 4)[:3, 2]
+    n = 200_000
+    for blend in (0.0, 0.3):
+        light = L.Light("s", "SPOT", (10.0, 10.0, 10.0), matrix_world=m, spot_size=size, spot_blend=blend)
+        o, d, f = L.sample_photons(light, n, np.random.default_rng(2))
+        np.testing.assert_allclose(o, np.broadcast_to([0.5, -1, 2], o.shape))
+        cos_t = d @ axis
+        assert cos_t.min() >= math.cos(size / 2) - 1e-12
+        # Expected mean cosine under the density ~ att(cos) on [c, 1] (quadrature).
+        mu = np.linspace(math.cos(size / 2), 1, 200_001)
+        w = cycles_spot_att(mu, size, blend)
+        mean = np.trapz(mu * w, mu) / np.trapz(w, mu)
+        var = np.trapz(mu * mu * w, mu) / np.trapz(w, mu) - mean ** 2
+        assert abs(cos_t.mean() - mean) < 4 * math.sqrt(var / n)  # 4 standard errors
+
+
+def test_point_photons_isotropic_cone_fraction():
+    # Fraction of an isotropic point light's photons inside a 60 deg cone is
+    # (1 - cos 30)/2; binomial standard error sqrt(p(1-p)/n).
+    n = 200_000
+    for radius in (0.0, 0.3):
+        light = L.Light("p", "POINT", (1.0, 1.0, 1.0), radius=radius)
+        o, d, _ = L.sample_photons(light, n, np.random.default_rng(3))
+        p = (1 - math.cos(math.radians(30))) / 2
+        frac = (d[:, 2] > math.cos(math.radians(30))).mean()
+        assert abs(frac - p) < 4 * math.sqrt(p * (1 - p) / n)
+        np.testing.assert_allclose(np.linalg.norm(o, axis=1), radius, atol=1e-12)
+        if radius > 0:
+            # A sphere emits outwards: every photon leaves its surface point outward.
+            assert (np.einsum("ij,ij->i", o, d) >= -1e-12).all()
+
+
+@pytest.mark.parametrize("shape", ["SQUARE", "RECTANGLE", "DISK", "ELLIPSE"])
+def test_area_photons_cosine_distributed_around_minus_z(shape):
+    n = 100_000
+    m = rot_x(math.radians(90), (0, 0, 1))  # local -Z points to world +Y
+    light = L.Light("a", "AREA", (5.0, 5.0, 5.0), matrix_world=m, shape=shape, size=2.0, size_y=0.5)
+    o, d, f = L.sample_photons(light, n, np.random.default_rng(4))
+    normal = np.array([0.0, 1.0, 0.0])
+    cos = d @ normal
+    assert cos.min() > 0  # one-sided
+    # Cosine distribution: E[cos] = 2/3, Var[cos] = 1/2 - 4/9 = 1/18.
+    assert abs(cos.mean() - 2 / 3) < 3 * math.sqrt(1 / 18 / n)
+    # Origins lie on the light: plane y = 0, inside the shape (local x in world x, local
+    # y in world z after the rotation; half extents 1 and 0.25 or 1 and 1).
+    hy = 0.25 if shape in ("RECTANGLE", "ELLIPSE") else 1.0
+    np.testing.assert_allclose(o[:, 1], 0.0, atol=1e-12)
+    x, y = o[:, 0], o[:, 2] - 1
+    if shape in ("DISK", "ELLIPSE"):
+        assert ((x / 1.0) ** 2 + (y / hy) ** 2).max() <= 1 + 1e-9
+    else:
+        assert np.abs(x).max() <= 1 + 1e-12 and np.abs(y).max() <= hy + 1e-12
+    # Uniform over the area: E[x^2] = a^2/3 (rectangle) or a^2/4 (ellipse); Var(x^2) from
+    # E[x^4] = a^4/5 resp. a^4/8.
+    ex2, ex4 = (1 / 4, 1 / 8) if shape in ("DISK", "ELLIPSE") else (1 / 3, 1 / 5)
+    assert abs((x ** 2).mean() - ex2) < 4 * math.sqrt((ex4 - ex2 ** 2) / n)
+
+
+@pytest.mark.parametrize("angle", [0.0, math.radians(10)])
+def test_sun_photons_cross_scene_disc(angle):
+    n = 100_000
+    center, radius = np.array([3.0, -2.0, 1.0]), 5.0
+    m = rot_x(math.radians(45), (100, 100, 100))  # the sun's position does not matter
+    light = L.Light("sun", "SUN", (2.0, 2.0, 2.0), matrix_world=m, angle=angle)
+    axis = -np.array(m).reshape(4, 4)[:3, 2]
+    o, d, f = L.sample_photons(light, n, np.random.default_rng(5), center, radius)
+    if angle == 0:
+        np.testing.assert_allclose(d, np.broadcast_to(axis, d.shape), atol=1e-12)  # parallel
+    else:
+        assert (d @ axis).min() >= math.cos(angle / 2) - 1e-12
+    rel = o - center
+    along = np.einsum("ij,ij->i", rel, d)
+    assert along.max() < -radius  # starts outside the bounding sphere, heading in
+    perp = rel - along[:, None] * d
+    r2 = np.einsum("ij,ij->i", perp, perp)
+    assert r2.max() <= radius ** 2 * (1 + 1e-9)
+    # Uniform over the disc: r^2 / R^2 is uniform on [0, 1] (mean 1/2, var 1/12).
+    assert abs(r2.mean() / radius ** 2 - 0.5) < 4 * math.sqrt(1 / 12 / n)
+    np.testing.assert_allclose(f.sum(axis=0), 2.0 * math.pi * radius ** 2, rtol=1e-12)
+
+
+def test_direct_point_and_spot_exact():
+    P = 40.0
+    pos = np.array([0.3, -0.2, 2.0])
+    pts = np.array([[0.3, -0.2, 0.0], [1.8, -0.2, 0.0], [-2.0, 1.0, 0.0], [0.0, 0.0, 5.0]])
+    nrm = np.tile([0.0, 0.0, 1.0], (4, 1))
+    light = L.Light("p", "POINT", (P, P / 2, 0.0), matrix_world=rot_x(0, pos))
+    e = L.direct_irradiance(light, pts, nrm, always, np.random.default_rng(0))
+    to = pos - pts
+    dist = np.linalg.norm(to, axis=1)
+    cos = np.maximum(to[:, 2] / dist, 0)
+    expected = (P / (4 * math.pi) * cos / dist ** 2)[:, None] * np.array([1, 0.5, 0])
+    np.testing.assert_allclose(e, expected, rtol=1e-12, atol=1e-15)  # exact, one shadow ray each
+    assert e[3].max() == 0  # point above the light faces away
+    blocked = L.direct_irradiance(light, pts, nrm, lambda o, d, m: np.zeros(len(o), bool),
+                                  np.random.default_rng(0))
+    assert blocked.max() == 0
+    # Spot pointing down: the same times Cycles' attenuation of the angle off the axis.
+    spot = L.Light("s", "SPOT", (P, P, P), matrix_world=rot_x(0, pos), spot_size=math.radians(90),
+                   spot_blend=0.4)
+    e = L.direct_irradiance(spot, pts, nrm, always, np.random.default_rng(0))
+    att = cycles_spot_att(to[:, 2] / dist, math.radians(90), 0.4)  # cos to the -Z axis
+    np.testing.assert_allclose(e[:, 0], P / (4 * math.pi) * cos / dist ** 2 * att, rtol=1e-12, atol=1e-15)
+    assert 0 < e[1, 0] < expected[1, 0]  # cos 0.8 to the axis: inside the ramp [0.707, 0.824]
+
+
+def _mc_check(estimates, exact, k=4):
+    """Mean of independent per-point estimates within k standard errors of exact."""
+    se = estimates.std(ddof=1) / math.sqrt(estimates.size)
+    assert abs(estimates.mean() - exact) < k * se + 1e-12 * abs(exact)
+    return se
+
+
+def test_direct_sphere_light_matches_point_formula():
+    # A uniform sphere light fully above the horizon gives exactly P / (4 pi d^2) on a
+    # plane facing it, like a point light. 2000 repeated estimates, 16 samples each.
+    P, d, r = 30.0, 1.5, 0.4
+    light = L.Light("p", "POINT", (P, P, P), matrix_world=rot_x(0, (0, 0, d)), radius=r)
+    pts = np.zeros((2000, 3))
+    nrm = np.tile([0.0, 0.0, 1.0], (2000, 1))
+    e = L.direct_irradiance(light, pts, nrm, always, np.random.default_rng(6), samples=16)
+    se = _mc_check(e[:, 0], P / (4 * math.pi * d * d))
+    assert se < 0.01 * P / (4 * math.pi * d * d)  # stratification keeps it useful
+
+
+def test_direct_disk_area_light_analytic_and_pi_L_limit():
+    # Disk of radius R at height h on axis: E = pi L R^2 / (R^2 + h^2), L = P / (pi A).
+    P = 50.0
+    for R, h in [(1.0, 1.0), (2.0, 0.2)]:
+        light = L.Light("a", "AREA", (P, P, P), matrix_world=rot_x(0, (0, 0, h)), shape="DISK", size=2 * R)
+        L_rad = P / (math.pi * math.pi * R * R)
+        pts = np.zeros((2000, 3))
+        nrm = np.tile([0.0, 0.0, 1.0], (2000, 1))
+        e = L.direct_irradiance(light, pts, nrm, always, np.random.default_rng(7), samples=16)
+        exact = math.pi * L_rad * R * R / (R * R + h * h)
+        _mc_check(e[:, 0], exact)
+        if R / h >= 10:  # large and close: pi L R^2/(R^2+h^2) = 0.990 pi L
+            assert e[:, 0].mean() == pytest.approx(math.pi * L_rad, rel=0.02)
+    # Behind the light (one-sided) nothing arrives.
+    back = L.direct_irradiance(light, np.array([[0, 0, 1.0]]), np.array([[0, 0, -1.0]]), always,
+                               np.random.default_rng(0))
+    assert back.max() == 0
+
+
+def _rect_form_factor_corner(a, b, h):
+    """Differential area to a parallel a x b rectangle with one corner above it."""
+    X, Y = a / h, b / h
+    return (X / math.sqrt(1 + X * X) * math.atan(Y / math.sqrt(1 + X * X))
+            + Y / math.sqrt(1 + Y * Y) * math.atan(X / math.sqrt(1 + Y * Y))) / (2 * math.pi)
+
+
+def test_emitter_flux_and_direct_rectangle():
+    # A 2a x 2b emitting rectangle (two triangles) at height h above the point.
+    a, b, h, Lr = 1.0, 0.6, 0.8, 3.0
+    v = np.array([[-a, -b, h], [a, -b, h], [a, b, h], [-a, b, h]])
+    tris = np.array([[v[0], v[1], v[2]], [v[0], v[2], v[3]]])
+    em = L.MeshEmitter("e", tris, np.array([[Lr, Lr, 0.5 * Lr]] * 2))
+    np.testing.assert_allclose(L.emitter_flux(em), 2 * math.pi * 4 * a * b * Lr * np.array([1, 1, 0.5]),
+                               rtol=1e-12)
+    o, d, f = L.sample_emitter_photons(em, 4000, np.random.default_rng(8))
+    # One colour: every photon carries exactly 1/n of the flux.
+    np.testing.assert_allclose(f.sum(axis=0), L.emitter_flux(em), rtol=1e-12)
+    np.testing.assert_allclose(o[:, 2], h, atol=1e-12)
+    up = (d[:, 2] > 0).mean()
+    assert abs(up - 0.5) < 4 * math.sqrt(0.25 / 4000)  # both sides, binomial SE
+    pts = np.zeros((2000, 3))
+    nrm = np.tile([0.0, 0.0, 1.0], (2000, 1))
+    e = L.emitter_direct_irradiance(em, pts, nrm, always, np.random.default_rng(9), samples=16)
+    exact = math.pi * Lr * 4 * _rect_form_factor_corner(a, b, h)
+    _mc_check(e[:, 0], exact)
+    np.testing.assert_allclose(e[:, 2], 0.5 * e[:, 0], rtol=1e-12)
+
+
+def test_direct_sun():
+    S = 3.0
+    m = rot_x(math.radians(30))  # sun direction: -Z rotated 30 deg about X
+    sun = L.Light("sun", "SUN", (S, S, S), matrix_world=m)
+    to_sun = np.array(m).reshape(4, 4)[:3, 2]
+    nrm = np.array([[0, 0, 1.0], [0, 1.0, 0], [0, -1.0, 0]])
+    e = L.direct_irradiance(sun, np.zeros((3, 3)), nrm, always, np.random.default_rng(0))
+    np.testing.assert_allclose(e[:, 0], S * np.maximum(nrm @ to_sun, 0), rtol=1e-12, atol=1e-15)
+    # A small angle barely changes a facing plane: E = S * mean cos over a 2 deg cone
+    # = S (1 + cos(1 deg)) / 2.
+    soft = L.Light("sun", "SUN", (S, S, S), matrix_world=m, angle=math.radians(2))
+    e = L.direct_irradiance(soft, np.zeros((500, 3)), np.tile(to_sun, (500, 1)), always,
+                            np.random.default_rng(0), samples=16)
+    _mc_check(e[:, 0], S * (1 + math.cos(math.radians(1))) / 2)
+
+
+def test_allocate_proportional_to_luminance():
+    fluxes = [np.array([1.0, 1.0, 1.0]), np.array([0.0, 0.0, 0.0]), np.array([3.0, 0.0, 0.0]),
+              np.array([0.0, 0.0, 10.0])]
+    counts = L.allocate(fluxes, 1_000_000)
+    assert sum(counts) == 1_000_000
+    assert counts[1] == 0
+    lum = np.array([1.0, 0.0, 3 * 0.2126, 10 * 0.0722])
+    share = lum / lum.sum() * 1_000_000
+    assert np.abs(np.array(counts) - share).max() <= 1  # largest-remainder rounding
+    assert L.allocate([np.zeros(3)], 100) == [0]
+    # A faint light still gets a photon so its light is not dropped silently.
+    assert L.allocate([np.ones(3), np.full(3, 1e-9)], 10)[1] == 1

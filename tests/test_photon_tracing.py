@@ -1,0 +1,337 @@
+"""Photon tracer (gpu_passes/photon_tracing.py) on scenes built with numpy and traced
+through a real mathutils BVHTree: the closed diffuse sphere of PHYSICS.md, a lit plane
+with an analytic irradiance, a sun, an emitting mesh and direct lighting with shadows.
+
+Statistics used for the tolerances. Inside a closed sphere with albedo rho = 0.5 the
+Russian roulette survival probability is p = rho, so a surviving photon keeps exactly
+its flux Phi/N (flux *= rho/p = 1). A photon then deposits Phi/N once per reflection it
+survives, J = min(Geometric, B) times (P(J >= k) = rho^k), so the total deposited flux
+has mean Phi E[J] and standard deviation Phi sqrt(Var J / N), both exact (computed
+below); we allow 4 of those standard deviations.
+"""
+import math
+
+import numpy as np
+import pytest
+
+import bpy  # noqa: F401  - makes mathutils importable with the PyPI bpy module
+from mathutils.bvhtree import BVHTree
+
+from photon_gather.gpu_passes import lights as L
+from photon_gather.gpu_passes import photon_tracing as pt
+from photon_gather.gpu_passes.errors import BakeCancelled
+
+RHO = 0.5
+B = 8
+N = 150_000
+
+
+def icosphere(subdiv):
+    """Unit icosphere with shared (watertight) vertices, faces wound outward."""
+    t = (1 + 5 ** 0.5) / 2
+    verts = [np.array(p, float) / np.linalg.norm(p) for p in
+             [(-1, t, 0), (1, t, 0), (-1, -t, 0), (1, -t, 0), (0, -1, t), (0, 1, t), (0, -1, -t),
+              (0, 1, -t), (t, 0, -1), (t, 0, 1), (-t, 0, -1), (-t, 0, 1)]]
+    faces = [(0, 11, 5), (0, 5, 1), (0, 1, 7), (0, 7, 10), (0, 10, 11), (1, 5, 9), (5, 11, 4),
+             (11, 10, 2), (10, 7, 6), (7, 1, 8), (3, 9, 4), (3, 4, 2), (3, 2, 6), (3, 6, 8),
+             (3, 8, 9), (4, 9, 5), (2, 4, 11), (6, 2, 10), (8, 6, 7), (9, 8, 1)]
+    for _ in range(subdiv):
+        cache = {}
+
+        def mid(a, b):
+            key = (min(a, b), max(a, b))
+            if key not in cache:
+                m = verts[a] + verts[b]
+                verts.append(m / np.linalg.norm(m))
+                cache[key] = len(verts) - 1
+            return cache[key]
+
+        new = []
+        for a, b, c in faces:
+            ab, bc, ca = mid(a, b), mid(b, c), mid(c, a)
+            new += [(a, ab, ca), (b, bc, ab), (c, ca, bc), (ab, bc, ca)]
+        faces = new
+    return np.array(verts), np.array(faces)
+
+
+def make_scene(verts, faces, albedo, image=None, lm_uv=None, sizes=None, center=None, radius=None):
+    """TraceScene over the triangles; default lightmap: one texel per triangle (every
+    UV corner at that texel's centre), so texel flux = triangle flux."""
+    tri = verts[faces]
+    cross = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    normals = cross / np.linalg.norm(cross, axis=1)[:, None]
+    T = len(faces)
+    if lm_uv is None:
+        W = 128
+        H = (T + W - 1) // W
+        idx = np.arange(T)
+        uv = np.stack([(idx % W + 0.5) / W, (idx // W + 0.5) / H], axis=1)
+        lm_uv = np.repeat(uv[:, None, :], 3, axis=1)
+        sizes = [(W, H)]
+    lo, hi = verts.min(axis=0), verts.max(axis=0)
+    return pt.TraceScene(
+        bvh=BVHTree.FromPolygons(verts.tolist(), faces.tolist()),
+        tri_positions=tri, tri_normals=normals,
+        tri_albedo=np.broadcast_to(np.asarray(albedo, float), (T, 3)).copy(),
+        tri_image=np.zeros(T, np.int32) if image is None else image,
+        tri_lightmap_uv=np.asarray(lm_uv, np.float32), image_sizes=sizes,
+        scene_center=(lo + hi) / 2 if center is None else center,
+        scene_radius=float(np.linalg.norm(hi - lo) / 2) if radius is None else radius)
+
+
+def triangle_flux(scene, result):
+    T = scene.tri_positions.shape[0]
+    return result.flux[0].reshape(-1, 3)[:T]
+
+
+def j_moments(rho, b):
+    """Mean and variance of J = min(Geometric survivals, b), P(J >= k) = rho^k."""
+    k = np.arange(1, b + 1)
+    mean = (rho ** k).sum()
+    second = ((2 * k - 1) * rho ** k).sum()
+    return mean, second - mean ** 2
+
+
+@pytest.fixture(scope="module")
+def sphere():
+    verts, faces = icosphere(4)  # 5120 triangles
+    return verts, faces[:, ::-1].copy()  # wound inward: normals point to the centre
+
+
+@pytest.fixture(scope="module")
+def sphere_runs(sphere):
+    verts, faces = sphere
+    scene = make_scene(verts, faces, RHO)
+    light = L.Light("P", "POINT", (100.0, 80.0, 60.0))
+    indirect = pt.trace(scene, [light], [], N, B, 7, store_first_hit=False)
+    full = pt.trace(scene, [light], [], N, B, 7, store_first_hit=True)
+    return scene, light, indirect, full
+
+
+def test_sphere_normals_point_inward(sphere):
+    verts, faces = sphere
+    scene = make_scene(verts, faces, RHO)
+    centroids = scene.tri_positions.mean(axis=1)
+    assert (np.einsum("ij,ij->i", scene.tri_normals, centroids) < 0).all()
+
+
+def test_closed_sphere_indirect_total(sphere_runs):
+    scene, light, res, _ = sphere_runs
+    phi = np.array(light.color_power)
+    mean_j, var_j = j_moments(RHO, B)  # truncated geometric sum: rho (1 - rho^B) / (1 - rho)
+    assert mean_j == pytest.approx(RHO * (1 - RHO ** B) / (1 - RHO), rel=1e-12)
+    total = res.flux[0].sum(axis=(0, 1))
+    sigma = phi * math.sqrt(var_j / N)
+    assert np.all(np.abs(total - phi * mean_j) < 4 * sigma), (total, phi * mean_j, sigma)
+    assert res.photons_emitted == N
+    np.testing.assert_allclose(res.emitted_flux, phi, rtol=1e-12)
+    # Every ray of a closed sphere hits: rays = N (1 + J) summed, same statistics.
+    assert abs(res.rays_cast - N * (1 + mean_j)) < 4 * math.sqrt(N * var_j)
+    assert res.deposits == round(total[0] / (phi[0] / N))  # each deposit carries Phi/N
+
+
+def test_closed_sphere_indirect_uniform_per_area(sphere_runs):
+    scene, light, res, _ = sphere_runs
+    phi0 = light.color_power[0]
+    counts = triangle_flux(scene, res)[:, 0] / (phi0 / N)  # deposits per triangle
+    np.testing.assert_allclose(counts, np.round(counts), atol=1e-6)
+    tri = scene.tri_positions
+    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    expected = counts.sum() * area / area.sum()  # uniform irradiance: deposits ~ area
+    chi2 = ((counts - expected) ** 2 / expected).sum()
+    dof = len(counts) - 1
+    # Deposits are nearly independent Poisson counts (a path seldom revisits one of 5120
+    # triangles), so chi2 ~ dof +- sqrt(2 dof); 5 sigma. A leak, a seam or an area bias of
+    # a few percent between triangles (~30 deposits each) would add >> 5 sqrt(2 dof).
+    assert abs(chi2 - dof) < 5 * math.sqrt(2 * dof), chi2
+
+
+def test_first_hit_part_equals_phi(sphere_runs):
+    scene, light, indirect, full = sphere_runs
+    # Same seed, same paths: the difference is exactly the first-hit deposits, Phi/N per
+    # photon, all of which land on the front side. Float64 summation error only.
+    diff = full.flux[0].sum(axis=(0, 1)) - indirect.flux[0].sum(axis=(0, 1))
+    np.testing.assert_allclose(diff, light.color_power, rtol=1e-9)
+    assert full.deposits - indirect.deposits == N
+
+
+def test_albedo_zero_deposits_nothing_indirect(sphere):
+    verts, faces = sphere
+    scene = make_scene(verts, faces, 0.0)
+    light = L.Light("P", "POINT", (10.0, 10.0, 10.0))
+    res = pt.trace(scene, [light], [], 20_000, B, 1, store_first_hit=False)
+    assert res.deposits == 0 and res.flux[0].sum() == 0
+    assert res.rays_cast == 20_000  # every photon dies at its first hit
+    first = pt.trace(scene, [light], [], 20_000, B, 1, store_first_hit=True)
+    np.testing.assert_allclose(first.flux[0].sum(axis=(0, 1)), 10.0, rtol=1e-9)
+
+
+def test_seed_reproducible_and_different(sphere):
+    verts, faces = sphere
+    scene = make_scene(verts, faces, RHO)
+    light = L.Light("P", "POINT", (10.0, 10.0, 10.0))
+    a = pt.trace(scene, [light], [], 70_000, B, 3, False)  # two chunks
+    b = pt.trace(scene, [light], [], 70_000, B, 3, False)
+    c = pt.trace(scene, [light], [], 70_000, B, 4, False)
+    assert np.array_equal(a.flux[0], b.flux[0])
+    assert not np.array_equal(a.flux[0], c.flux[0])
+
+
+def test_back_side_receives_nothing(sphere):
+    verts, faces = sphere
+    scene = make_scene(verts, faces[:, ::-1].copy(), RHO)  # normals outward, light inside
+    light = L.Light("P", "POINT", (10.0, 10.0, 10.0))
+    res = pt.trace(scene, [light], [], 20_000, B, 1, store_first_hit=True)
+    assert res.deposits == 0 and res.flux[0].sum() == 0
+    assert res.rays_cast > 20_000  # it still bounced (two-sided material)
+
+
+@pytest.mark.parametrize("scale", [1e-4, 1e5])
+def test_scale_invariance(sphere, scale):
+    verts, faces = sphere
+    n = 40_000
+    scene = make_scene(verts * scale, faces, RHO)
+    light = L.Light("P", "POINT", (10.0, 10.0, 10.0))
+    res = pt.trace(scene, [light], [], n, B, 5, False)
+    tri = scene.tri_positions
+    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1).sum()
+    mean_j, var_j = j_moments(RHO, B)
+    density = res.flux[0][..., 0].sum() / area
+    # Flux per unit area scales as 1/scale^2: compare with the unit sphere's value.
+    unit_area = area / scale ** 2
+    expected = 10.0 * mean_j / unit_area / scale ** 2
+    assert abs(density - expected) < 4 * expected * math.sqrt(var_j / n) / mean_j
+    # Self-intersections (an absolute eps) would show as extra rays.
+    assert abs(res.rays_cast - n * (1 + mean_j)) < 4 * math.sqrt(n * var_j)
+
+
+def plane_scene(albedo=0.0, image_index=0):
+    """Unit square z = 0, normal +Z, two triangles, lightmap UV = (x, y), 8x8 texels."""
+    verts = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]], float)
+    faces = np.array([[0, 1, 2], [0, 2, 3]])
+    uv = verts[faces][:, :, :2]
+    return make_scene(verts, faces, albedo, image=np.full(2, image_index, np.int32), lm_uv=uv,
+                      sizes=[(8, 8)], center=np.array([0.5, 0.5, 0.2]), radius=1.0)
+
+
+def test_plane_texel_flux_matches_point_light_irradiance():
+    scene = plane_scene()
+    pos = np.array([0.3, 0.7, 0.5])  # off centre, so a flipped or swapped UV shows
+    P = 12.0
+    light = L.Light("P", "POINT", (P, P, P), matrix_world=tuple(
+        np.block([[np.eye(3), pos[:, None]], [np.zeros((1, 3)), np.ones((1, 1))]]).reshape(-1)))
+    n = 200_000
+    res = pt.trace(scene, [light], [], n, B, 2, store_first_hit=True)
+    got = res.flux[0][..., 0]
+    # Analytic: flux per texel = int P/(4 pi) h / r^3 dA, midpoint rule on 64x64 nodes
+    # per texel (error < 1e-5 relative, far below the noise).
+    g = (np.arange(512) + 0.5) / 512
+    x, y = np.meshgrid(g, g)  # y rows first: row index = y, as in the image
+    r2 = (x - pos[0]) ** 2 + (y - pos[1]) ** 2 + pos[2] ** 2
+    e = P / (4 * math.pi) * pos[2] / r2 ** 1.5
+    expected = e.reshape(8, 64, 8, 64).sum(axis=(1, 3)) / 512 ** 2
+    p_hit = expected / P
+    sigma = P * np.sqrt(p_hit * (1 - p_hit) / n)  # binomial count of photons per texel
+    z = (got - expected) / sigma
+    assert np.abs(z).max() < 4.5, z  # 64 texels: P(any |z| > 4.5) ~ 4e-4
+    assert got[5, 2] > got[2, 5]  # brightest near texel (x=2, y=5), under the light
+
+
+def test_unbaked_triangles_and_second_image():
+    light = L.Light("P", "POINT", (5.0, 5.0, 5.0), matrix_world=(1, 0, 0, 0.5, 0, 1, 0, 0.5, 0, 0, 1, 0.5, 0, 0, 0, 1))
+    unbaked = pt.trace(plane_scene(image_index=-1), [light], [], 5000, B, 0, True)
+    assert unbaked.deposits == 0
+    scene = plane_scene(image_index=1)
+    scene.image_sizes = [(4, 4), (8, 8)]
+    res = pt.trace(scene, [light], [], 5000, B, 0, True)
+    assert res.flux[0].sum() == 0 and res.flux[1].sum() > 0
+
+
+def test_texture_albedo_multiplies(sphere):
+    verts, faces = sphere
+    scene = make_scene(verts, faces, 1.0)
+    scene.textures = [np.full((4, 4, 3), RHO, np.float32)]
+    scene.tri_texture = np.zeros(len(faces), np.int32)
+    scene.tri_texture_uv = np.random.default_rng(0).uniform(-2, 3, (len(faces), 3, 2)).astype(np.float32)
+    n = 40_000
+    res = pt.trace(scene, [L.Light("P", "POINT", (1.0, 1.0, 1.0))], [], n, B, 0, False)
+    mean_j, var_j = j_moments(RHO, B)  # texture 0.5 x albedo 1 behaves as rho = 0.5
+    assert abs(res.flux[0][..., 0].sum() - mean_j) < 4 * math.sqrt(var_j / n)
+
+
+def test_emitter_photons_and_skipped(sphere):
+    verts, faces = sphere
+    # A small two-sided emitting square at the centre, part of the BVH but not baked.
+    sq = np.array([[-0.1, -0.1, 0], [0.1, -0.1, 0], [0.1, 0.1, 0], [-0.1, 0.1, 0]])
+    all_v = np.concatenate([verts, sq])
+    k = len(verts)
+    all_f = np.concatenate([faces, [[k, k + 1, k + 2], [k, k + 2, k + 3]]])
+    scene = make_scene(all_v, all_f, 0.0)
+    scene.tri_image[-2:] = -1
+    em = L.MeshEmitter("Lamp", sq[[[0, 1, 2], [0, 2, 3]]], np.full((2, 3), 2.0))
+    black = L.Light("Off", "POINT", (0.0, 0.0, 0.0))
+    res = pt.trace(scene, [black], [em], 30_000, B, 0, store_first_hit=True)
+    assert res.skipped == ["Off"]
+    # All photons leave the emitter (offset off its surface) and hit the sphere once.
+    np.testing.assert_allclose(res.flux[0].sum(axis=(0, 1)), 2 * math.pi * 2.0 * 0.04, rtol=1e-9)
+    assert res.rays_cast == 30_000
+
+
+def test_sun_flux_on_floor():
+    verts = np.array([[-1, -1, 0], [1, -1, 0], [1, 1, 0], [-1, 1, 0]], float)
+    faces = np.array([[0, 1, 2], [0, 2, 3]])
+    scene = make_scene(verts, faces, 0.0, image=np.zeros(2, np.int32),
+                       lm_uv=(verts[faces][:, :, :2] + 1) / 2, sizes=[(4, 4)])
+    tilt = math.radians(40)
+    c, s = math.cos(tilt), math.sin(tilt)
+    sun = L.Light("Sun", "SUN", (3.0, 3.0, 3.0), matrix_world=(1, 0, 0, 0, 0, c, -s, 0, 0, s, c, 0, 0, 0, 0, 1))
+    n = 50_000
+    res = pt.trace(scene, [sun], [], n, B, 0, True)
+    expected = 3.0 * 4.0 * c  # S x area x cos
+    disc = 3.0 * math.pi * scene.scene_radius ** 2
+    p = expected / disc  # binomial: fraction of the disc's photons that hit the floor
+    assert abs(res.flux[0][..., 0].sum() - expected) < 4 * disc * math.sqrt(p * (1 - p) / n)
+
+
+def test_progress_and_cancel(sphere):
+    verts, faces = sphere
+    scene = make_scene(verts, faces, RHO)
+    light = L.Light("P", "POINT", (1.0, 1.0, 1.0))
+    seen = []
+    pt.trace(scene, [light], [], 2 * pt.CHUNK + 10, 1, 0, False, progress=seen.append)
+    assert seen == [1 / 3, 2 / 3, 1.0]
+    with pytest.raises(BakeCancelled):
+        pt.trace(scene, [light], [], 1000, 1, 0, False, should_cancel=lambda: True)
+
+
+def test_direct_lighting_shadows_and_emitter_self_visibility():
+    # Floor [-2, 2]^2 at z = 0, a blocker [-0.5, 0.5]^2 at z = 1, point light at z = 2.
+    v = np.array([[-2, -2, 0], [2, -2, 0], [2, 2, 0], [-2, 2, 0],
+                  [-0.5, -0.5, 1], [0.5, -0.5, 1], [0.5, 0.5, 1], [-0.5, 0.5, 1]], float)
+    f = np.array([[0, 1, 2], [0, 2, 3], [4, 5, 6], [4, 6, 7]])
+    scene = make_scene(v, f, 0.5, image=np.zeros(4, np.int32), lm_uv=np.zeros((4, 3, 2)), sizes=[(1, 1)])
+    light = L.Light("P", "POINT", (8.0, 8.0, 8.0), matrix_world=(1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1, 2, 0, 0, 0, 1))
+    pts = np.array([[0.0, 0.0, 0.0], [1.5, 1.5, 0.0], [0.2, -0.3, 1.0]])
+    nrm = np.array([[0, 0, 1.0], [0, 0, 1.0], [0, 0, 1.0]])
+    e = pt.direct_lighting(scene, [light], [], pts, nrm, 4, 0)
+    d2 = np.array([4.0, 1.5 ** 2 * 2 + 4, 1.0 + 0.2 ** 2 + 0.3 ** 2])
+    cos = np.array([2, 2, 1]) / np.sqrt(d2)
+    exact = 8.0 / (4 * math.pi) * cos / d2
+    assert e[0].max() == 0  # under the blocker
+    # Exact up to the eps = 1e-6 R push off the surface (R ~ 2.9 here): ~1e-5 relative.
+    np.testing.assert_allclose(e[1:, 0], exact[1:], rtol=1e-4)  # unshadowed: no self-hit
+    # An emitting rectangle that is itself in the BVH must not shadow its own samples.
+    a, b, h = 1.0, 0.5, 0.8
+    ev = np.array([[-a, -b, h], [a, -b, h], [a, b, h], [-a, b, h]])
+    allv = np.concatenate([v[:4], ev])
+    allf = np.array([[0, 1, 2], [0, 2, 3], [4, 5, 6], [4, 6, 7]])
+    scene = make_scene(allv, allf, 0.5, image=np.zeros(4, np.int32), lm_uv=np.zeros((4, 3, 2)), sizes=[(1, 1)])
+    em = L.MeshEmitter("E", ev[[[0, 1, 2], [0, 2, 3]]], np.full((2, 3), 1.5))
+    m = 500
+    e = pt.direct_lighting(scene, [], [em], np.zeros((m, 3)), np.tile([0, 0, 1.0], (m, 1)), 16, 0)[:, 0]
+    X, Y = a / h, b / h
+    ff = (X / math.sqrt(1 + X * X) * math.atan(Y / math.sqrt(1 + X * X))
+          + Y / math.sqrt(1 + Y * Y) * math.atan(X / math.sqrt(1 + Y * Y))) / (2 * math.pi)
+    exact = math.pi * 1.5 * 4 * ff  # four corner rectangles
+    se = e.std(ddof=1) / math.sqrt(m)
+    assert abs(e.mean() - exact) < 4 * se  # 4 standard errors of 500 independent estimates

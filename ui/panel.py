@@ -1,0 +1,58 @@
+"""The "Photon Gather" tab of the 3D View sidebar: the settings and the Bake button."""
+import bpy
+
+
+class PHOTON_GATHER_PT_bake(bpy.types.Panel):
+    bl_label = "Photon Gather"
+    bl_idname = "PHOTON_GATHER_PT_bake"
+    bl_space_type = "VIEW_3D"
+    bl_region_type = "UI"
+    bl_category = "Photon Gather"
+
+    def draw(self, context):
+        layout = self.layout
+        props = context.scene.photon_gather
+        layout.use_property_split = True
+        layout.use_property_decorate = False
+        col = layout.column()
+        col.prop(props, "photons")
+        col.prop(props, "resolution")
+        col.prop(props, "lighting")
+        col.prop(props, "atlas")
+        col.prop(props, "uv_source")
+        col.prop(props, "uv_map")
+        col.separator()
+        col.prop(props, "kernel_radius")
+        col.prop(props, "kernel_shape")
+        col.prop(props, "normal_threshold")
+        col.prop(props, "gather_method")
+        col.separator()
+        col.prop(props, "max_bounces")
+        col.prop(props, "seed")
+        if props.lighting == "FULL":
+            col.prop(props, "direct_samples")
+        col.prop(props, "output_dir")
+        col.prop(props, "keep_debug_maps")
+        layout.separator()
+        row = layout.row(align=True)
+        row.scale_y = 1.5
+        row.operator("photon_gather.bake", icon="RENDER_STILL")
+        row = layout.row(align=True)
+        row.operator("photon_gather.unwrap", icon="UV")
+        row.operator("photon_gather.clear", icon="X")
+        ob = context.active_object
+        if ob is not None and ob.type == "MESH" and ob.photon_gather.lightmap is not None:
+            layout.label(text=f"Lightmap: {ob.photon_gather.lightmap.name}", icon="IMAGE_DATA")
+
+
+classes = (PHOTON_GATHER_PT_bake,)
+
+
+def register():
+    for cls in classes:
+        bpy.utils.register_class(cls)
+
+
+def unregister():
+    for cls in reversed(classes):
+        bpy.utils.unregister_class(cls)
