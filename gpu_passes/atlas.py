@@ -119,6 +119,11 @@ def pack(meshes, resolution, padding):
         vmaps.append(vmapping.astype(np.int64))
         faces.append(indices.reshape(-1, 3))
     size = max(atlas.width, atlas.height)
+    if atlas.atlas_count == 0 or size == 0:
+        # Only zero-area triangles: nothing to pack, every triangle becomes a point.
+        for i, (_, tris) in zip(live, todo):
+            results[i] = np.full((len(tris), 3, 2), 0.5 / resolution, dtype=np.float32)
+        return results
     if atlas.atlas_count != 1 or size > resolution:
         charts = [(todo[k][0][vmaps[k]], faces[k]) for k in range(len(todo))]
         chart_uvs = [atlas[k][2] for k in range(len(todo))]

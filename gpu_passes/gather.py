@@ -180,17 +180,8 @@ class _GLInputs:
         self.objects = []
 
 
-def _bind_default_framebuffer(ctx):
-    """Bind framebuffer 0. moderngl re-binds "the last framebuffer used" after creating
-    one; if that one was released meanwhile, the re-bind raises GL_INVALID_OPERATION. So
-    every pass binds 0 before creating its target and before releasing it."""
-    default = ctx.detect_framebuffer(0)
-    default.use()
-    default.release()  # name 0 is never deleted; this only drops the wrapper
-
-
 def _target(ctx, size, objects):
-    _bind_default_framebuffer(ctx)
+    gl_context.bind_default_framebuffer(ctx)
     texture = ctx.texture(size, 4, dtype="f4")
     objects.append(texture)
     fbo = ctx.framebuffer(color_attachments=[texture])
@@ -246,7 +237,7 @@ def gather_loop(ctx, flux, area, surface_id, normal, radius, normal_threshold,
         vao.render(moderngl.TRIANGLES, vertices=3)
         result = _read(fbo, inputs.size)
     finally:
-        _bind_default_framebuffer(ctx)
+        gl_context.bind_default_framebuffer(ctx)
         for obj in reversed(objects):
             obj.release()
         inputs.release()
@@ -285,7 +276,7 @@ def gather_blend(ctx, flux, area, surface_id, normal, radius, normal_threshold,
         # (moderngl cannot read the current blend function back).
         ctx.disable(moderngl.BLEND)
         ctx.blend_func = moderngl.DEFAULT_BLENDING
-        _bind_default_framebuffer(ctx)
+        gl_context.bind_default_framebuffer(ctx)
         for obj in reversed(objects):
             obj.release()
         inputs.release()

@@ -54,6 +54,16 @@ def get_context():
     return None
 
 
+def bind_default_framebuffer(ctx):
+    """Bind framebuffer 0. moderngl re-binds "the last framebuffer used" after creating
+    one; if that one was released meanwhile, the re-bind raises GL_INVALID_OPERATION (or
+    an InvalidObject error). So every pass binds 0 before creating its targets and before
+    releasing them, and the shared context never holds a dangling binding."""
+    default = ctx.detect_framebuffer(0)
+    default.use()
+    default.release()  # name 0 is never deleted; this only drops the wrapper
+
+
 def failure_reason():
     """Why get_context() returned None (empty string while a context exists)."""
     return _failure or ""

@@ -165,7 +165,38 @@ def _emit_chunk(sources, counts, starts, lo, hi, rng):
     return np.concatenate(o), np.concatenate(d), np.concatenate(f)
 
 
-def _trace_chunk(scene, origins, directions, flux, max_bounces, store_first_hit, rng, maps, eps, stats):
+def light_spheres(lights):
+    """(centre, radius) of every point/spot light with a radius. Cycles' bounce rays end
+    on such a light's sphere (they collect its emission, which the photons already
+    carry, and nothing behind it), so a bounced photon that meets one is absorbed: the
+    sphere takes its share of the indirect light, as PHYSICS.md measured (9 % for
+    r = 0.3 in a unit sphere)."""
+    out = []
+    for light in lights:
+        if light.kind in ("POINT", "SPOT") and light.radius > 0:
+            m = np.asarray(light.matrix_world, dtype=np.float64).reshape(4, 4)
+            out.append((m[:3, 3].copy(), float(light.radius)))
+    return out
+
+
+def _blocked_by_spheres(origins, directions, dist, spheres):
+    """True where the ray meets one of the spheres before distance ``dist``."""
+    blocked = np.zeros(origins.shape[0], dtype=bool)
+    for centre, radius in spheres:
+        oc = origins - centre
+        b = np.einsum("ij,ij->i", oc, directions)
+        c = np.einsum("ij,ij->i", oc, oc) - radius * radius
+        disc = b * b - c
+        ok = disc >= 0
+        root = np.sqrt(np.where(ok, disc, 0.0))
+        t0, t1 = -b - root, -b + root
+        t = np.where(t0 > 0, t0, t1)
+        blocked |= ok & (t > 0) & (t < dist)
+    return blocked
+
+
+def _trace_chunk(scene, origins, directions, flux, max_bounces, store_first_hit, rng, maps, eps,
+                 stats, spheres=()):
     positions = np.asarray(scene.tri_positions, dtype=np.float64)
     normals = np.asarray(scene.tri_normals, dtype=np.float64)
     tri_image = np.asarray(scene.tri_image)
@@ -175,6 +206,8 @@ def _trace_chunk(scene, origins, directions, flux, max_bounces, store_first_hit,
         tri, dist = _cast_all(scene.bvh, origins, directions)
         stats["rays"] += origins.shape[0]
         hit = tri >= 0
+        if bounces >= 1 and spheres:
+            hit &= ~_blocked_by_spheres(origins, directions, np.where(hit, dist, np.inf), spheres)
         origins, directions, flux, tri, dist = (origins[hit], directions[hit], flux[hit], tri[hit], dist[hit])
         if not tri.size:
             break
@@ -226,13 +259,15 @@ def trace(scene, lights, emitters, photons, max_bounces, seed, store_first_hit,
     eps = EPS_RELATIVE * float(scene.scene_radius)
     stats = {"rays": 0, "deposits": 0}
     n_chunks = (total + CHUNK - 1) // CHUNK
+    spheres = light_spheres(lights)
     for k in range(n_chunks):
         if should_cancel is not None and should_cancel():
             raise BakeCancelled("Bake cancelled while tracing photons")
         rng = np.random.default_rng(np.random.SeedSequence(int(seed), spawn_key=(k,)))
         lo, hi = k * CHUNK, min(total, (k + 1) * CHUNK)
         o, d, f = _emit_chunk(sources, counts, starts, lo, hi, rng)
-        _trace_chunk(scene, o, d, f, int(max_bounces), store_first_hit, rng, maps, eps, stats)
+        _trace_chunk(scene, o, d, f, int(max_bounces), store_first_hit, rng, maps, eps, stats,
+                     spheres)
         if progress is not None:
             progress((k + 1) / n_chunks)
     emitted = np.sum(fluxes, axis=0) if fluxes else np.zeros(3)

@@ -15,7 +15,6 @@ overlap, that is the one id covering the texel.
 
 Image arrays are (H, W, ...) with row y = 0 at v = 0, like Blender's ``Image.pixels``.
 """
-import math
 import pathlib
 from dataclasses import dataclass
 
@@ -227,10 +226,8 @@ def _rasterize_gl(ctx, prep, width, height, s):
     ids = np.zeros((height, width), dtype=np.int64)
 
     resources = []
-    # Re-bound before releasing ours: a framebuffer left bound after its release makes
-    # the next framebuffer creation (moderngl rebinds the last one used) fail with
-    # GL_INVALID_OPERATION. A headless context has no ctx.fbo; then bind name 0.
-    previous_fbo = ctx.fbo if ctx.fbo is not None else ctx.detect_framebuffer(0)
+    from . import gl_context
+    gl_context.bind_default_framebuffer(ctx)  # never create targets over a dangling binding
     try:
         vs = _shader("texel_maps.vert.glsl")
         prog_acc = ctx.program(vertex_shader=vs, fragment_shader=_shader("texel_maps.frag.glsl"))
@@ -297,7 +294,7 @@ def _rasterize_gl(ctx, prep, width, height, s):
         ctx.blend_equation = moderngl.FUNC_ADD
         ctx.blend_func = moderngl.DEFAULT_BLENDING
         ctx.disable(moderngl.BLEND)
-        previous_fbo.use()
+        gl_context.bind_default_framebuffer(ctx)
         for r in reversed(resources):
             r.release()
     acc_p += origin * acc_d[..., None]

@@ -151,6 +151,11 @@ def test_single_mesh_and_object_atlas():
     assert atlas.pack([], 64, 2) == []
     empty = atlas.pack([(v, np.zeros((0, 3), int)), (v, f)], 64, 2)
     assert empty[0].shape == (0, 3, 2) and empty[1].shape == (len(f), 3, 2)
+    # A mesh of zero-area triangles only (xatlas packs nothing): points, in [0, 1].
+    line = np.array([[0, 0, 0], [1, 0, 0], [2, 0, 0]], float)
+    (points,) = atlas.pack([(line, np.array([[0, 1, 2], [2, 1, 0]]))], 64, 2)
+    assert points.shape == (2, 3, 2) and (uv_area(points.astype(np.float64)) == 0).all()
+    assert points.min() >= 0 and points.max() <= 1
 
 
 def test_bad_index_is_a_bake_error():

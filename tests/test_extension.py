@@ -33,6 +33,8 @@ def _registered_names():
 
 
 def test_register_unregister_register_round_trip():
+    if hasattr(bpy.types.Scene, "photon_gather"):  # another test module registered it
+        photon_gather.unregister()
     photon_gather.register()
     try:
         on = _registered_names()

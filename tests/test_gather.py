@@ -334,7 +334,7 @@ def test_blend_state_restored(gl_ctx):
         data = np.frombuffer(fbo.read(components=4, dtype="f4"), dtype=np.float32)
         assert np.all(data == 0.25)  # exact: a stored float32 constant
     finally:
-        G._bind_default_framebuffer(gl_ctx)
+        gl_context.bind_default_framebuffer(gl_ctx)
         vao.release()
         program.release()
         fbo.release()

@@ -1,0 +1,544 @@
+"""Error against run time, Photon Gather against Cycles, on the bundled benchmark scenes.
+
+    .venv/bin/python benchmarks/run.py [--quick] [--out benchmarks/results] [--only NAME]
+
+For every case (scene x resolution) it
+1. builds the scene (benchmarks/scenes.py) and its lightmap UV layer ONCE with the
+   add-on's unwrap (xatlas, per-object atlas: ``res`` x ``res`` texels per object), which
+   both bakers then bake through;
+2. bakes the reference with Cycles (DIFFUSE bake, INDIRECT pass, no clamping, no
+   denoising, 64 bounces) as two half references A and B of ``ref_spp`` samples each with
+   different seeds, cached in benchmarks/cache/ keyed by scene, resolution, samples and a
+   hash of the UV layout, meshes and lights; the reference is (A + B) / 2, and its own
+   noise variance mean((A - B)^2) / 4 is subtracted from every squared error (see
+   metrics.py). The closed sphere uses its analytic level instead (no noise at all); its
+   Cycles reference is still baked, as a check of the reference itself;
+3. sweeps Cycles over sample counts (seed 0, all before any Photon Gather bake: the
+   lightmap nodes a bake adds would light Cycles' scene), then Photon Gather over photon
+   counts x kernel radii (uv_source 'EXISTING', max_bounces 32 so that truncation is
+   negligible like the reference's 64; every bake is cleared again right after);
+4. writes results.md (tables), results.json (every row) and error_vs_time.png (log-log,
+   one panel per case, one line per baker / radius) into --out, and prints the time to
+   reach 5 % error per baker and their ratio.
+
+The error of a run is the relative RMSE of the luminance over the compared texels:
+the texels Cycles covers whose 8 neighbours it covers too (interior texels: a texel cut
+by a chart edge is an area average for Photon Gather and a centre sample for Cycles, a
+difference of definition, not of accuracy), every object's texels pooled, each texel
+weighted equally.
+
+Timings: the wall-clock seconds of the bake call, from scene data to the finished image
+(Photon Gather: ``BakeJob.run()`` - scene read, layout check, texel maps, photons,
+gather, image write; Cycles: ``bpy.ops.object.bake`` for each object, since per-object
+images with shared materials need one call per object, plus its setup). The UV unwrap is
+shared and not counted. Peak memory: the process's peak resident set size during the
+bake, from /proc/self/status VmHWM after resetting it (echo 5 > /proc/self/clear_refs),
+reported as the rise above the resident size before the bake (peak_mem_MB) and as the
+absolute peak (peak_rss_MB). It counts C/C++ (Cycles, llvmpipe) and numpy memory alike;
+where the reset is not possible it falls back to resource.getrusage's ru_maxrss (the
+peak of the whole process so far) and says so in results.json.
+"""
+import argparse
+import contextlib
+import datetime
+import importlib.util
+import json
+import math
+import os
+import pathlib
+import platform
+import resource
+import sys
+import time
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+HERE = pathlib.Path(__file__).resolve().parent
+sys.path.insert(0, str(ROOT / "tests"))   # tests/support: scene builders, Cycles bake
+sys.path.insert(0, str(HERE))             # benchmarks/: metrics, scenes
+
+import numpy as np  # noqa: E402
+
+LUMINANCE = np.array([0.2126, 0.7152, 0.0722])
+TARGET = 0.05
+PG_MAX_BOUNCES = 32
+REF_SEEDS = (1001, 1002)
+
+# scene, resolution per object, reference samples per half, Cycles samples, photons, radii
+FULL_CASES = [
+    dict(scene="cornell", res=128, ref_spp=1024,
+         cycles_spp=[4, 8, 16, 32, 64, 128, 256, 512],
+         photons=[50_000, 200_000, 800_000, 3_200_000, 8_000_000], radii=[1, 2, 4]),
+    dict(scene="cornell", res=512, ref_spp=128,
+         cycles_spp=[4, 8, 16, 32, 64],
+         photons=[500_000, 2_000_000, 8_000_000], radii=[1, 2, 4]),
+    dict(scene="sphere", res=128, ref_spp=1024,
+         cycles_spp=[4, 8, 16, 32, 64, 128, 256],
+         photons=[50_000, 200_000, 800_000, 3_200_000], radii=[1, 2, 4]),
+    dict(scene="window_room", res=128, ref_spp=1024,
+         cycles_spp=[4, 8, 16, 32, 64, 128, 256, 512],
+         photons=[50_000, 200_000, 800_000, 3_200_000, 8_000_000], radii=[1, 2, 4]),
+]
+QUICK_CASES = [
+    dict(scene="sphere", res=64, ref_spp=0, cycles_spp=[4, 16, 64],
+         photons=[50_000, 200_000, 800_000], radii=[2]),
+]
+
+
+# --------------------------------------------------------------------------------------
+# Loading the add-on the way a script does (INTERFACE.md)
+
+def load_addon():
+    if "photon_gather" in sys.modules:
+        return sys.modules["photon_gather"]
+    spec = importlib.util.spec_from_file_location(
+        "photon_gather", ROOT / "__init__.py", submodule_search_locations=[str(ROOT)])
+    module = importlib.util.module_from_spec(spec)
+    sys.modules["photon_gather"] = module
+    spec.loader.exec_module(module)
+    return module
+
+
+# --------------------------------------------------------------------------------------
+# Measuring
+
+def _status_kb(key):
+    with open("/proc/self/status") as f:
+        for line in f:
+            if line.startswith(key + ":"):
+                return int(line.split()[1])
+    raise KeyError(key)
+
+
+class PeakMemory:
+    """Peak resident memory of this process while the block runs (see the module doc)."""
+    method = None
+
+    def __enter__(self):
+        try:
+            self.rss0 = _status_kb("VmRSS")
+            with open("/proc/self/clear_refs", "w") as f:
+                f.write("5")
+            PeakMemory.method = "VmHWM after clear_refs reset (per bake)"
+            self._hwm = True
+        except OSError:
+            self.rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+            PeakMemory.method = "ru_maxrss (peak of the whole process so far)"
+            self._hwm = False
+        return self
+
+    def __exit__(self, *exc):
+        peak = _status_kb("VmHWM") if self._hwm else \
+            resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+        self.peak_mb = peak / 1024.0
+        self.delta_mb = max(0, peak - self.rss0) / 1024.0
+        return False
+
+
+@contextlib.contextmanager
+def quiet_stdout():
+    """Silence Blender's C-level prints ("Info: Baking map saved ...") during a bake."""
+    sys.stdout.flush()
+    saved = os.dup(1)
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(devnull, 1)
+        yield
+    finally:
+        sys.stdout.flush()
+        os.dup2(saved, 1)
+        os.close(saved)
+        os.close(devnull)
+
+
+def log(text):
+    print(text, flush=True)
+
+
+def luminance(rgb):
+    return np.asarray(rgb, dtype=np.float64)[..., :3] @ LUMINANCE
+
+
+def interior_mask(covered):
+    """Covered texels whose 8 neighbours are covered too."""
+    h, w = covered.shape
+    pad = np.pad(covered, 1)
+    mask = covered.copy()
+    for dy in (-1, 0, 1):
+        for dx in (-1, 0, 1):
+            mask &= pad[1 + dy:1 + dy + h, 1 + dx:1 + dx + w]
+    return mask
+
+
+# --------------------------------------------------------------------------------------
+# The two bakers
+
+def bake_cycles(objects, res, spp, seed):
+    """Cycles into one image per object; returns ({name: rgb}, {name: covered}, seconds)."""
+    from support.cycles_bake import cycles_bake_timed
+    from scenes import UV_MAP
+
+    rgbs, covers, seconds = {}, {}, 0.0
+    with quiet_stdout():
+        for ob in objects:
+            rgb, covered, s = cycles_bake_timed([ob], UV_MAP, res, res, samples=spp, seed=seed)
+            rgbs[ob.name], covers[ob.name] = rgb, covered
+            seconds += s
+    return rgbs, covers, seconds
+
+
+def bake_photon_gather(objects, photons, radius, seed=0):
+    """One Photon Gather bake through the shared layer, read back and cleared again.
+    Returns ({name: rgb}, seconds, report, trace stats)."""
+    import bpy
+    from photon_gather.gpu_passes import gl_context
+    from photon_gather.operators import images as images_mod
+    from photon_gather.operators import pipeline
+    from photon_gather.operators.properties import to_settings
+    import scenes
+
+    ctx = gl_context.get_context()
+    if ctx is not None:
+        # Work around a stale framebuffer between bakes in one process (the gather leaves
+        # ctx.fbo pointing at a released wrapper, which texel_maps then re-binds); the
+        # add-on's test_rebake_* fail the same way at the time of writing.
+        ctx.fbo = None
+    settings = to_settings(bpy.context.scene.photon_gather, photons=int(photons),
+                           kernel_radius=int(radius), atlas="OBJECT", uv_source="EXISTING",
+                           uv_map=scenes.UV_MAP, max_bounces=PG_MAX_BOUNCES, seed=seed,
+                           lighting="INDIRECT", keep_debug_maps=False)
+    scenes.select_only(objects)
+    with quiet_stdout():
+        start = time.perf_counter()
+        job = pipeline.BakeJob(bpy.context, settings, objects=objects)
+        report = job.run()
+        seconds = time.perf_counter() - start
+    rgbs = {ob.name: images_mod.read_pixels(ob.photon_gather.lightmap)[..., :3].copy()
+            for ob in objects}
+    trace = getattr(job, "trace_result", None)
+    stats = {"rays": int(trace.rays_cast), "deposits": int(trace.deposits)} if trace else {}
+    with quiet_stdout():
+        bpy.ops.photon_gather.clear()
+    return rgbs, seconds, report, stats
+
+
+# --------------------------------------------------------------------------------------
+# Reference
+
+def reference(case, bench, layout_hash, cache_dir):
+    """(A, B, covered, seconds, cached) per object name, from the cache or baked now."""
+    objects = bench.objects
+    key = f"{case['scene']}_{case['res']}_{case['ref_spp']}x2_{layout_hash}.npz"
+    path = cache_dir / key
+    if path.is_file():
+        data = np.load(path)
+        out = {ob.name: (data[f"{ob.name}/A"], data[f"{ob.name}/B"], data[f"{ob.name}/covered"])
+               for ob in objects}
+        return out, float(data["seconds"]), True, path
+    log(f"  reference: Cycles 2 x {case['ref_spp']} samples (not cached yet) ...")
+    a, cov, sa = bake_cycles(objects, case["res"], case["ref_spp"], REF_SEEDS[0])
+    b, _, sb = bake_cycles(objects, case["res"], case["ref_spp"], REF_SEEDS[1])
+    cache_dir.mkdir(parents=True, exist_ok=True)
+    arrays = {"seconds": np.array(sa + sb)}
+    for ob in objects:
+        arrays[f"{ob.name}/A"] = a[ob.name]
+        arrays[f"{ob.name}/B"] = b[ob.name]
+        arrays[f"{ob.name}/covered"] = cov[ob.name]
+    tmp = path.with_suffix(".tmp.npz")
+    np.savez_compressed(tmp, **arrays)
+    os.replace(tmp, path)
+    return {ob.name: (a[ob.name], b[ob.name], cov[ob.name]) for ob in objects}, sa + sb, False, path
+
+
+# --------------------------------------------------------------------------------------
+# One case
+
+def run_case(case, cache_dir):
+    import bpy
+    import metrics
+    import scenes
+
+    photon_gather = sys.modules["photon_gather"]
+    if not hasattr(bpy.types.Scene, "photon_gather"):
+        photon_gather.register()
+    name, res = case["scene"], case["res"]
+    log(f"== {name} at {res}x{res} per object")
+    bench = scenes.BUILDERS[name]()
+    max_radius = max(case["radii"])
+    layout_hash = scenes.shared_unwrap(bench, res, max_radius)
+    objects = bench.objects
+
+    info = {"scene": name, "res": res, "objects": [ob.name for ob in objects],
+            "notes": bench.notes, "layout_hash": layout_hash}
+    ref_halves = None
+    if case["ref_spp"] > 0:
+        ref_halves, ref_seconds, cached, path = reference(case, bench, layout_hash, cache_dir)
+        info.update(ref_spp_per_half=case["ref_spp"], ref_seconds=round(ref_seconds, 2),
+                    ref_cached=cached, ref_cache=str(path.relative_to(ROOT))
+                    if path.is_relative_to(ROOT) else str(path))
+        log(f"  reference: {'cached' if cached else 'baked'}, Cycles 2 x {case['ref_spp']} "
+            f"samples, {ref_seconds:.1f} s to bake")
+
+    rows = []
+    cycles_runs = []
+    for spp in case["cycles_spp"]:
+        with PeakMemory() as mem:
+            rgbs, covers, seconds = bake_cycles(objects, res, spp, seed=0)
+        cycles_runs.append((spp, rgbs, seconds, mem))
+        log(f"  cycles {spp:5d} samples: {seconds:7.2f} s")
+        if ref_halves is None:
+            ref_halves = {n: (None, None, c) for n, c in covers.items()}
+
+    masks = {ob.name: interior_mask(ref_halves[ob.name][2]) for ob in objects}
+    n_texels = int(sum(m.sum() for m in masks.values()))
+    info["compared_texels"] = n_texels
+
+    def pooled(images):
+        return np.concatenate([luminance(images[ob.name])[masks[ob.name]] for ob in objects])
+
+    if bench.analytic is not None:
+        ref = np.full(n_texels, bench.analytic)
+        ref_var = None
+        info["reference"] = f"analytic E_ind/pi = {bench.analytic:.6g}"
+        if ref_halves[objects[0].name][0] is not None:
+            a = pooled({n: v[0] for n, v in ref_halves.items()})
+            b = pooled({n: v[1] for n, v in ref_halves.items()})
+            full = (a + b) / 2
+            var = metrics.reference_noise_var(a, b)
+            info["cycles_reference_check"] = {
+                "energy_ratio": round(metrics.energy_ratio(full, ref), 5),
+                "rel_rmse_corrected": round(metrics.relative_rmse(full, ref, None, var), 5),
+                "rel_noise": round(math.sqrt(var) / ref.mean(), 5),
+            }
+    else:
+        a = pooled({n: v[0] for n, v in ref_halves.items()})
+        b = pooled({n: v[1] for n, v in ref_halves.items()})
+        ref = (a + b) / 2
+        ref_var = metrics.reference_noise_var(a, b)
+        info["reference"] = f"Cycles (A + B) / 2, 2 x {case['ref_spp']} samples"
+        info["reference_rel_noise"] = round(math.sqrt(ref_var) / ref.mean(), 5)
+
+    def row(baker, amount, radius, seconds, values, mem, extra=None):
+        r = {"baker": baker, "scene": name, "res": res,
+             "photons" if baker == "photon_gather" else "samples": int(amount),
+             "radius": radius, "seconds": round(seconds, 3),
+             "rel_rmse": round(metrics.relative_rmse(values, ref, None, ref_var), 5),
+             "rel_rmse_raw": round(metrics.relative_rmse(values, ref), 5),
+             "energy_ratio": round(metrics.energy_ratio(values, ref), 5),
+             "bias": round(metrics.bias_part(values, ref), 5),
+             "peak_mem_MB": round(mem.delta_mb, 1), "peak_rss_MB": round(mem.peak_mb, 1)}
+        if extra:
+            r.update(extra)
+        return r
+
+    for spp, rgbs, seconds, mem in cycles_runs:
+        rows.append(row("cycles", spp, None, seconds, pooled(rgbs), mem))
+        log(f"  cycles {spp:5d} samples: rel RMSE {rows[-1]['rel_rmse']:.4f}")
+
+    for radius in case["radii"]:
+        for photons in case["photons"]:
+            with PeakMemory() as mem:
+                rgbs, seconds, report, stats = bake_photon_gather(objects, photons, radius)
+            extra = {"stage_seconds": {k: round(v, 3) for k, v in report.stage_seconds.items()},
+                     "photons_emitted": int(report.photons), **stats,
+                     "gather_method": report.gather_method}
+            rows.append(row("photon_gather", photons, radius, seconds, pooled(rgbs), mem, extra))
+            log(f"  photon gather r={radius} {photons:9d} photons: {seconds:7.2f} s, "
+                f"rel RMSE {rows[-1]['rel_rmse']:.4f}, energy {rows[-1]['energy_ratio']:.4f}")
+    return info, rows
+
+
+# --------------------------------------------------------------------------------------
+# Summaries, table, plot
+
+def curves(rows):
+    """{label: (times, errors)} for one case: Cycles, and Photon Gather per radius."""
+    out = {}
+    for r in rows:
+        label = "Cycles" if r["baker"] == "cycles" else f"Photon Gather r={r['radius']}"
+        out.setdefault(label, ([], []))
+        out[label][0].append(r["seconds"])
+        out[label][1].append(r["rel_rmse"])
+    return out
+
+
+def time_to_target(rows, target=TARGET):
+    import metrics
+
+    result = {}
+    for label, (t, e) in curves(rows).items():
+        result[label] = metrics.time_to_error(t, e, target)
+    pg = [r for r in rows if r["baker"] == "photon_gather"]
+    # The best Photon Gather setting for the time: the lower envelope over all radii.
+    if pg:
+        t = [r["seconds"] for r in pg]
+        e = [r["rel_rmse"] for r in pg]
+        front = metrics.pareto_front(t, e)
+        result["Photon Gather (best radius)"] = metrics.time_to_error(
+            [t[i] for i in front], [e[i] for i in front], target)
+    cyc, best = result.get("Cycles"), result.get("Photon Gather (best radius)")
+    result["ratio Cycles / Photon Gather"] = (cyc / best) if cyc and best else None
+    return result
+
+
+def fmt(v, digits=2):
+    if v is None:
+        return "not reached"
+    return f"{v:.{digits}f}"
+
+
+def write_markdown(path, meta, infos, rows_by_case, ttt_by_case):
+    lines = ["# Photon Gather vs Cycles: error against run time", "",
+             f"Generated by `benchmarks/run.py{' --quick' if meta['quick'] else ''}` on "
+             f"{meta['date']} ({meta['machine']}). One run per point on a shared machine: "
+             "timings are noisy; compare ratios within this run.", "",
+             "Error: relative RMSE of the luminance over interior covered texels, with the "
+             "reference's own noise subtracted (benchmarks/metrics.py); `raw` is without the "
+             "subtraction. Bias: |energy ratio - 1| (the error of the mean). Memory: rise of "
+             "the process's peak resident set during the bake (peak_mem) / absolute peak.",
+             "", "![error vs time](error_vs_time.png)", "",
+             f"## Time to reach {TARGET:.0%} error (seconds)", "",
+             "| case | Cycles | Photon Gather (best radius) | PG r=1 | PG r=2 | PG r=4 | "
+             "ratio Cycles / PG |", "| --- | ---: | ---: | ---: | ---: | ---: | ---: |"]
+    for key, ttt in ttt_by_case.items():
+        lines.append(f"| {key} | {fmt(ttt.get('Cycles'))} | "
+                     f"{fmt(ttt.get('Photon Gather (best radius)'))} | "
+                     f"{fmt(ttt.get('Photon Gather r=1'))} | {fmt(ttt.get('Photon Gather r=2'))} | "
+                     f"{fmt(ttt.get('Photon Gather r=4'))} | "
+                     f"{fmt(ttt.get('ratio Cycles / Photon Gather'))} |")
+    lines += ["", "## References", "",
+              "| case | objects | compared texels | reference | reference noise (rel.) | "
+              "bake seconds | check |", "| --- | --- | ---: | --- | ---: | ---: | --- |"]
+    for info in infos:
+        check = info.get("cycles_reference_check")
+        check = (f"Cycles 2x{info.get('ref_spp_per_half')} vs analytic: energy "
+                 f"{check['energy_ratio']:.4f}, rel RMSE {check['rel_rmse_corrected']:.4f}"
+                 if check else "")
+        lines.append(f"| {info['scene']} {info['res']} | {len(info['objects'])} | "
+                     f"{info['compared_texels']} | {info['reference']} | "
+                     f"{info.get('reference_rel_noise', 0):.4f} | "
+                     f"{info.get('ref_seconds', '-')}{' (cached)' if info.get('ref_cached') else ''} "
+                     f"| {check} |")
+    lines += ["", "## Every run", "",
+              "| scene | res | baker | photons / samples | radius | seconds | rel RMSE | "
+              "raw | energy ratio | bias | peak_mem MB | peak RSS MB |",
+              "| --- | ---: | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"]
+    for rows in rows_by_case.values():
+        for r in rows:
+            amount = r.get("photons", r.get("samples"))
+            lines.append(
+                f"| {r['scene']} | {r['res']} | {'Photon Gather' if r['baker'] == 'photon_gather' else 'Cycles'} "
+                f"| {amount:,} | {r['radius'] if r['radius'] is not None else '-'} | "
+                f"{r['seconds']:.2f} | {r['rel_rmse']:.4f} | {r['rel_rmse_raw']:.4f} | "
+                f"{r['energy_ratio']:.4f} | {r['bias']:.4f} | {r['peak_mem_MB']:.0f} | "
+                f"{r['peak_rss_MB']:.0f} |")
+    largest = {}
+    for key, rows in rows_by_case.items():
+        pg = [r for r in rows if r["baker"] == "photon_gather"]
+        if pg:
+            top = max(pg, key=lambda r: (r["photons"], r["radius"]))
+            largest[key] = top
+    if largest:
+        lines += ["", "## Photon Gather stage seconds at the largest photon count", "",
+                  "| case | photons | radius | " + " | ".join(
+                      next(iter(largest.values()))["stage_seconds"].keys()) + " | total |",
+                  "| --- | ---: | ---: |" + " ---: |" * (len(next(iter(largest.values()))["stage_seconds"]) + 1)]
+        for key, r in largest.items():
+            lines.append(f"| {key} | {r['photons']:,} | {r['radius']} | " + " | ".join(
+                f"{v:.2f}" for v in r["stage_seconds"].values()) + f" | {r['seconds']:.2f} |")
+    path.write_text("\n".join(lines) + "\n")
+
+
+def write_plot(path, rows_by_case):
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    n = len(rows_by_case)
+    cols = min(2, n)
+    nrows = (n + cols - 1) // cols
+    fig, axes = plt.subplots(nrows, cols, figsize=(6.2 * cols, 4.6 * nrows), squeeze=False)
+    styles = {"Cycles": dict(color="black", marker="s"),
+              "Photon Gather r=1": dict(color="tab:blue", marker="o"),
+              "Photon Gather r=2": dict(color="tab:orange", marker="o"),
+              "Photon Gather r=4": dict(color="tab:green", marker="o")}
+    for ax, (key, rows) in zip(axes.ravel(), rows_by_case.items()):
+        for label, (t, e) in curves(rows).items():
+            order = np.argsort(t)
+            t = np.asarray(t)[order]
+            e = np.maximum(np.asarray(e)[order], 1e-4)  # a 0 cannot be drawn on a log axis
+            ax.plot(t, e, label=label, **styles.get(label, {}))
+        ax.axhline(TARGET, color="grey", linestyle="--", linewidth=1, label=f"{TARGET:.0%}")
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        ax.set_title(key)
+        ax.set_xlabel("wall time (s)")
+        ax.set_ylabel("relative RMSE (reference noise removed)")
+        ax.grid(True, which="both", alpha=0.3)
+        ax.legend(fontsize=8)
+    for ax in axes.ravel()[n:]:
+        ax.set_visible(False)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true",
+                        help="one small scene, few points (about a minute): a smoke run")
+    parser.add_argument("--out", default=str(HERE / "results"),
+                        help="folder for results.md, results.json, error_vs_time.png")
+    parser.add_argument("--cache", default=str(HERE / "cache"),
+                        help="folder of cached Cycles references")
+    parser.add_argument("--only", action="append", default=None,
+                        help="run only the cases named SCENE or SCENE:RES (repeatable)")
+    args = parser.parse_args(argv)
+
+    load_addon()
+    cases = QUICK_CASES if args.quick else FULL_CASES
+    if args.only:
+        cases = [c for c in cases if c["scene"] in args.only or
+                 f"{c['scene']}:{c['res']}" in args.only]
+    out = pathlib.Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    cache_dir = pathlib.Path(args.cache)
+
+    import bpy
+    t0 = time.perf_counter()
+    infos, rows_by_case, ttt_by_case = [], {}, {}
+    for case in cases:
+        info, rows = run_case(case, cache_dir)
+        key = f"{case['scene']} {case['res']}"
+        infos.append(info)
+        rows_by_case[key] = rows
+        ttt_by_case[key] = time_to_target(rows)
+    total = time.perf_counter() - t0
+
+    meta = {"date": datetime.datetime.now().isoformat(timespec="seconds"),
+            "machine": f"{platform.machine()}, {os.cpu_count()} CPUs, {platform.system()}",
+            "blender": bpy.app.version_string, "quick": args.quick,
+            "total_seconds": round(total, 1), "target": TARGET,
+            "peak_memory_method": PeakMemory.method,
+            "photon_gather_max_bounces": PG_MAX_BOUNCES,
+            "cycles": "DIFFUSE bake, INDIRECT, no clamping, no denoising, no adaptive "
+                      "sampling, 64 bounces, CPU"}
+    (out / "results.json").write_text(json.dumps(
+        {"meta": meta, "cases": infos, "time_to_target": ttt_by_case,
+         "rows": [r for rows in rows_by_case.values() for r in rows]}, indent=1))
+    write_markdown(out / "results.md", meta, infos, rows_by_case, ttt_by_case)
+    write_plot(out / "error_vs_time.png", rows_by_case)
+
+    log("")
+    log(f"Time to reach {TARGET:.0%} error (wall seconds):")
+    for key, ttt in ttt_by_case.items():
+        log(f"  {key}: Cycles {fmt(ttt.get('Cycles'))} s, Photon Gather "
+            f"{fmt(ttt.get('Photon Gather (best radius)'))} s (best radius; "
+            + ", ".join(f"r={r} {fmt(ttt.get(f'Photon Gather r={r}'))}" for r in (1, 2, 4)
+                        if f"Photon Gather r={r}" in ttt)
+            + f"), ratio Cycles / Photon Gather {fmt(ttt.get('ratio Cycles / Photon Gather'))}")
+    log(f"wrote {out / 'results.md'}, results.json, error_vs_time.png ({total:.0f} s)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,189 @@
+"""The benchmark's metric (benchmarks/metrics.py) on fields whose error is known: the
+relative RMSE of a known perturbation, the reference-noise subtraction, and the
+time-to-error interpolation. The benchmark's timings are not tested."""
+import importlib.util
+import math
+import pathlib
+
+import numpy as np
+import pytest
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+
+
+def _load_metrics():
+    # benchmarks/ is not a package (nor part of the add-on): load the module by path.
+    spec = importlib.util.spec_from_file_location("photon_gather_bench_metrics",
+                                                  ROOT / "benchmarks" / "metrics.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+metrics = _load_metrics()
+
+
+def smooth_field(shape=(256, 256), seed=0):
+    """A positive, non-uniform 'lightmap': a smooth gradient plus a bright blob, with a
+    ring of uncovered texels (zeros) around it, like a chart in an atlas."""
+    h, w = shape
+    y, x = np.mgrid[0:h, 0:w] / np.array([h, w]).reshape(2, 1, 1)
+    field = 0.2 + 0.5 * x + 0.3 * np.exp(-((x - 0.6) ** 2 + (y - 0.4) ** 2) / 0.02)
+    covered = np.zeros(shape, dtype=bool)
+    covered[8:-8, 8:-8] = True
+    field = np.where(covered, field, 0.0)
+    return field, covered
+
+
+# --------------------------------------------------------------------------------------
+# Known perturbations: exact values
+
+def test_uniform_field_scaled_by_one_plus_e_has_rmse_e_exactly():
+    ref = np.full((64, 64), 0.37)
+    covered = np.ones(ref.shape, dtype=bool)
+    for e in (0.01, 0.05, -0.2):
+        result = ref * (1 + e)
+        assert metrics.relative_rmse(result, ref, covered) == pytest.approx(abs(e), rel=1e-12)
+        assert metrics.energy_ratio(result, ref, covered) == pytest.approx(1 + e, rel=1e-12)
+        assert metrics.bias_part(result, ref, covered) == pytest.approx(abs(e), rel=1e-9)
+
+
+def test_scaled_non_uniform_field_and_constant_offset():
+    ref, covered = smooth_field()
+    f = ref[covered]
+    e = 0.05
+    # r = f (1 + e): RMSE = e * rms(f) / mean(f) exactly (e only where f is uniform).
+    expected = e * math.sqrt(np.mean(f ** 2)) / np.mean(f)
+    assert metrics.relative_rmse(ref * (1 + e), ref, covered) == pytest.approx(expected, rel=1e-12)
+    # r = f + c: RMSE = |c| / mean(f); the uncovered texels (0 + c) must not count.
+    c = 0.01
+    assert metrics.relative_rmse(ref + c, ref, covered) == pytest.approx(c / np.mean(f), rel=1e-12)
+    assert metrics.bias_part(ref + c, ref, covered) == pytest.approx(c / np.mean(f), rel=1e-9)
+    # An exact result has error 0 and energy ratio 1.
+    assert metrics.relative_rmse(ref, ref, covered) == 0.0
+    assert metrics.energy_ratio(ref, ref, covered) == 1.0
+
+
+def test_rgb_values_pool_texels_and_channels():
+    ref, covered = smooth_field((32, 32))
+    rgb = np.stack([ref, 0.5 * ref, 2 * ref], axis=-1)
+    expected = 0.1 * math.sqrt(np.mean(rgb[covered] ** 2)) / np.mean(rgb[covered])
+    assert metrics.relative_rmse(rgb * 1.1, rgb, covered) == pytest.approx(expected, rel=1e-12)
+
+
+def test_gaussian_noise_of_sigma_s_gives_s_over_mean():
+    ref, covered = smooth_field((512, 512))
+    n = int(covered.sum())
+    s = 0.03
+    rng = np.random.default_rng(1)
+    result = ref + rng.normal(0.0, s, ref.shape)
+    measured = metrics.relative_rmse(result, ref, covered)
+    expected = s / ref[covered].mean()
+    # mean of n squared N(0, s^2) draws: relative std sqrt(2/n), so the RMSE's relative
+    # std is sqrt(1/(2n)) (0.14 % here); allow 5 of them.
+    assert measured == pytest.approx(expected, rel=5 * math.sqrt(1 / (2 * n)))
+    # The noise is unbiased: the error of the mean is ~s/sqrt(n)/mean, far below the RMSE.
+    assert metrics.bias_part(result, ref, covered) < 5 * s / math.sqrt(n) / ref[covered].mean()
+
+
+# --------------------------------------------------------------------------------------
+# The reference's own noise: estimated from two half references and subtracted
+
+def half_references(truth, covered, sigma, seed):
+    rng = np.random.default_rng(seed)
+    a = truth + rng.normal(0.0, sigma, truth.shape)
+    b = truth + rng.normal(0.0, sigma, truth.shape)
+    return a, b
+
+
+def test_reference_noise_var_estimates_the_full_references_variance():
+    truth, covered = smooth_field((512, 512))
+    n = int(covered.sum())
+    sigma = 0.05
+    a, b = half_references(truth, covered, sigma, seed=2)
+    var = metrics.reference_noise_var(a, b, covered)
+    # (A + B) / 2 has variance sigma^2 / 2; the estimate's relative std is sqrt(2/n).
+    assert var == pytest.approx(sigma ** 2 / 2, rel=5 * math.sqrt(2 / n))
+    # ... which is what the full reference's actual noise is.
+    actual = np.mean(((a + b) / 2 - truth)[covered] ** 2)
+    assert var == pytest.approx(actual, rel=5 * math.sqrt(2 / n))
+
+
+def test_noise_subtraction_leaves_an_exact_result_at_zero():
+    truth, covered = smooth_field((512, 512))
+    n = int(covered.sum())
+    mean = truth[covered].mean()
+    sigma = 0.1 * mean  # a noisy reference: 10 % per half, 7 % for the full reference
+    a, b = half_references(truth, covered, sigma, seed=3)
+    ref = (a + b) / 2
+    var = metrics.reference_noise_var(a, b, covered)
+    raw = metrics.relative_rmse(truth, ref, covered)
+    corrected = metrics.relative_rmse(truth, ref, covered, reference_noise_var=var)
+    # Without the correction the exact result shows the reference's noise, sigma/sqrt(2).
+    assert raw == pytest.approx(sigma / math.sqrt(2) / mean, rel=0.01)
+    # With it: the corrected MSE is mean(n_a * n_b) (the cross term of the two halves'
+    # noise), zero-mean with std sigma^2 / sqrt(n). So the corrected relative RMSE is at
+    # most sqrt(4 sigma^2 / sqrt(n)) / mean = 2 (sigma / mean) n^(-1/4) (4 standard
+    # deviations): 0.9 % of the mean here (n = 246k), against 7 % uncorrected.
+    bound = math.sqrt(4 * sigma ** 2 / math.sqrt(n)) / mean
+    assert corrected <= bound, (corrected, bound, raw)
+    assert bound < raw / 5
+
+
+def test_noise_subtraction_recovers_the_results_own_error():
+    truth, covered = smooth_field((512, 512))
+    n = int(covered.sum())
+    mean = truth[covered].mean()
+    sigma_ref, sigma_res = 0.08 * mean, 0.04 * mean  # the reference noisier than the result
+    a, b = half_references(truth, covered, sigma_ref, seed=4)
+    result = truth + np.random.default_rng(5).normal(0.0, sigma_res, truth.shape)
+    var = metrics.reference_noise_var(a, b, covered)
+    corrected = metrics.relative_rmse(result, (a + b) / 2, covered, reference_noise_var=var)
+    raw = metrics.relative_rmse(result, (a + b) / 2, covered)
+    # True error 4 %; the raw figure is sqrt(4^2 + 8^2/2) = 6.9 %.
+    assert raw == pytest.approx(math.sqrt(0.04 ** 2 + 0.08 ** 2 / 2), rel=0.01)
+    # Corrected: the MSE estimate's std is ~ sqrt(2/n) (sigma_res^2 + sigma_ref^2) at this
+    # size, a relative error of a few 0.1 % on the RMSE; allow 2 %.
+    assert corrected == pytest.approx(0.04, rel=0.02)
+
+
+def test_correction_never_goes_negative():
+    truth, covered = smooth_field((64, 64))
+    # A reference variance larger than the raw MSE: clamp at 0, not a NaN.
+    assert metrics.relative_rmse(truth * 1.001, truth, covered, reference_noise_var=1.0) == 0.0
+
+
+# --------------------------------------------------------------------------------------
+# Time to reach an error, along the measured curve
+
+def test_time_to_error_is_exact_on_a_power_law():
+    # Monte Carlo: error ~ c / sqrt(t). A straight line in log-log, so the log-log
+    # interpolation between the bracketing points is exact.
+    c = 0.8
+    times = [0.5 * 2 ** k for k in range(10)]
+    errors = [c / math.sqrt(t) for t in times]
+    for target in (0.3, 0.1, 0.05):
+        expected = (c / target) ** 2
+        assert metrics.time_to_error(times, errors, target) == pytest.approx(expected, rel=1e-12)
+    # Another slope (a biased method converging as t^-1/3), points out of order.
+    times = [7.0, 1.0, 30.0, 3.0, 90.0]
+    errors = [0.4 * t ** (-1 / 3) for t in times]
+    assert metrics.time_to_error(times, errors, 0.15) == pytest.approx((0.4 / 0.15) ** 3, rel=1e-12)
+
+
+def test_time_to_error_when_never_or_always_reached():
+    times = [1.0, 2.0, 4.0]
+    # A curve that levels off above the target (bias) never reaches it.
+    assert metrics.time_to_error(times, [0.2, 0.1, 0.08], 0.05) is None
+    assert metrics.time_to_error([], [], 0.05) is None
+    # Already below at the fastest point: that point's time (an upper bound).
+    assert metrics.time_to_error(times, [0.04, 0.03, 0.02], 0.05) == 1.0
+    # A noisy curve: the first crossing counts.
+    t = metrics.time_to_error([1, 2, 4, 8], [0.1, 0.04, 0.06, 0.03], 0.05)
+    assert 1 < t < 2
+
+
+def test_pareto_front_keeps_the_best_error_for_the_time():
+    times = [1.0, 2.0, 3.0, 4.0, 5.0]
+    errors = [0.3, 0.35, 0.2, 0.25, 0.1]
+    assert metrics.pareto_front(times, errors) == [0, 2, 4]
