@@ -31,5 +31,12 @@ demo/cornell_box.blend: | deps venv
 	$(VPY) demo/make_cornell_box.py $@
 
 demo: deps venv | demo/cornell_box.blend
-	$(VPY) batch.py demo/cornell_box.blend bake --output out/demo
+	$(VPY) batch.py demo/cornell_box.blend bake --photons 2000000 --kernel-radius 3 --output out/demo
 	$(VPY) demo/render_preview.py out/demo/cornell_box_baked.blend out/demo/preview.png
+
+# The installable extension zips: downloads the pinned wheels of blender_manifest.toml into
+# wheels/, builds dist/photon_gather-VERSION-{linux_x64,windows_x64,macos_arm64,macos_x64}.zip
+# and dist/photon_gather-VERSION.zip (all platforms), validated with Blender's extension tool.
+.PHONY: extension
+extension: venv
+	$(VPY) tools/build_extension.py

@@ -79,8 +79,8 @@ FULL_CASES = [
          photons=[50_000, 200_000, 800_000, 3_200_000, 8_000_000], radii=[1, 2, 4]),
 ]
 QUICK_CASES = [
-    dict(scene="sphere", res=64, ref_spp=0, cycles_spp=[4, 16, 64],
-         photons=[50_000, 200_000, 800_000], radii=[2]),
+    dict(scene="sphere", res=64, ref_spp=0, cycles_spp=[4, 16, 64, 256, 1024],
+         photons=[20_000, 50_000, 200_000, 800_000], radii=[1, 2]),
 ]
 
 
@@ -380,10 +380,10 @@ def time_to_target(rows, target=TARGET):
     return result
 
 
-def fmt(v, digits=2):
+def fmt(v, digits=2, unit=""):
     if v is None:
         return "not reached"
-    return f"{v:.{digits}f}"
+    return f"{v:.{digits}f}{unit}"
 
 
 def write_markdown(path, meta, infos, rows_by_case, ttt_by_case):
@@ -485,7 +485,7 @@ def write_plot(path, rows_by_case):
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true",
-                        help="one small scene, few points (about a minute): a smoke run")
+                        help="one small scene, few points (well under a minute): a smoke run")
     parser.add_argument("--out", default=str(HERE / "results"),
                         help="folder for results.md, results.json, error_vs_time.png")
     parser.add_argument("--cache", default=str(HERE / "cache"),
@@ -531,9 +531,10 @@ def main(argv=None):
     log("")
     log(f"Time to reach {TARGET:.0%} error (wall seconds):")
     for key, ttt in ttt_by_case.items():
-        log(f"  {key}: Cycles {fmt(ttt.get('Cycles'))} s, Photon Gather "
-            f"{fmt(ttt.get('Photon Gather (best radius)'))} s (best radius; "
-            + ", ".join(f"r={r} {fmt(ttt.get(f'Photon Gather r={r}'))}" for r in (1, 2, 4)
+        log(f"  {key}: Cycles {fmt(ttt.get('Cycles'), unit=' s')}, Photon Gather "
+            f"{fmt(ttt.get('Photon Gather (best radius)'), unit=' s')} (best radius; "
+            + ", ".join(f"r={r} {fmt(ttt.get(f'Photon Gather r={r}'), unit=' s')}"
+                        for r in (1, 2, 4)
                         if f"Photon Gather r={r}" in ttt)
             + f"), ratio Cycles / Photon Gather {fmt(ttt.get('ratio Cycles / Photon Gather'))}")
     log(f"wrote {out / 'results.md'}, results.json, error_vs_time.png ({total:.0f} s)")

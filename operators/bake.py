@@ -30,10 +30,22 @@ class PHOTON_GATHER_OT_bake(bpy.types.Operator):
                       "assign the lightmap to the selected objects' materials")
     bl_options = {"REGISTER"}
 
+    preview: bpy.props.BoolProperty(
+        name="Preview",
+        description=("Quick look: a tenth of the photons at half the resolution, with a "
+                     "wider kernel; bake again without it for the final lightmap"),
+        default=False)
+
     poll = classmethod(_bake_poll)
 
     def _make_job(self, context, **kwargs):
-        settings = to_settings(context.scene.photon_gather)
+        props = context.scene.photon_gather
+        overrides = {}
+        if self.preview:
+            overrides = {"photons": max(1000, props.photons // 10),
+                         "resolution": max(16, props.resolution // 2),
+                         "kernel_radius": min(props.kernel_radius + 1, 32)}
+        settings = to_settings(props, **overrides)
         return pipeline.BakeJob(context, settings, **kwargs)
 
     def execute(self, context):

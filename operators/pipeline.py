@@ -382,6 +382,8 @@ class BakeJob:
         self._timed("photons", start)
         if s.lighting == "INDIRECT":
             self.report.skipped.append("direct term (Indirect lighting: the renderer adds it)")
+        # Every material is baked as diffuse, so no photon directions are kept per texel.
+        self.report.skipped.append("photon directions (all materials are baked as diffuse)")
 
     def _gather(self):
         from ..gpu_passes import gather, lightmap

@@ -421,3 +421,29 @@ def test_batch_command_fails_with_one_line(tmp_path):
     assert proc.returncode != 0
     errors = [l for l in proc.stderr.splitlines() if l.startswith("photon_gather: error")]
     assert errors == ["photon_gather: error: There is no object 'Nope' in the file"]
+
+
+def test_preview_bakes_fewer_photons_at_half_resolution():
+    objects = small_scene()
+    configure(photons=40_000, resolution=64)
+    assert bpy.ops.photon_gather.bake(preview=True) == {"FINISHED"}
+    image = objects[0].photon_gather.lightmap
+    assert tuple(image.size) == (32, 32)
+
+
+def test_baked_emission_does_not_relight_cycles():
+    """The lightmap emission is for camera rays only: a Cycles bake of the scene after our
+    bake equals the one before (same seed, same samples), so renders don't count the
+    baked light twice."""
+    objects = small_scene()
+    configure(resolution=32)
+    assert bpy.ops.photon_gather.unwrap() == {"FINISHED"}
+    before, covered = cycles_bake(objects, "PhotonLightmap", 32, 32, samples=16,
+                                  pass_filter=("DIRECT", "INDIRECT"))
+    configure(uv_source="EXISTING")
+    assert bpy.ops.photon_gather.bake() == {"FINISHED"}
+    after, _ = cycles_bake(objects, "PhotonLightmap", 32, 32, samples=16,
+                           pass_filter=("DIRECT", "INDIRECT"))
+    # Same seed and sampling: without re-emission the two agree to float noise; with it
+    # the level rises by the baked indirect share (~50 % here).
+    np.testing.assert_allclose(after[covered].mean(), before[covered].mean(), rtol=1e-3)

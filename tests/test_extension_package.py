@@ -49,6 +49,34 @@ def blender_ext():
     return build_extension.find_blender_ext()[2]
 
 
+def test_committed_manifest_passes_blenders_validation(blender_ext, tmp_path):
+    """The manifest as committed (wheels need not be present) validates with Blender's own
+    tool and its list of valid tags, and lists CPython 3.11 wheels for every platform it
+    declares, never numpy."""
+    prefix, extra, _, _ = build_extension.find_blender_ext()
+    lines = build_extension.run_tool(prefix, ["validate", str(ROOT)], extra)
+    assert any("Success" in line for line in lines), lines
+    manifest = build_extension.read_manifest(ROOT / "blender_manifest.toml")
+    per_platform = build_extension.wheels_by_platform(manifest, blender_ext)
+    assert set(per_platform) == {"linux-x64", "windows-x64", "macos-arm64", "macos-x64"}
+    for platform, wheels in per_platform.items():
+        names = sorted(pathlib.PurePosixPath(w).name.split("-")[0] for w in wheels)
+        assert names == ["glcontext", "moderngl", "xatlas"], (platform, wheels)
+    assert set(manifest["permissions"]) == {"files"}
+
+
+def test_a_manifest_problem_fails_the_build(tmp_path):
+    """Blender's tool rejecting the manifest (here a tagline over 64 characters) is an
+    error of the build, not a message it prints and goes past."""
+    prefix, extra, _, _ = build_extension.find_blender_ext()
+    text = (ROOT / "blender_manifest.toml").read_text()
+    (tmp_path / "__init__.py").write_text("")
+    (tmp_path / "blender_manifest.toml").write_text(
+        text.replace('tagline = "', 'tagline = "Far too long a tagline, ' + "x" * 64, 1))
+    with pytest.raises(build_extension.BuildError, match="64 characters"):
+        build_extension.run_tool(prefix, ["validate", str(tmp_path)], extra)
+
+
 @pytest.fixture(scope="module")
 def platform_zip(tmp_path_factory, blender_ext):
     """This platform's zip, built into a temporary dist folder. Wheels already in wheels/

@@ -38,10 +38,17 @@ MANIFEST = "blender_manifest.toml"
 PYTHON_VERSION = "3.11"  # the Python of Blender 4.2 to 5.0
 PYTHON_TAG = "cp311"
 
-# Never copied into the staging folder (large, or outputs of this very build).
-STAGE_IGNORE = shutil.ignore_patterns(
-    ".git", ".venv", ".pytest_cache", "__pycache__", "*.pyc", "wheels", "dist", "build",
-    "out", "*.zip")
+# Never copied into the staging folder: large, or outputs of this very build. Top-level
+# names only, except Python caches; the manifest's exclude patterns decide the rest.
+STAGE_IGNORE_TOP = {".git", ".venv", ".pytest_cache", ".gl", ".whl", "wheels", "dist",
+                    "build", "out", "benchmarks"}
+
+
+def _stage_ignore(directory, names):
+    top = pathlib.Path(directory).resolve() == ROOT
+    return {n for n in names if n == "__pycache__" or n.endswith((".pyc", ".zip"))
+            or (top and n in STAGE_IGNORE_TOP)}
+
 
 # Paths that must never be inside a zip (the manifest's exclude patterns should keep them
 # out; this is the check that they did).
@@ -126,10 +133,10 @@ def download_wheels(wheels, wheels_dir, offline=False):
             continue
         name, version, python, abi, platform_tags = parse_wheel(filename)
         groups.setdefault((tuple(platform_tags), abi), []).append((name, version, filename))
+    if offline and groups:
+        missing = ", ".join(f for items in groups.values() for _, _, f in items)
+        raise BuildError(f"--offline and not in {wheels_dir}: {missing}")
     for (platform_tags, abi), items in groups.items():
-        if offline:
-            missing = ", ".join(f for _, _, f in items)
-            raise BuildError(f"--offline and not in {wheels_dir}: {missing}")
         cmd = [sys.executable, "-m", "pip", "download", "--only-binary=:all:", "--no-deps",
                "--python-version", PYTHON_VERSION, "--implementation", "cp", "--abi", abi,
                "--dest", str(wheels_dir), "--progress-bar", "off", "--quiet"]
@@ -267,7 +274,7 @@ def build(platforms=None, build_all=True, wheels_dir=None, dist_dir=None, offlin
     built = []
     with tempfile.TemporaryDirectory(prefix="photon_gather_stage_") as tmp:
         stage = pathlib.Path(tmp) / manifest["id"]
-        shutil.copytree(ROOT, stage, ignore=STAGE_IGNORE)
+        shutil.copytree(ROOT, stage, ignore=_stage_ignore)
         (stage / "wheels").mkdir()
         for wheel in wheels:
             shutil.copy2(wheels_dir / pathlib.PurePosixPath(wheel).name, stage / "wheels")

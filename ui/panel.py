@@ -37,6 +37,7 @@ class PHOTON_GATHER_PT_bake(bpy.types.Panel):
         row = layout.row(align=True)
         row.scale_y = 1.5
         row.operator("photon_gather.bake", icon="RENDER_STILL")
+        row.operator("photon_gather.bake", text="Preview", icon="HIDE_OFF").preview = True
         row = layout.row(align=True)
         row.operator("photon_gather.unwrap", icon="UV")
         row.operator("photon_gather.clear", icon="X")
