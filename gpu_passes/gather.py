@@ -303,7 +303,10 @@ def gather(flux, area, surface_id, normal, radius, normal_threshold,
                    "used the numpy gather")
         return GatherResult(gather_numpy(*args), "NUMPY", warning)
     run = gather_loop if method == "LOOP" else gather_blend
-    return GatherResult(run(ctx, *args), method, None)
+    # `with ctx`: make our context current for the pass and restore the caller's after,
+    # so Blender's own drawing context is untouched when this runs in the UI.
+    with ctx:
+        return GatherResult(run(ctx, *args), method, None)
 
 
 def benchmark(size=512, radius=3):

@@ -56,6 +56,7 @@ class TraceResult:
     emitted_flux: np.ndarray  # (3,) total flux of all sources, watts
     skipped: list          # names of sources with zero flux
     seconds: float
+    processes: int = 1     # worker processes that traced
 
 
 def _accumulate(texel_index, flux, width, height, out):
@@ -195,8 +196,10 @@ def _blocked_by_spheres(origins, directions, dist, spheres):
     return blocked
 
 
-def _trace_chunk(scene, origins, directions, flux, max_bounces, store_first_hit, rng, maps, eps,
-                 stats, spheres=()):
+def _trace_chunk(scene, origins, directions, flux, max_bounces, store_first_hit, rng, deposits,
+                 eps, stats, spheres=()):
+    """Trace one chunk; appends (image, texel indices, flux) to ``deposits`` (summed by
+    the caller in chunk order, so the result does not depend on the process count)."""
     positions = np.asarray(scene.tri_positions, dtype=np.float64)
     normals = np.asarray(scene.tri_normals, dtype=np.float64)
     tri_image = np.asarray(scene.tri_image)
@@ -224,7 +227,7 @@ def _trace_chunk(scene, origins, directions, flux, max_bounces, store_first_hit,
                 for ii in np.unique(img):
                     sel = img == ii
                     w, h = scene.image_sizes[int(ii)]
-                    _accumulate(_texel_index(uv[sel], w, h), flux[dep][sel], w, h, maps[int(ii)])
+                    deposits.append((int(ii), _texel_index(uv[sel], w, h), flux[dep][sel]))
                 stats["deposits"] += int(dep.sum())
         if bounces >= max_bounces:
             break
@@ -241,13 +244,47 @@ def _trace_chunk(scene, origins, directions, flux, max_bounces, store_first_hit,
         bounces += 1
 
 
+# Deposits are summed into the maps once this many are buffered (and at the end): one
+# np.bincount over the whole image per flush instead of per chunk, and flush points that
+# depend only on the chunk sequence, never on how chunks were spread over processes.
+FLUSH_DEPOSITS = 1 << 22
+
+_WORKER = {}  # the trace job, set before the worker processes fork (they inherit it)
+
+
+def _run_chunk(k):
+    """Trace chunk k of the job in _WORKER; returns (deposits, stats). Runs in the calling
+    process or in a forked worker: either way the chunk's generator depends on k alone."""
+    job = _WORKER
+    rng = np.random.default_rng(np.random.SeedSequence(int(job["seed"]), spawn_key=(k,)))
+    lo, hi = k * CHUNK, min(job["total"], (k + 1) * CHUNK)
+    o, d, f = _emit_chunk(job["sources"], job["counts"], job["starts"], lo, hi, rng)
+    deposits, stats = [], {"rays": 0, "deposits": 0}
+    _trace_chunk(job["scene"], o, d, f, job["max_bounces"], job["store_first_hit"], rng,
+                 deposits, job["eps"], stats, job["spheres"])
+    return deposits, stats
+
+
+def available_processes(requested=0):
+    """Worker processes for tracing: ``requested`` (0 = every core). Workers are forked,
+    inheriting the BVHTree (it cannot be pickled, and a fresh Python has no mathutils),
+    so only where fork is safe: Linux. Elsewhere tracing runs in the calling process."""
+    import os
+    import sys
+    if not sys.platform.startswith("linux"):
+        return 1
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    return max(1, int(requested) if requested else int(cores or 1))
+
+
 def trace(scene, lights, emitters, photons, max_bounces, seed, store_first_hit,
-          progress=None, should_cancel=None):
+          progress=None, should_cancel=None, processes=1):
     """Trace `photons` photons (shared between sources by luminance) and return the
     per-texel flux of every lightmap image. Photons are processed in chunks of 2^16 with
     generators keyed by chunk index (SeedSequence(seed, spawn_key=(chunk,)), the same
-    stream as SeedSequence(seed).spawn(n)[chunk]), so a seed
-    gives the same result however chunks are later spread over workers."""
+    stream as SeedSequence(seed).spawn(n)[chunk]), and deposits are summed in chunk
+    order, so a seed gives the same lightmap, bit for bit, for any number of
+    ``processes`` (forked workers; 1 = trace here)."""
     start_time = time.perf_counter()
     sources = _sources(scene, lights, emitters or ())
     fluxes = [s[1] for s in sources]
@@ -256,24 +293,62 @@ def trace(scene, lights, emitters, photons, max_bounces, seed, store_first_hit,
     starts = np.concatenate([[0], np.cumsum(counts)])[:-1].astype(np.int64).tolist()
     total = int(sum(counts))
     maps = [np.zeros((int(h), int(w), 3), dtype=np.float64) for (w, h) in scene.image_sizes]
-    eps = EPS_RELATIVE * float(scene.scene_radius)
-    stats = {"rays": 0, "deposits": 0}
     n_chunks = (total + CHUNK - 1) // CHUNK
-    spheres = light_spheres(lights)
-    for k in range(n_chunks):
-        if should_cancel is not None and should_cancel():
-            raise BakeCancelled("Bake cancelled while tracing photons")
-        rng = np.random.default_rng(np.random.SeedSequence(int(seed), spawn_key=(k,)))
-        lo, hi = k * CHUNK, min(total, (k + 1) * CHUNK)
-        o, d, f = _emit_chunk(sources, counts, starts, lo, hi, rng)
-        _trace_chunk(scene, o, d, f, int(max_bounces), store_first_hit, rng, maps, eps, stats,
-                     spheres)
+    _WORKER.clear()
+    _WORKER.update(scene=scene, sources=sources, counts=counts, starts=starts, total=total,
+                   seed=seed, max_bounces=int(max_bounces), store_first_hit=store_first_hit,
+                   eps=EPS_RELATIVE * float(scene.scene_radius), spheres=light_spheres(lights))
+    stats = {"rays": 0, "deposits": 0}
+    pending = {i: ([], []) for i in range(len(maps))}
+    buffered = [0]
+
+    def flush():
+        for i, (idx, fl) in pending.items():
+            if idx:
+                w, h = scene.image_sizes[i]
+                _accumulate(np.concatenate(idx), np.concatenate(fl), w, h, maps[i])
+                idx.clear()
+                fl.clear()
+        buffered[0] = 0
+
+    def absorb(k, deposits, chunk_stats):
+        for i, idx, fl in deposits:
+            pending[i][0].append(idx)
+            pending[i][1].append(fl)
+            buffered[0] += len(idx)
+        for key in stats:
+            stats[key] += chunk_stats[key]
+        if buffered[0] >= FLUSH_DEPOSITS:
+            flush()
         if progress is not None:
             progress((k + 1) / n_chunks)
+
+    def check_cancel():
+        if should_cancel is not None and should_cancel():
+            raise BakeCancelled("Bake cancelled while tracing photons")
+
+    workers = min(int(processes), n_chunks)
+    try:
+        if workers <= 1:
+            for k in range(n_chunks):
+                check_cancel()
+                absorb(k, *_run_chunk(k))
+        else:
+            import multiprocessing
+            with multiprocessing.get_context("fork").Pool(workers) as pool:
+                # imap keeps chunk order; leaving the block terminates the workers, also
+                # when a cancel or an error raises out of the loop.
+                for k, result in enumerate(pool.imap(_run_chunk, range(n_chunks))):
+                    check_cancel()
+                    absorb(k, *result)
+        flush()
+    finally:
+        _WORKER.clear()
     emitted = np.sum(fluxes, axis=0) if fluxes else np.zeros(3)
     return TraceResult(flux=maps, photons_emitted=total, rays_cast=stats["rays"],
                        deposits=stats["deposits"], emitted_flux=np.asarray(emitted, dtype=np.float64),
-                       skipped=skipped, seconds=time.perf_counter() - start_time)
+                       skipped=skipped, seconds=time.perf_counter() - start_time,
+                       processes=max(1, workers))
 
 
 def make_visibility(scene):

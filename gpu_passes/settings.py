@@ -32,6 +32,7 @@ class BakeSettings:
     gather_method: str = "LOOP"
     direct_samples: int = 16
     padding: int = 0  # texels between charts; 0 = automatic (kernel_radius + 2)
+    processes: int = 0  # photon-tracing worker processes; 0 = one per core
     keep_debug_maps: bool = False
     output_dir: str = "//photon_gather"
 
@@ -52,6 +53,7 @@ class BakeSettings:
         in_range("photons", self.photons, *PHOTONS_RANGE)
         in_range("max_bounces", self.max_bounces, *MAX_BOUNCES_RANGE)
         in_range("direct_samples", self.direct_samples, 1, 4096)
+        in_range("processes", self.processes, 0, 1024)
         if not (-1.0 <= self.normal_threshold <= 1.0):
             raise BakeError(
                 f"Setting 'normal_threshold' is {self.normal_threshold}; it is a cosine "

@@ -326,5 +326,6 @@ def rasterize(uvs, positions, normals, surface_ids, width, height, method="GPU",
             warning="Texel maps were rasterised with numpy (no GPU): "
                     + gl_context.failure_reason())
     prep = _prepare(uvs, positions, normals, surface_ids, width, height, s)
-    sums = _rasterize_gl(ctx, prep, width, height, s)
+    with ctx:  # current for this pass only; the caller's context is restored after
+        sums = _rasterize_gl(ctx, prep, width, height, s)
     return _finish(width, height, s, *sums, "GPU")

@@ -39,6 +39,7 @@ def _parser():
     bake.add_argument("--seed", type=int)
     bake.add_argument("--lighting", choices=("INDIRECT", "FULL"))
     bake.add_argument("--gather", dest="gather_method", choices=("LOOP", "BLEND", "NUMPY"))
+    bake.add_argument("--processes", type=int, help="photon-tracing processes (0 = one per core)")
     bake.add_argument("--no-save", action="store_true", help="bake but do not save the .blend")
     return parser
 

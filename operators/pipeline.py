@@ -283,7 +283,7 @@ class BakeJob:
                 np.concatenate([r.corner_normals for r in group.records]),
                 np.concatenate(group.chart_ids).astype(np.int32), res, res)
             if getattr(group.maps, "warning", None):
-                self.warnings.add(group.maps.warning)
+                self._gl_warning = group.maps.warning  # reported once, by _gather
         self._timed("texel maps", start)
 
     def trace_scene(self):
@@ -357,7 +357,8 @@ class BakeJob:
                     self.tscene, self.lights, self.emitters, s.photons, s.max_bounces,
                     s.seed, store_first_hit=False,
                     progress=lambda f: progress.__setitem__(0, f),
-                    should_cancel=self._should_cancel)
+                    should_cancel=self._should_cancel,
+                    processes=photon_tracing.available_processes(s.processes))
             except BaseException as exc:  # noqa: BLE001 - re-raised in the main thread
                 outcome["error"] = exc
 
@@ -395,8 +396,13 @@ class BakeJob:
             result = gather.gather(group.flux, maps.area, maps.surface_id, maps.normal,
                                    s.kernel_radius, s.normal_threshold, s.kernel_shape,
                                    s.gather_method)
-            if result.warning:
-                self.warnings.add(result.warning)
+            gl_warning = getattr(self, "_gl_warning", None)
+            if result.warning and gl_warning:
+                # No GL context: one warning for both stages, not one per stage.
+                self.warnings.add(result.warning.replace(
+                    "used the numpy gather", "used the numpy texel maps and numpy gather"))
+            elif result.warning or gl_warning:
+                self.warnings.add(result.warning or gl_warning)
             self.report.gather_method = result.method_used
             irradiance = result.irradiance.astype(np.float64)
             if s.lighting == "FULL":

@@ -65,6 +65,11 @@ class PhotonGatherSettings(bpy.types.PropertyGroup):
         name="Direct Samples",
         description="Shadow rays per texel and light for the direct term (Full lighting)",
         default=_DEFAULT.direct_samples, min=1, max=4096)
+    processes: IntProperty(
+        name="Processes",
+        description=("Worker processes that trace photons (0 = one per CPU core; forked "
+                     "workers on Linux, the Blender process elsewhere)"),
+        default=_DEFAULT.processes, min=0, max=1024)
     keep_debug_maps: BoolProperty(
         name="Keep Texel Maps",
         description="Keep the area, normal, position and surface-id maps as images to inspect",

@@ -177,6 +177,37 @@ def test_seed_reproducible_and_different(sphere):
     assert not np.array_equal(a.flux[0], c.flux[0])
 
 
+@pytest.mark.skipif(pt.available_processes(2) < 2, reason="forked workers need Linux")
+def test_processes_give_the_same_lightmap_bit_for_bit(sphere):
+    """Chunks are seeded by their index and summed in chunk order, so 1, 2 or 3 worker
+    processes give identical maps (not merely close ones)."""
+    verts, faces = sphere
+    scene = make_scene(verts, faces, RHO)
+    light = L.Light("P", "POINT", (10.0, 10.0, 10.0))
+    one = pt.trace(scene, [light], [], 200_000, B, 5, False, processes=1)
+    two = pt.trace(scene, [light], [], 200_000, B, 5, False, processes=2)
+    three = pt.trace(scene, [light], [], 200_000, B, 5, False, processes=3)
+    assert two.processes == 2 and three.processes == 3
+    assert np.array_equal(one.flux[0], two.flux[0])
+    assert np.array_equal(one.flux[0], three.flux[0])
+    assert one.rays_cast == two.rays_cast == three.rays_cast
+
+
+def test_cancel_stops_worker_processes(sphere):
+    verts, faces = sphere
+    scene = make_scene(verts, faces, RHO)
+    light = L.Light("P", "POINT", (10.0, 10.0, 10.0))
+    calls = [0]
+
+    def cancel():
+        calls[0] += 1
+        return calls[0] > 1
+    with pytest.raises(BakeCancelled):
+        pt.trace(scene, [light], [], 400_000, B, 5, False, should_cancel=cancel, processes=2)
+    import multiprocessing
+    assert multiprocessing.active_children() == []
+
+
 def test_back_side_receives_nothing(sphere):
     verts, faces = sphere
     scene = make_scene(verts, faces[:, ::-1].copy(), RHO)  # normals outward, light inside

@@ -29,6 +29,7 @@ class PHOTON_GATHER_PT_bake(bpy.types.Panel):
         col.separator()
         col.prop(props, "max_bounces")
         col.prop(props, "seed")
+        col.prop(props, "processes")
         if props.lighting == "FULL":
             col.prop(props, "direct_samples")
         col.prop(props, "output_dir")
