@@ -25,7 +25,7 @@ def _load_scenes():
 def build(path):
     scenes = _load_scenes()
     scenes.reset()
-    made = scenes.cornell_box()
+    made = scenes.cornell_box(light_power=30.0)  # 30 W: readable under the AgX view transform
     scene = bpy.context.scene
     scene.render.engine = "CYCLES"
     scene.cycles.device = "CPU"

@@ -107,6 +107,16 @@ def pack(meshes, resolution, padding):
     for positions, tris in todo:
         if tris.min() < 0 or tris.max() >= len(positions):
             raise BakeError("A mesh has a triangle index outside its vertex list")
+    # xatlas works in float32 with absolute epsilons (a face below ~1e-7 of area is
+    # "degenerate"), so a scene modelled at 1e-4 m lost every chart and one at 1e5 m loses
+    # float32 digits. The layout is scale-invariant, so hand xatlas the scene moved to the
+    # origin and scaled to a unit extent (stability suite, tests/test_stability_scale.py).
+    all_pos = np.concatenate([p for p, _ in todo])
+    lo, hi = all_pos.min(axis=0), all_pos.max(axis=0)
+    extent = float((hi - lo).max())
+    centre = (lo + hi) / 2
+    unit = 1.0 / extent if extent > 0 else 1.0
+    todo = [((p - centre) * unit, t) for p, t in todo]
 
     # First let xatlas find the charts and estimate the scale for the resolution. Its
     # estimate can overshoot (the atlas comes back larger than asked), so then repack
