@@ -40,10 +40,17 @@ class MaterialInfo:
     emission: tuple = (0.0, 0.0, 0.0)  # radiance (strength x colour)
 
 
+# Blender stores an infinite coordinate as FLT_MAX (3.4e38), which is finite: the bake
+# then ran with a 1e38 m scene radius (offsets and areas overflowing float32) and gave a
+# silently wrong lightmap. Anything beyond this bound is treated as infinite; 1e18 m
+# keeps triangle areas (~1e36 m^2) inside float32 (stability suite, geometry).
+MAX_COORDINATE = 1e18
+
+
 def _finite_or_raise(name, array):
-    if not np.all(np.isfinite(array)):
-        raise BakeError(f"Object '{name}' has NaN or infinite vertex coordinates; "
-                        "fix the mesh (or its modifiers) before baking")
+    if not np.all(np.isfinite(array)) or np.abs(array).max(initial=0.0) > MAX_COORDINATE:
+        raise BakeError(f"Object '{name}' has NaN or infinite vertex coordinates (or beyond "
+                        f"{MAX_COORDINATE:g} m); fix the mesh (or its modifiers) before baking")
 
 
 def _socket_value(socket):
@@ -167,7 +174,8 @@ def read_mesh(ob, depsgraph, materials, uv_names=()):
         slot_map = np.array(slots, dtype=np.int64)
         tri_m = slot_map[np.clip(tri_m, 0, len(slots) - 1)]
         uv_layers = {}
-        wanted = set(uv_names)
+        # Every layer: the lightmap layer, and whichever layers the albedo textures use.
+        wanted = set(uv_names) | {layer.name for layer in mesh.uv_layers}
         render_layer = next((l for l in mesh.uv_layers if l.active_render), None)
         if render_layer is not None:
             wanted.add("")  # the active render layer, for image textures without a UV node

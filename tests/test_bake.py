@@ -447,3 +447,50 @@ def test_baked_emission_does_not_relight_cycles():
     # Same seed and sampling: without re-emission the two agree to float noise; with it
     # the level rises by the baked indirect share (~50 % here).
     np.testing.assert_allclose(after[covered].mean(), before[covered].mean(), rtol=1e-3)
+
+
+def textured_block_scene():
+    """The closed room with a block whose albedo is an image texture: left half 0.9,
+    right half 0.05 (sRGB 8-bit image, so the sRGB decoding is exercised too)."""
+    objects = closed_room()
+    block = objects[1]
+    mesh = block.data
+    uv = mesh.uv_layers.new(name="TexUV")
+    # Project the block's UVs from world x: its left half (x < 0.4) samples the bright
+    # texel, its right half the dark one.
+    coords = np.array([mesh.vertices[l.vertex_index].co[:] for l in mesh.loops])
+    uv.uv.foreach_set("vector", np.stack([(coords[:, 0] - 0.1) / 0.6, np.full(len(coords), 0.5)],
+                                         axis=1).astype(np.float32).ravel())
+    image = bpy.data.images.new("Checker", 2, 1, alpha=True)
+    image.colorspace_settings.name = "sRGB"
+    srgb = lambda c: 1.055 * c ** (1 / 2.4) - 0.055
+    image.pixels.foreach_set(np.array([srgb(0.9)] * 3 + [1] + [srgb(0.05)] * 3 + [1],
+                                      dtype=np.float32))
+    image.pack()
+    tree = block.active_material.node_tree
+    bsdf = next(n for n in tree.nodes if n.type == "BSDF_PRINCIPLED")
+    tex = tree.nodes.new("ShaderNodeTexImage")
+    tex.image = image
+    tex.interpolation = "Closest"
+    uvnode = tree.nodes.new("ShaderNodeUVMap")
+    uvnode.uv_map = "TexUV"
+    tree.links.new(uvnode.outputs["UV"], tex.inputs["Vector"])
+    tree.links.new(tex.outputs["Color"], bsdf.inputs["Base Color"])
+    return objects
+
+
+def test_image_texture_albedo_matches_cycles():
+    objects = textured_block_scene()
+    _light("POINT", location=(0.4, -0.6, 1.0), power=200.0)  # the block's sides differ
+    res = 64
+    ref, covered = unwrap_then_cycles(objects, res, ("INDIRECT",))
+    configure(photons=300_000, kernel_radius=2, max_bounces=12, keep_debug_maps=True, seed=4)
+    assert bpy.ops.photon_gather.bake() == {"FINISHED"}
+    ours, ids, area = lightmap_and_maps(objects[0])
+    full = (ids > 0) & covered
+    w = area[full]
+    # Measured: ignoring the texture moves the total by 12 %, reading the sRGB texels as
+    # linear by 3.4 %; sampled right it agrees within the same 3 % as the other Cycles
+    # comparisons (< 1 % noise on the totals).
+    np.testing.assert_allclose((ours[full] * w[:, None]).sum(0), (ref[full] * w[:, None]).sum(0),
+                               rtol=0.03)
