@@ -494,3 +494,34 @@ def test_image_texture_albedo_matches_cycles():
     # comparisons (< 1 % noise on the totals).
     np.testing.assert_allclose((ours[full] * w[:, None]).sum(0), (ref[full] * w[:, None]).sum(0),
                                rtol=0.03)
+
+
+def test_existing_layer_problems_are_warned_with_the_object_name():
+    objects = small_scene()
+    assert bpy.ops.photon_gather.unwrap() == {"FINISHED"}
+    layer = objects[0].data.uv_layers["PhotonLightmap"]
+    layer.uv[0].vector = (1.5, 0.5)  # one corner outside [0, 1]
+    report = pipeline.BakeJob(bpy.context, to_settings(bpy.context.scene.photon_gather,
+                                                       uv_source="EXISTING")).run()
+    assert any("'Room'" in w and "outside [0, 1]" in w for w in report.warnings), report.warnings
+    assert not any("'Block'" in w for w in report.warnings)
+
+
+def test_generated_charts_keep_the_gather_radius_apart():
+    """Chart padding >= kernel radius + 1 texel: no kernel reaches another chart."""
+    objects = small_scene()
+    configure(kernel_radius=3, resolution=64, keep_debug_maps=True)
+    assert bpy.ops.photon_gather.bake() == {"FINISHED"}
+    _, ids, _ = lightmap_and_maps(objects[0])
+    ids = ids.astype(np.int64)
+    r = 3
+    for dy in range(-r - 1, r + 2):
+        for dx in range(-r - 1, r + 2):
+            shifted = np.full_like(ids, 0)
+            ys = slice(max(dy, 0), ids.shape[0] + min(dy, 0))
+            yd = slice(max(-dy, 0), ids.shape[0] + min(-dy, 0))
+            xs = slice(max(dx, 0), ids.shape[1] + min(dx, 0))
+            xd = slice(max(-dx, 0), ids.shape[1] + min(-dx, 0))
+            shifted[yd, xd] = ids[ys, xs]
+            clash = (ids > 0) & (shifted > 0) & (shifted != ids)
+            assert not clash.any(), (dx, dy)
