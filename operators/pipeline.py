@@ -414,7 +414,26 @@ class BakeJob:
                 irradiance[covered] += direct
             group.irradiance = irradiance
             group.rgba = lightmap.finish(irradiance, maps.surface_id, s.chart_padding)
+            self._warn_black_objects(group)
         self._timed("gather", start)
+
+    def _warn_black_objects(self, group):
+        """A black lightmap is worse than no bake when it passes silently (stability
+        suite): name every object whose charts got no texel, or whose texels got no
+        light at all (normals facing away from every light, a light sealed in a mesh)."""
+        sid = group.maps.surface_id
+        lit = group.irradiance.max(axis=2) > 0
+        for r, ids in zip(group.records, group.chart_ids):
+            mine = np.isin(sid, np.unique(ids))
+            if not mine.any():
+                self.warnings.add(
+                    f"Object '{r.name}' has no lightmap texel (its UV charts are smaller than "
+                    "a texel); raise 'resolution' or give it more room in the UV layout")
+            elif not lit[mine].any():
+                self.warnings.add(
+                    f"Object '{r.name}': its lightmap is black (no light reached the side "
+                    "its normals face); if it should be lit, check that its normals point "
+                    "towards the light")
 
     # -- the only stage that changes Blender ------------------------------------------
     def _commit(self):

@@ -30,12 +30,4 @@ class PHOTON_GATHER_OT_unwrap(bpy.types.Operator):
 
 classes = (PHOTON_GATHER_OT_unwrap,)
 
-
-def register():
-    for cls in classes:
-        bpy.utils.register_class(cls)
-
-
-def unregister():
-    for cls in reversed(classes):
-        bpy.utils.unregister_class(cls)
+register, unregister = bpy.utils.register_classes_factory(classes)

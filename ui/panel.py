@@ -49,12 +49,4 @@ class PHOTON_GATHER_PT_bake(bpy.types.Panel):
 
 classes = (PHOTON_GATHER_PT_bake,)
 
-
-def register():
-    for cls in classes:
-        bpy.utils.register_class(cls)
-
-
-def unregister():
-    for cls in reversed(classes):
-        bpy.utils.unregister_class(cls)
+register, unregister = bpy.utils.register_classes_factory(classes)
