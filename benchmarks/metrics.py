@@ -123,6 +123,24 @@ def time_to_error(times, errors, target=0.05):
     return None
 
 
+def extrapolated_time_to_error(times, errors, target=0.05, last=3):
+    """An ESTIMATE for a curve that stops above ``target``: fit log e = a + b log t to
+    its ``last`` slowest points (least squares) and solve for e = target. None where the
+    fit does not fall (b >= 0: a bias floor) or there are fewer than 2 points. Reported
+    apart from ``time_to_error``, which only reads the measured curve."""
+    pairs = sorted((float(t), float(e)) for t, e in zip(times, errors)
+                   if t and e and t > 0 and e > 0 and np.isfinite(t) and np.isfinite(e))
+    pairs = pairs[-last:]
+    if len(pairs) < 2:
+        return None
+    lt = np.log([p[0] for p in pairs])
+    le = np.log([p[1] for p in pairs])
+    b, a = np.polyfit(lt, le, 1)
+    if not b < 0:
+        return None
+    return float(math.exp((math.log(target) - a) / b))
+
+
 def pareto_front(times, errors):
     """Indices of the points no other point beats in both time and error, in order of
     time: the best error a baker reached for the time spent, over all its settings (e.g.

@@ -63,20 +63,26 @@ TARGET = 0.05
 PG_MAX_BOUNCES = 32
 REF_SEEDS = (1001, 1002)
 
-# scene, resolution per object, reference samples per half, Cycles samples, photons, radii
+# scene, resolution per object, reference samples per half, Cycles samples, photons
+# (one list, or {radius: list}), kernel radii. Sized for about 25 minutes on 2 cores with
+# the references cached (they take about as long again the first time).
 FULL_CASES = [
-    dict(scene="cornell", res=128, ref_spp=1024,
-         cycles_spp=[4, 8, 16, 32, 64, 128, 256, 512],
-         photons=[50_000, 200_000, 800_000, 3_200_000, 8_000_000], radii=[1, 2, 4]),
-    dict(scene="cornell", res=512, ref_spp=128,
-         cycles_spp=[4, 8, 16, 32, 64],
-         photons=[500_000, 2_000_000, 8_000_000], radii=[1, 2, 4]),
     dict(scene="sphere", res=128, ref_spp=1024,
-         cycles_spp=[4, 8, 16, 32, 64, 128, 256],
+         cycles_spp=[4, 16, 64, 256, 1024],
          photons=[50_000, 200_000, 800_000, 3_200_000], radii=[1, 2, 4]),
     dict(scene="window_room", res=128, ref_spp=1024,
-         cycles_spp=[4, 8, 16, 32, 64, 128, 256, 512],
+         cycles_spp=[4, 16, 64, 256, 1024],
          photons=[50_000, 200_000, 800_000, 3_200_000, 8_000_000], radii=[1, 2, 4]),
+    dict(scene="cornell", res=128, ref_spp=1024,
+         cycles_spp=[4, 16, 64, 256, 1024],
+         photons=[50_000, 200_000, 800_000, 3_200_000, 8_000_000], radii=[1, 2, 4]),
+    # 16 x the texels: the reference gets fewer samples (its noise is subtracted, and
+    # 1.2 M compared texels make that subtraction precise), Photon Gather more photons.
+    dict(scene="cornell", res=512, ref_spp=64,
+         cycles_spp=[4, 16, 64],
+         photons={1: [500_000, 2_000_000, 8_000_000],
+                  2: [500_000, 2_000_000, 8_000_000, 20_000_000],
+                  4: [500_000, 2_000_000, 8_000_000, 20_000_000]}, radii=[1, 2, 4]),
 ]
 QUICK_CASES = [
     dict(scene="sphere", res=64, ref_spp=0, cycles_spp=[4, 16, 64, 256, 1024],
@@ -190,18 +196,11 @@ def bake_photon_gather(objects, photons, radius, seed=0):
     """One Photon Gather bake through the shared layer, read back and cleared again.
     Returns ({name: rgb}, seconds, report, trace stats)."""
     import bpy
-    from photon_gather.gpu_passes import gl_context
     from photon_gather.operators import images as images_mod
     from photon_gather.operators import pipeline
     from photon_gather.operators.properties import to_settings
     import scenes
 
-    ctx = gl_context.get_context()
-    if ctx is not None:
-        # Work around a stale framebuffer between bakes in one process (the gather leaves
-        # ctx.fbo pointing at a released wrapper, which texel_maps then re-binds); the
-        # add-on's test_rebake_* fail the same way at the time of writing.
-        ctx.fbo = None
     settings = to_settings(bpy.context.scene.photon_gather, photons=int(photons),
                            kernel_radius=int(radius), atlas="OBJECT", uv_source="EXISTING",
                            uv_map=scenes.UV_MAP, max_bounces=PG_MAX_BOUNCES, seed=seed,
@@ -335,7 +334,8 @@ def run_case(case, cache_dir):
         log(f"  cycles {spp:5d} samples: rel RMSE {rows[-1]['rel_rmse']:.4f}")
 
     for radius in case["radii"]:
-        for photons in case["photons"]:
+        counts = case["photons"]
+        for photons in (counts[radius] if isinstance(counts, dict) else counts):
             with PeakMemory() as mem:
                 rgbs, seconds, report, stats = bake_photon_gather(objects, photons, radius)
             extra = {"stage_seconds": {k: round(v, 3) for k, v in report.stage_seconds.items()},
@@ -367,6 +367,8 @@ def time_to_target(rows, target=TARGET):
     result = {}
     for label, (t, e) in curves(rows).items():
         result[label] = metrics.time_to_error(t, e, target)
+        if result[label] is None:
+            result[label + " (extrapolated)"] = metrics.extrapolated_time_to_error(t, e, target)
     pg = [r for r in rows if r["baker"] == "photon_gather"]
     # The best Photon Gather setting for the time: the lower envelope over all radii.
     if pg:
@@ -375,8 +377,18 @@ def time_to_target(rows, target=TARGET):
         front = metrics.pareto_front(t, e)
         result["Photon Gather (best radius)"] = metrics.time_to_error(
             [t[i] for i in front], [e[i] for i in front], target)
+        if result["Photon Gather (best radius)"] is None:
+            result["Photon Gather (best radius) (extrapolated)"] = min(
+                (v for k, v in result.items() if k.startswith("Photon Gather r=")
+                 and k.endswith("(extrapolated)") and v is not None), default=None)
     cyc, best = result.get("Cycles"), result.get("Photon Gather (best radius)")
     result["ratio Cycles / Photon Gather"] = (cyc / best) if cyc and best else None
+    # Where a baker stopped short of the target: the same ratio with its extrapolated
+    # time (an estimate, never mixed into the measured figure above).
+    cyc_e = cyc or result.get("Cycles (extrapolated)")
+    best_e = best or result.get("Photon Gather (best radius) (extrapolated)")
+    if result["ratio Cycles / Photon Gather"] is None and cyc_e and best_e:
+        result["ratio (with extrapolation)"] = cyc_e / best_e
     return result
 
 
@@ -399,12 +411,23 @@ def write_markdown(path, meta, infos, rows_by_case, ttt_by_case):
              f"## Time to reach {TARGET:.0%} error (seconds)", "",
              "| case | Cycles | Photon Gather (best radius) | PG r=1 | PG r=2 | PG r=4 | "
              "ratio Cycles / PG |", "| --- | ---: | ---: | ---: | ---: | ---: | ---: |"]
+    def cell(ttt, label):
+        value = ttt.get(label)
+        if value is None and ttt.get(label + " (extrapolated)") is not None:
+            return f"not reached (~{ttt[label + ' (extrapolated)']:.0f} extrapolated)"
+        return fmt(value) if label in ttt else "-"
+
     for key, ttt in ttt_by_case.items():
-        lines.append(f"| {key} | {fmt(ttt.get('Cycles'))} | "
-                     f"{fmt(ttt.get('Photon Gather (best radius)'))} | "
-                     f"{fmt(ttt.get('Photon Gather r=1'))} | {fmt(ttt.get('Photon Gather r=2'))} | "
-                     f"{fmt(ttt.get('Photon Gather r=4'))} | "
-                     f"{fmt(ttt.get('ratio Cycles / Photon Gather'))} |")
+        ratio = fmt(ttt.get("ratio Cycles / Photon Gather"))
+        if ttt.get("ratio (with extrapolation)") is not None:
+            ratio = f"~{ttt['ratio (with extrapolation)']:.1f} (extrapolated)"
+        lines.append(f"| {key} | {cell(ttt, 'Cycles')} | "
+                     f"{cell(ttt, 'Photon Gather (best radius)')} | "
+                     f"{cell(ttt, 'Photon Gather r=1')} | {cell(ttt, 'Photon Gather r=2')} | "
+                     f"{cell(ttt, 'Photon Gather r=4')} | {ratio} |")
+    lines += ["", "Measured: log-log interpolation along the measured curve; for the best "
+              "radius, along the lower envelope of all radii. \"Extrapolated\": a power "
+              "law fitted to the curve's last 3 points, an estimate only."]
     lines += ["", "## References", "",
               "| case | objects | compared texels | reference | reference noise (rel.) | "
               "bake seconds | check |", "| --- | --- | ---: | --- | ---: | ---: | --- |"]
@@ -506,27 +529,32 @@ def main(argv=None):
     import bpy
     t0 = time.perf_counter()
     infos, rows_by_case, ttt_by_case = [], {}, {}
+
+    def write_all():
+        meta = {"date": datetime.datetime.now().isoformat(timespec="seconds"),
+                "machine": f"{platform.machine()}, {os.cpu_count()} CPUs, {platform.system()}",
+                "blender": bpy.app.version_string, "quick": args.quick,
+                "total_seconds": round(time.perf_counter() - t0, 1), "target": TARGET,
+                "peak_memory_method": PeakMemory.method,
+                "photon_gather_max_bounces": PG_MAX_BOUNCES,
+                "photon_gather_processes": getattr(
+                    bpy.context.scene.photon_gather, "processes", "n/a"),
+                "cycles": "DIFFUSE bake, INDIRECT, no clamping, no denoising, no adaptive "
+                          "sampling, 64 bounces, CPU"}
+        (out / "results.json").write_text(json.dumps(
+            {"meta": meta, "cases": infos, "time_to_target": ttt_by_case,
+             "rows": [r for rows in rows_by_case.values() for r in rows]}, indent=1))
+        write_markdown(out / "results.md", meta, infos, rows_by_case, ttt_by_case)
+        write_plot(out / "error_vs_time.png", rows_by_case)
+
     for case in cases:
         info, rows = run_case(case, cache_dir)
         key = f"{case['scene']} {case['res']}"
         infos.append(info)
         rows_by_case[key] = rows
         ttt_by_case[key] = time_to_target(rows)
+        write_all()  # after every case: an interrupted run keeps what it measured
     total = time.perf_counter() - t0
-
-    meta = {"date": datetime.datetime.now().isoformat(timespec="seconds"),
-            "machine": f"{platform.machine()}, {os.cpu_count()} CPUs, {platform.system()}",
-            "blender": bpy.app.version_string, "quick": args.quick,
-            "total_seconds": round(total, 1), "target": TARGET,
-            "peak_memory_method": PeakMemory.method,
-            "photon_gather_max_bounces": PG_MAX_BOUNCES,
-            "cycles": "DIFFUSE bake, INDIRECT, no clamping, no denoising, no adaptive "
-                      "sampling, 64 bounces, CPU"}
-    (out / "results.json").write_text(json.dumps(
-        {"meta": meta, "cases": infos, "time_to_target": ttt_by_case,
-         "rows": [r for rows in rows_by_case.values() for r in rows]}, indent=1))
-    write_markdown(out / "results.md", meta, infos, rows_by_case, ttt_by_case)
-    write_plot(out / "error_vs_time.png", rows_by_case)
 
     log("")
     log(f"Time to reach {TARGET:.0%} error (wall seconds):")
@@ -536,7 +564,11 @@ def main(argv=None):
             + ", ".join(f"r={r} {fmt(ttt.get(f'Photon Gather r={r}'), unit=' s')}"
                         for r in (1, 2, 4)
                         if f"Photon Gather r={r}" in ttt)
-            + f"), ratio Cycles / Photon Gather {fmt(ttt.get('ratio Cycles / Photon Gather'))}")
+            + f"), ratio Cycles / Photon Gather {fmt(ttt.get('ratio Cycles / Photon Gather'))}"
+            + (f" (with extrapolation ~{ttt['ratio (with extrapolation)']:.1f}: Cycles "
+               f"~{fmt(ttt.get('Cycles') or ttt.get('Cycles (extrapolated)'), 0)} s, PG "
+               f"~{fmt(ttt.get('Photon Gather (best radius)') or ttt.get('Photon Gather (best radius) (extrapolated)'), 0)} s)"
+               if ttt.get("ratio (with extrapolation)") else ""))
     log(f"wrote {out / 'results.md'}, results.json, error_vs_time.png ({total:.0f} s)")
     return 0
 

@@ -17,21 +17,15 @@ SHRINK = 0.95  # texels_per_unit factor per repack while charts spill into a sec
 MAX_TRIES = 40  # 0.95^40 = 0.13: far beyond any overshoot seen
 
 
-def _generate(meshes, resolution, padding, texels_per_unit, input_uvs=None):
-    """One xatlas run. With input_uvs (per mesh (V, 2) UVs of an earlier run, meshes then
-    being that run's split-at-seams output), xatlas keeps those charts and only packs
-    them: about 100x faster than finding charts again."""
+def _generate(meshes, resolution, padding, texels_per_unit):
+    """One xatlas run over all meshes into one atlas."""
     import xatlas
 
     atlas = xatlas.Atlas()
     for k, (positions, triangles) in enumerate(meshes):
-        extra = {}
-        if input_uvs is not None:
-            extra["uvs"] = np.ascontiguousarray(input_uvs[k], dtype=np.float32)
         atlas.add_mesh(np.ascontiguousarray(positions, dtype=np.float32),
-                       np.ascontiguousarray(triangles, dtype=np.uint32), **extra)
+                       np.ascontiguousarray(triangles, dtype=np.uint32))
     chart = xatlas.ChartOptions()
-    chart.use_input_mesh_uvs = input_uvs is not None
     pack_opts = xatlas.PackOptions()
     pack_opts.resolution = int(resolution)
     pack_opts.padding = int(padding)
@@ -135,11 +129,13 @@ def pack(meshes, resolution, padding):
             results[i] = np.full((len(tris), 3, 2), 0.5 / resolution, dtype=np.float32)
         return results
     if atlas.atlas_count != 1 or size > resolution:
-        charts = [(todo[k][0][vmaps[k]], faces[k]) for k in range(len(todo))]
-        chart_uvs = [atlas[k][2] for k in range(len(todo))]
-        tpu = atlas.texels_per_unit * min(1.0, resolution / size)
+        # Pack again from the original meshes at a pinned, smaller scale. (Not from the
+        # first run's charts with ChartOptions.use_input_mesh_uvs: that path of xatlas is
+        # broken upstream (jpcy/xatlas#142) and crashed the process here, rarely.) Chart
+        # finding is deterministic, so every run makes the same charts, only scaled.
+        tpu = atlas.texels_per_unit * min(1.0, resolution / size) * 0.98
         for _ in range(MAX_TRIES):
-            atlas = _generate(charts, resolution, padding, tpu, input_uvs=chart_uvs)
+            atlas = _generate(todo, resolution, padding, tpu)
             if atlas.atlas_count == 1 and max(atlas.width, atlas.height) <= resolution:
                 break
             tpu *= SHRINK
@@ -149,7 +145,7 @@ def pack(meshes, resolution, padding):
                 f"{padding} texels padding; raise 'resolution' or lower 'kernel_radius'")
         for k in range(len(todo)):
             vmapping, indices, _ = atlas[k]
-            vmaps[k] = vmaps[k][vmapping.astype(np.int64)]
+            vmaps[k] = vmapping.astype(np.int64)
             faces[k] = indices.reshape(-1, 3)
 
     scale = np.array([atlas.width, atlas.height], dtype=np.float64)

@@ -127,8 +127,14 @@ class BakeJob:
             yield 0.95, "Writing lightmaps and materials"
             self._commit()
             self.transaction.commit()
-        except BaseException:
-            self.transaction.rollback()
+        except BaseException as exc:
+            errors = self.transaction.rollback()
+            if errors:
+                # The operator says "nothing was changed" after a failure; where an undo
+                # step itself failed that would be false, so say so (stability suite).
+                raise BakeError(f"{exc}; undoing the partial bake also failed "
+                                f"({'; '.join(errors)}), so the file may be partly changed: "
+                                "revert it (File > Revert)") from exc
             raise
         self.report.seconds = time.perf_counter() - t0
         self.report.warnings = list(self.warnings)
@@ -388,6 +394,7 @@ class BakeJob:
 
     def _gather(self):
         from ..gpu_passes import gather, lightmap
+        from ..gpu_passes import lights as lights_mod
 
         start = time.perf_counter()
         s = self.settings
@@ -411,6 +418,18 @@ class BakeJob:
                 direct = photon_tracing.direct_lighting(
                     self.tscene, self.lights, self.emitters, maps.position[covered],
                     maps.normal[covered], s.direct_samples, s.seed)
+                # A point sample of 1/r^2 next to a light (a lamp touching a wall) gives
+                # one texel 1e8 times the light's flux. No texel can receive more than
+                # every source emits, so bound each texel's direct flux E x A by that
+                # total: a no-op for any honest texel, a cap on that firefly (stability
+                # suite, lights).
+                total = sum(float(np.max(lights_mod.emitted_flux(l, self.scene_center,
+                                                                 self.scene_radius)))
+                            for l in self.lights if l.kind != "SUN")
+                total += sum(float(np.max(lights_mod.emitter_flux(e))) for e in self.emitters)
+                if total > 0 and not any(l.kind == "SUN" for l in self.lights):
+                    cap = total / np.maximum(maps.area[covered], 1e-300)
+                    direct = np.minimum(direct, cap[:, None])
                 irradiance[covered] += direct
             group.irradiance = irradiance
             group.rgba = lightmap.finish(irradiance, maps.surface_id, s.chart_padding)

@@ -74,7 +74,24 @@ def _image_array(image):
     rgb = buf.reshape(h, w, image.channels)[..., :3].astype(np.float32)
     if not image.is_float and image.colorspace_settings.name in ("sRGB", "sRGB OETF"):
         rgb = _srgb_to_linear(rgb).astype(np.float32)
-    return rgb
+    # A float image can hold inf / NaN / negative texels; one of them would make every
+    # photon that lands there carry NaN or growing flux (stability suite, materials).
+    return np.clip(np.nan_to_num(rgb, nan=0.0, posinf=1.0, neginf=0.0), 0.0, 1.0).astype(np.float32)
+
+
+def _physical_albedo(info, warnings):
+    """Clamp the albedo into [0, 1]: above 1 a diffuse bounce creates energy, and with
+    roulette probability 1 the flux grows as albedo^bounces (a base colour of 3 gave a
+    level 1e5 times too high); below 0 (or NaN) it is not a reflectance at all."""
+    albedo = np.nan_to_num(np.asarray(info.albedo, dtype=np.float64), nan=0.0)
+    clamped = np.clip(albedo, 0.0, 1.0)
+    if np.any(clamped != albedo):
+        warnings.add(f"Material '{info.name}': base colour "
+                     f"{tuple(round(float(v), 3) for v in albedo)} is outside [0, 1] (above 1 "
+                     "a surface reflects more light than it receives); it is baked clamped "
+                     "to [0, 1]")
+    info.albedo = tuple(float(v) for v in clamped)
+    return info
 
 
 def analyse_material(material, warnings):
@@ -135,7 +152,8 @@ class MaterialTable:
         key = material.name if material is not None else None
         if key not in self._index:
             self._index[key] = len(self.infos)
-            self.infos.append(analyse_material(material, self.warnings))
+            self.infos.append(_physical_albedo(analyse_material(material, self.warnings),
+                                               self.warnings))
         return self._index[key]
 
 

@@ -321,24 +321,26 @@ def test_blend_state_restored(gl_ctx):
     flux, area, sid, normal, threshold = random_maps(rng, 8, 8)
     G.gather(flux, area, sid, normal, 1, threshold, method="BLEND")
     # A later pass drawing 0.25 into a cleared target must read 0.25 back: blending off.
-    texture = gl_ctx.texture((2, 2), 4, dtype="f4")
-    fbo = gl_ctx.framebuffer(color_attachments=[texture])
-    program = gl_ctx.program(
-        vertex_shader=(G._HERE / "gather_fullscreen.vert.glsl").read_text(),
-        fragment_shader="#version 330\nout vec4 c; void main() { c = vec4(0.25); }")
-    vao = gl_ctx.vertex_array(program, [])
-    try:
-        fbo.use()
-        fbo.clear(0.5, 0.5, 0.5, 0.5)
-        vao.render(moderngl.TRIANGLES, vertices=3)
-        data = np.frombuffer(fbo.read(components=4, dtype="f4"), dtype=np.float32)
-        assert np.all(data == 0.25)  # exact: a stored float32 constant
-    finally:
-        gl_context.bind_default_framebuffer(gl_ctx)
-        vao.release()
-        program.release()
-        fbo.release()
-        texture.release()
+    # (The passes make the context current only inside `with ctx`; so does this one.)
+    with gl_ctx:
+        texture = gl_ctx.texture((2, 2), 4, dtype="f4")
+        fbo = gl_ctx.framebuffer(color_attachments=[texture])
+        program = gl_ctx.program(
+            vertex_shader=(G._HERE / "gather_fullscreen.vert.glsl").read_text(),
+            fragment_shader="#version 330\nout vec4 c; void main() { c = vec4(0.25); }")
+        vao = gl_ctx.vertex_array(program, [])
+        try:
+            fbo.use()
+            fbo.clear(0.5, 0.5, 0.5, 0.5)
+            vao.render(moderngl.TRIANGLES, vertices=3)
+            data = np.frombuffer(fbo.read(components=4, dtype="f4"), dtype=np.float32)
+            assert np.all(data == 0.25)  # exact: a stored float32 constant
+        finally:
+            gl_context.bind_default_framebuffer(gl_ctx)
+            vao.release()
+            program.release()
+            fbo.release()
+            texture.release()
     assert_gl_clean(gl_ctx)
 
 

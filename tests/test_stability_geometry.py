@@ -176,12 +176,14 @@ def test_zero_uv_area_triangles_keep_the_area_map_finite():
     configure(uv_source="EXISTING", photons=20_000, keep_debug_maps=True)
     job = run_job()
     area = job.groups[0].maps.area
-    texel_world = 0.6 * 0.6 / 32 ** 2 * 40  # far above any honest texel of this scene
     finite = bool(np.isfinite(area).all())
+    # A squashed triangle that kept a sample would give it world area / (tiny UV area):
+    # 40 median texels is far above any honest texel (edge texels hold < 2).
+    texel_world = 40 * float(np.median(area[area > 0]))
     peak = float(area.max())
     rgb = images_mod.read_pixels(objects[1].photon_gather.lightmap)[..., :3]
     ok = finite and np.isfinite(rgb).all() and peak < texel_world
     assert record("zero / 1e-9 texel UV-area triangles (existing UVs)", "area map finite, no "
-                  "texel area blown up; lightmap finite", "max texel area < 40 honest texels",
+                  "texel area blown up; lightmap finite", "max texel area < 40 x median texel",
                   f"max texel area {fmt(peak)} m^2 (bound {fmt(texel_world)})", ok,
                   see="tests/test_texel_maps.py::test_zero_uv_area_triangles_are_skipped"), peak

@@ -319,7 +319,16 @@ def test_sphere_coverage_normals_positions(method, packed_sphere, sphere_maps):
     m = np.stack([t[:, 1] - t[:, 0], t[:, 2] - t[:, 0]], axis=2)  # columns: edges
     l12 = np.linalg.solve(m, (centre - t[:, 0])[..., None])[..., 0]
     p = v[f[k, 0]] + l12[:, :1] * (v[f[k, 1]] - v[f[k, 0]]) + l12[:, 1:] * (v[f[k, 2]] - v[f[k, 0]])
-    np.testing.assert_allclose(maps.position[ys, xs], p, atol=tol)
+    err = np.abs(maps.position[ys, xs] - p).max(axis=1)
+    if method == "NUMPY":
+        assert (err <= tol).all()
+    else:
+        # GL's edge rule can give a sample that the numpy raster puts in this triangle to
+        # its neighbour (see test_gpu_matches_numpy): that moves the mean by at most one
+        # sample's share of the texel, on a few texels (3 of ~17,000 seen).
+        assert (err > tol).mean() < 1e-3
+        texel_size = np.sqrt(maps.area[ys, xs].max())
+        assert err.max() <= texel_size / s
 
 
 def test_gpu_matches_numpy(gl_ctx, sphere_maps):
