@@ -40,3 +40,10 @@ demo: deps venv | demo/cornell_box.blend
 .PHONY: extension
 extension: venv
 	$(VPY) tools/build_extension.py
+
+# The README's stability table, regenerated from the stability tests' own records.
+.PHONY: stability-table
+stability-table: deps venv
+	rm -f build/stability.jsonl
+	$(VPY) -m pytest tests -q -k stability
+	$(VPY) tools/stability_table.py --readme README.md

@@ -1,7 +1,11 @@
 """Turn the stability suite's JSON lines (tests/stability_table.py) into the README's
 markdown table.
 
-    python tools/stability_table.py [JSONL] [-o OUT.md]
+    python tools/stability_table.py [JSONL] [-o OUT.md] [--readme README.md]
+
+With --readme the table replaces what stands between the README's markers
+``<!-- stability-table:start -->`` and ``<!-- stability-table:end -->`` (`make
+stability-table` runs the suite and does this).
 
 JSONL defaults to $PHOTON_GATHER_STABILITY_TABLE or build/stability.jsonl. The newest row
 of each (family, case) is kept; rows are grouped by family in the suite's order.
@@ -54,9 +58,21 @@ def main(argv=None):
     parser.add_argument("jsonl", nargs="?", default=os.environ.get(
         "PHOTON_GATHER_STABILITY_TABLE") or str(ROOT / "build" / "stability.jsonl"))
     parser.add_argument("-o", "--output", help="write the markdown here (default: stdout)")
+    parser.add_argument("--readme", help="replace the table between the markers of this file")
     args = parser.parse_args(argv)
     text = markdown(load(args.jsonl))
-    if args.output:
+    if args.readme:
+        readme = pathlib.Path(args.readme)
+        body = readme.read_text(encoding="utf-8")
+        start, end = "<!-- stability-table:start -->", "<!-- stability-table:end -->"
+        if start not in body or end not in body:
+            print(f"{readme}: markers {start} / {end} not found", file=sys.stderr)
+            return 1
+        head, rest = body.split(start, 1)
+        _, tail = rest.split(end, 1)
+        readme.write_text(head + start + "\n" + text.rstrip("\n") + "\n" + end + tail,
+                          encoding="utf-8")
+    elif args.output:
         pathlib.Path(args.output).write_text(text, encoding="utf-8")
     else:
         sys.stdout.write(text)
