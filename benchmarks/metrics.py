@@ -123,32 +123,21 @@ def time_to_error(times, errors, target=0.05):
     return None
 
 
-def extrapolated_time_to_error(times, errors, target=0.05, last=3):
-    """An ESTIMATE for a curve that stops above ``target``: fit log e = a + b log t to
-    its ``last`` slowest points (least squares) and solve for e = target. None where the
-    fit does not fall (b >= 0: a bias floor) or there are fewer than 2 points. Reported
-    apart from ``time_to_error``, which only reads the measured curve."""
+def extrapolated_time_to_error(times, errors, target=0.05, exponent=0.5):
+    """An ESTIMATE for a curve that stops above ``target``: continue it from its slowest
+    measured point at the Monte Carlo rate, error ~ time^-exponent (1/2: error ~
+    1/sqrt(samples) with time ~ samples), so t = t_last * (e_last / target)^(1/exponent).
+
+    Optimistic for a method whose error levels off (bias), and a fixed-rate continuation
+    rather than a fit: a fit to the first points is skewed by the fixed per-bake cost that
+    dominates short runs. None where there is no positive point. Reported apart from
+    ``time_to_error``, which only reads the measured curve."""
     pairs = sorted((float(t), float(e)) for t, e in zip(times, errors)
-                   if t and e and t > 0 and e > 0 and np.isfinite(t) and np.isfinite(e))
-    pairs = pairs[-last:]
-    if len(pairs) < 2:
+                   if t is not None and e is not None and t > 0 and e > 0
+                   and np.isfinite(t) and np.isfinite(e))
+    if not pairs:
         return None
-    lt = np.log([p[0] for p in pairs])
-    le = np.log([p[1] for p in pairs])
-    b, a = np.polyfit(lt, le, 1)
-    if not b < 0:
-        return None
-    return float(math.exp((math.log(target) - a) / b))
-
-
-def pareto_front(times, errors):
-    """Indices of the points no other point beats in both time and error, in order of
-    time: the best error a baker reached for the time spent, over all its settings (e.g.
-    every kernel radius)."""
-    order = sorted(range(len(times)), key=lambda i: (times[i], errors[i]))
-    front, best = [], math.inf
-    for i in order:
-        if errors[i] < best:
-            front.append(i)
-            best = errors[i]
-    return front
+    t_last, e_last = pairs[-1]
+    if e_last <= target:
+        return time_to_error(times, errors, target)
+    return float(t_last * (e_last / target) ** (1.0 / exponent))

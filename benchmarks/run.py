@@ -64,8 +64,8 @@ PG_MAX_BOUNCES = 32
 REF_SEEDS = (1001, 1002)
 
 # scene, resolution per object, reference samples per half, Cycles samples, photons
-# (one list, or {radius: list}), kernel radii. Sized for about 25 minutes on 2 cores with
-# the references cached (they take about as long again the first time).
+# (one list, or {radius: list}), kernel radii. Measured: 28 minutes on the shared 2-core
+# machine, 13 of them baking the references (cached until the UV layout changes).
 FULL_CASES = [
     dict(scene="sphere", res=128, ref_spp=1024,
          cycles_spp=[4, 16, 64, 256, 1024],
@@ -369,18 +369,15 @@ def time_to_target(rows, target=TARGET):
         result[label] = metrics.time_to_error(t, e, target)
         if result[label] is None:
             result[label + " (extrapolated)"] = metrics.extrapolated_time_to_error(t, e, target)
-    pg = [r for r in rows if r["baker"] == "photon_gather"]
-    # The best Photon Gather setting for the time: the lower envelope over all radii.
-    if pg:
-        t = [r["seconds"] for r in pg]
-        e = [r["rel_rmse"] for r in pg]
-        front = metrics.pareto_front(t, e)
-        result["Photon Gather (best radius)"] = metrics.time_to_error(
-            [t[i] for i in front], [e[i] for i in front], target)
-        if result["Photon Gather (best radius)"] is None:
+    # The best Photon Gather setting: the radius that gets there first.
+    radii = [k for k in result if k.startswith("Photon Gather r=") and "(" not in k]
+    if radii:
+        reached = [result[k] for k in radii if result[k] is not None]
+        result["Photon Gather (best radius)"] = min(reached) if reached else None
+        if not reached:
             result["Photon Gather (best radius) (extrapolated)"] = min(
-                (v for k, v in result.items() if k.startswith("Photon Gather r=")
-                 and k.endswith("(extrapolated)") and v is not None), default=None)
+                (result[k + " (extrapolated)"] for k in radii
+                 if result.get(k + " (extrapolated)") is not None), default=None)
     cyc, best = result.get("Cycles"), result.get("Photon Gather (best radius)")
     result["ratio Cycles / Photon Gather"] = (cyc / best) if cyc and best else None
     # Where a baker stopped short of the target: the same ratio with its extrapolated
@@ -425,9 +422,10 @@ def write_markdown(path, meta, infos, rows_by_case, ttt_by_case):
                      f"{cell(ttt, 'Photon Gather (best radius)')} | "
                      f"{cell(ttt, 'Photon Gather r=1')} | {cell(ttt, 'Photon Gather r=2')} | "
                      f"{cell(ttt, 'Photon Gather r=4')} | {ratio} |")
-    lines += ["", "Measured: log-log interpolation along the measured curve; for the best "
-              "radius, along the lower envelope of all radii. \"Extrapolated\": a power "
-              "law fitted to the curve's last 3 points, an estimate only."]
+    lines += ["", "Measured: log-log interpolation along the measured curve; best radius: the "
+              "radius that gets there first. \"Extrapolated\": an estimate "
+              "only, continuing the curve from its slowest point at the Monte Carlo rate "
+              "(error ~ time^-1/2; optimistic where the error levels off)."]
     lines += ["", "## References", "",
               "| case | objects | compared texels | reference | reference noise (rel.) | "
               "bake seconds | check |", "| --- | --- | ---: | --- | ---: | ---: | --- |"]
@@ -505,24 +503,57 @@ def write_plot(path, rows_by_case):
     plt.close(fig)
 
 
+def print_summary(ttt_by_case):
+    log("")
+    log(f"Time to reach {TARGET:.0%} error (wall seconds):")
+    for key, ttt in ttt_by_case.items():
+        log(f"  {key}: Cycles {fmt(ttt.get('Cycles'), unit=' s')}, Photon Gather "
+            f"{fmt(ttt.get('Photon Gather (best radius)'), unit=' s')} (best radius; "
+            + ", ".join(f"r={r} {fmt(ttt.get(f'Photon Gather r={r}'), unit=' s')}"
+                        for r in (1, 2, 4)
+                        if f"Photon Gather r={r}" in ttt)
+            + f"), ratio Cycles / Photon Gather {fmt(ttt.get('ratio Cycles / Photon Gather'))}"
+            + (f" (with extrapolation ~{ttt['ratio (with extrapolation)']:.1f}: Cycles "
+               f"~{fmt(ttt.get('Cycles') or ttt.get('Cycles (extrapolated)'), 0)} s, PG "
+               f"~{fmt(ttt.get('Photon Gather (best radius)') or ttt.get('Photon Gather (best radius) (extrapolated)'), 0)} s)"
+               if ttt.get("ratio (with extrapolation)") else ""))
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true",
-                        help="one small scene, few points (well under a minute): a smoke run")
+                        help="one small scene, few points (about 10 s): a smoke run")
     parser.add_argument("--out", default=str(HERE / "results"),
                         help="folder for results.md, results.json, error_vs_time.png")
     parser.add_argument("--cache", default=str(HERE / "cache"),
                         help="folder of cached Cycles references")
+    parser.add_argument("--report-only", action="store_true",
+                        help="rewrite results.md and the plot from --out/results.json")
     parser.add_argument("--only", action="append", default=None,
                         help="run only the cases named SCENE or SCENE:RES (repeatable)")
     args = parser.parse_args(argv)
+
+    out = pathlib.Path(args.out)
+    if args.report_only:
+        data = json.loads((out / "results.json").read_text())
+        rows_by_case, ttt_by_case = {}, {}
+        for r in data["rows"]:
+            rows_by_case.setdefault(f"{r['scene']} {r['res']}", []).append(r)
+        for key, rows in rows_by_case.items():
+            ttt_by_case[key] = time_to_target(rows)
+        data["time_to_target"] = ttt_by_case
+        (out / "results.json").write_text(json.dumps(data, indent=1))
+        write_markdown(out / "results.md", data["meta"], data["cases"], rows_by_case,
+                       ttt_by_case)
+        write_plot(out / "error_vs_time.png", rows_by_case)
+        print_summary(ttt_by_case)
+        return 0
 
     load_addon()
     cases = QUICK_CASES if args.quick else FULL_CASES
     if args.only:
         cases = [c for c in cases if c["scene"] in args.only or
                  f"{c['scene']}:{c['res']}" in args.only]
-    out = pathlib.Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     cache_dir = pathlib.Path(args.cache)
 
@@ -556,19 +587,7 @@ def main(argv=None):
         write_all()  # after every case: an interrupted run keeps what it measured
     total = time.perf_counter() - t0
 
-    log("")
-    log(f"Time to reach {TARGET:.0%} error (wall seconds):")
-    for key, ttt in ttt_by_case.items():
-        log(f"  {key}: Cycles {fmt(ttt.get('Cycles'), unit=' s')}, Photon Gather "
-            f"{fmt(ttt.get('Photon Gather (best radius)'), unit=' s')} (best radius; "
-            + ", ".join(f"r={r} {fmt(ttt.get(f'Photon Gather r={r}'), unit=' s')}"
-                        for r in (1, 2, 4)
-                        if f"Photon Gather r={r}" in ttt)
-            + f"), ratio Cycles / Photon Gather {fmt(ttt.get('ratio Cycles / Photon Gather'))}"
-            + (f" (with extrapolation ~{ttt['ratio (with extrapolation)']:.1f}: Cycles "
-               f"~{fmt(ttt.get('Cycles') or ttt.get('Cycles (extrapolated)'), 0)} s, PG "
-               f"~{fmt(ttt.get('Photon Gather (best radius)') or ttt.get('Photon Gather (best radius) (extrapolated)'), 0)} s)"
-               if ttt.get("ratio (with extrapolation)") else ""))
+    print_summary(ttt_by_case)
     log(f"wrote {out / 'results.md'}, results.json, error_vs_time.png ({total:.0f} s)")
     return 0
 

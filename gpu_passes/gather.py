@@ -102,6 +102,27 @@ def _live_offsets(radius, shape, height, width):
     return out
 
 
+def effective_texels(radius, shape):
+    """How many texels' worth of independent photons one gathered texel averages: the
+    effective sample size (sum w)^2 / sum w^2 of the kernel (5.9 for N = 1, 15.7 for 2,
+    47.9 for 4, 170 for 8 with the Epanechnikov kernel)."""
+    w = kernel_weights(radius, shape).astype(np.float64)
+    return float(w.sum() ** 2 / (w ** 2).sum())
+
+
+def auto_radius(photons_per_texel, target_noise, shape="EPANECHNIKOV", max_radius=16):
+    """The smallest kernel radius whose gathered texel averages enough photons for a
+    relative noise of ``target_noise``: photons_per_texel * effective_texels(N) >=
+    1 / target_noise^2 (Poisson counts of equal-flux photons). Fewer photons, a wider
+    kernel; more photons, a sharper one (the bias of a kernel grows with its width, so the
+    smallest radius that meets the noise target is the one to take)."""
+    need = 1.0 / float(target_noise) ** 2
+    for radius in range(1, int(max_radius) + 1):
+        if photons_per_texel * effective_texels(radius, shape) >= need:
+            return radius
+    return int(max_radius)
+
+
 def gather_numpy(flux, area, surface_id, normal, radius, normal_threshold,
                  kernel_shape="EPANECHNIKOV"):
     """The float64 reference of the estimator; returns (H, W, 3) float32 W/m^2."""

@@ -24,6 +24,8 @@ class BakeSettings:
     uv_source: str = "GENERATE"
     uv_map: str = "PhotonLightmap"
     kernel_radius: int = 2
+    auto_kernel: bool = False  # choose kernel_radius from the photons per texel
+    target_noise: float = 0.03  # relative per-texel noise the automatic radius aims at
     normal_threshold: float = 0.9
     max_bounces: int = 8
     seed: int = 0
@@ -54,6 +56,9 @@ class BakeSettings:
         in_range("max_bounces", self.max_bounces, *MAX_BOUNCES_RANGE)
         in_range("direct_samples", self.direct_samples, 1, 4096)
         in_range("processes", self.processes, 0, 1024)
+        if not (0.001 <= self.target_noise <= 0.5):
+            raise BakeError(f"Setting 'target_noise' is {self.target_noise}; it must be "
+                            "between 0.001 and 0.5")
         if not (-1.0 <= self.normal_threshold <= 1.0):
             raise BakeError(
                 f"Setting 'normal_threshold' is {self.normal_threshold}; it is a cosine "

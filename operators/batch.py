@@ -34,6 +34,9 @@ def _parser():
     bake.add_argument("--uv-source", dest="uv_source", choices=("GENERATE", "EXISTING"))
     bake.add_argument("--uv-map", dest="uv_map")
     bake.add_argument("--kernel-radius", dest="kernel_radius", type=int)
+    bake.add_argument("--auto-kernel", dest="auto_kernel", action="store_true", default=None,
+                      help="choose the kernel radius from the photons per texel")
+    bake.add_argument("--target-noise", dest="target_noise", type=float)
     bake.add_argument("--normal-threshold", dest="normal_threshold", type=float)
     bake.add_argument("--max-bounces", dest="max_bounces", type=int)
     bake.add_argument("--seed", type=int)

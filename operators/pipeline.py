@@ -40,11 +40,14 @@ class BakeReport:
     warnings: list = field(default_factory=list)
     paths: list = field(default_factory=list)
     gather_method: str = ""
+    kernel_radius: int = -1  # the radius chosen by auto_kernel, -1 when set by hand
 
     def summary(self):
         text = (f"Baked {self.objects} object{'s' * (self.objects != 1)} into "
                 f"{self.images} lightmap{'s' * (self.images != 1)}, "
                 f"{self.photons / 1e6:.2f} M photons, {self.seconds:.1f} s")
+        if self.kernel_radius >= 0:
+            text += f", kernel radius {self.kernel_radius} (automatic)"
         if self.skipped:
             text += "; skipped: " + "; ".join(self.skipped)
         return text
@@ -207,7 +210,25 @@ class BakeJob:
                               "emitting materials light the lightmap")
         if need_lights:
             self._read_lights()
+        if s.auto_kernel:
+            self._choose_radius()
         self._timed("read scene", start)
+
+    # An atlas fills about half its texels with charts (measured on the demo and the
+    # benchmark scenes: 0.45 to 0.6); the automatic radius needs the count before packing.
+    ATLAS_FILL = 0.5
+
+    def _choose_radius(self):
+        """Settings.auto_kernel: the radius from the photons per texel (gather.auto_radius),
+        decided before the atlas so the chart padding fits it."""
+        from ..gpu_passes import gather
+        s = self.settings
+        images = 1 if s.atlas == "SCENE" else len(self.bake_records)
+        texels = images * s.resolution ** 2 * self.ATLAS_FILL
+        radius = gather.auto_radius(s.photons / texels, s.target_noise, s.kernel_shape,
+                                    max_radius=max(1, (s.resolution - 1) // 8))
+        self.settings = s.with_changes(kernel_radius=radius)
+        self.report.kernel_radius = radius
 
     def _read_lights(self):
         from ..gpu_passes import lights as lights_mod

@@ -34,6 +34,15 @@ class PhotonGatherSettings(bpy.types.PropertyGroup):
         name="Kernel Radius",
         description="Gather over (2N+1) x (2N+1) texels; larger is smoother and blurrier",
         default=_DEFAULT.kernel_radius, min=KERNEL_RADIUS_RANGE[0], max=KERNEL_RADIUS_RANGE[1])
+    auto_kernel: BoolProperty(
+        name="Automatic Radius",
+        description=("Choose the kernel radius from the photons per texel: the smallest "
+                     "radius whose gather averages enough photons for the target noise"),
+        default=_DEFAULT.auto_kernel)
+    target_noise: FloatProperty(
+        name="Target Noise",
+        description="Relative per-texel noise the automatic radius aims at",
+        default=_DEFAULT.target_noise, min=0.001, max=0.5, subtype="FACTOR")
     normal_threshold: FloatProperty(
         name="Normal Threshold",
         description="Cosine; neighbours whose normal differs more are not gathered",

@@ -69,13 +69,6 @@ def file_state():
     }
 
 
-def effective_texel_count(radius, shape):
-    """How many texels' worth of independent photons one gathered texel averages:
-    (sum w)^2 / sum w^2 of the kernel (the effective sample size of a weighted mean)."""
-    w = gather_mod.kernel_weights(radius, shape).astype(np.float64)
-    return w.sum() ** 2 / (w ** 2).sum()
-
-
 # --------------------------------------------------------------------------------------
 # Physics: the closed sphere (PHYSICS.md), exact
 
@@ -103,7 +96,7 @@ def test_closed_sphere_level_is_exact_and_uniform():
     # borders, whose neighbourhood is cut by the chart edge.
     deposits = photons * rho / (1 - rho)
     texel_area = area[covered].mean()
-    n_eff = deposits * effective_texel_count(radius, "EPANECHNIKOV") * texel_area / mesh_area
+    n_eff = deposits * gather_mod.effective_texels(radius, "EPANECHNIKOV") * texel_area / mesh_area
     predicted = 1 / math.sqrt(n_eff)
     measured = rgb[covered][:, 0].std() / rgb[covered][:, 0].mean()
     assert measured < 1.5 * predicted, (measured, predicted)
@@ -525,3 +518,22 @@ def test_generated_charts_keep_the_gather_radius_apart():
             shifted[yd, xd] = ids[ys, xs]
             clash = (ids > 0) & (shifted > 0) & (shifted != ids)
             assert not clash.any(), (dx, dy)
+
+
+def test_automatic_radius_follows_the_photon_density():
+    """Fewer photons per texel, a wider kernel; the padding follows it (no kernel reaches
+    another chart), and the chosen radius meets the noise rule of gather.auto_radius."""
+    radii = {}
+    for photons in (5_000, 50_000, 2_000_000):
+        objects = small_scene()
+        configure(photons=photons, resolution=64, auto_kernel=True, target_noise=0.05)
+        report = pipeline.BakeJob(bpy.context, to_settings(bpy.context.scene.photon_gather)).run()
+        radii[photons] = report.kernel_radius
+        assert "(automatic)" in report.summary()
+        ppt = photons / (64 * 64 * pipeline.BakeJob.ATLAS_FILL)
+        n = report.kernel_radius
+        assert ppt * gather_mod.effective_texels(n, "EPANECHNIKOV") >= 1 / 0.05 ** 2 or n == 7
+        if n > 1:
+            assert ppt * gather_mod.effective_texels(n - 1, "EPANECHNIKOV") < 1 / 0.05 ** 2
+        scenes.reset()
+    assert radii[5_000] > radii[50_000] > radii[2_000_000] >= 1, radii

@@ -183,16 +183,12 @@ def test_time_to_error_when_never_or_always_reached():
     assert 1 < t < 2
 
 
-def test_extrapolated_time_to_error_follows_the_power_law():
+def test_extrapolated_time_to_error_continues_at_the_monte_carlo_rate():
     times = [1.0, 4.0, 16.0]
     errors = [0.4 / math.sqrt(t) for t in times]  # ends at 0.1, above the target
     assert metrics.time_to_error(times, errors, 0.05) is None
-    assert metrics.extrapolated_time_to_error(times, errors, 0.05) == pytest.approx(64.0, rel=1e-9)
-    # A curve levelling off (error rising at the end) gives no estimate.
-    assert metrics.extrapolated_time_to_error([1, 2, 4], [0.2, 0.1, 0.12], 0.05, last=2) is None
-
-
-def test_pareto_front_keeps_the_best_error_for_the_time():
-    times = [1.0, 2.0, 3.0, 4.0, 5.0]
-    errors = [0.3, 0.35, 0.2, 0.25, 0.1]
-    assert metrics.pareto_front(times, errors) == [0, 2, 4]
+    # From (16 s, 0.1) at error ~ t^-1/2: 0.05 at 64 s.
+    assert metrics.extrapolated_time_to_error(times, errors, 0.05) == pytest.approx(64.0, rel=1e-12)
+    assert metrics.extrapolated_time_to_error(times, errors, 0.05, exponent=1.0) == \
+        pytest.approx(32.0, rel=1e-12)
+    assert metrics.extrapolated_time_to_error([], [], 0.05) is None

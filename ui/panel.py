@@ -22,7 +22,11 @@ class PHOTON_GATHER_PT_bake(bpy.types.Panel):
         col.prop(props, "uv_source")
         col.prop(props, "uv_map")
         col.separator()
-        col.prop(props, "kernel_radius")
+        col.prop(props, "auto_kernel")
+        if props.auto_kernel:
+            col.prop(props, "target_noise")
+        else:
+            col.prop(props, "kernel_radius")
         col.prop(props, "kernel_shape")
         col.prop(props, "normal_threshold")
         col.prop(props, "gather_method")
