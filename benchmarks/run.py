@@ -80,9 +80,11 @@ FULL_CASES = [
     # 1.2 M compared texels make that subtraction precise), Photon Gather more photons.
     dict(scene="cornell", res=512, ref_spp=64,
          cycles_spp=[4, 16, 64],
-         photons={1: [500_000, 2_000_000, 8_000_000],
-                  2: [500_000, 2_000_000, 8_000_000, 20_000_000],
-                  4: [500_000, 2_000_000, 8_000_000, 20_000_000]}, radii=[1, 2, 4]),
+         # The same world-space kernel as r = 2 at 128^2 is r = 8 here (texels 4x
+         # smaller): that is the radius the photon density calls for.
+         photons={2: [2_000_000, 8_000_000],
+                  4: [2_000_000, 8_000_000, 20_000_000],
+                  8: [500_000, 2_000_000, 8_000_000]}, radii=[2, 4, 8]),
 ]
 QUICK_CASES = [
     dict(scene="sphere", res=64, ref_spp=0, cycles_spp=[4, 16, 64, 256, 1024],
@@ -407,7 +409,8 @@ def write_markdown(path, meta, infos, rows_by_case, ttt_by_case):
              "", "![error vs time](error_vs_time.png)", "",
              f"## Time to reach {TARGET:.0%} error (seconds)", "",
              "| case | Cycles | Photon Gather (best radius) | PG r=1 | PG r=2 | PG r=4 | "
-             "ratio Cycles / PG |", "| --- | ---: | ---: | ---: | ---: | ---: | ---: |"]
+             "PG r=8 | ratio Cycles / PG |",
+             "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"]
     def cell(ttt, label):
         value = ttt.get(label)
         if value is None and ttt.get(label + " (extrapolated)") is not None:
@@ -421,7 +424,8 @@ def write_markdown(path, meta, infos, rows_by_case, ttt_by_case):
         lines.append(f"| {key} | {cell(ttt, 'Cycles')} | "
                      f"{cell(ttt, 'Photon Gather (best radius)')} | "
                      f"{cell(ttt, 'Photon Gather r=1')} | {cell(ttt, 'Photon Gather r=2')} | "
-                     f"{cell(ttt, 'Photon Gather r=4')} | {ratio} |")
+                     f"{cell(ttt, 'Photon Gather r=4')} | {cell(ttt, 'Photon Gather r=8')} | "
+                     f"{ratio} |")
     lines += ["", "Measured: log-log interpolation along the measured curve; best radius: the "
               "radius that gets there first. \"Extrapolated\": an estimate "
               "only, continuing the curve from its slowest point at the Monte Carlo rate "
