@@ -10,7 +10,11 @@ import pathlib
 import sys
 
 
-def _load():
+def load_package():
+    """Load this folder as the ``photon_gather`` package (INTERFACE.md), once: the way
+    scripts, the tests and the benchmark load the add-on without installing it."""
+    if "photon_gather" in sys.modules:
+        return sys.modules["photon_gather"]
     root = pathlib.Path(__file__).resolve().parent
     spec = importlib.util.spec_from_file_location(
         "photon_gather", root / "__init__.py", submodule_search_locations=[str(root)])
@@ -31,7 +35,7 @@ def run(argv):
     if not blend.is_file():
         print(f"photon_gather: error: no such file '{blend}'", file=sys.stderr)
         return 1
-    package = _load()
+    package = load_package()
     package.register()
     try:
         bpy.ops.wm.open_mainfile(filepath=str(blend.resolve()))

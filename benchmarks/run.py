@@ -96,14 +96,10 @@ QUICK_CASES = [
 # Loading the add-on the way a script does (INTERFACE.md)
 
 def load_addon():
-    if "photon_gather" in sys.modules:
-        return sys.modules["photon_gather"]
-    spec = importlib.util.spec_from_file_location(
-        "photon_gather", ROOT / "__init__.py", submodule_search_locations=[str(ROOT)])
-    module = importlib.util.module_from_spec(spec)
-    sys.modules["photon_gather"] = module
-    spec.loader.exec_module(module)
-    return module
+    spec = importlib.util.spec_from_file_location("photon_gather_batch", ROOT / "batch.py")
+    batch = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(batch)  # batch.py imports nothing heavy at module level
+    return batch.load_package()
 
 
 # --------------------------------------------------------------------------------------

@@ -22,9 +22,14 @@ def _generate(meshes, resolution, padding, texels_per_unit):
     import xatlas
 
     atlas = xatlas.Atlas()
-    for k, (positions, triangles) in enumerate(meshes):
-        atlas.add_mesh(np.ascontiguousarray(positions, dtype=np.float32),
-                       np.ascontiguousarray(triangles, dtype=np.uint32))
+    # xatlas reads a mesh's arrays in a background task that add_mesh only starts (it
+    # is joined inside generate), so the arrays handed to it must outlive generate():
+    # temporaries freed early made the process crash at random (a segfault in generate).
+    keep = []
+    for positions, triangles in meshes:
+        keep.append((np.ascontiguousarray(positions, dtype=np.float32),
+                     np.ascontiguousarray(triangles, dtype=np.uint32)))
+        atlas.add_mesh(*keep[-1])
     chart = xatlas.ChartOptions()
     pack_opts = xatlas.PackOptions()
     pack_opts.resolution = int(resolution)
@@ -33,7 +38,18 @@ def _generate(meshes, resolution, padding, texels_per_unit):
     pack_opts.rotate_charts = True  # tighter packing; lightmaps have no orientation
     pack_opts.texels_per_unit = float(texels_per_unit)
     atlas.generate(chart, pack_opts)
+    del keep  # only now may the arrays go
     return atlas
+
+
+def _first_scale(meshes, resolution):
+    """Texels per unit length that would fill about half of a resolution^2 atlas with
+    the meshes' surface (their charts, padding and packing take the rest)."""
+    area = 0.0
+    for positions, triangles in meshes:
+        p = positions[triangles]
+        area += 0.5 * np.linalg.norm(np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]), axis=1).sum()
+    return float(resolution) * np.sqrt(0.5 / area) if area > 0 else 1.0
 
 
 def _corner_uvs(triangles, vmapping, indices, uvs_texels, resolution):
@@ -83,7 +99,56 @@ def _corner_uvs(triangles, vmapping, indices, uvs_texels, resolution):
     return result / float(resolution)
 
 
+XATLAS_ATTEMPTS = 3
+
+
 def pack(meshes, resolution, padding):
+    """All meshes into one xatlas atlas of resolution x resolution texels (see _pack).
+
+    xatlas 0.0.11 crashes the process now and then (a segfault inside generate, seen in
+    about one run in a few hundred with the same input, and not with a fixed scale in a
+    loop): a crash must never take Blender down, so on Linux the packing runs in a
+    forked child process, and a child that dies of a signal is retried. Elsewhere (no
+    fork) it runs here."""
+    import sys
+    if not sys.platform.startswith("linux"):
+        return _pack(meshes, resolution, padding)
+    import multiprocessing
+    context = multiprocessing.get_context("fork")
+    for _ in range(XATLAS_ATTEMPTS):
+        receive, send = context.Pipe(duplex=False)
+        child = context.Process(target=_pack_child, args=(send, meshes, resolution, padding),
+                                daemon=True)
+        child.start()
+        send.close()
+        try:
+            kind, value = receive.recv()
+        except EOFError:  # the child died before answering: xatlas crashed
+            kind, value = "crash", None
+        finally:
+            receive.close()
+            child.join()
+        if kind == "ok":
+            return value
+        if kind == "error":
+            raise BakeError(value)
+    raise BakeError(f"xatlas crashed {XATLAS_ATTEMPTS} times while packing the lightmap UVs; "
+                    "try another resolution, or unwrap the meshes yourself and bake with "
+                    "UV source Existing")
+
+
+def _pack_child(send, meshes, resolution, padding):
+    try:
+        send.send(("ok", _pack(meshes, resolution, padding)))
+    except BakeError as exc:
+        send.send(("error", str(exc)))
+    except Exception as exc:  # noqa: BLE001 - reported to the parent as a BakeError
+        send.send(("error", f"Packing the lightmap UVs failed: {type(exc).__name__}: {exc}"))
+    finally:
+        send.close()
+
+
+def _pack(meshes, resolution, padding):
     """All meshes into one xatlas atlas of resolution x resolution texels.
 
     meshes: list of (positions (V, 3) world-space, triangles (T, 3) int), one per object.
@@ -112,41 +177,35 @@ def pack(meshes, resolution, padding):
     unit = 1.0 / extent if extent > 0 else 1.0
     todo = [((p - centre) * unit, t) for p, t in todo]
 
-    # First let xatlas find the charts and estimate the scale for the resolution. Its
-    # estimate can overshoot (the atlas comes back larger than asked), so then repack
-    # those same charts at a pinned, smaller scale until they fit one atlas.
-    atlas = _generate(todo, resolution, padding, 0.0)
-    # Per mesh: original vertex of each output vertex, and the output triangles.
+    # xatlas is always asked for ONE atlas of free size at a pinned scale (resolution 0,
+    # texels_per_unit > 0), and the scale is fitted here until the atlas fits the image.
+    # Not its "exact resolution" mode (resolution and scale both set): when the charts
+    # spill over, that mode makes several atlases and crashed the process (segfault,
+    # reproduced in a loop); nor the repack of earlier charts (use_input_mesh_uvs, broken
+    # upstream: jpcy/xatlas#142). Chart finding is deterministic: each run makes the same
+    # charts, only scaled.
+    tpu = _first_scale(todo, resolution)
+    for _ in range(MAX_TRIES):
+        atlas = _generate(todo, 0, padding, tpu)
+        size = max(atlas.width, atlas.height)
+        if atlas.atlas_count == 0 or size == 0:
+            # Only zero-area triangles: nothing to pack, every triangle becomes a point.
+            for i, (_, tris) in zip(live, todo):
+                results[i] = np.full((len(tris), 3, 2), 0.5 / resolution, dtype=np.float32)
+            return results
+        if atlas.atlas_count == 1 and size <= resolution:
+            break
+        # Padding does not scale with the charts, so aim a little under the ratio.
+        tpu *= min(SHRINK, 0.98 * resolution / size)
+    else:
+        raise BakeError(
+            f"The lightmap UVs do not fit one {resolution} x {resolution} atlas with "
+            f"{padding} texels padding; raise 'resolution' or lower 'kernel_radius'")
     vmaps, faces = [], []
     for slot in range(len(todo)):
         vmapping, indices, _ = atlas[slot]
         vmaps.append(vmapping.astype(np.int64))
         faces.append(indices.reshape(-1, 3))
-    size = max(atlas.width, atlas.height)
-    if atlas.atlas_count == 0 or size == 0:
-        # Only zero-area triangles: nothing to pack, every triangle becomes a point.
-        for i, (_, tris) in zip(live, todo):
-            results[i] = np.full((len(tris), 3, 2), 0.5 / resolution, dtype=np.float32)
-        return results
-    if atlas.atlas_count != 1 or size > resolution:
-        # Pack again from the original meshes at a pinned, smaller scale. (Not from the
-        # first run's charts with ChartOptions.use_input_mesh_uvs: that path of xatlas is
-        # broken upstream (jpcy/xatlas#142) and crashed the process here, rarely.) Chart
-        # finding is deterministic, so every run makes the same charts, only scaled.
-        tpu = atlas.texels_per_unit * min(1.0, resolution / size) * 0.98
-        for _ in range(MAX_TRIES):
-            atlas = _generate(todo, resolution, padding, tpu)
-            if atlas.atlas_count == 1 and max(atlas.width, atlas.height) <= resolution:
-                break
-            tpu *= SHRINK
-        else:
-            raise BakeError(
-                f"The lightmap UVs do not fit one {resolution} x {resolution} atlas with "
-                f"{padding} texels padding; raise 'resolution' or lower 'kernel_radius'")
-        for k in range(len(todo)):
-            vmapping, indices, _ = atlas[k]
-            vmaps[k] = vmapping.astype(np.int64)
-            faces[k] = indices.reshape(-1, 3)
 
     scale = np.array([atlas.width, atlas.height], dtype=np.float64)
     for slot, (i, (positions, tris)) in enumerate(zip(live, todo)):

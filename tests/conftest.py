@@ -11,14 +11,10 @@ sys.path.insert(0, str(ROOT / "tests"))  # tests/support: scene builders, the Cy
 
 
 def _load_package():
-    if "photon_gather" in sys.modules:
-        return sys.modules["photon_gather"]
-    spec = importlib.util.spec_from_file_location(
-        "photon_gather", ROOT / "__init__.py", submodule_search_locations=[str(ROOT)])
-    module = importlib.util.module_from_spec(spec)
-    sys.modules["photon_gather"] = module
-    spec.loader.exec_module(module)
-    return module
+    spec = importlib.util.spec_from_file_location("photon_gather_batch", ROOT / "batch.py")
+    batch = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(batch)  # batch.py imports nothing heavy at module level
+    return batch.load_package()
 
 
 photon_gather = _load_package()

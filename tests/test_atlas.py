@@ -2,6 +2,7 @@
 
 Charts are checked with a small independent rasteriser (texel centres, inclusive
 barycentric test) written here, not with the engine's own rasteriser."""
+import sys
 import time
 
 import numpy as np
@@ -274,3 +275,30 @@ def test_xatlas_image_rows_are_our_rows():
     # Every texel centre we find inside a chart is painted by xatlas; flipped, most are not.
     assert painted[inside].all()
     assert painted[::-1][inside].mean() < 0.5
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="packing forks on Linux only")
+def test_a_crashing_xatlas_is_retried_and_never_takes_the_process_down(tmp_path, monkeypatch):
+    """xatlas 0.0.11 segfaults now and then: pack() runs it in a forked child, retries a
+    child that died of a signal, and turns repeated crashes into a BakeError."""
+    import os
+    import signal
+    from photon_gather.gpu_passes.errors import BakeError
+    v, f = cube()
+    real = atlas._pack
+    marker = tmp_path / "crashes"
+
+    def crash_first(meshes, resolution, padding):
+        done = len(marker.read_text()) if marker.exists() else 0
+        marker.write_text("x" * (done + 1))
+        if done < 2:
+            os.kill(os.getpid(), signal.SIGSEGV)
+        return real(meshes, resolution, padding)
+
+    monkeypatch.setattr(atlas, "_pack", crash_first)
+    (uv,) = atlas.pack([(v, f)], 64, 2)  # two crashes, the third child succeeds
+    assert marker.read_text() == "xxx"
+    assert uv.shape == (len(f), 3, 2) and np.isfinite(uv).all()
+    monkeypatch.setattr(atlas, "_pack", lambda *a: os.kill(os.getpid(), signal.SIGSEGV))
+    with pytest.raises(BakeError, match="xatlas crashed 3 times"):
+        atlas.pack([(v, f)], 64, 2)

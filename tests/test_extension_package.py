@@ -246,8 +246,10 @@ def test_install_enable_bake_disable_remove(platform_zip, tmp_path, no_gl):
     site = str(work / "extensions")
     for name in ("moderngl", "glcontext", "xatlas"):  # from the zip's wheels, nowhere else
         assert r["modules"][name] and r["modules"][name].startswith(site), r["modules"]
-    assert ("xatlas" in r["imported_by_bake"]
-            and ("moderngl" in r["imported_by_bake"]) is (not no_gl)), r["imported_by_bake"]
+    # xatlas runs in a forked child (gpu_passes/atlas.py), so only the GL modules show up
+    # as imported in this process; the bake's UVs prove xatlas ran from the zip's wheel
+    # (the module paths above), and moderngl is imported exactly when GL is used.
+    assert ("moderngl" in r["imported_by_bake"]) is (not no_gl), r["imported_by_bake"]
     gather_warnings = [line for line in run.stdout.splitlines()
                        if line.startswith("Warning:") and "numpy gather" in line]
     if no_gl:
