@@ -331,7 +331,7 @@ def run_case(case, cache_dir):
         rows.append(row("cycles", spp, None, seconds, pooled(rgbs), mem))
         log(f"  cycles {spp:5d} samples: rel RMSE {rows[-1]['rel_rmse']:.4f}")
 
-    for radius in case["radii"]:
+    for radius in ([] if case.get("skip_photon_gather") else case["radii"]):
         counts = case["photons"]
         for photons in (counts[radius] if isinstance(counts, dict) else counts):
             with PeakMemory() as mem:
@@ -529,6 +529,10 @@ def main(argv=None):
                         help="folder of cached Cycles references")
     parser.add_argument("--report-only", action="store_true",
                         help="rewrite results.md and the plot from --out/results.json")
+    parser.add_argument("--cycles-samples", default=None,
+                        help="comma-separated Cycles sample counts replacing each case's sweep")
+    parser.add_argument("--skip-photon-gather", action="store_true",
+                        help="run only the Cycles points (to extend a Cycles curve)")
     parser.add_argument("--only", action="append", default=None,
                         help="run only the cases named SCENE or SCENE:RES (repeatable)")
     args = parser.parse_args(argv)
@@ -554,6 +558,12 @@ def main(argv=None):
     if args.only:
         cases = [c for c in cases if c["scene"] in args.only or
                  f"{c['scene']}:{c['res']}" in args.only]
+    if args.cycles_samples or args.skip_photon_gather:
+        cases = [dict(c) for c in cases]  # the radii stay: they set the UV padding
+        for case in cases:
+            if args.cycles_samples:
+                case["cycles_spp"] = [int(v) for v in args.cycles_samples.split(",")]
+            case["skip_photon_gather"] = args.skip_photon_gather
     out.mkdir(parents=True, exist_ok=True)
     cache_dir = pathlib.Path(args.cache)
 
