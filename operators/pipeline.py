@@ -77,7 +77,7 @@ class Transaction:
         self._undo.clear()
 
 
-def selected_bake_objects(context, warnings, skipped):
+def selected_bake_objects(context):
     objects = [ob for ob in context.selected_objects if ob.type == "MESH"]
     if not objects:
         raise BakeError("Nothing to bake: select one or more mesh objects")
@@ -168,7 +168,7 @@ class BakeJob:
         s = self.settings
         self.view_layer.update()  # objects linked since the last update join the layer
         objects = self._objects if self._objects is not None else \
-            selected_bake_objects(self.context, self.warnings, self.report.skipped)
+            selected_bake_objects(self.context)
         if not objects:
             raise BakeError("Nothing to bake: select one or more mesh objects")
         depsgraph = self.context.evaluated_depsgraph_get()

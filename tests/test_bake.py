@@ -56,6 +56,11 @@ def lightmap_and_maps(ob):
     return rgb, ids, area
 
 
+def area_total(values, mask, area):
+    """Σ value × texel area over the masked texels: the total flux (/π) they receive."""
+    return (values[mask] * area[mask][:, None]).sum(axis=0)
+
+
 def file_state():
     """Everything a bake may change: materials (full node snapshot), UV layers, images,
     object pointers and custom properties."""
@@ -156,6 +161,24 @@ def _emitter(strength):
     return scenes._object_from_bmesh("Glow", bm, mat)
 
 
+def _principled_emitter(strength):
+    """The same glowing quad, emitting through a Principled BSDF (black base colour)."""
+    ob = _emitter(strength)
+    mat = bpy.data.materials.new("GlowPrincipled")
+    tree = mat.node_tree
+    out = next(n for n in tree.nodes if n.type == "OUTPUT_MATERIAL")
+    bsdf = next((n for n in tree.nodes if n.type == "BSDF_PRINCIPLED"), None) or \
+        tree.nodes.new("ShaderNodeBsdfPrincipled")
+    bsdf.inputs["Base Color"].default_value = (0.0, 0.0, 0.0, 1.0)
+    bsdf.inputs["Specular IOR Level"].default_value = 0.0
+    bsdf.inputs["Emission Color"].default_value = (1.0, 0.8, 0.6, 1.0)
+    bsdf.inputs["Emission Strength"].default_value = strength
+    tree.links.new(bsdf.outputs["BSDF"], out.inputs["Surface"])
+    ob.data.materials.clear()
+    ob.data.materials.append(mat)
+    return ob
+
+
 LIGHT_CASES = {
     "point": lambda: _light("POINT", location=(-0.3, -0.2, 1.4), power=200.0),
     "point_radius": lambda: _light("POINT", location=(-0.3, -0.2, 1.4), power=200.0, radius=0.2),
@@ -171,6 +194,7 @@ LIGHT_CASES = {
     "sun": lambda: _light("SUN", power=3.0, rotation=(math.radians(35), 0, math.radians(20)),
                           angle=math.radians(5)),
     "emission": lambda: _emitter(40.0),
+    "principled_emission": lambda: _principled_emitter(40.0),
 }
 
 
@@ -203,9 +227,7 @@ def test_light_type_matches_cycles(case):
     for dy in (-1, 0, 1):
         for dx in (-1, 0, 1):
             interior &= np.roll(np.roll(ids, dy, 0), dx, 1) == ids
-    w = area[interior]
-    ours_e = (ours[interior] * w[:, None]).sum(axis=0)
-    ref_e = (ref[interior] * w[:, None]).sum(axis=0)
+    ours_e, ref_e = area_total(ours, interior, area), area_total(ref, interior, area)
     # Total energy: both estimates average ~1e5 photons / ~2e5 Cycles paths over the
     # surface, so the Monte Carlo error of the totals is below 1 %; 3 % is the issue's bound.
     lum = lambda a: a @ np.array([0.2126, 0.7152, 0.0722])
@@ -233,9 +255,8 @@ def test_full_lighting_matches_cycles_direct_plus_indirect():
     assert bpy.ops.photon_gather.bake() == {"FINISHED"}
     ours, ids, area = lightmap_and_maps(objects[0])
     full = (ids > 0) & covered
-    w = area[full]
     # Same reasoning as the INDIRECT comparison: < 1 % noise on the totals.
-    np.testing.assert_allclose((ours[full] * w[:, None]).sum(0), (ref[full] * w[:, None]).sum(0),
+    np.testing.assert_allclose(area_total(ours, full, area), area_total(ref, full, area),
                                rtol=0.03)
 
 
@@ -481,11 +502,10 @@ def test_image_texture_albedo_matches_cycles():
     assert bpy.ops.photon_gather.bake() == {"FINISHED"}
     ours, ids, area = lightmap_and_maps(objects[0])
     full = (ids > 0) & covered
-    w = area[full]
     # Measured: ignoring the texture moves the total by 12 %, reading the sRGB texels as
     # linear by 3.4 %; sampled right it agrees within the same 3 % as the other Cycles
     # comparisons (< 1 % noise on the totals).
-    np.testing.assert_allclose((ours[full] * w[:, None]).sum(0), (ref[full] * w[:, None]).sum(0),
+    np.testing.assert_allclose(area_total(ours, full, area), area_total(ref, full, area),
                                rtol=0.03)
 
 
