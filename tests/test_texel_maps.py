@@ -7,33 +7,9 @@ import pytest
 
 from photon_gather.gpu_passes import atlas, gl_context, texel_maps
 from photon_gather.gpu_passes.texel_maps import choose_supersample, rasterize
+from support.meshes import cube, uv_sphere
 
 METHODS = ["GPU", "NUMPY"]
-
-
-def cube():
-    v = np.array([[x, y, z] for x in (0, 1) for y in (0, 1) for z in (0, 1)], float)
-    f = np.array([[0, 1, 3], [0, 3, 2], [4, 6, 7], [4, 7, 5], [0, 4, 5], [0, 5, 1],
-                  [2, 3, 7], [2, 7, 6], [0, 2, 6], [0, 6, 4], [1, 5, 7], [1, 7, 3]])
-    return v, f
-
-
-def uv_sphere(n):
-    th = np.linspace(0, np.pi, n + 1)[1:-1]
-    ph = np.linspace(0, 2 * np.pi, 2 * n + 1)[:-1]
-    ring = np.stack([np.outer(np.sin(th), np.cos(ph)), np.outer(np.sin(th), np.sin(ph)),
-                     np.repeat(np.cos(th)[:, None], 2 * n, axis=1)], axis=-1).reshape(-1, 3)
-    v = np.concatenate([[[0, 0, 1]], ring, [[0, 0, -1]]])
-    m = 2 * n
-    j = np.arange(m)
-    tris = [np.stack([np.zeros(m, int), 1 + j, 1 + (j + 1) % m], 1)]
-    for i in range(n - 2):
-        a = 1 + i * m + j
-        b = 1 + i * m + (j + 1) % m
-        tris += [np.stack([a, a + m, b + m], 1), np.stack([a, b + m, b], 1)]
-    base = 1 + (n - 2) * m
-    tris.append(np.stack([base + j, np.full(m, len(v) - 1), base + (j + 1) % m], 1))
-    return v, np.concatenate(tris)
 
 
 def world_areas(p):
