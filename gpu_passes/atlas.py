@@ -138,6 +138,8 @@ def pack(meshes, resolution, padding):
 
 
 def _pack_child(send, meshes, resolution, padding):
+    import faulthandler
+    faulthandler.disable()  # a crash here is expected now and then: the parent retries
     try:
         send.send(("ok", _pack(meshes, resolution, padding)))
     except BakeError as exc:
