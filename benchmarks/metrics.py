@@ -141,3 +141,33 @@ def extrapolated_time_to_error(times, errors, target=0.05, exponent=0.5):
     if e_last <= target:
         return time_to_error(times, errors, target)
     return float(t_last * (e_last / target) ** (1.0 / exponent))
+
+
+def equal_time_losses(reference_curve, curves, t_min=1.0, points=40):
+    """Where the best of ``curves`` is not below ``reference_curve`` at equal time.
+
+    Each curve is a list of (seconds, error). Both are interpolated log-log at ``points``
+    log-spaced times from ``t_min`` to the reference's last time, wherever the reference
+    and at least one curve were measured; returns [(t, reference_error, best_error)] for
+    the times where best_error >= reference_error (empty: lower at every compared time),
+    and the number of times compared."""
+    def at(curve, t):
+        curve = sorted(curve)
+        ts = [c[0] for c in curve]
+        if not curve or t < ts[0] or t > ts[-1]:
+            return None
+        return float(np.exp(np.interp(np.log(t), np.log(ts), np.log([c[1] for c in curve]))))
+
+    losses, compared = [], 0
+    t_max = max(t for t, _ in reference_curve)
+    if t_max <= t_min:
+        return losses, compared
+    for t in np.geomspace(t_min, t_max, points):
+        ref = at(reference_curve, t)
+        best = [e for e in (at(c, t) for c in curves) if e is not None]
+        if ref is None or not best:
+            continue
+        compared += 1
+        if min(best) >= ref:
+            losses.append((float(t), ref, min(best)))
+    return losses, compared

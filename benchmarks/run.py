@@ -427,6 +427,22 @@ def write_markdown(path, meta, infos, rows_by_case, ttt_by_case):
               "radius that gets there first. \"Extrapolated\": an estimate "
               "only, continuing the curve from its slowest point at the Monte Carlo rate "
               "(error ~ time^-1/2; optimistic where the error levels off)."]
+    import metrics
+    lines += ["", "## Equal time", "",
+              "Where Photon Gather (its best radius at each time) is not below Cycles, at 40 "
+              "log-spaced times from 1 s on where both were measured "
+              "(`metrics.equal_time_losses`):", ""]
+    for key, rows in rows_by_case.items():
+        cycles = [(r["seconds"], r["rel_rmse"]) for r in rows if r["baker"] == "cycles"]
+        radii = sorted({r["radius"] for r in rows if r["baker"] == "photon_gather"})
+        curves = [[(r["seconds"], r["rel_rmse"]) for r in rows
+                   if r["baker"] == "photon_gather" and r["radius"] == k] for k in radii]
+        if not cycles or not curves:
+            continue
+        losses, compared = metrics.equal_time_losses(cycles, curves)
+        text = ", ".join(f"{t:.1f} s ({pg:.3f} vs Cycles {c:.3f})" for t, c, pg in losses)
+        lines.append(f"- {key}: compared at {compared} times; "
+                     + (f"not lower at {text}" if losses else "lower at every one"))
     lines += ["", "## References", "",
               "| case | objects | compared texels | reference | reference noise (rel.) | "
               "bake seconds | check |", "| --- | --- | ---: | --- | ---: | ---: | --- |"]

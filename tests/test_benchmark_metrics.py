@@ -192,3 +192,16 @@ def test_extrapolated_time_to_error_continues_at_the_monte_carlo_rate():
     assert metrics.extrapolated_time_to_error(times, errors, 0.05, exponent=1.0) == \
         pytest.approx(32.0, rel=1e-12)
     assert metrics.extrapolated_time_to_error([], [], 0.05) is None
+
+
+def test_equal_time_losses_finds_exactly_the_crossing():
+    # Reference error 1/sqrt(t); a curve 0.5/sqrt(t) is lower everywhere, and one that is
+    # 2x higher before t = 10 s and 0.5x after is worse exactly on [1, 10).
+    ref = [(t, t ** -0.5) for t in (0.5, 1, 2, 5, 10, 20, 50, 100)]
+    better = [(t, 0.5 * t ** -0.5) for t in (1, 3, 30, 100)]
+    losses, compared = metrics.equal_time_losses(ref, [better], t_min=1.0)
+    assert compared == 40 and losses == []
+    crossing = [(t, (2.0 if t < 10 else 0.5) * t ** -0.5) for t in (1, 2, 5, 9.99, 10, 20, 100)]
+    losses, _ = metrics.equal_time_losses(ref, [crossing], t_min=1.0)
+    assert losses and all(1.0 <= t < 10.0 for t, _, _ in losses)
+    assert max(t for t, _, _ in losses) > 8.0  # found right up to the crossing
