@@ -1,0 +1,40 @@
+"""Photon-tracing throughput for 1 and 2 (or more) worker processes on the demo Cornell box.
+
+    .venv/bin/python benchmarks/throughput.py [PHOTONS] [PROCESSES ...]
+
+Bakes demo/cornell_box.blend (256² atlas) once per process count and prints photons per
+second of the trace stage and every stage's seconds. One run per count on a shared
+machine: compare the counts within one invocation."""
+import importlib.util
+import pathlib
+import sys
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+
+
+def main(argv):
+    photons = int(argv[0]) if argv else 2_000_000
+    counts = [int(v) for v in argv[1:]] or [1, 2]
+    spec = importlib.util.spec_from_file_location("photon_gather_batch", ROOT / "batch.py")
+    batch = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(batch)
+    package = batch.load_package()
+    package.register()
+    import bpy
+    from photon_gather.operators import pipeline
+    from photon_gather.operators.properties import to_settings
+
+    bpy.ops.wm.open_mainfile(filepath=str(ROOT / "demo" / "cornell_box.blend"))
+    objects = [ob for ob in bpy.context.scene.objects if ob.type == "MESH"]
+    for processes in counts:
+        settings = to_settings(bpy.context.scene.photon_gather, photons=photons,
+                               resolution=256, processes=processes)
+        report = pipeline.BakeJob(bpy.context, settings, objects=objects).run()
+        stages = {k: round(v, 2) for k, v in report.stage_seconds.items()}
+        print(f"{processes} process(es): {report.photons / report.stage_seconds['photons']:,.0f} "
+              f"photons/s in the trace stage; stages {stages}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))
