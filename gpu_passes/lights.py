@@ -404,6 +404,26 @@ def _point_like(light, p, n, visible, rng, samples):
     return radiance * (solid * mean)[:, None]
 
 
+def _towards(points, normals, idx, x):
+    """Unit directions, distances, squared distances and receiver cosines from the
+    points (repeated by ``idx``, one row per sample) to the sample positions ``x``."""
+    to = x - points[idx]
+    d2 = np.einsum("ij,ij->i", to, to)
+    dist = np.sqrt(d2)
+    l = to / np.maximum(dist, 1e-300)[:, None]
+    return l, dist, d2, np.einsum("ij,ij->i", l, normals[idx])
+
+
+def _unshadowed(visible, origins, directions, dist, weight):
+    """``weight`` where the shadow ray reaches its sample, 0 elsewhere; rays are cast
+    only for samples of positive weight."""
+    vis = np.zeros(weight.shape[0], dtype=bool)
+    active = weight > 0
+    if active.any():
+        vis[active] = visible(origins[active], directions[active], dist[active])
+    return weight * vis
+
+
 def _area(light, p, n, visible, rng, samples):
     _, _, _, ln, area = _area_geometry(light)
     radiance = np.asarray(light.color_power, dtype=np.float64) / (math.pi * area)
@@ -411,18 +431,10 @@ def _area(light, p, n, visible, rng, samples):
     u = _stratified(m, samples, 2, rng)
     x = _area_points(light, u[:, :, 0].ravel(), u[:, :, 1].ravel())
     idx = np.repeat(np.arange(m), samples)
-    to = x - p[idx]
-    d2 = np.einsum("ij,ij->i", to, to)
-    dist = np.sqrt(d2)
-    l = to / np.maximum(dist, 1e-300)[:, None]
-    cos = np.einsum("ij,ij->i", l, n[idx])
+    l, dist, d2, cos = _towards(p, n, idx, x)
     cos_l = -(l @ ln)
     w = np.where((cos > 0) & (cos_l > 0), cos * cos_l / np.maximum(d2, 1e-300), 0.0)
-    vis = np.zeros(w.shape[0], dtype=bool)
-    active = w > 0
-    if active.any():
-        vis[active] = visible(p[idx][active], l[active], dist[active])
-    mean = (w * vis).reshape(m, samples).mean(axis=1)
+    mean = _unshadowed(visible, p[idx], l, dist, w).reshape(m, samples).mean(axis=1)
     return radiance * (area * mean)[:, None]
 
 
@@ -438,12 +450,8 @@ def _sun(light, p, n, visible, rng, samples):
         d = np.broadcast_to(axis, (m, 3)).copy()
         idx = np.arange(m)
     cos = np.einsum("ij,ij->i", d, n[idx])
-    vis = np.zeros(cos.shape[0], dtype=bool)
-    active = cos > 0
-    if active.any():
-        vis[active] = visible(p[idx][active], d[active], np.full(int(active.sum()), np.inf))
-    mean = (np.maximum(cos, 0) * vis).reshape(m, -1).mean(axis=1)
-    return strength * mean[:, None]
+    lit = _unshadowed(visible, p[idx], d, np.full(cos.shape[0], np.inf), np.maximum(cos, 0))
+    return strength * lit.reshape(m, -1).mean(axis=1)[:, None]
 
 
 def direct_irradiance(light, points, normals, visible, rng, samples=16):
@@ -479,17 +487,9 @@ def emitter_direct_irradiance(emitter, points, normals, visible, rng, samples=16
         t = np.minimum(np.searchsorted(cdf, u[:, 0] * cdf[-1], side="right"), len(pdf) - 1)
         x = _triangle_points(tri[t], u[:, 1], u[:, 2])
         idx = np.repeat(np.arange(m), samples)
-        to = x - p[idx]
-        d2 = np.einsum("ij,ij->i", to, to)
-        dist = np.sqrt(d2)
-        l = to / np.maximum(dist, 1e-300)[:, None]
-        cos = np.einsum("ij,ij->i", l, n[idx])
+        l, dist, d2, cos = _towards(p, n, idx, x)
         cos_l = np.abs(np.einsum("ij,ij->i", l, tn[t]))
         w = np.where(cos > 0, cos * cos_l / np.maximum(d2, 1e-300), 0.0) * (area[t] / pdf[t])
-        vis = np.zeros(w.shape[0], dtype=bool)
-        active = w > 0
-        if active.any():
-            vis[active] = visible(p[idx][active], l[active], dist[active])
-        contrib = rad[t] * (w * vis)[:, None]
+        contrib = rad[t] * _unshadowed(visible, p[idx], l, dist, w)[:, None]
         out[block] = contrib.reshape(m, samples, 3).mean(axis=1)
     return out
