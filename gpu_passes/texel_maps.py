@@ -219,6 +219,9 @@ def _rasterize_gl(ctx, prep, width, height, s):
 
     sw, sh = width * s, height * s
     tile = max(s, (TILE_SAMPLES // s) * s)  # whole texels per tile
+    # Targets no larger than the image: a 2048^2 float target costs llvmpipe ~10 ms to
+    # allocate and clear per texture, for a 128^2 lightmap (512^2 samples) it is 16x waste.
+    tile_w, tile_h = min(tile, sw), min(tile, sh)
     acc_d = np.zeros((height, width))
     acc_n = np.zeros((height, width, 3))
     acc_p = np.zeros((height, width, 3))
@@ -245,9 +248,9 @@ def _rasterize_gl(ctx, prep, width, height, s):
         resources.append(vao_acc)
         vao_id = ctx.vertex_array(prog_id, [(vbo, "2f 12x 12x 4x 1f", "in_pt", "in_id")])
         resources.append(vao_id)
-        tex_a = ctx.texture((tile, tile), 4, dtype="f4")
-        tex_b = ctx.texture((tile, tile), 4, dtype="f4")
-        tex_i = ctx.texture((tile, tile), 1, dtype="f4")
+        tex_a = ctx.texture((tile_w, tile_h), 4, dtype="f4")
+        tex_b = ctx.texture((tile_w, tile_h), 4, dtype="f4")
+        tex_i = ctx.texture((tile_w, tile_h), 1, dtype="f4")
         resources += [tex_a, tex_b, tex_i]
         fbo_acc = ctx.framebuffer(color_attachments=[tex_a, tex_b])
         fbo_id = ctx.framebuffer(color_attachments=[tex_i])
@@ -256,15 +259,15 @@ def _rasterize_gl(ctx, prep, width, height, s):
         ctx.disable(moderngl.DEPTH_TEST | moderngl.CULL_FACE)
         ctx.enable(moderngl.BLEND)
         ctx.blend_func = moderngl.ONE, moderngl.ONE
-        for ty in range(0, sh, tile):
-            for tx in range(0, sw, tile):
-                th_, tw_ = min(tile, sh - ty), min(tile, sw - tx)
+        for ty in range(0, sh, tile_h):
+            for tx in range(0, sw, tile_w):
+                th_, tw_ = min(tile_h, sh - ty), min(tile_w, sw - tx)
                 for prog in (prog_acc, prog_id):
-                    prog["u_tile"].value = (float(tx), float(ty), float(tile), float(tile))
+                    prog["u_tile"].value = (float(tx), float(ty), float(tile_w), float(tile_h))
                 # Pass 1: additive sums of density, density*normal, density*position, 1.
                 ctx.blend_equation = moderngl.FUNC_ADD
                 fbo_acc.use()
-                ctx.viewport = (0, 0, tile, tile)
+                ctx.viewport = (0, 0, tile_w, tile_h)
                 fbo_acc.clear(0.0, 0.0, 0.0, 0.0)
                 vao_acc.render(moderngl.TRIANGLES)
                 a = np.frombuffer(fbo_acc.read(viewport=(0, 0, tw_, th_), components=4,
@@ -274,7 +277,7 @@ def _rasterize_gl(ctx, prep, width, height, s):
                 # Pass 2: the largest id covering each sample.
                 ctx.blend_equation = moderngl.MAX
                 fbo_id.use()
-                ctx.viewport = (0, 0, tile, tile)
+                ctx.viewport = (0, 0, tile_w, tile_h)
                 fbo_id.clear(0.0)
                 vao_id.render(moderngl.TRIANGLES)
                 i = np.frombuffer(fbo_id.read(viewport=(0, 0, tw_, th_), components=1,
