@@ -3,7 +3,8 @@
     .venv/bin/python benchmarks/throughput.py [PHOTONS] [PROCESSES ...]
 
 Bakes demo/cornell_box.blend (256² atlas) once per process count and prints photons per
-second of the trace stage and every stage's seconds. One run per count on a shared
+second of the trace stage, the share of the tracing processes' time spent in the
+BVHTree.ray_cast loop, and every stage's seconds. One run per count on a shared
 machine: compare the counts within one invocation."""
 import importlib.util
 import pathlib
@@ -29,10 +30,15 @@ def main(argv):
     for processes in counts:
         settings = to_settings(bpy.context.scene.photon_gather, photons=photons,
                                resolution=256, processes=processes)
-        report = pipeline.BakeJob(bpy.context, settings, objects=objects).run()
+        job = pipeline.BakeJob(bpy.context, settings, objects=objects)
+        report = job.run()
+        trace = job.trace_result
         stages = {k: round(v, 2) for k, v in report.stage_seconds.items()}
+        share = trace.cast_seconds / max(trace.chunk_seconds, 1e-9)
         print(f"{processes} process(es): {report.photons / report.stage_seconds['photons']:,.0f} "
-              f"photons/s in the trace stage; stages {stages}")
+              f"photons/s in the trace stage; {trace.rays_cast / max(trace.cast_seconds, 1e-9):,.0f} "
+              f"rays/s per process inside the ray_cast loop, which is {share:.0%} of the "
+              f"workers' chunk time; stages {stages}")
     return 0
 
 

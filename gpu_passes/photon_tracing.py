@@ -57,6 +57,16 @@ class TraceResult:
     skipped: list          # names of sources with zero flux
     seconds: float
     processes: int = 1     # worker processes that traced
+    # The photons split into two independent halves (even / odd index within each chunk):
+    # flux_a[i] is the part of flux[i] that half A deposited (float32: it only serves the
+    # noise estimate, where a relative 1e-7 is far below the noise), photons_a how many
+    # of the photons_emitted were in half A. flux - flux_a is half B.
+    flux_a: list = None
+    photons_a: int = 0
+    # Seconds the chunks took in the processes that traced them (summed over processes),
+    # and the part of it spent in the BVHTree.ray_cast loop: where the time goes.
+    chunk_seconds: float = 0.0
+    cast_seconds: float = 0.0
 
 
 def _accumulate(texel_index, flux, width, height, out):
@@ -198,20 +208,26 @@ def _blocked_by_spheres(origins, directions, dist, spheres):
 
 def _trace_chunk(scene, origins, directions, flux, max_bounces, store_first_hit, rng, deposits,
                  eps, stats, spheres=()):
-    """Trace one chunk; appends (image, texel indices, flux) to ``deposits`` (summed by
-    the caller in chunk order, so the result does not depend on the process count)."""
+    """Trace one chunk; appends (image, texel indices, flux, in half A) to ``deposits``
+    (summed by the caller in chunk order, so the result does not depend on the process
+    count). Half A is the photons of even index in the chunk; the flag rides along with
+    each photon through its bounces."""
+    half_a = (np.arange(origins.shape[0]) % 2) == 0
     positions = np.asarray(scene.tri_positions, dtype=np.float64)
     normals = np.asarray(scene.tri_normals, dtype=np.float64)
     tri_image = np.asarray(scene.tri_image)
     lm_uv = np.asarray(scene.tri_lightmap_uv, dtype=np.float64)
     bounces = 0
     while origins.shape[0]:
+        cast_start = time.perf_counter()
         tri, dist = _cast_all(scene.bvh, origins, directions)
+        stats["cast_seconds"] = stats.get("cast_seconds", 0.0) + time.perf_counter() - cast_start
         stats["rays"] += origins.shape[0]
         hit = tri >= 0
         if bounces >= 1 and spheres:
             hit &= ~_blocked_by_spheres(origins, directions, np.where(hit, dist, np.inf), spheres)
-        origins, directions, flux, tri, dist = (origins[hit], directions[hit], flux[hit], tri[hit], dist[hit])
+        origins, directions, flux, tri, dist, half_a = (
+            origins[hit], directions[hit], flux[hit], tri[hit], dist[hit], half_a[hit])
         if not tri.size:
             break
         p = origins + directions * dist[:, None]
@@ -227,7 +243,8 @@ def _trace_chunk(scene, origins, directions, flux, max_bounces, store_first_hit,
                 for ii in np.unique(img):
                     sel = img == ii
                     w, h = scene.image_sizes[int(ii)]
-                    deposits.append((int(ii), _texel_index(uv[sel], w, h), flux[dep][sel]))
+                    deposits.append((int(ii), _texel_index(uv[sel], w, h), flux[dep][sel],
+                                     half_a[dep][sel]))
                 stats["deposits"] += int(dep.sum())
         if bounces >= max_bounces:
             break
@@ -239,6 +256,7 @@ def _trace_chunk(scene, origins, directions, flux, max_bounces, store_first_hit,
         # Two-sided diffuse: reflect into the hemisphere the photon came from.
         side = np.where(cos_in[live] < 0, 1.0, -1.0)[:, None] * n[live]
         flux = flux[live] * (albedo[live] / survive_p[live, None])
+        half_a = half_a[live]
         directions = _lights.cosine_hemisphere(side, rng)
         origins = p[live] + side * eps
         bounces += 1
@@ -252,16 +270,25 @@ FLUSH_DEPOSITS = 1 << 22
 _WORKER = {}  # the trace job, set before the worker processes fork (they inherit it)
 
 
+def _half_a_count(total):
+    """Photons of half A (even index within each chunk of CHUNK) among ``total``."""
+    full, rest = divmod(int(total), CHUNK)
+    return full * (CHUNK // 2) + (rest + 1) // 2
+
+
 def _run_chunk(k):
     """Trace chunk k of the job in _WORKER; returns (deposits, stats). Runs in the calling
     process or in a forked worker: either way the chunk's generator depends on k alone."""
+    chunk_start = time.perf_counter()
     job = _WORKER
-    rng = np.random.default_rng(np.random.SeedSequence(int(job["seed"]), spawn_key=(k,)))
+    key = (k,) if not job.get("round_index") else (k, job["round_index"])
+    rng = np.random.default_rng(np.random.SeedSequence(int(job["seed"]), spawn_key=key))
     lo, hi = k * CHUNK, min(job["total"], (k + 1) * CHUNK)
     o, d, f = _emit_chunk(job["sources"], job["counts"], job["starts"], lo, hi, rng)
-    deposits, stats = [], {"rays": 0, "deposits": 0}
+    deposits, stats = [], {"rays": 0, "deposits": 0, "cast_seconds": 0.0}
     _trace_chunk(job["scene"], o, d, f, job["max_bounces"], job["store_first_hit"], rng,
                  deposits, job["eps"], stats, job["spheres"])
+    stats["chunk_seconds"] = time.perf_counter() - chunk_start
     return deposits, stats
 
 
@@ -278,13 +305,15 @@ def available_processes(requested=0):
 
 
 def trace(scene, lights, emitters, photons, max_bounces, seed, store_first_hit,
-          progress=None, should_cancel=None, processes=1):
+          progress=None, should_cancel=None, processes=1, round_index=0):
     """Trace `photons` photons (shared between sources by luminance) and return the
     per-texel flux of every lightmap image. Photons are processed in chunks of 2^16 with
     generators keyed by chunk index (SeedSequence(seed, spawn_key=(chunk,)), the same
     stream as SeedSequence(seed).spawn(n)[chunk]), and deposits are summed in chunk
     order, so a seed gives the same lightmap, bit for bit, for any number of
-    ``processes`` (forked workers; 1 = trace here)."""
+    ``processes`` (forked workers; 1 = trace here). ``round_index`` > 0 draws an
+    independent stream (spawn_key=(chunk, round)) for a further round of a progressive
+    bake; round 0 is the stream above."""
     start_time = time.perf_counter()
     sources = _sources(scene, lights, emitters or ())
     fluxes = [s[1] for s in sources]
@@ -293,28 +322,35 @@ def trace(scene, lights, emitters, photons, max_bounces, seed, store_first_hit,
     starts = np.concatenate([[0], np.cumsum(counts)])[:-1].astype(np.int64).tolist()
     total = int(sum(counts))
     maps = [np.zeros((int(h), int(w), 3), dtype=np.float64) for (w, h) in scene.image_sizes]
+    maps_a = [np.zeros((int(h), int(w), 3), dtype=np.float32) for (w, h) in scene.image_sizes]
     n_chunks = (total + CHUNK - 1) // CHUNK
     _WORKER.clear()
     _WORKER.update(scene=scene, sources=sources, counts=counts, starts=starts, total=total,
                    seed=seed, max_bounces=int(max_bounces), store_first_hit=store_first_hit,
-                   eps=EPS_RELATIVE * float(scene.scene_radius), spheres=light_spheres(lights))
-    stats = {"rays": 0, "deposits": 0}
-    pending = {i: ([], []) for i in range(len(maps))}
+                   eps=EPS_RELATIVE * float(scene.scene_radius), spheres=light_spheres(lights),
+                   round_index=int(round_index))
+    stats = {"rays": 0, "deposits": 0, "cast_seconds": 0.0, "chunk_seconds": 0.0}
+    pending = {i: ([], [], []) for i in range(len(maps))}
     buffered = [0]
 
     def flush():
-        for i, (idx, fl) in pending.items():
+        for i, (idx, fl, in_a) in pending.items():
             if idx:
                 w, h = scene.image_sizes[i]
-                _accumulate(np.concatenate(idx), np.concatenate(fl), w, h, maps[i])
-                idx.clear()
-                fl.clear()
+                idx_all, fl_all, a_all = np.concatenate(idx), np.concatenate(fl), np.concatenate(in_a)
+                _accumulate(idx_all, fl_all, w, h, maps[i])
+                part = np.zeros((int(h), int(w), 3))
+                _accumulate(idx_all[a_all], fl_all[a_all], w, h, part)
+                maps_a[i] += part.astype(np.float32)
+                for buf in (idx, fl, in_a):
+                    buf.clear()
         buffered[0] = 0
 
     def absorb(k, deposits, chunk_stats):
-        for i, idx, fl in deposits:
+        for i, idx, fl, in_a in deposits:
             pending[i][0].append(idx)
             pending[i][1].append(fl)
+            pending[i][2].append(in_a)
             buffered[0] += len(idx)
         for key in stats:
             stats[key] += chunk_stats[key]
@@ -348,7 +384,9 @@ def trace(scene, lights, emitters, photons, max_bounces, seed, store_first_hit,
     return TraceResult(flux=maps, photons_emitted=total, rays_cast=stats["rays"],
                        deposits=stats["deposits"], emitted_flux=np.asarray(emitted, dtype=np.float64),
                        skipped=skipped, seconds=time.perf_counter() - start_time,
-                       processes=max(1, workers))
+                       processes=max(1, workers), flux_a=maps_a,
+                       photons_a=_half_a_count(total), chunk_seconds=stats["chunk_seconds"],
+                       cast_seconds=stats["cast_seconds"])
 
 
 def make_visibility(scene):

@@ -14,18 +14,24 @@ UV_SOURCES = ("GENERATE", "EXISTING")
 LIGHTING_MODES = ("INDIRECT", "FULL")
 KERNEL_SHAPES = ("EPANECHNIKOV", "GAUSSIAN", "BOX")
 GATHER_METHODS = ("LOOP", "BLEND", "NUMPY")
+BAKE_UNTIL = ("PHOTONS", "NOISE", "TIME")
+TIME_BUDGET_RANGE = (0.1, 86400.0)
 
 
 @dataclass(frozen=True)
 class BakeSettings:
-    photons: int = 500_000
+    photons: int = 500_000  # the count; with bake_until NOISE / TIME the most to emit
+    # PHOTONS: emit `photons`; NOISE: trace in rounds until the estimated noise is at most
+    # `target_noise`; TIME: trace in rounds for about `time_budget` seconds of bake.
+    bake_until: str = "PHOTONS"
+    time_budget: float = 10.0  # seconds, the whole bake (bake_until TIME)
     resolution: int = 256
     atlas: str = "SCENE"
     uv_source: str = "GENERATE"
     uv_map: str = "PhotonLightmap"
     kernel_radius: int = 2
     auto_kernel: bool = False  # choose kernel_radius from the photons per texel
-    target_noise: float = 0.03  # relative per-texel noise the automatic radius aims at
+    target_noise: float = 0.03  # relative noise aimed at: automatic radius, bake_until NOISE
     normal_threshold: float = 0.9
     max_bounces: int = 8
     seed: int = 0
@@ -59,13 +65,16 @@ class BakeSettings:
         if not (0.001 <= self.target_noise <= 0.5):
             raise BakeError(f"Setting 'target_noise' is {self.target_noise}; it must be "
                             "between 0.001 and 0.5")
+        if not (TIME_BUDGET_RANGE[0] <= self.time_budget <= TIME_BUDGET_RANGE[1]):
+            raise BakeError(f"Setting 'time_budget' is {self.time_budget} s; it must be "
+                            f"between {TIME_BUDGET_RANGE[0]} and {TIME_BUDGET_RANGE[1]:.0f} s")
         if not (-1.0 <= self.normal_threshold <= 1.0):
             raise BakeError(
                 f"Setting 'normal_threshold' is {self.normal_threshold}; it is a cosine "
                 "and must be between -1 and 1")
         for name, allowed in (("atlas", ATLAS_MODES), ("uv_source", UV_SOURCES),
                               ("lighting", LIGHTING_MODES), ("kernel_shape", KERNEL_SHAPES),
-                              ("gather_method", GATHER_METHODS)):
+                              ("gather_method", GATHER_METHODS), ("bake_until", BAKE_UNTIL)):
             value = getattr(self, name)
             if value not in allowed:
                 raise BakeError(f"Setting '{name}' is '{value}'; choose one of {', '.join(allowed)}")

@@ -32,8 +32,9 @@ class PHOTON_GATHER_OT_bake(bpy.types.Operator):
 
     preview: bpy.props.BoolProperty(
         name="Preview",
-        description=("Quick look: a tenth of the photons at half the resolution, with a "
-                     "wider kernel; bake again without it for the final lightmap"),
+        description=("Quick look: a tenth of the photons (or of the time budget) at half "
+                     "the resolution, with a wider kernel; bake again without it for the "
+                     "final lightmap"),
         default=False)
 
     poll = classmethod(_bake_poll)
@@ -45,6 +46,12 @@ class PHOTON_GATHER_OT_bake(bpy.types.Operator):
             overrides = {"photons": max(1000, props.photons // 10),
                          "resolution": max(16, props.resolution // 2),
                          "kernel_radius": min(props.kernel_radius + 1, 32)}
+            # A tenth of the effort in the progressive modes too: a tenth of the time, or
+            # the noise of a tenth of the photons (noise ~ photons^-1/2).
+            if props.bake_until == "TIME":
+                overrides["time_budget"] = max(0.1, props.time_budget / 10)
+            elif props.bake_until == "NOISE":
+                overrides["target_noise"] = min(0.5, props.target_noise * 10 ** 0.5)
         settings = to_settings(props, **overrides)
         return pipeline.BakeJob(context, settings, **kwargs)
 

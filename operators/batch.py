@@ -36,7 +36,15 @@ def _parser():
     bake.add_argument("--kernel-radius", dest="kernel_radius", type=int)
     bake.add_argument("--auto-kernel", dest="auto_kernel", action="store_true", default=None,
                       help="choose the kernel radius from the photons per texel")
-    bake.add_argument("--target-noise", dest="target_noise", type=float)
+    bake.add_argument("--target-noise", dest="target_noise", type=float,
+                      help="relative noise to aim at (0.05 = 5 %%): where --bake-until NOISE "
+                           "stops, and what --auto-kernel aims at")
+    bake.add_argument("--bake-until", dest="bake_until", choices=("PHOTONS", "NOISE", "TIME"),
+                      help="PHOTONS: emit --photons; NOISE: trace in rounds until the "
+                           "estimated noise is at most --target-noise; TIME: trace in rounds "
+                           "for about --time-budget seconds (--photons is then the most)")
+    bake.add_argument("--time-budget", dest="time_budget", type=float,
+                      help="seconds the whole bake may take (--bake-until TIME)")
     bake.add_argument("--normal-threshold", dest="normal_threshold", type=float)
     bake.add_argument("--max-bounces", dest="max_bounces", type=int)
     bake.add_argument("--seed", type=int)

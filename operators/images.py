@@ -19,6 +19,8 @@ import numpy as np
 from ..gpu_passes.errors import BakeError
 
 COLORSPACE = "Non-Color"
+# Custom property on each lightmap image: the bake's estimated relative noise (0.05 = 5 %).
+NOISE_PROPERTY = "photon_gather_noise"
 
 
 def _check_rgba(rgba):

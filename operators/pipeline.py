@@ -27,6 +27,8 @@ class AtlasGroup:
     flux: object = None
     irradiance: object = None
     rgba: object = None
+    flux_a: object = None  # half A of the photons' flux (the noise estimate)
+    direct: object = None  # FULL lighting: direct irradiance per covered texel
 
 
 @dataclass
@@ -41,13 +43,27 @@ class BakeReport:
     paths: list = field(default_factory=list)
     gather_method: str = ""
     kernel_radius: int = -1  # the radius chosen by auto_kernel, -1 when set by hand
+    # Estimated relative noise of the lightmaps (noise.estimate; None where it cannot be
+    # measured), and the photons the same kernel needs for target_noise.
+    noise: float = None
+    target_noise: float = 0.0
+    photons_for_target: int = 0
+    rounds: int = 0  # photon-tracing rounds (1 unless bake_until is NOISE or TIME)
 
     def summary(self):
         text = (f"Baked {self.objects} object{'s' * (self.objects != 1)} into "
                 f"{self.images} lightmap{'s' * (self.images != 1)}, "
                 f"{self.photons / 1e6:.2f} M photons, {self.seconds:.1f} s")
+        if self.rounds > 1:
+            text += f" ({self.rounds} rounds)"
         if self.kernel_radius >= 0:
             text += f", kernel radius {self.kernel_radius} (automatic)"
+        if self.noise is not None:
+            text += f", noise ~{self.noise:.1%} (estimated"
+            if self.noise > self.target_noise > 0:
+                text += (f"; {self.target_noise:.1%} needs ~"
+                         f"{self.photons_for_target / 1e6:.2f} M photons")
+            text += ")"
         if self.skipped:
             text += "; skipped: " + "; ".join(self.skipped)
         return text
@@ -110,7 +126,7 @@ class BakeJob:
     def steps(self):
         """Run the bake stage by stage; yields (fraction, message). On any exception,
         everything already changed is rolled back before the exception propagates."""
-        t0 = time.perf_counter()
+        t0 = self._t0 = time.perf_counter()
         try:
             yield 0.0, "Reading the scene"
             self._read_scene()
@@ -122,10 +138,7 @@ class BakeJob:
             self._texel_maps()
             self._check_cancel()
             yield 0.3, "Tracing photons"
-            yield from self._trace()
-            self._check_cancel()
-            yield 0.8, "Gathering on the GPU"
-            self._gather()
+            yield from self._trace_and_gather()
             self._check_cancel()
             yield 0.95, "Writing lightmaps and materials"
             self._commit()
@@ -369,23 +382,84 @@ class BakeJob:
             image_sizes=[(res, res)] * len(self.groups),
             scene_center=self.scene_center, scene_radius=self.scene_radius)
 
-    def _trace(self):
+    def _trace_and_gather(self):
+        """Trace and gather: once (bake_until PHOTONS), or in rounds until the noise
+        estimate meets target_noise (NOISE) or the time budget is spent (TIME). Rounds
+        draw independent photon streams and are combined photon-weighted, so N photons in
+        rounds estimate the same lightmap as N photons at once."""
+        from ..gpu_passes import progressive
+
+        s = self.settings
+        start = time.perf_counter()
+        self.tscene = self.trace_scene()
+        self._timed("photons", start)
+        cap = int(s.photons)
+        planned = progressive.first_round(s.bake_until, cap)
+        done = 0
+        while True:
+            total = done + planned
+            yield from self._trace_round(planned, self.report.rounds, done, total)
+            done = total
+            self._check_cancel()
+            yield 0.3 + 0.5 * done / max(total, 1), "Gathering on the GPU"
+            gather_start = time.perf_counter()
+            self._gather()
+            gather_seconds = time.perf_counter() - gather_start
+            self._check_cancel()
+            planned = self._next_round(done, cap, gather_seconds)
+            if planned <= 0:
+                break
+        for group in self.groups:
+            self._warn_black_objects(group)
+
+    def _next_round(self, done, cap, gather_seconds):
+        """Photons for the next round (0 = stop), from the noise and timing so far
+        (``gpu_passes.progressive``)."""
+        from ..gpu_passes import progressive
+
+        s, r = self.settings, self.report
+        if s.bake_until == "PHOTONS":
+            return 0
+        if s.bake_until == "NOISE":
+            photons, why = progressive.next_noise_round(done, cap, r.noise, s.target_noise,
+                                                        r.rounds)
+            if why in ("cap", "rounds"):
+                self.warnings.add(
+                    f"Target noise {s.target_noise:.1%} not reached: {r.noise:.1%} (estimated) "
+                    f"after {done:,} photons"
+                    + (", the most 'photons' allows" if why == "cap" else
+                       f" in {r.rounds} rounds")
+                    + f"; ~{r.photons_for_target:,} photons would reach it")
+            return photons
+        elapsed = time.perf_counter() - self._t0
+        stages = r.stage_seconds
+        reserve = gather_seconds + stages.get("read scene", 0.0) + 0.02 * len(self.groups)
+        if r.rounds == 1 and elapsed + reserve > s.time_budget:
+            self.warnings.add(
+                f"Time budget {s.time_budget:g} s is shorter than the smallest progressive "
+                f"bake ({elapsed:.1f} s for {done:,} photons)")
+        if r.noise is None:
+            return 0  # nothing to measure (a black lightmap): more photons will not help
+        return progressive.next_time_round(done, cap, s.time_budget, elapsed,
+                                           self._trace_seconds, reserve, r.rounds)
+
+    def _trace_round(self, photons, round_index, done, total):
         from ..gpu_passes import photon_tracing
 
         start = time.perf_counter()
         s = self.settings
-        self.tscene = self.trace_scene()
         progress = [0.0]
         outcome = {}
 
         def run():
             try:
                 outcome["result"] = photon_tracing.trace(
-                    self.tscene, self.lights, self.emitters, s.photons, s.max_bounces,
+                    self.tscene, self.lights, self.emitters, photons, s.max_bounces,
                     s.seed, store_first_hit=False,
                     progress=lambda f: progress.__setitem__(0, f),
                     should_cancel=self._should_cancel,
-                    processes=photon_tracing.available_processes(s.processes))
+                    processes=photon_tracing.available_processes(s.processes),
+                    round_index=round_index)
             except BaseException as exc:  # noqa: BLE001 - re-raised in the main thread
                 outcome["error"] = exc
 
@@ -397,21 +471,36 @@ class BakeJob:
             worker.start()
             while worker.is_alive():
                 worker.join(0.05)
-                yield 0.3 + 0.5 * progress[0], f"Tracing photons ({progress[0]:.0%})"
+                f = (done + photons * progress[0]) / max(total, 1)
+                label = f", round {round_index + 1}" if round_index else ""
+                yield 0.3 + 0.5 * f, f"Tracing photons{label} ({f:.0%})"
         else:
             run()
         if "error" in outcome:
             raise outcome["error"]
         result = outcome["result"]
-        for group, flux in zip(self.groups, result.flux):
-            group.flux = flux
-        self.report.photons = result.photons_emitted
+        n = result.photons_emitted
+        before = self.report.photons
+        after = before + n
+        for group, flux, flux_a in zip(self.groups, result.flux, result.flux_a):
+            if before == 0:
+                group.flux, group.flux_a = flux, flux_a
+            else:
+                # Photon-weighted: each round's flux is normalised to its own count.
+                group.flux = (group.flux * before + flux * n) / after
+                group.flux_a = ((group.flux_a.astype(np.float64) * before + flux_a * n)
+                                / after).astype(np.float32)
+        self.report.photons = after
+        self._photons_a = getattr(self, "_photons_a", 0) + result.photons_a
+        self._trace_seconds = getattr(self, "_trace_seconds", 0.0) + result.seconds
+        self.report.rounds += 1
         self.trace_result = result
         self._timed("photons", start)
-        if s.lighting == "INDIRECT":
-            self.report.skipped.append("direct term (Indirect lighting: the renderer adds it)")
-        # Every material is baked as diffuse, so no photon directions are kept per texel.
-        self.report.skipped.append("photon directions (all materials are baked as diffuse)")
+        if self.report.rounds == 1:
+            if s.lighting == "INDIRECT":
+                self.report.skipped.append("direct term (Indirect lighting: the renderer adds it)")
+            # Every material is baked as diffuse, so no photon directions are kept per texel.
+            self.report.skipped.append("photon directions (all materials are baked as diffuse)")
 
     def _gather(self):
         from ..gpu_passes import gather, lightmap
@@ -433,7 +522,10 @@ class BakeJob:
                 self.warnings.add(result.warning or gl_warning)
             self.report.gather_method = result.method_used
             irradiance = result.irradiance.astype(np.float64)
-            if s.lighting == "FULL":
+            if s.lighting == "FULL" and getattr(group, "direct", None) is not None:
+                # A later round of a progressive bake: the direct term does not change.
+                irradiance[maps.surface_id > 0] += group.direct
+            elif s.lighting == "FULL":
                 from ..gpu_passes import photon_tracing
                 covered = maps.surface_id > 0
                 direct = photon_tracing.direct_lighting(
@@ -452,10 +544,23 @@ class BakeJob:
                     cap = total / np.maximum(maps.area[covered], 1e-300)
                     direct = np.minimum(direct, cap[:, None])
                 irradiance[covered] += direct
+                group.direct = direct
             group.irradiance = irradiance
             group.rgba = lightmap.finish(irradiance, maps.surface_id, s.chart_padding)
-            self._warn_black_objects(group)
+        self._estimate_noise()
         self._timed("gather", start)
+
+    def _estimate_noise(self):
+        from ..gpu_passes import noise
+
+        s, r = self.settings, self.report
+        estimate = noise.estimate(
+            [(g.flux, g.flux_a, g.maps, g.irradiance) for g in self.groups],
+            self._photons_a / max(r.photons, 1), s.kernel_radius, s.normal_threshold,
+            s.kernel_shape, seed=s.seed)
+        r.noise = None if estimate is None else estimate.relative
+        r.target_noise = s.target_noise
+        r.photons_for_target = noise.photons_for_noise(r.photons, r.noise, s.target_noise)
 
     def _warn_black_objects(self, group):
         """A black lightmap is worse than no bake when it passes silently (stability
@@ -536,6 +641,13 @@ class BakeJob:
         image = images.make_lightmap_image(group.image_name, group.rgba, existing=existing)
         if existing is None:
             tx.record(lambda image=image: bpy.data.images.remove(image))
+        else:
+            old = existing.get(images.NOISE_PROPERTY)
+            tx.record(lambda image=image, old=old: _restore_prop(image, images.NOISE_PROPERTY, old))
+        if self.report.noise is not None:
+            image[images.NOISE_PROPERTY] = float(self.report.noise)
+        elif images.NOISE_PROPERTY in image:
+            del image[images.NOISE_PROPERTY]
         path = images.save_lightmap(image, self.settings.output_dir)
         if path:
             self.report.paths.append(path)

@@ -6,7 +6,7 @@ from bpy.props import (BoolProperty, EnumProperty, FloatProperty, IntProperty,
                        PointerProperty, StringProperty)
 
 from ..gpu_passes.settings import (BakeSettings, KERNEL_RADIUS_RANGE, MAX_BOUNCES_RANGE,
-                                   RESOLUTION_RANGE)
+                                   RESOLUTION_RANGE, TIME_BUDGET_RANGE)
 
 _DEFAULT = BakeSettings()
 
@@ -15,6 +15,20 @@ class PhotonGatherSettings(bpy.types.PropertyGroup):
     photons: IntProperty(
         name="Photons", description="Photons emitted from all lights together",
         default=_DEFAULT.photons, min=1, soft_min=1000, soft_max=50_000_000)
+    bake_until: EnumProperty(
+        name="Bake Until", description="When the bake stops tracing photons",
+        items=(("PHOTONS", "Photon Count", "Emit exactly 'Photons' photons"),
+               ("NOISE", "Target Noise",
+                "Trace in rounds until the estimated noise is at most 'Target Noise' "
+                "('Photons' is the most it emits)"),
+               ("TIME", "Time Budget",
+                "Trace in rounds for about 'Time Budget' seconds of bake in all "
+                "('Photons' is the most it emits)")),
+        default=_DEFAULT.bake_until)
+    time_budget: FloatProperty(
+        name="Time Budget", description="Seconds the whole bake may take (Bake Until: Time Budget)",
+        default=_DEFAULT.time_budget, min=TIME_BUDGET_RANGE[0], max=TIME_BUDGET_RANGE[1],
+        soft_max=600.0, unit="TIME_ABSOLUTE")
     resolution: IntProperty(
         name="Resolution", description="Side of each lightmap image, in texels",
         default=_DEFAULT.resolution, min=RESOLUTION_RANGE[0], max=RESOLUTION_RANGE[1])
@@ -41,7 +55,8 @@ class PhotonGatherSettings(bpy.types.PropertyGroup):
         default=_DEFAULT.auto_kernel)
     target_noise: FloatProperty(
         name="Target Noise",
-        description="Relative per-texel noise the automatic radius aims at",
+        description=("Relative noise of the lightmap to aim at (0.05 = 5 %): where the bake "
+                     "stops with Bake Until: Target Noise, and what the automatic radius aims at"),
         default=_DEFAULT.target_noise, min=0.001, max=0.5, subtype="FACTOR")
     normal_threshold: FloatProperty(
         name="Normal Threshold",

@@ -71,6 +71,7 @@ def file_state():
         "lightmaps": {o.name: (o.photon_gather.lightmap.name if o.photon_gather.lightmap else None)
                       for o in bpy.data.objects},
         "props": {o.name: sorted(o.keys()) for o in bpy.data.objects},
+        "image_props": {i.name: {k: i[k] for k in i.keys()} for i in bpy.data.images},
     }
 
 
@@ -417,13 +418,18 @@ def test_batch_command_bakes_a_saved_blend(tmp_path):
     bpy.ops.wm.save_as_mainfile(filepath=str(blend))
     out = tmp_path / "out"
     proc = subprocess.run([sys.executable, str(ROOT / "batch.py"), str(blend), "bake",
-                           "--photons", "20000", "--resolution", "32", "--output", str(out)],
+                           "--photons", "20000", "--resolution", "32", "--output", str(out),
+                           "--bake-until", "NOISE", "--target-noise", "0.001"],
                           capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stdout + proc.stderr
     assert (out / "room_baked.blend").is_file()
     exrs = list(out.glob("*.exr"))
     assert len(exrs) == 1 and exrs[0].stat().st_size > 0
     assert "Baked 2 objects" in proc.stdout
+    # The quality options reach the bake: 0.1 % is out of reach of 20,000 photons, and
+    # the bake says so and what it measured.
+    assert "warning: Target noise 0.1% not reached" in proc.stdout
+    assert "noise ~" in proc.stdout
 
 
 def test_batch_command_fails_with_one_line(tmp_path):

@@ -205,3 +205,41 @@ def test_equal_time_losses_finds_exactly_the_crossing():
     losses, _ = metrics.equal_time_losses(ref, [crossing], t_min=1.0)
     assert losses and all(1.0 <= t < 10.0 for t, _, _ in losses)
     assert max(t for t, _, _ in losses) > 8.0  # found right up to the crossing
+
+
+# --------------------------------------------------------------------------------------
+# Is the noise estimate honest: the summary of est. noise / measured error
+
+def test_ratio_summary_median_and_range_skipping_unusable_pairs():
+    # 0.05/0.05 = 1, 0.03/0.04 = 0.75, 0.10/0.08 = 1.25; a missing estimate (an old
+    # results.json, or a black lightmap), a measured error clamped to 0 and a NaN have no
+    # ratio and must not count. Plain float division: exact to rounding (1e-12).
+    est = [0.05, 0.03, 0.10, None, 0.02, float("nan")]
+    measured = [0.05, 0.04, 0.08, 0.10, 0.0, 0.05]
+    s = metrics.ratio_summary(est, measured)
+    assert s["n"] == 3
+    assert s["median"] == pytest.approx(1.0, rel=1e-12)
+    assert s["min"] == pytest.approx(0.75, rel=1e-12)
+    assert s["max"] == pytest.approx(1.25, rel=1e-12)
+    # An even count: the median is the mean of the middle two, (0.75 + 1.0) / 2.
+    s = metrics.ratio_summary([0.05, 0.03, 0.10, 0.01], [0.05, 0.04, 0.08, 0.02])
+    assert s["n"] == 4 and s["median"] == pytest.approx(0.875, rel=1e-12)
+    assert s["min"] == pytest.approx(0.5, rel=1e-12)
+    assert metrics.ratio_summary([None], [0.1]) is None
+    assert metrics.ratio_summary([], []) is None
+
+
+def test_ratio_summary_of_noise_over_noise_plus_blur():
+    # What the benchmark expects: the measured error is sqrt(noise^2 + blur^2), the
+    # estimate the noise alone, so the ratio is noise / sqrt(noise^2 + blur^2): 1 without
+    # blur (the uniform sphere), falling as photons shrink the noise below a fixed blur.
+    blur = 0.02
+    noise = [0.2, 0.1, 0.05, 0.02, 0.01]
+    measured = [math.sqrt(n ** 2 + blur ** 2) for n in noise]
+    s = metrics.ratio_summary(noise, measured)
+    expected = [n / math.sqrt(n ** 2 + blur ** 2) for n in noise]
+    assert s["median"] == pytest.approx(expected[2], rel=1e-12)  # 0.05: 0.928
+    assert s["min"] == pytest.approx(1 / math.sqrt(5), rel=1e-12)  # noise = blur / 2
+    assert s["max"] == pytest.approx(expected[0], rel=1e-12) and s["max"] < 1.0
+    s = metrics.ratio_summary(noise, noise)
+    assert s["min"] == s["max"] == pytest.approx(1.0, rel=1e-12)

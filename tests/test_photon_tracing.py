@@ -190,6 +190,8 @@ def test_processes_give_the_same_lightmap_bit_for_bit(sphere):
     assert two.processes == 2 and three.processes == 3
     assert np.array_equal(one.flux[0], two.flux[0])
     assert np.array_equal(one.flux[0], three.flux[0])
+    assert np.array_equal(one.flux_a[0], two.flux_a[0])
+    assert np.array_equal(one.flux_a[0], three.flux_a[0])
     assert one.rays_cast == two.rays_cast == three.rays_cast
 
 
@@ -366,3 +368,36 @@ def test_direct_lighting_shadows_and_emitter_self_visibility():
     exact = math.pi * 1.5 * 4 * ff  # four corner rectangles
     se = e.std(ddof=1) / math.sqrt(m)
     assert abs(e.mean() - exact) < 4 * se  # 4 standard errors of 500 independent estimates
+
+
+def test_two_halves_split_the_photons(sphere_runs):
+    """Half A (even photon index within each chunk) is part of the flux, holds its share
+    of the photons, and A and B are independent estimates of the same total: their
+    totals per photon agree within 4 sigma, sigma = Phi sqrt(Var J (1/n_A + 1/n_B))."""
+    scene, light, indirect, _ = sphere_runs
+    n = indirect.photons_emitted
+    full_chunks, rest = divmod(n, pt.CHUNK)
+    assert indirect.photons_a == full_chunks * pt.CHUNK // 2 + (rest + 1) // 2
+    flux, flux_a = indirect.flux[0], indirect.flux_a[0].astype(np.float64)
+    # float32 storage of half A: 1e-6 relative is far below its use (noise of ~1e-2).
+    assert (flux_a <= flux * (1 + 1e-6) + 1e-12).all()
+    n_a, n_b = indirect.photons_a, n - indirect.photons_a
+    total_a = flux_a.sum(axis=(0, 1)) * n / n_a
+    total_b = (flux - flux_a).sum(axis=(0, 1)) * n / n_b
+    mean_j, var_j = j_moments(RHO, B)
+    sigma = indirect.emitted_flux * math.sqrt(var_j * (1 / n_a + 1 / n_b))
+    assert (np.abs(total_a - total_b) < 4 * sigma).all(), (total_a, total_b, sigma)
+    assert not np.array_equal(total_a, total_b)
+
+
+def test_rounds_draw_independent_streams(sphere):
+    verts, faces = sphere
+    scene = make_scene(verts, faces, RHO)
+    light = L.Light("P", "POINT", (10.0, 10.0, 10.0))
+    first = pt.trace(scene, [light], [], 20_000, B, 3, False)
+    again = pt.trace(scene, [light], [], 20_000, B, 3, False, round_index=0)
+    second = pt.trace(scene, [light], [], 20_000, B, 3, False, round_index=1)
+    second_again = pt.trace(scene, [light], [], 20_000, B, 3, False, round_index=1)
+    assert np.array_equal(first.flux[0], again.flux[0])
+    assert np.array_equal(second.flux[0], second_again.flux[0])
+    assert not np.array_equal(first.flux[0], second.flux[0])

@@ -1,6 +1,8 @@
 """The "Photon Gather" tab of the 3D View sidebar: the settings and the Bake button."""
 import bpy
 
+from ..operators.images import NOISE_PROPERTY
+
 
 class PHOTON_GATHER_PT_bake(bpy.types.Panel):
     bl_label = "Photon Gather"
@@ -15,7 +17,12 @@ class PHOTON_GATHER_PT_bake(bpy.types.Panel):
         layout.use_property_split = True
         layout.use_property_decorate = False
         col = layout.column()
-        col.prop(props, "photons")
+        col.prop(props, "bake_until")
+        col.prop(props, "photons", text="Photons" if props.bake_until == "PHOTONS" else "Most Photons")
+        if props.bake_until == "NOISE":
+            col.prop(props, "target_noise")
+        elif props.bake_until == "TIME":
+            col.prop(props, "time_budget")
         col.prop(props, "resolution")
         col.prop(props, "lighting")
         col.prop(props, "atlas")
@@ -24,7 +31,8 @@ class PHOTON_GATHER_PT_bake(bpy.types.Panel):
         col.separator()
         col.prop(props, "auto_kernel")
         if props.auto_kernel:
-            col.prop(props, "target_noise")
+            if props.bake_until != "NOISE":
+                col.prop(props, "target_noise")
         else:
             col.prop(props, "kernel_radius")
         col.prop(props, "kernel_shape")
@@ -48,7 +56,11 @@ class PHOTON_GATHER_PT_bake(bpy.types.Panel):
         row.operator("photon_gather.clear", icon="X")
         ob = context.active_object
         if ob is not None and ob.type == "MESH" and ob.photon_gather.lightmap is not None:
-            layout.label(text=f"Lightmap: {ob.photon_gather.lightmap.name}", icon="IMAGE_DATA")
+            image = ob.photon_gather.lightmap
+            layout.label(text=f"Lightmap: {image.name}", icon="IMAGE_DATA")
+            noise = image.get(NOISE_PROPERTY)
+            if noise is not None:
+                layout.label(text=f"Noise ~{float(noise):.1%} (estimated at bake)")
 
 
 classes = (PHOTON_GATHER_PT_bake,)

@@ -1,0 +1,134 @@
+"""How noisy a bake is, measured from the bake itself, and what it would take to reach a
+target: the quality control in the user's terms.
+
+The tracer splits the photons into two independent halves A and B (``TraceResult.flux_a``,
+``photons_a``). The gather is linear in the flux, so the baked irradiance is
+G = G_A + G_B. With f = n_A / n, G_A / f and G_B / (1 - f) are independent estimates of
+the same irradiance, each with the variance of a bake with that share of the photons, so
+the variance of G itself is (photon noise is Poisson: variance ~ 1 / photons)
+
+    Var(G) = f (1 - f) E[(G_A / f - G_B / (1 - f))^2]
+
+(with f = 1/2 this is E[(G_A - G_B)^2]: the benchmark's two-half-reference rule). The
+estimate is the relative RMSE of the luminance over the baked texels,
+sqrt(mean Var) / mean(luminance of the lightmap): the noise part of the error the
+benchmark measures against a converged reference. It does not contain the kernel's blur
+(the bias part), so it is a lower bound of the true error wherever the lighting bends
+within a kernel; the benchmark shows how close it comes (``benchmarks/results``).
+
+The halves are gathered with the numpy estimator at a random sample of at most
+``SAMPLE_TEXELS`` covered texels (the full GPU gather is not repeated): enough for the
+variance to +-2 % (one sigma), at a cost independent of the resolution.
+
+``photons_for_noise``: noise ~ photons^-1/2 at a fixed kernel, so reaching ``target``
+takes photons * (noise / target)^2.
+"""
+from dataclasses import dataclass
+
+import numpy as np
+
+from . import gather as _gather
+
+SAMPLE_TEXELS = 8192
+_LUMA = np.array([0.2126, 0.7152, 0.0722])
+
+
+@dataclass
+class NoiseEstimate:
+    relative: float  # relative RMSE noise of the lightmap's luminance (0.05 = 5 %)
+    texels: int      # texels the estimate was taken at
+
+
+def gather_at(flux, area, surface_id, normal, radius, normal_threshold, kernel_shape, ys, xs):
+    """The gather estimator (``gather.gather_numpy``'s arithmetic) at texels (ys, xs) only,
+    for flux with any number of channels (H, W, C). Returns (k, C) float64."""
+    flux = np.asarray(flux, dtype=np.float64)
+    area = np.asarray(area, dtype=np.float64)
+    normal = np.asarray(normal, dtype=np.float64)
+    sid = np.asarray(surface_id).astype(np.int64)
+    height, width = sid.shape
+    ys = np.asarray(ys, dtype=np.int64)
+    xs = np.asarray(xs, dtype=np.int64)
+    strict = float(normal_threshold) >= 1.0
+    n_p, s_p = normal[ys, xs], sid[ys, xs]
+    num = np.zeros((ys.size, flux.shape[-1]))
+    den = np.zeros(ys.size)
+    for dx, dy, w in _gather._live_offsets(int(radius), kernel_shape, height, width):
+        qy, qx = ys + dy, xs + dx
+        inside = (qy >= 0) & (qy < height) & (qx >= 0) & (qx < width)
+        qy, qx = np.clip(qy, 0, height - 1), np.clip(qx, 0, width - 1)
+        n_q = normal[qy, qx]
+        same = np.all(n_p == n_q, axis=-1)
+        similar = same if strict else same | (np.einsum("ij,ij->i", n_p, n_q) >= normal_threshold)
+        weight = np.where(inside & (sid[qy, qx] == s_p) & similar, w, 0.0)
+        num += weight[:, None] * flux[qy, qx]
+        den += weight * area[qy, qx]
+    ok = (den > 0.0) & (s_p != 0)
+    out = np.zeros_like(num)
+    out[ok] = num[ok] / den[ok, None]
+    return out
+
+
+def interior_texels(surface_id):
+    """Texels whose 8 neighbours lie on the same surface (chart interiors). Chart-edge
+    texels gather from fewer neighbours, so they are noisier, and a renderer's bake
+    samples their centre where Photon Gather averages their covered part: the benchmark
+    compares interiors, and the estimate speaks of the same texels."""
+    sid = np.asarray(surface_id)
+    h, w = sid.shape
+    pad = np.zeros((h + 2, w + 2), dtype=sid.dtype)
+    pad[1:-1, 1:-1] = sid
+    inside = sid > 0
+    for dy in (-1, 0, 1):
+        for dx in (-1, 0, 1):
+            inside &= pad[1 + dy:h + 1 + dy, 1 + dx:w + 1 + dx] == sid
+    return inside
+
+
+def estimate(groups, fraction_a, radius, normal_threshold, kernel_shape, seed=0,
+             sample=SAMPLE_TEXELS):
+    """Relative noise of a bake. ``groups``: per lightmap image a tuple (flux (H, W, 3),
+    flux_a (H, W, 3), maps (TexelMaps), irradiance (H, W, 3): the baked lightmap's
+    irradiance, direct term included where there is one). ``fraction_a``: n_A / n.
+    Returns a NoiseEstimate, or None when there is nothing to measure (no covered texel,
+    a black lightmap, or a half without photons)."""
+    f = float(fraction_a)
+    if not (0.0 < f < 1.0):
+        return None
+    covered = [np.flatnonzero(interior_texels(g[2].surface_id).ravel()) for g in groups]
+    total = int(sum(c.size for c in covered))
+    if total == 0:
+        return None
+    rng = np.random.default_rng(np.random.SeedSequence(int(seed), spawn_key=(2 << 20,)))
+    if total > sample:
+        pick = np.sort(rng.choice(total, size=int(sample), replace=False))
+    else:
+        pick = np.arange(total)
+    var_sum, level_sum, count, start = 0.0, 0.0, 0, 0
+    for (flux, flux_a, maps, irradiance), flat in zip(groups, covered):
+        mine = pick[(pick >= start) & (pick < start + flat.size)] - start
+        start += flat.size
+        if not mine.size:
+            continue
+        ys, xs = np.unravel_index(flat[mine], maps.surface_id.shape)
+        both = np.concatenate([np.asarray(flux_a, dtype=np.float64),
+                               np.asarray(flux, dtype=np.float64)], axis=-1)
+        g = gather_at(both, maps.area, maps.surface_id, maps.normal, radius,
+                      normal_threshold, kernel_shape, ys, xs)
+        g_a, g_b = g[:, :3], g[:, 3:] - g[:, :3]
+        diff = (g_a / f - g_b / (1.0 - f)) @ _LUMA
+        var_sum += float(np.sum(f * (1.0 - f) * diff ** 2))
+        level_sum += float(np.sum(np.asarray(irradiance, dtype=np.float64)[ys, xs] @ _LUMA))
+        count += int(mine.size)
+    if count == 0 or level_sum <= 0.0:
+        return None
+    return NoiseEstimate(relative=float(np.sqrt(var_sum / count) / (level_sum / count)),
+                         texels=count)
+
+
+def photons_for_noise(photons, noise, target):
+    """Photons for relative noise ``target`` at the same kernel, from a bake of
+    ``photons`` that measured ``noise`` (noise ~ photons^-1/2)."""
+    if noise is None or noise <= 0.0 or target <= 0.0:
+        return int(photons)
+    return int(np.ceil(photons * (float(noise) / float(target)) ** 2))

@@ -1,0 +1,176 @@
+"""The quality control through the operators: every bake estimates its own noise, and
+``bake_until`` NOISE / TIME bake in rounds. Judged on the closed sphere of PHYSICS.md,
+whose lightmap is exactly uniform (E_ind / pi = Phi rho / ((1 - rho) A pi)), so the
+measured error is the RMSE around that level and holds no kernel blur: there the
+estimate (noise only) and the measured error must agree."""
+import math
+
+import bpy
+import numpy as np
+import pytest
+
+import photon_gather
+from photon_gather.gpu_passes import noise, progressive
+from photon_gather.gpu_passes.errors import BakeError
+from photon_gather.operators import images as images_mod
+from photon_gather.operators import pipeline
+from photon_gather.operators.properties import to_settings
+from support import scenes
+
+RHO, POWER = 0.5, 100.0
+
+
+@pytest.fixture(autouse=True)
+def fresh_scene():
+    if not hasattr(bpy.types.Scene, "photon_gather"):
+        photon_gather.register()
+    scenes.reset()
+    yield
+    scenes.reset()
+
+
+@pytest.fixture
+def sphere():
+    ob, _, mesh_area = scenes.closed_sphere(radius=1.0, albedo=RHO, subdivisions=3,
+                                            power=POWER)
+    bpy.context.view_layer.update()
+    for other in bpy.context.view_layer.objects:
+        other.select_set(other is ob)
+    bpy.context.view_layer.objects.active = ob
+    return ob, POWER / mesh_area * RHO / (1 - RHO) / math.pi
+
+
+def bake(ob, **values):
+    settings = to_settings(bpy.context.scene.photon_gather, resolution=128, max_bounces=24,
+                           **values)
+    job = pipeline.BakeJob(bpy.context, settings, objects=[ob])
+    report = job.run()
+    return job, report
+
+
+def measured_error(job, ob, level):
+    """Relative RMSE of the lightmap's luminance around the exact level, over the
+    chart-interior texels (the texels the estimate speaks of)."""
+    group = job.groups[0]
+    inside = noise.interior_texels(group.maps.surface_id)
+    rgb = images_mod.read_pixels(ob.photon_gather.lightmap)[..., :3]
+    lum = rgb[inside] @ np.array([0.2126, 0.7152, 0.0722])
+    return float(np.sqrt(np.mean((lum - level) ** 2)) / level), int(inside.sum())
+
+
+@pytest.mark.parametrize("photons, radius, tolerance", [(100_000, 1, 0.08), (400_000, 3, 0.20)])
+def test_estimate_matches_the_exact_error(sphere, photons, radius, tolerance):
+    """Both are RMSEs over the same ~5,000 interior texels, from independent data (the
+    estimate from A - B, the measurement from A + B against the exact level), so their
+    ratio scatters: measured over seeds 0-5 while building this, ratio 0.97-1.03 (std
+    2 %) for N = 1 and 0.94-1.11 (std 5 %) for N = 3, as expected from ~1/sqrt(2 M_eff)
+    with M_eff the texels over the kernel's footprint. Tolerance 4 sigma: 8 % and 20 %.
+    N = 1 still fails an estimate that forgot the factor f (1 - f) (2x), used one half
+    only (1.41x) or counted the noisier chart-edge texels (1.11x measured)."""
+    ob, level = sphere
+    job, report = bake(ob, photons=photons, kernel_radius=radius, seed=11)
+    error, texels = measured_error(job, ob, level)
+    assert texels > 4000
+    assert report.noise == pytest.approx(error, rel=tolerance), (report.noise, error)
+    # The lightmap keeps the figure; the summary says it.
+    assert ob.photon_gather.lightmap[images_mod.NOISE_PROPERTY] == pytest.approx(report.noise)
+    assert "noise ~" in report.summary()
+
+
+def test_bake_until_noise_reaches_the_target(sphere):
+    """2 % with radius 2 needs ~0.8 M photons here (from 1/sqrt(lam * 15.7)): the pilot
+    (131k) measures ~5 %, the next round aims 10 % past the prediction. The exact error
+    must be within 20 % of the target (the estimate's spread, as above), far below the
+    cap, in few rounds."""
+    ob, level = sphere
+    target, cap = 0.02, 20_000_000
+    job, report = bake(ob, photons=cap, kernel_radius=2, bake_until="NOISE",
+                       target_noise=target, seed=5)
+    error, _ = measured_error(job, ob, level)
+    assert report.noise <= target
+    assert error <= target * 1.2, error
+    assert 2 <= report.rounds <= 3
+    assert progressive.PILOT_PHOTONS < report.photons < cap / 5
+    assert f"({report.rounds} rounds)" in report.summary()
+    # The rounds combine into one unbiased estimate: the level is exact to 1 %.
+    rgb = images_mod.read_pixels(ob.photon_gather.lightmap)[..., :3]
+    inside = noise.interior_texels(job.groups[0].maps.surface_id)
+    assert rgb[inside].mean() == pytest.approx(level, rel=0.01)
+
+
+def test_bake_until_noise_stops_at_the_cap_and_says_so(sphere):
+    ob, _ = sphere
+    job, report = bake(ob, photons=300_000, kernel_radius=1, bake_until="NOISE",
+                       target_noise=0.005)
+    assert report.photons == 300_000
+    text = " ".join(report.warnings)
+    assert "Target noise 0.5% not reached" in text and "the most 'photons' allows" in text
+    # ~ (noise / target)^2 photons, the same rule the report quotes.
+    assert report.photons_for_target == noise.photons_for_noise(300_000, report.noise, 0.005)
+    assert report.photons_for_target > 10 * 300_000
+
+
+def test_bake_until_time_traces_more_rounds_within_a_generous_budget(sphere):
+    """No timing is asserted: with a budget ten times the pilot bake (~0.5 s here), the
+    planner must add a round, and stop before the cap."""
+    ob, _ = sphere
+    job, report = bake(ob, photons=50_000_000, kernel_radius=2, bake_until="TIME",
+                       time_budget=6.0)
+    assert report.rounds >= 2
+    assert progressive.PILOT_PHOTONS < report.photons < 50_000_000
+    assert not report.warnings
+
+
+def test_bake_until_time_with_a_tiny_budget_bakes_the_pilot_and_warns(sphere):
+    ob, _ = sphere
+    job, report = bake(ob, photons=50_000_000, kernel_radius=2, bake_until="TIME",
+                       time_budget=0.1)
+    assert report.rounds == 1 and report.photons == progressive.PILOT_PHOTONS
+    assert any("Time budget 0.1 s is shorter than the smallest progressive bake" in w
+               for w in report.warnings)
+
+
+def test_failed_rebake_restores_the_noise_figure(sphere, monkeypatch):
+    ob, _ = sphere
+    bake(ob, photons=50_000, kernel_radius=1)
+    image = ob.photon_gather.lightmap
+    before = image[images_mod.NOISE_PROPERTY]
+
+    def failing_save(image, directory):
+        raise BakeError("disk full (simulated)")
+
+    monkeypatch.setattr(images_mod, "save_lightmap", failing_save)
+    with pytest.raises(BakeError, match="disk full"):
+        bake(ob, photons=400_000, kernel_radius=1)
+    assert image[images_mod.NOISE_PROPERTY] == before
+
+
+@pytest.mark.parametrize("values, message", [
+    ({"time_budget": 0.0}, "Setting 'time_budget' is 0.0 s; it must be between 0.1"),
+    ({"bake_until": "FOREVER"}, "Setting 'bake_until' is 'FOREVER'; choose one of PHOTONS, NOISE, TIME"),
+])
+def test_bad_quality_settings_are_refused(values, message):
+    with pytest.raises(BakeError) as info:
+        to_settings(bpy.context.scene.photon_gather, **values)
+    assert message in str(info.value)
+
+
+def test_preview_takes_a_tenth_of_the_effort_in_every_mode(sphere, monkeypatch):
+    seen = []
+    real = pipeline.BakeJob
+
+    class Spy(real):
+        def __init__(self, context, settings, **kwargs):
+            seen.append(settings)
+            super().__init__(context, settings, **kwargs)
+
+    monkeypatch.setattr(pipeline, "BakeJob", Spy)
+    props = bpy.context.scene.photon_gather
+    props.photons, props.resolution, props.kernel_radius = 5_000_000, 64, 2
+    props.bake_until, props.time_budget = "TIME", 5.0
+    assert bpy.ops.photon_gather.bake(preview=True) == {"FINISHED"}
+    props.bake_until, props.target_noise = "NOISE", 0.04
+    assert bpy.ops.photon_gather.bake(preview=True) == {"FINISHED"}
+    assert seen[0].time_budget == pytest.approx(0.5) and seen[0].resolution == 32
+    assert seen[1].target_noise == pytest.approx(0.04 * math.sqrt(10))
+    assert seen[0].photons == seen[1].photons == 500_000
