@@ -29,3 +29,16 @@ def gl_ctx():
     if ctx is None:
         pytest.skip("no OpenGL context: " + gl_context.failure_reason())
     return ctx
+
+
+@pytest.fixture
+def fresh_blender_scene():
+    """The add-on registered and an empty scene before and after the test (whole-bake
+    modules use it for every test: ``pytestmark = pytest.mark.usefixtures(...)``)."""
+    from support import scenes
+    import bpy
+    if not hasattr(bpy.types.Scene, "photon_gather"):
+        photon_gather.register()
+    scenes.reset()
+    yield
+    scenes.reset()

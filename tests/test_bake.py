@@ -24,13 +24,7 @@ from support.cycles_bake import cycles_bake
 ROOT = pathlib.Path(photon_gather.__file__).resolve().parent
 
 
-@pytest.fixture(autouse=True)
-def fresh_scene():
-    if not hasattr(bpy.types.Scene, "photon_gather"):
-        photon_gather.register()
-    scenes.reset()
-    yield
-    scenes.reset()
+pytestmark = pytest.mark.usefixtures("fresh_blender_scene")
 
 
 def configure(**values):

@@ -20,13 +20,7 @@ from support import scenes
 RHO, POWER = 0.5, 100.0
 
 
-@pytest.fixture(autouse=True)
-def fresh_scene():
-    if not hasattr(bpy.types.Scene, "photon_gather"):
-        photon_gather.register()
-    scenes.reset()
-    yield
-    scenes.reset()
+pytestmark = pytest.mark.usefixtures("fresh_blender_scene")
 
 
 @pytest.fixture
