@@ -171,3 +171,18 @@ def equal_time_losses(reference_curve, curves, t_min=1.0, points=40):
         if min(best) >= ref:
             losses.append((float(t), ref, min(best)))
     return losses, compared
+
+
+def ratio_summary(numerators, denominators):
+    """Summary of the ratios numerator / denominator over pairs (e.g. a bake's estimated
+    noise over its measured relative RMSE): {"n", "median", "min", "max"}, or None where
+    no pair is usable. A pair is skipped where either value is None or not finite, or
+    the denominator is not positive (a measured error clamped to 0 has no ratio); the
+    median of an even count is the mean of the middle two (numpy's)."""
+    ratios = [float(a) / float(b) for a, b in zip(numerators, denominators)
+              if a is not None and b is not None and np.isfinite(a) and np.isfinite(b)
+              and b > 0]
+    if not ratios:
+        return None
+    return {"n": len(ratios), "median": float(np.median(ratios)),
+            "min": float(min(ratios)), "max": float(max(ratios))}

@@ -16,10 +16,16 @@ For every case (scene x resolution) it
 3. sweeps Cycles over sample counts (seed 0, all before any Photon Gather bake: the
    lightmap nodes a bake adds would light Cycles' scene), then Photon Gather over photon
    counts x kernel radii (uv_source 'EXISTING', max_bounces 32 so that truncation is
-   negligible like the reference's 64; every bake is cleared again right after);
-4. writes results.md (tables), results.json (every row) and error_vs_time.png (log-log,
+   negligible like the reference's 64; every bake is cleared again right after), each
+   row with the bake's own noise estimate (``report.noise``, as ``est_noise``);
+4. the quality control: ``bake_until='NOISE'`` at each target noise (photons capped at
+   20 M) and ``bake_until='TIME'`` at each time budget, at one radius (the one that
+   reached 5 % first in the sweep, else the largest; ``--qc-radius`` sets it), kept in
+   their own list (results.json "quality_control"), never in the time-to-5 % curves;
+5. writes results.md (tables), results.json (every row) and error_vs_time.png (log-log,
    one panel per case, one line per baker / radius) into --out, and prints the time to
-   reach 5 % error per baker and their ratio.
+   reach 5 % error per baker and their ratio, how the noise estimate compares with the
+   measured error, and the quality-control bakes.
 
 The error of a run is the relative RMSE of the luminance over the compared texels:
 the texels Cycles covers whose 8 neighbours it covers too (interior texels: a texel cut
@@ -63,9 +69,18 @@ TARGET = 0.05
 PG_MAX_BOUNCES = 32
 REF_SEEDS = (1001, 1002)
 
+# Quality control sweep (after the photons x radius sweep, at one radius per case, see
+# run_case): bake_until NOISE at these targets (photons capped), TIME at these budgets.
+# A case may set its own qc_targets / qc_budgets / qc_cap / qc_radius.
+QC_TARGETS = (0.10, 0.05, 0.03)
+QC_BUDGETS = (2.0, 5.0, 10.0)
+QC_PHOTON_CAP = 20_000_000
+
 # scene, resolution per object, reference samples per half, Cycles samples, photons
-# (one list, or {radius: list}), kernel radii. Measured: 28 minutes on the shared 2-core
-# machine, 13 of them baking the references (cached until the UV layout changes).
+# (one list, or {radius: list}), kernel radii. Expected: about an hour on the shared
+# 2-core machine, 10 minutes of it baking the references (cached until the UV layout
+# changes) and 30 minutes Cycles at 512^2, plus about a minute of quality-control bakes
+# per case.
 FULL_CASES = [
     dict(scene="sphere", res=128, ref_spp=1024,
          cycles_spp=[4, 16, 64, 256, 1024],
@@ -79,7 +94,9 @@ FULL_CASES = [
     # 16 x the texels: the reference gets fewer samples (its noise is subtracted, and
     # 1.2 M compared texels make that subtraction precise), Photon Gather more photons.
     dict(scene="cornell", res=512, ref_spp=64,
-         cycles_spp=[4, 16, 64],
+         # Up to 1,024 samples so Cycles' time to 5 % is measured, not extrapolated
+         # (3.7 % at 1,024 in the run of 2026-12-13: ~23 of this run's minutes).
+         cycles_spp=[4, 16, 64, 256, 1024],
          # The same world-space kernel as r = 2 at 128^2 is r = 8 here (texels 4x
          # smaller): that is the radius the photon density calls for.
          photons={2: [2_000_000, 8_000_000],
@@ -88,7 +105,10 @@ FULL_CASES = [
 ]
 QUICK_CASES = [
     dict(scene="sphere", res=64, ref_spp=0, cycles_spp=[4, 16, 64, 256, 1024],
-         photons=[20_000, 50_000, 200_000, 800_000], radii=[1, 2]),
+         photons=[20_000, 50_000, 200_000, 800_000], radii=[1, 2],
+         # Small: one NOISE bake of a few rounds (the 131k-photon pilot gives ~2.3 % at
+         # r=2 here), one TIME bake.
+         qc_targets=[0.015], qc_budgets=[1.5], qc_cap=400_000),
 ]
 
 
@@ -190,9 +210,10 @@ def bake_cycles(objects, res, spp, seed):
     return rgbs, covers, seconds
 
 
-def bake_photon_gather(objects, photons, radius, seed=0):
+def bake_photon_gather(objects, photons, radius, seed=0, **quality):
     """One Photon Gather bake through the shared layer, read back and cleared again.
-    Returns ({name: rgb}, seconds, report, trace stats)."""
+    ``quality``: bake_until / target_noise / time_budget, passed on to the settings
+    (``photons`` is then the cap). Returns ({name: rgb}, seconds, report, trace stats)."""
     import bpy
     from photon_gather.operators import images as images_mod
     from photon_gather.operators import pipeline
@@ -202,7 +223,7 @@ def bake_photon_gather(objects, photons, radius, seed=0):
     settings = to_settings(bpy.context.scene.photon_gather, photons=int(photons),
                            kernel_radius=int(radius), atlas="OBJECT", uv_source="EXISTING",
                            uv_map=scenes.UV_MAP, max_bounces=PG_MAX_BOUNCES, seed=seed,
-                           lighting="INDIRECT", keep_debug_maps=False)
+                           lighting="INDIRECT", keep_debug_maps=False, **quality)
     scenes.select_only(objects)
     with quiet_stdout():
         start = time.perf_counter()
@@ -316,7 +337,7 @@ def run_case(case, cache_dir):
 
     def row(baker, amount, radius, seconds, values, mem, extra=None):
         r = {"baker": baker, "scene": name, "res": res,
-             "photons" if baker == "photon_gather" else "samples": int(amount),
+             "photons" if baker.startswith("photon_gather") else "samples": int(amount),
              "radius": radius, "seconds": round(seconds, 3),
              "rel_rmse": round(metrics.relative_rmse(values, ref, None, ref_var), 5),
              "rel_rmse_raw": round(metrics.relative_rmse(values, ref), 5),
@@ -336,22 +357,93 @@ def run_case(case, cache_dir):
         for photons in (counts[radius] if isinstance(counts, dict) else counts):
             with PeakMemory() as mem:
                 rgbs, seconds, report, stats = bake_photon_gather(objects, photons, radius)
-            extra = {"stage_seconds": {k: round(v, 3) for k, v in report.stage_seconds.items()},
-                     "photons_emitted": int(report.photons), **stats,
-                     "gather_method": report.gather_method}
-            rows.append(row("photon_gather", photons, radius, seconds, pooled(rgbs), mem, extra))
+            rows.append(row("photon_gather", photons, radius, seconds, pooled(rgbs), mem,
+                            pg_extra(report, stats)))
             log(f"  photon gather r={radius} {photons:9d} photons: {seconds:7.2f} s, "
-                f"rel RMSE {rows[-1]['rel_rmse']:.4f}, energy {rows[-1]['energy_ratio']:.4f}")
-    return info, rows
+                f"rel RMSE {rows[-1]['rel_rmse']:.4f}, est. noise "
+                f"{fmt_noise(rows[-1]['est_noise'])}, energy {rows[-1]['energy_ratio']:.4f}")
+
+    # Quality control: bake_until NOISE / TIME at one radius. Kept apart from `rows` (own
+    # list, own baker names), so these bakes never enter the time-to-5 % curves or the
+    # equal-time comparison.
+    qc_rows = []
+    if not case.get("skip_photon_gather"):
+        radius, why = qc_radius(case, rows)
+        info["qc_radius"], info["qc_radius_choice"] = radius, why
+        log(f"  quality control at r={radius} ({why})")
+        cap = int(case.get("qc_cap", QC_PHOTON_CAP))
+        runs = [("NOISE", dict(bake_until="NOISE", target_noise=float(t)))
+                for t in case.get("qc_targets", QC_TARGETS)]
+        runs += [("TIME", dict(bake_until="TIME", time_budget=float(b)))
+                 for b in case.get("qc_budgets", QC_BUDGETS)]
+        for mode, quality in runs:
+            with PeakMemory() as mem:
+                rgbs, seconds, report, stats = bake_photon_gather(objects, cap, radius,
+                                                                  **quality)
+            extra = pg_extra(report, stats)
+            extra.update(mode=mode, photons_cap=cap, photons=int(report.photons),
+                         target_noise=quality.get("target_noise"),
+                         time_budget=quality.get("time_budget"),
+                         warnings=list(report.warnings))
+            r = row(f"photon_gather_{mode.lower()}", report.photons, radius, seconds,
+                    pooled(rgbs), mem, extra)
+            qc_rows.append(r)
+            goal = (f"target {quality['target_noise']:.1%}" if mode == "NOISE" else
+                    f"budget {quality['time_budget']:g} s")
+            log(f"  quality control {mode} {goal}: {seconds:7.2f} s, "
+                f"{report.photons:,} photons in {report.rounds} rounds, est. noise "
+                f"{fmt_noise(r['est_noise'])}, rel RMSE {r['rel_rmse']:.4f}"
+                + "".join(f"\n    warning: {w}" for w in qc_warnings(r)))
+    return info, rows, qc_rows
+
+
+def pg_extra(report, stats):
+    """The Photon Gather fields of a row beyond the error: stages, counts, noise estimate."""
+    return {"stage_seconds": {k: round(v, 3) for k, v in report.stage_seconds.items()},
+            "photons_emitted": int(report.photons), **stats,
+            "gather_method": report.gather_method,
+            "est_noise": None if report.noise is None else round(float(report.noise), 5),
+            "photons_for_target": int(report.photons_for_target),
+            "target_noise_setting": float(report.target_noise),
+            "rounds": int(report.rounds)}
+
+
+def qc_radius(case, rows):
+    """The radius of the quality-control sweep and why: the case's ``qc_radius`` (or
+    --qc-radius) where set, else the radius that reached 5 % first in the photons x
+    radius sweep, else (none reached it) the largest radius."""
+    if case.get("qc_radius") is not None:
+        return int(case["qc_radius"]), "set for this run"
+    ttt = time_to_target(rows)
+    reached = {int(k.split("=")[1]): v for k, v in ttt.items()
+               if k.startswith("Photon Gather r=") and "(" not in k and v is not None}
+    if reached:
+        best = min(reached, key=reached.get)
+        return best, f"reached {TARGET:.0%} first in the sweep, {reached[best]:.2f} s"
+    return max(case["radii"]), f"largest radius (none reached {TARGET:.0%} in the sweep)"
+
+
+def qc_warnings(r):
+    """The warnings of a quality-control bake that speak of its goal (target not reached,
+    budget too short), not the scene's."""
+    return [w for w in r.get("warnings", []) if "not reached" in w or "Time budget" in w]
+
+
+def fmt_noise(v):
+    return "-" if v is None else f"{v:.4f}"
 
 
 # --------------------------------------------------------------------------------------
 # Summaries, table, plot
 
 def curves(rows):
-    """{label: (times, errors)} for one case: Cycles, and Photon Gather per radius."""
+    """{label: (times, errors)} for one case: Cycles, and Photon Gather per radius (the
+    photons x radius sweep only: any other baker, e.g. a quality-control bake, is left
+    out)."""
     out = {}
     for r in rows:
+        if r["baker"] not in ("cycles", "photon_gather"):
+            continue
         label = "Cycles" if r["baker"] == "cycles" else f"Photon Gather r={r['radius']}"
         out.setdefault(label, ([], []))
         out[label][0].append(r["seconds"])
@@ -393,7 +485,114 @@ def fmt(v, digits=2, unit=""):
     return f"{v:.{digits}f}{unit}"
 
 
-def write_markdown(path, meta, infos, rows_by_case, ttt_by_case):
+def honesty_summary(rows):
+    """metrics.ratio_summary of est_noise / rel_rmse over a case's Photon Gather sweep
+    (None where no run has an estimate, e.g. a results.json from before it)."""
+    import metrics
+
+    pg = [r for r in rows if r["baker"] == "photon_gather"]
+    return metrics.ratio_summary([r.get("est_noise") for r in pg], [r["rel_rmse"] for r in pg])
+
+
+def fmt_count(n):
+    """50k, 3.2M: photon counts in a table cell."""
+    if n >= 1_000_000:
+        return f"{n / 1e6:g}M"
+    if n >= 1000:
+        return f"{n / 1e3:g}k"
+    return str(n)
+
+
+def honesty_lines(rows_by_case):
+    import metrics
+
+    lines = ["", "## Is the noise estimate honest?", "",
+             "Every bake reports `report.noise`, an estimate of the lightmap's relative RMSE "
+             "noise over chart-interior texels from two independent photon halves "
+             "(`gpu_passes/noise.py`). Here: est. noise / measured rel RMSE (the "
+             "noise-corrected one) for every Photon Gather run of the photons x radius "
+             "sweep. The estimate is noise only; the measured error is noise + kernel blur "
+             "(bias), so the ratio is ~1 where noise dominates (the sphere: analytic "
+             "reference, uniform lighting, nothing to blur) and < 1 where blur matters "
+             "(large radius, many photons, lighting that bends within a kernel). Each ratio is "
+             "one sample (a few % spread on a few thousand texels), and the runs of a sweep "
+             "share seed 0, so a larger run repeats a smaller one's first photons: their "
+             "ratios move together.", "",
+             "| case | runs | median ratio | range | median by radius |",
+             "| --- | ---: | ---: | --- | --- |"]
+    detail = []
+    for key, rows in rows_by_case.items():
+        pg = [r for r in rows if r["baker"] == "photon_gather"]
+        if not pg:
+            continue
+        s = honesty_summary(rows)
+        if s is None:
+            lines.append(f"| {key} | 0 | - | - | no estimate recorded (a run before "
+                         "`report.noise`) |")
+            continue
+        by_radius = []
+        for radius in sorted({r["radius"] for r in pg}):
+            mine = sorted((r for r in pg if r["radius"] == radius), key=lambda r: r["photons"])
+            rs = metrics.ratio_summary([r.get("est_noise") for r in mine],
+                                       [r["rel_rmse"] for r in mine])
+            if rs is not None:
+                by_radius.append(f"r={radius}: {rs['median']:.2f}")
+            cells = ", ".join(
+                f"{fmt_count(r['photons'])}: " + (
+                    f"{r['est_noise'] / r['rel_rmse']:.2f}"
+                    if r.get("est_noise") is not None and r["rel_rmse"] > 0 else "-")
+                for r in mine)
+            detail.append(f"| {key} | {radius} | {cells} |")
+        lines.append(f"| {key} | {s['n']} | {s['median']:.2f} | {s['min']:.2f} - "
+                     f"{s['max']:.2f} | {', '.join(by_radius)} |")
+    if detail:
+        lines += ["", "Per run (photons: ratio, photons ascending):", "",
+                  "| case | radius | est. noise / measured |", "| --- | ---: | --- |", *detail]
+    return lines
+
+
+def quality_lines(qc_by_case, infos):
+    lines = ["", "## Quality control", ""]
+    qc_rows = [r for rows in (qc_by_case or {}).values() for r in rows]
+    if not qc_rows:
+        return lines + ["Not in this run (a results.json from before `bake_until`, or "
+                        "`--skip-photon-gather`)."]
+    radii = {f"{i['scene']} {i['res']}": (i.get("qc_radius"), i.get("qc_radius_choice"))
+             for i in infos}
+    lines += ["`bake_until='NOISE'` (trace in rounds until the estimated noise is at most "
+              "`target_noise`; photons capped) and `bake_until='TIME'` (rounds for about "
+              "`time_budget` seconds of bake), per case at one radius: "
+              + "; ".join(f"{k} r={r} ({why})" for k, (r, why) in radii.items()
+                          if k in qc_by_case and qc_by_case[k])
+              + ". Measured: the noise-corrected rel RMSE, as in the sweep. These bakes "
+              "are not in the time-to-5 % curves or the equal-time comparison.", "",
+              "| case | mode | target / budget | radius | seconds | photons | rounds | "
+              "est. noise | measured rel RMSE | est. / measured | energy ratio | outcome |",
+              "| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | --- |"]
+    for key, rows in qc_by_case.items():
+        for r in rows:
+            est = r.get("est_noise")
+            ratio = f"{est / r['rel_rmse']:.2f}" if est is not None and r["rel_rmse"] > 0 \
+                else "-"
+            if r["mode"] == "NOISE":
+                goal = f"{r['target_noise']:.1%}"
+                met = est is not None and est <= r["target_noise"]
+                outcome = (f"est. {'at or below' if met else 'above'} target; measured "
+                           f"{r['rel_rmse'] / r['target_noise']:.2f} x target")
+            else:
+                goal = f"{r['time_budget']:g} s"
+                outcome = f"{r['seconds'] / r['time_budget']:.2f} x budget"
+            notes = qc_warnings(r)
+            if notes:
+                outcome += " (" + "; ".join(notes) + ")"
+            lines.append(
+                f"| {key} | {r['mode']} | {goal} | {r['radius']} | {r['seconds']:.2f} | "
+                f"{r['photons']:,} | {r['rounds']} | {fmt_noise(est)} | {r['rel_rmse']:.4f} | "
+                f"{ratio} | {r['energy_ratio']:.4f} | {outcome} |")
+    return lines
+
+
+def write_markdown(path, meta, infos, rows_by_case, ttt_by_case, qc_by_case=None):
     lines = ["# Photon Gather vs Cycles: error against run time", "",
              f"Generated by `benchmarks/run.py{' --quick' if meta['quick'] else ''}` on "
              f"{meta['date']} ({meta['machine']}). One run per point on a shared machine: "
@@ -443,6 +642,8 @@ def write_markdown(path, meta, infos, rows_by_case, ttt_by_case):
         text = ", ".join(f"{t:.1f} s ({pg:.3f} vs Cycles {c:.3f})" for t, c, pg in losses)
         lines.append(f"- {key}: compared at {compared} times; "
                      + (f"not lower at {text}" if losses else "lower at every one"))
+    lines += honesty_lines(rows_by_case)
+    lines += quality_lines(qc_by_case, infos)
     lines += ["", "## References", "",
               "| case | objects | compared texels | reference | reference noise (rel.) | "
               "bake seconds | check |", "| --- | --- | ---: | --- | ---: | ---: | --- |"]
@@ -458,8 +659,8 @@ def write_markdown(path, meta, infos, rows_by_case, ttt_by_case):
                      f"| {check} |")
     lines += ["", "## Every run", "",
               "| scene | res | baker | photons / samples | radius | seconds | rel RMSE | "
-              "raw | energy ratio | bias | peak_mem MB | peak RSS MB |",
-              "| --- | ---: | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"]
+              "raw | est. noise | energy ratio | bias | peak_mem MB | peak RSS MB |",
+              "| --- | ---: | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"]
     for rows in rows_by_case.values():
         for r in rows:
             amount = r.get("photons", r.get("samples"))
@@ -467,8 +668,8 @@ def write_markdown(path, meta, infos, rows_by_case, ttt_by_case):
                 f"| {r['scene']} | {r['res']} | {'Photon Gather' if r['baker'] == 'photon_gather' else 'Cycles'} "
                 f"| {amount:,} | {r['radius'] if r['radius'] is not None else '-'} | "
                 f"{r['seconds']:.2f} | {r['rel_rmse']:.4f} | {r['rel_rmse_raw']:.4f} | "
-                f"{r['energy_ratio']:.4f} | {r['bias']:.4f} | {r['peak_mem_MB']:.0f} | "
-                f"{r['peak_rss_MB']:.0f} |")
+                f"{fmt_noise(r.get('est_noise'))} | {r['energy_ratio']:.4f} | {r['bias']:.4f} | "
+                f"{r['peak_mem_MB']:.0f} | {r['peak_rss_MB']:.0f} |")
     largest = {}
     for key, rows in rows_by_case.items():
         pg = [r for r in rows if r["baker"] == "photon_gather"]
@@ -520,7 +721,7 @@ def write_plot(path, rows_by_case):
     plt.close(fig)
 
 
-def print_summary(ttt_by_case):
+def print_summary(ttt_by_case, rows_by_case=None, qc_by_case=None):
     log("")
     log(f"Time to reach {TARGET:.0%} error (wall seconds):")
     for key, ttt in ttt_by_case.items():
@@ -534,6 +735,22 @@ def print_summary(ttt_by_case):
                f"~{fmt(ttt.get('Cycles') or ttt.get('Cycles (extrapolated)'), 0)} s, PG "
                f"~{fmt(ttt.get('Photon Gather (best radius)') or ttt.get('Photon Gather (best radius) (extrapolated)'), 0)} s)"
                if ttt.get("ratio (with extrapolation)") else ""))
+    if rows_by_case:
+        log("Noise estimate / measured rel RMSE (Photon Gather sweep):")
+        for key, rows in rows_by_case.items():
+            s = honesty_summary(rows)
+            log(f"  {key}: " + ("no estimate recorded" if s is None else
+                                f"median {s['median']:.2f}, range {s['min']:.2f}-"
+                                f"{s['max']:.2f} over {s['n']} runs"))
+    for key, qc in (qc_by_case or {}).items():
+        if qc:
+            log(f"Quality control, {key} (r={qc[0]['radius']}):")
+        for r in qc:
+            goal = (f"target {r['target_noise']:.1%}" if r["mode"] == "NOISE" else
+                    f"budget {r['time_budget']:g} s")
+            log(f"  {r['mode']:5s} {goal:14s} {r['seconds']:7.2f} s, {r['photons']:>11,} "
+                f"photons, {r['rounds']} rounds, est. {fmt_noise(r['est_noise'])}, "
+                f"measured {r['rel_rmse']:.4f}")
 
 
 def main(argv=None):
@@ -552,22 +769,27 @@ def main(argv=None):
                         help="run only the Cycles points (to extend a Cycles curve)")
     parser.add_argument("--only", action="append", default=None,
                         help="run only the cases named SCENE or SCENE:RES (repeatable)")
+    parser.add_argument("--qc-radius", type=int, default=None,
+                        help="kernel radius of the quality-control (NOISE / TIME) bakes, "
+                             "instead of the radius that reached 5 %% first")
     args = parser.parse_args(argv)
 
     out = pathlib.Path(args.out)
     if args.report_only:
         data = json.loads((out / "results.json").read_text())
-        rows_by_case, ttt_by_case = {}, {}
+        rows_by_case, ttt_by_case, qc_by_case = {}, {}, {}
         for r in data["rows"]:
             rows_by_case.setdefault(f"{r['scene']} {r['res']}", []).append(r)
+        for r in data.get("quality_control", []):  # absent in a results.json before it
+            qc_by_case.setdefault(f"{r['scene']} {r['res']}", []).append(r)
         for key, rows in rows_by_case.items():
             ttt_by_case[key] = time_to_target(rows)
         data["time_to_target"] = ttt_by_case
         (out / "results.json").write_text(json.dumps(data, indent=1))
         write_markdown(out / "results.md", data["meta"], data["cases"], rows_by_case,
-                       ttt_by_case)
+                       ttt_by_case, qc_by_case)
         write_plot(out / "error_vs_time.png", rows_by_case)
-        print_summary(ttt_by_case)
+        print_summary(ttt_by_case, rows_by_case, qc_by_case)
         return 0
 
     load_addon()
@@ -575,18 +797,20 @@ def main(argv=None):
     if args.only:
         cases = [c for c in cases if c["scene"] in args.only or
                  f"{c['scene']}:{c['res']}" in args.only]
-    if args.cycles_samples or args.skip_photon_gather:
+    if args.cycles_samples or args.skip_photon_gather or args.qc_radius is not None:
         cases = [dict(c) for c in cases]  # the radii stay: they set the UV padding
         for case in cases:
             if args.cycles_samples:
                 case["cycles_spp"] = [int(v) for v in args.cycles_samples.split(",")]
             case["skip_photon_gather"] = args.skip_photon_gather
+            if args.qc_radius is not None:
+                case["qc_radius"] = args.qc_radius
     out.mkdir(parents=True, exist_ok=True)
     cache_dir = pathlib.Path(args.cache)
 
     import bpy
     t0 = time.perf_counter()
-    infos, rows_by_case, ttt_by_case = [], {}, {}
+    infos, rows_by_case, ttt_by_case, qc_by_case = [], {}, {}, {}
 
     def write_all():
         meta = {"date": datetime.datetime.now().isoformat(timespec="seconds"),
@@ -601,20 +825,25 @@ def main(argv=None):
                           "sampling, 64 bounces, CPU"}
         (out / "results.json").write_text(json.dumps(
             {"meta": meta, "cases": infos, "time_to_target": ttt_by_case,
-             "rows": [r for rows in rows_by_case.values() for r in rows]}, indent=1))
-        write_markdown(out / "results.md", meta, infos, rows_by_case, ttt_by_case)
+             "rows": [r for rows in rows_by_case.values() for r in rows],
+             # bake_until NOISE / TIME: apart from "rows", never in the time-to-5 % curves
+             "quality_control": [r for rows in qc_by_case.values() for r in rows]},
+            indent=1))
+        write_markdown(out / "results.md", meta, infos, rows_by_case, ttt_by_case,
+                       qc_by_case)
         write_plot(out / "error_vs_time.png", rows_by_case)
 
     for case in cases:
-        info, rows = run_case(case, cache_dir)
+        info, rows, qc_rows = run_case(case, cache_dir)
         key = f"{case['scene']} {case['res']}"
         infos.append(info)
         rows_by_case[key] = rows
+        qc_by_case[key] = qc_rows
         ttt_by_case[key] = time_to_target(rows)
         write_all()  # after every case: an interrupted run keeps what it measured
     total = time.perf_counter() - t0
 
-    print_summary(ttt_by_case)
+    print_summary(ttt_by_case, rows_by_case, qc_by_case)
     log(f"wrote {out / 'results.md'}, results.json, error_vs_time.png ({total:.0f} s)")
     return 0
 

@@ -39,26 +39,37 @@ def dilate(values, surface_id, iterations):
     sid = np.array(surface_id, dtype=np.int64)
     if sid.shape != values.shape[:2]:
         raise ValueError(f"surface_id {sid.shape} does not match values {values.shape}")
+    height, width = sid.shape
     never = np.iinfo(np.int64).max  # "no filled neighbour" in the minimum
     for _ in range(int(iterations)):
-        empty = sid == 0
-        if not empty.any():
+        filled = sid != 0
+        if filled.all():
             break
-        neighbour_ids = [_shifted(sid, dy, dx, 0) for dy, dx in _NEIGHBOURS]
-        chosen = np.full(sid.shape, never)
-        for ids in neighbour_ids:
+        # Only the empty texels next to a filled one can grow: work on that band (a
+        # chart's outline), not on the whole image, every round.
+        near = np.zeros_like(filled)
+        for dy, dx in _NEIGHBOURS:
+            near |= _shifted(filled, dy, dx, False)
+        ys, xs = np.nonzero(near & ~filled)
+        if not ys.size:
+            break
+        neighbour_ids = []
+        for dy, dx in _NEIGHBOURS:
+            ny, nx = ys + dy, xs + dx
+            inside = (ny >= 0) & (ny < height) & (nx >= 0) & (nx < width)
+            ny, nx = np.clip(ny, 0, height - 1), np.clip(nx, 0, width - 1)
+            neighbour_ids.append((np.where(inside, sid[ny, nx], 0), ny, nx))
+        chosen = np.full(ys.shape, never)
+        for ids, _, _ in neighbour_ids:
             chosen = np.where(ids > 0, np.minimum(chosen, ids), chosen)
-        grow = empty & (chosen != never)
-        if not grow.any():
-            break
-        total = np.zeros(values.shape, dtype=np.float64)
-        count = np.zeros(sid.shape, dtype=np.int64)
-        for (dy, dx), ids in zip(_NEIGHBOURS, neighbour_ids):
-            match = grow & (ids == chosen)
-            total[match] += _shifted(values, dy, dx, 0)[match]
+        total = np.zeros((ys.size,) + values.shape[2:], dtype=np.float64)
+        count = np.zeros(ys.shape, dtype=np.int64)
+        for ids, ny, nx in neighbour_ids:
+            match = ids == chosen
+            total[match] += values[ny[match], nx[match]]
             count[match] += 1
-        values[grow] = (total[grow] / count[grow][:, None]).astype(values.dtype)
-        sid[grow] = chosen[grow]
+        values[ys, xs] = (total / count[:, None]).astype(values.dtype)
+        sid[ys, xs] = chosen
     if squeeze:
         values = values[..., 0]
     return values, sid.astype(np.asarray(surface_id).dtype)

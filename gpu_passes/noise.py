@@ -17,8 +17,12 @@ benchmark measures against a converged reference. It does not contain the kernel
 within a kernel; the benchmark shows how close it comes (``benchmarks/results``).
 
 The halves are gathered with the numpy estimator at a random sample of at most
-``SAMPLE_TEXELS`` covered texels (the full GPU gather is not repeated): enough for the
-variance to +-2 % (one sigma), at a cost independent of the resolution.
+``SAMPLE_TEXELS`` interior texels (the full GPU gather is not repeated), at a cost
+independent of the resolution. How precise the figure is depends on the kernel more than
+on the sample: neighbouring texels share photons, so a lightmap holds fewer independent
+samples than texels. Measured on the closed sphere at 128^2 (seeds 0-5, and 18 bakes in
+the benchmark): estimate / exact error 0.97-1.03 at N = 1, 0.94-1.11 at N = 3-4, i.e.
+~2 % and ~4-5 % one sigma.
 
 ``photons_for_noise``: noise ~ photons^-1/2 at a fixed kernel, so reaching ``target``
 takes photons * (noise / target)^2.

@@ -2,13 +2,17 @@
 many photons: pure functions of what the rounds so far measured, so the rules are tested
 without a clock.
 
-NOISE: noise ~ photons^-1/2 at a fixed kernel, so the photons for the target follow from
-one measurement (``noise.photons_for_noise``); the next round aims 10 % past that
-prediction (the estimate itself is good to about +-2 %) and adds at least a quarter of the
-photons so far, so no round is a sliver. It stops at the target, at the photon cap
-(``photons``), or after ``MAX_ROUNDS``.
+NOISE: a small pilot (``NOISE_PILOT``: a target the pilot already meets costs no more
+than the pilot), then noise ~ photons^-1/2 at a fixed kernel gives the photons for the
+target from that one measurement (``noise.photons_for_noise``). The next round aims 20 %
+past the prediction: the estimate scatters by ~4 % (one sigma, measured on the closed
+sphere: neighbouring texels share photons, so fewer independent samples than texels),
+which is ~8 % in photons, so the margin is over two sigma and a third round is rare. A
+round adds at least a quarter of the photons so far, so none is a sliver. It stops at the
+target, at the photon cap (``photons``), or after ``MAX_ROUNDS``.
 
-TIME: the photons per second of the rounds so far times what is left of the budget once
+TIME: a pilot of one chunk per tracing process (``time_pilot``), so its photons per
+second are those of every core at work, then that rate times what is left of the budget once
 the final gather (as long as the last one) and the write are reserved, times 0.95 (small
 rounds pay for starting the workers, so large ones run a little faster: aim just under
 the budget). A round that would add less than a quarter of the photons so far (noise
@@ -16,17 +20,25 @@ the budget). A round that would add less than a quarter of the photons so far (n
 """
 from . import noise as _noise
 
-PILOT_PHOTONS = 1 << 17  # the first round of a progressive bake: 2 chunks, one per core
+NOISE_PILOT = 1 << 15  # the first round of a NOISE bake (half a chunk: one process)
 MAX_ROUNDS = 6
 MIN_ROUND_PHOTONS = 1 << 14
-NOISE_MARGIN = 1.1
+NOISE_MARGIN = 1.2
 MIN_GROWTH = 1.25
 TIME_SAFETY = 0.95
 
 
-def first_round(mode, cap):
+def time_pilot(processes, chunk):
+    """The first round of a TIME bake: one chunk of ``chunk`` photons per process."""
+    return max(1, int(processes)) * int(chunk)
+
+
+def first_round(mode, cap, processes=1, chunk=1 << 16):
     """Photons of the first round: all of them for PHOTONS, the pilot otherwise."""
-    return int(cap) if mode == "PHOTONS" else min(int(cap), PILOT_PHOTONS)
+    if mode == "PHOTONS":
+        return int(cap)
+    pilot = NOISE_PILOT if mode == "NOISE" else time_pilot(processes, chunk)
+    return min(int(cap), pilot)
 
 
 def next_noise_round(done, cap, noise, target, rounds):

@@ -237,6 +237,9 @@ def _rasterize_gl(ctx, prep, width, height, s):
         resources.append(prog_acc)
         prog_id = ctx.program(vertex_shader=vs, fragment_shader=_shader("texel_ids.frag.glsl"))
         resources.append(prog_id)
+        prog_red = ctx.program(vertex_shader=_shader("gather_fullscreen.vert.glsl"),
+                               fragment_shader=_shader("texel_reduce.frag.glsl"))
+        resources.append(prog_red)
         if t == 0:
             return acc_d, acc_n, acc_p, acc_c, ids
         vbo = ctx.buffer(vert.tobytes())
@@ -252,9 +255,25 @@ def _rasterize_gl(ctx, prep, width, height, s):
         tex_b = ctx.texture((tile_w, tile_h), 4, dtype="f4")
         tex_i = ctx.texture((tile_w, tile_h), 1, dtype="f4")
         resources += [tex_a, tex_b, tex_i]
+        for tex in (tex_a, tex_b, tex_i):
+            tex.filter = (moderngl.NEAREST, moderngl.NEAREST)
+            tex.repeat_x = tex.repeat_y = False
         fbo_acc = ctx.framebuffer(color_attachments=[tex_a, tex_b])
         fbo_id = ctx.framebuffer(color_attachments=[tex_i])
         resources += [fbo_acc, fbo_id]
+        # Pass 3's target: one texel per S x S block of the tile.
+        red_w, red_h = tile_w // s, tile_h // s
+        red = [ctx.texture((red_w, red_h), 4, dtype="f4") for _ in range(3)]
+        resources += red
+        fbo_red = ctx.framebuffer(color_attachments=red)
+        resources.append(fbo_red)
+        vao_red = ctx.vertex_array(prog_red, [])
+        resources.append(vao_red)
+        for unit, (name, tex) in enumerate((("u_density_normal", tex_a),
+                                            ("u_position_coverage", tex_b), ("u_id", tex_i))):
+            tex.use(location=unit)
+            prog_red[name].value = unit
+        prog_red["u_s"].value = s
 
         ctx.disable(moderngl.DEPTH_TEST | moderngl.CULL_FACE)
         ctx.enable(moderngl.BLEND)
@@ -270,23 +289,27 @@ def _rasterize_gl(ctx, prep, width, height, s):
                 ctx.viewport = (0, 0, tile_w, tile_h)
                 fbo_acc.clear(0.0, 0.0, 0.0, 0.0)
                 vao_acc.render(moderngl.TRIANGLES)
-                a = np.frombuffer(fbo_acc.read(viewport=(0, 0, tw_, th_), components=4,
-                                               attachment=0, dtype="f4"), dtype=np.float32)
-                b = np.frombuffer(fbo_acc.read(viewport=(0, 0, tw_, th_), components=4,
-                                               attachment=1, dtype="f4"), dtype=np.float32)
                 # Pass 2: the largest id covering each sample.
                 ctx.blend_equation = moderngl.MAX
                 fbo_id.use()
                 ctx.viewport = (0, 0, tile_w, tile_h)
                 fbo_id.clear(0.0)
                 vao_id.render(moderngl.TRIANGLES)
-                i = np.frombuffer(fbo_id.read(viewport=(0, 0, tw_, th_), components=1,
-                                              dtype="f4"), dtype=np.float32)
+                # Pass 3: S x S block sums (and max id) on the GPU; read W x H back.
+                ctx.disable(moderngl.BLEND)
+                fbo_red.use()
+                ctx.viewport = (0, 0, red_w, red_h)
+                vao_red.render(moderngl.TRIANGLES, vertices=3)
+                ctx.enable(moderngl.BLEND)
                 bh, bw = th_ // s, tw_ // s
                 ys, xs = slice(ty // s, ty // s + bh), slice(tx // s, tx // s + bw)
-                a = a.reshape(bh, s, bw, s, 4).astype(np.float64).sum(axis=(1, 3))
-                b = b.reshape(bh, s, bw, s, 4).astype(np.float64).sum(axis=(1, 3))
-                i = i.reshape(bh, s, bw, s).max(axis=(1, 3))
+
+                def read(attachment, bh=bh, bw=bw):
+                    data = fbo_red.read(viewport=(0, 0, bw, bh), components=4,
+                                        attachment=attachment, dtype="f4")
+                    return np.frombuffer(data, dtype=np.float32).reshape(bh, bw, 4)
+
+                a, b, i = read(0).astype(np.float64), read(1).astype(np.float64), read(2)[..., 0]
                 acc_d[ys, xs] = a[..., 0]
                 acc_n[ys, xs] = a[..., 1:4]
                 acc_p[ys, xs] = b[..., 0:3]

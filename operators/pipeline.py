@@ -387,21 +387,24 @@ class BakeJob:
         estimate meets target_noise (NOISE) or the time budget is spent (TIME). Rounds
         draw independent photon streams and are combined photon-weighted, so N photons in
         rounds estimate the same lightmap as N photons at once."""
-        from ..gpu_passes import progressive
+        from ..gpu_passes import photon_tracing, progressive
 
         s = self.settings
         start = time.perf_counter()
         self.tscene = self.trace_scene()
         self._timed("photons", start)
         cap = int(s.photons)
-        planned = progressive.first_round(s.bake_until, cap)
+        planned = progressive.first_round(
+            s.bake_until, cap, photon_tracing.available_processes(s.processes),
+            photon_tracing.CHUNK)
         done = 0
         while True:
             total = done + planned
             yield from self._trace_round(planned, self.report.rounds, done, total)
             done = total
             self._check_cancel()
-            yield 0.3 + 0.5 * done / max(total, 1), "Gathering on the GPU"
+            yield 0.8, ("Gathering on the GPU" if s.bake_until == "PHOTONS" else
+                        f"Gathering on the GPU (round {self.report.rounds})")
             gather_start = time.perf_counter()
             self._gather()
             gather_seconds = time.perf_counter() - gather_start

@@ -152,17 +152,20 @@ def test_photons_for_noise():
 # ---------------------------------------------------------------------- progressive rules
 
 def test_first_round():
-    assert progressive.first_round("PHOTONS", 3_000_000) == 3_000_000
-    assert progressive.first_round("NOISE", 3_000_000) == progressive.PILOT_PHOTONS
-    assert progressive.first_round("TIME", 1000) == 1000
+    assert progressive.first_round("PHOTONS", 3_000_000, 16) == 3_000_000
+    assert progressive.first_round("NOISE", 3_000_000, 16) == progressive.NOISE_PILOT
+    # TIME: one chunk per process, so the pilot's rate is that of every core at work.
+    assert progressive.first_round("TIME", 3_000_000, 16, chunk=65_536) == 16 * 65_536
+    assert progressive.first_round("TIME", 1000, 2) == 1000
 
 
 def test_next_noise_round():
-    done = progressive.PILOT_PHOTONS
-    # 8 % -> 2 %: 16x the photons, 10 % margin.
+    done = 131_072
+    # 8 % -> 2 %: 16x the photons, 20 % margin.
     photons, why = progressive.next_noise_round(done, 10 ** 9, 0.08, 0.02, 1)
-    assert why == "" and photons == int(done * 16 * 1.1) - done
-    # Just above the target: at least 1.25x the photons so far.
+    assert why == "" and photons == int(done * 16 * 1.2) - done
+    # Just above the target (the prediction is 1.01 x 1.2 < 1.25): at least 1.25x the
+    # photons so far.
     photons, _ = progressive.next_noise_round(done, 10 ** 9, 0.0201, 0.02, 1)
     assert photons == int(done * 1.25) - done
     # The cap bounds the round, then stops the bake.

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 import photon_gather
-from photon_gather.gpu_passes import noise, progressive
+from photon_gather.gpu_passes import noise, photon_tracing, progressive
 from photon_gather.gpu_passes.errors import BakeError
 from photon_gather.operators import images as images_mod
 from photon_gather.operators import pipeline
@@ -73,9 +73,9 @@ def test_estimate_matches_the_exact_error(sphere, photons, radius, tolerance):
 
 def test_bake_until_noise_reaches_the_target(sphere):
     """2 % with radius 2 needs ~0.8 M photons here (from 1/sqrt(lam * 15.7)): the pilot
-    (131k) measures ~5 %, the next round aims 10 % past the prediction. The exact error
-    must be within 20 % of the target (the estimate's spread, as above), far below the
-    cap, in few rounds."""
+    (32k) measures ~10 %, the next round aims 20 % past the prediction. The exact error
+    must be within 20 % of the target (4 sigma of the estimate's spread at N = 2-3, as
+    above), far below the cap, in few rounds."""
     ob, level = sphere
     target, cap = 0.02, 20_000_000
     job, report = bake(ob, photons=cap, kernel_radius=2, bake_until="NOISE",
@@ -84,7 +84,7 @@ def test_bake_until_noise_reaches_the_target(sphere):
     assert report.noise <= target
     assert error <= target * 1.2, error
     assert 2 <= report.rounds <= 3
-    assert progressive.PILOT_PHOTONS < report.photons < cap / 5
+    assert progressive.NOISE_PILOT < report.photons < cap / 5
     assert f"({report.rounds} rounds)" in report.summary()
     # The rounds combine into one unbiased estimate: the level is exact to 1 %.
     rgb = images_mod.read_pixels(ob.photon_gather.lightmap)[..., :3]
@@ -107,11 +107,12 @@ def test_bake_until_noise_stops_at_the_cap_and_says_so(sphere):
 def test_bake_until_time_traces_more_rounds_within_a_generous_budget(sphere):
     """No timing is asserted: with a budget ten times the pilot bake (~0.5 s here), the
     planner must add a round, and stop before the cap."""
+    pilot = progressive.time_pilot(photon_tracing.available_processes(0), photon_tracing.CHUNK)
     ob, _ = sphere
     job, report = bake(ob, photons=50_000_000, kernel_radius=2, bake_until="TIME",
                        time_budget=6.0)
     assert report.rounds >= 2
-    assert progressive.PILOT_PHOTONS < report.photons < 50_000_000
+    assert pilot < report.photons < 50_000_000
     assert not report.warnings
 
 
@@ -119,7 +120,8 @@ def test_bake_until_time_with_a_tiny_budget_bakes_the_pilot_and_warns(sphere):
     ob, _ = sphere
     job, report = bake(ob, photons=50_000_000, kernel_radius=2, bake_until="TIME",
                        time_budget=0.1)
-    assert report.rounds == 1 and report.photons == progressive.PILOT_PHOTONS
+    pilot = progressive.time_pilot(photon_tracing.available_processes(0), photon_tracing.CHUNK)
+    assert report.rounds == 1 and report.photons == pilot
     assert any("Time budget 0.1 s is shorter than the smallest progressive bake" in w
                for w in report.warnings)
 

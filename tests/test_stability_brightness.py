@@ -8,7 +8,9 @@ import pytest
 
 from photon_gather.operators import images as images_mod
 from stability_table import fmt, record, run_job
-from test_bake import _light, closed_room, configure, fresh_scene, select_only  # noqa: F401
+from test_bake import _light, closed_room, configure, select_only  # noqa: F401
+
+pytestmark = pytest.mark.usefixtures("fresh_blender_scene")
 
 POWERS = (1e-6, 1.0, 1e9)
 

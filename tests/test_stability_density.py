@@ -14,7 +14,9 @@ from photon_gather.operators import images as images_mod
 from photon_gather.operators import pipeline
 from stability_table import fmt, record, run_job, settings
 from support import scenes
-from test_bake import _light, closed_room, configure, fresh_scene, select_only  # noqa: F401
+from test_bake import _light, closed_room, configure, select_only  # noqa: F401
+
+pytestmark = pytest.mark.usefixtures("fresh_blender_scene")
 
 
 def test_resolution_16():

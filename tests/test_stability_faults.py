@@ -12,7 +12,9 @@ from photon_gather.gpu_passes import gl_context
 from photon_gather.gpu_passes.errors import BakeCancelled
 from photon_gather.operators import pipeline
 from stability_table import fmt, record, settings
-from test_bake import file_state, fresh_scene, small_scene  # noqa: F401
+from test_bake import file_state, small_scene  # noqa: F401
+
+pytestmark = pytest.mark.usefixtures("fresh_blender_scene")
 
 STAGES = {  # module, function: one per stage, in order
     "read scene": ("photon_gather.operators.scene_data", "read_mesh"),

@@ -11,7 +11,9 @@ import pytest
 from photon_gather.operators import images as images_mod
 from stability_table import fmt, record, run_job
 from support import scenes
-from test_bake import configure, fresh_scene, select_only  # noqa: F401
+from test_bake import configure, select_only  # noqa: F401
+
+pytestmark = pytest.mark.usefixtures("fresh_blender_scene")
 
 RHO, POWER, BOUNCES = 0.5, 100.0, 16
 

@@ -13,7 +13,9 @@ from photon_gather.operators import images as images_mod
 from stability_table import fmt, record, run_job
 from support import scenes
 from test_bake import (_bake_error, _light, closed_room, configure, file_state,  # noqa: F401
-                       fresh_scene, select_only)
+                       select_only)
+
+pytestmark = pytest.mark.usefixtures("fresh_blender_scene")
 
 
 def mesh_object(name, verts, faces, material=True):

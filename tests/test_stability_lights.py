@@ -11,8 +11,10 @@ import pytest
 from photon_gather.operators import images as images_mod
 from stability_table import fmt, record, run_job
 from support import scenes
-from test_bake import (_bake_error, _light, closed_room, configure, fresh_scene,  # noqa: F401
+from test_bake import (_bake_error, _light, closed_room, configure,  # noqa: F401
                        select_only)
+
+pytestmark = pytest.mark.usefixtures("fresh_blender_scene")
 
 
 def level_of(ob, job):

@@ -11,7 +11,9 @@ import pytest
 from photon_gather.operators import images as images_mod
 from stability_table import fmt, record, run_job
 from support import scenes
-from test_bake import configure, fresh_scene, select_only  # noqa: F401
+from test_bake import configure, select_only  # noqa: F401
+
+pytestmark = pytest.mark.usefixtures("fresh_blender_scene")
 
 
 def sphere_level(albedo, bounces, photons=60_000, shader_tweak=None):

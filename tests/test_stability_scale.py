@@ -11,7 +11,9 @@ from mathutils import Matrix
 
 from photon_gather.operators import images as images_mod
 from stability_table import fmt, record, run_job
-from test_bake import _light, closed_room, configure, fresh_scene, select_only  # noqa: F401
+from test_bake import _light, closed_room, configure, select_only  # noqa: F401
+
+pytestmark = pytest.mark.usefixtures("fresh_blender_scene")
 
 SCALES = (1e-4, 1.0, 1e5)
 

@@ -12,7 +12,9 @@ import pytest
 from photon_gather.operators import images as images_mod
 from stability_table import fmt, record, run_job
 from support import scenes
-from test_bake import _light, configure, fresh_scene, select_only  # noqa: F401
+from test_bake import _light, configure, select_only  # noqa: F401
+
+pytestmark = pytest.mark.usefixtures("fresh_blender_scene")
 
 
 def room(name, x0, x1, skip_side, mat):
