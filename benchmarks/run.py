@@ -77,10 +77,9 @@ QC_BUDGETS = (2.0, 5.0, 10.0)
 QC_PHOTON_CAP = 20_000_000
 
 # scene, resolution per object, reference samples per half, Cycles samples, photons
-# (one list, or {radius: list}), kernel radii. Expected: about an hour on the shared
-# 2-core machine, 10 minutes of it baking the references (cached until the UV layout
-# changes) and 30 minutes Cycles at 512^2, plus about a minute of quality-control bakes
-# per case.
+# (one list, or {radius: list}), kernel radii. Measured 2026-12-13: 47 minutes on the
+# shared 2-core machine, 32 of them Cycles at 512^2, 3 baking the two references not
+# cached yet (cached until the UV layout changes); quality control ~1 minute per case.
 FULL_CASES = [
     dict(scene="sphere", res=128, ref_spp=1024,
          cycles_spp=[4, 16, 64, 256, 1024],
@@ -95,7 +94,7 @@ FULL_CASES = [
     # 1.2 M compared texels make that subtraction precise), Photon Gather more photons.
     dict(scene="cornell", res=512, ref_spp=64,
          # Up to 1,024 samples so Cycles' time to 5 % is measured, not extrapolated
-         # (3.7 % at 1,024 in the run of 2026-12-13: ~23 of this run's minutes).
+         # (3.7 % at 1,024 samples, 1,474 s, in the run of 2026-12-13).
          cycles_spp=[4, 16, 64, 256, 1024],
          # The same world-space kernel as r = 2 at 128^2 is r = 8 here (texels 4x
          # smaller): that is the radius the photon density calls for.
@@ -699,13 +698,14 @@ def write_plot(path, rows_by_case):
     styles = {"Cycles": dict(color="black", marker="s"),
               "Photon Gather r=1": dict(color="tab:blue", marker="o"),
               "Photon Gather r=2": dict(color="tab:orange", marker="o"),
-              "Photon Gather r=4": dict(color="tab:green", marker="o")}
+              "Photon Gather r=4": dict(color="tab:green", marker="o"),
+              "Photon Gather r=8": dict(color="tab:red", marker="o")}
     for ax, (key, rows) in zip(axes.ravel(), rows_by_case.items()):
         for label, (t, e) in curves(rows).items():
             order = np.argsort(t)
             t = np.asarray(t)[order]
             e = np.maximum(np.asarray(e)[order], 1e-4)  # a 0 cannot be drawn on a log axis
-            ax.plot(t, e, label=label, **styles.get(label, {}))
+            ax.plot(t, e, label=label, **styles.get(label, {"marker": "o"}))
         ax.axhline(TARGET, color="grey", linestyle="--", linewidth=1, label=f"{TARGET:.0%}")
         ax.set_xscale("log")
         ax.set_yscale("log")

@@ -497,6 +497,19 @@ class BakeJob:
         self._photons_a = getattr(self, "_photons_a", 0) + result.photons_a
         self._trace_seconds = getattr(self, "_trace_seconds", 0.0) + result.seconds
         self.report.rounds += 1
+        previous = getattr(self, "trace_result", None)
+        if previous is not None:
+            # One account of all rounds: counts and seconds add up, the maps are the
+            # combined ones above.
+            import dataclasses
+            result = dataclasses.replace(
+                result, photons_emitted=after, rays_cast=previous.rays_cast + result.rays_cast,
+                deposits=previous.deposits + result.deposits,
+                seconds=previous.seconds + result.seconds,
+                chunk_seconds=previous.chunk_seconds + result.chunk_seconds,
+                cast_seconds=previous.cast_seconds + result.cast_seconds,
+                photons_a=self._photons_a, flux=[g.flux for g in self.groups],
+                flux_a=[g.flux_a for g in self.groups])
         self.trace_result = result
         self._timed("photons", start)
         if self.report.rounds == 1:

@@ -114,6 +114,12 @@ def test_bake_until_time_traces_more_rounds_within_a_generous_budget(sphere):
     assert report.rounds >= 2
     assert pilot < report.photons < 50_000_000
     assert not report.warnings
+    # The trace's account covers every round: as many photons as the report, each cast
+    # at least once, half of them in half A.
+    trace = job.trace_result
+    assert trace.photons_emitted == report.photons
+    assert trace.rays_cast >= report.photons
+    assert abs(trace.photons_a - report.photons / 2) <= report.rounds
 
 
 def test_bake_until_time_with_a_tiny_budget_bakes_the_pilot_and_warns(sphere):
