@@ -176,3 +176,51 @@ def test_preview_takes_a_tenth_of_the_effort_in_every_mode(sphere, monkeypatch):
     assert seen[0].time_budget == pytest.approx(0.5) and seen[0].resolution == 32
     assert seen[1].target_noise == pytest.approx(0.04 * math.sqrt(10))
     assert seen[0].photons == seen[1].photons == 500_000
+
+
+def test_full_lighting_in_rounds_keeps_one_direct_term(sphere, monkeypatch):
+    """FULL lighting with bake_until NOISE: the direct term is computed once (it does not
+    change between rounds) and the lightmap's level is that of a one-round FULL bake of
+    the same scene within 1 % (the indirect part is half the level here, rho = 0.5, and
+    its mean over ~5,000 texels is good to ~0.2 % in either bake; the direct part is
+    deterministic for a point light)."""
+    from photon_gather.gpu_passes import photon_tracing as pt_mod
+    ob, _ = sphere
+    calls = [0]
+    real = pt_mod.direct_lighting
+
+    def counting(*args, **kwargs):
+        calls[0] += 1
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(pt_mod, "direct_lighting", counting)
+    job, report = bake(ob, photons=20_000_000, kernel_radius=2, lighting="FULL",
+                       bake_until="NOISE", target_noise=0.01)
+    assert report.rounds >= 2 and calls[0] == 1
+    inside = noise.interior_texels(job.groups[0].maps.surface_id)
+    rounds_level = images_mod.read_pixels(ob.photon_gather.lightmap)[..., :3][inside].mean()
+    job, _ = bake(ob, photons=400_000, kernel_radius=2, lighting="FULL")
+    once_level = images_mod.read_pixels(ob.photon_gather.lightmap)[..., :3][inside].mean()
+    assert rounds_level == pytest.approx(once_level, rel=0.01)
+
+
+def test_cancel_after_the_pilot_round_changes_nothing(sphere):
+    """Esc once the pilot round is traced and gathered (its noise measured), before the
+    next round: BakeCancelled, and the file is as before (the previous bake kept)."""
+    from photon_gather.gpu_passes.errors import BakeCancelled
+    from test_bake import file_state
+
+    ob, _ = sphere
+    bake(ob, photons=50_000, kernel_radius=1)  # a previous bake the cancel must keep
+    before = file_state()
+    def should_cancel():
+        return job.report.noise is not None  # the pilot is gathered: cancel round 2
+
+    settings = to_settings(bpy.context.scene.photon_gather, resolution=128, max_bounces=24,
+                           photons=20_000_000, kernel_radius=2, bake_until="NOISE",
+                           target_noise=0.01)
+    job = pipeline.BakeJob(bpy.context, settings, objects=[ob], should_cancel=should_cancel)
+    with pytest.raises(BakeCancelled):
+        job.run()
+    assert job.report.rounds == 1 and job.report.noise is not None
+    assert file_state() == before
