@@ -221,7 +221,7 @@ def _trace_chunk(scene, origins, directions, flux, max_bounces, store_first_hit,
     while origins.shape[0]:
         cast_start = time.perf_counter()
         tri, dist = _cast_all(scene.bvh, origins, directions)
-        stats["cast_seconds"] = stats.get("cast_seconds", 0.0) + time.perf_counter() - cast_start
+        stats["cast_seconds"] += time.perf_counter() - cast_start
         stats["rays"] += origins.shape[0]
         hit = tri >= 0
         if bounces >= 1 and spheres:

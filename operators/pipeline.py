@@ -5,6 +5,7 @@ order, and only then changes Blender (UV layers, images, materials) inside a
 ``BakeJob.steps()`` is a generator: each ``next()`` runs one stage and yields
 ``(fraction, message)``, so the modal operator can show progress and cancel between
 stages (and inside the photon trace, which polls ``should_cancel``)."""
+import dataclasses
 import time
 from dataclasses import dataclass, field
 
@@ -112,6 +113,7 @@ class BakeJob:
         self._should_cancel = should_cancel or (lambda: False)
         self.transaction = Transaction()
         self.threaded = threaded
+        self.trace_result = None  # the photon trace of all rounds so far (TraceResult)
 
     # -- helpers -----------------------------------------------------------------
     def _check_cancel(self):
@@ -444,7 +446,7 @@ class BakeJob:
         if r.noise is None:
             return 0  # nothing to measure (a black lightmap): more photons will not help
         return progressive.next_time_round(done, cap, s.time_budget, elapsed,
-                                           self._trace_seconds, reserve, r.rounds)
+                                           self.trace_result.seconds, reserve, r.rounds)
 
     def _trace_round(self, photons, round_index, done, total):
         from ..gpu_passes import photon_tracing
@@ -494,21 +496,19 @@ class BakeJob:
                 group.flux_a = ((group.flux_a.astype(np.float64) * before + flux_a * n)
                                 / after).astype(np.float32)
         self.report.photons = after
-        self._photons_a = getattr(self, "_photons_a", 0) + result.photons_a
-        self._trace_seconds = getattr(self, "_trace_seconds", 0.0) + result.seconds
         self.report.rounds += 1
-        previous = getattr(self, "trace_result", None)
+        previous = self.trace_result
         if previous is not None:
             # One account of all rounds: counts and seconds add up, the maps are the
             # combined ones above.
-            import dataclasses
             result = dataclasses.replace(
                 result, photons_emitted=after, rays_cast=previous.rays_cast + result.rays_cast,
                 deposits=previous.deposits + result.deposits,
                 seconds=previous.seconds + result.seconds,
                 chunk_seconds=previous.chunk_seconds + result.chunk_seconds,
                 cast_seconds=previous.cast_seconds + result.cast_seconds,
-                photons_a=self._photons_a, flux=[g.flux for g in self.groups],
+                photons_a=previous.photons_a + result.photons_a,
+                flux=[g.flux for g in self.groups],
                 flux_a=[g.flux_a for g in self.groups])
         self.trace_result = result
         self._timed("photons", start)
@@ -538,7 +538,7 @@ class BakeJob:
                 self.warnings.add(result.warning or gl_warning)
             self.report.gather_method = result.method_used
             irradiance = result.irradiance.astype(np.float64)
-            if s.lighting == "FULL" and getattr(group, "direct", None) is not None:
+            if s.lighting == "FULL" and group.direct is not None:
                 # A later round of a progressive bake: the direct term does not change.
                 irradiance[maps.surface_id > 0] += group.direct
             elif s.lighting == "FULL":
@@ -572,7 +572,7 @@ class BakeJob:
         s, r = self.settings, self.report
         estimate = noise.estimate(
             [(g.flux, g.flux_a, g.maps, g.irradiance) for g in self.groups],
-            self._photons_a / max(r.photons, 1), s.kernel_radius, s.normal_threshold,
+            self.trace_result.photons_a / max(r.photons, 1), s.kernel_radius, s.normal_threshold,
             s.kernel_shape, seed=s.seed)
         r.noise = None if estimate is None else estimate.relative
         r.target_noise = s.target_noise
