@@ -182,14 +182,11 @@ def luminance(rgb):
 
 
 def interior_mask(covered):
-    """Covered texels whose 8 neighbours are covered too."""
-    h, w = covered.shape
-    pad = np.pad(covered, 1)
-    mask = covered.copy()
-    for dy in (-1, 0, 1):
-        for dx in (-1, 0, 1):
-            mask &= pad[1 + dy:1 + dy + h, 1 + dx:1 + dx + w]
-    return mask
+    """Covered texels whose 8 neighbours are covered too: the engine's chart-interior
+    rule (``noise.interior_texels``) with one id for "covered", so the benchmark compares
+    the texels the noise estimate speaks of."""
+    from photon_gather.gpu_passes import noise
+    return noise.interior_texels(np.asarray(covered).astype(np.int32))
 
 
 # --------------------------------------------------------------------------------------

@@ -65,6 +65,19 @@ def run_job(objects=None, **values):
     return job
 
 
+def lightmap_level(job, ob):
+    """(rgb float64, texel maps, area-weighted level of the red channel) of ``ob``'s
+    lightmap after ``job``: the level the closed-sphere cases compare with the exact one."""
+    import numpy as np
+
+    from photon_gather.operators import images as images_mod
+    rgb = images_mod.read_pixels(ob.photon_gather.lightmap)[..., :3].astype(np.float64)
+    maps = job.groups[0].maps
+    covered = maps.surface_id > 0
+    level = (rgb[covered, 0] * maps.area[covered]).sum() / maps.area[covered].sum()
+    return rgb, maps, level
+
+
 def fmt(x):
     """A number for the table: 3 significant digits."""
     return f"{x:.3g}"

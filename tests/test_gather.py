@@ -293,16 +293,8 @@ def test_repeated_gathers_release_everything(gl_ctx, monkeypatch):
     """A 50-bake loop must not leak: every GL object a gather creates through the shared
     context is released before it returns."""
     from moderngl import InvalidObject
-    created = []
-    for name in ("texture", "framebuffer", "program", "vertex_array", "buffer",
-                 "renderbuffer", "sampler", "detect_framebuffer"):
-        original = getattr(gl_ctx, name)
-
-        def tracked(*args, _original=original, **kwargs):
-            obj = _original(*args, **kwargs)
-            created.append(obj)
-            return obj
-        monkeypatch.setattr(gl_ctx, name, tracked)
+    from support import gl_tracking
+    created = gl_tracking.track(gl_ctx, monkeypatch)
 
     rng = np.random.default_rng(2)
     flux, area, sid, normal, threshold = random_maps(rng, 16, 16)

@@ -138,16 +138,9 @@ def test_fifty_bakes_hold_memory_and_gl_objects_flat(monkeypatch):
     small_scene()
     bpy.context.scene.photon_gather.photons = 2_000
     ctx = gl_context.get_context()
-    created = []
-    if ctx is not None:
-        for name in ("texture", "framebuffer", "program", "vertex_array", "buffer"):
-            original = getattr(ctx, name)
-
-            def tracked(*args, _original=original, **kwargs):
-                obj = _original(*args, **kwargs)
-                created.append(obj)
-                return obj
-            monkeypatch.setattr(ctx, name, tracked)
+    from support import gl_tracking
+    created = [] if ctx is None else gl_tracking.track(
+        ctx, monkeypatch, ("texture", "framebuffer", "program", "vertex_array", "buffer"))
     rss = []
     for i in range(50):
         assert bpy.ops.photon_gather.bake() == {"FINISHED"}

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from photon_gather.operators import images as images_mod
-from stability_table import fmt, record, run_job
+from stability_table import fmt, lightmap_level, record, run_job
 from support import scenes
 from test_bake import configure, select_only  # noqa: F401
 
@@ -36,11 +36,7 @@ def sphere_bake(**values):
     settings.update(values)
     configure(**settings)
     select_only([sphere])
-    job = run_job()
-    rgb = images_mod.read_pixels(sphere.photon_gather.lightmap)[..., :3].astype(np.float64)
-    maps = job.groups[0].maps
-    c = maps.surface_id > 0
-    level = (rgb[c, 0] * maps.area[c]).sum() / maps.area[c].sum()
+    rgb, maps, level = lightmap_level(run_job(), sphere)
     expected = POWER / area * RHO / (1 - RHO) * (1 - RHO ** BOUNCES) / math.pi
     return rgb, maps, level, expected
 

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from photon_gather.operators import images as images_mod
-from stability_table import fmt, record, run_job
+from stability_table import fmt, lightmap_level, record, run_job
 from support import scenes
 from test_bake import configure, select_only  # noqa: F401
 
@@ -25,10 +25,7 @@ def sphere_level(albedo, bounces, photons=60_000, shader_tweak=None):
               keep_debug_maps=True)
     select_only([sphere])
     job = run_job()
-    rgb = images_mod.read_pixels(sphere.photon_gather.lightmap)[..., :3].astype(np.float64)
-    maps = job.groups[0].maps
-    covered = maps.surface_id > 0
-    level = (rgb[covered, 0] * maps.area[covered]).sum() / maps.area[covered].sum()
+    rgb, _, level = lightmap_level(job, sphere)
     return level, rgb, mesh_area, job
 
 
