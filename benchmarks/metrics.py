@@ -186,3 +186,204 @@ def ratio_summary(numerators, denominators):
         return None
     return {"n": len(ratios), "median": float(np.median(ratios)),
             "min": float(min(ratios)), "max": float(max(ratios))}
+
+
+# --------------------------------------------------------------------------------------
+# The headline benchmark (benchmarks/headline.py): which texel is which surface, the error
+# per surface, the floor next to objects resting on it, Cycles' time model, equal photons
+
+def reference_noise_var_sd(half_a, half_b, covered=None):
+    """The standard error of ``reference_noise_var``: std((A - B)^2 / 4) / sqrt(N), the
+    uncertainty the noise subtraction leaves in a noise-corrected mean squared error.
+    (On a measured relative RMSE e it is about sd / (2 e mean(ref)^2).)"""
+    a = _select(half_a, covered)
+    b = _select(half_b, covered)
+    q = (a - b) ** 2 / 4.0
+    return float(np.std(q) / math.sqrt(max(q.size, 1)))
+
+
+def interior_texels(covered):
+    """Covered texels whose 8 neighbours are covered too (the image border counts as not
+    covered): a texel cut by a chart edge is an area average for Photon Gather but a
+    centre sample for Cycles, so the comparison leaves those out. The engine's
+    ``noise.interior_texels`` with one id for "covered", in numpy, so the headline
+    benchmark depends on no engine internals."""
+    c = np.asarray(covered, dtype=bool)
+    h, w = c.shape
+    p = np.pad(c, 1, constant_values=False)
+    out = c.copy()
+    for dy in (-1, 0, 1):
+        for dx in (-1, 0, 1):
+            out &= p[1 + dy:1 + dy + h, 1 + dx:1 + dx + w]
+    return out
+
+
+def rasterize_uv(uv_triangles, width, height):
+    """Which triangle covers each texel centre of a ``width`` x ``height`` image, with the
+    barycentric coordinates there (pure numpy; for the benchmark's texel bookkeeping).
+
+    ``uv_triangles``: (T, 3, 2) UV corners. Texel (x, y) has its centre at UV
+    ((x + 0.5) / W, (y + 0.5) / H), row y = 0 at v = 0 (Blender's Image.pixels). A centre
+    on an edge counts as inside (both triangles of an edge may claim it; the later one
+    keeps it), degenerate triangles cover nothing. Returns (tri (H, W) int64, -1 where no
+    triangle covers the centre; bary (H, W, 3) float64, 0 there)."""
+    uv = np.asarray(uv_triangles, dtype=np.float64).reshape(-1, 3, 2)
+    tri_map = np.full((height, width), -1, dtype=np.int64)
+    bary_map = np.zeros((height, width, 3), dtype=np.float64)
+    if uv.shape[0] == 0:
+        return tri_map, bary_map
+    q = uv * np.array([width, height], dtype=np.float64) - 0.5  # texel centres at integers
+    x0 = np.ceil(q[:, :, 0].min(axis=1) - 1e-9).astype(np.int64)
+    x1 = np.floor(q[:, :, 0].max(axis=1) + 1e-9).astype(np.int64)
+    y0 = np.ceil(q[:, :, 1].min(axis=1) - 1e-9).astype(np.int64)
+    y1 = np.floor(q[:, :, 1].max(axis=1) + 1e-9).astype(np.int64)
+    x0, y0 = np.maximum(x0, 0), np.maximum(y0, 0)
+    x1, y1 = np.minimum(x1, width - 1), np.minimum(y1, height - 1)
+    bw, bh = x1 - x0 + 1, y1 - y0 + 1
+    a, b, c = q[:, 0], q[:, 1], q[:, 2]
+    det = (b[:, 1] - c[:, 1]) * (a[:, 0] - c[:, 0]) + (c[:, 0] - b[:, 0]) * (a[:, 1] - c[:, 1])
+    live = (bw > 0) & (bh > 0) & (np.abs(det) > 1e-14)
+    # Bucket the triangles by their bounding box, rounded up to powers of two, so each
+    # bucket tests one (n, h, w) block of candidate centres at once.
+    def pow2(n):
+        return 1 << (int(n) - 1).bit_length()
+    keys = {}
+    for t in np.nonzero(live)[0]:
+        keys.setdefault((pow2(bh[t]), pow2(bw[t])), []).append(t)
+    for (kh, kw), tris in sorted(keys.items()):
+        tris = np.array(tris)
+        per_chunk = max(1, (1 << 21) // (kh * kw))
+        gy, gx = np.mgrid[0:kh, 0:kw]
+        for start in range(0, len(tris), per_chunk):
+            t = tris[start:start + per_chunk]
+            px = x0[t, None, None] + gx[None]
+            py = y0[t, None, None] + gy[None]
+            ok = (px <= x1[t, None, None]) & (py <= y1[t, None, None])
+            ax, ay = a[t, 0, None, None], a[t, 1, None, None]
+            bx, by = b[t, 0, None, None], b[t, 1, None, None]
+            cx, cy = c[t, 0, None, None], c[t, 1, None, None]
+            d = det[t, None, None]
+            l1 = ((by - cy) * (px - cx) + (cx - bx) * (py - cy)) / d
+            l2 = ((cy - ay) * (px - cx) + (ax - cx) * (py - cy)) / d
+            l3 = 1.0 - l1 - l2
+            eps = -1e-9
+            ok &= (l1 >= eps) & (l2 >= eps) & (l3 >= eps)
+            n, yy, xx = np.nonzero(ok)
+            tri_map[py[n, yy, xx], px[n, yy, xx]] = t[n]
+            bary_map[py[n, yy, xx], px[n, yy, xx]] = np.stack(
+                [l1[n, yy, xx], l2[n, yy, xx], l3[n, yy, xx]], axis=1)
+    return tri_map, bary_map
+
+
+def surface_errors(result, reference, labels, compared, half_a=None, half_b=None):
+    """The relative RMSE per surface: {label: rel RMSE} over the compared texels of each
+    label (labels >= 0; -1 is no surface), each with its own mean and, where the two
+    half references are given, its own reference noise subtracted. Surfaces without a
+    compared texel, or whose reference mean is not positive (an unlit surface), are left
+    out."""
+    labels = np.asarray(labels)
+    compared = np.asarray(compared, dtype=bool)
+    out = {}
+    for label in np.unique(labels[compared & (labels >= 0)]):
+        m = compared & (labels == label)
+        ref = np.asarray(reference)[m]
+        if ref.size == 0 or not np.mean(ref) > 0:
+            continue
+        var = None
+        if half_a is not None:
+            var = reference_noise_var(np.asarray(half_a)[m], np.asarray(half_b)[m])
+        out[int(label)] = relative_rmse(np.asarray(result)[m], ref, None, var)
+    return out
+
+
+def max_over_median(values):
+    """max / median of the values (a dict's values or a list): how far the worst surface
+    is above the typical one. None where there is no value or the median is 0."""
+    v = np.asarray(list(values.values()) if isinstance(values, dict) else list(values),
+                   dtype=np.float64)
+    if v.size == 0:
+        return None
+    med = float(np.median(v))
+    return float(v.max() / med) if med > 0 else None
+
+
+def convex_hull_2d(points):
+    """The convex hull of 2D points, counter-clockwise, without repeated end point
+    (Andrew's monotone chain). Fewer than 3 distinct points: those points."""
+    pts = sorted(set(map(tuple, np.asarray(points, dtype=np.float64).reshape(-1, 2))))
+    if len(pts) < 3:
+        return np.array(pts, dtype=np.float64).reshape(-1, 2)
+
+    def cross(o, a, b):
+        return (a[0] - o[0]) * (b[1] - o[1]) - (a[1] - o[1]) * (b[0] - o[0])
+
+    lower, upper = [], []
+    for p in pts:
+        while len(lower) >= 2 and cross(lower[-2], lower[-1], p) <= 0:
+            lower.pop()
+        lower.append(p)
+    for p in reversed(pts):
+        while len(upper) >= 2 and cross(upper[-2], upper[-1], p) <= 0:
+            upper.pop()
+        upper.append(p)
+    return np.array(lower[:-1] + upper[:-1], dtype=np.float64)
+
+
+def convex_polygon_distance(points, polygon):
+    """Euclidean distance from each 2D point to a convex polygon (counter-clockwise, as
+    ``convex_hull_2d`` gives it): 0 inside or on it, else the distance to its nearest
+    edge. (N, 2) -> (N,)."""
+    p = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+    poly = np.asarray(polygon, dtype=np.float64).reshape(-1, 2)
+    if len(poly) == 0:
+        return np.full(len(p), np.inf)
+    if len(poly) == 1:
+        return np.linalg.norm(p - poly[0], axis=1)
+    a = poly
+    b = np.roll(poly, -1, axis=0)
+    e = b - a                                        # (E, 2)
+    rel = p[:, None, :] - a[None]                    # (N, E, 2)
+    t = np.clip((rel * e[None]).sum(-1) / np.maximum((e * e).sum(-1), 1e-300), 0.0, 1.0)
+    nearest = a[None] + t[..., None] * e[None]
+    dist = np.linalg.norm(p[:, None, :] - nearest, axis=2).min(axis=1)
+    if len(poly) >= 3:
+        side = e[None, :, 0] * rel[..., 1] - e[None, :, 1] * rel[..., 0]  # left of edge >= 0
+        dist = np.where((side >= 0).all(axis=1), 0.0, dist)
+    return dist
+
+
+def floor_band_masks(points, footprints, texel_size, band=1.5):
+    """Split floor texels by their distance to objects resting on the floor.
+
+    ``points``: (N, 2) floor positions of the texel centres (in the floor's plane);
+    ``footprints``: convex polygons (each (K, 2), counter-clockwise) where objects touch
+    the floor; ``texel_size``: (N,) or scalar, the world size of a texel there. Returns
+    (under, near, outside): boolean (N,) masks, texels whose centre lies in a footprint,
+    within ``band`` texels of one (not in it), and the rest."""
+    p = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+    size = np.broadcast_to(np.asarray(texel_size, dtype=np.float64), (len(p),))
+    dist = np.full(len(p), np.inf)
+    for poly in footprints:
+        dist = np.minimum(dist, convex_polygon_distance(p, poly))
+    under = dist <= 0.0
+    near = ~under & (dist < band * size)
+    return under, near, ~under & ~near
+
+
+def linear_time_fit(samples, seconds):
+    """Least-squares fit seconds = t0 + k * samples (a fixed-sample Cycles bake: scene sync
+    and setup, then a cost per sample). Returns (t0, k)."""
+    s = np.asarray(samples, dtype=np.float64)
+    t = np.asarray(seconds, dtype=np.float64)
+    if s.size < 2 or np.ptp(s) == 0:
+        raise ValueError("need two different sample counts")
+    k, t0 = np.polyfit(s, t, 1)
+    return float(t0), float(k)
+
+
+def equal_count_ratios(errors_a, errors_b):
+    """{count: errors_a[count] / errors_b[count]} at the counts both have (e.g. photons),
+    skipping a zero or missing denominator."""
+    return {n: float(errors_a[n]) / float(errors_b[n]) for n in sorted(errors_a)
+            if n in errors_b and errors_b[n] is not None and errors_a[n] is not None
+            and errors_b[n] > 0}

@@ -16,16 +16,41 @@ and, where there is one, the analytic value of the indirect lighting.
 
 ``shared_unwrap`` builds the lightmap UV layer ONCE with the add-on's own unwrap operator
 (xatlas), so Photon Gather (uv_source 'EXISTING') and Cycles bake through the same layer.
+
+The headline benchmark (benchmarks/headline.py) adds:
+
+* ``bunny_room`` - a closed bright room (walls, floor and ceiling albedo 0.75, one object
+  each) with the Stanford bunny (the scanned mesh of ../shared/data, 69,451 triangles)
+  sitting on the floor, lit by a disk area light under the ceiling and a point light.
+* ``sphere`` and ``cornell`` again, with other lightmap layouts.
+
+and three layouts, all in ONE shared UV space for all objects of a scene (the add-on's
+default is one scene atlas, ``atlas='SCENE'``):
+
+* ``generated_layout`` - what ``bpy.ops.photon_gather.unwrap()`` gives at the default
+  settings with only ``resolution`` set (the layout a default bake generates).
+* ``lightmap_pack_layout`` - Blender's own Lightmap Pack at its operator defaults (one
+  island per face, triangles paired into boxes, margin 0.1 %: islands that touch).
+* ``smart_project_layout`` - Blender's Smart UV Project (66 deg, islands 2 texels apart)
+  and Pack Islands over all objects together.
+
+``layout_hash`` keys the reference cache: every object's lightmap UVs, vertices and
+transform, its materials' colours, and the lights.
 """
 import hashlib
 import math
+import os
+import pathlib
 from dataclasses import dataclass, field
 
 import bmesh
 import bpy
 import numpy as np
+from mathutils import Matrix
 
 from support import scenes as base
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
 
 UV_MAP = "PhotonLightmap"
 
@@ -44,7 +69,8 @@ def cornell():
     made = base.cornell_box(with_camera=False)
     objects = [ob for ob in made.values() if ob.type == "MESH"]
     return BenchScene("cornell", objects,
-                      notes="Cornell box, area light 80 W, 7 objects")
+                      notes="Cornell box, area light 80 W, 7 objects",
+                      extra={"floor": "Floor", "resting": ["ShortBox", "TallBox"]})
 
 
 def sphere(albedo=0.5, power=100.0):
@@ -124,7 +150,236 @@ def window_room(sun_strength=4.0, spot_power=400.0):
                       notes=f"closed room, window, sun {sun_strength} W/m2 + spot {spot_power} W")
 
 
-BUILDERS = {"cornell": cornell, "sphere": sphere, "window_room": window_room}
+SHARED = pathlib.Path("/work/shared/data")
+
+
+def _bunny_path():
+    """The Stanford bunny of the shared data (never copied into the repository):
+    $PHOTON_GATHER_SHARED_DATA, else /work/shared/data, else ../shared/data beside the
+    repository."""
+    for base_dir in (os.environ.get("PHOTON_GATHER_SHARED_DATA"), SHARED,
+                     ROOT.parent / "shared" / "data"):
+        if base_dir and (pathlib.Path(base_dir) / "stanford-bunny.obj").is_file():
+            return pathlib.Path(base_dir) / "stanford-bunny.obj"
+    raise FileNotFoundError("stanford-bunny.obj not found: set PHOTON_GATHER_SHARED_DATA "
+                            "to the folder that holds it")
+
+
+def bunny_room(albedo=0.75, disk_power=150.0, point_power=60.0):
+    """A closed 4 x 3 x 2.5 m room (floor at z = 0, centred on x and y; floor, ceiling and
+    the four walls one quad object each, normals inward, albedo ``albedo``) with the
+    Stanford bunny scaled to 0.77 m high, resting on the floor (its lowest vertex at
+    z = 0), albedo ``albedo`` too. Lights: a disk area light (0.6 m across, pointing
+    down) 1 cm under the ceiling, off centre, and a point light (radius 0) near a corner.
+    The closed room keeps every photon: the indirect light is ~rho / (1 - rho) = 3x the
+    direct, the hard case for bounce truncation and for Cycles' noise."""
+    base.reset()
+    white = base.make_material("RoomWhite", albedo)
+    sx, sy, sz = 4.0, 3.0, 2.5
+    hx, hy = sx / 2.0, sy / 2.0
+    quads = {
+        # corners counter-clockwise seen from inside the room: normals point inward
+        "Floor": [(-hx, -hy, 0), (hx, -hy, 0), (hx, hy, 0), (-hx, hy, 0)],
+        "Ceiling": [(-hx, -hy, sz), (-hx, hy, sz), (hx, hy, sz), (hx, -hy, sz)],
+        "BackWall": [(-hx, hy, 0), (hx, hy, 0), (hx, hy, sz), (-hx, hy, sz)],
+        "FrontWall": [(hx, -hy, 0), (-hx, -hy, 0), (-hx, -hy, sz), (hx, -hy, sz)],
+        "LeftWall": [(-hx, -hy, 0), (-hx, hy, 0), (-hx, hy, sz), (-hx, -hy, sz)],
+        "RightWall": [(hx, -hy, 0), (hx, -hy, sz), (hx, hy, sz), (hx, hy, 0)],
+    }
+    objects = [base._quad(name, corners, white) for name, corners in quads.items()]
+    bunny = _import_bunny(height=0.77, location=(0.4, 0.2), yaw_deg=-30.0)
+    bunny.data.materials.clear()
+    bunny.data.materials.append(base.make_material("BunnyWhite", albedo))
+    objects.append(bunny)
+    disk = base.add_light("AREA", location=(-0.6, 0.3, sz - 0.01), power=disk_power,
+                          name="DiskLight")
+    disk.data.shape = "DISK"
+    disk.data.size = 0.6
+    base.add_light("POINT", location=(1.4, -1.0, 1.8), power=point_power, name="PointLight")
+    return BenchScene("bunny_room", objects, notes=(
+        f"closed room 4 x 3 x 2.5 m, albedo {albedo}, Stanford bunny on the floor, disk "
+        f"area light {disk_power:g} W + point light {point_power:g} W"),
+        extra={"floor": "Floor", "resting": ["Bunny"]})
+
+
+def _import_bunny(height, location, yaw_deg):
+    """The bunny OBJ through Blender's importer (Y up in the file, Z up here), scaled to
+    ``height``, its lowest point on z = 0 at ``location`` (x, y), turned ``yaw_deg``."""
+    before = set(bpy.data.objects)
+    bpy.ops.wm.obj_import(filepath=str(_bunny_path()))
+    new = [ob for ob in bpy.data.objects if ob not in before and ob.type == "MESH"]
+    if len(new) != 1:
+        raise RuntimeError(f"the bunny OBJ gave {len(new)} mesh objects")
+    ob = new[0]
+    ob.name = ob.data.name = "Bunny"
+    mesh = ob.data
+    # Bake the importer's axis rotation into the vertices: the object keeps an identity
+    # rotation and a plain scale / translation.
+    mesh.transform(ob.matrix_world)
+    ob.matrix_world = Matrix.Identity(4)
+    co = np.empty(len(mesh.vertices) * 3, dtype=np.float64)
+    mesh.vertices.foreach_get("co", co)
+    co = co.reshape(-1, 3)
+    lo, hi = co.min(axis=0), co.max(axis=0)
+    scale = height / (hi[2] - lo[2])
+    centre = (lo + hi) / 2.0
+    co = (co - [centre[0], centre[1], lo[2]]) * scale
+    a = math.radians(yaw_deg)
+    rot = np.array([[math.cos(a), -math.sin(a), 0], [math.sin(a), math.cos(a), 0], [0, 0, 1]])
+    co = co @ rot.T + [location[0], location[1], 0.0]
+    mesh.vertices.foreach_set("co", co.astype(np.float32).ravel())
+    for layer in list(mesh.uv_layers):  # the scan has no UVs; drop any the importer made
+        mesh.uv_layers.remove(layer)
+    mesh.update()
+    return ob
+
+
+BUILDERS = {"cornell": cornell, "sphere": sphere, "window_room": window_room,
+            "bunny_room": bunny_room}
+
+
+# --------------------------------------------------------------------------------------
+# Layouts for the headline benchmark: one UV space for all objects of a scene
+
+LIGHTMAP_UV = "Lightmap"  # the layer name of the Blender-made layouts
+
+
+def _new_layer(objects, name):
+    for ob in objects:
+        layer = ob.data.uv_layers.get(name) or ob.data.uv_layers.new(name=name)
+        ob.data.uv_layers.active = layer
+
+
+def generated_layout(scene, resolution):
+    """The add-on's own layout at its defaults: ``bpy.ops.photon_gather.unwrap()`` with
+    only ``resolution`` set (atlas, padding, kernel radius ... as a new scene has them).
+    A default bake (uv_source 'GENERATE') builds the same layer again. Returns the UV
+    layer name."""
+    props = bpy.context.scene.photon_gather
+    props.resolution = int(resolution)
+    select_only(scene.objects)
+    if bpy.ops.photon_gather.unwrap() != {"FINISHED"}:
+        raise RuntimeError(f"unwrap of {scene.name} failed")
+    return props.uv_map
+
+
+def lightmap_pack_layout(scene, resolution=None):
+    """Blender's Lightmap Pack at the defaults of its operator (``bpy.ops.uv.lightmap_pack``:
+    Share Texture Space on, Pack Quality 12, Margin 0.1), all objects in one UV space:
+    one island per face (triangles paired into boxes), islands 0.1 % of the UV square
+    apart, i.e. touching at lightmap resolutions. The operator's own function
+    (``bl_operators.uvcalc_lightmap.lightmap_uvpack``) is called with the arguments the
+    operator passes it, because the operator collects the meshes in a Python set: their
+    order, and with it the packing, changes from run to run, and a cached reference needs
+    one fixed layout. Here the meshes go in the scene's object order. ``resolution`` is
+    not used (the layout does not depend on it)."""
+    from bl_operators import uvcalc_lightmap
+
+    select_only(scene.objects)  # (updates the view layer: world matrices are current)
+    _new_layer(scene.objects, LIGHTMAP_UV)
+    margin_div = int(1.0 / (0.1 / 100.0))  # the operator's conversion of its 0.1 default
+    with _quiet_stdout():
+        uvcalc_lightmap.lightmap_uvpack([ob.data for ob in scene.objects],
+                                        PREF_SEL_ONLY=False, PREF_NEW_UVLAYER=False,
+                                        PREF_PACK_IN_ONE=True, PREF_BOX_DIV=12,
+                                        PREF_MARGIN_DIV=margin_div)
+    return LIGHTMAP_UV
+
+
+def smart_project_layout(scene, resolution):
+    """Blender's Smart UV Project (angle limit 66 deg, the operator's default) over all
+    objects together in Edit mode, then Pack Islands over all of them (rotation allowed,
+    the packer's default), islands 2 texels of a ``resolution`` image apart."""
+    _new_layer(scene.objects, LIGHTMAP_UV)
+    select_only(scene.objects)
+    margin = 2.0 / float(resolution)
+    try:
+        bpy.ops.object.mode_set(mode="EDIT")
+        bpy.ops.mesh.select_all(action="SELECT")
+        bpy.ops.uv.smart_project(angle_limit=math.radians(66.0), island_margin=margin,
+                                 area_weight=0.0, correct_aspect=True, scale_to_bounds=False)
+        bpy.ops.uv.select_all(action="SELECT")
+        bpy.ops.uv.pack_islands(margin_method="FRACTION", margin=margin)
+    finally:
+        bpy.ops.object.mode_set(mode="OBJECT")
+    return LIGHTMAP_UV
+
+
+LAYOUTS = {"generated": generated_layout, "lightmap_pack": lightmap_pack_layout,
+           "smart_project": smart_project_layout}
+
+
+class _quiet_stdout:
+    """Lightmap Pack prints its progress; keep the benchmark's log readable."""
+    def __enter__(self):
+        import contextlib, io
+        self._cm = contextlib.redirect_stdout(io.StringIO())
+        self._cm.__enter__()
+
+    def __exit__(self, *exc):
+        return self._cm.__exit__(*exc)
+
+
+def layout_hash(objects, uv_map):
+    """A hash of everything a Cycles bake of this layout depends on: per object (in
+    order) its name, lightmap UVs, vertices, transform and its materials' base colours
+    and emission; and every light. Keys the reference cache."""
+    bpy.context.view_layer.update()  # world matrices of objects placed since the last update
+    digest = hashlib.sha1()
+    for ob in objects:
+        layer = ob.data.uv_layers[uv_map]
+        uv = np.empty(len(ob.data.loops) * 2, dtype=np.float32)
+        layer.uv.foreach_get("vector", uv)
+        digest.update(ob.name.encode())
+        digest.update(np.round(uv * 65536).astype(np.int64).tobytes())
+        co = np.empty(len(ob.data.vertices) * 3, dtype=np.float32)
+        ob.data.vertices.foreach_get("co", co)
+        digest.update(np.round(co * 65536).astype(np.int64).tobytes())
+        digest.update(np.round(np.array(ob.matrix_world) * 65536).astype(np.int64).tobytes())
+        for slot in ob.material_slots:
+            digest.update(repr(_material_key(slot.material)).encode())
+    digest.update(_lights_key().encode())
+    return digest.hexdigest()[:16]
+
+
+def uv_hash(objects, uv_map):
+    """A hash of the lightmap UVs alone (what a bake may rewrite: uv_source 'GENERATE'
+    builds the layer again), to check a bake used the layout its reference was baked on."""
+    digest = hashlib.sha1()
+    for ob in objects:
+        uv = np.empty(len(ob.data.loops) * 2, dtype=np.float32)
+        ob.data.uv_layers[uv_map].uv.foreach_get("vector", uv)
+        digest.update(np.round(uv * 65536).astype(np.int64).tobytes())
+    return digest.hexdigest()[:16]
+
+
+def _material_key(mat):
+    if mat is None or mat.node_tree is None:
+        return None
+    values = []
+    for node in sorted(mat.node_tree.nodes, key=lambda n: n.name):
+        for name in ("Base Color", "Color", "Emission Color", "Emission Strength",
+                     "Roughness", "Specular IOR Level", "Metallic"):
+            socket = node.inputs.get(name) if hasattr(node, "inputs") else None
+            if socket is not None and hasattr(socket, "default_value"):
+                v = socket.default_value
+                values.append((node.bl_idname, name, [round(x, 6) for x in v]
+                               if hasattr(v, "__len__") else round(float(v), 6)))
+    return values
+
+
+def _lights_key():
+    out = []
+    for ob in sorted(bpy.context.scene.objects, key=lambda o: o.name):
+        if ob.type == "LIGHT":
+            d = ob.data
+            values = [d.type, d.energy, *d.color, *np.array(ob.matrix_world).ravel(),
+                      getattr(d, "shape", ""), getattr(d, "size", 0.0),
+                      getattr(d, "size_y", 0.0), getattr(d, "spot_size", 0.0),
+                      getattr(d, "spot_blend", 0.0), getattr(d, "angle", 0.0),
+                      getattr(d, "shadow_soft_size", 0.0)]
+            out.append([round(v, 6) if isinstance(v, float) else v for v in values])
+    return repr(out)
 
 
 def select_only(objects):

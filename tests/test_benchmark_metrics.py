@@ -243,3 +243,164 @@ def test_ratio_summary_of_noise_over_noise_plus_blur():
     assert s["max"] == pytest.approx(expected[0], rel=1e-12) and s["max"] < 1.0
     s = metrics.ratio_summary(noise, noise)
     assert s["min"] == s["max"] == pytest.approx(1.0, rel=1e-12)
+
+
+# --------------------------------------------------------------------------------------
+# The headline benchmark's texel bookkeeping and per-surface metrics
+
+def test_reference_noise_var_sd_is_the_spread_of_the_estimate():
+    # (A - B)^2 / 4 with A - B ~ N(0, 2 s^2): mean s^2 / 2, variance s^4 / 2, so the
+    # estimate's standard error is s^2 / sqrt(2 N); its own relative spread is
+    # sqrt(2 / N) (0.3 % at N = 250k), allow 3 %.
+    rng = np.random.default_rng(7)
+    n, s = 250_000, 0.2
+    a, b = rng.normal(1.0, s, n), rng.normal(1.0, s, n)
+    assert metrics.reference_noise_var_sd(a, b) == pytest.approx(s ** 2 / math.sqrt(2 * n),
+                                                                 rel=0.03)
+
+
+def test_rasterize_two_triangles_cover_every_centre_and_interpolate_uv():
+    w, h = 37, 23
+    quad = np.array([[[0, 0], [1, 0], [1, 1]], [[0, 0], [1, 1], [0, 1]]], dtype=float)
+    tri, bary = metrics.rasterize_uv(quad, w, h)
+    assert (tri >= 0).all()
+    # Barycentrics reproduce the texel centre's UV exactly (to rounding).
+    uv = np.einsum("hwk,hwkc->hwc", bary, quad[tri])
+    y, x = np.mgrid[0:h, 0:w]
+    np.testing.assert_allclose(uv[..., 0], (x + 0.5) / w, atol=1e-12)
+    np.testing.assert_allclose(uv[..., 1], (y + 0.5) / h, atol=1e-12)
+    # Below the diagonal u > v is the first triangle (centres on it may go either way).
+    u, v = (x + 0.5) / w, (y + 0.5) / h
+    assert (tri[u > v + 1e-9] == 0).all() and (tri[u < v - 1e-9] == 1).all()
+
+
+def test_rasterize_matches_a_brute_force_centre_test():
+    # 300 random small and a few large triangles against a per-texel point-in-triangle
+    # test of every centre: the same covered set, and each texel's triangle covers it.
+    rng = np.random.default_rng(3)
+    w = h = 64
+    centres = rng.uniform(0, 1, (300, 1, 2))
+    tris = centres + rng.normal(0, 0.03, (300, 3, 2))
+    tris = np.concatenate([tris, rng.uniform(-0.1, 1.1, (4, 3, 2))])
+    tri, _ = metrics.rasterize_uv(tris, w, h)
+    y, x = np.mgrid[0:h, 0:w]
+    p = np.stack([(x + 0.5) / w, (y + 0.5) / h], axis=-1).reshape(-1, 2)
+
+    def inside(t, pts):
+        a, b, c = tris[t]
+        def cross(o, q, r):
+            return (q[0] - o[0]) * (r[..., 1] - o[1]) - (q[1] - o[1]) * (r[..., 0] - o[0])
+        d1, d2, d3 = cross(a, b, pts), cross(b, c, pts), cross(c, a, pts)
+        return ((d1 >= 0) & (d2 >= 0) & (d3 >= 0)) | ((d1 <= 0) & (d2 <= 0) & (d3 <= 0))
+
+    any_inside = np.zeros(len(p), dtype=bool)
+    for t in range(len(tris)):
+        any_inside |= inside(t, p)
+    got = tri.reshape(-1)
+    # Centres within 1e-9 of an edge are the only ones the two tests may disagree on;
+    # random floats put none there.
+    np.testing.assert_array_equal(got >= 0, any_inside)
+    for i in np.nonzero(got >= 0)[0]:
+        assert inside(got[i], p[i:i + 1])[0]
+
+
+def test_rasterize_a_triangle_between_centres_covers_nothing():
+    tri, _ = metrics.rasterize_uv(np.array([[[0.1, 0.1], [0.12, 0.1], [0.1, 0.12]]]), 8, 8)
+    assert (tri == -1).all()  # the nearest centre, (0.0625, 0.0625), is outside it
+    tri, _ = metrics.rasterize_uv(np.array([[[0, 0], [1, 1], [2, 2]]]), 8, 8)
+    assert (tri == -1).all()  # degenerate
+
+
+def test_surface_errors_and_max_over_median():
+    ref = np.zeros((10, 30)) + 2.0
+    labels = np.repeat(np.arange(3), 10)[None].repeat(10, axis=0)  # three 10-column strips
+    result = ref * np.where(labels == 0, 1.1, np.where(labels == 1, 0.8, 1.05))
+    compared = np.ones(ref.shape, dtype=bool)
+    compared[:, 28:] = False
+    errors = metrics.surface_errors(result, ref, labels, compared)
+    assert errors == pytest.approx({0: 0.1, 1: 0.2, 2: 0.05}, rel=1e-12)
+    # max / median: 0.2 / 0.1.
+    assert metrics.max_over_median(errors) == pytest.approx(2.0, rel=1e-12)
+    assert metrics.max_over_median([1.0, 2.0, 3.0, 10.0]) == pytest.approx(4.0, rel=1e-12)
+    assert metrics.max_over_median([]) is None
+    # An unlit surface (reference mean 0) has no relative error and is left out.
+    dark = ref.copy()
+    dark[labels == 2] = 0.0
+    assert set(metrics.surface_errors(result, dark, labels, compared)) == {0, 1}
+
+
+def test_surface_errors_subtract_each_surfaces_own_reference_noise():
+    # Surface 0's reference is noisy (10 % per half), surface 1's exact; an exact result
+    # shows no error on either once each surface's own noise is subtracted (bound as in
+    # test_noise_subtraction_leaves_an_exact_result_at_zero: 2 sigma n^-1/4).
+    rng = np.random.default_rng(11)
+    truth = np.full((200, 400), 1.0)
+    labels = (np.arange(400)[None] >= 200).astype(int).repeat(200, axis=0)
+    sigma = np.where(labels == 0, 0.1, 0.0)
+    a = truth + rng.normal(0, 1, truth.shape) * sigma
+    b = truth + rng.normal(0, 1, truth.shape) * sigma
+    compared = np.ones(truth.shape, dtype=bool)
+    raw = metrics.surface_errors(truth, (a + b) / 2, labels, compared)
+    corrected = metrics.surface_errors(truth, (a + b) / 2, labels, compared, a, b)
+    n = 200 * 200
+    assert raw[0] == pytest.approx(0.1 / math.sqrt(2), rel=0.02) and raw[1] == 0.0
+    assert corrected[0] <= 2 * 0.1 * n ** -0.25 and corrected[1] == 0.0
+
+
+def test_convex_hull_and_polygon_distance():
+    pts = np.array([[0, 0], [1, 0], [1, 1], [0, 1], [0.5, 0.5], [0.2, 0.7], [1, 0.5]])
+    hull = metrics.convex_hull_2d(pts)
+    assert {tuple(p) for p in hull} == {(0, 0), (1, 0), (1, 1), (0, 1)}
+    signed_area = 0.5 * np.sum(hull[:, 0] * np.roll(hull[:, 1], -1)
+                               - np.roll(hull[:, 0], -1) * hull[:, 1])
+    assert signed_area == pytest.approx(1.0)  # counter-clockwise
+    q = np.array([[0.5, 0.5], [1.0, 0.3], [2.0, 0.5], [2.0, 2.0], [-0.25, 0.5], [0.5, -3]])
+    d = metrics.convex_polygon_distance(q, hull)
+    np.testing.assert_allclose(d, [0, 0, 1.0, math.sqrt(2), 0.25, 3.0], atol=1e-12)
+    # A rotated square (45 deg, "radius" 1): distance to the edge along the diagonal.
+    diamond = np.array([[1, 0], [0, 1], [-1, 0], [0, -1]], dtype=float)
+    assert metrics.convex_polygon_distance([[1, 1]], diamond)[0] == pytest.approx(
+        math.sqrt(0.5), rel=1e-12)
+
+
+def test_floor_band_masks_split_by_distance_in_texels():
+    # A 1 x 1 footprint on a floor of 0.1-wide texels: centres on a 0.1 grid. Under: the
+    # centres inside; near: less than 1.5 texels (0.15) outside; the rest outside.
+    g = (np.arange(-10, 20) + 0.5) * 0.1
+    x, y = np.meshgrid(g, g)
+    pts = np.stack([x.ravel(), y.ravel()], axis=1)
+    foot = metrics.convex_hull_2d([[0, 0], [1, 0], [1, 1], [0, 1]])
+    under, near, outside = metrics.floor_band_masks(pts, [foot], 0.1, band=1.5)
+    assert under.sum() == 100  # 10 x 10 centres inside
+    # Near: the ring of centres 0.05 and 0.15 away? 0.15 is not < 0.15, so one ring of
+    # 0.05 (4 x 10 sides + 4 corners at 0.0707).
+    assert near.sum() == 44
+    assert (under ^ near ^ outside).all() and not (under & near).any()
+    d = metrics.convex_polygon_distance(pts[outside], foot)
+    assert d.min() >= 0.15 - 1e-12
+    # Two footprints: the union.
+    foot2 = foot - 1.0  # the square [-1, 0]^2, also 10 x 10 centres of the grid
+    under2, _, _ = metrics.floor_band_masks(pts, [foot, foot2], 0.1)
+    assert under2.sum() == 200
+
+
+def test_linear_time_fit_and_equal_count_ratios():
+    t0, k = metrics.linear_time_fit([4, 16, 64, 256], [1.0 + 0.25 * s for s in (4, 16, 64, 256)])
+    assert t0 == pytest.approx(1.0, rel=1e-9) and k == pytest.approx(0.25, rel=1e-9)
+    with pytest.raises(ValueError):
+        metrics.linear_time_fit([8], [1.0])
+    r = metrics.equal_count_ratios({1000: 0.2, 4000: 0.1, 9: 0.3}, {1000: 0.1, 4000: 0.1, 7: 1})
+    assert r == pytest.approx({1000: 2.0, 4000: 1.0})
+    assert metrics.equal_count_ratios({1: 0.1}, {1: 0.0}) == {}
+
+
+def test_interior_texels_need_all_eight_neighbours():
+    covered = np.zeros((8, 9), dtype=bool)
+    covered[1:6, 2:8] = True
+    covered[3, 4] = False  # a hole: its 8 neighbours lose their interior status
+    inner = metrics.interior_texels(covered)
+    expected = np.zeros_like(covered)
+    expected[2:5, 3:7] = True
+    expected[2:5, 3:6] = False  # around the hole (3, 4): rows 2-4, columns 3-5
+    assert (inner == expected).all()
+    assert not metrics.interior_texels(np.ones((1, 5), dtype=bool)).any()  # image border
