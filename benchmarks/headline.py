@@ -683,7 +683,9 @@ def markdown(data):
              "INDIRECT, 64 bounces, no clamping / denoising / adaptive sampling, the same "
              "UV layout. Error: relative RMSE of the luminance over the interior texels "
              "Cycles covers, the reference's own noise subtracted. One run per point on a "
-             "shared 2-core machine: timings are noisy, compare within the run.", "",
+             "shared 2-core machine: timings are noisy, compare within the run."
+             + (f" **Photon counts overridden (--photons {meta['photons_override']}): a "
+                "check, not the headline.**" if meta.get("photons_override") else ""), "",
              "![headline error vs time](headline_error_vs_time.png)", "",
              "## Goals (issue 9)", "", "| goal | case | value | |", "| --- | --- | ---: | --- |"]
     for goal, key, value, met in data["goals"]:
@@ -880,6 +882,9 @@ def main(args):
         keys = {c["key"] for c in chosen} | {c["compare_to"] for c in chosen
                                               if c.get("compare_to")}
         cases = [c for c in every if c["key"] in keys]
+    if getattr(args, "photons", None):
+        counts = [int(v) for v in args.photons.split(",")]
+        cases = [dict(c, photons=counts) for c in cases]
     cache_dir = pathlib.Path(args.cache)
     t0 = time.perf_counter()
     infos, rows_by_case, summaries = [], {}, {}
@@ -896,6 +901,7 @@ def main(args):
                                     f"{platform.system()}",
                          "blender": bpy.app.version_string, "quick": args.quick,
                          "fresh_cycles": args.fresh_cycles,
+                         "photons_override": getattr(args, "photons", None),
                          "total_seconds": round(time.perf_counter() - t0, 1),
                          "target": TARGET},
                 "cases": infos, "summaries": summaries, "rows": rows_by_case,

@@ -798,6 +798,9 @@ def main(argv=None):
                         help="folder for results.md, results.json, error_vs_time.png "
                              "(default benchmarks/results; --headline --quick: "
                              "/tmp/photon-gather-headline-quick)")
+    parser.add_argument("--photons", default=None,
+                        help="--headline: comma-separated photon counts replacing each "
+                             "case's list (a check; the headline's figures need the lists)")
     parser.add_argument("--fresh-cycles", action="store_true",
                         help="--headline: bake and time Cycles' curves again instead of "
                              "the cached images and the timing probe")
