@@ -45,6 +45,13 @@ class TraceScene:
     tri_texture: np.ndarray = None
     textures: list = field(default_factory=list)
     tri_texture_uv: np.ndarray = None
+    # Texels shared by UV islands (islands that touch, overlaps): tri_chart (T,) is the
+    # island (surface id) of every triangle, texel_owner per image the (H, W) surface id
+    # that owns each texel (TexelMaps.surface_id). A photon is binned only where its
+    # triangle's island owns the texel, as the area map counts only the owner's area.
+    # None: every hit is binned (one island per texel).
+    tri_chart: np.ndarray = None
+    texel_owner: list = None
 
 
 @dataclass
@@ -63,6 +70,9 @@ class TraceResult:
     # of the photons_emitted were in half A. flux - flux_a is half B.
     flux_a: list = None
     photons_a: int = 0
+    # (H, W) float64 per image: the sum of the squared luminance of the photons binned
+    # in each texel, the second moment the adaptive kernel reads its noise from.
+    flux_sq: list = None
     # Seconds the chunks took in the processes that traced them (summed over processes),
     # and the part of it spent in the BVHTree.ray_cast loop: where the time goes.
     chunk_seconds: float = 0.0
@@ -243,9 +253,14 @@ def _trace_chunk(scene, origins, directions, flux, max_bounces, store_first_hit,
                 for ii in np.unique(img):
                     sel = img == ii
                     w, h = scene.image_sizes[int(ii)]
-                    deposits.append((int(ii), _texel_index(uv[sel], w, h), flux[dep][sel],
-                                     half_a[dep][sel]))
-                stats["deposits"] += int(dep.sum())
+                    texel = _texel_index(uv[sel], w, h)
+                    fl, in_a = flux[dep][sel], half_a[dep][sel]
+                    if scene.texel_owner is not None:
+                        own = scene.texel_owner[int(ii)].reshape(-1)[texel] == \
+                            np.asarray(scene.tri_chart)[tri[dep][sel]]
+                        texel, fl, in_a = texel[own], fl[own], in_a[own]
+                    deposits.append((int(ii), texel, fl, in_a))
+                    stats["deposits"] += int(texel.size)
         if bounces >= max_bounces:
             break
         albedo = _albedo(scene, tri, bary)
@@ -323,6 +338,7 @@ def trace(scene, lights, emitters, photons, max_bounces, seed, store_first_hit,
     total = int(sum(counts))
     maps = [np.zeros((int(h), int(w), 3), dtype=np.float64) for (w, h) in scene.image_sizes]
     maps_a = [np.zeros((int(h), int(w), 3), dtype=np.float32) for (w, h) in scene.image_sizes]
+    maps_sq = [np.zeros((int(h), int(w)), dtype=np.float64) for (w, h) in scene.image_sizes]
     n_chunks = (total + CHUNK - 1) // CHUNK
     _WORKER.clear()
     _WORKER.update(scene=scene, sources=sources, counts=counts, starts=starts, total=total,
@@ -342,6 +358,8 @@ def trace(scene, lights, emitters, photons, max_bounces, seed, store_first_hit,
                 part = np.zeros((int(h), int(w), 3))
                 _accumulate(idx_all[a_all], fl_all[a_all], w, h, part)
                 maps_a[i] += part.astype(np.float32)
+                maps_sq[i].reshape(-1)[:] += np.bincount(
+                    idx_all, weights=(fl_all @ _lights.LUMINANCE) ** 2, minlength=int(w) * int(h))
                 for buf in (idx, fl, in_a):
                     buf.clear()
         buffered[0] = 0
@@ -385,7 +403,8 @@ def trace(scene, lights, emitters, photons, max_bounces, seed, store_first_hit,
                        deposits=stats["deposits"], emitted_flux=np.asarray(emitted, dtype=np.float64),
                        skipped=skipped, seconds=time.perf_counter() - start_time,
                        processes=max(1, workers), flux_a=maps_a,
-                       photons_a=_half_a_count(total), chunk_seconds=stats["chunk_seconds"],
+                       photons_a=_half_a_count(total), flux_sq=maps_sq,
+                       chunk_seconds=stats["chunk_seconds"],
                        cast_seconds=stats["cast_seconds"])
 
 

@@ -9,9 +9,12 @@ times (triangle world area / triangle UV area in texels).
 
 Both paths sample S x S points per texel at the sample centres ((i + 0.5) / (S W)) with a
 top-left style edge rule (a sample exactly on an edge shared by two triangles belongs to
-exactly one of them), then sum the S x S block. Surface id of a texel is the largest id
-among the triangles that cover any of its samples (GPU: MAX blending); where charts do not
-overlap, that is the one id covering the texel.
+exactly one of them), then sum the S x S block. Surface id of a texel is its *owner*: the
+id that covers most of its samples (ties: the larger id). Where UV islands touch or
+overlap, a texel is shared; it then holds the owner's area, normal and position only, and
+the tracer bins only the owner's photons into it (``TraceScene.texel_owner``), so flux and
+area of every texel speak of one surface (a mix of two islands' area with one island's
+photons was the +2.7 % of Lightmap Pack layouts, issue 9).
 
 Image arrays are (H, W, ...) with row y = 0 at v = 0, like Blender's ``Image.pixels``.
 """
@@ -168,9 +171,26 @@ def iter_samples(pts, width_samples, height_samples, chunk=_NUMPY_CHUNK):
         yield tri, sx, sy, w / twice_area[tri, None]
 
 
+def owners_from_samples(sample_ids, width, height, s):
+    """The owner of every texel from the (H S, W S) map of sample ids (0 = none): the id
+    that covers most of the texel's S x S samples, ties to the larger id (the GPU's
+    ``texel_owner.frag.glsl`` rule, same answer)."""
+    block = sample_ids.reshape(height, s, width, s).transpose(0, 2, 1, 3).reshape(height, width, s * s)
+    best = np.zeros((height, width), dtype=np.int64)
+    best_count = np.zeros((height, width), dtype=np.int64)
+    for k in range(s * s):
+        ids = block[..., k].astype(np.int64)
+        count = (block == ids[..., None]).sum(axis=2)
+        better = (ids > 0) & ((count > best_count) | ((count == best_count) & (ids > best)))
+        best = np.where(better, ids, best)
+        best_count = np.where(better, count, best_count)
+    return best
+
+
 def rasterize_numpy(uvs, positions, normals, surface_ids, width, height, supersample=None,
                     warning=None):
-    """The reference (and no-GL fallback) of ``rasterize``: same samples, same sums."""
+    """The reference (and no-GL fallback) of ``rasterize``: same samples, same owners,
+    same sums."""
     width, height = int(width), int(height)
     s = int(supersample) if supersample else choose_supersample(width, height)
     prep = _prepare(uvs, positions, normals, surface_ids, width, height, s)
@@ -179,10 +199,20 @@ def rasterize_numpy(uvs, positions, normals, surface_ids, width, height, supersa
     acc_n = np.zeros((n, 3))
     acc_p = np.zeros((n, 3))
     acc_c = np.zeros(n)
-    ids = np.zeros(n, dtype=np.int64)
     dens = prep["density"]
-    for tri, sx, sy, bary in iter_samples(prep["pts"], width * s, height * s):
+    sw = width * s
+    # Pass 1: the largest id per sample; pass 2: each texel's owner.
+    sample_ids = np.zeros(sw * height * s, dtype=np.int64)
+    for tri, sx, sy, _ in iter_samples(prep["pts"], sw, height * s):
+        np.maximum.at(sample_ids, sy * sw + sx, prep["ids"][tri])
+    owner = owners_from_samples(sample_ids.reshape(height * s, sw), width, height, s)
+    del sample_ids
+    owner_flat = owner.reshape(-1)
+    # Pass 3: the owner's samples only.
+    for tri, sx, sy, bary in iter_samples(prep["pts"], sw, height * s):
         texel = (sy // s) * width + (sx // s)
+        mine = prep["ids"][tri] == owner_flat[texel]
+        tri, texel, bary = tri[mine], texel[mine], bary[mine]
         d = dens[tri]
         nrm = np.einsum("ik,ikj->ij", bary, prep["normals"][tri])
         pos = np.einsum("ik,ikj->ij", bary, prep["positions"][tri])
@@ -191,10 +221,9 @@ def rasterize_numpy(uvs, positions, normals, surface_ids, width, height, supersa
         for k in range(3):
             acc_n[:, k] += np.bincount(texel, weights=d * nrm[:, k], minlength=n)
             acc_p[:, k] += np.bincount(texel, weights=d * pos[:, k], minlength=n)
-        np.maximum.at(ids, texel, prep["ids"][tri])
     shape = (height, width)
     return _finish(width, height, s, acc_d.reshape(shape), acc_n.reshape(shape + (3,)),
-                   acc_p.reshape(shape + (3,)), acc_c.reshape(shape), ids.reshape(shape),
+                   acc_p.reshape(shape + (3,)), acc_c.reshape(shape), owner,
                    "NUMPY", warning)
 
 
@@ -237,6 +266,9 @@ def _rasterize_gl(ctx, prep, width, height, s):
         resources.append(prog_acc)
         prog_id = ctx.program(vertex_shader=vs, fragment_shader=_shader("texel_ids.frag.glsl"))
         resources.append(prog_id)
+        prog_own = ctx.program(vertex_shader=_shader("gather_fullscreen.vert.glsl"),
+                               fragment_shader=_shader("texel_owner.frag.glsl"))
+        resources.append(prog_own)
         prog_red = ctx.program(vertex_shader=_shader("gather_fullscreen.vert.glsl"),
                                fragment_shader=_shader("texel_reduce.frag.glsl"))
         resources.append(prog_red)
@@ -244,10 +276,8 @@ def _rasterize_gl(ctx, prep, width, height, s):
             return acc_d, acc_n, acc_p, acc_c, ids
         vbo = ctx.buffer(vert.tobytes())
         resources.append(vbo)
-        # The id is not read by pass 1 (the linker drops it), so skip its 4 bytes.
-        fmt = "2f 3f 3f 1f 4x"
-        names = ("in_pt", "in_normal", "in_position", "in_density")
-        vao_acc = ctx.vertex_array(prog_acc, [(vbo, fmt, *names)])
+        names = ("in_pt", "in_normal", "in_position", "in_density", "in_id")
+        vao_acc = ctx.vertex_array(prog_acc, [(vbo, "2f 3f 3f 1f 1f", *names)])
         resources.append(vao_acc)
         vao_id = ctx.vertex_array(prog_id, [(vbo, "2f 12x 12x 4x 1f", "in_pt", "in_id")])
         resources.append(vao_id)
@@ -255,61 +285,79 @@ def _rasterize_gl(ctx, prep, width, height, s):
         tex_b = ctx.texture((tile_w, tile_h), 4, dtype="f4")
         tex_i = ctx.texture((tile_w, tile_h), 1, dtype="f4")
         resources += [tex_a, tex_b, tex_i]
-        for tex in (tex_a, tex_b, tex_i):
+        # The owner pass's target: one texel per S x S block of the tile.
+        red_w, red_h = tile_w // s, tile_h // s
+        tex_o = ctx.texture((red_w, red_h), 1, dtype="f4")
+        resources.append(tex_o)
+        for tex in (tex_a, tex_b, tex_i, tex_o):
             tex.filter = (moderngl.NEAREST, moderngl.NEAREST)
             tex.repeat_x = tex.repeat_y = False
         fbo_acc = ctx.framebuffer(color_attachments=[tex_a, tex_b])
         fbo_id = ctx.framebuffer(color_attachments=[tex_i])
-        resources += [fbo_acc, fbo_id]
-        # Pass 3's target: one texel per S x S block of the tile.
-        red_w, red_h = tile_w // s, tile_h // s
-        red = [ctx.texture((red_w, red_h), 4, dtype="f4") for _ in range(3)]
+        fbo_own = ctx.framebuffer(color_attachments=[tex_o])
+        resources += [fbo_acc, fbo_id, fbo_own]
+        red = [ctx.texture((red_w, red_h), 4, dtype="f4") for _ in range(2)]
         resources += red
         fbo_red = ctx.framebuffer(color_attachments=red)
         resources.append(fbo_red)
         vao_red = ctx.vertex_array(prog_red, [])
         resources.append(vao_red)
-        for unit, (name, tex) in enumerate((("u_density_normal", tex_a),
-                                            ("u_position_coverage", tex_b), ("u_id", tex_i))):
+        vao_own = ctx.vertex_array(prog_own, [])
+        resources.append(vao_own)
+        # Texture units: 0, 1 the sums (reduce), 2 the ids (owner pass), 3 the owners.
+        for unit, tex in enumerate((tex_a, tex_b, tex_i, tex_o)):
             tex.use(location=unit)
-            prog_red[name].value = unit
+        prog_red["u_density_normal"].value = 0
+        prog_red["u_position_coverage"].value = 1
         prog_red["u_s"].value = s
+        prog_own["u_id"].value = 2
+        prog_own["u_s"].value = s
+        prog_acc["u_owner"].value = 3
+        prog_acc["u_s"].value = s
 
         ctx.disable(moderngl.DEPTH_TEST | moderngl.CULL_FACE)
-        ctx.enable(moderngl.BLEND)
-        ctx.blend_func = moderngl.ONE, moderngl.ONE
         for ty in range(0, sh, tile_h):
             for tx in range(0, sw, tile_w):
                 th_, tw_ = min(tile_h, sh - ty), min(tile_w, sw - tx)
                 for prog in (prog_acc, prog_id):
                     prog["u_tile"].value = (float(tx), float(ty), float(tile_w), float(tile_h))
-                # Pass 1: additive sums of density, density*normal, density*position, 1.
-                ctx.blend_equation = moderngl.FUNC_ADD
-                fbo_acc.use()
-                ctx.viewport = (0, 0, tile_w, tile_h)
-                fbo_acc.clear(0.0, 0.0, 0.0, 0.0)
-                vao_acc.render(moderngl.TRIANGLES)
-                # Pass 2: the largest id covering each sample.
+                # Pass 1: the largest id covering each sample.
+                ctx.enable(moderngl.BLEND)
+                ctx.blend_func = moderngl.ONE, moderngl.ONE
                 ctx.blend_equation = moderngl.MAX
                 fbo_id.use()
                 ctx.viewport = (0, 0, tile_w, tile_h)
                 fbo_id.clear(0.0)
                 vao_id.render(moderngl.TRIANGLES)
-                # Pass 3: S x S block sums (and max id) on the GPU; read W x H back.
+                # Pass 2: each texel's owner (the id covering most of its samples).
+                ctx.disable(moderngl.BLEND)
+                fbo_own.use()
+                ctx.viewport = (0, 0, red_w, red_h)
+                vao_own.render(moderngl.TRIANGLES, vertices=3)
+                # Pass 3: additive sums of density, density*normal, density*position, 1,
+                # of the owner's samples.
+                ctx.enable(moderngl.BLEND)
+                ctx.blend_equation = moderngl.FUNC_ADD
+                fbo_acc.use()
+                ctx.viewport = (0, 0, tile_w, tile_h)
+                fbo_acc.clear(0.0, 0.0, 0.0, 0.0)
+                vao_acc.render(moderngl.TRIANGLES)
+                # Pass 4: S x S block sums on the GPU; read W x H back.
                 ctx.disable(moderngl.BLEND)
                 fbo_red.use()
                 ctx.viewport = (0, 0, red_w, red_h)
                 vao_red.render(moderngl.TRIANGLES, vertices=3)
-                ctx.enable(moderngl.BLEND)
                 bh, bw = th_ // s, tw_ // s
                 ys, xs = slice(ty // s, ty // s + bh), slice(tx // s, tx // s + bw)
 
-                def read(attachment, bh=bh, bw=bw):
-                    data = fbo_red.read(viewport=(0, 0, bw, bh), components=4,
-                                        attachment=attachment, dtype="f4")
-                    return np.frombuffer(data, dtype=np.float32).reshape(bh, bw, 4)
+                def read(fbo, attachment, components, bh=bh, bw=bw):
+                    data = fbo.read(viewport=(0, 0, bw, bh), components=components,
+                                    attachment=attachment, dtype="f4")
+                    return np.frombuffer(data, dtype=np.float32).reshape(bh, bw, components)
 
-                a, b, i = read(0).astype(np.float64), read(1).astype(np.float64), read(2)[..., 0]
+                a = read(fbo_red, 0, 4).astype(np.float64)
+                b = read(fbo_red, 1, 4).astype(np.float64)
+                i = read(fbo_own, 0, 1)[..., 0]
                 acc_d[ys, xs] = a[..., 0]
                 acc_n[ys, xs] = a[..., 1:4]
                 acc_p[ys, xs] = b[..., 0:3]

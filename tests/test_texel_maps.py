@@ -102,7 +102,7 @@ def test_supersample_choice():
 
 def test_aligned_square_exact(method):
     uvs, pos, nrm = square((0.25, 0.25), (0.75, 0.75))
-    maps = rasterize(uvs, pos, nrm, [1, 2], 64, 64, method=method)
+    maps = rasterize(uvs, pos, nrm, [1, 1], 64, 64, method=method)
     check_gl(method)
     assert maps.method_used == method and maps.warning is None
     assert maps.area.shape == (64, 64) and maps.normal.shape == (64, 64, 3)
@@ -124,13 +124,34 @@ def test_aligned_square_exact(method):
                        np.zeros(len(x))], axis=1)
     np.testing.assert_allclose(maps.position[y, x], expect, atol=1e-6)
     assert (maps.normal[inside] == [0, 0, 1]).all() and (maps.normal[~inside] == 0).all()
-    # Ids: triangle 1 is the lower right half (v < u). A texel on the diagonal holds
-    # samples of both, so gets the larger id.
+    assert (maps.surface_id[inside] == 1).all() and (maps.surface_id[~inside] == 0).all()
+
+
+def test_shared_texels_belong_to_one_island(method):
+    """Two islands (ids 1, 2) that touch along the square's diagonal: a diagonal texel
+    is shared. It belongs to the island that covers most of its samples (its owner) and
+    holds that island's area alone, so flux binned by owner and area agree (issue 9)."""
+    uvs, pos, nrm = square((0.25, 0.25), (0.75, 0.75))
+    maps = rasterize(uvs, pos, nrm, [1, 2], 64, 64, method=method)
+    check_gl(method)
+    inside = np.zeros((64, 64), bool)
+    inside[16:48, 16:48] = True
     ids = maps.surface_id
     assert (ids[~inside] == 0).all()
     yy, xx = np.mgrid[0:64, 0:64]
+    diagonal = inside & (yy == xx)
+    # Off the diagonal a texel lies in one triangle: triangle 1 is the lower right half.
     assert (ids[inside & (yy < xx)] == 1).all()
-    assert (ids[inside & (yy >= xx)] == 2).all()
+    assert (ids[inside & (yy > xx)] == 2).all()
+    assert (maps.coverage[inside & ~diagonal] == 1.0).all()
+    # On the diagonal each island covers part of the S x S samples; the owner covers
+    # at least half, and the texel's area is exactly its share (1/32^2 m^2 per texel).
+    s2 = float(maps.supersample ** 2)
+    share = maps.coverage[diagonal]
+    assert (share >= 0.5).all() and (share < 1.0).all()
+    assert np.array_equal(np.rint(share * s2), share * s2)  # whole samples
+    np.testing.assert_allclose(maps.area[diagonal], share / 32 ** 2, rtol=1e-6)
+    assert np.isin(ids[diagonal], [1, 2]).all()
 
 
 @pytest.mark.parametrize("size", [(256, 192)])

@@ -1,0 +1,383 @@
+"""The surface gather: the default gather of a bake, the paper's estimator
+
+    E(p) = sum_q w(q - p) Phi(q) / sum_q w(q - p) A(q)
+
+with three things the paper's fixed (2N+1)^2 texel loop does not do, so that it is right
+on any UV layout a user brings (issue 9):
+
+- **The kernel fits by itself.** Each texel picks its own radius N (n_min..n_max texels):
+  the smallest whose gathered estimate has a relative noise at most ``target_noise``,
+  read from the photons' second moments (sum of squared photon luminance per texel,
+  ``TraceResult.flux_sq``: the compound-Poisson variance of sum w Phi is
+  sum w^2 m). A bright texel gathers sharply, a dark one wide; the same noise at 128^2
+  and at 1024^2 without a setting to know about. Epanechnikov weights are linear in the
+  squared distance, so one pass holds the sums for every radius at once
+  (``gather_surface_common.glsl``).
+- **Not cut by UV seams.** Pass 1 loops over the lightmap neighbourhood (same island,
+  similar normal: the paper's loop, in rings so a texel stops at its radius). A texel
+  whose kernel reaches past its island's border is gathered again in pass 2 over the
+  texels within the same world distance (a spatial hash of texel positions), whatever
+  island they lie in: a similar normal and a small distance to the texel's tangent
+  plane (``plane_tolerance`` of the kernel radius) stand for the id test there.
+- **Invalid texels** (inside or under other geometry, ``validity.py``) are given area and
+  flux 0: they add nothing to any sum. Their own value comes from dilation later.
+
+The texel size t (m) is sqrt(area / coverage): the world side of a full texel of the
+texel's island; the world pass measures distances in it, so both passes weigh the same
+neighbours alike on an isometric chart.
+
+``gather_surface`` runs it on the GPU (moderngl); ``gather_surface_numpy`` is the float64
+reference of the same arithmetic, for tests on small maps (its world pass is brute force).
+"""
+import pathlib
+from dataclasses import dataclass
+
+import numpy as np
+
+from . import gl_context
+
+NMAX = 16  # the shaders' bin arrays (gather_surface_common.glsl)
+PLANE_TOLERANCE = 0.25
+_HERE = pathlib.Path(__file__).resolve().parent
+_LUMA = np.array([0.2126, 0.7152, 0.0722])
+_TEXTURE_WIDTH = 4096
+
+
+@dataclass
+class SurfaceGatherResult:
+    irradiance: np.ndarray  # (H, W, 3) float32 W/m^2
+    lum_a: np.ndarray       # (H, W) float32: the luminance of half A's share of E
+    radius: np.ndarray      # (H, W) int32: the radius each texel chose (texels)
+    world: np.ndarray       # (H, W) bool: gathered across seams in world space
+    method_used: str        # 'GPU' or 'NUMPY'
+
+
+def prepare(flux, area, surface_id, normal, position, coverage, flux_sq, flux_a, valid):
+    """The per-texel inputs of both implementations: flux and area zeroed on invalid
+    texels, extra = (squared-luminance sum, half-A luminance, texel size t, 0)."""
+    flux = np.asarray(flux, dtype=np.float64)
+    area = np.asarray(area, dtype=np.float64)
+    sid = np.asarray(surface_id).astype(np.int32)
+    h, w = sid.shape
+    if flux.shape != (h, w, 3) or area.shape != (h, w):
+        raise ValueError(f"flux {flux.shape} / area {area.shape} do not match ids {sid.shape}")
+    coverage = np.asarray(coverage, dtype=np.float64)
+    t = np.zeros((h, w))
+    ok = (coverage > 0) & (area > 0)
+    t[ok] = np.sqrt(area[ok] / coverage[ok])
+    keep = (sid > 0) & ok
+    if valid is not None:
+        keep &= np.asarray(valid, dtype=bool)
+    flux = np.where(keep[..., None], flux, 0.0)
+    area = np.where(keep, area, 0.0)
+    extra = np.zeros((h, w, 4))
+    extra[..., 0] = np.where(keep, 0.0 if flux_sq is None else np.asarray(flux_sq), 0.0)
+    if flux_a is not None:
+        extra[..., 1] = np.where(keep, np.asarray(flux_a, dtype=np.float64) @ _LUMA, 0.0)
+    extra[..., 2] = t
+    return flux, area, sid, np.asarray(normal, dtype=np.float64), \
+        np.asarray(position, dtype=np.float64), extra
+
+
+def _check(n_min, n_max, target_noise, normal_threshold):
+    if not (0 <= int(n_min) <= int(n_max) <= NMAX):
+        raise ValueError(f"radii {n_min}..{n_max} must satisfy 0 <= n_min <= n_max <= {NMAX}")
+    if not (-1.0 <= float(normal_threshold) <= 1.0):
+        raise ValueError(f"normal_threshold {normal_threshold} is not a cosine in [-1, 1]")
+    if not float(target_noise) > 0.0:
+        raise ValueError(f"target_noise {target_noise} must be > 0")
+
+
+# ----------------------------------------------------------------------------- numpy
+
+def _bin_of(u):
+    return np.maximum(0, np.ceil((np.sqrt(1.0 + 4.0 * u) - 1.0) * 0.5 - 1e-4)).astype(np.int64)
+
+
+def _agree(n_p, n_q, threshold):
+    same = np.all(n_p == n_q, axis=-1)
+    if threshold >= 1.0:
+        return same
+    return same | (np.einsum("...k,...k->...", n_p, n_q) >= threshold)
+
+
+def _choose(bins, n_min, n_cap, target2):
+    """bins: dict of (B, ...) arrays F0 (.., 4), F1, MM (.., 4), LA1; n_cap (...) ints.
+    The first radius n >= n_min (<= n_cap) meeting the noise target, and the estimate."""
+    c0 = np.cumsum(bins["F0"], axis=0)
+    c1 = np.cumsum(bins["F1"], axis=0)
+    cm = np.cumsum(bins["MM"], axis=0)
+    cl = np.cumsum(bins["LA1"], axis=0)
+    shape = c0.shape[1:-1]
+    chosen = np.array(n_cap, dtype=np.int64, copy=True).reshape(shape)
+    done = np.zeros(shape, dtype=bool)
+    for n in range(bins["F0"].shape[0]):
+        r2 = (n + 0.5) ** 2
+        level = (c0[n][..., :3] - c1[n][..., :3] / r2) @ _LUMA
+        var = cm[n][..., 0] - 2 * cm[n][..., 1] / r2 + cm[n][..., 2] / r2 ** 2
+        meets = (n >= n_min) & ((n == chosen) | ((level > 0) & (var <= target2 * level ** 2)))
+        take = meets & ~done & (n <= chosen)
+        chosen[take] = n
+        done |= take
+    idx = chosen[None, ..., None]
+    r2 = (chosen + 0.5) ** 2
+    s = np.take_along_axis(c0, idx, 0)[0] - np.take_along_axis(c1, idx, 0)[0] / r2[..., None]
+    la = (np.take_along_axis(cm[..., 3:4], idx, 0)[0, ..., 0]
+          - np.take_along_axis(cl[..., None], idx, 0)[0, ..., 0] / r2)
+    e = np.zeros(shape + (3,))
+    lum_a = np.zeros(shape)
+    ok = s[..., 3] > 0
+    e[ok] = s[ok, :3] / s[ok, 3:4]
+    lum_a[ok] = la[ok] / s[ok, 3]
+    return chosen, e, lum_a
+
+
+def _empty_bins(shape):
+    b = NMAX + 1
+    return {"F0": np.zeros((b,) + shape + (4,)), "F1": np.zeros((b,) + shape + (4,)),
+            "MM": np.zeros((b,) + shape + (4,)), "LA1": np.zeros((b,) + shape)}
+
+
+def _add(bins, where, u, fa, ex, n_max):
+    """Add neighbours (fa (k, 4), ex (k, 4), u (k,)) into the bins at flat positions
+    ``where`` (k,) of bins of shape (B, K, ...)."""
+    b = _bin_of(u)
+    keep = b <= n_max
+    b, where, u, fa, ex = b[keep], where[keep], u[keep], fa[keep], ex[keep]
+    np.add.at(bins["F0"], (b, where), fa)
+    np.add.at(bins["F1"], (b, where), u[:, None] * fa)
+    mm = np.stack([ex[:, 0], u * ex[:, 0], u * u * ex[:, 0], ex[:, 1]], axis=1)
+    np.add.at(bins["MM"], (b, where), mm)
+    np.add.at(bins["LA1"], (b, where), u * ex[:, 1])
+
+
+def gather_surface_numpy(flux, area, surface_id, normal, position, coverage, flux_sq=None,
+                         flux_a=None, valid=None, n_min=1, n_max=NMAX, target_noise=0.03,
+                         normal_threshold=0.9, plane_tolerance=PLANE_TOLERANCE):
+    """The float64 reference of ``gather_surface`` (small maps: the world pass compares
+    every cut texel with every texel)."""
+    _check(n_min, n_max, target_noise, normal_threshold)
+    flux, area, sid, normal, position, extra = prepare(
+        flux, area, surface_id, normal, position, coverage, flux_sq, flux_a, valid)
+    h, w = sid.shape
+    fa = np.concatenate([flux, area[..., None]], axis=-1)
+    target2 = float(target_noise) ** 2
+    # Pass 1: UV neighbourhood, all bins for every texel (the shader's early stop picks
+    # the same radius: the first that meets the target).
+    bins = _empty_bins((h * w,))
+    cut_u = np.full(h * w, np.inf)
+    ys, xs = np.nonzero(sid > 0)
+    flat_p = ys * w + xs
+    u_max = n_max * n_max + n_max
+    for dy in range(-n_max, n_max + 1):
+        for dx in range(-n_max, n_max + 1):
+            u = dx * dx + dy * dy
+            if u > u_max:
+                continue
+            qy, qx = ys + dy, xs + dx
+            inside = (qy >= 0) & (qy < h) & (qx >= 0) & (qx < w)
+            qyc, qxc = np.clip(qy, 0, h - 1), np.clip(qx, 0, w - 1)
+            other = ~inside | (sid[qyc, qxc] != sid[ys, xs])
+            cut_u[flat_p[other]] = np.minimum(cut_u[flat_p[other]], u)
+            acc = ~other & (area[qyc, qxc] > 0) & _agree(normal[ys, xs], normal[qyc, qxc],
+                                                         normal_threshold)
+            _add(bins, flat_p[acc], np.full(int(acc.sum()), float(u)), fa[qyc, qxc][acc],
+                 extra[qyc, qxc][acc], n_max)
+    chosen, e, lum_a = _choose(bins, n_min, np.full(h * w, n_max), target2)
+    irradiance = e.reshape(h, w, 3)
+    lum = lum_a.reshape(h, w)
+    radius = chosen.reshape(h, w)
+    cut = np.zeros((h, w), dtype=bool)
+    cut.reshape(-1)[flat_p] = cut_u[flat_p] <= chosen[flat_p] ** 2 + chosen[flat_p]
+    # Pass 2: the cut texels, over every texel within the world distance.
+    src = np.flatnonzero(area.reshape(-1) > 0)
+    pos_q = position.reshape(-1, 3)[src]
+    nrm_q = normal.reshape(-1, 3)[src]
+    for y, x in zip(*np.nonzero(cut)):
+        n_cap = int(radius[y, x])
+        t = extra[y, x, 2]
+        d = pos_q - position[y, x]
+        u = np.einsum("ij,ij->i", d, d) / (t * t)
+        plane = plane_tolerance * (n_cap + 0.5) * t
+        acc = ((u <= n_cap * n_cap + n_cap) & (np.abs(d @ normal[y, x]) <= plane)
+               & _agree(normal[y, x][None, :], nrm_q, normal_threshold))
+        one = _empty_bins((1,))
+        _add(one, np.zeros(int(acc.sum()), dtype=np.int64), u[acc],
+             fa.reshape(-1, 4)[src][acc], extra.reshape(-1, 4)[src][acc], n_cap)
+        c, ee, la = _choose(one, n_min, np.array([n_cap]), target2)
+        irradiance[y, x], lum[y, x], radius[y, x] = ee[0], la[0], c[0]
+    empty = sid == 0
+    irradiance[empty], lum[empty], radius[empty] = 0.0, 0.0, 0
+    return SurfaceGatherResult(irradiance.astype(np.float32), lum.astype(np.float32),
+                               radius.astype(np.int32), cut & ~empty, "NUMPY")
+
+
+# ----------------------------------------------------------------------------- GPU
+
+def _source(name):
+    text = (_HERE / name).read_text(encoding="utf-8")
+    common = (_HERE / "gather_surface_common.glsl").read_text(encoding="utf-8")
+    return "#version 330\n" + common + "\n" + text
+
+
+def _hash(cells, table_size):
+    """The shaders' bucket of integer cells (k, 3), in uint32 arithmetic."""
+    c = cells.astype(np.int64) & 0xFFFFFFFF
+    h = ((c[:, 0] * 73856093) & 0xFFFFFFFF) ^ ((c[:, 1] * 19349663) & 0xFFFFFFFF) ^ \
+        ((c[:, 2] * 83492791) & 0xFFFFFFFF)
+    return (h % int(table_size)).astype(np.int64)
+
+
+def build_hash(position, area, origin, cell_size):
+    """The spatial hash of every texel with area: (cells (table, 2) int32 = first entry
+    and count per bucket, entries (k, 4) int32 = texel index and cell, table size)."""
+    h, w = area.shape
+    flat = np.flatnonzero(area.reshape(-1) > 0)
+    pos = position.reshape(-1, 3)[flat] - origin
+    cell = np.floor(pos / cell_size).astype(np.int64)
+    occupied = max(1, len(np.unique(cell, axis=0)) if len(cell) else 1)
+    table = 1 << int(np.ceil(np.log2(2 * occupied)))
+    bucket = _hash(cell, table)
+    order = np.argsort(bucket, kind="stable")
+    entries = np.empty((flat.size, 4), dtype=np.int32)
+    entries[:, 0] = flat[order]
+    entries[:, 1:] = cell[order]
+    count = np.bincount(bucket, minlength=table)
+    start = np.concatenate([[0], np.cumsum(count)[:-1]])
+    cells = np.stack([start, count], axis=1).astype(np.int32)
+    return cells, entries, table
+
+
+def _as_rows(array, components):
+    """A (k, c) array laid out as a 2D texture of _TEXTURE_WIDTH columns (k >= 1)."""
+    k = max(1, array.shape[0])
+    width = min(_TEXTURE_WIDTH, k)
+    rows = -(-k // width)
+    out = np.zeros((rows * width, components), dtype=array.dtype)
+    out[:array.shape[0]] = array
+    return out.reshape(rows, width, components), width
+
+
+def _run_gpu(ctx, flux, area, sid, normal, position, extra, n_min, n_max, target2,
+             normal_threshold, plane_tolerance):
+    import moderngl
+
+    h, w = sid.shape
+    objects = []
+
+    def texture(data, components, dtype, size=None):
+        data = np.ascontiguousarray(data)
+        tex = ctx.texture(size or (w, h), components, data.tobytes(), dtype=dtype, alignment=4)
+        tex.filter = (moderngl.NEAREST, moderngl.NEAREST)
+        tex.repeat_x = tex.repeat_y = False
+        objects.append(tex)
+        return tex
+
+    def target():
+        gl_context.bind_default_framebuffer(ctx)
+        a = ctx.texture((w, h), 4, dtype="f4")
+        b = ctx.texture((w, h), 4, dtype="f4")
+        objects.extend([a, b])
+        fbo = ctx.framebuffer(color_attachments=[a, b])
+        objects.append(fbo)
+        return fbo
+
+    def program(name):
+        prog = ctx.program(vertex_shader=(_HERE / "gather_fullscreen.vert.glsl").read_text(),
+                           fragment_shader=_source(name))
+        objects.append(prog)
+        vao = ctx.vertex_array(prog, [])
+        objects.append(vao)
+        for key, value in (("n_min", int(n_min)), ("n_max", int(n_max)),
+                           ("target2", float(target2)),
+                           ("normal_threshold", float(normal_threshold)),
+                           ("strict_normals", float(normal_threshold) >= 1.0)):
+            if key in prog:
+                prog[key].value = value
+        return prog, vao
+
+    def read(fbo, attachment):
+        data = fbo.read(components=4, attachment=attachment, dtype="f4")
+        return np.frombuffer(data, dtype=np.float32).reshape(h, w, 4).copy()
+
+    def bind(prog, units):
+        for unit, (name, tex) in enumerate(units):
+            tex.use(location=unit)
+            if name in prog:
+                prog[name].value = unit
+
+    fa = np.concatenate([flux, area[..., None]], axis=-1).astype(np.float32)
+    try:
+        t_fa = texture(fa, 4, "f4")
+        t_id = texture(sid.astype(np.int32), 1, "i4")
+        t_n = texture(normal.astype(np.float32), 3, "f4")
+        t_ex = texture(extra.astype(np.float32), 4, "f4")
+        base = [("flux_area", t_fa), ("surface_id", t_id), ("normals", t_n), ("extra", t_ex)]
+        ctx.disable(moderngl.BLEND | moderngl.DEPTH_TEST | moderngl.CULL_FACE)
+        prog, vao = program("gather_surface_uv.frag.glsl")
+        bind(prog, base)
+        fbo = target()
+        fbo.use()
+        fbo.clear(0.0, 0.0, 0.0, 0.0)
+        vao.render(moderngl.TRIANGLES, vertices=3)
+        out0, out1 = read(fbo, 0), read(fbo, 1)
+        cut = (out1[..., 1] > 0.5) & (sid > 0)
+        if cut.any():
+            covered = area > 0
+            origin = position[covered].mean(axis=0) if covered.any() else np.zeros(3)
+            rel = (position - origin).astype(np.float32)
+            reach = np.sqrt(out1[..., 2][cut] ** 2 + out1[..., 2][cut]) * extra[..., 2][cut]
+            cell_size = float(max(np.median(reach), 1e-30))
+            cells, entries, table = build_hash(rel.astype(np.float64), area, 0.0, cell_size)
+            cells_2d, table_width = _as_rows(cells, 2)
+            entries_2d, entries_width = _as_rows(entries, 4)
+            t_pos = texture(rel, 3, "f4")
+            t_p1 = texture(out1, 4, "f4")
+            t_cells = texture(cells_2d, 2, "i4", (table_width, cells_2d.shape[0]))
+            t_entries = texture(entries_2d, 4, "i4", (entries_width, entries_2d.shape[0]))
+            prog2, vao2 = program("gather_surface_world.frag.glsl")
+            bind(prog2, base + [("positions", t_pos), ("pass1", t_p1), ("cells", t_cells),
+                                ("entries", t_entries)])
+            for key, value in (("origin", (0.0, 0.0, 0.0)), ("cell_size", cell_size),
+                               ("table_size", int(table)), ("table_width", int(table_width)),
+                               ("entries_width", int(entries_width)),
+                               ("plane_tolerance", float(plane_tolerance))):
+                prog2[key].value = value
+            fbo2 = target()
+            fbo2.use()
+            fbo2.clear(0.0, 0.0, 0.0, 0.0)
+            vao2.render(moderngl.TRIANGLES, vertices=3)
+            w0, w1 = read(fbo2, 0), read(fbo2, 1)
+            out0[cut], out1[cut] = w0[cut], w1[cut]
+    finally:
+        gl_context.bind_default_framebuffer(ctx)
+        for obj in reversed(objects):
+            obj.release()
+    return out0, out1, cut
+
+
+def gather_surface(flux, area, surface_id, normal, position, coverage, flux_sq=None,
+                   flux_a=None, valid=None, n_min=1, n_max=NMAX, target_noise=0.03,
+                   normal_threshold=0.9, plane_tolerance=PLANE_TOLERANCE):
+    """The surface gather of one atlas image on the GPU. Returns a SurfaceGatherResult,
+    or None where no GL context can be made (the caller falls back and says so).
+
+    flux (H, W, 3) W; area (H, W) m^2; surface_id (H, W) owner ids (0 = empty); normal,
+    position (H, W, 3) world; coverage (H, W); flux_sq (H, W) sum of squared photon
+    luminance; flux_a (H, W, 3) half A's flux (noise estimate) or None; valid (H, W) bool
+    or None. n_min = n_max = N gives the fixed kernel N (still crossing seams)."""
+    _check(n_min, n_max, target_noise, normal_threshold)
+    ctx = gl_context.get_context()
+    if ctx is None:
+        return None
+    flux, area, sid, normal, position, extra = prepare(
+        flux, area, surface_id, normal, position, coverage, flux_sq, flux_a, valid)
+    with ctx:
+        out0, out1, cut = _run_gpu(ctx, flux, area, sid, normal, position, extra, n_min,
+                                   n_max, float(target_noise) ** 2, normal_threshold,
+                                   plane_tolerance)
+    empty = sid == 0
+    out0[empty] = 0.0
+    return SurfaceGatherResult(
+        irradiance=np.ascontiguousarray(out0[..., :3]), lum_a=out1[..., 0].copy(),
+        radius=np.rint(out0[..., 3]).astype(np.int32), world=cut, method_used="GPU")
