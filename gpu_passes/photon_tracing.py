@@ -67,6 +67,64 @@ class TraceResult:
     # and the part of it spent in the BVHTree.ray_cast loop: where the time goes.
     chunk_seconds: float = 0.0
     cast_seconds: float = 0.0
+    # The energy account per bounce k = 0..max_bounces (rows; rgb watts, summed over the
+    # chunks in chunk order like the maps): deposited_by_bounce[k] the flux deposited into
+    # the lightmaps at the k-th hit (k = 0: the photons' first hit, deposited only with
+    # store_first_hit), reflected_by_bounce[k] the flux the photons hitting a surface
+    # there carry on (flux x albedo: the expectation of what survives the roulette). The
+    # last row of reflected_by_bounce is the flux the cap cut (``cut_flux``).
+    deposited_by_bounce: np.ndarray = None
+    reflected_by_bounce: np.ndarray = None
+
+    @property
+    def cut_flux(self):
+        """(3,) watts the photons still alive at max_bounces would have carried on."""
+        if self.reflected_by_bounce is None:
+            return np.zeros(3)
+        return np.asarray(self.reflected_by_bounce[-1], dtype=np.float64)
+
+    @property
+    def deposited_flux(self):
+        """(3,) watts deposited into the lightmaps (the sum of the maps)."""
+        if self.deposited_by_bounce is None:
+            return np.zeros(3)
+        return np.asarray(self.deposited_by_bounce, dtype=np.float64).sum(axis=0)
+
+    def energy_cut(self):
+        """Estimated fraction of the lightmaps' light that the max_bounces cap cut off:
+        F / (D + F), luminance, with D the flux deposited and F the deposits the cut flux
+        C would still have made.
+
+        F is a geometric extrapolation from the path itself. Flight j (j = 1..B, B the
+        cap) carries the flux R[j-1] reflected at bounce j-1; the whole path measures
+        per flight q = sum R[j] / sum R[j-1] (flux carried on per flux carried in:
+        albedo times the part that hits a surface) and g = sum D[j] / sum R[j-1] (flux
+        deposited per flux carried in). The cut flux C = R[B] would deposit
+        C g (1 + q + q^2 + ...) = C g / (1 - q); q >= 1 (albedo 1 in a closed room: the
+        path never fades) gives 1.
+
+        In the closed diffuse sphere R[k] = rho^(k+1) Phi and D[k] = rho^k Phi (k >= 1),
+        so q = rho, g = 1 and the fraction is rho^B, the exact share of the indirect
+        light E_ind = Phi/A rho/(1 - rho) beyond bounce B (in any closed room of uniform
+        albedo baked whole, too). Elsewhere it is an estimate (q and g are flux-weighted
+        over the path, so the first flights count most), and 0 when no photon reached
+        the cap."""
+        if self.reflected_by_bounce is None or self.deposited_by_bounce is None:
+            return 0.0
+        weights = np.asarray(_lights.LUMINANCE, dtype=np.float64)
+        r = np.asarray(self.reflected_by_bounce, dtype=np.float64) @ weights
+        d = np.asarray(self.deposited_by_bounce, dtype=np.float64) @ weights
+        cut, carried_in = r[-1], r[:-1].sum()
+        if cut <= 0 or carried_in <= 0:
+            return 0.0
+        q = r[1:].sum() / carried_in
+        future_per_cut = d[1:].sum() / carried_in  # g
+        if future_per_cut <= 0:
+            return 0.0
+        if q >= 1.0:
+            return 1.0
+        future = cut * future_per_cut / (1.0 - q)
+        return float(future / (d.sum() + future))
 
 
 def _accumulate(texel_index, flux, width, height, out):
@@ -211,12 +269,17 @@ def _trace_chunk(scene, origins, directions, flux, max_bounces, store_first_hit,
     """Trace one chunk; appends (image, texel indices, flux, in half A) to ``deposits``
     (summed by the caller in chunk order, so the result does not depend on the process
     count). Half A is the photons of even index in the chunk; the flag rides along with
-    each photon through its bounces."""
+    each photon through its bounces. Adds the energy account per bounce (see
+    TraceResult) to stats["deposited_by_bounce"] and stats["reflected_by_bounce"],
+    (max_bounces + 1, 3) arrays; the last row of the latter is the flux the cap cuts."""
     half_a = (np.arange(origins.shape[0]) % 2) == 0
     positions = np.asarray(scene.tri_positions, dtype=np.float64)
     normals = np.asarray(scene.tri_normals, dtype=np.float64)
     tri_image = np.asarray(scene.tri_image)
     lm_uv = np.asarray(scene.tri_lightmap_uv, dtype=np.float64)
+    account = (max_bounces + 1, 3)
+    deposited_by_bounce = stats.setdefault("deposited_by_bounce", np.zeros(account))
+    reflected_by_bounce = stats.setdefault("reflected_by_bounce", np.zeros(account))
     bounces = 0
     while origins.shape[0]:
         cast_start = time.perf_counter()
@@ -246,9 +309,13 @@ def _trace_chunk(scene, origins, directions, flux, max_bounces, store_first_hit,
                     deposits.append((int(ii), _texel_index(uv[sel], w, h), flux[dep][sel],
                                      half_a[dep][sel]))
                 stats["deposits"] += int(dep.sum())
+                deposited_by_bounce[bounces] += flux[dep].sum(axis=0)
+        albedo = _albedo(scene, tri, bary)
+        # What the hit photons carry on, in expectation (the roulette below keeps it
+        # unbiased): at the cap this is the flux cut off, which is not traced further.
+        reflected_by_bounce[bounces] += (flux * albedo).sum(axis=0)
         if bounces >= max_bounces:
             break
-        albedo = _albedo(scene, tri, bary)
         survive_p = np.minimum(1.0, albedo.max(axis=1))
         live = rng.random(tri.shape[0]) < survive_p
         if not live.any():
@@ -285,7 +352,10 @@ def _run_chunk(k):
     rng = np.random.default_rng(np.random.SeedSequence(int(job["seed"]), spawn_key=key))
     lo, hi = k * CHUNK, min(job["total"], (k + 1) * CHUNK)
     o, d, f = _emit_chunk(job["sources"], job["counts"], job["starts"], lo, hi, rng)
-    deposits, stats = [], {"rays": 0, "deposits": 0, "cast_seconds": 0.0}
+    account = (job["max_bounces"] + 1, 3)
+    deposits, stats = [], {"rays": 0, "deposits": 0, "cast_seconds": 0.0,
+                           "deposited_by_bounce": np.zeros(account),
+                           "reflected_by_bounce": np.zeros(account)}
     _trace_chunk(job["scene"], o, d, f, job["max_bounces"], job["store_first_hit"], rng,
                  deposits, job["eps"], stats, job["spheres"])
     stats["chunk_seconds"] = time.perf_counter() - chunk_start
@@ -329,7 +399,9 @@ def trace(scene, lights, emitters, photons, max_bounces, seed, store_first_hit,
                    seed=seed, max_bounces=int(max_bounces), store_first_hit=store_first_hit,
                    eps=EPS_RELATIVE * float(scene.scene_radius), spheres=light_spheres(lights),
                    round_index=int(round_index))
-    stats = {"rays": 0, "deposits": 0, "cast_seconds": 0.0, "chunk_seconds": 0.0}
+    account = (int(max_bounces) + 1, 3)
+    stats = {"rays": 0, "deposits": 0, "cast_seconds": 0.0, "chunk_seconds": 0.0,
+             "deposited_by_bounce": np.zeros(account), "reflected_by_bounce": np.zeros(account)}
     pending = {i: ([], [], []) for i in range(len(maps))}
     buffered = [0]
 
@@ -386,7 +458,9 @@ def trace(scene, lights, emitters, photons, max_bounces, seed, store_first_hit,
                        skipped=skipped, seconds=time.perf_counter() - start_time,
                        processes=max(1, workers), flux_a=maps_a,
                        photons_a=_half_a_count(total), chunk_seconds=stats["chunk_seconds"],
-                       cast_seconds=stats["cast_seconds"])
+                       cast_seconds=stats["cast_seconds"],
+                       deposited_by_bounce=stats["deposited_by_bounce"],
+                       reflected_by_bounce=stats["reflected_by_bounce"])
 
 
 def make_visibility(scene):

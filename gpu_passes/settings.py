@@ -7,7 +7,7 @@ from .errors import BakeError
 RESOLUTION_RANGE = (16, 8192)
 KERNEL_RADIUS_RANGE = (0, 32)
 PHOTONS_RANGE = (1, 1_000_000_000)
-MAX_BOUNCES_RANGE = (1, 128)
+MAX_BOUNCES_RANGE = (1, 1024)
 
 ATLAS_MODES = ("SCENE", "OBJECT")
 UV_SOURCES = ("GENERATE", "EXISTING")
@@ -33,7 +33,10 @@ class BakeSettings:
     auto_kernel: bool = False  # choose kernel_radius from the photons per texel
     target_noise: float = 0.03  # relative noise aimed at: automatic radius, bake_until NOISE
     normal_threshold: float = 0.9
-    max_bounces: int = 8
+    # Paths end by Russian roulette (unbiased); the cap only guards against endless
+    # paths (albedo 1). At 128 it cuts rho^128 of the indirect light: 1e-16 at 0.75,
+    # 1.4e-6 at 0.9; the bake warns when it cuts more than 0.5 % (BakeReport.energy_cut).
+    max_bounces: int = 128
     seed: int = 0
     lighting: str = "INDIRECT"
     kernel_shape: str = "EPANECHNIKOV"

@@ -46,7 +46,10 @@ def _parser():
     bake.add_argument("--time-budget", dest="time_budget", type=float,
                       help="seconds the whole bake may take (--bake-until TIME)")
     bake.add_argument("--normal-threshold", dest="normal_threshold", type=float)
-    bake.add_argument("--max-bounces", dest="max_bounces", type=int)
+    bake.add_argument("--max-bounces", dest="max_bounces", type=int,
+                      help=f"guard against endless photon paths (scene setting, default "
+                           f"{d.max_bounces}); paths end by Russian roulette, and the bake "
+                           "warns when the cap cuts more than 0.5 %% of the light")
     bake.add_argument("--seed", type=int)
     bake.add_argument("--lighting", choices=("INDIRECT", "FULL"))
     bake.add_argument("--gather", dest="gather_method", choices=("LOOP", "BLEND", "NUMPY"))

@@ -50,6 +50,10 @@ class BakeReport:
     target_noise: float = 0.0
     photons_for_target: int = 0
     rounds: int = 0  # photon-tracing rounds (1 unless bake_until is NOISE or TIME)
+    # Estimated fraction of the lightmaps' light that max_bounces cut off
+    # (TraceResult.energy_cut: rho^max_bounces in a closed room of albedo rho); the
+    # bake warns above ENERGY_CUT_WARNING.
+    energy_cut: float = 0.0
 
     def summary(self):
         text = (f"Baked {self.objects} object{'s' * (self.objects != 1)} into "
@@ -68,6 +72,9 @@ class BakeReport:
         if self.skipped:
             text += "; skipped: " + "; ".join(self.skipped)
         return text
+
+
+ENERGY_CUT_WARNING = 0.005
 
 
 class Transaction:
@@ -416,6 +423,16 @@ class BakeJob:
                 break
         for group in self.groups:
             self._warn_black_objects(group)
+        self._warn_energy_cut()
+
+    def _warn_energy_cut(self):
+        r, cap = self.report, self.settings.max_bounces
+        r.energy_cut = self.trace_result.energy_cut()
+        if r.energy_cut > ENERGY_CUT_WARNING:
+            self.warnings.add(
+                f"Max Bounces {cap} cut photon paths that still carried light: the lightmaps "
+                f"miss ~{r.energy_cut:.1%} of it (estimated); raise 'max_bounces' or lower "
+                "albedos near 1 (base colours close to white)")
 
     def _next_round(self, done, cap, gather_seconds):
         """Photons for the next round (0 = stop), from the noise and timing so far
@@ -508,6 +525,11 @@ class BakeJob:
                 chunk_seconds=previous.chunk_seconds + result.chunk_seconds,
                 cast_seconds=previous.cast_seconds + result.cast_seconds,
                 photons_a=previous.photons_a + result.photons_a,
+                # Watts of the whole emission in each round, like the maps: photon-weighted.
+                deposited_by_bounce=(previous.deposited_by_bounce * before
+                                     + result.deposited_by_bounce * n) / after,
+                reflected_by_bounce=(previous.reflected_by_bounce * before
+                                     + result.reflected_by_bounce * n) / after,
                 flux=[g.flux for g in self.groups],
                 flux_a=[g.flux_a for g in self.groups])
         self.trace_result = result

@@ -63,7 +63,10 @@ class PhotonGatherSettings(bpy.types.PropertyGroup):
         description="Cosine; neighbours whose normal differs more are not gathered",
         default=_DEFAULT.normal_threshold, min=-1.0, max=1.0)
     max_bounces: IntProperty(
-        name="Max Bounces", description="Longest photon path (diffuse reflections)",
+        name="Max Bounces",
+        description=("Guard against endless photon paths (diffuse reflections): paths end "
+                     "by Russian roulette, this cap only stops those in rooms with albedo "
+                     "near 1. The bake warns when it cuts more than 0.5 % of the light"),
         default=_DEFAULT.max_bounces, min=MAX_BOUNCES_RANGE[0], max=MAX_BOUNCES_RANGE[1])
     seed: IntProperty(
         name="Seed", description="Same seed, same scene, same settings: same lightmap",
