@@ -24,22 +24,49 @@ def load_package():
     return module
 
 
+def _unreadable(blend):
+    """Why ``blend`` cannot be read at all (before Blender tries), or None."""
+    if not blend.exists():
+        return "no such file"
+    if blend.is_dir():
+        return "it is a folder, not a .blend file"
+    try:
+        with open(blend, "rb") as f:
+            f.read(1)
+    except OSError as exc:
+        return exc.strerror or type(exc).__name__
+    return None
+
+
 def run(argv):
+    """Open ``argv[0]`` and run the batch command on it; returns the exit status. Every
+    failure is the one line ``photon_gather: error: ...`` on stderr (never a traceback):
+    a file Blender cannot open says so with Blender's reason."""
     if len(argv) < 2 or not argv[0].endswith(".blend"):
         print("usage: python batch.py FILE.blend bake [options]  (see 'bake --help')",
               file=sys.stderr)
         return 2
-    import bpy
-
     blend = pathlib.Path(argv[0])
-    if not blend.is_file():
+    problem = _unreadable(blend)
+    if problem == "no such file":  # the wording the tests and scripts know
         print(f"photon_gather: error: no such file '{blend}'", file=sys.stderr)
         return 1
+    if problem is not None:
+        print(f"photon_gather: error: could not open '{blend}': {problem}", file=sys.stderr)
+        return 1
+    import bpy
+
     package = load_package()
     package.register()
     try:
-        bpy.ops.wm.open_mainfile(filepath=str(blend.resolve()))
         from photon_gather.operators import batch
+        try:
+            bpy.ops.wm.open_mainfile(filepath=str(blend.resolve()))
+        except Exception as exc:  # noqa: BLE001 - RuntimeError: not a .blend, truncated, ...
+            reason = batch.one_line(exc)
+            if blend.stat().st_size == 0:
+                reason += " (the file is empty)"
+            return batch.fail(f"could not open '{blend}' as a .blend file: {reason}")
         return batch.main(argv[1:])
     finally:
         package.unregister()

@@ -62,6 +62,10 @@ class BakeSettings:
         in_range("max_bounces", self.max_bounces, *MAX_BOUNCES_RANGE)
         in_range("direct_samples", self.direct_samples, 1, 4096)
         in_range("processes", self.processes, 0, 1024)
+        # The seed keys numpy's SeedSequence, which takes no negative number (a bare
+        # "ValueError: expected non-negative integer" from the tracer otherwise); the top
+        # is the scene property's (a 32-bit int).
+        in_range("seed", self.seed, 0, 2**31 - 1)
         if not (0.001 <= self.target_noise <= 0.5):
             raise BakeError(f"Setting 'target_noise' is {self.target_noise}; it must be "
                             "between 0.001 and 0.5")

@@ -3,7 +3,8 @@
 
 Registered with ``bpy.utils.register_cli_command``; ``batch.py`` at the repository root
 runs the same ``main()`` where only the PyPI ``bpy`` module is installed. Exit status 0 on
-success, 1 with a one-line reason on stderr otherwise."""
+success (and for ``--help``), 2 for a bad command line, 1 for any other failure; every
+failure is one line ``photon_gather: error: <reason>`` on stderr, never a traceback."""
 import argparse
 import os
 import sys
@@ -14,11 +15,58 @@ from ..gpu_passes.errors import BakeError
 from ..gpu_passes.settings import BakeSettings
 
 _handle = None
+PREFIX = "photon_gather: error: "
+
+
+def one_line(exc):
+    """The reason an exception gives, as one line: a BakeError's whole message (its lines
+    joined), otherwise the first line of the message (Blender's operator errors end in a
+    newline and start with "Error: ", which is dropped), or the exception's type name."""
+    lines = [line.strip() for line in str(exc).splitlines() if line.strip()]
+    if isinstance(exc, BakeError):
+        return " ".join(lines) or type(exc).__name__
+    if not lines:
+        return type(exc).__name__
+    first = lines[0]
+    return first[len("Error: "):] if first.startswith("Error: ") else first
+
+
+def fail(message, status=1):
+    """Print the one error line on stderr and return ``status``."""
+    text = " ".join(line.strip() for line in str(message).splitlines() if line.strip())
+    print(PREFIX + text, file=sys.stderr)
+    return status
+
+
+class _ArgumentError(Exception):
+    pass
+
+
+class _Exit(Exception):
+    """argparse finished (``--help``): the status to return."""
+
+    def __init__(self, status):
+        super().__init__(status)
+        self.status = status
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse without ``sys.exit`` (it would end Blender, not this command) and without
+    the multi-line usage dump: an error is the one line (and the sub-parser ``bake`` is
+    of this class too, so its errors are as well)."""
+
+    def exit(self, status=0, message=None):
+        if status and message:
+            raise _ArgumentError(message.strip())
+        raise _Exit(status)
+
+    def error(self, message):
+        raise _ArgumentError(f"{message} (see '{self.prog} --help')")
 
 
 def _parser():
     d = BakeSettings()
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="blender --background FILE.blend --command photon_gather",
         description="Bake Photon Gather lightmaps and save the .blend file.")
     sub = parser.add_subparsers(dest="action", required=True)
@@ -55,10 +103,6 @@ def _parser():
     return parser
 
 
-class _ArgumentError(Exception):
-    pass
-
-
 def _settings(scene, args):
     from .properties import to_settings
     overrides = {name: getattr(args, name) for name in BakeSettings.field_names()
@@ -87,14 +131,12 @@ def main(argv):
     from . import pipeline
 
     parser = _parser()
-    parser.exit = lambda status=0, message=None: (_ for _ in ()).throw(
-        _ArgumentError((message or "").strip() or f"exit {status}"))
-    parser.error = lambda message: (_ for _ in ()).throw(_ArgumentError(message))
     try:
         args = parser.parse_args(argv)
     except _ArgumentError as exc:
-        print(f"photon_gather: error: {exc}", file=sys.stderr)
-        return 2
+        return fail(exc, 2)
+    except _Exit as exc:
+        return exc.status
     context = bpy.context
     try:
         settings = _settings(context.scene, args)
@@ -111,11 +153,9 @@ def main(argv):
             else:
                 raise BakeError("The file was never saved; pass --output DIR to save the result")
     except BakeError as exc:
-        print(f"photon_gather: error: {exc}", file=sys.stderr)
-        return 1
+        return fail(one_line(exc))
     except Exception as exc:  # noqa: BLE001 - one line, non-zero, never a traceback dump
-        print(f"photon_gather: error: {type(exc).__name__}: {exc}", file=sys.stderr)
-        return 1
+        return fail(f"{type(exc).__name__}: {one_line(exc)}")
     for message in report.warnings:
         print(f"photon_gather: warning: {message}")
     print(f"photon_gather: {report.summary()}")

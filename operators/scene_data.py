@@ -1,6 +1,7 @@
 """Reads what the bake needs out of Blender into numpy arrays: evaluated world-space
 triangles of every visible mesh, their corner normals and UV layers, the materials'
 albedo and emission, and the lights. Bulk data crosses with ``foreach_get``."""
+import os
 from dataclasses import dataclass, field
 
 import bpy
@@ -65,10 +66,42 @@ def _srgb_to_linear(c):
     return np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4)
 
 
-def _image_array(image):
+def image_problem(image):
+    """Why ``image`` has no pixels to bake with ("the file ... is missing", ...), or None
+    when it has them. Reading ``size`` makes Blender load the image, so ``has_data`` is
+    only trusted after it. Packed and generated images have their pixels in the .blend
+    (or made by Blender) and are never missing; a packed one whose data is corrupt is
+    reported as unreadable."""
     w, h = image.size
-    if w == 0 or h == 0:
+    if w > 0 and h > 0 and image.has_data and image.channels > 0 and \
+            len(image.pixels) == w * h * image.channels:
         return None
+    if image.packed_file is not None:
+        return "its packed data could not be read"
+    if image.source == "GENERATED":
+        return "Blender could not generate its pixels"
+    stored = image.filepath or image.filepath_raw
+    if not stored:
+        return "it has no file path"
+    resolved = bpy.path.abspath(stored, library=image.library)
+    where = f"'{stored}'" + (f" = '{os.path.normpath(resolved)}'"
+                             if os.path.normpath(resolved) != stored else "")
+    if not os.path.exists(resolved):
+        return f"its file {where} is missing"
+    if os.path.isdir(resolved):
+        return f"its file {where} is a folder"
+    if image.source in ("SEQUENCE", "MOVIE", "TILED"):
+        return f"its file {where} ({image.source.lower()}) could not be read"
+    return (f"its file {where} could not be read (not an image Blender can open, or no "
+            "read permission)")
+
+
+def _image_array(image):
+    """(h, w, 3) float32 linear albedo texels of ``image``, or None when it has none
+    (``image_problem`` says why)."""
+    if image_problem(image) is not None:
+        return None
+    w, h = image.size
     buf = np.empty(w * h * image.channels, dtype=np.float32)
     image.pixels.foreach_get(buf)
     rgb = buf.reshape(h, w, image.channels)[..., :3].astype(np.float32)
@@ -127,8 +160,28 @@ def analyse_material(material, warnings):
     info.albedo = _socket_value(color_socket)
     if color_socket.is_linked:
         source = color_socket.links[0].from_node
-        if source.type == "TEX_IMAGE" and source.image is not None:
-            info.texture = _image_array(source.image)
+        if source.type == "TEX_IMAGE":
+            # Without pixels (no image, or a missing or unreadable file) the bounces use
+            # the socket's own colour: what the material shows with the texture
+            # unplugged, the artist's flat colour (0.8 grey unless they set it). Cycles
+            # renders a missing image magenta; a magenta bounce would tint the whole
+            # lightmap, which nobody wants baked in (README, "Choices made").
+            fallback = (f"its bounces are baked with the {color_socket.name} socket's own "
+                        f"colour {tuple(round(v, 3) for v in info.albedo)} instead")
+            image = source.image
+            if image is None:
+                warnings.add(f"Material '{material.name}': its {color_socket.name} comes "
+                             f"from image texture node '{source.name}', which has no image; "
+                             f"{fallback}")
+                return info
+            problem = image_problem(image)
+            if problem is not None:
+                warnings.add(f"Material '{material.name}': image '{image.name}' of node "
+                             f"'{source.name}' has no pixels: {problem}. Cycles renders it "
+                             f"magenta; {fallback}. Find or repack the image (File > "
+                             "External Data > Find Missing Files) and bake again")
+                return info
+            info.texture = _image_array(image)
             info.albedo = (1.0, 1.0, 1.0)
             vector = source.inputs["Vector"]
             if vector.is_linked and vector.links[0].from_node.type == "UVMAP":
