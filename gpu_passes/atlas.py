@@ -317,5 +317,57 @@ def check_layout(triangles, uvs, resolution):
         shared = int((per_texel > 1).sum())
         if shared:
             warnings.append(
-                f"{shared} texels are covered by more than one chart (overlapping UVs)")
+                f"{shared} texels are covered by more than one chart (overlapping UVs): "
+                "each such texel holds one island's light, and the others show it; give "
+                "every face its own lightmap area (UV > Lightmap Pack, or UV source "
+                "Generate)")
     return warnings
+
+
+def touching_texels(surface_id, ids):
+    """How many texels of the islands ``ids`` have an 8-neighbour of another island
+    (no margin between them): bilinear filtering mixes those islands at render time."""
+    sid = np.asarray(surface_id)
+    h, w = sid.shape
+    pad = np.zeros((h + 2, w + 2), dtype=sid.dtype)
+    pad[1:-1, 1:-1] = sid
+    touching = np.zeros((h, w), dtype=bool)
+    for dy in (-1, 0, 1):
+        for dx in (-1, 0, 1):
+            q = pad[1 + dy:h + 1 + dy, 1 + dx:w + 1 + dx]
+            touching |= (q > 0) & (q != sid)
+    return int((touching & (sid > 0) & np.isin(sid, ids)).sum())
+
+
+def seam_segments(triangles, uvs, positions, charts, cos_threshold):
+    """The UV seams of one mesh: every edge that two triangles of DIFFERENT islands share
+    in the mesh (same vertices, other UVs), where their faces' normals agree (dot >=
+    ``cos_threshold``: across a sharper crease the gather's normal test rejects the other
+    side anyway). Returns (k, 2, 2) UV end points, one segment per side of each seam: the
+    places where a texel's kernel, cut at its island's border, has the same surface on
+    the other side (``surface_gather.seam_distance``)."""
+    triangles = np.asarray(triangles, dtype=np.int64).reshape(-1, 3)
+    uvs = np.asarray(uvs, dtype=np.float64).reshape(-1, 3, 2)
+    charts = np.asarray(charts).reshape(-1)
+    t = triangles.shape[0]
+    if t == 0:
+        return np.zeros((0, 2, 2))
+    corners = np.asarray(positions, dtype=np.float64)[triangles]
+    normal = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
+    length = np.linalg.norm(normal, axis=1, keepdims=True)
+    normal = np.divide(normal, length, out=np.zeros_like(normal), where=length > 0)
+    k0, k1 = np.array([0, 1, 2]), np.array([1, 2, 0])
+    va, vb = triangles[:, k0].reshape(-1), triangles[:, k1].reshape(-1)
+    face = np.repeat(np.arange(t), 3)
+    seg = np.stack([uvs[:, k0].reshape(-1, 2), uvs[:, k1].reshape(-1, 2)], axis=1)
+    lo, hi = np.minimum(va, vb), np.maximum(va, vb)
+    keep = lo != hi
+    lo, hi, face, seg = lo[keep], hi[keep], face[keep], seg[keep]
+    order = np.lexsort((hi, lo))
+    lo, hi, face, seg = lo[order], hi[order], face[order], seg[order]
+    same_edge = (lo[1:] == lo[:-1]) & (hi[1:] == hi[:-1])
+    a, b = np.flatnonzero(same_edge), np.flatnonzero(same_edge) + 1
+    fa, fb = face[a], face[b]
+    seam = (charts[fa] != charts[fb]) & \
+        (np.einsum("ij,ij->i", normal[fa], normal[fb]) >= float(cos_threshold))
+    return np.concatenate([seg[a[seam]], seg[b[seam]]])

@@ -2,7 +2,7 @@
 // kernel bins and the radius choice. Included after the #version line.
 //
 // Epanechnikov weights are linear in u = d^2 / t^2 (d the distance, t the texel size):
-// w = 1 - u / (N + 1/2)^2 for the texels with u <= N^2 + N. So every sum the estimator
+// w = 1 - u / (N + 1/2)^2 for the texels with u <= N^2 + N (+ 1/8, see bin_of). So every sum the estimator
 // needs, for EVERY radius N at once, follows from a few moments of the neighbours kept
 // per bin b (the smallest N that includes the neighbour):
 //   sum w Phi = S0 - S1 / R^2,  sum w^2 m = M0 - 2 M1 / R^2 + M2 / R^4,  R = N + 1/2,
@@ -24,6 +24,7 @@ vec4 F0[NMAX + 1];   // sum of (flux rgb, area)
 vec4 F1[NMAX + 1];   // sum of u * (flux rgb, area)
 vec4 MM[NMAX + 1];   // sum of (m, u m, u^2 m, half-A luminance)
 float LA1[NMAX + 1]; // sum of u * half-A luminance
+vec4 CK[NMAX + 1];   // texel counts: (cut, u cut, kept, u kept), the kernel's cut share
 
 void clear_bins() {
     for (int b = 0; b <= NMAX; ++b) {
@@ -31,12 +32,15 @@ void clear_bins() {
         F1[b] = vec4(0.0);
         MM[b] = vec4(0.0);
         LA1[b] = 0.0;
+        CK[b] = vec4(0.0);
     }
 }
 
 int bin_of(float u) {
-    // The smallest N >= 0 with N^2 + N >= u.
-    return max(0, int(ceil((sqrt(1.0 + 4.0 * u) - 1.0) * 0.5 - 1e-4)));
+    // The smallest N >= 0 with N^2 + N + 1/8 >= u: for the integer u of the lightmap
+    // loop the same as N^2 + N >= u; the 1/8 keeps a world distance that rounds a hair
+    // past N^2 + N (a texel exactly on the kernel's rim) in the same bin.
+    return max(0, int(ceil((sqrt(1.0 + 4.0 * max(u - 0.125, 0.0)) - 1.0) * 0.5)));
 }
 
 void add(float u, vec4 flux_area, vec4 extra) {
@@ -46,6 +50,23 @@ void add(float u, vec4 flux_area, vec4 extra) {
     F1[b] += u * flux_area;
     MM[b] += vec4(extra.x, u * extra.x, u * u * extra.x, extra.y);
     LA1[b] += u * extra.y;
+    CK[b].zw += vec2(1.0, u);
+}
+
+void add_cut(float u) {
+    int b = bin_of(u);
+    if (b > n_max) return;
+    CK[b].xy += vec2(1.0, u);
+}
+
+// The share of radius n's kernel weight that fell on texels beyond the island's border.
+float cut_share(int n) {
+    vec4 c = vec4(0.0);
+    for (int b = 0; b <= n; ++b) c += CK[b];
+    float r2 = (float(n) + 0.5) * (float(n) + 0.5);
+    float lost = c.x - c.y / r2;
+    float kept = c.z - c.w / r2;
+    return lost > 0.0 ? lost / (lost + kept) : 0.0;
 }
 
 bool normals_agree(vec3 n, vec3 m) {

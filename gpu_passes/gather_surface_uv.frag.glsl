@@ -2,12 +2,15 @@
 // the lightmap, same surface id, similar normal; rings of growing Chebyshev radius, so a
 // texel stops as soon as its radius is chosen (bins 0..K are complete after ring K).
 // A texel whose chosen kernel reaches beyond its own island (an empty texel, another
-// island, the image edge) is flagged: pass 2 gathers it again in world space, across the
-// UV seam. Invalid texels (inside geometry) have area and flux 0: they add nothing.
+// island, the image edge) for more than CUT_SHARE of its weight is flagged: pass 2
+// gathers it again in world space, across the UV seam (below that share the kernel keeps
+// nearly all its photons and the ratio estimator no bias: only a little more noise). Invalid texels (inside geometry) have area and flux 0: they add nothing.
 uniform sampler2D flux_area;   // rgb = photon flux (W), a = texel area (m^2)
 uniform isampler2D surface_id; // owner island, 0 = no surface
 uniform sampler2D normals;     // rgb = unit normal
 uniform sampler2D extra;       // r = sum of squared photon luminance, g = half-A luminance
+
+const float CUT_SHARE = 0.05;
 
 layout(location = 0) out vec4 out0;  // E rgb, chosen radius
 layout(location = 1) out vec4 out1;  // half-A luminance of E, cut flag, UV radius
@@ -23,9 +26,8 @@ void main() {
     }
     vec3 n = texelFetch(normals, p, 0).rgb;
     clear_bins();
-    float cut_u = 1e30;
     int chosen = n_max;
-    float u_max = float(n_max * n_max + n_max);
+    float u_max = float(n_max * n_max + n_max) + 0.125;
     vec4 c0 = vec4(0.0), c1 = vec4(0.0), cm = vec4(0.0);
     for (int k = 0; k <= n_max; ++k) {
         int steps = k == 0 ? 1 : 8 * k;
@@ -42,7 +44,7 @@ void main() {
             ivec2 q = p + d;
             if (any(lessThan(q, ivec2(0))) || any(greaterThanEqual(q, size)) ||
                 texelFetch(surface_id, q, 0).r != id) {
-                cut_u = min(cut_u, u);
+                add_cut(u);
                 continue;
             }
             vec4 fa = texelFetch(flux_area, q, 0);
@@ -62,7 +64,7 @@ void main() {
         }
     }
     finish(chosen, out0, out1);
-    bool cut = cut_u <= float(chosen * chosen + chosen);
+    bool cut = cut_share(chosen) > CUT_SHARE;
     out1.g = cut ? 1.0 : 0.0;
     out1.b = float(chosen);
 }

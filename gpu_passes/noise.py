@@ -34,7 +34,7 @@ import numpy as np
 from . import gather as _gather
 
 SAMPLE_TEXELS = 8192
-_LUMA = np.array([0.2126, 0.7152, 0.0722])
+LUMA = _LUMA = np.array([0.2126, 0.7152, 0.0722])
 
 
 @dataclass
@@ -124,6 +124,28 @@ def estimate(groups, fraction_a, radius, normal_threshold, kernel_shape, seed=0,
         var_sum += float(np.sum(f * (1.0 - f) * diff ** 2))
         level_sum += float(np.sum(np.asarray(irradiance, dtype=np.float64)[ys, xs] @ _LUMA))
         count += int(mine.size)
+    if count == 0 or level_sum <= 0.0:
+        return None
+    return NoiseEstimate(relative=float(np.sqrt(var_sum / count) / (level_sum / count)),
+                         texels=count)
+
+
+def estimate_from_halves(groups, fraction_a):
+    """The same estimate where the gather already gathered half A with the bake's own
+    weights (the surface gather: its radius is chosen per texel from all the photons,
+    and both halves are gathered with it). ``groups``: per image (luminance of the
+    gathered indirect light (H, W), half A's share of it (H, W), luminance of the whole
+    lightmap (H, W), bool mask of the texels to measure). G_B = G - G_A."""
+    f = float(fraction_a)
+    if not (0.0 < f < 1.0):
+        return None
+    var_sum, level_sum, count = 0.0, 0.0, 0
+    for g, g_a, level, mask in groups:
+        g, g_a = np.asarray(g, np.float64)[mask], np.asarray(g_a, np.float64)[mask]
+        diff = g_a / f - (g - g_a) / (1.0 - f)
+        var_sum += float(np.sum(f * (1.0 - f) * diff ** 2))
+        level_sum += float(np.sum(np.asarray(level, np.float64)[mask]))
+        count += int(mask.sum())
     if count == 0 or level_sum <= 0.0:
         return None
     return NoiseEstimate(relative=float(np.sqrt(var_sum / count) / (level_sum / count)),

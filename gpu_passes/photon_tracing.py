@@ -323,7 +323,7 @@ def _trace_chunk(scene, origins, directions, flux, max_bounces, store_first_hit,
                             np.asarray(scene.tri_chart)[tri[dep][sel]]
                         texel, fl, in_a = texel[own], fl[own], in_a[own]
                     deposits.append((int(ii), texel, fl, in_a))
-                    stats["deposits"] += int(texel.size)
+                stats["deposits"] += int(dep.sum())
                 deposited_by_bounce[bounces] += flux[dep].sum(axis=0)
         albedo = _albedo(scene, tri, bary)
         # What the hit photons carry on, in expectation (the roulette below keeps it

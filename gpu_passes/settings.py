@@ -13,7 +13,9 @@ ATLAS_MODES = ("SCENE", "OBJECT")
 UV_SOURCES = ("GENERATE", "EXISTING")
 LIGHTING_MODES = ("INDIRECT", "FULL")
 KERNEL_SHAPES = ("EPANECHNIKOV", "GAUSSIAN", "BOX")
-GATHER_METHODS = ("LOOP", "BLEND", "NUMPY")
+GATHER_METHODS = ("SURFACE", "LOOP", "BLEND", "NUMPY")
+SURFACE_MAX_RADIUS = 16  # the surface gather's bins (gpu_passes/surface_gather.NMAX)
+DEFAULT_PADDING = 4  # texels between generated charts (dilation and bilinear room)
 BAKE_UNTIL = ("PHOTONS", "NOISE", "TIME")
 TIME_BUDGET_RANGE = (0.1, 86400.0)
 
@@ -29,8 +31,11 @@ class BakeSettings:
     atlas: str = "SCENE"
     uv_source: str = "GENERATE"
     uv_map: str = "PhotonLightmap"
-    kernel_radius: int = 2
-    auto_kernel: bool = False  # choose kernel_radius from the photons per texel
+    kernel_radius: int = 2  # the fixed kernel (auto_kernel off), texels
+    # Each texel picks its own radius (1..max_kernel_radius) for target_noise (SURFACE
+    # gather); the paper's LOOP/BLEND/NUMPY gathers pick one radius for the bake.
+    auto_kernel: bool = True
+    max_kernel_radius: int = 16
     target_noise: float = 0.03  # relative noise aimed at: automatic radius, bake_until NOISE
     normal_threshold: float = 0.9
     # Paths end by Russian roulette (unbiased); the cap only guards against endless
@@ -40,17 +45,23 @@ class BakeSettings:
     seed: int = 0
     lighting: str = "INDIRECT"
     kernel_shape: str = "EPANECHNIKOV"
-    gather_method: str = "LOOP"
+    gather_method: str = "SURFACE"
     direct_samples: int = 16
-    padding: int = 0  # texels between charts; 0 = automatic (kernel_radius + 2)
+    padding: int = 0  # texels between charts; 0 = automatic
     processes: int = 0  # photon-tracing worker processes; 0 = one per core
     keep_debug_maps: bool = False
     output_dir: str = "//photon_gather"
 
     @property
     def chart_padding(self):
-        """Texels between charts: at least the gather radius plus one texel (so no
-        kernel reaches another chart), plus one for bilinear dilation."""
+        """Texels between generated charts, and the rounds of dilation. The surface gather
+        crosses chart borders in world space, so its padding is only room for bilinear
+        filtering (DEFAULT_PADDING, whatever the radius: the generated layout does not
+        depend on the kernel; lightmaps under 64 texels get resolution / 16, at least 2).
+        The paper's UV gathers stop at a chart's border and keep at least the radius plus
+        two texels, as before."""
+        if self.gather_method == "SURFACE":
+            return max(self.padding, min(DEFAULT_PADDING, max(2, self.resolution // 16)))
         return max(self.padding, self.kernel_radius + 2)
 
     def validated(self):
@@ -61,6 +72,12 @@ class BakeSettings:
 
         in_range("resolution", self.resolution, *RESOLUTION_RANGE)
         in_range("kernel_radius", self.kernel_radius, *KERNEL_RADIUS_RANGE)
+        in_range("max_kernel_radius", self.max_kernel_radius, 1, SURFACE_MAX_RADIUS)
+        if self.gather_method == "SURFACE" and not self.auto_kernel and \
+                self.kernel_radius > SURFACE_MAX_RADIUS:
+            raise BakeError(f"Setting 'kernel_radius' is {self.kernel_radius}; the surface "
+                            f"gather takes at most {SURFACE_MAX_RADIUS} (the LOOP, BLEND and "
+                            "NUMPY gathers take up to 32)")
         in_range("photons", self.photons, *PHOTONS_RANGE)
         in_range("max_bounces", self.max_bounces, *MAX_BOUNCES_RANGE)
         in_range("direct_samples", self.direct_samples, 1, 4096)

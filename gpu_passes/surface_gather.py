@@ -15,10 +15,15 @@ on any UV layout a user brings (issue 9):
   (``gather_surface_common.glsl``).
 - **Not cut by UV seams.** Pass 1 loops over the lightmap neighbourhood (same island,
   similar normal: the paper's loop, in rings so a texel stops at its radius). A texel
-  whose kernel reaches past its island's border is gathered again in pass 2 over the
+  whose kernel loses more than CUT_SHARE of its weight past its island's border is
+  gathered again in pass 2 over the
   texels within the same world distance (a spatial hash of texel positions), whatever
-  island they lie in: a similar normal and a small distance to the texel's tangent
-  plane (``plane_tolerance`` of the kernel radius) stand for the id test there.
+  island they lie in: the same object, a similar normal and a small distance to the
+  texel's tangent plane (``plane_tolerance`` of the kernel radius) stand for the id test
+  there (seams lie within a mesh; two objects meeting in a plane, as the two rooms on
+  either side of a single-sided wall, never share light). Only texels within their
+  kernel of a real seam (``seam_distance``: an edge two islands share in the mesh,
+  normals agreeing) take this pass.
 - **Invalid texels** (inside or under other geometry, ``validity.py``) are given area and
   flux 0: they add nothing to any sum. Their own value comes from dilation later.
 
@@ -38,6 +43,8 @@ from . import gl_context
 
 NMAX = 16  # the shaders' bin arrays (gather_surface_common.glsl)
 PLANE_TOLERANCE = 0.25
+CELL_DIV = 2.0
+CUT_SHARE = 0.05  # gather_surface_uv.frag.glsl: world pass above this share cut off
 _HERE = pathlib.Path(__file__).resolve().parent
 _LUMA = np.array([0.2126, 0.7152, 0.0722])
 _TEXTURE_WIDTH = 4096
@@ -52,9 +59,10 @@ class SurfaceGatherResult:
     method_used: str        # 'GPU' or 'NUMPY'
 
 
-def prepare(flux, area, surface_id, normal, position, coverage, flux_sq, flux_a, valid):
+def prepare(flux, area, surface_id, normal, position, coverage, flux_sq, flux_a, valid,
+            objects=None):
     """The per-texel inputs of both implementations: flux and area zeroed on invalid
-    texels, extra = (squared-luminance sum, half-A luminance, texel size t, 0)."""
+    texels, extra = (squared-luminance sum, half-A luminance, texel size t, object)."""
     flux = np.asarray(flux, dtype=np.float64)
     area = np.asarray(area, dtype=np.float64)
     sid = np.asarray(surface_id).astype(np.int32)
@@ -75,6 +83,8 @@ def prepare(flux, area, surface_id, normal, position, coverage, flux_sq, flux_a,
     if flux_a is not None:
         extra[..., 1] = np.where(keep, np.asarray(flux_a, dtype=np.float64) @ _LUMA, 0.0)
     extra[..., 2] = t
+    if objects is not None:
+        extra[..., 3] = np.asarray(objects)  # exact in float32 below 2^24
     return flux, area, sid, np.asarray(normal, dtype=np.float64), \
         np.asarray(position, dtype=np.float64), extra
 
@@ -88,10 +98,44 @@ def _check(n_min, n_max, target_noise, normal_threshold):
         raise ValueError(f"target_noise {target_noise} must be > 0")
 
 
+def seam_distance(segments, shape, max_distance):
+    """(H, W) int32: the Chebyshev distance in texels from every texel to the nearest
+    texel a UV seam segment (``atlas.seam_segments``, UV end points) passes through, up to
+    ``max_distance`` (larger: max_distance + 1). A texel farther from every seam than its
+    kernel reaches has nothing across its island's border to gather (an open edge, a
+    sharp crease, unrelated islands that touch in UV): it skips the world pass."""
+    h, w = shape
+    far = int(max_distance) + 1
+    mark = np.zeros((h, w), dtype=bool)
+    segments = np.asarray(segments, dtype=np.float64).reshape(-1, 2, 2)
+    if segments.size:
+        a, b = segments[:, 0] * (w, h), segments[:, 1] * (w, h)
+        steps = int(np.ceil(2 * np.abs(b - a).max())) + 1 if len(a) else 1
+        f = np.linspace(0.0, 1.0, max(steps, 2))
+        pts = a[:, None, :] + (b - a)[:, None, :] * f[None, :, None]
+        x = np.clip(np.floor(pts[..., 0]), 0, w - 1).astype(np.int64)
+        y = np.clip(np.floor(pts[..., 1]), 0, h - 1).astype(np.int64)
+        mark[y.reshape(-1), x.reshape(-1)] = True
+    dist = np.full((h, w), far, dtype=np.int32)
+    dist[mark] = 0
+    grown = mark
+    for d in range(1, far):
+        pad = np.pad(grown, 1)
+        nxt = np.zeros_like(grown)
+        for dy in (-1, 0, 1):
+            for dx in (-1, 0, 1):
+                nxt |= pad[1 + dy:h + 1 + dy, 1 + dx:w + 1 + dx]
+        dist[nxt & ~grown] = d
+        grown = nxt
+    return dist
+
+
 # ----------------------------------------------------------------------------- numpy
 
 def _bin_of(u):
-    return np.maximum(0, np.ceil((np.sqrt(1.0 + 4.0 * u) - 1.0) * 0.5 - 1e-4)).astype(np.int64)
+    """The shaders' bin_of: the smallest N >= 0 with N^2 + N + 1/8 >= u."""
+    u = np.maximum(np.asarray(u, dtype=np.float64) - 0.125, 0.0)
+    return np.maximum(0, np.ceil((np.sqrt(1.0 + 4.0 * u) - 1.0) * 0.5)).astype(np.int64)
 
 
 def _agree(n_p, n_q, threshold):
@@ -153,19 +197,20 @@ def _add(bins, where, u, fa, ex, n_max):
 
 def gather_surface_numpy(flux, area, surface_id, normal, position, coverage, flux_sq=None,
                          flux_a=None, valid=None, n_min=1, n_max=NMAX, target_noise=0.03,
-                         normal_threshold=0.9, plane_tolerance=PLANE_TOLERANCE):
-    """The float64 reference of ``gather_surface`` (small maps: the world pass compares
-    every cut texel with every texel)."""
+                         normal_threshold=0.9, plane_tolerance=PLANE_TOLERANCE, seams=None,
+                         objects=None):
+    """The float64 reference of ``gather_surface``, and its fallback where no GL context
+    exists (pass 1 vectorised per offset; pass 2 a Python loop over the cut texels)."""
     _check(n_min, n_max, target_noise, normal_threshold)
     flux, area, sid, normal, position, extra = prepare(
-        flux, area, surface_id, normal, position, coverage, flux_sq, flux_a, valid)
+        flux, area, surface_id, normal, position, coverage, flux_sq, flux_a, valid, objects)
     h, w = sid.shape
     fa = np.concatenate([flux, area[..., None]], axis=-1)
     target2 = float(target_noise) ** 2
     # Pass 1: UV neighbourhood, all bins for every texel (the shader's early stop picks
     # the same radius: the first that meets the target).
     bins = _empty_bins((h * w,))
-    cut_u = np.full(h * w, np.inf)
+    cut_ck = np.zeros((NMAX + 1, h * w, 4))  # (cut, u cut, kept, u kept) per bin
     ys, xs = np.nonzero(sid > 0)
     flat_p = ys * w + xs
     u_max = n_max * n_max + n_max
@@ -178,34 +223,68 @@ def gather_surface_numpy(flux, area, surface_id, normal, position, coverage, flu
             inside = (qy >= 0) & (qy < h) & (qx >= 0) & (qx < w)
             qyc, qxc = np.clip(qy, 0, h - 1), np.clip(qx, 0, w - 1)
             other = ~inside | (sid[qyc, qxc] != sid[ys, xs])
-            cut_u[flat_p[other]] = np.minimum(cut_u[flat_p[other]], u)
+            b = int(_bin_of(u))
+            cut_ck[b, flat_p[other], 0] += 1.0
+            cut_ck[b, flat_p[other], 1] += u
             acc = ~other & (area[qyc, qxc] > 0) & _agree(normal[ys, xs], normal[qyc, qxc],
                                                          normal_threshold)
             _add(bins, flat_p[acc], np.full(int(acc.sum()), float(u)), fa[qyc, qxc][acc],
                  extra[qyc, qxc][acc], n_max)
+            cut_ck[b, flat_p[acc], 2] += 1.0
+            cut_ck[b, flat_p[acc], 3] += u
     chosen, e, lum_a = _choose(bins, n_min, np.full(h * w, n_max), target2)
     irradiance = e.reshape(h, w, 3)
     lum = lum_a.reshape(h, w)
     radius = chosen.reshape(h, w)
     cut = np.zeros((h, w), dtype=bool)
-    cut.reshape(-1)[flat_p] = cut_u[flat_p] <= chosen[flat_p] ** 2 + chosen[flat_p]
-    # Pass 2: the cut texels, over every texel within the world distance.
-    src = np.flatnonzero(area.reshape(-1) > 0)
-    pos_q = position.reshape(-1, 3)[src]
-    nrm_q = normal.reshape(-1, 3)[src]
-    for y, x in zip(*np.nonzero(cut)):
-        n_cap = int(radius[y, x])
-        t = extra[y, x, 2]
-        d = pos_q - position[y, x]
-        u = np.einsum("ij,ij->i", d, d) / (t * t)
-        plane = plane_tolerance * (n_cap + 0.5) * t
-        acc = ((u <= n_cap * n_cap + n_cap) & (np.abs(d @ normal[y, x]) <= plane)
-               & _agree(normal[y, x][None, :], nrm_q, normal_threshold))
-        one = _empty_bins((1,))
-        _add(one, np.zeros(int(acc.sum()), dtype=np.int64), u[acc],
-             fa.reshape(-1, 4)[src][acc], extra.reshape(-1, 4)[src][acc], n_cap)
-        c, ee, la = _choose(one, n_min, np.array([n_cap]), target2)
-        irradiance[y, x], lum[y, x], radius[y, x] = ee[0], la[0], c[0]
+    c = np.cumsum(cut_ck, axis=0)[chosen[flat_p], flat_p]  # bins 0..N of each texel
+    r2 = (chosen[flat_p] + 0.5) ** 2
+    lost = c[:, 0] - c[:, 1] / r2
+    kept = c[:, 2] - c[:, 3] / r2
+    share = np.where(lost > 0, lost / np.where(lost + kept > 0, lost + kept, 1.0), 0.0)
+    cut.reshape(-1)[flat_p] = share > CUT_SHARE
+    if seams is not None:
+        cut &= seams <= radius + 1
+    # Pass 2: the cut texels, over the texels within the world distance, found through
+    # the same spatial hash the GPU pass reads.
+    if cut.any():
+        covered = area > 0
+        origin = position[covered].mean(axis=0)
+        rel = position - origin
+        t_cut = extra[..., 2][cut]
+        reach_all = np.sqrt(radius[cut] ** 2 + radius[cut] + 0.125) * t_cut
+        cell_size = float(max(np.median(reach_all) / 2, 1e-30))
+        cells, entries, table = build_hash(rel, area, 0.0, cell_size)
+        flat_pos = rel.reshape(-1, 3)
+        flat_n = normal.reshape(-1, 3)
+        flat_fa = fa.reshape(-1, 4)
+        flat_ex = extra.reshape(-1, 4)
+        for y, x in zip(*np.nonzero(cut)):
+            n_cap = int(radius[y, x])
+            t = extra[y, x, 2]
+            u_max = n_cap * n_cap + n_cap + 0.125
+            reach = np.sqrt(u_max) * t
+            lo = np.floor((rel[y, x] - reach) / cell_size).astype(np.int64)
+            hi = np.floor((rel[y, x] + reach) / cell_size).astype(np.int64)
+            grid = np.stack(np.meshgrid(*[np.arange(l, h + 1) for l, h in zip(lo, hi)],
+                                        indexing="ij"), axis=-1).reshape(-1, 3)
+            found = []
+            for c, bucket in zip(grid, _hash(grid, table)):
+                start, count = cells[bucket]
+                e = entries[start:start + count]
+                found.append(e[(e[:, 1:] == c).all(axis=1), 0])
+            q = np.concatenate(found)
+            d = flat_pos[q] - rel[y, x]
+            u = np.einsum("ij,ij->i", d, d) / (t * t)
+            plane = plane_tolerance * (n_cap + 0.5) * t
+            acc = ((u <= u_max) & (np.abs(d @ normal[y, x]) <= plane)
+                   & (flat_ex[q, 3] == extra[y, x, 3])
+                   & _agree(normal[y, x][None, :], flat_n[q], normal_threshold))
+            one = _empty_bins((1,))
+            _add(one, np.zeros(int(acc.sum()), dtype=np.int64), u[acc], flat_fa[q][acc],
+                 flat_ex[q][acc], n_cap)
+            c, ee, la = _choose(one, n_min, np.array([n_cap]), target2)
+            irradiance[y, x], lum[y, x], radius[y, x] = ee[0], la[0], c[0]
     empty = sid == 0
     irradiance[empty], lum[empty], radius[empty] = 0.0, 0.0, 0
     return SurfaceGatherResult(irradiance.astype(np.float32), lum.astype(np.float32),
@@ -225,7 +304,7 @@ def _hash(cells, table_size):
     c = cells.astype(np.int64) & 0xFFFFFFFF
     h = ((c[:, 0] * 73856093) & 0xFFFFFFFF) ^ ((c[:, 1] * 19349663) & 0xFFFFFFFF) ^ \
         ((c[:, 2] * 83492791) & 0xFFFFFFFF)
-    return (h % int(table_size)).astype(np.int64)
+    return (h & (int(table_size) - 1)).astype(np.int64)  # table sizes are powers of two
 
 
 def build_hash(position, area, origin, cell_size):
@@ -249,17 +328,19 @@ def build_hash(position, area, origin, cell_size):
 
 
 def _as_rows(array, components):
-    """A (k, c) array laid out as a 2D texture of _TEXTURE_WIDTH columns (k >= 1)."""
+    """A (k, c) array laid out as a 2D texture whose width is a power of two (at most
+    _TEXTURE_WIDTH), k >= 1. Returns (rows (h, w, c), log2 w)."""
     k = max(1, array.shape[0])
-    width = min(_TEXTURE_WIDTH, k)
+    shift = min(int(np.ceil(np.log2(k))), int(np.log2(_TEXTURE_WIDTH)))
+    width = 1 << shift
     rows = -(-k // width)
     out = np.zeros((rows * width, components), dtype=array.dtype)
     out[:array.shape[0]] = array
-    return out.reshape(rows, width, components), width
+    return out.reshape(rows, width, components), shift
 
 
 def _run_gpu(ctx, flux, area, sid, normal, position, extra, n_min, n_max, target2,
-             normal_threshold, plane_tolerance):
+             normal_threshold, plane_tolerance, seams):
     import moderngl
 
     h, w = sid.shape
@@ -322,25 +403,40 @@ def _run_gpu(ctx, flux, area, sid, normal, position, extra, n_min, n_max, target
         vao.render(moderngl.TRIANGLES, vertices=3)
         out0, out1 = read(fbo, 0), read(fbo, 1)
         cut = (out1[..., 1] > 0.5) & (sid > 0)
+        if seams is not None:
+            cut &= seams <= out1[..., 2] + 1
+            out1[..., 1] = cut
         if cut.any():
             covered = area > 0
             origin = position[covered].mean(axis=0) if covered.any() else np.zeros(3)
             rel = (position - origin).astype(np.float32)
             reach = np.sqrt(out1[..., 2][cut] ** 2 + out1[..., 2][cut]) * extra[..., 2][cut]
-            cell_size = float(max(np.median(reach), 1e-30))
+            cell_size = float(max(np.median(reach) / CELL_DIV, 1e-30))
             cells, entries, table = build_hash(rel.astype(np.float64), area, 0.0, cell_size)
-            cells_2d, table_width = _as_rows(cells, 2)
-            entries_2d, entries_width = _as_rows(entries, 4)
-            t_pos = texture(rel, 3, "f4")
-            t_p1 = texture(out1, 4, "f4")
-            t_cells = texture(cells_2d, 2, "i4", (table_width, cells_2d.shape[0]))
-            t_entries = texture(entries_2d, 4, "i4", (entries_width, entries_2d.shape[0]))
+            cells_2d, table_shift = _as_rows(cells, 2)
+            texel = entries[:, 0]
+            ent = {
+                "ent_cell": (entries[:, 1:4].astype(np.int32), 3, "i4"),
+                "ent_fa": (fa.reshape(-1, 4)[texel], 4, "f4"),
+                "ent_pos": (np.concatenate([rel.reshape(-1, 3)[texel],
+                                            extra.reshape(-1, 4)[texel, 3:4]], axis=1), 4, "f4"),
+                "ent_normal": (normal.reshape(-1, 3)[texel], 3, "f4"),
+                "ent_extra": (extra.reshape(-1, 4)[texel], 4, "f4"),
+            }
+            units = base + [("positions", texture(rel, 3, "f4")),
+                            ("pass1", texture(out1, 4, "f4")),
+                            ("cells", texture(cells_2d, 2, "i4",
+                                              (cells_2d.shape[1], cells_2d.shape[0])))]
+            entries_shift = 0
+            for name, (data, comps, dtype) in ent.items():
+                rows, entries_shift = _as_rows(np.ascontiguousarray(data).astype(
+                    np.int32 if dtype == "i4" else np.float32), comps)
+                units.append((name, texture(rows, comps, dtype, (rows.shape[1], rows.shape[0]))))
             prog2, vao2 = program("gather_surface_world.frag.glsl")
-            bind(prog2, base + [("positions", t_pos), ("pass1", t_p1), ("cells", t_cells),
-                                ("entries", t_entries)])
+            bind(prog2, units)
             for key, value in (("origin", (0.0, 0.0, 0.0)), ("cell_size", cell_size),
-                               ("table_size", int(table)), ("table_width", int(table_width)),
-                               ("entries_width", int(entries_width)),
+                               ("table_mask", int(table) - 1), ("table_shift", table_shift),
+                               ("entries_shift", entries_shift),
                                ("plane_tolerance", float(plane_tolerance))):
                 prog2[key].value = value
             fbo2 = target()
@@ -358,24 +454,27 @@ def _run_gpu(ctx, flux, area, sid, normal, position, extra, n_min, n_max, target
 
 def gather_surface(flux, area, surface_id, normal, position, coverage, flux_sq=None,
                    flux_a=None, valid=None, n_min=1, n_max=NMAX, target_noise=0.03,
-                   normal_threshold=0.9, plane_tolerance=PLANE_TOLERANCE):
+                   normal_threshold=0.9, plane_tolerance=PLANE_TOLERANCE, seams=None,
+                   objects=None):
     """The surface gather of one atlas image on the GPU. Returns a SurfaceGatherResult,
     or None where no GL context can be made (the caller falls back and says so).
 
     flux (H, W, 3) W; area (H, W) m^2; surface_id (H, W) owner ids (0 = empty); normal,
     position (H, W, 3) world; coverage (H, W); flux_sq (H, W) sum of squared photon
     luminance; flux_a (H, W, 3) half A's flux (noise estimate) or None; valid (H, W) bool
-    or None. n_min = n_max = N gives the fixed kernel N (still crossing seams)."""
+    or None; objects (H, W) int: the world pass gathers within one object only (None:
+    one object). n_min = n_max = N gives the fixed kernel N (still crossing seams). seams:
+    ``seam_distance`` of the image, or None (every cut texel takes the world pass)."""
     _check(n_min, n_max, target_noise, normal_threshold)
     ctx = gl_context.get_context()
     if ctx is None:
         return None
     flux, area, sid, normal, position, extra = prepare(
-        flux, area, surface_id, normal, position, coverage, flux_sq, flux_a, valid)
+        flux, area, surface_id, normal, position, coverage, flux_sq, flux_a, valid, objects)
     with ctx:
         out0, out1, cut = _run_gpu(ctx, flux, area, sid, normal, position, extra, n_min,
                                    n_max, float(target_noise) ** 2, normal_threshold,
-                                   plane_tolerance)
+                                   plane_tolerance, seams)
     empty = sid == 0
     out0[empty] = 0.0
     return SurfaceGatherResult(

@@ -45,7 +45,8 @@ class PHOTON_GATHER_OT_bake(bpy.types.Operator):
         if self.preview:
             overrides = {"photons": max(1000, props.photons // 10),
                          "resolution": max(16, props.resolution // 2),
-                         "kernel_radius": min(props.kernel_radius + 1, 32)}
+                         "kernel_radius": min(props.kernel_radius + 1,
+                                                 16 if props.gather_method == "SURFACE" else 32)}
             # A tenth of the effort in the progressive modes too: a tenth of the time, or
             # the noise of a tenth of the photons (noise ~ photons^-1/2).
             if props.bake_until == "TIME":

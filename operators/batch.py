@@ -81,9 +81,13 @@ def _parser():
     bake.add_argument("--atlas", choices=("SCENE", "OBJECT"))
     bake.add_argument("--uv-source", dest="uv_source", choices=("GENERATE", "EXISTING"))
     bake.add_argument("--uv-map", dest="uv_map")
-    bake.add_argument("--kernel-radius", dest="kernel_radius", type=int)
+    bake.add_argument("--kernel-radius", dest="kernel_radius", type=int,
+                      help="a fixed kernel of (2N+1)^2 texels (turns the automatic radius "
+                           "off unless --auto-kernel is given too)")
     bake.add_argument("--auto-kernel", dest="auto_kernel", action="store_true", default=None,
-                      help="choose the kernel radius from the photons per texel")
+                      help="every texel picks its own radius for --target-noise (default)")
+    bake.add_argument("--max-kernel-radius", dest="max_kernel_radius", type=int,
+                      help="the widest radius the automatic kernel may pick (texels)")
     bake.add_argument("--target-noise", dest="target_noise", type=float,
                       help="relative noise to aim at (0.05 = 5 %%): where --bake-until NOISE "
                            "stops, and what --auto-kernel aims at")
@@ -100,7 +104,8 @@ def _parser():
                            "warns when the cap cuts more than 0.5 %% of the light")
     bake.add_argument("--seed", type=int)
     bake.add_argument("--lighting", choices=("INDIRECT", "FULL"))
-    bake.add_argument("--gather", dest="gather_method", choices=("LOOP", "BLEND", "NUMPY"))
+    bake.add_argument("--gather", dest="gather_method",
+                      choices=("SURFACE", "LOOP", "BLEND", "NUMPY"))
     bake.add_argument("--processes", type=int, help="photon-tracing processes (0 = one per core)")
     bake.add_argument("--no-save", action="store_true", help="bake but do not save the .blend")
     return parser
@@ -112,6 +117,8 @@ def _settings(scene, args):
                  if getattr(args, name, None) is not None}
     if args.output:
         overrides["output_dir"] = os.path.abspath(args.output)
+    if args.kernel_radius is not None and args.auto_kernel is None:
+        overrides["auto_kernel"] = False  # a radius on the command line is a fixed kernel
     return to_settings(scene.photon_gather, **overrides)
 
 

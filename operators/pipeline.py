@@ -30,6 +30,12 @@ class AtlasGroup:
     rgba: object = None
     flux_a: object = None  # half A of the photons' flux (the noise estimate)
     direct: object = None  # FULL lighting: direct irradiance per covered texel
+    flux_sq: object = None  # (H, W) summed squared photon luminance (adaptive kernel)
+    valid: object = None    # (H, W) bool: covered texels not inside other geometry
+    radius: object = None   # (H, W) int: the kernel radius each texel chose (SURFACE)
+    lum_a: object = None    # (H, W): half A's share of the gathered luminance (SURFACE)
+    seams: object = None    # (H, W) texels to the nearest UV seam (surface_gather)
+    objects: object = None  # (H, W) 1-based index of the record owning each texel
 
 
 @dataclass
@@ -44,6 +50,11 @@ class BakeReport:
     paths: list = field(default_factory=list)
     gather_method: str = ""
     kernel_radius: int = -1  # the radius chosen by auto_kernel, -1 when set by hand
+    # The surface gather's per-texel radii (automatic): (smallest, median, largest),
+    # and the share of texels gathered across UV seams in world space.
+    radius_range: tuple = None
+    seam_texels: float = 0.0
+    invalid_texels: int = 0  # texels inside or under other geometry, left out
     # Estimated relative noise of the lightmaps (noise.estimate; None where it cannot be
     # measured), and the photons the same kernel needs for target_noise.
     noise: float = None
@@ -63,6 +74,10 @@ class BakeReport:
             text += f" ({self.rounds} rounds)"
         if self.kernel_radius >= 0:
             text += f", kernel radius {self.kernel_radius} (automatic)"
+        if self.radius_range is not None:
+            lo, mid, hi = self.radius_range
+            text += (f", kernel radius {lo}" + (f"-{hi}" if hi > lo else "")
+                     + f" texels (automatic, median {mid})")
         if self.noise is not None:
             text += f", noise ~{self.noise:.1%} (estimated"
             if self.noise > self.target_noise > 0:
@@ -232,8 +247,8 @@ class BakeJob:
                               "emitting materials light the lightmap")
         if need_lights:
             self._read_lights()
-        if s.auto_kernel:
-            self._choose_radius()
+        if s.auto_kernel and s.gather_method != "SURFACE":
+            self._choose_radius()  # the surface gather picks a radius per texel
         self._timed("read scene", start)
 
     # An atlas fills about half its texels with charts (measured on the demo and the
@@ -333,7 +348,26 @@ class BakeJob:
                 np.concatenate(group.chart_ids).astype(np.int32), res, res)
             if getattr(group.maps, "warning", None):
                 self._gl_warning = group.maps.warning  # reported once, by _gather
+            if self.settings.uv_source == "EXISTING":
+                self._warn_touching(group)
         self._timed("texel maps", start)
+
+    def _warn_touching(self, group):
+        """A user's layout whose islands touch (Lightmap Pack with no margin): the bake
+        keeps them apart (texel owners, the world pass across seams), but a renderer's
+        bilinear filter mixes neighbouring texels of different islands."""
+        from ..gpu_passes import atlas
+
+        res = self.settings.resolution
+        for r, ids in zip(group.records, group.chart_ids):
+            n = atlas.touching_texels(group.maps.surface_id, np.unique(ids))
+            if n:
+                self.warnings.add(
+                    f"Object '{r.name}': {n} lightmap texels of its UV islands touch another "
+                    f"island (less than a texel of margin at {res} x {res}); the bake keeps "
+                    "them apart, but bilinear filtering at render time mixes their light at "
+                    "the borders: give the islands a margin of 2 texels or more (Lightmap "
+                    f"Pack margin {2.0 / res:.3f} or more) or use UV source Generate")
 
     def trace_scene(self):
         """The engine's TraceScene over every visible mesh (baked or not)."""
@@ -345,8 +379,9 @@ class BakeJob:
         textures, texture_index = [], {}
         group_of = {}
         for gi, group in enumerate(self.groups):
-            for r, uv in zip(group.records, group.uvs):
-                group_of[r.name] = (gi, uv)
+            for r, uv, ids in zip(group.records, group.uvs, group.chart_ids):
+                group_of[r.name] = (gi, uv, ids)
+        charts = []
         verts, tris, base = [], [], 0
         for r in self.records:
             corners = r.corner_positions
@@ -374,8 +409,9 @@ class BakeJob:
                 tuv[mask] = r.uv_layers[info.texture_uv_map][r.loops[mask]]
             texture.append(tex)
             texture_uv.append(tuv)
-            gi, uv = group_of.get(r.name, (-1, None))
+            gi, uv, ids = group_of.get(r.name, (-1, None, None))
             image.append(np.full(len(r.triangles), gi, dtype=np.int32))
+            charts.append(ids if ids is not None else np.zeros(len(r.triangles), np.int64))
             lm_uv.append(uv.astype(np.float32) if uv is not None else
                          np.zeros((len(r.triangles), 3, 2), dtype=np.float32))
         all_verts = np.concatenate(verts)
@@ -389,7 +425,9 @@ class BakeJob:
             tri_texture_uv=np.concatenate(texture_uv), tri_image=np.concatenate(image),
             tri_lightmap_uv=np.concatenate(lm_uv),
             image_sizes=[(res, res)] * len(self.groups),
-            scene_center=self.scene_center, scene_radius=self.scene_radius)
+            scene_center=self.scene_center, scene_radius=self.scene_radius,
+            tri_chart=np.concatenate(charts).astype(np.int64),
+            texel_owner=[g.maps.surface_id for g in self.groups])
 
     def _trace_and_gather(self):
         """Trace and gather: once (bake_until PHOTONS), or in rounds until the noise
@@ -402,6 +440,7 @@ class BakeJob:
         start = time.perf_counter()
         self.tscene = self.trace_scene()
         self._timed("photons", start)
+        self._find_invalid_texels()
         cap = int(s.photons)
         planned = progressive.first_round(
             s.bake_until, cap, photon_tracing.available_processes(s.processes),
@@ -424,6 +463,21 @@ class BakeJob:
         for group in self.groups:
             self._warn_black_objects(group)
         self._warn_energy_cut()
+
+    def _find_invalid_texels(self):
+        """Texels whose surface point lies inside or under other geometry (a box standing
+        on the floor) never receive photons: found with short back-face ray tests
+        (gpu_passes.validity), they are left out of the gather and filled by dilation."""
+        from ..gpu_passes import validity
+
+        start = time.perf_counter()
+        invalid = 0
+        for group in self.groups:
+            bad = validity.invalid_texels(self.tscene, group.maps, seed=self.settings.seed)
+            group.valid = (group.maps.surface_id > 0) & ~bad
+            invalid += int(bad.sum())
+        self.report.invalid_texels = invalid
+        self._timed("invalid texels", start)
 
     def _warn_energy_cut(self):
         r, cap = self.report, self.settings.max_bounces
@@ -504,14 +558,18 @@ class BakeJob:
         n = result.photons_emitted
         before = self.report.photons
         after = before + n
-        for group, flux, flux_a in zip(self.groups, result.flux, result.flux_a):
+        for group, flux, flux_a, flux_sq in zip(self.groups, result.flux, result.flux_a,
+                                                result.flux_sq):
             if before == 0:
-                group.flux, group.flux_a = flux, flux_a
+                group.flux, group.flux_a, group.flux_sq = flux, flux_a, flux_sq
             else:
-                # Photon-weighted: each round's flux is normalised to its own count.
+                # Photon-weighted: each round's flux is normalised to its own count (so
+                # each photon's flux is scaled by n / after, its square by that squared).
                 group.flux = (group.flux * before + flux * n) / after
                 group.flux_a = ((group.flux_a.astype(np.float64) * before + flux_a * n)
                                 / after).astype(np.float32)
+                group.flux_sq = (group.flux_sq * (before / after) ** 2
+                                 + flux_sq * (n / after) ** 2)
         self.report.photons = after
         self.report.rounds += 1
         previous = self.trace_result
@@ -531,7 +589,8 @@ class BakeJob:
                 reflected_by_bounce=(previous.reflected_by_bounce * before
                                      + result.reflected_by_bounce * n) / after,
                 flux=[g.flux for g in self.groups],
-                flux_a=[g.flux_a for g in self.groups])
+                flux_a=[g.flux_a for g in self.groups],
+                flux_sq=[g.flux_sq for g in self.groups])
         self.trace_result = result
         self._timed("photons", start)
         if self.report.rounds == 1:
@@ -541,52 +600,126 @@ class BakeJob:
             self.report.skipped.append("photon directions (all materials are baked as diffuse)")
 
     def _gather(self):
-        from ..gpu_passes import gather, lightmap
-        from ..gpu_passes import lights as lights_mod
+        from ..gpu_passes import lightmap
 
         start = time.perf_counter()
         s = self.settings
+        surface = s.gather_method == "SURFACE"
         for group in self.groups:
             maps = group.maps
-            result = gather.gather(group.flux, maps.area, maps.surface_id, maps.normal,
-                                   s.kernel_radius, s.normal_threshold, s.kernel_shape,
-                                   s.gather_method)
-            gl_warning = getattr(self, "_gl_warning", None)
-            if result.warning and gl_warning:
-                # No GL context: one warning for both stages, not one per stage.
-                self.warnings.add(result.warning.replace(
-                    "used the numpy gather", "used the numpy texel maps and numpy gather"))
-            elif result.warning or gl_warning:
-                self.warnings.add(result.warning or gl_warning)
-            self.report.gather_method = result.method_used
-            irradiance = result.irradiance.astype(np.float64)
-            if s.lighting == "FULL" and group.direct is not None:
-                # A later round of a progressive bake: the direct term does not change.
-                irradiance[maps.surface_id > 0] += group.direct
-            elif s.lighting == "FULL":
-                from ..gpu_passes import photon_tracing
-                covered = maps.surface_id > 0
-                direct = photon_tracing.direct_lighting(
-                    self.tscene, self.lights, self.emitters, maps.position[covered],
-                    maps.normal[covered], s.direct_samples, s.seed)
-                # A point sample of 1/r^2 next to a light (a lamp touching a wall) gives
-                # one texel 1e8 times the light's flux. No texel can receive more than
-                # every source emits, so bound each texel's direct flux E x A by that
-                # total: a no-op for any honest texel, a cap on that firefly (stability
-                # suite, lights).
-                total = sum(float(np.max(lights_mod.emitted_flux(l, self.scene_center,
-                                                                 self.scene_radius)))
-                            for l in self.lights if l.kind != "SUN")
-                total += sum(float(np.max(lights_mod.emitter_flux(e))) for e in self.emitters)
-                if total > 0 and not any(l.kind == "SUN" for l in self.lights):
-                    cap = total / np.maximum(maps.area[covered], 1e-300)
-                    direct = np.minimum(direct, cap[:, None])
-                irradiance[covered] += direct
-                group.direct = direct
+            irradiance = self._gather_surface(group) if surface else self._gather_uv(group)
+            if s.lighting == "FULL":
+                irradiance[maps.surface_id > 0] += self._direct_term(group)
             group.irradiance = irradiance
-            group.rgba = lightmap.finish(irradiance, maps.surface_id, s.chart_padding)
-        self._estimate_noise()
+            # Invalid texels (inside other geometry) take their chart's light from their
+            # valid neighbours, as the texels outside the chart do: dilation.
+            sid = maps.surface_id if group.valid is None else \
+                np.where(group.valid, maps.surface_id, 0)
+            group.rgba = lightmap.finish(irradiance, sid, s.chart_padding)
+        if surface and all(g.lum_a is not None for g in self.groups):
+            self._estimate_noise_surface()
+            radii = np.concatenate([g.radius[g.maps.surface_id > 0] for g in self.groups])
+            if radii.size and self.settings.auto_kernel:
+                self.report.radius_range = (int(radii.min()), int(np.median(radii)),
+                                            int(radii.max()))
+        else:
+            self._estimate_noise()
         self._timed("gather", start)
+
+    def _gather_surface(self, group):
+        """The default gather (gpu_passes.surface_gather): a radius per texel, across UV
+        seams, invalid texels left out. None where there is no GL context."""
+        from ..gpu_passes import atlas, gl_context, surface_gather
+
+        s = self.settings
+        maps = group.maps
+        if s.kernel_shape != "EPANECHNIKOV":
+            self.warnings.add(f"The surface gather filters with the Epanechnikov kernel; the "
+                              f"{s.kernel_shape.title()} kernel needs Gather: GPU Loop, GPU "
+                              "Blend or CPU")
+        n_min, n_max = (1, s.max_kernel_radius) if s.auto_kernel else \
+            (s.kernel_radius, s.kernel_radius)
+        if group.seams is None:
+            segments = [atlas.seam_segments(r.triangles, uv, r.positions, ids,
+                                            s.normal_threshold)
+                        for r, uv, ids in zip(group.records, group.uvs, group.chart_ids)]
+            group.seams = surface_gather.seam_distance(np.concatenate(segments),
+                                                       maps.surface_id.shape, n_max)
+            # Object index per texel (1-based), from the chart ids of each record.
+            owner = np.zeros(int(maps.surface_id.max()) + 1, dtype=np.int64)
+            for k, ids in enumerate(group.chart_ids):
+                owner[np.unique(ids)] = k + 1
+            group.objects = owner[maps.surface_id]
+        args = (group.flux, maps.area, maps.surface_id, maps.normal, maps.position,
+                maps.coverage)
+        kwargs = dict(flux_sq=group.flux_sq, flux_a=group.flux_a, valid=group.valid,
+                      n_min=n_min, n_max=n_max, target_noise=s.target_noise,
+                      normal_threshold=s.normal_threshold, seams=group.seams,
+                      objects=group.objects)
+        result = surface_gather.gather_surface(*args, **kwargs)
+        if result is None:
+            # No GL context: the float64 reference, the same lightmap (slower).
+            result = surface_gather.gather_surface_numpy(*args, **kwargs)
+            gl_warning = getattr(self, "_gl_warning", None)
+            self.warnings.add(
+                f"OpenGL unavailable ({gl_context.failure_reason()}): used the numpy "
+                + ("texel maps and numpy gather" if gl_warning else "gather"))
+        self.report.gather_method = "SURFACE" if result.method_used == "GPU" else "NUMPY"
+        group.radius, group.lum_a = result.radius, result.lum_a
+        covered = maps.surface_id > 0
+        self.report.seam_texels = float(result.world.sum()) / max(int(covered.sum()), 1)
+        return result.irradiance.astype(np.float64)
+
+    def _gather_uv(self, group):
+        """The paper's UV-space gathers (LOOP, BLEND, NUMPY): one radius for the bake,
+        stopped at every chart border; invalid texels left out."""
+        from ..gpu_passes import gather
+
+        s = self.settings
+        maps = group.maps
+        flux, area = group.flux, maps.area
+        if group.valid is not None:
+            flux = np.where(group.valid[..., None], flux, 0.0)
+            area = np.where(group.valid, area, 0.0)
+        result = gather.gather(flux, area, maps.surface_id, maps.normal, s.kernel_radius,
+                               s.normal_threshold, s.kernel_shape, s.gather_method)
+        gl_warning = getattr(self, "_gl_warning", None)
+        if result.warning and gl_warning:
+            # No GL context: one warning for both stages, not one per stage.
+            self.warnings.add(result.warning.replace(
+                "used the numpy gather", "used the numpy texel maps and numpy gather"))
+        elif result.warning or gl_warning:
+            self.warnings.add(result.warning or gl_warning)
+        self.report.gather_method = result.method_used
+        return result.irradiance.astype(np.float64)
+
+    def _direct_term(self, group):
+        """FULL lighting: the direct irradiance of every covered texel, computed once (a
+        later round of a progressive bake reuses it: it does not change)."""
+        from ..gpu_passes import lights as lights_mod
+        from ..gpu_passes import photon_tracing
+
+        if group.direct is not None:
+            return group.direct
+        s = self.settings
+        maps = group.maps
+        covered = maps.surface_id > 0
+        direct = photon_tracing.direct_lighting(
+            self.tscene, self.lights, self.emitters, maps.position[covered],
+            maps.normal[covered], s.direct_samples, s.seed)
+        # A point sample of 1/r^2 next to a light (a lamp touching a wall) gives one
+        # texel 1e8 times the light's flux. No texel can receive more than every source
+        # emits, so bound each texel's direct flux E x A by that total: a no-op for any
+        # honest texel, a cap on that firefly (stability suite, lights).
+        total = sum(float(np.max(lights_mod.emitted_flux(l, self.scene_center,
+                                                         self.scene_radius)))
+                    for l in self.lights if l.kind != "SUN")
+        total += sum(float(np.max(lights_mod.emitter_flux(e))) for e in self.emitters)
+        if total > 0 and not any(l.kind == "SUN" for l in self.lights):
+            cap = total / np.maximum(maps.area[covered], 1e-300)
+            direct = np.minimum(direct, cap[:, None])
+        group.direct = direct
+        return direct
 
     def _estimate_noise(self):
         from ..gpu_passes import noise
@@ -594,8 +727,29 @@ class BakeJob:
         s, r = self.settings, self.report
         estimate = noise.estimate(
             [(g.flux, g.flux_a, g.maps, g.irradiance) for g in self.groups],
-            self.trace_result.photons_a / max(r.photons, 1), s.kernel_radius, s.normal_threshold,
-            s.kernel_shape, seed=s.seed)
+            self.trace_result.photons_a / max(r.photons, 1), self.settings.kernel_radius,
+            s.normal_threshold, s.kernel_shape, seed=s.seed)
+        r.noise = None if estimate is None else estimate.relative
+        r.target_noise = s.target_noise
+        r.photons_for_target = noise.photons_for_noise(r.photons, r.noise, s.target_noise)
+
+    def _estimate_noise_surface(self):
+        """The noise of a surface-gather bake from the two photon halves, gathered with
+        the same weights (``noise.estimate_from_halves``)."""
+        from ..gpu_passes import noise
+
+        s, r = self.settings, self.report
+        groups = []
+        for g in self.groups:
+            indirect = g.irradiance if g.direct is None else g.irradiance - _scatter(g)
+            # Whole texels (a renderer reads their centre; part-covered edge texels
+            # average a sliver), valid ones.
+            mask = (g.maps.surface_id > 0) & (g.maps.coverage >= 0.999)
+            if g.valid is not None:
+                mask &= g.valid
+            groups.append((indirect @ noise.LUMA, g.lum_a, g.irradiance @ noise.LUMA, mask))
+        estimate = noise.estimate_from_halves(
+            groups, self.trace_result.photons_a / max(r.photons, 1))
         r.noise = None if estimate is None else estimate.relative
         r.target_noise = s.target_noise
         r.photons_for_target = noise.photons_for_noise(r.photons, r.noise, s.target_noise)
@@ -741,6 +895,13 @@ class BakeJob:
             image = images.make_lightmap_image(name, rgba, existing=existing)
             if existing is None:
                 self.transaction.record(lambda image=image: bpy.data.images.remove(image))
+
+
+def _scatter(group):
+    """The direct term of a group as an (H, W, 3) map (it is kept per covered texel)."""
+    out = np.zeros_like(group.irradiance)
+    out[group.maps.surface_id > 0] = group.direct
+    return out
 
 
 def _restore_prop(ob, key, old):

@@ -6,9 +6,16 @@ from bpy.props import (BoolProperty, EnumProperty, FloatProperty, IntProperty,
                        PointerProperty, StringProperty)
 
 from ..gpu_passes.settings import (BakeSettings, KERNEL_RADIUS_RANGE, MAX_BOUNCES_RANGE,
-                                   RESOLUTION_RANGE, TIME_BUDGET_RANGE)
+                                   RESOLUTION_RANGE, SURFACE_MAX_RADIUS, TIME_BUDGET_RANGE)
 
 _DEFAULT = BakeSettings()
+
+
+def _fixed_kernel(settings, _context):
+    """A script or the panel that sets Kernel Radius asks for that radius: the fixed
+    kernel (INTERFACE.md's `kernel_radius`), so automatic radius goes off."""
+    if settings.auto_kernel:
+        settings.auto_kernel = False
 
 
 class PhotonGatherSettings(bpy.types.PropertyGroup):
@@ -46,13 +53,20 @@ class PhotonGatherSettings(bpy.types.PropertyGroup):
         name="UV Map", description="Name of the lightmap UV layer", default=_DEFAULT.uv_map)
     kernel_radius: IntProperty(
         name="Kernel Radius",
-        description="Gather over (2N+1) x (2N+1) texels; larger is smoother and blurrier",
-        default=_DEFAULT.kernel_radius, min=KERNEL_RADIUS_RANGE[0], max=KERNEL_RADIUS_RANGE[1])
+        description=("Fixed kernel: gather over (2N+1) x (2N+1) texels; larger is smoother "
+                     "and blurrier. Setting it turns Automatic Radius off"),
+        default=_DEFAULT.kernel_radius, min=KERNEL_RADIUS_RANGE[0], max=KERNEL_RADIUS_RANGE[1],
+        update=_fixed_kernel)
     auto_kernel: BoolProperty(
         name="Automatic Radius",
-        description=("Choose the kernel radius from the photons per texel: the smallest "
-                     "radius whose gather averages enough photons for the target noise"),
+        description=("Every texel picks its own kernel radius: the smallest whose gather "
+                     "has the target noise (dark texels gather wider, bright ones sharper). "
+                     "Off: the fixed Kernel Radius"),
         default=_DEFAULT.auto_kernel)
+    max_kernel_radius: IntProperty(
+        name="Max Radius",
+        description="The widest kernel the automatic radius may pick, texels",
+        default=_DEFAULT.max_kernel_radius, min=1, max=SURFACE_MAX_RADIUS)
     target_noise: FloatProperty(
         name="Target Noise",
         description=("Relative noise of the lightmap to aim at (0.05 = 5 %): where the bake "
@@ -84,7 +98,10 @@ class PhotonGatherSettings(bpy.types.PropertyGroup):
         default=_DEFAULT.kernel_shape)
     gather_method: EnumProperty(
         name="Gather", description="Which implementation of the gather runs",
-        items=(("LOOP", "GPU Loop", "One shader loops over the kernel (the paper's first form)"),
+        items=(("SURFACE", "GPU Surface",
+                "The paper's loop with a radius per texel, gathering across UV seams in "
+                "world space, invalid texels left out (the default)"),
+               ("LOOP", "GPU Loop", "One shader loops over the kernel (the paper's first form)"),
                ("BLEND", "GPU Blend", "The map blended onto itself at each kernel offset"),
                ("NUMPY", "CPU (numpy)", "The numpy reference; no OpenGL needed")),
         default=_DEFAULT.gather_method)
@@ -116,6 +133,8 @@ def to_settings(props, **overrides):
     """The frozen engine settings from the Scene's PropertyGroup (validated)."""
     values = {name: getattr(props, name) for name in BakeSettings.field_names()
               if hasattr(props, name)}
+    if "kernel_radius" in overrides and "auto_kernel" not in overrides:
+        values["auto_kernel"] = False  # a radius asked for is a fixed kernel (_fixed_kernel)
     values.update(overrides)
     return BakeSettings(**values).validated()
 

@@ -546,7 +546,9 @@ def test_automatic_radius_follows_the_photon_density():
     radii = {}
     for photons in (5_000, 50_000, 2_000_000):
         objects = small_scene()
-        configure(photons=photons, resolution=64, auto_kernel=True, target_noise=0.05)
+        # The paper's gather (LOOP): one automatic radius for the bake.
+        configure(photons=photons, resolution=64, auto_kernel=True, target_noise=0.05,
+                  gather_method="LOOP")
         report = pipeline.BakeJob(bpy.context, to_settings(bpy.context.scene.photon_gather)).run()
         radii[photons] = report.kernel_radius
         assert "(automatic)" in report.summary()

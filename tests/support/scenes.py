@@ -226,3 +226,27 @@ def uv_unwrap_simple(objects, uv_map, resolution):
             ob.select_set(ob in old_selected)
         view_layer.objects.active = old_active
     return objects
+
+
+def blender_unwrap(ob, uv_map, method="LIGHTMAP", margin=0.0):
+    """A lightmap UV layer made by Blender's own operators, as a user makes one:
+    'LIGHTMAP' = UV > Lightmap Pack (one island per face, packed two triangles to a square,
+    islands touching where `margin` is 0), 'SMART' = Smart UV Project. The layer is
+    added (named `uv_map`) and left as Blender made it."""
+    mesh = ob.data
+    layer = mesh.uv_layers.get(uv_map) or mesh.uv_layers.new(name=uv_map)
+    mesh.uv_layers.active = layer
+    for other in list(bpy.context.view_layer.objects):
+        other.select_set(False)
+    bpy.context.view_layer.objects.active = ob
+    ob.select_set(True)
+    bpy.ops.object.mode_set(mode="EDIT")
+    bpy.ops.mesh.select_all(action="SELECT")
+    if method == "LIGHTMAP":
+        bpy.ops.uv.lightmap_pack(PREF_CONTEXT="ALL_FACES", PREF_MARGIN_DIV=max(margin, 0.001))
+    elif method == "SMART":
+        bpy.ops.uv.smart_project(island_margin=margin)
+    else:
+        raise ValueError(f"blender_unwrap: unknown method {method!r}")
+    bpy.ops.object.mode_set(mode="OBJECT")
+    return layer

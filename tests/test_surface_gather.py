@@ -1,0 +1,193 @@
+"""The surface gather (gpu_passes/surface_gather.py), the default gather of a bake:
+GPU against its float64 reference, the seam-crossing gather against the uncut estimator
+on a plane split by a UV seam, exactness where irradiance is uniform, the automatic
+radius against its noise target at two resolutions, and invalid texels left out."""
+import numpy as np
+import pytest
+
+from photon_gather.gpu_passes import gather, surface_gather, texel_maps
+
+LUMA = np.array([0.2126, 0.7152, 0.0722])
+COLOUR = np.array([1.0, 0.8, 0.5])
+
+
+def plane_layout(split, size=48, scale=0.75):
+    """A unit plane (z = 0) in a size^2 lightmap at `scale` of the image, texel-aligned:
+    one island, or (split) two islands for x < 0.5 and x >= 0.5, the right half moved
+    `size // 8` texels right in UV (a UV seam at x = 0.5). Returns TexelMaps."""
+    side = scale * size  # texels per metre
+    gap = (size // 8) / size if split else 0.0
+
+    def quad(x0, x1, du):
+        p = np.array([[x0, 0, 0], [x1, 0, 0], [x1, 1, 0], [x0, 1, 0]], float)
+        u0 = 2.0 / size + du
+        uv = np.array([[u0 + x0 * side / size, 2.0 / size],
+                       [u0 + x1 * side / size, 2.0 / size],
+                       [u0 + x1 * side / size, 2.0 / size + side / size],
+                       [u0 + x0 * side / size, 2.0 / size + side / size]])
+        return p[[[0, 1, 2], [0, 2, 3]]], uv[[[0, 1, 2], [0, 2, 3]]]
+
+    if split:
+        pa, ua = quad(0.0, 0.5, 0.0)
+        pb, ub = quad(0.5, 1.0, gap)
+        pos, uvs, ids = np.concatenate([pa, pb]), np.concatenate([ua, ub]), [1, 1, 2, 2]
+    else:
+        pos, uvs = quad(0.0, 1.0, 0.0)
+        ids = [1, 1]
+    nrm = np.zeros_like(pos)
+    nrm[..., 2] = 1.0
+    return texel_maps.rasterize(uvs, pos, nrm, np.array(ids), size, size, method="NUMPY")
+
+
+def photons_on(maps, count, rng, brightness=lambda x: 1.0 + x):
+    """Equal-flux photons at world points of the plane with density ~ brightness(x),
+    binned into the texels of `maps` (world -> texel by the map's own positions).
+    Returns flux (H, W, 3), flux_sq (H, W), flux_a (H, W, 3)."""
+    pts = rng.random((count * 3, 2))
+    keep = rng.random(len(pts)) * 2.0 < brightness(pts[:, 0])
+    pts = pts[keep][:count]
+    covered = maps.surface_id > 0
+    ys, xs = np.nonzero(covered)
+    # Texel whose centre is nearest (texel-aligned layouts: each point in one texel).
+    centres = maps.position[ys, xs, :2]
+    t = np.sqrt(maps.area[ys, xs].max())
+    key = {(int(np.floor(c[0] / t)), int(np.floor(c[1] / t))): (y, x)
+           for c, y, x in zip(centres, ys, xs)}
+    h, w = maps.surface_id.shape
+    flux = np.zeros((h, w, 3))
+    flux_a = np.zeros((h, w, 3))
+    phi = 1.0 / count
+    for i, (px, py) in enumerate(pts):
+        y, x = key[(int(np.floor(px / t)), int(np.floor(py / t)))]
+        flux[y, x] += phi * COLOUR
+        if i % 2 == 0:
+            flux_a[y, x] += phi * COLOUR
+    flux_sq = (flux @ LUMA) * (phi * COLOUR @ LUMA)  # n phi_l^2 = (n phi_l) phi_l
+    return flux, flux_sq, flux_a
+
+
+def run(maps, flux, flux_sq, flux_a, impl, **kw):
+    args = (flux, maps.area, maps.surface_id, maps.normal, maps.position, maps.coverage)
+    if impl == "GPU":
+        return surface_gather.gather_surface(*args, flux_sq=flux_sq, flux_a=flux_a, **kw)
+    return surface_gather.gather_surface_numpy(*args, flux_sq=flux_sq, flux_a=flux_a, **kw)
+
+
+@pytest.mark.parametrize("radii", [(1, 8), (3, 3)])
+def test_gpu_matches_reference(gl_ctx, radii):
+    """Both passes on the GPU give the float64 reference's numbers: the same radius per
+    texel and the same estimate to float32 precision (sums of <= 300 terms: 1e-4)."""
+    maps = plane_layout(split=True)
+    flux, flux_sq, flux_a = photons_on(maps, 20_000, np.random.default_rng(1))
+    kw = dict(n_min=radii[0], n_max=radii[1], target_noise=0.05)
+    ref = run(maps, flux, flux_sq, flux_a, "NUMPY", **kw)
+    gpu = run(maps, flux, flux_sq, flux_a, "GPU", **kw)
+    covered = maps.surface_id > 0
+    assert gpu.method_used == "GPU" and ref.world.any()
+    assert np.array_equal(gpu.world, ref.world)
+    assert np.array_equal(gpu.radius, ref.radius)
+    scale = ref.irradiance[covered].max()
+    assert np.abs(gpu.irradiance - ref.irradiance)[covered].max() <= 1e-4 * scale
+    assert np.abs(gpu.lum_a - ref.lum_a)[covered].max() <= 1e-4 * scale
+
+
+@pytest.mark.parametrize("impl", ["NUMPY", "GPU"])
+def test_seam_crossing_equals_the_uncut_estimator(impl, request):
+    """A plane split by a UV seam into two islands gathers at the seam what the same
+    plane in one island gathers: the layouts are texel-aligned and isometric, so the
+    world-space neighbours across the seam are exactly the UV neighbours of the uncut
+    layout (same photons, float32: 1e-5). The paper's id-cut gather instead sees half a
+    kernel there: its seam texels are noisier."""
+    if impl == "GPU":
+        request.getfixturevalue("gl_ctx")
+    rng = np.random.default_rng(2)
+    whole, split = plane_layout(False), plane_layout(True)
+    pts_seed = rng.integers(1 << 30)
+    f_w = photons_on(whole, 30_000, np.random.default_rng(pts_seed))
+    f_s = photons_on(split, 30_000, np.random.default_rng(pts_seed))
+    kw = dict(n_min=3, n_max=3)
+    uncut = run(whole, *f_w, impl, **kw)
+    seam = run(split, *f_s, impl, **kw)
+
+    def by_world(maps, values):
+        covered = maps.surface_id > 0
+        t = np.sqrt(maps.area[covered].max())
+        ys, xs = np.nonzero(covered)
+        keys = np.floor(maps.position[ys, xs, :2] / t).astype(int)
+        order = np.lexsort((keys[:, 1], keys[:, 0]))
+        return values[ys, xs][order], keys[order]
+
+    e_uncut, k_uncut = by_world(whole, uncut.irradiance)
+    e_seam, k_seam = by_world(split, seam.irradiance)
+    world, _ = by_world(split, seam.world)
+    assert np.array_equal(k_uncut, k_seam)
+    # The texels whose kernel lost more than CUT_SHARE (5 %) of its weight past the seam
+    # took the world pass: there the estimate is the uncut one.
+    t = np.sqrt(split.area[split.surface_id > 0].max())
+    at_seam = np.abs((k_seam[:, 0] + 0.5) * t - 0.5) < t
+    assert world[at_seam].all()
+    assert np.abs(e_seam - e_uncut)[world].max() <= 1e-5 * np.abs(e_uncut).max()
+    # The others kept at least 95 % of their kernel: within a few per cent of uncut.
+    near = np.abs((k_seam[:, 0] + 0.5) * t - 0.5) < 4 * t
+    rest = near & ~world
+    assert rest.any()
+    assert (np.abs(e_seam - e_uncut)[rest] / np.abs(e_uncut).mean()).mean() < 0.03
+    # The paper's gather stops at the seam: its seam columns differ from the uncut ones.
+    cut = gather.gather_numpy(f_s[0], split.area, split.surface_id, split.normal, 3, 0.9)
+    e_cut, _ = by_world(split, cut)
+    near_seam = np.abs((k_seam[:, 0] + 0.5) * t - 0.5) < 2 * t
+    rel = np.abs(e_cut - e_uncut)[near_seam].mean() / np.abs(e_uncut).mean()
+    assert rel > 0.01
+
+
+@pytest.mark.parametrize("impl", ["NUMPY", "GPU"])
+def test_uniform_irradiance_is_exact_with_shared_and_invalid_texels(impl, request):
+    """Flux proportional to each texel's area (uniform irradiance E0) gives E0 on every
+    covered, valid texel, whatever radius, seam or invalid block is near: the estimator
+    is a ratio of the same weights (float32: 1e-5). Texels marked invalid carry neither
+    flux nor area, so a valid texel next to them is not darkened."""
+    if impl == "GPU":
+        request.getfixturevalue("gl_ctx")
+    maps = plane_layout(True)
+    e0 = 3.0
+    flux = maps.area[..., None] * e0 * COLOUR
+    flux_sq = (flux @ LUMA) * 1e-6
+    valid = np.ones(maps.area.shape, dtype=bool)
+    valid[20:28, 10:18] = False  # a box standing here: its texels got no photons
+    flux[~valid] = 0.0
+    out = run(maps, flux, flux_sq, 0.5 * flux, impl, valid=valid, n_min=1, n_max=6,
+              target_noise=0.01)
+    ok = (maps.surface_id > 0) & valid
+    np.testing.assert_allclose(out.irradiance[ok], (e0 * COLOUR)[None].repeat(ok.sum(), 0),
+                               rtol=1e-5)
+    np.testing.assert_allclose(out.lum_a[ok], 0.5 * e0 * COLOUR @ LUMA, rtol=1e-5)
+
+
+def test_automatic_radius_meets_the_noise_target_at_any_resolution(gl_ctx):
+    """Uniform light, equal-flux photons, the same photons per square metre at two
+    resolutions (48^2 and 96^2 texels over the plane): each texel's radius is the
+    smallest with noise <= target, so the measured relative noise sits just under the
+    target (between the noise of radius N and N - 1: 0.6..1.0 of it) at both, and the
+    radius in texels doubles with the resolution (same world radius)."""
+    target = 0.05
+    noise, radius = [], []
+    for size in (48, 96):
+        maps = plane_layout(False, size=size)
+        flux, flux_sq, flux_a = photons_on(maps, 60_000, np.random.default_rng(size),
+                                           brightness=lambda x: np.ones_like(x))
+        out = run(maps, flux, flux_sq, flux_a, "GPU", n_min=1, n_max=16, target_noise=target)
+        covered = maps.surface_id > 0
+        lum = out.irradiance[covered] @ LUMA
+        r = out.radius[covered]
+        inner = r[r.size // 2]  # a typical radius
+        interior = covered.copy()
+        interior[:] = False
+        ys, xs = np.nonzero(covered)
+        far = ((ys - ys.min()) > 2 * inner) & ((ys.max() - ys) > 2 * inner) & \
+              ((xs - xs.min()) > 2 * inner) & ((xs.max() - xs) > 2 * inner)
+        noise.append(np.std(lum[far]) / np.mean(lum[far]))
+        radius.append(np.median(r[far]))
+    for n in noise:
+        assert 0.6 * target <= n <= 1.05 * target, noise
+    assert abs(noise[1] / noise[0] - 1.0) < 0.25, noise
+    assert 1.6 <= radius[1] / radius[0] <= 2.4, radius
