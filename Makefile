@@ -31,7 +31,7 @@ demo/cornell_box.blend: | deps venv
 	$(VPY) demo/make_cornell_box.py $@
 
 demo: deps venv | demo/cornell_box.blend
-	$(VPY) batch.py demo/cornell_box.blend bake --photons 2000000 --kernel-radius 3 --output out/demo
+	$(VPY) batch.py demo/cornell_box.blend bake --photons 2000000 --output out/demo
 	$(VPY) demo/render_preview.py out/demo/cornell_box_baked.blend out/demo/preview.png
 
 # The installable extension zips: downloads the pinned wheels of blender_manifest.toml into

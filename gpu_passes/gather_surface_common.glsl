@@ -76,6 +76,14 @@ bool normals_agree(vec3 n, vec3 m) {
     return !strict_normals && dot(n, m) >= normal_threshold;
 }
 
+// Does radius n meet the noise target, given the sums c0, c1, cm of bins 0..n?
+bool meets_target(int n, vec4 c0, vec4 c1, vec4 cm) {
+    float r2 = (float(n) + 0.5) * (float(n) + 0.5);
+    float level = dot(c0.rgb - c1.rgb / r2, LUMA);
+    float var = cm.x - 2.0 * cm.y / r2 + cm.z / (r2 * r2);
+    return level > 0.0 && var <= target2 * level * level;
+}
+
 // Choose the radius from bins 0..n_cap (all complete) and write the estimate:
 // out0 = (E rgb, N), out1 = (half-A luminance of E, 0, 0, 0). Returns N.
 int finish(int n_cap, out vec4 out0, out vec4 out1) {
@@ -85,10 +93,7 @@ int finish(int n_cap, out vec4 out0, out vec4 out1) {
     for (int n = 0; n <= n_cap; ++n) {
         c0 += F0[n]; c1 += F1[n]; cm += MM[n]; cl += LA1[n];
         if (n < n_min) continue;
-        float r2 = (float(n) + 0.5) * (float(n) + 0.5);
-        float level = dot(c0.rgb - c1.rgb / r2, LUMA);
-        float var = cm.x - 2.0 * cm.y / r2 + cm.z / (r2 * r2);
-        if (n == n_cap || (level > 0.0 && var <= target2 * level * level)) {
+        if (n == n_cap || meets_target(n, c0, c1, cm)) {
             chosen = n;
             break;
         }

@@ -55,10 +55,7 @@ void main() {
         // Bins 0..k are complete: can radius k stop here?
         c0 += F0[k]; c1 += F1[k]; cm += MM[k];
         if (k < n_min) continue;
-        float r2 = (float(k) + 0.5) * (float(k) + 0.5);
-        float level = dot(c0.rgb - c1.rgb / r2, LUMA);
-        float var = cm.x - 2.0 * cm.y / r2 + cm.z / (r2 * r2);
-        if (k == n_max || (level > 0.0 && var <= target2 * level * level)) {
+        if (k == n_max || meets_target(k, c0, c1, cm)) {
             chosen = k;
             break;
         }

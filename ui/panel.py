@@ -33,6 +33,7 @@ class PHOTON_GATHER_PT_bake(bpy.types.Panel):
         if props.auto_kernel:
             if props.bake_until != "NOISE":
                 col.prop(props, "target_noise")
+            col.prop(props, "max_kernel_radius")
         else:
             col.prop(props, "kernel_radius")
         col.prop(props, "kernel_shape")
