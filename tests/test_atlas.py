@@ -209,8 +209,9 @@ def test_check_layout_finds_overlap_and_out_of_range():
     # Squares [0.1, 0.5]^2 and [0.3, 0.7]^2 at 100 texels: texel centres 30.5 .. 49.5
     # lie in both, 20 x 20 = 400 texels (no centre sits on an edge).
     uvs = np.concatenate([square(0.1, 0.1, 0.4), square(0.3, 0.3, 0.4)])
-    assert atlas.check_layout(tris, uvs, 100) == [
-        "400 texels are covered by more than one chart (overlapping UVs)"]
+    [message] = atlas.check_layout(tris, uvs, 100)
+    assert message.startswith("400 texels are covered by more than one chart (overlapping "
+                              "UVs)") and "Lightmap Pack" in message
     # Two islands that only touch along an edge share no texel (each centre on the
     # common edge belongs to one side).
     touching = np.concatenate([square(0.1, 0.1, 0.4), square(0.5, 0.1, 0.4)])
