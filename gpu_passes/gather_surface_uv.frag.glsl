@@ -1,14 +1,20 @@
 // The surface gather, pass 1: the paper's loop over the (2N+1)^2 texel neighbourhood in
-// the lightmap, same surface id, similar normal; rings of growing Chebyshev radius, so a
-// texel stops as soon as its radius is chosen (bins 0..K are complete after ring K).
+// the lightmap, same surface id, similar normal. The offsets come sorted by the bin of
+// the smallest radius that includes them (``offsets``, ``bin_end``), so after the
+// offsets of bin k every sum for radius k is complete: the texel stops as soon as its
+// radius meets the noise target, and no per-bin storage is needed (plain accumulators;
+// llvmpipe runs arrays indexed at run time lane by lane).
 // A texel whose chosen kernel reaches beyond its own island (an empty texel, another
 // island, the image edge) for more than CUT_SHARE of its weight is flagged: pass 2
-// gathers it again in world space, across the UV seam (below that share the kernel keeps
-// nearly all its photons and the ratio estimator no bias: only a little more noise). Invalid texels (inside geometry) have area and flux 0: they add nothing.
+// gathers it again in world space, across the UV seam (below that share the kernel
+// keeps nearly all its photons and the ratio estimator no bias, only a little more
+// noise). Invalid texels (inside geometry) have area and flux 0: they add nothing.
 uniform sampler2D flux_area;   // rgb = photon flux (W), a = texel area (m^2)
 uniform isampler2D surface_id; // owner island, 0 = no surface
 uniform sampler2D normals;     // rgb = unit normal
 uniform sampler2D extra;       // r = sum of squared photon luminance, g = half-A luminance
+uniform isampler2D offsets;    // (dx, dy), sorted by bin
+uniform int bin_end[NMAX + 1]; // offsets[bin_end[k - 1] .. bin_end[k]) are bin k
 
 const float CUT_SHARE = 0.05;
 
@@ -25,43 +31,49 @@ void main() {
         return;
     }
     vec3 n = texelFetch(normals, p, 0).rgb;
-    clear_bins();
+    // Sums over bins 0..k: (flux, area), u (flux, area), (m, u m, u^2 m, half-A lum),
+    // u half-A lum, and texel counts (cut, u cut, kept, u kept).
+    vec4 c0 = vec4(0.0), c1 = vec4(0.0), cm = vec4(0.0), ck = vec4(0.0);
+    float cl = 0.0;
     int chosen = n_max;
-    float u_max = float(n_max * n_max + n_max) + 0.125;
-    vec4 c0 = vec4(0.0), c1 = vec4(0.0), cm = vec4(0.0);
+    int e = 0;
     for (int k = 0; k <= n_max; ++k) {
-        int steps = k == 0 ? 1 : 8 * k;
-        for (int i = 0; i < steps; ++i) {
-            // Walk ring k: the top and bottom rows, then the columns between them.
-            ivec2 d;
-            if (k == 0) d = ivec2(0);
-            else if (i < 2 * k + 1) d = ivec2(i - k, -k);
-            else if (i < 4 * k + 2) d = ivec2(i - 3 * k - 1, k);
-            else if (i < 6 * k + 1) d = ivec2(-k, i - 5 * k - 1);
-            else d = ivec2(k, i - 7 * k);
+        for (; e < bin_end[k]; ++e) {
+            ivec2 d = texelFetch(offsets, ivec2(e, 0), 0).rg;
             float u = float(d.x * d.x + d.y * d.y);
-            if (u > u_max) continue;
             ivec2 q = p + d;
             if (any(lessThan(q, ivec2(0))) || any(greaterThanEqual(q, size)) ||
                 texelFetch(surface_id, q, 0).r != id) {
-                add_cut(u);
+                ck.xy += vec2(1.0, u);
                 continue;
             }
             vec4 fa = texelFetch(flux_area, q, 0);
             if (fa.a <= 0.0) continue;
             if (!normals_agree(n, texelFetch(normals, q, 0).rgb)) continue;
-            add(u, fa, texelFetch(extra, q, 0));
+            vec4 ex = texelFetch(extra, q, 0);
+            c0 += fa;
+            c1 += u * fa;
+            cm += vec4(ex.x, u * ex.x, u * u * ex.x, ex.y);
+            cl += u * ex.y;
+            ck.zw += vec2(1.0, u);
         }
-        // Bins 0..k are complete: can radius k stop here?
-        c0 += F0[k]; c1 += F1[k]; cm += MM[k];
         if (k < n_min) continue;
         if (k == n_max || meets_target(k, c0, c1, cm)) {
             chosen = k;
             break;
         }
     }
-    finish(chosen, out0, out1);
-    bool cut = cut_share(chosen) > CUT_SHARE;
-    out1.g = cut ? 1.0 : 0.0;
-    out1.b = float(chosen);
+    float r2 = (float(chosen) + 0.5) * (float(chosen) + 0.5);
+    vec4 s = c0 - c1 / r2;
+    float la = cm.w - cl / r2;
+    float lost = ck.x - ck.y / r2;
+    float kept = ck.z - ck.w / r2;
+    bool cut = lost > 0.0 && lost / (lost + kept) > CUT_SHARE;
+    if (s.a > 0.0) {
+        out0 = vec4(s.rgb / s.a, float(chosen));
+        out1 = vec4(la / s.a, cut ? 1.0 : 0.0, float(chosen), 0.0);
+    } else {
+        out0 = vec4(0.0, 0.0, 0.0, float(chosen));
+        out1 = vec4(0.0, cut ? 1.0 : 0.0, float(chosen), 0.0);
+    }
 }

@@ -27,6 +27,65 @@ uniform int table_shift;       // log2 of the cells texture's width
 uniform int entries_shift;     // log2 of the entry textures' width
 uniform float plane_tolerance; // of the kernel radius
 
+// Bins: the candidates come in no order, so the sums of every radius are kept per bin
+// (the smallest radius that includes a candidate) and the radius is chosen at the end.
+vec4 F0[NMAX + 1];   // sum of (flux rgb, area)
+vec4 F1[NMAX + 1];   // sum of u * (flux rgb, area)
+vec4 MM[NMAX + 1];   // sum of (m, u m, u^2 m, half-A luminance)
+float LA1[NMAX + 1]; // sum of u * half-A luminance
+
+void clear_bins() {
+    for (int b = 0; b <= NMAX; ++b) {
+        F0[b] = vec4(0.0);
+        F1[b] = vec4(0.0);
+        MM[b] = vec4(0.0);
+        LA1[b] = 0.0;
+    }
+}
+
+int bin_of(float u) {
+    // The smallest N >= 0 with N^2 + N + 1/8 >= u: for the integer u of the lightmap
+    // loop the same as N^2 + N >= u; the 1/8 keeps a world distance that rounds a hair
+    // past N^2 + N (a texel exactly on the kernel's rim) in the same bin.
+    return max(0, int(ceil((sqrt(1.0 + 4.0 * max(u - 0.125, 0.0)) - 1.0) * 0.5)));
+}
+
+void add(float u, vec4 flux_area, vec4 extra) {
+    int b = bin_of(u);
+    if (b > n_max) return;
+    F0[b] += flux_area;
+    F1[b] += u * flux_area;
+    MM[b] += vec4(extra.x, u * extra.x, u * u * extra.x, extra.y);
+    LA1[b] += u * extra.y;
+}
+
+// Choose the radius from bins 0..n_cap (all complete) and write the estimate:
+// out0 = (E rgb, N), out1 = (half-A luminance of E, 0, 0, 0). Returns N.
+int finish(int n_cap, out vec4 out0, out vec4 out1) {
+    vec4 c0 = vec4(0.0), c1 = vec4(0.0), cm = vec4(0.0);
+    float cl = 0.0;
+    int chosen = n_cap;
+    for (int n = 0; n <= n_cap; ++n) {
+        c0 += F0[n]; c1 += F1[n]; cm += MM[n]; cl += LA1[n];
+        if (n < n_min) continue;
+        if (n == n_cap || meets_target(n, c0, c1, cm)) {
+            chosen = n;
+            break;
+        }
+    }
+    float r2 = (float(chosen) + 0.5) * (float(chosen) + 0.5);
+    vec4 s = c0 - c1 / r2;
+    float la = cm.w - cl / r2;
+    if (s.a > 0.0) {
+        out0 = vec4(s.rgb / s.a, float(chosen));
+        out1 = vec4(la / s.a, 0.0, 0.0, 0.0);
+    } else {
+        out0 = vec4(0.0, 0.0, 0.0, float(chosen));
+        out1 = vec4(0.0);
+    }
+    return chosen;
+}
+
 layout(location = 0) out vec4 out0;
 layout(location = 1) out vec4 out1;
 

@@ -339,6 +339,20 @@ def _as_rows(array, components):
     return out.reshape(rows, width, components), shift
 
 
+def sorted_offsets(n_max):
+    """Every lightmap offset (dx, dy) within radius n_max's kernel, sorted by its bin (the
+    smallest radius that includes it), and the end of each bin in that list."""
+    r = int(n_max)
+    dy, dx = np.mgrid[-r:r + 1, -r:r + 1]
+    u = (dx * dx + dy * dy).reshape(-1)
+    b = _bin_of(u)
+    keep = b <= r
+    order = np.argsort(b[keep], kind="stable")
+    pairs = np.stack([dx.reshape(-1)[keep], dy.reshape(-1)[keep]], axis=1)[order]
+    ends = np.searchsorted(b[keep][order], np.arange(NMAX + 1), side="right")
+    return pairs.astype(np.int32), ends.astype(np.int32)
+
+
 def _run_gpu(ctx, flux, area, sid, normal, position, extra, n_min, n_max, target2,
              normal_threshold, plane_tolerance, seams):
     import moderngl
@@ -395,8 +409,11 @@ def _run_gpu(ctx, flux, area, sid, normal, position, extra, n_min, n_max, target
         t_ex = texture(extra.astype(np.float32), 4, "f4")
         base = [("flux_area", t_fa), ("surface_id", t_id), ("normals", t_n), ("extra", t_ex)]
         ctx.disable(moderngl.BLEND | moderngl.DEPTH_TEST | moderngl.CULL_FACE)
+        pairs, ends = sorted_offsets(n_max)
+        t_off = texture(pairs.reshape(1, -1, 2), 2, "i4", (pairs.shape[0], 1))
         prog, vao = program("gather_surface_uv.frag.glsl")
-        bind(prog, base)
+        bind(prog, base + [("offsets", t_off)])
+        prog["bin_end"].value = tuple(int(v) for v in ends)
         fbo = target()
         fbo.use()
         fbo.clear(0.0, 0.0, 0.0, 0.0)
