@@ -19,7 +19,7 @@ uniform int bin_end[NMAX + 1]; // offsets[bin_end[k - 1] .. bin_end[k]) are bin 
 const float CUT_SHARE = 0.05;
 
 layout(location = 0) out vec4 out0;  // E rgb, chosen radius
-layout(location = 1) out vec4 out1;  // half-A luminance of E, cut flag, UV radius
+layout(location = 1) out vec4 out1;  // half-A luminance of E, cut flag, world radius
 
 void main() {
     ivec2 p = ivec2(gl_FragCoord.xy);
@@ -36,6 +36,7 @@ void main() {
     vec4 c0 = vec4(0.0), c1 = vec4(0.0), cm = vec4(0.0), ck = vec4(0.0);
     float cl = 0.0;
     int chosen = n_max;
+    int world = -1;
     int e = 0;
     for (int k = 0; k <= n_max; ++k) {
         for (; e < bin_end[k]; ++e) {
@@ -58,11 +59,25 @@ void main() {
             ck.zw += vec2(1.0, u);
         }
         if (k < n_min) continue;
+        if (world < 0) {
+            // Would radius k meet the target with its whole disc? The noise variance
+            // scales as 1 / (the share of the kernel it keeps).
+            float r2 = (float(k) + 0.5) * (float(k) + 0.5);
+            float lost = ck.x - ck.y / r2, kept = ck.z - ck.w / r2;
+            float level = dot(c0.rgb - c1.rgb / r2, LUMA);
+            float var = cm.x - 2.0 * cm.y / r2 + cm.z / (r2 * r2);
+            if (level > 0.0 && kept > 0.0 &&
+                var * kept / (kept + max(lost, 0.0)) <= target2 * level * level) world = k;
+        }
         if (k == n_max || meets_target(k, c0, c1, cm)) {
             chosen = k;
             break;
         }
     }
+    // The world pass's largest radius: one more than the radius the whole disc would
+    // need (a texel on a small island needs a wide radius in the lightmap, but not
+    // across the seam, where the world pass finds the photons its island lacks).
+    world = world < 0 ? chosen : min(chosen, world + 1);
     float r2 = (float(chosen) + 0.5) * (float(chosen) + 0.5);
     vec4 s = c0 - c1 / r2;
     float la = cm.w - cl / r2;
@@ -71,9 +86,9 @@ void main() {
     bool cut = lost > 0.0 && lost / (lost + kept) > CUT_SHARE;
     if (s.a > 0.0) {
         out0 = vec4(s.rgb / s.a, float(chosen));
-        out1 = vec4(la / s.a, cut ? 1.0 : 0.0, float(chosen), 0.0);
+        out1 = vec4(la / s.a, cut ? 1.0 : 0.0, float(world), 0.0);
     } else {
         out0 = vec4(0.0, 0.0, 0.0, float(chosen));
-        out1 = vec4(0.0, cut ? 1.0 : 0.0, float(chosen), 0.0);
+        out1 = vec4(0.0, cut ? 1.0 : 0.0, float(world), 0.0);
     }
 }

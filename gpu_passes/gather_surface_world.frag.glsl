@@ -3,13 +3,13 @@
 // in (a spatial hash of the texels' world positions): the gather is not cut by UV
 // seams. The id test becomes a test of the surface itself: the same object, a similar
 // normal and a neighbour close to the texel's tangent plane. Radius: chosen as in pass
-// 1, at most pass 1's radius (the neighbours across the seam only add photons).
+// 1, at most pass 1's bound (one more than the radius its whole disc would need).
 uniform sampler2D flux_area;
 uniform isampler2D surface_id;
 uniform sampler2D normals;
 uniform sampler2D extra;       // b = texel world size t (m), a = object
 uniform sampler2D positions;   // rgb = world position less `origin`
-uniform sampler2D pass1;       // pass 1's out1: g = cut flag, b = its radius
+uniform sampler2D pass1;       // pass 1's out1: g = cut flag, b = the largest radius
 uniform isampler2D cells;      // per hash bucket: r = first entry, g = entry count
 // The texels with area, sorted by bucket, each one's data in the same row of five
 // textures: a bucket's neighbours are read in order, not scattered over the map.

@@ -237,14 +237,35 @@ def gather_surface_numpy(flux, area, surface_id, normal, position, coverage, flu
     lum = lum_a.reshape(h, w)
     radius = chosen.reshape(h, w)
     cut = np.zeros((h, w), dtype=bool)
-    c = np.cumsum(cut_ck, axis=0)[chosen[flat_p], flat_p]  # bins 0..N of each texel
+    ck = np.cumsum(cut_ck, axis=0)
+    c = ck[chosen[flat_p], flat_p]  # bins 0..N of each texel
     r2 = (chosen[flat_p] + 0.5) ** 2
     lost = c[:, 0] - c[:, 1] / r2
     kept = c[:, 2] - c[:, 3] / r2
     share = np.where(lost > 0, lost / np.where(lost + kept > 0, lost + kept, 1.0), 0.0)
     cut.reshape(-1)[flat_p] = share > CUT_SHARE
+    # The world pass's largest radius (gather_surface_uv.frag.glsl): one more than the
+    # first radius whose whole disc would meet the target (variance / kept share).
+    world_cap = chosen.copy()
+    found = np.zeros(h * w, dtype=bool)
+    c0 = np.cumsum(bins["F0"], axis=0)
+    c1 = np.cumsum(bins["F1"], axis=0)
+    cm = np.cumsum(bins["MM"], axis=0)
+    for k in range(n_min, n_max + 1):
+        r2 = (k + 0.5) ** 2
+        lost_k = ck[k, :, 0] - ck[k, :, 1] / r2
+        kept_k = ck[k, :, 2] - ck[k, :, 3] / r2
+        level = (c0[k][:, :3] - c1[k][:, :3] / r2) @ _LUMA
+        var = cm[k][:, 0] - 2 * cm[k][:, 1] / r2 + cm[k][:, 2] / r2 ** 2
+        with np.errstate(invalid="ignore", divide="ignore"):
+            whole = var * kept_k / (kept_k + np.maximum(lost_k, 0.0))
+        ok = (level > 0) & (kept_k > 0) & (whole <= target2 * level ** 2) & ~found \
+            & (k <= chosen)
+        world_cap[ok] = np.minimum(chosen[ok], k + 1)
+        found |= ok
+    world_cap = world_cap.reshape(h, w)
     if seams is not None:
-        cut &= seams <= radius + 1
+        cut &= seams <= world_cap + 1
     # Pass 2: the cut texels, over the texels within the world distance, found through
     # the same spatial hash the GPU pass reads.
     if cut.any():
@@ -252,7 +273,7 @@ def gather_surface_numpy(flux, area, surface_id, normal, position, coverage, flu
         origin = position[covered].mean(axis=0)
         rel = position - origin
         t_cut = extra[..., 2][cut]
-        reach_all = np.sqrt(radius[cut] ** 2 + radius[cut] + 0.125) * t_cut
+        reach_all = np.sqrt(world_cap[cut] ** 2 + world_cap[cut] + 0.125) * t_cut
         cell_size = float(max(np.median(reach_all) / 2, 1e-30))
         cells, entries, table = build_hash(rel, area, 0.0, cell_size)
         flat_pos = rel.reshape(-1, 3)
@@ -260,7 +281,7 @@ def gather_surface_numpy(flux, area, surface_id, normal, position, coverage, flu
         flat_fa = fa.reshape(-1, 4)
         flat_ex = extra.reshape(-1, 4)
         for y, x in zip(*np.nonzero(cut)):
-            n_cap = int(radius[y, x])
+            n_cap = int(world_cap[y, x])
             t = extra[y, x, 2]
             u_max = n_cap * n_cap + n_cap + 0.125
             reach = np.sqrt(u_max) * t
