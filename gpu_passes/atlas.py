@@ -202,7 +202,8 @@ def _pack(meshes, resolution, padding):
     else:
         raise BakeError(
             f"The lightmap UVs do not fit one {resolution} x {resolution} atlas with "
-            f"{padding} texels padding; raise 'resolution' or lower 'kernel_radius'")
+            f"{padding} texels padding; raise 'resolution', or bake one image per object "
+            "(Atlas: Per Object); with the fixed-radius gathers, lower 'kernel_radius'")
     vmaps, faces = [], []
     for slot in range(len(todo)):
         vmapping, indices, _ = atlas[slot]

@@ -135,21 +135,29 @@ def estimate_from_halves(groups, fraction_a):
     weights (the surface gather: its radius is chosen per texel from all the photons,
     and both halves are gathered with it). ``groups``: per image (luminance of the
     gathered indirect light (H, W), half A's share of it (H, W), luminance of the whole
-    lightmap (H, W), bool mask of the texels to measure). G_B = G - G_A."""
+    lightmap (H, W), bool mask of the texels to measure). G_B = G - G_A.
+
+    The figure is the RMS of each texel's RELATIVE noise, sqrt(mean(Var_i / level_i^2)):
+    what the per-texel radius aims at, and what the eye sees as grain. (One relative
+    RMSE over the whole lightmap, sqrt(mean Var) / mean level, is dominated by the
+    brightest texels: the McGuire Cornell box, whose ceiling holds texels 60x the mean
+    next to its light, reads 13 % that way at 3 % noise in every texel.) On a uniform
+    lightmap the two are the same."""
     f = float(fraction_a)
     if not (0.0 < f < 1.0):
         return None
-    var_sum, level_sum, count = 0.0, 0.0, 0
+    rel_sum, count = 0.0, 0
     for g, g_a, level, mask in groups:
-        g, g_a = np.asarray(g, np.float64)[mask], np.asarray(g_a, np.float64)[mask]
+        level = np.asarray(level, np.float64)
+        mask = mask & (level > 0)
+        g, g_a, level = np.asarray(g, np.float64)[mask], np.asarray(g_a, np.float64)[mask], \
+            level[mask]
         diff = g_a / f - (g - g_a) / (1.0 - f)
-        var_sum += float(np.sum(f * (1.0 - f) * diff ** 2))
-        level_sum += float(np.sum(np.asarray(level, np.float64)[mask]))
+        rel_sum += float(np.sum(f * (1.0 - f) * diff ** 2 / level ** 2))
         count += int(mask.sum())
-    if count == 0 or level_sum <= 0.0:
+    if count == 0:
         return None
-    return NoiseEstimate(relative=float(np.sqrt(var_sum / count) / (level_sum / count)),
-                         texels=count)
+    return NoiseEstimate(relative=float(np.sqrt(rel_sum / count)), texels=count)
 
 
 def photons_for_noise(photons, noise, target):

@@ -79,7 +79,8 @@ class BakeReport:
             text += (f", kernel radius {lo}" + (f"-{hi}" if hi > lo else "")
                      + f" texels (automatic, median {mid})")
         if self.noise is not None:
-            text += f", noise ~{self.noise:.1%} (estimated"
+            text += f", noise ~{self.noise:.1%} (estimated" + (
+                ", per texel" if self.radius_range is not None else "")
             if self.noise > self.target_noise > 0:
                 text += (f"; {self.target_noise:.1%} needs ~"
                          f"{self.photons_for_target / 1e6:.2f} M photons")
@@ -316,8 +317,7 @@ class BakeJob:
                             f"Object '{r.name}': its modifiers change the mesh's topology, so "
                             "a generated lightmap UV layer cannot be stored on it; apply the "
                             "modifiers, or unwrap the base mesh and bake with UV source Existing")
-                group.uvs = atlas.pack([(r.positions, r.triangles) for r in group.records],
-                                       s.resolution, s.chart_padding)
+                group.uvs = self._pack(group)
             else:
                 for r in group.records:
                     if s.uv_map not in r.uv_layers:
@@ -334,6 +334,33 @@ class BakeJob:
                 group.chart_ids.append(ids)
                 offset = int(ids.max())
         self._timed("atlas", start)
+
+    def _pack(self, group):
+        """xatlas at the chart padding; where the charts do not fit (a scene of thousands
+        of charts in a small image: 4 texels of padding around each is more than the
+        image), the surface gather takes 2, then 1 texel (it crosses chart borders
+        anyway; padding is only room for bilinear filtering) and says so."""
+        from ..gpu_passes import atlas
+
+        s = self.settings
+        meshes = [(r.positions, r.triangles) for r in group.records]
+        paddings = [s.chart_padding]
+        if s.padding == 0 and s.gather_method == "SURFACE":
+            paddings += [p for p in (2, 1) if p < s.chart_padding]
+        for k, padding in enumerate(paddings):
+            try:
+                uvs = atlas.pack(meshes, s.resolution, padding)
+            except BakeError:
+                if k == len(paddings) - 1:
+                    raise
+                continue
+            if padding < s.chart_padding:
+                self.warnings.add(
+                    f"The lightmap charts of '{group.image_name}' fit {s.resolution} x "
+                    f"{s.resolution} only with {padding} texel{'s' * (padding != 1)} between "
+                    f"them (not {s.chart_padding}): bilinear filtering may mix neighbouring "
+                    "charts at their borders; raise 'resolution' for cleaner borders")
+            return uvs
 
     def _texel_maps(self):
         from ..gpu_passes import texel_maps
@@ -646,7 +673,9 @@ class BakeJob:
             group.seams = surface_gather.seam_distance(np.concatenate(segments),
                                                        maps.surface_id.shape, n_max)
             # Object index per texel (1-based), from the chart ids of each record.
-            owner = np.zeros(int(maps.surface_id.max()) + 1, dtype=np.int64)
+            top = max([int(maps.surface_id.max())] + [int(i.max()) for i in group.chart_ids
+                                                       if len(i)])
+            owner = np.zeros(top + 1, dtype=np.int64)
             for k, ids in enumerate(group.chart_ids):
                 owner[np.unique(ids)] = k + 1
             group.objects = owner[maps.surface_id]

@@ -42,3 +42,42 @@ def test_surface_gather_radius_is_bounded():
         BakeSettings(auto_kernel=False, kernel_radius=20, resolution=256).validated()
     BakeSettings(auto_kernel=False, kernel_radius=20, resolution=256,
                  gather_method="LOOP").validated()
+
+
+def test_many_charts_fit_with_less_padding_and_say_so():
+    """Thousands of charts in a small lightmap: 4 texels of padding around each is more
+    than the image. The default (surface) gather crosses chart borders, so the atlas is
+    packed with 2 (or 1) texels instead, and the bake says so rather than refusing (the
+    31k-triangle hall of ../shared failed at the defaults this way)."""
+    import bmesh
+    import numpy as np
+
+    from support import scenes
+    from stability_table import run_job
+    from test_bake import select_only
+    bm = bmesh.new()
+    rng = np.random.default_rng(0)
+    for i in range(100):  # 100 separate, randomly turned quads: 100 charts
+        c = rng.uniform(-1, 1, 3)
+        a, b = rng.normal(size=3), rng.normal(size=3)
+        a /= np.linalg.norm(a)
+        b -= a * (a @ b)
+        b /= np.linalg.norm(b)
+        vs = [bm.verts.new(tuple(c + 0.05 * (sa * a + sb * b)))
+              for sa, sb in ((-1, -1), (1, -1), (1, 1), (-1, 1))]
+        bm.faces.new(vs)
+    mesh = bpy.data.meshes.new("Shards")
+    bm.to_mesh(mesh)
+    ob = bpy.data.objects.new("Shards", mesh)
+    bpy.context.scene.collection.objects.link(ob)
+    ob.data.materials.append(scenes.make_material("Grey", 0.5))
+    scenes.add_light("POINT", power=100.0)
+    select_only([ob])
+    job = run_job(photons=20_000, resolution=64)
+    said = [w for w in job.report.warnings if "texels between them (not 4)" in w]
+    assert len(said) == 1, job.report.warnings
+    assert ob.photon_gather.lightmap is not None
+    # An explicit padding is the user's: no quiet fallback, the refusal names the fix.
+    from photon_gather.gpu_passes.errors import BakeError
+    with pytest.raises(BakeError, match="raise 'resolution'"):
+        run_job(photons=20_000, resolution=64, padding=4)
