@@ -11,7 +11,7 @@ import sys
 
 
 def load_package():
-    """Load this folder as the ``photon_gather`` package (INTERFACE.md), once: the way
+    """Load this folder as the ``photon_gather`` package (docs/interface.md), once: the way
     scripts, the tests and the benchmark load the add-on without installing it."""
     if "photon_gather" in sys.modules:
         return sys.modules["photon_gather"]

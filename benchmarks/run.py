@@ -112,7 +112,7 @@ QUICK_CASES = [
 
 
 # --------------------------------------------------------------------------------------
-# Loading the add-on the way a script does (INTERFACE.md)
+# Loading the add-on the way a script does (docs/interface.md)
 
 def load_addon():
     spec = importlib.util.spec_from_file_location("photon_gather_batch", ROOT / "batch.py")

@@ -7,7 +7,7 @@ and, where there is one, the analytic value of the indirect lighting.
 
 * ``cornell`` - the Cornell box of tests/support/scenes.py (7 meshes, one square area
   light under the ceiling, open at the front).
-* ``sphere`` - the closed diffuse sphere of ../shared/PHYSICS.md (point light at the
+* ``sphere`` - the closed diffuse sphere of docs/physics.md (point light at the
   centre); its indirect level is known exactly, E_ind / pi = Phi / A_mesh * rho / (1 - rho)
   / pi, uniform over the sphere.
 * ``window_room`` - a closed 4 x 3 x 2.5 m room with a 1.2 x 1.0 m window hole in its

@@ -1,7 +1,8 @@
 """The engine: every stage of the bake as numpy arrays in, numpy arrays out.
 
-Nothing in this package imports ``bpy`` (``tests/test_engine_no_bpy.py`` proves it).
-The stages, in the order the data flows:
+Nothing in this package imports ``bpy``
+(``tests/test_extension.py::test_engine_never_imports_bpy`` proves it). The stages, in
+the order the data flows:
 
 ``atlas`` (xatlas packing) -> ``texel_maps`` (surface id, normal, position, area,
 coverage rasterised in UV space) -> ``lights`` + ``photon_tracing`` (CPU photons with a

@@ -1,7 +1,7 @@
 """Light sources: how much flux each Blender light emits, photons sampled from it, and
 its direct irradiance at surface points (next-event estimation). Pure numpy.
 
-Conventions (PHYSICS.md, measured against Cycles): a point light of power P emits P
+Conventions (docs/physics.md; measured against Cycles by tests/test_bake.py): a point light of power P emits P
 watts isotropically (a radius r > 0 makes it a uniform-radiance sphere, still P in
 total); a spot is that point light masked by Cycles' cone attenuation; an area light
 emits P one-sided, Lambertian, towards its local -Z; a sun of strength S gives S W/m^2

@@ -248,8 +248,8 @@ def light_spheres(lights):
     """(centre, radius) of every point/spot light with a radius. Cycles' bounce rays end
     on such a light's sphere (they collect its emission, which the photons already
     carry, and nothing behind it), so a bounced photon that meets one is absorbed: the
-    sphere takes its share of the indirect light, as PHYSICS.md measured (9 % for
-    r = 0.3 in a unit sphere)."""
+    sphere takes its share of the indirect light (docs/physics.md; the point light of
+    radius 0.2 in tests/test_bake.py matches Cycles' total to 0.978)."""
     out = []
     for light in lights:
         if light.kind in ("POINT", "SPOT") and light.radius > 0:

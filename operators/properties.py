@@ -13,7 +13,7 @@ _DEFAULT = BakeSettings()
 
 def _fixed_kernel(settings, _context):
     """A script or the panel that sets Kernel Radius asks for that radius: the fixed
-    kernel (INTERFACE.md's `kernel_radius`), so automatic radius goes off."""
+    kernel (docs/interface.md's `kernel_radius`), so automatic radius goes off."""
     if settings.auto_kernel:
         settings.auto_kernel = False
 

@@ -1,4 +1,4 @@
-"""Load the repository root as the ``photon_gather`` package, the way INTERFACE.md says a
+"""Load the repository root as the ``photon_gather`` package, the way docs/interface.md says a
 script does (nothing depends on the folder's own name)."""
 import importlib.util
 import pathlib

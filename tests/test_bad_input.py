@@ -67,7 +67,7 @@ def analyse(material):
 
 
 def test_missing_image_is_warned_and_baked_as_if_unplugged(tmp_path):
-    """The closed sphere (PHYSICS.md) with base colour 0.5 and a texture whose file is
+    """The closed sphere (docs/physics.md) with base colour 0.5 and a texture whose file is
     gone: one warning naming the image, its file and the material; the bake finishes, and
     its lightmap is the one the same sphere bakes with the texture unplugged, bit for bit
     (the fallback is the socket's colour, and nothing else differs). Before, the missing

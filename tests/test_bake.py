@@ -70,7 +70,7 @@ def file_state():
 
 
 # --------------------------------------------------------------------------------------
-# Physics: the closed sphere (PHYSICS.md), exact
+# Physics: the closed sphere (docs/physics.md), exact
 
 def test_closed_sphere_level_is_exact_and_uniform():
     rho, power = 0.5, 100.0

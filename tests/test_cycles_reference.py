@@ -1,5 +1,5 @@
 """Validate the Cycles reference baker (tests/support/cycles_bake.py) against physics, so
-the photon-gather tests can trust it: the closed diffuse sphere of PHYSICS.md, whose
+the photon-gather tests can trust it: the closed diffuse sphere of docs/physics.md, whose
 indirect irradiance is uniform and known exactly (E_ind = Phi / A_mesh * rho / (1 - rho)).
 Also: the coverage mask matches an independent rasterisation of the UV layout, and the
 bake leaves the scene exactly as it was.
@@ -30,7 +30,7 @@ def _sphere(light):
 
 
 def _indirect_expected(flux, area):
-    """E_ind / pi inside a closed Lambertian sphere (PHYSICS.md)."""
+    """E_ind / pi inside a closed Lambertian sphere (docs/physics.md)."""
     return flux / area * ALBEDO / (1.0 - ALBEDO) / math.pi
 
 
@@ -87,7 +87,7 @@ def test_point_light_sphere_direct_conserves_flux():
 
 
 def test_area_light_sphere_indirect_level():
-    # PHYSICS.md: a square area light of power P emits P (one-sided). Same 2 % budget as
+    # docs/physics.md: a square area light of power P emits P (one-sided). Same 2 % budget as
     # the point light; its texel noise is ~1.5x larger, the sem still ~0.1 %.
     sphere, _lamp, area = _sphere("AREA")
     mean, sem, _noise, systematic = _two_seed_stats(sphere)
@@ -96,7 +96,7 @@ def test_area_light_sphere_indirect_level():
 
 
 def test_spot_light_flux_matches_cone_fraction():
-    # PHYSICS.md: a 60 deg, blend 0 spot emits P (1 - cos 30 deg) / 2 = 0.0670 P (the
+    # docs/physics.md: a 60 deg, blend 0 spot emits P (1 - cos 30 deg) / 2 = 0.0670 P (the
     # table's "0.0675 P" is that formula rounded up; the test checks the formula).
     sphere, _lamp, area = _sphere("SPOT")
     mean, sem, _noise, _systematic = _two_seed_stats(sphere)

@@ -2,7 +2,7 @@
 is only a guard against endless paths, and the tracer accounts for the flux the guard
 cuts (TraceResult.energy_cut, BakeReport.energy_cut and a warning above 0.5 %).
 
-The exact reference is the closed diffuse sphere of PHYSICS.md: with a light of flux Phi
+The exact reference is the closed diffuse sphere of docs/physics.md: with a light of flux Phi
 inside a closed sphere of albedo rho, every bounce spreads the reflected flux uniformly,
 so the indirect irradiance is E_ind = Phi / A_mesh rho / (1 - rho) everywhere (the
 lightmap holds E / pi), and a path cut after B bounces misses exactly rho^B of it: the

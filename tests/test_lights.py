@@ -1,4 +1,4 @@
-"""Light sources (gpu_passes/lights.py): flux conventions of PHYSICS.md, photon sampling
+"""Light sources (gpu_passes/lights.py): flux conventions of docs/physics.md, photon sampling
 distributions and direct irradiance against analytic values. Pure numpy.
 
 Tolerances: exact identities are checked to float64 rounding (1e-12 relative); Monte
@@ -45,7 +45,7 @@ def test_emitted_flux_conventions_and_photon_sum(kind):
     center, radius = np.array([1.0, 2.0, 3.0]), 7.0
     expected = {
         "POINT": P * COLOR,
-        "SPOT": P * COLOR * (1 - math.cos(math.radians(30))) / 2,  # PHYSICS.md: 0.0670 P at 60 deg
+        "SPOT": P * COLOR * (1 - math.cos(math.radians(30))) / 2,  # docs/physics.md: 0.0670 P at 60 deg
         "AREA": P * COLOR,
         "SUN": P * COLOR * math.pi * radius ** 2,
     }[kind]

@@ -1,5 +1,5 @@
 """The quality control through the operators: every bake estimates its own noise, and
-``bake_until`` NOISE / TIME bake in rounds. Judged on the closed sphere of PHYSICS.md,
+``bake_until`` NOISE / TIME bake in rounds. Judged on the closed sphere of docs/physics.md,
 whose lightmap is exactly uniform (E_ind / pi = Phi rho / ((1 - rho) A pi)), so the
 measured error is the RMSE around that level and holds no kernel blur: there the
 estimate (noise only) and the measured error must agree."""

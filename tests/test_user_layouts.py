@@ -1,6 +1,6 @@
 """The UV layouts users bring (issue 9): Blender's Lightmap Pack (one island per face,
 islands that touch) and Smart UV Project, baked with the default settings (only photons,
-resolution and the user's layer named), against the exact closed sphere of PHYSICS.md
+resolution and the user's layer named), against the exact closed sphere of docs/physics.md
 and against the add-on's own atlas at the same photons; and the layout warnings."""
 import math
 

@@ -1,5 +1,5 @@
 """bpy scene builders shared by the tests and the demo: the closed diffuse sphere of
-PHYSICS.md, the Cornell box, and a simple deterministic lightmap unwrap (for the Cycles
+docs/physics.md, the Cornell box, and a simple deterministic lightmap unwrap (for the Cycles
 reference tests only; the product's own xatlas unwrap lives in the add-on).
 
 Every builder returns the objects it made, so a test can bake exactly those.
@@ -72,8 +72,8 @@ def add_light(kind, location=(0.0, 0.0, 0.0), power=100.0, name=None, size=0.1,
               spot_size=math.radians(60.0), spot_blend=0.0, rotation=(0.0, 0.0, 0.0)):
     """A light of Blender type ``kind`` ('POINT', 'AREA', 'SPOT', 'SUN').
 
-    Point and spot lights get radius 0 (a true point: PHYSICS.md shows a finite radius
-    hides part of the indirect light). Area lights are squares of side ``size``. All lights
+    Point and spot lights get radius 0 (a true point: a finite radius hides part of the
+    indirect light, docs/physics.md). Area lights are squares of side ``size``. All lights
     point down -Z of their rotation (Blender's convention), i.e. down with no rotation.
     """
     name = name or kind.title() + "Light"
@@ -97,7 +97,7 @@ def add_light(kind, location=(0.0, 0.0, 0.0), power=100.0, name=None, size=0.1,
 
 def closed_sphere(radius=1.0, albedo=0.5, subdivisions=3, light="POINT", power=100.0,
                   shader="PRINCIPLED"):
-    """The closed diffuse sphere of PHYSICS.md: an icosphere with its normals flipped
+    """The closed diffuse sphere of docs/physics.md: an icosphere with its normals flipped
     inward, albedo ``albedo``, and a light of type ``light`` at its centre ('POINT';
     'AREA': a 0.1 x 0.1 square pointing down; 'SPOT': 60 deg, blend 0, pointing down).
 
