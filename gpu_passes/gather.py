@@ -23,7 +23,6 @@ a bake loop cannot leak and there is no cache to free (llvmpipe compiles these i
 milliseconds; the passes dominate).
 """
 import pathlib
-import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -329,22 +328,3 @@ def gather(flux, area, surface_id, normal, radius, normal_threshold,
     with ctx:
         return GatherResult(run(ctx, *args), method, None)
 
-
-def benchmark(size=512, radius=3):
-    """Print (and return) seconds per method on a random size^2 map, radius N."""
-    rng = np.random.default_rng(0)
-    flux = rng.uniform(0.0, 1.0, (size, size, 3))
-    area = rng.uniform(0.5, 1.5, (size, size))
-    surface_id = rng.integers(0, 4, (size, size)).astype(np.int32)
-    normal = np.zeros((size, size, 3))
-    normal[..., 2] = 1.0
-    times = {}
-    for method in METHODS:
-        gather(flux, area, surface_id, normal, radius, 0.9, method=method)  # warm up
-        start = time.perf_counter()
-        result = gather(flux, area, surface_id, normal, radius, 0.9, method=method)
-        times[result.method_used if result.warning is None else method + "->NUMPY"] = (
-            time.perf_counter() - start)
-    for method, seconds in times.items():
-        print(f"gather {method:6s} {size}x{size} N={radius}: {seconds * 1000:.1f} ms")
-    return times

@@ -17,6 +17,7 @@ import numpy as np
 
 from . import lights as _lights
 from .errors import BakeCancelled
+from .photon_textures import accumulate
 
 CHUNK = 1 << 16
 # Ray origins are pushed off the surface by this fraction of the scene radius: relative,
@@ -135,17 +136,6 @@ class TraceResult:
             return 1.0
         future = cut * future_per_cut / (1.0 - q)
         return float(future / (d.sum() + future))
-
-
-def _accumulate(texel_index, flux, width, height, out):
-    try:
-        from .photon_textures import accumulate
-    except ImportError:  # the photon-textures stage is not installed: same bincount
-        flat = out.reshape(-1, 3)
-        for c in range(3):
-            flat[:, c] += np.bincount(texel_index, weights=flux[:, c], minlength=width * height)
-        return out
-    return accumulate(texel_index, flux, width, height, out)
 
 
 def _barycentric(tri, p):
@@ -426,9 +416,9 @@ def trace(scene, lights, emitters, photons, max_bounces, seed, store_first_hit,
             if idx:
                 w, h = scene.image_sizes[i]
                 idx_all, fl_all, a_all = np.concatenate(idx), np.concatenate(fl), np.concatenate(in_a)
-                _accumulate(idx_all, fl_all, w, h, maps[i])
+                accumulate(idx_all, fl_all, w, h, maps[i])
                 part = np.zeros((int(h), int(w), 3))
-                _accumulate(idx_all[a_all], fl_all[a_all], w, h, part)
+                accumulate(idx_all[a_all], fl_all[a_all], w, h, part)
                 maps_a[i] += part.astype(np.float32)
                 maps_sq[i].reshape(-1)[:] += np.bincount(
                     idx_all, weights=(fl_all @ _lights.LUMINANCE) ** 2, minlength=int(w) * int(h))

@@ -17,9 +17,9 @@ from photon_gather.gpu_passes.errors import Warnings
 from photon_gather.operators import batch as batch_mod
 from photon_gather.operators import images as images_mod
 from photon_gather.operators import scene_data
-from stability_table import lightmap_level, run_job
 from support import scenes
-from test_bake import _light, closed_room, configure, file_state, select_only
+from support.bake_helpers import (closed_room, configure, file_state, lightmap_level,
+                                  make_light, run_job, select_only)
 
 ROOT = pathlib.Path(photon_gather.__file__).resolve().parent
 
@@ -246,7 +246,7 @@ def test_batch_on_a_file_blender_cannot_open(kind, reason, tmp_path):
 
 def saved_scene(tmp_path):
     objects = closed_room()
-    _light("POINT", location=(-0.3, -0.2, 1.4), power=100.0)
+    make_light("POINT", location=(-0.3, -0.2, 1.4), power=100.0)
     configure(photons=20_000, resolution=32, kernel_radius=1)
     select_only(objects)
     blend = tmp_path / "room.blend"

@@ -6,67 +6,28 @@ import pathlib
 import subprocess
 import sys
 
-import bmesh
 import bpy
 import numpy as np
 import pytest
 
 import photon_gather
 from photon_gather.gpu_passes import gather as gather_mod
+from photon_gather.gpu_passes import noise as noise_mod
 from photon_gather.gpu_passes.errors import BakeCancelled, BakeError
 from photon_gather.operators import images as images_mod
 from photon_gather.operators import material as material_mod
 from photon_gather.operators import pipeline
 from photon_gather.operators.properties import to_settings
 from support import scenes
+from support.bake_helpers import (area_total, bake_error, closed_room, configure, file_state,
+                                  lightmap_and_maps, make_emitter, make_light, select_only,
+                                  small_scene)
 from support.cycles_bake import cycles_bake
 
 ROOT = pathlib.Path(photon_gather.__file__).resolve().parent
 
 
 pytestmark = pytest.mark.usefixtures("fresh_blender_scene")
-
-
-def configure(**values):
-    props = bpy.context.scene.photon_gather
-    for key, value in values.items():
-        setattr(props, key, value)
-    return props
-
-
-def select_only(objects):
-    bpy.context.view_layer.update()  # new objects reach view_layer.objects on update
-    for ob in bpy.context.view_layer.objects:
-        ob.select_set(ob in objects)
-    bpy.context.view_layer.objects.active = objects[0]
-
-
-def lightmap_and_maps(ob):
-    """The baked lightmap of ``ob`` as (H, W, 3) and the debug surface-id / area maps."""
-    image = ob.photon_gather.lightmap
-    rgb = images_mod.read_pixels(image)[..., :3]
-    ids = images_mod.read_pixels(bpy.data.images[image.name + "_surface_id"])[..., 0]
-    area = images_mod.read_pixels(bpy.data.images[image.name + "_area"])[..., 0]
-    return rgb, ids, area
-
-
-def area_total(values, mask, area):
-    """Σ value × texel area over the masked texels: the total flux (/π) they receive."""
-    return (values[mask] * area[mask][:, None]).sum(axis=0)
-
-
-def file_state():
-    """Everything a bake may change: materials (full node snapshot), UV layers, images,
-    object pointers and custom properties."""
-    return {
-        "materials": {m.name: material_mod.snapshot_material(m) for m in bpy.data.materials},
-        "uv_layers": {m.name: [l.name for l in m.uv_layers] for m in bpy.data.meshes},
-        "images": sorted(i.name for i in bpy.data.images),
-        "lightmaps": {o.name: (o.photon_gather.lightmap.name if o.photon_gather.lightmap else None)
-                      for o in bpy.data.objects},
-        "props": {o.name: sorted(o.keys()) for o in bpy.data.objects},
-        "image_props": {i.name: {k: i[k] for k in i.keys()} for i in bpy.data.images},
-    }
 
 
 # --------------------------------------------------------------------------------------
@@ -106,59 +67,9 @@ def test_closed_sphere_level_is_exact_and_uniform():
 # --------------------------------------------------------------------------------------
 # Every light type against Cycles, same UV layout
 
-def closed_room(albedo=0.5, open_top=False):
-    """A 2 m cube room, normals inward (the side Cycles bakes), one object per wall pair
-    so the atlas holds several objects; with a 0.6 m box standing inside."""
-    mat = scenes.make_material("Room", albedo)
-    bm = bmesh.new()
-    bmesh.ops.create_cube(bm, size=2.0)
-    if open_top:
-        bmesh.ops.delete(bm, geom=[f for f in bm.faces if f.normal.z > 0.5], context="FACES")
-    bmesh.ops.reverse_faces(bm, faces=bm.faces[:])
-    bmesh.ops.translate(bm, vec=(0, 0, 1), verts=bm.verts)
-    room = scenes._object_from_bmesh("Room", bm, mat)
-    bm = bmesh.new()
-    bmesh.ops.create_cube(bm, size=0.6)
-    bmesh.ops.translate(bm, vec=(0.4, 0.3, 0.3), verts=bm.verts)
-    block = scenes._object_from_bmesh("Block", bm, scenes.make_material("Block", 0.7))
-    return [room, block]
-
-
-def _light(kind, **kw):
-    ob = scenes.add_light(kind, **{k: v for k, v in kw.items() if k in (
-        "location", "power", "size", "spot_size", "spot_blend", "rotation")})
-    data = ob.data
-    if "radius" in kw:
-        data.shadow_soft_size = kw["radius"]
-    if "shape" in kw:
-        data.shape = kw["shape"]
-        data.size_y = kw.get("size_y", data.size)
-    if "angle" in kw:
-        data.angle = kw["angle"]
-    if "color" in kw:
-        data.color = kw["color"]
-    return ob
-
-
-def _emitter(strength):
-    mat = bpy.data.materials.new("Glow")
-    tree = mat.node_tree
-    for node in list(tree.nodes):
-        if node.type != "OUTPUT_MATERIAL":
-            tree.nodes.remove(node)
-    out = next(n for n in tree.nodes if n.type == "OUTPUT_MATERIAL")
-    em = tree.nodes.new("ShaderNodeEmission")
-    em.inputs["Strength"].default_value = strength
-    tree.links.new(em.outputs[0], out.inputs["Surface"])
-    bm = bmesh.new()
-    bmesh.ops.create_grid(bm, x_segments=1, y_segments=1, size=0.2)
-    bmesh.ops.translate(bm, vec=(-0.3, -0.2, 1.2), verts=bm.verts)
-    return scenes._object_from_bmesh("Glow", bm, mat)
-
-
 def _principled_emitter(strength):
     """The same glowing quad, emitting through a Principled BSDF (black base colour)."""
-    ob = _emitter(strength)
+    ob = make_emitter(strength)
     mat = bpy.data.materials.new("GlowPrincipled")
     tree = mat.node_tree
     out = next(n for n in tree.nodes if n.type == "OUTPUT_MATERIAL")
@@ -175,20 +86,20 @@ def _principled_emitter(strength):
 
 
 LIGHT_CASES = {
-    "point": lambda: _light("POINT", location=(-0.3, -0.2, 1.4), power=200.0),
-    "point_radius": lambda: _light("POINT", location=(-0.3, -0.2, 1.4), power=200.0, radius=0.2),
-    "spot_blend": lambda: _light("SPOT", location=(-0.2, 0.0, 1.9), power=500.0,
-                                 spot_size=math.radians(70), spot_blend=0.4),
-    "area_square": lambda: _light("AREA", location=(0.0, 0.0, 1.95), power=200.0, size=0.5),
-    "area_rectangle": lambda: _light("AREA", location=(0.0, 0.0, 1.95), power=200.0, size=0.6,
-                                     shape="RECTANGLE", size_y=0.2),
-    "area_disk": lambda: _light("AREA", location=(0.0, 0.0, 1.95), power=200.0, size=0.5,
-                                shape="DISK"),
-    "area_ellipse": lambda: _light("AREA", location=(0.0, 0.0, 1.95), power=200.0, size=0.6,
-                                   shape="ELLIPSE", size_y=0.3),
-    "sun": lambda: _light("SUN", power=3.0, rotation=(math.radians(35), 0, math.radians(20)),
-                          angle=math.radians(5)),
-    "emission": lambda: _emitter(40.0),
+    "point": lambda: make_light("POINT", location=(-0.3, -0.2, 1.4), power=200.0),
+    "point_radius": lambda: make_light("POINT", location=(-0.3, -0.2, 1.4), power=200.0, radius=0.2),
+    "spot_blend": lambda: make_light("SPOT", location=(-0.2, 0.0, 1.9), power=500.0,
+                                     spot_size=math.radians(70), spot_blend=0.4),
+    "area_square": lambda: make_light("AREA", location=(0.0, 0.0, 1.95), power=200.0, size=0.5),
+    "area_rectangle": lambda: make_light("AREA", location=(0.0, 0.0, 1.95), power=200.0, size=0.6,
+                                         shape="RECTANGLE", size_y=0.2),
+    "area_disk": lambda: make_light("AREA", location=(0.0, 0.0, 1.95), power=200.0, size=0.5,
+                                    shape="DISK"),
+    "area_ellipse": lambda: make_light("AREA", location=(0.0, 0.0, 1.95), power=200.0, size=0.6,
+                                       shape="ELLIPSE", size_y=0.3),
+    "sun": lambda: make_light("SUN", power=3.0, rotation=(math.radians(35), 0, math.radians(20)),
+                              angle=math.radians(5)),
+    "emission": lambda: make_emitter(40.0),
     "principled_emission": lambda: _principled_emitter(40.0),
 }
 
@@ -216,12 +127,11 @@ def test_light_type_matches_cycles(case):
     assert bpy.ops.photon_gather.bake() == {"FINISHED"}
     ours, ids, area = lightmap_and_maps(objects[0])
     # Compare interior texels only: a texel cut by a chart edge is an area average for
-    # us and a centre sample for Cycles.
+    # us and a centre sample for Cycles. Interior: all 8 neighbours on the same chart,
+    # the image's border counting as no chart (noise.interior_texels, the texels the
+    # benchmark and the noise estimate compare too).
     full = (ids > 0) & covered
-    interior = full.copy()
-    for dy in (-1, 0, 1):
-        for dx in (-1, 0, 1):
-            interior &= np.roll(np.roll(ids, dy, 0), dx, 1) == ids
+    interior = full & noise_mod.interior_texels(ids)
     ours_e, ref_e = area_total(ours, interior, area), area_total(ref, interior, area)
     # Total energy: both estimates average ~1e5 photons / ~2e5 Cycles paths over the
     # surface, so the Monte Carlo error of the totals is below 1 %; 3 % is the issue's bound.
@@ -242,7 +152,7 @@ def test_light_type_matches_cycles(case):
 
 def test_full_lighting_matches_cycles_direct_plus_indirect():
     objects = closed_room()
-    _light("AREA", location=(0.0, 0.0, 1.95), power=200.0, size=0.5)
+    make_light("AREA", location=(0.0, 0.0, 1.95), power=200.0, size=0.5)
     res = 64
     ref, covered = unwrap_then_cycles(objects, res, ("DIRECT", "INDIRECT"))
     configure(photons=200_000, kernel_radius=2, max_bounces=12, keep_debug_maps=True,
@@ -257,14 +167,6 @@ def test_full_lighting_matches_cycles_direct_plus_indirect():
 
 # --------------------------------------------------------------------------------------
 # Product behaviour: re-bake, clear, cancel, failure, only what is needed
-
-def small_scene():
-    objects = closed_room()
-    _light("POINT", location=(-0.3, -0.2, 1.4), power=100.0)
-    configure(photons=20_000, resolution=32, kernel_radius=1)
-    select_only(objects)
-    return objects
-
 
 def test_rebake_reuses_nodes_images_and_uvs_and_is_reproducible():
     objects = small_scene()
@@ -338,7 +240,7 @@ def test_failure_while_writing_changes_nothing(monkeypatch):
 
 def test_report_names_what_was_skipped():
     objects = small_scene()
-    dark = _light("POINT", location=(0.5, 0.5, 1.0), power=0.0)
+    dark = make_light("POINT", location=(0.5, 0.5, 1.0), power=0.0)
     dark.name = "DarkLamp"
     empty = bpy.data.objects.new("NoFaces", bpy.data.meshes.new("NoFaces"))
     bpy.context.scene.collection.objects.link(empty)
@@ -355,38 +257,29 @@ def test_report_names_what_was_skipped():
 # --------------------------------------------------------------------------------------
 # Bad input: a clear message, nothing changed
 
-def _bake_error(**settings):
-    before = file_state()
-    props = bpy.context.scene.photon_gather
-    with pytest.raises(BakeError) as info:
-        pipeline.BakeJob(bpy.context, to_settings(props, **settings)).run()
-    assert file_state() == before
-    return str(info.value)
-
-
 def test_nothing_selected():
     small_scene()
     for ob in bpy.context.view_layer.objects:
         ob.select_set(False)
-    assert "select one or more mesh objects" in _bake_error()
+    assert "select one or more mesh objects" in bake_error()
 
 
 def test_no_light_in_scene():
     objects = closed_room()
     select_only(objects)
-    assert "no light to bake" in _bake_error()
+    assert "no light to bake" in bake_error()
 
 
 def test_missing_existing_uv_layer_names_the_object():
     small_scene()
-    message = _bake_error(uv_source="EXISTING", uv_map="NoSuchLayer")
+    message = bake_error(uv_source="EXISTING", uv_map="NoSuchLayer")
     assert "Room" in message and "NoSuchLayer" in message
 
 
 def test_nan_coordinates_name_the_object():
     objects = small_scene()
     objects[1].data.vertices[0].co = (float("nan"), 0.0, 0.0)
-    assert "'Block'" in _bake_error() and "NaN" in _bake_error()
+    assert "'Block'" in bake_error() and "NaN" in bake_error()
 
 
 def test_degenerate_triangles_and_no_material_still_bake():
@@ -495,7 +388,7 @@ def textured_block_scene():
 
 def test_image_texture_albedo_matches_cycles():
     objects = textured_block_scene()
-    _light("POINT", location=(0.4, -0.6, 1.0), power=200.0)  # the block's sides differ
+    make_light("POINT", location=(0.4, -0.6, 1.0), power=200.0)  # the block's sides differ
     res = 64
     ref, covered = unwrap_then_cycles(objects, res, ("INDIRECT",))
     configure(photons=300_000, kernel_radius=2, max_bounces=12, keep_debug_maps=True, seed=4)
@@ -544,17 +437,23 @@ def test_automatic_radius_follows_the_photon_density():
     """Fewer photons per texel, a wider kernel; the padding follows it (no kernel reaches
     another chart), and the chosen radius meets the noise rule of gather.auto_radius."""
     radii = {}
+    res = 64
+    # BakeJob._choose_radius caps the radius at (resolution - 1) // 8 texels, so that the
+    # chart padding it needs fits the atlas: at 64^2 the widest radius is 7, and a count
+    # too small for the noise rule even at that radius (5,000 photons here) gets the cap.
+    cap = max(1, (res - 1) // 8)
     for photons in (5_000, 50_000, 2_000_000):
         objects = small_scene()
         # The paper's gather (LOOP): one automatic radius for the bake.
-        configure(photons=photons, resolution=64, auto_kernel=True, target_noise=0.05,
+        configure(photons=photons, resolution=res, auto_kernel=True, target_noise=0.05,
                   gather_method="LOOP")
         report = pipeline.BakeJob(bpy.context, to_settings(bpy.context.scene.photon_gather)).run()
         radii[photons] = report.kernel_radius
         assert "(automatic)" in report.summary()
-        ppt = photons / (64 * 64 * pipeline.BakeJob.ATLAS_FILL)
+        ppt = photons / (res * res * pipeline.BakeJob.ATLAS_FILL)
         n = report.kernel_radius
-        assert ppt * gather_mod.effective_texels(n, "EPANECHNIKOV") >= 1 / 0.05 ** 2 or n == 7
+        assert n <= cap
+        assert ppt * gather_mod.effective_texels(n, "EPANECHNIKOV") >= 1 / 0.05 ** 2 or n == cap
         if n > 1:
             assert ppt * gather_mod.effective_texels(n - 1, "EPANECHNIKOV") < 1 / 0.05 ** 2
         scenes.reset()

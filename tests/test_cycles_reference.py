@@ -96,19 +96,19 @@ def test_area_light_sphere_indirect_level():
 
 
 def test_spot_light_flux_matches_cone_fraction():
-    # docs/physics.md: a 60 deg, blend 0 spot emits P (1 - cos 30 deg) / 2 = 0.0670 P (the
-    # table's "0.0675 P" is that formula rounded up; the test checks the formula).
-    sphere, _lamp, area = _sphere("SPOT")
+    # docs/physics.md: a spot of size theta and blend 0 emits P (1 - cos(theta / 2)) / 2,
+    # derived here from the lamp itself (0.0670 P for the 60 deg spot of
+    # scenes.closed_sphere; the shared table this was first checked against quoted that
+    # formula rounded, as 0.0675 P).
+    sphere, lamp, area = _sphere("SPOT")
+    assert lamp.data.spot_blend == 0.0  # the closed form holds for a hard cone edge
     mean, sem, _noise, _systematic = _two_seed_stats(sphere)
-    fraction = (1.0 - math.cos(math.radians(30.0))) / 2.0
+    fraction = (1.0 - math.cos(lamp.data.spot_size / 2.0)) / 2.0
     ratio = mean / _indirect_expected(POWER, area)
     print(f"spot flux measured {ratio:.5f} P, formula {fraction:.5f} P, sem {sem:.3%}")
     # The spot lights a cap only, so the texel noise is larger (~5 %) than for the point
     # light; the standard error of the mean stays ~0.3 %, so 2 % is still > 5 sigma.
     assert ratio == pytest.approx(fraction, rel=0.02)
-    # The table's figure as written passes the brief's 2 % too (it is 0.8 % above the
-    # formula; the measurement sits within ~1 sem of the formula).
-    assert ratio == pytest.approx(0.0675, rel=0.02)
 
 
 def _rasterised_coverage(ob, uv_map, width, height):

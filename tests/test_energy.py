@@ -19,10 +19,10 @@ from photon_gather.gpu_passes import lights as L
 from photon_gather.gpu_passes import photon_tracing as pt
 from photon_gather.gpu_passes.settings import BakeSettings
 from photon_gather.operators import pipeline
-from stability_table import lightmap_level, run_job
 from support import scenes
-from test_bake import select_only
-from test_photon_tracing import icosphere, make_scene
+from support.bake_helpers import lightmap_level, run_job, select_only
+from support.meshes import icosphere
+from support.trace_scenes import make_scene
 
 POWER = 100.0
 

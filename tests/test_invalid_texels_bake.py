@@ -12,7 +12,7 @@ from photon_gather.gpu_passes import validity
 from photon_gather.operators import images as images_mod
 from support import scenes
 from support.cycles_bake import cycles_bake
-from test_bake import configure, select_only
+from support.bake_helpers import configure, run_job, select_only
 
 pytestmark = pytest.mark.usefixtures("fresh_blender_scene")
 
@@ -53,7 +53,6 @@ def _surface_errors(job, ours, ref_a, ref_b, objects):
 
 
 def _bake(objects, photons, **values):
-    from stability_table import run_job
     return run_job(photons=photons, resolution=RES, uv_source="EXISTING", **values)
 
 

@@ -14,69 +14,15 @@ import math
 import numpy as np
 import pytest
 
-import bpy  # noqa: F401  - makes mathutils importable with the PyPI bpy module
-from mathutils.bvhtree import BVHTree
-
 from photon_gather.gpu_passes import lights as L
 from photon_gather.gpu_passes import photon_tracing as pt
 from photon_gather.gpu_passes.errors import BakeCancelled
+from support.meshes import icosphere
+from support.trace_scenes import make_scene
 
 RHO = 0.5
 B = 8
 N = 150_000
-
-
-def icosphere(subdiv):
-    """Unit icosphere with shared (watertight) vertices, faces wound outward."""
-    t = (1 + 5 ** 0.5) / 2
-    verts = [np.array(p, float) / np.linalg.norm(p) for p in
-             [(-1, t, 0), (1, t, 0), (-1, -t, 0), (1, -t, 0), (0, -1, t), (0, 1, t), (0, -1, -t),
-              (0, 1, -t), (t, 0, -1), (t, 0, 1), (-t, 0, -1), (-t, 0, 1)]]
-    faces = [(0, 11, 5), (0, 5, 1), (0, 1, 7), (0, 7, 10), (0, 10, 11), (1, 5, 9), (5, 11, 4),
-             (11, 10, 2), (10, 7, 6), (7, 1, 8), (3, 9, 4), (3, 4, 2), (3, 2, 6), (3, 6, 8),
-             (3, 8, 9), (4, 9, 5), (2, 4, 11), (6, 2, 10), (8, 6, 7), (9, 8, 1)]
-    for _ in range(subdiv):
-        cache = {}
-
-        def mid(a, b):
-            key = (min(a, b), max(a, b))
-            if key not in cache:
-                m = verts[a] + verts[b]
-                verts.append(m / np.linalg.norm(m))
-                cache[key] = len(verts) - 1
-            return cache[key]
-
-        new = []
-        for a, b, c in faces:
-            ab, bc, ca = mid(a, b), mid(b, c), mid(c, a)
-            new += [(a, ab, ca), (b, bc, ab), (c, ca, bc), (ab, bc, ca)]
-        faces = new
-    return np.array(verts), np.array(faces)
-
-
-def make_scene(verts, faces, albedo, image=None, lm_uv=None, sizes=None, center=None, radius=None):
-    """TraceScene over the triangles; default lightmap: one texel per triangle (every
-    UV corner at that texel's centre), so texel flux = triangle flux."""
-    tri = verts[faces]
-    cross = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-    normals = cross / np.linalg.norm(cross, axis=1)[:, None]
-    T = len(faces)
-    if lm_uv is None:
-        W = 128
-        H = (T + W - 1) // W
-        idx = np.arange(T)
-        uv = np.stack([(idx % W + 0.5) / W, (idx // W + 0.5) / H], axis=1)
-        lm_uv = np.repeat(uv[:, None, :], 3, axis=1)
-        sizes = [(W, H)]
-    lo, hi = verts.min(axis=0), verts.max(axis=0)
-    return pt.TraceScene(
-        bvh=BVHTree.FromPolygons(verts.tolist(), faces.tolist()),
-        tri_positions=tri, tri_normals=normals,
-        tri_albedo=np.broadcast_to(np.asarray(albedo, float), (T, 3)).copy(),
-        tri_image=np.zeros(T, np.int32) if image is None else image,
-        tri_lightmap_uv=np.asarray(lm_uv, np.float32), image_sizes=sizes,
-        scene_center=(lo + hi) / 2 if center is None else center,
-        scene_radius=float(np.linalg.norm(hi - lo) / 2) if radius is None else radius)
 
 
 def triangle_flux(scene, result):

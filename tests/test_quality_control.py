@@ -208,7 +208,7 @@ def test_cancel_after_the_pilot_round_changes_nothing(sphere):
     """Esc once the pilot round is traced and gathered (its noise measured), before the
     next round: BakeCancelled, and the file is as before (the previous bake kept)."""
     from photon_gather.gpu_passes.errors import BakeCancelled
-    from test_bake import file_state
+    from support.bake_helpers import file_state
 
     ob, _ = sphere
     bake(ob, photons=50_000, kernel_radius=1)  # a previous bake the cancel must keep

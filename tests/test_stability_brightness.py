@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 from photon_gather.operators import images as images_mod
-from stability_table import fmt, record, run_job
-from test_bake import _light, closed_room, configure, select_only  # noqa: F401
+from support.bake_helpers import closed_room, configure, make_light, run_job, select_only
+from support.stability_record import fmt, record
 
 pytestmark = pytest.mark.usefixtures("fresh_blender_scene")
 
@@ -18,7 +18,7 @@ POWERS = (1e-6, 1.0, 1e9)
 def bake(power, tmp_path):
     bpy.ops.wm.read_factory_settings(use_empty=True)
     objects = closed_room()
-    _light("POINT", location=(-0.3, -0.2, 1.4), power=power)
+    make_light("POINT", location=(-0.3, -0.2, 1.4), power=power)
     configure(photons=20_000, resolution=32, kernel_radius=1, lighting="FULL",
               direct_samples=4, seed=6)
     select_only(objects)
@@ -58,16 +58,15 @@ def test_accumulation_of_a_million_photons_in_few_texels_loses_nothing():
     point light, 1M photons, every one carrying P/N; the float64 photon texture must hold
     exactly deposits x P/N (a float32 sum would stall ~2^24 photons into one texel), and the
     gather with N = 0 must hand every texel's flux on unchanged."""
-    from test_bake import configure as _configure
     import bmesh
     from support import scenes
 
     bm = bmesh.new()
     bmesh.ops.create_grid(bm, x_segments=1, y_segments=1, size=0.5)
     plane = scenes._object_from_bmesh("Plane", bm, scenes.make_material("Black", 0.0))
-    _light("POINT", location=(0.0, 0.0, 0.05), power=10.0)
+    make_light("POINT", location=(0.0, 0.0, 0.05), power=10.0)
     photons = 1_000_000
-    _configure(photons=photons, resolution=16, kernel_radius=0, seed=7)
+    configure(photons=photons, resolution=16, kernel_radius=0, seed=7)
     select_only([plane])
     from photon_gather.gpu_passes import photon_tracing
     # The bake gives the scene as the tracer sees it; albedo 0 deposits nothing indirect,

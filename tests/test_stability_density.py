@@ -12,16 +12,17 @@ import pytest
 from photon_gather.gpu_passes.errors import BakeError
 from photon_gather.operators import images as images_mod
 from photon_gather.operators import pipeline
-from stability_table import fmt, record, run_job, settings
 from support import scenes
-from test_bake import _light, closed_room, configure, select_only  # noqa: F401
+from support.bake_helpers import (closed_room, configure, make_light, run_job, select_only,
+                                  settings)
+from support.stability_record import fmt, record
 
 pytestmark = pytest.mark.usefixtures("fresh_blender_scene")
 
 
 def test_resolution_16():
     objects = closed_room()
-    _light("POINT", location=(-0.3, -0.2, 1.4), power=100.0)
+    make_light("POINT", location=(-0.3, -0.2, 1.4), power=100.0)
     configure(photons=10_000, resolution=16, kernel_radius=0)
     select_only(objects)
     try:
@@ -43,7 +44,7 @@ def test_resolution_8192_atlas_texel_maps_gather():
     bm = bmesh.new()
     bmesh.ops.create_grid(bm, x_segments=1, y_segments=1, size=1.0)
     plane = scenes._object_from_bmesh("Plane", bm, scenes.make_material("P", 0.5))
-    _light("POINT", location=(0.0, 0.0, 0.5), power=10.0)
+    make_light("POINT", location=(0.0, 0.0, 0.5), power=10.0)
     select_only([plane])
     job = pipeline.BakeJob(bpy.context, settings(resolution=8192, kernel_radius=1, photons=20_000))
     t0 = time.perf_counter()
@@ -82,7 +83,7 @@ def test_charts_smaller_than_a_texel_are_reported():
     bmesh.ops.create_cube(bm, size=0.002)
     bmesh.ops.translate(bm, vec=(-0.5, 0.5, 0.5), verts=bm.verts)
     speck = scenes._object_from_bmesh("Speck", bm, scenes.make_material("S", 0.5))
-    _light("POINT", location=(-0.3, -0.2, 1.4), power=100.0)
+    make_light("POINT", location=(-0.3, -0.2, 1.4), power=100.0)
     configure(photons=10_000, resolution=64, kernel_radius=1)
     select_only(objects + [speck])
     job = run_job()
@@ -119,7 +120,7 @@ def test_one_object_of_200k_triangles():
     than 5 minutes here (reported, not fixed), so the dense object brings its UVs."""
     objects = closed_room()
     dense = grid_object(316)
-    _light("POINT", location=(-0.3, -0.2, 1.4), power=100.0)
+    make_light("POINT", location=(-0.3, -0.2, 1.4), power=100.0)
     configure(photons=20_000, resolution=128, kernel_radius=1, uv_source="EXISTING")
     select_only([dense])
     t0 = time.perf_counter()
@@ -160,7 +161,7 @@ def test_thousand_objects_cost_grows_linearly():
     for count in (250, 500, 1000):
         bpy.ops.wm.read_factory_settings(use_empty=True)
         obs = cubes(count)
-        _light("POINT", location=(0.0, 0.0, 1.0), power=100.0)
+        make_light("POINT", location=(0.0, 0.0, 1.0), power=100.0)
         configure(photons=5_000, resolution=1024, kernel_radius=0)
         select_only(obs)
         t0 = time.perf_counter()

@@ -11,8 +11,8 @@ import pytest
 from photon_gather.gpu_passes import gl_context
 from photon_gather.gpu_passes.errors import BakeCancelled
 from photon_gather.operators import pipeline
-from stability_table import fmt, record, settings
-from test_bake import file_state, small_scene  # noqa: F401
+from support.bake_helpers import file_state, settings, small_scene
+from support.stability_record import fmt, record
 
 pytestmark = pytest.mark.usefixtures("fresh_blender_scene")
 

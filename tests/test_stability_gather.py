@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 
 from photon_gather.operators import images as images_mod
-from stability_table import fmt, lightmap_level, record, run_job
 from support import scenes
-from test_bake import configure, select_only  # noqa: F401
+from support.bake_helpers import configure, lightmap_level, run_job, select_only
+from support.stability_record import fmt, record
 
 pytestmark = pytest.mark.usefixtures("fresh_blender_scene")
 

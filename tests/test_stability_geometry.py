@@ -10,10 +10,10 @@ import pytest
 
 from photon_gather.gpu_passes.errors import BakeError
 from photon_gather.operators import images as images_mod
-from stability_table import fmt, record, run_job
 from support import scenes
-from test_bake import (_bake_error, _light, closed_room, configure, file_state,  # noqa: F401
-                       select_only)
+from support.bake_helpers import (bake_error, closed_room, configure, make_light, run_job,
+                                  select_only)
+from support.stability_record import fmt, record
 
 pytestmark = pytest.mark.usefixtures("fresh_blender_scene")
 
@@ -77,7 +77,7 @@ CASES = {"zero-area triangles": _zero_area, "sliver (1e-7 wide)": _sliver,
 @pytest.mark.parametrize("case", list(CASES))
 def test_unusual_mesh_bakes_finite(case):
     objects = closed_room()
-    _light("POINT", location=(-0.3, -0.2, 1.4), power=100.0)
+    make_light("POINT", location=(-0.3, -0.2, 1.4), power=100.0)
     extra = CASES[case]()
     configure(photons=20_000, resolution=48, kernel_radius=1, keep_debug_maps=True,
               lighting="FULL", direct_samples=2)
@@ -111,7 +111,7 @@ def test_flipped_normals_are_reported():
     bmesh.ops.reverse_faces(bm, faces=bm.faces[:])
     bm.to_mesh(me)
     bm.free()
-    _light("POINT", location=(-0.3, -0.2, 1.4), power=100.0)
+    make_light("POINT", location=(-0.3, -0.2, 1.4), power=100.0)
     configure(photons=20_000, resolution=32, kernel_radius=1)
     select_only(objects)
     job = run_job()
@@ -123,7 +123,7 @@ def test_flipped_normals_are_reported():
 
 def test_mesh_without_faces_is_skipped():
     objects = closed_room()
-    _light("POINT", location=(-0.3, -0.2, 1.4), power=100.0)
+    make_light("POINT", location=(-0.3, -0.2, 1.4), power=100.0)
     edges = bpy.data.meshes.new("Edges")
     edges.from_pydata([(0, 0, 0), (1, 0, 0)], [(0, 1)], [])
     ob = bpy.data.objects.new("EdgesOnly", edges)
@@ -147,11 +147,11 @@ BAD_COORDS = {
 @pytest.mark.parametrize("selected", [True, False], ids=["baked", "only-visible"])
 def test_non_finite_coordinates_name_the_object(case, selected):
     objects = closed_room()
-    _light("POINT", location=(-0.3, -0.2, 1.4), power=100.0)
+    make_light("POINT", location=(-0.3, -0.2, 1.4), power=100.0)
     BAD_COORDS[case](objects[1])
     configure(photons=5_000, resolution=32, kernel_radius=1)
     select_only(objects if selected else objects[:1])
-    message = _bake_error()
+    message = bake_error()
     ok = "'Block'" in message and "NaN or infinite" in message
     assert record(f"{case} ({'baked' if selected else 'visible, not baked'})",
                   "BakeError naming the object; file unchanged", "exact", message, ok,
@@ -162,7 +162,7 @@ def test_zero_uv_area_triangles_keep_the_area_map_finite():
     """Existing UV layer with triangles of zero and of 1e-9-texel UV area but real world
     area: they must neither make the area map infinite nor blow a texel's area up."""
     objects = closed_room()
-    _light("POINT", location=(-0.3, -0.2, 1.4), power=100.0)
+    make_light("POINT", location=(-0.3, -0.2, 1.4), power=100.0)
     configure(resolution=32, uv_source="GENERATE", kernel_radius=1)
     select_only(objects)
     assert bpy.ops.photon_gather.unwrap() == {"FINISHED"}

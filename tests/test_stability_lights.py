@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 
 from photon_gather.operators import images as images_mod
-from stability_table import fmt, record, run_job
 from support import scenes
-from test_bake import (_bake_error, _light, closed_room, configure,  # noqa: F401
-                       select_only)
+from support.bake_helpers import (bake_error, closed_room, configure, make_light, run_job,
+                                  select_only)
+from support.stability_record import fmt, record
 
 pytestmark = pytest.mark.usefixtures("fresh_blender_scene")
 
@@ -28,7 +28,7 @@ def level_of(ob, job):
 def test_light_touching_the_floor(height):
     objects = closed_room()
     power = 100.0
-    _light("POINT", location=(-0.5, -0.5, height), power=power)
+    make_light("POINT", location=(-0.5, -0.5, height), power=power)
     configure(photons=30_000, resolution=32, kernel_radius=1, lighting="FULL", direct_samples=4)
     select_only(objects)
     job = run_job()
@@ -51,7 +51,7 @@ def test_light_inside_a_closed_mesh_does_not_leak():
     bmesh.ops.create_cube(bm, size=0.4)
     bmesh.ops.translate(bm, vec=(-0.4, -0.4, 1.0), verts=bm.verts)
     box = scenes._object_from_bmesh("Sealed", bm, scenes.make_material("Sealed", 0.8))
-    _light("POINT", location=(-0.4, -0.4, 1.0), power=100.0)
+    make_light("POINT", location=(-0.4, -0.4, 1.0), power=100.0)
     configure(photons=40_000, resolution=48, kernel_radius=1, lighting="FULL", direct_samples=4)
     select_only(objects + [box])
     job = run_job()
@@ -92,7 +92,7 @@ def test_sun_at_grazing_angle(elevation_deg):
     bm = bmesh.new()
     bmesh.ops.create_grid(bm, x_segments=1, y_segments=1, size=1.0)
     floor = scenes._object_from_bmesh("Floor", bm, scenes.make_material("F", 0.5))
-    _light("SUN", power=10.0, rotation=(math.radians(90 - elevation_deg), 0, 0), angle=0.0)
+    make_light("SUN", power=10.0, rotation=(math.radians(90 - elevation_deg), 0, 0), angle=0.0)
     configure(photons=20_000, resolution=32, kernel_radius=1, lighting="FULL", direct_samples=1)
     select_only([floor])
     job = run_job()
@@ -106,11 +106,11 @@ def test_sun_at_grazing_angle(elevation_deg):
 
 def test_zero_power_lights():
     objects = closed_room()
-    _light("POINT", location=(0, 0, 1), power=0.0).name = "Dark"
+    make_light("POINT", location=(0, 0, 1), power=0.0).name = "Dark"
     configure(photons=5_000, resolution=32, kernel_radius=1)
     select_only(objects)
-    message = _bake_error()
-    _light("POINT", location=(-0.3, -0.2, 1.4), power=100.0)
+    message = bake_error()
+    make_light("POINT", location=(-0.3, -0.2, 1.4), power=100.0)
     job = run_job()
     skipped = any("Dark" in s and "emits no power" in s for s in job.report.skipped)
     ok = "no light to bake" in message and skipped

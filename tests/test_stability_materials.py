@@ -9,9 +9,10 @@ import numpy as np
 import pytest
 
 from photon_gather.operators import images as images_mod
-from stability_table import fmt, lightmap_level, record, run_job
 from support import scenes
-from test_bake import configure, select_only  # noqa: F401
+from support.bake_helpers import (closed_room, configure, lightmap_level, make_emitter, run_job,
+                                  select_only)
+from support.stability_record import fmt, record
 
 pytestmark = pytest.mark.usefixtures("fresh_blender_scene")
 
@@ -118,9 +119,8 @@ def test_image_textures(case):
 def test_black_and_emissive_only_materials():
     """A black room lit only by an emissive-only quad: no indirect light at all
     (INDIRECT is exactly 0), and with FULL the direct term alone, finite."""
-    from test_bake import _emitter, closed_room
     objects = closed_room(albedo=0.0)
-    glow = _emitter(40.0)
+    glow = make_emitter(40.0)
     for ob in objects:
         for slot in ob.material_slots:
             bsdf = next(n for n in slot.material.node_tree.nodes if n.type == "BSDF_PRINCIPLED")

@@ -10,8 +10,8 @@ import pytest
 from mathutils import Matrix
 
 from photon_gather.operators import images as images_mod
-from stability_table import fmt, record, run_job
-from test_bake import _light, closed_room, configure, select_only  # noqa: F401
+from support.bake_helpers import closed_room, configure, make_light, run_job, select_only
+from support.stability_record import fmt, record
 
 pytestmark = pytest.mark.usefixtures("fresh_blender_scene")
 
@@ -22,7 +22,7 @@ def bake_at(scale, lighting):
     objects = closed_room()
     for ob in objects:
         ob.data.transform(Matrix.Scale(scale, 4))
-    _light("POINT", location=(-0.3 * scale, -0.2 * scale, 1.4 * scale), power=100.0 * scale ** 2)
+    make_light("POINT", location=(-0.3 * scale, -0.2 * scale, 1.4 * scale), power=100.0 * scale ** 2)
     configure(photons=30_000, resolution=32, kernel_radius=1, lighting=lighting,
               direct_samples=4, keep_debug_maps=True, seed=4)
     select_only(objects)

@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 
 from photon_gather.operators import images as images_mod
-from stability_table import fmt, record, run_job
 from support import scenes
-from test_bake import _light, configure, select_only  # noqa: F401
+from support.bake_helpers import configure, make_light, run_job, select_only
+from support.stability_record import fmt, record
 
 pytestmark = pytest.mark.usefixtures("fresh_blender_scene")
 
@@ -48,7 +48,7 @@ def test_dark_room_gets_nothing_through_a_single_sided_wall(lighting):
     lit = room("LitRoom", 0.0, 2.0, 0.0, mat)
     dark = room("DarkRoom", -2.0, 0.0, 0.0, mat)
     w = wall()
-    _light("POINT", location=(1.0, 0.0, 1.0), power=200.0)
+    make_light("POINT", location=(1.0, 0.0, 1.0), power=200.0)
     configure(photons=60_000, resolution=64, kernel_radius=2, lighting=lighting, direct_samples=4,
               keep_debug_maps=True)
     select_only([lit, dark, w])
@@ -83,7 +83,7 @@ def test_continuous_floor_blurs_only_within_the_kernel():
     bm.faces.new(verts)
     floor = scenes._object_from_bmesh("Floor", bm, mat)
     w = wall()
-    _light("POINT", location=(1.0, 0.0, 1.0), power=200.0)
+    make_light("POINT", location=(1.0, 0.0, 1.0), power=200.0)
     radius = 2
     configure(photons=60_000, resolution=64, kernel_radius=radius)
     select_only([lit, dark, floor, w])

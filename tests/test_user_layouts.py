@@ -8,9 +8,8 @@ import numpy as np
 import pytest
 
 from photon_gather.operators import images as images_mod
-from stability_table import run_job
 from support import scenes
-from test_bake import select_only
+from support.bake_helpers import run_job, select_only
 
 pytestmark = pytest.mark.usefixtures("fresh_blender_scene")
 

@@ -1,5 +1,5 @@
-"""Turn the stability suite's JSON lines (tests/stability_table.py) into the README's
-markdown table.
+"""Turn the stability suite's JSON lines (recorded by tests/support/stability_record.py)
+into the README's markdown table.
 
     python tools/stability_table.py [JSONL] [-o OUT.md] [--readme README.md]
 

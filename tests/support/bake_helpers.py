@@ -1,0 +1,162 @@
+"""Helpers the whole-bake tests share (``test_bake``, ``test_bad_input``,
+``test_energy``, ``test_stability_*``, ...): set the scene's settings, select, build the
+closed room and its lights, snapshot everything a bake may change, bake through
+``pipeline.BakeJob`` and read the result back. They need the add-on registered (the
+``fresh_blender_scene`` fixture of conftest.py)."""
+import bmesh
+import bpy
+import numpy as np
+import pytest
+
+from photon_gather.gpu_passes.errors import BakeError
+from photon_gather.operators import images as images_mod
+from photon_gather.operators import material as material_mod
+from photon_gather.operators import pipeline
+from photon_gather.operators.properties import to_settings
+
+from . import scenes
+
+
+# ------------------------------------------------------------------ settings, selection
+
+def configure(**values):
+    """Set ``values`` on the scene's PropertyGroup; returns it."""
+    props = bpy.context.scene.photon_gather
+    for key, value in values.items():
+        setattr(props, key, value)
+    return props
+
+
+def select_only(objects):
+    """Select exactly ``objects``, the first one active."""
+    bpy.context.view_layer.update()  # new objects reach view_layer.objects on update
+    for ob in bpy.context.view_layer.objects:
+        ob.select_set(ob in objects)
+    bpy.context.view_layer.objects.active = objects[0]
+
+
+def settings(**values):
+    """BakeSettings from the scene's PropertyGroup with ``values`` changed."""
+    return to_settings(bpy.context.scene.photon_gather, **values)
+
+
+# ------------------------------------------------------------------ scenes
+
+def closed_room(albedo=0.5, open_top=False):
+    """A 2 m cube room, normals inward (the side Cycles bakes), one object per wall pair
+    so the atlas holds several objects; with a 0.6 m box standing inside."""
+    mat = scenes.make_material("Room", albedo)
+    bm = bmesh.new()
+    bmesh.ops.create_cube(bm, size=2.0)
+    if open_top:
+        bmesh.ops.delete(bm, geom=[f for f in bm.faces if f.normal.z > 0.5], context="FACES")
+    bmesh.ops.reverse_faces(bm, faces=bm.faces[:])
+    bmesh.ops.translate(bm, vec=(0, 0, 1), verts=bm.verts)
+    room = scenes._object_from_bmesh("Room", bm, mat)
+    bm = bmesh.new()
+    bmesh.ops.create_cube(bm, size=0.6)
+    bmesh.ops.translate(bm, vec=(0.4, 0.3, 0.3), verts=bm.verts)
+    block = scenes._object_from_bmesh("Block", bm, scenes.make_material("Block", 0.7))
+    return [room, block]
+
+
+def make_light(kind, **kw):
+    """``scenes.add_light`` plus the light data a test may set: radius, area shape and
+    size_y, sun angle, colour."""
+    ob = scenes.add_light(kind, **{k: v for k, v in kw.items() if k in (
+        "location", "power", "size", "spot_size", "spot_blend", "rotation")})
+    data = ob.data
+    if "radius" in kw:
+        data.shadow_soft_size = kw["radius"]
+    if "shape" in kw:
+        data.shape = kw["shape"]
+        data.size_y = kw.get("size_y", data.size)
+    if "angle" in kw:
+        data.angle = kw["angle"]
+    if "color" in kw:
+        data.color = kw["color"]
+    return ob
+
+
+def make_emitter(strength):
+    """A 0.2 m quad under the room's ceiling whose material is an Emission shader of
+    ``strength``."""
+    mat = bpy.data.materials.new("Glow")
+    tree = mat.node_tree
+    for node in list(tree.nodes):
+        if node.type != "OUTPUT_MATERIAL":
+            tree.nodes.remove(node)
+    out = next(n for n in tree.nodes if n.type == "OUTPUT_MATERIAL")
+    em = tree.nodes.new("ShaderNodeEmission")
+    em.inputs["Strength"].default_value = strength
+    tree.links.new(em.outputs[0], out.inputs["Surface"])
+    bm = bmesh.new()
+    bmesh.ops.create_grid(bm, x_segments=1, y_segments=1, size=0.2)
+    bmesh.ops.translate(bm, vec=(-0.3, -0.2, 1.2), verts=bm.verts)
+    return scenes._object_from_bmesh("Glow", bm, mat)
+
+
+def small_scene():
+    """The closed room with a point light, set up for a quick bake, selected."""
+    objects = closed_room()
+    make_light("POINT", location=(-0.3, -0.2, 1.4), power=100.0)
+    configure(photons=20_000, resolution=32, kernel_radius=1)
+    select_only(objects)
+    return objects
+
+
+# ------------------------------------------------------------------ baking, reading back
+
+def run_job(objects=None, **values):
+    """Bake through pipeline.BakeJob (synchronous); returns the finished job."""
+    job = pipeline.BakeJob(bpy.context, settings(**values), objects=objects)
+    job.run()
+    return job
+
+
+def bake_error(**values):
+    """The BakeError message of a bake with ``values`` changed; asserts that the failed
+    bake changed nothing."""
+    before = file_state()
+    with pytest.raises(BakeError) as info:
+        run_job(**values)
+    assert file_state() == before
+    return str(info.value)
+
+
+def file_state():
+    """Everything a bake may change: materials (full node snapshot), UV layers, images,
+    object pointers and custom properties."""
+    return {
+        "materials": {m.name: material_mod.snapshot_material(m) for m in bpy.data.materials},
+        "uv_layers": {m.name: [l.name for l in m.uv_layers] for m in bpy.data.meshes},
+        "images": sorted(i.name for i in bpy.data.images),
+        "lightmaps": {o.name: (o.photon_gather.lightmap.name if o.photon_gather.lightmap else None)
+                      for o in bpy.data.objects},
+        "props": {o.name: sorted(o.keys()) for o in bpy.data.objects},
+        "image_props": {i.name: {k: i[k] for k in i.keys()} for i in bpy.data.images},
+    }
+
+
+def lightmap_and_maps(ob):
+    """The baked lightmap of ``ob`` as (H, W, 3) and the debug surface-id / area maps."""
+    image = ob.photon_gather.lightmap
+    rgb = images_mod.read_pixels(image)[..., :3]
+    ids = images_mod.read_pixels(bpy.data.images[image.name + "_surface_id"])[..., 0]
+    area = images_mod.read_pixels(bpy.data.images[image.name + "_area"])[..., 0]
+    return rgb, ids, area
+
+
+def area_total(values, mask, area):
+    """Σ value × texel area over the masked texels: the total flux (/π) they receive."""
+    return (values[mask] * area[mask][:, None]).sum(axis=0)
+
+
+def lightmap_level(job, ob):
+    """(rgb float64, texel maps, area-weighted level of the red channel) of ``ob``'s
+    lightmap after ``job``: the level the closed-sphere cases compare with the exact one."""
+    rgb = images_mod.read_pixels(ob.photon_gather.lightmap)[..., :3].astype(np.float64)
+    maps = job.groups[0].maps
+    covered = maps.surface_id > 0
+    level = (rgb[covered, 0] * maps.area[covered]).sum() / maps.area[covered].sum()
+    return rgb, maps, level
