@@ -15,6 +15,10 @@ from ..gpu_passes.errors import BakeCancelled, BakeError, Warnings
 from . import scene_data
 
 IMAGE_PREFIX = "PhotonGather"
+# Custom property on the scene: a short report of its last bake ("7 objects, 2.00 M
+# photons, 5.4 s"), which the panel shows. Written with the lightmaps, inside the
+# transaction, so a failed or cancelled bake keeps the previous one's.
+LAST_BAKE_PROPERTY = "photon_gather_last_bake"
 
 
 @dataclass
@@ -840,10 +844,22 @@ class BakeJob:
             image[images.NOISE_PROPERTY] = float(self.report.noise)
         elif images.NOISE_PROPERTY in image:
             del image[images.NOISE_PROPERTY]
+        scene = self.scene
+        old_summary = scene.get(LAST_BAKE_PROPERTY)
+        tx.record(lambda scene=scene, old=old_summary: _restore_prop(scene, LAST_BAKE_PROPERTY, old))
+        scene[LAST_BAKE_PROPERTY] = self._last_bake_summary()
         path = images.save_lightmap(image, self.settings.output_dir)
         if path:
             self.report.paths.append(path)
         return image
+
+    def _last_bake_summary(self):
+        """Objects, photons and seconds of this bake (LAST_BAKE_PROPERTY); the seconds
+        run until its lightmaps are written."""
+        count = len(self.bake_records)
+        seconds = time.perf_counter() - self._t0
+        return (f"{count} object{'s' * (count != 1)}, {self.report.photons / 1e6:.2f} M photons, "
+                f"{seconds:.1f} s")
 
     def _write_uv_layer(self, mesh, uv, loops):
         name = self.settings.uv_map

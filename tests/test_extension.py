@@ -11,6 +11,7 @@ import pytest
 import photon_gather
 from photon_gather.gpu_passes.errors import BakeError
 from photon_gather.gpu_passes.settings import BakeSettings
+from photon_gather.ui import panel
 
 ROOT = pathlib.Path(photon_gather.__file__).resolve().parent
 
@@ -32,6 +33,11 @@ def _registered_names():
     }
 
 
+def _registered_panels():
+    """The sidebar's panels (the main one and its sub-panels) Blender knows now."""
+    return {cls.bl_idname for cls in panel.classes if hasattr(bpy.types, cls.bl_idname)}
+
+
 def test_register_unregister_register_round_trip():
     if hasattr(bpy.types.Scene, "photon_gather"):  # another test module registered it
         photon_gather.unregister()
@@ -40,13 +46,16 @@ def test_register_unregister_register_round_trip():
         on = _registered_names()
         assert on == {"operators": {"bake", "unwrap", "clear"}, "panel": True,
                       "scene_prop": True, "object_prop": True}
+        assert _registered_panels() == {cls.bl_idname for cls in panel.classes}
         assert bpy.context.scene.photon_gather.uv_map == "PhotonLightmap"
         photon_gather.unregister()
         off = _registered_names()
         assert off == {"operators": set(), "panel": False, "scene_prop": False,
                        "object_prop": False}
+        assert _registered_panels() == set()  # the sub-panels too
         photon_gather.register()
         assert _registered_names() == on
+        assert _registered_panels() == {cls.bl_idname for cls in panel.classes}
     finally:
         photon_gather.unregister()
 

@@ -1,22 +1,63 @@
-"""The "Photon Gather" tab of the 3D View sidebar: the settings and the Bake button."""
+"""The "Photon Gather" tab of the 3D View sidebar.
+
+The main panel holds what an artist changes between bakes (when the bake stops, the
+resolution, the lighting), the Bake button and the last bake's report; the rest sits in
+sub-panels that start closed: Atlas & UVs, Gather, Advanced. Every setting of
+``Scene.photon_gather`` is drawn in exactly one of them (``tests/test_panel.py``)."""
 import bpy
 
 from ..operators.images import NOISE_PROPERTY
+from ..operators.pipeline import LAST_BAKE_PROPERTY
 
 
-class PHOTON_GATHER_PT_bake(bpy.types.Panel):
-    bl_label = "Photon Gather"
-    bl_idname = "PHOTON_GATHER_PT_bake"
+class _Sidebar:
     bl_space_type = "VIEW_3D"
     bl_region_type = "UI"
     bl_category = "Photon Gather"
 
+
+def _split(layout):
+    layout.use_property_split = True
+    layout.use_property_decorate = False
+    return layout.column()
+
+
+def _draw_report(layout, context):
+    """The last bake of the scene (photons, seconds) and the active object's lightmap
+    with the noise its bake estimated, where the artist looks after pressing Bake."""
+    summary = context.scene.get(LAST_BAKE_PROPERTY)
+    ob = context.active_object
+    image = None
+    if ob is not None and ob.type == "MESH":
+        image = ob.photon_gather.lightmap
+    if summary is None and image is None:
+        return
+    col = layout.box().column(align=True)
+    if summary is not None:
+        col.label(text=f"Last bake: {summary}", icon="INFO")
+    if image is not None:
+        col.label(text=f"Lightmap: {image.name}", icon="IMAGE_DATA")
+        noise = image.get(NOISE_PROPERTY)
+        if noise is not None:
+            col.label(text=f"Noise ~{float(noise):.1%} (estimated at bake)")
+
+
+class PHOTON_GATHER_PT_bake(_Sidebar, bpy.types.Panel):
+    bl_label = "Photon Gather"
+    bl_idname = "PHOTON_GATHER_PT_bake"
+
     def draw(self, context):
         layout = self.layout
         props = context.scene.photon_gather
-        layout.use_property_split = True
-        layout.use_property_decorate = False
-        col = layout.column()
+        row = layout.row(align=True)
+        row.scale_y = 1.5
+        row.operator("photon_gather.bake", icon="RENDER_STILL")
+        row.operator("photon_gather.bake", text="Preview", icon="HIDE_OFF").preview = True
+        row = layout.row(align=True)
+        row.operator("photon_gather.unwrap", icon="UV")
+        row.operator("photon_gather.clear", icon="X")
+        _draw_report(layout, context)
+        col = _split(layout)
         col.prop(props, "bake_until")
         col.prop(props, "photons", text="Photons" if props.bake_until == "PHOTONS" else "Most Photons")
         if props.bake_until == "NOISE":
@@ -25,13 +66,35 @@ class PHOTON_GATHER_PT_bake(bpy.types.Panel):
             col.prop(props, "time_budget")
         col.prop(props, "resolution")
         col.prop(props, "lighting")
+
+
+class _SubPanel(_Sidebar):
+    bl_parent_id = PHOTON_GATHER_PT_bake.bl_idname
+    bl_options = {"DEFAULT_CLOSED"}
+
+
+class PHOTON_GATHER_PT_atlas(_SubPanel, bpy.types.Panel):
+    bl_label = "Atlas & UVs"
+    bl_idname = "PHOTON_GATHER_PT_atlas"
+
+    def draw(self, context):
+        props = context.scene.photon_gather
+        col = _split(self.layout)
         col.prop(props, "atlas")
         col.prop(props, "uv_source")
         col.prop(props, "uv_map")
-        col.separator()
+
+
+class PHOTON_GATHER_PT_gather(_SubPanel, bpy.types.Panel):
+    bl_label = "Gather"
+    bl_idname = "PHOTON_GATHER_PT_gather"
+
+    def draw(self, context):
+        props = context.scene.photon_gather
+        col = _split(self.layout)
         col.prop(props, "auto_kernel")
         if props.auto_kernel:
-            if props.bake_until != "NOISE":
+            if props.bake_until != "NOISE":  # with NOISE it is on the main panel
                 col.prop(props, "target_noise")
             col.prop(props, "max_kernel_radius")
         else:
@@ -39,7 +102,15 @@ class PHOTON_GATHER_PT_bake(bpy.types.Panel):
         col.prop(props, "kernel_shape")
         col.prop(props, "normal_threshold")
         col.prop(props, "gather_method")
-        col.separator()
+
+
+class PHOTON_GATHER_PT_advanced(_SubPanel, bpy.types.Panel):
+    bl_label = "Advanced"
+    bl_idname = "PHOTON_GATHER_PT_advanced"
+
+    def draw(self, context):
+        props = context.scene.photon_gather
+        col = _split(self.layout)
         col.prop(props, "max_bounces")
         col.prop(props, "seed")
         col.prop(props, "processes")
@@ -47,23 +118,11 @@ class PHOTON_GATHER_PT_bake(bpy.types.Panel):
             col.prop(props, "direct_samples")
         col.prop(props, "output_dir")
         col.prop(props, "keep_debug_maps")
-        layout.separator()
-        row = layout.row(align=True)
-        row.scale_y = 1.5
-        row.operator("photon_gather.bake", icon="RENDER_STILL")
-        row.operator("photon_gather.bake", text="Preview", icon="HIDE_OFF").preview = True
-        row = layout.row(align=True)
-        row.operator("photon_gather.unwrap", icon="UV")
-        row.operator("photon_gather.clear", icon="X")
-        ob = context.active_object
-        if ob is not None and ob.type == "MESH" and ob.photon_gather.lightmap is not None:
-            image = ob.photon_gather.lightmap
-            layout.label(text=f"Lightmap: {image.name}", icon="IMAGE_DATA")
-            noise = image.get(NOISE_PROPERTY)
-            if noise is not None:
-                layout.label(text=f"Noise ~{float(noise):.1%} (estimated at bake)")
 
 
-classes = (PHOTON_GATHER_PT_bake,)
+# Parent first: a sub-panel registers only once its bl_parent_id exists (unregistered
+# in reverse).
+classes = (PHOTON_GATHER_PT_bake, PHOTON_GATHER_PT_atlas, PHOTON_GATHER_PT_gather,
+           PHOTON_GATHER_PT_advanced)
 
 register, unregister = bpy.utils.register_classes_factory(classes)
