@@ -17,6 +17,7 @@ import numpy as np
 
 from . import lights as _lights
 from .errors import BakeCancelled
+from .photon_textures import accumulate
 
 CHUNK = 1 << 16
 # Ray origins are pushed off the surface by this fraction of the scene radius: relative,
@@ -137,17 +138,6 @@ class TraceResult:
         return float(future / (d.sum() + future))
 
 
-def _accumulate(texel_index, flux, width, height, out):
-    try:
-        from .photon_textures import accumulate
-    except ImportError:  # the photon-textures stage is not installed: same bincount
-        flat = out.reshape(-1, 3)
-        for c in range(3):
-            flat[:, c] += np.bincount(texel_index, weights=flux[:, c], minlength=width * height)
-        return out
-    return accumulate(texel_index, flux, width, height, out)
-
-
 def _barycentric(tri, p):
     """Barycentric coordinates (k, 3) of points p (k, 3) projected onto triangles
     (k, 3, 3), clamped into the triangle (hits land a float32 hair outside)."""
@@ -248,8 +238,8 @@ def light_spheres(lights):
     """(centre, radius) of every point/spot light with a radius. Cycles' bounce rays end
     on such a light's sphere (they collect its emission, which the photons already
     carry, and nothing behind it), so a bounced photon that meets one is absorbed: the
-    sphere takes its share of the indirect light, as PHYSICS.md measured (9 % for
-    r = 0.3 in a unit sphere)."""
+    sphere takes its share of the indirect light (docs/physics.md; the point light of
+    radius 0.2 in tests/test_bake.py matches Cycles' total to 0.978)."""
     out = []
     for light in lights:
         if light.kind in ("POINT", "SPOT") and light.radius > 0:
@@ -426,9 +416,9 @@ def trace(scene, lights, emitters, photons, max_bounces, seed, store_first_hit,
             if idx:
                 w, h = scene.image_sizes[i]
                 idx_all, fl_all, a_all = np.concatenate(idx), np.concatenate(fl), np.concatenate(in_a)
-                _accumulate(idx_all, fl_all, w, h, maps[i])
+                accumulate(idx_all, fl_all, w, h, maps[i])
                 part = np.zeros((int(h), int(w), 3))
-                _accumulate(idx_all[a_all], fl_all[a_all], w, h, part)
+                accumulate(idx_all[a_all], fl_all[a_all], w, h, part)
                 maps_a[i] += part.astype(np.float32)
                 maps_sq[i].reshape(-1)[:] += np.bincount(
                     idx_all, weights=(fl_all @ _lights.LUMINANCE) ** 2, minlength=int(w) * int(h))

@@ -17,9 +17,9 @@ from photon_gather.gpu_passes.errors import Warnings
 from photon_gather.operators import batch as batch_mod
 from photon_gather.operators import images as images_mod
 from photon_gather.operators import scene_data
-from stability_table import lightmap_level, run_job
 from support import scenes
-from test_bake import _light, closed_room, configure, file_state, select_only
+from support.bake_helpers import (closed_room, configure, file_state, lightmap_level,
+                                  make_light, run_job, select_only)
 
 ROOT = pathlib.Path(photon_gather.__file__).resolve().parent
 
@@ -67,7 +67,7 @@ def analyse(material):
 
 
 def test_missing_image_is_warned_and_baked_as_if_unplugged(tmp_path):
-    """The closed sphere (PHYSICS.md) with base colour 0.5 and a texture whose file is
+    """The closed sphere (docs/physics.md) with base colour 0.5 and a texture whose file is
     gone: one warning naming the image, its file and the material; the bake finishes, and
     its lightmap is the one the same sphere bakes with the texture unplugged, bit for bit
     (the fallback is the socket's colour, and nothing else differs). Before, the missing
@@ -246,7 +246,7 @@ def test_batch_on_a_file_blender_cannot_open(kind, reason, tmp_path):
 
 def saved_scene(tmp_path):
     objects = closed_room()
-    _light("POINT", location=(-0.3, -0.2, 1.4), power=100.0)
+    make_light("POINT", location=(-0.3, -0.2, 1.4), power=100.0)
     configure(photons=20_000, resolution=32, kernel_radius=1)
     select_only(objects)
     blend = tmp_path / "room.blend"

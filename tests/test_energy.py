@@ -2,7 +2,7 @@
 is only a guard against endless paths, and the tracer accounts for the flux the guard
 cuts (TraceResult.energy_cut, BakeReport.energy_cut and a warning above 0.5 %).
 
-The exact reference is the closed diffuse sphere of PHYSICS.md: with a light of flux Phi
+The exact reference is the closed diffuse sphere of docs/physics.md: with a light of flux Phi
 inside a closed sphere of albedo rho, every bounce spreads the reflected flux uniformly,
 so the indirect irradiance is E_ind = Phi / A_mesh rho / (1 - rho) everywhere (the
 lightmap holds E / pi), and a path cut after B bounces misses exactly rho^B of it: the
@@ -19,10 +19,10 @@ from photon_gather.gpu_passes import lights as L
 from photon_gather.gpu_passes import photon_tracing as pt
 from photon_gather.gpu_passes.settings import BakeSettings
 from photon_gather.operators import pipeline
-from stability_table import lightmap_level, run_job
 from support import scenes
-from test_bake import select_only
-from test_photon_tracing import icosphere, make_scene
+from support.bake_helpers import lightmap_level, run_job, select_only
+from support.meshes import icosphere
+from support.trace_scenes import make_scene
 
 POWER = 100.0
 

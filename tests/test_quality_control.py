@@ -1,5 +1,5 @@
 """The quality control through the operators: every bake estimates its own noise, and
-``bake_until`` NOISE / TIME bake in rounds. Judged on the closed sphere of PHYSICS.md,
+``bake_until`` NOISE / TIME bake in rounds. Judged on the closed sphere of docs/physics.md,
 whose lightmap is exactly uniform (E_ind / pi = Phi rho / ((1 - rho) A pi)), so the
 measured error is the RMSE around that level and holds no kernel blur: there the
 estimate (noise only) and the measured error must agree."""
@@ -208,7 +208,7 @@ def test_cancel_after_the_pilot_round_changes_nothing(sphere):
     """Esc once the pilot round is traced and gathered (its noise measured), before the
     next round: BakeCancelled, and the file is as before (the previous bake kept)."""
     from photon_gather.gpu_passes.errors import BakeCancelled
-    from test_bake import file_state
+    from support.bake_helpers import file_state
 
     ob, _ = sphere
     bake(ob, photons=50_000, kernel_radius=1)  # a previous bake the cancel must keep
