@@ -53,8 +53,7 @@ def test_many_charts_fit_with_less_padding_and_say_so():
     import numpy as np
 
     from support import scenes
-    from stability_table import run_job
-    from test_bake import select_only
+    from support.bake_helpers import run_job, select_only
     bm = bmesh.new()
     rng = np.random.default_rng(0)
     for i in range(100):  # 100 separate, randomly turned quads: 100 charts
