@@ -101,11 +101,12 @@ def _check(n_min, n_max, target_noise, normal_threshold):
 def seam_distance(segments, shape, max_distance):
     """(H, W) int32: the Chebyshev distance in texels from every texel to the nearest
     texel a UV seam segment (``atlas.seam_segments``, UV end points) passes through, up to
-    ``max_distance`` (larger: max_distance + 1). A texel farther from every seam than its
+    ``max_distance`` + 1 (farther: max_distance + 2, past every kernel's reach + 1,
+    the test ``seams <= radius + 1`` uses). A texel farther from every seam than its
     kernel reaches has nothing across its island's border to gather (an open edge, a
     sharp crease, unrelated islands that touch in UV): it skips the world pass."""
     h, w = shape
-    far = int(max_distance) + 1
+    far = int(max_distance) + 2
     mark = np.zeros((h, w), dtype=bool)
     segments = np.asarray(segments, dtype=np.float64).reshape(-1, 2, 2)
     if segments.size:

@@ -191,3 +191,21 @@ def test_automatic_radius_meets_the_noise_target_at_any_resolution(gl_ctx):
         assert 0.6 * target <= n <= 1.05 * target, noise
     assert abs(noise[1] / noise[0] - 1.0) < 0.25, noise
     assert 1.6 <= radius[1] / radius[0] <= 2.4, radius
+
+
+def test_no_seam_no_world_pass(gl_ctx):
+    """The split plane with its seam marked takes the world pass at the seam; the same
+    maps told there is no seam (two unrelated islands that only sit near each other in
+    UV, or an open mesh edge) take none, whatever radius the texels choose (up to 16)."""
+    maps = plane_layout(True)
+    flux, flux_sq, flux_a = photons_on(maps, 5_000, np.random.default_rng(4))
+    size = maps.surface_id.shape
+    none = surface_gather.seam_distance(np.zeros((0, 2, 2)), size, 16)
+    out = run(maps, flux, flux_sq, flux_a, "GPU", n_min=1, n_max=16, seams=none)
+    assert out.radius.max() == 16 and not out.world.any()
+    # The seam: the right edge of the left island (x = 0.5), in the left island's UV.
+    u = 2.0 / size[1] + 0.5 * 0.75
+    seam = np.array([[[u, 2.0 / size[0]], [u, 2.0 / size[0] + 0.75]]])
+    marked = surface_gather.seam_distance(seam, size, 16)
+    out = run(maps, flux, flux_sq, flux_a, "GPU", n_min=1, n_max=16, seams=marked)
+    assert out.world.any()
