@@ -320,6 +320,20 @@ class _quiet_stdout:
         return self._cm.__exit__(*exc)
 
 
+def _hash_geometry(digest, ob, uv_map):
+    """Feed one object's name, lightmap UVs, vertices and transform to ``digest`` (the
+    cache keys of both benchmarks; the byte order is the keys' own, keep it)."""
+    layer = ob.data.uv_layers[uv_map]
+    uv = np.empty(len(ob.data.loops) * 2, dtype=np.float32)
+    layer.uv.foreach_get("vector", uv)
+    digest.update(ob.name.encode())
+    digest.update(np.round(uv * 65536).astype(np.int64).tobytes())
+    co = np.empty(len(ob.data.vertices) * 3, dtype=np.float32)
+    ob.data.vertices.foreach_get("co", co)
+    digest.update(np.round(co * 65536).astype(np.int64).tobytes())
+    digest.update(np.round(np.array(ob.matrix_world) * 65536).astype(np.int64).tobytes())
+
+
 def layout_hash(objects, uv_map):
     """A hash of everything a Cycles bake of this layout depends on: per object (in
     order) its name, lightmap UVs, vertices, transform and its materials' base colours
@@ -327,15 +341,7 @@ def layout_hash(objects, uv_map):
     bpy.context.view_layer.update()  # world matrices of objects placed since the last update
     digest = hashlib.sha1()
     for ob in objects:
-        layer = ob.data.uv_layers[uv_map]
-        uv = np.empty(len(ob.data.loops) * 2, dtype=np.float32)
-        layer.uv.foreach_get("vector", uv)
-        digest.update(ob.name.encode())
-        digest.update(np.round(uv * 65536).astype(np.int64).tobytes())
-        co = np.empty(len(ob.data.vertices) * 3, dtype=np.float32)
-        ob.data.vertices.foreach_get("co", co)
-        digest.update(np.round(co * 65536).astype(np.int64).tobytes())
-        digest.update(np.round(np.array(ob.matrix_world) * 65536).astype(np.int64).tobytes())
+        _hash_geometry(digest, ob, uv_map)
         for slot in ob.material_slots:
             digest.update(repr(_material_key(slot.material)).encode())
     digest.update(_lights_key().encode())
@@ -407,15 +413,7 @@ def shared_unwrap(scene, resolution, kernel_radius):
     props.uv_source = "EXISTING"
     digest = hashlib.sha1()
     for ob in scene.objects:
-        layer = ob.data.uv_layers[UV_MAP]
-        uv = np.empty(len(ob.data.loops) * 2, dtype=np.float32)
-        layer.uv.foreach_get("vector", uv)
-        digest.update(ob.name.encode())
-        digest.update(np.round(uv * 65536).astype(np.int64).tobytes())
-        co = np.empty(len(ob.data.vertices) * 3, dtype=np.float32)
-        ob.data.vertices.foreach_get("co", co)
-        digest.update(np.round(co * 65536).astype(np.int64).tobytes())
-        digest.update(np.round(np.array(ob.matrix_world) * 65536).astype(np.int64).tobytes())
+        _hash_geometry(digest, ob, UV_MAP)
     # The lights too: a changed light must not reuse a cached reference.
     for ob in sorted(bpy.context.scene.objects, key=lambda o: o.name):
         if ob.type == "LIGHT":
