@@ -17,6 +17,7 @@ import numpy as np
 
 from . import lights as _lights
 from .errors import BakeCancelled
+from .photon_textures import accumulate
 
 CHUNK = 1 << 16
 # Ray origins are pushed off the surface by this fraction of the scene radius: relative,
@@ -45,6 +46,13 @@ class TraceScene:
     tri_texture: np.ndarray = None
     textures: list = field(default_factory=list)
     tri_texture_uv: np.ndarray = None
+    # Texels shared by UV islands (islands that touch, overlaps): tri_chart (T,) is the
+    # island (surface id) of every triangle, texel_owner per image the (H, W) surface id
+    # that owns each texel (TexelMaps.surface_id). A photon is binned only where its
+    # triangle's island owns the texel, as the area map counts only the owner's area.
+    # None: every hit is binned (one island per texel).
+    tri_chart: np.ndarray = None
+    texel_owner: list = None
 
 
 @dataclass
@@ -63,21 +71,71 @@ class TraceResult:
     # of the photons_emitted were in half A. flux - flux_a is half B.
     flux_a: list = None
     photons_a: int = 0
+    # (H, W) float64 per image: the sum of the squared luminance of the photons binned
+    # in each texel, the second moment the adaptive kernel reads its noise from.
+    flux_sq: list = None
     # Seconds the chunks took in the processes that traced them (summed over processes),
     # and the part of it spent in the BVHTree.ray_cast loop: where the time goes.
     chunk_seconds: float = 0.0
     cast_seconds: float = 0.0
+    # The energy account per bounce k = 0..max_bounces (rows; rgb watts, summed over the
+    # chunks in chunk order like the maps): deposited_by_bounce[k] the flux deposited into
+    # the lightmaps at the k-th hit (k = 0: the photons' first hit, deposited only with
+    # store_first_hit), reflected_by_bounce[k] the flux the photons hitting a surface
+    # there carry on (flux x albedo: the expectation of what survives the roulette). The
+    # last row of reflected_by_bounce is the flux the cap cut (``cut_flux``).
+    deposited_by_bounce: np.ndarray = None
+    reflected_by_bounce: np.ndarray = None
 
+    @property
+    def cut_flux(self):
+        """(3,) watts the photons still alive at max_bounces would have carried on."""
+        if self.reflected_by_bounce is None:
+            return np.zeros(3)
+        return np.asarray(self.reflected_by_bounce[-1], dtype=np.float64)
 
-def _accumulate(texel_index, flux, width, height, out):
-    try:
-        from .photon_textures import accumulate
-    except ImportError:  # the photon-textures stage is not installed: same bincount
-        flat = out.reshape(-1, 3)
-        for c in range(3):
-            flat[:, c] += np.bincount(texel_index, weights=flux[:, c], minlength=width * height)
-        return out
-    return accumulate(texel_index, flux, width, height, out)
+    @property
+    def deposited_flux(self):
+        """(3,) watts deposited into the lightmaps (the sum of the maps)."""
+        if self.deposited_by_bounce is None:
+            return np.zeros(3)
+        return np.asarray(self.deposited_by_bounce, dtype=np.float64).sum(axis=0)
+
+    def energy_cut(self):
+        """Estimated fraction of the lightmaps' light that the max_bounces cap cut off:
+        F / (D + F), luminance, with D the flux deposited and F the deposits the cut flux
+        C would still have made.
+
+        F is a geometric extrapolation from the path itself. Flight j (j = 1..B, B the
+        cap) carries the flux R[j-1] reflected at bounce j-1; the whole path measures
+        per flight q = sum R[j] / sum R[j-1] (flux carried on per flux carried in:
+        albedo times the part that hits a surface) and g = sum D[j] / sum R[j-1] (flux
+        deposited per flux carried in). The cut flux C = R[B] would deposit
+        C g (1 + q + q^2 + ...) = C g / (1 - q); q >= 1 (albedo 1 in a closed room: the
+        path never fades) gives 1.
+
+        In the closed diffuse sphere R[k] = rho^(k+1) Phi and D[k] = rho^k Phi (k >= 1),
+        so q = rho, g = 1 and the fraction is rho^B, the exact share of the indirect
+        light E_ind = Phi/A rho/(1 - rho) beyond bounce B (in any closed room of uniform
+        albedo baked whole, too). Elsewhere it is an estimate (q and g are flux-weighted
+        over the path, so the first flights count most), and 0 when no photon reached
+        the cap."""
+        if self.reflected_by_bounce is None or self.deposited_by_bounce is None:
+            return 0.0
+        weights = np.asarray(_lights.LUMINANCE, dtype=np.float64)
+        r = np.asarray(self.reflected_by_bounce, dtype=np.float64) @ weights
+        d = np.asarray(self.deposited_by_bounce, dtype=np.float64) @ weights
+        cut, carried_in = r[-1], r[:-1].sum()
+        if cut <= 0 or carried_in <= 0:
+            return 0.0
+        q = r[1:].sum() / carried_in
+        future_per_cut = d[1:].sum() / carried_in  # g
+        if future_per_cut <= 0:
+            return 0.0
+        if q >= 1.0:
+            return 1.0
+        future = cut * future_per_cut / (1.0 - q)
+        return float(future / (d.sum() + future))
 
 
 def _barycentric(tri, p):
@@ -180,8 +238,8 @@ def light_spheres(lights):
     """(centre, radius) of every point/spot light with a radius. Cycles' bounce rays end
     on such a light's sphere (they collect its emission, which the photons already
     carry, and nothing behind it), so a bounced photon that meets one is absorbed: the
-    sphere takes its share of the indirect light, as PHYSICS.md measured (9 % for
-    r = 0.3 in a unit sphere)."""
+    sphere takes its share of the indirect light (docs/physics.md; the point light of
+    radius 0.2 in tests/test_bake.py matches Cycles' total to 0.978)."""
     out = []
     for light in lights:
         if light.kind in ("POINT", "SPOT") and light.radius > 0:
@@ -211,12 +269,17 @@ def _trace_chunk(scene, origins, directions, flux, max_bounces, store_first_hit,
     """Trace one chunk; appends (image, texel indices, flux, in half A) to ``deposits``
     (summed by the caller in chunk order, so the result does not depend on the process
     count). Half A is the photons of even index in the chunk; the flag rides along with
-    each photon through its bounces."""
+    each photon through its bounces. Adds the energy account per bounce (see
+    TraceResult) to stats["deposited_by_bounce"] and stats["reflected_by_bounce"],
+    (max_bounces + 1, 3) arrays; the last row of the latter is the flux the cap cuts."""
     half_a = (np.arange(origins.shape[0]) % 2) == 0
     positions = np.asarray(scene.tri_positions, dtype=np.float64)
     normals = np.asarray(scene.tri_normals, dtype=np.float64)
     tri_image = np.asarray(scene.tri_image)
     lm_uv = np.asarray(scene.tri_lightmap_uv, dtype=np.float64)
+    account = (max_bounces + 1, 3)
+    deposited_by_bounce = stats.setdefault("deposited_by_bounce", np.zeros(account))
+    reflected_by_bounce = stats.setdefault("reflected_by_bounce", np.zeros(account))
     bounces = 0
     while origins.shape[0]:
         cast_start = time.perf_counter()
@@ -243,12 +306,21 @@ def _trace_chunk(scene, origins, directions, flux, max_bounces, store_first_hit,
                 for ii in np.unique(img):
                     sel = img == ii
                     w, h = scene.image_sizes[int(ii)]
-                    deposits.append((int(ii), _texel_index(uv[sel], w, h), flux[dep][sel],
-                                     half_a[dep][sel]))
+                    texel = _texel_index(uv[sel], w, h)
+                    fl, in_a = flux[dep][sel], half_a[dep][sel]
+                    if scene.texel_owner is not None:
+                        own = scene.texel_owner[int(ii)].reshape(-1)[texel] == \
+                            np.asarray(scene.tri_chart)[tri[dep][sel]]
+                        texel, fl, in_a = texel[own], fl[own], in_a[own]
+                    deposits.append((int(ii), texel, fl, in_a))
                 stats["deposits"] += int(dep.sum())
+                deposited_by_bounce[bounces] += flux[dep].sum(axis=0)
+        albedo = _albedo(scene, tri, bary)
+        # What the hit photons carry on, in expectation (the roulette below keeps it
+        # unbiased): at the cap this is the flux cut off, which is not traced further.
+        reflected_by_bounce[bounces] += (flux * albedo).sum(axis=0)
         if bounces >= max_bounces:
             break
-        albedo = _albedo(scene, tri, bary)
         survive_p = np.minimum(1.0, albedo.max(axis=1))
         live = rng.random(tri.shape[0]) < survive_p
         if not live.any():
@@ -285,7 +357,10 @@ def _run_chunk(k):
     rng = np.random.default_rng(np.random.SeedSequence(int(job["seed"]), spawn_key=key))
     lo, hi = k * CHUNK, min(job["total"], (k + 1) * CHUNK)
     o, d, f = _emit_chunk(job["sources"], job["counts"], job["starts"], lo, hi, rng)
-    deposits, stats = [], {"rays": 0, "deposits": 0, "cast_seconds": 0.0}
+    account = (job["max_bounces"] + 1, 3)
+    deposits, stats = [], {"rays": 0, "deposits": 0, "cast_seconds": 0.0,
+                           "deposited_by_bounce": np.zeros(account),
+                           "reflected_by_bounce": np.zeros(account)}
     _trace_chunk(job["scene"], o, d, f, job["max_bounces"], job["store_first_hit"], rng,
                  deposits, job["eps"], stats, job["spheres"])
     stats["chunk_seconds"] = time.perf_counter() - chunk_start
@@ -323,13 +398,16 @@ def trace(scene, lights, emitters, photons, max_bounces, seed, store_first_hit,
     total = int(sum(counts))
     maps = [np.zeros((int(h), int(w), 3), dtype=np.float64) for (w, h) in scene.image_sizes]
     maps_a = [np.zeros((int(h), int(w), 3), dtype=np.float32) for (w, h) in scene.image_sizes]
+    maps_sq = [np.zeros((int(h), int(w)), dtype=np.float64) for (w, h) in scene.image_sizes]
     n_chunks = (total + CHUNK - 1) // CHUNK
     _WORKER.clear()
     _WORKER.update(scene=scene, sources=sources, counts=counts, starts=starts, total=total,
                    seed=seed, max_bounces=int(max_bounces), store_first_hit=store_first_hit,
                    eps=EPS_RELATIVE * float(scene.scene_radius), spheres=light_spheres(lights),
                    round_index=int(round_index))
-    stats = {"rays": 0, "deposits": 0, "cast_seconds": 0.0, "chunk_seconds": 0.0}
+    account = (int(max_bounces) + 1, 3)
+    stats = {"rays": 0, "deposits": 0, "cast_seconds": 0.0, "chunk_seconds": 0.0,
+             "deposited_by_bounce": np.zeros(account), "reflected_by_bounce": np.zeros(account)}
     pending = {i: ([], [], []) for i in range(len(maps))}
     buffered = [0]
 
@@ -338,10 +416,12 @@ def trace(scene, lights, emitters, photons, max_bounces, seed, store_first_hit,
             if idx:
                 w, h = scene.image_sizes[i]
                 idx_all, fl_all, a_all = np.concatenate(idx), np.concatenate(fl), np.concatenate(in_a)
-                _accumulate(idx_all, fl_all, w, h, maps[i])
+                accumulate(idx_all, fl_all, w, h, maps[i])
                 part = np.zeros((int(h), int(w), 3))
-                _accumulate(idx_all[a_all], fl_all[a_all], w, h, part)
+                accumulate(idx_all[a_all], fl_all[a_all], w, h, part)
                 maps_a[i] += part.astype(np.float32)
+                maps_sq[i].reshape(-1)[:] += np.bincount(
+                    idx_all, weights=(fl_all @ _lights.LUMINANCE) ** 2, minlength=int(w) * int(h))
                 for buf in (idx, fl, in_a):
                     buf.clear()
         buffered[0] = 0
@@ -385,8 +465,11 @@ def trace(scene, lights, emitters, photons, max_bounces, seed, store_first_hit,
                        deposits=stats["deposits"], emitted_flux=np.asarray(emitted, dtype=np.float64),
                        skipped=skipped, seconds=time.perf_counter() - start_time,
                        processes=max(1, workers), flux_a=maps_a,
-                       photons_a=_half_a_count(total), chunk_seconds=stats["chunk_seconds"],
-                       cast_seconds=stats["cast_seconds"])
+                       photons_a=_half_a_count(total), flux_sq=maps_sq,
+                       chunk_seconds=stats["chunk_seconds"],
+                       cast_seconds=stats["cast_seconds"],
+                       deposited_by_bounce=stats["deposited_by_bounce"],
+                       reflected_by_bounce=stats["reflected_by_bounce"])
 
 
 def make_visibility(scene):

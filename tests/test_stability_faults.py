@@ -11,8 +11,8 @@ import pytest
 from photon_gather.gpu_passes import gl_context
 from photon_gather.gpu_passes.errors import BakeCancelled
 from photon_gather.operators import pipeline
-from stability_table import fmt, record, settings
-from test_bake import file_state, small_scene  # noqa: F401
+from support.bake_helpers import file_state, settings, small_scene
+from support.stability_record import fmt, record
 
 pytestmark = pytest.mark.usefixtures("fresh_blender_scene")
 
@@ -21,7 +21,8 @@ STAGES = {  # module, function: one per stage, in order
     "atlas": ("photon_gather.gpu_passes.atlas", "pack"),
     "texel maps": ("photon_gather.gpu_passes.texel_maps", "rasterize"),
     "trace": ("photon_gather.gpu_passes.photon_tracing", "trace"),
-    "gather": ("photon_gather.gpu_passes.gather", "gather"),
+    "invalid texels": ("photon_gather.gpu_passes.validity", "invalid_texels"),
+    "gather": ("photon_gather.gpu_passes.surface_gather", "gather_surface"),
     "lightmap": ("photon_gather.gpu_passes.lightmap", "finish"),
     "commit: material nodes": ("photon_gather.operators.material", "ensure_lightmap_nodes"),
     "commit: UV layer": ("photon_gather.operators.pipeline", "BakeJob._write_uv_layer"),

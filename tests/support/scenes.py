@@ -1,5 +1,5 @@
 """bpy scene builders shared by the tests and the demo: the closed diffuse sphere of
-PHYSICS.md, the Cornell box, and a simple deterministic lightmap unwrap (for the Cycles
+docs/physics.md, the Cornell box, and a simple deterministic lightmap unwrap (for the Cycles
 reference tests only; the product's own xatlas unwrap lives in the add-on).
 
 Every builder returns the objects it made, so a test can bake exactly those.
@@ -72,8 +72,8 @@ def add_light(kind, location=(0.0, 0.0, 0.0), power=100.0, name=None, size=0.1,
               spot_size=math.radians(60.0), spot_blend=0.0, rotation=(0.0, 0.0, 0.0)):
     """A light of Blender type ``kind`` ('POINT', 'AREA', 'SPOT', 'SUN').
 
-    Point and spot lights get radius 0 (a true point: PHYSICS.md shows a finite radius
-    hides part of the indirect light). Area lights are squares of side ``size``. All lights
+    Point and spot lights get radius 0 (a true point: a finite radius hides part of the
+    indirect light, docs/physics.md). Area lights are squares of side ``size``. All lights
     point down -Z of their rotation (Blender's convention), i.e. down with no rotation.
     """
     name = name or kind.title() + "Light"
@@ -97,7 +97,7 @@ def add_light(kind, location=(0.0, 0.0, 0.0), power=100.0, name=None, size=0.1,
 
 def closed_sphere(radius=1.0, albedo=0.5, subdivisions=3, light="POINT", power=100.0,
                   shader="PRINCIPLED"):
-    """The closed diffuse sphere of PHYSICS.md: an icosphere with its normals flipped
+    """The closed diffuse sphere of docs/physics.md: an icosphere with its normals flipped
     inward, albedo ``albedo``, and a light of type ``light`` at its centre ('POINT';
     'AREA': a 0.1 x 0.1 square pointing down; 'SPOT': 60 deg, blend 0, pointing down).
 
@@ -226,3 +226,27 @@ def uv_unwrap_simple(objects, uv_map, resolution):
             ob.select_set(ob in old_selected)
         view_layer.objects.active = old_active
     return objects
+
+
+def blender_unwrap(ob, uv_map, method="LIGHTMAP", margin=0.0):
+    """A lightmap UV layer made by Blender's own operators, as a user makes one:
+    'LIGHTMAP' = UV > Lightmap Pack (one island per face, packed two triangles to a square,
+    islands touching where `margin` is 0), 'SMART' = Smart UV Project. The layer is
+    added (named `uv_map`) and left as Blender made it."""
+    mesh = ob.data
+    layer = mesh.uv_layers.get(uv_map) or mesh.uv_layers.new(name=uv_map)
+    mesh.uv_layers.active = layer
+    for other in list(bpy.context.view_layer.objects):
+        other.select_set(False)
+    bpy.context.view_layer.objects.active = ob
+    ob.select_set(True)
+    bpy.ops.object.mode_set(mode="EDIT")
+    bpy.ops.mesh.select_all(action="SELECT")
+    if method == "LIGHTMAP":
+        bpy.ops.uv.lightmap_pack(PREF_CONTEXT="ALL_FACES", PREF_MARGIN_DIV=max(margin, 0.001))
+    elif method == "SMART":
+        bpy.ops.uv.smart_project(island_margin=margin)
+    else:
+        raise ValueError(f"blender_unwrap: unknown method {method!r}")
+    bpy.ops.object.mode_set(mode="OBJECT")
+    return layer
