@@ -71,7 +71,10 @@ GOAL_LAYOUT_RATIO = 1.3
 # image with as many texels as N objects of 128^2 each: side 128 sqrt(N), rounded to 8
 # (Cornell box and the bunny room: 7 objects, 336^2 = 0.98 x 7 x 128^2; 1352^2 = 0.997 x
 # 7 x 512^2). The charts get texels by their area, as a default bake gives them.
-PHOTONS_128 = [100_000, 300_000, 1_000_000, 3_000_000, 10_000_000]
+# From 10k photons: the default automatic radius makes even small bakes smooth, so the
+# curve must start low for its 5 % crossing to be measured rather than bounded.
+PHOTONS_128 = [10_000, 30_000, 100_000, 300_000, 1_000_000, 3_000_000, 10_000_000]
+PHOTONS_SPHERE = [3_000, 10_000, 30_000, 100_000, 300_000, 1_000_000, 3_000_000]
 CYCLES_SPP = [4, 16, 64, 256, 1024]
 CASES = [
     dict(key="cornell_gen_128", scene="cornell", layout="generated", res=336,
@@ -82,18 +85,18 @@ CASES = [
          probe_spp=(4, 32), compare_to="cornell_gen_128"),
     dict(key="sphere_gen_128", scene="sphere", layout="generated", res=128,
          per_object=128, ref_spp=2048, cycles_spp=CYCLES_SPP,
-         photons=[30_000] + PHOTONS_128[:4], probe_spp=(4, 32)),
+         photons=PHOTONS_SPHERE, probe_spp=(4, 32)),
     dict(key="sphere_lm_128", scene="sphere", layout="lightmap_pack", res=128,
          per_object=128, ref_spp=2048, cycles_spp=CYCLES_SPP,
-         photons=[30_000] + PHOTONS_128[:4], probe_spp=(4, 32), compare_to="sphere_gen_128"),
+         photons=PHOTONS_SPHERE, probe_spp=(4, 32), compare_to="sphere_gen_128"),
     dict(key="bunny_room_128", scene="bunny_room", layout="smart_project", res=336,
          per_object=128, ref_spp=2048, cycles_spp=CYCLES_SPP + [4096],
          photons=PHOTONS_128, probe_spp=(4, 32)),
     dict(key="cornell_gen_512", scene="cornell", layout="generated", res=1352,
          per_object=512, ref_spp=128, cycles_spp=CYCLES_SPP,
-         photons=[1_000_000, 4_000_000, 16_000_000], probe_spp=(2, 16)),
+         photons=[100_000, 300_000, 1_000_000, 4_000_000, 16_000_000], probe_spp=(2, 16)),
 ]
-QUICK_PHOTONS = [30_000, 100_000, 300_000]
+QUICK_PHOTONS = [10_000, 30_000, 100_000, 300_000]
 QUICK_CASES = [
     dict(key="sphere_gen_64", scene="sphere", layout="generated", res=64, per_object=64,
          ref_spp=512, cycles_spp=[4, 16, 64, 256], photons=QUICK_PHOTONS, probe_spp=(4, 16)),
@@ -101,11 +104,11 @@ QUICK_CASES = [
          ref_spp=512, cycles_spp=[4, 16, 64, 256], photons=QUICK_PHOTONS, probe_spp=(4, 16),
          compare_to="sphere_gen_64"),
     dict(key="cornell_gen_64", scene="cornell", layout="generated", res=168, per_object=64,
-         ref_spp=512, cycles_spp=[4, 16, 64, 256], photons=QUICK_PHOTONS + [1_000_000],
+         ref_spp=512, cycles_spp=[4, 16, 64, 256], photons=QUICK_PHOTONS,
          probe_spp=(4, 16)),
     dict(key="cornell_lm_64", scene="cornell", layout="lightmap_pack", res=168,
          per_object=64, ref_spp=512, cycles_spp=[4, 16, 64, 256],
-         photons=QUICK_PHOTONS + [1_000_000], probe_spp=(4, 16), compare_to="cornell_gen_64"),
+         photons=QUICK_PHOTONS, probe_spp=(4, 16), compare_to="cornell_gen_64"),
 ]
 
 
