@@ -26,7 +26,9 @@ Per case (scene x layout x resolution):
    as it is during this run: a fresh timing probe (two small sample counts, fitted
    seconds = t0 + k * samples; a fixed-sample bake is linear in samples) gives the
    seconds at every sample count. The seconds measured when the cache was made are kept
-   too. ``--fresh-cycles`` bakes and times the whole curve again instead;
+   too. The probe's larger count is 8x its smaller one (8 and 64 samples; 4 and 32 at
+   1352^2), each baked twice and the faster kept, so a load spike does not set the slope.
+   ``--fresh-cycles`` bakes and times the whole curve again instead;
 4. Photon Gather at the defaults for each photon count of ``photons``, timed around
    ``bpy.ops.photon_gather.bake()``, cleared right after;
 5. per run: the error over the compared texels (interior texels Cycles covers, less those
@@ -79,22 +81,24 @@ CYCLES_SPP = [4, 16, 64, 256, 1024]
 CASES = [
     dict(key="cornell_gen_128", scene="cornell", layout="generated", res=336,
          per_object=128, ref_spp=2048, cycles_spp=CYCLES_SPP, photons=PHOTONS_128,
-         probe_spp=(4, 32)),
+         probe_spp=(8, 64)),
     dict(key="cornell_lm_128", scene="cornell", layout="lightmap_pack", res=336,
          per_object=128, ref_spp=2048, cycles_spp=CYCLES_SPP, photons=PHOTONS_128,
-         probe_spp=(4, 32), compare_to="cornell_gen_128"),
+         probe_spp=(8, 64), compare_to="cornell_gen_128"),
     dict(key="sphere_gen_128", scene="sphere", layout="generated", res=128,
          per_object=128, ref_spp=2048, cycles_spp=CYCLES_SPP,
-         photons=PHOTONS_SPHERE, probe_spp=(4, 32)),
+         photons=PHOTONS_SPHERE, probe_spp=(8, 64)),
     dict(key="sphere_lm_128", scene="sphere", layout="lightmap_pack", res=128,
          per_object=128, ref_spp=2048, cycles_spp=CYCLES_SPP,
-         photons=PHOTONS_SPHERE, probe_spp=(4, 32), compare_to="sphere_gen_128"),
+         photons=PHOTONS_SPHERE, probe_spp=(8, 64), compare_to="sphere_gen_128"),
+    # Up to 3M: paths in the bright closed room are long (1M photons trace in ~22 s), and
+    # the error has levelled off at the default target noise by then.
     dict(key="bunny_room_128", scene="bunny_room", layout="smart_project", res=336,
-         per_object=128, ref_spp=2048, cycles_spp=CYCLES_SPP + [4096],
-         photons=PHOTONS_128, probe_spp=(4, 32)),
+         per_object=128, ref_spp=2048, cycles_spp=CYCLES_SPP,
+         photons=PHOTONS_128[:-1], probe_spp=(8, 64)),
     dict(key="cornell_gen_512", scene="cornell", layout="generated", res=1352,
          per_object=512, ref_spp=128, cycles_spp=CYCLES_SPP,
-         photons=[100_000, 300_000, 1_000_000, 4_000_000, 16_000_000], probe_spp=(2, 16)),
+         photons=[100_000, 300_000, 1_000_000, 4_000_000, 16_000_000], probe_spp=(4, 32)),
 ]
 QUICK_PHOTONS = [10_000, 30_000, 100_000, 300_000]
 QUICK_CASES = [
