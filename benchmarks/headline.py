@@ -255,8 +255,14 @@ def cycles_timed(objects, uv_map, res, spp, seed):
     return rgb, covered, seconds, time.process_time() - cpu0
 
 
-def reference(case, bench, uv_map, layout_hash, cache_dir):
+class NotCached(Exception):
+    """--cached-only: a reference or curve point that would have to be baked now."""
+
+
+def reference(case, bench, uv_map, layout_hash, cache_dir, cached_only=False):
     path = cache_dir / f"H_{case['key']}_{case['res']}_{case['ref_spp']}x2_{layout_hash}.npz"
+    if cached_only and not path.is_file():
+        raise NotCached(path.name)
     if path.is_file():
         d = np.load(path)
         meta = json.loads(str(d["meta"]))
@@ -270,9 +276,11 @@ def reference(case, bench, uv_map, layout_hash, cache_dir):
     return a, b, cov, meta, False, path
 
 
-def cycles_point(case, bench, uv_map, layout_hash, cache_dir, spp, fresh):
+def cycles_point(case, bench, uv_map, layout_hash, cache_dir, spp, fresh, cached_only=False):
     """Cycles at ``spp`` samples (seed 0): (luminance (H, W), meta, cached)."""
     path = cache_dir / f"HC_{case['key']}_{case['res']}_{spp}_s{CYCLES_SEED}_{layout_hash}.npz"
+    if cached_only and not fresh and not path.is_file():
+        raise NotCached(path.name)
     if path.is_file() and not fresh:
         d = np.load(path)
         return d["lum"], json.loads(str(d["meta"])), True
@@ -375,7 +383,8 @@ def bake_photon_gather(bench, case, uv_map, photons):
 # --------------------------------------------------------------------------------------
 # One case
 
-def run_case(case, cache_dir, fresh_cycles=False, skip_photon_gather=False, probe=True):
+def run_case(case, cache_dir, fresh_cycles=False, skip_photon_gather=False, probe=True,
+             cached_only=False):
     import bpy
     import metrics
     import scenes
@@ -399,7 +408,8 @@ def run_case(case, cache_dir, fresh_cycles=False, skip_photon_gather=False, prob
             "uv_map": uv_map, "layout_hash": layout_hash,
             "layout_seconds": round(layout_seconds, 2), "compare_to": case.get("compare_to")}
 
-    a, b, covered, ref_meta, cached, path = reference(case, bench, uv_map, layout_hash, cache_dir)
+    a, b, covered, ref_meta, cached, path = reference(case, bench, uv_map, layout_hash,
+                                                      cache_dir, cached_only)
     info["reference"] = dict(ref_meta, spp_per_half=case["ref_spp"], cached=cached,
                              file=path.name)
     log(f"  reference 2 x {case['ref_spp']} spp: {'cached' if cached else 'baked'} "
@@ -467,7 +477,7 @@ def run_case(case, cache_dir, fresh_cycles=False, skip_photon_gather=False, prob
     cyc = []
     for spp in case["cycles_spp"]:
         value, meta, was_cached = cycles_point(case, bench, uv_map, layout_hash, cache_dir,
-                                               spp, fresh_cycles)
+                                               spp, fresh_cycles, cached_only)
         cyc.append((spp, value, meta, was_cached))
     probe_fit = None
     if probe and not fresh_cycles:
@@ -527,7 +537,9 @@ def run_case(case, cache_dir, fresh_cycles=False, skip_photon_gather=False, prob
             row = {"baker": "photon_gather", "photons": int(photons),
                    "seconds": round(seconds, 3), **evaluate(values), **diag}
             if not isinstance(row.get("kernel_radius"), int) or row["kernel_radius"] < 0:
-                row["kernel_radius"] = info["settings"].get("kernel_radius")
+                st = info["settings"]
+                row["kernel_radius"] = (f"auto (<= {st.get('max_kernel_radius', '?')})"
+                                        if st.get("auto_kernel") else st.get("kernel_radius"))
             if after != uv_before:
                 # The default bake generated another layout than unwrap() gave: the
                 # reference is not of this layout, so the error is meaningless.
@@ -692,7 +704,9 @@ def markdown(data):
              "Cycles covers, the reference's own noise subtracted. One run per point on a "
              "shared 2-core machine: timings are noisy, compare within the run."
              + (f" **Photon counts overridden (--photons {meta['photons_override']}): a "
-                "check, not the headline.**" if meta.get("photons_override") else ""), "",
+                "check, not the headline.**" if meta.get("photons_override") else "")
+             + (" **Skipped (not cached, --cached-only): " + ", ".join(meta["skipped"])
+                + ".**" if meta.get("skipped") else ""), "",
              "![headline error vs time](headline_error_vs_time.png)", "",
              "## Goals (issue 9)", "", "| goal | case | value | |", "| --- | --- | ---: | --- |"]
     for goal, key, value, met in data["goals"]:
@@ -895,28 +909,27 @@ def main(args):
     cache_dir = pathlib.Path(args.cache)
     t0 = time.perf_counter()
     infos, rows_by_case, summaries = [], {}, {}
+    skipped = []
     for case in cases:
-        info, rows = run_case(case, cache_dir, fresh_cycles=args.fresh_cycles,
-                              skip_photon_gather=args.skip_photon_gather,
-                              probe=not args.skip_photon_gather)
+        try:
+            info, rows = run_case(case, cache_dir, fresh_cycles=args.fresh_cycles,
+                                  skip_photon_gather=args.skip_photon_gather,
+                                  probe=not args.skip_photon_gather,
+                                  cached_only=getattr(args, "cached_only", False))
+        except NotCached as exc:
+            # The layout changed (or the cache is elsewhere): baking it now would cost
+            # minutes to half an hour; --cached-only skips the case instead.
+            log(f"  SKIPPED: {exc} is not in {cache_dir} (--cached-only)")
+            skipped.append(f"{case['key']} ({exc} not cached)")
+            continue
         infos.append(info)
         rows_by_case[case["key"]] = rows
-        for i in infos:  # a later case may be an earlier one's counterpart
-            summaries[i["key"]] = summarize(i, rows_by_case[i["key"]], rows_by_case)
-        data = {"meta": {"date": datetime.datetime.now().isoformat(timespec="seconds"),
-                         "machine": f"{platform.machine()}, {os.cpu_count()} CPUs, "
-                                    f"{platform.system()}",
-                         "blender": bpy.app.version_string, "quick": args.quick,
-                         "fresh_cycles": args.fresh_cycles,
-                         "photons_override": getattr(args, "photons", None),
-                         "total_seconds": round(time.perf_counter() - t0, 1),
-                         "target": TARGET},
-                "cases": infos, "summaries": summaries, "rows": rows_by_case,
-                "goals": goals(infos, summaries)}
-        if not args.skip_photon_gather:
-            (out / "headline.json").write_text(json.dumps(data, indent=1))
-            write_plot(out / "headline_error_vs_time.png", data)
-            write_results_md(out)
+        data = _write(out, args, bpy, t0, infos, rows_by_case, skipped)  # after every case
+    if infos:
+        data = _write(out, args, bpy, t0, infos, rows_by_case, skipped)  # skips included
+    if not infos:
+        log("no case ran" + (f" (skipped: {', '.join(skipped)})" if skipped else ""))
+        return 1
     if not args.skip_photon_gather:
         print_goals(data)
         log(f"wrote {out / 'results.md'} (headline first), headline.json, "
@@ -924,6 +937,28 @@ def main(args):
     else:
         log(f"Cycles references and curves cached ({time.perf_counter() - t0:.0f} s)")
     return 0
+
+
+def _write(out, args, bpy, t0, infos, rows_by_case, skipped):
+    """headline.json, the plot and results.md from what has run so far (an interrupted
+    run keeps what it measured); returns the data."""
+    summaries = {i["key"]: summarize(i, rows_by_case[i["key"]], rows_by_case) for i in infos}
+    data = {"meta": {"date": datetime.datetime.now().isoformat(timespec="seconds"),
+                     "machine": f"{platform.machine()}, {os.cpu_count()} CPUs, "
+                                f"{platform.system()}",
+                     "blender": bpy.app.version_string, "quick": args.quick,
+                     "fresh_cycles": args.fresh_cycles,
+                     "photons_override": getattr(args, "photons", None),
+                     "skipped": list(skipped),
+                     "total_seconds": round(time.perf_counter() - t0, 1),
+                     "target": TARGET},
+            "cases": infos, "summaries": summaries, "rows": rows_by_case,
+            "goals": goals(infos, summaries)}
+    if not args.skip_photon_gather:
+        (out / "headline.json").write_text(json.dumps(data, indent=1))
+        write_plot(out / "headline_error_vs_time.png", data)
+        write_results_md(out)
+    return data
 
 
 def print_goals(data):

@@ -801,6 +801,9 @@ def main(argv=None):
     parser.add_argument("--photons", default=None,
                         help="--headline: comma-separated photon counts replacing each "
                              "case's list (a check; the headline's figures need the lists)")
+    parser.add_argument("--cached-only", action="store_true",
+                        help="--headline: skip a case whose Cycles reference or curve is "
+                             "not cached, instead of baking it (minutes to half an hour)")
     parser.add_argument("--fresh-cycles", action="store_true",
                         help="--headline: bake and time Cycles' curves again instead of "
                              "the cached images and the timing probe")
