@@ -4,10 +4,15 @@ Nothing in this package imports ``bpy``
 (``tests/test_extension.py::test_engine_never_imports_bpy`` proves it). The stages, in
 the order the data flows:
 
-``atlas`` (xatlas packing) -> ``texel_maps`` (surface id, normal, position, area,
-coverage rasterised in UV space) -> ``lights`` + ``photon_tracing`` (CPU photons with a
-BVHTree) -> ``photon_textures`` (per-texel float64 flux) -> ``gather`` (the paper's GPU
-filter, loop and blend forms, plus the numpy reference) -> ``lightmap`` (E/pi, dilation).
+``atlas`` (xatlas packing, UV islands and their seams) -> ``texel_maps`` (surface id
+= each texel's owner island, normal, position, area, coverage rasterised in UV space) ->
+``validity`` (texels inside or under other geometry) -> ``lights`` + ``photon_tracing``
+(CPU photons with a BVHTree; the direct term for FULL lighting) -> ``photon_textures``
+(per-texel float64 flux) -> ``surface_gather`` (the default gather: a radius per texel,
+across UV seams) or ``gather`` (the paper's fixed-radius GPU filter, loop and blend
+forms, plus the numpy reference) -> ``noise`` (the bake's own noise estimate) ->
+``lightmap`` (E/pi, dilation). ``progressive`` plans the rounds of ``bake_until`` NOISE
+and TIME.
 
 ``gl_context`` is the one place that creates the OpenGL context; ``settings`` holds the
 frozen ``BakeSettings``; ``errors`` the one domain error type.

@@ -19,7 +19,7 @@ uniform float target2;      // target relative noise, squared
 uniform float normal_threshold;
 uniform bool strict_normals;
 
-const vec3 LUMA = vec3(0.2126, 0.7152, 0.0722);
+// const vec3 LUMA: prepended by surface_gather._source from lights.LUMINANCE.
 
 bool normals_agree(vec3 n, vec3 m) {
     // Identical normals always pass (the rounding of dot(n, n) must not reject a

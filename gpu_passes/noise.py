@@ -32,9 +32,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import gather as _gather
+from .lights import LUMINANCE
 
 SAMPLE_TEXELS = 8192
-LUMA = _LUMA = np.array([0.2126, 0.7152, 0.0722])
+LUMA = _LUMA = LUMINANCE
 
 
 @dataclass

@@ -40,13 +40,13 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import gl_context
+from .lights import LUMINANCE as _LUMA
 
 NMAX = 16  # the shaders' bin arrays (gather_surface_common.glsl)
 PLANE_TOLERANCE = 0.25
 CELL_DIV = 2.0
 CUT_SHARE = 0.05  # gather_surface_uv.frag.glsl: world pass above this share cut off
 _HERE = pathlib.Path(__file__).resolve().parent
-_LUMA = np.array([0.2126, 0.7152, 0.0722])
 _TEXTURE_WIDTH = 4096
 
 
@@ -318,7 +318,8 @@ def gather_surface_numpy(flux, area, surface_id, normal, position, coverage, flu
 def _source(name):
     text = (_HERE / name).read_text(encoding="utf-8")
     common = (_HERE / "gather_surface_common.glsl").read_text(encoding="utf-8")
-    return "#version 330\n" + common + "\n" + text
+    luma = "const vec3 LUMA = vec3({:.6f}, {:.6f}, {:.6f});\n".format(*_LUMA)
+    return "#version 330\n" + luma + common + "\n" + text
 
 
 def _hash(cells, table_size):

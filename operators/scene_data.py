@@ -8,9 +8,9 @@ import bpy
 import numpy as np
 
 from ..gpu_passes.errors import BakeError
+from ..gpu_passes.lights import LUMINANCE as _LUMA
 
 DEFAULT_ALBEDO = (0.8, 0.8, 0.8)  # what Blender renders an object without material with
-_LUMA = np.array([0.2126, 0.7152, 0.0722])
 
 
 @dataclass
