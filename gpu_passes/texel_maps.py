@@ -4,8 +4,9 @@ Owns ``TexelMaps`` (surface id, shading normal, world position, world area, cove
 texel) and ``rasterize``, which builds them on the GPU (moderngl, supersampled, additive
 blending) or, where no GL context exists, with the numpy reference ``rasterize_numpy``.
 The gather divides kernel-weighted flux by kernel-weighted ``area``, so ``area`` must be
-the world-space m^2 each texel stands for: per triangle, covered fraction of the texel
-times (triangle world area / triangle UV area in texels).
+the world-space m^2 each texel stands for: per triangle of the owner's island, the exact
+area of the triangle inside the texel square times (triangle world area / triangle UV
+area), clipped in ``texel_area`` (the samples set the owner, normal and position only).
 
 Both paths sample S x S points per texel at the sample centres ((i + 0.5) / (S W)) with a
 top-left style edge rule (a sample exactly on an edge shared by two triangles belongs to
@@ -22,6 +23,8 @@ import pathlib
 from dataclasses import dataclass
 
 import numpy as np
+
+from . import texel_area
 
 _HERE = pathlib.Path(__file__).resolve().parent
 
@@ -103,12 +106,16 @@ def _prepare(uvs, positions, normals, surface_ids, width, height, supersample):
 
 
 def _finish(width, height, s, acc_density, acc_normal, acc_position, acc_coverage, ids,
-            method, warning=None):
-    """Turn per-texel sums into TexelMaps: normalise by density, clamp coverage."""
+            method, warning=None, prep=None):
+    """Turn per-texel sums into TexelMaps: normalise by density, clamp coverage. The
+    area is the owner's exact clipped area (``texel_area``) when ``prep`` is given; the
+    sample sums only weight the position and normal."""
     area = acc_density
-    filled = area > 0
+    if prep is not None:
+        area = texel_area.owner_area(prep["pts"] / s, prep["ids"], prep["density"] * (s * s), ids)
+    filled = acc_density > 0
     position = np.zeros((height, width, 3))
-    position[filled] = acc_position[filled] / area[filled, None]
+    position[filled] = acc_position[filled] / acc_density[filled, None]
     nlen = np.linalg.norm(acc_normal, axis=2)
     good = nlen > 0
     normal = np.zeros((height, width, 3), dtype=np.float32)
@@ -224,7 +231,7 @@ def rasterize_numpy(uvs, positions, normals, surface_ids, width, height, supersa
     shape = (height, width)
     return _finish(width, height, s, acc_d.reshape(shape), acc_n.reshape(shape + (3,)),
                    acc_p.reshape(shape + (3,)), acc_c.reshape(shape), owner,
-                   "NUMPY", warning)
+                   "NUMPY", warning, prep)
 
 
 # ----------------------------------------------------------------------------- GPU path
@@ -402,4 +409,4 @@ def rasterize(uvs, positions, normals, surface_ids, width, height, method="GPU",
     prep = _prepare(uvs, positions, normals, surface_ids, width, height, s)
     with ctx:  # current for this pass only; the caller's context is restored after
         sums = _rasterize_gl(ctx, prep, width, height, s)
-    return _finish(width, height, s, *sums, "GPU")
+    return _finish(width, height, s, *sums, "GPU", prep=prep)

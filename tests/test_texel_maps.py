@@ -145,12 +145,14 @@ def test_shared_texels_belong_to_one_island(method):
     assert (ids[inside & (yy > xx)] == 2).all()
     assert (maps.coverage[inside & ~diagonal] == 1.0).all()
     # On the diagonal each island covers part of the S x S samples; the owner covers
-    # at least half, and the texel's area is exactly its share (1/32^2 m^2 per texel).
+    # at least half. The texel's area is the owner's exact share of the texel square,
+    # which the diagonal through its corners halves: 0.5 x 1/32^2 m^2 (exact clipping,
+    # gpu_passes/texel_area.py; float64 sums: 1e-9).
     s2 = float(maps.supersample ** 2)
     share = maps.coverage[diagonal]
     assert (share >= 0.5).all() and (share < 1.0).all()
     assert np.array_equal(np.rint(share * s2), share * s2)  # whole samples
-    np.testing.assert_allclose(maps.area[diagonal], share / 32 ** 2, rtol=1e-6)
+    np.testing.assert_allclose(maps.area[diagonal], 0.5 / 32 ** 2, rtol=1e-9)
     assert np.isin(ids[diagonal], [1, 2]).all()
 
 
@@ -164,22 +166,16 @@ def test_unaligned_square_area(method, size):
     s = maps.supersample
     assert s == 4
 
-    # Analytic value of the sampled estimate: the samples inside [a, b] on an axis are
-    # those with centre i + 0.5 in it (no centre sits on these edges).
-    def count(a, b):
-        return math.floor(b - 0.5) - math.ceil(a - 0.5) + 1
-
-    ax0, ax1 = u0 * width * s, u1 * width * s
-    ay0, ay1 = v0 * height * s, v1 * height * s
-    expect = count(ax0, ax1) * count(ay0, ay1) / ((ax1 - ax0) * (ay1 - ay0))
-    # float32 density per sample on the GPU, float64 sums: 1e-6 relative.
-    assert maps.area.sum() == pytest.approx(expect, rel=1e-6)
-    # Against the true area 1 m^2: an axis loses or gains at most one sample row, so the
-    # relative error is below 1/(S w) + 1/(S h) (w, h: the chart's size in texels),
-    # here 0.37 %, inside the 0.5 % of the spec.
-    bound = 1 / (s * (u1 - u0) * width) + 1 / (s * (v1 - v0) * height)
-    assert bound < 0.005
-    assert abs(maps.area.sum() - 1.0) <= bound
+    # The area is each texel's exact share of the square (clipped, not counted in
+    # samples), so the sum is the true 1 m^2 to float64 rounding (1e-9), and every edge
+    # texel holds its covered fraction: the square's edges cut the texels at known
+    # offsets. Left column: the edge at u0 W = 33.28 leaves 1 - 0.28 of texel 33.
+    assert maps.area.sum() == pytest.approx(1.0, rel=1e-9)
+    texel = 1.0 / ((u1 - u0) * width * (v1 - v0) * height)  # m^2 of a whole texel
+    x_edge = u0 * width
+    col = int(math.floor(x_edge))
+    rows = slice(int(math.ceil(v0 * height)), int(math.floor(v1 * height)))
+    np.testing.assert_allclose(maps.area[rows, col], (col + 1 - x_edge) * texel, rtol=1e-9)
     assert maps.coverage.max() == 1.0 and maps.coverage.min() == 0.0
 
 
