@@ -34,7 +34,10 @@ Per case (scene x layout x resolution):
 5. per run: the error over the compared texels (interior texels Cycles covers, less those
    hidden under objects resting on a floor): relative
    RMSE (noise-subtracted), energy ratio ours / Cycles, the relative RMSE per surface
-   (object) and max / median over surfaces, and where objects rest on a floor the floor's
+   (object) and max / median over surfaces (where objects rest on a floor, without the
+   floor's 1.5-texel band around them: there a texel average and Cycles' texel-centre
+   sample differ by definition, as issue 9 measures the floor; the band's own error is
+   its own column), and where objects rest on a floor the floor's
    error outside a 1.5-texel band around them (texels under them excluded; footprints
    from the geometry) against the other surfaces' error. Per case: time to 5 % for both
    bakers and their ratio; for a Lightmap-Pack layout, the error ratio to the generated
@@ -451,11 +454,14 @@ def run_case(case, cache_dir, fresh_cycles=False, skip_photon_gather=False, prob
         if floor is not None:
             r["rel_rmse_with_hidden"] = metrics.relative_rmse(
                 values, ref, with_hidden, metrics.reference_noise_var(la, lb, with_hidden))
-        per = metrics.surface_errors(values, ref, texels.labels, compared, la, lb)
+        # The band around resting objects, where a texel average and a centre sample
+        # differ by definition, is left out of the per-surface figures (it has its own).
+        spread_mask = compared if floor is None else compared & ~floor["near"]
+        per = metrics.surface_errors(values, ref, texels.labels, spread_mask, la, lb)
         r["surfaces"] = {texels.names[i]: e for i, e in per.items()}
         r["surface_max_over_median"] = metrics.max_over_median(per) if len(per) > 1 else None
         r["surface_energy"] = {
-            texels.names[i]: metrics.energy_ratio(values, ref, compared & (texels.labels == i))
+            texels.names[i]: metrics.energy_ratio(values, ref, spread_mask & (texels.labels == i))
             for i in per}
         if floor is not None:
             def sub(m):
@@ -764,7 +770,8 @@ def markdown(data):
               "texels from where objects rest on it (footprints: the convex hull, seen from "
               f"above, of each resting object's vertices within {CONTACT_TEXELS:g} floor "
               "texel of the floor; texels under them excluded) against all other surfaces pooled; floor "
-              "band: the texels within the band. Est. noise and radius: the bake's own "
+              "band: the texels within the band (left out of the per-surface errors and "
+              "their max / median). Est. noise and radius: the bake's own "
               "report, where the engine gives one (diagnostics only)."]
     lm = [i for i in infos if summaries[i["key"]].get("layout_ratio")]
     if lm:

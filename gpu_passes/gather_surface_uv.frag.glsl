@@ -37,8 +37,15 @@ void main() {
     float cl = 0.0;
     int chosen = n_max;
     int world = -1;
+    int met = -1;
+    bool biased = false;
+    vec2 iv = vec2(-1e30, 1e30);
+    // The sums of the radius chosen (a step past it when Lepski's rule stops there).
+    vec4 p0 = vec4(0.0), p1 = vec4(0.0), pm = vec4(0.0), pk = vec4(0.0);
+    float pl = 0.0;
     int e = 0;
     for (int k = 0; k <= n_max; ++k) {
+        p0 = c0; p1 = c1; pm = cm; pk = ck; pl = cl;
         for (; e < bin_end[k]; ++e) {
             ivec2 d = texelFetch(offsets, ivec2(e, 0), 0).rg;
             float u = float(d.x * d.x + d.y * d.y);
@@ -69,15 +76,19 @@ void main() {
             if (level > 0.0 && kept > 0.0 &&
                 var * kept / (kept + max(lost, 0.0)) <= target2 * level * level) world = k;
         }
-        if (k == n_max || meets_target(k, c0, c1, cm)) {
-            chosen = k;
+        if (choose_step(k, n_max, c0, c1, cm, iv, met, biased, chosen)) {
+            if (chosen < k) {
+                c0 = p0; c1 = p1; cm = pm; ck = pk; cl = pl;
+            }
             break;
         }
     }
-    // The world pass's largest radius: one more than the radius the whole disc would
+    // The world pass's largest radius: the bound of the radius the whole disc would
     // need (a texel on a small island needs a wide radius in the lightmap, but not
-    // across the seam, where the world pass finds the photons its island lacks).
-    world = world < 0 ? chosen : min(chosen, world + 1);
+    // across the seam, where the world pass finds the photons its island lacks): one
+    // more than it without Lepski's rule, else its grown bound.
+    world = world < 0 ? chosen
+          : (ici_kappa > 0.0 ? grown_cap(world, n_max) : min(chosen, world + 1));
     float r2 = (float(chosen) + 0.5) * (float(chosen) + 0.5);
     vec4 s = c0 - c1 / r2;
     float la = cm.w - cl / r2;

@@ -3,7 +3,7 @@
 // in (a spatial hash of the texels' world positions): the gather is not cut by UV
 // seams. The id test becomes a test of the surface itself: the same object, a similar
 // normal and a neighbour close to the texel's tangent plane. Radius: chosen as in pass
-// 1, at most pass 1's bound (one more than the radius its whole disc would need).
+// 1 (``choose_step``), at most pass 1's bound for it.
 uniform sampler2D flux_area;
 uniform isampler2D surface_id;
 uniform sampler2D normals;
@@ -65,11 +65,19 @@ int finish(int n_cap, out vec4 out0, out vec4 out1) {
     vec4 c0 = vec4(0.0), c1 = vec4(0.0), cm = vec4(0.0);
     float cl = 0.0;
     int chosen = n_cap;
+    int met = -1;
+    bool biased = false;
+    vec2 iv = vec2(-1e30, 1e30);
+    vec4 p0 = c0, p1 = c1, pm = cm;  // the sums one radius back
+    float pl = cl;
     for (int n = 0; n <= n_cap; ++n) {
+        p0 = c0; p1 = c1; pm = cm; pl = cl;
         c0 += F0[n]; c1 += F1[n]; cm += MM[n]; cl += LA1[n];
         if (n < n_min) continue;
-        if (n == n_cap || meets_target(n, c0, c1, cm)) {
-            chosen = n;
+        if (choose_step(n, n_cap, c0, c1, cm, iv, met, biased, chosen)) {
+            if (chosen < n) {
+                c0 = p0; c1 = p1; cm = pm; cl = pl;
+            }
             break;
         }
     }

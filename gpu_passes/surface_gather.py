@@ -46,6 +46,11 @@ NMAX = 16  # the shaders' bin arrays (gather_surface_common.glsl)
 PLANE_TOLERANCE = 0.25
 CELL_DIV = 2.0
 CUT_SHARE = 0.05  # gather_surface_uv.frag.glsl: world pass above this share cut off
+# Lepski's rule (gather_surface_common.glsl, choose_step): confidence intervals of
+# +- ICI_KAPPA sigma must keep overlapping for the kernel to grow past the noise target;
+# radii noisier than sqrt(ICI_RELIABLE2) do not vote.
+ICI_KAPPA = 1.0
+ICI_RELIABLE2 = 0.09
 _HERE = pathlib.Path(__file__).resolve().parent
 _TEXTURE_WIDTH = 4096
 
@@ -146,24 +151,55 @@ def _agree(n_p, n_q, threshold):
     return same | (np.einsum("...k,...k->...", n_p, n_q) >= threshold)
 
 
-def _choose(bins, n_min, n_cap, target2):
+def _choose(bins, n_min, n_cap, target2, kappa=ICI_KAPPA):
     """bins: dict of (B, ...) arrays F0 (.., 4), F1, MM (.., 4), LA1; n_cap (...) ints.
-    The first radius n >= n_min (<= n_cap) meeting the noise target, and the estimate."""
+    The radius n_min <= n <= n_cap that ``choose_step`` (gather_surface_common.glsl)
+    picks, and the estimate: the first radius meeting the noise target, grown while
+    Lepski's intervals agree (kappa > 0) up to 2 n + 2. Also returns the radius at which
+    the shader's loop stops (the chosen one, or one past it where the intervals
+    disagreed)."""
     c0 = np.cumsum(bins["F0"], axis=0)
     c1 = np.cumsum(bins["F1"], axis=0)
     cm = np.cumsum(bins["MM"], axis=0)
     cl = np.cumsum(bins["LA1"], axis=0)
     shape = c0.shape[1:-1]
-    chosen = np.array(n_cap, dtype=np.int64, copy=True).reshape(shape)
+    n_cap = np.array(n_cap, dtype=np.int64, copy=True).reshape(shape)
+    chosen = n_cap.copy()
+    stopped = n_cap.copy()
     done = np.zeros(shape, dtype=bool)
-    for n in range(bins["F0"].shape[0]):
+    lo = np.full(shape, -np.inf)
+    hi = np.full(shape, np.inf)
+    met = np.full(shape, -1, dtype=np.int64)
+    biased = np.zeros(shape, dtype=bool)
+    for n in range(n_min, bins["F0"].shape[0]):
+        active = ~done & (n <= n_cap)
+        if not active.any():
+            break
         r2 = (n + 0.5) ** 2
         level = (c0[n][..., :3] - c1[n][..., :3] / r2) @ _LUMA
-        var = cm[n][..., 0] - 2 * cm[n][..., 1] / r2 + cm[n][..., 2] / r2 ** 2
-        meets = (n >= n_min) & ((n == chosen) | ((level > 0) & (var <= target2 * level ** 2)))
-        take = meets & ~done & (n <= chosen)
-        chosen[take] = n
-        done |= take
+        area = c0[n][..., 3] - c1[n][..., 3] / r2
+        var = np.maximum(cm[n][..., 0] - 2 * cm[n][..., 1] / r2 + cm[n][..., 2] / r2 ** 2, 0.0)
+        if kappa > 0:
+            usable = active & ~biased & (level > 0) & (area > 0) & \
+                (var <= ICI_RELIABLE2 * level ** 2)
+            with np.errstate(invalid="ignore", divide="ignore"):
+                e = level / np.where(usable, area, 1.0)
+                half = kappa * np.sqrt(var) / np.where(usable, area, 1.0)
+            new_lo, new_hi = np.maximum(lo, e - half), np.minimum(hi, e + half)
+            clash = usable & (new_lo > new_hi)
+            back = clash & (met >= 0)
+            chosen[back], stopped[back] = n - 1, n
+            done |= back
+            biased |= clash & (met < 0)
+            agree = usable & ~clash
+            lo[agree], hi[agree] = new_lo[agree], new_hi[agree]
+            active &= ~back
+        newly = active & (met < 0) & (level > 0) & (var <= target2 * level ** 2)
+        met[newly] = n
+        grown = np.minimum(n_cap, 2 * met + 2) if kappa > 0 else met
+        final = active & ((n == n_cap) | ((met >= 0) & (biased | (n >= grown))))
+        chosen[final], stopped[final] = n, n
+        done |= final
     idx = chosen[None, ..., None]
     r2 = (chosen + 0.5) ** 2
     s = np.take_along_axis(c0, idx, 0)[0] - np.take_along_axis(c1, idx, 0)[0] / r2[..., None]
@@ -174,7 +210,7 @@ def _choose(bins, n_min, n_cap, target2):
     ok = s[..., 3] > 0
     e[ok] = s[ok, :3] / s[ok, 3:4]
     lum_a[ok] = la[ok] / s[ok, 3]
-    return chosen, e, lum_a
+    return chosen, e, lum_a, stopped
 
 
 def _empty_bins(shape):
@@ -199,7 +235,7 @@ def _add(bins, where, u, fa, ex, n_max):
 def gather_surface_numpy(flux, area, surface_id, normal, position, coverage, flux_sq=None,
                          flux_a=None, valid=None, n_min=1, n_max=NMAX, target_noise=0.03,
                          normal_threshold=0.9, plane_tolerance=PLANE_TOLERANCE, seams=None,
-                         objects=None):
+                         objects=None, kappa=ICI_KAPPA):
     """The float64 reference of ``gather_surface``, and its fallback where no GL context
     exists (pass 1 vectorised per offset; pass 2 a Python loop over the cut texels)."""
     _check(n_min, n_max, target_noise, normal_threshold)
@@ -233,7 +269,7 @@ def gather_surface_numpy(flux, area, surface_id, normal, position, coverage, flu
                  extra[qyc, qxc][acc], n_max)
             cut_ck[b, flat_p[acc], 2] += 1.0
             cut_ck[b, flat_p[acc], 3] += u
-    chosen, e, lum_a = _choose(bins, n_min, np.full(h * w, n_max), target2)
+    chosen, e, lum_a, stopped = _choose(bins, n_min, np.full(h * w, n_max), target2, kappa)
     irradiance = e.reshape(h, w, 3)
     lum = lum_a.reshape(h, w)
     radius = chosen.reshape(h, w)
@@ -245,8 +281,9 @@ def gather_surface_numpy(flux, area, surface_id, normal, position, coverage, flu
     kept = c[:, 2] - c[:, 3] / r2
     share = np.where(lost > 0, lost / np.where(lost + kept > 0, lost + kept, 1.0), 0.0)
     cut.reshape(-1)[flat_p] = share > CUT_SHARE
-    # The world pass's largest radius (gather_surface_uv.frag.glsl): one more than the
-    # first radius whose whole disc would meet the target (variance / kept share).
+    # The world pass's largest radius (gather_surface_uv.frag.glsl): the bound of the
+    # first radius whose whole disc would meet the target (variance / kept share): one
+    # more than it without Lepski's rule, 2 k + 2 with it.
     world_cap = chosen.copy()
     found = np.zeros(h * w, dtype=bool)
     c0 = np.cumsum(bins["F0"], axis=0)
@@ -261,8 +298,8 @@ def gather_surface_numpy(flux, area, surface_id, normal, position, coverage, flu
         with np.errstate(invalid="ignore", divide="ignore"):
             whole = var * kept_k / (kept_k + np.maximum(lost_k, 0.0))
         ok = (level > 0) & (kept_k > 0) & (whole <= target2 * level ** 2) & ~found \
-            & (k <= chosen)
-        world_cap[ok] = np.minimum(chosen[ok], k + 1)
+            & (k <= stopped)
+        world_cap[ok] = min(n_max, 2 * k + 2) if kappa > 0 else np.minimum(chosen[ok], k + 1)
         found |= ok
     world_cap = world_cap.reshape(h, w)
     if seams is not None:
@@ -305,7 +342,7 @@ def gather_surface_numpy(flux, area, surface_id, normal, position, coverage, flu
             one = _empty_bins((1,))
             _add(one, np.zeros(int(acc.sum()), dtype=np.int64), u[acc], flat_fa[q][acc],
                  flat_ex[q][acc], n_cap)
-            c, ee, la = _choose(one, n_min, np.array([n_cap]), target2)
+            c, ee, la, _ = _choose(one, n_min, np.array([n_cap]), target2, kappa)
             irradiance[y, x], lum[y, x], radius[y, x] = ee[0], la[0], c[0]
     empty = sid == 0
     irradiance[empty], lum[empty], radius[empty] = 0.0, 0.0, 0
@@ -377,7 +414,7 @@ def sorted_offsets(n_max):
 
 
 def _run_gpu(ctx, flux, area, sid, normal, position, extra, n_min, n_max, target2,
-             normal_threshold, plane_tolerance, seams):
+             normal_threshold, plane_tolerance, seams, kappa=ICI_KAPPA):
     import moderngl
 
     h, w = sid.shape
@@ -407,7 +444,7 @@ def _run_gpu(ctx, flux, area, sid, normal, position, extra, n_min, n_max, target
         vao = ctx.vertex_array(prog, [])
         objects.append(vao)
         for key, value in (("n_min", int(n_min)), ("n_max", int(n_max)),
-                           ("target2", float(target2)),
+                           ("target2", float(target2)), ("ici_kappa", float(kappa)),
                            ("normal_threshold", float(normal_threshold)),
                            ("strict_normals", float(normal_threshold) >= 1.0)):
             if key in prog:
@@ -495,7 +532,7 @@ def _run_gpu(ctx, flux, area, sid, normal, position, extra, n_min, n_max, target
 def gather_surface(flux, area, surface_id, normal, position, coverage, flux_sq=None,
                    flux_a=None, valid=None, n_min=1, n_max=NMAX, target_noise=0.03,
                    normal_threshold=0.9, plane_tolerance=PLANE_TOLERANCE, seams=None,
-                   objects=None):
+                   objects=None, kappa=ICI_KAPPA):
     """The surface gather of one atlas image on the GPU. Returns a SurfaceGatherResult,
     or None where no GL context can be made (the caller falls back and says so).
 
@@ -514,7 +551,7 @@ def gather_surface(flux, area, surface_id, normal, position, coverage, flux_sq=N
     with ctx:
         out0, out1, cut = _run_gpu(ctx, flux, area, sid, normal, position, extra, n_min,
                                    n_max, float(target_noise) ** 2, normal_threshold,
-                                   plane_tolerance, seams)
+                                   plane_tolerance, seams, kappa)
     empty = sid == 0
     out0[empty] = 0.0
     return SurfaceGatherResult(

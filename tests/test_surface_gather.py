@@ -163,34 +163,93 @@ def test_uniform_irradiance_is_exact_with_shared_and_invalid_texels(impl, reques
     np.testing.assert_allclose(out.lum_a[ok], 0.5 * e0 * COLOUR @ LUMA, rtol=1e-5)
 
 
+def _far_from_border(covered, margin):
+    """(H, W) mask: covered texels more than `margin` texels from the plane's border."""
+    ys, xs = np.nonzero(covered)
+    yy, xx = np.mgrid[0:covered.shape[0], 0:covered.shape[1]]
+    return covered & ((yy - ys.min()) > margin) & ((ys.max() - yy) > margin) & \
+        ((xx - xs.min()) > margin) & ((xs.max() - xx) > margin)
+
+
 def test_automatic_radius_meets_the_noise_target_at_any_resolution(gl_ctx):
     """Uniform light, equal-flux photons, the same photons per square metre at two
-    resolutions (48^2 and 96^2 texels over the plane): each texel's radius is the
-    smallest with noise <= target, so the measured relative noise sits just under the
-    target (between the noise of radius N and N - 1: 0.6..1.0 of it) at both, and the
-    radius in texels doubles with the resolution (same world radius)."""
+    resolutions (48^2 and 96^2 texels over the plane). Without Lepski's growth
+    (kappa 0) each texel's radius is the smallest with noise <= target, so the measured
+    relative noise sits just under the target (between the noise of radius N and N - 1:
+    0.6..1.0 of it) at both, and the radius in texels doubles with the resolution (same
+    world radius). With it (the default) the light is even, so nearly every texel grows
+    to its bound 2 N + 2 and the noise falls to well under half the target (the
+    Epanechnikov noise goes as 1/(N + 1/2): (N + 1/2)/(2 N + 5/2) <= 0.5) at both (not
+    equal: chance disagreements, which stop a texel early, are likelier over the more
+    radii of the finer map)."""
     target = 0.05
-    noise, radius = [], []
-    for size in (48, 96):
-        maps = plane_layout(False, size=size)
-        flux, flux_sq, flux_a = photons_on(maps, 60_000, np.random.default_rng(size),
-                                           brightness=lambda x: np.ones_like(x))
-        out = run(maps, flux, flux_sq, flux_a, "GPU", n_min=1, n_max=16, target_noise=target)
-        covered = maps.surface_id > 0
-        lum = out.irradiance[covered] @ LUMA
-        r = out.radius[covered]
-        inner = r[r.size // 2]  # a typical radius
-        interior = covered.copy()
-        interior[:] = False
-        ys, xs = np.nonzero(covered)
-        far = ((ys - ys.min()) > 2 * inner) & ((ys.max() - ys) > 2 * inner) & \
-              ((xs - xs.min()) > 2 * inner) & ((xs.max() - xs) > 2 * inner)
-        noise.append(np.std(lum[far]) / np.mean(lum[far]))
-        radius.append(np.median(r[far]))
-    for n in noise:
-        assert 0.6 * target <= n <= 1.05 * target, noise
-    assert abs(noise[1] / noise[0] - 1.0) < 0.25, noise
-    assert 1.6 <= radius[1] / radius[0] <= 2.4, radius
+    for kappa in (0.0, surface_gather.ICI_KAPPA):
+        noise, radius = [], []
+        for size in (48, 96):
+            maps = plane_layout(False, size=size)
+            flux, flux_sq, flux_a = photons_on(maps, 60_000, np.random.default_rng(size),
+                                               brightness=lambda x: np.ones_like(x))
+            out = run(maps, flux, flux_sq, flux_a, "GPU", n_min=1, n_max=16,
+                      target_noise=target, kappa=kappa)
+            covered = maps.surface_id > 0
+            lum = out.irradiance[covered] @ LUMA
+            r = out.radius[covered]
+            far = _far_from_border(covered, 2 * r[r.size // 2])[covered]
+            noise.append(np.std(lum[far]) / np.mean(lum[far]))
+            radius.append(np.median(r[far]))
+        if kappa == 0.0:
+            for n in noise:
+                assert 0.6 * target <= n <= 1.05 * target, noise
+            target_radius = radius
+        else:
+            for n in noise:
+                assert n <= 0.5 * target, noise
+            # Grown to the bound (texels whose intervals disagreed by chance stop
+            # sooner: the median is the bound, up to one for the median's rounding).
+            for r, m in zip(radius, target_radius):
+                assert min(16, 2 * m + 2) - 1 <= r <= min(16, 2 * m + 2), (radius, target_radius)
+            continue
+        assert abs(noise[1] / noise[0] - 1.0) < 0.25, noise
+        assert 1.6 <= radius[1] / radius[0] <= 2.4, radius
+
+
+def test_lepski_growth_stops_at_a_light_edge(gl_ctx):
+    """Light that steps from 1 to 4 at x = 0.5 (photon density; 200k photons on a 96^2
+    plane). Far from the step Lepski's rule grows the kernel and the error falls below
+    0.8x the target rule's (measured 0.65x); in the band near the step (texels the grown
+    kernel would reach across, but the target radius would not) the disagreement of the
+    wider discs stops the growth, so the error against the true step stays that of the
+    target rule (measured 0.96x; bound 1.15x: the band's ~1500 texels estimate an RMS to
+    ~3 %, and kappa 2 measured 1.57x here, the overshoot this bound catches). Growth
+    without the test would blur the step: a radius-R disc that reaches d texels across
+    picks up a bias of order 3 (R - d)^2 / R^2, tens of per cent. The band's radii stay
+    below the far texels'."""
+    size = 96
+    maps = plane_layout(False, size=size)
+    step = lambda x: np.where(x < 0.5, 0.5, 2.0)  # noqa: E731 (density 1 : 4)
+    flux, flux_sq, flux_a = photons_on(maps, 200_000, np.random.default_rng(7), brightness=step)
+    covered = maps.surface_id > 0
+    x = maps.position[..., 0]
+    truth = np.where(x < 0.5, 1.0, 4.0)
+    out = {k: run(maps, flux, flux_sq, flux_a, "GPU", n_min=1, n_max=16, target_noise=0.05,
+                  kappa=k) for k in (0.0, surface_gather.ICI_KAPPA)}
+    lum = {k: o.irradiance @ LUMA for k, o in out.items()}
+    scale = {k: np.median(lum[k][covered & (x > 0.8)]) / 4.0 for k in lum}  # flux units
+    t = 1.0 / (0.75 * size)  # texel side, m
+    r0 = np.median(out[0.0].radius[covered])
+    dist = np.abs(x - 0.5) / t  # texels from the step
+    band = covered & (dist > r0 + 1) & (dist < 2 * r0 + 2) & _far_from_border(covered, 2 * r0)
+    far = covered & (dist > 2 * (2 * r0 + 3)) & _far_from_border(covered, 2 * (2 * r0 + 3))
+    assert band.sum() > 200 and far.sum() > 200
+
+    def err(k, where):
+        rel = lum[k][where] / scale[k] / truth[where] - 1.0
+        return float(np.sqrt(np.mean(rel ** 2)))
+
+    kappa = surface_gather.ICI_KAPPA
+    assert err(kappa, far) <= 0.8 * err(0.0, far), (err(kappa, far), err(0.0, far))
+    assert err(kappa, band) <= 1.15 * err(0.0, band), (err(kappa, band), err(0.0, band))
+    assert np.median(out[kappa].radius[band]) < np.median(out[kappa].radius[far])
 
 
 def test_no_seam_no_world_pass(gl_ctx):
