@@ -26,7 +26,7 @@ test: deps venv
 	$(VPY) -m pytest tests -q
 
 # Built only where missing: the .blend is committed, so an existing file is used as it is
-# (delete it to rebuild after changing tests/support/scenes.py).
+# (delete it to rebuild after changing tools/devkit/scenes.py).
 demo/cornell_box.blend: | deps venv
 	$(VPY) demo/make_cornell_box.py $@
 

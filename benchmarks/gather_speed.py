@@ -10,9 +10,11 @@ import sys
 import time
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "tests"))
+sys.path.insert(0, str(ROOT / "tools"))
 
-import conftest  # noqa: E402,F401  (loads the add-on as photon_gather)
+from devkit import load_addon  # noqa: E402
+
+load_addon()  # the add-on as photon_gather
 import numpy as np  # noqa: E402
 
 from photon_gather.gpu_passes import gather, surface_gather as sg  # noqa: E402

@@ -246,7 +246,7 @@ def _meta_now():
 def cycles_timed(objects, uv_map, res, spp, seed):
     """One Cycles bake of all objects into the shared image: (rgb, covered, wall s, cpu s)."""
     import run
-    from support.cycles_bake import cycles_bake
+    from devkit.cycles_bake import cycles_bake
     cpu0 = time.process_time()
     with run.quiet_stdout():
         start = time.perf_counter()

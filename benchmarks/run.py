@@ -51,7 +51,6 @@ peak of the whole process so far) and says so in results.json.
 import argparse
 import contextlib
 import datetime
-import importlib.util
 import json
 import math
 import os
@@ -63,7 +62,7 @@ import time
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 HERE = pathlib.Path(__file__).resolve().parent
-sys.path.insert(0, str(ROOT / "tests"))   # tests/support: scene builders, Cycles bake
+sys.path.insert(0, str(ROOT / "tools"))   # tools/devkit: scene builders, Cycles bake
 sys.path.insert(0, str(HERE))             # benchmarks/: metrics, scenes
 
 import numpy as np  # noqa: E402
@@ -118,11 +117,7 @@ QUICK_CASES = [
 # --------------------------------------------------------------------------------------
 # Loading the add-on the way a script does (docs/interface.md)
 
-def load_addon():
-    spec = importlib.util.spec_from_file_location("photon_gather_batch", ROOT / "batch.py")
-    batch = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(batch)  # batch.py imports nothing heavy at module level
-    return batch.load_package()
+from devkit import load_addon  # noqa: E402,F401  (used by headline.py too)
 
 
 # --------------------------------------------------------------------------------------
@@ -198,7 +193,7 @@ def interior_mask(covered):
 
 def bake_cycles(objects, res, spp, seed):
     """Cycles into one image per object; returns ({name: rgb}, {name: covered}, seconds)."""
-    from support.cycles_bake import cycles_bake_timed
+    from devkit.cycles_bake import cycles_bake_timed
     from scenes import UV_MAP
 
     rgbs, covers, seconds = {}, {}, 0.0

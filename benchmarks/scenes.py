@@ -5,7 +5,7 @@ objects to bake (each gets its own lightmap image: the benchmark bakes with
 ``atlas='OBJECT'``, so "resolution 128" means 128 x 128 texels per object, literally),
 and, where there is one, the analytic value of the indirect lighting.
 
-* ``cornell`` - the Cornell box of tests/support/scenes.py (7 meshes, one square area
+* ``cornell`` - the Cornell box of tools/devkit/scenes.py (7 meshes, one square area
   light under the ceiling, open at the front).
 * ``sphere`` - the closed diffuse sphere of docs/physics.md (point light at the
   centre); its indirect level is known exactly, E_ind / pi = Phi / A_mesh * rho / (1 - rho)
@@ -20,7 +20,7 @@ and, where there is one, the analytic value of the indirect lighting.
 The headline benchmark (benchmarks/headline.py) adds:
 
 * ``bunny_room`` - a closed bright room (walls, floor and ceiling albedo 0.75, one object
-  each) with the Stanford bunny (the scanned mesh of ../shared/data, 69,451 triangles)
+  each) with the Stanford bunny (``stanford-bunny.obj``, outside data: see ``data_dir``; 69,451 triangles)
   sitting on the floor, lit by a disk area light under the ceiling and a point light.
 * ``sphere`` and ``cornell`` again, with other lightmap layouts.
 
@@ -48,7 +48,7 @@ import bpy
 import numpy as np
 from mathutils import Matrix
 
-from support import scenes as base
+from devkit import scenes as base
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 
@@ -150,19 +150,25 @@ def window_room(sun_strength=4.0, spot_power=400.0):
                       notes=f"closed room, window, sun {sun_strength} W/m2 + spot {spot_power} W")
 
 
-SHARED = pathlib.Path("/work/shared/data")
+DATA_ENV = "PHOTON_GATHER_SHARED_DATA"
+
+
+def data_dir():
+    """The folder of the outside data the benchmark reads (never copied into the
+    repository; README, "Numbers"): ``$PHOTON_GATHER_SHARED_DATA`` where it is set, else
+    the documented default ``../shared/data`` beside the repository. Only the bunny room
+    needs it; every other scene is built from code."""
+    return pathlib.Path(os.environ.get(DATA_ENV) or ROOT.parent / "shared" / "data")
 
 
 def _bunny_path():
-    """The Stanford bunny of the shared data (never copied into the repository):
-    $PHOTON_GATHER_SHARED_DATA, else /work/shared/data, else ../shared/data beside the
-    repository."""
-    for base_dir in (os.environ.get("PHOTON_GATHER_SHARED_DATA"), SHARED,
-                     ROOT.parent / "shared" / "data"):
-        if base_dir and (pathlib.Path(base_dir) / "stanford-bunny.obj").is_file():
-            return pathlib.Path(base_dir) / "stanford-bunny.obj"
-    raise FileNotFoundError("stanford-bunny.obj not found: set PHOTON_GATHER_SHARED_DATA "
-                            "to the folder that holds it")
+    """The Stanford bunny scan (``stanford-bunny.obj``, 69,451 triangles) in
+    ``data_dir()``; a clear error where it is not there."""
+    path = data_dir() / "stanford-bunny.obj"
+    if not path.is_file():
+        raise FileNotFoundError(f"{path} not found: set {DATA_ENV} to the folder that holds "
+                                "stanford-bunny.obj (the Stanford bunny, PLY converted to OBJ)")
+    return path
 
 
 def bunny_room(albedo=0.75, disk_power=150.0, point_power=60.0):

@@ -11,13 +11,13 @@ import sys
 import time
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "tests"))
+sys.path.insert(0, str(ROOT / "tools"))
 
-import conftest  # noqa: E402  (loads the add-on as photon_gather)
+from devkit import load_addon  # noqa: E402
 import bpy  # noqa: E402
 import numpy as np  # noqa: E402
 
-from support import scenes  # noqa: E402
+from devkit import scenes  # noqa: E402
 
 LUMA = np.array([0.2126, 0.7152, 0.0722])
 
@@ -37,7 +37,7 @@ def unwrap(ob, method):
 
 
 def main(photon_counts):
-    conftest.photon_gather.register()
+    load_addon().register()
     from photon_gather.operators import images, pipeline
     from photon_gather.operators.properties import to_settings
     for layout in ("GENERATE", "LIGHTMAP", "SMART"):

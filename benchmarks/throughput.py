@@ -6,20 +6,19 @@ Bakes demo/cornell_box.blend (256² atlas) once per process count and prints pho
 second of the trace stage, the share of the tracing processes' time spent in the
 BVHTree.ray_cast loop, and every stage's seconds. One run per count on a shared
 machine: compare the counts within one invocation."""
-import importlib.util
 import pathlib
 import sys
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "tools"))
+
+from devkit import load_addon  # noqa: E402
 
 
 def main(argv):
     photons = int(argv[0]) if argv else 2_000_000
     counts = [int(v) for v in argv[1:]] or [1, 2]
-    spec = importlib.util.spec_from_file_location("photon_gather_batch", ROOT / "batch.py")
-    batch = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(batch)
-    package = batch.load_package()
+    package = load_addon()
     package.register()
     import bpy
     from photon_gather.operators import pipeline

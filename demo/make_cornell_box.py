@@ -1,29 +1,21 @@
-"""Build the bundled demo scene: the Cornell box of tests/support/scenes.py, saved as a
+"""Build the bundled demo scene: the Cornell box of tools/devkit/scenes.py, saved as a
 small .blend (no packed images, no lightmap UVs: the add-on generates those).
 
     .venv/bin/python demo/make_cornell_box.py demo/cornell_box.blend
 """
 import argparse
-import importlib.util
 import pathlib
 import sys
 
 import bpy
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "tools"))
 
-
-def _load_scenes():
-    # By path: tests/support is not an installed package and demo/ is not on sys.path.
-    spec = importlib.util.spec_from_file_location(
-        "photon_gather_demo_scenes", ROOT / "tests" / "support" / "scenes.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+from devkit import scenes  # noqa: E402
 
 
 def build(path):
-    scenes = _load_scenes()
     scenes.reset()
     made = scenes.cornell_box(light_power=30.0)  # 30 W: readable under the AgX view transform
     scene = bpy.context.scene

@@ -1,23 +1,17 @@
 """Load the repository root as the ``photon_gather`` package, the way docs/interface.md says a
 script does (nothing depends on the folder's own name)."""
-import importlib.util
 import pathlib
 import sys
 
 import pytest
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "tests"))  # tests/support: scene builders, the Cycles reference
+sys.path.insert(0, str(ROOT / "tests"))  # tests/support: the tests' own helpers
+sys.path.insert(0, str(ROOT / "tools"))  # tools/devkit: scene builders, the Cycles reference
 
+from devkit import load_addon  # noqa: E402
 
-def _load_package():
-    spec = importlib.util.spec_from_file_location("photon_gather_batch", ROOT / "batch.py")
-    batch = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(batch)  # batch.py imports nothing heavy at module level
-    return batch.load_package()
-
-
-photon_gather = _load_package()
+photon_gather = load_addon()
 
 
 @pytest.fixture(scope="session")
@@ -35,7 +29,7 @@ def gl_ctx():
 def fresh_blender_scene():
     """The add-on registered and an empty scene before and after the test (whole-bake
     modules use it for every test: ``pytestmark = pytest.mark.usefixtures(...)``)."""
-    from support import scenes
+    from devkit import scenes
     import bpy
     if not hasattr(bpy.types.Scene, "photon_gather"):
         photon_gather.register()

@@ -17,7 +17,7 @@ from photon_gather.gpu_passes.errors import Warnings
 from photon_gather.operators import batch as batch_mod
 from photon_gather.operators import images as images_mod
 from photon_gather.operators import scene_data
-from support import scenes
+from devkit import scenes
 from support.bake_helpers import (closed_room, configure, file_state, lightmap_level,
                                   make_light, run_job, select_only)
 

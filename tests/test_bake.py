@@ -18,11 +18,11 @@ from photon_gather.operators import images as images_mod
 from photon_gather.operators import material as material_mod
 from photon_gather.operators import pipeline
 from photon_gather.operators.properties import to_settings
-from support import scenes
+from devkit import scenes
 from support.bake_helpers import (area_total, bake_error, closed_room, configure, file_state,
                                   lightmap_and_maps, make_emitter, make_light, select_only,
                                   small_scene)
-from support.cycles_bake import cycles_bake
+from devkit.cycles_bake import cycles_bake
 
 ROOT = pathlib.Path(photon_gather.__file__).resolve().parent
 

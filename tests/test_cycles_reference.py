@@ -1,4 +1,4 @@
-"""Validate the Cycles reference baker (tests/support/cycles_bake.py) against physics, so
+"""Validate the Cycles reference baker (tools/devkit/cycles_bake.py) against physics, so
 the photon-gather tests can trust it: the closed diffuse sphere of docs/physics.md, whose
 indirect irradiance is uniform and known exactly (E_ind = Phi / A_mesh * rho / (1 - rho)).
 Also: the coverage mask matches an independent rasterisation of the UV layout, and the
@@ -11,8 +11,8 @@ import pytest
 
 bpy = pytest.importorskip("bpy")
 
-from support import scenes  # noqa: E402  (tests/ is on sys.path under pytest rootdir)
-from support.cycles_bake import cycles_bake, cycles_bake_timed  # noqa: E402
+from devkit import scenes  # noqa: E402  (tests/ is on sys.path under pytest rootdir)
+from devkit.cycles_bake import cycles_bake, cycles_bake_timed  # noqa: E402
 
 UV = "RefLightmap"
 RES = 64

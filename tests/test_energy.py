@@ -19,7 +19,7 @@ from photon_gather.gpu_passes import lights as L
 from photon_gather.gpu_passes import photon_tracing as pt
 from photon_gather.gpu_passes.settings import BakeSettings
 from photon_gather.operators import pipeline
-from support import scenes
+from devkit import scenes
 from support.bake_helpers import lightmap_level, run_job, select_only
 from support.meshes import icosphere
 from support.trace_scenes import make_scene

@@ -10,8 +10,8 @@ import bpy
 
 from photon_gather.gpu_passes import validity
 from photon_gather.operators import images as images_mod
-from support import scenes
-from support.cycles_bake import cycles_bake
+from devkit import scenes
+from devkit.cycles_bake import cycles_bake
 from support.bake_helpers import configure, run_job, select_only
 
 pytestmark = pytest.mark.usefixtures("fresh_blender_scene")

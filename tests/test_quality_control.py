@@ -15,7 +15,7 @@ from photon_gather.gpu_passes.errors import BakeError
 from photon_gather.operators import images as images_mod
 from photon_gather.operators import pipeline
 from photon_gather.operators.properties import to_settings
-from support import scenes
+from devkit import scenes
 
 RHO, POWER = 0.5, 100.0
 

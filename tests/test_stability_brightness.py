@@ -59,7 +59,7 @@ def test_accumulation_of_a_million_photons_in_few_texels_loses_nothing():
     exactly deposits x P/N (a float32 sum would stall ~2^24 photons into one texel), and the
     gather with N = 0 must hand every texel's flux on unchanged."""
     import bmesh
-    from support import scenes
+    from devkit import scenes
 
     bm = bmesh.new()
     bmesh.ops.create_grid(bm, x_segments=1, y_segments=1, size=0.5)

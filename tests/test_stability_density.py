@@ -12,7 +12,7 @@ import pytest
 from photon_gather.gpu_passes.errors import BakeError
 from photon_gather.operators import images as images_mod
 from photon_gather.operators import pipeline
-from support import scenes
+from devkit import scenes
 from support.bake_helpers import (closed_room, configure, make_light, run_job, select_only,
                                   settings)
 from support.stability_record import fmt, record

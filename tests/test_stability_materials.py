@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from photon_gather.operators import images as images_mod
-from support import scenes
+from devkit import scenes
 from support.bake_helpers import (closed_room, configure, lightmap_level, make_emitter, run_job,
                                   select_only)
 from support.stability_record import fmt, record

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from photon_gather.operators import images as images_mod
-from support import scenes
+from devkit import scenes
 from support.bake_helpers import run_job, select_only
 
 pytestmark = pytest.mark.usefixtures("fresh_blender_scene")

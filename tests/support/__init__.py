@@ -1,13 +1,14 @@
-"""Test support, imported by the tests (and ``scenes`` by the demo and benchmark scripts),
-never by the add-on. Test modules import their shared helpers from here, never from one
-another.
+"""Test support, imported by the tests only (never by the add-on, the benchmark or the
+demo: what those share with the tests is in ``tools/devkit``). Test modules import their
+shared helpers from here, never from one another.
 
-- ``scenes``: bpy scene builders (closed sphere, Cornell box, simple unwrap);
 - ``bake_helpers``: settings, selection, the closed room and its lights, file snapshots,
   bakes through ``pipeline.BakeJob`` and reading their result back;
 - ``stability_record``: the rows the stability suite records for the README's table;
-- ``cycles_bake``: the Cycles reference bake;
 - ``meshes`` (numpy meshes) and ``trace_scenes`` (a tracer scene over a BVHTree) for the
   engine tests;
 - ``gl_tracking``: counting the GL objects a pass creates.
+
+Scene builders (``devkit.scenes``) and the Cycles reference bake (``devkit.cycles_bake``)
+live in ``tools/devkit``, shared with the benchmark and the demo.
 """

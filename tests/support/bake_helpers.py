@@ -14,7 +14,7 @@ from photon_gather.operators import material as material_mod
 from photon_gather.operators import pipeline
 from photon_gather.operators.properties import to_settings
 
-from . import scenes
+from devkit import scenes
 
 
 # ------------------------------------------------------------------ settings, selection
