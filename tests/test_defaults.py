@@ -47,12 +47,12 @@ def test_surface_gather_radius_is_bounded():
 def test_many_charts_fit_with_less_padding_and_say_so():
     """Thousands of charts in a small lightmap: 4 texels of padding around each is more
     than the image. The default (surface) gather crosses chart borders, so the atlas is
-    packed with 2 (or 1) texels instead, and the bake says so rather than refusing (the
-    31k-triangle hall of ../shared failed at the defaults this way)."""
+    packed with 2 (or 1) texels instead, and the bake says so rather than refusing (a
+    31k-triangle hall scene failed at the defaults this way)."""
     import bmesh
     import numpy as np
 
-    from support import scenes
+    from devkit import scenes
     from support.bake_helpers import run_job, select_only
     bm = bmesh.new()
     rng = np.random.default_rng(0)
