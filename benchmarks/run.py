@@ -67,7 +67,6 @@ sys.path.insert(0, str(HERE))             # benchmarks/: metrics, scenes
 
 import numpy as np  # noqa: E402
 
-LUMINANCE = np.array([0.2126, 0.7152, 0.0722])
 TARGET = 0.05
 PG_MAX_BOUNCES = 32
 REF_SEEDS = (1001, 1002)
@@ -177,6 +176,7 @@ def log(text):
 
 
 def luminance(rgb):
+    from photon_gather.gpu_passes.lights import LUMINANCE  # the add-on is loaded by then
     return np.asarray(rgb, dtype=np.float64)[..., :3] @ LUMINANCE
 
 

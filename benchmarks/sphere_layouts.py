@@ -19,7 +19,6 @@ import numpy as np  # noqa: E402
 
 from devkit import scenes  # noqa: E402
 
-LUMA = np.array([0.2126, 0.7152, 0.0722])
 
 
 def unwrap(ob, method):
@@ -38,6 +37,7 @@ def unwrap(ob, method):
 
 def main(photon_counts):
     load_addon().register()
+    from photon_gather.gpu_passes.lights import LUMINANCE
     from photon_gather.operators import images, pipeline
     from photon_gather.operators.properties import to_settings
     for layout in ("GENERATE", "LIGHTMAP", "SMART"):
@@ -57,7 +57,7 @@ def main(photon_counts):
             rgb = images.read_pixels(sphere.photon_gather.lightmap)[..., :3].astype(float)
             covered = job.groups[0].maps.surface_id > 0
             exact = 100.0 / area * 0.5 / 0.5 / math.pi
-            lum = rgb[covered] @ LUMA
+            lum = rgb[covered] @ LUMINANCE
             print(f"{layout:9s} {photons / 1e6:5.2f} M photons: level {lum.mean() / exact:.4f}, "
                   f"rel RMSE {np.sqrt(np.mean((lum - exact) ** 2)) / exact:.4f}, "
                   f"{seconds:.1f} s", flush=True)

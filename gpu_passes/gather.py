@@ -12,7 +12,8 @@ so E is in W/m^2. E = 0 where there is no surface or nothing was accepted.
 
 Three implementations of the one estimator:
 - ``gather_numpy``: float64 reference and fallback, vectorised over texels, one shifted
-  slice per kernel offset.
+  slice per kernel offset (``gather_numpy_at``: the same arithmetic at sampled texels,
+  for the noise estimate).
 - ``gather_loop``: the paper's first form, one full-screen fragment pass whose shader
   loops over the neighbourhood (``gather_loop.frag.glsl``).
 - ``gather_blend``: the paper's second form, one additively blended full-screen pass per
@@ -22,16 +23,12 @@ GL programs are compiled per call and every GL object is released before returni
 a bake loop cannot leak and there is no cache to free (llvmpipe compiles these in a few
 milliseconds; the passes dominate).
 """
-import pathlib
 from dataclasses import dataclass
 
 import numpy as np
 
 from . import gl_context
-
-KERNEL_SHAPES = ("EPANECHNIKOV", "GAUSSIAN", "BOX")
-METHODS = ("LOOP", "BLEND", "NUMPY")
-_HERE = pathlib.Path(__file__).resolve().parent
+from .settings import KERNEL_SHAPES, UV_GATHER_METHODS as METHODS
 
 
 @dataclass
@@ -128,37 +125,66 @@ def gather_numpy(flux, area, surface_id, normal, radius, normal_threshold,
     flux, area, surface_id, normal = _check_inputs(
         flux, area, surface_id, normal, radius, normal_threshold, kernel_shape)
     height, width = surface_id.shape
-    flux = flux.astype(np.float64)
-    area = area.astype(np.float64)
-    normal = normal.astype(np.float64)
-    sid = surface_id.astype(np.int64)
-    strict = float(normal_threshold) >= 1.0
-    num = np.zeros((height, width, 3))
-    den = np.zeros((height, width))
-    for dx, dy, w in _live_offsets(int(radius), kernel_shape, height, width):
+
+    def pairs(dx, dy):
         # p runs over the rows/columns whose q = p + d stays in the image.
         py = slice(max(0, -dy), min(height, height - dy))
         px = slice(max(0, -dx), min(width, width - dx))
-        qy = slice(py.start + dy, py.stop + dy)
-        qx = slice(px.start + dx, px.stop + dx)
-        n_p, n_q = normal[py, px], normal[qy, qx]
+        return (py, px), (slice(py.start + dy, py.stop + dy), slice(px.start + dx, px.stop + dx))
+
+    irradiance = _estimate(flux, area, surface_id, normal, radius, normal_threshold,
+                           kernel_shape, (slice(None), slice(None)), pairs)
+    return irradiance.astype(np.float32)
+
+
+def gather_numpy_at(flux, area, surface_id, normal, radius, normal_threshold, kernel_shape,
+                    ys, xs):
+    """The same estimator at texels (ys, xs) only (the noise estimate's sample), for flux
+    with any number of channels (H, W, C). Returns (k, C) float64."""
+    height, width = np.asarray(surface_id).shape
+    ys = np.asarray(ys, dtype=np.int64)
+    xs = np.asarray(xs, dtype=np.int64)
+
+    def pairs(dx, dy):
+        qy, qx = ys + dy, xs + dx
+        p = np.flatnonzero((qy >= 0) & (qy < height) & (qx >= 0) & (qx < width))
+        return p, (qy[p], qx[p])
+
+    return _estimate(flux, area, surface_id, normal, radius, normal_threshold, kernel_shape,
+                     (ys, xs), pairs)
+
+
+def _estimate(flux, area, surface_id, normal, radius, normal_threshold, kernel_shape,
+              at, pairs):
+    """The estimator's arithmetic, once for both numpy forms: E(p) over the texels
+    ``at`` (an index into the (H, W) maps), in float64. ``pairs(dx, dy)`` gives, for
+    offset d, the indices p into ``at``'s result and q into the maps of every texel pair
+    (p, q = p + d) with q inside the image."""
+    flux = np.asarray(flux, dtype=np.float64)
+    area = np.asarray(area, dtype=np.float64)
+    normal = np.asarray(normal, dtype=np.float64)
+    sid = np.asarray(surface_id).astype(np.int64)
+    height, width = sid.shape
+    strict = float(normal_threshold) >= 1.0
+    normal_at, sid_at = normal[at], sid[at]
+    num = np.zeros(sid_at.shape + flux.shape[-1:])
+    den = np.zeros(sid_at.shape)
+    for dx, dy, w in _live_offsets(int(radius), kernel_shape, height, width):
+        p, q = pairs(dx, dy)
+        n_p, n_q = normal_at[p], normal[q]
         same = np.all(n_p == n_q, axis=-1)
         if strict:
             similar = same
         else:
-            similar = same | (np.einsum("ijk,ijk->ij", n_p, n_q) >= normal_threshold)
-        accept = (sid[py, px] == sid[qy, qx]) & similar
+            similar = same | (np.einsum("...k,...k->...", n_p, n_q) >= normal_threshold)
+        accept = (sid_at[p] == sid[q]) & similar
         weight = np.where(accept, w, 0.0)
-        num[py, px] += weight[..., None] * flux[qy, qx]
-        den[py, px] += weight * area[qy, qx]
-    ok = (den > 0.0) & (sid != 0)
-    irradiance = np.zeros((height, width, 3))
-    irradiance[ok] = num[ok] / den[ok][:, None]
-    return irradiance.astype(np.float32)
-
-
-def _shader(name):
-    return (_HERE / name).read_text()
+        num[p] += weight[..., None] * flux[q]
+        den[p] += weight * area[q]
+    ok = (den > 0.0) & (sid_at != 0)
+    out = np.zeros_like(num)
+    out[ok] = num[ok] / den[ok][..., None]
+    return out
 
 
 class _GLInputs:
@@ -210,8 +236,8 @@ def _target(ctx, size, objects):
 
 
 def _program(ctx, fragment, objects):
-    program = ctx.program(vertex_shader=_shader("gather_fullscreen.vert.glsl"),
-                          fragment_shader=_shader(fragment))
+    program = ctx.program(vertex_shader=gl_context.shader("gather_fullscreen.vert.glsl"),
+                          fragment_shader=gl_context.shader(fragment))
     objects.append(program)
     vao = ctx.vertex_array(program, [])
     objects.append(vao)

@@ -3,8 +3,10 @@
 Linux uses EGL (works without a display, on Mesa's llvmpipe or a GPU driver); Windows
 and macOS have no EGL, so there the platform's default backend is used. Where no context
 can be made, ``get_context()`` returns ``None`` and ``failure_reason()`` says why; callers
-fall back to the numpy reference of their pass and warn once.
+fall back to the numpy reference of their pass and warn once. ``shader(name)`` reads the
+GLSL source of a pass (the ``.glsl`` files beside this module).
 """
+import pathlib
 import sys
 
 _context = None
@@ -16,6 +18,14 @@ _tried = False
 import os
 
 FORCE_NO_GL = os.environ.get("PHOTON_GATHER_NO_GL", "") not in ("", "0")
+
+
+_HERE = pathlib.Path(__file__).resolve().parent
+
+
+def shader(name):
+    """The GLSL source of ``name``, a shader file of this package."""
+    return (_HERE / name).read_text(encoding="utf-8")
 
 
 def _backends():

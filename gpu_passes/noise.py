@@ -44,36 +44,6 @@ class NoiseEstimate:
     texels: int      # texels the estimate was taken at
 
 
-def gather_at(flux, area, surface_id, normal, radius, normal_threshold, kernel_shape, ys, xs):
-    """The gather estimator (``gather.gather_numpy``'s arithmetic) at texels (ys, xs) only,
-    for flux with any number of channels (H, W, C). Returns (k, C) float64."""
-    flux = np.asarray(flux, dtype=np.float64)
-    area = np.asarray(area, dtype=np.float64)
-    normal = np.asarray(normal, dtype=np.float64)
-    sid = np.asarray(surface_id).astype(np.int64)
-    height, width = sid.shape
-    ys = np.asarray(ys, dtype=np.int64)
-    xs = np.asarray(xs, dtype=np.int64)
-    strict = float(normal_threshold) >= 1.0
-    n_p, s_p = normal[ys, xs], sid[ys, xs]
-    num = np.zeros((ys.size, flux.shape[-1]))
-    den = np.zeros(ys.size)
-    for dx, dy, w in _gather._live_offsets(int(radius), kernel_shape, height, width):
-        qy, qx = ys + dy, xs + dx
-        inside = (qy >= 0) & (qy < height) & (qx >= 0) & (qx < width)
-        qy, qx = np.clip(qy, 0, height - 1), np.clip(qx, 0, width - 1)
-        n_q = normal[qy, qx]
-        same = np.all(n_p == n_q, axis=-1)
-        similar = same if strict else same | (np.einsum("ij,ij->i", n_p, n_q) >= normal_threshold)
-        weight = np.where(inside & (sid[qy, qx] == s_p) & similar, w, 0.0)
-        num += weight[:, None] * flux[qy, qx]
-        den += weight * area[qy, qx]
-    ok = (den > 0.0) & (s_p != 0)
-    out = np.zeros_like(num)
-    out[ok] = num[ok] / den[ok, None]
-    return out
-
-
 def interior_texels(surface_id):
     """Texels whose 8 neighbours lie on the same surface (chart interiors). Chart-edge
     texels gather from fewer neighbours, so they are noisier, and a renderer's bake
@@ -118,7 +88,7 @@ def estimate(groups, fraction_a, radius, normal_threshold, kernel_shape, seed=0,
         ys, xs = np.unravel_index(flat[mine], maps.surface_id.shape)
         both = np.concatenate([np.asarray(flux_a, dtype=np.float64),
                                np.asarray(flux, dtype=np.float64)], axis=-1)
-        g = gather_at(both, maps.area, maps.surface_id, maps.normal, radius,
+        g = _gather.gather_numpy_at(both, maps.area, maps.surface_id, maps.normal, radius,
                       normal_threshold, kernel_shape, ys, xs)
         g_a, g_b = g[:, :3], g[:, 3:] - g[:, :3]
         diff = (g_a / f - g_b / (1.0 - f)) @ _LUMA

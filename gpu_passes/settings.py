@@ -1,5 +1,9 @@
 """``BakeSettings``: every setting of one bake, frozen, validated, built once from the
-Scene's PropertyGroup (``operators/properties.py``) or from batch arguments."""
+Scene's PropertyGroup (``operators/properties.py``) or from batch arguments.
+
+This module is the one source of each setting's default (the dataclass), range (the
+``*_RANGE`` pairs) and allowed values (the tuples below, in display order): the Scene's
+properties, the batch command's choices and the engine's stages take them from here."""
 from dataclasses import dataclass, fields, replace
 
 from .errors import BakeError
@@ -8,13 +12,23 @@ RESOLUTION_RANGE = (16, 8192)
 KERNEL_RADIUS_RANGE = (0, 32)
 PHOTONS_RANGE = (1, 1_000_000_000)
 MAX_BOUNCES_RANGE = (1, 1024)
+TARGET_NOISE_RANGE = (0.001, 0.5)
+NORMAL_THRESHOLD_RANGE = (-1.0, 1.0)  # a cosine
+DIRECT_SAMPLES_RANGE = (1, 4096)
+PROCESSES_RANGE = (0, 1024)
+# The seed keys numpy's SeedSequence, which takes no negative number (a bare
+# "ValueError: expected non-negative integer" from the tracer otherwise); the top is the
+# scene property's (a 32-bit int).
+SEED_RANGE = (0, 2**31 - 1)
 
 ATLAS_MODES = ("SCENE", "OBJECT")
 UV_SOURCES = ("GENERATE", "EXISTING")
 LIGHTING_MODES = ("INDIRECT", "FULL")
 KERNEL_SHAPES = ("EPANECHNIKOV", "GAUSSIAN", "BOX")
 GATHER_METHODS = ("SURFACE", "LOOP", "BLEND", "NUMPY")
+UV_GATHER_METHODS = GATHER_METHODS[1:]  # the paper's fixed-radius forms (gpu_passes/gather)
 SURFACE_MAX_RADIUS = 16  # the surface gather's bins (gpu_passes/surface_gather.NMAX)
+MAX_KERNEL_RADIUS_RANGE = (1, SURFACE_MAX_RADIUS)
 DEFAULT_PADDING = 4  # texels between generated charts (dilation and bilinear room)
 BAKE_UNTIL = ("PHOTONS", "NOISE", "TIME")
 TIME_BUDGET_RANGE = (0.1, 86400.0)
@@ -72,7 +86,7 @@ class BakeSettings:
 
         in_range("resolution", self.resolution, *RESOLUTION_RANGE)
         in_range("kernel_radius", self.kernel_radius, *KERNEL_RADIUS_RANGE)
-        in_range("max_kernel_radius", self.max_kernel_radius, 1, SURFACE_MAX_RADIUS)
+        in_range("max_kernel_radius", self.max_kernel_radius, *MAX_KERNEL_RADIUS_RANGE)
         if self.gather_method == "SURFACE" and not self.auto_kernel and \
                 self.kernel_radius > SURFACE_MAX_RADIUS:
             raise BakeError(f"Setting 'kernel_radius' is {self.kernel_radius}; the surface "
@@ -80,19 +94,14 @@ class BakeSettings:
                             "NUMPY gathers take up to 32)")
         in_range("photons", self.photons, *PHOTONS_RANGE)
         in_range("max_bounces", self.max_bounces, *MAX_BOUNCES_RANGE)
-        in_range("direct_samples", self.direct_samples, 1, 4096)
-        in_range("processes", self.processes, 0, 1024)
-        # The seed keys numpy's SeedSequence, which takes no negative number (a bare
-        # "ValueError: expected non-negative integer" from the tracer otherwise); the top
-        # is the scene property's (a 32-bit int).
-        in_range("seed", self.seed, 0, 2**31 - 1)
-        if not (0.001 <= self.target_noise <= 0.5):
-            raise BakeError(f"Setting 'target_noise' is {self.target_noise}; it must be "
-                            "between 0.001 and 0.5")
+        in_range("direct_samples", self.direct_samples, *DIRECT_SAMPLES_RANGE)
+        in_range("processes", self.processes, *PROCESSES_RANGE)
+        in_range("seed", self.seed, *SEED_RANGE)
+        in_range("target_noise", self.target_noise, *TARGET_NOISE_RANGE)
         if not (TIME_BUDGET_RANGE[0] <= self.time_budget <= TIME_BUDGET_RANGE[1]):
             raise BakeError(f"Setting 'time_budget' is {self.time_budget} s; it must be "
                             f"between {TIME_BUDGET_RANGE[0]} and {TIME_BUDGET_RANGE[1]:.0f} s")
-        if not (-1.0 <= self.normal_threshold <= 1.0):
+        if not (NORMAL_THRESHOLD_RANGE[0] <= self.normal_threshold <= NORMAL_THRESHOLD_RANGE[1]):
             raise BakeError(
                 f"Setting 'normal_threshold' is {self.normal_threshold}; it is a cosine "
                 "and must be between -1 and 1")

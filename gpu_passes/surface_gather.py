@@ -34,7 +34,6 @@ neighbours alike on an isometric chart.
 ``gather_surface`` runs it on the GPU (moderngl); ``gather_surface_numpy`` is the float64
 reference of the same arithmetic, for tests on small maps (its world pass is brute force).
 """
-import pathlib
 from dataclasses import dataclass
 
 import numpy as np
@@ -46,7 +45,6 @@ NMAX = 16  # the shaders' bin arrays (gather_surface_common.glsl)
 PLANE_TOLERANCE = 0.25
 CELL_DIV = 2.0
 CUT_SHARE = 0.05  # gather_surface_uv.frag.glsl: world pass above this share cut off
-_HERE = pathlib.Path(__file__).resolve().parent
 _TEXTURE_WIDTH = 4096
 
 
@@ -316,8 +314,8 @@ def gather_surface_numpy(flux, area, surface_id, normal, position, coverage, flu
 # ----------------------------------------------------------------------------- GPU
 
 def _source(name):
-    text = (_HERE / name).read_text(encoding="utf-8")
-    common = (_HERE / "gather_surface_common.glsl").read_text(encoding="utf-8")
+    text = gl_context.shader(name)
+    common = gl_context.shader("gather_surface_common.glsl")
     luma = "const vec3 LUMA = vec3({:.6f}, {:.6f}, {:.6f});\n".format(*_LUMA)
     return "#version 330\n" + luma + common + "\n" + text
 
@@ -401,7 +399,7 @@ def _run_gpu(ctx, flux, area, sid, normal, position, extra, n_min, n_max, target
         return fbo
 
     def program(name):
-        prog = ctx.program(vertex_shader=(_HERE / "gather_fullscreen.vert.glsl").read_text(),
+        prog = ctx.program(vertex_shader=gl_context.shader("gather_fullscreen.vert.glsl"),
                            fragment_shader=_source(name))
         objects.append(prog)
         vao = ctx.vertex_array(prog, [])

@@ -18,12 +18,10 @@ photons was the +2.7 % of Lightmap Pack layouts, issue 9).
 
 Image arrays are (H, W, ...) with row y = 0 at v = 0, like Blender's ``Image.pixels``.
 """
-import pathlib
 from dataclasses import dataclass
 
 import numpy as np
 
-_HERE = pathlib.Path(__file__).resolve().parent
 
 MAX_SUPERSAMPLE = 4
 MAX_SUPERSAMPLED_SIDE = 4096  # S * W stays at or below this (the spec's bound)
@@ -229,10 +227,6 @@ def rasterize_numpy(uvs, positions, normals, surface_ids, width, height, supersa
 
 # ----------------------------------------------------------------------------- GPU path
 
-def _shader(name):
-    return (_HERE / name).read_text(encoding="utf-8")
-
-
 def _rasterize_gl(ctx, prep, width, height, s):
     import moderngl
 
@@ -261,16 +255,16 @@ def _rasterize_gl(ctx, prep, width, height, s):
     from . import gl_context
     gl_context.bind_default_framebuffer(ctx)  # never create targets over a dangling binding
     try:
-        vs = _shader("texel_maps.vert.glsl")
-        prog_acc = ctx.program(vertex_shader=vs, fragment_shader=_shader("texel_maps.frag.glsl"))
+        vs = gl_context.shader("texel_maps.vert.glsl")
+        prog_acc = ctx.program(vertex_shader=vs, fragment_shader=gl_context.shader("texel_maps.frag.glsl"))
         resources.append(prog_acc)
-        prog_id = ctx.program(vertex_shader=vs, fragment_shader=_shader("texel_ids.frag.glsl"))
+        prog_id = ctx.program(vertex_shader=vs, fragment_shader=gl_context.shader("texel_ids.frag.glsl"))
         resources.append(prog_id)
-        prog_own = ctx.program(vertex_shader=_shader("gather_fullscreen.vert.glsl"),
-                               fragment_shader=_shader("texel_owner.frag.glsl"))
+        prog_own = ctx.program(vertex_shader=gl_context.shader("gather_fullscreen.vert.glsl"),
+                               fragment_shader=gl_context.shader("texel_owner.frag.glsl"))
         resources.append(prog_own)
-        prog_red = ctx.program(vertex_shader=_shader("gather_fullscreen.vert.glsl"),
-                               fragment_shader=_shader("texel_reduce.frag.glsl"))
+        prog_red = ctx.program(vertex_shader=gl_context.shader("gather_fullscreen.vert.glsl"),
+                               fragment_shader=gl_context.shader("texel_reduce.frag.glsl"))
         resources.append(prog_red)
         if t == 0:
             return acc_d, acc_n, acc_p, acc_c, ids

@@ -12,6 +12,7 @@ import sys
 import bpy
 
 from ..gpu_passes.errors import BakeError
+from ..gpu_passes import settings as S
 from ..gpu_passes.settings import BakeSettings
 
 _handle = None
@@ -78,8 +79,8 @@ def _parser():
     bake.add_argument("--output", default=None,
                       help="folder for the EXR lightmaps and the baked copy FILE_baked.blend "
                            "(default: EXRs in //photon_gather, the .blend saved in place)")
-    bake.add_argument("--atlas", choices=("SCENE", "OBJECT"))
-    bake.add_argument("--uv-source", dest="uv_source", choices=("GENERATE", "EXISTING"))
+    bake.add_argument("--atlas", choices=S.ATLAS_MODES)
+    bake.add_argument("--uv-source", dest="uv_source", choices=S.UV_SOURCES)
     bake.add_argument("--uv-map", dest="uv_map")
     bake.add_argument("--kernel-radius", dest="kernel_radius", type=int,
                       help="a fixed kernel of (2N+1)^2 texels (turns the automatic radius "
@@ -91,7 +92,7 @@ def _parser():
     bake.add_argument("--target-noise", dest="target_noise", type=float,
                       help="relative noise to aim at (0.05 = 5 %%): where --bake-until NOISE "
                            "stops, and what --auto-kernel aims at")
-    bake.add_argument("--bake-until", dest="bake_until", choices=("PHOTONS", "NOISE", "TIME"),
+    bake.add_argument("--bake-until", dest="bake_until", choices=S.BAKE_UNTIL,
                       help="PHOTONS: emit --photons; NOISE: trace in rounds until the "
                            "estimated noise is at most --target-noise; TIME: trace in rounds "
                            "for about --time-budget seconds (--photons is then the most)")
@@ -103,9 +104,9 @@ def _parser():
                            f"{d.max_bounces}); paths end by Russian roulette, and the bake "
                            "warns when the cap cuts more than 0.5 %% of the light")
     bake.add_argument("--seed", type=int)
-    bake.add_argument("--lighting", choices=("INDIRECT", "FULL"))
+    bake.add_argument("--lighting", choices=S.LIGHTING_MODES)
     bake.add_argument("--gather", dest="gather_method",
-                      choices=("SURFACE", "LOOP", "BLEND", "NUMPY"))
+                      choices=S.GATHER_METHODS)
     bake.add_argument("--processes", type=int, help="photon-tracing processes (0 = one per core)")
     bake.add_argument("--no-save", action="store_true", help="bake but do not save the .blend")
     return parser

@@ -282,7 +282,7 @@ class BakeJob:
         self.lights = []
         for light in scene_data.read_lights(self.view_layer, self.warnings):
             flux = lights_mod.emitted_flux(light, self.scene_center, self.scene_radius)
-            if scene_data.luminance(flux) <= 0:
+            if lights_mod.luminance(flux) <= 0:
                 self.report.skipped.append(f"light '{light.name}' (emits no power)")
                 continue
             self.lights.append(light)
@@ -295,7 +295,7 @@ class BakeJob:
                 emitter = lights_mod.MeshEmitter(
                     name=record.name, triangles=record.corner_positions[emitting],
                     radiance=radiance[emitting])
-                if scene_data.luminance(lights_mod.emitter_flux(emitter)) > 0:
+                if lights_mod.luminance(lights_mod.emitter_flux(emitter)) > 0:
                     self.emitters.append(emitter)
         if not self.lights and not self.emitters:
             raise BakeError("The scene has no light to bake: add a light with power, or an "

@@ -8,7 +8,6 @@ import bpy
 import numpy as np
 
 from ..gpu_passes.errors import BakeError
-from ..gpu_passes.lights import LUMINANCE as _LUMA
 
 DEFAULT_ALBEDO = (0.8, 0.8, 0.8)  # what Blender renders an object without material with
 
@@ -336,6 +335,3 @@ def world_emits(scene):
                     return True
     return False
 
-
-def luminance(rgb):
-    return float(np.dot(_LUMA, np.asarray(rgb, dtype=np.float64)))

@@ -16,6 +16,7 @@ from photon_gather.gpu_passes import noise as noise_mod
 from photon_gather.gpu_passes.errors import BakeCancelled, BakeError
 from photon_gather.operators import images as images_mod
 from photon_gather.operators import material as material_mod
+from photon_gather.gpu_passes.lights import LUMINANCE
 from photon_gather.operators import pipeline
 from photon_gather.operators.properties import to_settings
 from devkit import scenes
@@ -135,7 +136,7 @@ def test_light_type_matches_cycles(case):
     ours_e, ref_e = area_total(ours, interior, area), area_total(ref, interior, area)
     # Total energy: both estimates average ~1e5 photons / ~2e5 Cycles paths over the
     # surface, so the Monte Carlo error of the totals is below 1 %; 3 % is the bound.
-    lum = lambda a: a @ np.array([0.2126, 0.7152, 0.0722])
+    lum = lambda a: a @ LUMINANCE
     diff = lum(ours[interior]) - lum(ref[interior])
     rel_rmse = math.sqrt(np.mean(diff ** 2)) / lum(ref[interior]).mean()
     print(f"{case}: energy ratio {ours_e[0] / ref_e[0]:.4f}, per-texel relative RMSE {rel_rmse:.3f}")
@@ -143,7 +144,7 @@ def test_light_type_matches_cycles(case):
     # Per texel: relative RMSE of the luminance over interior texels. Cycles at 96
     # samples has ~10-15 % noise per texel on this indirect-only scene, ours ~5 %; 25 %
     # bounds their sum with room, and a wrong light shape or direction gives > 40 %.
-    lum = lambda a: a @ np.array([0.2126, 0.7152, 0.0722])
+    lum = lambda a: a @ LUMINANCE
     diff = lum(ours[interior]) - lum(ref[interior])
     rel_rmse = math.sqrt(np.mean(diff ** 2)) / lum(ref[interior]).mean()
     print(f"{case}: energy ratio {ours_e[0] / ref_e[0]:.4f}, per-texel relative RMSE {rel_rmse:.3f}")

@@ -318,7 +318,7 @@ def test_blend_state_restored(gl_ctx):
         texture = gl_ctx.texture((2, 2), 4, dtype="f4")
         fbo = gl_ctx.framebuffer(color_attachments=[texture])
         program = gl_ctx.program(
-            vertex_shader=(G._HERE / "gather_fullscreen.vert.glsl").read_text(),
+            vertex_shader=gl_context.shader("gather_fullscreen.vert.glsl"),
             fragment_shader="#version 330\nout vec4 c; void main() { c = vec4(0.25); }")
         vao = gl_ctx.vertex_array(program, [])
         try:

@@ -17,7 +17,7 @@ from support.bake_helpers import configure, run_job, select_only
 pytestmark = pytest.mark.usefixtures("fresh_blender_scene")
 
 RES = 96
-LUMA = np.array([0.2126, 0.7152, 0.0722])
+from photon_gather.gpu_passes.lights import LUMINANCE as LUMA  # noqa: E402
 
 
 def _grow(mask, texels):

@@ -58,7 +58,7 @@ def test_gather_at_is_the_numpy_gather_at_those_texels():
     area = rng.uniform(0.5, 1.5, (40, 40))
     full = gather_mod.gather_numpy(flux, area, ids, maps.normal, 3, 0.9, SHAPE)
     ys, xs = rng.integers(0, 40, 300), rng.integers(0, 40, 300)
-    at = noise.gather_at(flux, area, ids, maps.normal, 3, 0.9, SHAPE, ys, xs)
+    at = gather_mod.gather_numpy_at(flux, area, ids, maps.normal, 3, 0.9, SHAPE, ys, xs)
     # gather_numpy returns float32: compare at float32 precision.
     np.testing.assert_allclose(at, full[ys, xs], rtol=1e-6, atol=1e-7)
 

@@ -13,6 +13,7 @@ import photon_gather
 from photon_gather.gpu_passes import noise, photon_tracing, progressive
 from photon_gather.gpu_passes.errors import BakeError
 from photon_gather.operators import images as images_mod
+from photon_gather.gpu_passes.lights import LUMINANCE
 from photon_gather.operators import pipeline
 from photon_gather.operators.properties import to_settings
 from devkit import scenes
@@ -48,7 +49,7 @@ def measured_error(job, ob, level):
     group = job.groups[0]
     inside = noise.interior_texels(group.maps.surface_id)
     rgb = images_mod.read_pixels(ob.photon_gather.lightmap)[..., :3]
-    lum = rgb[inside] @ np.array([0.2126, 0.7152, 0.0722])
+    lum = rgb[inside] @ LUMINANCE
     return float(np.sqrt(np.mean((lum - level) ** 2)) / level), int(inside.sum())
 
 
