@@ -2,7 +2,8 @@
 
 Nothing in this package imports ``bpy``
 (``tests/test_extension.py::test_engine_never_imports_bpy`` proves it). The stages, in
-the order the data flows:
+the order the data flows (``bake_run`` runs them for one bake, over the adapter's
+``SceneDescription``; ``bake_gather`` is its gather stage):
 
 ``atlas`` (xatlas packing, UV islands and their seams) -> ``texel_maps`` (surface id
 = each texel's owner island, normal, position, area, coverage rasterised in UV space) ->
@@ -12,8 +13,9 @@ the order the data flows:
 across UV seams) or ``gather`` (the paper's fixed-radius GPU filter, loop and blend
 forms, plus the numpy reference) -> ``noise`` (the bake's own noise estimate) ->
 ``lightmap`` (E/pi, dilation). ``progressive`` plans the rounds of ``bake_until`` NOISE
-and TIME.
+and TIME and combines them.
 
-``gl_context`` is the one place that creates the OpenGL context; ``settings`` holds the
-frozen ``BakeSettings``; ``errors`` the one domain error type.
+``gl_context`` is the one place that creates the OpenGL context (and reads the
+shaders); ``settings`` holds the frozen ``BakeSettings`` and every setting's allowed
+values; ``errors`` the one domain error type.
 """

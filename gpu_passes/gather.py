@@ -119,6 +119,21 @@ def auto_radius(photons_per_texel, target_noise, shape="EPANECHNIKOV", max_radiu
     return int(max_radius)
 
 
+# An atlas fills about half its texels with charts (measured on the demo and the
+# benchmark scenes: 0.45 to 0.6); the automatic radius needs the count before packing.
+ATLAS_FILL = 0.5
+
+
+def bake_radius(photons, resolution, images, target_noise, shape="EPANECHNIKOV"):
+    """``auto_kernel`` for the paper's one-radius gathers (LOOP, BLEND, NUMPY): the radius
+    from the photons per texel of ``images`` lightmaps of ``resolution``^2 (``auto_radius``),
+    decided before the atlas so the chart padding fits it, and at most
+    (resolution - 1) // 8 so the padding never eats the image."""
+    texels = images * resolution ** 2 * ATLAS_FILL
+    return auto_radius(photons / texels, target_noise, shape,
+                       max_radius=max(1, (resolution - 1) // 8))
+
+
 def gather_numpy(flux, area, surface_id, normal, radius, normal_threshold,
                  kernel_shape="EPANECHNIKOV"):
     """The float64 reference of the estimator; returns (H, W, 3) float32 W/m^2."""

@@ -66,6 +66,22 @@ def luminance(rgb):
     return float(np.dot(np.asarray(rgb, dtype=np.float64), LUMINANCE))
 
 
+def direct_flux_cap(lights, emitters, scene_center, scene_radius, texel_area):
+    """The most direct irradiance (W/m^2) each texel of ``texel_area`` (m^2) may receive,
+    or None where no cap applies. A point sample of 1/r^2 next to a light (a lamp
+    touching a wall) gives one texel 1e8 times the light's flux; no texel can receive
+    more than every source emits, so E x A is bounded by that total: a no-op for any
+    honest texel, a cap on that firefly. A sun's flux is unbounded (it lights the whole
+    scene), so with a sun there is no cap."""
+    if any(l.kind == "SUN" for l in lights):
+        return None
+    total = sum(float(np.max(emitted_flux(l, scene_center, scene_radius))) for l in lights)
+    total += sum(float(np.max(emitter_flux(e))) for e in emitters)
+    if total <= 0:
+        return None
+    return total / np.maximum(texel_area, 1e-300)
+
+
 def _matrix(light):
     return np.asarray(light.matrix_world, dtype=np.float64).reshape(4, 4)
 

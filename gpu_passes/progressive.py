@@ -17,7 +17,13 @@ the final gather (as long as the last one) and the write are reserved, times 0.9
 rounds pay for starting the workers, so large ones run a little faster: aim just under
 the budget). A round that would add less than a quarter of the photons so far (noise
 -11 %) is not worth its gather and is not started.
+
+``merge_flux`` / ``merge_trace`` combine the rounds into one photon map and one account.
 """
+import dataclasses
+
+import numpy as np
+
 from . import noise as _noise
 
 NOISE_PILOT = 1 << 15  # the first round of a NOISE bake (half a chunk: one process)
@@ -67,3 +73,51 @@ def next_time_round(done, cap, budget, elapsed, trace_seconds, reserve, rounds):
     left = float(budget) - float(elapsed) - float(reserve)
     photons = min(int(rate * left * TIME_SAFETY), int(cap) - int(done))
     return photons if photons >= max(MIN_ROUND_PHOTONS, int(done) // 4) else 0
+
+
+# ----------------------------------------------------------------- combining the rounds
+# Rounds draw independent photon streams; each round's maps are normalised to its own
+# photon count, so N photons in rounds are the same estimate as N photons at once when
+# they are combined photon-weighted.
+
+def merge_flux(old, new, before, n):
+    """One image's maps after a round: ``old`` = (flux, flux_a, flux_sq) of the ``before``
+    photons so far, ``new`` the same of the round's ``n`` photons. Each photon's flux is
+    scaled by n / after, its square by that squared; flux_a stays float32."""
+    (flux, flux_a, flux_sq), (r_flux, r_flux_a, r_flux_sq) = old, new
+    if before == 0:
+        return r_flux, r_flux_a, r_flux_sq
+    after = before + n
+    return ((flux * before + r_flux * n) / after,
+            ((flux_a.astype(np.float64) * before + r_flux_a * n) / after).astype(np.float32),
+            flux_sq * (before / after) ** 2 + r_flux_sq * (n / after) ** 2)
+
+
+def merge_trace(previous, result, maps):
+    """One account (TraceResult) of all rounds: counts and seconds add up, the energy
+    account per bounce is photon-weighted like the maps, and ``maps`` = (flux, flux_a,
+    flux_sq), each a list per image, are the combined maps (``merge_flux``)."""
+    if previous is None:
+        return result
+    before, n = previous.photons_emitted, result.photons_emitted
+    after = before + n
+    flux, flux_a, flux_sq = maps
+    return dataclasses.replace(
+        result, photons_emitted=after, rays_cast=previous.rays_cast + result.rays_cast,
+        deposits=previous.deposits + result.deposits,
+        seconds=previous.seconds + result.seconds,
+        chunk_seconds=previous.chunk_seconds + result.chunk_seconds,
+        cast_seconds=previous.cast_seconds + result.cast_seconds,
+        photons_a=previous.photons_a + result.photons_a,
+        # Watts of the whole emission in each round, like the maps: photon-weighted.
+        deposited_by_bounce=(previous.deposited_by_bounce * before
+                             + result.deposited_by_bounce * n) / after,
+        reflected_by_bounce=(previous.reflected_by_bounce * before
+                             + result.reflected_by_bounce * n) / after,
+        flux=list(flux), flux_a=list(flux_a), flux_sq=list(flux_sq))
+
+
+def time_reserve(gather_seconds, read_seconds, images):
+    """Seconds a TIME bake keeps for its end: a final gather as long as the last one,
+    reading the scene again's worth of slack, and ~20 ms per image to write."""
+    return gather_seconds + read_seconds + 0.02 * images

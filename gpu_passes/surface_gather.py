@@ -208,6 +208,35 @@ def gather_surface_numpy(flux, area, surface_id, normal, position, coverage, flu
     target2 = float(target_noise) ** 2
     # Pass 1: UV neighbourhood, all bins for every texel (the shader's early stop picks
     # the same radius: the first that meets the target).
+    bins, ck, flat_p = _uv_bins(fa, area, sid, normal, extra, n_max, normal_threshold)
+    chosen, e, lum_a = _choose(bins, n_min, np.full(h * w, n_max), target2)
+    irradiance = e.reshape(h, w, 3)
+    lum = lum_a.reshape(h, w)
+    radius = chosen.reshape(h, w)
+    cut = np.zeros((h, w), dtype=bool)
+    c = ck[chosen[flat_p], flat_p]  # bins 0..N of each texel
+    r2 = (chosen[flat_p] + 0.5) ** 2
+    lost = c[:, 0] - c[:, 1] / r2
+    kept = c[:, 2] - c[:, 3] / r2
+    share = np.where(lost > 0, lost / np.where(lost + kept > 0, lost + kept, 1.0), 0.0)
+    cut.reshape(-1)[flat_p] = share > CUT_SHARE
+    world_cap = _world_cap(bins, ck, chosen, n_min, n_max, target2).reshape(h, w)
+    if seams is not None:
+        cut &= seams <= world_cap + 1
+    if cut.any():
+        _world_numpy(cut, world_cap, fa, area, normal, position, extra, n_min, target2,
+                     normal_threshold, plane_tolerance, (irradiance, lum, radius))
+    empty = sid == 0
+    irradiance[empty], lum[empty], radius[empty] = 0.0, 0.0, 0
+    return SurfaceGatherResult(irradiance.astype(np.float32), lum.astype(np.float32),
+                               radius.astype(np.int32), cut & ~empty, "NUMPY")
+
+
+def _uv_bins(fa, area, sid, normal, extra, n_max, normal_threshold):
+    """Pass 1's sums: the moment bins of every covered texel over its UV neighbourhood,
+    and per bin the cumulative (cut, u cut, kept, u kept) counts of its neighbours (what
+    a chart border takes away). Returns (bins, counts, flat index of the texels)."""
+    h, w = sid.shape
     bins = _empty_bins((h * w,))
     cut_ck = np.zeros((NMAX + 1, h * w, 4))  # (cut, u cut, kept, u kept) per bin
     ys, xs = np.nonzero(sid > 0)
@@ -231,22 +260,15 @@ def gather_surface_numpy(flux, area, surface_id, normal, position, coverage, flu
                  extra[qyc, qxc][acc], n_max)
             cut_ck[b, flat_p[acc], 2] += 1.0
             cut_ck[b, flat_p[acc], 3] += u
-    chosen, e, lum_a = _choose(bins, n_min, np.full(h * w, n_max), target2)
-    irradiance = e.reshape(h, w, 3)
-    lum = lum_a.reshape(h, w)
-    radius = chosen.reshape(h, w)
-    cut = np.zeros((h, w), dtype=bool)
-    ck = np.cumsum(cut_ck, axis=0)
-    c = ck[chosen[flat_p], flat_p]  # bins 0..N of each texel
-    r2 = (chosen[flat_p] + 0.5) ** 2
-    lost = c[:, 0] - c[:, 1] / r2
-    kept = c[:, 2] - c[:, 3] / r2
-    share = np.where(lost > 0, lost / np.where(lost + kept > 0, lost + kept, 1.0), 0.0)
-    cut.reshape(-1)[flat_p] = share > CUT_SHARE
-    # The world pass's largest radius (gather_surface_uv.frag.glsl): one more than the
-    # first radius whose whole disc would meet the target (variance / kept share).
+    return bins, np.cumsum(cut_ck, axis=0), flat_p
+
+
+def _world_cap(bins, ck, chosen, n_min, n_max, target2):
+    """The world pass's largest radius per texel (gather_surface_uv.frag.glsl): one more
+    than the first radius whose whole disc would meet the target (variance / kept
+    share)."""
     world_cap = chosen.copy()
-    found = np.zeros(h * w, dtype=bool)
+    found = np.zeros(chosen.shape, dtype=bool)
     c0 = np.cumsum(bins["F0"], axis=0)
     c1 = np.cumsum(bins["F1"], axis=0)
     cm = np.cumsum(bins["MM"], axis=0)
@@ -262,53 +284,52 @@ def gather_surface_numpy(flux, area, surface_id, normal, position, coverage, flu
             & (k <= chosen)
         world_cap[ok] = np.minimum(chosen[ok], k + 1)
         found |= ok
-    world_cap = world_cap.reshape(h, w)
-    if seams is not None:
-        cut &= seams <= world_cap + 1
-    # Pass 2: the cut texels, over the texels within the world distance, found through
-    # the same spatial hash the GPU pass reads.
-    if cut.any():
-        covered = area > 0
-        origin = position[covered].mean(axis=0)
-        rel = position - origin
-        t_cut = extra[..., 2][cut]
-        reach_all = np.sqrt(world_cap[cut] ** 2 + world_cap[cut] + 0.125) * t_cut
-        cell_size = float(max(np.median(reach_all) / 2, 1e-30))
-        cells, entries, table = build_hash(rel, area, 0.0, cell_size)
-        flat_pos = rel.reshape(-1, 3)
-        flat_n = normal.reshape(-1, 3)
-        flat_fa = fa.reshape(-1, 4)
-        flat_ex = extra.reshape(-1, 4)
-        for y, x in zip(*np.nonzero(cut)):
-            n_cap = int(world_cap[y, x])
-            t = extra[y, x, 2]
-            u_max = n_cap * n_cap + n_cap + 0.125
-            reach = np.sqrt(u_max) * t
-            lo = np.floor((rel[y, x] - reach) / cell_size).astype(np.int64)
-            hi = np.floor((rel[y, x] + reach) / cell_size).astype(np.int64)
-            grid = np.stack(np.meshgrid(*[np.arange(l, h + 1) for l, h in zip(lo, hi)],
-                                        indexing="ij"), axis=-1).reshape(-1, 3)
-            found = []
-            for c, bucket in zip(grid, _hash(grid, table)):
-                start, count = cells[bucket]
-                e = entries[start:start + count]
-                found.append(e[(e[:, 1:] == c).all(axis=1), 0])
-            q = np.concatenate(found)
-            d = flat_pos[q] - rel[y, x]
-            u = np.einsum("ij,ij->i", d, d) / (t * t)
-            plane = plane_tolerance * (n_cap + 0.5) * t
-            acc = ((u <= u_max) & (np.abs(d @ normal[y, x]) <= plane)
-                   & (flat_ex[q, 3] == extra[y, x, 3])
-                   & _agree(normal[y, x][None, :], flat_n[q], normal_threshold))
-            one = _empty_bins((1,))
-            _add(one, np.zeros(int(acc.sum()), dtype=np.int64), u[acc], flat_fa[q][acc],
-                 flat_ex[q][acc], n_cap)
-            c, ee, la = _choose(one, n_min, np.array([n_cap]), target2)
-            irradiance[y, x], lum[y, x], radius[y, x] = ee[0], la[0], c[0]
-    empty = sid == 0
-    irradiance[empty], lum[empty], radius[empty] = 0.0, 0.0, 0
-    return SurfaceGatherResult(irradiance.astype(np.float32), lum.astype(np.float32),
-                               radius.astype(np.int32), cut & ~empty, "NUMPY")
+    return world_cap
+
+
+def _world_numpy(cut, world_cap, fa, area, normal, position, extra, n_min, target2,
+                 normal_threshold, plane_tolerance, out):
+    """Pass 2: the cut texels, over the texels within the world distance, found through
+    the same spatial hash the GPU pass reads; their results into ``out`` = (irradiance,
+    luminance of half A, radius)."""
+    irradiance, lum, radius = out
+    covered = area > 0
+    origin = position[covered].mean(axis=0)
+    rel = position - origin
+    t_cut = extra[..., 2][cut]
+    reach_all = np.sqrt(world_cap[cut] ** 2 + world_cap[cut] + 0.125) * t_cut
+    cell_size = float(max(np.median(reach_all) / 2, 1e-30))
+    cells, entries, table = build_hash(rel, area, 0.0, cell_size)
+    flat_pos = rel.reshape(-1, 3)
+    flat_n = normal.reshape(-1, 3)
+    flat_fa = fa.reshape(-1, 4)
+    flat_ex = extra.reshape(-1, 4)
+    for y, x in zip(*np.nonzero(cut)):
+        n_cap = int(world_cap[y, x])
+        t = extra[y, x, 2]
+        u_max = n_cap * n_cap + n_cap + 0.125
+        reach = np.sqrt(u_max) * t
+        lo = np.floor((rel[y, x] - reach) / cell_size).astype(np.int64)
+        hi = np.floor((rel[y, x] + reach) / cell_size).astype(np.int64)
+        grid = np.stack(np.meshgrid(*[np.arange(l, h + 1) for l, h in zip(lo, hi)],
+                                    indexing="ij"), axis=-1).reshape(-1, 3)
+        found = []
+        for c, bucket in zip(grid, _hash(grid, table)):
+            start, count = cells[bucket]
+            e = entries[start:start + count]
+            found.append(e[(e[:, 1:] == c).all(axis=1), 0])
+        q = np.concatenate(found)
+        d = flat_pos[q] - rel[y, x]
+        u = np.einsum("ij,ij->i", d, d) / (t * t)
+        plane = plane_tolerance * (n_cap + 0.5) * t
+        acc = ((u <= u_max) & (np.abs(d @ normal[y, x]) <= plane)
+               & (flat_ex[q, 3] == extra[y, x, 3])
+               & _agree(normal[y, x][None, :], flat_n[q], normal_threshold))
+        one = _empty_bins((1,))
+        _add(one, np.zeros(int(acc.sum()), dtype=np.int64), u[acc], flat_fa[q][acc],
+             flat_ex[q][acc], n_cap)
+        c, ee, la = _choose(one, n_min, np.array([n_cap]), target2)
+        irradiance[y, x], lum[y, x], radius[y, x] = ee[0], la[0], c[0]
 
 
 # ----------------------------------------------------------------------------- GPU
@@ -374,119 +395,143 @@ def sorted_offsets(n_max):
     return pairs.astype(np.int32), ends.astype(np.int32)
 
 
-def _run_gpu(ctx, flux, area, sid, normal, position, extra, n_min, n_max, target2,
-             normal_threshold, plane_tolerance, seams):
-    import moderngl
+class _GLPass:
+    """The GL objects of one surface gather on ``ctx`` for (h, w) maps: textures, render
+    targets, programs with the gather's uniforms; ``release()`` frees all of them."""
 
-    h, w = sid.shape
-    objects = []
+    def __init__(self, ctx, shape, uniforms):
+        self.ctx, (self.h, self.w) = ctx, shape
+        self.uniforms = uniforms
+        self.objects = []
 
-    def texture(data, components, dtype, size=None):
+    def texture(self, data, components, dtype, size=None):
+        import moderngl
+
         data = np.ascontiguousarray(data)
-        tex = ctx.texture(size or (w, h), components, data.tobytes(), dtype=dtype, alignment=4)
+        tex = self.ctx.texture(size or (self.w, self.h), components, data.tobytes(),
+                               dtype=dtype, alignment=4)
         tex.filter = (moderngl.NEAREST, moderngl.NEAREST)
         tex.repeat_x = tex.repeat_y = False
-        objects.append(tex)
+        self.objects.append(tex)
         return tex
 
-    def target():
-        gl_context.bind_default_framebuffer(ctx)
-        a = ctx.texture((w, h), 4, dtype="f4")
-        b = ctx.texture((w, h), 4, dtype="f4")
-        objects.extend([a, b])
-        fbo = ctx.framebuffer(color_attachments=[a, b])
-        objects.append(fbo)
+    def target(self):
+        gl_context.bind_default_framebuffer(self.ctx)
+        a = self.ctx.texture((self.w, self.h), 4, dtype="f4")
+        b = self.ctx.texture((self.w, self.h), 4, dtype="f4")
+        self.objects.extend([a, b])
+        fbo = self.ctx.framebuffer(color_attachments=[a, b])
+        self.objects.append(fbo)
         return fbo
 
-    def program(name):
-        prog = ctx.program(vertex_shader=gl_context.shader("gather_fullscreen.vert.glsl"),
-                           fragment_shader=_source(name))
-        objects.append(prog)
-        vao = ctx.vertex_array(prog, [])
-        objects.append(vao)
-        for key, value in (("n_min", int(n_min)), ("n_max", int(n_max)),
-                           ("target2", float(target2)),
-                           ("normal_threshold", float(normal_threshold)),
-                           ("strict_normals", float(normal_threshold) >= 1.0)):
+    def program(self, name):
+        prog = self.ctx.program(vertex_shader=gl_context.shader("gather_fullscreen.vert.glsl"),
+                                fragment_shader=_source(name))
+        self.objects.append(prog)
+        vao = self.ctx.vertex_array(prog, [])
+        self.objects.append(vao)
+        for key, value in self.uniforms:
             if key in prog:
                 prog[key].value = value
         return prog, vao
 
-    def read(fbo, attachment):
+    def read(self, fbo, attachment):
         data = fbo.read(components=4, attachment=attachment, dtype="f4")
-        return np.frombuffer(data, dtype=np.float32).reshape(h, w, 4).copy()
+        return np.frombuffer(data, dtype=np.float32).reshape(self.h, self.w, 4).copy()
 
+    @staticmethod
     def bind(prog, units):
         for unit, (name, tex) in enumerate(units):
             tex.use(location=unit)
             if name in prog:
                 prog[name].value = unit
 
-    fa = np.concatenate([flux, area[..., None]], axis=-1).astype(np.float32)
-    try:
-        t_fa = texture(fa, 4, "f4")
-        t_id = texture(sid.astype(np.int32), 1, "i4")
-        t_n = texture(normal.astype(np.float32), 3, "f4")
-        t_ex = texture(extra.astype(np.float32), 4, "f4")
-        base = [("flux_area", t_fa), ("surface_id", t_id), ("normals", t_n), ("extra", t_ex)]
-        ctx.disable(moderngl.BLEND | moderngl.DEPTH_TEST | moderngl.CULL_FACE)
-        pairs, ends = sorted_offsets(n_max)
-        t_off = texture(pairs.reshape(1, -1, 2), 2, "i4", (pairs.shape[0], 1))
-        prog, vao = program("gather_surface_uv.frag.glsl")
-        bind(prog, base + [("offsets", t_off)])
-        prog["bin_end"].value = tuple(int(v) for v in ends)
-        fbo = target()
+    def render(self, vao):
+        """One full-screen pass into a fresh two-attachment target; returns both."""
+        import moderngl
+
+        fbo = self.target()
         fbo.use()
         fbo.clear(0.0, 0.0, 0.0, 0.0)
         vao.render(moderngl.TRIANGLES, vertices=3)
-        out0, out1 = read(fbo, 0), read(fbo, 1)
+        return self.read(fbo, 0), self.read(fbo, 1)
+
+    def release(self):
+        gl_context.bind_default_framebuffer(self.ctx)
+        for obj in reversed(self.objects):
+            obj.release()
+
+
+def _world_pass(gl, base, fa, area, normal, position, extra, out1, cut, plane_tolerance):
+    """Pass 2 on the GPU: the texels ``cut`` by a seam gathered again in world space over
+    a spatial hash of the texel positions; returns its two outputs."""
+    covered = area > 0
+    origin = position[covered].mean(axis=0) if covered.any() else np.zeros(3)
+    rel = (position - origin).astype(np.float32)
+    reach = np.sqrt(out1[..., 2][cut] ** 2 + out1[..., 2][cut]) * extra[..., 2][cut]
+    cell_size = float(max(np.median(reach) / CELL_DIV, 1e-30))
+    cells, entries, table = build_hash(rel.astype(np.float64), area, 0.0, cell_size)
+    cells_2d, table_shift = _as_rows(cells, 2)
+    texel = entries[:, 0]
+    ent = {
+        "ent_cell": (entries[:, 1:4].astype(np.int32), 3, "i4"),
+        "ent_fa": (fa.reshape(-1, 4)[texel], 4, "f4"),
+        "ent_pos": (np.concatenate([rel.reshape(-1, 3)[texel],
+                                    extra.reshape(-1, 4)[texel, 3:4]], axis=1), 4, "f4"),
+        "ent_normal": (normal.reshape(-1, 3)[texel], 3, "f4"),
+        "ent_extra": (extra.reshape(-1, 4)[texel], 4, "f4"),
+    }
+    units = base + [("positions", gl.texture(rel, 3, "f4")),
+                    ("pass1", gl.texture(out1, 4, "f4")),
+                    ("cells", gl.texture(cells_2d, 2, "i4",
+                                         (cells_2d.shape[1], cells_2d.shape[0])))]
+    entries_shift = 0
+    for name, (data, comps, dtype) in ent.items():
+        rows, entries_shift = _as_rows(np.ascontiguousarray(data).astype(
+            np.int32 if dtype == "i4" else np.float32), comps)
+        units.append((name, gl.texture(rows, comps, dtype, (rows.shape[1], rows.shape[0]))))
+    prog2, vao2 = gl.program("gather_surface_world.frag.glsl")
+    gl.bind(prog2, units)
+    for key, value in (("origin", (0.0, 0.0, 0.0)), ("cell_size", cell_size),
+                       ("table_mask", int(table) - 1), ("table_shift", table_shift),
+                       ("entries_shift", entries_shift),
+                       ("plane_tolerance", float(plane_tolerance))):
+        prog2[key].value = value
+    return gl.render(vao2)
+
+
+def _run_gpu(ctx, flux, area, sid, normal, position, extra, n_min, n_max, target2,
+             normal_threshold, plane_tolerance, seams):
+    import moderngl
+
+    gl = _GLPass(ctx, sid.shape, (("n_min", int(n_min)), ("n_max", int(n_max)),
+                                  ("target2", float(target2)),
+                                  ("normal_threshold", float(normal_threshold)),
+                                  ("strict_normals", float(normal_threshold) >= 1.0)))
+    fa = np.concatenate([flux, area[..., None]], axis=-1).astype(np.float32)
+    try:
+        t_fa = gl.texture(fa, 4, "f4")
+        t_id = gl.texture(sid.astype(np.int32), 1, "i4")
+        t_n = gl.texture(normal.astype(np.float32), 3, "f4")
+        t_ex = gl.texture(extra.astype(np.float32), 4, "f4")
+        base = [("flux_area", t_fa), ("surface_id", t_id), ("normals", t_n), ("extra", t_ex)]
+        ctx.disable(moderngl.BLEND | moderngl.DEPTH_TEST | moderngl.CULL_FACE)
+        pairs, ends = sorted_offsets(n_max)
+        t_off = gl.texture(pairs.reshape(1, -1, 2), 2, "i4", (pairs.shape[0], 1))
+        prog, vao = gl.program("gather_surface_uv.frag.glsl")
+        gl.bind(prog, base + [("offsets", t_off)])
+        prog["bin_end"].value = tuple(int(v) for v in ends)
+        out0, out1 = gl.render(vao)
         cut = (out1[..., 1] > 0.5) & (sid > 0)
         if seams is not None:
             cut &= seams <= out1[..., 2] + 1
             out1[..., 1] = cut
         if cut.any():
-            covered = area > 0
-            origin = position[covered].mean(axis=0) if covered.any() else np.zeros(3)
-            rel = (position - origin).astype(np.float32)
-            reach = np.sqrt(out1[..., 2][cut] ** 2 + out1[..., 2][cut]) * extra[..., 2][cut]
-            cell_size = float(max(np.median(reach) / CELL_DIV, 1e-30))
-            cells, entries, table = build_hash(rel.astype(np.float64), area, 0.0, cell_size)
-            cells_2d, table_shift = _as_rows(cells, 2)
-            texel = entries[:, 0]
-            ent = {
-                "ent_cell": (entries[:, 1:4].astype(np.int32), 3, "i4"),
-                "ent_fa": (fa.reshape(-1, 4)[texel], 4, "f4"),
-                "ent_pos": (np.concatenate([rel.reshape(-1, 3)[texel],
-                                            extra.reshape(-1, 4)[texel, 3:4]], axis=1), 4, "f4"),
-                "ent_normal": (normal.reshape(-1, 3)[texel], 3, "f4"),
-                "ent_extra": (extra.reshape(-1, 4)[texel], 4, "f4"),
-            }
-            units = base + [("positions", texture(rel, 3, "f4")),
-                            ("pass1", texture(out1, 4, "f4")),
-                            ("cells", texture(cells_2d, 2, "i4",
-                                              (cells_2d.shape[1], cells_2d.shape[0])))]
-            entries_shift = 0
-            for name, (data, comps, dtype) in ent.items():
-                rows, entries_shift = _as_rows(np.ascontiguousarray(data).astype(
-                    np.int32 if dtype == "i4" else np.float32), comps)
-                units.append((name, texture(rows, comps, dtype, (rows.shape[1], rows.shape[0]))))
-            prog2, vao2 = program("gather_surface_world.frag.glsl")
-            bind(prog2, units)
-            for key, value in (("origin", (0.0, 0.0, 0.0)), ("cell_size", cell_size),
-                               ("table_mask", int(table) - 1), ("table_shift", table_shift),
-                               ("entries_shift", entries_shift),
-                               ("plane_tolerance", float(plane_tolerance))):
-                prog2[key].value = value
-            fbo2 = target()
-            fbo2.use()
-            fbo2.clear(0.0, 0.0, 0.0, 0.0)
-            vao2.render(moderngl.TRIANGLES, vertices=3)
-            w0, w1 = read(fbo2, 0), read(fbo2, 1)
+            w0, w1 = _world_pass(gl, base, fa, area, normal, position, extra, out1, cut,
+                                 plane_tolerance)
             out0[cut], out1[cut] = w0[cut], w1[cut]
     finally:
-        gl_context.bind_default_framebuffer(ctx)
-        for obj in reversed(objects):
-            obj.release()
+        gl.release()
     return out0, out1, cut
 
 

@@ -227,11 +227,10 @@ def rasterize_numpy(uvs, positions, normals, surface_ids, width, height, supersa
 
 # ----------------------------------------------------------------------------- GPU path
 
-def _rasterize_gl(ctx, prep, width, height, s):
-    import moderngl
-
+def _vertices(prep):
+    """The vertex buffer's data (t, 3, 10): UV sample point, normal, position relative to
+    the mean (float32 keeps more digits of small offsets), density, id; and that mean."""
     t = prep["pts"].shape[0]
-    # Positions relative to their mean: float32 keeps more digits of small offsets.
     origin = prep["positions"].reshape(-1, 3).mean(axis=0) if t else np.zeros(3)
     vert = np.zeros((t, 3, 10), dtype=np.float32)
     vert[..., 0:2] = prep["pts"]
@@ -239,124 +238,148 @@ def _rasterize_gl(ctx, prep, width, height, s):
     vert[..., 5:8] = prep["positions"] - origin
     vert[..., 8] = prep["density"][:, None]
     vert[..., 9] = prep["ids"][:, None]
+    return vert, origin
 
+
+def _programs(ctx, gl, resources):
+    """The four programs: sums (acc), ids, owner and the S x S reduction."""
+    from . import gl_context
+
+    vs = gl_context.shader("texel_maps.vert.glsl")
+    full = gl_context.shader("gather_fullscreen.vert.glsl")
+    for key, vertex, fragment in (("prog_acc", vs, "texel_maps.frag.glsl"),
+                                  ("prog_id", vs, "texel_ids.frag.glsl"),
+                                  ("prog_own", full, "texel_owner.frag.glsl"),
+                                  ("prog_red", full, "texel_reduce.frag.glsl")):
+        gl[key] = ctx.program(vertex_shader=vertex,
+                              fragment_shader=gl_context.shader(fragment))
+        resources.append(gl[key])
+
+
+def _targets(ctx, gl, vert, tile_w, tile_h, s, resources):
+    """The vertex arrays, the tile's render targets and the programs' uniforms."""
+    import moderngl
+
+    def keep(obj):
+        resources.append(obj)
+        return obj
+
+    vbo = keep(ctx.buffer(vert.tobytes()))
+    names = ("in_pt", "in_normal", "in_position", "in_density", "in_id")
+    gl["vao_acc"] = keep(ctx.vertex_array(gl["prog_acc"], [(vbo, "2f 3f 3f 1f 1f", *names)]))
+    gl["vao_id"] = keep(ctx.vertex_array(gl["prog_id"],
+                                         [(vbo, "2f 12x 12x 4x 1f", "in_pt", "in_id")]))
+    tex_a = keep(ctx.texture((tile_w, tile_h), 4, dtype="f4"))
+    tex_b = keep(ctx.texture((tile_w, tile_h), 4, dtype="f4"))
+    tex_i = keep(ctx.texture((tile_w, tile_h), 1, dtype="f4"))
+    # The owner pass's target: one texel per S x S block of the tile.
+    red_w, red_h = gl["red_size"] = tile_w // s, tile_h // s
+    tex_o = keep(ctx.texture((red_w, red_h), 1, dtype="f4"))
+    for tex in (tex_a, tex_b, tex_i, tex_o):
+        tex.filter = (moderngl.NEAREST, moderngl.NEAREST)
+        tex.repeat_x = tex.repeat_y = False
+    gl["fbo_acc"] = ctx.framebuffer(color_attachments=[tex_a, tex_b])
+    gl["fbo_id"] = ctx.framebuffer(color_attachments=[tex_i])
+    gl["fbo_own"] = ctx.framebuffer(color_attachments=[tex_o])
+    resources += [gl["fbo_acc"], gl["fbo_id"], gl["fbo_own"]]
+    red = [keep(ctx.texture((red_w, red_h), 4, dtype="f4")) for _ in range(2)]
+    gl["fbo_red"] = keep(ctx.framebuffer(color_attachments=red))
+    gl["vao_red"] = keep(ctx.vertex_array(gl["prog_red"], []))
+    gl["vao_own"] = keep(ctx.vertex_array(gl["prog_own"], []))
+    # Texture units: 0, 1 the sums (reduce), 2 the ids (owner pass), 3 the owners.
+    for unit, tex in enumerate((tex_a, tex_b, tex_i, tex_o)):
+        tex.use(location=unit)
+    gl["prog_red"]["u_density_normal"].value = 0
+    gl["prog_red"]["u_position_coverage"].value = 1
+    gl["prog_red"]["u_s"].value = s
+    gl["prog_own"]["u_id"].value = 2
+    gl["prog_own"]["u_s"].value = s
+    gl["prog_acc"]["u_owner"].value = 3
+    gl["prog_acc"]["u_s"].value = s
+
+
+def _render_tile(ctx, gl, acc, tile, s):
+    """The four passes over one tile (x, y, w, h of the tile's full target, and the part
+    of it inside the image); its texels' sums and owners into ``acc``."""
+    import moderngl
+
+    tx, ty, tile_w, tile_h, tw_, th_ = tile
+    red_w, red_h = gl["red_size"]
+    for prog in (gl["prog_acc"], gl["prog_id"]):
+        prog["u_tile"].value = (float(tx), float(ty), float(tile_w), float(tile_h))
+    # Pass 1: the largest id covering each sample.
+    ctx.enable(moderngl.BLEND)
+    ctx.blend_func = moderngl.ONE, moderngl.ONE
+    ctx.blend_equation = moderngl.MAX
+    gl["fbo_id"].use()
+    ctx.viewport = (0, 0, tile_w, tile_h)
+    gl["fbo_id"].clear(0.0)
+    gl["vao_id"].render(moderngl.TRIANGLES)
+    # Pass 2: each texel's owner (the id covering most of its samples).
+    ctx.disable(moderngl.BLEND)
+    gl["fbo_own"].use()
+    ctx.viewport = (0, 0, red_w, red_h)
+    gl["vao_own"].render(moderngl.TRIANGLES, vertices=3)
+    # Pass 3: additive sums of density, density*normal, density*position, 1, of the
+    # owner's samples.
+    ctx.enable(moderngl.BLEND)
+    ctx.blend_equation = moderngl.FUNC_ADD
+    gl["fbo_acc"].use()
+    ctx.viewport = (0, 0, tile_w, tile_h)
+    gl["fbo_acc"].clear(0.0, 0.0, 0.0, 0.0)
+    gl["vao_acc"].render(moderngl.TRIANGLES)
+    # Pass 4: S x S block sums on the GPU; read W x H back.
+    ctx.disable(moderngl.BLEND)
+    gl["fbo_red"].use()
+    ctx.viewport = (0, 0, red_w, red_h)
+    gl["vao_red"].render(moderngl.TRIANGLES, vertices=3)
+    bh, bw = th_ // s, tw_ // s
+    ys, xs = slice(ty // s, ty // s + bh), slice(tx // s, tx // s + bw)
+
+    def read(fbo, attachment, components):
+        data = fbo.read(viewport=(0, 0, bw, bh), components=components,
+                        attachment=attachment, dtype="f4")
+        return np.frombuffer(data, dtype=np.float32).reshape(bh, bw, components)
+
+    acc_d, acc_n, acc_p, acc_c, ids = acc
+    a = read(gl["fbo_red"], 0, 4).astype(np.float64)
+    b = read(gl["fbo_red"], 1, 4).astype(np.float64)
+    i = read(gl["fbo_own"], 0, 1)[..., 0]
+    acc_d[ys, xs] = a[..., 0]
+    acc_n[ys, xs] = a[..., 1:4]
+    acc_p[ys, xs] = b[..., 0:3]
+    acc_c[ys, xs] = b[..., 3]
+    ids[ys, xs] = np.rint(i).astype(np.int64)
+
+
+def _rasterize_gl(ctx, prep, width, height, s):
+    """The texel maps on the GPU, tile by tile (``_render_tile``): per texel the sums of
+    density, density x normal, density x position and coverage, and its owner id."""
+    import moderngl
+
+    from . import gl_context
+
+    vert, origin = _vertices(prep)
     sw, sh = width * s, height * s
     tile = max(s, (TILE_SAMPLES // s) * s)  # whole texels per tile
     # Targets no larger than the image: a 2048^2 float target costs llvmpipe ~10 ms to
     # allocate and clear per texture, for a 128^2 lightmap (512^2 samples) it is 16x waste.
     tile_w, tile_h = min(tile, sw), min(tile, sh)
-    acc_d = np.zeros((height, width))
-    acc_n = np.zeros((height, width, 3))
-    acc_p = np.zeros((height, width, 3))
-    acc_c = np.zeros((height, width))
-    ids = np.zeros((height, width), dtype=np.int64)
-
-    resources = []
-    from . import gl_context
+    acc = (np.zeros((height, width)), np.zeros((height, width, 3)),
+           np.zeros((height, width, 3)), np.zeros((height, width)),
+           np.zeros((height, width), dtype=np.int64))
+    resources, gl = [], {}
     gl_context.bind_default_framebuffer(ctx)  # never create targets over a dangling binding
     try:
-        vs = gl_context.shader("texel_maps.vert.glsl")
-        prog_acc = ctx.program(vertex_shader=vs, fragment_shader=gl_context.shader("texel_maps.frag.glsl"))
-        resources.append(prog_acc)
-        prog_id = ctx.program(vertex_shader=vs, fragment_shader=gl_context.shader("texel_ids.frag.glsl"))
-        resources.append(prog_id)
-        prog_own = ctx.program(vertex_shader=gl_context.shader("gather_fullscreen.vert.glsl"),
-                               fragment_shader=gl_context.shader("texel_owner.frag.glsl"))
-        resources.append(prog_own)
-        prog_red = ctx.program(vertex_shader=gl_context.shader("gather_fullscreen.vert.glsl"),
-                               fragment_shader=gl_context.shader("texel_reduce.frag.glsl"))
-        resources.append(prog_red)
-        if t == 0:
-            return acc_d, acc_n, acc_p, acc_c, ids
-        vbo = ctx.buffer(vert.tobytes())
-        resources.append(vbo)
-        names = ("in_pt", "in_normal", "in_position", "in_density", "in_id")
-        vao_acc = ctx.vertex_array(prog_acc, [(vbo, "2f 3f 3f 1f 1f", *names)])
-        resources.append(vao_acc)
-        vao_id = ctx.vertex_array(prog_id, [(vbo, "2f 12x 12x 4x 1f", "in_pt", "in_id")])
-        resources.append(vao_id)
-        tex_a = ctx.texture((tile_w, tile_h), 4, dtype="f4")
-        tex_b = ctx.texture((tile_w, tile_h), 4, dtype="f4")
-        tex_i = ctx.texture((tile_w, tile_h), 1, dtype="f4")
-        resources += [tex_a, tex_b, tex_i]
-        # The owner pass's target: one texel per S x S block of the tile.
-        red_w, red_h = tile_w // s, tile_h // s
-        tex_o = ctx.texture((red_w, red_h), 1, dtype="f4")
-        resources.append(tex_o)
-        for tex in (tex_a, tex_b, tex_i, tex_o):
-            tex.filter = (moderngl.NEAREST, moderngl.NEAREST)
-            tex.repeat_x = tex.repeat_y = False
-        fbo_acc = ctx.framebuffer(color_attachments=[tex_a, tex_b])
-        fbo_id = ctx.framebuffer(color_attachments=[tex_i])
-        fbo_own = ctx.framebuffer(color_attachments=[tex_o])
-        resources += [fbo_acc, fbo_id, fbo_own]
-        red = [ctx.texture((red_w, red_h), 4, dtype="f4") for _ in range(2)]
-        resources += red
-        fbo_red = ctx.framebuffer(color_attachments=red)
-        resources.append(fbo_red)
-        vao_red = ctx.vertex_array(prog_red, [])
-        resources.append(vao_red)
-        vao_own = ctx.vertex_array(prog_own, [])
-        resources.append(vao_own)
-        # Texture units: 0, 1 the sums (reduce), 2 the ids (owner pass), 3 the owners.
-        for unit, tex in enumerate((tex_a, tex_b, tex_i, tex_o)):
-            tex.use(location=unit)
-        prog_red["u_density_normal"].value = 0
-        prog_red["u_position_coverage"].value = 1
-        prog_red["u_s"].value = s
-        prog_own["u_id"].value = 2
-        prog_own["u_s"].value = s
-        prog_acc["u_owner"].value = 3
-        prog_acc["u_s"].value = s
-
+        _programs(ctx, gl, resources)
+        if len(vert) == 0:
+            return acc
+        _targets(ctx, gl, vert, tile_w, tile_h, s, resources)
         ctx.disable(moderngl.DEPTH_TEST | moderngl.CULL_FACE)
         for ty in range(0, sh, tile_h):
             for tx in range(0, sw, tile_w):
-                th_, tw_ = min(tile_h, sh - ty), min(tile_w, sw - tx)
-                for prog in (prog_acc, prog_id):
-                    prog["u_tile"].value = (float(tx), float(ty), float(tile_w), float(tile_h))
-                # Pass 1: the largest id covering each sample.
-                ctx.enable(moderngl.BLEND)
-                ctx.blend_func = moderngl.ONE, moderngl.ONE
-                ctx.blend_equation = moderngl.MAX
-                fbo_id.use()
-                ctx.viewport = (0, 0, tile_w, tile_h)
-                fbo_id.clear(0.0)
-                vao_id.render(moderngl.TRIANGLES)
-                # Pass 2: each texel's owner (the id covering most of its samples).
-                ctx.disable(moderngl.BLEND)
-                fbo_own.use()
-                ctx.viewport = (0, 0, red_w, red_h)
-                vao_own.render(moderngl.TRIANGLES, vertices=3)
-                # Pass 3: additive sums of density, density*normal, density*position, 1,
-                # of the owner's samples.
-                ctx.enable(moderngl.BLEND)
-                ctx.blend_equation = moderngl.FUNC_ADD
-                fbo_acc.use()
-                ctx.viewport = (0, 0, tile_w, tile_h)
-                fbo_acc.clear(0.0, 0.0, 0.0, 0.0)
-                vao_acc.render(moderngl.TRIANGLES)
-                # Pass 4: S x S block sums on the GPU; read W x H back.
-                ctx.disable(moderngl.BLEND)
-                fbo_red.use()
-                ctx.viewport = (0, 0, red_w, red_h)
-                vao_red.render(moderngl.TRIANGLES, vertices=3)
-                bh, bw = th_ // s, tw_ // s
-                ys, xs = slice(ty // s, ty // s + bh), slice(tx // s, tx // s + bw)
-
-                def read(fbo, attachment, components, bh=bh, bw=bw):
-                    data = fbo.read(viewport=(0, 0, bw, bh), components=components,
-                                    attachment=attachment, dtype="f4")
-                    return np.frombuffer(data, dtype=np.float32).reshape(bh, bw, components)
-
-                a = read(fbo_red, 0, 4).astype(np.float64)
-                b = read(fbo_red, 1, 4).astype(np.float64)
-                i = read(fbo_own, 0, 1)[..., 0]
-                acc_d[ys, xs] = a[..., 0]
-                acc_n[ys, xs] = a[..., 1:4]
-                acc_p[ys, xs] = b[..., 0:3]
-                acc_c[ys, xs] = b[..., 3]
-                ids[ys, xs] = np.rint(i).astype(np.int64)
+                tile = (tx, ty, tile_w, tile_h, min(tile_w, sw - tx), min(tile_h, sh - ty))
+                _render_tile(ctx, gl, acc, tile, s)
     finally:
         # Leave the shared context as other passes expect it.
         ctx.blend_equation = moderngl.FUNC_ADD
@@ -365,8 +388,9 @@ def _rasterize_gl(ctx, prep, width, height, s):
         gl_context.bind_default_framebuffer(ctx)
         for r in reversed(resources):
             r.release()
-    acc_p += origin * acc_d[..., None]
-    return acc_d, acc_n, acc_p, acc_c, ids
+    acc_p = acc[2]
+    acc_p += origin * acc[0][..., None]
+    return acc
 
 
 def rasterize(uvs, positions, normals, surface_ids, width, height, method="GPU",

@@ -1,17 +1,20 @@
-"""Plans and runs one bake: reads the scene, runs the engine's stages in the paper's
-order, and only then changes Blender (UV layers, images, materials) inside a
-``Transaction`` that puts everything back if any step fails or is cancelled.
+"""Plans and runs one bake: the adapter between Blender and the engine. It reads the
+scene into the engine's ``SceneDescription`` (``scene_data``), lets the engine's
+``BakeRun`` run the stages in the paper's order (``gpu_passes/bake_run.py``,
+``gpu_passes/bake_gather.py``), and only then changes Blender (UV layers, images,
+materials) inside a ``Transaction`` that puts everything back if any step fails or is
+cancelled.
 
 ``BakeJob.steps()`` is a generator: each ``next()`` runs one stage and yields
 ``(fraction, message)``, so the modal operator can show progress and cancel between
 stages (and inside the photon trace, which polls ``should_cancel``)."""
-import dataclasses
 import time
-from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..gpu_passes.errors import BakeCancelled, BakeError, Warnings
+from ..gpu_passes import bake_run
+from ..gpu_passes.bake_run import AtlasGroup, BakeReport, ENERGY_CUT_WARNING  # noqa: F401
+from ..gpu_passes.errors import BakeError
 from . import scene_data
 
 IMAGE_PREFIX = "PhotonGather"
@@ -19,82 +22,6 @@ IMAGE_PREFIX = "PhotonGather"
 # photons, 5.4 s"), which the panel shows. Written with the lightmaps, inside the
 # transaction, so a failed or cancelled bake keeps the previous one's.
 LAST_BAKE_PROPERTY = "photon_gather_last_bake"
-
-
-@dataclass
-class AtlasGroup:
-    """One lightmap image and the objects baked into it."""
-    image_name: str
-    records: list
-    uvs: list = field(default_factory=list)       # per record (T, 3, 2) corner UVs
-    chart_ids: list = field(default_factory=list)  # per record (T,) surface ids
-    maps: object = None
-    flux: object = None
-    irradiance: object = None
-    rgba: object = None
-    flux_a: object = None  # half A of the photons' flux (the noise estimate)
-    direct: object = None  # FULL lighting: direct irradiance per covered texel
-    flux_sq: object = None  # (H, W) summed squared photon luminance (adaptive kernel)
-    valid: object = None    # (H, W) bool: covered texels not inside other geometry
-    radius: object = None   # (H, W) int: the kernel radius each texel chose (SURFACE)
-    lum_a: object = None    # (H, W): half A's share of the gathered luminance (SURFACE)
-    seams: object = None    # (H, W) texels to the nearest UV seam (surface_gather)
-    objects: object = None  # (H, W) 1-based index of the record owning each texel
-
-
-@dataclass
-class BakeReport:
-    objects: int = 0
-    images: int = 0
-    photons: int = 0
-    seconds: float = 0.0
-    stage_seconds: dict = field(default_factory=dict)
-    skipped: list = field(default_factory=list)
-    warnings: list = field(default_factory=list)
-    paths: list = field(default_factory=list)
-    gather_method: str = ""
-    kernel_radius: int = -1  # the radius chosen by auto_kernel, -1 when set by hand
-    # The surface gather's per-texel radii (automatic): (smallest, median, largest),
-    # and the share of texels gathered across UV seams in world space.
-    radius_range: tuple = None
-    seam_texels: float = 0.0
-    invalid_texels: int = 0  # texels inside or under other geometry, left out
-    # Estimated relative noise of the lightmaps (noise.estimate; None where it cannot be
-    # measured), and the photons the same kernel needs for target_noise.
-    noise: float = None
-    target_noise: float = 0.0
-    photons_for_target: int = 0
-    rounds: int = 0  # photon-tracing rounds (1 unless bake_until is NOISE or TIME)
-    # Estimated fraction of the lightmaps' light that max_bounces cut off
-    # (TraceResult.energy_cut: rho^max_bounces in a closed room of albedo rho); the
-    # bake warns above ENERGY_CUT_WARNING.
-    energy_cut: float = 0.0
-
-    def summary(self):
-        text = (f"Baked {self.objects} object{'s' * (self.objects != 1)} into "
-                f"{self.images} lightmap{'s' * (self.images != 1)}, "
-                f"{self.photons / 1e6:.2f} M photons, {self.seconds:.1f} s")
-        if self.rounds > 1:
-            text += f" ({self.rounds} rounds)"
-        if self.kernel_radius >= 0:
-            text += f", kernel radius {self.kernel_radius} (automatic)"
-        if self.radius_range is not None:
-            lo, mid, hi = self.radius_range
-            text += (f", kernel radius {lo}" + (f"-{hi}" if hi > lo else "")
-                     + f" texels (automatic, median {mid})")
-        if self.noise is not None:
-            text += f", noise ~{self.noise:.1%} (estimated" + (
-                ", per texel" if self.radius_range is not None else "")
-            if self.noise > self.target_noise > 0:
-                text += (f"; {self.target_noise:.1%} needs ~"
-                         f"{self.photons_for_target / 1e6:.2f} M photons")
-            text += ")"
-        if self.skipped:
-            text += "; skipped: " + "; ".join(self.skipped)
-        return text
-
-
-ENERGY_CUT_WARNING = 0.005
 
 
 class Transaction:
@@ -128,47 +55,67 @@ def selected_bake_objects(context):
     return objects
 
 
+def _build_bvh(verts, tris):
+    """The ray-cast structure the engine traces against: Blender's BVHTree."""
+    from mathutils.bvhtree import BVHTree
+    return BVHTree.FromPolygons(verts, tris, all_triangles=True)
+
+
 class BakeJob:
+    """One bake of the selected (or given) objects: Blender in, Blender out; the engine's
+    ``BakeRun`` (``self.engine``) in between."""
+
     def __init__(self, context, settings, objects=None, should_cancel=None, threaded=False):
         self.context = context
         self.scene = context.scene
         self.view_layer = context.view_layer
-        self.settings = settings.validated()
-        self.warnings = Warnings()
-        self.report = BakeReport()
+        self.engine = bake_run.BakeRun(settings, should_cancel=should_cancel,
+                                       threaded=threaded)
         self._objects = objects
-        self._should_cancel = should_cancel or (lambda: False)
         self.transaction = Transaction()
-        self.threaded = threaded
-        self.trace_result = None  # the photon trace of all rounds so far (TraceResult)
 
-    # -- helpers -----------------------------------------------------------------
-    def _check_cancel(self):
-        if self._should_cancel():
-            raise BakeCancelled("Bake cancelled; nothing was changed")
+    # -- the engine's state, for the operators, scripts and tests ----------------------
+    settings = property(lambda self: self.engine.settings)
+    report = property(lambda self: self.engine.report)
+    warnings = property(lambda self: self.engine.warnings)
+    lights = property(lambda self: self.engine.lights)
+    emitters = property(lambda self: self.engine.emitters)
+    tscene = property(lambda self: self.engine.tscene)
+    trace_result = property(lambda self: self.engine.trace_result)
+    records = property(lambda self: self.engine.scene.records)
+    bake_records = property(lambda self: self.engine.scene.bake_records)
+    materials = property(lambda self: self.engine.scene.materials)
 
-    def _timed(self, name, start):
-        self.report.stage_seconds[name] = self.report.stage_seconds.get(name, 0.0) + \
-            time.perf_counter() - start
+    @property
+    def groups(self):
+        return self.engine.groups
+
+    @groups.setter
+    def groups(self, value):
+        self.engine.groups = value
+
+    def trace_scene(self):
+        return self.engine.trace_scene()
 
     # -- the stages ----------------------------------------------------------------
     def steps(self):
         """Run the bake stage by stage; yields (fraction, message). On any exception,
         everything already changed is rolled back before the exception propagates."""
-        t0 = self._t0 = time.perf_counter()
+        engine = self.engine
+        t0 = engine.t0 = time.perf_counter()
         try:
             yield 0.0, "Reading the scene"
             self._read_scene()
-            self._check_cancel()
+            engine.check_cancel()
             yield 0.1, "Building lightmap UVs"
             self._build_uvs()
-            self._check_cancel()
+            engine.check_cancel()
             yield 0.2, "Rasterising texel maps"
             self._texel_maps()
-            self._check_cancel()
+            engine.check_cancel()
             yield 0.3, "Tracing photons"
-            yield from self._trace_and_gather()
-            self._check_cancel()
+            yield from engine.trace_and_gather()
+            engine.check_cancel()
             yield 0.95, "Writing lightmaps and materials"
             self._commit()
             self.transaction.commit()
@@ -205,6 +152,7 @@ class BakeJob:
             raise
         return len(self.bake_records)
 
+    # -- reading Blender into the engine's description ----------------------------------
     def _read_scene(self, need_lights=True):
         start = time.perf_counter()
         s = self.settings
@@ -214,22 +162,22 @@ class BakeJob:
         if not objects:
             raise BakeError("Nothing to bake: select one or more mesh objects")
         depsgraph = self.context.evaluated_depsgraph_get()
-        self.materials = scene_data.MaterialTable(self.warnings)
+        materials = scene_data.MaterialTable(self.warnings)
         uv_names = (s.uv_map,) if s.uv_source == "EXISTING" else ()
         bake_names = {ob.name for ob in objects}
-        self.records = []      # every visible mesh (casts shadows, bounces light)
-        self.bake_records = []
+        records = []      # every visible mesh (casts shadows, bounces light)
+        bake_records = []
         seen_meshes = {}
         for ob in scene_data.visible_meshes(self.view_layer) + \
                 [ob for ob in objects if not ob.visible_get()]:
-            if any(r.ob == ob for r in self.records):
+            if any(r.ob == ob for r in records):
                 continue
-            record = scene_data.read_mesh(ob, depsgraph, self.materials, uv_names)
+            record = scene_data.read_mesh(ob, depsgraph, materials, uv_names)
             if record is None:
                 if ob.name in bake_names:
                     self.report.skipped.append(f"'{ob.name}' (mesh has no faces)")
                 continue
-            self.records.append(record)
+            records.append(record)
             if ob.name in bake_names:
                 if s.uv_source == "GENERATE" and s.atlas == "SCENE":
                     other = seen_meshes.get(ob.data.name)
@@ -240,570 +188,37 @@ class BakeJob:
                             "the scene atlas; make them single-user (Object > Relations) or "
                             "use the per-object atlas")
                     seen_meshes[ob.data.name] = ob.name
-                self.bake_records.append(record)
+                bake_records.append(record)
         for ob in objects:
             if ob.type == "MESH" and not ob.material_slots:
                 self.warnings.add(f"Object '{ob.name}' has no material: its lightmap is baked "
                                   "but cannot be shown until it has one")
-        if not self.bake_records:
+        if not bake_records:
             raise BakeError("Nothing to bake: the selected objects have no faces")
         if scene_data.world_emits(self.scene):
             self.warnings.add("The World's background light is not traced; only lights and "
                               "emitting materials light the lightmap")
+        self.engine.scene = bake_run.SceneDescription(
+            records=records, bake_records=bake_records, materials=materials.infos,
+            build_bvh=_build_bvh, image_prefix=IMAGE_PREFIX, scene_name=self.scene.name)
         if need_lights:
-            self._read_lights()
-        if s.auto_kernel and s.gather_method != "SURFACE":
-            self._choose_radius()  # the surface gather picks a radius per texel
-        self._timed("read scene", start)
-
-    # An atlas fills about half its texels with charts (measured on the demo and the
-    # benchmark scenes: 0.45 to 0.6); the automatic radius needs the count before packing.
-    ATLAS_FILL = 0.5
-
-    def _choose_radius(self):
-        """Settings.auto_kernel: the radius from the photons per texel (gather.auto_radius),
-        decided before the atlas so the chart padding fits it."""
-        from ..gpu_passes import gather
-        s = self.settings
-        images = 1 if s.atlas == "SCENE" else len(self.bake_records)
-        texels = images * s.resolution ** 2 * self.ATLAS_FILL
-        radius = gather.auto_radius(s.photons / texels, s.target_noise, s.kernel_shape,
-                                    max_radius=max(1, (s.resolution - 1) // 8))
-        self.settings = s.with_changes(kernel_radius=radius)
-        self.report.kernel_radius = radius
-
-    def _read_lights(self):
-        from ..gpu_passes import lights as lights_mod
-
-        all_pos = np.concatenate([r.positions for r in self.records])
-        lo, hi = all_pos.min(axis=0), all_pos.max(axis=0)
-        self.scene_center = (lo + hi) / 2
-        self.scene_radius = max(float(np.linalg.norm(hi - lo)) / 2, 1e-12)
-        self.lights = []
-        for light in scene_data.read_lights(self.view_layer, self.warnings):
-            flux = lights_mod.emitted_flux(light, self.scene_center, self.scene_radius)
-            if lights_mod.luminance(flux) <= 0:
-                self.report.skipped.append(f"light '{light.name}' (emits no power)")
-                continue
-            self.lights.append(light)
-        self.emitters = []
-        for record in self.records:
-            radiance = np.array([self.materials.infos[m].emission for m in range(
-                len(self.materials.infos))])[record.material]
-            emitting = radiance.max(axis=1) > 0
-            if emitting.any():
-                emitter = lights_mod.MeshEmitter(
-                    name=record.name, triangles=record.corner_positions[emitting],
-                    radiance=radiance[emitting])
-                if lights_mod.luminance(lights_mod.emitter_flux(emitter)) > 0:
-                    self.emitters.append(emitter)
-        if not self.lights and not self.emitters:
-            raise BakeError("The scene has no light to bake: add a light with power, or an "
-                            "emitting material (Emission strength above 0)")
-
-    def _groups(self):
-        s = self.settings
-        if s.atlas == "SCENE":
-            return [AtlasGroup(f"{IMAGE_PREFIX}_{self.scene.name}", list(self.bake_records))]
-        return [AtlasGroup(f"{IMAGE_PREFIX}_{r.name}", [r]) for r in self.bake_records]
+            self.engine.scene.lights = scene_data.read_lights(self.view_layer, self.warnings)
+            self.engine.prepare_lights()
+        self.engine.choose_radius()
+        self.engine.timed("read scene", start)
 
     def _build_uvs(self):
-        from ..gpu_passes import atlas
-
-        start = time.perf_counter()
-        s = self.settings
-        self.groups = self._groups()
-        for group in self.groups:
-            if s.uv_source == "GENERATE":
-                for r in group.records:
-                    if r.n_loops != len(r.ob.data.loops) or r.n_polygons != len(r.ob.data.polygons):
-                        raise BakeError(
-                            f"Object '{r.name}': its modifiers change the mesh's topology, so "
-                            "a generated lightmap UV layer cannot be stored on it; apply the "
-                            "modifiers, or unwrap the base mesh and bake with UV source Existing")
-                group.uvs = self._pack(group)
-            else:
-                for r in group.records:
-                    if s.uv_map not in r.uv_layers:
-                        raise BakeError(
-                            f"Object '{r.name}' has no UV layer '{s.uv_map}'; set UV source "
-                            "to Generate, or name its lightmap layer in 'UV Map'")
-                    uv = r.uv_layers[s.uv_map][r.loops]
-                    group.uvs.append(uv)
-                    for message in atlas.check_layout(r.triangles, uv, s.resolution):
-                        self.warnings.add(f"Object '{r.name}': {message}")
-            offset = 0
-            for r, uv in zip(group.records, group.uvs):
-                ids = atlas.chart_ids(r.triangles, uv).astype(np.int64) + offset
-                group.chart_ids.append(ids)
-                offset = int(ids.max())
-        self._timed("atlas", start)
-
-    def _pack(self, group):
-        """xatlas at the chart padding; where the charts do not fit (a scene of thousands
-        of charts in a small image: 4 texels of padding around each is more than the
-        image), the surface gather takes 2, then 1 texel (it crosses chart borders
-        anyway; padding is only room for bilinear filtering) and says so."""
-        from ..gpu_passes import atlas
-
-        s = self.settings
-        meshes = [(r.positions, r.triangles) for r in group.records]
-        paddings = [s.chart_padding]
-        if s.padding == 0 and s.gather_method == "SURFACE":
-            paddings += [p for p in (2, 1) if p < s.chart_padding]
-        for k, padding in enumerate(paddings):
-            try:
-                uvs = atlas.pack(meshes, s.resolution, padding)
-            except BakeError:
-                if k == len(paddings) - 1:
-                    raise
-                continue
-            if padding < s.chart_padding:
-                self.warnings.add(
-                    f"The lightmap charts of '{group.image_name}' fit {s.resolution} x "
-                    f"{s.resolution} only with {padding} texel{'s' * (padding != 1)} between "
-                    f"them (not {s.chart_padding}): bilinear filtering may mix neighbouring "
-                    "charts at their borders; raise 'resolution' for cleaner borders")
-            return uvs
+        if self.settings.uv_source == "GENERATE":
+            for r in self.bake_records:
+                if r.n_loops != len(r.ob.data.loops) or r.n_polygons != len(r.ob.data.polygons):
+                    raise BakeError(
+                        f"Object '{r.name}': its modifiers change the mesh's topology, so "
+                        "a generated lightmap UV layer cannot be stored on it; apply the "
+                        "modifiers, or unwrap the base mesh and bake with UV source Existing")
+        self.engine.build_uvs()
 
     def _texel_maps(self):
-        from ..gpu_passes import texel_maps
-
-        start = time.perf_counter()
-        res = self.settings.resolution
-        for group in self.groups:
-            group.maps = texel_maps.rasterize(
-                np.concatenate(group.uvs).astype(np.float32),
-                np.concatenate([r.corner_positions for r in group.records]),
-                np.concatenate([r.corner_normals for r in group.records]),
-                np.concatenate(group.chart_ids).astype(np.int32), res, res)
-            if getattr(group.maps, "warning", None):
-                self._gl_warning = group.maps.warning  # reported once, by _gather
-            if self.settings.uv_source == "EXISTING":
-                self._warn_touching(group)
-        self._timed("texel maps", start)
-
-    def _warn_touching(self, group):
-        """A user's layout whose islands touch (Lightmap Pack with no margin): the bake
-        keeps them apart (texel owners, the world pass across seams), but a renderer's
-        bilinear filter mixes neighbouring texels of different islands."""
-        from ..gpu_passes import atlas
-
-        res = self.settings.resolution
-        for r, ids in zip(group.records, group.chart_ids):
-            n = atlas.touching_texels(group.maps.surface_id, np.unique(ids))
-            if n:
-                self.warnings.add(
-                    f"Object '{r.name}': {n} lightmap texels of its UV islands touch another "
-                    f"island (less than a texel of margin at {res} x {res}); the bake keeps "
-                    "them apart, but bilinear filtering at render time mixes their light at "
-                    "the borders: give the islands a margin of 2 texels or more (Lightmap "
-                    f"Pack margin {2.0 / res:.3f} or more) or use UV source Generate")
-
-    def trace_scene(self):
-        """The engine's TraceScene over every visible mesh (baked or not)."""
-        from mathutils.bvhtree import BVHTree
-
-        from ..gpu_passes import photon_tracing
-
-        positions, normals, albedo, texture, texture_uv, image, lm_uv = [], [], [], [], [], [], []
-        textures, texture_index = [], {}
-        group_of = {}
-        for gi, group in enumerate(self.groups):
-            for r, uv, ids in zip(group.records, group.uvs, group.chart_ids):
-                group_of[r.name] = (gi, uv, ids)
-        charts = []
-        verts, tris, base = [], [], 0
-        for r in self.records:
-            corners = r.corner_positions
-            geo = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
-            length = np.linalg.norm(geo, axis=1, keepdims=True)
-            normals.append(np.divide(geo, length, out=np.zeros_like(geo), where=length > 0))
-            positions.append(corners)
-            verts.append(r.positions)
-            tris.append(r.triangles + base)
-            base += len(r.positions)
-            infos = self.materials.infos
-            albedo.append(np.array([infos[m].albedo for m in range(len(infos))])[r.material])
-            tex = np.full(len(r.triangles), -1, dtype=np.int32)
-            tuv = np.zeros((len(r.triangles), 3, 2), dtype=np.float32)
-            for m in np.unique(r.material):
-                info = infos[m]
-                if info.texture is None or info.texture_uv_map not in r.uv_layers:
-                    continue
-                key = id(info.texture)
-                if key not in texture_index:
-                    texture_index[key] = len(textures)
-                    textures.append(info.texture)
-                mask = r.material == m
-                tex[mask] = texture_index[key]
-                tuv[mask] = r.uv_layers[info.texture_uv_map][r.loops[mask]]
-            texture.append(tex)
-            texture_uv.append(tuv)
-            gi, uv, ids = group_of.get(r.name, (-1, None, None))
-            image.append(np.full(len(r.triangles), gi, dtype=np.int32))
-            charts.append(ids if ids is not None else np.zeros(len(r.triangles), np.int64))
-            lm_uv.append(uv.astype(np.float32) if uv is not None else
-                         np.zeros((len(r.triangles), 3, 2), dtype=np.float32))
-        all_verts = np.concatenate(verts)
-        all_tris = np.concatenate(tris)
-        bvh = BVHTree.FromPolygons(all_verts.tolist(), all_tris.tolist(), all_triangles=True)
-        res = self.settings.resolution
-        return photon_tracing.TraceScene(
-            bvh=bvh, tri_positions=np.concatenate(positions),
-            tri_normals=np.concatenate(normals), tri_albedo=np.concatenate(albedo),
-            tri_texture=np.concatenate(texture), textures=textures,
-            tri_texture_uv=np.concatenate(texture_uv), tri_image=np.concatenate(image),
-            tri_lightmap_uv=np.concatenate(lm_uv),
-            image_sizes=[(res, res)] * len(self.groups),
-            scene_center=self.scene_center, scene_radius=self.scene_radius,
-            tri_chart=np.concatenate(charts).astype(np.int64),
-            texel_owner=[g.maps.surface_id for g in self.groups])
-
-    def _trace_and_gather(self):
-        """Trace and gather: once (bake_until PHOTONS), or in rounds until the noise
-        estimate meets target_noise (NOISE) or the time budget is spent (TIME). Rounds
-        draw independent photon streams and are combined photon-weighted, so N photons in
-        rounds estimate the same lightmap as N photons at once."""
-        from ..gpu_passes import photon_tracing, progressive
-
-        s = self.settings
-        start = time.perf_counter()
-        self.tscene = self.trace_scene()
-        self._timed("photons", start)
-        self._find_invalid_texels()
-        cap = int(s.photons)
-        planned = progressive.first_round(
-            s.bake_until, cap, photon_tracing.available_processes(s.processes),
-            photon_tracing.CHUNK)
-        done = 0
-        while True:
-            total = done + planned
-            yield from self._trace_round(planned, self.report.rounds, done, total)
-            done = total
-            self._check_cancel()
-            yield 0.8, ("Gathering on the GPU" if s.bake_until == "PHOTONS" else
-                        f"Gathering on the GPU (round {self.report.rounds})")
-            gather_start = time.perf_counter()
-            self._gather()
-            gather_seconds = time.perf_counter() - gather_start
-            self._check_cancel()
-            planned = self._next_round(done, cap, gather_seconds)
-            if planned <= 0:
-                break
-        for group in self.groups:
-            self._warn_black_objects(group)
-        self._warn_energy_cut()
-
-    def _find_invalid_texels(self):
-        """Texels whose surface point lies inside or under other geometry (a box standing
-        on the floor) never receive photons: found with short back-face ray tests
-        (gpu_passes.validity), they are left out of the gather and filled by dilation."""
-        from ..gpu_passes import validity
-
-        start = time.perf_counter()
-        invalid = 0
-        for group in self.groups:
-            bad = validity.invalid_texels(self.tscene, group.maps, seed=self.settings.seed)
-            group.valid = (group.maps.surface_id > 0) & ~bad
-            invalid += int(bad.sum())
-        self.report.invalid_texels = invalid
-        self._timed("invalid texels", start)
-
-    def _warn_energy_cut(self):
-        r, cap = self.report, self.settings.max_bounces
-        r.energy_cut = self.trace_result.energy_cut()
-        if r.energy_cut > ENERGY_CUT_WARNING:
-            self.warnings.add(
-                f"Max Bounces {cap} cut photon paths that still carried light: the lightmaps "
-                f"miss ~{r.energy_cut:.1%} of it (estimated); raise 'max_bounces' or lower "
-                "albedos near 1 (base colours close to white)")
-
-    def _next_round(self, done, cap, gather_seconds):
-        """Photons for the next round (0 = stop), from the noise and timing so far
-        (``gpu_passes.progressive``)."""
-        from ..gpu_passes import progressive
-
-        s, r = self.settings, self.report
-        if s.bake_until == "PHOTONS":
-            return 0
-        if s.bake_until == "NOISE":
-            photons, why = progressive.next_noise_round(done, cap, r.noise, s.target_noise,
-                                                        r.rounds)
-            if why in ("cap", "rounds"):
-                self.warnings.add(
-                    f"Target noise {s.target_noise:.1%} not reached: {r.noise:.1%} (estimated) "
-                    f"after {done:,} photons"
-                    + (", the most 'photons' allows" if why == "cap" else
-                       f" in {r.rounds} rounds")
-                    + f"; ~{r.photons_for_target:,} photons would reach it")
-            return photons
-        elapsed = time.perf_counter() - self._t0
-        stages = r.stage_seconds
-        reserve = gather_seconds + stages.get("read scene", 0.0) + 0.02 * len(self.groups)
-        if r.rounds == 1 and elapsed + reserve > s.time_budget:
-            self.warnings.add(
-                f"Time budget {s.time_budget:g} s is shorter than the smallest progressive "
-                f"bake ({elapsed:.1f} s for {done:,} photons)")
-        if r.noise is None:
-            return 0  # nothing to measure (a black lightmap): more photons will not help
-        return progressive.next_time_round(done, cap, s.time_budget, elapsed,
-                                           self.trace_result.seconds, reserve, r.rounds)
-
-    def _trace_round(self, photons, round_index, done, total):
-        from ..gpu_passes import photon_tracing
-
-        start = time.perf_counter()
-        s = self.settings
-        progress = [0.0]
-        outcome = {}
-
-        def run():
-            try:
-                outcome["result"] = photon_tracing.trace(
-                    self.tscene, self.lights, self.emitters, photons, s.max_bounces,
-                    s.seed, store_first_hit=False,
-                    progress=lambda f: progress.__setitem__(0, f),
-                    should_cancel=self._should_cancel,
-                    processes=photon_tracing.available_processes(s.processes),
-                    round_index=round_index)
-            except BaseException as exc:  # noqa: BLE001 - re-raised in the main thread
-                outcome["error"] = exc
-
-        if self.threaded:
-            # The UI stays responsive (progress, Esc) while the tracer works; the tracer
-            # touches only numpy arrays and the BVHTree, never bpy data.
-            import threading
-            worker = threading.Thread(target=run, name="photon_gather_trace", daemon=True)
-            worker.start()
-            while worker.is_alive():
-                worker.join(0.05)
-                f = (done + photons * progress[0]) / max(total, 1)
-                label = f", round {round_index + 1}" if round_index else ""
-                yield 0.3 + 0.5 * f, f"Tracing photons{label} ({f:.0%})"
-        else:
-            run()
-        if "error" in outcome:
-            raise outcome["error"]
-        result = outcome["result"]
-        n = result.photons_emitted
-        before = self.report.photons
-        after = before + n
-        for group, flux, flux_a, flux_sq in zip(self.groups, result.flux, result.flux_a,
-                                                result.flux_sq):
-            if before == 0:
-                group.flux, group.flux_a, group.flux_sq = flux, flux_a, flux_sq
-            else:
-                # Photon-weighted: each round's flux is normalised to its own count (so
-                # each photon's flux is scaled by n / after, its square by that squared).
-                group.flux = (group.flux * before + flux * n) / after
-                group.flux_a = ((group.flux_a.astype(np.float64) * before + flux_a * n)
-                                / after).astype(np.float32)
-                group.flux_sq = (group.flux_sq * (before / after) ** 2
-                                 + flux_sq * (n / after) ** 2)
-        self.report.photons = after
-        self.report.rounds += 1
-        previous = self.trace_result
-        if previous is not None:
-            # One account of all rounds: counts and seconds add up, the maps are the
-            # combined ones above.
-            result = dataclasses.replace(
-                result, photons_emitted=after, rays_cast=previous.rays_cast + result.rays_cast,
-                deposits=previous.deposits + result.deposits,
-                seconds=previous.seconds + result.seconds,
-                chunk_seconds=previous.chunk_seconds + result.chunk_seconds,
-                cast_seconds=previous.cast_seconds + result.cast_seconds,
-                photons_a=previous.photons_a + result.photons_a,
-                # Watts of the whole emission in each round, like the maps: photon-weighted.
-                deposited_by_bounce=(previous.deposited_by_bounce * before
-                                     + result.deposited_by_bounce * n) / after,
-                reflected_by_bounce=(previous.reflected_by_bounce * before
-                                     + result.reflected_by_bounce * n) / after,
-                flux=[g.flux for g in self.groups],
-                flux_a=[g.flux_a for g in self.groups],
-                flux_sq=[g.flux_sq for g in self.groups])
-        self.trace_result = result
-        self._timed("photons", start)
-        if self.report.rounds == 1:
-            if s.lighting == "INDIRECT":
-                self.report.skipped.append("direct term (Indirect lighting: the renderer adds it)")
-            # Every material is baked as diffuse, so no photon directions are kept per texel.
-            self.report.skipped.append("photon directions (all materials are baked as diffuse)")
-
-    def _gather(self):
-        from ..gpu_passes import lightmap
-
-        start = time.perf_counter()
-        s = self.settings
-        surface = s.gather_method == "SURFACE"
-        for group in self.groups:
-            maps = group.maps
-            irradiance = self._gather_surface(group) if surface else self._gather_uv(group)
-            if s.lighting == "FULL":
-                irradiance[maps.surface_id > 0] += self._direct_term(group)
-            group.irradiance = irradiance
-            # Invalid texels (inside other geometry) take their chart's light from their
-            # valid neighbours, as the texels outside the chart do: dilation.
-            sid = maps.surface_id if group.valid is None else \
-                np.where(group.valid, maps.surface_id, 0)
-            group.rgba = lightmap.finish(irradiance, sid, s.chart_padding)
-        if surface and all(g.lum_a is not None for g in self.groups):
-            self._estimate_noise_surface()
-            radii = np.concatenate([g.radius[g.maps.surface_id > 0] for g in self.groups])
-            if radii.size and self.settings.auto_kernel:
-                self.report.radius_range = (int(radii.min()), int(np.median(radii)),
-                                            int(radii.max()))
-        else:
-            self._estimate_noise()
-        self._timed("gather", start)
-
-    def _gather_surface(self, group):
-        """The default gather (gpu_passes.surface_gather): a radius per texel, across UV
-        seams, invalid texels left out. None where there is no GL context."""
-        from ..gpu_passes import atlas, gl_context, surface_gather
-
-        s = self.settings
-        maps = group.maps
-        if s.kernel_shape != "EPANECHNIKOV":
-            self.warnings.add(f"The surface gather filters with the Epanechnikov kernel; the "
-                              f"{s.kernel_shape.title()} kernel needs Gather: GPU Loop, GPU "
-                              "Blend or CPU")
-        n_min, n_max = (1, s.max_kernel_radius) if s.auto_kernel else \
-            (s.kernel_radius, s.kernel_radius)
-        if group.seams is None:
-            segments = [atlas.seam_segments(r.triangles, uv, r.positions, ids,
-                                            s.normal_threshold)
-                        for r, uv, ids in zip(group.records, group.uvs, group.chart_ids)]
-            group.seams = surface_gather.seam_distance(np.concatenate(segments),
-                                                       maps.surface_id.shape, n_max)
-            # Object index per texel (1-based), from the chart ids of each record.
-            top = max([int(maps.surface_id.max())] + [int(i.max()) for i in group.chart_ids
-                                                       if len(i)])
-            owner = np.zeros(top + 1, dtype=np.int64)
-            for k, ids in enumerate(group.chart_ids):
-                owner[np.unique(ids)] = k + 1
-            group.objects = owner[maps.surface_id]
-        args = (group.flux, maps.area, maps.surface_id, maps.normal, maps.position,
-                maps.coverage)
-        kwargs = dict(flux_sq=group.flux_sq, flux_a=group.flux_a, valid=group.valid,
-                      n_min=n_min, n_max=n_max, target_noise=s.target_noise,
-                      normal_threshold=s.normal_threshold, seams=group.seams,
-                      objects=group.objects)
-        result = surface_gather.gather_surface(*args, **kwargs)
-        if result is None:
-            # No GL context: the float64 reference, the same lightmap (slower).
-            result = surface_gather.gather_surface_numpy(*args, **kwargs)
-            gl_warning = getattr(self, "_gl_warning", None)
-            self.warnings.add(
-                f"OpenGL unavailable ({gl_context.failure_reason()}): used the numpy "
-                + ("texel maps and numpy gather" if gl_warning else "gather"))
-        self.report.gather_method = "SURFACE" if result.method_used == "GPU" else "NUMPY"
-        group.radius, group.lum_a = result.radius, result.lum_a
-        covered = maps.surface_id > 0
-        self.report.seam_texels = float(result.world.sum()) / max(int(covered.sum()), 1)
-        return result.irradiance.astype(np.float64)
-
-    def _gather_uv(self, group):
-        """The paper's UV-space gathers (LOOP, BLEND, NUMPY): one radius for the bake,
-        stopped at every chart border; invalid texels left out."""
-        from ..gpu_passes import gather
-
-        s = self.settings
-        maps = group.maps
-        flux, area = group.flux, maps.area
-        if group.valid is not None:
-            flux = np.where(group.valid[..., None], flux, 0.0)
-            area = np.where(group.valid, area, 0.0)
-        result = gather.gather(flux, area, maps.surface_id, maps.normal, s.kernel_radius,
-                               s.normal_threshold, s.kernel_shape, s.gather_method)
-        gl_warning = getattr(self, "_gl_warning", None)
-        if result.warning and gl_warning:
-            # No GL context: one warning for both stages, not one per stage.
-            self.warnings.add(result.warning.replace(
-                "used the numpy gather", "used the numpy texel maps and numpy gather"))
-        elif result.warning or gl_warning:
-            self.warnings.add(result.warning or gl_warning)
-        self.report.gather_method = result.method_used
-        return result.irradiance.astype(np.float64)
-
-    def _direct_term(self, group):
-        """FULL lighting: the direct irradiance of every covered texel, computed once (a
-        later round of a progressive bake reuses it: it does not change)."""
-        from ..gpu_passes import lights as lights_mod
-        from ..gpu_passes import photon_tracing
-
-        if group.direct is not None:
-            return group.direct
-        s = self.settings
-        maps = group.maps
-        covered = maps.surface_id > 0
-        direct = photon_tracing.direct_lighting(
-            self.tscene, self.lights, self.emitters, maps.position[covered],
-            maps.normal[covered], s.direct_samples, s.seed)
-        # A point sample of 1/r^2 next to a light (a lamp touching a wall) gives one
-        # texel 1e8 times the light's flux. No texel can receive more than every source
-        # emits, so bound each texel's direct flux E x A by that total: a no-op for any
-        # honest texel, a cap on that firefly (stability suite, lights).
-        total = sum(float(np.max(lights_mod.emitted_flux(l, self.scene_center,
-                                                         self.scene_radius)))
-                    for l in self.lights if l.kind != "SUN")
-        total += sum(float(np.max(lights_mod.emitter_flux(e))) for e in self.emitters)
-        if total > 0 and not any(l.kind == "SUN" for l in self.lights):
-            cap = total / np.maximum(maps.area[covered], 1e-300)
-            direct = np.minimum(direct, cap[:, None])
-        group.direct = direct
-        return direct
-
-    def _estimate_noise(self):
-        from ..gpu_passes import noise
-
-        s, r = self.settings, self.report
-        estimate = noise.estimate(
-            [(g.flux, g.flux_a, g.maps, g.irradiance) for g in self.groups],
-            self.trace_result.photons_a / max(r.photons, 1), self.settings.kernel_radius,
-            s.normal_threshold, s.kernel_shape, seed=s.seed)
-        r.noise = None if estimate is None else estimate.relative
-        r.target_noise = s.target_noise
-        r.photons_for_target = noise.photons_for_noise(r.photons, r.noise, s.target_noise)
-
-    def _estimate_noise_surface(self):
-        """The noise of a surface-gather bake from the two photon halves, gathered with
-        the same weights (``noise.estimate_from_halves``)."""
-        from ..gpu_passes import noise
-
-        s, r = self.settings, self.report
-        groups = []
-        for g in self.groups:
-            indirect = g.irradiance if g.direct is None else g.irradiance - _scatter(g)
-            # Whole texels (a renderer reads their centre; part-covered edge texels
-            # average a sliver), valid ones.
-            mask = (g.maps.surface_id > 0) & (g.maps.coverage >= 0.999)
-            if g.valid is not None:
-                mask &= g.valid
-            groups.append((indirect @ noise.LUMA, g.lum_a, g.irradiance @ noise.LUMA, mask))
-        estimate = noise.estimate_from_halves(
-            groups, self.trace_result.photons_a / max(r.photons, 1))
-        r.noise = None if estimate is None else estimate.relative
-        r.target_noise = s.target_noise
-        r.photons_for_target = noise.photons_for_noise(r.photons, r.noise, s.target_noise)
-
-    def _warn_black_objects(self, group):
-        """A black lightmap is worse than no bake when it passes silently (stability
-        suite): name every object whose charts got no texel, or whose texels got no
-        light at all (normals facing away from every light, a light sealed in a mesh)."""
-        sid = group.maps.surface_id
-        lit = group.irradiance.max(axis=2) > 0
-        for r, ids in zip(group.records, group.chart_ids):
-            mine = np.isin(sid, np.unique(ids))
-            if not mine.any():
-                self.warnings.add(
-                    f"Object '{r.name}' has no lightmap texel (its UV charts are smaller than "
-                    "a texel); raise 'resolution' or give it more room in the UV layout")
-            elif not lit[mine].any():
-                self.warnings.add(
-                    f"Object '{r.name}': its lightmap is black (no light reached the side "
-                    "its normals face); if it should be lit, check that its normals point "
-                    "towards the light")
+        self.engine.texel_maps()
 
     # -- the only stage that changes Blender ------------------------------------------
     def _commit(self):
@@ -842,7 +257,7 @@ class BakeJob:
                     material_mod.set_object_lightmap_index(ob, lightmaps.index(ob.photon_gather.lightmap))
         self.report.objects = len(self.bake_records)
         self.report.images = len(self.groups)
-        self._timed("write", start)
+        self.engine.timed("write", start)
 
     def _write_image(self, group):
         import bpy
@@ -886,7 +301,7 @@ class BakeJob:
         """Objects, photons and seconds of this bake (LAST_BAKE_PROPERTY); the seconds
         run until its lightmaps are written."""
         count = len(self.bake_records)
-        seconds = time.perf_counter() - self._t0
+        seconds = time.perf_counter() - self.engine.t0
         return (f"{count} object{'s' * (count != 1)}, {self.report.photons / 1e6:.2f} M photons, "
                 f"{seconds:.1f} s")
 
@@ -941,12 +356,6 @@ class BakeJob:
             if existing is None:
                 self.transaction.record(lambda image=image: bpy.data.images.remove(image))
 
-
-def _scatter(group):
-    """The direct term of a group as an (H, W, 3) map (it is kept per covered texel)."""
-    out = np.zeros_like(group.irradiance)
-    out[group.maps.surface_id > 0] = group.direct
-    return out
 
 
 def _restore_prop(ob, key, old):

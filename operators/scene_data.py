@@ -2,42 +2,26 @@
 triangles of every visible mesh, their corner normals and UV layers, the materials'
 albedo and emission, and the lights. Bulk data crosses with ``foreach_get``."""
 import os
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import bpy
 import numpy as np
 
+from ..gpu_passes.bake_run import MaterialInfo, MeshData  # noqa: F401 (MaterialInfo: re-exported)
 from ..gpu_passes.errors import BakeError
 
 DEFAULT_ALBEDO = (0.8, 0.8, 0.8)  # what Blender renders an object without material with
 
 
 @dataclass
-class MeshRecord:
-    """One evaluated mesh object, triangulated, in world space."""
-    ob: object
-    name: str
-    positions: np.ndarray        # (V, 3) float64 world
-    triangles: np.ndarray        # (T, 3) int64 vertex indices
-    loops: np.ndarray            # (T, 3) int64 loop (corner) indices
-    corner_normals: np.ndarray   # (T, 3, 3) float64 world, unit
-    material: np.ndarray         # (T,) int64 index into SceneData.materials
-    n_loops: int
-    n_polygons: int
-    uv_layers: dict = field(default_factory=dict)  # name -> (L, 2) float32 loop UVs
-
-    @property
-    def corner_positions(self):
-        return self.positions[self.triangles]
-
-
-@dataclass
-class MaterialInfo:
-    name: str
-    albedo: tuple                # linear RGB
-    texture: object = None       # (h, w, 3) float32 linear, or None
-    texture_uv_map: str = ""     # "" = the mesh's active render UV layer
-    emission: tuple = (0.0, 0.0, 0.0)  # radiance (strength x colour)
+class MeshRecord(MeshData):
+    """One evaluated mesh object (the engine's ``MeshData``) and what the adapter needs
+    to write its results back: the object, and the base mesh's loop and polygon counts
+    as the evaluation saw them (a generated UV layer can only be stored where the
+    modifiers keep the topology)."""
+    ob: object = None
+    n_loops: int = 0
+    n_polygons: int = 0
 
 
 # Blender stores an infinite coordinate as FLT_MAX (3.4e38), which is finite: the bake

@@ -89,7 +89,7 @@ def test_missing_image_is_warned_and_baked_as_if_unplugged(tmp_path):
     assert "Material 'SphereMaterial'" in message and f"'{image.name}'" in message
     assert path in message and "is missing" in message
     assert "(0.5, 0.5, 0.5)" in message and "magenta" in message, message
-    info = job.materials.infos[0]
+    info = job.materials[0]
     assert info.texture is None
     np.testing.assert_allclose(info.albedo, (0.5, 0.5, 0.5), atol=1e-6)
 

@@ -439,7 +439,7 @@ def test_automatic_radius_follows_the_photon_density():
     another chart), and the chosen radius meets the noise rule of gather.auto_radius."""
     radii = {}
     res = 64
-    # BakeJob._choose_radius caps the radius at (resolution - 1) // 8 texels, so that the
+    # gather.bake_radius caps the radius at (resolution - 1) // 8 texels, so that the
     # chart padding it needs fits the atlas: at 64^2 the widest radius is 7, and a count
     # too small for the noise rule even at that radius (5,000 photons here) gets the cap.
     cap = max(1, (res - 1) // 8)
@@ -451,7 +451,7 @@ def test_automatic_radius_follows_the_photon_density():
         report = pipeline.BakeJob(bpy.context, to_settings(bpy.context.scene.photon_gather)).run()
         radii[photons] = report.kernel_radius
         assert "(automatic)" in report.summary()
-        ppt = photons / (res * res * pipeline.BakeJob.ATLAS_FILL)
+        ppt = photons / (res * res * gather_mod.ATLAS_FILL)
         n = report.kernel_radius
         assert n <= cap
         assert ppt * gather_mod.effective_texels(n, "EPANECHNIKOV") >= 1 / 0.05 ** 2 or n == cap

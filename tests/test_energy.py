@@ -18,7 +18,7 @@ import bpy  # noqa: F401  - makes mathutils importable with the PyPI bpy module
 from photon_gather.gpu_passes import lights as L
 from photon_gather.gpu_passes import photon_tracing as pt
 from photon_gather.gpu_passes.settings import BakeSettings
-from photon_gather.operators import pipeline
+from photon_gather.gpu_passes import bake_run
 from devkit import scenes
 from support.bake_helpers import lightmap_level, run_job, select_only
 from support.meshes import icosphere
@@ -168,4 +168,4 @@ def test_albedo_one_ends_at_the_cap_and_warns():
     assert job.report.energy_cut == 1.0
     (warning,) = _cut_warnings(job)
     assert "100.0%" in warning
-    assert pipeline.ENERGY_CUT_WARNING == 0.005
+    assert bake_run.ENERGY_CUT_WARNING == 0.005

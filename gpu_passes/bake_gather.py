@@ -1,0 +1,203 @@
+"""The gather stage of one bake (``bake_run.BakeRun``): every lightmap image's photon map
+gathered into irradiance (the surface gather, or the paper's one-radius UV gathers), the
+direct term added for FULL lighting, the lightmap finished (E/pi, dilation), and the
+bake's noise measured. Functions of the run's state; nothing here touches Blender."""
+import time
+
+import numpy as np
+
+
+def gather(run):
+    """Gather every group of ``run``, then estimate the noise (each round calls it)."""
+    from . import lightmap
+
+    start = time.perf_counter()
+    s = run.settings
+    surface = s.gather_method == "SURFACE"
+    for group in run.groups:
+        maps = group.maps
+        irradiance = gather_surface(run, group) if surface else gather_uv(run, group)
+        if s.lighting == "FULL":
+            irradiance[maps.surface_id > 0] += direct_term(run, group)
+        group.irradiance = irradiance
+        # Invalid texels (inside other geometry) take their chart's light from their
+        # valid neighbours, as the texels outside the chart do: dilation.
+        sid = maps.surface_id if group.valid is None else \
+            np.where(group.valid, maps.surface_id, 0)
+        group.rgba = lightmap.finish(irradiance, sid, s.chart_padding)
+    if surface and all(g.lum_a is not None for g in run.groups):
+        estimate_noise_surface(run)
+        radii = np.concatenate([g.radius[g.maps.surface_id > 0] for g in run.groups])
+        if radii.size and s.auto_kernel:
+            run.report.radius_range = (int(radii.min()), int(np.median(radii)),
+                                       int(radii.max()))
+    else:
+        estimate_noise(run)
+    run.timed("gather", start)
+
+
+def _surface_inputs(group, s, n_max):
+    """The seam distances and the object index per texel (1-based, from the chart ids
+    of each record) the surface gather needs, computed once per group."""
+    from . import atlas, surface_gather
+
+    maps = group.maps
+    segments = [atlas.seam_segments(r.triangles, uv, r.positions, ids, s.normal_threshold)
+                for r, uv, ids in zip(group.records, group.uvs, group.chart_ids)]
+    group.seams = surface_gather.seam_distance(np.concatenate(segments),
+                                               maps.surface_id.shape, n_max)
+    top = max([int(maps.surface_id.max())] + [int(i.max()) for i in group.chart_ids
+                                               if len(i)])
+    owner = np.zeros(top + 1, dtype=np.int64)
+    for k, ids in enumerate(group.chart_ids):
+        owner[np.unique(ids)] = k + 1
+    group.objects = owner[maps.surface_id]
+
+
+def gather_surface(run, group):
+    """The default gather (gpu_passes.surface_gather): a radius per texel, across UV
+    seams, invalid texels left out; the float64 reference where there is no GL context."""
+    from . import gl_context, surface_gather
+
+    s = run.settings
+    maps = group.maps
+    if s.kernel_shape != "EPANECHNIKOV":
+        run.warnings.add(f"The surface gather filters with the Epanechnikov kernel; the "
+                         f"{s.kernel_shape.title()} kernel needs Gather: GPU Loop, GPU "
+                         "Blend or CPU")
+    n_min, n_max = (1, s.max_kernel_radius) if s.auto_kernel else \
+        (s.kernel_radius, s.kernel_radius)
+    if group.seams is None:
+        _surface_inputs(group, s, n_max)
+    args = (group.flux, maps.area, maps.surface_id, maps.normal, maps.position,
+            maps.coverage)
+    kwargs = dict(flux_sq=group.flux_sq, flux_a=group.flux_a, valid=group.valid,
+                  n_min=n_min, n_max=n_max, target_noise=s.target_noise,
+                  normal_threshold=s.normal_threshold, seams=group.seams,
+                  objects=group.objects)
+    result = surface_gather.gather_surface(*args, **kwargs)
+    if result is None:
+        # No GL context: the float64 reference, the same lightmap (slower).
+        result = surface_gather.gather_surface_numpy(*args, **kwargs)
+        run.warnings.add(
+            f"OpenGL unavailable ({gl_context.failure_reason()}): used the numpy "
+            + ("texel maps and numpy gather" if run.gl_warning else "gather"))
+    run.report.gather_method = "SURFACE" if result.method_used == "GPU" else "NUMPY"
+    group.radius, group.lum_a = result.radius, result.lum_a
+    covered = maps.surface_id > 0
+    run.report.seam_texels = float(result.world.sum()) / max(int(covered.sum()), 1)
+    return result.irradiance.astype(np.float64)
+
+
+def gather_uv(run, group):
+    """The paper's UV-space gathers (LOOP, BLEND, NUMPY): one radius for the bake,
+    stopped at every chart border; invalid texels left out."""
+    from . import gather as gather_mod
+
+    s = run.settings
+    maps = group.maps
+    flux, area = group.flux, maps.area
+    if group.valid is not None:
+        flux = np.where(group.valid[..., None], flux, 0.0)
+        area = np.where(group.valid, area, 0.0)
+    result = gather_mod.gather(flux, area, maps.surface_id, maps.normal, s.kernel_radius,
+                               s.normal_threshold, s.kernel_shape, s.gather_method)
+    gl_warning = run.gl_warning
+    if result.warning and gl_warning:
+        # No GL context: one warning for both stages, not one per stage.
+        run.warnings.add(result.warning.replace(
+            "used the numpy gather", "used the numpy texel maps and numpy gather"))
+    elif result.warning or gl_warning:
+        run.warnings.add(result.warning or gl_warning)
+    run.report.gather_method = result.method_used
+    return result.irradiance.astype(np.float64)
+
+
+def direct_term(run, group):
+    """FULL lighting: the direct irradiance of every covered texel, computed once (a
+    later round of a progressive bake reuses it: it does not change), each texel's
+    direct flux capped by all the sources emit (``lights.direct_flux_cap``)."""
+    from . import lights as lights_mod
+    from . import photon_tracing
+
+    if group.direct is not None:
+        return group.direct
+    s = run.settings
+    maps = group.maps
+    covered = maps.surface_id > 0
+    direct = photon_tracing.direct_lighting(
+        run.tscene, run.lights, run.emitters, maps.position[covered],
+        maps.normal[covered], s.direct_samples, s.seed)
+    cap = lights_mod.direct_flux_cap(run.lights, run.emitters, run.scene_center,
+                                     run.scene_radius, maps.area[covered])
+    if cap is not None:
+        direct = np.minimum(direct, cap[:, None])
+    group.direct = direct
+    return direct
+
+
+def estimate_noise(run):
+    """The noise of a one-radius bake (``noise.estimate``: both halves gathered again at
+    sampled texels)."""
+    from . import noise
+
+    s, r = run.settings, run.report
+    estimate = noise.estimate(
+        [(g.flux, g.flux_a, g.maps, g.irradiance) for g in run.groups],
+        run.trace_result.photons_a / max(r.photons, 1), s.kernel_radius,
+        s.normal_threshold, s.kernel_shape, seed=s.seed)
+    _report_noise(run, estimate)
+
+
+def estimate_noise_surface(run):
+    """The noise of a surface-gather bake from the two photon halves, gathered with
+    the same weights (``noise.estimate_from_halves``)."""
+    from . import noise
+
+    groups = []
+    for g in run.groups:
+        indirect = g.irradiance if g.direct is None else g.irradiance - scatter(g)
+        # Whole texels (a renderer reads their centre; part-covered edge texels
+        # average a sliver), valid ones.
+        mask = (g.maps.surface_id > 0) & (g.maps.coverage >= 0.999)
+        if g.valid is not None:
+            mask &= g.valid
+        groups.append((indirect @ noise.LUMA, g.lum_a, g.irradiance @ noise.LUMA, mask))
+    estimate = noise.estimate_from_halves(
+        groups, run.trace_result.photons_a / max(run.report.photons, 1))
+    _report_noise(run, estimate)
+
+
+def _report_noise(run, estimate):
+    from . import noise
+
+    s, r = run.settings, run.report
+    r.noise = None if estimate is None else estimate.relative
+    r.target_noise = s.target_noise
+    r.photons_for_target = noise.photons_for_noise(r.photons, r.noise, s.target_noise)
+
+
+def warn_black_objects(run, group):
+    """A black lightmap is worse than no bake when it passes silently (stability
+    suite): name every object whose charts got no texel, or whose texels got no
+    light at all (normals facing away from every light, a light sealed in a mesh)."""
+    sid = group.maps.surface_id
+    lit = group.irradiance.max(axis=2) > 0
+    for r, ids in zip(group.records, group.chart_ids):
+        mine = np.isin(sid, np.unique(ids))
+        if not mine.any():
+            run.warnings.add(
+                f"Object '{r.name}' has no lightmap texel (its UV charts are smaller than "
+                "a texel); raise 'resolution' or give it more room in the UV layout")
+        elif not lit[mine].any():
+            run.warnings.add(
+                f"Object '{r.name}': its lightmap is black (no light reached the side "
+                "its normals face); if it should be lit, check that its normals point "
+                "towards the light")
+
+
+def scatter(group):
+    """The direct term of a group as an (H, W, 3) map (it is kept per covered texel)."""
+    out = np.zeros_like(group.irradiance)
+    out[group.maps.surface_id > 0] = group.direct
+    return out

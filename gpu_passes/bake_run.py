@@ -1,0 +1,530 @@
+"""One bake on the engine side: the stages from the scene's description to the finished
+lightmaps, in the paper's order, never touching Blender.
+
+The adapter (``operators/pipeline.py``) reads Blender into a ``SceneDescription``
+(meshes as ``MeshData``, materials as ``MaterialInfo``, lights as ``lights.Light``),
+hands it to a ``BakeRun`` and drives its stages: ``prepare_lights`` (emitters, the scene
+bounds, lights without power skipped), ``choose_radius`` (``auto_kernel`` for the
+one-radius gathers), ``build_uvs`` (atlas), ``texel_maps``, then ``trace_and_gather``
+(invalid texels, photon rounds, gather: ``bake_gather``). The adapter then writes
+``groups`` (one ``AtlasGroup`` per lightmap image) and ``report`` into Blender inside its
+transaction.
+"""
+import threading
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from . import bake_gather
+from .errors import BakeCancelled, BakeError, Warnings
+
+# The bake warns when max_bounces cut more than this share of the light
+# (TraceResult.energy_cut).
+ENERGY_CUT_WARNING = 0.005
+
+
+@dataclass
+class MeshData:
+    """One evaluated mesh object, triangulated, in world space (the adapter's
+    ``scene_data.MeshRecord`` adds what it needs to write back)."""
+    name: str
+    positions: np.ndarray        # (V, 3) float64 world
+    triangles: np.ndarray        # (T, 3) int64 vertex indices
+    loops: np.ndarray            # (T, 3) int64 loop (corner) indices
+    corner_normals: np.ndarray   # (T, 3, 3) float64 world, unit
+    material: np.ndarray         # (T,) int64 index into SceneDescription.materials
+    uv_layers: dict = field(default_factory=dict)  # name -> (L, 2) float32 loop UVs
+
+    @property
+    def corner_positions(self):
+        return self.positions[self.triangles]
+
+
+@dataclass
+class MaterialInfo:
+    name: str
+    albedo: tuple                # linear RGB
+    texture: object = None       # (h, w, 3) float32 linear, or None
+    texture_uv_map: str = ""     # "" = the mesh's active render UV layer
+    emission: tuple = (0.0, 0.0, 0.0)  # radiance (strength x colour)
+
+
+@dataclass
+class SceneDescription:
+    """What the engine bakes. ``records``: every visible mesh (casts shadows, bounces
+    light); ``bake_records``: the ones baked (a subset, same objects). ``build_bvh(verts,
+    tris)``: the adapter's ray-cast structure over vertex and triangle lists (Blender's
+    ``BVHTree``). Lightmap images are named ``{image_prefix}_{scene_name}`` (scene atlas)
+    or ``{image_prefix}_{object name}``."""
+    records: list
+    bake_records: list
+    materials: list
+    lights: list = field(default_factory=list)
+    build_bvh: object = None
+    image_prefix: str = "PhotonGather"
+    scene_name: str = "Scene"
+
+
+@dataclass
+class AtlasGroup:
+    """One lightmap image and the objects baked into it."""
+    image_name: str
+    records: list
+    uvs: list = field(default_factory=list)       # per record (T, 3, 2) corner UVs
+    chart_ids: list = field(default_factory=list)  # per record (T,) surface ids
+    maps: object = None
+    flux: object = None
+    irradiance: object = None
+    rgba: object = None
+    flux_a: object = None  # half A of the photons' flux (the noise estimate)
+    direct: object = None  # FULL lighting: direct irradiance per covered texel
+    flux_sq: object = None  # (H, W) summed squared photon luminance (adaptive kernel)
+    valid: object = None    # (H, W) bool: covered texels not inside other geometry
+    radius: object = None   # (H, W) int: the kernel radius each texel chose (SURFACE)
+    lum_a: object = None    # (H, W): half A's share of the gathered luminance (SURFACE)
+    seams: object = None    # (H, W) texels to the nearest UV seam (surface_gather)
+    objects: object = None  # (H, W) 1-based index of the record owning each texel
+
+
+@dataclass
+class BakeReport:
+    objects: int = 0
+    images: int = 0
+    photons: int = 0
+    seconds: float = 0.0
+    stage_seconds: dict = field(default_factory=dict)
+    skipped: list = field(default_factory=list)
+    warnings: list = field(default_factory=list)
+    paths: list = field(default_factory=list)
+    gather_method: str = ""
+    kernel_radius: int = -1  # the radius chosen by auto_kernel, -1 when set by hand
+    # The surface gather's per-texel radii (automatic): (smallest, median, largest),
+    # and the share of texels gathered across UV seams in world space.
+    radius_range: tuple = None
+    seam_texels: float = 0.0
+    invalid_texels: int = 0  # texels inside or under other geometry, left out
+    # Estimated relative noise of the lightmaps (noise.estimate; None where it cannot be
+    # measured), and the photons the same kernel needs for target_noise.
+    noise: float = None
+    target_noise: float = 0.0
+    photons_for_target: int = 0
+    rounds: int = 0  # photon-tracing rounds (1 unless bake_until is NOISE or TIME)
+    # Estimated fraction of the lightmaps' light that max_bounces cut off
+    # (TraceResult.energy_cut: rho^max_bounces in a closed room of albedo rho); the
+    # bake warns above ENERGY_CUT_WARNING.
+    energy_cut: float = 0.0
+
+    def summary(self):
+        text = (f"Baked {self.objects} object{'s' * (self.objects != 1)} into "
+                f"{self.images} lightmap{'s' * (self.images != 1)}, "
+                f"{self.photons / 1e6:.2f} M photons, {self.seconds:.1f} s")
+        if self.rounds > 1:
+            text += f" ({self.rounds} rounds)"
+        if self.kernel_radius >= 0:
+            text += f", kernel radius {self.kernel_radius} (automatic)"
+        if self.radius_range is not None:
+            lo, mid, hi = self.radius_range
+            text += (f", kernel radius {lo}" + (f"-{hi}" if hi > lo else "")
+                     + f" texels (automatic, median {mid})")
+        if self.noise is not None:
+            text += f", noise ~{self.noise:.1%} (estimated" + (
+                ", per texel" if self.radius_range is not None else "")
+            if self.noise > self.target_noise > 0:
+                text += (f"; {self.target_noise:.1%} needs ~"
+                         f"{self.photons_for_target / 1e6:.2f} M photons")
+            text += ")"
+        if self.skipped:
+            text += "; skipped: " + "; ".join(self.skipped)
+        return text
+
+
+class BakeRun:
+    """The state of one bake on the engine side and its stages (see the module's
+    docstring for the order). ``warnings`` and ``report`` are shared with the adapter,
+    which adds what it finds while reading and writing."""
+
+    def __init__(self, settings, should_cancel=None, threaded=False, warnings=None,
+                 report=None):
+        self.settings = settings.validated()
+        self.warnings = warnings if warnings is not None else Warnings()
+        self.report = report if report is not None else BakeReport()
+        self.should_cancel = should_cancel or (lambda: False)
+        self.threaded = threaded
+        self.t0 = time.perf_counter()  # the bake's start (the adapter resets it)
+        self.scene = None         # SceneDescription
+        self.groups = []          # AtlasGroup per lightmap image
+        self.lights, self.emitters = [], []
+        self.scene_center, self.scene_radius = np.zeros(3), 1.0
+        self.tscene = None        # photon_tracing.TraceScene
+        self.trace_result = None  # the photon trace of all rounds so far (TraceResult)
+        self.gl_warning = None    # the texel maps' "no OpenGL" warning, said by the gather
+
+    # -- helpers -----------------------------------------------------------------
+    def check_cancel(self):
+        if self.should_cancel():
+            raise BakeCancelled("Bake cancelled; nothing was changed")
+
+    def timed(self, name, start):
+        self.report.stage_seconds[name] = self.report.stage_seconds.get(name, 0.0) + \
+            time.perf_counter() - start
+
+    # -- lights and the automatic radius (part of reading the scene) -----------------
+    def prepare_lights(self):
+        """The scene's bounds (suns and photon offsets need them), the lights that emit,
+        and the meshes whose materials emit, as ``lights.MeshEmitter``."""
+        from . import lights as lights_mod
+
+        d = self.scene
+        all_pos = np.concatenate([r.positions for r in d.records])
+        lo, hi = all_pos.min(axis=0), all_pos.max(axis=0)
+        self.scene_center = (lo + hi) / 2
+        self.scene_radius = max(float(np.linalg.norm(hi - lo)) / 2, 1e-12)
+        self.lights = []
+        for light in d.lights:
+            flux = lights_mod.emitted_flux(light, self.scene_center, self.scene_radius)
+            if lights_mod.luminance(flux) <= 0:
+                self.report.skipped.append(f"light '{light.name}' (emits no power)")
+                continue
+            self.lights.append(light)
+        self.emitters = []
+        for record in d.records:
+            radiance = np.array([d.materials[m].emission for m in range(
+                len(d.materials))])[record.material]
+            emitting = radiance.max(axis=1) > 0
+            if emitting.any():
+                emitter = lights_mod.MeshEmitter(
+                    name=record.name, triangles=record.corner_positions[emitting],
+                    radiance=radiance[emitting])
+                if lights_mod.luminance(lights_mod.emitter_flux(emitter)) > 0:
+                    self.emitters.append(emitter)
+        if not self.lights and not self.emitters:
+            raise BakeError("The scene has no light to bake: add a light with power, or an "
+                            "emitting material (Emission strength above 0)")
+
+    def choose_radius(self):
+        """Settings.auto_kernel for the one-radius gathers (``gather.bake_radius``); the
+        surface gather picks a radius per texel instead."""
+        from . import gather
+
+        s = self.settings
+        if not s.auto_kernel or s.gather_method == "SURFACE":
+            return
+        images = 1 if s.atlas == "SCENE" else len(self.scene.bake_records)
+        radius = gather.bake_radius(s.photons, s.resolution, images, s.target_noise,
+                                    s.kernel_shape)
+        self.settings = s.with_changes(kernel_radius=radius)
+        self.report.kernel_radius = radius
+
+    # -- atlas and texel maps ------------------------------------------------------
+    def _groups(self):
+        d = self.scene
+        if self.settings.atlas == "SCENE":
+            return [AtlasGroup(f"{d.image_prefix}_{d.scene_name}", list(d.bake_records))]
+        return [AtlasGroup(f"{d.image_prefix}_{r.name}", [r]) for r in d.bake_records]
+
+    def build_uvs(self):
+        from . import atlas
+
+        start = time.perf_counter()
+        s = self.settings
+        self.groups = self._groups()
+        for group in self.groups:
+            if s.uv_source == "GENERATE":
+                group.uvs = self._pack(group)
+            else:
+                for r in group.records:
+                    if s.uv_map not in r.uv_layers:
+                        raise BakeError(
+                            f"Object '{r.name}' has no UV layer '{s.uv_map}'; set UV source "
+                            "to Generate, or name its lightmap layer in 'UV Map'")
+                    uv = r.uv_layers[s.uv_map][r.loops]
+                    group.uvs.append(uv)
+                    for message in atlas.check_layout(r.triangles, uv, s.resolution):
+                        self.warnings.add(f"Object '{r.name}': {message}")
+            offset = 0
+            for r, uv in zip(group.records, group.uvs):
+                ids = atlas.chart_ids(r.triangles, uv).astype(np.int64) + offset
+                group.chart_ids.append(ids)
+                offset = int(ids.max())
+        self.timed("atlas", start)
+
+    def _pack(self, group):
+        """xatlas at the chart padding; where the charts do not fit (a scene of thousands
+        of charts in a small image: 4 texels of padding around each is more than the
+        image), the surface gather takes 2, then 1 texel (it crosses chart borders
+        anyway; padding is only room for bilinear filtering) and says so."""
+        from . import atlas
+
+        s = self.settings
+        meshes = [(r.positions, r.triangles) for r in group.records]
+        paddings = [s.chart_padding]
+        if s.padding == 0 and s.gather_method == "SURFACE":
+            paddings += [p for p in (2, 1) if p < s.chart_padding]
+        for k, padding in enumerate(paddings):
+            try:
+                uvs = atlas.pack(meshes, s.resolution, padding)
+            except BakeError:
+                if k == len(paddings) - 1:
+                    raise
+                continue
+            if padding < s.chart_padding:
+                self.warnings.add(
+                    f"The lightmap charts of '{group.image_name}' fit {s.resolution} x "
+                    f"{s.resolution} only with {padding} texel{'s' * (padding != 1)} between "
+                    f"them (not {s.chart_padding}): bilinear filtering may mix neighbouring "
+                    "charts at their borders; raise 'resolution' for cleaner borders")
+            return uvs
+
+    def texel_maps(self):
+        from . import texel_maps
+
+        start = time.perf_counter()
+        res = self.settings.resolution
+        for group in self.groups:
+            group.maps = texel_maps.rasterize(
+                np.concatenate(group.uvs).astype(np.float32),
+                np.concatenate([r.corner_positions for r in group.records]),
+                np.concatenate([r.corner_normals for r in group.records]),
+                np.concatenate(group.chart_ids).astype(np.int32), res, res)
+            if getattr(group.maps, "warning", None):
+                self.gl_warning = group.maps.warning  # reported once, by the gather
+            if self.settings.uv_source == "EXISTING":
+                self._warn_touching(group)
+        self.timed("texel maps", start)
+
+    def _warn_touching(self, group):
+        """A user's layout whose islands touch (Lightmap Pack with no margin): the bake
+        keeps them apart (texel owners, the world pass across seams), but a renderer's
+        bilinear filter mixes neighbouring texels of different islands."""
+        from . import atlas
+
+        res = self.settings.resolution
+        for r, ids in zip(group.records, group.chart_ids):
+            n = atlas.touching_texels(group.maps.surface_id, np.unique(ids))
+            if n:
+                self.warnings.add(
+                    f"Object '{r.name}': {n} lightmap texels of its UV islands touch another "
+                    f"island (less than a texel of margin at {res} x {res}); the bake keeps "
+                    "them apart, but bilinear filtering at render time mixes their light at "
+                    "the borders: give the islands a margin of 2 texels or more (Lightmap "
+                    f"Pack margin {2.0 / res:.3f} or more) or use UV source Generate")
+
+    # -- photons and the gather ------------------------------------------------------
+    def trace_scene(self):
+        """The engine's TraceScene over every visible mesh (baked or not)."""
+        return build_trace_scene(self.scene, self.groups, self.settings.resolution,
+                                 self.scene_center, self.scene_radius)
+
+    def trace_and_gather(self):
+        """Trace and gather: once (bake_until PHOTONS), or in rounds until the noise
+        estimate meets target_noise (NOISE) or the time budget is spent (TIME). Rounds
+        draw independent photon streams and are combined photon-weighted, so N photons in
+        rounds estimate the same lightmap as N photons at once. Yields (fraction,
+        message) like the adapter's steps."""
+        from . import photon_tracing, progressive
+
+        s = self.settings
+        start = time.perf_counter()
+        self.tscene = self.trace_scene()
+        self.timed("photons", start)
+        self.find_invalid_texels()
+        cap = int(s.photons)
+        planned = progressive.first_round(
+            s.bake_until, cap, photon_tracing.available_processes(s.processes),
+            photon_tracing.CHUNK)
+        done = 0
+        while True:
+            total = done + planned
+            yield from self.trace_round(planned, self.report.rounds, done, total)
+            done = total
+            self.check_cancel()
+            yield 0.8, ("Gathering on the GPU" if s.bake_until == "PHOTONS" else
+                        f"Gathering on the GPU (round {self.report.rounds})")
+            gather_start = time.perf_counter()
+            bake_gather.gather(self)
+            gather_seconds = time.perf_counter() - gather_start
+            self.check_cancel()
+            planned = self.next_round(done, cap, gather_seconds)
+            if planned <= 0:
+                break
+        for group in self.groups:
+            bake_gather.warn_black_objects(self, group)
+        self.warn_energy_cut()
+
+    def find_invalid_texels(self):
+        """Texels whose surface point lies inside or under other geometry (a box standing
+        on the floor) never receive photons: found with short back-face ray tests
+        (gpu_passes.validity), they are left out of the gather and filled by dilation."""
+        from . import validity
+
+        start = time.perf_counter()
+        invalid = 0
+        for group in self.groups:
+            bad = validity.invalid_texels(self.tscene, group.maps, seed=self.settings.seed)
+            group.valid = (group.maps.surface_id > 0) & ~bad
+            invalid += int(bad.sum())
+        self.report.invalid_texels = invalid
+        self.timed("invalid texels", start)
+
+    def warn_energy_cut(self):
+        r, cap = self.report, self.settings.max_bounces
+        r.energy_cut = self.trace_result.energy_cut()
+        if r.energy_cut > ENERGY_CUT_WARNING:
+            self.warnings.add(
+                f"Max Bounces {cap} cut photon paths that still carried light: the lightmaps "
+                f"miss ~{r.energy_cut:.1%} of it (estimated); raise 'max_bounces' or lower "
+                "albedos near 1 (base colours close to white)")
+
+    def next_round(self, done, cap, gather_seconds):
+        """Photons for the next round (0 = stop), from the noise and timing so far
+        (``gpu_passes.progressive``)."""
+        from . import progressive
+
+        s, r = self.settings, self.report
+        if s.bake_until == "PHOTONS":
+            return 0
+        if s.bake_until == "NOISE":
+            photons, why = progressive.next_noise_round(done, cap, r.noise, s.target_noise,
+                                                        r.rounds)
+            if why in ("cap", "rounds"):
+                self.warnings.add(
+                    f"Target noise {s.target_noise:.1%} not reached: {r.noise:.1%} (estimated) "
+                    f"after {done:,} photons"
+                    + (", the most 'photons' allows" if why == "cap" else
+                       f" in {r.rounds} rounds")
+                    + f"; ~{r.photons_for_target:,} photons would reach it")
+            return photons
+        elapsed = time.perf_counter() - self.t0
+        reserve = progressive.time_reserve(gather_seconds,
+                                           r.stage_seconds.get("read scene", 0.0),
+                                           len(self.groups))
+        if r.rounds == 1 and elapsed + reserve > s.time_budget:
+            self.warnings.add(
+                f"Time budget {s.time_budget:g} s is shorter than the smallest progressive "
+                f"bake ({elapsed:.1f} s for {done:,} photons)")
+        if r.noise is None:
+            return 0  # nothing to measure (a black lightmap): more photons will not help
+        return progressive.next_time_round(done, cap, s.time_budget, elapsed,
+                                           self.trace_result.seconds, reserve, r.rounds)
+
+    def trace_round(self, photons, round_index, done, total):
+        """Trace one round of ``photons`` and merge it into the groups' maps (yields
+        progress while a worker thread traces, when ``threaded``)."""
+        from . import photon_tracing
+
+        start = time.perf_counter()
+        s = self.settings
+        progress = [0.0]
+        outcome = {}
+
+        def run():
+            try:
+                outcome["result"] = photon_tracing.trace(
+                    self.tscene, self.lights, self.emitters, photons, s.max_bounces,
+                    s.seed, store_first_hit=False,
+                    progress=lambda f: progress.__setitem__(0, f),
+                    should_cancel=self.should_cancel,
+                    processes=photon_tracing.available_processes(s.processes),
+                    round_index=round_index)
+            except BaseException as exc:  # noqa: BLE001 - re-raised in the main thread
+                outcome["error"] = exc
+
+        if self.threaded:
+            # The UI stays responsive (progress, Esc) while the tracer works; the tracer
+            # touches only numpy arrays and the BVHTree, never bpy data.
+            worker = threading.Thread(target=run, name="photon_gather_trace", daemon=True)
+            worker.start()
+            while worker.is_alive():
+                worker.join(0.05)
+                f = (done + photons * progress[0]) / max(total, 1)
+                label = f", round {round_index + 1}" if round_index else ""
+                yield 0.3 + 0.5 * f, f"Tracing photons{label} ({f:.0%})"
+        else:
+            run()
+        if "error" in outcome:
+            raise outcome["error"]
+        self._merge_round(outcome["result"])
+        self.timed("photons", start)
+        if self.report.rounds == 1:
+            if s.lighting == "INDIRECT":
+                self.report.skipped.append("direct term (Indirect lighting: the renderer adds it)")
+            # Every material is baked as diffuse, so no photon directions are kept per texel.
+            self.report.skipped.append("photon directions (all materials are baked as diffuse)")
+
+    def _merge_round(self, result):
+        """The round's maps into the groups', photon-weighted (``progressive.merge_flux``),
+        and one TraceResult for all rounds (``progressive.merge_trace``)."""
+        from . import progressive
+
+        n = result.photons_emitted
+        before = self.report.photons
+        for group, flux, flux_a, flux_sq in zip(self.groups, result.flux, result.flux_a,
+                                                result.flux_sq):
+            group.flux, group.flux_a, group.flux_sq = progressive.merge_flux(
+                (group.flux, group.flux_a, group.flux_sq), (flux, flux_a, flux_sq), before, n)
+        self.report.photons = before + n
+        self.report.rounds += 1
+        self.trace_result = progressive.merge_trace(
+            self.trace_result, result, ([g.flux for g in self.groups],
+                                        [g.flux_a for g in self.groups],
+                                        [g.flux_sq for g in self.groups]))
+
+
+def build_trace_scene(scene, groups, resolution, scene_center, scene_radius):
+    """The tracer's TraceScene over every mesh of ``scene`` (a SceneDescription): per
+    triangle its corners, geometric normal, albedo (and albedo texture), and for baked
+    meshes its lightmap image, UVs and chart; the ray-cast structure from
+    ``scene.build_bvh``."""
+    from . import photon_tracing
+
+    positions, normals, albedo, texture, texture_uv, image, lm_uv = [], [], [], [], [], [], []
+    textures, texture_index = [], {}
+    group_of = {}
+    for gi, group in enumerate(groups):
+        for r, uv, ids in zip(group.records, group.uvs, group.chart_ids):
+            group_of[r.name] = (gi, uv, ids)
+    charts = []
+    verts, tris, base = [], [], 0
+    infos = scene.materials
+    for r in scene.records:
+        corners = r.corner_positions
+        geo = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
+        length = np.linalg.norm(geo, axis=1, keepdims=True)
+        normals.append(np.divide(geo, length, out=np.zeros_like(geo), where=length > 0))
+        positions.append(corners)
+        verts.append(r.positions)
+        tris.append(r.triangles + base)
+        base += len(r.positions)
+        albedo.append(np.array([infos[m].albedo for m in range(len(infos))])[r.material])
+        tex = np.full(len(r.triangles), -1, dtype=np.int32)
+        tuv = np.zeros((len(r.triangles), 3, 2), dtype=np.float32)
+        for m in np.unique(r.material):
+            info = infos[m]
+            if info.texture is None or info.texture_uv_map not in r.uv_layers:
+                continue
+            key = id(info.texture)
+            if key not in texture_index:
+                texture_index[key] = len(textures)
+                textures.append(info.texture)
+            mask = r.material == m
+            tex[mask] = texture_index[key]
+            tuv[mask] = r.uv_layers[info.texture_uv_map][r.loops[mask]]
+        texture.append(tex)
+        texture_uv.append(tuv)
+        gi, uv, ids = group_of.get(r.name, (-1, None, None))
+        image.append(np.full(len(r.triangles), gi, dtype=np.int32))
+        charts.append(ids if ids is not None else np.zeros(len(r.triangles), np.int64))
+        lm_uv.append(uv.astype(np.float32) if uv is not None else
+                     np.zeros((len(r.triangles), 3, 2), dtype=np.float32))
+    bvh = scene.build_bvh(np.concatenate(verts).tolist(), np.concatenate(tris).tolist())
+    return photon_tracing.TraceScene(
+        bvh=bvh, tri_positions=np.concatenate(positions),
+        tri_normals=np.concatenate(normals), tri_albedo=np.concatenate(albedo),
+        tri_texture=np.concatenate(texture), textures=textures,
+        tri_texture_uv=np.concatenate(texture_uv), tri_image=np.concatenate(image),
+        tri_lightmap_uv=np.concatenate(lm_uv),
+        image_sizes=[(resolution, resolution)] * len(groups),
+        scene_center=scene_center, scene_radius=scene_radius,
+        tri_chart=np.concatenate(charts).astype(np.int64),
+        texel_owner=[g.maps.surface_id for g in groups])
