@@ -170,3 +170,14 @@ def test_a_failed_bake_keeps_the_previous_report(monkeypatch):
     with pytest.raises(BakeError):
         run_job(photons=10_000)
     assert scene[pipeline.LAST_BAKE_PROPERTY] == before
+
+
+def test_every_setting_has_a_tooltip():
+    """Each property of Scene.photon_gather (and each choice of its enums) says what it
+    does when the mouse rests on it: a description, not just a name."""
+    for prop in PhotonGatherSettings.bl_rna.properties:
+        if prop.identifier in ("rna_type", "name"):
+            continue
+        assert len(prop.description) > 15, prop.identifier
+        for item in getattr(prop, "enum_items", ()):
+            assert item.description, (prop.identifier, item.identifier)

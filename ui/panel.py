@@ -73,16 +73,40 @@ class _SubPanel(_Sidebar):
     bl_options = {"DEFAULT_CLOSED"}
 
 
+def _draw_settings(layout, context, names):
+    """One column of the settings ``names(props)`` picks for the scene's state."""
+    props = context.scene.photon_gather
+    col = _split(layout)
+    for name in names(props):
+        col.prop(props, name)
+
+
+def _atlas_settings(props):
+    return ("atlas", "uv_source", "uv_map")
+
+
+def _gather_settings(props):
+    names = ["auto_kernel"]
+    if props.auto_kernel:
+        if props.bake_until != "NOISE":  # with NOISE it is on the main panel
+            names.append("target_noise")
+        names.append("max_kernel_radius")
+    else:
+        names.append("kernel_radius")
+    return names + ["kernel_shape", "normal_threshold", "gather_method"]
+
+
+def _advanced_settings(props):
+    direct = ["direct_samples"] if props.lighting == "FULL" else []
+    return ["max_bounces", "seed", "processes"] + direct + ["output_dir", "keep_debug_maps"]
+
+
 class PHOTON_GATHER_PT_atlas(_SubPanel, bpy.types.Panel):
     bl_label = "Atlas & UVs"
     bl_idname = "PHOTON_GATHER_PT_atlas"
 
     def draw(self, context):
-        props = context.scene.photon_gather
-        col = _split(self.layout)
-        col.prop(props, "atlas")
-        col.prop(props, "uv_source")
-        col.prop(props, "uv_map")
+        _draw_settings(self.layout, context, _atlas_settings)
 
 
 class PHOTON_GATHER_PT_gather(_SubPanel, bpy.types.Panel):
@@ -90,18 +114,7 @@ class PHOTON_GATHER_PT_gather(_SubPanel, bpy.types.Panel):
     bl_idname = "PHOTON_GATHER_PT_gather"
 
     def draw(self, context):
-        props = context.scene.photon_gather
-        col = _split(self.layout)
-        col.prop(props, "auto_kernel")
-        if props.auto_kernel:
-            if props.bake_until != "NOISE":  # with NOISE it is on the main panel
-                col.prop(props, "target_noise")
-            col.prop(props, "max_kernel_radius")
-        else:
-            col.prop(props, "kernel_radius")
-        col.prop(props, "kernel_shape")
-        col.prop(props, "normal_threshold")
-        col.prop(props, "gather_method")
+        _draw_settings(self.layout, context, _gather_settings)
 
 
 class PHOTON_GATHER_PT_advanced(_SubPanel, bpy.types.Panel):
@@ -109,15 +122,7 @@ class PHOTON_GATHER_PT_advanced(_SubPanel, bpy.types.Panel):
     bl_idname = "PHOTON_GATHER_PT_advanced"
 
     def draw(self, context):
-        props = context.scene.photon_gather
-        col = _split(self.layout)
-        col.prop(props, "max_bounces")
-        col.prop(props, "seed")
-        col.prop(props, "processes")
-        if props.lighting == "FULL":
-            col.prop(props, "direct_samples")
-        col.prop(props, "output_dir")
-        col.prop(props, "keep_debug_maps")
+        _draw_settings(self.layout, context, _advanced_settings)
 
 
 # Parent first: a sub-panel registers only once its bl_parent_id exists (unregistered
