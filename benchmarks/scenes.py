@@ -298,16 +298,7 @@ def smart_project_layout(scene, resolution):
     the packer's default), islands 2 texels of a ``resolution`` image apart."""
     _new_layer(scene.objects, LIGHTMAP_UV)
     select_only(scene.objects)
-    margin = 2.0 / float(resolution)
-    try:
-        bpy.ops.object.mode_set(mode="EDIT")
-        bpy.ops.mesh.select_all(action="SELECT")
-        bpy.ops.uv.smart_project(angle_limit=math.radians(66.0), island_margin=margin,
-                                 area_weight=0.0, correct_aspect=True, scale_to_bounds=False)
-        bpy.ops.uv.select_all(action="SELECT")
-        bpy.ops.uv.pack_islands(margin_method="FRACTION", margin=margin)
-    finally:
-        bpy.ops.object.mode_set(mode="OBJECT")
+    base.smart_project_and_pack(resolution)  # rotation allowed, the packer's default
     return LIGHTMAP_UV
 
 

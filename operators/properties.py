@@ -27,119 +27,101 @@ def _fixed_kernel(settings, _context):
         settings.auto_kernel = False
 
 
+def _setting(kind, key, name, description, bounds=None, **options):
+    """The property for BakeSettings' field ``key``: its default, and its range
+    ``bounds`` (a ``gpu_passes.settings`` *_RANGE pair), from the one source."""
+    if bounds is not None:
+        options.update(min=bounds[0], max=bounds[1])
+    return kind(name=name, description=description, default=getattr(_DEFAULT, key),
+                **options)
+
+
+def _enum(key, name, description, allowed, labels):
+    """The enum property for BakeSettings' field ``key`` over the values ``allowed``."""
+    return _setting(EnumProperty, key, name, description, items=_items(allowed, labels))
+
+
 class PhotonGatherSettings(bpy.types.PropertyGroup):
-    photons: IntProperty(
-        name="Photons", description="Photons emitted from all lights together",
-        default=_DEFAULT.photons, min=1, soft_min=1000, soft_max=50_000_000)
-    bake_until: EnumProperty(
-        name="Bake Until", description="When the bake stops tracing photons",
-        items=_items(S.BAKE_UNTIL, {
-            "PHOTONS": ("Photon Count", "Emit exactly 'Photons' photons"),
-            "NOISE": ("Target Noise",
-                      "Trace in rounds until the estimated noise is at most 'Target Noise' "
-                      "('Photons' is the most it emits)"),
-            "TIME": ("Time Budget",
-                     "Trace in rounds for about 'Time Budget' seconds of bake in all "
-                     "('Photons' is the most it emits)")}),
-        default=_DEFAULT.bake_until)
-    time_budget: FloatProperty(
-        name="Time Budget", description="Seconds the whole bake may take (Bake Until: Time Budget)",
-        default=_DEFAULT.time_budget, min=S.TIME_BUDGET_RANGE[0], max=S.TIME_BUDGET_RANGE[1],
-        soft_max=600.0, unit="TIME_ABSOLUTE")
-    resolution: IntProperty(
-        name="Resolution", description="Side of each lightmap image, in texels",
-        default=_DEFAULT.resolution, min=S.RESOLUTION_RANGE[0], max=S.RESOLUTION_RANGE[1])
-    atlas: EnumProperty(
-        name="Atlas", description="How baked objects share lightmap images",
-        items=_items(S.ATLAS_MODES, {
-            "SCENE": ("Scene", "One atlas image for all baked objects"),
-            "OBJECT": ("Per Object", "One image per baked object")}),
-        default=_DEFAULT.atlas)
-    uv_source: EnumProperty(
-        name="UV Source", description="Where the lightmap UV layer comes from",
-        items=_items(S.UV_SOURCES, {
-            "GENERATE": ("Generate", "Build the lightmap UV layer with xatlas"),
-            "EXISTING": ("Existing", "Use the layer named in 'UV Map' exactly as it is")}),
-        default=_DEFAULT.uv_source)
-    uv_map: StringProperty(
-        name="UV Map", description="Name of the lightmap UV layer", default=_DEFAULT.uv_map)
-    kernel_radius: IntProperty(
-        name="Kernel Radius",
-        description=("Fixed kernel: gather over (2N+1) x (2N+1) texels; larger is smoother "
-                     "and blurrier. Setting it turns Automatic Radius off"),
-        default=_DEFAULT.kernel_radius, min=S.KERNEL_RADIUS_RANGE[0], max=S.KERNEL_RADIUS_RANGE[1],
-        update=_fixed_kernel)
-    auto_kernel: BoolProperty(
-        name="Automatic Radius",
-        description=("Every texel picks its own kernel radius: the smallest whose gather "
-                     "has the target noise (dark texels gather wider, bright ones sharper). "
-                     "Off: the fixed Kernel Radius"),
-        default=_DEFAULT.auto_kernel)
-    max_kernel_radius: IntProperty(
-        name="Max Radius",
-        description="The widest kernel the automatic radius may pick, texels",
-        default=_DEFAULT.max_kernel_radius, min=S.MAX_KERNEL_RADIUS_RANGE[0],
-        max=S.MAX_KERNEL_RADIUS_RANGE[1])
-    target_noise: FloatProperty(
-        name="Target Noise",
-        description=("Relative noise of the lightmap to aim at (0.05 = 5 %): where the bake "
-                     "stops with Bake Until: Target Noise, and what the automatic radius aims at"),
-        default=_DEFAULT.target_noise, min=S.TARGET_NOISE_RANGE[0], max=S.TARGET_NOISE_RANGE[1],
-        subtype="FACTOR")
-    normal_threshold: FloatProperty(
-        name="Normal Threshold",
-        description="Cosine; neighbours whose normal differs more are not gathered",
-        default=_DEFAULT.normal_threshold, min=S.NORMAL_THRESHOLD_RANGE[0],
-        max=S.NORMAL_THRESHOLD_RANGE[1])
-    max_bounces: IntProperty(
-        name="Max Bounces",
-        description=("Guard against endless photon paths (diffuse reflections): paths end "
-                     "by Russian roulette, this cap only stops those in rooms with albedo "
-                     "near 1. The bake warns when it cuts more than 0.5 % of the light"),
-        default=_DEFAULT.max_bounces, min=S.MAX_BOUNCES_RANGE[0], max=S.MAX_BOUNCES_RANGE[1])
-    seed: IntProperty(
-        name="Seed", description="Same seed, same scene, same settings: same lightmap",
-        default=_DEFAULT.seed, min=S.SEED_RANGE[0], max=S.SEED_RANGE[1])
-    lighting: EnumProperty(
-        name="Lighting", description="Which light the lightmap holds",
-        items=_items(S.LIGHTING_MODES, {
-            "INDIRECT": ("Indirect", "Indirect light only; the renderer adds direct light"),
-            "FULL": ("Full", "Direct and indirect light")}),
-        default=_DEFAULT.lighting)
-    kernel_shape: EnumProperty(
-        name="Kernel", description="Filter kernel of the gather",
-        items=_items(S.KERNEL_SHAPES, {
-            "EPANECHNIKOV": ("Epanechnikov", "1 - r^2/R^2: low bias, low noise"),
-            "GAUSSIAN": ("Gaussian", "Smooth, a little more blur"),
-            "BOX": ("Box", "Uniform weights, as the simplest gather")}),
-        default=_DEFAULT.kernel_shape)
-    gather_method: EnumProperty(
-        name="Gather", description="Which implementation of the gather runs",
-        items=_items(S.GATHER_METHODS, {
-            "SURFACE": ("GPU Surface",
-                        "The paper's loop with a radius per texel, gathering across UV seams "
-                        "in world space, invalid texels left out (the default)"),
-            "LOOP": ("GPU Loop", "One shader loops over the kernel (the paper's first form)"),
-            "BLEND": ("GPU Blend", "The map blended onto itself at each kernel offset"),
-            "NUMPY": ("CPU (numpy)", "The numpy reference; no OpenGL needed")}),
-        default=_DEFAULT.gather_method)
-    direct_samples: IntProperty(
-        name="Direct Samples",
-        description="Shadow rays per texel and light for the direct term (Full lighting)",
-        default=_DEFAULT.direct_samples, min=S.DIRECT_SAMPLES_RANGE[0],
-        max=S.DIRECT_SAMPLES_RANGE[1])
-    processes: IntProperty(
-        name="Processes",
-        description=("Worker processes that trace photons (0 = one per CPU core; forked "
-                     "workers on Linux, the Blender process elsewhere)"),
-        default=_DEFAULT.processes, min=S.PROCESSES_RANGE[0], max=S.PROCESSES_RANGE[1])
-    keep_debug_maps: BoolProperty(
-        name="Keep Texel Maps",
-        description="Keep the area, normal, position and surface-id maps as images to inspect",
-        default=_DEFAULT.keep_debug_maps)
-    output_dir: StringProperty(
-        name="Output Folder", description="Where the lightmap EXR files are written",
-        default=_DEFAULT.output_dir, subtype="DIR_PATH")
+    photons: _setting(IntProperty, "photons", "Photons",
+                      "Photons emitted from all lights together",
+                      min=S.PHOTONS_RANGE[0], soft_min=1000, soft_max=50_000_000)
+    bake_until: _enum("bake_until", "Bake Until", "When the bake stops tracing photons",
+                      S.BAKE_UNTIL, {
+                          "PHOTONS": ("Photon Count", "Emit exactly 'Photons' photons"),
+                          "NOISE": ("Target Noise",
+                                    "Trace in rounds until the estimated noise is at most "
+                                    "'Target Noise' ('Photons' is the most it emits)"),
+                          "TIME": ("Time Budget",
+                                   "Trace in rounds for about 'Time Budget' seconds of bake "
+                                   "in all ('Photons' is the most it emits)")})
+    time_budget: _setting(FloatProperty, "time_budget", "Time Budget",
+                          "Seconds the whole bake may take (Bake Until: Time Budget)",
+                          S.TIME_BUDGET_RANGE, soft_max=600.0, unit="TIME_ABSOLUTE")
+    resolution: _setting(IntProperty, "resolution", "Resolution",
+                         "Side of each lightmap image, in texels", S.RESOLUTION_RANGE)
+    atlas: _enum("atlas", "Atlas", "How baked objects share lightmap images", S.ATLAS_MODES, {
+        "SCENE": ("Scene", "One atlas image for all baked objects"),
+        "OBJECT": ("Per Object", "One image per baked object")})
+    uv_source: _enum("uv_source", "UV Source", "Where the lightmap UV layer comes from",
+                     S.UV_SOURCES, {
+                         "GENERATE": ("Generate", "Build the lightmap UV layer with xatlas"),
+                         "EXISTING": ("Existing",
+                                      "Use the layer named in 'UV Map' exactly as it is")})
+    uv_map: _setting(StringProperty, "uv_map", "UV Map", "Name of the lightmap UV layer")
+    kernel_radius: _setting(
+        IntProperty, "kernel_radius", "Kernel Radius",
+        "Fixed kernel: gather over (2N+1) x (2N+1) texels; larger is smoother and blurrier. "
+        "Setting it turns Automatic Radius off", S.KERNEL_RADIUS_RANGE, update=_fixed_kernel)
+    auto_kernel: _setting(
+        BoolProperty, "auto_kernel", "Automatic Radius",
+        "Every texel picks its own kernel radius: the smallest whose gather has the target "
+        "noise (dark texels gather wider, bright ones sharper). Off: the fixed Kernel Radius")
+    max_kernel_radius: _setting(IntProperty, "max_kernel_radius", "Max Radius",
+                                "The widest kernel the automatic radius may pick, texels",
+                                S.MAX_KERNEL_RADIUS_RANGE)
+    target_noise: _setting(
+        FloatProperty, "target_noise", "Target Noise",
+        "Relative noise of the lightmap to aim at (0.05 = 5 %): where the bake stops with "
+        "Bake Until: Target Noise, and what the automatic radius aims at",
+        S.TARGET_NOISE_RANGE, subtype="FACTOR")
+    normal_threshold: _setting(FloatProperty, "normal_threshold", "Normal Threshold",
+                               "Cosine; neighbours whose normal differs more are not gathered",
+                               S.NORMAL_THRESHOLD_RANGE)
+    max_bounces: _setting(
+        IntProperty, "max_bounces", "Max Bounces",
+        "Guard against endless photon paths (diffuse reflections): paths end by Russian "
+        "roulette, this cap only stops those in rooms with albedo near 1. The bake warns "
+        "when it cuts more than 0.5 % of the light", S.MAX_BOUNCES_RANGE)
+    seed: _setting(IntProperty, "seed", "Seed",
+                   "Same seed, same scene, same settings: same lightmap", S.SEED_RANGE)
+    lighting: _enum("lighting", "Lighting", "Which light the lightmap holds", S.LIGHTING_MODES, {
+        "INDIRECT": ("Indirect", "Indirect light only; the renderer adds direct light"),
+        "FULL": ("Full", "Direct and indirect light")})
+    kernel_shape: _enum("kernel_shape", "Kernel", "Filter kernel of the gather", S.KERNEL_SHAPES, {
+        "EPANECHNIKOV": ("Epanechnikov", "1 - r^2/R^2: low bias, low noise"),
+        "GAUSSIAN": ("Gaussian", "Smooth, a little more blur"),
+        "BOX": ("Box", "Uniform weights, as the simplest gather")})
+    gather_method: _enum("gather_method", "Gather", "Which implementation of the gather runs",
+                         S.GATHER_METHODS, {
+        "SURFACE": ("GPU Surface",
+                    "The paper's loop with a radius per texel, gathering across UV seams in "
+                    "world space, invalid texels left out (the default)"),
+        "LOOP": ("GPU Loop", "One shader loops over the kernel (the paper's first form)"),
+        "BLEND": ("GPU Blend", "The map blended onto itself at each kernel offset"),
+        "NUMPY": ("CPU (numpy)", "The numpy reference; no OpenGL needed")})
+    direct_samples: _setting(
+        IntProperty, "direct_samples", "Direct Samples",
+        "Shadow rays per texel and light for the direct term (Full lighting)",
+        S.DIRECT_SAMPLES_RANGE)
+    processes: _setting(
+        IntProperty, "processes", "Processes",
+        "Worker processes that trace photons (0 = one per CPU core; forked workers on "
+        "Linux, the Blender process elsewhere)", S.PROCESSES_RANGE)
+    keep_debug_maps: _setting(
+        BoolProperty, "keep_debug_maps", "Keep Texel Maps",
+        "Keep the area, normal, position and surface-id maps as images to inspect")
+    output_dir: _setting(StringProperty, "output_dir", "Output Folder",
+                         "Where the lightmap EXR files are written", subtype="DIR_PATH")
 
 
 class PhotonGatherObject(bpy.types.PropertyGroup):

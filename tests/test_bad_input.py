@@ -138,21 +138,24 @@ def test_unreadable_image_file_and_empty_node_are_warned():
         with open(path, "wb") as f:
             f.write(b"not a png" * 20)
         image = bpy.data.images.load(path)
-        mat = scenes.make_material("Garbage", 0.25)
-        link_image(mat, image)
-        info, warnings = analyse(mat)
-    assert info.texture is None and info.albedo == pytest.approx((0.25,) * 3)
-    [message] = warnings
-    assert "Material 'Garbage'" in message and "'garbage.png'" in message
-    assert path in message and "could not be read" in message, message
+        _assert_socket_colour_used("Garbage", 0.25, image, "'garbage.png'", path,
+                                   "could not be read")
+    _assert_socket_colour_used("NoImage", 0.6, None, "'Wall Texture'", "has no image",
+                               "(0.6, 0.6, 0.6)")
 
-    empty = scenes.make_material("NoImage", 0.6)
-    link_image(empty, None)
-    info, warnings = analyse(empty)
-    assert info.texture is None and info.albedo == pytest.approx((0.6,) * 3)
+
+def _assert_socket_colour_used(name, grey, image, *phrases):
+    """A material of base colour ``grey`` whose Image Texture node holds ``image`` (None:
+    no image) is baked with the socket's colour, and one warning names the material and
+    says each of ``phrases``."""
+    mat = scenes.make_material(name, grey)
+    link_image(mat, image)
+    info, warnings = analyse(mat)
+    assert info.texture is None and info.albedo == pytest.approx((grey,) * 3)
     [message] = warnings
-    assert "Material 'NoImage'" in message and "'Wall Texture'" in message
-    assert "has no image" in message and "(0.6, 0.6, 0.6)" in message, message
+    assert f"Material '{name}'" in message, message
+    for phrase in phrases:
+        assert phrase in message, (phrase, message)
 
 
 def test_packed_and_generated_images_are_not_missing(tmp_path):

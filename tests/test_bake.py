@@ -144,10 +144,6 @@ def test_light_type_matches_cycles(case):
     # Per texel: relative RMSE of the luminance over interior texels. Cycles at 96
     # samples has ~10-15 % noise per texel on this indirect-only scene, ours ~5 %; 25 %
     # bounds their sum with room, and a wrong light shape or direction gives > 40 %.
-    lum = lambda a: a @ LUMINANCE
-    diff = lum(ours[interior]) - lum(ref[interior])
-    rel_rmse = math.sqrt(np.mean(diff ** 2)) / lum(ref[interior]).mean()
-    print(f"{case}: energy ratio {ours_e[0] / ref_e[0]:.4f}, per-texel relative RMSE {rel_rmse:.3f}")
     assert rel_rmse < 0.25, (case, rel_rmse)
 
 
@@ -156,12 +152,18 @@ def test_full_lighting_matches_cycles_direct_plus_indirect():
     make_light("AREA", location=(0.0, 0.0, 1.95), power=200.0, size=0.5)
     res = 64
     ref, covered = unwrap_then_cycles(objects, res, ("DIRECT", "INDIRECT"))
-    configure(photons=200_000, kernel_radius=2, max_bounces=12, keep_debug_maps=True,
-              lighting="FULL", direct_samples=16, seed=2)
+    # Same reasoning as the INDIRECT comparison: < 1 % noise on the totals.
+    bake_and_compare_totals(objects, ref, covered, photons=200_000, lighting="FULL",
+                            direct_samples=16, seed=2)
+
+
+def bake_and_compare_totals(objects, ref, covered, **settings):
+    """Bake (kernel radius 2, 12 bounces) and compare the light of the covered texels
+    (area-weighted totals) with the Cycles reference ``ref``: within 3 %."""
+    configure(kernel_radius=2, max_bounces=12, keep_debug_maps=True, **settings)
     assert bpy.ops.photon_gather.bake() == {"FINISHED"}
     ours, ids, area = lightmap_and_maps(objects[0])
     full = (ids > 0) & covered
-    # Same reasoning as the INDIRECT comparison: < 1 % noise on the totals.
     np.testing.assert_allclose(area_total(ours, full, area), area_total(ref, full, area),
                                rtol=0.03)
 
@@ -392,15 +394,10 @@ def test_image_texture_albedo_matches_cycles():
     make_light("POINT", location=(0.4, -0.6, 1.0), power=200.0)  # the block's sides differ
     res = 64
     ref, covered = unwrap_then_cycles(objects, res, ("INDIRECT",))
-    configure(photons=300_000, kernel_radius=2, max_bounces=12, keep_debug_maps=True, seed=4)
-    assert bpy.ops.photon_gather.bake() == {"FINISHED"}
-    ours, ids, area = lightmap_and_maps(objects[0])
-    full = (ids > 0) & covered
     # Measured: ignoring the texture moves the total by 12 %, reading the sRGB texels as
     # linear by 3.4 %; sampled right it agrees within the same 3 % as the other Cycles
     # comparisons (< 1 % noise on the totals).
-    np.testing.assert_allclose(area_total(ours, full, area), area_total(ref, full, area),
-                               rtol=0.03)
+    bake_and_compare_totals(objects, ref, covered, photons=300_000, seed=4)
 
 
 def test_existing_layer_problems_are_warned_with_the_object_name():

@@ -202,12 +202,16 @@ def test_zero_uv_area_triangles_are_skipped(method):
     np.testing.assert_array_equal(maps.surface_id, base.surface_id)
 
 
-@pytest.fixture(scope="module")
-def packed_sphere():
+def _packed_sphere(resolution):
+    """The 24-ring UV sphere packed by xatlas into a ``resolution``-texel atlas."""
     v, f = uv_sphere(24)
-    resolution = 256
     (uv,) = atlas.pack([(v, f)], resolution, 3)
     return v, f, uv.astype(np.float64), resolution
+
+
+@pytest.fixture(scope="module")
+def packed_sphere():
+    return _packed_sphere(256)
 
 
 @pytest.fixture(scope="module")
@@ -224,10 +228,7 @@ def sphere_maps(packed_sphere):
 
 @pytest.fixture(scope="module")
 def big_sphere():
-    v, f = uv_sphere(24)
-    resolution = 1024
-    (uv,) = atlas.pack([(v, f)], resolution, 3)
-    return v, f, uv.astype(np.float64), resolution
+    return _packed_sphere(1024)
 
 
 def test_sphere_area_sums_to_mesh_area(method, big_sphere):

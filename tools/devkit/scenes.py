@@ -211,6 +211,19 @@ def uv_unwrap_simple(objects, uv_map, resolution):
     for ob in view_layer.objects:
         ob.select_set(ob in objects)
     view_layer.objects.active = objects[0]
+    try:
+        smart_project_and_pack(resolution, rotate=False, shape_method="AABB")
+    finally:
+        for ob in view_layer.objects:
+            ob.select_set(ob in old_selected)
+        view_layer.objects.active = old_active
+    return objects
+
+
+def smart_project_and_pack(resolution, **pack_options):
+    """Blender's Smart UV Project (66 deg) on the selected objects' active UV layers in
+    Edit mode, then Pack Islands over all of them (``pack_options`` passed on), islands
+    2 texels of a ``resolution``-texel image apart; back in Object mode after."""
     margin = 2.0 / float(resolution)
     try:
         bpy.ops.object.mode_set(mode="EDIT")
@@ -218,14 +231,9 @@ def uv_unwrap_simple(objects, uv_map, resolution):
         bpy.ops.uv.smart_project(angle_limit=math.radians(66.0), island_margin=margin,
                                  area_weight=0.0, correct_aspect=True, scale_to_bounds=False)
         bpy.ops.uv.select_all(action="SELECT")
-        bpy.ops.uv.pack_islands(rotate=False, margin_method="FRACTION", margin=margin,
-                                shape_method="AABB")
+        bpy.ops.uv.pack_islands(margin_method="FRACTION", margin=margin, **pack_options)
     finally:
         bpy.ops.object.mode_set(mode="OBJECT")
-        for ob in view_layer.objects:
-            ob.select_set(ob in old_selected)
-        view_layer.objects.active = old_active
-    return objects
 
 
 def blender_unwrap(ob, uv_map, method="LIGHTMAP", margin=0.0):
