@@ -96,3 +96,19 @@ def test_settings_out_of_range_name_the_setting(change, fragment):
 def test_default_settings_are_valid():
     s = BakeSettings().validated()
     assert s.chart_padding >= s.kernel_radius + 1
+
+
+def test_readme_architecture_tree_is_the_tree():
+    """The README's architecture tree names every module and package of the add-on and
+    of tools/, and names nothing that is not there."""
+    import re
+    readme = (ROOT / "README.md").read_text(encoding="utf-8")
+    tree = readme.split("## Architecture", 1)[1].split("```", 2)[1]
+    for folder in ("gpu_passes", "operators", "ui", "tools", "tools/devkit"):
+        assert f"{folder.rsplit('/', 1)[-1]}/" in tree, folder
+        for path in (ROOT / folder).glob("*.py"):
+            if path.name != "__init__.py" or folder in ("gpu_passes", "operators"):
+                assert path.name in tree or path.stem in tree, path
+    for name in re.findall(r"[\w/]+\.(?:py|toml|md|txt)\b", tree):
+        found = list(ROOT.glob(f"**/{name}"))
+        assert found or (ROOT / name).exists(), f"README tree names {name}, not in the repo"
