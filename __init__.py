@@ -8,6 +8,8 @@ import bpy
 
 from .operators import properties, unwrap, bake, clear, batch
 from .ui import panel
+from . import gltf
+from .gltf import glTF2ExportUserExtension  # noqa: F401  io_scene_gltf2 looks for it here
 
 _modules = (properties, unwrap, bake, clear, panel)
 
@@ -16,9 +18,11 @@ def register():
     for module in _modules:
         module.register()
     batch.register()
+    gltf.register()
 
 
 def unregister():
+    gltf.unregister()
     batch.unregister()
     for module in reversed(_modules):
         module.unregister()
