@@ -282,6 +282,9 @@ class LightmapExport:
                 else:
                     q.material = self._base_material(prim.material, blender_material,
                                                      ob.data, export_settings)
+            elif image is not None:
+                self._skip(ob, "a primitive without material (MOZ_lightmap is a material "
+                           "extension)", export_settings["log"])
             new_mesh.primitives.append(q)
         return new_mesh
 

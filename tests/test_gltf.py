@@ -229,6 +229,15 @@ def exported(tmp_path_factory):
         info["without"] = _export(out / "without" / "scene.gltf")
     finally:
         gltf_mod.ensure_discoverable()
+    info["glb"] = out / "glb" / "scene.glb"
+    info["glb"].parent.mkdir()
+    assert bpy.ops.export_scene.gltf(filepath=str(info["glb"]), export_format="GLB") == \
+        {"FINISHED"}
+    gltf_mod.unregister()  # the glTF part of the add-on off: the export is plain again
+    try:
+        info["unregistered"] = _export(out / "unregistered" / "scene.gltf")
+    finally:
+        gltf_mod.register()
     info["out"] = out
     yield info
     scenes.reset()
@@ -405,23 +414,126 @@ def test_option_off_is_the_plain_export(exported):
     assert off.buffers == plain.buffers
 
 
-def test_glb_embeds_the_same_image(exported, tmp_path):
-    path = tmp_path / "scene.glb"
-    assert bpy.ops.export_scene.gltf(filepath=str(path), export_format="GLB") == {"FINISHED"}
-    raw = path.read_bytes()
+def test_unregistered_is_the_plain_export(exported):
+    off, plain = exported["unregistered"], exported["without"]
+    assert off.json == plain.json
+    assert off.buffers == plain.buffers
+
+
+def test_glb_embeds_the_same_image(exported):
+    raw = exported["glb"].read_bytes()
     length = int.from_bytes(raw[12:16], "little")
     doc = json.loads(raw[20:20 + length])
-    moz = doc["materials"][doc["meshes"][next(n for n in doc["nodes"] if n["name"] == "Floor")
-                                        ["mesh"]]["primitives"][0]["material"]]
-    moz = moz["extensions"]["MOZ_lightmap"]
+    floor = next(n for n in doc["nodes"] if n["name"] == "Floor")
+    material = doc["materials"][doc["meshes"][floor["mesh"]]["primitives"][0]["material"]]
+    moz = material["extensions"]["MOZ_lightmap"]
     image = doc["images"][doc["textures"][moz["index"]]["source"]]
+    assert image["mimeType"] == "image/png" and "uri" not in image
     view = doc["bufferViews"][image["bufferView"]]
     bin_start = 20 + length + 8
-    data = raw[bin_start + view.get("byteOffset", 0):
-               bin_start + view.get("byteOffset", 0) + view["byteLength"]]
-    decoded = encoding.decode_lightmap(data, moz["intensity"])
+    start = bin_start + view.get("byteOffset", 0)
+    decoded = encoding.decode_lightmap(raw[start:start + view["byteLength"]], moz["intensity"])
     assert np.abs(decoded - exported["lightmap"]).max() <= \
         moz["intensity"] * (0.5 / encoding.LEVELS + 1e-7)
+
+
+def test_the_option_is_drawn_in_the_exporters_panel(exported):
+    import io_scene_gltf2
+    draw = io_scene_gltf2.exporter_extension_layout_draw[gltf_mod._PANEL_KEY]
+    record = []
+
+    class Stub:
+        use_property_split = True
+
+        def panel(self, idname, default_closed=False):
+            return Stub(), Stub()
+
+        def prop(self, data, name, **kw):
+            assert hasattr(data, name)
+            record.append((data, name))
+
+        def label(self, **kw):
+            pass
+
+    draw(bpy.context, Stub())
+    assert record == [(bpy.context.scene.photon_gather_gltf, "lightmaps")]
+
+
+def test_per_object_atlas_one_image_per_object_shared_material(tmp_path):
+    """Per-object atlas, two walls sharing one material: each gets its own image and its
+    own copy of the material (same name), each with its own intensity."""
+    scenes.reset()
+    made = scenes.cornell_box(with_camera=False)
+    pair = [made["LeftWall"], made["RightWall"]]
+    pair[1].data.materials[0] = pair[0].data.materials[0]  # both red
+    configure(photons=20_000, resolution=16, atlas="OBJECT")
+    select_only(pair)
+    assert bpy.ops.photon_gather.bake() == {"FINISHED"}
+    images = {ob.name: ob.photon_gather.lightmap for ob in pair}
+    assert images["LeftWall"] != images["RightWall"]
+    g = _export(tmp_path / "scene.gltf")
+    seen = {}
+    for ob in pair:
+        (moz,) = _moz(g, ob.name)
+        lightmap = images_mod.read_pixels(images[ob.name])[..., :3].astype(np.float64)
+        decoded = encoding.decode_lightmap(g.image_bytes(moz["index"]), moz["intensity"])
+        assert np.abs(decoded - lightmap).max() <= \
+            moz["intensity"] * (0.5 / encoding.LEVELS + 1e-7)
+        seen[ob.name] = (g.primitives(ob.name)[0]["material"], moz["index"], moz["intensity"])
+    (m1, t1, s1), (m2, t2, s2) = seen.values()
+    assert m1 != m2 and t1 != t2 and s1 != s2
+    assert g.material(m1)["name"] == g.material(m2)["name"] == "Red"
+    scenes.reset()
+
+
+_INSTALLED = """
+import json, sys
+import bpy
+import addon_utils, numpy as np
+out = sys.argv[-1]
+assert addon_utils.enable("photon_gather", default_set=True) is not None
+import photon_gather
+assert not photon_gather.gltf._added_addon_entry  # Blender named it in the preferences
+bpy.ops.mesh.primitive_plane_add()
+ob = bpy.context.active_object
+ob.data.uv_layers.active.name = "PhotonLightmap"
+ob.data.materials.append(bpy.data.materials.new("M"))
+image = bpy.data.images.new("LM", 4, 4, float_buffer=True)
+image.pixels.foreach_set(np.full(64, 0.25, dtype=np.float32))
+ob.photon_gather.lightmap = image
+def export(name):
+    bpy.ops.export_scene.gltf(filepath=out + "/" + name + ".gltf", export_format="GLTF_SEPARATE")
+    return json.load(open(out + "/" + name + ".gltf"))
+on = export("on")
+addon_utils.disable("photon_gather", default_set=True)
+off = export("off")
+def plane_material(doc):
+    node = next(n for n in doc["nodes"] if n["name"] == ob.name)
+    return doc["materials"][doc["meshes"][node["mesh"]]["primitives"][0]["material"]]
+print(json.dumps({"on": plane_material(on), "off": plane_material(off),
+                  "used": on.get("extensionsUsed", []), "off_used": off.get("extensionsUsed", [])}))
+"""
+
+
+def test_installed_addon_is_found_by_the_exporter_and_disabling_turns_it_off(tmp_path):
+    """The real path: the folder as an add-on in a user scripts folder, enabled with
+    addon_utils (Blender puts it in preferences.addons itself), in a fresh process."""
+    scripts = tmp_path / "scripts"
+    (scripts / "addons").mkdir(parents=True)
+    (scripts / "addons" / "photon_gather").symlink_to(ROOT, target_is_directory=True)
+    env = dict(__import__("os").environ, BLENDER_USER_SCRIPTS=str(scripts),
+               BLENDER_USER_CONFIG=str(tmp_path / "config"))
+    script = tmp_path / "installed.py"
+    script.write_text(_INSTALLED)
+    run = subprocess.run([__import__("sys").executable, str(script), str(tmp_path)], env=env,
+                         capture_output=True, text=True, timeout=300)
+    assert run.returncode == 0, run.stderr[-3000:]
+    result = json.loads(run.stdout.strip().splitlines()[-1])
+    moz = result["on"]["extensions"]["MOZ_lightmap"]
+    assert moz["texCoord"] == 1 and moz["intensity"] == pytest.approx(0.25)
+    assert "MOZ_lightmap" in result["used"]
+    assert "MOZ_lightmap" not in json.dumps(result["off"]) and \
+        "MOZ_lightmap" not in result["off_used"]
 
 
 # ------------------------------------------------------------------ the validator
@@ -434,6 +546,7 @@ VALIDATOR = ROOT / "build" / "node" / "node_modules" / "gltf-validator"
 def test_khronos_validator_reports_no_errors(exported):
     report = _validate(exported["with"].path)
     assert report["issues"]["numErrors"] == 0, report["issues"]["messages"]
+    assert report["issues"]["numWarnings"] == 0, report["issues"]["messages"]
     assert "MOZ_lightmap" in report["info"]["extensionsUsed"]
     # Without the hook the file is invalid, for the tall box only (shared 'White' with
     # the lightmap as emissive texture, no UVs): what the hook's clean material fixes.
