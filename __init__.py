@@ -8,8 +8,8 @@ import bpy
 
 from .operators import properties, unwrap, bake, clear, batch
 from .ui import panel
-from . import gltf
-from .gltf import glTF2ExportUserExtension  # noqa: F401  io_scene_gltf2 looks for it here
+from .operators import gltf
+from .operators.gltf import glTF2ExportUserExtension  # noqa: F401  io_scene_gltf2 looks here
 
 _modules = (properties, unwrap, bake, clear, panel)
 

@@ -10,19 +10,22 @@ import base64
 import hashlib
 import json
 import math
+import os
 import pathlib
 import shutil
 import subprocess
+import sys
 
 import bmesh
 import bpy
+import mathutils
 import numpy as np
 import pytest
 
 import photon_gather
-from photon_gather import gltf as gltf_mod
-from photon_gather.gltf import encoding
-from photon_gather.gltf.export import texcoord_order
+from photon_gather.operators import gltf as gltf_mod
+from photon_gather.operators.gltf import encoding
+from photon_gather.operators.gltf.export import texcoord_order
 from photon_gather.operators import images as images_mod
 from support import scenes
 from support.bake_helpers import configure, select_only
@@ -76,12 +79,15 @@ class Gltf:
         return self.json["materials"][index]
 
     def image_bytes(self, texture_index):
-        image = self.json["images"][self.json["textures"][texture_index]["source"]]
+        return self.image_data(self.json["textures"][texture_index]["source"])
+
+    def image_data(self, image_index):
+        image = self.json["images"][image_index]
         if "uri" in image:
             return self._uri_bytes(image["uri"])
         view = self.json["bufferViews"][image["bufferView"]]
-        return self.buffers[view["buffer"]][view.get("byteOffset", 0):
-                                            view.get("byteOffset", 0) + view["byteLength"]]
+        start = view.get("byteOffset", 0)
+        return self.buffers[view["buffer"]][start:start + view["byteLength"]]
 
     def resolved(self, value):
         """``value`` (part of the JSON) with every index into another array replaced by
@@ -103,7 +109,7 @@ def _resolve(g, value, key=None):
     if key in _REFS and isinstance(value, int):
         target = j[_REFS[key]][value]
         if key == "source":
-            return hashlib.sha256(bytes(g.image_bytes_by_image(value))).hexdigest()
+            return hashlib.sha256(g.image_data(value)).hexdigest()
         return _resolve(g, target)
     if key == "index" and isinstance(value, int):  # textureInfo.index
         return _resolve(g, j["textures"][value])
@@ -124,18 +130,6 @@ def _accessor_digest(g, index):
     return acc
 
 
-def _image_bytes_by_image(self, image_index):
-    image = self.json["images"][image_index]
-    if "uri" in image:
-        return self._uri_bytes(image["uri"])
-    view = self.json["bufferViews"][image["bufferView"]]
-    return self.buffers[view["buffer"]][view.get("byteOffset", 0):
-                                        view.get("byteOffset", 0) + view["byteLength"]]
-
-
-Gltf.image_bytes_by_image = _image_bytes_by_image
-
-
 # ------------------------------------------------------------------ the scene
 def _poster(name="Poster"):
     """A 0.4 m quad 1 cm in front of the back wall, facing into the box, with two UV
@@ -144,7 +138,7 @@ def _poster(name="Poster"):
     bm = bmesh.new()
     bmesh.ops.create_grid(bm, x_segments=1, y_segments=1, size=0.2)
     bmesh.ops.rotate(bm, verts=bm.verts, cent=(0, 0, 0),
-                     matrix=__import__("mathutils").Matrix.Rotation(math.radians(90), 3, "X"))
+                     matrix=mathutils.Matrix.Rotation(math.radians(90), 3, "X"))
     bmesh.ops.translate(bm, vec=(0.0, 0.49, 0.6), verts=bm.verts)
     mesh = bpy.data.meshes.new(name)
     bm.to_mesh(mesh)
@@ -493,7 +487,7 @@ import addon_utils, numpy as np
 out = sys.argv[-1]
 assert addon_utils.enable("photon_gather", default_set=True) is not None
 import photon_gather
-assert not photon_gather.gltf._added_addon_entry  # Blender named it in the preferences
+assert not photon_gather.operators.gltf._added_addon_entry  # Blender named it in the preferences
 bpy.ops.mesh.primitive_plane_add()
 ob = bpy.context.active_object
 ob.data.uv_layers.active.name = "PhotonLightmap"
@@ -521,11 +515,11 @@ def test_installed_addon_is_found_by_the_exporter_and_disabling_turns_it_off(tmp
     scripts = tmp_path / "scripts"
     (scripts / "addons").mkdir(parents=True)
     (scripts / "addons" / "photon_gather").symlink_to(ROOT, target_is_directory=True)
-    env = dict(__import__("os").environ, BLENDER_USER_SCRIPTS=str(scripts),
+    env = dict(os.environ, BLENDER_USER_SCRIPTS=str(scripts),
                BLENDER_USER_CONFIG=str(tmp_path / "config"))
     script = tmp_path / "installed.py"
     script.write_text(_INSTALLED)
-    run = subprocess.run([__import__("sys").executable, str(script), str(tmp_path)], env=env,
+    run = subprocess.run([sys.executable, str(script), str(tmp_path)], env=env,
                          capture_output=True, text=True, timeout=300)
     assert run.returncode == 0, run.stderr[-3000:]
     result = json.loads(run.stdout.strip().splitlines()[-1])

@@ -14,7 +14,8 @@ from bpy.props import BoolProperty, PointerProperty
 
 from .export import glTF2ExportUserExtension  # noqa: F401  (re-exported by the package)
 
-_PACKAGE = __name__.rpartition(".")[0]  # 'photon_gather' or 'bl_ext.<repo>.photon_gather'
+# The add-on's top package: 'photon_gather' or 'bl_ext.<repo>.photon_gather'.
+_PACKAGE = __name__.rsplit(".", 2)[0]
 _PANEL_KEY = "Photon Gather Lightmaps"
 _added_addon_entry = False
 

@@ -4,9 +4,9 @@ The exporter builds one ``glTF2ExportUserExtension()`` per export for every modu
 ``bpy.context.preferences.addons`` whose ``sys.modules`` entry has that attribute (its
 ``__init__.py``: ``for addon_name in preferences.addons.keys(): module =
 sys.modules[addon_name]; if hasattr(module, 'glTF2ExportUserExtension') ...``). The
-package's ``__init__.py`` re-exports the class below; ``gltf.ensure_discoverable`` names the
-package in the preferences where Blender did not (a script that loaded the folder with
-importlib, the tests).
+package's ``__init__.py`` re-exports the class below;
+``operators.gltf.ensure_discoverable`` names the package in the preferences where Blender
+did not (a script that loaded the folder with importlib, the tests).
 
 For every exported node whose object has ``photon_gather.lightmap`` (``gather_node_hook``):
 
@@ -34,8 +34,8 @@ import copy
 
 import bpy
 
-from ..operators import images as images_mod
-from ..operators import material as material_mod
+from .. import images as images_mod
+from .. import material as material_mod
 from . import encoding
 
 EXTENSION_NAME = "MOZ_lightmap"
