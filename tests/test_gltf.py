@@ -484,10 +484,12 @@ _INSTALLED = """
 import json, sys
 import bpy
 import addon_utils, numpy as np
-out = sys.argv[-1]
-assert addon_utils.enable("photon_gather", default_set=True) is not None
-import photon_gather
-assert not photon_gather.operators.gltf._added_addon_entry  # Blender named it in the preferences
+out, module = sys.argv[-2:]
+assert addon_utils.enable(module, default_set=True) is not None
+assert module in bpy.context.preferences.addons.keys()
+package = sys.modules[module]
+assert package.operators.gltf._PACKAGE == module
+assert not package.operators.gltf._added_addon_entry  # Blender named it there itself
 bpy.ops.mesh.primitive_plane_add()
 ob = bpy.context.active_object
 ob.data.uv_layers.active.name = "PhotonLightmap"
@@ -499,7 +501,8 @@ def export(name):
     bpy.ops.export_scene.gltf(filepath=out + "/" + name + ".gltf", export_format="GLTF_SEPARATE")
     return json.load(open(out + "/" + name + ".gltf"))
 on = export("on")
-addon_utils.disable("photon_gather", default_set=True)
+addon_utils.disable(module, default_set=True)
+assert module not in bpy.context.preferences.addons.keys()
 off = export("off")
 def plane_material(doc):
     node = next(n for n in doc["nodes"] if n["name"] == ob.name)
@@ -509,17 +512,23 @@ print(json.dumps({"on": plane_material(on), "off": plane_material(off),
 """
 
 
-def test_installed_addon_is_found_by_the_exporter_and_disabling_turns_it_off(tmp_path):
-    """The real path: the folder as an add-on in a user scripts folder, enabled with
+@pytest.mark.parametrize("folder, module", [
+    ("scripts/addons", "photon_gather"),                                # legacy add-on
+    ("extensions/user_default", "bl_ext.user_default.photon_gather"),  # extension
+])
+def test_installed_addon_is_found_by_the_exporter_and_disabling_turns_it_off(
+        tmp_path, folder, module):
+    """The real paths: the folder in a user add-on or extension folder, enabled with
     addon_utils (Blender puts it in preferences.addons itself), in a fresh process."""
-    scripts = tmp_path / "scripts"
-    (scripts / "addons").mkdir(parents=True)
-    (scripts / "addons" / "photon_gather").symlink_to(ROOT, target_is_directory=True)
-    env = dict(os.environ, BLENDER_USER_SCRIPTS=str(scripts),
+    (tmp_path / folder).mkdir(parents=True)
+    (tmp_path / folder / "photon_gather").symlink_to(ROOT, target_is_directory=True)
+    (tmp_path / "scripts").mkdir(exist_ok=True)
+    env = dict(os.environ, BLENDER_USER_SCRIPTS=str(tmp_path / "scripts"),
+               BLENDER_USER_EXTENSIONS=str(tmp_path / "extensions"),
                BLENDER_USER_CONFIG=str(tmp_path / "config"))
     script = tmp_path / "installed.py"
     script.write_text(_INSTALLED)
-    run = subprocess.run([sys.executable, str(script), str(tmp_path)], env=env,
+    run = subprocess.run([sys.executable, str(script), str(tmp_path), module], env=env,
                          capture_output=True, text=True, timeout=300)
     assert run.returncode == 0, run.stderr[-3000:]
     result = json.loads(run.stdout.strip().splitlines()[-1])
