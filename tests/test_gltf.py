@@ -350,9 +350,12 @@ def test_decoded_image_equals_the_baked_lightmap(exported):
     assert moz["intensity"] == pytest.approx(lightmap.max(), rel=1e-6)
     err = np.abs(decoded - lightmap)
     assert err.max() <= moz["intensity"] * (0.5 / encoding.LEVELS + 1e-7)
-    lit = lightmap > 0.01 * lightmap.max()
-    assert lit.mean() > 0.5  # the figure below is about most of the image
-    assert (err[lit] / lightmap[lit]).max() < 0.5 / encoding.LEVELS / 0.01 * (1 + 1e-6)
+    # The typical relative error: |error| is uniform in [0, half a step] (mean a quarter
+    # step, 3.8e-6 s) and the median covered texel is ~0.4 s here, so ~1e-5; 3e-5 is the
+    # level the median reaches once two of the 16 bits are lost (4x the step).
+    covered = lightmap > 0
+    assert covered.mean() > 0.5
+    assert np.median(err[covered] / lightmap[covered]) < 3e-5
 
 
 def test_baked_material_is_the_original_without_the_lightmap_emission(exported):

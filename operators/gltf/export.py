@@ -217,6 +217,9 @@ class LightmapExport:
             self._unbaked(gltf_node, ob, export_settings)
             return
         log = export_settings["log"]
+        if 0 in tuple(image.size):
+            self._skip(ob, f"its lightmap image '{image.name}' has no pixels (file missing?)", log)
+            return
         uv_name = lightmap_uv_name(ob)
         layers = ob.data.uv_layers
         k = layers.find(uv_name)
