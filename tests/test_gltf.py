@@ -358,6 +358,32 @@ def test_decoded_image_equals_the_baked_lightmap(exported):
     assert np.median(err[covered] / lightmap[covered]) < 3e-5
 
 
+def test_an_engine_reads_each_triangle_where_blender_does(exported):
+    """The two flips together (TEXCOORD_1's v and the PNG's rows): at every triangle's
+    centroid an engine's lookup (glTF: texel (floor(u W), floor(v H)) counted from the
+    image's top row) hits the texel Blender's lookup does (from the bottom row, Blender's
+    UV), so it reads the same value. Either flip alone would read the mirrored row."""
+    g = exported["with"]
+    lightmap = exported["lightmap"]
+    h, w, _ = lightmap.shape
+    for name in ("Floor", "Poster", "LeftWall"):
+        (prim,) = g.primitives(name)
+        moz = g.material(prim["material"])["extensions"]["MOZ_lightmap"]
+        png, _ = encoding.decode_png(g.image_bytes(moz["index"]))  # top row first
+        uv = g.accessor(prim["attributes"]["TEXCOORD_1"]).astype(np.float64)
+        tris = g.accessor(prim["indices"]).reshape(-1, 3)
+        centre = uv[tris].mean(axis=1)                              # glTF (u, v)
+        x = np.clip((centre[:, 0] * w).astype(int), 0, w - 1)
+        engine = png[np.clip((centre[:, 1] * h).astype(int), 0, h - 1), x]
+        engine = engine[..., :3] / encoding.LEVELS * moz["intensity"]
+        v_blender = 1.0 - centre[:, 1]
+        blender = lightmap[np.clip((v_blender * h).astype(int), 0, h - 1), x]
+        assert np.abs(engine - blender).max() <= moz["intensity"] * (0.5 / encoding.LEVELS
+                                                                     + 1e-7), name
+        mirrored = lightmap[h - 1 - np.clip((v_blender * h).astype(int), 0, h - 1), x]
+        assert np.abs(mirrored - blender).max() > 0.01 * moz["intensity"], name
+
+
 def test_baked_material_is_the_original_without_the_lightmap_emission(exported):
     """The add-on's nodes make the plain exporter write the lightmap as an 8-bit emissive
     texture; with the hook the baked material is the material as it was before the bake
