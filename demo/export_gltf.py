@@ -30,7 +30,8 @@ def main(argv):
         bpy.ops.wm.open_mainfile(filepath=str(blend.resolve()))
         out.parent.mkdir(parents=True, exist_ok=True)
         fmt = "GLB" if out.suffix.lower() == ".glb" else "GLTF_SEPARATE"
-        bpy.ops.export_scene.gltf(filepath=str(out.resolve()), export_format=fmt)
+        bpy.ops.export_scene.gltf(filepath=str(out.resolve()), export_format=fmt,
+                                  export_cameras=True)
         from photon_gather.operators.gltf import export
         report = export.last_report
         print(f"{out}: MOZ_lightmap on {len(report['objects'])} objects "
