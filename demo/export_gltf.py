@@ -1,6 +1,6 @@
 """Export a baked .blend to glTF with its lightmaps (MOZ_lightmap, docs/gltf.md).
 
-    .venv/bin/python demo/export_gltf.py out/demo/cornell_box_baked.blend out/demo/gltf/cornell_box.gltf
+    .venv/bin/python demo/export_gltf.py BAKED.blend OUT.gltf   (or OUT.glb)
 
 Loads this folder as the ``photon_gather`` package and registers it (so Blender's exporter
 finds the hook), opens the file and runs ``bpy.ops.export_scene.gltf``: ``.gltf`` writes

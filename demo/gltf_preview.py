@@ -59,8 +59,8 @@ def _accessor(doc, buffers, index):
     start = view.get("byteOffset", 0) + acc.get("byteOffset", 0)
     stride = view.get("byteStride", dtype.itemsize * width)
     raw = np.frombuffer(buffers[view["buffer"]], dtype=np.uint8)
-    rows = np.lib.stride_tricks.as_strided(raw[start:], shape=(acc["count"], dtype.itemsize * width),
-                                           strides=(stride, 1))
+    rows = np.lib.stride_tricks.as_strided(
+        raw[start:], shape=(acc["count"], dtype.itemsize * width), strides=(stride, 1))
     return np.ascontiguousarray(rows).view(dtype).reshape(acc["count"], width)
 
 
@@ -110,7 +110,8 @@ def _write_png8(path, rgb):
         return (struct.pack(">I", len(payload)) + kind + payload
                 + struct.pack(">I", zlib.crc32(kind + payload) & 0xFFFFFFFF))
 
-    path.write_bytes(b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 8, 2, 0, 0, 0))
+    header = struct.pack(">IIBBBBB", w, h, 8, 2, 0, 0, 0)
+    path.write_bytes(b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", header)
                      + chunk(b"IDAT", zlib.compress(raw.tobytes(), 9)) + chunk(b"IEND", b""))
 
 

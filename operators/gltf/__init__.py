@@ -64,8 +64,13 @@ def _after_factory_preferences(*_args):
 
 
 def _exporter_panels():
-    module = sys.modules.get("io_scene_gltf2")
-    return getattr(module, "exporter_extension_layout_draw", None)
+    """io_scene_gltf2's registry of add-on panels drawn in its export dialog (as in the
+    exporter's own example add-on); None where the exporter is not there."""
+    try:
+        import io_scene_gltf2
+    except ImportError:
+        return None
+    return getattr(io_scene_gltf2, "exporter_extension_layout_draw", None)
 
 
 def register():

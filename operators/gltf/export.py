@@ -27,8 +27,9 @@ For every exported node whose object has ``photon_gather.lightmap`` (``gather_no
 Objects without a lightmap, their meshes and their materials are left exactly as the
 exporter made them, but for a material they share with baked objects: that one is written
 as without the add-on's nodes too (the plain exporter would give them the lightmap as an
-emissive texture on a UV layer they do not have: a file the glTF validator rejects). ``Scene.photon_gather_gltf.lightmaps`` off (the checkbox in the
-exporter's panel) leaves the whole export untouched.
+emissive texture on a UV layer they do not have: a file the glTF validator rejects).
+``Scene.photon_gather_gltf.lightmaps`` off (the checkbox in the exporter's panel) leaves
+the whole export untouched.
 """
 import copy
 
