@@ -132,7 +132,7 @@ def _accessor_digest(g, index):
 
 # ------------------------------------------------------------------ the scene
 def _poster(name="Poster"):
-    """A 0.4 m quad 1 cm in front of the back wall, facing into the box, with two UV
+    """A small quad 1 cm in front of the back wall, facing into the box (-y), with two UV
     layers: the lightmap layer first (made before the bake, the bake re-unwraps it in
     place) and 'Detail' second, through which an image texture gives the base colour."""
     bm = bmesh.new()
@@ -145,7 +145,7 @@ def _poster(name="Poster"):
     bm.free()
     mesh.uv_layers.new(name="PhotonLightmap")
     detail = mesh.uv_layers.new(name="Detail")
-    for i, loop_uv in enumerate(detail.uv):  # a distinct layout: (u, v) -> (0.5 u, 0.25 + 0.5 v)
+    for loop_uv in detail.uv:  # a layout of its own: (u, v) -> (0.5 u, 0.25 + 0.5 v)
         u, v = loop_uv.vector
         loop_uv.vector = (0.5 * u, 0.25 + 0.5 * v)
     ob = bpy.data.objects.new(name, mesh)
@@ -248,7 +248,7 @@ def test_texcoord_order_puts_the_lightmap_layer_at_1(n, k, order):
 # ------------------------------------------------------------------ encoding
 def test_png16_round_trip_error_is_half_a_step():
     rng = np.random.default_rng(1)
-    # Four decades of range, as between a lit wall and a dark corner.
+    # Five decades of range, as between a lit wall and a dark corner.
     rgb = 10.0 ** rng.uniform(-4, 1, size=(37, 53, 3))
     data, scale = encoding.encode_png16(rgb)
     assert scale == pytest.approx(rgb.max())
