@@ -558,7 +558,7 @@ def test_installed_addon_is_found_by_the_exporter_and_disabling_turns_it_off(
     script = tmp_path / "installed.py"
     script.write_text(_INSTALLED)
     run = subprocess.run([sys.executable, str(script), str(tmp_path), module], env=env,
-                         capture_output=True, text=True, timeout=300)
+                         cwd=tmp_path, capture_output=True, text=True, timeout=300)
     assert run.returncode == 0, run.stderr[-3000:]
     result = json.loads(run.stdout.strip().splitlines()[-1])
     moz = result["on"]["extensions"]["MOZ_lightmap"]
