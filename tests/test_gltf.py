@@ -27,7 +27,7 @@ from photon_gather.operators import gltf as gltf_mod
 from photon_gather.operators.gltf import encoding
 from photon_gather.operators.gltf.export import texcoord_order
 from photon_gather.operators import images as images_mod
-from support import scenes
+from devkit import scenes
 from support.bake_helpers import configure, select_only
 
 ROOT = pathlib.Path(photon_gather.__file__).resolve().parent
