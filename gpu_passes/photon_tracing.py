@@ -16,8 +16,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from . import lights as _lights
+from . import photon_sums
 from .errors import BakeCancelled
-from .photon_textures import accumulate
 
 CHUNK = 1 << 16
 # Ray origins are pushed off the surface by this fraction of the scene radius: relative,
@@ -334,11 +334,6 @@ def _trace_chunk(scene, origins, directions, flux, max_bounces, store_first_hit,
         bounces += 1
 
 
-# Deposits are summed into the maps once this many are buffered (and at the end): one
-# np.bincount over the whole image per flush instead of per chunk, and flush points that
-# depend only on the chunk sequence, never on how chunks were spread over processes.
-FLUSH_DEPOSITS = 1 << 22
-
 _WORKER = {}  # the trace job, set before the worker processes fork (they inherit it)
 
 
@@ -349,8 +344,9 @@ def _half_a_count(total):
 
 
 def _run_chunk(k):
-    """Trace chunk k of the job in _WORKER; returns (deposits, stats). Runs in the calling
-    process or in a forked worker: either way the chunk's generator depends on k alone."""
+    """Trace chunk k of the job in _WORKER; returns (k, its deposits as words
+    (``photon_sums.reduce_chunk``), stats). Runs in the calling process or in a forked
+    worker: either way the chunk's generator depends on k alone."""
     chunk_start = time.perf_counter()
     job = _WORKER
     key = (k,) if not job.get("round_index") else (k, job["round_index"])
@@ -363,8 +359,10 @@ def _run_chunk(k):
                            "reflected_by_bounce": np.zeros(account)}
     _trace_chunk(job["scene"], o, d, f, job["max_bounces"], job["store_first_hit"], rng,
                  deposits, job["eps"], stats, job["spheres"])
+    reduced = photon_sums.reduce_chunk(deposits, len(job["scene"].image_sizes),
+                                       job["flux_exp"], job["sq_exp"], _lights.LUMINANCE)
     stats["chunk_seconds"] = time.perf_counter() - chunk_start
-    return deposits, stats
+    return k, reduced, stats
 
 
 def available_processes(requested=0):
@@ -379,97 +377,121 @@ def available_processes(requested=0):
     return max(1, int(requested) if requested else int(cores or 1))
 
 
-def trace(scene, lights, emitters, photons, max_bounces, seed, store_first_hit,
-          progress=None, should_cancel=None, processes=1, round_index=0):
-    """Trace `photons` photons (shared between sources by luminance) and return the
-    per-texel flux of every lightmap image. Photons are processed in chunks of 2^16 with
-    generators keyed by chunk index (SeedSequence(seed, spawn_key=(chunk,)), the same
-    stream as SeedSequence(seed).spawn(n)[chunk]), and deposits are summed in chunk
-    order, so a seed gives the same lightmap, bit for bit, for any number of
-    ``processes`` (forked workers; 1 = trace here). ``round_index`` > 0 draws an
-    independent stream (spawn_key=(chunk, round)) for a further round of a progressive
-    bake; round 0 is the stream above."""
-    start_time = time.perf_counter()
+@dataclass
+class TracePlan:
+    """What a trace of ``photons`` emits, before any ray is cast: the sources and their
+    photon counts (shared by luminance), the chunk count, and the units of the exact sums
+    (``photon_sums``). A pure function of the lights and the photon count, so every farm
+    task computes the same plan."""
+    sources: list
+    counts: list
+    starts: list
+    total: int
+    n_chunks: int
+    emitted: np.ndarray
+    skipped: list
+    flux_exp: int
+    sq_exp: int
+
+
+def plan(scene, lights, emitters, photons, max_bounces):
     sources = _sources(scene, lights, emitters or ())
     fluxes = [s[1] for s in sources]
     counts = _lights.allocate(fluxes, photons)
     skipped = [s[0] for s, f in zip(sources, fluxes) if _lights.luminance(f) <= 0]
     starts = np.concatenate([[0], np.cumsum(counts)])[:-1].astype(np.int64).tolist()
     total = int(sum(counts))
-    maps = [np.zeros((int(h), int(w), 3), dtype=np.float64) for (w, h) in scene.image_sizes]
-    maps_a = [np.zeros((int(h), int(w), 3), dtype=np.float32) for (w, h) in scene.image_sizes]
-    maps_sq = [np.zeros((int(h), int(w)), dtype=np.float64) for (w, h) in scene.image_sizes]
-    n_chunks = (total + CHUNK - 1) // CHUNK
+    emitted = np.asarray(np.sum(fluxes, axis=0) if fluxes else np.zeros(3), dtype=np.float64)
+    # No texel, and no row of the energy account, sums more than every photon depositing
+    # its whole flux at every bounce (flux per channel never grows along a path).
+    paths = int(max_bounces) + 1
+    return TracePlan(sources=sources, counts=counts, starts=starts, total=total,
+                     n_chunks=(total + CHUNK - 1) // CHUNK, emitted=emitted, skipped=skipped,
+                     flux_exp=photon_sums.unit_exponent(paths * float(emitted.max())),
+                     sq_exp=photon_sums.unit_exponent(
+                         paths * _lights.luminance(emitted) ** 2))
+
+
+def trace_chunks(scene, lights, emitters, photons, max_bounces, seed, store_first_hit,
+                 chunks=None, progress=None, should_cancel=None, processes=1,
+                 round_index=0):
+    """Trace the photon chunks ``chunks`` (a range of chunk indices; None = all of
+    ``plan(...).n_chunks``) of the trace ``trace`` would make, and return their exact
+    sums (``photon_sums.PhotonSums``). Sums of disjoint ranges add up, in any grouping,
+    to the sums of all the chunks: a farm task traces one range (gpu_passes.farm)."""
+    p = plan(scene, lights, emitters, photons, max_bounces)
+    chunks = range(p.n_chunks) if chunks is None else chunks
+    if len(chunks) and (chunks[0] < 0 or chunks[-1] >= p.n_chunks):
+        raise ValueError(f"chunks {chunks[0]}..{chunks[-1]} outside the trace's "
+                         f"{p.n_chunks} chunks")
+    sums = photon_sums.PhotonSums(scene.image_sizes, max_bounces, p.flux_exp, p.sq_exp)
     _WORKER.clear()
-    _WORKER.update(scene=scene, sources=sources, counts=counts, starts=starts, total=total,
-                   seed=seed, max_bounces=int(max_bounces), store_first_hit=store_first_hit,
+    _WORKER.update(scene=scene, sources=p.sources, counts=p.counts, starts=p.starts,
+                   total=p.total, seed=seed, max_bounces=int(max_bounces),
+                   store_first_hit=store_first_hit,
                    eps=EPS_RELATIVE * float(scene.scene_radius), spheres=light_spheres(lights),
-                   round_index=int(round_index))
-    account = (int(max_bounces) + 1, 3)
-    stats = {"rays": 0, "deposits": 0, "cast_seconds": 0.0, "chunk_seconds": 0.0,
-             "deposited_by_bounce": np.zeros(account), "reflected_by_bounce": np.zeros(account)}
-    pending = {i: ([], [], []) for i in range(len(maps))}
-    buffered = [0]
+                   round_index=int(round_index), flux_exp=p.flux_exp, sq_exp=p.sq_exp)
 
-    def flush():
-        for i, (idx, fl, in_a) in pending.items():
-            if idx:
-                w, h = scene.image_sizes[i]
-                idx_all, fl_all, a_all = np.concatenate(idx), np.concatenate(fl), np.concatenate(in_a)
-                accumulate(idx_all, fl_all, w, h, maps[i])
-                part = np.zeros((int(h), int(w), 3))
-                accumulate(idx_all[a_all], fl_all[a_all], w, h, part)
-                maps_a[i] += part.astype(np.float32)
-                maps_sq[i].reshape(-1)[:] += np.bincount(
-                    idx_all, weights=(fl_all @ _lights.LUMINANCE) ** 2, minlength=int(w) * int(h))
-                for buf in (idx, fl, in_a):
-                    buf.clear()
-        buffered[0] = 0
-
-    def absorb(k, deposits, chunk_stats):
-        for i, idx, fl, in_a in deposits:
-            pending[i][0].append(idx)
-            pending[i][1].append(fl)
-            pending[i][2].append(in_a)
-            buffered[0] += len(idx)
-        for key in stats:
-            stats[key] += chunk_stats[key]
-        if buffered[0] >= FLUSH_DEPOSITS:
-            flush()
+    def absorb(done, result):
+        sums.add_chunk(*result)
         if progress is not None:
-            progress((k + 1) / n_chunks)
+            progress(done / max(len(chunks), 1))
 
     def check_cancel():
         if should_cancel is not None and should_cancel():
             raise BakeCancelled("Bake cancelled while tracing photons")
 
-    workers = min(int(processes), n_chunks)
+    workers = min(int(processes), len(chunks))
     try:
         if workers <= 1:
-            for k in range(n_chunks):
+            for done, k in enumerate(chunks, 1):
                 check_cancel()
-                absorb(k, *_run_chunk(k))
+                absorb(done, _run_chunk(k))
         else:
             import multiprocessing
             with multiprocessing.get_context("fork").Pool(workers) as pool:
-                # imap keeps chunk order; leaving the block terminates the workers, also
-                # when a cancel or an error raises out of the loop.
-                for k, result in enumerate(pool.imap(_run_chunk, range(n_chunks))):
+                # Integer sums do not depend on the order chunks arrive in; imap keeps it
+                # anyway. Leaving the block terminates the workers, also when a cancel or
+                # an error raises out of the loop.
+                for done, result in enumerate(pool.imap(_run_chunk, chunks), 1):
                     check_cancel()
-                    absorb(k, *result)
-        flush()
+                    absorb(done, result)
     finally:
         _WORKER.clear()
-    emitted = np.sum(fluxes, axis=0) if fluxes else np.zeros(3)
-    return TraceResult(flux=maps, photons_emitted=total, rays_cast=stats["rays"],
-                       deposits=stats["deposits"], emitted_flux=np.asarray(emitted, dtype=np.float64),
-                       skipped=skipped, seconds=time.perf_counter() - start_time,
-                       processes=max(1, workers), flux_a=maps_a,
-                       photons_a=_half_a_count(total), flux_sq=maps_sq,
-                       chunk_seconds=stats["chunk_seconds"],
-                       cast_seconds=stats["cast_seconds"],
-                       deposited_by_bounce=stats["deposited_by_bounce"],
-                       reflected_by_bounce=stats["reflected_by_bounce"])
+    sums.processes = max(1, workers)
+    return sums
+
+
+def finish(sums, trace_plan, seconds, processes=1):
+    """The TraceResult of exact sums that cover all of ``trace_plan``'s chunks."""
+    flux, flux_a, flux_sq = sums.maps()
+    deposited, reflected = sums.account()
+    return TraceResult(flux=flux, photons_emitted=trace_plan.total, rays_cast=sums.rays,
+                       deposits=sums.deposits, emitted_flux=trace_plan.emitted,
+                       skipped=trace_plan.skipped, seconds=seconds,
+                       processes=max(1, int(processes)), flux_a=flux_a,
+                       photons_a=_half_a_count(trace_plan.total), flux_sq=flux_sq,
+                       chunk_seconds=sums.chunk_seconds, cast_seconds=sums.cast_seconds,
+                       deposited_by_bounce=deposited, reflected_by_bounce=reflected)
+
+
+def trace(scene, lights, emitters, photons, max_bounces, seed, store_first_hit,
+          progress=None, should_cancel=None, processes=1, round_index=0):
+    """Trace `photons` photons (shared between sources by luminance) and return the
+    per-texel flux of every lightmap image. Photons are processed in chunks of 2^16 with
+    generators keyed by chunk index (SeedSequence(seed, spawn_key=(chunk,)), the same
+    stream as SeedSequence(seed).spawn(n)[chunk]), and each chunk's deposits are summed
+    exactly (``photon_sums``: integer words), so a seed gives the same lightmap, bit for
+    bit, for any number of ``processes`` (forked workers; 1 = trace here) and for any
+    split of the chunks over farm tasks (``trace_chunks``). ``round_index`` > 0 draws an
+    independent stream (spawn_key=(chunk, round)) for a further round of a progressive
+    bake; round 0 is the stream above."""
+    start_time = time.perf_counter()
+    sums = trace_chunks(scene, lights, emitters, photons, max_bounces, seed,
+                        store_first_hit, progress=progress, should_cancel=should_cancel,
+                        processes=processes, round_index=round_index)
+    return finish(sums, plan(scene, lights, emitters, photons, max_bounces),
+                  time.perf_counter() - start_time, sums.processes)
 
 
 def make_visibility(scene):

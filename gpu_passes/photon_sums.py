@@ -1,0 +1,191 @@
+"""Exact sums of the photon deposits, so that any split of the photon chunks, over the
+processes of one machine or the machines of a farm, adds up to the same lightmap, bit
+for bit.
+
+Floating-point addition is not associative: ((a + b) + c) + d and (a + b) + (c + d)
+differ in the last bits, so per-part float sums cannot be merged into the exact result of
+one sequential sum. Here each chunk's per-texel sums (float64, from the chunk's own
+deposits in their own order: the same in any process) are turned into fixed-point
+integers of 96 bits (two int64 words of ``WORD_BITS``), in a unit that is a power of two
+above anything a texel can hold (``unit_exponent``), and the words are added as
+integers: associative and commutative, so chunks, parts and partial files combine in any
+grouping to the same words. Only the final conversion to float64 rounds (once, the same
+way everywhere).
+
+Precision: 2^-96 of the unit, which is at most 2^10 x (max_bounces + 1) x the emitted
+flux: ~1e-25 of the emitted flux for the default cap, far below what float64 keeps of a
+single photon. Memory: two int64 per value instead of one float64.
+"""
+import math
+
+import numpy as np
+
+WORD_BITS = 48
+_MASK = (1 << WORD_BITS) - 1
+# Values per texel: flux (rgb), half A's flux (rgb), squared luminance.
+FLUX, FLUX_A, FLUX_SQ = slice(0, 3), slice(3, 6), slice(6, 7)
+VALUES = 7
+
+
+def unit_exponent(bound):
+    """The exponent e of the unit 2^e: the smallest power of two >= ``bound`` (the most
+    a sum can reach), times 2^4 of headroom (albedo textures brighter than 1)."""
+    bound = float(bound)
+    if not math.isfinite(bound) or bound <= 0:
+        return 0
+    return int(math.ceil(math.log2(bound))) + 4
+
+
+def to_words(values, exponent):
+    """float64 ``values`` as (hi, lo) int64 words: values ~ (hi 2^-48 + lo 2^-96) 2^e.
+    Exact up to the rounding of lo's last bit (scaling by powers of two, floor and the
+    subtraction below are exact in float64)."""
+    t = np.ldexp(np.asarray(values, dtype=np.float64), WORD_BITS - int(exponent))
+    hi = np.floor(t)
+    lo = np.rint(np.ldexp(t - hi, WORD_BITS))
+    return hi.astype(np.int64), lo.astype(np.int64)
+
+
+def from_words(hi, lo, exponent):
+    """The float64 value of summed words (carries folded first, so equal sums of words
+    convert to equal floats however they were grouped)."""
+    hi = np.asarray(hi, dtype=np.int64) + (np.asarray(lo, dtype=np.int64) >> WORD_BITS)
+    lo = np.asarray(lo, dtype=np.int64) & _MASK
+    e = int(exponent)
+    return (np.ldexp(hi.astype(np.float64), e - WORD_BITS)
+            + np.ldexp(lo.astype(np.float64), e - 2 * WORD_BITS))
+
+
+def reduce_chunk(deposits, n_images, flux_exp, sq_exp, luminance):
+    """One chunk's deposits ((image, texel, flux (n, 3), in half A) tuples, in the order
+    the tracer made them) as per image (texels, hi (m, 7), lo (m, 7)) over the texels the
+    chunk touched: the chunk's float64 per-texel sums as words."""
+    out = []
+    for i in range(n_images):
+        parts = [d for d in deposits if d[0] == i]
+        if not parts:
+            continue
+        idx = np.concatenate([p[1] for p in parts]).astype(np.int64)
+        fl = np.concatenate([p[2] for p in parts]).astype(np.float64)
+        in_a = np.concatenate([p[3] for p in parts])
+        if not idx.size:
+            continue
+        texels, inverse = np.unique(idx, return_inverse=True)
+        inverse = inverse.reshape(-1)
+        m = texels.size
+        sums = np.empty((m, VALUES))
+        for c in range(3):
+            sums[:, c] = np.bincount(inverse, weights=fl[:, c], minlength=m)
+            sums[:, 3 + c] = np.bincount(inverse, weights=np.where(in_a, fl[:, c], 0.0),
+                                         minlength=m)
+        sums[:, 6] = np.bincount(inverse, weights=(fl @ luminance) ** 2, minlength=m)
+        hi, lo = np.empty((m, VALUES), np.int64), np.empty((m, VALUES), np.int64)
+        hi[:, :6], lo[:, :6] = to_words(sums[:, :6], flux_exp)
+        hi[:, 6:], lo[:, 6:] = to_words(sums[:, 6:], sq_exp)
+        out.append((i, texels, hi, lo))
+    return out
+
+
+class PhotonSums:
+    """The summed deposits and energy account of some photon chunks (all of a bake, or a
+    farm task's range): per image (H*W, 7) hi and lo words, the account's (B + 1, 6)
+    words (deposited rgb, reflected rgb per bounce), and the counts. ``chunks``: the
+    chunk indices added, as a sorted list of (first, last + 1) ranges."""
+
+    def __init__(self, image_sizes, max_bounces, flux_exp, sq_exp):
+        self.image_sizes = [(int(w), int(h)) for w, h in image_sizes]
+        self.max_bounces = int(max_bounces)
+        self.flux_exp, self.sq_exp = int(flux_exp), int(sq_exp)
+        self.hi = [np.zeros((w * h, VALUES), np.int64) for w, h in self.image_sizes]
+        self.lo = [np.zeros((w * h, VALUES), np.int64) for w, h in self.image_sizes]
+        self.account_hi = np.zeros((self.max_bounces + 1, 6), np.int64)
+        self.account_lo = np.zeros((self.max_bounces + 1, 6), np.int64)
+        self.rays = self.deposits = 0
+        self.chunk_seconds = self.cast_seconds = 0.0
+        self.chunks = []
+
+    def add_chunk(self, k, reduced, stats):
+        """Add chunk ``k``'s ``reduce_chunk`` output and its stats."""
+        for i, texels, hi, lo in reduced:
+            self.hi[i][texels] += hi
+            self.lo[i][texels] += lo
+        account = np.concatenate([stats["deposited_by_bounce"],
+                                  stats["reflected_by_bounce"]], axis=1)
+        hi, lo = to_words(account, self.flux_exp)
+        self.account_hi += hi
+        self.account_lo += lo
+        self.rays += int(stats["rays"])
+        self.deposits += int(stats["deposits"])
+        self.chunk_seconds += float(stats.get("chunk_seconds", 0.0))
+        self.cast_seconds += float(stats.get("cast_seconds", 0.0))
+        self._cover(k, k + 1)
+
+    def add(self, other):
+        """Add another PhotonSums of the same bake (a farm task's partial)."""
+        if (other.image_sizes, other.max_bounces, other.flux_exp, other.sq_exp) != \
+                (self.image_sizes, self.max_bounces, self.flux_exp, self.sq_exp):
+            raise ValueError("photon sums of different bakes cannot be added")
+        for mine, theirs in ((self.hi, other.hi), (self.lo, other.lo)):
+            for a, b in zip(mine, theirs):
+                a += b
+        self.account_hi += other.account_hi
+        self.account_lo += other.account_lo
+        self.rays += other.rays
+        self.deposits += other.deposits
+        self.chunk_seconds += other.chunk_seconds
+        self.cast_seconds += other.cast_seconds
+        for first, last in other.chunks:
+            self._cover(first, last)
+
+    def _cover(self, first, last):
+        ranges = sorted(self.chunks + [(int(first), int(last))])
+        merged = []
+        for a, b in ranges:
+            if merged and a <= merged[-1][1]:
+                merged[-1] = (merged[-1][0], max(merged[-1][1], b))
+            else:
+                merged.append((a, b))
+        self.chunks = merged
+
+    def maps(self):
+        """(flux, flux_a, flux_sq) lists per image: (H, W, 3) float64, (H, W, 3) float32,
+        (H, W) float64."""
+        flux, flux_a, flux_sq = [], [], []
+        for (w, h), hi, lo in zip(self.image_sizes, self.hi, self.lo):
+            values = np.empty((w * h, VALUES))
+            values[:, :6] = from_words(hi[:, :6], lo[:, :6], self.flux_exp)
+            values[:, 6:] = from_words(hi[:, 6:], lo[:, 6:], self.sq_exp)
+            flux.append(values[:, FLUX].reshape(h, w, 3).copy())
+            flux_a.append(values[:, FLUX_A].reshape(h, w, 3).astype(np.float32))
+            flux_sq.append(values[:, 6].reshape(h, w).copy())
+        return flux, flux_a, flux_sq
+
+    def account(self):
+        """(deposited_by_bounce, reflected_by_bounce), (B + 1, 3) float64 each."""
+        values = from_words(self.account_hi, self.account_lo, self.flux_exp)
+        return values[:, :3].copy(), values[:, 3:].copy()
+
+    # -- a partial file's arrays (gpu_passes.farm writes and reads them) ----------------
+    def to_arrays(self):
+        out = {"image_sizes": np.array(self.image_sizes, np.int64).reshape(-1, 2),
+               "exponents": np.array([self.max_bounces, self.flux_exp, self.sq_exp], np.int64),
+               "account_hi": self.account_hi, "account_lo": self.account_lo,
+               "counts": np.array([self.rays, self.deposits], np.int64),
+               "seconds": np.array([self.chunk_seconds, self.cast_seconds]),
+               "chunks": np.array(self.chunks, np.int64).reshape(-1, 2)}
+        for i, (hi, lo) in enumerate(zip(self.hi, self.lo)):
+            out[f"hi_{i}"], out[f"lo_{i}"] = hi, lo
+        return out
+
+    @classmethod
+    def from_arrays(cls, arrays):
+        max_bounces, flux_exp, sq_exp = (int(v) for v in arrays["exponents"])
+        sums = cls([tuple(s) for s in arrays["image_sizes"]], max_bounces, flux_exp, sq_exp)
+        for i in range(len(sums.image_sizes)):
+            sums.hi[i], sums.lo[i] = np.array(arrays[f"hi_{i}"]), np.array(arrays[f"lo_{i}"])
+        sums.account_hi = np.array(arrays["account_hi"])
+        sums.account_lo = np.array(arrays["account_lo"])
+        sums.rays, sums.deposits = (int(v) for v in arrays["counts"])
+        sums.chunk_seconds, sums.cast_seconds = (float(v) for v in arrays["seconds"])
+        sums.chunks = [tuple(int(v) for v in r) for r in arrays["chunks"]]
+        return sums
