@@ -2,7 +2,9 @@
 
     python batch.py FILE.blend bake [--photons N] [--resolution R] [--output DIR] ...
 
-the same arguments as ``blender --background FILE.blend --command photon_gather bake``.
+the same arguments as ``blender --background FILE.blend --command photon_gather bake``
+(and the farm's ``farm-prepare``, ``farm-trace``, ``farm-merge``; ``python batch.py -b
+FILE.blend --command photon_gather ACTION ...``, a farm worker's line, works too).
 It loads this folder as the ``photon_gather`` package (whatever the folder is called),
 registers it, opens FILE.blend and runs ``operators.batch.main``."""
 import importlib.util
@@ -38,10 +40,29 @@ def _unreadable(blend):
     return None
 
 
+# Blender's own options that a farm worker puts before the .blend file (Flamenco's
+# {blenderArgs}); without a Blender executable there is nothing for them to do.
+BLENDER_FLAGS = ("-b", "--background", "-y", "--enable-autoexec", "--factory-startup",
+                 "-noaudio")
+
+
+def blender_style(argv):
+    """``[-b] [-y] FILE.blend --command photon_gather ACTION ...`` (the command line a
+    farm worker runs Blender with) as ``FILE.blend ACTION ...``; other lines unchanged."""
+    argv = list(argv)
+    while argv and argv[0] in BLENDER_FLAGS:
+        argv.pop(0)
+    if len(argv) >= 3 and argv[1] in ("--command", "-c") and argv[2] == "photon_gather":
+        argv = [argv[0]] + argv[3:]
+    return argv
+
+
 def run(argv):
     """Open ``argv[0]`` and run the batch command on it; returns the exit status. Every
     failure is the one line ``photon_gather: error: ...`` on stderr (never a traceback):
-    a file Blender cannot open says so with Blender's reason."""
+    a file Blender cannot open says so with Blender's reason. A Blender-style line
+    (``blender_style``) is taken too."""
+    argv = blender_style(argv)
     if len(argv) < 2 or not argv[0].endswith(".blend"):
         print("usage: python batch.py FILE.blend bake [options]  (see 'bake --help')",
               file=sys.stderr)

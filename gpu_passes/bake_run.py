@@ -446,11 +446,27 @@ class BakeRun:
             raise outcome["error"]
         self._merge_round(outcome["result"])
         self.timed("photons", start)
+        self._note_first_round()
+
+    def _note_first_round(self):
         if self.report.rounds == 1:
-            if s.lighting == "INDIRECT":
+            if self.settings.lighting == "INDIRECT":
                 self.report.skipped.append("direct term (Indirect lighting: the renderer adds it)")
             # Every material is baked as diffuse, so no photon directions are kept per texel.
             self.report.skipped.append("photon directions (all materials are baked as diffuse)")
+
+    def gather_traced(self, result):
+        """The end of a one-round (PHOTONS) bake whose photons were traced elsewhere (a
+        farm's merged partial files, ``gpu_passes.farm``): the steps ``trace_and_gather``
+        takes after its trace, so the lightmaps are the same bit for bit."""
+        start = time.perf_counter()
+        self._merge_round(result)
+        self.timed("photons", start)
+        self._note_first_round()
+        bake_gather.gather(self)
+        for group in self.groups:
+            bake_gather.warn_black_objects(self, group)
+        self.warn_energy_cut()
 
     def _merge_round(self, result):
         """The round's maps into the groups', photon-weighted (``progressive.merge_flux``),

@@ -66,12 +66,21 @@ class _Parser(argparse.ArgumentParser):
 
 
 def _parser():
-    d = BakeSettings()
     parser = _Parser(
         prog="blender --background FILE.blend --command photon_gather",
         description="Bake Photon Gather lightmaps and save the .blend file.")
     sub = parser.add_subparsers(dest="action", required=True)
     bake = sub.add_parser("bake", help="bake lightmaps and save")
+    add_bake_options(bake)
+    bake.add_argument("--no-save", action="store_true", help="bake but do not save the .blend")
+    from . import farm
+    farm.add_parsers(sub)
+    return parser
+
+
+def add_bake_options(bake):
+    """The settings options of ``bake`` (``farm-prepare`` takes the same)."""
+    d = BakeSettings()
     bake.add_argument("--photons", type=int, default=None, help=f"photons in all (scene setting, default {d.photons})")
     bake.add_argument("--resolution", type=int, default=None, help="lightmap side in texels")
     bake.add_argument("--objects", nargs="+", default=None,
@@ -108,8 +117,6 @@ def _parser():
     bake.add_argument("--gather", dest="gather_method",
                       choices=S.GATHER_METHODS)
     bake.add_argument("--processes", type=int, help="photon-tracing processes (0 = one per core)")
-    bake.add_argument("--no-save", action="store_true", help="bake but do not save the .blend")
-    return parser
 
 
 def _settings(scene, args):
@@ -149,30 +156,43 @@ def main(argv):
     except _Exit as exc:
         return exc.status
     context = bpy.context
+    if args.action != "bake":
+        from . import farm
+        return farm.main(context, args)
     try:
         settings = _settings(context.scene, args)
         objects = _objects(context.view_layer, args.objects)
         report = pipeline.BakeJob(context, settings, objects=objects).run()
         if not args.no_save:
-            if args.output:
-                os.makedirs(args.output, exist_ok=True)
-                stem = os.path.splitext(os.path.basename(bpy.data.filepath) or "untitled.blend")[0]
-                target = os.path.join(os.path.abspath(args.output), f"{stem}_baked.blend")
-                bpy.ops.wm.save_as_mainfile(filepath=target, copy=False, relative_remap=True)
-            elif bpy.data.filepath:
-                bpy.ops.wm.save_mainfile()
-            else:
-                raise BakeError("The file was never saved; pass --output DIR to save the result")
+            save_result(args.output)
     except BakeError as exc:
         return fail(one_line(exc))
     except Exception as exc:  # noqa: BLE001 - one line, non-zero, never a traceback dump
         return fail(f"{type(exc).__name__}: {one_line(exc)}")
+    print_report(report)
+    return 0
+
+
+def save_result(output):
+    """Save the baked file: as ``output/<name>_baked.blend``, or in place without
+    ``output``."""
+    if output:
+        os.makedirs(output, exist_ok=True)
+        stem = os.path.splitext(os.path.basename(bpy.data.filepath) or "untitled.blend")[0]
+        target = os.path.join(os.path.abspath(output), f"{stem}_baked.blend")
+        bpy.ops.wm.save_as_mainfile(filepath=target, copy=False, relative_remap=True)
+    elif bpy.data.filepath:
+        bpy.ops.wm.save_mainfile()
+    else:
+        raise BakeError("The file was never saved; pass --output DIR to save the result")
+
+
+def print_report(report):
     for message in report.warnings:
         print(f"photon_gather: warning: {message}")
     print(f"photon_gather: {report.summary()}")
     for path in report.paths:
         print(f"photon_gather: wrote {path}")
-    return 0
 
 
 def register():
