@@ -66,7 +66,12 @@ def scene_fingerprint(scene, lights, emitters):
         if m.texture is not None:
             h.update(np.ascontiguousarray(m.texture).tobytes())
     for light in list(lights) + list(emitters):
-        h.update(repr(light).encode())
+        for name, value in sorted(vars(light).items()):
+            h.update(name.encode())
+            if isinstance(value, np.ndarray):
+                h.update(np.ascontiguousarray(value).tobytes())
+            else:
+                h.update(repr(value).encode())
     return h.hexdigest()
 
 

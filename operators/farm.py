@@ -132,7 +132,10 @@ class FarmJob(pipeline.BakeJob):
 
 def _prepared(meta, args):
     """The prepared settings (every task bakes with the same ones)."""
-    settings = BakeSettings(**meta["settings"])
+    # The output folder as this Worker reaches it (the shared storage may be mounted
+    # elsewhere than on the machine that prepared); it does not change the lightmaps.
+    settings = BakeSettings(**meta["settings"]).with_changes(
+        output_dir=os.path.abspath(args.output))
     if getattr(args, "processes", None) is not None:
         settings = settings.with_changes(processes=args.processes)
     return settings

@@ -83,10 +83,10 @@ def test_partial_file_round_trip(sphere_scene, tmp_path, monkeypatch):
 
 
 # ------------------------------------------------------------------ the batch sub-commands
-def run_batch(*argv):
+def run_batch(*argv, blend=BLEND):
     """One task, as a worker runs it: a fresh process, Blender's command line shape."""
     return subprocess.run(
-        [sys.executable, str(ROOT / "batch.py"), "-b", str(BLEND), "--command",
+        [sys.executable, str(ROOT / "batch.py"), "-b", str(blend), "--command",
          "photon_gather", *argv], capture_output=True, text=True, timeout=600)
 
 
@@ -194,3 +194,17 @@ def test_a_part_out_of_range_is_one_line(prepared, tmp_path):
     assert "--part is 3; it must be between 1 and --parts (2)" in line
     line = error_line(run_batch("farm-trace", "--chunks", "2:9", "--output", str(tmp_path)))
     assert "outside the bake's 4 chunks" in line
+
+
+def test_a_blend_edited_since_the_prepare_is_refused(prepared, tmp_path):
+    fresh(prepared, tmp_path)
+    edited = tmp_path / "edited.blend"
+    script = ("import bpy; bpy.ops.wm.open_mainfile(filepath=%r); "
+              "ob = next(o for o in bpy.data.objects if o.type == 'MESH'); "
+              "ob.location.x += 0.01; bpy.ops.wm.save_as_mainfile(filepath=%r)"
+              % (str(BLEND), str(edited)))
+    subprocess.run([sys.executable, "-c", script], check=True, capture_output=True,
+                   timeout=300)
+    line = error_line(run_batch("farm-trace", "--part", "1", "--parts", "2", "--output",
+                                str(tmp_path), blend=edited))
+    assert "not the one the farm bake was prepared from" in line

@@ -52,7 +52,7 @@ def _stage_ignore(directory, names):
 
 # Paths that must never be inside a zip (the manifest's exclude patterns should keep them
 # out; this is the check that they did).
-FORBIDDEN_TOP = {"tests", "benchmarks", "demo", "docs", "tools", ".ci", ".venv", ".git", "out",
+FORBIDDEN_TOP = {"tests", "benchmarks", "demo", "docs", "tools", "flamenco", ".ci", ".venv", ".git", "out",
                  "dist", "build", "Makefile", "requirements.txt", "batch.py", ".gitignore"}
 
 
