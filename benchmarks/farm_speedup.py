@@ -12,7 +12,6 @@ import argparse
 import json
 import os
 import pathlib
-import resource
 import subprocess
 import sys
 import tempfile
@@ -32,20 +31,21 @@ CPU = {}
 
 def timed(commands, name):
     """Run the commands in parallel; seconds until the last ends. CPU[name]: the CPU
-    seconds (user + system) they used together (the machine is shared: wall time
-    counts the other users' load too, CPU time does not)."""
-    before = resource.getrusage(resource.RUSAGE_CHILDREN)
+    seconds (user + system) of each process (the machine is shared: wall time counts
+    the other users' load too, CPU time does not)."""
     start = time.perf_counter()
-    procs = [subprocess.Popen(c, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    procs = [subprocess.Popen(c, stdout=subprocess.DEVNULL, stderr=tempfile.TemporaryFile())
              for c in commands]
+    cpu = []
     for p, c in zip(procs, commands):
-        out, err = p.communicate()
+        _, status, usage = os.wait4(p.pid, 0)
+        p.returncode = os.waitstatus_to_exitcode(status)
+        cpu.append(round(usage.ru_utime + usage.ru_stime, 2))
         if p.returncode:
-            raise SystemExit(f"{' '.join(c)} failed: {err}")
-    wall = time.perf_counter() - start
-    after = resource.getrusage(resource.RUSAGE_CHILDREN)
-    CPU[name] = round(after.ru_utime + after.ru_stime - before.ru_utime - before.ru_stime, 2)
-    return wall
+            p.stderr.seek(0)
+            raise SystemExit(f"{' '.join(c)} failed: {p.stderr.read().decode()}")
+    CPU[name] = cpu
+    return time.perf_counter() - start
 
 
 def farm(out, photons, resolution, parts):

@@ -12,9 +12,10 @@ integers: associative and commutative, so chunks, parts and partial files combin
 grouping to the same words. Only the final conversion to float64 rounds (once, the same
 way everywhere).
 
-Precision: 2^-96 of the unit, which is at most 2^10 x (max_bounces + 1) x the emitted
-flux: ~1e-25 of the emitted flux for the default cap, far below what float64 keeps of a
-single photon. Memory: two int64 per value instead of one float64.
+Precision: 2^-96 of the unit, which is under 32 x (max_bounces + 1) x the emitted flux
+(its largest channel): ~5e-26 of the emitted flux at the default cap, below float64's
+own resolution of one photon's deposit for up to 10^9 photons. Memory: two int64 per
+value instead of one float64 (7 values per texel: 112 bytes, 7 MB at 256^2).
 """
 import math
 
