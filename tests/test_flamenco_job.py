@@ -76,12 +76,17 @@ def run_in_dependency_order(tasks):
     return order
 
 
-def test_compiled_job_bakes_the_plain_bakes_lightmap(tmp_path):
-    plain = tmp_path / "plain"
+@pytest.fixture(scope="module")
+def plain(tmp_path_factory):
+    plain = tmp_path_factory.mktemp("plain")
     out = subprocess.run(BLENDER + [str(BLEND), "bake", "--photons", "200000",
                                     "--resolution", "64", "--output", str(plain)],
                          capture_output=True, text=True, timeout=600)
     assert out.returncode == 0, out.stderr
+    return plain
+
+
+def test_compiled_job_bakes_the_plain_bakes_lightmap(plain, tmp_path):
     farm = tmp_path / "farm"
     tasks = compile_job({"blendfile": str(BLEND), "output_dir": str(farm),
                          "photons": 200000, "resolution": 64, "tasks": 3}, tmp_path)
@@ -89,3 +94,21 @@ def test_compiled_job_bakes_the_plain_bakes_lightmap(tmp_path):
     assert order[0] == "prepare" and order[-1] == "merge" and len(order) == 5
     assert (farm / EXR).read_bytes() == (plain / EXR).read_bytes()
     assert (farm / "cornell_box_baked.blend").is_file()
+
+
+def test_files_mode_bakes_every_file(plain, tmp_path):
+    files = []
+    for stem in ("level_a", "level_b"):
+        files.append(tmp_path / f"{stem}.blend")
+        shutil.copy(BLEND, files[-1])
+    out = tmp_path / "out"
+    tasks = compile_job({"mode": "FILES", "blendfile": str(BLEND),
+                         "blendfiles": ";".join(str(f) for f in files),
+                         "output_dir": str(out), "photons": 200000, "resolution": 64,
+                         "tasks": 2}, tmp_path)
+    assert [t["name"] for t in tasks][:4] == ["level_a-prepare", "level_a-trace-1-of-2",
+                                              "level_a-trace-2-of-2", "level_a-merge"]
+    run_in_dependency_order(tasks)
+    for stem in ("level_a", "level_b"):
+        assert (out / stem / EXR).read_bytes() == (plain / EXR).read_bytes()
+        assert (out / stem / f"{stem}_baked.blend").is_file()
