@@ -41,10 +41,12 @@ def to_words(values, exponent):
     """float64 ``values`` as (hi, lo) int64 words: values ~ (hi 2^-48 + lo 2^-96) 2^e.
     Exact up to the rounding of lo's last bit (scaling by powers of two, floor and the
     subtraction below are exact in float64)."""
-    t = np.ldexp(np.asarray(values, dtype=np.float64), WORD_BITS - int(exponent))
+    t = np.asarray(values, dtype=np.float64) * math.ldexp(1.0, WORD_BITS - int(exponent))
     hi = np.floor(t)
-    lo = np.rint(np.ldexp(t - hi, WORD_BITS))
-    return hi.astype(np.int64), lo.astype(np.int64)
+    t -= hi
+    t *= math.ldexp(1.0, WORD_BITS)
+    np.rint(t, out=t)
+    return hi.astype(np.int64), t.astype(np.int64)
 
 
 def from_words(hi, lo, exponent):
@@ -53,34 +55,43 @@ def from_words(hi, lo, exponent):
     hi = np.asarray(hi, dtype=np.int64) + (np.asarray(lo, dtype=np.int64) >> WORD_BITS)
     lo = np.asarray(lo, dtype=np.int64) & _MASK
     e = int(exponent)
-    return (np.ldexp(hi.astype(np.float64), e - WORD_BITS)
-            + np.ldexp(lo.astype(np.float64), e - 2 * WORD_BITS))
+    return (hi.astype(np.float64) * math.ldexp(1.0, e - WORD_BITS)
+            + lo.astype(np.float64) * math.ldexp(1.0, e - 2 * WORD_BITS))
 
 
-def reduce_chunk(deposits, n_images, flux_exp, sq_exp, luminance):
+def reduce_chunk(deposits, image_sizes, flux_exp, sq_exp, luminance):
     """One chunk's deposits ((image, texel, flux (n, 3), in half A) tuples, in the order
     the tracer made them) as per image (texels, hi (m, 7), lo (m, 7)) over the texels the
-    chunk touched: the chunk's float64 per-texel sums as words."""
+    chunk touched: the chunk's float64 per-texel sums as words. Each texel's float sum
+    runs over its deposits in their order (np.bincount), the same in any process."""
     out = []
-    for i in range(n_images):
+    for i, (w, h) in enumerate(image_sizes):
         parts = [d for d in deposits if d[0] == i]
         if not parts:
             continue
         idx = np.concatenate([p[1] for p in parts]).astype(np.int64)
-        fl = np.concatenate([p[2] for p in parts]).astype(np.float64)
-        in_a = np.concatenate([p[3] for p in parts])
         if not idx.size:
             continue
-        texels, inverse = np.unique(idx, return_inverse=True)
-        inverse = inverse.reshape(-1)
-        m = texels.size
+        fl = np.concatenate([p[2] for p in parts]).astype(np.float64)
+        in_a = np.concatenate([p[3] for p in parts])
+        count = int(w) * int(h)
+        if count <= 8 * idx.size:
+            # Dense bins (cheaper than sorting when the image is small against the
+            # chunk's deposits); the sums are the same either way.
+            bins, m = idx, count
+        else:
+            texels, bins = np.unique(idx, return_inverse=True)
+            bins, m = bins.reshape(-1), texels.size
         sums = np.empty((m, VALUES))
         for c in range(3):
-            sums[:, c] = np.bincount(inverse, weights=fl[:, c], minlength=m)
-            sums[:, 3 + c] = np.bincount(inverse, weights=np.where(in_a, fl[:, c], 0.0),
+            sums[:, c] = np.bincount(bins, weights=fl[:, c], minlength=m)
+            sums[:, 3 + c] = np.bincount(bins, weights=np.where(in_a, fl[:, c], 0.0),
                                          minlength=m)
-        sums[:, 6] = np.bincount(inverse, weights=(fl @ luminance) ** 2, minlength=m)
-        hi, lo = np.empty((m, VALUES), np.int64), np.empty((m, VALUES), np.int64)
+        sums[:, 6] = np.bincount(bins, weights=(fl @ luminance) ** 2, minlength=m)
+        if m == count:
+            texels = np.flatnonzero(np.bincount(idx, minlength=count))
+            sums = sums[texels]
+        hi, lo = np.empty(sums.shape, np.int64), np.empty(sums.shape, np.int64)
         hi[:, :6], lo[:, :6] = to_words(sums[:, :6], flux_exp)
         hi[:, 6:], lo[:, 6:] = to_words(sums[:, 6:], sq_exp)
         out.append((i, texels, hi, lo))

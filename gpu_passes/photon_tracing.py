@@ -359,7 +359,7 @@ def _run_chunk(k):
                            "reflected_by_bounce": np.zeros(account)}
     _trace_chunk(job["scene"], o, d, f, job["max_bounces"], job["store_first_hit"], rng,
                  deposits, job["eps"], stats, job["spheres"])
-    reduced = photon_sums.reduce_chunk(deposits, len(job["scene"].image_sizes),
+    reduced = photon_sums.reduce_chunk(deposits, job["scene"].image_sizes,
                                        job["flux_exp"], job["sq_exp"], _lights.LUMINANCE)
     stats["chunk_seconds"] = time.perf_counter() - chunk_start
     return k, reduced, stats
