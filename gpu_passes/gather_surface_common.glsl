@@ -25,6 +25,7 @@ uniform float target2;      // target relative noise, squared
 uniform float ici_kappa;    // Lepski's interval half-width in sigmas; 0 = stop at target
 uniform float normal_threshold;
 uniform bool strict_normals;
+uniform sampler2D ref_level; // r = surface_gather.reference_level (W/m^2, luminance)
 
 // const vec3 LUMA: prepended by surface_gather._source from lights.LUMINANCE.
 
@@ -45,10 +46,10 @@ int grown_cap(int met, int n_last) {
 }
 
 // One step of the radius choice at radius n, given the sums c0, c1, cm of bins 0..n
-// (call for n = n_min .. n_last in order). iv is the running intersection of the
+// (call for n = n_min .. n_last in order) and the texel's reference level ref. iv is the running intersection of the
 // confidence intervals, met the first radius meeting the target (-1: none yet), biased
 // whether the intervals disagreed before that. True when the choice is made: chosen.
-bool choose_step(int n, int n_last, vec4 c0, vec4 c1, vec4 cm, inout vec2 iv,
+bool choose_step(int n, int n_last, vec4 c0, vec4 c1, vec4 cm, float ref, inout vec2 iv,
                  inout int met, inout bool biased, out int chosen) {
     float r2 = (float(n) + 0.5) * (float(n) + 0.5);
     float level = dot(c0.rgb - c1.rgb / r2, LUMA);
@@ -69,7 +70,9 @@ bool choose_step(int n, int n_last, vec4 c0, vec4 c1, vec4 cm, inout vec2 iv,
             iv = next;
         }
     }
-    if (met < 0 && level > 0.0 && var <= target2 * level * level) met = n;
+    // Below the reference level the target is absolute (reference_level).
+    float scale = max(level, ref * area);
+    if (met < 0 && level > 0.0 && var <= target2 * scale * scale) met = n;
     if (n == n_last) return true;
     return met >= 0 && (biased || n >= grown_cap(met, n_last));
 }

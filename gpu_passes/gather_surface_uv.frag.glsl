@@ -31,6 +31,7 @@ void main() {
         return;
     }
     vec3 n = texelFetch(normals, p, 0).rgb;
+    float ref = texelFetch(ref_level, p, 0).r;
     // Sums over bins 0..k: (flux, area), u (flux, area), (m, u m, u^2 m, half-A lum),
     // u half-A lum, and texel counts (cut, u cut, kept, u kept).
     vec4 c0 = vec4(0.0), c1 = vec4(0.0), cm = vec4(0.0), ck = vec4(0.0);
@@ -72,11 +73,12 @@ void main() {
             float r2 = (float(k) + 0.5) * (float(k) + 0.5);
             float lost = ck.x - ck.y / r2, kept = ck.z - ck.w / r2;
             float level = dot(c0.rgb - c1.rgb / r2, LUMA);
+            float scale = max(level, ref * (c0.a - c1.a / r2));
             float var = cm.x - 2.0 * cm.y / r2 + cm.z / (r2 * r2);
             if (level > 0.0 && kept > 0.0 &&
-                var * kept / (kept + max(lost, 0.0)) <= target2 * level * level) world = k;
+                var * kept / (kept + max(lost, 0.0)) <= target2 * scale * scale) world = k;
         }
-        if (choose_step(k, n_max, c0, c1, cm, iv, met, biased, chosen)) {
+        if (choose_step(k, n_max, c0, c1, cm, ref, iv, met, biased, chosen)) {
             if (chosen < k) {
                 c0 = p0; c1 = p1; cm = pm; ck = pk; cl = pl;
             }

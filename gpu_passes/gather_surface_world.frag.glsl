@@ -74,7 +74,8 @@ int finish(int n_cap, out vec4 out0, out vec4 out1) {
         p0 = c0; p1 = c1; pm = cm; pl = cl;
         c0 += F0[n]; c1 += F1[n]; cm += MM[n]; cl += LA1[n];
         if (n < n_min) continue;
-        if (choose_step(n, n_cap, c0, c1, cm, iv, met, biased, chosen)) {
+        if (choose_step(n, n_cap, c0, c1, cm, texelFetch(ref_level, ivec2(gl_FragCoord.xy), 0).r,
+                        iv, met, biased, chosen)) {
             if (chosen < n) {
                 c0 = p0; c1 = p1; cm = pm; cl = pl;
             }

@@ -52,6 +52,9 @@ CUT_SHARE = 0.05  # gather_surface_uv.frag.glsl: world pass above this share cut
 # radii noisier than sqrt(ICI_RELIABLE2) do not vote.
 ICI_KAPPA = 1.0
 ICI_RELIABLE2 = 0.09
+# Texels darker than this share of their object's mean irradiance meet the noise target
+# in absolute terms (that of a texel at the share): ``reference_level``.
+DARK_SHARE = 0.5
 _TEXTURE_WIDTH = 4096
 
 
@@ -65,7 +68,7 @@ class SurfaceGatherResult:
 
 
 def prepare(flux, area, surface_id, normal, position, coverage, flux_sq, flux_a, valid,
-            objects=None):
+            objects=None, dark_share=None):
     """The per-texel inputs of both implementations: flux and area zeroed on invalid
     texels, extra = (squared-luminance sum, half-A luminance, texel size t, object)."""
     flux = np.asarray(flux, dtype=np.float64)
@@ -91,7 +94,32 @@ def prepare(flux, area, surface_id, normal, position, coverage, flux_sq, flux_a,
     if objects is not None:
         extra[..., 3] = np.asarray(objects)  # exact in float32 below 2^24
     return flux, area, sid, np.asarray(normal, dtype=np.float64), \
-        np.asarray(position, dtype=np.float64), extra
+        np.asarray(position, dtype=np.float64), extra, \
+        reference_level(flux, area, extra[..., 3], DARK_SHARE if dark_share is None else dark_share)
+
+
+def reference_level(flux, area, objects, share=None):
+    """(H, W) luminance irradiance (W/m^2) below which a texel's noise is measured in
+    absolute terms: DARK_SHARE of its object's mean irradiance in this image.
+
+    The noise target is relative, so a texel in a dark crevice or contact shadow would
+    gather ever wider to meet it, blurring the lit surroundings into the dark (the
+    darkest tenth of the bunny's texels came out 1.3x too bright, issue 9). Below the
+    reference the target holds the absolute noise of a texel at the reference instead:
+    the radius stops sooner there, the crevice stays dark, and its absolute noise is no
+    more than a brighter texel's (what an image's relative RMSE, and the eye in a lit
+    scene, weigh)."""
+    lum = flux @ _LUMA
+    obj = np.asarray(objects).astype(np.int64)
+    ref = np.zeros(area.shape)
+    if not obj.size:
+        return ref
+    ids, inverse = np.unique(obj, return_inverse=True)
+    inverse = inverse.reshape(obj.shape)
+    f = np.bincount(inverse.ravel(), weights=lum.ravel(), minlength=ids.size)
+    a = np.bincount(inverse.ravel(), weights=area.ravel(), minlength=ids.size)
+    mean = np.where(a > 0, f / np.where(a > 0, a, 1.0), 0.0)
+    return (DARK_SHARE if share is None else float(share)) * mean[inverse]
 
 
 def _check(n_min, n_max, target_noise, normal_threshold):
@@ -151,11 +179,12 @@ def _agree(n_p, n_q, threshold):
     return same | (np.einsum("...k,...k->...", n_p, n_q) >= threshold)
 
 
-def _choose(bins, n_min, n_cap, target2, kappa=ICI_KAPPA):
+def _choose(bins, n_min, n_cap, target2, kappa=ICI_KAPPA, ref=0.0):
     """bins: dict of (B, ...) arrays F0 (.., 4), F1, MM (.., 4), LA1; n_cap (...) ints.
     The radius n_min <= n <= n_cap that ``choose_step`` (gather_surface_common.glsl)
     picks, and the estimate: the first radius meeting the noise target, grown while
-    Lepski's intervals agree (kappa > 0) up to 2 n + 2. Also returns the radius at which
+    Lepski's intervals agree (kappa > 0) up to 2 n + 2; ref (...) the texels'
+    ``reference_level``. Also returns the radius at which
     the shader's loop stops (the chosen one, or one past it where the intervals
     disagreed)."""
     c0 = np.cumsum(bins["F0"], axis=0)
@@ -171,6 +200,7 @@ def _choose(bins, n_min, n_cap, target2, kappa=ICI_KAPPA):
     hi = np.full(shape, np.inf)
     met = np.full(shape, -1, dtype=np.int64)
     biased = np.zeros(shape, dtype=bool)
+    ref = np.broadcast_to(np.asarray(ref, dtype=np.float64), shape)
     for n in range(n_min, bins["F0"].shape[0]):
         active = ~done & (n <= n_cap)
         if not active.any():
@@ -194,7 +224,8 @@ def _choose(bins, n_min, n_cap, target2, kappa=ICI_KAPPA):
             agree = usable & ~clash
             lo[agree], hi[agree] = new_lo[agree], new_hi[agree]
             active &= ~back
-        newly = active & (met < 0) & (level > 0) & (var <= target2 * level ** 2)
+        scale = np.maximum(level, ref * area)
+        newly = active & (met < 0) & (level > 0) & (var <= target2 * scale ** 2)
         met[newly] = n
         grown = np.minimum(n_cap, 2 * met + 2) if kappa > 0 else met
         final = active & ((n == n_cap) | ((met >= 0) & (biased | (n >= grown))))
@@ -235,19 +266,21 @@ def _add(bins, where, u, fa, ex, n_max):
 def gather_surface_numpy(flux, area, surface_id, normal, position, coverage, flux_sq=None,
                          flux_a=None, valid=None, n_min=1, n_max=NMAX, target_noise=0.03,
                          normal_threshold=0.9, plane_tolerance=PLANE_TOLERANCE, seams=None,
-                         objects=None, kappa=ICI_KAPPA):
+                         objects=None, kappa=ICI_KAPPA, dark_share=DARK_SHARE):
     """The float64 reference of ``gather_surface``, and its fallback where no GL context
     exists (pass 1 vectorised per offset; pass 2 a Python loop over the cut texels)."""
     _check(n_min, n_max, target_noise, normal_threshold)
-    flux, area, sid, normal, position, extra = prepare(
-        flux, area, surface_id, normal, position, coverage, flux_sq, flux_a, valid, objects)
+    flux, area, sid, normal, position, extra, ref = prepare(
+        flux, area, surface_id, normal, position, coverage, flux_sq, flux_a, valid, objects,
+        dark_share)
     h, w = sid.shape
     fa = np.concatenate([flux, area[..., None]], axis=-1)
     target2 = float(target_noise) ** 2
     # Pass 1: UV neighbourhood, all bins for every texel (the shader's early stop picks
     # the same radius: the first that meets the target).
     bins, ck, flat_p = _uv_bins(fa, area, sid, normal, extra, n_max, normal_threshold)
-    chosen, e, lum_a, stopped = _choose(bins, n_min, np.full(h * w, n_max), target2, kappa)
+    chosen, e, lum_a, stopped = _choose(bins, n_min, np.full(h * w, n_max), target2, kappa,
+                                        ref.reshape(-1))
     irradiance = e.reshape(h, w, 3)
     lum = lum_a.reshape(h, w)
     radius = chosen.reshape(h, w)
@@ -259,11 +292,12 @@ def gather_surface_numpy(flux, area, surface_id, normal, position, coverage, flu
     share = np.where(lost > 0, lost / np.where(lost + kept > 0, lost + kept, 1.0), 0.0)
     cut.reshape(-1)[flat_p] = share > CUT_SHARE
     world_cap = _world_cap(bins, ck, chosen, stopped, n_min, n_max, target2,
-                           kappa).reshape(h, w)
+                           kappa, ref.reshape(-1)).reshape(h, w)
     if seams is not None:
         cut &= seams <= world_cap + 1
     if cut.any():
-        _world_numpy(cut, world_cap, fa, area, normal, position, extra, n_min, target2, kappa,
+        _world_numpy(cut, world_cap, fa, area, normal, position, extra, ref, n_min, target2,
+                     kappa,
                      normal_threshold, plane_tolerance, (irradiance, lum, radius))
     empty = sid == 0
     irradiance[empty], lum[empty], radius[empty] = 0.0, 0.0, 0
@@ -302,7 +336,7 @@ def _uv_bins(fa, area, sid, normal, extra, n_max, normal_threshold):
     return bins, np.cumsum(cut_ck, axis=0), flat_p
 
 
-def _world_cap(bins, ck, chosen, stopped, n_min, n_max, target2, kappa=ICI_KAPPA):
+def _world_cap(bins, ck, chosen, stopped, n_min, n_max, target2, kappa=ICI_KAPPA, ref=0.0):
     """The world pass's largest radius per texel (gather_surface_uv.frag.glsl): the bound
     of the first radius k whose whole disc would meet the target (variance / kept
     share), among the radii pass 1's loop reached (``stopped``): k + 1 without Lepski's
@@ -317,17 +351,18 @@ def _world_cap(bins, ck, chosen, stopped, n_min, n_max, target2, kappa=ICI_KAPPA
         lost_k = ck[k, :, 0] - ck[k, :, 1] / r2
         kept_k = ck[k, :, 2] - ck[k, :, 3] / r2
         level = (c0[k][:, :3] - c1[k][:, :3] / r2) @ _LUMA
+        scale = np.maximum(level, ref * (c0[k][:, 3] - c1[k][:, 3] / r2))
         var = cm[k][:, 0] - 2 * cm[k][:, 1] / r2 + cm[k][:, 2] / r2 ** 2
         with np.errstate(invalid="ignore", divide="ignore"):
             whole = var * kept_k / (kept_k + np.maximum(lost_k, 0.0))
-        ok = (level > 0) & (kept_k > 0) & (whole <= target2 * level ** 2) & ~found \
+        ok = (level > 0) & (kept_k > 0) & (whole <= target2 * scale ** 2) & ~found \
             & (k <= stopped)
         world_cap[ok] = min(n_max, 2 * k + 2) if kappa > 0 else np.minimum(chosen[ok], k + 1)
         found |= ok
     return world_cap
 
 
-def _world_numpy(cut, world_cap, fa, area, normal, position, extra, n_min, target2, kappa,
+def _world_numpy(cut, world_cap, fa, area, normal, position, extra, ref, n_min, target2, kappa,
                  normal_threshold, plane_tolerance, out):
     """Pass 2: the cut texels, over the texels within the world distance, found through
     the same spatial hash the GPU pass reads; their results into ``out`` = (irradiance,
@@ -368,7 +403,8 @@ def _world_numpy(cut, world_cap, fa, area, normal, position, extra, n_min, targe
         one = _empty_bins((1,))
         _add(one, np.zeros(int(acc.sum()), dtype=np.int64), u[acc], flat_fa[q][acc],
              flat_ex[q][acc], n_cap)
-        c, ee, la, _ = _choose(one, n_min, np.array([n_cap]), target2, kappa)
+        c, ee, la, _ = _choose(one, n_min, np.array([n_cap]), target2, kappa,
+                               np.array([ref[y, x]]))
         irradiance[y, x], lum[y, x], radius[y, x] = ee[0], la[0], c[0]
 
 
@@ -540,7 +576,7 @@ def _world_pass(gl, base, fa, area, normal, position, extra, out1, cut, plane_to
     return gl.render(vao2)
 
 
-def _run_gpu(ctx, flux, area, sid, normal, position, extra, n_min, n_max, target2,
+def _run_gpu(ctx, flux, area, sid, normal, position, extra, ref, n_min, n_max, target2,
              normal_threshold, plane_tolerance, seams, kappa=ICI_KAPPA):
     import moderngl
 
@@ -554,7 +590,9 @@ def _run_gpu(ctx, flux, area, sid, normal, position, extra, n_min, n_max, target
         t_id = gl.texture(sid.astype(np.int32), 1, "i4")
         t_n = gl.texture(normal.astype(np.float32), 3, "f4")
         t_ex = gl.texture(extra.astype(np.float32), 4, "f4")
-        base = [("flux_area", t_fa), ("surface_id", t_id), ("normals", t_n), ("extra", t_ex)]
+        t_ref = gl.texture(ref.astype(np.float32), 1, "f4")
+        base = [("flux_area", t_fa), ("surface_id", t_id), ("normals", t_n), ("extra", t_ex),
+                ("ref_level", t_ref)]
         ctx.disable(moderngl.BLEND | moderngl.DEPTH_TEST | moderngl.CULL_FACE)
         pairs, ends = sorted_offsets(n_max)
         t_off = gl.texture(pairs.reshape(1, -1, 2), 2, "i4", (pairs.shape[0], 1))
@@ -578,7 +616,7 @@ def _run_gpu(ctx, flux, area, sid, normal, position, extra, n_min, n_max, target
 def gather_surface(flux, area, surface_id, normal, position, coverage, flux_sq=None,
                    flux_a=None, valid=None, n_min=1, n_max=NMAX, target_noise=0.03,
                    normal_threshold=0.9, plane_tolerance=PLANE_TOLERANCE, seams=None,
-                   objects=None, kappa=ICI_KAPPA):
+                   objects=None, kappa=ICI_KAPPA, dark_share=DARK_SHARE):
     """The surface gather of one atlas image on the GPU. Returns a SurfaceGatherResult,
     or None where no GL context can be made (the caller falls back and says so).
 
@@ -592,10 +630,11 @@ def gather_surface(flux, area, surface_id, normal, position, coverage, flux_sq=N
     ctx = gl_context.get_context()
     if ctx is None:
         return None
-    flux, area, sid, normal, position, extra = prepare(
-        flux, area, surface_id, normal, position, coverage, flux_sq, flux_a, valid, objects)
+    flux, area, sid, normal, position, extra, ref = prepare(
+        flux, area, surface_id, normal, position, coverage, flux_sq, flux_a, valid, objects,
+        dark_share)
     with ctx:
-        out0, out1, cut = _run_gpu(ctx, flux, area, sid, normal, position, extra, n_min,
+        out0, out1, cut = _run_gpu(ctx, flux, area, sid, normal, position, extra, ref, n_min,
                                    n_max, float(target_noise) ** 2, normal_threshold,
                                    plane_tolerance, seams, kappa)
     empty = sid == 0

@@ -268,3 +268,42 @@ def test_no_seam_no_world_pass(gl_ctx):
     marked = surface_gather.seam_distance(seam, size, 16)
     out = run(maps, flux, flux_sq, flux_a, "GPU", n_min=1, n_max=16, seams=marked)
     assert out.world.any()
+
+
+def test_dark_strip_keeps_its_level(gl_ctx):
+    """A dark strip (a tenth of the light, 8 texels wide) across a lit 96^2 plane, 200k
+    photons. With a relative noise target the strip's texels, short of photons, gather
+    wide and take in the lit sides: the strip comes out too bright. Below DARK_SHARE of
+    the object's mean the target is absolute (``reference_level``), so the strip's
+    radius stops sooner: its bias (mean over the strip's ~200 inner texels against the
+    truth) measured +31 % against +178 % for the relative rule (0.17x); bound 0.6x, far
+    above the few per cent the inner texels' averaged noise can move it. The GPU matches the float64
+    reference with the rule on (same radii for 99 % of texels, the estimates within
+    1e-4 where the radii agree, float32)."""
+    size = 96
+    maps = plane_layout(False, size=size)
+    t = 1.0 / (0.75 * size)
+    strip = lambda x: (np.abs(x - 0.5) < 4 * t)  # noqa: E731
+    bright = lambda x: np.where(strip(x), 0.1, 1.0)  # noqa: E731
+    flux, flux_sq, flux_a = photons_on(maps, 200_000, np.random.default_rng(3), brightness=bright)
+    covered = maps.surface_id > 0
+    x = maps.position[..., 0]
+    inner = covered & (np.abs(x - 0.5) < 2.5 * t) & _far_from_border(covered, 16)
+    lit = covered & (np.abs(x - 0.5) > 16 * t) & _far_from_border(covered, 4)
+    out = {}
+    for share in (0.0, surface_gather.DARK_SHARE):
+        out[share] = run(maps, flux, flux_sq, flux_a, "GPU", n_min=1, n_max=16,
+                         target_noise=0.03, dark_share=share)
+    bias = {}
+    for share, o in out.items():
+        lum = o.irradiance @ LUMA
+        level = np.median(lum[lit])  # the lit level: truth there is 1
+        bias[share] = abs(np.mean(lum[inner]) / level / 0.1 - 1.0)
+    assert bias[surface_gather.DARK_SHARE] <= 0.6 * bias[0.0], bias
+    assert np.median(out[surface_gather.DARK_SHARE].radius[inner]) < np.median(out[0.0].radius[inner])
+    ref = run(maps, flux, flux_sq, flux_a, "NUMPY", n_min=1, n_max=16, target_noise=0.03)
+    gpu = out[surface_gather.DARK_SHARE]
+    same = covered & (gpu.radius == ref.radius)
+    assert same.sum() >= 0.99 * covered.sum()
+    np.testing.assert_allclose(gpu.irradiance[same], ref.irradiance[same], rtol=1e-4,
+                               atol=1e-4 * float(np.abs(ref.irradiance).max()))
