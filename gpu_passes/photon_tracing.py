@@ -1,21 +1,23 @@
 """Photon tracing on the CPU: photons from every light and emitting mesh, traced through
-the scene's mathutils BVHTree, diffusely reflected with Russian roulette, and binned
-into the texels of the lightmap images they land on (the paper's first pass).
+the scene's triangles, diffusely reflected with Russian roulette, and binned into the
+texels of the lightmap images they land on (the paper's first pass).
 
 Also the direct term for the 'FULL' lighting mode (next-event estimation at texel
-positions with BVH shadow rays).
+positions with shadow rays).
 
-The caller (the Blender adapter) builds the BVHTree and passes it in; this module never
-imports bpy. The hot loop is one Python ray_cast per live photon per bounce, everything
-else is vectorised numpy per batch.
+Every ray goes through ``raycast.caster(scene)``: Embree (embreex, batched) or the
+mathutils BVHTree the caller (the Blender adapter) builds and passes in
+(``TraceScene.tracer``). Only the cast differs between them: the estimator, the random
+numbers and the binning are the same code. This module never imports bpy. Everything
+but the cast is vectorised numpy per batch of photons.
 """
-import gc
 import time
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from . import lights as _lights
+from . import raycast as _raycast
 from .errors import BakeCancelled
 from .photon_textures import accumulate
 
@@ -53,6 +55,11 @@ class TraceScene:
     # None: every hit is binned (one island per texel).
     tri_chart: np.ndarray = None
     texel_owner: list = None
+    # Which ray caster traces (gpu_passes/raycast.py): 'AUTO' (Embree where embreex
+    # loads, else the BVHTree), 'EMBREE' or 'BVHTREE'. bvh is needed by 'BVHTREE' (and by
+    # the invalid-texel test's nearest-point queries); Embree builds its own scene from
+    # tri_positions, in each process.
+    tracer: str = "AUTO"
 
 
 @dataclass
@@ -65,6 +72,7 @@ class TraceResult:
     skipped: list          # names of sources with zero flux
     seconds: float
     processes: int = 1     # worker processes that traced
+    tracer: str = ""       # the ray caster that traced: 'EMBREE' or 'BVHTREE'
     # The photons split into two independent halves (even / odd index within each chunk):
     # flux_a[i] is the part of flux[i] that half A deposited (float32: it only serves the
     # noise estimate, where a relative 1e-7 is far below the noise), photons_a how many
@@ -75,7 +83,7 @@ class TraceResult:
     # in each texel, the second moment the adaptive kernel reads its noise from.
     flux_sq: list = None
     # Seconds the chunks took in the processes that traced them (summed over processes),
-    # and the part of it spent in the BVHTree.ray_cast loop: where the time goes.
+    # and the part of it spent casting rays (raycast): where the time goes.
     chunk_seconds: float = 0.0
     cast_seconds: float = 0.0
     # The energy account per bounce k = 0..max_bounces (rows; rgb watts, summed over the
@@ -183,22 +191,9 @@ def _albedo(scene, tri, bary):
 
 
 def _cast_all(bvh, origins, directions):
-    """The hot loop: one ray_cast per ray. Returns hit triangle (-1 = miss) and distance.
-
-    The cyclic garbage collector is paused meanwhile: the loop allocates millions of
-    small acyclic lists/tuples, which otherwise trigger collections that cost as much as
-    the ray casts themselves (measured: 280k -> 545k rays/s)."""
-    rc = bvh.ray_cast
-    was_enabled = gc.isenabled()
-    gc.disable()
-    try:
-        hits = [rc(o, d)[2:] for o, d in zip(origins.tolist(), directions.tolist())]
-        idx = np.fromiter((-1 if h[0] is None else h[0] for h in hits), dtype=np.int64, count=len(hits))
-        dist = np.fromiter((0.0 if h[1] is None else h[1] for h in hits), dtype=np.float64, count=len(hits))
-    finally:
-        if was_enabled:
-            gc.enable()
-    return idx, dist
+    """One BVHTree.ray_cast per ray (raycast.BVHTreeCaster): hit triangle (-1 = miss) and
+    distance."""
+    return _raycast.BVHTreeCaster(bvh).cast(origins, directions)
 
 
 def _sources(scene, lights, emitters):
@@ -280,10 +275,11 @@ def _trace_chunk(scene, origins, directions, flux, max_bounces, store_first_hit,
     account = (max_bounces + 1, 3)
     deposited_by_bounce = stats.setdefault("deposited_by_bounce", np.zeros(account))
     reflected_by_bounce = stats.setdefault("reflected_by_bounce", np.zeros(account))
+    cast = _raycast.caster(scene).cast
     bounces = 0
     while origins.shape[0]:
         cast_start = time.perf_counter()
-        tri, dist = _cast_all(scene.bvh, origins, directions)
+        tri, dist = cast(origins, directions)
         stats["cast_seconds"] += time.perf_counter() - cast_start
         stats["rays"] += origins.shape[0]
         hit = tri >= 0
@@ -369,8 +365,9 @@ def _run_chunk(k):
 
 def available_processes(requested=0):
     """Worker processes for tracing: ``requested`` (0 = every core). Workers are forked,
-    inheriting the BVHTree (it cannot be pickled, and a fresh Python has no mathutils),
-    so only where fork is safe: Linux. Elsewhere tracing runs in the calling process."""
+    inheriting the BVHTree (it cannot be pickled, and a fresh Python has no mathutils) and
+    building their own Embree scene after the fork (raycast.caster), so only where fork
+    is safe: Linux. Elsewhere tracing runs in the calling process."""
     import os
     import sys
     if not sys.platform.startswith("linux"):
@@ -464,7 +461,8 @@ def trace(scene, lights, emitters, photons, max_bounces, seed, store_first_hit,
     return TraceResult(flux=maps, photons_emitted=total, rays_cast=stats["rays"],
                        deposits=stats["deposits"], emitted_flux=np.asarray(emitted, dtype=np.float64),
                        skipped=skipped, seconds=time.perf_counter() - start_time,
-                       processes=max(1, workers), flux_a=maps_a,
+                       processes=max(1, workers), tracer=_raycast.resolve(scene.tracer),
+                       flux_a=maps_a,
                        photons_a=_half_a_count(total), flux_sq=maps_sq,
                        chunk_seconds=stats["chunk_seconds"],
                        cast_seconds=stats["cast_seconds"],
@@ -473,32 +471,24 @@ def trace(scene, lights, emitters, photons, max_bounces, seed, store_first_hit,
 
 
 def make_visibility(scene):
-    """Shadow-ray test on scene.bvh: True where a ray reaches max_dist unblocked (no hit,
-    or the first hit at >= max_dist less a relative/eps margin, so the target surface
+    """Shadow-ray test through raycast.caster(scene): True where a ray reaches max_dist
+    unblocked (no hit before max_dist less a relative/eps margin, so the target surface
     itself, e.g. an emitting triangle, does not count as a blocker)."""
     eps = EPS_RELATIVE * float(scene.scene_radius)
     big = 1e30
-    rc = scene.bvh.ray_cast
+    unblocked = _raycast.caster(scene).unblocked
 
     def visible(origins, directions, max_dist):
         md = np.minimum(np.asarray(max_dist, dtype=np.float64), big)
         reach = md - np.maximum(md * 1e-6, 4 * eps)
-        was_enabled = gc.isenabled()
-        gc.disable()  # see _cast_all
-        try:
-            dist = [rc(o, d, m)[3] for o, d, m in zip(origins.tolist(), directions.tolist(), md.tolist())]
-        finally:
-            if was_enabled:
-                gc.enable()
-        dist = np.fromiter((np.inf if x is None else x for x in dist), dtype=np.float64, count=len(dist))
-        return dist >= reach
+        return unblocked(origins, directions, reach)
 
     return visible
 
 
 def direct_lighting(scene, lights, emitters, points, normals, samples, seed):
     """Direct irradiance E (m, 3) in W/m^2 at points (m, 3) on the side of their unit
-    normals (m, 3) from all lights and emitters, with BVH shadow rays. Points are pushed
+    normals (m, 3) from all lights and emitters, with shadow rays. Points are pushed
     eps along their normal first so the shadow rays do not hit their own surface."""
     p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     n = np.asarray(normals, dtype=np.float64).reshape(-1, 3)

@@ -17,6 +17,9 @@ GATHER_METHODS = ("SURFACE", "LOOP", "BLEND", "NUMPY")
 SURFACE_MAX_RADIUS = 16  # the surface gather's bins (gpu_passes/surface_gather.NMAX)
 DEFAULT_PADDING = 4  # texels between generated charts (dilation and bilinear room)
 BAKE_UNTIL = ("PHOTONS", "NOISE", "TIME")
+# The ray caster (gpu_passes/raycast.py): AUTO = Embree where the embreex wheel loads, else
+# Blender's BVHTree; EMBREE where embreex does not load is an error at bake time.
+TRACERS = ("AUTO", "EMBREE", "BVHTREE")
 TIME_BUDGET_RANGE = (0.1, 86400.0)
 
 
@@ -49,6 +52,7 @@ class BakeSettings:
     direct_samples: int = 16
     padding: int = 0  # texels between charts; 0 = automatic
     processes: int = 0  # photon-tracing worker processes; 0 = one per core
+    tracer: str = "AUTO"  # ray caster: AUTO (Embree where it loads), EMBREE, BVHTREE
     keep_debug_maps: bool = False
     output_dir: str = "//photon_gather"
 
@@ -98,7 +102,8 @@ class BakeSettings:
                 "and must be between -1 and 1")
         for name, allowed in (("atlas", ATLAS_MODES), ("uv_source", UV_SOURCES),
                               ("lighting", LIGHTING_MODES), ("kernel_shape", KERNEL_SHAPES),
-                              ("gather_method", GATHER_METHODS), ("bake_until", BAKE_UNTIL)):
+                              ("gather_method", GATHER_METHODS), ("bake_until", BAKE_UNTIL),
+                              ("tracer", TRACERS)):
             value = getattr(self, name)
             if value not in allowed:
                 raise BakeError(f"Setting '{name}' is '{value}'; choose one of {', '.join(allowed)}")

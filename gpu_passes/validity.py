@@ -44,13 +44,15 @@ off the surface where a texel straddles a fold (inside a convex mesh by ~ texel^
 for a sphere of radius R); a ray from there would see the mesh from inside. Each point
 is first moved to the nearest surface point within one texel side (``find_nearest``).
 
-Cost: one Python ``ray_cast`` per ray. ``block`` x ``block`` blocks that hold one
+Cost: one ray per ray of the pattern, cast through ``raycast.caster(scene)`` (Embree in
+batches, or one Python BVHTree ``ray_cast`` per ray), plus one BVHTree ``find_nearest``
+per tested texel (the snap) and per tie check. ``block`` x ``block`` blocks that hold one
 surface id and are fully covered are tested at one texel; every texel is tested in the
 other blocks and in the blocks whose result differs from a neighbouring texel of the
 same surface (repeated until nothing changes). Features narrower than about a block
 that hit no tested texel can be missed; ``block=1`` tests every texel.
 
-No bpy: the BVHTree comes in through the TraceScene.
+No bpy: the BVHTree comes in through the TraceScene (and the tracer setting with it).
 """
 import gc
 import math
@@ -59,7 +61,8 @@ import time
 import numpy as np
 
 from .lights import _orthonormal_basis
-from .photon_tracing import EPS_RELATIVE, _cast_all
+from . import raycast
+from .photon_tracing import EPS_RELATIVE
 
 RAYS = 16
 RING_RAYS = 8
@@ -67,7 +70,7 @@ RING_ANGLE_DEG = 85.0
 BACKFACE_FRACTION = 0.75
 BLOCK = 4
 FULL_COVERAGE = 0.999  # coverage is k / S^2 of the supersamples: 1.0 exactly when full
-CAST_CHUNK = 1 << 16   # rays per _cast_all call (memory of its per-ray lists)
+CAST_CHUNK = 1 << 16   # rays per cast call (memory of the BVHTree caster's per-ray lists)
 TIE_EPS = 4.0          # coincident faces: within 4 eps of the hit point (float32 BVH: ~1e-7 R)
 TIE_COS = 0.999        # ... and opposite normals (within 2.6 degrees)
 _SEED_KEY = 3 << 20    # spawn key of the per-texel rotations (direct: 1 << 20, noise: 2 << 20)
@@ -121,6 +124,7 @@ class _Tester:
 
     def __init__(self, scene, maps, rays, ring_rays, seed, snap):
         self.bvh = scene.bvh
+        self.cast = raycast.caster(scene).cast
         self.tri_normals = np.asarray(scene.tri_normals, dtype=np.float64)
         self.eps = EPS_RELATIVE * float(scene.scene_radius)
         h, w = np.asarray(maps.surface_id).shape
@@ -165,7 +169,7 @@ class _Tester:
             d = (lx[..., None] * t[:, None, :] + ly[..., None] * s[:, None, :]
                  + self.pattern[None, :, 2:3] * n[:, None, :]).reshape(-1, 3)
             o = np.repeat(origins, m, axis=0)
-            tri, dist = _cast_all(self.bvh, o, d)
+            tri, dist = self.cast(o, d)
             self.stats["rays"] += d.shape[0]
             hit = tri >= 0
             cos = np.zeros(tri.size)
@@ -295,14 +299,14 @@ def invalid_texels(scene, maps, rays=RAYS, seed=0, backface_fraction=BACKFACE_FR
     """(H, W) bool: True for covered texels (surface_id != 0, area > 0, coverage > 0)
     whose surface point lies inside or under other geometry.
 
-    scene: photon_tracing.TraceScene (uses bvh, tri_normals, scene_radius); maps:
+    scene: photon_tracing.TraceScene (uses bvh, tracer, tri_normals, scene_radius); maps:
     texel_maps.TexelMaps of one lightmap image. rays: cosine-weighted rays per tested
     texel; ring_rays: grazing rays (0 = cosine rays only, as Unity's test; then a floor
     under a wide single-sided top is marked). A texel is invalid when >= backface_fraction
     of its cosine rays and >= backface_fraction of its grazing rays hit back faces. seed:
     the per-texel rotation of the ray pattern (same seed, same result). block: side of
     the coarse blocks (1 = test every texel). snap: move texel positions to the nearest
-    surface point first. stats: a dict to fill with texels_tested, rays (ray_cast calls),
+    surface point first. stats: a dict to fill with texels_tested, rays (rays cast),
     nearest (find_nearest calls), tie_checks (find_nearest_range calls), query_seconds
     (time in those), blocks, blocks_refined, rounds (of refinement), seconds (all)."""
     _check(rays, ring_rays, backface_fraction, block)

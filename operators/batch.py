@@ -107,6 +107,9 @@ def _parser():
     bake.add_argument("--gather", dest="gather_method",
                       choices=("SURFACE", "LOOP", "BLEND", "NUMPY"))
     bake.add_argument("--processes", type=int, help="photon-tracing processes (0 = one per core)")
+    bake.add_argument("--tracer", choices=("AUTO", "EMBREE", "BVHTREE"),
+                      help="ray caster: AUTO (default: Embree where it loads, else BVHTree), "
+                           "EMBREE (an error where it does not load), BVHTREE")
     bake.add_argument("--no-save", action="store_true", help="bake but do not save the .blend")
     return parser
 

@@ -69,6 +69,10 @@ class BakeReport:
     # (TraceResult.energy_cut: rho^max_bounces in a closed room of albedo rho); the
     # bake warns above ENERGY_CUT_WARNING.
     energy_cut: float = 0.0
+    # The ray caster that traced ('EMBREE' or 'BVHTREE', gpu_passes/raycast.py) and the
+    # rays it cast per second of photon tracing, all processes together.
+    tracer: str = ""
+    rays_per_second: float = 0.0
 
     def summary(self):
         text = (f"Baked {self.objects} object{'s' * (self.objects != 1)} into "
@@ -89,6 +93,11 @@ class BakeReport:
                 text += (f"; {self.target_noise:.1%} needs ~"
                          f"{self.photons_for_target / 1e6:.2f} M photons")
             text += ")"
+        if self.tracer:
+            from ..gpu_passes.raycast import LABELS
+            text += f", traced with {LABELS.get(self.tracer, self.tracer)}"
+            if self.rays_per_second > 0:
+                text += f" ({self.rays_per_second / 1e6:.2f} M rays/s)"
         if self.skipped:
             text += "; skipped: " + "; ".join(self.skipped)
         return text
@@ -404,8 +413,13 @@ class BakeJob:
         """The engine's TraceScene over every visible mesh (baked or not)."""
         from mathutils.bvhtree import BVHTree
 
-        from ..gpu_passes import photon_tracing
+        from ..gpu_passes import photon_tracing, raycast
 
+        # The ray caster first: 'EMBREE' where embreex does not load fails here, before
+        # any work (the BVHTree is built either way: the invalid-texel test's nearest-point
+        # queries use it).
+        tracer = raycast.resolve(self.settings.tracer)
+        self.report.tracer = tracer
         positions, normals, albedo, texture, texture_uv, image, lm_uv = [], [], [], [], [], [], []
         textures, texture_index = [], {}
         group_of = {}
@@ -458,7 +472,7 @@ class BakeJob:
             image_sizes=[(res, res)] * len(self.groups),
             scene_center=self.scene_center, scene_radius=self.scene_radius,
             tri_chart=np.concatenate(charts).astype(np.int64),
-            texel_owner=[g.maps.surface_id for g in self.groups])
+            texel_owner=[g.maps.surface_id for g in self.groups], tracer=tracer)
 
     def _trace_and_gather(self):
         """Trace and gather: once (bake_until PHOTONS), or in rounds until the noise
@@ -572,7 +586,7 @@ class BakeJob:
 
         if self.threaded:
             # The UI stays responsive (progress, Esc) while the tracer works; the tracer
-            # touches only numpy arrays and the BVHTree, never bpy data.
+            # touches only numpy arrays, Embree and the BVHTree, never bpy data.
             import threading
             worker = threading.Thread(target=run, name="photon_gather_trace", daemon=True)
             worker.start()
@@ -623,6 +637,7 @@ class BakeJob:
                 flux_a=[g.flux_a for g in self.groups],
                 flux_sq=[g.flux_sq for g in self.groups])
         self.trace_result = result
+        self.report.rays_per_second = result.rays_cast / max(result.seconds, 1e-9)
         self._timed("photons", start)
         if self.report.rounds == 1:
             if s.lighting == "INDIRECT":

@@ -114,6 +114,16 @@ class PhotonGatherSettings(bpy.types.PropertyGroup):
         description=("Worker processes that trace photons (0 = one per CPU core; forked "
                      "workers on Linux, the Blender process elsewhere)"),
         default=_DEFAULT.processes, min=0, max=1024)
+    tracer: EnumProperty(
+        name="Tracer", description="How photon, shadow and invalid-texel rays are cast",
+        items=(("AUTO", "Auto", "Embree where its bundled library loads, else Blender's BVHTree"),
+               ("EMBREE", "Embree",
+                "Intel Embree, rays cast in batches (5-8x faster); an error where it does "
+                "not load"),
+               ("BVHTREE", "BVHTree",
+                "Blender's mathutils BVHTree, one Python call per ray: always available, "
+                "the reference")),
+        default=_DEFAULT.tracer)
     keep_debug_maps: BoolProperty(
         name="Keep Texel Maps",
         description="Keep the area, normal, position and surface-id maps as images to inspect",

@@ -1,7 +1,7 @@
 """The installable extension zip, end to end: ``tools/build_extension.py`` builds this
 platform's zip (linux-x64 here) with its bundled wheels, and a fresh ``bpy`` process
 installs it into a new user extension repository, enables it, bakes the demo Cornell box
-from the installed copy (with moderngl, glcontext and xatlas importable only from the
+from the installed copy (with moderngl, glcontext, xatlas and embreex importable only from the
 wheels the zip carried), then disables and uninstalls it.
 
 Every Blender user folder of that process (config, scripts, extensions, datafiles) points
@@ -28,7 +28,7 @@ build_extension = importlib.util.module_from_spec(_spec)
 _spec.loader.exec_module(build_extension)
 
 DEMO = ROOT / "demo" / "cornell_box.blend"
-BUNDLED = ("moderngl", "_moderngl", "glcontext", "xatlas")
+BUNDLED = ("moderngl", "_moderngl", "glcontext", "xatlas", "embreex")
 
 
 def _this_platform(blender_ext):
@@ -61,7 +61,7 @@ def test_committed_manifest_passes_blenders_validation(blender_ext, tmp_path):
     assert set(per_platform) == {"linux-x64", "windows-x64", "macos-arm64", "macos-x64"}
     for platform, wheels in per_platform.items():
         names = sorted(pathlib.PurePosixPath(w).name.split("-")[0] for w in wheels)
-        assert names == ["glcontext", "moderngl", "xatlas"], (platform, wheels)
+        assert names == ["embreex", "glcontext", "moderngl", "xatlas"], (platform, wheels)
     assert set(manifest["permissions"]) == {"files"}
 
 
@@ -186,7 +186,7 @@ _INSTALL_SCRIPT = textwrap.dedent(r'''
     result["lightmaps"] = lit
     result["exr"] = sorted(p.name for p in pathlib.Path(blend_path).parent.glob("photon_gather/*.exr"))
     result["imported_by_bake"] = sorted(name for name in BUNDLED if name in sys.modules)
-    import moderngl, glcontext, xatlas  # all three load from the wheels (the finder above)
+    import moderngl, glcontext, xatlas, embreex  # all load from the wheels (the finder above)
     result["modules"] = {{name: getattr(sys.modules.get(name), "__file__", None)
                          for name in BUNDLED}}
     gl = sys.modules[module + ".gpu_passes.gl_context"]
@@ -244,8 +244,10 @@ def test_install_enable_bake_disable_remove(platform_zip, tmp_path, no_gl):
                                   for v in r["lightmaps"].values()), r["lightmaps"]
     assert r["exr"], "no OpenEXR lightmap was written beside the .blend file"
     site = str(work / "extensions")
-    for name in ("moderngl", "glcontext", "xatlas"):  # from the zip's wheels, nowhere else
+    for name in ("moderngl", "glcontext", "xatlas", "embreex"):  # the zip's wheels only
         assert r["modules"][name] and r["modules"][name].startswith(site), r["modules"]
+    # The default tracer (AUTO) loaded Embree from the zip's wheel in the bake's process.
+    assert "embreex" in r["imported_by_bake"], r["imported_by_bake"]
     # xatlas runs in a forked child (gpu_passes/atlas.py), so only the GL modules show up
     # as imported in this process; the bake's UVs prove xatlas ran from the zip's wheel
     # (the module paths above), and moderngl is imported exactly when GL is used.

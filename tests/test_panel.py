@@ -120,8 +120,8 @@ def test_the_layout_at_default_settings():
         "PHOTON_GATHER_PT_atlas": ["atlas", "uv_source", "uv_map"],
         "PHOTON_GATHER_PT_gather": ["auto_kernel", "target_noise", "max_kernel_radius",
                                     "kernel_shape", "normal_threshold", "gather_method"],
-        "PHOTON_GATHER_PT_advanced": ["max_bounces", "seed", "processes", "output_dir",
-                                      "keep_debug_maps"],
+        "PHOTON_GATHER_PT_advanced": ["max_bounces", "seed", "processes", "tracer",
+                                      "output_dir", "keep_debug_maps"],
     }
     ops = draw(MAIN)["operators"]
     assert ops == ["photon_gather.bake", "photon_gather.bake", "photon_gather.unwrap",

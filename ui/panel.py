@@ -114,6 +114,7 @@ class PHOTON_GATHER_PT_advanced(_SubPanel, bpy.types.Panel):
         col.prop(props, "max_bounces")
         col.prop(props, "seed")
         col.prop(props, "processes")
+        col.prop(props, "tracer")
         if props.lighting == "FULL":
             col.prop(props, "direct_samples")
         col.prop(props, "output_dir")
