@@ -1,11 +1,22 @@
-"""Photon-tracing throughput for 1 and 2 (or more) worker processes on the demo Cornell box.
+"""Photon-tracing throughput per tracer (Embree, BVHTree) and process count.
 
     .venv/bin/python benchmarks/throughput.py [PHOTONS] [PROCESSES ...]
+        [--tracers EMBREE,BVHTREE] [--scenes cornell,sphere] [--repeat R]
 
-Bakes demo/cornell_box.blend (256² atlas) once per process count and prints photons per
-second of the trace stage, the share of the tracing processes' time spent in the
-BVHTree.ray_cast loop, and every stage's seconds. One run per count on a shared
-machine: compare the counts within one invocation."""
+Scenes: ``cornell``, the demo Cornell box (demo/cornell_box.blend, 7 meshes, 3.1k
+triangles, 256² scene atlas); ``sphere``, the closed diffuse sphere of
+benchmarks/scenes.py (albedo 0.5, 1,280 triangles, point light at the centre, 128²). Each
+scene is set up once by a small bake (UVs, texel maps, the TraceScene), then
+``photon_tracing.trace`` runs PHOTONS photons (default 1 M) for every tracer and process
+count (default 1 and 2), ``repeat`` times (default 1; the best run is printed), the
+tracers interleaved so a change in the machine's load hits both alike.
+
+Printed per run: photons/s and rays/s of the whole trace (emission, casting, binning,
+every process together: what a bake gets), the rays/s of one process inside the cast
+alone, and the share of the processes' chunk time spent casting. One invocation on a
+shared machine: compare numbers within it."""
+import argparse
+import dataclasses
 import importlib.util
 import pathlib
 import sys
@@ -13,32 +24,85 @@ import sys
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 
 
+def _setup(name, bpy, pipeline, to_settings):
+    """(BakeJob after a small bake, its TraceScene, lights, emitters, max_bounces)."""
+    if name == "cornell":
+        bpy.ops.wm.open_mainfile(filepath=str(ROOT / "demo" / "cornell_box.blend"))
+        objects = [ob for ob in bpy.context.scene.objects if ob.type == "MESH"]
+        resolution = 256
+    elif name == "sphere":
+        sys.path[:0] = [str(ROOT / "tests"), str(ROOT / "benchmarks")]
+        import scenes
+        objects = scenes.sphere().objects
+        resolution = 128
+    else:
+        raise SystemExit(f"unknown scene {name!r} (cornell, sphere)")
+    settings = to_settings(bpy.context.scene.photon_gather, photons=20_000,
+                           resolution=resolution, processes=1)
+    job = pipeline.BakeJob(bpy.context, settings, objects=objects)
+    job.run()
+    return job
+
+
 def main(argv):
-    photons = int(argv[0]) if argv else 2_000_000
-    counts = [int(v) for v in argv[1:]] or [1, 2]
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("photons", nargs="?", type=int, default=1_000_000)
+    parser.add_argument("processes", nargs="*", type=int)
+    parser.add_argument("--tracers", default="EMBREE,BVHTREE")
+    parser.add_argument("--scenes", default="cornell,sphere")
+    parser.add_argument("--repeat", type=int, default=1)
+    args = parser.parse_args(argv)
+    counts = args.processes or [1, 2]
+    tracers = [t.strip().upper() for t in args.tracers.split(",") if t.strip()]
+
     spec = importlib.util.spec_from_file_location("photon_gather_batch", ROOT / "batch.py")
     batch = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(batch)
     package = batch.load_package()
     package.register()
     import bpy
+    from photon_gather.gpu_passes import photon_tracing, raycast
     from photon_gather.operators import pipeline
     from photon_gather.operators.properties import to_settings
 
-    bpy.ops.wm.open_mainfile(filepath=str(ROOT / "demo" / "cornell_box.blend"))
-    objects = [ob for ob in bpy.context.scene.objects if ob.type == "MESH"]
-    for processes in counts:
-        settings = to_settings(bpy.context.scene.photon_gather, photons=photons,
-                               resolution=256, processes=processes)
-        job = pipeline.BakeJob(bpy.context, settings, objects=objects)
-        report = job.run()
-        trace = job.trace_result
-        stages = {k: round(v, 2) for k, v in report.stage_seconds.items()}
-        share = trace.cast_seconds / max(trace.chunk_seconds, 1e-9)
-        print(f"{processes} process(es): {report.photons / report.stage_seconds['photons']:,.0f} "
-              f"photons/s in the trace stage; {trace.rays_cast / max(trace.cast_seconds, 1e-9):,.0f} "
-              f"rays/s per process inside the ray_cast loop, which is {share:.0%} of the "
-              f"workers' chunk time; stages {stages}")
+    rows = []
+    for name in [s.strip() for s in args.scenes.split(",") if s.strip()]:
+        job = _setup(name, bpy, pipeline, to_settings)
+        s = job.settings
+        triangles = job.tscene.tri_positions.shape[0]
+        best = {}
+        for _ in range(max(1, args.repeat)):
+            for processes in counts:
+                for tracer in tracers:
+                    raycast.resolve(tracer)  # a clear error where Embree does not load
+                    scene = dataclasses.replace(job.tscene, tracer=tracer)
+                    r = photon_tracing.trace(scene, job.lights, job.emitters, args.photons,
+                                             s.max_bounces, s.seed, store_first_hit=False,
+                                             processes=processes)
+                    key = (tracer, processes)
+                    if key not in best or r.seconds < best[key].seconds:
+                        best[key] = r
+        for (tracer, processes), r in best.items():
+            row = dict(scene=name, triangles=triangles, tracer=tracer, processes=r.processes,
+                       photons_per_s=r.photons_emitted / r.seconds,
+                       rays_per_s=r.rays_cast / r.seconds,
+                       cast_rays_per_s=r.rays_cast / max(r.cast_seconds, 1e-9),
+                       cast_share=r.cast_seconds / max(r.chunk_seconds, 1e-9),
+                       rays_per_photon=r.rays_cast / r.photons_emitted)
+            rows.append(row)
+            print(f"{name} ({triangles:,} triangles) {raycast.LABELS[tracer]:8s} "
+                  f"{r.processes} process(es): {row['photons_per_s'] / 1e6:6.3f} M photons/s, "
+                  f"{row['rays_per_s'] / 1e6:6.2f} M rays/s ({row['rays_per_photon']:.2f} rays "
+                  f"per photon); inside the cast {row['cast_rays_per_s'] / 1e6:6.2f} M rays/s "
+                  f"per process, {row['cast_share']:.0%} of the chunk time", flush=True)
+    print("\n| scene | tracer | processes | M photons/s | M rays/s | speed-up |")
+    print("| --- | --- | ---: | ---: | ---: | ---: |")
+    for row in rows:
+        ref = next((x for x in rows if x["scene"] == row["scene"] and x["tracer"] == "BVHTREE"
+                    and x["processes"] == row["processes"]), None)
+        gain = f"{row['photons_per_s'] / ref['photons_per_s']:.1f}×" if ref else "–"
+        print(f"| {row['scene']} | {raycast.LABELS[row['tracer']]} | {row['processes']} | "
+              f"{row['photons_per_s'] / 1e6:.3f} | {row['rays_per_s'] / 1e6:.2f} | {gain} |")
     return 0
 
 

@@ -95,8 +95,21 @@ def _orthonormal_basis(n):
 
 
 def _local_to_world(local, n):
-    t, s = _orthonormal_basis(n)
-    return local[:, :1] * t + local[:, 1:2] * s + local[:, 2:3] * n
+    return _to_world(local[:, 0], local[:, 1], local[:, 2], n)
+
+
+def _to_world(lx, ly, lz, n):
+    """lx t + ly s + lz n (m, 3) in the frame of _orthonormal_basis(n), written column by
+    column (the same arithmetic as stacking the tangents, without the (m, 3) temporaries)."""
+    nx, ny, nz = n[:, 0], n[:, 1], n[:, 2]
+    sign = np.where(nz >= 0, 1.0, -1.0)
+    a = -1.0 / (sign + nz)
+    b = nx * ny * a
+    out = np.empty((n.shape[0], 3))
+    out[:, 0] = lx * (1 + sign * nx ** 2 * a) + ly * b + lz * nx
+    out[:, 1] = lx * (sign * b) + ly * (sign + ny ** 2 * a) + lz * ny
+    out[:, 2] = lx * (-sign * nx) + ly * -ny + lz * nz
+    return out
 
 
 def uniform_sphere(n, rng):
@@ -112,8 +125,7 @@ def cosine_hemisphere(normals, rng):
     u1, u2 = rng.random(m), rng.random(m)
     r = np.sqrt(u1)
     phi = 2 * math.pi * u2
-    local = np.stack([r * np.cos(phi), r * np.sin(phi), np.sqrt(np.maximum(0.0, 1 - u1))], axis=1)
-    return _local_to_world(local, normals)
+    return _to_world(r * np.cos(phi), r * np.sin(phi), np.sqrt(np.maximum(0.0, 1 - u1)), normals)
 
 
 def _cone_directions(axis, cos_max, u1, u2):

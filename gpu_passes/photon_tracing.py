@@ -146,25 +146,75 @@ class TraceResult:
         return float(future / (d.sum() + future))
 
 
-def _barycentric(tri, p):
-    """Barycentric coordinates (k, 3) of points p (k, 3) projected onto triangles
-    (k, 3, 3), clamped into the triangle (hits land a float32 hair outside)."""
-    v0 = tri[:, 1] - tri[:, 0]
-    v1 = tri[:, 2] - tri[:, 0]
-    v2 = p - tri[:, 0]
-    d00 = np.einsum("ij,ij->i", v0, v0)
-    d01 = np.einsum("ij,ij->i", v0, v1)
-    d11 = np.einsum("ij,ij->i", v1, v1)
-    d20 = np.einsum("ij,ij->i", v2, v0)
-    d21 = np.einsum("ij,ij->i", v2, v1)
+@dataclass
+class _HitTable:
+    """What a hit needs of its triangle, per triangle (T rows), each a contiguous array so
+    that one gather per bounce gives contiguous (k, ...) arrays: the barycentrics of a
+    point p are b1 = p . g1 + c[:, 0], b2 = p . g2 + c[:, 1] (its projection onto the
+    triangle's plane, g1 and g2 the dual edge vectors from the edges' Gram matrix);
+    survive the roulette survival probability min(1, largest albedo channel) where no
+    texture modulates the albedo; uv the lightmap UV of corner 0 and the UV edges to
+    corners 1 and 2 (T, 6)."""
+    normal: np.ndarray
+    g1: np.ndarray
+    g2: np.ndarray
+    c: np.ndarray
+    albedo: np.ndarray
+    survive: np.ndarray
+    uv: np.ndarray
+
+
+def _hit_table(scene):
+    """The scene's _HitTable, built once per TraceScene (before the workers fork, which
+    inherit it)."""
+    table = scene.__dict__.get("_hit_table")
+    if table is not None:
+        return table
+    tri = np.asarray(scene.tri_positions, dtype=np.float64).reshape(-1, 3, 3)
+    v0 = tri[:, 0]
+    e0 = tri[:, 1] - v0
+    e1 = tri[:, 2] - v0
+    d00 = np.einsum("ij,ij->i", e0, e0)
+    d01 = np.einsum("ij,ij->i", e0, e1)
+    d11 = np.einsum("ij,ij->i", e1, e1)
     den = d00 * d11 - d01 * d01
-    den = np.where(den != 0, den, 1.0)
-    b1 = (d11 * d20 - d01 * d21) / den
-    b2 = (d00 * d21 - d01 * d20) / den
-    b = np.stack([1 - b1 - b2, b1, b2], axis=1)
-    b = np.clip(b, 0.0, None)
-    s = b.sum(axis=1, keepdims=True)
-    return b / np.where(s > 0, s, 1.0)
+    den = np.where(den != 0, den, 1.0)[:, None]
+    g1 = (d11[:, None] * e0 - d01[:, None] * e1) / den
+    g2 = (d00[:, None] * e1 - d01[:, None] * e0) / den
+    albedo = np.ascontiguousarray(np.asarray(scene.tri_albedo, dtype=np.float64).reshape(-1, 3))
+    uv = np.asarray(scene.tri_lightmap_uv, dtype=np.float64).reshape(-1, 3, 2)
+    table = _HitTable(
+        normal=np.ascontiguousarray(np.asarray(scene.tri_normals, dtype=np.float64).reshape(-1, 3)),
+        g1=np.ascontiguousarray(g1), g2=np.ascontiguousarray(g2),
+        c=np.ascontiguousarray(np.stack([-_dot(v0, g1), -_dot(v0, g2)], axis=1)),
+        albedo=albedo, survive=np.minimum(1.0, albedo.max(axis=1)),
+        uv=np.ascontiguousarray(np.concatenate([uv[:, 0], uv[:, 1] - uv[:, 0],
+                                                uv[:, 2] - uv[:, 0]], axis=1)))
+    scene.__dict__["_hit_table"] = table
+    return table
+
+
+def _dot(a, b):
+    return np.einsum("ij,ij->i", a, b)
+
+
+def _barycentric(table, tri, p):
+    """Barycentric coordinates (k, 3) of points p (k, 3) projected onto the triangles tri
+    (k,), clamped into the triangle (hits land a float32 hair outside) and renormalised."""
+    c = table.c[tri]
+    b = np.empty((p.shape[0], 3))
+    b[:, 1] = _dot(p, table.g1[tri])
+    b[:, 1] += c[:, 0]
+    b[:, 2] = _dot(p, table.g2[tri])
+    b[:, 2] += c[:, 1]
+    np.subtract(1.0, b[:, 1], out=b[:, 0])
+    b[:, 0] -= b[:, 2]
+    np.maximum(b, 0.0, out=b)
+    s = b[:, 0] + b[:, 1]
+    s += b[:, 2]
+    s[s <= 0] = 1.0
+    b /= s[:, None]
+    return b
 
 
 def _texel_index(uv, width, height):
@@ -173,10 +223,11 @@ def _texel_index(uv, width, height):
     return y * width + x
 
 
-def _albedo(scene, tri, bary):
-    albedo = np.asarray(scene.tri_albedo, dtype=np.float64)[tri]
+def _albedo(scene, tri, bary, table):
+    """(albedo (k, 3), roulette survival probability (k,)) at the hits."""
+    albedo = table.albedo[tri]
     if scene.tri_texture is None or not scene.textures:
-        return albedo
+        return albedo, table.survive[tri]
     tex = np.asarray(scene.tri_texture)[tri]
     for ti in np.unique(tex[tex >= 0]):
         sel = tex == ti
@@ -187,7 +238,8 @@ def _albedo(scene, tri, bary):
         x = np.minimum((uv[:, 0] * w).astype(np.int64), w - 1)
         y = np.minimum((uv[:, 1] * h).astype(np.int64), h - 1)
         albedo[sel] *= image[y, x, :3]
-    return albedo
+    survive = np.maximum(np.maximum(albedo[:, 0], albedo[:, 1]), albedo[:, 2])
+    return albedo, np.minimum(1.0, survive, out=survive)
 
 
 def _cast_all(bvh, origins, directions):
@@ -259,6 +311,13 @@ def _blocked_by_spheres(origins, directions, dist, spheres):
     return blocked
 
 
+def _column_sums(x):
+    """x.sum(axis=0) of a (k, 3) array, one column at a time (numpy's reduction over the
+    long axis of a 3-wide array is ~10x slower; a matrix product would wake BLAS threads
+    in every tracing process)."""
+    return np.array([x[:, i].sum() for i in range(x.shape[1])])
+
+
 def _trace_chunk(scene, origins, directions, flux, max_bounces, store_first_hit, rng, deposits,
                  eps, stats, spheres=()):
     """Trace one chunk; appends (image, texel indices, flux, in half A) to ``deposits``
@@ -266,12 +325,21 @@ def _trace_chunk(scene, origins, directions, flux, max_bounces, store_first_hit,
     count). Half A is the photons of even index in the chunk; the flag rides along with
     each photon through its bounces. Adds the energy account per bounce (see
     TraceResult) to stats["deposited_by_bounce"] and stats["reflected_by_bounce"],
-    (max_bounces + 1, 3) arrays; the last row of the latter is the flux the cap cuts."""
+    (max_bounces + 1, 3) arrays; the last row of the latter is the flux the cap cuts.
+
+    What a hit needs of its triangle comes from the hit table (_HitTable) in one gather
+    per quantity; every per-photon array stays contiguous."""
+    origins = np.ascontiguousarray(origins, dtype=np.float64)
+    directions = np.ascontiguousarray(directions, dtype=np.float64)
+    flux = np.ascontiguousarray(flux, dtype=np.float64)
     half_a = (np.arange(origins.shape[0]) % 2) == 0
-    positions = np.asarray(scene.tri_positions, dtype=np.float64)
-    normals = np.asarray(scene.tri_normals, dtype=np.float64)
+    table = _hit_table(scene)
     tri_image = np.asarray(scene.tri_image)
-    lm_uv = np.asarray(scene.tri_lightmap_uv, dtype=np.float64)
+    single_image = len(scene.image_sizes) == 1
+    owner = None
+    if scene.texel_owner is not None:
+        owner = [np.asarray(o).reshape(-1) for o in scene.texel_owner]
+        tri_chart = np.asarray(scene.tri_chart)
     account = (max_bounces + 1, 3)
     deposited_by_bounce = stats.setdefault("deposited_by_bounce", np.zeros(account))
     reflected_by_bounce = stats.setdefault("reflected_by_bounce", np.zeros(account))
@@ -285,48 +353,65 @@ def _trace_chunk(scene, origins, directions, flux, max_bounces, store_first_hit,
         hit = tri >= 0
         if bounces >= 1 and spheres:
             hit &= ~_blocked_by_spheres(origins, directions, np.where(hit, dist, np.inf), spheres)
-        origins, directions, flux, tri, dist, half_a = (
-            origins[hit], directions[hit], flux[hit], tri[hit], dist[hit], half_a[hit])
+        if not hit.all():
+            keep = np.flatnonzero(hit)
+            origins, directions, flux, tri, dist, half_a = (
+                origins[keep], directions[keep], flux[keep], tri[keep], dist[keep], half_a[keep])
         if not tri.size:
             break
-        p = origins + directions * dist[:, None]
-        n = normals[tri]
-        cos_in = np.einsum("ij,ij->i", directions, n)
-        bary = _barycentric(positions[tri], p)
+        p = directions * dist[:, None]
+        p += origins
+        n = table.normal[tri]
+        cos_in = _dot(directions, n)
+        bary = _barycentric(table, tri, p)
         if store_first_hit or bounces >= 1:
             # Deposit only from the front side: Cycles bakes on the side the normal faces.
-            dep = (cos_in < 0) & (tri_image[tri] >= 0)
-            if dep.any():
-                img = tri_image[tri[dep]]
-                uv = np.einsum("ij,ijk->ik", bary[dep], lm_uv[tri[dep]])
-                for ii in np.unique(img):
-                    sel = img == ii
-                    w, h = scene.image_sizes[int(ii)]
-                    texel = _texel_index(uv[sel], w, h)
-                    fl, in_a = flux[dep][sel], half_a[dep][sel]
-                    if scene.texel_owner is not None:
-                        own = scene.texel_owner[int(ii)].reshape(-1)[texel] == \
-                            np.asarray(scene.tri_chart)[tri[dep][sel]]
-                        texel, fl, in_a = texel[own], fl[own], in_a[own]
-                    deposits.append((int(ii), texel, fl, in_a))
-                stats["deposits"] += int(dep.sum())
-                deposited_by_bounce[bounces] += flux[dep].sum(axis=0)
-        albedo = _albedo(scene, tri, bary)
+            img_all = tri_image[tri]
+            dep = np.flatnonzero((cos_in < 0) & (img_all >= 0))
+            if dep.size:
+                tri_dep = tri[dep]
+                uvt = table.uv[tri_dep]
+                b_dep = bary[dep]
+                uv = uvt[:, 0:2] + b_dep[:, 1:2] * uvt[:, 2:4]
+                uv += b_dep[:, 2:3] * uvt[:, 4:6]
+                fl_dep = flux[dep]
+                in_a_dep = half_a[dep]
+                img = img_all[dep]
+                images = (int(img[0]),) if single_image else np.unique(img).tolist()
+                for ii in images:
+                    if single_image:
+                        texel, f_sel, a_sel, t_sel = _texel_index(uv, *scene.image_sizes[ii]), \
+                            fl_dep, in_a_dep, tri_dep
+                    else:
+                        sel = np.flatnonzero(img == ii)
+                        texel = _texel_index(uv[sel], *scene.image_sizes[ii])
+                        f_sel, a_sel, t_sel = fl_dep[sel], in_a_dep[sel], tri_dep[sel]
+                    if owner is not None:
+                        own = np.flatnonzero(owner[ii][texel] == tri_chart[t_sel])
+                        if own.size < texel.size:
+                            texel, f_sel, a_sel = texel[own], f_sel[own], a_sel[own]
+                    deposits.append((ii, texel, f_sel, a_sel))
+                stats["deposits"] += int(dep.size)
+                deposited_by_bounce[bounces] += _column_sums(fl_dep)
+        albedo, survive_p = _albedo(scene, tri, bary, table)
+        carried = flux * albedo
         # What the hit photons carry on, in expectation (the roulette below keeps it
         # unbiased): at the cap this is the flux cut off, which is not traced further.
-        reflected_by_bounce[bounces] += (flux * albedo).sum(axis=0)
+        reflected_by_bounce[bounces] += _column_sums(carried)
         if bounces >= max_bounces:
             break
-        survive_p = np.minimum(1.0, albedo.max(axis=1))
-        live = rng.random(tri.shape[0]) < survive_p
-        if not live.any():
+        live = np.flatnonzero(rng.random(tri.shape[0]) < survive_p)
+        if not live.size:
             break
         # Two-sided diffuse: reflect into the hemisphere the photon came from.
-        side = np.where(cos_in[live] < 0, 1.0, -1.0)[:, None] * n[live]
-        flux = flux[live] * (albedo[live] / survive_p[live, None])
+        side = n[live]
+        side[cos_in[live] >= 0] *= -1.0
+        flux = carried[live]
+        flux /= survive_p[live, None]
         half_a = half_a[live]
         directions = _lights.cosine_hemisphere(side, rng)
-        origins = p[live] + side * eps
+        origins = side * eps
+        origins += p[live]
         bounces += 1
 
 
