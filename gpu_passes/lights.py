@@ -100,9 +100,17 @@ def _local_to_world(local, n):
 
 def _to_world(lx, ly, lz, n):
     """lx t + ly s + lz n (m, 3) in the frame of _orthonormal_basis(n), written column by
-    column (the same arithmetic as stacking the tangents, without the (m, 3) temporaries)."""
+    column (the same arithmetic as stacking the tangents, without the (m, 3) temporaries).
+    n (m, 3), or one normal (3,) for all."""
+    n = np.asarray(n, dtype=np.float64)
+    if n.ndim == 1:
+        (t, s) = (x[0] for x in _orthonormal_basis(n[None, :]))
+        out = np.empty((np.shape(lx)[0], 3))
+        for c in range(3):
+            out[:, c] = lx * t[c] + ly * s[c] + lz * n[c]
+        return out
     nx, ny, nz = n[:, 0], n[:, 1], n[:, 2]
-    sign = np.where(nz >= 0, 1.0, -1.0)
+    sign = (nz >= 0) * 2.0 - 1.0  # +1 where nz >= 0 (also -0.0), else -1
     a = -1.0 / (sign + nz)
     b = nx * ny * a
     out = np.empty((n.shape[0], 3))
@@ -121,11 +129,24 @@ def uniform_sphere(n, rng):
 
 def cosine_hemisphere(normals, rng):
     """Cosine-weighted unit directions around each unit normal (m, 3)."""
-    m = normals.shape[0]
+    return _cosine_local(normals.shape[0], rng, normals)
+
+
+def cosine_hemisphere_about(normal, m, rng):
+    """m cosine-weighted unit directions around one unit normal (3,): the same directions
+    as cosine_hemisphere(np.tile(normal, (m, 1)), rng), the frame built once."""
+    return _cosine_local(int(m), rng, np.asarray(normal, dtype=np.float64).reshape(3))
+
+
+def _cosine_local(m, rng, normals):
     u1, u2 = rng.random(m), rng.random(m)
     r = np.sqrt(u1)
-    phi = 2 * math.pi * u2
-    return _to_world(r * np.cos(phi), r * np.sin(phi), np.sqrt(np.maximum(0.0, 1 - u1)), normals)
+    # phi = 2 pi u2: x = r cos(phi), y = r sin(phi) with sin from cos (|sin| =
+    # sqrt(1 - cos^2), negative for phi > pi), one transcendental instead of two.
+    c = np.cos(2 * math.pi * u2)
+    s = np.sqrt(np.maximum(0.0, 1.0 - c * c))
+    s[u2 > 0.5] *= -1.0
+    return _to_world(r * c, r * s, np.sqrt(np.maximum(0.0, 1 - u1)), normals)
 
 
 def _cone_directions(axis, cos_max, u1, u2):
@@ -273,7 +294,7 @@ def sample_photons(light, n, rng, scene_center=None, scene_radius=1.0):
     if light.kind == "AREA":
         origins = _area_points(light, rng.random(n), rng.random(n))
         normal = _area_geometry(light)[3]
-        d = cosine_hemisphere(np.broadcast_to(normal, (n, 3)).copy(), rng)
+        d = cosine_hemisphere_about(normal, n, rng)
         return origins, d, flux
     if light.kind == "SUN":
         centre = np.zeros(3) if scene_center is None else np.asarray(scene_center, dtype=np.float64)

@@ -502,8 +502,11 @@ def trace(scene, lights, emitters, photons, max_bounces, seed, store_first_hit,
                 part = np.zeros((int(h), int(w), 3))
                 accumulate(idx_all[a_all], fl_all[a_all], w, h, part)
                 maps_a[i] += part.astype(np.float32)
-                maps_sq[i].reshape(-1)[:] += np.bincount(
-                    idx_all, weights=(fl_all @ _lights.LUMINANCE) ** 2, minlength=int(w) * int(h))
+                lum = fl_all[:, 0] * _lights.LUMINANCE[0]  # no matrix product: no BLAS threads
+                lum += fl_all[:, 1] * _lights.LUMINANCE[1]
+                lum += fl_all[:, 2] * _lights.LUMINANCE[2]
+                maps_sq[i].reshape(-1)[:] += np.bincount(idx_all, weights=lum * lum,
+                                                         minlength=int(w) * int(h))
                 for buf in (idx, fl, in_a):
                     buf.clear()
         buffered[0] = 0

@@ -136,7 +136,8 @@ class EmbreeCaster:
             return np.full(o.shape[0], -1, np.int64), np.zeros(o.shape[0])
         r = self._scene.run(o, d, output=1)
         tri = r["primID"].astype(np.int64)
-        dist = np.where(tri >= 0, r["tfar"], 0.0).astype(np.float64)
+        dist = r["tfar"].astype(np.float64)
+        dist[tri < 0] = 0.0
         return tri, dist
 
     def unblocked(self, origins, directions, reach):
