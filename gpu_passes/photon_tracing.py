@@ -199,22 +199,23 @@ def _dot(a, b):
 
 
 def _barycentric(table, tri, p):
-    """Barycentric coordinates (k, 3) of points p (k, 3) projected onto the triangles tri
-    (k,), clamped into the triangle (hits land a float32 hair outside) and renormalised."""
+    """Barycentric coordinates (b0, b1, b2), three (k,) arrays, of points p (k, 3)
+    projected onto the triangles tri (k,), clamped into the triangle (hits land a float32
+    hair outside) and renormalised there; inside, b0 + b1 + b2 = 1 already."""
     c = table.c[tri]
-    b = np.empty((p.shape[0], 3))
-    b[:, 1] = _dot(p, table.g1[tri])
-    b[:, 1] += c[:, 0]
-    b[:, 2] = _dot(p, table.g2[tri])
-    b[:, 2] += c[:, 1]
-    np.subtract(1.0, b[:, 1], out=b[:, 0])
-    b[:, 0] -= b[:, 2]
-    np.maximum(b, 0.0, out=b)
-    s = b[:, 0] + b[:, 1]
-    s += b[:, 2]
-    s[s <= 0] = 1.0
-    b /= s[:, None]
-    return b
+    b1 = _dot(p, table.g1[tri])
+    b1 += c[:, 0]
+    b2 = _dot(p, table.g2[tri])
+    b2 += c[:, 1]
+    b0 = 1.0 - b1
+    b0 -= b2
+    out = np.flatnonzero((b0 < 0) | (b1 < 0) | (b2 < 0))
+    if out.size:
+        x0, x1, x2 = (np.maximum(b[out], 0.0) for b in (b0, b1, b2))
+        total = x0 + x1 + x2
+        total[total <= 0] = 1.0
+        b0[out], b1[out], b2[out] = x0 / total, x1 / total, x2 / total
+    return b0, b1, b2
 
 
 def _texel_index(uv, width, height):
@@ -223,17 +224,18 @@ def _texel_index(uv, width, height):
     return y * width + x
 
 
-def _albedo(scene, tri, bary, table):
-    """(albedo (k, 3), roulette survival probability (k,)) at the hits."""
+def _albedo(scene, tri, p, table):
+    """(albedo (k, 3), roulette survival probability (k,)) at the hits p (k, 3) on tri."""
     albedo = table.albedo[tri]
     if scene.tri_texture is None or not scene.textures:
         return albedo, table.survive[tri]
     tex = np.asarray(scene.tri_texture)[tri]
     for ti in np.unique(tex[tex >= 0]):
-        sel = tex == ti
+        sel = np.flatnonzero(tex == ti)
         image = scene.textures[int(ti)]
         h, w = image.shape[:2]
-        uv = np.einsum("ij,ijk->ik", bary[sel], np.asarray(scene.tri_texture_uv, dtype=np.float64)[tri[sel]])
+        bary = np.stack(_barycentric(table, tri[sel], p[sel]), axis=1)
+        uv = np.einsum("ij,ijk->ik", bary, np.asarray(scene.tri_texture_uv, dtype=np.float64)[tri[sel]])
         uv = uv - np.floor(uv)  # wrap (REPEAT), like Blender's image texture default
         x = np.minimum((uv[:, 0] * w).astype(np.int64), w - 1)
         y = np.minimum((uv[:, 1] * h).astype(np.int64), h - 1)
@@ -353,17 +355,16 @@ def _trace_chunk(scene, origins, directions, flux, max_bounces, store_first_hit,
         hit = tri >= 0
         if bounces >= 1 and spheres:
             hit &= ~_blocked_by_spheres(origins, directions, np.where(hit, dist, np.inf), spheres)
-        if not hit.all():
-            keep = np.flatnonzero(hit)
-            origins, directions, flux, tri, dist, half_a = (
-                origins[keep], directions[keep], flux[keep], tri[keep], dist[keep], half_a[keep])
-        if not tri.size:
-            break
         p = directions * dist[:, None]
         p += origins
+        if not hit.all():
+            keep = np.flatnonzero(hit)
+            p, directions, flux, tri, half_a = (
+                p[keep], directions[keep], flux[keep], tri[keep], half_a[keep])
+        if not tri.size:
+            break
         n = table.normal[tri]
         cos_in = _dot(directions, n)
-        bary = _barycentric(table, tri, p)
         if store_first_hit or bounces >= 1:
             # Deposit only from the front side: Cycles bakes on the side the normal faces.
             img_all = tri_image[tri]
@@ -371,9 +372,9 @@ def _trace_chunk(scene, origins, directions, flux, max_bounces, store_first_hit,
             if dep.size:
                 tri_dep = tri[dep]
                 uvt = table.uv[tri_dep]
-                b_dep = bary[dep]
-                uv = uvt[:, 0:2] + b_dep[:, 1:2] * uvt[:, 2:4]
-                uv += b_dep[:, 2:3] * uvt[:, 4:6]
+                _, b1, b2 = _barycentric(table, tri_dep, p[dep])
+                uv = uvt[:, 0:2] + b1[:, None] * uvt[:, 2:4]
+                uv += b2[:, None] * uvt[:, 4:6]
                 fl_dep = flux[dep]
                 in_a_dep = half_a[dep]
                 img = img_all[dep]
@@ -393,7 +394,7 @@ def _trace_chunk(scene, origins, directions, flux, max_bounces, store_first_hit,
                     deposits.append((ii, texel, f_sel, a_sel))
                 stats["deposits"] += int(dep.size)
                 deposited_by_bounce[bounces] += _column_sums(fl_dep)
-        albedo, survive_p = _albedo(scene, tri, bary, table)
+        albedo, survive_p = _albedo(scene, tri, p, table)
         carried = flux * albedo
         # What the hit photons carry on, in expectation (the roulette below keeps it
         # unbiased): at the cap this is the flux cut off, which is not traced further.
