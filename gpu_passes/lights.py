@@ -144,9 +144,9 @@ def _cosine_local(m, rng, normals):
     # phi = 2 pi u2: x = r cos(phi), y = r sin(phi) with sin from cos (|sin| =
     # sqrt(1 - cos^2), negative for phi > pi), one transcendental instead of two.
     c = np.cos(2 * math.pi * u2)
-    s = np.sqrt(np.maximum(0.0, 1.0 - c * c))
-    s[u2 > 0.5] *= -1.0
-    return _to_world(r * c, r * s, np.sqrt(np.maximum(0.0, 1 - u1)), normals)
+    s = np.sqrt(1.0 - c * c)  # |c| <= 1, so 1 - c^2 >= 0 in floating point too
+    np.copysign(s, 0.5 - u2, out=s)
+    return _to_world(r * c, r * s, np.sqrt(1.0 - u1), normals)  # u1 < 1
 
 
 def _cone_directions(axis, cos_max, u1, u2):

@@ -219,9 +219,11 @@ def _barycentric(table, tri, p):
 
 
 def _texel_index(uv, width, height):
-    x = np.clip(np.floor(uv[:, 0] * width), 0, width - 1).astype(np.int64)
-    y = np.clip(np.floor(uv[:, 1] * height), 0, height - 1).astype(np.int64)
-    return y * width + x
+    x = np.minimum(np.maximum(np.floor(uv[:, 0] * width), 0), width - 1).astype(np.int64)
+    y = np.minimum(np.maximum(np.floor(uv[:, 1] * height), 0), height - 1).astype(np.int64)
+    y *= width
+    y += x
+    return y
 
 
 def _albedo(scene, tri, p, table):
@@ -280,6 +282,8 @@ def _emit_chunk(sources, counts, starts, lo, hi, rng):
     if not o:
         z = np.zeros((0, 3))
         return z, z, z
+    if len(o) == 1:
+        return o[0], d[0], f[0]
     return np.concatenate(o), np.concatenate(d), np.concatenate(f)
 
 
@@ -406,7 +410,7 @@ def _trace_chunk(scene, origins, directions, flux, max_bounces, store_first_hit,
             break
         # Two-sided diffuse: reflect into the hemisphere the photon came from.
         side = n[live]
-        side[cos_in[live] >= 0] *= -1.0
+        side *= ((cos_in[live] < 0) * 2.0 - 1.0)[:, None]
         flux = carried[live]
         flux /= survive_p[live, None]
         half_a = half_a[live]
