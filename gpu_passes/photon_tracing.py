@@ -31,7 +31,7 @@ EPS_RELATIVE = 1e-6
 @dataclass
 class TraceScene:
     """Everything the tracer needs, as arrays over ALL visible triangles (T of them;
-    bvh.ray_cast's index is the row). tri_normals: unit geometric normals (the front
+    the triangle index of bvh.ray_cast and of Embree is the row). tri_normals: unit geometric normals (the front
     side is the side they point to). tri_texture: -1 or an index into textures ((h, w, 3)
     float32 linear albedo images, row 0 at v = 0) sampled nearest with wrap at
     tri_texture_uv; albedo = texture * tri_albedo. tri_image: lightmap image index or -1

@@ -32,7 +32,7 @@ def _cut_warnings(job):
 
 
 # --------------------------------------------------------------------------------------
-# The tracer's energy account (no Blender scene: a numpy icosphere in a BVHTree)
+# The tracer's energy account (no Blender scene: a numpy icosphere, default tracer)
 
 @pytest.fixture(scope="module")
 def inward_sphere():

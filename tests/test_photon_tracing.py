@@ -1,5 +1,6 @@
 """Photon tracer (gpu_passes/photon_tracing.py) on scenes built with numpy and traced
-through a real mathutils BVHTree: the closed diffuse sphere of docs/physics.md, a lit plane
+through the default tracer (Embree where embreex loads, else a real mathutils BVHTree;
+tests/test_tracers.py compares the two): the closed diffuse sphere of docs/physics.md, a lit plane
 with an analytic irradiance, a sun, an emitting mesh and direct lighting with shadows.
 
 Statistics used for the tolerances. Inside a closed sphere with albedo rho = 0.5 the

@@ -1,6 +1,7 @@
 """The photon tracer's input built from numpy meshes: a ``photon_tracing.TraceScene`` over
-a real mathutils BVHTree (``bpy`` makes mathutils importable with the PyPI module), for the
-engine tests that trace without a Blender scene."""
+a real mathutils BVHTree (``bpy`` makes mathutils importable with the PyPI module) and
+tracer 'AUTO' (Embree where embreex loads), for the engine tests that trace without a
+Blender scene."""
 import bpy  # noqa: F401  - makes mathutils importable with the PyPI bpy module
 import numpy as np
 from mathutils.bvhtree import BVHTree
