@@ -229,7 +229,10 @@ def _area_points(light, u1, u2):
         a, b = _concentric_disk(u1, u2)
     else:
         a, b = 2 * u1 - 1, 2 * u2 - 1
-    return centre + a[:, None] * u + b[:, None] * v
+    out = np.empty((a.shape[0], 3))
+    for c in range(3):  # centre + a u + b v, column by column (no (n, 3) temporaries)
+        out[:, c] = centre[c] + a * u[c] + b * v[c]
+    return out
 
 
 def _sun_axis(light):
