@@ -198,14 +198,20 @@ def _dot(a, b):
     return np.einsum("ij,ij->i", a, b)
 
 
+def _rows(a, idx):
+    """a[idx] for a 2-D array and integer indices: ``take`` along axis 0 is 4-7x faster
+    than fancy indexing of rows in numpy 1.26 (same result)."""
+    return a.take(idx, axis=0)
+
+
 def _barycentric(table, tri, p):
     """Barycentric coordinates (b0, b1, b2), three (k,) arrays, of points p (k, 3)
     projected onto the triangles tri (k,), clamped into the triangle (hits land a float32
     hair outside) and renormalised there; inside, b0 + b1 + b2 = 1 already."""
-    c = table.c[tri]
-    b1 = _dot(p, table.g1[tri])
+    c = _rows(table.c, tri)
+    b1 = _dot(p, _rows(table.g1, tri))
     b1 += c[:, 0]
-    b2 = _dot(p, table.g2[tri])
+    b2 = _dot(p, _rows(table.g2, tri))
     b2 += c[:, 1]
     b0 = 1.0 - b1
     b0 -= b2
@@ -228,15 +234,15 @@ def _texel_index(uv, width, height):
 
 def _albedo(scene, tri, p, table):
     """(albedo (k, 3), roulette survival probability (k,)) at the hits p (k, 3) on tri."""
-    albedo = table.albedo[tri]
+    albedo = _rows(table.albedo, tri)
     if scene.tri_texture is None or not scene.textures:
-        return albedo, table.survive[tri]
+        return albedo, table.survive.take(tri)
     tex = np.asarray(scene.tri_texture)[tri]
     for ti in np.unique(tex[tex >= 0]):
         sel = np.flatnonzero(tex == ti)
         image = scene.textures[int(ti)]
         h, w = image.shape[:2]
-        bary = np.stack(_barycentric(table, tri[sel], p[sel]), axis=1)
+        bary = np.stack(_barycentric(table, tri[sel], _rows(p, sel)), axis=1)
         uv = np.einsum("ij,ijk->ik", bary, np.asarray(scene.tri_texture_uv, dtype=np.float64)[tri[sel]])
         uv = uv - np.floor(uv)  # wrap (REPEAT), like Blender's image texture default
         x = np.minimum((uv[:, 0] * w).astype(np.int64), w - 1)
@@ -364,24 +370,25 @@ def _trace_chunk(scene, origins, directions, flux, max_bounces, store_first_hit,
         if not hit.all():
             keep = np.flatnonzero(hit)
             p, directions, flux, tri, half_a = (
-                p[keep], directions[keep], flux[keep], tri[keep], half_a[keep])
+                _rows(p, keep), _rows(directions, keep), _rows(flux, keep), tri.take(keep),
+                half_a.take(keep))
         if not tri.size:
             break
-        n = table.normal[tri]
+        n = _rows(table.normal, tri)
         cos_in = _dot(directions, n)
         if store_first_hit or bounces >= 1:
             # Deposit only from the front side: Cycles bakes on the side the normal faces.
-            img_all = tri_image[tri]
+            img_all = tri_image.take(tri)
             dep = np.flatnonzero((cos_in < 0) & (img_all >= 0))
             if dep.size:
-                tri_dep = tri[dep]
-                uvt = table.uv[tri_dep]
-                _, b1, b2 = _barycentric(table, tri_dep, p[dep])
+                tri_dep = tri.take(dep)
+                uvt = _rows(table.uv, tri_dep)
+                _, b1, b2 = _barycentric(table, tri_dep, _rows(p, dep))
                 uv = uvt[:, 0:2] + b1[:, None] * uvt[:, 2:4]
                 uv += b2[:, None] * uvt[:, 4:6]
-                fl_dep = flux[dep]
-                in_a_dep = half_a[dep]
-                img = img_all[dep]
+                fl_dep = _rows(flux, dep)
+                in_a_dep = half_a.take(dep)
+                img = img_all.take(dep)
                 images = (int(img[0]),) if single_image else np.unique(img).tolist()
                 for ii in images:
                     if single_image:
@@ -390,11 +397,11 @@ def _trace_chunk(scene, origins, directions, flux, max_bounces, store_first_hit,
                     else:
                         sel = np.flatnonzero(img == ii)
                         texel = _texel_index(uv[sel], *scene.image_sizes[ii])
-                        f_sel, a_sel, t_sel = fl_dep[sel], in_a_dep[sel], tri_dep[sel]
+                        f_sel, a_sel, t_sel = _rows(fl_dep, sel), in_a_dep[sel], tri_dep[sel]
                     if owner is not None:
-                        own = np.flatnonzero(owner[ii][texel] == tri_chart[t_sel])
+                        own = np.flatnonzero(owner[ii].take(texel) == tri_chart.take(t_sel))
                         if own.size < texel.size:
-                            texel, f_sel, a_sel = texel[own], f_sel[own], a_sel[own]
+                            texel, f_sel, a_sel = texel[own], _rows(f_sel, own), a_sel[own]
                     deposits.append((ii, texel, f_sel, a_sel))
                 stats["deposits"] += int(dep.size)
                 deposited_by_bounce[bounces] += _column_sums(fl_dep)
@@ -409,14 +416,14 @@ def _trace_chunk(scene, origins, directions, flux, max_bounces, store_first_hit,
         if not live.size:
             break
         # Two-sided diffuse: reflect into the hemisphere the photon came from.
-        side = n[live]
-        side *= ((cos_in[live] < 0) * 2.0 - 1.0)[:, None]
-        flux = carried[live]
-        flux /= survive_p[live, None]
-        half_a = half_a[live]
+        side = _rows(n, live)
+        side *= ((cos_in.take(live) < 0) * 2.0 - 1.0)[:, None]
+        flux = _rows(carried, live)
+        flux /= survive_p.take(live)[:, None]
+        half_a = half_a.take(live)
         directions = _lights.cosine_hemisphere(side, rng)
         origins = side * eps
-        origins += p[live]
+        origins += _rows(p, live)
         bounces += 1
 
 
@@ -505,7 +512,7 @@ def trace(scene, lights, emitters, photons, max_bounces, seed, store_first_hit,
                 idx_all, fl_all, a_all = np.concatenate(idx), np.concatenate(fl), np.concatenate(in_a)
                 accumulate(idx_all, fl_all, w, h, maps[i])
                 part = np.zeros((int(h), int(w), 3))
-                accumulate(idx_all[a_all], fl_all[a_all], w, h, part)
+                accumulate(idx_all[a_all], fl_all.compress(a_all, axis=0), w, h, part)
                 maps_a[i] += part.astype(np.float32)
                 lum = fl_all[:, 0] * _lights.LUMINANCE[0]  # no matrix product: no BLAS threads
                 lum += fl_all[:, 1] * _lights.LUMINANCE[1]

@@ -147,8 +147,8 @@ class EmbreeCaster:
         if not todo.size or not self.triangles:
             out[:] = True
             return out
-        o = self._f32(np.asarray(origins)[todo])
-        d = self._f32(np.asarray(directions)[todo])
+        o = self._f32(np.asarray(origins).reshape(-1, 3).take(todo, axis=0))
+        d = self._f32(np.asarray(directions).reshape(-1, 3).take(todo, axis=0))
         far = np.minimum(reach[todo], float(self.BIG)).astype(np.float32)
         # OCCLUDED: 0 where some triangle lies within [0, far], -1 where none does.
         out[todo] = self._scene.run(o, d, dists=far, query="OCCLUDED") < 0
