@@ -120,11 +120,23 @@ def _to_world(lx, ly, lz, n):
     return out
 
 
+def _cos_sin(phi):
+    """cos and sin of angles (float64 in and out), evaluated in float32: ~1e-7, the
+    precision the ray casts take directions in anyway, at a tenth of float64's cost."""
+    p32 = phi.astype(np.float32)
+    return np.cos(p32).astype(np.float64), np.sin(p32).astype(np.float64)
+
+
 def uniform_sphere(n, rng):
     z = rng.uniform(-1.0, 1.0, n)
     phi = rng.uniform(0.0, 2 * math.pi, n)
     r = np.sqrt(np.maximum(0.0, 1 - z * z))
-    return np.stack([r * np.cos(phi), r * np.sin(phi), z], axis=1)
+    c, s = _cos_sin(phi)
+    out = np.empty((z.shape[0], 3))
+    np.multiply(r, c, out=out[:, 0])
+    np.multiply(r, s, out=out[:, 1])
+    out[:, 2] = z
+    return out
 
 
 def cosine_hemisphere(normals, rng):
@@ -141,11 +153,7 @@ def cosine_hemisphere_about(normal, m, rng):
 def _cosine_local(m, rng, normals):
     u1, u2 = rng.random(m), rng.random(m)
     r = np.sqrt(u1)
-    # phi = 2 pi u2: x = r cos(phi), y = r sin(phi) with sin from cos (|sin| =
-    # sqrt(1 - cos^2), negative for phi > pi), one transcendental instead of two.
-    c = np.cos(2 * math.pi * u2)
-    s = np.sqrt(1.0 - c * c)  # |c| <= 1, so 1 - c^2 >= 0 in floating point too
-    np.copysign(s, 0.5 - u2, out=s)
+    c, s = _cos_sin(2 * math.pi * u2)
     return _to_world(r * c, r * s, np.sqrt(1.0 - u1), normals)  # u1 < 1
 
 

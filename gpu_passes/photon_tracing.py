@@ -19,7 +19,6 @@ import numpy as np
 from . import lights as _lights
 from . import raycast as _raycast
 from .errors import BakeCancelled
-from .photon_textures import accumulate
 
 CHUNK = 1 << 16
 # Ray origins are pushed off the surface by this fraction of the scene radius: relative,
@@ -510,10 +509,18 @@ def trace(scene, lights, emitters, photons, max_bounces, seed, store_first_hit,
             if idx:
                 w, h = scene.image_sizes[i]
                 idx_all, fl_all, a_all = np.concatenate(idx), np.concatenate(fl), np.concatenate(in_a)
-                accumulate(idx_all, fl_all, w, h, maps[i])
-                part = np.zeros((int(h), int(w), 3))
-                accumulate(idx_all[a_all], fl_all.compress(a_all, axis=0), w, h, part)
-                maps_a[i] += part.astype(np.float32)
+                # One bincount per channel over both halves: half A's texels at [0, S),
+                # half B's at [S, 2S) (float64 sums, as photon_textures.accumulate).
+                size = int(w) * int(h)
+                if idx_all.size and (idx_all.min() < 0 or idx_all.max() >= size):
+                    raise ValueError(f"texel index outside a {w}x{h} image")
+                key = np.where(a_all, idx_all, idx_all + size)
+                flat, flat_a = maps[i].reshape(size, 3), maps_a[i].reshape(size, 3)
+                for c in range(3):
+                    both = np.bincount(key, weights=fl_all[:, c], minlength=2 * size)
+                    flat_a[:, c] += both[:size].astype(np.float32)
+                    both[:size] += both[size:]
+                    flat[:, c] += both[:size]
                 lum = fl_all[:, 0] * _lights.LUMINANCE[0]  # no matrix product: no BLAS threads
                 lum += fl_all[:, 1] * _lights.LUMINANCE[1]
                 lum += fl_all[:, 2] * _lights.LUMINANCE[2]
