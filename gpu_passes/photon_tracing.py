@@ -493,6 +493,7 @@ def trace(scene, lights, emitters, photons, max_bounces, seed, store_first_hit,
     maps_a = [np.zeros((int(h), int(w), 3), dtype=np.float32) for (w, h) in scene.image_sizes]
     maps_sq = [np.zeros((int(h), int(w)), dtype=np.float64) for (w, h) in scene.image_sizes]
     n_chunks = (total + CHUNK - 1) // CHUNK
+    _hit_table(scene)  # built here once, inherited by the forked workers
     _WORKER.clear()
     _WORKER.update(scene=scene, sources=sources, counts=counts, starts=starts, total=total,
                    seed=seed, max_bounces=int(max_bounces), store_first_hit=store_first_hit,
