@@ -21,12 +21,14 @@ spent casting; the table's speed-up is per CPU second against the BVHTree at the
 process count. One invocation on a shared machine: compare numbers within it."""
 import argparse
 import dataclasses
-import importlib.util
 import os
 import pathlib
 import sys
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "tools"))
+
+from devkit import load_addon  # noqa: E402
 
 
 def _setup(name, bpy, pipeline, to_settings):
@@ -36,7 +38,7 @@ def _setup(name, bpy, pipeline, to_settings):
         objects = [ob for ob in bpy.context.scene.objects if ob.type == "MESH"]
         resolution = 256
     elif name == "sphere":
-        sys.path[:0] = [str(ROOT / "tests"), str(ROOT / "benchmarks")]
+        sys.path.insert(0, str(ROOT / "benchmarks"))
         import scenes
         objects = scenes.sphere().objects
         resolution = 128
@@ -67,10 +69,7 @@ def main(argv):
     counts = args.processes or [1, 2]
     tracers = [t.strip().upper() for t in args.tracers.split(",") if t.strip()]
 
-    spec = importlib.util.spec_from_file_location("photon_gather_batch", ROOT / "batch.py")
-    batch = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(batch)
-    package = batch.load_package()
+    package = load_addon()
     package.register()
     import bpy
     from photon_gather.gpu_passes import photon_tracing

@@ -27,7 +27,7 @@ from photon_gather.gpu_passes import photon_tracing as pt
 from photon_gather.gpu_passes import raycast
 from photon_gather.gpu_passes.errors import BakeError
 from photon_gather.gpu_passes.settings import BakeSettings
-from support import scenes
+from devkit import scenes
 from support.bake_helpers import bake_error, run_job, select_only, small_scene
 from support.meshes import cube, icosphere
 from support.trace_scenes import make_scene
