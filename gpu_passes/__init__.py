@@ -8,7 +8,8 @@ the order the data flows (``bake_run`` runs them for one bake, over the adapter'
 ``atlas`` (xatlas packing, UV islands and their seams) -> ``texel_maps`` (surface id
 = each texel's owner island, normal, position, area, coverage rasterised in UV space) ->
 ``validity`` (texels inside or under other geometry) -> ``lights`` + ``photon_tracing``
-(CPU photons with a BVHTree; the direct term for FULL lighting) -> ``photon_textures``
+(CPU photons, cast through ``raycast``: Embree or a BVHTree; the direct term for FULL
+lighting) -> ``photon_textures``
 (per-texel float64 flux) -> ``surface_gather`` (the default gather: a radius per texel,
 across UV seams) or ``gather`` (the paper's fixed-radius GPU filter, loop and blend
 forms, plus the numpy reference) -> ``noise`` (the bake's own noise estimate) ->
