@@ -455,8 +455,28 @@ def _run_chunk(k):
                            "reflected_by_bounce": np.zeros(account)}
     _trace_chunk(job["scene"], o, d, f, job["max_bounces"], job["store_first_hit"], rng,
                  deposits, job["eps"], stats, job["spheres"])
+    packed = _pack_deposits(deposits, job["scene"].image_sizes)
     stats["chunk_seconds"] = time.perf_counter() - chunk_start
-    return deposits, stats
+    return packed, stats
+
+
+def _pack_deposits(deposits, image_sizes):
+    """The chunk's deposits as one (image, key, flux) per image, what a worker sends back:
+    key = texel index for half A, texel index + W H for half B (int32: 2 W H < 2^31 up to
+    8192^2), so the caller bins both halves with one bincount per channel."""
+    by_image = {}
+    for ii, texel, fl, in_a in deposits:
+        by_image.setdefault(ii, []).append((texel, fl, in_a))
+    out = []
+    for ii in sorted(by_image):
+        w, h = image_sizes[ii]
+        parts = by_image[ii]
+        texel = np.concatenate([t for t, _, _ in parts])
+        in_a = np.concatenate([a for _, _, a in parts])
+        key = texel.astype(np.int32)
+        key[~in_a] += int(w) * int(h)
+        out.append((ii, key, np.concatenate([f for _, f, _ in parts])))
+    return out
 
 
 def available_processes(requested=0):
@@ -502,20 +522,20 @@ def trace(scene, lights, emitters, photons, max_bounces, seed, store_first_hit,
     account = (int(max_bounces) + 1, 3)
     stats = {"rays": 0, "deposits": 0, "cast_seconds": 0.0, "chunk_seconds": 0.0,
              "deposited_by_bounce": np.zeros(account), "reflected_by_bounce": np.zeros(account)}
-    pending = {i: ([], [], []) for i in range(len(maps))}
+    pending = {i: ([], []) for i in range(len(maps))}
     buffered = [0]
 
     def flush():
-        for i, (idx, fl, in_a) in pending.items():
-            if idx:
+        for i, (keys, fl) in pending.items():
+            if keys:
                 w, h = scene.image_sizes[i]
-                idx_all, fl_all, a_all = np.concatenate(idx), np.concatenate(fl), np.concatenate(in_a)
-                # One bincount per channel over both halves: half A's texels at [0, S),
-                # half B's at [S, 2S) (float64 sums, as photon_textures.accumulate).
+                key, fl_all = np.concatenate(keys), np.concatenate(fl)
+                # One bincount per channel over both halves (_pack_deposits: half A's
+                # texels at [0, S), half B's at [S, 2S); float64 sums, as
+                # photon_textures.accumulate).
                 size = int(w) * int(h)
-                if idx_all.size and (idx_all.min() < 0 or idx_all.max() >= size):
+                if key.size and (key.min() < 0 or key.max() >= 2 * size):
                     raise ValueError(f"texel index outside a {w}x{h} image")
-                key = np.where(a_all, idx_all, idx_all + size)
                 flat, flat_a = maps[i].reshape(size, 3), maps_a[i].reshape(size, 3)
                 for c in range(3):
                     both = np.bincount(key, weights=fl_all[:, c], minlength=2 * size)
@@ -525,18 +545,18 @@ def trace(scene, lights, emitters, photons, max_bounces, seed, store_first_hit,
                 lum = fl_all[:, 0] * _lights.LUMINANCE[0]  # no matrix product: no BLAS threads
                 lum += fl_all[:, 1] * _lights.LUMINANCE[1]
                 lum += fl_all[:, 2] * _lights.LUMINANCE[2]
-                maps_sq[i].reshape(-1)[:] += np.bincount(idx_all, weights=lum * lum,
-                                                         minlength=int(w) * int(h))
-                for buf in (idx, fl, in_a):
-                    buf.clear()
+                sq = np.bincount(key, weights=lum * lum, minlength=2 * size)
+                sq[:size] += sq[size:]
+                maps_sq[i].reshape(-1)[:] += sq[:size]
+                keys.clear()
+                fl.clear()
         buffered[0] = 0
 
     def absorb(k, deposits, chunk_stats):
-        for i, idx, fl, in_a in deposits:
-            pending[i][0].append(idx)
+        for i, key, fl in deposits:
+            pending[i][0].append(key)
             pending[i][1].append(fl)
-            pending[i][2].append(in_a)
-            buffered[0] += len(idx)
+            buffered[0] += len(key)
         for key in stats:
             stats[key] += chunk_stats[key]
         if buffered[0] >= FLUSH_DEPOSITS:
