@@ -1,23 +1,24 @@
 """Photon tracing on the CPU: photons from every light and emitting mesh, traced through
-the scene's mathutils BVHTree, diffusely reflected with Russian roulette, and binned
-into the texels of the lightmap images they land on (the paper's first pass).
+the scene's triangles, diffusely reflected with Russian roulette, and binned into the
+texels of the lightmap images they land on (the paper's first pass).
 
 Also the direct term for the 'FULL' lighting mode (next-event estimation at texel
-positions with BVH shadow rays).
+positions with shadow rays).
 
-The caller (the Blender adapter) builds the BVHTree and passes it in; this module never
-imports bpy. The hot loop is one Python ray_cast per live photon per bounce, everything
-else is vectorised numpy per batch.
+Every ray goes through ``raycast.caster(scene)``: Embree (embreex, batched) or the
+mathutils BVHTree the caller (the Blender adapter) builds and passes in
+(``TraceScene.tracer``). Only the cast differs between them: the estimator, the random
+numbers and the binning are the same code. This module never imports bpy. Everything
+but the cast is vectorised numpy per batch of photons.
 """
-import gc
 import time
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from . import lights as _lights
+from . import raycast as _raycast
 from .errors import BakeCancelled
-from .photon_textures import accumulate
 
 CHUNK = 1 << 16
 # Ray origins are pushed off the surface by this fraction of the scene radius: relative,
@@ -29,7 +30,7 @@ EPS_RELATIVE = 1e-6
 @dataclass
 class TraceScene:
     """Everything the tracer needs, as arrays over ALL visible triangles (T of them;
-    bvh.ray_cast's index is the row). tri_normals: unit geometric normals (the front
+    the triangle index of bvh.ray_cast and of Embree is the row). tri_normals: unit geometric normals (the front
     side is the side they point to). tri_texture: -1 or an index into textures ((h, w, 3)
     float32 linear albedo images, row 0 at v = 0) sampled nearest with wrap at
     tri_texture_uv; albedo = texture * tri_albedo. tri_image: lightmap image index or -1
@@ -53,6 +54,11 @@ class TraceScene:
     # None: every hit is binned (one island per texel).
     tri_chart: np.ndarray = None
     texel_owner: list = None
+    # Which ray caster traces (gpu_passes/raycast.py): 'AUTO' (Embree where embreex
+    # loads, else the BVHTree), 'EMBREE' or 'BVHTREE'. bvh is needed by 'BVHTREE' (and by
+    # the invalid-texel test's nearest-point queries); Embree builds its own scene from
+    # tri_positions, in each process.
+    tracer: str = "AUTO"
 
 
 @dataclass
@@ -65,6 +71,7 @@ class TraceResult:
     skipped: list          # names of sources with zero flux
     seconds: float
     processes: int = 1     # worker processes that traced
+    tracer: str = ""       # the ray caster that traced: 'EMBREE' or 'BVHTREE'
     # The photons split into two independent halves (even / odd index within each chunk):
     # flux_a[i] is the part of flux[i] that half A deposited (float32: it only serves the
     # noise estimate, where a relative 1e-7 is far below the noise), photons_a how many
@@ -75,7 +82,7 @@ class TraceResult:
     # in each texel, the second moment the adaptive kernel reads its noise from.
     flux_sq: list = None
     # Seconds the chunks took in the processes that traced them (summed over processes),
-    # and the part of it spent in the BVHTree.ray_cast loop: where the time goes.
+    # and the part of it spent casting rays (raycast): where the time goes.
     chunk_seconds: float = 0.0
     cast_seconds: float = 0.0
     # The energy account per bounce k = 0..max_bounces (rows; rgb watts, summed over the
@@ -138,67 +145,116 @@ class TraceResult:
         return float(future / (d.sum() + future))
 
 
-def _barycentric(tri, p):
-    """Barycentric coordinates (k, 3) of points p (k, 3) projected onto triangles
-    (k, 3, 3), clamped into the triangle (hits land a float32 hair outside)."""
-    v0 = tri[:, 1] - tri[:, 0]
-    v1 = tri[:, 2] - tri[:, 0]
-    v2 = p - tri[:, 0]
-    d00 = np.einsum("ij,ij->i", v0, v0)
-    d01 = np.einsum("ij,ij->i", v0, v1)
-    d11 = np.einsum("ij,ij->i", v1, v1)
-    d20 = np.einsum("ij,ij->i", v2, v0)
-    d21 = np.einsum("ij,ij->i", v2, v1)
+@dataclass
+class _HitTable:
+    """What a hit needs of its triangle, per triangle (T rows), each a contiguous array so
+    that one gather per bounce gives contiguous (k, ...) arrays: the barycentrics of a
+    point p are b1 = p . g1 + c[:, 0], b2 = p . g2 + c[:, 1] (its projection onto the
+    triangle's plane, g1 and g2 the dual edge vectors from the edges' Gram matrix);
+    survive the roulette survival probability min(1, largest albedo channel) where no
+    texture modulates the albedo; uv the lightmap UV of corner 0 and the UV edges to
+    corners 1 and 2 (T, 6)."""
+    normal: np.ndarray
+    g1: np.ndarray
+    g2: np.ndarray
+    c: np.ndarray
+    albedo: np.ndarray
+    survive: np.ndarray
+    uv: np.ndarray
+
+
+def _hit_table(scene):
+    """The scene's _HitTable, built once per TraceScene (before the workers fork, which
+    inherit it)."""
+    table = scene.__dict__.get("_hit_table")
+    if table is not None:
+        return table
+    tri = np.asarray(scene.tri_positions, dtype=np.float64).reshape(-1, 3, 3)
+    v0 = tri[:, 0]
+    e0 = tri[:, 1] - v0
+    e1 = tri[:, 2] - v0
+    d00 = np.einsum("ij,ij->i", e0, e0)
+    d01 = np.einsum("ij,ij->i", e0, e1)
+    d11 = np.einsum("ij,ij->i", e1, e1)
     den = d00 * d11 - d01 * d01
-    den = np.where(den != 0, den, 1.0)
-    b1 = (d11 * d20 - d01 * d21) / den
-    b2 = (d00 * d21 - d01 * d20) / den
-    b = np.stack([1 - b1 - b2, b1, b2], axis=1)
-    b = np.clip(b, 0.0, None)
-    s = b.sum(axis=1, keepdims=True)
-    return b / np.where(s > 0, s, 1.0)
+    den = np.where(den != 0, den, 1.0)[:, None]
+    g1 = (d11[:, None] * e0 - d01[:, None] * e1) / den
+    g2 = (d00[:, None] * e1 - d01[:, None] * e0) / den
+    albedo = np.ascontiguousarray(np.asarray(scene.tri_albedo, dtype=np.float64).reshape(-1, 3))
+    uv = np.asarray(scene.tri_lightmap_uv, dtype=np.float64).reshape(-1, 3, 2)
+    table = _HitTable(
+        normal=np.ascontiguousarray(np.asarray(scene.tri_normals, dtype=np.float64).reshape(-1, 3)),
+        g1=np.ascontiguousarray(g1), g2=np.ascontiguousarray(g2),
+        c=np.ascontiguousarray(np.stack([-_dot(v0, g1), -_dot(v0, g2)], axis=1)),
+        albedo=albedo, survive=np.minimum(1.0, albedo.max(axis=1)),
+        uv=np.ascontiguousarray(np.concatenate([uv[:, 0], uv[:, 1] - uv[:, 0],
+                                                uv[:, 2] - uv[:, 0]], axis=1)))
+    scene.__dict__["_hit_table"] = table
+    return table
+
+
+def _dot(a, b):
+    return np.einsum("ij,ij->i", a, b)
+
+
+def _rows(a, idx):
+    """a[idx] for a 2-D array and integer indices: ``take`` along axis 0 is 4-7x faster
+    than fancy indexing of rows in numpy 1.26 (same result)."""
+    return a.take(idx, axis=0)
+
+
+def _barycentric(table, tri, p):
+    """Barycentric coordinates (b0, b1, b2), three (k,) arrays, of points p (k, 3)
+    projected onto the triangles tri (k,), clamped into the triangle (hits land a float32
+    hair outside) and renormalised there; inside, b0 + b1 + b2 = 1 already."""
+    c = _rows(table.c, tri)
+    b1 = _dot(p, _rows(table.g1, tri))
+    b1 += c[:, 0]
+    b2 = _dot(p, _rows(table.g2, tri))
+    b2 += c[:, 1]
+    b0 = 1.0 - b1
+    b0 -= b2
+    out = np.flatnonzero((b0 < 0) | (b1 < 0) | (b2 < 0))
+    if out.size:
+        x0, x1, x2 = (np.maximum(b[out], 0.0) for b in (b0, b1, b2))
+        total = x0 + x1 + x2
+        total[total <= 0] = 1.0
+        b0[out], b1[out], b2[out] = x0 / total, x1 / total, x2 / total
+    return b0, b1, b2
 
 
 def _texel_index(uv, width, height):
-    x = np.clip(np.floor(uv[:, 0] * width), 0, width - 1).astype(np.int64)
-    y = np.clip(np.floor(uv[:, 1] * height), 0, height - 1).astype(np.int64)
-    return y * width + x
+    x = np.minimum(np.maximum(np.floor(uv[:, 0] * width), 0), width - 1).astype(np.int64)
+    y = np.minimum(np.maximum(np.floor(uv[:, 1] * height), 0), height - 1).astype(np.int64)
+    y *= width
+    y += x
+    return y
 
 
-def _albedo(scene, tri, bary):
-    albedo = np.asarray(scene.tri_albedo, dtype=np.float64)[tri]
+def _albedo(scene, tri, p, table):
+    """(albedo (k, 3), roulette survival probability (k,)) at the hits p (k, 3) on tri."""
+    albedo = _rows(table.albedo, tri)
     if scene.tri_texture is None or not scene.textures:
-        return albedo
+        return albedo, table.survive.take(tri)
     tex = np.asarray(scene.tri_texture)[tri]
     for ti in np.unique(tex[tex >= 0]):
-        sel = tex == ti
+        sel = np.flatnonzero(tex == ti)
         image = scene.textures[int(ti)]
         h, w = image.shape[:2]
-        uv = np.einsum("ij,ijk->ik", bary[sel], np.asarray(scene.tri_texture_uv, dtype=np.float64)[tri[sel]])
+        bary = np.stack(_barycentric(table, tri[sel], _rows(p, sel)), axis=1)
+        uv = np.einsum("ij,ijk->ik", bary, np.asarray(scene.tri_texture_uv, dtype=np.float64)[tri[sel]])
         uv = uv - np.floor(uv)  # wrap (REPEAT), like Blender's image texture default
         x = np.minimum((uv[:, 0] * w).astype(np.int64), w - 1)
         y = np.minimum((uv[:, 1] * h).astype(np.int64), h - 1)
         albedo[sel] *= image[y, x, :3]
-    return albedo
+    survive = np.maximum(np.maximum(albedo[:, 0], albedo[:, 1]), albedo[:, 2])
+    return albedo, np.minimum(1.0, survive, out=survive)
 
 
 def _cast_all(bvh, origins, directions):
-    """The hot loop: one ray_cast per ray. Returns hit triangle (-1 = miss) and distance.
-
-    The cyclic garbage collector is paused meanwhile: the loop allocates millions of
-    small acyclic lists/tuples, which otherwise trigger collections that cost as much as
-    the ray casts themselves (measured: 280k -> 545k rays/s)."""
-    rc = bvh.ray_cast
-    was_enabled = gc.isenabled()
-    gc.disable()
-    try:
-        hits = [rc(o, d)[2:] for o, d in zip(origins.tolist(), directions.tolist())]
-        idx = np.fromiter((-1 if h[0] is None else h[0] for h in hits), dtype=np.int64, count=len(hits))
-        dist = np.fromiter((0.0 if h[1] is None else h[1] for h in hits), dtype=np.float64, count=len(hits))
-    finally:
-        if was_enabled:
-            gc.enable()
-    return idx, dist
+    """One BVHTree.ray_cast per ray (raycast.BVHTreeCaster): hit triangle (-1 = miss) and
+    distance."""
+    return _raycast.BVHTreeCaster(bvh).cast(origins, directions)
 
 
 def _sources(scene, lights, emitters):
@@ -231,6 +287,8 @@ def _emit_chunk(sources, counts, starts, lo, hi, rng):
     if not o:
         z = np.zeros((0, 3))
         return z, z, z
+    if len(o) == 1:
+        return o[0], d[0], f[0]
     return np.concatenate(o), np.concatenate(d), np.concatenate(f)
 
 
@@ -264,6 +322,13 @@ def _blocked_by_spheres(origins, directions, dist, spheres):
     return blocked
 
 
+def _column_sums(x):
+    """x.sum(axis=0) of a (k, 3) array, one column at a time (numpy's reduction over the
+    long axis of a 3-wide array is ~10x slower; a matrix product would wake BLAS threads
+    in every tracing process)."""
+    return np.array([x[:, i].sum() for i in range(x.shape[1])])
+
+
 def _trace_chunk(scene, origins, directions, flux, max_bounces, store_first_hit, rng, deposits,
                  eps, stats, spheres=()):
     """Trace one chunk; appends (image, texel indices, flux, in half A) to ``deposits``
@@ -271,66 +336,93 @@ def _trace_chunk(scene, origins, directions, flux, max_bounces, store_first_hit,
     count). Half A is the photons of even index in the chunk; the flag rides along with
     each photon through its bounces. Adds the energy account per bounce (see
     TraceResult) to stats["deposited_by_bounce"] and stats["reflected_by_bounce"],
-    (max_bounces + 1, 3) arrays; the last row of the latter is the flux the cap cuts."""
+    (max_bounces + 1, 3) arrays; the last row of the latter is the flux the cap cuts.
+
+    What a hit needs of its triangle comes from the hit table (_HitTable) in one gather
+    per quantity; every per-photon array stays contiguous."""
+    origins = np.ascontiguousarray(origins, dtype=np.float64)
+    directions = np.ascontiguousarray(directions, dtype=np.float64)
+    flux = np.ascontiguousarray(flux, dtype=np.float64)
     half_a = (np.arange(origins.shape[0]) % 2) == 0
-    positions = np.asarray(scene.tri_positions, dtype=np.float64)
-    normals = np.asarray(scene.tri_normals, dtype=np.float64)
+    table = _hit_table(scene)
     tri_image = np.asarray(scene.tri_image)
-    lm_uv = np.asarray(scene.tri_lightmap_uv, dtype=np.float64)
+    single_image = len(scene.image_sizes) == 1
+    owner = None
+    if scene.texel_owner is not None:
+        owner = [np.asarray(o).reshape(-1) for o in scene.texel_owner]
+        tri_chart = np.asarray(scene.tri_chart)
     account = (max_bounces + 1, 3)
     deposited_by_bounce = stats.setdefault("deposited_by_bounce", np.zeros(account))
     reflected_by_bounce = stats.setdefault("reflected_by_bounce", np.zeros(account))
+    cast = _raycast.caster(scene).cast
     bounces = 0
     while origins.shape[0]:
         cast_start = time.perf_counter()
-        tri, dist = _cast_all(scene.bvh, origins, directions)
+        tri, dist = cast(origins, directions)
         stats["cast_seconds"] += time.perf_counter() - cast_start
         stats["rays"] += origins.shape[0]
         hit = tri >= 0
         if bounces >= 1 and spheres:
             hit &= ~_blocked_by_spheres(origins, directions, np.where(hit, dist, np.inf), spheres)
-        origins, directions, flux, tri, dist, half_a = (
-            origins[hit], directions[hit], flux[hit], tri[hit], dist[hit], half_a[hit])
+        p = directions * dist[:, None]
+        p += origins
+        if not hit.all():
+            keep = np.flatnonzero(hit)
+            p, directions, flux, tri, half_a = (
+                _rows(p, keep), _rows(directions, keep), _rows(flux, keep), tri.take(keep),
+                half_a.take(keep))
         if not tri.size:
             break
-        p = origins + directions * dist[:, None]
-        n = normals[tri]
-        cos_in = np.einsum("ij,ij->i", directions, n)
-        bary = _barycentric(positions[tri], p)
+        n = _rows(table.normal, tri)
+        cos_in = _dot(directions, n)
         if store_first_hit or bounces >= 1:
             # Deposit only from the front side: Cycles bakes on the side the normal faces.
-            dep = (cos_in < 0) & (tri_image[tri] >= 0)
-            if dep.any():
-                img = tri_image[tri[dep]]
-                uv = np.einsum("ij,ijk->ik", bary[dep], lm_uv[tri[dep]])
-                for ii in np.unique(img):
-                    sel = img == ii
-                    w, h = scene.image_sizes[int(ii)]
-                    texel = _texel_index(uv[sel], w, h)
-                    fl, in_a = flux[dep][sel], half_a[dep][sel]
-                    if scene.texel_owner is not None:
-                        own = scene.texel_owner[int(ii)].reshape(-1)[texel] == \
-                            np.asarray(scene.tri_chart)[tri[dep][sel]]
-                        texel, fl, in_a = texel[own], fl[own], in_a[own]
-                    deposits.append((int(ii), texel, fl, in_a))
-                stats["deposits"] += int(dep.sum())
-                deposited_by_bounce[bounces] += flux[dep].sum(axis=0)
-        albedo = _albedo(scene, tri, bary)
+            img_all = tri_image.take(tri)
+            dep = np.flatnonzero((cos_in < 0) & (img_all >= 0))
+            if dep.size:
+                tri_dep = tri.take(dep)
+                uvt = _rows(table.uv, tri_dep)
+                _, b1, b2 = _barycentric(table, tri_dep, _rows(p, dep))
+                uv = uvt[:, 0:2] + b1[:, None] * uvt[:, 2:4]
+                uv += b2[:, None] * uvt[:, 4:6]
+                fl_dep = _rows(flux, dep)
+                in_a_dep = half_a.take(dep)
+                img = img_all.take(dep)
+                images = (int(img[0]),) if single_image else np.unique(img).tolist()
+                for ii in images:
+                    if single_image:
+                        texel, f_sel, a_sel, t_sel = _texel_index(uv, *scene.image_sizes[ii]), \
+                            fl_dep, in_a_dep, tri_dep
+                    else:
+                        sel = np.flatnonzero(img == ii)
+                        texel = _texel_index(uv[sel], *scene.image_sizes[ii])
+                        f_sel, a_sel, t_sel = _rows(fl_dep, sel), in_a_dep[sel], tri_dep[sel]
+                    if owner is not None:
+                        own = np.flatnonzero(owner[ii].take(texel) == tri_chart.take(t_sel))
+                        if own.size < texel.size:
+                            texel, f_sel, a_sel = texel[own], _rows(f_sel, own), a_sel[own]
+                    deposits.append((ii, texel, f_sel, a_sel))
+                stats["deposits"] += int(dep.size)
+                deposited_by_bounce[bounces] += _column_sums(fl_dep)
+        albedo, survive_p = _albedo(scene, tri, p, table)
+        carried = flux * albedo
         # What the hit photons carry on, in expectation (the roulette below keeps it
         # unbiased): at the cap this is the flux cut off, which is not traced further.
-        reflected_by_bounce[bounces] += (flux * albedo).sum(axis=0)
+        reflected_by_bounce[bounces] += _column_sums(carried)
         if bounces >= max_bounces:
             break
-        survive_p = np.minimum(1.0, albedo.max(axis=1))
-        live = rng.random(tri.shape[0]) < survive_p
-        if not live.any():
+        live = np.flatnonzero(rng.random(tri.shape[0]) < survive_p)
+        if not live.size:
             break
         # Two-sided diffuse: reflect into the hemisphere the photon came from.
-        side = np.where(cos_in[live] < 0, 1.0, -1.0)[:, None] * n[live]
-        flux = flux[live] * (albedo[live] / survive_p[live, None])
-        half_a = half_a[live]
+        side = _rows(n, live)
+        side *= ((cos_in.take(live) < 0) * 2.0 - 1.0)[:, None]
+        flux = _rows(carried, live)
+        flux /= survive_p.take(live)[:, None]
+        half_a = half_a.take(live)
         directions = _lights.cosine_hemisphere(side, rng)
-        origins = p[live] + side * eps
+        origins = side * eps
+        origins += _rows(p, live)
         bounces += 1
 
 
@@ -363,14 +455,35 @@ def _run_chunk(k):
                            "reflected_by_bounce": np.zeros(account)}
     _trace_chunk(job["scene"], o, d, f, job["max_bounces"], job["store_first_hit"], rng,
                  deposits, job["eps"], stats, job["spheres"])
+    packed = _pack_deposits(deposits, job["scene"].image_sizes)
     stats["chunk_seconds"] = time.perf_counter() - chunk_start
-    return deposits, stats
+    return packed, stats
+
+
+def _pack_deposits(deposits, image_sizes):
+    """The chunk's deposits as one (image, key, flux) per image, what a worker sends back:
+    key = texel index for half A, texel index + W H for half B (int32: 2 W H < 2^31 up to
+    8192^2), so the caller bins both halves with one bincount per channel."""
+    by_image = {}
+    for ii, texel, fl, in_a in deposits:
+        by_image.setdefault(ii, []).append((texel, fl, in_a))
+    out = []
+    for ii in sorted(by_image):
+        w, h = image_sizes[ii]
+        parts = by_image[ii]
+        texel = np.concatenate([t for t, _, _ in parts])
+        in_a = np.concatenate([a for _, _, a in parts])
+        key = texel.astype(np.int32)
+        key[~in_a] += int(w) * int(h)
+        out.append((ii, key, np.concatenate([f for _, f, _ in parts])))
+    return out
 
 
 def available_processes(requested=0):
     """Worker processes for tracing: ``requested`` (0 = every core). Workers are forked,
-    inheriting the BVHTree (it cannot be pickled, and a fresh Python has no mathutils),
-    so only where fork is safe: Linux. Elsewhere tracing runs in the calling process."""
+    inheriting the BVHTree (it cannot be pickled, and a fresh Python has no mathutils) and
+    building their own Embree scene after the fork (raycast.caster), so only where fork
+    is safe: Linux. Elsewhere tracing runs in the calling process."""
     import os
     import sys
     if not sys.platform.startswith("linux"):
@@ -400,6 +513,7 @@ def trace(scene, lights, emitters, photons, max_bounces, seed, store_first_hit,
     maps_a = [np.zeros((int(h), int(w), 3), dtype=np.float32) for (w, h) in scene.image_sizes]
     maps_sq = [np.zeros((int(h), int(w)), dtype=np.float64) for (w, h) in scene.image_sizes]
     n_chunks = (total + CHUNK - 1) // CHUNK
+    _hit_table(scene)  # built here once, inherited by the forked workers
     _WORKER.clear()
     _WORKER.update(scene=scene, sources=sources, counts=counts, starts=starts, total=total,
                    seed=seed, max_bounces=int(max_bounces), store_first_hit=store_first_hit,
@@ -408,30 +522,41 @@ def trace(scene, lights, emitters, photons, max_bounces, seed, store_first_hit,
     account = (int(max_bounces) + 1, 3)
     stats = {"rays": 0, "deposits": 0, "cast_seconds": 0.0, "chunk_seconds": 0.0,
              "deposited_by_bounce": np.zeros(account), "reflected_by_bounce": np.zeros(account)}
-    pending = {i: ([], [], []) for i in range(len(maps))}
+    pending = {i: ([], []) for i in range(len(maps))}
     buffered = [0]
 
     def flush():
-        for i, (idx, fl, in_a) in pending.items():
-            if idx:
+        for i, (keys, fl) in pending.items():
+            if keys:
                 w, h = scene.image_sizes[i]
-                idx_all, fl_all, a_all = np.concatenate(idx), np.concatenate(fl), np.concatenate(in_a)
-                accumulate(idx_all, fl_all, w, h, maps[i])
-                part = np.zeros((int(h), int(w), 3))
-                accumulate(idx_all[a_all], fl_all[a_all], w, h, part)
-                maps_a[i] += part.astype(np.float32)
-                maps_sq[i].reshape(-1)[:] += np.bincount(
-                    idx_all, weights=(fl_all @ _lights.LUMINANCE) ** 2, minlength=int(w) * int(h))
-                for buf in (idx, fl, in_a):
-                    buf.clear()
+                key, fl_all = np.concatenate(keys), np.concatenate(fl)
+                # One bincount per channel over both halves (_pack_deposits: half A's
+                # texels at [0, S), half B's at [S, 2S); float64 sums, as
+                # photon_textures.accumulate).
+                size = int(w) * int(h)
+                if key.size and (key.min() < 0 or key.max() >= 2 * size):
+                    raise ValueError(f"texel index outside a {w}x{h} image")
+                flat, flat_a = maps[i].reshape(size, 3), maps_a[i].reshape(size, 3)
+                for c in range(3):
+                    both = np.bincount(key, weights=fl_all[:, c], minlength=2 * size)
+                    flat_a[:, c] += both[:size].astype(np.float32)
+                    both[:size] += both[size:]
+                    flat[:, c] += both[:size]
+                lum = fl_all[:, 0] * _lights.LUMINANCE[0]  # no matrix product: no BLAS threads
+                lum += fl_all[:, 1] * _lights.LUMINANCE[1]
+                lum += fl_all[:, 2] * _lights.LUMINANCE[2]
+                sq = np.bincount(key, weights=lum * lum, minlength=2 * size)
+                sq[:size] += sq[size:]
+                maps_sq[i].reshape(-1)[:] += sq[:size]
+                keys.clear()
+                fl.clear()
         buffered[0] = 0
 
     def absorb(k, deposits, chunk_stats):
-        for i, idx, fl, in_a in deposits:
-            pending[i][0].append(idx)
+        for i, key, fl in deposits:
+            pending[i][0].append(key)
             pending[i][1].append(fl)
-            pending[i][2].append(in_a)
-            buffered[0] += len(idx)
+            buffered[0] += len(key)
         for key in stats:
             stats[key] += chunk_stats[key]
         if buffered[0] >= FLUSH_DEPOSITS:
@@ -464,7 +589,8 @@ def trace(scene, lights, emitters, photons, max_bounces, seed, store_first_hit,
     return TraceResult(flux=maps, photons_emitted=total, rays_cast=stats["rays"],
                        deposits=stats["deposits"], emitted_flux=np.asarray(emitted, dtype=np.float64),
                        skipped=skipped, seconds=time.perf_counter() - start_time,
-                       processes=max(1, workers), flux_a=maps_a,
+                       processes=max(1, workers), tracer=_raycast.resolve(scene.tracer),
+                       flux_a=maps_a,
                        photons_a=_half_a_count(total), flux_sq=maps_sq,
                        chunk_seconds=stats["chunk_seconds"],
                        cast_seconds=stats["cast_seconds"],
@@ -473,32 +599,24 @@ def trace(scene, lights, emitters, photons, max_bounces, seed, store_first_hit,
 
 
 def make_visibility(scene):
-    """Shadow-ray test on scene.bvh: True where a ray reaches max_dist unblocked (no hit,
-    or the first hit at >= max_dist less a relative/eps margin, so the target surface
+    """Shadow-ray test through raycast.caster(scene): True where a ray reaches max_dist
+    unblocked (no hit before max_dist less a relative/eps margin, so the target surface
     itself, e.g. an emitting triangle, does not count as a blocker)."""
     eps = EPS_RELATIVE * float(scene.scene_radius)
     big = 1e30
-    rc = scene.bvh.ray_cast
+    unblocked = _raycast.caster(scene).unblocked
 
     def visible(origins, directions, max_dist):
         md = np.minimum(np.asarray(max_dist, dtype=np.float64), big)
         reach = md - np.maximum(md * 1e-6, 4 * eps)
-        was_enabled = gc.isenabled()
-        gc.disable()  # see _cast_all
-        try:
-            dist = [rc(o, d, m)[3] for o, d, m in zip(origins.tolist(), directions.tolist(), md.tolist())]
-        finally:
-            if was_enabled:
-                gc.enable()
-        dist = np.fromiter((np.inf if x is None else x for x in dist), dtype=np.float64, count=len(dist))
-        return dist >= reach
+        return unblocked(origins, directions, reach)
 
     return visible
 
 
 def direct_lighting(scene, lights, emitters, points, normals, samples, seed):
     """Direct irradiance E (m, 3) in W/m^2 at points (m, 3) on the side of their unit
-    normals (m, 3) from all lights and emitters, with BVH shadow rays. Points are pushed
+    normals (m, 3) from all lights and emitters, with shadow rays. Points are pushed
     eps along their normal first so the shadow rays do not hit their own surface."""
     p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     n = np.asarray(normals, dtype=np.float64).reshape(-1, 3)

@@ -117,6 +117,13 @@ class PhotonGatherSettings(bpy.types.PropertyGroup):
         IntProperty, "processes", "Processes",
         "Worker processes that trace photons (0 = one per CPU core; forked workers on "
         "Linux, the Blender process elsewhere)", S.PROCESSES_RANGE)
+    tracer: _enum("tracer", "Tracer", "How photon, shadow and invalid-texel rays are cast",
+                  S.TRACERS, {
+        "AUTO": ("Auto", "Embree where its bundled library loads, else Blender's BVHTree"),
+        "EMBREE": ("Embree", "Intel Embree, rays cast in batches (several times faster); an "
+                   "error where it does not load"),
+        "BVHTREE": ("BVHTree", "Blender's mathutils BVHTree, one Python call per ray: always "
+                    "available, the reference")})
     keep_debug_maps: _setting(
         BoolProperty, "keep_debug_maps", "Keep Texel Maps",
         "Keep the area, normal, position and surface-id maps as images to inspect")
