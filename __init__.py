@@ -6,10 +6,10 @@ bpy), ``operators/`` (the Blender adapter and the operators) and ``ui/`` (the N-
 """
 import bpy
 
-from .operators import properties, unwrap, bake, clear, batch
+from .operators import properties, unwrap, bake, clear, batch, preview
 from .ui import panel
 
-_modules = (properties, unwrap, bake, clear, panel)
+_modules = (properties, unwrap, bake, clear, preview, panel)
 
 
 def register():

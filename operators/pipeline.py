@@ -141,6 +141,7 @@ class BakeJob:
         self.transaction = Transaction()
         self.threaded = threaded
         self.trace_result = None  # the photon trace of all rounds so far (TraceResult)
+        self.write_files = True  # False: lightmaps stay in memory (the live preview)
 
     # -- helpers -----------------------------------------------------------------
     def _check_cancel(self):
@@ -877,7 +878,7 @@ class BakeJob:
         old_summary = scene.get(LAST_BAKE_PROPERTY)
         tx.record(lambda scene=scene, old=old_summary: _restore_prop(scene, LAST_BAKE_PROPERTY, old))
         scene[LAST_BAKE_PROPERTY] = self._last_bake_summary()
-        path = images.save_lightmap(image, self.settings.output_dir)
+        path = images.save_lightmap(image, self.settings.output_dir) if self.write_files else ""
         if path:
             self.report.paths.append(path)
         return image

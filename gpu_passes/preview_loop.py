@@ -1,0 +1,656 @@
+"""The live preview's engine (issue 12): photons traced in rounds by background worker
+processes, accumulated in shared memory, and re-gathered about every half second with a
+progressive noise target, so the preview keeps converging. No bpy here: the Blender side
+(``operators/preview.py``) reads the scene through the bake's own stages and hands this
+module arrays.
+
+The pieces:
+
+- **Rounds.** The preview traces rounds of ``ROUND_PHOTONS`` photons; round r is
+  ``photon_tracing.trace(..., photons=ROUND_PHOTONS, round_index=r)``, exactly the round r
+  of a progressive bake (the same stream: round 0 is the bake's first round). The maps of
+  the rounds are combined photon-weighted as the bake combines its rounds, so K rounds of
+  the preview hold the photon map of a bake that traced those K rounds: "Keep" gathers it
+  with the bake's settings and gives that bake's lightmap.
+- **Slots** (``Slot``): one shared-memory block per worker process, holding the sums of
+  the rounds it traced (sum n_r flux_r, sum n_r flux_a_r, sum n_r^2 flux_sq_r, photons),
+  written under a sequence lock. The reader (the refresh) sums the slots; nothing is
+  pickled per round and the Blender process does no merging at all.
+- **Workers** (``TraceWorkers``): forked processes (they inherit the BVHTree, as the bake's
+  workers do) that claim round numbers from a shared counter until told to stop. With
+  one process (or off Linux) the rounds are traced in the calling process between
+  refreshes (``Session.step``).
+- **The progressive radius** (``noise_target``): the surface gather picks each texel's
+  radius as the smallest whose noise is at most a target; with a fixed target its radius
+  shrinks like N^-1/2 and its error levels off at the target. The preview lowers the
+  target as photons come in so that each texel's radius follows Knaus & Zwicker's
+  schedule r^2_{i+1} = r^2_i (i + alpha) / (i + 1), alpha = 2/3 (r^2 ~ i^(alpha - 1)):
+  at radius r a texel gathers ~N r^2 photons, so noise^2 ~ 1 / (N r^2); with
+  N = i N_unit and r^2_i = r^2_1 k(i), k(i) = prod_{j<i} (j + alpha) / (j + 1), the target
+  that gives that radius is target_1 / sqrt(i k(i)) ~ i^(-1/3). Noise^2 and bias^2 (~r^4)
+  then both fall as N^(-2/3): the error keeps falling. Per texel, not global: the
+  surface gather's radius already follows each texel's photon density (dark corners
+  wide, bright walls sharp), and the schedule scales every texel's radius by the same
+  factor k(i), which is the global schedule applied to each texel's own start radius.
+- **The refresh** (``Refresher``): the accumulated map through the surface gather, the
+  direct term (FULL), dilation, and the noise estimate from the two photon halves.
+  ``serve()`` runs it in a separate Python process (the UI path: the gather holds the
+  GIL for its whole readback, hundreds of ms at 512^2 on llvmpipe, so a thread would
+  stall Blender), writing the lightmaps into a shared double buffer the Blender process
+  copies into its images.
+"""
+import math
+import os
+import pickle
+import struct
+import sys
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+ROUND_PHOTONS = 1 << 16      # photons per round (one tracing chunk)
+REFRESH_SECONDS = 0.5        # how often the preview re-gathers
+ALPHA = 2.0 / 3.0            # Knaus & Zwicker's alpha
+START_NOISE = 0.10           # the noise target of the first picture
+SCHEDULE_UNIT = 2 * ROUND_PHOTONS  # photons per schedule step i
+_HEADER = 8                  # int64/float64 header words of a shared block
+
+
+# ----------------------------------------------------------------------------- schedule
+
+def kz_ratio(i, alpha=ALPHA):
+    """r^2_i / r^2_1 of Knaus & Zwicker's schedule, prod_{j=1}^{i-1} (j + alpha)/(j + 1)
+    = Gamma(i + alpha) / (Gamma(1 + alpha) Gamma(i + 1)), continuous in i >= 1."""
+    i = max(1.0, float(i))
+    return math.exp(math.lgamma(i + alpha) - math.lgamma(1.0 + alpha) - math.lgamma(i + 1.0))
+
+
+def noise_target(photons, start_noise=START_NOISE, unit=SCHEDULE_UNIT, alpha=ALPHA,
+                 floor=0.0):
+    """The surface gather's noise target after ``photons`` photons: start_noise at the
+    first step (i = photons / unit, at least 1), then start_noise / sqrt(i k(i)), which
+    makes every texel's radius^2 follow k(i) (module docstring). ``floor``: never
+    below it (0: keeps falling)."""
+    i = max(1.0, float(photons) / float(unit))
+    return max(float(floor), float(start_noise) / math.sqrt(i * kz_ratio(i, alpha)))
+
+
+# ----------------------------------------------------------------------------- slots
+
+def _shared_memory(name=None, size=0):
+    from multiprocessing import shared_memory
+    if name is None:
+        return shared_memory.SharedMemory(create=True, size=max(int(size), 1))
+    # track=False (3.13+) is not there on 3.11: unregister from the resource tracker by
+    # hand so an attaching process does not unlink the creator's block at exit.
+    shm = shared_memory.SharedMemory(name=name)
+    try:
+        from multiprocessing import resource_tracker
+        resource_tracker.unregister(shm._name, "shared_memory")  # noqa: SLF001
+    except Exception:  # noqa: BLE001
+        pass
+    return shm
+
+
+def _layout(image_sizes):
+    """(name, shape) of the float64 arrays of one slot, per image."""
+    out = []
+    for k, (w, h) in enumerate(image_sizes):
+        out += [(("flux", k), (int(h), int(w), 3)), (("flux_a", k), (int(h), int(w), 3)),
+                (("flux_sq", k), (int(h), int(w)))]
+    return out
+
+
+class Slot:
+    """One worker's sums of the rounds it traced, in shared memory (module docstring).
+    header: [seq, rounds, photons, photons_a, ...] int64; seq is odd while writing."""
+
+    def __init__(self, image_sizes, name=None):
+        self.image_sizes = [tuple(map(int, s)) for s in image_sizes]
+        layout = _layout(self.image_sizes)
+        size = _HEADER * 8 + sum(8 * int(np.prod(shape)) for _, shape in layout)
+        self.owner = name is None
+        self.shm = _shared_memory(name, size)
+        self.name = self.shm.name
+        buf = self.shm.buf
+        self.header = np.ndarray((_HEADER,), dtype=np.int64, buffer=buf)
+        self.arrays = {}
+        offset = _HEADER * 8
+        for key, shape in layout:
+            self.arrays[key] = np.ndarray(shape, dtype=np.float64, buffer=buf, offset=offset)
+            offset += 8 * int(np.prod(shape))
+        if self.owner:
+            self.header[:] = 0
+            for a in self.arrays.values():
+                a[...] = 0.0
+
+    def add(self, result):
+        """Add one round's TraceResult (photon-weighted sums, as the bake combines)."""
+        n = float(result.photons_emitted)
+        self.header[0] += 1
+        try:
+            for k in range(len(self.image_sizes)):
+                self.arrays[("flux", k)] += result.flux[k] * n
+                self.arrays[("flux_a", k)] += np.asarray(result.flux_a[k], np.float64) * n
+                self.arrays[("flux_sq", k)] += result.flux_sq[k] * (n * n)
+            self.header[1] += 1
+            self.header[2] += int(result.photons_emitted)
+            self.header[3] += int(result.photons_a)
+        finally:
+            self.header[0] += 1
+
+    def snapshot(self, tries=200):
+        """A consistent copy: (rounds, photons, photons_a, {key: array}); None while a
+        writer keeps writing (or died half way) for ``tries`` attempts."""
+        for _ in range(tries):
+            seq = int(self.header[0])
+            if seq % 2 == 0:
+                copy = {key: a.copy() for key, a in self.arrays.items()}
+                counts = [int(x) for x in self.header[1:4]]
+                if int(self.header[0]) == seq:
+                    return (*counts, copy)
+            time.sleep(0.002)
+        return None
+
+    def close(self):
+        self.header = None
+        self.arrays = {}
+        try:
+            self.shm.close()
+        except BufferError:
+            pass
+        if self.owner:
+            try:
+                self.shm.unlink()
+            except FileNotFoundError:
+                pass
+
+
+@dataclass
+class Totals:
+    """The photon map of all rounds so far: per image flux, flux_a, flux_sq, normalised
+    like the bake's (TraceResult's meaning)."""
+    rounds: int
+    photons: int
+    photons_a: int
+    flux: list
+    flux_a: list
+    flux_sq: list
+
+
+def combine(slots):
+    """Sum the slots into Totals (None if a slot could not be read or nothing traced)."""
+    rounds = photons = photons_a = 0
+    sums = None
+    for slot in slots:
+        snap = slot.snapshot()
+        if snap is None:
+            return None
+        r, p, pa, arrays = snap
+        rounds, photons, photons_a = rounds + r, photons + p, photons_a + pa
+        if sums is None:
+            sums = arrays
+        else:
+            for key in sums:
+                sums[key] += arrays[key]
+    if not photons or sums is None:
+        return None
+    n = len(slots[0].image_sizes)
+    return Totals(rounds, photons, photons_a,
+                  [sums[("flux", k)] / photons for k in range(n)],
+                  [(sums[("flux_a", k)] / photons).astype(np.float32) for k in range(n)],
+                  [sums[("flux_sq", k)] / float(photons) ** 2 for k in range(n)])
+
+
+# ----------------------------------------------------------------------------- workers
+
+_JOB = {}  # set before fork: the trace job the workers inherit
+
+
+def _worker_main(index, counter, stop, limit):
+    """A forked worker: the job and its slot are inherited (the shared mapping too), so
+    nothing is attached by name here (that would confuse the resource tracker the
+    worker shares with its parent) and nothing is closed (the parent owns the block)."""
+    from . import photon_tracing
+    job = _JOB
+    slot = job["slots"][index]
+    try:
+        while not stop.is_set():
+            with counter.get_lock():
+                r = counter.value
+                counter.value += 1
+            if limit and r >= limit:
+                break
+            result = photon_tracing.trace(
+                job["scene"], job["lights"], job["emitters"], ROUND_PHOTONS,
+                job["max_bounces"], job["seed"], store_first_hit=False, processes=1,
+                round_index=r)
+            slot.add(result)
+    except KeyboardInterrupt:
+        pass
+
+
+class TraceWorkers:
+    """Forked processes tracing rounds into their slots until ``stop``; ``processes`` <= 1
+    (or no fork) traces in the caller through ``trace_one``."""
+
+    def __init__(self, scene, lights, emitters, max_bounces, seed, processes, image_sizes,
+                 limit=0, fork=False):
+        import multiprocessing
+        self.scene, self.lights, self.emitters = scene, lights, list(emitters or ())
+        self.max_bounces, self.seed = int(max_bounces), int(seed)
+        self.image_sizes = [tuple(map(int, s)) for s in image_sizes]
+        self.limit = int(limit)
+        self.forked = (processes > 1 or fork) and sys.platform.startswith("linux")
+        count = max(1, int(processes)) if self.forked else 1
+        self.slots = [Slot(self.image_sizes) for _ in range(count)]
+        self.processes = []
+        self._next = 0
+        if self.forked:
+            ctx = multiprocessing.get_context("fork")
+            self.counter = ctx.Value("q", 0)
+            self.stop_event = ctx.Event()
+            _JOB.clear()
+            _JOB.update(scene=scene, lights=lights, emitters=self.emitters,
+                        max_bounces=self.max_bounces, seed=self.seed, slots=self.slots)
+            try:
+                for k, slot in enumerate(self.slots):
+                    p = ctx.Process(target=_worker_main, name=f"photon_gather_preview_{k}",
+                                    args=(k, self.counter, self.stop_event, self.limit),
+                                    daemon=True)
+                    p.start()
+                    self.processes.append(p)
+            finally:
+                _JOB.clear()
+
+    def trace_one(self):
+        """Trace the next round here (unforked mode); False once ``limit`` is reached."""
+        from . import photon_tracing
+        if self.limit and self._next >= self.limit:
+            return False
+        result = photon_tracing.trace(self.scene, self.lights, self.emitters, ROUND_PHOTONS,
+                                      self.max_bounces, self.seed, store_first_hit=False,
+                                      processes=1, round_index=self._next)
+        self._next += 1
+        self.slots[0].add(result)
+        return True
+
+    def alive(self):
+        return any(p.is_alive() for p in self.processes)
+
+    def stop(self, drain=False, timeout=30.0):
+        """Stop tracing. drain: let every worker finish its round (the rounds traced are
+        then exactly 0..K-1, what Keep needs); otherwise terminate at once."""
+        if not self.processes:
+            return
+        self.stop_event.set()
+        deadline = time.perf_counter() + (timeout if drain else 0.0)
+        for p in self.processes:
+            if drain:
+                p.join(max(0.0, deadline - time.perf_counter()))
+            if p.is_alive():
+                p.terminate()
+        for p in self.processes:
+            p.join(5.0)
+            if p.is_alive():
+                p.kill()
+                p.join(1.0)
+        self.processes = []
+
+    def totals(self):
+        return combine(self.slots)
+
+    def close(self):
+        self.stop()
+        for slot in self.slots:
+            slot.close()
+        self.slots = []
+
+
+# ----------------------------------------------------------------------------- refresh
+
+@dataclass
+class GroupInputs:
+    """The static per-image inputs of the gather (texel maps and what the bake derives
+    from them); ``direct``: FULL lighting's direct irradiance per covered texel, or None."""
+    area: np.ndarray
+    surface_id: np.ndarray
+    normal: np.ndarray
+    position: np.ndarray
+    coverage: np.ndarray
+    valid: np.ndarray = None
+    seams: np.ndarray = None
+    objects: np.ndarray = None
+    direct: np.ndarray = None
+
+
+@dataclass
+class RefreshSettings:
+    n_max: int = 16
+    normal_threshold: float = 0.9
+    chart_padding: int = 4
+    start_noise: float = START_NOISE
+    unit: int = SCHEDULE_UNIT
+
+
+@dataclass
+class Frame:
+    """One refresh: the lightmaps (H, W, 4) float32 per image and what the panel shows."""
+    rgba: list
+    photons: int
+    rounds: int
+    noise: float = None
+    target: float = 0.0
+    gather_seconds: float = 0.0
+    radius_median: float = 0.0
+    irradiance: list = field(default_factory=list)
+
+
+def refresh(groups, totals, settings, target=None):
+    """Gather ``totals`` (Totals) for every image with the progressive target (or
+    ``target``): the preview's picture (Frame)."""
+    from . import lightmap, noise, surface_gather
+    from .lights import LUMINANCE
+
+    start = time.perf_counter()
+    if target is None:
+        target = noise_target(totals.photons, settings.start_noise, settings.unit)
+    rgba, irr_all, noise_groups, radii = [], [], [], []
+    for g, flux, flux_a, flux_sq in zip(groups, totals.flux, totals.flux_a, totals.flux_sq):
+        args = (flux, g.area, g.surface_id, g.normal, g.position, g.coverage)
+        kwargs = dict(flux_sq=flux_sq, flux_a=flux_a, valid=g.valid, n_min=1,
+                      n_max=int(settings.n_max), target_noise=float(target),
+                      normal_threshold=float(settings.normal_threshold), seams=g.seams,
+                      objects=g.objects)
+        result = surface_gather.gather_surface(*args, **kwargs)
+        if result is None:
+            result = surface_gather.gather_surface_numpy(*args, **kwargs)
+        irradiance = result.irradiance.astype(np.float64)
+        indirect = irradiance.copy()
+        covered = g.surface_id > 0
+        if g.direct is not None:
+            irradiance[covered] += g.direct
+        sid = g.surface_id if g.valid is None else np.where(g.valid, g.surface_id, 0)
+        rgba.append(lightmap.finish(irradiance, sid, int(settings.chart_padding)))
+        irr_all.append(irradiance)
+        mask = covered & (g.coverage >= 0.999)
+        if g.valid is not None:
+            mask &= g.valid
+        noise_groups.append((indirect @ LUMINANCE, result.lum_a, irradiance @ LUMINANCE, mask))
+        radii.append(result.radius[covered])
+    estimate = noise.estimate_from_halves(noise_groups, totals.photons_a / max(totals.photons, 1))
+    radii = np.concatenate(radii) if radii else np.zeros(0)
+    return Frame(rgba=rgba, photons=totals.photons, rounds=totals.rounds,
+                 noise=None if estimate is None else estimate.relative, target=float(target),
+                 gather_seconds=time.perf_counter() - start,
+                 radius_median=float(np.median(radii)) if radii.size else 0.0,
+                 irradiance=irr_all)
+
+
+# ----------------------------------------------------------------------------- the loop
+
+class Session:
+    """The progressive loop in one process: workers trace, ``step()`` refreshes when a
+    refresh is due (and traces a round itself when there are no workers). Used headless
+    (``preview(duration=S)``) and by the benchmark; the UI runs ``refresh`` in the gather
+    server instead (``GatherServer``)."""
+
+    def __init__(self, groups, trace_args, settings, processes=1, limit=0,
+                 refresh_seconds=REFRESH_SECONDS):
+        self.groups = groups
+        self.settings = settings
+        self.refresh_seconds = float(refresh_seconds)
+        self.workers = TraceWorkers(**trace_args, processes=processes, limit=limit)
+        self.frame = None
+        self.frames = 0
+        self.started = time.perf_counter()
+        self._last_refresh = None
+
+    def step(self, force=False):
+        """Trace (unforked) or wait a little, and refresh when due; returns the new Frame
+        or None."""
+        if not self.workers.forked:
+            self.workers.trace_one()
+        else:
+            time.sleep(0.01)
+        now = time.perf_counter()
+        due = self._last_refresh is None or now - self._last_refresh >= self.refresh_seconds
+        if not (due or force):
+            return None
+        totals = self.workers.totals()
+        if totals is None:
+            return None
+        if self.frame is not None and totals.photons == self.frame.photons and not force:
+            return None
+        self._last_refresh = now
+        self.frame = refresh(self.groups, totals, self.settings)
+        self.frames += 1
+        return self.frame
+
+    def run_for(self, seconds, on_frame=None):
+        """Run the loop for ``seconds``; the last Frame is gathered from every photon
+        traced by then (the workers are stopped and drained first)."""
+        deadline = self.started + float(seconds)
+        while time.perf_counter() < deadline:
+            frame = self.step()
+            if frame is not None and on_frame is not None:
+                on_frame(frame)
+        self.workers.stop(drain=True)
+        totals = self.workers.totals()
+        if totals is not None:
+            self.frame = refresh(self.groups, totals, self.settings)
+            self.frames += 1
+            if on_frame is not None:
+                on_frame(self.frame)
+        return self.frame
+
+    def close(self):
+        self.workers.close()
+
+
+# ----------------------------------------------------------------------------- server
+
+def _send(stream, obj):
+    data = pickle.dumps(obj, protocol=pickle.HIGHEST_PROTOCOL)
+    stream.write(struct.pack("<Q", len(data)))
+    stream.write(data)
+    stream.flush()
+
+
+def _receive(stream):
+    head = stream.read(8)
+    if len(head) < 8:
+        return None
+    (n,) = struct.unpack("<Q", head)
+    return pickle.loads(stream.read(n))
+
+
+class FrameBuffer:
+    """Two copies of every image's (H, W, 4) float32 lightmap in shared memory, and a
+    float64 header [frame, front, photons, rounds, noise (-1: none), target,
+    gather seconds, radius median]. The writer fills the back copy, then flips."""
+
+    def __init__(self, image_sizes, name=None):
+        self.image_sizes = [tuple(map(int, s)) for s in image_sizes]
+        texels = sum(w * h for w, h in self.image_sizes)
+        self.owner = name is None
+        self.shm = _shared_memory(name, _HEADER * 8 + 2 * texels * 4 * 4)
+        self.name = self.shm.name
+        self.header = np.ndarray((_HEADER,), dtype=np.float64, buffer=self.shm.buf)
+        self.copies = []
+        for c in range(2):
+            views, offset = [], _HEADER * 8 + c * texels * 16
+            for w, h in self.image_sizes:
+                views.append(np.ndarray((h, w, 4), dtype=np.float32, buffer=self.shm.buf,
+                                        offset=offset))
+                offset += w * h * 16
+            self.copies.append(views)
+        if self.owner:
+            self.header[:] = 0.0
+
+    def write(self, frame):
+        back = 1 - int(self.header[1])
+        for view, rgba in zip(self.copies[back], frame.rgba):
+            view[...] = rgba
+        self.header[2:8] = (frame.photons, frame.rounds,
+                            -1.0 if frame.noise is None else frame.noise, frame.target,
+                            frame.gather_seconds, frame.radius_median)
+        self.header[1] = back
+        self.header[0] += 1
+
+    def frame_number(self):
+        return int(self.header[0])
+
+    def front(self):
+        """The newest lightmaps (views into shared memory: copy or use at once)."""
+        return self.copies[int(self.header[1])]
+
+    def stats(self):
+        h = self.header
+        return {"frame": int(h[0]), "photons": int(h[2]), "rounds": int(h[3]),
+                "noise": None if h[4] < 0 else float(h[4]), "target": float(h[5]),
+                "gather_seconds": float(h[6]), "radius_median": float(h[7])}
+
+    def close(self):
+        self.header = None
+        self.copies = []
+        try:
+            self.shm.close()
+        except BufferError:
+            pass
+        if self.owner:
+            try:
+                self.shm.unlink()
+            except FileNotFoundError:
+                pass
+
+
+def serve(stdin, stdout):
+    """The gather server: reads ("start", groups, settings, slot names, image sizes,
+    frame buffer name) and ("stop",) / ("quit",) messages from ``stdin``; while started,
+    refreshes from the slots every REFRESH_SECONDS into the frame buffer. Acknowledges
+    every message on ``stdout``. Exits when stdin closes (its parent went away)."""
+    import selectors
+    import threading
+    inbox = []
+    lock = threading.Lock()
+    closed = threading.Event()
+
+    def reader():
+        while True:
+            msg = _receive(stdin)
+            with lock:
+                inbox.append(msg if msg is not None else ("quit",))
+            if msg is None or msg[0] == "quit":
+                closed.set()
+                return
+
+    threading.Thread(target=reader, daemon=True).start()
+    state = None
+    last = 0.0
+    last_photons = -1
+    while True:
+        with lock:
+            messages, inbox[:] = list(inbox), []
+        for msg in messages:
+            if msg[0] in ("stop", "quit", "start") and state is not None:
+                for s in state["slots"]:
+                    s.close()
+                state["buffer"].close()
+                state = None
+            if msg[0] == "start":
+                _, groups, settings, slot_names, sizes, buffer_name = msg
+                state = {"groups": [GroupInputs(**g) for g in groups],
+                         "settings": RefreshSettings(**settings),
+                         "slots": [Slot(sizes, name=n) for n in slot_names],
+                         "buffer": FrameBuffer(sizes, name=buffer_name)}
+                last, last_photons = 0.0, -1
+            _send(stdout, ("ok", msg[0]))
+            if msg[0] == "quit":
+                return
+        if state is None or time.perf_counter() - last < REFRESH_SECONDS:
+            closed.wait(0.01)
+            continue
+        totals = combine(state["slots"])
+        if totals is None or totals.photons == last_photons:
+            closed.wait(0.01)
+            continue
+        last, last_photons = time.perf_counter(), totals.photons
+        frame = refresh(state["groups"], totals, state["settings"])
+        state["buffer"].write(frame)
+
+
+class GatherServer:
+    """The gather in its own Python process (spawned, not forked: a GL driver does not
+    survive a fork of a process that has a context), so the Blender process only copies
+    finished lightmaps. Needs numpy and moderngl importable by ``sys.executable`` with
+    the parent's ``sys.path``."""
+
+    def __init__(self):
+        import subprocess
+        env = dict(os.environ)
+        env["PYTHONPATH"] = os.pathsep.join(p for p in sys.path if p)
+        here = os.path.dirname(os.path.abspath(__file__))
+        self.proc = subprocess.Popen(
+            [sys.executable, "-u", os.path.join(here, "preview_loop.py"),
+             "--serve"], stdin=subprocess.PIPE, stdout=subprocess.PIPE, env=env,
+            close_fds=True)
+
+    def request(self, *msg, timeout=20.0):
+        _send(self.proc.stdin, msg)
+        reply = _receive(self.proc.stdout)
+        if reply is None:
+            raise RuntimeError("the preview's gather server exited")
+        return reply
+
+    def start(self, groups, settings, slots, frame_buffer):
+        # Plain dicts: the server loads the engine under another package name, so the
+        # dataclasses would not unpickle there.
+        return self.request("start", [dict(vars(g)) for g in groups], dict(vars(settings)),
+                            [s.name for s in slots],
+                            slots[0].image_sizes, frame_buffer.name)
+
+    def stop(self):
+        if self.proc.poll() is None:
+            self.request("stop")
+
+    def close(self):
+        if self.proc.poll() is None:
+            try:
+                self.request("quit")
+            except (BrokenPipeError, RuntimeError, OSError):
+                pass
+            try:
+                self.proc.wait(5.0)
+            except Exception:  # noqa: BLE001
+                self.proc.kill()
+        if self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.wait(2.0)
+        for stream in (self.proc.stdin, self.proc.stdout):
+            try:
+                stream.close()
+            except OSError:
+                pass
+
+
+def _load_engine_package():
+    """Run as a script: load this folder as the package ``photon_gather_engine`` (no
+    parent package, no bpy), so the gather server imports only the engine."""
+    import importlib.util
+    here = os.path.dirname(os.path.abspath(__file__))
+    spec = importlib.util.spec_from_file_location(
+        "photon_gather_engine", os.path.join(here, "__init__.py"),
+        submodule_search_locations=[here])
+    module = importlib.util.module_from_spec(spec)
+    sys.modules["photon_gather_engine"] = module
+    spec.loader.exec_module(module)
+    return importlib.import_module("photon_gather_engine.preview_loop")
+
+
+if __name__ == "__main__" and "--serve" in sys.argv:
+    _protocol_out = sys.stdout.buffer
+    sys.stdout = sys.stderr  # anything printed must not corrupt the protocol
+    engine = _load_engine_package()
+    engine.serve(sys.stdin.buffer, _protocol_out)

@@ -1,0 +1,645 @@
+"""``photon_gather.preview`` (the live viewport preview, issue 12) and
+``photon_gather.preview_keep``.
+
+The Blender side of ``gpu_passes/preview_loop.py``: it reads the scene through the bake's
+own stages (``pipeline.BakeJob``), starts the engine (tracing workers, and in the UI the
+gather server), copies each finished picture into the lightmap images in place, watches
+edits through a depsgraph handler and restarts the tracing where they change the light.
+
+BakeJob stages used (to re-point after the adapter / engine split):
+``_read_scene``, ``_read_lights``, ``_groups``, ``_build_uvs``, ``_texel_maps``,
+``trace_scene``, ``_find_invalid_texels``, ``_direct_term`` (FULL), ``_gather`` and
+``_commit`` (+ ``transaction``, ``report``, ``write_files``): see ``prepare``, ``_commit``
+and ``Controller.keep``.
+
+Headless (``--background`` / the bpy module) ``preview(duration=S)`` runs the loop in this
+process for S seconds (S must be > 0: with no window there is nothing to stop it, so 0 is
+refused with a clear error) and leaves the preview lightmaps in ``ob.photon_gather.lightmap``,
+wired into the materials like a bake (``photon_gather.clear`` undoes it), nothing written
+to disk. ``preview_keep`` turns the last preview into the bake: its photons gathered with
+the bake's settings, written and wired like a bake.
+"""
+import dataclasses
+import time
+
+import bpy
+import numpy as np
+from bpy.app.handlers import persistent
+
+from ..gpu_passes import preview_loop
+from ..gpu_passes.errors import BakeError, Warnings
+from . import images as images_mod
+from . import pipeline, scene_data
+from .properties import to_settings
+
+# What a change needs, lightest first: re-read the lights only; re-read meshes and
+# materials (albedo) and rebuild the BVH; also re-rasterise the texel maps (an object
+# moved, its topology unchanged: the atlas is kept); everything (topology changed, an
+# object added or deleted).
+LIGHTS, MATERIALS, GEOMETRY, TOPOLOGY = "LIGHTS", "MATERIALS", "GEOMETRY", "TOPOLOGY"
+_ORDER = (LIGHTS, MATERIALS, GEOMETRY, TOPOLOGY)
+DEBOUNCE_SECONDS = 0.1  # a drag sends many updates: re-read once they pause this long
+
+_ACTIVE = None  # the running Controller (one preview at a time)
+_LAST = None    # the last stopped Controller, for Keep
+TICK_SECONDS = []  # main-thread seconds of every modal tick (the benchmark reads them)
+
+
+# ----------------------------------------------------------------------------- edits
+
+def _light_key(light):
+    values = dataclasses.asdict(light)
+    values.pop("name", None)
+    return tuple(sorted((k, v if not isinstance(v, list) else tuple(v))
+                        for k, v in values.items()))
+
+
+def _material_key(material):
+    if material is None:
+        return None
+    out = [tuple(material.diffuse_color)]
+    tree = material.node_tree if material.use_nodes else None
+    if tree is not None:
+        for node in tree.nodes:
+            values = []
+            for socket in node.inputs:
+                v = getattr(socket, "default_value", None)
+                if v is None or isinstance(v, str):
+                    continue
+                try:
+                    values.append(tuple(v))
+                except TypeError:
+                    values.append(v)
+            image = getattr(node, "image", None)
+            out.append((node.bl_idname, tuple(values), image.name if image else None))
+        out.append(tuple(sorted((l.from_node.name, l.from_socket.identifier, l.to_node.name,
+                                 l.to_socket.identifier) for l in tree.links)))
+    return tuple(out)
+
+
+def fingerprint(view_layer):
+    """What the photons see, keyed by session_uid (so renaming changes nothing): every
+    visible light as the tracer reads it, every visible mesh's transform, topology and
+    vertex positions and materials, every used material's node values."""
+    fp = {"lights": {}, "meshes": {}, "materials": {}}
+    for light, ob in zip(scene_data.read_lights(view_layer, Warnings()),
+                         [o for o in view_layer.objects
+                          if o.type == "LIGHT" and o.visible_get()]):
+        fp["lights"][ob.session_uid] = _light_key(light)
+    for ob in scene_data.visible_meshes(view_layer):
+        mesh = ob.data
+        co = np.empty(len(mesh.vertices) * 3, dtype=np.float32)
+        mesh.vertices.foreach_get("co", co)
+        mats = tuple(s.material.session_uid if s.material else None for s in ob.material_slots)
+        fp["meshes"][ob.session_uid] = {
+            "topology": (len(mesh.vertices), len(mesh.polygons), len(mesh.loops),
+                         tuple(m.type for m in ob.modifiers)),
+            "geometry": (tuple(round(v, 7) for row in ob.matrix_world for v in row),
+                         hash(co.tobytes())),
+            "materials": mats}
+        for slot in ob.material_slots:
+            if slot.material is not None:
+                fp["materials"][slot.material.session_uid] = _material_key(slot.material)
+    return fp
+
+
+def classify_changes(old, new):
+    """The heaviest kind of change between two fingerprints (LIGHTS < MATERIALS <
+    GEOMETRY < TOPOLOGY), or None: nothing the photons see changed (a rename, a
+    selection, the camera, a hidden helper...). Pure: tests call it directly."""
+    if old is None or new is None:
+        return TOPOLOGY
+    kinds = set()
+    if old["lights"] != new["lights"]:
+        kinds.add(LIGHTS)
+    if old["materials"] != new["materials"]:
+        kinds.add(MATERIALS)
+    if set(old["meshes"]) != set(new["meshes"]):
+        kinds.add(TOPOLOGY)
+    else:
+        for key, a in old["meshes"].items():
+            b = new["meshes"][key]
+            if a["topology"] != b["topology"]:
+                kinds.add(TOPOLOGY)
+            elif a["geometry"] != b["geometry"]:
+                kinds.add(GEOMETRY)
+            if a["materials"] != b["materials"]:
+                kinds.add(MATERIALS)
+    for kind in reversed(_ORDER):
+        if kind in kinds:
+            return kind
+    return None
+
+
+# ----------------------------------------------------------------------------- adapter
+
+def _seams_and_objects(job, group):
+    """What ``BakeJob._gather_surface`` derives once per group (seam distance, owner
+    object per texel), for the engine-side refresh."""
+    from ..gpu_passes import atlas, surface_gather
+    s = job.settings
+    maps = group.maps
+    n_max = s.max_kernel_radius if s.auto_kernel else s.kernel_radius
+    segments = [atlas.seam_segments(r.triangles, uv, r.positions, ids, s.normal_threshold)
+                for r, uv, ids in zip(group.records, group.uvs, group.chart_ids)]
+    group.seams = surface_gather.seam_distance(np.concatenate(segments), maps.surface_id.shape,
+                                               n_max)
+    top = max([int(maps.surface_id.max())] + [int(i.max()) for i in group.chart_ids if len(i)])
+    owner = np.zeros(top + 1, dtype=np.int64)
+    for k, ids in enumerate(group.chart_ids):
+        owner[np.unique(ids)] = k + 1
+    group.objects = owner[maps.surface_id]
+
+
+def _topology(job):
+    return [(r.ob.session_uid, r.n_loops, r.n_polygons, len(r.positions)) for r in job.records]
+
+
+def prepare(context, settings, objects, previous=None, kind=TOPOLOGY):
+    """A BakeJob read up to the photons (atlas, texel maps, invalid texels, BVH), reusing
+    what ``previous`` built where the change ``kind`` leaves it valid."""
+    if previous is not None and kind == LIGHTS:
+        job = previous
+        job.warnings = Warnings()
+        job._read_lights()
+        return job
+    job = pipeline.BakeJob(context, settings, objects=objects)
+    job.write_files = False
+    job._t0 = time.perf_counter()
+    job._read_scene()
+    reuse = previous is not None and kind in (MATERIALS, GEOMETRY) and \
+        _topology(previous) == _topology(job) and \
+        [r.name for r in previous.bake_records] == [r.name for r in job.bake_records]
+    if reuse:
+        job.groups = job._groups()
+        for new, old in zip(job.groups, previous.groups):
+            new.uvs, new.chart_ids = old.uvs, old.chart_ids
+            if kind == MATERIALS:
+                new.maps, new.valid, new.seams, new.objects = \
+                    old.maps, old.valid, old.seams, old.objects
+    else:
+        job._build_uvs()
+    if not reuse or kind == GEOMETRY:
+        job._texel_maps()
+    job.tscene = job.trace_scene()
+    if not reuse or kind == GEOMETRY:
+        job._find_invalid_texels()
+        for group in job.groups:
+            _seams_and_objects(job, group)
+    if job.settings.lighting == "FULL":
+        for group in job.groups:
+            job._direct_term(group)
+    return job
+
+
+def engine_inputs(job):
+    """The engine's view of a prepared job: per-group inputs, trace arguments, refresh
+    settings."""
+    s = job.settings
+    groups = [preview_loop.GroupInputs(
+        area=g.maps.area, surface_id=g.maps.surface_id, normal=g.maps.normal,
+        position=g.maps.position, coverage=g.maps.coverage, valid=g.valid, seams=g.seams,
+        objects=g.objects, direct=g.direct) for g in job.groups]
+    trace_args = dict(scene=job.tscene, lights=job.lights, emitters=job.emitters,
+                      max_bounces=s.max_bounces, seed=s.seed,
+                      image_sizes=job.tscene.image_sizes)
+    refresh = preview_loop.RefreshSettings(
+        n_max=s.max_kernel_radius if s.auto_kernel else s.kernel_radius,
+        normal_threshold=s.normal_threshold, chart_padding=s.chart_padding)
+    return groups, trace_args, refresh
+
+
+def _commit(job, rgba, photons, noise):
+    """Write the preview into Blender like a bake (UV layer, image, material nodes), with
+    no file written; the scene's "last bake" report is left as it was."""
+    for group, pixels in zip(job.groups, rgba):
+        group.rgba = pixels
+    job.report.photons = photons
+    job.report.noise = noise
+    old = job.scene.get(pipeline.LAST_BAKE_PROPERTY)
+    job.transaction = pipeline.Transaction()
+    job._commit()
+    job.transaction.commit()
+    pipeline._restore_prop(job.scene, pipeline.LAST_BAKE_PROPERTY, old)
+
+
+def _update_images(job, rgba, noise):
+    """The refresh: pixels in place, float32 straight into foreach_set."""
+    for group, pixels in zip(job.groups, rgba):
+        image = bpy.data.images.get(group.image_name)
+        if image is None or len(image.pixels) != pixels.size:
+            return False
+        image.pixels.foreach_set(np.ascontiguousarray(pixels, dtype=np.float32).reshape(-1))
+        image.update()
+        if noise is not None:
+            image[images_mod.NOISE_PROPERTY] = float(noise)
+    return True
+
+
+class Controller:
+    """One live preview: prepares the job, runs the engine, applies frames, follows
+    edits, stops cleanly. ``use_server``: the gather runs in the gather server process
+    (the UI); otherwise in this process between rounds (headless)."""
+
+    def __init__(self, context, settings, objects, use_server=False, duration=0.0):
+        self.settings = settings
+        self.objects = list(objects)
+        self.object_names = [ob.name for ob in self.objects]
+        self.use_server = use_server
+        self.duration = float(duration)
+        self.processes = preview_loop_processes(settings)
+        self.restarts = 0
+        self.frame_stats = {}
+        self.frames_applied = 0
+        self.committed = False
+        self.started = time.perf_counter()
+        self.first_picture = None
+        self.dirty_since = None
+        self.server = None
+        self.buffer = None
+        self.session = None
+        self.totals = None
+        self.job = prepare(context, settings, self.objects)
+        self.fingerprint = fingerprint(context.view_layer)
+        self._start_engine()
+
+    # -- engine ------------------------------------------------------------------
+    def _start_engine(self):
+        groups, trace_args, refresh = engine_inputs(self.job)
+        if self.use_server:
+            self.session = None
+            # Tracing always in worker processes here (at least one), never in Blender's.
+            self.workers = preview_loop.TraceWorkers(**trace_args, processes=self.processes,
+                                                     fork=True)
+            if self.buffer is None:
+                self.buffer = preview_loop.FrameBuffer(trace_args["image_sizes"])
+            if self.server is None:
+                self.server = preview_loop.GatherServer()
+            self.server.start(groups, refresh, self.workers.slots, self.buffer)
+            self._seen_frame = self.buffer.frame_number()
+        else:
+            self.session = preview_loop.Session(groups, trace_args, refresh,
+                                                processes=self.processes)
+            self.workers = self.session.workers
+        self.engine_started = time.perf_counter()
+
+    def _stop_engine(self, drain=False):
+        if self.server is not None:
+            self.server.stop()
+        self.workers.stop(drain=drain)
+
+    # -- frames ------------------------------------------------------------------
+    def _apply(self, rgba, stats):
+        if not self.committed:
+            _commit(self.job, rgba, stats["photons"], stats["noise"])
+            self.committed = True
+        else:
+            _update_images(self.job, rgba, stats["noise"])
+        self.frame_stats = stats
+        self.frames_applied += 1
+        if self.first_picture is None:
+            self.first_picture = time.perf_counter() - self.started
+
+    def tick(self):
+        """One step of the loop; True when a new picture went into the images."""
+        if self.session is not None:
+            frame = self.session.step()
+            if frame is None:
+                return False
+            self._apply(frame.rgba, _frame_stats(frame))
+            return True
+        number = self.buffer.frame_number()
+        if number == self._seen_frame:
+            return False
+        self._seen_frame = number
+        stats = self.buffer.stats()
+        self._apply(self.buffer.front(), stats)
+        return True
+
+    # -- edits -------------------------------------------------------------------
+    def mark_dirty(self):
+        if self.dirty_since is None:
+            self.dirty_since = time.perf_counter()
+
+    def check_edits(self, context, force=False):
+        """Re-read the scene's fingerprint and restart where the light changed; returns
+        the kind of change (None: nothing the photons see)."""
+        if not force and (self.dirty_since is None or
+                          time.perf_counter() - self.dirty_since < DEBOUNCE_SECONDS):
+            return None
+        self.dirty_since = None
+        new = fingerprint(context.view_layer)
+        kind = classify_changes(self.fingerprint, new)
+        if kind is None:
+            return None
+        self.fingerprint = new
+        self.restart(context, kind)
+        return kind
+
+    def restart(self, context, kind):
+        self._stop_engine()
+        if self.session is not None:
+            self.session.close()
+        else:
+            self.workers.close()
+        objects = [bpy.data.objects.get(n) for n in self.object_names]
+        objects = [ob for ob in objects if ob is not None]
+        if not objects:
+            raise BakeError("The previewed objects were deleted")
+        self.objects = objects
+        self.job = prepare(context, self.settings, objects, previous=self.job, kind=kind)
+        if kind == TOPOLOGY:
+            self.committed = False  # a new atlas: the UV layers are written again
+        self.restarts += 1
+        self._start_engine()
+
+    # -- the end -----------------------------------------------------------------
+    def finish(self):
+        """Stop tracing (drained: the rounds are 0..K-1), gather everything traced and
+        show it; keeps the photon map for Keep."""
+        self._stop_engine(drain=True)
+        self.totals = self.workers.totals()
+        if self.totals is not None:
+            _, _, refresh = engine_inputs(self.job)
+            groups = engine_inputs(self.job)[0]
+            frame = preview_loop.refresh(groups, self.totals, refresh)
+            self._apply(frame.rgba, _frame_stats(frame))
+        self.close()
+
+    def close(self):
+        if self.session is not None:
+            self.session.close()
+        elif self.workers is not None:
+            self.workers.close()
+        if self.server is not None:
+            self.server.close()
+            self.server = None
+        if self.buffer is not None:
+            self.buffer.close()
+            self.buffer = None
+
+    def keep(self):
+        """The preview's photons as a bake: gathered with the bake's settings (BakeJob
+        ._gather), written (EXR) and wired (BakeJob._commit)."""
+        t = self.totals
+        if t is None:
+            raise BakeError("The preview has no photons to keep yet")
+        job = self.job
+        for group, flux, flux_a, flux_sq in zip(job.groups, t.flux, t.flux_a, t.flux_sq):
+            group.flux, group.flux_a, group.flux_sq = flux, flux_a, flux_sq
+        job.trace_result = _KeptTrace(photons_emitted=t.photons, photons_a=t.photons_a)
+        job.report.photons = t.photons
+        job.report.rounds = t.rounds
+        job._t0 = self.started  # the "last bake" seconds: since the preview started
+        job.warnings = Warnings()
+        job._gather()
+        job.write_files = True
+        job.transaction = pipeline.Transaction()
+        try:
+            job._commit()
+        except BaseException:
+            job.transaction.rollback()
+            raise
+        job.transaction.commit()
+        job.report.warnings = list(job.warnings)
+        return job
+
+
+@dataclasses.dataclass
+class _KeptTrace:
+    photons_emitted: int
+    photons_a: int
+
+
+def _frame_stats(frame):
+    return {"photons": frame.photons, "rounds": frame.rounds, "noise": frame.noise,
+            "target": frame.target, "gather_seconds": frame.gather_seconds,
+            "radius_median": frame.radius_median}
+
+
+def preview_loop_processes(settings):
+    from ..gpu_passes import photon_tracing
+    return photon_tracing.available_processes(settings.processes)
+
+
+def active():
+    return _ACTIVE
+
+
+def status_line():
+    """The panel's line: photons so far and the noise estimate of the preview."""
+    ctl = _ACTIVE or _LAST
+    if ctl is None or not ctl.frame_stats:
+        return None
+    s = ctl.frame_stats
+    text = f"{'Live' if ctl is _ACTIVE else 'Preview'}: {s['photons'] / 1e6:.2f} M photons"
+    if s.get("noise") is not None:
+        text += f", noise ~{s['noise']:.1%}"
+    return text
+
+
+def stop_active():
+    """Stop the running preview (Esc, load_pre, unregister): no worker left behind."""
+    global _ACTIVE, _LAST
+    ctl, _ACTIVE = _ACTIVE, None
+    if ctl is not None:
+        try:
+            ctl.finish()
+        except Exception:  # noqa: BLE001 - stopping must never fail
+            ctl.close()
+        _LAST = ctl
+    return ctl
+
+
+# ----------------------------------------------------------------------------- handlers
+
+@persistent
+def _on_depsgraph(scene, depsgraph):
+    if _ACTIVE is not None:
+        _ACTIVE.mark_dirty()
+
+
+@persistent
+def _on_load_pre(*_args):
+    global _LAST
+    stop_active()
+    _LAST = None  # its job refers to the file being closed
+
+
+# ----------------------------------------------------------------------------- operators
+
+def _selected(context):
+    return pipeline.selected_bake_objects(context)
+
+
+class PHOTON_GATHER_OT_preview(bpy.types.Operator):
+    bl_idname = "photon_gather.preview"
+    bl_label = "Live Preview"
+    bl_description = ("Live preview: photons keep accumulating in background processes and "
+                      "the lightmaps refresh about every half second, following edits to "
+                      "lights, objects and materials. Press again (or Esc) to stop")
+    bl_options = {"REGISTER"}
+
+    duration: bpy.props.FloatProperty(
+        name="Duration", description=("Seconds to run (0: until stopped; with no window, "
+                                      "where nothing could stop it, more than 0 is required)"),
+        default=0.0, min=0.0)
+
+    @classmethod
+    def poll(cls, context):
+        if _ACTIVE is not None:
+            return True  # the toggle stops it
+        if context.scene is None or not hasattr(context.scene, "photon_gather"):
+            return False
+        if not any(ob.type == "MESH" for ob in context.selected_objects):
+            cls.poll_message_set("Select one or more mesh objects to preview")
+            return False
+        return True
+
+    def _controller(self, context, use_server):
+        import sys
+        use_server = use_server and sys.platform.startswith("linux")  # forked workers
+        settings = to_settings(context.scene.photon_gather)
+        return Controller(context, settings, _selected(context), use_server=use_server,
+                          duration=self.duration)
+
+    def execute(self, context):
+        """Headless: the progressive loop in this process for ``duration`` seconds."""
+        global _LAST
+        if _ACTIVE is not None:
+            stop_active()
+            return {"FINISHED"}
+        if self.duration <= 0.0:
+            self.report({"ERROR"}, "Without a window the preview needs duration > 0 (seconds "
+                        "to run), e.g. photon_gather.preview(duration=5)")
+            return {"CANCELLED"}
+        ctl = None
+        try:
+            ctl = self._controller(context, use_server=False)
+            deadline = ctl.engine_started + self.duration
+            while time.perf_counter() < deadline:
+                ctl.tick()
+            ctl.finish()
+        except BakeError as exc:
+            if ctl is not None:
+                ctl.close()
+            self.report({"ERROR"}, str(exc))
+            return {"CANCELLED"}
+        except BaseException as exc:
+            if ctl is not None:
+                ctl.close()
+            if not isinstance(exc, Exception):
+                raise
+            self.report({"ERROR"}, f"Preview failed ({type(exc).__name__}: {exc})")
+            return {"CANCELLED"}
+        _LAST = ctl
+        s = ctl.frame_stats
+        self.report({"INFO"}, f"Preview: {s.get('photons', 0) / 1e6:.2f} M photons, "
+                    f"noise ~{(s.get('noise') or 0):.1%}")
+        return {"FINISHED"}
+
+    def invoke(self, context, event):
+        global _ACTIVE
+        if bpy.app.background or context.window is None:
+            return self.execute(context)
+        if _ACTIVE is not None:
+            stop_active()
+            return {"FINISHED"}
+        try:
+            ctl = self._controller(context, use_server=True)
+        except BakeError as exc:
+            self.report({"ERROR"}, str(exc))
+            return {"CANCELLED"}
+        except Exception as exc:  # noqa: BLE001
+            self.report({"ERROR"}, f"Preview failed ({type(exc).__name__}: {exc})")
+            return {"CANCELLED"}
+        _ACTIVE = ctl
+        wm = context.window_manager
+        self._timer = wm.event_timer_add(0.05, window=context.window)
+        wm.modal_handler_add(self)
+        return {"RUNNING_MODAL"}
+
+    def _end(self, context):
+        context.window_manager.event_timer_remove(self._timer)
+        stop_active()
+        for area in context.screen.areas if context.screen else ():
+            area.tag_redraw()
+        return {"FINISHED"}
+
+    def modal(self, context, event):
+        ctl = _ACTIVE
+        if ctl is None:  # stopped by the toggle, load_pre or unregister
+            context.window_manager.event_timer_remove(self._timer)
+            return {"FINISHED"}
+        if event.type == "ESC":
+            return self._end(context)
+        if event.type != "TIMER":
+            return {"PASS_THROUGH"}
+        start = time.perf_counter()
+        try:
+            ctl.check_edits(context)
+            changed = ctl.tick()
+        except Exception as exc:  # noqa: BLE001
+            self.report({"ERROR"}, f"Preview stopped ({type(exc).__name__}: {exc})")
+            return self._end(context)
+        if changed and context.screen is not None:
+            for area in context.screen.areas:
+                if area.type in ("VIEW_3D", "IMAGE_EDITOR"):
+                    area.tag_redraw()
+        TICK_SECONDS.append(time.perf_counter() - start)
+        del TICK_SECONDS[:-10000]
+        if ctl.duration > 0 and time.perf_counter() - ctl.started >= ctl.duration:
+            return self._end(context)
+        return {"PASS_THROUGH"}
+
+
+class PHOTON_GATHER_OT_preview_keep(bpy.types.Operator):
+    bl_idname = "photon_gather.preview_keep"
+    bl_label = "Keep Preview"
+    bl_description = ("Turn the preview into the bake: its photons gathered with the bake's "
+                      "settings, the lightmaps written and wired like a bake")
+    bl_options = {"REGISTER"}
+
+    @classmethod
+    def poll(cls, context):
+        return _ACTIVE is not None or _LAST is not None
+
+    def execute(self, context):
+        global _LAST
+        ctl = stop_active() or _LAST
+        if ctl is None:
+            self.report({"ERROR"}, "No preview to keep")
+            return {"CANCELLED"}
+        try:
+            job = ctl.keep()
+        except BakeError as exc:
+            self.report({"ERROR"}, str(exc))
+            return {"CANCELLED"}
+        for message in job.report.warnings:
+            self.report({"WARNING"}, message)
+        self.report({"INFO"}, f"Kept the preview as the bake: {ctl.totals.photons / 1e6:.2f} M "
+                    f"photons, noise ~{(job.report.noise or 0):.1%}")
+        _LAST = None
+        return {"FINISHED"}
+
+
+classes = (PHOTON_GATHER_OT_preview, PHOTON_GATHER_OT_preview_keep)
+
+
+def register():
+    for cls in classes:
+        bpy.utils.register_class(cls)
+    bpy.app.handlers.depsgraph_update_post.append(_on_depsgraph)
+    bpy.app.handlers.load_pre.append(_on_load_pre)
+
+
+def unregister():
+    global _LAST
+    stop_active()
+    _LAST = None
+    for handlers, fn in ((bpy.app.handlers.depsgraph_update_post, _on_depsgraph),
+                         (bpy.app.handlers.load_pre, _on_load_pre)):
+        while fn in handlers:
+            handlers.remove(fn)
+    for cls in reversed(classes):
+        bpy.utils.unregister_class(cls)
