@@ -78,19 +78,53 @@ def noise_target(photons, start_noise=START_NOISE, unit=SCHEDULE_UNIT, alpha=ALP
 
 # ----------------------------------------------------------------------------- slots
 
-def _shared_memory(name=None, size=0):
-    from multiprocessing import shared_memory
-    if name is None:
-        return shared_memory.SharedMemory(create=True, size=max(int(size), 1))
-    # track=False (3.13+) is not there on 3.11: unregister from the resource tracker by
-    # hand so an attaching process does not unlink the creator's block at exit.
-    shm = shared_memory.SharedMemory(name=name)
-    try:
-        from multiprocessing import resource_tracker
-        resource_tracker.unregister(shm._name, "shared_memory")  # noqa: SLF001
-    except Exception:  # noqa: BLE001
-        pass
-    return shm
+class _Block:
+    """Shared memory without multiprocessing's resource tracker (it is a child process
+    of its own that outlives the preview): on Linux a file in /dev/shm (memory, not
+    disk) that the gather server opens by name, unlinked on close; elsewhere an
+    anonymous mapping, inherited by forked children only."""
+
+    _count = 0
+
+    def __init__(self, size, name=None):
+        import mmap
+        size = max(int(size), 1)
+        self.owner = name is None
+        self.path = None
+        if name is None and os.path.isdir("/dev/shm"):
+            _Block._count += 1
+            name = f"photon_gather_preview_{os.getpid()}_{_Block._count}_{time.monotonic_ns()}"
+            self.path = os.path.join("/dev/shm", name)
+            fd = os.open(self.path, os.O_CREAT | os.O_EXCL | os.O_RDWR, 0o600)
+            try:
+                os.ftruncate(fd, size)
+                self.mmap = mmap.mmap(fd, size)
+            finally:
+                os.close(fd)
+        elif name is None:
+            self.mmap = mmap.mmap(-1, size)
+        else:
+            path = os.path.join("/dev/shm", name)
+            fd = os.open(path, os.O_RDWR)
+            try:
+                self.mmap = mmap.mmap(fd, size)
+            finally:
+                os.close(fd)
+        self.name = name
+        self.buf = memoryview(self.mmap)
+
+    def close(self):
+        try:
+            self.buf.release()
+            self.mmap.close()
+        except (BufferError, ValueError):
+            pass
+        if self.owner and self.path is not None:
+            try:
+                os.unlink(self.path)
+            except FileNotFoundError:
+                pass
+            self.path = None
 
 
 def _layout(image_sizes):
@@ -111,7 +145,7 @@ class Slot:
         layout = _layout(self.image_sizes)
         size = _HEADER * 8 + sum(8 * int(np.prod(shape)) for _, shape in layout)
         self.owner = name is None
-        self.shm = _shared_memory(name, size)
+        self.shm = _Block(size, name)
         self.name = self.shm.name
         buf = self.shm.buf
         self.header = np.ndarray((_HEADER,), dtype=np.int64, buffer=buf)
@@ -156,15 +190,7 @@ class Slot:
     def close(self):
         self.header = None
         self.arrays = {}
-        try:
-            self.shm.close()
-        except BufferError:
-            pass
-        if self.owner:
-            try:
-                self.shm.unlink()
-            except FileNotFoundError:
-                pass
+        self.shm.close()
 
 
 @dataclass
@@ -278,6 +304,12 @@ class TraceWorkers:
 
     def alive(self):
         return any(p.is_alive() for p in self.processes)
+
+    def done(self):
+        """True once every round up to ``limit`` is traced (never without a limit)."""
+        if self.forked:
+            return bool(self.limit) and not self.alive()
+        return bool(self.limit) and self._next >= self.limit
 
     def stop(self, drain=False, timeout=30.0):
         """Stop tracing. drain: let every worker finish its round (the rounds traced are
@@ -475,7 +507,8 @@ class FrameBuffer:
         self.image_sizes = [tuple(map(int, s)) for s in image_sizes]
         texels = sum(w * h for w, h in self.image_sizes)
         self.owner = name is None
-        self.shm = _shared_memory(name, _HEADER * 8 + 2 * texels * 4 * 4)
+        self.size = _HEADER * 8 + 2 * texels * 4 * 4
+        self.shm = _Block(self.size, name)
         self.name = self.shm.name
         self.header = np.ndarray((_HEADER,), dtype=np.float64, buffer=self.shm.buf)
         self.copies = []
@@ -515,15 +548,7 @@ class FrameBuffer:
     def close(self):
         self.header = None
         self.copies = []
-        try:
-            self.shm.close()
-        except BufferError:
-            pass
-        if self.owner:
-            try:
-                self.shm.unlink()
-            except FileNotFoundError:
-                pass
+        self.shm.close()
 
 
 def serve(stdin, stdout):

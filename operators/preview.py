@@ -55,12 +55,18 @@ def _light_key(light):
 
 
 def _material_key(material):
+    """The values a material's nodes hold and how they are linked, leaving out what the
+    bake (and so the preview itself) adds: its own nodes, and the link into the Material
+    Output's Surface that it reroutes through them."""
+    from . import material as material_mod
     if material is None:
         return None
     out = [tuple(material.diffuse_color)]
-    tree = material.node_tree if material.use_nodes else None
+    tree = material.node_tree
     if tree is not None:
         for node in tree.nodes:
+            if material_mod._is_ours(node):
+                continue
             values = []
             for socket in node.inputs:
                 v = getattr(socket, "default_value", None)
@@ -71,9 +77,12 @@ def _material_key(material):
                 except TypeError:
                     values.append(v)
             image = getattr(node, "image", None)
-            out.append((node.bl_idname, tuple(values), image.name if image else None))
-        out.append(tuple(sorted((l.from_node.name, l.from_socket.identifier, l.to_node.name,
-                                 l.to_socket.identifier) for l in tree.links)))
+            out.append((node.name, node.bl_idname, tuple(values), image.name if image else None))
+        out.append(tuple(sorted(
+            (l.from_node.name, l.from_socket.identifier, l.to_node.name, l.to_socket.identifier)
+            for l in tree.links
+            if not (material_mod._is_ours(l.from_node) or material_mod._is_ours(l.to_node)
+                    or l.to_node.type == "OUTPUT_MATERIAL"))))
     return tuple(out)
 
 
@@ -241,13 +250,15 @@ class Controller:
     edits, stops cleanly. ``use_server``: the gather runs in the gather server process
     (the UI); otherwise in this process between rounds (headless)."""
 
-    def __init__(self, context, settings, objects, use_server=False, duration=0.0):
+    def __init__(self, context, settings, objects, use_server=False, duration=0.0, limit=0,
+                 processes=None):
         self.settings = settings
+        self.limit = int(limit)  # rounds to trace at most (0: no limit; tests)
         self.objects = list(objects)
         self.object_names = [ob.name for ob in self.objects]
         self.use_server = use_server
         self.duration = float(duration)
-        self.processes = preview_loop_processes(settings)
+        self.processes = preview_loop_processes(settings) if processes is None else processes
         self.restarts = 0
         self.frame_stats = {}
         self.frames_applied = 0
@@ -270,7 +281,7 @@ class Controller:
             self.session = None
             # Tracing always in worker processes here (at least one), never in Blender's.
             self.workers = preview_loop.TraceWorkers(**trace_args, processes=self.processes,
-                                                     fork=True)
+                                                     fork=True, limit=self.limit)
             if self.buffer is None:
                 self.buffer = preview_loop.FrameBuffer(trace_args["image_sizes"])
             if self.server is None:
@@ -279,7 +290,7 @@ class Controller:
             self._seen_frame = self.buffer.frame_number()
         else:
             self.session = preview_loop.Session(groups, trace_args, refresh,
-                                                processes=self.processes)
+                                                processes=self.processes, limit=self.limit)
             self.workers = self.session.workers
         self.engine_started = time.perf_counter()
 

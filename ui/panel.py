@@ -42,6 +42,19 @@ def _draw_report(layout, context):
             col.label(text=f"Noise ~{float(noise):.1%} (estimated at bake)")
 
 
+def _draw_live_preview(layout):
+    """The live preview's toggle, Keep, and its photons so far and noise estimate."""
+    from ..operators import preview
+    running = preview.active() is not None
+    row = layout.row(align=True)
+    row.operator("photon_gather.preview", text="Stop Live Preview" if running else "Live Preview",
+                 icon="PAUSE" if running else "PLAY", depress=running)
+    row.operator("photon_gather.preview_keep", text="Keep", icon="CHECKMARK")
+    line = preview.status_line()
+    if line:
+        layout.label(text=line, icon="LIGHT")
+
+
 class PHOTON_GATHER_PT_bake(_Sidebar, bpy.types.Panel):
     bl_label = "Photon Gather"
     bl_idname = "PHOTON_GATHER_PT_bake"
@@ -53,6 +66,7 @@ class PHOTON_GATHER_PT_bake(_Sidebar, bpy.types.Panel):
         row.scale_y = 1.5
         row.operator("photon_gather.bake", icon="RENDER_STILL")
         row.operator("photon_gather.bake", text="Preview", icon="HIDE_OFF").preview = True
+        _draw_live_preview(layout)
         row = layout.row(align=True)
         row.operator("photon_gather.unwrap", icon="UV")
         row.operator("photon_gather.clear", icon="X")

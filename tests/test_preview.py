@@ -1,0 +1,328 @@
+"""The live preview (issue 12): the progressive loop headless, its radius schedule, Keep,
+the edit classifier and restarts, the clean-up. Judged on the closed sphere of
+docs/physics.md (exactly uniform E_ind / pi = Phi rho / ((1 - rho) A pi)) and against a
+bake of the same photon rounds."""
+import math
+import os
+import multiprocessing
+
+import bpy
+import numpy as np
+import pytest
+
+import photon_gather
+from photon_gather.gpu_passes import photon_tracing, preview_loop
+from photon_gather.operators import images as images_mod
+from photon_gather.operators import material as material_mod
+from photon_gather.operators import pipeline, preview
+from photon_gather.operators.properties import to_settings
+from support import bake_helpers, scenes
+
+pytestmark = pytest.mark.usefixtures("fresh_blender_scene")
+
+RHO, POWER = 0.5, 100.0
+
+
+def _children():
+    """PIDs whose parent is this process (any kind: workers, servers, trackers)."""
+    me, out = os.getpid(), []
+    for entry in os.listdir("/proc"):
+        if not entry.isdigit():
+            continue
+        try:
+            with open(f"/proc/{entry}/stat") as f:
+                fields = f.read().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[1]) == me and fields[0] != "Z":
+            out.append(int(entry))
+    return out
+
+
+def _shm_blocks():
+    return [n for n in os.listdir("/dev/shm") if n.startswith("photon_gather_preview")] \
+        if os.path.isdir("/dev/shm") else []
+
+
+@pytest.fixture
+def sphere():
+    ob, _, mesh_area = scenes.closed_sphere(radius=1.0, albedo=RHO, subdivisions=3,
+                                            power=POWER)
+    bake_helpers.select_only([ob])
+    bake_helpers.configure(resolution=64, max_bounces=24)
+    return ob, POWER / mesh_area * RHO / (1 - RHO) / math.pi
+
+
+def _level(ctl, ob):
+    rgb = images_mod.read_pixels(ob.photon_gather.lightmap)[..., :3].astype(np.float64)
+    maps = ctl.job.groups[0].maps
+    covered = maps.surface_id > 0
+    level = (rgb[covered, 0] * maps.area[covered]).sum() / maps.area[covered].sum()
+    return rgb, covered, level
+
+
+def _controller(objects, rounds, processes=1, use_server=False):
+    settings = to_settings(bpy.context.scene.photon_gather)
+    return preview.Controller(bpy.context, settings, objects, use_server=use_server,
+                              limit=rounds, processes=processes)
+
+
+def _run(ctl):
+    """Tick until the round limit is traced, then finish (the last picture holds every
+    round)."""
+    while not ctl.workers.done():
+        ctl.tick()
+    ctl.finish()
+    return ctl
+
+
+# ----------------------------------------------------------------------------- schedule
+
+def test_schedule_is_knaus_zwicker():
+    a = preview_loop.ALPHA
+    assert preview_loop.kz_ratio(1) == pytest.approx(1.0, rel=1e-12)
+    for i in (1, 2, 5, 40):
+        # r^2_{i+1} = r^2_i (i + alpha) / (i + 1): the recurrence, exactly.
+        assert preview_loop.kz_ratio(i + 1) / preview_loop.kz_ratio(i) == \
+            pytest.approx((i + a) / (i + 1), rel=1e-12)
+    # The target gives a radius^2 ~ k(i) at N = i * unit photons: 1 / (N target^2) ~ k(i).
+    unit = preview_loop.SCHEDULE_UNIT
+    for i in (2, 10, 100):
+        t = preview_loop.noise_target(i * unit)
+        assert 1.0 / (i * t ** 2) / (1.0 / preview_loop.START_NOISE ** 2) == \
+            pytest.approx(preview_loop.kz_ratio(i), rel=1e-12)
+    # It keeps falling, as i^(-1/3) for large i (alpha - 1 = -1/3 in r^2, -1/2 from N).
+    t1, t2 = preview_loop.noise_target(1000 * unit), preview_loop.noise_target(8000 * unit)
+    assert t2 / t1 == pytest.approx(8 ** (-1 / 3), rel=0.01)
+    assert preview_loop.noise_target(0) == preview_loop.START_NOISE
+
+
+# ----------------------------------------------------------------------------- headless operator
+
+def test_preview_operator_level_wiring_and_cleanup(sphere, tmp_path):
+    ob, exact = sphere
+    bpy.ops.wm.save_as_mainfile(filepath=str(tmp_path / "scene.blend"))
+    bake_helpers.select_only([ob])
+    before = bake_helpers.file_state()["materials"]
+    assert bpy.ops.photon_gather.preview(duration=2.0) == {"FINISHED"}
+    ctl = preview._LAST
+    image = ob.photon_gather.lightmap
+    assert image is not None and ctl.frame_stats["photons"] >= preview_loop.ROUND_PHOTONS
+    # Level: the exact E_ind / pi within 2 % (the area-weighted mean of ~2,000 texels of
+    # a few % noise each is good to well under 1 %; the bake's own sphere test allows 2 %).
+    _, covered, level = _level(ctl, ob)
+    assert level == pytest.approx(exact, rel=0.02)
+    # Wired into the material like a bake, in memory only: nothing on disk.
+    assert material_mod._our_nodes(ob.material_slots[0].material.node_tree)
+    assert not (tmp_path / "photon_gather").exists()
+    assert image.packed_file is None and image.filepath_raw == ""
+    assert sorted(os.listdir(tmp_path)) == ["scene.blend"]
+    # Stopped: no process left behind, no shared memory.
+    assert multiprocessing.active_children() == [] and _children() == []
+    assert _shm_blocks() == []
+    # clear() undoes the wiring exactly.
+    assert bpy.ops.photon_gather.clear() == {"FINISHED"}
+    assert bake_helpers.file_state()["materials"] == before
+
+
+def test_zero_duration_headless_is_refused(sphere):
+    with pytest.raises(RuntimeError, match="duration > 0"):
+        bpy.ops.photon_gather.preview(duration=0.0)
+    assert sphere[0].photon_gather.lightmap is None
+
+
+# ----------------------------------------------------------------------------- convergence
+
+def test_error_falls_with_photons(sphere):
+    """The exact error against the analytic level and the noise estimate both fall from
+    2 to 8 rounds (4x the photons: noise ~ (N r^2)^-1/2 with the schedule's r^2 ~ k(i) gives
+    about 4^-1/3 = 0.63 where the radius is above its floor of 1, 4^-1/2 = 0.5 at it)."""
+    ob, exact = sphere
+    errors, noises = [], []
+    for rounds in (2, 8):
+        ctl = _run(_controller([ob], rounds))
+        assert ctl.totals.rounds == rounds
+        rgb, covered, _ = _level(ctl, ob)
+        valid = covered & (ctl.job.groups[0].maps.coverage >= 0.999)
+        errors.append(float(np.sqrt(np.mean((rgb[valid, 0] / exact - 1) ** 2))))
+        noises.append(ctl.frame_stats["noise"])
+    assert errors[1] < 0.8 * errors[0], errors
+    assert noises[1] < 0.8 * noises[0], noises
+    # The estimate is the noise of the same lightmap: on the sphere (no blur) it agrees
+    # with the exact error within 25 % (the estimate's own scatter at these counts).
+    for e, n in zip(errors, noises):
+        assert n == pytest.approx(e, rel=0.25)
+
+
+def test_keep_equals_a_bake_of_the_same_rounds(sphere):
+    """Keep gathers the preview's photons with the bake's settings: the same lightmap as a
+    bake that traced the same rounds (round r = trace(round_index=r), combined
+    photon-weighted), to float32 rounding of the photon map (sums in another order)."""
+    ob, _ = sphere
+    ctl = _run(_controller([ob], 3, processes=2))
+    assert ctl.totals.rounds == 3
+    preview._LAST = ctl
+    assert bpy.ops.photon_gather.preview_keep() == {"FINISHED"}
+    kept = images_mod.read_pixels(ob.photon_gather.lightmap)[..., :3].astype(np.float64)
+    # The reference: BakeJob's stages, three rounds of ROUND_PHOTONS.
+    job = pipeline.BakeJob(bpy.context, to_settings(bpy.context.scene.photon_gather),
+                           objects=[ob])
+    job._t0 = 0.0
+    job._read_scene()
+    job._build_uvs()
+    job._texel_maps()
+    job.tscene = job.trace_scene()
+    job._find_invalid_texels()
+    n = preview_loop.ROUND_PHOTONS
+    for r in range(3):
+        for _ in job._trace_round(n, r, r * n, 3 * n):
+            pass
+    job._gather()
+    reference = job.groups[0].rgba[..., :3].astype(np.float64)
+    assert job.report.photons == ctl.totals.photons
+    scale = reference.max()
+    assert np.abs(kept - reference).max() <= 1e-5 * scale
+    assert ob.photon_gather.lightmap.get(images_mod.NOISE_PROPERTY) == \
+        pytest.approx(job.report.noise, rel=1e-4)
+
+
+# ----------------------------------------------------------------------------- edits
+
+def test_classifier_on_fingerprints():
+    base = {"lights": {1: ("a",)}, "materials": {7: ("m",)},
+            "meshes": {2: {"topology": (8, 6, 24, ()), "geometry": ("g",), "materials": (7,)}}}
+    import copy
+    assert preview.classify_changes(base, copy.deepcopy(base)) is None
+    moved = copy.deepcopy(base)
+    moved["lights"][1] = ("b",)
+    assert preview.classify_changes(base, moved) == preview.LIGHTS
+    recoloured = copy.deepcopy(base)
+    recoloured["materials"][7] = ("n",)
+    assert preview.classify_changes(base, recoloured) == preview.MATERIALS
+    shifted = copy.deepcopy(base)
+    shifted["meshes"][2]["geometry"] = ("h",)
+    assert preview.classify_changes(base, shifted) == preview.GEOMETRY
+    added = copy.deepcopy(base)
+    added["meshes"][3] = base["meshes"][2]
+    assert preview.classify_changes(base, added) == preview.TOPOLOGY
+    both = copy.deepcopy(moved)
+    both["meshes"][2]["geometry"] = ("h",)
+    assert preview.classify_changes(base, both) == preview.GEOMETRY  # the heavier one
+
+
+def test_fingerprint_sees_what_the_photons_see():
+    objects = bake_helpers.closed_room()
+    lamp = bake_helpers.make_light("POINT", location=(-0.3, -0.2, 1.4), power=100.0)
+    cam = bpy.data.objects.new("Cam", bpy.data.cameras.new("Cam"))
+    bpy.context.scene.collection.objects.link(cam)
+    bake_helpers.select_only(objects)
+    vl = bpy.context.view_layer
+
+    def after(edit):
+        old = preview.fingerprint(vl)
+        edit()
+        vl.update()
+        return preview.classify_changes(old, preview.fingerprint(vl))
+
+    # Unrelated: rename, select, move the camera.
+    assert after(lambda: setattr(objects[0], "name", "RoomRenamed")) is None
+    assert after(lambda: objects[1].select_set(False)) is None
+    assert after(lambda: setattr(cam, "location", (3.0, 1.0, 2.0))) is None
+    assert after(lambda: setattr(lamp.data, "name", "LampData")) is None
+    # Lights: moved, power, colour, deleted.
+    assert after(lambda: setattr(lamp, "location", (0.3, 0.2, 1.4))) == preview.LIGHTS
+    assert after(lambda: setattr(lamp.data, "energy", 50.0)) == preview.LIGHTS
+    assert after(lambda: setattr(lamp.data, "color", (1.0, 0.5, 0.5))) == preview.LIGHTS
+    # Material colour, object moved, object added.
+    mat = objects[1].material_slots[0].material
+    bsdf = next(n for n in mat.node_tree.nodes if n.type == "BSDF_PRINCIPLED")
+    assert after(lambda: bsdf.inputs["Base Color"].__setattr__(
+        "default_value", (0.2, 0.8, 0.2, 1.0))) == preview.MATERIALS
+    assert after(lambda: setattr(objects[1], "location", (0.0, 0.0, 0.1))) == preview.GEOMETRY
+    assert after(lambda: scenes.add_light("POINT", location=(0, 0, 1.0))) == preview.LIGHTS
+    assert after(lambda: bpy.data.objects.remove(lamp)) == preview.LIGHTS
+    extra = bake_helpers.closed_room  # a new mesh: topology
+    assert after(lambda: extra()) == preview.TOPOLOGY
+
+
+def test_moved_light_restarts_and_changes_the_result_unrelated_edit_does_not():
+    objects = bake_helpers.closed_room()
+    lamp = bake_helpers.make_light("POINT", location=(-0.6, 0.0, 1.0), power=100.0)
+    bake_helpers.configure(resolution=32, max_bounces=24)
+    bake_helpers.select_only(objects)
+    ctl = _controller(objects, 0)
+    try:
+        while ctl.workers.slots[0].header[1] < 2:
+            ctl.tick()
+        ctl.tick()
+        uvs = [g.uvs for g in ctl.job.groups]
+        # Unrelated edits: nothing restarts (the handler marks dirty, the check finds
+        # nothing the photons see).
+        objects[0].name = "Renamed"
+        objects[1].select_set(False)
+        bpy.context.view_layer.update()
+        ctl.mark_dirty()
+        assert ctl.check_edits(bpy.context, force=True) is None and ctl.restarts == 0
+        # The handler itself marks the controller dirty on a depsgraph update.
+        ctl.dirty_since = None
+        preview._ACTIVE = ctl
+        try:
+            lamp.location = (0.6, 0.0, 1.0)
+            bpy.context.view_layer.update()  # depsgraph_update_post -> _on_depsgraph
+            preview._on_depsgraph(bpy.context.scene, bpy.context.evaluated_depsgraph_get())
+        finally:
+            preview._ACTIVE = None
+        assert ctl.dirty_since is not None
+        before = _left_right(ctl)
+        assert ctl.check_edits(bpy.context, force=True) == preview.LIGHTS
+        assert ctl.restarts == 1
+        assert all(a is b for a, b in zip([g.uvs for g in ctl.job.groups], uvs))  # atlas kept
+        while ctl.workers.slots[0].header[1] < 2:
+            ctl.tick()
+    finally:
+        ctl.finish()
+    after = _left_right(ctl)
+    # The light moved from the -x side to the +x side: the brighter side wall changes
+    # sides (measured: left / right 1.31 before, 0.83 after; each mean over ~150 texels
+    # of a few % noise is good to ~1 %, so 1.15 is far outside the noise).
+    assert before[0] > 1.15 * before[1] and after[1] > 1.15 * after[0], (before, after)
+    assert _children() == []
+
+
+def _left_right(ctl):
+    """Mean lightmap of the room's texels at x < -0.9 and x > 0.9 (the two side walls)."""
+    group = ctl.job.groups[0]
+    ob = group.records[0].ob
+    rgb = images_mod.read_pixels(ob.photon_gather.lightmap)[..., 0]
+    pos, sid = group.maps.position, group.maps.surface_id
+    left = (sid > 0) & (pos[..., 0] < -0.9)
+    right = (sid > 0) & (pos[..., 0] > 0.9)
+    return float(rgb[left].mean()), float(rgb[right].mean())
+
+
+# ----------------------------------------------------------------------------- clean-up
+
+def test_gather_server_path_and_stops_leave_nothing(sphere):
+    """The UI path (forked tracing workers, the gather in a spawned server, frames through
+    shared memory): pictures arrive, and stopping through load_pre or unregister leaves no
+    process and no shared memory behind."""
+    ob, exact = sphere
+    import time
+    for stop in ("load_pre", "unregister"):
+        ctl = _controller([ob], 0, processes=1, use_server=True)
+        preview._ACTIVE = ctl
+        deadline = time.perf_counter() + 60
+        while ctl.frames_applied == 0 and time.perf_counter() < deadline:
+            ctl.tick()
+            time.sleep(0.02)
+        assert ctl.frames_applied >= 1
+        assert _children() != []
+        if stop == "load_pre":
+            preview._on_load_pre()
+        else:
+            photon_gather.unregister()
+            photon_gather.register()
+        assert preview._ACTIVE is None
+        assert _children() == [] and _shm_blocks() == []
+    _, _, level = _level(ctl, ob)
+    assert level == pytest.approx(exact, rel=0.03)  # fewer photons here: 3 %
