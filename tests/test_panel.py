@@ -124,8 +124,8 @@ def test_the_layout_at_default_settings():
                                       "keep_debug_maps"],
     }
     ops = draw(MAIN)["operators"]
-    assert ops == ["photon_gather.bake", "photon_gather.bake", "photon_gather.unwrap",
-                   "photon_gather.clear"]
+    assert ops == ["photon_gather.bake", "photon_gather.bake", "photon_gather.preview",
+                   "photon_gather.preview_keep", "photon_gather.unwrap", "photon_gather.clear"]
 
 
 def test_the_last_bake_is_reported_on_the_panel():
