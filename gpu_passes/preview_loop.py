@@ -21,18 +21,20 @@ The pieces:
   one process (or off Linux) the rounds are traced in the calling process between
   refreshes (``Session.step``).
 - **The progressive radius** (``noise_target``): the surface gather picks each texel's
-  radius as the smallest whose noise is at most a target; with a fixed target its radius
-  shrinks like N^-1/2 and its error levels off at the target. The preview lowers the
-  target as photons come in so that each texel's radius follows Knaus & Zwicker's
-  schedule r^2_{i+1} = r^2_i (i + alpha) / (i + 1), alpha = 2/3 (r^2 ~ i^(alpha - 1)):
-  at radius r a texel gathers ~N r^2 photons, so noise^2 ~ 1 / (N r^2); with
-  N = i N_unit and r^2_i = r^2_1 k(i), k(i) = prod_{j<i} (j + alpha) / (j + 1), the target
-  that gives that radius is target_1 / sqrt(i k(i)) ~ i^(-1/3). Noise^2 and bias^2 (~r^4)
-  then both fall as N^(-2/3): the error keeps falling. Per texel, not global: the
-  surface gather's radius already follows each texel's photon density (dark corners
-  wide, bright walls sharp), and the schedule scales every texel's radius by the same
-  factor k(i), which is the global schedule applied to each texel's own start radius.
-- **The refresh** (``Refresher``): the accumulated map through the surface gather, the
+  radius as the smallest whose noise is at most a target; with a fixed target (the
+  bake's ``target_noise``) its radius shrinks like N^-1/2 and its error levels off at the
+  target. The preview gathers exactly like the bake until it holds the bake's photons
+  (``unit`` = ``photons``: at N = photons the picture IS that bake's lightmap), then
+  lowers the target so that each texel's radius follows Knaus & Zwicker's schedule
+  r^2_{i+1} = r^2_i (i + alpha) / (i + 1), alpha = 2/3 (r^2 ~ i^(alpha - 1)), i = N / unit:
+  at radius r a texel gathers ~N r^2 photons, so noise^2 ~ 1 / (N r^2); with r^2_i =
+  r^2_1 k(i), k(i) = prod_{j<i} (j + alpha) / (j + 1), the target that gives that radius
+  is target_1 / sqrt(i k(i)) ~ i^(-1/3). Noise^2 and bias^2 (~r^4) then both fall as
+  N^(-2/3): the error keeps falling past the bake's. Per texel, not global: the surface
+  gather's radius already follows each texel's photon density (dark corners wide,
+  bright walls sharp), and the schedule scales every texel's radius^2 by the same
+  factor k(i): the global schedule applied to each texel's own start radius.
+- **The refresh** (``refresh``): the accumulated map through the surface gather, the
   direct term (FULL), dilation, and the noise estimate from the two photon halves.
   ``serve()`` runs it in a separate Python process (the UI path: the gather holds the
   GIL for its whole readback, hundreds of ms at 512^2 on llvmpipe, so a thread would
@@ -52,8 +54,12 @@ import numpy as np
 ROUND_PHOTONS = 1 << 16      # photons per round (one tracing chunk)
 REFRESH_SECONDS = 0.5        # how often the preview re-gathers
 ALPHA = 2.0 / 3.0            # Knaus & Zwicker's alpha
-START_NOISE = 0.10           # the noise target of the first picture
+START_NOISE = 0.03           # the default noise target before the schedule (the bake's)
 SCHEDULE_UNIT = 2 * ROUND_PHOTONS  # photons per schedule step i
+# The widest radius a refresh may pick (the bake's max_kernel_radius, at most this): the
+# gather's cost grows with the radius squared, and the widest kernels are only picked in
+# the darkest texels of the first pictures. Keep gathers with the bake's own setting.
+PREVIEW_MAX_RADIUS = 8
 _HEADER = 8                  # int64/float64 header words of a shared block
 
 

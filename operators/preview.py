@@ -213,8 +213,12 @@ def engine_inputs(job):
                       max_bounces=s.max_bounces, seed=s.seed,
                       image_sizes=job.tscene.image_sizes)
     refresh = preview_loop.RefreshSettings(
-        n_max=s.max_kernel_radius if s.auto_kernel else s.kernel_radius,
-        normal_threshold=s.normal_threshold, chart_padding=s.chart_padding)
+        n_max=min(s.max_kernel_radius, preview_loop.PREVIEW_MAX_RADIUS) if s.auto_kernel
+        else s.kernel_radius,
+        normal_threshold=s.normal_threshold, chart_padding=s.chart_padding,
+        # The bake's target until the preview holds the bake's photons, then Knaus &
+        # Zwicker's schedule (preview_loop.noise_target).
+        start_noise=s.target_noise, unit=max(preview_loop.ROUND_PHOTONS, int(s.photons)))
     return groups, trace_args, refresh
 
 
@@ -267,6 +271,7 @@ class Controller:
         self.first_picture = None
         self.dirty_since = None
         self.server = None
+        self.server_failure = None
         self.buffer = None
         self.session = None
         self.totals = None
@@ -284,9 +289,19 @@ class Controller:
                                                      fork=True, limit=self.limit)
             if self.buffer is None:
                 self.buffer = preview_loop.FrameBuffer(trace_args["image_sizes"])
-            if self.server is None:
-                self.server = preview_loop.GatherServer()
-            self.server.start(groups, refresh, self.workers.slots, self.buffer)
+            try:
+                if self.server is None:
+                    self.server = preview_loop.GatherServer()
+                self.server.start(groups, refresh, self.workers.slots, self.buffer)
+            except Exception as exc:  # noqa: BLE001 - no server: gather here instead
+                self.server_failure = f"{type(exc).__name__}: {exc}"
+                if self.server is not None:
+                    self.server.close()
+                    self.server = None
+                self.workers.close()
+                self.use_server = False
+                self._start_engine()
+                return
             self._seen_frame = self.buffer.frame_number()
         else:
             self.session = preview_loop.Session(groups, trace_args, refresh,
@@ -365,14 +380,15 @@ class Controller:
         self._start_engine()
 
     # -- the end -----------------------------------------------------------------
-    def finish(self):
-        """Stop tracing (drained: the rounds are 0..K-1), gather everything traced and
-        show it; keeps the photon map for Keep."""
+    def finish(self, final_picture=True):
+        """Stop tracing (drained: the rounds are 0..K-1) and keep the photon map for
+        Keep; ``final_picture``: gather everything traced and show it (headless: the
+        result holds every photon; the UI keeps the last picture instead of blocking
+        Blender for one more gather)."""
         self._stop_engine(drain=True)
         self.totals = self.workers.totals()
-        if self.totals is not None:
-            _, _, refresh = engine_inputs(self.job)
-            groups = engine_inputs(self.job)[0]
+        if self.totals is not None and final_picture:
+            groups, _, refresh = engine_inputs(self.job)
             frame = preview_loop.refresh(groups, self.totals, refresh)
             self._apply(frame.rgba, _frame_stats(frame))
         self.close()
@@ -449,16 +465,20 @@ def status_line():
     return text
 
 
-def stop_active():
-    """Stop the running preview (Esc, load_pre, unregister): no worker left behind."""
+def stop_active(keepable=True):
+    """Stop the running preview (toggle, Esc, Keep; load_pre and unregister with
+    ``keepable`` False: no photon map kept, nothing drained): no worker left behind."""
     global _ACTIVE, _LAST
     ctl, _ACTIVE = _ACTIVE, None
     if ctl is not None:
         try:
-            ctl.finish()
+            if keepable:
+                ctl.finish(final_picture=False)
+            else:
+                ctl.close()
         except Exception:  # noqa: BLE001 - stopping must never fail
             ctl.close()
-        _LAST = ctl
+        _LAST = ctl if keepable else None
     return ctl
 
 
@@ -473,7 +493,7 @@ def _on_depsgraph(scene, depsgraph):
 @persistent
 def _on_load_pre(*_args):
     global _LAST
-    stop_active()
+    stop_active(keepable=False)
     _LAST = None  # its job refers to the file being closed
 
 
@@ -646,7 +666,7 @@ def register():
 
 def unregister():
     global _LAST
-    stop_active()
+    stop_active(keepable=False)
     _LAST = None
     for handlers, fn in ((bpy.app.handlers.depsgraph_update_post, _on_depsgraph),
                          (bpy.app.handlers.load_pre, _on_load_pre)):

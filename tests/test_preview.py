@@ -40,7 +40,9 @@ def _children():
 
 
 def _shm_blocks():
-    return [n for n in os.listdir("/dev/shm") if n.startswith("photon_gather_preview")] \
+    """This process's shared-memory blocks (named after its pid)."""
+    mine = f"photon_gather_preview_{os.getpid()}_"
+    return [n for n in os.listdir("/dev/shm") if n.startswith(mine)] \
         if os.path.isdir("/dev/shm") else []
 
 
@@ -138,6 +140,10 @@ def test_error_falls_with_photons(sphere):
     2 to 8 rounds (4x the photons: noise ~ (N r^2)^-1/2 with the schedule's r^2 ~ k(i) gives
     about 4^-1/3 = 0.63 where the radius is above its floor of 1, 4^-1/2 = 0.5 at it)."""
     ob, exact = sphere
+    # The schedule's unit is the bake's photon count: 2 rounds, so 2 -> 8 rounds is
+    # i = 1 -> 4 of the schedule (below the unit the preview gathers as the bake does,
+    # at a fixed noise target).
+    bake_helpers.configure(photons=2 * preview_loop.ROUND_PHOTONS)
     errors, noises = [], []
     for rounds in (2, 8):
         ctl = _run(_controller([ob], rounds))

@@ -1,0 +1,216 @@
+"""The live preview (issue 12) on the demo Cornell box: what the user feels and how it
+converges. Prints the numbers; asserts nothing.
+
+    .venv/bin/python benchmarks/preview.py [--ticks 256 512 1024] [--seconds 10]
+                                           [--error 20] [--pictures DIR] [--skip-error]
+
+1. **The UI path** at each resolution (scene atlas; the modal operator's own code:
+   ``preview.Controller`` with the gather server, ticked every 50 ms as the modal timer
+   does): time to the first picture (from pressing the toggle: scene read, atlas, texel
+   maps, worker and server start, first round, first gather), refresh rate (pictures per
+   second after the first), the main thread's tick times (median, p99, max: edit check +
+   copying a finished picture into the images), and the server's gather seconds.
+2. **Error against time** (``--error S``; 336^2 scene atlas, ~128^2 per object, the
+   headline benchmark's layout): the headless loop (the same refresh, in-process) for S
+   seconds, every refresh's relative RMSE of the luminance against a reference bake
+   (10 M photons, target noise 1 %, cached in benchmarks/cache/), and TIME bakes of 5 s
+   and S s for comparison. ``--pictures DIR`` writes the preview's atlas at 1, 5 and 20 s
+   (tone-mapped PNG).
+"""
+import argparse
+import importlib.util
+import pathlib
+import sys
+import time
+
+import numpy as np
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+
+
+def _load():
+    spec = importlib.util.spec_from_file_location("photon_gather_batch", ROOT / "batch.py")
+    batch = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(batch)
+    package = batch.load_package()
+    import bpy
+    bpy.ops.wm.open_mainfile(filepath=str(ROOT / "demo" / "cornell_box.blend"))
+    if not hasattr(bpy.types.Scene, "photon_gather"):
+        package.register()
+    return bpy
+
+
+def _objects(bpy):
+    objects = [ob for ob in bpy.context.scene.objects if ob.type == "MESH"]
+    for ob in bpy.context.view_layer.objects:
+        ob.select_set(ob in objects)
+    bpy.context.view_layer.objects.active = objects[0]
+    return objects
+
+
+def ui_path(bpy, res, seconds, edit=False):
+    from photon_gather.operators import preview
+    from photon_gather.operators.properties import to_settings
+    objects = _objects(bpy)
+    settings = to_settings(bpy.context.scene.photon_gather, resolution=res)
+    t0 = time.perf_counter()
+    ctl = preview.Controller(bpy.context, settings, objects, use_server=True)
+    setup = time.perf_counter() - t0
+    ticks, frames, gathers = [], [], []
+    edit_at = restart_ticks = None
+    edit_latency = None
+    lamp = bpy.data.objects.get("CeilingLight")
+    try:
+        while time.perf_counter() - t0 < setup + seconds:
+            if edit and edit_at is None and frames and time.perf_counter() - t0 > frames[0] + 2:
+                # An edit as the user makes it: the light moves, depsgraph_update_post
+                # marks the preview dirty, the next ticks re-read and restart.
+                lamp.location.x += 0.2
+                bpy.context.view_layer.update()
+                ctl.mark_dirty()
+                edit_at, restarts = time.perf_counter(), ctl.restarts
+            start = time.perf_counter()
+            kind = ctl.check_edits(bpy.context)
+            changed = ctl.tick()
+            ticks.append(time.perf_counter() - start)
+            if kind is not None:
+                restart_ticks = ticks[-1]
+            if changed:
+                frames.append(time.perf_counter() - t0)
+                gathers.append(ctl.frame_stats["gather_seconds"])
+                if edit_at is not None and edit_latency is None and ctl.restarts > restarts:
+                    edit_latency = time.perf_counter() - edit_at
+            time.sleep(max(0.0, 0.05 - (time.perf_counter() - start)))
+        stats = dict(ctl.frame_stats)
+    finally:
+        ctl.close()
+    ticks = np.array(ticks) * 1000
+    rate = (len(frames) - 1) / (frames[-1] - frames[0]) if len(frames) > 1 else 0.0
+    if not ticks.size:
+        ticks = np.zeros(1)
+    print(f"{res}^2: setup {setup:.2f} s, first picture {frames[0] if frames else float('nan'):.2f} s, "
+          f"{len(frames)} pictures in {seconds:.0f} s after setup = {rate:.2f} refreshes/s after the first; "
+          f"gather {np.median(gathers) if gathers else 0:.2f} s median; main-thread tick "
+          f"median {np.median(ticks):.2f} ms, p99 {np.percentile(ticks, 99):.2f} ms, "
+          f"max {ticks.max():.2f} ms over {ticks.size} ticks; at the end "
+          f"{stats.get('photons', 0) / 1e6:.2f} M photons, noise "
+          f"{(stats.get('noise') or 0):.1%}", flush=True)
+    if edit:
+        print(f"  moved the light: restart tick {restart_ticks * 1000:.0f} ms (re-read of the "
+              f"lights, workers forked again), new picture {edit_latency:.2f} s after the edit"
+              if edit_latency else "  moved the light: no new picture in time", flush=True)
+
+
+def _lum(rgb):
+    from photon_gather.gpu_passes.lights import LUMINANCE
+    return np.asarray(rgb, np.float64)[..., :3] @ np.asarray(LUMINANCE)
+
+
+def _mask(group):
+    m = (group.maps.surface_id > 0) & (group.maps.coverage >= 0.999)
+    return m if group.valid is None else m & group.valid
+
+
+def _error(rgba, ref, mask):
+    a, b = _lum(rgba)[mask], ref[mask]
+    return float(np.sqrt(np.mean((a - b) ** 2)) / np.mean(b))
+
+
+def _png(bpy, rgba, path):
+    lum = _lum(rgba)
+    scale = 1.0 / max(np.percentile(lum[lum > 0], 99), 1e-12) if (lum > 0).any() else 1.0
+    rgb = np.clip(rgba[..., :3] * scale, 0, 1) ** (1 / 2.2)
+    out = np.concatenate([rgb, np.ones(rgb.shape[:2] + (1,))], axis=2).astype(np.float32)
+    h, w = out.shape[:2]
+    image = bpy.data.images.new(pathlib.Path(path).stem, w, h, alpha=True)
+    image.pixels.foreach_set(out.reshape(-1))
+    image.filepath_raw = str(path)
+    image.file_format = "PNG"
+    image.save()
+    bpy.data.images.remove(image)
+
+
+def error_vs_time(bpy, seconds, pictures=None):
+    from photon_gather.gpu_passes import preview_loop
+    from photon_gather.operators import pipeline, preview
+    from photon_gather.operators.properties import to_settings
+    objects = _objects(bpy)
+    props = bpy.context.scene.photon_gather
+    res = 336
+    cache = ROOT / "benchmarks" / "cache"
+    cache.mkdir(parents=True, exist_ok=True)
+    ref_path = cache / f"preview_reference_cornell_{res}_10M_t01.npz"
+    if ref_path.is_file():
+        ref = np.load(ref_path)["lum"]
+        print(f"reference: cached {ref_path.name}", flush=True)
+    else:
+        t = time.perf_counter()
+        job = pipeline.BakeJob(bpy.context, to_settings(props, resolution=res,
+                                                        photons=10_000_000, target_noise=0.01),
+                               objects=objects)
+        job.write_files = False
+        job.run()
+        ref = _lum(job.groups[0].rgba)
+        np.savez_compressed(ref_path, lum=ref)
+        print(f"reference: 10 M photons, noise ~{job.report.noise:.1%} (estimated), "
+              f"{time.perf_counter() - t:.0f} s", flush=True)
+    settings = to_settings(props, resolution=res)
+    ctl = preview.Controller(bpy.context, settings, objects, use_server=False)
+    mask = _mask(ctl.job.groups[0])
+    rows = []
+    shots = {1.0: None, 5.0: None, 20.0: None}
+
+    def on_frame(frame):
+        t = time.perf_counter() - ctl.started
+        rows.append((t, frame.photons, frame.noise, frame.target, _error(frame.rgba[0], ref, mask),
+                     frame.radius_median))
+        for at in shots:
+            if shots[at] is None and t >= at - 0.25:
+                shots[at] = (t, frame.rgba[0].copy())
+
+    ctl.session.run_for(seconds - (ctl.engine_started - ctl.started), on_frame)
+    ctl.close()
+    print("preview (headless loop, from pressing it): t s, photons, noise estimate, target, "
+          "error vs reference, median radius")
+    for t, p, n, tg, e, r in rows:
+        print(f"  {t:6.2f}  {p / 1e6:6.2f} M  {(n or 0):6.1%}  {tg:6.1%}  {e:6.1%}  {r:.0f}")
+    for budget in (5.0, float(seconds)):
+        # photons: the cap of a TIME bake; raised so the budget decides.
+        job = pipeline.BakeJob(bpy.context, to_settings(props, resolution=res, bake_until="TIME",
+                                                        time_budget=budget, photons=100_000_000),
+                               objects=objects)
+        job.write_files = False
+        t = time.perf_counter()
+        job.run()
+        print(f"bake TIME {budget:g} s: {time.perf_counter() - t:.1f} s, "
+              f"{job.report.photons / 1e6:.2f} M photons, noise ~{job.report.noise:.1%}, "
+              f"error vs reference {_error(job.groups[0].rgba, ref, mask):.1%}", flush=True)
+    if pictures:
+        out = pathlib.Path(pictures)
+        out.mkdir(parents=True, exist_ok=True)
+        for at, shot in shots.items():
+            if shot is not None:
+                _png(bpy, shot[1], out / f"preview_{int(at)}s.png")
+                print(f"picture at {shot[0]:.1f} s -> {out / f'preview_{int(at)}s.png'}")
+
+
+def main(argv):
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--ticks", type=int, nargs="*", default=[256, 512, 1024])
+    ap.add_argument("--seconds", type=float, default=10.0)
+    ap.add_argument("--error", type=float, default=20.0)
+    ap.add_argument("--skip-error", action="store_true")
+    ap.add_argument("--pictures", default=None)
+    args = ap.parse_args(argv)
+    bpy = _load()
+    import os
+    print(f"{os.cpu_count()} cores, load average {os.getloadavg()[0]:.1f}", flush=True)
+    for res in args.ticks:
+        ui_path(bpy, res, args.seconds, edit=res == args.ticks[0])
+    if not args.skip_error:
+        error_vs_time(bpy, args.error, args.pictures)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))
