@@ -60,20 +60,6 @@ SCHEDULE_UNIT = 2 * ROUND_PHOTONS  # photons per schedule step i
 # gather's cost grows with the radius squared, and the widest kernels are only picked in
 # the darkest texels of the first pictures. Keep gathers with the bake's own setting.
 PREVIEW_MAX_RADIUS = 8
-# Seconds a refresh's gather may take: where the GL is slow (llvmpipe while the tracing
-# workers hold the cores) the next refresh lowers the radius cap so that its gather fits,
-# trading noise for pictures per second (``next_cap``); never below MIN_CAP.
-GATHER_BUDGET = 0.35
-MIN_CAP = 2
-
-
-def next_cap(cap, n_max, seconds, budget=GATHER_BUDGET):
-    """The radius cap of the next refresh from the last one's gather ``seconds`` at
-    ``cap``: the gather's cost grows like the kernel's side squared, (2 cap + 1)^2."""
-    if seconds <= 0.0:
-        return int(n_max)
-    side = (2 * int(cap) + 1) * math.sqrt(float(budget) / float(seconds))
-    return int(max(min(int(n_max), MIN_CAP), min(int(n_max), int((side - 1) // 2))))
 _HEADER = 8                  # int64/float64 header words of a shared block
 
 
@@ -397,12 +383,11 @@ class Frame:
     gather_seconds: float = 0.0
     radius_median: float = 0.0
     irradiance: list = field(default_factory=list)
-    cap: int = 0
 
 
-def refresh(groups, totals, settings, target=None, cap=None):
+def refresh(groups, totals, settings, target=None):
     """Gather ``totals`` (Totals) for every image with the progressive target (or
-    ``target``), radii up to ``cap`` (None: settings.n_max): the preview's picture."""
+    ``target``): the preview's picture (Frame)."""
     from . import lightmap, noise, surface_gather
     from .lights import LUMINANCE
 
@@ -412,9 +397,8 @@ def refresh(groups, totals, settings, target=None, cap=None):
     rgba, irr_all, noise_groups, radii = [], [], [], []
     for g, flux, flux_a, flux_sq in zip(groups, totals.flux, totals.flux_a, totals.flux_sq):
         args = (flux, g.area, g.surface_id, g.normal, g.position, g.coverage)
-        n_max = int(settings.n_max if cap is None else min(cap, settings.n_max))
-        kwargs = dict(flux_sq=flux_sq, flux_a=flux_a, valid=g.valid, n_min=min(1, n_max),
-                      n_max=n_max, target_noise=float(target),
+        kwargs = dict(flux_sq=flux_sq, flux_a=flux_a, valid=g.valid, n_min=1,
+                      n_max=int(settings.n_max), target_noise=float(target),
                       normal_threshold=float(settings.normal_threshold), seams=g.seams,
                       objects=g.objects)
         result = surface_gather.gather_surface(*args, **kwargs)
@@ -439,7 +423,7 @@ def refresh(groups, totals, settings, target=None, cap=None):
                  noise=None if estimate is None else estimate.relative, target=float(target),
                  gather_seconds=time.perf_counter() - start,
                  radius_median=float(np.median(radii)) if radii.size else 0.0,
-                 irradiance=irr_all, cap=int(settings.n_max if cap is None else cap))
+                 irradiance=irr_all)
 
 
 # ----------------------------------------------------------------------------- the loop
@@ -460,7 +444,6 @@ class Session:
         self.frames = 0
         self.started = time.perf_counter()
         self._last_refresh = None
-        self.cap = int(settings.n_max)
 
     def step(self, force=False):
         """Trace (unforked) or wait a little, and refresh when due; returns the new Frame
@@ -479,8 +462,7 @@ class Session:
         if self.frame is not None and totals.photons == self.frame.photons and not force:
             return None
         self._last_refresh = now
-        self.frame = refresh(self.groups, totals, self.settings, cap=self.cap)
-        self.cap = next_cap(self.cap, self.settings.n_max, self.frame.gather_seconds)
+        self.frame = refresh(self.groups, totals, self.settings)
         self.frames += 1
         return self.frame
 
@@ -610,9 +592,8 @@ def serve(stdin, stdout):
                 state = None
             if msg[0] == "start":
                 _, groups, settings, slot_names, sizes, buffer_name = msg
-                settings = RefreshSettings(**settings)
                 state = {"groups": [GroupInputs(**g) for g in groups],
-                         "settings": settings, "cap": int(settings.n_max),
+                         "settings": RefreshSettings(**settings),
                          "slots": [Slot(sizes, name=n) for n in slot_names],
                          "buffer": FrameBuffer(sizes, name=buffer_name)}
                 last, last_photons = 0.0, -1
@@ -627,8 +608,7 @@ def serve(stdin, stdout):
             closed.wait(0.01)
             continue
         last, last_photons = time.perf_counter(), totals.photons
-        frame = refresh(state["groups"], totals, state["settings"], cap=state["cap"])
-        state["cap"] = next_cap(state["cap"], state["settings"].n_max, frame.gather_seconds)
+        frame = refresh(state["groups"], totals, state["settings"])
         state["buffer"].write(frame)
 
 

@@ -99,15 +99,6 @@ def test_schedule_is_knaus_zwicker():
     assert preview_loop.noise_target(0) == preview_loop.START_NOISE
 
 
-def test_radius_cap_follows_the_gather_time():
-    # Cost ~ (2 cap + 1)^2: a gather 4x over the budget halves the kernel's side.
-    b = preview_loop.GATHER_BUDGET
-    assert preview_loop.next_cap(8, 8, 4 * b) == 3    # side 17 / 2 = 8.5 -> radius 3
-    assert preview_loop.next_cap(3, 8, b / 9) == 8    # 3x the side: back to the cap
-    assert preview_loop.next_cap(8, 8, 100 * b) == preview_loop.MIN_CAP
-    assert preview_loop.next_cap(4, 8, b) == 4        # on budget: unchanged
-
-
 # ----------------------------------------------------------------------------- headless operator
 
 def test_preview_operator_level_wiring_and_cleanup(sphere, tmp_path):
