@@ -60,7 +60,7 @@ SCHEDULE_UNIT = 2 * ROUND_PHOTONS  # photons per schedule step i
 # gather's cost grows with the radius squared, and the widest kernels are only picked in
 # the darkest texels of the first pictures. Keep gathers with the bake's own setting.
 PREVIEW_MAX_RADIUS = 8
-_HEADER = 8                  # int64/float64 header words of a shared block
+_HEADER = 16                 # int64/float64 header words of a shared block
 
 
 # ----------------------------------------------------------------------------- schedule
@@ -160,10 +160,7 @@ class Slot:
         for key, shape in layout:
             self.arrays[key] = np.ndarray(shape, dtype=np.float64, buffer=buf, offset=offset)
             offset += 8 * int(np.prod(shape))
-        if self.owner:
-            self.header[:] = 0
-            for a in self.arrays.values():
-                a[...] = 0.0
+        # A fresh block is zero already (ftruncate, anonymous mapping).
 
     def add(self, result):
         """Add one round's TraceResult (photon-weighted sums, as the bake combines)."""
@@ -507,7 +504,7 @@ def _receive(stream):
 class FrameBuffer:
     """Two copies of every image's (H, W, 4) float32 lightmap in shared memory, and a
     float64 header [frame, front, photons, rounds, noise (-1: none), target,
-    gather seconds, radius median]. The writer fills the back copy, then flips."""
+    gather seconds, radius median, session]. The writer fills the back copy, then flips."""
 
     def __init__(self, image_sizes, name=None):
         self.image_sizes = [tuple(map(int, s)) for s in image_sizes]
@@ -528,13 +525,14 @@ class FrameBuffer:
         if self.owner:
             self.header[:] = 0.0
 
-    def write(self, frame):
+    def write(self, frame, session=0):
         back = 1 - int(self.header[1])
         for view, rgba in zip(self.copies[back], frame.rgba):
             view[...] = rgba
         self.header[2:8] = (frame.photons, frame.rounds,
                             -1.0 if frame.noise is None else frame.noise, frame.target,
                             frame.gather_seconds, frame.radius_median)
+        self.header[8] = session
         self.header[1] = back
         self.header[0] += 1
 
@@ -549,7 +547,8 @@ class FrameBuffer:
         h = self.header
         return {"frame": int(h[0]), "photons": int(h[2]), "rounds": int(h[3]),
                 "noise": None if h[4] < 0 else float(h[4]), "target": float(h[5]),
-                "gather_seconds": float(h[6]), "radius_median": float(h[7])}
+                "gather_seconds": float(h[6]), "radius_median": float(h[7]),
+                "session": int(h[8])}
 
     def close(self):
         self.header = None
@@ -558,11 +557,13 @@ class FrameBuffer:
 
 
 def serve(stdin, stdout):
-    """The gather server: reads ("start", groups, settings, slot names, image sizes,
-    frame buffer name) and ("stop",) / ("quit",) messages from ``stdin``; while started,
-    refreshes from the slots every REFRESH_SECONDS into the frame buffer. Acknowledges
-    every message on ``stdout``. Exits when stdin closes (its parent went away)."""
-    import selectors
+    """The gather server: reads ("start", inputs block, size, session), ("stop",) and
+    ("quit",) messages from ``stdin``. The inputs (per-group maps, refresh settings, slot
+    names, image sizes, frame buffer name) come pickled in a shared block that the server
+    unlinks once read, so no message is large and the Blender process never waits on
+    this one (it may be inside a gather for seconds). While started it refreshes from
+    the slots every REFRESH_SECONDS into the frame buffer, tagged with the session.
+    Answers only "quit"; exits when stdin closes (its parent went away)."""
     import threading
     inbox = []
     lock = threading.Lock()
@@ -585,20 +586,30 @@ def serve(stdin, stdout):
         with lock:
             messages, inbox[:] = list(inbox), []
         for msg in messages:
-            if msg[0] in ("stop", "quit", "start") and state is not None:
-                for s in state["slots"]:
-                    s.close()
+            if state is not None:
+                for slot in state["slots"]:
+                    slot.close()
                 state["buffer"].close()
                 state = None
             if msg[0] == "start":
-                _, groups, settings, slot_names, sizes, buffer_name = msg
+                _, block_name, size, session = msg
+                block = _Block(size, block_name)
+                try:
+                    groups, settings, slot_names, sizes, buffer_name = pickle.loads(
+                        bytes(block.buf[:size]))
+                finally:
+                    block.close()
+                    _unlink(block_name)
                 state = {"groups": [GroupInputs(**g) for g in groups],
-                         "settings": RefreshSettings(**settings),
+                         "settings": RefreshSettings(**settings), "session": session,
                          "slots": [Slot(sizes, name=n) for n in slot_names],
                          "buffer": FrameBuffer(sizes, name=buffer_name)}
                 last, last_photons = 0.0, -1
-            _send(stdout, ("ok", msg[0]))
-            if msg[0] == "quit":
+            elif msg[0] == "quit":
+                try:
+                    _send(stdout, ("ok", "quit"))
+                except OSError:
+                    pass
                 return
         if state is None or time.perf_counter() - last < REFRESH_SECONDS:
             closed.wait(0.01)
@@ -609,14 +620,22 @@ def serve(stdin, stdout):
             continue
         last, last_photons = time.perf_counter(), totals.photons
         frame = refresh(state["groups"], totals, state["settings"])
-        state["buffer"].write(frame)
+        state["buffer"].write(frame, state["session"])
+
+
+def _unlink(name):
+    if name:
+        try:
+            os.unlink(os.path.join("/dev/shm", name))
+        except (FileNotFoundError, OSError):
+            pass
 
 
 class GatherServer:
     """The gather in its own Python process (spawned, not forked: a GL driver does not
     survive a fork of a process that has a context), so the Blender process only copies
     finished lightmaps. Needs numpy and moderngl importable by ``sys.executable`` with
-    the parent's ``sys.path``."""
+    the parent's ``sys.path``. Nothing here waits for the server but ``close``."""
 
     def __init__(self):
         import subprocess
@@ -627,43 +646,57 @@ class GatherServer:
             [sys.executable, "-u", os.path.join(here, "preview_loop.py"),
              "--serve"], stdin=subprocess.PIPE, stdout=subprocess.PIPE, env=env,
             close_fds=True)
+        self.session = 0
+        self._handed = []  # input blocks the server has not unlinked yet (if it died)
 
-    def request(self, *msg, timeout=20.0):
-        _send(self.proc.stdin, msg)
-        reply = _receive(self.proc.stdout)
-        if reply is None:
+    def _post(self, *msg):
+        if self.proc.poll() is not None:
             raise RuntimeError("the preview's gather server exited")
-        return reply
+        _send(self.proc.stdin, msg)
 
     def start(self, groups, settings, slots, frame_buffer):
+        """Start (or restart) refreshing; returns the session id its frames carry."""
         # Plain dicts: the server loads the engine under another package name, so the
         # dataclasses would not unpickle there.
-        return self.request("start", [dict(vars(g)) for g in groups], dict(vars(settings)),
-                            [s.name for s in slots],
-                            slots[0].image_sizes, frame_buffer.name)
+        data = pickle.dumps(([dict(vars(g)) for g in groups], dict(vars(settings)),
+                             [s.name for s in slots], slots[0].image_sizes,
+                             frame_buffer.name), protocol=pickle.HIGHEST_PROTOCOL)
+        block = _Block(len(data))
+        block.buf[:len(data)] = data
+        name = block.name
+        block.path = None  # handed over: the server unlinks it once read
+        block.close()
+        self._handed = [n for n in self._handed
+                        if os.path.exists(os.path.join("/dev/shm", n))] + [name]
+        self.session += 1
+        self._post("start", name, len(data), self.session)
+        return self.session
 
     def stop(self):
         if self.proc.poll() is None:
-            self.request("stop")
-
-    def close(self):
-        if self.proc.poll() is None:
             try:
-                self.request("quit")
+                self._post("stop")
             except (BrokenPipeError, RuntimeError, OSError):
                 pass
+
+    def close(self, wait=1.0):
+        if self.proc.poll() is None:
             try:
-                self.proc.wait(5.0)
-            except Exception:  # noqa: BLE001
-                self.proc.kill()
+                self._post("quit")
+                self.proc.wait(wait)
+            except Exception:  # noqa: BLE001 - busy in a gather or gone: end it
+                pass
         if self.proc.poll() is None:
             self.proc.kill()
-            self.proc.wait(2.0)
+            self.proc.wait(5.0)
         for stream in (self.proc.stdin, self.proc.stdout):
             try:
                 stream.close()
             except OSError:
                 pass
+        for name in self._handed:
+            _unlink(name)
+        self._handed = []
 
 
 def _load_engine_package():

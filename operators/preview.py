@@ -272,6 +272,7 @@ class Controller:
         self.dirty_since = None
         self.server = None
         self.server_failure = None
+        self.session_id = 0
         self.buffer = None
         self.session = None
         self.totals = None
@@ -292,7 +293,8 @@ class Controller:
             try:
                 if self.server is None:
                     self.server = preview_loop.GatherServer()
-                self.server.start(groups, refresh, self.workers.slots, self.buffer)
+                self.session_id = self.server.start(groups, refresh, self.workers.slots,
+                                                    self.buffer)
             except Exception as exc:  # noqa: BLE001 - no server: gather here instead
                 self.server_failure = f"{type(exc).__name__}: {exc}"
                 if self.server is not None:
@@ -339,6 +341,8 @@ class Controller:
             return False
         self._seen_frame = number
         stats = self.buffer.stats()
+        if stats["session"] != self.session_id:
+            return False  # gathered before the last restart: stale
         self._apply(self.buffer.front(), stats)
         return True
 
