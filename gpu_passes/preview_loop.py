@@ -235,6 +235,19 @@ def combine(slots):
 # ----------------------------------------------------------------------------- workers
 
 _JOB = {}  # set before fork: the trace job the workers inherit
+_DYING = []  # terminated workers not joined yet (restarts do not wait for them)
+
+
+def reap_workers(wait=False):
+    """Join the terminated workers: those that have exited (wait=False), or all of them
+    (killed after 5 s)."""
+    for p in list(_DYING):
+        p.join(5.0 if wait else 0.0)
+        if p.is_alive() and wait:
+            p.kill()
+            p.join(1.0)
+        if not p.is_alive():
+            _DYING.remove(p)
 
 
 def _worker_main(index, counter, stop, limit):
@@ -314,9 +327,11 @@ class TraceWorkers:
             return bool(self.limit) and not self.alive()
         return bool(self.limit) and self._next >= self.limit
 
-    def stop(self, drain=False, timeout=30.0):
+    def stop(self, drain=False, timeout=30.0, reap=True):
         """Stop tracing. drain: let every worker finish its round (the rounds traced are
-        then exactly 0..K-1, what Keep needs); otherwise terminate at once."""
+        then exactly 0..K-1, what Keep needs); otherwise terminate at once. reap=False
+        (a restart): do not wait for the terminated workers to exit, ``reap()`` joins
+        them on later ticks (and ``reap(wait=True)`` at the end)."""
         if not self.processes:
             return
         self.stop_event.set()
@@ -326,12 +341,10 @@ class TraceWorkers:
                 p.join(max(0.0, deadline - time.perf_counter()))
             if p.is_alive():
                 p.terminate()
-        for p in self.processes:
-            p.join(5.0)
-            if p.is_alive():
-                p.kill()
-                p.join(1.0)
+        _DYING.extend(self.processes)
         self.processes = []
+        if reap:
+            reap_workers(wait=True)
 
     def totals(self):
         return combine(self.slots)
@@ -580,6 +593,7 @@ def serve(stdin, stdout):
 
     threading.Thread(target=reader, daemon=True).start()
     state = None
+    inputs = None
     last = 0.0
     last_photons = -1
     while True:
@@ -592,14 +606,15 @@ def serve(stdin, stdout):
                 state["buffer"].close()
                 state = None
             if msg[0] == "start":
-                _, block_name, size, session = msg
-                block = _Block(size, block_name)
-                try:
-                    groups, settings, slot_names, sizes, buffer_name = pickle.loads(
-                        bytes(block.buf[:size]))
-                finally:
-                    block.close()
-                    _unlink(block_name)
+                _, block_name, size, session, slot_names = msg
+                if block_name is not None:  # None: the inputs of the last start
+                    block = _Block(size, block_name)
+                    try:
+                        inputs = pickle.loads(bytes(block.buf[:size]))
+                    finally:
+                        block.close()
+                        _unlink(block_name)
+                groups, settings, sizes, buffer_name = inputs
                 state = {"groups": [GroupInputs(**g) for g in groups],
                          "settings": RefreshSettings(**settings), "session": session,
                          "slots": [Slot(sizes, name=n) for n in slot_names],
@@ -654,13 +669,19 @@ class GatherServer:
             raise RuntimeError("the preview's gather server exited")
         _send(self.proc.stdin, msg)
 
-    def start(self, groups, settings, slots, frame_buffer):
-        """Start (or restart) refreshing; returns the session id its frames carry."""
+    def start(self, groups, settings, slots, frame_buffer, same_inputs=False):
+        """Start (or restart) refreshing; returns the session id its frames carry.
+        same_inputs: the groups and settings of the last start (a light changed: only
+        the slots are new), not sent again."""
+        self.session += 1
+        if same_inputs:
+            self._post("start", None, 0, self.session, [s.name for s in slots])
+            return self.session
         # Plain dicts: the server loads the engine under another package name, so the
         # dataclasses would not unpickle there.
         data = pickle.dumps(([dict(vars(g)) for g in groups], dict(vars(settings)),
-                             [s.name for s in slots], slots[0].image_sizes,
-                             frame_buffer.name), protocol=pickle.HIGHEST_PROTOCOL)
+                             slots[0].image_sizes, frame_buffer.name),
+                            protocol=pickle.HIGHEST_PROTOCOL)
         block = _Block(len(data))
         block.buf[:len(data)] = data
         name = block.name
@@ -668,8 +689,7 @@ class GatherServer:
         block.close()
         self._handed = [n for n in self._handed
                         if os.path.exists(os.path.join("/dev/shm", n))] + [name]
-        self.session += 1
-        self._post("start", name, len(data), self.session)
+        self._post("start", name, len(data), self.session, [s.name for s in slots])
         return self.session
 
     def stop(self):

@@ -39,6 +39,7 @@ from .properties import to_settings
 LIGHTS, MATERIALS, GEOMETRY, TOPOLOGY = "LIGHTS", "MATERIALS", "GEOMETRY", "TOPOLOGY"
 _ORDER = (LIGHTS, MATERIALS, GEOMETRY, TOPOLOGY)
 DEBOUNCE_SECONDS = 0.1  # a drag sends many updates: re-read once they pause this long
+MAX_DIRTY_SECONDS = 0.5  # ... or this long after the first one (a long drag)
 
 _ACTIVE = None  # the running Controller (one preview at a time)
 _LAST = None    # the last stopped Controller, for Keep
@@ -270,6 +271,7 @@ class Controller:
         self.started = time.perf_counter()
         self.first_picture = None
         self.dirty_since = None
+        self.last_update = 0.0
         self.server = None
         self.server_failure = None
         self.session_id = 0
@@ -281,7 +283,7 @@ class Controller:
         self._start_engine()
 
     # -- engine ------------------------------------------------------------------
-    def _start_engine(self):
+    def _start_engine(self, same_inputs=False):
         groups, trace_args, refresh = engine_inputs(self.job)
         if self.use_server:
             self.session = None
@@ -294,7 +296,7 @@ class Controller:
                 if self.server is None:
                     self.server = preview_loop.GatherServer()
                 self.session_id = self.server.start(groups, refresh, self.workers.slots,
-                                                    self.buffer)
+                                                    self.buffer, same_inputs=same_inputs)
             except Exception as exc:  # noqa: BLE001 - no server: gather here instead
                 self.server_failure = f"{type(exc).__name__}: {exc}"
                 if self.server is not None:
@@ -311,10 +313,10 @@ class Controller:
             self.workers = self.session.workers
         self.engine_started = time.perf_counter()
 
-    def _stop_engine(self, drain=False):
+    def _stop_engine(self, drain=False, reap=True):
         if self.server is not None:
             self.server.stop()
-        self.workers.stop(drain=drain)
+        self.workers.stop(drain=drain, reap=reap)
 
     # -- frames ------------------------------------------------------------------
     def _apply(self, rgba, stats):
@@ -348,14 +350,20 @@ class Controller:
 
     # -- edits -------------------------------------------------------------------
     def mark_dirty(self):
+        now = time.perf_counter()
         if self.dirty_since is None:
-            self.dirty_since = time.perf_counter()
+            self.dirty_since = now
+        self.last_update = now
 
     def check_edits(self, context, force=False):
         """Re-read the scene's fingerprint and restart where the light changed; returns
-        the kind of change (None: nothing the photons see)."""
-        if not force and (self.dirty_since is None or
-                          time.perf_counter() - self.dirty_since < DEBOUNCE_SECONDS):
+        the kind of change (None: nothing the photons see). Checked once updates pause
+        for DEBOUNCE_SECONDS, and during a long drag every MAX_DIRTY_SECONDS."""
+        preview_loop.reap_workers()
+        now = time.perf_counter()
+        if not force and (self.dirty_since is None or (
+                now - self.last_update < DEBOUNCE_SECONDS and
+                now - self.dirty_since < MAX_DIRTY_SECONDS)):
             return None
         self.dirty_since = None
         new = fingerprint(context.view_layer)
@@ -367,7 +375,9 @@ class Controller:
         return kind
 
     def restart(self, context, kind):
-        self._stop_engine()
+        # Not waiting for the terminated workers (reaped on later ticks) and, for a
+        # light, not sending the gather inputs again: the tick stays short.
+        self._stop_engine(reap=False)
         if self.session is not None:
             self.session.close()
         else:
@@ -381,7 +391,7 @@ class Controller:
         if kind == TOPOLOGY:
             self.committed = False  # a new atlas: the UV layers are written again
         self.restarts += 1
-        self._start_engine()
+        self._start_engine(same_inputs=kind == LIGHTS)
 
     # -- the end -----------------------------------------------------------------
     def finish(self, final_picture=True):
@@ -402,6 +412,7 @@ class Controller:
             self.session.close()
         elif self.workers is not None:
             self.workers.close()
+        preview_loop.reap_workers(wait=True)
         if self.server is not None:
             self.server.close()
             self.server = None
