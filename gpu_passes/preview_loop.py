@@ -6,8 +6,9 @@ module arrays.
 
 The pieces:
 
-- **Rounds.** The preview traces rounds of ``ROUND_PHOTONS`` photons; round r is
-  ``photon_tracing.trace(..., photons=ROUND_PHOTONS, round_index=r)``, exactly the round r
+- **Rounds.** The preview traces rounds of ``round_photons(r)`` photons (the first
+  FIRST_ROUNDS a quarter of ROUND_PHOTONS, for a quick first picture); round r is
+  ``photon_tracing.trace(..., photons=round_photons(r), round_index=r)``, exactly the round r
   of a progressive bake (the same stream: round 0 is the bake's first round). The maps of
   the rounds are combined photon-weighted as the bake combines its rounds, so K rounds of
   the preview hold the photon map of a bake that traced those K rounds: "Keep" gathers it
@@ -52,6 +53,12 @@ from dataclasses import dataclass, field
 import numpy as np
 
 ROUND_PHOTONS = 1 << 16      # photons per round (one tracing chunk)
+FIRST_ROUNDS = 2             # ... but the first rounds are a quarter of it (first picture)
+
+
+def round_photons(r):
+    """Photons of preview round r (the bake that Keep equals traces the same list)."""
+    return ROUND_PHOTONS // 4 if int(r) < FIRST_ROUNDS else ROUND_PHOTONS
 REFRESH_SECONDS = 0.5        # how often the preview re-gathers
 ALPHA = 2.0 / 3.0            # Knaus & Zwicker's alpha
 START_NOISE = 0.03           # the default noise target before the schedule (the bake's)
@@ -265,7 +272,7 @@ def _worker_main(index, counter, stop, limit):
             if limit and r >= limit:
                 break
             result = photon_tracing.trace(
-                job["scene"], job["lights"], job["emitters"], ROUND_PHOTONS,
+                job["scene"], job["lights"], job["emitters"], round_photons(r),
                 job["max_bounces"], job["seed"], store_first_hit=False, processes=1,
                 round_index=r)
             slot.add(result)
@@ -311,7 +318,8 @@ class TraceWorkers:
         from . import photon_tracing
         if self.limit and self._next >= self.limit:
             return False
-        result = photon_tracing.trace(self.scene, self.lights, self.emitters, ROUND_PHOTONS,
+        result = photon_tracing.trace(self.scene, self.lights, self.emitters,
+                                      round_photons(self._next),
                                       self.max_bounces, self.seed, store_first_hit=False,
                                       processes=1, round_index=self._next)
         self._next += 1
@@ -592,6 +600,8 @@ def serve(stdin, stdout):
                 return
 
     threading.Thread(target=reader, daemon=True).start()
+    from . import gl_context
+    gl_context.get_context()  # made while Blender still reads the scene
     state = None
     inputs = None
     last = 0.0

@@ -278,9 +278,19 @@ class Controller:
         self.buffer = None
         self.session = None
         self.totals = None
-        self.job = prepare(context, settings, self.objects)
-        self.fingerprint = fingerprint(context.view_layer)
-        self._start_engine()
+        if use_server:
+            try:  # its Python, numpy, moderngl and GL context start while the scene is read
+                self.server = preview_loop.GatherServer()
+            except Exception as exc:  # noqa: BLE001 - _start_engine falls back
+                self.server_failure = f"{type(exc).__name__}: {exc}"
+        try:
+            self.job = prepare(context, settings, self.objects)
+            self.fingerprint = fingerprint(context.view_layer)
+            self._start_engine()
+        except BaseException:
+            self.workers = getattr(self, "workers", None)
+            self.close()
+            raise
 
     # -- engine ------------------------------------------------------------------
     def _start_engine(self, same_inputs=False):
@@ -410,7 +420,7 @@ class Controller:
     def close(self):
         if self.session is not None:
             self.session.close()
-        elif self.workers is not None:
+        elif getattr(self, "workers", None) is not None:
             self.workers.close()
         preview_loop.reap_workers(wait=True)
         if self.server is not None:

@@ -109,7 +109,7 @@ def test_preview_operator_level_wiring_and_cleanup(sphere, tmp_path):
     assert bpy.ops.photon_gather.preview(duration=2.0) == {"FINISHED"}
     ctl = preview._LAST
     image = ob.photon_gather.lightmap
-    assert image is not None and ctl.frame_stats["photons"] >= preview_loop.ROUND_PHOTONS
+    assert image is not None and ctl.frame_stats["photons"] >= preview_loop.round_photons(0)
     # Level: the exact E_ind / pi within 2 % (the area-weighted mean of ~2,000 texels of
     # a few % noise each is good to well under 1 %; the bake's own sphere test allows 2 %).
     _, covered, level = _level(ctl, ob)
@@ -143,7 +143,7 @@ def test_error_falls_with_photons(sphere):
     # The schedule's unit is the bake's photon count: 2 rounds, so 2 -> 8 rounds is
     # i = 1 -> 4 of the schedule (below the unit the preview gathers as the bake does,
     # at a fixed noise target).
-    bake_helpers.configure(photons=2 * preview_loop.ROUND_PHOTONS)
+    bake_helpers.configure(photons=sum(preview_loop.round_photons(r) for r in range(2)))
     errors, noises = [], []
     for rounds in (2, 8):
         ctl = _run(_controller([ob], rounds))
@@ -170,7 +170,7 @@ def test_keep_equals_a_bake_of_the_same_rounds(sphere):
     preview._LAST = ctl
     assert bpy.ops.photon_gather.preview_keep() == {"FINISHED"}
     kept = images_mod.read_pixels(ob.photon_gather.lightmap)[..., :3].astype(np.float64)
-    # The reference: BakeJob's stages, three rounds of ROUND_PHOTONS.
+    # The reference: BakeJob's stages, the same three rounds (round_photons(r) each).
     job = pipeline.BakeJob(bpy.context, to_settings(bpy.context.scene.photon_gather),
                            objects=[ob])
     job._t0 = 0.0
@@ -179,9 +179,9 @@ def test_keep_equals_a_bake_of_the_same_rounds(sphere):
     job._texel_maps()
     job.tscene = job.trace_scene()
     job._find_invalid_texels()
-    n = preview_loop.ROUND_PHOTONS
-    for r in range(3):
-        for _ in job._trace_round(n, r, r * n, 3 * n):
+    sizes = [preview_loop.round_photons(r) for r in range(3)]
+    for r, n in enumerate(sizes):
+        for _ in job._trace_round(n, r, sum(sizes[:r]), sum(sizes)):
             pass
     job._gather()
     reference = job.groups[0].rgba[..., :3].astype(np.float64)
