@@ -45,6 +45,7 @@ The pieces:
 import math
 import os
 import pickle
+import signal
 import struct
 import sys
 import time
@@ -275,7 +276,13 @@ def _worker_main(index, counter, stop, limit):
                 job["scene"], job["lights"], job["emitters"], round_photons(r),
                 job["max_bounces"], job["seed"], store_first_hit=False, processes=1,
                 round_index=r)
-            slot.add(result)
+            # A terminate (SIGTERM) waits for the add to end: the slot is never left
+            # half written, so a stop without drain still reads whole rounds.
+            signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGTERM})
+            try:
+                slot.add(result)
+            finally:
+                signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGTERM})
     except KeyboardInterrupt:
         pass
 

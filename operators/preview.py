@@ -323,10 +323,10 @@ class Controller:
             self.workers = self.session.workers
         self.engine_started = time.perf_counter()
 
-    def _stop_engine(self, drain=False, reap=True):
+    def _stop_engine(self, drain=False, reap=True, timeout=30.0):
         if self.server is not None:
             self.server.stop()
-        self.workers.stop(drain=drain, reap=reap)
+        self.workers.stop(drain=drain, reap=reap, timeout=timeout)
 
     # -- frames ------------------------------------------------------------------
     def _apply(self, rgba, stats):
@@ -404,12 +404,14 @@ class Controller:
         self._start_engine(same_inputs=kind == LIGHTS)
 
     # -- the end -----------------------------------------------------------------
-    def finish(self, final_picture=True):
-        """Stop tracing (drained: the rounds are 0..K-1) and keep the photon map for
-        Keep; ``final_picture``: gather everything traced and show it (headless: the
-        result holds every photon; the UI keeps the last picture instead of blocking
-        Blender for one more gather)."""
-        self._stop_engine(drain=True)
+    def finish(self, final_picture=True, drain_timeout=30.0):
+        """Stop tracing and keep the photon map for Keep: drained (the workers finish
+        their rounds, so the rounds are 0..K-1) for up to ``drain_timeout`` s, then
+        terminated (a round cut short is not in the map: the rounds are then the ones
+        finished). ``final_picture``: gather everything traced and show it (headless:
+        the result holds every photon; the UI keeps the last picture instead of
+        blocking Blender for one more gather)."""
+        self._stop_engine(drain=True, timeout=drain_timeout)
         self.totals = self.workers.totals()
         if self.totals is not None and final_picture:
             groups, _, refresh = engine_inputs(self.job)
@@ -490,15 +492,17 @@ def status_line():
     return text
 
 
-def stop_active(keepable=True):
+def stop_active(keepable=True, drain_timeout=0.5):
     """Stop the running preview (toggle, Esc, Keep; load_pre and unregister with
-    ``keepable`` False: no photon map kept, nothing drained): no worker left behind."""
+    ``keepable`` False: no photon map kept, nothing drained): no worker left behind.
+    The toggle and Esc wait at most ``drain_timeout`` for the rounds in flight; Keep
+    waits for them (a bake's rounds 0..K-1)."""
     global _ACTIVE, _LAST
     ctl, _ACTIVE = _ACTIVE, None
     if ctl is not None:
         try:
             if keepable:
-                ctl.finish(final_picture=False)
+                ctl.finish(final_picture=False, drain_timeout=drain_timeout)
             else:
                 ctl.close()
         except Exception:  # noqa: BLE001 - stopping must never fail
@@ -662,7 +666,7 @@ class PHOTON_GATHER_OT_preview_keep(bpy.types.Operator):
 
     def execute(self, context):
         global _LAST
-        ctl = stop_active() or _LAST
+        ctl = stop_active(drain_timeout=30.0) or _LAST
         if ctl is None:
             self.report({"ERROR"}, "No preview to keep")
             return {"CANCELLED"}

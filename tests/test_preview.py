@@ -332,3 +332,53 @@ def test_gather_server_path_and_stops_leave_nothing(sphere):
         assert _children() == [] and _shm_blocks() == []
     _, _, level = _level(ctl, ob)
     assert level == pytest.approx(exact, rel=0.03)  # fewer photons here: 3 %
+
+
+def test_restarts_reuse_the_atlas_until_the_topology_changes():
+    """Each kind of edit restarts with what stays valid: a material keeps atlas and texel
+    maps, a moved object keeps the atlas (new texel maps), a new mesh rebuilds both."""
+    objects = bake_helpers.closed_room()
+    bake_helpers.make_light("POINT", location=(-0.3, -0.2, 1.4), power=100.0)
+    bake_helpers.configure(resolution=32, max_bounces=24)
+    bake_helpers.select_only(objects)
+    ctl = _controller(objects, 0)
+    try:
+        def step_and(edit, expected):
+            while ctl.workers.slots[0].header[1] < 1:
+                ctl.tick()
+            ctl.session.step(force=True)
+            uvs, maps = ctl.job.groups[0].uvs, ctl.job.groups[0].maps
+            edit()
+            bpy.context.view_layer.update()
+            ctl.mark_dirty()
+            assert ctl.check_edits(bpy.context, force=True) == expected
+            return uvs, maps
+
+        mat = objects[1].material_slots[0].material
+        bsdf = next(n for n in mat.node_tree.nodes if n.type == "BSDF_PRINCIPLED")
+        uvs, maps = step_and(lambda: bsdf.inputs["Base Color"].__setattr__(
+            "default_value", (0.9, 0.2, 0.2, 1.0)), preview.MATERIALS)
+        assert ctl.job.groups[0].uvs is uvs and ctl.job.groups[0].maps is maps
+        # The new albedo is what the tracer sees now.
+        block = [r for r in ctl.job.records if r.ob == objects[1]][0]
+        assert ctl.job.materials.infos[block.material[0]].albedo[1] < 0.3
+        uvs, maps = step_and(lambda: setattr(objects[1], "location", (0.0, 0.0, 0.05)),
+                             preview.GEOMETRY)
+        assert ctl.job.groups[0].uvs is uvs and ctl.job.groups[0].maps is not maps
+        uvs, maps = step_and(lambda: scenes.add_light("POINT", location=(0.2, 0.2, 1.0)),
+                             preview.LIGHTS)
+        assert ctl.job.groups[0].uvs is uvs and ctl.job.groups[0].maps is maps
+        assert len(ctl.job.lights) == 2
+        import bmesh
+        bm = bmesh.new()
+        bmesh.ops.create_cube(bm, size=0.2)
+        bmesh.ops.translate(bm, vec=(-0.5, -0.5, 0.1), verts=bm.verts)
+        uvs, maps = step_and(lambda: scenes._object_from_bmesh("Cube2", bm, mat),
+                             preview.TOPOLOGY)
+        assert ctl.job.groups[0].uvs is not uvs
+        assert ctl.restarts == 4
+        while ctl.workers.slots[0].header[1] < 1:
+            ctl.tick()
+    finally:
+        ctl.finish()
+    assert ctl.frames_applied >= 1 and _children() == []
