@@ -57,6 +57,8 @@ class PHOTON_GATHER_OT_bake(bpy.types.Operator):
         return pipeline.BakeJob(context, settings, **kwargs)
 
     def execute(self, context):
+        from . import preview
+        preview.stop_active(keepable=False)  # a bake replaces the live preview's images
         try:
             report = self._make_job(context).run()
         except BakeError as exc:
@@ -71,6 +73,8 @@ class PHOTON_GATHER_OT_bake(bpy.types.Operator):
     def invoke(self, context, event):
         if bpy.app.background or context.window is None:
             return self.execute(context)
+        from . import preview
+        preview.stop_active(keepable=False)  # a bake replaces the live preview's images
         self._cancel = False
         try:
             self._job = self._make_job(context, should_cancel=lambda: self._cancel,

@@ -272,6 +272,7 @@ class Controller:
         self.first_picture = None
         self.dirty_since = None
         self.last_update = 0.0
+        self.force_kind = None  # set by the undo handler: a full re-read
         self.server = None
         self.server_failure = None
         self.session_id = 0
@@ -378,6 +379,8 @@ class Controller:
         self.dirty_since = None
         new = fingerprint(context.view_layer)
         kind = classify_changes(self.fingerprint, new)
+        if self.force_kind is not None:
+            kind, self.force_kind = self.force_kind, None
         if kind is None:
             return None
         self.fingerprint = new
@@ -517,6 +520,14 @@ def stop_active(keepable=True, drain_timeout=0.5):
 def _on_depsgraph(scene, depsgraph):
     if _ACTIVE is not None:
         _ACTIVE.mark_dirty()
+
+
+@persistent
+def _on_undo(*_args):
+    """Undo / redo reload the data-blocks the prepared job points to: re-read all."""
+    if _ACTIVE is not None:
+        _ACTIVE.mark_dirty()
+        _ACTIVE.force_kind = TOPOLOGY
 
 
 @persistent
@@ -691,6 +702,8 @@ def register():
         bpy.utils.register_class(cls)
     bpy.app.handlers.depsgraph_update_post.append(_on_depsgraph)
     bpy.app.handlers.load_pre.append(_on_load_pre)
+    bpy.app.handlers.undo_post.append(_on_undo)
+    bpy.app.handlers.redo_post.append(_on_undo)
 
 
 def unregister():
@@ -698,7 +711,9 @@ def unregister():
     stop_active(keepable=False)
     _LAST = None
     for handlers, fn in ((bpy.app.handlers.depsgraph_update_post, _on_depsgraph),
-                         (bpy.app.handlers.load_pre, _on_load_pre)):
+                         (bpy.app.handlers.load_pre, _on_load_pre),
+                         (bpy.app.handlers.undo_post, _on_undo),
+                         (bpy.app.handlers.redo_post, _on_undo)):
         while fn in handlers:
             handlers.remove(fn)
     for cls in reversed(classes):

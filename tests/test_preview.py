@@ -377,8 +377,29 @@ def test_restarts_reuse_the_atlas_until_the_topology_changes():
                              preview.TOPOLOGY)
         assert ctl.job.groups[0].uvs is not uvs
         assert ctl.restarts == 4
+        # Undo / redo reload every data-block: a full re-read, whatever changed.
+        preview._ACTIVE = ctl
+        try:
+            preview._on_undo()
+        finally:
+            preview._ACTIVE = None
+        assert ctl.check_edits(bpy.context, force=True) == preview.TOPOLOGY
+        assert ctl.restarts == 5
         while ctl.workers.slots[0].header[1] < 1:
             ctl.tick()
     finally:
         ctl.finish()
     assert ctl.frames_applied >= 1 and _children() == []
+
+
+def test_a_bake_stops_the_preview(sphere):
+    ob, exact = sphere
+    bake_helpers.configure(photons=50_000)
+    ctl = _controller([ob], 0, processes=2)
+    preview._ACTIVE = ctl
+    while ctl.frames_applied == 0:
+        ctl.tick()
+    assert _children() != []
+    assert bpy.ops.photon_gather.bake() == {"FINISHED"}
+    assert preview._ACTIVE is None and _children() == [] and _shm_blocks() == []
+    assert ob.photon_gather.lightmap is not None
