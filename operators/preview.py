@@ -642,7 +642,7 @@ class PHOTON_GATHER_OT_preview(bpy.types.Operator):
         if ctl is None:  # stopped by the toggle, load_pre or unregister
             context.window_manager.event_timer_remove(self._timer)
             return {"FINISHED"}
-        if event.type == "ESC":
+        if event.type == "ESC" and event.value == "PRESS":
             return self._end(context)
         if event.type != "TIMER":
             return {"PASS_THROUGH"}
