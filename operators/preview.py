@@ -6,11 +6,11 @@ own stages (``pipeline.BakeJob``), starts the engine (tracing workers, and in th
 gather server), copies each finished picture into the lightmap images in place, watches
 edits through a depsgraph handler and restarts the tracing where they change the light.
 
-BakeJob stages used (to re-point after the adapter / engine split):
-``_read_scene``, ``_read_lights``, ``_groups``, ``_build_uvs``, ``_texel_maps``,
-``trace_scene``, ``_find_invalid_texels``, ``_direct_term`` (FULL), ``_gather`` and
-``_commit`` (+ ``transaction``, ``report``, ``write_files``): see ``prepare``, ``_commit``
-and ``Controller.keep``.
+The bake's stages it runs (``prepare``, ``_commit``, ``Controller.keep``): the adapter's
+``BakeJob._read_scene``, ``_build_uvs``, ``_texel_maps`` and ``_commit`` (with
+``write_files`` False until Keep); the engine's ``BakeRun.prepare_lights`` (a light
+changed), ``_groups``, ``trace_scene``, ``find_invalid_texels``, and
+``bake_gather._surface_inputs``, ``direct_term`` (FULL) and ``gather`` (Keep).
 
 Headless (``--background`` / the bpy module) ``preview(duration=S)`` runs the loop in this
 process for S seconds (S must be > 0: with no window there is nothing to stop it, so 0 is
@@ -143,24 +143,6 @@ def classify_changes(old, new):
 
 # ----------------------------------------------------------------------------- adapter
 
-def _seams_and_objects(job, group):
-    """What ``BakeJob._gather_surface`` derives once per group (seam distance, owner
-    object per texel), for the engine-side refresh."""
-    from ..gpu_passes import atlas, surface_gather
-    s = job.settings
-    maps = group.maps
-    n_max = s.max_kernel_radius if s.auto_kernel else s.kernel_radius
-    segments = [atlas.seam_segments(r.triangles, uv, r.positions, ids, s.normal_threshold)
-                for r, uv, ids in zip(group.records, group.uvs, group.chart_ids)]
-    group.seams = surface_gather.seam_distance(np.concatenate(segments), maps.surface_id.shape,
-                                               n_max)
-    top = max([int(maps.surface_id.max())] + [int(i.max()) for i in group.chart_ids if len(i)])
-    owner = np.zeros(top + 1, dtype=np.int64)
-    for k, ids in enumerate(group.chart_ids):
-        owner[np.unique(ids)] = k + 1
-    group.objects = owner[maps.surface_id]
-
-
 def _topology(job):
     return [(r.ob.session_uid, r.n_loops, r.n_polygons, len(r.positions)) for r in job.records]
 
@@ -168,20 +150,24 @@ def _topology(job):
 def prepare(context, settings, objects, previous=None, kind=TOPOLOGY):
     """A BakeJob read up to the photons (atlas, texel maps, invalid texels, BVH), reusing
     what ``previous`` built where the change ``kind`` leaves it valid."""
+    from ..gpu_passes import bake_gather
     if previous is not None and kind == LIGHTS:
         job = previous
-        job.warnings = Warnings()
-        job._read_lights()
+        engine = job.engine
+        engine.warnings = Warnings()
+        engine.scene.lights = scene_data.read_lights(job.view_layer, engine.warnings)
+        engine.prepare_lights()
         return job
     job = pipeline.BakeJob(context, settings, objects=objects)
+    engine = job.engine
     job.write_files = False
-    job._t0 = time.perf_counter()
+    engine.t0 = time.perf_counter()
     job._read_scene()
     reuse = previous is not None and kind in (MATERIALS, GEOMETRY) and \
         _topology(previous) == _topology(job) and \
         [r.name for r in previous.bake_records] == [r.name for r in job.bake_records]
     if reuse:
-        job.groups = job._groups()
+        job.groups = engine._groups()
         for new, old in zip(job.groups, previous.groups):
             new.uvs, new.chart_ids = old.uvs, old.chart_ids
             if kind == MATERIALS:
@@ -191,14 +177,16 @@ def prepare(context, settings, objects, previous=None, kind=TOPOLOGY):
         job._build_uvs()
     if not reuse or kind == GEOMETRY:
         job._texel_maps()
-    job.tscene = job.trace_scene()
+    engine.tscene = engine.trace_scene()
+    s = job.settings
     if not reuse or kind == GEOMETRY:
-        job._find_invalid_texels()
+        engine.find_invalid_texels()
         for group in job.groups:
-            _seams_and_objects(job, group)
-    if job.settings.lighting == "FULL":
+            bake_gather._surface_inputs(
+                group, s, s.max_kernel_radius if s.auto_kernel else s.kernel_radius)
+    if s.lighting == "FULL":
         for group in job.groups:
-            job._direct_term(group)
+            bake_gather.direct_term(engine, group)
     return job
 
 
@@ -436,20 +424,22 @@ class Controller:
             self.buffer = None
 
     def keep(self):
-        """The preview's photons as a bake: gathered with the bake's settings (BakeJob
-        ._gather), written (EXR) and wired (BakeJob._commit)."""
+        """The preview's photons as a bake: gathered with the bake's settings
+        (bake_gather.gather), written (EXR) and wired (BakeJob._commit)."""
+        from ..gpu_passes import bake_gather
         t = self.totals
         if t is None:
             raise BakeError("The preview has no photons to keep yet")
         job = self.job
         for group, flux, flux_a, flux_sq in zip(job.groups, t.flux, t.flux_a, t.flux_sq):
             group.flux, group.flux_a, group.flux_sq = flux, flux_a, flux_sq
-        job.trace_result = _KeptTrace(photons_emitted=t.photons, photons_a=t.photons_a)
+        engine = job.engine
+        engine.trace_result = _KeptTrace(photons_emitted=t.photons, photons_a=t.photons_a)
         job.report.photons = t.photons
         job.report.rounds = t.rounds
-        job._t0 = self.started  # the "last bake" seconds: since the preview started
-        job.warnings = Warnings()
-        job._gather()
+        engine.t0 = self.started  # the "last bake" seconds: since the preview started
+        engine.warnings = Warnings()
+        bake_gather.gather(engine)
         job.write_files = True
         job.transaction = pipeline.Transaction()
         try:

@@ -11,12 +11,13 @@ import numpy as np
 import pytest
 
 import photon_gather
-from photon_gather.gpu_passes import photon_tracing, preview_loop
+from photon_gather.gpu_passes import bake_gather, preview_loop
 from photon_gather.operators import images as images_mod
 from photon_gather.operators import material as material_mod
 from photon_gather.operators import pipeline, preview
 from photon_gather.operators.properties import to_settings
-from support import bake_helpers, scenes
+from devkit import scenes
+from support import bake_helpers
 
 pytestmark = pytest.mark.usefixtures("fresh_blender_scene")
 
@@ -173,17 +174,17 @@ def test_keep_equals_a_bake_of_the_same_rounds(sphere):
     # The reference: BakeJob's stages, the same three rounds (round_photons(r) each).
     job = pipeline.BakeJob(bpy.context, to_settings(bpy.context.scene.photon_gather),
                            objects=[ob])
-    job._t0 = 0.0
+    engine = job.engine
     job._read_scene()
     job._build_uvs()
     job._texel_maps()
-    job.tscene = job.trace_scene()
-    job._find_invalid_texels()
+    engine.tscene = engine.trace_scene()
+    engine.find_invalid_texels()
     sizes = [preview_loop.round_photons(r) for r in range(3)]
     for r, n in enumerate(sizes):
-        for _ in job._trace_round(n, r, sum(sizes[:r]), sum(sizes)):
+        for _ in engine.trace_round(n, r, sum(sizes[:r]), sum(sizes)):
             pass
-    job._gather()
+    bake_gather.gather(engine)
     reference = job.groups[0].rgba[..., :3].astype(np.float64)
     assert job.report.photons == ctl.totals.photons
     scale = reference.max()
@@ -361,7 +362,7 @@ def test_restarts_reuse_the_atlas_until_the_topology_changes():
         assert ctl.job.groups[0].uvs is uvs and ctl.job.groups[0].maps is maps
         # The new albedo is what the tracer sees now.
         block = [r for r in ctl.job.records if r.ob == objects[1]][0]
-        assert ctl.job.materials.infos[block.material[0]].albedo[1] < 0.3
+        assert ctl.job.materials[block.material[0]].albedo[1] < 0.3
         uvs, maps = step_and(lambda: setattr(objects[1], "location", (0.0, 0.0, 0.05)),
                              preview.GEOMETRY)
         assert ctl.job.groups[0].uvs is uvs and ctl.job.groups[0].maps is not maps
