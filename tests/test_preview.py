@@ -325,6 +325,20 @@ def test_gather_server_path_and_stops_leave_nothing(sphere):
         assert ctl.frames_applied >= 1
         assert _children() != []
         if stop == "load_pre":
+            # A restart through the server: frames gathered before it are dropped, the
+            # next one comes from the new session.
+            lamp = next(o for o in bpy.data.objects if o.type == "LIGHT")
+            lamp.location.z += 0.3
+            bpy.context.view_layer.update()
+            ctl.mark_dirty()
+            assert ctl.check_edits(bpy.context, force=True) == preview.LIGHTS
+            applied = ctl.frames_applied
+            deadline = time.perf_counter() + 60
+            while ctl.frames_applied == applied and time.perf_counter() < deadline:
+                ctl.tick()
+                time.sleep(0.02)
+            assert ctl.frames_applied > applied
+            assert ctl.frame_stats["session"] == ctl.session_id == 2
             preview._on_load_pre()
         else:
             photon_gather.unregister()
