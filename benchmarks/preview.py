@@ -131,7 +131,6 @@ def _png(bpy, rgba, path):
 
 
 def error_vs_time(bpy, seconds, pictures=None):
-    from photon_gather.gpu_passes import preview_loop
     from photon_gather.operators import pipeline, preview
     from photon_gather.operators.properties import to_settings
     objects = _objects(bpy)
