@@ -8,6 +8,8 @@ import bpy
 
 from .operators import properties, unwrap, bake, clear, batch, preview
 from .ui import panel
+from .operators import gltf
+from .operators.gltf import glTF2ExportUserExtension  # noqa: F401  io_scene_gltf2 looks here
 
 _modules = (properties, unwrap, bake, clear, preview, panel)
 
@@ -16,9 +18,11 @@ def register():
     for module in _modules:
         module.register()
     batch.register()
+    gltf.register()
 
 
 def unregister():
+    gltf.unregister()
     batch.unregister()
     for module in reversed(_modules):
         module.unregister()
