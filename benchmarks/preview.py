@@ -138,11 +138,19 @@ def error_vs_time(bpy, seconds, pictures=None):
     res = 336
     cache = ROOT / "benchmarks" / "cache"
     cache.mkdir(parents=True, exist_ok=True)
-    ref_path = cache / f"preview_reference_cornell_{res}_10M_t01.npz"
+    settings = to_settings(props, resolution=res)
+    ctl = preview.Controller(bpy.context, settings, objects, use_server=False)
+    mask = _mask(ctl.job.groups[0])
+    # Keyed by the layout (surface ids of the atlas): a reference from other code that
+    # lays the atlas out differently is not compared texel by texel.
+    import hashlib
+    layout = hashlib.sha1(np.ascontiguousarray(ctl.job.groups[0].maps.surface_id).tobytes())
+    ref_path = cache / f"preview_reference_cornell_{res}_10M_t01_{layout.hexdigest()[:12]}.npz"
     if ref_path.is_file():
         ref = np.load(ref_path)["lum"]
         print(f"reference: cached {ref_path.name}", flush=True)
     else:
+        ctl.close()
         t = time.perf_counter()
         job = pipeline.BakeJob(bpy.context, to_settings(props, resolution=res,
                                                         photons=10_000_000, target_noise=0.01),
@@ -153,9 +161,7 @@ def error_vs_time(bpy, seconds, pictures=None):
         np.savez_compressed(ref_path, lum=ref)
         print(f"reference: 10 M photons, noise ~{job.report.noise:.1%} (estimated), "
               f"{time.perf_counter() - t:.0f} s", flush=True)
-    settings = to_settings(props, resolution=res)
-    ctl = preview.Controller(bpy.context, settings, objects, use_server=False)
-    mask = _mask(ctl.job.groups[0])
+        ctl = preview.Controller(bpy.context, settings, objects, use_server=False)
     rows = []
     shots = {1.0: None, 5.0: None, 20.0: None}
 
