@@ -624,18 +624,23 @@ def serve(stdin, stdout):
                 state = None
             if msg[0] == "start":
                 _, block_name, size, session, slot_names = msg
-                if block_name is not None:  # None: the inputs of the last start
-                    block = _Block(size, block_name)
-                    try:
-                        inputs = pickle.loads(bytes(block.buf[:size]))
-                    finally:
-                        block.close()
-                        _unlink(block_name)
-                groups, settings, sizes, buffer_name = inputs
-                state = {"groups": [GroupInputs(**g) for g in groups],
-                         "settings": RefreshSettings(**settings), "session": session,
-                         "slots": [Slot(sizes, name=n) for n in slot_names],
-                         "buffer": FrameBuffer(sizes, name=buffer_name)}
+                try:
+                    if block_name is not None:  # None: the inputs of the last start
+                        block = _Block(size, block_name)
+                        try:
+                            inputs = pickle.loads(bytes(block.buf[:size]))
+                        finally:
+                            block.close()
+                            _unlink(block_name)
+                    groups, settings, sizes, buffer_name = inputs
+                    state = {"groups": [GroupInputs(**g) for g in groups],
+                             "settings": RefreshSettings(**settings), "session": session,
+                             "slots": [Slot(sizes, name=n) for n in slot_names],
+                             "buffer": FrameBuffer(sizes, name=buffer_name)}
+                except (OSError, TypeError, ValueError):
+                    # Its blocks are gone already: the preview was stopped or restarted
+                    # again while this gather ran. A later message says what to do.
+                    state = None
                 last, last_photons = 0.0, -1
             elif msg[0] == "quit":
                 try:
