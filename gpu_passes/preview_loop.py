@@ -242,6 +242,7 @@ def combine(slots):
 
 # ----------------------------------------------------------------------------- workers
 
+WORKER_NICE = 5  # the tracing workers' niceness, added to Blender's
 _JOB = {}  # set before fork: the trace job the workers inherit
 _DYING = []  # terminated workers not joined yet (restarts do not wait for them)
 
@@ -265,6 +266,12 @@ def _worker_main(index, counter, stop, limit):
     from . import photon_tracing
     job = _JOB
     slot = job["slots"][index]
+    try:
+        # Below Blender and the gather server: the UI and the refreshes come first, the
+        # photons take what is left (the result does not depend on the timing).
+        os.nice(WORKER_NICE)
+    except OSError:
+        pass
     try:
         while not stop.is_set():
             with counter.get_lock():
