@@ -242,7 +242,7 @@ def combine(slots):
 
 # ----------------------------------------------------------------------------- workers
 
-WORKER_NICE = 5  # the tracing workers' niceness, added to Blender's
+WORKER_NICE = 5  # the UI path's tracing workers' niceness, added to Blender's
 _JOB = {}  # set before fork: the trace job the workers inherit
 _DYING = []  # terminated workers not joined yet (restarts do not wait for them)
 
@@ -266,12 +266,14 @@ def _worker_main(index, counter, stop, limit):
     from . import photon_tracing
     job = _JOB
     slot = job["slots"][index]
-    try:
-        # Below Blender and the gather server: the UI and the refreshes come first, the
-        # photons take what is left (the result does not depend on the timing).
-        os.nice(WORKER_NICE)
-    except OSError:
-        pass
+    if job.get("nice"):
+        try:
+            # Below Blender and the gather server (the UI path): the UI and the refreshes
+            # come first, the photons take what is left (the result does not depend on
+            # the timing).
+            os.nice(int(job["nice"]))
+        except OSError:
+            pass
     try:
         while not stop.is_set():
             with counter.get_lock():
@@ -299,7 +301,7 @@ class TraceWorkers:
     (or no fork) traces in the caller through ``trace_one``."""
 
     def __init__(self, scene, lights, emitters, max_bounces, seed, processes, image_sizes,
-                 limit=0, fork=False):
+                 limit=0, fork=False, nice=0):
         import multiprocessing
         self.scene, self.lights, self.emitters = scene, lights, list(emitters or ())
         self.max_bounces, self.seed = int(max_bounces), int(seed)
@@ -316,7 +318,8 @@ class TraceWorkers:
             self.stop_event = ctx.Event()
             _JOB.clear()
             _JOB.update(scene=scene, lights=lights, emitters=self.emitters,
-                        max_bounces=self.max_bounces, seed=self.seed, slots=self.slots)
+                        max_bounces=self.max_bounces, seed=self.seed, slots=self.slots,
+                        nice=int(nice))
             try:
                 for k, slot in enumerate(self.slots):
                     p = ctx.Process(target=_worker_main, name=f"photon_gather_preview_{k}",

@@ -287,8 +287,9 @@ class Controller:
         if self.use_server:
             self.session = None
             # Tracing always in worker processes here (at least one), never in Blender's.
-            self.workers = preview_loop.TraceWorkers(**trace_args, processes=self.processes,
-                                                     fork=True, limit=self.limit)
+            self.workers = preview_loop.TraceWorkers(
+                **trace_args, processes=self.processes, fork=True, limit=self.limit,
+                nice=preview_loop.WORKER_NICE)
             if self.buffer is None:
                 self.buffer = preview_loop.FrameBuffer(trace_args["image_sizes"])
             try:
