@@ -677,6 +677,10 @@ class PHOTON_GATHER_OT_preview_keep(bpy.types.Operator):
         except BakeError as exc:
             self.report({"ERROR"}, str(exc))
             return {"CANCELLED"}
+        except Exception as exc:  # noqa: BLE001 - e.g. its objects were deleted meanwhile
+            self.report({"ERROR"}, f"Keep failed ({type(exc).__name__}: {exc}); nothing was "
+                        "changed: preview again, or bake")
+            return {"CANCELLED"}
         for message in job.report.warnings:
             self.report({"WARNING"}, message)
         self.report({"INFO"}, f"Kept the preview as the bake: {ctl.totals.photons / 1e6:.2f} M "
