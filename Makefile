@@ -8,7 +8,7 @@ VENV := .venv
 VPY := $(VENV)/bin/python
 STAMP := $(VENV)/.requirements-installed
 
-.PHONY: deps venv test demo
+.PHONY: deps venv test demo node-deps
 
 deps:
 	bash .ci/install-deps
@@ -22,7 +22,12 @@ $(STAMP): requirements.txt
 	$(VPY) -m pip install -r requirements.txt
 	touch $(STAMP)
 
-test: deps venv
+# The glTF validator (tests/test_gltf.py) from tools/gltf_validator's lock file, where npm
+# exists (the test says it is skipped otherwise).
+node-deps:
+	if command -v npm >/dev/null; then npm ci --prefix tools/gltf_validator --no-audit --no-fund; fi
+
+test: deps venv node-deps
 	$(VPY) -m pytest tests -q
 
 # Built only where missing: the .blend is committed, so an existing file is used as it is

@@ -569,12 +569,12 @@ def test_installed_addon_is_found_by_the_exporter_and_disabling_turns_it_off(
 
 
 # ------------------------------------------------------------------ the validator
-VALIDATOR = ROOT / "build" / "node" / "node_modules" / "gltf-validator"
+VALIDATOR = ROOT / "tools" / "gltf_validator" / "node_modules" / "gltf-validator"
 
 
 @pytest.mark.skipif(shutil.which("node") is None or not VALIDATOR.is_dir(),
-                    reason="gltf-validator not installed: npm install --prefix build/node "
-                           "gltf-validator (docs/gltf.md)")
+                    reason="gltf-validator not installed (make test installs it where npm exists: "
+                           "npm ci --prefix tools/gltf_validator)")
 def test_khronos_validator_reports_no_errors(exported):
     report = _validate(exported["with"].path)
     assert report["issues"]["numErrors"] == 0, report["issues"]["messages"]
