@@ -14,10 +14,12 @@ from devkit import load_addon  # noqa: E402
 photon_gather = load_addon()
 
 
-@pytest.fixture(scope="session")
+@pytest.fixture
 def gl_ctx():
     """The shared headless GL context; tests that need it are skipped only where none can
-    be made (and then the numpy fallback tests still run)."""
+    be made (and then the numpy fallback tests still run). Per test, not per session: a
+    test that unregisters the add-on releases the shared context (gl_context.release),
+    and the next get_context() makes a new one."""
     from photon_gather.gpu_passes import gl_context
     ctx = gl_context.get_context()
     if ctx is None:
