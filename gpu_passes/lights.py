@@ -111,25 +111,66 @@ def _orthonormal_basis(n):
 
 
 def _local_to_world(local, n):
-    t, s = _orthonormal_basis(n)
-    return local[:, :1] * t + local[:, 1:2] * s + local[:, 2:3] * n
+    return _to_world(local[:, 0], local[:, 1], local[:, 2], n)
+
+
+def _to_world(lx, ly, lz, n):
+    """lx t + ly s + lz n (m, 3) in the frame of _orthonormal_basis(n), written column by
+    column (the same arithmetic as stacking the tangents, without the (m, 3) temporaries).
+    n (m, 3), or one normal (3,) for all."""
+    n = np.asarray(n, dtype=np.float64)
+    if n.ndim == 1:
+        (t, s) = (x[0] for x in _orthonormal_basis(n[None, :]))
+        out = np.empty((np.shape(lx)[0], 3))
+        for c in range(3):
+            out[:, c] = lx * t[c] + ly * s[c] + lz * n[c]
+        return out
+    nx, ny, nz = n[:, 0], n[:, 1], n[:, 2]
+    sign = (nz >= 0) * 2.0 - 1.0  # +1 where nz >= 0 (also -0.0), else -1
+    a = -1.0 / (sign + nz)
+    b = nx * ny * a
+    out = np.empty((n.shape[0], 3))
+    out[:, 0] = lx * (1 + sign * nx ** 2 * a) + ly * b + lz * nx
+    out[:, 1] = lx * (sign * b) + ly * (sign + ny ** 2 * a) + lz * ny
+    out[:, 2] = lx * (-sign * nx) + ly * -ny + lz * nz
+    return out
+
+
+def _cos_sin(phi):
+    """cos and sin of angles (float64 in and out), evaluated in float32: ~1e-7, the
+    precision the ray casts take directions in anyway, at a tenth of float64's cost."""
+    p32 = phi.astype(np.float32)
+    return np.cos(p32).astype(np.float64), np.sin(p32).astype(np.float64)
 
 
 def uniform_sphere(n, rng):
     z = rng.uniform(-1.0, 1.0, n)
     phi = rng.uniform(0.0, 2 * math.pi, n)
     r = np.sqrt(np.maximum(0.0, 1 - z * z))
-    return np.stack([r * np.cos(phi), r * np.sin(phi), z], axis=1)
+    c, s = _cos_sin(phi)
+    out = np.empty((z.shape[0], 3))
+    np.multiply(r, c, out=out[:, 0])
+    np.multiply(r, s, out=out[:, 1])
+    out[:, 2] = z
+    return out
 
 
 def cosine_hemisphere(normals, rng):
     """Cosine-weighted unit directions around each unit normal (m, 3)."""
-    m = normals.shape[0]
+    return _cosine_local(normals.shape[0], rng, normals)
+
+
+def cosine_hemisphere_about(normal, m, rng):
+    """m cosine-weighted unit directions around one unit normal (3,): the same directions
+    as cosine_hemisphere(np.tile(normal, (m, 1)), rng), the frame built once."""
+    return _cosine_local(int(m), rng, np.asarray(normal, dtype=np.float64).reshape(3))
+
+
+def _cosine_local(m, rng, normals):
     u1, u2 = rng.random(m), rng.random(m)
     r = np.sqrt(u1)
-    phi = 2 * math.pi * u2
-    local = np.stack([r * np.cos(phi), r * np.sin(phi), np.sqrt(np.maximum(0.0, 1 - u1))], axis=1)
-    return _local_to_world(local, normals)
+    c, s = _cos_sin(2 * math.pi * u2)
+    return _to_world(r * c, r * s, np.sqrt(1.0 - u1), normals)  # u1 < 1
 
 
 def _cone_directions(axis, cos_max, u1, u2):
@@ -212,7 +253,10 @@ def _area_points(light, u1, u2):
         a, b = _concentric_disk(u1, u2)
     else:
         a, b = 2 * u1 - 1, 2 * u2 - 1
-    return centre + a[:, None] * u + b[:, None] * v
+    out = np.empty((a.shape[0], 3))
+    for c in range(3):  # centre + a u + b v, column by column (no (n, 3) temporaries)
+        out[:, c] = centre[c] + a * u[c] + b * v[c]
+    return out
 
 
 def _sun_axis(light):
@@ -277,7 +321,7 @@ def sample_photons(light, n, rng, scene_center=None, scene_radius=1.0):
     if light.kind == "AREA":
         origins = _area_points(light, rng.random(n), rng.random(n))
         normal = _area_geometry(light)[3]
-        d = cosine_hemisphere(np.broadcast_to(normal, (n, 3)).copy(), rng)
+        d = cosine_hemisphere_about(normal, n, rng)
         return origins, d, flux
     if light.kind == "SUN":
         centre = np.zeros(3) if scene_center is None else np.asarray(scene_center, dtype=np.float64)

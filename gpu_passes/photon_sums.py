@@ -59,38 +59,54 @@ def from_words(hi, lo, exponent):
             + lo.astype(np.float64) * math.ldexp(1.0, e - 2 * WORD_BITS))
 
 
-def reduce_chunk(deposits, image_sizes, flux_exp, sq_exp, luminance):
-    """One chunk's deposits ((image, texel, flux (n, 3), in half A) tuples, in the order
-    the tracer made them) as per image (texels, hi (m, 7), lo (m, 7)) over the texels the
-    chunk touched: the chunk's float64 per-texel sums as words. Each texel's float sum
-    runs over its deposits in their order (np.bincount), the same in any process."""
+def reduce_chunk(packed, image_sizes, flux_exp, sq_exp, luminance):
+    """One chunk's deposits, packed per image as (image, key, flux (n, 3)) in the order the
+    tracer made them (key: the texel index for half A, texel index + W H for half B), as
+    per image (texels, hi (m, 7), lo (m, 7)) over the texels the chunk touched: the
+    chunk's float64 per-texel sums as words. Each half's float sum runs over its deposits
+    in their order (np.bincount), and a texel's flux is half A's sum + half B's: the same
+    in any process."""
     out = []
-    for i, (w, h) in enumerate(image_sizes):
-        parts = [d for d in deposits if d[0] == i]
-        if not parts:
+    for i, key, fl in packed:
+        if not key.size:
             continue
-        idx = np.concatenate([p[1] for p in parts]).astype(np.int64)
-        if not idx.size:
-            continue
-        fl = np.concatenate([p[2] for p in parts]).astype(np.float64)
-        in_a = np.concatenate([p[3] for p in parts])
-        count = int(w) * int(h)
-        if count <= 8 * idx.size:
-            # Dense bins (cheaper than sorting when the image is small against the
+        w, h = image_sizes[i]
+        size = int(w) * int(h)
+        key = np.asarray(key, dtype=np.int64)
+        if key.min() < 0 or key.max() >= 2 * size:
+            raise ValueError(f"texel index outside a {w}x{h} image")
+        fl = np.asarray(fl, dtype=np.float64)
+        lum = fl[:, 0] * luminance[0]  # no matrix product: no BLAS threads per worker
+        lum += fl[:, 1] * luminance[1]
+        lum += fl[:, 2] * luminance[2]
+        lum *= lum
+        dense = 2 * size <= 8 * key.size
+        if dense:
+            # Dense bins (cheaper than sorting where the image is small against the
             # chunk's deposits); the sums are the same either way.
-            bins, m = idx, count
+            bins, m = key, 2 * size
         else:
-            texels, bins = np.unique(idx, return_inverse=True)
-            bins, m = bins.reshape(-1), texels.size
-        sums = np.empty((m, VALUES))
+            keys, bins = np.unique(key, return_inverse=True)
+            bins, m = bins.reshape(-1), keys.size
+        halves = np.empty((m, 4))
         for c in range(3):
-            sums[:, c] = np.bincount(bins, weights=fl[:, c], minlength=m)
-            sums[:, 3 + c] = np.bincount(bins, weights=np.where(in_a, fl[:, c], 0.0),
-                                         minlength=m)
-        sums[:, 6] = np.bincount(bins, weights=(fl @ luminance) ** 2, minlength=m)
-        if m == count:
-            texels = np.flatnonzero(np.bincount(idx, minlength=count))
-            sums = sums[texels]
+            halves[:, c] = np.bincount(bins, weights=fl[:, c], minlength=m)
+        halves[:, 3] = np.bincount(bins, weights=lum, minlength=m)
+        if dense:
+            keys = np.flatnonzero(np.bincount(key, minlength=m))
+            halves = halves[keys]
+        # keys ascending: each texel at most once in half A (key < size), once in half B.
+        is_a = keys < size
+        texel = keys % size
+        texels = np.unique(texel)
+        pos = np.searchsorted(texels, texel)
+        sums = np.zeros((texels.size, VALUES))
+        a, b = pos[is_a], pos[~is_a]
+        sums[a, 0:3] = halves[is_a, 0:3]
+        sums[a, 3:6] = halves[is_a, 0:3]
+        sums[a, 6] = halves[is_a, 3]
+        sums[b, 0:3] += halves[~is_a, 0:3]  # a texel's flux: half A's sum + half B's
+        sums[b, 6] += halves[~is_a, 3]
         hi, lo = np.empty(sums.shape, np.int64), np.empty(sums.shape, np.int64)
         hi[:, :6], lo[:, :6] = to_words(sums[:, :6], flux_exp)
         hi[:, 6:], lo[:, 6:] = to_words(sums[:, 6:], sq_exp)

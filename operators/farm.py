@@ -117,7 +117,7 @@ class FarmJob(pipeline.BakeJob):
         start = time.perf_counter()
         sums, _ = farm_engine.load_partials(self.folder, meta)
         result = photon_tracing.finish(sums, self._plan(), time.perf_counter() - start,
-                                       getattr(sums, "processes", 1))
+                                       getattr(sums, "processes", 1), self.report.tracer)
         try:
             self.engine.gather_traced(result)
             self._commit()
@@ -176,6 +176,10 @@ def main(context, args):
                       "runs on one machine only; the farm bakes --photons "
                       f"({settings.photons:,}) photons")
                 settings = settings.with_changes(bake_until="PHOTONS")
+            # Every task traces with the ray caster the prepare resolved (Embree and the
+            # BVHTree hit alike, not bit for bit): a Worker without it says so.
+            from ..gpu_passes import raycast
+            settings = settings.with_changes(tracer=raycast.resolve(settings.tracer))
             objects = batch._objects(context.view_layer, args.objects)
             job = FarmJob(context, settings, args.output, objects=objects)
             n_chunks = job.prepare()

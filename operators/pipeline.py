@@ -73,6 +73,7 @@ class BakeJob:
                                        threaded=threaded)
         self._objects = objects
         self.transaction = Transaction()
+        self.write_files = True  # False: lightmaps stay in memory (the live preview)
 
     # -- the engine's state, for the operators, scripts and tests ----------------------
     settings = property(lambda self: self.engine.settings)
@@ -292,7 +293,7 @@ class BakeJob:
         old_summary = scene.get(LAST_BAKE_PROPERTY)
         tx.record(lambda scene=scene, old=old_summary: _restore_prop(scene, LAST_BAKE_PROPERTY, old))
         scene[LAST_BAKE_PROPERTY] = self._last_bake_summary()
-        path = images.save_lightmap(image, self.settings.output_dir)
+        path = images.save_lightmap(image, self.settings.output_dir) if self.write_files else ""
         if path:
             self.report.paths.append(path)
         return image
