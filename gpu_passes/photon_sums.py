@@ -62,7 +62,8 @@ def from_words(hi, lo, exponent):
 def reduce_chunk(packed, image_sizes, flux_exp, sq_exp, luminance):
     """One chunk's deposits, packed per image as (image, key, flux (n, 3)) in the order the
     tracer made them (key: the texel index for half A, texel index + W H for half B), as
-    per image (texels, hi (m, 7), lo (m, 7)) over the texels the chunk touched: the
+    per image (texels, hi (m, 7), lo (m, 7)) over the texels the chunk touched (or
+    ``slice(None)``: every texel of the image, where that is cheaper): the
     chunk's float64 per-texel sums as words. Each half's float sum runs over its deposits
     in their order (np.bincount), and a texel's flux is half A's sum + half B's: the same
     in any process."""
@@ -80,33 +81,38 @@ def reduce_chunk(packed, image_sizes, flux_exp, sq_exp, luminance):
         lum += fl[:, 1] * luminance[1]
         lum += fl[:, 2] * luminance[2]
         lum *= lum
-        dense = 2 * size <= 8 * key.size
-        if dense:
-            # Dense bins (cheaper than sorting where the image is small against the
-            # chunk's deposits); the sums are the same either way.
-            bins, m = key, 2 * size
+        if 2 * size <= 8 * key.size:
+            # Dense (cheaper than sorting where the image is small against the chunk's
+            # deposits): every texel of the image, untouched ones 0; the same sums.
+            sums = np.empty((size, VALUES))
+            for c in range(3):
+                both = np.bincount(key, weights=fl[:, c], minlength=2 * size)
+                sums[:, 3 + c] = both[:size]
+                both[:size] += both[size:]  # a texel's flux: half A's sum + half B's
+                sums[:, c] = both[:size]
+            sq = np.bincount(key, weights=lum, minlength=2 * size)
+            sq[:size] += sq[size:]
+            sums[:, 6] = sq[:size]
+            texels = slice(None)
         else:
             keys, bins = np.unique(key, return_inverse=True)
             bins, m = bins.reshape(-1), keys.size
-        halves = np.empty((m, 4))
-        for c in range(3):
-            halves[:, c] = np.bincount(bins, weights=fl[:, c], minlength=m)
-        halves[:, 3] = np.bincount(bins, weights=lum, minlength=m)
-        if dense:
-            keys = np.flatnonzero(np.bincount(key, minlength=m))
-            halves = halves[keys]
-        # keys ascending: each texel at most once in half A (key < size), once in half B.
-        is_a = keys < size
-        texel = keys % size
-        texels = np.unique(texel)
-        pos = np.searchsorted(texels, texel)
-        sums = np.zeros((texels.size, VALUES))
-        a, b = pos[is_a], pos[~is_a]
-        sums[a, 0:3] = halves[is_a, 0:3]
-        sums[a, 3:6] = halves[is_a, 0:3]
-        sums[a, 6] = halves[is_a, 3]
-        sums[b, 0:3] += halves[~is_a, 0:3]  # a texel's flux: half A's sum + half B's
-        sums[b, 6] += halves[~is_a, 3]
+            halves = np.empty((m, 4))
+            for c in range(3):
+                halves[:, c] = np.bincount(bins, weights=fl[:, c], minlength=m)
+            halves[:, 3] = np.bincount(bins, weights=lum, minlength=m)
+            # keys ascending: each texel at most once in half A (key < size), once in B.
+            is_a = keys < size
+            texel = keys % size
+            texels = np.unique(texel)
+            pos = np.searchsorted(texels, texel)
+            sums = np.zeros((texels.size, VALUES))
+            a, b = pos[is_a], pos[~is_a]
+            sums[a, 0:3] = halves[is_a, 0:3]
+            sums[a, 3:6] = halves[is_a, 0:3]
+            sums[a, 6] = halves[is_a, 3]
+            sums[b, 0:3] += halves[~is_a, 0:3]  # half A's sum + half B's, as above
+            sums[b, 6] += halves[~is_a, 3]
         hi, lo = np.empty(sums.shape, np.int64), np.empty(sums.shape, np.int64)
         hi[:, :6], lo[:, :6] = to_words(sums[:, :6], flux_exp)
         hi[:, 6:], lo[:, 6:] = to_words(sums[:, 6:], sq_exp)
