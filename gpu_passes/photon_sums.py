@@ -62,8 +62,7 @@ def from_words(hi, lo, exponent):
 def reduce_chunk(packed, image_sizes, flux_exp, sq_exp, luminance):
     """One chunk's deposits, packed per image as (image, key, flux (n, 3)) in the order the
     tracer made them (key: the texel index for half A, texel index + W H for half B), as
-    per image (texels, hi (m, 7), lo (m, 7)) over the texels the chunk touched (or
-    ``slice(None)``: every texel of the image, where that is cheaper): the
+    per image (texels, hi (m, 7), lo (m, 7)) over the texels the chunk touched: the
     chunk's float64 per-texel sums as words. Each half's float sum runs over its deposits
     in their order (np.bincount), and a texel's flux is half A's sum + half B's: the same
     in any process."""
@@ -82,8 +81,8 @@ def reduce_chunk(packed, image_sizes, flux_exp, sq_exp, luminance):
         lum += fl[:, 2] * luminance[2]
         lum *= lum
         if 2 * size <= 8 * key.size:
-            # Dense (cheaper than sorting where the image is small against the chunk's
-            # deposits): every texel of the image, untouched ones 0; the same sums.
+            # Dense bins (cheaper than sorting where the image is small against the
+            # chunk's deposits); the same sums.
             sums = np.empty((size, VALUES))
             for c in range(3):
                 both = np.bincount(key, weights=fl[:, c], minlength=2 * size)
@@ -93,7 +92,10 @@ def reduce_chunk(packed, image_sizes, flux_exp, sq_exp, luminance):
             sq = np.bincount(key, weights=lum, minlength=2 * size)
             sq[:size] += sq[size:]
             sums[:, 6] = sq[:size]
-            texels = slice(None)
+            # Only the touched texels go back (what a worker sends the parent).
+            count = np.bincount(key, minlength=2 * size)
+            texels = np.flatnonzero(count[:size] + count[size:])
+            sums = sums[texels]
         else:
             keys, bins = np.unique(key, return_inverse=True)
             bins, m = bins.reshape(-1), keys.size
