@@ -6,6 +6,7 @@ this machine, ``{blender}`` mapped to the bpy-module runner (``python batch.py``
 ``{blenderArgs}`` to ``-b``, and the merged lightmap compared with a plain bake, byte for
 byte."""
 import json
+import os
 import pathlib
 import shlex
 import shutil
@@ -23,6 +24,10 @@ pytestmark = pytest.mark.skipif(
     shutil.which("go") is None,
     reason="the job type is compiled in goja, a Go module: needs the go tool (CI has it)")
 
+# The harness is built inside this git checkout; no VCS stamp is needed (or wanted where
+# git cannot read the checkout).
+GO_ENV = {**os.environ, "GOFLAGS": "-buildvcs=false"}
+
 # What a Worker's variables {blender} and {blenderArgs} stand for on this machine.
 BLENDER = [sys.executable, str(ROOT / "batch.py")]
 BLENDER_ARGS = "-b"
@@ -30,7 +35,7 @@ BLENDER_ARGS = "-b"
 
 def test_go_job_type_tests_pass():
     out = subprocess.run(["go", "test", "./..."], cwd=HARNESS, capture_output=True,
-                         text=True, timeout=900)
+                         text=True, timeout=900, env=GO_ENV)
     assert out.returncode == 0, out.stdout + out.stderr
     assert "ok" in out.stdout
 
@@ -41,7 +46,8 @@ def compile_job(settings, tmp_path):
     out = subprocess.run(["go", "run", ".", "-script", str(ROOT / "flamenco" /
                                                             "photon_gather_bake.js"),
                           "-settings", str(settings_file), "-out", str(tasks_file)],
-                         cwd=HARNESS, capture_output=True, text=True, timeout=900)
+                         cwd=HARNESS, capture_output=True, text=True, timeout=900,
+                         env=GO_ENV)
     assert out.returncode == 0, out.stderr
     return json.loads(tasks_file.read_text())["tasks"]
 
