@@ -209,17 +209,17 @@ func TestFilesModeBakesEachFile(t *testing.T) {
 func TestBadSettingsAreRefusedClearly(t *testing.T) {
 	base := `"blendfile": "/f.blend", "output_dir": "/o", "resolution": 64, "tasks": 2`
 	cases := map[string]string{
-		`{` + base + `, "photons": 0}`:                  "'photons' is 0; it must be between 1 and 1000000000",
-		`{` + base + `, "photons": 1.5}`:                "'photons' is \"1.5\"; it must be a whole number",
-		`{` + base + `, "photons": "many"}`:             "'photons' is \"many\"; it must be a whole number",
-		`{` + base + `}`:                                "'photons' is missing",
-		`{"blendfile": "/f.blend", "output_dir": "/o", "photons": 10, "resolution": 64, "tasks": 0}`: "'tasks' is 0; it must be between 1 and 256",
-		`{"blendfile": "/f.blend", "output_dir": "/o", "photons": 10, "resolution": 9000, "tasks": 2}`: "'resolution' is 9000; it must be between 16 and 8192",
-		`{"blendfile": "/f.blend", "output_dir": " ", "photons": 10, "resolution": 64, "tasks": 2}`: "'output_dir' is empty",
-		`{"blendfile": "/f.blend", "output_dir": "/o", "photons": 10, "resolution": 64, "tasks": 2, "mode": "ALL"}`: "'mode' is \"ALL\"; choose SPLIT or FILES",
-		`{"mode": "FILES", "blendfiles": "", "output_dir": "/o", "photons": 10, "resolution": 64, "tasks": 2}`: "FILES mode needs 'blendfiles'",
+		`{` + base + `, "photons": 0}`:      "'photons' is 0; it must be between 1 and 1000000000",
+		`{` + base + `, "photons": 1.5}`:    "'photons' is \"1.5\"; it must be a whole number",
+		`{` + base + `, "photons": "many"}`: "'photons' is \"many\"; it must be a whole number",
+		`{` + base + `}`:                    "'photons' is missing",
+		`{"blendfile": "/f.blend", "output_dir": "/o", "photons": 10, "resolution": 64, "tasks": 0}`:                                "'tasks' is 0; it must be between 1 and 256",
+		`{"blendfile": "/f.blend", "output_dir": "/o", "photons": 10, "resolution": 9000, "tasks": 2}`:                              "'resolution' is 9000; it must be between 16 and 8192",
+		`{"blendfile": "/f.blend", "output_dir": " ", "photons": 10, "resolution": 64, "tasks": 2}`:                                 "'output_dir' is empty",
+		`{"blendfile": "/f.blend", "output_dir": "/o", "photons": 10, "resolution": 64, "tasks": 2, "mode": "ALL"}`:                 "'mode' is \"ALL\"; choose SPLIT or FILES",
+		`{"mode": "FILES", "blendfiles": "", "output_dir": "/o", "photons": 10, "resolution": 64, "tasks": 2}`:                      "FILES mode needs 'blendfiles'",
 		`{"mode": "FILES", "blendfiles": "/a/x.blend;/b/x.blend", "output_dir": "/o", "photons": 10, "resolution": 64, "tasks": 2}`: "names two files called x.blend",
-		`{"mode": "FILES", "blendfiles": "/a/x.txt", "output_dir": "/o", "photons": 10, "resolution": 64, "tasks": 2}`: "'/a/x.txt' in 'blendfiles' is not a .blend file",
+		`{"mode": "FILES", "blendfiles": "/a/x.txt", "output_dir": "/o", "photons": 10, "resolution": 64, "tasks": 2}`:              "'/a/x.txt' in 'blendfiles' is not a .blend file",
 	}
 	for settings, want := range cases {
 		got := compileError(t, settings)
