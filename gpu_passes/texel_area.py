@@ -53,6 +53,21 @@ def _clipped_area(tris, tx, ty):
     return total
 
 
+def bbox_cells(x0, y0, x1, y1, chunk):
+    """Yield (triangle index, x, y) for every integer cell of each triangle's box
+    [x0, x1] x [y0, y1] (inclusive; empty where x1 < x0), in batches of ``chunk`` cells:
+    the enumeration both the exact area and the sampled rasteriser (texel_maps) walk."""
+    nx = np.maximum(x1 - x0 + 1, 0)
+    ny = np.maximum(y1 - y0 + 1, 0)
+    starts = np.concatenate(([0], np.cumsum(nx * ny)))
+    total = int(starts[-1])
+    for g0 in range(0, total, chunk):
+        g = np.arange(g0, min(g0 + chunk, total), dtype=np.int64)
+        tri = np.searchsorted(starts, g, side="right") - 1
+        local = g - starts[tri]
+        yield tri, x0[tri] + local % nx[tri], y0[tri] + local // nx[tri]
+
+
 def owner_area(pts, ids, density, owner):
     """World m^2 per texel of the owner's triangles inside the texel square.
 
@@ -71,20 +86,10 @@ def owner_area(pts, ids, density, owner):
     y0 = np.clip(np.floor(lo[:, 1]), 0, h - 1).astype(np.int64)
     x1 = np.clip(np.ceil(hi[:, 0]) - 1, 0, w - 1).astype(np.int64)
     y1 = np.clip(np.ceil(hi[:, 1]) - 1, 0, h - 1).astype(np.int64)
-    nx = np.maximum(x1 - x0 + 1, 0)
-    ny = np.maximum(y1 - y0 + 1, 0)
-    counts = nx * ny
-    starts = np.concatenate(([0], np.cumsum(counts)))
-    total = int(starts[-1])
     owner_flat = owner.reshape(-1).astype(np.int64)
     ids = np.asarray(ids).astype(np.int64)
     density = np.asarray(density, dtype=np.float64)
-    for g0 in range(0, total, _PAIR_CHUNK):
-        g = np.arange(g0, min(g0 + _PAIR_CHUNK, total), dtype=np.int64)
-        tri = np.searchsorted(starts, g, side="right") - 1
-        local = g - starts[tri]
-        tx = x0[tri] + local % nx[tri]
-        ty = y0[tri] + local // nx[tri]
+    for tri, tx, ty in bbox_cells(x0, y0, x1, y1, _PAIR_CHUNK):
         texel = ty * w + tx
         mine = owner_flat[texel] == ids[tri]
         tri, tx, ty, texel = tri[mine], tx[mine], ty[mine], texel[mine]

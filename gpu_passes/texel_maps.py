@@ -144,24 +144,13 @@ def iter_samples(pts, width_samples, height_samples, chunk=_NUMPY_CHUNK):
     y0 = np.maximum(np.ceil(lo[:, 1] - 0.5), 0).astype(np.int64)
     x1 = np.minimum(np.floor(hi[:, 0] - 0.5), width_samples - 1).astype(np.int64)
     y1 = np.minimum(np.floor(hi[:, 1] - 0.5), height_samples - 1).astype(np.int64)
-    nx = np.maximum(x1 - x0 + 1, 0)
-    ny = np.maximum(y1 - y0 + 1, 0)
-    counts = nx * ny
-    starts = np.concatenate(([0], np.cumsum(counts)))
-    total = int(starts[-1])
-
     a, b, c = pts[:, 0], pts[:, 1], pts[:, 2]
     edges = np.stack([c - b, a - c, b - a], axis=1)  # edge opposite corner k, CCW
     origins = np.stack([b, c, a], axis=1)
     owns_zero = (edges[..., 1] < 0) | ((edges[..., 1] == 0) & (edges[..., 0] > 0))
     twice_area = edges[:, 2, 0] * (-edges[:, 1, 1]) - edges[:, 2, 1] * (-edges[:, 1, 0])
 
-    for g0 in range(0, total, chunk):
-        g = np.arange(g0, min(g0 + chunk, total), dtype=np.int64)
-        tri = np.searchsorted(starts, g, side="right") - 1
-        local = g - starts[tri]
-        sx = x0[tri] + local % nx[tri]
-        sy = y0[tri] + local // nx[tri]
+    for tri, sx, sy in texel_area.bbox_cells(x0, y0, x1, y1, chunk):
         px = sx + 0.5
         py = sy + 0.5
         e = edges[tri]

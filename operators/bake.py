@@ -14,13 +14,19 @@ def report_result(operator, report):
     operator.report({"INFO"}, report.summary())
 
 
-def _bake_poll(cls, context):
+def mesh_selection_poll(cls, context, what="bake"):
+    """The operators' poll: the add-on registered and a mesh selected (else the message
+    says what to select, for ``what``)."""
     if context.scene is None or not hasattr(context.scene, "photon_gather"):
         return False
     if not any(ob.type == "MESH" for ob in context.selected_objects):
-        cls.poll_message_set("Select one or more mesh objects to bake")
+        cls.poll_message_set(f"Select one or more mesh objects to {what}")
         return False
     return True
+
+
+def _bake_poll(cls, context):
+    return mesh_selection_poll(cls, context)
 
 
 class PHOTON_GATHER_OT_bake(bpy.types.Operator):

@@ -551,12 +551,8 @@ class PHOTON_GATHER_OT_preview(bpy.types.Operator):
     def poll(cls, context):
         if _ACTIVE is not None:
             return True  # the toggle stops it
-        if context.scene is None or not hasattr(context.scene, "photon_gather"):
-            return False
-        if not any(ob.type == "MESH" for ob in context.selected_objects):
-            cls.poll_message_set("Select one or more mesh objects to preview")
-            return False
-        return True
+        from .bake import mesh_selection_poll
+        return mesh_selection_poll(cls, context, "preview")
 
     def _controller(self, context, use_server):
         import sys
