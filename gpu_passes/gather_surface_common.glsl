@@ -14,9 +14,8 @@
 // the estimates of all the radii so far agree (Lepski's rule, the intersection of
 // confidence intervals E_n +- kappa sigma_n stays non-empty): where the light is even
 // the kernel keeps growing and the error keeps falling with photons, where it bends the
-// disagreement of a wider disc stops it before its bias shows. Growth is bounded at
-// 2 N_target + 2 (the cost of a texel stays within ~(2 + 2.5/N)^2 of the target
-// radius's).
+// disagreement of a wider disc stops it before its bias shows. Growth stops where the
+// noise is a quarter of the target (ICI_FINE2), or at n_max.
 #define NMAX 16
 
 uniform int n_min;          // the smallest radius chosen (fixed kernel: n_min = n_max)
@@ -41,9 +40,9 @@ bool normals_agree(vec3 n, vec3 m) {
 // read from a handful of photons, is itself too uncertain.
 const float ICI_RELIABLE2 = 0.09;
 
-int grown_cap(int met, int n_last) {
-    return ici_kappa > 0.0 ? min(n_last, 2 * met + 2) : met;
-}
+// Growth stops once the noise is this share of the target (squared): the photons then
+// say all they can at this radius; the error falls with photons down to it.
+const float ICI_FINE2 = 0.0625;
 
 // One step of the radius choice at radius n, given the sums c0, c1, cm of bins 0..n
 // (call for n = n_min .. n_last in order) and the texel's reference level ref. iv is the running intersection of the
@@ -74,5 +73,6 @@ bool choose_step(int n, int n_last, vec4 c0, vec4 c1, vec4 cm, float ref, inout 
     float scale = max(level, ref * area);
     if (met < 0 && level > 0.0 && var <= target2 * scale * scale) met = n;
     if (n == n_last) return true;
-    return met >= 0 && (biased || n >= grown_cap(met, n_last));
+    return met >= 0 && (biased || ici_kappa <= 0.0 ||
+                        var <= ICI_FINE2 * target2 * scale * scale);
 }

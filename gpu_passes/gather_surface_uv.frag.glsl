@@ -38,6 +38,7 @@ void main() {
     float cl = 0.0;
     int chosen = n_max;
     int world = -1;
+    int fine = -1;  // the first radius whose whole disc would reach the growth's noise
     int met = -1;
     bool biased = false;
     vec2 iv = vec2(-1e30, 1e30);
@@ -78,6 +79,16 @@ void main() {
             if (level > 0.0 && kept > 0.0 &&
                 var * kept / (kept + max(lost, 0.0)) <= target2 * scale * scale) world = k;
         }
+        if (world >= 0 && fine < 0) {
+            float r2 = (float(k) + 0.5) * (float(k) + 0.5);
+            float lost = ck.x - ck.y / r2, kept = ck.z - ck.w / r2;
+            float level = dot(c0.rgb - c1.rgb / r2, LUMA);
+            float scale = max(level, ref * (c0.a - c1.a / r2));
+            float var = cm.x - 2.0 * cm.y / r2 + cm.z / (r2 * r2);
+            if (level > 0.0 && kept > 0.0 &&
+                var * kept / (kept + max(lost, 0.0)) <= ICI_FINE2 * target2 * scale * scale)
+                fine = k;
+        }
         if (choose_step(k, n_max, c0, c1, cm, ref, iv, met, biased, chosen)) {
             if (chosen < k) {
                 c0 = p0; c1 = p1; cm = pm; ck = pk; cl = pl;
@@ -88,9 +99,10 @@ void main() {
     // The world pass's largest radius: the bound of the radius the whole disc would
     // need (a texel on a small island needs a wide radius in the lightmap, but not
     // across the seam, where the world pass finds the photons its island lacks): one
-    // more than it without Lepski's rule, else its grown bound.
-    world = world < 0 ? chosen
-          : (ici_kappa > 0.0 ? grown_cap(world, n_max) : min(chosen, world + 1));
+    // more than it without Lepski's rule; with it, one more than the radius whose whole
+    // disc would reach the growth's noise (ICI_FINE2).
+    if (ici_kappa > 0.0) world = fine >= 0 ? min(n_max, fine + 1) : chosen;
+    else world = world < 0 ? chosen : min(chosen, world + 1);
     float r2 = (float(chosen) + 0.5) * (float(chosen) + 0.5);
     vec4 s = c0 - c1 / r2;
     float la = cm.w - cl / r2;

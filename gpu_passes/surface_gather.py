@@ -10,7 +10,8 @@ on any UV layout a user brings (issue 9):
   ``target_noise``, read from the photons' second moments (sum of squared photon
   luminance per texel, ``TraceResult.flux_sq``: the compound-Poisson variance of
   sum w Phi is sum w^2 m), then wider while the estimates of all its radii agree
-  within +- ICI_KAPPA sigma (Lepski's rule; up to 2N + 2), so where the light is even the
+  within +- ICI_KAPPA sigma (Lepski's rule), until the noise is a quarter of the target
+  (ICI_FINE2) or n_max, so where the light is even the
   error keeps falling with photons and where it bends the kernel stops. A bright texel gathers sharply, a dark one wide; the same noise at 128^2
   and at 1024^2 without a setting to know about. Epanechnikov weights are linear in the
   squared distance, so one pass holds the sums for every radius at once
@@ -52,6 +53,7 @@ CUT_SHARE = 0.05  # gather_surface_uv.frag.glsl: world pass above this share cut
 # radii noisier than sqrt(ICI_RELIABLE2) do not vote.
 ICI_KAPPA = 1.0
 ICI_RELIABLE2 = 0.09
+ICI_FINE2 = 0.0625  # growth stops at a quarter of the target noise
 # Texels darker than this share of their object's mean irradiance meet the noise target
 # in absolute terms (that of a texel at the share): ``reference_level``.
 DARK_SHARE = 0.5
@@ -227,8 +229,8 @@ def _choose(bins, n_min, n_cap, target2, kappa=ICI_KAPPA, ref=0.0):
         scale = np.maximum(level, ref * area)
         newly = active & (met < 0) & (level > 0) & (var <= target2 * scale ** 2)
         met[newly] = n
-        grown = np.minimum(n_cap, 2 * met + 2) if kappa > 0 else met
-        final = active & ((n == n_cap) | ((met >= 0) & (biased | (n >= grown))))
+        fine = (var <= ICI_FINE2 * target2 * scale ** 2) if kappa > 0 else True
+        final = active & ((n == n_cap) | ((met >= 0) & (biased | fine)))
         chosen[final], stopped[final] = n, n
         done |= final
     idx = chosen[None, ..., None]
@@ -337,15 +339,17 @@ def _uv_bins(fa, area, sid, normal, extra, n_max, normal_threshold):
 
 
 def _world_cap(bins, ck, chosen, stopped, n_min, n_max, target2, kappa=ICI_KAPPA, ref=0.0):
-    """The world pass's largest radius per texel (gather_surface_uv.frag.glsl): the bound
-    of the first radius k whose whole disc would meet the target (variance / kept
-    share), among the radii pass 1's loop reached (``stopped``): k + 1 without Lepski's
-    rule, its grown bound 2 k + 2 with it."""
+    """The world pass's largest radius per texel (gather_surface_uv.frag.glsl), from the
+    whole-disc noise (variance / kept share) of the radii pass 1's loop reached
+    (``stopped``): without Lepski's rule one more than the first radius meeting the
+    target (at most the chosen one); with it one more than the first reaching the
+    growth's noise (ICI_FINE2 of the target), else the chosen radius."""
     world_cap = chosen.copy()
     found = np.zeros(chosen.shape, dtype=bool)
     c0 = np.cumsum(bins["F0"], axis=0)
     c1 = np.cumsum(bins["F1"], axis=0)
     cm = np.cumsum(bins["MM"], axis=0)
+    share = ICI_FINE2 if kappa > 0 else 1.0
     for k in range(n_min, n_max + 1):
         r2 = (k + 0.5) ** 2
         lost_k = ck[k, :, 0] - ck[k, :, 1] / r2
@@ -355,9 +359,9 @@ def _world_cap(bins, ck, chosen, stopped, n_min, n_max, target2, kappa=ICI_KAPPA
         var = cm[k][:, 0] - 2 * cm[k][:, 1] / r2 + cm[k][:, 2] / r2 ** 2
         with np.errstate(invalid="ignore", divide="ignore"):
             whole = var * kept_k / (kept_k + np.maximum(lost_k, 0.0))
-        ok = (level > 0) & (kept_k > 0) & (whole <= target2 * scale ** 2) & ~found \
+        ok = (level > 0) & (kept_k > 0) & (whole <= share * target2 * scale ** 2) & ~found \
             & (k <= stopped)
-        world_cap[ok] = min(n_max, 2 * k + 2) if kappa > 0 else np.minimum(chosen[ok], k + 1)
+        world_cap[ok] = min(n_max, k + 1) if kappa > 0 else np.minimum(chosen[ok], k + 1)
         found |= ok
     return world_cap
 

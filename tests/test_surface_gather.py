@@ -177,11 +177,13 @@ def test_automatic_radius_meets_the_noise_target_at_any_resolution(gl_ctx):
     (kappa 0) each texel's radius is the smallest with noise <= target, so the measured
     relative noise sits just under the target (between the noise of radius N and N - 1:
     0.6..1.0 of it) at both, and the radius in texels doubles with the resolution (same
-    world radius). With it (the default) the light is even, so nearly every texel grows
-    to its bound 2 N + 2 and the noise falls to well under half the target (the
-    Epanechnikov noise goes as 1/(N + 1/2): (N + 1/2)/(2 N + 5/2) <= 0.5) at both (not
-    equal: chance disagreements, which stop a texel early, are likelier over the more
-    radii of the finer map)."""
+    world radius). With it (the default) the light is even, so texels grow until their
+    noise is a quarter of the target (ICI_FINE2) or the radius reaches n_max. At 48^2 the
+    noise ends it: measured noise at most 0.35 of the target (a quarter, and chance
+    disagreements of the intervals stop a few texels sooner; measured 0.32). At 96^2 the
+    same world radius would be ~20 texels, so n_max = 16 ends it for most texels (median
+    15-16: the chance stops again) and the noise at most 0.55 of the target (measured 0.47), still half the target
+    rule's."""
     target = 0.05
     for kappa in (0.0, surface_gather.ICI_KAPPA):
         noise, radius = [], []
@@ -194,23 +196,19 @@ def test_automatic_radius_meets_the_noise_target_at_any_resolution(gl_ctx):
             covered = maps.surface_id > 0
             lum = out.irradiance[covered] @ LUMA
             r = out.radius[covered]
-            far = _far_from_border(covered, 2 * r[r.size // 2])[covered]
+            margin = 2 * r[r.size // 2] if kappa == 0.0 else r[r.size // 2] + 1
+            far = _far_from_border(covered, margin)[covered]
+            assert far.sum() >= 150, (size, kappa, far.sum())
             noise.append(np.std(lum[far]) / np.mean(lum[far]))
             radius.append(np.median(r[far]))
         if kappa == 0.0:
             for n in noise:
                 assert 0.6 * target <= n <= 1.05 * target, noise
-            target_radius = radius
+            assert abs(noise[1] / noise[0] - 1.0) < 0.25, noise
+            assert 1.6 <= radius[1] / radius[0] <= 2.4, radius
         else:
-            for n in noise:
-                assert n <= 0.5 * target, noise
-            # Grown to the bound (texels whose intervals disagreed by chance stop
-            # sooner: the median is the bound, up to one for the median's rounding).
-            for r, m in zip(radius, target_radius):
-                assert min(16, 2 * m + 2) - 1 <= r <= min(16, 2 * m + 2), (radius, target_radius)
-            continue
-        assert abs(noise[1] / noise[0] - 1.0) < 0.25, noise
-        assert 1.6 <= radius[1] / radius[0] <= 2.4, radius
+            assert noise[0] <= 0.35 * target and noise[1] <= 0.55 * target, noise
+            assert radius[1] >= 15 and radius[0] < 15, radius
 
 
 def test_lepski_growth_stops_at_a_light_edge(gl_ctx):
