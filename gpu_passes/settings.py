@@ -17,6 +17,9 @@ GATHER_METHODS = ("SURFACE", "LOOP", "BLEND", "NUMPY")
 SURFACE_MAX_RADIUS = 16  # the surface gather's bins (gpu_passes/surface_gather.NMAX)
 DEFAULT_PADDING = 4  # texels between generated charts (dilation and bilinear room)
 BAKE_UNTIL = ("PHOTONS", "NOISE", "TIME")
+# AUTO: OIDN's RTLightmap filter where the pyoidn wheel loads, else none; OIDN: that or a
+# BakeError; NONE: the gather's kernel only (gpu_passes/denoise.py).
+DENOISERS = ("AUTO", "OIDN", "NONE")
 TIME_BUDGET_RANGE = (0.1, 86400.0)
 
 
@@ -46,6 +49,8 @@ class BakeSettings:
     lighting: str = "INDIRECT"
     kernel_shape: str = "EPANECHNIKOV"
     gather_method: str = "SURFACE"
+    # The learned denoiser on the photon map (SURFACE gather): AUTO, OIDN or NONE.
+    denoiser: str = "AUTO"
     direct_samples: int = 16
     padding: int = 0  # texels between charts; 0 = automatic
     processes: int = 0  # photon-tracing worker processes; 0 = one per core
@@ -98,7 +103,8 @@ class BakeSettings:
                 "and must be between -1 and 1")
         for name, allowed in (("atlas", ATLAS_MODES), ("uv_source", UV_SOURCES),
                               ("lighting", LIGHTING_MODES), ("kernel_shape", KERNEL_SHAPES),
-                              ("gather_method", GATHER_METHODS), ("bake_until", BAKE_UNTIL)):
+                              ("gather_method", GATHER_METHODS), ("bake_until", BAKE_UNTIL),
+                              ("denoiser", DENOISERS)):
             value = getattr(self, name)
             if value not in allowed:
                 raise BakeError(f"Setting '{name}' is '{value}'; choose one of {', '.join(allowed)}")

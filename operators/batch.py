@@ -106,6 +106,10 @@ def _parser():
     bake.add_argument("--lighting", choices=("INDIRECT", "FULL"))
     bake.add_argument("--gather", dest="gather_method",
                       choices=("SURFACE", "LOOP", "BLEND", "NUMPY"))
+    bake.add_argument("--denoiser", choices=("AUTO", "OIDN", "NONE"),
+                      help="learned denoiser on the photon map: AUTO (Open Image Denoise "
+                           "where it loads, the default), OIDN (an error where it cannot "
+                           "load), NONE (the gather's kernel only)")
     bake.add_argument("--processes", type=int, help="photon-tracing processes (0 = one per core)")
     bake.add_argument("--no-save", action="store_true", help="bake but do not save the .blend")
     return parser

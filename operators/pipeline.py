@@ -40,6 +40,7 @@ class AtlasGroup:
     lum_a: object = None    # (H, W): half A's share of the gathered luminance (SURFACE)
     seams: object = None    # (H, W) texels to the nearest UV seam (surface_gather)
     objects: object = None  # (H, W) 1-based index of the record owning each texel
+    denoised_halves: object = None  # (level, D_A, D_B, mask): denoise.denoise_bake
 
 
 @dataclass
@@ -69,6 +70,9 @@ class BakeReport:
     # (TraceResult.energy_cut: rho^max_bounces in a closed room of albedo rho); the
     # bake warns above ENERGY_CUT_WARNING.
     energy_cut: float = 0.0
+    # The learned denoiser that ran (gpu_passes.denoise): 'OIDN RTLightmap' or 'none';
+    # with OIDN the noise figure is that of the denoised lightmap (denoise.denoised_noise).
+    denoiser: str = "none"
 
     def summary(self):
         text = (f"Baked {self.objects} object{'s' * (self.objects != 1)} into "
@@ -84,11 +88,13 @@ class BakeReport:
                      + f" texels (automatic, median {mid})")
         if self.noise is not None:
             text += f", noise ~{self.noise:.1%} (estimated" + (
+                ", denoised" if self.denoiser != "none" else
                 ", per texel" if self.radius_range is not None else "")
             if self.noise > self.target_noise > 0:
                 text += (f"; {self.target_noise:.1%} needs ~"
                          f"{self.photons_for_target / 1e6:.2f} M photons")
             text += ")"
+        text += f"; denoiser: {self.denoiser}"
         if self.skipped:
             text += "; skipped: " + "; ".join(self.skipped)
         return text
@@ -254,6 +260,8 @@ class BakeJob:
             self._read_lights()
         if s.auto_kernel and s.gather_method != "SURFACE":
             self._choose_radius()  # the surface gather picks a radius per texel
+        from ..gpu_passes import denoise
+        self.denoiser = denoise.resolve(s.denoiser) if s.gather_method == "SURFACE" else "NONE"
         self._timed("read scene", start)
 
     # An atlas fills about half its texels with charts (measured on the demo and the
@@ -639,6 +647,8 @@ class BakeJob:
         for group in self.groups:
             maps = group.maps
             irradiance = self._gather_surface(group) if surface else self._gather_uv(group)
+            if self.denoiser == "OIDN":
+                irradiance = self._denoise(group, irradiance)
             if s.lighting == "FULL":
                 irradiance[maps.surface_id > 0] += self._direct_term(group)
             group.irradiance = irradiance
@@ -649,6 +659,8 @@ class BakeJob:
             group.rgba = lightmap.finish(irradiance, sid, s.chart_padding)
         if surface and all(g.lum_a is not None for g in self.groups):
             self._estimate_noise_surface()
+            if self.denoiser == "OIDN":
+                self._estimate_noise_denoised()
             radii = np.concatenate([g.radius[g.maps.surface_id > 0] for g in self.groups])
             if radii.size and self.settings.auto_kernel:
                 self.report.radius_range = (int(radii.min()), int(np.median(radii)),
@@ -670,6 +682,10 @@ class BakeJob:
                               "Blend or CPU")
         n_min, n_max = (1, s.max_kernel_radius) if s.auto_kernel else \
             (s.kernel_radius, s.kernel_radius)
+        target_noise = s.target_noise
+        if self.denoiser == "OIDN":
+            from ..gpu_passes import denoise
+            n_min, n_max, target_noise = denoise.input_gather(n_min, n_max, target_noise)
         if group.seams is None:
             segments = [atlas.seam_segments(r.triangles, uv, r.positions, ids,
                                             s.normal_threshold)
@@ -686,7 +702,7 @@ class BakeJob:
         args = (group.flux, maps.area, maps.surface_id, maps.normal, maps.position,
                 maps.coverage)
         kwargs = dict(flux_sq=group.flux_sq, flux_a=group.flux_a, valid=group.valid,
-                      n_min=n_min, n_max=n_max, target_noise=s.target_noise,
+                      n_min=n_min, n_max=n_max, target_noise=target_noise,
                       normal_threshold=s.normal_threshold, seams=group.seams,
                       objects=group.objects)
         result = surface_gather.gather_surface(*args, **kwargs)
@@ -785,6 +801,32 @@ class BakeJob:
             groups, self.trace_result.photons_a / max(r.photons, 1))
         r.noise = None if estimate is None else estimate.relative
         r.target_noise = s.target_noise
+        r.photons_for_target = noise.photons_for_noise(r.photons, r.noise, s.target_noise)
+
+    def _denoise(self, group, irradiance):
+        """The learned denoiser on one lightmap's gathered light (gpu_passes.denoise):
+        chart by chart, level kept; the denoised halves are kept for the noise figure."""
+        from ..gpu_passes import denoise
+
+        start = time.perf_counter()
+        mask = (group.maps.surface_id > 0) & (group.maps.coverage >= 0.999)
+        irradiance, group.denoised_halves = denoise.denoise_bake(
+            irradiance, group.lum_a, self.trace_result.photons_a / max(self.report.photons, 1),
+            group.maps.surface_id, group.valid, group.maps.area, mask)
+        self.report.denoiser = "OIDN RTLightmap"
+        self._timed("denoise", start)
+        return irradiance
+
+    def _estimate_noise_denoised(self):
+        """The noise figure of what is delivered: the denoised halves compared
+        (denoise.denoised_noise); the direct term (FULL) adds to the level only."""
+        from ..gpu_passes import denoise, noise
+
+        s, r = self.settings, self.report
+        groups = [(g.irradiance @ noise.LUMA,) + g.denoised_halves[1:] for g in self.groups
+                  if getattr(g, "denoised_halves", None) is not None]
+        estimate = denoise.denoised_noise(groups, self.trace_result.photons_a / max(r.photons, 1))
+        r.noise = None if estimate is None else estimate.relative
         r.photons_for_target = noise.photons_for_noise(r.photons, r.noise, s.target_noise)
 
     def _warn_black_objects(self, group):

@@ -105,6 +105,16 @@ class PhotonGatherSettings(bpy.types.PropertyGroup):
                ("BLEND", "GPU Blend", "The map blended onto itself at each kernel offset"),
                ("NUMPY", "CPU (numpy)", "The numpy reference; no OpenGL needed")),
         default=_DEFAULT.gather_method)
+    denoiser: EnumProperty(
+        name="Denoiser",
+        description=("Learned denoiser on the photon map (Open Image Denoise's lightmap "
+                     "filter, chart by chart, the level kept), with the GPU Surface gather"),
+        items=(("AUTO", "Auto", "Open Image Denoise where its library loads, else none"),
+               ("OIDN", "Open Image Denoise",
+                "OIDN's RTLightmap filter on a lightly gathered photon map; an error where "
+                "it cannot load"),
+               ("NONE", "None", "The gather's kernel only, no learned filter")),
+        default=_DEFAULT.denoiser)
     direct_samples: IntProperty(
         name="Direct Samples",
         description="Shadow rays per texel and light for the direct term (Full lighting)",

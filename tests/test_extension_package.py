@@ -61,7 +61,7 @@ def test_committed_manifest_passes_blenders_validation(blender_ext, tmp_path):
     assert set(per_platform) == {"linux-x64", "windows-x64", "macos-arm64", "macos-x64"}
     for platform, wheels in per_platform.items():
         names = sorted(pathlib.PurePosixPath(w).name.split("-")[0] for w in wheels)
-        assert names == ["glcontext", "moderngl", "xatlas"], (platform, wheels)
+        assert names == ["glcontext", "moderngl", "pyoidn", "xatlas"], (platform, wheels)
     assert set(manifest["permissions"]) == {"files"}
 
 

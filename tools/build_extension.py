@@ -89,7 +89,10 @@ def wheels_by_platform(manifest, blender_ext):
         name, _, python, abi, _ = parse_wheel(wheel)
         if name.lower() == "numpy":
             raise BuildError("numpy is Blender's own and must not be bundled: " + wheel)
-        if python != PYTHON_TAG or abi not in (PYTHON_TAG, "abi3", "none"):
+        # CPython 3.11 builds, or a py3-none wheel that only carries a platform's
+        # shared libraries (pyoidn: Open Image Denoise, loaded through ctypes).
+        if not ((python == PYTHON_TAG and abi in (PYTHON_TAG, "abi3", "none"))
+                or (python == "py3" and abi == "none")):
             raise BuildError(f"{wheel} is not a wheel for CPython {PYTHON_VERSION}")
         targets = [p for p in platforms if blender_ext.
                    blender_platform_compatible_with_wheel_platform_from_filepath(p, wheel)]

@@ -1,0 +1,196 @@
+"""The learned denoiser (gpu_passes/denoise.py, issue 16): OIDN's RTLightmap filter on
+the ungathered photon map, chart by chart, each chart's level kept.
+
+Engine tests on synthetic maps (no Blender), then whole bakes: the fallback where the
+library does not load, the setting's errors, and the closed sphere of docs/physics.md at
+the default denoiser against its exact level."""
+import math
+import sys
+
+import numpy as np
+import pytest
+
+from photon_gather.gpu_passes import denoise
+from photon_gather.gpu_passes.errors import BakeError
+from photon_gather.gpu_passes.lights import LUMINANCE
+from photon_gather.gpu_passes.settings import BakeSettings
+
+needs_oidn = pytest.mark.skipif(not denoise.available()[0],
+                                reason="Open Image Denoise does not load: "
+                                       + denoise.available()[1])
+
+
+def _charts(height=96, width=160):
+    """Two 40 x 64 charts (ids 1, 2) four texels apart (the generated atlas's padding),
+    texel areas varying by 1.5x across each chart (as on a skewed chart)."""
+    sid = np.zeros((height, width), np.int32)
+    sid[16:80, 20:60] = 1
+    sid[16:80, 64:104] = 2
+    x = np.arange(width)[None, :] * np.ones((height, 1))
+    area = np.where(sid > 0, 1e-4 * (1.0 + 0.5 * (x % 40) / 40.0), 0.0)
+    return sid, area
+
+
+def _noisy(level, sid, area, photons_per_texel, seed):
+    """A photon map: E = flux / area with Poisson photon counts of mean
+    ``photons_per_texel`` x level (H, W) (grey)."""
+    rng = np.random.default_rng(seed)
+    mean = photons_per_texel * level
+    counts = rng.poisson(np.where(sid > 0, mean, 0.0))
+    e = np.where(sid > 0, counts / np.maximum(photons_per_texel, 1e-30), 0.0)
+    return np.repeat(e[..., None], 3, axis=2)
+
+
+@needs_oidn
+def test_level_and_energy_are_kept():
+    sid, area = _charts()
+    x = np.arange(sid.shape[1])[None, :] * np.ones((sid.shape[0], 1))
+    level = np.where(sid > 0, 1.0 + 0.8 * np.sin(x / 15.0) ** 2, 0.0)
+    noisy = _noisy(level, sid, area, 20, seed=1)  # ~22 % noise per texel
+    keep = sid > 0
+    out = denoise.denoise_charts([noisy], sid, keep, area)[0]
+    lum_in, lum_out = noisy @ LUMINANCE, out @ LUMINANCE
+    # 0.5 % (issue 16): the per-chart correction makes each chart's energy (sum of
+    # E x area) exactly its input's, so the energy agrees to rounding (float32 filter);
+    # the plain mean over texels then differs from the input's only by how the network
+    # moved light between texels of different area within a chart (areas vary 1.5x).
+    energy_in, energy_out = np.sum(lum_in * area), np.sum(lum_out * area)
+    assert energy_out == pytest.approx(energy_in, rel=1e-5)
+    assert lum_out[keep].mean() == pytest.approx(lum_in[keep].mean(), rel=0.005)
+    for chart in (1, 2):
+        m = sid == chart
+        assert np.sum(lum_out[m] * area[m]) == pytest.approx(np.sum(lum_in[m] * area[m]),
+                                                             rel=1e-5)
+    # And it denoised: the error against the true level falls by more than 2x
+    # (measured 4-5x; 22 % noise in, a smooth gradient to keep).
+    err_in = np.sqrt(np.mean((lum_in[keep] / level[keep] - 1) ** 2))
+    err_out = np.sqrt(np.mean((lum_out[keep] / level[keep] - 1) ** 2))
+    assert err_out < err_in / 2, (err_in, err_out)
+    # Texels outside the charts are left as they were (0).
+    assert np.all(out[~keep] == noisy[~keep])
+
+
+@needs_oidn
+def test_a_map_without_noise_passes_unchanged():
+    sid, area = _charts()
+    y, x = np.mgrid[0:sid.shape[0], 0:sid.shape[1]].astype(float)
+    smooth = 1.0 + 0.5 * np.sin(x / 11.0) * np.cos(y / 17.0)  # analytic, in [0.5, 1.5]
+    rgb = np.where((sid > 0)[..., None],
+                   np.stack([smooth, 0.8 * smooth, 0.6 * smooth], axis=-1), 0.0)
+    out = denoise.denoise_charts([rgb], sid, sid > 0, area)[0]
+    m = sid > 0
+    rel = np.abs(out[m] - rgb[m]) / rgb[m]
+    # 1 % (issue 16) as the relative RMS over every texel and channel (measured 0.16 %),
+    # and no single texel off by more than 2 % (measured 1.4 %, a chart corner: the
+    # network sees black two texels past it).
+    assert np.sqrt(np.mean(rel ** 2)) < 0.01
+    assert rel.max() < 0.02, rel.max()
+
+
+@needs_oidn
+def test_no_light_bleeds_across_charts():
+    sid, area = _charts()
+    level = np.where(sid == 1, 100.0, np.where(sid == 2, 1.0, 0.0))  # 100x brighter
+    noisy = _noisy(level, sid, area, 50, seed=2)
+    out = denoise.denoise_charts([noisy], sid, sid > 0, area)[0] @ LUMINANCE
+    dark = sid == 2
+    # The dark chart alone (the bright one removed) must give the same texels: the
+    # crops are apart, so nothing of chart 1 reaches it. 1e-6: float32 rounding only.
+    alone = np.where((sid == 2)[..., None], noisy, 0.0)
+    out_alone = denoise.denoise_charts([alone], sid, sid == 2, area)[0] @ LUMINANCE
+    np.testing.assert_allclose(out[dark], out_alone[dark], rtol=1e-6)
+    # And it stays dark: the columns of chart 2 next to the bright chart (4 texels
+    # away) at its level 1 within 5 % (their own noise: 14 % per texel, averaged over
+    # 2 x 64 texels, ~1.3 %, and the filter's smoothing; a 1 % leak of chart 1 would be
+    # +100 %).
+    near = out[16:80, 64:66]
+    assert near.mean() == pytest.approx(1.0, rel=0.05), near.mean()
+    assert out[dark].mean() == pytest.approx(1.0, rel=0.03)
+
+
+def test_resolve_and_the_setting():
+    assert BakeSettings().denoiser == "AUTO"
+    assert denoise.resolve("NONE") == "NONE"
+    assert denoise.resolve("AUTO") == ("OIDN" if denoise.available()[0] else "NONE")
+    with pytest.raises(BakeError, match="'denoiser' is 'BILATERAL'"):
+        BakeSettings(denoiser="BILATERAL").validated()
+
+
+@pytest.fixture
+def no_oidn(monkeypatch):
+    """pyoidn made unimportable, and the loaded library forgotten."""
+    monkeypatch.setitem(sys.modules, "pyoidn", None)
+    monkeypatch.setattr(denoise, "_library", None)
+    monkeypatch.setattr(denoise, "_load_error", None)
+    assert denoise.available()[0] is False
+
+
+def test_oidn_asked_for_but_not_loadable_says_why(no_oidn):
+    assert denoise.resolve("AUTO") == "NONE"
+    with pytest.raises(BakeError, match="Denoiser 'OIDN' cannot be used.*pyoidn"):
+        denoise.resolve("OIDN")
+
+
+# ----------------------------------------------------------------------- whole bakes
+
+RHO, POWER = 0.5, 100.0
+
+
+def _sphere_bake(photons, **values):
+    from support import scenes
+    from support.bake_helpers import lightmap_level, run_job, select_only
+    from photon_gather.gpu_passes import noise
+
+    sphere, _, mesh_area = scenes.closed_sphere(radius=1.0, albedo=RHO, subdivisions=3,
+                                                power=POWER)
+    select_only([sphere])
+    job = run_job(photons=photons, resolution=64, **values)
+    rgb, maps, level = lightmap_level(job, sphere)
+    expected = POWER / mesh_area * RHO / (1 - RHO) / math.pi
+    inner = noise.interior_texels(maps.surface_id) & job.groups[0].valid
+    error = float(np.sqrt(np.mean((rgb[inner, 0] / expected - 1) ** 2)))
+    return job, level / expected, error
+
+
+@pytest.mark.usefixtures("fresh_blender_scene")
+def test_fallback_without_oidn_still_bakes(no_oidn):
+    job, level, error = _sphere_bake(200_000)
+    assert job.report.denoiser == "none"
+    assert "denoiser: none" in job.report.summary()
+    # The kernel-only bake of test_energy's sphere: level within 1 % (its noise 0.2 %).
+    assert level == pytest.approx(1.0, rel=0.01)
+    from support.bake_helpers import bake_error
+    message = bake_error(denoiser="OIDN")
+    assert "Denoiser 'OIDN' cannot be used" in message
+
+
+@needs_oidn
+@pytest.mark.usefixtures("fresh_blender_scene")
+def test_closed_sphere_at_the_default_denoiser():
+    job, level, error = _sphere_bake(200_000)
+    assert job.settings.denoiser == "AUTO" and job.report.denoiser == "OIDN RTLightmap"
+    assert "estimated, denoised" in job.report.summary()
+    # The level: 1 %, test_energy's tolerance (the total's noise is 0.2 %; the per-chart
+    # correction keeps each chart's photons, so the denoiser adds nothing to it).
+    assert level == pytest.approx(1.0, rel=0.01)
+    # Per texel against the exact level: the kernel-only bake measures 1.9 % here;
+    # denoised 1.4 % (measured). 1.7 % bounds it with the sphere's seed scatter (~5 %).
+    assert error < 0.017, error
+    # The denoised noise figure against the exact error: measured 0.86 here (0.6-0.9
+    # on the sphere, 200 k to 1 M photons: the figure holds noise, not the network's
+    # residual blur). Within a factor 2 either way.
+    assert 0.5 < job.report.noise / error < 2.0, (job.report.noise, error)
+
+
+@needs_oidn
+@pytest.mark.usefixtures("fresh_blender_scene")
+def test_bake_until_noise_stops_on_the_denoised_figure():
+    job, level, error = _sphere_bake(2_000_000, bake_until="NOISE", target_noise=0.02)
+    assert job.report.denoiser == "OIDN RTLightmap"
+    # It stops at the target (the figure it reports is the denoised one), long before
+    # the cap (measured: 2 rounds, ~90 k photons), and the lightmap it delivers has
+    # about that error: measured 1.7 % at a 1.9 % estimate; 1.5x the target bounds it.
+    assert job.report.noise <= 0.02
+    assert job.report.photons < 1_000_000
+    assert error < 0.03, error
+    assert level == pytest.approx(1.0, rel=0.01)
