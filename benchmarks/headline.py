@@ -68,6 +68,13 @@ GOAL_ENERGY = 0.02
 GOAL_SURFACE_SPREAD = 1.5
 GOAL_SPEEDUP = {"cornell_gen_128": 10.0, "cornell_gen_512": 30.0}
 GOAL_LAYOUT_RATIO = 1.3
+# Goals of issue 16: against Cycles + OIDN (the bake users pick), energy within 1 %.
+GOAL_SPEEDUP_OIDN = {"cornell_gen_128": 3.0, "cornell_gen_512": 5.0}
+GOAL_ENERGY_OIDN = 0.01
+# Cycles + OIDN as a lightmapper does it: every chart dilated into the empty texels
+# (Blender's bake margin, 16 texels by default), then OIDN's RTLightmap filter (HDR,
+# autoexposure) over the whole image.
+OIDN_MARGIN = 16
 
 # Resolutions: the default atlas is ONE image for the scene, so "128^2 per object" is an
 # image with as many texels as N objects of 128^2 each: side 128 sqrt(N), rounded to 8
@@ -253,6 +260,23 @@ def cycles_timed(objects, uv_map, res, spp, seed):
         rgb, covered = cycles_bake(objects, uv_map, res, res, samples=spp, seed=seed)
         seconds = time.perf_counter() - start
     return rgb, covered, seconds, time.process_time() - cpu0
+
+
+def cycles_oidn(value, covered, labels, margin=OIDN_MARGIN):
+    """Cycles' bake denoised as lightmappers do (The Lightmapper, Bakery, Unity): each
+    object's charts dilated ``margin`` texels into the empty texels, then OIDN
+    ``RTLightmap`` over the whole image. ``value``: the cached luminance (H, W), filtered
+    as a grey image (the cache keeps luminance only). The filter is the Open Image
+    Denoise library of the pyoidn wheel, through the add-on's own binding
+    (gpu_passes.denoise.run_filter). Returns (denoised luminance (H, W), seconds)."""
+    from photon_gather.gpu_passes import denoise, lightmap
+    start = time.perf_counter()
+    ids = np.where(covered, np.maximum(labels, 0) + 1, 0)
+    grey = np.where(covered, np.asarray(value, np.float64), 0.0)
+    filled, _ = lightmap.dilate(np.repeat(grey[..., None], 3, axis=2), ids, margin)
+    out = denoise.run_filter(np.maximum(filled, 0.0))
+    seconds = time.perf_counter() - start
+    return out.astype(np.float64).mean(axis=2), seconds
 
 
 class NotCached(Exception):
@@ -517,6 +541,16 @@ def run_case(case, cache_dir, fresh_cycles=False, skip_photon_gather=False, prob
         rows.append(row)
         log(f"  cycles {spp:5d} spp: {seconds:8.2f} s ({timing}), rel RMSE "
             f"{row['rel_rmse']:.4f}, energy {row['energy_ratio']:.4f}")
+        # The same bake denoised: Cycles' seconds plus the dilation and filter, measured.
+        denoised, oidn_seconds = cycles_oidn(value, covered, texels.labels)
+        row = {"baker": "cycles_oidn", "samples": spp,
+               "seconds": round(seconds + oidn_seconds, 3),
+               "oidn_seconds": round(oidn_seconds, 3), "timing": timing + " + OIDN measured",
+               **evaluate(denoised)}
+        rows.append(row)
+        log(f"  cycles {spp:5d} spp + OIDN: {row['seconds']:8.2f} s (OIDN "
+            f"{oidn_seconds:.2f} s), rel RMSE {row['rel_rmse']:.4f}, energy "
+            f"{row['energy_ratio']:.4f}")
 
     if not skip_photon_gather:
         for photons in case["photons"]:
@@ -622,6 +656,35 @@ def summarize(info, rows, all_rows):
             s["pg_t5_extrapolated"] = metrics.extrapolated_time_to_error(
                 [r["seconds"] for r in pg], [r["rel_rmse"] for r in pg], TARGET)
     s["ratio"] = tc / tp if tc and tp else None
+    # Against Cycles + OIDN (issue 16): time to 5 %, ratio, and the error at equal time.
+    co = [r for r in rows if r["baker"] == "cycles_oidn"]
+    if co:
+        to = metrics.time_to_error([r["seconds"] for r in co], [r["rel_rmse"] for r in co],
+                                   TARGET)
+        s["cycles_oidn_t5"] = to
+        s["cycles_oidn_t5_upper_bound"] = bool(
+            to is not None and min(co, key=lambda r: r["seconds"])["rel_rmse"] <= TARGET)
+        if to is None:
+            s["cycles_oidn_t5_extrapolated"] = metrics.extrapolated_time_to_error(
+                [r["seconds"] for r in co], [r["rel_rmse"] for r in co], TARGET)
+        s["ratio_oidn"] = to / tp if to and tp else None
+        oe = to or s.get("cycles_oidn_t5_extrapolated")
+        pe0 = tp or s.get("pg_t5_extrapolated")
+        if s["ratio_oidn"] is None and oe and pe0:
+            s["ratio_oidn_extrapolated"] = oe / pe0
+        # Equal time: Cycles + OIDN's error (log-log along its curve) at each Photon
+        # Gather point's seconds, over Photon Gather's error there (> 1: ours is lower).
+        curve = sorted((r["seconds"], r["rel_rmse"]) for r in co)
+        ts = [c[0] for c in curve]
+        eq = []
+        for r in sorted(pg, key=lambda r: r["photons"]):
+            if ts[0] <= r["seconds"] <= ts[-1]:
+                e = float(np.exp(np.interp(np.log(r["seconds"]), np.log(ts),
+                                           np.log([c[1] for c in curve]))))
+                eq.append({"photons": r["photons"], "seconds": r["seconds"],
+                           "pg": r["rel_rmse"], "cycles_oidn": round(e, 5),
+                           "ratio": round(e / r["rel_rmse"], 3)})
+        s["equal_time_oidn"] = eq
     ce = tc or s.get("cycles_t5_extrapolated")
     pe = tp or s.get("pg_t5_extrapolated")
     if s["ratio"] is None and ce and pe:
@@ -678,6 +741,24 @@ def goals(infos, summaries):
                         "not reached", False))
     for info in infos:
         s = summaries[info["key"]]
+        goal = GOAL_SPEEDUP_OIDN.get(info["key"])
+        if goal is None or "cycles_oidn_t5" not in s:
+            continue
+        name = f"5 % >= {goal:g}x sooner than Cycles + OIDN (issue 16)"
+        if s.get("ratio_oidn") is not None:
+            out.append((name, info["key"], f"{s['ratio_oidn']:.1f}x", s["ratio_oidn"] >= goal))
+        elif s.get("ratio_oidn_extrapolated") is not None:
+            out.append((name, info["key"], f"~{s['ratio_oidn_extrapolated']:.1f}x "
+                        "(extrapolated)", s["ratio_oidn_extrapolated"] >= goal))
+        else:
+            out.append((name, info["key"], "not reached", False))
+        top = s.get("top")
+        if top is not None:
+            e = top["energy_ratio"]
+            out.append(("energy within 1 % of Cycles (issue 16)", info["key"], f"{e:.4f}",
+                        abs(e - 1) <= GOAL_ENERGY_OIDN))
+    for info in infos:
+        s = summaries[info["key"]]
         if s.get("layout_ratio"):
             worst = max(s["layout_ratio"].values())
             out.append((f"Lightmap Pack within {GOAL_LAYOUT_RATIO}x the generated atlas's "
@@ -708,15 +789,17 @@ def markdown(data):
              + (" **Skipped (not cached, --cached-only): " + ", ".join(meta["skipped"])
                 + ".**" if meta.get("skipped") else ""), "",
              "![headline error vs time](headline_error_vs_time.png)", "",
-             "## Goals (issue 9)", "", "| goal | case | value | |", "| --- | --- | ---: | --- |"]
+             "## Goals (issues 9 and 16)", "", "| goal | case | value | |",
+             "| --- | --- | ---: | --- |"]
     for goal, key, value, met in data["goals"]:
         lines.append(f"| {goal} | {key} | {value} | {'met' if met else '**missed**'} |")
     lines += ["", "Energy and surface spread at each case's largest photon count; time "
               "ratio from the time-to-5 % table; layout ratio = rel RMSE (Lightmap Pack) / "
               "rel RMSE (generated atlas) of the same scene at the same photon count.", "",
               "## Time to 5 % relative RMSE (seconds)", "",
-              "| case | layout | resolution | Cycles | Photon Gather (defaults) | ratio |",
-              "| --- | --- | --- | ---: | ---: | ---: |"]
+              "| case | layout | resolution | Cycles | Cycles + OIDN | Photon Gather "
+              "(defaults) | ratio vs Cycles | **ratio vs Cycles + OIDN** |",
+              "| --- | --- | --- | ---: | ---: | ---: | ---: | ---: |"]
     for info in infos:
         s = summaries[info["key"]]
         c = ("<= " if s.get("cycles_t5_upper_bound") else "") + _f(s["cycles_t5"], 2) \
@@ -733,8 +816,23 @@ def markdown(data):
         ratio = f"{bound}{s['ratio']:.1f}" if s["ratio"] else (
             f"~{s['ratio_extrapolated']:.1f} (extrapolated)" if s.get("ratio_extrapolated")
             else "-")
+        if "cycles_oidn_t5" in s:
+            co = ("<= " if s.get("cycles_oidn_t5_upper_bound") else "") + \
+                _f(s["cycles_oidn_t5"], 2) if s["cycles_oidn_t5"] is not None else (
+                f"not reached (~{s['cycles_oidn_t5_extrapolated']:.0f} extrapolated)"
+                if s.get("cycles_oidn_t5_extrapolated") else "not reached")
+            b2 = "<= " if s.get("cycles_oidn_t5_upper_bound") and \
+                not s.get("pg_t5_upper_bound") else (
+                ">= " if s.get("pg_t5_upper_bound") and
+                not s.get("cycles_oidn_t5_upper_bound") else "")
+            ro = f"**{b2}{s['ratio_oidn']:.2f}**" if s.get("ratio_oidn") else (
+                f"~{s['ratio_oidn_extrapolated']:.2f} (extrapolated)"
+                if s.get("ratio_oidn_extrapolated") else "-")
+        else:
+            co, ro = "-", "-"
         lines.append(f"| {info['key']} | {info['layout']} | {info['res']}² "
-                     f"(~{info['per_object']}² per object) | {c} | {p} | {ratio} |")
+                     f"(~{info['per_object']}² per object) | {c} | {co} | {p} | {ratio} | "
+                     f"{ro} |")
     lines += ["", "Cycles' seconds: "
               + ("measured in this run." if meta.get("fresh_cycles") else
                  "its images are cached (they depend only on the layout); the seconds are "
@@ -744,8 +842,25 @@ def markdown(data):
               + "\"<=\": the first point of the curve is already at or below 5 %, so its time is "
               "an upper bound. \"Extrapolated\": continued from the last point at error ~ time^-1/2, an "
               "estimate (optimistic where the error levels off); Photon Gather is not "
-              "extrapolated where its bias (|energy ratio - 1|) alone exceeds 5 %.", "",
-              "## At the largest photon count", "",
+              "extrapolated where its bias (|energy ratio - 1|) alone exceeds 5 %. "
+              f"Cycles + OIDN: each cached Cycles bake, its charts dilated {OIDN_MARGIN} "
+              "texels (Blender's default bake margin), then OIDN's RTLightmap filter over the "
+              "image (luminance as a grey image: the cache keeps luminance); its seconds "
+              "are Cycles' plus the dilation and filter, measured in this run.", ""]
+    eq_rows = [(i, summaries[i["key"]].get("equal_time_oidn")) for i in infos]
+    if any(e for _, e in eq_rows):
+        lines += ["## Equal time against Cycles + OIDN", "",
+                  "| case | photons | seconds | Photon Gather rel RMSE | Cycles + OIDN at "
+                  "that time | ratio (> 1: Photon Gather lower) |",
+                  "| --- | ---: | ---: | ---: | ---: | ---: |"]
+        for info, eq in eq_rows:
+            for e in eq or []:
+                lines.append(f"| {info['key']} | {e['photons']:,} | {e['seconds']:.2f} | "
+                             f"{e['pg']:.4f} | {e['cycles_oidn']:.4f} | {e['ratio']:.2f} |")
+        lines += ["", "Cycles + OIDN's error is interpolated log-log along its curve at "
+                  "each Photon Gather bake's seconds (only within the curve's measured "
+                  "times).", ""]
+    lines += ["## At the largest photon count", "",
               "| case | photons | seconds | rel RMSE | energy ratio | surfaces max / median "
               "(worst) | floor outside band | other surfaces | floor / others | floor band | "
               "est. noise | radius |",
@@ -826,12 +941,16 @@ def markdown(data):
             amount = r.get("photons", r.get("samples"))
             per = ", ".join(f"{n} {v:.3f}" for n, v in r["surfaces"].items())
             lines.append(
-                f"| {key} | {'Photon Gather' if r['baker'] == 'photon_gather' else 'Cycles'}"
+                f"| {key} | {BAKER_LABELS.get(r['baker'], r['baker'])}"
                 f"{' (LAYOUT MISMATCH)' if 'layout_mismatch' in r else ''} | {amount:,} | "
                 f"{r['seconds']:.2f} | {r['rel_rmse']:.4f} | {r['rel_rmse_raw']:.4f} | "
                 f"{r['energy_ratio']:.4f} | {_f(r['surface_max_over_median'], 2)} | "
                 f"{_f(r.get('floor_ratio'), 2)} | {per} |")
     return "\n".join(lines) + "\n"
+
+
+BAKER_LABELS = {"photon_gather": "Photon Gather", "cycles": "Cycles",
+                "cycles_oidn": "Cycles + OIDN"}
 
 
 def write_plot(path, data):
@@ -846,6 +965,8 @@ def write_plot(path, data):
     fig, axes = plt.subplots(nrows, cols, figsize=(5.2 * cols, 4.0 * nrows), squeeze=False)
     for ax, (key, rows) in zip(axes.ravel(), rows_by_case.items()):
         for baker, label, style in (("cycles", "Cycles", dict(color="black", marker="s")),
+                                    ("cycles_oidn", "Cycles + OIDN (RTLightmap)",
+                                     dict(color="tab:blue", marker="^")),
                                     ("photon_gather", "Photon Gather (defaults)",
                                      dict(color="tab:orange", marker="o"))):
             pts = sorted((r["seconds"], r["rel_rmse"]) for r in rows
@@ -965,8 +1086,10 @@ def print_goals(data):
     log("")
     for info in data["cases"]:
         s = data["summaries"][info["key"]]
-        log(f"{info['key']}: time to 5 % Cycles {_f(s['cycles_t5'], 2)} s, Photon Gather "
-            f"{_f(s['pg_t5'], 2)} s, ratio {_f(s['ratio'], 1)}"
+        log(f"{info['key']}: time to 5 % Cycles {_f(s['cycles_t5'], 2)} s, Cycles + OIDN "
+            f"{_f(s.get('cycles_oidn_t5'), 2)} s, Photon Gather "
+            f"{_f(s['pg_t5'], 2)} s, ratio {_f(s['ratio'], 1)}, vs Cycles + OIDN "
+            f"{_f(s.get('ratio_oidn'), 2)}"
             + (f" (~{s['ratio_extrapolated']:.1f} extrapolated)" if s.get("ratio_extrapolated") else ""))
     log("Goals:")
     for goal, key, value, met in data["goals"]:

@@ -248,6 +248,9 @@ def denoise_charts(maps_list, surface_id, keep, area=None, margin=MARGIN, thread
         crop = np.where(own[..., None], stack[y0:y1, x0:x1], 0.0)
         # Grow the chart by GROW texels (its own light only, never a neighbour's); the
         # rest of its crop stays black.
+        # (Invalid texels inside a chart, the floor under a box, stay black but for
+        # the GROW ring: filling them with the chart's light measured the same on the
+        # Cornell floor, 3.7 % vs 3.65 % away from the boxes at 1 M photons.)
         crop, _ = lightmap.dilate(crop, own.astype(np.int64), GROW if grow is None else grow)
         wt = weight[y0:y1, x0:x1][own]
         for k in range(n):

@@ -94,6 +94,8 @@ class BakeReport:
                 text += (f"; {self.target_noise:.1%} needs ~"
                          f"{self.photons_for_target / 1e6:.2f} M photons")
             text += ")"
+        if self.denoiser != "none":
+            text += ", ungathered photon map denoised"
         text += f"; denoiser: {self.denoiser}"
         if self.skipped:
             text += "; skipped: " + "; ".join(self.skipped)
@@ -260,9 +262,30 @@ class BakeJob:
             self._read_lights()
         if s.auto_kernel and s.gather_method != "SURFACE":
             self._choose_radius()  # the surface gather picks a radius per texel
-        from ..gpu_passes import denoise
-        self.denoiser = denoise.resolve(s.denoiser) if s.gather_method == "SURFACE" else "NONE"
+        self._choose_denoiser()
         self._timed("read scene", start)
+
+    def _choose_denoiser(self):
+        """What the ``denoiser`` setting runs (gpu_passes.denoise.resolve): AUTO is OIDN
+        with the default gather (SURFACE, automatic radius); a fixed kernel or a paper
+        gather asked for is kept as it is. OIDN asked for takes the ungathered photon
+        map whatever the radius, and says so."""
+        from ..gpu_passes import denoise
+
+        s = self.settings
+        self.denoiser = "NONE"
+        if s.denoiser == "NONE" or (s.denoiser == "AUTO" and not (
+                s.gather_method == "SURFACE" and s.auto_kernel)):
+            return
+        if s.gather_method != "SURFACE":
+            self.warnings.add(f"Denoiser 'OIDN' runs on the GPU Surface gather; the "
+                              f"{s.gather_method.title()} gather was baked without it")
+            return
+        self.denoiser = denoise.resolve(s.denoiser)
+        if self.denoiser == "OIDN" and not s.auto_kernel:
+            self.warnings.add(f"Denoiser 'OIDN' filters the ungathered photon map: the fixed "
+                              f"Kernel Radius {s.kernel_radius} is not used (set Denoiser to "
+                              "None to bake with it)")
 
     # An atlas fills about half its texels with charts (measured on the demo and the
     # benchmark scenes: 0.45 to 0.6); the automatic radius needs the count before packing.
@@ -662,7 +685,7 @@ class BakeJob:
             if self.denoiser == "OIDN":
                 self._estimate_noise_denoised()
             radii = np.concatenate([g.radius[g.maps.surface_id > 0] for g in self.groups])
-            if radii.size and self.settings.auto_kernel:
+            if radii.size and self.settings.auto_kernel and self.denoiser == "NONE":
                 self.report.radius_range = (int(radii.min()), int(np.median(radii)),
                                             int(radii.max()))
         else:

@@ -109,7 +109,9 @@ class PhotonGatherSettings(bpy.types.PropertyGroup):
         name="Denoiser",
         description=("Learned denoiser on the photon map (Open Image Denoise's lightmap "
                      "filter, chart by chart, the level kept), with the GPU Surface gather"),
-        items=(("AUTO", "Auto", "Open Image Denoise where its library loads, else none"),
+        items=(("AUTO", "Auto",
+                "Open Image Denoise where its library loads, with the GPU Surface gather "
+                "and Automatic Radius; else none"),
                ("OIDN", "Open Image Denoise",
                 "OIDN's RTLightmap filter on a lightly gathered photon map; an error where "
                 "it cannot load"),

@@ -89,7 +89,8 @@ def test_cornell_floor_next_to_the_boxes_matches_cycles(monkeypatch):
         if not test_on:
             monkeypatch.setattr(validity, "invalid_texels",
                                 lambda scene, maps, **kw: np.zeros(maps.surface_id.shape, bool))
-        job_w = _bake(objects, 1_500_000, kernel_radius=6)
+        # The kernel itself is under test: no denoiser (it would take the ungathered map).
+        job_w = _bake(objects, 1_500_000, kernel_radius=6, denoiser="NONE")
         ours_w = images_mod.read_pixels(made["Floor"].photon_gather.lightmap)[..., :3].astype(float)
         job_w.groups[0].valid = job.groups[0].valid  # measure on the same texels
         wide[test_on] = _surface_errors(job_w, ours_w, ref_a, ref_b, objects)[0]["Floor"]

@@ -119,7 +119,8 @@ def test_the_layout_at_default_settings():
         "PHOTON_GATHER_PT_bake": ["bake_until", "photons", "resolution", "lighting"],
         "PHOTON_GATHER_PT_atlas": ["atlas", "uv_source", "uv_map"],
         "PHOTON_GATHER_PT_gather": ["auto_kernel", "target_noise", "max_kernel_radius",
-                                    "kernel_shape", "normal_threshold", "gather_method"],
+                                    "kernel_shape", "normal_threshold", "gather_method",
+                                    "denoiser"],
         "PHOTON_GATHER_PT_advanced": ["max_bounces", "seed", "processes", "output_dir",
                                       "keep_debug_maps"],
     }

@@ -35,6 +35,9 @@ def sphere():
 
 
 def bake(ob, **values):
+    # The kernel's own noise figure is what these tests hold to the exact error; the
+    # denoised figure is tests/test_denoise.py's.
+    values.setdefault("denoiser", "NONE")
     settings = to_settings(bpy.context.scene.photon_gather, resolution=128, max_bounces=24,
                            **values)
     job = pipeline.BakeJob(bpy.context, settings, objects=[ob])

@@ -102,6 +102,7 @@ class PHOTON_GATHER_PT_gather(_SubPanel, bpy.types.Panel):
         col.prop(props, "kernel_shape")
         col.prop(props, "normal_threshold")
         col.prop(props, "gather_method")
+        col.prop(props, "denoiser")
 
 
 class PHOTON_GATHER_PT_advanced(_SubPanel, bpy.types.Panel):
