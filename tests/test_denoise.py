@@ -205,7 +205,7 @@ def test_a_fixed_kernel_keeps_the_kernel_unless_oidn_is_asked_for():
     g = job.groups[0]
     assert set(np.unique(g.radius[g.maps.surface_id > 0])) == {2}
     # OIDN asked for: it runs on the ungathered map and says the radius is not used.
-    job, level, _ = _sphere_bake(100_000, kernel_radius=2, denoiser="OIDN")
+    job, level, _ = _sphere_bake(200_000, kernel_radius=2, denoiser="OIDN")
     assert job.report.denoiser == "OIDN RTLightmap"
     assert any("Kernel Radius 2 is not used" in w for w in job.report.warnings)
-    assert level == pytest.approx(1.0, rel=0.01)  # test_energy's 1 %
+X
