@@ -198,14 +198,21 @@ def test_bake_until_noise_stops_on_the_denoised_figure():
 
 @needs_oidn
 @pytest.mark.usefixtures("fresh_blender_scene")
-def test_a_fixed_kernel_keeps_the_kernel_unless_oidn_is_asked_for():
+def test_a_fixed_kernel_is_kept_by_auto():
     # AUTO with a fixed kernel: the user chose a kernel, it is baked as it is.
     job, level, _ = _sphere_bake(100_000, kernel_radius=2)
     assert job.report.denoiser == "none"
     g = job.groups[0]
     assert set(np.unique(g.radius[g.maps.surface_id > 0])) == {2}
+
+
+@needs_oidn
+@pytest.mark.usefixtures("fresh_blender_scene")
+def test_oidn_asked_for_with_a_fixed_kernel_says_the_kernel_is_not_used():
     # OIDN asked for: it runs on the ungathered map and says the radius is not used.
     job, level, _ = _sphere_bake(200_000, kernel_radius=2, denoiser="OIDN")
     assert job.report.denoiser == "OIDN RTLightmap"
     assert any("Kernel Radius 2 is not used" in w for w in job.report.warnings)
-X
+    # 1 %: the photon total's noise at 200 k photons is 1 / sqrt(N rho) = 0.3 %, and the
+    # per-chart correction keeps that total (test_energy's tolerance).
+    assert level == pytest.approx(1.0, rel=0.01)
