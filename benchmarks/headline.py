@@ -746,7 +746,9 @@ def goals(infos, summaries):
             continue
         name = f"5 % >= {goal:g}x sooner than Cycles + OIDN (issue 16)"
         if s.get("ratio_oidn") is not None:
-            out.append((name, info["key"], f"{s['ratio_oidn']:.1f}x", s["ratio_oidn"] >= goal))
+            bound = "<= " if s.get("cycles_oidn_t5_upper_bound") else ""
+            out.append((name, info["key"], f"{bound}{s['ratio_oidn']:.1f}x",
+                        s["ratio_oidn"] >= goal))
         elif s.get("ratio_oidn_extrapolated") is not None:
             out.append((name, info["key"], f"~{s['ratio_oidn_extrapolated']:.1f}x "
                         "(extrapolated)", s["ratio_oidn_extrapolated"] >= goal))
@@ -1010,6 +1012,8 @@ def main(args):
     out.mkdir(parents=True, exist_ok=True)
     if args.report_only:
         data = json.loads((out / "headline.json").read_text())
+        data["goals"] = goals(data["cases"], data["summaries"])  # the goals of today
+        (out / "headline.json").write_text(json.dumps(data, indent=1))
         write_plot(out / "headline_error_vs_time.png", data)
         write_results_md(out)
         print_goals(data)

@@ -62,6 +62,7 @@ INPUT_MAX_RADIUS = 0
 INPUT_TARGET_NOISE = 0.03
 MARGIN = 8          # texels around a chart in its crop (black beyond GROW)
 GROW = 2            # texels the chart is dilated by before denoising
+MIN_CHART_TEXELS = 64  # AUTO denoises an image whose median texel's chart has as many
 NOISE_TEXELS = 1 << 16  # texels whose denoised halves give the noise figure
 INPUT_SCALE = 0.18  # OIDN's inputScale for charts at mean 1: its autoexposure's key
 MAX_SCALE = 4.0     # a chart's level correction is clamped to [1/4, 4] (never reached
@@ -180,22 +181,25 @@ def _get_device(lib, threads):
     return device
 
 
-def run_filter(color, threads=0, input_scale=None):
+def run_filter(color, threads=0, input_scale=None, kind="RTLightmap"):
     """OIDN ``RTLightmap`` (HDR, colour only) on (H, W, 3) linear values; returns float32
     (H, W, 3). ``input_scale``: OIDN's inputScale (None: its autoexposure over the whole
-    image). Raises DenoiserUnavailable where the library does not load."""
+    image). ``kind``: the filter ('RT' is the one Blender's Denoise node runs, here with
+    hdr on). Raises DenoiserUnavailable where the library does not load."""
     lib = _load()
     color = np.ascontiguousarray(color, dtype=np.float32)
     h, w = color.shape[:2]
     out = np.empty_like(color)
     with _lock:
         device = _get_device(lib, int(threads))
-        flt = lib.oidnNewFilter(device, b"RTLightmap")
+        flt = lib.oidnNewFilter(device, kind.encode())
         _check(lib, device)
         try:
             fmt = 3  # OIDN_FORMAT_FLOAT3
             lib.oidnSetSharedFilterImage(flt, b"color", color.ctypes.data, fmt, w, h, 0, 0, 0)
             lib.oidnSetSharedFilterImage(flt, b"output", out.ctypes.data, fmt, w, h, 0, 0, 0)
+            if kind == "RT":
+                lib.oidnSetFilterBool(flt, b"hdr", True)
             if input_scale is not None:
                 lib.oidnSetFilterFloat(flt, b"inputScale", float(input_scale))
             lib.oidnCommitFilter(flt)
@@ -296,6 +300,25 @@ def denoised_noise(groups, fraction_a):
     if count == 0:
         return None
     return NoiseEstimate(relative=float(np.sqrt(rel_sum / count)), texels=count)
+
+
+def charts_fit(surface_id, valid=None, min_texels=None):
+    """Whether an image's charts give the network room: the chart that holds the median
+    texel has at least ``MIN_CHART_TEXELS`` valid texels. Lightmap Pack's one island per
+    face (the closed sphere at 128^2: islands of ~15 texels) does not: filtered alone,
+    a chart of a few texels is all edge, and the kernel, which gathers across its seams,
+    measures better there (tests/test_user_layouts.py)."""
+    sid = np.asarray(surface_id)
+    keep = sid > 0
+    if valid is not None:
+        keep &= np.asarray(valid, bool)
+    _, counts = np.unique(sid[keep], return_counts=True)
+    if not counts.size:
+        return False
+    sizes = np.sort(counts)
+    median_texel_chart = sizes[np.searchsorted(np.cumsum(sizes), sizes.sum() / 2.0)]
+    return int(median_texel_chart) >= int(MIN_CHART_TEXELS if min_texels is None
+                                          else min_texels)
 
 
 def input_gather(n_min, n_max, target_noise):

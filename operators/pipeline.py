@@ -41,6 +41,7 @@ class AtlasGroup:
     seams: object = None    # (H, W) texels to the nearest UV seam (surface_gather)
     objects: object = None  # (H, W) 1-based index of the record owning each texel
     denoised_halves: object = None  # (level, D_A, D_B, mask): denoise.denoise_bake
+    denoise: bool = False   # this image goes through the learned denoiser
 
 
 @dataclass
@@ -670,7 +671,7 @@ class BakeJob:
         for group in self.groups:
             maps = group.maps
             irradiance = self._gather_surface(group) if surface else self._gather_uv(group)
-            if self.denoiser == "OIDN":
+            if group.denoise:
                 irradiance = self._denoise(group, irradiance)
             if s.lighting == "FULL":
                 irradiance[maps.surface_id > 0] += self._direct_term(group)
@@ -682,10 +683,11 @@ class BakeJob:
             group.rgba = lightmap.finish(irradiance, sid, s.chart_padding)
         if surface and all(g.lum_a is not None for g in self.groups):
             self._estimate_noise_surface()
-            if self.denoiser == "OIDN":
+            if any(g.denoise for g in self.groups):
                 self._estimate_noise_denoised()
             radii = np.concatenate([g.radius[g.maps.surface_id > 0] for g in self.groups])
-            if radii.size and self.settings.auto_kernel and self.denoiser == "NONE":
+            if radii.size and self.settings.auto_kernel and \
+                    not any(g.denoise for g in self.groups):
                 self.report.radius_range = (int(radii.min()), int(np.median(radii)),
                                             int(radii.max()))
         else:
@@ -706,7 +708,8 @@ class BakeJob:
         n_min, n_max = (1, s.max_kernel_radius) if s.auto_kernel else \
             (s.kernel_radius, s.kernel_radius)
         target_noise = s.target_noise
-        if self.denoiser == "OIDN":
+        group.denoise = self.denoiser == "OIDN" and self._denoise_fits(group)
+        if group.denoise:
             from ..gpu_passes import denoise
             n_min, n_max, target_noise = denoise.input_gather(n_min, n_max, target_noise)
         if group.seams is None:
@@ -840,15 +843,41 @@ class BakeJob:
         self._timed("denoise", start)
         return irradiance
 
+    def _denoise_fits(self, group):
+        """AUTO denoises an image whose charts give the network room
+        (denoise.charts_fit: Lightmap Pack's one island per face does not); OIDN asked
+        for denoises every image."""
+        from ..gpu_passes import denoise
+
+        if self.settings.denoiser == "OIDN" or denoise.charts_fit(group.maps.surface_id,
+                                                                  group.valid):
+            return True
+        self.warnings.add(
+            f"Lightmap '{group.image_name}': most of its UV charts are smaller than "
+            f"{denoise.MIN_CHART_TEXELS} texels, too small for the denoiser: baked with the "
+            "gather's kernel only (Denoiser: Open Image Denoise forces it)")
+        return False
+
     def _estimate_noise_denoised(self):
         """The noise figure of what is delivered: the denoised halves compared
-        (denoise.denoised_noise); the direct term (FULL) adds to the level only."""
+        (denoise.denoised_noise); the direct term (FULL) adds to the level only. An image
+        baked without the denoiser gives its gathered halves (the same formula)."""
         from ..gpu_passes import denoise, noise
 
         s, r = self.settings, self.report
-        groups = [(g.irradiance @ noise.LUMA,) + g.denoised_halves[1:] for g in self.groups
-                  if getattr(g, "denoised_halves", None) is not None]
-        estimate = denoise.denoised_noise(groups, self.trace_result.photons_a / max(r.photons, 1))
+        f = self.trace_result.photons_a / max(r.photons, 1)
+        groups = []
+        for g in self.groups:
+            level = g.irradiance @ noise.LUMA
+            if g.denoise and g.denoised_halves is not None:
+                groups.append((level,) + g.denoised_halves[1:])
+            elif not g.denoise and g.lum_a is not None and 0 < f < 1:
+                gathered = level if g.direct is None else (g.irradiance - _scatter(g)) @ noise.LUMA
+                mask = (g.maps.surface_id > 0) & (g.maps.coverage >= 0.999)
+                if g.valid is not None:
+                    mask &= g.valid
+                groups.append((level, g.lum_a / f, (gathered - g.lum_a) / (1 - f), mask))
+        estimate = denoise.denoised_noise(groups, f)
         r.noise = None if estimate is None else estimate.relative
         r.photons_for_target = noise.photons_for_noise(r.photons, r.noise, s.target_noise)
 

@@ -216,3 +216,19 @@ def test_oidn_asked_for_with_a_fixed_kernel_says_the_kernel_is_not_used():
     # 1 %: the photon total's noise at 200 k photons is 1 / sqrt(N rho) = 0.3 %, and the
     # per-chart correction keeps that total (test_energy's tolerance).
     assert level == pytest.approx(1.0, rel=0.01)
+
+
+def test_auto_leaves_images_of_tiny_charts_to_the_kernel():
+    # Two 40 x 64 charts: the median texel's chart has 2,560 texels, room for the network.
+    sid, _ = _charts()
+    assert denoise.charts_fit(sid)
+    # Lightmap Pack's one island per face: 4 x 4-texel islands (16 texels, under the
+    # MIN_CHART_TEXELS of 64), the same area.
+    tiny = np.zeros_like(sid)
+    ys, xs = np.nonzero(sid > 0)
+    tiny[ys, xs] = 1 + (ys // 4) * 100 + xs // 4
+    assert not denoise.charts_fit(tiny)
+    # Invalid texels do not count: a big chart mostly under other geometry is small.
+    valid = np.zeros(sid.shape, bool)
+    valid[16:20, 20:36] = True  # 64 texels of chart 1 left
+    assert denoise.charts_fit(sid, valid) and not denoise.charts_fit(sid, valid, 65)

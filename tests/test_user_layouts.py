@@ -53,10 +53,14 @@ def test_lightmap_pack_within_1_3x_of_the_generated_atlas_at_equal_photons():
     per-face islands of Lightmap Pack (one island per face, 1280 of them) gather across
     their seams, so their error is within 1.3x of the add-on's atlas (big charts), though
     Lightmap Pack fills 2.4x more texels of the image (fewer photons per texel). The
-    paper's gather, stopped at every island (LOOP, its automatic radius), is not."""
-    _, level_gen, rmse_gen = _sphere_bake("GENERATE")
+    paper's gather, stopped at every island (LOOP, its automatic radius), is not.
+
+    The kernel's layout robustness is under test, so both bake without the denoiser:
+    with the default one the generated atlas is denoised (1.66 % here) while Lightmap
+    Pack's islands are too small for it and keep the kernel (3.1 %: 1.9x; README)."""
+    _, level_gen, rmse_gen = _sphere_bake("GENERATE", denoiser="NONE")
     scenes.reset()
-    job, level_lp, rmse_lp = _sphere_bake("LIGHTMAP")
+    job, level_lp, rmse_lp = _sphere_bake("LIGHTMAP", denoiser="NONE")
     assert job.report.seam_texels > 0.5  # most texels gathered across a seam
     scenes.reset()
     _, _, rmse_cut = _sphere_bake("LIGHTMAP", gather_method="LOOP")
