@@ -10,7 +10,8 @@ the order the data flows:
 (CPU photons with a BVHTree; the direct term for FULL lighting) -> ``photon_textures``
 (per-texel float64 flux) -> ``surface_gather`` (the default gather: a radius per texel,
 across UV seams) or ``gather`` (the paper's fixed-radius GPU filter, loop and blend
-forms, plus the numpy reference) -> ``noise`` (the bake's own noise estimate) ->
+forms, plus the numpy reference) -> ``denoise`` (by default: OIDN's lightmap filter on
+the ungathered photon map, chart by chart) -> ``noise`` (the bake's own noise estimate) ->
 ``lightmap`` (E/pi, dilation). ``progressive`` plans the rounds of ``bake_until`` NOISE
 and TIME.
 

@@ -2,15 +2,16 @@
 map, chart by chart (issue 16).
 
 The photons carry more information than the gather's box-like kernel keeps: OIDN's
-lightmap network, run on a lightly gathered photon map, measures closer to Cycles than
-the default gather at the same photons (README, benchmarks). What it does, per lightmap:
+lightmap network, run on the ungathered photon map, measures closer to Cycles than the
+kernel-only gather at the same photons from ~3 photons per texel on (README,
+benchmarks). What it does, per lightmap:
 
 1. **Input**: the ungathered photon map (``INPUT_MAX_RADIUS`` 0: the surface gather at
    radius 0, flux / area of each texel), E per texel; invalid texels (inside other
    geometry) are left out like empty ones. The network is trained on independent
    per-pixel noise: a gathered map's noise is blotchy (correlated over the kernel), and
    the network keeps blotches as detail. Measured on the Cornell box at 128^2 per object
-   against Cycles (README, "Denoiser"): radius 0 gives 3.7 % at 300 k photons and 2.5 %
+   against Cycles (README, "Choices"): radius 0 gives 3.8 % at 300 k photons and 2.6 %
    at 1 M, radius <= 1 gives 10 % at 1 M, the default gather without OIDN 4.5 % / 3.5 %.
 2. **Per chart** (one surface id = one UV island): the chart is cut out with a margin of
    ``MARGIN`` texels, grown by ``GROW`` texels of dilation (``lightmap.dilate``: its own
@@ -19,7 +20,7 @@ the default gather at the same photons (README, benchmarks). What it does, per l
    box side next to a bright wall in UV space stays dark (``tests/test_denoise.py``).
    (Measured: growing each chart over its whole crop, as a lightmapper dilates before
    denoising, smears its noisiest texels, the part-covered edge ones, into blotches:
-   5.9 % instead of 3.7 % at 300 k; 2 texels is best, 1 and 3 within 0.3 %.)
+   5.9 % instead of 3.8 % at 300 k; 2 texels is best, 1 and 3 within 0.3 %.)
    One filter call per chart, at the chart's own exposure (its mean luminance scaled to
    1, OIDN's autoexposure off: ``INPUT_SCALE``); a call costs ~2.6 us per texel plus
    ~2 ms, so the charts' calls cost about one call over the atlas.
@@ -27,10 +28,13 @@ the default gather at the same photons (README, benchmarks). What it does, per l
    back to its input's energy (sum of E x area over its valid texels: the photons it
    received, unbiased), so the denoiser changes where light is within a chart, never
    how much (energy within 0.5 %, tested).
+4. **Tiny charts** (``charts_fit``, ``MIN_CHART_TEXELS``): an image whose median texel
+   lies in a chart of fewer than 64 texels (Lightmap Pack's one island per face) is left
+   to the kernel by the AUTO setting.
 
 The library is the one the ``pyoidn`` wheel ships (``pyoidn/oidn/lib`` or ``bin``),
 called through ``ctypes``: pyoidn's own Python layer needs ``cffi``, which Blender does
-not ship, and the C API needed here is eight functions. ``available()`` says whether it
+not ship, and the C API needed here is a dozen functions. ``available()`` says whether it
 loads and why not; ``resolve`` turns the ``denoiser`` setting into what runs.
 
 The noise figure of a denoised bake (``denoised_noise``): the two photon halves A and B,
@@ -56,8 +60,8 @@ from .lights import LUMINANCE
 DENOISERS = ("AUTO", "OIDN", "NONE")
 
 # The input the network gets: the surface gather with the automatic radius capped at
-# INPUT_MAX_RADIUS texels and aiming at INPUT_TARGET_NOISE (chosen by measurement,
-# README "Denoiser": Cornell box 128^2, 1 M and 3 M photons, against Cycles).
+# INPUT_MAX_RADIUS texels (0: ungathered) and aiming at INPUT_TARGET_NOISE (chosen by
+# measurement, README "Choices": Cornell box 128^2, 1 M and 3 M photons, against Cycles).
 INPUT_MAX_RADIUS = 0
 INPUT_TARGET_NOISE = 0.03
 MARGIN = 8          # texels around a chart in its crop (black beyond GROW)
