@@ -137,7 +137,7 @@ RHO, POWER = 0.5, 100.0
 
 
 def _sphere_bake(photons, **values):
-    from support import scenes
+    from devkit import scenes
     from support.bake_helpers import lightmap_level, run_job, select_only
     from photon_gather.gpu_passes import noise
 
