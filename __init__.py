@@ -6,12 +6,12 @@ bpy), ``operators/`` (the Blender adapter and the operators) and ``ui/`` (the N-
 """
 import bpy
 
-from .operators import properties, unwrap, bake, clear, batch
+from .operators import properties, unwrap, bake, clear, batch, preview
 from .ui import panel
 from .operators import gltf
 from .operators.gltf import glTF2ExportUserExtension  # noqa: F401  io_scene_gltf2 looks here
 
-_modules = (properties, unwrap, bake, clear, panel)
+_modules = (properties, unwrap, bake, clear, preview, panel)
 
 
 def register():

@@ -116,6 +116,10 @@ class BakeReport:
     # (TraceResult.energy_cut: rho^max_bounces in a closed room of albedo rho); the
     # bake warns above ENERGY_CUT_WARNING.
     energy_cut: float = 0.0
+    # The ray caster that traced ('EMBREE' or 'BVHTREE', gpu_passes/raycast.py) and the
+    # rays it cast per second of photon tracing, all processes together.
+    tracer: str = ""
+    rays_per_second: float = 0.0
     # The learned denoiser that ran (gpu_passes.denoise): 'OIDN RTLightmap' or 'none';
     # with OIDN the noise figure is that of the denoised lightmap (denoise.denoised_noise).
     denoiser: str = "none"
@@ -140,6 +144,11 @@ class BakeReport:
                 text += (f"; {self.target_noise:.1%} needs ~"
                          f"{self.photons_for_target / 1e6:.2f} M photons")
             text += ")"
+        if self.tracer:
+            from .raycast import LABELS
+            text += f", traced with {LABELS.get(self.tracer, self.tracer)}"
+            if self.rays_per_second > 0:
+                text += f" ({self.rays_per_second / 1e6:.2f} M rays/s)"
         if self.denoiser != "none":
             text += ", ungathered photon map denoised"
         text += f"; denoiser: {self.denoiser}"
@@ -344,9 +353,16 @@ class BakeRun:
 
     # -- photons and the gather ------------------------------------------------------
     def trace_scene(self):
-        """The engine's TraceScene over every visible mesh (baked or not)."""
+        """The engine's TraceScene over every visible mesh (baked or not). The ray caster
+        first: 'EMBREE' where embreex does not load fails here, before any work (the
+        BVHTree is built either way: the invalid-texel test's nearest-point queries use
+        it)."""
+        from . import raycast
+
+        tracer = raycast.resolve(self.settings.tracer)
+        self.report.tracer = tracer
         return build_trace_scene(self.scene, self.groups, self.settings.resolution,
-                                 self.scene_center, self.scene_radius)
+                                 self.scene_center, self.scene_radius, tracer=tracer)
 
     def trace_and_gather(self):
         """Trace and gather: once (bake_until PHOTONS), or in rounds until the noise
@@ -464,7 +480,7 @@ class BakeRun:
 
         if self.threaded:
             # The UI stays responsive (progress, Esc) while the tracer works; the tracer
-            # touches only numpy arrays and the BVHTree, never bpy data.
+            # touches only numpy arrays, Embree and the BVHTree, never bpy data.
             worker = threading.Thread(target=run, name="photon_gather_trace", daemon=True)
             worker.start()
             while worker.is_alive():
@@ -501,13 +517,15 @@ class BakeRun:
             self.trace_result, result, ([g.flux for g in self.groups],
                                         [g.flux_a for g in self.groups],
                                         [g.flux_sq for g in self.groups]))
+        self.report.rays_per_second = (self.trace_result.rays_cast
+                                       / max(self.trace_result.seconds, 1e-9))
 
 
-def build_trace_scene(scene, groups, resolution, scene_center, scene_radius):
+def build_trace_scene(scene, groups, resolution, scene_center, scene_radius, tracer="AUTO"):
     """The tracer's TraceScene over every mesh of ``scene`` (a SceneDescription): per
     triangle its corners, geometric normal, albedo (and albedo texture), and for baked
-    meshes its lightmap image, UVs and chart; the ray-cast structure from
-    ``scene.build_bvh``."""
+    meshes its lightmap image, UVs and chart; the BVHTree from ``scene.build_bvh``, and
+    ``tracer`` (raycast: 'AUTO', 'EMBREE', 'BVHTREE') for the ray casts."""
     from . import photon_tracing
 
     positions, normals, albedo, texture, texture_uv, image, lm_uv = [], [], [], [], [], [], []
@@ -559,4 +577,4 @@ def build_trace_scene(scene, groups, resolution, scene_center, scene_radius):
         image_sizes=[(resolution, resolution)] * len(groups),
         scene_center=scene_center, scene_radius=scene_radius,
         tri_chart=np.concatenate(charts).astype(np.int64),
-        texel_owner=[g.maps.surface_id for g in groups])
+        texel_owner=[g.maps.surface_id for g in groups], tracer=tracer)

@@ -112,6 +112,9 @@ def _parser():
                            "where it loads, the default), OIDN (an error where it cannot "
                            "load), NONE (the gather's kernel only)")
     bake.add_argument("--processes", type=int, help="photon-tracing processes (0 = one per core)")
+    bake.add_argument("--tracer", choices=S.TRACERS,
+                      help="ray caster: AUTO (default: Embree where it loads, else BVHTree), "
+                           "EMBREE (an error where it does not load), BVHTREE")
     bake.add_argument("--no-save", action="store_true", help="bake but do not save the .blend")
     return parser
 
