@@ -109,6 +109,15 @@ class PhotonGatherSettings(bpy.types.PropertyGroup):
         "LOOP": ("GPU Loop", "One shader loops over the kernel (the paper's first form)"),
         "BLEND": ("GPU Blend", "The map blended onto itself at each kernel offset"),
         "NUMPY": ("CPU (numpy)", "The numpy reference; no OpenGL needed")})
+    denoiser: _enum("denoiser", "Denoiser",
+                    "Learned denoiser on the photon map (Open Image Denoise's lightmap filter, "
+                    "chart by chart, the level kept), with the GPU Surface gather",
+                    S.DENOISERS, {
+        "AUTO": ("Auto", "Open Image Denoise where its library loads, with the GPU Surface "
+                 "gather and Automatic Radius; else none"),
+        "OIDN": ("Open Image Denoise", "OIDN's RTLightmap filter on the ungathered photon "
+                 "map; an error where it cannot load"),
+        "NONE": ("None", "The gather's kernel only, no learned filter")})
     direct_samples: _setting(
         IntProperty, "direct_samples", "Direct Samples",
         "Shadow rays per texel and light for the direct term (Full lighting)",
