@@ -81,6 +81,9 @@ class FarmJob(pipeline.BakeJob):
         engine = self.engine
         engine.t0 = time.perf_counter()
         self._read_scene()
+        if self.requested.denoiser == "AUTO":
+            # What AUTO runs here (OIDN where it loads) is what the merge must run.
+            self.requested = self.requested.with_changes(denoiser=engine.denoiser)
         self._build_uvs()
         self._texel_maps()
         engine.tscene = engine.trace_scene()

@@ -206,6 +206,7 @@ class BakeJob:
             self.engine.scene.lights = scene_data.read_lights(self.view_layer, self.warnings)
             self.engine.prepare_lights()
         self.engine.choose_radius()
+        self.engine.choose_denoiser()
         self.engine.timed("read scene", start)
 
     def _build_uvs(self):
