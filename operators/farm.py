@@ -117,10 +117,11 @@ class FarmJob(pipeline.BakeJob):
     def merge(self, meta):
         """Add up the partial files, gather and write into Blender (in a transaction,
         as a bake does). Returns the BakeReport."""
-        start = time.perf_counter()
         sums, _ = farm_engine.load_partials(self.folder, meta)
-        result = photon_tracing.finish(sums, self._plan(), time.perf_counter() - start,
-                                       getattr(sums, "processes", 1), self.report.tracer)
+        # The trace's seconds: the tasks' chunk seconds added up (so the report's rays/s
+        # is one tracing process's rate).
+        result = photon_tracing.finish(sums, self._plan(), sums.chunk_seconds, 1,
+                                       self.report.tracer)
         try:
             self.engine.gather_traced(result)
             self._commit()
