@@ -128,12 +128,28 @@ def direct_term(run, group):
     direct = photon_tracing.direct_lighting(
         run.tscene, run.lights, run.emitters, maps.position[covered],
         maps.normal[covered], s.direct_samples, s.seed)
-    cap = lights_mod.direct_flux_cap(run.lights, run.emitters, run.scene_center,
-                                     run.scene_radius, maps.area[covered])
+    world = getattr(getattr(run, "daylight", None), "world", None)
+    if world is not None:
+        direct = direct + world_direct(run, world, maps.position[covered], maps.normal[covered])
+    cap = None if world is not None else lights_mod.direct_flux_cap(
+        run.lights, run.emitters, run.scene_center, run.scene_radius, maps.area[covered])
     if cap is not None:
         direct = np.minimum(direct, cap[:, None])
     group.direct = direct
     return direct
+
+
+def world_direct(run, world, points, normals):
+    """The World's direct irradiance at texel points (``world_light``), shadow rays on
+    the trace scene's BVH."""
+    from . import photon_tracing, world_light
+
+    eps = photon_tracing.EPS_RELATIVE * float(run.tscene.scene_radius)
+    rng = np.random.default_rng(np.random.SeedSequence(int(run.settings.seed), spawn_key=(1 << 22,)))
+    n = np.asarray(normals, dtype=np.float64)
+    return world_light.environment_irradiance(
+        world.env, np.asarray(points, dtype=np.float64) + n * eps, n,
+        photon_tracing.make_visibility(run.tscene), rng, run.settings.direct_samples)
 
 
 def estimate_noise(run):

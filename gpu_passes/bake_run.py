@@ -64,6 +64,10 @@ class SceneDescription:
     build_bvh: object = None
     image_prefix: str = "PhotonGather"
     scene_name: str = "Scene"
+    # The World's light (world_light.World, None: none to trace) and the Cycles light
+    # portals (lights.Light, AREA; they emit nothing themselves).
+    world: object = None
+    portals: list = field(default_factory=list)
 
 
 @dataclass
@@ -114,6 +118,11 @@ class BakeReport:
     # (TraceResult.energy_cut: rho^max_bounces in a closed room of albedo rho); the
     # bake warns above ENERGY_CUT_WARNING.
     energy_cut: float = 0.0
+    # Daylight (the World, suns, portals): the fraction of its photons whose first hit is
+    # the front of a baked surface (the pilot's measure, photon-weighted; None: no
+    # daylight), and per source that fraction (name -> fraction).
+    daylight_reach: float = None
+    daylight_sources: dict = field(default_factory=dict)
 
     def summary(self):
         text = (f"Baked {self.objects} object{'s' * (self.objects != 1)} into "
@@ -134,6 +143,8 @@ class BakeReport:
                 text += (f"; {self.target_noise:.1%} needs ~"
                          f"{self.photons_for_target / 1e6:.2f} M photons")
             text += ")"
+        if self.daylight_reach is not None:
+            text += f", {self.daylight_reach:.0%} of the daylight photons reach a baked surface"
         if self.skipped:
             text += "; skipped: " + "; ".join(self.skipped)
         return text
@@ -157,6 +168,7 @@ class BakeRun:
         self.lights, self.emitters = [], []
         self.scene_center, self.scene_radius = np.zeros(3), 1.0
         self.tscene = None        # photon_tracing.TraceScene
+        self.daylight = None      # world_light.Daylight: the World, suns and portals
         self.trace_result = None  # the photon trace of all rounds so far (TraceResult)
         self.gl_warning = None    # the texel maps' "no OpenGL" warning, said by the gather
 
@@ -180,6 +192,9 @@ class BakeRun:
         lo, hi = all_pos.min(axis=0), all_pos.max(axis=0)
         self.scene_center = (lo + hi) / 2
         self.scene_radius = max(float(np.linalg.norm(hi - lo)) / 2, 1e-12)
+        world = d.world if self.settings.world_light else None
+        if d.world is not None and world is None:
+            self.report.skipped.append(f"World '{d.world.name}' (World Light is off)")
         self.lights = []
         for light in d.lights:
             flux = lights_mod.emitted_flux(light, self.scene_center, self.scene_radius)
@@ -198,9 +213,36 @@ class BakeRun:
                     radiance=radiance[emitting])
                 if lights_mod.luminance(lights_mod.emitter_flux(emitter)) > 0:
                     self.emitters.append(emitter)
-        if not self.lights and not self.emitters:
-            raise BakeError("The scene has no light to bake: add a light with power, or an "
-                            "emitting material (Emission strength above 0)")
+        self._prepare_daylight(world)
+        if not self.lights and not self.emitters and self.daylight is None:
+            raise BakeError("The scene has no light to bake: add a light with power, an "
+                            "emitting material (Emission strength above 0) or a World that "
+                            "emits")
+
+    def _prepare_daylight(self, world):
+        """The World, the suns and the portals as ``world_light.Daylight`` (photons aimed
+        at the bounding sphere of the baked objects); portals without sky or sun are
+        ignored, and the report says so."""
+        from . import world_light
+
+        d = self.scene
+        suns = [l for l in self.lights if l.kind == "SUN"]
+        portals = list(d.portals)
+        if portals and world is None and not suns:
+            names = ", ".join(f"'{p.name}'" for p in portals)
+            self.report.skipped.append(
+                f"portal{'s' * (len(portals) > 1)} {names} (no World light or sun to let in)")
+            portals = []
+        self.daylight = None
+        if world is None and not suns:
+            return
+        recv = np.concatenate([r.positions for r in d.bake_records])
+        rlo, rhi = recv.min(axis=0), recv.max(axis=0)
+        # 1 % larger than the baked objects' bounding sphere: room for float error only
+        # (the discs' mixture is unbiased whatever this radius).
+        self.daylight = world_light.Daylight(
+            world=world, suns=suns, portals=portals, receivers_center=(rlo + rhi) / 2,
+            receivers_radius=max(float(np.linalg.norm(rhi - rlo)) / 2 * 1.01, 1e-12))
 
     def choose_radius(self):
         """Settings.auto_kernel for the one-radius gathers (``gather.bake_radius``); the
@@ -328,6 +370,7 @@ class BakeRun:
         start = time.perf_counter()
         self.tscene = self.trace_scene()
         self.timed("photons", start)
+        self.measure_daylight()
         self.find_invalid_texels()
         cap = int(s.photons)
         planned = progressive.first_round(
@@ -351,6 +394,33 @@ class BakeRun:
         for group in self.groups:
             bake_gather.warn_black_objects(self, group)
         self.warn_energy_cut()
+
+    def measure_daylight(self):
+        """The daylight pilot (``world_light.measure_reach``): which share of each
+        daylight source's photons reaches a baked surface; sets the photon shares and the
+        report's figures, and warns about portals that see no sky."""
+        from . import lights as lights_mod, world_light
+
+        if self.daylight is None:
+            return
+        start = time.perf_counter()
+        sources = world_light.measure_reach(self.daylight, self.tscene, self.settings.seed)
+        r = self.report
+        r.daylight_sources = dict(self.daylight.reach)
+        weights = np.array([max(0.0, lights_mod.luminance(s[2].weight)) for s in sources])
+        reach = np.array([self.daylight.reach[s[0]] for s in sources])
+        if weights.sum() > 0:
+            r.daylight_reach = float((weights * reach).sum() / weights.sum())
+        for portal in self.daylight.portals:
+            through = [reach[i] for i, s in enumerate(sources)
+                       if s[0].endswith(f"through portal '{portal.name}'")]
+            if through and max(through) < 0.01:
+                self.warnings.add(
+                    f"Portal '{portal.name}' lets almost no sky or sun into baked surfaces: "
+                    "it may face the wrong way (its light direction, local -Z, must point "
+                    "into the room) or be blocked; the bake stays correct, its photons are "
+                    "wasted")
+        self.timed("daylight pilot", start)
 
     def find_invalid_texels(self):
         """Texels whose surface point lies inside or under other geometry (a box standing
@@ -426,7 +496,7 @@ class BakeRun:
                     progress=lambda f: progress.__setitem__(0, f),
                     should_cancel=self.should_cancel,
                     processes=photon_tracing.available_processes(s.processes),
-                    round_index=round_index)
+                    round_index=round_index, daylight=self.daylight)
             except BaseException as exc:  # noqa: BLE001 - re-raised in the main thread
                 outcome["error"] = exc
 

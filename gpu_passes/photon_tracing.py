@@ -201,12 +201,17 @@ def _cast_all(bvh, origins, directions):
     return idx, dist
 
 
-def _sources(scene, lights, emitters):
-    """(name, flux (3,), sampler(n, rng)) per light and emitter."""
+def _sources(scene, lights, emitters, daylight=None):
+    """(name, flux (3,), sampler(n, rng)) per light and emitter; with ``daylight``
+    (world_light.Daylight) the World, and the suns it takes over, as its sources (disc
+    photons aimed at the baked objects, portals)."""
     eps = EPS_RELATIVE * float(scene.scene_radius)
     center = np.asarray(scene.scene_center, dtype=np.float64)
     radius = float(scene.scene_radius)
     out = []
+    if daylight is not None:
+        lights = [l for l in lights if not daylight.handles(l)]
+        out.extend(daylight.sources(scene))
     for light in lights:
         out.append((light.name, _lights.emitted_flux(light, center, radius),
                     lambda n, rng, l=light: _lights.sample_photons(l, n, rng, center, radius)))
@@ -380,7 +385,7 @@ def available_processes(requested=0):
 
 
 def trace(scene, lights, emitters, photons, max_bounces, seed, store_first_hit,
-          progress=None, should_cancel=None, processes=1, round_index=0):
+          progress=None, should_cancel=None, processes=1, round_index=0, daylight=None):
     """Trace `photons` photons (shared between sources by luminance) and return the
     per-texel flux of every lightmap image. Photons are processed in chunks of 2^16 with
     generators keyed by chunk index (SeedSequence(seed, spawn_key=(chunk,)), the same
@@ -388,11 +393,13 @@ def trace(scene, lights, emitters, photons, max_bounces, seed, store_first_hit,
     order, so a seed gives the same lightmap, bit for bit, for any number of
     ``processes`` (forked workers; 1 = trace here). ``round_index`` > 0 draws an
     independent stream (spawn_key=(chunk, round)) for a further round of a progressive
-    bake; round 0 is the stream above."""
+    bake; round 0 is the stream above. ``daylight``: world_light.Daylight, the World's
+    light, suns and portals (a source's sampler may carry a ``weight``: the flux its
+    photon share is allocated by, its photons still carrying its true flux)."""
     start_time = time.perf_counter()
-    sources = _sources(scene, lights, emitters or ())
+    sources = _sources(scene, lights, emitters or (), daylight)
     fluxes = [s[1] for s in sources]
-    counts = _lights.allocate(fluxes, photons)
+    counts = _lights.allocate([getattr(s[2], "weight", s[1]) for s in sources], photons)
     skipped = [s[0] for s, f in zip(sources, fluxes) if _lights.luminance(f) <= 0]
     starts = np.concatenate([[0], np.cumsum(counts)])[:-1].astype(np.int64).tolist()
     total = int(sum(counts))

@@ -64,6 +64,9 @@ class BakeSettings:
     padding: int = 0  # texels between charts; 0 = automatic
     processes: int = 0  # photon-tracing worker processes; 0 = one per core
     keep_debug_maps: bool = False
+    # Trace the World's light (Background colour, HDRI, sky) as photons, through the
+    # Cycles light portals where the scene has them.
+    world_light: bool = True
     output_dir: str = "//photon_gather"
 
     @property

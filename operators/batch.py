@@ -108,6 +108,11 @@ def _parser():
     bake.add_argument("--gather", dest="gather_method",
                       choices=S.GATHER_METHODS)
     bake.add_argument("--processes", type=int, help="photon-tracing processes (0 = one per core)")
+    bake.add_argument("--world-light", dest="world_light", action="store_true", default=None,
+                      help="trace the World's light (Background, HDRI, sky) as photons, "
+                           "through the Cycles light portals (scene setting, default on)")
+    bake.add_argument("--no-world-light", dest="world_light", action="store_false",
+                      help="do not trace the World's light")
     bake.add_argument("--no-save", action="store_true", help="bake but do not save the .blend")
     return parser
 

@@ -195,17 +195,29 @@ class BakeJob:
                                   "but cannot be shown until it has one")
         if not bake_records:
             raise BakeError("Nothing to bake: the selected objects have no faces")
-        if scene_data.world_emits(self.scene):
-            self.warnings.add("The World's background light is not traced; only lights and "
-                              "emitting materials light the lightmap")
         self.engine.scene = bake_run.SceneDescription(
             records=records, bake_records=bake_records, materials=materials.infos,
             build_bvh=_build_bvh, image_prefix=IMAGE_PREFIX, scene_name=self.scene.name)
         if need_lights:
             self.engine.scene.lights = scene_data.read_lights(self.view_layer, self.warnings)
+            self.engine.scene.portals = scene_data.read_lights(self.view_layer, self.warnings,
+                                                               portals=True)
+            self._read_world()
             self.engine.prepare_lights()
         self.engine.choose_radius()
         self.engine.timed("read scene", start)
+
+    def _read_world(self):
+        """The World's light (``scene_data.read_world``) when World Light is on; where
+        there is none the report says why."""
+        if not self.settings.world_light:
+            if scene_data.world_emits(self.scene):
+                self.report.skipped.append("the World's light (World Light is off)")
+            return
+        world, why = scene_data.read_world(self.scene, self.warnings)
+        self.engine.scene.world = world
+        if world is None and why != "no World":
+            self.report.skipped.append(why)
 
     def _build_uvs(self):
         if self.settings.uv_source == "GENERATE":

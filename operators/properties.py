@@ -120,6 +120,10 @@ class PhotonGatherSettings(bpy.types.PropertyGroup):
     keep_debug_maps: _setting(
         BoolProperty, "keep_debug_maps", "Keep Texel Maps",
         "Keep the area, normal, position and surface-id maps as images to inspect")
+    world_light: _setting(
+        BoolProperty, "world_light", "World Light",
+        "Trace the World's light (Background colour, environment HDRI, Sky Texture) as "
+        "photons, entering through the Cycles light portals where the scene has them")
     output_dir: _setting(StringProperty, "output_dir", "Output Folder",
                          "Where the lightmap EXR files are written", subtype="DIR_PATH")
 

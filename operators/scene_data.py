@@ -263,13 +263,23 @@ def _light_color(light):
     return color
 
 
-def read_lights(view_layer, warnings):
-    """Every visible light object as the engine's ``lights.Light``."""
+def is_portal(light):
+    """A Cycles light portal (an area light with ``cycles.is_portal``, Blender 4.x and
+    5.0): it emits nothing in Cycles, it only shows where the sky comes in."""
+    cycles = getattr(light, "cycles", None)
+    return light.type == "AREA" and bool(getattr(cycles, "is_portal", False))
+
+
+def read_lights(view_layer, warnings, portals=False):
+    """Every visible light object as the engine's ``lights.Light``; light portals are
+    left out (they emit nothing), or with ``portals`` only they are read."""
     from ..gpu_passes.lights import Light
 
     result = []
     for ob in view_layer.objects:
         if ob.type != "LIGHT" or not ob.visible_get():
+            continue
+        if is_portal(ob.data) != bool(portals):
             continue
         light = ob.data
         matrix = np.array(ob.matrix_world, dtype=np.float64)
@@ -319,3 +329,196 @@ def world_emits(scene):
                     return True
     return False
 
+
+
+# --------------------------------------------------------------------------- the World
+
+# The map a World that is not a plain colour or an equirectangular HDRI (a Sky Texture,
+# a gradient, any node tree) is evaluated into by Cycles, once per bake: width x height
+# pixels, samples per pixel (the pixel's mean radiance, so a sun disc smaller than a
+# pixel keeps its energy).
+WORLD_MAP_SIZE = (512, 256)
+WORLD_MAP_SAMPLES = 16
+
+
+def _env_pixels(image):
+    """(h, w, 3) float64 linear radiance of an HDRI (or a byte image, linearised), NaN
+    and negative texels 0, inf the largest finite float32; None without pixels."""
+    if image_problem(image) is not None:
+        return None
+    w, h = image.size
+    buf = np.empty(w * h * image.channels, dtype=np.float32)
+    image.pixels.foreach_get(buf)
+    rgb = buf.reshape(h, w, image.channels)[..., :3].astype(np.float64)
+    if not image.is_float and image.colorspace_settings.name in ("sRGB", "sRGB OETF"):
+        rgb = _srgb_to_linear(rgb)
+    rgb = np.nan_to_num(rgb, nan=0.0, posinf=float(np.finfo(np.float32).max), neginf=0.0)
+    return np.clip(rgb, 0.0, None)
+
+
+def _mapping_rotation(node):
+    """The map direction = R @ world direction of a Mapping node, or None where it does
+    more than rotate (scale, a linked input: evaluate the World instead)."""
+    from mathutils import Euler
+
+    if any(sock.is_linked for sock in node.inputs if sock.name != "Vector"):
+        return None
+    kind = node.vector_type
+    rot = node.inputs["Rotation"].default_value if "Rotation" in node.inputs else (0, 0, 0)
+    scale = node.inputs["Scale"].default_value if "Scale" in node.inputs else (1, 1, 1)
+    if not np.allclose(np.asarray(scale[:3]), np.asarray(scale[:3]).mean()) or \
+            np.asarray(scale[:3]).mean() <= 0:
+        return None  # a non-uniform (or negative) scale bends directions
+    r = np.array(Euler(tuple(rot[:3]), "XYZ").to_matrix(), dtype=np.float64)
+    # Location does nothing to a direction an Environment Texture normalises for VECTOR
+    # and NORMAL; for POINT/TEXTURE it shifts the vector before normalising, which we
+    # do not model.
+    if kind in ("POINT", "TEXTURE") and "Location" in node.inputs and \
+            np.any(np.asarray(node.inputs["Location"].default_value[:3]) != 0):
+        return None
+    return r.T if kind == "TEXTURE" else r
+
+
+def _environment_map(tex):
+    """(radiance, rotation) of an Environment Texture node whose vector is the view
+    direction, optionally through a Mapping node; None where Cycles must evaluate it."""
+    if tex.projection != "EQUIRECTANGULAR" or tex.image is None:
+        return None
+    rotation = np.eye(3)
+    vector = tex.inputs["Vector"]
+    if vector.is_linked:
+        node = vector.links[0].from_node
+        if node.type == "MAPPING":
+            rotation = _mapping_rotation(node)
+            if rotation is None:
+                return None
+            inner = node.inputs["Vector"]
+            if inner.is_linked:
+                src = inner.links[0]
+                if src.from_node.type != "TEX_COORD" or src.from_socket.name != "Generated":
+                    return None
+        elif not (node.type == "TEX_COORD" and vector.links[0].from_socket.name == "Generated"):
+            return None
+    pixels = _env_pixels(tex.image)
+    if pixels is None:
+        return None
+    return pixels, rotation
+
+
+def _world_output(tree):
+    outputs = [n for n in tree.nodes if n.type == "OUTPUT_WORLD"]
+    active = [n for n in outputs if getattr(n, "is_active_output", True)
+              and getattr(n, "target", "ALL") in ("ALL", "CYCLES")]
+    return (active or outputs or [None])[0]
+
+
+def render_world_map(world, size=WORLD_MAP_SIZE, samples=WORLD_MAP_SAMPLES):
+    """The World as Cycles sees it, rendered into a (h, w, 3) equirectangular radiance
+    map in Cycles' layout (an equirectangular panoramic camera looking along +X, up +Z:
+    measured, tests/test_world_light.py), in a temporary scene that holds nothing else."""
+    import math
+    import shutil
+    import tempfile
+
+    width, height = size
+    folder = tempfile.mkdtemp(prefix="photon_gather_world_")
+    tmp = bpy.data.scenes.new("PhotonGatherWorldMap")
+    cam_data = bpy.data.cameras.new("PhotonGatherWorldMap")
+    cam = None
+    image = None
+    try:
+        tmp.world = world
+        tmp.render.engine = "CYCLES"
+        c = tmp.cycles
+        c.device = "CPU"
+        c.samples = int(samples)
+        c.use_denoising = False
+        c.use_adaptive_sampling = False
+        if hasattr(tmp.render, "filter_size"):
+            tmp.render.filter_size = 0.01  # a pixel holds its own directions' mean only
+        if hasattr(c, "filter_width"):
+            c.filter_width = 0.01
+        tmp.render.resolution_x, tmp.render.resolution_y = int(width), int(height)
+        tmp.render.resolution_percentage = 100
+        tmp.render.film_transparent = False
+        cam_data.type = "PANO"
+        if hasattr(cam_data, "panorama_type"):
+            cam_data.panorama_type = "EQUIRECTANGULAR"
+        else:  # Blender < 4.0
+            cam_data.cycles.panorama_type = "EQUIRECTANGULAR"
+        cam = bpy.data.objects.new("PhotonGatherWorldMap", cam_data)
+        tmp.collection.objects.link(cam)
+        tmp.camera = cam
+        cam.rotation_euler = (math.pi / 2, 0.0, -math.pi / 2)
+        settings = tmp.render.image_settings
+        settings.file_format = "OPEN_EXR"
+        settings.color_depth = "32"
+        tmp.render.filepath = f"{folder}/world.exr"
+        bpy.ops.render.render(write_still=True, scene=tmp.name)
+        image = bpy.data.images.load(tmp.render.filepath)
+        buf = np.empty(width * height * image.channels, dtype=np.float32)
+        image.pixels.foreach_get(buf)
+        rgb = buf.reshape(height, width, image.channels)[..., :3].astype(np.float64)
+        return np.clip(np.nan_to_num(rgb, nan=0.0, posinf=0.0), 0.0, None)
+    finally:
+        if image is not None:
+            bpy.data.images.remove(image)
+        if cam is not None:
+            bpy.data.objects.remove(cam)
+        bpy.data.cameras.remove(cam_data)
+        bpy.data.scenes.remove(tmp)
+        shutil.rmtree(folder, ignore_errors=True)
+
+
+def read_world(scene, warnings):
+    """The World's light as the engine's ``world_light.World``, or (None, why) where it
+    gives none: no World, black, strength 0, or hidden from diffuse rays (Ray Visibility
+    Diffuse off). A Background of a colour or an equirectangular Environment Texture
+    (through a Mapping node's rotation) is read directly; anything else (a Sky Texture,
+    other nodes) is evaluated by Cycles into an equirectangular map once."""
+    from ..gpu_passes.world_light import EnvMap, World
+
+    world = scene.world
+    if world is None:
+        return None, "no World"
+    visibility = getattr(world, "cycles_visibility", None)
+    if visibility is not None and not getattr(visibility, "diffuse", True):
+        return None, (f"World '{world.name}' (its Ray Visibility leaves diffuse rays out, "
+                      "so it lights no diffuse surface)")
+    black = (None, f"World '{world.name}' (black or strength 0: no World photons)")
+    tree = world.node_tree
+    uses_nodes = tree is not None and getattr(world, "use_nodes", True)
+    if not uses_nodes:
+        color = np.array(world.color[:3], dtype=np.float64)
+        if color.max() <= 0:
+            return black
+        return World(world.name, EnvMap(color)), None
+    out = _world_output(tree)
+    if out is None or not out.inputs["Surface"].is_linked:
+        return black
+    node = out.inputs["Surface"].links[0].from_node
+    env = None
+    if node.type == "BACKGROUND" and not node.inputs["Strength"].is_linked:
+        strength = float(node.inputs["Strength"].default_value)
+        color = node.inputs["Color"]
+        if strength <= 0:
+            return black
+        if not color.is_linked:
+            rgb = np.array(color.default_value[:3], dtype=np.float64) * strength
+            if rgb.max() <= 0:
+                return black
+            return World(world.name, EnvMap(rgb)), None
+        link = color.links[0]
+        if link.from_node.type == "TEX_ENVIRONMENT" and link.from_socket.name == "Color":
+            found = _environment_map(link.from_node)
+            if found is not None:
+                env = EnvMap(found[0] * strength, found[1])
+    if env is None:
+        env = EnvMap(render_world_map(world))
+        warnings.add(f"World '{world.name}': its light was evaluated by Cycles into a "
+                     f"{WORLD_MAP_SIZE[0]} x {WORLD_MAP_SIZE[1]} equirectangular map "
+                     "(a Sky Texture or a node tree other than a colour or an "
+                     "equirectangular Environment Texture)")
+    if env.radiance.max() <= 0:
+        return black
+    return World(world.name, env), None

@@ -98,7 +98,8 @@ def _gather_settings(props):
 
 def _advanced_settings(props):
     direct = ["direct_samples"] if props.lighting == "FULL" else []
-    return ["max_bounces", "seed", "processes"] + direct + ["output_dir", "keep_debug_maps"]
+    return ["world_light", "max_bounces", "seed", "processes"] + direct + \
+        ["output_dir", "keep_debug_maps"]
 
 
 class PHOTON_GATHER_PT_atlas(_SubPanel, bpy.types.Panel):
