@@ -487,7 +487,8 @@ def read_world(scene, warnings):
                       "so it lights no diffuse surface)")
     black = (None, f"World '{world.name}' (black or strength 0: no World photons)")
     tree = world.node_tree
-    uses_nodes = tree is not None and getattr(world, "use_nodes", True)
+    # Blender 5.0 always uses the World's nodes (use_nodes is deprecated there).
+    uses_nodes = tree is not None and (bpy.app.version >= (5, 0, 0) or world.use_nodes)
     if not uses_nodes:
         color = np.array(world.color[:3], dtype=np.float64)
         if color.max() <= 0:

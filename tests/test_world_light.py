@@ -104,3 +104,323 @@ def add_portal(size=WINDOW, x=1.0, facing_in=True, name="Portal"):
     ob.name = name
     ob.data.cycles.is_portal = True
     return ob
+
+
+def open_scene():
+    """An open 3 m ground plane with a 0.6 m block on 5 cm feet (no coplanar faces): the
+    ground's indirect light is what the block reflects, the block's what the ground does."""
+    bm = bmesh.new()
+    bmesh.ops.create_grid(bm, x_segments=1, y_segments=1, size=1.5)
+    ground = scenes._object_from_bmesh("Ground", bm, scenes.make_material("Ground", 0.6))
+    bm = bmesh.new()
+    bmesh.ops.create_cube(bm, size=0.6)
+    bmesh.ops.translate(bm, vec=(0.2, -0.1, 0.35), verts=bm.verts)
+    block = scenes._object_from_bmesh("Block", bm, scenes.make_material("Block", 0.7))
+    return [ground, block]
+
+
+def first_hit_flux(job, photons, seed=5):
+    """(3,) the flux the daylight photons of ``job``'s scene deposit at their first hit
+    (the front of a baked surface), traced again with the first hit stored."""
+    res = photon_tracing.trace(job.tscene, [], [], photons, 1, seed, True,
+                               daylight=job.engine.daylight, processes=2)
+    return res.deposited_by_bounce[0], res
+
+
+def unwrap_then_cycles(objects, res, samples, pass_filter=("INDIRECT",)):
+    """Our lightmap UV layer, Cycles baked through it, then our bake set to reuse it."""
+    configure(resolution=res, uv_source="GENERATE")
+    select_only(objects)
+    assert bpy.ops.photon_gather.unwrap() == {"FINISHED"}
+    ref = cycles_bake(objects, "PhotonLightmap", res, res, samples=samples,
+                      pass_filter=pass_filter, diffuse_bounces=12, max_bounces=12)
+    configure(uv_source="EXISTING")
+    return ref
+
+
+def compare_with_cycles(objects, ref, covered, photons=300_000, seed=1):
+    """Bake ours through the same layout; (energy ratio ours / Cycles over the interior
+    texels, the per-texel relative RMSE, the job)."""
+    configure(photons=photons, kernel_radius=2, max_bounces=12, keep_debug_maps=True,
+              seed=seed)
+    select_only(objects)
+    job = run_job(objects=objects)
+    ours, ids, area = lightmap_and_maps(objects[0])
+    interior = (ids > 0) & covered & noise_mod.interior_texels(ids)
+    ratio = (area_total(ours, interior, area) @ LUMINANCE) / (area_total(ref, interior, area) @ LUMINANCE)
+    diff = ours[interior] @ LUMINANCE - ref[interior] @ LUMINANCE
+    rel_rmse = math.sqrt(np.mean(diff ** 2)) / (ref[interior] @ LUMINANCE).mean()
+    return float(ratio), rel_rmse, job
+
+
+# ------------------------------------------------------------------ the convention
+
+def test_cycles_convention_uniform_world_lights_a_plane_with_e_pi_l():
+    """Measured: Cycles' World of colour C x strength S is a radiance L = C S around the
+    scene: an open plane facing up bakes E/pi = L (E = pi L). Our direct term of the
+    World (FULL lighting, world_light.environment_irradiance) gives the same."""
+    bm = bmesh.new()
+    bmesh.ops.create_grid(bm, x_segments=1, y_segments=1, size=0.5)
+    plane = scenes._object_from_bmesh("Plane", bm, scenes.make_material("P", 0.5))
+    set_world((0.8, 0.5, 0.25), 3.0)
+    scenes.uv_unwrap_simple([plane], "UV", 8)
+    ref, covered = cycles_bake([plane], "UV", 8, 8, samples=16, pass_filter=("DIRECT",))
+    expected = np.array([0.8, 0.5, 0.25]) * 3.0
+    # A uniform World has no variance under Cycles' cosine-weighted / map sampling of a
+    # plane in the open: 16 samples land within 1 %.
+    np.testing.assert_allclose(ref[covered].mean(axis=0), expected, rtol=0.01)
+    env = world_light.EnvMap(expected)
+    rng = np.random.default_rng(0)
+    e = world_light.environment_irradiance(env, np.zeros((2000, 3)), np.tile([0, 0, 1.0], (2000, 1)),
+                                           lambda o, d, m: np.ones(len(o), bool), rng, 16)
+    # 32,000 samples of L cos / pdf with pdf uniform on the sphere: relative std of the
+    # mean 1/sqrt(32000) x sqrt(3) ~ 1 %; 4 % is 4 sigma.
+    np.testing.assert_allclose(e.mean(axis=0) / math.pi, expected, rtol=0.04)
+
+
+def test_equirectangular_layout_is_cycles():
+    """Cycles' equirectangular layout, as measured with a bright patch and planes facing
+    each axis: the image centre looks along +X, u = 0.25 along +Y, the top row up."""
+    assert np.allclose(world_light.uv_of_direction((1, 0, 0)), (0.5, 0.5))
+    assert np.allclose(world_light.uv_of_direction((0, 1, 0)), (0.25, 0.5))
+    assert np.allclose(world_light.uv_of_direction((0, 0, 1))[1], 1.0)
+    env = world_light.EnvMap(np.zeros((32, 64, 3)))
+    d = env.pixel_directions()
+    assert np.allclose(d[16, 32], [1, 0, 0], atol=0.1) and np.allclose(d[16, 16], [0, 1, 0], atol=0.1)
+    assert np.isclose(env.solid_angles().sum(), 4 * math.pi)
+
+
+def test_cycles_rendered_world_map_matches_the_image():
+    """A World that is not a colour or a plain HDRI is rendered by Cycles into an
+    equirectangular map (scene_data.render_world_map); rendering an HDRI World that way
+    gives back the HDRI: the panoramic camera's orientation is the map's layout."""
+    from photon_gather.operators import scene_data
+
+    img = patch_hdri(0.7, 0.6, size=(64, 32), patch=3, value=50.0, base=0.1)
+    world = set_world(image=img)
+    rendered = scene_data.render_world_map(world, size=(64, 32), samples=4)
+    assert rendered.shape == img.shape
+    # Same pixels: the closest-pixel texture and a 0.01-pixel filter, 4 samples.
+    assert np.unravel_index(rendered[..., 0].argmax(), rendered.shape[:2]) == \
+        np.unravel_index(img[..., 0].argmax(), img.shape[:2])
+    np.testing.assert_allclose(rendered.mean(axis=(0, 1)), img.mean(axis=(0, 1)), rtol=0.02)
+
+
+# ------------------------------------------------------------------ analytic flux
+
+@pytest.mark.parametrize("portal", [False, True])
+def test_uniform_world_through_one_opening_is_pi_l_a(portal):
+    """A uniform World of radiance L around a room closed but for one window of area A:
+    the flux entering (every photon's first hit inside) is exactly pi L A. With a portal
+    over the window the same flux comes through the portal's photons."""
+    objects = window_room()
+    radiance = 2.0
+    set_world((1.0, 1.0, 1.0), radiance)
+    if portal:
+        add_portal()
+    configure(photons=20_000, resolution=32)
+    select_only(objects)
+    job = run_job(objects=objects)
+    photons = 200_000 if portal else 1_000_000
+    flux, res = first_hit_flux(job, photons)
+    expected = math.pi * radiance * WINDOW ** 2
+    # Each photon entering carries the same flux (a uniform map, inside the receivers'
+    # disc), so the estimate is binomial: relative sigma = sqrt((1 - q) / (q N)) with q
+    # the share entering; without a portal q ~ 1 % (0.44 m^2 of a ~9 m^2 disc at an
+    # average cosine), ~1e4 photons in: sigma ~ 1 %, and 3 % is 3 sigma. With the portal
+    # nearly every photon enters (q ~ 0.9), sigma ~ 0.1 %: 1 %.
+    np.testing.assert_allclose(flux, expected, rtol=0.01 if portal else 0.03)
+    assert job.report.daylight_reach is not None
+
+
+# ------------------------------------------------------------------ against Cycles
+
+def _patch_direction(rotation):
+    """(u, v) of the map pixel that, through a Mapping node of ``rotation`` (Euler
+    XYZ), lights the world direction 30 degrees above +X (in through the window)."""
+    from mathutils import Euler
+
+    w = np.array([math.cos(math.radians(30)), 0.0, math.sin(math.radians(30))])
+    r = np.array(Euler(rotation, "XYZ").to_matrix())
+    return world_light.uv_of_direction(r @ w)
+
+
+@pytest.mark.parametrize("case", ["room_uniform_portal", "room_hdri_portal", "open_hdri"])
+def test_world_energy_matches_cycles(case):
+    """Total indirect energy within 2 % of Cycles' DIFFUSE INDIRECT bake, 64^2, for a
+    uniform World and for an HDRI of one bright patch (rotated by a Mapping node), in the
+    room closed but for a window (with a portal, in Cycles too) and in the open.
+
+    Measured (seed 1, 256 Cycles samples, 600 k photons): uniform room 0.991, HDRI room
+    0.999, open HDRI 1.007. Noise of the totals: ours ~1 % per texel in the rooms (the
+    bake's estimate), 10-30 % in the open, over ~2,000 interior texels: < 0.7 %; Cycles at
+    256 samples about the same; 2 % is the issue's bound."""
+    rotation = (0.0, 0.0, math.radians(40))
+    objects = window_room() if case.startswith("room") else open_scene()
+    if "hdri" in case:
+        set_world(image=patch_hdri(*_patch_direction(rotation)), rotation=rotation)
+    else:
+        set_world((1.0, 0.9, 0.8), 2.0)
+    if "portal" in case:
+        add_portal()
+    ref, covered = unwrap_then_cycles(objects, 64, 256)
+    ratio, rmse, job = compare_with_cycles(objects, ref, covered, photons=600_000)
+    print(f"{case}: energy ratio {ratio:.4f}, per-texel relative RMSE {rmse:.3f}, "
+          f"daylight reach {job.report.daylight_reach:.1%}")
+    assert abs(ratio - 1) < 0.02, (case, ratio)
+    assert rmse < 0.6, (case, rmse)
+
+
+# ------------------------------------------------------------------ portals
+
+def _bake_total(objects, photons=300_000, seed=3):
+    configure(photons=photons, resolution=32, kernel_radius=2, max_bounces=12,
+              keep_debug_maps=True, seed=seed)
+    select_only(objects)
+    job = run_job(objects=objects)
+    ours, ids, area = lightmap_and_maps(objects[0])
+    return area_total(ours, ids > 0, area) @ LUMINANCE, job
+
+
+def test_portal_changes_noise_not_energy_and_raises_the_reach():
+    """The same room and HDRI sky with and without a portal over the window: the same
+    energy within noise (the portal only moves where photons start), a far larger share
+    of the photons reaching the baked surfaces, and less noise."""
+    rotation = (0.0, 0.0, math.radians(40))
+    objects = window_room()
+    set_world(image=patch_hdri(*_patch_direction(rotation)), rotation=rotation)
+    without, job0 = _bake_total(objects, photons=600_000)
+    portal = add_portal()
+    with_portal, job1 = _bake_total(objects, photons=300_000)
+    print(f"energy with / without portal {with_portal / without:.4f}; reach "
+          f"{job0.report.daylight_reach:.1%} -> {job1.report.daylight_reach:.1%}; noise "
+          f"{job0.report.noise:.1%} -> {job1.report.noise:.1%}")
+    # Without the portal ~4 % of 600 k photons enter: ~25,000 photons, each bounce's flux
+    # spread over the room; the total's relative sigma ~1/sqrt(25,000) x ~2 (unequal
+    # photon fluxes of the patch) ~ 1.3 %; with the portal ~0.3 %. 5 % is over 3 sigma.
+    assert abs(with_portal / without - 1) < 0.05
+    assert job1.report.daylight_reach > 10 * job0.report.daylight_reach
+    assert job1.report.noise < job0.report.noise
+    assert portal.name in job1.report.daylight_sources.__repr__()
+
+
+def test_portal_emits_nothing_and_is_ignored_without_sky():
+    """A portal (here with 1000 W set on it) adds no light: with a point light and a black
+    World the bake is the same, bit for bit, as without it; the report says it was
+    ignored (no World or sun to let in). Alone it is no light at all."""
+    objects = window_room(window=False)
+    set_world((0.0, 0.0, 0.0), 1.0)
+    lamp = make_light("POINT", location=(-0.3, -0.2, 1.4), power=100.0)
+    configure(photons=20_000, resolution=32, kernel_radius=1, seed=2)
+    select_only(objects)
+    job0 = run_job(objects=objects)
+    before = np.array(objects[0].photon_gather.lightmap.pixels[:])
+    add_portal()
+    job1 = run_job(objects=objects)
+    after = np.array(objects[0].photon_gather.lightmap.pixels[:])
+    np.testing.assert_array_equal(before, after)
+    assert any("portal 'Portal'" in s and "no World light or sun" in s for s in job1.report.skipped)
+    assert np.allclose(job1.trace_result.emitted_flux, job0.trace_result.emitted_flux)
+    bpy.data.objects.remove(lamp)
+    from photon_gather.gpu_passes.errors import BakeError
+    with pytest.raises(BakeError, match="no light to bake"):
+        run_job(objects=objects)
+
+
+def test_portal_facing_the_wrong_way_warns_and_stays_correct():
+    """A portal whose light direction points out of the window: its own photons see no
+    sky (a warning says so) and the discs still bring the light in: the flux entering
+    is still pi L A."""
+    objects = window_room()
+    set_world((1.0, 1.0, 1.0), 2.0)
+    add_portal(facing_in=False)
+    configure(photons=20_000, resolution=32)
+    select_only(objects)
+    job = run_job(objects=objects)
+    assert any("face the wrong way" in w for w in job.warnings)
+    flux, _ = first_hit_flux(job, 1_000_000)
+    # As test_uniform_world_through_one_opening_is_pi_l_a without a portal: 3 sigma.
+    np.testing.assert_allclose(flux, math.pi * 2.0 * WINDOW ** 2, rtol=0.03)
+
+
+# ------------------------------------------------------------------ what is not there
+
+@pytest.mark.parametrize("how", ["black", "strength0", "no_diffuse"])
+def test_no_world_light_means_no_world_photons_and_the_report_says_so(how):
+    objects = window_room()
+    if how == "black":
+        world = set_world((0.0, 0.0, 0.0), 1.0)
+    elif how == "strength0":
+        world = set_world((1.0, 1.0, 1.0), 0.0)
+    else:
+        world = set_world((1.0, 1.0, 1.0), 1.0)
+        world.cycles_visibility.diffuse = False
+    make_light("POINT", location=(-0.3, -0.2, 1.4), power=100.0)
+    configure(photons=20_000, resolution=32, kernel_radius=1)
+    select_only(objects)
+    job = run_job(objects=objects)
+    assert job.engine.daylight is None
+    assert job.report.daylight_reach is None
+    words = "diffuse rays" if how == "no_diffuse" else "no World photons"
+    assert any(f"World '{world.name}'" in s and words in s for s in job.report.skipped), \
+        job.report.skipped
+    assert words in job.report.summary()
+
+
+def test_world_light_setting_off_skips_the_world():
+    objects = window_room()
+    set_world((1.0, 1.0, 1.0), 1.0)
+    make_light("POINT", location=(-0.3, -0.2, 1.4), power=100.0)
+    configure(photons=20_000, resolution=32, kernel_radius=1, world_light=False)
+    select_only(objects)
+    job = run_job(objects=objects)
+    assert job.engine.daylight is None
+    assert any("World Light is off" in s for s in job.report.skipped)
+
+
+@pytest.mark.parametrize("strength", [1e-6, 1e6])
+def test_extreme_world_strengths_scale_linearly(strength):
+    """The same seed at strength 1 and at 1e-6 / 1e6: every photon path is the same (the
+    roulette depends on albedos only), so the lightmap scales by the strength to float32
+    precision, finite."""
+    objects = window_room()
+    world = set_world((1.0, 1.0, 1.0), 1.0)
+    add_portal()
+    configure(photons=30_000, resolution=32, kernel_radius=1, seed=4)
+    select_only(objects)
+    run_job(objects=objects)
+    base = np.array(objects[0].photon_gather.lightmap.pixels[:], dtype=np.float64)
+    next(n for n in world.node_tree.nodes if n.type == "BACKGROUND").inputs["Strength"].default_value = strength
+    run_job(objects=objects)
+    scaled = np.array(objects[0].photon_gather.lightmap.pixels[:], dtype=np.float64)
+    assert np.isfinite(scaled).all()
+    rgb = slice(None)
+    px_base = base.reshape(-1, 4)[:, :3]
+    px = scaled.reshape(-1, 4)[:, :3]
+    lit = px_base > 1e-3 * px_base.max()
+    np.testing.assert_allclose(px[lit] / strength, px_base[lit], rtol=1e-4)
+
+
+def test_sun_photons_aim_at_the_baked_objects():
+    """A sun over a large unbaked ground with a small baked block: the disc photons aim
+    at the block: 90 % of them over the block's bounding-sphere disc (2.4 m^2, its 1 m^2
+    top facing the sun), so ~0.9 / 2.4 = 37 % reach it, against 1 m^2 / (pi 14.2^2) =
+    0.16 % from the whole scene's disc; the flux on the block is still S x 1 m^2."""
+    bm = bmesh.new()
+    bmesh.ops.create_grid(bm, x_segments=1, y_segments=1, size=20.0)
+    ground = scenes._object_from_bmesh("Ground", bm, scenes.make_material("Ground", 0.5))
+    bm = bmesh.new()
+    bmesh.ops.create_cube(bm, size=1.0)
+    bmesh.ops.translate(bm, vec=(0, 0, 0.55), verts=bm.verts)
+    block = scenes._object_from_bmesh("Block", bm, scenes.make_material("Block", 0.7))
+    make_light("SUN", power=3.0, rotation=(0.0, 0.0, 0.0))  # straight down
+    set_world((0.0, 0.0, 0.0), 1.0)
+    configure(photons=50_000, resolution=32, kernel_radius=1)
+    select_only([block])
+    job = run_job(objects=[block])
+    assert job.report.daylight_reach > 0.3, job.report.daylight_reach
+    flux, _ = first_hit_flux(job, 200_000)
+    # Straight down only the 1 m^2 top is lit: S x 1 m^2. ~75 k photons reach it, equal
+    # flux in the receivers' disc: binomial sigma ~ 0.3 %; 1 %.
+    np.testing.assert_allclose(flux, 3.0, rtol=0.01)
+    assert ground.name not in job.report.daylight_sources
