@@ -338,7 +338,8 @@ def world_emits(scene):
 # pixels, samples per pixel (the pixel's mean radiance, so a sun disc smaller than a
 # pixel keeps its energy).
 WORLD_MAP_SIZE = (512, 256)
-WORLD_MAP_SAMPLES = 16
+WORLD_MAP_SAMPLES = 32
+SUN_SAMPLES = 4096  # samples of the pixels around a sun disc (render_world_map)
 
 
 def _env_pixels(image):
@@ -414,7 +415,8 @@ def _world_output(tree):
 
 def render_world_map(world, size=WORLD_MAP_SIZE, samples=WORLD_MAP_SAMPLES):
     """The World as Cycles sees it, rendered into a (h, w, 3) equirectangular radiance
-    map in Cycles' layout (an equirectangular panoramic camera looking along +X, up +Z:
+    map in Cycles' layout (an equirectangular panoramic camera looking along +X, up +Z, a
+    one-pixel box filter:
     measured, tests/test_world_light.py), in a temporary scene that holds nothing else."""
     import math
     import shutil
@@ -425,7 +427,6 @@ def render_world_map(world, size=WORLD_MAP_SIZE, samples=WORLD_MAP_SAMPLES):
     tmp = bpy.data.scenes.new("PhotonGatherWorldMap")
     cam_data = bpy.data.cameras.new("PhotonGatherWorldMap")
     cam = None
-    image = None
     try:
         tmp.world = world
         tmp.render.engine = "CYCLES"
@@ -434,10 +435,14 @@ def render_world_map(world, size=WORLD_MAP_SIZE, samples=WORLD_MAP_SAMPLES):
         c.samples = int(samples)
         c.use_denoising = False
         c.use_adaptive_sampling = False
+        # A box filter one pixel wide: every pixel is the mean of its own directions
+        # (a sun disc smaller than a pixel keeps its energy), none of its neighbours'.
+        if hasattr(c, "pixel_filter_type"):
+            c.pixel_filter_type = "BOX"
         if hasattr(tmp.render, "filter_size"):
-            tmp.render.filter_size = 0.01  # a pixel holds its own directions' mean only
+            tmp.render.filter_size = 1.0
         if hasattr(c, "filter_width"):
-            c.filter_width = 0.01
+            c.filter_width = 1.0
         tmp.render.resolution_x, tmp.render.resolution_y = int(width), int(height)
         tmp.render.resolution_percentage = 100
         tmp.render.film_transparent = False
@@ -453,15 +458,41 @@ def render_world_map(world, size=WORLD_MAP_SIZE, samples=WORLD_MAP_SAMPLES):
         settings = tmp.render.image_settings
         settings.file_format = "OPEN_EXR"
         settings.color_depth = "32"
-        tmp.render.filepath = f"{folder}/world.exr"
-        bpy.ops.render.render(write_still=True, scene=tmp.name)
-        image = bpy.data.images.load(tmp.render.filepath)
-        buf = np.empty(width * height * image.channels, dtype=np.float32)
-        image.pixels.foreach_get(buf)
-        rgb = buf.reshape(height, width, image.channels)[..., :3].astype(np.float64)
-        return np.clip(np.nan_to_num(rgb, nan=0.0, posinf=0.0), 0.0, None)
+        images = []
+
+        def render(name):
+            tmp.render.filepath = f"{folder}/{name}.exr"
+            bpy.ops.render.render(write_still=True, scene=tmp.name)
+            image = bpy.data.images.load(tmp.render.filepath)
+            images.append(image)
+            buf = np.empty(width * height * image.channels, dtype=np.float32)
+            image.pixels.foreach_get(buf)
+            rgb = buf.reshape(height, width, image.channels)[..., :3].astype(np.float64)
+            return np.clip(np.nan_to_num(rgb, nan=0.0, posinf=0.0), 0.0, None)
+
+        rgb = render("world")
+        # A sun disc (a Sky Texture's) is smaller than a pixel: the few pixels it touches
+        # hold most of the energy and 'samples' leave them a few % off. Render just their
+        # neighbourhood again (a render border) with SUN_SAMPLES, and paste it in.
+        lum = rgb @ np.array([0.2126, 0.7152, 0.0722])
+        peak, median = float(lum.max()), float(np.median(lum))
+        if peak > 1000 * max(median, 1e-30):
+            ys, xs = np.nonzero(lum > peak * 1e-3)
+            y0, y1 = max(0, ys.min() - 2), min(height, ys.max() + 3)
+            x0, x1 = max(0, xs.min() - 2), min(width, xs.max() + 3)
+            if (y1 - y0) * (x1 - x0) <= 64 * 64:
+                tmp.render.use_border = True
+                tmp.render.use_crop_to_border = False
+                tmp.render.border_min_x, tmp.render.border_max_x = x0 / width, x1 / width
+                tmp.render.border_min_y, tmp.render.border_max_y = y0 / height, y1 / height
+                c.samples = SUN_SAMPLES
+                sun = render("sun")
+                region = sun[y0:y1, x0:x1]
+                if region.max() > 0:
+                    rgb[y0:y1, x0:x1] = region
+        return rgb
     finally:
-        if image is not None:
+        for image in locals().get("images", []):
             bpy.data.images.remove(image)
         if cam is not None:
             bpy.data.objects.remove(cam)

@@ -245,20 +245,36 @@ def _patch_direction(rotation):
     return world_light.uv_of_direction(r @ w)
 
 
-@pytest.mark.parametrize("case", ["room_uniform_portal", "room_hdri_portal", "open_hdri"])
+def set_sky(strength=0.1):
+    """A World of Blender's default Sky Texture (5.0: multiple scattering, sun disc on,
+    15 degrees up) x ``strength``: evaluated by Cycles into a map."""
+    world = set_world()
+    tree = world.node_tree
+    sky = tree.nodes.new("ShaderNodeTexSky")
+    bg = next(n for n in tree.nodes if n.type == "BACKGROUND")
+    tree.links.new(sky.outputs["Color"], bg.inputs["Color"])
+    bg.inputs["Strength"].default_value = strength
+    return world
+
+
+@pytest.mark.parametrize("case", ["room_uniform_portal", "room_hdri_portal", "open_hdri",
+                                  "open_sky"])
 def test_world_energy_matches_cycles(case):
     """Total indirect energy within 2 % of Cycles' DIFFUSE INDIRECT bake, 64^2, for a
     uniform World and for an HDRI of one bright patch (rotated by a Mapping node), in the
-    room closed but for a window (with a portal, in Cycles too) and in the open.
+    room closed but for a window (with a portal, in Cycles too) and in the open, and for
+    Blender's default Sky Texture (sun disc included) in the open.
 
-    Measured (seed 1, 256 Cycles samples, 600 k photons): uniform room 0.991, HDRI room
-    0.999, open HDRI 1.007. Noise of the totals: ours ~1 % per texel in the rooms (the
+    Measured (seed 1, 256 Cycles samples, 600 k photons): uniform room 0.990, HDRI room
+    0.999, open HDRI 1.004, open sky 1.007. Noise of the totals: ours ~1 % per texel in the rooms (the
     bake's estimate), 10-30 % in the open, over ~2,000 interior texels: < 0.7 %; Cycles at
     256 samples about the same; 2 % is the issue's bound."""
     rotation = (0.0, 0.0, math.radians(40))
     objects = window_room() if case.startswith("room") else open_scene()
     if "hdri" in case:
         set_world(image=patch_hdri(*_patch_direction(rotation)), rotation=rotation)
+    elif "sky" in case:
+        set_sky()
     else:
         set_world((1.0, 0.9, 0.8), 2.0)
     if "portal" in case:
