@@ -165,14 +165,29 @@ def _disc_points(centre, radius, d, n, rng):
 
 class _Discs:
     """The disc mixture photons leave from: perpendicular to each photon's direction,
-    ``share`` of them over the receivers' disc, the rest over the scene's."""
+    ``share`` of them over the receivers' disc, the rest over the scene's. With a
+    ``grid`` ((G, G) probabilities over the square [-rr, rr]^2 around the receivers'
+    centre, in the photon direction's frame: a sun's pilot learnt where its photons reach
+    the baked surfaces) the receivers' share is drawn from the grid's cells instead."""
 
-    def __init__(self, scene_center, scene_radius, recv_center, recv_radius, share):
+    def __init__(self, scene_center, scene_radius, recv_center, recv_radius, share,
+                 grid=None):
         self.sc = np.asarray(scene_center, dtype=np.float64)
         self.sr = float(scene_radius)
         self.rc = np.asarray(recv_center, dtype=np.float64)
         self.rr = max(float(recv_radius), 1e-12)
-        self.share = float(share) if recv_radius < scene_radius else 0.0
+        self.grid = None if grid is None else np.asarray(grid, dtype=np.float64)
+        self.share = float(share) if (recv_radius < scene_radius or grid is not None) else 0.0
+
+    def _grid_density(self, a, b):
+        g = self.grid.shape[0]
+        cell = 2 * self.rr / g
+        i = np.floor((a + self.rr) / cell).astype(np.int64)
+        j = np.floor((b + self.rr) / cell).astype(np.int64)
+        inside = (i >= 0) & (i < g) & (j >= 0) & (j < g)
+        p = np.zeros(a.shape[0])
+        p[inside] = self.grid[j[inside], i[inside]] / (cell * cell)
+        return p
 
     def nominal_area(self):
         return math.pi * self.sr ** 2
@@ -185,13 +200,31 @@ class _Discs:
         recv = rng.random(n) < self.share
         x = np.empty((n, 3))
         if recv.any():
-            x[recv] = _disc_points(rc[recv], self.rr, d[recv], int(recv.sum()), rng)
+            k = int(recv.sum())
+            if self.grid is None:
+                x[recv] = _disc_points(rc[recv], self.rr, d[recv], k, rng)
+            else:
+                g = self.grid.shape[0]
+                flat = self.grid.reshape(-1)
+                cdf = np.cumsum(flat)
+                c = np.minimum(np.searchsorted(cdf, rng.random(k) * cdf[-1], side="right"),
+                               flat.size - 1)
+                j, i = np.divmod(c, g)
+                cell = 2 * self.rr / g
+                a = -self.rr + (i + rng.random(k)) * cell
+                b = -self.rr + (j + rng.random(k)) * cell
+                x[recv] = rc[recv] + _lights._local_to_world(
+                    np.stack([a, b, np.zeros(k)], axis=1), d[recv])
         if (~recv).any():
             x[~recv] = _disc_points(self.sc, self.sr, d[~recv], int((~recv).sum()), rng)
-        in_r = np.linalg.norm(x - rc, axis=1) <= self.rr
         in_s = np.linalg.norm(x - self.sc, axis=1) <= self.sr
-        p = self.share * in_r / (math.pi * self.rr ** 2) + \
-            (1 - self.share) * in_s / (math.pi * self.sr ** 2)
+        if self.grid is None:
+            p_r = (np.linalg.norm(x - rc, axis=1) <= self.rr) / (math.pi * self.rr ** 2)
+        else:
+            t, s = _lights._orthonormal_basis(d)
+            rel = x - rc
+            p_r = self._grid_density(np.einsum("ij,ij->i", rel, t), np.einsum("ij,ij->i", rel, s))
+        p = self.share * p_r + (1 - self.share) * in_s / (math.pi * self.sr ** 2)
         return x - 2 * self.sr * d, p
 
 
@@ -297,14 +330,18 @@ class Daylight:
     # front of a baked surface}, and the photon shares (weights) it chose.
     reach: dict = field(default_factory=dict)
     weights: dict = field(default_factory=dict)
+    # Set by measure_reach for each sun's disc source: (G, G) cell probabilities of the
+    # receivers' share of its photons (_Discs.grid).
+    grids: dict = field(default_factory=dict)
 
     def handles(self, light):
         return light.kind == "SUN" and any(light is s for s in self.suns)
 
-    def _discs(self, scene):
+    def _discs(self, scene, grid=None):
         rc = self.receivers_center if self.receivers_center is not None else scene.scene_center
         rr = self.receivers_radius if self.receivers_radius > 0 else scene.scene_radius
-        return _Discs(scene.scene_center, scene.scene_radius, rc, rr, self.receiver_share)
+        return _Discs(scene.scene_center, scene.scene_radius, rc, rr, self.receiver_share,
+                      grid)
 
     def sources(self, scene):
         """(name, flux (3,), sampler) per daylight source: the World and each sun over
@@ -316,9 +353,11 @@ class Daylight:
         out = []
 
         def disc_source(name, flux, directions_and_weight):
+            own = self._discs(scene, self.grids.get(name)) if name in self.grids else discs
+
             def fn(n, rng):
                 d, w = directions_and_weight(n, rng)
-                o, p = discs.sample(d, rng)
+                o, p = own.sample(d, rng)
                 f = w / (n * np.maximum(p, 1e-300))[:, None]
                 keep = p > 0
                 if portals:
@@ -377,6 +416,7 @@ class Daylight:
             def sun_disc(n, rng, strength=strength, sun_dirs=sun_dirs):
                 return sun_dirs(n, rng), np.broadcast_to(strength, (n, 3)).copy()
             disc_source(f"sun '{sun.name}'", strength * discs.nominal_area(), sun_disc)
+            out[-1][2].sun_dirs = sun_dirs  # the pilot learns this source's grid
             for portal in portals:
                 cos_axis = float(axis @ portal.normal)
                 # Upper bound of the cosine over the sun's cone, for the flux the
@@ -403,17 +443,20 @@ class Daylight:
         return out
 
 
-def measure_reach(daylight, scene, seed, photons=PILOT_PHOTONS):
+def measure_reach(daylight, scene, seed, photons=PILOT_PHOTONS, learn=True):
     """The pilot: ``photons`` photons of every daylight source, their first flight only;
     records in ``daylight.reach`` the fraction of each source's drawn photons whose first
     hit is the front side of a baked surface (a deposit could follow), and sets the
     photon shares ``daylight.weights``: flux x reach (what reaches the baked surfaces),
-    at least REACH_FLOOR of the mean reach, so no source is starved. Returns the sources.
+    at least REACH_FLOOR of the mean reach, so no source is starved. With ``learn`` the
+    suns' grids are learnt first (``_learn_sun_grids``). Returns the sources.
     """
-    sources = daylight.sources(scene)
     tri_image = np.asarray(scene.tri_image)
     normals = np.asarray(scene.tri_normals, dtype=np.float64)
     rc = scene.bvh.ray_cast
+    if learn:
+        _learn_sun_grids(daylight, scene, seed, photons)
+    sources = daylight.sources(scene)
     fluxes, reaches = [], []
     for k, (name, flux, sampler) in enumerate(sources):
         rng = np.random.default_rng(np.random.SeedSequence(int(seed), spawn_key=(1 << 21, k)))
@@ -435,6 +478,55 @@ def measure_reach(daylight, scene, seed, photons=PILOT_PHOTONS):
         daylight.weights[name] = w
         sampler.weight = w
     return sources
+
+
+# Cells per side of a sun's learnt grid over the receivers' square, and the share of its
+# photons spread evenly over the square whatever the pilot found (where a cell's light
+# reaches the baked surfaces only after a bounce, it still gets photons).
+GRID_CELLS = 16
+GRID_FLOOR = 0.2
+
+
+def _learn_sun_grids(daylight, scene, seed, photons):
+    """For each sun's disc source: ``photons`` pilot photons uniform over the square
+    [-rr, rr]^2 around the receivers (in the sun's frame); the cells whose photons hit
+    the front of a baked surface first (and do not enter through a portal) get
+    (1 - GRID_FLOOR) of the receivers' share by their hits, every cell GRID_FLOOR evenly.
+    The density the photons are drawn with is the one their flux is divided by
+    (_Discs.sample), so the estimate stays unbiased whatever the pilot learnt."""
+    tri_image = np.asarray(scene.tri_image)
+    normals = np.asarray(scene.tri_normals, dtype=np.float64)
+    portals = [Portal.from_light(p) for p in daylight.portals]
+    eps = 1e-6 * float(scene.scene_radius)
+    discs = daylight._discs(scene)
+    sources = daylight.sources(scene)
+    for k, (name, _, sampler) in enumerate(sources):
+        sun_dirs = getattr(sampler, "sun_dirs", None)
+        if sun_dirs is None:
+            continue
+        rng = np.random.default_rng(np.random.SeedSequence(int(seed), spawn_key=(1 << 23, k)))
+        d = sun_dirs(photons, rng)
+        rr, g = discs.rr, GRID_CELLS
+        a = rng.uniform(-rr, rr, photons)
+        b = rng.uniform(-rr, rr, photons)
+        rcp = discs.rc - np.einsum("ij,j->i", d, discs.rc - discs.sc)[:, None] * d
+        x = rcp + _lights._local_to_world(np.stack([a, b, np.zeros(photons)], axis=1), d)
+        o = x - 2 * discs.sr * d
+        good = np.zeros(photons, dtype=bool)
+        for i, (oo, dd) in enumerate(zip(o.tolist(), d.tolist())):
+            hit = scene.bvh.ray_cast(oo, dd)
+            tri = hit[2]
+            good[i] = tri is not None and tri_image[tri] >= 0 and np.dot(normals[tri], dd) < 0
+        if portals:
+            good &= ~_through_portal(scene.bvh, portals, o, d, eps)
+        if not good.any():
+            continue
+        i = np.clip(((a + rr) / (2 * rr) * g).astype(np.int64), 0, g - 1)
+        j = np.clip(((b + rr) / (2 * rr) * g).astype(np.int64), 0, g - 1)
+        hits = np.zeros((g, g))
+        np.add.at(hits, (j[good], i[good]), 1.0)
+        grid = (1 - GRID_FLOOR) * hits / hits.sum() + GRID_FLOOR / (g * g)
+        daylight.grids[name] = grid
 
 
 # --------------------------------------------------------------------------- direct

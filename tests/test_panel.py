@@ -120,7 +120,7 @@ def test_the_layout_at_default_settings():
         "PHOTON_GATHER_PT_atlas": ["atlas", "uv_source", "uv_map"],
         "PHOTON_GATHER_PT_gather": ["auto_kernel", "target_noise", "max_kernel_radius",
                                     "kernel_shape", "normal_threshold", "gather_method"],
-        "PHOTON_GATHER_PT_advanced": ["max_bounces", "seed", "processes", "output_dir",
+        "PHOTON_GATHER_PT_advanced": ["world_light", "max_bounces", "seed", "processes", "output_dir",
                                       "keep_debug_maps"],
     }
     ops = draw(MAIN)["operators"]

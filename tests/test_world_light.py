@@ -440,3 +440,35 @@ def test_sun_photons_aim_at_the_baked_objects():
     # flux in the receivers' disc: binomial sigma ~ 0.3 %; 1 %.
     np.testing.assert_allclose(flux, 3.0, rtol=0.01)
     assert ground.name not in job.report.daylight_sources
+
+
+def test_sun_through_a_window_pilot_aims_and_stays_exact():
+    """A sun shining in through the room's window, no portal: the pilot learns which
+    part of the receivers' disc gets in (a grid of cells), so far more of the sun's
+    photons enter than with the plain disc, and the flux entering is still exactly
+    S A cos(t) (the photons' flux is divided by the density they were drawn with)."""
+    objects = window_room()
+    set_world((0.0, 0.0, 0.0), 1.0)
+    # Light direction (local -Z) pointing into the room through the +X window, 30 deg down.
+    tilt = math.radians(30)
+    sun = make_light("SUN", power=4.0, rotation=(0.0, math.pi / 2 - tilt, 0.0))
+    configure(photons=20_000, resolution=32)
+    select_only(objects)
+    job = run_job(objects=objects)
+    direction = -np.array(sun.matrix_world.to_3x3().col[2])
+    expected = 4.0 * WINDOW ** 2 * float(direction @ np.array([-1.0, 0.0, 0.0]))
+    flux, _ = first_hit_flux(job, 200_000)
+    learnt = job.report.daylight_reach
+    daylight = job.engine.daylight
+    daylight.grids.clear()
+    plain, _ = first_hit_flux(job, 1_000_000)
+    world_light.measure_reach(daylight, job.tscene, 0, learn=False)
+    reach_plain = daylight.reach[f"sun '{sun.name}'"]
+    print(f"sun through window: reach {reach_plain:.1%} (plain disc) -> {learnt:.1%} "
+          f"(learnt grid); flux "
+          f"{flux[0]:.4f} (learnt), {plain[0]:.4f} (plain disc), expected {expected:.4f}")
+    # Learnt: ~0.8 x 200 k photons enter with flux depending on the cell density: sigma
+    # well under 0.5 %; plain disc: ~6 % of 1 M enter, equal flux, binomial ~0.4 %: 2 %.
+    np.testing.assert_allclose(flux, expected, rtol=0.02)
+    np.testing.assert_allclose(plain, expected, rtol=0.02)
+    assert learnt > 0.3 and learnt > 5 * reach_plain
