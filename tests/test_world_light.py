@@ -138,11 +138,11 @@ def unwrap_then_cycles(objects, res, samples, pass_filter=("INDIRECT",)):
     return ref
 
 
-def compare_with_cycles(objects, ref, covered, photons=300_000, seed=1):
+def compare_with_cycles(objects, ref, covered, photons=300_000, seed=1, **settings):
     """Bake ours through the same layout; (energy ratio ours / Cycles over the interior
     texels, the per-texel relative RMSE, the job)."""
     configure(photons=photons, kernel_radius=2, max_bounces=12, keep_debug_maps=True,
-              seed=seed)
+              seed=seed, **settings)
     select_only(objects)
     job = run_job(objects=objects)
     ours, ids, area = lightmap_and_maps(objects[0])
@@ -258,7 +258,7 @@ def set_sky(strength=0.1):
 
 
 @pytest.mark.parametrize("case", ["room_uniform_portal", "room_hdri_portal", "open_hdri",
-                                  "open_sky"])
+                                  "open_sky", "room_uniform_portal_full"])
 def test_world_energy_matches_cycles(case):
     """Total indirect energy within 2 % of Cycles' DIFFUSE INDIRECT bake, 64^2, for a
     uniform World and for an HDRI of one bright patch (rotated by a Mapping node), in the
@@ -266,7 +266,8 @@ def test_world_energy_matches_cycles(case):
     Blender's default Sky Texture (sun disc included) in the open.
 
     Measured (seed 1, 256 Cycles samples, 600 k photons): uniform room 0.990, HDRI room
-    0.999, open HDRI 1.004, open sky 1.007. Noise of the totals: ours ~1 % per texel in the rooms (the
+    0.999, open HDRI 1.004, open sky 1.007; FULL lighting (Cycles DIRECT + INDIRECT) in the
+    uniform room with the portal 1.002. Noise of the totals: ours ~1 % per texel in the rooms (the
     bake's estimate), 10-30 % in the open, over ~2,000 interior texels: < 0.7 %; Cycles at
     256 samples about the same; 2 % is the issue's bound."""
     rotation = (0.0, 0.0, math.radians(40))
@@ -279,8 +280,13 @@ def test_world_energy_matches_cycles(case):
         set_world((1.0, 0.9, 0.8), 2.0)
     if "portal" in case:
         add_portal()
-    ref, covered = unwrap_then_cycles(objects, 64, 256)
-    ratio, rmse, job = compare_with_cycles(objects, ref, covered, photons=600_000)
+    full = case.endswith("_full")
+    ref, covered = unwrap_then_cycles(objects, 64, 256, ("DIRECT", "INDIRECT") if full
+                                      else ("INDIRECT",))
+    # FULL: the World's direct term samples the map, not the portal: through the window
+    # (~3 % of the sphere) 256 samples per texel keep its total within ~1 %.
+    extra = {"lighting": "FULL", "direct_samples": 256} if full else {}
+    ratio, rmse, job = compare_with_cycles(objects, ref, covered, photons=600_000, **extra)
     print(f"{case}: energy ratio {ratio:.4f}, per-texel relative RMSE {rmse:.3f}, "
           f"daylight reach {job.report.daylight_reach:.1%}")
     assert abs(ratio - 1) < 0.02, (case, ratio)
@@ -472,3 +478,54 @@ def test_sun_through_a_window_pilot_aims_and_stays_exact():
     np.testing.assert_allclose(flux, expected, rtol=0.02)
     np.testing.assert_allclose(plain, expected, rtol=0.02)
     assert learnt > 0.3 and learnt > 5 * reach_plain
+
+
+def test_sun_through_a_portal_is_s_a_cos():
+    """The same sun through the window with a portal over it: the portal's photons carry
+    S cos A / N each, all of them enter, the flux is S A cos(t)."""
+    objects = window_room()
+    set_world((0.0, 0.0, 0.0), 1.0)
+    sun = make_light("SUN", power=4.0, rotation=(0.0, math.pi / 2 - math.radians(30), 0.0),
+                     angle=math.radians(2))
+    add_portal()
+    configure(photons=20_000, resolution=32)
+    select_only(objects)
+    job = run_job(objects=objects)
+    direction = -np.array(sun.matrix_world.to_3x3().col[2])
+    flux, _ = first_hit_flux(job, 200_000)
+    assert job.report.daylight_reach > 0.8
+    # The 2 degree cone changes the mean cosine by < 1e-4; every portal photon enters,
+    # with the disc's 10 % floor: noise ~0.1 %; 1 %.
+    np.testing.assert_allclose(flux, 4.0 * WINDOW ** 2 * float(-direction[0]), rtol=0.01)
+
+
+def test_hdri_with_a_1e5_sun_pixel_is_finite_and_exact():
+    """One pixel of 1e5 in a dim HDRI (a sun baked into the map) through the window with
+    a portal: importance sampling puts the photons on it, the flux entering is the map's
+    integral of L cos over the window's outer hemisphere times A (quadrature over 32 x 32
+    sub-pixels), and the lightmap is finite."""
+    objects = window_room()
+    w, h = 64, 32
+    img = np.full((h, w, 3), 0.02)
+    x, y = 32, 20  # u = 0.5 (+X), about 22 degrees up: in through the window
+    img[y, x] = 1e5
+    set_world(image=img)
+    add_portal()
+    configure(photons=100_000, resolution=32, kernel_radius=1)
+    select_only(objects)
+    job = run_job(objects=objects)
+    assert np.isfinite(np.array(objects[0].photon_gather.lightmap.pixels[:])).all()
+    env = job.engine.daylight.world.env
+    s = 16
+    v = (np.arange(h * s) + 0.5) / (h * s)
+    u = (np.arange(w * s) + 0.5) / (w * s)
+    z = np.sin(np.pi * (v - 0.5))[:, None] * np.ones(w * s)
+    phi = (2 * np.pi * (0.5 - u))[None, :] * np.ones((h * s, 1))
+    r = np.sqrt(1 - z * z)
+    dom = (np.pi / (h * s)) * (2 * np.pi / (w * s)) * r
+    lum = np.repeat(np.repeat(env.radiance[..., 0], s, 0), s, 1)
+    expected = (lum * dom * np.clip(r * np.cos(phi), 0, None)).sum() * WINDOW ** 2
+    flux, _ = first_hit_flux(job, 200_000)
+    # The quadrature's error is ~1e-4 at 16 x 16 sub-pixels; the photons' (almost all
+    # from the one pixel, its cosine varying ~1 % across it) ~0.01 %: 1 %.
+    np.testing.assert_allclose(flux, expected, rtol=0.01)
