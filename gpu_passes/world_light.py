@@ -38,6 +38,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from . import lights as _lights
+from . import raycast as _raycast
 
 # Share of the disc photons aimed at the baked objects' bounding sphere (the rest cover
 # the whole scene's disc: light bouncing off unbaked geometry into the baked one).
@@ -279,25 +280,29 @@ class _Sampler:
         return self.fn(int(n), rng)
 
 
-def _first_hits(bvh, origins, directions, max_dist=None):
-    """Hit distance (inf = no hit) of each ray on the BVH (up to max_dist)."""
-    rc = bvh.ray_cast
-    out = np.full(origins.shape[0], np.inf)
-    if max_dist is None:
-        for i, (o, d) in enumerate(zip(origins.tolist(), directions.tolist())):
-            hit = rc(o, d)[3]
-            if hit is not None:
-                out[i] = hit
-    else:
-        for i, (o, d, m) in enumerate(zip(origins.tolist(), directions.tolist(),
-                                          np.minimum(max_dist, 1e30).tolist())):
-            hit = rc(o, d, m)[3]
-            if hit is not None:
-                out[i] = hit
-    return out
+def _escapes(scene, origins, directions):
+    """True where a ray meets nothing (it reaches the sky); the scene's ray caster
+    (``raycast.caster``: Embree or the BVHTree)."""
+    if not origins.shape[0]:
+        return np.zeros(0, dtype=bool)
+    return _raycast.caster(scene).unblocked(origins, directions,
+                                            np.full(origins.shape[0], 1e30))
 
 
-def _through_portal(bvh, portals, origins, d, eps):
+def _front_baked_hits(scene, origins, directions):
+    """True where a ray's first hit is the front side of a baked triangle."""
+    if not origins.shape[0]:
+        return np.zeros(0, dtype=bool)
+    tri, _ = _raycast.caster(scene).cast(origins, directions)
+    good = tri >= 0
+    t = tri[good]
+    good[good] = (np.asarray(scene.tri_image)[t] >= 0) & (
+        np.einsum("ij,ij->i", np.asarray(scene.tri_normals, dtype=np.float64)[t],
+                  directions[good]) < 0)
+    return good
+
+
+def _through_portal(scene, portals, origins, d, eps):
     """True where a disc photon's first flight crosses a portal inwards (it meets the
     portal before any surface; a surface within a few eps of the portal's plane, a wall
     the portal lies on, counts as before it, as the portal's own photons see it): that
@@ -310,8 +315,7 @@ def _through_portal(bvh, portals, origins, d, eps):
     if not hit.any():
         return hit
     idx = np.flatnonzero(hit)
-    first = _first_hits(bvh, origins[idx], d[idx], cross[idx] + 8 * eps)
-    hit[idx] = ~(first < cross[idx] + 8 * eps)
+    hit[idx] = _raycast.caster(scene).unblocked(origins[idx], d[idx], cross[idx] + 8 * eps)
     return hit
 
 
@@ -349,7 +353,6 @@ class Daylight:
         eps = 1e-6 * float(scene.scene_radius)
         discs = self._discs(scene)
         portals = [Portal.from_light(p) for p in self.portals]
-        bvh = scene.bvh
         out = []
 
         def disc_source(name, flux, directions_and_weight):
@@ -361,7 +364,7 @@ class Daylight:
                 f = w / (n * np.maximum(p, 1e-300))[:, None]
                 keep = p > 0
                 if portals:
-                    keep &= ~_through_portal(bvh, portals, o, d, eps)
+                    keep &= ~_through_portal(scene, portals, o, d, eps)
                 return o[keep], d[keep], f[keep]
             out.append((name, flux, _Sampler(fn, flux)))
 
@@ -398,8 +401,7 @@ class Daylight:
                     x = portal.points(n, rng)
                     f = rad[k] * (np.clip(cos, 0, None) * portal.area / (n * pdf))[:, None]
                     keep = cos > 0
-                    keep[keep] = ~np.isfinite(_first_hits(bvh, x[keep] + portal.normal * 4 * eps,
-                                                          look[keep]))
+                    keep[keep] = _escapes(scene, x[keep] + portal.normal * 4 * eps, look[keep])
                     return x[keep] - portal.normal * 4 * eps, -look[keep], f[keep]
                 out.append((f"World '{world.name}' through portal '{portal.name}'", flux,
                             _Sampler(fn, flux)))
@@ -431,8 +433,7 @@ class Daylight:
                     x = portal.points(n, rng)
                     f = strength * (np.clip(cos, 0, None) * portal.area / n)[:, None]
                     keep = cos > 0
-                    keep[keep] = ~np.isfinite(_first_hits(bvh, x[keep] + portal.normal * 4 * eps,
-                                                          -d[keep]))
+                    keep[keep] = _escapes(scene, x[keep] + portal.normal * 4 * eps, -d[keep])
                     return x[keep] - portal.normal * 4 * eps, d[keep], f[keep]
                 out.append((f"sun '{sun.name}' through portal '{portal.name}'",
                             flux if cos_axis > 0 else strength * 1e-6 * portal.area,
@@ -451,9 +452,6 @@ def measure_reach(daylight, scene, seed, photons=PILOT_PHOTONS, learn=True):
     at least REACH_FLOOR of the mean reach, so no source is starved. With ``learn`` the
     suns' grids are learnt first (``_learn_sun_grids``). Returns the sources.
     """
-    tri_image = np.asarray(scene.tri_image)
-    normals = np.asarray(scene.tri_normals, dtype=np.float64)
-    rc = scene.bvh.ray_cast
     if learn:
         _learn_sun_grids(daylight, scene, seed, photons)
     sources = daylight.sources(scene)
@@ -461,12 +459,7 @@ def measure_reach(daylight, scene, seed, photons=PILOT_PHOTONS, learn=True):
     for k, (name, flux, sampler) in enumerate(sources):
         rng = np.random.default_rng(np.random.SeedSequence(int(seed), spawn_key=(1 << 21, k)))
         o, d, f = sampler.fn(photons, rng)
-        good = 0.0
-        for oo, dd, ff in zip(o.tolist(), d.tolist(), f @ _lights.LUMINANCE):
-            hit = rc(oo, dd)
-            tri = hit[2]
-            if tri is not None and tri_image[tri] >= 0 and np.dot(normals[tri], dd) < 0 and ff > 0:
-                good += 1
+        good = float((_front_baked_hits(scene, o, d) & (f @ _lights.LUMINANCE > 0)).sum())
         reaches.append(good / photons)
         fluxes.append(np.asarray(flux, dtype=np.float64))
         daylight.reach[name] = good / photons
@@ -494,8 +487,6 @@ def _learn_sun_grids(daylight, scene, seed, photons):
     (1 - GRID_FLOOR) of the receivers' share by their hits, every cell GRID_FLOOR evenly.
     The density the photons are drawn with is the one their flux is divided by
     (_Discs.sample), so the estimate stays unbiased whatever the pilot learnt."""
-    tri_image = np.asarray(scene.tri_image)
-    normals = np.asarray(scene.tri_normals, dtype=np.float64)
     portals = [Portal.from_light(p) for p in daylight.portals]
     eps = 1e-6 * float(scene.scene_radius)
     discs = daylight._discs(scene)
@@ -512,13 +503,9 @@ def _learn_sun_grids(daylight, scene, seed, photons):
         rcp = discs.rc - np.einsum("ij,j->i", d, discs.rc - discs.sc)[:, None] * d
         x = rcp + _lights._local_to_world(np.stack([a, b, np.zeros(photons)], axis=1), d)
         o = x - 2 * discs.sr * d
-        good = np.zeros(photons, dtype=bool)
-        for i, (oo, dd) in enumerate(zip(o.tolist(), d.tolist())):
-            hit = scene.bvh.ray_cast(oo, dd)
-            tri = hit[2]
-            good[i] = tri is not None and tri_image[tri] >= 0 and np.dot(normals[tri], dd) < 0
+        good = _front_baked_hits(scene, o, d)
         if portals:
-            good &= ~_through_portal(scene.bvh, portals, o, d, eps)
+            good &= ~_through_portal(scene, portals, o, d, eps)
         if not good.any():
             continue
         i = np.clip(((a + rr) / (2 * rr) * g).astype(np.int64), 0, g - 1)
