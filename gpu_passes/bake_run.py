@@ -127,6 +127,9 @@ class BakeReport:
     # daylight), and per source that fraction (name -> fraction).
     daylight_reach: float = None
     daylight_sources: dict = field(default_factory=dict)
+    # With portals: the share of the outside discs' photons that still reach a baked
+    # surface (openings no portal covers let daylight in too; None: no portals, or none).
+    daylight_uncovered: float = None
 
     def summary(self):
         text = (f"Baked {self.objects} object{'s' * (self.objects != 1)} into "
@@ -154,6 +157,10 @@ class BakeReport:
                 text += f" ({self.rays_per_second / 1e6:.2f} M rays/s)"
         if self.daylight_reach is not None:
             text += f", {self.daylight_reach:.0%} of the daylight photons reach a baked surface"
+        if self.daylight_uncovered is not None:
+            text += (f" (openings without a portal let daylight in too: "
+                     f"{self.daylight_uncovered:.1%} of the photons from outside reach a baked "
+                     "surface; a portal over them would aim more photons there)")
         if self.skipped:
             text += "; skipped: " + "; ".join(self.skipped)
         return text
@@ -427,6 +434,10 @@ class BakeRun:
         reach = np.array([self.daylight.reach[s[0]] for s in sources])
         if weights.sum() > 0:
             r.daylight_reach = float((weights * reach).sum() / weights.sum())
+        if self.daylight.portals:
+            outside = [reach[i] for i, s in enumerate(sources) if "through portal" not in s[0]]
+            if outside and max(outside) > 1e-3:
+                r.daylight_uncovered = float(max(outside))
         for portal in self.daylight.portals:
             through = [reach[i] for i, s in enumerate(sources)
                        if s[0].endswith(f"through portal '{portal.name}'")]

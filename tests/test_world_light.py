@@ -231,6 +231,37 @@ def test_uniform_world_through_one_opening_is_pi_l_a(portal):
     # nearly every photon enters (q ~ 0.9), sigma ~ 0.1 %: 1 %.
     np.testing.assert_allclose(flux, expected, rtol=0.01 if portal else 0.03)
     assert job.report.daylight_reach is not None
+    # The window is the only opening and the portal covers it: no photon from outside
+    # reaches a baked surface, and the report says nothing of uncovered openings.
+    assert job.report.daylight_uncovered is None
+
+
+def test_openings_without_a_portal_are_lit_and_reported():
+    """A portal over the window of a room that also has an open roof: the roof's light
+    still comes in (from the discs), the flux entering is the same as without the portal,
+    and the report says openings without a portal let daylight in. (The flux is not
+    pi L (A_window + A_roof): some sky shines in at the roof and straight out at the
+    window.)"""
+    objects = window_room()
+    room = objects[0]
+    bm = bmesh.new()
+    bm.from_mesh(room.data)
+    bmesh.ops.delete(bm, geom=[f for f in bm.faces if f.calc_center_median().z > 1.99],
+                     context="FACES")
+    bm.to_mesh(room.data)
+    bm.free()
+    set_world((1.0, 1.0, 1.0), 2.0)
+    configure(photons=20_000, resolution=32)
+    select_only(objects)
+    without, _ = first_hit_flux(run_job(objects=objects), 600_000)
+    add_portal()
+    job = run_job(objects=objects)
+    assert job.report.daylight_uncovered is not None and job.report.daylight_uncovered > 0.05
+    assert "openings without a portal" in job.report.summary()
+    flux, _ = first_hit_flux(job, 600_000)
+    # ~10 % of the disc photons enter (the roof), equal flux: binomial sigma ~0.4 % on
+    # each; measured 0.04 % apart at 1 M. 1.5 % is over 2.5 sigma of the difference.
+    np.testing.assert_allclose(flux, without, rtol=0.015)
 
 
 # ------------------------------------------------------------------ against Cycles
