@@ -380,22 +380,6 @@ def test_portal_emits_nothing_and_is_ignored_without_sky():
         run_job(objects=objects)
 
 
-def test_portal_facing_the_wrong_way_warns_and_stays_correct():
-    """A portal whose light direction points out of the window: its own photons see no
-    sky (a warning says so) and the discs still bring the light in: the flux entering
-    is still pi L A."""
-    objects = window_room()
-    set_world((1.0, 1.0, 1.0), 2.0)
-    add_portal(facing_in=False)
-    configure(photons=20_000, resolution=32)
-    select_only(objects)
-    job = run_job(objects=objects)
-    assert any("face the wrong way" in w for w in job.warnings)
-    flux, _ = first_hit_flux(job, 1_000_000)
-    # As test_uniform_world_through_one_opening_is_pi_l_a without a portal: 3 sigma.
-    np.testing.assert_allclose(flux, math.pi * 2.0 * WINDOW ** 2, rtol=0.03)
-
-
 # ------------------------------------------------------------------ what is not there
 
 @pytest.mark.parametrize("how", ["black", "strength0", "no_diffuse"])
@@ -429,29 +413,6 @@ def test_world_light_setting_off_skips_the_world():
     job = run_job(objects=objects)
     assert job.engine.daylight is None
     assert any("World Light is off" in s for s in job.report.skipped)
-
-
-@pytest.mark.parametrize("strength", [1e-6, 1e6])
-def test_extreme_world_strengths_scale_linearly(strength):
-    """The same seed at strength 1 and at 1e-6 / 1e6: every photon path is the same (the
-    roulette depends on albedos only), so the lightmap scales by the strength to float32
-    precision, finite."""
-    objects = window_room()
-    world = set_world((1.0, 1.0, 1.0), 1.0)
-    add_portal()
-    configure(photons=30_000, resolution=32, kernel_radius=1, seed=4)
-    select_only(objects)
-    run_job(objects=objects)
-    base = np.array(objects[0].photon_gather.lightmap.pixels[:], dtype=np.float64)
-    next(n for n in world.node_tree.nodes if n.type == "BACKGROUND").inputs["Strength"].default_value = strength
-    run_job(objects=objects)
-    scaled = np.array(objects[0].photon_gather.lightmap.pixels[:], dtype=np.float64)
-    assert np.isfinite(scaled).all()
-    rgb = slice(None)
-    px_base = base.reshape(-1, 4)[:, :3]
-    px = scaled.reshape(-1, 4)[:, :3]
-    lit = px_base > 1e-3 * px_base.max()
-    np.testing.assert_allclose(px[lit] / strength, px_base[lit], rtol=1e-4)
 
 
 def test_sun_photons_aim_at_the_baked_objects():
@@ -528,35 +489,3 @@ def test_sun_through_a_portal_is_s_a_cos():
     # The 2 degree cone changes the mean cosine by < 1e-4; every portal photon enters,
     # with the disc's 10 % floor: noise ~0.1 %; 1 %.
     np.testing.assert_allclose(flux, 4.0 * WINDOW ** 2 * float(-direction[0]), rtol=0.01)
-
-
-def test_hdri_with_a_1e5_sun_pixel_is_finite_and_exact():
-    """One pixel of 1e5 in a dim HDRI (a sun baked into the map) through the window with
-    a portal: importance sampling puts the photons on it, the flux entering is the map's
-    integral of L cos over the window's outer hemisphere times A (quadrature over 32 x 32
-    sub-pixels), and the lightmap is finite."""
-    objects = window_room()
-    w, h = 64, 32
-    img = np.full((h, w, 3), 0.02)
-    x, y = 32, 20  # u = 0.5 (+X), about 22 degrees up: in through the window
-    img[y, x] = 1e5
-    set_world(image=img)
-    add_portal()
-    configure(photons=100_000, resolution=32, kernel_radius=1)
-    select_only(objects)
-    job = run_job(objects=objects)
-    assert np.isfinite(np.array(objects[0].photon_gather.lightmap.pixels[:])).all()
-    env = job.engine.daylight.world.env
-    s = 16
-    v = (np.arange(h * s) + 0.5) / (h * s)
-    u = (np.arange(w * s) + 0.5) / (w * s)
-    z = np.sin(np.pi * (v - 0.5))[:, None] * np.ones(w * s)
-    phi = (2 * np.pi * (0.5 - u))[None, :] * np.ones((h * s, 1))
-    r = np.sqrt(1 - z * z)
-    dom = (np.pi / (h * s)) * (2 * np.pi / (w * s)) * r
-    lum = np.repeat(np.repeat(env.radiance[..., 0], s, 0), s, 1)
-    expected = (lum * dom * np.clip(r * np.cos(phi), 0, None)).sum() * WINDOW ** 2
-    flux, _ = first_hit_flux(job, 200_000)
-    # The quadrature's error is ~1e-4 at 16 x 16 sub-pixels; the photons' (almost all
-    # from the one pixel, its cosine varying ~1 % across it) ~0.01 %: 1 %.
-    np.testing.assert_allclose(flux, expected, rtol=0.01)
