@@ -167,27 +167,31 @@ def _disc_points(centre, radius, d, n, rng):
 class _Discs:
     """The disc mixture photons leave from: perpendicular to each photon's direction,
     ``share`` of them over the receivers' disc, the rest over the scene's. With a
-    ``grid`` ((G, G) probabilities over the square [-rr, rr]^2 around the receivers'
-    centre, in the photon direction's frame: a sun's pilot learnt where its photons reach
-    the baked surfaces) the receivers' share is drawn from the grid's cells instead."""
+    ``grid`` ((B, G, G) probabilities over the square [-rr, rr]^2 around the receivers'
+    centre, in the photon direction's frame, one grid per direction bin ``bin_of(d)``: the
+    pilot learnt where a source's photons reach the baked surfaces) the receivers' share
+    is drawn from the cells of its direction's grid instead."""
 
     def __init__(self, scene_center, scene_radius, recv_center, recv_radius, share,
-                 grid=None):
+                 grid=None, bin_of=None):
         self.sc = np.asarray(scene_center, dtype=np.float64)
         self.sr = float(scene_radius)
         self.rc = np.asarray(recv_center, dtype=np.float64)
         self.rr = max(float(recv_radius), 1e-12)
         self.grid = None if grid is None else np.asarray(grid, dtype=np.float64)
+        if self.grid is not None and self.grid.ndim == 2:
+            self.grid = self.grid[None]
+        self.bin_of = bin_of or (lambda d: np.zeros(d.shape[0], dtype=np.int64))
         self.share = float(share) if (recv_radius < scene_radius or grid is not None) else 0.0
 
-    def _grid_density(self, a, b):
-        g = self.grid.shape[0]
+    def _grid_density(self, bins, a, b):
+        g = self.grid.shape[1]
         cell = 2 * self.rr / g
         i = np.floor((a + self.rr) / cell).astype(np.int64)
         j = np.floor((b + self.rr) / cell).astype(np.int64)
         inside = (i >= 0) & (i < g) & (j >= 0) & (j < g)
         p = np.zeros(a.shape[0])
-        p[inside] = self.grid[j[inside], i[inside]] / (cell * cell)
+        p[inside] = self.grid[bins[inside], j[inside], i[inside]] / (cell * cell)
         return p
 
     def nominal_area(self):
@@ -205,11 +209,15 @@ class _Discs:
             if self.grid is None:
                 x[recv] = _disc_points(rc[recv], self.rr, d[recv], k, rng)
             else:
-                g = self.grid.shape[0]
-                flat = self.grid.reshape(-1)
-                cdf = np.cumsum(flat)
-                c = np.minimum(np.searchsorted(cdf, rng.random(k) * cdf[-1], side="right"),
-                               flat.size - 1)
+                g = self.grid.shape[1]
+                bins = self.bin_of(d[recv])
+                c = np.empty(k, dtype=np.int64)
+                u = rng.random(k)
+                for bb in np.unique(bins):
+                    sel = bins == bb
+                    cdf = np.cumsum(self.grid[bb].reshape(-1))
+                    c[sel] = np.minimum(np.searchsorted(cdf, u[sel] * cdf[-1], side="right"),
+                                        g * g - 1)
                 j, i = np.divmod(c, g)
                 cell = 2 * self.rr / g
                 a = -self.rr + (i + rng.random(k)) * cell
@@ -224,7 +232,8 @@ class _Discs:
         else:
             t, s = _lights._orthonormal_basis(d)
             rel = x - rc
-            p_r = self._grid_density(np.einsum("ij,ij->i", rel, t), np.einsum("ij,ij->i", rel, s))
+            p_r = self._grid_density(self.bin_of(d), np.einsum("ij,ij->i", rel, t),
+                                     np.einsum("ij,ij->i", rel, s))
         p = self.share * p_r + (1 - self.share) * in_s / (math.pi * self.sr ** 2)
         return x - 2 * self.sr * d, p
 
@@ -341,11 +350,11 @@ class Daylight:
     def handles(self, light):
         return light.kind == "SUN" and any(light is s for s in self.suns)
 
-    def _discs(self, scene, grid=None):
+    def _discs(self, scene, grid=None, bin_of=None):
         rc = self.receivers_center if self.receivers_center is not None else scene.scene_center
         rr = self.receivers_radius if self.receivers_radius > 0 else scene.scene_radius
         return _Discs(scene.scene_center, scene.scene_radius, rc, rr, self.receiver_share,
-                      grid)
+                      grid, bin_of)
 
     def sources(self, scene):
         """(name, flux (3,), sampler) per daylight source: the World and each sun over
@@ -355,8 +364,8 @@ class Daylight:
         portals = [Portal.from_light(p) for p in self.portals]
         out = []
 
-        def disc_source(name, flux, directions_and_weight):
-            own = self._discs(scene, self.grids.get(name)) if name in self.grids else discs
+        def disc_source(name, flux, directions_and_weight, bin_of=None):
+            own = self._discs(scene, self.grids[name], bin_of) if name in self.grids else discs
 
             def fn(n, rng):
                 d, w = directions_and_weight(n, rng)
@@ -366,7 +375,11 @@ class Daylight:
                 if portals:
                     keep &= ~_through_portal(scene, portals, o, d, eps)
                 return o[keep], d[keep], f[keep]
-            out.append((name, flux, _Sampler(fn, flux)))
+            sampler = _Sampler(fn, flux)
+            # What the pilot learns this source's grids with (_learn_grids).
+            sampler.directions = lambda n, rng: directions_and_weight(n, rng)[0]
+            sampler.bin_of = bin_of
+            out.append((name, flux, sampler))
 
         world = self.world
         if world is not None:
@@ -380,7 +393,8 @@ class Daylight:
             def world_dirs(n, rng, sampler=sampler):
                 look, k, pdf = sampler.sample(n, rng)
                 return -look, rad[k] / pdf[:, None]
-            disc_source(f"World '{world.name}'", density * discs.nominal_area(), world_dirs)
+            disc_source(f"World '{world.name}'", density * discs.nominal_area(), world_dirs,
+                        _direction_bins(env))
             pixel_dirs = env.pixel_directions()
             h, w = env.shape
             # The widest angle from a pixel's centre to its corners bounds where the
@@ -418,7 +432,6 @@ class Daylight:
             def sun_disc(n, rng, strength=strength, sun_dirs=sun_dirs):
                 return sun_dirs(n, rng), np.broadcast_to(strength, (n, 3)).copy()
             disc_source(f"sun '{sun.name}'", strength * discs.nominal_area(), sun_disc)
-            out[-1][2].sun_dirs = sun_dirs  # the pilot learns this source's grid
             for portal in portals:
                 cos_axis = float(axis @ portal.normal)
                 # Upper bound of the cosine over the sun's cone, for the flux the
@@ -450,10 +463,10 @@ def measure_reach(daylight, scene, seed, photons=PILOT_PHOTONS, learn=True):
     hit is the front side of a baked surface (a deposit could follow), and sets the
     photon shares ``daylight.weights``: flux x reach (what reaches the baked surfaces),
     at least REACH_FLOOR of the mean reach, so no source is starved. With ``learn`` the
-    suns' grids are learnt first (``_learn_sun_grids``). Returns the sources.
+    disc sources' grids are learnt first (``_learn_grids``). Returns the sources.
     """
     if learn:
-        _learn_sun_grids(daylight, scene, seed, photons)
+        _learn_grids(daylight, scene, seed, photons)
     sources = daylight.sources(scene)
     fluxes, reaches = [], []
     for k, (name, flux, sampler) in enumerate(sources):
@@ -473,46 +486,74 @@ def measure_reach(daylight, scene, seed, photons=PILOT_PHOTONS, learn=True):
     return sources
 
 
-# Cells per side of a sun's learnt grid over the receivers' square, and the share of its
-# photons spread evenly over the square whatever the pilot found (where a cell's light
-# reaches the baked surfaces only after a bounce, it still gets photons).
+# Cells per side of a disc source's learnt grids over the receivers' square, and the
+# share of its photons spread evenly over the square whatever the pilot found (where a
+# cell's light reaches the baked surfaces only after a bounce, it still gets photons).
 GRID_CELLS = 16
 GRID_FLOOR = 0.2
+# The World's directions are binned (rows x columns of the map) for its grids, and its
+# pilot is larger: each bin learns from its own photons.
+DIRECTION_BINS = (8, 16)
+WORLD_PILOT_PHOTONS = 1 << 16
+MIN_BIN_HITS = 4  # a bin whose pilot photons hit less keeps the even grid
 
 
-def _learn_sun_grids(daylight, scene, seed, photons):
-    """For each sun's disc source: ``photons`` pilot photons uniform over the square
-    [-rr, rr]^2 around the receivers (in the sun's frame); the cells whose photons hit
-    the front of a baked surface first (and do not enter through a portal) get
-    (1 - GRID_FLOOR) of the receivers' share by their hits, every cell GRID_FLOOR evenly.
-    The density the photons are drawn with is the one their flux is divided by
-    (_Discs.sample), so the estimate stays unbiased whatever the pilot learnt."""
+def _direction_bins(env):
+    """bin_of(d): the direction bin of photon directions d (the map's rows x columns,
+    coarse), for the World's grids."""
+    rows, cols = DIRECTION_BINS
+
+    def bin_of(d):
+        m = -np.asarray(d, dtype=np.float64) @ env.rotation.T
+        u = 0.5 - np.arctan2(m[:, 1], m[:, 0]) / (2 * np.pi)
+        v = 0.5 + np.arcsin(np.clip(m[:, 2], -1, 1)) / np.pi
+        return (np.clip((v * rows).astype(np.int64), 0, rows - 1) * cols
+                + np.clip((u * cols).astype(np.int64), 0, cols - 1))
+    bin_of.count = rows * cols
+    return bin_of
+
+
+def _learn_grids(daylight, scene, seed, photons):
+    """For each disc source (the World, each sun): pilot photons uniform over the square
+    [-rr, rr]^2 around the receivers (in each photon direction's frame), directions as the
+    source draws them; per direction bin (one for a sun), the cells whose photons hit the
+    front of a baked surface first (and do not enter through a portal) get
+    (1 - GRID_FLOOR) of the receivers' share by their hits, every cell GRID_FLOOR evenly;
+    a bin with fewer than MIN_BIN_HITS hits keeps the even grid. The density the photons
+    are drawn with is the one their flux is divided by (_Discs.sample), so the estimate
+    stays unbiased whatever the pilot learnt."""
     portals = [Portal.from_light(p) for p in daylight.portals]
     eps = 1e-6 * float(scene.scene_radius)
     discs = daylight._discs(scene)
     sources = daylight.sources(scene)
     for k, (name, _, sampler) in enumerate(sources):
-        sun_dirs = getattr(sampler, "sun_dirs", None)
-        if sun_dirs is None:
+        directions = getattr(sampler, "directions", None)
+        if directions is None:
             continue
+        bin_of = sampler.bin_of
+        count = WORLD_PILOT_PHOTONS if bin_of is not None else photons
         rng = np.random.default_rng(np.random.SeedSequence(int(seed), spawn_key=(1 << 23, k)))
-        d = sun_dirs(photons, rng)
+        d = directions(count, rng)
         rr, g = discs.rr, GRID_CELLS
-        a = rng.uniform(-rr, rr, photons)
-        b = rng.uniform(-rr, rr, photons)
+        a = rng.uniform(-rr, rr, count)
+        b = rng.uniform(-rr, rr, count)
         rcp = discs.rc - np.einsum("ij,j->i", d, discs.rc - discs.sc)[:, None] * d
-        x = rcp + _lights._local_to_world(np.stack([a, b, np.zeros(photons)], axis=1), d)
+        x = rcp + _lights._local_to_world(np.stack([a, b, np.zeros(count)], axis=1), d)
         o = x - 2 * discs.sr * d
         good = _front_baked_hits(scene, o, d)
         if portals:
             good &= ~_through_portal(scene, portals, o, d, eps)
         if not good.any():
             continue
+        bins = bin_of(d) if bin_of is not None else np.zeros(count, dtype=np.int64)
+        n_bins = bin_of.count if bin_of is not None else 1
         i = np.clip(((a + rr) / (2 * rr) * g).astype(np.int64), 0, g - 1)
         j = np.clip(((b + rr) / (2 * rr) * g).astype(np.int64), 0, g - 1)
-        hits = np.zeros((g, g))
-        np.add.at(hits, (j[good], i[good]), 1.0)
-        grid = (1 - GRID_FLOOR) * hits / hits.sum() + GRID_FLOOR / (g * g)
+        hits = np.zeros((n_bins, g, g))
+        np.add.at(hits, (bins[good], j[good], i[good]), 1.0)
+        total = hits.sum(axis=(1, 2), keepdims=True)
+        learnt = (1 - GRID_FLOOR) * hits / np.maximum(total, 1) + GRID_FLOOR / (g * g)
+        grid = np.where(total >= MIN_BIN_HITS, learnt, 1.0 / (g * g))
         daylight.grids[name] = grid
 
 

@@ -297,7 +297,7 @@ def test_world_energy_matches_cycles(case):
     Blender's default Sky Texture (sun disc included) in the open.
 
     Measured (seed 1, 256 Cycles samples, 600 k photons): uniform room 0.990, HDRI room
-    0.999, open HDRI 1.004, open sky 1.007; FULL lighting (Cycles DIRECT + INDIRECT) in the
+    0.999, open HDRI 0.997, open sky 1.003; FULL lighting (Cycles DIRECT + INDIRECT) in the
     uniform room with the portal 1.002. Noise of the totals: ours ~1 % per texel in the rooms (the
     bake's estimate), 10-30 % in the open, over ~2,000 interior texels: < 0.7 %; Cycles at
     256 samples about the same; 2 % is the issue's bound."""
@@ -348,11 +348,13 @@ def test_portal_changes_noise_not_energy_and_raises_the_reach():
     print(f"energy with / without portal {with_portal / without:.4f}; reach "
           f"{job0.report.daylight_reach:.1%} -> {job1.report.daylight_reach:.1%}; noise "
           f"{job0.report.noise:.1%} -> {job1.report.noise:.1%}")
-    # Without the portal ~4 % of 600 k photons enter: ~25,000 photons, each bounce's flux
-    # spread over the room; the total's relative sigma ~1/sqrt(25,000) x ~2 (unequal
-    # photon fluxes of the patch) ~ 1.3 %; with the portal ~0.3 %. 5 % is over 3 sigma.
+    # Without the portal ~half of 600 k photons enter, with it ~90 % of 300 k; the totals'
+    # sigma is well under 1 % each (the bakes' noise: ~1 % per texel over ~700 texels);
+    # 5 % leaves room for the photons' unequal fluxes (the grids' densities).
     assert abs(with_portal / without - 1) < 0.05
-    assert job1.report.daylight_reach > 10 * job0.report.daylight_reach
+    # Without the portal the pilot's grids already aim the World's photons at the window
+    # (measured 49 % reach, 4.2 % before them); the portal takes nearly all in (91 %).
+    assert job1.report.daylight_reach > job0.report.daylight_reach + 0.2
     assert job1.report.noise < job0.report.noise
     assert portal.name in job1.report.daylight_sources.__repr__()
 
