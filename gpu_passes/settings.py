@@ -34,6 +34,9 @@ BAKE_UNTIL = ("PHOTONS", "NOISE", "TIME")
 # The ray caster (gpu_passes/raycast.py): AUTO = Embree where the embreex wheel loads, else
 # Blender's BVHTree; EMBREE where embreex does not load is an error at bake time.
 TRACERS = ("AUTO", "EMBREE", "BVHTREE")
+# AUTO: OIDN's RTLightmap filter where the pyoidn wheel loads, else none; OIDN: that or a
+# BakeError; NONE: the gather's kernel only (gpu_passes/denoise.py).
+DENOISERS = ("AUTO", "OIDN", "NONE")
 TIME_BUDGET_RANGE = (0.1, 86400.0)
 
 
@@ -63,6 +66,8 @@ class BakeSettings:
     lighting: str = "INDIRECT"
     kernel_shape: str = "EPANECHNIKOV"
     gather_method: str = "SURFACE"
+    # The learned denoiser on the photon map (SURFACE gather): AUTO, OIDN or NONE.
+    denoiser: str = "AUTO"
     direct_samples: int = 16
     padding: int = 0  # texels between charts; 0 = automatic
     processes: int = 0  # photon-tracing worker processes; 0 = one per core
@@ -115,7 +120,7 @@ class BakeSettings:
         for name, allowed in (("atlas", ATLAS_MODES), ("uv_source", UV_SOURCES),
                               ("lighting", LIGHTING_MODES), ("kernel_shape", KERNEL_SHAPES),
                               ("gather_method", GATHER_METHODS), ("bake_until", BAKE_UNTIL),
-                              ("tracer", TRACERS)):
+                              ("tracer", TRACERS), ("denoiser", DENOISERS)):
             value = getattr(self, name)
             if value not in allowed:
                 raise BakeError(f"Setting '{name}' is '{value}'; choose one of {', '.join(allowed)}")

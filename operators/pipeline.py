@@ -206,6 +206,7 @@ class BakeJob:
             self._read_world()
             self.engine.prepare_lights()
         self.engine.choose_radius()
+        self.engine.choose_denoiser()
         self.engine.timed("read scene", start)
 
     def _read_world(self):
