@@ -157,6 +157,7 @@ def prepare(context, settings, objects, previous=None, kind=TOPOLOGY):
         engine.warnings = Warnings()
         engine.scene.lights = scene_data.read_lights(job.view_layer, engine.warnings)
         engine.prepare_lights()
+        engine.measure_daylight()
         return job
     job = pipeline.BakeJob(context, settings, objects=objects)
     engine = job.engine
@@ -178,6 +179,7 @@ def prepare(context, settings, objects, previous=None, kind=TOPOLOGY):
     if not reuse or kind == GEOMETRY:
         job._texel_maps()
     engine.tscene = engine.trace_scene()
+    engine.measure_daylight()
     s = job.settings
     if not reuse or kind == GEOMETRY:
         engine.find_invalid_texels()
@@ -200,7 +202,7 @@ def engine_inputs(job):
         objects=g.objects, direct=g.direct) for g in job.groups]
     trace_args = dict(scene=job.tscene, lights=job.lights, emitters=job.emitters,
                       max_bounces=s.max_bounces, seed=s.seed,
-                      image_sizes=job.tscene.image_sizes)
+                      image_sizes=job.tscene.image_sizes, daylight=job.engine.daylight)
     refresh = preview_loop.RefreshSettings(
         n_max=min(s.max_kernel_radius, preview_loop.PREVIEW_MAX_RADIUS) if s.auto_kernel
         else s.kernel_radius,
