@@ -53,10 +53,32 @@ def part_range(n_chunks, part, parts):
     return chunk_ranges(n_chunks, parts)[int(part) - 1]
 
 
-def scene_fingerprint(scene, lights, emitters):
-    """A hash of what the photons see (meshes, materials, lights): a tracing task whose
-    .blend differs from the prepared one (edited since, another file) is refused."""
+def _feed(h, value, depth=0):
+    """Hash ``value``: arrays by their bytes, objects by their fields (a few levels)."""
+    if isinstance(value, np.ndarray):
+        h.update(np.ascontiguousarray(value).tobytes())
+    elif isinstance(value, (list, tuple)) and depth < 4:
+        for v in value:
+            _feed(h, v, depth + 1)
+    elif isinstance(value, dict) and depth < 4:
+        for k in sorted(value, key=str):
+            h.update(str(k).encode())
+            _feed(h, value[k], depth + 1)
+    elif hasattr(value, "__dict__") and not callable(value) and depth < 4:
+        _feed(h, vars(value), depth + 1)
+    else:
+        text = "fn" if callable(value) else repr(value)
+        # No memory addresses (they differ between processes).
+        h.update((type(value).__name__ if " at 0x" in text else text).encode())
+
+
+def scene_fingerprint(scene, lights, emitters, daylight=None):
+    """A hash of what the photons see (meshes, materials, lights, the World's light): a
+    tracing task whose .blend differs from the prepared one (edited since, another file)
+    is refused."""
     h = hashlib.sha256()
+    if daylight is not None:
+        _feed(h, daylight)
     for r in scene.records:
         h.update(r.name.encode())
         for array in (r.positions, r.triangles, r.corner_normals, r.material):

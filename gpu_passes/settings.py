@@ -73,6 +73,9 @@ class BakeSettings:
     processes: int = 0  # photon-tracing worker processes; 0 = one per core
     tracer: str = "AUTO"  # ray caster: AUTO (Embree where it loads), EMBREE, BVHTREE
     keep_debug_maps: bool = False
+    # Trace the World's light (Background colour, HDRI, sky) as photons, through the
+    # Cycles light portals where the scene has them.
+    world_light: bool = True
     output_dir: str = "//photon_gather"
 
     @property

@@ -124,6 +124,11 @@ def add_bake_options(bake):
     bake.add_argument("--tracer", choices=S.TRACERS,
                       help="ray caster: AUTO (default: Embree where it loads, else BVHTree), "
                            "EMBREE (an error where it does not load), BVHTREE")
+    bake.add_argument("--world-light", dest="world_light", action="store_true", default=None,
+                      help="trace the World's light (Background, HDRI, sky) as photons, "
+                           "through the Cycles light portals (scene setting, default on)")
+    bake.add_argument("--no-world-light", dest="world_light", action="store_false",
+                      help="do not trace the World's light")
 
 
 def _settings(scene, args):

@@ -69,11 +69,12 @@ class FarmJob(pipeline.BakeJob):
     def _plan(self):
         s = self.settings
         return photon_tracing.plan(self.engine.tscene, self.engine.lights,
-                                   self.engine.emitters, s.photons, s.max_bounces)
+                                   self.engine.emitters, s.photons, s.max_bounces,
+                                   self.engine.daylight)
 
     def _fingerprint(self):
         e = self.engine
-        return farm_engine.scene_fingerprint(e.scene, e.lights, e.emitters)
+        return farm_engine.scene_fingerprint(e.scene, e.lights, e.emitters, e.daylight)
 
     def prepare(self):
         """Read, build the atlas and texel maps, find the invalid texels, write the
@@ -81,17 +82,19 @@ class FarmJob(pipeline.BakeJob):
         engine = self.engine
         engine.t0 = time.perf_counter()
         self._read_scene()
+        fingerprint = self._fingerprint()  # of the scene as read (as every task reads it)
         if self.requested.denoiser == "AUTO":
             # What AUTO runs here (OIDN where it loads) is what the merge must run.
             self.requested = self.requested.with_changes(denoiser=engine.denoiser)
         self._build_uvs()
         self._texel_maps()
         engine.tscene = engine.trace_scene()
+        engine.measure_daylight()
         engine.find_invalid_texels()
         n_chunks = self._plan().n_chunks
         farm_engine.save_layout(self.folder, engine, self.requested,
                                 [r.name for r in self.bake_records], n_chunks,
-                                self._fingerprint())
+                                fingerprint)
         return n_chunks
 
     def load(self, meta, arrays):
@@ -105,13 +108,17 @@ class FarmJob(pipeline.BakeJob):
                             "meshes, materials or lights differ); run 'farm-prepare' again")
         farm_engine.apply_layout(engine, meta, arrays)
         engine.tscene = engine.trace_scene()
+        # The daylight pilot (deterministic: the seed's rays) sets each daylight source's
+        # photon share, so every task measures it as the prepare did.
+        engine.measure_daylight()
 
     def trace(self, meta, first, last, name):
         s = self.settings
         sums = photon_tracing.trace_chunks(
             self.engine.tscene, self.engine.lights, self.engine.emitters, s.photons,
             s.max_bounces, s.seed, store_first_hit=False, chunks=range(first, last),
-            processes=photon_tracing.available_processes(s.processes))
+            processes=photon_tracing.available_processes(s.processes),
+            daylight=self.engine.daylight)
         return farm_engine.save_partial(self.folder, name, sums, meta, first, last)
 
     def merge(self, meta):
