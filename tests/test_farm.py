@@ -208,3 +208,33 @@ def test_a_blend_edited_since_the_prepare_is_refused(prepared, tmp_path):
     line = error_line(run_batch("farm-trace", "--part", "1", "--parts", "2", "--output",
                                 str(tmp_path), blend=edited))
     assert "not the one the farm bake was prepared from" in line
+
+
+def test_a_daylit_farm_bake_equals_the_plain_bake(tmp_path):
+    """The World's light (traced as photons through the box's open side, with its
+    daylight pilot) split over two tasks."""
+    daylit = tmp_path / "daylit.blend"
+    script = ("import bpy; bpy.ops.wm.open_mainfile(filepath=%r); "
+              "w = bpy.data.worlds.new('Sky'); bpy.context.scene.world = w; "
+              "w.use_nodes = True; bg = w.node_tree.nodes['Background']; "
+              "bg.inputs['Color'].default_value = (0.6, 0.7, 1.0, 1.0); "
+              "bg.inputs['Strength'].default_value = 2.0; "
+              "bpy.ops.wm.save_as_mainfile(filepath=%r)" % (str(BLEND), str(daylit)))
+    subprocess.run([sys.executable, "-c", script], check=True, capture_output=True,
+                   timeout=300)
+    plain = tmp_path / "plain"
+    out = run_batch("bake", "--photons", PHOTONS, "--resolution", RESOLUTION, "--output",
+                    str(plain), blend=daylit)
+    assert out.returncode == 0, out.stderr
+    assert "daylight photons reach a baked surface" in out.stdout, out.stdout
+    farm = tmp_path / "farm"
+    common = ("--output", str(farm))
+    assert run_batch("farm-prepare", "--photons", PHOTONS, "--resolution", RESOLUTION,
+                     *common, blend=daylit).returncode == 0
+    for part in ("2", "1"):
+        traced = run_batch("farm-trace", "--part", part, "--parts", "2", *common,
+                           "--processes", "1", blend=daylit)
+        assert traced.returncode == 0, traced.stderr
+    merged = run_batch("farm-merge", *common, blend=daylit)
+    assert merged.returncode == 0, merged.stderr
+    assert (farm / EXR).read_bytes() == (plain / EXR).read_bytes()
