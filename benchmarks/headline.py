@@ -4,7 +4,7 @@
     .venv/bin/python benchmarks/run.py --headline --quick    # smoke run (~1-2 min)
     .venv/bin/python benchmarks/run.py --headline --report-only
 
-Photon Gather is driven only through its public names (INTERFACE.md): the scene's
+Photon Gather is driven only through its public names (docs/interface.md): the scene's
 ``scene.photon_gather`` settings, of which only ``photons`` and ``resolution`` are set
 (plus ``uv_source='EXISTING'`` and ``uv_map`` where the scene brings its own lightmap
 UVs), and ``bpy.ops.photon_gather.bake()`` / ``clear()`` / ``unwrap()``; the result is read
@@ -964,6 +964,7 @@ BAKER_LABELS = {"photon_gather": "Photon Gather", "cycles": "Cycles",
 
 def write_plot(path, data):
     import matplotlib
+    import metrics
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     import matplotlib.ticker  # noqa: F401
@@ -985,20 +986,10 @@ def write_plot(path, data):
                 t, e = zip(*pts)
                 ax.plot(t, np.maximum(e, 1e-4), label=label, **style)
         ax.axhline(TARGET, color="grey", linestyle="--", linewidth=1)
-        ax.set_xscale("log")
-        ax.set_yscale("log")
+        metrics.log_error_axes(ax, key, "seconds", "relative RMSE")
         ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
         ax.yaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
-        ax.set_title(key)
-        ax.set_xlabel("seconds")
-        ax.set_ylabel("relative RMSE")
-        ax.grid(True, which="both", alpha=0.3)
-        ax.legend(fontsize=8)
-    for ax in axes.ravel()[n:]:
-        ax.set_visible(False)
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
+    metrics.save_grid(fig, axes, n, path, 100)
 
 
 def write_results_md(out):

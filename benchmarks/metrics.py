@@ -387,3 +387,24 @@ def equal_count_ratios(errors_a, errors_b):
     return {n: float(errors_a[n]) / float(errors_b[n]) for n in sorted(errors_a)
             if n in errors_b and errors_b[n] is not None and errors_a[n] is not None
             and errors_b[n] > 0}
+
+
+def log_error_axes(ax, title, xlabel, ylabel):
+    """The error-against-time plots' axes: log-log, titled, labelled, gridded, legend."""
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_title(title)
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=8)
+
+
+def save_grid(fig, axes, used, path, dpi):
+    """Hide the unused panels of a plot grid, lay it out, save it and close it."""
+    import matplotlib.pyplot as plt
+    for ax in axes.ravel()[used:]:
+        ax.set_visible(False)
+    fig.tight_layout()
+    fig.savefig(path, dpi=dpi)
+    plt.close(fig)

@@ -717,6 +717,7 @@ def tuned_markdown(meta, infos, rows_by_case, ttt_by_case, qc_by_case=None):
 
 def write_plot(path, rows_by_case):
     import matplotlib
+    import metrics
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
@@ -736,18 +737,8 @@ def write_plot(path, rows_by_case):
             e = np.maximum(np.asarray(e)[order], 1e-4)  # a 0 cannot be drawn on a log axis
             ax.plot(t, e, label=label, **styles.get(label, {"marker": "o"}))
         ax.axhline(TARGET, color="grey", linestyle="--", linewidth=1, label=f"{TARGET:.0%}")
-        ax.set_xscale("log")
-        ax.set_yscale("log")
-        ax.set_title(key)
-        ax.set_xlabel("wall time (s)")
-        ax.set_ylabel("relative RMSE (reference noise removed)")
-        ax.grid(True, which="both", alpha=0.3)
-        ax.legend(fontsize=8)
-    for ax in axes.ravel()[n:]:
-        ax.set_visible(False)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+        metrics.log_error_axes(ax, key, "wall time (s)", "relative RMSE (reference noise removed)")
+    metrics.save_grid(fig, axes, n, path, 110)
 
 
 def print_summary(ttt_by_case, rows_by_case=None, qc_by_case=None):

@@ -289,21 +289,9 @@ def denoised_noise(groups, fraction_a):
     ``noise.estimate_from_halves``, the RMS of the per-texel relative noise,
     sqrt(mean(Var_i / level_i^2)), with Var = f (1 - f) (D_A - D_B)^2: the variance of
     a bake of n photons from two of f n and (1 - f) n. Returns a NoiseEstimate or None."""
-    from .noise import NoiseEstimate
+    from .noise import relative_noise_rms
 
-    f = float(fraction_a)
-    if not (0.0 < f < 1.0):
-        return None
-    rel_sum, count = 0.0, 0
-    for level, d_a, d_b, mask in groups:
-        level = np.asarray(level, np.float64)
-        mask = np.asarray(mask, bool) & (level > 0)
-        diff = np.asarray(d_a, np.float64)[mask] - np.asarray(d_b, np.float64)[mask]
-        rel_sum += float(np.sum(f * (1.0 - f) * diff ** 2 / level[mask] ** 2))
-        count += int(mask.sum())
-    if count == 0:
-        return None
-    return NoiseEstimate(relative=float(np.sqrt(rel_sum / count)), texels=count)
+    return relative_noise_rms(groups, fraction_a)
 
 
 def charts_fit(surface_id, valid=None, min_texels=None):

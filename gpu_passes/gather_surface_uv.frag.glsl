@@ -21,6 +21,18 @@ const float CUT_SHARE = 0.05;
 layout(location = 0) out vec4 out0;  // E rgb, chosen radius
 layout(location = 1) out vec4 out1;  // half-A luminance of E, cut flag, world radius
 
+// Would radius k meet share x the target with its whole disc? The noise variance scales
+// as 1 / (the share of the kernel it keeps).
+bool whole_disc_meets(int k, float share, vec4 c0, vec4 c1, vec4 cm, vec4 ck, float ref) {
+    float r2 = (float(k) + 0.5) * (float(k) + 0.5);
+    float lost = ck.x - ck.y / r2, kept = ck.z - ck.w / r2;
+    float level = dot(c0.rgb - c1.rgb / r2, LUMA);
+    float scale = max(level, ref * (c0.a - c1.a / r2));
+    float var = cm.x - 2.0 * cm.y / r2 + cm.z / (r2 * r2);
+    return level > 0.0 && kept > 0.0 &&
+        var * kept / (kept + max(lost, 0.0)) <= share * target2 * scale * scale;
+}
+
 void main() {
     ivec2 p = ivec2(gl_FragCoord.xy);
     ivec2 size = textureSize(flux_area, 0);
@@ -68,27 +80,11 @@ void main() {
             ck.zw += vec2(1.0, u);
         }
         if (k < n_min) continue;
-        if (world < 0) {
-            // Would radius k meet the target with its whole disc? The noise variance
-            // scales as 1 / (the share of the kernel it keeps).
-            float r2 = (float(k) + 0.5) * (float(k) + 0.5);
-            float lost = ck.x - ck.y / r2, kept = ck.z - ck.w / r2;
-            float level = dot(c0.rgb - c1.rgb / r2, LUMA);
-            float scale = max(level, ref * (c0.a - c1.a / r2));
-            float var = cm.x - 2.0 * cm.y / r2 + cm.z / (r2 * r2);
-            if (level > 0.0 && kept > 0.0 &&
-                var * kept / (kept + max(lost, 0.0)) <= target2 * scale * scale) world = k;
-        }
-        if (world >= 0 && fine < 0) {
-            float r2 = (float(k) + 0.5) * (float(k) + 0.5);
-            float lost = ck.x - ck.y / r2, kept = ck.z - ck.w / r2;
-            float level = dot(c0.rgb - c1.rgb / r2, LUMA);
-            float scale = max(level, ref * (c0.a - c1.a / r2));
-            float var = cm.x - 2.0 * cm.y / r2 + cm.z / (r2 * r2);
-            if (level > 0.0 && kept > 0.0 &&
-                var * kept / (kept + max(lost, 0.0)) <= ICI_FINE2 * target2 * scale * scale)
-                fine = k;
-        }
+        // The first radii whose whole disc would meet the target, and the growth's
+        // noise (ICI_FINE2 of it): the world pass's bound.
+        if (world < 0 && whole_disc_meets(k, 1.0, c0, c1, cm, ck, ref)) world = k;
+        if (world >= 0 && fine < 0 && whole_disc_meets(k, ICI_FINE2, c0, c1, cm, ck, ref))
+            fine = k;
         if (choose_step(k, n_max, c0, c1, cm, ref, iv, met, biased, chosen)) {
             if (chosen < k) {
                 c0 = p0; c1 = p1; cm = pm; ck = pk; cl = pl;

@@ -117,14 +117,27 @@ def estimate_from_halves(groups, fraction_a):
     f = float(fraction_a)
     if not (0.0 < f < 1.0):
         return None
-    rel_sum, count = 0.0, 0
+    scaled = []
     for g, g_a, level, mask in groups:
+        g, g_a = np.asarray(g, np.float64), np.asarray(g_a, np.float64)
+        scaled.append((level, g_a / f, (g - g_a) / (1.0 - f), mask))
+    return relative_noise_rms(scaled, f)
+
+
+def relative_noise_rms(groups, fraction_a):
+    """sqrt(mean(Var_i / level_i^2)) over the masked texels with level > 0, Var = f (1 - f)
+    (D_A - D_B)^2 the variance of a bake of n photons from two independent ones of f n
+    and (1 - f) n photons, each scaled to a whole bake (D_A = A / f, D_B = B / (1 - f)).
+    ``groups``: per image (level, D_A, D_B, mask). A NoiseEstimate, or None."""
+    f = float(fraction_a)
+    if not (0.0 < f < 1.0):
+        return None
+    rel_sum, count = 0.0, 0
+    for level, d_a, d_b, mask in groups:
         level = np.asarray(level, np.float64)
-        mask = mask & (level > 0)
-        g, g_a, level = np.asarray(g, np.float64)[mask], np.asarray(g_a, np.float64)[mask], \
-            level[mask]
-        diff = g_a / f - (g - g_a) / (1.0 - f)
-        rel_sum += float(np.sum(f * (1.0 - f) * diff ** 2 / level ** 2))
+        mask = np.asarray(mask, bool) & (level > 0)
+        diff = np.asarray(d_a, np.float64)[mask] - np.asarray(d_b, np.float64)[mask]
+        rel_sum += float(np.sum(f * (1.0 - f) * diff ** 2 / level[mask] ** 2))
         count += int(mask.sum())
     if count == 0:
         return None

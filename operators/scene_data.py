@@ -79,17 +79,26 @@ def image_problem(image):
             "read permission)")
 
 
-def _image_array(image):
-    """(h, w, 3) float32 linear albedo texels of ``image``, or None when it has none
-    (``image_problem`` says why)."""
+def _linear_rgb(image, dtype):
+    """(h, w, 3) linear RGB of ``image`` (a byte sRGB image linearised) as ``dtype``, or
+    None when it has no pixels (``image_problem`` says why)."""
     if image_problem(image) is not None:
         return None
     w, h = image.size
     buf = np.empty(w * h * image.channels, dtype=np.float32)
     image.pixels.foreach_get(buf)
-    rgb = buf.reshape(h, w, image.channels)[..., :3].astype(np.float32)
+    rgb = buf.reshape(h, w, image.channels)[..., :3].astype(dtype)
     if not image.is_float and image.colorspace_settings.name in ("sRGB", "sRGB OETF"):
-        rgb = _srgb_to_linear(rgb).astype(np.float32)
+        rgb = _srgb_to_linear(rgb).astype(dtype)
+    return rgb
+
+
+def _image_array(image):
+    """(h, w, 3) float32 linear albedo texels of ``image``, or None when it has none
+    (``image_problem`` says why)."""
+    rgb = _linear_rgb(image, np.float32)
+    if rgb is None:
+        return None
     # A float image can hold inf / NaN / negative texels; one of them would make every
     # photon that lands there carry NaN or growing flux (stability suite, materials).
     return np.clip(np.nan_to_num(rgb, nan=0.0, posinf=1.0, neginf=0.0), 0.0, 1.0).astype(np.float32)
@@ -345,14 +354,9 @@ SUN_SAMPLES = 4096  # samples of the pixels around a sun disc (render_world_map)
 def _env_pixels(image):
     """(h, w, 3) float64 linear radiance of an HDRI (or a byte image, linearised), NaN
     and negative texels 0, inf the largest finite float32; None without pixels."""
-    if image_problem(image) is not None:
+    rgb = _linear_rgb(image, np.float64)
+    if rgb is None:
         return None
-    w, h = image.size
-    buf = np.empty(w * h * image.channels, dtype=np.float32)
-    image.pixels.foreach_get(buf)
-    rgb = buf.reshape(h, w, image.channels)[..., :3].astype(np.float64)
-    if not image.is_float and image.colorspace_settings.name in ("sRGB", "sRGB OETF"):
-        rgb = _srgb_to_linear(rgb)
     rgb = np.nan_to_num(rgb, nan=0.0, posinf=float(np.finfo(np.float32).max), neginf=0.0)
     return np.clip(rgb, 0.0, None)
 
