@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from . import lights as _lights
+from . import photon_dirs as _dirs
 from . import raycast as _raycast
 from .errors import BakeCancelled
 
@@ -93,6 +94,9 @@ class TraceResult:
     # last row of reflected_by_bounce is the flux the cap cut (``cut_flux``).
     deposited_by_bounce: np.ndarray = None
     reflected_by_bounce: np.ndarray = None
+    # Photon directions per texel (photon_dirs.DirectionMaps per image), or None where
+    # the trace collected none (every baked material diffuse, or specular 'DIFFUSE').
+    dirs: list = None
 
     @property
     def cut_flux(self):
@@ -330,8 +334,9 @@ def _column_sums(x):
 
 
 def _trace_chunk(scene, origins, directions, flux, max_bounces, store_first_hit, rng, deposits,
-                 eps, stats, spheres=()):
-    """Trace one chunk; appends (image, texel indices, flux, in half A) to ``deposits``
+                 eps, stats, spheres=(), dir_sink=None):
+    """Trace one chunk (``dir_sink``: a photon_dirs.ChunkSink that also gets every
+    deposit's incoming direction, or None); appends (image, texel indices, flux, in half A) to ``deposits``
     (summed by the caller in chunk order, so the result does not depend on the process
     count). Half A is the photons of even index in the chunk; the flag rides along with
     each photon through its bounces. Adds the energy account per bounce (see
@@ -388,20 +393,26 @@ def _trace_chunk(scene, origins, directions, flux, max_bounces, store_first_hit,
                 fl_dep = _rows(flux, dep)
                 in_a_dep = half_a.take(dep)
                 img = img_all.take(dep)
+                d_dep = None if dir_sink is None else -_rows(directions, dep)
                 images = (int(img[0]),) if single_image else np.unique(img).tolist()
                 for ii in images:
                     if single_image:
                         texel, f_sel, a_sel, t_sel = _texel_index(uv, *scene.image_sizes[ii]), \
                             fl_dep, in_a_dep, tri_dep
+                        d_sel = d_dep
                     else:
                         sel = np.flatnonzero(img == ii)
                         texel = _texel_index(uv[sel], *scene.image_sizes[ii])
                         f_sel, a_sel, t_sel = _rows(fl_dep, sel), in_a_dep[sel], tri_dep[sel]
+                        d_sel = None if d_dep is None else _rows(d_dep, sel)
                     if owner is not None:
                         own = np.flatnonzero(owner[ii].take(texel) == tri_chart.take(t_sel))
                         if own.size < texel.size:
                             texel, f_sel, a_sel = texel[own], _rows(f_sel, own), a_sel[own]
+                            d_sel = None if d_sel is None else _rows(d_sel, own)
                     deposits.append((ii, texel, f_sel, a_sel))
+                    if dir_sink is not None:
+                        dir_sink.append(ii, texel, f_sel, d_sel)
                 stats["deposits"] += int(dep.size)
                 deposited_by_bounce[bounces] += _column_sums(fl_dep)
         albedo, survive_p = _albedo(scene, tri, p, table)
@@ -453,9 +464,15 @@ def _run_chunk(k):
     deposits, stats = [], {"rays": 0, "deposits": 0, "cast_seconds": 0.0,
                            "deposited_by_bounce": np.zeros(account),
                            "reflected_by_bounce": np.zeros(account)}
+    sink = None
+    if job.get("directions"):
+        sink = _dirs.ChunkSink(_dirs.chunk_rng(job["seed"], k, job.get("round_index", 0)),
+                               int(job["directions"]))
     _trace_chunk(job["scene"], o, d, f, job["max_bounces"], job["store_first_hit"], rng,
-                 deposits, job["eps"], stats, job["spheres"])
+                 deposits, job["eps"], stats, job["spheres"], dir_sink=sink)
     packed = _pack_deposits(deposits, job["scene"].image_sizes)
+    if sink is not None:
+        stats["dirs"] = sink.packed()
     stats["chunk_seconds"] = time.perf_counter() - chunk_start
     return packed, stats
 
@@ -493,7 +510,7 @@ def available_processes(requested=0):
 
 
 def trace(scene, lights, emitters, photons, max_bounces, seed, store_first_hit,
-          progress=None, should_cancel=None, processes=1, round_index=0):
+          progress=None, should_cancel=None, processes=1, round_index=0, directions=0):
     """Trace `photons` photons (shared between sources by luminance) and return the
     per-texel flux of every lightmap image. Photons are processed in chunks of 2^16 with
     generators keyed by chunk index (SeedSequence(seed, spawn_key=(chunk,)), the same
@@ -501,7 +518,9 @@ def trace(scene, lights, emitters, photons, max_bounces, seed, store_first_hit,
     order, so a seed gives the same lightmap, bit for bit, for any number of
     ``processes`` (forked workers; 1 = trace here). ``round_index`` > 0 draws an
     independent stream (spawn_key=(chunk, round)) for a further round of a progressive
-    bake; round 0 is the stream above."""
+    bake; round 0 is the stream above. ``directions`` > 0 also keeps that many photon
+    direction reservoirs per texel (``photon_dirs``; TraceResult.dirs), merged in chunk
+    order too."""
     start_time = time.perf_counter()
     sources = _sources(scene, lights, emitters or ())
     fluxes = [s[1] for s in sources]
@@ -518,7 +537,9 @@ def trace(scene, lights, emitters, photons, max_bounces, seed, store_first_hit,
     _WORKER.update(scene=scene, sources=sources, counts=counts, starts=starts, total=total,
                    seed=seed, max_bounces=int(max_bounces), store_first_hit=store_first_hit,
                    eps=EPS_RELATIVE * float(scene.scene_radius), spheres=light_spheres(lights),
-                   round_index=int(round_index))
+                   round_index=int(round_index), directions=int(directions))
+    dir_maps = [_dirs.DirectionMaps.empty(w, h, int(directions))
+                for (w, h) in scene.image_sizes] if directions else None
     account = (int(max_bounces) + 1, 3)
     stats = {"rays": 0, "deposits": 0, "cast_seconds": 0.0, "chunk_seconds": 0.0,
              "deposited_by_bounce": np.zeros(account), "reflected_by_bounce": np.zeros(account)}
@@ -559,6 +580,9 @@ def trace(scene, lights, emitters, photons, max_bounces, seed, store_first_hit,
             buffered[0] += len(key)
         for key in stats:
             stats[key] += chunk_stats[key]
+        if dir_maps is not None:
+            for i, *reservoirs in chunk_stats.get("dirs", ()):
+                dir_maps[i].merge(*reservoirs)
         if buffered[0] >= FLUSH_DEPOSITS:
             flush()
         if progress is not None:
@@ -595,7 +619,7 @@ def trace(scene, lights, emitters, photons, max_bounces, seed, store_first_hit,
                        chunk_seconds=stats["chunk_seconds"],
                        cast_seconds=stats["cast_seconds"],
                        deposited_by_bounce=stats["deposited_by_bounce"],
-                       reflected_by_bounce=stats["reflected_by_bounce"])
+                       reflected_by_bounce=stats["reflected_by_bounce"], dirs=dir_maps)
 
 
 def make_visibility(scene):
