@@ -24,6 +24,10 @@ SEED_RANGE = (0, 2**31 - 1)
 ATLAS_MODES = ("SCENE", "OBJECT")
 UV_SOURCES = ("GENERATE", "EXISTING")
 LIGHTING_MODES = ("INDIRECT", "FULL")
+# DIFFUSE: every surface baked as diffuse, the lightmap E/pi; VIEW: the paper's
+# view-dependent gather for the scene camera, the lightmap the outgoing radiance toward
+# it with each material's BRDF applied (gpu_passes/view_gather.py).
+SPECULAR_MODES = ("DIFFUSE", "VIEW")
 KERNEL_SHAPES = ("EPANECHNIKOV", "GAUSSIAN", "BOX")
 GATHER_METHODS = ("SURFACE", "LOOP", "BLEND", "NUMPY")
 UV_GATHER_METHODS = GATHER_METHODS[1:]  # the paper's fixed-radius forms (gpu_passes/gather)
@@ -61,6 +65,7 @@ class BakeSettings:
     max_bounces: int = 128
     seed: int = 0
     lighting: str = "INDIRECT"
+    specular: str = "DIFFUSE"
     kernel_shape: str = "EPANECHNIKOV"
     gather_method: str = "SURFACE"
     direct_samples: int = 16
@@ -112,7 +117,7 @@ class BakeSettings:
         for name, allowed in (("atlas", ATLAS_MODES), ("uv_source", UV_SOURCES),
                               ("lighting", LIGHTING_MODES), ("kernel_shape", KERNEL_SHAPES),
                               ("gather_method", GATHER_METHODS), ("bake_until", BAKE_UNTIL),
-                              ("tracer", TRACERS)):
+                              ("tracer", TRACERS), ("specular", SPECULAR_MODES)):
             value = getattr(self, name)
             if value not in allowed:
                 raise BakeError(f"Setting '{name}' is '{value}'; choose one of {', '.join(allowed)}")

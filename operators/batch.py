@@ -105,6 +105,9 @@ def _parser():
                            "warns when the cap cuts more than 0.5 %% of the light")
     bake.add_argument("--seed", type=int)
     bake.add_argument("--lighting", choices=S.LIGHTING_MODES)
+    bake.add_argument("--specular", choices=S.SPECULAR_MODES,
+                      help="DIFFUSE (default: E/pi, any camera) or VIEW (the light reflected "
+                           "toward the scene camera, BRDFs applied)")
     bake.add_argument("--gather", dest="gather_method",
                       choices=S.GATHER_METHODS)
     bake.add_argument("--processes", type=int, help="photon-tracing processes (0 = one per core)")

@@ -97,6 +97,13 @@ class PhotonGatherSettings(bpy.types.PropertyGroup):
     lighting: _enum("lighting", "Lighting", "Which light the lightmap holds", S.LIGHTING_MODES, {
         "INDIRECT": ("Indirect", "Indirect light only; the renderer adds direct light"),
         "FULL": ("Full", "Direct and indirect light")})
+    specular: _enum("specular", "Specular", "How materials reflect the baked light",
+                    S.SPECULAR_MODES, {
+        "DIFFUSE": ("Diffuse", "Every surface baked as diffuse: the lightmap holds E/pi, "
+                    "the material multiplies it by its base colour (any camera)"),
+        "VIEW": ("View (Camera)", "The paper's view-dependent gather for the scene camera: "
+                 "the lightmap holds the light reflected toward the camera, each "
+                 "material's BRDF applied (glossy floors, metals; stills from that camera)")})
     kernel_shape: _enum("kernel_shape", "Kernel", "Filter kernel of the gather", S.KERNEL_SHAPES, {
         "EPANECHNIKOV": ("Epanechnikov", "1 - r^2/R^2: low bias, low noise"),
         "GAUSSIAN": ("Gaussian", "Smooth, a little more blur"),

@@ -116,7 +116,8 @@ def test_every_setting_has_exactly_one_panel():
 def test_the_layout_at_default_settings():
     drawn = drawn_by_panel()
     assert drawn == {
-        "PHOTON_GATHER_PT_bake": ["bake_until", "photons", "resolution", "lighting"],
+        "PHOTON_GATHER_PT_bake": ["bake_until", "photons", "resolution", "lighting",
+                                   "specular"],
         "PHOTON_GATHER_PT_atlas": ["atlas", "uv_source", "uv_map"],
         "PHOTON_GATHER_PT_gather": ["auto_kernel", "target_noise", "max_kernel_radius",
                                     "kernel_shape", "normal_threshold", "gather_method"],

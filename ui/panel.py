@@ -80,6 +80,7 @@ class PHOTON_GATHER_PT_bake(_Sidebar, bpy.types.Panel):
             col.prop(props, "time_budget")
         col.prop(props, "resolution")
         col.prop(props, "lighting")
+        col.prop(props, "specular")
 
 
 class _SubPanel(_Sidebar):

@@ -1,0 +1,334 @@
+"""The paper's view-dependent gather (eq. 2) for ``specular = 'VIEW'`` (issue 11):
+
+    L(p -> eye) = sum_q w(q - p) sum_k Phi_qk f_r(w_qk, p -> eye) / sum_q w(q - p) A(q)
+
+over the accepted neighbours q of texel p (same surface id, similar normal, valid,
+within the radius the surface gather chose for p, the same Epanechnikov weights
+w = 1 - d^2 / (N + 1/2)^2), Phi_qk and w_qk the K resampled photons of q's reservoirs
+(``photon_dirs``), f_r the BRDF of p's material, evaluated at p's normal and the
+direction from p to the eye (the scene camera).
+
+The BRDF is split as Blender's Principled BSDF layers it:
+
+    f_r = kd (1 - F_d(n.v)) / pi  +  D G F / (4 (n.l) (n.v))
+
+The diffuse lobe does not depend on the photon's direction, so its sum is the diffuse
+gather itself: kd (1 - F_d(n.v)) E / pi with E the surface gather's irradiance, exact
+and as little noisy as the DIFFUSE lightmap. Only the microfacet lobe (GGX, separable
+Smith G, Schlick Fresnel F = F0 + (F90 - F0)(1 - v.h)^5) is gathered from the photon
+directions, on the GPU (``gather_view.frag.glsl``) or with ``spec_gather_numpy``, the
+float64 reference of the same estimator.
+
+Materials (``Brdf``, read by ``operators/scene_data.read_brdf``):
+
+- DIFFUSE (Diffuse BSDF, or anything baked as diffuse): kd = colour, no lobe; VIEW gives
+  colour x E/pi, exactly albedo x the DIFFUSE lightmap.
+- PRINCIPLED: alpha = roughness^2; dielectric F0_d = ((ior - 1)/(ior + 1))^2 x 2 x
+  specular IOR level x specular tint (0.04 at the defaults), F0 = mix(F0_d, base colour,
+  metallic), F90 = 1; kd = (1 - metallic) base colour, F_d the dielectric Schlick
+  Fresnel at n.v (0.04 facing the camera). Not modelled: multiple-scattering energy
+  compensation, F82 tint, coat, sheen, subsurface, transmission, anisotropy.
+- GLOSSY (Glossy BSDF, GGX): F0 = F90 = colour (no Fresnel), kd = 0.
+
+The result is outgoing radiance toward the eye (W m^-2 sr^-1), the material's colour
+applied: the material shows it without x base colour. This module never imports bpy.
+"""
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from . import gl_context
+
+ALPHA_MIN = 1e-3  # GGX alpha floor (roughness ~0.03): a mirror has no photon estimate
+KINDS = ("DIFFUSE", "PRINCIPLED", "GLOSSY")
+
+
+@dataclass
+class Brdf:
+    kind: str = "DIFFUSE"
+    color: tuple = (0.8, 0.8, 0.8)  # base colour / glossy colour / diffuse colour, linear
+    metallic: float = 0.0
+    roughness: float = 0.5
+    ior: float = 1.5
+    specular_level: float = 0.5     # Principled 'Specular IOR Level'
+    specular_tint: tuple = (1.0, 1.0, 1.0)
+
+    @property
+    def diffuse_only(self):
+        return self.kind == "DIFFUSE"
+
+
+def needs_directions(brdfs):
+    """True when one of ``brdfs`` (None = diffuse) has a specular lobe."""
+    return any(b is not None and not b.diffuse_only for b in brdfs)
+
+
+@dataclass
+class TexelParams:
+    """Per-texel BRDF parameters, (H, W[, 3]) float64."""
+    kd: np.ndarray
+    fd0: np.ndarray
+    f0: np.ndarray
+    f90: np.ndarray
+    alpha: np.ndarray
+    spec: np.ndarray  # bool: the texel has a microfacet lobe
+
+
+def _lobe(b):
+    """(kd, fd0, f0, f90, alpha, spec) of one Brdf."""
+    c = np.clip(np.asarray(b.color, dtype=np.float64)[:3], 0.0, 1.0)
+    z = np.zeros(3)
+    alpha = max(float(b.roughness) ** 2, ALPHA_MIN)
+    if b.kind == "PRINCIPLED":
+        m = float(np.clip(b.metallic, 0.0, 1.0))
+        ior = max(float(b.ior), 1.0)
+        fd0 = ((ior - 1.0) / (ior + 1.0)) ** 2 * 2.0 * max(float(b.specular_level), 0.0) \
+            * np.clip(np.asarray(b.specular_tint, dtype=np.float64)[:3], 0.0, 1.0)
+        fd0 = np.clip(fd0, 0.0, 1.0)
+        return (1.0 - m) * c, fd0, (1.0 - m) * fd0 + m * c, np.ones(3), alpha, True
+    if b.kind == "GLOSSY":
+        return z, z, c, c, alpha, True
+    return c, z, z, z, alpha, False
+
+
+def texel_params(brdfs, material_map):
+    """TexelParams from ``brdfs`` (one per material; None = DIFFUSE of grey 0.8) and
+    ``material_map`` (H, W) int indices into it (-1 = no material)."""
+    mat = np.asarray(material_map, dtype=np.int64)
+    n = len(brdfs)
+    table = [_lobe(b if b is not None else Brdf()) for b in brdfs] + \
+        [(np.zeros(3),) * 4 + (1.0, False)]
+    idx = np.where((mat >= 0) & (mat < n), mat, n)
+
+    def col(j, dtype=np.float64):
+        return np.asarray([t[j] for t in table], dtype=dtype)[idx]
+
+    return TexelParams(kd=col(0), fd0=col(1), f0=col(2), f90=col(3), alpha=col(4),
+                       spec=col(5, bool))
+
+
+def schlick(f0, f90, cos):
+    c = np.clip(1.0 - cos, 0.0, 1.0)
+    return f0 + (f90 - f0) * (c ** 5)[..., None]
+
+
+def ggx_specular(l, v, n, f0, f90, alpha):
+    """The microfacet lobe D G F / (4 n.l n.v), (..., 3), for unit l, v, n (..., 3),
+    F0 / F90 (..., 3), alpha (...); 0 where l or v is below the surface."""
+    nl = np.einsum("...k,...k->...", n, l)
+    nv = np.einsum("...k,...k->...", n, v)
+    ok = (nl > 0) & (nv > 0)
+    h = l + v
+    hn = np.linalg.norm(h, axis=-1, keepdims=True)
+    h = h / np.where(hn > 0, hn, 1.0)
+    nh = np.clip(np.einsum("...k,...k->...", n, h), 0.0, 1.0)
+    vh = np.clip(np.einsum("...k,...k->...", v, h), 0.0, 1.0)
+    a2 = alpha * alpha
+    d = a2 / (np.pi * (nh * nh * (a2 - 1.0) + 1.0) ** 2)
+    nl_, nv_ = np.maximum(nl, 1e-8), np.maximum(nv, 1e-8)
+    g1l = 2.0 * nl_ / (nl_ + np.sqrt(a2 + (1.0 - a2) * nl_ * nl_))
+    g1v = 2.0 * nv_ / (nv_ + np.sqrt(a2 + (1.0 - a2) * nv_ * nv_))
+    scalar = np.where(ok, d * g1l * g1v / (4.0 * nl_ * nv_), 0.0)
+    return schlick(f0, f90, vh) * scalar[..., None]
+
+
+def brdf_value(params_or_brdf, l, v, n):
+    """The whole f_r (..., 3) of one Brdf for directions l, v at normal n (tests)."""
+    kd, fd0, f0, f90, alpha, spec = _lobe(params_or_brdf)
+    nv = np.einsum("...k,...k->...", n, v)
+    nl = np.einsum("...k,...k->...", n, l)
+    diffuse = kd * (1.0 - schlick(fd0, np.ones(3), nv)) / np.pi
+    diffuse = np.where(((nl > 0) & (nv > 0))[..., None], diffuse, 0.0)
+    if not spec:
+        return diffuse
+    return diffuse + ggx_specular(l, v, n, f0, f90, np.asarray(alpha))
+
+
+def view_directions(position, eye):
+    """(H, W, 3) unit directions from every texel's position to the eye point."""
+    v = np.asarray(eye, dtype=np.float64)[None, None, :] - np.asarray(position, np.float64)
+    length = np.linalg.norm(v, axis=-1, keepdims=True)
+    return v / np.where(length > 0, length, 1.0)
+
+
+def diffuse_weight(params, normal, view):
+    """(H, W, 3): kd (1 - F_d(n.v)), what E/pi is multiplied by for the diffuse lobe."""
+    nv = np.clip(np.einsum("...k,...k->...", np.asarray(normal, np.float64), view), 0.0, 1.0)
+    return params.kd * (1.0 - schlick(params.fd0, np.ones(3), nv))
+
+
+def _radius(radius, surface_id):
+    r = np.ones(surface_id.shape, dtype=np.int64) if radius is None else \
+        np.maximum(np.asarray(radius, dtype=np.int64), 1)
+    return np.where(surface_id > 0, r, 0)
+
+
+def _inputs(area, surface_id, valid, power, direction):
+    sid = np.asarray(surface_id).astype(np.int32)
+    area = np.asarray(area, dtype=np.float64)
+    keep = sid > 0
+    if valid is not None:
+        keep &= np.asarray(valid, dtype=bool)
+    area = np.where(keep, area, 0.0)
+    power = np.where(keep[..., None, None], np.asarray(power, np.float64), 0.0)
+    return sid, area, power, np.asarray(direction, np.float64)
+
+
+def spec_gather_numpy(power, direction, area, surface_id, normal, valid, radius, view,
+                      params, normal_threshold):
+    """The microfacet lobe's share of L (H, W, 3), float64 reference of
+    ``gather_view.frag.glsl``. power / direction (H, W, K, 3): the reservoirs' photons
+    (``DirectionMaps.power()`` / ``.direction``); radius (H, W) the surface gather's
+    radius per texel (None: 1); view (H, W, 3) unit directions to the eye."""
+    sid, area, power, direction = _inputs(area, surface_id, valid, power, direction)
+    normal = np.asarray(normal, dtype=np.float64)
+    h, w = sid.shape
+    rad = _radius(radius, sid)
+    out = np.zeros((h, w, 3))
+    todo = (sid > 0) & params.spec
+    rmax = int(rad[todo].max()) if todo.any() else 0
+    num = np.zeros((h, w, 3))
+    den = np.zeros((h, w))
+    ys, xs = np.nonzero(todo)
+    if not ys.size:
+        return out
+    n_p, v_p, r_p = normal[ys, xs], view[ys, xs], rad[ys, xs]
+    f0, f90, alpha = params.f0[ys, xs], params.f90[ys, xs], params.alpha[ys, xs]
+    num = np.zeros((ys.size, 3))
+    den = np.zeros(ys.size)
+    for dy in range(-rmax, rmax + 1):
+        for dx in range(-rmax, rmax + 1):
+            u = dx * dx + dy * dy
+            qy, qx = ys + dy, xs + dx
+            ok = (qy >= 0) & (qy < h) & (qx >= 0) & (qx < w) & (u <= r_p * r_p + r_p + 0.125)
+            sel = np.flatnonzero(ok)
+            if not sel.size:
+                continue
+            qy, qx = qy[sel], qx[sel]
+            n_q = normal[qy, qx]
+            same = np.all(n_q == n_p[sel], axis=1)
+            agree = same if normal_threshold >= 1.0 else \
+                same | (np.einsum("ij,ij->i", n_p[sel], n_q) >= normal_threshold)
+            ok2 = (sid[qy, qx] == sid[ys[sel], xs[sel]]) & agree
+            sel, qy, qx = sel[ok2], qy[ok2], qx[ok2]
+            if not sel.size:
+                continue
+            wgt = 1.0 - u / (r_p[sel] + 0.5) ** 2
+            den[sel] += wgt * area[qy, qx]
+            k = power.shape[2]
+            f = ggx_specular(direction[qy, qx], np.repeat(v_p[sel, None], k, 1),
+                             np.repeat(n_p[sel, None], k, 1), f0[sel, None], f90[sel, None],
+                             alpha[sel, None])
+            num[sel] += wgt[:, None] * np.einsum("ikc,ikc->ic", f, power[qy, qx])
+    ok = den > 0
+    out[ys[ok], xs[ok]] = num[ok] / den[ok, None]
+    return out
+
+
+def spec_gather_gpu(ctx, power, direction, area, surface_id, normal, valid, radius, view,
+                    params, normal_threshold):
+    """``spec_gather_numpy`` on the GPU (float32); (H, W, 3) float32."""
+    import moderngl
+
+    from .gather import _program, _read, _target, _uniforms
+
+    sid, area, power, direction = _inputs(area, surface_id, valid, power, direction)
+    h, w = sid.shape
+    k = power.shape[2]
+    rad = _radius(radius, sid)
+    todo = (sid > 0) & params.spec
+    objects = []
+
+    def tex(data, components, dtype, size=(w, h)):
+        t = ctx.texture(size, components, np.ascontiguousarray(data).tobytes(), dtype=dtype,
+                        alignment=4)
+        t.filter = (moderngl.NEAREST, moderngl.NEAREST)
+        t.repeat_x = t.repeat_y = False
+        objects.append(t)
+        return t
+
+    try:
+        geo = np.zeros((h, w, 4), np.float32)
+        geo[..., :3] = normal
+        geo[..., 3] = area
+        eye = np.zeros((h, w, 4), np.float32)
+        eye[..., :3] = view
+        eye[..., 3] = np.where(todo, rad, 0)
+        f0 = np.zeros((h, w, 4), np.float32)
+        f0[..., :3] = params.f0
+        f0[..., 3] = params.alpha
+        f90 = np.zeros((h, w, 4), np.float32)
+        f90[..., :3] = params.f90
+        pw = np.zeros((h, w * k, 4), np.float32)
+        pw[..., :3] = power.reshape(h, w * k, 3)
+        dr = np.zeros((h, w * k, 4), np.float32)
+        dr[..., :3] = direction.reshape(h, w * k, 3)
+        units = [("surface_id", tex(sid, 1, "i4")), ("geometry", tex(geo, 4, "f4")),
+                 ("eye_radius", tex(eye, 4, "f4")), ("fresnel0", tex(f0, 4, "f4")),
+                 ("fresnel90", tex(f90, 4, "f4")), ("photon_power", tex(pw, 4, "f4", (w * k, h))),
+                 ("photon_dir", tex(dr, 4, "f4", (w * k, h)))]
+        program, vao = _program(ctx, "gather_view.frag.glsl", objects)
+        fbo = _target(ctx, (w, h), objects)
+        for unit, (name, t) in enumerate(units):
+            t.use(location=unit)
+            if name in program:
+                program[name].value = unit
+        _uniforms(program, {"reservoirs": int(k), "normal_threshold": float(normal_threshold),
+                            "strict_normals": float(normal_threshold) >= 1.0})
+        ctx.disable(moderngl.BLEND | moderngl.DEPTH_TEST | moderngl.CULL_FACE)
+        fbo.use()
+        fbo.clear(0.0, 0.0, 0.0, 0.0)
+        vao.render(moderngl.TRIANGLES, vertices=3)
+        result = _read(fbo, (w, h))
+    finally:
+        gl_context.bind_default_framebuffer(ctx)
+        for obj in reversed(objects):
+            obj.release()
+    return np.ascontiguousarray(result[..., :3])
+
+
+@dataclass
+class ViewResult:
+    radiance: np.ndarray   # (H, W, 3) L toward the eye, W m^-2 sr^-1
+    specular: np.ndarray   # (H, W, 3) its microfacet share
+    method_used: str       # 'GPU', 'NUMPY' or 'NONE' (no lobe anywhere)
+    warnings: list = field(default_factory=list)
+
+
+def view_gather(irradiance, dirs, area, surface_id, normal, position, valid, radius, eye,
+                params, normal_threshold, use_gpu=True):
+    """L toward ``eye`` (H, W, 3) from the surface gather's irradiance E (H, W, 3) and the
+    direction maps ``dirs`` (photon_dirs.DirectionMaps, or None when no texel has a
+    lobe): kd (1 - F_d) E / pi + the microfacet gather."""
+    view = view_directions(position, eye)
+    radiance = diffuse_weight(params, normal, view) * np.asarray(irradiance, np.float64) / np.pi
+    spec = np.zeros_like(radiance)
+    method = "NONE"
+    if dirs is not None and params.spec.any():
+        args = (dirs.power(), dirs.direction, area, surface_id, normal, valid, radius, view,
+                params, normal_threshold)
+        ctx = gl_context.get_context() if use_gpu else None
+        if ctx is not None:
+            spec = spec_gather_gpu(ctx, *args).astype(np.float64)
+            method = "GPU"
+        else:
+            spec = spec_gather_numpy(*args)
+            method = "NUMPY"
+    radiance = radiance + spec
+    radiance[np.asarray(surface_id) == 0] = 0.0
+    return ViewResult(radiance=radiance, specular=spec, method_used=method)
+
+
+def chart_materials(records, chart_ids, size=None):
+    """(top + 1,) int: the material of every surface id (chart), the one covering most
+    of the chart's area (-1 where none). records: objects with corner_positions and
+    material (T,) per triangle; chart_ids (T,) per record."""
+    top = max([int(np.max(ids)) for ids in chart_ids if len(ids)] + [0])
+    n_mat = max([int(np.max(r.material)) for r in records if len(r.material)] + [0]) + 1
+    acc = np.zeros((top + 1, n_mat))
+    for r, ids in zip(records, chart_ids):
+        c = r.corner_positions
+        a = 0.5 * np.linalg.norm(np.cross(c[:, 1] - c[:, 0], c[:, 2] - c[:, 0]), axis=1)
+        np.add.at(acc, (np.asarray(ids, np.int64), np.asarray(r.material, np.int64)), a)
+    out = np.where(acc.max(axis=1) > 0, acc.argmax(axis=1), -1)
+    return out
