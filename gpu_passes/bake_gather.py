@@ -24,6 +24,10 @@ def gather(run):
         # valid neighbours, as the texels outside the chart do: dilation.
         sid = maps.surface_id if group.valid is None else \
             np.where(group.valid, maps.surface_id, 0)
+        if s.specular == "VIEW":
+            from . import view_gather
+            # L toward the camera is stored as it is (finish divides by pi).
+            irradiance = np.pi * view_gather.apply(run, group)
         group.rgba = lightmap.finish(irradiance, sid, s.chart_padding)
     if surface and all(g.lum_a is not None for g in run.groups):
         estimate_noise_surface(run)

@@ -48,6 +48,7 @@ class MaterialInfo:
     texture: object = None       # (h, w, 3) float32 linear, or None
     texture_uv_map: str = ""     # "" = the mesh's active render UV layer
     emission: tuple = (0.0, 0.0, 0.0)  # radiance (strength x colour)
+    brdf: object = None          # view_gather.Brdf for specular 'VIEW'; None = diffuse
 
 
 @dataclass
@@ -64,6 +65,7 @@ class SceneDescription:
     build_bvh: object = None
     image_prefix: str = "PhotonGather"
     scene_name: str = "Scene"
+    eye: tuple = None  # the scene camera's world position (specular 'VIEW')
 
 
 @dataclass
@@ -85,6 +87,8 @@ class AtlasGroup:
     lum_a: object = None    # (H, W): half A's share of the gathered luminance (SURFACE)
     seams: object = None    # (H, W) texels to the nearest UV seam (surface_gather)
     objects: object = None  # (H, W) 1-based index of the record owning each texel
+    dirs: object = None     # photon_dirs.DirectionMaps (specular 'VIEW', a lobe baked)
+    view: object = None     # (H, W, 3) L toward the camera (specular 'VIEW')
 
 
 @dataclass
@@ -427,10 +431,12 @@ class BakeRun:
     def trace_round(self, photons, round_index, done, total):
         """Trace one round of ``photons`` and merge it into the groups' maps (yields
         progress while a worker thread traces, when ``threaded``)."""
-        from . import photon_tracing
+        from . import photon_dirs, photon_tracing, view_gather
 
         start = time.perf_counter()
         s = self.settings
+        directions = photon_dirs.RESERVOIRS if view_gather.collects_directions(
+            s, self.scene) else 0
         progress = [0.0]
         outcome = {}
 
@@ -442,7 +448,7 @@ class BakeRun:
                     progress=lambda f: progress.__setitem__(0, f),
                     should_cancel=self.should_cancel,
                     processes=photon_tracing.available_processes(s.processes),
-                    round_index=round_index)
+                    round_index=round_index, directions=directions)
             except BaseException as exc:  # noqa: BLE001 - re-raised in the main thread
                 outcome["error"] = exc
 
@@ -465,8 +471,12 @@ class BakeRun:
         if self.report.rounds == 1:
             if s.lighting == "INDIRECT":
                 self.report.skipped.append("direct term (Indirect lighting: the renderer adds it)")
-            # Every material is baked as diffuse, so no photon directions are kept per texel.
-            self.report.skipped.append("photon directions (all materials are baked as diffuse)")
+            # Directions are kept only for VIEW with a baked material that is not diffuse.
+            if not directions:
+                self.report.skipped.append(
+                    "photon directions (every baked material is diffuse: View is albedo x "
+                    "E/pi)" if s.specular == "VIEW" else
+                    "photon directions (all materials are baked as diffuse)")
 
     def _merge_round(self, result):
         """The round's maps into the groups', photon-weighted (``progressive.merge_flux``),
@@ -479,6 +489,11 @@ class BakeRun:
                                                 result.flux_sq):
             group.flux, group.flux_a, group.flux_sq = progressive.merge_flux(
                 (group.flux, group.flux_a, group.flux_sq), (flux, flux_a, flux_sq), before, n)
+        if result.dirs is not None:
+            from . import photon_dirs
+            for group, dirs in zip(self.groups, result.dirs):
+                group.dirs = photon_dirs.merge_rounds([group.dirs], [dirs], before, n)[0] \
+                    if group.dirs is not None else dirs
         self.report.photons = before + n
         self.report.rounds += 1
         self.trace_result = progressive.merge_trace(

@@ -25,7 +25,8 @@ Materials (``Brdf``, read by ``operators/scene_data.read_brdf``):
   colour x E/pi, exactly albedo x the DIFFUSE lightmap.
 - PRINCIPLED: alpha = roughness^2; dielectric F0_d = ((ior - 1)/(ior + 1))^2 x 2 x
   specular IOR level x specular tint (0.04 at the defaults), F0 = mix(F0_d, base colour,
-  metallic), F90 = 1; kd = (1 - metallic) base colour, F_d the dielectric Schlick
+  metallic), F90 = mix(min(1, 50 F0_d), 1, metallic) (no reflection at Specular IOR
+  Level 0, as Blender); kd = (1 - metallic) base colour, F_d the dielectric Schlick
   Fresnel at n.v (0.04 facing the camera). Not modelled: multiple-scattering energy
   compensation, F82 tint, coat, sheen, subsurface, transmission, anisotropy.
 - GLOSSY (Glossy BSDF, GGX): F0 = F90 = colour (no Fresnel), kd = 0.
@@ -55,7 +56,9 @@ class Brdf:
 
     @property
     def diffuse_only(self):
-        return self.kind == "DIFFUSE"
+        """No microfacet lobe: a Diffuse BSDF, or a Principled BSDF with metallic 0 and
+        Specular IOR Level 0 (the test scenes' Lambertian Principled)."""
+        return not _lobe(self)[5]
 
 
 def needs_directions(brdfs):
@@ -72,6 +75,7 @@ class TexelParams:
     f90: np.ndarray
     alpha: np.ndarray
     spec: np.ndarray  # bool: the texel has a microfacet lobe
+    fd90: np.ndarray = None  # F90 of the dielectric layer (the diffuse lobe's Fresnel)
 
 
 def _lobe(b):
@@ -85,10 +89,15 @@ def _lobe(b):
         fd0 = ((ior - 1.0) / (ior + 1.0)) ** 2 * 2.0 * max(float(b.specular_level), 0.0) \
             * np.clip(np.asarray(b.specular_tint, dtype=np.float64)[:3], 0.0, 1.0)
         fd0 = np.clip(fd0, 0.0, 1.0)
-        return (1.0 - m) * c, fd0, (1.0 - m) * fd0 + m * c, np.ones(3), alpha, True
+        # F90 of the dielectric layer: 1, fading out below F0 = 0.02 (Filament's
+        # saturate(50 F0)), so Specular IOR Level 0 (IOR 1 in Blender) reflects nothing.
+        fd90 = np.full(3, min(1.0, 50.0 * float(fd0.mean())))
+        f0, f90 = (1.0 - m) * fd0 + m * c, (1.0 - m) * fd90 + m
+        spec = bool(np.any(f0 > 0) or np.any(f90 > 0))
+        return (1.0 - m) * c, fd0, f0, f90, alpha, spec, fd90
     if b.kind == "GLOSSY":
-        return z, z, c, c, alpha, True
-    return c, z, z, z, alpha, False
+        return z, z, c, c, alpha, bool(np.any(c > 0)), z
+    return c, z, z, z, alpha, False, z
 
 
 def texel_params(brdfs, material_map):
@@ -97,14 +106,14 @@ def texel_params(brdfs, material_map):
     mat = np.asarray(material_map, dtype=np.int64)
     n = len(brdfs)
     table = [_lobe(b if b is not None else Brdf()) for b in brdfs] + \
-        [(np.zeros(3),) * 4 + (1.0, False)]
+        [(np.zeros(3),) * 4 + (1.0, False, np.zeros(3))]
     idx = np.where((mat >= 0) & (mat < n), mat, n)
 
     def col(j, dtype=np.float64):
         return np.asarray([t[j] for t in table], dtype=dtype)[idx]
 
     return TexelParams(kd=col(0), fd0=col(1), f0=col(2), f90=col(3), alpha=col(4),
-                       spec=col(5, bool))
+                       spec=col(5, bool), fd90=col(6))
 
 
 def schlick(f0, f90, cos):
@@ -134,10 +143,10 @@ def ggx_specular(l, v, n, f0, f90, alpha):
 
 def brdf_value(params_or_brdf, l, v, n):
     """The whole f_r (..., 3) of one Brdf for directions l, v at normal n (tests)."""
-    kd, fd0, f0, f90, alpha, spec = _lobe(params_or_brdf)
+    kd, fd0, f0, f90, alpha, spec, fd90 = _lobe(params_or_brdf)
     nv = np.einsum("...k,...k->...", n, v)
     nl = np.einsum("...k,...k->...", n, l)
-    diffuse = kd * (1.0 - schlick(fd0, np.ones(3), nv)) / np.pi
+    diffuse = kd * (1.0 - schlick(fd0, fd90, nv)) / np.pi
     diffuse = np.where(((nl > 0) & (nv > 0))[..., None], diffuse, 0.0)
     if not spec:
         return diffuse
@@ -154,7 +163,7 @@ def view_directions(position, eye):
 def diffuse_weight(params, normal, view):
     """(H, W, 3): kd (1 - F_d(n.v)), what E/pi is multiplied by for the diffuse lobe."""
     nv = np.clip(np.einsum("...k,...k->...", np.asarray(normal, np.float64), view), 0.0, 1.0)
-    return params.kd * (1.0 - schlick(params.fd0, np.ones(3), nv))
+    return params.kd * (1.0 - schlick(params.fd0, params.fd90, nv))
 
 
 def _radius(radius, surface_id):
@@ -238,6 +247,7 @@ def spec_gather_gpu(ctx, power, direction, area, surface_id, normal, valid, radi
     rad = _radius(radius, sid)
     todo = (sid > 0) & params.spec
     objects = []
+    gl_context.bind_default_framebuffer(ctx)  # no dangling binding from an earlier pass
 
     def tex(data, components, dtype, size=(w, h)):
         t = ctx.texture(size, components, np.ascontiguousarray(data).tobytes(), dtype=dtype,
@@ -309,7 +319,10 @@ def view_gather(irradiance, dirs, area, surface_id, normal, position, valid, rad
                 params, normal_threshold)
         ctx = gl_context.get_context() if use_gpu else None
         if ctx is not None:
-            spec = spec_gather_gpu(ctx, *args).astype(np.float64)
+            # `with ctx`: our context current for the pass, the caller's restored after
+            # (Blender's may be current), as the other gathers do.
+            with ctx:
+                spec = spec_gather_gpu(ctx, *args).astype(np.float64)
             method = "GPU"
         else:
             spec = spec_gather_numpy(*args)
@@ -332,3 +345,48 @@ def chart_materials(records, chart_ids, size=None):
         np.add.at(acc, (np.asarray(ids, np.int64), np.asarray(r.material, np.int64)), a)
     out = np.where(acc.max(axis=1) > 0, acc.argmax(axis=1), -1)
     return out
+
+
+# ------------------------------------------------------------------ the bake's hooks
+
+def baked_brdfs(scene):
+    """The Brdf (None = diffuse) of every material a baked object uses
+    (``bake_run.SceneDescription``)."""
+    used = sorted({int(m) for r in scene.bake_records for m in np.unique(r.material)})
+    return [getattr(scene.materials[m], "brdf", None) for m in used]
+
+
+def collects_directions(settings, scene):
+    """Directions are kept only for 'VIEW' bakes with a baked material that has a
+    specular lobe: an all-diffuse VIEW bake is albedo x E/pi, which needs none."""
+    return settings.specular == "VIEW" and scene is not None and \
+        needs_directions(baked_brdfs(scene))
+
+
+def apply(run, group):
+    """'VIEW': group.view = L toward the scene camera (H, W, 3) from the group's gathered
+    irradiance and direction maps; returns it (the caller stores it in place of E/pi)."""
+    s = run.settings
+    d = run.scene
+    maps = group.maps
+    if d.eye is None:
+        run.warnings.add("Specular View needs the scene's camera: there is none, so the "
+                         "lightmap holds E/pi as with Specular Diffuse")
+        return np.asarray(group.irradiance, np.float64) / np.pi
+    if s.lighting == "FULL":
+        run.warnings.add("Specular View with Full lighting: the direct light is baked with "
+                         "the diffuse lobe only (its highlights are missing); bake Indirect "
+                         "and let the renderer add the direct light")
+    brdfs = [getattr(m, "brdf", None) or Brdf("DIFFUSE", tuple(m.albedo)) for m in d.materials]
+    lut = chart_materials(group.records, group.chart_ids)
+    sid = np.asarray(maps.surface_id, dtype=np.int64)
+    material_map = np.where(sid <= lut.size - 1, lut[np.minimum(sid, lut.size - 1)], -1)
+    material_map[sid == 0] = -1
+    params = texel_params(brdfs, material_map)
+    radius = group.radius if group.radius is not None else \
+        np.full(sid.shape, max(int(s.kernel_radius), 1))
+    result = view_gather(group.irradiance, getattr(group, "dirs", None), maps.area,
+                         maps.surface_id, maps.normal, maps.position, group.valid, radius,
+                         d.eye, params, s.normal_threshold)
+    group.view = result.radiance
+    return result.radiance

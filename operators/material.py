@@ -109,11 +109,13 @@ def _add_shader(tree):
 
 
 # ---------------------------------------------------------------------------- build
-def ensure_lightmap_nodes(material, uv_map, lightmaps):
+def ensure_lightmap_nodes(material, uv_map, lightmaps, view=False):
     """Wire ``lightmaps`` (list of bpy Images, one per atlas used by this material's
     objects) into ``material``, sampled through UV layer ``uv_map``. Idempotent: a second
     call with the same number of images reuses every node and only updates the images,
-    the UV map and the base colour; a different number rebuilds the add-on's nodes."""
+    the UV map and the base colour; a different number rebuilds the add-on's nodes.
+    ``view``: the lightmap holds the light toward the camera with the BRDF applied
+    (specular 'VIEW'), so it is multiplied by 1, not by the base colour."""
     lightmaps = list(lightmaps)
     if not lightmaps:
         raise ValueError("ensure_lightmap_nodes needs at least one image")
@@ -124,23 +126,23 @@ def ensure_lightmap_nodes(material, uv_map, lightmaps):
                           key=lambda n: n.name)
         complete = all(_ours_named(tree, name) is not None for name in ("UV Map", "Multiply", "Add"))
         if _uses_nodes(material) and complete and len(textures) == len(lightmaps):
-            _update(material, tree, uv_map, lightmaps, textures)
+            _update(material, tree, uv_map, lightmaps, textures, view)
             return
         # Another number of images, nodes the user deleted, or nodes switched off since:
         # rebuild from the original state rather than patch.
         remove_lightmap_nodes(material)
-    _build(material, uv_map, lightmaps)
+    _build(material, uv_map, lightmaps, view)
 
 
-def _update(material, tree, uv_map, lightmaps, textures):
+def _update(material, tree, uv_map, lightmaps, textures, view=False):
     for node, image in zip(textures, lightmaps):
         node.image = image
     _ours_named(tree, "UV Map").uv_map = uv_map
     _frame(tree)[_UV_MAP] = uv_map
-    _wire_base_colour(material, tree, _ours_named(tree, "Multiply"))
+    _wire_base_colour(material, tree, _ours_named(tree, "Multiply"), view)
 
 
-def _build(material, uv_map, lightmaps):
+def _build(material, uv_map, lightmaps, view=False):
     use_nodes_before = _uses_nodes(material)
     created = []
     if not use_nodes_before:
@@ -235,14 +237,19 @@ def _build(material, uv_map, lightmaps):
         tree.links.new(original, add.inputs[0])
     tree.links.new(emission.outputs["Emission"], add.inputs[1])
     tree.links.new(add.outputs["Shader"], output.inputs["Surface"])
-    _wire_base_colour(material, tree, mul)
+    _wire_base_colour(material, tree, mul, view)
 
 
-def _wire_base_colour(material, tree, mul):
-    """Feed the multiply's second input from the original shader's base colour."""
+def _wire_base_colour(material, tree, mul, view=False):
+    """Feed the multiply's second input from the original shader's base colour (1 for
+    a specular 'VIEW' lightmap, which has the material's colour in it)."""
     target = mul.inputs[1]
     for link in list(target.links):
         tree.links.remove(link)
+    mul.label = "Lightmap (View: BRDF applied)" if view else "Lightmap x Base Color"
+    if view:
+        target.default_value = (1.0, 1.0, 1.0)
+        return
     add = _add_shader(tree)
     shader_out = _source_skipping_reroutes(add.inputs[0]) if add is not None else None
     socket_name = _SHADERS_WITH_COLOUR.get(shader_out.node.bl_idname) if shader_out else None

@@ -164,6 +164,7 @@ class BakeJob:
             raise BakeError("Nothing to bake: select one or more mesh objects")
         depsgraph = self.context.evaluated_depsgraph_get()
         materials = scene_data.MaterialTable(self.warnings)
+        materials.view = s.specular == "VIEW"
         uv_names = (s.uv_map,) if s.uv_source == "EXISTING" else ()
         bake_names = {ob.name for ob in objects}
         records = []      # every visible mesh (casts shadows, bounces light)
@@ -201,7 +202,8 @@ class BakeJob:
                               "emitting materials light the lightmap")
         self.engine.scene = bake_run.SceneDescription(
             records=records, bake_records=bake_records, materials=materials.infos,
-            build_bvh=_build_bvh, image_prefix=IMAGE_PREFIX, scene_name=self.scene.name)
+            build_bvh=_build_bvh, image_prefix=IMAGE_PREFIX, scene_name=self.scene.name,
+            eye=scene_data.camera_eye(self.scene) if s.specular == "VIEW" else None)
         if need_lights:
             self.engine.scene.lights = scene_data.read_lights(self.view_layer, self.warnings)
             self.engine.prepare_lights()
@@ -250,7 +252,8 @@ class BakeJob:
                     lightmaps.append(ob.photon_gather.lightmap)
             snapshot = material_mod.snapshot_material(mat)
             tx.record(lambda mat=mat, snap=snapshot: material_mod.restore_material(mat, snap))
-            material_mod.ensure_lightmap_nodes(mat, s.uv_map, lightmaps)
+            material_mod.ensure_lightmap_nodes(mat, s.uv_map, lightmaps,
+                                               view=s.specular == "VIEW")
             if len(lightmaps) > 1:
                 for ob in obs:
                     old = ob.get(material_mod.INDEX_PROPERTY)

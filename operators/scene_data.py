@@ -176,8 +176,50 @@ def analyse_material(material, warnings):
     return info
 
 
+def _scalar(shader, name, default, warnings, material):
+    socket = shader.inputs.get(name)
+    if socket is None:
+        return default
+    if socket.is_linked:
+        warnings.add(f"Material '{material.name}': its {name} is linked to a node; Specular "
+                     f"View bakes it with the socket's own value {socket.default_value:.3g}")
+    return float(socket.default_value)
+
+
+def read_brdf(material, info, warnings):
+    """The material's BRDF for specular 'VIEW' (gpu_passes.view_gather.Brdf): the
+    Principled BSDF's base colour, metallic, roughness, IOR, specular IOR level and tint;
+    the Glossy BSDF's colour and roughness; anything else diffuse of ``info.albedo``. The
+    colour is the albedo the tracer uses (an image texture's mean colour)."""
+    from ..gpu_passes.view_gather import Brdf
+    from .material import original_surface_shader
+
+    color = tuple(float(v) for v in info.albedo)
+    if info.texture is not None:
+        color = tuple(float(v) for v in np.asarray(info.texture, np.float64).reshape(-1, 3).mean(axis=0))
+    shader = original_surface_shader(material) if material is not None else None
+    if shader is None:
+        return Brdf("DIFFUSE", color)
+    if shader.type == "BSDF_PRINCIPLED":
+        tint = shader.inputs.get("Specular Tint")
+        tint = tuple(float(v) for v in tint.default_value[:3]) if tint is not None and \
+            hasattr(tint.default_value, "__len__") else (1.0, 1.0, 1.0)
+        return Brdf("PRINCIPLED", color,
+                    metallic=_scalar(shader, "Metallic", 0.0, warnings, material),
+                    roughness=_scalar(shader, "Roughness", 0.5, warnings, material),
+                    ior=_scalar(shader, "IOR", 1.5, warnings, material),
+                    specular_level=_scalar(shader, "Specular IOR Level", 0.5, warnings, material),
+                    specular_tint=tint)
+    if shader.type in ("BSDF_GLOSSY", "BSDF_ANISOTROPIC"):
+        return Brdf("GLOSSY", color,
+                    roughness=_scalar(shader, "Roughness", 0.5, warnings, material))
+    return Brdf("DIFFUSE", color)
+
+
 class MaterialTable:
     """Materials of the scene, each analysed once."""
+
+    view = False  # specular 'VIEW': also read each material's BRDF (read_brdf)
 
     def __init__(self, warnings):
         self.warnings = warnings
@@ -188,8 +230,10 @@ class MaterialTable:
         key = material.name if material is not None else None
         if key not in self._index:
             self._index[key] = len(self.infos)
-            self.infos.append(_physical_albedo(analyse_material(material, self.warnings),
-                                               self.warnings))
+            info = _physical_albedo(analyse_material(material, self.warnings), self.warnings)
+            if self.view:
+                info.brdf = read_brdf(material, info, self.warnings)
+            self.infos.append(info)
         return self._index[key]
 
 
@@ -248,6 +292,13 @@ def read_mesh(ob, depsgraph, materials, uv_names=()):
                           uv_layers=uv_layers)
     finally:
         ob_eval.to_mesh_clear()
+
+
+def camera_eye(scene):
+    """The scene camera's world position (specular 'VIEW'), or None without a camera."""
+    if scene.camera is None:
+        return None
+    return tuple(float(v) for v in scene.camera.matrix_world.translation)
 
 
 def visible_meshes(view_layer):
