@@ -9,8 +9,8 @@ uniform sampler2D geometry;      // rgb = unit normal, a = texel area (0: invali
 uniform sampler2D eye_radius;    // rgb = unit direction to the eye, a = radius (0: skip)
 uniform sampler2D fresnel0;      // rgb = F0, a = GGX alpha
 uniform sampler2D fresnel90;     // rgb = F90
-uniform sampler2D photon_power;  // (W K, H): rgb = reservoir k of texel x at (x K + k, y)
-uniform sampler2D photon_dir;    // (W K, H): rgb = its unit incoming direction
+uniform sampler2DArray photon_power;  // layer k: rgb = reservoir k's photon power (W)
+uniform sampler2DArray photon_dir;    // layer k: rgb = its unit incoming direction
 uniform int reservoirs;
 uniform float normal_threshold;
 uniform bool strict_normals;
@@ -56,7 +56,7 @@ void main() {
             den += w * g.a;
             if (g.a <= 0.0 || nv <= 0.0) continue;
             for (int k = 0; k < reservoirs; ++k) {
-                ivec2 s = ivec2(q.x * reservoirs + k, q.y);
+                ivec3 s = ivec3(q, k);
                 vec3 phi = texelFetch(photon_power, s, 0).rgb;
                 vec3 l = texelFetch(photon_dir, s, 0).rgb;
                 float nl = dot(n, l);

@@ -269,14 +269,23 @@ def spec_gather_gpu(ctx, power, direction, area, surface_id, normal, valid, radi
         f0[..., 3] = params.alpha
         f90 = np.zeros((h, w, 4), np.float32)
         f90[..., :3] = params.f90
-        pw = np.zeros((h, w * k, 4), np.float32)
-        pw[..., :3] = power.reshape(h, w * k, 3)
-        dr = np.zeros((h, w * k, 4), np.float32)
-        dr[..., :3] = direction.reshape(h, w * k, 3)
+        # K layers of a texture array: reservoir k of texel (x, y) at layer k.
+        pw = np.zeros((k, h, w, 4), np.float32)
+        pw[..., :3] = np.moveaxis(power, 2, 0)
+        dr = np.zeros((k, h, w, 4), np.float32)
+        dr[..., :3] = np.moveaxis(direction, 2, 0)
+
+        def layers(data):
+            t = ctx.texture_array((w, h, k), 4, np.ascontiguousarray(data).tobytes(),
+                                  dtype="f4", alignment=4)
+            t.filter = (moderngl.NEAREST, moderngl.NEAREST)
+            t.repeat_x = t.repeat_y = False
+            objects.append(t)
+            return t
         units = [("surface_id", tex(sid, 1, "i4")), ("geometry", tex(geo, 4, "f4")),
                  ("eye_radius", tex(eye, 4, "f4")), ("fresnel0", tex(f0, 4, "f4")),
-                 ("fresnel90", tex(f90, 4, "f4")), ("photon_power", tex(pw, 4, "f4", (w * k, h))),
-                 ("photon_dir", tex(dr, 4, "f4", (w * k, h)))]
+                 ("fresnel90", tex(f90, 4, "f4")), ("photon_power", layers(pw)),
+                 ("photon_dir", layers(dr))]
         program, vao = _program(ctx, "gather_view.frag.glsl", objects)
         fbo = _target(ctx, (w, h), objects)
         for unit, (name, t) in enumerate(units):

@@ -1,0 +1,311 @@
+"""Specular 'VIEW' (issue 11): photon directions per texel with the paper's
+luminance-proportional resampling (gpu_passes/photon_dirs.py), the view-dependent gather
+(gpu_passes/view_gather.py, gather_view.frag.glsl) and the bake that uses them.
+
+Physics checks use the closed diffuse sphere of docs/physics.md: inside it the indirect
+radiance is the same in every direction, so the photons reaching a texel come from a
+cosine-weighted hemisphere and a BRDF's microfacet lobe must gather to
+E/pi x R(v), R(v) = integral f_spec cos dw its directional albedo (computed here by
+quadrature, independently of the sampling). Noise tolerances are 4 sigma, sigma the
+spread of the independent per-texel terms measured in the same run.
+"""
+import numpy as np
+import pytest
+
+from photon_gather.gpu_passes import lights as L
+from photon_gather.gpu_passes import photon_dirs as pd
+from photon_gather.gpu_passes import photon_tracing as pt
+from photon_gather.gpu_passes import view_gather as vg
+from photon_gather.gpu_passes.settings import BakeSettings
+from support.meshes import icosphere
+from support.trace_scenes import make_scene
+
+LUMA = np.asarray(L.LUMINANCE)
+
+
+def _hits(rng, texels=40, n=6000):
+    """Synthetic hits: texel, flux (luminance spread over 3 decades), unit direction
+    whose z correlates with the luminance (a statistic the pick must weigh right)."""
+    texel = rng.integers(0, texels, n)
+    lum = 10.0 ** rng.uniform(-2, 1, n)
+    colour = rng.uniform(0.2, 1.0, (n, 3))
+    flux = colour * (lum / (colour @ LUMA))[:, None]
+    z = np.clip(np.log10(lum) / 3 + 2 / 3 + rng.normal(0, 0.05, n), 0.01, 1.0)
+    phi = rng.uniform(0, 2 * np.pi, n)
+    s = np.sqrt(1 - z * z)
+    return texel, flux, np.stack([s * np.cos(phi), s * np.sin(phi), z], axis=1)
+
+
+def _reservoirs(texel, flux, direction, seed, texels=40, k=pd.RESERVOIRS):
+    maps = pd.DirectionMaps.empty(texels, 1, k)
+    maps.merge(*pd.reduce(texel, flux, direction, np.random.default_rng(seed), k))
+    return maps
+
+
+# ------------------------------------------------------------------ resampling
+
+def test_resampling_keeps_each_texels_total_power():
+    """The kept photons of a texel's reservoirs carry its whole luminance: each kept
+    hit's power is scaled to sum L / L(Phi_i), so sum_k L(power_k) = sum_i L(Phi_i)
+    (float64 sums: 1e-6 is a loose bound, the error is ~1e-15)."""
+    texel, flux, direction = _hits(np.random.default_rng(0))
+    maps = _reservoirs(texel, flux, direction, 1)
+    kept = (maps.power() @ LUMA).sum(axis=-1)[0]
+    total = np.bincount(texel, weights=flux @ LUMA, minlength=40)
+    assert np.all(total > 0)
+    assert np.abs(kept / total - 1).max() < 1e-6
+    # And with one reservoir per texel, as the paper keeps one photon.
+    one = _reservoirs(texel, flux, direction, 1, k=1)
+    assert np.abs((one.power() @ LUMA).sum(axis=-1)[0] / total - 1).max() < 1e-6
+
+
+def test_resampling_is_unbiased_over_seeds():
+    """Over many seeds the mean of sum_k power_k g(w_k) is sum_i Phi_i g(w_i) (g = the
+    direction's z, which correlates with luminance): within 1 % and within 4 sigma of
+    the seeds' own scatter. A uniform pick (power Phi_i x hits) is 10 %+ off on the same
+    hits, so the test tells the two apart."""
+    rng = np.random.default_rng(2)
+    texel, flux, direction = _hits(rng, texels=1, n=400)
+    exact = (flux * direction[:, 2:3]).sum(axis=0)
+    samples = []
+    for seed in range(3000):
+        maps = _reservoirs(texel, flux, direction, 100 + seed, texels=1)
+        samples.append((maps.power()[0, 0] * maps.direction[0, 0, :, 2:3]).sum(axis=0))
+    samples = np.array(samples)
+    mean = samples.mean(axis=0)
+    sigma = samples.std(axis=0) / np.sqrt(len(samples))
+    assert np.all(np.abs(mean / exact - 1) < 0.01), mean / exact
+    assert np.all(np.abs(mean - exact) < 4 * sigma)
+    uniform = flux.sum(axis=0) * direction[:, 2].mean()
+    assert np.all(np.abs(uniform / exact - 1) > 0.1)
+
+
+def test_reservoir_merge_is_commutative_and_exact():
+    """Two chunks merge to the same reservoirs in either order (smaller race key, summed
+    weights), and the merged weight is the chunks' total."""
+    rng = np.random.default_rng(3)
+    t1, f1, d1 = _hits(rng)
+    t2, f2, d2 = _hits(rng)
+    a = pd.reduce(t1, f1, d1, np.random.default_rng(7))
+    b = pd.reduce(t2, f2, d2, np.random.default_rng(8))
+    ab, ba = pd.DirectionMaps.empty(40, 1), pd.DirectionMaps.empty(40, 1)
+    ab.merge(*a)
+    ab.merge(*b)
+    ba.merge(*b)
+    ba.merge(*a)
+    assert np.array_equal(ab.key, ba.key)
+    assert np.array_equal(ab.chroma, ba.chroma)
+    assert np.array_equal(ab.direction, ba.direction)
+    assert np.allclose(ab.weight, ba.weight, rtol=1e-14)
+    total = np.bincount(np.concatenate([t1, t2]), weights=np.concatenate([f1, f2]) @ LUMA,
+                        minlength=40)
+    assert np.allclose(ab.weight.sum(axis=-1)[0], total, rtol=1e-12)
+
+
+@pytest.fixture(scope="module")
+def sphere():
+    verts, faces = icosphere(4)  # 5120 triangles, one texel each
+    return verts, faces[:, ::-1].copy()
+
+
+def test_directions_do_not_change_the_photons_and_merge_alike_for_any_process_count(sphere):
+    """Collecting directions changes no photon path (its own generator): the flux maps
+    are bit-identical to a trace without them. The reservoirs of 1, 2 and 3 processes
+    are bit-identical (chunks keyed by index, merged in chunk order)."""
+    scene = make_scene(*sphere, 0.5)
+    light = L.Light("P", "POINT", (10.0, 10.0, 10.0))
+    plain = pt.trace(scene, [light], [], 150_000, 8, 5, False)
+    runs = [pt.trace(scene, [light], [], 150_000, 8, 5, False, processes=p, directions=4)
+            for p in (1, 2, 3)]
+    assert plain.dirs is None
+    assert np.array_equal(plain.flux[0], runs[0].flux[0])
+    for other in runs[1:]:
+        for name in ("key", "weight", "chroma", "direction"):
+            assert np.array_equal(getattr(runs[0].dirs[0], name), getattr(other.dirs[0], name))
+    kept = (runs[0].dirs[0].power() @ LUMA).sum(axis=-1)
+    lum = runs[0].flux[0] @ LUMA
+    assert np.abs(kept - lum).max() <= 1e-9 * lum.max()
+
+
+def test_rounds_merge_like_the_flux_maps(sphere):
+    """Two rounds' reservoirs merged photon-weighted (merge_rounds) hold the combined
+    flux map's luminance per texel, as progressive.merge_flux combines the maps."""
+    from photon_gather.gpu_passes import progressive
+
+    scene = make_scene(*sphere, 0.5)
+    light = L.Light("P", "POINT", (10.0, 10.0, 10.0))
+    r0 = pt.trace(scene, [light], [], 70_000, 8, 5, False, directions=4)
+    r1 = pt.trace(scene, [light], [], 130_000, 8, 5, False, directions=4, round_index=1)
+    merged = pd.merge_rounds(r0.dirs, r1.dirs, 70_000, 130_000)[0]
+    flux, _, _ = progressive.merge_flux((r0.flux[0], r0.flux_a[0], r0.flux_sq[0]),
+                                        (r1.flux[0], r1.flux_a[0], r1.flux_sq[0]),
+                                        70_000, 130_000)
+    lum = flux @ LUMA
+    assert np.abs((merged.power() @ LUMA).sum(axis=-1) - lum).max() <= 1e-9 * lum.max()
+
+
+# ------------------------------------------------------------------ BRDFs and the gather
+
+def directional_albedo(brdf, nv, n_grid=600):
+    """R(v) = integral over the hemisphere of f_spec(l, v) cos(l) dl, rgb, by a midpoint
+    grid in (cos theta, phi): 600 x 1200 resolves a roughness 0.3 lobe to 1e-3."""
+    mu = (np.arange(n_grid) + 0.5) / n_grid
+    ph = (np.arange(2 * n_grid) + 0.5) / (2 * n_grid) * 2 * np.pi
+    m, p = np.meshgrid(mu, ph, indexing="ij")
+    s = np.sqrt(1 - m * m)
+    l = np.stack([s * np.cos(p), s * np.sin(p), m], -1)
+    v = np.array([np.sqrt(1 - nv * nv), 0.0, nv])
+    kd, fd0, f0, f90, alpha, spec, fd90 = vg._lobe(brdf)
+    f = vg.ggx_specular(l, np.broadcast_to(v, l.shape), np.broadcast_to([0, 0, 1.0], l.shape),
+                        f0, f90, np.full(l.shape[:2], alpha))
+    return (f * m[..., None]).sum(axis=(0, 1)) * (1 / n_grid) * (np.pi / n_grid)
+
+
+@pytest.fixture(scope="module")
+def sphere_trace(sphere):
+    """The closed sphere (albedo 0.5, point light at the centre) traced with directions;
+    one texel per triangle, so each texel's own surface id keeps the gather to itself."""
+    verts, faces = sphere
+    scene = make_scene(verts, faces, 0.5)
+    light = L.Light("P", "POINT", (100.0, 100.0, 100.0))
+    res = pt.trace(scene, [light], [], 600_000, 16, 3, False, directions=4)
+    t = len(faces)
+    tri = verts[faces]
+    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    d = res.dirs[0]
+    return dict(
+        flux=res.flux[0].reshape(-1, 3)[:t], power=d.power().reshape(-1, 4, 3)[:t][None],
+        direction=d.direction.reshape(-1, 4, 3)[:t].astype(np.float64)[None],
+        area=area[None], sid=np.arange(1, t + 1)[None], normal=scene.tri_normals[None],
+        position=tri.mean(axis=1)[None], t=t)
+
+
+def _gather(st, brdf, eye, gpu=None):
+    params = vg.texel_params([brdf], np.zeros((1, st["t"]), int))
+    view = vg.view_directions(st["position"], eye)
+    args = (st["power"], st["direction"], st["area"], st["sid"], st["normal"], None,
+            np.ones((1, st["t"]), int), view, params, 0.9)
+    spec = vg.spec_gather_gpu(gpu, *args) if gpu is not None else vg.spec_gather_numpy(*args)
+    return spec[0].astype(np.float64), view[0], params
+
+
+def _lobe_matches_uniform_radiance(st, brdf, eye):
+    """(measured / expected, |difference| / sigma) of the area-weighted microfacet sum
+    against E/pi R(n.v) per texel."""
+    spec, view, _ = _gather(st, brdf, eye)
+    nv = np.einsum("ij,ij->i", st["normal"][0], view)
+    grid = np.linspace(0.02, 1.0, 50)
+    r = np.array([directional_albedo(brdf, c)[0] for c in grid])
+    expected = st["flux"][:, 0] / st["area"][0] / np.pi * np.interp(nv, grid, r) * st["area"][0]
+    got = spec[:, 0] * st["area"][0]
+    sigma = np.sqrt(((got - expected) ** 2).sum())
+    return got.sum() / expected.sum(), abs(got.sum() - expected.sum()) / sigma
+
+
+@pytest.mark.parametrize("brdf", [
+    vg.Brdf("PRINCIPLED", (0.5, 0.5, 0.5), roughness=1.0),
+    vg.Brdf("PRINCIPLED", (0.9, 0.6, 0.3), metallic=1.0, roughness=0.5),
+    vg.Brdf("GLOSSY", (0.8, 0.8, 0.8), roughness=0.3)], ids=["r1", "metal-r05", "glossy-r03"])
+def test_lobe_gathers_its_directional_albedo_under_uniform_light(sphere_trace, brdf):
+    """The resampled photons' directions are right: under uniform incident radiance the
+    microfacet gather is E/pi x R(v) (1 % level from the 4 reservoirs x 5120 texels at
+    roughness 1, ~1.5 % at 0.3; asserted within 4 sigma and 6 %)."""
+    ratio, z = _lobe_matches_uniform_radiance(sphere_trace, brdf, (0.3, 0.2, -0.1))
+    assert z < 4 and abs(ratio - 1) < 0.06, (ratio, z)
+
+
+def test_roughness_one_principled_is_diffuse_within_its_fresnel(sphere_trace):
+    """Principled, metallic 0, roughness 1, the default Specular IOR Level 0.5 (F0 0.04):
+    L = (1 - F_d(n.v)) rho E/pi + E/pi R(v). Against the Diffuse BSDF's rho E/pi the
+    ratio is 1 - F_d + R/rho: measured here (eye at the sphere's centre, n.v = 1) at
+    1 - 0.04 + 0.0123/0.5 = 0.985, i.e. within the 4 % Fresnel difference of diffuse."""
+    st = sphere_trace
+    rho = 0.5
+    principled = vg.Brdf("PRINCIPLED", (rho,) * 3, roughness=1.0)
+    spec, view, params = _gather(st, principled, (0.0, 0.0, 0.0))
+    e = st["flux"] / st["area"][0][:, None]
+    l_p = vg.diffuse_weight(params, st["normal"], view[None])[0] * e / np.pi + spec
+    l_d = rho * e / np.pi
+    ratio = (l_p[:, 0] * st["area"][0]).sum() / (l_d[:, 0] * st["area"][0]).sum()
+    expected = 1 - 0.04 + directional_albedo(principled, 1.0)[0] / rho
+    assert abs(expected - 0.985) < 0.002
+    assert abs(ratio - expected) < 0.01, (ratio, expected)
+    assert abs(ratio - 1) < 0.04
+
+
+def test_glossy_texel_changes_with_the_eye_and_a_diffuse_one_does_not(sphere_trace):
+    """The same photons gathered for two eye points: a glossy (roughness 0.3) texel's L
+    moves by 10 %+ on average, a Diffuse BSDF texel's is bit-identical (its L is
+    rho E/pi, no photon direction in it)."""
+    st = sphere_trace
+    e = st["flux"] / st["area"][0][:, None]
+    glossy = vg.Brdf("GLOSSY", (0.8,) * 3, roughness=0.3)
+    diffuse = vg.Brdf("DIFFUSE", (0.8,) * 3)
+    out = {}
+    for name, brdf in (("glossy", glossy), ("diffuse", diffuse)):
+        for eye in ((0.0, 0.0, 0.0), (0.6, 0.0, 0.0)):
+            spec, view, params = _gather(st, brdf, eye)
+            out[name, eye] = vg.diffuse_weight(params, st["normal"], view[None])[0] * e / np.pi + spec
+    a, b = out["glossy", (0.0, 0.0, 0.0)], out["glossy", (0.6, 0.0, 0.0)]
+    assert np.mean(np.abs(a - b) / np.maximum(a, 1e-12)) > 0.1
+    assert np.array_equal(out["diffuse", (0.0, 0.0, 0.0)], out["diffuse", (0.6, 0.0, 0.0)])
+
+
+def test_gpu_matches_the_numpy_reference(gl_ctx, sphere_trace):
+    """gather_view.frag.glsl computes spec_gather_numpy's estimator: on random
+    reservoirs over two surfaces with radii 1-4, and on the sphere's photons, within
+    1e-4 of the largest value (float32 against float64 sums of <= 81 x 4 terms)."""
+    rng = np.random.default_rng(1)
+    h = w = 24
+    sid = np.ones((h, w), np.int32)
+    sid[:, 12:] = 2
+    sid[:2] = 0
+    normal = np.zeros((h, w, 3))
+    normal[..., 2] = 1
+    normal[5:9, 3:7] = (0.6, 0.0, 0.8)  # rejected by the 0.9 normal test
+    y, x = np.mgrid[0:h, 0:w] * 0.1
+    pos = np.stack([x, y, np.zeros((h, w))], -1)
+    d = rng.normal(size=(h, w, 4, 3))
+    d[..., 2] = np.abs(d[..., 2])
+    d /= np.linalg.norm(d, axis=-1, keepdims=True)
+    power = rng.random((h, w, 4, 3))
+    area = rng.uniform(0.005, 0.01, (h, w))
+    valid = rng.random((h, w)) > 0.1
+    mats = np.zeros((h, w), int)
+    mats[:, 12:] = 1
+    params = vg.texel_params([vg.Brdf("PRINCIPLED", (0.8, 0.5, 0.3), metallic=0.7, roughness=0.3),
+                              vg.Brdf("GLOSSY", (0.9, 0.9, 0.9), roughness=0.5)], mats)
+    view = vg.view_directions(pos, (1.0, 2.0, 3.0))
+    args = (power, d, area, sid, normal, valid, rng.integers(1, 5, (h, w)), view, params, 0.9)
+    ref = vg.spec_gather_numpy(*args)
+    with gl_ctx:
+        gpu = vg.spec_gather_gpu(gl_ctx, *args)
+    assert ref.max() > 0
+    assert np.abs(gpu - ref).max() <= 1e-4 * ref.max()
+    glossy = vg.Brdf("GLOSSY", (0.8,) * 3, roughness=0.3)
+    ref, _, _ = _gather(sphere_trace, glossy, (0.3, 0.2, -0.1))
+    with gl_ctx:
+        gpu, _, _ = _gather(sphere_trace, glossy, (0.3, 0.2, -0.1), gpu=gl_ctx)
+    assert np.abs(gpu - ref).max() <= 1e-4 * ref.max()
+
+
+def test_brdf_is_reciprocal_and_diffuse_only_is_detected():
+    """f_r(l, v) = f_r(v, l) for the microfacet lobe; a Principled BSDF with metallic 0
+    and Specular IOR Level 0 (the test scenes' Lambertian material) has no lobe, so a
+    scene of them collects no directions."""
+    rng = np.random.default_rng(4)
+    a = rng.normal(size=(100, 3))
+    a[:, 2] = np.abs(a[:, 2])
+    a /= np.linalg.norm(a, axis=1, keepdims=True)
+    b = rng.normal(size=(100, 3))
+    b[:, 2] = np.abs(b[:, 2])
+    b /= np.linalg.norm(b, axis=1, keepdims=True)
+    n = np.broadcast_to([0.0, 0.0, 1.0], a.shape)
+    f0, f90 = np.full(3, 0.5), np.ones(3)
+    alpha = np.full(100, 0.2)
+    assert np.allclose(vg.ggx_specular(a, b, n, f0, f90, alpha),
+                       vg.ggx_specular(b, a, n, f0, f90, alpha), rtol=1e-12)
+    assert vg.Brdf("PRINCIPLED", (0.7,) * 3, roughness=1.0, specular_level=0.0).diffuse_only
+    assert not vg.Brdf("PRINCIPLED", (0.7,) * 3, roughness=1.0).diffuse_only
+    assert vg.Brdf("DIFFUSE").diffuse_only and not vg.Brdf("GLOSSY").diffuse_only
+    assert BakeSettings().specular == "DIFFUSE"
