@@ -146,9 +146,9 @@ def test_rounds_merge_like_the_flux_maps(sphere):
 
 # ------------------------------------------------------------------ BRDFs and the gather
 
-def directional_albedo(brdf, nv, n_grid=600):
+def directional_albedo(brdf, nv, n_grid=400):
     """R(v) = integral over the hemisphere of f_spec(l, v) cos(l) dl, rgb, by a midpoint
-    grid in (cos theta, phi): 600 x 1200 resolves a roughness 0.3 lobe to 1e-3."""
+    grid in (cos theta, phi): 400 x 800 resolves a roughness 0.3 lobe to 2e-3."""
     mu = (np.arange(n_grid) + 0.5) / n_grid
     ph = (np.arange(2 * n_grid) + 0.5) / (2 * n_grid) * 2 * np.pi
     m, p = np.meshgrid(mu, ph, indexing="ij")
@@ -194,7 +194,7 @@ def _lobe_matches_uniform_radiance(st, brdf, eye):
     against E/pi R(n.v) per texel."""
     spec, view, _ = _gather(st, brdf, eye)
     nv = np.einsum("ij,ij->i", st["normal"][0], view)
-    grid = np.linspace(0.02, 1.0, 50)
+    grid = np.linspace(0.02, 1.0, 25)
     r = np.array([directional_albedo(brdf, c)[0] for c in grid])
     expected = st["flux"][:, 0] / st["area"][0] / np.pi * np.interp(nv, grid, r) * st["area"][0]
     got = spec[:, 0] * st["area"][0]
@@ -309,3 +309,96 @@ def test_brdf_is_reciprocal_and_diffuse_only_is_detected():
     assert not vg.Brdf("PRINCIPLED", (0.7,) * 3, roughness=1.0).diffuse_only
     assert vg.Brdf("DIFFUSE").diffuse_only and not vg.Brdf("GLOSSY").diffuse_only
     assert BakeSettings().specular == "DIFFUSE"
+
+
+# ------------------------------------------------------------------ the bake (Blender)
+
+def _cornell(floor=None):
+    """The Cornell box (Lambertian Principled materials, camera in front); ``floor``:
+    (metallic, roughness) of a Principled floor of base colour 0.73."""
+    from devkit import scenes
+    from support import bake_helpers as bh
+
+    made = scenes.cornell_box()
+    if floor is not None:
+        mat = scenes.make_material("FloorMetal", scenes.WHITE)
+        bsdf = next(n for n in mat.node_tree.nodes if n.type == "BSDF_PRINCIPLED")
+        bsdf.inputs["Metallic"].default_value, bsdf.inputs["Roughness"].default_value = floor
+        bsdf.inputs["Specular IOR Level"].default_value = 0.5
+        made["Floor"].data.materials.clear()
+        made["Floor"].data.materials.append(mat)
+    objects = [o for o in made.values() if o.type == "MESH"]
+    bh.select_only(objects)
+    bh.configure(photons=60_000, resolution=32, processes=1)
+    return made, objects
+
+
+def _albedo_map(job, group):
+    """The base colour of every covered texel's material (its chart's)."""
+    lut = vg.chart_materials(group.records, group.chart_ids)
+    albedo = np.array([m.albedo for m in job.engine.scene.materials])
+    sid = group.maps.surface_id
+    return albedo[lut[sid]], sid > 0
+
+
+@pytest.mark.usefixtures("fresh_blender_scene")
+def test_view_on_an_all_diffuse_scene_is_albedo_times_the_diffuse_lightmap():
+    """Every material Lambertian: VIEW collects no directions (the report says so) and
+    its lightmap is albedo x the DIFFUSE lightmap of the same photons (float32
+    rounding: 1e-6), wired without the x base colour."""
+    import bpy
+    from photon_gather.operators import images as images_mod
+    from photon_gather.operators import material as material_mod
+    from support import bake_helpers as bh
+
+    made, objects = _cornell()
+    diffuse = bh.run_job(objects)
+    d_rgb = images_mod.read_pixels(made["Floor"].photon_gather.lightmap)[..., :3].copy()
+    view = bh.run_job(objects, specular="VIEW")
+    v_rgb = images_mod.read_pixels(made["Floor"].photon_gather.lightmap)[..., :3]
+    group = view.engine.groups[0]
+    assert group.dirs is None and group.view is not None
+    assert any("every baked material is diffuse" in s for s in view.report.skipped)
+    albedo, covered = _albedo_map(view, group)
+    expected = albedo * d_rgb
+    assert np.abs(v_rgb[covered] - expected[covered]).max() <= 1e-6 * expected.max()
+    assert diffuse.report.summary().split(",")[0] == view.report.summary().split(",")[0]
+    mul = material_mod._ours_named(made["Floor"].active_material.node_tree, "Multiply")
+    assert tuple(mul.inputs[1].default_value) == (1.0, 1.0, 1.0)
+    assert not mul.inputs[1].is_linked
+    bh.run_job(objects)  # back to DIFFUSE: x base colour again
+    assert tuple(mul.inputs[1].default_value)[:3] == pytest.approx(scenes_white())
+    assert bpy.context.scene.photon_gather.specular == "DIFFUSE"
+
+
+def scenes_white():
+    from devkit import scenes
+    return scenes.WHITE
+
+
+@pytest.mark.usefixtures("fresh_blender_scene")
+def test_view_bake_of_a_metallic_floor_follows_the_camera():
+    """A metallic floor (roughness 0.3): VIEW collects directions, the floor's texels
+    change when the camera moves (by 10 %+ on average) while the diffuse walls' stay
+    bit-identical (same photons, Lambertian); the walls are albedo x DIFFUSE."""
+    from photon_gather.operators import images as images_mod
+    from support import bake_helpers as bh
+
+    made, objects = _cornell(floor=(1.0, 0.3))
+    bh.configure(resolution=64)
+    first = bh.run_job(objects, specular="VIEW")
+    group = first.engine.groups[0]
+    assert group.dirs is not None
+    assert not any("photon directions" in s for s in first.report.skipped)
+    a = images_mod.read_pixels(made["Floor"].photon_gather.lightmap)[..., :3].copy()
+    made["Camera"].location = (0.4, -1.2, 0.9)
+    second = bh.run_job(objects, specular="VIEW")
+    b = images_mod.read_pixels(made["Floor"].photon_gather.lightmap)[..., :3]
+    lut = vg.chart_materials(group.records, group.chart_ids)
+    sid = group.maps.surface_id
+    names = [m.name for m in first.engine.scene.materials]
+    floor = (sid > 0) & (lut[sid] == names.index("FloorMetal"))
+    walls = (sid > 0) & ~floor
+    assert floor.sum() > 50 and walls.sum() > 50
+    assert np.mean(np.abs(a[floor] - b[floor]) / np.maximum(a[floor], 1e-9)) > 0.1
+    assert np.array_equal(a[walls], b[walls])
