@@ -435,8 +435,9 @@ class BakeRun:
 
         start = time.perf_counter()
         s = self.settings
-        directions = photon_dirs.RESERVOIRS if view_gather.collects_directions(
-            s, self.scene) else 0
+        directions = photon_dirs.reservoirs_for(sum(
+            int(w) * int(h) for w, h in self.tscene.image_sizes)) \
+            if view_gather.collects_directions(s, self.scene) else 0
         progress = [0.0]
         outcome = {}
 

@@ -24,8 +24,8 @@ What is stored per reservoir: the key e (float64, inf = empty), the weight W = s
 count), the kept hit's chroma Phi_i / L(Phi_i) (float32 rgb) and its incoming
 direction (float32, unit, pointing from the surface towards where the photon came
 from). The resampled photon's power is chroma * W. Memory: 40 bytes x K per texel
-(K = 4: 10 MiB at 256^2, 168 MiB at 1024^2); only bakes that need directions collect
-them. This module never imports bpy.
+(``reservoirs_for``: at most 168 MiB for a bake, K = 16 up to 512^2, 4 from 1024^2);
+only bakes that need directions collect them. This module never imports bpy.
 """
 from dataclasses import dataclass
 
@@ -33,8 +33,18 @@ import numpy as np
 
 from .lights import LUMINANCE
 
-RESERVOIRS = 4  # K per texel
+RESERVOIRS = 4  # K per texel where none is named (tests, reduce's default)
+# A bake keeps as many reservoirs per texel as fit SLOT_BUDGET slots over all its images
+# (40 bytes each: 168 MiB), between RESERVOIRS and MAX_RESERVOIRS: 16 up to 512^2, 4 at
+# 1024^2. More reservoirs lower the lobe's resampling noise (README, Specular (View)).
+MAX_RESERVOIRS = 16
+SLOT_BUDGET = 1 << 22
 _TAG = 1 << 21  # spawn-key tag of the reservoir generators (photons: (k,) / (k, round))
+
+
+def reservoirs_for(texels):
+    """K for a bake of ``texels`` lightmap texels in all (see SLOT_BUDGET)."""
+    return int(max(RESERVOIRS, min(MAX_RESERVOIRS, SLOT_BUDGET // max(int(texels), 1))))
 
 
 def chunk_rng(seed, chunk, round_index=0):

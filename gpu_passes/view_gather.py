@@ -42,6 +42,10 @@ from . import gl_context
 
 ALPHA_MIN = 1e-3  # GGX alpha floor (roughness ~0.03): a mirror has no photon estimate
 KINDS = ("DIFFUSE", "PRINCIPLED", "GLOSSY")
+# The microfacet gather's smallest radius (texels): a lobe sees only the photons whose
+# direction falls into it, far fewer than the flux estimate's, so it gathers at least
+# this wide even where the flux's noise target is met sooner.
+SPEC_MIN_RADIUS = 2
 
 
 @dataclass
@@ -394,6 +398,7 @@ def apply(run, group):
     params = texel_params(brdfs, material_map)
     radius = group.radius if group.radius is not None else \
         np.full(sid.shape, max(int(s.kernel_radius), 1))
+    radius = np.maximum(radius, SPEC_MIN_RADIUS)
     result = view_gather(group.irradiance, getattr(group, "dirs", None), maps.area,
                          maps.surface_id, maps.normal, maps.position, group.valid, radius,
                          d.eye, params, s.normal_threshold)
