@@ -17,6 +17,8 @@ def gather(run):
     for group in run.groups:
         maps = group.maps
         irradiance = gather_surface(run, group) if surface else gather_uv(run, group)
+        if group.denoise:
+            irradiance = denoise_group(run, group, irradiance)
         if s.lighting == "FULL":
             irradiance[maps.surface_id > 0] += direct_term(run, group)
         group.irradiance = irradiance
@@ -31,8 +33,10 @@ def gather(run):
         group.rgba = lightmap.finish(irradiance, sid, s.chart_padding)
     if surface and all(g.lum_a is not None for g in run.groups):
         estimate_noise_surface(run)
+        if any(g.denoise for g in run.groups):
+            estimate_noise_denoised(run)
         radii = np.concatenate([g.radius[g.maps.surface_id > 0] for g in run.groups])
-        if radii.size and s.auto_kernel:
+        if radii.size and s.auto_kernel and not any(g.denoise for g in run.groups):
             run.report.radius_range = (int(radii.min()), int(np.median(radii)),
                                        int(radii.max()))
     else:
@@ -73,10 +77,15 @@ def gather_surface(run, group):
         (s.kernel_radius, s.kernel_radius)
     if group.seams is None:
         _surface_inputs(group, s, n_max)
+    target_noise = s.target_noise
+    group.denoise = run.denoiser == "OIDN" and _denoise_fits(run, group)
+    if group.denoise:
+        from . import denoise
+        n_min, n_max, target_noise = denoise.input_gather(n_min, n_max, target_noise)
     args = (group.flux, maps.area, maps.surface_id, maps.normal, maps.position,
             maps.coverage)
     kwargs = dict(flux_sq=group.flux_sq, flux_a=group.flux_a, valid=group.valid,
-                  n_min=n_min, n_max=n_max, target_noise=s.target_noise,
+                  n_min=n_min, n_max=n_max, target_noise=target_noise,
                   normal_threshold=s.normal_threshold, seams=group.seams,
                   objects=group.objects)
     result = surface_gather.gather_surface(*args, **kwargs)
@@ -170,6 +179,57 @@ def estimate_noise_surface(run):
     estimate = noise.estimate_from_halves(
         groups, run.trace_result.photons_a / max(run.report.photons, 1))
     _report_noise(run, estimate)
+
+
+def _denoise_fits(run, group):
+    """AUTO denoises an image whose charts give the network room (denoise.charts_fit:
+    Lightmap Pack's one island per face does not); OIDN asked for denoises every image."""
+    from . import denoise
+
+    if run.settings.denoiser == "OIDN" or denoise.charts_fit(group.maps.surface_id,
+                                                             group.valid):
+        return True
+    run.warnings.add(
+        f"Lightmap '{group.image_name}': most of its UV charts are smaller than "
+        f"{denoise.MIN_CHART_TEXELS} texels, too small for the denoiser: baked with the "
+        "gather's kernel only (Denoiser: Open Image Denoise forces it)")
+    return False
+
+
+def denoise_group(run, group, irradiance):
+    """The learned denoiser on one lightmap's gathered light (gpu_passes.denoise): chart
+    by chart, level kept; the denoised halves are kept for the noise figure."""
+    from . import denoise
+
+    start = time.perf_counter()
+    mask = (group.maps.surface_id > 0) & (group.maps.coverage >= 0.999)
+    irradiance, group.denoised_halves = denoise.denoise_bake(
+        irradiance, group.lum_a, run.trace_result.photons_a / max(run.report.photons, 1),
+        group.maps.surface_id, group.valid, group.maps.area, mask, seed=run.settings.seed)
+    run.report.denoiser = "OIDN RTLightmap"
+    run.timed("denoise", start)
+    return irradiance
+
+
+def estimate_noise_denoised(run):
+    """The noise figure of what is delivered: the denoised halves compared
+    (denoise.denoised_noise); the direct term (FULL) adds to the level only. An image
+    baked without the denoiser gives its gathered halves (the same formula)."""
+    from . import denoise, noise
+
+    f = run.trace_result.photons_a / max(run.report.photons, 1)
+    groups = []
+    for g in run.groups:
+        level = g.irradiance @ noise.LUMA
+        if g.denoise and g.denoised_halves is not None:
+            groups.append((level,) + g.denoised_halves[1:])
+        elif not g.denoise and g.lum_a is not None and 0 < f < 1:
+            gathered = level if g.direct is None else (g.irradiance - scatter(g)) @ noise.LUMA
+            mask = (g.maps.surface_id > 0) & (g.maps.coverage >= 0.999)
+            if g.valid is not None:
+                mask &= g.valid
+            groups.append((level, g.lum_a / f, (gathered - g.lum_a) / (1 - f), mask))
+    _report_noise(run, denoise.denoised_noise(groups, f))
 
 
 def _report_noise(run, estimate):

@@ -87,6 +87,8 @@ class AtlasGroup:
     lum_a: object = None    # (H, W): half A's share of the gathered luminance (SURFACE)
     seams: object = None    # (H, W) texels to the nearest UV seam (surface_gather)
     objects: object = None  # (H, W) 1-based index of the record owning each texel
+    denoise: bool = False   # this image goes through the learned denoiser (denoise.py)
+    denoised_halves: object = None  # (level, D_A, D_B, mask): denoise.denoise_bake
     dirs: object = None     # photon_dirs.DirectionMaps (specular 'VIEW', a lobe baked)
     view: object = None     # (H, W, 3) L toward the camera (specular 'VIEW')
 
@@ -122,6 +124,9 @@ class BakeReport:
     # rays it cast per second of photon tracing, all processes together.
     tracer: str = ""
     rays_per_second: float = 0.0
+    # The learned denoiser that ran (gpu_passes.denoise): 'OIDN RTLightmap' or 'none';
+    # with OIDN the noise figure is that of the denoised lightmap (denoise.denoised_noise).
+    denoiser: str = "none"
 
     def summary(self):
         text = (f"Baked {self.objects} object{'s' * (self.objects != 1)} into "
@@ -137,6 +142,7 @@ class BakeReport:
                      + f" texels (automatic, median {mid})")
         if self.noise is not None:
             text += f", noise ~{self.noise:.1%} (estimated" + (
+                ", denoised" if self.denoiser != "none" else
                 ", per texel" if self.radius_range is not None else "")
             if self.noise > self.target_noise > 0:
                 text += (f"; {self.target_noise:.1%} needs ~"
@@ -147,6 +153,9 @@ class BakeReport:
             text += f", traced with {LABELS.get(self.tracer, self.tracer)}"
             if self.rays_per_second > 0:
                 text += f" ({self.rays_per_second / 1e6:.2f} M rays/s)"
+        if self.denoiser != "none":
+            text += ", ungathered photon map denoised"
+        text += f"; denoiser: {self.denoiser}"
         if self.skipped:
             text += "; skipped: " + "; ".join(self.skipped)
         return text
@@ -172,6 +181,7 @@ class BakeRun:
         self.tscene = None        # photon_tracing.TraceScene
         self.trace_result = None  # the photon trace of all rounds so far (TraceResult)
         self.gl_warning = None    # the texel maps' "no OpenGL" warning, said by the gather
+        self.denoiser = "NONE"    # what the denoiser setting runs (choose_denoiser)
 
     # -- helpers -----------------------------------------------------------------
     def check_cancel(self):
@@ -228,6 +238,28 @@ class BakeRun:
                                     s.kernel_shape)
         self.settings = s.with_changes(kernel_radius=radius)
         self.report.kernel_radius = radius
+
+    def choose_denoiser(self):
+        """What the ``denoiser`` setting runs (gpu_passes.denoise.resolve): AUTO is OIDN
+        with the default gather (SURFACE, automatic radius); a fixed kernel or a paper
+        gather asked for is kept as it is. OIDN asked for takes the ungathered photon
+        map whatever the radius, and says so; where it cannot load, a BakeError."""
+        from . import denoise
+
+        s = self.settings
+        self.denoiser = "NONE"
+        if s.denoiser == "NONE" or (s.denoiser == "AUTO" and not (
+                s.gather_method == "SURFACE" and s.auto_kernel)):
+            return
+        if s.gather_method != "SURFACE":
+            self.warnings.add(f"Denoiser 'OIDN' runs on the GPU Surface gather; the "
+                              f"{s.gather_method.title()} gather was baked without it")
+            return
+        self.denoiser = denoise.resolve(s.denoiser)
+        if self.denoiser == "OIDN" and not s.auto_kernel:
+            self.warnings.add(f"Denoiser 'OIDN' filters the ungathered photon map: the fixed "
+                              f"Kernel Radius {s.kernel_radius} is not used (set Denoiser to "
+                              "None to bake with it)")
 
     # -- atlas and texel maps ------------------------------------------------------
     def _groups(self):

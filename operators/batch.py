@@ -110,6 +110,10 @@ def _parser():
                            "toward the scene camera, BRDFs applied)")
     bake.add_argument("--gather", dest="gather_method",
                       choices=S.GATHER_METHODS)
+    bake.add_argument("--denoiser", choices=S.DENOISERS,
+                      help="learned denoiser on the photon map: AUTO (Open Image Denoise "
+                           "where it loads, the default), OIDN (an error where it cannot "
+                           "load), NONE (the gather's kernel only)")
     bake.add_argument("--processes", type=int, help="photon-tracing processes (0 = one per core)")
     bake.add_argument("--tracer", choices=S.TRACERS,
                       help="ray caster: AUTO (default: Embree where it loads, else BVHTree), "

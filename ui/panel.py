@@ -108,7 +108,7 @@ def _gather_settings(props):
         names.append("max_kernel_radius")
     else:
         names.append("kernel_radius")
-    return names + ["kernel_shape", "normal_threshold", "gather_method"]
+    return names + ["kernel_shape", "normal_threshold", "gather_method", "denoiser"]
 
 
 def _advanced_settings(props):
