@@ -36,7 +36,8 @@ from .lights import LUMINANCE
 RESERVOIRS = 4  # K per texel where none is named (tests, reduce's default)
 # A bake keeps as many reservoirs per texel as fit SLOT_BUDGET slots over all its images
 # (40 bytes each: 168 MiB), between RESERVOIRS and MAX_RESERVOIRS: 16 up to 512^2, 4 at
-# 1024^2. More reservoirs lower the lobe's resampling noise (README, Specular (View)).
+# 1024^2. More reservoirs lower the lobe's resampling noise (README, Specular (View)):
+# the Cornell box's metallic floor against Cycles, 65 % RMSE with 4, 38 % with 16.
 MAX_RESERVOIRS = 16
 SLOT_BUDGET = 1 << 22
 _TAG = 1 << 21  # spawn-key tag of the reservoir generators (photons: (k,) / (k, round))

@@ -42,10 +42,18 @@ from . import gl_context
 
 ALPHA_MIN = 1e-3  # GGX alpha floor (roughness ~0.03): a mirror has no photon estimate
 KINDS = ("DIFFUSE", "PRINCIPLED", "GLOSSY")
-# The microfacet gather's smallest radius (texels): a lobe sees only the photons whose
-# direction falls into it, far fewer than the flux estimate's, so it gathers at least
-# this wide even where the flux's noise target is met sooner.
+# The microfacet gather's smallest radius (texels): a lobe sees only the reservoir
+# photons whose direction falls into it, and their noise does not fall with photons, so
+# it gathers at least SPEC_SAMPLES reservoir photons, (N + 1/2)^2 pi K >= SPEC_SAMPLES
+# (N = 4 with K = 16, 9 with K = 4), at least SPEC_MIN_RADIUS: on the Cornell box's
+# metallic floor (32^2, K = 16) radius 2 gave 38 % RMSE against Cycles, 4 gave 29 %.
 SPEC_MIN_RADIUS = 2
+SPEC_SAMPLES = 1024
+
+
+def spec_min_radius(reservoirs):
+    n = int(np.ceil(np.sqrt(SPEC_SAMPLES / (np.pi * max(int(reservoirs), 1))) - 0.5))
+    return int(min(max(n, SPEC_MIN_RADIUS), 16))
 
 
 @dataclass
@@ -398,8 +406,10 @@ def apply(run, group):
     params = texel_params(brdfs, material_map)
     radius = group.radius if group.radius is not None else \
         np.full(sid.shape, max(int(s.kernel_radius), 1))
-    radius = np.maximum(radius, SPEC_MIN_RADIUS)
-    result = view_gather(group.irradiance, getattr(group, "dirs", None), maps.area,
+    dirs = getattr(group, "dirs", None)
+    if dirs is not None:
+        radius = np.maximum(radius, spec_min_radius(dirs.reservoirs))
+    result = view_gather(group.irradiance, dirs, maps.area,
                          maps.surface_id, maps.normal, maps.position, group.valid, radius,
                          d.eye, params, s.normal_threshold)
     group.view = result.radiance

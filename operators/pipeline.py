@@ -253,8 +253,10 @@ class BakeJob:
                     lightmaps.append(ob.photon_gather.lightmap)
             snapshot = material_mod.snapshot_material(mat)
             tx.record(lambda mat=mat, snap=snapshot: material_mod.restore_material(mat, snap))
-            material_mod.ensure_lightmap_nodes(mat, s.uv_map, lightmaps,
-                                               view=s.specular == "VIEW")
+            # VIEW without a camera baked E/pi (warned): x base colour as DIFFUSE.
+            material_mod.ensure_lightmap_nodes(
+                mat, s.uv_map, lightmaps,
+                view=s.specular == "VIEW" and self.engine.scene.eye is not None)
             if len(lightmaps) > 1:
                 for ob in obs:
                     old = ob.get(material_mod.INDEX_PROPERTY)

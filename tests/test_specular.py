@@ -444,11 +444,11 @@ def test_metallic_floor_against_cycles():
     """The issue's glossy scene, small: the Cornell box with a metallic floor of
     roughness 0.3, the floor baked at 32^2 with 1 M photons (K = 16 reservoirs), against
     Cycles' COMBINED {INDIRECT, DIFFUSE, GLOSSY} view bake from the same camera (two
-    seeds x 1024 samples: 3.8 % noise, subtracted). Measured (seed 0): level 1.016,
-    relative RMSE 31 %; seeds 1 and 2 gave 1.18 / 43 % and 1.05 / 36 %: the lobe's
+    seeds x 1024 samples: 3.8 % noise, subtracted). Measured (seed 0): level 1.03,
+    relative RMSE 27 %; seeds 1 and 2 gave 1.18 / 35 % and 1.04 / 25 %: the lobe's
     resampling noise (a few reservoir photons land in a roughness-0.3 lobe) dominates
     and does not fall with photons, only with K and the kernel. Asserted: level within
-    10 %, RMSE below 40 %: far from the issue's 10 % goal (README, Specular (View))."""
+    10 %, RMSE below 35 %: far from the issue's 10 % goal (README, Specular (View))."""
     from devkit import scenes
     from photon_gather.operators import images as images_mod
     from support import bake_helpers as bh
@@ -474,4 +474,29 @@ def test_metallic_floor_against_cycles():
     level = o.mean() / ref.mean()
     assert np.sqrt(noise2) / ref.mean() < 0.05
     assert abs(level - 1) < 0.10, level
-    assert rmse < 0.40, rmse
+    assert rmse < 0.35, rmse
+
+
+@pytest.mark.usefixtures("fresh_blender_scene")
+def test_view_without_a_camera_or_with_full_lighting_says_so():
+    """No scene camera: VIEW bakes E/pi as DIFFUSE does and warns; FULL lighting warns
+    that the direct light's highlights are missing."""
+    import bpy
+    from photon_gather.operators import images as images_mod
+    from support import bake_helpers as bh
+
+    made, objects = _cornell(floor=(1.0, 0.3))
+    diffuse = bh.run_job(objects)
+    d_rgb = images_mod.read_pixels(made["Floor"].photon_gather.lightmap)[..., :3].copy()
+    bpy.context.scene.camera = None
+    view = bh.run_job(objects, specular="VIEW")
+    v_rgb = images_mod.read_pixels(made["Floor"].photon_gather.lightmap)[..., :3]
+    assert any("needs the scene's camera" in w for w in view.report.warnings)
+    assert np.array_equal(d_rgb, v_rgb)
+    from photon_gather.operators import material as material_mod
+    mul = material_mod._ours_named(made["Floor"].active_material.node_tree, "Multiply")
+    assert tuple(mul.inputs[1].default_value)[:3] == pytest.approx(scenes_white())
+    assert not any("camera" in w for w in diffuse.report.warnings)
+    bpy.context.scene.camera = made["Camera"]
+    full = bh.run_job(objects, specular="VIEW", lighting="FULL", direct_samples=1)
+    assert any("highlights are missing" in w for w in full.report.warnings)
