@@ -49,6 +49,8 @@ KINDS = ("DIFFUSE", "PRINCIPLED", "GLOSSY")
 # metallic floor (32^2, K = 16) radius 2 gave 38 % RMSE against Cycles, 4 gave 29 %.
 SPEC_MIN_RADIUS = 2
 SPEC_SAMPLES = 1024
+# Lobes sharper than this are named in the report (their highlights are noisy).
+SHARP_ROUGHNESS = 0.35
 
 
 def spec_min_radius(reservoirs):
@@ -404,11 +406,23 @@ def apply(run, group):
     material_map = np.where(sid <= lut.size - 1, lut[np.minimum(sid, lut.size - 1)], -1)
     material_map[sid == 0] = -1
     params = texel_params(brdfs, material_map)
+    used = np.unique(material_map[material_map >= 0])
+    for m in used:
+        b = brdfs[int(m)]
+        if not b.diffuse_only and b.roughness < SHARP_ROUGHNESS:
+            run.warnings.add(
+                f"Material '{d.materials[int(m)].name}' (roughness {b.roughness:.2f}): its "
+                "glossy lobe is sharp, so few photon directions fall into it and its View "
+                "lightmap is noisy (~25-35 % at roughness 0.3); raise its roughness, or "
+                "bake Specular Diffuse and let the renderer draw the reflections")
     radius = group.radius if group.radius is not None else \
         np.full(sid.shape, max(int(s.kernel_radius), 1))
     dirs = getattr(group, "dirs", None)
     if dirs is not None:
         radius = np.maximum(radius, spec_min_radius(dirs.reservoirs))
+    if dirs is None and params.spec.any():
+        run.warnings.add("No photon directions were collected for this lightmap (the live "
+                         "preview does not keep them): its glossy lobes are missing")
     result = view_gather(group.irradiance, dirs, maps.area,
                          maps.surface_id, maps.normal, maps.position, group.valid, radius,
                          d.eye, params, s.normal_threshold)

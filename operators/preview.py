@@ -557,7 +557,9 @@ class PHOTON_GATHER_OT_preview(bpy.types.Operator):
     def _controller(self, context, use_server):
         import sys
         use_server = use_server and sys.platform.startswith("linux")  # forked workers
-        settings = to_settings(context.scene.photon_gather)
+        # The live preview keeps no photon directions: it shows (and Keep bakes) the
+        # diffuse lightmap; Specular View needs a bake (README, Specular (View)).
+        settings = to_settings(context.scene.photon_gather, specular="DIFFUSE")
         return Controller(context, settings, _selected(context), use_server=use_server,
                           duration=self.duration)
 

@@ -461,6 +461,7 @@ def test_metallic_floor_against_cycles():
     job = bh.run_job([floor], specular="VIEW")
     group = job.engine.groups[0]
     assert group.dirs is not None and group.dirs.reservoirs == 16
+    assert any("Material 'FloorMetal' (roughness 0.30)" in w for w in job.report.warnings)
     ours = images_mod.read_pixels(floor.photon_gather.lightmap)[..., :3].astype(np.float64)
     mat = floor.active_material
     a, covered = _cycles_view_bake(mat, "PhotonLightmap", 32, 1024, 1)
