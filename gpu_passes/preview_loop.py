@@ -284,7 +284,7 @@ def _worker_main(index, counter, stop, limit):
             result = photon_tracing.trace(
                 job["scene"], job["lights"], job["emitters"], round_photons(r),
                 job["max_bounces"], job["seed"], store_first_hit=False, processes=1,
-                round_index=r)
+                round_index=r, daylight=job.get("daylight"))
             # A terminate (SIGTERM) waits for the add to end: the slot is never left
             # half written, so a stop without drain still reads whole rounds.
             signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGTERM})
@@ -301,9 +301,10 @@ class TraceWorkers:
     (or no fork) traces in the caller through ``trace_one``."""
 
     def __init__(self, scene, lights, emitters, max_bounces, seed, processes, image_sizes,
-                 limit=0, fork=False, nice=0):
+                 limit=0, fork=False, nice=0, daylight=None):
         import multiprocessing
         self.scene, self.lights, self.emitters = scene, lights, list(emitters or ())
+        self.daylight = daylight  # world_light.Daylight: the World, suns, portals
         self.max_bounces, self.seed = int(max_bounces), int(seed)
         self.image_sizes = [tuple(map(int, s)) for s in image_sizes]
         self.limit = int(limit)
@@ -319,7 +320,7 @@ class TraceWorkers:
             _JOB.clear()
             _JOB.update(scene=scene, lights=lights, emitters=self.emitters,
                         max_bounces=self.max_bounces, seed=self.seed, slots=self.slots,
-                        nice=int(nice))
+                        nice=int(nice), daylight=daylight)
             try:
                 for k, slot in enumerate(self.slots):
                     p = ctx.Process(target=_worker_main, name=f"photon_gather_preview_{k}",
@@ -338,7 +339,8 @@ class TraceWorkers:
         result = photon_tracing.trace(self.scene, self.lights, self.emitters,
                                       round_photons(self._next),
                                       self.max_bounces, self.seed, store_first_hit=False,
-                                      processes=1, round_index=self._next)
+                                      processes=1, round_index=self._next,
+                                      daylight=self.daylight)
         self._next += 1
         self.slots[0].add(result)
         return True

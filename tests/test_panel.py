@@ -122,7 +122,7 @@ def test_the_layout_at_default_settings():
         "PHOTON_GATHER_PT_gather": ["auto_kernel", "target_noise", "max_kernel_radius",
                                     "kernel_shape", "normal_threshold", "gather_method",
                                     "denoiser"],
-        "PHOTON_GATHER_PT_advanced": ["max_bounces", "seed", "processes", "tracer",
+        "PHOTON_GATHER_PT_advanced": ["world_light", "max_bounces", "seed", "processes", "tracer",
                                       "output_dir", "keep_debug_maps"],
     }
     ops = draw(MAIN)["operators"]
