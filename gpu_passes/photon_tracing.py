@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from . import lights as _lights
+from . import photon_dirs as _dirs
 from . import photon_sums
 from . import raycast as _raycast
 from .errors import BakeCancelled
@@ -94,6 +95,9 @@ class TraceResult:
     # last row of reflected_by_bounce is the flux the cap cut (``cut_flux``).
     deposited_by_bounce: np.ndarray = None
     reflected_by_bounce: np.ndarray = None
+    # Photon directions per texel (photon_dirs.DirectionMaps per image), or None where
+    # the trace collected none (every baked material diffuse, or specular 'DIFFUSE').
+    dirs: list = None
 
     @property
     def cut_flux(self):
@@ -336,8 +340,9 @@ def _column_sums(x):
 
 
 def _trace_chunk(scene, origins, directions, flux, max_bounces, store_first_hit, rng, deposits,
-                 eps, stats, spheres=()):
-    """Trace one chunk; appends (image, texel indices, flux, in half A) to ``deposits``
+                 eps, stats, spheres=(), dir_sink=None):
+    """Trace one chunk (``dir_sink``: a photon_dirs.ChunkSink that also gets every
+    deposit's incoming direction, or None); appends (image, texel indices, flux, in half A) to ``deposits``
     (summed by the caller in chunk order, so the result does not depend on the process
     count). Half A is the photons of even index in the chunk; the flag rides along with
     each photon through its bounces. Adds the energy account per bounce (see
@@ -394,20 +399,26 @@ def _trace_chunk(scene, origins, directions, flux, max_bounces, store_first_hit,
                 fl_dep = _rows(flux, dep)
                 in_a_dep = half_a.take(dep)
                 img = img_all.take(dep)
+                d_dep = None if dir_sink is None else -_rows(directions, dep)
                 images = (int(img[0]),) if single_image else np.unique(img).tolist()
                 for ii in images:
                     if single_image:
                         texel, f_sel, a_sel, t_sel = _texel_index(uv, *scene.image_sizes[ii]), \
                             fl_dep, in_a_dep, tri_dep
+                        d_sel = d_dep
                     else:
                         sel = np.flatnonzero(img == ii)
                         texel = _texel_index(uv[sel], *scene.image_sizes[ii])
                         f_sel, a_sel, t_sel = _rows(fl_dep, sel), in_a_dep[sel], tri_dep[sel]
+                        d_sel = None if d_dep is None else _rows(d_dep, sel)
                     if owner is not None:
                         own = np.flatnonzero(owner[ii].take(texel) == tri_chart.take(t_sel))
                         if own.size < texel.size:
                             texel, f_sel, a_sel = texel[own], _rows(f_sel, own), a_sel[own]
+                            d_sel = None if d_sel is None else _rows(d_sel, own)
                     deposits.append((ii, texel, f_sel, a_sel))
+                    if dir_sink is not None:
+                        dir_sink.append(ii, texel, f_sel, d_sel)
                 stats["deposits"] += int(dep.size)
                 deposited_by_bounce[bounces] += _column_sums(fl_dep)
         albedo, survive_p = _albedo(scene, tri, p, table)
@@ -455,11 +466,17 @@ def _run_chunk(k):
     deposits, stats = [], {"rays": 0, "deposits": 0, "cast_seconds": 0.0,
                            "deposited_by_bounce": np.zeros(account),
                            "reflected_by_bounce": np.zeros(account)}
+    sink = None
+    if job.get("directions"):
+        sink = _dirs.ChunkSink(_dirs.chunk_rng(job["seed"], k, job.get("round_index", 0)),
+                               int(job["directions"]))
     _trace_chunk(job["scene"], o, d, f, job["max_bounces"], job["store_first_hit"], rng,
-                 deposits, job["eps"], stats, job["spheres"])
+                 deposits, job["eps"], stats, job["spheres"], dir_sink=sink)
     packed = _pack_deposits(deposits, job["scene"].image_sizes)
     reduced = photon_sums.reduce_chunk(packed, job["scene"].image_sizes, job["flux_exp"],
                                        job["sq_exp"], _lights.LUMINANCE)
+    if sink is not None:
+        stats["dirs"] = sink.packed()
     stats["chunk_seconds"] = time.perf_counter() - chunk_start
     return k, reduced, stats
 
@@ -534,11 +551,14 @@ def plan(scene, lights, emitters, photons, max_bounces, daylight=None):
 
 def trace_chunks(scene, lights, emitters, photons, max_bounces, seed, store_first_hit,
                  chunks=None, progress=None, should_cancel=None, processes=1,
-                 round_index=0, daylight=None):
+                 round_index=0, daylight=None, directions=0):
     """Trace the photon chunks ``chunks`` (a range of chunk indices; None = all of
     ``plan(...).n_chunks``) of the trace ``trace`` would make, and return their exact
     sums (``photon_sums.PhotonSums``). Sums of disjoint ranges add up, in any grouping,
-    to the sums of all the chunks: a farm task traces one range (gpu_passes.farm)."""
+    to the sums of all the chunks: a farm task traces one range (gpu_passes.farm).
+    ``directions`` > 0 also keeps that many photon direction reservoirs per texel
+    (``photon_dirs``), merged as chunks arrive (a reservoir merge does not depend on the
+    order): ``sums.dirs``, a DirectionMaps per image, or None."""
     p = plan(scene, lights, emitters, photons, max_bounces, daylight)
     chunks = range(p.n_chunks) if chunks is None else chunks
     if len(chunks) and (chunks[0] < 0 or chunks[-1] >= p.n_chunks):
@@ -552,10 +572,16 @@ def trace_chunks(scene, lights, emitters, photons, max_bounces, seed, store_firs
                    total=p.total, seed=seed, max_bounces=int(max_bounces),
                    store_first_hit=store_first_hit,
                    eps=EPS_RELATIVE * float(scene.scene_radius), spheres=light_spheres(lights),
-                   round_index=int(round_index), flux_exp=p.flux_exp, sq_exp=p.sq_exp)
+                   round_index=int(round_index), flux_exp=p.flux_exp, sq_exp=p.sq_exp,
+                   directions=int(directions))
+    sums.dirs = [_dirs.DirectionMaps.empty(w, h, int(directions))
+                 for (w, h) in scene.image_sizes] if directions else None
 
     def absorb(done, result):
-        sums.add_chunk(*result)
+        k, reduced, chunk_stats = result
+        for i, *reservoirs in chunk_stats.pop("dirs", ()):
+            sums.dirs[i].merge(*reservoirs)
+        sums.add_chunk(k, reduced, chunk_stats)
         if progress is not None:
             progress(done / max(len(chunks), 1))
 
@@ -595,11 +621,13 @@ def finish(sums, trace_plan, seconds, processes=1, tracer=""):
                        processes=max(1, int(processes)), tracer=tracer, flux_a=flux_a,
                        photons_a=_half_a_count(trace_plan.total), flux_sq=flux_sq,
                        chunk_seconds=sums.chunk_seconds, cast_seconds=sums.cast_seconds,
-                       deposited_by_bounce=deposited, reflected_by_bounce=reflected)
+                       deposited_by_bounce=deposited, reflected_by_bounce=reflected,
+                       dirs=getattr(sums, "dirs", None))
 
 
 def trace(scene, lights, emitters, photons, max_bounces, seed, store_first_hit,
-          progress=None, should_cancel=None, processes=1, round_index=0, daylight=None):
+          progress=None, should_cancel=None, processes=1, round_index=0, daylight=None,
+          directions=0):
     """Trace `photons` photons (shared between sources by luminance) and return the
     per-texel flux of every lightmap image. Photons are processed in chunks of 2^16 with
     generators keyed by chunk index (SeedSequence(seed, spawn_key=(chunk,)), the same
@@ -610,11 +638,14 @@ def trace(scene, lights, emitters, photons, max_bounces, seed, store_first_hit,
     independent stream (spawn_key=(chunk, round)) for a further round of a progressive
     bake; round 0 is the stream above. ``daylight``: world_light.Daylight, the World's
     light, suns and portals (a source's sampler may carry a ``weight``: the flux its
-    photon share is allocated by, its photons still carrying its true flux)."""
+    photon share is allocated by, its photons still carrying its true flux).
+    ``directions`` > 0 also keeps that many photon direction reservoirs per texel
+    (``photon_dirs``; TraceResult.dirs)."""
     start_time = time.perf_counter()
     sums = trace_chunks(scene, lights, emitters, photons, max_bounces, seed,
                         store_first_hit, progress=progress, should_cancel=should_cancel,
-                        processes=processes, round_index=round_index, daylight=daylight)
+                        processes=processes, round_index=round_index, daylight=daylight,
+                        directions=directions)
     return finish(sums, plan(scene, lights, emitters, photons, max_bounces, daylight),
                   time.perf_counter() - start_time, sums.processes, sums.tracer)
 

@@ -114,6 +114,9 @@ def add_bake_options(bake):
                            "warns when the cap cuts more than 0.5 %% of the light")
     bake.add_argument("--seed", type=int)
     bake.add_argument("--lighting", choices=S.LIGHTING_MODES)
+    bake.add_argument("--specular", choices=S.SPECULAR_MODES,
+                      help="DIFFUSE (default: E/pi, any camera) or VIEW (the light reflected "
+                           "toward the scene camera, BRDFs applied)")
     bake.add_argument("--gather", dest="gather_method",
                       choices=S.GATHER_METHODS)
     bake.add_argument("--denoiser", choices=S.DENOISERS,

@@ -1,0 +1,430 @@
+"""The paper's view-dependent gather (eq. 2) for ``specular = 'VIEW'`` (issue 11):
+
+    L(p -> eye) = sum_q w(q - p) sum_k Phi_qk f_r(w_qk, p -> eye) / sum_q w(q - p) A(q)
+
+over the accepted neighbours q of texel p (same surface id, similar normal, valid,
+within the radius the surface gather chose for p, the same Epanechnikov weights
+w = 1 - d^2 / (N + 1/2)^2), Phi_qk and w_qk the K resampled photons of q's reservoirs
+(``photon_dirs``), f_r the BRDF of p's material, evaluated at p's normal and the
+direction from p to the eye (the scene camera).
+
+The BRDF is split as Blender's Principled BSDF layers it:
+
+    f_r = kd (1 - F_d(n.v)) / pi  +  D G F / (4 (n.l) (n.v))
+
+The diffuse lobe does not depend on the photon's direction, so its sum is the diffuse
+gather itself: kd (1 - F_d(n.v)) E / pi with E the surface gather's irradiance, exact
+and as little noisy as the DIFFUSE lightmap. Only the microfacet lobe (GGX, separable
+Smith G, Schlick Fresnel F = F0 + (F90 - F0)(1 - v.h)^5) is gathered from the photon
+directions, on the GPU (``gather_view.frag.glsl``) or with ``spec_gather_numpy``, the
+float64 reference of the same estimator.
+
+Materials (``Brdf``, read by ``operators/scene_data.read_brdf``):
+
+- DIFFUSE (Diffuse BSDF, or anything baked as diffuse): kd = colour, no lobe; VIEW gives
+  colour x E/pi, exactly albedo x the DIFFUSE lightmap.
+- PRINCIPLED: alpha = roughness^2; dielectric F0_d = ((ior - 1)/(ior + 1))^2 x 2 x
+  specular IOR level x specular tint (0.04 at the defaults), F0 = mix(F0_d, base colour,
+  metallic), F90 = mix(min(1, 50 F0_d), 1, metallic) (no reflection at Specular IOR
+  Level 0, as Blender); kd = (1 - metallic) base colour, F_d the dielectric Schlick
+  Fresnel at n.v (0.04 facing the camera). Not modelled: multiple-scattering energy
+  compensation, F82 tint, coat, sheen, subsurface, transmission, anisotropy.
+- GLOSSY (Glossy BSDF, GGX): F0 = F90 = colour (no Fresnel), kd = 0.
+
+The result is outgoing radiance toward the eye (W m^-2 sr^-1), the material's colour
+applied: the material shows it without x base colour. This module never imports bpy.
+"""
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from . import gl_context
+
+ALPHA_MIN = 1e-3  # GGX alpha floor (roughness ~0.03): a mirror has no photon estimate
+KINDS = ("DIFFUSE", "PRINCIPLED", "GLOSSY")
+# The microfacet gather's smallest radius (texels): a lobe sees only the reservoir
+# photons whose direction falls into it, and their noise does not fall with photons, so
+# it gathers at least SPEC_SAMPLES reservoir photons, (N + 1/2)^2 pi K >= SPEC_SAMPLES
+# (N = 4 with K = 16, 9 with K = 4), at least SPEC_MIN_RADIUS: on the Cornell box's
+# metallic floor (32^2, K = 16) radius 2 gave 38 % RMSE against Cycles, 4 gave 29 %.
+SPEC_MIN_RADIUS = 2
+SPEC_SAMPLES = 1024
+# Lobes sharper than this are named in the report (their highlights are noisy).
+SHARP_ROUGHNESS = 0.35
+
+
+def spec_min_radius(reservoirs):
+    n = int(np.ceil(np.sqrt(SPEC_SAMPLES / (np.pi * max(int(reservoirs), 1))) - 0.5))
+    return int(min(max(n, SPEC_MIN_RADIUS), 16))
+
+
+@dataclass
+class Brdf:
+    kind: str = "DIFFUSE"
+    color: tuple = (0.8, 0.8, 0.8)  # base colour / glossy colour / diffuse colour, linear
+    metallic: float = 0.0
+    roughness: float = 0.5
+    ior: float = 1.5
+    specular_level: float = 0.5     # Principled 'Specular IOR Level'
+    specular_tint: tuple = (1.0, 1.0, 1.0)
+
+    @property
+    def diffuse_only(self):
+        """No microfacet lobe: a Diffuse BSDF, or a Principled BSDF with metallic 0 and
+        Specular IOR Level 0 (the test scenes' Lambertian Principled)."""
+        return not _lobe(self)[5]
+
+
+def needs_directions(brdfs):
+    """True when one of ``brdfs`` (None = diffuse) has a specular lobe."""
+    return any(b is not None and not b.diffuse_only for b in brdfs)
+
+
+@dataclass
+class TexelParams:
+    """Per-texel BRDF parameters, (H, W[, 3]) float64."""
+    kd: np.ndarray
+    fd0: np.ndarray
+    f0: np.ndarray
+    f90: np.ndarray
+    alpha: np.ndarray
+    spec: np.ndarray  # bool: the texel has a microfacet lobe
+    fd90: np.ndarray = None  # F90 of the dielectric layer (the diffuse lobe's Fresnel)
+
+
+def _lobe(b):
+    """(kd, fd0, f0, f90, alpha, spec) of one Brdf."""
+    c = np.clip(np.asarray(b.color, dtype=np.float64)[:3], 0.0, 1.0)
+    z = np.zeros(3)
+    alpha = max(float(b.roughness) ** 2, ALPHA_MIN)
+    if b.kind == "PRINCIPLED":
+        m = float(np.clip(b.metallic, 0.0, 1.0))
+        ior = max(float(b.ior), 1.0)
+        fd0 = ((ior - 1.0) / (ior + 1.0)) ** 2 * 2.0 * max(float(b.specular_level), 0.0) \
+            * np.clip(np.asarray(b.specular_tint, dtype=np.float64)[:3], 0.0, 1.0)
+        fd0 = np.clip(fd0, 0.0, 1.0)
+        # F90 of the dielectric layer: 1, fading out below F0 = 0.02 (Filament's
+        # saturate(50 F0)), so Specular IOR Level 0 (IOR 1 in Blender) reflects nothing.
+        fd90 = np.full(3, min(1.0, 50.0 * float(fd0.mean())))
+        f0, f90 = (1.0 - m) * fd0 + m * c, (1.0 - m) * fd90 + m
+        spec = bool(np.any(f0 > 0) or np.any(f90 > 0))
+        return (1.0 - m) * c, fd0, f0, f90, alpha, spec, fd90
+    if b.kind == "GLOSSY":
+        return z, z, c, c, alpha, bool(np.any(c > 0)), z
+    return c, z, z, z, alpha, False, z
+
+
+def texel_params(brdfs, material_map):
+    """TexelParams from ``brdfs`` (one per material; None = DIFFUSE of grey 0.8) and
+    ``material_map`` (H, W) int indices into it (-1 = no material)."""
+    mat = np.asarray(material_map, dtype=np.int64)
+    n = len(brdfs)
+    table = [_lobe(b if b is not None else Brdf()) for b in brdfs] + \
+        [(np.zeros(3),) * 4 + (1.0, False, np.zeros(3))]
+    idx = np.where((mat >= 0) & (mat < n), mat, n)
+
+    def col(j, dtype=np.float64):
+        return np.asarray([t[j] for t in table], dtype=dtype)[idx]
+
+    return TexelParams(kd=col(0), fd0=col(1), f0=col(2), f90=col(3), alpha=col(4),
+                       spec=col(5, bool), fd90=col(6))
+
+
+def schlick(f0, f90, cos):
+    c = np.clip(1.0 - cos, 0.0, 1.0)
+    return f0 + (f90 - f0) * (c ** 5)[..., None]
+
+
+def ggx_specular(l, v, n, f0, f90, alpha):
+    """The microfacet lobe D G F / (4 n.l n.v), (..., 3), for unit l, v, n (..., 3),
+    F0 / F90 (..., 3), alpha (...); 0 where l or v is below the surface."""
+    nl = np.einsum("...k,...k->...", n, l)
+    nv = np.einsum("...k,...k->...", n, v)
+    ok = (nl > 0) & (nv > 0)
+    h = l + v
+    hn = np.linalg.norm(h, axis=-1, keepdims=True)
+    h = h / np.where(hn > 0, hn, 1.0)
+    nh = np.clip(np.einsum("...k,...k->...", n, h), 0.0, 1.0)
+    vh = np.clip(np.einsum("...k,...k->...", v, h), 0.0, 1.0)
+    a2 = alpha * alpha
+    d = a2 / (np.pi * (nh * nh * (a2 - 1.0) + 1.0) ** 2)
+    nl_, nv_ = np.maximum(nl, 1e-8), np.maximum(nv, 1e-8)
+    g1l = 2.0 * nl_ / (nl_ + np.sqrt(a2 + (1.0 - a2) * nl_ * nl_))
+    g1v = 2.0 * nv_ / (nv_ + np.sqrt(a2 + (1.0 - a2) * nv_ * nv_))
+    scalar = np.where(ok, d * g1l * g1v / (4.0 * nl_ * nv_), 0.0)
+    return schlick(f0, f90, vh) * scalar[..., None]
+
+
+def brdf_value(params_or_brdf, l, v, n):
+    """The whole f_r (..., 3) of one Brdf for directions l, v at normal n (tests)."""
+    kd, fd0, f0, f90, alpha, spec, fd90 = _lobe(params_or_brdf)
+    nv = np.einsum("...k,...k->...", n, v)
+    nl = np.einsum("...k,...k->...", n, l)
+    diffuse = kd * (1.0 - schlick(fd0, fd90, nv)) / np.pi
+    diffuse = np.where(((nl > 0) & (nv > 0))[..., None], diffuse, 0.0)
+    if not spec:
+        return diffuse
+    return diffuse + ggx_specular(l, v, n, f0, f90, np.asarray(alpha))
+
+
+def view_directions(position, eye):
+    """(H, W, 3) unit directions from every texel's position to the eye point."""
+    v = np.asarray(eye, dtype=np.float64)[None, None, :] - np.asarray(position, np.float64)
+    length = np.linalg.norm(v, axis=-1, keepdims=True)
+    return v / np.where(length > 0, length, 1.0)
+
+
+def diffuse_weight(params, normal, view):
+    """(H, W, 3): kd (1 - F_d(n.v)), what E/pi is multiplied by for the diffuse lobe."""
+    nv = np.clip(np.einsum("...k,...k->...", np.asarray(normal, np.float64), view), 0.0, 1.0)
+    return params.kd * (1.0 - schlick(params.fd0, params.fd90, nv))
+
+
+def _radius(radius, surface_id):
+    r = np.ones(surface_id.shape, dtype=np.int64) if radius is None else \
+        np.maximum(np.asarray(radius, dtype=np.int64), 1)
+    return np.where(surface_id > 0, r, 0)
+
+
+def _inputs(area, surface_id, valid, power, direction):
+    sid = np.asarray(surface_id).astype(np.int32)
+    area = np.asarray(area, dtype=np.float64)
+    keep = sid > 0
+    if valid is not None:
+        keep &= np.asarray(valid, dtype=bool)
+    area = np.where(keep, area, 0.0)
+    power = np.where(keep[..., None, None], np.asarray(power, np.float64), 0.0)
+    return sid, area, power, np.asarray(direction, np.float64)
+
+
+def spec_gather_numpy(power, direction, area, surface_id, normal, valid, radius, view,
+                      params, normal_threshold):
+    """The microfacet lobe's share of L (H, W, 3), float64 reference of
+    ``gather_view.frag.glsl``. power / direction (H, W, K, 3): the reservoirs' photons
+    (``DirectionMaps.power()`` / ``.direction``); radius (H, W) the surface gather's
+    radius per texel (None: 1); view (H, W, 3) unit directions to the eye."""
+    sid, area, power, direction = _inputs(area, surface_id, valid, power, direction)
+    normal = np.asarray(normal, dtype=np.float64)
+    h, w = sid.shape
+    rad = _radius(radius, sid)
+    out = np.zeros((h, w, 3))
+    todo = (sid > 0) & params.spec
+    rmax = int(rad[todo].max()) if todo.any() else 0
+    num = np.zeros((h, w, 3))
+    den = np.zeros((h, w))
+    ys, xs = np.nonzero(todo)
+    if not ys.size:
+        return out
+    n_p, v_p, r_p = normal[ys, xs], view[ys, xs], rad[ys, xs]
+    f0, f90, alpha = params.f0[ys, xs], params.f90[ys, xs], params.alpha[ys, xs]
+    num = np.zeros((ys.size, 3))
+    den = np.zeros(ys.size)
+    for dy in range(-rmax, rmax + 1):
+        for dx in range(-rmax, rmax + 1):
+            u = dx * dx + dy * dy
+            qy, qx = ys + dy, xs + dx
+            ok = (qy >= 0) & (qy < h) & (qx >= 0) & (qx < w) & (u <= r_p * r_p + r_p + 0.125)
+            sel = np.flatnonzero(ok)
+            if not sel.size:
+                continue
+            qy, qx = qy[sel], qx[sel]
+            n_q = normal[qy, qx]
+            same = np.all(n_q == n_p[sel], axis=1)
+            agree = same if normal_threshold >= 1.0 else \
+                same | (np.einsum("ij,ij->i", n_p[sel], n_q) >= normal_threshold)
+            ok2 = (sid[qy, qx] == sid[ys[sel], xs[sel]]) & agree
+            sel, qy, qx = sel[ok2], qy[ok2], qx[ok2]
+            if not sel.size:
+                continue
+            wgt = 1.0 - u / (r_p[sel] + 0.5) ** 2
+            den[sel] += wgt * area[qy, qx]
+            k = power.shape[2]
+            f = ggx_specular(direction[qy, qx], np.repeat(v_p[sel, None], k, 1),
+                             np.repeat(n_p[sel, None], k, 1), f0[sel, None], f90[sel, None],
+                             alpha[sel, None])
+            num[sel] += wgt[:, None] * np.einsum("ikc,ikc->ic", f, power[qy, qx])
+    ok = den > 0
+    out[ys[ok], xs[ok]] = num[ok] / den[ok, None]
+    return out
+
+
+def spec_gather_gpu(ctx, power, direction, area, surface_id, normal, valid, radius, view,
+                    params, normal_threshold):
+    """``spec_gather_numpy`` on the GPU (float32); (H, W, 3) float32."""
+    import moderngl
+
+    from .gather import _program, _read, _target, _uniforms
+
+    sid, area, power, direction = _inputs(area, surface_id, valid, power, direction)
+    h, w = sid.shape
+    k = power.shape[2]
+    rad = _radius(radius, sid)
+    todo = (sid > 0) & params.spec
+    objects = []
+    gl_context.bind_default_framebuffer(ctx)  # no dangling binding from an earlier pass
+
+    def tex(data, components, dtype, size=(w, h)):
+        t = ctx.texture(size, components, np.ascontiguousarray(data).tobytes(), dtype=dtype,
+                        alignment=4)
+        t.filter = (moderngl.NEAREST, moderngl.NEAREST)
+        t.repeat_x = t.repeat_y = False
+        objects.append(t)
+        return t
+
+    try:
+        geo = np.zeros((h, w, 4), np.float32)
+        geo[..., :3] = normal
+        geo[..., 3] = area
+        eye = np.zeros((h, w, 4), np.float32)
+        eye[..., :3] = view
+        eye[..., 3] = np.where(todo, rad, 0)
+        f0 = np.zeros((h, w, 4), np.float32)
+        f0[..., :3] = params.f0
+        f0[..., 3] = params.alpha
+        f90 = np.zeros((h, w, 4), np.float32)
+        f90[..., :3] = params.f90
+        # K layers of a texture array: reservoir k of texel (x, y) at layer k.
+        pw = np.zeros((k, h, w, 4), np.float32)
+        pw[..., :3] = np.moveaxis(power, 2, 0)
+        dr = np.zeros((k, h, w, 4), np.float32)
+        dr[..., :3] = np.moveaxis(direction, 2, 0)
+
+        def layers(data):
+            t = ctx.texture_array((w, h, k), 4, np.ascontiguousarray(data).tobytes(),
+                                  dtype="f4", alignment=4)
+            t.filter = (moderngl.NEAREST, moderngl.NEAREST)
+            t.repeat_x = t.repeat_y = False
+            objects.append(t)
+            return t
+        units = [("surface_id", tex(sid, 1, "i4")), ("geometry", tex(geo, 4, "f4")),
+                 ("eye_radius", tex(eye, 4, "f4")), ("fresnel0", tex(f0, 4, "f4")),
+                 ("fresnel90", tex(f90, 4, "f4")), ("photon_power", layers(pw)),
+                 ("photon_dir", layers(dr))]
+        program, vao = _program(ctx, "gather_view.frag.glsl", objects)
+        fbo = _target(ctx, (w, h), objects)
+        for unit, (name, t) in enumerate(units):
+            t.use(location=unit)
+            if name in program:
+                program[name].value = unit
+        _uniforms(program, {"reservoirs": int(k), "normal_threshold": float(normal_threshold),
+                            "strict_normals": float(normal_threshold) >= 1.0})
+        ctx.disable(moderngl.BLEND | moderngl.DEPTH_TEST | moderngl.CULL_FACE)
+        fbo.use()
+        fbo.clear(0.0, 0.0, 0.0, 0.0)
+        vao.render(moderngl.TRIANGLES, vertices=3)
+        result = _read(fbo, (w, h))
+    finally:
+        gl_context.bind_default_framebuffer(ctx)
+        for obj in reversed(objects):
+            obj.release()
+    return np.ascontiguousarray(result[..., :3])
+
+
+@dataclass
+class ViewResult:
+    radiance: np.ndarray   # (H, W, 3) L toward the eye, W m^-2 sr^-1
+    specular: np.ndarray   # (H, W, 3) its microfacet share
+    method_used: str       # 'GPU', 'NUMPY' or 'NONE' (no lobe anywhere)
+    warnings: list = field(default_factory=list)
+
+
+def view_gather(irradiance, dirs, area, surface_id, normal, position, valid, radius, eye,
+                params, normal_threshold, use_gpu=True):
+    """L toward ``eye`` (H, W, 3) from the surface gather's irradiance E (H, W, 3) and the
+    direction maps ``dirs`` (photon_dirs.DirectionMaps, or None when no texel has a
+    lobe): kd (1 - F_d) E / pi + the microfacet gather."""
+    view = view_directions(position, eye)
+    radiance = diffuse_weight(params, normal, view) * np.asarray(irradiance, np.float64) / np.pi
+    spec = np.zeros_like(radiance)
+    method = "NONE"
+    if dirs is not None and params.spec.any():
+        args = (dirs.power(), dirs.direction, area, surface_id, normal, valid, radius, view,
+                params, normal_threshold)
+        ctx = gl_context.get_context() if use_gpu else None
+        if ctx is not None:
+            # `with ctx`: our context current for the pass, the caller's restored after
+            # (Blender's may be current), as the other gathers do.
+            with ctx:
+                spec = spec_gather_gpu(ctx, *args).astype(np.float64)
+            method = "GPU"
+        else:
+            spec = spec_gather_numpy(*args)
+            method = "NUMPY"
+    radiance = radiance + spec
+    radiance[np.asarray(surface_id) == 0] = 0.0
+    return ViewResult(radiance=radiance, specular=spec, method_used=method)
+
+
+def chart_materials(records, chart_ids, size=None):
+    """(top + 1,) int: the material of every surface id (chart), the one covering most
+    of the chart's area (-1 where none). records: objects with corner_positions and
+    material (T,) per triangle; chart_ids (T,) per record."""
+    top = max([int(np.max(ids)) for ids in chart_ids if len(ids)] + [0])
+    n_mat = max([int(np.max(r.material)) for r in records if len(r.material)] + [0]) + 1
+    acc = np.zeros((top + 1, n_mat))
+    for r, ids in zip(records, chart_ids):
+        c = r.corner_positions
+        a = 0.5 * np.linalg.norm(np.cross(c[:, 1] - c[:, 0], c[:, 2] - c[:, 0]), axis=1)
+        np.add.at(acc, (np.asarray(ids, np.int64), np.asarray(r.material, np.int64)), a)
+    out = np.where(acc.max(axis=1) > 0, acc.argmax(axis=1), -1)
+    return out
+
+
+# ------------------------------------------------------------------ the bake's hooks
+
+def baked_brdfs(scene):
+    """The Brdf (None = diffuse) of every material a baked object uses
+    (``bake_run.SceneDescription``)."""
+    used = sorted({int(m) for r in scene.bake_records for m in np.unique(r.material)})
+    return [getattr(scene.materials[m], "brdf", None) for m in used]
+
+
+def collects_directions(settings, scene):
+    """Directions are kept only for 'VIEW' bakes with a baked material that has a
+    specular lobe: an all-diffuse VIEW bake is albedo x E/pi, which needs none."""
+    return settings.specular == "VIEW" and scene is not None and \
+        needs_directions(baked_brdfs(scene))
+
+
+def apply(run, group):
+    """'VIEW': group.view = L toward the scene camera (H, W, 3) from the group's gathered
+    irradiance and direction maps; returns it (the caller stores it in place of E/pi)."""
+    s = run.settings
+    d = run.scene
+    maps = group.maps
+    if d.eye is None:
+        run.warnings.add("Specular View needs the scene's camera: there is none, so the "
+                         "lightmap holds E/pi as with Specular Diffuse")
+        return np.asarray(group.irradiance, np.float64) / np.pi
+    if s.lighting == "FULL":
+        run.warnings.add("Specular View with Full lighting: the direct light is baked with "
+                         "the diffuse lobe only (its highlights are missing); bake Indirect "
+                         "and let the renderer add the direct light")
+    brdfs = [getattr(m, "brdf", None) or Brdf("DIFFUSE", tuple(m.albedo)) for m in d.materials]
+    lut = chart_materials(group.records, group.chart_ids)
+    sid = np.asarray(maps.surface_id, dtype=np.int64)
+    material_map = np.where(sid <= lut.size - 1, lut[np.minimum(sid, lut.size - 1)], -1)
+    material_map[sid == 0] = -1
+    params = texel_params(brdfs, material_map)
+    used = np.unique(material_map[material_map >= 0])
+    for m in used:
+        b = brdfs[int(m)]
+        if not b.diffuse_only and b.roughness < SHARP_ROUGHNESS:
+            run.warnings.add(
+                f"Material '{d.materials[int(m)].name}' (roughness {b.roughness:.2f}): its "
+                "glossy lobe is sharp, so few photon directions fall into it and its View "
+                "lightmap is noisy (~25-35 % at roughness 0.3); raise its roughness, or "
+                "bake Specular Diffuse and let the renderer draw the reflections")
+    radius = group.radius if group.radius is not None else \
+        np.full(sid.shape, max(int(s.kernel_radius), 1))
+    dirs = getattr(group, "dirs", None)
+    if dirs is not None:
+        radius = np.maximum(radius, spec_min_radius(dirs.reservoirs))
+    if dirs is None and params.spec.any():
+        run.warnings.add("No photon directions were collected for this lightmap (the live "
+                         "preview does not keep them): its glossy lobes are missing")
+    result = view_gather(group.irradiance, dirs, maps.area,
+                         maps.surface_id, maps.normal, maps.position, group.valid, radius,
+                         d.eye, params, s.normal_threshold)
+    group.view = result.radiance
+    return result.radiance
