@@ -551,6 +551,7 @@ class BakeRun:
         directions = photon_dirs.reservoirs_for(sum(
             int(w) * int(h) for w, h in self.tscene.image_sizes)) \
             if view_gather.collects_directions(s, self.scene) else 0
+        self.directions = directions
         progress = [0.0]
         outcome = {}
 
@@ -589,11 +590,12 @@ class BakeRun:
         if self.report.rounds == 1:
             if self.settings.lighting == "INDIRECT":
                 self.report.skipped.append("direct term (Indirect lighting: the renderer adds it)")
-            # Directions are kept only for VIEW with a baked material that is not diffuse.
-            if not directions:
+            # Directions are kept only for VIEW with a baked material that is not diffuse
+            # (never by a farm's tasks: ``gather_traced``).
+            if not getattr(self, "directions", 0):
                 self.report.skipped.append(
                     "photon directions (every baked material is diffuse: View is albedo x "
-                    "E/pi)" if s.specular == "VIEW" else
+                    "E/pi)" if self.settings.specular == "VIEW" else
                     "photon directions (all materials are baked as diffuse)")
 
     def gather_traced(self, result):

@@ -111,6 +111,10 @@ def save_layout(folder, run, settings, objects, n_chunks, fingerprint):
     """The prepared bake: ``run``'s groups (names, UVs, chart ids, texel maps, valid
     texels) and what every task must agree on. Old partial files in ``folder`` are
     removed (they belong to an earlier prepare). Returns the layout's id."""
+    if getattr(settings, "specular", "DIFFUSE") == "VIEW":
+        # The tasks' partial files carry the photon sums, not the direction reservoirs.
+        raise BakeError("A farm bake gathers 'DIFFUSE' only: set specular to DIFFUSE, or "
+                        "bake the VIEW lightmap on one machine with 'bake'")
     os.makedirs(folder, exist_ok=True)
     for name in os.listdir(folder):
         if name.endswith(".npz") and name != LAYOUT_FILE or name.endswith(".tmp"):

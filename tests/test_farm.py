@@ -238,3 +238,15 @@ def test_a_daylit_farm_bake_equals_the_plain_bake(tmp_path):
     merged = run_batch("farm-merge", *common, blend=daylit)
     assert merged.returncode == 0, merged.stderr
     assert (farm / EXR).read_bytes() == (plain / EXR).read_bytes()
+
+
+def test_farm_prepare_refuses_view(tmp_path):
+    """The partial files carry photon sums, not direction reservoirs: a VIEW bake is
+    refused at prepare with the one-line reason, and nothing is written."""
+    from photon_gather.gpu_passes import farm
+    from photon_gather.gpu_passes.errors import BakeError
+    from photon_gather.gpu_passes.settings import BakeSettings
+
+    with pytest.raises(BakeError, match="farm bake gathers 'DIFFUSE' only"):
+        farm.save_layout(str(tmp_path / "f"), None, BakeSettings(specular="VIEW"), [], 1, "x")
+    assert not (tmp_path / "f").exists()
