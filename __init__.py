@@ -1,8 +1,9 @@
 """Photon Gather: bakes global illumination into lightmaps with the photon-map gather of
 Czuczor, Szirmay-Kalos, Szecsi and Neumann, "Photon Map Gathering on the GPU" (2005).
 
-The package has three rings: ``gpu_passes/`` (the engine: numpy and moderngl, never
-bpy), ``operators/`` (the Blender adapter and the operators) and ``ui/`` (the N-panel).
+The package has three rings: the engine, ``engine/`` (the CPU stages: numpy, never bpy)
+with ``gpu_passes/`` (the GL passes in moderngl and their numpy references, never bpy),
+``operators/`` (the Blender adapter and the operators) and ``ui/`` (the N-panel).
 """
 import bpy
 

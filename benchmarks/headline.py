@@ -271,8 +271,8 @@ def cycles_oidn(value, covered, labels, margin=OIDN_MARGIN):
     ``RTLightmap`` over the whole image. ``value``: the cached luminance (H, W), filtered
     as a grey image (the cache keeps luminance only). The filter is the Open Image
     Denoise library of the pyoidn wheel, through the add-on's own binding
-    (gpu_passes.denoise.run_filter). Returns (denoised luminance (H, W), seconds)."""
-    from photon_gather.gpu_passes import denoise, lightmap
+    (engine.denoise.run_filter). Returns (denoised luminance (H, W), seconds)."""
+    from photon_gather.engine import denoise, lightmap
     start = time.perf_counter()
     ids = np.where(covered, np.maximum(labels, 0) + 1, 0)
     grey = np.where(covered, np.asarray(value, np.float64), 0.0)

@@ -102,7 +102,7 @@ def ui_path(bpy, res, seconds, edit=False):
 
 
 def _lum(rgb):
-    from photon_gather.gpu_passes.lights import LUMINANCE
+    from photon_gather.engine.lights import LUMINANCE
     return np.asarray(rgb, np.float64)[..., :3] @ np.asarray(LUMINANCE)
 
 

@@ -176,7 +176,7 @@ def log(text):
 
 
 def luminance(rgb):
-    from photon_gather.gpu_passes.lights import LUMINANCE  # the add-on is loaded by then
+    from photon_gather.engine.lights import LUMINANCE  # the add-on is loaded by then
     return np.asarray(rgb, dtype=np.float64)[..., :3] @ LUMINANCE
 
 
@@ -184,7 +184,7 @@ def interior_mask(covered):
     """Covered texels whose 8 neighbours are covered too: the engine's chart-interior
     rule (``noise.interior_texels``) with one id for "covered", so the benchmark compares
     the texels the noise estimate speaks of."""
-    from photon_gather.gpu_passes import noise
+    from photon_gather.engine import noise
     return noise.interior_texels(np.asarray(covered).astype(np.int32))
 
 
@@ -504,7 +504,7 @@ def honesty_lines(rows_by_case):
     lines = ["", "## Is the noise estimate honest?", "",
              "Every bake reports `report.noise`, an estimate of the lightmap's relative RMSE "
              "noise over chart-interior texels from two independent photon halves "
-             "(`gpu_passes/noise.py`). Here: est. noise / measured rel RMSE (the "
+             "(`engine/noise.py`). Here: est. noise / measured rel RMSE (the "
              "noise-corrected one) for every Photon Gather run of the photons x radius "
              "sweep. The estimate is noise only; the measured error is noise + kernel blur "
              "(bias), so the ratio is ~1 where noise dominates (the sphere: analytic "

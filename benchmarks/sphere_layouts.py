@@ -37,7 +37,7 @@ def unwrap(ob, method):
 
 def main(photon_counts):
     load_addon().register()
-    from photon_gather.gpu_passes.lights import LUMINANCE
+    from photon_gather.engine.lights import LUMINANCE
     from photon_gather.operators import images, pipeline
     from photon_gather.operators.properties import to_settings
     for layout in ("GENERATE", "LIGHTMAP", "SMART"):

@@ -72,9 +72,9 @@ def main(argv):
     package = load_addon()
     package.register()
     import bpy
-    from photon_gather.gpu_passes import photon_tracing
+    from photon_gather.engine import photon_tracing
     try:
-        from photon_gather.gpu_passes import raycast
+        from photon_gather.engine import raycast
         labels = raycast.LABELS
     except ImportError:  # a tree from before the tracer setting: BVHTree only (baseline)
         raycast, labels, tracers = None, {"BVHTREE": "BVHTree"}, ["BVHTREE"]

@@ -28,7 +28,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import gl_context
-from .settings import KERNEL_SHAPES, UV_GATHER_METHODS as METHODS
+from ..engine.settings import KERNEL_SHAPES, UV_GATHER_METHODS as METHODS
 
 
 @dataclass

@@ -42,7 +42,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import gl_context
-from .lights import LUMINANCE as _LUMA
+from ..engine.lights import LUMINANCE as _LUMA
 
 NMAX = 16  # the shaders' bin arrays (gather_surface_common.glsl)
 PLANE_TOLERANCE = 0.25

@@ -3,7 +3,7 @@
 become one report, and a failed bake has changed nothing."""
 import bpy
 
-from ..gpu_passes.errors import BakeError
+from ..engine.errors import BakeError
 from . import pipeline
 from .properties import to_settings
 

@@ -11,9 +11,9 @@ import sys
 
 import bpy
 
-from ..gpu_passes.errors import BakeError
-from ..gpu_passes import settings as S
-from ..gpu_passes.settings import BakeSettings
+from ..engine.errors import BakeError
+from ..engine import settings as S
+from ..engine.settings import BakeSettings
 
 _handle = None
 PREFIX = "photon_gather: error: "

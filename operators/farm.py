@@ -9,18 +9,18 @@ them.
 - ``farm-trace --output DIR (--part I --parts N | --chunks A:B)``: traces its range of
   photon chunks against the prepared layout into a partial file beside it.
 - ``farm-merge --output DIR``: checks that the partial files cover every chunk once,
-  adds them up (exactly: ``gpu_passes/photon_sums.py``), gathers, writes the EXRs and
+  adds them up (exactly: ``engine/photon_sums.py``), gathers, writes the EXRs and
   ``DIR/<name>_baked.blend``, like ``bake --output DIR`` with the same settings, whose
   lightmaps it equals bit for bit.
 
-The engine side (layout and partial files, their checks) is ``gpu_passes/farm.py``."""
+The engine side (layout and partial files, their checks) is ``engine/farm.py``."""
 import os
 import time
 
-from ..gpu_passes import farm as farm_engine
-from ..gpu_passes import photon_tracing
-from ..gpu_passes.errors import BakeError
-from ..gpu_passes.settings import BakeSettings
+from ..engine import farm as farm_engine
+from ..engine import photon_tracing
+from ..engine.errors import BakeError
+from ..engine.settings import BakeSettings
 from . import pipeline
 
 ACTIONS = ("farm-prepare", "farm-trace", "farm-merge")
@@ -189,7 +189,7 @@ def main(context, args):
                 settings = settings.with_changes(bake_until="PHOTONS")
             # Every task traces with the ray caster the prepare resolved (Embree and the
             # BVHTree hit alike, not bit for bit): a Worker without it says so.
-            from ..gpu_passes import raycast
+            from ..engine import raycast
             settings = settings.with_changes(tracer=raycast.resolve(settings.tracer))
             objects = batch._objects(context.view_layer, args.objects)
             job = FarmJob(context, settings, args.output, objects=objects)

@@ -16,7 +16,7 @@ import os
 import bpy
 import numpy as np
 
-from ..gpu_passes.errors import BakeError
+from ..engine.errors import BakeError
 
 COLORSPACE = "Non-Color"
 # Custom property on each lightmap image: the bake's estimated relative noise (0.05 = 5 %).

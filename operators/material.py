@@ -8,7 +8,7 @@ Owns the nodes the add-on adds to a material, all inside one frame named and lab
 
 and their exact removal (``remove_lightmap_nodes`` leaves the tree as it was, which
 ``snapshot_material`` lets tests and the bake's rollback check). This is the Blender
-adapter: it uses bpy and never touches the engine (``gpu_passes``).
+adapter: it uses bpy and never touches the engine (``engine``, ``gpu_passes``).
 
 Choices made here (the lead may revisit them):
 - The base colour is the 'Base Color' of a Principled BSDF or the 'Color' of a Diffuse
@@ -150,7 +150,7 @@ def _build(material, uv_map, lightmaps, view=False):
         before = set(material.node_tree.nodes.keys()) if had_tree else set()
         material.use_nodes = True
         if material.node_tree is None:
-            from ..gpu_passes.errors import BakeError
+            from ..engine.errors import BakeError
             raise BakeError(f"Material '{material.name}' has no node tree; open it in the "
                             "Shader Editor once and bake again")
         created = [n for n in material.node_tree.nodes.keys() if n not in before]

@@ -1,7 +1,7 @@
 """Plans and runs one bake: the adapter between Blender and the engine. It reads the
 scene into the engine's ``SceneDescription`` (``scene_data``), lets the engine's
-``BakeRun`` run the stages in the paper's order (``gpu_passes/bake_run.py``,
-``gpu_passes/bake_gather.py``), and only then changes Blender (UV layers, images,
+``BakeRun`` run the stages in the paper's order (``engine/bake_run.py``,
+``engine/bake_gather.py``), and only then changes Blender (UV layers, images,
 materials) inside a ``Transaction`` that puts everything back if any step fails or is
 cancelled.
 
@@ -12,9 +12,9 @@ import time
 
 import numpy as np
 
-from ..gpu_passes import bake_run
-from ..gpu_passes.bake_run import AtlasGroup, BakeReport, ENERGY_CUT_WARNING  # noqa: F401
-from ..gpu_passes.errors import BakeError
+from ..engine import bake_run
+from ..engine.bake_run import AtlasGroup, BakeReport, ENERGY_CUT_WARNING  # noqa: F401
+from ..engine.errors import BakeError
 from . import scene_data
 
 IMAGE_PREFIX = "PhotonGather"

@@ -1,7 +1,7 @@
 """``photon_gather.preview`` (the live viewport preview, issue 12) and
 ``photon_gather.preview_keep``.
 
-The Blender side of ``gpu_passes/preview_loop.py``: it reads the scene through the bake's
+The Blender side of ``engine/preview_loop.py``: it reads the scene through the bake's
 own stages (``pipeline.BakeJob``), starts the engine (tracing workers, and in the UI the
 gather server), copies each finished picture into the lightmap images in place, watches
 edits through a depsgraph handler and restarts the tracing where they change the light.
@@ -26,8 +26,8 @@ import bpy
 import numpy as np
 from bpy.app.handlers import persistent
 
-from ..gpu_passes import preview_loop
-from ..gpu_passes.errors import BakeError, Warnings
+from ..engine import preview_loop
+from ..engine.errors import BakeError, Warnings
 from . import images as images_mod
 from . import pipeline, scene_data
 from .properties import to_settings
@@ -150,7 +150,7 @@ def _topology(job):
 def prepare(context, settings, objects, previous=None, kind=TOPOLOGY):
     """A BakeJob read up to the photons (atlas, texel maps, invalid texels, BVH), reusing
     what ``previous`` built where the change ``kind`` leaves it valid."""
-    from ..gpu_passes import bake_gather
+    from ..engine import bake_gather
     if previous is not None and kind == LIGHTS:
         job = previous
         engine = job.engine
@@ -429,7 +429,7 @@ class Controller:
     def keep(self):
         """The preview's photons as a bake: gathered with the bake's settings
         (bake_gather.gather), written (EXR) and wired (BakeJob._commit)."""
-        from ..gpu_passes import bake_gather
+        from ..engine import bake_gather
         t = self.totals
         if t is None:
             raise BakeError("The preview has no photons to keep yet")
@@ -468,7 +468,7 @@ def _frame_stats(frame):
 
 
 def preview_loop_processes(settings):
-    from ..gpu_passes import photon_tracing
+    from ..engine import photon_tracing
     return photon_tracing.available_processes(settings.processes)
 
 

@@ -5,14 +5,14 @@ import bpy
 from bpy.props import (BoolProperty, EnumProperty, FloatProperty, IntProperty,
                        PointerProperty, StringProperty)
 
-from ..gpu_passes import settings as S
-from ..gpu_passes.settings import BakeSettings
+from ..engine import settings as S
+from ..engine.settings import BakeSettings
 
 _DEFAULT = BakeSettings()
 
 
 def _items(allowed, labels):
-    """EnumProperty items for the values ``gpu_passes.settings`` allows, in its order;
+    """EnumProperty items for the values ``engine.settings`` allows, in its order;
     ``labels`` maps each value to its (name, tooltip). A value added there without a
     label here (or a label for a value it does not allow) fails at import."""
     if set(labels) != set(allowed):
@@ -29,7 +29,7 @@ def _fixed_kernel(settings, _context):
 
 def _setting(kind, key, name, description, bounds=None, **options):
     """The property for BakeSettings' field ``key``: its default, and its range
-    ``bounds`` (a ``gpu_passes.settings`` *_RANGE pair), from the one source."""
+    ``bounds`` (a ``engine.settings`` *_RANGE pair), from the one source."""
     if bounds is not None:
         options.update(min=bounds[0], max=bounds[1])
     return kind(name=name, description=description, default=getattr(_DEFAULT, key),

@@ -7,8 +7,8 @@ from dataclasses import dataclass
 import bpy
 import numpy as np
 
-from ..gpu_passes.bake_run import MaterialInfo, MeshData  # noqa: F401 (MaterialInfo: re-exported)
-from ..gpu_passes.errors import BakeError
+from ..engine.bake_run import MaterialInfo, MeshData  # noqa: F401 (MaterialInfo: re-exported)
+from ..engine.errors import BakeError
 
 DEFAULT_ALBEDO = (0.8, 0.8, 0.8)  # what Blender renders an object without material with
 
@@ -333,7 +333,7 @@ def is_portal(light):
 def read_lights(view_layer, warnings, portals=False):
     """Every visible light object as the engine's ``lights.Light``; light portals are
     left out (they emit nothing), or with ``portals`` only they are read."""
-    from ..gpu_passes.lights import Light
+    from ..engine.lights import Light
 
     result = []
     for ob in view_layer.objects:
@@ -562,7 +562,7 @@ def read_world(scene, warnings):
     Diffuse off). A Background of a colour or an equirectangular Environment Texture
     (through a Mapping node's rotation) is read directly; anything else (a Sky Texture,
     other nodes) is evaluated by Cycles into an equirectangular map once."""
-    from ..gpu_passes.world_light import EnvMap, World
+    from ..engine.world_light import EnvMap, World
 
     world = scene.world
     if world is None:

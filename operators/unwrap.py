@@ -2,7 +2,7 @@
 mesh objects, packed as the bake would pack it."""
 import bpy
 
-from ..gpu_passes.errors import BakeError
+from ..engine.errors import BakeError
 from . import pipeline
 from .bake import _bake_poll
 from .properties import to_settings

@@ -8,8 +8,8 @@ import time
 import numpy as np
 import pytest
 
-from photon_gather.gpu_passes import atlas
-from photon_gather.gpu_passes.errors import BakeError
+from photon_gather.engine import atlas
+from photon_gather.engine.errors import BakeError
 from support.meshes import cube, uv_sphere
 
 
@@ -258,7 +258,7 @@ def test_a_crashing_xatlas_is_retried_and_never_takes_the_process_down(tmp_path,
     child that died of a signal, and turns repeated crashes into a BakeError."""
     import os
     import signal
-    from photon_gather.gpu_passes.errors import BakeError
+    from photon_gather.engine.errors import BakeError
     v, f = cube()
     real = atlas._pack
     marker = tmp_path / "crashes"

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 import photon_gather
-from photon_gather.gpu_passes.errors import Warnings
+from photon_gather.engine.errors import Warnings
 from photon_gather.operators import batch as batch_mod
 from photon_gather.operators import images as images_mod
 from photon_gather.operators import scene_data

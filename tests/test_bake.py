@@ -12,11 +12,11 @@ import pytest
 
 import photon_gather
 from photon_gather.gpu_passes import gather as gather_mod
-from photon_gather.gpu_passes import noise as noise_mod
-from photon_gather.gpu_passes.errors import BakeCancelled, BakeError
+from photon_gather.engine import noise as noise_mod
+from photon_gather.engine.errors import BakeCancelled, BakeError
 from photon_gather.operators import images as images_mod
 from photon_gather.operators import material as material_mod
-from photon_gather.gpu_passes.lights import LUMINANCE
+from photon_gather.engine.lights import LUMINANCE
 from photon_gather.operators import pipeline
 from photon_gather.operators.properties import to_settings
 from devkit import scenes

@@ -1,4 +1,4 @@
-"""The engine side of a bake without a Blender scene (``gpu_passes/bake_run.py``,
+"""The engine side of a bake without a Blender scene (``engine/bake_run.py``,
 ``bake_gather.py``, and the maths the bake used to keep in the adapter: merging rounds,
 capping the direct flux, the automatic radius, planning rounds)."""
 import dataclasses
@@ -6,10 +6,12 @@ import dataclasses
 import numpy as np
 import pytest
 
-from photon_gather.gpu_passes import bake_run, gather, lights, noise, progressive
-from photon_gather.gpu_passes.errors import BakeError
-from photon_gather.gpu_passes.photon_tracing import TraceResult
-from photon_gather.gpu_passes.settings import BakeSettings
+from photon_gather.engine import bake_run, lights, noise, progressive
+
+from photon_gather.gpu_passes import gather
+from photon_gather.engine.errors import BakeError
+from photon_gather.engine.photon_tracing import TraceResult
+from photon_gather.engine.settings import BakeSettings
 from support.meshes import cube
 
 

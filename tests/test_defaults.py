@@ -4,7 +4,7 @@ roulette end; a radius a user or a script asks for is a fixed kernel."""
 import bpy
 import pytest
 
-from photon_gather.gpu_passes.settings import BakeSettings
+from photon_gather.engine.settings import BakeSettings
 from photon_gather.operators import batch
 from photon_gather.operators.properties import to_settings
 
@@ -37,7 +37,7 @@ def test_a_radius_asked_for_is_a_fixed_kernel():
 
 
 def test_surface_gather_radius_is_bounded():
-    from photon_gather.gpu_passes.errors import BakeError
+    from photon_gather.engine.errors import BakeError
     with pytest.raises(BakeError, match="surface gather takes at most 16"):
         BakeSettings(auto_kernel=False, kernel_radius=20, resolution=256).validated()
     BakeSettings(auto_kernel=False, kernel_radius=20, resolution=256,
@@ -77,6 +77,6 @@ def test_many_charts_fit_with_less_padding_and_say_so():
     assert len(said) == 1, job.report.warnings
     assert ob.photon_gather.lightmap is not None
     # An explicit padding is the user's: no quiet fallback, the refusal names the fix.
-    from photon_gather.gpu_passes.errors import BakeError
+    from photon_gather.engine.errors import BakeError
     with pytest.raises(BakeError, match="raise 'resolution'"):
         run_job(photons=20_000, resolution=64, padding=4)

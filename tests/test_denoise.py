@@ -1,4 +1,4 @@
-"""The learned denoiser (gpu_passes/denoise.py, issue 16): OIDN's RTLightmap filter on
+"""The learned denoiser (engine/denoise.py, issue 16): OIDN's RTLightmap filter on
 the ungathered photon map, chart by chart, each chart's level kept.
 
 Engine tests on synthetic maps (no Blender), then whole bakes: the fallback where the
@@ -10,10 +10,10 @@ import sys
 import numpy as np
 import pytest
 
-from photon_gather.gpu_passes import denoise
-from photon_gather.gpu_passes.errors import BakeError
-from photon_gather.gpu_passes.lights import LUMINANCE
-from photon_gather.gpu_passes.settings import BakeSettings
+from photon_gather.engine import denoise
+from photon_gather.engine.errors import BakeError
+from photon_gather.engine.lights import LUMINANCE
+from photon_gather.engine.settings import BakeSettings
 
 needs_oidn = pytest.mark.skipif(not denoise.available()[0],
                                 reason="Open Image Denoise does not load: "
@@ -139,7 +139,7 @@ RHO, POWER = 0.5, 100.0
 def _sphere_bake(photons, **values):
     from devkit import scenes
     from support.bake_helpers import lightmap_level, run_job, select_only
-    from photon_gather.gpu_passes import noise
+    from photon_gather.engine import noise
 
     sphere, _, mesh_area = scenes.closed_sphere(radius=1.0, albedo=RHO, subdivisions=3,
                                                 power=POWER)

@@ -15,10 +15,10 @@ import pytest
 
 import bpy  # noqa: F401  - makes mathutils importable with the PyPI bpy module
 
-from photon_gather.gpu_passes import lights as L
-from photon_gather.gpu_passes import photon_tracing as pt
-from photon_gather.gpu_passes.settings import BakeSettings
-from photon_gather.gpu_passes import bake_run
+from photon_gather.engine import lights as L
+from photon_gather.engine import photon_tracing as pt
+from photon_gather.engine.settings import BakeSettings
+from photon_gather.engine import bake_run
 from devkit import scenes
 from support.bake_helpers import lightmap_level, run_job, select_only
 from support.meshes import icosphere

@@ -9,8 +9,8 @@ import bpy
 import pytest
 
 import photon_gather
-from photon_gather.gpu_passes.errors import BakeError
-from photon_gather.gpu_passes.settings import BakeSettings
+from photon_gather.engine.errors import BakeError
+from photon_gather.engine.settings import BakeSettings
 from photon_gather.ui import panel
 
 ROOT = pathlib.Path(photon_gather.__file__).resolve().parent
@@ -67,11 +67,13 @@ def test_engine_never_imports_bpy():
 import importlib, pkgutil, sys, types
 pkg = types.ModuleType('photon_gather'); pkg.__path__ = [{str(ROOT)!r}]
 sys.modules['photon_gather'] = pkg
-import photon_gather.gpu_passes as gp
-names = [m.name for m in pkgutil.iter_modules(gp.__path__)]
-for name in names:
-    importlib.import_module('photon_gather.gpu_passes.' + name)
-assert len(names) >= 8, names
+names = []
+for package in ('engine', 'gpu_passes'):
+    pk = importlib.import_module('photon_gather.' + package)
+    for m in pkgutil.iter_modules(pk.__path__):
+        importlib.import_module('photon_gather.' + package + '.' + m.name)
+        names.append(package + '.' + m.name)
+assert len(names) >= 12, names
 print('bpy' in sys.modules, sorted(names))
 """
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
@@ -104,10 +106,10 @@ def test_readme_architecture_tree_is_the_tree():
     import re
     readme = (ROOT / "README.md").read_text(encoding="utf-8")
     tree = readme.split("## Architecture", 1)[1].split("```", 2)[1]
-    for folder in ("gpu_passes", "operators", "ui", "tools", "tools/devkit"):
+    for folder in ("engine", "gpu_passes", "operators", "ui", "tools", "tools/devkit"):
         assert f"{folder.rsplit('/', 1)[-1]}/" in tree, folder
         for path in (ROOT / folder).glob("*.py"):
-            if path.name != "__init__.py" or folder in ("gpu_passes", "operators"):
+            if path.name != "__init__.py" or folder in ("engine", "gpu_passes", "operators"):
                 assert path.name in tree or path.stem in tree, path
     for name in re.findall(r"[\w/]+\.(?:py|toml|md|txt)\b", tree):
         found = list(ROOT.glob(f"**/{name}"))

@@ -113,10 +113,11 @@ def test_zip_holds_the_package_and_only_this_platforms_wheels(platform_zip):
         names = set(zf.namelist())
         manifest = tomllib.loads(zf.read("blender_manifest.toml").decode())
     assert {"__init__.py", "gpu_passes/gather.py", "gpu_passes/gather_loop.frag.glsl",
+            "engine/photon_tracing.py",
             "operators/bake.py", "ui/panel.py"} <= names
     assert sorted(n for n in names if n.endswith(".whl")) == sorted(w[2:] for w in wheels)
     assert {n.split("/")[0] for n in names} <= {
-        "__init__.py", "blender_manifest.toml", "gpu_passes", "operators", "ui", "wheels",
+        "__init__.py", "blender_manifest.toml", "engine", "gpu_passes", "operators", "ui", "wheels",
         "README.md", "LICENSE"}, names
     assert not any(n.rpartition("/")[2].startswith("numpy") for n in names)
     assert manifest["build"]["generated"]["platforms"] == [platform]
@@ -249,7 +250,7 @@ def test_install_enable_bake_disable_remove(platform_zip, tmp_path, no_gl):
         assert r["modules"][name] and r["modules"][name].startswith(site), r["modules"]
     # The default tracer (AUTO) loaded Embree from the zip's wheel in the bake's process.
     assert "embreex" in r["imported_by_bake"], r["imported_by_bake"]
-    # xatlas runs in a forked child (gpu_passes/atlas.py), so only the GL modules show up
+    # xatlas runs in a forked child (engine/atlas.py), so only the GL modules show up
     # as imported in this process; the bake's UVs prove xatlas ran from the zip's wheel
     # (the module paths above), and moderngl is imported exactly when GL is used.
     assert ("moderngl" in r["imported_by_bake"]) is (not no_gl), r["imported_by_bake"]

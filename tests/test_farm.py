@@ -1,4 +1,4 @@
-"""One bake split over farm tasks (issue 13): the exact chunk sums (gpu_passes/photon_sums.py),
+"""One bake split over farm tasks (issue 13): the exact chunk sums (engine/photon_sums.py),
 trace_chunks against trace, and the batch sub-commands farm-prepare / farm-trace /
 farm-merge run as a farm runs them, one process per task (``python batch.py -b FILE
 --command photon_gather ...``), against a plain ``bake``. Every equality is exact: the
@@ -11,9 +11,9 @@ import sys
 import numpy as np
 import pytest
 
-from photon_gather.gpu_passes import lights as L
-from photon_gather.gpu_passes import photon_sums as ps
-from photon_gather.gpu_passes import photon_tracing as pt
+from photon_gather.engine import lights as L
+from photon_gather.engine import photon_sums as ps
+from photon_gather.engine import photon_tracing as pt
 from support.meshes import icosphere
 from support.trace_scenes import make_scene
 
@@ -243,9 +243,9 @@ def test_a_daylit_farm_bake_equals_the_plain_bake(tmp_path):
 def test_farm_prepare_refuses_view(tmp_path):
     """The partial files carry photon sums, not direction reservoirs: a VIEW bake is
     refused at prepare with the one-line reason, and nothing is written."""
-    from photon_gather.gpu_passes import farm
-    from photon_gather.gpu_passes.errors import BakeError
-    from photon_gather.gpu_passes.settings import BakeSettings
+    from photon_gather.engine import farm
+    from photon_gather.engine.errors import BakeError
+    from photon_gather.engine.settings import BakeSettings
 
     with pytest.raises(BakeError, match="farm bake gathers 'DIFFUSE' only"):
         farm.save_layout(str(tmp_path / "f"), None, BakeSettings(specular="VIEW"), [], 1, "x")

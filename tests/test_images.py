@@ -12,7 +12,7 @@ import bpy
 import numpy as np
 import pytest
 
-from photon_gather.gpu_passes.errors import BakeError
+from photon_gather.engine.errors import BakeError
 from photon_gather.operators import images
 
 

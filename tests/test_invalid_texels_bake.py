@@ -1,5 +1,5 @@
 """Invalid texels in a whole bake (issue 9, part 5): the Cornell box's floor under its two
-boxes is found (gpu_passes/validity.py), left out of the gather and dilated over, so the
+boxes is found (engine/validity.py), left out of the gather and dilated over, so the
 lit floor next to a box is neither darkened nor leaking. Judged against Cycles' 64-bounce
 bake of the same UV layout, per surface, the floor outside a 1.5-texel band around the
 boxes against the other surfaces (the issue's goal: within 1.5x)."""
@@ -8,7 +8,7 @@ import pytest
 
 import bpy
 
-from photon_gather.gpu_passes import validity
+from photon_gather.engine import validity
 from photon_gather.operators import images as images_mod
 from devkit import scenes
 from devkit.cycles_bake import cycles_bake
@@ -17,7 +17,7 @@ from support.bake_helpers import configure, run_job, select_only
 pytestmark = pytest.mark.usefixtures("fresh_blender_scene")
 
 RES = 96
-from photon_gather.gpu_passes.lights import LUMINANCE as LUMA  # noqa: E402
+from photon_gather.engine.lights import LUMINANCE as LUMA  # noqa: E402
 
 
 def _grow(mask, texels):

@@ -3,7 +3,7 @@ import math
 
 import numpy as np
 
-from photon_gather.gpu_passes.lightmap import dilate, finish
+from photon_gather.engine.lightmap import dilate, finish
 
 
 def two_charts():

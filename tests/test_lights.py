@@ -1,4 +1,4 @@
-"""Light sources (gpu_passes/lights.py): flux conventions of docs/physics.md, photon sampling
+"""Light sources (engine/lights.py): flux conventions of docs/physics.md, photon sampling
 distributions and direct irradiance against analytic values. Pure numpy.
 
 Tolerances: exact identities are checked to float64 rounding (1e-12 relative); Monte
@@ -10,7 +10,7 @@ import math
 import numpy as np
 import pytest
 
-from photon_gather.gpu_passes import lights as L
+from photon_gather.engine import lights as L
 
 
 def rot_x(angle, translation=(0, 0, 0)):

@@ -1,5 +1,5 @@
-"""The noise estimate (gpu_passes/noise.py) and the progressive-bake rules
-(gpu_passes/progressive.py), on synthetic photon maps whose noise is known exactly.
+"""The noise estimate (engine/noise.py) and the progressive-bake rules
+(engine/progressive.py), on synthetic photon maps whose noise is known exactly.
 
 Synthetic scene: one flat chart of W x W texels, 1 m^2 each, N photons of equal flux
 landing uniformly (so E[G] = total flux / total area at every texel, also where the kernel
@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 
 from photon_gather.gpu_passes import gather as gather_mod
-from photon_gather.gpu_passes import noise
-from photon_gather.gpu_passes import progressive
+from photon_gather.engine import noise
+from photon_gather.engine import progressive
 from photon_gather.gpu_passes.texel_maps import TexelMaps
 
 W = 128

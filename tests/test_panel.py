@@ -9,7 +9,7 @@ import types
 import bpy
 import pytest
 
-from photon_gather.gpu_passes.errors import BakeError
+from photon_gather.engine.errors import BakeError
 from photon_gather.operators import images as images_mod
 from photon_gather.operators import pipeline
 from photon_gather.operators.properties import PhotonGatherSettings

@@ -4,7 +4,7 @@ import math
 import numpy as np
 import pytest
 
-from photon_gather.gpu_passes.photon_textures import accumulate
+from photon_gather.engine.photon_textures import accumulate
 
 
 def test_ten_million_photons_sum_exactly():

@@ -1,4 +1,4 @@
-"""Photon tracer (gpu_passes/photon_tracing.py) on scenes built with numpy and traced
+"""Photon tracer (engine/photon_tracing.py) on scenes built with numpy and traced
 through the default tracer (Embree where embreex loads, else a real mathutils BVHTree;
 tests/test_tracers.py compares the two): the closed diffuse sphere of docs/physics.md, a lit plane
 with an analytic irradiance, a sun, an emitting mesh and direct lighting with shadows.
@@ -15,9 +15,9 @@ import math
 import numpy as np
 import pytest
 
-from photon_gather.gpu_passes import lights as L
-from photon_gather.gpu_passes import photon_tracing as pt
-from photon_gather.gpu_passes.errors import BakeCancelled
+from photon_gather.engine import lights as L
+from photon_gather.engine import photon_tracing as pt
+from photon_gather.engine.errors import BakeCancelled
 from support.meshes import icosphere
 from support.trace_scenes import make_scene
 

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 import photon_gather
-from photon_gather.gpu_passes import bake_gather, preview_loop
+from photon_gather.engine import bake_gather, preview_loop
 from photon_gather.operators import images as images_mod
 from photon_gather.operators import material as material_mod
 from photon_gather.operators import pipeline, preview

@@ -10,10 +10,10 @@ import numpy as np
 import pytest
 
 import photon_gather
-from photon_gather.gpu_passes import noise, photon_tracing, progressive
-from photon_gather.gpu_passes.errors import BakeError
+from photon_gather.engine import noise, photon_tracing, progressive
+from photon_gather.engine.errors import BakeError
 from photon_gather.operators import images as images_mod
-from photon_gather.gpu_passes.lights import LUMINANCE
+from photon_gather.engine.lights import LUMINANCE
 from photon_gather.operators import pipeline
 from photon_gather.operators.properties import to_settings
 from devkit import scenes
@@ -188,7 +188,7 @@ def test_full_lighting_in_rounds_keeps_one_direct_term(sphere, monkeypatch):
     the same scene within 1 % (the indirect part is half the level here, rho = 0.5, and
     its mean over ~5,000 texels is good to ~0.2 % in either bake; the direct part is
     deterministic for a point light)."""
-    from photon_gather.gpu_passes import photon_tracing as pt_mod
+    from photon_gather.engine import photon_tracing as pt_mod
     ob, _ = sphere
     calls = [0]
     real = pt_mod.direct_lighting
@@ -211,7 +211,7 @@ def test_full_lighting_in_rounds_keeps_one_direct_term(sphere, monkeypatch):
 def test_cancel_after_the_pilot_round_changes_nothing(sphere):
     """Esc once the pilot round is traced and gathered (its noise measured), before the
     next round: BakeCancelled, and the file is as before (the previous bake kept)."""
-    from photon_gather.gpu_passes.errors import BakeCancelled
+    from photon_gather.engine.errors import BakeCancelled
     from support.bake_helpers import file_state
 
     ob, _ = sphere

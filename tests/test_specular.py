@@ -1,5 +1,5 @@
 """Specular 'VIEW' (issue 11): photon directions per texel with the paper's
-luminance-proportional resampling (gpu_passes/photon_dirs.py), the view-dependent gather
+luminance-proportional resampling (engine/photon_dirs.py), the view-dependent gather
 (gpu_passes/view_gather.py, gather_view.frag.glsl) and the bake that uses them.
 
 Physics checks use the closed diffuse sphere of docs/physics.md: inside it the indirect
@@ -12,11 +12,11 @@ spread of the independent per-texel terms measured in the same run.
 import numpy as np
 import pytest
 
-from photon_gather.gpu_passes import lights as L
-from photon_gather.gpu_passes import photon_dirs as pd
-from photon_gather.gpu_passes import photon_tracing as pt
+from photon_gather.engine import lights as L
+from photon_gather.engine import photon_dirs as pd
+from photon_gather.engine import photon_tracing as pt
 from photon_gather.gpu_passes import view_gather as vg
-from photon_gather.gpu_passes.settings import BakeSettings
+from photon_gather.engine.settings import BakeSettings
 from support.meshes import icosphere
 from support.trace_scenes import make_scene
 
@@ -130,7 +130,7 @@ def test_directions_do_not_change_the_photons_and_merge_alike_for_any_process_co
 def test_rounds_merge_like_the_flux_maps(sphere):
     """Two rounds' reservoirs merged photon-weighted (merge_rounds) hold the combined
     flux map's luminance per texel, as progressive.merge_flux combines the maps."""
-    from photon_gather.gpu_passes import progressive
+    from photon_gather.engine import progressive
 
     scene = make_scene(*sphere, 0.5)
     light = L.Light("P", "POINT", (10.0, 10.0, 10.0))

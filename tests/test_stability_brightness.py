@@ -68,7 +68,7 @@ def test_accumulation_of_a_million_photons_in_few_texels_loses_nothing():
     photons = 1_000_000
     configure(photons=photons, resolution=16, kernel_radius=0, seed=7)
     select_only([plane])
-    from photon_gather.gpu_passes import photon_tracing
+    from photon_gather.engine import photon_tracing
     # The bake gives the scene as the tracer sees it; albedo 0 deposits nothing indirect,
     # so the million photons' first hits are traced into the bake's own lightmap texels.
     job = run_job(photons=10_000, lighting="INDIRECT", max_bounces=1)

@@ -9,7 +9,7 @@ import bpy
 import numpy as np
 import pytest
 
-from photon_gather.gpu_passes.errors import BakeError
+from photon_gather.engine.errors import BakeError
 from photon_gather.operators import images as images_mod
 from photon_gather.operators import pipeline
 from devkit import scenes
@@ -40,7 +40,8 @@ def test_resolution_16():
 def test_resolution_8192_atlas_texel_maps_gather():
     """Atlas, texel maps and gather of one quad at 8192^2 (photons traced straight into
     the texel maps' flux: 67M texels; the Blender image stages are not run)."""
-    from photon_gather.gpu_passes import gather, photon_tracing
+    from photon_gather.engine import photon_tracing
+    from photon_gather.gpu_passes import gather
     bm = bmesh.new()
     bmesh.ops.create_grid(bm, x_segments=1, y_segments=1, size=1.0)
     plane = scenes._object_from_bmesh("Plane", bm, scenes.make_material("P", 0.5))

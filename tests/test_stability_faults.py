@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from photon_gather.gpu_passes import gl_context
-from photon_gather.gpu_passes.errors import BakeCancelled
+from photon_gather.engine.errors import BakeCancelled
 from photon_gather.operators import pipeline
 from support.bake_helpers import file_state, settings, small_scene
 from support.stability_record import fmt, record
@@ -18,12 +18,12 @@ pytestmark = pytest.mark.usefixtures("fresh_blender_scene")
 
 STAGES = {  # module, function: one per stage, in order
     "read scene": ("photon_gather.operators.scene_data", "read_mesh"),
-    "atlas": ("photon_gather.gpu_passes.atlas", "pack"),
+    "atlas": ("photon_gather.engine.atlas", "pack"),
     "texel maps": ("photon_gather.gpu_passes.texel_maps", "rasterize"),
-    "trace": ("photon_gather.gpu_passes.photon_tracing", "trace"),
-    "invalid texels": ("photon_gather.gpu_passes.validity", "invalid_texels"),
+    "trace": ("photon_gather.engine.photon_tracing", "trace"),
+    "invalid texels": ("photon_gather.engine.validity", "invalid_texels"),
     "gather": ("photon_gather.gpu_passes.surface_gather", "gather_surface"),
-    "lightmap": ("photon_gather.gpu_passes.lightmap", "finish"),
+    "lightmap": ("photon_gather.engine.lightmap", "finish"),
     "commit: material nodes": ("photon_gather.operators.material", "ensure_lightmap_nodes"),
     "commit: UV layer": ("photon_gather.operators.pipeline", "BakeJob._write_uv_layer"),
 }

@@ -8,7 +8,7 @@ import bpy
 import numpy as np
 import pytest
 
-from photon_gather.gpu_passes.errors import BakeError
+from photon_gather.engine.errors import BakeError
 from photon_gather.operators import images as images_mod
 from devkit import scenes
 from support.bake_helpers import (bake_error, closed_room, configure, make_light, run_job,

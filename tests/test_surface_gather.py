@@ -7,7 +7,7 @@ import pytest
 
 from photon_gather.gpu_passes import gather, surface_gather, texel_maps
 
-from photon_gather.gpu_passes.lights import LUMINANCE as LUMA  # noqa: E402
+from photon_gather.engine.lights import LUMINANCE as LUMA  # noqa: E402
 COLOUR = np.array([1.0, 0.8, 0.5])
 
 

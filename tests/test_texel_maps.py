@@ -5,7 +5,9 @@ import math
 import numpy as np
 import pytest
 
-from photon_gather.gpu_passes import atlas, gl_context, texel_maps
+from photon_gather.engine import atlas
+
+from photon_gather.gpu_passes import gl_context, texel_maps
 from photon_gather.gpu_passes.texel_maps import choose_supersample, rasterize
 from support.meshes import cube, uv_sphere
 

@@ -1,4 +1,4 @@
-"""The two ray casters (gpu_passes/raycast.py): Embree (embreex, batched) and Blender's
+"""The two ray casters (engine/raycast.py): Embree (embreex, batched) and Blender's
 BVHTree (one Python call per ray, the reference). One photon estimator runs on both; only
 the cast differs. Checked here: the casts agree ray by ray; the photon maps agree per
 texel within the photon noise (closed sphere, Cornell box); each tracer is deterministic
@@ -22,11 +22,11 @@ import numpy as np
 import pytest
 
 import photon_gather
-from photon_gather.gpu_passes import lights as L
-from photon_gather.gpu_passes import photon_tracing as pt
-from photon_gather.gpu_passes import raycast
-from photon_gather.gpu_passes.errors import BakeError
-from photon_gather.gpu_passes.settings import BakeSettings
+from photon_gather.engine import lights as L
+from photon_gather.engine import photon_tracing as pt
+from photon_gather.engine import raycast
+from photon_gather.engine.errors import BakeError
+from photon_gather.engine.settings import BakeSettings
 from devkit import scenes
 from support.bake_helpers import bake_error, run_job, select_only, small_scene
 from support.meshes import cube, icosphere
@@ -48,7 +48,7 @@ def _sphere_scene():
 def _box_scene():
     """A room (cube, inward) with a box inside, 5 cm above the floor: shared edges and
     corners, grazing rays, closed (no ray escapes). (Coincident faces, a box standing on
-    the floor, are a tie either caster breaks its own way: gpu_passes/validity.py.)"""
+    the floor, are a tie either caster breaks its own way: engine/validity.py.)"""
     v, f = cube(2.0, (-1.0, -1.0, -1.0))
     bv, bf = cube(0.6, (0.1, -0.5, -0.95))
     verts = np.concatenate([v, bv])

@@ -14,7 +14,7 @@ from support.bake_helpers import run_job, select_only
 pytestmark = pytest.mark.usefixtures("fresh_blender_scene")
 
 POWER, RHO = 100.0, 0.5
-from photon_gather.gpu_passes.lights import LUMINANCE as LUMA  # noqa: E402
+from photon_gather.engine.lights import LUMINANCE as LUMA  # noqa: E402
 
 
 def _sphere_bake(layout, photons=300_000, resolution=128, **values):

@@ -1,4 +1,4 @@
-"""Invalid texels (gpu_passes/validity.py) on scenes built with numpy and a real mathutils
+"""Invalid texels (engine/validity.py) on scenes built with numpy and a real mathutils
 BVHTree: a box standing on a floor (closed, without bottom, sunk, rotated), a single-sided
 table top, a closed room seen from inside, walls pushed into walls, a smooth sphere.
 
@@ -22,9 +22,9 @@ import pytest
 import bpy  # noqa: F401  - makes mathutils importable with the PyPI bpy module
 from mathutils.bvhtree import BVHTree
 
-from photon_gather.gpu_passes import photon_tracing as pt
+from photon_gather.engine import photon_tracing as pt
 from photon_gather.gpu_passes import texel_maps as tm
-from photon_gather.gpu_passes import validity as V
+from photon_gather.engine import validity as V
 from support import meshes
 
 X, Y, Z = np.eye(3)
@@ -447,7 +447,7 @@ def test_ray_pattern_is_cosine_weighted():
     np.testing.assert_allclose(p[16:, 2], math.cos(math.radians(85)), atol=1e-12)
 
 
-def test_gpu_passes_do_not_import_bpy():
+def test_validity_does_not_import_bpy():
     import ast
     import inspect
     tree = ast.parse(inspect.getsource(V))

@@ -8,9 +8,9 @@ import bpy
 import numpy as np
 import pytest
 
-from photon_gather.gpu_passes import noise as noise_mod
-from photon_gather.gpu_passes import photon_tracing, world_light
-from photon_gather.gpu_passes.lights import LUMINANCE
+from photon_gather.engine import noise as noise_mod
+from photon_gather.engine import photon_tracing, world_light
+from photon_gather.engine.lights import LUMINANCE
 from devkit import scenes
 from devkit.cycles_bake import cycles_bake
 from support.bake_helpers import (area_total, configure, lightmap_and_maps, make_light,
@@ -377,7 +377,7 @@ def test_portal_emits_nothing_and_is_ignored_without_sky():
     assert any("portal 'Portal'" in s and "no World light or sun" in s for s in job1.report.skipped)
     assert np.allclose(job1.trace_result.emitted_flux, job0.trace_result.emitted_flux)
     bpy.data.objects.remove(lamp)
-    from photon_gather.gpu_passes.errors import BakeError
+    from photon_gather.engine.errors import BakeError
     with pytest.raises(BakeError, match="no light to bake"):
         run_job(objects=objects)
 

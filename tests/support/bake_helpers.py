@@ -8,7 +8,7 @@ import bpy
 import numpy as np
 import pytest
 
-from photon_gather.gpu_passes.errors import BakeError
+from photon_gather.engine.errors import BakeError
 from photon_gather.operators import images as images_mod
 from photon_gather.operators import material as material_mod
 from photon_gather.operators import pipeline

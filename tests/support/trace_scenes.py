@@ -6,7 +6,7 @@ import bpy  # noqa: F401  - makes mathutils importable with the PyPI bpy module
 import numpy as np
 from mathutils.bvhtree import BVHTree
 
-from photon_gather.gpu_passes import photon_tracing as pt
+from photon_gather.engine import photon_tracing as pt
 
 
 def make_scene(verts, faces, albedo, image=None, lm_uv=None, sizes=None, center=None, radius=None):

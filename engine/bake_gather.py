@@ -27,7 +27,7 @@ def gather(run):
         sid = maps.surface_id if group.valid is None else \
             np.where(group.valid, maps.surface_id, 0)
         if s.specular == "VIEW":
-            from . import view_gather
+            from ..gpu_passes import view_gather
             # L toward the camera is stored as it is (finish divides by pi).
             irradiance = np.pi * view_gather.apply(run, group)
         group.rgba = lightmap.finish(irradiance, sid, s.chart_padding)
@@ -47,8 +47,9 @@ def gather(run):
 def _surface_inputs(group, s, n_max):
     """The seam distances and the object index per texel (1-based, from the chart ids
     of each record) the surface gather needs, computed once per group."""
-    from . import atlas, surface_gather
+    from . import atlas
 
+    from ..gpu_passes import surface_gather
     maps = group.maps
     segments = [atlas.seam_segments(r.triangles, uv, r.positions, ids, s.normal_threshold)
                 for r, uv, ids in zip(group.records, group.uvs, group.chart_ids)]
@@ -65,7 +66,7 @@ def _surface_inputs(group, s, n_max):
 def gather_surface(run, group):
     """The default gather (gpu_passes.surface_gather): a radius per texel, across UV
     seams, invalid texels left out; the float64 reference where there is no GL context."""
-    from . import gl_context, surface_gather
+    from ..gpu_passes import gl_context, surface_gather
 
     s = run.settings
     maps = group.maps
@@ -105,7 +106,7 @@ def gather_surface(run, group):
 def gather_uv(run, group):
     """The paper's UV-space gathers (LOOP, BLEND, NUMPY): one radius for the bake,
     stopped at every chart border; invalid texels left out."""
-    from . import gather as gather_mod
+    from ..gpu_passes import gather as gather_mod
 
     s = run.settings
     maps = group.maps
@@ -213,7 +214,7 @@ def _denoise_fits(run, group):
 
 
 def denoise_group(run, group, irradiance):
-    """The learned denoiser on one lightmap's gathered light (gpu_passes.denoise): chart
+    """The learned denoiser on one lightmap's gathered light (engine.denoise): chart
     by chart, level kept; the denoised halves are kept for the noise figure."""
     from . import denoise
 

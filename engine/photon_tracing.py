@@ -56,7 +56,7 @@ class TraceScene:
     # None: every hit is binned (one island per texel).
     tri_chart: np.ndarray = None
     texel_owner: list = None
-    # Which ray caster traces (gpu_passes/raycast.py): 'AUTO' (Embree where embreex
+    # Which ray caster traces (engine/raycast.py): 'AUTO' (Embree where embreex
     # loads, else the BVHTree), 'EMBREE' or 'BVHTREE'. bvh is needed by 'BVHTREE' (and by
     # the invalid-texel test's nearest-point queries); Embree builds its own scene from
     # tri_positions, in each process.
@@ -555,7 +555,7 @@ def trace_chunks(scene, lights, emitters, photons, max_bounces, seed, store_firs
     """Trace the photon chunks ``chunks`` (a range of chunk indices; None = all of
     ``plan(...).n_chunks``) of the trace ``trace`` would make, and return their exact
     sums (``photon_sums.PhotonSums``). Sums of disjoint ranges add up, in any grouping,
-    to the sums of all the chunks: a farm task traces one range (gpu_passes.farm).
+    to the sums of all the chunks: a farm task traces one range (engine.farm).
     ``directions`` > 0 also keeps that many photon direction reservoirs per texel
     (``photon_dirs``), merged as chunks arrive (a reservoir merge does not depend on the
     order): ``sums.dirs``, a DirectionMaps per image, or None."""

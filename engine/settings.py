@@ -35,11 +35,11 @@ SURFACE_MAX_RADIUS = 16  # the surface gather's bins (gpu_passes/surface_gather.
 MAX_KERNEL_RADIUS_RANGE = (1, SURFACE_MAX_RADIUS)
 DEFAULT_PADDING = 4  # texels between generated charts (dilation and bilinear room)
 BAKE_UNTIL = ("PHOTONS", "NOISE", "TIME")
-# The ray caster (gpu_passes/raycast.py): AUTO = Embree where the embreex wheel loads, else
+# The ray caster (engine/raycast.py): AUTO = Embree where the embreex wheel loads, else
 # Blender's BVHTree; EMBREE where embreex does not load is an error at bake time.
 TRACERS = ("AUTO", "EMBREE", "BVHTREE")
 # AUTO: OIDN's RTLightmap filter where the pyoidn wheel loads, else none; OIDN: that or a
-# BakeError; NONE: the gather's kernel only (gpu_passes/denoise.py).
+# BakeError; NONE: the gather's kernel only (engine/denoise.py).
 DENOISERS = ("AUTO", "OIDN", "NONE")
 TIME_BUDGET_RANGE = (0.1, 86400.0)
 

@@ -31,7 +31,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from . import gather as _gather
+from ..gpu_passes import gather as _gather
 from .lights import LUMINANCE
 
 SAMPLE_TEXELS = 8192

@@ -124,11 +124,11 @@ class BakeReport:
     # (TraceResult.energy_cut: rho^max_bounces in a closed room of albedo rho); the
     # bake warns above ENERGY_CUT_WARNING.
     energy_cut: float = 0.0
-    # The ray caster that traced ('EMBREE' or 'BVHTREE', gpu_passes/raycast.py) and the
+    # The ray caster that traced ('EMBREE' or 'BVHTREE', engine/raycast.py) and the
     # rays it cast per second of photon tracing, all processes together.
     tracer: str = ""
     rays_per_second: float = 0.0
-    # The learned denoiser that ran (gpu_passes.denoise): 'OIDN RTLightmap' or 'none';
+    # The learned denoiser that ran (engine.denoise): 'OIDN RTLightmap' or 'none';
     # with OIDN the noise figure is that of the denoised lightmap (denoise.denoised_noise).
     denoiser: str = "none"
     # Daylight (the World, suns, portals): the fraction of its photons whose first hit is
@@ -277,7 +277,7 @@ class BakeRun:
     def choose_radius(self):
         """Settings.auto_kernel for the one-radius gathers (``gather.bake_radius``); the
         surface gather picks a radius per texel instead."""
-        from . import gather
+        from ..gpu_passes import gather
 
         s = self.settings
         if not s.auto_kernel or s.gather_method == "SURFACE":
@@ -289,7 +289,7 @@ class BakeRun:
         self.report.kernel_radius = radius
 
     def choose_denoiser(self):
-        """What the ``denoiser`` setting runs (gpu_passes.denoise.resolve): AUTO is OIDN
+        """What the ``denoiser`` setting runs (engine.denoise.resolve): AUTO is OIDN
         with the default gather (SURFACE, automatic radius); a fixed kernel or a paper
         gather asked for is kept as it is. OIDN asked for takes the ungathered photon
         map whatever the radius, and says so; where it cannot load, a BakeError."""
@@ -371,7 +371,7 @@ class BakeRun:
             return uvs
 
     def texel_maps(self):
-        from . import texel_maps
+        from ..gpu_passes import texel_maps
 
         start = time.perf_counter()
         res = self.settings.resolution
@@ -488,7 +488,7 @@ class BakeRun:
     def find_invalid_texels(self):
         """Texels whose surface point lies inside or under other geometry (a box standing
         on the floor) never receive photons: found with short back-face ray tests
-        (gpu_passes.validity), they are left out of the gather and filled by dilation."""
+        (engine.validity), they are left out of the gather and filled by dilation."""
         from . import validity
 
         start = time.perf_counter()
@@ -511,7 +511,7 @@ class BakeRun:
 
     def next_round(self, done, cap, gather_seconds):
         """Photons for the next round (0 = stop), from the noise and timing so far
-        (``gpu_passes.progressive``)."""
+        (``engine.progressive``)."""
         from . import progressive
 
         s, r = self.settings, self.report
@@ -544,8 +544,9 @@ class BakeRun:
     def trace_round(self, photons, round_index, done, total):
         """Trace one round of ``photons`` and merge it into the groups' maps (yields
         progress while a worker thread traces, when ``threaded``)."""
-        from . import photon_dirs, photon_tracing, view_gather
+        from . import photon_dirs, photon_tracing
 
+        from ..gpu_passes import view_gather
         start = time.perf_counter()
         s = self.settings
         directions = photon_dirs.reservoirs_for(sum(
@@ -600,7 +601,7 @@ class BakeRun:
 
     def gather_traced(self, result):
         """The end of a one-round (PHOTONS) bake whose photons were traced elsewhere (a
-        farm's merged partial files, ``gpu_passes.farm``): the steps ``trace_and_gather``
+        farm's merged partial files, ``engine.farm``): the steps ``trace_and_gather``
         takes after its trace, so the lightmaps are the same bit for bit."""
         start = time.perf_counter()
         self._merge_round(result)

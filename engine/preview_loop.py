@@ -425,7 +425,8 @@ class Frame:
 def refresh(groups, totals, settings, target=None):
     """Gather ``totals`` (Totals) for every image with the progressive target (or
     ``target``): the preview's picture (Frame)."""
-    from . import lightmap, noise, surface_gather
+    from . import lightmap, noise
+    from ..gpu_passes import surface_gather
     from .lights import LUMINANCE
 
     start = time.perf_counter()
@@ -619,7 +620,7 @@ def serve(stdin, stdout):
                 return
 
     threading.Thread(target=reader, daemon=True).start()
-    from . import gl_context
+    from ..gpu_passes import gl_context
     gl_context.get_context()  # made while Blender still reads the scene
     state = None
     inputs = None

@@ -283,7 +283,7 @@ def chart_ids(triangles, uvs):
 def chart_texels(uvs, charts, resolution):
     """(flat texel index, chart id) pairs, unique, for every texel centre inside a
     triangle (each centre in exactly one triangle of a watertight chart: top-left rule)."""
-    from .texel_maps import iter_samples
+    from ..gpu_passes.texel_maps import iter_samples
 
     uvs = np.asarray(uvs, dtype=np.float64).reshape(-1, 3, 2)
     charts = np.asarray(charts, dtype=np.int64).reshape(-1)

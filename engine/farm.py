@@ -160,7 +160,7 @@ def apply_layout(run, meta, arrays):
     """Give ``run`` (its scene read from the .blend) the prepared groups instead of
     building UVs and texel maps again."""
     from .bake_run import AtlasGroup
-    from .texel_maps import TexelMaps
+    from ..gpu_passes.texel_maps import TexelMaps
 
     by_name = {r.name: r for r in run.scene.bake_records}
     groups = []

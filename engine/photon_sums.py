@@ -201,7 +201,7 @@ class PhotonSums:
         values = from_words(self.account_hi, self.account_lo, self.flux_exp)
         return values[:, :3].copy(), values[:, 3:].copy()
 
-    # -- a partial file's arrays (gpu_passes.farm writes and reads them) ----------------
+    # -- a partial file's arrays (engine.farm writes and reads them) ----------------
     def to_arrays(self):
         out = {"image_sizes": np.array(self.image_sizes, np.int64).reshape(-1, 2),
                "exponents": np.array([self.max_bounces, self.flux_exp, self.sq_exp], np.int64),
