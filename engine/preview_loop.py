@@ -755,17 +755,16 @@ class GatherServer:
 
 
 def _load_engine_package():
-    """Run as a script: load this folder as the package ``photon_gather_engine`` (no
-    parent package, no bpy), so the gather server imports only the engine."""
-    import importlib.util
-    here = os.path.dirname(os.path.abspath(__file__))
-    spec = importlib.util.spec_from_file_location(
-        "photon_gather_engine", os.path.join(here, "__init__.py"),
-        submodule_search_locations=[here])
-    module = importlib.util.module_from_spec(spec)
-    sys.modules["photon_gather_engine"] = module
-    spec.loader.exec_module(module)
-    return importlib.import_module("photon_gather_engine.preview_loop")
+    """Run as a script: load the add-on's folder as a bare package ``photon_gather_engine``
+    (its ``__init__``, which imports bpy, is not run), so the gather server imports only
+    the engine and the GL passes beside it (``engine``, ``gpu_passes``)."""
+    import importlib
+    import types
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    package = types.ModuleType("photon_gather_engine")
+    package.__path__ = [root]
+    sys.modules["photon_gather_engine"] = package
+    return importlib.import_module("photon_gather_engine.engine.preview_loop")
 
 
 if __name__ == "__main__" and "--serve" in sys.argv:
