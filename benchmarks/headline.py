@@ -1045,6 +1045,10 @@ def main(args):
             log(f"  SKIPPED: {exc} is not in {cache_dir} (--cached-only)")
             skipped.append(f"{case['key']} ({exc} not cached)")
             continue
+        except FileNotFoundError as exc:  # scenes.MissingData: outside data not given
+            log(f"  SKIPPED: {exc}")
+            skipped.append(f"{case['key']} ({exc})")
+            continue
         infos.append(info)
         rows_by_case[case["key"]] = rows
         data = _write(out, args, bpy, t0, infos, rows_by_case, skipped)  # after every case

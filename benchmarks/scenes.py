@@ -150,24 +150,31 @@ def window_room(sun_strength=4.0, spot_power=400.0):
                       notes=f"closed room, window, sun {sun_strength} W/m2 + spot {spot_power} W")
 
 
-DATA_ENV = "PHOTON_GATHER_SHARED_DATA"
+DATA_ENV = "PHOTON_GATHER_DATA"
+_OLD_DATA_ENV = "PHOTON_GATHER_SHARED_DATA"  # the earlier name, still read
+
+
+class MissingData(FileNotFoundError):
+    """Outside data a scene needs is not where ``data_dir`` looks."""
 
 
 def data_dir():
     """The folder of the outside data the benchmark reads (never copied into the
-    repository; README, "Numbers"): ``$PHOTON_GATHER_SHARED_DATA`` where it is set, else
-    the documented default ``../shared/data`` beside the repository. Only the bunny room
-    needs it; every other scene is built from code."""
-    return pathlib.Path(os.environ.get(DATA_ENV) or ROOT.parent / "shared" / "data")
+    repository; README, "Numbers"): ``$PHOTON_GATHER_DATA``, or None where it is not set.
+    Only the bunny room needs it; every other scene is built from code."""
+    value = os.environ.get(DATA_ENV) or os.environ.get(_OLD_DATA_ENV)
+    return pathlib.Path(value) if value else None
 
 
 def _bunny_path():
     """The Stanford bunny scan (``stanford-bunny.obj``, 69,451 triangles) in
     ``data_dir()``; a clear error where it is not there."""
-    path = data_dir() / "stanford-bunny.obj"
-    if not path.is_file():
-        raise FileNotFoundError(f"{path} not found: set {DATA_ENV} to the folder that holds "
-                                "stanford-bunny.obj (the Stanford bunny, PLY converted to OBJ)")
+    folder = data_dir()
+    path = None if folder is None else folder / "stanford-bunny.obj"
+    if path is None or not path.is_file():
+        raise MissingData(f"{path or 'stanford-bunny.obj'} not found: set {DATA_ENV} to the "
+                          "folder that holds stanford-bunny.obj (the Stanford bunny scan, PLY "
+                          "converted to OBJ)")
     return path
 
 
