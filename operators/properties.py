@@ -41,6 +41,21 @@ def _enum(key, name, description, allowed, labels):
     return _setting(EnumProperty, key, name, description, items=_items(allowed, labels))
 
 
+
+# The lighting and specular choices' labels and tooltips (the values are
+# settings.LIGHTING_MODES and settings.SPECULAR_MODES).
+_LIGHTING_CHOICES = {
+    "INDIRECT": ("Indirect", "Indirect light only; the renderer adds direct light"),
+    "FULL": ("Full", "Direct and indirect light"),
+}
+_SPECULAR_CHOICES = {
+    "DIFFUSE": ("Diffuse", "Every surface baked as diffuse: the lightmap holds E/pi, the "
+                "material multiplies it by its base colour (any camera)"),
+    "VIEW": ("View (Camera)", "The paper's view-dependent gather for the scene camera: the "
+             "lightmap holds the light reflected toward the camera, each material's BRDF "
+             "applied (glossy floors, metals; stills from that camera)"),
+}
+
 class PhotonGatherSettings(bpy.types.PropertyGroup):
     photons: _setting(IntProperty, "photons", "Photons",
                       "Photons emitted from all lights together",
@@ -94,16 +109,10 @@ class PhotonGatherSettings(bpy.types.PropertyGroup):
         "when it cuts more than 0.5 % of the light", S.MAX_BOUNCES_RANGE)
     seed: _setting(IntProperty, "seed", "Seed",
                    "Same seed, same scene, same settings: same lightmap", S.SEED_RANGE)
-    lighting: _enum("lighting", "Lighting", "Which light the lightmap holds", S.LIGHTING_MODES, {
-        "INDIRECT": ("Indirect", "Indirect light only; the renderer adds direct light"),
-        "FULL": ("Full", "Direct and indirect light")})
+    lighting: _enum("lighting", "Lighting", "Which light the lightmap holds", S.LIGHTING_MODES,
+                    _LIGHTING_CHOICES)
     specular: _enum("specular", "Specular", "How materials reflect the baked light",
-                    S.SPECULAR_MODES, {
-        "DIFFUSE": ("Diffuse", "Every surface baked as diffuse: the lightmap holds E/pi, "
-                    "the material multiplies it by its base colour (any camera)"),
-        "VIEW": ("View (Camera)", "The paper's view-dependent gather for the scene camera: "
-                 "the lightmap holds the light reflected toward the camera, each "
-                 "material's BRDF applied (glossy floors, metals; stills from that camera)")})
+                    S.SPECULAR_MODES, _SPECULAR_CHOICES)
     kernel_shape: _enum("kernel_shape", "Kernel", "Filter kernel of the gather", S.KERNEL_SHAPES, {
         "EPANECHNIKOV": ("Epanechnikov", "1 - r^2/R^2: low bias, low noise"),
         "GAUSSIAN": ("Gaussian", "Smooth, a little more blur"),

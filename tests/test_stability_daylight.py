@@ -8,7 +8,7 @@ import pytest
 
 from support.bake_helpers import configure, run_job, select_only
 from support.stability_record import record
-from test_world_light import WINDOW, add_portal, first_hit_flux, set_world, window_room
+from support.daylight import WINDOW, add_portal, first_hit_flux, set_world, window_room
 
 pytestmark = pytest.mark.usefixtures("fresh_blender_scene")
 
