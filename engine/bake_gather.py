@@ -199,12 +199,23 @@ def estimate_noise_surface(run):
 
 
 def _denoise_fits(run, group):
-    """AUTO denoises an image whose charts give the network room (denoise.charts_fit:
+    """AUTO denoises an image that holds enough photons per texel for the network
+    (denoise.photons_per_texel) and whose charts give it room (denoise.charts_fit:
     Lightmap Pack's one island per face does not); OIDN asked for denoises every image."""
     from . import denoise
 
-    if run.settings.denoiser == "OIDN" or denoise.charts_fit(group.maps.surface_id,
-                                                             group.valid):
+    if run.settings.denoiser == "OIDN":
+        return True
+    per_texel = denoise.photons_per_texel(group.flux, group.flux_sq, group.maps.surface_id,
+                                          group.valid)
+    if per_texel < denoise.MIN_PHOTONS_PER_TEXEL:
+        run.warnings.add(
+            f"Lightmap '{group.image_name}': about {per_texel:.1f} photons per texel, too "
+            f"few for the denoiser (it measures better from ~{denoise.MIN_PHOTONS_PER_TEXEL:g}"
+            "): baked with the gather's kernel only (more photons let it denoise; "
+            "Denoiser: Open Image Denoise forces it)")
+        return False
+    if denoise.charts_fit(group.maps.surface_id, group.valid):
         return True
     run.warnings.add(
         f"Lightmap '{group.image_name}': most of its UV charts are smaller than "

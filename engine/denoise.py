@@ -68,6 +68,11 @@ MARGIN = 8          # texels around a chart in its crop (black beyond GROW)
 GROW = 2            # texels the chart is dilated by before denoising
 MIN_CHART_TEXELS = 64  # AUTO denoises an image whose median texel's chart has as many
 NOISE_TEXELS = 1 << 16  # texels whose denoised halves give the noise figure
+# AUTO denoises an image from this many photons per texel (photons_per_texel). Measured
+# on the Cornell box at 128^2 per object (README "Numbers"): the ungathered map denoised
+# is worse than the kernel at 100k photons (~1.3 per texel: 6.5 % against 5.9 %) and
+# better from 300k (~4: 3.8 % against 4.6 %).
+MIN_PHOTONS_PER_TEXEL = 2.5
 INPUT_SCALE = 0.18  # OIDN's inputScale for charts at mean 1: its autoexposure's key
 MAX_SCALE = 4.0     # a chart's level correction is clamped to [1/4, 4] (never reached
                     # on a chart with light; guards a chart the network zeroes)
@@ -292,6 +297,21 @@ def denoised_noise(groups, fraction_a):
     from .noise import relative_noise_rms
 
     return relative_noise_rms(groups, fraction_a)
+
+
+def photons_per_texel(flux, flux_sq, surface_id, valid=None):
+    """The mean number of photon deposits per covered (valid) texel of one lightmap, each
+    texel's read as lum^2 / (sum of squared photon luminance): exact where its photons
+    carry equal luminance, a little under where they differ. 0 without photons."""
+    keep = np.asarray(surface_id) > 0
+    if valid is not None:
+        keep &= np.asarray(valid, bool)
+    if flux_sq is None or not keep.any():
+        return 0.0
+    lum = np.asarray(flux, np.float64)[keep] @ np.asarray(LUMINANCE)
+    sq = np.asarray(flux_sq, np.float64)[keep]
+    n = np.divide(lum * lum, sq, out=np.zeros_like(lum), where=sq > 0)
+    return float(n.mean())
 
 
 def charts_fit(surface_id, valid=None, min_texels=None):

@@ -232,3 +232,34 @@ def test_auto_leaves_images_of_tiny_charts_to_the_kernel():
     valid = np.zeros(sid.shape, bool)
     valid[16:20, 20:36] = True  # 64 texels of chart 1 left
     assert denoise.charts_fit(sid, valid) and not denoise.charts_fit(sid, valid, 65)
+
+
+def test_photons_per_texel_counts_deposits():
+    """Equal-luminance photons, Poisson counts of mean 3 per texel: the figure is the
+    mean count (exact per texel for equal luminance); invalid and empty texels are out."""
+    rng = np.random.default_rng(4)
+    sid = np.ones((32, 32), dtype=np.int32)
+    sid[:, :4] = 0
+    counts = rng.poisson(3.0, sid.shape).astype(np.float64)
+    phi = 0.01  # each photon's luminance
+    flux = (counts * phi)[..., None] * np.ones(3)
+    flux_sq = counts * phi * phi
+    valid = np.ones(sid.shape, bool)
+    valid[:8] = False
+    keep = (sid > 0) & valid
+    got = denoise.photons_per_texel(flux, flux_sq, sid, valid)
+    assert got == pytest.approx(counts[keep].mean(), rel=1e-9)
+    assert denoise.photons_per_texel(flux * 0, flux_sq * 0, sid) == 0.0
+
+
+@needs_oidn
+@pytest.mark.usefixtures("fresh_blender_scene")
+def test_auto_leaves_a_map_short_of_photons_to_the_kernel():
+    # 2,000 photons over the 64^2 sphere's ~3,000 texels (two deposits a photon at
+    # rho 0.5): ~1.3 per texel, under MIN_PHOTONS_PER_TEXEL, where the kernel measures
+    # better; AUTO bakes it with the kernel and says why, and the level stays right (5 %:
+    # the total's noise at 2,000 photons is 1 / sqrt(N rho) = 3 %).
+    job, level, _ = _sphere_bake(2_000)
+    assert job.report.denoiser == "none"
+    assert any("photons per texel, too few for the denoiser" in w for w in job.report.warnings)
+    assert level == pytest.approx(1.0, rel=0.05)
