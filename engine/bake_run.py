@@ -201,6 +201,7 @@ class BakeRun:
         self.trace_result = None  # the photon trace of all rounds so far (TraceResult)
         self.gl_warning = None    # the texel maps' "no OpenGL" warning, said by the gather
         self.denoiser = "NONE"    # what the denoiser setting runs (choose_denoiser)
+        self.directions = 0       # photon direction reservoirs per texel the trace keeps
 
     # -- helpers -----------------------------------------------------------------
     def check_cancel(self):
@@ -593,7 +594,7 @@ class BakeRun:
                 self.report.skipped.append("direct term (Indirect lighting: the renderer adds it)")
             # Directions are kept only for VIEW with a baked material that is not diffuse
             # (never by a farm's tasks: ``gather_traced``).
-            if not getattr(self, "directions", 0):
+            if not self.directions:
                 self.report.skipped.append(
                     "photon directions (every baked material is diffuse: View is albedo x "
                     "E/pi)" if self.settings.specular == "VIEW" else

@@ -102,14 +102,12 @@ def _prepare(uvs, positions, normals, surface_ids, width, height, supersample):
             "density": density, "twice_area": twice_area, "skipped": int(t - keep.sum())}
 
 
-def _finish(width, height, s, acc_density, acc_normal, acc_position, acc_coverage, ids,
-            method, warning=None, prep=None):
+def _finish(prep, width, height, s, acc_density, acc_normal, acc_position, acc_coverage,
+            ids, method, warning=None):
     """Turn per-texel sums into TexelMaps: normalise by density, clamp coverage. The
-    area is the owner's exact clipped area (``texel_area``) when ``prep`` is given; the
-    sample sums only weight the position and normal."""
-    area = acc_density
-    if prep is not None:
-        area = texel_area.owner_area(prep["pts"] / s, prep["ids"], prep["density"] * (s * s), ids)
+    area is the owner's exact clipped area (``texel_area``, from ``_prepare``'s
+    triangles); the sample sums only weight the position and normal."""
+    area = texel_area.owner_area(prep["pts"] / s, prep["ids"], prep["density"] * (s * s), ids)
     filled = acc_density > 0
     position = np.zeros((height, width, 3))
     position[filled] = acc_position[filled] / acc_density[filled, None]
@@ -215,9 +213,9 @@ def rasterize_numpy(uvs, positions, normals, surface_ids, width, height, supersa
             acc_n[:, k] += np.bincount(texel, weights=d * nrm[:, k], minlength=n)
             acc_p[:, k] += np.bincount(texel, weights=d * pos[:, k], minlength=n)
     shape = (height, width)
-    return _finish(width, height, s, acc_d.reshape(shape), acc_n.reshape(shape + (3,)),
-                   acc_p.reshape(shape + (3,)), acc_c.reshape(shape), owner,
-                   "NUMPY", warning, prep)
+    return _finish(prep, width, height, s, acc_d.reshape(shape),
+                   acc_n.reshape(shape + (3,)), acc_p.reshape(shape + (3,)),
+                   acc_c.reshape(shape), owner, "NUMPY", warning)
 
 
 # ----------------------------------------------------------------------------- GPU path
@@ -415,4 +413,4 @@ def rasterize(uvs, positions, normals, surface_ids, width, height, method="GPU",
     prep = _prepare(uvs, positions, normals, surface_ids, width, height, s)
     with ctx:  # current for this pass only; the caller's context is restored after
         sums = _rasterize_gl(ctx, prep, width, height, s)
-    return _finish(width, height, s, *sums, "GPU", prep=prep)
+    return _finish(prep, width, height, s, *sums, "GPU")

@@ -26,6 +26,7 @@ def mesh_selection_poll(cls, context, what="bake"):
 
 
 def _bake_poll(cls, context):
+    # Blender wants a poll of exactly (cls, context): no defaulted third argument.
     return mesh_selection_poll(cls, context)
 
 

@@ -8,8 +8,7 @@ import bpy
 import numpy as np
 import pytest
 
-from photon_gather.engine import noise as noise_mod
-from photon_gather.engine import photon_tracing, world_light
+from photon_gather.engine import world_light
 from photon_gather.engine.lights import LUMINANCE
 from devkit import scenes
 from devkit.cycles_bake import cycles_bake
