@@ -69,7 +69,9 @@ CONTACT_TEXELS = 0.5  # vertices within half a floor texel of the floor: where i
 # Goals of issue 9 (reported met / missed in results.md).
 GOAL_ENERGY = 0.02
 GOAL_SURFACE_SPREAD = 1.5
-GOAL_SPEEDUP = {"cornell_gen_128": 10.0, "cornell_gen_512": 30.0}
+GOAL_SPEEDUP = {"cornell_gen_128": 10.0, "cornell_gen_512": 30.0,
+                # issue 10: the daylight rooms
+                "window_sky_128": 10.0, "window_sun_128": 10.0}
 GOAL_LAYOUT_RATIO = 1.3
 # Goals of issue 16: against Cycles + OIDN (the bake users pick), energy within 1 %.
 GOAL_SPEEDUP_OIDN = {"cornell_gen_128": 3.0, "cornell_gen_512": 5.0}
@@ -109,6 +111,18 @@ CASES = [
     dict(key="cornell_gen_512", scene="cornell", layout="generated", res=1352,
          per_object=512, ref_spp=128, cycles_spp=CYCLES_SPP,
          photons=[100_000, 300_000, 1_000_000, 4_000_000, 16_000_000], probe_spp=(4, 32)),
+    # Issue 10's daylight rooms (room + cabinet, 2 objects: 184^2 = 1.03 x 2 x 128^2).
+    # Measured 2026-12-16 (load ~2): one Cycles bake at 256 samples has 31 % noise per
+    # texel in ~30 s in the sky room (portal sampling), 19 % in ~7 s in the sun room, so
+    # 5 % takes ~9,600 / ~3,700 samples. References sized to ~15 min each: 2 x 4,096
+    # (noise of the mean ~5 %, subtracted) and 2 x 8,192 (~2.4 %); the curve goes on to
+    # 4,096 samples (~8 % / ~3 %).
+    dict(key="window_sky_128", scene="window_sky_room", layout="generated", res=184,
+         per_object=128, ref_spp=4096, cycles_spp=CYCLES_SPP + [4096], photons=PHOTONS_128,
+         probe_spp=(8, 64)),
+    dict(key="window_sun_128", scene="window_room", layout="generated", res=184,
+         per_object=128, ref_spp=8192, cycles_spp=CYCLES_SPP + [4096], photons=PHOTONS_128,
+         probe_spp=(8, 64)),
 ]
 QUICK_PHOTONS = [10_000, 30_000, 100_000, 300_000]
 QUICK_CASES = [
@@ -355,7 +369,8 @@ class ReportTap:
         if r is None:
             return {}
         out = {}
-        for name in ("noise", "kernel_radius", "rounds", "gather_method", "photons"):
+        for name in ("noise", "kernel_radius", "rounds", "gather_method", "photons",
+                     "daylight_reach"):
             value = getattr(r, name, None)
             if isinstance(value, (int, float, str)) or value is None:
                 out[{"noise": "est_noise", "photons": "photons_emitted"}.get(name, name)] = \

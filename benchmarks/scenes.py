@@ -46,7 +46,7 @@ from dataclasses import dataclass, field
 import bmesh
 import bpy
 import numpy as np
-from mathutils import Matrix
+from mathutils import Euler, Matrix, Vector
 
 from devkit import scenes as base
 
@@ -128,6 +128,13 @@ def _cabinet(center, size, angle_deg, material):
     return ob
 
 
+# The sun of ``window_room`` (rotation (55, 0, 25) deg: 35 deg above the horizon, in
+# front of the window, 25 deg to the side), shared by the sky room's sun-like region.
+WINDOW_SUN_ROTATION = (math.radians(55.0), 0.0, math.radians(25.0))
+WINDOW_ROOM_SIZE = (4.0, 3.0, 2.5)
+WINDOW_ROOM_WINDOW = (1.2, 1.0, 0.9)  # width, height, sill
+
+
 def window_room(sun_strength=4.0, spot_power=400.0):
     """The room lit by a sun through a window plus a spot light (see the module doc).
 
@@ -136,18 +143,63 @@ def window_room(sun_strength=4.0, spot_power=400.0):
     so a sunlit patch lands on the floor. The spot (60 deg cone, blend 0.3) hangs under the
     ceiling near the back-left corner and points at the left wall."""
     base.reset()
-    walls = base.make_material("Walls", 0.7)
-    wood = base.make_material("Wood", (0.55, 0.35, 0.2))
-    room = _room_with_window((4.0, 3.0, 2.5), (1.2, 1.0, 0.9), walls)
-    cabinet = _cabinet((0.9, 0.6, 0.0), (0.8, 0.5, 1.2), 15.0, wood)
-    sun = base.add_light("SUN", power=sun_strength, name="Sun",
-                         rotation=(math.radians(55.0), 0.0, math.radians(25.0)))
+    room, cabinet = _window_room_geometry()
+    sun = base.add_light("SUN", power=sun_strength, name="Sun", rotation=WINDOW_SUN_ROTATION)
     sun.data.angle = math.radians(1.0)
     base.add_light("SPOT", location=(-1.2, 1.0, 2.3), power=spot_power, name="Spot",
                    spot_size=math.radians(60.0), spot_blend=0.3,
                    rotation=(math.radians(50.0), 0.0, math.radians(110.0)))
     return BenchScene("window_room", [room, cabinet],
                       notes=f"closed room, window, sun {sun_strength} W/m2 + spot {spot_power} W")
+
+
+def window_sky_hdri(width=512, height=256, sun_radiance=1000.0, sun_radius_deg=3.0):
+    """An equirectangular HDR sky (h, w, 3), row 0 at the bottom (Blender's pixel order),
+    in the map convention of Cycles (u = 0.5 - atan2(y, x) / 2 pi, v = 0.5 + asin(z) / pi):
+    a blue-white sky 0.4 at the zenith to 1.0 at the horizon, a ground of 0.15 below it,
+    and a disc of ``sun_radiance`` and radius ``sun_radius_deg`` where ``window_room``'s
+    sun is (solid angle 8.6 msr at 3 deg: 8.6 W/m2 at normal incidence, the sky ~2.2 W/m2
+    on a horizontal surface)."""
+    v = (np.arange(height) + 0.5) / height
+    u = (np.arange(width) + 0.5) / width
+    z = np.sin(np.pi * (v - 0.5))[:, None] * np.ones(width)
+    phi = (2 * np.pi * (0.5 - u))[None, :] * np.ones((height, 1))
+    r = np.sqrt(1 - z * z)
+    dirs = np.stack([r * np.cos(phi), r * np.sin(phi), z], axis=-1)
+    up = np.clip(z, 0.0, 1.0)[..., None]
+    img = np.where(z[..., None] >= 0.0, (1.0 - 0.6 * up) * np.array([0.8, 0.9, 1.0]), 0.15)
+    # towards the sun: against the direction the sun light shines (its -Z)
+    sun = -np.array(Euler(WINDOW_SUN_ROTATION).to_matrix() @ Vector((0.0, 0.0, -1.0)))
+    img[dirs @ sun >= math.cos(math.radians(sun_radius_deg))] = sun_radiance
+    return img.astype(np.float32)
+
+
+def _window_room_geometry():
+    """``window_room``'s room and cabinet (the same names, sizes and materials)."""
+    walls = base.make_material("Walls", 0.7)
+    wood = base.make_material("Wood", (0.55, 0.35, 0.2))
+    room = _room_with_window(WINDOW_ROOM_SIZE, WINDOW_ROOM_WINDOW, walls)
+    cabinet = _cabinet((0.9, 0.6, 0.0), (0.8, 0.5, 1.2), 15.0, wood)
+    return [room, cabinet]
+
+
+def window_sky_room():
+    """``window_room``'s room and cabinet lit ONLY by the World: the HDR sky of
+    ``window_sky_hdri`` (an Environment Texture, nearest-pixel lookup) through the window,
+    which a Cycles light portal (an area light with ``cycles.is_portal``, 1.2 x 1.0 m,
+    facing into the room) covers exactly. No other light."""
+    base.reset()
+    objects = _window_room_geometry()
+    base.set_world(image=window_sky_hdri())
+    ww, wh, sill = WINDOW_ROOM_WINDOW
+    portal = base.add_light("AREA", location=(0.0, -WINDOW_ROOM_SIZE[1] / 2.0, sill + wh / 2.0),
+                            power=1.0, name="Portal", rotation=(math.radians(90.0), 0.0, 0.0))
+    portal.data.shape = "RECTANGLE"
+    portal.data.size, portal.data.size_y = ww, wh
+    portal.data.cycles.is_portal = True
+    return BenchScene("window_sky_room", objects,
+                      notes="closed room, window with a portal, HDR sky (sun disc 3 deg) only",
+                      extra={"portal": portal.name})
 
 
 DATA_ENV = "PHOTON_GATHER_DATA"
@@ -248,7 +300,7 @@ def _import_bunny(height, location, yaw_deg):
 
 
 BUILDERS = {"cornell": cornell, "sphere": sphere, "window_room": window_room,
-            "bunny_room": bunny_room}
+            "bunny_room": bunny_room, "window_sky_room": window_sky_room}
 
 
 # --------------------------------------------------------------------------------------
@@ -349,6 +401,9 @@ def layout_hash(objects, uv_map):
         for slot in ob.material_slots:
             digest.update(repr(_material_key(slot.material)).encode())
     digest.update(_lights_key().encode())
+    daylight = _daylight_key()
+    if daylight:  # (none in the scenes before the daylight rooms: their keys stay)
+        digest.update(daylight.encode())
     return digest.hexdigest()[:16]
 
 
@@ -390,6 +445,32 @@ def _lights_key():
                       getattr(d, "shadow_soft_size", 0.0)]
             out.append([round(v, 6) if isinstance(v, float) else v for v in values])
     return repr(out)
+
+
+def _daylight_key():
+    """The World (its nodes' settings and every image's pixels) and which lights are
+    Cycles light portals; "" where the scene has no World and no portal."""
+    out = [ob.name for ob in sorted(bpy.context.scene.objects, key=lambda o: o.name)
+           if ob.type == "LIGHT" and ob.data.cycles.is_portal]
+    world = bpy.context.scene.world
+    if world is not None and world.node_tree is not None:
+        for node in sorted(world.node_tree.nodes, key=lambda n: n.name):
+            values = [node.bl_idname]
+            for socket in node.inputs:
+                v = getattr(socket, "default_value", None)
+                if v is not None:
+                    values.append([round(x, 6) for x in v] if hasattr(v, "__len__")
+                                  else round(float(v), 6))
+            image = getattr(node, "image", None)
+            if image is not None:
+                px = np.empty(len(image.pixels), dtype=np.float32)
+                image.pixels.foreach_get(px)
+                values.append(hashlib.sha1(px.tobytes()).hexdigest())
+            out.append(values)
+        out.append(sorted((link.from_node.name, link.from_socket.identifier,
+                           link.to_node.name, link.to_socket.identifier)
+                          for link in world.node_tree.links))
+    return repr(out) if out else ""
 
 
 def select_only(objects):

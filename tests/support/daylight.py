@@ -11,6 +11,7 @@ from photon_gather.engine import noise as noise_mod
 from photon_gather.engine import photon_tracing
 from photon_gather.engine.lights import LUMINANCE
 from devkit import scenes
+from devkit.scenes import set_world  # noqa: F401  (the tests' World)
 from devkit.cycles_bake import cycles_bake
 from support.bake_helpers import (area_total, configure, lightmap_and_maps, make_light,
                                   run_job, select_only)
@@ -19,35 +20,6 @@ WINDOW = 2.0 / 3.0  # side of the window: the middle cell of a 3 x 3 wall
 
 
 # ------------------------------------------------------------------ scenes
-
-def set_world(color=(1.0, 1.0, 1.0), strength=1.0, image=None, rotation=None):
-    """The scene's World: a Background of ``color`` x ``strength``, or of an
-    equirectangular Environment Texture of the (h, w, 3) float array ``image`` (row 0 at
-    the bottom), through a Mapping node of ``rotation`` (Euler XYZ) if given."""
-    world = bpy.data.worlds.new("Sky")
-    bpy.context.scene.world = world
-    tree = world.node_tree
-    bg = next(n for n in tree.nodes if n.type == "BACKGROUND")
-    bg.inputs["Color"].default_value = (*color, 1.0)
-    bg.inputs["Strength"].default_value = strength
-    if image is not None:
-        h, w = image.shape[:2]
-        img = bpy.data.images.new("SkyHDRI", w, h, float_buffer=True)
-        rgba = np.concatenate([image, np.ones((h, w, 1))], axis=2).astype(np.float32)
-        img.pixels.foreach_set(rgba.reshape(-1))
-        img.pack()
-        tex = tree.nodes.new("ShaderNodeTexEnvironment")
-        tex.image = img
-        tex.interpolation = "Closest"
-        tree.links.new(tex.outputs["Color"], bg.inputs["Color"])
-        if rotation is not None:
-            mapping = tree.nodes.new("ShaderNodeMapping")
-            mapping.inputs["Rotation"].default_value = rotation
-            coords = tree.nodes.new("ShaderNodeTexCoord")
-            tree.links.new(coords.outputs["Generated"], mapping.inputs["Vector"])
-            tree.links.new(mapping.outputs["Vector"], tex.inputs["Vector"])
-    return world
-
 
 def patch_hdri(u, v, size=(64, 32), patch=3, value=200.0, base=0.05):
     """An equirectangular map of ``base`` with a ``patch`` x ``patch`` pixel square of

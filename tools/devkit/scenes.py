@@ -8,6 +8,7 @@ import math
 
 import bpy
 import bmesh
+import numpy as np
 
 WHITE = (0.73, 0.73, 0.73)
 RED = (0.63, 0.065, 0.05)
@@ -93,6 +94,35 @@ def add_light(kind, location=(0.0, 0.0, 0.0), power=100.0, name=None, size=0.1,
     ob.rotation_euler = rotation
     bpy.context.scene.collection.objects.link(ob)
     return ob
+
+
+def set_world(color=(1.0, 1.0, 1.0), strength=1.0, image=None, rotation=None):
+    """The scene's World: a Background of ``color`` x ``strength``, or of an
+    equirectangular Environment Texture of the (h, w, 3) float array ``image`` (row 0 at
+    the bottom), through a Mapping node of ``rotation`` (Euler XYZ) if given."""
+    world = bpy.data.worlds.new("Sky")
+    bpy.context.scene.world = world
+    tree = world.node_tree
+    bg = next(n for n in tree.nodes if n.type == "BACKGROUND")
+    bg.inputs["Color"].default_value = (*color, 1.0)
+    bg.inputs["Strength"].default_value = strength
+    if image is not None:
+        h, w = image.shape[:2]
+        img = bpy.data.images.new("SkyHDRI", w, h, float_buffer=True)
+        rgba = np.concatenate([image, np.ones((h, w, 1))], axis=2).astype(np.float32)
+        img.pixels.foreach_set(rgba.reshape(-1))
+        img.pack()
+        tex = tree.nodes.new("ShaderNodeTexEnvironment")
+        tex.image = img
+        tex.interpolation = "Closest"
+        tree.links.new(tex.outputs["Color"], bg.inputs["Color"])
+        if rotation is not None:
+            mapping = tree.nodes.new("ShaderNodeMapping")
+            mapping.inputs["Rotation"].default_value = rotation
+            coords = tree.nodes.new("ShaderNodeTexCoord")
+            tree.links.new(coords.outputs["Generated"], mapping.inputs["Vector"])
+            tree.links.new(mapping.outputs["Vector"], tex.inputs["Vector"])
+    return world
 
 
 def closed_sphere(radius=1.0, albedo=0.5, subdivisions=3, light="POINT", power=100.0,
