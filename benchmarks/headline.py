@@ -714,7 +714,8 @@ def summarize(info, rows, all_rows):
         s["top"] = {k: top.get(k) for k in ("photons", "seconds", "rel_rmse", "energy_ratio",
                                             "surface_max_over_median", "floor_ratio",
                                             "floor_outside_band", "other_surfaces",
-                                            "floor_band", "est_noise", "kernel_radius")}
+                                            "floor_band", "est_noise", "kernel_radius",
+                                            "daylight_reach")}
         s["top"]["worst_surface"] = max(top["surfaces"], key=top["surfaces"].get) \
             if top["surfaces"] else None
     if info.get("compare_to"):
@@ -810,9 +811,12 @@ def markdown(data):
              + (f" **Photon counts overridden (--photons {meta['photons_override']}): a "
                 "check, not the headline.**" if meta.get("photons_override") else "")
              + (" **Skipped (not cached, --cached-only): " + ", ".join(meta["skipped"])
-                + ".**" if meta.get("skipped") else ""), "",
+                + ".**" if meta.get("skipped") else "")
+             + (" Kept from earlier runs (`--merge`; each case's figures from one run): "
+                + ", ".join(f"{k} ({d})" for k, d in meta["merged"].items()) + "."
+                if meta.get("merged") else ""), "",
              "![headline error vs time](headline_error_vs_time.png)", "",
-             "## Goals (issues 9 and 16)", "", "| goal | case | value | |",
+             "## Goals (issues 9, 10 and 16)", "", "| goal | case | value | |",
              "| --- | --- | ---: | --- |"]
     for goal, key, value, met in data["goals"]:
         lines.append(f"| {goal} | {key} | {value} | {'met' if met else '**missed**'} |")
@@ -905,6 +909,7 @@ def markdown(data):
               "band: the texels within the band (left out of the per-surface errors and "
               "their max / median). Est. noise and radius: the bake's own "
               "report, where the engine gives one (diagnostics only)."]
+    lines += daylight_markdown(infos, rows_by_case)
     lm = [i for i in infos if summaries[i["key"]].get("layout_ratio")]
     if lm:
         lines += ["", "## Lightmap Pack against the generated atlas, equal photons", "",
@@ -971,6 +976,45 @@ def markdown(data):
                 f"{r['energy_ratio']:.4f} | {_f(r['surface_max_over_median'], 2)} | "
                 f"{_f(r.get('floor_ratio'), 2)} | {per} |")
     return "\n".join(lines) + "\n"
+
+
+STAGES = (("photons", "trace"), ("daylight pilot", "pilot"), ("gather", "gather"),
+          ("denoise", "denoise"))
+
+
+def daylight_markdown(infos, rows_by_case):
+    """Issue 10's rooms: per Photon Gather bake the share of the daylight photons that
+    reached a baked surface, where its seconds went (the bake's stage seconds), and how
+    much of the error is the bake's own noise estimate (the rest is bias or blur)."""
+    keys = [i["key"] for i in infos
+            if any(r.get("daylight_reach") is not None for r in rows_by_case[i["key"]])]
+    if not keys:
+        return []
+    lines = ["", "## Daylight rooms (issue 10)", "",
+             "| case | photons | seconds | rel RMSE | energy | daylight photons reaching "
+             "a baked surface | est. noise | rest sqrt(err^2 - noise^2) | "
+             + " | ".join(f"{label} s (share)" for _, label in STAGES) + " |",
+             "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | "
+             + " | ".join("---:" for _ in STAGES) + " |"]
+    for key in keys:
+        for r in rows_by_case[key]:
+            if r["baker"] != "photon_gather" or "failed" in r:
+                continue
+            stages = r.get("stage_seconds") or {}
+            total = sum(stages.values()) or 1.0
+            cells = [f"{stages[name]:.2f} ({stages[name] / total:.0%})" if name in stages
+                     else "-" for name, _ in STAGES]
+            noise = r.get("est_noise")
+            rest = (math.sqrt(max(0.0, r["rel_rmse"] ** 2 - noise ** 2))
+                    if noise is not None else None)
+            reach = r.get("daylight_reach")
+            lines.append(f"| {key} | {r['photons']:,} | {r['seconds']:.2f} | "
+                         f"{r['rel_rmse']:.4f} | {r['energy_ratio']:.4f} | "
+                         f"{'-' if reach is None else f'{reach:.0%}'} | {_f(noise, 4)} | "
+                         f"{_f(rest, 4)} | " + " | ".join(cells) + " |")
+    return lines + ["", "Shares of the bake's stage seconds (the operator's own overhead "
+                    "is outside them); est. noise: the bake's own estimate of its noise; "
+                    "the rest of the error is the kernel's blur or a bias."]
 
 
 BAKER_LABELS = {"photon_gather": "Photon Gather", "cycles": "Cycles",
@@ -1048,6 +1092,9 @@ def main(args):
     t0 = time.perf_counter()
     infos, rows_by_case, summaries = [], {}, {}
     skipped = []
+    kept = None
+    if getattr(args, "merge", False) and (out / "headline.json").is_file():
+        kept = json.loads((out / "headline.json").read_text())
     for case in cases:
         try:
             info, rows = run_case(case, cache_dir, fresh_cycles=args.fresh_cycles,
@@ -1066,9 +1113,9 @@ def main(args):
             continue
         infos.append(info)
         rows_by_case[case["key"]] = rows
-        data = _write(out, args, bpy, t0, infos, rows_by_case, skipped)  # after every case
+        data = _write(out, args, bpy, t0, infos, rows_by_case, skipped, kept)  # per case
     if infos:
-        data = _write(out, args, bpy, t0, infos, rows_by_case, skipped)  # skips included
+        data = _write(out, args, bpy, t0, infos, rows_by_case, skipped, kept)  # skips too
     if not infos:
         log("no case ran" + (f" (skipped: {', '.join(skipped)})" if skipped else ""))
         return 1
@@ -1081,9 +1128,21 @@ def main(args):
     return 0
 
 
-def _write(out, args, bpy, t0, infos, rows_by_case, skipped):
+def _write(out, args, bpy, t0, infos, rows_by_case, skipped, kept=None):
     """headline.json, the plot and results.md from what has run so far (an interrupted
-    run keeps what it measured); returns the data."""
+    run keeps what it measured); returns the data. ``kept`` (--merge): an earlier
+    headline.json whose cases this run does not run are kept, in CASES order, with the
+    date of their run."""
+    merged = {}
+    if kept is not None:
+        ran = {i["key"] for i in infos}
+        old = [i for i in kept["cases"] if i["key"] not in ran]
+        merged = {i["key"]: kept["meta"].get("merged", {}).get(i["key"], kept["meta"]["date"])
+                  for i in old}
+        order = {c["key"]: n for n, c in enumerate(CASES + QUICK_CASES)}
+        infos = sorted(old + infos, key=lambda i: order.get(i["key"], len(order)))
+        rows_by_case = {i["key"]: (rows_by_case[i["key"]] if i["key"] in ran
+                                   else kept["rows"][i["key"]]) for i in infos}
     summaries = {i["key"]: summarize(i, rows_by_case[i["key"]], rows_by_case) for i in infos}
     data = {"meta": {"date": datetime.datetime.now().isoformat(timespec="seconds"),
                      "machine": f"{platform.machine()}, {os.cpu_count()} CPUs, "
@@ -1092,6 +1151,7 @@ def _write(out, args, bpy, t0, infos, rows_by_case, skipped):
                      "fresh_cycles": args.fresh_cycles,
                      "photons_override": getattr(args, "photons", None),
                      "skipped": list(skipped),
+                     "merged": merged,
                      "total_seconds": round(time.perf_counter() - t0, 1),
                      "target": TARGET},
             "cases": infos, "summaries": summaries, "rows": rows_by_case,

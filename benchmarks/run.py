@@ -801,6 +801,9 @@ def main(argv=None):
                         help="comma-separated Cycles sample counts replacing each case's sweep")
     parser.add_argument("--skip-photon-gather", action="store_true",
                         help="run only the Cycles points (to extend a Cycles curve)")
+    parser.add_argument("--merge", action="store_true",
+                        help="--headline: keep the cases of --out/headline.json this run "
+                             "does not run (each case's figures are still from one run)")
     parser.add_argument("--only", action="append", default=None,
                         help="run only the cases named SCENE or SCENE:RES (repeatable; "
                              "--headline: a case key such as cornell_gen_128, or a scene)")
