@@ -112,16 +112,17 @@ CASES = [
          per_object=512, ref_spp=128, cycles_spp=CYCLES_SPP,
          photons=[100_000, 300_000, 1_000_000, 4_000_000, 16_000_000], probe_spp=(4, 32)),
     # Issue 10's daylight rooms (room + cabinet, 2 objects: 184^2 = 1.03 x 2 x 128^2).
-    # Measured 2026-12-16 (load ~2): one Cycles bake at 256 samples has 31 % noise per
-    # texel in ~30 s in the sky room (portal sampling), 19 % in ~7 s in the sun room, so
-    # 5 % takes ~9,600 / ~3,700 samples. References sized to ~15 min each: 2 x 4,096
-    # (noise of the mean ~5 %, subtracted) and 2 x 8,192 (~2.4 %); the curve goes on to
-    # 4,096 samples (~8 % / ~3 %).
+    # Measured 2026-12-16 at load ~2: one Cycles bake at 256 samples has 31 % noise per
+    # texel in ~30 s in the sky room (portal and map sampling), 19 % in ~7 s in the sun
+    # room, so 5 % takes ~9,600 / ~3,700 samples; at the load of 5-6 of the day every
+    # sample takes ~3x as long. References of 2 x 4,096 samples (noise of the mean ~5 %
+    # and ~3.4 %, subtracted); the sun room's curve goes on to 4,096 samples (~3 %), the
+    # sky room's stops at 1,024 (~15 %; 4,096 would take ~20 min more) and is extrapolated.
     dict(key="window_sky_128", scene="window_sky_room", layout="generated", res=184,
-         per_object=128, ref_spp=4096, cycles_spp=CYCLES_SPP + [4096], photons=PHOTONS_128,
+         per_object=128, ref_spp=4096, cycles_spp=CYCLES_SPP, photons=PHOTONS_128,
          probe_spp=(8, 64)),
     dict(key="window_sun_128", scene="window_room", layout="generated", res=184,
-         per_object=128, ref_spp=8192, cycles_spp=CYCLES_SPP + [4096], photons=PHOTONS_128,
+         per_object=128, ref_spp=4096, cycles_spp=CYCLES_SPP + [4096], photons=PHOTONS_128,
          probe_spp=(8, 64)),
 ]
 QUICK_PHOTONS = [10_000, 30_000, 100_000, 300_000]
