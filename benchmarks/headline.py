@@ -213,7 +213,9 @@ def world_vertices(ob):
 def floor_masks(bench, texels, compared):
     """The floor-band split of the compared texels, or None where the scene names no
     floor: (floor_outside, floor_near, floor_under, others) boolean (H, W) masks and a
-    description. The floor must be horizontal (z = const); an object rests on it where
+    description. The floor must be horizontal (z = const), an object of its own or, where
+    the scene gives ``floor_z``, the texels of that object at that height (a room made
+    as one mesh); an object rests on it where
     its vertices are within CONTACT_TEXELS floor texels of it (a gap the lightmap cannot
     resolve); its footprint is the convex hull of those vertices seen from above (exact
     for the boxes, whose next vertices are 0.3 m up)."""
@@ -222,13 +224,19 @@ def floor_masks(bench, texels, compared):
     if not floor_name:
         return None
     by_name = {ob.name: ob for ob in bench.objects}
-    floor = by_name[floor_name]
-    fz = world_vertices(floor)[:, 2]
-    if np.ptp(fz) > 1e-6:
-        return None
-    z0 = float(fz.mean())
     fi = texels.names.index(floor_name)
-    contact = CONTACT_TEXELS * float(np.median(texels.texel_size[texels.labels == fi]))
+    if "floor_z" in bench.extra:
+        # The floor is part of a larger object (a room in one mesh): its texels at the
+        # floor's height (a wall texel's centre is half a texel above it).
+        z0 = float(bench.extra["floor_z"])
+        on_floor = (texels.labels == fi) & (np.abs(texels.world[..., 2] - z0) <= 1e-4)
+    else:
+        fz = world_vertices(by_name[floor_name])[:, 2]
+        if np.ptp(fz) > 1e-6:
+            return None
+        z0 = float(fz.mean())
+        on_floor = texels.labels == fi
+    contact = CONTACT_TEXELS * float(np.median(texels.texel_size[on_floor]))
     footprints, notes = [], []
     for name in bench.extra.get("resting", []):
         v = world_vertices(by_name[name])
@@ -240,7 +248,7 @@ def floor_masks(bench, texels, compared):
                                     - np.roll(hull[:, 0], -1) * hull[:, 1]))
             notes.append(f"{name} {area:.3f} m2 ({len(touch)} vertices within "
                          f"{contact * 1000:.1f} mm)")
-    is_floor = compared & (texels.labels == fi)
+    is_floor = compared & on_floor
     pts = texels.world[is_floor][:, :2]
     under, near, outside = metrics.floor_band_masks(pts, footprints,
                                                     texels.texel_size[is_floor], BAND_TEXELS)
@@ -248,7 +256,7 @@ def floor_masks(bench, texels, compared):
         m = np.zeros(compared.shape, dtype=bool)
         m[is_floor] = sel
         return m
-    others = compared & (texels.labels >= 0) & (texels.labels != fi)  # none is under
+    others = compared & (texels.labels >= 0) & ~on_floor  # none is under
     return {"outside": scatter(outside), "near": scatter(near), "under": scatter(under),
             "others": others, "footprints": "; ".join(notes) or "none found"}
 

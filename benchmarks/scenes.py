@@ -133,6 +133,9 @@ def _cabinet(center, size, angle_deg, material):
 WINDOW_SUN_ROTATION = (math.radians(55.0), 0.0, math.radians(25.0))
 WINDOW_ROOM_SIZE = (4.0, 3.0, 2.5)
 WINDOW_ROOM_WINDOW = (1.2, 1.0, 0.9)  # width, height, sill
+# The room's floor (part of the Room mesh, z = 0) and the cabinet standing on it: the
+# headline leaves the texels under the cabinet out (Cycles has them black).
+ROOM_FLOOR = {"floor": "Room", "floor_z": 0.0, "resting": ["Cabinet"]}
 
 
 def window_room(sun_strength=4.0, spot_power=400.0):
@@ -150,7 +153,8 @@ def window_room(sun_strength=4.0, spot_power=400.0):
                    spot_size=math.radians(60.0), spot_blend=0.3,
                    rotation=(math.radians(50.0), 0.0, math.radians(110.0)))
     return BenchScene("window_room", [room, cabinet],
-                      notes=f"closed room, window, sun {sun_strength} W/m2 + spot {spot_power} W")
+                      notes=f"closed room, window, sun {sun_strength} W/m2 + spot {spot_power} W",
+                      extra=dict(ROOM_FLOOR))
 
 
 def window_sky_hdri(width=512, height=256, sun_radiance=1000.0, sun_radius_deg=3.0):
@@ -199,7 +203,7 @@ def window_sky_room():
     portal.data.cycles.is_portal = True
     return BenchScene("window_sky_room", objects,
                       notes="closed room, window with a portal, HDR sky (sun disc 3 deg) only",
-                      extra={"portal": portal.name})
+                      extra=dict(ROOM_FLOOR, portal=portal.name))
 
 
 DATA_ENV = "PHOTON_GATHER_DATA"

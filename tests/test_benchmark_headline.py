@@ -150,6 +150,20 @@ def test_daylight_cases_build_what_they_claim():
     # The sun shines in through the window (through its centre) onto the floor.
     assert _ray_hits_floor(np.array([0.0, front_y, sill + wh / 2.0]), travel,
                            size[0] / 2.0, size[1] / 2.0)
+    # The floor is the Room's texels at z = 0, and the texels under the cabinet (0.8 x
+    # 0.5 m, Cycles has them black) are left out, to a texel row around its 2.6 m rim.
+    metrics = _load("metrics")
+    res = sun_case["res"]
+    uv_map = scenes.lightmap_pack_layout(bench)
+    texels = headline.Texels(bench.objects, uv_map, res)
+    masks = headline.floor_masks(bench, texels, metrics.interior_texels(texels.labels >= 0))
+    floor = masks["outside"] | masks["near"] | masks["under"]
+    assert "Cabinet 0.400 m2" in masks["footprints"]
+    size = float(np.median(texels.texel_size[floor]))
+    # the floor's texels cover its 4 x 3 m (less the rounding of charts to texels, 3 %)
+    assert (texels.texel_size[floor] ** 2).sum() == pytest.approx(12.0, rel=0.03)
+    assert masks["under"].sum() * size ** 2 == pytest.approx(0.4, abs=2.6 * size)
+    assert not (masks["others"] & floor).any()
     # The scenes before the daylight rooms have no World and no portal, so their cache
     # keys (and cached references) are what they were.
     scenes.cornell()
