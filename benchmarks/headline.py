@@ -118,12 +118,14 @@ CASES = [
     # sample takes ~3x as long. References of 2 x 4,096 samples (noise of the mean ~5 %
     # and ~3.4 %, subtracted); the sun room's curve goes on to 4,096 samples (~3 %), the
     # sky room's stops at 1,024 (~15 %; 4,096 would take ~20 min more) and is extrapolated.
+    # Photons up to 3M: 5 % is reached below 1M, and 3M has 1-2 % left (a check against
+    # 2 x 256 samples).
     dict(key="window_sky_128", scene="window_sky_room", layout="generated", res=184,
-         per_object=128, ref_spp=4096, cycles_spp=CYCLES_SPP, photons=PHOTONS_128,
+         per_object=128, ref_spp=4096, cycles_spp=CYCLES_SPP, photons=PHOTONS_128[:-1],
          probe_spp=(8, 64)),
     dict(key="window_sun_128", scene="window_room", layout="generated", res=184,
-         per_object=128, ref_spp=4096, cycles_spp=CYCLES_SPP + [4096], photons=PHOTONS_128,
-         probe_spp=(8, 64)),
+         per_object=128, ref_spp=4096, cycles_spp=CYCLES_SPP + [4096],
+         photons=PHOTONS_128[:-1], probe_spp=(8, 64)),
 ]
 QUICK_PHOTONS = [10_000, 30_000, 100_000, 300_000]
 QUICK_CASES = [
