@@ -22,7 +22,10 @@ The headline benchmark (benchmarks/headline.py) adds:
 * ``bunny_room`` - a closed bright room (walls, floor and ceiling albedo 0.75, one object
   each) with the Stanford bunny (``stanford-bunny.obj``, outside data: see ``data_dir``; 69,451 triangles)
   sitting on the floor, lit by a disk area light under the ceiling and a point light.
-* ``sphere`` and ``cornell`` again, with other lightmap layouts.
+* ``sphere`` and ``cornell`` again, with other lightmap layouts;
+* ``window_room`` (issue 10's sun-through-window room) and ``window_sky_room``: the same
+  room and cabinet lit ONLY by an HDR sky (``window_sky_hdri``, an Environment Texture)
+  through the window, which a Cycles light portal covers.
 
 and three layouts, all in ONE shared UV space for all objects of a scene (the add-on's
 default is one scene atlas, ``atlas='SCENE'``):
@@ -35,7 +38,8 @@ default is one scene atlas, ``atlas='SCENE'``):
   and Pack Islands over all objects together.
 
 ``layout_hash`` keys the reference cache: every object's lightmap UVs, vertices and
-transform, its materials' colours, and the lights.
+transform, its materials' colours, and the lights; where a scene has a World or portals,
+the World's nodes and images and which lights are portals.
 """
 import hashlib
 import math
@@ -397,7 +401,8 @@ def _hash_geometry(digest, ob, uv_map):
 def layout_hash(objects, uv_map):
     """A hash of everything a Cycles bake of this layout depends on: per object (in
     order) its name, lightmap UVs, vertices, transform and its materials' base colours
-    and emission; and every light. Keys the reference cache."""
+    and emission; every light; the World and the portals where there are any. Keys the
+    reference cache."""
     bpy.context.view_layer.update()  # world matrices of objects placed since the last update
     digest = hashlib.sha1()
     for ob in objects:
