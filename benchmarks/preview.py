@@ -130,13 +130,13 @@ def _png(bpy, rgba, path):
     bpy.data.images.remove(image)
 
 
-def error_vs_time(bpy, seconds, pictures=None):
+def error_vs_time(bpy, seconds, pictures=None, cache=None):
     from photon_gather.operators import pipeline, preview
     from photon_gather.operators.properties import to_settings
     objects = _objects(bpy)
     props = bpy.context.scene.photon_gather
     res = 336
-    cache = ROOT / "benchmarks" / "cache"
+    cache = pathlib.Path(cache) if cache else ROOT / "benchmarks" / "cache"
     cache.mkdir(parents=True, exist_ok=True)
     settings = to_settings(props, resolution=res)
     ctl = preview.Controller(bpy.context, settings, objects, use_server=False)
@@ -168,7 +168,7 @@ def error_vs_time(bpy, seconds, pictures=None):
     def on_frame(frame):
         t = time.perf_counter() - ctl.started
         rows.append((t, frame.photons, frame.noise, frame.target, _error(frame.rgba[0], ref, mask),
-                     frame.radius_median))
+                     frame.radius_median, frame.level))
         for at in shots:
             if shots[at] is None and t >= at - 0.25:
                 shots[at] = (t, frame.rgba[0].copy())
@@ -176,18 +176,22 @@ def error_vs_time(bpy, seconds, pictures=None):
     ctl.session.run_for(seconds - (ctl.engine_started - ctl.started), on_frame)
     ctl.close()
     print("preview (headless loop, from pressing it): t s, photons, noise estimate, target, "
-          "error vs reference, median radius")
-    for t, p, n, tg, e, r in rows:
-        print(f"  {t:6.2f}  {p / 1e6:6.2f} M  {(n or 0):6.1%}  {tg:6.1%}  {e:6.1%}  {r:.0f}")
-    for budget in (5.0, float(seconds)):
-        # photons: the cap of a TIME bake; raised so the budget decides.
+          "error vs reference, median radius, gather level (halvings of the resolution)")
+    for t, p, n, tg, e, r, lv in rows:
+        print(f"  {t:6.2f}  {p / 1e6:6.2f} M  {(n or 0):6.1%}  {tg:6.1%}  {e:6.1%}  {r:.0f}  {lv}")
+    for budget, denoiser in ((5.0, "AUTO"), (float(seconds), "AUTO"), (5.0, "NONE"),
+                             (float(seconds), "NONE")):
+        # photons: the cap of a TIME bake; raised so the budget decides. The default
+        # denoiser (AUTO: OIDN on the raw photon map past 2.5 photons per texel), and
+        # none, as the preview's refreshes.
         job = pipeline.BakeJob(bpy.context, to_settings(props, resolution=res, bake_until="TIME",
-                                                        time_budget=budget, photons=100_000_000),
+                                                        time_budget=budget, photons=100_000_000,
+                                                        denoiser=denoiser),
                                objects=objects)
         job.write_files = False
         t = time.perf_counter()
         job.run()
-        print(f"bake TIME {budget:g} s: {time.perf_counter() - t:.1f} s, "
+        print(f"bake TIME {budget:g} s, denoiser {denoiser}: {time.perf_counter() - t:.1f} s, "
               f"{job.report.photons / 1e6:.2f} M photons, noise ~{job.report.noise:.1%}, "
               f"error vs reference {_error(job.groups[0].rgba, ref, mask):.1%}", flush=True)
     if pictures:
@@ -206,6 +210,9 @@ def main(argv):
     ap.add_argument("--error", type=float, default=20.0)
     ap.add_argument("--skip-error", action="store_true")
     ap.add_argument("--pictures", default=None)
+    ap.add_argument("--cache", default=None,
+                    help="folder of the reference bake (default benchmarks/cache, shared by "
+                         "every worktree: a reference made by other code is keyed alike)")
     args = ap.parse_args(argv)
     bpy = _load()
     import os
@@ -213,7 +220,7 @@ def main(argv):
     for res in args.ticks:
         ui_path(bpy, res, args.seconds, edit=res == args.ticks[0])
     if not args.skip_error:
-        error_vs_time(bpy, args.error, args.pictures)
+        error_vs_time(bpy, args.error, args.pictures, args.cache)
     return 0
 
 

@@ -42,6 +42,8 @@ The pieces:
   stall Blender), writing the lightmaps into a shared double buffer the Blender process
   copies into its images.
 """
+import dataclasses
+import itertools
 import math
 import os
 import pickle
@@ -216,28 +218,135 @@ class Totals:
     flux_sq: list
 
 
-def combine(slots):
-    """Sum the slots into Totals (None if a slot could not be read or nothing traced)."""
+def combine(parts):
+    """Sum the photon maps of the light groups into Totals (None if a slot could not be
+    read or nothing was traced). ``parts``: per group (its slots, its rgb scale): each
+    group's map is normalised by its own photons and shown scaled (a power or colour
+    edit, LightGroup.scale); the squared sums by the scale's luminance squared (exact
+    for a power edit; for a colour edit as if the photons were white: they only size
+    the kernel and estimate the noise)."""
+    from .lights import LUMINANCE
     rounds = photons = photons_a = 0
-    sums = None
-    for slot in slots:
-        snap = slot.snapshot()
-        if snap is None:
-            return None
-        r, p, pa, arrays = snap
-        rounds, photons, photons_a = rounds + r, photons + p, photons_a + pa
-        if sums is None:
-            sums = arrays
-        else:
-            for key in sums:
-                sums[key] += arrays[key]
-    if not photons or sums is None:
+    out = None
+    for slots, scale in parts:
+        sums, n = None, 0
+        for slot in slots:
+            snap = slot.snapshot()
+            if snap is None:
+                return None
+            r, p, pa, arrays = snap
+            rounds, n, photons_a = rounds + r, n + p, photons_a + pa
+            if sums is None:
+                sums = arrays
+            else:
+                for key in sums:
+                    sums[key] += arrays[key]
+        photons += n
+        if not n or sums is None:
+            continue
+        scale = np.asarray(scale, np.float64)
+        sq = float(scale @ np.asarray(LUMINANCE)) ** 2
+        k_images = len(slots[0].image_sizes)
+        maps = ([sums[("flux", k)] / n * scale for k in range(k_images)],
+                [sums[("flux_a", k)] / n * scale for k in range(k_images)],
+                [sums[("flux_sq", k)] / float(n) ** 2 * sq for k in range(k_images)])
+        out = maps if out is None else tuple([x + y for x, y in zip(xs, ys)]
+                                             for xs, ys in zip(out, maps))
+    if not photons or out is None:
         return None
-    n = len(slots[0].image_sizes)
-    return Totals(rounds, photons, photons_a,
-                  [sums[("flux", k)] / photons for k in range(n)],
-                  [(sums[("flux_a", k)] / photons).astype(np.float32) for k in range(n)],
-                  [sums[("flux_sq", k)] / float(photons) ** 2 for k in range(n)])
+    return Totals(rounds, photons, photons_a, out[0],
+                  [f.astype(np.float32) for f in out[1]], out[2])
+
+
+# ----------------------------------------------------------------------------- light groups
+# Selective re-tracing: every light the tracer emits from on its own is a group with
+# its own photons (slots and round counter); the World, the suns it takes over and the
+# emitting meshes are one more. Photon paths do not depend on the power they carry (the
+# roulette reads the albedo), so a power or colour edit of a light rescales its group's
+# map exactly; moving, adding or deleting a light re-traces its group only, the others
+# keep their photons and go on accumulating. One group alone traces exactly what a
+# bake traces (its seed and rounds), so Keep still equals the bake of those rounds.
+
+SEED_STRIDE = 1_000_003  # group serial s traces with seed + s * SEED_STRIDE
+
+
+def _light_values(light, power=True):
+    values = dataclasses.asdict(light)
+    values.pop("name", None)
+    if not power:
+        values.pop("color_power", None)
+    return tuple(sorted((k, v if not isinstance(v, list) else tuple(v))
+                        for k, v in values.items()))
+
+
+@dataclass
+class LightGroup:
+    """Sources traced together, apart from the others. ``key``: what they are but a
+    light's power (the match across an edit); ``traced``: the lights as traced;
+    ``scale``: rgb factor of its map (a power or colour edit since: new / traced)."""
+    key: tuple
+    lights: list
+    emitters: list
+    daylight: object
+    serial: int = 0
+    scale: np.ndarray = None
+    slots: list = field(default_factory=list)
+    rounds: object = None  # shared round counter (the next round index)
+    weight: float = 1.0    # luminance of its flux as shown: its share of the photons
+
+    def photons(self):
+        """Photons in its slots so far (header read without the lock: a count)."""
+        return sum(int(slot.header[2]) for slot in self.slots)
+
+
+def split_sources(lights, emitters, daylight):
+    """[(key, lights, emitters, daylight)]: a group per light the tracer emits from by
+    itself, and one for the World (and the suns it takes over) and the emitting meshes."""
+    def handled(light):
+        return daylight is not None and daylight.handles(light)
+
+    parts = [(("light", _light_values(l, power=False)), [l], [], None)
+             for l in lights if not handled(l)]
+    rest = [l for l in lights if handled(l)]
+    if rest or emitters or daylight is not None:
+        parts.append((("rest", tuple(_light_values(l) for l in rest), len(emitters)),
+                      rest, list(emitters), daylight))
+    return parts
+
+
+def _rescale(group, lights):
+    """The rgb scale that shows ``group``'s photons with ``lights`` (the same lights at
+    another power or colour), or None where they cannot (a channel traced at 0)."""
+    if group.key[0] != "light":
+        return np.ones(3)
+    old = np.asarray(group.lights[0].color_power, np.float64)
+    new = np.asarray(lights[0].color_power, np.float64)
+    if np.any((old <= 0) & (new > 0)):
+        return None
+    return np.where(old > 0, new / np.where(old > 0, old, 1.0), 0.0)
+
+
+def regroup(groups, parts):
+    """The groups for the sources ``parts`` (split_sources) after an edit: a group whose
+    key is unchanged is kept (its photons, rescaled to the new power), the others are new
+    (no slots yet; the smallest serials no kept group uses). Returns (groups in the
+    order of ``parts``, the groups dropped)."""
+    left, out = list(groups), []
+    for key, lights, emitters, daylight in parts:
+        match = next((g for g in left if g.key == key), None)
+        scale = None if match is None else _rescale(match, lights)
+        if scale is None:
+            out.append(LightGroup(key, list(lights), list(emitters), daylight, serial=-1))
+        else:
+            left.remove(match)
+            match.scale = scale
+            out.append(match)
+    used = {g.serial for g in out if g.serial >= 0}
+    free = (s for s in itertools.count() if s not in used)
+    for g in out:
+        if g.serial < 0:
+            g.serial, g.scale = next(free), np.ones(3)
+    return out, left
 
 
 # ----------------------------------------------------------------------------- workers
@@ -259,13 +368,42 @@ def reap_workers(wait=False):
             _DYING.remove(p)
 
 
-def _worker_main(index, counter, stop, limit):
-    """A forked worker: the job and its slot are inherited (the shared mapping too), so
-    nothing is attached by name here (that would confuse the resource tracker the
-    worker shares with its parent) and nothing is closed (the parent owns the block)."""
+def photons_of_rounds(n):
+    """Photons of rounds 0..n-1."""
+    n = int(n)
+    small = min(n, FIRST_ROUNDS)
+    return small * round_photons(0) + (n - small) * ROUND_PHOTONS
+
+
+def _claim(groups, counter, limit):
+    """The next (group index, round) to trace: the group furthest behind its share of
+    the photons (its weight), or None once ``limit`` rounds are claimed."""
+    with counter.get_lock():
+        if (limit and counter.value >= limit) or not groups:
+            return None
+        k = min(range(len(groups)),
+                key=lambda j: photons_of_rounds(groups[j].rounds.value) / groups[j].weight)
+        r = groups[k].rounds.value
+        groups[k].rounds.value = r + 1
+        counter.value += 1
+    return k, r
+
+
+def _trace_round(job, k, r):
     from . import photon_tracing
+    g = job["groups"][k]
+    return photon_tracing.trace(
+        job["scene"], g.lights, g.emitters, round_photons(r), job["max_bounces"],
+        job["seed"] + SEED_STRIDE * g.serial, store_first_hit=False, processes=1,
+        round_index=r, daylight=g.daylight)
+
+
+def _worker_main(index, counter, stop, limit):
+    """A forked worker: the job and its slots are inherited (the shared mapping too), so
+    nothing is attached by name here (that would confuse the resource tracker the
+    worker shares with its parent) and nothing is closed (the parent owns the blocks)."""
     job = _JOB
-    slot = job["slots"][index]
+    groups = job["groups"]
     if job.get("nice"):
         try:
             # Below Blender and the gather server (the UI path): the UI and the refreshes
@@ -276,53 +414,73 @@ def _worker_main(index, counter, stop, limit):
             pass
     try:
         while not stop.is_set():
-            with counter.get_lock():
-                r = counter.value
-                counter.value += 1
-            if limit and r >= limit:
+            claim = _claim(groups, counter, limit)
+            if claim is None:
                 break
-            result = photon_tracing.trace(
-                job["scene"], job["lights"], job["emitters"], round_photons(r),
-                job["max_bounces"], job["seed"], store_first_hit=False, processes=1,
-                round_index=r, daylight=job.get("daylight"))
+            result = _trace_round(job, *claim)
             # A terminate (SIGTERM) waits for the add to end: the slot is never left
             # half written, so a stop without drain still reads whole rounds.
             signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGTERM})
             try:
-                slot.add(result)
+                groups[claim[0]].slots[index].add(result)
             finally:
                 signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGTERM})
     except KeyboardInterrupt:
         pass
 
 
+class _Counter:
+    """multiprocessing.Value's interface in one process (no workers)."""
+
+    def __init__(self, value=0):
+        self.value = value
+
+    def get_lock(self):
+        import contextlib
+        return contextlib.nullcontext()
+
+
 class TraceWorkers:
-    """Forked processes tracing rounds into their slots until ``stop``; ``processes`` <= 1
-    (or no fork) traces in the caller through ``trace_one``."""
+    """Forked processes tracing rounds of the light groups into their slots until
+    ``stop``; ``processes`` <= 1 (or no fork) traces in the caller through
+    ``trace_one``. ``groups``: the LightGroups of a light edit (``regroup``: the kept
+    ones bring their slots and round counters); None: a group per source (split_sources)."""
 
     def __init__(self, scene, lights, emitters, max_bounces, seed, processes, image_sizes,
-                 limit=0, fork=False, nice=0, daylight=None):
+                 limit=0, fork=False, nice=0, daylight=None, groups=None):
         import multiprocessing
-        self.scene, self.lights, self.emitters = scene, lights, list(emitters or ())
-        self.daylight = daylight  # world_light.Daylight: the World, suns, portals
+        from . import photon_tracing
+        from .lights import luminance
+        self.scene = scene
         self.max_bounces, self.seed = int(max_bounces), int(seed)
         self.image_sizes = [tuple(map(int, s)) for s in image_sizes]
         self.limit = int(limit)
         self.forked = (processes > 1 or fork) and sys.platform.startswith("linux")
         count = max(1, int(processes)) if self.forked else 1
-        self.slots = [Slot(self.image_sizes) for _ in range(count)]
+        if groups is None:
+            groups, _ = regroup([], split_sources(lights, list(emitters or ()), daylight))
+        ctx = multiprocessing.get_context("fork") if self.forked else None
+        for g in groups:
+            if not g.slots:
+                g.slots = [Slot(self.image_sizes) for _ in range(count)]
+            elif len(g.slots) != count:
+                raise ValueError("a kept light group has slots for another worker count")
+            if g.rounds is None or (ctx is not None and isinstance(g.rounds, _Counter)):
+                value = 0 if g.rounds is None else g.rounds.value
+                g.rounds = ctx.RawValue("q", value) if ctx is not None else _Counter(value)
+            flux = sum(f for _, f, _ in photon_tracing._sources(
+                scene, g.lights, g.emitters, g.daylight))
+            g.weight = max(float(luminance(np.asarray(flux) * g.scale)), 1e-30)
+        self.groups = groups
         self.processes = []
-        self._next = 0
         if self.forked:
-            ctx = multiprocessing.get_context("fork")
             self.counter = ctx.Value("q", 0)
             self.stop_event = ctx.Event()
             _JOB.clear()
-            _JOB.update(scene=scene, lights=lights, emitters=self.emitters,
-                        max_bounces=self.max_bounces, seed=self.seed, slots=self.slots,
-                        nice=int(nice), daylight=daylight)
+            _JOB.update(scene=scene, groups=groups, max_bounces=self.max_bounces,
+                        seed=self.seed, nice=int(nice))
             try:
-                for k, slot in enumerate(self.slots):
+                for k in range(count):
                     p = ctx.Process(target=_worker_main, name=f"photon_gather_preview_{k}",
                                     args=(k, self.counter, self.stop_event, self.limit),
                                     daemon=True)
@@ -330,19 +488,29 @@ class TraceWorkers:
                     self.processes.append(p)
             finally:
                 _JOB.clear()
+        else:
+            self.counter = _Counter()
+
+    @property
+    def slots(self):
+        return [slot for g in self.groups for slot in g.slots]
+
+    def parts(self):
+        """combine's (slots, scale) per group."""
+        return [(g.slots, g.scale) for g in self.groups]
+
+    def rounds_done(self):
+        """Rounds added to the slots so far."""
+        return sum(int(slot.header[1]) for slot in self.slots)
 
     def trace_one(self):
         """Trace the next round here (unforked mode); False once ``limit`` is reached."""
-        from . import photon_tracing
-        if self.limit and self._next >= self.limit:
+        claim = _claim(self.groups, self.counter, self.limit)
+        if claim is None:
             return False
-        result = photon_tracing.trace(self.scene, self.lights, self.emitters,
-                                      round_photons(self._next),
-                                      self.max_bounces, self.seed, store_first_hit=False,
-                                      processes=1, round_index=self._next,
-                                      daylight=self.daylight)
-        self._next += 1
-        self.slots[0].add(result)
+        job = dict(scene=self.scene, groups=self.groups, max_bounces=self.max_bounces,
+                   seed=self.seed)
+        self.groups[claim[0]].slots[0].add(_trace_round(job, *claim))
         return True
 
     def alive(self):
@@ -352,7 +520,7 @@ class TraceWorkers:
         """True once every round up to ``limit`` is traced (never without a limit)."""
         if self.forked:
             return bool(self.limit) and not self.alive()
-        return bool(self.limit) and self._next >= self.limit
+        return bool(self.limit) and self.counter.value >= self.limit
 
     def stop(self, drain=False, timeout=30.0, reap=True):
         """Stop tracing. drain: let every worker finish its round (the rounds traced are
@@ -374,13 +542,18 @@ class TraceWorkers:
             reap_workers(wait=True)
 
     def totals(self):
-        return combine(self.slots)
+        return combine(self.parts())
 
-    def close(self):
+    def close(self, keep=()):
+        """Stop, and free the slots of every group but those in ``keep`` (a light edit
+        hands them to the next workers)."""
         self.stop()
-        for slot in self.slots:
-            slot.close()
-        self.slots = []
+        for g in self.groups:
+            if not any(g is k for k in keep):
+                for slot in g.slots:
+                    slot.close()
+                g.slots = []
+        self.groups = [g for g in self.groups if any(g is k for k in keep)]
 
 
 # ----------------------------------------------------------------------------- refresh
@@ -420,48 +593,233 @@ class Frame:
     gather_seconds: float = 0.0
     radius_median: float = 0.0
     irradiance: list = field(default_factory=list)
+    level: int = 0  # halvings of the resolution it was gathered at (gather_level)
 
 
-def refresh(groups, totals, settings, target=None):
-    """Gather ``totals`` (Totals) for every image with the progressive target (or
-    ``target``): the preview's picture (Frame)."""
-    from . import lightmap, noise
+# A refresh gathers at half resolution (2x2 texel blocks, twice the texel size) while
+# the noise target alone needs a kernel at least this wide (texels of the image): the
+# kernel then blurs over more than the block anyway, and the gather costs a sixteenth
+# (a quarter of the texels, a quarter of the neighbours each). Two halvings at most.
+COARSE_RADIUS = 4.0
+MAX_LEVEL = 2
+
+
+def needed_radius(flux, flux_sq, covered, target):
+    """The kernel radius (texels) at which the median covered texel would meet the noise
+    target from its photons alone: a texel holds m = (sum phi)^2 / sum phi^2 photons'
+    worth (luminance), an Epanechnikov kernel of radius r the effective count
+    3 pi r^2 m / 4 of m per texel, whose relative noise is 1 / sqrt(that)."""
+    from .lights import LUMINANCE
+    lum = np.asarray(flux, np.float64)[covered] @ LUMINANCE
+    sq = np.asarray(flux_sq, np.float64)[covered]
+    m = np.where(sq > 0, lum * lum / np.where(sq > 0, sq, 1.0), 0.0)
+    median = float(np.median(m)) if m.size else 0.0
+    if median <= 0.0:
+        return float("inf")
+    return math.sqrt(4.0 / (3.0 * math.pi * median * float(target) ** 2))
+
+
+def gather_level(flux, flux_sq, covered, target):
+    """How many halvings of the resolution a refresh gathers at (COARSE_RADIUS)."""
+    r = needed_radius(flux, flux_sq, covered, target)
+    level = 0
+    while level < MAX_LEVEL and r / 2 ** (level + 1) >= COARSE_RADIUS / 2:
+        level += 1
+    return level
+
+
+@dataclass
+class Coarse:
+    """A half-resolution image of 2x2 texel blocks: its GroupInputs, and per fine texel
+    its block (``block``) and whether it belongs to the block's island (``member``)."""
+    group: GroupInputs
+    shape: tuple      # the fine image's (H, W)
+    member: np.ndarray  # (H, W) bool: the texel's flux goes into its block
+    fine_id: np.ndarray  # (H, W) the fine image's surface ids
+    fallback: tuple   # (ys, xs, by, bx): fine texels outside their block's island, the
+                      # neighbouring block of their island they take their value from
+
+
+def _blocks(a, h2, w2):
+    """(h2, w2, 4, ...) the 2x2 blocks of ``a`` (H, W, ...) padded with zeros to even."""
+    a = np.asarray(a)
+    pad = [(0, 2 * h2 - a.shape[0]), (0, 2 * w2 - a.shape[1])] + [(0, 0)] * (a.ndim - 2)
+    a = np.pad(a, pad)
+    return a.reshape((h2, 2, w2, 2) + a.shape[2:]).swapaxes(1, 2).reshape(
+        (h2, w2, 4) + a.shape[2:])
+
+
+def coarsen(g):
+    """The texel maps of ``g`` (GroupInputs) at half resolution: a block takes the island
+    of its largest texel; its area and flux are the sums over its texels of that island
+    that are valid (the others' photons are left out of this refresh), its normal and
+    position their area-weighted means, its coverage their coverage / 4 (so the texel
+    size sqrt(area / coverage) doubles), its seam distance the nearest one halved."""
+    h, w = g.surface_id.shape
+    h2, w2 = (h + 1) // 2, (w + 1) // 2
+    sid = _blocks(g.surface_id, h2, w2)
+    area = _blocks(g.area, h2, w2).astype(np.float64)
+    first = np.argmax(np.where(sid > 0, area + 1e-300, -1.0), axis=2)
+    block_id = np.take_along_axis(sid, first[..., None], axis=2)[..., 0]
+    same = (sid == block_id[..., None]) & (block_id[..., None] > 0)
+    valid = same if g.valid is None else same & _blocks(g.valid, h2, w2)
+    a = np.where(valid, area, 0.0)
+    a_sum = a.sum(axis=2)
+    weight = np.where(a_sum[..., None] > 0, a, same.astype(np.float64))
+    wsum = np.maximum(weight.sum(axis=2), 1e-300)[..., None]
+    normal = (_blocks(g.normal, h2, w2) * weight[..., None]).sum(axis=2)
+    length = np.linalg.norm(normal, axis=-1, keepdims=True)
+    normal = np.where(length > 0, normal / np.where(length > 0, length, 1.0), 0.0)
+    position = (_blocks(g.position, h2, w2) * weight[..., None]).sum(axis=2) / wsum
+    coverage = np.where(same, _blocks(g.coverage, h2, w2), 0.0).sum(axis=2) / 4.0
+    pick = first[..., None]
+    objects = None if g.objects is None else \
+        np.take_along_axis(_blocks(g.objects, h2, w2), pick, axis=2)[..., 0]
+    seams = None if g.seams is None else \
+        np.where(same, _blocks(g.seams, h2, w2), np.iinfo(np.int32).max).min(axis=2) // 2
+    coarse = GroupInputs(area=a_sum, surface_id=block_id, normal=normal, position=position,
+                         coverage=coverage, valid=valid.any(axis=2), seams=seams,
+                         objects=objects, direct=None)
+    member = same.reshape(h2, w2, 2, 2).swapaxes(1, 2).reshape(2 * h2, 2 * w2)[:h, :w]
+    # Texels of another island than their block's (where two islands share a block):
+    # the value of a neighbouring block of their island.
+    ys, xs = np.nonzero((g.surface_id > 0) & ~member)
+    by, bx = ys // 2, xs // 2
+    found = np.zeros(ys.shape, bool)
+    for dy in (-1, 0, 1):
+        for dx in (-1, 0, 1):
+            ny, nx = np.clip(ys // 2 + dy, 0, h2 - 1), np.clip(xs // 2 + dx, 0, w2 - 1)
+            hit = ~found & (block_id[ny, nx] == g.surface_id[ys, xs])
+            by, bx = np.where(hit, ny, by), np.where(hit, nx, bx)
+            found |= hit
+    return Coarse(group=coarse, shape=(h, w), member=member, fine_id=g.surface_id,
+                  fallback=(ys[found], xs[found], by[found], bx[found],
+                            ys[~found], xs[~found]))
+
+
+def coarse_maps(coarse, flux, flux_a, flux_sq):
+    """A photon map summed into the blocks of ``coarse`` (the member texels' only)."""
+    h2, w2 = coarse.group.surface_id.shape
+    m = coarse.member
+    return ((_blocks(np.where(m[..., None], flux, 0.0), h2, w2)).sum(axis=2),
+            (_blocks(np.where(m[..., None], flux_a, 0.0), h2, w2)).sum(axis=2),
+            (_blocks(np.where(m, flux_sq, 0.0), h2, w2)).sum(axis=2))
+
+
+def upsample(coarse, values, smooth=False):
+    """Per fine texel the value of its block (or its island's neighbouring block);
+    texels with neither get 0 (the refresh leaves them to the dilation). ``smooth``:
+    interpolated bilinearly between the centres of the neighbouring blocks of the
+    texel's island that hold a value (no step at every second texel: the blocks' own
+    bias would be a gradient times half a texel)."""
+    h, w = coarse.shape
+    out = np.repeat(np.repeat(values, 2, axis=0), 2, axis=1)[:h, :w].copy()
+    ys, xs, by, bx, lost_y, lost_x = coarse.fallback
+    out[ys, xs] = values[by, bx]
+    out[lost_y, lost_x] = 0
+    if not smooth:
+        return out
+    h2, w2 = values.shape[:2]
+    block = np.where(coarse.group.area > 0, coarse.group.surface_id, 0)
+    fine = coarse.fine_id
+    y, x = (np.arange(h) + 0.5) / 2 - 0.5, (np.arange(w) + 0.5) / 2 - 0.5
+    y0, x0 = np.floor(y).astype(np.int64), np.floor(x).astype(np.int64)
+    fy, fx = y - y0, x - x0
+    total = np.zeros(out.shape)
+    weight = np.zeros((h, w))
+    for dy in (0, 1):
+        yy = np.clip(y0 + dy, 0, h2 - 1)
+        wy = fy if dy else 1.0 - fy
+        for dx in (0, 1):
+            xx = np.clip(x0 + dx, 0, w2 - 1)
+            wx = fx if dx else 1.0 - fx
+            wgt = wy[:, None] * wx[None, :] * ((block[yy][:, xx] == fine) & (fine > 0))
+            v = values[yy][:, xx]
+            total += (wgt[..., None] if v.ndim == 3 else wgt) * v
+            weight += wgt
+    ok = weight > 0
+    out[ok] = (total[ok] / (weight[ok][:, None] if out.ndim == 3 else weight[ok]))
+    return out
+
+
+def _gatherer(cache, key, g, settings, n_max):
     from ..gpu_passes import surface_gather
+    if key not in cache:
+        cache[key] = surface_gather.Gatherer(
+            g.area, g.surface_id, g.normal, g.position, g.coverage, valid=g.valid,
+            n_min=1, n_max=n_max, normal_threshold=float(settings.normal_threshold),
+            seams=g.seams, objects=g.objects)
+    return cache[key]
+
+
+def release(cache):
+    """Free the GL objects a refresh ``cache`` holds."""
+    for value in cache.values():
+        if hasattr(value, "release"):
+            value.release()
+    cache.clear()
+
+
+def refresh(groups, totals, settings, target=None, cache=None, level=None):
+    """Gather ``totals`` (Totals) for every image with the progressive target (or
+    ``target``): the preview's picture (Frame). ``cache``: a dict kept between refreshes
+    of the same groups (the coarse texel maps and the gathers' GL objects live there;
+    ``release(cache)`` frees them); ``level``: halvings of the resolution (None: by
+    ``gather_level``, from the photons so far)."""
+    from . import lightmap, noise
     from .lights import LUMINANCE
 
     start = time.perf_counter()
+    own = cache is None
+    cache = {} if own else cache
     if target is None:
         target = noise_target(totals.photons, settings.start_noise, settings.unit)
-    rgba, irr_all, noise_groups, radii = [], [], [], []
-    for g, flux, flux_a, flux_sq in zip(groups, totals.flux, totals.flux_a, totals.flux_sq):
-        args = (flux, g.area, g.surface_id, g.normal, g.position, g.coverage)
-        kwargs = dict(flux_sq=flux_sq, flux_a=flux_a, valid=g.valid, n_min=1,
-                      n_max=int(settings.n_max), target_noise=float(target),
-                      normal_threshold=float(settings.normal_threshold), seams=g.seams,
-                      objects=g.objects)
-        result = surface_gather.gather_surface(*args, **kwargs)
-        if result is None:
-            result = surface_gather.gather_surface_numpy(*args, **kwargs)
-        irradiance = result.irradiance.astype(np.float64)
-        indirect = irradiance.copy()
-        covered = g.surface_id > 0
-        if g.direct is not None:
-            irradiance[covered] += g.direct
-        sid = g.surface_id if g.valid is None else np.where(g.valid, g.surface_id, 0)
-        rgba.append(lightmap.finish(irradiance, sid, int(settings.chart_padding)))
-        irr_all.append(irradiance)
-        mask = covered & (g.coverage >= 0.999)
-        if g.valid is not None:
-            mask &= g.valid
-        noise_groups.append((indirect @ LUMINANCE, result.lum_a, irradiance @ LUMINANCE, mask))
-        radii.append(result.radius[covered])
+    rgba, irr_all, noise_groups, radii, levels = [], [], [], [], []
+    try:
+        for k, (g, flux, flux_a, flux_sq) in enumerate(
+                zip(groups, totals.flux, totals.flux_a, totals.flux_sq)):
+            covered = g.surface_id > 0
+            lv = gather_level(flux, flux_sq, covered, target) if level is None else int(level)
+            chain, gg, n_max = [], g, int(settings.n_max)
+            for step in range(lv):
+                if ("coarse", k, step) not in cache:
+                    cache[("coarse", k, step)] = coarsen(gg)
+                c = cache[("coarse", k, step)]
+                chain.append(c)
+                gg = c.group
+                flux, flux_a, flux_sq = coarse_maps(c, flux, flux_a, flux_sq)
+                n_max = max(1, n_max // 2)
+            result = _gatherer(cache, ("gather", k, lv), gg, settings, n_max).gather(
+                flux, flux_sq=flux_sq, flux_a=flux_a, target_noise=float(target))
+            irradiance = result.irradiance.astype(np.float64)
+            lum_a, radius = result.lum_a, result.radius.astype(np.float64)
+            reached = np.ones(radius.shape, bool)
+            for c in reversed(chain):
+                irradiance, lum_a = upsample(c, irradiance, True), upsample(c, lum_a, True)
+                radius, reached = 2.0 * upsample(c, radius), upsample(c, reached)
+            levels.append(lv)
+            indirect = irradiance.copy()
+            if g.direct is not None:
+                irradiance[covered] += g.direct
+            sid = g.surface_id if g.valid is None else np.where(g.valid, g.surface_id, 0)
+            sid = np.where(reached, sid, 0)  # texels no block of their island reaches
+            rgba.append(lightmap.finish(irradiance, sid, int(settings.chart_padding)))
+            irr_all.append(irradiance)
+            mask = covered & (g.coverage >= 0.999)
+            if g.valid is not None:
+                mask &= g.valid
+            noise_groups.append((indirect @ LUMINANCE, lum_a, irradiance @ LUMINANCE, mask))
+            radii.append(radius[covered])
+    finally:
+        if own:
+            release(cache)
     estimate = noise.estimate_from_halves(noise_groups, totals.photons_a / max(totals.photons, 1))
     radii = np.concatenate(radii) if radii else np.zeros(0)
     return Frame(rgba=rgba, photons=totals.photons, rounds=totals.rounds,
                  noise=None if estimate is None else estimate.relative, target=float(target),
                  gather_seconds=time.perf_counter() - start,
                  radius_median=float(np.median(radii)) if radii.size else 0.0,
-                 irradiance=irr_all)
+                 irradiance=irr_all, level=max(levels) if levels else 0)
 
 
 # ----------------------------------------------------------------------------- the loop
@@ -482,6 +840,7 @@ class Session:
         self.frames = 0
         self.started = time.perf_counter()
         self._last_refresh = None
+        self.cache = {}  # the refreshes' coarse maps and GL objects (refresh)
 
     def step(self, force=False):
         """Trace (unforked) or wait a little, and refresh when due; returns the new Frame
@@ -500,7 +859,7 @@ class Session:
         if self.frame is not None and totals.photons == self.frame.photons and not force:
             return None
         self._last_refresh = now
-        self.frame = refresh(self.groups, totals, self.settings)
+        self.frame = refresh(self.groups, totals, self.settings, cache=self.cache)
         self.frames += 1
         return self.frame
 
@@ -515,7 +874,7 @@ class Session:
         self.workers.stop(drain=True)
         totals = self.workers.totals()
         if totals is not None:
-            self.frame = refresh(self.groups, totals, self.settings)
+            self.frame = refresh(self.groups, totals, self.settings, cache=self.cache)
             self.frames += 1
             if on_frame is not None:
                 on_frame(self.frame)
@@ -523,6 +882,7 @@ class Session:
 
     def close(self):
         self.workers.close()
+        release(self.cache)
 
 
 # ----------------------------------------------------------------------------- server
@@ -624,6 +984,7 @@ def serve(stdin, stdout):
     gl_context.get_context()  # made while Blender still reads the scene
     state = None
     inputs = None
+    cache = {}  # kept while the inputs stay the same (refresh)
     last = 0.0
     last_photons = -1
     while True:
@@ -631,12 +992,13 @@ def serve(stdin, stdout):
             messages, inbox[:] = list(inbox), []
         for msg in messages:
             if state is not None:
-                for slot in state["slots"]:
-                    slot.close()
+                for slots, _ in state["parts"]:
+                    for slot in slots:
+                        slot.close()
                 state["buffer"].close()
                 state = None
             if msg[0] == "start":
-                _, block_name, size, session, slot_names = msg
+                _, block_name, size, session, parts = msg
                 try:
                     if block_name is not None:  # None: the inputs of the last start
                         block = _Block(size, block_name)
@@ -645,10 +1007,12 @@ def serve(stdin, stdout):
                         finally:
                             block.close()
                             _unlink(block_name)
+                        release(cache)
                     groups, settings, sizes, buffer_name = inputs
                     state = {"groups": [GroupInputs(**g) for g in groups],
                              "settings": RefreshSettings(**settings), "session": session,
-                             "slots": [Slot(sizes, name=n) for n in slot_names],
+                             "parts": [([Slot(sizes, name=n) for n in names], scale)
+                                       for names, scale in parts],
                              "buffer": FrameBuffer(sizes, name=buffer_name)}
                 except (OSError, TypeError, ValueError):
                     # Its blocks are gone already: the preview was stopped or restarted
@@ -664,12 +1028,12 @@ def serve(stdin, stdout):
         if state is None or time.perf_counter() - last < REFRESH_SECONDS:
             closed.wait(0.01)
             continue
-        totals = combine(state["slots"])
+        totals = combine(state["parts"])
         if totals is None or totals.photons == last_photons:
             closed.wait(0.01)
             continue
         last, last_photons = time.perf_counter(), totals.photons
-        frame = refresh(state["groups"], totals, state["settings"])
+        frame = refresh(state["groups"], totals, state["settings"], cache=cache)
         state["buffer"].write(frame, state["session"])
 
 
@@ -704,18 +1068,20 @@ class GatherServer:
             raise RuntimeError("the preview's gather server exited")
         _send(self.proc.stdin, msg)
 
-    def start(self, groups, settings, slots, frame_buffer, same_inputs=False):
+    def start(self, groups, settings, parts, frame_buffer, same_inputs=False):
         """Start (or restart) refreshing; returns the session id its frames carry.
-        same_inputs: the groups and settings of the last start (a light changed: only
-        the slots are new), not sent again."""
+        ``parts``: combine's (slots, rgb scale) per light group. same_inputs: the groups
+        and settings of the last start (a light changed: only the slots or the scales
+        are new), not sent again."""
         self.session += 1
+        parts = [([s.name for s in slots], [float(v) for v in scale]) for slots, scale in parts]
         if same_inputs:
-            self._post("start", None, 0, self.session, [s.name for s in slots])
+            self._post("start", None, 0, self.session, parts)
             return self.session
         # Plain dicts: the server loads the engine under another package name, so the
         # dataclasses would not unpickle there.
         data = pickle.dumps(([dict(vars(g)) for g in groups], dict(vars(settings)),
-                             slots[0].image_sizes, frame_buffer.name),
+                             frame_buffer.image_sizes, frame_buffer.name),
                             protocol=pickle.HIGHEST_PROTOCOL)
         block = _Block(len(data))
         block.buf[:len(data)] = data
@@ -724,7 +1090,7 @@ class GatherServer:
         block.close()
         self._handed = [n for n in self._handed
                         if os.path.exists(os.path.join("/dev/shm", n))] + [name]
-        self._post("start", name, len(data), self.session, [s.name for s in slots])
+        self._post("start", name, len(data), self.session, parts)
         return self.session
 
     def stop(self):

@@ -646,3 +646,118 @@ def gather_surface(flux, area, surface_id, normal, position, coverage, flux_sq=N
     return SurfaceGatherResult(
         irradiance=np.ascontiguousarray(out0[..., :3]), lum_a=out1[..., 0].copy(),
         radius=np.rint(out0[..., 3]).astype(np.int32), world=cut, method_used="GPU")
+
+
+class Gatherer:
+    """``gather_surface`` kept ready for repeated gathers of new photon maps on the same
+    texel maps (the live preview's refreshes): the texel maps that do not change (ids,
+    normals, offsets), the program and the render target stay on the GPU, and each
+    ``gather`` uploads only the photon map (flux, area and its moments, reference level).
+    The same arithmetic as ``gather_surface`` (tests: identical output). ``release()``
+    frees the GL objects; without a GL context ``gather`` runs the numpy reference."""
+
+    def __init__(self, area, surface_id, normal, position, coverage, valid=None, n_min=1,
+                 n_max=NMAX, normal_threshold=0.9, plane_tolerance=PLANE_TOLERANCE,
+                 seams=None, objects=None, kappa=ICI_KAPPA, dark_share=DARK_SHARE):
+        _check(n_min, n_max, 1.0, normal_threshold)
+        self.maps = (area, surface_id, normal, position, coverage)
+        self.options = dict(valid=valid, n_min=int(n_min), n_max=int(n_max),
+                            normal_threshold=float(normal_threshold),
+                            plane_tolerance=float(plane_tolerance), seams=seams,
+                            objects=objects, kappa=float(kappa), dark_share=float(dark_share))
+        zero = np.zeros(np.shape(surface_id) + (3,))
+        _, self.area, self.sid, self.normal, self.position, self.extra, _ = prepare(
+            zero, area, surface_id, normal, position, coverage, None, None, valid, objects,
+            dark_share)
+        self.keep = self.area > 0  # prepare zeroes the area of every texel not gathered
+        self.ctx = gl_context.get_context()
+        self.gl = None
+        if self.ctx is not None:
+            with self.ctx:
+                self._build()
+
+    def _build(self):
+        o = self.options
+        gl = _GLPass(self.ctx, self.sid.shape, (
+            ("n_min", o["n_min"]), ("n_max", o["n_max"]), ("target2", 1.0),
+            ("ici_kappa", o["kappa"]), ("normal_threshold", o["normal_threshold"]),
+            ("strict_normals", o["normal_threshold"] >= 1.0)))
+        self.gl = gl
+        h, w = self.sid.shape
+        self.t_fa = gl.texture(np.zeros((h, w, 4), np.float32), 4, "f4")
+        self.t_ex = gl.texture(np.zeros((h, w, 4), np.float32), 4, "f4")
+        self.t_ref = gl.texture(np.zeros((h, w), np.float32), 1, "f4")
+        self.base = [("flux_area", self.t_fa),
+                     ("surface_id", gl.texture(self.sid.astype(np.int32), 1, "i4")),
+                     ("normals", gl.texture(self.normal.astype(np.float32), 3, "f4")),
+                     ("extra", self.t_ex), ("ref_level", self.t_ref)]
+        pairs, ends = sorted_offsets(o["n_max"])
+        t_off = gl.texture(pairs.reshape(1, -1, 2), 2, "i4", (pairs.shape[0], 1))
+        self.prog, self.vao = gl.program("gather_surface_uv.frag.glsl")
+        self.prog["bin_end"].value = tuple(int(v) for v in ends)
+        self.units = self.base + [("offsets", t_off)]
+        self.fbo = gl.target()
+        self.out = [np.empty((h, w, 4), np.float32) for _ in range(2)]
+
+    def gather(self, flux, flux_sq=None, flux_a=None, target_noise=0.03):
+        """One gather of this photon map (``gather_surface``'s arguments of the same
+        name): a SurfaceGatherResult, or None where the GL objects failed."""
+        o = self.options
+        if self.gl is None:
+            return gather_surface_numpy(flux, *self.maps, flux_sq=flux_sq, flux_a=flux_a,
+                                        target_noise=target_noise, **o)
+        _check(o["n_min"], o["n_max"], target_noise, o["normal_threshold"])
+        keep = self.keep
+        flux = np.where(keep[..., None], np.asarray(flux, np.float64), 0.0)
+        extra = self.extra.copy()
+        extra[..., 0] = np.where(keep, 0.0 if flux_sq is None else np.asarray(flux_sq), 0.0)
+        if flux_a is not None:
+            extra[..., 1] = np.where(keep, np.asarray(flux_a, np.float64) @ _LUMA, 0.0)
+        ref = reference_level(flux, self.area, extra[..., 3], o["dark_share"])
+        return self._run(flux, extra, ref, float(target_noise) ** 2)
+
+    def _run(self, flux, extra, ref, target2):
+        import moderngl
+
+        o, gl, ctx = self.options, self.gl, self.ctx
+        fa = np.concatenate([flux, self.area[..., None]], axis=-1).astype(np.float32)
+        with ctx:
+            self.t_fa.write(np.ascontiguousarray(fa).tobytes())
+            self.t_ex.write(np.ascontiguousarray(extra, dtype=np.float32).tobytes())
+            self.t_ref.write(np.ascontiguousarray(ref, dtype=np.float32).tobytes())
+            ctx.disable(moderngl.BLEND | moderngl.DEPTH_TEST | moderngl.CULL_FACE)
+            self.prog["target2"].value = target2
+            gl.bind(self.prog, self.units)
+            self.fbo.use()
+            self.fbo.clear(0.0, 0.0, 0.0, 0.0)
+            self.vao.render(moderngl.TRIANGLES, vertices=3)
+            for k, out in enumerate(self.out):
+                self.fbo.read_into(out, components=4, attachment=k, dtype="f4")
+            gl_context.bind_default_framebuffer(ctx)
+            out0, out1 = self.out[0].copy(), self.out[1].copy()
+            sid = self.sid
+            cut = (out1[..., 1] > 0.5) & (sid > 0)
+            if o["seams"] is not None:
+                cut &= o["seams"] <= out1[..., 2] + 1
+                out1[..., 1] = cut
+            if cut.any():
+                # The world pass's inputs depend on pass 1's radii: built for this gather.
+                world = _GLPass(ctx, sid.shape, gl.uniforms[:2] + (("target2", target2),)
+                                + gl.uniforms[3:])
+                try:
+                    w0, w1 = _world_pass(world, self.base, fa, self.area, self.normal,
+                                         self.position, extra, out1, cut,
+                                         o["plane_tolerance"])
+                finally:
+                    world.release()
+                out0[cut], out1[cut] = w0[cut], w1[cut]
+        out0[sid == 0] = 0.0
+        return SurfaceGatherResult(
+            irradiance=np.ascontiguousarray(out0[..., :3]), lum_a=out1[..., 0].copy(),
+            radius=np.rint(out0[..., 3]).astype(np.int32), world=cut, method_used="GPU")
+
+    def release(self):
+        if self.gl is not None:
+            with self.ctx:
+                self.gl.release()
+            self.gl = None

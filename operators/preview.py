@@ -158,6 +158,10 @@ def prepare(context, settings, objects, previous=None, kind=TOPOLOGY):
         engine.scene.lights = scene_data.read_lights(job.view_layer, engine.warnings)
         engine.prepare_lights()
         engine.measure_daylight()
+        if job.settings.lighting == "FULL":  # the direct term is the lights' too
+            for group in job.groups:
+                group.direct = None
+                bake_gather.direct_term(engine, group)
         return job
     job = pipeline.BakeJob(context, settings, objects=objects)
     engine = job.engine
@@ -255,6 +259,8 @@ class Controller:
         self.duration = float(duration)
         self.processes = preview_loop_processes(settings) if processes is None else processes
         self.restarts = 0
+        self.rescales = 0  # light edits that only rescaled photons (power, colour)
+        self.retraced = 0  # light groups traced anew after a light edit
         self.frame_stats = {}
         self.frames_applied = 0
         self.committed = False
@@ -284,20 +290,23 @@ class Controller:
             raise
 
     # -- engine ------------------------------------------------------------------
-    def _start_engine(self, same_inputs=False):
+    def _start_engine(self, same_inputs=False, light_groups=None):
+        """Start the workers (and the server's session). ``light_groups``: a light edit's
+        groups (preview_loop.regroup), the kept ones with their photons; same_inputs: the
+        texel maps and the direct term are those of the last start."""
         groups, trace_args, refresh = engine_inputs(self.job)
         if self.use_server:
             self.session = None
             # Tracing always in worker processes here (at least one), never in Blender's.
             self.workers = preview_loop.TraceWorkers(
                 **trace_args, processes=self.processes, fork=True, limit=self.limit,
-                nice=preview_loop.WORKER_NICE)
+                nice=preview_loop.WORKER_NICE, groups=light_groups)
             if self.buffer is None:
                 self.buffer = preview_loop.FrameBuffer(trace_args["image_sizes"])
             try:
                 if self.server is None:
                     self.server = preview_loop.GatherServer()
-                self.session_id = self.server.start(groups, refresh, self.workers.slots,
+                self.session_id = self.server.start(groups, refresh, self.workers.parts(),
                                                     self.buffer, same_inputs=same_inputs)
             except Exception as exc:  # noqa: BLE001 - no server: gather here instead
                 self.server_failure = f"{type(exc).__name__}: {exc}"
@@ -309,6 +318,13 @@ class Controller:
                 self._start_engine()
                 return
             self._seen_frame = self.buffer.frame_number()
+        elif light_groups is not None and self.session is not None:
+            # A light edit: the same loop (its refresh cache) with the new workers.
+            self.session.groups = groups
+            self.session.workers = preview_loop.TraceWorkers(
+                **trace_args, processes=self.processes, limit=self.limit,
+                groups=light_groups)
+            self.workers = self.session.workers
         else:
             self.session = preview_loop.Session(groups, trace_args, refresh,
                                                 processes=self.processes, limit=self.limit)
@@ -381,6 +397,9 @@ class Controller:
     def restart(self, context, kind):
         # Not waiting for the terminated workers (reaped on later ticks) and, for a
         # light, not sending the gather inputs again: the tick stays short.
+        if kind == LIGHTS:
+            self._light_edit(context)
+            return
         self._stop_engine(reap=False)
         if self.session is not None:
             self.session.close()
@@ -396,6 +415,38 @@ class Controller:
             self.committed = False  # a new atlas: the UV layers are written again
         self.restarts += 1
         self._start_engine(same_inputs=kind == LIGHTS)
+
+    def _light_edit(self, context):
+        """Selective re-tracing (preview_loop.regroup): a light whose power or colour
+        changed is rescaled, with no tracing; a light moved, added or deleted gets new
+        photons (its group only) while the other groups keep theirs and go on."""
+        self.job = prepare(context, self.settings, self.objects, previous=self.job,
+                           kind=LIGHTS)
+        parts = preview_loop.split_sources(self.job.lights, self.job.emitters,
+                                           self.job.engine.daylight)
+        old = list(self.workers.groups)
+        groups, dropped = preview_loop.regroup(old, parts)
+        same_inputs = self.job.settings.lighting != "FULL"
+        if not dropped and all(any(g is o for o in old) for g in groups):
+            # Only powers or colours: the same photons, shown at the new scale.
+            self.rescales += 1
+            self.workers.groups = groups
+            if self.server is not None:
+                groups_in, _, refresh = engine_inputs(self.job)
+                self.session_id = self.server.start(groups_in, refresh, self.workers.parts(),
+                                                    self.buffer, same_inputs=same_inputs)
+            elif self.session is not None:
+                self.session.groups = engine_inputs(self.job)[0]
+            return
+        # The workers hold the old lights: stopped (and joined, so none still writes a
+        # kept slot), forked again with the kept groups' slots and round counters.
+        if self.server is not None:
+            self.server.stop()
+        self.workers.stop(reap=True)
+        self.workers.close(keep=[g for g in groups if any(g is o for o in old)])
+        self.restarts += 1
+        self.retraced += sum(1 for g in groups if not any(g is o for o in old))
+        self._start_engine(same_inputs=same_inputs, light_groups=groups)
 
     # -- the end -----------------------------------------------------------------
     def finish(self, final_picture=True, drain_timeout=30.0):

@@ -418,3 +418,100 @@ def test_a_bake_stops_the_preview(sphere):
     assert bpy.ops.photon_gather.bake() == {"FINISHED"}
     assert preview._ACTIVE is None and _children() == [] and _shm_blocks() == []
     assert ob.photon_gather.lightmap is not None
+
+
+# ----------------------------------------------------------------------------- selective re-tracing
+
+def _two_lamps():
+    objects = bake_helpers.closed_room()
+    left = bake_helpers.make_light("POINT", location=(-0.6, 0.0, 1.0), power=100.0)
+    right = bake_helpers.make_light("POINT", location=(0.6, 0.0, 1.0), power=100.0)
+    bake_helpers.configure(resolution=32, max_bounces=24)
+    bake_helpers.select_only(objects)
+    return objects, left, right
+
+
+def _group_photons(ctl):
+    return {g.key: g.photons() for g in ctl.workers.groups}
+
+
+def _tick_until(ctl, rounds):
+    while ctl.workers.rounds_done() < rounds:
+        ctl.tick()
+
+
+def _fresh(objects, rounds):
+    """A new preview of the scene as it is now, traced for ``rounds`` rounds."""
+    ctl = _run(_controller(objects, rounds))
+    return _left_right(ctl), ctl.totals.photons
+
+
+def test_light_power_edit_rescales_without_retracing():
+    """A light's power (and colour) edit rescales its own photons (paths do not depend on
+    the power): no restart, every group keeps its photons and goes on accumulating, and
+    the picture is a fresh preview's at the new power within noise."""
+    objects, left, right = _two_lamps()
+    ctl = _controller(objects, 0)
+    try:
+        _tick_until(ctl, 4)
+        assert len(ctl.workers.groups) == 2
+        groups = list(ctl.workers.groups)
+        before = _group_photons(ctl)
+        left.data.energy = 300.0
+        left.data.color = (1.0, 0.8, 0.8)
+        bpy.context.view_layer.update()
+        ctl.mark_dirty()
+        assert ctl.check_edits(bpy.context, force=True) == preview.LIGHTS
+        assert ctl.restarts == 0 and ctl.rescales == 1
+        assert all(a is b for a, b in zip(ctl.workers.groups, groups))  # the same photons
+        assert ctl.workers.groups[0].scale == pytest.approx([3.0, 2.4, 2.4])
+        _tick_until(ctl, 10)
+        after = _group_photons(ctl)
+        assert all(after[k] > before[k] for k in before), (before, after)  # both go on
+    finally:
+        ctl.finish()
+    rescaled = _left_right(ctl)
+    fresh, _ = _fresh(objects, 10)
+    # The left lamp is now 3x the right one: its wall is the brighter, by (3 x 1.31 + 1) /
+    # (3 + 1.31) = 1.14 from one lamp's 1.31 (the test above; 1.0 with the equal lamps
+    # before the edit, where a lost rescale would leave it). Each wall mean averages ~150
+    # texels of a few % noise (~1 %; the two previews draw other photons for the left
+    # lamp), so the two agree within 4 %.
+    assert rescaled[0] > 1.08 * rescaled[1]
+    assert rescaled[0] == pytest.approx(fresh[0], rel=0.04)
+    assert rescaled[1] == pytest.approx(fresh[1], rel=0.04)
+    assert _children() == []
+
+
+def test_moving_one_light_retraces_only_that_light():
+    """Moving one light re-traces its photons only: the other light's group keeps its
+    photons (and its round counter) and the result is a fresh preview's of the moved
+    scene within noise."""
+    objects, left, right = _two_lamps()
+    ctl = _controller(objects, 0)
+    try:
+        _tick_until(ctl, 6)
+        kept, moved = ctl.workers.groups
+        kept_photons, moved_photons = kept.photons(), moved.photons()
+        right.location = (-0.6, 0.0, 0.6)  # to the left side, lower
+        bpy.context.view_layer.update()
+        ctl.mark_dirty()
+        assert ctl.check_edits(bpy.context, force=True) == preview.LIGHTS
+        assert ctl.restarts == 1 and ctl.retraced == 1
+        groups = ctl.workers.groups
+        assert groups[0] is kept and groups[1] is not moved
+        assert groups[0].photons() == kept_photons  # kept, not traced again
+        assert groups[1].photons() == 0 and moved.slots == []  # the old photons freed
+        _tick_until(ctl, 12)
+        assert groups[0].photons() >= kept_photons and groups[1].photons() > 0
+    finally:
+        ctl.finish()
+    moved_lr = _left_right(ctl)
+    fresh, _ = _fresh(objects, 12)
+    # Both lamps on the left now: the left wall the brighter, near one lamp's 1.31 (the
+    # test above; 1.0 before the move); the combined map (the kept lamp's photons and the
+    # moved one's new ones) agrees with a fresh preview's within 4 % per wall (as above).
+    assert moved_lr[0] > 1.2 * moved_lr[1]
+    assert moved_lr[0] == pytest.approx(fresh[0], rel=0.04)
+    assert moved_lr[1] == pytest.approx(fresh[1], rel=0.04)
+    assert _children() == []

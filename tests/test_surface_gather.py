@@ -305,3 +305,25 @@ def test_dark_strip_keeps_its_level(gl_ctx):
     assert same.sum() >= 0.99 * covered.sum()
     np.testing.assert_allclose(gpu.irradiance[same], ref.irradiance[same], rtol=1e-4,
                                atol=1e-4 * float(np.abs(ref.irradiance).max()))
+
+
+def test_kept_gatherer_equals_gather_surface(gl_ctx):
+    """``Gatherer`` (the live preview's: GL objects kept between gathers, only the photon
+    map uploaded) gives gather_surface's numbers exactly, world pass included, and again
+    for a second photon map and noise target on the same objects (the same shaders on
+    the same float32 inputs: bit for bit)."""
+    maps = plane_layout(split=True)
+    gatherer = surface_gather.Gatherer(maps.area, maps.surface_id, maps.normal,
+                                       maps.position, maps.coverage, n_min=1, n_max=8)
+    try:
+        for seed, target in ((1, 0.05), (2, 0.03)):
+            flux, flux_sq, flux_a = photons_on(maps, 20_000, np.random.default_rng(seed))
+            kept = gatherer.gather(flux, flux_sq, flux_a, target_noise=target)
+            once = run(maps, flux, flux_sq, flux_a, "GPU", n_min=1, n_max=8,
+                       target_noise=target)
+            assert once.world.any() and np.array_equal(kept.world, once.world)
+            assert np.array_equal(kept.radius, once.radius)
+            assert np.array_equal(kept.irradiance, once.irradiance)
+            assert np.array_equal(kept.lum_a, once.lum_a)
+    finally:
+        gatherer.release()
