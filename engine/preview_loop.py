@@ -247,11 +247,22 @@ def combine(parts):
         scale = np.asarray(scale, np.float64)
         sq = float(scale @ np.asarray(LUMINANCE)) ** 2
         k_images = len(slots[0].image_sizes)
-        maps = ([sums[("flux", k)] / n * scale for k in range(k_images)],
-                [sums[("flux_a", k)] / n * scale for k in range(k_images)],
-                [sums[("flux_sq", k)] / float(n) ** 2 * sq for k in range(k_images)])
-        out = maps if out is None else tuple([x + y for x, y in zip(xs, ys)]
-                                             for xs, ys in zip(out, maps))
+        for k in range(k_images):  # in place: the snapshot's copies are ours
+            sums[("flux", k)] /= n
+            sums[("flux_a", k)] /= n
+            sums[("flux_sq", k)] /= float(n) ** 2
+            if np.any(scale != 1.0):
+                sums[("flux", k)] *= scale
+                sums[("flux_a", k)] *= scale
+                sums[("flux_sq", k)] *= sq
+        maps = tuple([sums[(name, k)] for k in range(k_images)]
+                     for name in ("flux", "flux_a", "flux_sq"))
+        if out is None:
+            out = maps
+        else:
+            for xs, ys in zip(out, maps):
+                for x, y in zip(xs, ys):
+                    x += y
     if not photons or out is None:
         return None
     return Totals(rounds, photons, photons_a, out[0],
@@ -630,14 +641,19 @@ def gather_level(flux, flux_sq, covered, target):
 
 @dataclass
 class Coarse:
-    """A half-resolution image of 2x2 texel blocks: its GroupInputs, and per fine texel
-    its block (``block``) and whether it belongs to the block's island (``member``)."""
+    """A half-resolution image of 2x2 texel blocks: its GroupInputs, which fine texels'
+    photons go into their block (``member``), and how a fine texel reads the blocks
+    back (``upsample``): ``near`` its block's flat index (or, outside its block's island,
+    a neighbouring block of its island; ``lost``: none), ``corners`` / ``weights`` the
+    four blocks of its bilinear interpolation that are of its island (weights summing
+    to 1; all 0 where none is: the texel reads ``near``)."""
     group: GroupInputs
-    shape: tuple      # the fine image's (H, W)
-    member: np.ndarray  # (H, W) bool: the texel's flux goes into its block
-    fine_id: np.ndarray  # (H, W) the fine image's surface ids
-    fallback: tuple   # (ys, xs, by, bx): fine texels outside their block's island, the
-                      # neighbouring block of their island they take their value from
+    shape: tuple        # the fine image's (H, W)
+    member: np.ndarray  # (H, W) bool
+    near: np.ndarray    # (H, W) int64
+    lost: np.ndarray    # (H, W) bool
+    corners: np.ndarray  # (4, H, W) int64
+    weights: np.ndarray  # (4, H, W) float32
 
 
 def _blocks(a, h2, w2):
@@ -681,20 +697,42 @@ def coarsen(g):
                          coverage=coverage, valid=valid.any(axis=2), seams=seams,
                          objects=objects, direct=None)
     member = same.reshape(h2, w2, 2, 2).swapaxes(1, 2).reshape(2 * h2, 2 * w2)[:h, :w]
+    fine = g.surface_id
+    yy, xx = np.mgrid[0:h, 0:w]
+    near = (yy // 2) * w2 + xx // 2
     # Texels of another island than their block's (where two islands share a block):
     # the value of a neighbouring block of their island.
-    ys, xs = np.nonzero((g.surface_id > 0) & ~member)
-    by, bx = ys // 2, xs // 2
+    ys, xs = np.nonzero((fine > 0) & ~member)
     found = np.zeros(ys.shape, bool)
     for dy in (-1, 0, 1):
         for dx in (-1, 0, 1):
             ny, nx = np.clip(ys // 2 + dy, 0, h2 - 1), np.clip(xs // 2 + dx, 0, w2 - 1)
-            hit = ~found & (block_id[ny, nx] == g.surface_id[ys, xs])
-            by, bx = np.where(hit, ny, by), np.where(hit, nx, bx)
+            hit = ~found & (block_id[ny, nx] == fine[ys, xs])
+            near[ys[hit], xs[hit]] = ny[hit] * w2 + nx[hit]
             found |= hit
-    return Coarse(group=coarse, shape=(h, w), member=member, fine_id=g.surface_id,
-                  fallback=(ys[found], xs[found], by[found], bx[found],
-                            ys[~found], xs[~found]))
+    lost = np.zeros((h, w), bool)
+    lost[ys[~found], xs[~found]] = True
+    # Bilinear between the centres of the four nearest blocks, those of the texel's
+    # island that hold a value.
+    holds = np.where(a_sum > 0, block_id, 0)
+    y, x = (np.arange(h) + 0.5) / 2 - 0.5, (np.arange(w) + 0.5) / 2 - 0.5
+    y0, x0 = np.floor(y).astype(np.int64), np.floor(x).astype(np.int64)
+    corners, weights = [], []
+    for dy in (0, 1):
+        cy = np.clip(y0 + dy, 0, h2 - 1)
+        wy = (y - y0) if dy else 1.0 - (y - y0)
+        for dx in (0, 1):
+            cx = np.clip(x0 + dx, 0, w2 - 1)
+            wx = (x - x0) if dx else 1.0 - (x - x0)
+            corners.append(cy[:, None] * w2 + cx[None, :])
+            weights.append(wy[:, None] * wx[None, :]
+                           * ((holds[cy][:, cx] == fine) & (fine > 0)))
+    weights = np.array(weights)
+    total = weights.sum(axis=0)
+    weights = np.where(total > 0, weights / np.where(total > 0, total, 1.0), 0.0)
+    weights = weights.astype(np.float32)  # the pictures' precision; twice as fast
+    return Coarse(group=coarse, shape=(h, w), member=member, near=near, lost=lost,
+                  corners=np.array(corners), weights=weights)
 
 
 def coarse_maps(coarse, flux, flux_a, flux_sq):
@@ -707,38 +745,21 @@ def coarse_maps(coarse, flux, flux_a, flux_sq):
 
 
 def upsample(coarse, values, smooth=False):
-    """Per fine texel the value of its block (or its island's neighbouring block);
-    texels with neither get 0 (the refresh leaves them to the dilation). ``smooth``:
-    interpolated bilinearly between the centres of the neighbouring blocks of the
-    texel's island that hold a value (no step at every second texel: the blocks' own
-    bias would be a gradient times half a texel)."""
-    h, w = coarse.shape
-    out = np.repeat(np.repeat(values, 2, axis=0), 2, axis=1)[:h, :w].copy()
-    ys, xs, by, bx, lost_y, lost_x = coarse.fallback
-    out[ys, xs] = values[by, bx]
-    out[lost_y, lost_x] = 0
+    """Per fine texel the value of its block (or its island's neighbouring block; 0 for
+    the ``lost`` texels, left to the dilation). ``smooth``: interpolated bilinearly
+    between the blocks of its island around it (no step at every second texel: the
+    blocks' own bias would be a gradient times half a texel)."""
+    flat = np.asarray(values)
+    flat = flat.reshape((-1,) + flat.shape[2:])
     if not smooth:
-        return out
-    h2, w2 = values.shape[:2]
-    block = np.where(coarse.group.area > 0, coarse.group.surface_id, 0)
-    fine = coarse.fine_id
-    y, x = (np.arange(h) + 0.5) / 2 - 0.5, (np.arange(w) + 0.5) / 2 - 0.5
-    y0, x0 = np.floor(y).astype(np.int64), np.floor(x).astype(np.int64)
-    fy, fx = y - y0, x - x0
-    total = np.zeros(out.shape)
-    weight = np.zeros((h, w))
-    for dy in (0, 1):
-        yy = np.clip(y0 + dy, 0, h2 - 1)
-        wy = fy if dy else 1.0 - fy
-        for dx in (0, 1):
-            xx = np.clip(x0 + dx, 0, w2 - 1)
-            wx = fx if dx else 1.0 - fx
-            wgt = wy[:, None] * wx[None, :] * ((block[yy][:, xx] == fine) & (fine > 0))
-            v = values[yy][:, xx]
-            total += (wgt[..., None] if v.ndim == 3 else wgt) * v
-            weight += wgt
-    ok = weight > 0
-    out[ok] = (total[ok] / (weight[ok][:, None] if out.ndim == 3 else weight[ok]))
+        out = np.take(flat, coarse.near, axis=0)
+    else:
+        out = np.zeros(coarse.shape + flat.shape[1:], np.float32)
+        for idx, wgt in zip(coarse.corners, coarse.weights):
+            out += (wgt[..., None] if out.ndim == 3 else wgt) * np.take(flat, idx, axis=0)
+        alone = coarse.weights.sum(axis=0) == 0
+        out[alone] = np.take(flat, coarse.near[alone], axis=0)
+    out[coarse.lost] = 0
     return out
 
 
@@ -791,25 +812,31 @@ def refresh(groups, totals, settings, target=None, cache=None, level=None):
                 n_max = max(1, n_max // 2)
             result = _gatherer(cache, ("gather", k, lv), gg, settings, n_max).gather(
                 flux, flux_sq=flux_sq, flux_a=flux_a, target_noise=float(target))
-            irradiance = result.irradiance.astype(np.float64)
-            lum_a, radius = result.lum_a, result.radius.astype(np.float64)
-            reached = np.ones(radius.shape, bool)
+            both = np.concatenate([result.irradiance, result.lum_a[..., None]], axis=-1)
             for c in reversed(chain):
-                irradiance, lum_a = upsample(c, irradiance, True), upsample(c, lum_a, True)
-                radius, reached = 2.0 * upsample(c, radius), upsample(c, reached)
+                both = upsample(c, both, smooth=True)
+            irradiance, lum_a = both[..., :3].astype(np.float64), both[..., 3]
+            gathered = gg.surface_id > 0  # the radii in texels of this image
+            radius = result.radius[gathered] * 2.0 ** lv
+            if chain and ("reached", k, lv) not in cache:
+                reached = np.ones(gg.surface_id.shape, bool)
+                for c in reversed(chain):
+                    reached = upsample(c, reached)
+                cache[("reached", k, lv)] = reached
             levels.append(lv)
             indirect = irradiance.copy()
             if g.direct is not None:
                 irradiance[covered] += g.direct
             sid = g.surface_id if g.valid is None else np.where(g.valid, g.surface_id, 0)
-            sid = np.where(reached, sid, 0)  # texels no block of their island reaches
+            if chain:  # texels no block of their island reaches: dilated
+                sid = np.where(cache[("reached", k, lv)], sid, 0)
             rgba.append(lightmap.finish(irradiance, sid, int(settings.chart_padding)))
             irr_all.append(irradiance)
             mask = covered & (g.coverage >= 0.999)
             if g.valid is not None:
                 mask &= g.valid
             noise_groups.append((indirect @ LUMINANCE, lum_a, irradiance @ LUMINANCE, mask))
-            radii.append(radius[covered])
+            radii.append(radius)
     finally:
         if own:
             release(cache)
