@@ -13,14 +13,21 @@ The pieces:
   the rounds are combined photon-weighted as the bake combines its rounds, so K rounds of
   the preview hold the photon map of a bake that traced those K rounds: "Keep" gathers it
   with the bake's settings and gives that bake's lightmap.
-- **Slots** (``Slot``): one shared-memory block per worker process, holding the sums of
-  the rounds it traced (sum n_r flux_r, sum n_r flux_a_r, sum n_r^2 flux_sq_r, photons),
-  written under a sequence lock. The reader (the refresh) sums the slots; nothing is
-  pickled per round and the Blender process does no merging at all.
+- **Light groups** (``LightGroup``, selective re-tracing): each light the tracer emits
+  from by itself has its own photons, rounds and seed (the World, its suns and the
+  emitting meshes are one more group); a power or colour edit rescales a group's map,
+  moving, adding or deleting a light re-traces its group only (``regroup``). One group
+  alone is exactly the bake's trace.
+- **Slots** (``Slot``): one shared-memory block per worker process and group, holding
+  the sums of the rounds it traced (sum n_r flux_r, sum n_r flux_a_r, sum n_r^2
+  flux_sq_r, photons), written under a sequence lock. The reader (the refresh) sums the
+  slots per group, normalises and scales each group's map and adds them (``combine``);
+  nothing is pickled per round and the Blender process does no merging at all.
 - **Workers** (``TraceWorkers``): forked processes (they inherit the BVHTree, as the bake's
-  workers do) that claim round numbers from a shared counter until told to stop. With
-  one process (or off Linux) the rounds are traced in the calling process between
-  refreshes (``Session.step``).
+  workers do) that claim (group, round) from shared counters until told to stop, the
+  group furthest behind its share of the photons first. With one process (or off
+  Linux) the rounds are traced in the calling process between refreshes
+  (``Session.step``).
 - **The progressive radius** (``noise_target``): the surface gather picks each texel's
   radius as the smallest whose noise is at most a target; with a fixed target (the
   bake's ``target_noise``) its radius shrinks like N^-1/2 and its error levels off at the
@@ -37,6 +44,11 @@ The pieces:
   factor k(i): the global schedule applied to each texel's own start radius.
 - **The refresh** (``refresh``): the accumulated map through the surface gather, the
   direct term (FULL), dilation, and the noise estimate from the two photon halves.
+  The gather's GL objects are kept between refreshes (``surface_gather.Gatherer``: only
+  the photon map is uploaded), and while the noise target alone needs a kernel of
+  COARSE_RADIUS texels or more the refresh gathers at half (or a quarter) resolution,
+  2x2 blocks, and interpolates back (``coarsen``, ``upsample``): a sixteenth of the cost
+  where the kernel blurs over more than the block anyway.
   ``serve()`` runs it in a separate Python process (the UI path: the gather holds the
   GIL for its whole readback, hundreds of ms at 512^2 on llvmpipe, so a thread would
   stall Blender), writing the lightmaps into a shared double buffer the Blender process
@@ -773,6 +785,20 @@ def _gatherer(cache, key, g, settings, n_max):
     return cache[key]
 
 
+def prepare_level(cache, k, g, settings, level):
+    """The coarse images (``coarsen``) of image ``k`` down to ``level`` and the gather at
+    that level, made once into ``cache``: (the chain of Coarse, its Gatherer). The gather
+    server makes the first picture's ahead, while the first photons are traced."""
+    chain, gg, n_max = [], g, int(settings.n_max)
+    for step in range(int(level)):
+        if ("coarse", k, step) not in cache:
+            cache[("coarse", k, step)] = coarsen(gg)
+        chain.append(cache[("coarse", k, step)])
+        gg = chain[-1].group
+        n_max = max(1, n_max // 2)
+    return chain, _gatherer(cache, ("gather", k, int(level)), gg, settings, n_max)
+
+
 def release(cache):
     """Free the GL objects a refresh ``cache`` holds."""
     for value in cache.values():
@@ -801,17 +827,12 @@ def refresh(groups, totals, settings, target=None, cache=None, level=None):
                 zip(groups, totals.flux, totals.flux_a, totals.flux_sq)):
             covered = g.surface_id > 0
             lv = gather_level(flux, flux_sq, covered, target) if level is None else int(level)
-            chain, gg, n_max = [], g, int(settings.n_max)
-            for step in range(lv):
-                if ("coarse", k, step) not in cache:
-                    cache[("coarse", k, step)] = coarsen(gg)
-                c = cache[("coarse", k, step)]
-                chain.append(c)
-                gg = c.group
+            chain, gatherer = prepare_level(cache, k, g, settings, lv)
+            gg = chain[-1].group if chain else g
+            for c in chain:
                 flux, flux_a, flux_sq = coarse_maps(c, flux, flux_a, flux_sq)
-                n_max = max(1, n_max // 2)
-            result = _gatherer(cache, ("gather", k, lv), gg, settings, n_max).gather(
-                flux, flux_sq=flux_sq, flux_a=flux_a, target_noise=float(target))
+            result = gatherer.gather(flux, flux_sq=flux_sq, flux_a=flux_a,
+                                     target_noise=float(target))
             both = np.concatenate([result.irradiance, result.lum_a[..., None]], axis=-1)
             for c in reversed(chain):
                 both = upsample(c, both, smooth=True)
@@ -1045,6 +1066,11 @@ def serve(stdin, stdout):
                     # Its blocks are gone already: the preview was stopped or restarted
                     # again while this gather ran. A later message says what to do.
                     state = None
+                if state is not None and block_name is not None:
+                    # The first pictures' level (few photons: the coarsest), made while
+                    # the workers trace the first round.
+                    for k, g in enumerate(state["groups"]):
+                        prepare_level(cache, k, g, state["settings"], MAX_LEVEL)
                 last, last_photons = 0.0, -1
             elif msg[0] == "quit":
                 try:

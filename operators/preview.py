@@ -4,7 +4,10 @@
 The Blender side of ``engine/preview_loop.py``: it reads the scene through the bake's
 own stages (``pipeline.BakeJob``), starts the engine (tracing workers, and in the UI the
 gather server), copies each finished picture into the lightmap images in place, watches
-edits through a depsgraph handler and restarts the tracing where they change the light.
+edits through a depsgraph handler and restarts the tracing where they change the light:
+a light's power or colour rescales its photons, a light moved, added or deleted
+re-traces that light only (``Controller._light_edit``), a material or mesh edit
+restarts all of it.
 
 The bake's stages it runs (``prepare``, ``_commit``, ``Controller.keep``): the adapter's
 ``BakeJob._read_scene``, ``_build_uvs``, ``_texel_maps`` and ``_commit`` (with

@@ -339,6 +339,22 @@ def test_gather_server_path_and_stops_leave_nothing(sphere):
                 time.sleep(0.02)
             assert ctl.frames_applied > applied
             assert ctl.frame_stats["session"] == ctl.session_id == 2
+            # A power edit through the server: the same photons, rescaled (a new session
+            # of the gather, no restart of the tracing), the picture twice as bright.
+            level, photons = _level(ctl, ob)[2], ctl.frame_stats["photons"]
+            lamp.data.energy *= 2.0
+            bpy.context.view_layer.update()
+            ctl.mark_dirty()
+            assert ctl.check_edits(bpy.context, force=True) == preview.LIGHTS
+            assert ctl.restarts == 1 and ctl.rescales == 1 and ctl.session_id == 3
+            deadline = time.perf_counter() + 60
+            while ctl.frame_stats["session"] != 3 and time.perf_counter() < deadline:
+                ctl.tick()
+                time.sleep(0.02)
+            assert ctl.frame_stats["photons"] >= photons
+            # Twice the level within 6 % (two pictures of a few % noise each, 3 % below).
+            assert _level(ctl, ob)[2] == pytest.approx(2.0 * level, rel=0.06)
+            lamp.data.energy /= 2.0  # the next controller checks the exact level
             preview._on_load_pre()
         else:
             photon_gather.unregister()
@@ -440,10 +456,25 @@ def _tick_until(ctl, rounds):
         ctl.tick()
 
 
-def _fresh(objects, rounds):
-    """A new preview of the scene as it is now, traced for ``rounds`` rounds."""
-    ctl = _run(_controller(objects, rounds))
-    return _left_right(ctl), ctl.totals.photons
+def _light_edit(ctl, edit):
+    """Make ``edit``, and let the preview see it (as the depsgraph handler would)."""
+    edit()
+    bpy.context.view_layer.update()
+    ctl.mark_dirty()
+    assert ctl.check_edits(bpy.context, force=True) == preview.LIGHTS
+
+
+def _like_a_fresh_preview(ctl, objects, rounds, ratio):
+    """The finished preview's side walls are a fresh preview's of the scene as it is
+    now (``rounds`` rounds) within noise, the left one above ``ratio`` x the right."""
+    edited = _left_right(ctl)
+    fresh = _left_right(_run(_controller(objects, rounds)))
+    # Each wall mean averages ~150 texels of a few % noise (~1 %; the two previews draw
+    # other photons for the edited lamp), so the two agree within 4 %.
+    assert edited[0] > ratio * edited[1], edited
+    assert edited[0] == pytest.approx(fresh[0], rel=0.04)
+    assert edited[1] == pytest.approx(fresh[1], rel=0.04)
+    assert _children() == []
 
 
 def test_light_power_edit_rescales_without_retracing():
@@ -457,11 +488,8 @@ def test_light_power_edit_rescales_without_retracing():
         assert len(ctl.workers.groups) == 2
         groups = list(ctl.workers.groups)
         before = _group_photons(ctl)
-        left.data.energy = 300.0
-        left.data.color = (1.0, 0.8, 0.8)
-        bpy.context.view_layer.update()
-        ctl.mark_dirty()
-        assert ctl.check_edits(bpy.context, force=True) == preview.LIGHTS
+        _light_edit(ctl, lambda: (setattr(left.data, "energy", 300.0),
+                                  setattr(left.data, "color", (1.0, 0.8, 0.8))))
         assert ctl.restarts == 0 and ctl.rescales == 1
         assert all(a is b for a, b in zip(ctl.workers.groups, groups))  # the same photons
         assert ctl.workers.groups[0].scale == pytest.approx([3.0, 2.4, 2.4])
@@ -470,17 +498,10 @@ def test_light_power_edit_rescales_without_retracing():
         assert all(after[k] > before[k] for k in before), (before, after)  # both go on
     finally:
         ctl.finish()
-    rescaled = _left_right(ctl)
-    fresh, _ = _fresh(objects, 10)
-    # The left lamp is now 3x the right one: its wall is the brighter, by (3 x 1.31 + 1) /
-    # (3 + 1.31) = 1.14 from one lamp's 1.31 (the test above; 1.0 with the equal lamps
-    # before the edit, where a lost rescale would leave it). Each wall mean averages ~150
-    # texels of a few % noise (~1 %; the two previews draw other photons for the left
-    # lamp), so the two agree within 4 %.
-    assert rescaled[0] > 1.08 * rescaled[1]
-    assert rescaled[0] == pytest.approx(fresh[0], rel=0.04)
-    assert rescaled[1] == pytest.approx(fresh[1], rel=0.04)
-    assert _children() == []
+    # The left lamp is now 3x the right one: its wall is the brighter, by (3 x 1.31 + 1)
+    # / (3 + 1.31) = 1.14 from one lamp's 1.31 (the test above; 1.0 with the equal lamps
+    # before the edit, where a lost rescale would leave it).
+    _like_a_fresh_preview(ctl, objects, 10, ratio=1.08)
 
 
 def test_moving_one_light_retraces_only_that_light():
@@ -492,11 +513,9 @@ def test_moving_one_light_retraces_only_that_light():
     try:
         _tick_until(ctl, 6)
         kept, moved = ctl.workers.groups
-        kept_photons, moved_photons = kept.photons(), moved.photons()
-        right.location = (-0.6, 0.0, 0.6)  # to the left side, lower
-        bpy.context.view_layer.update()
-        ctl.mark_dirty()
-        assert ctl.check_edits(bpy.context, force=True) == preview.LIGHTS
+        kept_photons = kept.photons()
+        # To the left side, lower.
+        _light_edit(ctl, lambda: setattr(right, "location", (-0.6, 0.0, 0.6)))
         assert ctl.restarts == 1 and ctl.retraced == 1
         groups = ctl.workers.groups
         assert groups[0] is kept and groups[1] is not moved
@@ -506,12 +525,7 @@ def test_moving_one_light_retraces_only_that_light():
         assert groups[0].photons() >= kept_photons and groups[1].photons() > 0
     finally:
         ctl.finish()
-    moved_lr = _left_right(ctl)
-    fresh, _ = _fresh(objects, 12)
     # Both lamps on the left now: the left wall the brighter, near one lamp's 1.31 (the
-    # test above; 1.0 before the move); the combined map (the kept lamp's photons and the
-    # moved one's new ones) agrees with a fresh preview's within 4 % per wall (as above).
-    assert moved_lr[0] > 1.2 * moved_lr[1]
-    assert moved_lr[0] == pytest.approx(fresh[0], rel=0.04)
-    assert moved_lr[1] == pytest.approx(fresh[1], rel=0.04)
-    assert _children() == []
+    # test above; 1.0 before the move), from the kept lamp's photons and the moved one's
+    # new ones together.
+    _like_a_fresh_preview(ctl, objects, 12, ratio=1.2)
