@@ -529,3 +529,63 @@ def test_moving_one_light_retraces_only_that_light():
     # test above; 1.0 before the move), from the kept lamp's photons and the moved one's
     # new ones together.
     _like_a_fresh_preview(ctl, objects, 12, ratio=1.2)
+
+
+# ----------------------------------------------------------------------------- the coarse refresh
+
+def _two_islands(h=20, w=24):
+    sid = np.zeros((h, w), np.int32)
+    sid[1:9, 1:23] = 1   # odd offsets: blocks of island 1 share texels with empty ones
+    sid[9:19, 2:22] = 2  # row 9 starts island 2 inside blocks that island 1 owns
+    area = np.where(sid > 0, 1e-4, 0.0)
+    normal = np.zeros((h, w, 3))
+    normal[..., 2] = 1.0
+    yy, xx = np.mgrid[0:h, 0:w]
+    position = np.stack([xx * 0.01, yy * 0.01, np.zeros((h, w))], axis=-1)
+    return preview_loop.GroupInputs(area=area, surface_id=sid, normal=normal,
+                                    position=position, coverage=(sid > 0) * 1.0)
+
+
+def test_coarse_blocks_keep_the_photons_and_read_back_a_linear_field_exactly():
+    """The half-resolution refresh: each block sums the photons of its island's texels
+    (nothing else, none twice), and reading the blocks back bilinearly reproduces a
+    field linear in the texel position wherever a texel's four nearest blocks are of
+    its island (float32 storage: 1e-6 relative)."""
+    g = _two_islands()
+    c = preview_loop.coarsen(g)
+    rng = np.random.default_rng(3)
+    flux = rng.random(g.surface_id.shape + (3,)) * (g.surface_id > 0)[..., None]
+    f, fa, fsq = preview_loop.coarse_maps(c, flux, 0.5 * flux, flux[..., 0])
+    member = c.member & (g.surface_id > 0)
+    for island in (1, 2):
+        mine = c.group.surface_id == island
+        assert f[mine].sum() == pytest.approx(flux[member & (g.surface_id == island)].sum(),
+                                              rel=1e-12)
+    assert f.sum() == pytest.approx(flux[member].sum(), rel=1e-12)
+    assert c.group.area.sum() == pytest.approx(g.area[member].sum(), rel=1e-12)
+    # A linear field at the blocks' centres (texel units of the fine image).
+    h2, w2 = c.group.surface_id.shape
+    cy, cx = np.mgrid[0:h2, 0:w2]
+    field = lambda y, x: 1.0 + 0.05 * y + 0.02 * x  # noqa: E731
+    values = field(2 * cy + 0.5, 2 * cx + 0.5).astype(np.float32)
+    out = preview_loop.upsample(c, values, smooth=True)
+    yy, xx = np.mgrid[0:g.surface_id.shape[0], 0:g.surface_id.shape[1]]
+    inside = (c.weights > 0).sum(axis=0) == 4  # all four blocks of the texel's island
+    assert inside.sum() > 100
+    assert np.allclose(out[inside], field(yy, xx)[inside], rtol=1e-6)
+    # Every covered texel reads a value of its own island (none lost on this layout).
+    assert not c.lost.any() and np.all(out[g.surface_id > 0] > 0)
+
+
+def test_gather_level_follows_the_photons():
+    """Few photons per texel: the refresh gathers coarse; plenty: at full resolution.
+    With m photons' worth per texel the kernel the target needs is
+    sqrt(4 / (3 pi m target^2)) texels: 1 photon at 3 % -> 21.7 (two halvings), 1,000
+    -> 0.7 (none)."""
+    covered = np.ones((8, 8), bool)
+    for m, level in ((1.0, 2), (1000.0, 0)):
+        flux = np.full((8, 8, 3), m)  # luminance m per texel, each photon of 1
+        flux_sq = np.full((8, 8), m)
+        r = preview_loop.needed_radius(flux, flux_sq, covered, 0.03)
+        assert r == pytest.approx(math.sqrt(4 / (3 * math.pi * m * 0.03 ** 2)), rel=1e-6)
+        assert preview_loop.gather_level(flux, flux_sq, covered, 0.03) == level
