@@ -398,8 +398,8 @@ class Controller:
         return kind
 
     def restart(self, context, kind):
-        # Not waiting for the terminated workers (reaped on later ticks) and, for a
-        # light, not sending the gather inputs again: the tick stays short.
+        # Not waiting for the terminated workers (reaped on later ticks): the tick stays
+        # short. A light edit re-traces that light only (or nothing).
         if kind == LIGHTS:
             self._light_edit(context)
             return
@@ -417,7 +417,7 @@ class Controller:
         if kind == TOPOLOGY:
             self.committed = False  # a new atlas: the UV layers are written again
         self.restarts += 1
-        self._start_engine(same_inputs=kind == LIGHTS)
+        self._start_engine()
 
     def _light_edit(self, context):
         """Selective re-tracing (preview_loop.regroup): a light whose power or colour
