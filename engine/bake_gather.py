@@ -26,6 +26,8 @@ def gather(run):
         # valid neighbours, as the texels outside the chart do: dilation.
         sid = maps.surface_id if group.valid is None else \
             np.where(group.valid, maps.surface_id, 0)
+        if s.directional != "NONE":
+            group.directional = directional_maps(run, group, sid)
         if s.specular == "VIEW":
             from ..gpu_passes import view_gather
             # L toward the camera is stored as it is (finish divides by pi).
@@ -66,16 +68,13 @@ def _surface_inputs(group, s, n_max):
 def gather_surface(run, group):
     """The default gather (gpu_passes.surface_gather): a radius per texel, across UV
     seams, invalid texels left out; the float64 reference where there is no GL context."""
-    from ..gpu_passes import gl_context, surface_gather
-
     s = run.settings
     maps = group.maps
     if s.kernel_shape != "EPANECHNIKOV":
         run.warnings.add(f"The surface gather filters with the Epanechnikov kernel; the "
                          f"{s.kernel_shape.title()} kernel needs Gather: GPU Loop, GPU "
                          "Blend or CPU")
-    n_min, n_max = (1, s.max_kernel_radius) if s.auto_kernel else \
-        (s.kernel_radius, s.kernel_radius)
+    n_min, n_max = _kernel_radii(s)
     if group.seams is None:
         _surface_inputs(group, s, n_max)
     target_noise = s.target_noise
@@ -83,6 +82,25 @@ def gather_surface(run, group):
     if group.denoise:
         from . import denoise
         n_min, n_max, target_noise = denoise.input_gather(n_min, n_max, target_noise)
+    result = _run_surface(run, group, n_min, n_max, target_noise)
+    run.report.gather_method = "SURFACE" if result.method_used == "GPU" else "NUMPY"
+    group.radius, group.lum_a = result.radius, result.lum_a
+    covered = maps.surface_id > 0
+    run.report.seam_texels = float(result.world.sum()) / max(int(covered.sum()), 1)
+    return result.irradiance.astype(np.float64)
+
+
+def _kernel_radii(s):
+    """(n_min, n_max) of the surface gather for the settings' kernel."""
+    return (1, s.max_kernel_radius) if s.auto_kernel else (s.kernel_radius, s.kernel_radius)
+
+
+def _run_surface(run, group, n_min, n_max, target_noise):
+    """One surface gather of the group's photon map (GPU, or the float64 reference where
+    there is no GL context, with a warning)."""
+    from ..gpu_passes import gl_context, surface_gather
+
+    s, maps = run.settings, group.maps
     args = (group.flux, maps.area, maps.surface_id, maps.normal, maps.position,
             maps.coverage)
     kwargs = dict(flux_sq=group.flux_sq, flux_a=group.flux_a, valid=group.valid,
@@ -96,11 +114,57 @@ def gather_surface(run, group):
         run.warnings.add(
             f"OpenGL unavailable ({gl_context.failure_reason()}): used the numpy "
             + ("texel maps and numpy gather" if run.gl_warning else "gather"))
-    run.report.gather_method = "SURFACE" if result.method_used == "GPU" else "NUMPY"
-    group.radius, group.lum_a = result.radius, result.lum_a
-    covered = maps.surface_id > 0
-    run.report.seam_texels = float(result.world.sum()) / max(int(covered.sum()), 1)
-    return result.irradiance.astype(np.float64)
+    return result
+
+
+def _direction_radius(run, group):
+    """The kernel radius per texel the directions are gathered with: the bake's own
+    (the surface gather's per-texel radius, or the fixed radius of the UV gathers); a
+    denoised image gathers its photon map at radius 0, so its directions take the
+    radius the kernel-only bake would choose (one more surface gather)."""
+    s = run.settings
+    shape = group.maps.surface_id.shape
+    if s.gather_method != "SURFACE":
+        return np.full(shape, max(int(s.kernel_radius), 1))
+    if not group.denoise and group.radius is not None:
+        return group.radius
+    return _run_surface(run, group, *_kernel_radii(s), s.target_noise).radius
+
+
+def directional_maps(run, group, sid):
+    """settings.directional: the group's extra images (directional.encode of E/pi and
+    the photons' mean directions, gathered with the bake's kernel), dilated like the
+    lightmap over the surface ids ``sid``; None where the photons carry no directions
+    (the live preview's Keep), with a warning."""
+    from . import directional, lightmap
+
+    s, maps = run.settings, group.maps
+    if group.dir_sums is None:
+        run.warnings.add(f"Lightmap '{group.image_name}': no photon directions were "
+                         "collected (the live preview keeps none), so no directional maps "
+                         "were written; bake to write them")
+        return None
+    start = time.perf_counter()
+    radius = _direction_radius(run, group)
+    d = directional.gather_ratio(group.flux, group.dir_sums, maps.surface_id, maps.normal,
+                                 group.valid, radius, s.normal_threshold)
+    if group.first_dir_sums is not None and group.direct is not None:
+        first_sums, first_flux, hits = group.first_dir_sums
+        first_radius = directional.first_hit_radius(
+            hits, maps.surface_id, maps.normal, group.valid, s.normal_threshold,
+            max(s.max_kernel_radius, s.kernel_radius))
+        first = directional.gather_ratio(first_flux, first_sums, maps.surface_id, maps.normal,
+                                         group.valid, first_radius, s.normal_threshold)
+        d = directional.mean_direction(group.irradiance, d, first, scatter(group))
+    images = directional.encode(s.directional, group.irradiance / np.pi, d, maps.normal)
+    out = []
+    for image, fill in zip(images, directional.neutral(s.directional)):
+        image[sid == 0] = 0.0
+        grown, grown_sid = lightmap.dilate(image, sid, s.chart_padding)
+        grown[grown_sid == 0] = fill
+        out.append(grown.astype(np.float32))
+    run.timed("directional", start)
+    return out
 
 
 def gather_uv(run, group):

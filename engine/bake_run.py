@@ -95,6 +95,12 @@ class AtlasGroup:
     denoised_halves: object = None  # (level, D_A, D_B, mask): denoise.denoise_bake
     dirs: object = None     # photon_dirs.DirectionMaps (specular 'VIEW', a lobe baked)
     view: object = None     # (H, W, 3) L toward the camera (specular 'VIEW')
+    # Directional lightmaps (settings.directional, engine/directional.py): the photons'
+    # direction sums (H, W, 3, 3), the first hits' (lighting FULL), and the finished
+    # extra images, (H, W, 4) float32 each in directional.SUFFIXES order.
+    dir_sums: object = None
+    first_dir_sums: object = None
+    directional: object = None
 
 
 @dataclass
@@ -566,7 +572,7 @@ class BakeRun:
                     should_cancel=self.should_cancel,
                     processes=photon_tracing.available_processes(s.processes),
                     round_index=round_index, daylight=self.daylight,
-                    directions=directions)
+                    directions=directions, directional=self.directional_level())
             except BaseException as exc:  # noqa: BLE001 - re-raised in the main thread
                 outcome["error"] = exc
 
@@ -587,6 +593,14 @@ class BakeRun:
         self._merge_round(outcome["result"])
         self.timed("photons", start)
         self._note_first_round()
+
+    def directional_level(self):
+        """What the trace sums for the directional lightmaps: 0 nothing (NONE), 1 every
+        deposit's direction, 2 the first hits' too (lighting FULL: the direct light)."""
+        s = self.settings
+        if s.directional == "NONE":
+            return 0
+        return 2 if s.lighting == "FULL" else 1
 
     def _note_first_round(self):
         if self.report.rounds == 1:
@@ -624,6 +638,14 @@ class BakeRun:
                                                 result.flux_sq):
             group.flux, group.flux_a, group.flux_sq = progressive.merge_flux(
                 (group.flux, group.flux_a, group.flux_sq), (flux, flux_a, flux_sq), before, n)
+        if result.dir_sums is not None:
+            from . import directional
+            for gi, group in enumerate(self.groups):
+                group.dir_sums = directional.merge_rounds(group.dir_sums, result.dir_sums[gi],
+                                                          before, n)
+                if result.first_dir_sums is not None:
+                    group.first_dir_sums = directional.merge_rounds(
+                        group.first_dir_sums, result.first_dir_sums[gi], before, n)
         if result.dirs is not None:
             from . import photon_dirs
             for group, dirs in zip(self.groups, result.dirs):

@@ -115,6 +115,10 @@ def save_layout(folder, run, settings, objects, n_chunks, fingerprint):
         # The tasks' partial files carry the photon sums, not the direction reservoirs.
         raise BakeError("A farm bake gathers 'DIFFUSE' only: set specular to DIFFUSE, or "
                         "bake the VIEW lightmap on one machine with 'bake'")
+    if getattr(settings, "directional", "NONE") != "NONE":
+        # Nor the direction sums of the directional lightmaps.
+        raise BakeError("A farm bake writes no directional lightmaps: set directional to "
+                        "NONE, or bake them on one machine with 'bake'")
     os.makedirs(folder, exist_ok=True)
     for name in os.listdir(folder):
         if name.endswith(".npz") and name != LAYOUT_FILE or name.endswith(".tmp"):

@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from . import lights as _lights
+from . import directional as _directional
 from . import photon_dirs as _dirs
 from . import photon_sums
 from . import raycast as _raycast
@@ -98,6 +99,10 @@ class TraceResult:
     # Photon directions per texel (photon_dirs.DirectionMaps per image), or None where
     # the trace collected none (every baked material diffuse, or specular 'DIFFUSE').
     dirs: list = None
+    # Directional lightmaps (engine/directional.py): per image (H, W, 3, 3) the deposits'
+    # flux-weighted direction sums, and the first hits' (lighting FULL); None: not kept.
+    dir_sums: list = None
+    first_dir_sums: list = None
 
     @property
     def cut_flux(self):
@@ -340,9 +345,11 @@ def _column_sums(x):
 
 
 def _trace_chunk(scene, origins, directions, flux, max_bounces, store_first_hit, rng, deposits,
-                 eps, stats, spheres=(), dir_sink=None):
+                 eps, stats, spheres=(), dir_sink=None, sum_sink=None):
     """Trace one chunk (``dir_sink``: a photon_dirs.ChunkSink that also gets every
-    deposit's incoming direction, or None); appends (image, texel indices, flux, in half A) to ``deposits``
+    deposit's incoming direction, or None; ``sum_sink``: a directional.ChunkSink that
+    gets them too, and with its ``first_hits`` the first hits that are not deposited);
+    appends (image, texel indices, flux, in half A) to ``deposits``
     (summed by the caller in chunk order, so the result does not depend on the process
     count). Half A is the photons of even index in the chunk; the flag rides along with
     each photon through its bounces. Adds the energy account per bounce (see
@@ -366,6 +373,8 @@ def _trace_chunk(scene, origins, directions, flux, max_bounces, store_first_hit,
     deposited_by_bounce = stats.setdefault("deposited_by_bounce", np.zeros(account))
     reflected_by_bounce = stats.setdefault("reflected_by_bounce", np.zeros(account))
     cast = _raycast.caster(scene).cast
+    first_dirs = sum_sink is not None and sum_sink.first_hits and not store_first_hit
+    want_dirs = dir_sink is not None or sum_sink is not None
     bounces = 0
     while origins.shape[0]:
         cast_start = time.perf_counter()
@@ -386,8 +395,10 @@ def _trace_chunk(scene, origins, directions, flux, max_bounces, store_first_hit,
             break
         n = _rows(table.normal, tri)
         cos_in = _dot(directions, n)
-        if store_first_hit or bounces >= 1:
+        if store_first_hit or bounces >= 1 or first_dirs:
             # Deposit only from the front side: Cycles bakes on the side the normal faces.
+            # A first hit that is not deposited only gives its direction (sum_sink).
+            only_dirs = bounces == 0 and not store_first_hit
             img_all = tri_image.take(tri)
             dep = np.flatnonzero((cos_in < 0) & (img_all >= 0))
             if dep.size:
@@ -399,7 +410,7 @@ def _trace_chunk(scene, origins, directions, flux, max_bounces, store_first_hit,
                 fl_dep = _rows(flux, dep)
                 in_a_dep = half_a.take(dep)
                 img = img_all.take(dep)
-                d_dep = None if dir_sink is None else -_rows(directions, dep)
+                d_dep = -_rows(directions, dep) if want_dirs else None
                 images = (int(img[0]),) if single_image else np.unique(img).tolist()
                 for ii in images:
                     if single_image:
@@ -416,11 +427,17 @@ def _trace_chunk(scene, origins, directions, flux, max_bounces, store_first_hit,
                         if own.size < texel.size:
                             texel, f_sel, a_sel = texel[own], _rows(f_sel, own), a_sel[own]
                             d_sel = None if d_sel is None else _rows(d_sel, own)
+                    if only_dirs:
+                        sum_sink.append_first(ii, texel, f_sel, d_sel)
+                        continue
                     deposits.append((ii, texel, f_sel, a_sel))
                     if dir_sink is not None:
                         dir_sink.append(ii, texel, f_sel, d_sel)
-                stats["deposits"] += int(dep.size)
-                deposited_by_bounce[bounces] += _column_sums(fl_dep)
+                    if sum_sink is not None:
+                        sum_sink.append(ii, texel, f_sel, d_sel)
+                if not only_dirs:
+                    stats["deposits"] += int(dep.size)
+                    deposited_by_bounce[bounces] += _column_sums(fl_dep)
         albedo, survive_p = _albedo(scene, tri, p, table)
         carried = flux * albedo
         # What the hit photons carry on, in expectation (the roulette below keeps it
@@ -470,13 +487,18 @@ def _run_chunk(k):
     if job.get("directions"):
         sink = _dirs.ChunkSink(_dirs.chunk_rng(job["seed"], k, job.get("round_index", 0)),
                                int(job["directions"]))
+    sum_sink = None
+    if job.get("directional"):
+        sum_sink = _directional.ChunkSink(first_hits=job["directional"] == 2)
     _trace_chunk(job["scene"], o, d, f, job["max_bounces"], job["store_first_hit"], rng,
-                 deposits, job["eps"], stats, job["spheres"], dir_sink=sink)
+                 deposits, job["eps"], stats, job["spheres"], dir_sink=sink, sum_sink=sum_sink)
     packed = _pack_deposits(deposits, job["scene"].image_sizes)
     reduced = photon_sums.reduce_chunk(packed, job["scene"].image_sizes, job["flux_exp"],
                                        job["sq_exp"], _lights.LUMINANCE)
     if sink is not None:
         stats["dirs"] = sink.packed()
+    if sum_sink is not None:
+        stats["dir_sums"] = sum_sink.packed(job["flux_exp"])
     stats["chunk_seconds"] = time.perf_counter() - chunk_start
     return k, reduced, stats
 
@@ -551,14 +573,16 @@ def plan(scene, lights, emitters, photons, max_bounces, daylight=None):
 
 def trace_chunks(scene, lights, emitters, photons, max_bounces, seed, store_first_hit,
                  chunks=None, progress=None, should_cancel=None, processes=1,
-                 round_index=0, daylight=None, directions=0):
+                 round_index=0, daylight=None, directions=0, directional=0):
     """Trace the photon chunks ``chunks`` (a range of chunk indices; None = all of
     ``plan(...).n_chunks``) of the trace ``trace`` would make, and return their exact
     sums (``photon_sums.PhotonSums``). Sums of disjoint ranges add up, in any grouping,
     to the sums of all the chunks: a farm task traces one range (engine.farm).
     ``directions`` > 0 also keeps that many photon direction reservoirs per texel
     (``photon_dirs``), merged as chunks arrive (a reservoir merge does not depend on the
-    order): ``sums.dirs``, a DirectionMaps per image, or None."""
+    order): ``sums.dirs``, a DirectionMaps per image, or None. ``directional`` 1 also
+    sums every deposit's flux-weighted incoming direction per texel, 2 the photons'
+    first hits' too (``directional.DirectionSums``: ``sums.dir_sums``, or None)."""
     p = plan(scene, lights, emitters, photons, max_bounces, daylight)
     chunks = range(p.n_chunks) if chunks is None else chunks
     if len(chunks) and (chunks[0] < 0 or chunks[-1] >= p.n_chunks):
@@ -573,7 +597,10 @@ def trace_chunks(scene, lights, emitters, photons, max_bounces, seed, store_firs
                    store_first_hit=store_first_hit,
                    eps=EPS_RELATIVE * float(scene.scene_radius), spheres=light_spheres(lights),
                    round_index=int(round_index), flux_exp=p.flux_exp, sq_exp=p.sq_exp,
-                   directions=int(directions))
+                   directions=int(directions), directional=int(directional))
+    sums.dir_sums = _directional.DirectionSums(scene.image_sizes, p.flux_exp,
+                                               first_hits=int(directional) == 2) \
+        if directional else None
     sums.dirs = [_dirs.DirectionMaps.empty(w, h, int(directions))
                  for (w, h) in scene.image_sizes] if directions else None
 
@@ -581,6 +608,8 @@ def trace_chunks(scene, lights, emitters, photons, max_bounces, seed, store_firs
         k, reduced, chunk_stats = result
         for i, *reservoirs in chunk_stats.pop("dirs", ()):
             sums.dirs[i].merge(*reservoirs)
+        if "dir_sums" in chunk_stats:
+            sums.dir_sums.add(chunk_stats.pop("dir_sums"))
         sums.add_chunk(k, reduced, chunk_stats)
         if progress is not None:
             progress(done / max(len(chunks), 1))
@@ -615,6 +644,8 @@ def finish(sums, trace_plan, seconds, processes=1, tracer=""):
     with ``tracer`` (raycast's resolved name)."""
     flux, flux_a, flux_sq = sums.maps()
     deposited, reflected = sums.account()
+    dir_sums = getattr(sums, "dir_sums", None)
+    dir_maps, first_maps = dir_sums.maps() if dir_sums is not None else (None, None)
     return TraceResult(flux=flux, photons_emitted=trace_plan.total, rays_cast=sums.rays,
                        deposits=sums.deposits, emitted_flux=trace_plan.emitted,
                        skipped=trace_plan.skipped, seconds=seconds,
@@ -622,12 +653,13 @@ def finish(sums, trace_plan, seconds, processes=1, tracer=""):
                        photons_a=_half_a_count(trace_plan.total), flux_sq=flux_sq,
                        chunk_seconds=sums.chunk_seconds, cast_seconds=sums.cast_seconds,
                        deposited_by_bounce=deposited, reflected_by_bounce=reflected,
-                       dirs=getattr(sums, "dirs", None))
+                       dirs=getattr(sums, "dirs", None), dir_sums=dir_maps,
+                       first_dir_sums=first_maps)
 
 
 def trace(scene, lights, emitters, photons, max_bounces, seed, store_first_hit,
           progress=None, should_cancel=None, processes=1, round_index=0, daylight=None,
-          directions=0):
+          directions=0, directional=0):
     """Trace `photons` photons (shared between sources by luminance) and return the
     per-texel flux of every lightmap image. Photons are processed in chunks of 2^16 with
     generators keyed by chunk index (SeedSequence(seed, spawn_key=(chunk,)), the same
@@ -640,12 +672,13 @@ def trace(scene, lights, emitters, photons, max_bounces, seed, store_first_hit,
     light, suns and portals (a source's sampler may carry a ``weight``: the flux its
     photon share is allocated by, its photons still carrying its true flux).
     ``directions`` > 0 also keeps that many photon direction reservoirs per texel
-    (``photon_dirs``; TraceResult.dirs)."""
+    (``photon_dirs``; TraceResult.dirs); ``directional`` (see ``trace_chunks``) the
+    direction sums of the directional lightmaps (TraceResult.dir_sums)."""
     start_time = time.perf_counter()
     sums = trace_chunks(scene, lights, emitters, photons, max_bounces, seed,
                         store_first_hit, progress=progress, should_cancel=should_cancel,
                         processes=processes, round_index=round_index, daylight=daylight,
-                        directions=directions)
+                        directions=directions, directional=directional)
     return finish(sums, plan(scene, lights, emitters, photons, max_bounces, daylight),
                   time.perf_counter() - start_time, sums.processes, sums.tracer)
 

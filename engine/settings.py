@@ -28,6 +28,9 @@ LIGHTING_MODES = ("INDIRECT", "FULL")
 # view-dependent gather for the scene camera, the lightmap the outgoing radiance toward
 # it with each material's BRDF applied (gpu_passes/view_gather.py).
 SPECULAR_MODES = ("DIFFUSE", "VIEW")
+# NONE: the lightmap only; DOMINANT: also Unity's directional lightmap (dominant incoming
+# direction); SH_L1: also Godot 4 LightmapGI's L1 spherical harmonics (engine/directional.py).
+DIRECTIONAL_MODES = ("NONE", "DOMINANT", "SH_L1")
 KERNEL_SHAPES = ("EPANECHNIKOV", "GAUSSIAN", "BOX")
 GATHER_METHODS = ("SURFACE", "LOOP", "BLEND", "NUMPY")
 UV_GATHER_METHODS = GATHER_METHODS[1:]  # the paper's fixed-radius forms (gpu_passes/gather)
@@ -69,6 +72,8 @@ class BakeSettings:
     seed: int = 0
     lighting: str = "INDIRECT"
     specular: str = "DIFFUSE"
+    # Directional lightmaps for engines, written beside the lightmap (engine/directional.py).
+    directional: str = "NONE"
     kernel_shape: str = "EPANECHNIKOV"
     gather_method: str = "SURFACE"
     # The learned denoiser on the photon map (SURFACE gather): AUTO, OIDN or NONE.
@@ -126,7 +131,8 @@ class BakeSettings:
                               ("lighting", LIGHTING_MODES), ("kernel_shape", KERNEL_SHAPES),
                               ("gather_method", GATHER_METHODS), ("bake_until", BAKE_UNTIL),
                               ("tracer", TRACERS), ("denoiser", DENOISERS),
-                              ("specular", SPECULAR_MODES)):
+                              ("specular", SPECULAR_MODES),
+                              ("directional", DIRECTIONAL_MODES)):
             value = getattr(self, name)
             if value not in allowed:
                 raise BakeError(f"Setting '{name}' is '{value}'; choose one of {', '.join(allowed)}")

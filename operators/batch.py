@@ -117,6 +117,10 @@ def add_bake_options(bake):
     bake.add_argument("--specular", choices=S.SPECULAR_MODES,
                       help="DIFFUSE (default: E/pi, any camera) or VIEW (the light reflected "
                            "toward the scene camera, BRDFs applied)")
+    bake.add_argument("--directional", choices=S.DIRECTIONAL_MODES,
+                      help="directional lightmaps beside the lightmap: NONE (default), "
+                           "DOMINANT (Unity's dominant direction), SH_L1 (Godot 4's L1 "
+                           "spherical harmonics)")
     bake.add_argument("--gather", dest="gather_method",
                       choices=S.GATHER_METHODS)
     bake.add_argument("--denoiser", choices=S.DENOISERS,

@@ -18,6 +18,11 @@ from ..engine.errors import BakeError
 from . import scene_data
 
 IMAGE_PREFIX = "PhotonGather"
+# ob.photon_gather's pointers to the directional lightmaps (settings.directional), in
+# directional.SUFFIXES order per mode (docs/interface.md).
+DIRECTIONAL_POINTERS = {"DOMINANT": ("lightmap_dir",),
+                        "SH_L1": ("lightmap_sh_l0", "lightmap_sh_l1n1", "lightmap_sh_l1_0",
+                                  "lightmap_sh_l1p1")}
 # Custom property on the scene: a short report of its last bake ("7 objects, 2.00 M
 # photons, 5.4 s"), which the panel shows. Written with the lightmaps, inside the
 # transaction, so a failed or cancelled bake keeps the previous one's.
@@ -246,13 +251,17 @@ class BakeJob:
         by_material = {}
         for group in self.groups:
             image = self._write_image(group)
+            extra = self._write_directional(group)
             for r, uv in zip(group.records, group.uvs):
                 ob = r.ob
                 if s.uv_source == "GENERATE":
                     self._write_uv_layer(ob.data, uv, r.loops)
-                old = ob.photon_gather.lightmap
-                tx.record(lambda ob=ob, old=old: setattr(ob.photon_gather, "lightmap", old))
-                ob.photon_gather.lightmap = image
+                for key, value in [("lightmap", image)] + extra:
+                    old = getattr(ob.photon_gather, key)
+                    if old != value:
+                        tx.record(lambda ob=ob, key=key, old=old:
+                                  setattr(ob.photon_gather, key, old))
+                        setattr(ob.photon_gather, key, value)
                 for slot in ob.material_slots:
                     if slot.material is not None:
                         by_material.setdefault(slot.material.name, (slot.material, []))[1].append(ob)
@@ -278,17 +287,18 @@ class BakeJob:
         self.report.images = len(self.groups)
         self.engine.timed("write", start)
 
-    def _write_image(self, group):
+    def _pixels_image(self, name, rgba):
+        """The float image ``name`` holding ``rgba`` (an earlier bake's reused), every
+        change recorded in the transaction; (image, the earlier one or None)."""
         import bpy
 
         from . import images
 
         tx = self.transaction
-        existing = bpy.data.images.get(group.image_name)
+        existing = bpy.data.images.get(name)
         if existing is not None:
             old_pixels = images.read_pixels(existing)
             old_path = existing.filepath_raw
-            old_packed = existing.packed_file is not None
 
             def undo(image=existing, pixels=old_pixels, path=old_path):
                 if tuple(image.size) != (pixels.shape[1], pixels.shape[0]):
@@ -297,10 +307,42 @@ class BakeJob:
                 image.filepath_raw = path
                 image.update()
             tx.record(undo)
-        image = images.make_lightmap_image(group.image_name, group.rgba, existing=existing)
+        image = images.make_lightmap_image(name, rgba, existing=existing)
         if existing is None:
             tx.record(lambda image=image: bpy.data.images.remove(image))
-        else:
+        return image, existing
+
+    def _write_directional(self, group):
+        """The group's directional lightmaps (settings.directional) as EXRs beside the
+        lightmap, named <lightmap><suffix> (directional.SUFFIXES): [(pointer, image)] for
+        ob.photon_gather; with 'NONE' every pointer is cleared (an earlier bake's maps
+        would not match the new lightmap)."""
+        from ..engine import directional
+
+        from . import images
+
+        mode = self.settings.directional
+        cleared = [(key, None) for m, keys in DIRECTIONAL_POINTERS.items() if m != mode
+                   for key in keys]
+        if mode == "NONE" or group.directional is None:
+            return cleared + [(key, None) for key in DIRECTIONAL_POINTERS.get(mode, ())]
+        out = []
+        for key, suffix, rgba in zip(DIRECTIONAL_POINTERS[mode], directional.SUFFIXES[mode],
+                                     group.directional):
+            image, _ = self._pixels_image(group.image_name + suffix, rgba)
+            path = images.save_lightmap(image, self.settings.output_dir) \
+                if self.write_files else ""
+            if path:
+                self.report.paths.append(path)
+            out.append((key, image))
+        return cleared + out
+
+    def _write_image(self, group):
+        from . import images
+
+        tx = self.transaction
+        image, existing = self._pixels_image(group.image_name, group.rgba)
+        if existing is not None:
             old = existing.get(images.NOISE_PROPERTY)
             tx.record(lambda image=image, old=old: _restore_prop(image, images.NOISE_PROPERTY, old))
         if self.report.noise is not None:

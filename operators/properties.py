@@ -55,6 +55,17 @@ _SPECULAR_CHOICES = {
              "lightmap holds the light reflected toward the camera, each material's BRDF "
              "applied (glossy floors, metals; stills from that camera)"),
 }
+_DIRECTIONAL_CHOICES = {
+    "NONE": ("None", "The lightmap only"),
+    "DOMINANT": ("Dominant Direction (Unity)",
+                 "Also Unity's directional lightmap: the dominant incoming direction per "
+                 "texel, RGB = direction x 0.5 + 0.5, A = rebalancing coefficient (image "
+                 "<lightmap>_dir)"),
+    "SH_L1": ("L1 SH (Godot)",
+              "Also Godot 4 LightmapGI's L1 spherical harmonics: L0 and three L1 planes "
+              "(images <lightmap>_L0, _L1n1, _L1_0, _L1p1)"),
+}
+
 
 class PhotonGatherSettings(bpy.types.PropertyGroup):
     photons: _setting(IntProperty, "photons", "Photons",
@@ -113,6 +124,9 @@ class PhotonGatherSettings(bpy.types.PropertyGroup):
                     _LIGHTING_CHOICES)
     specular: _enum("specular", "Specular", "How materials reflect the baked light",
                     S.SPECULAR_MODES, _SPECULAR_CHOICES)
+    directional: _enum("directional", "Directional",
+                       "Directional lightmaps for game engines, from the same photons, "
+                       "written beside the lightmap", S.DIRECTIONAL_MODES, _DIRECTIONAL_CHOICES)
     kernel_shape: _enum("kernel_shape", "Kernel", "Filter kernel of the gather", S.KERNEL_SHAPES, {
         "EPANECHNIKOV": ("Epanechnikov", "1 - r^2/R^2: low bias, low noise"),
         "GAUSSIAN": ("Gaussian", "Smooth, a little more blur"),
@@ -164,6 +178,26 @@ class PhotonGatherObject(bpy.types.PropertyGroup):
     lightmap: PointerProperty(
         name="Lightmap", type=bpy.types.Image,
         description="Baked lighting (E/pi, linear) sampled through the lightmap UV layer")
+    lightmap_dir: PointerProperty(
+        name="Dominant Direction", type=bpy.types.Image,
+        description="Unity's directional lightmap of the last bake with Directional: "
+                    "Dominant (RGB = direction x 0.5 + 0.5, Blender's axes; A = rebalancing "
+                    "coefficient)")
+    lightmap_sh_l0: PointerProperty(
+        name="SH L0", type=bpy.types.Image,
+        description="Godot's L0 plane of the last bake with Directional: L1 SH")
+    lightmap_sh_l1n1: PointerProperty(
+        name="SH L1n1", type=bpy.types.Image,
+        description="Godot's L1 plane along its y axis (Blender's Z), packed as "
+                    "L1 / (8 L0) + 0.5")
+    lightmap_sh_l1_0: PointerProperty(
+        name="SH L1_0", type=bpy.types.Image,
+        description="Godot's L1 plane along its z axis (Blender's -Y), packed as "
+                    "L1 / (8 L0) + 0.5")
+    lightmap_sh_l1p1: PointerProperty(
+        name="SH L1p1", type=bpy.types.Image,
+        description="Godot's L1 plane along its x axis (Blender's X), packed as "
+                    "L1 / (8 L0) + 0.5")
 
 
 def to_settings(props, **overrides):

@@ -81,6 +81,7 @@ class PHOTON_GATHER_PT_bake(_Sidebar, bpy.types.Panel):
         col.prop(props, "resolution")
         col.prop(props, "lighting")
         col.prop(props, "specular")
+        col.prop(props, "directional")
 
 
 class _SubPanel(_Sidebar):
