@@ -36,12 +36,14 @@ Encodings (E_pi = E/pi, the lightmap; n the texel's normal; D the mean direction
   E_pi. (Godot's own bake stores L0 = E_pi / 4 with the same D: its decode at the normal
   is (1 + 4 n . D) / 4 of E_pi, 0.92 under even light, 1.25 for light along the normal.)
 
-This module never imports bpy.
+The kernel sums run on the GPU (``gpu_passes/directional_gather.py``), or in numpy
+where there is no GL context. This module never imports bpy.
 """
 import numpy as np
 
 from . import photon_sums
 from .lights import LUMINANCE
+from ..gpu_passes import directional_gather
 
 VALUES = 9  # S_ck, column 3 c + k (the first hits add their flux: columns 9-11)
 FIRST_VALUES = 12
@@ -154,58 +156,16 @@ def merge_rounds(old, new, before, n):
 
 # ------------------------------------------------------------------------- the gather
 
-def kernel_sum(values, surface_id, normal, valid, radius, normal_threshold, where=None):
-    """(H, W, C): per texel sum_q w(q - p) values_q over the surface gather's neighbours
-    (same surface id, normal within ``normal_threshold`` or equal, valid) with its
-    Epanechnikov weights 1 - d^2/(N + 1/2)^2 at each texel's radius N (``radius``
-    (H, W), at least 1); only at the texels ``where`` (default: every covered one).
-    float64, numpy."""
-    sid = np.asarray(surface_id).astype(np.int64)
-    h, w = sid.shape
-    keep = sid > 0
-    if valid is not None:
-        keep &= np.asarray(valid, dtype=bool)
-    values = np.asarray(values, np.float64)
-    values = np.where(keep[..., None], values.reshape(h, w, -1), 0.0)
-    normal = np.asarray(normal, dtype=np.float64)
-    out = np.zeros(values.shape)
-    ys, xs = np.nonzero((sid > 0) if where is None else (sid > 0) & where)
-    if not ys.size:
-        return out
-    r_p = np.maximum(np.asarray(radius, dtype=np.int64)[ys, xs], 1)
-    n_p, s_p = normal[ys, xs], sid[ys, xs]
-    acc = np.zeros((ys.size, values.shape[2]))
-    rmax = int(r_p.max())
-    for dy in range(-rmax, rmax + 1):
-        for dx in range(-rmax, rmax + 1):
-            u = dx * dx + dy * dy
-            sel = np.flatnonzero(u <= r_p * r_p + r_p + 0.125)  # within N + 1/2
-            qy, qx = ys[sel] + dy, xs[sel] + dx
-            inside = (qy >= 0) & (qy < h) & (qx >= 0) & (qx < w)
-            sel, qy, qx = sel[inside], qy[inside], qx[inside]
-            if not sel.size:
-                continue
-            n_q = normal[qy, qx]
-            agree = np.all(n_q == n_p[sel], axis=1)
-            if normal_threshold < 1.0:
-                agree |= np.einsum("ij,ij->i", n_p[sel], n_q) >= normal_threshold
-            ok = (sid[qy, qx] == s_p[sel]) & agree
-            sel, qy, qx = sel[ok], qy[ok], qx[ok]
-            if sel.size:
-                acc[sel] += (1.0 - u / (r_p[sel] + 0.5) ** 2)[:, None] * values[qy, qx]
-    out[ys, xs] = acc
-    return out
-
-
 def gather_ratio(flux, sums, surface_id, normal, valid, radius, normal_threshold):
     """(H, W, 3, 3): per texel and channel c the kernel's sum_q w S_qc / sum_q w Phi_qc
-    (``kernel_sum``, normals within NORMAL_THRESHOLD; 0 where no flux): the
-    flux-weighted mean incoming direction."""
+    (``directional_gather.kernel_sum``, normals within NORMAL_THRESHOLD; 0 where no
+    flux): the flux-weighted mean incoming direction."""
     h, w = np.asarray(surface_id).shape
     both = np.concatenate([np.asarray(sums, np.float64).reshape(h, w, VALUES),
                            np.asarray(flux, np.float64).reshape(h, w, 3)], axis=2)
-    got = kernel_sum(both, surface_id, normal, valid, radius,
-                     max(float(normal_threshold), NORMAL_THRESHOLD))
+    got = directional_gather.kernel_sum(both, surface_id, normal, valid,
+                                        np.maximum(np.asarray(radius), 1),
+                                        max(float(normal_threshold), NORMAL_THRESHOLD))
     num, den = got[..., :VALUES].reshape(h, w, 3, 3), got[..., VALUES:]
     return np.divide(num, den[..., None], out=np.zeros_like(num), where=den[..., None] > 0)
 
@@ -221,8 +181,9 @@ def first_hit_radius(count, surface_id, normal, valid, normal_threshold, n_max):
     todo = sid > 0
     n = 1
     while todo.any():
-        held = kernel_sum(np.asarray(count, np.float64)[..., None], sid, normal, valid,
-                          np.full(sid.shape, n), normal_threshold, where=todo)[..., 0]
+        held = directional_gather.kernel_sum(
+            np.asarray(count, np.float64)[..., None], sid, normal, valid,
+            np.where(todo, n, 0), max(float(normal_threshold), NORMAL_THRESHOLD))[..., 0]
         radius[todo] = n
         todo &= held < FIRST_HITS
         if n >= n_max:

@@ -57,6 +57,39 @@ def test_direction_sums_change_no_photon_and_are_identical_for_any_process_count
         scene, [light], [], 140_000, 0, 3, True).flux[0].sum(), rtol=1e-12)
 
 
+def _plane(n=16):
+    """An n x n grid of quads in z = 0, normals up: 2 n^2 triangles, one texel each."""
+    g = np.linspace(-1.0, 1.0, n + 1)
+    verts = np.array([[x, y, 0.0] for y in g for x in g])
+    faces = []
+    for j in range(n):
+        for i in range(n):
+            a = j * (n + 1) + i
+            faces += [[a, a + 1, a + n + 2], [a, a + n + 2, a + n + 1]]
+    return verts, np.array(faces)
+
+
+def test_rounds_merge_like_the_flux_maps():
+    """A sun straight down onto a plane (first hits deposited): every photon arrives
+    from +Z, so each round's sums are its flux times (0, 0, 1), and two rounds merged
+    photon-weighted (merge_rounds) are the merged flux map (progressive.merge_flux)
+    times (0, 0, 1), to float64 rounding."""
+    from photon_gather.engine import progressive
+
+    scene = make_scene(*_plane(), 0.5)
+    sun = L.Light("S", "SUN", (3.0, 2.0, 1.0))
+    one = pt.trace(scene, [sun], [], 70_000, 4, 9, True, directional=1)
+    two = pt.trace(scene, [sun], [], 30_000, 4, 9, True, round_index=1, directional=1)
+    sums = dl.merge_rounds(dl.merge_rounds(None, one.dir_sums[0], 0, 70_000),
+                           two.dir_sums[0], 70_000, 30_000)
+    flux, _, _ = progressive.merge_flux((one.flux[0], one.flux_a[0], one.flux_sq[0]),
+                                        (two.flux[0], two.flux_a[0], two.flux_sq[0]),
+                                        70_000, 30_000)
+    assert flux.sum() > 0
+    assert np.allclose(sums[..., 2], flux, rtol=1e-12, atol=1e-15 * flux.max())
+    assert np.abs(sums[..., :2]).max() <= 1e-7 * flux.max()  # float32 directions
+
+
 def test_sphere_directions_are_the_cosine_hemisphere(sphere):
     """Inside the closed sphere the bounced light is uniform, so each texel's photons
     arrive cosine-distributed about its normal: the flux-weighted mean direction is
@@ -104,6 +137,29 @@ def test_ratio_gather_of_one_direction_is_that_direction():
     got = dl.gather_ratio(flux, sums, sid, normal, None,
                           rng.integers(1, 4, (h, w)), 0.9)
     assert np.allclose(got, np.broadcast_to(u, (h, w, 3, 3)), atol=1e-12)
+
+
+def test_gpu_kernel_sums_match_the_numpy_reference(gl_ctx):
+    """The shader sums what the float64 reference sums (same neighbours, weights and
+    radii, invalid texels out), to float32 rounding (1e-5 of the largest sum)."""
+    from photon_gather.gpu_passes import directional_gather as dg
+
+    rng = np.random.default_rng(3)
+    h, w = 23, 31
+    sid = rng.integers(0, 3, (h, w))
+    normal = np.zeros((h, w, 3))
+    normal[..., 2] = 1.0
+    tilt = rng.random((h, w)) < 0.3
+    normal[tilt] = [0.0, 0.6, 0.8]
+    values = rng.normal(size=(h, w, 13))
+    valid = rng.random((h, w)) > 0.1
+    radius = rng.integers(0, 6, (h, w))
+    for threshold in (0.9, 1.0):
+        ref = dg.kernel_sum_numpy(values, sid, normal, valid, radius, threshold)
+        with gl_ctx:
+            got = dg.kernel_sum_gpu(gl_ctx, values, sid, normal, valid, radius, threshold)
+        assert np.abs(got - ref).max() <= 1e-5 * np.abs(ref).max()
+        assert np.all(ref[(sid == 0) | (radius == 0)] == 0)
 
 
 def test_farm_refuses_directional_maps(tmp_path):

@@ -117,7 +117,7 @@ def test_the_layout_at_default_settings():
     drawn = drawn_by_panel()
     assert drawn == {
         "PHOTON_GATHER_PT_bake": ["bake_until", "photons", "resolution", "lighting",
-                                   "specular"],
+                                   "specular", "directional"],
         "PHOTON_GATHER_PT_atlas": ["atlas", "uv_source", "uv_map"],
         "PHOTON_GATHER_PT_gather": ["auto_kernel", "target_noise", "max_kernel_radius",
                                     "kernel_shape", "normal_threshold", "gather_method",
