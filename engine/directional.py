@@ -62,29 +62,44 @@ SUFFIXES = {"DOMINANT": ("_dir",), "SH_L1": ("_L0", "_L1n1", "_L1_0", "_L1p1")}
 GODOT_AXES = np.array([[0, 0, 1], [0, -1, 0], [1, 0, 0]], dtype=np.float64)
 
 
-def _chunk_words(parts, flux_exp, values=VALUES):
+def _chunk_words(parts, image_sizes, flux_exp, values=VALUES):
     """Per image (image, texels, hi (m, values), lo (m, values), hits (m,)): the
     deposits' direction sums of one chunk (and with FIRST_VALUES their flux), float64 in
     deposit order (np.bincount), as fixed-point words, and the hit count per texel."""
     out = []
     for ii in sorted(parts):
         texel = np.concatenate([p[0] for p in parts[ii]])
-        flux = np.concatenate([p[1] for p in parts[ii]])
-        direction = np.concatenate([p[2] for p in parts[ii]])
         if not texel.size:
             continue
-        texels, inverse = np.unique(texel, return_inverse=True)
-        inverse = inverse.reshape(-1)
+        flux = np.concatenate([p[1] for p in parts[ii]])
+        direction = np.concatenate([p[2] for p in parts[ii]])
+        w, h = image_sizes[ii]
+        size = int(w) * int(h)
+        dense = size <= 8 * texel.size
+        if dense:
+            # Dense bins where the image is small against the deposits (no sort): the
+            # same sums, read at the touched texels.
+            bins = np.asarray(texel, np.int64)
+            hits = np.bincount(bins, minlength=size)
+            texels = np.flatnonzero(hits)
+            hits = hits[texels]
+        else:
+            texels, bins = np.unique(texel, return_inverse=True)
+            bins, size = bins.reshape(-1), texels.size
+            hits = np.bincount(bins, minlength=size)
+
+        def binned(weights):
+            col = np.bincount(bins, weights=weights, minlength=size)
+            return col[texels] if dense else col
+
         sums = np.empty((texels.size, values))
         for c in range(3):
             for k in range(3):
-                sums[:, 3 * c + k] = np.bincount(inverse, weights=flux[:, c] * direction[:, k],
-                                                 minlength=texels.size)
+                sums[:, 3 * c + k] = binned(flux[:, c] * direction[:, k])
             if values > VALUES:
-                sums[:, VALUES + c] = np.bincount(inverse, weights=flux[:, c],
-                                                  minlength=texels.size)
+                sums[:, VALUES + c] = binned(flux[:, c])
         hi, lo = photon_sums.to_words(sums, flux_exp)
-        out.append((ii, texels, hi, lo, np.bincount(inverse, minlength=texels.size)))
+        out.append((ii, texels, hi, lo, hits))
     return out
 
 
@@ -103,9 +118,9 @@ class ChunkSink:
     def append_first(self, image, texel, flux, direction):
         self.first.setdefault(int(image), []).append((texel, flux, direction))
 
-    def packed(self, flux_exp):
-        return (_chunk_words(self.parts, flux_exp),
-                _chunk_words(self.first, flux_exp, FIRST_VALUES))
+    def packed(self, image_sizes, flux_exp):
+        return (_chunk_words(self.parts, image_sizes, flux_exp),
+                _chunk_words(self.first, image_sizes, flux_exp, FIRST_VALUES))
 
 
 class DirectionSums:

@@ -498,7 +498,7 @@ def _run_chunk(k):
     if sink is not None:
         stats["dirs"] = sink.packed()
     if sum_sink is not None:
-        stats["dir_sums"] = sum_sink.packed(job["flux_exp"])
+        stats["dir_sums"] = sum_sink.packed(job["scene"].image_sizes, job["flux_exp"])
     stats["chunk_seconds"] = time.perf_counter() - chunk_start
     return k, reduced, stats
 

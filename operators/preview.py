@@ -560,8 +560,10 @@ class PHOTON_GATHER_OT_preview(bpy.types.Operator):
         import sys
         use_server = use_server and sys.platform.startswith("linux")  # forked workers
         # The live preview keeps no photon directions: it shows (and Keep bakes) the
-        # diffuse lightmap; Specular View needs a bake (README, Specular (View)).
-        settings = to_settings(context.scene.photon_gather, specular="DIFFUSE")
+        # diffuse lightmap, without directional maps; Specular View and the directional
+        # maps need a bake (README, Specular (View), Directional lightmaps).
+        settings = to_settings(context.scene.photon_gather, specular="DIFFUSE",
+                               directional="NONE")
         return Controller(context, settings, _selected(context), use_server=use_server,
                           duration=self.duration)
 
