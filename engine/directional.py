@@ -43,7 +43,6 @@ import numpy as np
 
 from . import photon_sums
 from .lights import LUMINANCE
-from ..gpu_passes import directional_gather
 
 VALUES = 9  # S_ck, column 3 c + k (the first hits add their flux: columns 9-11)
 FIRST_VALUES = 12
@@ -175,6 +174,8 @@ def gather_ratio(flux, sums, surface_id, normal, valid, radius, normal_threshold
     """(H, W, 3, 3): per texel and channel c the kernel's sum_q w S_qc / sum_q w Phi_qc
     (``directional_gather.kernel_sum``, normals within NORMAL_THRESHOLD; 0 where no
     flux): the flux-weighted mean incoming direction."""
+    from ..gpu_passes import directional_gather
+
     h, w = np.asarray(surface_id).shape
     both = np.concatenate([np.asarray(sums, np.float64).reshape(h, w, VALUES),
                            np.asarray(flux, np.float64).reshape(h, w, 3)], axis=2)
@@ -191,6 +192,8 @@ def first_hit_radius(count, surface_id, normal, valid, normal_threshold, n_max):
     is not gathered from photons (shadow rays give its level), only its direction, so
     its kernel need not be the indirect light's: a near light's direction turns across
     a wide kernel."""
+    from ..gpu_passes import directional_gather
+
     sid = np.asarray(surface_id)
     radius = np.ones(sid.shape, np.int64)
     todo = sid > 0
