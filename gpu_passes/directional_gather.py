@@ -60,9 +60,7 @@ def kernel_sum_numpy(values, surface_id, normal, valid, radius, normal_threshold
 
 def kernel_sum_gpu(ctx, values, surface_id, normal, valid, radius, normal_threshold):
     """``kernel_sum_numpy`` on the GPU (float32 sums); (H, W, C) float64."""
-    import moderngl
-
-    from .gather import _program, _uniforms
+    from .gather import _draw, _input, _program
 
     sid = np.asarray(surface_id).astype(np.int32)
     h, w = sid.shape
@@ -83,37 +81,19 @@ def kernel_sum_gpu(ctx, values, surface_id, normal, valid, radius, normal_thresh
     geo[..., 3] = np.where(sid > 0, np.asarray(radius), 0)
     objects = []
     gl_context.bind_default_framebuffer(ctx)
-
-    def tex(array, components, dtype):
-        t = ctx.texture((w, h), components, np.ascontiguousarray(array).tobytes(), dtype=dtype,
-                        alignment=4)
-        t.filter = (moderngl.NEAREST, moderngl.NEAREST)
-        t.repeat_x = t.repeat_y = False
-        objects.append(t)
-        return t
-
     try:
-        arr = ctx.texture_array((w, h, layers), 4, np.ascontiguousarray(data).tobytes(),
-                                dtype="f4", alignment=4)
-        arr.filter = (moderngl.NEAREST, moderngl.NEAREST)
-        objects.append(arr)
-        units = [("surface_id", tex(sid, 1, "i4")), ("geometry", tex(geo, 4, "f4")),
-                 ("values", arr)]
+        size = (w, h)
+        units = [("surface_id", _input(ctx, objects, sid, 1, "i4", size)),
+                 ("geometry", _input(ctx, objects, geo, 4, "f4", size)),
+                 ("values", _input(ctx, objects, data, 4, "f4", size, layers=layers))]
         program, vao = _program(ctx, "gather_directional.frag.glsl", objects)
-        targets = [ctx.texture((w, h), 4, dtype="f4") for _ in range(LAYERS)]
+        targets = [ctx.texture(size, 4, dtype="f4") for _ in range(LAYERS)]
         objects.extend(targets)
         fbo = ctx.framebuffer(color_attachments=targets)
         objects.append(fbo)
-        for unit, (name, t) in enumerate(units):
-            t.use(location=unit)
-            if name in program:
-                program[name].value = unit
-        _uniforms(program, {"layers": int(layers), "normal_threshold": float(normal_threshold),
-                            "strict_normals": float(normal_threshold) >= 1.0})
-        ctx.disable(moderngl.BLEND | moderngl.DEPTH_TEST | moderngl.CULL_FACE)
-        fbo.use()
-        fbo.clear(0.0, 0.0, 0.0, 0.0)
-        vao.render(moderngl.TRIANGLES, vertices=3)
+        _draw(ctx, program, vao, fbo, units,
+              {"layers": int(layers), "normal_threshold": float(normal_threshold),
+               "strict_normals": float(normal_threshold) >= 1.0})
         out = np.empty((h, w, channels))
         for k in range(layers):
             got = np.frombuffer(fbo.read(components=4, dtype="f4", attachment=k),

@@ -251,8 +251,12 @@ def _target(ctx, size, objects):
 
 
 def _program(ctx, fragment, objects):
+    """The full-screen program of ``fragment``; its lines ``#include "NAME"`` are
+    replaced by the shader file NAME."""
+    source = "\n".join(gl_context.shader(line.split('"')[1]) if line.startswith("#include")
+                       else line for line in gl_context.shader(fragment).split("\n"))
     program = ctx.program(vertex_shader=gl_context.shader("gather_fullscreen.vert.glsl"),
-                          fragment_shader=gl_context.shader(fragment))
+                          fragment_shader=source)
     objects.append(program)
     vao = ctx.vertex_array(program, [])
     objects.append(vao)
@@ -270,6 +274,37 @@ def _uniforms(program, values):
     for name, value in values.items():
         if name in program:
             program[name].value = value
+
+
+def _input(ctx, objects, data, components, dtype, size, layers=0):
+    """A nearest-filtered, clamped input texture of ``data`` (a texture array of
+    ``layers`` layers when given), kept in ``objects`` for release."""
+    import moderngl
+
+    raw = np.ascontiguousarray(data).tobytes()
+    texture = ctx.texture_array(tuple(size) + (layers,), components, raw, dtype=dtype,
+                                alignment=4) if layers else \
+        ctx.texture(size, components, raw, dtype=dtype, alignment=4)
+    texture.filter = (moderngl.NEAREST, moderngl.NEAREST)
+    texture.repeat_x = texture.repeat_y = False
+    objects.append(texture)
+    return texture
+
+
+def _draw(ctx, program, vao, fbo, units, uniforms):
+    """One full-screen pass into ``fbo`` (cleared first): the textures ``units``
+    [(sampler name, texture)] on units 0, 1, ... and the ``uniforms`` set."""
+    import moderngl
+
+    for unit, (name, texture) in enumerate(units):
+        texture.use(location=unit)
+        if name in program:
+            program[name].value = unit
+    _uniforms(program, uniforms)
+    ctx.disable(moderngl.BLEND | moderngl.DEPTH_TEST | moderngl.CULL_FACE)
+    fbo.use()
+    fbo.clear(0.0, 0.0, 0.0, 0.0)
+    vao.render(moderngl.TRIANGLES, vertices=3)
 
 
 def gather_loop(ctx, flux, area, surface_id, normal, radius, normal_threshold,

@@ -17,11 +17,12 @@ uniform bool strict_normals;
 
 out vec4 radiance;
 
+#include "gather_uv_neighbour.glsl"
+
 const float PI = 3.14159265358979;
 
 void main() {
     ivec2 p = ivec2(gl_FragCoord.xy);
-    ivec2 size = textureSize(surface_id, 0);
     int id = texelFetch(surface_id, p, 0).r;
     vec4 er = texelFetch(eye_radius, p, 0);
     int radius = int(er.a + 0.5);
@@ -38,21 +39,14 @@ void main() {
     float a2 = f0a.a * f0a.a;
     float nv_ = max(nv, 1e-8);
     float g1v = 2.0 * nv_ / (nv_ + sqrt(a2 + (1.0 - a2) * nv_ * nv_));
-    float r2 = (float(radius) + 0.5) * (float(radius) + 0.5);
-    float reach = float(radius * radius + radius) + 0.125;
     vec3 num = vec3(0.0);
     float den = 0.0;
     for (int dy = -radius; dy <= radius; ++dy) {
         for (int dx = -radius; dx <= radius; ++dx) {
-            float u = float(dx * dx + dy * dy);
+            float w = uv_neighbour_weight(p, ivec2(dx, dy), id, n, radius);
+            if (w < 0.0) continue;
             ivec2 q = p + ivec2(dx, dy);
-            if (u > reach || any(lessThan(q, ivec2(0))) || any(greaterThanEqual(q, size)))
-                continue;
-            if (texelFetch(surface_id, q, 0).r != id) continue;
             vec4 g = texelFetch(geometry, q, 0);
-            bool same = all(equal(g.rgb, n));
-            if (!same && (strict_normals || dot(n, g.rgb) < normal_threshold)) continue;
-            float w = 1.0 - u / r2;
             den += w * g.a;
             if (g.a <= 0.0 || nv <= 0.0) continue;
             for (int k = 0; k < reservoirs; ++k) {

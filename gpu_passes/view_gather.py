@@ -251,9 +251,7 @@ def spec_gather_numpy(power, direction, area, surface_id, normal, valid, radius,
 def spec_gather_gpu(ctx, power, direction, area, surface_id, normal, valid, radius, view,
                     params, normal_threshold):
     """``spec_gather_numpy`` on the GPU (float32); (H, W, 3) float32."""
-    import moderngl
-
-    from .gather import _program, _read, _target, _uniforms
+    from .gather import _draw, _input, _program, _read, _target
 
     sid, area, power, direction = _inputs(area, surface_id, valid, power, direction)
     h, w = sid.shape
@@ -262,14 +260,6 @@ def spec_gather_gpu(ctx, power, direction, area, surface_id, normal, valid, radi
     todo = (sid > 0) & params.spec
     objects = []
     gl_context.bind_default_framebuffer(ctx)  # no dangling binding from an earlier pass
-
-    def tex(data, components, dtype, size=(w, h)):
-        t = ctx.texture(size, components, np.ascontiguousarray(data).tobytes(), dtype=dtype,
-                        alignment=4)
-        t.filter = (moderngl.NEAREST, moderngl.NEAREST)
-        t.repeat_x = t.repeat_y = False
-        objects.append(t)
-        return t
 
     try:
         geo = np.zeros((h, w, 4), np.float32)
@@ -288,31 +278,20 @@ def spec_gather_gpu(ctx, power, direction, area, surface_id, normal, valid, radi
         pw[..., :3] = np.moveaxis(power, 2, 0)
         dr = np.zeros((k, h, w, 4), np.float32)
         dr[..., :3] = np.moveaxis(direction, 2, 0)
-
-        def layers(data):
-            t = ctx.texture_array((w, h, k), 4, np.ascontiguousarray(data).tobytes(),
-                                  dtype="f4", alignment=4)
-            t.filter = (moderngl.NEAREST, moderngl.NEAREST)
-            t.repeat_x = t.repeat_y = False
-            objects.append(t)
-            return t
-        units = [("surface_id", tex(sid, 1, "i4")), ("geometry", tex(geo, 4, "f4")),
-                 ("eye_radius", tex(eye, 4, "f4")), ("fresnel0", tex(f0, 4, "f4")),
-                 ("fresnel90", tex(f90, 4, "f4")), ("photon_power", layers(pw)),
-                 ("photon_dir", layers(dr))]
+        size = (w, h)
+        units = [("surface_id", _input(ctx, objects, sid, 1, "i4", size)),
+                 ("geometry", _input(ctx, objects, geo, 4, "f4", size)),
+                 ("eye_radius", _input(ctx, objects, eye, 4, "f4", size)),
+                 ("fresnel0", _input(ctx, objects, f0, 4, "f4", size)),
+                 ("fresnel90", _input(ctx, objects, f90, 4, "f4", size)),
+                 ("photon_power", _input(ctx, objects, pw, 4, "f4", size, layers=k)),
+                 ("photon_dir", _input(ctx, objects, dr, 4, "f4", size, layers=k))]
         program, vao = _program(ctx, "gather_view.frag.glsl", objects)
-        fbo = _target(ctx, (w, h), objects)
-        for unit, (name, t) in enumerate(units):
-            t.use(location=unit)
-            if name in program:
-                program[name].value = unit
-        _uniforms(program, {"reservoirs": int(k), "normal_threshold": float(normal_threshold),
-                            "strict_normals": float(normal_threshold) >= 1.0})
-        ctx.disable(moderngl.BLEND | moderngl.DEPTH_TEST | moderngl.CULL_FACE)
-        fbo.use()
-        fbo.clear(0.0, 0.0, 0.0, 0.0)
-        vao.render(moderngl.TRIANGLES, vertices=3)
-        result = _read(fbo, (w, h))
+        fbo = _target(ctx, size, objects)
+        _draw(ctx, program, vao, fbo, units,
+              {"reservoirs": int(k), "normal_threshold": float(normal_threshold),
+               "strict_normals": float(normal_threshold) >= 1.0})
+        result = _read(fbo, size)
     finally:
         gl_context.bind_default_framebuffer(ctx)
         for obj in reversed(objects):

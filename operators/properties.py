@@ -174,30 +174,24 @@ class PhotonGatherSettings(bpy.types.PropertyGroup):
                          "Where the lightmap EXR files are written", subtype="DIR_PATH")
 
 
+def _image(name, description):
+    return PointerProperty(name=name, type=bpy.types.Image, description=description)
+
+
+_SH_PLANE = "Godot's L1 plane along its {} axis (Blender's {}), packed as L1 / (8 L0) + 0.5"
+
+
 class PhotonGatherObject(bpy.types.PropertyGroup):
-    lightmap: PointerProperty(
-        name="Lightmap", type=bpy.types.Image,
-        description="Baked lighting (E/pi, linear) sampled through the lightmap UV layer")
-    lightmap_dir: PointerProperty(
-        name="Dominant Direction", type=bpy.types.Image,
-        description="Unity's directional lightmap of the last bake with Directional: "
-                    "Dominant (RGB = direction x 0.5 + 0.5, Blender's axes; A = rebalancing "
-                    "coefficient)")
-    lightmap_sh_l0: PointerProperty(
-        name="SH L0", type=bpy.types.Image,
-        description="Godot's L0 plane of the last bake with Directional: L1 SH")
-    lightmap_sh_l1n1: PointerProperty(
-        name="SH L1n1", type=bpy.types.Image,
-        description="Godot's L1 plane along its y axis (Blender's Z), packed as "
-                    "L1 / (8 L0) + 0.5")
-    lightmap_sh_l1_0: PointerProperty(
-        name="SH L1_0", type=bpy.types.Image,
-        description="Godot's L1 plane along its z axis (Blender's -Y), packed as "
-                    "L1 / (8 L0) + 0.5")
-    lightmap_sh_l1p1: PointerProperty(
-        name="SH L1p1", type=bpy.types.Image,
-        description="Godot's L1 plane along its x axis (Blender's X), packed as "
-                    "L1 / (8 L0) + 0.5")
+    lightmap: _image("Lightmap",
+                     "Baked lighting (E/pi, linear) sampled through the lightmap UV layer")
+    lightmap_dir: _image("Dominant Direction",
+                         "Unity's directional lightmap of the last bake with Directional: "
+                         "Dominant (RGB = direction x 0.5 + 0.5, Blender's axes; A = "
+                         "rebalancing coefficient)")
+    lightmap_sh_l0: _image("SH L0", "Godot's L0 plane of the last bake with Directional: L1 SH")
+    lightmap_sh_l1n1: _image("SH L1n1", _SH_PLANE.format("y", "Z"))
+    lightmap_sh_l1_0: _image("SH L1_0", _SH_PLANE.format("z", "-Y"))
+    lightmap_sh_l1p1: _image("SH L1p1", _SH_PLANE.format("x", "X"))
 
 
 def to_settings(props, **overrides):
