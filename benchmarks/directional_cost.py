@@ -8,9 +8,9 @@ with ``photons`` (default 1 M) and ``resolution`` (default 256), once per direct
 mode (NONE, DOMINANT, SH_L1) and lighting, the modes interleaved ``repeat`` times (best
 of each printed) so a change in the machine's load hits them alike, nothing written to
 disk. Printed per bake: the whole bake's seconds and the stages that change: the photon
-trace ('photons'), the gather ('gather': the directions' ratio gather and encoding are
-timed apart as 'directional', and are in 'gather' too), and the ratios against NONE in
-the same run."""
+trace ('photons'), the gather ('gather') and, after the last round, the directional
+maps (their kernel sums, the radius a denoised image needs, the encoding and dilation:
+'directional'), and the ratios against NONE in the same run."""
 import argparse
 import pathlib
 import sys
@@ -57,14 +57,14 @@ def main():
                     best[key] = row
     print(f"Cornell box (demo), {args.photons:,} photons, {args.resolution}^2 scene atlas, "
           f"best of {args.repeat}")
-    print("| lighting | directional | bake s | photons s | gather s | of it directional s "
-          "| bake / NONE | photons / NONE | gather / NONE |")
+    print("| lighting | directional | bake s | photons s | gather s | directional s "
+          "| bake / NONE | photons / NONE | gather + directional / NONE |")
     print("| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |")
     for (lighting, mode), (total, photons, gather, direc) in best.items():
         base = best[(lighting, "NONE")]
         print(f"| {lighting} | {mode} | {total:.2f} | {photons:.2f} | {gather:.2f} | "
               f"{direc:.2f} | {total / base[0]:.2f} | {photons / base[1]:.2f} | "
-              f"{gather / base[2]:.2f} |")
+              f"{(gather + direc) / base[2]:.2f} |")
 
 
 if __name__ == "__main__":

@@ -26,8 +26,6 @@ def gather(run):
         # valid neighbours, as the texels outside the chart do: dilation.
         sid = maps.surface_id if group.valid is None else \
             np.where(group.valid, maps.surface_id, 0)
-        if s.directional != "NONE":
-            group.directional = directional_maps(run, group, sid)
         if s.specular == "VIEW":
             from ..gpu_passes import view_gather
             # L toward the camera is stored as it is (finish divides by pi).
@@ -131,14 +129,23 @@ def _direction_radius(run, group):
     return _run_surface(run, group, *_kernel_radii(s), s.target_noise).radius
 
 
-def directional_maps(run, group, sid):
-    """settings.directional: the group's extra images (directional.encode of E/pi and
-    the photons' mean directions, gathered with the bake's kernel), dilated like the
-    lightmap over the surface ids ``sid``; None where the photons carry no directions
-    (the live preview's Keep), with a warning."""
+def gather_directional(run):
+    """settings.directional, once after the last round: every group's directional maps
+    (``directional_maps``)."""
+    if run.settings.directional == "NONE":
+        return
+    for group in run.groups:
+        group.directional = directional_maps(run, group)
+
+
+def directional_maps(run, group):
+    """The group's extra images (directional.encode of E/pi and the photons' mean
+    directions, gathered with the bake's kernel), dilated like the lightmap; None where
+    the photons carry no directions (the live preview's Keep), with a warning."""
     from . import directional, lightmap
 
     s, maps = run.settings, group.maps
+    sid = maps.surface_id if group.valid is None else np.where(group.valid, maps.surface_id, 0)
     if group.dir_sums is None:
         run.warnings.add(f"Lightmap '{group.image_name}': no photon directions were "
                          "collected (the live preview keeps none), so no directional maps "

@@ -457,6 +457,7 @@ class BakeRun:
             planned = self.next_round(done, cap, gather_seconds)
             if planned <= 0:
                 break
+        bake_gather.gather_directional(self)
         for group in self.groups:
             bake_gather.warn_black_objects(self, group)
         self.warn_energy_cut()
@@ -539,6 +540,8 @@ class BakeRun:
         reserve = progressive.time_reserve(gather_seconds,
                                            r.stage_seconds.get("read scene", 0.0),
                                            len(self.groups))
+        if s.directional != "NONE":
+            reserve += gather_seconds  # the directional maps: about one more gather
         if r.rounds == 1 and elapsed + reserve > s.time_budget:
             self.warnings.add(
                 f"Time budget {s.time_budget:g} s is shorter than the smallest progressive "
@@ -623,6 +626,7 @@ class BakeRun:
         self.timed("photons", start)
         self._note_first_round()
         bake_gather.gather(self)
+        bake_gather.gather_directional(self)
         for group in self.groups:
             bake_gather.warn_black_objects(self, group)
         self.warn_energy_cut()

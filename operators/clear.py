@@ -1,9 +1,10 @@
 """``photon_gather.clear``: removes what the bake added to the selected objects'
-materials (and the objects' lightmap pointers), leaving the materials exactly as before.
+materials (and the objects' lightmap and directional-map pointers), leaving the materials exactly as before.
 The lightmap UV layer and the images stay: they are data the user may still want."""
 import bpy
 
 from . import material
+from .pipeline import DIRECTIONAL_POINTERS
 
 
 class PHOTON_GATHER_OT_clear(bpy.types.Operator):
@@ -28,6 +29,9 @@ class PHOTON_GATHER_OT_clear(bpy.types.Operator):
             if ob.photon_gather.lightmap is not None:
                 ob.photon_gather.lightmap = None
                 count += 1
+            for keys in DIRECTIONAL_POINTERS.values():  # the directional maps' too
+                for key in keys:
+                    setattr(ob.photon_gather, key, None)
         self.report({"INFO"}, f"Cleared {count} object{'s' * (count != 1)}")
         return {"FINISHED"}
 

@@ -312,7 +312,8 @@ def test_closed_sphere_sh_is_even_light_and_decodes_to_the_lightmap():
 def test_none_collects_nothing_and_a_failed_bake_keeps_the_maps(monkeypatch):
     """An all-NONE bake allocates no direction data (the trace is asked for none, and
     no group holds any) and writes no extra image; a directional bake that fails while
-    writing leaves the earlier maps as they were (pixels and pointers)."""
+    writing leaves the earlier maps as they were (pixels and pointers); Clear Lightmaps
+    clears their pointers."""
     import bpy
 
     from photon_gather.engine import photon_tracing
@@ -355,6 +356,10 @@ def test_none_collects_nothing_and_a_failed_bake_keeps_the_maps(monkeypatch):
     assert bh.file_state() == state
     assert objects[0].photon_gather.lightmap_dir == image
     assert np.array_equal(images.read_pixels(image), before)
+    # Clear Lightmaps drops the directional maps' pointers with the lightmap's.
+    bh.select_only(objects)
+    assert bpy.ops.photon_gather.clear() == {"FINISHED"}
+    assert all(ob.photon_gather.lightmap_dir is None for ob in objects)
 
 
 @pytest.mark.usefixtures("fresh_blender_scene")
@@ -368,3 +373,26 @@ def test_batch_and_panel_take_the_setting():
                            batch._parser().parse_args(["bake"])).directional == "NONE"
     with pytest.raises(Exception):
         batch._parser().parse_args(["bake", "--directional", "SH2"])
+
+
+@pytest.mark.usefixtures("fresh_blender_scene")
+def test_a_progressive_bake_merges_the_directions_of_its_rounds():
+    """Bake Until Noise traces rounds: their direction sums are merged photon-weighted
+    with the flux (each texel's |sum Phi w| stays at most its flux, exact arithmetic
+    up to 1e-9), and the maps still decode to the lightmap at the normal (float32)."""
+    from photon_gather.operators import images
+    from support import bake_helpers as bh
+
+    objects = bh.small_scene()
+    job = bh.run_job(objects, directional="SH_L1", bake_until="NOISE", target_noise=0.02,
+                     photons=400_000)
+    assert job.report.rounds >= 2
+    group = job.groups[0]
+    size = np.linalg.norm(group.dir_sums, axis=-1)
+    assert np.all(size <= group.flux * (1 + 1e-9) + 1e-300) and size.max() > 0
+    pg = objects[0].photon_gather
+    planes = [images.read_pixels(im).astype(np.float64) for im in
+              (pg.lightmap_sh_l0, pg.lightmap_sh_l1n1, pg.lightmap_sh_l1_0, pg.lightmap_sh_l1p1)]
+    maps, e_pi, inner = _texels(job, objects[0])
+    decoded = dl.decode_godot(*planes, dl.to_godot(maps.normal))
+    assert np.abs(decoded[inner] - e_pi[inner]).max() <= 1e-5 * e_pi[inner].max()
