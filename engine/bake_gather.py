@@ -157,9 +157,8 @@ def directional_maps(run, group):
                                  group.valid, radius, s.normal_threshold)
     if group.first_dir_sums is not None and group.direct is not None:
         first_sums, first_flux, hits = group.first_dir_sums
-        first_radius = directional.first_hit_radius(
-            hits, maps.surface_id, maps.normal, group.valid, s.normal_threshold,
-            max(s.max_kernel_radius, s.kernel_radius))
+        first_radius = directional.first_hit_radius(hits, maps.surface_id, maps.normal,
+                                                    group.valid, s.normal_threshold)
         first = directional.gather_ratio(first_flux, first_sums, maps.surface_id, maps.normal,
                                          group.valid, first_radius, s.normal_threshold)
         d = directional.mean_direction(group.irradiance, d, first, scatter(group))

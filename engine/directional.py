@@ -47,8 +47,11 @@ from .lights import LUMINANCE
 VALUES = 9  # S_ck, column 3 c + k (the first hits add their flux: columns 9-11)
 FIRST_VALUES = 12
 # The first hits' kernel holds at least this many photon hits (first_hit_radius): the
-# mean of 16 unit vectors of an area light or the sky turns by ~1/4 of their spread.
+# mean of 16 unit vectors of an area light or the sky turns by ~1/4 of their spread;
+# within FIRST_MAX_RADIUS texels at most (where fewer arrive the texel is mostly in
+# shadow, its direct share small; a point light's direction is exact from one hit).
 FIRST_HITS = 16
+FIRST_MAX_RADIUS = 4
 # The direction gather accepts neighbours whose normal is within ~8 deg (or the bake's
 # normal_threshold where stricter): the mean direction turns with the surface, so
 # across a curved surface a wide kernel shortens it by the cosine of the normals'
@@ -186,7 +189,8 @@ def gather_ratio(flux, sums, surface_id, normal, valid, radius, normal_threshold
     return np.divide(num, den[..., None], out=np.zeros_like(num), where=den[..., None] > 0)
 
 
-def first_hit_radius(count, surface_id, normal, valid, normal_threshold, n_max):
+def first_hit_radius(count, surface_id, normal, valid, normal_threshold,
+                     n_max=FIRST_MAX_RADIUS):
     """(H, W) the first hits' radius per texel: the smallest of 1, 2, 4, ... n_max whose
     kernel holds FIRST_HITS photon hits (Epanechnikov-weighted count). The direct light
     is not gathered from photons (shadow rays give its level), only its direction, so
