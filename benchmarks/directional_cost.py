@@ -1,7 +1,7 @@
 """The extra cost of the directional lightmaps (setting ``directional``, issue 11 item 4).
 
     .venv/bin/python benchmarks/directional_cost.py [PHOTONS] [--resolution R]
-        [--lighting INDIRECT,FULL] [--repeat N]
+        [--lighting INDIRECT,FULL] [--repeat N] [--trace-only]
 
 Bakes the demo Cornell box (demo/cornell_box.blend, scene atlas) at the default settings
 with ``photons`` (default 1 M) and ``resolution`` (default 256), once per directional
@@ -10,7 +10,8 @@ of each printed) so a change in the machine's load hits them alike, nothing writ
 disk. Printed per bake: the whole bake's seconds and the stages that change: the photon
 trace ('photons'), the gather ('gather') and, after the last round, the directional
 maps (their kernel sums, the radius a denoised image needs, the encoding and dilation:
-'directional'), and the ratios against NONE in the same run."""
+'directional'), and the ratios against NONE in the same run. ``--trace-only``: only ``photon_tracing.trace`` of PHOTONS in one process
+with the direction sums off, on (1) and with the first hits (2), best of ``repeat``."""
 import argparse
 import pathlib
 import sys
@@ -28,6 +29,7 @@ def main():
     parser.add_argument("--resolution", type=int, default=256)
     parser.add_argument("--lighting", default="INDIRECT")
     parser.add_argument("--repeat", type=int, default=1)
+    parser.add_argument("--trace-only", action="store_true")
     args = parser.parse_args()
     photon_gather = load_addon()
     import bpy
@@ -37,6 +39,8 @@ def main():
 
     bpy.ops.wm.open_mainfile(filepath=str(ROOT / "demo" / "cornell_box.blend"))
     objects = [ob for ob in bpy.context.scene.objects if ob.type == "MESH"]
+    if args.trace_only:
+        return trace_only(bpy, pipeline, to_settings, objects, args)
     best = {}
     for _ in range(args.repeat):
         for lighting in args.lighting.split(","):
@@ -65,6 +69,27 @@ def main():
         print(f"| {lighting} | {mode} | {total:.2f} | {photons:.2f} | {gather:.2f} | "
               f"{direc:.2f} | {total / base[0]:.2f} | {photons / base[1]:.2f} | "
               f"{(gather + direc) / base[2]:.2f} |")
+
+
+def trace_only(bpy, pipeline, to_settings, objects, args):
+    from photon_gather.engine import photon_tracing
+
+    settings = to_settings(bpy.context.scene.photon_gather, photons=20_000,
+                           resolution=args.resolution, processes=1)
+    job = pipeline.BakeJob(bpy.context, settings, objects=objects)
+    job.write_files = False
+    job.run()  # the UVs, texel maps and TraceScene
+    e, best = job.engine, {}
+    for _ in range(args.repeat):
+        for level in (0, 1, 2):
+            start = time.perf_counter()
+            photon_tracing.trace(e.tscene, e.lights, e.emitters, args.photons,
+                                 settings.max_bounces, 0, False, processes=1,
+                                 directional=level)
+            best[level] = min(best.get(level, 1e9), time.perf_counter() - start)
+    print(f"trace of {args.photons:,} photons, one process, best of {args.repeat}: "
+          + ", ".join(f"directional {k}: {v:.2f} s ({v / best[0]:.2f}x)"
+                      for k, v in best.items()))
 
 
 if __name__ == "__main__":
