@@ -248,6 +248,7 @@ class BakeJob:
         start = time.perf_counter()
         s = self.settings
         tx = self.transaction
+        self._check_directional_names()
         by_material = {}
         for group in self.groups:
             image = self._write_image(group)
@@ -311,6 +312,21 @@ class BakeJob:
         if existing is None:
             tx.record(lambda image=image: bpy.data.images.remove(image))
         return image, existing
+
+    def _check_directional_names(self):
+        """A directional map named like another lightmap of this bake (an object named
+        'Wall_dir' beside 'Wall' in a per-object atlas) would overwrite it: refused,
+        before anything is written."""
+        from ..engine import directional
+
+        lightmaps = {g.image_name for g in self.groups}
+        for group in self.groups:
+            for suffix in directional.SUFFIXES.get(self.settings.directional, ()):
+                if group.image_name + suffix in lightmaps:
+                    raise BakeError(
+                        f"The directional map '{group.image_name + suffix}' would overwrite "
+                        "the lightmap of that name; rename the object, or use the scene "
+                        "atlas")
 
     def _write_directional(self, group):
         """The group's directional lightmaps (settings.directional) as EXRs beside the

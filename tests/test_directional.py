@@ -396,3 +396,16 @@ def test_a_progressive_bake_merges_the_directions_of_its_rounds():
     maps, e_pi, inner = _texels(job, objects[0])
     decoded = dl.decode_godot(*planes, dl.to_godot(maps.normal))
     assert np.abs(decoded[inner] - e_pi[inner]).max() <= 1e-5 * e_pi[inner].max()
+
+
+@pytest.mark.usefixtures("fresh_blender_scene")
+def test_a_map_named_like_another_lightmap_is_refused():
+    """Per-object atlas: the object 'Room_dir' has the lightmap 'PhotonGather_Room_dir',
+    the name of Room's direction map: refused with a clear message, nothing changed."""
+    from support import bake_helpers as bh
+
+    objects = bh.small_scene()
+    objects[1].name = "Room_dir"
+    message = bh.bake_error(atlas="OBJECT", directional="DOMINANT")
+    assert "would overwrite the lightmap" in message and "Room_dir" in message
+    bh.run_job(objects, atlas="OBJECT", directional="SH_L1")  # other suffixes: fine
