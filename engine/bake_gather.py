@@ -22,15 +22,17 @@ def gather(run):
         if s.lighting == "FULL":
             irradiance[maps.surface_id > 0] += direct_term(run, group)
         group.irradiance = irradiance
-        # Invalid texels (inside other geometry) take their chart's light from their
-        # valid neighbours, as the texels outside the chart do: dilation.
-        sid = maps.surface_id if group.valid is None else \
-            np.where(group.valid, maps.surface_id, 0)
-        if s.specular == "VIEW":
-            from ..gpu_passes import view_gather
+        if s.specular != "VIEW":
+            group.rgba = lightmap.finish(irradiance, _finish_ids(group), s.chart_padding)
+    if s.specular == "VIEW":
+        # After every image is gathered: the final gather through a glossy lobe looks
+        # the light up in all of them.
+        from ..gpu_passes import view_gather
+        radiance = view_gather.hit_radiance(run)
+        for group in run.groups:
             # L toward the camera is stored as it is (finish divides by pi).
-            irradiance = np.pi * view_gather.apply(run, group)
-        group.rgba = lightmap.finish(irradiance, sid, s.chart_padding)
+            group.rgba = lightmap.finish(np.pi * view_gather.apply(run, group, radiance),
+                                         _finish_ids(group), s.chart_padding)
     if surface and all(g.lum_a is not None for g in run.groups):
         estimate_noise_surface(run)
         if any(g.denoise for g in run.groups):
@@ -42,6 +44,14 @@ def gather(run):
     else:
         estimate_noise(run)
     run.timed("gather", start)
+
+
+def _finish_ids(group):
+    """The surface ids lightmap.finish keeps: invalid texels (inside other geometry)
+    take their chart's light from their valid neighbours, as the texels outside the
+    chart do (dilation)."""
+    sid = group.maps.surface_id
+    return sid if group.valid is None else np.where(group.valid, sid, 0)
 
 
 def _surface_inputs(group, s, n_max):
@@ -131,11 +141,17 @@ def direct_term(run, group):
     """FULL lighting: the direct irradiance of every covered texel, computed once (a
     later round of a progressive bake reuses it: it does not change), each texel's
     direct flux capped by all the sources emit (``lights.direct_flux_cap``)."""
+    if group.direct is None:
+        group.direct = direct_irradiance(run, group)
+    return group.direct
+
+
+def direct_irradiance(run, group):
+    """The direct irradiance (m, 3) of the m covered texels of ``group``, from the
+    lights, emitters and the World, capped as ``direct_term`` says."""
     from . import lights as lights_mod
     from . import photon_tracing
 
-    if group.direct is not None:
-        return group.direct
     s = run.settings
     maps = group.maps
     covered = maps.surface_id > 0
@@ -149,7 +165,6 @@ def direct_term(run, group):
         run.lights, run.emitters, run.scene_center, run.scene_radius, maps.area[covered])
     if cap is not None:
         direct = np.minimum(direct, cap[:, None])
-    group.direct = direct
     return direct
 
 

@@ -95,6 +95,9 @@ class AtlasGroup:
     denoised_halves: object = None  # (level, D_A, D_B, mask): denoise.denoise_bake
     dirs: object = None     # photon_dirs.DirectionMaps (specular 'VIEW', a lobe baked)
     view: object = None     # (H, W, 3) L toward the camera (specular 'VIEW')
+    view_direct: object = None  # 'VIEW' with INDIRECT lighting: the direct irradiance per
+    #                             covered texel, for the final gather's lookups (computed once)
+    final_gathered: object = None  # (H, W) bool: texels whose lobe took the final gather
 
 
 @dataclass
@@ -415,8 +418,14 @@ class BakeRun:
 
         tracer = raycast.resolve(self.settings.tracer)
         self.report.tracer = tracer
-        return build_trace_scene(self.scene, self.groups, self.settings.resolution,
-                                 self.scene_center, self.scene_radius, tracer=tracer)
+        tscene = build_trace_scene(self.scene, self.groups, self.settings.resolution,
+                                   self.scene_center, self.scene_radius, tracer=tracer)
+        if self.settings.specular == "VIEW":
+            from . import ggx
+            tscene.tri_lobe = ggx.lobe_table(
+                [getattr(m, "brdf", None) for m in self.scene.materials],
+                np.concatenate([np.asarray(r.material, np.int64) for r in self.scene.records]))
+        return tscene
 
     def trace_and_gather(self):
         """Trace and gather: once (bake_until PHOTONS), or in rounds until the noise

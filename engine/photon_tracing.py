@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from . import lights as _lights
+from . import ggx as _ggx
 from . import photon_dirs as _dirs
 from . import photon_sums
 from . import raycast as _raycast
@@ -61,6 +62,10 @@ class TraceScene:
     # the invalid-texel test's nearest-point queries); Embree builds its own scene from
     # tri_positions, in each process.
     tracer: str = "AUTO"
+    # specular 'VIEW': (T, ggx.LOBE_COLUMNS) microfacet lobe per triangle (ggx.lobe_table),
+    # so photons reflect off metals and glossy surfaces through their lobe; None: every
+    # surface reflects diffusely (always with specular 'DIFFUSE').
+    tri_lobe: np.ndarray = None
 
 
 @dataclass
@@ -366,6 +371,7 @@ def _trace_chunk(scene, origins, directions, flux, max_bounces, store_first_hit,
     deposited_by_bounce = stats.setdefault("deposited_by_bounce", np.zeros(account))
     reflected_by_bounce = stats.setdefault("reflected_by_bounce", np.zeros(account))
     cast = _raycast.caster(scene).cast
+    lobed = None if scene.tri_lobe is None else np.asarray(scene.tri_lobe)[:, 0:6].max(axis=1) > 0
     bounces = 0
     while origins.shape[0]:
         cast_start = time.perf_counter()
@@ -423,6 +429,23 @@ def _trace_chunk(scene, origins, directions, flux, max_bounces, store_first_hit,
                 deposited_by_bounce[bounces] += _column_sums(fl_dep)
         albedo, survive_p = _albedo(scene, tri, p, table)
         carried = flux * albedo
+        glossy = None
+        if scene.tri_lobe is not None:
+            # specular 'VIEW': the front of a surface with a microfacet lobe reflects
+            # through it (ggx.bounce), so the light a metal floor sends on is where
+            # Cycles sends it.
+            g = np.flatnonzero(lobed.take(tri) & (cos_in < 0))
+            if g.size:
+                factor, l_g, pick = _ggx.bounce(_rows(scene.tri_lobe, tri.take(g)),
+                                               _rows(albedo, g), -_rows(directions, g),
+                                               _rows(n, g), rng)
+                carried[g] = _rows(flux, g) * factor
+                survive_p = np.array(survive_p, dtype=np.float64)
+                survive_p[g] = np.minimum(1.0, factor.max(axis=1))
+                glossy = np.zeros(tri.shape[0], bool)
+                glossy[g[pick]] = True
+                spec_dir = np.zeros((tri.shape[0], 3))
+                spec_dir[g[pick]] = l_g[pick]
         # What the hit photons carry on, in expectation (the roulette below keeps it
         # unbiased): at the cap this is the flux cut off, which is not traced further.
         reflected_by_bounce[bounces] += _column_sums(carried)
@@ -438,6 +461,10 @@ def _trace_chunk(scene, origins, directions, flux, max_bounces, store_first_hit,
         flux /= survive_p.take(live)[:, None]
         half_a = half_a.take(live)
         directions = _lights.cosine_hemisphere(side, rng)
+        if glossy is not None:
+            pick = np.flatnonzero(glossy.take(live))
+            if pick.size:
+                directions[pick] = _rows(spec_dir, live.take(pick))
         origins = side * eps
         origins += _rows(p, live)
         bounces += 1

@@ -49,8 +49,12 @@ KINDS = ("DIFFUSE", "PRINCIPLED", "GLOSSY")
 # metallic floor (32^2, K = 16) radius 2 gave 38 % RMSE against Cycles, 4 gave 29 %.
 SPEC_MIN_RADIUS = 2
 SPEC_SAMPLES = 1024
-# Lobes sharper than this are named in the report (their highlights are noisy).
-SHARP_ROUGHNESS = 0.35
+# A lobe texel whose reservoir estimate is expected noisier than this (relative, under
+# uniform light: final_gather.reservoir_noise) takes the final gather through its lobe.
+FINAL_GATHER_NOISE = 0.05
+# A final-gathered material is named in the report when more than this share of its
+# lobe's weight met geometry with no lightmap to look up.
+UNBAKED_SHARE_WARNING = 0.2
 
 
 def spec_min_radius(reservoirs):
@@ -386,9 +390,72 @@ def collects_directions(settings, scene):
         needs_directions(baked_brdfs(scene))
 
 
-def apply(run, group):
+def _brdfs(scene):
+    return [getattr(m, "brdf", None) or Brdf("DIFFUSE", tuple(m.albedo)) for m in scene.materials]
+
+
+def _material_map(group):
+    """(H, W) material index of every texel (its chart's), -1 where none."""
+    lut = chart_materials(group.records, group.chart_ids)
+    sid = np.asarray(group.maps.surface_id, dtype=np.int64)
+    material_map = np.where(sid <= lut.size - 1, lut[np.minimum(sid, lut.size - 1)], -1)
+    material_map[sid == 0] = -1
+    return material_map
+
+
+def hit_radiance(run):
+    """The final gather's lookups (``final_gather.Radiance``) over every lightmap of the
+    run: each texel's irradiance, direct light included (with INDIRECT lighting it is
+    computed once for these lookups: the light a glossy texel sees leaving a wall is
+    all the wall reflects)."""
+    from ..engine import bake_gather, final_gather
+
+    d = run.scene
+    images = []
+    for g in run.groups:
+        e = np.asarray(g.irradiance, np.float64)
+        if run.settings.lighting != "FULL":
+            if g.view_direct is None:
+                g.view_direct = bake_gather.direct_irradiance(run, g)
+            e = e.copy()
+            e[g.maps.surface_id > 0] += g.view_direct
+        images.append({"irradiance": e, "surface_id": np.asarray(g.maps.surface_id),
+                       "valid": g.valid})
+    tri_material = np.concatenate([np.asarray(r.material, np.int64) for r in d.records])
+    emitting = [max(m.emission) > 0 for m in d.materials]
+    return final_gather.Radiance(run.tscene, images, tri_material, _brdfs(d), emitting)
+
+
+def final_gather_mask(params, normal, view, radius, reservoirs):
+    """(H, W) bool: the lobe texels whose reservoir estimate would be noisier than
+    FINAL_GATHER_NOISE (final_gather.reservoir_noise of the reservoir photons the
+    gather's radius holds; every lobe texel where no reservoirs were kept)."""
+    from ..engine import final_gather
+
+    spec = params.spec
+    out = np.zeros(spec.shape, bool)
+    if not spec.any():
+        return out
+    nv = np.clip(np.einsum("...k,...k->...", np.asarray(normal, np.float64), view), 0.0, 1.0)
+    photons = (np.asarray(radius, np.float64) + 0.5) ** 2 * np.pi * max(int(reservoirs), 0)
+    grid = np.linspace(0.05, 1.0, 20)
+    for a in np.unique(params.alpha[spec]):
+        sel = spec & (params.alpha == a)
+        table = final_gather.reservoir_noise(a, grid, 1)
+        noise = np.interp(nv[sel], grid, table) / np.sqrt(np.maximum(photons[sel], 1e-12))
+        out[sel] = noise > FINAL_GATHER_NOISE
+    return out
+
+
+def apply(run, group, radiance=None):
     """'VIEW': group.view = L toward the scene camera (H, W, 3) from the group's gathered
-    irradiance and direction maps; returns it (the caller stores it in place of E/pi)."""
+    irradiance and direction maps; returns it (the caller stores it in place of E/pi).
+    The lobes too sharp for the reservoirs (``final_gather_mask``) take the final
+    gather through ``radiance`` (``hit_radiance``), their unbaked share the reservoir
+    estimate."""
+    from ..engine import final_gather
+    from ..engine.lights import LUMINANCE
+
     s = run.settings
     d = run.scene
     maps = group.maps
@@ -400,31 +467,55 @@ def apply(run, group):
         run.warnings.add("Specular View with Full lighting: the direct light is baked with "
                          "the diffuse lobe only (its highlights are missing); bake Indirect "
                          "and let the renderer add the direct light")
-    brdfs = [getattr(m, "brdf", None) or Brdf("DIFFUSE", tuple(m.albedo)) for m in d.materials]
-    lut = chart_materials(group.records, group.chart_ids)
+    brdfs = _brdfs(d)
+    material_map = _material_map(group)
     sid = np.asarray(maps.surface_id, dtype=np.int64)
-    material_map = np.where(sid <= lut.size - 1, lut[np.minimum(sid, lut.size - 1)], -1)
-    material_map[sid == 0] = -1
     params = texel_params(brdfs, material_map)
-    used = np.unique(material_map[material_map >= 0])
-    for m in used:
-        b = brdfs[int(m)]
-        if not b.diffuse_only and b.roughness < SHARP_ROUGHNESS:
-            run.warnings.add(
-                f"Material '{d.materials[int(m)].name}' (roughness {b.roughness:.2f}): its "
-                "glossy lobe is sharp, so few photon directions fall into it and its View "
-                "lightmap is noisy (~25-35 % at roughness 0.3); raise its roughness, or "
-                "bake Specular Diffuse and let the renderer draw the reflections")
     radius = group.radius if group.radius is not None else \
         np.full(sid.shape, max(int(s.kernel_radius), 1))
     dirs = getattr(group, "dirs", None)
     if dirs is not None:
         radius = np.maximum(radius, spec_min_radius(dirs.reservoirs))
-    if dirs is None and params.spec.any():
+    view = view_directions(maps.position, d.eye)
+    fg = final_gather_mask(params, maps.normal, view, radius,
+                           0 if dirs is None else dirs.reservoirs)
+    if group.valid is not None:
+        fg &= np.asarray(group.valid, bool)
+    fg &= sid > 0
+    if dirs is None and (params.spec & ~fg & (sid > 0)).any():
         run.warnings.add("No photon directions were collected for this lightmap (the live "
                          "preview does not keep them): its glossy lobes are missing")
     result = view_gather(group.irradiance, dirs, maps.area,
                          maps.surface_id, maps.normal, maps.position, group.valid, radius,
                          d.eye, params, s.normal_threshold)
-    group.view = result.radiance
-    return result.radiance
+    radiance_out = result.radiance
+    if fg.any() and radiance is not None:
+        ys, xs = np.nonzero(fg)
+        total, lost, weight = final_gather.gather(
+            run.tscene, radiance, np.asarray(maps.position, np.float64)[ys, xs],
+            np.asarray(maps.normal, np.float64)[ys, xs], view[ys, xs], params.f0[ys, xs],
+            params.f90[ys, xs], params.alpha[ys, xs], final_gather.SAMPLES,
+            int(s.seed), [id(g) for g in run.groups].index(id(group)))
+        share = np.divide(lost, weight, out=np.zeros_like(lost), where=weight > 0)
+        spec = total + share * result.specular[ys, xs]
+        radiance_out = radiance_out.copy()
+        radiance_out[ys, xs] += spec - result.specular[ys, xs]
+        _name_sharp_lobes(run, d, material_map[ys, xs], share @ LUMINANCE,
+                          dirs is not None)
+    group.final_gathered = fg
+    group.view = radiance_out
+    return radiance_out
+
+
+def _name_sharp_lobes(run, d, materials, share, have_dirs):
+    """Name the sharp-lobed materials whose final gather met much unbaked geometry (the
+    reservoirs, or nothing without them, stand in for that share)."""
+    for m in np.unique(materials):
+        part = float(share[materials == m].mean())
+        if part <= UNBAKED_SHARE_WARNING:
+            continue
+        stand_in = "the photon directions, which are noisy there" if have_dirs else "nothing"
+        run.warnings.add(
+            f"Material '{d.materials[int(m)].name}': {part:.0%} of its glossy lobe sees "
+            f"geometry without a lightmap (or metal, or back faces), for which {stand_in} "
+            "stand in; bake those objects too for a clean reflection")

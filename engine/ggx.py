@@ -1,0 +1,109 @@
+"""GGX sampling shared by the photon tracer's glossy bounce (specular 'VIEW') and the
+final gather through a glossy lobe (``final_gather``): the distribution of visible
+normals (Heitz 2018, "Sampling the GGX Distribution of Visible Normals"), for which a
+sample l of the lobe f_spec = D G F / (4 n.l n.v) (separable Smith G = G1(v) G1(l)) has
+
+    f_spec(l, v) cos(l) / pdf(l) = F(v.h) G1(l).
+
+Isotropic alpha (= roughness^2, as Blender). No bpy.
+"""
+import numpy as np
+
+
+def sample_vndf(v, n, alpha, u1, u2):
+    """(l, h) (k, 3) unit: h drawn from GGX's visible normals of v at normal n (Heitz
+    2018, isotropic alpha (k,)), l = v reflected about h; v, n (k, 3) unit, u1, u2 (k,)
+    in [0, 1)."""
+    t = np.where(np.abs(n[:, 2:3]) < 0.999, np.array([0.0, 0.0, 1.0]), np.array([1.0, 0.0, 0.0]))
+    t = np.cross(t, n)
+    t /= np.linalg.norm(t, axis=1, keepdims=True)
+    b = np.cross(n, t)
+    vl = np.stack([np.einsum("ij,ij->i", v, t), np.einsum("ij,ij->i", v, b),
+                   np.einsum("ij,ij->i", v, n)], axis=1)
+    vh = np.stack([alpha * vl[:, 0], alpha * vl[:, 1], vl[:, 2]], axis=1)
+    vh /= np.linalg.norm(vh, axis=1, keepdims=True)
+    lensq = vh[:, 0] ** 2 + vh[:, 1] ** 2
+    inv = np.where(lensq > 0, 1.0 / np.sqrt(np.where(lensq > 0, lensq, 1.0)), 0.0)
+    t1 = np.where((lensq > 0)[:, None], np.stack([-vh[:, 1] * inv, vh[:, 0] * inv,
+                                                  np.zeros_like(inv)], axis=1), [1.0, 0.0, 0.0])
+    t2 = np.cross(vh, t1)
+    r = np.sqrt(u1)
+    phi = 2.0 * np.pi * u2
+    p1, p2 = r * np.cos(phi), r * np.sin(phi)
+    s = 0.5 * (1.0 + vh[:, 2])
+    p2 = (1.0 - s) * np.sqrt(np.maximum(1.0 - p1 * p1, 0.0)) + s * p2
+    nh = p1[:, None] * t1 + p2[:, None] * t2 + \
+        np.sqrt(np.maximum(1.0 - p1 * p1 - p2 * p2, 0.0))[:, None] * vh
+    hl = np.stack([alpha * nh[:, 0], alpha * nh[:, 1], np.maximum(nh[:, 2], 1e-9)], axis=1)
+    hl /= np.linalg.norm(hl, axis=1, keepdims=True)
+    h = hl[:, 0:1] * t + hl[:, 1:2] * b + hl[:, 2:3] * n
+    l = 2.0 * np.einsum("ij,ij->i", v, h)[:, None] * h - v
+    return l, h
+
+
+def lobe_weight(l, v, h, n, f0, f90, alpha):
+    """F(v.h) G1(l) (k, 3): f_spec cos / pdf of a visible-normal sample; 0 below the
+    surface."""
+    nl = np.einsum("ij,ij->i", n, l)
+    vh = np.clip(np.einsum("ij,ij->i", v, h), 0.0, 1.0)
+    a2 = alpha * alpha
+    nl_ = np.maximum(nl, 1e-8)
+    g1 = 2.0 * nl_ / (nl_ + np.sqrt(a2 + (1.0 - a2) * nl_ * nl_))
+    return schlick(f0, f90, vh) * np.where(nl > 0, g1, 0.0)[:, None]
+
+
+def schlick(f0, f90, cos):
+    """Schlick's Fresnel F0 + (F90 - F0)(1 - cos)^5, (k, 3) for cos (k,)."""
+    c = np.clip(1.0 - cos, 0.0, 1.0)
+    return f0 + (f90 - f0) * (c ** 5)[:, None]
+
+
+# Columns of a per-triangle lobe table (``lobe_table``; TraceScene.tri_lobe).
+LOBE_COLUMNS = 10  # F0 rgb, F90 rgb, alpha, diffuse scale (1 - metallic), F_d0, F_d90
+
+
+def lobe_table(brdfs, tri_material):
+    """(T, LOBE_COLUMNS) per triangle from the view_gather.Brdf of every material
+    (None = diffuse) and tri_material (T,); None when no material has a lobe."""
+    from ..gpu_passes.view_gather import Brdf, _lobe
+
+    rows = []
+    for b in brdfs:
+        b = b if b is not None else Brdf()
+        kd, fd0, f0, f90, alpha, spec, fd90 = _lobe(b)
+        scale = 0.0 if b.kind == "GLOSSY" else \
+            1.0 - float(b.metallic) if b.kind == "PRINCIPLED" else 1.0
+        rows.append(np.concatenate([f0 if spec else np.zeros(3), f90 if spec else np.zeros(3),
+                                    [alpha, scale, fd0.mean(), fd90.mean()]]))
+    table = np.asarray(rows, dtype=np.float64).reshape(-1, LOBE_COLUMNS)
+    if not np.any(table[:, 0:6] > 0):
+        return None
+    return np.ascontiguousarray(table[np.asarray(tri_material, np.int64)])
+
+
+def bounce(lobe, albedo, wi, n, rng):
+    """The photon tracer's reflection off a surface with a microfacet lobe (its front
+    side): (factor (k, 3): reflected flux / incident flux, direction (k, 3), glossy (k,)
+    bool: the lobe was sampled, else a cosine direction is the caller's). ``lobe`` (k,
+    LOBE_COLUMNS) rows, ``albedo`` (k, 3) the base colour (texture applied), ``wi`` (k, 3)
+    unit direction back toward where the photon came from, ``n`` (k, 3) the normal.
+
+    The lobe is picked with probability q = L(F(n.wi)) / (L(F) + L(kd (1 - F_d))), its
+    sample from the visible normals of wi (reciprocity: the photon's direction plays
+    the eye's), weighted F G1 / q; the diffuse lobe kd (1 - F_d(n.wi)) / (1 - q)."""
+    from .lights import LUMINANCE
+
+    f0, f90, alpha = lobe[:, 0:3], lobe[:, 3:6], lobe[:, 6]
+    cos = np.clip(np.einsum("ij,ij->i", n, wi), 0.0, 1.0)
+    spec = schlick(f0, f90, cos) @ LUMINANCE
+    fd = schlick(lobe[:, 8:9].repeat(3, 1), lobe[:, 9:10].repeat(3, 1), cos)
+    diffuse = albedo * lobe[:, 7:8] * (1.0 - fd)
+    total = spec + diffuse @ LUMINANCE
+    q = np.divide(spec, total, out=np.zeros_like(spec), where=total > 0)
+    glossy = rng.random(q.shape[0]) < q
+    u1, u2 = rng.random(q.shape[0]), rng.random(q.shape[0])
+    l, h = sample_vndf(wi, n, alpha, u1, u2)
+    factor = np.where(glossy[:, None],
+                      lobe_weight(l, wi, h, n, f0, f90, alpha) / np.maximum(q, 1e-12)[:, None],
+                      diffuse / np.maximum(1.0 - q, 1e-12)[:, None])
+    return factor, l, glossy
