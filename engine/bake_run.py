@@ -422,9 +422,9 @@ class BakeRun:
                                    self.scene_center, self.scene_radius, tracer=tracer)
         if self.settings.specular == "VIEW":
             from . import ggx
-            tscene.tri_lobe = ggx.lobe_table(
-                [getattr(m, "brdf", None) for m in self.scene.materials],
-                np.concatenate([np.asarray(r.material, np.int64) for r in self.scene.records]))
+            tscene.lobes = ggx.lobe_table([getattr(m, "brdf", None) for m in self.scene.materials])
+            tscene.tri_material = np.concatenate(
+                [np.asarray(r.material, np.int64) for r in self.scene.records])
         return tscene
 
     def trace_and_gather(self):

@@ -58,13 +58,57 @@ def schlick(f0, f90, cos):
     return f0 + (f90 - f0) * (c ** 5)[:, None]
 
 
-# Columns of a per-triangle lobe table (``lobe_table``; TraceScene.tri_lobe).
-LOBE_COLUMNS = 10  # F0 rgb, F90 rgb, alpha, diffuse scale (1 - metallic), F_d0, F_d90
+# Energy compensation (Cycles' Multiscatter GGX, the Principled BSDF's default): the
+# single-scattering lobe loses the light that bounces between microfacets (~40 % of a
+# white metal at roughness 1), which Cycles gives back by scaling the lobe by
+# 1 + F_ms (1 - E(mu)) / E(mu), E(mu) the directional albedo of the lobe with F = 1 at
+# mu = n.v, E_avg its cosine-weighted mean, F_ms = F_avg E_avg / (1 - F_avg (1 - E_avg))
+# (Kulla and Conty 2017), F_avg = F0 + (F90 - F0) / 21 (Schlick's cosine-weighted mean).
+MU_GRID = (np.arange(32) + 0.5) / 32
+ALBEDO_SAMPLES = 64  # per side of the stratified grid: 4,096 visible-normal samples per mu
 
 
-def lobe_table(brdfs, tri_material):
-    """(T, LOBE_COLUMNS) per triangle from the view_gather.Brdf of every material
-    (None = diffuse) and tri_material (T,); None when no material has a lobe."""
+def directional_albedo(alpha):
+    """(E(mu) on MU_GRID, E_avg) of the GGX lobe with F = 1: E(mu) is the mean G1(l)
+    over visible-normal samples of v at n.v = mu (exact in expectation, 4,096
+    stratified samples: ~1e-3)."""
+    side = ALBEDO_SAMPLES
+    j = np.arange(side * side)
+    u1, u2 = (j // side + 0.5) / side, (j % side + 0.5) / side
+    n = np.broadcast_to([0.0, 0.0, 1.0], (j.size, 3))
+    e = np.empty(MU_GRID.size)
+    one = np.ones((j.size, 3))
+    for i, mu in enumerate(MU_GRID):
+        v = np.broadcast_to([np.sqrt(1.0 - mu * mu), 0.0, mu], (j.size, 3))
+        a = np.full(j.size, float(alpha))
+        l, h = sample_vndf(v, n, a, u1, u2)
+        e[i] = lobe_weight(l, v, h, n, one, one, a)[:, 0].mean()
+    return e, float((2.0 * e * MU_GRID).mean())
+
+
+def energy_scale(alpha, mu, f0, f90):
+    """(k, 3) the multiple-scattering scale of GGX lobes alpha (k,) seen at mu = n.v
+    (k,) with Fresnel f0, f90 (k, 3)."""
+    alpha = np.asarray(alpha, np.float64)
+    out = np.ones(np.shape(f0))
+    for a in np.unique(alpha):
+        sel = alpha == a
+        e_mu, e_avg = directional_albedo(a)
+        e = np.interp(np.asarray(mu, np.float64)[sel], MU_GRID, e_mu)
+        f_avg = f0[sel] + (f90[sel] - f0[sel]) / 21.0
+        f_ms = f_avg * e_avg / (1.0 - f_avg * (1.0 - e_avg))
+        out[sel] = 1.0 + f_ms * ((1.0 - e) / np.maximum(e, 1e-6))[:, None]
+    return out
+
+
+# Columns of a per-material lobe table (``lobe_table``; TraceScene.lobes): F0 rgb, F90
+# rgb, alpha, diffuse scale (1 - metallic), F_d0, F_d90, then E(mu) on MU_GRID and E_avg.
+LOBE_COLUMNS = 10 + MU_GRID.size + 1
+
+
+def lobe_table(brdfs):
+    """(materials, LOBE_COLUMNS) from the view_gather.Brdf of every material (None =
+    diffuse); None when no material has a lobe."""
     from ..gpu_passes.view_gather import Brdf, _lobe
 
     rows = []
@@ -73,12 +117,13 @@ def lobe_table(brdfs, tri_material):
         kd, fd0, f0, f90, alpha, spec, fd90 = _lobe(b)
         scale = 0.0 if b.kind == "GLOSSY" else \
             1.0 - float(b.metallic) if b.kind == "PRINCIPLED" else 1.0
+        e_mu, e_avg = directional_albedo(alpha) if spec else (np.ones(MU_GRID.size), 1.0)
         rows.append(np.concatenate([f0 if spec else np.zeros(3), f90 if spec else np.zeros(3),
-                                    [alpha, scale, fd0.mean(), fd90.mean()]]))
+                                    [alpha, scale, fd0.mean(), fd90.mean()], e_mu, [e_avg]]))
     table = np.asarray(rows, dtype=np.float64).reshape(-1, LOBE_COLUMNS)
     if not np.any(table[:, 0:6] > 0):
         return None
-    return np.ascontiguousarray(table[np.asarray(tri_material, np.int64)])
+    return table
 
 
 def bounce(lobe, albedo, wi, n, rng):
@@ -90,7 +135,8 @@ def bounce(lobe, albedo, wi, n, rng):
 
     The lobe is picked with probability q = L(F(n.wi)) / (L(F) + L(kd (1 - F_d))), its
     sample from the visible normals of wi (reciprocity: the photon's direction plays
-    the eye's), weighted F G1 / q; the diffuse lobe kd (1 - F_d(n.wi)) / (1 - q)."""
+    the eye's), weighted F G1 / q times the energy scale; the diffuse lobe
+    kd (1 - F_d(n.wi)) / (1 - q)."""
     from .lights import LUMINANCE
 
     f0, f90, alpha = lobe[:, 0:3], lobe[:, 3:6], lobe[:, 6]
@@ -103,7 +149,18 @@ def bounce(lobe, albedo, wi, n, rng):
     glossy = rng.random(q.shape[0]) < q
     u1, u2 = rng.random(q.shape[0]), rng.random(q.shape[0])
     l, h = sample_vndf(wi, n, alpha, u1, u2)
+    # The energy scale at mu = n.wi from the row's E(mu) table (linear in mu).
+    x = np.clip(cos * MU_GRID.size - 0.5, 0.0, MU_GRID.size - 1.0)
+    i0 = np.minimum(x.astype(np.int64), MU_GRID.size - 2)
+    t = x - i0
+    rows = np.arange(q.shape[0])
+    e = (1 - t) * lobe[rows, 10 + i0] + t * lobe[rows, 11 + i0]
+    e_avg = lobe[:, -1:]
+    f_avg = f0 + (f90 - f0) / 21.0
+    scale = 1.0 + f_avg * e_avg / (1.0 - f_avg * (1.0 - e_avg)) * \
+        ((1.0 - e) / np.maximum(e, 1e-6))[:, None]
     factor = np.where(glossy[:, None],
-                      lobe_weight(l, wi, h, n, f0, f90, alpha) / np.maximum(q, 1e-12)[:, None],
+                      lobe_weight(l, wi, h, n, f0, f90, alpha) * scale
+                      / np.maximum(q, 1e-12)[:, None],
                       diffuse / np.maximum(1.0 - q, 1e-12)[:, None])
     return factor, l, glossy

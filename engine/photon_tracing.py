@@ -62,10 +62,12 @@ class TraceScene:
     # the invalid-texel test's nearest-point queries); Embree builds its own scene from
     # tri_positions, in each process.
     tracer: str = "AUTO"
-    # specular 'VIEW': (T, ggx.LOBE_COLUMNS) microfacet lobe per triangle (ggx.lobe_table),
-    # so photons reflect off metals and glossy surfaces through their lobe; None: every
-    # surface reflects diffusely (always with specular 'DIFFUSE').
-    tri_lobe: np.ndarray = None
+    # specular 'VIEW': (materials, ggx.LOBE_COLUMNS) microfacet lobe per material
+    # (ggx.lobe_table) and tri_material (T,) the row of every triangle, so photons
+    # reflect off metals and glossy surfaces through their lobe; None: every surface
+    # reflects diffusely (always with specular 'DIFFUSE').
+    lobes: np.ndarray = None
+    tri_material: np.ndarray = None
 
 
 @dataclass
@@ -371,7 +373,11 @@ def _trace_chunk(scene, origins, directions, flux, max_bounces, store_first_hit,
     deposited_by_bounce = stats.setdefault("deposited_by_bounce", np.zeros(account))
     reflected_by_bounce = stats.setdefault("reflected_by_bounce", np.zeros(account))
     cast = _raycast.caster(scene).cast
-    lobed = None if scene.tri_lobe is None else np.asarray(scene.tri_lobe)[:, 0:6].max(axis=1) > 0
+    lobed = lobes = tri_material = None
+    if scene.lobes is not None:
+        lobes = np.asarray(scene.lobes)
+        tri_material = np.asarray(scene.tri_material, dtype=np.int64)
+        lobed = (lobes[:, 0:6].max(axis=1) > 0)[tri_material]
     bounces = 0
     while origins.shape[0]:
         cast_start = time.perf_counter()
@@ -430,13 +436,13 @@ def _trace_chunk(scene, origins, directions, flux, max_bounces, store_first_hit,
         albedo, survive_p = _albedo(scene, tri, p, table)
         carried = flux * albedo
         glossy = None
-        if scene.tri_lobe is not None:
+        if lobed is not None:
             # specular 'VIEW': the front of a surface with a microfacet lobe reflects
             # through it (ggx.bounce), so the light a metal floor sends on is where
             # Cycles sends it.
             g = np.flatnonzero(lobed.take(tri) & (cos_in < 0))
             if g.size:
-                factor, l_g, pick = _ggx.bounce(_rows(scene.tri_lobe, tri.take(g)),
+                factor, l_g, pick = _ggx.bounce(_rows(lobes, tri_material.take(tri.take(g))),
                                                _rows(albedo, g), -_rows(directions, g),
                                                _rows(n, g), rng)
                 carried[g] = _rows(flux, g) * factor

@@ -51,7 +51,7 @@ SPEC_MIN_RADIUS = 2
 SPEC_SAMPLES = 1024
 # A lobe texel whose reservoir estimate is expected noisier than this (relative, under
 # uniform light: final_gather.reservoir_noise) takes the final gather through its lobe.
-FINAL_GATHER_NOISE = 0.05
+FINAL_GATHER_NOISE = 0.01
 # A final-gathered material is named in the report when more than this share of its
 # lobe's weight met geometry with no lightmap to look up.
 UNBAKED_SHARE_WARNING = 0.2
@@ -182,6 +182,20 @@ def diffuse_weight(params, normal, view):
     """(H, W, 3): kd (1 - F_d(n.v)), what E/pi is multiplied by for the diffuse lobe."""
     nv = np.clip(np.einsum("...k,...k->...", np.asarray(normal, np.float64), view), 0.0, 1.0)
     return params.kd * (1.0 - schlick(params.fd0, params.fd90, nv))
+
+
+def multiscatter_scale(params, normal, view):
+    """(H, W, 3) the energy compensation of Cycles' Multiscatter GGX (ggx.energy_scale)
+    for every lobe texel at its n.v; 1 elsewhere."""
+    from ..engine import ggx
+
+    out = np.ones(params.f0.shape)
+    spec = params.spec
+    if spec.any():
+        nv = np.clip(np.einsum("...k,...k->...", np.asarray(normal, np.float64)[spec],
+                               view[spec]), 0.0, 1.0)
+        out[spec] = ggx.energy_scale(params.alpha[spec], nv, params.f0[spec], params.f90[spec])
+    return out
 
 
 def _radius(radius, surface_id):
@@ -354,6 +368,7 @@ def view_gather(irradiance, dirs, area, surface_id, normal, position, valid, rad
         else:
             spec = spec_gather_numpy(*args)
             method = "NUMPY"
+        spec = spec * multiscatter_scale(params, normal, view)
     radiance = radiance + spec
     radiance[np.asarray(surface_id) == 0] = 0.0
     return ViewResult(radiance=radiance, specular=spec, method_used=method)
@@ -497,7 +512,9 @@ def apply(run, group, radiance=None):
             params.f90[ys, xs], params.alpha[ys, xs], final_gather.SAMPLES,
             int(s.seed), [id(g) for g in run.groups].index(id(group)))
         share = np.divide(lost, weight, out=np.zeros_like(lost), where=weight > 0)
-        spec = total + share * result.specular[ys, xs]
+        # result.specular carries the multiple-scattering scale already.
+        scale = multiscatter_scale(params, maps.normal, view)[ys, xs]
+        spec = total * scale + share * result.specular[ys, xs]
         radiance_out = radiance_out.copy()
         radiance_out[ys, xs] += spec - result.specular[ys, xs]
         _name_sharp_lobes(run, d, material_map[ys, xs], share @ LUMINANCE,

@@ -31,7 +31,7 @@ _CYCLES_KEYS = ("device", "samples", "use_denoising", "use_adaptive_sampling",
                 "use_animated_seed", "time_limit", "light_sampling_threshold",
                 "use_sample_subset")
 _BAKE_KEYS = ("margin", "use_clear", "target", "use_selected_to_active",
-              "use_pass_direct", "use_pass_indirect", "use_pass_color")
+              "use_pass_direct", "use_pass_indirect", "use_pass_color", "view_from")
 
 
 def _snapshot(struct, keys):
@@ -72,7 +72,23 @@ def cycles_bake(objects, uv_map, width, height, samples=256, pass_filter=("INDIR
     filters = set(pass_filter)
     if not filters <= {"DIRECT", "INDIRECT"} or not filters:
         raise ValueError(f"cycles_bake: pass_filter must be DIRECT and/or INDIRECT, got {filters}")
+    return _bake(objects, uv_map, width, height, samples, "DIFFUSE", filters,
+                 diffuse_bounces, seed, max_bounces)
 
+
+def cycles_view_bake(objects, uv_map, width, height, samples=1024, seed=0):
+    """Cycles' bake of what specular 'VIEW' stores (issue 11), texel by texel: COMBINED
+    with {INDIRECT, DIFFUSE, GLOSSY} seen from the active camera (Diffuse Indirect x
+    Diffuse Color + Glossy Indirect x Glossy Color), 64 bounces of each kind. Cycles
+    bends the view direction where its cosine to the normal is below 0.2: keep cameras
+    clear of grazing views. Returns (rgb, covered) as ``cycles_bake``."""
+    return _bake(list(objects), uv_map, width, height, samples, "COMBINED",
+                 {"INDIRECT", "DIFFUSE", "GLOSSY"}, DEFAULT_DIFFUSE_BOUNCES, seed,
+                 DEFAULT_MAX_BOUNCES, view_from="ACTIVE_CAMERA")
+
+
+def _bake(objects, uv_map, width, height, samples, bake_type, filters, diffuse_bounces,
+          seed, max_bounces, view_from=None):
     scene = bpy.context.scene
     view_layer = bpy.context.view_layer
     saved_engine = scene.render.engine
@@ -110,7 +126,9 @@ def cycles_bake(objects, uv_map, width, height, samples=256, pass_filter=("INDIR
             for ob in view_layer.objects:
                 ob.select_set(ob in objects)
             view_layer.objects.active = objects[0]
-            bpy.ops.object.bake(type="DIFFUSE", pass_filter=filters, use_clear=True,
+            if view_from is not None:
+                scene.render.bake.view_from = view_from
+            bpy.ops.object.bake(type=bake_type, pass_filter=filters, use_clear=True,
                                 margin=0, uv_layer=uv_map, target="IMAGE_TEXTURES",
                                 use_selected_to_active=False)
             pixels = np.empty(width * height * 4, dtype=np.float32)
