@@ -7,6 +7,8 @@ sample l of the lobe f_spec = D G F / (4 n.l n.v) (separable Smith G = G1(v) G1(
 
 Isotropic alpha (= roughness^2, as Blender). No bpy.
 """
+import functools
+
 import numpy as np
 
 
@@ -65,13 +67,16 @@ def schlick(f0, f90, cos):
 # mu = n.v, E_avg its cosine-weighted mean, F_ms = F_avg E_avg / (1 - F_avg (1 - E_avg))
 # (Kulla and Conty 2017), F_avg = F0 + (F90 - F0) / 21 (Schlick's cosine-weighted mean).
 MU_GRID = (np.arange(32) + 0.5) / 32
-ALBEDO_SAMPLES = 64  # per side of the stratified grid: 4,096 visible-normal samples per mu
+# Per side of the midpoint grid in the visible-normal sampler's (u1, u2): 16,384 samples
+# per mu, within 1e-3 of a quadrature of the lobe at roughness 0.3 (64 per side: 6e-3).
+ALBEDO_SAMPLES = 128
 
 
+@functools.lru_cache(maxsize=64)
 def directional_albedo(alpha):
     """(E(mu) on MU_GRID, E_avg) of the GGX lobe with F = 1: E(mu) is the mean G1(l)
-    over visible-normal samples of v at n.v = mu (exact in expectation, 4,096
-    stratified samples: ~1e-3)."""
+    over visible-normal samples of v at n.v = mu (a midpoint grid, cached per alpha)."""
+    alpha = float(alpha)
     side = ALBEDO_SAMPLES
     j = np.arange(side * side)
     u1, u2 = (j // side + 0.5) / side, (j % side + 0.5) / side
@@ -93,7 +98,7 @@ def energy_scale(alpha, mu, f0, f90):
     out = np.ones(np.shape(f0))
     for a in np.unique(alpha):
         sel = alpha == a
-        e_mu, e_avg = directional_albedo(a)
+        e_mu, e_avg = directional_albedo(float(a))
         e = np.interp(np.asarray(mu, np.float64)[sel], MU_GRID, e_mu)
         f_avg = f0[sel] + (f90[sel] - f0[sel]) / 21.0
         f_ms = f_avg * e_avg / (1.0 - f_avg * (1.0 - e_avg))
@@ -117,7 +122,7 @@ def lobe_table(brdfs):
         kd, fd0, f0, f90, alpha, spec, fd90 = _lobe(b)
         scale = 0.0 if b.kind == "GLOSSY" else \
             1.0 - float(b.metallic) if b.kind == "PRINCIPLED" else 1.0
-        e_mu, e_avg = directional_albedo(alpha) if spec else (np.ones(MU_GRID.size), 1.0)
+        e_mu, e_avg = directional_albedo(float(alpha)) if spec else (np.ones(MU_GRID.size), 1.0)
         rows.append(np.concatenate([f0 if spec else np.zeros(3), f90 if spec else np.zeros(3),
                                     [alpha, scale, fd0.mean(), fd90.mean()], e_mu, [e_avg]]))
     table = np.asarray(rows, dtype=np.float64).reshape(-1, LOBE_COLUMNS)
