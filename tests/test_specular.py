@@ -404,78 +404,138 @@ def test_view_bake_of_a_metallic_floor_follows_the_camera():
     assert np.array_equal(a[walls], b[walls])
 
 
-def _cycles_view_bake(mat, uv_map, size, samples, seed):
-    """Cycles' bake of the same quantity, texel by texel (issue 11): COMBINED with
-    {INDIRECT, DIFFUSE, GLOSSY} seen from the active camera; (rgb, covered)."""
-    import bpy
+def _cycles_reference(ob, size, samples=1024):
+    """Cycles' view bake of ``ob`` (devkit ``cycles_view_bake``: COMBINED {INDIRECT,
+    DIFFUSE, GLOSSY} from the active camera) for two seeds: (a, b, covered)."""
+    from devkit import cycles_bake as cb
 
-    scene = bpy.context.scene
-    scene.render.engine = "CYCLES"
-    c = scene.cycles
-    c.device, c.samples, c.seed = "CPU", samples, seed
-    c.use_denoising = c.use_adaptive_sampling = False
-    c.sample_clamp_direct = c.sample_clamp_indirect = 0.0
-    c.max_bounces = c.diffuse_bounces = c.glossy_bounces = 64
-    c.light_sampling_threshold = 0.0
-    if hasattr(c, "blur_glossy"):
-        c.blur_glossy = 0.0
-    image = bpy.data.images.new("ViewReference", size, size, alpha=True, float_buffer=True)
-    image.generated_color = (0.0, 0.0, 0.0, 0.0)
-    tree = mat.node_tree
-    node = tree.nodes.new("ShaderNodeTexImage")
-    node.image = image
-    tree.nodes.active = node
-    scene.render.bake.view_from = "ACTIVE_CAMERA"
-    try:
-        bpy.ops.object.bake(type="COMBINED", pass_filter={"INDIRECT", "DIFFUSE", "GLOSSY"},
-                            use_clear=True, margin=0, uv_layer=uv_map,
-                            target="IMAGE_TEXTURES")
-        px = np.empty(size * size * 4, np.float32)
-        image.pixels.foreach_get(px)
-    finally:
-        tree.nodes.remove(node)
-        bpy.data.images.remove(image)
-    px = px.reshape(size, size, 4)
-    return px[..., :3].astype(np.float64), px[..., 3] > 0.5
+    a, covered = cb.cycles_view_bake([ob], "PhotonLightmap", size, size, samples, seed=1)
+    b, _ = cb.cycles_view_bake([ob], "PhotonLightmap", size, size, samples, seed=2)
+    return a, b, covered
+
+
+def _against_cycles(ours, group, ob, reference=None):
+    """(level, relative RMSE with Cycles' noise subtracted, Cycles' noise of the two
+    references' mean) of ``ours`` (H, W, 3) against ``reference`` (_cycles_reference,
+    baked here when None) over the whole, valid texels."""
+    a, b, covered = reference or _cycles_reference(ob, ours.shape[0])
+    m = covered & group.valid & (group.maps.coverage >= 0.999)
+    assert m.sum() > 150
+    o, ra, rb = ours[m] @ LUMA, a[m] @ LUMA, b[m] @ LUMA
+    ref = (ra + rb) / 2
+    noise2 = np.mean((ra - rb) ** 2) / 4
+    rmse = np.sqrt(max(np.mean((o - ref) ** 2) - noise2, 0.0)) / ref.mean()
+    return o.mean() / ref.mean(), rmse, np.sqrt(noise2) / ref.mean()
+
+
+def _metal_box(roughness, seed=0, photons=1_000_000):
+    """The Cornell box with a metallic floor of ``roughness``, every object baked into
+    its own 32^2 lightmap (atlas OBJECT) with ``photons``, VIEW from a camera that sees
+    the floor at n.v >= 0.43 (Cycles bends no view direction). Returns (made, job)."""
+    from support import bake_helpers as bh
+
+    made, objects = _cornell(floor=(1.0, roughness))
+    made["Camera"].location = (0.0, -1.6, 1.2)
+    bh.select_only(objects)
+    bh.configure(photons=photons, resolution=32, processes=1, seed=seed, atlas="OBJECT")
+    return made, bh.run_job(objects, specular="VIEW")
+
+
+def _lightmap(made, job, name):
+    from photon_gather.operators import images as images_mod
+
+    ob = made[name]
+    group = next(g for g in job.engine.groups if any(r.name == name for r in g.records))
+    rgb = images_mod.read_pixels(ob.photon_gather.lightmap)[..., :3].astype(np.float64)
+    return ob, group, rgb
 
 
 @pytest.mark.usefixtures("fresh_blender_scene")
 def test_metallic_floor_against_cycles():
     """The issue's glossy scene, small: the Cornell box with a metallic floor of
-    roughness 0.3, the floor baked at 32^2 with 1 M photons (K = 16 reservoirs), against
-    Cycles' COMBINED {INDIRECT, DIFFUSE, GLOSSY} view bake from the same camera (two
-    seeds x 1024 samples: 3.8 % noise, subtracted). Measured (seed 0): level 1.03,
-    relative RMSE 27 %; seeds 1 and 2 gave 1.18 / 35 % and 1.04 / 25 %: the lobe's
-    resampling noise (a few reservoir photons land in a roughness-0.3 lobe) dominates
-    and does not fall with photons, only with K and the kernel. Asserted: level within
-    10 %, RMSE below 35 %: far from the issue's 10 % goal (README, Specular (View))."""
+    roughness 0.3 at 32^2, 1 M photons, against Cycles' view bake from the same camera
+    (two seeds x 1024 samples, their noise, ~4.7 %, subtracted). The floor's lobe is too
+    sharp for the reservoirs, so it takes the final gather through the lobe, which
+    looks up the walls' lightmaps (photons reflect off the metal through its lobe).
+    Measured for seeds 0 / 1 / 2: level 1.017 / 1.013 / 1.017, RMSE 6.8 / 6.6 / 6.8 %
+    (the reservoirs alone: 25 %). Asserted: level within 3 % and RMSE below 9 % (the
+    issue's goal is 10 %; the margin over the measured 6.8 % is a third of Cycles'
+    remaining noise)."""
     from devkit import scenes
-    from photon_gather.operators import images as images_mod
+
+    made, job = _metal_box(0.3, seed=0)
+    ob, group, ours = _lightmap(made, job, "Floor")
+    assert group.dirs is not None and group.dirs.reservoirs == 16
+    fg = group.final_gathered[(group.maps.surface_id > 0) & group.valid]
+    assert fg.mean() > 0.95
+    reference = _cycles_reference(ob, 32)  # the same layout for every seed
+    results = [_against_cycles(ours, group, ob, reference)]
+    for seed in (1, 2):
+        scenes.reset()
+        made, job = _metal_box(0.3, seed=seed)
+        ob, group, ours = _lightmap(made, job, "Floor")
+        results.append(_against_cycles(ours, group, ob, reference))
+    for level, rmse, noise in results:
+        assert noise < 0.05
+        assert abs(level - 1) < 0.03, results
+        assert rmse < 0.09, results
+
+
+@pytest.mark.usefixtures("fresh_blender_scene")
+def test_walls_beside_a_metallic_floor_against_cycles():
+    """The diffuse objects of the metal-floor box: the photons that meet the metal now
+    reflect through its lobe (as Cycles' light does), so the short box's face in front
+    of the mirror-like floor is no longer lit by a diffuse floor. Against Cycles (1024
+    samples x 2, ~6 % noise subtracted): measured level 0.995 / 0.994, RMSE 6.6 % / 2.6 %
+    for the short box / back wall (with the floor reflecting diffusely: 1.28 / 40 % and
+    1.00 / 6.9 %). Asserted: level within 3 %, RMSE below 9 % / 5 %."""
+    made, job = _metal_box(0.3, seed=0)
+    for name, bound in (("ShortBox", 0.09), ("BackWall", 0.05)):
+        ob, group, ours = _lightmap(made, job, name)
+        level, rmse, noise = _against_cycles(ours, group, ob)
+        assert abs(level - 1) < 0.03 and rmse < bound, (name, level, rmse, noise)
+
+
+@pytest.mark.usefixtures("fresh_blender_scene")
+@pytest.mark.parametrize("roughness,final", [(0.8, True), (1.0, False)])
+def test_the_switch_between_final_gather_and_reservoirs(monkeypatch, roughness, final):
+    """The lobe's sharpness against the reservoir photons picks the estimator
+    (view_gather.FINAL_GATHER_NOISE): roughness 0.8 takes the final gather (measured
+    6.2 % RMSE against Cycles; the reservoirs there: 8.3 %), roughness 1 the reservoirs
+    (7.3 %; the final gather's 64 rays: 9.5 %). Asserted: the texels go the measured way
+    (90 %+), the pick is within 9 % RMSE and 3 % level, and it beats the other
+    estimator, forced on the same photons (the measured margins are 25 %)."""
+    from devkit import scenes
+
+    made, job = _metal_box(roughness)
+    ob, group, ours = _lightmap(made, job, "Floor")
+    fg = group.final_gathered[(group.maps.surface_id > 0) & group.valid]
+    assert (fg.mean() > 0.9) if final else (fg.mean() < 0.1), fg.mean()
+    level, rmse, _ = _against_cycles(ours, group, ob)
+    assert abs(level - 1) < 0.03 and rmse < 0.09, (level, rmse)
+    scenes.reset()
+    monkeypatch.setattr(vg, "FINAL_GATHER_NOISE", np.inf if final else 0.0)
+    made, job = _metal_box(roughness)
+    ob, group, other = _lightmap(made, job, "Floor")
+    _, rmse_other, _ = _against_cycles(other, group, ob)
+    assert rmse < rmse_other, (rmse, rmse_other)
+
+
+@pytest.mark.usefixtures("fresh_blender_scene")
+def test_a_sharp_lobe_over_unbaked_walls_is_named():
+    """Only the metal floor baked: its final gather's rays meet walls without a
+    lightmap, the reservoirs stand in for them, and the report names the material
+    with what to do."""
     from support import bake_helpers as bh
 
-    made, _ = _cornell(floor=(1.0, 0.3))
-    made["Camera"].location = (0.0, -1.6, 1.2)  # n.v >= 0.43 on the floor: no bending
-    floor = made["Floor"]
-    bh.select_only([floor])
-    bh.configure(photons=1_000_000, resolution=32, processes=1, seed=0)
-    job = bh.run_job([floor], specular="VIEW")
-    group = job.engine.groups[0]
-    assert group.dirs is not None and group.dirs.reservoirs == 16
-    assert any("Material 'FloorMetal' (roughness 0.30)" in w for w in job.report.warnings)
-    ours = images_mod.read_pixels(floor.photon_gather.lightmap)[..., :3].astype(np.float64)
-    mat = floor.active_material
-    a, covered = _cycles_view_bake(mat, "PhotonLightmap", 32, 1024, 1)
-    b, _ = _cycles_view_bake(mat, "PhotonLightmap", 32, 1024, 2)
-    m = covered & group.valid & (group.maps.coverage >= 0.999)
-    assert m.sum() > 300
-    o, ra, rb = ours[m] @ LUMA, a[m] @ LUMA, b[m] @ LUMA
-    ref = (ra + rb) / 2
-    noise2 = np.mean((ra - rb) ** 2) / 4
-    rmse = np.sqrt(max(np.mean((o - ref) ** 2) - noise2, 0.0)) / ref.mean()
-    level = o.mean() / ref.mean()
-    assert np.sqrt(noise2) / ref.mean() < 0.05
-    assert abs(level - 1) < 0.10, level
-    assert rmse < 0.35, rmse
+    made, objects = _cornell(floor=(1.0, 0.3))
+    made["Camera"].location = (0.0, -1.6, 1.2)
+    bh.select_only([made["Floor"]])
+    bh.configure(resolution=32)
+    job = bh.run_job([made["Floor"]], specular="VIEW")
+    assert job.engine.groups[0].final_gathered.any()
+    assert any("Material 'FloorMetal'" in w and "without a lightmap" in w and
+               "bake those objects too" in w for w in job.report.warnings), job.report.warnings
 
 
 @pytest.mark.usefixtures("fresh_blender_scene")
