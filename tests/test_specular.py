@@ -457,7 +457,7 @@ def test_metallic_floor_against_cycles():
     (two seeds x 1024 samples, their noise, ~4.7 %, subtracted). The floor's lobe is too
     sharp for the reservoirs, so it takes the final gather through the lobe, which
     looks up the walls' lightmaps (photons reflect off the metal through its lobe).
-    Measured for seeds 0 / 1 / 2: level 1.017 / 1.013 / 1.017, RMSE 6.8 / 6.6 / 6.8 %
+    Measured for seeds 0 / 1 / 2: level 1.012 / 1.010 / 1.015, RMSE 6.6 / 6.8 / 6.8 %
     (the reservoirs alone: 25 %). Asserted: level within 3 % and RMSE below 9 % (the
     issue's goal is 10 %; the margin over the measured 6.8 % is a third of Cycles'
     remaining noise)."""
