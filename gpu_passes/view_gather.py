@@ -531,8 +531,9 @@ def _name_sharp_lobes(run, d, materials, share, have_dirs):
         part = float(share[materials == m].mean())
         if part <= UNBAKED_SHARE_WARNING:
             continue
-        stand_in = "the photon directions, which are noisy there" if have_dirs else "nothing"
+        stand_in = "the photon directions stand in there and are noisy" if have_dirs \
+            else "nothing stands in there"
         run.warnings.add(
             f"Material '{d.materials[int(m)].name}': {part:.0%} of its glossy lobe sees "
-            f"geometry without a lightmap (or metal, or back faces), for which {stand_in} "
-            "stand in; bake those objects too for a clean reflection")
+            f"geometry without a lightmap (or a metal, or back faces); {stand_in}: bake "
+            "those objects too for a clean reflection")

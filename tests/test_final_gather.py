@@ -61,11 +61,12 @@ def _lobe(brdf, m):
     vg.Brdf("PRINCIPLED", (0.73,) * 3, metallic=1.0, roughness=0.8),
     vg.Brdf("GLOSSY", (0.9, 0.8, 0.5), roughness=0.5)], ids=["metal-r03", "metal-r08", "glossy-r05"])
 def test_final_gather_reflects_the_directional_albedo_of_a_uniform_room(closed_sphere, brdf):
-    """L_spec = L_env R(n.v) per texel: the mean over 300 texels within 1 % (the
-    quadrature resolves R to 2e-3 down to roughness 0.3; the texels' spread, 1.2 % at
-    roughness 0.3 from 64 stratified samples each, makes the mean's sigma 0.07 %), and
-    every texel within 6 sigma of that spread (the per-texel estimates are skewed, not
-    Gaussian: a lobe that dips under the horizon; measured at most 4.5 sigma)."""
+    """L_spec = L_env R(n.v) per texel: the mean over 300 texels within 1 % (measured
+    0.02 / 0.18 / 0.06 %; the quadrature resolves R to 2e-3 down to roughness 0.3, the
+    texels' spread, 1.2-1.9 % from 64 stratified samples each, makes the mean's sigma
+    ~0.1 %), and every texel within 6 sigma of that spread (the per-texel estimates are
+    skewed, not Gaussian: a lobe that dips under the horizon; measured at most 4.5
+    sigma)."""
     scene, image, _, _ = closed_sphere
     p, n, v = _points(closed_sphere, (0.3, 0.2, -0.1))
     f0, f90, alpha = _lobe(brdf, len(p))

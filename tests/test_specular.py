@@ -535,7 +535,8 @@ def test_a_sharp_lobe_over_unbaked_walls_is_named():
     job = bh.run_job([made["Floor"]], specular="VIEW")
     assert job.engine.groups[0].final_gathered.any()
     assert any("Material 'FloorMetal'" in w and "without a lightmap" in w and
-               "bake those objects too" in w for w in job.report.warnings), job.report.warnings
+               "photon directions stand in" in w and "bake those objects too" in w
+               for w in job.report.warnings), job.report.warnings
 
 
 @pytest.mark.usefixtures("fresh_blender_scene")
