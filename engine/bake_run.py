@@ -420,7 +420,8 @@ class BakeRun:
         self.report.tracer = tracer
         tscene = build_trace_scene(self.scene, self.groups, self.settings.resolution,
                                    self.scene_center, self.scene_radius, tracer=tracer)
-        if self.settings.specular == "VIEW":
+        if self.settings.specular == "VIEW" and self.scene.eye is not None:
+            # (Without a camera VIEW bakes E/pi as DIFFUSE does, the same photons.)
             from . import ggx
             tscene.lobes = ggx.lobe_table([getattr(m, "brdf", None) for m in self.scene.materials])
             tscene.tri_material = np.concatenate(
