@@ -2,6 +2,7 @@
 gathered into irradiance (the surface gather, or the paper's one-radius UV gathers), the
 direct term added for FULL lighting, the lightmap finished (E/pi, dilation), and the
 bake's noise measured. Functions of the run's state; nothing here touches Blender."""
+import functools
 import time
 
 import numpy as np
@@ -28,7 +29,8 @@ def gather(run):
         # After every image is gathered: the final gather through a glossy lobe looks
         # the light up in all of them.
         from ..gpu_passes import view_gather
-        radiance = view_gather.hit_radiance(run)
+        # Built once, and only when some texel takes the final gather.
+        radiance = functools.lru_cache(maxsize=1)(lambda: view_gather.hit_radiance(run))
         for group in run.groups:
             # L toward the camera is stored as it is (finish divides by pi).
             group.rgba = lightmap.finish(np.pi * view_gather.apply(run, group, radiance),

@@ -31,6 +31,12 @@ Materials (``Brdf``, read by ``operators/scene_data.read_brdf``):
   compensation, F82 tint, coat, sheen, subsurface, transmission, anisotropy.
 - GLOSSY (Glossy BSDF, GGX): F0 = F90 = colour (no Fresnel), kd = 0.
 
+Every lobe is scaled by Cycles' multiple-scattering compensation (``engine/ggx.py``).
+Lobes too sharp for the reservoir photons (``final_gather_mask``) are gathered instead
+by a final gather through the lobe into the bake's own lightmaps
+(``engine/final_gather.py``); the reservoirs stand in for the rays that find no
+lightmap.
+
 The result is outgoing radiance toward the eye (W m^-2 sr^-1), the material's colour
 applied: the material shows it without x base colour. This module never imports bpy.
 """
@@ -466,8 +472,8 @@ def apply(run, group, radiance=None):
     """'VIEW': group.view = L toward the scene camera (H, W, 3) from the group's gathered
     irradiance and direction maps; returns it (the caller stores it in place of E/pi).
     The lobes too sharp for the reservoirs (``final_gather_mask``) take the final
-    gather through ``radiance`` (``hit_radiance``), their unbaked share the reservoir
-    estimate."""
+    gather through ``radiance()`` (it returns ``hit_radiance(run)``), their unbaked
+    share the reservoir estimate."""
     from ..engine import final_gather
     from ..engine.lights import LUMINANCE
 
@@ -507,7 +513,7 @@ def apply(run, group, radiance=None):
     if fg.any() and radiance is not None:
         ys, xs = np.nonzero(fg)
         total, lost, weight = final_gather.gather(
-            run.tscene, radiance, np.asarray(maps.position, np.float64)[ys, xs],
+            run.tscene, radiance(), np.asarray(maps.position, np.float64)[ys, xs],
             np.asarray(maps.normal, np.float64)[ys, xs], view[ys, xs], params.f0[ys, xs],
             params.f90[ys, xs], params.alpha[ys, xs], final_gather.SAMPLES,
             int(s.seed), [id(g) for g in run.groups].index(id(group)))
