@@ -522,6 +522,24 @@ def test_the_switch_between_final_gather_and_reservoirs(monkeypatch, roughness, 
 
 
 @pytest.mark.usefixtures("fresh_blender_scene")
+def test_view_bake_with_the_final_gather_is_deterministic_per_seed():
+    """The whole VIEW bake (photons off the metal's lobe, the final gather's rays and
+    their look-ups): the same seed gives the same floor bit for bit, another seed
+    another floor."""
+    from devkit import scenes
+
+    floors = []
+    for seed in (4, 4, 5):
+        scenes.reset()
+        made, job = _metal_box(0.3, seed=seed, photons=60_000)
+        _, group, rgb = _lightmap(made, job, "Floor")
+        assert group.final_gathered.any()
+        floors.append(rgb)
+    assert np.array_equal(floors[0], floors[1])
+    assert not np.array_equal(floors[0], floors[2])
+
+
+@pytest.mark.usefixtures("fresh_blender_scene")
 def test_a_sharp_lobe_over_unbaked_walls_is_named():
     """Only the metal floor baked: its final gather's rays meet walls without a
     lightmap, the reservoirs stand in for them, and the report names the material
