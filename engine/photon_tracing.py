@@ -1,6 +1,8 @@
 """Photon tracing on the CPU: photons from every light and emitting mesh, traced through
-the scene's triangles, diffusely reflected with Russian roulette, and binned into the
-texels of the lightmap images they land on (the paper's first pass).
+the scene's triangles, diffusely reflected with Russian roulette (through their GGX
+lobe off metals and glossy surfaces in specular 'VIEW' bakes: ``TraceScene.lobes``,
+``ggx.bounce``), and binned into the texels of the lightmap images they land on (the
+paper's first pass).
 
 Also the direct term for the 'FULL' lighting mode (next-event estimation at texel
 positions with shadow rays).
