@@ -24,7 +24,6 @@ from devkit import load_addon  # noqa: E402
 
 load_addon()
 
-import bpy  # noqa: E402
 import numpy as np  # noqa: E402
 from devkit import cycles_bake as cb  # noqa: E402
 from devkit import scenes  # noqa: E402
