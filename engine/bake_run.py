@@ -101,6 +101,9 @@ class AtlasGroup:
     dir_sums: object = None
     first_dir_sums: object = None
     directional: object = None
+    view_direct: object = None  # 'VIEW' with INDIRECT lighting: the direct irradiance per
+    #                             covered texel, for the final gather's lookups (computed once)
+    final_gathered: object = None  # (H, W) bool: texels whose lobe took the final gather
 
 
 @dataclass
@@ -421,8 +424,15 @@ class BakeRun:
 
         tracer = raycast.resolve(self.settings.tracer)
         self.report.tracer = tracer
-        return build_trace_scene(self.scene, self.groups, self.settings.resolution,
-                                 self.scene_center, self.scene_radius, tracer=tracer)
+        tscene = build_trace_scene(self.scene, self.groups, self.settings.resolution,
+                                   self.scene_center, self.scene_radius, tracer=tracer)
+        if self.settings.specular == "VIEW" and self.scene.eye is not None:
+            # (Without a camera VIEW bakes E/pi as DIFFUSE does, the same photons.)
+            from . import ggx
+            tscene.lobes = ggx.lobe_table([getattr(m, "brdf", None) for m in self.scene.materials])
+            tscene.tri_material = np.concatenate(
+                [np.asarray(r.material, np.int64) for r in self.scene.records])
+        return tscene
 
     def trace_and_gather(self):
         """Trace and gather: once (bake_until PHOTONS), or in rounds until the noise

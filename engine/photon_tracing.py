@@ -1,6 +1,8 @@
 """Photon tracing on the CPU: photons from every light and emitting mesh, traced through
-the scene's triangles, diffusely reflected with Russian roulette, and binned into the
-texels of the lightmap images they land on (the paper's first pass).
+the scene's triangles, diffusely reflected with Russian roulette (through their GGX
+lobe off metals and glossy surfaces in specular 'VIEW' bakes: ``TraceScene.lobes``,
+``ggx.bounce``), and binned into the texels of the lightmap images they land on (the
+paper's first pass).
 
 Also the direct term for the 'FULL' lighting mode (next-event estimation at texel
 positions with shadow rays).
@@ -18,6 +20,7 @@ import numpy as np
 
 from . import lights as _lights
 from . import directional as _directional
+from . import ggx as _ggx
 from . import photon_dirs as _dirs
 from . import photon_sums
 from . import raycast as _raycast
@@ -62,6 +65,12 @@ class TraceScene:
     # the invalid-texel test's nearest-point queries); Embree builds its own scene from
     # tri_positions, in each process.
     tracer: str = "AUTO"
+    # specular 'VIEW': (materials, ggx.LOBE_COLUMNS) microfacet lobe per material
+    # (ggx.lobe_table) and tri_material (T,) the row of every triangle, so photons
+    # reflect off metals and glossy surfaces through their lobe; None: every surface
+    # reflects diffusely (always with specular 'DIFFUSE').
+    lobes: np.ndarray = None
+    tri_material: np.ndarray = None
 
 
 @dataclass
@@ -375,6 +384,11 @@ def _trace_chunk(scene, origins, directions, flux, max_bounces, store_first_hit,
     cast = _raycast.caster(scene).cast
     first_dirs = sum_sink is not None and sum_sink.first_hits and not store_first_hit
     want_dirs = dir_sink is not None or sum_sink is not None
+    lobed = lobes = tri_material = None
+    if scene.lobes is not None:
+        lobes = np.asarray(scene.lobes)
+        tri_material = np.asarray(scene.tri_material, dtype=np.int64)
+        lobed = (lobes[:, 0:6].max(axis=1) > 0)[tri_material]
     bounces = 0
     while origins.shape[0]:
         cast_start = time.perf_counter()
@@ -440,6 +454,23 @@ def _trace_chunk(scene, origins, directions, flux, max_bounces, store_first_hit,
                     deposited_by_bounce[bounces] += _column_sums(fl_dep)
         albedo, survive_p = _albedo(scene, tri, p, table)
         carried = flux * albedo
+        glossy = None
+        if lobed is not None:
+            # specular 'VIEW': the front of a surface with a microfacet lobe reflects
+            # through it (ggx.bounce), so the light a metal floor sends on is where
+            # Cycles sends it.
+            g = np.flatnonzero(lobed.take(tri) & (cos_in < 0))
+            if g.size:
+                factor, l_g, pick = _ggx.bounce(_rows(lobes, tri_material.take(tri.take(g))),
+                                               _rows(albedo, g), -_rows(directions, g),
+                                               _rows(n, g), rng)
+                carried[g] = _rows(flux, g) * factor
+                survive_p = np.array(survive_p, dtype=np.float64)
+                survive_p[g] = np.minimum(1.0, factor.max(axis=1))
+                glossy = np.zeros(tri.shape[0], bool)
+                glossy[g[pick]] = True
+                spec_dir = np.zeros((tri.shape[0], 3))
+                spec_dir[g[pick]] = l_g[pick]
         # What the hit photons carry on, in expectation (the roulette below keeps it
         # unbiased): at the cap this is the flux cut off, which is not traced further.
         reflected_by_bounce[bounces] += _column_sums(carried)
@@ -455,6 +486,10 @@ def _trace_chunk(scene, origins, directions, flux, max_bounces, store_first_hit,
         flux /= survive_p.take(live)[:, None]
         half_a = half_a.take(live)
         directions = _lights.cosine_hemisphere(side, rng)
+        if glossy is not None:
+            pick = np.flatnonzero(glossy.take(live))
+            if pick.size:
+                directions[pick] = _rows(spec_dir, live.take(pick))
         origins = side * eps
         origins += _rows(p, live)
         bounces += 1
