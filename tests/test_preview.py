@@ -339,6 +339,22 @@ def test_gather_server_path_and_stops_leave_nothing(sphere):
                 time.sleep(0.02)
             assert ctl.frames_applied > applied
             assert ctl.frame_stats["session"] == ctl.session_id == 2
+            # A power edit through the server: the same photons, rescaled (a new session
+            # of the gather, no restart of the tracing), the picture twice as bright.
+            level, photons = _level(ctl, ob)[2], ctl.frame_stats["photons"]
+            lamp.data.energy *= 2.0
+            bpy.context.view_layer.update()
+            ctl.mark_dirty()
+            assert ctl.check_edits(bpy.context, force=True) == preview.LIGHTS
+            assert ctl.restarts == 1 and ctl.rescales == 1 and ctl.session_id == 3
+            deadline = time.perf_counter() + 60
+            while ctl.frame_stats["session"] != 3 and time.perf_counter() < deadline:
+                ctl.tick()
+                time.sleep(0.02)
+            assert ctl.frame_stats["photons"] >= photons
+            # Twice the level within 6 % (two pictures of a few % noise each, 3 % below).
+            assert _level(ctl, ob)[2] == pytest.approx(2.0 * level, rel=0.06)
+            lamp.data.energy /= 2.0  # the next controller checks the exact level
             preview._on_load_pre()
         else:
             photon_gather.unregister()
@@ -418,3 +434,158 @@ def test_a_bake_stops_the_preview(sphere):
     assert bpy.ops.photon_gather.bake() == {"FINISHED"}
     assert preview._ACTIVE is None and _children() == [] and _shm_blocks() == []
     assert ob.photon_gather.lightmap is not None
+
+
+# ----------------------------------------------------------------------------- selective re-tracing
+
+def _two_lamps():
+    objects = bake_helpers.closed_room()
+    left = bake_helpers.make_light("POINT", location=(-0.6, 0.0, 1.0), power=100.0)
+    right = bake_helpers.make_light("POINT", location=(0.6, 0.0, 1.0), power=100.0)
+    bake_helpers.configure(resolution=32, max_bounces=24)
+    bake_helpers.select_only(objects)
+    return objects, left, right
+
+
+def _group_photons(ctl):
+    return {g.key: g.photons() for g in ctl.workers.groups}
+
+
+def _tick_until(ctl, rounds):
+    while ctl.workers.rounds_done() < rounds:
+        ctl.tick()
+
+
+def _light_edit(ctl, edit):
+    """Make ``edit``, and let the preview see it (as the depsgraph handler would)."""
+    edit()
+    bpy.context.view_layer.update()
+    ctl.mark_dirty()
+    assert ctl.check_edits(bpy.context, force=True) == preview.LIGHTS
+
+
+def _like_a_fresh_preview(ctl, objects, rounds, ratio):
+    """The finished preview's side walls are a fresh preview's of the scene as it is
+    now (``rounds`` rounds) within noise, the left one above ``ratio`` x the right."""
+    edited = _left_right(ctl)
+    fresh = _left_right(_run(_controller(objects, rounds)))
+    # Each wall mean averages ~150 texels of a few % noise (~1 %; the two previews draw
+    # other photons for the edited lamp), so the two agree within 4 %.
+    assert edited[0] > ratio * edited[1], edited
+    assert edited[0] == pytest.approx(fresh[0], rel=0.04)
+    assert edited[1] == pytest.approx(fresh[1], rel=0.04)
+    assert _children() == []
+
+
+def test_light_power_edit_rescales_without_retracing():
+    """A light's power (and colour) edit rescales its own photons (paths do not depend on
+    the power): no restart, every group keeps its photons and goes on accumulating, and
+    the picture is a fresh preview's at the new power within noise."""
+    objects, left, right = _two_lamps()
+    ctl = _controller(objects, 0)
+    try:
+        _tick_until(ctl, 4)
+        assert len(ctl.workers.groups) == 2
+        groups = list(ctl.workers.groups)
+        before = _group_photons(ctl)
+        _light_edit(ctl, lambda: (setattr(left.data, "energy", 300.0),
+                                  setattr(left.data, "color", (1.0, 0.8, 0.8))))
+        assert ctl.restarts == 0 and ctl.rescales == 1
+        assert all(a is b for a, b in zip(ctl.workers.groups, groups))  # the same photons
+        assert ctl.workers.groups[0].scale == pytest.approx([3.0, 2.4, 2.4])
+        _tick_until(ctl, 10)
+        after = _group_photons(ctl)
+        assert all(after[k] > before[k] for k in before), (before, after)  # both go on
+    finally:
+        ctl.finish()
+    # The left lamp is now 3x the right one: its wall is the brighter, by (3 x 1.31 + 1)
+    # / (3 + 1.31) = 1.14 from one lamp's 1.31 (the test above; 1.0 with the equal lamps
+    # before the edit, where a lost rescale would leave it).
+    _like_a_fresh_preview(ctl, objects, 10, ratio=1.08)
+
+
+def test_moving_one_light_retraces_only_that_light():
+    """Moving one light re-traces its photons only: the other light's group keeps its
+    photons (and its round counter) and the result is a fresh preview's of the moved
+    scene within noise."""
+    objects, left, right = _two_lamps()
+    ctl = _controller(objects, 0)
+    try:
+        _tick_until(ctl, 6)
+        kept, moved = ctl.workers.groups
+        kept_photons = kept.photons()
+        # To the left side, lower.
+        _light_edit(ctl, lambda: setattr(right, "location", (-0.6, 0.0, 0.6)))
+        assert ctl.restarts == 1 and ctl.retraced == 1
+        groups = ctl.workers.groups
+        assert groups[0] is kept and groups[1] is not moved
+        assert groups[0].photons() == kept_photons  # kept, not traced again
+        assert groups[1].photons() == 0 and moved.slots == []  # the old photons freed
+        _tick_until(ctl, 12)
+        assert groups[0].photons() >= kept_photons and groups[1].photons() > 0
+    finally:
+        ctl.finish()
+    # Both lamps on the left now: the left wall the brighter, near one lamp's 1.31 (the
+    # test above; 1.0 before the move), from the kept lamp's photons and the moved one's
+    # new ones together.
+    _like_a_fresh_preview(ctl, objects, 12, ratio=1.2)
+
+
+# ----------------------------------------------------------------------------- the coarse refresh
+
+def _two_islands(h=20, w=24):
+    sid = np.zeros((h, w), np.int32)
+    sid[1:9, 1:23] = 1   # odd offsets: blocks of island 1 share texels with empty ones
+    sid[9:19, 2:22] = 2  # row 9 starts island 2 inside blocks that island 1 owns
+    area = np.where(sid > 0, 1e-4, 0.0)
+    normal = np.zeros((h, w, 3))
+    normal[..., 2] = 1.0
+    yy, xx = np.mgrid[0:h, 0:w]
+    position = np.stack([xx * 0.01, yy * 0.01, np.zeros((h, w))], axis=-1)
+    return preview_loop.GroupInputs(area=area, surface_id=sid, normal=normal,
+                                    position=position, coverage=(sid > 0) * 1.0)
+
+
+def test_coarse_blocks_keep_the_photons_and_read_back_a_linear_field_exactly():
+    """The half-resolution refresh: each block sums the photons of its island's texels
+    (nothing else, none twice), and reading the blocks back bilinearly reproduces a
+    field linear in the texel position wherever a texel's four nearest blocks are of
+    its island (float32 storage: 1e-6 relative)."""
+    g = _two_islands()
+    c = preview_loop.coarsen(g)
+    rng = np.random.default_rng(3)
+    flux = rng.random(g.surface_id.shape + (3,)) * (g.surface_id > 0)[..., None]
+    f, fa, fsq = preview_loop.coarse_maps(c, flux, 0.5 * flux, flux[..., 0])
+    member = c.member & (g.surface_id > 0)
+    for island in (1, 2):
+        mine = c.group.surface_id == island
+        assert f[mine].sum() == pytest.approx(flux[member & (g.surface_id == island)].sum(),
+                                              rel=1e-12)
+    assert f.sum() == pytest.approx(flux[member].sum(), rel=1e-12)
+    assert c.group.area.sum() == pytest.approx(g.area[member].sum(), rel=1e-12)
+    # A linear field at the blocks' centres (texel units of the fine image).
+    h2, w2 = c.group.surface_id.shape
+    cy, cx = np.mgrid[0:h2, 0:w2]
+    field = lambda y, x: 1.0 + 0.05 * y + 0.02 * x  # noqa: E731
+    values = field(2 * cy + 0.5, 2 * cx + 0.5).astype(np.float32)
+    out = preview_loop.upsample(c, values, smooth=True)
+    yy, xx = np.mgrid[0:g.surface_id.shape[0], 0:g.surface_id.shape[1]]
+    inside = (c.weights > 0).sum(axis=0) == 4  # all four blocks of the texel's island
+    assert inside.sum() > 100
+    assert np.allclose(out[inside], field(yy, xx)[inside], rtol=1e-6)
+    # Every covered texel reads a value of its own island (none lost on this layout).
+    assert not c.lost.any() and np.all(out[g.surface_id > 0] > 0)
+
+
+def test_gather_level_follows_the_photons():
+    """Few photons per texel: the refresh gathers coarse; plenty: at full resolution.
+    With m photons' worth per texel the kernel the target needs is
+    sqrt(4 / (3 pi m target^2)) texels: 1 photon at 3 % -> 21.7 (two halvings), 1,000
+    -> 0.7 (none)."""
+    covered = np.ones((8, 8), bool)
+    for m, level in ((1.0, 2), (1000.0, 0)):
+        flux = np.full((8, 8, 3), m)  # luminance m per texel, each photon of 1
+        flux_sq = np.full((8, 8), m)
+        r = preview_loop.needed_radius(flux, flux_sq, covered, 0.03)
+        assert r == pytest.approx(math.sqrt(4 / (3 * math.pi * m * 0.03 ** 2)), rel=1e-6)
+        assert preview_loop.gather_level(flux, flux_sq, covered, 0.03) == level
