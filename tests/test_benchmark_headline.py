@@ -159,10 +159,10 @@ def test_daylight_cases_build_what_they_claim():
     masks = headline.floor_masks(bench, texels, metrics.interior_texels(texels.labels >= 0))
     floor = masks["outside"] | masks["near"] | masks["under"]
     assert "Cabinet 0.400 m2" in masks["footprints"]
-    size = float(np.median(texels.texel_size[floor]))
+    texel = float(np.median(texels.texel_size[floor]))
     # the floor's texels cover its 4 x 3 m (less the rounding of charts to texels, 3 %)
-    assert (texels.texel_size[floor] ** 2).sum() == pytest.approx(12.0, rel=0.03)
-    assert masks["under"].sum() * size ** 2 == pytest.approx(0.4, abs=2.6 * size)
+    assert (texels.texel_size[floor] ** 2).sum() == pytest.approx(size[0] * size[1], rel=0.03)
+    assert masks["under"].sum() * texel ** 2 == pytest.approx(0.4, abs=2.6 * texel)
     assert not (masks["others"] & floor).any()
     # The scenes before the daylight rooms have no World and no portal, so their cache
     # keys (and cached references) are what they were.
