@@ -168,7 +168,7 @@ def error_vs_time(bpy, seconds, pictures=None, cache=None):
     def on_frame(frame):
         t = time.perf_counter() - ctl.started
         rows.append((t, frame.photons, frame.noise, frame.target, _error(frame.rgba[0], ref, mask),
-                     frame.radius_median, frame.level))
+                     frame.radius_median, frame.level, frame.denoised, frame.gather_seconds))
         for at in shots:
             if shots[at] is None and t >= at - 0.25:
                 shots[at] = (t, frame.rgba[0].copy())
@@ -176,11 +176,19 @@ def error_vs_time(bpy, seconds, pictures=None, cache=None):
     ctl.session.run_for(seconds - (ctl.engine_started - ctl.started), on_frame)
     ctl.close()
     print("preview (headless loop, from pressing it): t s, photons, noise estimate, target, "
-          "error vs reference, median radius, gather level (halvings of the resolution)")
-    for t, p, n, tg, e, r, lv in rows:
-        print(f"  {t:6.2f}  {p / 1e6:6.2f} M  {(n or 0):6.1%}  {tg:6.1%}  {e:6.1%}  {r:.0f}  {lv}")
-    for budget, denoiser in ((5.0, "AUTO"), (float(seconds), "AUTO"), (5.0, "NONE"),
-                             (float(seconds), "NONE")):
+          "error vs reference, median radius, gather level (halvings of the resolution), "
+          "denoised (D), refresh seconds")
+    for t, p, n, tg, e, r, lv, d, g in rows:
+        print(f"  {t:6.2f}  {p / 1e6:6.2f} M  {(n or 0):6.1%}  {tg:6.1%}  {e:6.1%}  {r:.0f}  {lv}"
+              f"  {'D' if d else '-'}  {g:.2f}")
+    live = [r for r in rows[:-1]]  # the last: the final gather after the workers stopped
+    if len(live) > 1:
+        print(f"refreshes per second after the first: "
+              f"{(len(live) - 1) / (live[-1][0] - live[0][0]):.2f} ({len(live)} refreshes; "
+              f"median refresh {np.median([r[8] for r in live]):.2f} s, denoised ones "
+              f"{np.median([r[8] for r in live if r[7]] or [0]):.2f} s)", flush=True)
+    budgets = sorted({5.0, 10.0, float(seconds)})
+    for budget, denoiser in [(b, d) for d in ("AUTO", "NONE") for b in budgets]:
         # photons: the cap of a TIME bake; raised so the budget decides. The default
         # denoiser (AUTO: OIDN on the raw photon map past 2.5 photons per texel), and
         # none, as the preview's refreshes.

@@ -603,6 +603,8 @@ class RefreshSettings:
     chart_padding: int = 4
     start_noise: float = START_NOISE
     unit: int = SCHEDULE_UNIT
+    denoise: str = "NONE"  # the bake's denoiser rule: 'NONE', 'AUTO' or 'OIDN' (denoises)
+    seed: int = 0          # the bake's seed (the denoised noise figure's charts)
 
 
 @dataclass
@@ -617,6 +619,10 @@ class Frame:
     radius_median: float = 0.0
     irradiance: list = field(default_factory=list)
     level: int = 0  # halvings of the resolution it was gathered at (gather_level)
+    denoised: bool = False  # an image of it went through the denoiser (denoises)
+    # Per image (irradiance with the direct term, radius per texel, the surface ids
+    # finish dilates from): what the view gather (Specular View) starts from.
+    views: list = field(default_factory=list)
 
 
 # A refresh gathers at half resolution (2x2 texel blocks, twice the texel size) while
@@ -625,6 +631,7 @@ class Frame:
 # (a quarter of the texels, a quarter of the neighbours each). Two halvings at most.
 COARSE_RADIUS = 4.0
 MAX_LEVEL = 2
+DENOISE_NOISE_EVERY = 4  # a denoised refresh measures its noise figure this often
 
 
 def needed_radius(flux, flux_sq, covered, target):
@@ -775,12 +782,12 @@ def upsample(coarse, values, smooth=False):
     return out
 
 
-def _gatherer(cache, key, g, settings, n_max):
+def _gatherer(cache, key, g, settings, n_max, n_min=1):
     from ..gpu_passes import surface_gather
     if key not in cache:
         cache[key] = surface_gather.Gatherer(
             g.area, g.surface_id, g.normal, g.position, g.coverage, valid=g.valid,
-            n_min=1, n_max=n_max, normal_threshold=float(settings.normal_threshold),
+            n_min=n_min, n_max=n_max, normal_threshold=float(settings.normal_threshold),
             seams=g.seams, objects=g.objects)
     return cache[key]
 
@@ -807,12 +814,45 @@ def release(cache):
     cache.clear()
 
 
+def denoises(settings, g, flux, flux_sq):
+    """Whether a refresh denoises this image, the bake's rule (bake_gather._denoise_fits):
+    ``settings.denoise`` 'OIDN' always, 'AUTO' from MIN_PHOTONS_PER_TEXEL photons per
+    texel in charts that give the network room, 'NONE' never."""
+    from . import denoise
+    if settings.denoise == "OIDN":
+        return True
+    if settings.denoise != "AUTO":
+        return False
+    if denoise.photons_per_texel(flux, flux_sq, g.surface_id, g.valid) < \
+            denoise.MIN_PHOTONS_PER_TEXEL:
+        return False
+    return denoise.charts_fit(g.surface_id, g.valid)
+
+
+def _denoised(cache, k, g, settings, flux, flux_a, flux_sq, fraction_a, measure):
+    """The bake's denoised lightmap of these photons (bake_gather.gather_surface with
+    denoise.input_gather, then denoise.denoise_bake): (irradiance (H, W, 3), the
+    gather's radius, the denoised halves for the noise figure or None). ``measure``:
+    denoise the two photon halves too (two more filter calls) for the noise figure."""
+    from . import denoise
+    n_min, n_max, target = denoise.input_gather(1, settings.n_max, settings.start_noise)
+    gatherer = _gatherer(cache, ("denoise", k), g, settings, n_max, n_min=n_min)
+    result = gatherer.gather(flux, flux_sq=flux_sq, flux_a=flux_a, target_noise=target)
+    mask = (g.surface_id > 0) & (g.coverage >= 0.999)
+    irradiance, halves = denoise.denoise_bake(
+        result.irradiance.astype(np.float64), result.lum_a if measure else None,
+        fraction_a, g.surface_id, g.valid, g.area, mask, seed=settings.seed)
+    return irradiance, result.radius, halves
+
+
 def refresh(groups, totals, settings, target=None, cache=None, level=None):
     """Gather ``totals`` (Totals) for every image with the progressive target (or
-    ``target``): the preview's picture (Frame). ``cache``: a dict kept between refreshes
-    of the same groups (the coarse texel maps and the gathers' GL objects live there;
-    ``release(cache)`` frees them); ``level``: halvings of the resolution (None: by
-    ``gather_level``, from the photons so far)."""
+    ``target``): the preview's picture (Frame). An image that passes the bake's
+    denoiser rule (``denoises``) is the bake's denoised lightmap of these photons
+    instead. ``cache``: a dict kept between refreshes of the same groups (the coarse
+    texel maps and the gathers' GL objects live there; ``release(cache)`` frees them);
+    ``level``: halvings of the resolution (None: by ``gather_level``, from the photons
+    so far)."""
     from . import lightmap, noise
     from .lights import LUMINANCE
 
@@ -821,53 +861,86 @@ def refresh(groups, totals, settings, target=None, cache=None, level=None):
     cache = {} if own else cache
     if target is None:
         target = noise_target(totals.photons, settings.start_noise, settings.unit)
-    rgba, irr_all, noise_groups, radii, levels = [], [], [], [], []
+    f = totals.photons_a / max(totals.photons, 1)
+    # The denoised picture's noise figure costs two more filter calls: measured every
+    # DENOISE_NOISE_EVERY-th denoised refresh (and by a refresh without a cache), the
+    # last figure shown between (the kernel's before the first: it errs high, the
+    # denoised picture is the better one and the noise only falls).
+    count = cache.get("denoised_refreshes", 0)
+    measure = own or count % DENOISE_NOISE_EVERY == DENOISE_NOISE_EVERY - 1
+    rgba, irr_all, noise_groups, radii, levels, views = [], [], [], [], [], []
+    any_denoised = False
     try:
         for k, (g, flux, flux_a, flux_sq) in enumerate(
                 zip(groups, totals.flux, totals.flux_a, totals.flux_sq)):
             covered = g.surface_id > 0
-            lv = gather_level(flux, flux_sq, covered, target) if level is None else int(level)
-            chain, gatherer = prepare_level(cache, k, g, settings, lv)
-            gg = chain[-1].group if chain else g
-            for c in chain:
-                flux, flux_a, flux_sq = coarse_maps(c, flux, flux_a, flux_sq)
-            result = gatherer.gather(flux, flux_sq=flux_sq, flux_a=flux_a,
-                                     target_noise=float(target))
-            both = np.concatenate([result.irradiance, result.lum_a[..., None]], axis=-1)
-            for c in reversed(chain):
-                both = upsample(c, both, smooth=True)
-            irradiance, lum_a = both[..., :3].astype(np.float64), both[..., 3]
-            gathered = gg.surface_id > 0  # the radii in texels of this image
-            radius = result.radius[gathered] * 2.0 ** lv
+            mask = covered & (g.coverage >= 0.999)
+            if g.valid is not None:
+                mask &= g.valid
+            chain = []
+            if denoises(settings, g, flux, flux_sq):
+                any_denoised = True
+                lv = 0
+                irradiance, radius_map, halves = _denoised(
+                    cache, k, g, settings, flux, flux_a, flux_sq, f, measure)
+                radius = radius_map[covered]
+                indirect = irradiance.copy()
+            else:
+                lv = gather_level(flux, flux_sq, covered, target) if level is None else int(level)
+                chain, gatherer = prepare_level(cache, k, g, settings, lv)
+                gg = chain[-1].group if chain else g
+                for c in chain:
+                    flux, flux_a, flux_sq = coarse_maps(c, flux, flux_a, flux_sq)
+                result = gatherer.gather(flux, flux_sq=flux_sq, flux_a=flux_a,
+                                         target_noise=float(target))
+                both = np.concatenate([result.irradiance, result.lum_a[..., None],
+                                       result.radius[..., None].astype(np.float32)], axis=-1)
+                for c in reversed(chain):
+                    both = upsample(c, both, smooth=True)
+                irradiance = both[..., :3].astype(np.float64)
+                lum_a = both[..., 3].astype(np.float64)
+                gathered = gg.surface_id > 0  # the radii in texels of this image
+                radius = result.radius[gathered] * 2.0 ** lv
+                radius_map = both[..., 4] * 2.0 ** lv
+                indirect = irradiance.copy()
+                halves = (None, lum_a / f, (indirect @ LUMINANCE - lum_a) / (1.0 - f),
+                          mask) if 0.0 < f < 1.0 else None
             if chain and ("reached", k, lv) not in cache:
-                reached = np.ones(gg.surface_id.shape, bool)
+                reached = np.ones(chain[-1].group.surface_id.shape, bool)
                 for c in reversed(chain):
                     reached = upsample(c, reached)
                 cache[("reached", k, lv)] = reached
             levels.append(lv)
-            indirect = irradiance.copy()
             if g.direct is not None:
                 irradiance[covered] += g.direct
             sid = g.surface_id if g.valid is None else np.where(g.valid, g.surface_id, 0)
             if chain:  # texels no block of their island reaches: dilated
                 sid = np.where(cache[("reached", k, lv)], sid, 0)
+            views.append((irradiance, radius_map, sid))
             rgba.append(lightmap.finish(irradiance, sid, int(settings.chart_padding)))
             irr_all.append(irradiance)
-            mask = covered & (g.coverage >= 0.999)
-            if g.valid is not None:
-                mask &= g.valid
-            noise_groups.append((indirect @ LUMINANCE, lum_a, irradiance @ LUMINANCE, mask))
+            if halves is not None:
+                noise_groups.append((irradiance @ LUMINANCE,) + tuple(halves[1:]))
             radii.append(radius)
     finally:
         if own:
             release(cache)
-    estimate = noise.estimate_from_halves(noise_groups, totals.photons_a / max(totals.photons, 1))
+    estimate = noise.relative_noise_rms(noise_groups, f)
+    relative = None if estimate is None else estimate.relative
+    if any_denoised:
+        cache["denoised_refreshes"] = count + 1
+        if measure and relative is not None:
+            cache["noise"] = relative
+        relative = cache.get("noise")
+    else:
+        cache["noise"] = relative
     radii = np.concatenate(radii) if radii else np.zeros(0)
     return Frame(rgba=rgba, photons=totals.photons, rounds=totals.rounds,
-                 noise=None if estimate is None else estimate.relative, target=float(target),
+                 noise=relative, target=float(target),
                  gather_seconds=time.perf_counter() - start,
                  radius_median=float(np.median(radii)) if radii.size else 0.0,
-                 irradiance=irr_all, level=max(levels) if levels else 0)
+                 irradiance=irr_all, level=max(levels) if levels else 0,
+                 denoised=any_denoised, views=views)
 
 
 # ----------------------------------------------------------------------------- the loop

@@ -216,8 +216,21 @@ def engine_inputs(job):
         normal_threshold=s.normal_threshold, chart_padding=s.chart_padding,
         # The bake's target until the preview holds the bake's photons, then Knaus &
         # Zwicker's schedule (preview_loop.noise_target).
-        start_noise=s.target_noise, unit=max(preview_loop.ROUND_PHOTONS, int(s.photons)))
+        start_noise=s.target_noise, unit=max(preview_loop.ROUND_PHOTONS, int(s.photons)),
+        denoise=preview_denoiser(s), seed=s.seed)
     return groups, trace_args, refresh
+
+
+def preview_denoiser(s):
+    """The refreshes' denoiser, the bake's rule (BakeRun.choose_denoiser): 'AUTO' with
+    the default gather (SURFACE, automatic radius) where OIDN loads (per image, from
+    enough photons per texel: preview_loop.denoises), 'OIDN' asked for (a BakeError
+    where it does not load), else 'NONE'."""
+    from ..engine import denoise
+    if s.denoiser == "NONE" or (s.denoiser == "AUTO" and not (
+            s.gather_method == "SURFACE" and s.auto_kernel)):
+        return "NONE"
+    return s.denoiser if denoise.resolve(s.denoiser) == "OIDN" else "NONE"
 
 
 def _commit(job, rgba, photons, noise):
