@@ -155,23 +155,43 @@ class _Block:
             self.path = None
 
 
-def _layout(image_sizes):
-    """(name, shape) of the float64 arrays of one slot, per image."""
+_DIRS = ("key", "weight", "chroma", "direction")  # photon_dirs.DirectionMaps' arrays
+
+
+def _layout(image_sizes, directions=0):
+    """(name, shape, dtype) of the arrays of one slot, per image: the flux sums, and
+    with ``directions`` (K > 0) the K direction reservoirs per texel (photon_dirs)."""
     out = []
     for k, (w, h) in enumerate(image_sizes):
-        out += [(("flux", k), (int(h), int(w), 3)), (("flux_a", k), (int(h), int(w), 3)),
-                (("flux_sq", k), (int(h), int(w)))]
+        h, w = int(h), int(w)
+        out += [(("flux", k), (h, w, 3), np.float64), (("flux_a", k), (h, w, 3), np.float64),
+                (("flux_sq", k), (h, w), np.float64)]
+        if directions:
+            n = int(directions)
+            out += [(("key", k), (h, w, n), np.float64), (("weight", k), (h, w, n), np.float64),
+                    (("chroma", k), (h, w, n, 3), np.float32),
+                    (("direction", k), (h, w, n, 3), np.float32)]
     return out
+
+
+def _dir_maps(arrays, k):
+    """The DirectionMaps of image ``k`` over a slot's (or a snapshot's) arrays."""
+    from .photon_dirs import DirectionMaps
+    return DirectionMaps(*(arrays[(name, k)] for name in _DIRS))
 
 
 class Slot:
     """One worker's sums of the rounds it traced, in shared memory (module docstring).
-    header: [seq, rounds, photons, photons_a, ...] int64; seq is odd while writing."""
+    header: [seq, rounds, photons, photons_a, ...] int64; seq is odd while writing.
+    ``directions``: K direction reservoirs per texel (Specular View), each round's
+    scaled by its photons like the flux (photon_dirs.DirectionMaps.scaled)."""
 
-    def __init__(self, image_sizes, name=None):
+    def __init__(self, image_sizes, name=None, directions=0):
         self.image_sizes = [tuple(map(int, s)) for s in image_sizes]
-        layout = _layout(self.image_sizes)
-        size = _HEADER * 8 + sum(8 * int(np.prod(shape)) for _, shape in layout)
+        self.directions = int(directions)
+        layout = _layout(self.image_sizes, self.directions)
+        size = _HEADER * 8 + sum(np.dtype(t).itemsize * int(np.prod(shape))
+                                 for _, shape, t in layout)
         self.owner = name is None
         self.shm = _Block(size, name)
         self.name = self.shm.name
@@ -179,10 +199,14 @@ class Slot:
         self.header = np.ndarray((_HEADER,), dtype=np.int64, buffer=buf)
         self.arrays = {}
         offset = _HEADER * 8
-        for key, shape in layout:
-            self.arrays[key] = np.ndarray(shape, dtype=np.float64, buffer=buf, offset=offset)
-            offset += 8 * int(np.prod(shape))
-        # A fresh block is zero already (ftruncate, anonymous mapping).
+        for key, shape, dtype in layout:
+            self.arrays[key] = np.ndarray(shape, dtype=dtype, buffer=buf, offset=offset)
+            offset += np.dtype(dtype).itemsize * int(np.prod(shape))
+        # A fresh block is zero already (ftruncate, anonymous mapping); an empty
+        # reservoir's race key is infinite.
+        if self.owner:
+            for k in range(len(self.image_sizes) if self.directions else 0):
+                self.arrays[("key", k)][...] = np.inf
 
     def add(self, result):
         """Add one round's TraceResult (photon-weighted sums, as the bake combines)."""
@@ -193,6 +217,8 @@ class Slot:
                 self.arrays[("flux", k)] += result.flux[k] * n
                 self.arrays[("flux_a", k)] += np.asarray(result.flux_a[k], np.float64) * n
                 self.arrays[("flux_sq", k)] += result.flux_sq[k] * (n * n)
+                if self.directions:
+                    _dir_maps(self.arrays, k).merge_maps(result.dirs[k].scaled(n))
             self.header[1] += 1
             self.header[2] += int(result.photons_emitted)
             self.header[3] += int(result.photons_a)
@@ -228,6 +254,27 @@ class Totals:
     flux: list
     flux_a: list
     flux_sq: list
+    dirs: list = None  # photon_dirs.DirectionMaps per image (Specular View), or None
+
+
+def _scaled_dirs(dirs, photons, scale):
+    """A group's reservoirs normalised by its photons and shown at its rgb ``scale``
+    (as combine scales its flux): every weight times the scale's luminance s, the race
+    keys over s, the chroma times scale / s, so each kept photon's power is scaled by
+    ``scale`` exactly and the merge with other groups stays a race in luminance."""
+    from .lights import LUMINANCE
+    out = dirs.scaled(1.0 / float(photons))
+    s = float(np.asarray(scale, np.float64) @ np.asarray(LUMINANCE))
+    if np.all(np.asarray(scale) == 1.0):
+        return out
+    if s <= 0.0:
+        out.weight[...] = 0.0
+        out.key[...] = np.inf
+        return out
+    out.weight *= s
+    out.key /= s
+    out.chroma = (out.chroma * (np.asarray(scale, np.float64) / s)).astype(np.float32)
+    return out
 
 
 def combine(parts):
@@ -240,8 +287,11 @@ def combine(parts):
     from .lights import LUMINANCE
     rounds = photons = photons_a = 0
     out = None
+    dirs = None
     for slots, scale in parts:
         sums, n = None, 0
+        k_images = len(slots[0].image_sizes) if slots else 0
+        with_dirs = bool(slots) and slots[0].directions > 0
         for slot in slots:
             snap = slot.snapshot()
             if snap is None:
@@ -252,13 +302,18 @@ def combine(parts):
                 sums = arrays
             else:
                 for key in sums:
-                    sums[key] += arrays[key]
+                    if key[0] in ("flux", "flux_a", "flux_sq"):
+                        sums[key] += arrays[key]
+                for k in range(k_images if with_dirs else 0):
+                    _dir_maps(sums, k).merge_maps(_dir_maps(arrays, k))
         photons += n
         if not n or sums is None:
             continue
         scale = np.asarray(scale, np.float64)
         sq = float(scale @ np.asarray(LUMINANCE)) ** 2
-        k_images = len(slots[0].image_sizes)
+        if with_dirs:
+            maps = [_scaled_dirs(_dir_maps(sums, k), n, scale) for k in range(k_images)]
+            dirs = maps if dirs is None else [a.merge_maps(b) for a, b in zip(dirs, maps)]
         for k in range(k_images):  # in place: the snapshot's copies are ours
             sums[("flux", k)] /= n
             sums[("flux_a", k)] /= n
@@ -278,7 +333,7 @@ def combine(parts):
     if not photons or out is None:
         return None
     return Totals(rounds, photons, photons_a, out[0],
-                  [f.astype(np.float32) for f in out[1]], out[2])
+                  [f.astype(np.float32) for f in out[1]], out[2], dirs)
 
 
 # ----------------------------------------------------------------------------- light groups
@@ -418,7 +473,7 @@ def _trace_round(job, k, r):
     return photon_tracing.trace(
         job["scene"], g.lights, g.emitters, round_photons(r), job["max_bounces"],
         job["seed"] + SEED_STRIDE * g.serial, store_first_hit=False, processes=1,
-        round_index=r, daylight=g.daylight)
+        round_index=r, daylight=g.daylight, directions=job.get("directions", 0))
 
 
 def _worker_main(index, counter, stop, limit):
@@ -470,7 +525,7 @@ class TraceWorkers:
     ones bring their slots and round counters); None: a group per source (split_sources)."""
 
     def __init__(self, scene, lights, emitters, max_bounces, seed, processes, image_sizes,
-                 limit=0, fork=False, nice=0, daylight=None, groups=None):
+                 limit=0, fork=False, nice=0, daylight=None, groups=None, directions=0):
         import multiprocessing
         from . import photon_tracing
         from .lights import luminance
@@ -478,6 +533,7 @@ class TraceWorkers:
         self.max_bounces, self.seed = int(max_bounces), int(seed)
         self.image_sizes = [tuple(map(int, s)) for s in image_sizes]
         self.limit = int(limit)
+        self.directions = int(directions)  # direction reservoirs per texel (Specular View)
         self.forked = (processes > 1 or fork) and sys.platform.startswith("linux")
         count = max(1, int(processes)) if self.forked else 1
         if groups is None:
@@ -485,7 +541,8 @@ class TraceWorkers:
         ctx = multiprocessing.get_context("fork") if self.forked else None
         for g in groups:
             if not g.slots:
-                g.slots = [Slot(self.image_sizes) for _ in range(count)]
+                g.slots = [Slot(self.image_sizes, directions=self.directions)
+                           for _ in range(count)]
             elif len(g.slots) != count:
                 raise ValueError("a kept light group has slots for another worker count")
             if g.rounds is None or (ctx is not None and isinstance(g.rounds, _Counter)):
@@ -501,7 +558,7 @@ class TraceWorkers:
             self.stop_event = ctx.Event()
             _JOB.clear()
             _JOB.update(scene=scene, groups=groups, max_bounces=self.max_bounces,
-                        seed=self.seed, nice=int(nice))
+                        seed=self.seed, nice=int(nice), directions=self.directions)
             try:
                 for k in range(count):
                     p = ctx.Process(target=_worker_main, name=f"photon_gather_preview_{k}",
@@ -532,7 +589,7 @@ class TraceWorkers:
         if claim is None:
             return False
         job = dict(scene=self.scene, groups=self.groups, max_bounces=self.max_bounces,
-                   seed=self.seed)
+                   seed=self.seed, directions=self.directions)
         self.groups[claim[0]].slots[0].add(_trace_round(job, *claim))
         return True
 
@@ -594,6 +651,9 @@ class GroupInputs:
     seams: np.ndarray = None
     objects: np.ndarray = None
     direct: np.ndarray = None
+    # Specular View: the texels' BRDF parameters (gpu_passes.view_gather.TexelParams'
+    # fields, a dict: the gather server unpickles plain values), or None (diffuse).
+    view_params: dict = None
 
 
 @dataclass
@@ -605,6 +665,7 @@ class RefreshSettings:
     unit: int = SCHEDULE_UNIT
     denoise: str = "NONE"  # the bake's denoiser rule: 'NONE', 'AUTO' or 'OIDN' (denoises)
     seed: int = 0          # the bake's seed (the denoised noise figure's charts)
+    directions: int = 0    # direction reservoirs per texel the slots hold (Specular View)
 
 
 @dataclass
@@ -623,6 +684,8 @@ class Frame:
     # Per image (irradiance with the direct term, radius per texel, the surface ids
     # finish dilates from): what the view gather (Specular View) starts from.
     views: list = field(default_factory=list)
+    dirs: list = None  # the photons' direction reservoirs per image (Specular View)
+    eye: tuple = None  # the eye the pictures were gathered for (Specular View)
 
 
 # A refresh gathers at half resolution (2x2 texel blocks, twice the texel size) while
@@ -845,7 +908,47 @@ def _denoised(cache, k, g, settings, flux, flux_a, flux_sq, fraction_a, measure)
     return irradiance, result.radius, halves
 
 
-def refresh(groups, totals, settings, target=None, cache=None, level=None):
+def view_rgba(groups, views, dirs, eye, settings):
+    """Specular View (gpu_passes.view_gather, the bake's view_gather.apply): per image
+    the light every texel sends toward ``eye``, from a refresh's ``views`` (irradiance,
+    radius, surface ids) and direction reservoirs ``dirs``, as lightmaps (H, W, 4). An
+    image without view parameters, or no eye, keeps E/pi."""
+    from . import lightmap
+
+    from ..gpu_passes import view_gather
+    out = []
+    for k, (g, (irradiance, radius, sid)) in enumerate(zip(groups, views)):
+        pad = int(settings.chart_padding)
+        if g.view_params is None or eye is None:
+            out.append(lightmap.finish(irradiance, sid, pad))
+            continue
+        d = None if dirs is None else dirs[k]
+        radius = np.rint(np.asarray(radius, np.float64)).astype(np.int64)
+        if d is not None:
+            radius = np.maximum(radius, view_gather.spec_min_radius(d.reservoirs))
+        result = view_gather.view_gather(
+            irradiance, d, g.area, g.surface_id, g.normal, g.position, g.valid, radius, eye,
+            view_gather.TexelParams(**g.view_params), settings.normal_threshold)
+        # L toward the eye is stored as it is (finish divides by pi), as the bake does.
+        out.append(lightmap.finish(np.pi * result.radiance, sid, pad))
+    return out
+
+
+def review(groups, frame, eye, settings):
+    """``frame`` gathered again for another ``eye`` (the viewport moved): the view
+    gather only, on the same photons (no re-tracing, no new diffuse gather)."""
+    start = time.perf_counter()
+    rgba = view_rgba(groups, frame.views, frame.dirs, eye, settings)
+    return dataclasses.replace(frame, rgba=rgba, eye=None if eye is None else tuple(eye),
+                               gather_seconds=time.perf_counter() - start)
+
+
+def viewing(groups):
+    """Whether a refresh of ``groups`` gathers for an eye (Specular View)."""
+    return any(g.view_params is not None for g in groups)
+
+
+def refresh(groups, totals, settings, target=None, cache=None, level=None, eye=None):
     """Gather ``totals`` (Totals) for every image with the progressive target (or
     ``target``): the preview's picture (Frame). An image that passes the bake's
     denoiser rule (``denoises``) is the bake's denoised lightmap of these photons
@@ -925,6 +1028,8 @@ def refresh(groups, totals, settings, target=None, cache=None, level=None):
     finally:
         if own:
             release(cache)
+    if eye is not None and viewing(groups):
+        rgba = view_rgba(groups, views, totals.dirs, eye, settings)
     estimate = noise.relative_noise_rms(noise_groups, f)
     relative = None if estimate is None else estimate.relative
     if any_denoised:
@@ -940,7 +1045,8 @@ def refresh(groups, totals, settings, target=None, cache=None, level=None):
                  gather_seconds=time.perf_counter() - start,
                  radius_median=float(np.median(radii)) if radii.size else 0.0,
                  irradiance=irr_all, level=max(levels) if levels else 0,
-                 denoised=any_denoised, views=views)
+                 denoised=any_denoised, views=views, dirs=totals.dirs,
+                 eye=None if eye is None else tuple(eye))
 
 
 # ----------------------------------------------------------------------------- the loop
@@ -962,10 +1068,16 @@ class Session:
         self.started = time.perf_counter()
         self._last_refresh = None
         self.cache = {}  # the refreshes' coarse maps and GL objects (refresh)
+        self.eye = None  # Specular View: the eye the pictures are gathered for
 
     def step(self, force=False):
         """Trace (unforked) or wait a little, and refresh when due; returns the new Frame
         or None."""
+        if self.frame is not None and self.eye != self.frame.eye and viewing(self.groups):
+            # The eye moved: the same photons gathered for it, no re-tracing.
+            self.frame = review(self.groups, self.frame, self.eye, self.settings)
+            self.frames += 1
+            return self.frame
         if not self.workers.forked:
             self.workers.trace_one()
         else:
@@ -980,7 +1092,8 @@ class Session:
         if self.frame is not None and totals.photons == self.frame.photons and not force:
             return None
         self._last_refresh = now
-        self.frame = refresh(self.groups, totals, self.settings, cache=self.cache)
+        self.frame = refresh(self.groups, totals, self.settings, cache=self.cache,
+                             eye=self.eye)
         self.frames += 1
         return self.frame
 
@@ -995,7 +1108,8 @@ class Session:
         self.workers.stop(drain=True)
         totals = self.workers.totals()
         if totals is not None:
-            self.frame = refresh(self.groups, totals, self.settings, cache=self.cache)
+            self.frame = refresh(self.groups, totals, self.settings, cache=self.cache,
+                                 eye=self.eye)
             self.frames += 1
             if on_frame is not None:
                 on_frame(self.frame)
@@ -1108,10 +1222,16 @@ def serve(stdin, stdout):
     cache = {}  # kept while the inputs stay the same (refresh)
     last = 0.0
     last_photons = -1
+    eye = None    # Specular View: the viewport's eye, ("eye", xyz) messages
+    frame = None  # the last picture (gathered again for a new eye)
     while True:
         with lock:
             messages, inbox[:] = list(inbox), []
         for msg in messages:
+            if msg[0] == "eye":
+                eye = tuple(msg[1])
+                continue
+            frame = None
             if state is not None:
                 for slots, _ in state["parts"]:
                     for slot in slots:
@@ -1132,7 +1252,8 @@ def serve(stdin, stdout):
                     groups, settings, sizes, buffer_name = inputs
                     state = {"groups": [GroupInputs(**g) for g in groups],
                              "settings": RefreshSettings(**settings), "session": session,
-                             "parts": [([Slot(sizes, name=n) for n in names], scale)
+                             "parts": [([Slot(sizes, name=n, directions=settings["directions"])
+                                         for n in names], scale)
                                        for names, scale in parts],
                              "buffer": FrameBuffer(sizes, name=buffer_name)}
                 except (OSError, TypeError, ValueError):
@@ -1151,6 +1272,12 @@ def serve(stdin, stdout):
                 except OSError:
                     pass
                 return
+        if state is not None and frame is not None and eye != frame.eye and \
+                viewing(state["groups"]):
+            # The view moved: the same photons gathered for the new eye, no re-tracing.
+            frame = review(state["groups"], frame, eye, state["settings"])
+            state["buffer"].write(frame, state["session"])
+            continue
         if state is None or time.perf_counter() - last < REFRESH_SECONDS:
             closed.wait(0.01)
             continue
@@ -1159,7 +1286,7 @@ def serve(stdin, stdout):
             closed.wait(0.01)
             continue
         last, last_photons = time.perf_counter(), totals.photons
-        frame = refresh(state["groups"], totals, state["settings"], cache=cache)
+        frame = refresh(state["groups"], totals, state["settings"], cache=cache, eye=eye)
         state["buffer"].write(frame, state["session"])
 
 
@@ -1218,6 +1345,11 @@ class GatherServer:
                         if os.path.exists(os.path.join("/dev/shm", n))] + [name]
         self._post("start", name, len(data), self.session, parts)
         return self.session
+
+    def set_eye(self, eye):
+        """Specular View: gather for this eye from now on (the same photons again at
+        once, no re-tracing)."""
+        self._post("eye", tuple(float(v) for v in eye))
 
     def stop(self):
         if self.proc.poll() is None:

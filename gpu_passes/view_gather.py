@@ -386,6 +386,18 @@ def collects_directions(settings, scene):
         needs_directions(baked_brdfs(scene))
 
 
+def group_params(scene, group):
+    """(brdfs, material index per texel, TexelParams) of one lightmap group of a bake's
+    SceneDescription ``scene`` (each chart takes its main material)."""
+    brdfs = [getattr(m, "brdf", None) or Brdf("DIFFUSE", tuple(m.albedo))
+             for m in scene.materials]
+    lut = chart_materials(group.records, group.chart_ids)
+    sid = np.asarray(group.maps.surface_id, dtype=np.int64)
+    material_map = np.where(sid <= lut.size - 1, lut[np.minimum(sid, lut.size - 1)], -1)
+    material_map[sid == 0] = -1
+    return brdfs, material_map, texel_params(brdfs, material_map)
+
+
 def apply(run, group):
     """'VIEW': group.view = L toward the scene camera (H, W, 3) from the group's gathered
     irradiance and direction maps; returns it (the caller stores it in place of E/pi)."""
@@ -400,12 +412,8 @@ def apply(run, group):
         run.warnings.add("Specular View with Full lighting: the direct light is baked with "
                          "the diffuse lobe only (its highlights are missing); bake Indirect "
                          "and let the renderer add the direct light")
-    brdfs = [getattr(m, "brdf", None) or Brdf("DIFFUSE", tuple(m.albedo)) for m in d.materials]
-    lut = chart_materials(group.records, group.chart_ids)
+    brdfs, material_map, params = group_params(d, group)
     sid = np.asarray(maps.surface_id, dtype=np.int64)
-    material_map = np.where(sid <= lut.size - 1, lut[np.minimum(sid, lut.size - 1)], -1)
-    material_map[sid == 0] = -1
-    params = texel_params(brdfs, material_map)
     used = np.unique(material_map[material_map >= 0])
     for m in used:
         b = brdfs[int(m)]
@@ -421,8 +429,8 @@ def apply(run, group):
     if dirs is not None:
         radius = np.maximum(radius, spec_min_radius(dirs.reservoirs))
     if dirs is None and params.spec.any():
-        run.warnings.add("No photon directions were collected for this lightmap (the live "
-                         "preview does not keep them): its glossy lobes are missing")
+        run.warnings.add("No photon directions were collected for this lightmap: its "
+                         "glossy lobes are missing")
     result = view_gather(group.irradiance, dirs, maps.area,
                          maps.surface_id, maps.normal, maps.position, group.valid, radius,
                          d.eye, params, s.normal_threshold)

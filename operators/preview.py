@@ -202,14 +202,24 @@ def prepare(context, settings, objects, previous=None, kind=TOPOLOGY):
 def engine_inputs(job):
     """The engine's view of a prepared job: per-group inputs, trace arguments, refresh
     settings."""
+    from ..engine import photon_dirs
+    from ..gpu_passes import view_gather
     s = job.settings
+    view = s.specular == "VIEW"
     groups = [preview_loop.GroupInputs(
         area=g.maps.area, surface_id=g.maps.surface_id, normal=g.maps.normal,
         position=g.maps.position, coverage=g.maps.coverage, valid=g.valid, seams=g.seams,
-        objects=g.objects, direct=g.direct) for g in job.groups]
+        objects=g.objects, direct=g.direct,
+        view_params=dict(vars(view_gather.group_params(job.engine.scene, g)[2]))
+        if view else None) for g in job.groups]
+    # Specular View with a baked lobe: the bake's direction reservoirs per texel.
+    directions = photon_dirs.reservoirs_for(sum(
+        int(w) * int(h) for w, h in job.tscene.image_sizes)) \
+        if view_gather.collects_directions(s, job.engine.scene) else 0
     trace_args = dict(scene=job.tscene, lights=job.lights, emitters=job.emitters,
                       max_bounces=s.max_bounces, seed=s.seed,
-                      image_sizes=job.tscene.image_sizes, daylight=job.engine.daylight)
+                      image_sizes=job.tscene.image_sizes, daylight=job.engine.daylight,
+                      directions=directions)
     refresh = preview_loop.RefreshSettings(
         n_max=min(s.max_kernel_radius, preview_loop.PREVIEW_MAX_RADIUS) if s.auto_kernel
         else s.kernel_radius,
@@ -217,7 +227,7 @@ def engine_inputs(job):
         # The bake's target until the preview holds the bake's photons, then Knaus &
         # Zwicker's schedule (preview_loop.noise_target).
         start_noise=s.target_noise, unit=max(preview_loop.ROUND_PHOTONS, int(s.photons)),
-        denoise=preview_denoiser(s), seed=s.seed)
+        denoise=preview_denoiser(s), seed=s.seed, directions=directions)
     return groups, trace_args, refresh
 
 
@@ -291,6 +301,7 @@ class Controller:
         self.buffer = None
         self.session = None
         self.totals = None
+        self.eye = None  # Specular View: the eye the engine gathers for (follow_eye)
         if use_server:
             try:  # its Python, numpy, moderngl and GL context start while the scene is read
                 self.server = preview_loop.GatherServer()
@@ -334,6 +345,8 @@ class Controller:
                 self._start_engine()
                 return
             self._seen_frame = self.buffer.frame_number()
+            if self.eye is not None:  # a new server, or the eye before a restart
+                self.server.set_eye(self.eye)
         elif light_groups is not None and self.session is not None:
             # A light edit: the same loop (its refresh cache) with the new workers.
             self.session.groups = groups
@@ -345,6 +358,8 @@ class Controller:
             self.session = preview_loop.Session(groups, trace_args, refresh,
                                                 processes=self.processes, limit=self.limit)
             self.workers = self.session.workers
+        if self.session is not None:
+            self.session.eye = self.eye
         self.engine_started = time.perf_counter()
 
     def _stop_engine(self, drain=False, reap=True, timeout=30.0):
@@ -364,8 +379,24 @@ class Controller:
         if self.first_picture is None:
             self.first_picture = time.perf_counter() - self.started
 
-    def tick(self):
+    def follow_eye(self, context):
+        """Specular View: hand the engine the eye to gather for when it moved (the
+        viewport's, or the scene camera's headless); the same photons are gathered again
+        for it at once, nothing is re-traced. Returns the eye."""
+        if self.job.settings.specular != "VIEW":
+            return None
+        eye = viewport_eye(context)
+        if eye is not None and eye != self.eye:
+            self.eye = eye
+            if self.server is not None:
+                self.server.set_eye(eye)
+            if self.session is not None:
+                self.session.eye = eye
+        return self.eye
+
+    def tick(self, context=None):
         """One step of the loop; True when a new picture went into the images."""
+        self.follow_eye(context or bpy.context)
         if self.session is not None:
             frame = self.session.step()
             if frame is None:
@@ -476,7 +507,7 @@ class Controller:
         self.totals = self.workers.totals()
         if self.totals is not None and final_picture:
             groups, _, refresh = engine_inputs(self.job)
-            frame = preview_loop.refresh(groups, self.totals, refresh)
+            frame = preview_loop.refresh(groups, self.totals, refresh, eye=self.eye)
             self._apply(frame.rgba, _frame_stats(frame))
         self.close()
 
@@ -505,6 +536,11 @@ class Controller:
             group.flux, group.flux_a, group.flux_sq = flux, flux_a, flux_sq
         engine = job.engine
         engine.trace_result = _KeptTrace(photons_emitted=t.photons, photons_a=t.photons_a)
+        if job.settings.specular == "VIEW":
+            # The bake's Specular View: its directions, for the scene camera as it is now.
+            for group, dirs in zip(job.groups, t.dirs or [None] * len(job.groups)):
+                group.dirs = dirs
+            engine.scene.eye = scene_data.camera_eye(job.scene)
         job.report.photons = t.photons
         job.report.rounds = t.rounds
         engine.t0 = self.started  # the "last bake" seconds: since the preview started
@@ -526,6 +562,22 @@ class Controller:
 class _KeptTrace:
     photons_emitted: int
     photons_a: int
+
+
+def viewport_eye(context):
+    """Where the preview's Specular View looks from: under a window the 3D viewport's
+    eye (the inverse of its view matrix: its translation; the scene camera while the
+    view looks through it), the one showing materials (Material Preview, Rendered)
+    first; headless the scene camera (None without one)."""
+    screen = None if bpy.app.background or getattr(context, "window", None) is None else \
+        getattr(context, "screen", None)
+    spaces = [a.spaces.active for a in (screen.areas if screen is not None else ())
+              if a.type == "VIEW_3D"]
+    spaces.sort(key=lambda sp: sp.shading.type not in ("MATERIAL", "RENDERED"))
+    if spaces and spaces[0].region_3d is not None and \
+            spaces[0].region_3d.view_perspective != "CAMERA":
+        return tuple(float(v) for v in spaces[0].region_3d.view_matrix.inverted().translation)
+    return scene_data.camera_eye(context.scene)
 
 
 def _frame_stats(frame):
@@ -626,9 +678,7 @@ class PHOTON_GATHER_OT_preview(bpy.types.Operator):
     def _controller(self, context, use_server):
         import sys
         use_server = use_server and sys.platform.startswith("linux")  # forked workers
-        # The live preview keeps no photon directions: it shows (and Keep bakes) the
-        # diffuse lightmap; Specular View needs a bake (README, Specular (View)).
-        settings = to_settings(context.scene.photon_gather, specular="DIFFUSE")
+        settings = to_settings(context.scene.photon_gather)
         return Controller(context, settings, _selected(context), use_server=use_server,
                           duration=self.duration)
 

@@ -589,3 +589,97 @@ def test_gather_level_follows_the_photons():
         r = preview_loop.needed_radius(flux, flux_sq, covered, 0.03)
         assert r == pytest.approx(math.sqrt(4 / (3 * math.pi * m * 0.03 ** 2)), rel=1e-6)
         assert preview_loop.gather_level(flux, flux_sq, covered, 0.03) == level
+
+
+# ----------------------------------------------------------------------------- Specular View
+
+def _glossy_cornell():
+    """The Cornell box with a metallic floor (roughness 0.3), Specular View, 64^2."""
+    from photon_gather.gpu_passes import view_gather
+    made = scenes.cornell_box()
+    mat = scenes.make_material("FloorMetal", scenes.WHITE)
+    bsdf = next(n for n in mat.node_tree.nodes if n.type == "BSDF_PRINCIPLED")
+    bsdf.inputs["Metallic"].default_value, bsdf.inputs["Roughness"].default_value = 1.0, 0.3
+    made["Floor"].data.materials.clear()
+    made["Floor"].data.materials.append(mat)
+    objects = [o for o in made.values() if o.type == "MESH"]
+    bake_helpers.select_only(objects)
+    bake_helpers.configure(resolution=64, specular="VIEW", processes=1)
+    return made, objects, view_gather
+
+
+def _floor_and_walls(ctl, view_gather):
+    group = ctl.job.groups[0]
+    lut = view_gather.chart_materials(group.records, group.chart_ids)
+    sid = group.maps.surface_id
+    names = [m.name for m in ctl.job.engine.scene.materials]
+    floor = (sid > 0) & (lut[sid] == names.index("FloorMetal"))
+    return floor, (sid > 0) & ~floor
+
+
+def test_view_preview_follows_the_camera_without_retracing():
+    """Specular View: the preview keeps the photons' direction reservoirs, and moving the
+    camera (headless: the eye is the scene camera's) gathers the same photons again for
+    the new eye at the next tick: the metallic floor's texels change, the diffuse walls'
+    stay bit-identical (their View is kd E/pi, no direction), nothing is re-traced."""
+    made, objects, view_gather = _glossy_cornell()
+    ctl = _controller(objects, 3)
+    try:
+        while not ctl.workers.done():
+            ctl.tick()
+        while ctl.session.step(force=True) is None:
+            pass
+        ctl.tick()
+        assert ctl.workers.totals().dirs is not None
+        image = made["Floor"].photon_gather.lightmap
+        ctl._apply(ctl.session.frame.rgba, preview._frame_stats(ctl.session.frame))
+        a = images_mod.read_pixels(image)[..., :3].copy()
+        photons = ctl.frame_stats["photons"]
+        made["Camera"].location = (0.4, -1.2, 0.9)
+        bpy.context.view_layer.update()
+        ctl.mark_dirty()
+        assert ctl.check_edits(bpy.context, force=True) is None  # a camera: no restart
+        assert ctl.tick()  # the new eye's picture, at once
+        b = images_mod.read_pixels(image)[..., :3]
+        floor, walls = _floor_and_walls(ctl, view_gather)
+        assert floor.sum() > 50 and walls.sum() > 50
+        # The same camera move changes the VIEW bake's floor by 10 %+ on average
+        # (tests/test_specular.py): the preview's, the same estimator, too.
+        assert np.mean(np.abs(a[floor] - b[floor]) / np.maximum(a[floor], 1e-9)) > 0.1
+        assert np.array_equal(a[walls], b[walls])
+        assert ctl.frame_stats["photons"] == photons and ctl.restarts == 0
+        assert ctl.workers.rounds_done() == 3
+    finally:
+        ctl.close()
+
+
+def test_keep_of_a_view_preview_equals_a_view_bake_of_the_same_rounds():
+    """Keep of a Specular View preview: the bake's View lightmap of the same rounds (the
+    reservoirs merged per worker and round, as the bake merges its rounds: the same
+    kept photons; float32 rounding of sums taken in another order), for the scene camera
+    as it is at Keep."""
+    made, objects, _ = _glossy_cornell()
+    ctl = _run(_controller(objects, 3, processes=2))
+    made["Camera"].location = (0.4, -1.2, 0.9)  # Keep bakes for the camera as it is
+    bpy.context.view_layer.update()
+    preview._LAST = ctl
+    assert bpy.ops.photon_gather.preview_keep() == {"FINISHED"}
+    kept = images_mod.read_pixels(made["Floor"].photon_gather.lightmap)[..., :3].astype(
+        np.float64)
+    job = pipeline.BakeJob(bpy.context, to_settings(bpy.context.scene.photon_gather),
+                           objects=objects)
+    engine = job.engine
+    job._read_scene()
+    job._build_uvs()
+    job._texel_maps()
+    engine.tscene = engine.trace_scene()
+    engine.find_invalid_texels()
+    sizes = [preview_loop.round_photons(r) for r in range(3)]
+    for r, n in enumerate(sizes):
+        for _ in engine.trace_round(n, r, sum(sizes[:r]), sum(sizes)):
+            pass
+    assert engine.groups[0].dirs is not None
+    bake_gather.gather(engine)
+    reference = job.groups[0].rgba[..., :3].astype(np.float64)
+    assert job.report.photons == ctl.totals.photons
+    assert np.abs(kept - reference).max() <= 1e-5 * reference.max()
