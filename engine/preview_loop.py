@@ -892,20 +892,25 @@ def denoises(settings, g, flux, flux_sq):
     return denoise.charts_fit(g.surface_id, g.valid)
 
 
-def _denoised(cache, k, g, settings, flux, flux_a, flux_sq, fraction_a, measure):
-    """The bake's denoised lightmap of these photons (bake_gather.gather_surface with
-    denoise.input_gather, then denoise.denoise_bake): (irradiance (H, W, 3), the
-    gather's radius, the denoised halves for the noise figure or None). ``measure``:
-    denoise the two photon halves too (two more filter calls) for the noise figure."""
+def _denoise_input(cache, k, g, settings, flux, flux_a, flux_sq):
+    """The denoiser's input as the bake gathers it (bake_gather.gather_surface with
+    denoise.input_gather: the ungathered map), here in the GL thread: (irradiance
+    (H, W, 3) float64, half A's luminance (H, W), radius (H, W))."""
     from . import denoise
     n_min, n_max, target = denoise.input_gather(1, settings.n_max, settings.start_noise)
     gatherer = _gatherer(cache, ("denoise", k), g, settings, n_max, n_min=n_min)
     result = gatherer.gather(flux, flux_sq=flux_sq, flux_a=flux_a, target_noise=target)
+    return result.irradiance.astype(np.float64), result.lum_a, result.radius
+
+
+def _denoise_run(g, settings, irradiance, lum_a, fraction_a):
+    """denoise.denoise_bake on that input, as the bake runs it (no GL: any thread):
+    (denoised irradiance, the denoised halves for the noise figure, or None where
+    ``lum_a`` is None)."""
+    from . import denoise
     mask = (g.surface_id > 0) & (g.coverage >= 0.999)
-    irradiance, halves = denoise.denoise_bake(
-        result.irradiance.astype(np.float64), result.lum_a if measure else None,
-        fraction_a, g.surface_id, g.valid, g.area, mask, seed=settings.seed)
-    return irradiance, result.radius, halves
+    return denoise.denoise_bake(irradiance, lum_a, fraction_a, g.surface_id, g.valid, g.area,
+                                mask, seed=settings.seed)
 
 
 def view_rgba(groups, views, dirs, eye, settings):
@@ -948,14 +953,15 @@ def viewing(groups):
     return any(g.view_params is not None for g in groups)
 
 
-def refresh(groups, totals, settings, target=None, cache=None, level=None, eye=None):
+def refresh(groups, totals, settings, target=None, cache=None, level=None, eye=None,
+            wait=False):
     """Gather ``totals`` (Totals) for every image with the progressive target (or
     ``target``): the preview's picture (Frame). An image that passes the bake's
     denoiser rule (``denoises``) is the bake's denoised lightmap of these photons
     instead. ``cache``: a dict kept between refreshes of the same groups (the coarse
     texel maps and the gathers' GL objects live there; ``release(cache)`` frees them);
     ``level``: halvings of the resolution (None: by ``gather_level``, from the photons
-    so far)."""
+    so far). ``wait``: the last picture (a denoised one measures its noise figure)."""
     from . import lightmap, noise
     from .lights import LUMINANCE
 
@@ -965,12 +971,6 @@ def refresh(groups, totals, settings, target=None, cache=None, level=None, eye=N
     if target is None:
         target = noise_target(totals.photons, settings.start_noise, settings.unit)
     f = totals.photons_a / max(totals.photons, 1)
-    # The denoised picture's noise figure costs two more filter calls: measured every
-    # DENOISE_NOISE_EVERY-th denoised refresh (and by a refresh without a cache), the
-    # last figure shown between (the kernel's before the first: it errs high, the
-    # denoised picture is the better one and the noise only falls).
-    count = cache.get("denoised_refreshes", 0)
-    measure = own or count % DENOISE_NOISE_EVERY == DENOISE_NOISE_EVERY - 1
     rgba, irr_all, noise_groups, radii, levels, views = [], [], [], [], [], []
     any_denoised = False
     try:
@@ -982,19 +982,28 @@ def refresh(groups, totals, settings, target=None, cache=None, level=None, eye=N
                 mask &= g.valid
             chain = []
             if denoises(settings, g, flux, flux_sq):
+                # The bake's denoised lightmap of these photons. Its noise figure needs
+                # both halves denoised too (two more filter calls): every
+                # DENOISE_NOISE_EVERY-th denoised refresh from the second (and always
+                # without a cache, or with ``wait``: the final picture).
+                count = cache.get(("denoises", k), 0)
+                cache[("denoises", k)] = count + 1
+                measure = own or wait or count % DENOISE_NOISE_EVERY == 1
                 any_denoised = True
                 lv = 0
-                irradiance, radius_map, halves = _denoised(
-                    cache, k, g, settings, flux, flux_a, flux_sq, f, measure)
+                irr0, lum0, radius_map = _denoise_input(cache, k, g, settings, flux, flux_a,
+                                                        flux_sq)
+                irradiance, halves = _denoise_run(g, settings, irr0, lum0 if measure else None,
+                                                  f)
                 radius = radius_map[covered]
-                indirect = irradiance.copy()
             else:
                 lv = gather_level(flux, flux_sq, covered, target) if level is None else int(level)
                 chain, gatherer = prepare_level(cache, k, g, settings, lv)
                 gg = chain[-1].group if chain else g
+                maps = (flux, flux_a, flux_sq)
                 for c in chain:
-                    flux, flux_a, flux_sq = coarse_maps(c, flux, flux_a, flux_sq)
-                result = gatherer.gather(flux, flux_sq=flux_sq, flux_a=flux_a,
+                    maps = coarse_maps(c, *maps)
+                result = gatherer.gather(maps[0], flux_sq=maps[2], flux_a=maps[1],
                                          target_noise=float(target))
                 both = np.concatenate([result.irradiance, result.lum_a[..., None],
                                        result.radius[..., None].astype(np.float32)], axis=-1)
@@ -1005,8 +1014,7 @@ def refresh(groups, totals, settings, target=None, cache=None, level=None, eye=N
                 gathered = gg.surface_id > 0  # the radii in texels of this image
                 radius = result.radius[gathered] * 2.0 ** lv
                 radius_map = both[..., 4] * 2.0 ** lv
-                indirect = irradiance.copy()
-                halves = (None, lum_a / f, (indirect @ LUMINANCE - lum_a) / (1.0 - f),
+                halves = (None, lum_a / f, (irradiance @ LUMINANCE - lum_a) / (1.0 - f),
                           mask) if 0.0 < f < 1.0 else None
             if chain and ("reached", k, lv) not in cache:
                 reached = np.ones(chain[-1].group.surface_id.shape, bool)
@@ -1032,13 +1040,12 @@ def refresh(groups, totals, settings, target=None, cache=None, level=None, eye=N
         rgba = view_rgba(groups, views, totals.dirs, eye, settings)
     estimate = noise.relative_noise_rms(noise_groups, f)
     relative = None if estimate is None else estimate.relative
-    if any_denoised:
-        cache["denoised_refreshes"] = count + 1
-        if measure and relative is not None:
-            cache["noise"] = relative
-        relative = cache.get("noise")
-    else:
+    if len(noise_groups) == len(rgba):
         cache["noise"] = relative
+    else:
+        # A denoised picture whose halves were not denoised this time: the last figure
+        # (the kernel's before the first: it errs high, the noise only falls).
+        relative = cache.get("noise")
     radii = np.concatenate(radii) if radii else np.zeros(0)
     return Frame(rgba=rgba, photons=totals.photons, rounds=totals.rounds,
                  noise=relative, target=float(target),
@@ -1109,7 +1116,7 @@ class Session:
         totals = self.workers.totals()
         if totals is not None:
             self.frame = refresh(self.groups, totals, self.settings, cache=self.cache,
-                                 eye=self.eye)
+                                 eye=self.eye, wait=True)
             self.frames += 1
             if on_frame is not None:
                 on_frame(self.frame)
@@ -1140,7 +1147,7 @@ def _receive(stream):
 class FrameBuffer:
     """Two copies of every image's (H, W, 4) float32 lightmap in shared memory, and a
     float64 header [frame, front, photons, rounds, noise (-1: none), target,
-    gather seconds, radius median, session]. The writer fills the back copy, then flips."""
+    gather seconds, radius median, session, denoised]. The writer fills the back copy, then flips."""
 
     def __init__(self, image_sizes, name=None):
         self.image_sizes = [tuple(map(int, s)) for s in image_sizes]
@@ -1169,6 +1176,7 @@ class FrameBuffer:
                             -1.0 if frame.noise is None else frame.noise, frame.target,
                             frame.gather_seconds, frame.radius_median)
         self.header[8] = session
+        self.header[9] = 1.0 if frame.denoised else 0.0
         self.header[1] = back
         self.header[0] += 1
 
@@ -1184,7 +1192,7 @@ class FrameBuffer:
         return {"frame": int(h[0]), "photons": int(h[2]), "rounds": int(h[3]),
                 "noise": None if h[4] < 0 else float(h[4]), "target": float(h[5]),
                 "gather_seconds": float(h[6]), "radius_median": float(h[7]),
-                "session": int(h[8])}
+                "session": int(h[8]), "denoised": bool(h[9])}
 
     def close(self):
         self.header = None

@@ -583,7 +583,7 @@ def viewport_eye(context):
 def _frame_stats(frame):
     return {"photons": frame.photons, "rounds": frame.rounds, "noise": frame.noise,
             "target": frame.target, "gather_seconds": frame.gather_seconds,
-            "radius_median": frame.radius_median}
+            "radius_median": frame.radius_median, "denoised": frame.denoised}
 
 
 def preview_loop_processes(settings):
@@ -604,6 +604,8 @@ def status_line():
     text = f"{'Live' if ctl is _ACTIVE else 'Preview'}: {s['photons'] / 1e6:.2f} M photons"
     if s.get("noise") is not None:
         text += f", noise ~{s['noise']:.1%}"
+    if s.get("denoised"):
+        text += ", denoised"
     return text
 
 

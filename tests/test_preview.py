@@ -683,3 +683,38 @@ def test_keep_of_a_view_preview_equals_a_view_bake_of_the_same_rounds():
     reference = job.groups[0].rgba[..., :3].astype(np.float64)
     assert job.report.photons == ctl.totals.photons
     assert np.abs(kept - reference).max() <= 1e-5 * reference.max()
+
+
+# ----------------------------------------------------------------------------- denoiser
+
+def test_refreshes_denoise_as_the_bake_does():
+    """Past the bake's AUTO threshold (denoise.MIN_PHOTONS_PER_TEXEL photons per texel,
+    charts of 64+ texels) the preview's picture is the bake's denoised lightmap of its
+    photons: the last picture equals Keep's (the same gather and filter calls on the same
+    photon map; float32 rounding of sums in another order: 1e-5 of the largest texel),
+    and its noise figure Keep's (1e-4). Denoiser NONE refreshes with the kernel."""
+    from photon_gather.engine import denoise
+    if not denoise.available()[0]:
+        pytest.skip("Open Image Denoise does not load here")
+    made = scenes.cornell_box()
+    objects = [o for o in made.values() if o.type == "MESH"]
+    bake_helpers.select_only(objects)
+    bake_helpers.configure(resolution=64, processes=1)
+    ctl = _run(_controller(objects, 3))
+    g = ctl.job.groups[0]
+    assert denoise.photons_per_texel(ctl.totals.flux[0], ctl.totals.flux_sq[0],
+                                     g.maps.surface_id, g.valid) >= \
+        denoise.MIN_PHOTONS_PER_TEXEL
+    preview._LAST = ctl
+    assert ctl.frame_stats["denoised"] and "denoised" in preview.status_line()
+    shown = images_mod.read_pixels(made["Floor"].photon_gather.lightmap)[..., :3].astype(
+        np.float64)
+    noise = ctl.frame_stats["noise"]
+    assert bpy.ops.photon_gather.preview_keep() == {"FINISHED"}
+    kept = images_mod.read_pixels(made["Floor"].photon_gather.lightmap)[..., :3]
+    assert np.abs(shown - kept).max() <= 1e-5 * kept.max()
+    assert noise == pytest.approx(made["Floor"].photon_gather.lightmap.get(
+        images_mod.NOISE_PROPERTY), rel=1e-4)
+    bake_helpers.configure(denoiser="NONE")
+    ctl = _run(_controller(objects, 3))
+    assert not ctl.frame_stats["denoised"]
