@@ -694,7 +694,11 @@ class Frame:
 # (a quarter of the texels, a quarter of the neighbours each). Two halvings at most.
 COARSE_RADIUS = 4.0
 MAX_LEVEL = 2
-DENOISE_NOISE_EVERY = 4  # a denoised refresh measures its noise figure this often
+DENOISE_NOISE_EVERY = 8  # a denoised refresh measures its noise figure this often
+# After an edit the refreshes gather with the kernel only for this long: a denoised
+# refresh costs ~3-4x a kernel one (README, Live preview), and the edit should show at
+# the kernel's rate; then they denoise again.
+EDIT_KERNEL_SECONDS = 2.0
 
 
 def needed_radius(flux, flux_sq, covered, target):
@@ -954,14 +958,15 @@ def viewing(groups):
 
 
 def refresh(groups, totals, settings, target=None, cache=None, level=None, eye=None,
-            wait=False):
+            wait=False, denoise=True):
     """Gather ``totals`` (Totals) for every image with the progressive target (or
     ``target``): the preview's picture (Frame). An image that passes the bake's
     denoiser rule (``denoises``) is the bake's denoised lightmap of these photons
     instead. ``cache``: a dict kept between refreshes of the same groups (the coarse
     texel maps and the gathers' GL objects live there; ``release(cache)`` frees them);
     ``level``: halvings of the resolution (None: by ``gather_level``, from the photons
-    so far). ``wait``: the last picture (a denoised one measures its noise figure)."""
+    so far). ``wait``: the last picture (a denoised one measures its noise figure).
+    ``denoise`` False: the kernel only (the quick refreshes after an edit)."""
     from . import lightmap, noise
     from .lights import LUMINANCE
 
@@ -981,7 +986,7 @@ def refresh(groups, totals, settings, target=None, cache=None, level=None, eye=N
             if g.valid is not None:
                 mask &= g.valid
             chain = []
-            if denoises(settings, g, flux, flux_sq):
+            if denoise and denoises(settings, g, flux, flux_sq):
                 # The bake's denoised lightmap of these photons. Its noise figure needs
                 # both halves denoised too (two more filter calls): every
                 # DENOISE_NOISE_EVERY-th denoised refresh from the second (and always
@@ -1076,6 +1081,11 @@ class Session:
         self._last_refresh = None
         self.cache = {}  # the refreshes' coarse maps and GL objects (refresh)
         self.eye = None  # Specular View: the eye the pictures are gathered for
+        self.quick_until = 0.0  # kernel-only refreshes until then (edited)
+
+    def edited(self):
+        """A light edit kept the loop: kernel-only refreshes for EDIT_KERNEL_SECONDS."""
+        self.quick_until = time.perf_counter() + EDIT_KERNEL_SECONDS
 
     def step(self, force=False):
         """Trace (unforked) or wait a little, and refresh when due; returns the new Frame
@@ -1100,7 +1110,7 @@ class Session:
             return None
         self._last_refresh = now
         self.frame = refresh(self.groups, totals, self.settings, cache=self.cache,
-                             eye=self.eye)
+                             eye=self.eye, denoise=now >= self.quick_until)
         self.frames += 1
         return self.frame
 
@@ -1231,6 +1241,7 @@ def serve(stdin, stdout):
     last = 0.0
     last_photons = -1
     eye = None    # Specular View: the viewport's eye, ("eye", xyz) messages
+    quick_until = 0.0  # kernel-only refreshes until then (a start: an edit)
     frame = None  # the last picture (gathered again for a new eye)
     while True:
         with lock:
@@ -1274,6 +1285,7 @@ def serve(stdin, stdout):
                     for k, g in enumerate(state["groups"]):
                         prepare_level(cache, k, g, state["settings"], MAX_LEVEL)
                 last, last_photons = 0.0, -1
+                quick_until = time.perf_counter() + EDIT_KERNEL_SECONDS
             elif msg[0] == "quit":
                 try:
                     _send(stdout, ("ok", "quit"))
@@ -1294,7 +1306,8 @@ def serve(stdin, stdout):
             closed.wait(0.01)
             continue
         last, last_photons = time.perf_counter(), totals.photons
-        frame = refresh(state["groups"], totals, state["settings"], cache=cache, eye=eye)
+        frame = refresh(state["groups"], totals, state["settings"], cache=cache, eye=eye,
+                        denoise=last >= quick_until)
         state["buffer"].write(frame, state["session"])
 
 

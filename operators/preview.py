@@ -350,6 +350,7 @@ class Controller:
         elif light_groups is not None and self.session is not None:
             # A light edit: the same loop (its refresh cache) with the new workers.
             self.session.groups = groups
+            self.session.edited()
             self.session.workers = preview_loop.TraceWorkers(
                 **trace_args, processes=self.processes, limit=self.limit,
                 groups=light_groups)
@@ -484,6 +485,7 @@ class Controller:
                                                     self.buffer, same_inputs=same_inputs)
             elif self.session is not None:
                 self.session.groups = engine_inputs(self.job)[0]
+                self.session.edited()
             return
         # The workers hold the old lights: stopped (and joined, so none still writes a
         # kept slot), forked again with the kept groups' slots and round counters.

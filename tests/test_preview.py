@@ -161,6 +161,25 @@ def test_error_falls_with_photons(sphere):
         assert n == pytest.approx(e, rel=0.25)
 
 
+def _bake_rounds(objects, rounds):
+    """A bake through BakeJob's stages that traces the preview's rounds 0..rounds-1
+    (round_photons(r) each, combined as a progressive bake combines them), gathered."""
+    job = pipeline.BakeJob(bpy.context, to_settings(bpy.context.scene.photon_gather),
+                           objects=objects)
+    engine = job.engine
+    job._read_scene()
+    job._build_uvs()
+    job._texel_maps()
+    engine.tscene = engine.trace_scene()
+    engine.find_invalid_texels()
+    sizes = [preview_loop.round_photons(r) for r in range(rounds)]
+    for r, n in enumerate(sizes):
+        for _ in engine.trace_round(n, r, sum(sizes[:r]), sum(sizes)):
+            pass
+    bake_gather.gather(engine)
+    return job
+
+
 def test_keep_equals_a_bake_of_the_same_rounds(sphere):
     """Keep gathers the preview's photons with the bake's settings: the same lightmap as a
     bake that traced the same rounds (round r = trace(round_index=r), combined
@@ -172,19 +191,7 @@ def test_keep_equals_a_bake_of_the_same_rounds(sphere):
     assert bpy.ops.photon_gather.preview_keep() == {"FINISHED"}
     kept = images_mod.read_pixels(ob.photon_gather.lightmap)[..., :3].astype(np.float64)
     # The reference: BakeJob's stages, the same three rounds (round_photons(r) each).
-    job = pipeline.BakeJob(bpy.context, to_settings(bpy.context.scene.photon_gather),
-                           objects=[ob])
-    engine = job.engine
-    job._read_scene()
-    job._build_uvs()
-    job._texel_maps()
-    engine.tscene = engine.trace_scene()
-    engine.find_invalid_texels()
-    sizes = [preview_loop.round_photons(r) for r in range(3)]
-    for r, n in enumerate(sizes):
-        for _ in engine.trace_round(n, r, sum(sizes[:r]), sum(sizes)):
-            pass
-    bake_gather.gather(engine)
+    job = _bake_rounds([ob], 3)
     reference = job.groups[0].rgba[..., :3].astype(np.float64)
     assert job.report.photons == ctl.totals.photons
     scale = reference.max()
@@ -666,20 +673,8 @@ def test_keep_of_a_view_preview_equals_a_view_bake_of_the_same_rounds():
     assert bpy.ops.photon_gather.preview_keep() == {"FINISHED"}
     kept = images_mod.read_pixels(made["Floor"].photon_gather.lightmap)[..., :3].astype(
         np.float64)
-    job = pipeline.BakeJob(bpy.context, to_settings(bpy.context.scene.photon_gather),
-                           objects=objects)
-    engine = job.engine
-    job._read_scene()
-    job._build_uvs()
-    job._texel_maps()
-    engine.tscene = engine.trace_scene()
-    engine.find_invalid_texels()
-    sizes = [preview_loop.round_photons(r) for r in range(3)]
-    for r, n in enumerate(sizes):
-        for _ in engine.trace_round(n, r, sum(sizes[:r]), sum(sizes)):
-            pass
-    assert engine.groups[0].dirs is not None
-    bake_gather.gather(engine)
+    job = _bake_rounds(objects, 3)
+    assert job.engine.groups[0].dirs is not None
     reference = job.groups[0].rgba[..., :3].astype(np.float64)
     assert job.report.photons == ctl.totals.photons
     assert np.abs(kept - reference).max() <= 1e-5 * reference.max()
@@ -715,6 +710,24 @@ def test_refreshes_denoise_as_the_bake_does():
     assert np.abs(shown - kept).max() <= 1e-5 * kept.max()
     assert noise == pytest.approx(made["Floor"].photon_gather.lightmap.get(
         images_mod.NOISE_PROPERTY), rel=1e-4)
+    # After a light edit the refreshes gather with the kernel for EDIT_KERNEL_SECONDS
+    # (the edit shows at the kernel's rate), then denoise again.
+    ctl = _controller(objects, 0)
+    try:
+        while not ctl.frame_stats.get("denoised"):
+            ctl.tick()
+        _light_edit(ctl, lambda: setattr(made["CeilingLight"].data, "energy", 40.0))
+        frames = ctl.frames_applied
+        while ctl.frames_applied == frames:
+            ctl.tick()
+        assert not ctl.frame_stats["denoised"] and ctl.rescales == 1
+        ctl.session.quick_until = 0.0  # as EDIT_KERNEL_SECONDS later
+        frames = ctl.frames_applied
+        while ctl.frames_applied == frames:
+            ctl.tick()
+        assert ctl.frame_stats["denoised"]
+    finally:
+        ctl.close()
     bake_helpers.configure(denoiser="NONE")
     ctl = _run(_controller(objects, 3))
     assert not ctl.frame_stats["denoised"]
