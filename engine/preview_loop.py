@@ -699,6 +699,10 @@ DENOISE_NOISE_EVERY = 8  # a denoised refresh measures its noise figure this oft
 # refresh costs ~3-4x a kernel one (README, Live preview), and the edit should show at
 # the kernel's rate; then they denoise again.
 EDIT_KERNEL_SECONDS = 2.0
+# A refresh denoises from this many times the bake's photons per texel: the preview's
+# progressive kernel beats the bake's fixed-target one, so the denoiser wins later
+# (README, Live preview: measured on the Cornell box at 336^2).
+DENOISE_PER_TEXEL_FACTOR = 2.0
 
 
 def needed_radius(flux, flux_sq, covered, target):
@@ -882,16 +886,17 @@ def release(cache):
 
 
 def denoises(settings, g, flux, flux_sq):
-    """Whether a refresh denoises this image, the bake's rule (bake_gather._denoise_fits):
-    ``settings.denoise`` 'OIDN' always, 'AUTO' from MIN_PHOTONS_PER_TEXEL photons per
-    texel in charts that give the network room, 'NONE' never."""
+    """Whether a refresh denoises this image, the bake's rule (bake_gather._denoise_fits)
+    but from DENOISE_PER_TEXEL_FACTOR x its photons per texel: ``settings.denoise``
+    'OIDN' always, 'AUTO' from that many photons per texel in charts that give the
+    network room, 'NONE' never."""
     from . import denoise
     if settings.denoise == "OIDN":
         return True
     if settings.denoise != "AUTO":
         return False
     if denoise.photons_per_texel(flux, flux_sq, g.surface_id, g.valid) < \
-            denoise.MIN_PHOTONS_PER_TEXEL:
+            DENOISE_PER_TEXEL_FACTOR * denoise.MIN_PHOTONS_PER_TEXEL:
         return False
     return denoise.charts_fit(g.surface_id, g.valid)
 
@@ -908,9 +913,8 @@ def _denoise_input(cache, k, g, settings, flux, flux_a, flux_sq):
 
 
 def _denoise_run(g, settings, irradiance, lum_a, fraction_a):
-    """denoise.denoise_bake on that input, as the bake runs it (no GL: any thread):
-    (denoised irradiance, the denoised halves for the noise figure, or None where
-    ``lum_a`` is None)."""
+    """denoise.denoise_bake on that input, as the bake runs it: (denoised irradiance,
+    the denoised halves for the noise figure, or None where ``lum_a`` is None)."""
     from . import denoise
     mask = (g.surface_id > 0) & (g.coverage >= 0.999)
     return denoise.denoise_bake(irradiance, lum_a, fraction_a, g.surface_id, g.valid, g.area,

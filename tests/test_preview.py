@@ -683,7 +683,7 @@ def test_keep_of_a_view_preview_equals_a_view_bake_of_the_same_rounds():
 # ----------------------------------------------------------------------------- denoiser
 
 def test_refreshes_denoise_as_the_bake_does():
-    """Past the bake's AUTO threshold (denoise.MIN_PHOTONS_PER_TEXEL photons per texel,
+    """Past the bake's AUTO threshold (DENOISE_PER_TEXEL_FACTOR x its photons per texel,
     charts of 64+ texels) the preview's picture is the bake's denoised lightmap of its
     photons: the last picture equals Keep's (the same gather and filter calls on the same
     photon map; float32 rounding of sums in another order: 1e-5 of the largest texel),
@@ -699,7 +699,7 @@ def test_refreshes_denoise_as_the_bake_does():
     g = ctl.job.groups[0]
     assert denoise.photons_per_texel(ctl.totals.flux[0], ctl.totals.flux_sq[0],
                                      g.maps.surface_id, g.valid) >= \
-        denoise.MIN_PHOTONS_PER_TEXEL
+        preview_loop.DENOISE_PER_TEXEL_FACTOR * denoise.MIN_PHOTONS_PER_TEXEL
     preview._LAST = ctl
     assert ctl.frame_stats["denoised"] and "denoised" in preview.status_line()
     shown = images_mod.read_pixels(made["Floor"].photon_gather.lightmap)[..., :3].astype(
