@@ -16,6 +16,10 @@ converges. Prints the numbers; asserts nothing.
    (10 M photons, target noise 1 %, cached in benchmarks/cache/), and TIME bakes of 5 s
    and S s for comparison. ``--pictures DIR`` writes the preview's atlas at 1, 5 and 20 s
    (tone-mapped PNG).
+3. **Specular View** (``--view S``; 336^2, the floor made metallic, roughness 0.4): the
+   headless loop for S seconds with specular DIFFUSE, then VIEW (refreshes, their
+   seconds, photons), then the camera moved five times: how long each new picture (the
+   view gather of the same photons for the new eye) takes.
 """
 import argparse
 import importlib.util
@@ -99,6 +103,50 @@ def ui_path(bpy, res, seconds, edit=False):
         print(f"  moved the light: restart tick {restart_ticks * 1000:.0f} ms (re-read of the "
               f"lights, workers forked again), new picture {edit_latency:.2f} s after the edit"
               if edit_latency else "  moved the light: no new picture in time", flush=True)
+
+
+def view_path(bpy, seconds, res=336):
+    from photon_gather.operators import preview
+    from photon_gather.operators.properties import to_settings
+    objects = _objects(bpy)
+    mat = bpy.data.objects["Floor"].active_material
+    bsdf = next(n for n in mat.node_tree.nodes if n.type == "BSDF_PRINCIPLED")
+    saved = bsdf.inputs["Metallic"].default_value, bsdf.inputs["Roughness"].default_value
+    bsdf.inputs["Metallic"].default_value, bsdf.inputs["Roughness"].default_value = 1.0, 0.4
+    cam = bpy.context.scene.camera
+    home = cam.location.copy()
+    try:
+        for spec in ("DIFFUSE", "VIEW"):
+            settings = to_settings(bpy.context.scene.photon_gather, resolution=res,
+                                   specular=spec)
+            ctl = preview.Controller(bpy.context, settings, objects, use_server=False)
+            frames, moves = [], []
+            try:
+                ctl.follow_eye(bpy.context)
+                t0 = time.perf_counter()
+                while time.perf_counter() - t0 < seconds:
+                    f = ctl.session.step()
+                    if f is not None:
+                        frames.append((time.perf_counter() - t0, f.gather_seconds, f.photons))
+                for _ in range(5 if spec == "VIEW" else 0):
+                    cam.location.x += 0.3
+                    bpy.context.view_layer.update()
+                    t = time.perf_counter()
+                    ctl.follow_eye(bpy.context)
+                    ctl.session.step()
+                    moves.append(time.perf_counter() - t)
+            finally:
+                ctl.close()
+                cam.location = home
+            rate = (len(frames) - 1) / (frames[-1][0] - frames[0][0]) if len(frames) > 1 else 0
+            print(f"{res}^2 {spec}: {len(frames)} refreshes in {seconds:g} s ({rate:.2f}/s "
+                  f"after the first), median refresh {np.median([f[1] for f in frames]):.2f} s, "
+                  f"{frames[-1][2] / 1e6:.2f} M photons", flush=True)
+            if moves:
+                print("  camera moved: the new eye's picture in "
+                      + ", ".join(f"{m:.2f} s" for m in moves), flush=True)
+    finally:
+        bsdf.inputs["Metallic"].default_value, bsdf.inputs["Roughness"].default_value = saved
 
 
 def _lum(rgb):
@@ -218,6 +266,8 @@ def main(argv):
     ap.add_argument("--error", type=float, default=20.0)
     ap.add_argument("--skip-error", action="store_true")
     ap.add_argument("--pictures", default=None)
+    ap.add_argument("--view", type=float, default=0.0,
+                    help="seconds of the Specular View timing (0: not run)")
     ap.add_argument("--cache", default=None,
                     help="folder of the reference bake (default benchmarks/cache, shared by "
                          "every worktree: a reference made by other code is keyed alike)")
@@ -229,6 +279,8 @@ def main(argv):
         ui_path(bpy, res, args.seconds, edit=res == args.ticks[0])
     if not args.skip_error:
         error_vs_time(bpy, args.error, args.pictures, args.cache)
+    if args.view > 0:
+        view_path(bpy, args.view)
     return 0
 
 

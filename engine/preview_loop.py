@@ -703,6 +703,10 @@ EDIT_KERNEL_SECONDS = 2.0
 # progressive kernel beats the bake's fixed-target one, so the denoiser wins later
 # (README, Live preview: measured on the Cornell box at 336^2).
 DENOISE_PER_TEXEL_FACTOR = 2.0
+# After a denoised refresh the next waits this many times as long as it took (a denoise
+# costs ~3-4x a kernel refresh: without the pause the workers, niced below the gather
+# server, traced a quarter of the photons; README, Live preview).
+DENOISE_PAUSE = 1.0
 
 
 def needed_radius(flux, flux_sq, covered, target):
@@ -1065,6 +1069,15 @@ def refresh(groups, totals, settings, target=None, cache=None, level=None, eye=N
                  eye=None if eye is None else tuple(eye))
 
 
+def refresh_period(frame, seconds=REFRESH_SECONDS):
+    """Seconds from one refresh's start to the next: ``seconds``, and after a denoised
+    one (1 + DENOISE_PAUSE) x what it took, so the denoiser takes at most 1 / (1 +
+    DENOISE_PAUSE) of the refreshing process's time and the tracing workers keep theirs."""
+    if frame is None or not frame.denoised:
+        return float(seconds)
+    return max(float(seconds), (1.0 + DENOISE_PAUSE) * frame.gather_seconds)
+
+
 # ----------------------------------------------------------------------------- the loop
 
 class Session:
@@ -1104,7 +1117,8 @@ class Session:
         else:
             time.sleep(0.01)
         now = time.perf_counter()
-        due = self._last_refresh is None or now - self._last_refresh >= self.refresh_seconds
+        due = self._last_refresh is None or \
+            now - self._last_refresh >= refresh_period(self.frame, self.refresh_seconds)
         if not (due or force):
             return None
         totals = self.workers.totals()
@@ -1302,7 +1316,7 @@ def serve(stdin, stdout):
             frame = review(state["groups"], frame, eye, state["settings"])
             state["buffer"].write(frame, state["session"])
             continue
-        if state is None or time.perf_counter() - last < REFRESH_SECONDS:
+        if state is None or time.perf_counter() - last < refresh_period(frame):
             closed.wait(0.01)
             continue
         totals = combine(state["parts"])
