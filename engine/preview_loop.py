@@ -681,8 +681,8 @@ class Frame:
     irradiance: list = field(default_factory=list)
     level: int = 0  # halvings of the resolution it was gathered at (gather_level)
     denoised: bool = False  # an image of it went through the denoiser (denoises)
-    # Per image (irradiance with the direct term, radius per texel, the surface ids
-    # finish dilates from): what the view gather (Specular View) starts from.
+    # Per image (irradiance with the direct term, the surface ids finish dilates
+    # from): what the view gather (Specular View) starts from.
     views: list = field(default_factory=list)
     dirs: list = None  # the photons' direction reservoirs per image (Specular View)
     eye: tuple = None  # the eye the pictures were gathered for (Specular View)
@@ -707,6 +707,7 @@ DENOISE_PER_TEXEL_FACTOR = 2.0
 # costs ~3-4x a kernel refresh: without the pause the workers, niced below the gather
 # server, traced a quarter of the photons; README, Live preview).
 DENOISE_PAUSE = 1.0
+MAX_PAUSE = 1.0  # s: a slow refresh (its noise figure measured) is not followed by a long gap
 
 
 def needed_radius(flux, flux_sq, covered, target):
@@ -893,12 +894,12 @@ def denoises(settings, g, flux, flux_sq):
     """Whether a refresh denoises this image, the bake's rule (bake_gather._denoise_fits)
     but from DENOISE_PER_TEXEL_FACTOR x its photons per texel: ``settings.denoise``
     'OIDN' always, 'AUTO' from that many photons per texel in charts that give the
-    network room, 'NONE' never."""
+    network room, 'NONE' never; never where OIDN does not load."""
     from . import denoise
+    if settings.denoise not in ("AUTO", "OIDN") or not denoise.available()[0]:
+        return False
     if settings.denoise == "OIDN":
         return True
-    if settings.denoise != "AUTO":
-        return False
     if denoise.photons_per_texel(flux, flux_sq, g.surface_id, g.valid) < \
             DENOISE_PER_TEXEL_FACTOR * denoise.MIN_PHOTONS_PER_TEXEL:
         return False
@@ -928,21 +929,24 @@ def _denoise_run(g, settings, irradiance, lum_a, fraction_a):
 def view_rgba(groups, views, dirs, eye, settings):
     """Specular View (gpu_passes.view_gather, the bake's view_gather.apply): per image
     the light every texel sends toward ``eye``, from a refresh's ``views`` (irradiance,
-    radius, surface ids) and direction reservoirs ``dirs``, as lightmaps (H, W, 4). An
+    surface ids) and direction reservoirs ``dirs``, as lightmaps (H, W, 4). An
     image without view parameters, or no eye, keeps E/pi."""
     from . import lightmap
 
     from ..gpu_passes import view_gather
     out = []
-    for k, (g, (irradiance, radius, sid)) in enumerate(zip(groups, views)):
+    for k, (g, (irradiance, sid)) in enumerate(zip(groups, views)):
         pad = int(settings.chart_padding)
         if g.view_params is None or eye is None:
             out.append(lightmap.finish(irradiance, sid, pad))
             continue
         d = None if dirs is None else dirs[k]
-        radius = np.rint(np.asarray(radius, np.float64)).astype(np.int64)
-        if d is not None:
-            radius = np.maximum(radius, view_gather.spec_min_radius(d.reservoirs))
+        # The lobe at the bake's smallest radius for its reservoirs (the bake's radius
+        # where it denoises: its input gather's is 0), whatever the kernel picked: the
+        # view gather's cost grows with the radius squared, and the first refreshes'
+        # kernels are wide. (The diffuse lobe is the refresh's own E.)
+        radius = np.full(g.surface_id.shape,
+                         view_gather.spec_min_radius(d.reservoirs) if d is not None else 1)
         result = view_gather.view_gather(
             irradiance, d, g.area, g.surface_id, g.normal, g.position, g.valid, radius, eye,
             view_gather.TexelParams(**g.view_params), settings.normal_threshold)
@@ -1018,15 +1022,13 @@ def refresh(groups, totals, settings, target=None, cache=None, level=None, eye=N
                     maps = coarse_maps(c, *maps)
                 result = gatherer.gather(maps[0], flux_sq=maps[2], flux_a=maps[1],
                                          target_noise=float(target))
-                both = np.concatenate([result.irradiance, result.lum_a[..., None],
-                                       result.radius[..., None].astype(np.float32)], axis=-1)
+                both = np.concatenate([result.irradiance, result.lum_a[..., None]], axis=-1)
                 for c in reversed(chain):
                     both = upsample(c, both, smooth=True)
                 irradiance = both[..., :3].astype(np.float64)
                 lum_a = both[..., 3].astype(np.float64)
                 gathered = gg.surface_id > 0  # the radii in texels of this image
                 radius = result.radius[gathered] * 2.0 ** lv
-                radius_map = both[..., 4] * 2.0 ** lv
                 halves = (None, lum_a / f, (irradiance @ LUMINANCE - lum_a) / (1.0 - f),
                           mask) if 0.0 < f < 1.0 else None
             if chain and ("reached", k, lv) not in cache:
@@ -1040,7 +1042,7 @@ def refresh(groups, totals, settings, target=None, cache=None, level=None, eye=N
             sid = g.surface_id if g.valid is None else np.where(g.valid, g.surface_id, 0)
             if chain:  # texels no block of their island reaches: dilated
                 sid = np.where(cache[("reached", k, lv)], sid, 0)
-            views.append((irradiance, radius_map, sid))
+            views.append((irradiance, sid))
             rgba.append(lightmap.finish(irradiance, sid, int(settings.chart_padding)))
             irr_all.append(irradiance)
             if halves is not None:
@@ -1071,11 +1073,12 @@ def refresh(groups, totals, settings, target=None, cache=None, level=None, eye=N
 
 def refresh_period(frame, seconds=REFRESH_SECONDS):
     """Seconds from one refresh's start to the next: ``seconds``, and after a denoised
-    one (1 + DENOISE_PAUSE) x what it took, so the denoiser takes at most 1 / (1 +
-    DENOISE_PAUSE) of the refreshing process's time and the tracing workers keep theirs."""
+    one what it took and DENOISE_PAUSE x that again (at most MAX_PAUSE s more), so the
+    tracing workers keep a share of the cores."""
     if frame is None or not frame.denoised:
         return float(seconds)
-    return max(float(seconds), (1.0 + DENOISE_PAUSE) * frame.gather_seconds)
+    g = float(frame.gather_seconds)
+    return max(float(seconds), g + min(DENOISE_PAUSE * g, MAX_PAUSE))
 
 
 # ----------------------------------------------------------------------------- the loop

@@ -233,14 +233,15 @@ def engine_inputs(job):
 
 def preview_denoiser(s):
     """The refreshes' denoiser, the bake's rule (BakeRun.choose_denoiser): 'AUTO' with
-    the default gather (SURFACE, automatic radius) where OIDN loads (per image, from
-    enough photons per texel: preview_loop.denoises), 'OIDN' asked for (a BakeError
-    where it does not load), else 'NONE'."""
-    from ..engine import denoise
+    the default gather (SURFACE, automatic radius), 'OIDN' asked for, else 'NONE'. Where
+    OIDN does not load the refreshes use the kernel (preview_loop.denoises; Keep says
+    why, as the bake does). The library is loaded by whoever refreshes (the gather
+    server), never here: Blender's process forks the tracing workers, and a fork of a
+    process holding OIDN's libraries took ~0.15 s longer."""
     if s.denoiser == "NONE" or (s.denoiser == "AUTO" and not (
             s.gather_method == "SURFACE" and s.auto_kernel)):
         return "NONE"
-    return s.denoiser if denoise.resolve(s.denoiser) == "OIDN" else "NONE"
+    return s.denoiser
 
 
 def _commit(job, rgba, photons, noise):
