@@ -49,6 +49,11 @@ The pieces:
   COARSE_RADIUS texels or more the refresh gathers at half (or a quarter) resolution,
   2x2 blocks, and interpolates back (``coarsen``, ``upsample``): a sixteenth of the cost
   where the kernel blurs over more than the block anyway.
+  Past the bake's denoiser rule (``denoises``) the refresh is the bake's denoised
+  lightmap of the photons so far instead (``_denoise_input``, ``_denoise_run``).
+  With Specular View the slots also hold the photons' direction reservoirs
+  (``photon_dirs``), merged like the flux, and the refresh gathers the view for an eye
+  (``view_rgba``), again for a new eye without re-tracing (``review``).
   ``serve()`` runs it in a separate Python process (the UI path: the gather holds the
   GIL for its whole readback, hundreds of ms at 512^2 on llvmpipe, so a thread would
   stall Blender), writing the lightmaps into a shared double buffer the Blender process
