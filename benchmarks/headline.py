@@ -592,6 +592,9 @@ def run_case(case, cache_dir, fresh_cycles=False, skip_photon_gather=False, prob
                 + (f", est. noise {_f(row.get('est_noise'))}, r={row.get('kernel_radius')}"
                    if "est_noise" in row else "")
                 + ("  LAYOUT MISMATCH" if "layout_mismatch" in row else ""))
+            if row.get("stage_seconds"):
+                log("      stages: " + ", ".join(f"{k} {v:.2f}"
+                                                 for k, v in row["stage_seconds"].items()))
     info["seconds"] = round(time.perf_counter() - t_case, 1)
     return info, rows
 

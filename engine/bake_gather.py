@@ -6,12 +6,17 @@ import time
 
 import numpy as np
 
+# Stages timed inside the gather (BakeReport.stage_seconds holds each once).
+NESTED = ("denoise", "noise figure")
+
 
 def gather(run):
     """Gather every group of ``run``, then estimate the noise (each round calls it)."""
     from . import lightmap
 
     start = time.perf_counter()
+    stages = run.report.stage_seconds
+    nested = sum(stages.get(k, 0.0) for k in NESTED)
     s = run.settings
     surface = s.gather_method == "SURFACE"
     for group in run.groups:
@@ -31,6 +36,7 @@ def gather(run):
             # L toward the camera is stored as it is (finish divides by pi).
             irradiance = np.pi * view_gather.apply(run, group)
         group.rgba = lightmap.finish(irradiance, sid, s.chart_padding)
+    noise_start = time.perf_counter()
     if surface and all(g.lum_a is not None for g in run.groups):
         estimate_noise_surface(run)
         if any(g.denoise for g in run.groups):
@@ -41,7 +47,9 @@ def gather(run):
                                        int(radii.max()))
     else:
         estimate_noise(run)
-    run.timed("gather", start)
+    run.timed("noise figure", noise_start)
+    # The gather's own seconds: the stages timed inside it are counted once, apart.
+    run.timed("gather", start + sum(stages.get(k, 0.0) for k in NESTED) - nested)
 
 
 def _surface_inputs(group, s, n_max):
@@ -199,20 +207,22 @@ def estimate_noise_surface(run):
 
 
 def _denoise_fits(run, group):
-    """AUTO denoises an image that holds enough photons per texel for the network
-    (denoise.photons_per_texel) and whose charts give it room (denoise.charts_fit:
+    """AUTO denoises an image that holds enough photons per texel, or per chart, for the
+    network (denoise.photons_per_texel, MIN_CHART_PHOTONS) and whose charts give it room (denoise.charts_fit:
     Lightmap Pack's one island per face does not); OIDN asked for denoises every image."""
     from . import denoise
 
     if run.settings.denoiser == "OIDN":
         return True
-    per_texel = denoise.photons_per_texel(group.flux, group.flux_sq, group.maps.surface_id,
-                                          group.valid)
-    if per_texel < denoise.MIN_PHOTONS_PER_TEXEL:
+    sid = group.maps.surface_id
+    per_texel = denoise.photons_per_texel(group.flux, group.flux_sq, sid, group.valid)
+    per_chart = per_texel * denoise.median_chart_texels(sid, group.valid)
+    if per_texel < denoise.MIN_PHOTONS_PER_TEXEL and per_chart < denoise.MIN_CHART_PHOTONS:
         run.warnings.add(
             f"Lightmap '{group.image_name}': about {per_texel:.1f} photons per texel, too "
             f"few for the denoiser (it measures better from ~{denoise.MIN_PHOTONS_PER_TEXEL:g}"
-            "): baked with the gather's kernel only (more photons let it denoise; "
+            f", or ~{denoise.MIN_CHART_PHOTONS:,} in a median chart, here {per_chart:,.0f}): "
+            "baked with the gather's kernel only (more photons let it denoise; "
             "Denoiser: Open Image Denoise forces it)")
         return False
     if denoise.charts_fit(group.maps.surface_id, group.valid):
@@ -226,17 +236,22 @@ def _denoise_fits(run, group):
 
 def denoise_group(run, group, irradiance):
     """The learned denoiser on one lightmap's gathered light (engine.denoise): chart
-    by chart, level kept; the denoised halves are kept for the noise figure."""
+    by chart, level kept; the denoised halves are kept for the noise figure (timed
+    apart: the report's "noise figure" stage)."""
     from . import denoise
 
     start = time.perf_counter()
-    mask = (group.maps.surface_id > 0) & (group.maps.coverage >= 0.999)
-    irradiance, group.denoised_halves = denoise.denoise_bake(
-        irradiance, group.lum_a, run.trace_result.photons_a / max(run.report.photons, 1),
-        group.maps.surface_id, group.valid, group.maps.area, mask, seed=run.settings.seed)
+    maps = group.maps
+    out = denoise.denoise_image(irradiance, maps.surface_id, group.valid, maps.area)
     run.report.denoiser = "OIDN RTLightmap"
     run.timed("denoise", start)
-    return irradiance
+    start = time.perf_counter()
+    mask = (maps.surface_id > 0) & (maps.coverage >= 0.999)
+    group.denoised_halves = denoise.denoise_halves(
+        irradiance, out, group.lum_a, run.trace_result.photons_a / max(run.report.photons, 1),
+        maps.surface_id, group.valid, maps.area, mask, seed=run.settings.seed)
+    run.timed("noise figure", start)
+    return out
 
 
 def estimate_noise_denoised(run):

@@ -103,6 +103,9 @@ class BakeReport:
     images: int = 0
     photons: int = 0
     seconds: float = 0.0
+    # Seconds per stage, each counted once, in the order they ran: read scene, atlas,
+    # texel maps, trace scene, [daylight pilot], invalid texels, photons (every round),
+    # gather, [denoise], noise figure, write (stage_text says them).
     stage_seconds: dict = field(default_factory=dict)
     skipped: list = field(default_factory=list)
     warnings: list = field(default_factory=list)
@@ -139,6 +142,11 @@ class BakeReport:
     # With portals: the share of the outside discs' photons that still reach a baked
     # surface (openings no portal covers let daylight in too; None: no portals, or none).
     daylight_uncovered: float = None
+
+    def stage_text(self):
+        """Where the seconds went: "read scene 0.01 s, atlas 0.03 s, ..." (each stage
+        once; the rest of ``seconds`` is the adapter's own work between stages)."""
+        return ", ".join(f"{name} {t:.2f} s" for name, t in self.stage_seconds.items())
 
     def summary(self):
         text = (f"Baked {self.objects} object{'s' * (self.objects != 1)} into "
@@ -429,7 +437,7 @@ class BakeRun:
         s = self.settings
         start = time.perf_counter()
         self.tscene = self.trace_scene()
-        self.timed("photons", start)
+        self.timed("trace scene", start)
         self.measure_daylight()
         self.find_invalid_texels()
         cap = int(s.photons)

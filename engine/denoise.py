@@ -73,6 +73,16 @@ NOISE_TEXELS = 1 << 16  # texels whose denoised halves give the noise figure
 # is worse than the kernel at 100k photons (~1.3 per texel: 6.5 % against 5.9 %) and
 # better from 300k (~4: 3.8 % against 4.6 %).
 MIN_PHOTONS_PER_TEXEL = 2.5
+# ... or from this many photon deposits in the chart of the median texel (photons per
+# texel x median_chart_texels): the kernel is capped at max_kernel_radius texels, so at
+# high resolution it runs short of photons while the network, seeing a chart of many
+# texels, still measures better. Measured on the Cornell box (README "Numbers"): at 512^2
+# per object the denoised map is better at every count from 100k photons (0.1 per texel:
+# 10.2 % against the kernel's 13.1 %; 300k 6.5 % / 7.7 %; 1M 3.4 % / 4.3 %), at 128^2
+# from ~150k (5.1 % / 5.2 %). 22,500 is 2.5 per texel on the 128^2 box's median chart
+# (9,025 texels), so there both rules agree; the closed sphere's charts (~1,100 texels)
+# keep the per-texel rule.
+MIN_CHART_PHOTONS = 22_500
 INPUT_SCALE = 0.18  # OIDN's inputScale for charts at mean 1: its autoexposure's key
 MAX_SCALE = 4.0     # a chart's level correction is clamped to [1/4, 4] (never reached
                     # on a chart with light; guards a chart the network zeroes)
@@ -244,46 +254,59 @@ def denoise_charts(maps_list, surface_id, keep, area=None, margin=MARGIN, thread
     texel areas for the per-chart energy correction (None: texel count weights).
     Returns the list of denoised maps (float64)."""
     m = int(margin)
-    # Pad the layout by the margin, so every crop holds its chart with m texels of its
-    # own light on every side (a chart at the image's edge too).
     sid = np.where(np.asarray(keep, dtype=bool), np.asarray(surface_id), 0).astype(np.int64)
-    sid = np.pad(sid, m)
-    stack = np.concatenate([np.asarray(v, dtype=np.float64) for v in maps_list], axis=-1)
-    stack = np.pad(stack, ((m, m), (m, m), (0, 0)))
-    weight = np.ones(sid.shape) if area is None else np.pad(np.asarray(area, np.float64), m)
-    n = len(maps_list)
-    boxes = _chart_boxes(sid)
-    outs = [stack[..., 3 * k:3 * k + 3].copy() for k in range(n)]
-    for i in sorted(boxes):
-        y0, y1, x0, x1 = boxes[i]
-        y0, y1, x0, x1 = y0 - m, y1 + m, x0 - m, x1 + m
-        own = sid[y0:y1, x0:x1] == i
-        crop = np.where(own[..., None], stack[y0:y1, x0:x1], 0.0)
-        # Grow the chart by GROW texels (its own light only, never a neighbour's); the
-        # rest of its crop stays black.
-        # (Invalid texels inside a chart, the floor under a box, stay black but for
-        # the GROW ring: filling them with the chart's light measured the same on the
-        # Cornell floor, 3.7 % vs 3.65 % away from the boxes at 1 M photons.)
-        crop, _ = lightmap.dilate(crop, own.astype(np.int64), GROW if grow is None else grow)
-        wt = weight[y0:y1, x0:x1][own]
+    height, width = sid.shape
+    maps = [np.asarray(v, dtype=np.float64) for v in maps_list]
+    weight = np.ones(sid.shape) if area is None else np.asarray(area, np.float64)
+    n = len(maps)
+    outs = [v.copy() for v in maps]
+    for i, (y0, y1, x0, x1) in sorted(_chart_boxes(sid).items()):
+        # Each crop holds its chart with m texels around it, black past the image's
+        # edge (a chart at the edge too): only the crop is cut out and padded.
+        a0, a1, b0, b1 = max(y0 - m, 0), min(y1 + m, height), max(x0 - m, 0), min(x1 + m, width)
+        pads = ((a0 - y0 + m, y1 + m - a1), (b0 - x0 + m, x1 + m - b1))
+        inner = sid[a0:a1, b0:b1] == i
+        own = np.pad(inner, pads)
+        values = np.pad(np.concatenate([v[a0:a1, b0:b1] for v in maps], axis=-1),
+                        pads + ((0, 0),))
+        got = _filter_crop(values, own, weight[a0:a1, b0:b1][inner], n, threads, grow)
         for k in range(n):
-            part = crop[..., 3 * k:3 * k + 3]
-            src = stack[y0:y1, x0:x1, 3 * k:3 * k + 3][own]
-            # Each chart at its own exposure (mean luminance 1, OIDN's autoexposure
-            # off): one filter call per chart, so nothing of another chart, not even
-            # its brightness, reaches it.
-            mean = float(np.mean(src @ LUMINANCE))
-            if not mean > 0:
-                continue  # a black chart stays black
-            got = run_filter(np.maximum(part / mean, 0.0), threads, INPUT_SCALE)
-            got = np.maximum(got[own].astype(np.float64), 0.0) * mean
-            # The level kept: the chart's energy (sum of E x area) is its input's.
-            e_in = float(np.sum(wt * (src @ LUMINANCE)))
-            e_out = float(np.sum(wt * (got @ LUMINANCE)))
-            scale = min(max(e_in / e_out, 1.0 / MAX_SCALE), MAX_SCALE) if e_out > 0 else 1.0
-            region = outs[k][y0:y1, x0:x1]
-            region[own] = got * scale
-    return [out[m:-m, m:-m] if m else out for out in outs]
+            if got[k] is not None:
+                outs[k][a0:a1, b0:b1][inner] = got[k]
+    return outs
+
+
+def _filter_crop(values, own, wt, n, threads=0, grow=None, means=None):
+    """One filter call per map on one crop: ``values`` (h, w, 3 n), ``own`` the chart's
+    texels in it (h, w), ``wt`` their weights; ``means``: per map the luminance the
+    chart is scaled by (None: the mean of its texels here). Returns per map the
+    denoised values of the own texels (None: a black chart, left as it is)."""
+    crop = np.where(own[..., None], values, 0.0)
+    # Grow the chart by GROW texels (its own light only, never a neighbour's); the
+    # rest of its crop stays black.
+    # (Invalid texels inside a chart, the floor under a box, stay black but for
+    # the GROW ring: filling them with the chart's light measured the same on the
+    # Cornell floor, 3.7 % vs 3.65 % away from the boxes at 1 M photons.)
+    crop, _ = lightmap.dilate(crop, own.astype(np.int64), GROW if grow is None else grow)
+    result = []
+    for k in range(n):
+        part = crop[..., 3 * k:3 * k + 3]
+        src = part[own] @ LUMINANCE  # dilate keeps the own texels exactly
+        # Each chart at its own exposure (mean luminance 1, OIDN's autoexposure
+        # off): one filter call per chart, so nothing of another chart, not even
+        # its brightness, reaches it.
+        mean = float(np.mean(src)) if means is None else float(means[k])
+        if not mean > 0:
+            result.append(None)  # a black chart stays black
+            continue
+        got = run_filter(np.maximum(part / mean, 0.0), threads, INPUT_SCALE)
+        got = np.maximum(got[own].astype(np.float64), 0.0) * mean
+        # The level kept: the chart's energy (sum of E x area) is its input's.
+        e_in = float(np.sum(wt * src))
+        e_out = float(np.sum(wt * (got @ LUMINANCE)))
+        scale = min(max(e_in / e_out, 1.0 / MAX_SCALE), MAX_SCALE) if e_out > 0 else 1.0
+        result.append(got * scale)
+    return result
 
 
 def denoised_noise(groups, fraction_a):
@@ -303,9 +326,7 @@ def photons_per_texel(flux, flux_sq, surface_id, valid=None):
     """The mean number of photon deposits per covered (valid) texel of one lightmap, each
     texel's read as lum^2 / (sum of squared photon luminance): exact where its photons
     carry equal luminance, a little under where they differ. 0 without photons."""
-    keep = np.asarray(surface_id) > 0
-    if valid is not None:
-        keep &= np.asarray(valid, bool)
+    keep = _keep(surface_id, valid)
     if flux_sq is None or not keep.any():
         return 0.0
     lum = np.asarray(flux, np.float64)[keep] @ np.asarray(LUMINANCE)
@@ -314,23 +335,25 @@ def photons_per_texel(flux, flux_sq, surface_id, valid=None):
     return float(n.mean())
 
 
+def median_chart_texels(surface_id, valid=None):
+    """The valid texels of the chart that holds the median texel (0: no chart)."""
+    sid = np.asarray(surface_id)
+    keep = _keep(sid, valid)
+    _, counts = np.unique(sid[keep], return_counts=True)
+    if not counts.size:
+        return 0
+    sizes = np.sort(counts)
+    return int(sizes[np.searchsorted(np.cumsum(sizes), sizes.sum() / 2.0)])
+
+
 def charts_fit(surface_id, valid=None, min_texels=None):
     """Whether an image's charts give the network room: the chart that holds the median
     texel has at least ``MIN_CHART_TEXELS`` valid texels. Lightmap Pack's one island per
     face (the closed sphere at 128^2: islands of ~15 texels) does not: filtered alone,
     a chart of a few texels is all edge, and the kernel, which gathers across its seams,
     measures better there (tests/test_user_layouts.py)."""
-    sid = np.asarray(surface_id)
-    keep = sid > 0
-    if valid is not None:
-        keep &= np.asarray(valid, bool)
-    _, counts = np.unique(sid[keep], return_counts=True)
-    if not counts.size:
-        return False
-    sizes = np.sort(counts)
-    median_texel_chart = sizes[np.searchsorted(np.cumsum(sizes), sizes.sum() / 2.0)]
-    return int(median_texel_chart) >= int(MIN_CHART_TEXELS if min_texels is None
-                                          else min_texels)
+    chart = median_chart_texels(surface_id, valid)
+    return chart > 0 and chart >= int(MIN_CHART_TEXELS if min_texels is None else min_texels)
 
 
 def input_gather(n_min, n_max, target_noise):
@@ -343,9 +366,10 @@ def input_gather(n_min, n_max, target_noise):
 
 def noise_charts(surface_id, keep, budget=NOISE_TEXELS, seed=0):
     """The charts whose halves are denoised for the noise figure: all of them up to
-    ``budget`` texels, else charts in a seeded random order until the budget is met (the
-    figure is an RMS over texels; a quarter-million of them pins it to well under 1 %,
-    while two more filter calls over a 1352^2 atlas would cost seconds)."""
+    ``budget`` texels, else charts in a seeded random order until the budget is met
+    (two more filter calls over a 1352^2 atlas would cost seconds). Where charts are
+    left out, the figure's sampling error says what that costs
+    (``noise.relative_noise_rms``)."""
     sid = np.where(np.asarray(keep, bool), np.asarray(surface_id), 0)
     ids, counts = np.unique(sid[sid > 0], return_counts=True)
     if counts.sum() <= budget:
@@ -362,15 +386,37 @@ def denoise_bake(irradiance, lum_a, fraction_a, surface_id, valid, area, mask, t
     maps' surface ids and areas, ``valid`` (None: every covered texel) and the texels
     the noise figure measures. Returns (denoised irradiance (H, W, 3), the tuple for
     ``denoised_noise`` or None)."""
-    sid = np.asarray(surface_id)
-    keep = sid > 0
+    out = denoise_image(irradiance, surface_id, valid, area, threads)
+    return out, denoise_halves(irradiance, out, lum_a, fraction_a, surface_id, valid, area,
+                               mask, threads, seed)
+
+
+def _keep(surface_id, valid):
+    keep = np.asarray(surface_id) > 0
     if valid is not None:
         keep &= np.asarray(valid, bool)
-    irradiance = np.asarray(irradiance, np.float64)
-    out = denoise_charts([irradiance], sid, keep, area, threads=threads)[0]
+    return keep
+
+
+def denoise_image(irradiance, surface_id, valid, area, threads=0):
+    """The delivered lightmap: ``irradiance`` (H, W, 3) denoised chart by chart."""
+    return denoise_charts([np.asarray(irradiance, np.float64)], surface_id,
+                          _keep(surface_id, valid), area, threads=threads)[0]
+
+
+def denoise_halves(irradiance, out, lum_a, fraction_a, surface_id, valid, area, mask,
+                   threads=0, seed=0):
+    """The noise figure's input (``denoised_noise``): the two photon halves of
+    ``irradiance``, each scaled to a whole bake, denoised like the bake (``out``) on the
+    charts ``noise_charts`` picks (where it leaves some out, with the chart id of every
+    measured texel and the number of charts, for the figure's sampling error). None
+    without a half A."""
     f = float(fraction_a)
     if lum_a is None or not 0.0 < f < 1.0:
-        return out, None
+        return None
+    sid = np.asarray(surface_id)
+    keep = _keep(sid, valid)
+    irradiance = np.asarray(irradiance, np.float64)
     lum = irradiance @ LUMINANCE
     share = np.divide(np.asarray(lum_a, np.float64), lum, out=np.zeros_like(lum),
                       where=lum > 0)
@@ -378,7 +424,12 @@ def denoise_bake(irradiance, lum_a, fraction_a, surface_id, valid, area, mask, t
     # luminance): A / f and B / (1 - f).
     halves = [irradiance * (share / f)[..., None],
               irradiance * ((1.0 - share) / (1.0 - f))[..., None]]
-    some = keep & np.isin(sid, noise_charts(sid, keep, seed=seed))
+    picked = noise_charts(sid, keep, seed=seed)
+    some = keep & np.isin(sid, picked)
     d_a, d_b = denoise_charts(halves, sid, some, area, threads=threads)
-    return out, (out @ LUMINANCE, d_a @ LUMINANCE, d_b @ LUMINANCE,
-                 np.asarray(mask, bool) & some)
+    mask = np.asarray(mask, bool) & some
+    if picked.size == np.unique(sid[keep]).size:
+        return out @ LUMINANCE, d_a @ LUMINANCE, d_b @ LUMINANCE, mask
+    # Sampled charts: each chart a cell of the figure's sampling error.
+    return (out @ LUMINANCE, d_a @ LUMINANCE, d_b @ LUMINANCE, mask, np.where(some, sid, 0),
+            np.unique(sid[keep]).size)

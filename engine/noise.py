@@ -42,6 +42,10 @@ LUMA = _LUMA = LUMINANCE
 class NoiseEstimate:
     relative: float  # relative RMSE noise of the lightmap's luminance (0.05 = 5 %)
     texels: int      # texels the estimate was taken at
+    # One sigma of ``relative`` from measuring sampled charts only (relative: 0.02 =
+    # 2 % of the figure; 0 where every chart was measured, None where a single chart
+    # was): relative_noise_rms.
+    sampling_error: float = 0.0
 
 
 def interior_texels(surface_id):
@@ -128,20 +132,45 @@ def relative_noise_rms(groups, fraction_a):
     """sqrt(mean(Var_i / level_i^2)) over the masked texels with level > 0, Var = f (1 - f)
     (D_A - D_B)^2 the variance of a bake of n photons from two independent ones of f n
     and (1 - f) n photons, each scaled to a whole bake (D_A = A / f, D_B = B / (1 - f)).
-    ``groups``: per image (level, D_A, D_B, mask). A NoiseEstimate, or None."""
+    ``groups``: per image (level, D_A, D_B, mask), or (level, D_A, D_B, mask, cells,
+    cells in all) where only sampled charts were measured (denoise.noise_charts:
+    ``cells`` (H, W) the chart id of each measured texel, 0 elsewhere): then the figure's
+    sampling error (``NoiseEstimate.sampling_error``) is that of a ratio estimator R of
+    the mean squared relative noise over n of N charts drawn at random without
+    replacement, Var(R) = n (1 - n / N) s^2 / (texels measured)^2, s^2 the variance
+    over charts of (sum of the chart's squared relative noise - R x its texels); the
+    figure sqrt(R) has half R's relative error. A NoiseEstimate, or None."""
     f = float(fraction_a)
     if not (0.0 < f < 1.0):
         return None
-    rel_sum, count = 0.0, 0
-    for level, d_a, d_b, mask in groups:
+    rel_sum, count, sampled = 0.0, 0, []
+    for group in groups:
+        level, d_a, d_b, mask = group[:4]
         level = np.asarray(level, np.float64)
         mask = np.asarray(mask, bool) & (level > 0)
         diff = np.asarray(d_a, np.float64)[mask] - np.asarray(d_b, np.float64)[mask]
-        rel_sum += float(np.sum(f * (1.0 - f) * diff ** 2 / level[mask] ** 2))
+        rel = f * (1.0 - f) * diff ** 2 / level[mask] ** 2
+        rel_sum += float(np.sum(rel))
         count += int(mask.sum())
+        if len(group) > 4:
+            cells = np.asarray(group[4])[mask]
+            sampled.append((np.bincount(cells, weights=rel)[1:],
+                            np.bincount(cells)[1:].astype(np.float64), int(group[5])))
     if count == 0:
         return None
-    return NoiseEstimate(relative=float(np.sqrt(rel_sum / count)), texels=count)
+    ratio = rel_sum / count
+    error = 0.0
+    if sampled and ratio > 0:
+        var = 0.0
+        for y, x, total in sampled:
+            y, x = y[x > 0], x[x > 0]
+            n = y.size
+            if n < 2:
+                var = None  # one chart: its spread says nothing of the others
+                break
+            var += n * (1.0 - n / total) * float(np.var(y - ratio * x, ddof=1))
+        error = None if var is None else float(np.sqrt(var)) / count / (2.0 * ratio)
+    return NoiseEstimate(relative=float(np.sqrt(ratio)), texels=count, sampling_error=error)
 
 
 def photons_for_noise(photons, noise, target):

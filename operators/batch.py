@@ -206,6 +206,8 @@ def print_report(report):
     for message in report.warnings:
         print(f"photon_gather: warning: {message}")
     print(f"photon_gather: {report.summary()}")
+    if report.stage_seconds:
+        print(f"photon_gather: stages: {report.stage_text()}")
     for path in report.paths:
         print(f"photon_gather: wrote {path}")
 
