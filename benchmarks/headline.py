@@ -355,7 +355,8 @@ class ReportTap:
         if r is None:
             return {}
         out = {}
-        for name in ("noise", "kernel_radius", "rounds", "gather_method", "photons"):
+        for name in ("noise", "noise_sampling_error", "kernel_radius", "rounds",
+                     "gather_method", "photons"):
             value = getattr(r, name, None)
             if isinstance(value, (int, float, str)) or value is None:
                 out[{"noise": "est_noise", "photons": "photons_emitted"}.get(name, name)] = \

@@ -280,6 +280,7 @@ def _report_noise(run, estimate):
 
     s, r = run.settings, run.report
     r.noise = None if estimate is None else estimate.relative
+    r.noise_sampling_error = None if estimate is None else estimate.sampling_error
     r.target_noise = s.target_noise
     r.photons_for_target = noise.photons_for_noise(r.photons, r.noise, s.target_noise)
 

@@ -120,6 +120,9 @@ class BakeReport:
     # Estimated relative noise of the lightmaps (noise.estimate; None where it cannot be
     # measured), and the photons the same kernel needs for target_noise.
     noise: float = None
+    # One sigma of ``noise`` from measuring some charts only (relative; 0: every chart
+    # measured; None: not estimable): noise.NoiseEstimate.sampling_error.
+    noise_sampling_error: float = 0.0
     target_noise: float = 0.0
     photons_for_target: int = 0
     rounds: int = 0  # photon-tracing rounds (1 unless bake_until is NOISE or TIME)
@@ -164,6 +167,9 @@ class BakeReport:
             text += f", noise ~{self.noise:.1%} (estimated" + (
                 ", denoised" if self.denoiser != "none" else
                 ", per texel" if self.radius_range is not None else "")
+            if self.noise_sampling_error:
+                text += (f"; on sampled charts, "
+                         f"±{self.noise_sampling_error * self.noise:.1%}")
             if self.noise > self.target_noise > 0:
                 text += (f"; {self.target_noise:.1%} needs ~"
                          f"{self.photons_for_target / 1e6:.2f} M photons")

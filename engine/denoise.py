@@ -68,6 +68,7 @@ MARGIN = 8          # texels around a chart in its crop (black beyond GROW)
 GROW = 2            # texels the chart is dilated by before denoising
 MIN_CHART_TEXELS = 64  # AUTO denoises an image whose median texel's chart has as many
 NOISE_TEXELS = 1 << 16  # texels whose denoised halves give the noise figure
+MIN_NOISE_CHARTS = 4  # ... and at least this many (their spread: the sampling error)
 # AUTO denoises an image from this many photons per texel (photons_per_texel). Measured
 # on the Cornell box at 128^2 per object (README "Numbers"): the ungathered map denoised
 # is worse than the kernel at 100k photons (~1.3 per texel: 6.5 % against 5.9 %) and
@@ -255,25 +256,31 @@ def denoise_charts(maps_list, surface_id, keep, area=None, margin=MARGIN, thread
     Returns the list of denoised maps (float64)."""
     m = int(margin)
     sid = np.where(np.asarray(keep, dtype=bool), np.asarray(surface_id), 0).astype(np.int64)
-    height, width = sid.shape
     maps = [np.asarray(v, dtype=np.float64) for v in maps_list]
     weight = np.ones(sid.shape) if area is None else np.asarray(area, np.float64)
     n = len(maps)
     outs = [v.copy() for v in maps]
-    for i, (y0, y1, x0, x1) in sorted(_chart_boxes(sid).items()):
-        # Each crop holds its chart with m texels around it, black past the image's
-        # edge (a chart at the edge too): only the crop is cut out and padded.
-        a0, a1, b0, b1 = max(y0 - m, 0), min(y1 + m, height), max(x0 - m, 0), min(x1 + m, width)
-        pads = ((a0 - y0 + m, y1 + m - a1), (b0 - x0 + m, x1 + m - b1))
-        inner = sid[a0:a1, b0:b1] == i
-        own = np.pad(inner, pads)
-        values = np.pad(np.concatenate([v[a0:a1, b0:b1] for v in maps], axis=-1),
-                        pads + ((0, 0),))
-        got = _filter_crop(values, own, weight[a0:a1, b0:b1][inner], n, threads, grow)
+    for i, box in sorted(_chart_boxes(sid).items()):
+        window, pads, inner = _crop(sid, i, box, m)
+        values = np.concatenate([v[window] for v in maps], axis=-1)
+        got = _filter_crop(np.pad(values, pads + ((0, 0),)), np.pad(inner, pads),
+                           weight[window][inner], n, threads, grow)
         for k in range(n):
             if got[k] is not None:
-                outs[k][a0:a1, b0:b1][inner] = got[k]
+                outs[k][window][inner] = got[k]
     return outs
+
+
+def _crop(sid, i, box, margin):
+    """Chart ``i``'s crop: its box with ``margin`` texels around it, the part inside the
+    image as slices, the padding that completes it (black past the image's edge: a chart
+    at the edge gets its margin too), and the chart's texels in the slices."""
+    (y0, y1, x0, x1), m = box, int(margin)
+    height, width = sid.shape
+    a0, a1, b0, b1 = max(y0 - m, 0), min(y1 + m, height), max(x0 - m, 0), min(x1 + m, width)
+    window = (slice(a0, a1), slice(b0, b1))
+    return window, ((a0 - y0 + m, y1 + m - a1), (b0 - x0 + m, x1 + m - b1)), \
+        sid[window] == i
 
 
 def _filter_crop(values, own, wt, n, threads=0, grow=None, means=None):
@@ -375,7 +382,7 @@ def noise_charts(surface_id, keep, budget=NOISE_TEXELS, seed=0):
     if counts.sum() <= budget:
         return ids
     order = np.random.default_rng(int(seed)).permutation(ids.size)
-    take = order[:int(np.searchsorted(np.cumsum(counts[order]), budget)) + 1]
+    take = order[:max(int(np.searchsorted(np.cumsum(counts[order]), budget)) + 1, MIN_NOISE_CHARTS)]
     return np.sort(ids[take])
 
 
@@ -414,22 +421,34 @@ def denoise_halves(irradiance, out, lum_a, fraction_a, surface_id, valid, area, 
     f = float(fraction_a)
     if lum_a is None or not 0.0 < f < 1.0:
         return None
-    sid = np.asarray(surface_id)
-    keep = _keep(sid, valid)
+    keep = _keep(surface_id, valid)
+    sid = np.where(keep, np.asarray(surface_id), 0).astype(np.int64)
     irradiance = np.asarray(irradiance, np.float64)
-    lum = irradiance @ LUMINANCE
-    share = np.divide(np.asarray(lum_a, np.float64), lum, out=np.zeros_like(lum),
-                      where=lum > 0)
-    # Each half as a whole bake, with the colour of the whole (the figure is of the
-    # luminance): A / f and B / (1 - f).
-    halves = [irradiance * (share / f)[..., None],
-              irradiance * ((1.0 - share) / (1.0 - f))[..., None]]
+    lum_a = np.asarray(lum_a, np.float64)
+    weight = np.ones(sid.shape) if area is None else np.asarray(area, np.float64)
+    boxes = _chart_boxes(sid)
     picked = noise_charts(sid, keep, seed=seed)
-    some = keep & np.isin(sid, picked)
-    d_a, d_b = denoise_charts(halves, sid, some, area, threads=threads)
-    mask = np.asarray(mask, bool) & some
-    if picked.size == np.unique(sid[keep]).size:
-        return out @ LUMINANCE, d_a @ LUMINANCE, d_b @ LUMINANCE, mask
-    # Sampled charts: each chart a cell of the figure's sampling error.
-    return (out @ LUMINANCE, d_a @ LUMINANCE, d_b @ LUMINANCE, mask, np.where(some, sid, 0),
-            np.unique(sid[keep]).size)
+    d_a, d_b = np.zeros(sid.shape), np.zeros(sid.shape)
+    for i in picked:
+        # Only the picked charts' crops: the halves as whole bakes, with the colour of
+        # the whole (the figure is of the luminance): A / f and B / (1 - f).
+        window, pads, inner = _crop(sid, int(i), boxes[int(i)], MARGIN)
+        rgb = irradiance[window]
+        lum = rgb @ LUMINANCE
+        share = np.divide(lum_a[window], lum, out=np.zeros_like(lum), where=lum > 0)
+        halves = np.concatenate([rgb * (share / f)[..., None],
+                                 rgb * ((1.0 - share) / (1.0 - f))[..., None]], axis=-1)
+        got = _filter_crop(np.pad(halves, pads + ((0, 0),)), np.pad(inner, pads),
+                           weight[window][inner], 2, threads)
+        for d, g in zip((d_a, d_b), got):
+            if g is not None:
+                d[window][inner] = g @ LUMINANCE
+            else:
+                d[window][inner] = 0.0
+    some = np.isin(sid, picked)
+    mask = np.asarray(mask, bool) & keep
+    if picked.size == len(boxes):
+        return out @ LUMINANCE, d_a, d_b, mask
+    # Some charts: each chart's texels, for the figure's sampling error.
+    return (out @ LUMINANCE, d_a, d_b, mask & some, np.where(some, sid, 0),
+            np.bincount(np.where(mask, sid, 0).ravel()))

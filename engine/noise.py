@@ -132,18 +132,21 @@ def relative_noise_rms(groups, fraction_a):
     """sqrt(mean(Var_i / level_i^2)) over the masked texels with level > 0, Var = f (1 - f)
     (D_A - D_B)^2 the variance of a bake of n photons from two independent ones of f n
     and (1 - f) n photons, each scaled to a whole bake (D_A = A / f, D_B = B / (1 - f)).
-    ``groups``: per image (level, D_A, D_B, mask), or (level, D_A, D_B, mask, cells,
-    cells in all) where only sampled charts were measured (denoise.noise_charts:
-    ``cells`` (H, W) the chart id of each measured texel, 0 elsewhere): then the figure's
-    sampling error (``NoiseEstimate.sampling_error``) is that of a ratio estimator R of
-    the mean squared relative noise over n of N charts drawn at random without
-    replacement, Var(R) = n (1 - n / N) s^2 / (texels measured)^2, s^2 the variance
-    over charts of (sum of the chart's squared relative noise - R x its texels); the
+    ``groups``: per image (level, D_A, D_B, mask), or (level, D_A, D_B, mask, charts,
+    sizes) where only some charts were measured (denoise.noise_charts): ``charts`` (H, W)
+    the chart id of each measured texel (0 elsewhere), ``sizes`` the texels every chart
+    would have been measured at (indexed by id). Then ``sampling_error`` says how far
+    the figure may be from the one over every chart: the mean R is a texel-weighted
+    mean of the measured charts' means r_i, each r_i = r + e_i with e_i independent of
+    spread s^2 (estimated from the measured charts), so R - R_all = sum over measured
+    of x_i e_i (1/X_m - 1/X) - sum over the others of x_j e_j / X, whose variance
+    s^2 (sum_m x_i^2 (1/X_m - 1/X)^2 + sum_o x_j^2 / X^2) is known from the sizes; the
     figure sqrt(R) has half R's relative error. A NoiseEstimate, or None."""
     f = float(fraction_a)
     if not (0.0 < f < 1.0):
         return None
-    rel_sum, count, sampled = 0.0, 0, []
+    rel_sum, count = 0.0, 0
+    measured, others = [], []  # per chart (sum of squared relative noise, texels)
     for group in groups:
         level, d_a, d_b, mask = group[:4]
         level = np.asarray(level, np.float64)
@@ -153,23 +156,31 @@ def relative_noise_rms(groups, fraction_a):
         rel_sum += float(np.sum(rel))
         count += int(mask.sum())
         if len(group) > 4:
-            cells = np.asarray(group[4])[mask]
-            sampled.append((np.bincount(cells, weights=rel)[1:],
-                            np.bincount(cells)[1:].astype(np.float64), int(group[5])))
+            charts = np.asarray(group[4])[mask]
+            sizes = np.asarray(group[5], np.float64)
+            y = np.bincount(charts, weights=rel, minlength=sizes.size)
+            x = np.bincount(charts, minlength=sizes.size).astype(np.float64)
+            seen = x > 0
+            seen[0] = False
+            measured += list(zip(y[seen], x[seen]))
+            rest = ~seen & (sizes > 0)
+            rest[0] = False
+            others += list(sizes[rest])
     if count == 0:
         return None
     ratio = rel_sum / count
     error = 0.0
-    if sampled and ratio > 0:
-        var = 0.0
-        for y, x, total in sampled:
-            y, x = y[x > 0], x[x > 0]
-            n = y.size
-            if n < 2:
-                var = None  # one chart: its spread says nothing of the others
-                break
-            var += n * (1.0 - n / total) * float(np.var(y - ratio * x, ddof=1))
-        error = None if var is None else float(np.sqrt(var)) / count / (2.0 * ratio)
+    if others and ratio > 0:
+        y, x = np.array(measured).T if measured else (np.zeros(0), np.zeros(0))
+        x_o = np.asarray(others, np.float64)
+        if x.size < 2:
+            error = None  # one chart: its spread says nothing of the others
+        else:
+            spread = float(np.var(y / x, ddof=1))
+            big_x = x.sum() + x_o.sum()
+            var = spread * (float(np.sum(x ** 2)) * (1.0 / x.sum() - 1.0 / big_x) ** 2
+                            + float(np.sum(x_o ** 2)) / big_x ** 2)
+            error = float(np.sqrt(var)) / (2.0 * ratio)
     return NoiseEstimate(relative=float(np.sqrt(ratio)), texels=count, sampling_error=error)
 
 

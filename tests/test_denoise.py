@@ -263,3 +263,101 @@ def test_auto_leaves_a_map_short_of_photons_to_the_kernel():
     assert job.report.denoiser == "none"
     assert any("photons per texel, too few for the denoiser" in w for w in job.report.warnings)
     assert level == pytest.approx(1.0, rel=0.05)
+
+
+def test_sampled_noise_figure_agrees_with_the_full_one_within_its_stated_error():
+    """The noise figure from the charts noise_charts samples (a 1352^2 atlas's halves on
+    65,536 texels, not 1.2 M) against the figure over every chart, on a test map of 40
+    charts whose noise differs from chart to chart (2 % to 12 %, as the Cornell box's
+    walls and box sides do) and whose sizes differ 16x: over 40 sampling seeds the
+    deviation divided by the stated sampling error must look like a standard normal."""
+    from photon_gather.engine import noise
+
+    rng = np.random.default_rng(11)
+    side = [16, 32, 64]
+    sid = np.zeros((720, 720), np.int64)
+    level = np.zeros(sid.shape)
+    d_a, d_b = np.zeros(sid.shape), np.zeros(sid.shape)
+    chart, y, x = 0, 0, 0
+    while chart < 40:
+        s = side[chart % 3]
+        if x + s > 720:
+            x, y = 0, y + 70
+        chart += 1
+        box = (slice(y, y + s), slice(x, x + s))
+        sid[box] = chart
+        level[box] = 1.0
+        sigma = rng.uniform(0.02, 0.12) * math.sqrt(2.0)  # per half, as a whole bake
+        d_a[box] = 1.0 + sigma * rng.standard_normal((s, s))
+        d_b[box] = 1.0 + sigma * rng.standard_normal((s, s))
+        x += s + 4
+    keep = sid > 0
+    full = noise.relative_noise_rms([(level, d_a, d_b, keep)], 0.5)
+    assert full.sampling_error == 0.0
+    budget = int(keep.sum()) // 6
+    z = []
+    for seed in range(40):
+        picked = denoise.noise_charts(sid, keep, budget=budget, seed=seed)
+        assert denoise.MIN_NOISE_CHARTS <= picked.size < 40
+        some = np.isin(sid, picked)
+        est = noise.relative_noise_rms(
+            [(level, d_a, d_b, keep & some, np.where(some, sid, 0),
+              np.bincount(sid.ravel()))], 0.5)
+        assert est.sampling_error > 0
+        z.append((est.relative - full.relative) / (est.sampling_error * full.relative))
+    z = np.asarray(z)
+    # About a standard normal over 40 draws: RMS within [0.6, 1.5] (a normal's 99 %
+    # range is about [0.75, 1.25] for 40 draws, and the error is itself estimated from
+    # the spread of as few as MIN_NOISE_CHARTS charts: Student's t with 3 degrees of
+    # freedom, heavier tails), no draw past 5 sigma (t3 passes it in 1.5 % of draws),
+    # no bias beyond 0.5 sigma. Measured on test maps of seeds 11-14: RMS 0.93-1.36,
+    # the largest |z| 4.4.
+    rms = float(np.sqrt(np.mean(z ** 2)))
+    assert 0.6 < rms < 1.5, z
+    assert np.abs(z).max() < 5.0, z
+    assert abs(z.mean()) < 0.5, z
+
+
+def test_auto_denoises_large_charts_short_of_photons_per_texel():
+    """The per-chart rule (MIN_CHART_PHOTONS): at 512^2 per object the kernel, capped at
+    16 texels, runs short of photons where the denoiser still measures better (README):
+    0.3 photons per texel on a 200 x 200 chart (12,000 photons in it) is kernel, on a
+    400 x 400 one (48,000) denoised; 3 per texel on a small chart is denoised by the
+    per-texel rule whatever the chart."""
+    from types import SimpleNamespace
+
+    from photon_gather.engine import bake_gather
+    from photon_gather.engine.errors import Warnings
+
+    def decision(side, per_texel):
+        sid = np.zeros((side + 8, side + 8), np.int32)
+        sid[4:-4, 4:-4] = 1
+        phi = 1e-3
+        flux = np.where(sid > 0, per_texel * phi, 0.0)[..., None] * np.ones(3)
+        flux_sq = np.where(sid > 0, per_texel * phi * phi, 0.0)
+        group = SimpleNamespace(flux=flux, flux_sq=flux_sq, valid=sid > 0, image_name="L",
+                                maps=SimpleNamespace(surface_id=sid))
+        run = SimpleNamespace(settings=BakeSettings(), warnings=Warnings())
+        return bake_gather._denoise_fits(run, group), list(run.warnings)
+
+    fits, warnings = decision(200, 0.3)
+    assert not fits and "photons per texel, too few for the denoiser" in warnings[0]
+    assert decision(400, 0.3) == (True, [])
+    assert decision(40, 3.0) == (True, [])
+    assert not decision(40, 2.0)[0]
+
+
+@needs_oidn
+@pytest.mark.usefixtures("fresh_blender_scene")
+def test_the_report_breaks_the_seconds_down_by_stage():
+    job, _, _ = _sphere_bake(200_000)
+    stages = job.report.stage_seconds
+    for name in ("read scene", "atlas", "texel maps", "trace scene", "invalid texels",
+                 "photons", "gather", "denoise", "noise figure", "write"):
+        assert name in stages and stages[name] >= 0.0, (name, stages)
+    # Each stage counted once (the denoiser and the noise figure are no longer inside
+    # the gather's seconds): together no more than the bake (1 % for the timers' own
+    # rounding), and most of it (the adapter's own work between stages is small).
+    assert sum(stages.values()) <= job.report.seconds * 1.01
+    assert sum(stages.values()) >= 0.5 * job.report.seconds
+    assert job.report.stage_text().startswith("read scene ")
