@@ -208,8 +208,9 @@ def estimate_noise_surface(run):
 
 def _denoise_fits(run, group):
     """AUTO denoises an image that holds enough photons per texel, or per chart, for the
-    network (denoise.photons_per_texel, MIN_CHART_PHOTONS) and whose charts give it room (denoise.charts_fit:
-    Lightmap Pack's one island per face does not); OIDN asked for denoises every image."""
+    network (denoise.photons_per_texel, MIN_CHART_PHOTONS) and whose charts give it
+    room (denoise.charts_fit: Lightmap Pack's one island per face does not); OIDN asked
+    for denoises every image."""
     from . import denoise
 
     if run.settings.denoiser == "OIDN":
@@ -221,7 +222,8 @@ def _denoise_fits(run, group):
         run.warnings.add(
             f"Lightmap '{group.image_name}': about {per_texel:.1f} photons per texel, too "
             f"few for the denoiser (it measures better from ~{denoise.MIN_PHOTONS_PER_TEXEL:g}"
-            f", or ~{denoise.MIN_CHART_PHOTONS:,} in a median chart, here {per_chart:,.0f}): "
+            f", or ~{denoise.MIN_CHART_PHOTONS:,} in the median texel's chart, here "
+            f"{per_chart:,.0f}): "
             "baked with the gather's kernel only (more photons let it denoise; "
             "Denoiser: Open Image Denoise forces it)")
         return False
@@ -247,9 +249,10 @@ def denoise_group(run, group, irradiance):
     run.timed("denoise", start)
     start = time.perf_counter()
     mask = (maps.surface_id > 0) & (maps.coverage >= 0.999)
+    f = run.trace_result.photons_a / max(run.report.photons, 1)
     group.denoised_halves = denoise.denoise_halves(
-        irradiance, out, group.lum_a, run.trace_result.photons_a / max(run.report.photons, 1),
-        maps.surface_id, group.valid, maps.area, mask, seed=run.settings.seed)
+        irradiance, out, group.lum_a, f, maps.surface_id, group.valid, maps.area, mask,
+        seed=run.settings.seed)
     run.timed("noise figure", start)
     return out
 

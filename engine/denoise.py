@@ -360,7 +360,8 @@ def charts_fit(surface_id, valid=None, min_texels=None):
     a chart of a few texels is all edge, and the kernel, which gathers across its seams,
     measures better there (tests/test_user_layouts.py)."""
     chart = median_chart_texels(surface_id, valid)
-    return chart > 0 and chart >= int(MIN_CHART_TEXELS if min_texels is None else min_texels)
+    least = MIN_CHART_TEXELS if min_texels is None else min_texels
+    return chart > 0 and chart >= int(least)
 
 
 def input_gather(n_min, n_max, target_noise):
@@ -382,7 +383,8 @@ def noise_charts(surface_id, keep, budget=NOISE_TEXELS, seed=0):
     if counts.sum() <= budget:
         return ids
     order = np.random.default_rng(int(seed)).permutation(ids.size)
-    take = order[:max(int(np.searchsorted(np.cumsum(counts[order]), budget)) + 1, MIN_NOISE_CHARTS)]
+    enough = int(np.searchsorted(np.cumsum(counts[order]), budget)) + 1
+    take = order[:max(enough, MIN_NOISE_CHARTS)]
     return np.sort(ids[take])
 
 
