@@ -104,8 +104,9 @@ class BakeReport:
     photons: int = 0
     seconds: float = 0.0
     # Seconds per stage, each counted once, in the order they ran: read scene, atlas,
-    # texel maps, trace scene, [daylight pilot], invalid texels, photons (every round),
-    # gather, [denoise], noise figure, write (stage_text says them).
+    # texel maps, trace scene, [daylight pilot], invalid texels, [pilot: a progressive
+    # bake's first round], photons (the rounds), gather, [denoise], noise figure, write
+    # (gather, denoise and noise figure summed over the rounds; stage_text says them).
     stage_seconds: dict = field(default_factory=dict)
     skipped: list = field(default_factory=list)
     warnings: list = field(default_factory=list)
@@ -599,7 +600,10 @@ class BakeRun:
         if "error" in outcome:
             raise outcome["error"]
         self._merge_round(outcome["result"])
-        self.timed("photons", start)
+        # A progressive bake's first round is its pilot (what the next rounds are
+        # planned from): timed apart from the rounds after it.
+        pilot = s.bake_until != "PHOTONS" and round_index == 0
+        self.timed("pilot" if pilot else "photons", start)
         self._note_first_round()
 
     def _note_first_round(self):

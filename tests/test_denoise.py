@@ -192,6 +192,9 @@ def test_bake_until_noise_stops_on_the_denoised_figure():
     # about that error: measured 1.7 % at a 1.9 % estimate; 1.5x the target bounds it.
     assert job.report.noise <= 0.02
     assert job.report.photons < 1_000_000
+    # The pilot round is timed apart from the round it planned.
+    assert job.report.rounds >= 2
+    assert {"pilot", "photons", "noise figure"} <= set(job.report.stage_seconds)
     assert error < 0.03, error
     assert level == pytest.approx(1.0, rel=0.01)
 
