@@ -95,6 +95,15 @@ class AtlasGroup:
     denoised_halves: object = None  # (level, D_A, D_B, mask): denoise.denoise_bake
     dirs: object = None     # photon_dirs.DirectionMaps (specular 'VIEW', a lobe baked)
     view: object = None     # (H, W, 3) L toward the camera (specular 'VIEW')
+    # Directional lightmaps (settings.directional, engine/directional.py): the photons'
+    # direction sums (H, W, 3, 3), the first hits' (lighting FULL), and the finished
+    # extra images, (H, W, 4) float32 each in directional.SUFFIXES order.
+    dir_sums: object = None
+    first_dir_sums: object = None
+    directional: object = None
+    view_direct: object = None  # 'VIEW' with INDIRECT lighting: the direct irradiance per
+    #                             covered texel, for the final gather's lookups (computed once)
+    final_gathered: object = None  # (H, W) bool: texels whose lobe took the final gather
 
 
 @dataclass
@@ -105,8 +114,9 @@ class BakeReport:
     seconds: float = 0.0
     # Seconds per stage, each counted once, in the order they ran: read scene, atlas,
     # texel maps, trace scene, [daylight pilot], invalid texels, [pilot: a progressive
-    # bake's first round], photons (the rounds), gather, [denoise], noise figure, write
-    # (gather, denoise and noise figure summed over the rounds; stage_text says them).
+    # bake's first round], photons (the rounds), gather, [denoise], noise figure,
+    # [directional], write (gather, denoise and noise figure summed over the rounds;
+    # stage_text says them).
     stage_seconds: dict = field(default_factory=dict)
     skipped: list = field(default_factory=list)
     warnings: list = field(default_factory=list)
@@ -430,8 +440,15 @@ class BakeRun:
 
         tracer = raycast.resolve(self.settings.tracer)
         self.report.tracer = tracer
-        return build_trace_scene(self.scene, self.groups, self.settings.resolution,
-                                 self.scene_center, self.scene_radius, tracer=tracer)
+        tscene = build_trace_scene(self.scene, self.groups, self.settings.resolution,
+                                   self.scene_center, self.scene_radius, tracer=tracer)
+        if self.settings.specular == "VIEW" and self.scene.eye is not None:
+            # (Without a camera VIEW bakes E/pi as DIFFUSE does, the same photons.)
+            from . import ggx
+            tscene.lobes = ggx.lobe_table([getattr(m, "brdf", None) for m in self.scene.materials])
+            tscene.tri_material = np.concatenate(
+                [np.asarray(r.material, np.int64) for r in self.scene.records])
+        return tscene
 
     def trace_and_gather(self):
         """Trace and gather: once (bake_until PHOTONS), or in rounds until the noise
@@ -466,6 +483,7 @@ class BakeRun:
             planned = self.next_round(done, cap, gather_seconds)
             if planned <= 0:
                 break
+        bake_gather.gather_directional(self)
         for group in self.groups:
             bake_gather.warn_black_objects(self, group)
         self.warn_energy_cut()
@@ -548,6 +566,8 @@ class BakeRun:
         reserve = progressive.time_reserve(gather_seconds,
                                            r.stage_seconds.get("read scene", 0.0),
                                            len(self.groups))
+        if s.directional != "NONE":
+            reserve += gather_seconds  # the directional maps: about one more gather
         if r.rounds == 1 and elapsed + reserve > s.time_budget:
             self.warnings.add(
                 f"Time budget {s.time_budget:g} s is shorter than the smallest progressive "
@@ -581,7 +601,7 @@ class BakeRun:
                     should_cancel=self.should_cancel,
                     processes=photon_tracing.available_processes(s.processes),
                     round_index=round_index, daylight=self.daylight,
-                    directions=directions)
+                    directions=directions, directional=self.directional_level())
             except BaseException as exc:  # noqa: BLE001 - re-raised in the main thread
                 outcome["error"] = exc
 
@@ -606,6 +626,14 @@ class BakeRun:
         self.timed("pilot" if pilot else "photons", start)
         self._note_first_round()
 
+    def directional_level(self):
+        """What the trace sums for the directional lightmaps: 0 nothing (NONE), 1 every
+        deposit's direction, 2 the first hits' too (lighting FULL: the direct light)."""
+        s = self.settings
+        if s.directional == "NONE":
+            return 0
+        return 2 if s.lighting == "FULL" else 1
+
     def _note_first_round(self):
         if self.report.rounds == 1:
             if self.settings.lighting == "INDIRECT":
@@ -627,6 +655,7 @@ class BakeRun:
         self.timed("photons", start)
         self._note_first_round()
         bake_gather.gather(self)
+        bake_gather.gather_directional(self)
         for group in self.groups:
             bake_gather.warn_black_objects(self, group)
         self.warn_energy_cut()
@@ -642,6 +671,14 @@ class BakeRun:
                                                 result.flux_sq):
             group.flux, group.flux_a, group.flux_sq = progressive.merge_flux(
                 (group.flux, group.flux_a, group.flux_sq), (flux, flux_a, flux_sq), before, n)
+        if result.dir_sums is not None:
+            from . import directional
+            for gi, group in enumerate(self.groups):
+                group.dir_sums = directional.merge_rounds(group.dir_sums, result.dir_sums[gi],
+                                                          before, n)
+                if result.first_dir_sums is not None:
+                    group.first_dir_sums = directional.merge_rounds(
+                        group.first_dir_sums, result.first_dir_sums[gi], before, n)
         if result.dirs is not None:
             from . import photon_dirs
             for group, dirs in zip(self.groups, result.dirs):

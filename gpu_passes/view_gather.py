@@ -31,6 +31,12 @@ Materials (``Brdf``, read by ``operators/scene_data.read_brdf``):
   compensation, F82 tint, coat, sheen, subsurface, transmission, anisotropy.
 - GLOSSY (Glossy BSDF, GGX): F0 = F90 = colour (no Fresnel), kd = 0.
 
+Every lobe is scaled by Cycles' multiple-scattering compensation (``engine/ggx.py``).
+Lobes too sharp for the reservoir photons (``final_gather_mask``) are gathered instead
+by a final gather through the lobe into the bake's own lightmaps
+(``engine/final_gather.py``); the reservoirs stand in for the rays that find no
+lightmap.
+
 The result is outgoing radiance toward the eye (W m^-2 sr^-1), the material's colour
 applied: the material shows it without x base colour. This module never imports bpy.
 """
@@ -49,8 +55,12 @@ KINDS = ("DIFFUSE", "PRINCIPLED", "GLOSSY")
 # metallic floor (32^2, K = 16) radius 2 gave 38 % RMSE against Cycles, 4 gave 29 %.
 SPEC_MIN_RADIUS = 2
 SPEC_SAMPLES = 1024
-# Lobes sharper than this are named in the report (their highlights are noisy).
-SHARP_ROUGHNESS = 0.35
+# A lobe texel whose reservoir estimate is expected noisier than this (relative, under
+# uniform light: final_gather.reservoir_noise) takes the final gather through its lobe.
+FINAL_GATHER_NOISE = 0.01
+# A final-gathered material is named in the report when more than this share of its
+# lobe's weight met geometry with no lightmap to look up.
+UNBAKED_SHARE_WARNING = 0.2
 
 
 def spec_min_radius(reservoirs):
@@ -180,6 +190,20 @@ def diffuse_weight(params, normal, view):
     return params.kd * (1.0 - schlick(params.fd0, params.fd90, nv))
 
 
+def multiscatter_scale(params, normal, view):
+    """(H, W, 3) the energy compensation of Cycles' Multiscatter GGX (ggx.energy_scale)
+    for every lobe texel at its n.v; 1 elsewhere."""
+    from ..engine import ggx
+
+    out = np.ones(params.f0.shape)
+    spec = params.spec
+    if spec.any():
+        nv = np.clip(np.einsum("...k,...k->...", np.asarray(normal, np.float64)[spec],
+                               view[spec]), 0.0, 1.0)
+        out[spec] = ggx.energy_scale(params.alpha[spec], nv, params.f0[spec], params.f90[spec])
+    return out
+
+
 def _radius(radius, surface_id):
     r = np.ones(surface_id.shape, dtype=np.int64) if radius is None else \
         np.maximum(np.asarray(radius, dtype=np.int64), 1)
@@ -251,9 +275,7 @@ def spec_gather_numpy(power, direction, area, surface_id, normal, valid, radius,
 def spec_gather_gpu(ctx, power, direction, area, surface_id, normal, valid, radius, view,
                     params, normal_threshold):
     """``spec_gather_numpy`` on the GPU (float32); (H, W, 3) float32."""
-    import moderngl
-
-    from .gather import _program, _read, _target, _uniforms
+    from .gather import _draw, _input, _program, _read, _target
 
     sid, area, power, direction = _inputs(area, surface_id, valid, power, direction)
     h, w = sid.shape
@@ -262,14 +284,6 @@ def spec_gather_gpu(ctx, power, direction, area, surface_id, normal, valid, radi
     todo = (sid > 0) & params.spec
     objects = []
     gl_context.bind_default_framebuffer(ctx)  # no dangling binding from an earlier pass
-
-    def tex(data, components, dtype, size=(w, h)):
-        t = ctx.texture(size, components, np.ascontiguousarray(data).tobytes(), dtype=dtype,
-                        alignment=4)
-        t.filter = (moderngl.NEAREST, moderngl.NEAREST)
-        t.repeat_x = t.repeat_y = False
-        objects.append(t)
-        return t
 
     try:
         geo = np.zeros((h, w, 4), np.float32)
@@ -288,31 +302,20 @@ def spec_gather_gpu(ctx, power, direction, area, surface_id, normal, valid, radi
         pw[..., :3] = np.moveaxis(power, 2, 0)
         dr = np.zeros((k, h, w, 4), np.float32)
         dr[..., :3] = np.moveaxis(direction, 2, 0)
-
-        def layers(data):
-            t = ctx.texture_array((w, h, k), 4, np.ascontiguousarray(data).tobytes(),
-                                  dtype="f4", alignment=4)
-            t.filter = (moderngl.NEAREST, moderngl.NEAREST)
-            t.repeat_x = t.repeat_y = False
-            objects.append(t)
-            return t
-        units = [("surface_id", tex(sid, 1, "i4")), ("geometry", tex(geo, 4, "f4")),
-                 ("eye_radius", tex(eye, 4, "f4")), ("fresnel0", tex(f0, 4, "f4")),
-                 ("fresnel90", tex(f90, 4, "f4")), ("photon_power", layers(pw)),
-                 ("photon_dir", layers(dr))]
+        size = (w, h)
+        units = [("surface_id", _input(ctx, objects, sid, 1, "i4", size)),
+                 ("geometry", _input(ctx, objects, geo, 4, "f4", size)),
+                 ("eye_radius", _input(ctx, objects, eye, 4, "f4", size)),
+                 ("fresnel0", _input(ctx, objects, f0, 4, "f4", size)),
+                 ("fresnel90", _input(ctx, objects, f90, 4, "f4", size)),
+                 ("photon_power", _input(ctx, objects, pw, 4, "f4", size, layers=k)),
+                 ("photon_dir", _input(ctx, objects, dr, 4, "f4", size, layers=k))]
         program, vao = _program(ctx, "gather_view.frag.glsl", objects)
-        fbo = _target(ctx, (w, h), objects)
-        for unit, (name, t) in enumerate(units):
-            t.use(location=unit)
-            if name in program:
-                program[name].value = unit
-        _uniforms(program, {"reservoirs": int(k), "normal_threshold": float(normal_threshold),
-                            "strict_normals": float(normal_threshold) >= 1.0})
-        ctx.disable(moderngl.BLEND | moderngl.DEPTH_TEST | moderngl.CULL_FACE)
-        fbo.use()
-        fbo.clear(0.0, 0.0, 0.0, 0.0)
-        vao.render(moderngl.TRIANGLES, vertices=3)
-        result = _read(fbo, (w, h))
+        fbo = _target(ctx, size, objects)
+        _draw(ctx, program, vao, fbo, units,
+              {"reservoirs": int(k), "normal_threshold": float(normal_threshold),
+               "strict_normals": float(normal_threshold) >= 1.0})
+        result = _read(fbo, size)
     finally:
         gl_context.bind_default_framebuffer(ctx)
         for obj in reversed(objects):
@@ -350,6 +353,7 @@ def view_gather(irradiance, dirs, area, surface_id, normal, position, valid, rad
         else:
             spec = spec_gather_numpy(*args)
             method = "NUMPY"
+        spec = spec * multiscatter_scale(params, normal, view)
     radiance = radiance + spec
     radiance[np.asarray(surface_id) == 0] = 0.0
     return ViewResult(radiance=radiance, specular=spec, method_used=method)
@@ -386,9 +390,72 @@ def collects_directions(settings, scene):
         needs_directions(baked_brdfs(scene))
 
 
-def apply(run, group):
+def _brdfs(scene):
+    return [getattr(m, "brdf", None) or Brdf("DIFFUSE", tuple(m.albedo)) for m in scene.materials]
+
+
+def _material_map(group):
+    """(H, W) material index of every texel (its chart's), -1 where none."""
+    lut = chart_materials(group.records, group.chart_ids)
+    sid = np.asarray(group.maps.surface_id, dtype=np.int64)
+    material_map = np.where(sid <= lut.size - 1, lut[np.minimum(sid, lut.size - 1)], -1)
+    material_map[sid == 0] = -1
+    return material_map
+
+
+def hit_radiance(run):
+    """The final gather's lookups (``final_gather.Radiance``) over every lightmap of the
+    run: each texel's irradiance, direct light included (with INDIRECT lighting it is
+    computed once for these lookups: the light a glossy texel sees leaving a wall is
+    all the wall reflects)."""
+    from ..engine import bake_gather, final_gather
+
+    d = run.scene
+    images = []
+    for g in run.groups:
+        e = np.asarray(g.irradiance, np.float64)
+        if run.settings.lighting != "FULL":
+            if g.view_direct is None:
+                g.view_direct = bake_gather.direct_irradiance(run, g)
+            e = e.copy()
+            e[g.maps.surface_id > 0] += g.view_direct
+        images.append({"irradiance": e, "surface_id": np.asarray(g.maps.surface_id),
+                       "valid": g.valid})
+    tri_material = np.concatenate([np.asarray(r.material, np.int64) for r in d.records])
+    emitting = [max(m.emission) > 0 for m in d.materials]
+    return final_gather.Radiance(run.tscene, images, tri_material, _brdfs(d), emitting)
+
+
+def final_gather_mask(params, normal, view, radius, reservoirs):
+    """(H, W) bool: the lobe texels whose reservoir estimate would be noisier than
+    FINAL_GATHER_NOISE (final_gather.reservoir_noise of the reservoir photons the
+    gather's radius holds; every lobe texel where no reservoirs were kept)."""
+    from ..engine import final_gather
+
+    spec = params.spec
+    out = np.zeros(spec.shape, bool)
+    if not spec.any():
+        return out
+    nv = np.clip(np.einsum("...k,...k->...", np.asarray(normal, np.float64), view), 0.0, 1.0)
+    photons = (np.asarray(radius, np.float64) + 0.5) ** 2 * np.pi * max(int(reservoirs), 0)
+    grid = np.linspace(0.05, 1.0, 20)
+    for a in np.unique(params.alpha[spec]):
+        sel = spec & (params.alpha == a)
+        table = final_gather.reservoir_noise(a, grid, 1)
+        noise = np.interp(nv[sel], grid, table) / np.sqrt(np.maximum(photons[sel], 1e-12))
+        out[sel] = noise > FINAL_GATHER_NOISE
+    return out
+
+
+def apply(run, group, radiance=None):
     """'VIEW': group.view = L toward the scene camera (H, W, 3) from the group's gathered
-    irradiance and direction maps; returns it (the caller stores it in place of E/pi)."""
+    irradiance and direction maps; returns it (the caller stores it in place of E/pi).
+    The lobes too sharp for the reservoirs (``final_gather_mask``) take the final
+    gather through ``radiance()`` (it returns ``hit_radiance(run)``), their unbaked
+    share the reservoir estimate."""
+    from ..engine import final_gather
+    from ..engine.lights import LUMINANCE
+
     s = run.settings
     d = run.scene
     maps = group.maps
@@ -400,31 +467,58 @@ def apply(run, group):
         run.warnings.add("Specular View with Full lighting: the direct light is baked with "
                          "the diffuse lobe only (its highlights are missing); bake Indirect "
                          "and let the renderer add the direct light")
-    brdfs = [getattr(m, "brdf", None) or Brdf("DIFFUSE", tuple(m.albedo)) for m in d.materials]
-    lut = chart_materials(group.records, group.chart_ids)
+    brdfs = _brdfs(d)
+    material_map = _material_map(group)
     sid = np.asarray(maps.surface_id, dtype=np.int64)
-    material_map = np.where(sid <= lut.size - 1, lut[np.minimum(sid, lut.size - 1)], -1)
-    material_map[sid == 0] = -1
     params = texel_params(brdfs, material_map)
-    used = np.unique(material_map[material_map >= 0])
-    for m in used:
-        b = brdfs[int(m)]
-        if not b.diffuse_only and b.roughness < SHARP_ROUGHNESS:
-            run.warnings.add(
-                f"Material '{d.materials[int(m)].name}' (roughness {b.roughness:.2f}): its "
-                "glossy lobe is sharp, so few photon directions fall into it and its View "
-                "lightmap is noisy (~25-35 % at roughness 0.3); raise its roughness, or "
-                "bake Specular Diffuse and let the renderer draw the reflections")
     radius = group.radius if group.radius is not None else \
         np.full(sid.shape, max(int(s.kernel_radius), 1))
     dirs = getattr(group, "dirs", None)
     if dirs is not None:
         radius = np.maximum(radius, spec_min_radius(dirs.reservoirs))
-    if dirs is None and params.spec.any():
+    view = view_directions(maps.position, d.eye)
+    fg = final_gather_mask(params, maps.normal, view, radius,
+                           0 if dirs is None else dirs.reservoirs)
+    if group.valid is not None:
+        fg &= np.asarray(group.valid, bool)
+    fg &= sid > 0
+    if dirs is None and (params.spec & ~fg & (sid > 0)).any():
         run.warnings.add("No photon directions were collected for this lightmap (the live "
                          "preview does not keep them): its glossy lobes are missing")
     result = view_gather(group.irradiance, dirs, maps.area,
                          maps.surface_id, maps.normal, maps.position, group.valid, radius,
                          d.eye, params, s.normal_threshold)
-    group.view = result.radiance
-    return result.radiance
+    radiance_out = result.radiance
+    if fg.any() and radiance is not None:
+        ys, xs = np.nonzero(fg)
+        total, lost, weight = final_gather.gather(
+            run.tscene, radiance(), np.asarray(maps.position, np.float64)[ys, xs],
+            np.asarray(maps.normal, np.float64)[ys, xs], view[ys, xs], params.f0[ys, xs],
+            params.f90[ys, xs], params.alpha[ys, xs], final_gather.SAMPLES,
+            int(s.seed), [id(g) for g in run.groups].index(id(group)))
+        share = np.divide(lost, weight, out=np.zeros_like(lost), where=weight > 0)
+        # result.specular carries the multiple-scattering scale already.
+        scale = multiscatter_scale(params, maps.normal, view)[ys, xs]
+        spec = total * scale + share * result.specular[ys, xs]
+        radiance_out = radiance_out.copy()
+        radiance_out[ys, xs] += spec - result.specular[ys, xs]
+        _name_sharp_lobes(run, d, material_map[ys, xs], share @ LUMINANCE,
+                          dirs is not None)
+    group.final_gathered = fg
+    group.view = radiance_out
+    return radiance_out
+
+
+def _name_sharp_lobes(run, d, materials, share, have_dirs):
+    """Name the sharp-lobed materials whose final gather met much unbaked geometry (the
+    reservoirs, or nothing without them, stand in for that share)."""
+    for m in np.unique(materials):
+        part = float(share[materials == m].mean())
+        if part <= UNBAKED_SHARE_WARNING:
+            continue
+        stand_in = "the photon directions stand in there and are noisy" if have_dirs \
+            else "nothing stands in there"
+        run.warnings.add(
+            f"Material '{d.materials[int(m)].name}': {part:.0%} of its glossy lobe sees "
+            f"geometry without a lightmap (or a metal, or back faces); {stand_in}: bake "
+            "those objects too for a clean reflection")
