@@ -68,11 +68,22 @@ MARGIN = 8          # texels around a chart in its crop (black beyond GROW)
 GROW = 2            # texels the chart is dilated by before denoising
 MIN_CHART_TEXELS = 64  # AUTO denoises an image whose median texel's chart has as many
 NOISE_TEXELS = 1 << 16  # texels whose denoised halves give the noise figure
+MIN_NOISE_CHARTS = 4  # ... and at least this many (their spread: the sampling error)
 # AUTO denoises an image from this many photons per texel (photons_per_texel). Measured
 # on the Cornell box at 128^2 per object (README "Numbers"): the ungathered map denoised
 # is worse than the kernel at 100k photons (~1.3 per texel: 6.5 % against 5.9 %) and
 # better from 300k (~4: 3.8 % against 4.6 %).
 MIN_PHOTONS_PER_TEXEL = 2.5
+# ... or from this many photon deposits in the chart of the median texel (photons per
+# texel x median_chart_texels): the kernel is capped at max_kernel_radius texels, so at
+# high resolution it runs short of photons while the network, seeing a chart of many
+# texels, still measures better. Measured on the Cornell box (README "Numbers"): at 512^2
+# per object the denoised map is better at every count from 100k photons (0.1 per texel:
+# 10.2 % against the kernel's 13.1 %; 300k 6.5 % / 7.7 %; 1M 3.4 % / 4.3 %), at 128^2
+# from ~150k (5.1 % / 5.2 %). 22,500 is 2.5 per texel on the 128^2 box's median chart
+# (9,025 texels), so there both rules agree; the closed sphere's charts (~1,100 texels)
+# keep the per-texel rule.
+MIN_CHART_PHOTONS = 22_500
 INPUT_SCALE = 0.18  # OIDN's inputScale for charts at mean 1: its autoexposure's key
 MAX_SCALE = 4.0     # a chart's level correction is clamped to [1/4, 4] (never reached
                     # on a chart with light; guards a chart the network zeroes)
@@ -244,46 +255,65 @@ def denoise_charts(maps_list, surface_id, keep, area=None, margin=MARGIN, thread
     texel areas for the per-chart energy correction (None: texel count weights).
     Returns the list of denoised maps (float64)."""
     m = int(margin)
-    # Pad the layout by the margin, so every crop holds its chart with m texels of its
-    # own light on every side (a chart at the image's edge too).
     sid = np.where(np.asarray(keep, dtype=bool), np.asarray(surface_id), 0).astype(np.int64)
-    sid = np.pad(sid, m)
-    stack = np.concatenate([np.asarray(v, dtype=np.float64) for v in maps_list], axis=-1)
-    stack = np.pad(stack, ((m, m), (m, m), (0, 0)))
-    weight = np.ones(sid.shape) if area is None else np.pad(np.asarray(area, np.float64), m)
-    n = len(maps_list)
-    boxes = _chart_boxes(sid)
-    outs = [stack[..., 3 * k:3 * k + 3].copy() for k in range(n)]
-    for i in sorted(boxes):
-        y0, y1, x0, x1 = boxes[i]
-        y0, y1, x0, x1 = y0 - m, y1 + m, x0 - m, x1 + m
-        own = sid[y0:y1, x0:x1] == i
-        crop = np.where(own[..., None], stack[y0:y1, x0:x1], 0.0)
-        # Grow the chart by GROW texels (its own light only, never a neighbour's); the
-        # rest of its crop stays black.
-        # (Invalid texels inside a chart, the floor under a box, stay black but for
-        # the GROW ring: filling them with the chart's light measured the same on the
-        # Cornell floor, 3.7 % vs 3.65 % away from the boxes at 1 M photons.)
-        crop, _ = lightmap.dilate(crop, own.astype(np.int64), GROW if grow is None else grow)
-        wt = weight[y0:y1, x0:x1][own]
+    maps = [np.asarray(v, dtype=np.float64) for v in maps_list]
+    weight = np.ones(sid.shape) if area is None else np.asarray(area, np.float64)
+    n = len(maps)
+    outs = [v.copy() for v in maps]
+    for i, box in sorted(_chart_boxes(sid).items()):
+        window, pads, inner = _crop(sid, i, box, m)
+        values = np.concatenate([v[window] for v in maps], axis=-1)
+        got = _filter_crop(np.pad(values, pads + ((0, 0),)), np.pad(inner, pads),
+                           weight[window][inner], n, threads, grow)
         for k in range(n):
-            part = crop[..., 3 * k:3 * k + 3]
-            src = stack[y0:y1, x0:x1, 3 * k:3 * k + 3][own]
-            # Each chart at its own exposure (mean luminance 1, OIDN's autoexposure
-            # off): one filter call per chart, so nothing of another chart, not even
-            # its brightness, reaches it.
-            mean = float(np.mean(src @ LUMINANCE))
-            if not mean > 0:
-                continue  # a black chart stays black
-            got = run_filter(np.maximum(part / mean, 0.0), threads, INPUT_SCALE)
-            got = np.maximum(got[own].astype(np.float64), 0.0) * mean
-            # The level kept: the chart's energy (sum of E x area) is its input's.
-            e_in = float(np.sum(wt * (src @ LUMINANCE)))
-            e_out = float(np.sum(wt * (got @ LUMINANCE)))
-            scale = min(max(e_in / e_out, 1.0 / MAX_SCALE), MAX_SCALE) if e_out > 0 else 1.0
-            region = outs[k][y0:y1, x0:x1]
-            region[own] = got * scale
-    return [out[m:-m, m:-m] if m else out for out in outs]
+            if got[k] is not None:
+                outs[k][window][inner] = got[k]
+    return outs
+
+
+def _crop(sid, i, box, margin):
+    """Chart ``i``'s crop: its box with ``margin`` texels around it, the part inside the
+    image as slices, the padding that completes it (black past the image's edge: a chart
+    at the edge gets its margin too), and the chart's texels in the slices."""
+    (y0, y1, x0, x1), m = box, int(margin)
+    height, width = sid.shape
+    a0, a1, b0, b1 = max(y0 - m, 0), min(y1 + m, height), max(x0 - m, 0), min(x1 + m, width)
+    window = (slice(a0, a1), slice(b0, b1))
+    return window, ((a0 - y0 + m, y1 + m - a1), (b0 - x0 + m, x1 + m - b1)), \
+        sid[window] == i
+
+
+def _filter_crop(values, own, wt, n, threads=0, grow=None, means=None):
+    """One filter call per map on one crop: ``values`` (h, w, 3 n), ``own`` the chart's
+    texels in it (h, w), ``wt`` their weights; ``means``: per map the luminance the
+    chart is scaled by (None: the mean of its texels here). Returns per map the
+    denoised values of the own texels (None: a black chart, left as it is)."""
+    crop = np.where(own[..., None], values, 0.0)
+    # Grow the chart by GROW texels (its own light only, never a neighbour's); the
+    # rest of its crop stays black.
+    # (Invalid texels inside a chart, the floor under a box, stay black but for
+    # the GROW ring: filling them with the chart's light measured the same on the
+    # Cornell floor, 3.7 % vs 3.65 % away from the boxes at 1 M photons.)
+    crop, _ = lightmap.dilate(crop, own.astype(np.int64), GROW if grow is None else grow)
+    result = []
+    for k in range(n):
+        part = crop[..., 3 * k:3 * k + 3]
+        src = part[own] @ LUMINANCE  # dilate keeps the own texels exactly
+        # Each chart at its own exposure (mean luminance 1, OIDN's autoexposure
+        # off): one filter call per chart, so nothing of another chart, not even
+        # its brightness, reaches it.
+        mean = float(np.mean(src)) if means is None else float(means[k])
+        if not mean > 0:
+            result.append(None)  # a black chart stays black
+            continue
+        got = run_filter(np.maximum(part / mean, 0.0), threads, INPUT_SCALE)
+        got = np.maximum(got[own].astype(np.float64), 0.0) * mean
+        # The level kept: the chart's energy (sum of E x area) is its input's.
+        e_in = float(np.sum(wt * src))
+        e_out = float(np.sum(wt * (got @ LUMINANCE)))
+        scale = min(max(e_in / e_out, 1.0 / MAX_SCALE), MAX_SCALE) if e_out > 0 else 1.0
+        result.append(got * scale)
+    return result
 
 
 def denoised_noise(groups, fraction_a):
@@ -303,9 +333,7 @@ def photons_per_texel(flux, flux_sq, surface_id, valid=None):
     """The mean number of photon deposits per covered (valid) texel of one lightmap, each
     texel's read as lum^2 / (sum of squared photon luminance): exact where its photons
     carry equal luminance, a little under where they differ. 0 without photons."""
-    keep = np.asarray(surface_id) > 0
-    if valid is not None:
-        keep &= np.asarray(valid, bool)
+    keep = _keep(surface_id, valid)
     if flux_sq is None or not keep.any():
         return 0.0
     lum = np.asarray(flux, np.float64)[keep] @ np.asarray(LUMINANCE)
@@ -314,23 +342,26 @@ def photons_per_texel(flux, flux_sq, surface_id, valid=None):
     return float(n.mean())
 
 
+def median_chart_texels(surface_id, valid=None):
+    """The valid texels of the chart that holds the median texel (0: no chart)."""
+    sid = np.asarray(surface_id)
+    keep = _keep(sid, valid)
+    _, counts = np.unique(sid[keep], return_counts=True)
+    if not counts.size:
+        return 0
+    sizes = np.sort(counts)
+    return int(sizes[np.searchsorted(np.cumsum(sizes), sizes.sum() / 2.0)])
+
+
 def charts_fit(surface_id, valid=None, min_texels=None):
     """Whether an image's charts give the network room: the chart that holds the median
     texel has at least ``MIN_CHART_TEXELS`` valid texels. Lightmap Pack's one island per
     face (the closed sphere at 128^2: islands of ~15 texels) does not: filtered alone,
     a chart of a few texels is all edge, and the kernel, which gathers across its seams,
     measures better there (tests/test_user_layouts.py)."""
-    sid = np.asarray(surface_id)
-    keep = sid > 0
-    if valid is not None:
-        keep &= np.asarray(valid, bool)
-    _, counts = np.unique(sid[keep], return_counts=True)
-    if not counts.size:
-        return False
-    sizes = np.sort(counts)
-    median_texel_chart = sizes[np.searchsorted(np.cumsum(sizes), sizes.sum() / 2.0)]
-    return int(median_texel_chart) >= int(MIN_CHART_TEXELS if min_texels is None
-                                          else min_texels)
+    chart = median_chart_texels(surface_id, valid)
+    least = MIN_CHART_TEXELS if min_texels is None else min_texels
+    return chart > 0 and chart >= int(least)
 
 
 def input_gather(n_min, n_max, target_noise):
@@ -343,15 +374,17 @@ def input_gather(n_min, n_max, target_noise):
 
 def noise_charts(surface_id, keep, budget=NOISE_TEXELS, seed=0):
     """The charts whose halves are denoised for the noise figure: all of them up to
-    ``budget`` texels, else charts in a seeded random order until the budget is met (the
-    figure is an RMS over texels; a quarter-million of them pins it to well under 1 %,
-    while two more filter calls over a 1352^2 atlas would cost seconds)."""
+    ``budget`` texels, else charts in a seeded random order until the budget is met
+    (two more filter calls over a 1352^2 atlas would cost seconds). Where charts are
+    left out, the figure's sampling error says what that costs
+    (``noise.relative_noise_rms``)."""
     sid = np.where(np.asarray(keep, bool), np.asarray(surface_id), 0)
     ids, counts = np.unique(sid[sid > 0], return_counts=True)
     if counts.sum() <= budget:
         return ids
     order = np.random.default_rng(int(seed)).permutation(ids.size)
-    take = order[:int(np.searchsorted(np.cumsum(counts[order]), budget)) + 1]
+    enough = int(np.searchsorted(np.cumsum(counts[order]), budget)) + 1
+    take = order[:max(enough, MIN_NOISE_CHARTS)]
     return np.sort(ids[take])
 
 
@@ -362,23 +395,62 @@ def denoise_bake(irradiance, lum_a, fraction_a, surface_id, valid, area, mask, t
     maps' surface ids and areas, ``valid`` (None: every covered texel) and the texels
     the noise figure measures. Returns (denoised irradiance (H, W, 3), the tuple for
     ``denoised_noise`` or None)."""
-    sid = np.asarray(surface_id)
-    keep = sid > 0
+    out = denoise_image(irradiance, surface_id, valid, area, threads)
+    return out, denoise_halves(irradiance, out, lum_a, fraction_a, surface_id, valid, area,
+                               mask, threads, seed)
+
+
+def _keep(surface_id, valid):
+    keep = np.asarray(surface_id) > 0
     if valid is not None:
         keep &= np.asarray(valid, bool)
-    irradiance = np.asarray(irradiance, np.float64)
-    out = denoise_charts([irradiance], sid, keep, area, threads=threads)[0]
+    return keep
+
+
+def denoise_image(irradiance, surface_id, valid, area, threads=0):
+    """The delivered lightmap: ``irradiance`` (H, W, 3) denoised chart by chart."""
+    return denoise_charts([np.asarray(irradiance, np.float64)], surface_id,
+                          _keep(surface_id, valid), area, threads=threads)[0]
+
+
+def denoise_halves(irradiance, out, lum_a, fraction_a, surface_id, valid, area, mask,
+                   threads=0, seed=0):
+    """The noise figure's input (``denoised_noise``): the two photon halves of
+    ``irradiance``, each scaled to a whole bake, denoised like the bake (``out``) on the
+    charts ``noise_charts`` picks (where it leaves some out, with the chart id of every
+    measured texel and the number of charts, for the figure's sampling error). None
+    without a half A."""
     f = float(fraction_a)
     if lum_a is None or not 0.0 < f < 1.0:
-        return out, None
-    lum = irradiance @ LUMINANCE
-    share = np.divide(np.asarray(lum_a, np.float64), lum, out=np.zeros_like(lum),
-                      where=lum > 0)
-    # Each half as a whole bake, with the colour of the whole (the figure is of the
-    # luminance): A / f and B / (1 - f).
-    halves = [irradiance * (share / f)[..., None],
-              irradiance * ((1.0 - share) / (1.0 - f))[..., None]]
-    some = keep & np.isin(sid, noise_charts(sid, keep, seed=seed))
-    d_a, d_b = denoise_charts(halves, sid, some, area, threads=threads)
-    return out, (out @ LUMINANCE, d_a @ LUMINANCE, d_b @ LUMINANCE,
-                 np.asarray(mask, bool) & some)
+        return None
+    keep = _keep(surface_id, valid)
+    sid = np.where(keep, np.asarray(surface_id), 0).astype(np.int64)
+    irradiance = np.asarray(irradiance, np.float64)
+    lum_a = np.asarray(lum_a, np.float64)
+    weight = np.ones(sid.shape) if area is None else np.asarray(area, np.float64)
+    boxes = _chart_boxes(sid)
+    picked = noise_charts(sid, keep, seed=seed)
+    d_a, d_b = np.zeros(sid.shape), np.zeros(sid.shape)
+    for i in picked:
+        # Only the picked charts' crops: the halves as whole bakes, with the colour of
+        # the whole (the figure is of the luminance): A / f and B / (1 - f).
+        window, pads, inner = _crop(sid, int(i), boxes[int(i)], MARGIN)
+        rgb = irradiance[window]
+        lum = rgb @ LUMINANCE
+        share = np.divide(lum_a[window], lum, out=np.zeros_like(lum), where=lum > 0)
+        halves = np.concatenate([rgb * (share / f)[..., None],
+                                 rgb * ((1.0 - share) / (1.0 - f))[..., None]], axis=-1)
+        got = _filter_crop(np.pad(halves, pads + ((0, 0),)), np.pad(inner, pads),
+                           weight[window][inner], 2, threads)
+        for d, g in zip((d_a, d_b), got):
+            if g is not None:
+                d[window][inner] = g @ LUMINANCE
+            else:
+                d[window][inner] = 0.0
+    some = np.isin(sid, picked)
+    mask = np.asarray(mask, bool) & keep
+    if picked.size == len(boxes):
+        return out @ LUMINANCE, d_a, d_b, mask
+    # Some charts: each chart's texels, for the figure's sampling error.
+    return (out @ LUMINANCE, d_a, d_b, mask & some, np.where(some, sid, 0),
+            np.bincount(np.where(mask, sid, 0).ravel()))
