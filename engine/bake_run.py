@@ -95,6 +95,15 @@ class AtlasGroup:
     denoised_halves: object = None  # (level, D_A, D_B, mask): denoise.denoise_bake
     dirs: object = None     # photon_dirs.DirectionMaps (specular 'VIEW', a lobe baked)
     view: object = None     # (H, W, 3) L toward the camera (specular 'VIEW')
+    # Directional lightmaps (settings.directional, engine/directional.py): the photons'
+    # direction sums (H, W, 3, 3), the first hits' (lighting FULL), and the finished
+    # extra images, (H, W, 4) float32 each in directional.SUFFIXES order.
+    dir_sums: object = None
+    first_dir_sums: object = None
+    directional: object = None
+    view_direct: object = None  # 'VIEW' with INDIRECT lighting: the direct irradiance per
+    #                             covered texel, for the final gather's lookups (computed once)
+    final_gathered: object = None  # (H, W) bool: texels whose lobe took the final gather
 
 
 @dataclass
@@ -103,6 +112,11 @@ class BakeReport:
     images: int = 0
     photons: int = 0
     seconds: float = 0.0
+    # Seconds per stage, each counted once, in the order they ran: read scene, atlas,
+    # texel maps, trace scene, [daylight pilot], invalid texels, [pilot: a progressive
+    # bake's first round], photons (the rounds), gather, [denoise], noise figure,
+    # [directional], write (gather, denoise and noise figure summed over the rounds;
+    # stage_text says them).
     stage_seconds: dict = field(default_factory=dict)
     skipped: list = field(default_factory=list)
     warnings: list = field(default_factory=list)
@@ -117,6 +131,9 @@ class BakeReport:
     # Estimated relative noise of the lightmaps (noise.estimate; None where it cannot be
     # measured), and the photons the same kernel needs for target_noise.
     noise: float = None
+    # One sigma of ``noise`` from measuring some charts only (relative; 0: every chart
+    # measured; None: not estimable): noise.NoiseEstimate.sampling_error.
+    noise_sampling_error: float = 0.0
     target_noise: float = 0.0
     photons_for_target: int = 0
     rounds: int = 0  # photon-tracing rounds (1 unless bake_until is NOISE or TIME)
@@ -140,6 +157,11 @@ class BakeReport:
     # surface (openings no portal covers let daylight in too; None: no portals, or none).
     daylight_uncovered: float = None
 
+    def stage_text(self):
+        """Where the seconds went: "read scene 0.01 s, atlas 0.03 s, ..." (each stage
+        once; the rest of ``seconds`` is the adapter's own work between stages)."""
+        return ", ".join(f"{name} {t:.2f} s" for name, t in self.stage_seconds.items())
+
     def summary(self):
         text = (f"Baked {self.objects} object{'s' * (self.objects != 1)} into "
                 f"{self.images} lightmap{'s' * (self.images != 1)}, "
@@ -156,6 +178,9 @@ class BakeReport:
             text += f", noise ~{self.noise:.1%} (estimated" + (
                 ", denoised" if self.denoiser != "none" else
                 ", per texel" if self.radius_range is not None else "")
+            if self.noise_sampling_error:
+                text += (f"; on sampled charts, "
+                         f"±{self.noise_sampling_error * self.noise:.1%}")
             if self.noise > self.target_noise > 0:
                 text += (f"; {self.target_noise:.1%} needs ~"
                          f"{self.photons_for_target / 1e6:.2f} M photons")
@@ -415,8 +440,15 @@ class BakeRun:
 
         tracer = raycast.resolve(self.settings.tracer)
         self.report.tracer = tracer
-        return build_trace_scene(self.scene, self.groups, self.settings.resolution,
-                                 self.scene_center, self.scene_radius, tracer=tracer)
+        tscene = build_trace_scene(self.scene, self.groups, self.settings.resolution,
+                                   self.scene_center, self.scene_radius, tracer=tracer)
+        if self.settings.specular == "VIEW" and self.scene.eye is not None:
+            # (Without a camera VIEW bakes E/pi as DIFFUSE does, the same photons.)
+            from . import ggx
+            tscene.lobes = ggx.lobe_table([getattr(m, "brdf", None) for m in self.scene.materials])
+            tscene.tri_material = np.concatenate(
+                [np.asarray(r.material, np.int64) for r in self.scene.records])
+        return tscene
 
     def trace_and_gather(self):
         """Trace and gather: once (bake_until PHOTONS), or in rounds until the noise
@@ -429,7 +461,7 @@ class BakeRun:
         s = self.settings
         start = time.perf_counter()
         self.tscene = self.trace_scene()
-        self.timed("photons", start)
+        self.timed("trace scene", start)
         self.measure_daylight()
         self.find_invalid_texels()
         cap = int(s.photons)
@@ -451,6 +483,7 @@ class BakeRun:
             planned = self.next_round(done, cap, gather_seconds)
             if planned <= 0:
                 break
+        bake_gather.gather_directional(self)
         for group in self.groups:
             bake_gather.warn_black_objects(self, group)
         self.warn_energy_cut()
@@ -533,6 +566,8 @@ class BakeRun:
         reserve = progressive.time_reserve(gather_seconds,
                                            r.stage_seconds.get("read scene", 0.0),
                                            len(self.groups))
+        if s.directional != "NONE":
+            reserve += gather_seconds  # the directional maps: about one more gather
         if r.rounds == 1 and elapsed + reserve > s.time_budget:
             self.warnings.add(
                 f"Time budget {s.time_budget:g} s is shorter than the smallest progressive "
@@ -566,7 +601,7 @@ class BakeRun:
                     should_cancel=self.should_cancel,
                     processes=photon_tracing.available_processes(s.processes),
                     round_index=round_index, daylight=self.daylight,
-                    directions=directions)
+                    directions=directions, directional=self.directional_level())
             except BaseException as exc:  # noqa: BLE001 - re-raised in the main thread
                 outcome["error"] = exc
 
@@ -585,8 +620,19 @@ class BakeRun:
         if "error" in outcome:
             raise outcome["error"]
         self._merge_round(outcome["result"])
-        self.timed("photons", start)
+        # A progressive bake's first round is its pilot (what the next rounds are
+        # planned from): timed apart from the rounds after it.
+        pilot = s.bake_until != "PHOTONS" and round_index == 0
+        self.timed("pilot" if pilot else "photons", start)
         self._note_first_round()
+
+    def directional_level(self):
+        """What the trace sums for the directional lightmaps: 0 nothing (NONE), 1 every
+        deposit's direction, 2 the first hits' too (lighting FULL: the direct light)."""
+        s = self.settings
+        if s.directional == "NONE":
+            return 0
+        return 2 if s.lighting == "FULL" else 1
 
     def _note_first_round(self):
         if self.report.rounds == 1:
@@ -609,6 +655,7 @@ class BakeRun:
         self.timed("photons", start)
         self._note_first_round()
         bake_gather.gather(self)
+        bake_gather.gather_directional(self)
         for group in self.groups:
             bake_gather.warn_black_objects(self, group)
         self.warn_energy_cut()
@@ -624,6 +671,14 @@ class BakeRun:
                                                 result.flux_sq):
             group.flux, group.flux_a, group.flux_sq = progressive.merge_flux(
                 (group.flux, group.flux_a, group.flux_sq), (flux, flux_a, flux_sq), before, n)
+        if result.dir_sums is not None:
+            from . import directional
+            for gi, group in enumerate(self.groups):
+                group.dir_sums = directional.merge_rounds(group.dir_sums, result.dir_sums[gi],
+                                                          before, n)
+                if result.first_dir_sums is not None:
+                    group.first_dir_sums = directional.merge_rounds(
+                        group.first_dir_sums, result.first_dir_sums[gi], before, n)
         if result.dirs is not None:
             from . import photon_dirs
             for group, dirs in zip(self.groups, result.dirs):

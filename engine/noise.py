@@ -42,6 +42,10 @@ LUMA = _LUMA = LUMINANCE
 class NoiseEstimate:
     relative: float  # relative RMSE noise of the lightmap's luminance (0.05 = 5 %)
     texels: int      # texels the estimate was taken at
+    # One sigma of ``relative`` from measuring sampled charts only (relative: 0.02 =
+    # 2 % of the figure; 0 where every chart was measured, None where a single chart
+    # was): relative_noise_rms.
+    sampling_error: float = 0.0
 
 
 def interior_texels(surface_id):
@@ -128,20 +132,56 @@ def relative_noise_rms(groups, fraction_a):
     """sqrt(mean(Var_i / level_i^2)) over the masked texels with level > 0, Var = f (1 - f)
     (D_A - D_B)^2 the variance of a bake of n photons from two independent ones of f n
     and (1 - f) n photons, each scaled to a whole bake (D_A = A / f, D_B = B / (1 - f)).
-    ``groups``: per image (level, D_A, D_B, mask). A NoiseEstimate, or None."""
+    ``groups``: per image (level, D_A, D_B, mask), or (level, D_A, D_B, mask, charts,
+    sizes) where only some charts were measured (denoise.noise_charts): ``charts`` (H, W)
+    the chart id of each measured texel (0 elsewhere), ``sizes`` the texels every chart
+    would have been measured at (indexed by id). Then ``sampling_error`` says how far
+    the figure may be from the one over every chart: the mean R is a texel-weighted
+    mean of the measured charts' means r_i, each r_i = r + e_i with e_i independent of
+    spread s^2 (estimated from the measured charts), so R - R_all = sum over measured
+    of x_i e_i (1/X_m - 1/X) - sum over the others of x_j e_j / X, whose variance
+    s^2 (sum_m x_i^2 (1/X_m - 1/X)^2 + sum_o x_j^2 / X^2) is known from the sizes; the
+    figure sqrt(R) has half R's relative error. A NoiseEstimate, or None."""
     f = float(fraction_a)
     if not (0.0 < f < 1.0):
         return None
     rel_sum, count = 0.0, 0
-    for level, d_a, d_b, mask in groups:
+    measured, others = [], []  # per chart (sum of squared relative noise, texels)
+    for group in groups:
+        level, d_a, d_b, mask = group[:4]
         level = np.asarray(level, np.float64)
         mask = np.asarray(mask, bool) & (level > 0)
         diff = np.asarray(d_a, np.float64)[mask] - np.asarray(d_b, np.float64)[mask]
-        rel_sum += float(np.sum(f * (1.0 - f) * diff ** 2 / level[mask] ** 2))
+        rel = f * (1.0 - f) * diff ** 2 / level[mask] ** 2
+        rel_sum += float(np.sum(rel))
         count += int(mask.sum())
+        if len(group) > 4:
+            charts = np.asarray(group[4])[mask]
+            sizes = np.asarray(group[5], np.float64)
+            y = np.bincount(charts, weights=rel, minlength=sizes.size)
+            x = np.bincount(charts, minlength=sizes.size).astype(np.float64)
+            seen = x > 0
+            seen[0] = False
+            measured += list(zip(y[seen], x[seen]))
+            rest = ~seen & (sizes > 0)
+            rest[0] = False
+            others += list(sizes[rest])
     if count == 0:
         return None
-    return NoiseEstimate(relative=float(np.sqrt(rel_sum / count)), texels=count)
+    ratio = rel_sum / count
+    error = 0.0
+    if others and ratio > 0:
+        y, x = np.array(measured).T if measured else (np.zeros(0), np.zeros(0))
+        x_o = np.asarray(others, np.float64)
+        if x.size < 2:
+            error = None  # one chart: its spread says nothing of the others
+        else:
+            spread = float(np.var(y / x, ddof=1))
+            big_x = x.sum() + x_o.sum()
+            var = spread * (float(np.sum(x ** 2)) * (1.0 / x.sum() - 1.0 / big_x) ** 2
+                            + float(np.sum(x_o ** 2)) / big_x ** 2)
+            error = float(np.sqrt(var)) / (2.0 * ratio)
+    return NoiseEstimate(relative=float(np.sqrt(ratio)), texels=count, sampling_error=error)
 
 
 def photons_for_noise(photons, noise, target):

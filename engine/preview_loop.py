@@ -897,16 +897,18 @@ def release(cache):
 
 def denoises(settings, g, flux, flux_sq):
     """Whether a refresh denoises this image, the bake's rule (bake_gather._denoise_fits)
-    but from DENOISE_PER_TEXEL_FACTOR x its photons per texel: ``settings.denoise``
-    'OIDN' always, 'AUTO' from that many photons per texel in charts that give the
-    network room, 'NONE' never; never where OIDN does not load."""
+    but from DENOISE_PER_TEXEL_FACTOR x its photons per texel (or per chart):
+    ``settings.denoise`` 'OIDN' always, 'AUTO' from that many photons in charts that give
+    the network room, 'NONE' never; never where OIDN does not load."""
     from . import denoise
     if settings.denoise not in ("AUTO", "OIDN") or not denoise.available()[0]:
         return False
     if settings.denoise == "OIDN":
         return True
-    if denoise.photons_per_texel(flux, flux_sq, g.surface_id, g.valid) < \
-            DENOISE_PER_TEXEL_FACTOR * denoise.MIN_PHOTONS_PER_TEXEL:
+    per_texel = denoise.photons_per_texel(flux, flux_sq, g.surface_id, g.valid)
+    per_chart = per_texel * denoise.median_chart_texels(g.surface_id, g.valid)
+    if per_texel < DENOISE_PER_TEXEL_FACTOR * denoise.MIN_PHOTONS_PER_TEXEL and \
+            per_chart < DENOISE_PER_TEXEL_FACTOR * denoise.MIN_CHART_PHOTONS:
         return False
     return denoise.charts_fit(g.surface_id, g.valid)
 
@@ -923,12 +925,16 @@ def _denoise_input(cache, k, g, settings, flux, flux_a, flux_sq):
 
 
 def _denoise_run(g, settings, irradiance, lum_a, fraction_a):
-    """denoise.denoise_bake on that input, as the bake runs it: (denoised irradiance,
-    the denoised halves for the noise figure, or None where ``lum_a`` is None)."""
+    """The denoiser on that input, as the bake runs it (bake_gather.denoise_group):
+    (denoised irradiance, the denoised halves for the noise figure, or None where
+    ``lum_a`` is None)."""
     from . import denoise
+    out = denoise.denoise_image(irradiance, g.surface_id, g.valid, g.area)
     mask = (g.surface_id > 0) & (g.coverage >= 0.999)
-    return denoise.denoise_bake(irradiance, lum_a, fraction_a, g.surface_id, g.valid, g.area,
-                                mask, seed=settings.seed)
+    halves = None if lum_a is None else denoise.denoise_halves(
+        irradiance, out, lum_a, fraction_a, g.surface_id, g.valid, g.area, mask,
+        seed=settings.seed)
+    return out, halves
 
 
 def view_rgba(groups, views, dirs, eye, settings):

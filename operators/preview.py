@@ -210,7 +210,7 @@ def engine_inputs(job):
         area=g.maps.area, surface_id=g.maps.surface_id, normal=g.maps.normal,
         position=g.maps.position, coverage=g.maps.coverage, valid=g.valid, seams=g.seams,
         objects=g.objects, direct=g.direct,
-        view_params=dict(vars(view_gather.group_params(job.engine.scene, g)[2]))
+        view_params=dict(vars(view_gather.group_params(job.engine.scene, g)))
         if view else None) for g in job.groups]
     # Specular View with a baked lobe: the bake's direction reservoirs per texel.
     directions = photon_dirs.reservoirs_for(sum(
@@ -683,7 +683,9 @@ class PHOTON_GATHER_OT_preview(bpy.types.Operator):
     def _controller(self, context, use_server):
         import sys
         use_server = use_server and sys.platform.startswith("linux")  # forked workers
-        settings = to_settings(context.scene.photon_gather)
+        # The live preview makes no directional maps: they need a bake (README,
+        # Directional lightmaps); Specular View it gathers for the viewport's eye.
+        settings = to_settings(context.scene.photon_gather, directional="NONE")
         return Controller(context, settings, _selected(context), use_server=use_server,
                           duration=self.duration)
 
