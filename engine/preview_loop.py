@@ -49,6 +49,11 @@ The pieces:
   COARSE_RADIUS texels or more the refresh gathers at half (or a quarter) resolution,
   2x2 blocks, and interpolates back (``coarsen``, ``upsample``): a sixteenth of the cost
   where the kernel blurs over more than the block anyway.
+  Past the bake's denoiser rule (``denoises``) the refresh is the bake's denoised
+  lightmap of the photons so far instead (``_denoise_input``, ``_denoise_run``).
+  With Specular View the slots also hold the photons' direction reservoirs
+  (``photon_dirs``), merged like the flux, and the refresh gathers the view for an eye
+  (``view_rgba``), again for a new eye without re-tracing (``review``).
   ``serve()`` runs it in a separate Python process (the UI path: the gather holds the
   GIL for its whole readback, hundreds of ms at 512^2 on llvmpipe, so a thread would
   stall Blender), writing the lightmaps into a shared double buffer the Blender process
@@ -155,23 +160,43 @@ class _Block:
             self.path = None
 
 
-def _layout(image_sizes):
-    """(name, shape) of the float64 arrays of one slot, per image."""
+_DIRS = ("key", "weight", "chroma", "direction")  # photon_dirs.DirectionMaps' arrays
+
+
+def _layout(image_sizes, directions=0):
+    """(name, shape, dtype) of the arrays of one slot, per image: the flux sums, and
+    with ``directions`` (K > 0) the K direction reservoirs per texel (photon_dirs)."""
     out = []
     for k, (w, h) in enumerate(image_sizes):
-        out += [(("flux", k), (int(h), int(w), 3)), (("flux_a", k), (int(h), int(w), 3)),
-                (("flux_sq", k), (int(h), int(w)))]
+        h, w = int(h), int(w)
+        out += [(("flux", k), (h, w, 3), np.float64), (("flux_a", k), (h, w, 3), np.float64),
+                (("flux_sq", k), (h, w), np.float64)]
+        if directions:
+            n = int(directions)
+            out += [(("key", k), (h, w, n), np.float64), (("weight", k), (h, w, n), np.float64),
+                    (("chroma", k), (h, w, n, 3), np.float32),
+                    (("direction", k), (h, w, n, 3), np.float32)]
     return out
+
+
+def _dir_maps(arrays, k):
+    """The DirectionMaps of image ``k`` over a slot's (or a snapshot's) arrays."""
+    from .photon_dirs import DirectionMaps
+    return DirectionMaps(*(arrays[(name, k)] for name in _DIRS))
 
 
 class Slot:
     """One worker's sums of the rounds it traced, in shared memory (module docstring).
-    header: [seq, rounds, photons, photons_a, ...] int64; seq is odd while writing."""
+    header: [seq, rounds, photons, photons_a, ...] int64; seq is odd while writing.
+    ``directions``: K direction reservoirs per texel (Specular View), each round's
+    scaled by its photons like the flux (photon_dirs.DirectionMaps.scaled)."""
 
-    def __init__(self, image_sizes, name=None):
+    def __init__(self, image_sizes, name=None, directions=0):
         self.image_sizes = [tuple(map(int, s)) for s in image_sizes]
-        layout = _layout(self.image_sizes)
-        size = _HEADER * 8 + sum(8 * int(np.prod(shape)) for _, shape in layout)
+        self.directions = int(directions)
+        layout = _layout(self.image_sizes, self.directions)
+        size = _HEADER * 8 + sum(np.dtype(t).itemsize * int(np.prod(shape))
+                                 for _, shape, t in layout)
         self.owner = name is None
         self.shm = _Block(size, name)
         self.name = self.shm.name
@@ -179,10 +204,14 @@ class Slot:
         self.header = np.ndarray((_HEADER,), dtype=np.int64, buffer=buf)
         self.arrays = {}
         offset = _HEADER * 8
-        for key, shape in layout:
-            self.arrays[key] = np.ndarray(shape, dtype=np.float64, buffer=buf, offset=offset)
-            offset += 8 * int(np.prod(shape))
-        # A fresh block is zero already (ftruncate, anonymous mapping).
+        for key, shape, dtype in layout:
+            self.arrays[key] = np.ndarray(shape, dtype=dtype, buffer=buf, offset=offset)
+            offset += np.dtype(dtype).itemsize * int(np.prod(shape))
+        # A fresh block is zero already (ftruncate, anonymous mapping); an empty
+        # reservoir's race key is infinite.
+        if self.owner:
+            for k in range(len(self.image_sizes) if self.directions else 0):
+                self.arrays[("key", k)][...] = np.inf
 
     def add(self, result):
         """Add one round's TraceResult (photon-weighted sums, as the bake combines)."""
@@ -193,6 +222,8 @@ class Slot:
                 self.arrays[("flux", k)] += result.flux[k] * n
                 self.arrays[("flux_a", k)] += np.asarray(result.flux_a[k], np.float64) * n
                 self.arrays[("flux_sq", k)] += result.flux_sq[k] * (n * n)
+                if self.directions:
+                    _dir_maps(self.arrays, k).merge_maps(result.dirs[k].scaled(n))
             self.header[1] += 1
             self.header[2] += int(result.photons_emitted)
             self.header[3] += int(result.photons_a)
@@ -228,6 +259,27 @@ class Totals:
     flux: list
     flux_a: list
     flux_sq: list
+    dirs: list = None  # photon_dirs.DirectionMaps per image (Specular View), or None
+
+
+def _scaled_dirs(dirs, photons, scale):
+    """A group's reservoirs normalised by its photons and shown at its rgb ``scale``
+    (as combine scales its flux): every weight times the scale's luminance s, the race
+    keys over s, the chroma times scale / s, so each kept photon's power is scaled by
+    ``scale`` exactly and the merge with other groups stays a race in luminance."""
+    from .lights import LUMINANCE
+    out = dirs.scaled(1.0 / float(photons))
+    s = float(np.asarray(scale, np.float64) @ np.asarray(LUMINANCE))
+    if np.all(np.asarray(scale) == 1.0):
+        return out
+    if s <= 0.0:
+        out.weight[...] = 0.0
+        out.key[...] = np.inf
+        return out
+    out.weight *= s
+    out.key /= s
+    out.chroma = (out.chroma * (np.asarray(scale, np.float64) / s)).astype(np.float32)
+    return out
 
 
 def combine(parts):
@@ -240,8 +292,11 @@ def combine(parts):
     from .lights import LUMINANCE
     rounds = photons = photons_a = 0
     out = None
+    dirs = None
     for slots, scale in parts:
         sums, n = None, 0
+        k_images = len(slots[0].image_sizes) if slots else 0
+        with_dirs = bool(slots) and slots[0].directions > 0
         for slot in slots:
             snap = slot.snapshot()
             if snap is None:
@@ -252,13 +307,18 @@ def combine(parts):
                 sums = arrays
             else:
                 for key in sums:
-                    sums[key] += arrays[key]
+                    if key[0] in ("flux", "flux_a", "flux_sq"):
+                        sums[key] += arrays[key]
+                for k in range(k_images if with_dirs else 0):
+                    _dir_maps(sums, k).merge_maps(_dir_maps(arrays, k))
         photons += n
         if not n or sums is None:
             continue
         scale = np.asarray(scale, np.float64)
         sq = float(scale @ np.asarray(LUMINANCE)) ** 2
-        k_images = len(slots[0].image_sizes)
+        if with_dirs:
+            maps = [_scaled_dirs(_dir_maps(sums, k), n, scale) for k in range(k_images)]
+            dirs = maps if dirs is None else [a.merge_maps(b) for a, b in zip(dirs, maps)]
         for k in range(k_images):  # in place: the snapshot's copies are ours
             sums[("flux", k)] /= n
             sums[("flux_a", k)] /= n
@@ -278,7 +338,7 @@ def combine(parts):
     if not photons or out is None:
         return None
     return Totals(rounds, photons, photons_a, out[0],
-                  [f.astype(np.float32) for f in out[1]], out[2])
+                  [f.astype(np.float32) for f in out[1]], out[2], dirs)
 
 
 # ----------------------------------------------------------------------------- light groups
@@ -418,7 +478,7 @@ def _trace_round(job, k, r):
     return photon_tracing.trace(
         job["scene"], g.lights, g.emitters, round_photons(r), job["max_bounces"],
         job["seed"] + SEED_STRIDE * g.serial, store_first_hit=False, processes=1,
-        round_index=r, daylight=g.daylight)
+        round_index=r, daylight=g.daylight, directions=job.get("directions", 0))
 
 
 def _worker_main(index, counter, stop, limit):
@@ -470,7 +530,7 @@ class TraceWorkers:
     ones bring their slots and round counters); None: a group per source (split_sources)."""
 
     def __init__(self, scene, lights, emitters, max_bounces, seed, processes, image_sizes,
-                 limit=0, fork=False, nice=0, daylight=None, groups=None):
+                 limit=0, fork=False, nice=0, daylight=None, groups=None, directions=0):
         import multiprocessing
         from . import photon_tracing
         from .lights import luminance
@@ -478,6 +538,7 @@ class TraceWorkers:
         self.max_bounces, self.seed = int(max_bounces), int(seed)
         self.image_sizes = [tuple(map(int, s)) for s in image_sizes]
         self.limit = int(limit)
+        self.directions = int(directions)  # direction reservoirs per texel (Specular View)
         self.forked = (processes > 1 or fork) and sys.platform.startswith("linux")
         count = max(1, int(processes)) if self.forked else 1
         if groups is None:
@@ -485,7 +546,8 @@ class TraceWorkers:
         ctx = multiprocessing.get_context("fork") if self.forked else None
         for g in groups:
             if not g.slots:
-                g.slots = [Slot(self.image_sizes) for _ in range(count)]
+                g.slots = [Slot(self.image_sizes, directions=self.directions)
+                           for _ in range(count)]
             elif len(g.slots) != count:
                 raise ValueError("a kept light group has slots for another worker count")
             if g.rounds is None or (ctx is not None and isinstance(g.rounds, _Counter)):
@@ -501,7 +563,7 @@ class TraceWorkers:
             self.stop_event = ctx.Event()
             _JOB.clear()
             _JOB.update(scene=scene, groups=groups, max_bounces=self.max_bounces,
-                        seed=self.seed, nice=int(nice))
+                        seed=self.seed, nice=int(nice), directions=self.directions)
             try:
                 for k in range(count):
                     p = ctx.Process(target=_worker_main, name=f"photon_gather_preview_{k}",
@@ -532,7 +594,7 @@ class TraceWorkers:
         if claim is None:
             return False
         job = dict(scene=self.scene, groups=self.groups, max_bounces=self.max_bounces,
-                   seed=self.seed)
+                   seed=self.seed, directions=self.directions)
         self.groups[claim[0]].slots[0].add(_trace_round(job, *claim))
         return True
 
@@ -594,6 +656,9 @@ class GroupInputs:
     seams: np.ndarray = None
     objects: np.ndarray = None
     direct: np.ndarray = None
+    # Specular View: the texels' BRDF parameters (gpu_passes.view_gather.TexelParams'
+    # fields, a dict: the gather server unpickles plain values), or None (diffuse).
+    view_params: dict = None
 
 
 @dataclass
@@ -603,6 +668,9 @@ class RefreshSettings:
     chart_padding: int = 4
     start_noise: float = START_NOISE
     unit: int = SCHEDULE_UNIT
+    denoise: str = "NONE"  # the bake's denoiser rule: 'NONE', 'AUTO' or 'OIDN' (denoises)
+    seed: int = 0          # the bake's seed (the denoised noise figure's charts)
+    directions: int = 0    # direction reservoirs per texel the slots hold (Specular View)
 
 
 @dataclass
@@ -617,6 +685,12 @@ class Frame:
     radius_median: float = 0.0
     irradiance: list = field(default_factory=list)
     level: int = 0  # halvings of the resolution it was gathered at (gather_level)
+    denoised: bool = False  # an image of it went through the denoiser (denoises)
+    # Per image (irradiance with the direct term, the surface ids finish dilates
+    # from): what the view gather (Specular View) starts from.
+    views: list = field(default_factory=list)
+    dirs: list = None  # the photons' direction reservoirs per image (Specular View)
+    eye: tuple = None  # the eye the pictures were gathered for (Specular View)
 
 
 # A refresh gathers at half resolution (2x2 texel blocks, twice the texel size) while
@@ -625,6 +699,20 @@ class Frame:
 # (a quarter of the texels, a quarter of the neighbours each). Two halvings at most.
 COARSE_RADIUS = 4.0
 MAX_LEVEL = 2
+DENOISE_NOISE_EVERY = 8  # a denoised refresh measures its noise figure this often
+# After an edit the refreshes gather with the kernel only for this long: a denoised
+# refresh costs ~3-4x a kernel one (README, Live preview), and the edit should show at
+# the kernel's rate; then they denoise again.
+EDIT_KERNEL_SECONDS = 2.0
+# A refresh denoises from this many times the bake's photons per texel: the preview's
+# progressive kernel beats the bake's fixed-target one, so the denoiser wins later
+# (README, Live preview: measured on the Cornell box at 336^2).
+DENOISE_PER_TEXEL_FACTOR = 2.0
+# After a denoised refresh the next waits this many times as long as it took (a denoise
+# costs ~3-4x a kernel refresh: without the pause the workers, niced below the gather
+# server, traced a quarter of the photons; README, Live preview).
+DENOISE_PAUSE = 1.0
+MAX_PAUSE = 1.0  # s: a slow refresh (its noise figure measured) is not followed by a long gap
 
 
 def needed_radius(flux, flux_sq, covered, target):
@@ -775,12 +863,12 @@ def upsample(coarse, values, smooth=False):
     return out
 
 
-def _gatherer(cache, key, g, settings, n_max):
+def _gatherer(cache, key, g, settings, n_max, n_min=1):
     from ..gpu_passes import surface_gather
     if key not in cache:
         cache[key] = surface_gather.Gatherer(
             g.area, g.surface_id, g.normal, g.position, g.coverage, valid=g.valid,
-            n_min=1, n_max=n_max, normal_threshold=float(settings.normal_threshold),
+            n_min=n_min, n_max=n_max, normal_threshold=float(settings.normal_threshold),
             seams=g.seams, objects=g.objects)
     return cache[key]
 
@@ -807,12 +895,101 @@ def release(cache):
     cache.clear()
 
 
-def refresh(groups, totals, settings, target=None, cache=None, level=None):
+def denoises(settings, g, flux, flux_sq):
+    """Whether a refresh denoises this image, the bake's rule (bake_gather._denoise_fits)
+    but from DENOISE_PER_TEXEL_FACTOR x its photons per texel (or per chart):
+    ``settings.denoise`` 'OIDN' always, 'AUTO' from that many photons in charts that give
+    the network room, 'NONE' never; never where OIDN does not load."""
+    from . import denoise
+    if settings.denoise not in ("AUTO", "OIDN") or not denoise.available()[0]:
+        return False
+    if settings.denoise == "OIDN":
+        return True
+    per_texel = denoise.photons_per_texel(flux, flux_sq, g.surface_id, g.valid)
+    per_chart = per_texel * denoise.median_chart_texels(g.surface_id, g.valid)
+    if per_texel < DENOISE_PER_TEXEL_FACTOR * denoise.MIN_PHOTONS_PER_TEXEL and \
+            per_chart < DENOISE_PER_TEXEL_FACTOR * denoise.MIN_CHART_PHOTONS:
+        return False
+    return denoise.charts_fit(g.surface_id, g.valid)
+
+
+def _denoise_input(cache, k, g, settings, flux, flux_a, flux_sq):
+    """The denoiser's input as the bake gathers it (bake_gather.gather_surface with
+    denoise.input_gather: the ungathered map), here in the GL thread: (irradiance
+    (H, W, 3) float64, half A's luminance (H, W), radius (H, W))."""
+    from . import denoise
+    n_min, n_max, target = denoise.input_gather(1, settings.n_max, settings.start_noise)
+    gatherer = _gatherer(cache, ("denoise", k), g, settings, n_max, n_min=n_min)
+    result = gatherer.gather(flux, flux_sq=flux_sq, flux_a=flux_a, target_noise=target)
+    return result.irradiance.astype(np.float64), result.lum_a, result.radius
+
+
+def _denoise_run(g, settings, irradiance, lum_a, fraction_a):
+    """The denoiser on that input, as the bake runs it (bake_gather.denoise_group):
+    (denoised irradiance, the denoised halves for the noise figure, or None where
+    ``lum_a`` is None)."""
+    from . import denoise
+    out = denoise.denoise_image(irradiance, g.surface_id, g.valid, g.area)
+    mask = (g.surface_id > 0) & (g.coverage >= 0.999)
+    halves = None if lum_a is None else denoise.denoise_halves(
+        irradiance, out, lum_a, fraction_a, g.surface_id, g.valid, g.area, mask,
+        seed=settings.seed)
+    return out, halves
+
+
+def view_rgba(groups, views, dirs, eye, settings):
+    """Specular View (gpu_passes.view_gather, the bake's view_gather.apply): per image
+    the light every texel sends toward ``eye``, from a refresh's ``views`` (irradiance,
+    surface ids) and direction reservoirs ``dirs``, as lightmaps (H, W, 4). An
+    image without view parameters, or no eye, keeps E/pi."""
+    from . import lightmap
+
+    from ..gpu_passes import view_gather
+    out = []
+    for k, (g, (irradiance, sid)) in enumerate(zip(groups, views)):
+        pad = int(settings.chart_padding)
+        if g.view_params is None or eye is None:
+            out.append(lightmap.finish(irradiance, sid, pad))
+            continue
+        d = None if dirs is None else dirs[k]
+        # The lobe at the bake's smallest radius for its reservoirs (the bake's radius
+        # where it denoises: its input gather's is 0), whatever the kernel picked: the
+        # view gather's cost grows with the radius squared, and the first refreshes'
+        # kernels are wide. (The diffuse lobe is the refresh's own E.)
+        radius = np.full(g.surface_id.shape,
+                         view_gather.spec_min_radius(d.reservoirs) if d is not None else 1)
+        result = view_gather.view_gather(
+            irradiance, d, g.area, g.surface_id, g.normal, g.position, g.valid, radius, eye,
+            view_gather.TexelParams(**g.view_params), settings.normal_threshold)
+        # L toward the eye is stored as it is (finish divides by pi), as the bake does.
+        out.append(lightmap.finish(np.pi * result.radiance, sid, pad))
+    return out
+
+
+def review(groups, frame, eye, settings):
+    """``frame`` gathered again for another ``eye`` (the viewport moved): the view
+    gather only, on the same photons (no re-tracing, no new diffuse gather)."""
+    start = time.perf_counter()
+    rgba = view_rgba(groups, frame.views, frame.dirs, eye, settings)
+    return dataclasses.replace(frame, rgba=rgba, eye=None if eye is None else tuple(eye),
+                               gather_seconds=time.perf_counter() - start)
+
+
+def viewing(groups):
+    """Whether a refresh of ``groups`` gathers for an eye (Specular View)."""
+    return any(g.view_params is not None for g in groups)
+
+
+def refresh(groups, totals, settings, target=None, cache=None, level=None, eye=None,
+            wait=False, denoise=True):
     """Gather ``totals`` (Totals) for every image with the progressive target (or
-    ``target``): the preview's picture (Frame). ``cache``: a dict kept between refreshes
-    of the same groups (the coarse texel maps and the gathers' GL objects live there;
-    ``release(cache)`` frees them); ``level``: halvings of the resolution (None: by
-    ``gather_level``, from the photons so far)."""
+    ``target``): the preview's picture (Frame). An image that passes the bake's
+    denoiser rule (``denoises``) is the bake's denoised lightmap of these photons
+    instead. ``cache``: a dict kept between refreshes of the same groups (the coarse
+    texel maps and the gathers' GL objects live there; ``release(cache)`` frees them);
+    ``level``: halvings of the resolution (None: by ``gather_level``, from the photons
+    so far). ``wait``: the last picture (a denoised one measures its noise figure).
+    ``denoise`` False: the kernel only (the quick refreshes after an edit)."""
     from . import lightmap, noise
     from .lights import LUMINANCE
 
@@ -821,53 +998,98 @@ def refresh(groups, totals, settings, target=None, cache=None, level=None):
     cache = {} if own else cache
     if target is None:
         target = noise_target(totals.photons, settings.start_noise, settings.unit)
-    rgba, irr_all, noise_groups, radii, levels = [], [], [], [], []
+    f = totals.photons_a / max(totals.photons, 1)
+    rgba, irr_all, noise_groups, radii, levels, views = [], [], [], [], [], []
+    any_denoised = False
     try:
         for k, (g, flux, flux_a, flux_sq) in enumerate(
                 zip(groups, totals.flux, totals.flux_a, totals.flux_sq)):
             covered = g.surface_id > 0
-            lv = gather_level(flux, flux_sq, covered, target) if level is None else int(level)
-            chain, gatherer = prepare_level(cache, k, g, settings, lv)
-            gg = chain[-1].group if chain else g
-            for c in chain:
-                flux, flux_a, flux_sq = coarse_maps(c, flux, flux_a, flux_sq)
-            result = gatherer.gather(flux, flux_sq=flux_sq, flux_a=flux_a,
-                                     target_noise=float(target))
-            both = np.concatenate([result.irradiance, result.lum_a[..., None]], axis=-1)
-            for c in reversed(chain):
-                both = upsample(c, both, smooth=True)
-            irradiance, lum_a = both[..., :3].astype(np.float64), both[..., 3]
-            gathered = gg.surface_id > 0  # the radii in texels of this image
-            radius = result.radius[gathered] * 2.0 ** lv
+            mask = covered & (g.coverage >= 0.999)
+            if g.valid is not None:
+                mask &= g.valid
+            chain = []
+            if denoise and denoises(settings, g, flux, flux_sq):
+                # The bake's denoised lightmap of these photons. Its noise figure needs
+                # both halves denoised too (two more filter calls): every
+                # DENOISE_NOISE_EVERY-th denoised refresh from the second (and always
+                # without a cache, or with ``wait``: the final picture).
+                count = cache.get(("denoises", k), 0)
+                cache[("denoises", k)] = count + 1
+                measure = own or wait or count % DENOISE_NOISE_EVERY == 1
+                any_denoised = True
+                lv = 0
+                irr0, lum0, radius_map = _denoise_input(cache, k, g, settings, flux, flux_a,
+                                                        flux_sq)
+                irradiance, halves = _denoise_run(g, settings, irr0, lum0 if measure else None,
+                                                  f)
+                radius = radius_map[covered]
+            else:
+                lv = gather_level(flux, flux_sq, covered, target) if level is None else int(level)
+                chain, gatherer = prepare_level(cache, k, g, settings, lv)
+                gg = chain[-1].group if chain else g
+                maps = (flux, flux_a, flux_sq)
+                for c in chain:
+                    maps = coarse_maps(c, *maps)
+                result = gatherer.gather(maps[0], flux_sq=maps[2], flux_a=maps[1],
+                                         target_noise=float(target))
+                both = np.concatenate([result.irradiance, result.lum_a[..., None]], axis=-1)
+                for c in reversed(chain):
+                    both = upsample(c, both, smooth=True)
+                irradiance = both[..., :3].astype(np.float64)
+                lum_a = both[..., 3].astype(np.float64)
+                gathered = gg.surface_id > 0  # the radii in texels of this image
+                radius = result.radius[gathered] * 2.0 ** lv
+                halves = (None, lum_a / f, (irradiance @ LUMINANCE - lum_a) / (1.0 - f),
+                          mask) if 0.0 < f < 1.0 else None
             if chain and ("reached", k, lv) not in cache:
-                reached = np.ones(gg.surface_id.shape, bool)
+                reached = np.ones(chain[-1].group.surface_id.shape, bool)
                 for c in reversed(chain):
                     reached = upsample(c, reached)
                 cache[("reached", k, lv)] = reached
             levels.append(lv)
-            indirect = irradiance.copy()
             if g.direct is not None:
                 irradiance[covered] += g.direct
             sid = g.surface_id if g.valid is None else np.where(g.valid, g.surface_id, 0)
             if chain:  # texels no block of their island reaches: dilated
                 sid = np.where(cache[("reached", k, lv)], sid, 0)
+            views.append((irradiance, sid))
             rgba.append(lightmap.finish(irradiance, sid, int(settings.chart_padding)))
             irr_all.append(irradiance)
-            mask = covered & (g.coverage >= 0.999)
-            if g.valid is not None:
-                mask &= g.valid
-            noise_groups.append((indirect @ LUMINANCE, lum_a, irradiance @ LUMINANCE, mask))
+            if halves is not None:
+                noise_groups.append((irradiance @ LUMINANCE,) + tuple(halves[1:]))
             radii.append(radius)
     finally:
         if own:
             release(cache)
-    estimate = noise.estimate_from_halves(noise_groups, totals.photons_a / max(totals.photons, 1))
+    if eye is not None and viewing(groups):
+        rgba = view_rgba(groups, views, totals.dirs, eye, settings)
+    estimate = noise.relative_noise_rms(noise_groups, f)
+    relative = None if estimate is None else estimate.relative
+    if len(noise_groups) == len(rgba):
+        cache["noise"] = relative
+    else:
+        # A denoised picture whose halves were not denoised this time: the last figure
+        # (the kernel's before the first: it errs high, the noise only falls).
+        relative = cache.get("noise")
     radii = np.concatenate(radii) if radii else np.zeros(0)
     return Frame(rgba=rgba, photons=totals.photons, rounds=totals.rounds,
-                 noise=None if estimate is None else estimate.relative, target=float(target),
+                 noise=relative, target=float(target),
                  gather_seconds=time.perf_counter() - start,
                  radius_median=float(np.median(radii)) if radii.size else 0.0,
-                 irradiance=irr_all, level=max(levels) if levels else 0)
+                 irradiance=irr_all, level=max(levels) if levels else 0,
+                 denoised=any_denoised, views=views, dirs=totals.dirs,
+                 eye=None if eye is None else tuple(eye))
+
+
+def refresh_period(frame, seconds=REFRESH_SECONDS):
+    """Seconds from one refresh's start to the next: ``seconds``, and after a denoised
+    one what it took and DENOISE_PAUSE x that again (at most MAX_PAUSE s more), so the
+    tracing workers keep a share of the cores."""
+    if frame is None or not frame.denoised:
+        return float(seconds)
+    g = float(frame.gather_seconds)
+    return max(float(seconds), g + min(DENOISE_PAUSE * g, MAX_PAUSE))
 
 
 # ----------------------------------------------------------------------------- the loop
@@ -889,16 +1111,28 @@ class Session:
         self.started = time.perf_counter()
         self._last_refresh = None
         self.cache = {}  # the refreshes' coarse maps and GL objects (refresh)
+        self.eye = None  # Specular View: the eye the pictures are gathered for
+        self.quick_until = 0.0  # kernel-only refreshes until then (edited)
+
+    def edited(self):
+        """A light edit kept the loop: kernel-only refreshes for EDIT_KERNEL_SECONDS."""
+        self.quick_until = time.perf_counter() + EDIT_KERNEL_SECONDS
 
     def step(self, force=False):
         """Trace (unforked) or wait a little, and refresh when due; returns the new Frame
         or None."""
+        if self.frame is not None and self.eye != self.frame.eye and viewing(self.groups):
+            # The eye moved: the same photons gathered for it, no re-tracing.
+            self.frame = review(self.groups, self.frame, self.eye, self.settings)
+            self.frames += 1
+            return self.frame
         if not self.workers.forked:
             self.workers.trace_one()
         else:
             time.sleep(0.01)
         now = time.perf_counter()
-        due = self._last_refresh is None or now - self._last_refresh >= self.refresh_seconds
+        due = self._last_refresh is None or \
+            now - self._last_refresh >= refresh_period(self.frame, self.refresh_seconds)
         if not (due or force):
             return None
         totals = self.workers.totals()
@@ -907,7 +1141,8 @@ class Session:
         if self.frame is not None and totals.photons == self.frame.photons and not force:
             return None
         self._last_refresh = now
-        self.frame = refresh(self.groups, totals, self.settings, cache=self.cache)
+        self.frame = refresh(self.groups, totals, self.settings, cache=self.cache,
+                             eye=self.eye, denoise=now >= self.quick_until)
         self.frames += 1
         return self.frame
 
@@ -922,7 +1157,8 @@ class Session:
         self.workers.stop(drain=True)
         totals = self.workers.totals()
         if totals is not None:
-            self.frame = refresh(self.groups, totals, self.settings, cache=self.cache)
+            self.frame = refresh(self.groups, totals, self.settings, cache=self.cache,
+                                 eye=self.eye, wait=True)
             self.frames += 1
             if on_frame is not None:
                 on_frame(self.frame)
@@ -953,7 +1189,7 @@ def _receive(stream):
 class FrameBuffer:
     """Two copies of every image's (H, W, 4) float32 lightmap in shared memory, and a
     float64 header [frame, front, photons, rounds, noise (-1: none), target,
-    gather seconds, radius median, session]. The writer fills the back copy, then flips."""
+    gather seconds, radius median, session, denoised]. The writer fills the back copy, then flips."""
 
     def __init__(self, image_sizes, name=None):
         self.image_sizes = [tuple(map(int, s)) for s in image_sizes]
@@ -982,6 +1218,7 @@ class FrameBuffer:
                             -1.0 if frame.noise is None else frame.noise, frame.target,
                             frame.gather_seconds, frame.radius_median)
         self.header[8] = session
+        self.header[9] = 1.0 if frame.denoised else 0.0
         self.header[1] = back
         self.header[0] += 1
 
@@ -997,7 +1234,7 @@ class FrameBuffer:
         return {"frame": int(h[0]), "photons": int(h[2]), "rounds": int(h[3]),
                 "noise": None if h[4] < 0 else float(h[4]), "target": float(h[5]),
                 "gather_seconds": float(h[6]), "radius_median": float(h[7]),
-                "session": int(h[8])}
+                "session": int(h[8]), "denoised": bool(h[9])}
 
     def close(self):
         self.header = None
@@ -1035,10 +1272,17 @@ def serve(stdin, stdout):
     cache = {}  # kept while the inputs stay the same (refresh)
     last = 0.0
     last_photons = -1
+    eye = None    # Specular View: the viewport's eye, ("eye", xyz) messages
+    quick_until = 0.0  # kernel-only refreshes until then (a start: an edit)
+    frame = None  # the last picture (gathered again for a new eye)
     while True:
         with lock:
             messages, inbox[:] = list(inbox), []
         for msg in messages:
+            if msg[0] == "eye":
+                eye = tuple(msg[1])
+                continue
+            frame = None
             if state is not None:
                 for slots, _ in state["parts"]:
                     for slot in slots:
@@ -1059,7 +1303,8 @@ def serve(stdin, stdout):
                     groups, settings, sizes, buffer_name = inputs
                     state = {"groups": [GroupInputs(**g) for g in groups],
                              "settings": RefreshSettings(**settings), "session": session,
-                             "parts": [([Slot(sizes, name=n) for n in names], scale)
+                             "parts": [([Slot(sizes, name=n, directions=settings["directions"])
+                                         for n in names], scale)
                                        for names, scale in parts],
                              "buffer": FrameBuffer(sizes, name=buffer_name)}
                 except (OSError, TypeError, ValueError):
@@ -1072,13 +1317,20 @@ def serve(stdin, stdout):
                     for k, g in enumerate(state["groups"]):
                         prepare_level(cache, k, g, state["settings"], MAX_LEVEL)
                 last, last_photons = 0.0, -1
+                quick_until = time.perf_counter() + EDIT_KERNEL_SECONDS
             elif msg[0] == "quit":
                 try:
                     _send(stdout, ("ok", "quit"))
                 except OSError:
                     pass
                 return
-        if state is None or time.perf_counter() - last < REFRESH_SECONDS:
+        if state is not None and frame is not None and eye != frame.eye and \
+                viewing(state["groups"]):
+            # The view moved: the same photons gathered for the new eye, no re-tracing.
+            frame = review(state["groups"], frame, eye, state["settings"])
+            state["buffer"].write(frame, state["session"])
+            continue
+        if state is None or time.perf_counter() - last < refresh_period(frame):
             closed.wait(0.01)
             continue
         totals = combine(state["parts"])
@@ -1086,7 +1338,8 @@ def serve(stdin, stdout):
             closed.wait(0.01)
             continue
         last, last_photons = time.perf_counter(), totals.photons
-        frame = refresh(state["groups"], totals, state["settings"], cache=cache)
+        frame = refresh(state["groups"], totals, state["settings"], cache=cache, eye=eye,
+                        denoise=last >= quick_until)
         state["buffer"].write(frame, state["session"])
 
 
@@ -1145,6 +1398,11 @@ class GatherServer:
                         if os.path.exists(os.path.join("/dev/shm", n))] + [name]
         self._post("start", name, len(data), self.session, parts)
         return self.session
+
+    def set_eye(self, eye):
+        """Specular View: gather for this eye from now on (the same photons again at
+        once, no re-tracing)."""
+        self._post("eye", tuple(float(v) for v in eye))
 
     def stop(self):
         if self.proc.poll() is None:

@@ -403,6 +403,12 @@ def _material_map(group):
     return material_map
 
 
+def group_params(scene, group):
+    """The TexelParams of one lightmap group of a bake's SceneDescription ``scene`` (the
+    live preview's View refreshes)."""
+    return texel_params(_brdfs(scene), _material_map(group))
+
+
 def hit_radiance(run):
     """The final gather's lookups (``final_gather.Radiance``) over every lightmap of the
     run: each texel's irradiance, direct light included (with INDIRECT lighting it is
@@ -483,8 +489,8 @@ def apply(run, group, radiance=None):
         fg &= np.asarray(group.valid, bool)
     fg &= sid > 0
     if dirs is None and (params.spec & ~fg & (sid > 0)).any():
-        run.warnings.add("No photon directions were collected for this lightmap (the live "
-                         "preview does not keep them): its glossy lobes are missing")
+        run.warnings.add("No photon directions were collected for this lightmap: its "
+                         "glossy lobes are missing")
     result = view_gather(group.irradiance, dirs, maps.area,
                          maps.surface_id, maps.normal, maps.position, group.valid, radius,
                          d.eye, params, s.normal_threshold)

@@ -202,22 +202,46 @@ def prepare(context, settings, objects, previous=None, kind=TOPOLOGY):
 def engine_inputs(job):
     """The engine's view of a prepared job: per-group inputs, trace arguments, refresh
     settings."""
+    from ..engine import photon_dirs
+    from ..gpu_passes import view_gather
     s = job.settings
+    view = s.specular == "VIEW"
     groups = [preview_loop.GroupInputs(
         area=g.maps.area, surface_id=g.maps.surface_id, normal=g.maps.normal,
         position=g.maps.position, coverage=g.maps.coverage, valid=g.valid, seams=g.seams,
-        objects=g.objects, direct=g.direct) for g in job.groups]
+        objects=g.objects, direct=g.direct,
+        view_params=dict(vars(view_gather.group_params(job.engine.scene, g)))
+        if view else None) for g in job.groups]
+    # Specular View with a baked lobe: the bake's direction reservoirs per texel.
+    directions = photon_dirs.reservoirs_for(sum(
+        int(w) * int(h) for w, h in job.tscene.image_sizes)) \
+        if view_gather.collects_directions(s, job.engine.scene) else 0
     trace_args = dict(scene=job.tscene, lights=job.lights, emitters=job.emitters,
                       max_bounces=s.max_bounces, seed=s.seed,
-                      image_sizes=job.tscene.image_sizes, daylight=job.engine.daylight)
+                      image_sizes=job.tscene.image_sizes, daylight=job.engine.daylight,
+                      directions=directions)
     refresh = preview_loop.RefreshSettings(
         n_max=min(s.max_kernel_radius, preview_loop.PREVIEW_MAX_RADIUS) if s.auto_kernel
         else s.kernel_radius,
         normal_threshold=s.normal_threshold, chart_padding=s.chart_padding,
         # The bake's target until the preview holds the bake's photons, then Knaus &
         # Zwicker's schedule (preview_loop.noise_target).
-        start_noise=s.target_noise, unit=max(preview_loop.ROUND_PHOTONS, int(s.photons)))
+        start_noise=s.target_noise, unit=max(preview_loop.ROUND_PHOTONS, int(s.photons)),
+        denoise=preview_denoiser(s), seed=s.seed, directions=directions)
     return groups, trace_args, refresh
+
+
+def preview_denoiser(s):
+    """The refreshes' denoiser, the bake's rule (BakeRun.choose_denoiser): 'AUTO' with
+    the default gather (SURFACE, automatic radius), 'OIDN' asked for, else 'NONE'. Where
+    OIDN does not load the refreshes use the kernel (preview_loop.denoises; Keep says
+    why, as the bake does). The library is loaded by whoever refreshes (the gather
+    server), never here: Blender's process forks the tracing workers, and a fork of a
+    process holding OIDN's libraries took ~0.15 s longer."""
+    if s.denoiser == "NONE" or (s.denoiser == "AUTO" and not (
+            s.gather_method == "SURFACE" and s.auto_kernel)):
+        return "NONE"
+    return s.denoiser
 
 
 def _commit(job, rgba, photons, noise):
@@ -278,6 +302,7 @@ class Controller:
         self.buffer = None
         self.session = None
         self.totals = None
+        self.eye = None  # Specular View: the eye the engine gathers for (follow_eye)
         if use_server:
             try:  # its Python, numpy, moderngl and GL context start while the scene is read
                 self.server = preview_loop.GatherServer()
@@ -321,9 +346,12 @@ class Controller:
                 self._start_engine()
                 return
             self._seen_frame = self.buffer.frame_number()
+            if self.eye is not None:  # a new server, or the eye before a restart
+                self.server.set_eye(self.eye)
         elif light_groups is not None and self.session is not None:
             # A light edit: the same loop (its refresh cache) with the new workers.
             self.session.groups = groups
+            self.session.edited()
             self.session.workers = preview_loop.TraceWorkers(
                 **trace_args, processes=self.processes, limit=self.limit,
                 groups=light_groups)
@@ -332,6 +360,8 @@ class Controller:
             self.session = preview_loop.Session(groups, trace_args, refresh,
                                                 processes=self.processes, limit=self.limit)
             self.workers = self.session.workers
+        if self.session is not None:
+            self.session.eye = self.eye
         self.engine_started = time.perf_counter()
 
     def _stop_engine(self, drain=False, reap=True, timeout=30.0):
@@ -351,8 +381,24 @@ class Controller:
         if self.first_picture is None:
             self.first_picture = time.perf_counter() - self.started
 
-    def tick(self):
+    def follow_eye(self, context):
+        """Specular View: hand the engine the eye to gather for when it moved (the
+        viewport's, or the scene camera's headless); the same photons are gathered again
+        for it at once, nothing is re-traced. Returns the eye."""
+        if self.job.settings.specular != "VIEW":
+            return None
+        eye = viewport_eye(context)
+        if eye is not None and eye != self.eye:
+            self.eye = eye
+            if self.server is not None:
+                self.server.set_eye(eye)
+            if self.session is not None:
+                self.session.eye = eye
+        return self.eye
+
+    def tick(self, context=None):
         """One step of the loop; True when a new picture went into the images."""
+        self.follow_eye(context or bpy.context)
         if self.session is not None:
             frame = self.session.step()
             if frame is None:
@@ -440,6 +486,7 @@ class Controller:
                                                     self.buffer, same_inputs=same_inputs)
             elif self.session is not None:
                 self.session.groups = engine_inputs(self.job)[0]
+                self.session.edited()
             return
         # The workers hold the old lights: stopped (and joined, so none still writes a
         # kept slot), forked again with the kept groups' slots and round counters.
@@ -463,7 +510,7 @@ class Controller:
         self.totals = self.workers.totals()
         if self.totals is not None and final_picture:
             groups, _, refresh = engine_inputs(self.job)
-            frame = preview_loop.refresh(groups, self.totals, refresh)
+            frame = preview_loop.refresh(groups, self.totals, refresh, eye=self.eye)
             self._apply(frame.rgba, _frame_stats(frame))
         self.close()
 
@@ -492,6 +539,11 @@ class Controller:
             group.flux, group.flux_a, group.flux_sq = flux, flux_a, flux_sq
         engine = job.engine
         engine.trace_result = _KeptTrace(photons_emitted=t.photons, photons_a=t.photons_a)
+        if job.settings.specular == "VIEW":
+            # The bake's Specular View: its directions, for the scene camera as it is now.
+            for group, dirs in zip(job.groups, t.dirs or [None] * len(job.groups)):
+                group.dirs = dirs
+            engine.scene.eye = scene_data.camera_eye(job.scene)
         job.report.photons = t.photons
         job.report.rounds = t.rounds
         engine.t0 = self.started  # the "last bake" seconds: since the preview started
@@ -515,10 +567,26 @@ class _KeptTrace:
     photons_a: int
 
 
+def viewport_eye(context):
+    """Where the preview's Specular View looks from: under a window the 3D viewport's
+    eye (the inverse of its view matrix: its translation; the scene camera while the
+    view looks through it), the one showing materials (Material Preview, Rendered)
+    first; headless the scene camera (None without one)."""
+    screen = None if bpy.app.background or getattr(context, "window", None) is None else \
+        getattr(context, "screen", None)
+    spaces = [a.spaces.active for a in (screen.areas if screen is not None else ())
+              if a.type == "VIEW_3D"]
+    spaces.sort(key=lambda sp: sp.shading.type not in ("MATERIAL", "RENDERED"))
+    if spaces and spaces[0].region_3d is not None and \
+            spaces[0].region_3d.view_perspective != "CAMERA":
+        return tuple(float(v) for v in spaces[0].region_3d.view_matrix.inverted().translation)
+    return scene_data.camera_eye(context.scene)
+
+
 def _frame_stats(frame):
     return {"photons": frame.photons, "rounds": frame.rounds, "noise": frame.noise,
             "target": frame.target, "gather_seconds": frame.gather_seconds,
-            "radius_median": frame.radius_median}
+            "radius_median": frame.radius_median, "denoised": frame.denoised}
 
 
 def preview_loop_processes(settings):
@@ -539,6 +607,8 @@ def status_line():
     text = f"{'Live' if ctl is _ACTIVE else 'Preview'}: {s['photons'] / 1e6:.2f} M photons"
     if s.get("noise") is not None:
         text += f", noise ~{s['noise']:.1%}"
+    if s.get("denoised"):
+        text += ", denoised"
     return text
 
 
@@ -613,11 +683,9 @@ class PHOTON_GATHER_OT_preview(bpy.types.Operator):
     def _controller(self, context, use_server):
         import sys
         use_server = use_server and sys.platform.startswith("linux")  # forked workers
-        # The live preview keeps no photon directions: it shows (and Keep bakes) the
-        # diffuse lightmap, without directional maps; Specular View and the directional
-        # maps need a bake (README, Specular (View), Directional lightmaps).
-        settings = to_settings(context.scene.photon_gather, specular="DIFFUSE",
-                               directional="NONE")
+        # The live preview makes no directional maps: they need a bake (README,
+        # Directional lightmaps); Specular View it gathers for the viewport's eye.
+        settings = to_settings(context.scene.photon_gather, directional="NONE")
         return Controller(context, settings, _selected(context), use_server=use_server,
                           duration=self.duration)
 
