@@ -16,6 +16,10 @@ converges. Prints the numbers; asserts nothing.
    (10 M photons, target noise 1 %, cached in benchmarks/cache/), and TIME bakes of 5 s
    and S s for comparison. ``--pictures DIR`` writes the preview's atlas at 1, 5 and 20 s
    (tone-mapped PNG).
+3. **Specular View** (``--view S``; 336^2, the floor made metallic, roughness 0.4): the
+   headless loop for S seconds with specular DIFFUSE, then VIEW (refreshes, their
+   seconds, photons), then the camera moved five times: how long each new picture (the
+   view gather of the same photons for the new eye) takes.
 """
 import argparse
 import importlib.util
@@ -101,6 +105,50 @@ def ui_path(bpy, res, seconds, edit=False):
               if edit_latency else "  moved the light: no new picture in time", flush=True)
 
 
+def view_path(bpy, seconds, res=336):
+    from photon_gather.operators import preview
+    from photon_gather.operators.properties import to_settings
+    objects = _objects(bpy)
+    mat = bpy.data.objects["Floor"].active_material
+    bsdf = next(n for n in mat.node_tree.nodes if n.type == "BSDF_PRINCIPLED")
+    saved = bsdf.inputs["Metallic"].default_value, bsdf.inputs["Roughness"].default_value
+    bsdf.inputs["Metallic"].default_value, bsdf.inputs["Roughness"].default_value = 1.0, 0.4
+    cam = bpy.context.scene.camera
+    home = cam.location.copy()
+    try:
+        for spec in ("DIFFUSE", "VIEW"):
+            settings = to_settings(bpy.context.scene.photon_gather, resolution=res,
+                                   specular=spec)
+            ctl = preview.Controller(bpy.context, settings, objects, use_server=False)
+            frames, moves = [], []
+            try:
+                ctl.follow_eye(bpy.context)
+                t0 = time.perf_counter()
+                while time.perf_counter() - t0 < seconds:
+                    f = ctl.session.step()
+                    if f is not None:
+                        frames.append((time.perf_counter() - t0, f.gather_seconds, f.photons))
+                for _ in range(5 if spec == "VIEW" else 0):
+                    cam.location.x += 0.3
+                    bpy.context.view_layer.update()
+                    t = time.perf_counter()
+                    ctl.follow_eye(bpy.context)
+                    ctl.session.step()
+                    moves.append(time.perf_counter() - t)
+            finally:
+                ctl.close()
+                cam.location = home
+            rate = (len(frames) - 1) / (frames[-1][0] - frames[0][0]) if len(frames) > 1 else 0
+            print(f"{res}^2 {spec}: {len(frames)} refreshes in {seconds:g} s ({rate:.2f}/s "
+                  f"after the first), median refresh {np.median([f[1] for f in frames]):.2f} s, "
+                  f"{frames[-1][2] / 1e6:.2f} M photons", flush=True)
+            if moves:
+                print("  camera moved: the new eye's picture in "
+                      + ", ".join(f"{m:.2f} s" for m in moves), flush=True)
+    finally:
+        bsdf.inputs["Metallic"].default_value, bsdf.inputs["Roughness"].default_value = saved
+
+
 def _lum(rgb):
     from photon_gather.engine.lights import LUMINANCE
     return np.asarray(rgb, np.float64)[..., :3] @ np.asarray(LUMINANCE)
@@ -168,7 +216,7 @@ def error_vs_time(bpy, seconds, pictures=None, cache=None):
     def on_frame(frame):
         t = time.perf_counter() - ctl.started
         rows.append((t, frame.photons, frame.noise, frame.target, _error(frame.rgba[0], ref, mask),
-                     frame.radius_median, frame.level))
+                     frame.radius_median, frame.level, frame.denoised, frame.gather_seconds))
         for at in shots:
             if shots[at] is None and t >= at - 0.25:
                 shots[at] = (t, frame.rgba[0].copy())
@@ -176,11 +224,19 @@ def error_vs_time(bpy, seconds, pictures=None, cache=None):
     ctl.session.run_for(seconds - (ctl.engine_started - ctl.started), on_frame)
     ctl.close()
     print("preview (headless loop, from pressing it): t s, photons, noise estimate, target, "
-          "error vs reference, median radius, gather level (halvings of the resolution)")
-    for t, p, n, tg, e, r, lv in rows:
-        print(f"  {t:6.2f}  {p / 1e6:6.2f} M  {(n or 0):6.1%}  {tg:6.1%}  {e:6.1%}  {r:.0f}  {lv}")
-    for budget, denoiser in ((5.0, "AUTO"), (float(seconds), "AUTO"), (5.0, "NONE"),
-                             (float(seconds), "NONE")):
+          "error vs reference, median radius, gather level (halvings of the resolution), "
+          "denoised (D), refresh seconds")
+    for t, p, n, tg, e, r, lv, d, g in rows:
+        print(f"  {t:6.2f}  {p / 1e6:6.2f} M  {(n or 0):6.1%}  {tg:6.1%}  {e:6.1%}  {r:.0f}  {lv}"
+              f"  {'D' if d else '-'}  {g:.2f}")
+    live = [r for r in rows[:-1]]  # the last: the final gather after the workers stopped
+    if len(live) > 1:
+        print(f"refreshes per second after the first: "
+              f"{(len(live) - 1) / (live[-1][0] - live[0][0]):.2f} ({len(live)} refreshes; "
+              f"median refresh {np.median([r[8] for r in live]):.2f} s, denoised ones "
+              f"{np.median([r[8] for r in live if r[7]] or [0]):.2f} s)", flush=True)
+    budgets = sorted({5.0, 10.0, float(seconds)})
+    for budget, denoiser in [(b, d) for d in ("AUTO", "NONE") for b in budgets]:
         # photons: the cap of a TIME bake; raised so the budget decides. The default
         # denoiser (AUTO: OIDN on the raw photon map past 2.5 photons per texel), and
         # none, as the preview's refreshes.
@@ -210,6 +266,8 @@ def main(argv):
     ap.add_argument("--error", type=float, default=20.0)
     ap.add_argument("--skip-error", action="store_true")
     ap.add_argument("--pictures", default=None)
+    ap.add_argument("--view", type=float, default=0.0,
+                    help="seconds of the Specular View timing (0: not run)")
     ap.add_argument("--cache", default=None,
                     help="folder of the reference bake (default benchmarks/cache, shared by "
                          "every worktree: a reference made by other code is keyed alike)")
@@ -221,6 +279,8 @@ def main(argv):
         ui_path(bpy, res, args.seconds, edit=res == args.ticks[0])
     if not args.skip_error:
         error_vs_time(bpy, args.error, args.pictures, args.cache)
+    if args.view > 0:
+        view_path(bpy, args.view)
     return 0
 
 

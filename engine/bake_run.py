@@ -112,6 +112,11 @@ class BakeReport:
     images: int = 0
     photons: int = 0
     seconds: float = 0.0
+    # Seconds per stage, each counted once, in the order they ran: read scene, atlas,
+    # texel maps, trace scene, [daylight pilot], invalid texels, [pilot: a progressive
+    # bake's first round], photons (the rounds), gather, [denoise], noise figure,
+    # [directional], write (gather, denoise and noise figure summed over the rounds;
+    # stage_text says them).
     stage_seconds: dict = field(default_factory=dict)
     skipped: list = field(default_factory=list)
     warnings: list = field(default_factory=list)
@@ -126,6 +131,9 @@ class BakeReport:
     # Estimated relative noise of the lightmaps (noise.estimate; None where it cannot be
     # measured), and the photons the same kernel needs for target_noise.
     noise: float = None
+    # One sigma of ``noise`` from measuring some charts only (relative; 0: every chart
+    # measured; None: not estimable): noise.NoiseEstimate.sampling_error.
+    noise_sampling_error: float = 0.0
     target_noise: float = 0.0
     photons_for_target: int = 0
     rounds: int = 0  # photon-tracing rounds (1 unless bake_until is NOISE or TIME)
@@ -149,6 +157,11 @@ class BakeReport:
     # surface (openings no portal covers let daylight in too; None: no portals, or none).
     daylight_uncovered: float = None
 
+    def stage_text(self):
+        """Where the seconds went: "read scene 0.01 s, atlas 0.03 s, ..." (each stage
+        once; the rest of ``seconds`` is the adapter's own work between stages)."""
+        return ", ".join(f"{name} {t:.2f} s" for name, t in self.stage_seconds.items())
+
     def summary(self):
         text = (f"Baked {self.objects} object{'s' * (self.objects != 1)} into "
                 f"{self.images} lightmap{'s' * (self.images != 1)}, "
@@ -165,6 +178,9 @@ class BakeReport:
             text += f", noise ~{self.noise:.1%} (estimated" + (
                 ", denoised" if self.denoiser != "none" else
                 ", per texel" if self.radius_range is not None else "")
+            if self.noise_sampling_error:
+                text += (f"; on sampled charts, "
+                         f"±{self.noise_sampling_error * self.noise:.1%}")
             if self.noise > self.target_noise > 0:
                 text += (f"; {self.target_noise:.1%} needs ~"
                          f"{self.photons_for_target / 1e6:.2f} M photons")
@@ -445,7 +461,7 @@ class BakeRun:
         s = self.settings
         start = time.perf_counter()
         self.tscene = self.trace_scene()
-        self.timed("photons", start)
+        self.timed("trace scene", start)
         self.measure_daylight()
         self.find_invalid_texels()
         cap = int(s.photons)
@@ -604,7 +620,10 @@ class BakeRun:
         if "error" in outcome:
             raise outcome["error"]
         self._merge_round(outcome["result"])
-        self.timed("photons", start)
+        # A progressive bake's first round is its pilot (what the next rounds are
+        # planned from): timed apart from the rounds after it.
+        pilot = s.bake_until != "PHOTONS" and round_index == 0
+        self.timed("pilot" if pilot else "photons", start)
         self._note_first_round()
 
     def directional_level(self):
