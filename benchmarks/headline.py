@@ -993,7 +993,7 @@ def markdown(data):
 
 
 STAGES = (("photons", "trace"), ("daylight pilot", "pilot"), ("gather", "gather"),
-          ("denoise", "denoise"))
+          ("denoise", "denoise"), ("noise figure", "noise figure"))
 
 
 def daylight_markdown(infos, rows_by_case):
