@@ -69,7 +69,9 @@ CONTACT_TEXELS = 0.5  # vertices within half a floor texel of the floor: where i
 # Goals of issue 9 (reported met / missed in results.md).
 GOAL_ENERGY = 0.02
 GOAL_SURFACE_SPREAD = 1.5
-GOAL_SPEEDUP = {"cornell_gen_128": 10.0, "cornell_gen_512": 30.0}
+GOAL_SPEEDUP = {"cornell_gen_128": 10.0, "cornell_gen_512": 30.0,
+                # issue 10: the daylight rooms
+                "window_sky_128": 10.0, "window_sun_128": 10.0}
 GOAL_LAYOUT_RATIO = 1.3
 # Goals of issue 16: against Cycles + OIDN (the bake users pick), energy within 1 %.
 GOAL_SPEEDUP_OIDN = {"cornell_gen_128": 3.0, "cornell_gen_512": 5.0}
@@ -109,6 +111,21 @@ CASES = [
     dict(key="cornell_gen_512", scene="cornell", layout="generated", res=1352,
          per_object=512, ref_spp=128, cycles_spp=CYCLES_SPP,
          photons=[100_000, 300_000, 1_000_000, 4_000_000, 16_000_000], probe_spp=(4, 32)),
+    # Issue 10's daylight rooms (room + cabinet, 2 objects: 184^2 = 1.03 x 2 x 128^2).
+    # Measured 2026-12-16 at load ~2: one Cycles bake at 256 samples has 31 % noise per
+    # texel in ~30 s in the sky room (portal and map sampling), 19 % in ~7 s in the sun
+    # room, so 5 % takes ~9,600 / ~3,700 samples; at the load of 5-6 of the day every
+    # sample takes ~3x as long. References of 2 x 4,096 samples (noise of the mean ~5 %
+    # and ~3.4 %, subtracted); the sun room's curve goes on to 4,096 samples (~3 %), the
+    # sky room's stops at 1,024 (~15 %; 4,096 would take ~20 min more) and is extrapolated.
+    # Photons up to 3M: 5 % is reached below 1M, and 3M has 1-2 % left (a check against
+    # 2 x 256 samples).
+    dict(key="window_sky_128", scene="window_sky_room", layout="generated", res=184,
+         per_object=128, ref_spp=4096, cycles_spp=CYCLES_SPP, photons=PHOTONS_128[:-1],
+         probe_spp=(8, 64)),
+    dict(key="window_sun_128", scene="window_room", layout="generated", res=184,
+         per_object=128, ref_spp=4096, cycles_spp=CYCLES_SPP + [4096],
+         photons=PHOTONS_128[:-1], probe_spp=(8, 64)),
 ]
 QUICK_PHOTONS = [10_000, 30_000, 100_000, 300_000]
 QUICK_CASES = [
@@ -198,7 +215,9 @@ def world_vertices(ob):
 def floor_masks(bench, texels, compared):
     """The floor-band split of the compared texels, or None where the scene names no
     floor: (floor_outside, floor_near, floor_under, others) boolean (H, W) masks and a
-    description. The floor must be horizontal (z = const); an object rests on it where
+    description. The floor must be horizontal (z = const), an object of its own or, where
+    the scene gives ``floor_z``, the texels of that object at that height (a room made
+    as one mesh); an object rests on it where
     its vertices are within CONTACT_TEXELS floor texels of it (a gap the lightmap cannot
     resolve); its footprint is the convex hull of those vertices seen from above (exact
     for the boxes, whose next vertices are 0.3 m up)."""
@@ -207,13 +226,19 @@ def floor_masks(bench, texels, compared):
     if not floor_name:
         return None
     by_name = {ob.name: ob for ob in bench.objects}
-    floor = by_name[floor_name]
-    fz = world_vertices(floor)[:, 2]
-    if np.ptp(fz) > 1e-6:
-        return None
-    z0 = float(fz.mean())
     fi = texels.names.index(floor_name)
-    contact = CONTACT_TEXELS * float(np.median(texels.texel_size[texels.labels == fi]))
+    if "floor_z" in bench.extra:
+        # The floor is part of a larger object (a room in one mesh): its texels at the
+        # floor's height (a wall texel's centre is half a texel above it).
+        z0 = float(bench.extra["floor_z"])
+        on_floor = (texels.labels == fi) & (np.abs(texels.world[..., 2] - z0) <= 1e-4)
+    else:
+        fz = world_vertices(by_name[floor_name])[:, 2]
+        if np.ptp(fz) > 1e-6:
+            return None
+        z0 = float(fz.mean())
+        on_floor = texels.labels == fi
+    contact = CONTACT_TEXELS * float(np.median(texels.texel_size[on_floor]))
     footprints, notes = [], []
     for name in bench.extra.get("resting", []):
         v = world_vertices(by_name[name])
@@ -225,7 +250,7 @@ def floor_masks(bench, texels, compared):
                                     - np.roll(hull[:, 0], -1) * hull[:, 1]))
             notes.append(f"{name} {area:.3f} m2 ({len(touch)} vertices within "
                          f"{contact * 1000:.1f} mm)")
-    is_floor = compared & (texels.labels == fi)
+    is_floor = compared & on_floor
     pts = texels.world[is_floor][:, :2]
     under, near, outside = metrics.floor_band_masks(pts, footprints,
                                                     texels.texel_size[is_floor], BAND_TEXELS)
@@ -233,7 +258,7 @@ def floor_masks(bench, texels, compared):
         m = np.zeros(compared.shape, dtype=bool)
         m[is_floor] = sel
         return m
-    others = compared & (texels.labels >= 0) & (texels.labels != fi)  # none is under
+    others = compared & (texels.labels >= 0) & ~on_floor  # none is under
     return {"outside": scatter(outside), "near": scatter(near), "under": scatter(under),
             "others": others, "footprints": "; ".join(notes) or "none found"}
 
@@ -356,7 +381,7 @@ class ReportTap:
             return {}
         out = {}
         for name in ("noise", "noise_sampling_error", "kernel_radius", "rounds",
-                     "gather_method", "photons"):
+                     "gather_method", "photons", "daylight_reach"):
             value = getattr(r, name, None)
             if isinstance(value, (int, float, str)) or value is None:
                 out[{"noise": "est_noise", "photons": "photons_emitted"}.get(name, name)] = \
@@ -703,7 +728,8 @@ def summarize(info, rows, all_rows):
         s["top"] = {k: top.get(k) for k in ("photons", "seconds", "rel_rmse", "energy_ratio",
                                             "surface_max_over_median", "floor_ratio",
                                             "floor_outside_band", "other_surfaces",
-                                            "floor_band", "est_noise", "kernel_radius")}
+                                            "floor_band", "est_noise", "kernel_radius",
+                                            "daylight_reach")}
         s["top"]["worst_surface"] = max(top["surfaces"], key=top["surfaces"].get) \
             if top["surfaces"] else None
     if info.get("compare_to"):
@@ -799,9 +825,12 @@ def markdown(data):
              + (f" **Photon counts overridden (--photons {meta['photons_override']}): a "
                 "check, not the headline.**" if meta.get("photons_override") else "")
              + (" **Skipped (not cached, --cached-only): " + ", ".join(meta["skipped"])
-                + ".**" if meta.get("skipped") else ""), "",
+                + ".**" if meta.get("skipped") else "")
+             + (" Kept from earlier runs (`--merge`; each case's figures from one run): "
+                + ", ".join(f"{k} ({d})" for k, d in meta["merged"].items()) + "."
+                if meta.get("merged") else ""), "",
              "![headline error vs time](headline_error_vs_time.png)", "",
-             "## Goals (issues 9 and 16)", "", "| goal | case | value | |",
+             "## Goals (issues 9, 10 and 16)", "", "| goal | case | value | |",
              "| --- | --- | ---: | --- |"]
     for goal, key, value, met in data["goals"]:
         lines.append(f"| {goal} | {key} | {value} | {'met' if met else '**missed**'} |")
@@ -894,6 +923,7 @@ def markdown(data):
               "band: the texels within the band (left out of the per-surface errors and "
               "their max / median). Est. noise and radius: the bake's own "
               "report, where the engine gives one (diagnostics only)."]
+    lines += daylight_markdown(infos, rows_by_case)
     lm = [i for i in infos if summaries[i["key"]].get("layout_ratio")]
     if lm:
         lines += ["", "## Lightmap Pack against the generated atlas, equal photons", "",
@@ -960,6 +990,45 @@ def markdown(data):
                 f"{r['energy_ratio']:.4f} | {_f(r['surface_max_over_median'], 2)} | "
                 f"{_f(r.get('floor_ratio'), 2)} | {per} |")
     return "\n".join(lines) + "\n"
+
+
+STAGES = (("photons", "trace"), ("daylight pilot", "pilot"), ("gather", "gather"),
+          ("denoise", "denoise"), ("noise figure", "noise figure"))
+
+
+def daylight_markdown(infos, rows_by_case):
+    """Issue 10's rooms: per Photon Gather bake the share of the daylight photons that
+    reached a baked surface, where its seconds went (the bake's stage seconds), and how
+    much of the error is the bake's own noise estimate (the rest is bias or blur)."""
+    keys = [i["key"] for i in infos
+            if any(r.get("daylight_reach") is not None for r in rows_by_case[i["key"]])]
+    if not keys:
+        return []
+    lines = ["", "## Daylight rooms (issue 10)", "",
+             "| case | photons | seconds | rel RMSE | energy | daylight photons reaching "
+             "a baked surface | est. noise | rest sqrt(err^2 - noise^2) | "
+             + " | ".join(f"{label} s (share)" for _, label in STAGES) + " |",
+             "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | "
+             + " | ".join("---:" for _ in STAGES) + " |"]
+    for key in keys:
+        for r in rows_by_case[key]:
+            if r["baker"] != "photon_gather" or "failed" in r:
+                continue
+            stages = r.get("stage_seconds") or {}
+            total = sum(stages.values()) or 1.0
+            cells = [f"{stages[name]:.2f} ({stages[name] / total:.0%})" if name in stages
+                     else "-" for name, _ in STAGES]
+            noise = r.get("est_noise")
+            rest = (math.sqrt(max(0.0, r["rel_rmse"] ** 2 - noise ** 2))
+                    if noise is not None else None)
+            reach = r.get("daylight_reach")
+            lines.append(f"| {key} | {r['photons']:,} | {r['seconds']:.2f} | "
+                         f"{r['rel_rmse']:.4f} | {r['energy_ratio']:.4f} | "
+                         f"{'-' if reach is None else f'{reach:.0%}'} | {_f(noise, 4)} | "
+                         f"{_f(rest, 4)} | " + " | ".join(cells) + " |")
+    return lines + ["", "Shares of the bake's stage seconds (the operator's own overhead "
+                    "is outside them); est. noise: the bake's own estimate of its noise; "
+                    "the rest of the error is the kernel's blur or a bias."]
 
 
 BAKER_LABELS = {"photon_gather": "Photon Gather", "cycles": "Cycles",
@@ -1037,6 +1106,9 @@ def main(args):
     t0 = time.perf_counter()
     infos, rows_by_case, summaries = [], {}, {}
     skipped = []
+    kept = None
+    if getattr(args, "merge", False) and (out / "headline.json").is_file():
+        kept = json.loads((out / "headline.json").read_text())
     for case in cases:
         try:
             info, rows = run_case(case, cache_dir, fresh_cycles=args.fresh_cycles,
@@ -1055,9 +1127,9 @@ def main(args):
             continue
         infos.append(info)
         rows_by_case[case["key"]] = rows
-        data = _write(out, args, bpy, t0, infos, rows_by_case, skipped)  # after every case
+        data = _write(out, args, bpy, t0, infos, rows_by_case, skipped, kept)  # per case
     if infos:
-        data = _write(out, args, bpy, t0, infos, rows_by_case, skipped)  # skips included
+        data = _write(out, args, bpy, t0, infos, rows_by_case, skipped, kept)  # skips too
     if not infos:
         log("no case ran" + (f" (skipped: {', '.join(skipped)})" if skipped else ""))
         return 1
@@ -1070,9 +1142,21 @@ def main(args):
     return 0
 
 
-def _write(out, args, bpy, t0, infos, rows_by_case, skipped):
+def _write(out, args, bpy, t0, infos, rows_by_case, skipped, kept=None):
     """headline.json, the plot and results.md from what has run so far (an interrupted
-    run keeps what it measured); returns the data."""
+    run keeps what it measured); returns the data. ``kept`` (--merge): an earlier
+    headline.json whose cases this run does not run are kept, in CASES order, with the
+    date of their run."""
+    merged = {}
+    if kept is not None:
+        ran = {i["key"] for i in infos}
+        old = [i for i in kept["cases"] if i["key"] not in ran]
+        merged = {i["key"]: kept["meta"].get("merged", {}).get(i["key"], kept["meta"]["date"])
+                  for i in old}
+        order = {c["key"]: n for n, c in enumerate(CASES + QUICK_CASES)}
+        infos = sorted(old + infos, key=lambda i: order.get(i["key"], len(order)))
+        rows_by_case = {i["key"]: (rows_by_case[i["key"]] if i["key"] in ran
+                                   else kept["rows"][i["key"]]) for i in infos}
     summaries = {i["key"]: summarize(i, rows_by_case[i["key"]], rows_by_case) for i in infos}
     data = {"meta": {"date": datetime.datetime.now().isoformat(timespec="seconds"),
                      "machine": f"{platform.machine()}, {os.cpu_count()} CPUs, "
@@ -1081,6 +1165,7 @@ def _write(out, args, bpy, t0, infos, rows_by_case, skipped):
                      "fresh_cycles": args.fresh_cycles,
                      "photons_override": getattr(args, "photons", None),
                      "skipped": list(skipped),
+                     "merged": merged,
                      "total_seconds": round(time.perf_counter() - t0, 1),
                      "target": TARGET},
             "cases": infos, "summaries": summaries, "rows": rows_by_case,
