@@ -40,7 +40,7 @@ lightmap.
 The result is outgoing radiance toward the eye (W m^-2 sr^-1), the material's colour
 applied: the material shows it without x base colour. This module never imports bpy.
 """
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -332,14 +332,18 @@ class ViewResult:
 
 
 def view_gather(irradiance, dirs, area, surface_id, normal, position, valid, radius, eye,
-                params, normal_threshold, use_gpu=True):
+                params, normal_threshold, use_gpu=True, lobes=None):
     """L toward ``eye`` (H, W, 3) from the surface gather's irradiance E (H, W, 3) and the
     direction maps ``dirs`` (photon_dirs.DirectionMaps, or None when no texel has a
-    lobe): kd (1 - F_d) E / pi + the microfacet gather."""
+    lobe): kd (1 - F_d) E / pi + the microfacet gather. ``lobes`` (H, W) bool: gather
+    the microfacet lobe only there (None: at every lobe texel); elsewhere L is the
+    diffuse lobe's and ``specular`` 0."""
     view = view_directions(position, eye)
     radiance = diffuse_weight(params, normal, view) * np.asarray(irradiance, np.float64) / np.pi
     spec = np.zeros_like(radiance)
     method = "NONE"
+    if lobes is not None:
+        params = replace(params, spec=params.spec & np.asarray(lobes, bool))
     if dirs is not None and params.spec.any():
         args = (dirs.power(), dirs.direction, area, surface_id, normal, valid, radius, view,
                 params, normal_threshold)
@@ -485,11 +489,13 @@ def apply(run, group, radiance=None):
     if dirs is None and (params.spec & ~fg & (sid > 0)).any():
         run.warnings.add("No photon directions were collected for this lightmap (the live "
                          "preview does not keep them): its glossy lobes are missing")
-    result = view_gather(group.irradiance, dirs, maps.area,
-                         maps.surface_id, maps.normal, maps.position, group.valid, radius,
-                         d.eye, params, s.normal_threshold)
-    radiance_out = result.radiance
-    if fg.any() and radiance is not None:
+    final = fg.any() and radiance is not None
+    # The reservoirs' lobe is gathered only where it is used: the texels left out of
+    # the final gather, and those whose final gather hands it a share (the GPU pass and
+    # its inputs are most of a VIEW bake's gather where every lobe texel gathers).
+    lobes = None
+    if final:
+        lobes = ~fg
         ys, xs = np.nonzero(fg)
         total, lost, weight = final_gather.gather(
             run.tscene, radiance(), np.asarray(maps.position, np.float64)[ys, xs],
@@ -497,6 +503,12 @@ def apply(run, group, radiance=None):
             params.f90[ys, xs], params.alpha[ys, xs], final_gather.SAMPLES,
             int(s.seed), [id(g) for g in run.groups].index(id(group)))
         share = np.divide(lost, weight, out=np.zeros_like(lost), where=weight > 0)
+        lobes[ys, xs] = share.max(axis=1) > 0
+    result = view_gather(group.irradiance, dirs, maps.area,
+                         maps.surface_id, maps.normal, maps.position, group.valid, radius,
+                         d.eye, params, s.normal_threshold, lobes=lobes)
+    radiance_out = result.radiance
+    if final:
         # result.specular carries the multiple-scattering scale already.
         scale = multiscatter_scale(params, maps.normal, view)[ys, xs]
         spec = total * scale + share * result.specular[ys, xs]
