@@ -40,7 +40,7 @@ lightmap.
 The result is outgoing radiance toward the eye (W m^-2 sr^-1), the material's colour
 applied: the material shows it without x base colour. This module never imports bpy.
 """
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field, fields, replace
 
 import numpy as np
 
@@ -323,6 +323,19 @@ def spec_gather_gpu(ctx, power, direction, area, surface_id, normal, valid, radi
     return np.ascontiguousarray(result[..., :3])
 
 
+def _lobe_window(spec, surface_id, radius):
+    """(rows, cols) slices of the smallest window that holds every lobe texel and the
+    neighbours within its gather radius."""
+    rad = _radius(radius, np.asarray(surface_id))
+    ys, xs = np.nonzero(spec & (rad > 0))
+    if not ys.size:
+        return slice(0, 0), slice(0, 0)
+    r = int(rad[ys, xs].max())
+    h, w = spec.shape
+    return (slice(max(ys.min() - r, 0), min(ys.max() + r + 1, h)),
+            slice(max(xs.min() - r, 0), min(xs.max() + r + 1, w)))
+
+
 @dataclass
 class ViewResult:
     radiance: np.ndarray   # (H, W, 3) L toward the eye, W m^-2 sr^-1
@@ -344,18 +357,26 @@ def view_gather(irradiance, dirs, area, surface_id, normal, position, valid, rad
     method = "NONE"
     if lobes is not None:
         params = replace(params, spec=params.spec & np.asarray(lobes, bool))
-    if dirs is not None and params.spec.any():
-        args = (dirs.power(), dirs.direction, area, surface_id, normal, valid, radius, view,
-                params, normal_threshold)
+    box = _lobe_window(params.spec, surface_id, radius)
+    if dirs is not None and params.spec[box].any():
+        # Only the window of the lobe texels and their neighbours is gathered (the
+        # gather reads nothing farther than a texel's radius): the same result.
+        args = (dirs.chroma[box].astype(np.float64) * dirs.weight[box][..., None],
+                dirs.direction[box], np.asarray(area)[box], np.asarray(surface_id)[box],
+                np.asarray(normal)[box], None if valid is None else np.asarray(valid)[box],
+                None if radius is None else np.asarray(radius)[box], view[box],
+                TexelParams(**{f.name: None if getattr(params, f.name) is None else
+                               getattr(params, f.name)[box] for f in fields(params)}),
+                normal_threshold)
         ctx = gl_context.get_context() if use_gpu else None
         if ctx is not None:
             # `with ctx`: our context current for the pass, the caller's restored after
             # (Blender's may be current), as the other gathers do.
             with ctx:
-                spec = spec_gather_gpu(ctx, *args).astype(np.float64)
+                spec[box] = spec_gather_gpu(ctx, *args)
             method = "GPU"
         else:
-            spec = spec_gather_numpy(*args)
+            spec[box] = spec_gather_numpy(*args)
             method = "NUMPY"
         spec = spec * multiscatter_scale(params, normal, view)
     radiance = radiance + spec
