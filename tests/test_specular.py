@@ -289,6 +289,58 @@ def test_gpu_matches_the_numpy_reference(gl_ctx, sphere_trace):
     assert np.abs(gpu - ref).max() <= 1e-4 * ref.max()
 
 
+def test_view_gather_of_a_window_of_lobe_texels_is_the_whole_images(gl_ctx):
+    """view_gather gathers the lobe only at ``lobes`` and only over the window of those
+    texels and their radius (the final gather's texels need none): there its lobe is
+    the whole image's gather, bit for bit (the same sums in the same order, numpy's and
+    the GPU's each), elsewhere 0, and the diffuse lobe everywhere as without a mask."""
+    from photon_gather.engine import photon_dirs as pd_
+
+    rng = np.random.default_rng(3)
+    h = w = 48
+    sid = np.zeros((h, w), np.int32)
+    sid[4:40, 6:44] = 1
+    normal = np.zeros((h, w, 3))
+    normal[..., 2] = 1
+    y, x = np.mgrid[0:h, 0:w] * 0.1
+    pos = np.stack([x, y, np.zeros((h, w))], -1)
+    d = rng.normal(size=(h, w, 4, 3))
+    d[..., 2] = np.abs(d[..., 2])
+    d /= np.linalg.norm(d, axis=-1, keepdims=True)
+    dirs = pd_.DirectionMaps(key=np.ones((h, w, 4)), weight=rng.random((h, w, 4)),
+                             chroma=rng.random((h, w, 4, 3)).astype(np.float32),
+                             direction=d.astype(np.float32))
+    area = rng.uniform(0.005, 0.01, (h, w))
+    radius = rng.integers(1, 5, (h, w))
+    params = vg.texel_params([vg.Brdf("PRINCIPLED", (0.8, 0.5, 0.3), metallic=1.0,
+                                      roughness=0.3)], np.where(sid > 0, 0, -1))
+    lobes = np.zeros((h, w), bool)
+    lobes[10:16, 20:25] = True
+    lobes[30, 8] = True
+    irradiance = rng.random((h, w, 3))
+    eye = (1.0, 2.0, 3.0)
+    view = vg.view_directions(pos, eye)
+    only = vg.TexelParams(**{**vars(params), "spec": params.spec & lobes})
+    args = (dirs.power(), dirs.direction, area, sid, normal, None, radius, view, only, 0.9)
+    scale = vg.multiscatter_scale(only, normal, view)
+    whole = vg.spec_gather_numpy(*args) * scale
+    assert vg._lobe_window(only.spec, sid, radius) != (slice(0, h), slice(0, w))
+    plain = vg.view_gather(irradiance, None, area, sid, normal, pos, None, radius, eye,
+                           params, 0.9, use_gpu=False)
+    for use_gpu in (False, True):
+        got = vg.view_gather(irradiance, dirs, area, sid, normal, pos, None, radius, eye,
+                             params, 0.9, use_gpu=use_gpu, lobes=lobes)
+        assert whole[lobes].min() > 0 and not got.specular[~lobes].any()
+        if got.method_used == "GPU":
+            with gl_ctx:
+                whole_gpu = vg.spec_gather_gpu(gl_ctx, *args).astype(np.float64)
+            assert np.array_equal(got.specular, whole_gpu * scale)
+        assert np.abs(got.specular - whole).max() <= 1e-4 * whole.max()  # float32 GPU
+        if got.method_used == "NUMPY":
+            assert np.array_equal(got.specular, whole)
+        np.testing.assert_array_equal(got.radiance - got.specular, plain.radiance)
+
+
 def test_brdf_is_reciprocal_and_diffuse_only_is_detected():
     """f_r(l, v) = f_r(v, l) for the microfacet lobe; a Principled BSDF with metallic 0
     and Specular IOR Level 0 (the test scenes' Lambertian material) has no lobe, so a
