@@ -9,7 +9,8 @@ from the same camera into the same UV layout.
 ``--setup``: 32 (every object in its own 32^2 lightmap, atlas OBJECT; photons 1 M and
 300 k unless named), 128 (the same at 128^2), default (the product's default settings,
 only specular 'VIEW' set: resolution 256, atlas SCENE, its default photons and
-denoiser). Prints, per photon count, our bake's wall time (and its stages) and its
+denoiser). Prints, per photon count, our bake's wall time (and its stages; after a first, untimed
+bake that pays the process's one-time costs) and its
 relative RMSE against the mean of two Cycles bakes of ``--reference-samples`` samples
 (their noise subtracted), then Cycles' own time for the same error: the sample count
 whose noise equals our error (noise ~ samples^-1/2, from the two references' spread),
@@ -78,6 +79,10 @@ def main():
     photons_list = args.photons or ([1_000_000, 300_000] if args.setup == "32" else [0])
     ref_samples = args.reference_samples
     photon_gather.register()
+    # A first bake pays the process's one-time costs (imports, the GL context and its
+    # shaders, the GGX albedo tables); timed apart, as Cycles' first (reference) bake.
+    *_, cold, _ = bake(args.setup, args.roughness, photons_list[0], args.seed)
+    print(f"first bake in the process: {cold:.2f} s (not in the table)")
     rows = []
     reference = None
     for photons in photons_list:
