@@ -40,7 +40,7 @@ lightmap.
 The result is outgoing radiance toward the eye (W m^-2 sr^-1), the material's colour
 applied: the material shows it without x base colour. This module never imports bpy.
 """
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields, replace
 
 import numpy as np
 
@@ -323,6 +323,19 @@ def spec_gather_gpu(ctx, power, direction, area, surface_id, normal, valid, radi
     return np.ascontiguousarray(result[..., :3])
 
 
+def _lobe_window(spec, surface_id, radius):
+    """(rows, cols) slices of the smallest window that holds every lobe texel and the
+    neighbours within its gather radius."""
+    rad = _radius(radius, np.asarray(surface_id))
+    ys, xs = np.nonzero(spec & (rad > 0))
+    if not ys.size:
+        return slice(0, 0), slice(0, 0)
+    r = int(rad[ys, xs].max())
+    h, w = spec.shape
+    return (slice(max(ys.min() - r, 0), min(ys.max() + r + 1, h)),
+            slice(max(xs.min() - r, 0), min(xs.max() + r + 1, w)))
+
+
 @dataclass
 class ViewResult:
     radiance: np.ndarray   # (H, W, 3) L toward the eye, W m^-2 sr^-1
@@ -332,26 +345,38 @@ class ViewResult:
 
 
 def view_gather(irradiance, dirs, area, surface_id, normal, position, valid, radius, eye,
-                params, normal_threshold, use_gpu=True):
+                params, normal_threshold, use_gpu=True, lobes=None):
     """L toward ``eye`` (H, W, 3) from the surface gather's irradiance E (H, W, 3) and the
     direction maps ``dirs`` (photon_dirs.DirectionMaps, or None when no texel has a
-    lobe): kd (1 - F_d) E / pi + the microfacet gather."""
+    lobe): kd (1 - F_d) E / pi + the microfacet gather. ``lobes`` (H, W) bool: gather
+    the microfacet lobe only there (None: at every lobe texel); elsewhere L is the
+    diffuse lobe's and ``specular`` 0."""
     view = view_directions(position, eye)
     radiance = diffuse_weight(params, normal, view) * np.asarray(irradiance, np.float64) / np.pi
     spec = np.zeros_like(radiance)
     method = "NONE"
-    if dirs is not None and params.spec.any():
-        args = (dirs.power(), dirs.direction, area, surface_id, normal, valid, radius, view,
-                params, normal_threshold)
+    if lobes is not None:
+        params = replace(params, spec=params.spec & np.asarray(lobes, bool))
+    box = _lobe_window(params.spec, surface_id, radius)
+    if dirs is not None and params.spec[box].any():
+        # Only the window of the lobe texels and their neighbours is gathered (the
+        # gather reads nothing farther than a texel's radius): the same result.
+        args = (dirs.chroma[box].astype(np.float64) * dirs.weight[box][..., None],
+                dirs.direction[box], np.asarray(area)[box], np.asarray(surface_id)[box],
+                np.asarray(normal)[box], None if valid is None else np.asarray(valid)[box],
+                None if radius is None else np.asarray(radius)[box], view[box],
+                TexelParams(**{f.name: None if getattr(params, f.name) is None else
+                               getattr(params, f.name)[box] for f in fields(params)}),
+                normal_threshold)
         ctx = gl_context.get_context() if use_gpu else None
         if ctx is not None:
             # `with ctx`: our context current for the pass, the caller's restored after
             # (Blender's may be current), as the other gathers do.
             with ctx:
-                spec = spec_gather_gpu(ctx, *args).astype(np.float64)
+                spec[box] = spec_gather_gpu(ctx, *args)
             method = "GPU"
         else:
-            spec = spec_gather_numpy(*args)
+            spec[box] = spec_gather_numpy(*args)
             method = "NUMPY"
         spec = spec * multiscatter_scale(params, normal, view)
     radiance = radiance + spec
@@ -489,13 +514,15 @@ def apply(run, group, radiance=None):
         fg &= np.asarray(group.valid, bool)
     fg &= sid > 0
     if dirs is None and (params.spec & ~fg & (sid > 0)).any():
-        run.warnings.add("No photon directions were collected for this lightmap: its "
+        run.warnings.add("No photon directions were collected for this lightmap its "
                          "glossy lobes are missing")
-    result = view_gather(group.irradiance, dirs, maps.area,
-                         maps.surface_id, maps.normal, maps.position, group.valid, radius,
-                         d.eye, params, s.normal_threshold)
-    radiance_out = result.radiance
-    if fg.any() and radiance is not None:
+    final = fg.any() and radiance is not None
+    # The reservoirs' lobe is gathered only where it is used: the texels left out of
+    # the final gather, and those whose final gather hands it a share (the GPU pass and
+    # its inputs are most of a VIEW bake's gather where every lobe texel gathers).
+    lobes = None
+    if final:
+        lobes = ~fg
         ys, xs = np.nonzero(fg)
         total, lost, weight = final_gather.gather(
             run.tscene, radiance(), np.asarray(maps.position, np.float64)[ys, xs],
@@ -503,6 +530,12 @@ def apply(run, group, radiance=None):
             params.f90[ys, xs], params.alpha[ys, xs], final_gather.SAMPLES,
             int(s.seed), [id(g) for g in run.groups].index(id(group)))
         share = np.divide(lost, weight, out=np.zeros_like(lost), where=weight > 0)
+        lobes[ys, xs] = share.max(axis=1) > 0
+    result = view_gather(group.irradiance, dirs, maps.area,
+                         maps.surface_id, maps.normal, maps.position, group.valid, radius,
+                         d.eye, params, s.normal_threshold, lobes=lobes)
+    radiance_out = result.radiance
+    if final:
         # result.specular carries the multiple-scattering scale already.
         scale = multiscatter_scale(params, maps.normal, view)[ys, xs]
         spec = total * scale + share * result.specular[ys, xs]
