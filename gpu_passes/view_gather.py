@@ -514,7 +514,7 @@ def apply(run, group, radiance=None):
         fg &= np.asarray(group.valid, bool)
     fg &= sid > 0
     if dirs is None and (params.spec & ~fg & (sid > 0)).any():
-        run.warnings.add("No photon directions were collected for this lightmap its "
+        run.warnings.add("No photon directions were collected for this lightmap: its "
                          "glossy lobes are missing")
     final = fg.any() and radiance is not None
     # The reservoirs' lobe is gathered only where it is used: the texels left out of
