@@ -937,14 +937,14 @@ def _denoise_run(g, settings, irradiance, lum_a, fraction_a):
     return out, halves
 
 
-def view_rgba(groups, views, dirs, eye, settings):
+def view_rgba(groups, views, dirs, eye, settings, cache=None):
     """Specular View (gpu_passes.view_gather, the bake's view_gather.apply): per image
     the light every texel sends toward ``eye``, from a refresh's ``views`` (irradiance,
     surface ids) and direction reservoirs ``dirs``, as lightmaps (H, W, 4). An
-    image without view parameters, or no eye, keeps E/pi."""
+    image without view parameters, or no eye, keeps E/pi. ``cache`` (a refresh's) keeps
+    each image's view gatherer: a new eye on the same ``dirs`` re-gathers only."""
     from . import lightmap
 
-    from ..gpu_passes import view_gather
     out = []
     for k, (g, (irradiance, sid)) in enumerate(zip(groups, views)):
         pad = int(settings.chart_padding)
@@ -952,25 +952,47 @@ def view_rgba(groups, views, dirs, eye, settings):
             out.append(lightmap.finish(irradiance, sid, pad))
             continue
         d = None if dirs is None else dirs[k]
-        # The lobe at the bake's smallest radius for its reservoirs (the bake's radius
-        # where it denoises: its input gather's is 0), whatever the kernel picked: the
-        # view gather's cost grows with the radius squared, and the first refreshes'
-        # kernels are wide. (The diffuse lobe is the refresh's own E.)
-        radius = np.full(g.surface_id.shape,
-                         view_gather.spec_min_radius(d.reservoirs) if d is not None else 1)
-        result = view_gather.view_gather(
-            irradiance, d, g.area, g.surface_id, g.normal, g.position, g.valid, radius, eye,
-            view_gather.TexelParams(**g.view_params), settings.normal_threshold)
+        viewer = _viewer(cache, k, g, d, settings)
+        try:
+            if viewer.dirs is not d:
+                viewer.photons(d)  # new photons (a refresh), not a new eye
+            result = viewer.gather(irradiance, eye)
+        finally:
+            if cache is None:
+                viewer.release()
         # L toward the eye is stored as it is (finish divides by pi), as the bake does.
         out.append(lightmap.finish(np.pi * result.radiance, sid, pad))
     return out
 
 
-def review(groups, frame, eye, settings):
+def _viewer(cache, k, g, d, settings):
+    """Image k's view_gather.ViewGatherer, kept in ``cache`` (when given) while its
+    reservoirs' count stays."""
+    from ..gpu_passes import view_gather
+    reservoirs = None if d is None else int(d.reservoirs)
+    key = ("view", k, reservoirs)
+    if cache is not None and key in cache:
+        return cache[key]
+    # The lobe at the bake's smallest radius for its reservoirs (the bake's radius
+    # where it denoises: its input gather's is 0), whatever the kernel picked: the
+    # view gather's cost grows with the radius squared, and the first refreshes'
+    # kernels are wide. (The diffuse lobe is the refresh's own E.)
+    radius = np.full(g.surface_id.shape,
+                     view_gather.spec_min_radius(reservoirs) if d is not None else 1)
+    viewer = view_gather.ViewGatherer(
+        g.area, g.surface_id, g.normal, g.position, g.valid, radius,
+        view_gather.TexelParams(**g.view_params), settings.normal_threshold)
+    if cache is not None:
+        cache[key] = viewer
+    return viewer
+
+
+def review(groups, frame, eye, settings, cache=None):
     """``frame`` gathered again for another ``eye`` (the viewport moved): the view
-    gather only, on the same photons (no re-tracing, no new diffuse gather)."""
+    gather only, on the same photons (no re-tracing, no new diffuse gather, and with
+    ``cache`` the view gatherers' reservoirs kept from the refresh)."""
     start = time.perf_counter()
-    rgba = view_rgba(groups, frame.views, frame.dirs, eye, settings)
+    rgba = view_rgba(groups, frame.views, frame.dirs, eye, settings, cache)
     return dataclasses.replace(frame, rgba=rgba, eye=None if eye is None else tuple(eye),
                                gather_seconds=time.perf_counter() - start)
 
@@ -1063,7 +1085,7 @@ def refresh(groups, totals, settings, target=None, cache=None, level=None, eye=N
         if own:
             release(cache)
     if eye is not None and viewing(groups):
-        rgba = view_rgba(groups, views, totals.dirs, eye, settings)
+        rgba = view_rgba(groups, views, totals.dirs, eye, settings, None if own else cache)
     estimate = noise.relative_noise_rms(noise_groups, f)
     relative = None if estimate is None else estimate.relative
     if len(noise_groups) == len(rgba):
@@ -1123,7 +1145,7 @@ class Session:
         or None."""
         if self.frame is not None and self.eye != self.frame.eye and viewing(self.groups):
             # The eye moved: the same photons gathered for it, no re-tracing.
-            self.frame = review(self.groups, self.frame, self.eye, self.settings)
+            self.frame = review(self.groups, self.frame, self.eye, self.settings, self.cache)
             self.frames += 1
             return self.frame
         if not self.workers.forked:
@@ -1327,7 +1349,7 @@ def serve(stdin, stdout):
         if state is not None and frame is not None and eye != frame.eye and \
                 viewing(state["groups"]):
             # The view moved: the same photons gathered for the new eye, no re-tracing.
-            frame = review(state["groups"], frame, eye, state["settings"])
+            frame = review(state["groups"], frame, eye, state["settings"], cache)
             state["buffer"].write(frame, state["session"])
             continue
         if state is None or time.perf_counter() - last < refresh_period(frame):

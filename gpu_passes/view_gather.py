@@ -275,52 +275,95 @@ def spec_gather_numpy(power, direction, area, surface_id, normal, valid, radius,
 def spec_gather_gpu(ctx, power, direction, area, surface_id, normal, valid, radius, view,
                     params, normal_threshold):
     """``spec_gather_numpy`` on the GPU (float32); (H, W, 3) float32."""
-    from .gather import _draw, _input, _program, _read, _target
-
-    sid, area, power, direction = _inputs(area, surface_id, valid, power, direction)
-    h, w = sid.shape
-    k = power.shape[2]
-    rad = _radius(radius, sid)
-    todo = (sid > 0) & params.spec
-    objects = []
-    gl_context.bind_default_framebuffer(ctx)  # no dangling binding from an earlier pass
-
+    spec = SpecPass(ctx, area, surface_id, normal, valid, radius, params, normal_threshold,
+                    np.asarray(power).shape[2])
     try:
-        geo = np.zeros((h, w, 4), np.float32)
-        geo[..., :3] = normal
-        geo[..., 3] = area
-        eye = np.zeros((h, w, 4), np.float32)
-        eye[..., :3] = view
-        eye[..., 3] = np.where(todo, rad, 0)
-        f0 = np.zeros((h, w, 4), np.float32)
-        f0[..., :3] = params.f0
-        f0[..., 3] = params.alpha
-        f90 = np.zeros((h, w, 4), np.float32)
-        f90[..., :3] = params.f90
-        # K layers of a texture array: reservoir k of texel (x, y) at layer k.
-        pw = np.zeros((k, h, w, 4), np.float32)
-        pw[..., :3] = np.moveaxis(power, 2, 0)
-        dr = np.zeros((k, h, w, 4), np.float32)
-        dr[..., :3] = np.moveaxis(direction, 2, 0)
-        size = (w, h)
-        units = [("surface_id", _input(ctx, objects, sid, 1, "i4", size)),
-                 ("geometry", _input(ctx, objects, geo, 4, "f4", size)),
-                 ("eye_radius", _input(ctx, objects, eye, 4, "f4", size)),
-                 ("fresnel0", _input(ctx, objects, f0, 4, "f4", size)),
-                 ("fresnel90", _input(ctx, objects, f90, 4, "f4", size)),
-                 ("photon_power", _input(ctx, objects, pw, 4, "f4", size, layers=k)),
-                 ("photon_dir", _input(ctx, objects, dr, 4, "f4", size, layers=k))]
-        program, vao = _program(ctx, "gather_view.frag.glsl", objects)
-        fbo = _target(ctx, size, objects)
-        _draw(ctx, program, vao, fbo, units,
-              {"reservoirs": int(k), "normal_threshold": float(normal_threshold),
-               "strict_normals": float(normal_threshold) >= 1.0})
-        result = _read(fbo, size)
+        spec.photons(power, direction)
+        return spec.gather(view)
     finally:
-        gl_context.bind_default_framebuffer(ctx)
-        for obj in reversed(objects):
+        spec.release()
+
+
+class SpecPass:
+    """``spec_gather_gpu``'s GL objects, kept: the program, the texel maps and the
+    reservoirs' texture arrays are made once; ``photons`` writes new reservoirs into
+    them, ``gather(view)`` writes only the eye's directions and draws."""
+
+    def __init__(self, ctx, area, surface_id, normal, valid, radius, params,
+                 normal_threshold, reservoirs):
+        from .gather import _input, _program, _target
+
+        sid = np.asarray(surface_id).astype(np.int32)
+        h, w = sid.shape
+        k = int(reservoirs)
+        self.ctx, self.size, self.k = ctx, (w, h), k
+        self.keep = (sid > 0) if valid is None else (sid > 0) & np.asarray(valid, bool)
+        area = np.where(self.keep, np.asarray(area, np.float64), 0.0)
+        self.threshold = float(normal_threshold)
+        todo = (sid > 0) & params.spec
+        self.radius = np.where(todo, _radius(radius, sid), 0).astype(np.float32)
+        self.objects = []
+        gl_context.bind_default_framebuffer(ctx)  # no dangling binding from an earlier pass
+        try:
+            geo = np.zeros((h, w, 4), np.float32)
+            geo[..., :3] = normal
+            geo[..., 3] = area
+            f0 = np.zeros((h, w, 4), np.float32)
+            f0[..., :3] = params.f0
+            f0[..., 3] = params.alpha
+            f90 = np.zeros((h, w, 4), np.float32)
+            f90[..., :3] = params.f90
+            zero = np.zeros((k, h, w, 4), np.float32)
+            size, objects = self.size, self.objects
+            self.eye = _input(ctx, objects, np.zeros((h, w, 4), np.float32), 4, "f4", size)
+            # K layers of a texture array: reservoir k of texel (x, y) at layer k.
+            self.power = _input(ctx, objects, zero, 4, "f4", size, layers=k)
+            self.direction = _input(ctx, objects, zero, 4, "f4", size, layers=k)
+            self.units = [("surface_id", _input(ctx, objects, sid, 1, "i4", size)),
+                          ("geometry", _input(ctx, objects, geo, 4, "f4", size)),
+                          ("eye_radius", self.eye),
+                          ("fresnel0", _input(ctx, objects, f0, 4, "f4", size)),
+                          ("fresnel90", _input(ctx, objects, f90, 4, "f4", size)),
+                          ("photon_power", self.power), ("photon_dir", self.direction)]
+            self.program, self.vao = _program(ctx, "gather_view.frag.glsl", objects)
+            self.fbo = _target(ctx, size, objects)
+        except Exception:
+            self.release()
+            raise
+        finally:
+            gl_context.bind_default_framebuffer(ctx)
+
+    def photons(self, power, direction):
+        """The reservoirs' photons (H, W, K, 3) each (none at texels not kept)."""
+        k, (w, h) = self.k, self.size
+        pw = np.zeros((k, h, w, 4), np.float32)
+        pw[..., :3] = np.moveaxis(np.where(self.keep[..., None, None], power, 0.0), 2, 0)
+        dr = np.zeros((k, h, w, 4), np.float32)
+        dr[..., :3] = np.moveaxis(np.asarray(direction), 2, 0)
+        self.power.write(pw.tobytes())
+        self.direction.write(dr.tobytes())
+
+    def gather(self, view):
+        """The lobe's share of L (H, W, 3) float32 for unit directions ``view`` to the eye."""
+        from .gather import _draw, _read
+
+        eye = np.zeros(self.size[::-1] + (4,), np.float32)
+        eye[..., :3] = view
+        eye[..., 3] = self.radius
+        try:
+            self.eye.write(eye.tobytes())
+            _draw(self.ctx, self.program, self.vao, self.fbo, self.units,
+                  {"reservoirs": self.k, "normal_threshold": self.threshold,
+                   "strict_normals": self.threshold >= 1.0})
+            result = _read(self.fbo, self.size)
+        finally:
+            gl_context.bind_default_framebuffer(self.ctx)
+        return np.ascontiguousarray(result[..., :3])
+
+    def release(self):
+        for obj in reversed(self.objects):
             obj.release()
-    return np.ascontiguousarray(result[..., :3])
+        self.objects = []
 
 
 def _lobe_window(spec, surface_id, radius):
@@ -351,37 +394,90 @@ def view_gather(irradiance, dirs, area, surface_id, normal, position, valid, rad
     lobe): kd (1 - F_d) E / pi + the microfacet gather. ``lobes`` (H, W) bool: gather
     the microfacet lobe only there (None: at every lobe texel); elsewhere L is the
     diffuse lobe's and ``specular`` 0."""
-    view = view_directions(position, eye)
-    radiance = diffuse_weight(params, normal, view) * np.asarray(irradiance, np.float64) / np.pi
-    spec = np.zeros_like(radiance)
-    method = "NONE"
-    if lobes is not None:
-        params = replace(params, spec=params.spec & np.asarray(lobes, bool))
-    box = _lobe_window(params.spec, surface_id, radius)
-    if dirs is not None and params.spec[box].any():
+    viewer = ViewGatherer(area, surface_id, normal, position, valid, radius, params,
+                          normal_threshold, use_gpu=use_gpu, lobes=lobes)
+    try:
+        viewer.photons(dirs)
+        return viewer.gather(irradiance, eye)
+    finally:
+        viewer.release()
+
+
+class ViewGatherer:
+    """``view_gather`` of one image, kept between eyes (the live preview's Specular
+    View): the lobe texels' window and its GL pass (SpecPass) are made once;
+    ``photons(dirs)`` takes new reservoirs (a refresh), ``gather(irradiance, eye)``
+    changes only what depends on the eye. ``release()`` frees the GL objects."""
+
+    def __init__(self, area, surface_id, normal, position, valid, radius, params,
+                 normal_threshold, use_gpu=True, lobes=None):
+        if lobes is not None:
+            params = replace(params, spec=params.spec & np.asarray(lobes, bool))
+        self.params, self.normal, self.position = params, normal, position
+        self.surface_id = np.asarray(surface_id)
+        self.threshold, self.use_gpu = normal_threshold, use_gpu
         # Only the window of the lobe texels and their neighbours is gathered (the
         # gather reads nothing farther than a texel's radius): the same result.
-        args = (dirs.chroma[box].astype(np.float64) * dirs.weight[box][..., None],
-                dirs.direction[box], np.asarray(area)[box], np.asarray(surface_id)[box],
-                np.asarray(normal)[box], None if valid is None else np.asarray(valid)[box],
-                None if radius is None else np.asarray(radius)[box], view[box],
-                TexelParams(**{f.name: None if getattr(params, f.name) is None else
-                               getattr(params, f.name)[box] for f in fields(params)}),
-                normal_threshold)
-        ctx = gl_context.get_context() if use_gpu else None
-        if ctx is not None:
-            # `with ctx`: our context current for the pass, the caller's restored after
-            # (Blender's may be current), as the other gathers do.
-            with ctx:
-                spec[box] = spec_gather_gpu(ctx, *args)
-            method = "GPU"
-        else:
-            spec[box] = spec_gather_numpy(*args)
-            method = "NUMPY"
-        spec = spec * multiscatter_scale(params, normal, view)
-    radiance = radiance + spec
-    radiance[np.asarray(surface_id) == 0] = 0.0
-    return ViewResult(radiance=radiance, specular=spec, method_used=method)
+        self.box = box = _lobe_window(params.spec, surface_id, radius)
+        self.lobed = bool(params.spec[box].any())
+        self.window = (np.asarray(area)[box], self.surface_id[box], np.asarray(normal)[box],
+                       None if valid is None else np.asarray(valid)[box],
+                       None if radius is None else np.asarray(radius)[box])
+        self.window_params = TexelParams(**{
+            f.name: None if getattr(params, f.name) is None else getattr(params, f.name)[box]
+            for f in fields(params)})
+        self.dirs = None
+        self.spec = None  # the SpecPass, on the GPU
+
+    def photons(self, dirs):
+        """New direction maps (photon_dirs.DirectionMaps, or None)."""
+        self.dirs = dirs
+        if dirs is None or not self.lobed:
+            return
+        box = self.box
+        self.power = dirs.chroma[box].astype(np.float64) * dirs.weight[box][..., None]
+        self.direction = dirs.direction[box]
+        ctx = gl_context.get_context() if self.use_gpu else None
+        if ctx is None:
+            return
+        # `with ctx`: our context current for the pass, the caller's restored after
+        # (Blender's may be current), as the other gathers do.
+        with ctx:
+            if self.spec is not None and self.spec.k != self.power.shape[2]:
+                self.spec.release()
+                self.spec = None
+            if self.spec is None:
+                self.spec = SpecPass(ctx, *self.window, self.window_params, self.threshold,
+                                     self.power.shape[2])
+            self.spec.photons(self.power, self.direction)
+
+    def gather(self, irradiance, eye):
+        """ViewResult: L toward ``eye`` from the photons last given."""
+        view = view_directions(self.position, eye)
+        radiance = diffuse_weight(self.params, self.normal, view) * \
+            np.asarray(irradiance, np.float64) / np.pi
+        spec = np.zeros_like(radiance)
+        method = "NONE"
+        if self.dirs is not None and self.lobed:
+            box = self.box
+            if self.spec is not None:
+                with self.spec.ctx:
+                    spec[box] = self.spec.gather(view[box])
+                method = "GPU"
+            else:
+                spec[box] = spec_gather_numpy(self.power, self.direction, *self.window,
+                                              view[box], self.window_params, self.threshold)
+                method = "NUMPY"
+            spec = spec * multiscatter_scale(self.params, self.normal, view)
+        radiance = radiance + spec
+        radiance[self.surface_id == 0] = 0.0
+        return ViewResult(radiance=radiance, specular=spec, method_used=method)
+
+    def release(self):
+        if self.spec is not None:
+            with self.spec.ctx:
+                self.spec.release()
+            self.spec = None
 
 
 def chart_materials(records, chart_ids, size=None):

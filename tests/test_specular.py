@@ -289,31 +289,43 @@ def test_gpu_matches_the_numpy_reference(gl_ctx, sphere_trace):
     assert np.abs(gpu - ref).max() <= 1e-4 * ref.max()
 
 
-def test_view_gather_of_a_window_of_lobe_texels_is_the_whole_images(gl_ctx):
-    """view_gather gathers the lobe only at ``lobes`` and only over the window of those
-    texels and their radius (the final gather's texels need none): there its lobe is
-    the whole image's gather, bit for bit (the same sums in the same order, numpy's and
-    the GPU's each), elsewhere 0, and the diffuse lobe everywhere as without a mask."""
+def _random_dirs(rng, h, w):
+    """Random direction reservoirs (K = 4) over an (h, w) image, above z = 0."""
     from photon_gather.engine import photon_dirs as pd_
 
-    rng = np.random.default_rng(3)
-    h = w = 48
+    d = rng.normal(size=(h, w, 4, 3))
+    d[..., 2] = np.abs(d[..., 2])
+    d /= np.linalg.norm(d, axis=-1, keepdims=True)
+    return pd_.DirectionMaps(key=np.ones((h, w, 4)), weight=rng.random((h, w, 4)),
+                             chroma=rng.random((h, w, 4, 3)).astype(np.float32),
+                             direction=d.astype(np.float32))
+
+
+def _lobe_image(rng, h, w):
+    """A flat metallic chart inside an (h, w) image with random reservoirs and radii:
+    (surface_id, normal, position, dirs, area, radius, params)."""
     sid = np.zeros((h, w), np.int32)
     sid[4:40, 6:44] = 1
     normal = np.zeros((h, w, 3))
     normal[..., 2] = 1
     y, x = np.mgrid[0:h, 0:w] * 0.1
     pos = np.stack([x, y, np.zeros((h, w))], -1)
-    d = rng.normal(size=(h, w, 4, 3))
-    d[..., 2] = np.abs(d[..., 2])
-    d /= np.linalg.norm(d, axis=-1, keepdims=True)
-    dirs = pd_.DirectionMaps(key=np.ones((h, w, 4)), weight=rng.random((h, w, 4)),
-                             chroma=rng.random((h, w, 4, 3)).astype(np.float32),
-                             direction=d.astype(np.float32))
+    dirs = _random_dirs(rng, h, w)
     area = rng.uniform(0.005, 0.01, (h, w))
     radius = rng.integers(1, 5, (h, w))
     params = vg.texel_params([vg.Brdf("PRINCIPLED", (0.8, 0.5, 0.3), metallic=1.0,
                                       roughness=0.3)], np.where(sid > 0, 0, -1))
+    return sid, normal, pos, dirs, area, radius, params
+
+
+def test_view_gather_of_a_window_of_lobe_texels_is_the_whole_images(gl_ctx):
+    """view_gather gathers the lobe only at ``lobes`` and only over the window of those
+    texels and their radius (the final gather's texels need none): there its lobe is
+    the whole image's gather, bit for bit (the same sums in the same order, numpy's and
+    the GPU's each), elsewhere 0, and the diffuse lobe everywhere as without a mask."""
+    rng = np.random.default_rng(3)
+    h = w = 48
+    sid, normal, pos, dirs, area, radius, params = _lobe_image(rng, h, w)
     lobes = np.zeros((h, w), bool)
     lobes[10:16, 20:25] = True
     lobes[30, 8] = True
@@ -339,6 +351,42 @@ def test_view_gather_of_a_window_of_lobe_texels_is_the_whole_images(gl_ctx):
         if got.method_used == "NUMPY":
             assert np.array_equal(got.specular, whole)
         np.testing.assert_array_equal(got.radiance - got.specular, plain.radiance)
+
+
+def test_a_kept_view_gatherer_equals_view_gather_for_every_eye(gl_ctx):
+    """The live preview's ViewGatherer, kept between eyes (its GL pass and reservoirs
+    made once): its picture for each of two eyes, and after new reservoirs, is
+    view_gather's for the same inputs bit for bit (the same pass on the same float32
+    inputs, numpy's and the GPU's each); the eyes' pictures differ."""
+    rng = np.random.default_rng(5)
+    h = w = 48
+    sid, normal, pos, dirs, area, radius, params = _lobe_image(rng, h, w)
+    irradiance = rng.random((h, w, 3))
+    later = _random_dirs(rng, h, w)
+    eyes = [(1.0, 2.0, 3.0), (4.0, 0.5, 1.0)]
+    for use_gpu in (False, True):
+        viewer = vg.ViewGatherer(area, sid, normal, pos, None, radius, params, 0.9,
+                                 use_gpu=use_gpu)
+        try:
+            pictures = []
+            for d in (dirs, later):
+                viewer.photons(d)
+                for eye in eyes:
+                    got = viewer.gather(irradiance, eye)
+                    want = vg.view_gather(irradiance, d, area, sid, normal, pos, None,
+                                          radius, eye, params, 0.9, use_gpu=use_gpu)
+                    assert got.method_used == want.method_used
+                    assert np.array_equal(got.radiance, want.radiance)
+                    pictures.append(got.specular)
+            assert got.method_used == ("GPU" if use_gpu else "NUMPY")
+        finally:
+            viewer.release()
+        lobe = sid > 0
+        assert pictures[0][lobe].min() > 0
+        # Another eye, or other reservoirs, change the lobe by far more than float32.
+        for other in pictures[1:]:
+            assert np.mean(np.abs(other[lobe] - pictures[0][lobe])) > \
+                0.05 * np.mean(pictures[0][lobe])
 
 
 def test_brdf_is_reciprocal_and_diffuse_only_is_detected():
