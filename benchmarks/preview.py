@@ -19,7 +19,8 @@ converges. Prints the numbers; asserts nothing.
 3. **Specular View** (``--view S``; 336^2, the floor made metallic, roughness 0.4): the
    headless loop for S seconds with specular DIFFUSE, then VIEW (refreshes, their
    seconds, photons), then the camera moved five times: how long each new picture (the
-   view gather of the same photons for the new eye) takes.
+   view gather of the same photons for the new eye, quick while it moves) takes, and
+   the full picture once it stops.
 """
 import argparse
 import importlib.util
@@ -135,6 +136,11 @@ def view_path(bpy, seconds, res=336):
                     ctl.follow_eye(bpy.context)
                     ctl.session.step()
                     moves.append(time.perf_counter() - t)
+                if moves:  # the eye stopped: the full picture after the quick ones
+                    t = time.perf_counter()
+                    while ctl.session.frame.quick:
+                        ctl.session.step()
+                    settled = time.perf_counter() - t
             finally:
                 ctl.close()
                 cam.location = home
@@ -143,8 +149,9 @@ def view_path(bpy, seconds, res=336):
                   f"after the first), median refresh {np.median([f[1] for f in frames]):.2f} s, "
                   f"{frames[-1][2] / 1e6:.2f} M photons", flush=True)
             if moves:
-                print("  camera moved: the new eye's picture in "
-                      + ", ".join(f"{m:.2f} s" for m in moves), flush=True)
+                print("  camera moved: the new eye's (quick) picture in "
+                      + ", ".join(f"{m:.2f} s" for m in moves)
+                      + f"; the full one {settled:.2f} s after the last", flush=True)
     finally:
         bsdf.inputs["Metallic"].default_value, bsdf.inputs["Roughness"].default_value = saved
 

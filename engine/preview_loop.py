@@ -80,6 +80,11 @@ def round_photons(r):
     """Photons of preview round r (the bake that Keep equals traces the same list)."""
     return ROUND_PHOTONS // 4 if int(r) < FIRST_ROUNDS else ROUND_PHOTONS
 REFRESH_SECONDS = 0.5        # how often the preview re-gathers
+# While the eye moves (Specular View) the lobe is gathered at radii of at most this many
+# texels: 21 neighbours' reservoirs instead of 81 at the bake's radius 4 (K = 16), ~4x
+# faster and noisier; the full picture follows when the eye stops (README, Live preview).
+QUICK_VIEW_RADIUS = 2
+VIEW_SETTLE_SECONDS = 0.25  # the eye still this long after a quick picture: it stopped
 ALPHA = 2.0 / 3.0            # Knaus & Zwicker's alpha
 START_NOISE = 0.03           # the default noise target before the schedule (the bake's)
 SCHEDULE_UNIT = 2 * ROUND_PHOTONS  # photons per schedule step i
@@ -691,6 +696,7 @@ class Frame:
     views: list = field(default_factory=list)
     dirs: list = None  # the photons' direction reservoirs per image (Specular View)
     eye: tuple = None  # the eye the pictures were gathered for (Specular View)
+    quick: float = 0.0  # when its view was gathered quick (perf_counter; 0: fully)
 
 
 # A refresh gathers at half resolution (2x2 texel blocks, twice the texel size) while
@@ -937,12 +943,13 @@ def _denoise_run(g, settings, irradiance, lum_a, fraction_a):
     return out, halves
 
 
-def view_rgba(groups, views, dirs, eye, settings, cache=None):
+def view_rgba(groups, views, dirs, eye, settings, cache=None, quick=False):
     """Specular View (gpu_passes.view_gather, the bake's view_gather.apply): per image
     the light every texel sends toward ``eye``, from a refresh's ``views`` (irradiance,
     surface ids) and direction reservoirs ``dirs``, as lightmaps (H, W, 4). An
     image without view parameters, or no eye, keeps E/pi. ``cache`` (a refresh's) keeps
-    each image's view gatherer: a new eye on the same ``dirs`` re-gathers only."""
+    each image's view gatherer: a new eye on the same ``dirs`` re-gathers only.
+    ``quick``: the lobe at QUICK_VIEW_RADIUS at most (a picture while the eye moves)."""
     from . import lightmap
 
     out = []
@@ -956,7 +963,7 @@ def view_rgba(groups, views, dirs, eye, settings, cache=None):
         try:
             if viewer.dirs is not d:
                 viewer.photons(d)  # new photons (a refresh), not a new eye
-            result = viewer.gather(irradiance, eye)
+            result = viewer.gather(irradiance, eye, QUICK_VIEW_RADIUS if quick else None)
         finally:
             if cache is None:
                 viewer.release()
@@ -990,11 +997,28 @@ def _viewer(cache, k, g, d, settings):
 def review(groups, frame, eye, settings, cache=None):
     """``frame`` gathered again for another ``eye`` (the viewport moved): the view
     gather only, on the same photons (no re-tracing, no new diffuse gather, and with
-    ``cache`` the view gatherers' reservoirs kept from the refresh)."""
+    ``cache`` the view gatherers' reservoirs kept from the refresh). A new eye is
+    gathered quick (``view_rgba``'s ``quick``), the same eye again (it stopped) fully."""
     start = time.perf_counter()
-    rgba = view_rgba(groups, frame.views, frame.dirs, eye, settings, cache)
+    quick = eye != frame.eye
+    rgba = view_rgba(groups, frame.views, frame.dirs, eye, settings, cache, quick=quick)
     return dataclasses.replace(frame, rgba=rgba, eye=None if eye is None else tuple(eye),
+                               quick=start if quick else 0.0,
                                gather_seconds=time.perf_counter() - start)
+
+
+def reviews(groups, frame, eye):
+    """Whether ``frame`` is gathered again for ``eye`` (``review``): the eye moved, or
+    it stopped after a quick picture (VIEW_SETTLE_SECONDS ago)."""
+    return frame is not None and viewing(groups) and (
+        eye != frame.eye or
+        0.0 < frame.quick <= time.perf_counter() - VIEW_SETTLE_SECONDS)
+
+
+def moving(frame):
+    """Whether the eye still moves: ``frame``'s view was gathered quick (a refresh then
+    gathers it quick too; ``reviews`` gathers it fully once the eye stops)."""
+    return frame is not None and frame.quick > 0.0
 
 
 def viewing(groups):
@@ -1003,7 +1027,7 @@ def viewing(groups):
 
 
 def refresh(groups, totals, settings, target=None, cache=None, level=None, eye=None,
-            wait=False, denoise=True):
+            wait=False, denoise=True, quick=False):
     """Gather ``totals`` (Totals) for every image with the progressive target (or
     ``target``): the preview's picture (Frame). An image that passes the bake's
     denoiser rule (``denoises``) is the bake's denoised lightmap of these photons
@@ -1011,7 +1035,8 @@ def refresh(groups, totals, settings, target=None, cache=None, level=None, eye=N
     texel maps and the gathers' GL objects live there; ``release(cache)`` frees them);
     ``level``: halvings of the resolution (None: by ``gather_level``, from the photons
     so far). ``wait``: the last picture (a denoised one measures its noise figure).
-    ``denoise`` False: the kernel only (the quick refreshes after an edit)."""
+    ``denoise`` False: the kernel only (the quick refreshes after an edit). ``quick``:
+    the view gathered quick (the eye is moving: ``view_rgba``)."""
     from . import lightmap, noise
     from .lights import LUMINANCE
 
@@ -1085,7 +1110,8 @@ def refresh(groups, totals, settings, target=None, cache=None, level=None, eye=N
         if own:
             release(cache)
     if eye is not None and viewing(groups):
-        rgba = view_rgba(groups, views, totals.dirs, eye, settings, None if own else cache)
+        rgba = view_rgba(groups, views, totals.dirs, eye, settings, None if own else cache,
+                         quick=quick)
     estimate = noise.relative_noise_rms(noise_groups, f)
     relative = None if estimate is None else estimate.relative
     if len(noise_groups) == len(rgba):
@@ -1101,7 +1127,7 @@ def refresh(groups, totals, settings, target=None, cache=None, level=None, eye=N
                  radius_median=float(np.median(radii)) if radii.size else 0.0,
                  irradiance=irr_all, level=max(levels) if levels else 0,
                  denoised=any_denoised, views=views, dirs=totals.dirs,
-                 eye=None if eye is None else tuple(eye))
+                 eye=None if eye is None else tuple(eye), quick=start if quick else 0.0)
 
 
 def refresh_period(frame, seconds=REFRESH_SECONDS):
@@ -1143,7 +1169,7 @@ class Session:
     def step(self, force=False):
         """Trace (unforked) or wait a little, and refresh when due; returns the new Frame
         or None."""
-        if self.frame is not None and self.eye != self.frame.eye and viewing(self.groups):
+        if reviews(self.groups, self.frame, self.eye):
             # The eye moved: the same photons gathered for it, no re-tracing.
             self.frame = review(self.groups, self.frame, self.eye, self.settings, self.cache)
             self.frames += 1
@@ -1164,7 +1190,8 @@ class Session:
             return None
         self._last_refresh = now
         self.frame = refresh(self.groups, totals, self.settings, cache=self.cache,
-                             eye=self.eye, denoise=now >= self.quick_until)
+                             eye=self.eye, denoise=now >= self.quick_until,
+                             quick=moving(self.frame))
         self.frames += 1
         return self.frame
 
@@ -1346,8 +1373,7 @@ def serve(stdin, stdout):
                 except OSError:
                     pass
                 return
-        if state is not None and frame is not None and eye != frame.eye and \
-                viewing(state["groups"]):
+        if state is not None and reviews(state["groups"], frame, eye):
             # The view moved: the same photons gathered for the new eye, no re-tracing.
             frame = review(state["groups"], frame, eye, state["settings"], cache)
             state["buffer"].write(frame, state["session"])
@@ -1361,7 +1387,7 @@ def serve(stdin, stdout):
             continue
         last, last_photons = time.perf_counter(), totals.photons
         frame = refresh(state["groups"], totals, state["settings"], cache=cache, eye=eye,
-                        denoise=last >= quick_until)
+                        denoise=last >= quick_until, quick=moving(frame))
         state["buffer"].write(frame, state["session"])
 
 

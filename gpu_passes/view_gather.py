@@ -343,13 +343,14 @@ class SpecPass:
         self.power.write(pw.tobytes())
         self.direction.write(dr.tobytes())
 
-    def gather(self, view):
-        """The lobe's share of L (H, W, 3) float32 for unit directions ``view`` to the eye."""
+    def gather(self, view, most=None):
+        """The lobe's share of L (H, W, 3) float32 for unit directions ``view`` to the
+        eye (with ``most``: at radii of at most that many texels)."""
         from .gather import _draw, _read
 
         eye = np.zeros(self.size[::-1] + (4,), np.float32)
         eye[..., :3] = view
-        eye[..., 3] = self.radius
+        eye[..., 3] = self.radius if most is None else np.minimum(self.radius, most)
         try:
             self.eye.write(eye.tobytes())
             _draw(self.ctx, self.program, self.vao, self.fbo, self.units,
@@ -451,8 +452,9 @@ class ViewGatherer:
                                      self.power.shape[2])
             self.spec.photons(self.power, self.direction)
 
-    def gather(self, irradiance, eye):
-        """ViewResult: L toward ``eye`` from the photons last given."""
+    def gather(self, irradiance, eye, most=None):
+        """ViewResult: L toward ``eye`` from the photons last given; ``most``: the lobe
+        gathered at radii of at most that many texels (a quick picture)."""
         view = view_directions(self.position, eye)
         radiance = diffuse_weight(self.params, self.normal, view) * \
             np.asarray(irradiance, np.float64) / np.pi
@@ -462,11 +464,15 @@ class ViewGatherer:
             box = self.box
             if self.spec is not None:
                 with self.spec.ctx:
-                    spec[box] = self.spec.gather(view[box])
+                    spec[box] = self.spec.gather(view[box], most)
                 method = "GPU"
             else:
-                spec[box] = spec_gather_numpy(self.power, self.direction, *self.window,
-                                              view[box], self.window_params, self.threshold)
+                area, sid, normal, valid, radius = self.window
+                if most is not None:
+                    radius = np.minimum(_radius(radius, sid), most)
+                spec[box] = spec_gather_numpy(self.power, self.direction, area, sid, normal,
+                                              valid, radius, view[box], self.window_params,
+                                              self.threshold)
                 method = "NUMPY"
             spec = spec * multiscatter_scale(self.params, self.normal, view)
         radiance = radiance + spec

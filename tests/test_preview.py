@@ -4,6 +4,7 @@ docs/physics.md (exactly uniform E_ind / pi = Phi rho / ((1 - rho) A pi)) and ag
 bake of the same photon rounds."""
 import math
 import os
+import time
 import multiprocessing
 
 import bpy
@@ -656,6 +657,15 @@ def test_view_preview_follows_the_camera_without_retracing():
         assert np.array_equal(a[walls], b[walls])
         assert ctl.frame_stats["photons"] == photons and ctl.restarts == 0
         assert ctl.workers.rounds_done() == 3
+        # That picture was the quick one (the eye moving); once the eye has stood still
+        # VIEW_SETTLE_SECONDS the full one follows, from the same photons.
+        quick = ctl.session.frame
+        assert quick.quick > 0
+        time.sleep(preview_loop.VIEW_SETTLE_SECONDS)
+        full = ctl.session.step()
+        assert full is not None and full.quick == 0 and full.photons == quick.photons
+        assert full.eye == quick.eye
+        assert any(not np.array_equal(x, y) for x, y in zip(full.rgba, quick.rgba))
     finally:
         ctl.close()
 

@@ -378,6 +378,12 @@ def test_a_kept_view_gatherer_equals_view_gather_for_every_eye(gl_ctx):
                     assert got.method_used == want.method_used
                     assert np.array_equal(got.radiance, want.radiance)
                     pictures.append(got.specular)
+                # A quick picture: view_gather's at radii of at most 2.
+                got = viewer.gather(irradiance, eyes[1], most=2)
+                want = vg.view_gather(irradiance, d, area, sid, normal, pos, None,
+                                      np.minimum(radius, 2), eyes[1], params, 0.9,
+                                      use_gpu=use_gpu)
+                assert np.array_equal(got.radiance, want.radiance)
             assert got.method_used == ("GPU" if use_gpu else "NUMPY")
         finally:
             viewer.release()
