@@ -48,16 +48,20 @@ def lobe_weight(l, v, h, n, f0, f90, alpha):
     surface."""
     nl = np.einsum("ij,ij->i", n, l)
     vh = np.clip(np.einsum("ij,ij->i", v, h), 0.0, 1.0)
+    return schlick(f0, f90, vh) * np.where(nl > 0, smith_g1(nl, alpha), 0.0)[:, None]
+
+
+def smith_g1(cos, alpha):
+    """Smith's masking G1 of GGX for cos = n.w (...) (clamped to 1e-8 from below)."""
     a2 = alpha * alpha
-    nl_ = np.maximum(nl, 1e-8)
-    g1 = 2.0 * nl_ / (nl_ + np.sqrt(a2 + (1.0 - a2) * nl_ * nl_))
-    return schlick(f0, f90, vh) * np.where(nl > 0, g1, 0.0)[:, None]
+    c = np.maximum(cos, 1e-8)
+    return 2.0 * c / (c + np.sqrt(a2 + (1.0 - a2) * c * c))
 
 
 def schlick(f0, f90, cos):
-    """Schlick's Fresnel F0 + (F90 - F0)(1 - cos)^5, (k, 3) for cos (k,)."""
+    """Schlick's Fresnel F0 + (F90 - F0)(1 - cos)^5, (..., 3) for cos (...)."""
     c = np.clip(1.0 - cos, 0.0, 1.0)
-    return f0 + (f90 - f0) * (c ** 5)[:, None]
+    return f0 + (f90 - f0) * (c ** 5)[..., None]
 
 
 # Energy compensation (Cycles' Multiscatter GGX, the Principled BSDF's default): the

@@ -45,6 +45,7 @@ from dataclasses import dataclass, field, fields, replace
 import numpy as np
 
 from . import gl_context
+from ..engine.ggx import energy_scale, schlick, smith_g1
 
 ALPHA_MIN = 1e-3  # GGX alpha floor (roughness ~0.03): a mirror has no photon estimate
 KINDS = ("DIFFUSE", "PRINCIPLED", "GLOSSY")
@@ -140,11 +141,6 @@ def texel_params(brdfs, material_map):
                        spec=col(5, bool), fd90=col(6))
 
 
-def schlick(f0, f90, cos):
-    c = np.clip(1.0 - cos, 0.0, 1.0)
-    return f0 + (f90 - f0) * (c ** 5)[..., None]
-
-
 def ggx_specular(l, v, n, f0, f90, alpha):
     """The microfacet lobe D G F / (4 n.l n.v), (..., 3), for unit l, v, n (..., 3),
     F0 / F90 (..., 3), alpha (...); 0 where l or v is below the surface."""
@@ -158,10 +154,8 @@ def ggx_specular(l, v, n, f0, f90, alpha):
     vh = np.clip(np.einsum("...k,...k->...", v, h), 0.0, 1.0)
     a2 = alpha * alpha
     d = a2 / (np.pi * (nh * nh * (a2 - 1.0) + 1.0) ** 2)
-    nl_, nv_ = np.maximum(nl, 1e-8), np.maximum(nv, 1e-8)
-    g1l = 2.0 * nl_ / (nl_ + np.sqrt(a2 + (1.0 - a2) * nl_ * nl_))
-    g1v = 2.0 * nv_ / (nv_ + np.sqrt(a2 + (1.0 - a2) * nv_ * nv_))
-    scalar = np.where(ok, d * g1l * g1v / (4.0 * nl_ * nv_), 0.0)
+    g = smith_g1(nl, alpha) * smith_g1(nv, alpha)
+    scalar = np.where(ok, d * g / (4.0 * np.maximum(nl, 1e-8) * np.maximum(nv, 1e-8)), 0.0)
     return schlick(f0, f90, vh) * scalar[..., None]
 
 
@@ -193,14 +187,12 @@ def diffuse_weight(params, normal, view):
 def multiscatter_scale(params, normal, view):
     """(H, W, 3) the energy compensation of Cycles' Multiscatter GGX (ggx.energy_scale)
     for every lobe texel at its n.v; 1 elsewhere."""
-    from ..engine import ggx
-
     out = np.ones(params.f0.shape)
     spec = params.spec
     if spec.any():
         nv = np.clip(np.einsum("...k,...k->...", np.asarray(normal, np.float64)[spec],
                                view[spec]), 0.0, 1.0)
-        out[spec] = ggx.energy_scale(params.alpha[spec], nv, params.f0[spec], params.f90[spec])
+        out[spec] = energy_scale(params.alpha[spec], nv, params.f0[spec], params.f90[spec])
     return out
 
 
