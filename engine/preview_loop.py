@@ -706,10 +706,16 @@ class Frame:
 COARSE_RADIUS = 4.0
 MAX_LEVEL = 2
 DENOISE_NOISE_EVERY = 8  # a denoised refresh measures its noise figure this often
-# After an edit the refreshes gather with the kernel only for this long: a denoised
-# refresh costs ~3-4x a kernel one (README, Live preview), and the edit should show at
-# the kernel's rate; then they denoise again.
-EDIT_KERNEL_SECONDS = 2.0
+# The refresh schedule (``refresh_period``; README, Live preview). For FAST_SECONDS after
+# the start or an edit, when the picture changes most, a refresh every REFRESH_SECONDS
+# with the kernel only (a denoised refresh costs ~3-8x a kernel one at 512^2: the edit
+# shows at the kernel's rate). Then each refresh waits SPACING_GROWTH x the seconds
+# since the start or edit (at most MAX_SPACING) and is the bake's denoised lightmap of
+# the photons so far: the refreshes' share of the cores falls as 1/t, so the workers
+# trace nearly a bake's photons and the picture keeps a bake's error.
+FAST_SECONDS = 3.0
+SPACING_GROWTH = 0.5
+MAX_SPACING = 8.0
 # A refresh denoises from this many times the bake's photons per texel: the preview's
 # progressive kernel beats the bake's fixed-target one, so the denoiser wins later
 # (README, Live preview: measured on the Cornell box at 336^2).
@@ -1130,14 +1136,25 @@ def refresh(groups, totals, settings, target=None, cache=None, level=None, eye=N
                  eye=None if eye is None else tuple(eye), quick=start if quick else 0.0)
 
 
-def refresh_period(frame, seconds=REFRESH_SECONDS):
-    """Seconds from one refresh's start to the next: ``seconds``, and after a denoised
-    one what it took and DENOISE_PAUSE x that again (at most MAX_PAUSE s more), so the
-    tracing workers keep a share of the cores."""
+def fast(since):
+    """Whether a refresh ``since`` seconds after the start or the last edit is a fast one
+    (every REFRESH_SECONDS, the kernel only: FAST_SECONDS)."""
+    return float(since) < FAST_SECONDS
+
+
+def refresh_period(frame, since, seconds=REFRESH_SECONDS):
+    """Seconds from the start of ``frame``'s refresh, made ``since`` seconds after the
+    start or the last edit, to the next one's: ``seconds`` while fast, then
+    SPACING_GROWTH x ``since`` (at least ``seconds``, at most MAX_SPACING); after a
+    denoised refresh at least what it took and DENOISE_PAUSE x that again (at most
+    MAX_PAUSE s more), so the tracing workers keep a share of the cores."""
+    period = float(seconds)
+    if not fast(since):
+        period = min(MAX_SPACING, max(period, SPACING_GROWTH * float(since)))
     if frame is None or not frame.denoised:
-        return float(seconds)
+        return period
     g = float(frame.gather_seconds)
-    return max(float(seconds), g + min(DENOISE_PAUSE * g, MAX_PAUSE))
+    return max(period, g + min(DENOISE_PAUSE * g, MAX_PAUSE))
 
 
 # ----------------------------------------------------------------------------- the loop
@@ -1160,11 +1177,12 @@ class Session:
         self._last_refresh = None
         self.cache = {}  # the refreshes' coarse maps and GL objects (refresh)
         self.eye = None  # Specular View: the eye the pictures are gathered for
-        self.quick_until = 0.0  # kernel-only refreshes until then (edited)
+        self.edit_time = self.started  # the start or the last edit (refresh_period)
 
     def edited(self):
-        """A light edit kept the loop: kernel-only refreshes for EDIT_KERNEL_SECONDS."""
-        self.quick_until = time.perf_counter() + EDIT_KERNEL_SECONDS
+        """A light edit kept the loop: the refresh schedule starts again (fast: every
+        REFRESH_SECONDS, the kernel only, for FAST_SECONDS)."""
+        self.edit_time = time.perf_counter()
 
     def step(self, force=False):
         """Trace (unforked) or wait a little, and refresh when due; returns the new Frame
@@ -1179,8 +1197,8 @@ class Session:
         else:
             time.sleep(0.01)
         now = time.perf_counter()
-        due = self._last_refresh is None or \
-            now - self._last_refresh >= refresh_period(self.frame, self.refresh_seconds)
+        due = self._last_refresh is None or now - self._last_refresh >= refresh_period(
+            self.frame, self._last_refresh - self.edit_time, self.refresh_seconds)
         if not (due or force):
             return None
         totals = self.workers.totals()
@@ -1190,7 +1208,7 @@ class Session:
             return None
         self._last_refresh = now
         self.frame = refresh(self.groups, totals, self.settings, cache=self.cache,
-                             eye=self.eye, denoise=now >= self.quick_until,
+                             eye=self.eye, denoise=not fast(now - self.edit_time),
                              quick=moving(self.frame))
         self.frames += 1
         return self.frame
@@ -1322,7 +1340,7 @@ def serve(stdin, stdout):
     last = 0.0
     last_photons = -1
     eye = None    # Specular View: the viewport's eye, ("eye", xyz) messages
-    quick_until = 0.0  # kernel-only refreshes until then (a start: an edit)
+    edit_time = time.perf_counter()  # the last start (a restart or an edit): the schedule
     frame = None  # the last picture (gathered again for a new eye)
     while True:
         with lock:
@@ -1366,7 +1384,7 @@ def serve(stdin, stdout):
                     for k, g in enumerate(state["groups"]):
                         prepare_level(cache, k, g, state["settings"], MAX_LEVEL)
                 last, last_photons = 0.0, -1
-                quick_until = time.perf_counter() + EDIT_KERNEL_SECONDS
+                edit_time = time.perf_counter()
             elif msg[0] == "quit":
                 try:
                     _send(stdout, ("ok", "quit"))
@@ -1378,7 +1396,7 @@ def serve(stdin, stdout):
             frame = review(state["groups"], frame, eye, state["settings"], cache)
             state["buffer"].write(frame, state["session"])
             continue
-        if state is None or time.perf_counter() - last < refresh_period(frame):
+        if state is None or time.perf_counter() - last < refresh_period(frame, last - edit_time):
             closed.wait(0.01)
             continue
         totals = combine(state["parts"])
@@ -1387,7 +1405,7 @@ def serve(stdin, stdout):
             continue
         last, last_photons = time.perf_counter(), totals.photons
         frame = refresh(state["groups"], totals, state["settings"], cache=cache, eye=eye,
-                        denoise=last >= quick_until, quick=moving(frame))
+                        denoise=not fast(last - edit_time), quick=moving(frame))
         state["buffer"].write(frame, state["session"])
 
 

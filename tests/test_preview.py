@@ -101,6 +101,68 @@ def test_schedule_is_knaus_zwicker():
     assert preview_loop.noise_target(0) == preview_loop.START_NOISE
 
 
+class _Clock:
+    """preview_loop's clock, moved by the test only (the rest of ``time`` as it is)."""
+
+    def __init__(self):
+        self.t = 1000.0
+
+    def perf_counter(self):
+        return self.t
+
+    def sleep(self, seconds):
+        self.t += seconds
+
+    def __getattr__(self, name):
+        return getattr(time, name)
+
+
+def test_refresh_schedule_follows_the_rule_and_an_edit_resets_it(sphere, monkeypatch):
+    """Fast right after the start (a kernel refresh every REFRESH_SECONDS for
+    FAST_SECONDS), then each refresh SPACING_GROWTH x the time since the start later (at
+    most MAX_SPACING) and denoised; an edit starts the schedule again. One unforked
+    process (a small round traced per step: every refresh has new photons) on a clock
+    that only the test moves, in steps of ``dt``: each gap is the rule's, rounded up to a
+    step."""
+    ob, _ = sphere
+    clock = _Clock()
+    monkeypatch.setattr(preview_loop, "time", clock)
+    monkeypatch.setattr(preview_loop, "ROUND_PHOTONS", 1 << 12)  # quick steps (real time)
+    ctl = _controller([ob], 0)
+    dt = 0.05
+    session, times = ctl.session, []
+    try:
+        def run(until):
+            while clock.t < until:
+                clock.t += dt
+                frame = session.step()
+                if frame is not None:
+                    times.append((clock.t - session.edit_time, frame.denoised))
+
+        run(session.started + 30.0)
+        edit_at = len(times)
+        session.edited()
+        run(clock.t + 5.0)
+    finally:
+        ctl.close()
+    fast_frames = 0
+    for (t0, denoised), (t1, _) in zip(times[:edit_at - 1], times[1:edit_at]):
+        # Measured from the step the refresh ran at: the rule's period, up to one step.
+        period = preview_loop.refresh_period(None, t0)
+        assert period <= t1 - t0 <= period + dt + 1e-9, (t0, t1)
+        assert denoised == (not preview_loop.fast(t0))
+        fast_frames += preview_loop.fast(t0)
+    assert fast_frames >= preview_loop.FAST_SECONDS / preview_loop.REFRESH_SECONDS - 1
+    # The spacing grew (at 30 s: MAX_SPACING) and the edit reset it: the next refresh
+    # within a step, fast and kernel-only again for FAST_SECONDS.
+    assert times[edit_at - 1][0] - times[edit_at - 2][0] >= 0.5 * 15.0
+    since = [t for t, _ in times[edit_at:]]
+    assert since[0] <= dt + 1e-9 and not times[edit_at][1]
+    gaps = np.diff([t for t in since if t < preview_loop.FAST_SECONDS])
+    assert len(gaps) >= 4 and np.all(np.abs(gaps - preview_loop.REFRESH_SECONDS) <= dt + 1e-9)
+    assert multiprocessing.active_children() == [] and _children() == []
+
+
 # ----------------------------------------------------------------------------- headless operator
 
 def test_preview_operator_level_wiring_and_cleanup(sphere, tmp_path):
@@ -720,8 +782,8 @@ def test_refreshes_denoise_as_the_bake_does():
     assert np.abs(shown - kept).max() <= 1e-5 * kept.max()
     assert noise == pytest.approx(made["Floor"].photon_gather.lightmap.get(
         images_mod.NOISE_PROPERTY), rel=1e-4)
-    # After a light edit the refreshes gather with the kernel for EDIT_KERNEL_SECONDS
-    # (the edit shows at the kernel's rate), then denoise again.
+    # After a light edit the refreshes gather with the kernel for FAST_SECONDS (the edit
+    # shows at the kernel's rate), then denoise again.
     ctl = _controller(objects, 0)
     try:
         while not ctl.frame_stats.get("denoised"):
@@ -731,7 +793,7 @@ def test_refreshes_denoise_as_the_bake_does():
         while ctl.frames_applied == frames:
             ctl.tick()
         assert not ctl.frame_stats["denoised"] and ctl.rescales == 1
-        ctl.session.quick_until = 0.0  # as EDIT_KERNEL_SECONDS later
+        ctl.session.edit_time -= preview_loop.FAST_SECONDS  # as FAST_SECONDS later
         frames = ctl.frames_applied
         while ctl.frames_applied == frames:
             ctl.tick()
