@@ -91,10 +91,16 @@ def ui_path(bpy, res, seconds, edit=False):
         ctl.close()
     ticks = np.array(ticks) * 1000
     rate = (len(frames) - 1) / (frames[-1] - frames[0]) if len(frames) > 1 else 0.0
+    # The fast phase (preview_loop.FAST_SECONDS after the engine started: the setup's
+    # end): the pictures then, per second after the first.
+    from photon_gather.engine import preview_loop
+    fast = [f for f in frames if f < setup + preview_loop.FAST_SECONDS]
+    fast_rate = (len(fast) - 1) / (fast[-1] - fast[0]) if len(fast) > 1 else 0.0
     if not ticks.size:
         ticks = np.zeros(1)
     print(f"{res}^2: setup {setup:.2f} s, first picture {frames[0] if frames else float('nan'):.2f} s, "
-          f"{len(frames)} pictures in {seconds:.0f} s after setup = {rate:.2f} refreshes/s after the first; "
+          f"{len(frames)} pictures in {seconds:.0f} s after setup = {rate:.2f} refreshes/s after the first "
+          f"({fast_rate:.2f}/s over the {len(fast)} of the first {preview_loop.FAST_SECONDS:g} s); "
           f"gather {np.median(gathers) if gathers else 0:.2f} s median; main-thread tick "
           f"median {np.median(ticks):.2f} ms, p99 {np.percentile(ticks, 99):.2f} ms, "
           f"max {ticks.max():.2f} ms over {ticks.size} ticks; at the end "
@@ -141,6 +147,7 @@ def view_path(bpy, seconds, res=336):
                     while ctl.session.frame.quick:
                         ctl.session.step()
                     settled = time.perf_counter() - t
+                    orbit = _orbit(bpy, ctl, cam, ORBIT_SECONDS)
             finally:
                 ctl.close()
                 cam.location = home
@@ -152,8 +159,37 @@ def view_path(bpy, seconds, res=336):
                 print("  camera moved: the new eye's (quick) picture in "
                       + ", ".join(f"{m:.2f} s" for m in moves)
                       + f"; the full one {settled:.2f} s after the last", flush=True)
+                lat, refreshes = orbit
+                print(f"  orbit ({ORBIT_SECONDS:g} s, the camera moved every 0.1 s): "
+                      f"{len(lat)} moves, the new eye's picture median "
+                      f"{np.median(lat):.2f} s, max {max(lat):.2f} s; {refreshes} refreshes "
+                      "meanwhile", flush=True)
     finally:
         bsdf.inputs["Metallic"].default_value, bsdf.inputs["Roughness"].default_value = saved
+
+
+ORBIT_SECONDS = 4.0
+
+
+def _orbit(bpy, ctl, cam, seconds):
+    """The camera moved every 0.1 s for ``seconds`` while the loop steps (refreshes may
+    run between moves): per move the seconds until the picture is for the new eye, and
+    the refreshes (new photons) meanwhile."""
+    lat, photons, refreshes = [], ctl.session.frame.photons, 0
+    end = time.perf_counter() + seconds
+    while time.perf_counter() < end:
+        cam.location.x -= 0.05
+        bpy.context.view_layer.update()
+        t = time.perf_counter()
+        eye = tuple(ctl.follow_eye(bpy.context))
+        while ctl.session.frame.eye != eye:
+            ctl.session.step()
+        lat.append(time.perf_counter() - t)
+        while time.perf_counter() < t + 0.1:
+            ctl.session.step()
+        if ctl.session.frame.photons != photons:
+            photons, refreshes = ctl.session.frame.photons, refreshes + 1
+    return lat, refreshes
 
 
 def _lum(rgb):

@@ -847,13 +847,24 @@ def coarsen(g):
                   corners=np.array(corners), weights=weights)
 
 
+def _block_sums(a, h2, w2):
+    """(h2, w2, ...) the sums of the 2x2 blocks of ``a`` (H, W, ...), padded with zeros to
+    even: strided adds, no copy of the blocks (~4x faster than ``_blocks`` + sum at 1024^2,
+    once per refresh)."""
+    if a.shape[0] != 2 * h2 or a.shape[1] != 2 * w2:
+        a = np.pad(a, [(0, 2 * h2 - a.shape[0]), (0, 2 * w2 - a.shape[1])]
+                   + [(0, 0)] * (a.ndim - 2))
+    a = a.reshape((h2, 2, w2, 2) + a.shape[2:])
+    return (a[:, 0, :, 0] + a[:, 0, :, 1]) + (a[:, 1, :, 0] + a[:, 1, :, 1])
+
+
 def coarse_maps(coarse, flux, flux_a, flux_sq):
     """A photon map summed into the blocks of ``coarse`` (the member texels' only)."""
     h2, w2 = coarse.group.surface_id.shape
     m = coarse.member
-    return ((_blocks(np.where(m[..., None], flux, 0.0), h2, w2)).sum(axis=2),
-            (_blocks(np.where(m[..., None], flux_a, 0.0), h2, w2)).sum(axis=2),
-            (_blocks(np.where(m, flux_sq, 0.0), h2, w2)).sum(axis=2))
+    return (_block_sums(np.where(m[..., None], flux, 0.0), h2, w2),
+            _block_sums(np.where(m[..., None], flux_a, 0.0), h2, w2),
+            _block_sums(np.where(m, flux_sq, 0.0), h2, w2))
 
 
 def upsample(coarse, values, smooth=False):
@@ -1022,8 +1033,10 @@ def reviews(groups, frame, eye):
 
 
 def moving(frame):
-    """Whether the eye still moves: ``frame``'s view was gathered quick (a refresh then
-    gathers it quick too; ``reviews`` gathers it fully once the eye stops)."""
+    """Whether the eye still moves: ``frame``'s view was gathered quick (``reviews``
+    gathers it fully once the eye stops). No refresh starts then: a View refresh takes
+    seconds on llvmpipe and would stall the next eye's picture; the photons traced
+    meanwhile come with the first refresh after the eye stops."""
     return frame is not None and frame.quick > 0.0
 
 
@@ -1033,7 +1046,7 @@ def viewing(groups):
 
 
 def refresh(groups, totals, settings, target=None, cache=None, level=None, eye=None,
-            wait=False, denoise=True, quick=False):
+            wait=False, denoise=True):
     """Gather ``totals`` (Totals) for every image with the progressive target (or
     ``target``): the preview's picture (Frame). An image that passes the bake's
     denoiser rule (``denoises``) is the bake's denoised lightmap of these photons
@@ -1041,8 +1054,7 @@ def refresh(groups, totals, settings, target=None, cache=None, level=None, eye=N
     texel maps and the gathers' GL objects live there; ``release(cache)`` frees them);
     ``level``: halvings of the resolution (None: by ``gather_level``, from the photons
     so far). ``wait``: the last picture (a denoised one measures its noise figure).
-    ``denoise`` False: the kernel only (the quick refreshes after an edit). ``quick``:
-    the view gathered quick (the eye is moving: ``view_rgba``)."""
+    ``denoise`` False: the kernel only (the fast refreshes after a start or an edit)."""
     from . import lightmap, noise
     from .lights import LUMINANCE
 
@@ -1116,8 +1128,7 @@ def refresh(groups, totals, settings, target=None, cache=None, level=None, eye=N
         if own:
             release(cache)
     if eye is not None and viewing(groups):
-        rgba = view_rgba(groups, views, totals.dirs, eye, settings, None if own else cache,
-                         quick=quick)
+        rgba = view_rgba(groups, views, totals.dirs, eye, settings, None if own else cache)
     estimate = noise.relative_noise_rms(noise_groups, f)
     relative = None if estimate is None else estimate.relative
     if len(noise_groups) == len(rgba):
@@ -1133,7 +1144,7 @@ def refresh(groups, totals, settings, target=None, cache=None, level=None, eye=N
                  radius_median=float(np.median(radii)) if radii.size else 0.0,
                  irradiance=irr_all, level=max(levels) if levels else 0,
                  denoised=any_denoised, views=views, dirs=totals.dirs,
-                 eye=None if eye is None else tuple(eye), quick=start if quick else 0.0)
+                 eye=None if eye is None else tuple(eye))
 
 
 def fast(since):
@@ -1197,8 +1208,9 @@ class Session:
         else:
             time.sleep(0.01)
         now = time.perf_counter()
-        due = self._last_refresh is None or now - self._last_refresh >= refresh_period(
-            self.frame, self._last_refresh - self.edit_time, self.refresh_seconds)
+        due = not moving(self.frame) and (
+            self._last_refresh is None or now - self._last_refresh >= refresh_period(
+                self.frame, self._last_refresh - self.edit_time, self.refresh_seconds))
         if not (due or force):
             return None
         totals = self.workers.totals()
@@ -1208,8 +1220,7 @@ class Session:
             return None
         self._last_refresh = now
         self.frame = refresh(self.groups, totals, self.settings, cache=self.cache,
-                             eye=self.eye, denoise=not fast(now - self.edit_time),
-                             quick=moving(self.frame))
+                             eye=self.eye, denoise=not fast(now - self.edit_time))
         self.frames += 1
         return self.frame
 
@@ -1396,7 +1407,8 @@ def serve(stdin, stdout):
             frame = review(state["groups"], frame, eye, state["settings"], cache)
             state["buffer"].write(frame, state["session"])
             continue
-        if state is None or time.perf_counter() - last < refresh_period(frame, last - edit_time):
+        if state is None or moving(frame) or \
+                time.perf_counter() - last < refresh_period(frame, last - edit_time):
             closed.wait(0.01)
             continue
         totals = combine(state["parts"])
@@ -1405,7 +1417,7 @@ def serve(stdin, stdout):
             continue
         last, last_photons = time.perf_counter(), totals.photons
         frame = refresh(state["groups"], totals, state["settings"], cache=cache, eye=eye,
-                        denoise=not fast(last - edit_time), quick=moving(frame))
+                        denoise=not fast(last - edit_time))
         state["buffer"].write(frame, state["session"])
 
 
