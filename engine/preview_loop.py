@@ -73,7 +73,9 @@ from dataclasses import dataclass, field
 import numpy as np
 
 ROUND_PHOTONS = 1 << 16      # photons per round (one tracing chunk)
-FIRST_ROUNDS = 2             # ... but the first rounds are a quarter of it (first picture)
+# ... but the first rounds are a quarter of it: a quick first picture, and new photons
+# for every fast refresh after a start or an edit (FAST_SECONDS) on a loaded machine.
+FIRST_ROUNDS = 6
 
 
 def round_photons(r):

@@ -201,8 +201,9 @@ def test_zero_duration_headless_is_refused(sphere):
 
 def test_error_falls_with_photons(sphere):
     """The exact error against the analytic level and the noise estimate both fall from
-    2 to 8 rounds (4x the photons: noise ~ (N r^2)^-1/2 with the schedule's r^2 ~ k(i) gives
-    about 4^-1/3 = 0.63 where the radius is above its floor of 1, 4^-1/2 = 0.5 at it)."""
+    2 to 8 rounds (7x the photons with FIRST_ROUNDS = 6: noise ~ (N r^2)^-1/2 with the
+    schedule's r^2 ~ k(i) gives about 7^-1/3 = 0.52 where the radius is above its floor
+    of 1, 7^-1/2 = 0.38 at it)."""
     ob, exact = sphere
     # The schedule's unit is the bake's photon count: 2 rounds, so 2 -> 8 rounds is
     # i = 1 -> 4 of the schedule (below the unit the preview gathers as the bake does,
