@@ -708,11 +708,11 @@ class Frame:
 COARSE_RADIUS = 4.0
 MAX_LEVEL = 2
 DENOISE_NOISE_EVERY = 8  # a denoised refresh measures its noise figure this often
-# The refresh schedule (``refresh_period``; README, Live preview). For FAST_SECONDS after
-# the start or an edit, when the picture changes most, a refresh every REFRESH_SECONDS
-# with the kernel only (a denoised refresh costs ~3-8x a kernel one at 512^2: the edit
-# shows at the kernel's rate). Then each refresh waits SPACING_GROWTH x the seconds
-# since the start or edit (at most MAX_SPACING) and is the bake's denoised lightmap of
+# The refresh schedule (``refresh_period``; README, Live preview). For FAST_SECONDS from
+# the first picture after the start or an edit, when the picture changes most, a refresh
+# every REFRESH_SECONDS with the kernel only (a denoised refresh costs ~3-8x a kernel one
+# at 512^2: the edit shows at the kernel's rate). Then each refresh waits
+# SPACING_GROWTH x the seconds since that first picture (at most MAX_SPACING) and is the bake's denoised lightmap of
 # the photons so far: the refreshes' share of the cores falls as 1/t, so the workers
 # trace nearly a bake's photons and the picture keeps a bake's error.
 FAST_SECONDS = 3.0
@@ -1149,16 +1149,24 @@ def refresh(groups, totals, settings, target=None, cache=None, level=None, eye=N
                  eye=None if eye is None else tuple(eye))
 
 
+def schedule_clock(t, edit_time):
+    """Seconds from ``edit_time``, the first refresh after the start or the last edit
+    (None: none yet, 0), to ``t``: the refresh schedule's clock (``refresh_period``). It
+    counts from the first picture, not the press: at 512^2 on a loaded machine the first
+    picture alone took ~3 s, the whole fast phase."""
+    return 0.0 if edit_time is None else float(t) - float(edit_time)
+
+
 def fast(since):
-    """Whether a refresh ``since`` seconds after the start or the last edit is a fast one
-    (every REFRESH_SECONDS, the kernel only: FAST_SECONDS)."""
+    """Whether a refresh ``since`` seconds after the first picture since the start or
+    the last edit is a fast one (every REFRESH_SECONDS, the kernel only: FAST_SECONDS)."""
     return float(since) < FAST_SECONDS
 
 
 def refresh_period(frame, since, seconds=REFRESH_SECONDS):
     """Seconds from the start of ``frame``'s refresh, made ``since`` seconds after the
-    start or the last edit, to the next one's: ``seconds`` while fast, then
-    SPACING_GROWTH x ``since`` (at least ``seconds``, at most MAX_SPACING); after a
+    first picture since the start or the last edit (``schedule_clock``), to the next
+    one's: ``seconds`` while fast, then SPACING_GROWTH x ``since`` (at least ``seconds``, at most MAX_SPACING); after a
     denoised refresh at least what it took and DENOISE_PAUSE x that again (at most
     MAX_PAUSE s more), so the tracing workers keep a share of the cores."""
     period = float(seconds)
@@ -1190,12 +1198,14 @@ class Session:
         self._last_refresh = None
         self.cache = {}  # the refreshes' coarse maps and GL objects (refresh)
         self.eye = None  # Specular View: the eye the pictures are gathered for
-        self.edit_time = self.started  # the start or the last edit (refresh_period)
+        # The first refresh after the start or the last edit (None: none yet), where the
+        # refresh schedule counts from (refresh_period).
+        self.edit_time = None
 
     def edited(self):
         """A light edit kept the loop: the refresh schedule starts again (fast: every
         REFRESH_SECONDS, the kernel only, for FAST_SECONDS)."""
-        self.edit_time = time.perf_counter()
+        self.edit_time = None
 
     def step(self, force=False):
         """Trace (unforked) or wait a little, and refresh when due; returns the new Frame
@@ -1212,7 +1222,7 @@ class Session:
         now = time.perf_counter()
         due = not moving(self.frame) and (
             self._last_refresh is None or now - self._last_refresh >= refresh_period(
-                self.frame, self._last_refresh - self.edit_time, self.refresh_seconds))
+                self.frame, schedule_clock(self._last_refresh, self.edit_time), self.refresh_seconds))
         if not (due or force):
             return None
         totals = self.workers.totals()
@@ -1221,6 +1231,7 @@ class Session:
         if self.frame is not None and totals.photons == self.frame.photons and not force:
             return None
         self._last_refresh = now
+        self.edit_time = now if self.edit_time is None else self.edit_time
         self.frame = refresh(self.groups, totals, self.settings, cache=self.cache,
                              eye=self.eye, denoise=not fast(now - self.edit_time))
         self.frames += 1
@@ -1353,7 +1364,7 @@ def serve(stdin, stdout):
     last = 0.0
     last_photons = -1
     eye = None    # Specular View: the viewport's eye, ("eye", xyz) messages
-    edit_time = time.perf_counter()  # the last start (a restart or an edit): the schedule
+    edit_time = None  # the first refresh since the last start (a restart or an edit)
     frame = None  # the last picture (gathered again for a new eye)
     while True:
         with lock:
@@ -1397,7 +1408,7 @@ def serve(stdin, stdout):
                     for k, g in enumerate(state["groups"]):
                         prepare_level(cache, k, g, state["settings"], MAX_LEVEL)
                 last, last_photons = 0.0, -1
-                edit_time = time.perf_counter()
+                edit_time = None
             elif msg[0] == "quit":
                 try:
                     _send(stdout, ("ok", "quit"))
@@ -1410,7 +1421,7 @@ def serve(stdin, stdout):
             state["buffer"].write(frame, state["session"])
             continue
         if state is None or moving(frame) or \
-                time.perf_counter() - last < refresh_period(frame, last - edit_time):
+                time.perf_counter() - last < refresh_period(frame, schedule_clock(last, edit_time)):
             closed.wait(0.01)
             continue
         totals = combine(state["parts"])
@@ -1418,6 +1429,7 @@ def serve(stdin, stdout):
             closed.wait(0.01)
             continue
         last, last_photons = time.perf_counter(), totals.photons
+        edit_time = last if edit_time is None else edit_time
         frame = refresh(state["groups"], totals, state["settings"], cache=cache, eye=eye,
                         denoise=not fast(last - edit_time))
         state["buffer"].write(frame, state["session"])

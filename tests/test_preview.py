@@ -118,47 +118,51 @@ class _Clock:
 
 
 def test_refresh_schedule_follows_the_rule_and_an_edit_resets_it(sphere, monkeypatch):
-    """Fast right after the start (a kernel refresh every REFRESH_SECONDS for
-    FAST_SECONDS), then each refresh SPACING_GROWTH x the time since the start later (at
-    most MAX_SPACING) and denoised; an edit starts the schedule again. One unforked
-    process (a small round traced per step: every refresh has new photons) on a clock
-    that only the test moves, in steps of ``dt``: each gap is the rule's, rounded up to a
-    step."""
+    """Fast from the first picture after the start (a kernel refresh every
+    REFRESH_SECONDS for FAST_SECONDS), then each refresh SPACING_GROWTH x the time since
+    that picture later (at most MAX_SPACING) and denoised; an edit starts the schedule
+    again. One unforked process (a small round traced per step: every refresh has new
+    photons) on a clock that only the test moves, in steps of ``dt``: each gap is the
+    rule's, rounded up to a step."""
     ob, _ = sphere
     clock = _Clock()
     monkeypatch.setattr(preview_loop, "time", clock)
     monkeypatch.setattr(preview_loop, "ROUND_PHOTONS", 1 << 12)  # quick steps (real time)
     ctl = _controller([ob], 0)
     dt = 0.05
-    session, times = ctl.session, []
+    session, frames = ctl.session, []  # (clock, seconds on the schedule's clock, denoised)
     try:
         def run(until):
             while clock.t < until:
                 clock.t += dt
                 frame = session.step()
                 if frame is not None:
-                    times.append((clock.t - session.edit_time, frame.denoised))
+                    frames.append((clock.t, clock.t - session.edit_time, frame.denoised))
 
         run(session.started + 30.0)
-        edit_at = len(times)
+        edit_at, edited = len(frames), clock.t
         session.edited()
         run(clock.t + 5.0)
     finally:
         ctl.close()
-    fast_frames = 0
-    for (t0, denoised), (t1, _) in zip(times[:edit_at - 1], times[1:edit_at]):
+    before, after = frames[:edit_at], frames[edit_at:]
+    assert before[0][1] == 0.0  # the schedule counts from the first picture
+    for (t0, s0, denoised), (t1, _, _) in zip(before, before[1:]):
         # Measured from the step the refresh ran at: the rule's period, up to one step.
-        period = preview_loop.refresh_period(None, t0)
-        assert period <= t1 - t0 <= period + dt + 1e-9, (t0, t1)
-        assert denoised == (not preview_loop.fast(t0))
-        fast_frames += preview_loop.fast(t0)
-    assert fast_frames >= preview_loop.FAST_SECONDS / preview_loop.REFRESH_SECONDS - 1
-    # The spacing grew (at 30 s: MAX_SPACING) and the edit reset it: the next refresh
-    # within a step, fast and kernel-only again for FAST_SECONDS.
-    assert times[edit_at - 1][0] - times[edit_at - 2][0] >= 0.5 * 15.0
-    since = [t for t, _ in times[edit_at:]]
-    assert since[0] <= dt + 1e-9 and not times[edit_at][1]
-    gaps = np.diff([t for t in since if t < preview_loop.FAST_SECONDS])
+        period = preview_loop.refresh_period(None, s0)
+        assert period <= t1 - t0 <= period + dt + 1e-9, (s0, t1 - t0)
+        assert denoised == (not preview_loop.fast(s0))
+    fast = [f for f in before if preview_loop.fast(f[1])]
+    assert len(fast) >= preview_loop.FAST_SECONDS / preview_loop.REFRESH_SECONDS
+    # The spacing grew (at 25 s and more: MAX_SPACING) ...
+    assert before[-1][0] - before[-2][0] >= preview_loop.MAX_SPACING
+    # ... and the edit reset it: the last refresh was more than REFRESH_SECONDS before
+    # the edit, so the next comes at the first step after it, then fast and kernel-only
+    # again for FAST_SECONDS.
+    assert edited - before[-1][0] > preview_loop.REFRESH_SECONDS
+    assert after[0][0] - edited <= dt + 1e-9
+    assert after[0][1] == 0.0 and not any(f[2] for f in after if preview_loop.fast(f[1]))
+    gaps = np.diff([f[0] for f in after if preview_loop.fast(f[1])])
     assert len(gaps) >= 4 and np.all(np.abs(gaps - preview_loop.REFRESH_SECONDS) <= dt + 1e-9)
     assert multiprocessing.active_children() == [] and _children() == []
 
