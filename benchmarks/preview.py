@@ -13,8 +13,9 @@ converges. Prints the numbers; asserts nothing.
 2. **Error against time** (``--error S``; 336^2 scene atlas, ~128^2 per object, the
    headline benchmark's layout): the headless loop (the same refresh, in-process) for S
    seconds, every refresh's relative RMSE of the luminance against a reference bake
-   (10 M photons, target noise 1 %, cached in benchmarks/cache/), and TIME bakes of 5 s
-   and S s for comparison. ``--pictures DIR`` writes the preview's atlas at 1, 5 and 20 s
+   (``--reference`` M photons, 10 by default, target noise 1 %, cached in
+   benchmarks/cache/ or ``--cache``), TIME bakes of 5, 10 and S s for comparison, and
+   the error of the picture shown at each of those times. ``--pictures DIR`` writes the preview's atlas at 1, 5 and 20 s
    (tone-mapped PNG).
 3. **Specular View** (``--view S``; 336^2, the floor made metallic, roughness 0.4): the
    headless loop for S seconds with specular DIFFUSE, then VIEW (refreshes, their
@@ -91,16 +92,16 @@ def ui_path(bpy, res, seconds, edit=False):
         ctl.close()
     ticks = np.array(ticks) * 1000
     rate = (len(frames) - 1) / (frames[-1] - frames[0]) if len(frames) > 1 else 0.0
-    # The fast phase (preview_loop.FAST_SECONDS after the engine started: the setup's
-    # end): the pictures then, per second after the first.
+    # The fast phase (preview_loop.FAST_SECONDS from the first picture): its pictures
+    # per second after the first.
     from photon_gather.engine import preview_loop
-    fast = [f for f in frames if f < setup + preview_loop.FAST_SECONDS]
+    fast = [f for f in frames if f < frames[0] + preview_loop.FAST_SECONDS] if frames else []
     fast_rate = (len(fast) - 1) / (fast[-1] - fast[0]) if len(fast) > 1 else 0.0
     if not ticks.size:
         ticks = np.zeros(1)
     print(f"{res}^2: setup {setup:.2f} s, first picture {frames[0] if frames else float('nan'):.2f} s, "
           f"{len(frames)} pictures in {seconds:.0f} s after setup = {rate:.2f} refreshes/s after the first "
-          f"({fast_rate:.2f}/s over the {len(fast)} of the first {preview_loop.FAST_SECONDS:g} s); "
+          f"({fast_rate:.2f}/s over the {len(fast)} in the {preview_loop.FAST_SECONDS:g} s from the first); "
           f"gather {np.median(gathers) if gathers else 0:.2f} s median; main-thread tick "
           f"median {np.median(ticks):.2f} ms, p99 {np.percentile(ticks, 99):.2f} ms, "
           f"max {ticks.max():.2f} ms over {ticks.size} ticks; at the end "
@@ -221,7 +222,7 @@ def _png(bpy, rgba, path):
     bpy.data.images.remove(image)
 
 
-def error_vs_time(bpy, seconds, pictures=None, cache=None):
+def error_vs_time(bpy, seconds, pictures=None, cache=None, reference=10):
     from photon_gather.operators import pipeline, preview
     from photon_gather.operators.properties import to_settings
     objects = _objects(bpy)
@@ -236,7 +237,8 @@ def error_vs_time(bpy, seconds, pictures=None, cache=None):
     # lays the atlas out differently is not compared texel by texel.
     import hashlib
     layout = hashlib.sha1(np.ascontiguousarray(ctl.job.groups[0].maps.surface_id).tobytes())
-    ref_path = cache / f"preview_reference_cornell_{res}_10M_t01_{layout.hexdigest()[:12]}.npz"
+    ref_path = cache / (f"preview_reference_cornell_{res}_{reference:g}M_t01_"
+                        f"{layout.hexdigest()[:12]}.npz")
     if ref_path.is_file():
         ref = np.load(ref_path)["lum"]
         print(f"reference: cached {ref_path.name}", flush=True)
@@ -244,13 +246,14 @@ def error_vs_time(bpy, seconds, pictures=None, cache=None):
         ctl.close()
         t = time.perf_counter()
         job = pipeline.BakeJob(bpy.context, to_settings(props, resolution=res,
-                                                        photons=10_000_000, target_noise=0.01),
+                                                        photons=int(reference * 1e6),
+                                                        target_noise=0.01),
                                objects=objects)
         job.write_files = False
         job.run()
         ref = _lum(job.groups[0].rgba)
         np.savez_compressed(ref_path, lum=ref)
-        print(f"reference: 10 M photons, noise ~{job.report.noise:.1%} (estimated), "
+        print(f"reference: {reference:g} M photons, noise ~{job.report.noise:.1%} (estimated), "
               f"{time.perf_counter() - t:.0f} s", flush=True)
         ctl = preview.Controller(bpy.context, settings, objects, use_server=False)
     rows = []
@@ -270,7 +273,7 @@ def error_vs_time(bpy, seconds, pictures=None, cache=None):
           "error vs reference, median radius, gather level (halvings of the resolution), "
           "denoised (D), refresh seconds")
     for t, p, n, tg, e, r, lv, d, g in rows:
-        print(f"  {t:6.2f}  {p / 1e6:6.2f} M  {(n or 0):6.1%}  {tg:6.1%}  {e:6.1%}  {r:.0f}  {lv}"
+        print(f"  {t:6.2f}  {p / 1e6:6.2f} M  {(n or 0):6.1%}  {tg:6.1%}  {e:6.2%}  {r:.0f}  {lv}"
               f"  {'D' if d else '-'}  {g:.2f}")
     live = [r for r in rows[:-1]]  # the last: the final gather after the workers stopped
     if len(live) > 1:
@@ -279,6 +282,12 @@ def error_vs_time(bpy, seconds, pictures=None, cache=None):
               f"median refresh {np.median([r[8] for r in live]):.2f} s, denoised ones "
               f"{np.median([r[8] for r in live if r[7]] or [0]):.2f} s)", flush=True)
     budgets = sorted({5.0, 10.0, float(seconds)})
+    for at in budgets:  # what the viewport shows then: the newest picture by that time
+        shown = [r for r in rows if r[0] <= at]
+        if shown:
+            t, p, _, _, e = shown[-1][:5]
+            print(f"shown at {at:g} s: error {e:.2%} (the picture of {t:.2f} s, "
+                  f"{p / 1e6:.2f} M photons)", flush=True)
     for budget, denoiser in [(b, d) for d in ("AUTO", "NONE") for b in budgets]:
         # photons: the cap of a TIME bake; raised so the budget decides. The default
         # denoiser (AUTO: OIDN on the raw photon map past 2.5 photons per texel), and
@@ -292,7 +301,7 @@ def error_vs_time(bpy, seconds, pictures=None, cache=None):
         job.run()
         print(f"bake TIME {budget:g} s, denoiser {denoiser}: {time.perf_counter() - t:.1f} s, "
               f"{job.report.photons / 1e6:.2f} M photons, noise ~{job.report.noise:.1%}, "
-              f"error vs reference {_error(job.groups[0].rgba, ref, mask):.1%}", flush=True)
+              f"error vs reference {_error(job.groups[0].rgba, ref, mask):.2%}", flush=True)
     if pictures:
         out = pathlib.Path(pictures)
         out.mkdir(parents=True, exist_ok=True)
@@ -311,6 +320,8 @@ def main(argv):
     ap.add_argument("--pictures", default=None)
     ap.add_argument("--view", type=float, default=0.0,
                     help="seconds of the Specular View timing (0: not run)")
+    ap.add_argument("--reference", type=float, default=10.0,
+                    help="million photons of the reference bake (--error; cached by count)")
     ap.add_argument("--cache", default=None,
                     help="folder of the reference bake (default benchmarks/cache, shared by "
                          "every worktree: a reference made by other code is keyed alike)")
@@ -321,7 +332,7 @@ def main(argv):
     for res in args.ticks:
         ui_path(bpy, res, args.seconds, edit=res == args.ticks[0])
     if not args.skip_error:
-        error_vs_time(bpy, args.error, args.pictures, args.cache)
+        error_vs_time(bpy, args.error, args.pictures, args.cache, args.reference)
     if args.view > 0:
         view_path(bpy, args.view)
     return 0
