@@ -15,8 +15,8 @@ converges. Prints the numbers; asserts nothing.
    seconds, every refresh's relative RMSE of the luminance against a reference bake
    (``--reference`` M photons, 10 by default, target noise 1 %, cached in
    benchmarks/cache/ or ``--cache``), TIME bakes of 5, 10 and S s for comparison, and
-   the error of the picture shown at each of those times. ``--pictures DIR`` writes the preview's atlas at 1, 5 and 20 s
-   (tone-mapped PNG).
+   the error of the picture shown at each of those times. ``--pictures DIR`` writes the
+   preview's atlas at 1, 5 and 20 s (tone-mapped PNG).
 3. **Specular View** (``--view S``; 336^2, the floor made metallic, roughness 0.4): the
    headless loop for S seconds with specular DIFFUSE, then VIEW (refreshes, their
    seconds, photons), then the camera moved five times: how long each new picture (the
@@ -99,9 +99,11 @@ def ui_path(bpy, res, seconds, edit=False):
     fast_rate = (len(fast) - 1) / (fast[-1] - fast[0]) if len(fast) > 1 else 0.0
     if not ticks.size:
         ticks = np.zeros(1)
-    print(f"{res}^2: setup {setup:.2f} s, first picture {frames[0] if frames else float('nan'):.2f} s, "
-          f"{len(frames)} pictures in {seconds:.0f} s after setup = {rate:.2f} refreshes/s after the first "
-          f"({fast_rate:.2f}/s over the {len(fast)} in the {preview_loop.FAST_SECONDS:g} s from the first); "
+    print(f"{res}^2: setup {setup:.2f} s, first picture "
+          f"{frames[0] if frames else float('nan'):.2f} s, {len(frames)} pictures in "
+          f"{seconds:.0f} s after setup = {rate:.2f} refreshes/s after the first "
+          f"({fast_rate:.2f}/s over the {len(fast)} in the {preview_loop.FAST_SECONDS:g} s "
+          "from the first); "
           f"gather {np.median(gathers) if gathers else 0:.2f} s median; main-thread tick "
           f"median {np.median(ticks):.2f} ms, p99 {np.percentile(ticks, 99):.2f} ms, "
           f"max {ticks.max():.2f} ms over {ticks.size} ticks; at the end "

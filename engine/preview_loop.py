@@ -81,7 +81,8 @@ FIRST_ROUNDS = 6
 def round_photons(r):
     """Photons of preview round r (the bake that Keep equals traces the same list)."""
     return ROUND_PHOTONS // 4 if int(r) < FIRST_ROUNDS else ROUND_PHOTONS
-REFRESH_SECONDS = 0.5        # how often the preview re-gathers
+REFRESH_SECONDS = 0.45       # how often the preview re-gathers (>= 2 a second with the
+                             # slack of polling every 10 ms)
 # While the eye moves (Specular View) the lobe is gathered at radii of at most this many
 # texels: 21 neighbours' reservoirs instead of 81 at the bake's radius 4 (K = 16), ~4x
 # faster and noisier; the full picture follows when the eye stops (README, Live preview).
@@ -712,9 +713,10 @@ DENOISE_NOISE_EVERY = 8  # a denoised refresh measures its noise figure this oft
 # the first picture after the start or an edit, when the picture changes most, a refresh
 # every REFRESH_SECONDS with the kernel only (a denoised refresh costs ~3-8x a kernel one
 # at 512^2: the edit shows at the kernel's rate). Then each refresh waits
-# SPACING_GROWTH x the seconds since that first picture (at most MAX_SPACING) and is the bake's denoised lightmap of
-# the photons so far: the refreshes' share of the cores falls as 1/t, so the workers
-# trace nearly a bake's photons and the picture keeps a bake's error.
+# SPACING_GROWTH x the seconds since that first picture (at most MAX_SPACING) and is
+# the bake's denoised lightmap of the photons so far: the refreshes' share of the cores
+# falls as 1/t, so the workers trace nearly a bake's photons and the picture keeps a
+# bake's error.
 FAST_SECONDS = 3.0
 SPACING_GROWTH = 0.5
 MAX_SPACING = 8.0
@@ -1166,9 +1168,10 @@ def fast(since):
 def refresh_period(frame, since, seconds=REFRESH_SECONDS):
     """Seconds from the start of ``frame``'s refresh, made ``since`` seconds after the
     first picture since the start or the last edit (``schedule_clock``), to the next
-    one's: ``seconds`` while fast, then SPACING_GROWTH x ``since`` (at least ``seconds``, at most MAX_SPACING); after a
-    denoised refresh at least what it took and DENOISE_PAUSE x that again (at most
-    MAX_PAUSE s more), so the tracing workers keep a share of the cores."""
+    one's: ``seconds`` while fast, then SPACING_GROWTH x ``since`` (at least
+    ``seconds``, at most MAX_SPACING); after a denoised refresh at least what it took
+    and DENOISE_PAUSE x that again (at most MAX_PAUSE s more), so the tracing workers
+    keep a share of the cores."""
     period = float(seconds)
     if not fast(since):
         period = min(MAX_SPACING, max(period, SPACING_GROWTH * float(since)))
@@ -1222,7 +1225,8 @@ class Session:
         now = time.perf_counter()
         due = not moving(self.frame) and (
             self._last_refresh is None or now - self._last_refresh >= refresh_period(
-                self.frame, schedule_clock(self._last_refresh, self.edit_time), self.refresh_seconds))
+                self.frame, schedule_clock(self._last_refresh, self.edit_time),
+                self.refresh_seconds))
         if not (due or force):
             return None
         totals = self.workers.totals()
