@@ -2,6 +2,7 @@
 the edit classifier and restarts, the clean-up. Judged on the closed sphere of
 docs/physics.md (exactly uniform E_ind / pi = Phi rho / ((1 - rho) A pi)) and against a
 bake of the same photon rounds."""
+import dataclasses
 import math
 import os
 import time
@@ -165,6 +166,30 @@ def test_refresh_schedule_follows_the_rule_and_an_edit_resets_it(sphere, monkeyp
     gaps = np.diff([f[0] for f in after if preview_loop.fast(f[1])])
     assert len(gaps) >= 4 and np.all(np.abs(gaps - preview_loop.REFRESH_SECONDS) <= dt + 1e-9)
     assert multiprocessing.active_children() == [] and _children() == []
+
+
+def test_no_refresh_starts_while_the_eye_moves(sphere):
+    """While the picture is a quick view gather (the eye moving, Specular View) no
+    refresh starts, however long (it would hold up the next eye's picture); the first
+    step after the eye stopped (a full view picture) refreshes with every photon traced
+    meanwhile. One unforked process: each step traces a round."""
+    ob, _ = sphere
+    ctl = _controller([ob], 0)
+    session = ctl.session
+    try:
+        while session.step() is None:
+            pass
+        session.frame = dataclasses.replace(session.frame, quick=time.perf_counter())
+        photons, t = session.frame.photons, time.perf_counter()
+        while time.perf_counter() - t < 4 * preview_loop.REFRESH_SECONDS:
+            assert session.step() is None
+        traced = session.workers.totals().photons
+        assert traced > photons
+        session.frame = dataclasses.replace(session.frame, quick=0.0)
+        frame = session.step()
+        assert frame is not None and frame.photons >= traced
+    finally:
+        ctl.close()
 
 
 # ----------------------------------------------------------------------------- headless operator
