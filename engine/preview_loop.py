@@ -73,13 +73,16 @@ from dataclasses import dataclass, field
 import numpy as np
 
 ROUND_PHOTONS = 1 << 16      # photons per round (one tracing chunk)
-FIRST_ROUNDS = 2             # ... but the first rounds are a quarter of it (first picture)
+# ... but the first rounds are a quarter of it: a quick first picture, and new photons
+# for every fast refresh after a start or an edit (FAST_SECONDS) on a loaded machine.
+FIRST_ROUNDS = 6
 
 
 def round_photons(r):
     """Photons of preview round r (the bake that Keep equals traces the same list)."""
     return ROUND_PHOTONS // 4 if int(r) < FIRST_ROUNDS else ROUND_PHOTONS
-REFRESH_SECONDS = 0.5        # how often the preview re-gathers
+REFRESH_SECONDS = 0.45       # how often the preview re-gathers (>= 2 a second with the
+                             # slack of polling every 10 ms)
 # While the eye moves (Specular View) the lobe is gathered at radii of at most this many
 # texels: 21 neighbours' reservoirs instead of 81 at the bake's radius 4 (K = 16), ~4x
 # faster and noisier; the full picture follows when the eye stops (README, Live preview).
@@ -706,10 +709,17 @@ class Frame:
 COARSE_RADIUS = 4.0
 MAX_LEVEL = 2
 DENOISE_NOISE_EVERY = 8  # a denoised refresh measures its noise figure this often
-# After an edit the refreshes gather with the kernel only for this long: a denoised
-# refresh costs ~3-4x a kernel one (README, Live preview), and the edit should show at
-# the kernel's rate; then they denoise again.
-EDIT_KERNEL_SECONDS = 2.0
+# The refresh schedule (``refresh_period``; README, Live preview). For FAST_SECONDS from
+# the first picture after the start or an edit, when the picture changes most, a refresh
+# every REFRESH_SECONDS with the kernel only (a denoised refresh costs ~3-8x a kernel one
+# at 512^2: the edit shows at the kernel's rate). Then each refresh waits
+# SPACING_GROWTH x the seconds since that first picture (at most MAX_SPACING) and is
+# the bake's denoised lightmap of the photons so far: the refreshes' share of the cores
+# falls as 1/t, so the workers trace nearly a bake's photons and the picture keeps a
+# bake's error.
+FAST_SECONDS = 3.0
+SPACING_GROWTH = 0.5
+MAX_SPACING = 8.0
 # A refresh denoises from this many times the bake's photons per texel: the preview's
 # progressive kernel beats the bake's fixed-target one, so the denoiser wins later
 # (README, Live preview: measured on the Cornell box at 336^2).
@@ -841,13 +851,24 @@ def coarsen(g):
                   corners=np.array(corners), weights=weights)
 
 
+def _block_sums(a, h2, w2):
+    """(h2, w2, ...) the sums of the 2x2 blocks of ``a`` (H, W, ...), padded with zeros to
+    even: strided adds, no copy of the blocks (~4x faster than ``_blocks`` + sum at 1024^2,
+    once per refresh)."""
+    if a.shape[0] != 2 * h2 or a.shape[1] != 2 * w2:
+        a = np.pad(a, [(0, 2 * h2 - a.shape[0]), (0, 2 * w2 - a.shape[1])]
+                   + [(0, 0)] * (a.ndim - 2))
+    a = a.reshape((h2, 2, w2, 2) + a.shape[2:])
+    return (a[:, 0, :, 0] + a[:, 0, :, 1]) + (a[:, 1, :, 0] + a[:, 1, :, 1])
+
+
 def coarse_maps(coarse, flux, flux_a, flux_sq):
     """A photon map summed into the blocks of ``coarse`` (the member texels' only)."""
     h2, w2 = coarse.group.surface_id.shape
     m = coarse.member
-    return ((_blocks(np.where(m[..., None], flux, 0.0), h2, w2)).sum(axis=2),
-            (_blocks(np.where(m[..., None], flux_a, 0.0), h2, w2)).sum(axis=2),
-            (_blocks(np.where(m, flux_sq, 0.0), h2, w2)).sum(axis=2))
+    return (_block_sums(np.where(m[..., None], flux, 0.0), h2, w2),
+            _block_sums(np.where(m[..., None], flux_a, 0.0), h2, w2),
+            _block_sums(np.where(m, flux_sq, 0.0), h2, w2))
 
 
 def upsample(coarse, values, smooth=False):
@@ -1016,8 +1037,10 @@ def reviews(groups, frame, eye):
 
 
 def moving(frame):
-    """Whether the eye still moves: ``frame``'s view was gathered quick (a refresh then
-    gathers it quick too; ``reviews`` gathers it fully once the eye stops)."""
+    """Whether the eye still moves: ``frame``'s view was gathered quick (``reviews``
+    gathers it fully once the eye stops). No refresh starts then: a View refresh takes
+    seconds on llvmpipe and would stall the next eye's picture; the photons traced
+    meanwhile come with the first refresh after the eye stops."""
     return frame is not None and frame.quick > 0.0
 
 
@@ -1027,7 +1050,7 @@ def viewing(groups):
 
 
 def refresh(groups, totals, settings, target=None, cache=None, level=None, eye=None,
-            wait=False, denoise=True, quick=False):
+            wait=False, denoise=True):
     """Gather ``totals`` (Totals) for every image with the progressive target (or
     ``target``): the preview's picture (Frame). An image that passes the bake's
     denoiser rule (``denoises``) is the bake's denoised lightmap of these photons
@@ -1035,8 +1058,7 @@ def refresh(groups, totals, settings, target=None, cache=None, level=None, eye=N
     texel maps and the gathers' GL objects live there; ``release(cache)`` frees them);
     ``level``: halvings of the resolution (None: by ``gather_level``, from the photons
     so far). ``wait``: the last picture (a denoised one measures its noise figure).
-    ``denoise`` False: the kernel only (the quick refreshes after an edit). ``quick``:
-    the view gathered quick (the eye is moving: ``view_rgba``)."""
+    ``denoise`` False: the kernel only (the fast refreshes after a start or an edit)."""
     from . import lightmap, noise
     from .lights import LUMINANCE
 
@@ -1110,8 +1132,7 @@ def refresh(groups, totals, settings, target=None, cache=None, level=None, eye=N
         if own:
             release(cache)
     if eye is not None and viewing(groups):
-        rgba = view_rgba(groups, views, totals.dirs, eye, settings, None if own else cache,
-                         quick=quick)
+        rgba = view_rgba(groups, views, totals.dirs, eye, settings, None if own else cache)
     estimate = noise.relative_noise_rms(noise_groups, f)
     relative = None if estimate is None else estimate.relative
     if len(noise_groups) == len(rgba):
@@ -1127,17 +1148,37 @@ def refresh(groups, totals, settings, target=None, cache=None, level=None, eye=N
                  radius_median=float(np.median(radii)) if radii.size else 0.0,
                  irradiance=irr_all, level=max(levels) if levels else 0,
                  denoised=any_denoised, views=views, dirs=totals.dirs,
-                 eye=None if eye is None else tuple(eye), quick=start if quick else 0.0)
+                 eye=None if eye is None else tuple(eye))
 
 
-def refresh_period(frame, seconds=REFRESH_SECONDS):
-    """Seconds from one refresh's start to the next: ``seconds``, and after a denoised
-    one what it took and DENOISE_PAUSE x that again (at most MAX_PAUSE s more), so the
-    tracing workers keep a share of the cores."""
+def schedule_clock(t, edit_time):
+    """Seconds from ``edit_time``, the first refresh after the start or the last edit
+    (None: none yet, 0), to ``t``: the refresh schedule's clock (``refresh_period``). It
+    counts from the first picture, not the press: at 512^2 on a loaded machine the first
+    picture alone took ~3 s, the whole fast phase."""
+    return 0.0 if edit_time is None else float(t) - float(edit_time)
+
+
+def fast(since):
+    """Whether a refresh ``since`` seconds after the first picture since the start or
+    the last edit is a fast one (every REFRESH_SECONDS, the kernel only: FAST_SECONDS)."""
+    return float(since) < FAST_SECONDS
+
+
+def refresh_period(frame, since, seconds=REFRESH_SECONDS):
+    """Seconds from the start of ``frame``'s refresh, made ``since`` seconds after the
+    first picture since the start or the last edit (``schedule_clock``), to the next
+    one's: ``seconds`` while fast, then SPACING_GROWTH x ``since`` (at least
+    ``seconds``, at most MAX_SPACING); after a denoised refresh at least what it took
+    and DENOISE_PAUSE x that again (at most MAX_PAUSE s more), so the tracing workers
+    keep a share of the cores."""
+    period = float(seconds)
+    if not fast(since):
+        period = min(MAX_SPACING, max(period, SPACING_GROWTH * float(since)))
     if frame is None or not frame.denoised:
-        return float(seconds)
+        return period
     g = float(frame.gather_seconds)
-    return max(float(seconds), g + min(DENOISE_PAUSE * g, MAX_PAUSE))
+    return max(period, g + min(DENOISE_PAUSE * g, MAX_PAUSE))
 
 
 # ----------------------------------------------------------------------------- the loop
@@ -1160,11 +1201,14 @@ class Session:
         self._last_refresh = None
         self.cache = {}  # the refreshes' coarse maps and GL objects (refresh)
         self.eye = None  # Specular View: the eye the pictures are gathered for
-        self.quick_until = 0.0  # kernel-only refreshes until then (edited)
+        # The first refresh after the start or the last edit (None: none yet), where the
+        # refresh schedule counts from (refresh_period).
+        self.edit_time = None
 
     def edited(self):
-        """A light edit kept the loop: kernel-only refreshes for EDIT_KERNEL_SECONDS."""
-        self.quick_until = time.perf_counter() + EDIT_KERNEL_SECONDS
+        """A light edit kept the loop: the refresh schedule starts again (fast: every
+        REFRESH_SECONDS, the kernel only, for FAST_SECONDS)."""
+        self.edit_time = None
 
     def step(self, force=False):
         """Trace (unforked) or wait a little, and refresh when due; returns the new Frame
@@ -1179,8 +1223,10 @@ class Session:
         else:
             time.sleep(0.01)
         now = time.perf_counter()
-        due = self._last_refresh is None or \
-            now - self._last_refresh >= refresh_period(self.frame, self.refresh_seconds)
+        due = not moving(self.frame) and (
+            self._last_refresh is None or now - self._last_refresh >= refresh_period(
+                self.frame, schedule_clock(self._last_refresh, self.edit_time),
+                self.refresh_seconds))
         if not (due or force):
             return None
         totals = self.workers.totals()
@@ -1189,9 +1235,9 @@ class Session:
         if self.frame is not None and totals.photons == self.frame.photons and not force:
             return None
         self._last_refresh = now
+        self.edit_time = now if self.edit_time is None else self.edit_time
         self.frame = refresh(self.groups, totals, self.settings, cache=self.cache,
-                             eye=self.eye, denoise=now >= self.quick_until,
-                             quick=moving(self.frame))
+                             eye=self.eye, denoise=not fast(now - self.edit_time))
         self.frames += 1
         return self.frame
 
@@ -1322,7 +1368,7 @@ def serve(stdin, stdout):
     last = 0.0
     last_photons = -1
     eye = None    # Specular View: the viewport's eye, ("eye", xyz) messages
-    quick_until = 0.0  # kernel-only refreshes until then (a start: an edit)
+    edit_time = None  # the first refresh since the last start (a restart or an edit)
     frame = None  # the last picture (gathered again for a new eye)
     while True:
         with lock:
@@ -1366,7 +1412,7 @@ def serve(stdin, stdout):
                     for k, g in enumerate(state["groups"]):
                         prepare_level(cache, k, g, state["settings"], MAX_LEVEL)
                 last, last_photons = 0.0, -1
-                quick_until = time.perf_counter() + EDIT_KERNEL_SECONDS
+                edit_time = None
             elif msg[0] == "quit":
                 try:
                     _send(stdout, ("ok", "quit"))
@@ -1378,7 +1424,8 @@ def serve(stdin, stdout):
             frame = review(state["groups"], frame, eye, state["settings"], cache)
             state["buffer"].write(frame, state["session"])
             continue
-        if state is None or time.perf_counter() - last < refresh_period(frame):
+        if state is None or moving(frame) or \
+                time.perf_counter() - last < refresh_period(frame, schedule_clock(last, edit_time)):
             closed.wait(0.01)
             continue
         totals = combine(state["parts"])
@@ -1386,8 +1433,9 @@ def serve(stdin, stdout):
             closed.wait(0.01)
             continue
         last, last_photons = time.perf_counter(), totals.photons
+        edit_time = last if edit_time is None else edit_time
         frame = refresh(state["groups"], totals, state["settings"], cache=cache, eye=eye,
-                        denoise=last >= quick_until, quick=moving(frame))
+                        denoise=not fast(last - edit_time))
         state["buffer"].write(frame, state["session"])
 
 

@@ -2,6 +2,7 @@
 the edit classifier and restarts, the clean-up. Judged on the closed sphere of
 docs/physics.md (exactly uniform E_ind / pi = Phi rho / ((1 - rho) A pi)) and against a
 bake of the same photon rounds."""
+import dataclasses
 import math
 import os
 import time
@@ -101,6 +102,96 @@ def test_schedule_is_knaus_zwicker():
     assert preview_loop.noise_target(0) == preview_loop.START_NOISE
 
 
+class _Clock:
+    """preview_loop's clock, moved by the test only (the rest of ``time`` as it is)."""
+
+    def __init__(self):
+        self.t = 1000.0
+
+    def perf_counter(self):
+        return self.t
+
+    def sleep(self, seconds):
+        self.t += seconds
+
+    def __getattr__(self, name):
+        return getattr(time, name)
+
+
+def test_refresh_schedule_follows_the_rule_and_an_edit_resets_it(sphere, monkeypatch):
+    """Fast from the first picture after the start (a kernel refresh every
+    REFRESH_SECONDS for FAST_SECONDS), then each refresh SPACING_GROWTH x the time since
+    that picture later (at most MAX_SPACING) and denoised; an edit starts the schedule
+    again. One unforked process (a small round traced per step: every refresh has new
+    photons) on a clock that only the test moves, in steps of ``dt``: each gap is the
+    rule's, rounded up to a step."""
+    ob, _ = sphere
+    clock = _Clock()
+    monkeypatch.setattr(preview_loop, "time", clock)
+    monkeypatch.setattr(preview_loop, "ROUND_PHOTONS", 1 << 12)  # quick steps (real time)
+    ctl = _controller([ob], 0)
+    dt = 0.05
+    session, frames = ctl.session, []  # (clock, seconds on the schedule's clock, denoised)
+    try:
+        def run(until):
+            while clock.t < until:
+                clock.t += dt
+                frame = session.step()
+                if frame is not None:
+                    frames.append((clock.t, clock.t - session.edit_time, frame.denoised))
+
+        run(session.started + 30.0)
+        edit_at, edited = len(frames), clock.t
+        session.edited()
+        run(clock.t + 5.0)
+    finally:
+        ctl.close()
+    before, after = frames[:edit_at], frames[edit_at:]
+    assert before[0][1] == 0.0  # the schedule counts from the first picture
+    for (t0, s0, denoised), (t1, _, _) in zip(before, before[1:]):
+        # Measured from the step the refresh ran at: the rule's period, up to one step.
+        period = preview_loop.refresh_period(None, s0)
+        assert period <= t1 - t0 <= period + dt + 1e-9, (s0, t1 - t0)
+        assert denoised == (not preview_loop.fast(s0))
+    fast = [f for f in before if preview_loop.fast(f[1])]
+    assert len(fast) >= preview_loop.FAST_SECONDS / preview_loop.REFRESH_SECONDS
+    # The spacing grew (at 25 s and more: MAX_SPACING) ...
+    assert before[-1][0] - before[-2][0] >= preview_loop.MAX_SPACING
+    # ... and the edit reset it: the last refresh was more than REFRESH_SECONDS before
+    # the edit, so the next comes at the first step after it, then fast and kernel-only
+    # again for FAST_SECONDS.
+    assert edited - before[-1][0] > preview_loop.REFRESH_SECONDS
+    assert after[0][0] - edited <= dt + 1e-9
+    assert after[0][1] == 0.0 and not any(f[2] for f in after if preview_loop.fast(f[1]))
+    gaps = np.diff([f[0] for f in after if preview_loop.fast(f[1])])
+    assert len(gaps) >= 4 and np.all(np.abs(gaps - preview_loop.REFRESH_SECONDS) <= dt + 1e-9)
+    assert multiprocessing.active_children() == [] and _children() == []
+
+
+def test_no_refresh_starts_while_the_eye_moves(sphere):
+    """While the picture is a quick view gather (the eye moving, Specular View) no
+    refresh starts, however long (it would hold up the next eye's picture); the first
+    step after the eye stopped (a full view picture) refreshes with every photon traced
+    meanwhile. One unforked process: each step traces a round."""
+    ob, _ = sphere
+    ctl = _controller([ob], 0)
+    session = ctl.session
+    try:
+        while session.step() is None:
+            pass
+        session.frame = dataclasses.replace(session.frame, quick=time.perf_counter())
+        photons, t = session.frame.photons, time.perf_counter()
+        while time.perf_counter() - t < 4 * preview_loop.REFRESH_SECONDS:
+            assert session.step() is None
+        traced = session.workers.totals().photons
+        assert traced > photons
+        session.frame = dataclasses.replace(session.frame, quick=0.0)
+        frame = session.step()
+        assert frame is not None and frame.photons >= traced
+    finally:
+        ctl.close()
+
+
 # ----------------------------------------------------------------------------- headless operator
 
 def test_preview_operator_level_wiring_and_cleanup(sphere, tmp_path):
@@ -139,8 +230,9 @@ def test_zero_duration_headless_is_refused(sphere):
 
 def test_error_falls_with_photons(sphere):
     """The exact error against the analytic level and the noise estimate both fall from
-    2 to 8 rounds (4x the photons: noise ~ (N r^2)^-1/2 with the schedule's r^2 ~ k(i) gives
-    about 4^-1/3 = 0.63 where the radius is above its floor of 1, 4^-1/2 = 0.5 at it)."""
+    2 to 8 rounds (7x the photons with FIRST_ROUNDS = 6: noise ~ (N r^2)^-1/2 with the
+    schedule's r^2 ~ k(i) gives about 7^-1/3 = 0.52 where the radius is above its floor
+    of 1, 7^-1/2 = 0.38 at it)."""
     ob, exact = sphere
     # The schedule's unit is the bake's photon count: 2 rounds, so 2 -> 8 rounds is
     # i = 1 -> 4 of the schedule (below the unit the preview gathers as the bake does,
@@ -720,8 +812,8 @@ def test_refreshes_denoise_as_the_bake_does():
     assert np.abs(shown - kept).max() <= 1e-5 * kept.max()
     assert noise == pytest.approx(made["Floor"].photon_gather.lightmap.get(
         images_mod.NOISE_PROPERTY), rel=1e-4)
-    # After a light edit the refreshes gather with the kernel for EDIT_KERNEL_SECONDS
-    # (the edit shows at the kernel's rate), then denoise again.
+    # After a light edit the refreshes gather with the kernel for FAST_SECONDS (the edit
+    # shows at the kernel's rate), then denoise again.
     ctl = _controller(objects, 0)
     try:
         while not ctl.frame_stats.get("denoised"):
@@ -731,7 +823,7 @@ def test_refreshes_denoise_as_the_bake_does():
         while ctl.frames_applied == frames:
             ctl.tick()
         assert not ctl.frame_stats["denoised"] and ctl.rescales == 1
-        ctl.session.quick_until = 0.0  # as EDIT_KERNEL_SECONDS later
+        ctl.session.edit_time -= preview_loop.FAST_SECONDS  # as FAST_SECONDS later
         frames = ctl.frames_applied
         while ctl.frames_applied == frames:
             ctl.tick()
