@@ -28,7 +28,9 @@ def gather(run):
         if s.lighting == "FULL":
             irradiance[maps.surface_id > 0] += direct_term(run, group)
         group.irradiance = irradiance
-        if s.specular != "VIEW":
+        if group.layout is not None:
+            group.rgba = resampled_image(group, s.chart_padding)
+        elif s.specular != "VIEW":
             group.rgba = lightmap.finish(irradiance, _finish_ids(group), s.chart_padding)
     if s.specular == "VIEW":
         # After every image is gathered: the final gather through a glossy lobe looks
@@ -62,6 +64,25 @@ def _finish_ids(group):
     chart do (dilation)."""
     sid = group.maps.surface_id
     return sid if group.valid is None else np.where(group.valid, sid, 0)
+
+
+def resampled_image(group, padding):
+    """The lightmap of a user layout baked in an internal atlas (engine/resample.py):
+    the finished internal irradiance resampled into the user's texels, then dilated
+    there as any lightmap (texels without a valid internal source are filled too)."""
+    from . import lightmap
+
+    layout = group.layout
+    if layout.index is None:
+        layout.settle(group.maps.surface_id, group.valid, np.concatenate(group.chart_ids))
+    sid = np.where(layout.valid, layout.maps.surface_id, 0)
+    return lightmap.finish(layout.apply(group.irradiance), sid, padding)
+
+
+def _delivered(group, arrays):
+    """A noise figure's tuple of one image as delivered: resampled into the user's
+    layout where the group bakes in an internal atlas."""
+    return arrays if group.layout is None else group.layout.noise_group(arrays)
 
 
 def _surface_inputs(group, s, n_max):
@@ -287,7 +308,8 @@ def estimate_noise_surface(run):
         mask = (g.maps.surface_id > 0) & (g.maps.coverage >= 0.999)
         if g.valid is not None:
             mask &= g.valid
-        groups.append((indirect @ noise.LUMA, g.lum_a, g.irradiance @ noise.LUMA, mask))
+        groups.append(_delivered(g, (indirect @ noise.LUMA, g.lum_a,
+                                     g.irradiance @ noise.LUMA, mask)))
     estimate = noise.estimate_from_halves(
         groups, run.trace_result.photons_a / max(run.report.photons, 1))
     _report_noise(run, estimate)
@@ -355,13 +377,14 @@ def estimate_noise_denoised(run):
     for g in run.groups:
         level = g.irradiance @ noise.LUMA
         if g.denoise and g.denoised_halves is not None:
-            groups.append((level,) + g.denoised_halves[1:])
+            groups.append(_delivered(g, (level,) + g.denoised_halves[1:]))
         elif not g.denoise and g.lum_a is not None and 0 < f < 1:
             gathered = level if g.direct is None else (g.irradiance - scatter(g)) @ noise.LUMA
             mask = (g.maps.surface_id > 0) & (g.maps.coverage >= 0.999)
             if g.valid is not None:
                 mask &= g.valid
-            groups.append((level, g.lum_a / f, (gathered - g.lum_a) / (1 - f), mask))
+            groups.append(_delivered(g, (level, g.lum_a / f, (gathered - g.lum_a) / (1 - f),
+                                         mask)))
     _report_noise(run, denoise.denoised_noise(groups, f))
 
 

@@ -104,6 +104,12 @@ class AtlasGroup:
     view_direct: object = None  # 'VIEW' with INDIRECT lighting: the direct irradiance per
     #                             covered texel, for the final gather's lookups (computed once)
     final_gathered: object = None  # (H, W) bool: texels whose lobe took the final gather
+    # A user's fragmented layout baked in an internal atlas (engine/resample.py): its
+    # resample.Layout while the bake runs on the internal uvs, chart_ids and maps; once
+    # delivered the group holds the user's again and ``internal`` the internal (maps,
+    # uvs, chart_ids, valid).
+    layout: object = None
+    internal: object = None
 
 
 @dataclass
@@ -156,6 +162,9 @@ class BakeReport:
     # With portals: the share of the outside discs' photons that still reach a baked
     # surface (openings no portal covers let daylight in too; None: no portals, or none).
     daylight_uncovered: float = None
+    # Lightmaps of a user's layout baked in an internal atlas and resampled into it
+    # (engine/resample.py): "image (internal S x S)" each.
+    resampled: list = field(default_factory=list)
 
     def stage_text(self):
         """Where the seconds went: "read scene 0.01 s, atlas 0.03 s, ..." (each stage
@@ -198,6 +207,9 @@ class BakeReport:
                      "surface; a portal over them would aim more photons there)")
         if self.denoiser != "none":
             text += ", ungathered photon map denoised"
+        if self.resampled:
+            text += ("; UV layout resampled from an internal atlas (its islands are too "
+                     "small for the denoiser): " + ", ".join(self.resampled))
         text += f"; denoiser: {self.denoiser}"
         if self.skipped:
             text += "; skipped: " + "; ".join(self.skipped)
@@ -227,6 +239,9 @@ class BakeRun:
         self.gl_warning = None    # the texel maps' "no OpenGL" warning, said by the gather
         self.denoiser = "NONE"    # what the denoiser setting runs (choose_denoiser)
         self.directions = 0       # photon direction reservoirs per texel the trace keeps
+        # A fragmented user layout is baked in an internal atlas and resampled
+        # (engine/resample.py); the farm and the live preview keep the direct path.
+        self.resample = True
 
     # -- helpers -----------------------------------------------------------------
     def check_cancel(self):
@@ -362,14 +377,10 @@ class BakeRun:
                     group.uvs.append(uv)
                     for message in atlas.check_layout(r.triangles, uv, s.resolution):
                         self.warnings.add(f"Object '{r.name}': {message}")
-            offset = 0
-            for r, uv in zip(group.records, group.uvs):
-                ids = atlas.chart_ids(r.triangles, uv).astype(np.int64) + offset
-                group.chart_ids.append(ids)
-                offset = int(ids.max())
+            group.chart_ids = _chart_ids(group.records, group.uvs)
         self.timed("atlas", start)
 
-    def _pack(self, group):
+    def _pack(self, group, resolution=None):
         """xatlas at the chart padding; where the charts do not fit (a scene of thousands
         of charts in a small image: 4 texels of padding around each is more than the
         image), the surface gather takes 2, then 1 texel (it crosses chart borders
@@ -377,21 +388,22 @@ class BakeRun:
         from . import atlas
 
         s = self.settings
+        resolution = int(resolution or s.resolution)
         meshes = [(r.positions, r.triangles) for r in group.records]
         paddings = [s.chart_padding]
         if s.padding == 0 and s.gather_method == "SURFACE":
             paddings += [p for p in (2, 1) if p < s.chart_padding]
         for k, padding in enumerate(paddings):
             try:
-                uvs = atlas.pack(meshes, s.resolution, padding)
+                uvs = atlas.pack(meshes, resolution, padding)
             except BakeError:
                 if k == len(paddings) - 1:
                     raise
                 continue
             if padding < s.chart_padding:
                 self.warnings.add(
-                    f"The lightmap charts of '{group.image_name}' fit {s.resolution} x "
-                    f"{s.resolution} only with {padding} texel{'s' * (padding != 1)} between "
+                    f"The lightmap charts of '{group.image_name}' fit {resolution} x "
+                    f"{resolution} only with {padding} texel{'s' * (padding != 1)} between "
                     f"them (not {s.chart_padding}): bilinear filtering may mix neighbouring "
                     "charts at their borders; raise 'resolution' for cleaner borders")
             return uvs
@@ -412,6 +424,71 @@ class BakeRun:
             if self.settings.uv_source == "EXISTING":
                 self._warn_touching(group)
         self.timed("texel maps", start)
+        if self._resamples():
+            from . import resample
+            for group in self.groups:
+                if resample.fragmented(group.maps.surface_id):
+                    self._internal_atlas(group)
+
+    def _resamples(self):
+        """Whether a fragmented user layout is baked in an internal atlas: the user's
+        own layout (``uv_source`` EXISTING), denoised (its islands are what keeps the
+        denoiser off), the lightmap alone (specular VIEW and the directional maps are
+        gathered on the user's layout, as before), not on a farm or in the preview."""
+        s = self.settings
+        return (self.resample and s.uv_source == "EXISTING" and self.denoiser == "OIDN"
+                and s.specular == "DIFFUSE" and s.directional == "NONE")
+
+    def _internal_atlas(self, group):
+        """The group re-laid in an internal xatlas atlas (``_pack``, as GENERATE, at a
+        texel density at least the user's), the user's
+        layout kept in ``group.layout`` for the resampling. ``resample.internal_side``
+        picks the side; ``settings.chart_padding`` (of the user's resolution) the padding. Nothing is written to the
+        objects: the internal UVs live in this bake only."""
+        from ..gpu_passes import texel_maps
+        from . import resample
+
+        start = time.perf_counter()
+        res = self.settings.resolution
+        side, tried, best = res, {}, None
+        for _ in range(resample.PACK_TRIES):
+            tried[side] = uvs = self._pack(group, side)
+            dense, nxt = resample.internal_side(group.uvs, uvs, res, side)
+            if dense and (best is None or side < best):
+                best = side
+            if nxt in tried:
+                break
+            side = nxt
+        side = best if best is not None else max(tried)
+        uvs = tried[side]
+        triangle, point = resample.sample_points(group.uvs, uvs, res, side)
+        group.layout = resample.Layout(maps=group.maps, uvs=group.uvs,
+                                       chart_ids=group.chart_ids, triangle=triangle,
+                                       point=point, internal_size=(side, side))
+        group.uvs = uvs
+        group.chart_ids = _chart_ids(group.records, uvs)
+        self.timed("atlas", start)
+        start = time.perf_counter()
+        group.maps = texel_maps.rasterize(
+            np.concatenate(uvs).astype(np.float32),
+            np.concatenate([r.corner_positions for r in group.records]),
+            np.concatenate([r.corner_normals for r in group.records]),
+            np.concatenate(group.chart_ids).astype(np.int32), side, side)
+        self.report.resampled.append(f"'{group.image_name}' (internal {side} x {side})")
+        self.timed("texel maps", start)
+
+    def deliver(self):
+        """After the last gather: every resampled group holds the user's layout again
+        (its maps, UVs, islands, the resampled irradiance and which texels have a
+        source), the internal atlas kept in ``group.internal``."""
+        for group in self.groups:
+            layout = group.layout
+            if layout is None or group.internal is not None:
+                continue
+            group.internal = (group.maps, group.uvs, group.chart_ids, group.valid)
+            group.irradiance = layout.apply(group.irradiance)
+            group.maps, group.uvs, group.chart_ids = layout.maps, layout.uvs, layout.chart_ids
+            group.valid = layout.valid
 
     def _warn_touching(self, group):
         """A user's layout whose islands touch (Lightmap Pack with no margin): the bake
@@ -483,6 +560,7 @@ class BakeRun:
             planned = self.next_round(done, cap, gather_seconds)
             if planned <= 0:
                 break
+        self.deliver()
         bake_gather.gather_directional(self)
         for group in self.groups:
             bake_gather.warn_black_objects(self, group)
@@ -747,7 +825,22 @@ def build_trace_scene(scene, groups, resolution, scene_center, scene_radius, tra
         tri_texture=np.concatenate(texture), textures=textures,
         tri_texture_uv=np.concatenate(texture_uv), tri_image=np.concatenate(image),
         tri_lightmap_uv=np.concatenate(lm_uv),
-        image_sizes=[(resolution, resolution)] * len(groups),
+        # Each image at its texel maps' size (an internal atlas may be larger).
+        image_sizes=[(g.maps.width, g.maps.height) if g.maps is not None else
+                     (resolution, resolution) for g in groups],
         scene_center=scene_center, scene_radius=scene_radius,
         tri_chart=np.concatenate(charts).astype(np.int64),
         texel_owner=[g.maps.surface_id for g in groups], tracer=tracer)
+
+
+def _chart_ids(records, uvs):
+    """Per record the UV islands of its corner UVs, numbered on across the records of
+    one image (atlas.chart_ids)."""
+    from . import atlas
+
+    out, offset = [], 0
+    for r, uv in zip(records, uvs):
+        ids = atlas.chart_ids(r.triangles, uv).astype(np.int64) + offset
+        out.append(ids)
+        offset = int(ids.max())
+    return out

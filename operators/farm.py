@@ -63,6 +63,8 @@ class FarmJob(pipeline.BakeJob):
 
     def __init__(self, context, settings, output, objects=None):
         super().__init__(context, settings, objects=objects)
+        # The saved layout is the user's as it is: a farm bake keeps the direct path.
+        self.engine.resample = False
         self.folder = farm_engine.farm_folder(output)
         self.requested = settings
 

@@ -423,7 +423,8 @@ class BakeJob:
             "normal": maps.normal * 0.5 + 0.5 * (maps.surface_id > 0)[..., None],
             "position": maps.position,
             "surface_id": np.repeat(maps.surface_id[..., None].astype(np.float64), 3, axis=2),
-            "photon_flux": group.flux,
+            # A layout baked in an internal atlas (engine/resample.py): resampled.
+            "photon_flux": group.flux if group.layout is None else group.layout.apply(group.flux),
         }
         for key, rgb in layers.items():
             rgba = np.concatenate([rgb, np.ones((h, w, 1))], axis=2).astype(np.float32)

@@ -167,6 +167,7 @@ def prepare(context, settings, objects, previous=None, kind=TOPOLOGY):
                 bake_gather.direct_term(engine, group)
         return job
     job = pipeline.BakeJob(context, settings, objects=objects)
+    job.engine.resample = False  # refreshes gather on the user's layout as it is
     engine = job.engine
     job.write_files = False
     engine.t0 = time.perf_counter()

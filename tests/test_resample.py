@@ -1,0 +1,151 @@
+"""A user's fragmented layout (Blender's Lightmap Pack: one island per face) baked in an
+internal atlas and resampled into it (engine/resample.py, issue 9): the exact level of
+the closed sphere of docs/physics.md, the generated atlas's noise at the same photons,
+a known smooth function carried through the resampling, and nothing internal left on
+the objects."""
+import math
+
+import bpy
+import numpy as np
+import pytest
+
+from photon_gather.engine.errors import BakeCancelled
+from photon_gather.engine.lights import LUMINANCE as LUMA
+from photon_gather.engine import denoise
+from photon_gather.operators import images as images_mod
+from photon_gather.operators import pipeline
+from devkit import scenes
+from support.bake_helpers import file_state, run_job, select_only, settings
+
+pytestmark = pytest.mark.usefixtures("fresh_blender_scene")
+
+POWER, RHO = 100.0, 0.5
+
+
+def _sphere(layout, subdivisions=3):
+    sphere, _, mesh_area = scenes.closed_sphere(radius=1.0, albedo=RHO,
+                                                subdivisions=subdivisions, power=POWER)
+    if layout != "GENERATE":
+        scenes.blender_unwrap(sphere, "PhotonLightmap", layout)
+    select_only([sphere])
+    return sphere, POWER / mesh_area * RHO / (1 - RHO) / math.pi
+
+
+def _measure(job, sphere, exact):
+    """(level / exact, relative RMSE) over the whole texels of the delivered lightmap."""
+    rgb = images_mod.read_pixels(sphere.photon_gather.lightmap)[..., :3].astype(np.float64)
+    maps = job.groups[0].maps
+    whole = (maps.surface_id > 0) & (maps.coverage >= 0.999)
+    lum = rgb[whole] @ LUMA
+    level = float(np.sum(lum * maps.area[whole]) / np.sum(maps.area[whole]))
+    return level / exact, float(np.sqrt(np.mean((lum - exact) ** 2)) / exact)
+
+
+needs_oidn = pytest.mark.skipif(not denoise.available()[0], reason="OIDN does not load")
+
+
+@needs_oidn
+def test_lightmap_pack_resampled_holds_the_level_and_the_generated_noise():
+    """Lightmap Pack at 128^2 (640 islands of ~15 texels: AUTO would keep the kernel,
+    3.1 % here) baked in the internal atlas, denoised, resampled: the exact level within
+    1 % (the mean over ~10k texels of a 300k-photon bake has noise ~0.1 %, the
+    icosphere's tessellation and the resampling's bilinear weights at chart borders a
+    few 0.1 %), and the error within 1.3x of the generated atlas denoised at the same
+    photons (the issue's goal; measured 1.0-1.1x, the README)."""
+    sphere, exact = _sphere("GENERATE")
+    gen = run_job(photons=300_000, resolution=128)
+    level_gen, rmse_gen = _measure(gen, sphere, exact)
+    noise_gen = gen.report.noise
+    scenes.reset()
+    sphere, exact = _sphere("LIGHTMAP")
+    assert not denoise.charts_fit(_user_maps(sphere).surface_id)  # the fragmented case
+    job = run_job(photons=300_000, resolution=128, uv_source="EXISTING")
+    level, rmse = _measure(job, sphere, exact)
+    assert job.report.resampled and job.report.denoiser == "OIDN RTLightmap"
+    assert "resampled" in job.report.summary()
+    assert level == pytest.approx(1.0, abs=0.01), (level, rmse)
+    assert rmse <= 1.3 * rmse_gen, (rmse, rmse_gen)
+    # The noise figure is of the delivered texels (the halves resampled the same way):
+    # close to the generated atlas's (the same bake in an atlas like it: within 1.3x),
+    # and honest, within 0.6-1.5x of the error measured against the exact level (it
+    # holds noise only; the sphere's level is exact, so the error is mostly noise).
+    assert job.report.noise == pytest.approx(noise_gen, rel=0.3), (job.report.noise, noise_gen)
+    assert 0.6 * rmse <= job.report.noise <= 1.5 * rmse, (job.report.noise, rmse)
+    # The internal atlas is at least as dense as the user's layout.
+    layout = job.groups[0].layout
+    internal = job.groups[0].internal[0]
+    assert internal.width >= 128
+    assert (internal.surface_id > 0).sum() >= 0.97 * (layout.maps.surface_id > 0).sum()
+
+
+def _user_maps(sphere):
+    """The user layout's texel maps at 128^2 (what the bake decides on)."""
+    job = pipeline.BakeJob(bpy.context, settings(resolution=128, uv_source="EXISTING",
+                                                 denoiser="NONE"))
+    job._read_scene()
+    job._build_uvs()
+    job._texel_maps()
+    return job.groups[0].maps
+
+
+@needs_oidn
+def test_resampling_carries_a_linear_function_into_the_user_layout():
+    """E linear in world position (E = 1 + g . p, |g| = 0.5 per metre on the unit
+    sphere) set on the internal atlas's texels and resampled: each user texel gets the
+    value at its own point within the interpolation error of a bilinear lookup. Inside
+    a chart the internal texels' values are the function at their mean points, so the
+    lookup is exact on a plane and off by the sphere's fold across a triangle edge; at a
+    chart's edge the part-covered texels' mean points are off their centres by up to
+    half a texel. So the error is bounded by |g| x one internal texel's world size
+    (~1.5 cm here: 0.0075 of the level) at every texel, and its RMS by a third of that."""
+    sphere, _ = _sphere("LIGHTMAP")
+    job = run_job(photons=100_000, resolution=128, uv_source="EXISTING")
+    group = job.groups[0]
+    layout = group.layout
+    internal_maps, _, _, internal_valid = group.internal
+    g = np.array([0.3, -0.2, 0.332])
+    value = 1.0 + internal_maps.position @ g
+    value[~internal_valid] = 0.0
+    got = layout.apply(value)
+    user = layout.maps
+    keep = layout.valid & (user.surface_id > 0) & (user.coverage >= 0.999)
+    want = 1.0 + user.position[keep] @ g
+    err = np.abs(got[keep] - want)
+    texel = math.sqrt(np.median(internal_maps.area[internal_maps.coverage >= 0.999]))
+    bound = float(np.linalg.norm(g)) * texel
+    assert keep.sum() > 5000
+    assert err.max() <= bound, (err.max(), bound)
+    assert math.sqrt(float(np.mean(err ** 2))) <= bound / 3, (np.sqrt(np.mean(err ** 2)), bound)
+
+
+@needs_oidn
+def test_no_internal_uv_layer_or_image_is_left():
+    """The internal atlas lives in the bake only: after a bake the mesh has its UV
+    layers as before and the file gained only the lightmap; a cancelled or failed bake
+    (after the internal atlas and its texel maps were built) leaves the file as it was."""
+    sphere, _ = _sphere("LIGHTMAP", subdivisions=2)
+    before = file_state()
+    job = run_job(photons=20_000, resolution=64, uv_source="EXISTING")
+    assert job.report.resampled
+    after = file_state()
+    assert after["uv_layers"] == before["uv_layers"]
+    assert set(after["images"]) - set(before["images"]) == {sphere.photon_gather.lightmap.name}
+    for bad in ("cancel", "fail"):
+        state = file_state()
+        calls = [0]
+
+        def should_cancel():
+            calls[0] += 1
+            return calls[0] >= 4  # past the texel maps (reading, atlas, maps: 3 checks)
+
+        job = pipeline.BakeJob(bpy.context, settings(
+            photons=20_000, resolution=64, uv_source="EXISTING"),
+            should_cancel=should_cancel if bad == "cancel" else None)
+        if bad == "fail":
+            def broken(*_):
+                raise RuntimeError("broken on purpose")
+            job.engine.deliver = broken
+        with pytest.raises((BakeCancelled, RuntimeError)):
+            job.run()
+        assert job.groups[0].layout is not None  # the internal atlas was built
+        assert file_state() == state
