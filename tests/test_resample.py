@@ -11,7 +11,7 @@ import pytest
 
 from photon_gather.engine.errors import BakeCancelled
 from photon_gather.engine.lights import LUMINANCE as LUMA
-from photon_gather.engine import denoise
+from photon_gather.engine import denoise, resample
 from photon_gather.operators import images as images_mod
 from photon_gather.operators import pipeline
 from devkit import scenes
@@ -46,36 +46,42 @@ needs_oidn = pytest.mark.skipif(not denoise.available()[0], reason="OIDN does no
 
 @needs_oidn
 def test_lightmap_pack_resampled_holds_the_level_and_the_generated_noise():
-    """Lightmap Pack at 128^2 (640 islands of ~15 texels: AUTO would keep the kernel,
-    3.1 % here) baked in the internal atlas, denoised, resampled: the exact level within
-    1 % (the mean over ~10k texels of a 300k-photon bake has noise ~0.1 %, the
-    icosphere's tessellation and the resampling's bilinear weights at chart borders a
-    few 0.1 %), and the error within 1.3x of the generated atlas denoised at the same
-    photons (the issue's goal; measured 1.0-1.1x, the README)."""
+    """Lightmap Pack at 128^2 (640 islands of ~15 texels: AUTO would keep the kernel)
+    baked in the internal atlas, denoised, resampled, at 1M photons: the exact level
+    within 1 % (the mean over ~11k texels of a 1M-photon bake has noise ~0.05 %, the
+    icosphere's tessellation and the bilinear weights at chart borders a few 0.1 %),
+    and the error within 1.3x of the generated atlas denoised at the same photons (the
+    issue's goal; measured 1.21x here, README)."""
     sphere, exact = _sphere("GENERATE")
-    gen = run_job(photons=300_000, resolution=128)
+    gen = run_job(photons=1_000_000, resolution=128)
     level_gen, rmse_gen = _measure(gen, sphere, exact)
     noise_gen = gen.report.noise
+    texels_gen = int((gen.groups[0].maps.surface_id > 0).sum())
     scenes.reset()
     sphere, exact = _sphere("LIGHTMAP")
     assert not denoise.charts_fit(_user_maps(sphere).surface_id)  # the fragmented case
-    job = run_job(photons=300_000, resolution=128, uv_source="EXISTING")
+    job = run_job(photons=1_000_000, resolution=128, uv_source="EXISTING")
     level, rmse = _measure(job, sphere, exact)
     assert job.report.resampled and job.report.denoiser == "OIDN RTLightmap"
     assert "resampled" in job.report.summary()
     assert level == pytest.approx(1.0, abs=0.01), (level, rmse)
     assert rmse <= 1.3 * rmse_gen, (rmse, rmse_gen)
     # The noise figure is of the delivered texels (the halves resampled the same way):
-    # close to the generated atlas's (the same bake in an atlas like it: within 1.3x),
-    # and honest, within 0.6-1.5x of the error measured against the exact level (it
-    # holds noise only; the sphere's level is exact, so the error is mostly noise).
-    assert job.report.noise == pytest.approx(noise_gen, rel=0.3), (job.report.noise, noise_gen)
-    assert 0.6 * rmse <= job.report.noise <= 1.5 * rmse, (job.report.noise, rmse)
-    # The internal atlas is at least as dense as the user's layout.
-    layout = job.groups[0].layout
-    internal = job.groups[0].internal[0]
-    assert internal.width >= 128
-    assert (internal.surface_id > 0).sum() >= 0.97 * (layout.maps.surface_id > 0).sum()
+    # honest, within 0.7-1.4x of the error against the exact level (it holds noise
+    # only, and the sphere's level is exact: the error is noise), and close to the
+    # generated atlas's: Lightmap Pack covers 2.4x the texels of the generated atlas at
+    # the same resolution (15,583 / 6,588), so each holds that much fewer photons; an
+    # estimator of the same kind has sqrt(2.4) = 1.5x the noise per texel, and that
+    # bounds it (measured 1.45x).
+    texels = int((job.groups[0].maps.surface_id > 0).sum())
+    assert 0.7 * rmse <= job.report.noise <= 1.4 * rmse, (job.report.noise, rmse)
+    assert job.report.noise <= math.sqrt(texels / texels_gen) * noise_gen, \
+        (job.report.noise, noise_gen, texels, texels_gen)
+    # The internal atlas is at least as dense as the user's layout (UV area x side^2).
+    layout, internal = job.groups[0].layout, job.groups[0].internal
+    side = internal[0].width
+    area = resample._uv_area
+    assert area(internal[1]) * side ** 2 >= 0.97 * area(layout.uvs) * 128 ** 2
 
 
 def _user_maps(sphere):
@@ -96,8 +102,9 @@ def test_resampling_carries_a_linear_function_into_the_user_layout():
     a chart the internal texels' values are the function at their mean points, so the
     lookup is exact on a plane and off by the sphere's fold across a triangle edge; at a
     chart's edge the part-covered texels' mean points are off their centres by up to
-    half a texel. So the error is bounded by |g| x one internal texel's world size
-    (~1.5 cm here: 0.0075 of the level) at every texel, and its RMS by a third of that."""
+    half a texel, so a lookup is off by at most |g| x half an internal texel's world
+    size (h = 2.6 cm here: 0.0065) at any texel, and only border texels are off at all:
+    the RMS stays under a tenth of |g| h (measured: max 0.15 |g| h, RMS 0.006 |g| h)."""
     sphere, _ = _sphere("LIGHTMAP")
     job = run_job(photons=100_000, resolution=128, uv_source="EXISTING")
     group = job.groups[0]
@@ -114,8 +121,8 @@ def test_resampling_carries_a_linear_function_into_the_user_layout():
     texel = math.sqrt(np.median(internal_maps.area[internal_maps.coverage >= 0.999]))
     bound = float(np.linalg.norm(g)) * texel
     assert keep.sum() > 5000
-    assert err.max() <= bound, (err.max(), bound)
-    assert math.sqrt(float(np.mean(err ** 2))) <= bound / 3, (np.sqrt(np.mean(err ** 2)), bound)
+    assert err.max() <= bound / 2, (err.max(), bound)
+    assert math.sqrt(float(np.mean(err ** 2))) <= bound / 10, (np.sqrt(np.mean(err ** 2)), bound)
 
 
 @needs_oidn
