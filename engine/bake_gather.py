@@ -74,7 +74,8 @@ def resampled_image(group, padding):
 
     layout = group.layout
     if layout.index is None:
-        layout.settle(group.maps.surface_id, group.valid, np.concatenate(group.chart_ids))
+        layout.settle(group.maps.surface_id, group.valid, np.concatenate(group.chart_ids),
+                      group.maps.coverage)
     sid = np.where(layout.valid, layout.maps.surface_id, 0)
     return lightmap.finish(layout.apply(group.irradiance), sid, padding)
 

@@ -27,7 +27,16 @@ from dataclasses import dataclass
 import numpy as np
 
 FALLBACK_TEXELS = 2.0  # internal texels a user texel's sample may lie from its chart's
-DENSITY_SLACK = 0.03  # internal density this much under the user's is taken as equal
+# The internal atlas's texel density: None, the generated atlas at the user's
+# resolution (what UV source Generate gives); a number, at least that fraction of the
+# user layout's density (a larger atlas, found in up to PACK_TRIES packs). Measured
+# (README "Choices"): on the closed sphere's Lightmap Pack layout, whose islands cover
+# 2.4x the texels of the generated atlas, matching its density spreads the photons over
+# 2.8x the internal texels and the denoiser, short of photons per texel, errs 2.3x the
+# generated atlas at 100k photons (4.9 % against 2.1 %; the kernel on the user's layout
+# 2.3 %); the generated atlas's density keeps its error.
+INTERNAL_DENSITY = None
+DENSITY_SLACK = 0.03  # internal density this much under the target is taken as equal
 PACK_TRIES = 4        # xatlas packs at most, looking for the internal side
 
 
@@ -46,7 +55,7 @@ def internal_side(user_uvs, internal_uvs, resolution, side):
     / this density), rounded up to 8 texels; xatlas fills a larger atlas a little more
     fully (its padding is in texels), so the caller tries a few sides and keeps the
     smallest that is dense enough."""
-    need = _uv_area(user_uvs) * float(resolution) ** 2
+    need = _uv_area(user_uvs) * float(resolution) ** 2 * float(INTERNAL_DENSITY or 0.0)
     have = _uv_area(internal_uvs) * float(side) ** 2
     nxt = int(np.ceil(side * np.sqrt(need / max(have, 1e-30)) / 8.0)) * 8
     return have >= need * (1.0 - DENSITY_SLACK), max(nxt, int(resolution))
@@ -75,14 +84,23 @@ class Layout:
     valid: np.ndarray = None   # (H, W) bool: user texels with a valid internal source
     chart: np.ndarray = None   # (H, W) the internal chart each user texel samples
 
-    def settle(self, internal_sid, internal_valid, tri_chart):
-        """The bilinear weights over the internal texels that are valid and of the
-        sampled triangle's chart (``internal_valid`` is known after the invalid-texel
-        test; computed once)."""
+    def settle(self, internal_sid, internal_valid, tri_chart, internal_coverage=None):
+        """The sources of every user texel, among the internal texels that are valid
+        and of the sampled triangle's chart: the bilinear weights over those of the
+        four around the point that lie inside their chart (whole, and their eight
+        neighbours of the chart too), renormalised; else the nearest such texel within
+        ``FALLBACK_TEXELS``; else the same over the whole texels, then over any. The
+        texels at a chart's edge are the worst of a denoised lightmap (those cut by
+        the edge, ``internal_coverage`` < 1, hold the photons of their small part only,
+        and the filter sees the chart end there): on the closed sphere at 100k photons
+        they err 20 % where the chart's inner texels err 2.5 % (README "Choices").
+        ``internal_valid`` is known after the invalid-texel test; computed once."""
         h, w = internal_sid.shape
-        ok_int = internal_sid > 0
+        ok = internal_sid > 0
         if internal_valid is not None:
-            ok_int &= internal_valid
+            ok = ok & internal_valid
+        whole = ok if internal_coverage is None else ok & (internal_coverage >= 0.999)
+        inner = whole & _surrounded(internal_sid)
         has = self.triangle >= 0
         chart = np.where(has, tri_chart[np.maximum(self.triangle, 0)], 0)
         x, y = self.point[..., 0] - 0.5, self.point[..., 1] - 0.5
@@ -90,43 +108,49 @@ class Layout:
         fx, fy = x - x0, y - y0
         xs = np.stack([x0, x0 + 1, x0, x0 + 1], axis=-1)
         ys = np.stack([y0, y0, y0 + 1, y0 + 1], axis=-1)
-        wt = np.stack([(1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy], axis=-1)
-        inside = (xs >= 0) & (xs < w) & (ys >= 0) & (ys < h)
+        bilinear = np.stack([(1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy],
+                            axis=-1)
+        inside = (xs >= 0) & (xs < w) & (ys >= 0) & (ys < h) & has[..., None]
         index = np.clip(ys, 0, h - 1) * w + np.clip(xs, 0, w - 1)
-        good = inside & ok_int.reshape(-1)[index] & \
-            (internal_sid.reshape(-1)[index] == chart[..., None]) & has[..., None]
-        wt = np.where(good, wt, 0.0)
-        total = wt.sum(axis=-1)
-        # Weights of a few 1e-9 (a sample on a texel's edge) would amplify nothing
-        # but are not a source either: the nearest texel takes those.
-        lone = has & (total <= 1e-6)
-        wt = np.divide(wt, total[..., None], out=np.zeros_like(wt), where=total[..., None] > 1e-6)
-        valid = has & ~lone
-        # The nearest valid texel of the same chart (a sample just past its chart's
-        # edge, between two texel centres that are outside it).
-        if lone.any():
-            ly, lx = np.nonzero(lone)
-            px, py = self.point[ly, lx, 0], self.point[ly, lx, 1]
-            best = np.full(ly.size, np.inf)
-            best_index = np.zeros(ly.size, np.int64)
-            reach = int(np.ceil(FALLBACK_TEXELS))
-            cx, cy = np.floor(px).astype(np.int64), np.floor(py).astype(np.int64)
-            for dy in range(-reach, reach + 1):
-                for dx in range(-reach, reach + 1):
-                    qx, qy = cx + dx, cy + dy
-                    inb = (qx >= 0) & (qx < w) & (qy >= 0) & (qy < h)
-                    q = np.clip(qy, 0, h - 1) * w + np.clip(qx, 0, w - 1)
-                    d = np.hypot(qx + 0.5 - px, qy + 0.5 - py)
-                    take = inb & ok_int.reshape(-1)[q] & \
-                        (internal_sid.reshape(-1)[q] == chart[ly, lx]) & \
-                        (d <= FALLBACK_TEXELS) & (d < best)
-                    best = np.where(take, d, best)
-                    best_index = np.where(take, q, best_index)
-            found = np.isfinite(best)
-            index[ly[found], lx[found]] = best_index[found, None]
+        mine = inside & (internal_sid.reshape(-1)[index] == chart[..., None])
+        wt = np.zeros_like(bilinear)
+        valid = np.zeros(has.shape, dtype=bool)
+        for source in (inner, whole, ok):
+            good = mine & source.reshape(-1)[index] & ~valid[..., None]
+            part = np.where(good, bilinear, 0.0)
+            total = part.sum(axis=-1)
+            take = total > 0
+            wt[take] = part[take] / total[take, None]
+            valid |= take
+            ly, lx = np.nonzero(has & ~valid)
+            q, found = self._nearest(ly, lx, source, internal_sid, chart)
+            index[ly[found], lx[found]] = q[found, None]
             wt[ly[found], lx[found]] = np.array([1.0, 0.0, 0.0, 0.0])
             valid[ly[found], lx[found]] = True
         self.index, self.weight, self.valid, self.chart = index, wt, valid, chart
+
+    def _nearest(self, ly, lx, source, internal_sid, chart):
+        """For the user texels (ly, lx): the flat index of the nearest internal texel
+        of ``source`` and of their chart within ``FALLBACK_TEXELS`` of their point, and
+        whether there is one."""
+        h, w = internal_sid.shape
+        px, py = self.point[ly, lx, 0], self.point[ly, lx, 1]
+        best = np.full(ly.size, np.inf)
+        best_index = np.zeros(ly.size, np.int64)
+        reach = int(np.ceil(FALLBACK_TEXELS))
+        cx, cy = np.floor(px).astype(np.int64), np.floor(py).astype(np.int64)
+        for dy in range(-reach, reach + 1):
+            for dx in range(-reach, reach + 1):
+                qx, qy = cx + dx, cy + dy
+                inb = (qx >= 0) & (qx < w) & (qy >= 0) & (qy < h)
+                q = np.clip(qy, 0, h - 1) * w + np.clip(qx, 0, w - 1)
+                d = np.hypot(qx + 0.5 - px, qy + 0.5 - py)
+                take = inb & source.reshape(-1)[q] & \
+                    (internal_sid.reshape(-1)[q] == chart[ly, lx]) & \
+                    (d <= FALLBACK_TEXELS) & (d < best)
+                best = np.where(take, d, best)
+                best_index = np.where(take, q, best_index)
+        return best_index, np.isfinite(best)
 
     def apply(self, values):
         """Internal (h, w, ...) values at the user's texels (H, W, ...); 0 where a user
@@ -157,6 +181,18 @@ class Layout:
         sizes = np.bincount(np.where(mask, self.chart, 0).ravel(),
                             minlength=len(group[5]))
         return level, d_a, d_b, mask & some, np.where(mask & some, self.chart, 0), sizes
+
+
+def _surrounded(surface_id):
+    """Texels whose eight neighbours belong to their own chart."""
+    sid = np.asarray(surface_id)
+    h, w = sid.shape
+    pad = np.pad(sid, 1)
+    out = sid > 0
+    for dy in (-1, 0, 1):
+        for dx in (-1, 0, 1):
+            out &= pad[1 + dy:1 + dy + h, 1 + dx:1 + dx + w] == sid
+    return out
 
 
 def sample_points(user_uvs, internal_uvs, user_res, internal_res):

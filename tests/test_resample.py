@@ -51,12 +51,11 @@ def test_lightmap_pack_resampled_holds_the_level_and_the_generated_noise():
     within 1 % (the mean over ~11k texels of a 1M-photon bake has noise ~0.05 %, the
     icosphere's tessellation and the bilinear weights at chart borders a few 0.1 %),
     and the error within 1.3x of the generated atlas denoised at the same photons (the
-    issue's goal; measured 1.21x here, README)."""
+    issue's goal, README)."""
     sphere, exact = _sphere("GENERATE")
     gen = run_job(photons=1_000_000, resolution=128)
     level_gen, rmse_gen = _measure(gen, sphere, exact)
     noise_gen = gen.report.noise
-    texels_gen = int((gen.groups[0].maps.surface_id > 0).sum())
     scenes.reset()
     sphere, exact = _sphere("LIGHTMAP")
     assert not denoise.charts_fit(_user_maps(sphere).surface_id)  # the fragmented case
@@ -69,19 +68,12 @@ def test_lightmap_pack_resampled_holds_the_level_and_the_generated_noise():
     # The noise figure is of the delivered texels (the halves resampled the same way):
     # honest, within 0.7-1.4x of the error against the exact level (it holds noise
     # only, and the sphere's level is exact: the error is noise), and close to the
-    # generated atlas's: Lightmap Pack covers 2.4x the texels of the generated atlas at
-    # the same resolution (15,583 / 6,588), so each holds that much fewer photons; an
-    # estimator of the same kind has sqrt(2.4) = 1.5x the noise per texel, and that
-    # bounds it (measured 1.45x).
-    texels = int((job.groups[0].maps.surface_id > 0).sum())
+    # generated atlas's, whose atlas the bake used (same photons per texel): within 1.3x.
     assert 0.7 * rmse <= job.report.noise <= 1.4 * rmse, (job.report.noise, rmse)
-    assert job.report.noise <= math.sqrt(texels / texels_gen) * noise_gen, \
-        (job.report.noise, noise_gen, texels, texels_gen)
-    # The internal atlas is at least as dense as the user's layout (UV area x side^2).
-    layout, internal = job.groups[0].layout, job.groups[0].internal
-    side = internal[0].width
-    area = resample._uv_area
-    assert area(internal[1]) * side ** 2 >= 0.97 * area(layout.uvs) * 128 ** 2
+    assert job.report.noise <= 1.3 * noise_gen, (job.report.noise, noise_gen)
+    # The internal atlas is the generated one at the user's resolution.
+    assert job.groups[0].internal[0].width == 128
+    assert job.groups[0].layout.maps.width == 128
 
 
 def _user_maps(sphere):
@@ -98,13 +90,14 @@ def _user_maps(sphere):
 def test_resampling_carries_a_linear_function_into_the_user_layout():
     """E linear in world position (E = 1 + g . p, |g| = 0.5 per metre on the unit
     sphere) set on the internal atlas's texels and resampled: each user texel gets the
-    value at its own point within the interpolation error of a bilinear lookup. Inside
-    a chart the internal texels' values are the function at their mean points, so the
-    lookup is exact on a plane and off by the sphere's fold across a triangle edge; at a
-    chart's edge the part-covered texels' mean points are off their centres by up to
-    half a texel, so a lookup is off by at most |g| x half an internal texel's world
-    size (h = 2.6 cm here: 0.0065) at any texel, and only border texels are off at all:
-    the RMS stays under a tenth of |g| h (measured: max 0.15 |g| h, RMS 0.006 |g| h)."""
+    value at its own point within the interpolation error of the lookup. Inside a
+    chart the internal texels' values are the function at their mean points, so the
+    bilinear lookup is exact on a plane and off by the sphere's fold across a triangle
+    edge; within FALLBACK_TEXELS of a chart's edge a point takes its nearest inner
+    texel (resample.Layout.settle), a constant over at most that distance. So no texel
+    is off by more than |g| x FALLBACK_TEXELS x h (h = an internal texel's world size,
+    4.4 cm here: 0.044), and only those near a chart's edge are off at all: the RMS
+    stays under a tenth of |g| h (measured: max 0.73 |g| h, RMS 0.06 |g| h)."""
     sphere, _ = _sphere("LIGHTMAP")
     job = run_job(photons=100_000, resolution=128, uv_source="EXISTING")
     group = job.groups[0]
@@ -121,7 +114,7 @@ def test_resampling_carries_a_linear_function_into_the_user_layout():
     texel = math.sqrt(np.median(internal_maps.area[internal_maps.coverage >= 0.999]))
     bound = float(np.linalg.norm(g)) * texel
     assert keep.sum() > 5000
-    assert err.max() <= bound / 2, (err.max(), bound)
+    assert err.max() <= resample.FALLBACK_TEXELS * bound, (err.max(), bound)
     assert math.sqrt(float(np.mean(err ** 2))) <= bound / 10, (np.sqrt(np.mean(err ** 2)), bound)
 
 
