@@ -380,7 +380,7 @@ class BakeRun:
             group.chart_ids = _chart_ids(group.records, group.uvs)
         self.timed("atlas", start)
 
-    def _pack(self, group, resolution=None):
+    def _pack(self, group):
         """xatlas at the chart padding; where the charts do not fit (a scene of thousands
         of charts in a small image: 4 texels of padding around each is more than the
         image), the surface gather takes 2, then 1 texel (it crosses chart borders
@@ -388,22 +388,21 @@ class BakeRun:
         from . import atlas
 
         s = self.settings
-        resolution = int(resolution or s.resolution)
         meshes = [(r.positions, r.triangles) for r in group.records]
         paddings = [s.chart_padding]
         if s.padding == 0 and s.gather_method == "SURFACE":
             paddings += [p for p in (2, 1) if p < s.chart_padding]
         for k, padding in enumerate(paddings):
             try:
-                uvs = atlas.pack(meshes, resolution, padding)
+                uvs = atlas.pack(meshes, s.resolution, padding)
             except BakeError:
                 if k == len(paddings) - 1:
                     raise
                 continue
             if padding < s.chart_padding:
                 self.warnings.add(
-                    f"The lightmap charts of '{group.image_name}' fit {resolution} x "
-                    f"{resolution} only with {padding} texel{'s' * (padding != 1)} between "
+                    f"The lightmap charts of '{group.image_name}' fit {s.resolution} x "
+                    f"{s.resolution} only with {padding} texel{'s' * (padding != 1)} between "
                     f"them (not {s.chart_padding}): bilinear filtering may mix neighbouring "
                     "charts at their borders; raise 'resolution' for cleaner borders")
             return uvs
@@ -440,31 +439,20 @@ class BakeRun:
                 and s.specular == "DIFFUSE" and s.directional == "NONE")
 
     def _internal_atlas(self, group):
-        """The group re-laid in an internal xatlas atlas (``_pack``, as GENERATE, at a
-        texel density at least the user's), the user's
-        layout kept in ``group.layout`` for the resampling. ``resample.internal_side``
-        picks the side; ``settings.chart_padding`` (of the user's resolution) the padding. Nothing is written to the
-        objects: the internal UVs live in this bake only."""
+        """The group re-laid in an internal xatlas atlas (``_pack``: the atlas GENERATE
+        would make, at the user's resolution), the user's layout kept in
+        ``group.layout`` for the resampling. Nothing is written to the objects: the
+        internal UVs live in this bake only."""
         from ..gpu_passes import texel_maps
         from . import resample
 
         start = time.perf_counter()
         res = self.settings.resolution
-        side, tried, best = res, {}, None
-        for _ in range(resample.PACK_TRIES):
-            tried[side] = uvs = self._pack(group, side)
-            dense, nxt = resample.internal_side(group.uvs, uvs, res, side)
-            if dense and (best is None or side < best):
-                best = side
-            if nxt in tried:
-                break
-            side = nxt
-        side = best if best is not None else max(tried)
-        uvs = tried[side]
-        triangle, point = resample.sample_points(group.uvs, uvs, res, side)
+        uvs = self._pack(group)
+        triangle, point = resample.sample_points(group.uvs, uvs, res, res)
         group.layout = resample.Layout(maps=group.maps, uvs=group.uvs,
                                        chart_ids=group.chart_ids, triangle=triangle,
-                                       point=point, internal_size=(side, side))
+                                       point=point)
         group.uvs = uvs
         group.chart_ids = _chart_ids(group.records, uvs)
         self.timed("atlas", start)
@@ -473,8 +461,8 @@ class BakeRun:
             np.concatenate(uvs).astype(np.float32),
             np.concatenate([r.corner_positions for r in group.records]),
             np.concatenate([r.corner_normals for r in group.records]),
-            np.concatenate(group.chart_ids).astype(np.int32), side, side)
-        self.report.resampled.append(f"'{group.image_name}' (internal {side} x {side})")
+            np.concatenate(group.chart_ids).astype(np.int32), res, res)
+        self.report.resampled.append(f"'{group.image_name}' (internal {res} x {res})")
         self.timed("texel maps", start)
 
     def deliver(self):
@@ -825,9 +813,7 @@ def build_trace_scene(scene, groups, resolution, scene_center, scene_radius, tra
         tri_texture=np.concatenate(texture), textures=textures,
         tri_texture_uv=np.concatenate(texture_uv), tri_image=np.concatenate(image),
         tri_lightmap_uv=np.concatenate(lm_uv),
-        # Each image at its texel maps' size (an internal atlas may be larger).
-        image_sizes=[(g.maps.width, g.maps.height) if g.maps is not None else
-                     (resolution, resolution) for g in groups],
+        image_sizes=[(resolution, resolution)] * len(groups),
         scene_center=scene_center, scene_radius=scene_radius,
         tri_chart=np.concatenate(charts).astype(np.int64),
         texel_owner=[g.maps.surface_id for g in groups], tracer=tracer)

@@ -12,10 +12,10 @@ and per user texel the internal triangle it samples (the owner triangle of the t
 rasterised with triangle ids) and the mean barycentric of that triangle's samples in the
 texel (rasterised one-hot corners). The internal point is the same barycentric mix of
 the triangle's internal corner UVs; its value is the bilinear mix of the internal texels
-around it that are valid and of the triangle's own internal chart (weights renormalised),
-or, where none of the four is, the nearest such texel within ``FALLBACK_TEXELS``; a user
-texel with none (it lies under a box, as its internal texels do) is invalid and filled
-by the user layout's dilation.
+around it that are valid, of the triangle's own internal chart and inside it (weights
+renormalised), or the nearest such texel within ``FALLBACK_TEXELS``, then the same over
+the chart's edge texels (``Layout.settle``); a user texel with none (it lies under a
+box, as its internal texels do) is invalid and filled by the user layout's dilation.
 
 The noise figure is carried the same way: the two photon halves (or their denoised
 versions) are resampled with the same weights and compared on the user's texels, so it
@@ -27,17 +27,12 @@ from dataclasses import dataclass
 import numpy as np
 
 FALLBACK_TEXELS = 2.0  # internal texels a user texel's sample may lie from its chart's
-# The internal atlas's texel density: None, the generated atlas at the user's
-# resolution (what UV source Generate gives); a number, at least that fraction of the
-# user layout's density (a larger atlas, found in up to PACK_TRIES packs). Measured
-# (README "Choices"): on the closed sphere's Lightmap Pack layout, whose islands cover
-# 2.4x the texels of the generated atlas, matching its density spreads the photons over
-# 2.8x the internal texels and the denoiser, short of photons per texel, errs 2.3x the
-# generated atlas at 100k photons (4.9 % against 2.1 %; the kernel on the user's layout
-# 2.3 %); the generated atlas's density keeps its error.
-INTERNAL_DENSITY = None
-DENSITY_SLACK = 0.03  # internal density this much under the target is taken as equal
-PACK_TRIES = 4        # xatlas packs at most, looking for the internal side
+# The internal atlas is the generated one at the user's resolution (the texel density
+# of a GENERATE bake), not as dense as the user's layout: on the closed sphere's
+# Lightmap Pack layout, whose islands cover 2.4x the texels of the generated atlas, an
+# internal atlas as dense (208^2 for 128^2) spread the photons over 2.8x the texels and
+# the denoiser, short of photons per texel, erred 2.3x the generated atlas at 100k
+# photons (4.9 % against 2.1 %; README "Choices").
 
 
 def fragmented(surface_id):
@@ -48,28 +43,6 @@ def fragmented(surface_id):
     return bool((np.asarray(surface_id) > 0).any()) and not denoise.charts_fit(surface_id)
 
 
-def internal_side(user_uvs, internal_uvs, resolution, side):
-    """(whether an internal atlas of ``side`` with ``internal_uvs`` has a texel density
-    at least the user layout's, the side to try next). The density is UV area x side^2
-    over the same world area, so the next side is ``side`` scaled by sqrt(user density
-    / this density), rounded up to 8 texels; xatlas fills a larger atlas a little more
-    fully (its padding is in texels), so the caller tries a few sides and keeps the
-    smallest that is dense enough."""
-    need = _uv_area(user_uvs) * float(resolution) ** 2 * float(INTERNAL_DENSITY or 0.0)
-    have = _uv_area(internal_uvs) * float(side) ** 2
-    nxt = int(np.ceil(side * np.sqrt(need / max(have, 1e-30)) / 8.0)) * 8
-    return have >= need * (1.0 - DENSITY_SLACK), max(nxt, int(resolution))
-
-
-def _uv_area(uvs):
-    total = 0.0
-    for uv in uvs:
-        uv = np.asarray(uv, np.float64).reshape(-1, 3, 2)
-        e1, e2 = uv[:, 1] - uv[:, 0], uv[:, 2] - uv[:, 0]
-        total += 0.5 * float(np.abs(e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]).sum())
-    return total
-
-
 @dataclass
 class Layout:
     """The user's layout of one lightmap image (see the module docstring)."""
@@ -78,7 +51,6 @@ class Layout:
     chart_ids: list      # per record (T,) the user's island ids
     triangle: np.ndarray  # (H, W) int: the internal triangle each texel samples, -1 none
     point: np.ndarray    # (H, W, 2) its internal texel coordinates (x, y)
-    internal_size: tuple  # (width, height) of the internal atlas
     index: np.ndarray = None   # (H, W, 4) flat internal texel indices (``settle``)
     weight: np.ndarray = None  # (H, W, 4) their weights, summing to 1 where valid
     valid: np.ndarray = None   # (H, W) bool: user texels with a valid internal source
