@@ -1,0 +1,152 @@
+"""A user's fragmented layout (Blender's Lightmap Pack: one island per face) baked in an
+internal atlas and resampled into it (engine/resample.py, issue 9): the exact level of
+the closed sphere of docs/physics.md, the generated atlas's noise at the same photons,
+a known smooth function carried through the resampling, and nothing internal left on
+the objects."""
+import math
+
+import bpy
+import numpy as np
+import pytest
+
+from photon_gather.engine.errors import BakeCancelled
+from photon_gather.engine.lights import LUMINANCE as LUMA
+from photon_gather.engine import denoise, resample
+from photon_gather.operators import images as images_mod
+from photon_gather.operators import pipeline
+from devkit import scenes
+from support.bake_helpers import file_state, run_job, select_only, settings
+
+pytestmark = pytest.mark.usefixtures("fresh_blender_scene")
+
+POWER, RHO = 100.0, 0.5
+
+
+def _sphere(layout, subdivisions=3):
+    sphere, _, mesh_area = scenes.closed_sphere(radius=1.0, albedo=RHO,
+                                                subdivisions=subdivisions, power=POWER)
+    if layout != "GENERATE":
+        scenes.blender_unwrap(sphere, "PhotonLightmap", layout)
+    select_only([sphere])
+    return sphere, POWER / mesh_area * RHO / (1 - RHO) / math.pi
+
+
+def _measure(job, sphere, exact):
+    """(level / exact, relative RMSE) over the whole texels of the delivered lightmap."""
+    rgb = images_mod.read_pixels(sphere.photon_gather.lightmap)[..., :3].astype(np.float64)
+    maps = job.groups[0].maps
+    whole = (maps.surface_id > 0) & (maps.coverage >= 0.999)
+    lum = rgb[whole] @ LUMA
+    level = float(np.sum(lum * maps.area[whole]) / np.sum(maps.area[whole]))
+    return level / exact, float(np.sqrt(np.mean((lum - exact) ** 2)) / exact)
+
+
+needs_oidn = pytest.mark.skipif(not denoise.available()[0], reason="OIDN does not load")
+
+
+@needs_oidn
+def test_lightmap_pack_resampled_holds_the_level_and_the_generated_noise():
+    """Lightmap Pack at 128^2 (640 islands of ~15 texels: AUTO would keep the kernel)
+    baked in the internal atlas, denoised, resampled, at 1M photons: the exact level
+    within 1 % (the mean over ~11k texels of a 1M-photon bake has noise ~0.05 %, the
+    icosphere's tessellation and the bilinear weights at chart borders a few 0.1 %),
+    and the error within 1.3x of the generated atlas denoised at the same photons (the
+    issue's goal, README)."""
+    sphere, exact = _sphere("GENERATE")
+    gen = run_job(photons=1_000_000, resolution=128)
+    level_gen, rmse_gen = _measure(gen, sphere, exact)
+    noise_gen = gen.report.noise
+    scenes.reset()
+    sphere, exact = _sphere("LIGHTMAP")
+    assert not denoise.charts_fit(_user_maps(sphere).surface_id)  # the fragmented case
+    job = run_job(photons=1_000_000, resolution=128, uv_source="EXISTING")
+    level, rmse = _measure(job, sphere, exact)
+    assert job.report.resampled and job.report.denoiser == "OIDN RTLightmap"
+    assert "resampled" in job.report.summary()
+    assert level == pytest.approx(1.0, abs=0.01), (level, rmse)
+    assert rmse <= 1.3 * rmse_gen, (rmse, rmse_gen)
+    # The noise figure is of the delivered texels (the halves resampled the same way):
+    # honest, within 0.7-1.4x of the error against the exact level (it holds noise
+    # only, and the sphere's level is exact: the error is noise), and close to the
+    # generated atlas's, whose atlas the bake used (same photons per texel): within 1.3x.
+    assert 0.7 * rmse <= job.report.noise <= 1.4 * rmse, (job.report.noise, rmse)
+    assert job.report.noise <= 1.3 * noise_gen, (job.report.noise, noise_gen)
+    # The internal atlas is the generated one at the user's resolution.
+    assert job.groups[0].internal[0].width == 128
+    assert job.groups[0].layout.maps.width == 128
+
+
+def _user_maps(sphere):
+    """The user layout's texel maps at 128^2 (what the bake decides on)."""
+    job = pipeline.BakeJob(bpy.context, settings(resolution=128, uv_source="EXISTING",
+                                                 denoiser="NONE"))
+    job._read_scene()
+    job._build_uvs()
+    job._texel_maps()
+    return job.groups[0].maps
+
+
+@needs_oidn
+def test_resampling_carries_a_linear_function_into_the_user_layout():
+    """E linear in world position (E = 1 + g . p, |g| = 0.5 per metre on the unit
+    sphere) set on the internal atlas's texels and resampled: each user texel gets the
+    value at its own point within the interpolation error of the lookup. Inside a
+    chart the internal texels' values are the function at their mean points, so the
+    bilinear lookup is exact on a plane and off by the sphere's fold across a triangle
+    edge; within FALLBACK_TEXELS of a chart's edge a point takes its nearest inner
+    texel (resample.Layout.settle), a constant over at most that distance. So no texel
+    is off by more than |g| x FALLBACK_TEXELS x h (h = an internal texel's world size,
+    4.4 cm here: 0.044), and only those near a chart's edge (a few in ten) are off
+    by a good part of that: the RMS stays under a quarter of |g| h (measured: max
+    1.5 |g| h, RMS 0.12 |g| h; 0.26 % of the level)."""
+    sphere, _ = _sphere("LIGHTMAP")
+    job = run_job(photons=100_000, resolution=128, uv_source="EXISTING")
+    group = job.groups[0]
+    layout = group.layout
+    internal_maps, _, _, internal_valid = group.internal
+    g = np.array([0.3, -0.2, 0.332])
+    value = 1.0 + internal_maps.position @ g
+    value[~internal_valid] = 0.0
+    got = layout.apply(value)
+    user = layout.maps
+    keep = layout.valid & (user.surface_id > 0) & (user.coverage >= 0.999)
+    want = 1.0 + user.position[keep] @ g
+    err = np.abs(got[keep] - want)
+    texel = math.sqrt(np.median(internal_maps.area[internal_maps.coverage >= 0.999]))
+    bound = float(np.linalg.norm(g)) * texel
+    assert keep.sum() > 5000
+    assert err.max() <= resample.FALLBACK_TEXELS * bound, (err.max(), bound)
+    assert math.sqrt(float(np.mean(err ** 2))) <= bound / 4, (np.sqrt(np.mean(err ** 2)), bound)
+
+
+@needs_oidn
+def test_no_internal_uv_layer_or_image_is_left():
+    """The internal atlas lives in the bake only: after a bake the mesh has its UV
+    layers as before and the file gained only the lightmap; a cancelled or failed bake
+    (after the internal atlas and its texel maps were built) leaves the file as it was."""
+    sphere, _ = _sphere("LIGHTMAP", subdivisions=2)
+    before = file_state()
+    job = run_job(photons=20_000, resolution=64, uv_source="EXISTING")
+    assert job.report.resampled
+    after = file_state()
+    assert after["uv_layers"] == before["uv_layers"]
+    assert set(after["images"]) - set(before["images"]) == {sphere.photon_gather.lightmap.name}
+    for bad in ("cancel", "fail"):
+        state = file_state()
+        calls = [0]
+
+        def should_cancel():
+            calls[0] += 1
+            return calls[0] >= 4  # past the texel maps (reading, atlas, maps: 3 checks)
+
+        job = pipeline.BakeJob(bpy.context, settings(
+            photons=20_000, resolution=64, uv_source="EXISTING"),
+            should_cancel=should_cancel if bad == "cancel" else None)
+        if bad == "fail":
+            def broken(*_):
+                raise RuntimeError("broken on purpose")
+            job.engine.deliver = broken
+        with pytest.raises((BakeCancelled, RuntimeError)):
+            job.run()
+        assert job.groups[0].layout is not None  # the internal atlas was built
+        assert file_state() == state
