@@ -108,8 +108,10 @@ CASES = [
     dict(key="bunny_room_128", scene="bunny_room", layout="smart_project", res=336,
          per_object=128, ref_spp=2048, cycles_spp=CYCLES_SPP,
          photons=PHOTONS_128[:-1], probe_spp=(8, 64)),
+    # 1 and 2 samples too: Cycles + OIDN is at 2.9 % from 4 samples here, so without
+    # them its time to 5 % would be an upper bound, not a crossing (issue 16).
     dict(key="cornell_gen_512", scene="cornell", layout="generated", res=1352,
-         per_object=512, ref_spp=128, cycles_spp=CYCLES_SPP,
+         per_object=512, ref_spp=128, cycles_spp=[1, 2] + CYCLES_SPP,
          photons=[100_000, 300_000, 1_000_000, 4_000_000, 16_000_000], probe_spp=(4, 32)),
     # Issue 10's daylight rooms (room + cabinet, 2 objects: 184^2 = 1.03 x 2 x 128^2).
     # Measured 2026-12-16 at load ~2: one Cycles bake at 256 samples has 31 % noise per
