@@ -26,6 +26,7 @@ _MASK = (1 << WORD_BITS) - 1
 # Values per texel: flux (rgb), half A's flux (rgb), squared luminance.
 FLUX, FLUX_A, FLUX_SQ = slice(0, 3), slice(3, 6), slice(6, 7)
 VALUES = 7
+MAP_ROWS = 1 << 15  # texels converted per block by PhotonSums.maps
 
 
 def unit_exponent(bound):
@@ -188,12 +189,18 @@ class PhotonSums:
         (H, W) float64."""
         flux, flux_a, flux_sq = [], [], []
         for (w, h), hi, lo in zip(self.image_sizes, self.hi, self.lo):
-            values = np.empty((w * h, VALUES))
-            values[:, :6] = from_words(hi[:, :6], lo[:, :6], self.flux_exp)
-            values[:, 6:] = from_words(hi[:, 6:], lo[:, 6:], self.sq_exp)
-            flux.append(values[:, FLUX].reshape(h, w, 3).copy())
-            flux_a.append(values[:, FLUX_A].reshape(h, w, 3).astype(np.float32))
-            flux_sq.append(values[:, 6].reshape(h, w).copy())
+            f, fa, sq = np.empty((w * h, 3)), np.empty((w * h, 3), np.float32), np.empty(w * h)
+            # In blocks of rows: a dozen whole-image temporaries cost more in fresh
+            # memory than the conversion itself (1352^2: ~3 s against ~0.3 s on this
+            # project's machine). Elementwise, so the same floats.
+            for a in range(0, w * h, MAP_ROWS):
+                rows = slice(a, a + MAP_ROWS)
+                values = from_words(hi[rows, :6], lo[rows, :6], self.flux_exp)
+                f[rows], fa[rows] = values[:, FLUX], values[:, FLUX_A]
+                sq[rows] = from_words(hi[rows, 6], lo[rows, 6], self.sq_exp)
+            flux.append(f.reshape(h, w, 3))
+            flux_a.append(fa.reshape(h, w, 3))
+            flux_sq.append(sq.reshape(h, w))
         return flux, flux_a, flux_sq
 
     def account(self):
