@@ -17,7 +17,7 @@ numpy only; runs in chunks of pairs so memory stays bounded.
 """
 import numpy as np
 
-_PAIR_CHUNK = 1 << 20  # (triangle, texel) pairs per batch
+_PAIR_CHUNK = 1 << 16  # (triangle, texel) pairs per batch (larger batches: slower)
 
 
 def _ramp_integral(x):
@@ -95,6 +95,28 @@ def owner_area(pts, ids, density, owner):
         tri, tx, ty, texel = tri[mine], tx[mine], ty[mine], texel[mine]
         if not tri.size:
             continue
-        area += np.bincount(texel, weights=_clipped_area(pts[tri], tx, ty) * density[tri],
-                            minlength=h * w)
+        inside, outside = _square_inside(pts[tri], tx, ty)
+        part = ~(inside | outside)
+        weights = np.where(inside, density[tri], 0.0)
+        weights[part] = _clipped_area(pts[tri[part]], tx[part], ty[part]) * density[tri[part]]
+        area += np.bincount(texel, weights=weights, minlength=h * w)
     return area.reshape(h, w)
+
+
+def _square_inside(tris, tx, ty):
+    """(inside, outside) per pair: the unit square at (tx, ty) lies wholly inside the
+    counter-clockwise triangle, or wholly outside one of its edges (its area there is
+    exactly 1 or 0; only the squares an edge crosses need ``_clipped_area``). An edge's
+    function at the square's corners is its value at the centre +- half the edge's
+    |dx| + |dy|."""
+    inside = np.ones(tx.shape[0], bool)
+    outside = np.zeros(tx.shape[0], bool)
+    cx, cy = tx + 0.5, ty + 0.5
+    for k in range(3):
+        a, b = tris[:, k], tris[:, (k + 1) % 3]
+        ex, ey = b[:, 0] - a[:, 0], b[:, 1] - a[:, 1]
+        centre = ex * (cy - a[:, 1]) - ey * (cx - a[:, 0])
+        half = 0.5 * (np.abs(ex) + np.abs(ey))
+        inside &= centre >= half
+        outside |= centre <= -half
+    return inside, outside

@@ -181,6 +181,34 @@ def test_unaligned_square_area(method, size):
     assert maps.coverage.max() == 1.0 and maps.coverage.min() == 0.0
 
 
+def test_owner_area_skips_only_whole_squares():
+    """owner_area gives the squares wholly inside a triangle its density and skips those
+    wholly outside an edge without clipping them: on random triangles from a tenth of a
+    texel to 40 texels wide, the same areas as clipping every (triangle, texel) pair of
+    the boxes (_clipped_area alone), to float64 rounding (1e-12 of a texel: the sums
+    differ only by the clipped value of a whole square, 1 to a few ulps)."""
+    from photon_gather.gpu_passes import texel_area
+
+    rng = np.random.default_rng(3)
+    size = 48
+    centres = rng.uniform(4, size - 4, (60, 1, 2))
+    pts = centres + rng.uniform(-1, 1, (60, 3, 2)) * rng.choice([0.1, 1.5, 20.0], (60, 1, 1))
+    pts = np.clip(pts, 0, size)
+    e1, e2 = pts[:, 1] - pts[:, 0], pts[:, 2] - pts[:, 0]
+    cw = e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0] < 0
+    pts[cw, 1], pts[cw, 2] = pts[cw, 2].copy(), pts[cw, 1].copy()
+    ids = np.arange(1, 61)
+    density = rng.uniform(0.5, 2.0, 60)
+    for owner_id in ids:  # one triangle at a time: every texel of its box is its own
+        k = owner_id - 1
+        owner = np.full((size, size), owner_id)
+        got = texel_area.owner_area(pts[k:k + 1], ids[k:k + 1], density[k:k + 1], owner)
+        ys, xs = np.mgrid[0:size, 0:size]
+        exact = texel_area._clipped_area(np.repeat(pts[k:k + 1], size * size, axis=0),
+                                         xs.ravel().astype(float), ys.ravel().astype(float))
+        np.testing.assert_allclose(got.ravel(), exact * density[k], rtol=0, atol=1e-12)
+
+
 def test_zero_uv_area_triangles_are_skipped(method):
     uvs, pos, nrm = square((0.2, 0.2), (0.8, 0.8))
     base = rasterize(uvs, pos, nrm, [1, 1], 32, 32, method=method)
