@@ -24,15 +24,17 @@ def _shifted(array, dy, dx, fill):
     return out
 
 
-def dilate(values, surface_id, iterations):
+def dilate(values, surface_id, iterations, in_place=False):
     """Grow charts into empty texels (surface_id 0), ``iterations`` rounds.
 
     Each round, an empty texel with filled 8-neighbours takes the mean of those that
     belong to the smallest surface id among them, and joins that chart. A round only
     reads texels filled before it. Returns (new_values, new_surface_id); the inputs are
-    not modified and covered texels keep their values exactly.
+    not modified (``in_place``: float ``values`` are grown where they are) and covered
+    texels keep their values exactly.
     """
-    values = np.array(values, dtype=np.float64 if values.dtype.kind != "f" else values.dtype)
+    values = np.array(values, dtype=np.float64 if values.dtype.kind != "f" else values.dtype,
+                      copy=not (in_place and values.dtype.kind == "f"))
     squeeze = values.ndim == 2
     if squeeze:
         values = values[..., None]
@@ -81,8 +83,11 @@ def finish(irradiance, surface_id, dilate_texels):
     irradiance = np.asarray(irradiance, dtype=np.float64)
     radiance = irradiance / math.pi  # Cycles' DIFFUSE bake stores E/pi
     radiance[np.asarray(surface_id) == 0] = 0.0
-    radiance, grown = dilate(radiance, surface_id, dilate_texels)
+    # In place, and no whole-image temporaries: at 1352^2 each costs more in fresh
+    # memory than the arithmetic.
+    radiance, grown = dilate(radiance, surface_id, dilate_texels, in_place=True)
     out = np.empty(irradiance.shape[:2] + (4,), dtype=np.float32)
-    out[..., :3] = np.where((grown != 0)[..., None], radiance, 0.0)
+    out[..., :3] = radiance
+    out[grown == 0, :3] = 0.0
     out[..., 3] = 1.0
     return out
