@@ -91,9 +91,12 @@ PHOTONS_128 = [10_000, 30_000, 100_000, 300_000, 1_000_000, 3_000_000, 10_000_00
 PHOTONS_SPHERE = [3_000, 10_000, 30_000, 100_000, 300_000, 1_000_000, 3_000_000]
 CYCLES_SPP = [4, 16, 64, 256, 1024]
 CASES = [
+    # 200k too: the default bake denoises from ~150k photons here (AUTO's rule) and
+    # crosses 5 % there, so the crossing is measured, not interpolated from the kernel's
+    # 100k to the denoiser's 300k (issue 16).
     dict(key="cornell_gen_128", scene="cornell", layout="generated", res=336,
-         per_object=128, ref_spp=2048, cycles_spp=CYCLES_SPP, photons=PHOTONS_128,
-         probe_spp=(8, 64)),
+         per_object=128, ref_spp=2048, cycles_spp=CYCLES_SPP,
+         photons=sorted(PHOTONS_128 + [200_000]), probe_spp=(8, 64)),
     dict(key="cornell_lm_128", scene="cornell", layout="lightmap_pack", res=336,
          per_object=128, ref_spp=2048, cycles_spp=CYCLES_SPP, photons=PHOTONS_128,
          probe_spp=(8, 64), compare_to="cornell_gen_128"),
@@ -109,10 +112,12 @@ CASES = [
          per_object=128, ref_spp=2048, cycles_spp=CYCLES_SPP,
          photons=PHOTONS_128[:-1], probe_spp=(8, 64)),
     # 1 and 2 samples too: Cycles + OIDN is at 2.9 % from 4 samples here, so without
-    # them its time to 5 % would be an upper bound, not a crossing (issue 16).
+    # them its time to 5 % would be an upper bound, not a crossing; 500k photons: the
+    # default bake's own 5 % crossing (issue 16).
     dict(key="cornell_gen_512", scene="cornell", layout="generated", res=1352,
          per_object=512, ref_spp=128, cycles_spp=[1, 2] + CYCLES_SPP,
-         photons=[100_000, 300_000, 1_000_000, 4_000_000, 16_000_000], probe_spp=(4, 32)),
+         photons=[100_000, 300_000, 500_000, 1_000_000, 4_000_000, 16_000_000],
+         probe_spp=(4, 32)),
     # Issue 10's daylight rooms (room + cabinet, 2 objects: 184^2 = 1.03 x 2 x 128^2).
     # Measured 2026-12-16 at load ~2: one Cycles bake at 256 samples has 31 % noise per
     # texel in ~30 s in the sky room (portal and map sampling), 19 % in ~7 s in the sun
@@ -577,14 +582,22 @@ def run_case(case, cache_dir, fresh_cycles=False, skip_photon_gather=False, prob
             f"{row['rel_rmse']:.4f}, energy {row['energy_ratio']:.4f}")
         # The same bake denoised: Cycles' seconds plus the dilation and filter, measured.
         denoised, oidn_seconds = cycles_oidn(value, covered, texels.labels)
-        row = {"baker": "cycles_oidn", "samples": spp,
-               "seconds": round(seconds + oidn_seconds, 3),
+        row = {"baker": "cycles_oidn", "samples": spp, "cycles_seconds": round(seconds, 3),
                "oidn_seconds": round(oidn_seconds, 3), "timing": timing + " + OIDN measured",
                **evaluate(denoised)}
         rows.append(row)
-        log(f"  cycles {spp:5d} spp + OIDN: {row['seconds']:8.2f} s (OIDN "
-            f"{oidn_seconds:.2f} s), rel RMSE {row['rel_rmse']:.4f}, energy "
-            f"{row['energy_ratio']:.4f}")
+        log(f"  cycles {spp:5d} spp + OIDN: OIDN {oidn_seconds:.2f} s, rel RMSE "
+            f"{row['rel_rmse']:.4f}, energy {row['energy_ratio']:.4f}")
+    # The filter does the same work at every sample count (one image of the same size):
+    # every point gets the median of its measured seconds, so a load spike during one
+    # filter call does not bend the curve (at 1352^2 it read 8.4-12.5 s at load ~10,
+    # which put 2 samples before 1 in time).
+    oidn_rows = [r for r in rows if r["baker"] == "cycles_oidn"]
+    if oidn_rows:
+        median = float(np.median([r["oidn_seconds"] for r in oidn_rows]))
+        for r in oidn_rows:
+            r["seconds"] = round(r["cycles_seconds"] + median, 3)
+            r["timing"] += f" (median {median:.2f} s at every point)"
 
     if not skip_photon_gather:
         for photons in case["photons"]:
@@ -889,7 +902,9 @@ def markdown(data):
               f"Cycles + OIDN: each cached Cycles bake, its charts dilated {OIDN_MARGIN} "
               "texels (Blender's default bake margin), then OIDN's RTLightmap filter over the "
               "image (luminance as a grey image: the cache keeps luminance); its seconds "
-              "are Cycles' plus the dilation and filter, measured in this run.", ""]
+              "are Cycles' plus the dilation and filter, measured in this run (the median of "
+              "the curve's filter calls at every point: each filters one image of the same "
+              "size).", ""]
     eq_rows = [(i, summaries[i["key"]].get("equal_time_oidn")) for i in infos]
     if any(e for _, e in eq_rows):
         lines += ["## Equal time against Cycles + OIDN", "",
