@@ -42,6 +42,24 @@ def test_words_add_up_the_same_in_any_grouping():
     assert np.abs(a - exact).max() <= np.abs(exact).max() * 1e-14
 
 
+def test_maps_convert_every_block_of_texels():
+    """PhotonSums.maps converts in blocks of MAP_ROWS texels: on an image whose texel
+    count is no multiple of it (3.4 blocks), every value is that of the whole arrays'
+    conversion, exactly (the conversion is elementwise: no tolerance)."""
+    w, h = 190, 590
+    assert (w * h) % ps.MAP_ROWS
+    sums = ps.PhotonSums([(w, h)], 8, 3, 5)
+    rng = np.random.default_rng(5)
+    sums.hi[0] = rng.integers(0, 1 << 40, (w * h, ps.VALUES))
+    sums.lo[0] = rng.integers(0, 1 << 50, (w * h, ps.VALUES))
+    flux, flux_a, flux_sq = (m[0] for m in sums.maps())
+    whole = ps.from_words(sums.hi[0][:, :6], sums.lo[0][:, :6], 3)
+    assert np.array_equal(flux.reshape(-1, 3), whole[:, ps.FLUX])
+    assert np.array_equal(flux_a.reshape(-1, 3), whole[:, ps.FLUX_A].astype(np.float32))
+    assert np.array_equal(flux_sq.ravel(), ps.from_words(sums.hi[0][:, 6], sums.lo[0][:, 6], 5))
+    assert flux.shape == (h, w, 3) and flux_a.dtype == np.float32
+
+
 @pytest.fixture(scope="module")
 def sphere_scene():
     verts, faces = icosphere(3)
