@@ -702,6 +702,7 @@ def build_trace_scene(scene, groups, resolution, scene_center, scene_radius, tra
     from . import photon_tracing
 
     positions, normals, albedo, texture, texture_uv, image, lm_uv = [], [], [], [], [], [], []
+    emitting = []
     textures, texture_index = [], {}
     group_of = {}
     for gi, group in enumerate(groups):
@@ -720,6 +721,8 @@ def build_trace_scene(scene, groups, resolution, scene_center, scene_radius, tra
         tris.append(r.triangles + base)
         base += len(r.positions)
         albedo.append(np.array([infos[m].albedo for m in range(len(infos))])[r.material])
+        emitting.append(np.array([max(infos[m].emission) > 0 for m in range(len(infos))],
+                                 dtype=bool)[r.material])
         tex = np.full(len(r.triangles), -1, dtype=np.int32)
         tuv = np.zeros((len(r.triangles), 3, 2), dtype=np.float32)
         for m in np.unique(r.material):
@@ -750,4 +753,5 @@ def build_trace_scene(scene, groups, resolution, scene_center, scene_radius, tra
         image_sizes=[(resolution, resolution)] * len(groups),
         scene_center=scene_center, scene_radius=scene_radius,
         tri_chart=np.concatenate(charts).astype(np.int64),
-        texel_owner=[g.maps.surface_id for g in groups], tracer=tracer)
+        texel_owner=[g.maps.surface_id for g in groups], tracer=tracer,
+        tri_emitting=np.concatenate(emitting))

@@ -71,6 +71,9 @@ class TraceScene:
     # reflects diffusely (always with specular 'DIFFUSE').
     lobes: np.ndarray = None
     tri_material: np.ndarray = None
+    # (T,) bool: the triangle's material emits (a mesh light; both its sides emit, as in
+    # Cycles). The invalid-texel test does not count its back as the inside of anything.
+    tri_emitting: np.ndarray = None
 
 
 @dataclass

@@ -14,7 +14,9 @@ its normal as the tracer does, cast
 
 the whole pattern turned about the normal by a per-texel random angle (seeded). A ray
 "sees a back face" when its first hit is a triangle whose geometric normal points along
-the ray (n . d > 0). The texel is invalid when at least ``backface_fraction`` of the
+the ray (n . d > 0) and does not emit (a mesh light emits from both sides, so its back
+lights the texel: the ceiling above a lamp quad hung 1 cm under it, as in the McGuire
+Cornell box, is lit, not covered). The texel is invalid when at least ``backface_fraction`` of the
 cosine rays AND at least that fraction of the grazing rays see back faces: the texel is
 covered (most of what it sees is the inside of something) and closed around its sides.
 
@@ -126,6 +128,9 @@ class _Tester:
         self.bvh = scene.bvh
         self.cast = raycast.caster(scene).cast
         self.tri_normals = np.asarray(scene.tri_normals, dtype=np.float64)
+        emitting = getattr(scene, "tri_emitting", None)
+        self.emitting = np.zeros(len(self.tri_normals), bool) if emitting is None \
+            else np.asarray(emitting, dtype=bool)
         self.eps = EPS_RELATIVE * float(scene.scene_radius)
         h, w = np.asarray(maps.surface_id).shape
         self.position = np.asarray(maps.position, dtype=np.float64).reshape(h * w, 3)
@@ -175,6 +180,9 @@ class _Tester:
             cos = np.zeros(tri.size)
             cos[hit] = np.einsum("ij,ij->i", self.tri_normals[tri[hit]], d[hit])
             b = hit & (cos > 0)
+            # The back of a mesh light emits too (both sides, as in Cycles): a ceiling
+            # above a lamp quad hung just under it is lit, not inside anything.
+            b[hit] &= ~self.emitting[tri[hit]]
             # Coincident faces of opposite orientation (a box's bottom on the floor, a
             # plane doubled with flipped normals): the BVH returns either, by index.
             # Such rays count neither way. Looked for only in texels with a back-face

@@ -1,0 +1,86 @@
+"""Scenes users bring (issue 9): the two small Cornell boxes of ``$PHOTON_GATHER_DATA/scenes``
+(made outside this project) baked at the default settings against Cycles' bake of the same
+layout, and the fixes for what those scenes showed, each on a small scene built here."""
+import importlib.util
+import math
+import os
+import pathlib
+import sys
+
+import bmesh
+import bpy
+import numpy as np
+import pytest
+
+from photon_gather.engine.lights import LUMINANCE
+from photon_gather.operators import images as images_mod
+from devkit import scenes
+from devkit.cycles_bake import cycles_bake
+from support.bake_helpers import closed_room, configure, run_job, select_only
+
+pytestmark = pytest.mark.usefixtures("fresh_blender_scene")
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+
+
+def _benchmark(name):
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    spec = importlib.util.spec_from_file_location(name, ROOT / "benchmarks" / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules.setdefault(name, module)
+    spec.loader.exec_module(module)
+    return sys.modules[name]
+
+
+def _lamp_under_ceiling(gap, size=0.6, strength=20.0):
+    """A Principled quad (base 0.78, emission ``strength``), ``size`` m square, facing
+    down ``gap`` m under the closed room's ceiling (z = 2): the McGuire box's lamp."""
+    mat = bpy.data.materials.new("Lamp")
+    p = mat.node_tree.nodes["Principled BSDF"]
+    p.inputs["Base Color"].default_value = (0.78, 0.78, 0.78, 1.0)
+    p.inputs["Specular IOR Level"].default_value = 0.0
+    p.inputs["Roughness"].default_value = 1.0
+    p.inputs["Emission Color"].default_value = (1.0, 1.0, 1.0, 1.0)
+    p.inputs["Emission Strength"].default_value = strength
+    bm = bmesh.new()
+    bmesh.ops.create_grid(bm, x_segments=1, y_segments=1, size=size / 2)
+    bmesh.ops.reverse_faces(bm, faces=bm.faces[:])  # facing down
+    bmesh.ops.translate(bm, vec=(0.0, 0.0, 2.0 - gap), verts=bm.verts)
+    return scenes._object_from_bmesh("Lamp", bm, mat)
+
+
+def test_ceiling_above_a_lamp_quad_is_valid_and_lit_as_cycles_bakes_it():
+    """The McGuire box's lamp hangs 1 cm under the ceiling: its back (it emits from both
+    sides) once made the ceiling above it look 'inside' (back faces all round) and the
+    bake filled it from the darker ceiling around, 5 % short on the ceiling there.
+    Now the back of an emitter is not an enclosure: the texels are valid and their light
+    is what Cycles bakes."""
+    room, block = closed_room(albedo=0.7)
+    lamp = _lamp_under_ceiling(0.01)
+    objects = [room, block]
+    res = 128
+    configure(resolution=res, uv_source="GENERATE")
+    select_only(objects)
+    assert bpy.ops.photon_gather.unwrap() == {"FINISHED"}
+    a, cov = cycles_bake(objects, "PhotonLightmap", res, res, samples=128, seed=1)
+    b, _ = cycles_bake(objects, "PhotonLightmap", res, res, samples=128, seed=2)
+    job = run_job(photons=1_000_000, resolution=res, uv_source="EXISTING")
+    group = job.groups[0]
+    maps = group.maps
+    ours = images_mod.read_pixels(room.photon_gather.lightmap)[..., :3].astype(float) @ LUMINANCE
+    la, lb = a @ LUMINANCE, b @ LUMINANCE
+    # Texels of the ceiling over the lamp, fully covered, 1 texel in from its edge
+    # (texels ~4.5 cm at this resolution).
+    pos = maps.position
+    over = ((maps.coverage >= 0.999) & cov & (np.abs(pos[..., 2] - 2.0) < 1e-3)
+            & (np.abs(pos[..., 0]) < 0.27) & (np.abs(pos[..., 1]) < 0.27))
+    assert over.sum() >= 50
+    assert group.valid[over].all(), "the ceiling above the lamp was marked invalid"
+    ref = 0.5 * (la + lb)
+    ratio = ours[over].sum() / ref[over].sum()
+    # Standard error of the reference's sum from its halves; the photons' own noise at
+    # 1M photons over these texels is of the same order (~1 %). 5 %: what the fill
+    # from the surrounding ceiling cost (0.95 on the McGuire box's whole ceiling) lies
+    # well outside; 3 sigma of the reference on top.
+    sd = math.sqrt(np.sum(((la - lb)[over] / 2) ** 2)) / ref[over].sum()
+    assert abs(ratio - 1.0) < 0.05 + 3 * sd, (ratio, sd)
