@@ -49,6 +49,9 @@ class MaterialInfo:
     texture_uv_map: str = ""     # "" = the mesh's active render UV layer
     emission: tuple = (0.0, 0.0, 0.0)  # radiance (strength x colour)
     brdf: object = None          # view_gather.Brdf for specular 'VIEW'; None = diffuse
+    # The share of photons that pass straight through (glass): (1 - metallic) *
+    # Transmission Weight of a Principled BSDF, tinted by the albedo; the rest reflects.
+    transmission: float = 0.0
 
 
 @dataclass
@@ -702,7 +705,7 @@ def build_trace_scene(scene, groups, resolution, scene_center, scene_radius, tra
     from . import photon_tracing
 
     positions, normals, albedo, texture, texture_uv, image, lm_uv = [], [], [], [], [], [], []
-    emitting = []
+    emitting, passing = [], []
     textures, texture_index = [], {}
     group_of = {}
     for gi, group in enumerate(groups):
@@ -723,6 +726,7 @@ def build_trace_scene(scene, groups, resolution, scene_center, scene_radius, tra
         albedo.append(np.array([infos[m].albedo for m in range(len(infos))])[r.material])
         emitting.append(np.array([max(infos[m].emission) > 0 for m in range(len(infos))],
                                  dtype=bool)[r.material])
+        passing.append(np.array([infos[m].transmission for m in range(len(infos))])[r.material])
         tex = np.full(len(r.triangles), -1, dtype=np.int32)
         tuv = np.zeros((len(r.triangles), 3, 2), dtype=np.float32)
         for m in np.unique(r.material):
@@ -754,4 +758,10 @@ def build_trace_scene(scene, groups, resolution, scene_center, scene_radius, tra
         scene_center=scene_center, scene_radius=scene_radius,
         tri_chart=np.concatenate(charts).astype(np.int64),
         texel_owner=[g.maps.surface_id for g in groups], tracer=tracer,
-        tri_emitting=np.concatenate(emitting))
+        tri_emitting=np.concatenate(emitting),
+        tri_passing=_passing(np.concatenate(passing)))
+
+
+def _passing(transmission):
+    """(T,) transmission per triangle -> TraceScene.tri_passing, None when all opaque."""
+    return transmission if np.any(transmission > 0) else None

@@ -74,6 +74,11 @@ class TraceScene:
     # (T,) bool: the triangle's material emits (a mesh light; both its sides emit, as in
     # Cycles). The invalid-texel test does not count its back as the inside of anything.
     tri_emitting: np.ndarray = None
+    # (T,) transmission per triangle, None: all opaque. A photon passes straight on
+    # with that probability (glass as a thin pane: no refraction, no Fresnel
+    # reflection), tinted by the albedo; the others reflect off the surface. Light
+    # through glass is indirect, as on Cycles' paths (a transmission bounce).
+    tri_passing: np.ndarray = None
 
 
 @dataclass
@@ -457,12 +462,25 @@ def _trace_chunk(scene, origins, directions, flux, max_bounces, store_first_hit,
                     deposited_by_bounce[bounces] += _column_sums(fl_dep)
         albedo, survive_p = _albedo(scene, tri, p, table)
         carried = flux * albedo
+        through = None
+        if scene.tri_passing is not None:
+            # Glass: with probability t the photon goes straight on, tinted by the
+            # albedo; the others reflect (their probability 1 - t is their share).
+            p_pass = np.asarray(scene.tri_passing, np.float64).take(tri)
+            through = rng.random(tri.shape[0]) < p_pass
+            if through.any():
+                k = np.flatnonzero(through)
+                survive_p = np.array(survive_p, dtype=np.float64)
+                survive_p[k] = np.minimum(1.0, albedo[k].max(axis=1))
+            else:
+                through = None
         glossy = None
         if lobed is not None:
             # specular 'VIEW': the front of a surface with a microfacet lobe reflects
             # through it (ggx.bounce), so the light a metal floor sends on is where
             # Cycles sends it.
-            g = np.flatnonzero(lobed.take(tri) & (cos_in < 0))
+            g = np.flatnonzero(lobed.take(tri) & (cos_in < 0)
+                               & (True if through is None else ~through))
             if g.size:
                 factor, l_g, pick = _ggx.bounce(_rows(lobes, tri_material.take(tri.take(g))),
                                                _rows(albedo, g), -_rows(directions, g),
@@ -488,11 +506,17 @@ def _trace_chunk(scene, origins, directions, flux, max_bounces, store_first_hit,
         flux = _rows(carried, live)
         flux /= survive_p.take(live)[:, None]
         half_a = half_a.take(live)
+        old_dirs = _rows(directions, live) if through is not None else None
         directions = _lights.cosine_hemisphere(side, rng)
         if glossy is not None:
             pick = np.flatnonzero(glossy.take(live))
             if pick.size:
                 directions[pick] = _rows(spec_dir, live.take(pick))
+        if through is not None:
+            pick = np.flatnonzero(through.take(live))
+            if pick.size:  # straight on, from just past the surface
+                directions[pick] = old_dirs[pick]
+                side[pick] = old_dirs[pick]
         origins = side * eps
         origins += _rows(p, live)
         bounces += 1

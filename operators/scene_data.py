@@ -135,6 +135,7 @@ def analyse_material(material, warnings):
         strength = shader.inputs["Emission Strength"].default_value
         emission = np.array(_socket_value(shader.inputs["Emission Color"])) * strength
         info.emission = tuple(float(v) for v in emission)
+        _principled_transport(material, shader, info, warnings)
     elif shader.type == "BSDF_DIFFUSE":
         color_socket = shader.inputs["Color"]
     elif shader.type == "EMISSION":
@@ -183,6 +184,39 @@ def analyse_material(material, warnings):
                          f"'{source.name}', which is not an image texture; its default "
                          "colour is used for the bounces")
     return info
+
+
+def _principled_transport(material, shader, info, warnings):
+    """What of a Principled BSDF besides its base colour the photons follow: glass
+    (Transmission) lets photons pass straight through (MaterialInfo.transmission); a
+    metal and a transparent surface (Alpha) are named, since photons reflect off a
+    metal diffusely and stop at a transparent surface as at an opaque one."""
+    def value(name):
+        socket = shader.inputs.get(name)
+        if socket is None:
+            return None
+        if socket.is_linked:
+            warnings.add(f"Material '{material.name}': its {name} is linked to a node; "
+                         f"photons use the socket's own value {socket.default_value:.3g}")
+        return float(np.clip(socket.default_value, 0.0, 1.0))
+
+    metallic = value("Metallic") or 0.0
+    transmission = value("Transmission Weight") or 0.0
+    alpha = value("Alpha")
+    info.transmission = (1.0 - metallic) * transmission
+    if alpha is not None and (alpha < 1.0 or shader.inputs["Alpha"].is_linked):
+        warnings.add(f"Material '{material.name}': its Alpha (transparency) is not traced: "
+                     "photons stop at it as at an opaque surface (Cycles lets light "
+                     "through); bake with Alpha 1, or leave the object out")
+    if metallic >= 0.5:
+        warnings.add(f"Material '{material.name}' is metallic ({metallic:.2g}): photons "
+                     "reflect off it diffusely with its base colour (Cycles: a glossy "
+                     "lobe), and its own lightmap holds the light it receives (Cycles' "
+                     "DIFFUSE bake of a metal is black)")
+    if info.transmission > 0:
+        warnings.add(f"Material '{material.name}' transmits ({info.transmission:.2g}): "
+                     "photons pass straight through it, tinted by its base colour, as "
+                     "through a thin pane (no refraction, no Fresnel reflection)")
 
 
 def _scalar(shader, name, default, warnings, material):

@@ -84,3 +84,76 @@ def test_ceiling_above_a_lamp_quad_is_valid_and_lit_as_cycles_bakes_it():
     # well outside; 3 sigma of the reference on top.
     sd = math.sqrt(np.sum(((la - lb)[over] / 2) ** 2)) / ref[over].sum()
     assert abs(ratio - 1.0) < 0.05 + 3 * sd, (ratio, sd)
+
+
+def _energy_against_cycles(objects, res, photons, samples, where=None):
+    """(ours / Cycles over the covered texels (those whose position p (H, W, 3) passes
+    ``where(p)``), area weighted by the bake's texel areas; the reference's relative
+    standard error from its two halves)."""
+    configure(resolution=res, uv_source="GENERATE")
+    select_only(objects)
+    assert bpy.ops.photon_gather.unwrap() == {"FINISHED"}
+    a, cov = cycles_bake(objects, "PhotonLightmap", res, res, samples=samples, seed=1)
+    b, _ = cycles_bake(objects, "PhotonLightmap", res, res, samples=samples, seed=2)
+    job = run_job(photons=photons, resolution=res, uv_source="EXISTING")
+    maps = job.groups[0].maps
+    ours = images_mod.read_pixels(objects[0].photon_gather.lightmap)[..., :3].astype(float)
+    la, lb, lo = a @ LUMINANCE, b @ LUMINANCE, ours @ LUMINANCE
+    m = cov & (maps.coverage >= 0.999) & job.groups[0].valid
+    if where is not None:
+        m &= where(maps.position)
+    w = maps.area[m]
+    ref = 0.5 * (la + lb)[m]
+    sd = math.sqrt(np.sum((w * (la - lb)[m] / 2) ** 2)) / np.sum(w * ref)
+    return float(np.sum(w * lo[m]) / np.sum(w * ref)), sd
+
+
+def _pane(name, z_rot=0.0, **inputs):
+    """A 1.8 x 1.8 m square facing x, through the closed room's middle (x = -0.2), of a
+    Principled material with ``inputs`` set."""
+    mat = bpy.data.materials.new(name)
+    p = mat.node_tree.nodes["Principled BSDF"]
+    for key, value in inputs.items():
+        p.inputs[key].default_value = value
+    bm = bmesh.new()
+    bmesh.ops.create_grid(bm, x_segments=1, y_segments=1, size=0.9)
+    bmesh.ops.rotate(bm, verts=bm.verts, cent=(0, 0, 0),
+                     matrix=__import__("mathutils").Matrix.Rotation(math.pi / 2, 3, "Y"))
+    bmesh.ops.translate(bm, vec=(-0.2, 0.0, 1.0), verts=bm.verts)
+    return scenes._object_from_bmesh(name, bm, mat)
+
+
+def test_glass_lets_photons_through_as_in_cycles():
+    """The Modern Hall's glass balustrade (Transmission 1): photons used to bounce off it
+    as off a white diffuse wall. A pane through the middle of a closed room, the light on
+    one side: the room's light against Cycles'. IOR 1: Cycles' glass is then exactly
+    a pane that lets everything through, the tracer's model of transmission (no
+    refraction, no Fresnel reflection)."""
+    room, block = closed_room(albedo=0.6)
+    _pane("Pane", **{"Transmission Weight": 1.0, "IOR": 1.0, "Roughness": 0.0,
+                     "Base Color": (1, 1, 1, 1)})
+    # An area light: Cycles' shadow rays stop at glass, so light crosses it only on
+    # paths that hit the light, which a point light cannot be.
+    scenes.add_light("AREA", location=(-0.6, -0.2, 1.6), power=100.0, size=0.5)
+    # The far side of the pane, which only light through the glass reaches first (a
+    # closed room keeps its total either way: a white pane only moves the light).
+    job_ratio, sd = _energy_against_cycles([room, block], 64, 600_000, 256,
+                                           where=lambda p: p[..., 0] > -0.1)
+    # 2 %: the issue's energy goal; 3 sigma of the reference on top. The pane as a
+    # white diffuse wall (before) measured 0.16 here.
+    assert abs(job_ratio - 1.0) < 0.02 + 3 * sd, (job_ratio, sd)
+
+
+def test_metal_glass_and_alpha_are_named_in_the_warnings():
+    """What the tracer does not model, or models simply, is said, naming the material."""
+    room, block = closed_room(albedo=0.6)
+    _pane("Chrome", **{"Metallic": 1.0, "Roughness": 0.2})
+    _pane("Leaves", **{"Alpha": 0.5})
+    _pane("Glass", **{"Transmission Weight": 1.0})
+    scenes.add_light("POINT", location=(-0.6, -0.2, 1.4), power=100.0)
+    select_only([room, block])
+    job = run_job(photons=20_000, resolution=32)
+    text = " ".join(str(w) for w in job.warnings)
+    assert "Material 'Chrome' is metallic" in text, text
+    assert "Material 'Leaves': its Alpha (transparency) is not traced" in text, text
+    assert "Material 'Glass' transmits" in text, text
