@@ -157,3 +157,33 @@ def test_metal_glass_and_alpha_are_named_in_the_warnings():
     assert "Material 'Chrome' is metallic" in text, text
     assert "Material 'Leaves': its Alpha (transparency) is not traced" in text, text
     assert "Material 'Glass' transmits" in text, text
+
+
+def _data_scene(key):
+    data = os.environ.get("PHOTON_GATHER_DATA")
+    folder = pathlib.Path(data) / "scenes" if data else None
+    if folder is None or not (folder / key).is_dir():
+        pytest.skip(f"the real scene '{key}' is not here: set PHOTON_GATHER_DATA to the "
+                    "folder whose scenes/ holds it (outside data, not in the repository)")
+    return folder
+
+
+@pytest.mark.parametrize("key,res", [("cornell_box_mcguire", 168),
+                                     ("cornell_box_mitsuba", 184)])
+def test_real_cornell_box_at_the_defaults_against_cycles(key, res, tmp_path):
+    """The two Cornell boxes other people made (McGuire's OBJ + MTL with its lamp quad
+    1 cm under the ceiling; Mitsuba's cbox, the Principled materials its XML gives),
+    loaded with the data folder's own loader, baked at the defaults with only photons
+    and resolution set (~64^2 per object), against Cycles' DIFFUSE / INDIRECT bake of
+    the same layout: the energy over the compared texels (area weighted)."""
+    folder = _data_scene(key)
+    real_scenes = _benchmark("real_scenes")
+    info = real_scenes.run_scene(dict(key=key, res=res, photons=[300_000], ref_spp=128),
+                                 folder, tmp_path)
+    bake = info["bakes"][0]
+    # 2 %: the issue's energy goal (Cycles' 64 bounces); 3 sigma of the 2 x 128-sample
+    # reference's sum on top (info["energy_sd"], from its two halves: ~0.3 % here).
+    # The photons' own noise in the sum at 300k photons is ~0.2 % (the 300k and 1M
+    # bakes of benchmarks/real_scenes.py agree to 0.3 %).
+    assert abs(bake["energy"] - 1.0) < 0.02 + 3 * info["energy_sd"], (bake, info["energy_sd"])
+    assert not bake["layout_mismatch"]
