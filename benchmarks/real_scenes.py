@@ -164,7 +164,7 @@ def area_energy(values, ref, mask, area):
     return float(np.sum(values[mask] * area[mask]) / np.sum(ref[mask] * area[mask]))
 
 
-def run_scene(case, folder, cache_dir):
+def run_scene(case, folder, cache_dir, maps_dir=None):
     import bpy
     import headline
     import metrics
@@ -195,14 +195,19 @@ def run_scene(case, folder, cache_dir):
                        if not comparable(bpy.data.materials.get(n.split("/", 1)[1]))})
     ok = np.array([n not in left_out for n in names] + [False])  # index -1: none
     # Texels no light reaches in Cycles (both halves exactly 0: the floor inside a box
-    # without a bottom face) are hidden; the bake fills them from their neighbours.
+    # without a bottom face; Mitsuba's 0.5 mm gap above its luminaire) are hidden, and
+    # the texels touching them too: there a texel average (ours) and Cycles' centre
+    # sample differ by definition (as the headline leaves out the band around boxes).
     hidden = covered & (la == 0) & (lb == 0)
-    compared = metrics.interior_texels(covered) & (labels >= 0) & ok[labels] & ~hidden
+    near_hidden = ~metrics.interior_texels(~hidden) & ~hidden
+    compared = (metrics.interior_texels(covered) & (labels >= 0) & ok[labels] & ~hidden
+                & ~near_hidden)
     ref_var = metrics.reference_noise_var(la, lb, compared)
     info = {"key": key, "res": res, "objects": len(objects), "meshes": len(meshes),
             "triangles": sum(len(ob.data.loop_triangles) for ob in objects),
             "layout_seconds": round(layout_seconds, 1), "left_out": left_out,
             "compared_texels": int(compared.sum()), "hidden_texels": int(hidden.sum()),
+            "near_hidden_texels": int((near_hidden & covered).sum()),
             "energy_sd": round(energy_sd(la, lb, compared, area), 5),
             "reference": dict(meta, spp_per_half=case["ref_spp"], cached=cached,
                               rel_noise=round(math.sqrt(ref_var) / float(ref[compared].mean()), 4)),
@@ -210,7 +215,8 @@ def run_scene(case, folder, cache_dir):
     log(f"  layout {layout_seconds:.1f} s; reference 2 x {case['ref_spp']} spp "
         f"{'cached' if cached else 'baked'} ({meta['seconds']:.0f} s), noise "
         f"{info['reference']['rel_noise']:.4f}, energy sd {info['energy_sd']:.4f}; "
-        f"{info['compared_texels']} texels compared, {info['hidden_texels']} hidden; "
+        f"{info['compared_texels']} texels compared, {info['hidden_texels']} hidden "
+        f"(+{info['near_hidden_texels']} beside them); "
         f"left out (metal, glass): {left_out or 'none'}")
     for photons in case["photons"]:
         per_object, seconds, diag, after = headline.bake_photon_gather(
@@ -230,6 +236,10 @@ def run_scene(case, folder, cache_dir):
                "warnings": diag.get("warnings", []),
                "layout_mismatch": after != uv_before}
         info["bakes"].append(row)
+        if maps_dir is not None:  # diagnostics: every map of the comparison
+            headline._save(pathlib.Path(maps_dir) / f"{key}_{photons}.npz", ours=values,
+                           A=la, B=lb, labels=labels, compared=compared, area=area,
+                           names=np.array(names))
         log(f"  photons {photons:>10,}: {seconds:6.1f} s, energy {row['energy']:.4f}, "
             f"rel RMSE {row['rel_rmse']:.4f}, surfaces max/median "
             f"{row['surface_max_over_median']:.2f}"
@@ -249,6 +259,8 @@ def main(argv=None):
     parser.add_argument("--ref-spp", type=int, default=None, help="samples per half reference")
     parser.add_argument("--cache", default=str(HERE / "cache"))
     parser.add_argument("--out", default=None, help="write the results as JSON here")
+    parser.add_argument("--maps", default=None,
+                        help="a folder to save each bake's maps in (ours, the halves, labels)")
     args = parser.parse_args(argv)
     folder = scenes_dir()
     if folder is None or not folder.is_dir():
@@ -267,7 +279,7 @@ def main(argv=None):
         if not (folder / case["key"]).is_dir():
             log(f"== {case['key']}: skipped, not in {folder}")
             continue
-        infos.append(run_scene(case, folder, pathlib.Path(args.cache)))
+        infos.append(run_scene(case, folder, pathlib.Path(args.cache), args.maps))
     if args.out:
         pathlib.Path(args.out).write_text(json.dumps(infos, indent=1))
     return 0
