@@ -173,3 +173,24 @@ def bounce(lobe, albedo, wi, n, rng):
                       / np.maximum(q, 1e-12)[:, None],
                       diffuse / np.maximum(1.0 - q, 1e-12)[:, None])
     return factor, l, glossy
+
+
+@functools.lru_cache(maxsize=64)
+def coat_albedo(f0, f90, alpha):
+    """The cosine-weighted hemispherical albedo of a dielectric GGX coat (Fresnel F0,
+    F90 grey, isotropic alpha), multiple scattering included: the share of light the
+    Principled BSDF's specular layer reflects, averaged over incidence, and so the share
+    its base layer does not get (Cycles attenuates the base by the layer's albedo)."""
+    side = ALBEDO_SAMPLES // 2
+    j = np.arange(side * side)
+    u1, u2 = (j // side + 0.5) / side, (j % side + 0.5) / side
+    n = np.broadcast_to([0.0, 0.0, 1.0], (j.size, 3))
+    f0v, f90v = np.full((j.size, 3), float(f0)), np.full((j.size, 3), float(f90))
+    a = np.full(j.size, float(alpha))
+    e = np.empty(MU_GRID.size)
+    for i, mu in enumerate(MU_GRID):
+        v = np.broadcast_to([np.sqrt(1.0 - mu * mu), 0.0, mu], (j.size, 3))
+        l, h = sample_vndf(v, n, a, u1, u2)
+        single = lobe_weight(l, v, h, n, f0v, f90v, a)[:, 0].mean()
+        e[i] = single * energy_scale(a[:1], np.array([mu]), f0v[:1], f90v[:1])[0, 0]
+    return float((2.0 * e * MU_GRID).mean())

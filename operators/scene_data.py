@@ -224,8 +224,8 @@ def _scalar(shader, name, default, warnings, material):
     if socket is None:
         return default
     if socket.is_linked:
-        warnings.add(f"Material '{material.name}': its {name} is linked to a node; Specular "
-                     f"View bakes it with the socket's own value {socket.default_value:.3g}")
+        warnings.add(f"Material '{material.name}': its {name} is linked to a node; the "
+                     f"bake uses the socket's own value {socket.default_value:.3g}")
     return float(socket.default_value)
 
 
@@ -259,6 +259,29 @@ def read_brdf(material, info, warnings):
     return Brdf("DIFFUSE", color)
 
 
+def _fold_coat(info, brdf):
+    """A Principled BSDF's dielectric specular layer (Specular IOR Level > 0, Blender's
+    default 0.5) reflects light the base colour alone does not: Cycles attenuates the
+    base by the layer's albedo E and reflects E off the layer. The photons of a
+    DIFFUSE bake bounce diffusely, with the albedo base (1 - E) + E (E averaged over
+    incidence, ggx.coat_albedo), so each bounce carries the energy Cycles' does. Metals
+    and glass keep their base colour (they are named in the warnings)."""
+    from ..engine import ggx
+    from ..gpu_passes.view_gather import _lobe
+
+    if brdf.kind != "PRINCIPLED" or brdf.metallic > 0 or info.transmission > 0:
+        return
+    _, fd0, _, _, alpha, spec, fd90 = _lobe(brdf)
+    if not spec:
+        return
+    e = ggx.coat_albedo(round(float(fd0.mean()), 6), round(float(fd90.mean()), 6),
+                        round(float(alpha), 6))
+    if info.texture is not None:
+        info.texture = (info.texture * (1.0 - e) + e).astype(np.float32)
+    else:
+        info.albedo = tuple(float(a * (1.0 - e) + e) for a in info.albedo)
+
+
 class MaterialTable:
     """Materials of the scene, each analysed once."""
 
@@ -274,8 +297,11 @@ class MaterialTable:
         if key not in self._index:
             self._index[key] = len(self.infos)
             info = _physical_albedo(analyse_material(material, self.warnings), self.warnings)
+            brdf = read_brdf(material, info, self.warnings)
             if self.view:
-                info.brdf = read_brdf(material, info, self.warnings)
+                info.brdf = brdf
+            else:
+                _fold_coat(info, brdf)
             self.infos.append(info)
         return self._index[key]
 

@@ -108,6 +108,25 @@ def _energy_against_cycles(objects, res, photons, samples, where=None):
     return float(np.sum(w * lo[m]) / np.sum(w * ref)), sd
 
 
+def test_principled_coat_carries_its_light_as_in_cycles():
+    """The Mitsuba scenes' importer (and Blender's default material) leaves every diffuse
+    material at the Principled BSDF's Specular IOR Level 0.5, a dielectric coat: Cycles
+    reflects light off the coat and attenuates the base by its albedo, so a bright room
+    gets more indirect light than its base colour alone gives (the Modern Hall baked
+    0.917 of Cycles' energy). The bounce albedo now folds the coat in
+    (scene_data._fold_coat)."""
+    room, block = closed_room(albedo=0.75)
+    for ob in (room, block):
+        p = ob.material_slots[0].material.node_tree.nodes["Principled BSDF"]
+        p.inputs["Specular IOR Level"].default_value = 0.5  # Blender's default
+        p.inputs["Roughness"].default_value = 0.5
+    scenes.add_light("POINT", location=(-0.3, -0.2, 1.4), power=100.0)
+    ratio, sd = _energy_against_cycles([room, block], 64, 600_000, 64)
+    # 2 %: the issue's energy goal; 3 sigma of the reference on top. Measured 1.019;
+    # with the base colour alone 0.949.
+    assert abs(ratio - 1.0) < 0.02 + 3 * sd, (ratio, sd)
+
+
 def _pane(name, z_rot=0.0, **inputs):
     """A 1.8 x 1.8 m square facing x, through the closed room's middle (x = -0.2), of a
     Principled material with ``inputs`` set."""
