@@ -49,7 +49,7 @@ SCENES = [
     dict(key="cornell_box_mcguire", res=336, photons=[300_000, 1_000_000], ref_spp=1024),
     dict(key="cornell_box_mitsuba", res=360, photons=[300_000, 1_000_000], ref_spp=1024),
     dict(key="modern_hall", res=512, photons=[1_000_000, 3_000_000], ref_spp=32),
-    dict(key="grey_white_room", res=384, photons=[3_000_000], ref_spp=64),
+    dict(key="grey_white_room", res=256, photons=[1_000_000], ref_spp=16),
 ]
 
 
