@@ -192,13 +192,8 @@ def _principled_transport(material, shader, info, warnings):
     metal and a transparent surface (Alpha) are named, since photons reflect off a
     metal diffusely and stop at a transparent surface as at an opaque one."""
     def value(name):
-        socket = shader.inputs.get(name)
-        if socket is None:
-            return None
-        if socket.is_linked:
-            warnings.add(f"Material '{material.name}': its {name} is linked to a node; "
-                         f"photons use the socket's own value {socket.default_value:.3g}")
-        return float(np.clip(socket.default_value, 0.0, 1.0))
+        v = _scalar(shader, name, None, warnings, material)
+        return None if v is None else float(np.clip(v, 0.0, 1.0))
 
     metallic = value("Metallic") or 0.0
     transmission = value("Transmission Weight") or 0.0
