@@ -135,6 +135,7 @@ def analyse_material(material, warnings):
         strength = shader.inputs["Emission Strength"].default_value
         emission = np.array(_socket_value(shader.inputs["Emission Color"])) * strength
         info.emission = tuple(float(v) for v in emission)
+        _principled_transport(material, shader, info, warnings)
     elif shader.type == "BSDF_DIFFUSE":
         color_socket = shader.inputs["Color"]
     elif shader.type == "EMISSION":
@@ -185,13 +186,41 @@ def analyse_material(material, warnings):
     return info
 
 
+def _principled_transport(material, shader, info, warnings):
+    """What of a Principled BSDF besides its base colour the photons follow: glass
+    (Transmission) lets photons pass straight through (MaterialInfo.transmission); a
+    metal and a transparent surface (Alpha) are named, since photons reflect off a
+    metal diffusely and stop at a transparent surface as at an opaque one."""
+    def value(name):
+        v = _scalar(shader, name, None, warnings, material)
+        return None if v is None else float(np.clip(v, 0.0, 1.0))
+
+    metallic = value("Metallic") or 0.0
+    transmission = value("Transmission Weight") or 0.0
+    alpha = value("Alpha")
+    info.transmission = (1.0 - metallic) * transmission
+    if alpha is not None and (alpha < 1.0 or shader.inputs["Alpha"].is_linked):
+        warnings.add(f"Material '{material.name}': its Alpha (transparency) is not traced: "
+                     "photons stop at it as at an opaque surface (Cycles lets light "
+                     "through); bake with Alpha 1, or leave the object out")
+    if metallic >= 0.5:
+        warnings.add(f"Material '{material.name}' is metallic ({metallic:.2g}): photons "
+                     "reflect off it diffusely with its base colour (Cycles: a glossy "
+                     "lobe), and its own lightmap holds the light it receives (Cycles' "
+                     "DIFFUSE bake of a metal is black)")
+    if info.transmission > 0:
+        warnings.add(f"Material '{material.name}' transmits ({info.transmission:.2g}): "
+                     "photons pass straight through it, tinted by its base colour, as "
+                     "through a thin pane (no refraction, no Fresnel reflection)")
+
+
 def _scalar(shader, name, default, warnings, material):
     socket = shader.inputs.get(name)
     if socket is None:
         return default
     if socket.is_linked:
-        warnings.add(f"Material '{material.name}': its {name} is linked to a node; Specular "
-                     f"View bakes it with the socket's own value {socket.default_value:.3g}")
+        warnings.add(f"Material '{material.name}': its {name} is linked to a node; the "
+                     f"bake uses the socket's own value {socket.default_value:.3g}")
     return float(socket.default_value)
 
 
@@ -225,6 +254,29 @@ def read_brdf(material, info, warnings):
     return Brdf("DIFFUSE", color)
 
 
+def _fold_coat(info, brdf):
+    """A Principled BSDF's dielectric specular layer (Specular IOR Level > 0, Blender's
+    default 0.5) reflects light the base colour alone does not: Cycles attenuates the
+    base by the layer's albedo E and reflects E off the layer. The photons of a
+    DIFFUSE bake bounce diffusely, with the albedo base (1 - E) + E (E averaged over
+    incidence, ggx.coat_albedo), so each bounce carries the energy Cycles' does. Metals
+    and glass keep their base colour (they are named in the warnings)."""
+    from ..engine import ggx
+    from ..gpu_passes.view_gather import _lobe
+
+    if brdf.kind != "PRINCIPLED" or brdf.metallic > 0 or info.transmission > 0:
+        return
+    _, fd0, _, _, alpha, spec, fd90 = _lobe(brdf)
+    if not spec:
+        return
+    e = ggx.coat_albedo(round(float(fd0.mean()), 6), round(float(fd90.mean()), 6),
+                        round(float(alpha), 6))
+    if info.texture is not None:
+        info.texture = (info.texture * (1.0 - e) + e).astype(np.float32)
+    else:
+        info.albedo = tuple(float(a * (1.0 - e) + e) for a in info.albedo)
+
+
 class MaterialTable:
     """Materials of the scene, each analysed once."""
 
@@ -240,8 +292,11 @@ class MaterialTable:
         if key not in self._index:
             self._index[key] = len(self.infos)
             info = _physical_albedo(analyse_material(material, self.warnings), self.warnings)
+            brdf = read_brdf(material, info, self.warnings)
             if self.view:
-                info.brdf = read_brdf(material, info, self.warnings)
+                info.brdf = brdf
+            else:
+                _fold_coat(info, brdf)
             self.infos.append(info)
         return self._index[key]
 
