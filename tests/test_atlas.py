@@ -277,3 +277,64 @@ def test_a_crashing_xatlas_is_retried_and_never_takes_the_process_down(tmp_path,
     monkeypatch.setattr(atlas, "_pack", lambda *a: os.kill(os.getpid(), signal.SIGSEGV))
     with pytest.raises(BakeError, match="xatlas crashed 3 times"):
         atlas.pack([(v, f)], 64, 2)
+
+
+def _shards(n, seed=0):
+    """n separate, randomly placed and turned 0.1 m quads (two triangles): n charts."""
+    rng = np.random.default_rng(seed)
+    positions, triangles = [], []
+    for i in range(n):
+        c = rng.uniform(-1, 1, 3)
+        a, b = rng.normal(size=3), rng.normal(size=3)
+        a /= np.linalg.norm(a)
+        b -= a * (a @ b)
+        b /= np.linalg.norm(b)
+        positions += [c + 0.05 * (sa * a + sb * b) for sa, sb in ((-1, -1), (1, -1), (1, 1), (-1, 1))]
+        triangles += [(4 * i, 4 * i + 1, 4 * i + 2), (4 * i, 4 * i + 2, 4 * i + 3)]
+    return np.array(positions), np.array(triangles)
+
+
+@pytest.mark.parametrize("charts, resolution, padding, most_runs", [
+    # The padding alone (1 + 2 x 4 texels a side per chart: 81 x 400) is over 32^2:
+    # refused after the one run that counts the charts.
+    (400, 32, 4, 1),
+    # 100 charts of 1 + 2 + 1 texels a side need a side of ~40 at any scale: the atlas
+    # stops shrinking after a few runs (the scale falls at most to a quarter per run).
+    (100, 32, 1, 8),
+])
+def test_charts_that_cannot_fit_are_refused_without_forty_runs(monkeypatch, charts,
+                                                               resolution, padding,
+                                                               most_runs):
+    """Each xatlas run over a big scene takes seconds (6-10 s for the 143k-triangle Grey
+    & White Room here), and the scale search used to run 40 of them per padding before
+    saying the charts do not fit: half an hour at the defaults. Now the padding floor
+    and a stalled shrink end it early, with the chart count in the message."""
+    runs = []
+    generate = atlas._generate
+
+    def counted(*args):
+        runs.append(args[3])
+        return generate(*args)
+
+    monkeypatch.setattr(atlas, "_generate", counted)
+    with pytest.raises(BakeError, match=f"{charts:,} charts"):
+        atlas._pack([_shards(charts)], resolution, padding)
+    # most_runs: the bound each rule gives (above); the old search took MAX_TRIES = 40.
+    assert 1 <= len(runs) <= most_runs, runs
+
+
+def test_scale_search_still_finds_a_fit_for_many_charts(monkeypatch):
+    """The same 100 charts fit 64^2 with 1 texel of padding (~40 texels a side): the
+    search finds the scale, every chart inside the image, in fewer runs than before."""
+    runs = []
+    generate = atlas._generate
+
+    def counted(*args):
+        runs.append(args[3])
+        return generate(*args)
+
+    monkeypatch.setattr(atlas, "_generate", counted)
+    uvs = atlas._pack([_shards(100)], 64, 1)[0]
+    assert uvs.shape == (200, 3, 2) and uvs.min() >= 0.0 and uvs.max() <= 1.0
+    # 12: the bound of the old search on this case was its 40; measured 3-6 here.
+    assert len(runs) <= 12, runs
