@@ -294,6 +294,19 @@ def _shards(n, seed=0):
     return np.array(positions), np.array(triangles)
 
 
+def _count_runs(monkeypatch):
+    """The scale of every xatlas run ``atlas._pack`` makes, in a list it fills."""
+    runs = []
+    generate = atlas._generate
+
+    def counted(*args):
+        runs.append(args[3])
+        return generate(*args)
+
+    monkeypatch.setattr(atlas, "_generate", counted)
+    return runs
+
+
 @pytest.mark.parametrize("charts, resolution, padding, most_runs", [
     # The padding alone (1 + 2 x 4 texels a side per chart: 81 x 400) is over 32^2:
     # refused after the one run that counts the charts.
@@ -309,14 +322,7 @@ def test_charts_that_cannot_fit_are_refused_without_forty_runs(monkeypatch, char
     & White Room here), and the scale search used to run 40 of them per padding before
     saying the charts do not fit: half an hour at the defaults. Now the padding floor
     and a stalled shrink end it early, with the chart count in the message."""
-    runs = []
-    generate = atlas._generate
-
-    def counted(*args):
-        runs.append(args[3])
-        return generate(*args)
-
-    monkeypatch.setattr(atlas, "_generate", counted)
+    runs = _count_runs(monkeypatch)
     with pytest.raises(BakeError, match=f"{charts:,} charts"):
         atlas._pack([_shards(charts)], resolution, padding)
     # most_runs: the bound each rule gives (above); the old search took MAX_TRIES = 40.
@@ -326,14 +332,7 @@ def test_charts_that_cannot_fit_are_refused_without_forty_runs(monkeypatch, char
 def test_scale_search_still_finds_a_fit_for_many_charts(monkeypatch):
     """The same 100 charts fit 64^2 with 1 texel of padding (~40 texels a side): the
     search finds the scale, every chart inside the image, in fewer runs than before."""
-    runs = []
-    generate = atlas._generate
-
-    def counted(*args):
-        runs.append(args[3])
-        return generate(*args)
-
-    monkeypatch.setattr(atlas, "_generate", counted)
+    runs = _count_runs(monkeypatch)
     uvs = atlas._pack([_shards(100)], 64, 1)[0]
     assert uvs.shape == (200, 3, 2) and uvs.min() >= 0.0 and uvs.max() <= 1.0
     # 12: the bound of the old search on this case was its 40; measured 3-6 here.
