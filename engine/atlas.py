@@ -15,7 +15,7 @@ from .errors import BakeError
 UV_MATCH = 1e-6  # corner UVs closer than this are the same (chart_ids)
 SHRINK = 0.95  # texels_per_unit factor per repack while charts spill into a second atlas
 MAX_TRIES = 40  # 0.95^40 = 0.13: far beyond any overshoot seen
-STALLED = 0.995  # a run whose atlas side shrank less than this after a smaller scale
+PROBE_AFTER = 3  # runs of the scale search before its smallest scale is tried
 
 
 def _generate(meshes, resolution, padding, texels_per_unit):
@@ -188,8 +188,8 @@ def _pack(meshes, resolution, padding):
     # upstream: jpcy/xatlas#142). Chart finding is deterministic: each run makes the same
     # charts, only scaled.
     tpu = _first_scale(todo, resolution)
-    tries = []  # (texels per unit, atlas side) of every run that did not fit
-    for _ in range(MAX_TRIES):
+    probed = None  # the atlas at the search's smallest scale, once the search is long
+    for k in range(MAX_TRIES):
         atlas = _generate(todo, 0, padding, tpu)
         size = max(atlas.width, atlas.height)
         if atlas.atlas_count == 0 or size == 0:
@@ -197,23 +197,25 @@ def _pack(meshes, resolution, padding):
             for i, (_, tris) in zip(live, todo):
                 results[i] = np.full((len(tris), 3, 2), 0.5 / resolution, dtype=np.float32)
             return results
-        if atlas.atlas_count == 1 and size <= resolution:
+        if _fits(atlas, resolution):
             break
-        tries.append((tpu, float(size)))
-        tpu = _next_scale(tries, resolution, padding, atlas.chart_count)
-        if tpu is None:
-            break  # no scale fits: said below, without the remaining runs
+        if _floor_area(padding, atlas.chart_count) > float(resolution + padding) ** 2:
+            _refuse(resolution, padding, atlas.chart_count)
+        # Padding does not scale with the charts, so aim a little under the ratio.
+        tpu *= min(SHRINK, 0.98 * resolution / size)
+        if k + 1 == PROBE_AFTER:
+            # Each run over a scene of 100k+ triangles takes seconds (6-10 s for the
+            # 143k-triangle Grey & White Room here, whose charts never fit 256^2: 40
+            # runs for each of 3 paddings took half an hour). Try the smallest scale
+            # the search could reach first: where even that does not fit, none does
+            # (the atlas shrinks with the scale, if not at every step).
+            probed = _generate(todo, 0, padding, tpu * SHRINK ** (MAX_TRIES - k - 2))
+            if not _fits(probed, resolution):
+                _refuse(resolution, padding, probed.chart_count)
     else:
-        tpu = None
-    if tpu is None:
-        raise BakeError(
-            f"The lightmap UVs do not fit one {resolution} x {resolution} atlas with "
-            f"{padding} texel{'s' if padding != 1 else ''} padding ({atlas.chart_count:,} "
-            "charts, whose padding alone "
-            f"takes at least {int(_floor_area(padding, atlas.chart_count)):,} of its "
-            f"{resolution * resolution:,} texels); raise 'resolution', or bake one image "
-            "per object (Atlas: Per Object); with the fixed-radius gathers, lower "
-            "'kernel_radius'")
+        if probed is None:
+            _refuse(resolution, padding, atlas.chart_count)
+        atlas = probed  # nothing denser fitted: the smallest scale did
     vmaps, faces = [], []
     for slot in range(len(todo)):
         vmapping, indices, _ = atlas[slot]
@@ -231,47 +233,23 @@ def _pack(meshes, resolution, padding):
     return results
 
 
+def _fits(atlas, resolution):
+    return atlas.atlas_count == 1 and max(atlas.width, atlas.height) <= resolution
+
+
 def _floor_area(padding, charts):
     """Texels the charts take however small they are scaled: each is at least one
-    texel with its padding all round (a lower bound: xatlas adds its bilinear texel)."""
-    return float(charts) * (1.0 + 2.0 * padding) ** 2
+    texel, and neighbours share the padding between them (a lower bound; xatlas adds
+    its bilinear texel)."""
+    return float(charts) * (1.0 + padding) ** 2
 
 
-def _fit(tries):
-    """side ~ a tpu + b: a chart of w units takes w tpu + 2 padding + 1 texels a side,
-    so the atlas' side grows linearly with the scale, from b, the side its padding and
-    its rounding to whole texels take at any scale. From the last two runs; None where
-    they do not give a growing side."""
-    (t1, s1), (t2, s2) = tries[-2], tries[-1]
-    if abs(t1 - t2) <= 1e-12 * max(t1, t2):
-        return None
-    a = (s1 - s2) / (t1 - t2)
-    return (a, s2 - a * t2) if a > 0 else None
-
-
-def _next_scale(tries, resolution, padding, charts):
-    """The scale of the next xatlas run, or None where no scale can fit (each run over a
-    scene of 100k+ triangles takes seconds: 40 runs per padding took half an hour on
-    the 143k-triangle Grey & White Room, which never fits 256^2 with 4 texels of
-    padding round each of its 3,459 charts). Where the padding alone needs more than
-    the image, the last run's atlas did not shrink with its scale (STALLED), or the
-    last two runs say the atlas shrinks towards a side above it, no scale fits; else the scale the fit predicts for a side of 0.95 x resolution, at
-    most SHRINK of the last, at least a quarter of it."""
-    tpu, size = tries[-1]
-    target = 0.95 * float(resolution)
-    if _floor_area(padding, charts) > float(resolution) ** 2:
-        return None
-    step = min(SHRINK, 0.98 * resolution / size)
-    if len(tries) >= 2:
-        if tries[-1][1] >= STALLED * tries[-2][1]:
-            return None  # the scale shrank, the atlas did not: it is all padding now
-        fit = _fit(tries)
-        if fit is not None:
-            a, floor = fit
-            if floor >= 1.05 * resolution:  # packing varies a little from run to run
-                return None
-            step = min(SHRINK, max((target - floor) / a / tpu, 0.25))
-    return tpu * step
+def _refuse(resolution, padding, charts):
+    raise BakeError(
+        f"The lightmap UVs do not fit one {resolution} x {resolution} atlas with "
+        f"{padding} texel{'s' if padding != 1 else ''} padding ({charts:,} charts); "
+        "raise 'resolution', or bake one image per object (Atlas: Per Object); with the "
+        "fixed-radius gathers, lower 'kernel_radius'")
 
 
 def _edge_pairs(triangles, uvs):

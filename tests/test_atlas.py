@@ -308,20 +308,22 @@ def _count_runs(monkeypatch):
 
 
 @pytest.mark.parametrize("charts, resolution, padding, most_runs", [
-    # The padding alone (1 + 2 x 4 texels a side per chart: 81 x 400) is over 32^2:
-    # refused after the one run that counts the charts.
+    # 400 charts of at least 1 + 4 texels a side (the padding shared with a neighbour)
+    # need 10,000 texels, over (32 + 4)^2: refused after the one run that counts them.
     (400, 32, 4, 1),
-    # 100 charts of 1 + 2 + 1 texels a side need a side of ~40 at any scale: the atlas
-    # stops shrinking after a few runs (the scale falls at most to a quarter per run).
-    (100, 32, 1, 8),
+    # 100 charts of 1 + 1 texels a side would fit 32^2 by that bound, but their
+    # padding and rounding need a side of ~40 at any scale: three runs of the search,
+    # then its smallest scale, which does not fit either.
+    (100, 32, 1, 4),
 ])
 def test_charts_that_cannot_fit_are_refused_without_forty_runs(monkeypatch, charts,
                                                                resolution, padding,
                                                                most_runs):
     """Each xatlas run over a big scene takes seconds (6-10 s for the 143k-triangle Grey
     & White Room here), and the scale search used to run 40 of them per padding before
-    saying the charts do not fit: half an hour at the defaults. Now the padding floor
-    and a stalled shrink end it early, with the chart count in the message."""
+    saying the charts do not fit: half an hour at the defaults. Now the padding floor,
+    or the search's smallest scale tried after three runs, ends it early, with the
+    chart count in the message."""
     runs = _count_runs(monkeypatch)
     with pytest.raises(BakeError, match=f"{charts:,} charts"):
         atlas._pack([_shards(charts)], resolution, padding)
@@ -331,9 +333,10 @@ def test_charts_that_cannot_fit_are_refused_without_forty_runs(monkeypatch, char
 
 def test_scale_search_still_finds_a_fit_for_many_charts(monkeypatch):
     """The same 100 charts fit 64^2 with 1 texel of padding (~40 texels a side): the
-    search finds the scale, every chart inside the image, in fewer runs than before."""
+    search still finds the scale, every chart inside the image, in the runs it took
+    before and at most one more (the smallest-scale probe)."""
     runs = _count_runs(monkeypatch)
     uvs = atlas._pack([_shards(100)], 64, 1)[0]
     assert uvs.shape == (200, 3, 2) and uvs.min() >= 0.0 and uvs.max() <= 1.0
-    # 12: the bound of the old search on this case was its 40; measured 3-6 here.
+    # The search's own runs (measured 3 here) and the probe; never its 40.
     assert len(runs) <= 12, runs
