@@ -411,16 +411,10 @@ class BakeRun:
             return uvs
 
     def texel_maps(self):
-        from ..gpu_passes import texel_maps
-
         start = time.perf_counter()
         res = self.settings.resolution
         for group in self.groups:
-            group.maps = texel_maps.rasterize(
-                np.concatenate(group.uvs).astype(np.float32),
-                np.concatenate([r.corner_positions for r in group.records]),
-                np.concatenate([r.corner_normals for r in group.records]),
-                np.concatenate(group.chart_ids).astype(np.int32), res, res)
+            group.maps = _rasterize(group, res)
             if getattr(group.maps, "warning", None):
                 self.gl_warning = group.maps.warning  # reported once, by the gather
             if self.settings.uv_source == "EXISTING":
@@ -446,7 +440,6 @@ class BakeRun:
         would make, at the user's resolution), the user's layout kept in
         ``group.layout`` for the resampling. Nothing is written to the objects: the
         internal UVs live in this bake only."""
-        from ..gpu_passes import texel_maps
         from . import resample
 
         start = time.perf_counter()
@@ -460,11 +453,7 @@ class BakeRun:
         group.chart_ids = _chart_ids(group.records, uvs)
         self.timed("atlas", start)
         start = time.perf_counter()
-        group.maps = texel_maps.rasterize(
-            np.concatenate(uvs).astype(np.float32),
-            np.concatenate([r.corner_positions for r in group.records]),
-            np.concatenate([r.corner_normals for r in group.records]),
-            np.concatenate(group.chart_ids).astype(np.int32), res, res)
+        group.maps = _rasterize(group, res)
         self.report.resampled.append(f"'{group.image_name}' (internal {res} x {res})")
         self.timed("texel maps", start)
 
@@ -831,6 +820,17 @@ def build_trace_scene(scene, groups, resolution, scene_center, scene_radius, tra
 def _passing(transmission):
     """(T,) transmission per triangle -> TraceScene.tri_passing, None when all opaque."""
     return transmission if np.any(transmission > 0) else None
+
+
+def _rasterize(group, res):
+    """The texel maps of a group's current layout (its uvs and chart ids)."""
+    from ..gpu_passes import texel_maps
+
+    return texel_maps.rasterize(
+        np.concatenate(group.uvs).astype(np.float32),
+        np.concatenate([r.corner_positions for r in group.records]),
+        np.concatenate([r.corner_normals for r in group.records]),
+        np.concatenate(group.chart_ids).astype(np.int32), res, res)
 
 
 def _chart_ids(records, uvs):
