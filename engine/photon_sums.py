@@ -127,14 +127,24 @@ class PhotonSums:
     """The summed deposits and energy account of some photon chunks (all of a bake, or a
     farm task's range): per image (H*W, 7) hi and lo words, the account's (B + 1, 6)
     words (deposited rgb, reflected rgb per bounce), and the counts. ``chunks``: the
-    chunk indices added, as a sorted list of (first, last + 1) ranges."""
+    chunk indices added, as a sorted list of (first, last + 1) ranges.
 
-    def __init__(self, image_sizes, max_bounces, flux_exp, sq_exp):
+    ``sparse``: keep only the texels the chunks touched (``touched``), for a trace that
+    hits a small part of a large image (a live preview's round of 2^16 photons in a
+    1024^2 atlas: the dense words and their conversion cost ~6x the tracing); the same
+    integer words, so the same floats, texel for texel."""
+
+    def __init__(self, image_sizes, max_bounces, flux_exp, sq_exp, sparse=False):
         self.image_sizes = [(int(w), int(h)) for w, h in image_sizes]
         self.max_bounces = int(max_bounces)
         self.flux_exp, self.sq_exp = int(flux_exp), int(sq_exp)
-        self.hi = [np.zeros((w * h, VALUES), np.int64) for w, h in self.image_sizes]
-        self.lo = [np.zeros((w * h, VALUES), np.int64) for w, h in self.image_sizes]
+        self.sparse = bool(sparse)
+        if self.sparse:
+            self.parts = [[] for _ in self.image_sizes]  # (texels, hi, lo) per chunk
+            self.hi = self.lo = None
+        else:
+            self.hi = [np.zeros((w * h, VALUES), np.int64) for w, h in self.image_sizes]
+            self.lo = [np.zeros((w * h, VALUES), np.int64) for w, h in self.image_sizes]
         self.account_hi = np.zeros((self.max_bounces + 1, 6), np.int64)
         self.account_lo = np.zeros((self.max_bounces + 1, 6), np.int64)
         self.rays = self.deposits = 0
@@ -144,6 +154,9 @@ class PhotonSums:
     def add_chunk(self, k, reduced, stats):
         """Add chunk ``k``'s ``reduce_chunk`` output and its stats."""
         for i, texels, hi, lo in reduced:
+            if self.sparse:
+                self.parts[i].append((texels, hi, lo))
+                continue
             self.hi[i][texels] += hi
             self.lo[i][texels] += lo
         account = np.concatenate([stats["deposited_by_bounce"],
@@ -202,6 +215,32 @@ class PhotonSums:
             flux_a.append(fa.reshape(h, w, 3))
             flux_sq.append(sq.reshape(h, w))
         return flux, flux_a, flux_sq
+
+    def touched(self):
+        """Per image (texels (m,) int64 ascending, flux (m, 3) float64, flux_a (m, 3)
+        float32, flux_sq (m,) float64) over the texels the chunks touched (a sparse
+        PhotonSums): the values ``maps`` gives there (the same words: integer sums of
+        every chunk's words per texel, in any order), zero elsewhere."""
+        out = []
+        for parts in self.parts:
+            if not parts:
+                out.append((np.zeros(0, np.int64), np.zeros((0, 3)),
+                            np.zeros((0, 3), np.float32), np.zeros(0)))
+                continue
+            texels = np.concatenate([t for t, _, _ in parts])
+            hi = np.concatenate([h for _, h, _ in parts])
+            lo = np.concatenate([low for _, _, low in parts])
+            if len(parts) > 1:
+                order = np.argsort(texels, kind="stable")
+                texels, hi, lo = texels[order], hi[order], lo[order]
+                first = np.flatnonzero(np.r_[True, texels[1:] != texels[:-1]])
+                texels = texels[first]
+                hi, lo = np.add.reduceat(hi, first, axis=0), np.add.reduceat(lo, first, axis=0)
+            values = from_words(hi[:, :6], lo[:, :6], self.flux_exp)
+            out.append((np.asarray(texels, np.int64), values[:, FLUX],
+                        values[:, FLUX_A].astype(np.float32),
+                        from_words(hi[:, 6], lo[:, 6], self.sq_exp)))
+        return out
 
     def account(self):
         """(deposited_by_bounce, reflected_by_bounce), (B + 1, 3) float64 each."""

@@ -120,6 +120,9 @@ class TraceResult:
     # flux-weighted direction sums, and the first hits' (lighting FULL); None: not kept.
     dir_sums: list = None
     first_dir_sums: list = None
+    # trace(sparse=True): per image (texels, flux, flux_a, flux_sq) over the texels the
+    # photons touched (photon_sums.PhotonSums.touched), and flux / flux_a / flux_sq None.
+    touched: list = None
 
     @property
     def cut_flux(self):
@@ -635,7 +638,7 @@ def plan(scene, lights, emitters, photons, max_bounces, daylight=None):
 
 def trace_chunks(scene, lights, emitters, photons, max_bounces, seed, store_first_hit,
                  chunks=None, progress=None, should_cancel=None, processes=1,
-                 round_index=0, daylight=None, directions=0, directional=0):
+                 round_index=0, daylight=None, directions=0, directional=0, sparse=False):
     """Trace the photon chunks ``chunks`` (a range of chunk indices; None = all of
     ``plan(...).n_chunks``) of the trace ``trace`` would make, and return their exact
     sums (``photon_sums.PhotonSums``). Sums of disjoint ranges add up, in any grouping,
@@ -644,13 +647,15 @@ def trace_chunks(scene, lights, emitters, photons, max_bounces, seed, store_firs
     (``photon_dirs``), merged as chunks arrive (a reservoir merge does not depend on the
     order): ``sums.dirs``, a DirectionMaps per image, or None. ``directional`` 1 also
     sums every deposit's flux-weighted incoming direction per texel, 2 the photons'
-    first hits' too (``directional.DirectionSums``: ``sums.dir_sums``, or None)."""
+    first hits' too (``directional.DirectionSums``: ``sums.dir_sums``, or None).
+    ``sparse``: sums of the touched texels only (``PhotonSums.touched``)."""
     p = plan(scene, lights, emitters, photons, max_bounces, daylight)
     chunks = range(p.n_chunks) if chunks is None else chunks
     if len(chunks) and (chunks[0] < 0 or chunks[-1] >= p.n_chunks):
         raise ValueError(f"chunks {chunks[0]}..{chunks[-1]} outside the trace's "
                          f"{p.n_chunks} chunks")
-    sums = photon_sums.PhotonSums(scene.image_sizes, max_bounces, p.flux_exp, p.sq_exp)
+    sums = photon_sums.PhotonSums(scene.image_sizes, max_bounces, p.flux_exp, p.sq_exp,
+                                  sparse=sparse)
     sums.tracer = _raycast.resolve(scene.tracer)
     _hit_table(scene)  # built here once, inherited by the forked workers
     _WORKER.clear()
@@ -703,8 +708,10 @@ def trace_chunks(scene, lights, emitters, photons, max_bounces, seed, store_firs
 
 def finish(sums, trace_plan, seconds, processes=1, tracer=""):
     """The TraceResult of exact sums that cover all of ``trace_plan``'s chunks, traced
-    with ``tracer`` (raycast's resolved name)."""
-    flux, flux_a, flux_sq = sums.maps()
+    with ``tracer`` (raycast's resolved name). Sparse sums give ``TraceResult.touched``
+    and no maps."""
+    touched = sums.touched() if getattr(sums, "sparse", False) else None
+    flux, flux_a, flux_sq = (None, None, None) if touched is not None else sums.maps()
     deposited, reflected = sums.account()
     dir_sums = getattr(sums, "dir_sums", None)
     dir_maps, first_maps = dir_sums.maps() if dir_sums is not None else (None, None)
@@ -716,12 +723,12 @@ def finish(sums, trace_plan, seconds, processes=1, tracer=""):
                        chunk_seconds=sums.chunk_seconds, cast_seconds=sums.cast_seconds,
                        deposited_by_bounce=deposited, reflected_by_bounce=reflected,
                        dirs=getattr(sums, "dirs", None), dir_sums=dir_maps,
-                       first_dir_sums=first_maps)
+                       first_dir_sums=first_maps, touched=touched)
 
 
 def trace(scene, lights, emitters, photons, max_bounces, seed, store_first_hit,
           progress=None, should_cancel=None, processes=1, round_index=0, daylight=None,
-          directions=0, directional=0):
+          directions=0, directional=0, sparse=False):
     """Trace `photons` photons (shared between sources by luminance) and return the
     per-texel flux of every lightmap image. Photons are processed in chunks of 2^16 with
     generators keyed by chunk index (SeedSequence(seed, spawn_key=(chunk,)), the same
@@ -735,12 +742,13 @@ def trace(scene, lights, emitters, photons, max_bounces, seed, store_first_hit,
     photon share is allocated by, its photons still carrying its true flux).
     ``directions`` > 0 also keeps that many photon direction reservoirs per texel
     (``photon_dirs``; TraceResult.dirs); ``directional`` (see ``trace_chunks``) the
-    direction sums of the directional lightmaps (TraceResult.dir_sums)."""
+    direction sums of the directional lightmaps (TraceResult.dir_sums). ``sparse``:
+    the sums of the touched texels only (TraceResult.touched, no maps)."""
     start_time = time.perf_counter()
     sums = trace_chunks(scene, lights, emitters, photons, max_bounces, seed,
                         store_first_hit, progress=progress, should_cancel=should_cancel,
                         processes=processes, round_index=round_index, daylight=daylight,
-                        directions=directions, directional=directional)
+                        directions=directions, directional=directional, sparse=sparse)
     return finish(sums, plan(scene, lights, emitters, photons, max_bounces, daylight),
                   time.perf_counter() - start_time, sums.processes, sums.tracer)
 

@@ -227,6 +227,15 @@ class Slot:
         self.header[0] += 1
         try:
             for k in range(len(self.image_sizes)):
+                if result.touched is not None:
+                    # Only the touched texels (the others would add zeros): the same
+                    # floats as the dense maps' adds, at a fraction of the cost.
+                    texels, flux, flux_a, flux_sq = result.touched[k]
+                    self.arrays[("flux", k)].reshape(-1, 3)[texels] += flux * n
+                    self.arrays[("flux_a", k)].reshape(-1, 3)[texels] += \
+                        flux_a.astype(np.float64) * n
+                    self.arrays[("flux_sq", k)].reshape(-1)[texels] += flux_sq * (n * n)
+                    continue
                 self.arrays[("flux", k)] += result.flux[k] * n
                 self.arrays[("flux_a", k)] += np.asarray(result.flux_a[k], np.float64) * n
                 self.arrays[("flux_sq", k)] += result.flux_sq[k] * (n * n)
@@ -486,7 +495,8 @@ def _trace_round(job, k, r):
     return photon_tracing.trace(
         job["scene"], g.lights, g.emitters, round_photons(r), job["max_bounces"],
         job["seed"] + SEED_STRIDE * g.serial, store_first_hit=False, processes=1,
-        round_index=r, daylight=g.daylight, directions=job.get("directions", 0))
+        round_index=r, daylight=g.daylight, directions=job.get("directions", 0),
+        sparse=not job.get("directions", 0))
 
 
 def _worker_main(index, counter, stop, limit):

@@ -89,6 +89,40 @@ def test_chunk_ranges_add_up_to_the_whole_trace(sphere_scene, monkeypatch):
     assert whole.flux[0].sum() > 0
 
 
+def test_sparse_sums_are_the_dense_maps_at_the_touched_texels(sphere_scene, monkeypatch):
+    """The live preview's rounds keep only the texels their photons touched
+    (``trace(sparse=True)``): over several chunks (merged by texel) every touched texel's
+    flux, half A and squared sum are the dense maps' values bit for bit (the same integer
+    words), and every texel left out is zero in the dense maps. Then a preview slot that
+    adds the sparse round holds exactly what it holds after the dense one."""
+    from photon_gather.engine import preview_loop as pl
+    monkeypatch.setattr(pt, "CHUNK", 1 << 12)  # 30k photons: 8 chunks
+    light = [L.Light("P", "POINT", (40.0, 30.0, 20.0))]
+    args = (sphere_scene, light, [], 30_000, 6, 11, False)
+    dense, sparse = pt.trace(*args), pt.trace(*args, sparse=True)
+    assert sparse.flux is None and dense.touched is None
+    for k, (texels, flux, flux_a, flux_sq) in enumerate(sparse.touched):
+        assert texels.size and np.all(np.diff(texels) > 0)
+        f, fa, sq = (m.reshape(m.shape[0] * m.shape[1], -1)
+                     for m in (dense.flux[k], dense.flux_a[k], dense.flux_sq[k]))
+        assert np.array_equal(flux, f[texels]) and np.array_equal(flux_a, fa[texels])
+        assert np.array_equal(flux_sq, sq[texels, 0])
+        rest = np.ones(f.shape[0], bool)
+        rest[texels] = False
+        assert not f[rest].any() and not sq[rest].any()
+    assert np.array_equal(sparse.deposited_by_bounce, dense.deposited_by_bounce)
+    slots = [pl.Slot(sphere_scene.image_sizes) for _ in range(2)]
+    try:
+        for slot, result in zip(slots, (dense, sparse)):
+            slot.add(result)
+            slot.add(result)
+        for key in slots[0].arrays:
+            assert np.array_equal(slots[0].arrays[key], slots[1].arrays[key]), key
+    finally:
+        for slot in slots:
+            slot.close()
+
+
 def test_partial_file_round_trip(sphere_scene, tmp_path, monkeypatch):
     monkeypatch.setattr(pt, "CHUNK", 1 << 12)
     light = [L.Light("P", "POINT", (40.0, 30.0, 20.0))]
