@@ -422,9 +422,16 @@ class BakeRun:
         self.timed("texel maps", start)
         if self._resamples():
             from . import resample
+            s = self.settings
+            texels = sum(int((g.maps.surface_id > 0).sum()) for g in self.groups)
+            scarce = s.bake_until == "PHOTONS" and resample.scarce(s.photons, texels)
             for group in self.groups:
                 if resample.fragmented(group.maps.surface_id):
                     self._internal_atlas(group)
+                elif scarce:
+                    # Charts that fit the denoiser, photons few for their texels: the
+                    # internal atlas where it is coarser (resample.SCARCE_PHOTONS_PER_TEXEL).
+                    self._internal_atlas(group, only_coarser=True)
 
     def _resamples(self):
         """Whether a fragmented user layout is baked in an internal atlas: the user's
@@ -435,27 +442,46 @@ class BakeRun:
         return (self.resample and s.uv_source == "EXISTING" and self.denoiser == "OIDN"
                 and s.specular == "DIFFUSE" and s.directional == "NONE")
 
-    def _internal_atlas(self, group):
+    def _internal_atlas(self, group, only_coarser=False):
         """The group re-laid in an internal xatlas atlas (``_pack``: the atlas GENERATE
         would make, at the user's resolution), the user's layout kept in
         ``group.layout`` for the resampling. Nothing is written to the objects: the
-        internal UVs live in this bake only."""
-        from . import resample
+        internal UVs live in this bake only. ``only_coarser``: a try, kept only where
+        the internal atlas covers fewer texels than the user's layout
+        (``resample.COARSER``); else (or where
+        it does not fit at the chart padding, or the meshes are too many triangles for
+        a cheap try) the group stays in the user's layout, as if never tried."""
+        from . import atlas, resample
 
         start = time.perf_counter()
         res = self.settings.resolution
-        uvs = self._pack(group)
-        triangle, point = resample.sample_points(group.uvs, uvs, res, res)
-        group.layout = resample.Layout(maps=group.maps, uvs=group.uvs,
-                                       chart_ids=group.chart_ids, triangle=triangle,
-                                       point=point)
+        user = (group.maps, group.uvs, group.chart_ids)
+        if not only_coarser:
+            uvs = self._pack(group)
+        elif sum(len(r.triangles) for r in group.records) > resample.TRY_TRIANGLES:
+            return
+        else:
+            try:
+                uvs = atlas.pack([(r.positions, r.triangles) for r in group.records], res,
+                                 self.settings.chart_padding)
+            except BakeError:
+                return
         group.uvs = uvs
         group.chart_ids = _chart_ids(group.records, uvs)
         self.timed("atlas", start)
         start = time.perf_counter()
         group.maps = _rasterize(group, res)
-        self.report.resampled.append(f"'{group.image_name}' (internal {res} x {res})")
         self.timed("texel maps", start)
+        if only_coarser and (group.maps.surface_id > 0).sum() > \
+                resample.COARSER * (user[0].surface_id > 0).sum():
+            group.maps, group.uvs, group.chart_ids = user
+            return
+        start = time.perf_counter()
+        triangle, point = resample.sample_points(user[1], uvs, res, res)
+        self.timed("atlas", start)
+        group.layout = resample.Layout(maps=user[0], uvs=user[1], chart_ids=user[2],
+                                       triangle=triangle, point=point)
+        self.report.resampled.append(f"'{group.image_name}' (internal {res} x {res})")
 
     def deliver(self):
         """After the last gather: every resampled group holds the user's layout again

@@ -35,6 +35,35 @@ FALLBACK_TEXELS = 2.0  # internal texels a user texel's sample may lie from its 
 # photons (4.9 % against 2.1 %; README "Choices").
 
 
+# A compact user layout (islands that fit the denoiser, but packed denser than the
+# internal atlas would be) is baked in the internal atlas too while the photons are
+# scarce: below SCARCE_PHOTONS_PER_TEXEL photons per user texel (a PHOTONS bake, whose
+# count is known before the trace). Measured on the Cornell box's Lightmap Pack layout
+# at 336^2 (96,782 texels, 1.84x the generated atlas's), error over the generated
+# atlas's at equal photons (README "Lightmap Pack resampled"): resampled 1.12 / 1.14 /
+# 1.19 / 1.22 / 1.23 / 1.26 / 1.31 from 10k to 10M photons, in its own layout 1.38 /
+# 1.34 / 1.15 / 1.43 / 1.34 / 1.25 / 1.19: the coarser internal atlas wins while the
+# noise dominates (up to 1M photons, ~10 per texel) and loses its detail beyond (10M,
+# ~100 per texel); the two meet at 3M (~31). 20: between.
+SCARCE_PHOTONS_PER_TEXEL = 20.0
+# ... tried only on meshes of up to this many triangles, where xatlas is quick (the
+# Cornell box: 0.3 s here; the Modern Hall's 31k triangles at 512^2: 0.6 s), for a gain
+# of ~1.2x in error: over a scanned mesh it is not (the room with the 69k-triangle
+# Stanford bunny: 111 s), nor over the Grey & White Room's 143k (6-10 s a run).
+TRY_TRIANGLES = 40_000
+# ... and kept where the internal atlas covers at most this share of the user's texels
+# (1.12x fewer noise at equal photons, or more): nearer 1 the resampling's own
+# interpolation is not worth it.
+COARSER = 0.8
+
+
+def scarce(photons, texels):
+    """Whether ``photons`` spread over a user layout's ``texels`` (covered texels of all
+    its images) are few enough that the internal atlas, when it is coarser, is the
+    better estimator (SCARCE_PHOTONS_PER_TEXEL)."""
+    return texels > 0 and float(photons) < SCARCE_PHOTONS_PER_TEXEL * float(texels)
+
+
 def fragmented(surface_id):
     """Whether ``AUTO`` would leave this layout to the kernel: the chart of the median
     texel is smaller than the denoiser needs (``denoise.charts_fit``)."""

@@ -76,6 +76,43 @@ def test_lightmap_pack_resampled_holds_the_level_and_the_generated_noise():
     assert job.groups[0].layout.maps.width == 128
 
 
+@needs_oidn
+def test_a_compact_layout_short_of_photons_is_resampled_from_the_coarser_atlas(monkeypatch):
+    """Smart UV Project with no island margin: islands that fit the denoiser, packed
+    denser than the internal atlas (8.4k texels against 6.6k at 128^2). Short of photons
+    (30k: ~4 per user texel, under resample.SCARCE_PHOTONS_PER_TEXEL) the bake runs in
+    the internal atlas: the level holds (exact within 1 %: the mean over 8k texels is
+    good to ~0.3 % at 30k photons, the tessellation a few 0.1 %) and the error is below
+    the direct bake's at the same photons. Noise at equal photons goes as 1/sqrt(photons
+    per texel): sqrt(6.6k / 8.4k) = 0.88 of the direct bake's is expected (measured
+    0.82); 0.95 leaves room for the resampling's interpolation. With photons to spare
+    (20 per texel and more) the layout is baked in itself, and a layout sparser than the
+    internal atlas (Smart UV Project, margin 0.3: 4.6k texels) too."""
+    sphere, exact = _sphere("SMART")
+    user = _user_maps(sphere)
+    assert denoise.charts_fit(user.surface_id) and not resample.fragmented(user.surface_id)
+    texels = int((user.surface_id > 0).sum())
+    job = run_job(photons=30_000, resolution=128, uv_source="EXISTING")
+    assert job.report.resampled
+    internal = int((job.groups[0].internal[0].surface_id > 0).sum())
+    assert internal <= resample.COARSER * texels, (internal, texels)
+    level, rmse = _measure(job, sphere, exact)
+    monkeypatch.setattr(resample, "SCARCE_PHOTONS_PER_TEXEL", 0.0)
+    direct = run_job(photons=30_000, resolution=128, uv_source="EXISTING")
+    assert not direct.report.resampled
+    _, rmse_direct = _measure(direct, sphere, exact)
+    assert level == pytest.approx(1.0, abs=0.01), level
+    assert rmse <= 0.95 * rmse_direct, (rmse, rmse_direct)
+    monkeypatch.undo()
+    plenty = int(resample.SCARCE_PHOTONS_PER_TEXEL * texels) + 1
+    assert not run_job(photons=plenty, resolution=128, uv_source="EXISTING").report.resampled
+    scenes.reset()
+    sphere, _, _ = scenes.closed_sphere(radius=1.0, albedo=RHO, subdivisions=3, power=POWER)
+    scenes.blender_unwrap(sphere, "PhotonLightmap", "SMART", margin=0.3)
+    select_only([sphere])
+    assert not run_job(photons=30_000, resolution=128, uv_source="EXISTING").report.resampled
+
+
 def _user_maps(sphere):
     """The user layout's texel maps at 128^2 (what the bake decides on)."""
     job = pipeline.BakeJob(bpy.context, settings(resolution=128, uv_source="EXISTING",
