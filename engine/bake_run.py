@@ -52,6 +52,10 @@ class MaterialInfo:
     # The share of photons that pass straight through (glass): (1 - metallic) *
     # Transmission Weight of a Principled BSDF, tinted by the albedo; the rest reflects.
     transmission: float = 0.0
+    # A Principled BSDF's dielectric coat (ggx.coat_table as one row: E(mu) on
+    # ggx.MU_GRID, then E_avg): a photon arriving at incidence mu reflects
+    # albedo (1 - E_avg) + E(mu) (TraceScene.coats). None: no coat (Lambertian).
+    coat: object = None
 
 
 @dataclass
@@ -760,7 +764,7 @@ def build_trace_scene(scene, groups, resolution, scene_center, scene_radius, tra
     from . import photon_tracing
 
     positions, normals, albedo, texture, texture_uv, image, lm_uv = [], [], [], [], [], [], []
-    emitting, passing = [], []
+    emitting, passing, coat = [], [], []
     textures, texture_index = [], {}
     group_of = {}
     for gi, group in enumerate(groups):
@@ -782,6 +786,7 @@ def build_trace_scene(scene, groups, resolution, scene_center, scene_radius, tra
         emitting.append(np.array([max(infos[m].emission) > 0 for m in range(len(infos))],
                                  dtype=bool)[r.material])
         passing.append(np.array([infos[m].transmission for m in range(len(infos))])[r.material])
+        coat.append(np.asarray(r.material, np.int64))
         tex = np.full(len(r.triangles), -1, dtype=np.int32)
         tuv = np.zeros((len(r.triangles), 3, 2), dtype=np.float32)
         for m in np.unique(r.material):
@@ -814,7 +819,21 @@ def build_trace_scene(scene, groups, resolution, scene_center, scene_radius, tra
         tri_chart=np.concatenate(charts).astype(np.int64),
         texel_owner=[g.maps.surface_id for g in groups], tracer=tracer,
         tri_emitting=np.concatenate(emitting),
-        tri_passing=_passing(np.concatenate(passing)))
+        tri_passing=_passing(np.concatenate(passing)),
+        **_coats(infos, np.concatenate(coat)))
+
+
+def _coats(infos, tri_material):
+    """TraceScene.coats and tri_coat: the coat rows of the materials that have one (a
+    Principled coat, MaterialInfo.coat) and each triangle's row (-1: none); none when
+    no material has one (every bounce then as before, Lambertian)."""
+    rows = [i for i, m in enumerate(infos) if getattr(m, "coat", None) is not None]
+    if not rows:
+        return {}
+    index = np.full(len(infos) + 1, -1, np.int64)
+    index[rows] = np.arange(len(rows))
+    return dict(coats=np.array([infos[i].coat for i in rows], dtype=np.float64),
+                tri_coat=index[tri_material])
 
 
 def _passing(transmission):

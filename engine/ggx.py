@@ -175,22 +175,86 @@ def bounce(lobe, albedo, wi, n, rng):
     return factor, l, glossy
 
 
+def fresnel_dielectric(cos, eta):
+    """The unpolarised Fresnel reflectance of a dielectric of relative IOR eta >= 1 for
+    light arriving at cos = n.w (...) from outside."""
+    c = np.clip(np.abs(cos), 1e-8, 1.0)
+    g = np.sqrt(np.maximum(eta * eta - 1.0 + c * c, 0.0))
+    a = (g - c) / (g + c)
+    b = (c * (g + c) - 1.0) / (c * (g - c) + 1.0)
+    return 0.5 * a * a * (1.0 + b * b)
+
+
+def smith_lambda(cos, alpha):
+    """GGX's Smith Lambda at cos = n.w (...): G1 = 1 / (1 + Lambda), and Cycles'
+    height-correlated G2 = 1 / (1 + Lambda(v) + Lambda(l))."""
+    c = np.clip(cos, 1e-8, 1.0)
+    return 0.5 * (np.sqrt(1.0 + alpha * alpha * (1.0 - c * c) / (c * c)) - 1.0)
+
+
+# Samples per side of the coat table's midpoint grid in (u1, u2): 64^2 per mu. The
+# table's E(mu) at roughness 0.5 changes by < 2e-4 (absolute) from 64^2 to 128^2.
+COAT_SAMPLES = 64
+
+
 @functools.lru_cache(maxsize=64)
-def coat_albedo(f0, f90, alpha):
-    """The cosine-weighted hemispherical albedo of a dielectric GGX coat (Fresnel F0,
-    F90 grey, isotropic alpha), multiple scattering included: the share of light the
-    Principled BSDF's specular layer reflects, averaged over incidence, and so the share
-    its base layer does not get (Cycles attenuates the base by the layer's albedo)."""
-    side = ALBEDO_SAMPLES // 2
+def coat_table(eta, f0, alpha):
+    """(E(mu) on MU_GRID, E_avg) of the Principled BSDF's dielectric specular layer as
+    Cycles evaluates it (relative IOR ``eta`` > 1, tinted reflectance ``f0`` at normal
+    incidence, isotropic ``alpha``): E(mu) is the share of the light arriving at
+    n.l = mu that the layer reflects, over every outgoing direction v, E_avg its
+    cosine-weighted mean over incidence.
+
+    Cycles' lobe: GGX with the height-correlated Smith G2, the dielectric Fresnel
+    remapped onto [f0, 1] (its generalized Schlick with exponent -eta), scaled for
+    multiple scattering by 1 + F_ms (1 - E1(mu_v)) / E1(mu_v) at the *outgoing* side v
+    (the view of a path, ``microfacet_ggx_preserve_energy``), E1 the lobe's albedo with
+    F = 1. The base under the layer gets 1 - E_layer(mu_v) of it, also at the outgoing
+    side, which reflects base (1 - E_avg) of any incident light: a photon arriving at mu
+    leaves with base (1 - E_avg) + E(mu) (benchmarks/coat_albedo.py measures both in
+    Cycles). Samples: visible normals of l (reciprocity), weight F G2 / G1(l)."""
+    side = COAT_SAMPLES
     j = np.arange(side * side)
     u1, u2 = (j // side + 0.5) / side, (j % side + 0.5) / side
     n = np.broadcast_to([0.0, 0.0, 1.0], (j.size, 3))
-    f0v, f90v = np.full((j.size, 3), float(f0)), np.full((j.size, 3), float(f90))
     a = np.full(j.size, float(alpha))
+    f0_real = ((eta - 1.0) / (eta + 1.0)) ** 2
+    g2, fres, out_cos = [], [], []
+    for mu in MU_GRID:
+        l = np.broadcast_to([np.sqrt(1.0 - mu * mu), 0.0, mu], (j.size, 3))
+        v, h = sample_vndf(l, n, a, u1, u2)
+        nv = v[:, 2]
+        lam_l = smith_lambda(mu, alpha)
+        g2.append(np.where(nv > 0, (1.0 + lam_l) / (1.0 + lam_l + smith_lambda(nv, alpha)), 0.0))
+        cos_h = np.clip(np.einsum("ij,ij->i", l, h), 0.0, 1.0)
+        real = fresnel_dielectric(cos_h, eta)
+        fres.append(f0 + (1.0 - f0) * (real - f0_real) / (1.0 - f0_real))
+        out_cos.append(np.clip(nv, 0.0, 1.0))
+    e1 = np.array([g.mean() for g in g2])
+    e1_avg = float((2.0 * e1 * MU_GRID).mean())
+    fine = (np.arange(4096) + 0.5) / 4096
+    real = fresnel_dielectric(fine, eta)
+    f_avg = float((2.0 * fine * (f0 + (1.0 - f0) * (real - f0_real) / (1.0 - f0_real))).mean())
+    f_ms = f_avg * e1_avg / (1.0 - f_avg * (1.0 - e1_avg))
     e = np.empty(MU_GRID.size)
-    for i, mu in enumerate(MU_GRID):
-        v = np.broadcast_to([np.sqrt(1.0 - mu * mu), 0.0, mu], (j.size, 3))
-        l, h = sample_vndf(v, n, a, u1, u2)
-        single = lobe_weight(l, v, h, n, f0v, f90v, a)[:, 0].mean()
-        e[i] = single * energy_scale(a[:1], np.array([mu]), f0v[:1], f90v[:1])[0, 0]
-    return float((2.0 * e * MU_GRID).mean())
+    for i in range(MU_GRID.size):
+        e_out = np.interp(out_cos[i], MU_GRID, e1)
+        scale = 1.0 + f_ms * (1.0 - e_out) / np.maximum(e_out, 1e-6)
+        e[i] = (fres[i] * g2[i] * scale).mean()
+    e.setflags(write=False)
+    return e, float((2.0 * e * MU_GRID).mean())
+
+
+def principled_coat(roughness, ior, specular_level, tint=(1.0, 1.0, 1.0)):
+    """``coat_table`` of a Principled BSDF's dielectric layer (metallic 0), None where it
+    reflects nothing (Specular IOR Level 0, IOR 1). As Cycles: F0 = ((ior - 1) /
+    (ior + 1))^2 * 2 * level, the IOR the layer's Fresnel follows is the one of that F0,
+    and Specular Tint colours F0 (its mean here: the bounce albedo's coat is grey)."""
+    ior = max(float(ior), 1.0)
+    f0 = min(((ior - 1.0) / (ior + 1.0)) ** 2 * 2.0 * max(float(specular_level), 0.0), 0.999)
+    tint = float(np.clip(np.asarray(tint, dtype=np.float64)[:3], 0.0, 1.0).mean())
+    if f0 <= 0.0 or tint <= 0.0:
+        return None
+    eta = (1.0 + np.sqrt(f0)) / (1.0 - np.sqrt(f0))
+    alpha = max(float(roughness) ** 2, 1e-4)
+    return coat_table(round(float(eta), 9), round(f0 * tint, 9), round(alpha, 9))

@@ -79,6 +79,12 @@ class TraceScene:
     # reflection), tinted by the albedo; the others reflect off the surface. Light
     # through glass is indirect, as on Cycles' paths (a transmission bounce).
     tri_passing: np.ndarray = None
+    # The Principled coat (ggx.coat_table rows, (C, MU_GRID.size + 1): E(mu), then
+    # E_avg) and tri_coat (T,) every triangle's row (-1: none). A photon hitting a coated
+    # triangle at incidence mu reflects base (1 - E_avg) + E(mu) (base: the albedo,
+    # texture applied), diffusely; None: every surface reflects its albedo.
+    coats: np.ndarray = None
+    tri_coat: np.ndarray = None
 
 
 @dataclass
@@ -208,6 +214,11 @@ def _hit_table(scene):
     g1 = (d11[:, None] * e0 - d01[:, None] * e1) / den
     g2 = (d00[:, None] * e1 - d01[:, None] * e0) / den
     albedo = np.ascontiguousarray(np.asarray(scene.tri_albedo, dtype=np.float64).reshape(-1, 3))
+    if scene.coats is not None:
+        # The base under a coat gets 1 - E_avg of the light (_coated adds the coat).
+        row = np.asarray(scene.tri_coat)
+        coated = row >= 0
+        albedo[coated] *= 1.0 - np.asarray(scene.coats)[row[coated], -1][:, None]
     uv = np.asarray(scene.tri_lightmap_uv, dtype=np.float64).reshape(-1, 3, 2)
     table = _HitTable(
         normal=np.ascontiguousarray(np.asarray(scene.tri_normals, dtype=np.float64).reshape(-1, 3)),
@@ -258,11 +269,40 @@ def _texel_index(uv, width, height):
     return y
 
 
-def _albedo(scene, tri, p, table):
-    """(albedo (k, 3), roulette survival probability (k,)) at the hits p (k, 3) on tri."""
+def _albedo(scene, tri, p, table, cos_in):
+    """(albedo (k, 3), roulette survival probability (k,)) at the hits p (k, 3) on tri,
+    arriving at cos_in = direction . normal (k,)."""
     albedo = _rows(table.albedo, tri)
+    if scene.coats is not None:
+        return _coated(scene, tri, p, table, cos_in, albedo)
     if scene.tri_texture is None or not scene.textures:
         return albedo, table.survive.take(tri)
+    return _textured(scene, tri, p, table, albedo)
+
+
+def _coated(scene, tri, p, table, cos_in, albedo):
+    """_albedo where some triangles have a Principled coat (TraceScene.coats): the
+    base, texture applied, times 1 - E_avg (in the hit table), plus the coat's E(mu) at
+    the incidence mu = |cos_in| (linear on ggx.MU_GRID); Russian roulette on that."""
+    if scene.tri_texture is not None and scene.textures:
+        albedo, _ = _textured(scene, tri, p, table, albedo)
+    row = np.asarray(scene.tri_coat).take(tri)
+    c = np.flatnonzero(row >= 0)
+    if c.size:
+        size = _ggx.MU_GRID.size
+        x = np.clip(np.abs(cos_in.take(c)) * size - 0.5, 0.0, size - 1.0)
+        i0 = np.minimum(x.astype(np.int64), size - 2)
+        t = x - i0
+        coats = np.asarray(scene.coats)
+        r = row.take(c)
+        e = (1.0 - t) * coats[r, i0] + t * coats[r, i0 + 1]
+        albedo[c] += e[:, None]
+    survive = np.maximum(np.maximum(albedo[:, 0], albedo[:, 1]), albedo[:, 2])
+    return albedo, np.minimum(1.0, survive, out=survive)
+
+
+def _textured(scene, tri, p, table, albedo):
+    """_albedo's albedo times the triangles' textures, and its survival probability."""
     tex = np.asarray(scene.tri_texture)[tri]
     for ti in np.unique(tex[tex >= 0]):
         sel = np.flatnonzero(tex == ti)
@@ -460,7 +500,7 @@ def _trace_chunk(scene, origins, directions, flux, max_bounces, store_first_hit,
                 if not only_dirs:
                     stats["deposits"] += int(dep.size)
                     deposited_by_bounce[bounces] += _column_sums(fl_dep)
-        albedo, survive_p = _albedo(scene, tri, p, table)
+        albedo, survive_p = _albedo(scene, tri, p, table, cos_in)
         carried = flux * albedo
         through = None
         if scene.tri_passing is not None:

@@ -254,27 +254,22 @@ def read_brdf(material, info, warnings):
     return Brdf("DIFFUSE", color)
 
 
-def _fold_coat(info, brdf):
+def _coat(info, brdf):
     """A Principled BSDF's dielectric specular layer (Specular IOR Level > 0, Blender's
-    default 0.5) reflects light the base colour alone does not: Cycles attenuates the
-    base by the layer's albedo E and reflects E off the layer. The photons of a
-    DIFFUSE bake bounce diffusely, with the albedo base (1 - E) + E (E averaged over
-    incidence, ggx.coat_albedo), so each bounce carries the energy Cycles' does. Metals
-    and glass keep their base colour (they are named in the warnings)."""
+    default 0.5) reflects light the base colour alone does not: Cycles reflects E(mu)
+    of the light arriving at incidence mu off the layer and attenuates the base by the
+    layer's albedo on the outgoing side, base (1 - E_avg) of any light. The photons of
+    a DIFFUSE bake bounce diffusely with that albedo per hit (MaterialInfo.coat, a
+    ggx.coat_table row: E(mu) on ggx.MU_GRID, then E_avg; photon_tracing applies it).
+    Metals and glass keep their base colour (they are named in the warnings)."""
     from ..engine import ggx
-    from ..gpu_passes.view_gather import _lobe
 
     if brdf.kind != "PRINCIPLED" or brdf.metallic > 0 or info.transmission > 0:
         return
-    _, fd0, _, _, alpha, spec, fd90 = _lobe(brdf)
-    if not spec:
-        return
-    e = ggx.coat_albedo(round(float(fd0.mean()), 6), round(float(fd90.mean()), 6),
-                        round(float(alpha), 6))
-    if info.texture is not None:
-        info.texture = (info.texture * (1.0 - e) + e).astype(np.float32)
-    else:
-        info.albedo = tuple(float(a * (1.0 - e) + e) for a in info.albedo)
+    table = ggx.principled_coat(brdf.roughness, brdf.ior, brdf.specular_level,
+                                brdf.specular_tint)
+    if table is not None:
+        info.coat = np.append(table[0], table[1])
 
 
 class MaterialTable:
@@ -296,7 +291,7 @@ class MaterialTable:
             if self.view:
                 info.brdf = brdf
             else:
-                _fold_coat(info, brdf)
+                _coat(info, brdf)
             self.infos.append(info)
         return self._index[key]
 
