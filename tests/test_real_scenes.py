@@ -108,22 +108,61 @@ def _energy_against_cycles(objects, res, photons, samples, where=None):
     return float(np.sum(w * lo[m]) / np.sum(w * ref)), sd
 
 
+def _coat(objects, roughness=0.5):
+    """Blender's default dielectric coat (Specular IOR Level 0.5) on the objects'
+    Principled materials, at ``roughness``."""
+    for ob in objects:
+        p = ob.material_slots[0].material.node_tree.nodes["Principled BSDF"]
+        p.inputs["Specular IOR Level"].default_value = 0.5
+        p.inputs["Roughness"].default_value = roughness
+    return objects
+
+
 def test_principled_coat_carries_its_light_as_in_cycles():
     """The Mitsuba scenes' importer (and Blender's default material) leaves every diffuse
     material at the Principled BSDF's Specular IOR Level 0.5, a dielectric coat: Cycles
-    reflects light off the coat and attenuates the base by its albedo, so a bright room
-    gets more indirect light than its base colour alone gives (the Modern Hall baked
-    0.917 of Cycles' energy). The bounce albedo now folds the coat in
-    (scene_data._fold_coat)."""
-    room, block = closed_room(albedo=0.75)
-    for ob in (room, block):
-        p = ob.material_slots[0].material.node_tree.nodes["Principled BSDF"]
-        p.inputs["Specular IOR Level"].default_value = 0.5  # Blender's default
-        p.inputs["Roughness"].default_value = 0.5
+    reflects E(mu) of the light arriving at mu off the coat and attenuates the base by
+    the coat's albedo on the outgoing side, so a bright room gets more indirect light
+    than its base colour alone gives (the Modern Hall baked 0.917 of Cycles' energy).
+    The bounce albedo is now base (1 - E_avg) + E(mu) per hit (scene_data._coat,
+    photon_tracing._coated). A closed room lit by a point light from inside."""
+    objects = _coat(closed_room(albedo=0.75))
     scenes.add_light("POINT", location=(-0.3, -0.2, 1.4), power=100.0)
-    ratio, sd = _energy_against_cycles([room, block], 64, 600_000, 64)
-    # 2 %: the issue's energy goal; 3 sigma of the reference on top. Measured 1.019;
-    # with the base colour alone 0.949.
+    ratio, sd = _energy_against_cycles(objects, 64, 600_000, 64)
+    # 2 %: the issue's energy goal; 3 sigma of the reference on top. Measured 1.007;
+    # the fold of every incidence into base (1 - E_avg) + E_avg 1.019, the base colour
+    # alone 0.949.
+    assert abs(ratio - 1.0) < 0.02 + 3 * sd, (ratio, sd)
+
+
+def _window_room(albedo):
+    """The closed room's 2 m cube without its box, the wall at x = -1 open from the
+    floor up to z = 0.5 (a window slot), normals inward."""
+    mat = scenes.make_material("Room", albedo)
+    bm = bmesh.new()
+    bmesh.ops.create_cube(bm, size=2.0)
+    bmesh.ops.delete(bm, geom=[f for f in bm.faces if f.normal.x < -0.5], context="FACES")
+    bmesh.ops.reverse_faces(bm, faces=bm.faces[:])
+    wall = bm.faces.new([bm.verts.new(c) for c in
+                         ((-1, -1, -0.5), (-1, 1, -0.5), (-1, 1, 1), (-1, -1, 1))])
+    bm.normal_update()
+    if wall.normal.x < 0:
+        bmesh.ops.reverse_faces(bm, faces=[wall])
+    bmesh.ops.translate(bm, vec=(0, 0, 1), verts=bm.verts)
+    return scenes._object_from_bmesh("Room", bm, mat)
+
+
+def test_principled_coat_at_grazing_incidence_as_in_cycles():
+    """Light from the side: a sun 75 deg from the vertical through a window slot at the
+    floor lands on the floor at 75 deg incidence, where the coat reflects twice its
+    average (E(cos 75 deg) 0.118 against E_avg 0.060 at roughness 0.5); the far wall
+    then gets the floor's light. The coat per incidence carries it as Cycles does; the fold
+    into one albedo cannot (it gave 0.927, the base colour alone 0.859)."""
+    room = _coat([_window_room(0.75)])
+    sun = scenes.add_light("SUN", power=3.0, rotation=(0.0, math.radians(-75.0), 0.0))
+    sun.data.angle = 0.0
+    ratio, sd = _energy_against_cycles(room, 64, 600_000, 64)
+    # 2 %: the issue's energy goal; 3 sigma of the reference on top. Measured 0.994.
     assert abs(ratio - 1.0) < 0.02 + 3 * sd, (ratio, sd)
 
 

@@ -1,0 +1,204 @@
+"""The Principled BSDF's dielectric coat in the photons' bounce (issue 9): a photon
+arriving at incidence mu on a Principled surface (Specular IOR Level > 0) reflects
+base (1 - E_avg) + E(mu), E(mu) the layer's albedo for that incidence (ggx.coat_table),
+as Cycles' layering does (benchmarks/coat_albedo.py measures it). Checked here: the table
+against analytic limits, the tracer's albedo per incidence (both ray casters, Russian
+roulette, textures) against Cycles' own single-bounce albedo, and which materials get
+a coat at all."""
+import importlib.util
+import math
+import pathlib
+import sys
+
+import bpy
+import numpy as np
+import pytest
+
+from photon_gather.engine import bake_run
+from photon_gather.engine import ggx
+from photon_gather.engine import lights as L
+from photon_gather.engine import photon_tracing as pt
+from photon_gather.engine import raycast
+from photon_gather.operators import scene_data
+from support.meshes import cube
+from support.trace_scenes import make_scene
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+
+
+def _coat_benchmark():
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    spec = importlib.util.spec_from_file_location("coat_albedo", ROOT / "benchmarks" / "coat_albedo.py")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules.setdefault("coat_albedo", module)
+    spec.loader.exec_module(module)
+    return sys.modules["coat_albedo"]
+
+
+# --------------------------------------------------------------------------------------
+# The table
+
+def test_a_smooth_coat_reflects_the_dielectric_fresnel():
+    """At roughness 0.01 (alpha 1e-4) the layer is a mirror: E(mu) is the Fresnel
+    reflectance of IOR 1.5 at mu (no masking, no multiple scattering). 5e-4: the
+    microfacet spread at alpha 1e-4 moves F and G2 by < 1e-4 even at the grid's most
+    grazing mu (1/64; measured 2e-5)."""
+    e, e_avg = ggx.principled_coat(0.01, 1.5, 0.5)
+    np.testing.assert_allclose(e, ggx.fresnel_dielectric(ggx.MU_GRID, 1.5), atol=5e-4)
+    # F0 of IOR 1.5 is 0.04 (Specular IOR Level 0.5 keeps the IOR's own F0).
+    assert abs(e[-1] - 0.04) < 1e-3
+
+
+def test_a_white_coat_keeps_all_the_light():
+    """Fresnel 1 (f0 = 1): the multiple-scattering scale gives back what the single
+    scattering lobe loses between its microfacets (40 % at roughness 1), so the
+    cosine-weighted albedo is 1 (Kulla and Conty's F_ms = 1 makes it exact). 2e-3: the
+    scale is read off a 32-point table of E1(mu) at each sample's outgoing cosine
+    (measured within 2e-4). Per incidence it is not 1: Cycles scales the lobe at the
+    outgoing side only, so at roughness 1 grazing light comes back twice over and
+    light at normal incidence 0.77 (what the photons then carry too)."""
+    for alpha in (0.04, 0.25, 1.0):
+        _, e_avg = ggx.coat_table(1.5, 1.0, alpha)
+        assert abs(e_avg - 1.0) < 2e-3, (alpha, e_avg)
+
+
+def test_no_coat_where_the_layer_reflects_nothing():
+    """Specular IOR Level 0 (or IOR 1): Lambertian, no table."""
+    assert ggx.principled_coat(0.5, 1.5, 0.0) is None
+    assert ggx.principled_coat(0.5, 1.0, 0.5) is None
+
+
+# --------------------------------------------------------------------------------------
+# The tracer's albedo per incidence
+
+SUN = 2.0        # W/m^2 on a plane facing the sun
+RADIUS = 0.75    # the sun's disc (scene radius): covers the 1 x 1 plane's shadow at any angle
+
+
+def _probe_scene(base, roughness, tracer="AUTO", texture=False):
+    """A 1 x 1 m coated plane at z = 0 (not baked) inside a closed 4 m box of albedo 0
+    that receives everything it reflects (baked, one texel per triangle), as the
+    Cycles probe of benchmarks/coat_albedo.py."""
+    bv, bf = cube(4.0, (-2.0, -2.0, -2.0))
+    pv = np.array([[-0.5, -0.5, 0], [0.5, -0.5, 0], [0.5, 0.5, 0], [-0.5, 0.5, 0]], float)
+    verts = np.concatenate([bv, pv])
+    faces = np.concatenate([bf[:, ::-1], np.array([[0, 1, 2], [0, 2, 3]]) + len(bv)])
+    scene = make_scene(verts, faces, 0.0, center=np.zeros(3), radius=RADIUS)
+    scene.tracer = tracer
+    scene.tri_albedo[-2:] = 1.0 if texture else base
+    scene.tri_image[-2:] = -1
+    e, e_avg = ggx.principled_coat(roughness, 1.5, 0.5)
+    scene.coats = np.append(e, e_avg)[None, :]
+    scene.tri_coat = np.full(len(faces), -1, np.int64)
+    scene.tri_coat[-2:] = 0
+    if texture:
+        scene.textures = [np.full((2, 2, 3), base, np.float32)]
+        scene.tri_texture = np.full(len(faces), -1, np.int32)
+        scene.tri_texture[-2:] = 0
+        scene.tri_texture_uv = np.zeros((len(faces), 3, 2), np.float32)
+    return scene
+
+
+def _sun(theta_deg):
+    c, s = math.cos(math.radians(theta_deg)), math.sin(math.radians(theta_deg))
+    return L.Light("Sun", "SUN", (SUN,) * 3,
+                   matrix_world=(1, 0, 0, 0, 0, c, -s, 0, 0, s, c, 0, 0, 0, 0, 1))
+
+
+def _tracer_albedo(scene, theta, photons, seed=3):
+    """(the plane's albedo at theta from what the box received after one reflection,
+    its standard error, the result). Per photon of the disc a hit on the plane happens
+    with probability h = cos theta / (pi R^2) and survives the roulette with p = albedo a
+    (a <= 1 here, so a survivor keeps its flux): the received flux is f Binomial(N, h a),
+    relative standard error sqrt((1 - h a) / (N h a))."""
+    res = pt.trace(scene, [_sun(theta)], [], photons, 4, seed, store_first_hit=False)
+    cos = math.cos(math.radians(theta))
+    albedo = float(res.deposited_by_bounce[1, 0] / (SUN * cos))
+    q = cos / (math.pi * RADIUS ** 2) * albedo
+    return albedo, albedo * math.sqrt((1 - q) / (photons * q)), res
+
+
+ANGLES = (0.0, 45.0, 70.0, 85.0)
+
+
+@pytest.mark.parametrize("base", [0.0, 0.5])
+def test_tracer_albedo_per_incidence_matches_cycles(base):
+    """The photons' single-bounce albedo of a Principled plane (roughness 0.5, Specular
+    IOR Level 0.5) lit by a sun at theta, against Cycles' (the same probe: the box's
+    INDIRECT bake, two seeds of 256 samples, cached in benchmarks/cache): base 0 is the
+    layer alone, base 0.5 both layers. The fold of every incidence into one albedo that
+    the bounce used before, base (1 - E_avg) + E_avg, is off by 4.5 % at 0 deg and 19 %
+    at 85 deg (base 0.5), by 60 % and 67 % for the layer alone.
+
+    Tolerance: 1.5 % of Cycles' value for the model (benchmarks/coat_albedo.py: within
+    0.8 % at roughness 0.5, 1.4 % at normal incidence at roughness 1, where Cycles
+    estimates its layer from a coarser table), plus 4 standard errors of the photons'
+    binomial count and of Cycles' two halves."""
+    coat = _coat_benchmark()
+    scene = _probe_scene(base, 0.5)
+    for theta in ANGLES:
+        ref, ref_sd, _ = coat.cycles_albedo(theta, base, 0.5, 0.5)
+        ours, sd, _ = _tracer_albedo(scene, theta, 400_000)
+        tol = 0.015 * ref + 4 * math.hypot(sd, ref_sd)
+        assert abs(ours - ref) < tol, (theta, base, ours, ref, tol)
+
+
+def test_textured_base_gets_the_coat_too():
+    """A texture of 0.5 under albedo 1 bounces as a base colour of 0.5: the same
+    photons, the same deposits."""
+    plain = _tracer_albedo(_probe_scene(0.5, 0.5), 70.0, 100_000)[2]
+    textured = _tracer_albedo(_probe_scene(0.5, 0.5, texture=True), 70.0, 100_000)[2]
+    assert np.array_equal(plain.flux[0], textured.flux[0])
+    assert np.array_equal(plain.deposited_by_bounce, textured.deposited_by_bounce)
+
+
+@pytest.mark.skipif(not raycast.embree_available(), reason="embreex does not load here")
+def test_both_tracers_bounce_the_coat_the_same_way():
+    """Only the cast differs between Embree and the BVHTree: for one seed both give the
+    coated plane the same photons, deposits and bounce account (a ray on the plane's
+    diagonal could fall to the other triangle, with the same coat: no flux moves), and
+    each is deterministic."""
+    runs = {t: [_tracer_albedo(_probe_scene(0.5, 0.5, tracer=t), 70.0, 100_000, seed=5)[2]
+                for _ in range(2)] for t in ("EMBREE", "BVHTREE")}
+    for t, (a, b) in runs.items():
+        assert a.tracer == t
+        assert np.array_equal(a.flux[0], b.flux[0]) and np.array_equal(
+            a.deposited_by_bounce, b.deposited_by_bounce), t
+    e, b = runs["EMBREE"][0], runs["BVHTREE"][0]
+    np.testing.assert_allclose(e.deposited_by_bounce, b.deposited_by_bounce, rtol=1e-9)
+    np.testing.assert_allclose(e.flux[0], b.flux[0], rtol=1e-9, atol=0)
+
+
+# --------------------------------------------------------------------------------------
+# Which materials carry a coat
+
+def _principled(name, **inputs):
+    mat = bpy.data.materials.new(name)
+    p = mat.node_tree.nodes["Principled BSDF"]
+    for key, value in inputs.items():
+        p.inputs[key].default_value = value
+    return mat
+
+
+@pytest.mark.usefixtures("fresh_blender_scene")
+def test_only_a_dielectric_principled_layer_is_a_coat():
+    """Blender's default Principled (Specular IOR Level 0.5) gets the table of its
+    roughness and IOR; Specular IOR Level 0, a Diffuse BSDF, metals and glass get none,
+    so a Lambertian scene traces exactly as before (no coats in the TraceScene)."""
+    from devkit import scenes
+    table = scene_data.MaterialTable(set())
+    default = _principled("Default", Roughness=0.5)
+    rows = {m.name: table.infos[table.index(m)] for m in (
+        default, scenes.make_material("Lambert", 0.7),
+        scenes.make_material("Diffuse", 0.7, shader="DIFFUSE"),
+        _principled("Chrome", Metallic=1.0), _principled("Glass", **{"Transmission Weight": 1.0}))}
+    e, e_avg = ggx.principled_coat(0.5, 1.5, 0.5)
+    np.testing.assert_array_equal(rows["Default"].coat, np.append(e, e_avg))
+    assert rows["Default"].albedo == pytest.approx((0.8, 0.8, 0.8))  # the base, unfolded
+    for name in ("Lambert", "Diffuse", "Chrome", "Glass"):
+        assert rows[name].coat is None, name
+    lambert = [rows["Lambert"], rows["Diffuse"]]
+    assert bake_run._coats(lambert, np.array([0, 1, 1])) == {}
+    coats = bake_run._coats([rows["Lambert"], rows["Default"]], np.array([0, 1, 1, 0]))
+    np.testing.assert_array_equal(coats["tri_coat"], [-1, 0, 0, -1])
+    assert coats["coats"].shape == (1, ggx.MU_GRID.size + 1)
