@@ -137,9 +137,9 @@ def model_albedo(theta, base, roughness, level):
     """(the tracer's base (1 - E_avg) + E(mu_i), the fold of every incidence into one
     albedo, base (1 - E_avg) + E_avg, that the bounce used before)."""
     from photon_gather.engine import ggx
-    e_mu, e_avg = ggx.principled_coat(roughness, 1.5, level)
-    mu = math.cos(math.radians(theta))
-    e = float(np.interp(mu, ggx.MU_GRID, e_mu))
+    row = ggx.principled_coat(roughness, 1.5, level)
+    e = float(np.interp(math.cos(math.radians(theta)), ggx.MU_GRID, row[ggx.COAT_E]))
+    e_avg = row[ggx.COAT_AVG]
     return base * (1 - e_avg) + e, base * (1 - e_avg) + e_avg
 
 

@@ -52,9 +52,9 @@ class MaterialInfo:
     # The share of photons that pass straight through (glass): (1 - metallic) *
     # Transmission Weight of a Principled BSDF, tinted by the albedo; the rest reflects.
     transmission: float = 0.0
-    # A Principled BSDF's dielectric coat (ggx.coat_table as one row: E(mu) on
-    # ggx.MU_GRID, then E_avg): a photon arriving at incidence mu reflects
-    # albedo (1 - E_avg) + E(mu) (TraceScene.coats). None: no coat (Lambertian).
+    # A Principled BSDF's dielectric coat (a ggx.coat_table row): a photon arriving at
+    # incidence mu reflects albedo (1 - E_avg) + E(mu) (TraceScene.coats). None: no
+    # coat (Lambertian).
     coat: object = None
 
 

@@ -79,10 +79,11 @@ class TraceScene:
     # reflection), tinted by the albedo; the others reflect off the surface. Light
     # through glass is indirect, as on Cycles' paths (a transmission bounce).
     tri_passing: np.ndarray = None
-    # The Principled coat (ggx.coat_table rows, (C, MU_GRID.size + 1): E(mu), then
-    # E_avg) and tri_coat (T,) every triangle's row (-1: none). A photon hitting a coated
-    # triangle at incidence mu reflects base (1 - E_avg) + E(mu) (base: the albedo,
-    # texture applied), diffusely; None: every surface reflects its albedo.
+    # The Principled coat (ggx.coat_table rows, (C, ggx.COAT_COLUMNS)) and tri_coat (T,)
+    # every triangle's row (-1: none). A photon hitting a coated triangle at incidence
+    # mu reflects base (1 - E_avg) + E(mu) (base: the albedo, texture applied), off the
+    # layer's lobe or the base as Cycles' layers send it (ggx.coat_bounce); None: every
+    # surface reflects its albedo diffusely.
     coats: np.ndarray = None
     tri_coat: np.ndarray = None
 
@@ -218,7 +219,7 @@ def _hit_table(scene):
         # The base under a coat gets 1 - E_avg of the light (_coated adds the coat).
         row = np.asarray(scene.tri_coat)
         coated = row >= 0
-        albedo[coated] *= 1.0 - np.asarray(scene.coats)[row[coated], -1][:, None]
+        albedo[coated] *= 1.0 - np.asarray(scene.coats)[row[coated], _ggx.COAT_AVG][:, None]
     uv = np.asarray(scene.tri_lightmap_uv, dtype=np.float64).reshape(-1, 3, 2)
     table = _HitTable(
         normal=np.ascontiguousarray(np.asarray(scene.tri_normals, dtype=np.float64).reshape(-1, 3)),
@@ -283,20 +284,15 @@ def _albedo(scene, tri, p, table, cos_in):
 def _coated(scene, tri, p, table, cos_in, albedo):
     """_albedo where some triangles have a Principled coat (TraceScene.coats): the
     base, texture applied, times 1 - E_avg (in the hit table), plus the coat's E(mu) at
-    the incidence mu = |cos_in| (linear on ggx.MU_GRID); Russian roulette on that."""
+    the incidence mu = |cos_in| (linear on ggx.MU_GRID); Russian roulette on that (the
+    directions: ggx.coat_bounce)."""
     if scene.tri_texture is not None and scene.textures:
         albedo, _ = _textured(scene, tri, p, table, albedo)
     row = np.asarray(scene.tri_coat).take(tri)
     c = np.flatnonzero(row >= 0)
     if c.size:
-        size = _ggx.MU_GRID.size
-        x = np.clip(np.abs(cos_in.take(c)) * size - 0.5, 0.0, size - 1.0)
-        i0 = np.minimum(x.astype(np.int64), size - 2)
-        t = x - i0
-        coats = np.asarray(scene.coats)
-        r = row.take(c)
-        e = (1.0 - t) * coats[r, i0] + t * coats[r, i0 + 1]
-        albedo[c] += e[:, None]
+        albedo[c] += _ggx.coat_lookup(np.asarray(scene.coats), row.take(c), _ggx.COAT_E,
+                                      np.abs(cos_in.take(c)))[:, None]
     survive = np.maximum(np.maximum(albedo[:, 0], albedo[:, 1]), albedo[:, 2])
     return albedo, np.minimum(1.0, survive, out=survive)
 
@@ -546,8 +542,18 @@ def _trace_chunk(scene, origins, directions, flux, max_bounces, store_first_hit,
         flux = _rows(carried, live)
         flux /= survive_p.take(live)[:, None]
         half_a = half_a.take(live)
-        old_dirs = _rows(directions, live) if through is not None else None
+        old_dirs = _rows(directions, live) if through is not None or scene.coats is not None \
+            else None
         directions = _lights.cosine_hemisphere(side, rng)
+        if scene.coats is not None:
+            coated = np.flatnonzero(np.asarray(scene.tri_coat).take(tri.take(live)) >= 0)
+            if coated.size:
+                hits = live.take(coated)
+                factor, directions[coated] = _ggx.coat_bounce(
+                    np.asarray(scene.coats), np.asarray(scene.tri_coat).take(tri.take(hits)),
+                    _rows(albedo, hits), -_rows(old_dirs, coated), _rows(side, coated),
+                    _rows(directions, coated), rng)
+                flux[coated] *= factor
         if glossy is not None:
             pick = np.flatnonzero(glossy.take(live))
             if pick.size:

@@ -43,10 +43,12 @@ def test_a_smooth_coat_reflects_the_dielectric_fresnel():
     reflectance of IOR 1.5 at mu (no masking, no multiple scattering). 5e-4: the
     microfacet spread at alpha 1e-4 moves F and G2 by < 1e-4 even at the grid's most
     grazing mu (1/64; measured 2e-5)."""
-    e, e_avg = ggx.principled_coat(0.01, 1.5, 0.5)
-    np.testing.assert_allclose(e, ggx.fresnel_dielectric(ggx.MU_GRID, 1.5), atol=5e-4)
+    row = ggx.principled_coat(0.01, 1.5, 0.5)
+    fresnel = ggx.fresnel_dielectric(ggx.MU_GRID, 1.5)
+    np.testing.assert_allclose(row[ggx.COAT_E], fresnel, atol=5e-4)
+    np.testing.assert_allclose(row[ggx.COAT_VIEW], fresnel, atol=5e-4)
     # F0 of IOR 1.5 is 0.04 (Specular IOR Level 0.5 keeps the IOR's own F0).
-    assert abs(e[-1] - 0.04) < 1e-3
+    assert abs(row[ggx.COAT_E][-1] - 0.04) < 1e-3
 
 
 def test_a_white_coat_keeps_all_the_light():
@@ -58,8 +60,10 @@ def test_a_white_coat_keeps_all_the_light():
     outgoing side only, so at roughness 1 grazing light comes back twice over and
     light at normal incidence 0.77 (what the photons then carry too)."""
     for alpha in (0.04, 0.25, 1.0):
-        _, e_avg = ggx.coat_table(1.5, 1.0, alpha)
-        assert abs(e_avg - 1.0) < 2e-3, (alpha, e_avg)
+        row = ggx.coat_table(1.5, 1.0, alpha)
+        view_avg = (2 * row[ggx.COAT_VIEW] * ggx.MU_GRID).mean()
+        assert abs(row[ggx.COAT_AVG] - 1.0) < 2e-3, (alpha, row[ggx.COAT_AVG])
+        assert abs(view_avg - 1.0) < 2e-3, (alpha, view_avg)
 
 
 def test_no_coat_where_the_layer_reflects_nothing():
@@ -87,8 +91,7 @@ def _probe_scene(base, roughness, tracer="AUTO", texture=False):
     scene.tracer = tracer
     scene.tri_albedo[-2:] = 1.0 if texture else base
     scene.tri_image[-2:] = -1
-    e, e_avg = ggx.principled_coat(roughness, 1.5, 0.5)
-    scene.coats = np.append(e, e_avg)[None, :]
+    scene.coats = np.asarray(ggx.principled_coat(roughness, 1.5, 0.5))[None, :]
     scene.tri_coat = np.full(len(faces), -1, np.int64)
     scene.tri_coat[-2:] = 0
     if texture:
@@ -107,15 +110,15 @@ def _sun(theta_deg):
 
 def _tracer_albedo(scene, theta, photons, seed=3):
     """(the plane's albedo at theta from what the box received after one reflection,
-    its standard error, the result). Per photon of the disc a hit on the plane happens
-    with probability h = cos theta / (pi R^2) and survives the roulette with p = albedo a
-    (a <= 1 here, so a survivor keeps its flux): the received flux is f Binomial(N, h a),
-    relative standard error sqrt((1 - h a) / (N h a))."""
+    its standard error, the result). Every photon deposits at most once (the box
+    absorbs), so the received flux is a sum of N independent terms x_i (0 for most):
+    its variance is sum x_i^2 - (sum x_i)^2 / N, from the deposits' squared luminance
+    (TraceResult.flux_sq; the sun is grey, so luminance = each channel)."""
     res = pt.trace(scene, [_sun(theta)], [], photons, 4, seed, store_first_hit=False)
-    cos = math.cos(math.radians(theta))
-    albedo = float(res.deposited_by_bounce[1, 0] / (SUN * cos))
-    q = cos / (math.pi * RADIUS ** 2) * albedo
-    return albedo, albedo * math.sqrt((1 - q) / (photons * q)), res
+    received = SUN * math.cos(math.radians(theta))
+    total = float(res.deposited_by_bounce[1, 0])
+    var = float(res.flux_sq[0].sum()) - total ** 2 / photons
+    return total / received, math.sqrt(max(var, 0.0)) / received, res
 
 
 ANGLES = (0.0, 45.0, 70.0, 85.0)
@@ -192,8 +195,7 @@ def test_only_a_dielectric_principled_layer_is_a_coat():
         default, scenes.make_material("Lambert", 0.7),
         scenes.make_material("Diffuse", 0.7, shader="DIFFUSE"),
         _principled("Chrome", Metallic=1.0), _principled("Glass", **{"Transmission Weight": 1.0}))}
-    e, e_avg = ggx.principled_coat(0.5, 1.5, 0.5)
-    np.testing.assert_array_equal(rows["Default"].coat, np.append(e, e_avg))
+    np.testing.assert_array_equal(rows["Default"].coat, ggx.principled_coat(0.5, 1.5, 0.5))
     assert rows["Default"].albedo == pytest.approx((0.8, 0.8, 0.8))  # the base, unfolded
     for name in ("Lambert", "Diffuse", "Chrome", "Glass"):
         assert rows[name].coat is None, name
@@ -201,4 +203,4 @@ def test_only_a_dielectric_principled_layer_is_a_coat():
     assert bake_run._coats(lambert, np.array([0, 1, 1])) == {}
     coats = bake_run._coats([rows["Lambert"], rows["Default"]], np.array([0, 1, 1, 0]))
     np.testing.assert_array_equal(coats["tri_coat"], [-1, 0, 0, -1])
-    assert coats["coats"].shape == (1, ggx.MU_GRID.size + 1)
+    assert coats["coats"].shape == (1, ggx.COAT_COLUMNS)
