@@ -197,14 +197,11 @@ def smith_lambda(cos, alpha):
 COAT_SAMPLES = 64
 
 
-# Columns of a coat row (``coat_table``; TraceScene.coats): E(mu) of light arriving at
-# mu, E_view(mu) of the layer seen from the outgoing side mu (what the base under it
-# loses there), E1(mu) of the lobe with F = 1 (its multiple-scattering scale), each on
-# MU_GRID; then alpha, eta, f0, F_ms and E_avg.
+# A coat row (``coat_table``; TraceScene.coats): E(mu) of light arriving at mu on
+# MU_GRID, then E_avg.
 _N = MU_GRID.size
-COAT_E, COAT_VIEW, COAT_E1 = slice(0, _N), slice(_N, 2 * _N), slice(2 * _N, 3 * _N)
-COAT_ALPHA, COAT_ETA, COAT_F0, COAT_FMS, COAT_AVG = range(3 * _N, 3 * _N + 5)
-COAT_COLUMNS = 3 * _N + 5
+COAT_E, COAT_AVG = slice(0, _N), _N
+COAT_COLUMNS = _N + 1
 
 
 @functools.lru_cache(maxsize=64)
@@ -221,33 +218,33 @@ def coat_table(eta, f0, alpha):
     (the view of a path, ``microfacet_ggx_preserve_energy``), E1 the lobe's albedo with
     F = 1. The base under the layer gets 1 - E_view(mu_v) of it, also at the outgoing
     side (E_view: the layer's albedo seen from v), which reflects base (1 - E_avg) of any
-    incident light: a photon arriving at mu leaves with base (1 - E_avg) + E(mu)
-    (benchmarks/coat_albedo.py measures both in Cycles). Samples: visible normals of l
-    (the lobe is reciprocal before the scale), weight F G2 / G1(l)."""
+    incident light (the cosine-weighted means of E and E_view are one integral): a
+    photon arriving at mu leaves with base (1 - E_avg) + E(mu) (benchmarks/coat_albedo.py
+    measures both in Cycles). Samples: visible normals of l (the lobe is reciprocal
+    before the scale), weight F G2 / G1(l)."""
     side = COAT_SAMPLES
     j = np.arange(side * side)
     u1, u2 = (j // side + 0.5) / side, (j % side + 0.5) / side
     n = np.broadcast_to([0.0, 0.0, 1.0], (j.size, 3))
     a = np.full(j.size, float(alpha))
-    weights, out_cos = [], []
+    weights, out_cos, e1 = [], [], []
     for mu in MU_GRID:
         l = np.broadcast_to([np.sqrt(1.0 - mu * mu), 0.0, mu], (j.size, 3))
         v, h = sample_vndf(l, n, a, u1, u2)
-        g2 = _g2_over_g1(mu, v[:, 2], alpha)
-        weights.append((g2, coat_fresnel(np.einsum("ij,ij->i", l, h), eta, f0)))
+        lam_l = smith_lambda(mu, alpha)
+        g2 = np.where(v[:, 2] > 0, (1.0 + lam_l) / (1.0 + lam_l + smith_lambda(v[:, 2], alpha)), 0.0)
+        weights.append(g2 * coat_fresnel(np.einsum("ij,ij->i", l, h), eta, f0))
         out_cos.append(np.clip(v[:, 2], 0.0, 1.0))
-    e1 = np.array([g2.mean() for g2, _ in weights])
-    e_ss = np.array([(g2 * fres).mean() for g2, fres in weights])
+        e1.append(g2.mean())
+    e1 = np.array(e1)
     fine = (np.arange(4096) + 0.5) / 4096
     f_avg = float((2.0 * fine * coat_fresnel(fine, eta, f0)).mean())
     e1_avg = float((2.0 * e1 * MU_GRID).mean())
     f_ms = f_avg * e1_avg / (1.0 - f_avg * (1.0 - e1_avg))
     row = np.empty(COAT_COLUMNS)
-    row[COAT_E1] = e1
-    row[COAT_ALPHA], row[COAT_ETA], row[COAT_F0], row[COAT_FMS] = alpha, eta, f0, f_ms
-    row[COAT_VIEW] = e_ss * _ms_scale(row, MU_GRID)
-    row[COAT_E] = [(g2 * fres * _ms_scale(row, c)).mean()
-                   for (g2, fres), c in zip(weights, out_cos)]
+    for i, (w, c) in enumerate(zip(weights, out_cos)):
+        e1_out = np.interp(c, MU_GRID, e1)
+        row[i] = (w * (1.0 + f_ms * (1.0 - e1_out) / np.maximum(e1_out, 1e-6))).mean()
     row[COAT_AVG] = float((2.0 * row[COAT_E] * MU_GRID).mean())
     row.setflags(write=False)
     return row
@@ -260,69 +257,15 @@ def coat_fresnel(cos, eta, f0):
     return f0 + (1.0 - f0) * (fresnel_dielectric(cos, eta) - f0_real) / (1.0 - f0_real)
 
 
-def _g2_over_g1(cos_l, cos_v, alpha):
-    """G2(l, v) / G1(l), 0 where v is below the surface: the visible-normal sample
-    weight of a lobe with the height-correlated G2."""
-    lam_l = smith_lambda(cos_l, alpha)
-    return np.where(cos_v > 0, (1.0 + lam_l) / (1.0 + lam_l + smith_lambda(cos_v, alpha)), 0.0)
-
-
-def _ms_scale(row, mu):
-    """1 + F_ms (1 - E1(mu)) / E1(mu) of one coat row at mu (...)."""
-    e1 = np.interp(mu, MU_GRID, row[COAT_E1])
-    return 1.0 + row[COAT_FMS] * (1.0 - e1) / np.maximum(e1, 1e-6)
-
-
-def coat_lookup(coats, index, columns, mu):
-    """Linear interpolation on MU_GRID (clamped to its ends) of the table
-    ``coats[:, columns]`` (C, MU_GRID.size) in the rows ``index`` (k,) at mu (k,)."""
+def coat_lookup(coats, index, mu):
+    """E(mu) of the coat rows ``coats[index]`` ((C, COAT_COLUMNS), index (k,)) at mu
+    (k,): linear on MU_GRID, clamped to its ends."""
     x = np.clip(mu * _N - 0.5, 0.0, _N - 1.0)
     i0 = np.minimum(x.astype(np.int64), _N - 2)
     t = x - i0
-    i0 += index * COAT_COLUMNS + columns.start
+    i0 += index * COAT_COLUMNS
     flat = coats.reshape(-1)
     return (1.0 - t) * flat.take(i0) + t * flat.take(i0 + 1)
-
-
-def coat_bounce(coats, index, albedo, wi, n, cosine, rng):
-    """The photon tracer's reflection off a coated surface, as Cycles' Principled layers
-    send the light on: (factor (k, 3): the flux the direction carries over the albedo
-    the roulette used, direction (k, 3)). ``coats`` (C, COAT_COLUMNS) and ``index`` (k,)
-    each hit's row, ``albedo`` (k, 3) base (1 - E_avg) + E(mu) (the base with its
-    texture), ``wi`` (k, 3) unit toward where the photon came from, ``n`` (k, 3) the
-    normal on that side, ``cosine`` (k, 3) cosine-distributed directions about n (the
-    base's, drawn by the caller).
-
-    The layer is picked with probability q = E(mu) / max(albedo), its direction from the
-    visible normals of wi (weight F G2 / G1 times the multiple-scattering scale at the
-    outgoing side, over q), else a cosine direction of the base, weighted
-    base (1 - E_view(mu_o)) / (1 - q): in expectation each is its part of the albedo."""
-    mu = np.clip(np.einsum("ij,ij->i", n, wi), 0.0, 1.0)
-    e = coat_lookup(coats, index, COAT_E, mu)
-    q = np.minimum(e / np.maximum(albedo.max(axis=1), 1e-12), 1.0)
-    layer = rng.random(q.shape[0]) < q
-    reflected = np.empty_like(albedo)
-    direction = cosine.copy()
-    s = np.flatnonzero(layer)
-    if s.size:
-        r, w, ns = index[s], wi[s], n[s]
-        alpha = coats[r, COAT_ALPHA]
-        l, h = sample_vndf(w, ns, alpha, rng.random(s.size), rng.random(s.size))
-        cos_l = np.clip(np.einsum("ij,ij->i", ns, l), -1.0, 1.0)
-        e1 = coat_lookup(coats, r, COAT_E1, np.clip(cos_l, 0.0, 1.0))
-        scale = 1.0 + coats[r, COAT_FMS] * (1.0 - e1) / np.maximum(e1, 1e-6)
-        spec = _g2_over_g1(mu[s], cos_l, alpha) * scale * coat_fresnel(
-            np.einsum("ij,ij->i", w, h), coats[r, COAT_ETA], coats[r, COAT_F0])
-        reflected[s] = (spec / q[s])[:, None]
-        direction[s] = l
-    d = np.flatnonzero(~layer)
-    if d.size:
-        r = index[d]
-        base = (albedo[d] - e[d, None]) / (1.0 - coats[r, COAT_AVG])[:, None]
-        keep = 1.0 - coat_lookup(coats, r, COAT_VIEW, np.einsum("ij,ij->i", n[d], cosine[d]))
-        reflected[d] = base * (keep / (1.0 - q[d]))[:, None]
-    factor = np.divide(reflected, albedo, out=np.zeros_like(reflected), where=albedo > 0)
-    return factor, direction
 
 
 def principled_coat(roughness, ior, specular_level, tint=(1.0, 1.0, 1.0)):

@@ -81,9 +81,8 @@ class TraceScene:
     tri_passing: np.ndarray = None
     # The Principled coat (ggx.coat_table rows, (C, ggx.COAT_COLUMNS)) and tri_coat (T,)
     # every triangle's row (-1: none). A photon hitting a coated triangle at incidence
-    # mu reflects base (1 - E_avg) + E(mu) (base: the albedo, texture applied), off the
-    # layer's lobe or the base as Cycles' layers send it (ggx.coat_bounce); None: every
-    # surface reflects its albedo diffusely.
+    # mu reflects base (1 - E_avg) + E(mu) (base: the albedo, texture applied),
+    # diffusely; None: every surface reflects its albedo.
     coats: np.ndarray = None
     tri_coat: np.ndarray = None
 
@@ -284,14 +283,13 @@ def _albedo(scene, tri, p, table, cos_in):
 def _coated(scene, tri, p, table, cos_in, albedo):
     """_albedo where some triangles have a Principled coat (TraceScene.coats): the
     base, texture applied, times 1 - E_avg (in the hit table), plus the coat's E(mu) at
-    the incidence mu = |cos_in| (linear on ggx.MU_GRID); Russian roulette on that (the
-    directions: ggx.coat_bounce)."""
+    the incidence mu = |cos_in| (linear on ggx.MU_GRID); Russian roulette on that."""
     if scene.tri_texture is not None and scene.textures:
         albedo, _ = _textured(scene, tri, p, table, albedo)
     row = np.asarray(scene.tri_coat).take(tri)
     c = np.flatnonzero(row >= 0)
     if c.size:
-        albedo[c] += _ggx.coat_lookup(np.asarray(scene.coats), row.take(c), _ggx.COAT_E,
+        albedo[c] += _ggx.coat_lookup(np.asarray(scene.coats), row.take(c),
                                       np.abs(cos_in.take(c)))[:, None]
     survive = np.maximum(np.maximum(albedo[:, 0], albedo[:, 1]), albedo[:, 2])
     return albedo, np.minimum(1.0, survive, out=survive)
@@ -542,18 +540,8 @@ def _trace_chunk(scene, origins, directions, flux, max_bounces, store_first_hit,
         flux = _rows(carried, live)
         flux /= survive_p.take(live)[:, None]
         half_a = half_a.take(live)
-        old_dirs = _rows(directions, live) if through is not None or scene.coats is not None \
-            else None
+        old_dirs = _rows(directions, live) if through is not None else None
         directions = _lights.cosine_hemisphere(side, rng)
-        if scene.coats is not None:
-            coated = np.flatnonzero(np.asarray(scene.tri_coat).take(tri.take(live)) >= 0)
-            if coated.size:
-                hits = live.take(coated)
-                factor, directions[coated] = _ggx.coat_bounce(
-                    np.asarray(scene.coats), np.asarray(scene.tri_coat).take(tri.take(hits)),
-                    _rows(albedo, hits), -_rows(old_dirs, coated), _rows(side, coated),
-                    _rows(directions, coated), rng)
-                flux[coated] *= factor
         if glossy is not None:
             pick = np.flatnonzero(glossy.take(live))
             if pick.size:

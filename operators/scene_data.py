@@ -259,8 +259,8 @@ def _coat(info, brdf):
     default 0.5) reflects light the base colour alone does not: Cycles reflects E(mu)
     of the light arriving at incidence mu off the layer and attenuates the base by the
     layer's albedo on the outgoing side, base (1 - E_avg) of any light. The photons of
-    a DIFFUSE bake bounce with that albedo per hit, off the layer's lobe or the base
-    (MaterialInfo.coat, a ggx.coat_table row; photon_tracing applies it).
+    a DIFFUSE bake bounce diffusely with that albedo per hit (MaterialInfo.coat, a
+    ggx.coat_table row; photon_tracing applies it).
     Metals and glass keep their base colour (they are named in the warnings)."""
     from ..engine import ggx
 

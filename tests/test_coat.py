@@ -46,7 +46,6 @@ def test_a_smooth_coat_reflects_the_dielectric_fresnel():
     row = ggx.principled_coat(0.01, 1.5, 0.5)
     fresnel = ggx.fresnel_dielectric(ggx.MU_GRID, 1.5)
     np.testing.assert_allclose(row[ggx.COAT_E], fresnel, atol=5e-4)
-    np.testing.assert_allclose(row[ggx.COAT_VIEW], fresnel, atol=5e-4)
     # F0 of IOR 1.5 is 0.04 (Specular IOR Level 0.5 keeps the IOR's own F0).
     assert abs(row[ggx.COAT_E][-1] - 0.04) < 1e-3
 
@@ -61,9 +60,7 @@ def test_a_white_coat_keeps_all_the_light():
     light at normal incidence 0.77 (what the photons then carry too)."""
     for alpha in (0.04, 0.25, 1.0):
         row = ggx.coat_table(1.5, 1.0, alpha)
-        view_avg = (2 * row[ggx.COAT_VIEW] * ggx.MU_GRID).mean()
         assert abs(row[ggx.COAT_AVG] - 1.0) < 2e-3, (alpha, row[ggx.COAT_AVG])
-        assert abs(view_avg - 1.0) < 2e-3, (alpha, view_avg)
 
 
 def test_no_coat_where_the_layer_reflects_nothing():
