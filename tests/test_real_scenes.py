@@ -229,9 +229,10 @@ def _data_scene(key):
 # Energy tolerance per scene. McGuire's MTL materials are Lambertian (Ks 0: Specular IOR
 # Level 0), the tracer's model exactly: the 2 % goal. Mitsuba's importer leaves
 # Blender's Principled coat (Specular IOR Level 0.5, roughness 1) on every material,
-# which the bake folds into the bounce albedo (scene_data._fold_coat); that model
-# measured +3.0 % on this box at 360^2 against 2 x 1024 samples (+0.4 % without the
-# fold, which costs the Modern Hall 8 %): 3.5 % (README, Limits).
+# which the bounce carries per incidence (scene_data._coat); this box measured +2.9 %
+# at 360^2 against 2 x 1024 samples (+0.3 % without the coat, which the closed rooms
+# and the Modern Hall need): an excess of this scene that is not the coat (README,
+# Limits), so 3.5 %.
 REAL_CORNELLS = [("cornell_box_mcguire", 168, 0.02), ("cornell_box_mitsuba", 184, 0.035)]
 
 
