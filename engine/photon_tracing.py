@@ -269,11 +269,12 @@ def _texel_index(uv, width, height):
     return y
 
 
-def _albedo(scene, tri, p, table, cos_in):
+def _albedo(scene, tri, p, table, cos_in=None):
     """(albedo (k, 3), roulette survival probability (k,)) at the hits p (k, 3) on tri,
-    arriving at cos_in = direction . normal (k,)."""
+    arriving at cos_in = direction . normal (k,); None (the final gather of specular
+    'VIEW', whose scenes have no coats): the base only."""
     albedo = _rows(table.albedo, tri)
-    if scene.coats is not None:
+    if scene.coats is not None and cos_in is not None:
         return _coated(scene, tri, p, table, cos_in, albedo)
     if scene.tri_texture is None or not scene.textures:
         return albedo, table.survive.take(tri)
