@@ -131,9 +131,9 @@ def test_tracer_albedo_per_incidence_matches_cycles(base):
     at 85 deg (base 0.5), by 60 % and 67 % for the layer alone.
 
     Tolerance: 1.5 % of Cycles' value for the model (benchmarks/coat_albedo.py: within
-    0.8 % at roughness 0.5, 1.4 % at normal incidence at roughness 1, where Cycles
-    estimates its layer from a coarser table), plus 4 standard errors of the photons'
-    binomial count and of Cycles' two halves."""
+    0.8 % at roughness 0.5, its largest elsewhere 1.4-1.5 % at normal incidence), plus
+    4 standard errors of the photons' sum (from its second moment) and of Cycles' two
+    halves combined."""
     coat = _coat_benchmark()
     scene = _probe_scene(base, 0.5)
     for theta in ANGLES:
