@@ -69,6 +69,17 @@ GROW = 2            # texels the chart is dilated by before denoising
 MIN_CHART_TEXELS = 64  # AUTO denoises an image whose median texel's chart has as many
 NOISE_TEXELS = 1 << 16  # texels whose denoised halves give the noise figure
 MIN_NOISE_CHARTS = 4  # ... and at least this many (their spread: the sampling error)
+# An image of more texels has its halves denoised on cells (``noise_cells``): squares of
+# NOISE_CELL texels of a chart, each in a crop with NOISE_CONTEXT texels of its chart
+# around it (and MARGIN beyond the chart's own edges), at least MIN_NOISE_CELLS of them.
+# Measured on the Cornell box at 512^2 per object, 500k photons (README "Numbers"): with
+# 32 texels of context a cell's figure is the whole chart's on the same texels within
+# -3 / +7 % (0.999-1.004 pooled; with 16: +4.5 %, with 8: +14 %, the cut edges read
+# noisier); six cells of 128^2 scatter the figure by 12 % (one sigma, 300 seeds) where
+# four or more whole charts scattered it by 18 % at more crop texels.
+NOISE_CELL = 128
+NOISE_CONTEXT = 32
+MIN_NOISE_CELLS = 6
 # AUTO denoises an image from this many photons per texel (photons_per_texel). Measured
 # on the Cornell box at 128^2 per object (README "Numbers"): the ungathered map denoised
 # is worse than the kernel at 100k photons (~1.3 per texel: 6.5 % against 5.9 %) and
@@ -388,6 +399,49 @@ def noise_charts(surface_id, keep, budget=NOISE_TEXELS, seed=0):
     return np.sort(ids[take])
 
 
+def cell_odds(predicted, texels):
+    """The probability of drawing each cell: half in proportion to its predicted noise,
+    half to its texels (a defensive mixture: a cell the predictor underrates is still
+    drawn as often as a uniform draw would, at least half)."""
+    predicted, texels = np.asarray(predicted, np.float64), np.asarray(texels, np.float64)
+    return 0.5 * predicted / predicted.sum() + 0.5 * texels / texels.sum()
+
+
+def noise_cells(sid, population, aux, budget=NOISE_TEXELS, seed=0):
+    """The cells of a large image whose halves are denoised for the noise figure: every
+    chart cut into squares of ``NOISE_CELL`` texels (from its box's corner), drawn with
+    replacement (``cell_odds``: half by the cell's predicted noise, the sum of ``aux``
+    over its ``population`` texels, half by their number), until ``budget`` texels, at
+    least ``MIN_NOISE_CELLS`` draws. The figure's texels are heavy-tailed (1 % of them,
+    the darkest, held 47 % of its sum on the Cornell box at 512^2 per object): drawn
+    uniformly, a few cells without them read it low and their spread says nothing of
+    it. Whole charts of a 1352^2 atlas are walls of 143k texels: four or more of them
+    cost seconds. Returns (the cell id of every texel of a chart (H, W), 0 elsewhere;
+    the cells as (chart, y0, y1, x0, x1), id k at k - 1; each id's odds; the ids
+    drawn, repeats kept)."""
+    units = np.zeros(sid.shape, np.int64)
+    cells = []
+    for i, (y0, y1, x0, x1) in sorted(_chart_boxes(sid).items()):
+        for a in range(y0, y1, NOISE_CELL):
+            for b in range(x0, x1, NOISE_CELL):
+                a1, b1 = min(a + NOISE_CELL, y1), min(b + NOISE_CELL, x1)
+                cells.append((i, a, a1, b, b1))
+                window = units[a:a1, b:b1]
+                window[sid[a:a1, b:b1] == i] = len(cells)
+    pop = np.asarray(population, bool)
+    counts = np.bincount(units[pop], minlength=len(cells) + 1)
+    predicted = np.bincount(units[pop], weights=np.asarray(aux, np.float64)[pop],
+                            minlength=len(cells) + 1)
+    counts[0], predicted[0] = 0, 0.0
+    if not predicted.sum() > 0:
+        return units, cells, np.zeros(len(cells) + 1), np.zeros(0, np.int64)
+    odds = cell_odds(predicted, counts)
+    rng = np.random.default_rng(int(seed))
+    draws = rng.choice(odds.size, size=4 * len(cells) + MIN_NOISE_CELLS, p=odds)
+    enough = int(np.searchsorted(np.cumsum(counts[draws]), budget)) + 1
+    return units, cells, odds, draws[:max(enough, MIN_NOISE_CELLS)]
+
+
 def denoise_bake(irradiance, lum_a, fraction_a, surface_id, valid, area, mask, threads=0,
                  seed=0):
     """The pipeline's call: the gathered indirect irradiance (H, W, 3) of one lightmap,
@@ -414,12 +468,13 @@ def denoise_image(irradiance, surface_id, valid, area, threads=0):
 
 
 def denoise_halves(irradiance, out, lum_a, fraction_a, surface_id, valid, area, mask,
-                   threads=0, seed=0):
+                   threads=0, seed=0, budget=NOISE_TEXELS):
     """The noise figure's input (``denoised_noise``): the two photon halves of
-    ``irradiance``, each scaled to a whole bake, denoised like the bake (``out``) on the
-    charts ``noise_charts`` picks (where it leaves some out, with the chart id of every
-    measured texel and the number of charts, for the figure's sampling error). None
-    without a half A."""
+    ``irradiance``, each scaled to a whole bake, denoised like the bake (``out``): on
+    every chart where the image has at most ``NOISE_TEXELS`` texels, else on the cells
+    ``noise_cells`` picks (then with every texel's cell, the predictor and the texels
+    the figure speaks of, for ``noise.relative_noise_rms``'s ratio estimate and its
+    sampling error); ``budget`` in place of NOISE_TEXELS. None without a half A."""
     f = float(fraction_a)
     if lum_a is None or not 0.0 < f < 1.0:
         return None
@@ -429,28 +484,78 @@ def denoise_halves(irradiance, out, lum_a, fraction_a, surface_id, valid, area, 
     lum_a = np.asarray(lum_a, np.float64)
     weight = np.ones(sid.shape) if area is None else np.asarray(area, np.float64)
     boxes = _chart_boxes(sid)
-    picked = noise_charts(sid, keep, seed=seed)
-    d_a, d_b = np.zeros(sid.shape), np.zeros(sid.shape)
-    for i in picked:
-        # Only the picked charts' crops: the halves as whole bakes, with the colour of
-        # the whole (the figure is of the luminance): A / f and B / (1 - f).
-        window, pads, inner = _crop(sid, int(i), boxes[int(i)], MARGIN)
-        rgb = irradiance[window]
-        lum = rgb @ LUMINANCE
-        share = np.divide(lum_a[window], lum, out=np.zeros_like(lum), where=lum > 0)
-        halves = np.concatenate([rgb * (share / f)[..., None],
-                                 rgb * ((1.0 - share) / (1.0 - f))[..., None]], axis=-1)
-        got = _filter_crop(np.pad(halves, pads + ((0, 0),)), np.pad(inner, pads),
-                           weight[window][inner], 2, threads)
-        for d, g in zip((d_a, d_b), got):
-            if g is not None:
-                d[window][inner] = g @ LUMINANCE
-            else:
-                d[window][inner] = 0.0
-    some = np.isin(sid, picked)
     mask = np.asarray(mask, bool) & keep
-    if picked.size == len(boxes):
-        return out @ LUMINANCE, d_a, d_b, mask
-    # Some charts: each chart's texels, for the figure's sampling error.
-    return (out @ LUMINANCE, d_a, d_b, mask & some, np.where(some, sid, 0),
-            np.bincount(np.where(mask, sid, 0).ravel()))
+    level = out @ LUMINANCE
+    d_a, d_b = np.zeros(sid.shape), np.zeros(sid.shape)
+    if noise_charts(sid, keep, budget).size == len(boxes):
+        for i, box in sorted(boxes.items()):
+            _denoise_halves_in(irradiance, lum_a, f, sid, weight, i, box, None, d_a, d_b,
+                               threads)
+        return level, d_a, d_b, mask
+    # The predictor of each texel's noise after the filter: Poisson's, Var(E) = phi E /
+    # area for photons of luminance phi, relative to the delivered level: phi / (area
+    # level), phi per chart from the undenoised halves' spread (their sum of squared
+    # differences over the sum of E / area).
+    lum = irradiance @ LUMINANCE
+    live = mask & (level > 0) & (weight > 0)
+    spread = f * (1.0 - f) * (lum_a[live] / f - (lum[live] - lum_a[live]) / (1.0 - f)) ** 2
+    ids = sid[live]
+    phi = np.bincount(ids, weights=spread) / np.maximum(
+        np.bincount(ids, weights=level[live] / weight[live]), 1e-300)
+    aux = np.zeros(sid.shape)
+    aux[live] = phi[ids] / (weight[live] * level[live])
+    units, cells, odds, draws = noise_cells(sid, live, aux, budget, seed)
+    written = np.zeros(sid.shape, bool)
+    for c in np.unique(draws):
+        i, a0, a1, b0, b1 = cells[c - 1]
+        y0, y1, x0, x1 = boxes[i]
+        c_ = NOISE_CONTEXT
+        box = (max(a0 - c_, y0), min(a1 + c_, y1), max(b0 - c_, x0), min(b1 + c_, x1))
+        _denoise_halves_in(irradiance, lum_a, f, sid, weight, i, box, (a0, a1, b0, b1),
+                           d_a, d_b, threads, _chart_means(irradiance, lum_a, f, sid, i),
+                           written)
+    return level, d_a, d_b, mask & np.isin(units, draws), units, odds, live, draws
+
+
+def _chart_means(irradiance, lum_a, f, sid, i):
+    """The luminance means of chart ``i``'s two halves as whole bakes (A / f, B / (1 - f)):
+    the exposure the chart's whole crop is denoised at."""
+    own = sid == i
+    lum = irradiance[own] @ LUMINANCE
+    a = lum_a[own]
+    share = np.divide(a, lum, out=np.zeros_like(lum), where=lum > 0)
+    return float(np.mean(lum * (share / f))), float(np.mean(lum * ((1.0 - share) / (1.0 - f))))
+
+
+def _denoise_halves_in(irradiance, lum_a, f, sid, weight, i, box, cell, d_a, d_b, threads,
+                       means=None, written=None):
+    """The two halves of chart ``i`` denoised in the crop of ``box`` (its box, or a cell's
+    with context): the halves as whole bakes, with the colour of the whole (the figure
+    is of the luminance), A / f and B / (1 - f); their luminance written into ``d_a``,
+    ``d_b`` at the chart's texels of the crop, or of ``cell`` (y0, y1, x0, x1) only and
+    the ring of one texel around it that no cell's own texels hold yet (``written``:
+    those, updated; a resampled layout's bilinear sources reach one texel past a cell)."""
+    window, pads, inner = _crop(sid, i, box, MARGIN)
+    rgb = irradiance[window]
+    lum = rgb @ LUMINANCE
+    share = np.divide(lum_a[window], lum, out=np.zeros_like(lum), where=lum > 0)
+    halves = np.concatenate([rgb * (share / f)[..., None],
+                             rgb * ((1.0 - share) / (1.0 - f))[..., None]], axis=-1)
+    got = _filter_crop(np.pad(halves, pads + ((0, 0),)), np.pad(inner, pads),
+                       weight[window][inner], 2, threads, means=means)
+    target, band = inner, None
+    if cell is not None:
+        ys = np.arange(window[0].start, window[0].stop)[:, None]
+        xs = np.arange(window[1].start, window[1].stop)[None, :]
+        target = inner & (ys >= cell[0]) & (ys < cell[1]) & (xs >= cell[2]) & (xs < cell[3])
+        band = inner & (ys >= cell[0] - 1) & (ys < cell[1] + 1) & (xs >= cell[2] - 1) & \
+            (xs < cell[3] + 1) & ~target & ~written[window]
+    for d, g in zip((d_a, d_b), got):
+        values = np.zeros(inner.shape)
+        if g is not None:
+            values[inner] = g @ LUMINANCE
+        if band is not None:
+            d[window][band] = values[band]
+        d[window][target] = values[target]
+    if written is not None:
+        written[window] |= target

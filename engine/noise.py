@@ -132,27 +132,51 @@ def relative_noise_rms(groups, fraction_a):
     """sqrt(mean(Var_i / level_i^2)) over the masked texels with level > 0, Var = f (1 - f)
     (D_A - D_B)^2 the variance of a bake of n photons from two independent ones of f n
     and (1 - f) n photons, each scaled to a whole bake (D_A = A / f, D_B = B / (1 - f)).
-    ``groups``: per image (level, D_A, D_B, mask), or (level, D_A, D_B, mask, charts,
-    sizes) where only some charts were measured (denoise.noise_charts): ``charts`` (H, W)
-    the chart id of each measured texel (0 elsewhere), ``sizes`` the texels every chart
-    would have been measured at (indexed by id). Then ``sampling_error`` says how far
-    the figure may be from the one over every chart: the mean R is a texel-weighted
-    mean of the measured charts' means r_i, each r_i = r + e_i with e_i independent of
-    spread s^2 (estimated from the measured charts), so R - R_all = sum over measured
-    of x_i e_i (1/X_m - 1/X) - sum over the others of x_j e_j / X, whose variance
-    s^2 (sum_m x_i^2 (1/X_m - 1/X)^2 + sum_o x_j^2 / X^2) is known from the sizes; the
-    figure sqrt(R) has half R's relative error. A NoiseEstimate, or None."""
+    ``groups``: per image (level, D_A, D_B, mask), or one of two forms where only part
+    of the image was measured, whose ``sampling_error`` then says how far the figure
+    may be from the one over every texel:
+
+    - (level, D_A, D_B, mask, charts, sizes), some charts measured
+      (denoise.noise_charts): ``charts`` (H, W) the chart id of each measured texel (0
+      elsewhere), ``sizes`` the texels every chart would have been measured at (indexed
+      by id). The mean R is a texel-weighted mean of the measured charts' means r_i,
+      each r_i = r + e_i with e_i independent of spread s^2 (estimated from the measured
+      charts), so R - R_all = sum over measured of x_i e_i (1/X_m - 1/X) - sum over the
+      others of x_j e_j / X, whose variance s^2 (sum_m x_i^2 (1/X_m - 1/X)^2 + sum_o
+      x_j^2 / X^2) is known from the sizes;
+    - (level, D_A, D_B, mask, units, odds, population, draws), cells drawn
+      (denoise.noise_cells): ``units`` (H, W) every texel's cell id, ``odds`` per id
+      the probability p_c it was drawn with, ``population`` (H, W) the texels the
+      figure speaks of (``mask``: those of them measured), ``draws`` the ids drawn
+      with replacement. Hansen and Hurwitz's estimate of the image's sum, the mean
+      over the draws of y_c / p_c (y_c: the cell's sum), is unbiased whatever the
+      odds, and so is its variance, var(y / p) / draws: odds that follow the cells'
+      noise only make it small.
+
+    The figure sqrt(R) has half R's relative error. A NoiseEstimate, or None."""
     f = float(fraction_a)
     if not (0.0 < f < 1.0):
         return None
     rel_sum, count = 0.0, 0
     measured, others = [], []  # per chart (sum of squared relative noise, texels)
+    cells, population, cell_texels = [], 0, 0  # per image (estimate, its variance)
     for group in groups:
         level, d_a, d_b, mask = group[:4]
         level = np.asarray(level, np.float64)
         mask = np.asarray(mask, bool) & (level > 0)
         diff = np.asarray(d_a, np.float64)[mask] - np.asarray(d_b, np.float64)[mask]
         rel = f * (1.0 - f) * diff ** 2 / level[mask] ** 2
+        if len(group) > 6:
+            units, odds = np.asarray(group[4]), np.asarray(group[5], np.float64)
+            pop = np.asarray(group[6], bool) & (level > 0)
+            draws = np.asarray(group[7], np.int64)
+            y = np.bincount(units[mask], weights=rel, minlength=odds.size)
+            g = y[draws] / odds[draws]  # each draw's estimate of the image's sum
+            cells.append((float(g.mean()), None if draws.size < 2 else
+                          float(np.var(g, ddof=1)) / draws.size))
+            population += int(pop.sum())
+            cell_texels += int(mask.sum())
+            continue
         rel_sum += float(np.sum(rel))
         count += int(mask.sum())
         if len(group) > 4:
@@ -166,6 +190,8 @@ def relative_noise_rms(groups, fraction_a):
             rest = ~seen & (sizes > 0)
             rest[0] = False
             others += list(sizes[rest])
+    if cells:
+        return _cell_estimate(cells, population, rel_sum, count, cell_texels)
     if count == 0:
         return None
     ratio = rel_sum / count
@@ -182,6 +208,22 @@ def relative_noise_rms(groups, fraction_a):
                             + float(np.sum(x_o ** 2)) / big_x ** 2)
             error = float(np.sqrt(var)) / (2.0 * ratio)
     return NoiseEstimate(relative=float(np.sqrt(ratio)), texels=count, sampling_error=error)
+
+
+def _cell_estimate(cells, population, rel_sum, count, measured):
+    """relative_noise_rms's figure where cells were drawn: per image the estimate of its
+    sum of squared relative noise and that estimate's variance (None: one draw), over
+    ``population`` texels (``measured`` of them denoised), the images measured whole
+    adding their exact ``rel_sum`` over ``count`` texels."""
+    texels = population + count
+    if texels == 0:
+        return None
+    ratio = (rel_sum + sum(c[0] for c in cells)) / texels
+    error = None  # one draw: its spread says nothing of the others
+    if ratio > 0 and all(c[1] is not None for c in cells):
+        error = float(np.sqrt(sum(c[1] for c in cells))) / texels / (2.0 * ratio)
+    return NoiseEstimate(relative=float(np.sqrt(ratio)), texels=count + measured,
+                         sampling_error=error)
 
 
 def photons_for_noise(photons, noise, target):

@@ -141,13 +141,23 @@ class Layout:
 
     def noise_group(self, group):
         """One image's tuple for ``noise.relative_noise_rms`` (level, D_A, D_B, mask[,
-        charts, sizes]) of internal texels, resampled to the user's: where only some
-        internal charts were measured, a user texel is measured where its internal
-        chart was, and the sizes count the user texels of every internal chart."""
+        charts, sizes] or [, cells, odds, population, draws]) of internal texels,
+        resampled to the user's: where only some internal charts (cells) were measured,
+        a user texel is measured where its internal chart (cell) was, and the sizes
+        count the user texels of every internal chart."""
         level, d_a, d_b, mask = (self.apply(group[0]), self.apply(group[1]),
                                  self.apply(group[2]), self.noise_mask())
         if len(group) <= 4:
             return level, d_a, d_b, mask
+        if len(group) > 6:
+            # Drawn cells (denoise.noise_cells): a user texel is of the cell of its
+            # main source, and measured where that cell was drawn (its other sources
+            # lie within a texel of it: the denoised ring around every drawn cell).
+            main = np.take_along_axis(self.index, np.argmax(self.weight, axis=-1)[..., None],
+                                      axis=-1)[..., 0]
+            units = np.where(self.valid, np.asarray(group[4]).reshape(-1)[main], 0)
+            drawn = mask & np.isin(units, group[7])
+            return level, d_a, d_b, drawn, units, group[5], mask, group[7]
         picked = np.unique(np.asarray(group[4])[np.asarray(group[4]) > 0])
         some = np.isin(self.chart, picked)
         sizes = np.bincount(np.where(mask, self.chart, 0).ravel(),

@@ -634,6 +634,8 @@ def gather_surface(flux, area, surface_id, normal, position, coverage, flux_sq=N
     ctx = gl_context.get_context()
     if ctx is None:
         return None
+    if int(n_max) == 0:
+        return ungathered(flux, area, surface_id, coverage, flux_a, valid)
     flux, area, sid, normal, position, extra, ref = prepare(
         flux, area, surface_id, normal, position, coverage, flux_sq, flux_a, valid, objects,
         dark_share)
@@ -646,6 +648,31 @@ def gather_surface(flux, area, surface_id, normal, position, coverage, flux_sq=N
     return SurfaceGatherResult(
         irradiance=np.ascontiguousarray(out0[..., :3]), lum_a=out1[..., 0].copy(),
         radius=np.rint(out0[..., 3]).astype(np.int32), world=cut, method_used="GPU")
+
+
+def ungathered(flux, area, surface_id, coverage, flux_a=None, valid=None):
+    """The surface gather at radius 0 (n_max = 0: the denoiser's input): each texel's own
+    flux / area, in float32 as the shader computes it (its only neighbour is itself, with
+    weight 1, and nothing is cut), without the GL passes and ``prepare``'s per-texel
+    moments, reference level and texel size, which only a wider radius reads. Bit for
+    bit the GPU pass's output (tests/test_surface_gather.py); at 1352^2 it took 2.3 s
+    through the passes."""
+    sid = np.asarray(surface_id)
+    area = np.asarray(area, dtype=np.float64)
+    keep = (sid > 0) & (np.asarray(coverage) > 0) & (area > 0)
+    if valid is not None:
+        keep &= np.asarray(valid, dtype=bool)
+    a32 = np.where(keep, area, 0.0).astype(np.float32)
+    safe = np.where(keep, a32, np.float32(1.0))
+    e = np.where(keep[..., None], np.asarray(flux, dtype=np.float32), np.float32(0.0))
+    e /= safe[..., None]
+    lum_a = np.zeros(sid.shape, np.float32)
+    if flux_a is not None:
+        la = (np.asarray(flux_a, dtype=np.float64) @ _LUMA).astype(np.float32)
+        lum_a = np.where(keep, la, np.float32(0.0)) / safe
+    return SurfaceGatherResult(irradiance=e, lum_a=lum_a,
+                               radius=np.zeros(sid.shape, np.int32),
+                               world=np.zeros(sid.shape, bool), method_used="GPU")
 
 
 class Gatherer:

@@ -364,3 +364,99 @@ def test_the_report_breaks_the_seconds_down_by_stage():
     assert sum(stages.values()) <= job.report.seconds * 1.01
     assert sum(stages.values()) >= 0.5 * job.report.seconds
     assert job.report.stage_text().startswith("read scene ")
+
+
+def _six_charts(photons_per_texel, seed):
+    """Six 200 x 224 charts (268,800 texels, past NOISE_TEXELS) lit by smooth gradients,
+    each chart brighter than the last (1x to 9x over the image), and a Poisson photon
+    map of them split into halves A and B (f = 1/2). Returns (sid, area, level (H, W),
+    irradiance (H, W, 3) grey, lum_a (H, W))."""
+    h, w = 432, 696
+    sid = np.zeros((h, w), np.int64)
+    for r in range(2):
+        for c in range(3):
+            sid[8 + 212 * r:208 + 212 * r, 8 + 228 * c:232 + 228 * c] = 1 + 3 * r + c
+    yy, xx = np.mgrid[0:h, 0:w]
+    level = np.where(sid > 0, (1.0 + (xx % 228) / 228.0) * (1.0 + (yy % 212) / 424.0)
+                     * (1.0 + sid) / 3.0, 0.0)
+    area = np.where(sid > 0, 1e-4, 0.0)
+    rng = np.random.default_rng(seed)
+    half = np.where(sid > 0, 0.5 * photons_per_texel * level, 0.0)
+    n_a, n_b = rng.poisson(half), rng.poisson(half)
+    e = (n_a + n_b) / photons_per_texel
+    grey = float(np.sum(LUMINANCE))
+    return sid, area, level * grey, np.repeat(e[..., None], 3, axis=2), n_a / photons_per_texel * grey
+
+
+@needs_oidn
+def test_noise_figure_on_cells_agrees_with_the_delivered_noise():
+    """A large image's noise figure from drawn cells (noise_cells: six cells of 128^2,
+    each with its context) against the figure from every chart, and both against the
+    delivered lightmap's own noise, measured over five independent photon maps of the
+    same light (the spread of the five denoised lightmaps per texel): the cells' figure
+    within 3 of its stated sigmas of the whole charts' (its sampling error, a t-like
+    estimate from six draws), the whole charts' within 15 % of the measured noise
+    (measured: 6 % under it), and the figure below the delivered error against the
+    known level, which adds the filter's blur to the noise."""
+    from photon_gather.engine import noise
+
+    delivered = []
+    for seed in range(3, 8):
+        sid, area, truth, irradiance, lum_a = _six_charts(4.0, seed)
+        delivered.append(denoise.denoise_image(irradiance, sid, None, area))
+    sid, area, truth, irradiance, lum_a = _six_charts(4.0, 3)
+    keep = sid > 0
+    out = delivered[0]
+    lum = np.array([d @ LUMINANCE for d in delivered])
+    measured = math.sqrt(np.mean(lum.var(axis=0, ddof=1)[keep] / truth[keep] ** 2))
+    error = math.sqrt(np.mean((lum[0][keep] / truth[keep] - 1.0) ** 2))
+    whole = noise.relative_noise_rms([denoise.denoise_halves(
+        irradiance, out, lum_a, 0.5, sid, None, area, keep, budget=1 << 30)], 0.5)
+    assert whole.sampling_error == 0.0
+    assert abs(whole.relative / measured - 1.0) < 0.15, (whole, measured)
+    assert whole.relative < error
+    for seed in (0, 1):
+        halves = denoise.denoise_halves(irradiance, out, lum_a, 0.5, sid, None, area, keep,
+                                        seed=seed)
+        assert len(halves) == 8 and halves[3].sum() < keep.sum() / 2
+        est = noise.relative_noise_rms([halves], 0.5)
+        assert est.sampling_error > 0
+        assert abs(est.relative / whole.relative - 1.0) <= 3.0 * est.sampling_error, \
+            (est, whole)
+
+
+def test_drawn_cells_state_their_sampling_error():
+    """The figure from cells drawn by noise_cells (half by a predictor, half by size)
+    against the figure over every texel, on a test map of six charts whose texels'
+    relative noise is heavy-tailed (the darkest texels hold most of it) and which the
+    predictor gets wrong by 4x in variance on a third of each chart: over 60 seeds the
+    deviation over the stated sampling error is centred and of about unit spread."""
+    from photon_gather.engine import noise
+
+    sid, area, truth, _, _ = _six_charts(4.0, 3)
+    rng = np.random.default_rng(8)
+    keep = sid > 0
+    yy, xx = np.mgrid[0:sid.shape[0], 0:sid.shape[1]]
+    # Per-texel sigma of a half as a whole bake: ~ 1 / sqrt(level), 2x more on the
+    # right-hand third of each chart (the predictor below does not know).
+    sigma = np.where(keep, 0.05 / np.sqrt(np.maximum(truth, 1e-30)) * np.where(xx % 228 > 150, 2.0, 1.0), 0.0)
+    d_a = truth + sigma * truth * rng.standard_normal(sid.shape)
+    d_b = truth + sigma * truth * rng.standard_normal(sid.shape)
+    full = noise.relative_noise_rms([(truth, d_a, d_b, keep)], 0.5)
+    aux = np.where(keep, 1.0 / np.maximum(truth, 1e-30), 0.0)
+    z = []
+    for seed in range(60):
+        units, _, odds, draws = denoise.noise_cells(sid, keep, aux, seed=seed)
+        assert draws.size >= denoise.MIN_NOISE_CELLS
+        est = noise.relative_noise_rms([(truth, d_a, d_b, keep & np.isin(units, draws),
+                                         units, odds, keep, draws)], 0.5)
+        z.append((est.relative / full.relative - 1.0) / est.sampling_error)
+    z = np.asarray(z)
+    # Six draws: the stated error is itself estimated from their spread (Student's t
+    # with 5 degrees of freedom has an RMS of 1.29, and a draw of six alike cells
+    # states a small error: heavier tails); measured on this map with noise seeds 8-11:
+    # RMS 1.29-1.31, the largest |z| 5.4-5.8, mean -0.01 to -0.03.
+    rms = float(np.sqrt(np.mean(z ** 2)))
+    assert 0.6 < rms < 1.6, z
+    assert np.abs(z).max() < 8.0, z
+    assert abs(z.mean()) < 0.5, z

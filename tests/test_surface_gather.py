@@ -91,6 +91,33 @@ def test_gpu_matches_reference(gl_ctx, radii):
     assert np.abs(gpu.lum_a - ref.lum_a)[covered].max() <= 1e-4 * scale
 
 
+def test_radius_zero_is_the_gpu_pass_bit_for_bit(gl_ctx):
+    """n_max = 0 (the denoiser's input) skips the GL passes (``ungathered``): the same
+    float32 values as the shader's pass at radius 0, bit for bit, on a split plane with
+    invalid and part-covered texels, and the float64 reference's to float32 rounding."""
+    maps = plane_layout(split=True)
+    flux, flux_sq, flux_a = photons_on(maps, 5_000, np.random.default_rng(4))
+    valid = np.random.default_rng(5).random(maps.surface_id.shape) > 0.1
+    kw = dict(valid=valid, n_min=0, n_max=0, target_noise=0.03)
+    fast = run(maps, flux, flux_sq, flux_a, "GPU", **kw)
+    # The shader's own pass at radius 0, as gather_surface ran it before the shortcut.
+    prepared = surface_gather.prepare(flux, maps.area, maps.surface_id, maps.normal,
+                                      maps.position, maps.coverage, flux_sq, flux_a, valid)
+    with gl_ctx:
+        out0, out1, cut = surface_gather._run_gpu(gl_ctx, *prepared, 0, 0, 0.03 ** 2, 0.9,
+                                                  surface_gather.PLANE_TOLERANCE, None)
+    out0[maps.surface_id == 0] = 0.0
+    assert np.array_equal(fast.irradiance.view(np.uint32),
+                          np.ascontiguousarray(out0[..., :3]).view(np.uint32))
+    assert np.array_equal(fast.lum_a.view(np.uint32), out1[..., 0].view(np.uint32))
+    assert not cut.any() and not fast.world.any() and not fast.radius.any()
+    ref = run(maps, flux, flux_sq, flux_a, "NUMPY", **kw)
+    # float32 operands against float64 ones rounded at the end: within 2 float32 ulps.
+    assert np.allclose(fast.irradiance, ref.irradiance, rtol=2.0 ** -22, atol=0.0)
+    assert np.allclose(fast.lum_a, ref.lum_a, rtol=2.0 ** -22, atol=0.0)
+    assert (fast.irradiance[maps.surface_id > 0] > 0).any()
+
+
 @pytest.mark.parametrize("impl", ["NUMPY", "GPU"])
 def test_seam_crossing_equals_the_uncut_estimator(impl, request):
     """A plane split by a UV seam into two islands gathers at the seam what the same
