@@ -44,9 +44,12 @@ def gather(run):
                                          _finish_ids(group), s.chart_padding)
     noise_start = time.perf_counter()
     if surface and all(g.lum_a is not None for g in run.groups):
-        estimate_noise_surface(run)
+        # The denoised figure covers the images baked without the denoiser too (their
+        # gathered halves, the same formula).
         if any(g.denoise for g in run.groups):
             estimate_noise_denoised(run)
+        else:
+            estimate_noise_surface(run)
         radii = np.concatenate([g.radius[g.maps.surface_id > 0] for g in run.groups])
         if radii.size and s.auto_kernel and not any(g.denoise for g in run.groups):
             run.report.radius_range = (int(radii.min()), int(np.median(radii)),

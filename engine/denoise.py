@@ -245,8 +245,28 @@ def run_filter(color, threads=0, input_scale=None, kind="RTLightmap"):
 # ----------------------------------------------------------------------------- charts
 
 def _chart_boxes(surface_id):
-    """{id: (y0, y1, x0, x1)} bounding boxes (inclusive-exclusive) of every chart."""
+    """{id: (y0, y1, x0, x1)} bounding boxes (inclusive-exclusive) of every chart: from
+    the rows and columns each id occurs in (one pass over the image, no sort)."""
     sid = np.asarray(surface_id)
+    if not (sid > 0).any():
+        return {}
+    top = int(sid.max())
+    h, w = sid.shape
+    if (top + 1) * (h + w) > 1 << 26:  # very many charts: sort the texels by id instead
+        return _chart_boxes_sorted(sid)
+    present = np.flatnonzero(np.bincount(sid.ravel(), minlength=top + 1)[1:]) + 1
+    rows = np.zeros((top + 1, h), bool)
+    rows[sid, np.arange(h)[:, None]] = True
+    cols = np.zeros((top + 1, w), bool)
+    cols[sid, np.arange(w)[None, :]] = True
+    boxes = {}
+    for i in present:
+        r, c = np.flatnonzero(rows[i]), np.flatnonzero(cols[i])
+        boxes[int(i)] = (int(r[0]), int(r[-1]) + 1, int(c[0]), int(c[-1]) + 1)
+    return boxes
+
+
+def _chart_boxes_sorted(sid):
     ys, xs = np.nonzero(sid > 0)
     ids = sid[ys, xs]
     order = np.argsort(ids, kind="stable")
@@ -407,7 +427,7 @@ def cell_odds(predicted, texels):
     return 0.5 * predicted / predicted.sum() + 0.5 * texels / texels.sum()
 
 
-def noise_cells(sid, population, aux, budget=NOISE_TEXELS, seed=0):
+def noise_cells(sid, population, aux, budget=NOISE_TEXELS, seed=0, boxes=None):
     """The cells of a large image whose halves are denoised for the noise figure: every
     chart cut into squares of ``NOISE_CELL`` texels (from its box's corner), drawn with
     replacement (``cell_odds``: half by the cell's predicted noise, the sum of ``aux``
@@ -418,16 +438,19 @@ def noise_cells(sid, population, aux, budget=NOISE_TEXELS, seed=0):
     it. Whole charts of a 1352^2 atlas are walls of 143k texels: four or more of them
     cost seconds. Returns (the cell id of every texel of a chart (H, W), 0 elsewhere;
     the cells as (chart, y0, y1, x0, x1), id k at k - 1; each id's odds; the ids
-    drawn, repeats kept)."""
+    drawn, repeats kept). ``boxes``: the charts' ``_chart_boxes`` where known."""
     units = np.zeros(sid.shape, np.int64)
     cells = []
-    for i, (y0, y1, x0, x1) in sorted(_chart_boxes(sid).items()):
-        for a in range(y0, y1, NOISE_CELL):
-            for b in range(x0, x1, NOISE_CELL):
-                a1, b1 = min(a + NOISE_CELL, y1), min(b + NOISE_CELL, x1)
-                cells.append((i, a, a1, b, b1))
-                window = units[a:a1, b:b1]
-                window[sid[a:a1, b:b1] == i] = len(cells)
+    t = NOISE_CELL
+    for i, (y0, y1, x0, x1) in sorted((_chart_boxes(sid) if boxes is None else boxes).items()):
+        rows, cols = -(-(y1 - y0) // t), -(-(x1 - x0) // t)
+        cells += [(i, y0 + t * r, min(y0 + t * (r + 1), y1), x0 + t * c,
+                   min(x0 + t * (c + 1), x1)) for r in range(rows) for c in range(cols)]
+        cell = len(cells) - rows * cols + 1 + ((np.arange(y0, y1) - y0) // t)[:, None] * cols \
+            + ((np.arange(x0, x1) - x0) // t)[None, :]
+        window = units[y0:y1, x0:x1]
+        own = sid[y0:y1, x0:x1] == i
+        window[own] = cell[own]
     pop = np.asarray(population, bool)
     counts = np.bincount(units[pop], minlength=len(cells) + 1)
     predicted = np.bincount(units[pop], weights=np.asarray(aux, np.float64)[pop],
@@ -504,27 +527,24 @@ def denoise_halves(irradiance, out, lum_a, fraction_a, surface_id, valid, area, 
         np.bincount(ids, weights=level[live] / weight[live]), 1e-300)
     aux = np.zeros(sid.shape)
     aux[live] = phi[ids] / (weight[live] * level[live])
-    units, cells, odds, draws = noise_cells(sid, live, aux, budget, seed)
+    units, cells, odds, draws = noise_cells(sid, live, aux, budget, seed, boxes)
     written = np.zeros(sid.shape, bool)
+    # Each chart's exposure: its halves' mean luminance over all its texels, as the
+    # whole chart's crop is denoised at.
+    on = sid > 0
+    n_ids = int(sid.max()) + 1
+    texels = np.maximum(np.bincount(sid[on], minlength=n_ids), 1)
+    mean_a = np.bincount(sid[on], weights=lum_a[on], minlength=n_ids) / f / texels
+    mean_b = np.bincount(sid[on], weights=lum[on] - lum_a[on], minlength=n_ids) / (1.0 - f) \
+        / texels
     for c in np.unique(draws):
         i, a0, a1, b0, b1 = cells[c - 1]
         y0, y1, x0, x1 = boxes[i]
         c_ = NOISE_CONTEXT
         box = (max(a0 - c_, y0), min(a1 + c_, y1), max(b0 - c_, x0), min(b1 + c_, x1))
         _denoise_halves_in(irradiance, lum_a, f, sid, weight, i, box, (a0, a1, b0, b1),
-                           d_a, d_b, threads, _chart_means(irradiance, lum_a, f, sid, i),
-                           written)
+                           d_a, d_b, threads, (mean_a[i], mean_b[i]), written)
     return level, d_a, d_b, mask & np.isin(units, draws), units, odds, live, draws
-
-
-def _chart_means(irradiance, lum_a, f, sid, i):
-    """The luminance means of chart ``i``'s two halves as whole bakes (A / f, B / (1 - f)):
-    the exposure the chart's whole crop is denoised at."""
-    own = sid == i
-    lum = irradiance[own] @ LUMINANCE
-    a = lum_a[own]
-    share = np.divide(a, lum, out=np.zeros_like(lum), where=lum > 0)
-    return float(np.mean(lum * (share / f))), float(np.mean(lum * ((1.0 - share) / (1.0 - f))))
 
 
 def _denoise_halves_in(irradiance, lum_a, f, sid, weight, i, box, cell, d_a, d_b, threads,
