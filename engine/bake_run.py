@@ -191,7 +191,7 @@ class BakeReport:
                 ", denoised" if self.denoiser != "none" else
                 ", per texel" if self.radius_range is not None else "")
             if self.noise_sampling_error:
-                text += (f"; on sampled charts, "
+                text += (f"; on sampled cells, "
                          f"±{self.noise_sampling_error * self.noise:.1%}")
             if self.noise > self.target_noise > 0:
                 text += (f"; {self.target_noise:.1%} needs ~"
