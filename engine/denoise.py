@@ -75,8 +75,8 @@ MIN_NOISE_CHARTS = 4  # ... and at least this many (their spread: the sampling e
 # Measured on the Cornell box at 512^2 per object, 500k photons (README "Numbers"): with
 # 32 texels of context a cell's figure is the whole chart's on the same texels within
 # -3 / +7 % (0.999-1.004 pooled; with 16: +4.5 %, with 8: +14 %, the cut edges read
-# noisier); six cells of 128^2 scatter the figure by 12 % (one sigma, 300 seeds) where
-# four or more whole charts scattered it by 18 % at more crop texels.
+# noisier); six draws of cells of 128^2 scatter the figure by 13 % (one sigma, 300
+# seeds) where four or more whole charts scattered it by 18 % at a similar crop area.
 NOISE_CELL = 128
 NOISE_CONTEXT = 32
 MIN_NOISE_CELLS = 6
@@ -494,10 +494,11 @@ def denoise_halves(irradiance, out, lum_a, fraction_a, surface_id, valid, area, 
                    threads=0, seed=0, budget=NOISE_TEXELS):
     """The noise figure's input (``denoised_noise``): the two photon halves of
     ``irradiance``, each scaled to a whole bake, denoised like the bake (``out``): on
-    every chart where the image has at most ``NOISE_TEXELS`` texels, else on the cells
-    ``noise_cells`` picks (then with every texel's cell, the predictor and the texels
-    the figure speaks of, for ``noise.relative_noise_rms``'s ratio estimate and its
-    sampling error); ``budget`` in place of NOISE_TEXELS. None without a half A."""
+    every chart where ``noise_charts`` would take them all (at most ``budget`` texels,
+    or at most MIN_NOISE_CHARTS charts), else on the cells ``noise_cells`` draws (then
+    with every texel's cell, the cells' odds, the texels the figure speaks of and the
+    draws, for ``noise.relative_noise_rms``'s estimate and its sampling error). None
+    without a half A."""
     f = float(fraction_a)
     if lum_a is None or not 0.0 < f < 1.0:
         return None
