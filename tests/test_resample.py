@@ -150,3 +150,42 @@ def test_no_internal_uv_layer_or_image_is_left():
             job.run()
         assert job.groups[0].layout is not None  # the internal atlas was built
         assert file_state() == state
+
+
+@needs_oidn
+def test_noise_figure_of_drawn_cells_is_carried_into_the_user_layout():
+    """The noise figure's drawn cells (denoise.noise_cells, as a large internal atlas has
+    them) resampled into the user's texels (Layout.noise_group): a user texel is of its
+    main source's cell, and the figure from the drawn cells is within 3 of its stated
+    sigmas of the figure over every user texel. Halves of known noise (3 % per texel as
+    a whole bake) stand in for the denoised ones, kept only on the drawn cells and the
+    ring of one texel around them, as denoise_halves writes them."""
+    from photon_gather.engine import noise
+
+    sphere, _ = _sphere("LIGHTMAP")
+    job = run_job(photons=100_000, resolution=128, uv_source="EXISTING")
+    group = job.groups[0]
+    layout = group.layout
+    internal_maps, _, _, internal_valid = group.internal
+    sid = np.where(internal_valid, internal_maps.surface_id, 0).astype(np.int64)
+    keep = sid > 0
+    rng = np.random.default_rng(2)
+    level = np.where(keep, 1.0 + 0.5 * internal_maps.position[..., 2], 0.0)
+    d_a = level * (1.0 + 0.03 * math.sqrt(2.0) * rng.standard_normal(sid.shape))
+    d_b = level * (1.0 + 0.03 * math.sqrt(2.0) * rng.standard_normal(sid.shape))
+    full = noise.relative_noise_rms([layout.noise_group((level, d_a, d_b, keep))], 0.5)
+    for seed in (0, 1):
+        units, _, odds, draws = denoise.noise_cells(sid, keep, np.where(keep, 1.0, 0.0),
+                                                    budget=4000, seed=seed)
+        drawn = np.isin(units, draws)
+        ring = np.pad(drawn, 1)
+        ring = np.any([ring[1 + dy:ring.shape[0] - 1 + dy, 1 + dx:ring.shape[1] - 1 + dx]
+                       for dy in (-1, 0, 1) for dx in (-1, 0, 1)], axis=0)
+        cut_a, cut_b = np.where(ring, d_a, 0.0), np.where(ring, d_b, 0.0)
+        user = layout.noise_group((level, cut_a, cut_b, keep & drawn, units, odds, keep,
+                                   draws))
+        assert len(user) == 8 and 0 < user[3].sum() < user[6].sum()
+        est = noise.relative_noise_rms([user], 0.5)
+        assert est.sampling_error > 0
+        assert abs(est.relative / full.relative - 1.0) <= 3.0 * est.sampling_error, \
+            (est, full)
