@@ -166,6 +166,37 @@ def test_principled_coat_at_grazing_incidence_as_in_cycles():
     assert abs(ratio - 1.0) < 0.02 + 3 * sd, (ratio, sd)
 
 
+def test_a_face_coincident_with_a_wall_neither_traps_nor_loses_light():
+    """The Mitsuba box's ceiling mesh has a second face, facing up, coincident with it
+    over the luminaire. Cycles' rays end there (its bake of that ceiling is black
+    although the luminaire's back emits onto it, and with that face deleted its room
+    gets 2.4 % more light: README, Real scenes); the tracer's offset rays see one
+    opaque ceiling. A closed room's ceiling, 1 x 1 m of it over a point light, doubled
+    by such a face: the room's light is the plain room's. The same seed traces the same
+    photons until they reach the doubled part, so the two differ only by the paths
+    that hit it: 1 % is ~5 of the sum's standard errors at 300k photons (~0.2 %), while
+    light ending there would cut the room's light far more (a black square 1 mm under
+    that part of the ceiling, measured: 0.72 of the plain room's)."""
+    def room_light():
+        job = run_job(photons=300_000, resolution=48)
+        maps = job.groups[0].maps
+        ours = images_mod.read_pixels(room.photon_gather.lightmap)[..., :3].astype(float)
+        keep = (maps.coverage >= 0.999) & job.groups[0].valid
+        return float(np.sum((ours @ LUMINANCE)[keep] * maps.area[keep]) / maps.area[keep].sum())
+
+    room, block = closed_room(albedo=0.75)
+    scenes.add_light("POINT", location=(0.0, 0.0, 1.4), power=100.0)
+    select_only([room, block])
+    plain = room_light()
+    bm = bmesh.new()
+    bmesh.ops.create_grid(bm, x_segments=1, y_segments=1, size=0.5)  # 1 x 1 m, facing +z
+    bmesh.ops.translate(bm, vec=(0.0, 0.0, 2.0), verts=bm.verts)
+    scenes._object_from_bmesh("Cover", bm, room.material_slots[0].material)
+    select_only([room, block])
+    doubled = room_light()
+    assert doubled == pytest.approx(plain, rel=0.01), (doubled, plain)
+
+
 def _pane(name, z_rot=0.0, **inputs):
     """A 1.8 x 1.8 m square facing x, through the closed room's middle (x = -0.2), of a
     Principled material with ``inputs`` set."""
