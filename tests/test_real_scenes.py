@@ -170,7 +170,7 @@ def test_a_face_coincident_with_a_wall_neither_traps_nor_loses_light():
     """The Mitsuba box's ceiling mesh has a second face, facing up, coincident with it
     over the luminaire. Cycles' rays end there (its bake of that ceiling is black
     although the luminaire's back emits onto it, and with that face deleted its room
-    gets 2.4 % more light: README, Real scenes); the tracer's offset rays see one
+    gets 1.4 % more light: README, Limits); the tracer's offset rays see one
     opaque ceiling. A closed room's ceiling, 1 x 1 m of it over a point light, doubled
     by such a face: the room's light is the plain room's. The same seed traces the same
     photons until they reach the doubled part, so the two differ only by the paths
