@@ -262,9 +262,10 @@ def _data_scene(key):
 # Blender's Principled coat (Specular IOR Level 0.5, roughness 1) on every material,
 # which the bounce carries per incidence (scene_data._coat); this box measured +2.9 %
 # at 360^2 against 2 x 1024 samples (+0.3 % without the coat, which the closed rooms
-# and the Modern Hall need): the light in its luminaire's 0.5-unit gap under the
-# ceiling, not the coat (with an absorbing quad in the gap, in both bakes: 1.003;
-# README, Limits), so 3.5 %.
+# and the Modern Hall need): not the coat but Cycles' rays ending on the ceiling's
+# second face, coincident with it over the luminaire (with that face deleted, in both
+# bakes: 1.014; with an absorbing quad in the gap: 1.003; README, Limits). The scene is
+# tested as given, so 3.5 %.
 REAL_CORNELLS = [("cornell_box_mcguire", 168, 0.02), ("cornell_box_mitsuba", 184, 0.035)]
 
 
