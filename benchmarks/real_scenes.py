@@ -43,15 +43,16 @@ sys.path.insert(0, str(HERE))
 REF_SEEDS = (1001, 1002)
 
 # Atlas side: ~128^2 texels per object (the headline's "128^2 per object") for the two
-# Cornell boxes (1 and 7 objects); the hall and the room get 512^2 / 256^2 for 19 / 65
-# objects (low: minutes here). Reference samples: 2 x 1,024 for the boxes (474 s and
-# 1,202 s at load ~8), 2 x 32 for the hall (288 s; its noise is subtracted and the
-# energy's standard error is 0.1 %), 2 x 16 for the room (envmap through windows).
+# Cornell boxes (1 and 7 objects); the hall and the room get 512^2 / 1024^2 for 19 / 65
+# objects (low: minutes here; the room's 3,459 charts do not fit 256^2). Reference
+# samples: 2 x 1,024 for the boxes (474 s and 1,202 s at load ~8), 2 x 32 for the hall
+# (288 s; its noise is subtracted and the energy's standard error is 0.1 %), 2 x 16 for
+# the room (envmap through windows).
 SCENES = [
     dict(key="cornell_box_mcguire", res=336, photons=[300_000, 1_000_000], ref_spp=1024),
     dict(key="cornell_box_mitsuba", res=360, photons=[300_000, 1_000_000], ref_spp=1024),
     dict(key="modern_hall", res=512, photons=[1_000_000, 3_000_000], ref_spp=32),
-    dict(key="grey_white_room", res=256, photons=[1_000_000], ref_spp=16),
+    dict(key="grey_white_room", res=1024, photons=[1_000_000, 3_000_000], ref_spp=16),
 ]
 
 
