@@ -177,6 +177,13 @@ def run_scene(case, folder, cache_dir, maps_dir=None):
     log(f"== {key}: atlas {res}x{res}, photons {case['photons']}")
     t0 = time.perf_counter()
     loaded = load_scene(folder, key)
+    for name in case.get("drop_materials", ()):
+        # Diagnostics: the scene without the objects of a material, in both bakes (the
+        # reference's cache key is the layout's hash, so it is a reference of its own).
+        for ob in [o for o in bpy.context.scene.objects if o.type == "MESH" and any(
+                s.material is not None and s.material.name == name for s in o.material_slots)]:
+            log(f"  dropped '{ob.name}' (material '{name}')")
+            bpy.data.objects.remove(ob)
     pg = sys.modules["photon_gather"]
     if not hasattr(bpy.types.Scene, "photon_gather"):
         pg.register()
@@ -261,6 +268,9 @@ def main(argv=None):
     parser.add_argument("--photons", default=None, help="comma-separated photon counts")
     parser.add_argument("--ref-spp", type=int, default=None, help="samples per half reference")
     parser.add_argument("--cache", default=str(HERE / "cache"))
+    parser.add_argument("--drop-material", action="append", default=[],
+                        help="leave out the objects of this material, in both bakes "
+                             "(diagnostics: which surface a difference comes from)")
     parser.add_argument("--out", default=None, help="write the results as JSON here")
     parser.add_argument("--maps", default=None,
                         help="a folder to save each bake's maps in (ours, the halves, labels)")
@@ -277,6 +287,8 @@ def main(argv=None):
         cases = [dict(c, photons=[int(v) for v in args.photons.split(",")]) for c in cases]
     if args.ref_spp:
         cases = [dict(c, ref_spp=args.ref_spp) for c in cases]
+    if args.drop_material:
+        cases = [dict(c, drop_materials=args.drop_material) for c in cases]
     infos = []
     for case in cases:
         if not (folder / case["key"]).is_dir():
