@@ -452,14 +452,14 @@ class BakeRun:
         ``group.layout`` for the resampling. Nothing is written to the objects: the
         internal UVs live in this bake only. ``only_coarser``: a try, kept only where
         the internal atlas covers fewer texels than the user's layout
-        (``resample.COARSER``); else (or where
-        it does not fit at the chart padding, or the meshes are too many triangles for
-        a cheap try) the group stays in the user's layout, as if never tried."""
+        (``resample.COARSER``); else (or where it does not fit at the chart padding, or
+        the meshes are too many triangles for a cheap try) the group stays in the user's
+        layout, as if never tried."""
         from . import atlas, resample
 
         start = time.perf_counter()
         res = self.settings.resolution
-        user = (group.maps, group.uvs, group.chart_ids)
+        user_maps, user_uvs, user_charts = group.maps, group.uvs, group.chart_ids
         if not only_coarser:
             uvs = self._pack(group)
         elif sum(len(r.triangles) for r in group.records) > resample.TRY_TRIANGLES:
@@ -477,13 +477,13 @@ class BakeRun:
         group.maps = _rasterize(group, res)
         self.timed("texel maps", start)
         if only_coarser and (group.maps.surface_id > 0).sum() > \
-                resample.COARSER * (user[0].surface_id > 0).sum():
-            group.maps, group.uvs, group.chart_ids = user
+                resample.COARSER * (user_maps.surface_id > 0).sum():
+            group.maps, group.uvs, group.chart_ids = user_maps, user_uvs, user_charts
             return
         start = time.perf_counter()
-        triangle, point = resample.sample_points(user[1], uvs, res, res)
+        triangle, point = resample.sample_points(user_uvs, uvs, res, res)
         self.timed("atlas", start)
-        group.layout = resample.Layout(maps=user[0], uvs=user[1], chart_ids=user[2],
+        group.layout = resample.Layout(maps=user_maps, uvs=user_uvs, chart_ids=user_charts,
                                        triangle=triangle, point=point)
         self.report.resampled.append(f"'{group.image_name}' (internal {res} x {res})")
 

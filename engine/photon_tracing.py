@@ -745,7 +745,7 @@ def finish(sums, trace_plan, seconds, processes=1, tracer=""):
     """The TraceResult of exact sums that cover all of ``trace_plan``'s chunks, traced
     with ``tracer`` (raycast's resolved name). Sparse sums give ``TraceResult.touched``
     and no maps."""
-    touched = sums.touched() if getattr(sums, "sparse", False) else None
+    touched = sums.touched() if sums.sparse else None
     flux, flux_a, flux_sq = (None, None, None) if touched is not None else sums.maps()
     deposited, reflected = sums.account()
     dir_sums = getattr(sums, "dir_sums", None)

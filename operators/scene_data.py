@@ -266,9 +266,8 @@ def _coat(info, brdf):
 
     if brdf.kind != "PRINCIPLED" or brdf.metallic > 0 or info.transmission > 0:
         return
-    table = ggx.principled_coat(brdf.roughness, brdf.ior, brdf.specular_level,
-                                brdf.specular_tint)
-    info.coat = table
+    info.coat = ggx.principled_coat(brdf.roughness, brdf.ior, brdf.specular_level,
+                                    brdf.specular_tint)
 
 
 class MaterialTable:
