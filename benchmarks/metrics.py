@@ -218,6 +218,41 @@ def interior_texels(covered):
     return out
 
 
+def _box_count(mask, k):
+    """How many texels of ``mask`` lie in each texel's (2k+1)^2 box (outside the image:
+    none)."""
+    m = np.asarray(mask, dtype=np.int32)
+    h, w = m.shape
+    p = np.pad(m, k)
+    out = np.zeros((h, w), dtype=np.int32)
+    for dy in range(2 * k + 1):
+        for dx in range(2 * k + 1):
+            out += p[dy:dy + h, dx:dx + w]
+    return out
+
+
+UNLIT_BLOCK = 2  # unlit_texels: a dark place holds a whole 5 x 5 block of zeros
+
+
+def unlit_texels(half_a, half_b, covered, k=UNLIT_BLOCK):
+    """Covered texels no light reaches in the reference: zero in both halves, within a
+    zero region that holds a whole (2k+1)^2 block of zero (or uncovered) texels, i.e.
+    the zero set opened by that block. A lone zero texel among lit ones is the
+    reference's luck at few samples (a dim texel none of whose 2 x 16 paths found the
+    sky), not a dark place: hiding every zero texel keeps only the texels where the
+    reference was lucky, which biases the reference high over what is compared (the
+    Grey & White Room at 2 x 16 samples: ours / Cycles 0.934 with every zero hidden,
+    1.000 with this rule; 5 x 5 texels hold 800 of its samples, so a lit block is zero
+    with negligible probability). Real dark places (under a box without a bottom face,
+    behind furniture against a wall, a slit above a luminaire) are regions of many
+    texels and stay hidden whole."""
+    c = np.asarray(covered, dtype=bool)
+    zero = c & (np.asarray(half_a) == 0) & (np.asarray(half_b) == 0)
+    lit = c & ~zero
+    core = zero & (_box_count(lit, k) == 0)
+    return zero & (_box_count(core, k) > 0)
+
+
 def rasterize_uv(uv_triangles, width, height):
     """Which triangle covers each texel centre of a ``width`` x ``height`` image, with the
     barycentric coordinates there (pure numpy; for the benchmark's texel bookkeeping).

@@ -204,11 +204,13 @@ def run_scene(case, folder, cache_dir, maps_dir=None):
     left_out = sorted({n for n in names
                        if not comparable(bpy.data.materials.get(n.split("/", 1)[1]))})
     ok = np.array([n not in left_out for n in names] + [False])  # index -1: none
-    # Texels no light reaches in Cycles (both halves exactly 0: the floor inside a box
-    # without a bottom face; Mitsuba's 0.5 mm gap above its luminaire) are hidden, and
-    # the texels touching them too: there a texel average (ours) and Cycles' centre
-    # sample differ by definition (as the headline leaves out the band around boxes).
-    hidden = covered & (la == 0) & (lb == 0)
+    # Texels no light reaches in Cycles (both halves 0 over a whole 5 x 5 block: the
+    # floor inside a box without a bottom face; Mitsuba's 0.5 mm gap above its
+    # luminaire; not a lone texel the reference's few samples missed the light in:
+    # metrics.unlit_texels) are hidden, and the texels touching them too: there a texel
+    # average (ours) and Cycles' centre sample differ by definition (as the headline
+    # leaves out the band around boxes).
+    hidden = metrics.unlit_texels(la, lb, covered)
     near_hidden = ~metrics.interior_texels(~hidden) & ~hidden
     compared = (metrics.interior_texels(covered) & (labels >= 0) & ok[labels] & ~hidden
                 & ~near_hidden)

@@ -18,6 +18,7 @@ own resolution of one photon's deposit for up to 10^9 photons. Memory: two int64
 value instead of one float64 (7 values per texel: 112 bytes, 7 MB at 256^2).
 """
 import math
+import mmap
 
 import numpy as np
 
@@ -121,6 +122,66 @@ def reduce_chunk(packed, image_sizes, flux_exp, sq_exp, luminance):
         hi[:, 6:], lo[:, 6:] = to_words(sums[:, 6:], sq_exp)
         out.append((i, texels, hi, lo))
     return out
+
+
+def merge_parts(parts):
+    """(texels, hi, lo) parts of one image (texels ascending and unique within each) as
+    one: the words of a texel in several parts added as integers (exact, so any grouping
+    of chunks gives the same words)."""
+    texels = np.concatenate([t for t, _, _ in parts])
+    hi = np.concatenate([h for _, h, _ in parts])
+    lo = np.concatenate([low for _, _, low in parts])
+    if len(parts) > 1:
+        order = np.argsort(texels, kind="stable")
+        texels, hi, lo = texels[order], hi[order], lo[order]
+        first = np.flatnonzero(np.r_[True, texels[1:] != texels[:-1]])
+        texels = texels[first]
+        hi, lo = np.add.reduceat(hi, first, axis=0), np.add.reduceat(lo, first, axis=0)
+    return texels, hi, lo
+
+
+# The most memory the worker slots of one trace may take (SharedWords); a trace whose
+# slots would take more sends each task's words through the pipe instead.
+SHARED_BUDGET = 1 << 30
+
+
+class SharedWords:
+    """A trace's per-image words once per worker process, in memory the parent shares
+    with its forked workers (anonymous shared mmap, zero-filled): a worker adds its
+    chunks' words into its own slot, and the parent adds the slots into its sums once,
+    after the last chunk. No chunk's words then go through a pipe (at 256^2 a chunk's
+    words are ~7 MB; unpickling and adding them took the parent a fifth of a 2-process
+    trace's CPU). Integer adds: the same words as chunk by chunk."""
+
+    def __init__(self, image_sizes, slots):
+        self.hi, self.lo, self._buffers = [], [], []
+        for _ in range(int(slots)):
+            his, los = [], []
+            for w, h in image_sizes:
+                n = int(w) * int(h) * VALUES
+                for words in (his, los):
+                    buf = mmap.mmap(-1, max(8 * n, 8))
+                    self._buffers.append(buf)
+                    words.append(np.frombuffer(buf, np.int64, count=n).reshape(-1, VALUES))
+            self.hi.append(his)
+            self.lo.append(los)
+
+    @staticmethod
+    def nbytes(image_sizes, slots):
+        return int(slots) * sum(int(w) * int(h) for w, h in image_sizes) * VALUES * 16
+
+    def add(self, slot, reduced):
+        """A chunk's ``reduce_chunk`` output into worker ``slot``."""
+        for i, texels, hi, lo in reduced:
+            self.hi[slot][i][texels] += hi
+            self.lo[slot][i][texels] += lo
+
+    def add_to(self, sums):
+        """Every slot into the (dense) PhotonSums ``sums``."""
+        for his, los in zip(self.hi, self.lo):
+            for i, (hi, lo) in enumerate(zip(his, los)):
+                sums.hi[i] += hi
+                sums.lo[i] += lo
 
 
 class PhotonSums:
@@ -227,15 +288,7 @@ class PhotonSums:
                 out.append((np.zeros(0, np.int64), np.zeros((0, 3)),
                             np.zeros((0, 3), np.float32), np.zeros(0)))
                 continue
-            texels = np.concatenate([t for t, _, _ in parts])
-            hi = np.concatenate([h for _, h, _ in parts])
-            lo = np.concatenate([low for _, _, low in parts])
-            if len(parts) > 1:
-                order = np.argsort(texels, kind="stable")
-                texels, hi, lo = texels[order], hi[order], lo[order]
-                first = np.flatnonzero(np.r_[True, texels[1:] != texels[:-1]])
-                texels = texels[first]
-                hi, lo = np.add.reduceat(hi, first, axis=0), np.add.reduceat(lo, first, axis=0)
+            texels, hi, lo = merge_parts(parts)
             values = from_words(hi[:, :6], lo[:, :6], self.flux_exp)
             out.append((np.asarray(texels, np.int64), values[:, FLUX],
                         values[:, FLUX_A].astype(np.float32),

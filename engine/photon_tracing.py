@@ -603,6 +603,42 @@ def _run_chunk(k):
     return k, reduced, stats
 
 
+def shared_slots(n_chunks, image_sizes, workers):
+    """Whether the workers add their words into shared slots (``SharedWords``) rather
+    than sending each task's words to the parent: where the words the chunks would send
+    (up to a texel per photon, at most the image, per chunk) outweigh the slots'
+    (one image's words per worker, zeroed, then added up once), and the slots fit
+    SHARED_BUDGET. Measured (README "Tracers"): the demo Cornell box at 256^2, 1M
+    photons, 16 chunks: the parent's CPU 0.24 -> 0.04 s; the 512^2-per-object box's
+    1352^2 atlas at 500k-1M photons (8-16 chunks of a small share of the image each)
+    0.2 s slower with slots."""
+    texels = sum(int(w) * int(h) for w, h in image_sizes)
+    sent = int(n_chunks) * sum(min(int(w) * int(h), CHUNK) for w, h in image_sizes)
+    return sent >= int(workers) * texels and \
+        photon_sums.SharedWords.nbytes(image_sizes, workers) <= photon_sums.SHARED_BUDGET
+
+
+_SLOT = [None]  # a forked worker's slot in the trace's SharedWords
+
+
+def _take_slot(counter):
+    """Pool initializer: the next free slot of the trace's SharedWords."""
+    with counter.get_lock():
+        _SLOT[0] = counter.value
+        counter.value += 1
+
+
+def _run_chunk_shared(k):
+    """``_run_chunk`` in a forked worker whose words go into its slot of the trace's
+    SharedWords where it has them (the result then carries none)."""
+    k, reduced, stats = _run_chunk(k)
+    shared = _WORKER.get("shared")
+    if shared is None:
+        return k, reduced, stats
+    shared.add(_SLOT[0], reduced)
+    return k, [], stats
+
+
 def _pack_deposits(deposits, image_sizes):
     """The chunk's deposits as one (image, key, flux) per image: key = texel index for
     half A, texel index + W H for half B (int32: 2 W H < 2^31 up to 8192^2), so both
@@ -728,13 +764,22 @@ def trace_chunks(scene, lights, emitters, photons, max_bounces, seed, store_firs
                 absorb(done, _run_chunk(k))
         else:
             import multiprocessing
-            with multiprocessing.get_context("fork").Pool(workers) as pool:
-                # Integer sums do not depend on the order chunks arrive in; imap keeps it
-                # anyway. Leaving the block terminates the workers, also when a cancel or
-                # an error raises out of the loop.
-                for done, result in enumerate(pool.imap(_run_chunk, chunks), 1):
+            ctx = multiprocessing.get_context("fork")
+            shared = photon_sums.SharedWords(scene.image_sizes, workers) \
+                if not sums.sparse and shared_slots(len(chunks), scene.image_sizes, workers) \
+                else None
+            _WORKER["shared"] = shared
+            with ctx.Pool(workers, initializer=_take_slot,
+                          initargs=(ctx.Value("i", 0),)) as pool:
+                # Integer sums do not depend on the order chunks arrive in, nor on the
+                # slot they are added in; imap keeps the order anyway. Leaving the block
+                # terminates the workers, also when a cancel or an error raises out of
+                # the loop.
+                for done, result in enumerate(pool.imap(_run_chunk_shared, chunks), 1):
                     check_cancel()
                     absorb(done, result)
+            if shared is not None:
+                shared.add_to(sums)
     finally:
         _WORKER.clear()
     sums.processes = max(1, workers)

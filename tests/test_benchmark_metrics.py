@@ -404,3 +404,36 @@ def test_interior_texels_need_all_eight_neighbours():
     expected[2:5, 3:6] = False  # around the hole (3, 4): rows 2-4, columns 3-5
     assert (inner == expected).all()
     assert not metrics.interior_texels(np.ones((1, 5), dtype=bool)).any()  # image border
+
+
+def test_unlit_texels_hide_dark_places_not_the_references_luck():
+    # A lit field of irradiance 1 with a dark 12 x 12 block, and a reference whose halves
+    # are 2 samples each, a sample 5 with probability 0.2 and else 0 (mean 1): a lit
+    # texel is 0 in both halves with probability 0.8^4 = 0.41, as dim texels are in a
+    # 2 x 16-sample bake of a room lit through its windows.
+    rng = np.random.default_rng(3)
+    shape = (64, 64)
+    covered = np.zeros(shape, dtype=bool)
+    covered[2:-2, 2:-2] = True
+    dark = np.zeros(shape, dtype=bool)
+    dark[20:32, 30:42] = True
+    lit = covered & ~dark
+
+    def half():
+        samples = np.where(rng.random(shape + (2,)) < 0.2, 5.0, 0.0)
+        return np.where(lit, samples.mean(axis=-1), 0.0)
+
+    a, b = half(), half()
+    hidden = metrics.unlit_texels(a, b, covered)
+    # The dark place is hidden whole, and no lit texel is: a lit 5 x 5 box is all zero
+    # with probability 0.41^25 ~ 2e-10.
+    assert (hidden == dark).all()
+    ref = (a + b) / 2
+    kept = covered & ~hidden
+    # Mean of the kept lit texels: 1 within 4 sigma (a texel's (A + B) / 2 has variance
+    # 1 here; ~3,460 texels: sigma 0.017).
+    assert abs(ref[kept].mean() - 1.0) < 0.07
+    # Hiding every zero texel instead keeps the lucky ones only: the reference reads
+    # 1 / (1 - 0.41) = 1.69x too bright over what is compared.
+    naive = covered & ~((a == 0) & (b == 0))
+    assert ref[naive].mean() > 1.5

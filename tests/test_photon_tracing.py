@@ -142,6 +142,33 @@ def test_processes_give_the_same_lightmap_bit_for_bit(sphere):
     assert one.rays_cast == two.rays_cast == three.rays_cast
 
 
+@pytest.mark.skipif(pt.available_processes(2) < 2, reason="forked workers need Linux")
+@pytest.mark.parametrize("shared", [True, False])
+def test_workers_shared_slots_or_pipe_give_the_same_sums_bit_for_bit(sphere, monkeypatch,
+                                                                     shared):
+    """Workers add their chunks' words either into their own slot of shared memory
+    (``SharedWords``) or send them to the parent (where the slots would take too much
+    memory): integer adds, so the maps, the half-A maps, the squared luminance and the
+    energy account equal one process's to the bit."""
+    if not shared:
+        monkeypatch.setattr(pt.photon_sums, "SHARED_BUDGET", 0)
+    verts, faces = sphere
+    scene = make_scene(verts, faces, RHO)
+    # A texel per triangle: 4 chunks would send more words than 2 slots hold.
+    assert pt.shared_slots(4, scene.image_sizes, 2) == shared
+    light = L.Light("P", "POINT", (10.0, 10.0, 10.0))
+    one = pt.trace(scene, [light], [], 200_000, B, 5, False, processes=1)
+    two = pt.trace(scene, [light], [], 200_000, B, 5, False, processes=2)
+    assert two.processes == 2
+    for name in ("flux", "flux_a", "flux_sq"):
+        assert np.array_equal(getattr(one, name)[0], getattr(two, name)[0]), name
+    assert np.array_equal(one.deposited_by_bounce, two.deposited_by_bounce)
+    assert one.rays_cast == two.rays_cast and one.deposits == two.deposits
+    assert one.flux[0].sum() > 0
+    # Chunks of a small share of a large image send less than slots would hold.
+    assert not pt.shared_slots(8, [(1352, 1352)], 2)
+
+
 def test_cancel_stops_worker_processes(sphere):
     verts, faces = sphere
     scene = make_scene(verts, faces, RHO)
