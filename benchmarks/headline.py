@@ -118,6 +118,14 @@ CASES = [
          per_object=512, ref_spp=128, cycles_spp=[1, 2] + CYCLES_SPP,
          photons=[100_000, 300_000, 500_000, 1_000_000, 4_000_000, 16_000_000],
          probe_spp=(4, 32)),
+    # 2048^2 per object (issue 16): a 5416^2 atlas (0.9995 x 7 x 2048^2). Not in the
+    # default headline run (``--only cornell_gen_2048``): its reference of 2 x 32
+    # samples takes ~20 min here (per-texel noise ~18 %, subtracted; the 512^2 case's
+    # 2 x 128 would take over an hour), and a bake takes ~7 GB (1M photons: 6.9 GB).
+    dict(key="cornell_gen_2048", scene="cornell", layout="generated", res=5416,
+         per_object=2048, ref_spp=32, cycles_spp=[1, 2, 4],
+         photons=[1_000_000, 2_000_000, 4_000_000, 8_000_000],
+         probe_spp=(1, 2), on_request=True),
     # Issue 10's daylight rooms (room + cabinet, 2 objects: 184^2 = 1.03 x 2 x 128^2).
     # Measured 2026-12-16 at load ~2: one Cycles bake at 256 samples has 31 % noise per
     # texel in ~30 s in the sky room (portal and map sampling), 19 % in ~7 s in the sun
@@ -1109,9 +1117,10 @@ def main(args):
     run.load_addon()
     import bpy
     every = QUICK_CASES if args.quick else CASES
-    cases = every
+    cases = [c for c in every if not c.get("on_request")]  # those run by key only
     if args.only:
-        chosen = [c for c in every if c["key"] in args.only or c["scene"] in args.only]
+        chosen = [c for c in every if c["key"] in args.only or
+                  (c["scene"] in args.only and not c.get("on_request"))]
         # a Lightmap-Pack case needs its generated counterpart for the layout ratio
         keys = {c["key"] for c in chosen} | {c["compare_to"] for c in chosen
                                               if c.get("compare_to")}
