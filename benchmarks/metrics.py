@@ -241,8 +241,8 @@ def unlit_texels(half_a, half_b, covered, k=UNLIT_BLOCK):
     reference's luck at few samples (a dim texel none of whose 2 x 16 paths found the
     sky), not a dark place: hiding every zero texel keeps only the texels where the
     reference was lucky, which biases the reference high over what is compared (the
-    Grey & White Room at 2 x 16 samples: ours / Cycles 0.934 with every zero hidden,
-    1.000 with this rule; 5 x 5 texels hold 800 of its samples, so a lit block is zero
+    Grey & White Room at 2 x 16 samples, 3M photons: ours / Cycles 0.935 with every zero
+    hidden, 0.991 with this rule; 5 x 5 texels hold 800 of its samples, so a lit block is zero
     with negligible probability). Real dark places (under a box without a bottom face,
     behind furniture against a wall, a slit above a luminaire) are regions of many
     texels and stay hidden whole."""
