@@ -154,15 +154,14 @@ class SharedWords:
     trace's CPU). Integer adds: the same words as chunk by chunk."""
 
     def __init__(self, image_sizes, slots):
-        self.hi, self.lo, self._buffers = [], [], []
+        self.hi, self.lo = [], []
         for _ in range(int(slots)):
             his, los = [], []
             for w, h in image_sizes:
                 n = int(w) * int(h) * VALUES
-                for words in (his, los):
-                    buf = mmap.mmap(-1, max(8 * n, 8))
-                    self._buffers.append(buf)
-                    words.append(np.frombuffer(buf, np.int64, count=n).reshape(-1, VALUES))
+                for words in (his, los):  # each array keeps its mmap alive (its base)
+                    words.append(np.frombuffer(mmap.mmap(-1, max(8 * n, 8)), np.int64,
+                                               count=n).reshape(-1, VALUES))
             self.hi.append(his)
             self.lo.append(los)
 
