@@ -707,6 +707,11 @@ class BakeRun:
             run()
         if "error" in outcome:
             raise outcome["error"]
+        if outcome["result"].stalled:
+            self.warnings.add(
+                "A photon-tracing worker process stopped answering, so the photons were "
+                "traced again in Blender's own process (the same result, slower); if this "
+                "repeats, set Processes to 1 or the tracer to BVHTree")
         self._merge_round(outcome["result"])
         # A progressive bake's first round is its pilot (what the next rounds are
         # planned from): timed apart from the rounds after it.

@@ -517,17 +517,20 @@ def denoise_halves(irradiance, out, lum_a, fraction_a, surface_id, valid, area, 
                                threads)
         return level, d_a, d_b, mask
     # The predictor of each texel's noise after the filter: Poisson's, Var(E) = phi E /
-    # area for photons of luminance phi, relative to the delivered level: phi / (area
-    # level), phi per chart from the undenoised halves' spread (their sum of squared
+    # area for photons of luminance phi, relative to the level the figure divides by
+    # (noise.noise_level: the delivered level, floored): phi E / (area L^2), phi per chart from the undenoised halves' spread (their sum of squared
     # differences over the sum of E / area).
+    from .noise import noise_level
+
     lum = irradiance @ LUMINANCE
     live = mask & (level > 0) & (weight > 0)
+    floored = noise_level(level, live)  # what relative_noise_rms divides by
     spread = f * (1.0 - f) * (lum_a[live] / f - (lum[live] - lum_a[live]) / (1.0 - f)) ** 2
     ids = sid[live]
     phi = np.bincount(ids, weights=spread) / np.maximum(
         np.bincount(ids, weights=level[live] / weight[live]), 1e-300)
     aux = np.zeros(sid.shape)
-    aux[live] = phi[ids] / (weight[live] * level[live])
+    aux[live] = phi[ids] * level[live] / (weight[live] * floored[live] ** 2)
     units, cells, odds, draws = noise_cells(sid, live, aux, budget, seed, boxes)
     written = np.zeros(sid.shape, bool)
     # Each chart's exposure: its halves' mean luminance over all its texels, as the

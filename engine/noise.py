@@ -128,8 +128,27 @@ def estimate_from_halves(groups, fraction_a):
     return relative_noise_rms(scaled, f)
 
 
+# A texel's noise is relative to its level, or to DARK_SHARE of its image's mean level
+# (over the texels measured) where that is higher: the surface gather aims its relative
+# target at the same floor (surface_gather.reference_level, per object). Without it a
+# few texels the denoiser leaves near black divide their noise by ~0: a 2M-photon bake
+# at 2048^2 per object reported 397 % where its error against Cycles was 5.5 %.
+DARK_SHARE = 0.5
+
+
+def noise_level(level, texels):
+    """(H, W): the level each texel's noise is measured against, max(level_i, DARK_SHARE
+    x the mean level over ``texels`` (bool (H, W); those with level > 0))."""
+    level = np.asarray(level, np.float64)
+    use = np.asarray(texels, bool) & (level > 0)
+    if not use.any():
+        return level
+    return np.maximum(level, DARK_SHARE * float(level[use].mean()))
+
+
 def relative_noise_rms(groups, fraction_a):
-    """sqrt(mean(Var_i / level_i^2)) over the masked texels with level > 0, Var = f (1 - f)
+    """sqrt(mean(Var_i / L_i^2)) over the masked texels with level > 0, L_i = noise_level:
+    the texel's level, floored at DARK_SHARE of the image's mean; Var = f (1 - f)
     (D_A - D_B)^2 the variance of a bake of n photons from two independent ones of f n
     and (1 - f) n photons, each scaled to a whole bake (D_A = A / f, D_B = B / (1 - f)).
     ``groups``: per image (level, D_A, D_B, mask), or one of two forms where only part
@@ -164,11 +183,14 @@ def relative_noise_rms(groups, fraction_a):
         level, d_a, d_b, mask = group[:4]
         level = np.asarray(level, np.float64)
         mask = np.asarray(mask, bool) & (level > 0)
+        # The floor's mean over the texels the figure speaks of: all of them where
+        # cells were drawn, not only the drawn ones.
+        pop = np.asarray(group[6], bool) & (level > 0) if len(group) > 6 else mask
+        floored = noise_level(level, pop)
         diff = np.asarray(d_a, np.float64)[mask] - np.asarray(d_b, np.float64)[mask]
-        rel = f * (1.0 - f) * diff ** 2 / level[mask] ** 2
+        rel = f * (1.0 - f) * diff ** 2 / floored[mask] ** 2
         if len(group) > 6:
             units, odds = np.asarray(group[4]), np.asarray(group[5], np.float64)
-            pop = np.asarray(group[6], bool) & (level > 0)
             draws = np.asarray(group[7], np.int64)
             y = np.bincount(units[mask], weights=rel, minlength=odds.size)
             g = y[draws] / odds[draws]  # each draw's estimate of the image's sum

@@ -129,6 +129,9 @@ class TraceResult:
     # trace(sparse=True): per image (texels, flux, flux_a, flux_sq) over the texels the
     # photons touched (photon_sums.PhotonSums.touched), and flux / flux_a / flux_sq None.
     touched: list = None
+    # True where the forked workers stopped answering (STALL_SECONDS) and the photons
+    # were traced again in the calling process.
+    stalled: bool = False
 
     @property
     def cut_flux(self):
@@ -661,8 +664,8 @@ def _pack_deposits(deposits, image_sizes):
 def available_processes(requested=0):
     """Worker processes for tracing: ``requested`` (0 = every core). Workers are forked,
     inheriting the BVHTree (it cannot be pickled, and a fresh Python has no mathutils) and
-    building their own Embree scene after the fork (raycast.caster), so only where fork
-    is safe: Linux. Elsewhere tracing runs in the calling process."""
+    the Embree scene the parent committed before the fork (raycast.caster), so only where
+    fork is safe: Linux. Elsewhere tracing runs in the calling process."""
     import os
     import sys
     if not sys.platform.startswith("linux"):
@@ -707,6 +710,59 @@ def plan(scene, lights, emitters, photons, max_bounces, daylight=None):
                          paths * _lights.luminance(emitted) ** 2))
 
 
+# A forked worker can wait for good on a lock that another thread of the parent held at
+# the fork (seen once in a test run: a worker building its own Embree scene, stuck in
+# rtcCommitScene on oneTBB's state; the workers now inherit the parent's committed scene
+# instead, raycast's fork note). A guard against any such lock: the parent waits at most
+# STALL_SECONDS, and STALL_FACTOR times the slowest chunk so far, for the next chunk;
+# past that it ends the pool and traces every chunk again in its own process (the same
+# sums), and the report says so (TraceResult.stalled).
+STALL_SECONDS = 120.0
+STALL_FACTOR = 30.0
+_POLL_SECONDS = 0.25  # how often a wait for a chunk checks for a cancel
+
+
+class _WorkersStalled(Exception):
+    """A forked tracing worker sent nothing for longer than the stall limit."""
+
+
+def _trace_forked(chunks, workers, sums, absorb, check_cancel):
+    """The chunks traced by ``workers`` forked processes, each result passed to
+    ``absorb`` in chunk order; raises _WorkersStalled (the pool terminated) where the
+    next chunk takes longer than the stall limit."""
+    import multiprocessing
+    ctx = multiprocessing.get_context("fork")
+    # Built and committed here, before the fork: the workers only cast through the copy
+    # they inherit (raycast's fork note).
+    _raycast.caster(_WORKER["scene"])
+    shared = photon_sums.SharedWords(sums.image_sizes, workers) \
+        if not sums.sparse and shared_slots(len(chunks), sums.image_sizes, workers) \
+        else None
+    _WORKER["shared"] = shared
+    with ctx.Pool(workers, initializer=_take_slot,
+                  initargs=(ctx.Value("i", 0),)) as pool:
+        # Integer sums do not depend on the order chunks arrive in, nor on the slot
+        # they are added in; imap keeps the order anyway. Leaving the block terminates
+        # the workers, also when a cancel, a stall or an error raises out of the loop.
+        results = pool.imap(_run_chunk_shared, chunks)
+        slowest = 0.0
+        for done in range(1, len(chunks) + 1):
+            waited, limit = 0.0, max(STALL_SECONDS, STALL_FACTOR * slowest)
+            while True:
+                check_cancel()
+                try:
+                    result = results.next(timeout=_POLL_SECONDS)
+                    break
+                except multiprocessing.TimeoutError:
+                    waited += _POLL_SECONDS
+                    if waited >= limit:
+                        raise _WorkersStalled(f"no chunk for {waited:.0f} s") from None
+            slowest = max(slowest, float(result[2].get("chunk_seconds", 0.0)))
+            absorb(done, result)
+    if shared is not None:
+        shared.add_to(sums)
+
+
 def trace_chunks(scene, lights, emitters, photons, max_bounces, seed, store_first_hit,
                  chunks=None, progress=None, should_cancel=None, processes=1,
                  round_index=0, daylight=None, directions=0, directional=0, sparse=False):
@@ -725,9 +781,20 @@ def trace_chunks(scene, lights, emitters, photons, max_bounces, seed, store_firs
     if len(chunks) and (chunks[0] < 0 or chunks[-1] >= p.n_chunks):
         raise ValueError(f"chunks {chunks[0]}..{chunks[-1]} outside the trace's "
                          f"{p.n_chunks} chunks")
-    sums = photon_sums.PhotonSums(scene.image_sizes, max_bounces, p.flux_exp, p.sq_exp,
-                                  sparse=sparse)
-    sums.tracer = _raycast.resolve(scene.tracer)
+
+    def fresh_sums():
+        out = photon_sums.PhotonSums(scene.image_sizes, max_bounces, p.flux_exp, p.sq_exp,
+                                     sparse=sparse)
+        out.tracer = _raycast.resolve(scene.tracer)
+        out.dir_sums = _directional.DirectionSums(scene.image_sizes, p.flux_exp,
+                                                  first_hits=int(directional) == 2) \
+            if directional else None
+        out.dirs = [_dirs.DirectionMaps.empty(w, h, int(directions))
+                    for (w, h) in scene.image_sizes] if directions else None
+        out.stalled = False
+        return out
+
+    current = [fresh_sums()]
     _hit_table(scene)  # built here once, inherited by the forked workers
     _WORKER.clear()
     _WORKER.update(scene=scene, sources=p.sources, counts=p.counts, starts=p.starts,
@@ -736,14 +803,10 @@ def trace_chunks(scene, lights, emitters, photons, max_bounces, seed, store_firs
                    eps=EPS_RELATIVE * float(scene.scene_radius), spheres=light_spheres(lights),
                    round_index=int(round_index), flux_exp=p.flux_exp, sq_exp=p.sq_exp,
                    directions=int(directions), directional=int(directional))
-    sums.dir_sums = _directional.DirectionSums(scene.image_sizes, p.flux_exp,
-                                               first_hits=int(directional) == 2) \
-        if directional else None
-    sums.dirs = [_dirs.DirectionMaps.empty(w, h, int(directions))
-                 for (w, h) in scene.image_sizes] if directions else None
 
     def absorb(done, result):
         k, reduced, chunk_stats = result
+        sums = current[0]
         for i, *reservoirs in chunk_stats.pop("dirs", ()):
             sums.dirs[i].merge(*reservoirs)
         if "dir_sums" in chunk_stats:
@@ -758,30 +821,23 @@ def trace_chunks(scene, lights, emitters, photons, max_bounces, seed, store_firs
 
     workers = min(int(processes), len(chunks))
     try:
+        if workers > 1:
+            try:
+                _trace_forked(chunks, workers, current[0], absorb, check_cancel)
+            except _WorkersStalled:
+                # The pool is gone (terminated); what it sent is dropped and every chunk
+                # is traced again here: the same sums, bit for bit, only slower.
+                _WORKER["shared"] = None
+                current[0] = fresh_sums()
+                current[0].stalled = True
+                workers = 1
         if workers <= 1:
             for done, k in enumerate(chunks, 1):
                 check_cancel()
                 absorb(done, _run_chunk(k))
-        else:
-            import multiprocessing
-            ctx = multiprocessing.get_context("fork")
-            shared = photon_sums.SharedWords(scene.image_sizes, workers) \
-                if not sums.sparse and shared_slots(len(chunks), scene.image_sizes, workers) \
-                else None
-            _WORKER["shared"] = shared
-            with ctx.Pool(workers, initializer=_take_slot,
-                          initargs=(ctx.Value("i", 0),)) as pool:
-                # Integer sums do not depend on the order chunks arrive in, nor on the
-                # slot they are added in; imap keeps the order anyway. Leaving the block
-                # terminates the workers, also when a cancel or an error raises out of
-                # the loop.
-                for done, result in enumerate(pool.imap(_run_chunk_shared, chunks), 1):
-                    check_cancel()
-                    absorb(done, result)
-            if shared is not None:
-                shared.add_to(sums)
     finally:
         _WORKER.clear()
+    sums = current[0]
     sums.processes = max(1, workers)
     return sums
 
@@ -803,7 +859,8 @@ def finish(sums, trace_plan, seconds, processes=1, tracer=""):
                        chunk_seconds=sums.chunk_seconds, cast_seconds=sums.cast_seconds,
                        deposited_by_bounce=deposited, reflected_by_bounce=reflected,
                        dirs=getattr(sums, "dirs", None), dir_sums=dir_maps,
-                       first_dir_sums=first_maps, touched=touched)
+                       first_dir_sums=first_maps, touched=touched,
+                       stalled=bool(getattr(sums, "stalled", False)))
 
 
 def trace(scene, lights, emitters, photons, max_bounces, seed, store_first_hit,

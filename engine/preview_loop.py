@@ -577,6 +577,8 @@ class TraceWorkers:
         self.groups = groups
         self.processes = []
         if self.forked:
+            from . import raycast
+            raycast.caster(scene)  # committed before the fork (raycast's fork note)
             self.counter = ctx.Value("q", 0)
             self.stop_event = ctx.Event()
             _JOB.clear()

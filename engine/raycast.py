@@ -16,17 +16,20 @@ distances are along the ray):
 - ``unblocked(origins, directions, reach) -> (n,) bool``: True where nothing is hit before
   distance ``reach`` (the shadow ray; reach <= 0 is unblocked).
 
-Fork safety: the photon tracer forks its worker processes, and Embree's scene (and the TBB
-threads that built it) is never shared across a fork. ``caster(scene)`` builds the Embree
-scene lazily in each process, from the triangle arrays, the first time that process casts,
-and caches it on the TraceScene under the process id; a forked worker never uses the
-parent's (which stays referenced, never freed there). The BVHTree is plain memory that
-the workers inherit, as before.
+Fork safety: the photon tracer forks its worker processes, and oneTBB's state (Embree
+builds a scene's BVH with TBB threads) does not survive a fork: a worker that built its
+own Embree scene after the fork hung once in ``rtcCommitScene``, on a TBB lock the
+parent's threads held at the fork. So the scene is built and committed in the process
+that forks, before it forks (``caster(scene)``, cached on the TraceScene; an
+``EmbreeCaster`` commits as it is made), and the workers only cast rays through the copy
+they inherit: a committed scene is read-only memory to ``rtcIntersect1`` /
+``rtcOccluded1``, which never enter TBB. A process that finds no caster on its
+TraceScene builds one (a worker forked before any was built: the old way, still
+correct). The BVHTree is plain memory that the workers inherit, as before.
 
 This module never imports bpy.
 """
 import gc
-import os
 
 import numpy as np
 
@@ -125,6 +128,11 @@ class EmbreeCaster:
         self._scene = rtcore_scene.EmbreeScene()
         self._mesh = mesh_construction.TriangleMesh(self._scene, tri)
         self.triangles = tri.shape[0]
+        if self.triangles:
+            # embreex commits on the first query: one ray now, so the BVH is built here
+            # and a forked worker inherits it committed (the module's fork note).
+            self._scene.run(np.zeros((1, 3), np.float32),
+                            np.array([[0.0, 0.0, 1.0]], np.float32), output=1)
 
     @staticmethod
     def _f32(a):
@@ -156,11 +164,12 @@ class EmbreeCaster:
 
 
 def caster(scene):
-    """The caster of scene.tracer ('AUTO', 'EMBREE' or 'BVHTREE') for this process, built on
-    first use and cached on the scene per process id (see the module's fork note)."""
+    """The caster of scene.tracer ('AUTO', 'EMBREE' or 'BVHTREE'), built on first use and
+    cached on the scene; call it before forking workers, which then inherit it (see the
+    module's fork note)."""
     tracer = resolve(getattr(scene, "tracer", "AUTO"))
     cache = scene.__dict__.setdefault("_casters", {})
-    key = (os.getpid(), tracer)
+    key = tracer
     found = cache.get(key)
     if found is None:
         found = (EmbreeCaster(scene.tri_positions) if tracer == "EMBREE"

@@ -408,8 +408,10 @@ def test_noise_figure_on_cells_agrees_with_the_delivered_noise():
     keep = sid > 0
     out = delivered[0]
     lum = np.array([d @ LUMINANCE for d in delivered])
-    measured = math.sqrt(np.mean(lum.var(axis=0, ddof=1)[keep] / truth[keep] ** 2))
-    error = math.sqrt(np.mean((lum[0][keep] / truth[keep] - 1.0) ** 2))
+    # Relative to the level the figure divides by (noise.noise_level: floored).
+    floor = noise.noise_level(truth, keep)[keep]
+    measured = math.sqrt(np.mean(lum.var(axis=0, ddof=1)[keep] / floor ** 2))
+    error = math.sqrt(np.mean(((lum[0][keep] - truth[keep]) / floor) ** 2))
     whole = noise.relative_noise_rms([denoise.denoise_halves(
         irradiance, out, lum_a, 0.5, sid, None, area, keep, budget=1 << 30)], 0.5)
     assert whole.sampling_error == 0.0
@@ -443,7 +445,8 @@ def test_drawn_cells_state_their_sampling_error():
     d_a = truth + sigma * truth * rng.standard_normal(sid.shape)
     d_b = truth + sigma * truth * rng.standard_normal(sid.shape)
     full = noise.relative_noise_rms([(truth, d_a, d_b, keep)], 0.5)
-    aux = np.where(keep, 1.0 / np.maximum(truth, 1e-30), 0.0)
+    # The predictor denoise_halves uses: Poisson's variance relative to the floored level.
+    aux = np.where(keep, truth / noise.noise_level(truth, keep) ** 2, 0.0)
     z = []
     for seed in range(60):
         units, _, odds, draws = denoise.noise_cells(sid, keep, aux, seed=seed)
@@ -460,3 +463,45 @@ def test_drawn_cells_state_their_sampling_error():
     assert 0.6 < rms < 1.6, z
     assert np.abs(z).max() < 8.0, z
     assert abs(z.mean()) < 0.5, z
+
+
+@needs_oidn
+@pytest.mark.usefixtures("fresh_blender_scene")
+def test_dark_texels_keep_the_noise_figure_steady():
+    """The closed room with its block hovering 2 cm over the floor: the floor under the
+    block is valid and near black (~2 % of the texels below a tenth of the mean). Each
+    texel's noise counts against max(level, noise.DARK_SHARE x the mean), so the figure
+    of every seed is the spread measured over the seeds' lightmaps the same way.
+    Before the floor the five seeds reported 8.4 % to 26.8 % on this scene, with 2.4 %
+    measured (2.0 % as one RMSE over the mean)."""
+    from devkit import scenes
+    from support import bake_helpers as bh
+
+    from photon_gather.engine import noise
+    from photon_gather.operators import images as images_mod
+
+    lums, figures = [], []
+    for seed in range(3):
+        scenes.reset()
+        objects = bh.closed_room(0.6)
+        objects[1].location.z += 0.02
+        bh.make_light("POINT", location=(-0.3, -0.2, 1.6), power=100.0)
+        bh.configure(photons=300_000, resolution=128, seed=seed)
+        bh.select_only(objects)
+        job = bh.run_job(objects)
+        assert job.report.denoiser == "OIDN RTLightmap"
+        figures.append(job.report.noise)
+        rgb = images_mod.read_pixels(objects[0].photon_gather.lightmap)[..., :3]
+        lums.append(rgb.astype(np.float64) @ np.asarray(LUMINANCE))
+    group = job.engine.groups[0]
+    keep = (group.maps.surface_id > 0) & (group.maps.coverage >= 0.999) & group.valid
+    lum = np.asarray(lums)
+    mean = lum.mean(axis=0)
+    assert np.mean(mean[keep] < 0.1 * mean[keep].mean()) > 0.01  # the dark floor is there
+    level = noise.noise_level(mean, keep)
+    measured = math.sqrt(np.mean(lum.var(axis=0, ddof=1)[keep] / level[keep] ** 2))
+    # Measured with five seeds: figures 2.1-2.4 %, the spread 2.4 %. Three seeds' spread
+    # (2 degrees of freedom per texel, pooled over ~8k texels that the denoiser makes
+    # neighbours of each other) is within ~20 %; 0.6-1.6 leaves room for both.
+    for figure in figures:
+        assert 0.6 < figure / measured < 1.6, (figures, measured)

@@ -188,3 +188,30 @@ def test_next_time_round():
     assert progressive.next_time_round(1_000_000, 10 ** 9, 10.0, 9.0, 10.0, 0.5, 2) == 0
     assert progressive.next_time_round(131_072, 10 ** 9, 100.0, 2.0, 1.31072, 1.0,
                                        progressive.MAX_ROUNDS) == 0
+
+
+def test_near_black_texels_do_not_blow_the_figure_up():
+    """A lightmap of level 1 with 3 % absolute noise per texel where 1 % of the texels
+    read ~0 (a corner the denoiser left near black): their noise counts against the
+    floor, DARK_SHARE of the mean level (as the surface gather aims its target), not
+    against ~0. The figure is the RMS of sigma / max(level, floor); without the floor
+    it reads (0.03 / 1e-4) x sqrt(1 %) = 30 instead of ~3 %."""
+    rng = np.random.default_rng(4)
+    n = 256
+    level = np.ones((n, n))
+    dark = rng.random((n, n)) < 0.01
+    level[dark] = 1e-4
+    sigma = 0.03
+    # Each half scaled to a whole bake has twice the bake's variance (f = 1/2).
+    d_a = level + math.sqrt(2) * sigma * rng.standard_normal((n, n))
+    d_b = level + math.sqrt(2) * sigma * rng.standard_normal((n, n))
+    keep = np.ones((n, n), bool)
+    est = noise.relative_noise_rms([(level, d_a, d_b, keep)], 0.5)
+    floor = noise.DARK_SHARE * level.mean()
+    share = dark.mean()
+    expected = math.sqrt((1 - share) * sigma ** 2 + share * (sigma / floor) ** 2)
+    # 65k texels, each a chi-square of one degree of freedom: the mean's relative error
+    # is ~ sqrt(2 / 65k) = 0.6 %, half that on the square root; 3 % is ~10 sigma.
+    assert est.relative == pytest.approx(expected, rel=0.03)
+    assert est.relative < 0.04
+    assert np.array_equal(noise.noise_level(level, keep)[~dark], level[~dark])

@@ -169,6 +169,41 @@ def test_workers_shared_slots_or_pipe_give_the_same_sums_bit_for_bit(sphere, mon
     assert not pt.shared_slots(8, [(1352, 1352)], 2)
 
 
+@pytest.mark.skipif(pt.available_processes(2) < 2, reason="forked workers need Linux")
+def test_a_worker_that_hangs_is_ended_and_the_trace_redone_here(sphere, monkeypatch):
+    """A forked worker stuck for good (as one was, in Embree's scene build, on a lock it
+    inherited through the fork) does not hang the bake: past the stall limit the pool
+    is ended and every chunk traced again in this process, with the sums of one process
+    to the bit, and the result says it stalled."""
+    import os
+    import time as time_mod
+    verts, faces = sphere
+    scene = make_scene(verts, faces, RHO)
+    light = L.Light("P", "POINT", (10.0, 10.0, 10.0))
+    one = pt.trace(scene, [light], [], 200_000, B, 5, False, processes=1)
+    assert not one.stalled
+    parent = os.getpid()
+    run_chunk = pt._run_chunk
+
+    def hangs_in_a_worker(k):
+        if os.getpid() != parent and k == 2:
+            time_mod.sleep(3600)
+        return run_chunk(k)
+    monkeypatch.setattr(pt, "_run_chunk", hangs_in_a_worker)
+    monkeypatch.setattr(pt, "STALL_SECONDS", 2.0)
+    start = time_mod.perf_counter()
+    two = pt.trace(scene, [light], [], 200_000, B, 5, False, processes=2)
+    # Bounded by the 2 s limit (30 x a chunk of ~0.05 s is below it) plus the retrace;
+    # without the watchdog the call never returns. 60 s leaves room for a loaded machine.
+    assert time_mod.perf_counter() - start < 60
+    assert two.stalled and two.processes == 1
+    for name in ("flux", "flux_a", "flux_sq"):
+        assert np.array_equal(getattr(one, name)[0], getattr(two, name)[0]), name
+    assert one.rays_cast == two.rays_cast
+    import multiprocessing
+    assert multiprocessing.active_children() == []
+
+
 def test_cancel_stops_worker_processes(sphere):
     verts, faces = sphere
     scene = make_scene(verts, faces, RHO)

@@ -663,6 +663,24 @@ def test_a_sharp_lobe_over_unbaked_walls_is_named():
                for w in job.report.warnings), job.report.warnings
 
 
+def _where_bakes_differ(one, two):
+    """Which inputs of two bakes' lightmaps differ (a failure message): per group the
+    texel maps, the valid texels, the photon maps, the radii, the irradiance."""
+    out = [one.report.summary(), two.report.summary(),
+           f"gather {one.report.gather_method} / {two.report.gather_method}",
+           f"warnings {sorted(one.report.warnings)} / {sorted(two.report.warnings)}"]
+    for k, (a, b) in enumerate(zip(one.engine.groups, two.engine.groups)):
+        for name in ("surface_id", "area", "normal", "position"):
+            x, y = getattr(a.maps, name), getattr(b.maps, name)
+            out.append(f"group {k} maps.{name} equal: {np.array_equal(x, y)}")
+        for name in ("valid", "flux", "flux_a", "flux_sq", "radius", "irradiance"):
+            x, y = getattr(a, name, None), getattr(b, name, None)
+            same = (x is None and y is None) or (x is not None and y is not None
+                                                  and np.array_equal(x, y))
+            out.append(f"group {k} {name} equal: {same}")
+    return "; ".join(out)
+
+
 @pytest.mark.usefixtures("fresh_blender_scene")
 def test_view_without_a_camera_or_with_full_lighting_says_so():
     """No scene camera: VIEW bakes E/pi as DIFFUSE does and warns; FULL lighting warns
@@ -678,7 +696,7 @@ def test_view_without_a_camera_or_with_full_lighting_says_so():
     view = bh.run_job(objects, specular="VIEW")
     v_rgb = images_mod.read_pixels(made["Floor"].photon_gather.lightmap)[..., :3]
     assert any("needs the scene's camera" in w for w in view.report.warnings)
-    assert np.array_equal(d_rgb, v_rgb)
+    assert np.array_equal(d_rgb, v_rgb), _where_bakes_differ(diffuse, view)
     from photon_gather.operators import material as material_mod
     mul = material_mod._ours_named(made["Floor"].active_material.node_tree, "Multiply")
     assert tuple(mul.inputs[1].default_value)[:3] == pytest.approx(scenes_white())

@@ -228,19 +228,37 @@ def test_each_tracer_is_deterministic(tracer):
 
 @pytest.mark.skipif(pt.available_processes(2) < 2, reason="forked workers need Linux")
 @needs_embree
-def test_workers_build_their_own_embree_scene_after_the_parent_used_it():
-    """The parent casts first (as the invalid-texel test does before the trace forks);
-    the forked workers must not use its Embree scene, and give the same maps as one
-    process."""
+def test_workers_cast_through_the_scene_the_parent_committed(monkeypatch, tmp_path):
+    """The parent builds and commits the Embree scene before it forks (and casts with it
+    first, as the invalid-texel test does); the forked workers build none of their own
+    (a build in a worker is where one hung, on a TBB lock inherited through the fork)
+    and give the same maps as one process, to the bit."""
+    import os
+    log = tmp_path / "builds"
+    made = raycast.EmbreeCaster.__init__
+
+    def logged(self, tri_positions):
+        with open(log, "a") as out:
+            out.write(f"{os.getpid()}\n")
+        made(self, tri_positions)
+    monkeypatch.setattr(raycast.EmbreeCaster, "__init__", logged)
     scene = _with(_sphere_scene(), "EMBREE")
     parent = raycast.caster(scene)
     parent.cast(np.zeros((4, 3)), np.tile([0.0, 0.0, 1.0], (4, 1)))
     light = L.Light("P", "POINT", (POWER,) * 3)
     one = pt.trace(scene, [light], [], 200_000, 128, 9, False, processes=1)
     two = pt.trace(scene, [light], [], 200_000, 128, 9, False, processes=2)
-    assert raycast.caster(scene) is parent  # the parent's own, kept
+    assert two.processes == 2
+    assert raycast.caster(scene) is parent
+    assert log.read_text().split() == [str(os.getpid())]  # one build, in the parent
     assert np.array_equal(one.flux[0], two.flux[0])
     assert np.array_equal(one.flux_sq[0], two.flux_sq[0])
+    # A fresh scene traced with workers at once: built in the parent before the fork.
+    log.unlink()
+    fresh = _with(_sphere_scene(), "EMBREE")
+    three = pt.trace(fresh, [light], [], 200_000, 128, 9, False, processes=2)
+    assert log.read_text().split() == [str(os.getpid())]
+    assert np.array_equal(one.flux[0], three.flux[0])
 
 
 @needs_embree
