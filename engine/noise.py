@@ -32,6 +32,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..gpu_passes import gather as _gather
+from ..gpu_passes import surface_gather as _surface_gather
 from .lights import LUMINANCE
 
 SAMPLE_TEXELS = 8192
@@ -130,10 +131,10 @@ def estimate_from_halves(groups, fraction_a):
 
 # A texel's noise is relative to its level, or to DARK_SHARE of its image's mean level
 # (over the texels measured) where that is higher: the surface gather aims its relative
-# target at the same floor (surface_gather.reference_level, per object). Without it a
-# few texels the denoiser leaves near black divide their noise by ~0: a 2M-photon bake
-# at 2048^2 per object reported 397 % where its error against Cycles was 5.5 %.
-DARK_SHARE = 0.5
+# target at the same share (surface_gather.reference_level, of each object's mean).
+# Without it a few texels the denoiser leaves near black divide their noise by ~0: a
+# 2M-photon bake at 2048^2 per object reported 397 % where its error was 5.5 %.
+DARK_SHARE = _surface_gather.DARK_SHARE
 
 
 def noise_level(level, texels):
