@@ -518,8 +518,9 @@ def denoise_halves(irradiance, out, lum_a, fraction_a, surface_id, valid, area, 
         return level, d_a, d_b, mask
     # The predictor of each texel's noise after the filter: Poisson's, Var(E) = phi E /
     # area for photons of luminance phi, relative to the level the figure divides by
-    # (noise.noise_level: the delivered level, floored): phi E / (area L^2), phi per chart from the undenoised halves' spread (their sum of squared
-    # differences over the sum of E / area).
+    # (noise.noise_level: the delivered level, floored): phi E / (area L^2), phi per
+    # chart from the undenoised halves' spread (their sum of squared differences over
+    # the sum of E / area).
     from .noise import noise_level
 
     lum = irradiance @ LUMINANCE
