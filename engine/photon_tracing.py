@@ -727,8 +727,8 @@ class _WorkersStalled(Exception):
 
 
 def _trace_forked(chunks, workers, sums, absorb, check_cancel):
-    """The chunks traced by ``workers`` forked processes, each result passed to
-    ``absorb`` in chunk order; raises _WorkersStalled (the pool terminated) where the
+    """The chunks traced by ``workers`` forked processes, each result added to ``sums``
+    by ``absorb(sums, done, result)`` in chunk order; raises _WorkersStalled (the pool terminated) where the
     next chunk takes longer than the stall limit."""
     import multiprocessing
     ctx = multiprocessing.get_context("fork")
@@ -758,7 +758,7 @@ def _trace_forked(chunks, workers, sums, absorb, check_cancel):
                     if waited >= limit:
                         raise _WorkersStalled(f"no chunk for {waited:.0f} s") from None
             slowest = max(slowest, float(result[2].get("chunk_seconds", 0.0)))
-            absorb(done, result)
+            absorb(sums, done, result)
     if shared is not None:
         shared.add_to(sums)
 
@@ -794,7 +794,7 @@ def trace_chunks(scene, lights, emitters, photons, max_bounces, seed, store_firs
         out.stalled = False
         return out
 
-    current = [fresh_sums()]
+    sums = fresh_sums()
     _hit_table(scene)  # built here once, inherited by the forked workers
     _WORKER.clear()
     _WORKER.update(scene=scene, sources=p.sources, counts=p.counts, starts=p.starts,
@@ -804,9 +804,8 @@ def trace_chunks(scene, lights, emitters, photons, max_bounces, seed, store_firs
                    round_index=int(round_index), flux_exp=p.flux_exp, sq_exp=p.sq_exp,
                    directions=int(directions), directional=int(directional))
 
-    def absorb(done, result):
+    def absorb(sums, done, result):
         k, reduced, chunk_stats = result
-        sums = current[0]
         for i, *reservoirs in chunk_stats.pop("dirs", ()):
             sums.dirs[i].merge(*reservoirs)
         if "dir_sums" in chunk_stats:
@@ -823,21 +822,20 @@ def trace_chunks(scene, lights, emitters, photons, max_bounces, seed, store_firs
     try:
         if workers > 1:
             try:
-                _trace_forked(chunks, workers, current[0], absorb, check_cancel)
+                _trace_forked(chunks, workers, sums, absorb, check_cancel)
             except _WorkersStalled:
                 # The pool is gone (terminated); what it sent is dropped and every chunk
                 # is traced again here: the same sums, bit for bit, only slower.
                 _WORKER["shared"] = None
-                current[0] = fresh_sums()
-                current[0].stalled = True
+                sums = fresh_sums()
+                sums.stalled = True
                 workers = 1
         if workers <= 1:
             for done, k in enumerate(chunks, 1):
                 check_cancel()
-                absorb(done, _run_chunk(k))
+                absorb(sums, done, _run_chunk(k))
     finally:
         _WORKER.clear()
-    sums = current[0]
     sums.processes = max(1, workers)
     return sums
 
