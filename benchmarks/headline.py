@@ -396,7 +396,7 @@ class ReportTap:
             return {}
         out = {}
         for name in ("noise", "noise_sampling_error", "kernel_radius", "rounds",
-                     "gather_method", "photons", "daylight_reach"):
+                     "gather_method", "photons", "daylight_reach", "denoiser"):
             value = getattr(r, name, None)
             if isinstance(value, (int, float, str)) or value is None:
                 out[{"noise": "est_noise", "photons": "photons_emitted"}.get(name, name)] = \
@@ -411,6 +411,11 @@ class ReportTap:
         return out
 
 
+# run.py --denoiser: the denoiser every Photon Gather bake of this run uses (None: the
+# default). A diagnostic; the report says so.
+DENOISER_OVERRIDE = [None]
+
+
 def bake_photon_gather(bench, case, uv_map, photons):
     """One bake at the defaults: only photons and resolution (and the existing layer)
     set. Returns (luminance (H, W) per the shared layout, seconds, diagnostics, uv hash
@@ -421,6 +426,8 @@ def bake_photon_gather(bench, case, uv_map, photons):
     props = bpy.context.scene.photon_gather
     props.photons = int(photons)
     props.resolution = int(case["res"])
+    if DENOISER_OVERRIDE[0]:
+        props.denoiser = DENOISER_OVERRIDE[0]
     if case["layout"] != "generated":
         props.uv_source = "EXISTING"
         props.uv_map = uv_map
@@ -847,6 +854,8 @@ def markdown(data):
              "shared 2-core machine: timings are noisy, compare within the run."
              + (f" **Photon counts overridden (--photons {meta['photons_override']}): a "
                 "check, not the headline.**" if meta.get("photons_override") else "")
+             + (f" **Denoiser overridden (--denoiser {meta['denoiser_override']}): a "
+                "diagnostic, not the headline.**" if meta.get("denoiser_override") else "")
              + (" **Skipped (not cached, --cached-only): " + ", ".join(meta["skipped"])
                 + ".**" if meta.get("skipped") else "")
              + (" Kept from earlier runs (`--merge`; each case's figures from one run): "
@@ -1128,6 +1137,7 @@ def main(args):
     if getattr(args, "photons", None):
         counts = [int(v) for v in args.photons.split(",")]
         cases = [dict(c, photons=counts) for c in cases]
+    DENOISER_OVERRIDE[0] = getattr(args, "denoiser", None)
     cache_dir = pathlib.Path(args.cache)
     t0 = time.perf_counter()
     infos, rows_by_case, summaries = [], {}, {}
@@ -1190,6 +1200,7 @@ def _write(out, args, bpy, t0, infos, rows_by_case, skipped, kept=None):
                      "blender": bpy.app.version_string, "quick": args.quick,
                      "fresh_cycles": args.fresh_cycles,
                      "photons_override": getattr(args, "photons", None),
+                     "denoiser_override": getattr(args, "denoiser", None),
                      "skipped": list(skipped),
                      "merged": merged,
                      "total_seconds": round(time.perf_counter() - t0, 1),

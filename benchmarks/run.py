@@ -807,6 +807,9 @@ def main(argv=None):
     parser.add_argument("--only", action="append", default=None,
                         help="run only the cases named SCENE or SCENE:RES (repeatable; "
                              "--headline: a case key such as cornell_gen_128, or a scene)")
+    parser.add_argument("--denoiser", choices=("AUTO", "OIDN", "NONE"), default=None,
+                        help="--headline: bake Photon Gather with this denoiser instead of "
+                             "the default (a diagnostic, not the headline)")
     parser.add_argument("--qc-radius", type=int, default=None,
                         help="kernel radius of the quality-control (NOISE / TIME) bakes, "
                              "instead of the radius that reached 5 %% first")
