@@ -338,6 +338,37 @@ def test_bake_reports_the_tracer_and_falls_back(monkeypatch):
     assert "set Tracer to Auto or BVHTree" in message
 
 
+@pytest.mark.skipif(pt.available_processes(2) < 2, reason="forked workers need Linux")
+@pytest.mark.usefixtures("fresh_blender_scene")
+def test_a_bake_whose_worker_hangs_finishes_and_says_so(monkeypatch):
+    """A whole bake with two tracing processes, one of which never answers on its
+    second chunk: the bake ends (the watchdog retraces in Blender's process), its
+    lightmap is a one-process bake's to the bit, and the report warns."""
+    import os
+    import time as time_mod
+    from photon_gather.operators import images as images_mod
+    objects = small_scene()
+    one = run_job(photons=140_000, processes=1)
+    before = images_mod.read_pixels(objects[0].photon_gather.lightmap).copy()
+    assert not any("stopped answering" in w for w in one.report.warnings)
+    parent = os.getpid()
+    run_chunk = pt._run_chunk
+
+    def hangs_in_a_worker(k):
+        if os.getpid() != parent and k == 1:
+            time_mod.sleep(3600)
+        return run_chunk(k)
+    monkeypatch.setattr(pt, "_run_chunk", hangs_in_a_worker)
+    monkeypatch.setattr(pt, "STALL_SECONDS", 2.0)
+    job = run_job(photons=140_000, processes=2)
+    assert any("A photon-tracing worker process stopped answering" in w
+               for w in job.report.warnings), job.report.warnings
+    after = images_mod.read_pixels(objects[0].photon_gather.lightmap)
+    assert np.array_equal(before, after)
+    import multiprocessing
+    assert multiprocessing.active_children() == []
+
+
 @pytest.mark.usefixtures("fresh_blender_scene")
 def test_batch_tracer_argument(tmp_path):
     small_scene()
