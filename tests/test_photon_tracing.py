@@ -191,10 +191,11 @@ def test_a_worker_that_hangs_is_ended_and_the_trace_redone_here(sphere, monkeypa
         return run_chunk(k)
     monkeypatch.setattr(pt, "_run_chunk", hangs_in_a_worker)
     monkeypatch.setattr(pt, "STALL_SECONDS", 2.0)
+    monkeypatch.setattr(pt, "STALL_FACTOR", 1.0)  # the limit stays ~2 s on a loaded machine
     start = time_mod.perf_counter()
     two = pt.trace(scene, [light], [], 200_000, B, 5, False, processes=2)
-    # Bounded by the 2 s limit (30 x a chunk of ~0.05 s is below it) plus the retrace;
-    # without the watchdog the call never returns. 60 s leaves room for a loaded machine.
+    # Bounded by the 2 s limit (or one slowest chunk) plus the retrace; without the
+    # watchdog the call never returns. 60 s leaves room for a loaded machine.
     assert time_mod.perf_counter() - start < 60
     assert two.stalled and two.processes == 1
     for name in ("flux", "flux_a", "flux_sq"):

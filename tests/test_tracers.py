@@ -360,6 +360,7 @@ def test_a_bake_whose_worker_hangs_finishes_and_says_so(monkeypatch):
         return run_chunk(k)
     monkeypatch.setattr(pt, "_run_chunk", hangs_in_a_worker)
     monkeypatch.setattr(pt, "STALL_SECONDS", 2.0)
+    monkeypatch.setattr(pt, "STALL_FACTOR", 1.0)
     job = run_job(photons=140_000, processes=2)
     assert any("A photon-tracing worker process stopped answering" in w
                for w in job.report.warnings), job.report.warnings
