@@ -19,7 +19,7 @@ from photon_gather.engine import lights as L
 from photon_gather.engine import photon_tracing as pt
 from photon_gather.engine.errors import BakeCancelled
 from support.meshes import icosphere
-from support.trace_scenes import make_scene
+from support.trace_scenes import hang_a_worker, make_scene
 
 RHO = 0.5
 B = 8
@@ -175,23 +175,13 @@ def test_a_worker_that_hangs_is_ended_and_the_trace_redone_here(sphere, monkeypa
     inherited through the fork) does not hang the bake: past the stall limit the pool
     is ended and every chunk traced again in this process, with the sums of one process
     to the bit, and the result says it stalled."""
-    import os
     import time as time_mod
     verts, faces = sphere
     scene = make_scene(verts, faces, RHO)
     light = L.Light("P", "POINT", (10.0, 10.0, 10.0))
     one = pt.trace(scene, [light], [], 200_000, B, 5, False, processes=1)
     assert not one.stalled
-    parent = os.getpid()
-    run_chunk = pt._run_chunk
-
-    def hangs_in_a_worker(k):
-        if os.getpid() != parent and k == 2:
-            time_mod.sleep(3600)
-        return run_chunk(k)
-    monkeypatch.setattr(pt, "_run_chunk", hangs_in_a_worker)
-    monkeypatch.setattr(pt, "STALL_SECONDS", 2.0)
-    monkeypatch.setattr(pt, "STALL_FACTOR", 1.0)  # the limit stays ~2 s on a loaded machine
+    hang_a_worker(monkeypatch, 2)
     start = time_mod.perf_counter()
     two = pt.trace(scene, [light], [], 200_000, B, 5, False, processes=2)
     # Bounded by the 2 s limit (or one slowest chunk) plus the retrace; without the

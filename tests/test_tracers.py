@@ -30,7 +30,7 @@ from photon_gather.engine.settings import BakeSettings
 from devkit import scenes
 from support.bake_helpers import bake_error, run_job, select_only, small_scene
 from support.meshes import cube, icosphere
-from support.trace_scenes import make_scene
+from support.trace_scenes import hang_a_worker, make_scene
 
 ROOT = pathlib.Path(photon_gather.__file__).resolve().parent
 RHO = 0.5
@@ -344,23 +344,12 @@ def test_a_bake_whose_worker_hangs_finishes_and_says_so(monkeypatch):
     """A whole bake with two tracing processes, one of which never answers on its
     second chunk: the bake ends (the watchdog retraces in Blender's process), its
     lightmap is a one-process bake's to the bit, and the report warns."""
-    import os
-    import time as time_mod
     from photon_gather.operators import images as images_mod
     objects = small_scene()
     one = run_job(photons=140_000, processes=1)
     before = images_mod.read_pixels(objects[0].photon_gather.lightmap).copy()
     assert not any("stopped answering" in w for w in one.report.warnings)
-    parent = os.getpid()
-    run_chunk = pt._run_chunk
-
-    def hangs_in_a_worker(k):
-        if os.getpid() != parent and k == 1:
-            time_mod.sleep(3600)
-        return run_chunk(k)
-    monkeypatch.setattr(pt, "_run_chunk", hangs_in_a_worker)
-    monkeypatch.setattr(pt, "STALL_SECONDS", 2.0)
-    monkeypatch.setattr(pt, "STALL_FACTOR", 1.0)
+    hang_a_worker(monkeypatch, 1)
     job = run_job(photons=140_000, processes=2)
     assert any("A photon-tracing worker process stopped answering" in w
                for w in job.report.warnings), job.report.warnings

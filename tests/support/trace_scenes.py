@@ -32,3 +32,22 @@ def make_scene(verts, faces, albedo, image=None, lm_uv=None, sizes=None, center=
         tri_lightmap_uv=np.asarray(lm_uv, np.float32), image_sizes=sizes,
         scene_center=(lo + hi) / 2 if center is None else center,
         scene_radius=float(np.linalg.norm(hi - lo) / 2) if radius is None else radius)
+
+
+def hang_a_worker(monkeypatch, chunk):
+    """Make every forked tracing worker sleep for good on chunk ``chunk`` (the calling
+    process traces it as usual), with the stall limit at ~2 s whatever the load
+    (STALL_SECONDS 2, STALL_FACTOR 1): the watchdog's tests."""
+    import os
+    import time
+
+    parent = os.getpid()
+    run_chunk = pt._run_chunk
+
+    def hangs_in_a_worker(k):
+        if os.getpid() != parent and k == chunk:
+            time.sleep(3600)
+        return run_chunk(k)
+    monkeypatch.setattr(pt, "_run_chunk", hangs_in_a_worker)
+    monkeypatch.setattr(pt, "STALL_SECONDS", 2.0)
+    monkeypatch.setattr(pt, "STALL_FACTOR", 1.0)
