@@ -210,6 +210,9 @@ class PhotonSums:
         self.rays = self.deposits = 0
         self.chunk_seconds = self.cast_seconds = 0.0
         self.chunks = []
+        # True where the forked workers stopped answering and the chunks were traced
+        # again in the calling process (photon_tracing._trace_forked).
+        self.stalled = False
 
     def add_chunk(self, k, reduced, stats):
         """Add chunk ``k``'s ``reduce_chunk`` output and its stats."""

@@ -728,8 +728,8 @@ class _WorkersStalled(Exception):
 
 def _trace_forked(chunks, workers, sums, absorb, check_cancel):
     """The chunks traced by ``workers`` forked processes, each result added to ``sums``
-    by ``absorb(sums, done, result)`` in chunk order; raises _WorkersStalled (the pool terminated) where the
-    next chunk takes longer than the stall limit."""
+    by ``absorb(sums, done, result)`` in chunk order; raises _WorkersStalled (the pool
+    terminated) where the next chunk takes longer than the stall limit."""
     import multiprocessing
     ctx = multiprocessing.get_context("fork")
     # Built and committed here, before the fork: the workers only cast through the copy
@@ -739,26 +739,30 @@ def _trace_forked(chunks, workers, sums, absorb, check_cancel):
         if not sums.sparse and shared_slots(len(chunks), sums.image_sizes, workers) \
         else None
     _WORKER["shared"] = shared
-    with ctx.Pool(workers, initializer=_take_slot,
-                  initargs=(ctx.Value("i", 0),)) as pool:
-        # Integer sums do not depend on the order chunks arrive in, nor on the slot
-        # they are added in; imap keeps the order anyway. Leaving the block terminates
-        # the workers, also when a cancel, a stall or an error raises out of the loop.
-        results = pool.imap(_run_chunk_shared, chunks)
-        slowest = 0.0
-        for done in range(1, len(chunks) + 1):
-            waited, limit = 0.0, max(STALL_SECONDS, STALL_FACTOR * slowest)
-            while True:
-                check_cancel()
-                try:
-                    result = results.next(timeout=_POLL_SECONDS)
-                    break
-                except multiprocessing.TimeoutError:
-                    waited += _POLL_SECONDS
-                    if waited >= limit:
-                        raise _WorkersStalled(f"no chunk for {waited:.0f} s") from None
-            slowest = max(slowest, float(result[2].get("chunk_seconds", 0.0)))
-            absorb(sums, done, result)
+    try:
+        with ctx.Pool(workers, initializer=_take_slot,
+                      initargs=(ctx.Value("i", 0),)) as pool:
+            # Integer sums do not depend on the order chunks arrive in, nor on the slot
+            # they are added in; imap keeps the order anyway. Leaving the block
+            # terminates the workers, also when a cancel, a stall or an error raises
+            # out of the loop.
+            results = pool.imap(_run_chunk_shared, chunks)
+            slowest = 0.0
+            for done in range(1, len(chunks) + 1):
+                waited, limit = 0.0, max(STALL_SECONDS, STALL_FACTOR * slowest)
+                while True:
+                    check_cancel()
+                    try:
+                        result = results.next(timeout=_POLL_SECONDS)
+                        break
+                    except multiprocessing.TimeoutError:
+                        waited += _POLL_SECONDS
+                        if waited >= limit:
+                            raise _WorkersStalled(f"no chunk for {waited:.0f} s") from None
+                slowest = max(slowest, float(result[2].get("chunk_seconds", 0.0)))
+                absorb(sums, done, result)
+    finally:
+        _WORKER["shared"] = None  # the slots serve this pool only
     if shared is not None:
         shared.add_to(sums)
 
@@ -791,7 +795,6 @@ def trace_chunks(scene, lights, emitters, photons, max_bounces, seed, store_firs
             if directional else None
         out.dirs = [_dirs.DirectionMaps.empty(w, h, int(directions))
                     for (w, h) in scene.image_sizes] if directions else None
-        out.stalled = False
         return out
 
     sums = fresh_sums()
@@ -826,7 +829,6 @@ def trace_chunks(scene, lights, emitters, photons, max_bounces, seed, store_firs
             except _WorkersStalled:
                 # The pool is gone (terminated); what it sent is dropped and every chunk
                 # is traced again here: the same sums, bit for bit, only slower.
-                _WORKER["shared"] = None
                 sums = fresh_sums()
                 sums.stalled = True
                 workers = 1
@@ -858,7 +860,7 @@ def finish(sums, trace_plan, seconds, processes=1, tracer=""):
                        deposited_by_bounce=deposited, reflected_by_bounce=reflected,
                        dirs=getattr(sums, "dirs", None), dir_sums=dir_maps,
                        first_dir_sums=first_maps, touched=touched,
-                       stalled=bool(getattr(sums, "stalled", False)))
+                       stalled=sums.stalled)
 
 
 def trace(scene, lights, emitters, photons, max_bounces, seed, store_first_hit,
