@@ -336,6 +336,17 @@ def chart_texels(uvs, charts, resolution):
     return np.unique(pairs, axis=0)
 
 
+def shared_texels(triangles, uvs, resolution):
+    """How many texel centres lie in more than one triangle of ``uvs`` (T, 3, 2): faces
+    stacked in UV space (a Mirror or Array modifier's copies of one layout). Each
+    centre of a layout without overlaps lies in exactly one triangle (top-left rule)."""
+    t = np.asarray(uvs).reshape(-1, 3, 2).shape[0]
+    pairs = chart_texels(uvs, np.arange(t), resolution)
+    if not len(pairs):
+        return 0
+    return int((np.bincount(pairs[:, 0]) > 1).sum())
+
+
 def check_layout(triangles, uvs, resolution):
     """Warnings (without the object name) for an existing lightmap UV layer."""
     uvs = np.asarray(uvs, dtype=np.float64).reshape(-1, 3, 2)

@@ -86,6 +86,9 @@ class AtlasGroup:
     records: list
     uvs: list = field(default_factory=list)       # per record (T, 3, 2) corner UVs
     chart_ids: list = field(default_factory=list)  # per record (T,) surface ids
+    # UV source Generate, modifiers that change the topology: per record the base mesh's
+    # loop UVs the lightmap layer stores (None for the others; empty: none such).
+    base_uvs: list = field(default_factory=list)
     maps: object = None
     flux: object = None
     irradiance: object = None

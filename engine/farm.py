@@ -134,6 +134,8 @@ def save_layout(folder, run, settings, objects, n_chunks, fingerprint):
     for gi, group in enumerate(run.groups):
         for ri, (uv, ids) in enumerate(zip(group.uvs, group.chart_ids)):
             arrays[f"g{gi}_uv{ri}"], arrays[f"g{gi}_ids{ri}"] = uv, ids
+            if group.base_uvs and group.base_uvs[ri] is not None:
+                arrays[f"g{gi}_base{ri}"] = group.base_uvs[ri]  # the layer the merge stores
         for name in _MAP_FIELDS:
             arrays[f"g{gi}_{name}"] = getattr(group.maps, name)
         arrays[f"g{gi}_valid"] = group.valid
@@ -179,6 +181,8 @@ def apply_layout(run, meta, arrays):
         for ri in range(len(group.records)):
             group.uvs.append(arrays[f"g{gi}_uv{ri}"])
             group.chart_ids.append(arrays[f"g{gi}_ids{ri}"])
+        base = [arrays.get(f"g{gi}_base{ri}") for ri in range(len(group.records))]
+        group.base_uvs = base if any(b is not None for b in base) else []
         info = json.loads(str(arrays[f"g{gi}_mapinfo"]))
         group.maps = TexelMaps(**{name: arrays[f"g{gi}_{name}"] for name in _MAP_FIELDS},
                                **info)

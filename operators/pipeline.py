@@ -150,8 +150,8 @@ class BakeJob:
             self._read_scene(need_lights=False)
             self._build_uvs()
             for group in self.groups:
-                for r, uv in zip(group.records, group.uvs):
-                    self._write_uv_layer(r.ob.data, uv, r.loops)
+                for i, (r, uv) in enumerate(zip(group.records, group.uvs)):
+                    self._write_uv_layer(r.ob.data, uv, r.loops, _base_uv(group, i))
             self.transaction.commit()
         except BaseException:
             self.transaction.rollback()
@@ -229,14 +229,76 @@ class BakeJob:
             self.report.skipped.append(why)
 
     def _build_uvs(self):
-        if self.settings.uv_source == "GENERATE":
-            for r in self.bake_records:
-                if r.n_loops != len(r.ob.data.loops) or r.n_polygons != len(r.ob.data.polygons):
-                    raise BakeError(
-                        f"Object '{r.name}': its modifiers change the mesh's topology, so "
-                        "a generated lightmap UV layer cannot be stored on it; apply the "
-                        "modifiers, or unwrap the base mesh and bake with UV source Existing")
-        self.engine.build_uvs()
+        reshaped = self._reshaped_records()
+        if not reshaped:
+            self.engine.build_uvs()
+            return
+        self._build_uvs_through_modifiers(reshaped)
+
+    def _reshaped_records(self):
+        """UV source Generate: the records whose modifiers change the mesh's topology
+        (Subdivision Surface, Mirror, Array, ...). A UV layer is stored on the base mesh,
+        so their layout is packed there and read back through the modifiers."""
+        if self.settings.uv_source != "GENERATE":
+            return []
+        return [r for r in self.bake_records if r.n_loops != len(r.ob.data.loops)
+                or r.n_polygons != len(r.ob.data.polygons)]
+
+    def _build_uvs_through_modifiers(self, reshaped):
+        """xatlas packs the base meshes of ``reshaped`` (beside the other records as they
+        are); each base layout then goes through its object's modifiers (held for one
+        evaluation in the lightmap layer, ``scene_data.uvs_through_modifiers``, which
+        puts the layer back as it was), and the bake runs on the evaluated
+        mesh with those UVs, as Cycles bakes it. ``group.base_uvs`` keeps the base
+        mesh's loop UVs, which the commit stores as the lightmap layer."""
+        from ..engine import atlas
+
+        d = self.engine.scene
+        evaluated = {}  # id(base record) -> the evaluated record it stands in for
+        original = d.bake_records
+        swapped = []
+        for r in original:
+            if any(r is x for x in reshaped):
+                base = scene_data.read_base_mesh(r.ob)
+                evaluated[id(base)] = r
+                r = base
+            swapped.append(r)
+        d.bake_records = swapped
+        try:
+            self.engine.build_uvs()
+        finally:
+            d.bake_records = original
+        items, places = [], []
+        for group in self.groups:
+            group.base_uvs = [None] * len(group.records)
+            for i, (r, uv) in enumerate(zip(group.records, group.uvs)):
+                ev = evaluated.get(id(r))
+                if ev is None:
+                    continue
+                loop_uv = np.zeros((len(r.ob.data.loops), 2), dtype=np.float32)
+                loop_uv[r.loops.reshape(-1)] = np.asarray(uv).reshape(-1, 2)
+                group.base_uvs[i] = loop_uv
+                group.records[i] = ev
+                items.append((ev.ob, loop_uv, ev.n_loops))
+                places.append((group, i))
+        through = scene_data.uvs_through_modifiers(self.context, items, self.settings.uv_map)
+        res = self.settings.resolution
+        for (group, i), loop_uv in zip(places, through):
+            r = group.records[i]
+            group.uvs[i] = loop_uv[r.loops]
+            shared = atlas.shared_texels(r.triangles, group.uvs[i], res)
+            if shared:
+                names = ", ".join(f"{m.name} ({m.type.title().replace('_', ' ')})"
+                                  for m in r.ob.modifiers if m.show_viewport)
+                self.warnings.add(
+                    f"Object '{r.name}': after its modifiers ({names}) {shared} lightmap "
+                    "texels are covered by more than one face (mirrored or repeated copies "
+                    "share the base mesh's UVs), so those copies show one light; apply the "
+                    "modifiers to give each copy its own lightmap area")
+        for group in self.groups:
+            group.chart_ids = bake_run._chart_ids(group.records, group.uvs)
+            if not any(u is not None for u in group.base_uvs):
+                group.base_uvs = []
 
     def _texel_maps(self):
         self.engine.texel_maps()
@@ -253,10 +315,10 @@ class BakeJob:
         for group in self.groups:
             image = self._write_image(group)
             extra = self._write_directional(group)
-            for r, uv in zip(group.records, group.uvs):
+            for i, (r, uv) in enumerate(zip(group.records, group.uvs)):
                 ob = r.ob
                 if s.uv_source == "GENERATE":
-                    self._write_uv_layer(ob.data, uv, r.loops)
+                    self._write_uv_layer(ob.data, uv, r.loops, _base_uv(group, i))
                 for key, value in [("lightmap", image)] + extra:
                     old = getattr(ob.photon_gather, key)
                     if old != value:
@@ -382,11 +444,16 @@ class BakeJob:
         return (f"{count} object{'s' * (count != 1)}, {self.report.photons / 1e6:.2f} M photons, "
                 f"{seconds:.1f} s")
 
-    def _write_uv_layer(self, mesh, uv, loops):
+    def _write_uv_layer(self, mesh, uv, loops, base_uv=None):
+        """Store the lightmap layer on ``mesh``: the corner UVs ``uv`` at ``loops``, or,
+        for a mesh whose modifiers change its topology, ``base_uv`` (its own loops')."""
         name = self.settings.uv_map
         layer = mesh.uv_layers.get(name)
-        loop_uv = np.zeros((len(mesh.loops), 2), dtype=np.float32)
-        loop_uv[loops.reshape(-1)] = uv.reshape(-1, 2)
+        if base_uv is not None:
+            loop_uv = np.asarray(base_uv, dtype=np.float32)
+        else:
+            loop_uv = np.zeros((len(mesh.loops), 2), dtype=np.float32)
+            loop_uv[loops.reshape(-1)] = uv.reshape(-1, 2)
         if layer is None:
             active = mesh.uv_layers.active.name if mesh.uv_layers.active else None
             render = next((l.name for l in mesh.uv_layers if l.active_render), None)
@@ -442,3 +509,9 @@ def _restore_prop(ob, key, old):
             del ob[key]
     else:
         ob[key] = old
+
+
+def _base_uv(group, i):
+    """The base mesh's loop UVs of record ``i`` where its layout went through modifiers
+    that change the topology (``BakeJob._build_uvs_through_modifiers``), else None."""
+    return group.base_uvs[i] if group.base_uvs else None

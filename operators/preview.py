@@ -178,7 +178,7 @@ def prepare(context, settings, objects, previous=None, kind=TOPOLOGY):
     if reuse:
         job.groups = engine._groups()
         for new, old in zip(job.groups, previous.groups):
-            new.uvs, new.chart_ids = old.uvs, old.chart_ids
+            new.uvs, new.chart_ids, new.base_uvs = old.uvs, old.chart_ids, old.base_uvs
             if kind == MATERIALS:
                 new.maps, new.valid, new.seams, new.objects = \
                     old.maps, old.valid, old.seams, old.objects

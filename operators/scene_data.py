@@ -16,9 +16,9 @@ DEFAULT_ALBEDO = (0.8, 0.8, 0.8)  # what Blender renders an object without mater
 @dataclass
 class MeshRecord(MeshData):
     """One evaluated mesh object (the engine's ``MeshData``) and what the adapter needs
-    to write its results back: the object, and the base mesh's loop and polygon counts
-    as the evaluation saw them (a generated UV layer can only be stored where the
-    modifiers keep the topology)."""
+    to write its results back: the object, and the evaluated mesh's loop and polygon
+    counts (where they differ from the base mesh's, its modifiers change the topology
+    and a generated UV layer is packed on the base mesh: pipeline.BakeJob._build_uvs)."""
     ob: object = None
     n_loops: int = 0
     n_polygons: int = 0
@@ -349,6 +349,95 @@ def read_mesh(ob, depsgraph, materials, uv_names=()):
                           uv_layers=uv_layers)
     finally:
         ob_eval.to_mesh_clear()
+
+
+def read_base_mesh(ob):
+    """The base mesh of ``ob`` (its own data, no modifiers) in world space, triangulated:
+    a MeshRecord with positions, triangles and loops only, for packing a lightmap UV
+    layer that is stored on that mesh."""
+    mesh = ob.data
+    mesh.calc_loop_triangles()
+    n_tri = len(mesh.loop_triangles)
+    co = np.empty(len(mesh.vertices) * 3, dtype=np.float32)
+    mesh.vertices.foreach_get("co", co)
+    matrix = np.array(ob.matrix_world, dtype=np.float64)
+    positions = co.reshape(-1, 3).astype(np.float64) @ matrix[:3, :3].T + matrix[:3, 3]
+    _finite_or_raise(ob.name, positions)
+    tri_v = np.empty(n_tri * 3, dtype=np.int32)
+    mesh.loop_triangles.foreach_get("vertices", tri_v)
+    tri_l = np.empty(n_tri * 3, dtype=np.int32)
+    mesh.loop_triangles.foreach_get("loops", tri_l)
+    return MeshRecord(ob=ob, name=ob.name, positions=positions,
+                      triangles=tri_v.reshape(-1, 3).astype(np.int64),
+                      loops=tri_l.reshape(-1, 3).astype(np.int64), corner_normals=None,
+                      material=np.zeros(n_tri, np.int64), n_loops=len(mesh.loops),
+                      n_polygons=len(mesh.polygons))
+
+
+def uvs_through_modifiers(context, items, name):
+    """Per (object, base loop UVs (L_base, 2), evaluated loop count) of ``items``: the
+    UVs the object's modifiers make of that layout, (L_eval, 2) float32 per evaluated
+    loop. Each base mesh holds the layout in its UV layer ``name`` for one evaluation
+    (Subdivision Surface, Mirror, Array... interpolate or copy every UV layer); then the
+    layer is as before (removed where the bake added it, its old UVs back otherwise)
+    and the active and render layers too. A modifier stack that drops UV layers (a
+    Geometry Nodes tree that builds new geometry) is a BakeError naming the object."""
+    touched = []  # (mesh, old loop UVs or None: the layer was added, active, render)
+    try:
+        for ob, loop_uv, _ in items:
+            mesh = ob.data
+            if any(mesh is t[0] for t in touched):
+                continue
+            active = mesh.uv_layers.active.name if mesh.uv_layers.active else None
+            render = next((l.name for l in mesh.uv_layers if l.active_render), None)
+            layer = mesh.uv_layers.get(name)
+            old = None
+            if layer is None:
+                layer = mesh.uv_layers.new(name=name, do_init=False)
+                if layer is None:
+                    raise BakeError(f"Mesh '{mesh.name}' cannot take another UV layer "
+                                    "(Blender allows 8); remove one or use UV source Existing")
+            else:
+                old = np.empty(len(mesh.loops) * 2, dtype=np.float32)
+                layer.uv.foreach_get("vector", old)
+            touched.append((mesh, old, active, render))
+            layer.uv.foreach_set("vector", np.ascontiguousarray(loop_uv, np.float32).reshape(-1))
+            mesh.update()
+        context.view_layer.update()
+        depsgraph = context.evaluated_depsgraph_get()
+        out = []
+        for ob, _, n_loops in items:
+            ob_eval = ob.evaluated_get(depsgraph)
+            em = ob_eval.to_mesh()
+            try:
+                layer = em.uv_layers.get(name)
+                if layer is None or len(em.loops) != n_loops:
+                    raise BakeError(
+                        f"Object '{ob.name}': its modifiers do not carry UV layers through "
+                        f"({', '.join(m.name for m in ob.modifiers)}), so a generated lightmap "
+                        "layer cannot reach the mesh that is baked; apply the modifiers, or "
+                        "give the modified mesh a lightmap UV attribute and bake with UV "
+                        "source Existing")
+                uv = np.empty(n_loops * 2, dtype=np.float32)
+                layer.uv.foreach_get("vector", uv)
+                out.append(uv.reshape(-1, 2))
+            finally:
+                ob_eval.to_mesh_clear()
+        return out
+    finally:
+        for mesh, old, active, render in touched:
+            if old is None:
+                if name in mesh.uv_layers:
+                    mesh.uv_layers.remove(mesh.uv_layers[name])
+            else:
+                mesh.uv_layers[name].uv.foreach_set("vector", old)
+            if active is not None and active in mesh.uv_layers:
+                mesh.uv_layers.active = mesh.uv_layers[active]
+            if render is not None and render in mesh.uv_layers:
+                mesh.uv_layers[render].active_render = True
+            mesh.update()
+        if touched:
+            context.view_layer.update()
 
 
 def camera_eye(scene):

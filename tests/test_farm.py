@@ -292,6 +292,47 @@ def test_a_daylit_farm_bake_equals_the_plain_bake(tmp_path):
     assert (farm / EXR).read_bytes() == (plain / EXR).read_bytes()
 
 
+def test_a_farm_bake_through_modifiers_equals_the_plain_bake(tmp_path):
+    """A box with a Subdivision Surface modifier (UV source Generate: the layout is
+    packed on its base mesh and carried through the modifier): the merge stores the
+    base mesh's layer from the prepared layout, and its EXR is the plain bake's."""
+    rounded = tmp_path / "rounded.blend"
+    script = ("import bpy; bpy.ops.wm.open_mainfile(filepath=%r); "
+              "m = bpy.data.objects['TallBox'].modifiers.new('Subdivision', 'SUBSURF'); "
+              "m.levels = m.render_levels = 2; "
+              "bpy.ops.wm.save_as_mainfile(filepath=%r)" % (str(BLEND), str(rounded)))
+    subprocess.run([sys.executable, "-c", script], check=True, capture_output=True,
+                   timeout=300)
+    plain = tmp_path / "plain"
+    out = run_batch("bake", "--photons", PHOTONS, "--resolution", RESOLUTION, "--output",
+                    str(plain), blend=rounded)
+    assert out.returncode == 0, out.stderr
+    farm = tmp_path / "farm"
+    common = ("--output", str(farm))
+    assert run_batch("farm-prepare", "--photons", PHOTONS, "--resolution", RESOLUTION,
+                     *common, blend=rounded).returncode == 0
+    for part in ("1", "2"):
+        traced = run_batch("farm-trace", "--part", part, "--parts", "2", *common,
+                           "--processes", "1", blend=rounded)
+        assert traced.returncode == 0, traced.stderr
+    merged = run_batch("farm-merge", *common, blend=rounded)
+    assert merged.returncode == 0, merged.stderr
+    assert (farm / EXR).read_bytes() == (plain / EXR).read_bytes()
+    # The saved file holds the layer on the base mesh: one UV per base loop (24 for
+    # the box's 6 quads), inside [0, 1].
+    check = ("import bpy, numpy as np; bpy.ops.wm.open_mainfile(filepath=%r); "
+             "me = bpy.data.objects['TallBox'].data; l = me.uv_layers['PhotonLightmap']; "
+             "uv = np.empty(len(me.loops) * 2, np.float32); l.uv.foreach_get('vector', uv); "
+             "print('LAYER', len(me.loops), float(uv.min()), float(uv.max()))"
+             % str(farm / "rounded_baked.blend"))
+    shown = subprocess.run([sys.executable, "-c", check], capture_output=True, text=True,
+                           timeout=300)
+    line = [x for x in shown.stdout.splitlines() if x.startswith("LAYER")]
+    assert line, shown.stderr
+    _, loops, lo, hi = line[0].split()
+    assert int(loops) == 24 and 0.0 <= float(lo) < float(hi) <= 1.0
+
+
 def test_farm_prepare_refuses_view(tmp_path):
     """The partial files carry photon sums, not direction reservoirs: a VIEW bake is
     refused at prepare with the one-line reason, and nothing is written."""
