@@ -35,6 +35,9 @@ class MeshData:
     corner_normals: np.ndarray   # (T, 3, 3) float64 world, unit
     material: np.ndarray         # (T,) int64 index into SceneDescription.materials
     uv_layers: dict = field(default_factory=dict)  # name -> (L, 2) float32 loop UVs
+    # What identifies the mesh data (objects that share a mesh share its UV layers);
+    # None: its own.
+    mesh_key: object = None
 
     @property
     def corner_positions(self):
@@ -175,6 +178,9 @@ class BakeReport:
     # Lightmaps of a user's layout baked in an internal atlas and resampled into it
     # (engine/resample.py): "image (internal S x S)" each.
     resampled: list = field(default_factory=list)
+    # Objects that share a mesh, each baked into an image of its own in the scene atlas
+    # (BakeRun._groups): "object (image)" each.
+    own_images: list = field(default_factory=list)
 
     def stage_text(self):
         """Where the seconds went: "read scene 0.01 s, atlas 0.03 s, ..." (each stage
@@ -220,6 +226,9 @@ class BakeReport:
         if self.resampled:
             text += ("; UV layout resampled from an internal atlas (its islands are too "
                      "small for the denoiser): " + ", ".join(self.resampled))
+        if self.own_images:
+            text += ("; objects that share a mesh (and so its UV layout) baked into "
+                     "lightmaps of their own: " + ", ".join(self.own_images))
         text += f"; denoiser: {self.denoiser}"
         if self.skipped:
             text += "; skipped: " + "; ".join(self.skipped)
@@ -333,7 +342,7 @@ class BakeRun:
         s = self.settings
         if not s.auto_kernel or s.gather_method == "SURFACE":
             return
-        images = 1 if s.atlas == "SCENE" else len(self.scene.bake_records)
+        images = len(self._groups())
         radius = gather.bake_radius(s.photons, s.resolution, images, s.target_noise,
                                     s.kernel_shape)
         self.settings = s.with_changes(kernel_radius=radius)
@@ -363,10 +372,25 @@ class BakeRun:
 
     # -- atlas and texel maps ------------------------------------------------------
     def _groups(self):
+        """The lightmap images and their objects: one scene atlas, or one image per
+        object. Objects that share a mesh share its UV layers, so in the scene atlas
+        their copies of one layout would fall on the same texels: each of them gets an
+        image of its own (the layout packed once per mesh, ``build_uvs``), the other
+        objects share the atlas."""
         d = self.scene
-        if self.settings.atlas == "SCENE":
-            return [AtlasGroup(f"{d.image_prefix}_{d.scene_name}", list(d.bake_records))]
-        return [AtlasGroup(f"{d.image_prefix}_{r.name}", [r]) for r in d.bake_records]
+        per_object = lambda r: AtlasGroup(f"{d.image_prefix}_{r.name}", [r])
+        if self.settings.atlas != "SCENE":
+            return [per_object(r) for r in d.bake_records]
+        shared = shared_mesh_keys(d.bake_records)
+        atlas = [r for r in d.bake_records if r.mesh_key not in shared]
+        groups = [AtlasGroup(f"{d.image_prefix}_{d.scene_name}", atlas)] if atlas else []
+        for r in d.bake_records:
+            if r.mesh_key in shared:
+                group = per_object(r)
+                if any(g.image_name == group.image_name for g in groups):
+                    group.image_name += "_own"
+                groups.append(group)
+        return groups
 
     def build_uvs(self):
         from . import atlas
@@ -374,9 +398,20 @@ class BakeRun:
         start = time.perf_counter()
         s = self.settings
         self.groups = self._groups()
+        shared = shared_mesh_keys(self.scene.bake_records)
+        packed = {}  # mesh_key -> its layout, packed once for all the objects sharing it
+        own = []
         for group in self.groups:
+            key = group.records[0].mesh_key if len(group.records) == 1 else None
+            if key in shared:
+                own.append(f"{group.records[0].name} ({group.image_name})")
             if s.uv_source == "GENERATE":
-                group.uvs = self._pack(group)
+                if key in shared and key in packed:
+                    group.uvs = [np.array(u) for u in packed[key]]
+                else:
+                    group.uvs = self._pack(group)
+                    if key in shared:
+                        packed[key] = group.uvs
             else:
                 for r in group.records:
                     if s.uv_map not in r.uv_layers:
@@ -388,6 +423,7 @@ class BakeRun:
                     for message in atlas.check_layout(r.triangles, uv, s.resolution):
                         self.warnings.add(f"Object '{r.name}': {message}")
             group.chart_ids = _chart_ids(group.records, group.uvs)
+        self.report.own_images = own
         self.timed("atlas", start)
 
     def _pack(self, group):
@@ -884,6 +920,12 @@ def _rasterize(group, res):
         np.concatenate([r.corner_positions for r in group.records]),
         np.concatenate([r.corner_normals for r in group.records]),
         np.concatenate(group.chart_ids).astype(np.int32), res, res)
+
+
+def shared_mesh_keys(records):
+    """The mesh keys that more than one of ``records`` has (None never counts)."""
+    keys = [r.mesh_key for r in records if r.mesh_key is not None]
+    return {k for k in keys if keys.count(k) > 1}
 
 
 def _chart_ids(records, uvs):

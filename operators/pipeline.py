@@ -56,8 +56,19 @@ class Transaction:
 def selected_bake_objects(context):
     objects = [ob for ob in context.selected_objects if ob.type == "MESH"]
     if not objects:
-        raise BakeError("Nothing to bake: select one or more mesh objects")
+        others = _unbakeable(context.selected_objects)
+        raise BakeError("Nothing to bake: select one or more mesh objects" + (
+            f" ({others[0]})" if others else ""))
     return objects
+
+
+def _unbakeable(objects):
+    """What to say of selected curve, text, surface and metaball objects: they cast
+    shadows and bounce light (scene_data.read_instances), but a lightmap needs a mesh."""
+    return [f"'{ob.name}' is a {ob.type.lower().replace('font', 'text')} object: convert it "
+            "to a mesh (Object > Convert > Mesh) to bake its own lightmap; it casts shadows "
+            "and bounces light as it is" for ob in objects
+            if ob.type in scene_data.GEOMETRY_TYPES]
 
 
 def _build_bvh(verts, tris):
@@ -165,6 +176,8 @@ class BakeJob:
         self.view_layer.update()  # objects linked since the last update join the layer
         objects = self._objects if self._objects is not None else \
             selected_bake_objects(self.context)
+        if self._objects is None:
+            self.report.skipped += _unbakeable(self.context.selected_objects)
         if not objects:
             raise BakeError("Nothing to bake: select one or more mesh objects")
         depsgraph = self.context.evaluated_depsgraph_get()
@@ -174,7 +187,6 @@ class BakeJob:
         bake_names = {ob.name for ob in objects}
         records = []      # every visible mesh (casts shadows, bounces light)
         bake_records = []
-        seen_meshes = {}
         for ob in scene_data.visible_meshes(self.view_layer) + \
                 [ob for ob in objects if not ob.visible_get()]:
             if any(r.ob == ob for r in records):
@@ -186,16 +198,10 @@ class BakeJob:
                 continue
             records.append(record)
             if ob.name in bake_names:
-                if s.uv_source == "GENERATE" and s.atlas == "SCENE":
-                    other = seen_meshes.get(ob.data.name)
-                    if other is not None and ob.data.users > 1:
-                        raise BakeError(
-                            f"Objects '{other}' and '{ob.name}' share the mesh "
-                            f"'{ob.data.name}', so they would share one lightmap UV layer in "
-                            "the scene atlas; make them single-user (Object > Relations) or "
-                            "use the per-object atlas")
-                    seen_meshes[ob.data.name] = ob.name
                 bake_records.append(record)
+        # Instances and curves, text, surfaces, metaballs: they cast shadows and bounce
+        # light as Cycles renders them (never baked: a lightmap needs a mesh of its own).
+        records += scene_data.read_instances(depsgraph, materials, self.warnings)
         for ob in objects:
             if ob.type == "MESH" and not ob.material_slots:
                 self.warnings.add(f"Object '{ob.name}' has no material: its lightmap is baked "

@@ -300,55 +300,114 @@ def read_mesh(ob, depsgraph, materials, uv_names=()):
     ob_eval = ob.evaluated_get(depsgraph)
     mesh = ob_eval.to_mesh()
     try:
-        mesh.calc_loop_triangles()
-        n_tri = len(mesh.loop_triangles)
-        if n_tri == 0:
-            return None
-        n_vert = len(mesh.vertices)
-        co = np.empty(n_vert * 3, dtype=np.float32)
-        mesh.vertices.foreach_get("co", co)
-        co = co.reshape(-1, 3).astype(np.float64)
-        matrix = np.array(ob_eval.matrix_world, dtype=np.float64)
-        positions = co @ matrix[:3, :3].T + matrix[:3, 3]
-        _finite_or_raise(ob.name, positions)
-        tri_v = np.empty(n_tri * 3, dtype=np.int32)
-        mesh.loop_triangles.foreach_get("vertices", tri_v)
-        tri_l = np.empty(n_tri * 3, dtype=np.int32)
-        mesh.loop_triangles.foreach_get("loops", tri_l)
-        tri_m = np.empty(n_tri, dtype=np.int32)
-        mesh.loop_triangles.foreach_get("material_index", tri_m)
-        n_loops = len(mesh.loops)
-        cn = np.empty(n_loops * 3, dtype=np.float32)
-        mesh.corner_normals.foreach_get("vector", cn)
-        normal_matrix = np.linalg.inv(matrix[:3, :3]).T
-        cn = cn.reshape(-1, 3).astype(np.float64) @ normal_matrix.T
-        length = np.linalg.norm(cn, axis=1, keepdims=True)
-        cn = np.divide(cn, length, out=np.zeros_like(cn), where=length > 0)
-        slots = [materials.index(slot.material) for slot in ob_eval.material_slots] or \
-            [materials.index(None)]
-        slot_map = np.array(slots, dtype=np.int64)
-        tri_m = slot_map[np.clip(tri_m, 0, len(slots) - 1)]
-        uv_layers = {}
-        # Every layer: the lightmap layer, and whichever layers the albedo textures use.
-        wanted = set(uv_names) | {layer.name for layer in mesh.uv_layers}
-        render_layer = next((l for l in mesh.uv_layers if l.active_render), None)
-        if render_layer is not None:
-            wanted.add("")  # the active render layer, for image textures without a UV node
-        for name in wanted:
-            layer = mesh.uv_layers.get(name) if name else render_layer
-            if layer is None:
-                continue
-            uv = np.empty(n_loops * 2, dtype=np.float32)
-            layer.uv.foreach_get("vector", uv)
-            uv_layers[name] = uv.reshape(-1, 2)
-        triangles = tri_v.reshape(-1, 3).astype(np.int64)
-        loops = tri_l.reshape(-1, 3).astype(np.int64)
-        return MeshRecord(ob=ob, name=ob.name, positions=positions, triangles=triangles,
-                          loops=loops, corner_normals=cn[loops], material=tri_m,
-                          n_loops=n_loops, n_polygons=len(mesh.polygons),
-                          uv_layers=uv_layers)
+        return _mesh_record(ob, ob.name, mesh, np.array(ob_eval.matrix_world, dtype=np.float64),
+                            ob_eval.material_slots, materials, uv_names, ob.data.session_uid)
     finally:
         ob_eval.to_mesh_clear()
+
+
+def _mesh_record(ob, name, mesh, matrix, material_slots, materials, uv_names, mesh_key):
+    """``mesh`` (triangulated here) placed by ``matrix`` (4 x 4) as a MeshRecord, or None
+    without faces."""
+    mesh.calc_loop_triangles()
+    n_tri = len(mesh.loop_triangles)
+    if n_tri == 0:
+        return None
+    n_vert = len(mesh.vertices)
+    co = np.empty(n_vert * 3, dtype=np.float32)
+    mesh.vertices.foreach_get("co", co)
+    co = co.reshape(-1, 3).astype(np.float64)
+    positions = co @ matrix[:3, :3].T + matrix[:3, 3]
+    _finite_or_raise(name, positions)
+    tri_v = np.empty(n_tri * 3, dtype=np.int32)
+    mesh.loop_triangles.foreach_get("vertices", tri_v)
+    tri_l = np.empty(n_tri * 3, dtype=np.int32)
+    mesh.loop_triangles.foreach_get("loops", tri_l)
+    tri_m = np.empty(n_tri, dtype=np.int32)
+    mesh.loop_triangles.foreach_get("material_index", tri_m)
+    n_loops = len(mesh.loops)
+    cn = np.empty(n_loops * 3, dtype=np.float32)
+    mesh.corner_normals.foreach_get("vector", cn)
+    normal_matrix = np.linalg.inv(matrix[:3, :3]).T
+    cn = cn.reshape(-1, 3).astype(np.float64) @ normal_matrix.T
+    length = np.linalg.norm(cn, axis=1, keepdims=True)
+    cn = np.divide(cn, length, out=np.zeros_like(cn), where=length > 0)
+    slots = [materials.index(getattr(slot.material, "original", slot.material))
+             for slot in material_slots] or [materials.index(None)]
+    slot_map = np.array(slots, dtype=np.int64)
+    tri_m = slot_map[np.clip(tri_m, 0, len(slots) - 1)]
+    uv_layers = {}
+    # Every layer: the lightmap layer, and whichever layers the albedo textures use.
+    wanted = set(uv_names) | {layer.name for layer in mesh.uv_layers}
+    render_layer = next((l for l in mesh.uv_layers if l.active_render), None)
+    if render_layer is not None:
+        wanted.add("")  # the active render layer, for image textures without a UV node
+    for uv_name in wanted:
+        layer = mesh.uv_layers.get(uv_name) if uv_name else render_layer
+        if layer is None:
+            continue
+        uv = np.empty(n_loops * 2, dtype=np.float32)
+        layer.uv.foreach_get("vector", uv)
+        uv_layers[uv_name] = uv.reshape(-1, 2)
+    triangles = tri_v.reshape(-1, 3).astype(np.int64)
+    loops = tri_l.reshape(-1, 3).astype(np.int64)
+    return MeshRecord(ob=ob, name=name, positions=positions, triangles=triangles,
+                      loops=loops, corner_normals=cn[loops], material=tri_m,
+                      n_loops=n_loops, n_polygons=len(mesh.polygons),
+                      uv_layers=uv_layers, mesh_key=mesh_key)
+
+
+# Object types whose evaluated geometry Cycles renders as triangles beside meshes.
+GEOMETRY_TYPES = ("CURVE", "FONT", "SURFACE", "META")
+# Instances beyond this many triangles in all are left out of the tracer (a warning
+# says how many): a scattered forest would otherwise fill the memory.
+INSTANCE_TRIANGLES = 20_000_000
+
+
+def read_instances(depsgraph, materials, warnings, limit=INSTANCE_TRIANGLES):
+    """What Cycles renders that is not a visible mesh object: instances (collection
+    instances, particle and Geometry Nodes instances of objects) and visible curves,
+    text, surfaces and metaballs. Each becomes a MeshRecord that casts shadows and
+    bounces light; none is baked. In the depsgraph's order (deterministic)."""
+    out = []
+    total = left = 0
+    counts = {}
+    for inst in depsgraph.object_instances:
+        # Every extra piece of geometry is an instance of a mesh: collection, particle and
+        # Geometry Nodes instances, and a curve, text, surface or metaball object's own
+        # evaluated mesh too (an instance of itself). A mesh object's own mesh is not an
+        # instance: visible_meshes reads it.
+        obj = inst.object
+        if not inst.is_instance or obj.type != "MESH":
+            continue
+        original = obj.original
+        parent = inst.parent.original if inst.parent is not None else None
+        if parent is None or (parent == original and parent.type in GEOMETRY_TYPES):
+            name = original.name
+        else:
+            name = f"{parent.name}/{original.name}"
+        counts[name] = counts.get(name, 0) + 1
+        if counts[name] > 1:
+            name = f"{name}#{counts[name]}"
+        if total >= limit:
+            left += 1
+            continue
+        mesh = obj.to_mesh()
+        try:
+            record = _mesh_record(original, name, mesh,
+                                  np.array(inst.matrix_world, dtype=np.float64),
+                                  obj.material_slots, materials, (), None)
+        finally:
+            obj.to_mesh_clear()
+        if record is None:
+            continue
+        total += len(record.triangles)
+        out.append(record)
+    if left:
+        warnings.add(f"{left} instances were left out of the photons' scene (beyond "
+                     f"{limit:,} triangles of instances): they cast no shadow and bounce "
+                     "no light in this bake; make fewer of them visible while baking")
+    return out
 
 
 def read_base_mesh(ob):
@@ -371,7 +430,7 @@ def read_base_mesh(ob):
                       triangles=tri_v.reshape(-1, 3).astype(np.int64),
                       loops=tri_l.reshape(-1, 3).astype(np.int64), corner_normals=None,
                       material=np.zeros(n_tri, np.int64), n_loops=len(mesh.loops),
-                      n_polygons=len(mesh.polygons))
+                      n_polygons=len(mesh.polygons), mesh_key=mesh.session_uid)
 
 
 def uvs_through_modifiers(context, items, name):

@@ -105,7 +105,11 @@ def test_choose_radius_only_for_the_one_radius_gathers():
     for method, changed in (("LOOP", True), ("SURFACE", False)):
         run = bake_run.BakeRun(BakeSettings(gather_method=method, photons=5_000,
                                             resolution=64))
-        run.scene = bake_run.SceneDescription(records=[], bake_records=[None], materials=[])
+        one = bake_run.MeshData(name="a", positions=np.zeros((3, 3)),
+                                triangles=np.array([[0, 1, 2]]), loops=np.array([[0, 1, 2]]),
+                                corner_normals=np.zeros((1, 3, 3)),
+                                material=np.zeros(1, np.int64))
+        run.scene = bake_run.SceneDescription(records=[one], bake_records=[one], materials=[])
         run.choose_radius()
         assert (run.report.kernel_radius >= 1) == changed
         assert (run.settings.kernel_radius == run.report.kernel_radius) == changed

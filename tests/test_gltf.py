@@ -509,6 +509,37 @@ def test_per_object_atlas_one_image_per_object_shared_material(tmp_path):
     scenes.reset()
 
 
+def test_objects_sharing_a_mesh_export_their_own_lightmaps(tmp_path):
+    """Two boxes sharing one mesh in the scene atlas (each baked into an image of its
+    own): each node's primitives get a material with its own image, decoded to its own
+    lightmap."""
+    scenes.reset()
+    made = scenes.cornell_box(with_camera=False)
+    tall, short = made["TallBox"], made["ShortBox"]
+    old = short.data
+    short.data = tall.data  # the short box now is a second tall box
+    bpy.data.meshes.remove(old)
+    configure(photons=20_000, resolution=16, atlas="SCENE")
+    select_only([made["Floor"], tall, short])
+    assert bpy.ops.photon_gather.bake() == {"FINISHED"}
+    images = {ob.name: ob.photon_gather.lightmap for ob in (tall, short)}
+    assert images["TallBox"] != images["ShortBox"]
+    g = _export(tmp_path / "scene.gltf")
+    seen = {}
+    for ob in (tall, short):
+        (moz,) = _moz(g, ob.name)
+        lightmap = images_mod.read_pixels(images[ob.name])[..., :3].astype(np.float64)
+        decoded = encoding.decode_lightmap(g.image_bytes(moz["index"]), moz["intensity"])
+        assert np.abs(decoded - lightmap).max() <= \
+            moz["intensity"] * (0.5 / encoding.LEVELS + 1e-7)
+        seen[ob.name] = moz["index"]
+    assert seen["TallBox"] != seen["ShortBox"]
+    if shutil.which("node") is not None and VALIDATOR.is_dir():
+        report = _validate(tmp_path / "scene.gltf")
+        assert report["issues"]["numErrors"] == 0, report["issues"]["messages"]
+    scenes.reset()
+
+
 _INSTALLED = """
 import json, sys
 import bpy

@@ -1,0 +1,146 @@
+"""Geometry that Cycles renders and that is not a visible mesh object: collection
+instances (their collection excluded, as kitbashed props are), and curve / text objects.
+They cast shadows and bounce light in the bake as the same geometry does as a plain mesh:
+for the instance, the lightmap of the room around it is the plain mesh's, bit for bit
+(same seed, same triangles in the same order); the text reaches the tracer as the same
+triangles as its converted mesh."""
+import bpy
+import numpy as np
+import pytest
+
+from photon_gather.operators import images as images_mod
+from photon_gather.operators import scene_data
+from devkit import scenes
+from support.bake_helpers import (bake_error, closed_room, configure, make_light, run_job,
+                                  select_only)
+
+pytestmark = pytest.mark.usefixtures("fresh_blender_scene")
+
+
+def _room_with(mode):
+    """The closed room and its block as a mesh ('mesh'), as a collection instance of an
+    excluded collection ('instance') or left out ('none'); the room baked alone."""
+    scenes.reset()
+    room, block = closed_room()
+    make_light("POINT", location=(-0.3, -0.2, 1.4), power=100.0)
+    if mode == "instance":
+        props = bpy.data.collections.new("Props")
+        bpy.context.scene.collection.children.link(props)
+        for coll in block.users_collection:
+            coll.objects.unlink(block)
+        props.objects.link(block)
+        bpy.context.view_layer.layer_collection.children["Props"].exclude = True
+        empty = bpy.data.objects.new("PropsInstance", None)
+        empty.instance_type = "COLLECTION"
+        empty.instance_collection = props
+        bpy.context.scene.collection.objects.link(empty)
+    elif mode == "none":
+        bpy.data.objects.remove(block)
+    configure(photons=100_000, resolution=32, seed=2)
+    select_only([room])
+    job = run_job()
+    return images_mod.read_pixels(room.photon_gather.lightmap)[..., :3].copy(), job
+
+
+def test_a_collection_instance_casts_and_bounces_as_the_mesh_does():
+    plain, _ = _room_with("mesh")
+    instanced, job = _room_with("instance")
+    assert [r.name for r in job.engine.scene.records] == ["Room", "PropsInstance/Block"]
+    np.testing.assert_array_equal(instanced, plain)
+    # Without the block the room's light differs by far more than nothing (its shadow
+    # and its bounce): so the equality above is the block's doing.
+    alone, _ = _room_with("none")
+    assert np.abs(alone - plain).max() > 0.1
+
+
+def _text(name, location):
+    curve = bpy.data.curves.new(name, "FONT")
+    curve.body = "PG"
+    curve.extrude = 0.05
+    curve.size = 0.6
+    ob = bpy.data.objects.new(name, curve)
+    ob.location = location
+    ob.rotation_euler = (1.5708, 0.0, 0.3)
+    bpy.context.scene.collection.objects.link(ob)
+    ob.data.materials.append(scenes.make_material("Letters", 0.6))
+    return ob
+
+
+def test_a_text_object_reaches_the_tracer_as_its_mesh():
+    """A text object's evaluated mesh (Blender hands it over as an instance of itself),
+    against the same mesh converted (``new_from_object``) into a plain mesh object: the
+    tracer gets the same triangles, corner normals and material. (Its lightmap is not
+    compared bit for bit: the instance's matrix is applied here in float64, the
+    converted object's vertices hold it in float32, 2e-8 m apart, enough for some
+    photon paths to part.)"""
+    def records(as_mesh):
+        scenes.reset()
+        room, block = closed_room()
+        bpy.data.objects.remove(block)
+        make_light("POINT", location=(-0.3, -0.2, 1.4), power=100.0)
+        text = _text("Sign", (0.2, 0.0, 0.8))
+        if as_mesh:
+            bpy.context.view_layer.update()
+            depsgraph = bpy.context.evaluated_depsgraph_get()
+            mesh = bpy.data.meshes.new_from_object(text.evaluated_get(depsgraph))
+            solid = bpy.data.objects.new("SignMesh", mesh)
+            solid.matrix_world = text.matrix_world.copy()
+            bpy.context.scene.collection.objects.link(solid)
+            bpy.data.objects.remove(text)
+        configure(photons=1_000, resolution=32, seed=2)
+        select_only([room])
+        job = run_job()
+        return job.engine.scene
+
+    converted, as_text = records(True), records(False)
+    assert [r.name for r in as_text.records] == ["Room", "Sign"]
+    a, b = converted.records[1], as_text.records[1]
+    assert len(b.triangles) > 500
+    np.testing.assert_array_equal(a.triangles, b.triangles)
+    np.testing.assert_allclose(a.positions, b.positions, atol=1e-6)
+    np.testing.assert_allclose(a.corner_normals, b.corner_normals, atol=1e-6)
+    assert [converted.materials[i].name for i in np.unique(a.material)] == \
+        [as_text.materials[i].name for i in np.unique(b.material)] == ["Letters"]
+
+
+def test_instances_beyond_the_limit_are_left_out_and_said(monkeypatch):
+    monkeypatch.setattr(scene_data, "INSTANCE_TRIANGLES", 1)
+    # The default is read when read_instances is called: pass the patched one.
+    real = scene_data.read_instances
+    monkeypatch.setattr(scene_data, "read_instances",
+                        lambda d, m, w, limit=1: real(d, m, w, limit=limit))
+    scenes.reset()
+    room, block = closed_room()
+    make_light("POINT", location=(-0.3, -0.2, 1.4), power=100.0)
+    for k in range(3):
+        empty = bpy.data.objects.new(f"Copy{k}", None)
+        empty.instance_type = "COLLECTION"
+        props = bpy.data.collections.get("Props") or bpy.data.collections.new("Props")
+        if block.name not in props.objects:
+            props.objects.link(block)
+        empty.instance_collection = props
+        empty.location = (0.0, -0.5 * k, 0.0)
+        bpy.context.scene.collection.objects.link(empty)
+    configure(photons=20_000, resolution=32)
+    select_only([room])
+    job = run_job()
+    # The first instance is read (the limit counts what is read before it), the other
+    # two are left out, and the warning says so.
+    text = " ".join(job.report.warnings)
+    assert "2 instances were left out" in text, text
+    assert sum("/" in r.name for r in job.engine.scene.records) == 1
+
+
+def test_a_selected_text_object_is_named_not_baked():
+    scenes.reset()
+    room, block = closed_room()
+    make_light("POINT", location=(-0.3, -0.2, 1.4), power=100.0)
+    text = _text("Sign", (0.2, 0.0, 0.8))
+    configure(photons=20_000, resolution=32)
+    select_only([text])
+    message = bake_error()
+    assert "Nothing to bake" in message and "'Sign' is a text object" in message, message
+    select_only([room, text])
+    job = run_job()
+    assert job.report.objects == 1
+    assert any("'Sign' is a text object" in s and "Convert" in s for s in job.report.skipped)
