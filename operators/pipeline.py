@@ -202,6 +202,7 @@ class BakeJob:
         # Instances and curves, text, surfaces, metaballs: they cast shadows and bounce
         # light as Cycles renders them (never baked: a lightmap needs a mesh of its own).
         records += scene_data.read_instances(depsgraph, materials, self.warnings)
+        scene_data.visibility_warnings(self.view_layer, objects, self.warnings)
         for ob in objects:
             if ob.type == "MESH" and not ob.material_slots:
                 self.warnings.add(f"Object '{ob.name}' has no material: its lightmap is baked "

@@ -510,6 +510,55 @@ def visible_meshes(view_layer):
     return [ob for ob in view_layer.objects if ob.type == "MESH" and ob.visible_get()]
 
 
+def render_enabled_names(view_layer):
+    """The names of the objects a final render of ``view_layer`` may show: those in a
+    collection that is enabled for renders along the whole path from the scene's
+    collection (neither excluded from the view layer nor disabled in renders). An object
+    also needs its own Disable in Renders off."""
+    names = set()
+
+    def walk(layer_collection, root=False):
+        if not root and (layer_collection.exclude or layer_collection.collection.hide_render):
+            return
+        names.update(ob.name for ob in layer_collection.collection.objects)
+        for child in layer_collection.children:
+            walk(child)
+
+    walk(view_layer.layer_collection, root=True)
+    return names
+
+
+def visibility_warnings(view_layer, baked, warnings):
+    """The bake traces what the viewport shows; a render shows what is enabled for
+    renders. Where the two differ for a mesh, light or other geometry, say which objects
+    and what it does to the lightmaps (``baked`` objects are traced however hidden)."""
+    kinds = ("MESH", "LIGHT") + GEOMETRY_TYPES
+    enabled = render_enabled_names(view_layer)
+    hidden, shown = [], []
+    for ob in view_layer.objects:
+        if ob.type not in kinds or ob in baked:
+            continue
+        visible, rendered = ob.visible_get(), not ob.hide_render and ob.name in enabled
+        if rendered and not visible:
+            hidden.append(ob.name)
+        elif visible and not rendered:
+            shown.append(ob.name)
+
+    def names(found):
+        text = ", ".join(f"'{n}'" for n in found[:5])
+        return text + (f" and {len(found) - 5} more" if len(found) > 5 else "")
+
+    if hidden:
+        warnings.add(f"Hidden in the viewport but enabled for renders: {names(hidden)}; the "
+                     "bake traces what the viewport shows, so they cast no shadow and give "
+                     "or bounce no light in these lightmaps, though the render shows them: "
+                     "unhide them while baking")
+    if shown:
+        warnings.add(f"Shown in the viewport but disabled in renders: {names(shown)}; they "
+                     "cast shadows and give or bounce light in these lightmaps, though the "
+                     "render does not show them: hide them while baking")
+
+
 def _light_color(light):
     color = np.array(light.color[:3], dtype=np.float64)
     if getattr(light, "use_temperature", False):

@@ -144,3 +144,32 @@ def test_a_selected_text_object_is_named_not_baked():
     job = run_job()
     assert job.report.objects == 1
     assert any("'Sign' is a text object" in s and "Convert" in s for s in job.report.skipped)
+
+
+def test_what_the_viewport_and_the_render_disagree_on_is_named():
+    """The bake traces what the viewport shows. A block hidden in the viewport that the
+    render shows, and a blocker shown that the render leaves out (its collection
+    disabled in renders), are named; so is nothing else."""
+    scenes.reset()
+    room, block = closed_room()
+    make_light("POINT", location=(-0.3, -0.2, 1.4), power=100.0)
+    block.hide_set(True)
+    helpers = bpy.data.collections.new("Helpers")
+    bpy.context.scene.collection.children.link(helpers)
+    blocker = bpy.data.objects.new("Blocker", bpy.data.meshes.new("Blocker"))
+    blocker.data.from_pydata([(0, 0, 1), (0.2, 0, 1), (0, 0.2, 1)], [], [(0, 1, 2)])
+    helpers.objects.link(blocker)
+    helpers.hide_render = True
+    configure(photons=20_000, resolution=32)
+    select_only([room])
+    job = run_job()
+    text = " ".join(job.report.warnings)
+    assert "Hidden in the viewport but enabled for renders: 'Block';" in text, text
+    assert "Shown in the viewport but disabled in renders: 'Blocker';" in text, text
+    assert "'Room'" not in text and "'Point'" not in text
+    # The baked object itself is traced however it is hidden: never named.
+    room.hide_set(True)
+    block.hide_set(False)
+    helpers.hide_render = False
+    job = run_job(objects=[room])
+    assert not any("viewport" in w for w in job.report.warnings), job.report.warnings
