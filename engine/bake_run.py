@@ -454,8 +454,11 @@ class BakeRun:
             return uvs
 
     def texel_maps(self):
+        from . import memory
+
         start = time.perf_counter()
         res = self.settings.resolution
+        memory.check(len(self.groups), res)
         for group in self.groups:
             group.maps = _rasterize(group, res)
             if getattr(group.maps, "warning", None):
