@@ -35,8 +35,9 @@ class Light:
     color_power: POINT/SPOT/AREA: power in W times colour; SUN: strength times colour
     (W/m^2). matrix_world: 16 floats, row-major 4x4 (position = translation, the light
     shines along local -Z). radius: point/spot soft size. spot_size: full cone angle
-    (radians). size/size_y: area extents (DISK/ELLIPSE: diameters). angle: sun's full
-    angular diameter (radians).
+    (radians). size/size_y: area extents (DISK/ELLIPSE: diameters). spread: an area
+    light's full spread angle (radians; pi: a plain Lambertian emitter). angle: sun's
+    full angular diameter (radians).
     """
     name: str
     kind: str
@@ -49,6 +50,7 @@ class Light:
     size: float = 1.0
     size_y: float = 1.0
     angle: float = 0.0
+    spread: float = math.pi
 
 
 @dataclass
@@ -263,6 +265,56 @@ def _sun_axis(light):
     return -_frame(light)[1][:, 2]
 
 
+def _half_spread(light):
+    """An area light's half spread angle, or None where it spreads over the whole
+    hemisphere (a plain Lambertian emitter)."""
+    h = 0.5 * float(light.spread)
+    return None if h >= math.pi / 2 - 1e-6 else max(h, 1e-4)
+
+
+def spread_attenuation(light, tan_theta):
+    """Cycles' area-light spread (a soft box's grid): the radiance leaving at angle
+    theta to the light's normal is scaled by max(1 - tan(theta) / tan(h), 0), h half the
+    spread, and by ``spread_normalization`` so that the light emits its power whatever
+    the spread (measured against Cycles' bake: a 20 x 20 m floor under a 0.3 m light
+    receives 99.2 / 100.1 / 100.5 W of 100 at spreads 180 / 90 / 40 degrees; README,
+    Lights)."""
+    h = _half_spread(light)
+    if h is None:
+        return np.ones_like(np.asarray(tan_theta, dtype=np.float64))
+    att = np.maximum(1.0 - np.asarray(tan_theta, dtype=np.float64) / math.tan(h), 0.0)
+    return att / spread_normalization(h)
+
+
+def spread_normalization(h):
+    """2 int_0^h cos sin (1 - tan / tan h) d theta = the share of a Lambertian emitter's
+    power that the attenuated profile keeps: sin^2(h) - (h - sin h cos h) / tan h
+    (by parts: int sin^2 = (h - sin h cos h) / 2)."""
+    return math.sin(h) ** 2 - (h - math.sin(h) * math.cos(h)) / math.tan(h)
+
+
+def _spread_directions(normal, n, h, rng):
+    """n directions about ``normal`` distributed as cos(theta) (1 - tan theta / tan h)
+    (the spread profile, importance sampled exactly): cosine-distributed inside the
+    cone theta <= h (sin^2 theta uniform in [0, sin^2 h]), each kept with probability
+    1 - tan theta / tan h (about a third to a half are kept, whatever h)."""
+    s2 = math.sin(h) ** 2
+    tan_h = math.tan(h)
+    kept, total = [], 0
+    while total < n:
+        k = max(64, int((n - total) * 3))
+        sin2 = rng.random(k) * s2
+        tan_t = np.sqrt(sin2 / np.maximum(1.0 - sin2, 1e-300))
+        keep = rng.random(k) < 1.0 - tan_t / tan_h
+        kept.append(sin2[keep])
+        total += int(keep.sum())
+    sin2 = np.concatenate(kept)[:n]
+    sin_t, cos_t = np.sqrt(sin2), np.sqrt(1.0 - sin2)
+    phi = 2 * math.pi * rng.random(n)
+    local = np.stack([sin_t * np.cos(phi), sin_t * np.sin(phi), cos_t], axis=1)
+    return _local_to_world(local, np.broadcast_to(np.asarray(normal, np.float64), (n, 3)))
+
+
 # --------------------------------------------------------------------------- flux
 
 def emitted_flux(light, scene_center=None, scene_radius=1.0):
@@ -321,7 +373,9 @@ def sample_photons(light, n, rng, scene_center=None, scene_radius=1.0):
     if light.kind == "AREA":
         origins = _area_points(light, rng.random(n), rng.random(n))
         normal = _area_geometry(light)[3]
-        d = cosine_hemisphere_about(normal, n, rng)
+        h = _half_spread(light)
+        d = cosine_hemisphere_about(normal, n, rng) if h is None else \
+            _spread_directions(normal, n, h, rng)
         return origins, d, flux
     if light.kind == "SUN":
         centre = np.zeros(3) if scene_center is None else np.asarray(scene_center, dtype=np.float64)
@@ -494,6 +548,9 @@ def _area(light, p, n, visible, rng, samples):
     l, dist, d2, cos = _towards(p, n, idx, x)
     cos_l = -(l @ ln)
     w = np.where((cos > 0) & (cos_l > 0), cos * cos_l / np.maximum(d2, 1e-300), 0.0)
+    if _half_spread(light) is not None:
+        sin_l = np.sqrt(np.maximum(1.0 - cos_l * cos_l, 0.0))
+        w = w * spread_attenuation(light, sin_l / np.maximum(cos_l, 1e-300))
     mean = _unshadowed(visible, p[idx], l, dist, w).reshape(m, samples).mean(axis=1)
     return radiance * (area * mean)[:, None]
 

@@ -601,8 +601,6 @@ def read_lights(view_layer, warnings, portals=False):
             if not getattr(light, "normalize", True):
                 area = size * size_y * (np.pi / 4 if shape in ("DISK", "ELLIPSE") else 1.0)
                 power = power * area
-            if getattr(light, "spread", np.pi) < np.pi - 1e-6:
-                warnings.add(f"Light '{ob.name}': spread below 180 degrees is baked as 180")
         if light.type == "SPOT" and getattr(light, "use_square", False):
             warnings.add(f"Light '{ob.name}': square spot cone is baked as a round cone")
         result.append(Light(
@@ -613,7 +611,8 @@ def read_lights(view_layer, warnings, portals=False):
             spot_size=float(getattr(light, "spot_size", 0.0)),
             spot_blend=float(getattr(light, "spot_blend", 0.0)),
             shape=shape, size=float(size), size_y=float(size_y),
-            angle=float(getattr(light, "angle", 0.0))))
+            angle=float(getattr(light, "angle", 0.0)),
+            spread=float(light.spread) if light.type == "AREA" else np.pi))
     return result
 
 

@@ -157,6 +157,49 @@ def test_full_lighting_matches_cycles_direct_plus_indirect():
                             direct_samples=16, seed=2)
 
 
+@pytest.mark.parametrize("lighting", ["INDIRECT", "FULL"])
+def test_a_spread_light_matches_cycles_texel_by_texel(lighting):
+    """An area light of spread 40 degrees over the room (Cycles' soft-box profile,
+    1 - tan / tan h, emitting its full power), per texel against Cycles: the photons
+    leave in that profile (INDIRECT) and the direct term sees it (FULL). Baked as a
+    plain 180-degree emitter (tried by hand): INDIRECT energy 0.944, RMSE 34.9 %; FULL
+    RMSE 205 % (the light spread over the walls, which the cone misses)."""
+    objects = closed_room()
+    make_light("AREA", location=(0.0, 0.0, 1.95), power=200.0, size=0.4,
+               spread=math.radians(40))
+    res = 64
+    configure(resolution=res, uv_source="GENERATE")
+    select_only(objects)
+    assert bpy.ops.photon_gather.unwrap() == {"FINISHED"}
+    passes = ("DIRECT", "INDIRECT") if lighting == "FULL" else ("INDIRECT",)
+    ref, covered = cycles_bake(objects, "PhotonLightmap", res, res, samples=384,
+                               pass_filter=passes, diffuse_bounces=12, max_bounces=12)
+    configure(uv_source="EXISTING", photons=300_000, kernel_radius=2, max_bounces=12,
+              keep_debug_maps=True, lighting=lighting, direct_samples=256, seed=4)
+    assert bpy.ops.photon_gather.bake() == {"FINISHED"}
+    ours, ids, area = lightmap_and_maps(objects[0])
+    image = objects[0].photon_gather.lightmap.name
+    position = images_mod.read_pixels(bpy.data.images[image + "_position"])[..., :3]
+    # The floor under the block is never seen: Cycles bakes 0 there, the bake the lit
+    # floor beside it (README, invalid texels); left out.
+    under = ((position[..., 0] > 0.08) & (position[..., 0] < 0.72) & (position[..., 1] > -0.02)
+             & (position[..., 1] < 0.62) & (position[..., 2] < 0.01))
+    compared = (ids > 0) & covered & noise_mod.interior_texels(ids) & ~under
+    lum = lambda a: a @ LUMINANCE
+    diff = lum(ours[compared]) - lum(ref[compared])
+    rel_rmse = math.sqrt(np.mean(diff ** 2)) / lum(ref[compared]).mean()
+    ratio = area_total(ours, compared, area)[0] / area_total(ref, compared, area)[0]
+    print(f"spread 40, {lighting}: energy ratio {ratio:.4f}, per-texel relative RMSE "
+          f"{rel_rmse:.3f}")
+    # Totals within 3 % (both estimates' Monte Carlo error below 1 %, as the light
+    # cases). Per texel below 22 %: measured 17.7 % (INDIRECT) and 9.6 % (FULL), nearly
+    # all Cycles' own noise (two 384-sample INDIRECT bakes differ by 16.0 % per bake:
+    # the spread makes its light sampling noisy), against 35 % / 205 % for the plain
+    # emitter; the RMSE over ~3,000 texels is itself good to ~1.5 % of its value.
+    assert ratio == pytest.approx(1.0, abs=0.03)
+    assert rel_rmse < 0.22, rel_rmse
+
+
 def bake_and_compare_totals(objects, ref, covered, **settings):
     """Bake (kernel radius 2, 12 bounces) and compare the light of the covered texels
     (area-weighted totals) with the Cycles reference ``ref``: within 3 %."""

@@ -272,3 +272,68 @@ def test_allocate_proportional_to_luminance():
     assert L.allocate([np.zeros(3)], 100) == [0]
     # A faint light still gets a photon so its light is not dropped silently.
     assert L.allocate([np.ones(3), np.full(3, 1e-9)], 10)[1] == 1
+
+
+def _spread_light(spread_deg, size=0.02, height=1.0):
+    m = np.eye(4)
+    m[2, 3] = height
+    return L.Light(name="soft", kind="AREA", color_power=(100.0,) * 3,
+                   matrix_world=tuple(m.reshape(-1)), size=size, size_y=size,
+                   spread=math.radians(spread_deg))
+
+
+@pytest.mark.parametrize("spread_deg", [10, 40, 90, 150])
+def test_spread_normalisation_is_the_profiles_share_of_power(spread_deg):
+    h = math.radians(spread_deg) / 2
+    t = (np.arange(200_000) + 0.5) / 200_000 * h
+    integral = 2 * np.sum(np.cos(t) * np.sin(t) * (1 - np.tan(t) / math.tan(h))) * h / 200_000
+    assert L.spread_normalization(h) == pytest.approx(integral, rel=1e-8)
+
+
+@pytest.mark.parametrize("spread_deg", [10, 40, 90])
+def test_spread_photons_follow_the_soft_box_profile(spread_deg):
+    """Photon directions against the profile cos(theta) (1 - tan theta / tan h): the
+    cumulative distribution of sin^2(theta) within 4 KS standard errors."""
+    n = 100_000
+    light = _spread_light(spread_deg)
+    _, d, flux = L.sample_photons(light, n, np.random.default_rng(3))
+    # Every photon carries power / n: the spread light emits its full power.
+    np.testing.assert_allclose(flux.sum(axis=0), 100.0, rtol=1e-9)  # summed in float64
+    cos_t = -d[:, 2]
+    h = math.radians(spread_deg) / 2
+    assert cos_t.min() >= math.cos(h) - 1e-12
+    sin2 = np.sort(1 - cos_t ** 2)
+    grid = np.linspace(0, h, 4001)
+    pdf = np.cos(grid) * np.sin(grid) * np.maximum(1 - np.tan(grid) / math.tan(h), 0)
+    cdf = np.concatenate([[0], np.cumsum((pdf[1:] + pdf[:-1]) / 2 * np.diff(grid))])
+    cdf /= cdf[-1]
+    model = np.interp(sin2, np.sin(grid) ** 2, cdf)
+    ks = np.abs(model - (np.arange(n) + 0.5) / n).max()
+    assert ks < 4 * 0.5 / math.sqrt(n) + 1e-3, ks
+
+
+def test_spread_direct_irradiance_matches_the_profile_and_keeps_the_power():
+    """A small soft box (5 mm, 1 m up) over a floor: the direct term against the point
+    formula E = P / (pi N) cos^2(theta) (1 - tan / tan h) / d^2, within 1.5 % (the light's
+    size), 0 outside the cone; and the floor's total, the integral of E over the plane,
+    is the light's power (Cycles' bake of the same: 100.0 W at 90 and 40 degrees)."""
+    for spread_deg in (40, 90):
+        light = _spread_light(spread_deg, size=0.005)
+        h = math.radians(spread_deg) / 2
+        r = np.linspace(0.0, 1.2 * math.tan(h), 25)
+        p = np.stack([r, np.zeros_like(r), np.zeros_like(r)], axis=1)
+        normals = np.tile([0.0, 0.0, 1.0], (r.size, 1))
+        e = L.direct_irradiance(light, p, normals, always, np.random.default_rng(0),
+                                samples=64)[:, 0]
+        c2 = 1 / (1 + r ** 2)
+        model = 100 / (math.pi * L.spread_normalization(h)) * c2 * \
+            np.maximum(1 - r / math.tan(h), 0) * c2
+        inside = r < 0.8 * math.tan(h)
+        np.testing.assert_allclose(e[inside], model[inside], rtol=0.015)
+        assert np.all(e[r > 1.05 * math.tan(h)] == 0)
+        rr = np.linspace(0, 1.2 * math.tan(h), 2001)
+        c2 = 1 / (1 + rr ** 2)
+        e_model = 100 / (math.pi * L.spread_normalization(h)) * c2 * \
+            np.maximum(1 - rr / math.tan(h), 0) * c2
+        total = np.sum(e_model * 2 * math.pi * rr) * (rr[1] - rr[0])
+        assert total == pytest.approx(100.0, rel=0.01)

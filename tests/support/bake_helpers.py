@@ -62,7 +62,7 @@ def closed_room(albedo=0.5, open_top=False):
 
 def make_light(kind, **kw):
     """``scenes.add_light`` plus the light data a test may set: radius, area shape and
-    size_y, sun angle, colour."""
+    size_y, area spread, sun angle, colour."""
     ob = scenes.add_light(kind, **{k: v for k, v in kw.items() if k in (
         "location", "power", "size", "spot_size", "spot_blend", "rotation")})
     data = ob.data
@@ -73,6 +73,8 @@ def make_light(kind, **kw):
         data.size_y = kw.get("size_y", data.size)
     if "angle" in kw:
         data.angle = kw["angle"]
+    if "spread" in kw:
+        data.spread = kw["spread"]
     if "color" in kw:
         data.color = kw["color"]
     return ob
