@@ -51,6 +51,10 @@ class MaterialInfo:
     texture: object = None       # (h, w, 3) float32 linear, or None
     texture_uv_map: str = ""     # "" = the mesh's active render UV layer
     emission: tuple = (0.0, 0.0, 0.0)  # radiance (strength x colour)
+    # An image texture on the emission colour: (h, w, 3) float32 linear (emission is
+    # then strength x texture, texture mean per emitting triangle), and its UV layer.
+    emission_texture: object = None
+    emission_uv_map: str = ""
     brdf: object = None          # view_gather.Brdf for specular 'VIEW'; None = diffuse
     # The share of photons that pass straight through (glass): (1 - metallic) *
     # Transmission Weight of a Principled BSDF, tinted by the albedo; the rest reflects.
@@ -296,6 +300,8 @@ class BakeRun:
         for record in d.records:
             radiance = np.array([d.materials[m].emission for m in range(
                 len(d.materials))])[record.material]
+            if (radiance.max(axis=1) > 0).any():
+                radiance = radiance * self._emission_textures(record)
             emitting = radiance.max(axis=1) > 0
             if emitting.any():
                 emitter = lights_mod.MeshEmitter(
@@ -308,6 +314,32 @@ class BakeRun:
             raise BakeError("The scene has no light to bake: add a light with power, an "
                             "emitting material (Emission strength above 0) or a World that "
                             "emits")
+
+    def _emission_textures(self, record):
+        """(T, 3): each triangle's mean of its material's emission texture (1 where the
+        material has none): EMISSION_SAMPLES points per triangle, nearest texel, the
+        texture repeated as Blender's Image Texture node repeats it. A triangle's light
+        leaves it as its mean: the lightmaps around a screen see its light, not its
+        picture."""
+        d = self.scene
+        out = np.ones((len(record.triangles), 3))
+        for m in np.unique(record.material):
+            info = d.materials[int(m)]
+            texture = info.emission_texture
+            if texture is None:
+                continue
+            tris = np.flatnonzero(record.material == m)
+            layer = record.uv_layers.get(info.emission_uv_map)
+            if layer is None:
+                self.warnings.add(
+                    f"Material '{info.name}': its emission texture's UV layer "
+                    f"'{info.emission_uv_map or 'render'}' is missing on '{record.name}'; "
+                    "its mean colour is used")
+                out[tris] = np.asarray(texture, np.float64).reshape(-1, 3).mean(axis=0)
+                continue
+            corners = np.asarray(layer, np.float64)[record.loops[tris]]  # (k, 3, 2)
+            out[tris] = triangle_texture_means(texture, corners)
+        return out
 
     def _prepare_daylight(self, world):
         """The World, the suns and the portals as ``world_light.Daylight`` (photons aimed
@@ -923,6 +955,28 @@ def _rasterize(group, res):
         np.concatenate([r.corner_positions for r in group.records]),
         np.concatenate([r.corner_normals for r in group.records]),
         np.concatenate(group.chart_ids).astype(np.int32), res, res)
+
+
+EMISSION_SAMPLES = 4  # per side: 4 x 4 points per triangle (emission_textures)
+
+
+def triangle_texture_means(texture, corners, side=EMISSION_SAMPLES):
+    """(k, 3) the mean of ``texture`` (h, w, 3) over each of k triangles given by their
+    corner UVs (k, 3, 2): side^2 points stratified over the triangle (a jitter-free grid
+    in the unit square folded onto it), nearest texel, UVs repeated."""
+    h, w = texture.shape[:2]
+    g = (np.arange(side) + 0.5) / side
+    a, b = np.meshgrid(g, g)
+    a, b = a.ravel(), b.ravel()
+    fold = a + b > 1  # the square's upper half folds onto the lower: uniform on the triangle
+    a, b = np.where(fold, 1 - a, a), np.where(fold, 1 - b, b)
+    c = np.asarray(corners, np.float64)
+    uv = (c[:, None, 0] * (1 - a - b)[None, :, None] + c[:, None, 1] * a[None, :, None]
+          + c[:, None, 2] * b[None, :, None])
+    uv = uv - np.floor(uv)
+    x = np.minimum((uv[..., 0] * w).astype(np.int64), w - 1)
+    y = np.minimum((uv[..., 1] * h).astype(np.int64), h - 1)
+    return np.asarray(texture, np.float64)[y, x, :3].mean(axis=1)
 
 
 def shared_mesh_keys(records):

@@ -135,6 +135,7 @@ def analyse_material(material, warnings):
         strength = shader.inputs["Emission Strength"].default_value
         emission = np.array(_socket_value(shader.inputs["Emission Color"])) * strength
         info.emission = tuple(float(v) for v in emission)
+        _emission_texture(material, shader.inputs["Emission Color"], strength, info, warnings)
         _principled_transport(material, shader, info, warnings)
     elif shader.type == "BSDF_DIFFUSE":
         color_socket = shader.inputs["Color"]
@@ -143,6 +144,8 @@ def analyse_material(material, warnings):
         emission = (np.array(_socket_value(shader.inputs["Color"]))
                     * shader.inputs["Strength"].default_value)
         info.emission = tuple(float(v) for v in emission)
+        _emission_texture(material, shader.inputs["Color"],
+                          shader.inputs["Strength"].default_value, info, warnings)
         return info
     else:
         color_socket = shader.inputs.get("Color")
@@ -184,6 +187,30 @@ def analyse_material(material, warnings):
                          f"'{source.name}', which is not an image texture; its default "
                          "colour is used for the bounces")
     return info
+
+
+def _emission_texture(material, socket, strength, info, warnings):
+    """An emission colour from an image texture: the emission is strength x the texture
+    (MaterialInfo.emission_texture; the engine takes its mean over each emitting
+    triangle). From any other node: the socket's own colour, and a warning."""
+    if not socket.is_linked or not strength > 0:
+        return
+    source = socket.links[0].from_node
+    image = source.image if source.type == "TEX_IMAGE" else None
+    if image is not None and image_problem(image) is None:
+        rgb = _linear_rgb(image, np.float32)
+        info.emission_texture = np.clip(np.nan_to_num(rgb, nan=0.0, posinf=0.0, neginf=0.0),
+                                        0.0, None).astype(np.float32)
+        info.emission = (float(strength),) * 3
+        vector = source.inputs["Vector"]
+        if vector.is_linked and vector.links[0].from_node.type == "UVMAP":
+            info.emission_uv_map = vector.links[0].from_node.uv_map
+        return
+    what = (f"image texture node '{source.name}', which has no pixels" if source.type ==
+            "TEX_IMAGE" else f"'{source.name}', which is not an image texture")
+    warnings.add(f"Material '{material.name}': its emission colour comes from {what}; its "
+                 "light is baked from the socket's own colour times the strength, "
+                 f"{tuple(round(v, 3) for v in info.emission)}")
 
 
 def _principled_transport(material, shader, info, warnings):

@@ -1,0 +1,106 @@
+"""An emissive material whose colour is an image texture (a screen, a lit sign): its
+light is strength x the texture, each emitting triangle sending its mean. Against Cycles
+in the closed room, and the emitter's flux against the texture's exact mean."""
+import math
+
+import bmesh
+import bpy
+import numpy as np
+import pytest
+
+from photon_gather.engine import noise as noise_mod
+from photon_gather.engine.lights import LUMINANCE
+from photon_gather.operators import pipeline
+from photon_gather.operators.properties import to_settings
+from devkit import scenes
+from support.bake_helpers import (area_total, closed_room, configure, lightmap_and_maps,
+                                  select_only)
+from devkit.cycles_bake import cycles_bake
+
+pytestmark = pytest.mark.usefixtures("fresh_blender_scene")
+
+STRENGTH = 60.0
+
+
+def _screen(image_mode="half"):
+    """A 0.4 m panel under the ceiling (8 x 8 quads, facing down), emitting through an
+    Emission shader whose colour is a 16 x 16 image: the half u < 0.5 white, the other
+    black ('half'); or its colour linked from an RGB node ('node')."""
+    mat = bpy.data.materials.new("Screen")
+    tree = mat.node_tree
+    for node in list(tree.nodes):
+        if node.type != "OUTPUT_MATERIAL":
+            tree.nodes.remove(node)
+    out = next(n for n in tree.nodes if n.type == "OUTPUT_MATERIAL")
+    em = tree.nodes.new("ShaderNodeEmission")
+    em.inputs["Strength"].default_value = STRENGTH
+    if image_mode == "half":
+        image = bpy.data.images.new("ScreenImage", 16, 16, float_buffer=True)
+        px = np.zeros((16, 16, 4), np.float32)
+        px[:, :8, :3] = 1.0
+        px[..., 3] = 1.0
+        image.pixels.foreach_set(px.ravel())
+        tex = tree.nodes.new("ShaderNodeTexImage")
+        tex.image = image
+        tree.links.new(tex.outputs["Color"], em.inputs["Color"])
+    else:
+        rgb = tree.nodes.new("ShaderNodeRGB")
+        tree.links.new(rgb.outputs[0], em.inputs["Color"])
+    tree.links.new(em.outputs[0], out.inputs["Surface"])
+    bm = bmesh.new()
+    uv_layer = bm.loops.layers.uv.new("UVMap")
+    bmesh.ops.create_grid(bm, x_segments=8, y_segments=8, size=0.2, calc_uvs=True)
+    bmesh.ops.reverse_faces(bm, faces=bm.faces[:])  # facing down, into the room
+    bmesh.ops.translate(bm, vec=(-0.3, -0.2, 1.7), verts=bm.verts)
+    assert uv_layer is not None
+    return scenes._object_from_bmesh("Screen", bm, mat)
+
+
+def test_a_textured_screen_sends_its_texture_mean_and_matches_cycles():
+    objects = closed_room()
+    _screen()
+    res = 64
+    configure(resolution=res, uv_source="GENERATE")
+    select_only(objects)
+    assert bpy.ops.photon_gather.unwrap() == {"FINISHED"}
+    ref, covered = cycles_bake(objects, "PhotonLightmap", res, res, samples=256,
+                               pass_filter=("INDIRECT",), diffuse_bounces=12, max_bounces=12)
+    configure(uv_source="EXISTING")
+    configure(photons=300_000, kernel_radius=2, max_bounces=12, keep_debug_maps=True, seed=1)
+    select_only(objects)
+    job = pipeline.BakeJob(bpy.context, to_settings(bpy.context.scene.photon_gather))
+    job.run()
+    # The emitter's radiance x area summed over its triangles: strength x area x the
+    # texture's mean over the panel, 1/2 (the black triangles emit nothing and are left
+    # out; the 4 x 4 points of the triangles beside the image's edge split it between
+    # them, the sum exact).
+    (emitter,) = job.engine.emitters
+    tri = np.asarray(emitter.triangles)
+    areas = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    flux = float((np.asarray(emitter.radiance)[:, 0] * areas).sum())
+    assert flux == pytest.approx(STRENGTH * 0.4 * 0.4 * 0.5, rel=1e-6)
+    ours, ids, texel_area = lightmap_and_maps(objects[0])
+    interior = (ids > 0) & covered & noise_mod.interior_texels(ids)
+    ratio = area_total(ours, interior, texel_area)[0] / area_total(ref, interior, texel_area)[0]
+    lum = lambda a: a @ LUMINANCE
+    diff = lum(ours[interior]) - lum(ref[interior])
+    rel_rmse = math.sqrt(np.mean(diff ** 2)) / lum(ref[interior]).mean()
+    print(f"textured screen: energy ratio {ratio:.4f}, relative RMSE {rel_rmse:.3f}")
+    # As the light cases (tests/test_bake.py): totals within 3 % (both below 1 % Monte
+    # Carlo error), per texel below 25 % (measured 1.012 and 16.7 %, mostly Cycles'
+    # 256-sample noise). The texture left out (the socket's white, as before: tried by
+    # hand) the panel's flux doubles, which the flux check above already fails.
+    assert ratio == pytest.approx(1.0, abs=0.03)
+    assert rel_rmse < 0.25
+
+
+def test_an_emission_colour_from_another_node_is_named():
+    objects = closed_room()
+    _screen("node")
+    configure(photons=20_000, resolution=32)
+    select_only(objects)
+    job = pipeline.BakeJob(bpy.context, to_settings(bpy.context.scene.photon_gather))
+    job.run()
+    text = " ".join(job.report.warnings)
+    assert "Material 'Screen': its emission colour comes from '" in text, text
+    assert "which is not an image texture" in text
