@@ -20,9 +20,9 @@ from photon_gather.engine.lights import LUMINANCE
 from photon_gather.operators import pipeline
 from photon_gather.operators.properties import to_settings
 from devkit import scenes
-from support.bake_helpers import (area_total, bake_error, closed_room, configure, file_state,
-                                  lightmap_and_maps, make_emitter, make_light, select_only,
-                                  small_scene)
+from support.bake_helpers import (area_total, bake_error, closed_room, configure,
+                                  cycles_agreement, file_state, lightmap_and_maps,
+                                  make_emitter, make_light, select_only, small_scene)
 from devkit.cycles_bake import cycles_bake
 
 ROOT = pathlib.Path(photon_gather.__file__).resolve().parent
@@ -185,10 +185,7 @@ def test_a_spread_light_matches_cycles_texel_by_texel(lighting):
     under = ((position[..., 0] > 0.08) & (position[..., 0] < 0.72) & (position[..., 1] > -0.02)
              & (position[..., 1] < 0.62) & (position[..., 2] < 0.01))
     compared = (ids > 0) & covered & noise_mod.interior_texels(ids) & ~under
-    lum = lambda a: a @ LUMINANCE
-    diff = lum(ours[compared]) - lum(ref[compared])
-    rel_rmse = math.sqrt(np.mean(diff ** 2)) / lum(ref[compared]).mean()
-    ratio = area_total(ours, compared, area)[0] / area_total(ref, compared, area)[0]
+    ratio, rel_rmse = cycles_agreement(ours, ref, compared, area)
     print(f"spread 40, {lighting}: energy ratio {ratio:.4f}, per-texel relative RMSE "
           f"{rel_rmse:.3f}")
     # Totals within 3 % (both estimates' Monte Carlo error below 1 %, as the light

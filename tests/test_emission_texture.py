@@ -1,20 +1,17 @@
 """An emissive material whose colour is an image texture (a screen, a lit sign): its
 light is strength x the texture, each emitting triangle sending its mean. Against Cycles
 in the closed room, and the emitter's flux against the texture's exact mean."""
-import math
-
 import bmesh
 import bpy
 import numpy as np
 import pytest
 
 from photon_gather.engine import noise as noise_mod
-from photon_gather.engine.lights import LUMINANCE
 from photon_gather.operators import pipeline
 from photon_gather.operators.properties import to_settings
 from devkit import scenes
-from support.bake_helpers import (area_total, closed_room, configure, lightmap_and_maps,
-                                  select_only)
+from support.bake_helpers import (closed_room, configure, cycles_agreement,
+                                  emission_material, lightmap_and_maps, select_only)
 from devkit.cycles_bake import cycles_bake
 
 pytestmark = pytest.mark.usefixtures("fresh_blender_scene")
@@ -26,14 +23,8 @@ def _screen(image_mode="half"):
     """A 0.4 m panel under the ceiling (8 x 8 quads, facing down), emitting through an
     Emission shader whose colour is a 16 x 16 image: the half u < 0.5 white, the other
     black ('half'); or its colour linked from an RGB node ('node')."""
-    mat = bpy.data.materials.new("Screen")
+    mat, em = emission_material("Screen", STRENGTH)
     tree = mat.node_tree
-    for node in list(tree.nodes):
-        if node.type != "OUTPUT_MATERIAL":
-            tree.nodes.remove(node)
-    out = next(n for n in tree.nodes if n.type == "OUTPUT_MATERIAL")
-    em = tree.nodes.new("ShaderNodeEmission")
-    em.inputs["Strength"].default_value = STRENGTH
     if image_mode == "half":
         image = bpy.data.images.new("ScreenImage", 16, 16, float_buffer=True)
         px = np.zeros((16, 16, 4), np.float32)
@@ -46,7 +37,6 @@ def _screen(image_mode="half"):
     else:
         rgb = tree.nodes.new("ShaderNodeRGB")
         tree.links.new(rgb.outputs[0], em.inputs["Color"])
-    tree.links.new(em.outputs[0], out.inputs["Surface"])
     bm = bmesh.new()
     uv_layer = bm.loops.layers.uv.new("UVMap")
     bmesh.ops.create_grid(bm, x_segments=8, y_segments=8, size=0.2, calc_uvs=True)
@@ -81,10 +71,7 @@ def test_a_textured_screen_sends_its_texture_mean_and_matches_cycles():
     assert flux == pytest.approx(STRENGTH * 0.4 * 0.4 * 0.5, rel=1e-6)
     ours, ids, texel_area = lightmap_and_maps(objects[0])
     interior = (ids > 0) & covered & noise_mod.interior_texels(ids)
-    ratio = area_total(ours, interior, texel_area)[0] / area_total(ref, interior, texel_area)[0]
-    lum = lambda a: a @ LUMINANCE
-    diff = lum(ours[interior]) - lum(ref[interior])
-    rel_rmse = math.sqrt(np.mean(diff ** 2)) / lum(ref[interior]).mean()
+    ratio, rel_rmse = cycles_agreement(ours, ref, interior, texel_area)
     print(f"textured screen: energy ratio {ratio:.4f}, relative RMSE {rel_rmse:.3f}")
     # As the light cases (tests/test_bake.py): totals within 3 % (both below 1 % Monte
     # Carlo error), per texel below 25 % (measured 1.012 and 16.7 %, mostly Cycles'

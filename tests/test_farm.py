@@ -262,33 +262,46 @@ def test_a_blend_edited_since_the_prepare_is_refused(prepared, tmp_path):
     assert "not the one the farm bake was prepared from" in line
 
 
-def test_a_daylit_farm_bake_equals_the_plain_bake(tmp_path):
-    """The World's light (traced as photons through the box's open side, with its
-    daylight pilot) split over two tasks."""
-    daylit = tmp_path / "daylit.blend"
-    script = ("import bpy; bpy.ops.wm.open_mainfile(filepath=%r); "
-              "w = bpy.data.worlds.new('Sky'); bpy.context.scene.world = w; "
-              "w.use_nodes = True; bg = w.node_tree.nodes['Background']; "
-              "bg.inputs['Color'].default_value = (0.6, 0.7, 1.0, 1.0); "
-              "bg.inputs['Strength'].default_value = 2.0; "
-              "bpy.ops.wm.save_as_mainfile(filepath=%r)" % (str(BLEND), str(daylit)))
+def _edited_blend(tmp_path, name, edit):
+    """A copy of the demo file with the Python statements ``edit`` run on it."""
+    path = tmp_path / f"{name}.blend"
+    script = ("import bpy; bpy.ops.wm.open_mainfile(filepath=%r); " % str(BLEND) + edit +
+              "; bpy.ops.wm.save_as_mainfile(filepath=%r)" % str(path))
     subprocess.run([sys.executable, "-c", script], check=True, capture_output=True,
                    timeout=300)
+    return path
+
+
+def _plain_and_farm(tmp_path, blend, parts=("1", "2")):
+    """The plain bake of ``blend`` and its farm bake in two tasks run in the order
+    ``parts``: (the plain bake's stdout, the plain folder, the farm folder)."""
     plain = tmp_path / "plain"
     out = run_batch("bake", "--photons", PHOTONS, "--resolution", RESOLUTION, "--output",
-                    str(plain), blend=daylit)
+                    str(plain), blend=blend)
     assert out.returncode == 0, out.stderr
-    assert "daylight photons reach a baked surface" in out.stdout, out.stdout
     farm = tmp_path / "farm"
     common = ("--output", str(farm))
     assert run_batch("farm-prepare", "--photons", PHOTONS, "--resolution", RESOLUTION,
-                     *common, blend=daylit).returncode == 0
-    for part in ("2", "1"):
+                     *common, blend=blend).returncode == 0
+    for part in parts:
         traced = run_batch("farm-trace", "--part", part, "--parts", "2", *common,
-                           "--processes", "1", blend=daylit)
+                           "--processes", "1", blend=blend)
         assert traced.returncode == 0, traced.stderr
-    merged = run_batch("farm-merge", *common, blend=daylit)
+    merged = run_batch("farm-merge", *common, blend=blend)
     assert merged.returncode == 0, merged.stderr
+    return out.stdout, plain, farm
+
+
+def test_a_daylit_farm_bake_equals_the_plain_bake(tmp_path):
+    """The World's light (traced as photons through the box's open side, with its
+    daylight pilot) split over two tasks."""
+    daylit = _edited_blend(tmp_path, "daylit", (
+        "w = bpy.data.worlds.new('Sky'); bpy.context.scene.world = w; "
+        "w.use_nodes = True; bg = w.node_tree.nodes['Background']; "
+        "bg.inputs['Color'].default_value = (0.6, 0.7, 1.0, 1.0); "
+        "bg.inputs['Strength'].default_value = 2.0"))
+    stdout, plain, farm = _plain_and_farm(tmp_path, daylit, parts=("2", "1"))
+    assert "daylight photons reach a baked surface" in stdout, stdout
     assert (farm / EXR).read_bytes() == (plain / EXR).read_bytes()
 
 
@@ -296,27 +309,10 @@ def test_a_farm_bake_through_modifiers_equals_the_plain_bake(tmp_path):
     """A box with a Subdivision Surface modifier (UV source Generate: the layout is
     packed on its base mesh and carried through the modifier): the merge stores the
     base mesh's layer from the prepared layout, and its EXR is the plain bake's."""
-    rounded = tmp_path / "rounded.blend"
-    script = ("import bpy; bpy.ops.wm.open_mainfile(filepath=%r); "
-              "m = bpy.data.objects['TallBox'].modifiers.new('Subdivision', 'SUBSURF'); "
-              "m.levels = m.render_levels = 2; "
-              "bpy.ops.wm.save_as_mainfile(filepath=%r)" % (str(BLEND), str(rounded)))
-    subprocess.run([sys.executable, "-c", script], check=True, capture_output=True,
-                   timeout=300)
-    plain = tmp_path / "plain"
-    out = run_batch("bake", "--photons", PHOTONS, "--resolution", RESOLUTION, "--output",
-                    str(plain), blend=rounded)
-    assert out.returncode == 0, out.stderr
-    farm = tmp_path / "farm"
-    common = ("--output", str(farm))
-    assert run_batch("farm-prepare", "--photons", PHOTONS, "--resolution", RESOLUTION,
-                     *common, blend=rounded).returncode == 0
-    for part in ("1", "2"):
-        traced = run_batch("farm-trace", "--part", part, "--parts", "2", *common,
-                           "--processes", "1", blend=rounded)
-        assert traced.returncode == 0, traced.stderr
-    merged = run_batch("farm-merge", *common, blend=rounded)
-    assert merged.returncode == 0, merged.stderr
+    rounded = _edited_blend(tmp_path, "rounded", (
+        "m = bpy.data.objects['TallBox'].modifiers.new('Subdivision', 'SUBSURF'); "
+        "m.levels = m.render_levels = 2"))
+    _, plain, farm = _plain_and_farm(tmp_path, rounded)
     assert (farm / EXR).read_bytes() == (plain / EXR).read_bytes()
     # The saved file holds the layer on the base mesh: one UV per base loop (24 for
     # the box's 6 quads), inside [0, 1].

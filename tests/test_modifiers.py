@@ -10,13 +10,12 @@ import numpy as np
 import pytest
 
 from photon_gather.engine.errors import BakeCancelled
-from photon_gather.engine.lights import LUMINANCE
 from photon_gather.engine import noise as noise_mod
 from photon_gather.operators import pipeline
 from photon_gather.operators.properties import to_settings
 from devkit import scenes
 from devkit.cycles_bake import cycles_bake
-from support.bake_helpers import (area_total, bake_error, closed_room, configure,
+from support.bake_helpers import (bake_error, closed_room, configure, cycles_agreement,
                                   file_state, lightmap_and_maps, make_light, run_job,
                                   select_only)
 
@@ -103,10 +102,7 @@ def test_a_subdivided_block_matches_cycles_through_the_stored_layer():
     # for Cycles).
     interior = (ids > 0) & covered & noise_mod.interior_texels(ids)
     assert interior.sum() > 1000
-    ratio = area_total(ours, interior, area)[0] / area_total(ref, interior, area)[0]
-    lum = lambda a: a @ LUMINANCE
-    diff = lum(ours[interior]) - lum(ref[interior])
-    rel_rmse = math.sqrt(np.mean(diff ** 2)) / lum(ref[interior]).mean()
+    ratio, rel_rmse = cycles_agreement(ours, ref, interior, area)
     print(f"subdivided block: energy ratio {ratio:.4f}, relative RMSE {rel_rmse:.3f}")
     # As tests/test_bake.py's light cases: totals within 3 % (Monte Carlo error of both
     # below 1 %), per-texel RMSE below 25 % (Cycles' 96 samples ~10-15 %, ours ~5 %;

@@ -3,8 +3,6 @@ defaults (scene atlas): the mesh holds one UV layout for all of them, so each ge
 lightmap image of its own through that layout (the material picks it per object), and each
 image is that object's light: checked against Cycles baking each object through the same
 layer."""
-import math
-
 import bpy
 import numpy as np
 import pytest
@@ -12,8 +10,8 @@ import pytest
 from photon_gather.engine import noise as noise_mod
 from photon_gather.engine.lights import LUMINANCE
 from devkit.cycles_bake import cycles_bake
-from support.bake_helpers import (area_total, closed_room, configure, lightmap_and_maps,
-                                  make_light, run_job, select_only)
+from support.bake_helpers import (closed_room, configure, cycles_agreement,
+                                  lightmap_and_maps, make_light, run_job, select_only)
 
 pytestmark = pytest.mark.usefixtures("fresh_blender_scene")
 
@@ -63,11 +61,8 @@ def test_objects_sharing_a_mesh_get_images_of_their_own_that_match_cycles():
         ref, covered = refs[ob.name]
         interior = (ids > 0) & covered & noise_mod.interior_texels(ids)
         assert interior.sum() > 1000
-        ratio = area_total(ours, interior, area)[0] / area_total(ref, interior, area)[0]
-        lum = lambda a: a @ LUMINANCE
-        diff = lum(ours[interior]) - lum(ref[interior])
-        rel_rmse = math.sqrt(np.mean(diff ** 2)) / lum(ref[interior]).mean()
-        levels[ob.name] = lum(ref[interior]).mean()
+        ratio, rel_rmse = cycles_agreement(ours, ref, interior, area)
+        levels[ob.name] = (ref[interior] @ LUMINANCE).mean()
         print(f"{ob.name}: energy ratio {ratio:.4f}, relative RMSE {rel_rmse:.3f}")
         # As tests/test_bake.py's light cases: totals within 3 % (the Monte Carlo error
         # of both below 1 %); per texel below 25 % (Cycles' 96 samples ~10-15 %).

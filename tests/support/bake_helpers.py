@@ -3,12 +3,15 @@
 closed room and its lights, snapshot everything a bake may change, bake through
 ``pipeline.BakeJob`` and read the result back. They need the add-on registered (the
 ``fresh_blender_scene`` fixture of conftest.py)."""
+import math
+
 import bmesh
 import bpy
 import numpy as np
 import pytest
 
 from photon_gather.engine.errors import BakeError
+from photon_gather.engine.lights import LUMINANCE
 from photon_gather.operators import images as images_mod
 from photon_gather.operators import material as material_mod
 from photon_gather.operators import pipeline
@@ -80,10 +83,10 @@ def make_light(kind, **kw):
     return ob
 
 
-def make_emitter(strength):
-    """A 0.2 m quad under the room's ceiling whose material is an Emission shader of
+def emission_material(name, strength):
+    """(material, its Emission node): a material that is only an Emission shader of
     ``strength``."""
-    mat = bpy.data.materials.new("Glow")
+    mat = bpy.data.materials.new(name)
     tree = mat.node_tree
     for node in list(tree.nodes):
         if node.type != "OUTPUT_MATERIAL":
@@ -92,6 +95,13 @@ def make_emitter(strength):
     em = tree.nodes.new("ShaderNodeEmission")
     em.inputs["Strength"].default_value = strength
     tree.links.new(em.outputs[0], out.inputs["Surface"])
+    return mat, em
+
+
+def make_emitter(strength):
+    """A 0.2 m quad under the room's ceiling whose material is an Emission shader of
+    ``strength``."""
+    mat, _ = emission_material("Glow", strength)
     bm = bmesh.new()
     bmesh.ops.create_grid(bm, x_segments=1, y_segments=1, size=0.2)
     bmesh.ops.translate(bm, vec=(-0.3, -0.2, 1.2), verts=bm.verts)
@@ -152,6 +162,15 @@ def lightmap_and_maps(ob):
 def area_total(values, mask, area):
     """Σ value × texel area over the masked texels: the total flux (/π) they receive."""
     return (values[mask] * area[mask][:, None]).sum(axis=0)
+
+
+def cycles_agreement(ours, ref, compared, area):
+    """(energy ratio, per-texel relative RMSE of the luminance) of the lightmap ``ours``
+    against the Cycles bake ``ref`` (both (H, W, 3)) over the ``compared`` texels; the
+    energy weighted by the texel areas ``area``."""
+    ratio = area_total(ours, compared, area)[0] / area_total(ref, compared, area)[0]
+    diff = ours[compared] @ LUMINANCE - ref[compared] @ LUMINANCE
+    return ratio, math.sqrt(np.mean(diff ** 2)) / (ref[compared] @ LUMINANCE).mean()
 
 
 def lightmap_level(job, ob):
