@@ -6,12 +6,11 @@ import bpy
 import numpy as np
 import pytest
 
-from photon_gather.engine import noise as noise_mod
 from photon_gather.operators import pipeline
 from photon_gather.operators.properties import to_settings
 from devkit import scenes
-from support.bake_helpers import (closed_room, configure, cycles_agreement,
-                                  emission_material, lightmap_and_maps, select_only)
+from support.bake_helpers import (assert_matches_cycles, closed_room, configure,
+                                  emission_material, select_only)
 from devkit.cycles_bake import cycles_bake
 
 pytestmark = pytest.mark.usefixtures("fresh_blender_scene")
@@ -69,16 +68,12 @@ def test_a_textured_screen_sends_its_texture_mean_and_matches_cycles():
     areas = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
     flux = float((np.asarray(emitter.radiance)[:, 0] * areas).sum())
     assert flux == pytest.approx(STRENGTH * 0.4 * 0.4 * 0.5, rel=1e-6)
-    ours, ids, texel_area = lightmap_and_maps(objects[0])
-    interior = (ids > 0) & covered & noise_mod.interior_texels(ids)
-    ratio, rel_rmse = cycles_agreement(ours, ref, interior, texel_area)
-    print(f"textured screen: energy ratio {ratio:.4f}, relative RMSE {rel_rmse:.3f}")
     # As the light cases (tests/test_bake.py): totals within 3 % (both below 1 % Monte
     # Carlo error), per texel below 25 % (measured 1.012 and 16.7 %, mostly Cycles'
     # 256-sample noise). The texture left out (the socket's white, as before: tried by
     # hand) the panel's flux doubles, which the flux check above already fails.
-    assert ratio == pytest.approx(1.0, abs=0.03)
-    assert rel_rmse < 0.25
+    assert_matches_cycles(objects[0], ref, covered, "textured screen", rmse=0.25,
+                          energy=0.03)
 
 
 def test_an_emission_colour_from_another_node_is_named():

@@ -10,14 +10,13 @@ import numpy as np
 import pytest
 
 from photon_gather.engine.errors import BakeCancelled
-from photon_gather.engine import noise as noise_mod
 from photon_gather.operators import pipeline
 from photon_gather.operators.properties import to_settings
 from devkit import scenes
 from devkit.cycles_bake import cycles_bake
-from support.bake_helpers import (bake_error, closed_room, configure, cycles_agreement,
-                                  file_state, lightmap_and_maps, make_light, run_job,
-                                  select_only)
+from support.bake_helpers import (assert_matches_cycles, bake_error, closed_room,
+                                  configure, file_state, lightmap_and_maps, make_light,
+                                  run_job, select_only)
 
 pytestmark = pytest.mark.usefixtures("fresh_blender_scene")
 
@@ -97,18 +96,10 @@ def test_a_subdivided_block_matches_cycles_through_the_stored_layer():
     assert bpy.ops.photon_gather.bake() == {"FINISHED"}
     # The bake packed the same layout again (xatlas is deterministic) and stored it.
     np.testing.assert_array_equal(_layer(block), layout)
-    ours, ids, area = lightmap_and_maps(block)
-    # Interior texels (not cut by a chart edge: an area average for us, a centre sample
-    # for Cycles).
-    interior = (ids > 0) & covered & noise_mod.interior_texels(ids)
-    assert interior.sum() > 1000
-    ratio, rel_rmse = cycles_agreement(ours, ref, interior, area)
-    print(f"subdivided block: energy ratio {ratio:.4f}, relative RMSE {rel_rmse:.3f}")
     # As tests/test_bake.py's light cases: totals within 3 % (Monte Carlo error of both
     # below 1 %), per-texel RMSE below 25 % (Cycles' 96 samples ~10-15 %, ours ~5 %;
     # measured 12.4 %).
-    assert ratio == pytest.approx(1.0, abs=0.03)
-    assert rel_rmse < 0.25
+    assert_matches_cycles(block, ref, covered, "subdivided block", rmse=0.25, energy=0.03)
 
 
 def test_mirrored_copies_sharing_uvs_are_named():

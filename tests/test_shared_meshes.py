@@ -7,11 +7,10 @@ import bpy
 import numpy as np
 import pytest
 
-from photon_gather.engine import noise as noise_mod
 from photon_gather.engine.lights import LUMINANCE
 from devkit.cycles_bake import cycles_bake
-from support.bake_helpers import (closed_room, configure, cycles_agreement,
-                                  lightmap_and_maps, make_light, run_job, select_only)
+from support.bake_helpers import (assert_matches_cycles, closed_room, configure,
+                                  make_light, run_job, select_only)
 
 pytestmark = pytest.mark.usefixtures("fresh_blender_scene")
 
@@ -57,17 +56,12 @@ def test_objects_sharing_a_mesh_get_images_of_their_own_that_match_cycles():
     assert "lightmaps of their own" in job.report.summary()
     levels = {}
     for ob in (block, twin):
-        ours, ids, area = lightmap_and_maps(ob)
         ref, covered = refs[ob.name]
-        interior = (ids > 0) & covered & noise_mod.interior_texels(ids)
-        assert interior.sum() > 1000
-        ratio, rel_rmse = cycles_agreement(ours, ref, interior, area)
-        levels[ob.name] = (ref[interior] @ LUMINANCE).mean()
-        print(f"{ob.name}: energy ratio {ratio:.4f}, relative RMSE {rel_rmse:.3f}")
         # As tests/test_bake.py's light cases: totals within 3 % (the Monte Carlo error
-        # of both below 1 %); per texel below 25 % (Cycles' 96 samples ~10-15 %).
-        assert ratio == pytest.approx(1.0, abs=0.03), ob.name
-        assert rel_rmse < 0.25, ob.name
+        # of both below 1 %); per texel below 25 % (Cycles' 96 samples ~10-15 %;
+        # measured 9.0 % and 10.8 %).
+        assert_matches_cycles(ob, ref, covered, ob.name, rmse=0.25, energy=0.03)
+        levels[ob.name] = (ref[covered] @ LUMINANCE).mean()
     # The two objects see different light (the test would not tell their images apart
     # otherwise): the block near the light gets > 10 % more than its twin.
     assert levels["Block"] > 1.1 * levels["Twin"], levels

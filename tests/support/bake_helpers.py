@@ -164,6 +164,24 @@ def area_total(values, mask, area):
     return (values[mask] * area[mask][:, None]).sum(axis=0)
 
 
+def assert_matches_cycles(ob, ref, covered, label, rmse=0.25, energy=0.03, min_texels=1000):
+    """``ob``'s baked lightmap (debug maps kept) against the Cycles bake ``ref`` of the
+    same layout, over the interior texels (a texel cut by a chart edge is an area
+    average for us and a centre sample for Cycles): the area-weighted energy within
+    ``energy`` of Cycles' and the per-texel relative RMSE below ``rmse``; each caller
+    says why its bounds hold. Returns (energy ratio, RMSE)."""
+    from photon_gather.engine import noise as noise_mod
+
+    ours, ids, area = lightmap_and_maps(ob)
+    interior = (ids > 0) & covered & noise_mod.interior_texels(ids)
+    assert interior.sum() > min_texels, (label, int(interior.sum()))
+    ratio, rel_rmse = cycles_agreement(ours, ref, interior, area)
+    print(f"{label}: energy ratio {ratio:.4f}, relative RMSE {rel_rmse:.3f}")
+    assert ratio == pytest.approx(1.0, abs=energy), label
+    assert rel_rmse < rmse, label
+    return ratio, rel_rmse
+
+
 def cycles_agreement(ours, ref, compared, area):
     """(energy ratio, per-texel relative RMSE of the luminance) of the lightmap ``ours``
     against the Cycles bake ``ref`` (both (H, W, 3)) over the ``compared`` texels; the
