@@ -32,25 +32,8 @@ BUNNY = "Bunny"
 def _setup():
     import run
     run.load_addon()
-    import bpy
     import headline
-    import metrics
-    import scenes
-    case = next(c for c in headline.CASES if c["key"] == KEY)
-    if not hasattr(bpy.types.Scene, "photon_gather"):
-        sys.modules["photon_gather"].register()
-    bench = scenes.BUILDERS[case["scene"]]()
-    uv_map = scenes.LAYOUTS[case["layout"]](bench, case["res"])
-    texels = headline.Texels(bench.objects, uv_map, case["res"])
-    a, b, covered, *_ = headline.reference(case, bench, uv_map,
-                                           scenes.layout_hash(bench.objects, uv_map),
-                                           HERE / "cache", cached_only=True)
-    la, lb = headline.lum(a), headline.lum(b)
-    compared = metrics.interior_texels(covered) & (texels.labels >= 0)
-    floor = headline.floor_masks(bench, texels, compared)
-    if floor is not None:
-        compared &= ~floor["under"]
-    return case, bench, uv_map, texels, la, lb, compared
+    return headline.cached_case(KEY, HERE / "cache")
 
 
 def _bunny_values(bench, case, uv_map, texels, photons):

@@ -50,29 +50,14 @@ def mean_of_halves(run, group, irradiance):
 def main(argv):
     import run
     run.load_addon()
-    import bpy
     import headline
     import metrics
-    import scenes
     from photon_gather.engine import bake_gather, denoise
 
     key, counts = argv[0], [int(v) for v in argv[1].split(",")]
     variants = argv[argv.index("--variants") + 1].split(",") if "--variants" in argv else \
         ["default", "mean_of_halves"]
-    case = next(c for c in headline.CASES if c["key"] == key)
-    if not hasattr(bpy.types.Scene, "photon_gather"):
-        sys.modules["photon_gather"].register()
-    bench = scenes.BUILDERS[case["scene"]]()
-    uv_map = scenes.LAYOUTS[case["layout"]](bench, case["res"])
-    texels = headline.Texels(bench.objects, uv_map, case["res"])
-    a, b, covered, *_ = headline.reference(case, bench, uv_map,
-                                           scenes.layout_hash(bench.objects, uv_map),
-                                           HERE / "cache", cached_only=True)
-    la, lb = headline.lum(a), headline.lum(b)
-    compared = metrics.interior_texels(covered) & (texels.labels >= 0)
-    floor = headline.floor_masks(bench, texels, compared)
-    if floor is not None:
-        compared &= ~floor["under"]
+    case, bench, uv_map, texels, la, lb, compared = headline.cached_case(key, HERE / "cache")
     ref, ref_var = (la + lb) / 2, metrics.reference_noise_var(la, lb, compared)
     group_fn, margin = bake_gather.denoise_group, denoise.MARGIN
     defaults = denoise.denoise_charts.__defaults__

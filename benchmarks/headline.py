@@ -416,6 +416,29 @@ class ReportTap:
 DENOISER_OVERRIDE = [None]
 
 
+def cached_case(key, cache_dir):
+    """A headline case set up against its cached reference (the side scripts'
+    --cached-only setup): (case, bench, uv_map, texels, luminance of the two half
+    references A and B, the compared texels: interior, on a surface, not under an
+    object resting on the floor). Raises NotCached where the reference is not cached."""
+    import bpy
+    import metrics
+    import scenes
+    case = next(c for c in CASES if c["key"] == key)
+    if not hasattr(bpy.types.Scene, "photon_gather"):
+        sys.modules["photon_gather"].register()
+    bench = scenes.BUILDERS[case["scene"]]()
+    uv_map = scenes.LAYOUTS[case["layout"]](bench, case["res"])
+    texels = Texels(bench.objects, uv_map, case["res"])
+    a, b, covered, *_ = reference(case, bench, uv_map, scenes.layout_hash(bench.objects, uv_map),
+                                  cache_dir, cached_only=True)
+    compared = metrics.interior_texels(covered) & (texels.labels >= 0)
+    floor = floor_masks(bench, texels, compared)
+    if floor is not None:
+        compared &= ~floor["under"]
+    return case, bench, uv_map, texels, lum(a), lum(b), compared
+
+
 def bake_photon_gather(bench, case, uv_map, photons):
     """One bake at the defaults: only photons and resolution (and the existing layer)
     set. Returns (luminance (H, W) per the shared layout, seconds, diagnostics, uv hash
