@@ -317,7 +317,7 @@ class BakeRun:
 
     def _emission_textures(self, record):
         """(T, 3): each triangle's mean of its material's emission texture (1 where the
-        material has none): EMISSION_SAMPLES points per triangle, nearest texel, the
+        material has none): EMISSION_SAMPLES² points per triangle, nearest texel, the
         texture repeated as Blender's Image Texture node repeats it. A triangle's light
         leaves it as its mean: the lightmaps around a screen see its light, not its
         picture."""
@@ -435,7 +435,7 @@ class BakeRun:
         own = []
         for group in self.groups:
             key = group.records[0].mesh_key if len(group.records) == 1 else None
-            if key in shared:
+            if key in shared and s.atlas == "SCENE":  # per object, every image is its own
                 own.append(f"{group.records[0].name} ({group.image_name})")
             if s.uv_source == "GENERATE":
                 if key in shared and key in packed:
