@@ -267,6 +267,11 @@ class BakeJob:
         for r in original:
             if any(r is x for x in reshaped):
                 base = scene_data.read_base_mesh(r.ob)
+                if base is None:
+                    raise BakeError(
+                        f"Object '{r.name}': its base mesh has no faces (its modifiers make "
+                        "them), so a generated lightmap UV layer has no corners to be stored "
+                        "on; apply the modifiers, or bake with UV source Existing")
                 evaluated[id(base)] = r
                 r = base
             swapped.append(r)

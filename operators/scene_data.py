@@ -335,7 +335,8 @@ def read_mesh(ob, depsgraph, materials, uv_names=()):
 
 def _mesh_record(ob, name, mesh, matrix, material_slots, materials, uv_names, mesh_key):
     """``mesh`` (triangulated here) placed by ``matrix`` (4 x 4) as a MeshRecord, or None
-    without faces."""
+    without faces. ``materials``: the MaterialTable the slots index (None: every
+    triangle gets material 0)."""
     mesh.calc_loop_triangles()
     n_tri = len(mesh.loop_triangles)
     if n_tri == 0:
@@ -359,10 +360,13 @@ def _mesh_record(ob, name, mesh, matrix, material_slots, materials, uv_names, me
     cn = cn.reshape(-1, 3).astype(np.float64) @ normal_matrix.T
     length = np.linalg.norm(cn, axis=1, keepdims=True)
     cn = np.divide(cn, length, out=np.zeros_like(cn), where=length > 0)
-    slots = [materials.index(getattr(slot.material, "original", slot.material))
-             for slot in material_slots] or [materials.index(None)]
-    slot_map = np.array(slots, dtype=np.int64)
-    tri_m = slot_map[np.clip(tri_m, 0, len(slots) - 1)]
+    if materials is None:  # read_base_mesh: geometry only
+        tri_m = np.zeros(n_tri, np.int64)
+    else:
+        slots = [materials.index(getattr(slot.material, "original", slot.material))
+                 for slot in material_slots] or [materials.index(None)]
+        slot_map = np.array(slots, dtype=np.int64)
+        tri_m = slot_map[np.clip(tri_m, 0, len(slots) - 1)]
     uv_layers = {}
     # Every layer: the lightmap layer, and whichever layers the albedo textures use.
     wanted = set(uv_names) | {layer.name for layer in mesh.uv_layers}
@@ -439,25 +443,10 @@ def read_instances(depsgraph, materials, warnings, limit=INSTANCE_TRIANGLES):
 
 def read_base_mesh(ob):
     """The base mesh of ``ob`` (its own data, no modifiers) in world space, triangulated:
-    a MeshRecord with positions, triangles and loops only, for packing a lightmap UV
-    layer that is stored on that mesh."""
-    mesh = ob.data
-    mesh.calc_loop_triangles()
-    n_tri = len(mesh.loop_triangles)
-    co = np.empty(len(mesh.vertices) * 3, dtype=np.float32)
-    mesh.vertices.foreach_get("co", co)
-    matrix = np.array(ob.matrix_world, dtype=np.float64)
-    positions = co.reshape(-1, 3).astype(np.float64) @ matrix[:3, :3].T + matrix[:3, 3]
-    _finite_or_raise(ob.name, positions)
-    tri_v = np.empty(n_tri * 3, dtype=np.int32)
-    mesh.loop_triangles.foreach_get("vertices", tri_v)
-    tri_l = np.empty(n_tri * 3, dtype=np.int32)
-    mesh.loop_triangles.foreach_get("loops", tri_l)
-    return MeshRecord(ob=ob, name=ob.name, positions=positions,
-                      triangles=tri_v.reshape(-1, 3).astype(np.int64),
-                      loops=tri_l.reshape(-1, 3).astype(np.int64), corner_normals=None,
-                      material=np.zeros(n_tri, np.int64), n_loops=len(mesh.loops),
-                      n_polygons=len(mesh.polygons), mesh_key=mesh.session_uid)
+    a MeshRecord for packing a lightmap UV layer that is stored on that mesh (its
+    materials all index 0: packing reads none)."""
+    return _mesh_record(ob, ob.name, ob.data, np.array(ob.matrix_world, dtype=np.float64),
+                        (), None, (), ob.data.session_uid)
 
 
 def uvs_through_modifiers(context, items, name):

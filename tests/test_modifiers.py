@@ -164,3 +164,19 @@ def test_modifiers_that_drop_the_uv_layers_are_named_and_change_nothing():
     message = bake_error()
     assert "Object 'Block'" in message and "do not carry UV layers through" in message, message
     assert "Replace" in message
+
+
+def test_a_base_mesh_without_faces_is_named_and_changes_nothing():
+    """A Skin modifier makes faces from a base mesh of edges only: there are no base
+    corners to store a generated layer on, a BakeError naming the object."""
+    objects = closed_room()
+    make_light("POINT", location=(-0.3, -0.2, 1.4), power=100.0)
+    mesh = bpy.data.meshes.new("Stick")
+    mesh.from_pydata([(0, 0, 0.5), (0, 0, 1.0)], [(0, 1)], [])
+    stick = bpy.data.objects.new("Stick", mesh)
+    bpy.context.scene.collection.objects.link(stick)
+    stick.modifiers.new("Skin", "SKIN")
+    configure(photons=20_000, resolution=32)
+    select_only(objects + [stick])
+    message = bake_error()
+    assert "Object 'Stick': its base mesh has no faces" in message, message
