@@ -38,6 +38,14 @@ class MeshData:
     # What identifies the mesh data (objects that share a mesh share its UV layers);
     # None: its own.
     mesh_key: object = None
+    # Attributes the materials' albedo graphs read: name -> (T, 3, 4) float32 RGBA at
+    # each triangle's corners (albedo_graph; '' the render colour attribute).
+    attributes: dict = field(default_factory=dict)
+    # Where Cycles evaluated the material's colour (operators/albedo_bake.py): (image
+    # (h, w, 3) float32 linear, (T, 3, 2) float32 corner UVs into it, NaN for the
+    # triangles of other materials); the tracer samples it at each hit as an albedo
+    # texture. None: the materials' own colours.
+    albedo_texture: tuple = None
 
     @property
     def corner_positions(self):
@@ -63,6 +71,9 @@ class MaterialInfo:
     # incidence mu reflects albedo (1 - E_avg) + E(mu) (TraceScene.coats). None: no
     # coat (Lambertian).
     coat: object = None
+    # A base colour from nodes (engine/albedo_graph.py): each triangle's albedo is the
+    # graph's mean over it (albedo then only the BRDF's colour); None: ``albedo``.
+    albedo_graph: object = None
 
 
 @dataclass
@@ -311,9 +322,10 @@ class BakeRun:
                     self.emitters.append(emitter)
         self._prepare_daylight(world)
         if not self.lights and not self.emitters and self.daylight is None:
+            skipped = [s for s in self.report.skipped if s.startswith("light ")]
             raise BakeError("The scene has no light to bake: add a light with power, an "
                             "emitting material (Emission strength above 0) or a World that "
-                            "emits")
+                            "emits" + (f" (left out: {', '.join(skipped)})" if skipped else ""))
 
     def _emission_textures(self, record):
         """(T, 3): each triangle's mean of its material's emission texture (1 where the
@@ -887,7 +899,7 @@ def build_trace_scene(scene, groups, resolution, scene_center, scene_radius, tra
         verts.append(r.positions)
         tris.append(r.triangles + base)
         base += len(r.positions)
-        albedo.append(np.array([infos[m].albedo for m in range(len(infos))])[r.material])
+        albedo.append(triangle_albedo(r, infos))
         emitting.append(np.array([max(infos[m].emission) > 0 for m in range(len(infos))],
                                  dtype=bool)[r.material])
         passing.append(np.array([infos[m].transmission for m in range(len(infos))])[r.material])
@@ -905,6 +917,16 @@ def build_trace_scene(scene, groups, resolution, scene_center, scene_radius, tra
             mask = r.material == m
             tex[mask] = texture_index[key]
             tuv[mask] = r.uv_layers[info.texture_uv_map][r.loops[mask]]
+        baked = _baked_rows(r)
+        if baked is not None:  # Cycles' colour bake: the tracer samples it per hit
+            image_rgb, uv = r.albedo_texture
+            key = id(image_rgb)
+            if key not in texture_index:
+                texture_index[key] = len(textures)
+                textures.append(image_rgb)
+            tex[baked] = texture_index[key]
+            tuv[baked] = uv[baked]
+            albedo[-1][baked] = 1.0  # albedo = texture x tri_albedo
         texture.append(tex)
         texture_uv.append(tuv)
         gi, uv, ids = group_of.get(r.name, (-1, None, None))
@@ -957,22 +979,52 @@ def _rasterize(group, res):
         np.concatenate(group.chart_ids).astype(np.int32), res, res)
 
 
+def triangle_albedo(record, infos):
+    """(T, 3) the albedo of each of ``record``'s triangles: its material's, or where the
+    material's base colour is a node graph (MaterialInfo.albedo_graph) the graph's mean
+    over the triangle, where Cycles evaluated it (MeshData.albedo_texture) that
+    image's mean over the triangle (8 x 8 points), clamped to [0, 1] as a constant albedo is (a bounce above 1 would
+    create energy)."""
+    from . import albedo_graph
+
+    albedo = np.array([infos[m].albedo for m in range(len(infos))])[record.material]
+    baked = _baked_rows(record)
+    if baked is not None:
+        image, uv = record.albedo_texture
+        albedo[baked] = triangle_texture_means(image, uv[baked], side=8)
+    for m in np.unique(record.material):
+        graph = infos[int(m)].albedo_graph
+        if graph is None:
+            continue
+        tris = np.flatnonzero(record.material == m)
+        attributes = {name: a[tris] for name, a in record.attributes.items()}
+        uvs = {name: np.asarray(record.uv_layers[name])[record.loops[tris]]
+               for name in albedo_graph.uv_maps(graph) if name in record.uv_layers}
+        values = albedo_graph.triangle_albedo(graph, len(tris), attributes, uvs)
+        albedo[tris] = np.clip(np.nan_to_num(values, nan=0.0), 0.0, 1.0)
+    return albedo
+
+
+def _baked_rows(record):
+    """(T,) bool: the triangles whose albedo Cycles baked (MeshData.albedo_texture), or
+    None."""
+    if record.albedo_texture is None:
+        return None
+    return ~np.isnan(record.albedo_texture[1][:, 0, 0])
+
+
 EMISSION_SAMPLES = 4  # per side: 4 x 4 points per triangle (emission_textures)
 
 
 def triangle_texture_means(texture, corners, side=EMISSION_SAMPLES):
     """(k, 3) the mean of ``texture`` (h, w, 3) over each of k triangles given by their
-    corner UVs (k, 3, 2): side^2 points stratified over the triangle (a jitter-free grid
-    in the unit square folded onto it), nearest texel, UVs repeated."""
+    corner UVs (k, 3, 2): side² points of equal area strictly inside the triangle
+    (albedo_graph.triangle_points), nearest texel, UVs repeated."""
+    from .albedo_graph import triangle_points
+
     h, w = texture.shape[:2]
-    g = (np.arange(side) + 0.5) / side
-    a, b = np.meshgrid(g, g)
-    a, b = a.ravel(), b.ravel()
-    fold = a + b > 1  # the square's upper half folds onto the lower: uniform on the triangle
-    a, b = np.where(fold, 1 - a, a), np.where(fold, 1 - b, b)
-    c = np.asarray(corners, np.float64)
-    uv = (c[:, None, 0] * (1 - a - b)[None, :, None] + c[:, None, 1] * a[None, :, None]
-          + c[:, None, 2] * b[None, :, None])
+    weights = triangle_points(side)
+    uv = np.einsum("sc,kcj->ksj", weights, np.asarray(corners, np.float64))
     uv = uv - np.floor(uv)
     x = np.minimum((uv[..., 0] * w).astype(np.int64), w - 1)
     y = np.minimum((uv[..., 1] * h).astype(np.int64), h - 1)

@@ -15,7 +15,7 @@ import numpy as np
 from ..engine import bake_run
 from ..engine.bake_run import AtlasGroup, BakeReport, ENERGY_CUT_WARNING  # noqa: F401
 from ..engine.errors import BakeError
-from . import scene_data
+from . import albedo_bake, scene_data
 
 IMAGE_PREFIX = "PhotonGather"
 # ob.photon_gather's pointers to the directional lightmaps (settings.directional), in
@@ -202,6 +202,13 @@ class BakeJob:
         # Instances and curves, text, surfaces, metaballs: they cast shadows and bounce
         # light as Cycles renders them (never baked: a lightmap needs a mesh of its own).
         records += scene_data.read_instances(depsgraph, materials, self.warnings)
+        # Base colours the albedo graph cannot follow: evaluated by Cycles (not for
+        # an unwrap, which traces nothing).
+        if need_lights:
+            seconds = albedo_bake.bake_pending(self.context, records, materials,
+                                               self.warnings)
+            if seconds:
+                self.engine.timed("base colours by Cycles", time.perf_counter() - seconds)
         scene_data.visibility_warnings(self.view_layer, objects, self.warnings)
         for ob in objects:
             if ob.type == "MESH" and not ob.material_slots:

@@ -90,6 +90,17 @@ def _material_key(material):
     return tuple(out)
 
 
+def _colour_key(mesh):
+    """The mesh's colour attributes (what albedo graphs read: vertex painting while
+    the preview runs changes the bounces), hashed; () without any."""
+    out = []
+    for attr in mesh.color_attributes:
+        values = np.empty(len(attr.data) * 4, dtype=np.float32)
+        attr.data.foreach_get("color", values)
+        out.append((attr.name, attr.domain, hash(values.tobytes())))
+    return tuple(out)
+
+
 def fingerprint(view_layer):
     """What the photons see, keyed by session_uid (so renaming changes nothing): every
     visible light as the tracer reads it, every visible mesh's transform, topology and
@@ -109,6 +120,7 @@ def fingerprint(view_layer):
                          tuple(m.type for m in ob.modifiers)),
             "geometry": (tuple(round(v, 7) for row in ob.matrix_world for v in row),
                          hash(co.tobytes())),
+            "colours": _colour_key(mesh),
             "materials": mats}
         for slot in ob.material_slots:
             if slot.material is not None:
@@ -136,8 +148,8 @@ def classify_changes(old, new):
                 kinds.add(TOPOLOGY)
             elif a["geometry"] != b["geometry"]:
                 kinds.add(GEOMETRY)
-            if a["materials"] != b["materials"]:
-                kinds.add(MATERIALS)
+            if a["materials"] != b["materials"] or a.get("colours") != b.get("colours"):
+                kinds.add(MATERIALS)  # colour attributes: what albedo graphs read
     for kind in reversed(_ORDER):
         if kind in kinds:
             return kind

@@ -119,9 +119,10 @@ def _physical_albedo(info, warnings):
     return info
 
 
-def analyse_material(material, warnings):
-    """Albedo (constant or image texture) and emission of a material, as the photon
-    tracer models it: a diffuse surface."""
+def analyse_material(material, warnings, pending=None):
+    """Albedo (constant, image texture or node graph) and emission of a material, as
+    the photon tracer models it: a diffuse surface. ``pending``: a list that collects
+    the colours Cycles is to evaluate (_albedo_graph)."""
     if material is None:
         return MaterialInfo("(none)", DEFAULT_ALBEDO)
     from .material import original_surface_shader
@@ -183,10 +184,36 @@ def analyse_material(material, warnings):
             if vector.is_linked and vector.links[0].from_node.type == "UVMAP":
                 info.texture_uv_map = vector.links[0].from_node.uv_map
         else:
-            warnings.add(f"Material '{material.name}': its base colour comes from "
-                         f"'{source.name}', which is not an image texture; its default "
-                         "colour is used for the bounces")
+            _albedo_graph(material, color_socket, info, warnings, pending)
     return info
+
+
+def _albedo_graph(material, socket, info, warnings, pending=None):
+    """A base colour from nodes other than one image texture: compiled into the
+    engine's albedo_graph (per-triangle albedo of the bounces, MaterialInfo.albedo_graph);
+    a graph that reads no mesh data is a constant. A node the graph cannot follow: with
+    a ``pending`` list, the material joins it for Cycles to evaluate
+    (operators/albedo_bake.py, which gives the warning if it cannot); otherwise, and
+    for a missing image, the socket's own colour and a warning naming the node."""
+    from . import albedo_bake, albedo_nodes
+    from ..engine import albedo_graph
+    try:
+        graph = albedo_nodes.compile_socket(socket, _image_array)
+    except albedo_nodes.Unsupported as why:
+        warning = (f"Material '{material.name}': its {socket.name} comes from nodes the "
+                   f"bake cannot follow ({why}); its bounces are baked with the socket's "
+                   f"own colour {tuple(round(v, 3) for v in info.albedo)}, though the "
+                   "lightmap shows the material's colour")
+        if pending is not None and why.bakeable:
+            pending.append(albedo_bake.pending(material, socket, warning))
+        else:
+            warnings.add(warning)
+        return
+    constant = albedo_graph.constant_value(graph)
+    if constant is not None:
+        info.albedo = tuple(float(v) for v in constant)
+    else:
+        info.albedo_graph = graph
 
 
 def _emission_texture(material, socket, strength, info, warnings):
@@ -306,12 +333,23 @@ class MaterialTable:
         self.warnings = warnings
         self.infos = []
         self._index = {}
+        # index -> albedo_bake._Pending: colours for Cycles to evaluate
+        # (albedo_bake.bake_pending, which the bake calls once the meshes are read).
+        self.pending = {}
+
+    def index_of(self, material):
+        """The index of a material already read, or None."""
+        return self._index.get(material.name if material is not None else None)
 
     def index(self, material):
         key = material.name if material is not None else None
         if key not in self._index:
             self._index[key] = len(self.infos)
-            info = _physical_albedo(analyse_material(material, self.warnings), self.warnings)
+            pend = []
+            info = _physical_albedo(analyse_material(material, self.warnings, pend),
+                                    self.warnings)
+            if pend:
+                self.pending[self._index[key]] = pend[0]
             brdf = read_brdf(material, info, self.warnings)
             if self.view:
                 info.brdf = brdf
@@ -385,7 +423,25 @@ def _mesh_record(ob, name, mesh, matrix, material_slots, materials, uv_names, me
     return MeshRecord(ob=ob, name=name, positions=positions, triangles=triangles,
                       loops=loops, corner_normals=cn[loops], material=tri_m,
                       n_loops=n_loops, n_polygons=len(mesh.polygons),
-                      uv_layers=uv_layers, mesh_key=mesh_key)
+                      uv_layers=uv_layers, mesh_key=mesh_key,
+                      attributes=_graph_attributes(mesh, materials, tri_m, loops, triangles))
+
+
+def _graph_attributes(mesh, materials, tri_m, loops, triangles):
+    """The attributes the albedo graphs of the mesh's materials read, per triangle
+    corner (albedo_nodes.attribute_corners); {} when none reads any."""
+    if materials is None:
+        return {}
+    from . import albedo_nodes
+    from ..engine import albedo_graph
+    names = set()
+    for m in np.unique(tri_m):
+        graph = materials.infos[int(m)].albedo_graph
+        if graph is not None:
+            names |= albedo_graph.attributes(graph)
+    if not names:
+        return {}
+    return albedo_nodes.attribute_corners(mesh, sorted(names), loops, triangles)
 
 
 # Object types whose evaluated geometry Cycles renders as triangles beside meshes.
@@ -584,6 +640,73 @@ def _light_color(light):
     return color
 
 
+def light_node_factor(name, light, warnings):
+    """(3,) what a light's node tree multiplies its power by in Cycles (measured:
+    tests/test_light_nodes.py): the Emission node's Strength times its Color (a constant,
+    an RGB node or a Blackbody node of constant temperature); nothing linked to the Light
+    Output emits nothing. Other nodes: their socket's own value, and a warning. Eevee
+    ignores light nodes; the bake follows Cycles."""
+    from . import albedo_nodes
+    tree = light.node_tree if getattr(light, "use_nodes", False) else None
+    if tree is None:
+        return np.ones(3)
+    outputs = [n for n in tree.nodes if n.type == "OUTPUT_LIGHT"]
+    active = [n for n in outputs if getattr(n, "is_active_output", True)
+              and getattr(n, "target", "ALL") in ("ALL", "CYCLES")]
+    output = (active or outputs or [None])[0]
+    source = albedo_nodes._source(output.inputs["Surface"]) if output is not None else None
+    if source is None:
+        warnings.add(f"Light '{name}': its node tree has nothing linked to the Light "
+                     "Output's Surface, so it emits nothing (as in Cycles)")
+        return np.zeros(3)
+    node = source.node
+    if node.type != "EMISSION":
+        warnings.add(f"Light '{name}': its node tree's surface is '{node.name}', not an "
+                     "Emission node; it is baked with its own colour and power")
+        return np.ones(3)
+
+    def constant(socket, what):
+        feed = albedo_nodes._source(socket)
+        if feed is None:
+            return _socket_value(socket)
+        if feed.node.type in ("RGB", "VALUE"):
+            return _socket_value(feed.node.outputs[0])
+        if feed.node.type == "BLACKBODY" and albedo_nodes._source(
+                feed.node.inputs["Temperature"]) is None:
+            return tuple(blackbody(feed.node.inputs["Temperature"].default_value))
+        warnings.add(f"Light '{name}': the {what} of its Emission node comes from "
+                     f"'{feed.node.name}', which the bake cannot follow; the socket's own "
+                     "value is used")
+        return _socket_value(socket)
+
+    color = np.array(constant(node.inputs["Color"], "Color"), np.float64)
+    strength = constant(node.inputs["Strength"], "Strength")[0]
+    return np.maximum(color * strength, 0.0)
+
+
+def blackbody(kelvin):
+    """(3,) linear Rec.709 colour of a black body at ``kelvin``, at luminance 1: the
+    Planckian locus's chromaticity (Kang et al. 2002 cubic fits, 1667-25000 K; clamped
+    to that range) to XYZ with Y = 1, then to Rec.709. Cycles' Blackbody node gives the
+    same within 0.3 % (tests/test_light_nodes.py)."""
+    t = float(np.clip(kelvin, 1667.0, 25000.0))
+    if t <= 4000.0:
+        x = -0.2661239e9 / t ** 3 - 0.2343589e6 / t ** 2 + 0.8776956e3 / t + 0.179910
+    else:
+        x = -3.0258469e9 / t ** 3 + 2.1070379e6 / t ** 2 + 0.2226347e3 / t + 0.240390
+    if t <= 2222.0:
+        y = -1.1063814 * x ** 3 - 1.34811020 * x ** 2 + 2.18555832 * x - 0.20219683
+    elif t <= 4000.0:
+        y = -0.9549476 * x ** 3 - 1.37418593 * x ** 2 + 2.09137015 * x - 0.16748867
+    else:
+        y = 3.0817580 * x ** 3 - 5.87338670 * x ** 2 + 3.75112997 * x - 0.37001483
+    xyz = np.array([x / y, 1.0, (1.0 - x - y) / y])
+    to_rec709 = np.array([[3.2404542, -1.5371385, -0.4985314],
+                          [-0.9692660, 1.8760108, 0.0415560],
+                          [0.0556434, -0.2040259, 1.0572252]])
+    return np.maximum(to_rec709 @ xyz, 0.0)
+
+
 def is_portal(light):
     """A Cycles light portal (an area light with ``cycles.is_portal``, Blender 4.x and
     5.0): it emits nothing in Cycles, it only shows where the sky comes in."""
@@ -607,7 +730,7 @@ def read_lights(view_layer, warnings, portals=False):
         scale = np.linalg.norm(matrix[:3, :3], axis=0)
         rotation = matrix.copy()
         rotation[:3, :3] = matrix[:3, :3] / np.where(scale > 0, scale, 1.0)
-        power = _light_color(light) * light.energy
+        power = _light_color(light) * light.energy * light_node_factor(ob.name, light, warnings)
         size = size_y = 0.0
         shape = "SQUARE"
         if light.type == "AREA":

@@ -21,8 +21,9 @@ from photon_gather.operators import pipeline
 from photon_gather.operators.properties import to_settings
 from devkit import scenes
 from support.bake_helpers import (area_total, bake_error, closed_room, configure,
-                                  cycles_agreement, file_state, lightmap_and_maps,
-                                  make_emitter, make_light, select_only, small_scene)
+                                  file_state, lightmap_and_maps,
+                                  make_emitter, make_light, room_agreement, select_only,
+                                  small_scene)
 from devkit.cycles_bake import cycles_bake
 
 ROOT = pathlib.Path(photon_gather.__file__).resolve().parent
@@ -177,15 +178,7 @@ def test_a_spread_light_matches_cycles_texel_by_texel(lighting):
     configure(uv_source="EXISTING", photons=300_000, kernel_radius=2, max_bounces=12,
               keep_debug_maps=True, lighting=lighting, direct_samples=256, seed=4)
     assert bpy.ops.photon_gather.bake() == {"FINISHED"}
-    ours, ids, area = lightmap_and_maps(objects[0])
-    image = objects[0].photon_gather.lightmap.name
-    position = images_mod.read_pixels(bpy.data.images[image + "_position"])[..., :3]
-    # The floor under the block is never seen: Cycles bakes 0 there, the bake the lit
-    # floor beside it (README, invalid texels); left out.
-    under = ((position[..., 0] > 0.08) & (position[..., 0] < 0.72) & (position[..., 1] > -0.02)
-             & (position[..., 1] < 0.62) & (position[..., 2] < 0.01))
-    compared = (ids > 0) & covered & noise_mod.interior_texels(ids) & ~under
-    ratio, rel_rmse = cycles_agreement(ours, ref, compared, area)
+    ratio, rel_rmse, _ = room_agreement(objects[0], ref, covered)
     print(f"spread 40, {lighting}: energy ratio {ratio:.4f}, per-texel relative RMSE "
           f"{rel_rmse:.3f}")
     # Totals within 3 % (both estimates' Monte Carlo error below 1 %, as the light

@@ -346,6 +346,15 @@ def test_fingerprint_sees_what_the_photons_see():
     assert after(lambda: bsdf.inputs["Base Color"].__setattr__(
         "default_value", (0.2, 0.8, 0.2, 1.0))) == preview.MATERIALS
     assert after(lambda: setattr(objects[1], "location", (0.0, 0.0, 0.1))) == preview.GEOMETRY
+    # Vertex colours (an albedo graph reads them): added, then painted.
+    paint = objects[1].data.color_attributes
+    assert after(lambda: paint.new("Paint", "FLOAT_COLOR", "POINT")) == preview.MATERIALS
+    assert after(lambda: paint["Paint"].data[0].__setattr__(
+        "color", (0.1, 0.2, 0.3, 1.0))) == preview.MATERIALS
+    # A light's node tree (its Emission strength multiplies the power).
+    lamp.data.use_nodes = True
+    assert after(lambda: lamp.data.node_tree.nodes["Emission"].inputs["Strength"].__setattr__(
+        "default_value", 2.0)) == preview.LIGHTS
     assert after(lambda: scenes.add_light("POINT", location=(0, 0, 1.0))) == preview.LIGHTS
     assert after(lambda: bpy.data.objects.remove(lamp)) == preview.LIGHTS
     extra = bake_helpers.closed_room  # a new mesh: topology

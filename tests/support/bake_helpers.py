@@ -83,18 +83,25 @@ def make_light(kind, **kw):
     return ob
 
 
-def emission_material(name, strength):
-    """(material, its Emission node): a material that is only an Emission shader of
-    ``strength``."""
+def shader_material(name, shader):
+    """(material, its shader node): a material whose Surface is one new node of type
+    ``shader`` (a bl_idname) and nothing else."""
     mat = bpy.data.materials.new(name)
     tree = mat.node_tree
     for node in list(tree.nodes):
         if node.type != "OUTPUT_MATERIAL":
             tree.nodes.remove(node)
     out = next(n for n in tree.nodes if n.type == "OUTPUT_MATERIAL")
-    em = tree.nodes.new("ShaderNodeEmission")
+    node = tree.nodes.new(shader)
+    tree.links.new(node.outputs[0], out.inputs["Surface"])
+    return mat, node
+
+
+def emission_material(name, strength):
+    """(material, its Emission node): a material that is only an Emission shader of
+    ``strength``."""
+    mat, em = shader_material(name, "ShaderNodeEmission")
     em.inputs["Strength"].default_value = strength
-    tree.links.new(em.outputs[0], out.inputs["Surface"])
     return mat, em
 
 
@@ -180,6 +187,23 @@ def assert_matches_cycles(ob, ref, covered, label, rmse=0.25, energy=0.03, min_t
     assert ratio == pytest.approx(1.0, abs=energy), label
     assert rel_rmse < rmse, label
     return ratio, rel_rmse
+
+
+def room_agreement(room, ref, covered):
+    """(energy ratio, per-texel relative RMSE, texels compared) of the closed room's
+    lightmap (debug maps kept) against Cycles' ``ref`` over its interior texels, the
+    floor under the block left out: never seen, Cycles bakes 0 there and the bake the
+    lit floor beside it (README, invalid texels)."""
+    from photon_gather.engine import noise as noise_mod
+
+    ours, ids, area = lightmap_and_maps(room)
+    image = room.photon_gather.lightmap.name
+    position = images_mod.read_pixels(bpy.data.images[image + "_position"])[..., :3]
+    under = ((position[..., 0] > 0.08) & (position[..., 0] < 0.72) & (position[..., 1] > -0.02)
+             & (position[..., 1] < 0.62) & (position[..., 2] < 0.01))
+    compared = (ids > 0) & covered & noise_mod.interior_texels(ids) & ~under
+    ratio, rel_rmse = cycles_agreement(ours, ref, compared, area)
+    return ratio, rel_rmse, int(compared.sum())
 
 
 def cycles_agreement(ours, ref, compared, area):

@@ -196,3 +196,12 @@ def _default_material():
     bsdf.inputs["Color"].default_value = (0.8, 0.8, 0.8, 1.0)
     mat.node_tree.links.new(bsdf.outputs["BSDF"], out.inputs["Surface"])
     return mat
+
+
+def cycles_albedo_bake(objects, uv_map, width, height, samples=4, seed=0):
+    """Cycles' DIFFUSE bake of the COLOR pass alone through ``uv_map``: each texel's
+    diffuse colour (a Principled BSDF's Base Color, times (1 - metallic)(1 -
+    transmission)) as Cycles evaluates the material's nodes there. Returns (rgb, covered)
+    as ``cycles_bake``."""
+    return _bake(list(objects), uv_map, width, height, samples, "DIFFUSE", {"COLOR"},
+                 DEFAULT_DIFFUSE_BOUNCES, seed, DEFAULT_MAX_BOUNCES)

@@ -1,0 +1,317 @@
+"""Blender adapter: base colours the albedo graph cannot follow (procedural textures,
+Mapping, Object attributes...), evaluated by Cycles itself.
+
+For the meshes whose materials have such a colour, Cycles bakes the colour socket's own
+graph (through a temporary Emission shader on the material's output, bake type EMIT:
+the colour as the node tree computes it, no BSDF weighting) into one temporary image,
+through a temporary UV layer that gives each polygon of those materials a cell of its
+own (the polygon projected on its plane, stretched to fill the cell). The tracer then
+samples that image at each photon hit, as it samples an image texture (the layer goes
+through the modifiers as any UV layer does, so every evaluated triangle finds its
+place in it). Everything is put back: the links, the nodes, the
+UV layer, the image, the render engine and its settings; a failure on the way keeps the
+socket's own colour and says why."""
+import math
+import time
+
+import bpy
+import numpy as np
+
+
+UV_NAME = "photon_gather_albedo"
+IMAGE_NAME = "photon_gather_albedo"
+CELL_MAX = 64          # texels per cell side, at most
+CELL_MIN = 4           # ... and at least: below it a polygon's colour is a few samples
+TEXEL_BUDGET = 4_000_000  # texels of the temporary image (a 2048² image)
+SAMPLES = 4            # Cycles samples per texel (the colour's own pattern inside it)
+
+
+class _Pending:
+    """A material whose colour socket the graph could not follow: the material and the
+    socket (by node name and identifier, found again when it is baked), and the
+    warning to give if it cannot be baked either."""
+
+    def __init__(self, material, socket, warning):
+        self.material = material
+        self.node = socket.node.name
+        self.socket = socket.identifier
+        self.warning = warning
+
+
+def pending(material, socket, warning):
+    return _Pending(material, socket, warning)
+
+
+def _targets(records, table):
+    """{mesh: [records]} for the plain mesh objects whose triangles use a pending
+    material (instances, curves and text keep the socket's colour: they have no mesh
+    of their own to unwrap), and the records left out."""
+    by_mesh, left = {}, []
+    for r in records:
+        mats = {int(m) for m in np.unique(r.material)} & set(table.pending)
+        if not mats:
+            continue
+        ob = r.ob
+        if ob is None or ob.type != "MESH" or r.name != ob.name or ob.hide_render:
+            left.append(r)  # Cycles bakes no object it does not render
+            continue
+        by_mesh.setdefault(ob.data, []).append(r)
+    return by_mesh, left
+
+
+def bake_pending(context, records, table, warnings):
+    """Give ``records`` (MeshRecords) whose materials are pending in ``table``
+    (MaterialTable.pending: index -> _Pending) their Cycles-baked albedo texture
+    (MeshData.albedo_texture). Returns the seconds it took (0 when nothing
+    was pending)."""
+    if not table.pending:
+        return 0.0
+    start = time.perf_counter()
+    by_mesh, left = _targets(records, table)
+    done = set()
+    if by_mesh:
+        try:
+            done = _bake(context, by_mesh, table)
+        except _Refused as why:
+            for records_ in by_mesh.values():
+                left += records_
+            warnings.add(f"The base colours Cycles was to evaluate could not be baked: {why}")
+    for r in left + [r for rs in by_mesh.values() for r in rs if r.ob.data not in done]:
+        for m in {int(m) for m in np.unique(r.material)} & set(table.pending):
+            warnings.add(table.pending[m].warning)
+    return time.perf_counter() - start
+
+
+class _Refused(Exception):
+    pass
+
+
+def _bake(context, by_mesh, table):
+    meshes = [m for m in by_mesh if len(m.uv_layers) < 8 and not m.library]
+    if not meshes:
+        raise _Refused("the meshes cannot take another UV layer (Blender allows 8)")
+    cells = {}  # mesh -> (polygon indices in cells, cell numbers)
+    total = 1  # cell 0: every polygon that is not baked
+    for mesh in meshes:
+        slots = _slot_materials(by_mesh[mesh][0].ob)
+        index = np.empty(len(mesh.polygons), np.int32)
+        mesh.polygons.foreach_get("material_index", index)
+        pend = np.array([table.index_of(m) in table.pending for m in slots] or [False])
+        polys = np.flatnonzero(pend[np.clip(index, 0, len(pend) - 1)])
+        cells[mesh] = (polys, total + np.arange(len(polys)))
+        total += len(polys)
+    side = math.ceil(math.sqrt(total))
+    cell = min(CELL_MAX, int(math.sqrt(TEXEL_BUDGET) // side))
+    if cell < CELL_MIN:
+        raise _Refused(f"{total - 1:,} polygons use them, more than "
+                       f"{(int(math.sqrt(TEXEL_BUDGET)) // CELL_MIN) ** 2:,}")
+    size = side * cell
+    state = _State(context)
+    try:
+        for mesh in meshes:
+            state.add_uv_layer(mesh, _cell_uvs(mesh, *cells[mesh], side))
+        materials = {slot.material for mesh in meshes for r in by_mesh[mesh]
+                     for slot in r.ob.material_slots if slot.material is not None}
+        image = state.image(size)
+        for mat in materials:
+            state.prepare_material(mat, image, table)
+        pixels = state.bake([by_mesh[mesh][0].ob for mesh in meshes], image, size)
+        context.view_layer.update()
+        depsgraph = context.evaluated_depsgraph_get()
+        for mesh in meshes:
+            for r in by_mesh[mesh]:
+                _assign(r, depsgraph, pixels, table)
+    finally:
+        state.restore()
+    return set(meshes)
+
+
+def _slot_materials(ob):
+    return [getattr(s.material, "original", s.material) for s in ob.material_slots]
+
+
+def _cell_uvs(mesh, polys, numbers, side):
+    """(L, 2) loop UVs: polygon ``polys[i]`` projected on its own plane and stretched
+    over cell ``numbers[i]`` of a side x side grid, inside a margin of a quarter cell
+    ... at most one texel; every other loop at cell 0's centre."""
+    n_loops = len(mesh.loops)
+    uv = np.full((n_loops, 2), 0.5 / side, np.float32)
+    if not len(polys):
+        return uv
+    co = np.empty(len(mesh.vertices) * 3, np.float32)
+    mesh.vertices.foreach_get("co", co)
+    co = co.reshape(-1, 3).astype(np.float64)
+    loop_vert = np.empty(n_loops, np.int32)
+    mesh.loops.foreach_get("vertex_index", loop_vert)
+    start = np.empty(len(mesh.polygons), np.int32)
+    total = np.empty(len(mesh.polygons), np.int32)
+    normal = np.empty(len(mesh.polygons) * 3, np.float32)
+    mesh.polygons.foreach_get("loop_start", start)
+    mesh.polygons.foreach_get("loop_total", total)
+    mesh.polygons.foreach_get("normal", normal)
+    normal = normal.reshape(-1, 3).astype(np.float64)
+    margin = 0.12  # of a cell: one to two texels of the 8-16 texel cells
+    for p, number in zip(polys, numbers):
+        loops = np.arange(start[p], start[p] + total[p])
+        pts = co[loop_vert[loops]]
+        n = normal[p]
+        axis = np.eye(3)[int(np.argmin(np.abs(n)))]
+        t = np.cross(n, axis)
+        t /= max(np.linalg.norm(t), 1e-30)
+        b = np.cross(n, t)
+        flat = np.stack([(pts - pts[0]) @ t, (pts - pts[0]) @ b], axis=1)
+        lo, span = flat.min(axis=0), np.ptp(flat, axis=0)
+        local = (flat - lo) / np.where(span > 0, span, 1.0)
+        cx, cy = number % side, number // side
+        uv[loops] = (np.array([cx, cy]) + margin + local * (1 - 2 * margin)) / side
+    return uv
+
+
+def _assign(record, depsgraph, pixels, table):
+    """record.albedo_texture: the baked image and, for each triangle of a pending
+    material, its corners in it (the evaluated mesh's loops carry the temporary layer
+    through the modifiers), so the tracer samples the colour where each photon lands."""
+    ob_eval = record.ob.evaluated_get(depsgraph)
+    mesh = ob_eval.to_mesh()
+    try:
+        layer = mesh.uv_layers.get(UV_NAME)
+        if layer is None or len(mesh.loops) != record.n_loops:
+            return
+        uv = np.empty(len(mesh.loops) * 2, np.float32)
+        layer.uv.foreach_get("vector", uv)
+    finally:
+        ob_eval.to_mesh_clear()
+    uv = uv.reshape(-1, 2)
+    corners = np.full((len(record.triangles), 3, 2), np.nan, np.float32)
+    tris = np.flatnonzero(np.isin(record.material, list(table.pending)))
+    corners[tris] = uv[record.loops[tris]]
+    record.albedo_texture = (pixels, corners)
+
+
+class _State:
+    """What the bake changes, and its undoing (``restore``, always called)."""
+
+    def __init__(self, context):
+        self.context = context
+        self.scene = context.scene
+        self.layers = []    # (mesh, active name, render name)
+        self.nodes = []     # (tree, node)
+        self.links = []     # (tree, output socket, original from-socket or None)
+        self.active = []    # (tree, previously active node)
+        self.image_ = None
+        self.render = None
+
+    def add_uv_layer(self, mesh, uv):
+        active = mesh.uv_layers.active.name if mesh.uv_layers.active else None
+        render = next((l.name for l in mesh.uv_layers if l.active_render), None)
+        layer = mesh.uv_layers.new(name=UV_NAME, do_init=False)
+        if layer is None:
+            raise _Refused(f"mesh '{mesh.name}' cannot take another UV layer")
+        self.layers.append((mesh, layer.name, active, render))
+        layer.uv.foreach_set("vector", np.ascontiguousarray(uv, np.float32).reshape(-1))
+        if active is not None:
+            mesh.uv_layers.active = mesh.uv_layers[active]
+        if render is not None:
+            mesh.uv_layers[render].active_render = True
+        mesh.update()
+
+    def image(self, size):
+        self.image_ = bpy.data.images.new(IMAGE_NAME, size, size, alpha=True,
+                                          float_buffer=True)
+        self.image_.generated_color = (0.0, 0.0, 0.0, 0.0)
+        return self.image_
+
+    def prepare_material(self, mat, image, table):
+        """An active Image Texture node holding ``image`` (where Cycles bakes), and for a
+        pending material an Emission shader of its colour socket's source on the output
+        (the other materials emit whatever they do into cell 0)."""
+        from .material import _find_output
+        tree = mat.node_tree
+        if tree is None or mat.library is not None:
+            raise _Refused(f"material '{mat.name}' cannot be edited (linked or without nodes)")
+        self.active.append((tree, tree.nodes.active))
+        node = tree.nodes.new("ShaderNodeTexImage")
+        self.nodes.append((tree, node))
+        node.image = image
+        tree.nodes.active = node
+        info = table.pending.get(table.index_of(mat))
+        if info is None:
+            return
+        shader = tree.nodes.get(info.node)
+        socket = next((s for s in shader.inputs if s.identifier == info.socket), None) \
+            if shader is not None else None
+        output = _find_output(tree)
+        if socket is None or output is None:
+            raise _Refused(f"material '{mat.name}' changed while it was read")
+        emission = tree.nodes.new("ShaderNodeEmission")
+        self.nodes.append((tree, emission))
+        emission.inputs["Strength"].default_value = 1.0
+        surface = output.inputs["Surface"]
+        original = surface.links[0].from_socket if surface.is_linked else None
+        self.links.append((tree, surface, original))
+        if socket.is_linked:
+            tree.links.new(socket.links[0].from_socket, emission.inputs["Color"])
+        else:
+            emission.inputs["Color"].default_value = socket.default_value
+        tree.links.new(emission.outputs[0], surface)
+
+    def bake(self, objects, image, size):
+        scene = self.scene
+        cycles = getattr(scene, "cycles", None)
+        if cycles is None:
+            raise _Refused("the Cycles add-on is not enabled")
+        bake = scene.render.bake
+        self.render = (scene.render.engine, cycles.samples, cycles.use_denoising,
+                       getattr(cycles, "use_adaptive_sampling", False), bake.margin,
+                       bake.use_clear, bake.target, bake.use_selected_to_active)
+        scene.render.engine = "CYCLES"
+        cycles.samples = SAMPLES
+        cycles.use_denoising = False
+        if hasattr(cycles, "use_adaptive_sampling"):
+            cycles.use_adaptive_sampling = False
+        with self.context.temp_override(active_object=objects[0], object=objects[0],
+                                        selected_objects=objects,
+                                        selected_editable_objects=objects):
+            if not bpy.ops.object.bake.poll():
+                raise _Refused("Cycles' bake cannot run here (is an object in Edit Mode?)")
+            try:
+                bpy.ops.object.bake(type="EMIT", use_clear=True, margin=2,
+                                    uv_layer=UV_NAME, target="IMAGE_TEXTURES",
+                                    use_selected_to_active=False)
+            except RuntimeError as error:
+                raise _Refused(f"Cycles' bake failed ({str(error).strip()})") from None
+        pixels = np.empty(size * size * 4, np.float32)
+        image.pixels.foreach_get(pixels)
+        rgb = pixels.reshape(size, size, 4)[..., :3]
+        return np.ascontiguousarray(
+            np.clip(np.nan_to_num(rgb, nan=0.0, posinf=1.0, neginf=0.0), 0.0, 1.0))
+
+    def restore(self):
+        scene = self.scene
+        if self.render is not None:
+            (scene.render.engine, scene.cycles.samples, scene.cycles.use_denoising,
+             adaptive, scene.render.bake.margin, scene.render.bake.use_clear,
+             scene.render.bake.target, scene.render.bake.use_selected_to_active) = self.render
+            if hasattr(scene.cycles, "use_adaptive_sampling"):
+                scene.cycles.use_adaptive_sampling = adaptive
+        for tree, surface, original in reversed(self.links):
+            for link in list(surface.links):
+                tree.links.remove(link)
+            if original is not None:
+                tree.links.new(original, surface)
+        for tree, node in reversed(self.nodes):
+            tree.nodes.remove(node)
+        for tree, previous in reversed(self.active):
+            tree.nodes.active = previous
+        if self.image_ is not None:
+            bpy.data.images.remove(self.image_)
+        for mesh, name, active, render in reversed(self.layers):
+            if name in mesh.uv_layers:
+                mesh.uv_layers.remove(mesh.uv_layers[name])
+            if active is not None and active in mesh.uv_layers:
+                mesh.uv_layers.active = mesh.uv_layers[active]
+            if render is not None and render in mesh.uv_layers:
+                mesh.uv_layers[render].active_render = True
+            mesh.update()
+        if self.layers:
+            self.context.view_layer.update()

@@ -1,0 +1,254 @@
+"""Blender adapter: a material's base colour node graph compiled into the engine's
+``albedo_graph`` (plain data), so the photons bounce off each triangle with the colour
+the material shows there, not with the socket's own flat colour.
+
+Compiled: colours and values (RGB, Value), Color Attribute and Attribute (geometry)
+nodes, node groups, image textures (through the render UV layer or a UV Map node), Mix (colour,
+float and uniform vector; every colour blend), Mix (legacy), Hue/Saturation/Value,
+Invert, Bright/Contrast, Gamma, Math (the common operations), RGB to BW, Color Ramp,
+Separate and Combine Color (RGB), Clamp, Map Range (linear), reroutes. Anything else
+(procedural textures, mapping nodes, ...) raises ``Unsupported`` naming the
+node; the caller then bakes the socket's own colour and says so."""
+import numpy as np
+
+from ..engine import albedo_graph
+
+RAMP_POINTS = 1025  # a Color Ramp sampled at this many positions, interpolated linearly
+
+
+class Unsupported(Exception):
+    """A node the graph cannot follow; the message names it and says why. ``bakeable``:
+    Cycles can evaluate it (operators/albedo_bake.py); not for a missing image, which
+    Cycles renders magenta."""
+
+    def __init__(self, message, bakeable=True):
+        super().__init__(message)
+        self.bakeable = bakeable
+
+
+def _source(socket):
+    """The output socket feeding input ``socket`` (reroutes and muted links skipped), or
+    None."""
+    while socket.is_linked:
+        link = socket.links[0]
+        if getattr(link, "is_muted", False) or not getattr(link, "is_valid", True):
+            return None
+        node = link.from_node
+        if node.bl_idname == "NodeReroute":
+            socket = node.inputs[0]
+            continue
+        return link.from_socket
+    return None
+
+
+def _const(socket):
+    value = socket.default_value
+    try:
+        rgb = [float(v) for v in value[:3]]
+    except TypeError:
+        rgb = [float(value)] * 3
+    return ("const", tuple(rgb))
+
+
+def _input(node, identifier, ctx):
+    socket = next(s for s in node.inputs if s.identifier == identifier)
+    return _compile(socket, ctx)
+
+
+def compile_socket(socket, images):
+    """The albedo_graph of what feeds input ``socket``; ``images`` maps an image to its
+    (h, w, 3) linear pixels (a callable returning None where they are missing)."""
+    return _compile(socket, (images, ()))
+
+
+def _compile(socket, ctx):
+    """compile_socket inside ``ctx`` = (images, the group nodes entered, outermost
+    first): a Group Input node's socket is the entered group node's input."""
+    source = _source(socket)
+    if source is None:
+        return _const(socket)
+    value = _output(source, ctx)
+    if socket.type == "VALUE" and source.type == "RGBA":
+        return ("gray", {}, value)
+    if socket.type == "VALUE" and source.type == "VECTOR":
+        return ("average", {}, value)
+    return value
+
+
+def _output(out, ctx):
+    node = out.node
+    kind = node.type
+    name = out.identifier
+    if node.mute:
+        raise Unsupported(f"node '{node.name}' is muted")
+    if kind == "GROUP":
+        return _group(node, name, ctx)
+    if kind == "GROUP_INPUT":
+        if not ctx[1]:
+            raise Unsupported(f"group input '{node.name}' outside a group")
+        outer = ctx[1][-1]
+        socket = next(s for s in outer.inputs if s.identifier == name)
+        return _compile(socket, (ctx[0], ctx[1][:-1]))
+    if kind in ("RGB", "VALUE"):
+        return _const(node.outputs[0])
+    if kind == "VERTEX_COLOR":
+        return ("attr", node.layer_name, "color" if name == "Color" else "alpha")
+    if kind == "ATTRIBUTE":
+        if node.attribute_type != "GEOMETRY":
+            raise Unsupported(f"attribute node '{node.name}' reads an "
+                              f"{node.attribute_type.lower()} attribute")
+        if not node.attribute_name or node.attribute_name == "position":
+            raise Unsupported(f"attribute node '{node.name}' reads a built-in attribute")
+        channel = {"Color": "color", "Vector": "color", "Fac": "fac", "Alpha": "alpha"}[name]
+        return ("attr", node.attribute_name, channel)
+    if kind == "TEX_IMAGE":
+        return _image(node, name, ctx)
+    if kind == "MIX":
+        return _mix(node, ctx)
+    if kind == "MIX_RGB":
+        return ("mix", {"blend": node.blend_type, "clamp_factor": True,
+                        "clamp_result": bool(node.use_clamp)},
+                _input(node, "Fac", ctx), _input(node, "Color1", ctx),
+                _input(node, "Color2", ctx))
+    if kind == "HUE_SAT":
+        return ("hue_sat", {}, *(_input(node, i, ctx)
+                                 for i in ("Hue", "Saturation", "Value", "Fac", "Color")))
+    if kind == "INVERT":
+        return ("invert", {}, _input(node, "Fac", ctx), _input(node, "Color", ctx))
+    if kind == "BRIGHTCONTRAST":
+        return ("bright_contrast", {}, *(_input(node, i, ctx)
+                                         for i in ("Color", "Bright", "Contrast")))
+    if kind == "GAMMA":
+        return ("gamma", {}, _input(node, "Color", ctx), _input(node, "Gamma", ctx))
+    if kind == "MATH":
+        if node.operation not in albedo_graph.MATH_OPS:
+            raise Unsupported(f"math node '{node.name}' ({node.operation.lower()})")
+        return ("math", {"op": node.operation, "clamp": bool(node.use_clamp)},
+                *(_compile(s, ctx) for s in node.inputs[:3]))
+    if kind == "RGBTOBW":
+        return ("gray", {}, _input(node, "Color", ctx))
+    if kind == "VALTORGB":
+        ramp = node.color_ramp
+        table = np.array([ramp.evaluate(p)[:] for p in np.linspace(0.0, 1.0, RAMP_POINTS)],
+                         np.float64)
+        return ("ramp", {"table": table, "channel": "color" if name == "Color" else "alpha"},
+                _input(node, "Fac", ctx))
+    if kind == "SEPARATE_COLOR":
+        if node.mode != "RGB":
+            raise Unsupported(f"separate color node '{node.name}' in {node.mode} mode")
+        return ("separate", {"channel": ("Red", "Green", "Blue").index(name)},
+                _input(node, "Color", ctx))
+    if kind == "COMBINE_COLOR":
+        if node.mode != "RGB":
+            raise Unsupported(f"combine color node '{node.name}' in {node.mode} mode")
+        return ("combine", {}, *(_input(node, i, ctx) for i in ("Red", "Green", "Blue")))
+    if kind == "CLAMP":
+        return ("clamp", {"range": node.clamp_type == "RANGE"},
+                *(_input(node, i, ctx) for i in ("Value", "Min", "Max")))
+    if kind == "MAP_RANGE":
+        if node.data_type != "FLOAT" or node.interpolation_type != "LINEAR":
+            raise Unsupported(f"map range node '{node.name}' ({node.data_type.lower()}, "
+                              f"{node.interpolation_type.lower()})")
+        return ("map_range", {"clamp": bool(node.clamp)},
+                *(_input(node, i, ctx) for i in
+                  ("Value", "From Min", "From Max", "To Min", "To Max")))
+    raise Unsupported(f"'{node.name}' ({node.bl_label or kind.lower()} node) cannot be "
+                      "followed")
+
+
+def _group(node, name, ctx):
+    """A node group's output: what feeds its active Group Output inside, with the
+    group's inputs fed from outside."""
+    tree = node.node_tree
+    if tree is None:
+        raise Unsupported(f"group node '{node.name}' has no node tree")
+    if len(ctx[1]) > 32:
+        raise Unsupported(f"group node '{node.name}' nests too deep")
+    outputs = [n for n in tree.nodes if n.type == "GROUP_OUTPUT"]
+    output = next((n for n in outputs if n.is_active_output), outputs[0] if outputs else None)
+    socket = next((s for s in output.inputs if s.identifier == name), None) if output else None
+    if socket is None:
+        raise Unsupported(f"group node '{node.name}' has no output '{name}' inside")
+    return _compile(socket, (ctx[0], ctx[1] + (node,)))
+
+
+def _mix(node, ctx):
+    data_type = node.data_type
+    if data_type == "RGBA":
+        a, b, blend = "A_Color", "B_Color", node.blend_type
+    elif data_type == "FLOAT":
+        a, b, blend = "A_Float", "B_Float", "MIX"
+    elif data_type == "VECTOR" and node.factor_mode == "UNIFORM":
+        a, b, blend = "A_Vector", "B_Vector", "MIX"
+    else:
+        raise Unsupported(f"mix node '{node.name}' ({data_type.lower()})")
+    return ("mix", {"blend": blend, "clamp_factor": bool(node.clamp_factor),
+                    "clamp_result": data_type == "RGBA" and bool(node.clamp_result)},
+            _input(node, "Factor_Float", ctx), _input(node, a, ctx),
+            _input(node, b, ctx))
+
+
+def _image(node, output, ctx):
+    if output != "Color":
+        raise Unsupported(f"image texture node '{node.name}' feeds its alpha")
+    if node.image is None:
+        raise Unsupported(f"image texture node '{node.name}' has no image", bakeable=False)
+    pixels = ctx[0](node.image)
+    if pixels is None:
+        raise Unsupported(f"image '{node.image.name}' of node '{node.name}' has no pixels",
+                          bakeable=False)
+    vector = _source(node.inputs["Vector"])
+    uv_map = ""
+    if vector is not None:
+        if vector.node.type != "UVMAP":
+            raise Unsupported(f"image texture node '{node.name}' is placed by "
+                              f"'{vector.node.name}', not by its UV map")
+        uv_map = vector.node.uv_map
+    if node.projection != "FLAT":
+        raise Unsupported(f"image texture node '{node.name}' uses {node.projection.lower()} "
+                          "projection")
+    return ("image", pixels, uv_map)
+
+
+def attribute_corners(mesh, names, loops, triangles):
+    """{name: (T, 3, 4) float32 RGBA at the corners of the T triangles} for the names a
+    mesh has ('' its render colour attribute; a colour attribute or a generic float,
+    vector or colour attribute), from ``loops`` and ``triangles`` (T, 3) (loop and vertex
+    indices). Names the mesh lacks are left out: Cycles reads them as 0."""
+    out = {}
+    for name in names:
+        attr = None
+        if name == "":  # the Color Attribute node's default: the render colour
+            default = getattr(mesh.color_attributes, "default_color_name", "")
+            attr = mesh.color_attributes.get(default) if default else None
+        else:
+            attr = mesh.attributes.get(name)
+        if attr is None or attr.domain not in ("POINT", "CORNER", "FACE"):
+            continue
+        width = {"FLOAT": 1, "INT": 1, "FLOAT2": 2, "FLOAT_VECTOR": 3,
+                 "FLOAT_COLOR": 4, "BYTE_COLOR": 4, "BOOLEAN": 1}.get(attr.data_type)
+        if width is None:
+            continue
+        field = {"FLOAT2": "vector", "FLOAT_VECTOR": "vector", "FLOAT_COLOR": "color",
+                 "BYTE_COLOR": "color"}.get(attr.data_type, "value")
+        n = len(attr.data)
+        buf = np.empty(n * width, dtype=np.float32 if attr.data_type not in ("INT", "BOOLEAN")
+                       else (np.int32 if attr.data_type == "INT" else bool))
+        attr.data.foreach_get(field, buf)
+        values = buf.astype(np.float32).reshape(n, width)
+        rgba = np.zeros((n, 4), np.float32)
+        rgba[:, 3] = 1.0
+        if width == 1:
+            rgba[:, :3] = values
+        else:
+            rgba[:, :min(width, 4)] = values[:, :4]
+        if attr.domain == "POINT":
+            corners = rgba[triangles]
+        elif attr.domain == "CORNER":
+            corners = rgba[loops]
+        else:
+            polygon = np.empty(len(mesh.loop_triangles), np.int32)
+            mesh.loop_triangles.foreach_get("polygon_index", polygon)
+            corners = np.repeat(rgba[polygon][:, None, :], 3, axis=1)
+        out[name] = np.nan_to_num(corners, nan=0.0, posinf=0.0, neginf=0.0)
+    return out

@@ -1,0 +1,449 @@
+"""Base colours from node graphs (engine/albedo_graph.py, operators/albedo_nodes.py):
+the photons bounce off each triangle with the colour the material shows there.
+
+The reference is Cycles itself: its DIFFUSE bake of the COLOR pass alone is the colour
+it evaluates from the same nodes, texel by texel, through the same UV layout. Every case
+is one tile of one Cycles bake; ours is the per-triangle albedo the tracer gets
+(bake_run.triangle_albedo over the records the bake reads)."""
+import math
+
+import bmesh
+import bpy
+import numpy as np
+import pytest
+
+from photon_gather.engine import albedo_graph
+from photon_gather.engine import bake_run
+from photon_gather.engine.errors import Warnings
+from photon_gather.operators import scene_data
+from devkit import scenes
+from devkit.cycles_bake import cycles_albedo_bake
+from support.bake_helpers import lightmap_level, run_job, select_only, shader_material
+
+pytestmark = pytest.mark.usefixtures("fresh_blender_scene")
+
+TILE = 128     # texels per case tile side: 32 per face
+FACES = 4      # faces per side of each case's grid: 16 texels per face
+RNG_SEED = 11
+EXACT = 1e-3   # face-constant colours: float32 rounding in Cycles
+
+
+def _grid(name, tile, tiles, rng):
+    """A 1 m grid of FACES x FACES quads whose 'LM' layer maps it onto tile ``tile`` of
+    a tiles x tiles atlas, 'TexUV' onto [0, 1]^2; colour attributes 'A', 'B' (CORNER,
+    one random colour and alpha per face) and 'P' (POINT, random per vertex)."""
+    bm = bmesh.new()
+    bmesh.ops.create_grid(bm, x_segments=FACES, y_segments=FACES, size=0.5)
+    mesh = bpy.data.meshes.new(name)
+    bm.to_mesh(mesh)
+    bm.free()
+    ob = bpy.data.objects.new(name, mesh)
+    bpy.context.scene.collection.objects.link(ob)
+    ob.location = (2.0 * tile, 0.0, 0.0)
+    lm, tex = mesh.uv_layers.new(name="LM"), mesh.uv_layers.new(name="TexUV")
+    tx, ty = tile % tiles, tile // tiles
+    co = np.array([v.co[:2] for v in mesh.vertices]) + 0.5  # [0, 1]^2
+    for poly in mesh.polygons:
+        for li in poly.loop_indices:
+            u, v = co[mesh.loops[li].vertex_index]
+            tex.data[li].uv = (u, v)
+            lm.data[li].uv = ((tx + u) / tiles, (ty + v) / tiles)
+    for attr_name in ("A", "B"):
+        attr = mesh.color_attributes.new(attr_name, "FLOAT_COLOR", "CORNER")
+        colours = rng.uniform(0.05, 0.95, (len(mesh.polygons), 4))
+        for poly in mesh.polygons:
+            for li in poly.loop_indices:
+                attr.data[li].color = colours[poly.index]
+    attr = mesh.color_attributes.new("P", "FLOAT_COLOR", "POINT")
+    colours = rng.uniform(0.05, 0.95, (len(mesh.vertices), 4))
+    for i, value in enumerate(colours):
+        attr.data[i].color = value
+    mesh.color_attributes.render_color_index = mesh.color_attributes.find("A")
+    return ob
+
+
+def _gradient_image():
+    image = bpy.data.images.new("Gradient", 32, 32, float_buffer=True)
+    u, v = np.meshgrid((np.arange(32) + 0.5) / 32, (np.arange(32) + 0.5) / 32)
+    rgba = np.stack([0.1 + 0.8 * u, 0.2 + 0.6 * v, 0.9 - 0.7 * u * v, np.ones_like(u)], -1)
+    image.pixels.foreach_set(rgba.astype(np.float32).ravel())
+    return image
+
+
+def _attr(tree, name, output="Color", kind="ShaderNodeVertexColor"):
+    node = tree.nodes.new(kind)
+    if kind == "ShaderNodeVertexColor":
+        node.layer_name = name
+    else:
+        node.attribute_name = name
+    return node.outputs[output]
+
+
+def _mix(tree, blend, fac=0.6, clamp=False):
+    return _node(tree, "ShaderNodeMix", [("Factor_Float", fac), ("A_Color", _attr(tree, "A")),
+                                         ("B_Color", _attr(tree, "B"))],
+                 data_type="RGBA", blend_type=blend, clamp_result=clamp).outputs[2]
+
+
+def _socket(sockets, key):
+    """A node socket by identifier (the Mix node's names repeat), else by name or index."""
+    if isinstance(key, int):
+        return sockets[key]
+    return next((s for s in sockets if s.identifier == key), None) or sockets[key]
+
+
+def _node(tree, idname, inputs=(), **props):
+    node = tree.nodes.new(idname)
+    for key, value in props.items():
+        setattr(node, key, value)
+    for key, value in inputs:
+        socket = _socket(node.inputs, key)
+        if isinstance(value, bpy.types.NodeSocket):
+            tree.links.new(value, socket)
+        else:
+            socket.default_value = value
+    return node
+
+
+def _ramp(tree, interpolation):
+    node = _node(tree, "ShaderNodeValToRGB", [("Fac", _attr(tree, "A", "Fac", "ShaderNodeAttribute"))])
+    ramp = node.color_ramp
+    ramp.interpolation = interpolation
+    ramp.elements[0].color = (0.9, 0.1, 0.2, 1.0)
+    ramp.elements[1].position = 0.7
+    ramp.elements[1].color = (0.1, 0.8, 0.4, 1.0)
+    mid = ramp.elements.new(0.45)
+    mid.color = (0.3, 0.3, 0.9, 1.0)
+    return node.outputs["Color"]
+
+
+def _cases(image):
+    """name -> (builder(tree) -> the socket feeding Color, tolerance). Face-constant
+    attributes: Cycles' texels hold exactly the face's colour (float32), 1e-3 (measured
+    0.00003 at most). Per vertex (interpolated) and image cases average a varying
+    colour, ours over 9 points of the triangle, Cycles' over the texels inside it: 0.02,
+    measured 0.004-0.009 at 32 texels a face side, 0.009-0.017 at 16 (the reference's
+    discretisation, which halves with the texel; nearest against linear image lookups
+    adds up to half a pixel of the gradient)."""
+    exact, smooth = EXACT, 0.02
+    cases = {f"mix {b.lower()}": ((lambda t, b=b: _mix(t, b)), exact)
+             for b in albedo_graph.BLENDS}
+    cases.update({
+        "mix add clamped": (lambda t: _mix(t, "ADD", 0.9, clamp=True), exact),
+        "color attribute (render)": (lambda t: _attr(t, ""), exact),
+        "attribute node alpha": (lambda t: _attr(t, "B", "Alpha", "ShaderNodeAttribute"), exact),
+        "missing attribute": (lambda t: _attr(t, "Nope"), exact),
+        "legacy mix multiply": (lambda t: _node(t, "ShaderNodeMixRGB", [
+            ("Fac", 0.8), ("Color1", _attr(t, "A")), ("Color2", _attr(t, "B"))],
+            blend_type="MULTIPLY", use_clamp=True).outputs[0], exact),
+        "hue saturation value": (lambda t: _node(t, "ShaderNodeHueSaturation", [
+            ("Hue", 0.3), ("Saturation", 1.4), ("Value", 0.8), ("Fac", 0.9),
+            ("Color", _attr(t, "A"))]).outputs[0], exact),
+        "invert": (lambda t: _node(t, "ShaderNodeInvert", [
+            ("Fac", 0.7), ("Color", _attr(t, "A"))]).outputs[0], exact),
+        "bright contrast": (lambda t: _node(t, "ShaderNodeBrightContrast", [
+            ("Color", _attr(t, "A")), ("Bright", 0.1), ("Contrast", 0.3)]).outputs[0], exact),
+        "gamma": (lambda t: _node(t, "ShaderNodeGamma", [
+            ("Color", _attr(t, "A")), ("Gamma", 2.2)]).outputs[0], exact),
+        "math power of a colour (luminance)": (lambda t: _node(t, "ShaderNodeMath", [
+            (0, _attr(t, "A")), (1, 0.5)], operation="POWER").outputs[0], exact),
+        "math multiply add clamped": (lambda t: _node(t, "ShaderNodeMath", [
+            (0, _attr(t, "A", "Alpha")), (1, 1.5), (2, 0.2)], operation="MULTIPLY_ADD",
+            use_clamp=True).outputs[0], exact),
+        "rgb to bw": (lambda t: _node(t, "ShaderNodeRGBToBW", [
+            ("Color", _attr(t, "B"))]).outputs[0], exact),
+        "color ramp linear": (lambda t: _ramp(t, "LINEAR"), exact),
+        "color ramp constant": (lambda t: _ramp(t, "CONSTANT"), exact),
+        "separate combine": (lambda t: _combine(t), exact),
+        "clamp range": (lambda t: _node(t, "ShaderNodeClamp", [
+            ("Value", _attr(t, "A", "Fac", "ShaderNodeAttribute")), ("Min", 0.6),
+            ("Max", 0.3)], clamp_type="RANGE").outputs[0], exact),
+        "map range": (lambda t: _node(t, "ShaderNodeMapRange", [
+            ("Value", _attr(t, "B", "Fac", "ShaderNodeAttribute")), ("From Min", 0.2),
+            ("From Max", 0.8), ("To Min", 0.9), ("To Max", 0.1)], clamp=True).outputs[0],
+            exact),
+        "per-vertex colour through a ramp": (lambda t: _node(t, "ShaderNodeValToRGB", [
+            ("Fac", _attr(t, "P", "Fac", "ShaderNodeAttribute"))]).outputs[0], smooth),
+        "per-vertex colour": (lambda t: _attr(t, "P"), smooth),
+        "image through a uv map, multiplied": (lambda t: _image_times(t, image), smooth),
+        "node group, nested": (lambda t: _grouped(t), exact),
+    })
+    return cases
+
+
+def _combine(tree):
+    sep_a = _node(tree, "ShaderNodeSeparateColor", [("Color", _attr(tree, "A"))])
+    sep_b = _node(tree, "ShaderNodeSeparateColor", [("Color", _attr(tree, "B"))])
+    return _node(tree, "ShaderNodeCombineColor", [
+        ("Red", sep_b.outputs["Green"]), ("Green", sep_a.outputs["Red"]),
+        ("Blue", sep_a.outputs["Blue"])]).outputs[0]
+
+
+def _group_tree(name, inner=None):
+    """A node group 'Tint' -> Overlay of its input with an RGB inside (through a
+    reroute); with ``inner``, that group's output is then inverted by half."""
+    group = bpy.data.node_groups.new(name, "ShaderNodeTree")
+    group.interface.new_socket("In", in_out="INPUT", socket_type="NodeSocketColor")
+    group.interface.new_socket("Out", in_out="OUTPUT", socket_type="NodeSocketColor")
+    g_in, g_out = group.nodes.new("NodeGroupInput"), group.nodes.new("NodeGroupOutput")
+    reroute = group.nodes.new("NodeReroute")
+    group.links.new(g_in.outputs[0], reroute.inputs[0])
+    if inner is None:
+        result = _node(group, "ShaderNodeMix", [("Factor_Float", 0.8), ("A_Color", reroute.outputs[0]),
+                                                ("B_Color", _rgb_out(group, (0.7, 0.3, 0.5, 1.0)))],
+                       data_type="RGBA", blend_type="OVERLAY").outputs[2]
+    else:
+        nested = _node(group, "ShaderNodeGroup", [(0, reroute.outputs[0])], node_tree=inner)
+        result = _node(group, "ShaderNodeInvert", [("Fac", 0.5), ("Color", nested.outputs[0])]).outputs[0]
+    group.links.new(result, g_out.inputs[0])
+    return group
+
+
+def _rgb_out(tree, colour):
+    node = tree.nodes.new("ShaderNodeRGB")
+    node.outputs[0].default_value = colour
+    return node.outputs[0]
+
+
+def _grouped(tree):
+    outer = _group_tree("Outer", inner=_group_tree("Tint"))
+    return _node(tree, "ShaderNodeGroup", [(0, _attr(tree, "A"))], node_tree=outer).outputs[0]
+
+
+def _image_times(tree, image):
+    uv = _node(tree, "ShaderNodeUVMap", uv_map="TexUV")
+    # EXTEND: Cycles' linear lookup would blend the last half pixel with the first.
+    tex = _node(tree, "ShaderNodeTexImage", [("Vector", uv.outputs[0])], image=image,
+                extension="EXTEND")
+    mix = _node(tree, "ShaderNodeMix", [("Factor_Float", 1.0), ("A_Color", tex.outputs["Color"]),
+                                        ("B_Color", _attr(tree, "A"))],
+                data_type="RGBA", blend_type="MULTIPLY")
+    return mix.outputs[2]
+
+
+def _material(name, build):
+    mat, bsdf = shader_material(name, "ShaderNodeBsdfDiffuse")
+    mat.node_tree.links.new(build(mat.node_tree), bsdf.inputs["Color"])
+    return mat
+
+
+def _interior_means(cycles, covered, lm_corners, res, margin):
+    """(k, 3) Cycles' mean colour over the texels of each triangle (UV corners (k, 3, 2)
+    in [0, 1]) whose centre lies more than ``margin`` texels inside it, and their
+    counts."""
+    ys, xs = np.mgrid[0:res, 0:res]
+    centres = np.stack([(xs + 0.5), (ys + 0.5)], -1).reshape(-1, 2)
+    means, counts = [], []
+    for tri in np.asarray(lm_corners, np.float64) * res:
+        inside = np.ones(len(centres), bool)
+        for i in range(3):
+            a, b, c = tri[i], tri[(i + 1) % 3], tri[(i + 2) % 3]
+            edge = b - a
+            normal = np.array([-edge[1], edge[0]]) / np.linalg.norm(edge)
+            if np.dot(c - a, normal) < 0:
+                normal = -normal
+            inside &= (centres - a) @ normal > margin
+        sel = inside & covered.reshape(-1)
+        counts.append(int(sel.sum()))
+        means.append(cycles.reshape(-1, 3)[sel].mean(axis=0) if sel.any() else np.zeros(3))
+    return np.array(means), np.array(counts)
+
+
+def test_node_graphs_give_the_colour_cycles_evaluates_per_triangle():
+    rng = np.random.default_rng(RNG_SEED)
+    image = _gradient_image()
+    cases = _cases(image)
+    tiles = math.ceil(math.sqrt(len(cases)))
+    res = tiles * TILE
+    objects, tolerance = [], {}
+    for i, (name, (build, tol)) in enumerate(cases.items()):
+        ob = _grid(f"Case{i}", i, tiles, rng)
+        ob.data.materials.append(_material(name, build))
+        objects.append(ob)
+        tolerance[ob.name] = (name, tol)
+    cycles, covered = cycles_albedo_bake(objects, "LM", res, res, samples=1)
+    warnings = Warnings()
+    table = scene_data.MaterialTable(warnings)
+    depsgraph = bpy.context.evaluated_depsgraph_get()
+    failures = []
+    for ob in objects:
+        name, tol = tolerance[ob.name]
+        record = scene_data.read_mesh(ob, depsgraph, table, ("LM",))
+        ours = bake_run.triangle_albedo(record, table.infos)
+        # Face-constant colours: texels 1.5 inside, whose samples stay on the face. A
+        # varying colour: every texel centre inside, so the texels' mean is the
+        # triangle's (the shrunk triangle's is not: its centre is the incentre).
+        margin = 1.5 if tol == EXACT else 0.0
+        ref, counts = _interior_means(cycles, covered, record.uv_layers["LM"][record.loops],
+                                      res, margin)
+        assert counts.min() > 200, (name, counts.min())  # 260-500 texels a triangle
+        error = np.abs(ours - np.clip(ref, 0.0, 1.0)).max()
+        print(f"{name}: max |ours - Cycles| {error:.5f} over {len(ours)} triangles")
+        if not error < tol:
+            failures.append((name, round(float(error), 4)))
+    assert not list(warnings), list(warnings)
+    # Cycles' colours span the range: the comparison is not between two near-constants.
+    assert np.ptp(cycles[covered]) > 0.5
+    assert not failures, failures
+
+
+def _procedural(tree):
+    """A colour no graph here follows: a Noise texture's colour mixed by a Checker's
+    factor with a colour attribute, through a Mapping node."""
+    coords = tree.nodes.new("ShaderNodeTexCoord")
+    mapping = _node(tree, "ShaderNodeMapping", [("Vector", coords.outputs["Object"])])
+    mapping.inputs["Scale"].default_value = (3.0, 3.0, 3.0)
+    noise = _node(tree, "ShaderNodeTexNoise", [("Vector", mapping.outputs[0]), ("Scale", 2.0)])
+    checker = _node(tree, "ShaderNodeTexChecker", [("Vector", coords.outputs["UV"]), ("Scale", 6.0)])
+    return _node(tree, "ShaderNodeMix", [("Factor_Float", checker.outputs["Fac"]),
+                                         ("A_Color", noise.outputs["Color"]),
+                                         ("B_Color", _attr(tree, "A"))],
+                 data_type="RGBA").outputs[2]
+
+
+def test_a_colour_the_graph_cannot_follow_is_evaluated_by_cycles_and_everything_put_back():
+    """Ours: the albedo the bake reads per triangle (BakeJob's scene reading, where
+    Cycles bakes the colour into its temporary cells); the reference: Cycles' colour
+    bake through the object's own layout, the mean over each triangle's texels.
+    Tolerance 0.03: the colour varies inside each triangle (a checker's edges, noise),
+    ours is the mean of 16 nearest samples of a 16-texel cell, the reference's of ~500
+    texels (measured: ~0.01). Baked with the socket's own colour instead (the old
+    behaviour, 0.2 / 0.4 / 0.6) the worst triangle is off by ~0.5."""
+    from photon_gather.operators import pipeline
+    from support.bake_helpers import file_state, settings
+
+    rng = np.random.default_rng(RNG_SEED)
+    ob = _grid("Procedural", 0, 1, rng)
+    ob.data.uv_layers.active = ob.data.uv_layers["TexUV"]  # the Checker's UV: the active layer
+    mat = _material("Procedural", _procedural)
+    mat.node_tree.nodes["Diffuse BSDF"].inputs["Color"].default_value = (0.2, 0.4, 0.6, 1.0)
+    ob.data.materials.append(mat)
+    scenes.add_light("POINT", location=(0.0, 0.0, 1.0), power=10.0)
+    select_only([ob])
+    scene = bpy.context.scene
+    scene.render.engine = "BLENDER_EEVEE" if "BLENDER_EEVEE" in {
+        e.identifier for e in scene.render.bl_rna.properties["engine"].enum_items} else scene.render.engine
+    engine_before, samples_before = scene.render.engine, scene.cycles.samples
+    before = file_state()
+    job = pipeline.BakeJob(bpy.context, settings(photons=10_000, resolution=64), objects=[ob])
+    job._read_scene()
+    assert file_state() == before
+    assert (scene.render.engine, scene.cycles.samples) == (engine_before, samples_before)
+    assert ob.data.uv_layers.active.name == "TexUV" and len(ob.data.uv_layers) == 2
+    assert not [w for w in job.warnings if "Procedural" in w], list(job.warnings)
+    assert "base colours by Cycles" in job.engine.report.stage_seconds
+    (record,) = [r for r in job.engine.scene.records if r.name == ob.name]
+    ours = bake_run.triangle_albedo(record, job.engine.scene.materials)
+    cycles, covered = cycles_albedo_bake([ob], "LM", TILE, TILE, samples=4)
+    ref, counts = _interior_means(cycles, covered, record.uv_layers["LM"][record.loops], TILE, 0.0)
+    error = np.abs(ours - np.clip(ref, 0.0, 1.0)).max(axis=1)
+    socket = np.abs(np.array([0.2, 0.4, 0.6]) - np.clip(ref, 0.0, 1.0)).max(axis=1)
+    print(f"Cycles-evaluated colour: max error {error.max():.4f}, mean {error.mean():.4f}; "
+          f"the socket's colour: max {socket.max():.4f}")
+    assert np.ptp(ref) > 0.3  # the colour really varies
+    assert error.max() < 0.03, error.max()
+
+
+def test_a_colour_cycles_cannot_evaluate_is_named_and_its_socket_colour_used():
+    """A mesh with Blender's 8 UV layers cannot take the temporary layer: the
+    material's warning names the node, and the socket's own colour is used."""
+    from photon_gather.operators import pipeline
+    from support.bake_helpers import settings
+
+    rng = np.random.default_rng(RNG_SEED)
+    ob = _grid("Full", 0, 1, rng)
+    while len(ob.data.uv_layers) < 8:
+        ob.data.uv_layers.new(name=f"Extra{len(ob.data.uv_layers)}")
+    mat = _material("Noisy", _procedural)
+    mat.node_tree.nodes["Diffuse BSDF"].inputs["Color"].default_value = (0.2, 0.4, 0.6, 1.0)
+    ob.data.materials.append(mat)
+    scenes.add_light("POINT", location=(0.0, 0.0, 1.0), power=10.0)
+    select_only([ob])
+    job = pipeline.BakeJob(bpy.context, settings(photons=10_000, resolution=64), objects=[ob])
+    job._read_scene()
+    (record,) = [r for r in job.engine.scene.records if r.name == ob.name]
+    ours = bake_run.triangle_albedo(record, job.engine.scene.materials)
+    np.testing.assert_allclose(ours, [[0.2, 0.4, 0.6]] * len(ours), atol=1e-6)
+    messages = [w for w in job.warnings if "Noisy" in w]
+    assert len(messages) == 1 and "cannot follow" in messages[0] and "Texture" in messages[0], \
+        list(job.warnings)
+    assert any("UV layer" in w for w in job.warnings), list(job.warnings)
+    assert len(ob.data.uv_layers) == 8
+
+
+@pytest.mark.parametrize("kind", ["graph", "cycles"])
+def test_a_closed_room_coloured_by_nodes_bounces_the_colour_it_shows(kind):
+    """The closed sphere of docs/physics.md with its albedo from nodes: 'graph', a
+    colour attribute 0.9 times an RGB 0.8, mixed by Multiply (rho = 0.72, followed by
+    the graph); 'cycles', a Mix whose factor is a Noise texture between two greys of
+    0.6 (rho = 0.6, evaluated by Cycles' bake). The level is the analytic
+    Phi/A rho/(1 - rho). Baked with the socket's own colour (0.8, the old behaviour) it
+    would be 4.0 / 2.571 = 1.56 and 4.0 / 1.5 = 2.67 times higher. Tolerance 1 %: the
+    photon count gives the total 0.2 % noise (test_energy's bound, N rho = 250k)."""
+    power = 100.0
+    sphere, _, mesh_area = scenes.closed_sphere(radius=1.0, albedo=0.8, subdivisions=3,
+                                                power=power)
+    tree = sphere.material_slots[0].material.node_tree
+    bsdf = next(n for n in tree.nodes if n.type == "BSDF_PRINCIPLED")
+    if kind == "graph":
+        attr = sphere.data.color_attributes.new("Tint", "BYTE_COLOR", "POINT")
+        for item in attr.data:
+            item.color = (0.9, 0.9, 0.9, 1.0)  # linear (Blender stores sRGB bytes)
+        stored = np.empty(len(attr.data) * 4, np.float32)
+        attr.data.foreach_get("color", stored)
+        tint = float(stored.reshape(-1, 4)[:, 0].mean())  # the byte rounding: 0.9 +- 0.002
+        rgb = _rgb_out(tree, (0.8, 0.8, 0.8, 1.0))
+        mix = _node(tree, "ShaderNodeMix", [("Factor_Float", 1.0), ("A_Color", _attr(tree, "Tint")),
+                                            ("B_Color", rgb)],
+                    data_type="RGBA", blend_type="MULTIPLY")
+        rho = tint * 0.8
+    else:
+        noise = tree.nodes.new("ShaderNodeTexNoise")
+        mix = _node(tree, "ShaderNodeMix", [("Factor_Float", noise.outputs["Fac"]),
+                                            ("A_Color", (0.6, 0.6, 0.6, 1.0)),
+                                            ("B_Color", (0.6, 0.6, 0.6, 1.0))],
+                    data_type="RGBA")
+        rho = 0.6
+    tree.links.new(mix.outputs[2], bsdf.inputs["Base Color"])
+    select_only([sphere])
+    job = run_job(photons=int(250_000 / rho), resolution=64)
+    _, _, level = lightmap_level(job, sphere)
+    expected = power / mesh_area * rho / (1 - rho) / math.pi
+    print(f"{kind}: level / exact {level / expected:.4f}")
+    assert level == pytest.approx(expected, rel=0.01), level / expected - 1
+    assert not [w for w in job.report.warnings if "Tint" in w or "cannot follow" in w]
+    assert ("base colours by Cycles" in job.report.stage_seconds) == (kind == "cycles")
+
+
+def test_a_room_with_a_procedural_wall_colour_matches_cycles():
+    """The closed room with its walls coloured by a Checker texture (0.85 / 0.15 on
+    Object coordinates, scale 2: big squares), the light a point light under the
+    ceiling, baked at the defaults against Cycles' 12-bounce INDIRECT bake of the same
+    layout (the floor under the block left out: never seen, README invalid texels).
+    Energy within 3 % and per-texel RMSE below 20 % (measured 1.005 and 11.8 %, nearly
+    all Cycles' 256-sample noise). Tried by hand with the walls bouncing a uniform 0.5
+    (the socket's own colour here; also what each triangle's mean colour gives, the
+    walls being one quad each): 0.930 and 16.9 %, the checker square under the light
+    decides the first bounce. So the tracer samples the baked colour per hit."""
+    from support.bake_helpers import closed_room, configure, make_light, room_agreement
+    from support.daylight import unwrap_then_cycles
+    objects = closed_room()
+    tree = objects[0].material_slots[0].material.node_tree
+    bsdf = next(n for n in tree.nodes if n.type == "BSDF_PRINCIPLED")
+    coords = tree.nodes.new("ShaderNodeTexCoord")
+    checker = _node(tree, "ShaderNodeTexChecker", [("Vector", coords.outputs["Object"]),
+                                                    ("Color1", (0.85, 0.85, 0.85, 1.0)),
+                                                    ("Color2", (0.15, 0.15, 0.15, 1.0)),
+                                                    ("Scale", 2.0)])
+    tree.links.new(checker.outputs["Color"], bsdf.inputs["Base Color"])
+    make_light("POINT", location=(-0.3, -0.2, 1.6), power=200.0)
+    ref, covered = unwrap_then_cycles(objects, 64, 256)
+    configure(photons=400_000, keep_debug_maps=True, seed=3)
+    assert bpy.ops.photon_gather.bake() == {"FINISHED"}
+    ratio, rel_rmse, compared = room_agreement(objects[0], ref, covered)
+    report = bpy.context.scene.get("photon_gather_last_bake", "")
+    print(f"procedural walls: energy ratio {ratio:.4f}, per-texel relative RMSE {rel_rmse:.3f}")
+    assert compared > 1000
+    assert ratio == pytest.approx(1.0, abs=0.03)
+    assert rel_rmse < 0.20, rel_rmse
+    assert "cannot follow" not in str(report)

@@ -1,0 +1,101 @@
+"""A light's node tree (Cycles): the Emission node's Strength and Color multiply the
+light's power, a Blackbody node colours it, nothing linked to the Light Output emits
+nothing. The reference is Cycles' DIRECT bake of the same room with and without the
+nodes: at one seed its ratio is the factor Cycles applies, exactly (the same paths,
+scaled), so the bake's read of the light (scene_data.read_lights, what BakeJob reads)
+is checked against it within 0.5 % (Blackbody: the locus fit of scene_data.blackbody,
+0.3 % from Cycles' own table)."""
+import bpy
+import numpy as np
+import pytest
+
+from photon_gather.engine.errors import Warnings
+from photon_gather.operators import scene_data
+from devkit.cycles_bake import cycles_bake
+from support.bake_helpers import bake_error, closed_room, configure, make_light, select_only
+
+pytestmark = pytest.mark.usefixtures("fresh_blender_scene")
+
+
+def _blackbody(tree, kelvin):
+    node = tree.nodes.new("ShaderNodeBlackbody")
+    node.inputs["Temperature"].default_value = kelvin
+    return node.outputs[0]
+
+
+def _rgb(tree, colour):
+    node = tree.nodes.new("ShaderNodeRGB")
+    node.outputs[0].default_value = colour
+    return node.outputs[0]
+
+
+def _value(tree, v):
+    node = tree.nodes.new("ShaderNodeValue")
+    node.outputs[0].default_value = v
+    return node.outputs[0]
+
+
+CASES = {
+    "strength 3": lambda t, em: setattr(em.inputs["Strength"], "default_value", 3.0),
+    "colour": lambda t, em: setattr(em.inputs["Color"], "default_value", (1.0, 0.5, 0.25, 1.0)),
+    "rgb node": lambda t, em: t.links.new(_rgb(t, (0.2, 0.9, 0.6, 1.0)), em.inputs["Color"]),
+    "value node strength": lambda t, em: t.links.new(_value(t, 0.4), em.inputs["Strength"]),
+    "blackbody 3000 K": lambda t, em: t.links.new(_blackbody(t, 3000.0), em.inputs["Color"]),
+    "blackbody 9000 K": lambda t, em: t.links.new(_blackbody(t, 9000.0), em.inputs["Color"]),
+    "output unlinked": lambda t, em: t.links.remove(
+        t.nodes["Light Output"].inputs["Surface"].links[0]),
+}
+
+
+def test_light_nodes_scale_the_power_as_cycles_does():
+    objects = closed_room()
+    light = make_light("POINT", location=(0.0, 0.0, 1.5), power=100.0)
+    configure(resolution=32, uv_source="GENERATE")
+    select_only(objects)
+    assert bpy.ops.photon_gather.unwrap() == {"FINISHED"}
+
+    def cycles_level():
+        ref, covered = cycles_bake(objects, "PhotonLightmap", 32, 32, samples=16,
+                                   pass_filter=("DIRECT",))
+        return ref[covered].mean(axis=0).astype(np.float64)
+
+    def our_power(warnings):
+        (read,) = scene_data.read_lights(bpy.context.view_layer, warnings)
+        return np.array(read.color_power)
+
+    base, base_power = cycles_level(), our_power(Warnings())
+    light.data.use_nodes = True
+    tree = light.data.node_tree
+    defaults = {n.name for n in tree.nodes}
+    failures = []
+    for name, edit in CASES.items():
+        for node in [n for n in tree.nodes if n.name not in defaults]:
+            tree.nodes.remove(node)
+        emission, output = tree.nodes["Emission"], tree.nodes["Light Output"]
+        emission.inputs["Strength"].default_value = 1.0
+        emission.inputs["Color"].default_value = (1.0, 1.0, 1.0, 1.0)
+        if not output.inputs["Surface"].is_linked:
+            tree.links.new(emission.outputs[0], output.inputs["Surface"])
+        edit(tree, emission)
+        warnings = Warnings()
+        ours, theirs = our_power(warnings) / base_power, cycles_level() / base
+        print(f"{name}: ours {ours.round(4)}, Cycles {theirs.round(4)}")
+        if not np.allclose(ours, theirs, rtol=0.005, atol=1e-6):
+            failures.append((name, ours.round(4), theirs.round(4)))
+        if name == "output unlinked":
+            assert any("nothing linked" in w for w in warnings), list(warnings)
+        else:
+            assert not list(warnings), (name, list(warnings))
+    assert not failures, failures
+
+
+def test_a_light_whose_nodes_emit_nothing_is_named_in_the_error():
+    objects = closed_room()
+    light = make_light("POINT", location=(0.0, 0.0, 1.5), power=100.0)
+    light.data.use_nodes = True
+    tree = light.data.node_tree
+    tree.links.remove(tree.nodes["Light Output"].inputs["Surface"].links[0])
+    configure(photons=20_000, resolution=32)
+    select_only(objects)
+    message = bake_error()
+    assert "no light to bake" in message and light.name in message, message
