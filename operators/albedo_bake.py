@@ -1,8 +1,9 @@
 """Blender adapter: base colours the albedo graph cannot follow (procedural textures,
 Mapping, Object attributes...), evaluated by Cycles itself.
 
-For the meshes whose materials have such a colour, Cycles bakes the colour socket's own
-graph (through a temporary Emission shader on the material's output, bake type EMIT:
+For the meshes whose materials have such a colour, Cycles bakes the colour's own graph
+(the colour socket's source, or the mix of a Mix Shader's colours, through a temporary
+Emission shader on the material's output, bake type EMIT:
 the colour as the node tree computes it, no BSDF weighting) into one temporary image,
 through a temporary UV layer that gives each polygon of those materials a cell of its
 own (the polygon projected on its plane, stretched to fill the cell). The tracer then
@@ -27,19 +28,17 @@ SAMPLES = 4            # Cycles samples per texel (the colour's own pattern insi
 
 
 class _Pending:
-    """A material whose colour socket the graph could not follow: the material and the
-    socket (by node name and identifier, found again when it is baked), and the
-    warning to give if it cannot be baked either."""
+    """A material whose colour the graph could not follow, and the warning to give if
+    Cycles cannot evaluate it either. Its colour is found again when it is baked (the
+    surface shader's albedo_nodes.surface_recipe)."""
 
-    def __init__(self, material, socket, warning):
+    def __init__(self, material, warning):
         self.material = material
-        self.node = socket.node.name
-        self.socket = socket.identifier
         self.warning = warning
 
 
-def pending(material, socket, warning):
-    return _Pending(material, socket, warning)
+def pending(material, warning):
+    return _Pending(material, warning)
 
 
 def _targets(records, table):
@@ -225,7 +224,8 @@ class _State:
         """An active Image Texture node holding ``image`` (where Cycles bakes), and for a
         pending material an Emission shader of its colour socket's source on the output
         (the other materials emit whatever they do into cell 0)."""
-        from .material import _find_output
+        from . import albedo_nodes
+        from .material import _find_output, original_surface_shader
         tree = mat.node_tree
         if tree is None or mat.library is not None:
             raise _Refused(f"material '{mat.name}' cannot be edited (linked or without nodes)")
@@ -234,25 +234,30 @@ class _State:
         self.nodes.append((tree, node))
         node.image = image
         tree.nodes.active = node
-        info = table.pending.get(table.index_of(mat))
-        if info is None:
+        if table.index_of(mat) not in table.pending:
             return
-        shader = tree.nodes.get(info.node)
-        socket = next((s for s in shader.inputs if s.identifier == info.socket), None) \
-            if shader is not None else None
+        shader = original_surface_shader(mat)
         output = _find_output(tree)
-        if socket is None or output is None:
+        if shader is None or output is None:
             raise _Refused(f"material '{mat.name}' changed while it was read")
+        recipe = albedo_nodes.surface_recipe(shader, [])
         emission = tree.nodes.new("ShaderNodeEmission")
         self.nodes.append((tree, emission))
         emission.inputs["Strength"].default_value = 1.0
+
+        def new_node(idname):
+            node = tree.nodes.new(idname)
+            self.nodes.append((tree, node))
+            return node
+
+        colour, rgb = albedo_nodes.build_recipe(tree, recipe, new_node)
+        if colour is not None:
+            tree.links.new(colour, emission.inputs["Color"])
+        else:
+            emission.inputs["Color"].default_value = (*rgb, 1.0)
         surface = output.inputs["Surface"]
         original = surface.links[0].from_socket if surface.is_linked else None
         self.links.append((tree, surface, original))
-        if socket.is_linked:
-            tree.links.new(socket.links[0].from_socket, emission.inputs["Color"])
-        else:
-            emission.inputs["Color"].default_value = socket.default_value
         tree.links.new(emission.outputs[0], surface)
 
     def bake(self, objects, image, size):

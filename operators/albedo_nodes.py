@@ -252,3 +252,88 @@ def attribute_corners(mesh, names, loops, triangles):
             corners = np.repeat(rgba[polygon][:, None, :], 3, axis=1)
         out[name] = np.nan_to_num(corners, nan=0.0, posinf=0.0, neginf=0.0)
     return out
+
+
+# ------------------------------------------------------------------ the surface's colour
+# What each shader contributes to the diffuse colour (the albedo the photons bounce and
+# the lightmap is multiplied by). Shaders that reflect no light diffusely add black.
+COLOUR_SOCKETS = {"BSDF_PRINCIPLED": "Base Color", "BSDF_DIFFUSE": "Color"}
+NO_REFLECTANCE = ("EMISSION", "HOLDOUT", "BSDF_TRANSPARENT", "BACKGROUND")
+
+
+def surface_recipe(shader, approximated):
+    """How the diffuse colour of the surface shader node ``shader`` is made: ('socket',
+    colour input) for a Principled or Diffuse BSDF; ('black',) for shaders that reflect
+    no diffuse light (Emission, Transparent, Holdout); ('mix', factor input, a, b) for a
+    Mix Shader; ('add', a, b) for an Add Shader; any other shader with a Color input is
+    taken as a diffuse surface of that colour (its name joins ``approximated``), one
+    without as black (and joins it too)."""
+    kind = shader.type
+    if kind in COLOUR_SOCKETS:
+        return ("socket", shader.inputs[COLOUR_SOCKETS[kind]])
+    if kind in NO_REFLECTANCE:
+        return ("black",)
+    if kind in ("MIX_SHADER", "ADD_SHADER"):
+        parts = []
+        for socket in [s for s in shader.inputs if s.type == "SHADER"][:2]:
+            source = _source(socket)
+            parts.append(surface_recipe(source.node, approximated) if source is not None
+                         else ("black",))
+        if kind == "ADD_SHADER":
+            return ("add", *parts)
+        return ("mix", shader.inputs["Fac"], *parts)
+    approximated.append(shader.name)  # (a shader group's insides are not looked into)
+    colour = shader.inputs.get("Color")
+    return ("socket", colour) if colour is not None and colour.type == "RGBA" else ("black",)
+
+
+def compile_recipe(recipe, images):
+    """The albedo_graph of a surface_recipe."""
+    kind = recipe[0]
+    if kind == "socket":
+        return compile_socket(recipe[1], images)
+    if kind == "black":
+        return ("const", (0.0, 0.0, 0.0))
+    if kind == "add":
+        return ("mix", {"blend": "ADD", "clamp_factor": True, "clamp_result": False},
+                ("const", (1.0, 1.0, 1.0)), compile_recipe(recipe[1], images),
+                compile_recipe(recipe[2], images))
+    return ("mix", {"blend": "MIX", "clamp_factor": True, "clamp_result": False},
+            compile_socket(recipe[1], images), compile_recipe(recipe[2], images),
+            compile_recipe(recipe[3], images))
+
+
+def build_recipe(tree, recipe, new_node):
+    """Nodes in ``tree`` that compute a surface_recipe's colour: returns (output socket
+    or None, constant RGB used where it is None). ``new_node(bl_idname)`` makes each
+    node (the caller marks and removes them)."""
+    kind = recipe[0]
+    if kind == "socket":
+        source = _source(recipe[1])
+        if source is not None:
+            return source, None
+        return None, tuple(recipe[1].default_value)[:3]
+    if kind == "black":
+        return None, (0.0, 0.0, 0.0)
+    mix = new_node("ShaderNodeMix")
+    mix.data_type, mix.clamp_factor, mix.clamp_result = "RGBA", True, False
+    sockets = {s.identifier: s for s in mix.inputs}
+    if kind == "add":
+        mix.blend_type = "ADD"
+        sockets["Factor_Float"].default_value = 1.0
+        parts = recipe[1:]
+    else:
+        mix.blend_type = "MIX"
+        fac = _source(recipe[1])
+        if fac is not None:
+            tree.links.new(fac, sockets["Factor_Float"])
+        else:
+            sockets["Factor_Float"].default_value = recipe[1].default_value
+        parts = recipe[2:]
+    for part, name in zip(parts, ("A_Color", "B_Color")):
+        out, rgb = build_recipe(tree, part, new_node)
+        if out is not None:
+            tree.links.new(out, sockets[name])
+        else:
+            sockets[name].default_value = (*rgb, 1.0)
+    return next(s for s in mix.outputs if s.identifier == "Result_Color"), None

@@ -13,7 +13,9 @@ adapter: it uses bpy and never touches the engine (``engine``, ``gpu_passes``).
 Choices made here (the lead may revisit them):
 - The base colour is the 'Base Color' of a Principled BSDF or the 'Color' of a Diffuse
   BSDF feeding the active output's Surface (reroutes followed); if the socket is linked,
-  its source is linked too. Any other shader (Mix, group, ...) or an unlinked Surface uses
+  its source is linked too. A Mix or Add Shader gets Mix nodes of ours that mix its
+  shaders' colours by its factor (albedo_nodes.surface_recipe: Emission, Transparent and
+  Holdout add black). Any other shader (a group, ...) or an unlinked Surface uses
   ``material.diffuse_color`` (the viewport colour, 0.8 grey by default): the lightmap
   holds E/pi without colour, so something has to supply the albedo.
 - A Surface with nothing linked gets the emission alone (the Add Shader's other input
@@ -38,6 +40,7 @@ _ORIG_CREATED = "pg_created"     # nodes Blender made when we switched use_nodes
 _UV_MAP = "pg_uv_map"
 
 _SHADERS_WITH_COLOUR = {"ShaderNodeBsdfPrincipled": "Base Color", "ShaderNodeBsdfDiffuse": "Color"}
+_COLOUR = "Colour"  # the name of our nodes that mix a Mix Shader's colours
 
 
 # ---------------------------------------------------------------------------- helpers
@@ -250,6 +253,8 @@ def _wire_base_colour(material, tree, mul, view=False):
     if view:
         target.default_value = (1.0, 1.0, 1.0)
         return
+    for node in [n for n in _our_nodes(tree) if n.name.startswith(_PREFIX + _COLOUR)]:
+        tree.nodes.remove(node)  # a mixed surface's colour nodes of an earlier bake
     add = _add_shader(tree)
     shader_out = _source_skipping_reroutes(add.inputs[0]) if add is not None else None
     socket_name = _SHADERS_WITH_COLOUR.get(shader_out.node.bl_idname) if shader_out else None
@@ -259,9 +264,35 @@ def _wire_base_colour(material, tree, mul, view=False):
             tree.links.new(base.links[0].from_socket, target)
             return
         rgb = tuple(base.default_value)[:3]
+    elif shader_out is not None and shader_out.node.type in ("MIX_SHADER", "ADD_SHADER"):
+        rgb = _mixed_colour(tree, shader_out.node, mul, target)
+        if rgb is None:
+            return
     else:
         rgb = tuple(material.diffuse_color)[:3]
     target.default_value = rgb
+
+
+def _mixed_colour(tree, shader, mul, target):
+    """A Mix or Add Shader's diffuse colour for the multiply: Mix (colour) nodes of
+    ours, named _COLOUR..., that mix its shaders' colours as its factor mixes the shaders
+    (albedo_nodes.surface_recipe, the same colour the photons bounce). Links ``target``
+    and returns None, or returns the constant colour."""
+    from . import albedo_nodes
+    frame = _frame(tree)
+    count = [0]
+
+    def new_node(idname):
+        count[0] += 1
+        return _new(tree, frame, idname, f"{_COLOUR} {count[0]:03d}",
+                    (mul.location.x - 200.0 * count[0], mul.location.y - 300.0))
+
+    out, rgb = albedo_nodes.build_recipe(tree, albedo_nodes.surface_recipe(shader, []),
+                                         new_node)
+    if out is None:
+        return rgb
+    tree.links.new(out, target)
+    return None
 
 
 def original_surface_shader(material):

@@ -148,6 +148,9 @@ def analyse_material(material, warnings, pending=None):
         _emission_texture(material, shader.inputs["Color"],
                           shader.inputs["Strength"].default_value, info, warnings)
         return info
+    elif shader.type in ("MIX_SHADER", "ADD_SHADER"):
+        _mixed_surface(material, shader, info, warnings, pending)
+        return info
     else:
         color_socket = shader.inputs.get("Color")
         warnings.add(f"Material '{material.name}': shader '{shader.name}' is baked as a "
@@ -178,14 +181,75 @@ def analyse_material(material, warnings, pending=None):
                              f"magenta; {fallback}. Find or repack the image (File > "
                              "External Data > Find Missing Files) and bake again")
                 return info
+            vector = source.inputs["Vector"]
+            placed = vector.links[0].from_node if vector.is_linked else None
+            if (placed is not None and placed.type != "UVMAP") or source.projection != "FLAT":
+                # Placed by a Mapping node, object coordinates, box projection...: what
+                # the tracer samples through a UV layer would be elsewhere; Cycles
+                # evaluates it (the graph refuses it, albedo_bake takes it).
+                _albedo_graph(material, color_socket, info, warnings, pending)
+                return info
             info.texture = _image_array(image)
             info.albedo = (1.0, 1.0, 1.0)
-            vector = source.inputs["Vector"]
-            if vector.is_linked and vector.links[0].from_node.type == "UVMAP":
-                info.texture_uv_map = vector.links[0].from_node.uv_map
+            if placed is not None:
+                info.texture_uv_map = placed.uv_map
         else:
             _albedo_graph(material, color_socket, info, warnings, pending)
     return info
+
+
+def _mixed_surface(material, shader, info, warnings, pending):
+    """A Mix or Add Shader surface: its diffuse colour is the mix (or sum) of its
+    shaders' colours (albedo_nodes.surface_recipe), compiled as any colour graph; a
+    glossy, glass or other shader inside is taken as diffuse of its colour and named."""
+    from . import albedo_nodes
+    approximated = []
+    recipe = albedo_nodes.surface_recipe(shader, approximated)
+    if approximated:
+        warnings.add(f"Material '{material.name}': shader(s) "
+                     f"{', '.join(repr(n) for n in approximated)} inside '{shader.name}' are "
+                     "baked as diffuse surfaces of their colour")
+    _albedo_graph(material, recipe, info, warnings, pending)
+    info.emission = tuple(float(v) for v in _mixed_emission(material, shader, warnings))
+
+
+def _mixed_emission(material, shader, warnings):
+    """(3,) the radiance a Mix or Add Shader surface emits, as Cycles weights the
+    closures: an Emission shader's Color x Strength, a Principled BSDF's emission, mixed
+    by the factor or added. Linked colours, strengths and factors: their socket's own
+    value, and a warning (only where something emits)."""
+    from . import albedo_nodes
+    linked = []
+
+    def value(socket):
+        if albedo_nodes._source(socket) is not None:
+            linked.append(socket.node.name)
+        return np.array(_socket_value(socket), np.float64)
+
+    def walk(node):
+        kind = node.type
+        if kind == "EMISSION":
+            return value(node.inputs["Color"]) * value(node.inputs["Strength"])[0]
+        if kind == "BSDF_PRINCIPLED":
+            return value(node.inputs["Emission Color"]) * \
+                value(node.inputs["Emission Strength"])[0]
+        if kind not in ("MIX_SHADER", "ADD_SHADER"):
+            return np.zeros(3)
+        parts = []
+        for socket in [s for s in node.inputs if s.type == "SHADER"][:2]:
+            source = albedo_nodes._source(socket)
+            parts.append(walk(source.node) if source is not None else np.zeros(3))
+        if kind == "ADD_SHADER":
+            return parts[0] + parts[1]
+        fac = float(np.clip(value(node.inputs["Fac"])[0], 0.0, 1.0))
+        return (1.0 - fac) * parts[0] + fac * parts[1]
+
+    radiance = np.maximum(walk(shader), 0.0)
+    if radiance.max() > 0 and linked:
+        warnings.add(f"Material '{material.name}': the light of its mixed shaders uses the "
+                     f"own values of sockets fed by nodes ({', '.join(sorted(set(linked)))}); "
+                     f"it is baked as {tuple(round(float(v), 3) for v in radiance)}")
+    return radiance
 
 
 def _albedo_graph(material, socket, info, warnings, pending=None):
@@ -197,15 +261,19 @@ def _albedo_graph(material, socket, info, warnings, pending=None):
     for a missing image, the socket's own colour and a warning naming the node."""
     from . import albedo_bake, albedo_nodes
     from ..engine import albedo_graph
+    recipe = socket if isinstance(socket, tuple) else ("socket", socket)
     try:
-        graph = albedo_nodes.compile_socket(socket, _image_array)
+        graph = albedo_nodes.compile_recipe(recipe, _image_array)
     except albedo_nodes.Unsupported as why:
-        warning = (f"Material '{material.name}': its {socket.name} comes from nodes the "
-                   f"bake cannot follow ({why}); its bounces are baked with the socket's "
-                   f"own colour {tuple(round(v, 3) for v in info.albedo)}, though the "
-                   "lightmap shows the material's colour")
+        what = (f"its {socket.name}" if recipe[0] == "socket" else
+                "the colour of its mixed shaders")
+        own = ("the socket's own colour" if recipe[0] == "socket" else "the viewport colour")
+        warning = (f"Material '{material.name}': {what} comes from nodes the bake cannot "
+                   f"follow ({why}); its bounces are baked with {own} "
+                   f"{tuple(round(v, 3) for v in info.albedo)}, though the lightmap shows "
+                   "the material's colour")
         if pending is not None and why.bakeable:
-            pending.append(albedo_bake.pending(material, socket, warning))
+            pending.append(albedo_bake.pending(material, warning))
         else:
             warnings.add(warning)
         return
@@ -420,6 +488,11 @@ def _mesh_record(ob, name, mesh, matrix, material_slots, materials, uv_names, me
         uv_layers[uv_name] = uv.reshape(-1, 2)
     triangles = tri_v.reshape(-1, 3).astype(np.int64)
     loops = tri_l.reshape(-1, 3).astype(np.int64)
+    if np.linalg.det(matrix[:3, :3]) < 0:
+        # A mirrored object (a negative scale): its world corners turn the other way, so
+        # the geometric normal would point to the back; Blender flips the winding of such
+        # an object, and so does the bake (the corner normals already follow the mirror).
+        triangles, loops = triangles[:, [0, 2, 1]], loops[:, [0, 2, 1]]
     return MeshRecord(ob=ob, name=name, positions=positions, triangles=triangles,
                       loops=loops, corner_normals=cn[loops], material=tri_m,
                       n_loops=n_loops, n_polygons=len(mesh.polygons),

@@ -249,6 +249,29 @@ def _interior_means(cycles, covered, lm_corners, res, margin):
     return np.array(means), np.array(counts)
 
 
+def _read(ob, light=True):
+    """(the BakeJob, ``ob``'s record, its per-triangle albedo) after the bake reads the
+    scene (Cycles' colour evaluation included), ``ob`` alone selected under a light
+    (added here unless ``light`` is False)."""
+    from photon_gather.operators import pipeline
+    from support.bake_helpers import settings
+
+    if light:
+        scenes.add_light("POINT", location=(0.0, 0.0, 1.0), power=10.0)
+    select_only([ob])
+    job = pipeline.BakeJob(bpy.context, settings(photons=10_000, resolution=64), objects=[ob])
+    job._read_scene()
+    (record,) = [r for r in job.engine.scene.records if r.name == ob.name]
+    return job, record, bake_run.triangle_albedo(record, job.engine.scene.materials)
+
+
+def _cycles_means(ob, record, margin):
+    """Cycles' colour bake of ``ob`` through 'LM', each triangle's mean (_interior_means)."""
+    cycles, covered = cycles_albedo_bake([ob], "LM", TILE, TILE, samples=4)
+    ref, _ = _interior_means(cycles, covered, record.uv_layers["LM"][record.loops], TILE, margin)
+    return ref
+
+
 def test_node_graphs_give_the_colour_cycles_evaluates_per_triangle():
     rng = np.random.default_rng(RNG_SEED)
     image = _gradient_image()
@@ -309,8 +332,7 @@ def test_a_colour_the_graph_cannot_follow_is_evaluated_by_cycles_and_everything_
     ours is the mean of 16 nearest samples of a 16-texel cell, the reference's of ~500
     texels (measured: ~0.01). Baked with the socket's own colour instead (the old
     behaviour, 0.2 / 0.4 / 0.6) the worst triangle is off by ~0.5."""
-    from photon_gather.operators import pipeline
-    from support.bake_helpers import file_state, settings
+    from support.bake_helpers import file_state
 
     rng = np.random.default_rng(RNG_SEED)
     ob = _grid("Procedural", 0, 1, rng)
@@ -318,24 +340,19 @@ def test_a_colour_the_graph_cannot_follow_is_evaluated_by_cycles_and_everything_
     mat = _material("Procedural", _procedural)
     mat.node_tree.nodes["Diffuse BSDF"].inputs["Color"].default_value = (0.2, 0.4, 0.6, 1.0)
     ob.data.materials.append(mat)
-    scenes.add_light("POINT", location=(0.0, 0.0, 1.0), power=10.0)
-    select_only([ob])
     scene = bpy.context.scene
     scene.render.engine = "BLENDER_EEVEE" if "BLENDER_EEVEE" in {
         e.identifier for e in scene.render.bl_rna.properties["engine"].enum_items} else scene.render.engine
     engine_before, samples_before = scene.render.engine, scene.cycles.samples
+    scenes.add_light("POINT", location=(0.0, 0.0, 1.0), power=10.0)
     before = file_state()
-    job = pipeline.BakeJob(bpy.context, settings(photons=10_000, resolution=64), objects=[ob])
-    job._read_scene()
+    job, record, ours = _read(ob, light=False)
     assert file_state() == before
     assert (scene.render.engine, scene.cycles.samples) == (engine_before, samples_before)
     assert ob.data.uv_layers.active.name == "TexUV" and len(ob.data.uv_layers) == 2
     assert not [w for w in job.warnings if "Procedural" in w], list(job.warnings)
     assert "base colours by Cycles" in job.engine.report.stage_seconds
-    (record,) = [r for r in job.engine.scene.records if r.name == ob.name]
-    ours = bake_run.triangle_albedo(record, job.engine.scene.materials)
-    cycles, covered = cycles_albedo_bake([ob], "LM", TILE, TILE, samples=4)
-    ref, counts = _interior_means(cycles, covered, record.uv_layers["LM"][record.loops], TILE, 0.0)
+    ref = _cycles_means(ob, record, 0.0)
     error = np.abs(ours - np.clip(ref, 0.0, 1.0)).max(axis=1)
     socket = np.abs(np.array([0.2, 0.4, 0.6]) - np.clip(ref, 0.0, 1.0)).max(axis=1)
     print(f"Cycles-evaluated colour: max error {error.max():.4f}, mean {error.mean():.4f}; "
@@ -347,9 +364,6 @@ def test_a_colour_the_graph_cannot_follow_is_evaluated_by_cycles_and_everything_
 def test_a_colour_cycles_cannot_evaluate_is_named_and_its_socket_colour_used():
     """A mesh with Blender's 8 UV layers cannot take the temporary layer: the
     material's warning names the node, and the socket's own colour is used."""
-    from photon_gather.operators import pipeline
-    from support.bake_helpers import settings
-
     rng = np.random.default_rng(RNG_SEED)
     ob = _grid("Full", 0, 1, rng)
     while len(ob.data.uv_layers) < 8:
@@ -357,12 +371,7 @@ def test_a_colour_cycles_cannot_evaluate_is_named_and_its_socket_colour_used():
     mat = _material("Noisy", _procedural)
     mat.node_tree.nodes["Diffuse BSDF"].inputs["Color"].default_value = (0.2, 0.4, 0.6, 1.0)
     ob.data.materials.append(mat)
-    scenes.add_light("POINT", location=(0.0, 0.0, 1.0), power=10.0)
-    select_only([ob])
-    job = pipeline.BakeJob(bpy.context, settings(photons=10_000, resolution=64), objects=[ob])
-    job._read_scene()
-    (record,) = [r for r in job.engine.scene.records if r.name == ob.name]
-    ours = bake_run.triangle_albedo(record, job.engine.scene.materials)
+    job, record, ours = _read(ob)
     np.testing.assert_allclose(ours, [[0.2, 0.4, 0.6]] * len(ours), atol=1e-6)
     messages = [w for w in job.warnings if "Noisy" in w]
     assert len(messages) == 1 and "cannot follow" in messages[0] and "Texture" in messages[0], \
@@ -447,3 +456,109 @@ def test_a_room_with_a_procedural_wall_colour_matches_cycles():
     assert ratio == pytest.approx(1.0, abs=0.03)
     assert rel_rmse < 0.20, rel_rmse
     assert "cannot follow" not in str(report)
+
+
+def _mixed_material(name, kind):
+    """A Mix or Add Shader surface of Diffuse BSDFs (so Cycles' colour pass is their
+    colours' mix, with no dielectric layer): 'mix', factor from attribute B's Fac,
+    colour attribute A against a constant; 'add', two halves of A and a constant
+    added; 'emission', a Mix with an Emission shader (black) at 0.4; 'cycles', a Mix
+    whose factor is a Noise texture, a Checker against a constant (Cycles evaluates
+    it)."""
+    mat, out_node = shader_material(name, "ShaderNodeMixShader" if kind != "add"
+                                    else "ShaderNodeAddShader")
+    tree = mat.node_tree
+    a = _node(tree, "ShaderNodeBsdfDiffuse", [("Color", _attr(tree, "A"))])
+    b = _node(tree, "ShaderNodeBsdfDiffuse", [("Color", (0.2, 0.7, 0.1, 1.0))])
+    shaders = [s for s in out_node.inputs if s.type == "SHADER"]
+    if kind == "add":
+        a.inputs["Color"].default_value = (0.5, 0.5, 0.5, 1.0)
+        half = _node(tree, "ShaderNodeMix", [("Factor_Float", 0.5), ("A_Color", _attr(tree, "A")),
+                                             ("B_Color", (0.0, 0.0, 0.0, 1.0))],
+                     data_type="RGBA").outputs[2]
+        tree.links.new(half, a.inputs["Color"])
+        b.inputs["Color"].default_value = (0.1, 0.3, 0.2, 1.0)
+    elif kind == "emission":
+        out_node.inputs["Fac"].default_value = 0.4
+        b = tree.nodes.new("ShaderNodeEmission")
+    elif kind == "cycles":
+        noise = tree.nodes.new("ShaderNodeTexNoise")
+        tree.links.new(noise.outputs["Fac"], out_node.inputs["Fac"])
+        coords = tree.nodes.new("ShaderNodeTexCoord")
+        checker = _node(tree, "ShaderNodeTexChecker", [("Vector", coords.outputs["UV"]),
+                                                        ("Scale", 6.0)])
+        tree.links.new(checker.outputs["Color"], a.inputs["Color"])
+    else:
+        tree.links.new(_attr(tree, "B", "Fac", "ShaderNodeAttribute"), out_node.inputs["Fac"])
+    tree.links.new(a.outputs[0], shaders[0])
+    tree.links.new(b.outputs[0], shaders[1])
+    return mat
+
+
+@pytest.mark.parametrize("kind", ["mix", "add", "emission", "cycles"])
+def test_a_mix_shader_bounces_and_shows_the_mix_of_its_colours(kind):
+    """Per triangle against Cycles' colour bake of the same layout (Cycles sums the
+    diffuse closures' colours by their weights). Tolerance: face-constant colours 1e-3;
+    'cycles' 0.03, as the Cycles-evaluated procedural case. Then the lightmap node: its
+    multiply is fed by our Mix nodes, which give the same colour (compiled by the graph
+    validated above), and removing the lightmap leaves the material as it was."""
+    from photon_gather.operators import albedo_nodes, material as material_mod
+
+    rng = np.random.default_rng(RNG_SEED)
+    ob = _grid("Mixed", 0, 1, rng)
+    ob.data.uv_layers.active = ob.data.uv_layers["TexUV"]
+    mat = _mixed_material("Mixed", kind)
+    ob.data.materials.append(mat)
+    snapshot = material_mod.snapshot_material(mat)
+    job, record, ours = _read(ob)
+    assert not [w for w in job.warnings if "Mixed" in w], list(job.warnings)
+    margin, tol = (0.0, 0.03) if kind == "cycles" else (1.5, EXACT)
+    ref = _cycles_means(ob, record, margin)
+    error = np.abs(ours - np.clip(ref, 0.0, 1.0)).max()
+    print(f"{kind}: max |ours - Cycles| {error:.5f}")
+    assert np.ptp(ref) > 0.1
+    assert error < tol, error
+    # The lightmap node shows the same colour.
+    material_mod.ensure_lightmap_nodes(mat, "LM", [bpy.data.images.new("LM", 8, 8)])
+    mul = next(n for n in mat.node_tree.nodes if n.name.endswith("Multiply"))
+    shown = albedo_nodes.compile_socket(mul.inputs[1], lambda image: None) \
+        if kind != "cycles" else None
+    if shown is not None:
+        from photon_gather.engine import albedo_graph
+        attrs = {k: v for k, v in record.attributes.items()}
+        again = albedo_graph.triangle_albedo(shown, len(record.triangles), attrs, {})
+        np.testing.assert_allclose(np.clip(again, 0, 1), ours, atol=1e-9)
+    else:
+        assert mul.inputs[1].is_linked and mul.inputs[1].links[0].from_node.name.startswith(
+            "Photon Gather Colour")
+    assert material_mod.remove_lightmap_nodes(mat)
+    assert material_mod.snapshot_material(mat) == snapshot
+
+
+def test_an_image_placed_by_a_mapping_node_is_sampled_where_cycles_shows_it():
+    """An image texture on the base colour through a Mapping node (scale 2, so it
+    repeats twice on the object's UVs): the tracer cannot sample it through a UV layer,
+    Cycles evaluates it. Per triangle against Cycles' colour bake, 0.03 (as the
+    procedural case; the gradient varies inside each triangle; measured 0.014). Sampled
+    through the UV layer instead (the old path, which ignored the Mapping) the worst
+    triangle is off by 0.32 (tried by hand)."""
+    rng = np.random.default_rng(RNG_SEED)
+    ob = _grid("Mapped", 0, 1, rng)
+    ob.data.uv_layers.active = ob.data.uv_layers["TexUV"]
+    image = _gradient_image()
+
+    def build(tree):
+        coords = tree.nodes.new("ShaderNodeTexCoord")
+        mapping = _node(tree, "ShaderNodeMapping", [("Vector", coords.outputs["UV"])])
+        mapping.inputs["Scale"].default_value = (2.0, 2.0, 1.0)
+        return _node(tree, "ShaderNodeTexImage", [("Vector", mapping.outputs[0])],
+                     image=image).outputs["Color"]
+
+    ob.data.materials.append(_material("Mapped", build))
+    job, record, ours = _read(ob)
+    assert not [w for w in job.warnings if "Mapped" in w], list(job.warnings)
+    ref = _cycles_means(ob, record, 0.0)
+    error = np.abs(ours - np.clip(ref, 0.0, 1.0)).max()
+    print(f"mapped image: max |ours - Cycles| {error:.4f}")
+    assert np.ptp(ref) > 0.3
+    assert error < 0.03, error

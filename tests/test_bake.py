@@ -190,6 +190,28 @@ def test_a_spread_light_matches_cycles_texel_by_texel(lighting):
     assert rel_rmse < 0.22, rel_rmse
 
 
+def test_a_mirrored_room_matches_cycles():
+    """The closed room mirrored in x (scale -1 on the room and the block, the light
+    moved with them) against Cycles' bake of the same mirrored objects: Blender and the
+    bake flip a mirrored object's winding, so the inside stays the lit side. Energy
+    within 3 %, RMSE below 20 % (Cycles' 256-sample noise, as the procedural-wall case).
+    Before the flip the room baked black."""
+    from support.daylight import unwrap_then_cycles
+
+    objects = closed_room()
+    for ob in objects:
+        ob.scale = (-1.0, 1.0, 1.0)
+    make_light("POINT", location=(0.3, -0.2, 1.6), power=200.0)
+    ref, covered = unwrap_then_cycles(objects, 64, 256)
+    configure(photons=400_000, keep_debug_maps=True, seed=3)
+    assert bpy.ops.photon_gather.bake() == {"FINISHED"}
+    ratio, rel_rmse, compared = room_agreement(objects[0], ref, covered, block_x=(-0.72, -0.08))
+    print(f"mirrored room: energy ratio {ratio:.4f}, per-texel relative RMSE {rel_rmse:.3f}")
+    assert compared > 1000
+    assert ratio == pytest.approx(1.0, abs=0.03)
+    assert rel_rmse < 0.20, rel_rmse
+
+
 def bake_and_compare_totals(objects, ref, covered, **settings):
     """Bake (kernel radius 2, 12 bounces) and compare the light of the covered texels
     (area-weighted totals) with the Cycles reference ``ref``: within 3 %."""

@@ -127,6 +127,31 @@ def test_closed_sphere_gets_all_the_light_at_default_settings(rho):
 
 
 @pytest.mark.usefixtures("fresh_blender_scene")
+@pytest.mark.parametrize("scale", [(-1.0, 1.0, 1.0), (-1.0, -1.0, -1.0), (0.5, 0.5, -2.0)])
+def test_a_mirrored_closed_sphere_gets_all_the_light(scale):
+    """A negative scale (a mirrored object) turns the world corners' winding the other
+    way; the bake flips it back, as Blender does, so the lit side stays the side the
+    normals face. Before, such a sphere baked black (0.0 of its level, 'no light
+    reached the side its normals face'). Tolerance 1 %, as the default-settings case
+    (N rho = 250k photons)."""
+    rho = 0.5
+    sphere, _, _ = scenes.closed_sphere(radius=1.0, albedo=rho, subdivisions=3, power=POWER)
+    sphere.scale = scale
+    select_only([sphere])
+    job = run_job(photons=int(250_000 / rho), resolution=64)
+    _, _, level = lightmap_level(job, sphere)
+    # Any closed diffuse enclosure (the squashed one too) receives Phi rho / (1 - rho)
+    # in all, so its area-weighted level is that over its world area.
+    sphere.data.calc_loop_triangles()
+    co = np.array([v.co for v in sphere.data.vertices]) * np.array(scale)
+    c = co[np.array([t.vertices[:] for t in sphere.data.loop_triangles])]
+    area = 0.5 * np.linalg.norm(np.cross(c[:, 1] - c[:, 0], c[:, 2] - c[:, 0]), axis=1).sum()
+    expected = POWER / area * rho / (1 - rho) / math.pi
+    assert level == pytest.approx(expected, rel=0.01), level / expected - 1
+    assert not [w for w in job.report.warnings if "black" in w], job.report.warnings
+
+
+@pytest.mark.usefixtures("fresh_blender_scene")
 def test_a_low_cap_reports_the_energy_it_cuts():
     rho, cap = 0.75, 2
     job, level, mesh_area = _sphere_bake(rho, 100_000, max_bounces=cap)

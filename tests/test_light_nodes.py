@@ -99,3 +99,47 @@ def test_a_light_whose_nodes_emit_nothing_is_named_in_the_error():
     select_only(objects)
     message = bake_error()
     assert "no light to bake" in message and light.name in message, message
+
+
+def test_an_emission_inside_a_mix_shader_emits_its_weighted_light():
+    """A lamp quad whose surface is Mix(0.4, Diffuse, Emission of strength 10) emits as
+    an Emission of strength 4 (Cycles weights the closures by the factor): our
+    emitter's radiance against the plain Emission's (to the float32 factor), and Cycles' DIRECT bake of
+    the room lit by each within 2 % (two different materials: 64 samples each, the
+    room's mean over ~1,500 texels, noise well below 1 %)."""
+    from photon_gather.operators import pipeline
+    from support.bake_helpers import emission_material, make_emitter, settings
+
+    objects = closed_room()
+    lamp = make_emitter(10.0)
+    mixed = lamp.material_slots[0].material
+    tree = mixed.node_tree
+    out = next(n for n in tree.nodes if n.type == "OUTPUT_MATERIAL")
+    emission = next(n for n in tree.nodes if n.type == "EMISSION")
+    mix = tree.nodes.new("ShaderNodeMixShader")
+    mix.inputs["Fac"].default_value = 0.4
+    diffuse = tree.nodes.new("ShaderNodeBsdfDiffuse")
+    tree.links.new(diffuse.outputs[0], mix.inputs[1])
+    tree.links.new(emission.outputs[0], mix.inputs[2])
+    tree.links.new(mix.outputs[0], out.inputs["Surface"])
+    plain, _ = emission_material("Plain", 4.0)
+    configure(resolution=32, uv_source="GENERATE")
+    select_only(objects)
+    assert bpy.ops.photon_gather.unwrap() == {"FINISHED"}
+
+    def ours_and_cycles():
+        job = pipeline.BakeJob(bpy.context, settings(photons=10_000), objects=objects)
+        job._read_scene()
+        (emitter,) = job.engine.emitters
+        ref, covered = cycles_bake(objects, "PhotonLightmap", 32, 32, samples=64,
+                                   pass_filter=("DIRECT",))
+        return (np.asarray(emitter.radiance, np.float64).mean(axis=0),
+                ref[covered].mean(axis=0).astype(np.float64), list(job.warnings))
+
+    mixed_ours, mixed_cycles, warnings = ours_and_cycles()
+    assert not [w for w in warnings if mixed.name in w], warnings
+    lamp.material_slots[0].material = plain
+    plain_ours, plain_cycles, _ = ours_and_cycles()
+    print(f"ours {mixed_ours / plain_ours}, Cycles {mixed_cycles / plain_cycles}")
+    np.testing.assert_allclose(mixed_ours, plain_ours, rtol=1e-7)  # the factor is a float32
+    np.testing.assert_allclose(mixed_cycles / plain_cycles, 1.0, atol=0.02)

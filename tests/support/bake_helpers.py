@@ -189,18 +189,19 @@ def assert_matches_cycles(ob, ref, covered, label, rmse=0.25, energy=0.03, min_t
     return ratio, rel_rmse
 
 
-def room_agreement(room, ref, covered):
+def room_agreement(room, ref, covered, block_x=(0.08, 0.72)):
     """(energy ratio, per-texel relative RMSE, texels compared) of the closed room's
     lightmap (debug maps kept) against Cycles' ``ref`` over its interior texels, the
-    floor under the block left out: never seen, Cycles bakes 0 there and the bake the
-    lit floor beside it (README, invalid texels)."""
+    floor under the block (``block_x``: its x range, with a margin) left out: never
+    seen, Cycles bakes 0 there and the bake the lit floor beside it (README, invalid
+    texels)."""
     from photon_gather.engine import noise as noise_mod
 
     ours, ids, area = lightmap_and_maps(room)
     image = room.photon_gather.lightmap.name
     position = images_mod.read_pixels(bpy.data.images[image + "_position"])[..., :3]
-    under = ((position[..., 0] > 0.08) & (position[..., 0] < 0.72) & (position[..., 1] > -0.02)
-             & (position[..., 1] < 0.62) & (position[..., 2] < 0.01))
+    under = ((position[..., 0] > block_x[0]) & (position[..., 0] < block_x[1])
+             & (position[..., 1] > -0.02) & (position[..., 1] < 0.62) & (position[..., 2] < 0.01))
     compared = (ids > 0) & covered & noise_mod.interior_texels(ids) & ~under
     ratio, rel_rmse = cycles_agreement(ours, ref, compared, area)
     return ratio, rel_rmse, int(compared.sum())
