@@ -180,6 +180,15 @@ class BakeJob:
             self.report.skipped += _unbakeable(self.context.selected_objects)
         if not objects:
             raise BakeError("Nothing to bake: select one or more mesh objects")
+        linked = scene_data.linked_problems(objects, s.uv_source)
+        if linked:
+            raise BakeError(
+                f"Cannot bake data linked from a library: {'; '.join(linked)}. The file "
+                "does not save changes to linked data, so the lightmap would be lost when "
+                "it is opened again: make them local (Object > Relations > Make Local) or "
+                "a library override with local materials, or bake them in their library "
+                "file (linked objects that are not selected still cast shadows and bounce "
+                "light)")
         depsgraph = self.context.evaluated_depsgraph_get()
         materials = scene_data.MaterialTable(self.warnings)
         materials.view = s.specular == "VIEW"

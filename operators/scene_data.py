@@ -517,6 +517,29 @@ def _graph_attributes(mesh, materials, tri_m, loops, triangles):
     return albedo_nodes.attribute_corners(mesh, sorted(names), loops, triangles)
 
 
+def linked_problems(objects, uv_source):
+    """Why baking ``objects`` would write to data linked from a library (which the file
+    does not save: the lightmap would be gone when it is opened again): the object
+    itself linked, its mesh linked where a generated UV layer is stored on it, a
+    material linked whose nodes would show the lightmap. One message per object, []
+    when none."""
+    out = []
+    for ob in objects:
+        what = []
+        if ob.library is not None:
+            what.append(f"is linked from '{ob.library.filepath}'")
+        elif ob.data is not None and ob.data.library is not None and uv_source == "GENERATE":
+            what.append(f"has its mesh '{ob.data.name}' linked from "
+                        f"'{ob.data.library.filepath}'")
+        linked = sorted({s.material.name for s in ob.material_slots
+                         if s.material is not None and s.material.library is not None})
+        if linked and ob.library is None:
+            what.append(f"uses linked material(s) {', '.join(repr(n) for n in linked)}")
+        if what:
+            out.append(f"'{ob.name}' {' and '.join(what)}")
+    return out
+
+
 # Object types whose evaluated geometry Cycles renders as triangles beside meshes.
 GEOMETRY_TYPES = ("CURVE", "FONT", "SURFACE", "META")
 # Instances beyond this many triangles in all are left out of the tracer (a warning

@@ -18,8 +18,8 @@ from photon_gather.operators import batch as batch_mod
 from photon_gather.operators import images as images_mod
 from photon_gather.operators import scene_data
 from devkit import scenes
-from support.bake_helpers import (closed_room, configure, file_state, lightmap_level,
-                                  make_light, run_job, select_only)
+from support.bake_helpers import (bake_error, closed_room, configure, file_state,
+                                  lightmap_level, make_light, run_job, select_only)
 
 ROOT = pathlib.Path(photon_gather.__file__).resolve().parent
 
@@ -324,3 +324,58 @@ def test_one_line_takes_blenders_first_line():
     assert batch_mod.one_line(RuntimeError('Error: Cannot read file "x"\nmore\n')) == \
         'Cannot read file "x"'
     assert batch_mod.one_line(RuntimeError("")) == "RuntimeError"
+
+
+def _linked_room(tmp_path):
+    """The closed room saved as a library file and linked back into an empty scene
+    (the objects, their meshes and materials all linked), with a light of our own."""
+    closed_room()
+    library = str(tmp_path / "library.blend")
+    bpy.data.libraries.write(library, set(bpy.data.objects))
+    scenes.reset()
+    with bpy.data.libraries.load(library, link=True) as (src, dst):
+        dst.objects = list(src.objects)
+    for ob in dst.objects:
+        bpy.context.scene.collection.objects.link(ob)
+    make_light("POINT", location=(0.0, 0.0, 1.5), power=100.0)
+    configure(photons=20_000, resolution=32)
+    return dst.objects
+
+
+def test_linked_objects_are_refused_by_name_and_change_nothing(tmp_path):
+    """A lightmap on linked data would be lost on reload (the file does not save it):
+    the bake refuses, naming the object, and changes nothing."""
+    linked = _linked_room(tmp_path)
+    assert all(ob.library is not None for ob in linked)
+    select_only(linked)
+    message = bake_error()
+    assert "linked from a library" in message and "'Room'" in message and "'Block'" in message
+    assert "Make Local" in message
+
+
+def test_a_linked_material_is_refused_but_linked_shadow_casters_are_fine(tmp_path):
+    """A local object with a linked material: refused, naming the material. A local
+    object with a local material beside the linked room bakes, and the linked room
+    (not selected) casts its shadows: the local floor tile inside the room receives
+    the room's bounced light."""
+    linked = _linked_room(tmp_path)
+    room = next(ob for ob in linked if ob.name == "Room")
+    tile = bpy.data.objects.new("Tile", bpy.data.meshes.new("Tile"))
+    bpy.context.scene.collection.objects.link(tile)
+    import bmesh
+    bm = bmesh.new()
+    bmesh.ops.create_grid(bm, x_segments=1, y_segments=1, size=0.2)
+    bmesh.ops.translate(bm, vec=(-0.5, -0.5, 0.01), verts=bm.verts)
+    bm.to_mesh(tile.data)
+    bm.free()
+    tile.data.materials.append(room.material_slots[0].material)  # linked
+    select_only([tile])
+    message = bake_error()
+    assert "linked material" in message and "'Tile'" in message and "'Room'" in message
+    tile.data.materials.clear()
+    tile.data.materials.append(scenes.make_material("TileLocal", 0.5))
+    job = run_job(objects=[tile])
+    _, _, level = lightmap_level(job, tile)
+    # Indirect light only: without the linked room traced there is nothing to bounce
+    # off, and the tile would be black.
+    assert level > 0
