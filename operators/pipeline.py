@@ -200,6 +200,13 @@ class BakeJob:
                 [ob for ob in objects if not ob.visible_get()]:
             if any(r.ob == ob for r in records):
                 continue
+            leave_out, note = scene_data.ray_visibility(ob, ob.name in bake_names)
+            if note:
+                self.warnings.add(note)
+            if leave_out:
+                self.report.skipped.append(f"'{ob.name}' (invisible to diffuse and shadow "
+                                           "rays: it lights and shadows nothing, as in Cycles)")
+                continue
             record = scene_data.read_mesh(ob, depsgraph, materials, uv_names)
             if record is None:
                 if ob.name in bake_names:

@@ -674,6 +674,25 @@ def camera_eye(scene):
     return tuple(float(v) for v in scene.camera.matrix_world.translation)
 
 
+def ray_visibility(ob, baked):
+    """(leave it out of the tracer, a warning or None) for an object's Cycles ray
+    visibility: invisible to both diffuse and shadow rays it lights and shadows nothing
+    in a bake of the others, so it is left out (unless it is baked itself: its own
+    lightmap needs its surface, and it then casts shadows, with a warning); invisible
+    to one kind only, it is traced fully, with a warning (the tracer has one kind of
+    ray)."""
+    diffuse = getattr(ob, "visible_diffuse", True)
+    shadow = getattr(ob, "visible_shadow", True)
+    if diffuse and shadow:
+        return False, None
+    if not diffuse and not shadow and not baked:
+        return True, None
+    off = " and ".join(k for k, on in (("diffuse", diffuse), ("shadow", shadow)) if not on)
+    return False, (f"Object '{ob.name}' is invisible to {off} rays in Cycles (Object > "
+                   "Visibility); the bake traces it fully: it casts shadows and bounces "
+                   "light in these lightmaps" + (", and is baked itself" if baked else ""))
+
+
 def visible_meshes(view_layer):
     return [ob for ob in view_layer.objects if ob.type == "MESH" and ob.visible_get()]
 

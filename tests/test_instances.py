@@ -173,3 +173,43 @@ def test_what_the_viewport_and_the_render_disagree_on_is_named():
     helpers.hide_render = False
     job = run_job(objects=[room])
     assert not any("viewport" in w for w in job.report.warnings), job.report.warnings
+
+
+def test_an_object_invisible_to_diffuse_and_shadow_rays_is_left_out_as_cycles_does():
+    """The closed room's block made invisible to diffuse and shadow rays (Object >
+    Visibility): Cycles' bake of the room then has neither its shadow nor its bounce,
+    and the bake leaves it out. Over the room's interior texels: energy within 3 %, RMSE
+    below 20 % (measured 0.990, 5.7 %); the floor under the block, lit in Cycles' bake,
+    within 15 % (16 texels, each ~6 % noise: measured 1.018). Traced as before (tried by
+    hand): 0.971 and 11.4 % over the room, 0.648 under the block. Invisible to one kind
+    of ray only: traced, with a warning."""
+    from support.bake_helpers import cycles_agreement, lightmap_and_maps
+    from support.daylight import unwrap_then_cycles
+    from photon_gather.engine import noise as noise_mod
+
+    room, block = closed_room()
+    block.visible_diffuse = block.visible_shadow = False
+    make_light("POINT", location=(-0.3, -0.2, 1.6), power=200.0)
+    ref, covered = unwrap_then_cycles([room], 64, 256)
+    configure(photons=400_000, keep_debug_maps=True, seed=3)
+    select_only([room])
+    job = run_job(objects=[room])
+    assert any("'Block'" in s and "invisible" in s for s in job.report.skipped), \
+        job.report.skipped
+    ours, ids, area = lightmap_and_maps(room)
+    position = images_mod.read_pixels(
+        bpy.data.images[room.photon_gather.lightmap.name + "_position"])[..., :3]
+    under = ((position[..., 0] > 0.15) & (position[..., 0] < 0.65) & (position[..., 1] > 0.05)
+             & (position[..., 1] < 0.55) & (position[..., 2] < 0.01))
+    compared = (ids > 0) & covered & noise_mod.interior_texels(ids)
+    ratio, rel_rmse = cycles_agreement(ours, ref, compared, area)
+    floor, _ = cycles_agreement(ours, ref, compared & under, area)
+    print(f"ghost block: energy {ratio:.4f}, RMSE {rel_rmse:.3f}, under it {floor:.3f} "
+          f"({int((compared & under).sum())} texels)")
+    assert ratio == pytest.approx(1.0, abs=0.03)
+    assert rel_rmse < 0.20, rel_rmse
+    assert (compared & under).sum() >= 12
+    assert floor == pytest.approx(1.0, abs=0.15)
+    block.visible_diffuse = True
+    job = run_job(objects=[room], photons=20_000)
+    assert any("'Block'" in w and "shadow rays" in w for w in job.report.warnings)
