@@ -117,7 +117,10 @@ def fingerprint(view_layer):
         mats = tuple(s.material.session_uid if s.material else None for s in ob.material_slots)
         fp["meshes"][ob.session_uid] = {
             "topology": (len(mesh.vertices), len(mesh.polygons), len(mesh.loops),
-                         tuple(m.type for m in ob.modifiers)),
+                         tuple(m.type for m in ob.modifiers),
+                         # ray visibility: both off leaves the object out of the tracer
+                         getattr(ob, "visible_diffuse", True),
+                         getattr(ob, "visible_shadow", True)),
             "geometry": (tuple(round(v, 7) for row in ob.matrix_world for v in row),
                          hash(co.tobytes())),
             "colours": _colour_key(mesh),

@@ -351,6 +351,8 @@ def test_fingerprint_sees_what_the_photons_see():
     assert after(lambda: paint.new("Paint", "FLOAT_COLOR", "POINT")) == preview.MATERIALS
     assert after(lambda: paint["Paint"].data[0].__setattr__(
         "color", (0.1, 0.2, 0.3, 1.0))) == preview.MATERIALS
+    # Ray visibility (both off leaves an object out of the tracer).
+    assert after(lambda: setattr(objects[1], "visible_shadow", False)) == preview.TOPOLOGY
     # A light's node tree (its Emission strength multiplies the power).
     lamp.data.use_nodes = True
     assert after(lambda: lamp.data.node_tree.nodes["Emission"].inputs["Strength"].__setattr__(
