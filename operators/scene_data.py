@@ -846,6 +846,17 @@ def read_lights(view_layer, warnings, portals=False):
         rotation = matrix.copy()
         rotation[:3, :3] = matrix[:3, :3] / np.where(scale > 0, scale, 1.0)
         power = _light_color(light) * light.energy * light_node_factor(ob.name, light, warnings)
+        if not getattr(ob, "visible_diffuse", True):
+            # Cycles: such a light lights no diffuse surface (direct and indirect light
+            # of a diffuse bake both 0, measured): it only shows in glossy reflections.
+            if power.max() > 0:
+                warnings.add(f"Light '{ob.name}' is invisible to diffuse rays (Object > "
+                             "Visibility), so it lights no diffuse surface in Cycles: it is "
+                             "left out of the lightmaps")
+            power = power * 0.0
+        elif not getattr(light, "use_shadow", True) and light.energy > 0:
+            warnings.add(f"Light '{ob.name}' casts no shadows in Cycles (its Shadow is off); "
+                         "the bake's light is blocked by geometry as usual")
         size = size_y = 0.0
         shape = "SQUARE"
         if light.type == "AREA":

@@ -143,3 +143,32 @@ def test_an_emission_inside_a_mix_shader_emits_its_weighted_light():
     print(f"ours {mixed_ours / plain_ours}, Cycles {mixed_cycles / plain_cycles}")
     np.testing.assert_allclose(mixed_ours, plain_ours, rtol=1e-7)  # the factor is a float32
     np.testing.assert_allclose(mixed_cycles / plain_cycles, 1.0, atol=0.02)
+
+
+def test_a_light_invisible_to_diffuse_rays_lights_nothing_as_in_cycles():
+    """Cycles' DIRECT and INDIRECT bakes of the room are 0 with its light invisible to
+    diffuse rays (measured: exactly 0): the bake reads the light with no power, says so,
+    and a scene lit by nothing else is the 'no light' error naming it. A light with its
+    Shadow off is named in a warning (the bake blocks its light as usual)."""
+    objects = closed_room()
+    light = make_light("POINT", location=(0.0, 0.0, 1.5), power=100.0)
+    configure(resolution=32, uv_source="GENERATE")
+    select_only(objects)
+    assert bpy.ops.photon_gather.unwrap() == {"FINISHED"}
+    light.visible_diffuse = False
+    for passes in (("DIRECT",), ("INDIRECT",)):
+        ref, covered = cycles_bake(objects, "PhotonLightmap", 32, 32, samples=4,
+                                   pass_filter=passes)
+        assert ref[covered].max() == 0.0, passes
+    warnings = Warnings()
+    (read,) = scene_data.read_lights(bpy.context.view_layer, warnings)
+    assert max(read.color_power) == 0.0
+    assert any("invisible to diffuse rays" in w for w in warnings), list(warnings)
+    configure(photons=20_000)
+    message = bake_error()
+    assert "no light to bake" in message and light.name in message, message
+    light.visible_diffuse = True
+    light.data.use_shadow = False
+    warnings = Warnings()
+    scene_data.read_lights(bpy.context.view_layer, warnings)
+    assert any("casts no shadows" in w for w in warnings), list(warnings)
