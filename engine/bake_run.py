@@ -74,6 +74,12 @@ class MaterialInfo:
     # A base colour from nodes (engine/albedo_graph.py): each triangle's albedo is the
     # graph's mean over it (albedo then only the BRDF's colour); None: ``albedo``.
     albedo_graph: object = None
+    # Alpha (engine/cutout.py): the share of light the surface stops, times an alpha
+    # texture ((h, w) float32, through UV layer opacity_uv_map) where there is one; rays
+    # pass straight through the rest.
+    opacity: float = 1.0
+    opacity_texture: object = None
+    opacity_uv_map: str = ""
 
 
 @dataclass
@@ -904,19 +910,8 @@ def build_trace_scene(scene, groups, resolution, scene_center, scene_radius, tra
                                  dtype=bool)[r.material])
         passing.append(np.array([infos[m].transmission for m in range(len(infos))])[r.material])
         coat.append(np.asarray(r.material, np.int64))
-        tex = np.full(len(r.triangles), -1, dtype=np.int32)
-        tuv = np.zeros((len(r.triangles), 3, 2), dtype=np.float32)
-        for m in np.unique(r.material):
-            info = infos[m]
-            if info.texture is None or info.texture_uv_map not in r.uv_layers:
-                continue
-            key = id(info.texture)
-            if key not in texture_index:
-                texture_index[key] = len(textures)
-                textures.append(info.texture)
-            mask = r.material == m
-            tex[mask] = texture_index[key]
-            tuv[mask] = r.uv_layers[info.texture_uv_map][r.loops[mask]]
+        tex, tuv = _texture_rows(r, infos, lambda i: (i.texture, i.texture_uv_map),
+                                 textures, texture_index)
         baked = _baked_rows(r)
         if baked is not None:  # Cycles' colour bake: the tracer samples it per hit
             image_rgb, uv = r.albedo_texture
@@ -935,6 +930,7 @@ def build_trace_scene(scene, groups, resolution, scene_center, scene_radius, tra
         lm_uv.append(uv.astype(np.float32) if uv is not None else
                      np.zeros((len(r.triangles), 3, 2), dtype=np.float32))
     bvh = scene.build_bvh(np.concatenate(verts).tolist(), np.concatenate(tris).tolist())
+    cutout = _cutout(scene.records, infos)
     return photon_tracing.TraceScene(
         bvh=bvh, tri_positions=np.concatenate(positions),
         tri_normals=np.concatenate(normals), tri_albedo=np.concatenate(albedo),
@@ -946,7 +942,7 @@ def build_trace_scene(scene, groups, resolution, scene_center, scene_radius, tra
         tri_chart=np.concatenate(charts).astype(np.int64),
         texel_owner=[g.maps.surface_id for g in groups], tracer=tracer,
         tri_emitting=np.concatenate(emitting),
-        tri_passing=_passing(np.concatenate(passing)),
+        tri_passing=_passing(np.concatenate(passing)), cutout=cutout,
         **_coats(infos, np.concatenate(coat)))
 
 
@@ -961,6 +957,46 @@ def _coats(infos, tri_material):
     index[rows] = np.arange(len(rows))
     return dict(coats=np.array([infos[i].coat for i in rows], dtype=np.float64),
                 tri_coat=index[tri_material])
+
+
+def _cutout(records, infos):
+    """The scene's cutout.Cutout (each triangle's material's opacity and alpha texture,
+    through its UV layer), or None where every material is opaque."""
+    from .cutout import Cutout
+
+    if all(i.opacity >= 1.0 and i.opacity_texture is None for i in infos):
+        return None
+    opacity, index, uvs, textures, known = [], [], [], [], {}
+    for r in records:
+        opacity.append(np.array([i.opacity for i in infos], np.float32)[r.material])
+        tex, uv = _texture_rows(r, infos, lambda i: (i.opacity_texture, i.opacity_uv_map),
+                                textures, known)
+        index.append(tex)
+        uvs.append(uv)
+    return Cutout(opacity=np.concatenate(opacity), texture_index=np.concatenate(index),
+                  textures=textures, uv=np.concatenate(uvs))
+
+
+def _texture_rows(record, infos, texture_of, textures, known):
+    """(T,) int32 index into ``textures`` (-1: none) and (T, 3, 2) float32 corner UVs:
+    each triangle's material texture, ``texture_of(info)`` = (array or None, UV layer
+    name), through that layer of ``record`` (a layer it lacks: none). New arrays join
+    ``textures`` (``known``: id -> index)."""
+    tex = np.full(len(record.triangles), -1, np.int32)
+    uv = np.zeros((len(record.triangles), 3, 2), np.float32)
+    for m in np.unique(record.material):
+        array, uv_map = texture_of(infos[int(m)])
+        layer = record.uv_layers.get(uv_map)
+        if array is None or layer is None:
+            continue
+        key = id(array)
+        if key not in known:
+            known[key] = len(textures)
+            textures.append(array)
+        mask = record.material == m
+        tex[mask] = known[key]
+        uv[mask] = layer[record.loops[mask]]
+    return tex, uv
 
 
 def _passing(transmission):

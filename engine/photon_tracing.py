@@ -79,6 +79,9 @@ class TraceScene:
     # reflection), tinted by the albedo; the others reflect off the surface. Light
     # through glass is indirect, as on Cycles' paths (a transmission bounce).
     tri_passing: np.ndarray = None
+    # Alpha cutouts (engine/cutout.py's Cutout): every ray passes straight through a
+    # triangle where it is transparent; None: every triangle is opaque.
+    cutout: object = None
     # The Principled coat (ggx.coat_table rows, (C, ggx.COAT_COLUMNS)) and tri_coat (T,)
     # every triangle's row (-1: none). A photon hitting a coated triangle at incidence
     # mu reflects base (1 - E_avg) + E(mu) (base: the albedo, texture applied),
@@ -431,6 +434,7 @@ def _trace_chunk(scene, origins, directions, flux, max_bounces, store_first_hit,
     deposited_by_bounce = stats.setdefault("deposited_by_bounce", np.zeros(account))
     reflected_by_bounce = stats.setdefault("reflected_by_bounce", np.zeros(account))
     cast = _raycast.caster(scene).cast
+    cutout = getattr(scene, "cutout", None)
     first_dirs = sum_sink is not None and sum_sink.first_hits and not store_first_hit
     want_dirs = dir_sink is not None or sum_sink is not None
     lobed = lobes = tri_material = None
@@ -471,6 +475,13 @@ def _trace_chunk(scene, origins, directions, flux, max_bounces, store_first_hit,
                 uv = uvt[:, 0:2] + b1[:, None] * uvt[:, 2:4]
                 uv += b2[:, None] * uvt[:, 4:6]
                 fl_dep = _rows(flux, dep)
+                if cutout is not None:
+                    # Only a share a (the opacity) of the photons arriving at a cut-out
+                    # surface stop there; weighted 1/a they estimate the irradiance of
+                    # all that arrive, as Cycles bakes it (a > 0: the caster never stops
+                    # a ray where a = 0).
+                    fl_dep = fl_dep / cutout.opacity_at(scene.tri_positions, tri_dep,
+                                                        _rows(p, dep))[:, None]
                 in_a_dep = half_a.take(dep)
                 img = img_all.take(dep)
                 d_dep = -_rows(directions, dep) if want_dirs else None

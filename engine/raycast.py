@@ -7,6 +7,9 @@ two implementations.
   (numpy in, numpy out). 5-8x the rays per second of the BVHTree loop, where the wheel
   loads.
 
+Where the scene has transparent surfaces (TraceScene.cutout), ``caster`` wraps either in
+``cutout.CutoutCaster``, which sees through them.
+
 A caster answers two queries over the triangles of a ``photon_tracing.TraceScene`` (the
 triangle index is the row of ``tri_positions``; directions are unit vectors, so
 distances are along the ray):
@@ -174,5 +177,8 @@ def caster(scene):
     if found is None:
         found = (EmbreeCaster(scene.tri_positions) if tracer == "EMBREE"
                  else BVHTreeCaster(scene.bvh))
+        if getattr(scene, "cutout", None) is not None:
+            from .cutout import CutoutCaster
+            found = CutoutCaster(found, scene)  # sees through alpha (engine/cutout.py)
         cache[key] = found
     return found

@@ -240,7 +240,7 @@ class _State:
         output = _find_output(tree)
         if shader is None or output is None:
             raise _Refused(f"material '{mat.name}' changed while it was read")
-        recipe = albedo_nodes.surface_recipe(shader, [])
+        recipe = albedo_nodes.surface_recipe(albedo_nodes.opaque_surface(shader), [])
         emission = tree.nodes.new("ShaderNodeEmission")
         self.nodes.append((tree, emission))
         emission.inputs["Strength"].default_value = 1.0

@@ -261,6 +261,30 @@ COLOUR_SOCKETS = {"BSDF_PRINCIPLED": "Base Color", "BSDF_DIFFUSE": "Color"}
 NO_REFLECTANCE = ("EMISSION", "HOLDOUT", "BSDF_TRANSPARENT", "BACKGROUND")
 
 
+def transparent_mix(shader):
+    """(the other shader, True when the Transparent BSDF is the Mix's first input) for a
+    Mix Shader of exactly one Transparent BSDF and another shader (an alpha cutout), or
+    None."""
+    if shader.type != "MIX_SHADER":
+        return None
+    parts = [_source(s) for s in shader.inputs if s.type == "SHADER"][:2]
+    kinds = [p.node.type if p is not None else None for p in parts]
+    if len(kinds) != 2 or kinds.count("BSDF_TRANSPARENT") != 1 or None in kinds:
+        return None
+    first = kinds[0] == "BSDF_TRANSPARENT"
+    return parts[1 if first else 0].node, first
+
+
+def opaque_surface(shader):
+    """The shader the photons meet: behind alpha-cutout mixes (transparent_mix), whose
+    transparency the tracer follows as opacity, the opaque shader."""
+    found = transparent_mix(shader)
+    while found is not None:
+        shader = found[0]
+        found = transparent_mix(shader)
+    return shader
+
+
 def surface_recipe(shader, approximated):
     """How the diffuse colour of the surface shader node ``shader`` is made: ('socket',
     colour input) for a Principled or Diffuse BSDF; ('black',) for shaders that reflect

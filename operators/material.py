@@ -143,6 +143,7 @@ def _update(material, tree, uv_map, lightmaps, textures, view=False):
     _ours_named(tree, "UV Map").uv_map = uv_map
     _frame(tree)[_UV_MAP] = uv_map
     _wire_base_colour(material, tree, _ours_named(tree, "Multiply"), view)
+    _wire_opacity(tree)
 
 
 def _build(material, uv_map, lightmaps, view=False):
@@ -241,6 +242,39 @@ def _build(material, uv_map, lightmaps, view=False):
     tree.links.new(emission.outputs["Emission"], add.inputs[1])
     tree.links.new(add.outputs["Shader"], output.inputs["Surface"])
     _wire_base_colour(material, tree, mul, view)
+    _wire_opacity(tree)
+
+
+def _wire_opacity(tree):
+    """A Principled BSDF with an Alpha (a cutout): the lightmap's emission is masked by
+    the same alpha (an Opacity multiply of ours between Is Camera Ray and the
+    Emission's Strength), or it would glow in the holes. Without one, Is Camera Ray
+    feeds the Strength as before."""
+    emission, path = _ours_named(tree, "Emission"), _ours_named(tree, "Light Path")
+    old = _ours_named(tree, "Opacity")
+    if old is not None:
+        tree.nodes.remove(old)
+    if emission is None or path is None:
+        return
+    strength = emission.inputs["Strength"]
+    add = _add_shader(tree)
+    shader = _source_skipping_reroutes(add.inputs[0]) if add is not None else None
+    alpha = shader.node.inputs.get("Alpha") if shader is not None and \
+        shader.node.bl_idname == "ShaderNodeBsdfPrincipled" else None
+    source = _source_skipping_reroutes(alpha) if alpha is not None else None
+    if alpha is None or (source is None and alpha.default_value >= 1.0):
+        tree.links.new(path.outputs["Is Camera Ray"], strength)
+        return
+    mask = _new(tree, _frame(tree), "ShaderNodeMath", "Opacity",
+                (emission.location.x - 200.0, emission.location.y + 250.0),
+                label="Lightmap x Alpha")
+    mask.operation = "MULTIPLY"
+    tree.links.new(path.outputs["Is Camera Ray"], mask.inputs[0])
+    if source is not None:
+        tree.links.new(source, mask.inputs[1])
+    else:
+        mask.inputs[1].default_value = alpha.default_value
+    tree.links.new(mask.outputs["Value"], strength)
 
 
 def _wire_base_colour(material, tree, mul, view=False):

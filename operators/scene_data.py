@@ -130,6 +130,11 @@ def analyse_material(material, warnings, pending=None):
     info = MaterialInfo(material.name, tuple(material.diffuse_color[:3]))
     if shader is None:
         return info
+    return _analyse_shader(material, shader, info, warnings, pending)
+
+
+def _analyse_shader(material, shader, info, warnings, pending):
+    """analyse_material's reading of the surface shader node ``shader`` into ``info``."""
     color_socket = None
     if shader.type == "BSDF_PRINCIPLED":
         color_socket = shader.inputs["Base Color"]
@@ -149,6 +154,9 @@ def analyse_material(material, warnings, pending=None):
                           shader.inputs["Strength"].default_value, info, warnings)
         return info
     elif shader.type in ("MIX_SHADER", "ADD_SHADER"):
+        opaque = _transparent_mix(material, shader, info, warnings)
+        if opaque is not None:  # an alpha cutout: the photons meet the other shader
+            return _analyse_shader(material, opaque, info, warnings, pending)
         _mixed_surface(material, shader, info, warnings, pending)
         return info
     else:
@@ -211,6 +219,21 @@ def _mixed_surface(material, shader, info, warnings, pending):
                      "baked as diffuse surfaces of their colour")
     _albedo_graph(material, recipe, info, warnings, pending)
     info.emission = tuple(float(v) for v in _mixed_emission(material, shader, warnings))
+
+
+def _transparent_mix(material, shader, info, warnings):
+    """A Mix Shader of a Transparent BSDF and another shader (the alpha cutout of older
+    files and of many exporters, albedo_nodes.transparent_mix): its factor becomes the
+    opacity (engine/cutout.py) and the other shader is the surface the photons meet,
+    which it returns; None for any other surface."""
+    from . import albedo_nodes
+    found = albedo_nodes.transparent_mix(shader)
+    if found is None:
+        return None
+    other, first = found
+    # Mix = (1 - fac) A + fac B: with Transparent as A the factor is the opacity.
+    _opacity(material, shader.inputs["Fac"], info, warnings, invert=not first)
+    return other
 
 
 def _mixed_emission(material, shader, warnings):
@@ -310,21 +333,19 @@ def _emission_texture(material, socket, strength, info, warnings):
 
 def _principled_transport(material, shader, info, warnings):
     """What of a Principled BSDF besides its base colour the photons follow: glass
-    (Transmission) lets photons pass straight through (MaterialInfo.transmission); a
-    metal and a transparent surface (Alpha) are named, since photons reflect off a
-    metal diffusely and stop at a transparent surface as at an opaque one."""
+    (Transmission) lets photons pass straight through (MaterialInfo.transmission), and
+    so does its Alpha, untinted (MaterialInfo.opacity: engine/cutout.py); a metal is
+    named, since photons reflect off it diffusely."""
     def value(name):
         v = _scalar(shader, name, None, warnings, material)
         return None if v is None else float(np.clip(v, 0.0, 1.0))
 
     metallic = value("Metallic") or 0.0
     transmission = value("Transmission Weight") or 0.0
-    alpha = value("Alpha")
     info.transmission = (1.0 - metallic) * transmission
-    if alpha is not None and (alpha < 1.0 or shader.inputs["Alpha"].is_linked):
-        warnings.add(f"Material '{material.name}': its Alpha (transparency) is not traced: "
-                     "photons stop at it as at an opaque surface (Cycles lets light "
-                     "through); bake with Alpha 1, or leave the object out")
+    alpha = shader.inputs.get("Alpha")
+    if alpha is not None:
+        _opacity(material, alpha, info, warnings)
     if metallic >= 0.5:
         warnings.add(f"Material '{material.name}' is metallic ({metallic:.2g}): photons "
                      "reflect off it diffusely with its base colour (Cycles: a glossy "
@@ -334,6 +355,57 @@ def _principled_transport(material, shader, info, warnings):
         warnings.add(f"Material '{material.name}' transmits ({info.transmission:.2g}): "
                      "photons pass straight through it, tinted by its base colour, as "
                      "through a thin pane (no refraction, no Fresnel reflection)")
+
+
+def _opacity(material, socket, info, warnings, invert=False):
+    """MaterialInfo.opacity (and opacity_texture) from an Alpha-like input ``socket``
+    (``invert``: the socket is the transparent share, as a Mix Shader's factor towards
+    a Transparent BSDF): a constant, or an image texture's Alpha output (through its UV
+    Map node or the render layer). Any other source: the socket's own value, and a
+    warning."""
+    from . import albedo_nodes
+    source = albedo_nodes._source(socket)
+    value = float(np.clip(socket.default_value, 0.0, 1.0))
+    value = 1.0 - value if invert else value
+    if source is None:
+        info.opacity *= value  # times a Transparent mix's around it, if any
+        return
+    node = source.node
+    alpha = None
+    if node.type == "TEX_IMAGE" and source.identifier == "Alpha" and node.image is not None:
+        vector = albedo_nodes._source(node.inputs["Vector"])
+        if vector is None or vector.node.type == "UVMAP":
+            alpha = _image_alpha(node.image)
+            uv_map = vector.node.uv_map if vector is not None else ""
+    if alpha is None:
+        info.opacity *= value
+        warnings.add(f"Material '{material.name}': its transparency comes from "
+                     f"'{node.name}', which the bake cannot follow (it follows an image "
+                     f"texture's Alpha through its UV map); it is baked with opacity "
+                     f"{info.opacity:.3g}")
+        return
+    alpha = (1.0 - alpha) if invert else alpha
+    if info.opacity_texture is None:
+        info.opacity_texture, info.opacity_uv_map = alpha, uv_map
+    elif info.opacity_texture.shape == alpha.shape and info.opacity_uv_map == uv_map:
+        info.opacity_texture = info.opacity_texture * alpha
+    else:
+        warnings.add(f"Material '{material.name}': two alpha textures of different sizes "
+                     "or UV maps; the bake follows the first")
+
+
+def _image_alpha(image):
+    """(h, w) float32 alpha of ``image`` in [0, 1] (1 where it has no alpha, or its
+    Alpha Mode is None), or None without pixels."""
+    if image_problem(image) is not None:
+        return None
+    w, h = image.size
+    if image.channels < 4 or getattr(image, "alpha_mode", "STRAIGHT") == "NONE":
+        return np.ones((h, w), np.float32)
+    buf = np.empty(w * h * image.channels, dtype=np.float32)
+    image.pixels.foreach_get(buf)
+    alpha = buf.reshape(h, w, image.channels)[..., 3]
+    return np.clip(np.nan_to_num(alpha, nan=1.0), 0.0, 1.0).astype(np.float32)
 
 
 def _scalar(shader, name, default, warnings, material):

@@ -234,7 +234,8 @@ def test_glass_lets_photons_through_as_in_cycles():
 
 
 def test_metal_glass_and_alpha_are_named_in_the_warnings():
-    """What the tracer does not model, or models simply, is said, naming the material."""
+    """What the tracer does not model, or models simply, is said, naming the material;
+    a constant Alpha is traced (engine/cutout.py) and needs no word."""
     room, block = closed_room(albedo=0.6)
     _pane("Chrome", **{"Metallic": 1.0, "Roughness": 0.2})
     _pane("Leaves", **{"Alpha": 0.5})
@@ -244,7 +245,7 @@ def test_metal_glass_and_alpha_are_named_in_the_warnings():
     job = run_job(photons=20_000, resolution=32)
     text = " ".join(str(w) for w in job.warnings)
     assert "Material 'Chrome' is metallic" in text, text
-    assert "Material 'Leaves': its Alpha (transparency) is not traced" in text, text
+    assert "Leaves" not in text, text
     assert "Material 'Glass' transmits" in text, text
 
 

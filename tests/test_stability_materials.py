@@ -96,23 +96,29 @@ def test_image_textures(case):
     sphere.data.materials[0] = mat
     uv = sphere.data.uv_layers.get("UVMap") or sphere.data.uv_layers.new(name="UVMap")
     uv.active_render = True
-    job = run_job()
+    job = run_job(photons=400_000) if case == "alpha" else run_job()
     rgb = images_mod.read_pixels(sphere.photon_gather.lightmap)[..., :3].astype(np.float64)
     maps = job.groups[0].maps
     c = maps.surface_id > 0
     level = (rgb[c, 0] * maps.area[c]).sum() / maps.area[c].sum()
     finite = bool(np.isfinite(rgb).all())
     if case == "alpha":
-        expected = 100.0 / mesh_area * 0.5 / 0.5 / math.pi * (1 - 0.5 ** 16)
+        # Alpha a = 0.25 is traced (engine/cutout.py): a photon stops at the wall with
+        # probability a, else leaves the closed sphere through it, as Cycles' light
+        # does; the irradiance of bounce k is (a rho)^k, so the level is
+        # Phi/A a rho / (1 - a rho) (the cut at 16 bounces: (a rho)^16, nothing).
+        a_rho = 0.25 * 0.5
+        expected = 100.0 / mesh_area * a_rho / (1 - a_rho) / math.pi * (1 - a_rho ** 16)
         err = abs(level / expected - 1)
         ok = finite and err < 0.04
-        result = f"level {fmt(level)} vs rho = RGB 0.5: {fmt(expected)} ({fmt(100 * err)} %)"
-        checked = "alpha ignored, RGB is the albedo (the diffuse bake's convention)"
+        result = f"level {fmt(level)} vs a rho / (1 - a rho): {fmt(expected)} ({fmt(100 * err)} %)"
+        checked = "alpha 0.25 lets light through the walls: level Phi/A a rho / (1 - a rho)"
     else:
         ok = finite
         result = f"finite {finite}, level {fmt(level)}"
         checked = "inf / NaN texels do not reach the estimate"
-    assert record(f"image texture, {case}", checked, "4 % (60k photons, tessellation)" if
+    assert record(f"image texture, {case}", checked, "4 % (400k photons: ~14k stop at a "
+                  "bounce, weighted 1/a, ~1 % noise; tessellation)" if
                   case == "alpha" else "finite", result, ok), result
 
 
