@@ -101,33 +101,61 @@ def _colour_key(mesh):
     return tuple(out)
 
 
+def _mesh_key(ob):
+    """An object's entry in the fingerprint's meshes: topology (counts, modifiers, ray
+    visibility), geometry (transform, vertex positions), colour attributes, materials."""
+    mesh = ob.data
+    co = np.empty(len(mesh.vertices) * 3, dtype=np.float32)
+    mesh.vertices.foreach_get("co", co)
+    return {
+        "topology": (len(mesh.vertices), len(mesh.polygons), len(mesh.loops),
+                     tuple(m.type for m in ob.modifiers),
+                     # ray visibility: both off leaves the object out of the tracer
+                     getattr(ob, "visible_diffuse", True),
+                     getattr(ob, "visible_shadow", True)),
+        "geometry": (tuple(round(v, 7) for row in ob.matrix_world for v in row),
+                     hash(co.tobytes())),
+        "colours": _colour_key(mesh),
+        "materials": tuple(s.material.session_uid if s.material else None
+                           for s in ob.material_slots)}
+
+
+def _instancer_key(ob, materials):
+    """A collection instance's entry: its transform, and every mesh of the instanced
+    collection as _mesh_key gives it (their materials join ``materials``)."""
+    parts = [(src.session_uid, _mesh_key(src)) for src in ob.instance_collection.all_objects
+             if src.type == "MESH"]
+    for _, part in parts:
+        materials.update(part["materials"])
+    return {"topology": tuple((uid, k["topology"]) for uid, k in parts),
+            "geometry": (tuple(round(v, 7) for row in ob.matrix_world for v in row),
+                         tuple((uid, k["geometry"]) for uid, k in parts)),
+            "colours": tuple(k["colours"] for _, k in parts),
+            "materials": tuple(k["materials"] for _, k in parts)}
+
+
 def fingerprint(view_layer):
     """What the photons see, keyed by session_uid (so renaming changes nothing): every
-    visible light as the tracer reads it, every visible mesh's transform, topology and
-    vertex positions and materials, every used material's node values."""
+    visible light (and portal) as the tracer reads it, every visible mesh's transform,
+    topology and vertex positions and materials, every collection instance's transform
+    and its collection's meshes, every used material's node values. (Geometry Nodes and
+    particle instances are seen through their emitter mesh only.)"""
     fp = {"lights": {}, "meshes": {}, "materials": {}}
-    for light, ob in zip(scene_data.read_lights(view_layer, Warnings()),
-                         [o for o in view_layer.objects
-                          if o.type == "LIGHT" and o.visible_get()]):
-        fp["lights"][ob.session_uid] = _light_key(light)
+    read = {light.name: light for light in scene_data.read_lights(view_layer, Warnings())
+            + scene_data.read_lights(view_layer, Warnings(), portals=True)}
+    for ob in view_layer.objects:
+        if ob.type == "LIGHT" and ob.visible_get() and ob.name in read:
+            fp["lights"][ob.session_uid] = _light_key(read[ob.name])
+    used = set()
     for ob in scene_data.visible_meshes(view_layer):
-        mesh = ob.data
-        co = np.empty(len(mesh.vertices) * 3, dtype=np.float32)
-        mesh.vertices.foreach_get("co", co)
-        mats = tuple(s.material.session_uid if s.material else None for s in ob.material_slots)
-        fp["meshes"][ob.session_uid] = {
-            "topology": (len(mesh.vertices), len(mesh.polygons), len(mesh.loops),
-                         tuple(m.type for m in ob.modifiers),
-                         # ray visibility: both off leaves the object out of the tracer
-                         getattr(ob, "visible_diffuse", True),
-                         getattr(ob, "visible_shadow", True)),
-            "geometry": (tuple(round(v, 7) for row in ob.matrix_world for v in row),
-                         hash(co.tobytes())),
-            "colours": _colour_key(mesh),
-            "materials": mats}
-        for slot in ob.material_slots:
-            if slot.material is not None:
-                fp["materials"][slot.material.session_uid] = _material_key(slot.material)
+        fp["meshes"][ob.session_uid] = _mesh_key(ob)
+        used.update(fp["meshes"][ob.session_uid]["materials"])
+    for ob in view_layer.objects:
+        if ob.visible_get() and ob.instance_type == "COLLECTION" and ob.instance_collection:
+            fp["meshes"][("instance", ob.session_uid)] = _instancer_key(ob, used)
+    for mat in bpy.data.materials:
+        if mat.session_uid in used:
+            fp["materials"][mat.session_uid] = _material_key(mat)
     return fp
 
 

@@ -351,6 +351,18 @@ def test_fingerprint_sees_what_the_photons_see():
     assert after(lambda: paint.new("Paint", "FLOAT_COLOR", "POINT")) == preview.MATERIALS
     assert after(lambda: paint["Paint"].data[0].__setattr__(
         "color", (0.1, 0.2, 0.3, 1.0))) == preview.MATERIALS
+    # A collection instance: moved, its collection's mesh edited, an object added to it.
+    source = bpy.data.collections.new("Props")
+    prop = bpy.data.objects.new("Prop", objects[1].data.copy())
+    source.objects.link(prop)
+    holder = bpy.data.objects.new("Holder", None)
+    holder.instance_type, holder.instance_collection = "COLLECTION", source
+    bpy.context.scene.collection.objects.link(holder)
+    vl.update()
+    assert after(lambda: setattr(holder, "location", (0.2, 0.0, 0.0))) == preview.GEOMETRY
+    assert after(lambda: prop.data.vertices[0].co.__setattr__("z", 0.9)) == preview.GEOMETRY
+    assert after(lambda: source.objects.link(
+        bpy.data.objects.new("Prop2", objects[1].data.copy()))) == preview.TOPOLOGY
     # Ray visibility (both off leaves an object out of the tracer).
     assert after(lambda: setattr(objects[1], "visible_shadow", False)) == preview.TOPOLOGY
     # A light's node tree (its Emission strength multiplies the power).
