@@ -74,6 +74,9 @@ class MaterialInfo:
     # A base colour from nodes (engine/albedo_graph.py): each triangle's albedo is the
     # graph's mean over it (albedo then only the BRDF's colour); None: ``albedo``.
     albedo_graph: object = None
+    # The emission as a graph (Color x Strength from nodes): each triangle emits the
+    # graph's mean over it (``emission`` then only marks the material as emitting).
+    emission_graph: object = None
     # Alpha (engine/cutout.py): the share of light the surface stops, times an alpha
     # texture ((h, w) float32, through UV layer opacity_uv_map) where there is one; rays
     # pass straight through the rest.
@@ -343,6 +346,10 @@ class BakeRun:
         out = np.ones((len(record.triangles), 3))
         for m in np.unique(record.material):
             info = d.materials[int(m)]
+            if info.emission_graph is not None:
+                out[np.flatnonzero(record.material == m)] = _graph_means(
+                    info.emission_graph, record, record.material == m, upper=None)
+                continue
             texture = info.emission_texture
             if texture is None:
                 continue
@@ -1016,13 +1023,11 @@ def _rasterize(group, res):
 
 
 def triangle_albedo(record, infos):
-    """(T, 3) the albedo of each of ``record``'s triangles: its material's, or where the
+    """(T, 3) the albedo of each of ``record``'s triangles: its material's; where the
     material's base colour is a node graph (MaterialInfo.albedo_graph) the graph's mean
-    over the triangle, where Cycles evaluated it (MeshData.albedo_texture) that
-    image's mean over the triangle (8 x 8 points), clamped to [0, 1] as a constant albedo is (a bounce above 1 would
-    create energy)."""
-    from . import albedo_graph
-
+    over the triangle; where Cycles evaluated it (MeshData.albedo_texture) that image's
+    mean over the triangle (8 x 8 points). Clamped to [0, 1], as a constant albedo is
+    (a bounce above 1 would create energy)."""
     albedo = np.array([infos[m].albedo for m in range(len(infos))])[record.material]
     baked = _baked_rows(record)
     if baked is not None:
@@ -1030,15 +1035,23 @@ def triangle_albedo(record, infos):
         albedo[baked] = triangle_texture_means(image, uv[baked], side=8)
     for m in np.unique(record.material):
         graph = infos[int(m)].albedo_graph
-        if graph is None:
-            continue
-        tris = np.flatnonzero(record.material == m)
-        attributes = {name: a[tris] for name, a in record.attributes.items()}
-        uvs = {name: np.asarray(record.uv_layers[name])[record.loops[tris]]
-               for name in albedo_graph.uv_maps(graph) if name in record.uv_layers}
-        values = albedo_graph.triangle_albedo(graph, len(tris), attributes, uvs)
-        albedo[tris] = np.clip(np.nan_to_num(values, nan=0.0), 0.0, 1.0)
+        if graph is not None:
+            albedo[record.material == m] = _graph_means(graph, record, record.material == m)
     return albedo
+
+
+def _graph_means(graph, record, mask, upper=1.0):
+    """(k, 3) an albedo_graph's mean over each of ``record``'s triangles in ``mask``,
+    clamped to [0, upper] (None: no upper bound, for an emission)."""
+    from . import albedo_graph
+
+    tris = np.flatnonzero(mask)
+    attributes = {name: a[tris] for name, a in record.attributes.items()}
+    uvs = {name: np.asarray(record.uv_layers[name])[record.loops[tris]]
+           for name in albedo_graph.uv_maps(graph) if name in record.uv_layers}
+    values = np.nan_to_num(albedo_graph.triangle_albedo(graph, len(tris), attributes, uvs),
+                           nan=0.0, posinf=0.0, neginf=0.0)
+    return np.clip(values, 0.0, upper)
 
 
 def _baked_rows(record):

@@ -138,20 +138,14 @@ def _analyse_shader(material, shader, info, warnings, pending):
     color_socket = None
     if shader.type == "BSDF_PRINCIPLED":
         color_socket = shader.inputs["Base Color"]
-        strength = shader.inputs["Emission Strength"].default_value
-        emission = np.array(_socket_value(shader.inputs["Emission Color"])) * strength
-        info.emission = tuple(float(v) for v in emission)
-        _emission_texture(material, shader.inputs["Emission Color"], strength, info, warnings)
+        _emission(material, shader.inputs["Emission Color"],
+                  shader.inputs["Emission Strength"], info, warnings)
         _principled_transport(material, shader, info, warnings)
     elif shader.type == "BSDF_DIFFUSE":
         color_socket = shader.inputs["Color"]
     elif shader.type == "EMISSION":
         info.albedo = (0.0, 0.0, 0.0)
-        emission = (np.array(_socket_value(shader.inputs["Color"]))
-                    * shader.inputs["Strength"].default_value)
-        info.emission = tuple(float(v) for v in emission)
-        _emission_texture(material, shader.inputs["Color"],
-                          shader.inputs["Strength"].default_value, info, warnings)
+        _emission(material, shader.inputs["Color"], shader.inputs["Strength"], info, warnings)
         return info
     elif shader.type in ("MIX_SHADER", "ADD_SHADER"):
         opaque = _transparent_mix(material, shader, info, warnings)
@@ -307,28 +301,50 @@ def _albedo_graph(material, socket, info, warnings, pending=None):
         info.albedo_graph = graph
 
 
-def _emission_texture(material, socket, strength, info, warnings):
-    """An emission colour from an image texture: the emission is strength x the texture
-    (MaterialInfo.emission_texture; the engine takes its mean over each emitting
-    triangle). From any other node: the socket's own colour, and a warning."""
-    if not socket.is_linked or not strength > 0:
+def _emission(material, socket, strength_socket, info, warnings):
+    """A material's emission: Color x Strength. An image texture on the colour (and a
+    constant strength): MaterialInfo.emission_texture, the engine taking its mean over
+    each emitting triangle. Other nodes on either (a colour attribute, a Mix, a Value or
+    Math on the strength...): the albedo graph of their product
+    (MaterialInfo.emission_graph, its mean per triangle). Nodes the graph cannot
+    follow: the sockets' own values, and a warning. A strength of 0 from no node emits
+    nothing, and nothing is read."""
+    from . import albedo_nodes
+    from ..engine import albedo_graph
+    strength = float(strength_socket.default_value)
+    strength_fed = albedo_nodes._source(strength_socket) is not None
+    info.emission = tuple(float(v) for v in np.array(_socket_value(socket)) * strength)
+    if not strength_fed and not strength > 0:
         return
-    source = socket.links[0].from_node
-    image = source.image if source.type == "TEX_IMAGE" else None
-    if image is not None and image_problem(image) is None:
-        rgb = _linear_rgb(image, np.float32)
-        info.emission_texture = np.clip(np.nan_to_num(rgb, nan=0.0, posinf=0.0, neginf=0.0),
-                                        0.0, None).astype(np.float32)
-        info.emission = (float(strength),) * 3
-        vector = source.inputs["Vector"]
-        if vector.is_linked and vector.links[0].from_node.type == "UVMAP":
-            info.emission_uv_map = vector.links[0].from_node.uv_map
+    colour = albedo_nodes._source(socket)
+    if colour is None and not strength_fed:
         return
-    what = (f"image texture node '{source.name}', which has no pixels" if source.type ==
-            "TEX_IMAGE" else f"'{source.name}', which is not an image texture")
-    warnings.add(f"Material '{material.name}': its emission colour comes from {what}; its "
-                 "light is baked from the socket's own colour times the strength, "
-                 f"{tuple(round(v, 3) for v in info.emission)}")
+    if colour is not None and colour.node.type == "TEX_IMAGE" and not strength_fed:
+        image = colour.node.image
+        if image is not None and image_problem(image) is None:
+            rgb = _linear_rgb(image, np.float32)
+            info.emission_texture = np.clip(
+                np.nan_to_num(rgb, nan=0.0, posinf=0.0, neginf=0.0), 0.0, None).astype(np.float32)
+            info.emission = (strength,) * 3
+            vector = albedo_nodes._source(colour.node.inputs["Vector"])
+            if vector is not None and vector.node.type == "UVMAP":
+                info.emission_uv_map = vector.node.uv_map
+            return
+    try:
+        graph = ("mix", {"blend": "MULTIPLY", "clamp_factor": True, "clamp_result": False},
+                 ("const", (1.0, 1.0, 1.0)), albedo_nodes.compile_socket(socket, _image_array),
+                 albedo_nodes.compile_socket(strength_socket, _image_array))
+    except albedo_nodes.Unsupported as why:
+        warnings.add(f"Material '{material.name}': its emission comes from nodes the bake "
+                     f"cannot follow ({why}); its light is baked from the sockets' own "
+                     f"colour times strength, {tuple(round(v, 3) for v in info.emission)}")
+        return
+    constant = albedo_graph.constant_value(graph)
+    if constant is not None:
+        info.emission = tuple(float(v) for v in np.maximum(constant, 0.0))
+        return
+    info.emission_graph = graph
+    info.emission = (1.0, 1.0, 1.0)  # emits: the graph gives each triangle its radiance
 
 
 def _principled_transport(material, shader, info, warnings):
@@ -581,9 +597,10 @@ def _graph_attributes(mesh, materials, tri_m, loops, triangles):
     from ..engine import albedo_graph
     names = set()
     for m in np.unique(tri_m):
-        graph = materials.infos[int(m)].albedo_graph
-        if graph is not None:
-            names |= albedo_graph.attributes(graph)
+        info = materials.infos[int(m)]
+        for graph in (info.albedo_graph, info.emission_graph):
+            if graph is not None:
+                names |= albedo_graph.attributes(graph)
     if not names:
         return {}
     return albedo_nodes.attribute_corners(mesh, sorted(names), loops, triangles)

@@ -24,7 +24,10 @@ def _screen(image_mode="half"):
     black ('half'); or its colour linked from an RGB node ('node')."""
     mat, em = emission_material("Screen", STRENGTH)
     tree = mat.node_tree
-    if image_mode == "half":
+    if image_mode == "noise":
+        noise = tree.nodes.new("ShaderNodeTexNoise")
+        tree.links.new(noise.outputs["Color"], em.inputs["Color"])
+    elif image_mode == "half":
         image = bpy.data.images.new("ScreenImage", 16, 16, float_buffer=True)
         px = np.zeros((16, 16, 4), np.float32)
         px[:, :8, :3] = 1.0
@@ -34,15 +37,39 @@ def _screen(image_mode="half"):
         tex.image = image
         tree.links.new(tex.outputs["Color"], em.inputs["Color"])
     else:
+        # A colour attribute (a random colour per face) times an RGB node, the strength
+        # a Value node times 2 (Math).
+        attr = tree.nodes.new("ShaderNodeVertexColor")
+        attr.layer_name = "Glow"
         rgb = tree.nodes.new("ShaderNodeRGB")
-        tree.links.new(rgb.outputs[0], em.inputs["Color"])
+        rgb.outputs[0].default_value = (1.0, 0.6, 0.3, 1.0)
+        mix = tree.nodes.new("ShaderNodeMix")
+        mix.data_type, mix.blend_type = "RGBA", "MULTIPLY"
+        mix.inputs["Factor"].default_value = 1.0
+        tree.links.new(attr.outputs["Color"], mix.inputs[6])
+        tree.links.new(rgb.outputs[0], mix.inputs[7])
+        tree.links.new(mix.outputs[2], em.inputs["Color"])
+        value = tree.nodes.new("ShaderNodeValue")
+        value.outputs[0].default_value = STRENGTH / 2
+        double = tree.nodes.new("ShaderNodeMath")
+        double.operation = "MULTIPLY"
+        double.inputs[1].default_value = 2.0
+        tree.links.new(value.outputs[0], double.inputs[0])
+        tree.links.new(double.outputs[0], em.inputs["Strength"])
     bm = bmesh.new()
     uv_layer = bm.loops.layers.uv.new("UVMap")
     bmesh.ops.create_grid(bm, x_segments=8, y_segments=8, size=0.2, calc_uvs=True)
     bmesh.ops.reverse_faces(bm, faces=bm.faces[:])  # facing down, into the room
     bmesh.ops.translate(bm, vec=(-0.3, -0.2, 1.7), verts=bm.verts)
     assert uv_layer is not None
-    return scenes._object_from_bmesh("Screen", bm, mat)
+    screen = scenes._object_from_bmesh("Screen", bm, mat)
+    if image_mode == "node":
+        glow = screen.data.color_attributes.new("Glow", "FLOAT_COLOR", "CORNER")
+        colours = np.random.default_rng(5).uniform(0.1, 1.0, (len(screen.data.polygons), 4))
+        for poly in screen.data.polygons:
+            for li in poly.loop_indices:
+                glow.data[li].color = colours[poly.index]
+    return screen
 
 
 def test_a_textured_screen_sends_its_texture_mean_and_matches_cycles():
@@ -76,13 +103,45 @@ def test_a_textured_screen_sends_its_texture_mean_and_matches_cycles():
                           energy=0.03)
 
 
-def test_an_emission_colour_from_another_node_is_named():
+def test_an_emission_from_nodes_is_each_triangles_own_as_cycles_emits_it():
+    """Emission Color from a colour attribute times an RGB node, Strength from a Value
+    times 2: each emitting triangle's radiance against Cycles' EMIT bake of the panel
+    (the emitted radiance per texel, face-constant here: exact to float32, 1e-4
+    relative). Read as the sockets' own values (before), the panel emitted white at its
+    Strength socket's own value, on every triangle alike."""
+    from devkit.cycles_bake import _bake
+    from photon_gather.engine import bake_run
+
     objects = closed_room()
-    _screen("node")
+    screen = _screen("node")
+    configure(photons=20_000, resolution=32)
+    select_only(objects)
+    job = pipeline.BakeJob(bpy.context, to_settings(bpy.context.scene.photon_gather))
+    job._read_scene()
+    assert not [w for w in job.warnings if "Screen" in w], list(job.warnings)
+    (emitter,) = job.engine.emitters
+    ours = np.asarray(emitter.radiance, np.float64)
+    (record,) = [r for r in job.engine.scene.records if r.name == "Screen"]
+    # Cycles' EMIT bake through the panel's own UVs, each face's texels (16 x 16 per face).
+    res = 128
+    rgb, covered = _bake([screen], "UVMap", res, res, 1, "EMIT", set(), 12, 0, 12)
+    uv = record.uv_layers["UVMap"][record.loops].mean(axis=1)  # each triangle's centroid
+    face = np.floor(uv * 8).astype(int)
+    ref = np.array([rgb[fy * 16 + 2:fy * 16 + 14, fx * 16 + 2:fx * 16 + 14].reshape(-1, 3)
+                    .mean(axis=0) for fx, fy in face])
+    np.testing.assert_allclose(ours, ref, rtol=1e-4)
+    assert np.ptp(ours) > 0.5 * STRENGTH
+    assert bake_run.triangle_albedo(record, job.engine.scene.materials).max() == 0.0
+
+
+def test_an_emission_from_nodes_the_bake_cannot_follow_is_named():
+    objects = closed_room()
+    _screen("noise")
     configure(photons=20_000, resolution=32)
     select_only(objects)
     job = pipeline.BakeJob(bpy.context, to_settings(bpy.context.scene.photon_gather))
     job.run()
     text = " ".join(job.report.warnings)
-    assert "Material 'Screen': its emission colour comes from '" in text, text
-    assert "which is not an image texture" in text
+    assert "Material 'Screen': its emission comes from nodes the bake cannot follow" in text, \
+        text
+    assert "Noise Texture" in text
