@@ -67,15 +67,17 @@ def bake_pending(context, records, table, warnings):
         return 0.0
     start = time.perf_counter()
     by_mesh, left = _targets(records, table)
-    done = set()
     if by_mesh:
         try:
-            done = _bake(context, by_mesh, table)
-        except _Refused as why:
-            for records_ in by_mesh.values():
-                left += records_
-            warnings.add(f"The base colours Cycles was to evaluate could not be baked: {why}")
-    for r in left + [r for rs in by_mesh.values() for r in rs if r.ob.data not in done]:
+            _bake(context, by_mesh, table, warnings)
+        except Exception as why:  # noqa: BLE001 - whatever fails, the socket colour stays
+            reason = str(why) if isinstance(why, _Refused) else \
+                f"{type(why).__name__}: {str(why).strip()}"
+            warnings.add(f"The base colours Cycles was to evaluate could not be baked: {reason}")
+            for rs in by_mesh.values():
+                for r in rs:
+                    r.albedo_texture = None
+    for r in left + [r for rs in by_mesh.values() for r in rs if r.albedo_texture is None]:
         for m in {int(m) for m in np.unique(r.material)} & set(table.pending):
             warnings.add(table.pending[m].warning)
     return time.perf_counter() - start
@@ -85,10 +87,14 @@ class _Refused(Exception):
     pass
 
 
-def _bake(context, by_mesh, table):
+def _bake(context, by_mesh, table, warnings):
     meshes = [m for m in by_mesh if len(m.uv_layers) < 8 and not m.library]
     if not meshes:
         raise _Refused("the meshes cannot take another UV layer (Blender allows 8)")
+    full = sorted(m.name for m in by_mesh if m not in meshes)
+    if full:
+        warnings.add(f"Mesh(es) {', '.join(repr(n) for n in full)} cannot take another UV "
+                     "layer (Blender allows 8): Cycles cannot evaluate their base colours")
     cells = {}  # mesh -> (polygon indices in cells, cell numbers)
     total = 1  # cell 0: every polygon that is not baked
     for mesh in meshes:
@@ -108,7 +114,7 @@ def _bake(context, by_mesh, table):
     state = _State(context)
     try:
         for mesh in meshes:
-            state.add_uv_layer(mesh, _cell_uvs(mesh, *cells[mesh], side))
+            state.add_uv_layer(mesh, _cell_uvs(mesh, *cells[mesh], side, cell))
         materials = {slot.material for mesh in meshes for r in by_mesh[mesh]
                      for slot in r.ob.material_slots if slot.material is not None}
         image = state.image(size)
@@ -122,17 +128,17 @@ def _bake(context, by_mesh, table):
                 _assign(r, depsgraph, pixels, table)
     finally:
         state.restore()
-    return set(meshes)
 
 
 def _slot_materials(ob):
     return [getattr(s.material, "original", s.material) for s in ob.material_slots]
 
 
-def _cell_uvs(mesh, polys, numbers, side):
+def _cell_uvs(mesh, polys, numbers, side, cell=CELL_MAX):
     """(L, 2) loop UVs: polygon ``polys[i]`` projected on its own plane and stretched
-    over cell ``numbers[i]`` of a side x side grid, inside a margin of a quarter cell
-    ... at most one texel; every other loop at cell 0's centre."""
+    over cell ``numbers[i]`` of a side x side grid of ``cell``-texel cells, a texel in
+    from the cell's edges; every other loop at cell 0's centre. Vectorised per polygon
+    size (triangles, quads, ...)."""
     n_loops = len(mesh.loops)
     uv = np.full((n_loops, 2), 0.5 / side, np.float32)
     if not len(polys):
@@ -149,20 +155,24 @@ def _cell_uvs(mesh, polys, numbers, side):
     mesh.polygons.foreach_get("loop_total", total)
     mesh.polygons.foreach_get("normal", normal)
     normal = normal.reshape(-1, 3).astype(np.float64)
-    margin = 0.12  # of a cell: one to two texels of the 8-16 texel cells
-    for p, number in zip(polys, numbers):
-        loops = np.arange(start[p], start[p] + total[p])
-        pts = co[loop_vert[loops]]
+    polys, numbers = np.asarray(polys), np.asarray(numbers)
+    margin = min(0.25, 1.0 / cell)  # of a cell: one texel
+    for k in np.unique(total[polys]):
+        sel = total[polys] == k
+        p, number = polys[sel], numbers[sel]
+        loops = start[p][:, None] + np.arange(k)[None, :]          # (m, k)
+        pts = co[loop_vert[loops]]                                   # (m, k, 3)
         n = normal[p]
-        axis = np.eye(3)[int(np.argmin(np.abs(n)))]
+        axis = np.eye(3)[np.argmin(np.abs(n), axis=1)]
         t = np.cross(n, axis)
-        t /= max(np.linalg.norm(t), 1e-30)
+        t /= np.maximum(np.linalg.norm(t, axis=1, keepdims=True), 1e-30)
         b = np.cross(n, t)
-        flat = np.stack([(pts - pts[0]) @ t, (pts - pts[0]) @ b], axis=1)
-        lo, span = flat.min(axis=0), np.ptp(flat, axis=0)
+        rel = pts - pts[:, :1]
+        flat = np.stack([np.einsum("mkj,mj->mk", rel, t), np.einsum("mkj,mj->mk", rel, b)], -1)
+        lo, span = flat.min(axis=1, keepdims=True), np.ptp(flat, axis=1, keepdims=True)
         local = (flat - lo) / np.where(span > 0, span, 1.0)
-        cx, cy = number % side, number // side
-        uv[loops] = (np.array([cx, cy]) + margin + local * (1 - 2 * margin)) / side
+        corner = np.stack([number % side, number // side], axis=1)[:, None, :]
+        uv[loops] = (corner + margin + local * (1 - 2 * margin)) / side
     return uv
 
 

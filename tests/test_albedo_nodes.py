@@ -328,10 +328,11 @@ def test_a_colour_the_graph_cannot_follow_is_evaluated_by_cycles_and_everything_
     """Ours: the albedo the bake reads per triangle (BakeJob's scene reading, where
     Cycles bakes the colour into its temporary cells); the reference: Cycles' colour
     bake through the object's own layout, the mean over each triangle's texels.
-    Tolerance 0.03: the colour varies inside each triangle (a checker's edges, noise),
-    ours is the mean of 16 nearest samples of a 16-texel cell, the reference's of ~500
-    texels (measured: ~0.01). Baked with the socket's own colour instead (the old
-    behaviour, 0.2 / 0.4 / 0.6) the worst triangle is off by ~0.5."""
+    Tolerance 0.03: the colour varies inside each triangle (a checker's edges, noise):
+    ours is the mean of 64 nearest samples of its cell (up to 64 texels a side), the
+    reference's of ~500 texels (measured: worst 0.017, mean 0.007). Baked with the
+    socket's own colour instead (the old behaviour, 0.2 / 0.4 / 0.6) the worst triangle
+    is off by 0.56."""
     from support.bake_helpers import file_state
 
     rng = np.random.default_rng(RNG_SEED)
@@ -429,7 +430,7 @@ def test_a_room_with_a_procedural_wall_colour_matches_cycles():
     Object coordinates, scale 2: big squares), the light a point light under the
     ceiling, baked at the defaults against Cycles' 12-bounce INDIRECT bake of the same
     layout (the floor under the block left out: never seen, README invalid texels).
-    Energy within 3 % and per-texel RMSE below 20 % (measured 1.005 and 11.8 %, nearly
+    Energy within 3 % and per-texel RMSE below 20 % (measured 1.002 and 11.8 %, nearly
     all Cycles' 256-sample noise). Tried by hand with the walls bouncing a uniform 0.5
     (the socket's own colour here; also what each triangle's mean colour gives, the
     walls being one quad each): 0.930 and 16.9 %, the checker square under the light
@@ -539,7 +540,7 @@ def test_an_image_placed_by_a_mapping_node_is_sampled_where_cycles_shows_it():
     """An image texture on the base colour through a Mapping node (scale 2, so it
     repeats twice on the object's UVs): the tracer cannot sample it through a UV layer,
     Cycles evaluates it. Per triangle against Cycles' colour bake, 0.03 (as the
-    procedural case; the gradient varies inside each triangle; measured 0.014). Sampled
+    procedural case; the gradient varies inside each triangle; measured 0.013). Sampled
     through the UV layer instead (the old path, which ignored the Mapping) the worst
     triangle is off by 0.32 (tried by hand)."""
     rng = np.random.default_rng(RNG_SEED)
