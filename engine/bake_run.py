@@ -46,6 +46,9 @@ class MeshData:
     # triangles of other materials); the tracer samples it at each hit as an albedo
     # texture. None: the materials' own colours.
     albedo_texture: tuple = None
+    # The same for an emission Cycles evaluated (its EMIT pass): each triangle emits the
+    # image's mean over it.
+    emission_texture: tuple = None
 
     @property
     def corner_positions(self):
@@ -322,6 +325,11 @@ class BakeRun:
                 len(d.materials))])[record.material]
             if (radiance.max(axis=1) > 0).any():
                 radiance = radiance * self._emission_textures(record)
+            if record.emission_texture is not None:
+                # Cycles' EMIT bake of a material no graph follows: the radiance itself.
+                image, uv = record.emission_texture
+                baked = np.flatnonzero(~np.isnan(uv[:, 0, 0]))
+                radiance[baked] = triangle_texture_means(image, uv[baked], side=8)
             emitting = radiance.max(axis=1) > 0
             if emitting.any():
                 emitter = lights_mod.MeshEmitter(

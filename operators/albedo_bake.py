@@ -28,26 +28,28 @@ SAMPLES = 4            # Cycles samples per texel (the colour's own pattern insi
 
 
 class _Pending:
-    """A material whose colour the graph could not follow, and the warning to give if
-    Cycles cannot evaluate it either. Its colour is found again when it is baked (the
-    surface shader's albedo_nodes.surface_recipe)."""
+    """A material whose colour ('albedo') or emission ('emission') the graph could not
+    follow, and the warning to give if Cycles cannot evaluate it either. Its colour is
+    found again when it is baked (the surface shader's albedo_nodes.surface_recipe); an
+    emission is the material's own EMIT pass."""
 
-    def __init__(self, material, warning):
+    def __init__(self, material, warning, kind="albedo"):
         self.material = material
         self.warning = warning
+        self.kind = kind
 
 
-def pending(material, warning):
-    return _Pending(material, warning)
+def pending(material, warning, kind="albedo"):
+    return _Pending(material, warning, kind)
 
 
-def _targets(records, table):
+def _targets(records, pend):
     """{mesh: [records]} for the plain mesh objects whose triangles use a pending
     material (instances, curves and text keep the socket's colour: they have no mesh
     of their own to unwrap), and the records left out."""
     by_mesh, left = {}, []
     for r in records:
-        mats = {int(m) for m in np.unique(r.material)} & set(table.pending)
+        mats = {int(m) for m in np.unique(r.material)} & set(pend)
         if not mats:
             continue
         ob = r.ob
@@ -60,26 +62,33 @@ def _targets(records, table):
 
 def bake_pending(context, records, table, warnings):
     """Give ``records`` (MeshRecords) whose materials are pending in ``table``
-    (MaterialTable.pending: index -> _Pending) their Cycles-baked albedo texture
-    (MeshData.albedo_texture). Returns the seconds it took (0 when nothing
+    (MaterialTable.pending: index -> _Pending, colours; MaterialTable.pending_emission,
+    emissions) their Cycles-baked albedo texture (MeshData.albedo_texture) and emission
+    texture (MeshData.emission_texture). Returns the seconds it took (0 when nothing
     was pending)."""
-    if not table.pending:
+    jobs = [(kind, pend) for kind, pend in (("albedo", table.pending),
+                                            ("emission", table.pending_emission)) if pend]
+    if not jobs:
         return 0.0
     start = time.perf_counter()
-    by_mesh, left = _targets(records, table)
-    if by_mesh:
-        try:
-            _bake(context, by_mesh, table, warnings)
-        except Exception as why:  # noqa: BLE001 - whatever fails, the socket colour stays
-            reason = str(why) if isinstance(why, _Refused) else \
-                f"{type(why).__name__}: {str(why).strip()}"
-            warnings.add(f"The base colours Cycles was to evaluate could not be baked: {reason}")
-            for rs in by_mesh.values():
-                for r in rs:
-                    r.albedo_texture = None
-    for r in left + [r for rs in by_mesh.values() for r in rs if r.albedo_texture is None]:
-        for m in {int(m) for m in np.unique(r.material)} & set(table.pending):
-            warnings.add(table.pending[m].warning)
+    for kind, pend in jobs:
+        field = kind + "_texture"
+        by_mesh, left = _targets(records, pend)
+        if by_mesh:
+            try:
+                _bake(context, by_mesh, table, pend, kind, warnings)
+            except Exception as why:  # noqa: BLE001 - whatever fails, the socket's stays
+                reason = str(why) if isinstance(why, _Refused) else \
+                    f"{type(why).__name__}: {str(why).strip()}"
+                warnings.add(f"The {'base colours' if kind == 'albedo' else 'emissions'} "
+                             f"Cycles was to evaluate could not be baked: {reason}")
+                for rs in by_mesh.values():
+                    for r in rs:
+                        setattr(r, field, None)
+        for r in left + [r for rs in by_mesh.values() for r in rs
+                         if getattr(r, field) is None]:
+            for m in {int(m) for m in np.unique(r.material)} & set(pend):
+                warnings.add(pend[m].warning)
     return time.perf_counter() - start
 
 
@@ -87,7 +96,7 @@ class _Refused(Exception):
     pass
 
 
-def _bake(context, by_mesh, table, warnings):
+def _bake(context, by_mesh, table, pend, kind, warnings):
     meshes = [m for m in by_mesh if len(m.uv_layers) < 8 and not m.library]
     if not meshes:
         raise _Refused("the meshes cannot take another UV layer (Blender allows 8)")
@@ -101,8 +110,8 @@ def _bake(context, by_mesh, table, warnings):
         slots = _slot_materials(by_mesh[mesh][0].ob)
         index = np.empty(len(mesh.polygons), np.int32)
         mesh.polygons.foreach_get("material_index", index)
-        pend = np.array([table.index_of(m) in table.pending for m in slots] or [False])
-        polys = np.flatnonzero(pend[np.clip(index, 0, len(pend) - 1)])
+        wanted = np.array([table.index_of(m) in pend for m in slots] or [False])
+        polys = np.flatnonzero(wanted[np.clip(index, 0, len(wanted) - 1)])
         cells[mesh] = (polys, total + np.arange(len(polys)))
         total += len(polys)
     side = math.ceil(math.sqrt(total))
@@ -119,13 +128,14 @@ def _bake(context, by_mesh, table, warnings):
                      for slot in r.ob.material_slots if slot.material is not None}
         image = state.image(size)
         for mat in materials:
-            state.prepare_material(mat, image, table)
-        pixels = state.bake([by_mesh[mesh][0].ob for mesh in meshes], image, size)
+            state.prepare_material(mat, image, table.index_of(mat) in pend and kind == "albedo")
+        pixels = state.bake([by_mesh[mesh][0].ob for mesh in meshes], image, size,
+                            upper=1.0 if kind == "albedo" else None)
         context.view_layer.update()
         depsgraph = context.evaluated_depsgraph_get()
         for mesh in meshes:
             for r in by_mesh[mesh]:
-                _assign(r, depsgraph, pixels, table)
+                _assign(r, depsgraph, pixels, pend, kind)
     finally:
         state.restore()
 
@@ -176,10 +186,11 @@ def _cell_uvs(mesh, polys, numbers, side, cell=CELL_MAX):
     return uv
 
 
-def _assign(record, depsgraph, pixels, table):
-    """record.albedo_texture: the baked image and, for each triangle of a pending
-    material, its corners in it (the evaluated mesh's loops carry the temporary layer
-    through the modifiers), so the tracer samples the colour where each photon lands."""
+def _assign(record, depsgraph, pixels, pend, kind):
+    """record.albedo_texture (or emission_texture, by ``kind``): the baked image and,
+    for each triangle of a pending material, its corners in it (the evaluated mesh's
+    loops carry the temporary layer through the modifiers), so the tracer samples the
+    colour where each photon lands (an emission: each triangle's mean)."""
     ob_eval = record.ob.evaluated_get(depsgraph)
     mesh = ob_eval.to_mesh()
     try:
@@ -192,9 +203,9 @@ def _assign(record, depsgraph, pixels, table):
         ob_eval.to_mesh_clear()
     uv = uv.reshape(-1, 2)
     corners = np.full((len(record.triangles), 3, 2), np.nan, np.float32)
-    tris = np.flatnonzero(np.isin(record.material, list(table.pending)))
+    tris = np.flatnonzero(np.isin(record.material, list(pend)))
     corners[tris] = uv[record.loops[tris]]
-    record.albedo_texture = (pixels, corners)
+    setattr(record, kind + "_texture", (pixels, corners))
 
 
 class _State:
@@ -230,10 +241,11 @@ class _State:
         self.image_.generated_color = (0.0, 0.0, 0.0, 0.0)
         return self.image_
 
-    def prepare_material(self, mat, image, table):
-        """An active Image Texture node holding ``image`` (where Cycles bakes), and for a
-        pending material an Emission shader of its colour socket's source on the output
-        (the other materials emit whatever they do into cell 0)."""
+    def prepare_material(self, mat, image, colour):
+        """An active Image Texture node holding ``image`` (where Cycles bakes), and with
+        ``colour`` (a pending base colour) an Emission shader of that colour on the
+        output; without, the material bakes its own emission (a pending emission, or
+        cell 0's junk)."""
         from . import albedo_nodes
         from .material import _find_output, original_surface_shader
         tree = mat.node_tree
@@ -244,7 +256,17 @@ class _State:
         self.nodes.append((tree, node))
         node.image = image
         tree.nodes.active = node
-        if table.index_of(mat) not in table.pending:
+        if not colour:
+            # The material's own emission: behind the lightmap nodes of an earlier
+            # bake, which would add the old lightmap to it.
+            from .material import _add_shader
+            add = _add_shader(tree)
+            output = _find_output(tree)
+            if add is not None and add.inputs[0].is_linked and output is not None:
+                surface = output.inputs["Surface"]
+                original = surface.links[0].from_socket if surface.is_linked else None
+                self.links.append((tree, surface, original))
+                tree.links.new(add.inputs[0].links[0].from_socket, surface)
             return
         shader = original_surface_shader(mat)
         output = _find_output(tree)
@@ -270,7 +292,7 @@ class _State:
         self.links.append((tree, surface, original))
         tree.links.new(emission.outputs[0], surface)
 
-    def bake(self, objects, image, size):
+    def bake(self, objects, image, size, upper=1.0):
         scene = self.scene
         cycles = getattr(scene, "cycles", None)
         if cycles is None:
@@ -299,7 +321,7 @@ class _State:
         image.pixels.foreach_get(pixels)
         rgb = pixels.reshape(size, size, 4)[..., :3]
         return np.ascontiguousarray(
-            np.clip(np.nan_to_num(rgb, nan=0.0, posinf=1.0, neginf=0.0), 0.0, 1.0))
+            np.clip(np.nan_to_num(rgb, nan=0.0, posinf=0.0, neginf=0.0), 0.0, upper))
 
     def restore(self):
         scene = self.scene

@@ -139,13 +139,14 @@ def _analyse_shader(material, shader, info, warnings, pending):
     if shader.type == "BSDF_PRINCIPLED":
         color_socket = shader.inputs["Base Color"]
         _emission(material, shader.inputs["Emission Color"],
-                  shader.inputs["Emission Strength"], info, warnings)
+                  shader.inputs["Emission Strength"], info, warnings, pending)
         _principled_transport(material, shader, info, warnings)
     elif shader.type == "BSDF_DIFFUSE":
         color_socket = shader.inputs["Color"]
     elif shader.type == "EMISSION":
         info.albedo = (0.0, 0.0, 0.0)
-        _emission(material, shader.inputs["Color"], shader.inputs["Strength"], info, warnings)
+        _emission(material, shader.inputs["Color"], shader.inputs["Strength"], info, warnings,
+                  pending)
         return info
     elif shader.type in ("MIX_SHADER", "ADD_SHADER"):
         opaque = _transparent_mix(material, shader, info, warnings)
@@ -301,14 +302,15 @@ def _albedo_graph(material, socket, info, warnings, pending=None):
         info.albedo_graph = graph
 
 
-def _emission(material, socket, strength_socket, info, warnings):
+def _emission(material, socket, strength_socket, info, warnings, pending=None):
     """A material's emission: Color x Strength. An image texture on the colour (and a
     constant strength): MaterialInfo.emission_texture, the engine taking its mean over
     each emitting triangle. Other nodes on either (a colour attribute, a Mix, a Value or
     Math on the strength...): the albedo graph of their product
     (MaterialInfo.emission_graph, its mean per triangle). Nodes the graph cannot
-    follow: the sockets' own values, and a warning. A strength of 0 from no node emits
-    nothing, and nothing is read."""
+    follow: with a ``pending`` list, Cycles' EMIT bake of the material
+    (operators/albedo_bake.py, its mean per triangle); else the sockets' own values, and
+    a warning. A strength of 0 from no node emits nothing, and nothing is read."""
     from . import albedo_nodes
     from ..engine import albedo_graph
     strength = float(strength_socket.default_value)
@@ -335,9 +337,14 @@ def _emission(material, socket, strength_socket, info, warnings):
                  ("const", (1.0, 1.0, 1.0)), albedo_nodes.compile_socket(socket, _image_array),
                  albedo_nodes.compile_socket(strength_socket, _image_array))
     except albedo_nodes.Unsupported as why:
-        warnings.add(f"Material '{material.name}': its emission comes from nodes the bake "
-                     f"cannot follow ({why}); its light is baked from the sockets' own "
-                     f"colour times strength, {tuple(round(v, 3) for v in info.emission)}")
+        warning = (f"Material '{material.name}': its emission comes from nodes the bake "
+                   f"cannot follow ({why}); its light is baked from the sockets' own "
+                   f"colour times strength, {tuple(round(v, 3) for v in info.emission)}")
+        if pending is not None and why.bakeable:
+            from . import albedo_bake
+            pending.append(albedo_bake.pending(material, warning, kind="emission"))
+        else:
+            warnings.add(warning)
         return
     constant = albedo_graph.constant_value(graph)
     if constant is not None:
@@ -492,6 +499,7 @@ class MaterialTable:
         # index -> albedo_bake._Pending: colours for Cycles to evaluate
         # (albedo_bake.bake_pending, which the bake calls once the meshes are read).
         self.pending = {}
+        self.pending_emission = {}  # the same for emissions no graph follows
 
     def index_of(self, material):
         """The index of a material already read, or None."""
@@ -504,8 +512,9 @@ class MaterialTable:
             pend = []
             info = _physical_albedo(analyse_material(material, self.warnings, pend),
                                     self.warnings)
-            if pend:
-                self.pending[self._index[key]] = pend[0]
+            for p in pend:
+                table = self.pending if p.kind == "albedo" else self.pending_emission
+                table[self._index[key]] = p
             brdf = read_brdf(material, info, self.warnings)
             if self.view:
                 info.brdf = brdf

@@ -103,40 +103,76 @@ def test_a_textured_screen_sends_its_texture_mean_and_matches_cycles():
                           energy=0.03)
 
 
-def test_an_emission_from_nodes_is_each_triangles_own_as_cycles_emits_it():
-    """Emission Color from a colour attribute times an RGB node, Strength from a Value
-    times 2: each emitting triangle's radiance against Cycles' EMIT bake of the panel
-    (the emitted radiance per texel, face-constant here: exact to float32, 1e-4
-    relative). Read as the sockets' own values (before), the panel emitted white at its
-    Strength socket's own value, on every triangle alike."""
-    from devkit.cycles_bake import _bake
-    from photon_gather.engine import bake_run
-
+def _read_panel(mode):
+    """(the BakeJob after reading the scene, the panel's emitter radiance (T, 3), the
+    panel, its record): the closed room with the panel of ``mode``, nothing warned of
+    it."""
     objects = closed_room()
-    screen = _screen("node")
+    screen = _screen(mode)
     configure(photons=20_000, resolution=32)
     select_only(objects)
     job = pipeline.BakeJob(bpy.context, to_settings(bpy.context.scene.photon_gather))
     job._read_scene()
     assert not [w for w in job.warnings if "Screen" in w], list(job.warnings)
     (emitter,) = job.engine.emitters
-    ours = np.asarray(emitter.radiance, np.float64)
     (record,) = [r for r in job.engine.scene.records if r.name == "Screen"]
-    # Cycles' EMIT bake through the panel's own UVs, each face's texels (16 x 16 per face).
-    res = 128
-    rgb, covered = _bake([screen], "UVMap", res, res, 1, "EMIT", set(), 12, 0, 12)
-    uv = record.uv_layers["UVMap"][record.loops].mean(axis=1)  # each triangle's centroid
-    face = np.floor(uv * 8).astype(int)
-    ref = np.array([rgb[fy * 16 + 2:fy * 16 + 14, fx * 16 + 2:fx * 16 + 14].reshape(-1, 3)
-                    .mean(axis=0) for fx, fy in face])
-    np.testing.assert_allclose(ours, ref, rtol=1e-4)
+    return job, np.asarray(emitter.radiance, np.float64), screen, record
+
+
+def test_an_emission_from_nodes_is_each_triangles_own_as_cycles_emits_it():
+    """Emission Color from a colour attribute times an RGB node, Strength from a Value
+    times 2: each emitting triangle's radiance against Cycles' EMIT bake of the panel
+    (the emitted radiance per texel, face-constant here: exact to float32, 1e-4
+    relative). Read as the sockets' own values (before), the panel emitted white at its
+    Strength socket's own value, on every triangle alike."""
+    from photon_gather.engine import bake_run
+
+    job, ours, screen, record = _read_panel("node")
+    np.testing.assert_allclose(ours, _cycles_emission(screen, record), rtol=1e-4)
     assert np.ptp(ours) > 0.5 * STRENGTH
     assert bake_run.triangle_albedo(record, job.engine.scene.materials).max() == 0.0
 
 
-def test_an_emission_from_nodes_the_bake_cannot_follow_is_named():
+def _cycles_emission(screen, record, inset=2):
+    """Cycles' EMIT bake of the panel through its own UVs (8 x 8 faces, 16 x 16 texels
+    each): per triangle of ``record``, the mean of its face's texels ``inset`` in from
+    the face's edges (0: the whole face)."""
+    from devkit.cycles_bake import _bake
+
+    rgb, _ = _bake([screen], "UVMap", 128, 128, 4, "EMIT", set(), 12, 0, 12)
+    uv = record.uv_layers["UVMap"][record.loops].mean(axis=1)  # each triangle's centroid
+    face = np.floor(uv * 8).astype(int)
+    return np.array([rgb[fy * 16 + inset:fy * 16 + 16 - inset,
+                         fx * 16 + inset:fx * 16 + 16 - inset].reshape(-1, 3).mean(axis=0)
+                     for fx, fy in face])
+
+
+def test_an_emission_no_graph_follows_is_evaluated_by_cycles():
+    """A Noise texture on the Emission Color: Cycles' EMIT bake of the material into the
+    temporary cells (operators/albedo_bake.py), each triangle emitting its mean. Against
+    Cycles' EMIT bake through the panel's own UVs, per face (the two triangles of a
+    face share its mean there): the panel's total within 1 %, each face within 5 % (the
+    noise varies inside a face; ours is the mean of 64 points of each triangle's cell,
+    the reference's of the face's 256 texels; measured 1.0000 and 0.1 %). Read as the
+    socket's own white (before), the total was 2.01x."""
+    job, ours, screen, record = _read_panel("noise")
+    assert "base colours by Cycles" in job.engine.report.stage_seconds
+    ref = _cycles_emission(screen, record, inset=0)
+    face = ours.reshape(-1, 2, 3).mean(axis=1).repeat(2, axis=0)  # a face's two halves
+    total = ours.sum() / ref.sum()
+    print(f"noise emission: total {total:.4f}, worst face "
+          f"{np.abs(face / ref - 1).max():.3f}, the socket's white {STRENGTH * ref.size / ref.sum():.2f}x")
+    assert total == pytest.approx(1.0, abs=0.01)
+    assert np.abs(face / ref - 1).max() < 0.05
+
+
+def test_an_emission_neither_follows_is_named():
+    """A mesh with Blender's 8 UV layers cannot take the temporary layer: the warning
+    names the node, and the socket's own colour times strength is used."""
     objects = closed_room()
-    _screen("noise")
+    screen = _screen("noise")
+    while len(screen.data.uv_layers) < 8:
+        screen.data.uv_layers.new(name=f"Extra{len(screen.data.uv_layers)}")
     configure(photons=20_000, resolution=32)
     select_only(objects)
     job = pipeline.BakeJob(bpy.context, to_settings(bpy.context.scene.photon_gather))
@@ -145,3 +181,23 @@ def test_an_emission_from_nodes_the_bake_cannot_follow_is_named():
     assert "Material 'Screen': its emission comes from nodes the bake cannot follow" in text, \
         text
     assert "Noise Texture" in text
+
+
+def test_a_second_bake_evaluates_the_emission_without_the_first_lightmap():
+    """The noise panel baked itself (its material then carries the lightmap nodes, whose
+    Emission adds the lightmap on camera rays): the second bake's Cycles evaluation
+    looks behind them, so the panel emits what it emitted the first time, exactly."""
+    objects = closed_room()
+    screen = _screen("noise")
+    configure(photons=20_000, resolution=32)
+    select_only(objects + [screen])
+
+    def radiance():
+        job = pipeline.BakeJob(bpy.context, to_settings(bpy.context.scene.photon_gather))
+        job.run()
+        (emitter,) = job.engine.emitters
+        return np.asarray(emitter.radiance, np.float64)
+
+    first = radiance()
+    assert screen.photon_gather.lightmap is not None
+    np.testing.assert_array_equal(radiance(), first)
