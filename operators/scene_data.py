@@ -213,7 +213,8 @@ def _mixed_surface(material, shader, info, warnings, pending):
                      f"{', '.join(repr(n) for n in approximated)} inside '{shader.name}' are "
                      "baked as diffuse surfaces of their colour")
     _albedo_graph(material, recipe, info, warnings, pending)
-    info.emission = tuple(float(v) for v in _mixed_emission(material, shader, warnings))
+    info.emission = tuple(float(v) for v in _mixed_emission(material, shader, warnings,
+                                                            pending))
 
 
 def _transparent_mix(material, shader, info, warnings):
@@ -231,11 +232,12 @@ def _transparent_mix(material, shader, info, warnings):
     return other
 
 
-def _mixed_emission(material, shader, warnings):
+def _mixed_emission(material, shader, warnings, pending=None):
     """(3,) the radiance a Mix or Add Shader surface emits, as Cycles weights the
     closures: an Emission shader's Color x Strength, a Principled BSDF's emission, mixed
-    by the factor or added. Linked colours, strengths and factors: their socket's own
-    value, and a warning (only where something emits)."""
+    by the factor or added. Linked colours, strengths and factors: with a ``pending``
+    list, Cycles' EMIT bake of the material (operators/albedo_bake.py); else their
+    socket's own value, and a warning (only where something emits)."""
     from . import albedo_nodes
     linked = []
 
@@ -264,9 +266,14 @@ def _mixed_emission(material, shader, warnings):
 
     radiance = np.maximum(walk(shader), 0.0)
     if radiance.max() > 0 and linked:
-        warnings.add(f"Material '{material.name}': the light of its mixed shaders uses the "
-                     f"own values of sockets fed by nodes ({', '.join(sorted(set(linked)))}); "
-                     f"it is baked as {tuple(round(float(v), 3) for v in radiance)}")
+        warning = (f"Material '{material.name}': the light of its mixed shaders uses the "
+                   f"own values of sockets fed by nodes ({', '.join(sorted(set(linked)))}); "
+                   f"it is baked as {tuple(round(float(v), 3) for v in radiance)}")
+        if pending is not None:
+            from . import albedo_bake
+            pending.append(albedo_bake.pending(material, warning, kind="emission"))
+        else:
+            warnings.add(warning)
     return radiance
 
 
