@@ -23,7 +23,9 @@ UV_NAME = "photon_gather_albedo"
 IMAGE_NAME = "photon_gather_albedo"
 CELL_MAX = 64          # texels per cell side, at most
 CELL_MIN = 4           # ... and at least: below it a polygon's colour is a few samples
-TEXEL_BUDGET = 4_000_000  # texels of the temporary image (a 2048² image)
+TEXEL_BUDGET = 4_000_000  # texels of the temporary image at most (a 2048² image)
+CELL_TARGET = 32       # ... and at first this many a cell side (a small mesh: a small image)
+MIN_TEXELS = 256 * 256
 SAMPLES = 4            # Cycles samples per texel (the colour's own pattern inside it)
 
 
@@ -115,7 +117,8 @@ def _bake(context, by_mesh, table, pend, kind, warnings):
         cells[mesh] = (polys, total + np.arange(len(polys)))
         total += len(polys)
     side = math.ceil(math.sqrt(total))
-    cell = min(CELL_MAX, int(math.sqrt(TEXEL_BUDGET) // side))
+    budget = min(TEXEL_BUDGET, max(MIN_TEXELS, total * CELL_TARGET ** 2))
+    cell = min(CELL_MAX, int(math.sqrt(budget) // side))
     if cell < CELL_MIN:
         raise _Refused(f"{total - 1:,} polygons use them, more than "
                        f"{(int(math.sqrt(TEXEL_BUDGET)) // CELL_MIN) ** 2:,}")

@@ -330,7 +330,7 @@ def test_a_colour_the_graph_cannot_follow_is_evaluated_by_cycles_and_everything_
     bake through the object's own layout, the mean over each triangle's texels.
     Tolerance 0.03: the colour varies inside each triangle (a checker's edges, noise):
     ours is the mean of 64 nearest samples of its cell (up to 64 texels a side), the
-    reference's of ~500 texels (measured: worst 0.017, mean 0.007). Baked with the
+    reference's of ~500 texels (measured: worst 0.014, mean 0.006). Baked with the
     socket's own colour instead (the old behaviour, 0.2 / 0.4 / 0.6) the worst triangle
     is off by 0.56."""
     from support.bake_helpers import file_state
@@ -540,7 +540,7 @@ def test_an_image_placed_by_a_mapping_node_is_sampled_where_cycles_shows_it():
     """An image texture on the base colour through a Mapping node (scale 2, so it
     repeats twice on the object's UVs): the tracer cannot sample it through a UV layer,
     Cycles evaluates it. Per triangle against Cycles' colour bake, 0.03 (as the
-    procedural case; the gradient varies inside each triangle; measured 0.013). Sampled
+    procedural case; the gradient varies inside each triangle; measured 0.012). Sampled
     through the UV layer instead (the old path, which ignored the Mapping) the worst
     triangle is off by 0.32 (tried by hand)."""
     rng = np.random.default_rng(RNG_SEED)

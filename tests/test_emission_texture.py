@@ -153,7 +153,7 @@ def test_an_emission_no_graph_follows_is_evaluated_by_cycles():
     Cycles' EMIT bake through the panel's own UVs, per face (the two triangles of a
     face share its mean there): the panel's total within 1 %, each face within 5 % (the
     noise varies inside a face; ours is the mean of 64 points of each triangle's cell,
-    the reference's of the face's 256 texels; measured 1.0000 and 0.1 %). Read as the
+    the reference's of the face's 256 texels; measured 0.9999 and 0.6 %). Read as the
     socket's own white (before), the total was 2.01x."""
     job, ours, screen, record = _read_panel("noise")
     assert "base colours by Cycles" in job.engine.report.stage_seconds
