@@ -218,6 +218,17 @@ class BakeJob:
         # Instances and curves, text, surfaces, metaballs: they cast shadows and bounce
         # light as Cycles renders them (never baked: a lightmap needs a mesh of its own).
         records += scene_data.read_instances(depsgraph, materials, self.warnings)
+        # What stops no ray (only a Volume: opacity 0 everywhere) is left out of the
+        # tracer, unless it is baked: a transparent face lying on a wall or floor would
+        # otherwise carry the rays past that surface (cutout.CutoutCaster steps past).
+        clear = {r.name for r in records if r not in bake_records
+                 and all(materials.infos[int(m)].opacity <= 0.0
+                         and materials.infos[int(m)].opacity_texture is None
+                         for m in np.unique(r.material))}
+        if clear:
+            records = [r for r in records if r.name not in clear]
+            self.report.skipped += [f"'{n}' (stops no light: only a Volume, not traced)"
+                                    for n in sorted(clear)]
         # Base colours the albedo graph cannot follow: evaluated by Cycles (not for
         # an unwrap, which traces nothing).
         if need_lights:

@@ -128,9 +128,32 @@ def analyse_material(material, warnings, pending=None):
     from .material import original_surface_shader
     shader = original_surface_shader(material)  # behind the add-on's own nodes, if baked
     info = MaterialInfo(material.name, tuple(material.diffuse_color[:3]))
+    volume = _has_volume(material)
     if shader is None:
+        # Cycles (measured): a surface without a shader is opaque black; with only a
+        # Volume it lets light through its boundary (a fog box of density 0 shadows
+        # nothing), attenuated by the volume, which the tracer does not follow.
+        info.albedo = (0.0, 0.0, 0.0)
+        if volume:
+            info.opacity = 0.0
+            warnings.add(f"Material '{material.name}' has only a Volume: light passes "
+                         "through its objects unattenuated in the bake (Cycles attenuates "
+                         "it by the volume's density)")
         return info
+    if volume:
+        warnings.add(f"Material '{material.name}': its Volume is not traced (the bake "
+                     "sees its surface only)")
     return _analyse_shader(material, shader, info, warnings, pending)
+
+
+def _has_volume(material):
+    """True where the active Material Output's Volume has a shader linked."""
+    from . import albedo_nodes
+    from .material import _find_output
+    tree = material.node_tree
+    output = _find_output(tree) if tree is not None else None
+    socket = output.inputs.get("Volume") if output is not None else None
+    return socket is not None and albedo_nodes._source(socket) is not None
 
 
 def _analyse_shader(material, shader, info, warnings, pending):

@@ -218,3 +218,38 @@ def test_the_lightmap_is_masked_by_the_alpha_it_shows_through():
     assert plain.node_tree.nodes.get("Photon Gather Opacity") is None
     strength = plain.node_tree.nodes["Photon Gather Emission"].inputs["Strength"]
     assert strength.links[0].from_node.type == "LIGHT_PATH"
+
+
+@pytest.mark.usefixtures("fresh_blender_scene")
+@pytest.mark.parametrize("kind", ["volume", "unlinked"])
+def test_a_surface_without_a_shader_is_what_cycles_makes_of_it(kind):
+    """Cycles (measured by its DIRECT bake of the room around the block): a block whose
+    material has only a Volume (density 0) shadows nothing, as if hidden; one whose
+    Surface has nothing linked is opaque black. The room's energy against Cycles' bake
+    of the same scene within 3 % (measured 1.001 and 1.004), the floor under the volume
+    block (lit in both bakes, ~60 texels) within 15 % (0.999). As before, both blocks an
+    opaque box of the viewport colour (tried by hand): energy 0.984 and 1.056, the floor
+    under the volume 0.536. The volume object is left out of the tracer, not made
+    transparent: its bottom face lies on the floor, and a ray stepping past a
+    transparent face there would miss the floor (0.85 under it, measured)."""
+    objects = closed_room()
+    room, block = objects
+    tree = block.material_slots[0].material.node_tree
+    out = next(n for n in tree.nodes if n.type == "OUTPUT_MATERIAL")
+    tree.links.remove(out.inputs["Surface"].links[0])
+    if kind == "volume":
+        vol = tree.nodes.new("ShaderNodeVolumePrincipled")
+        vol.inputs["Density"].default_value = 0.0
+        tree.links.new(vol.outputs[0], out.inputs["Volume"])
+    make_light("POINT", location=(-0.3, -0.2, 1.6), power=200.0)
+    ref, covered = unwrap_then_cycles([room], 128, 256, pass_filter=("DIRECT", "INDIRECT"))
+    configure(photons=400_000, keep_debug_maps=True, seed=3, lighting="FULL",
+              direct_samples=64)
+    from support.bake_helpers import block_floor_agreement, select_only
+    select_only([room])
+    assert bpy.ops.photon_gather.bake() == {"FINISHED"}
+    ratio, _, floor, _ = block_floor_agreement(room, ref, covered)
+    print(f"{kind}: energy {ratio:.4f}, under the block {floor:.3f}")
+    assert ratio == pytest.approx(1.0, abs=0.03)
+    if kind == "volume":  # lit there in both; in the shadow the ratio of two small values
+        assert floor == pytest.approx(1.0, abs=0.15)

@@ -183,9 +183,8 @@ def test_an_object_invisible_to_diffuse_and_shadow_rays_is_left_out_as_cycles_do
     within 15 % (16 texels, each ~6 % noise: measured 1.018). Traced as before (tried by
     hand): 0.971 and 11.4 % over the room, 0.648 under the block. Invisible to one kind
     of ray only: traced, with a warning."""
-    from support.bake_helpers import cycles_agreement, lightmap_and_maps
+    from support.bake_helpers import block_floor_agreement
     from support.daylight import unwrap_then_cycles
-    from photon_gather.engine import noise as noise_mod
 
     room, block = closed_room()
     block.visible_diffuse = block.visible_shadow = False
@@ -196,19 +195,12 @@ def test_an_object_invisible_to_diffuse_and_shadow_rays_is_left_out_as_cycles_do
     job = run_job(objects=[room])
     assert any("'Block'" in s and "invisible" in s for s in job.report.skipped), \
         job.report.skipped
-    ours, ids, area = lightmap_and_maps(room)
-    position = images_mod.read_pixels(
-        bpy.data.images[room.photon_gather.lightmap.name + "_position"])[..., :3]
-    under = ((position[..., 0] > 0.15) & (position[..., 0] < 0.65) & (position[..., 1] > 0.05)
-             & (position[..., 1] < 0.55) & (position[..., 2] < 0.01))
-    compared = (ids > 0) & covered & noise_mod.interior_texels(ids)
-    ratio, rel_rmse = cycles_agreement(ours, ref, compared, area)
-    floor, _ = cycles_agreement(ours, ref, compared & under, area)
+    ratio, rel_rmse, floor, n_floor = block_floor_agreement(room, ref, covered)
     print(f"ghost block: energy {ratio:.4f}, RMSE {rel_rmse:.3f}, under it {floor:.3f} "
-          f"({int((compared & under).sum())} texels)")
+          f"({n_floor} texels)")
     assert ratio == pytest.approx(1.0, abs=0.03)
     assert rel_rmse < 0.20, rel_rmse
-    assert (compared & under).sum() >= 12
+    assert n_floor >= 12
     assert floor == pytest.approx(1.0, abs=0.15)
     block.visible_diffuse = True
     job = run_job(objects=[room], photons=20_000)

@@ -207,6 +207,24 @@ def room_agreement(room, ref, covered, block_x=(0.08, 0.72)):
     return ratio, rel_rmse, int(compared.sum())
 
 
+def block_floor_agreement(room, ref, covered):
+    """(energy ratio, per-texel relative RMSE over the room's interior texels, the
+    energy ratio over the floor under the middle of the block, those texels' count): for
+    the closed room's block when Cycles lights the floor under it (the block left out
+    or seen through)."""
+    from photon_gather.engine import noise as noise_mod
+
+    ours, ids, area = lightmap_and_maps(room)
+    position = images_mod.read_pixels(
+        bpy.data.images[room.photon_gather.lightmap.name + "_position"])[..., :3]
+    under = ((position[..., 0] > 0.15) & (position[..., 0] < 0.65) & (position[..., 1] > 0.05)
+             & (position[..., 1] < 0.55) & (position[..., 2] < 0.01))
+    compared = (ids > 0) & covered & noise_mod.interior_texels(ids)
+    ratio, rel_rmse = cycles_agreement(ours, ref, compared, area)
+    floor, _ = cycles_agreement(ours, ref, compared & under, area)
+    return ratio, rel_rmse, floor, int((compared & under).sum())
+
+
 def cycles_agreement(ours, ref, compared, area):
     """(energy ratio, per-texel relative RMSE of the luminance) of the lightmap ``ours``
     against the Cycles bake ``ref`` (both (H, W, 3)) over the ``compared`` texels; the
