@@ -872,6 +872,14 @@ def visibility_warnings(view_layer, baked, warnings):
         warnings.add(f"Shown in the viewport but disabled in renders: {names(shown)}; they "
                      "cast shadows and give or bounce light in these lightmaps, though the "
                      "render does not show them: hide them while baking")
+    linking = [ob.name for ob in view_layer.objects if ob.type in ("LIGHT", "MESH")
+               and ob.visible_get() and getattr(ob, "light_linking", None) is not None
+               and (ob.light_linking.receiver_collection is not None
+                    or ob.light_linking.blocker_collection is not None)]
+    if linking:
+        warnings.add(f"Light linking on {names(linking)}: Cycles lights (or shadows) only "
+                     "the linked collections; the bake's light reaches every object and "
+                     "every object shadows it")
 
 
 def _light_color(light):

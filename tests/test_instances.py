@@ -175,6 +175,23 @@ def test_what_the_viewport_and_the_render_disagree_on_is_named():
     assert not any("viewport" in w for w in job.report.warnings), job.report.warnings
 
 
+def test_light_linking_is_named():
+    """Light linking (Cycles lights only the linked collection): the bake lights every
+    object, and says so, naming the light."""
+    objects = closed_room()
+    light = make_light("POINT", location=(0.0, 0.0, 1.5), power=100.0)
+    receivers = bpy.data.collections.new("Receivers")
+    light.light_linking.receiver_collection = receivers
+    configure(photons=20_000, resolution=32)
+    select_only(objects)
+    job = run_job(objects=objects)
+    assert any("Light linking on" in w and f"'{light.name}'" in w
+               for w in job.report.warnings), job.report.warnings
+    light.light_linking.receiver_collection = None
+    job = run_job(objects=objects)
+    assert not any("Light linking" in w for w in job.report.warnings)
+
+
 def test_an_object_invisible_to_diffuse_and_shadow_rays_is_left_out_as_cycles_does():
     """The closed room's block made invisible to diffuse and shadow rays (Object >
     Visibility): Cycles' bake of the room then has neither its shadow nor its bounce,
