@@ -49,6 +49,8 @@ class MeshData:
     # The same for an emission Cycles evaluated (its EMIT pass): each triangle emits the
     # image's mean over it.
     emission_texture: tuple = None
+    # ... and an opacity (an alpha no image texture gives): (h, w) float32 in [0, 1].
+    opacity_texture: tuple = None
 
     @property
     def corner_positions(self):
@@ -979,13 +981,22 @@ def _cutout(records, infos):
     through its UV layer), or None where every material is opaque."""
     from .cutout import Cutout
 
-    if all(i.opacity >= 1.0 and i.opacity_texture is None for i in infos):
+    if all(i.opacity >= 1.0 and i.opacity_texture is None for i in infos) and \
+            all(r.opacity_texture is None for r in records):
         return None
     opacity, index, uvs, textures, known = [], [], [], [], {}
     for r in records:
         opacity.append(np.array([i.opacity for i in infos], np.float32)[r.material])
         tex, uv = _texture_rows(r, infos, lambda i: (i.opacity_texture, i.opacity_uv_map),
                                 textures, known)
+        if r.opacity_texture is not None:  # Cycles' evaluation (operators/albedo_bake.py)
+            image, corners = r.opacity_texture
+            baked = ~np.isnan(corners[:, 0, 0])
+            if id(image) not in known:
+                known[id(image)] = len(textures)
+                textures.append(image)
+            tex[baked] = known[id(image)]
+            uv[baked] = corners[baked]
         index.append(tex)
         uvs.append(uv)
     return Cutout(opacity=np.concatenate(opacity), texture_index=np.concatenate(index),

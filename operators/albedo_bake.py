@@ -35,14 +35,19 @@ class _Pending:
     found again when it is baked (the surface shader's albedo_nodes.surface_recipe); an
     emission is the material's own EMIT pass."""
 
-    def __init__(self, material, warning, kind="albedo"):
+    def __init__(self, material, warning, kind="albedo", socket=None, invert=False):
         self.material = material
         self.warning = warning
         self.kind = kind
+        # 'opacity': the alpha-like input (found again by node name and identifier) and
+        # whether it is the transparent share (a Mix factor towards a Transparent BSDF).
+        self.node = socket.node.name if socket is not None else None
+        self.socket = socket.identifier if socket is not None else None
+        self.invert = invert
 
 
-def pending(material, warning, kind="albedo"):
-    return _Pending(material, warning, kind)
+def pending(material, warning, kind="albedo", socket=None, invert=False):
+    return _Pending(material, warning, kind, socket, invert)
 
 
 def _targets(records, pend):
@@ -69,7 +74,8 @@ def bake_pending(context, records, table, warnings):
     texture (MeshData.emission_texture). Returns the seconds it took (0 when nothing
     was pending)."""
     jobs = [(kind, pend) for kind, pend in (("albedo", table.pending),
-                                            ("emission", table.pending_emission)) if pend]
+                                            ("emission", table.pending_emission),
+                                            ("opacity", table.pending_opacity)) if pend]
     if not jobs:
         return 0.0
     start = time.perf_counter()
@@ -82,8 +88,10 @@ def bake_pending(context, records, table, warnings):
             except Exception as why:  # noqa: BLE001 - whatever fails, the socket's stays
                 reason = str(why) if isinstance(why, _Refused) else \
                     f"{type(why).__name__}: {str(why).strip()}"
-                warnings.add(f"The {'base colours' if kind == 'albedo' else 'emissions'} "
-                             f"Cycles was to evaluate could not be baked: {reason}")
+                what = {"albedo": "base colours", "emission": "emissions",
+                        "opacity": "transparencies"}[kind]
+                warnings.add(f"The {what} Cycles was to evaluate could not be baked: "
+                             f"{reason}")
                 for rs in by_mesh.values():
                     for r in rs:
                         setattr(r, field, None)
@@ -131,9 +139,13 @@ def _bake(context, by_mesh, table, pend, kind, warnings):
                      for slot in r.ob.material_slots if slot.material is not None}
         image = state.image(size)
         for mat in materials:
-            state.prepare_material(mat, image, table.index_of(mat) in pend and kind == "albedo")
+            state.prepare_material(mat, image, _recipe(mat, pend.get(table.index_of(mat)),
+                                                       kind))
         pixels = state.bake([by_mesh[mesh][0].ob for mesh in meshes], image, size,
-                            upper=1.0 if kind == "albedo" else None)
+                            upper=None if kind == "emission" else 1.0)
+        if kind == "opacity":  # Cycles' colour-to-float: the luminance
+            pixels = np.ascontiguousarray(
+                np.clip(pixels @ np.array([0.2126, 0.7152, 0.0722]), 0.0, 1.0), np.float32)
         context.view_layer.update()
         depsgraph = context.evaluated_depsgraph_get()
         for mesh in meshes:
@@ -141,6 +153,28 @@ def _bake(context, by_mesh, table, pend, kind, warnings):
                 _assign(r, depsgraph, pixels, pend, kind)
     finally:
         state.restore()
+
+
+def _recipe(mat, pend, kind):
+    """What the temporary Emission shows for ``mat`` (an albedo_nodes recipe), or None
+    where the material bakes its own emission: a pending colour, the colour of the
+    surface the photons meet; a pending opacity, its alpha-like input (1 minus it where
+    it is the transparent share)."""
+    from . import albedo_nodes
+    from .material import original_surface_shader
+    if pend is None or kind == "emission":
+        return None
+    if kind == "albedo":
+        shader = original_surface_shader(mat)
+        if shader is None:
+            raise _Refused(f"material '{mat.name}' changed while it was read")
+        return albedo_nodes.surface_recipe(albedo_nodes.opaque_surface(shader), [])
+    node = mat.node_tree.nodes.get(pend.node) if mat.node_tree is not None else None
+    socket = next((s for s in node.inputs if s.identifier == pend.socket), None) \
+        if node is not None else None
+    if socket is None:
+        raise _Refused(f"material '{mat.name}' changed while it was read")
+    return ("one_minus", ("socket", socket)) if pend.invert else ("socket", socket)
 
 
 def _slot_materials(ob):
@@ -244,13 +278,13 @@ class _State:
         self.image_.generated_color = (0.0, 0.0, 0.0, 0.0)
         return self.image_
 
-    def prepare_material(self, mat, image, colour):
+    def prepare_material(self, mat, image, recipe):
         """An active Image Texture node holding ``image`` (where Cycles bakes), and with
-        ``colour`` (a pending base colour) an Emission shader of that colour on the
-        output; without, the material bakes its own emission (a pending emission, or
-        cell 0's junk)."""
+        a ``recipe`` (albedo_nodes: a pending colour or opacity) an Emission shader of it
+        on the output; without, the material bakes its own emission (a pending
+        emission, or cell 0's junk)."""
         from . import albedo_nodes
-        from .material import _find_output, original_surface_shader
+        from .material import _find_output
         tree = mat.node_tree
         if tree is None or mat.library is not None:
             raise _Refused(f"material '{mat.name}' cannot be edited (linked or without nodes)")
@@ -259,7 +293,7 @@ class _State:
         self.nodes.append((tree, node))
         node.image = image
         tree.nodes.active = node
-        if not colour:
+        if recipe is None:
             # The material's own emission: behind the lightmap nodes of an earlier
             # bake, which would add the old lightmap to it.
             from .material import _add_shader
@@ -271,11 +305,9 @@ class _State:
                 self.links.append((tree, surface, original))
                 tree.links.new(add.inputs[0].links[0].from_socket, surface)
             return
-        shader = original_surface_shader(mat)
         output = _find_output(tree)
-        if shader is None or output is None:
+        if output is None:
             raise _Refused(f"material '{mat.name}' changed while it was read")
-        recipe = albedo_nodes.surface_recipe(albedo_nodes.opaque_surface(shader), [])
         emission = tree.nodes.new("ShaderNodeEmission")
         self.nodes.append((tree, emission))
         emission.inputs["Strength"].default_value = 1.0

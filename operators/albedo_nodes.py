@@ -336,9 +336,22 @@ def build_recipe(tree, recipe, new_node):
         source = _source(recipe[1])
         if source is not None:
             return source, None
-        return None, tuple(recipe[1].default_value)[:3]
+        value = recipe[1].default_value
+        try:
+            return None, tuple(value)[:3]
+        except TypeError:  # a float socket
+            return None, (float(value),) * 3
     if kind == "black":
         return None, (0.0, 0.0, 0.0)
+    if kind == "one_minus":  # 1 - x of a float (operators/albedo_bake.py's opacity)
+        out, rgb = build_recipe(tree, recipe[1], new_node)
+        if out is None:
+            return None, tuple(1.0 - v for v in rgb)
+        node = new_node("ShaderNodeMath")
+        node.operation = "SUBTRACT"
+        node.inputs[0].default_value = 1.0
+        tree.links.new(out, node.inputs[1])
+        return node.outputs[0], None
     mix = new_node("ShaderNodeMix")
     mix.data_type, mix.clamp_factor, mix.clamp_result = "RGBA", True, False
     sockets = {s.identifier: s for s in mix.inputs}

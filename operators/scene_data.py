@@ -163,7 +163,7 @@ def _analyse_shader(material, shader, info, warnings, pending):
         color_socket = shader.inputs["Base Color"]
         _emission(material, shader.inputs["Emission Color"],
                   shader.inputs["Emission Strength"], info, warnings, pending)
-        _principled_transport(material, shader, info, warnings)
+        _principled_transport(material, shader, info, warnings, pending)
     elif shader.type == "BSDF_DIFFUSE":
         color_socket = shader.inputs["Color"]
     elif shader.type == "EMISSION":
@@ -172,7 +172,7 @@ def _analyse_shader(material, shader, info, warnings, pending):
                   pending)
         return info
     elif shader.type in ("MIX_SHADER", "ADD_SHADER"):
-        opaque = _transparent_mix(material, shader, info, warnings)
+        opaque = _transparent_mix(material, shader, info, warnings, pending)
         if opaque is not None:  # an alpha cutout: the photons meet the other shader
             return _analyse_shader(material, opaque, info, warnings, pending)
         _mixed_surface(material, shader, info, warnings, pending)
@@ -240,7 +240,7 @@ def _mixed_surface(material, shader, info, warnings, pending):
                                                             pending))
 
 
-def _transparent_mix(material, shader, info, warnings):
+def _transparent_mix(material, shader, info, warnings, pending=None):
     """A Mix Shader of a Transparent BSDF and another shader (the alpha cutout of older
     files and of many exporters, albedo_nodes.transparent_mix): its factor becomes the
     opacity (engine/cutout.py) and the other shader is the surface the photons meet,
@@ -251,7 +251,8 @@ def _transparent_mix(material, shader, info, warnings):
         return None
     other, first = found
     # Mix = (1 - fac) A + fac B: with Transparent as A the factor is the opacity.
-    _opacity(material, shader.inputs["Fac"], info, warnings, invert=not first)
+    _opacity(material, shader.inputs["Fac"], info, warnings, invert=not first,
+             pending=pending)
     return other
 
 
@@ -384,7 +385,7 @@ def _emission(material, socket, strength_socket, info, warnings, pending=None):
     info.emission = (1.0, 1.0, 1.0)  # emits: the graph gives each triangle its radiance
 
 
-def _principled_transport(material, shader, info, warnings):
+def _principled_transport(material, shader, info, warnings, pending=None):
     """What of a Principled BSDF besides its base colour the photons follow: glass
     (Transmission) lets photons pass straight through (MaterialInfo.transmission), and
     so does its Alpha, untinted (MaterialInfo.opacity: engine/cutout.py); a metal is
@@ -398,7 +399,7 @@ def _principled_transport(material, shader, info, warnings):
     info.transmission = (1.0 - metallic) * transmission
     alpha = shader.inputs.get("Alpha")
     if alpha is not None:
-        _opacity(material, alpha, info, warnings)
+        _opacity(material, alpha, info, warnings, pending=pending)
     if metallic >= 0.5:
         warnings.add(f"Material '{material.name}' is metallic ({metallic:.2g}): photons "
                      "reflect off it diffusely with its base colour (Cycles: a glossy "
@@ -410,12 +411,13 @@ def _principled_transport(material, shader, info, warnings):
                      "through a thin pane (no refraction, no Fresnel reflection)")
 
 
-def _opacity(material, socket, info, warnings, invert=False):
+def _opacity(material, socket, info, warnings, invert=False, pending=None):
     """MaterialInfo.opacity (and opacity_texture) from an Alpha-like input ``socket``
     (``invert``: the socket is the transparent share, as a Mix Shader's factor towards
     a Transparent BSDF): a constant, or an image texture's Alpha output (through its UV
-    Map node or the render layer). Any other source: the socket's own value, and a
-    warning."""
+    Map node or the render layer). Any other source: with a ``pending`` list, Cycles'
+    evaluation of it (operators/albedo_bake.py, traced as an alpha texture); else the
+    socket's own value, and a warning."""
     from . import albedo_nodes
     source = albedo_nodes._source(socket)
     value = float(np.clip(socket.default_value, 0.0, 1.0))
@@ -431,11 +433,19 @@ def _opacity(material, socket, info, warnings, invert=False):
             alpha = _image_alpha(node.image)
             uv_map = vector.node.uv_map if vector is not None else ""
     if alpha is None:
+        warning = (f"Material '{material.name}': its transparency comes from "
+                   f"'{node.name}', which the bake cannot follow (it follows an image "
+                   f"texture's Alpha through its UV map); it is baked with opacity "
+                   f"{info.opacity * value:.3g}")
+        missing = node.type == "TEX_IMAGE" and (node.image is None
+                                                or image_problem(node.image) is not None)
+        if pending is not None and not missing:
+            from . import albedo_bake
+            pending.append(albedo_bake.pending(material, warning, kind="opacity",
+                                               socket=socket, invert=invert))
+            return  # the opacity is the baked texture's (info.opacity stays a factor)
         info.opacity *= value
-        warnings.add(f"Material '{material.name}': its transparency comes from "
-                     f"'{node.name}', which the bake cannot follow (it follows an image "
-                     f"texture's Alpha through its UV map); it is baked with opacity "
-                     f"{info.opacity:.3g}")
+        warnings.add(warning)
         return
     alpha = (1.0 - alpha) if invert else alpha
     if info.opacity_texture is None:
@@ -530,6 +540,7 @@ class MaterialTable:
         # (albedo_bake.bake_pending, which the bake calls once the meshes are read).
         self.pending = {}
         self.pending_emission = {}  # the same for emissions no graph follows
+        self.pending_opacity = {}   # ... and for alpha no image texture gives
 
     def index_of(self, material):
         """The index of a material already read, or None."""
@@ -543,7 +554,8 @@ class MaterialTable:
             info = _physical_albedo(analyse_material(material, self.warnings, pend),
                                     self.warnings)
             for p in pend:
-                table = self.pending if p.kind == "albedo" else self.pending_emission
+                table = {"albedo": self.pending, "emission": self.pending_emission,
+                         "opacity": self.pending_opacity}[p.kind]
                 table[self._index[key]] = p
             brdf = read_brdf(material, info, self.warnings)
             if self.view:

@@ -92,13 +92,21 @@ def _card(kind, image):
     tex = tree.nodes.new("ShaderNodeTexImage")
     tex.image = image
     tex.interpolation = "Closest"
+    alpha = tex.outputs["Alpha"]
+    if kind.startswith("procedural"):  # the same 4 x 4 checker, from a Checker texture
+        coords = tree.nodes.new("ShaderNodeTexCoord")
+        checker = tree.nodes.new("ShaderNodeTexChecker")
+        checker.inputs["Scale"].default_value = 4.0
+        tree.links.new(coords.outputs["UV"], checker.inputs["Vector"])
+        alpha = checker.outputs["Fac"]
+        kind = "mix" if kind == "procedural_mix" else "principled"
     if kind == "principled":
-        tree.links.new(tex.outputs["Alpha"], bsdf.inputs["Alpha"])
+        tree.links.new(alpha, bsdf.inputs["Alpha"])
     elif kind == "mix":
         out = next(n for n in tree.nodes if n.type == "OUTPUT_MATERIAL")
         mix = tree.nodes.new("ShaderNodeMixShader")
         clear = tree.nodes.new("ShaderNodeBsdfTransparent")
-        tree.links.new(tex.outputs["Alpha"], mix.inputs["Fac"])
+        tree.links.new(alpha, mix.inputs["Fac"])
         tree.links.new(clear.outputs[0], mix.inputs[1])
         tree.links.new(bsdf.outputs[0], mix.inputs[2])
         tree.links.new(mix.outputs[0], out.inputs["Surface"])
@@ -114,11 +122,13 @@ def _card(kind, image):
 
 
 @pytest.mark.usefixtures("fresh_blender_scene")
-@pytest.mark.parametrize("kind", ["principled", "mix"])
+@pytest.mark.parametrize("kind", ["principled", "mix", "procedural", "procedural_mix"])
 def test_a_cut_out_card_lets_light_through_as_in_cycles(kind):
     """The room (FULL lighting: the card's shadow is mostly direct light) under an area
     light, the card between them; the room's lightmap against Cycles' DIRECT + INDIRECT
-    bake of the same layout (card not baked, only traced). Energy within 3 % and the
+    bake of the same layout (card not baked, only traced). The alpha from an image
+    (traced through its UV map) or from a Checker texture (Cycles evaluates it into the
+    temporary cells, traced as an alpha texture). Energy within 3 % and the
     floor under the card within 10 % (~100 texels, each a few % noise in both bakes);
     with the card opaque, as before (tried by hand), the floor under it is ~0.5 of
     Cycles' there."""
