@@ -327,11 +327,10 @@ class BakeRun:
                 len(d.materials))])[record.material]
             if (radiance.max(axis=1) > 0).any():
                 radiance = radiance * self._emission_textures(record)
-            if record.emission_texture is not None:
+            baked = _baked_means(record.emission_texture)
+            if baked is not None:
                 # Cycles' EMIT bake of a material no graph follows: the radiance itself.
-                image, uv = record.emission_texture
-                baked = np.flatnonzero(~np.isnan(uv[:, 0, 0]))
-                radiance[baked] = triangle_texture_means(image, uv[baked], side=8)
+                radiance[baked[0]] = baked[1]
             emitting = radiance.max(axis=1) > 0
             if emitting.any():
                 emitter = lights_mod.MeshEmitter(
@@ -929,15 +928,8 @@ def build_trace_scene(scene, groups, resolution, scene_center, scene_radius, tra
         coat.append(np.asarray(r.material, np.int64))
         tex, tuv = _texture_rows(r, infos, lambda i: (i.texture, i.texture_uv_map),
                                  textures, texture_index)
-        baked = _baked_rows(r)
+        baked = _add_baked(r.albedo_texture, tex, tuv, textures, texture_index)
         if baked is not None:  # Cycles' colour bake: the tracer samples it per hit
-            image_rgb, uv = r.albedo_texture
-            key = id(image_rgb)
-            if key not in texture_index:
-                texture_index[key] = len(textures)
-                textures.append(image_rgb)
-            tex[baked] = texture_index[key]
-            tuv[baked] = uv[baked]
             albedo[-1][baked] = 1.0  # albedo = texture x tri_albedo
         texture.append(tex)
         texture_uv.append(tuv)
@@ -989,14 +981,7 @@ def _cutout(records, infos):
         opacity.append(np.array([i.opacity for i in infos], np.float32)[r.material])
         tex, uv = _texture_rows(r, infos, lambda i: (i.opacity_texture, i.opacity_uv_map),
                                 textures, known)
-        if r.opacity_texture is not None:  # Cycles' evaluation (operators/albedo_bake.py)
-            image, corners = r.opacity_texture
-            baked = ~np.isnan(corners[:, 0, 0])
-            if id(image) not in known:
-                known[id(image)] = len(textures)
-                textures.append(image)
-            tex[baked] = known[id(image)]
-            uv[baked] = corners[baked]
+        _add_baked(r.opacity_texture, tex, uv, textures, known)  # Cycles' evaluation
         index.append(tex)
         uvs.append(uv)
     return Cutout(opacity=np.concatenate(opacity), texture_index=np.concatenate(index),
@@ -1025,6 +1010,23 @@ def _texture_rows(record, infos, texture_of, textures, known):
     return tex, uv
 
 
+def _add_baked(baked_texture, tex, uv, textures, known):
+    """A record's Cycles-evaluated texture (MeshData.albedo_texture / opacity_texture:
+    the image and corner UVs, NaN rows where another material is) into the rows of
+    ``tex`` and ``uv`` (_texture_rows' arrays) and ``textures``; returns the rows it
+    set, or None without one."""
+    if baked_texture is None:
+        return None
+    image, corners = baked_texture
+    rows = ~np.isnan(corners[:, 0, 0])
+    if id(image) not in known:
+        known[id(image)] = len(textures)
+        textures.append(image)
+    tex[rows] = known[id(image)]
+    uv[rows] = corners[rows]
+    return rows
+
+
 def _passing(transmission):
     """(T,) transmission per triangle -> TraceScene.tri_passing, None when all opaque."""
     return transmission if np.any(transmission > 0) else None
@@ -1048,10 +1050,9 @@ def triangle_albedo(record, infos):
     mean over the triangle (8 x 8 points). Clamped to [0, 1], as a constant albedo is
     (a bounce above 1 would create energy)."""
     albedo = np.array([infos[m].albedo for m in range(len(infos))])[record.material]
-    baked = _baked_rows(record)
+    baked = _baked_means(record.albedo_texture)
     if baked is not None:
-        image, uv = record.albedo_texture
-        albedo[baked] = triangle_texture_means(image, uv[baked], side=8)
+        albedo[baked[0]] = baked[1]
     for m in np.unique(record.material):
         graph = infos[int(m)].albedo_graph
         if graph is not None:
@@ -1073,12 +1074,14 @@ def _graph_means(graph, record, mask, upper=1.0):
     return np.clip(values, 0.0, upper)
 
 
-def _baked_rows(record):
-    """(T,) bool: the triangles whose albedo Cycles baked (MeshData.albedo_texture), or
-    None."""
-    if record.albedo_texture is None:
+def _baked_means(baked_texture):
+    """(the rows, (k, 3) each one's mean over its triangle, 8 x 8 points) of a record's
+    Cycles-evaluated texture (MeshData.albedo_texture / emission_texture), or None."""
+    if baked_texture is None:
         return None
-    return ~np.isnan(record.albedo_texture[1][:, 0, 0])
+    image, corners = baked_texture
+    rows = np.flatnonzero(~np.isnan(corners[:, 0, 0]))
+    return rows, triangle_texture_means(image, corners[rows], side=8)
 
 
 EMISSION_SAMPLES = 4  # per side: 4 x 4 points per triangle (emission_textures)

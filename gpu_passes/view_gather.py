@@ -19,7 +19,7 @@ Smith G, Schlick Fresnel F = F0 + (F90 - F0)(1 - v.h)^5) is gathered from the ph
 directions, on the GPU (``gather_view.frag.glsl``) or with ``spec_gather_numpy``, the
 float64 reference of the same estimator.
 
-Materials (``Brdf``, read by ``operators/scene_data.read_brdf``):
+Materials (``Brdf``, read by ``operators/shaders.read_brdf``):
 
 - DIFFUSE (Diffuse BSDF, or anything baked as diffuse): kd = colour, no lobe; VIEW gives
   colour x E/pi, exactly albedo x the DIFFUSE lightmap.

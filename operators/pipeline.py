@@ -15,7 +15,7 @@ import numpy as np
 from ..engine import bake_run
 from ..engine.bake_run import AtlasGroup, BakeReport, ENERGY_CUT_WARNING  # noqa: F401
 from ..engine.errors import BakeError
-from . import albedo_bake, scene_data
+from . import albedo_bake, scene_data, shaders
 
 IMAGE_PREFIX = "PhotonGather"
 # ob.photon_gather's pointers to the directional lightmaps (settings.directional), in
@@ -190,7 +190,7 @@ class BakeJob:
                 "file (linked objects that are not selected still cast shadows and bounce "
                 "light)")
         depsgraph = self.context.evaluated_depsgraph_get()
-        materials = scene_data.MaterialTable(self.warnings)
+        materials = shaders.MaterialTable(self.warnings)
         materials.view = s.specular == "VIEW"
         uv_names = (s.uv_map,) if s.uv_source == "EXISTING" else ()
         bake_names = {ob.name for ob in objects}

@@ -15,7 +15,7 @@ import pytest
 from photon_gather.engine import albedo_graph
 from photon_gather.engine import bake_run
 from photon_gather.engine.errors import Warnings
-from photon_gather.operators import scene_data
+from photon_gather.operators import scene_data, shaders
 from devkit import scenes
 from devkit.cycles_bake import cycles_albedo_bake
 from support.bake_helpers import lightmap_level, run_job, select_only, shader_material
@@ -286,7 +286,7 @@ def test_node_graphs_give_the_colour_cycles_evaluates_per_triangle():
         tolerance[ob.name] = (name, tol)
     cycles, covered = cycles_albedo_bake(objects, "LM", res, res, samples=1)
     warnings = Warnings()
-    table = scene_data.MaterialTable(warnings)
+    table = shaders.MaterialTable(warnings)
     depsgraph = bpy.context.evaluated_depsgraph_get()
     failures = []
     for ob in objects:

@@ -16,7 +16,7 @@ import photon_gather
 from photon_gather.engine.errors import Warnings
 from photon_gather.operators import batch as batch_mod
 from photon_gather.operators import images as images_mod
-from photon_gather.operators import scene_data
+from photon_gather.operators import shaders
 from devkit import scenes
 from support.bake_helpers import (bake_error, closed_room, configure, file_state,
                                   lightmap_level, make_light, run_job, select_only)
@@ -63,7 +63,7 @@ def moved_image(tmp_path, name="bricks.png"):
 
 def analyse(material):
     warnings = Warnings()
-    return scene_data.analyse_material(material, warnings), list(warnings)
+    return shaders.analyse_material(material, warnings), list(warnings)
 
 
 def test_missing_image_is_warned_and_baked_as_if_unplugged(tmp_path):

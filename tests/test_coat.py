@@ -19,7 +19,7 @@ from photon_gather.engine import ggx
 from photon_gather.engine import lights as L
 from photon_gather.engine import photon_tracing as pt
 from photon_gather.engine import raycast
-from photon_gather.operators import scene_data
+from photon_gather.operators import shaders
 from support.meshes import cube
 from support.trace_scenes import make_scene
 
@@ -186,7 +186,7 @@ def test_only_a_dielectric_principled_layer_is_a_coat():
     roughness and IOR; Specular IOR Level 0, a Diffuse BSDF, metals and glass get none,
     so a Lambertian scene traces exactly as before (no coats in the TraceScene)."""
     from devkit import scenes
-    table = scene_data.MaterialTable(set())
+    table = shaders.MaterialTable(set())
     default = _principled("Default", Roughness=0.5)
     rows = {m.name: table.infos[table.index(m)] for m in (
         default, scenes.make_material("Lambert", 0.7),

@@ -3,7 +3,7 @@ light's power, a Blackbody node colours it, nothing linked to the Light Output e
 nothing. The reference is Cycles' DIRECT bake of the same room with and without the
 nodes: at one seed its ratio is the factor Cycles applies, exactly (the same paths,
 scaled), so the bake's read of the light (scene_data.read_lights, what BakeJob reads)
-is checked against it within 0.5 % (Blackbody: the locus fit of scene_data.blackbody,
+is checked against it within 0.5 % (Blackbody: the locus fit of shaders.blackbody,
 0.3 % from Cycles' own table)."""
 import bpy
 import numpy as np

@@ -124,7 +124,7 @@ def test_principled_coat_carries_its_light_as_in_cycles():
     reflects E(mu) of the light arriving at mu off the coat and attenuates the base by
     the coat's albedo on the outgoing side, so a bright room gets more indirect light
     than its base colour alone gives (the Modern Hall baked 0.917 of Cycles' energy).
-    The bounce albedo is now base (1 - E_avg) + E(mu) per hit (scene_data._coat,
+    The bounce albedo is now base (1 - E_avg) + E(mu) per hit (shaders._coat,
     photon_tracing._coated). A closed room lit by a point light from inside."""
     objects = _coat(closed_room(albedo=0.75))
     scenes.add_light("POINT", location=(-0.3, -0.2, 1.4), power=100.0)
@@ -261,7 +261,7 @@ def _data_scene(key):
 # Energy tolerance per scene. McGuire's MTL materials are Lambertian (Ks 0: Specular IOR
 # Level 0), the tracer's model exactly: the issue's 2 % goal. Mitsuba's importer leaves
 # Blender's Principled coat (Specular IOR Level 0.5, roughness 1) on every material,
-# which the bounce carries per incidence (scene_data._coat); this box measured +2.9 %
+# which the bounce carries per incidence (shaders._coat); this box measured +2.9 %
 # at 360^2 against 2 x 1024 samples (+0.3 % without the coat, which the closed rooms
 # and the Modern Hall need): not the coat but Cycles' rays ending on the ceiling's
 # second face, coincident with it over the luminaire (with that face deleted, in both

@@ -1,0 +1,610 @@
+"""What the node trees of materials and lights say to the tracer (the Blender adapter):
+each material's albedo (a constant, an image texture, an albedo graph, or a colour for
+Cycles to evaluate: operators/albedo_bake.py), emission, transport (glass, the
+Principled coat, alpha) and BRDF, read once per material (``MaterialTable``); and what
+a light's node tree multiplies its power by (``light_node_factor``)."""
+import os
+
+import bpy
+import numpy as np
+
+from ..engine.bake_run import MaterialInfo
+from ..engine.errors import BakeError  # noqa: F401
+
+DEFAULT_ALBEDO = (0.8, 0.8, 0.8)  # what Blender renders an object without material with
+
+
+def _socket_value(socket):
+    value = socket.default_value
+    try:
+        return tuple(float(v) for v in value[:3])
+    except TypeError:
+        return (float(value),) * 3
+
+
+def _srgb_to_linear(c):
+    return np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4)
+
+
+def image_problem(image):
+    """Why ``image`` has no pixels to bake with ("the file ... is missing", ...), or None
+    when it has them. Reading ``size`` makes Blender load the image, so ``has_data`` is
+    only trusted after it. Packed and generated images have their pixels in the .blend
+    (or made by Blender) and are never missing; a packed one whose data is corrupt is
+    reported as unreadable."""
+    w, h = image.size
+    if w > 0 and h > 0 and image.has_data and image.channels > 0 and \
+            len(image.pixels) == w * h * image.channels:
+        return None
+    if image.packed_file is not None:
+        return "its packed data could not be read"
+    if image.source == "GENERATED":
+        return "Blender could not generate its pixels"
+    stored = image.filepath or image.filepath_raw
+    if not stored:
+        return "it has no file path"
+    resolved = bpy.path.abspath(stored, library=image.library)
+    where = f"'{stored}'" + (f" = '{os.path.normpath(resolved)}'"
+                             if os.path.normpath(resolved) != stored else "")
+    if not os.path.exists(resolved):
+        return f"its file {where} is missing"
+    if os.path.isdir(resolved):
+        return f"its file {where} is a folder"
+    if image.source in ("SEQUENCE", "MOVIE", "TILED"):
+        return f"its file {where} ({image.source.lower()}) could not be read"
+    return (f"its file {where} could not be read (not an image Blender can open, or no "
+            "read permission)")
+
+
+def _linear_rgb(image, dtype):
+    """(h, w, 3) linear RGB of ``image`` (a byte sRGB image linearised) as ``dtype``, or
+    None when it has no pixels (``image_problem`` says why)."""
+    if image_problem(image) is not None:
+        return None
+    w, h = image.size
+    buf = np.empty(w * h * image.channels, dtype=np.float32)
+    image.pixels.foreach_get(buf)
+    rgb = buf.reshape(h, w, image.channels)[..., :3].astype(dtype)
+    if not image.is_float and image.colorspace_settings.name in ("sRGB", "sRGB OETF"):
+        rgb = _srgb_to_linear(rgb).astype(dtype)
+    return rgb
+
+
+def _image_array(image):
+    """(h, w, 3) float32 linear albedo texels of ``image``, or None when it has none
+    (``image_problem`` says why)."""
+    rgb = _linear_rgb(image, np.float32)
+    if rgb is None:
+        return None
+    # A float image can hold inf / NaN / negative texels; one of them would make every
+    # photon that lands there carry NaN or growing flux (stability suite, materials).
+    return np.clip(np.nan_to_num(rgb, nan=0.0, posinf=1.0, neginf=0.0), 0.0, 1.0).astype(np.float32)
+
+
+def _physical_albedo(info, warnings):
+    """Clamp the albedo into [0, 1]: above 1 a diffuse bounce creates energy, and with
+    roulette probability 1 the flux grows as albedo^bounces (a base colour of 3 gave a
+    level 1e5 times too high); below 0 (or NaN) it is not a reflectance at all."""
+    albedo = np.nan_to_num(np.asarray(info.albedo, dtype=np.float64), nan=0.0)
+    clamped = np.clip(albedo, 0.0, 1.0)
+    if np.any(clamped != albedo):
+        warnings.add(f"Material '{info.name}': base colour "
+                     f"{tuple(round(float(v), 3) for v in albedo)} is outside [0, 1] (above 1 "
+                     "a surface reflects more light than it receives); it is baked clamped "
+                     "to [0, 1]")
+    info.albedo = tuple(float(v) for v in clamped)
+    return info
+
+
+def analyse_material(material, warnings, pending=None):
+    """Albedo (constant, image texture or node graph) and emission of a material, as
+    the photon tracer models it: a diffuse surface. ``pending``: a list that collects
+    the colours Cycles is to evaluate (_albedo_graph)."""
+    if material is None:
+        return MaterialInfo("(none)", DEFAULT_ALBEDO)
+    from .material import original_surface_shader
+    shader = original_surface_shader(material)  # behind the add-on's own nodes, if baked
+    info = MaterialInfo(material.name, tuple(material.diffuse_color[:3]))
+    volume = _has_volume(material)
+    if shader is None:
+        # Cycles (measured): a surface without a shader is opaque black; with only a
+        # Volume it lets light through its boundary (a fog box of density 0 shadows
+        # nothing), attenuated by the volume, which the tracer does not follow.
+        info.albedo = (0.0, 0.0, 0.0)
+        if volume:
+            info.opacity = 0.0
+            warnings.add(f"Material '{material.name}' has only a Volume: light passes "
+                         "through its objects unattenuated in the bake (Cycles attenuates "
+                         "it by the volume's density)")
+        return info
+    if volume:
+        warnings.add(f"Material '{material.name}': its Volume is not traced (the bake "
+                     "sees its surface only)")
+    return _analyse_shader(material, shader, info, warnings, pending)
+
+
+def _has_volume(material):
+    """True where the active Material Output's Volume has a shader linked."""
+    from . import albedo_nodes
+    from .material import _find_output
+    tree = material.node_tree
+    output = _find_output(tree) if tree is not None else None
+    socket = output.inputs.get("Volume") if output is not None else None
+    return socket is not None and albedo_nodes._source(socket) is not None
+
+
+def _analyse_shader(material, shader, info, warnings, pending):
+    """analyse_material's reading of the surface shader node ``shader`` into ``info``."""
+    color_socket = None
+    if shader.type == "BSDF_PRINCIPLED":
+        color_socket = shader.inputs["Base Color"]
+        _emission(material, shader.inputs["Emission Color"],
+                  shader.inputs["Emission Strength"], info, warnings, pending)
+        _principled_transport(material, shader, info, warnings, pending)
+    elif shader.type == "BSDF_DIFFUSE":
+        color_socket = shader.inputs["Color"]
+    elif shader.type == "EMISSION":
+        info.albedo = (0.0, 0.0, 0.0)
+        _emission(material, shader.inputs["Color"], shader.inputs["Strength"], info, warnings,
+                  pending)
+        return info
+    elif shader.type in ("MIX_SHADER", "ADD_SHADER"):
+        opaque = _transparent_mix(material, shader, info, warnings, pending)
+        if opaque is not None:  # an alpha cutout: the photons meet the other shader
+            return _analyse_shader(material, opaque, info, warnings, pending)
+        _mixed_surface(material, shader, info, warnings, pending)
+        return info
+    else:
+        color_socket = shader.inputs.get("Color")
+        warnings.add(f"Material '{material.name}': shader '{shader.name}' is baked as a "
+                     "diffuse surface of its colour")
+    if color_socket is None:
+        return info
+    info.albedo = _socket_value(color_socket)
+    if color_socket.is_linked:
+        source = color_socket.links[0].from_node
+        if source.type == "TEX_IMAGE":
+            # Without pixels (no image, or a missing or unreadable file) the bounces use
+            # the socket's own colour: what the material shows with the texture
+            # unplugged, the artist's flat colour (0.8 grey unless they set it). Cycles
+            # renders a missing image magenta; a magenta bounce would tint the whole
+            # lightmap, which nobody wants baked in (README, "Choices made").
+            fallback = (f"its bounces are baked with the {color_socket.name} socket's own "
+                        f"colour {tuple(round(v, 3) for v in info.albedo)} instead")
+            image = source.image
+            if image is None:
+                warnings.add(f"Material '{material.name}': its {color_socket.name} comes "
+                             f"from image texture node '{source.name}', which has no image; "
+                             f"{fallback}")
+                return info
+            problem = image_problem(image)
+            if problem is not None:
+                warnings.add(f"Material '{material.name}': image '{image.name}' of node "
+                             f"'{source.name}' has no pixels: {problem}. Cycles renders it "
+                             f"magenta; {fallback}. Find or repack the image (File > "
+                             "External Data > Find Missing Files) and bake again")
+                return info
+            vector = source.inputs["Vector"]
+            placed = vector.links[0].from_node if vector.is_linked else None
+            if (placed is not None and placed.type != "UVMAP") or source.projection != "FLAT":
+                # Placed by a Mapping node, object coordinates, box projection...: what
+                # the tracer samples through a UV layer would be elsewhere; Cycles
+                # evaluates it (the graph refuses it, albedo_bake takes it).
+                _albedo_graph(material, color_socket, info, warnings, pending)
+                return info
+            info.texture = _image_array(image)
+            info.albedo = (1.0, 1.0, 1.0)
+            if placed is not None:
+                info.texture_uv_map = placed.uv_map
+        else:
+            _albedo_graph(material, color_socket, info, warnings, pending)
+    return info
+
+
+def _mixed_surface(material, shader, info, warnings, pending):
+    """A Mix or Add Shader surface: its diffuse colour is the mix (or sum) of its
+    shaders' colours (albedo_nodes.surface_recipe), compiled as any colour graph; a
+    glossy, glass or other shader inside is taken as diffuse of its colour and named."""
+    from . import albedo_nodes
+    approximated = []
+    recipe = albedo_nodes.surface_recipe(shader, approximated)
+    if approximated:
+        warnings.add(f"Material '{material.name}': shader(s) "
+                     f"{', '.join(repr(n) for n in approximated)} inside '{shader.name}' are "
+                     "baked as diffuse surfaces of their colour")
+    _albedo_graph(material, recipe, info, warnings, pending)
+    info.emission = tuple(float(v) for v in _mixed_emission(material, shader, warnings,
+                                                            pending))
+
+
+def _transparent_mix(material, shader, info, warnings, pending=None):
+    """A Mix Shader of a Transparent BSDF and another shader (the alpha cutout of older
+    files and of many exporters, albedo_nodes.transparent_mix): its factor becomes the
+    opacity (engine/cutout.py) and the other shader is the surface the photons meet,
+    which it returns; None for any other surface."""
+    from . import albedo_nodes
+    found = albedo_nodes.transparent_mix(shader)
+    if found is None:
+        return None
+    other, first = found
+    # Mix = (1 - fac) A + fac B: with Transparent as A the factor is the opacity.
+    _opacity(material, shader.inputs["Fac"], info, warnings, invert=not first,
+             pending=pending)
+    return other
+
+
+def _mixed_emission(material, shader, warnings, pending=None):
+    """(3,) the radiance a Mix or Add Shader surface emits, as Cycles weights the
+    closures: an Emission shader's Color x Strength, a Principled BSDF's emission, mixed
+    by the factor or added. Linked colours, strengths and factors: with a ``pending``
+    list, Cycles' EMIT bake of the material (operators/albedo_bake.py); else their
+    socket's own value, and a warning (only where something emits)."""
+    from . import albedo_nodes
+    linked = []
+
+    def value(socket):
+        if albedo_nodes._source(socket) is not None:
+            linked.append(socket.node.name)
+        return np.array(_socket_value(socket), np.float64)
+
+    def walk(node):
+        kind = node.type
+        if kind == "EMISSION":
+            return value(node.inputs["Color"]) * value(node.inputs["Strength"])[0]
+        if kind == "BSDF_PRINCIPLED":
+            return value(node.inputs["Emission Color"]) * \
+                value(node.inputs["Emission Strength"])[0]
+        if kind not in ("MIX_SHADER", "ADD_SHADER"):
+            return np.zeros(3)
+        parts = []
+        for socket in [s for s in node.inputs if s.type == "SHADER"][:2]:
+            source = albedo_nodes._source(socket)
+            parts.append(walk(source.node) if source is not None else np.zeros(3))
+        if kind == "ADD_SHADER":
+            return parts[0] + parts[1]
+        fac = float(np.clip(value(node.inputs["Fac"])[0], 0.0, 1.0))
+        return (1.0 - fac) * parts[0] + fac * parts[1]
+
+    radiance = np.maximum(walk(shader), 0.0)
+    if radiance.max() > 0 and linked:
+        warning = (f"Material '{material.name}': the light of its mixed shaders uses the "
+                   f"own values of sockets fed by nodes ({', '.join(sorted(set(linked)))}); "
+                   f"it is baked as {tuple(round(float(v), 3) for v in radiance)}")
+        if pending is not None:
+            from . import albedo_bake
+            pending.append(albedo_bake.pending(material, warning, kind="emission"))
+        else:
+            warnings.add(warning)
+    return radiance
+
+
+def _albedo_graph(material, socket, info, warnings, pending=None):
+    """A base colour from nodes other than one image texture: compiled into the
+    engine's albedo_graph (per-triangle albedo of the bounces, MaterialInfo.albedo_graph);
+    a graph that reads no mesh data is a constant. A node the graph cannot follow: with
+    a ``pending`` list, the material joins it for Cycles to evaluate
+    (operators/albedo_bake.py, which gives the warning if it cannot); otherwise, and
+    for a missing image, the socket's own colour and a warning naming the node."""
+    from . import albedo_bake, albedo_nodes
+    from ..engine import albedo_graph
+    recipe = socket if isinstance(socket, tuple) else ("socket", socket)
+    try:
+        graph = albedo_nodes.compile_recipe(recipe, _image_array)
+    except albedo_nodes.Unsupported as why:
+        what = (f"its {socket.name}" if recipe[0] == "socket" else
+                "the colour of its mixed shaders")
+        own = ("the socket's own colour" if recipe[0] == "socket" else "the viewport colour")
+        warning = (f"Material '{material.name}': {what} comes from nodes the bake cannot "
+                   f"follow ({why}); its bounces are baked with {own} "
+                   f"{tuple(round(v, 3) for v in info.albedo)}, though the lightmap shows "
+                   "the material's colour")
+        if pending is not None and why.bakeable:
+            pending.append(albedo_bake.pending(material, warning))
+        else:
+            warnings.add(warning)
+        return
+    constant = albedo_graph.constant_value(graph)
+    if constant is not None:
+        info.albedo = tuple(float(v) for v in constant)
+    else:
+        info.albedo_graph = graph
+
+
+def _emission(material, socket, strength_socket, info, warnings, pending=None):
+    """A material's emission: Color x Strength. An image texture on the colour (and a
+    constant strength): MaterialInfo.emission_texture, the engine taking its mean over
+    each emitting triangle. Other nodes on either (a colour attribute, a Mix, a Value or
+    Math on the strength...): the albedo graph of their product
+    (MaterialInfo.emission_graph, its mean per triangle). Nodes the graph cannot
+    follow: with a ``pending`` list, Cycles' EMIT bake of the material
+    (operators/albedo_bake.py, its mean per triangle); else the sockets' own values, and
+    a warning. A strength of 0 from no node emits nothing, and nothing is read."""
+    from . import albedo_nodes
+    from ..engine import albedo_graph
+    strength = float(strength_socket.default_value)
+    strength_fed = albedo_nodes._source(strength_socket) is not None
+    info.emission = tuple(float(v) for v in np.array(_socket_value(socket)) * strength)
+    if not strength_fed and not strength > 0:
+        return
+    colour = albedo_nodes._source(socket)
+    if colour is None and not strength_fed:
+        return
+    if colour is not None and colour.node.type == "TEX_IMAGE" and not strength_fed:
+        image = colour.node.image
+        if image is not None and image_problem(image) is None:
+            rgb = _linear_rgb(image, np.float32)
+            info.emission_texture = np.clip(
+                np.nan_to_num(rgb, nan=0.0, posinf=0.0, neginf=0.0), 0.0, None).astype(np.float32)
+            info.emission = (strength,) * 3
+            vector = albedo_nodes._source(colour.node.inputs["Vector"])
+            if vector is not None and vector.node.type == "UVMAP":
+                info.emission_uv_map = vector.node.uv_map
+            return
+    try:
+        graph = ("mix", {"blend": "MULTIPLY", "clamp_factor": True, "clamp_result": False},
+                 ("const", (1.0, 1.0, 1.0)), albedo_nodes.compile_socket(socket, _image_array),
+                 albedo_nodes.compile_socket(strength_socket, _image_array))
+    except albedo_nodes.Unsupported as why:
+        warning = (f"Material '{material.name}': its emission comes from nodes the bake "
+                   f"cannot follow ({why}); its light is baked from the sockets' own "
+                   f"colour times strength, {tuple(round(v, 3) for v in info.emission)}")
+        if pending is not None and why.bakeable:
+            from . import albedo_bake
+            pending.append(albedo_bake.pending(material, warning, kind="emission"))
+        else:
+            warnings.add(warning)
+        return
+    constant = albedo_graph.constant_value(graph)
+    if constant is not None:
+        info.emission = tuple(float(v) for v in np.maximum(constant, 0.0))
+        return
+    info.emission_graph = graph
+    info.emission = (1.0, 1.0, 1.0)  # emits: the graph gives each triangle its radiance
+
+
+def _principled_transport(material, shader, info, warnings, pending=None):
+    """What of a Principled BSDF besides its base colour the photons follow: glass
+    (Transmission) lets photons pass straight through (MaterialInfo.transmission), and
+    so does its Alpha, untinted (MaterialInfo.opacity: engine/cutout.py); a metal is
+    named, since photons reflect off it diffusely."""
+    def value(name):
+        v = _scalar(shader, name, None, warnings, material)
+        return None if v is None else float(np.clip(v, 0.0, 1.0))
+
+    metallic = value("Metallic") or 0.0
+    transmission = value("Transmission Weight") or 0.0
+    info.transmission = (1.0 - metallic) * transmission
+    alpha = shader.inputs.get("Alpha")
+    if alpha is not None:
+        _opacity(material, alpha, info, warnings, pending=pending)
+    if metallic >= 0.5:
+        warnings.add(f"Material '{material.name}' is metallic ({metallic:.2g}): photons "
+                     "reflect off it diffusely with its base colour (Cycles: a glossy "
+                     "lobe), and its own lightmap holds the light it receives (Cycles' "
+                     "DIFFUSE bake of a metal is black)")
+    if info.transmission > 0:
+        warnings.add(f"Material '{material.name}' transmits ({info.transmission:.2g}): "
+                     "photons pass straight through it, tinted by its base colour, as "
+                     "through a thin pane (no refraction, no Fresnel reflection)")
+
+
+def _opacity(material, socket, info, warnings, invert=False, pending=None):
+    """MaterialInfo.opacity (and opacity_texture) from an Alpha-like input ``socket``
+    (``invert``: the socket is the transparent share, as a Mix Shader's factor towards
+    a Transparent BSDF): a constant, or an image texture's Alpha output (through its UV
+    Map node or the render layer). Any other source: with a ``pending`` list, Cycles'
+    evaluation of it (operators/albedo_bake.py, traced as an alpha texture); else the
+    socket's own value, and a warning."""
+    from . import albedo_nodes
+    source = albedo_nodes._source(socket)
+    value = float(np.clip(socket.default_value, 0.0, 1.0))
+    value = 1.0 - value if invert else value
+    if source is None:
+        info.opacity *= value  # times a Transparent mix's around it, if any
+        return
+    node = source.node
+    alpha = None
+    if node.type == "TEX_IMAGE" and source.identifier == "Alpha" and node.image is not None:
+        vector = albedo_nodes._source(node.inputs["Vector"])
+        if vector is None or vector.node.type == "UVMAP":
+            alpha = _image_alpha(node.image)
+            uv_map = vector.node.uv_map if vector is not None else ""
+    if alpha is None:
+        warning = (f"Material '{material.name}': its transparency comes from "
+                   f"'{node.name}', which the bake cannot follow (it follows an image "
+                   f"texture's Alpha through its UV map); it is baked with opacity "
+                   f"{info.opacity * value:.3g}")
+        missing = node.type == "TEX_IMAGE" and (node.image is None
+                                                or image_problem(node.image) is not None)
+        if pending is not None and not missing:
+            from . import albedo_bake
+            pending.append(albedo_bake.pending(material, warning, kind="opacity",
+                                               socket=socket, invert=invert))
+            return  # the opacity is the baked texture's (info.opacity stays a factor)
+        info.opacity *= value
+        warnings.add(warning)
+        return
+    alpha = (1.0 - alpha) if invert else alpha
+    if info.opacity_texture is None:
+        info.opacity_texture, info.opacity_uv_map = alpha, uv_map
+    elif info.opacity_texture.shape == alpha.shape and info.opacity_uv_map == uv_map:
+        info.opacity_texture = info.opacity_texture * alpha
+    else:
+        warnings.add(f"Material '{material.name}': two alpha textures of different sizes "
+                     "or UV maps; the bake follows the first")
+
+
+def _image_alpha(image):
+    """(h, w) float32 alpha of ``image`` in [0, 1] (1 where it has no alpha, or its
+    Alpha Mode is None), or None without pixels."""
+    if image_problem(image) is not None:
+        return None
+    w, h = image.size
+    if image.channels < 4 or getattr(image, "alpha_mode", "STRAIGHT") == "NONE":
+        return np.ones((h, w), np.float32)
+    buf = np.empty(w * h * image.channels, dtype=np.float32)
+    image.pixels.foreach_get(buf)
+    alpha = buf.reshape(h, w, image.channels)[..., 3]
+    return np.clip(np.nan_to_num(alpha, nan=1.0), 0.0, 1.0).astype(np.float32)
+
+
+def _scalar(shader, name, default, warnings, material):
+    socket = shader.inputs.get(name)
+    if socket is None:
+        return default
+    if socket.is_linked:
+        warnings.add(f"Material '{material.name}': its {name} is linked to a node; the "
+                     f"bake uses the socket's own value {socket.default_value:.3g}")
+    return float(socket.default_value)
+
+
+def read_brdf(material, info, warnings):
+    """The material's BRDF for specular 'VIEW' (gpu_passes.view_gather.Brdf): the
+    Principled BSDF's base colour, metallic, roughness, IOR, specular IOR level and tint;
+    the Glossy BSDF's colour and roughness; anything else diffuse of ``info.albedo``. The
+    colour is the albedo the tracer uses (an image texture's mean colour)."""
+    from ..gpu_passes.view_gather import Brdf
+    from .material import original_surface_shader
+
+    color = tuple(float(v) for v in info.albedo)
+    if info.texture is not None:
+        color = tuple(float(v) for v in np.asarray(info.texture, np.float64).reshape(-1, 3).mean(axis=0))
+    shader = original_surface_shader(material) if material is not None else None
+    if shader is None:
+        return Brdf("DIFFUSE", color)
+    if shader.type == "BSDF_PRINCIPLED":
+        tint = shader.inputs.get("Specular Tint")
+        tint = tuple(float(v) for v in tint.default_value[:3]) if tint is not None and \
+            hasattr(tint.default_value, "__len__") else (1.0, 1.0, 1.0)
+        return Brdf("PRINCIPLED", color,
+                    metallic=_scalar(shader, "Metallic", 0.0, warnings, material),
+                    roughness=_scalar(shader, "Roughness", 0.5, warnings, material),
+                    ior=_scalar(shader, "IOR", 1.5, warnings, material),
+                    specular_level=_scalar(shader, "Specular IOR Level", 0.5, warnings, material),
+                    specular_tint=tint)
+    if shader.type in ("BSDF_GLOSSY", "BSDF_ANISOTROPIC"):
+        return Brdf("GLOSSY", color,
+                    roughness=_scalar(shader, "Roughness", 0.5, warnings, material))
+    return Brdf("DIFFUSE", color)
+
+
+def _coat(info, brdf):
+    """A Principled BSDF's dielectric specular layer (Specular IOR Level > 0, Blender's
+    default 0.5) reflects light the base colour alone does not: Cycles reflects E(mu)
+    of the light arriving at incidence mu off the layer and attenuates the base by the
+    layer's albedo on the outgoing side, base (1 - E_avg) of any light. The photons of
+    a DIFFUSE bake bounce diffusely with that albedo per hit (MaterialInfo.coat, a
+    ggx.coat_table row; photon_tracing applies it).
+    Metals and glass keep their base colour (they are named in the warnings)."""
+    from ..engine import ggx
+
+    if brdf.kind != "PRINCIPLED" or brdf.metallic > 0 or info.transmission > 0:
+        return
+    info.coat = ggx.principled_coat(brdf.roughness, brdf.ior, brdf.specular_level,
+                                    brdf.specular_tint)
+
+
+class MaterialTable:
+    """Materials of the scene, each analysed once."""
+
+    view = False  # specular 'VIEW': also read each material's BRDF (read_brdf)
+
+    def __init__(self, warnings):
+        self.warnings = warnings
+        self.infos = []
+        self._index = {}
+        # index -> albedo_bake._Pending: colours for Cycles to evaluate
+        # (albedo_bake.bake_pending, which the bake calls once the meshes are read).
+        self.pending = {}
+        self.pending_emission = {}  # the same for emissions no graph follows
+        self.pending_opacity = {}   # ... and for alpha no image texture gives
+
+    def index_of(self, material):
+        """The index of a material already read, or None."""
+        return self._index.get(material.name if material is not None else None)
+
+    def index(self, material):
+        key = material.name if material is not None else None
+        if key not in self._index:
+            self._index[key] = len(self.infos)
+            pend = []
+            info = _physical_albedo(analyse_material(material, self.warnings, pend),
+                                    self.warnings)
+            for p in pend:
+                table = {"albedo": self.pending, "emission": self.pending_emission,
+                         "opacity": self.pending_opacity}[p.kind]
+                table[self._index[key]] = p
+            brdf = read_brdf(material, info, self.warnings)
+            if self.view:
+                info.brdf = brdf
+            else:
+                _coat(info, brdf)
+            self.infos.append(info)
+        return self._index[key]
+
+
+def light_node_factor(name, light, warnings):
+    """(3,) what a light's node tree multiplies its power by in Cycles (measured:
+    tests/test_light_nodes.py): the Emission node's Strength times its Color (a constant,
+    an RGB node or a Blackbody node of constant temperature); nothing linked to the Light
+    Output emits nothing. Other nodes: their socket's own value, and a warning. Eevee
+    ignores light nodes; the bake follows Cycles."""
+    from . import albedo_nodes
+    tree = light.node_tree if getattr(light, "use_nodes", False) else None
+    if tree is None:
+        return np.ones(3)
+    outputs = [n for n in tree.nodes if n.type == "OUTPUT_LIGHT"]
+    active = [n for n in outputs if getattr(n, "is_active_output", True)
+              and getattr(n, "target", "ALL") in ("ALL", "CYCLES")]
+    output = (active or outputs or [None])[0]
+    source = albedo_nodes._source(output.inputs["Surface"]) if output is not None else None
+    if source is None:
+        warnings.add(f"Light '{name}': its node tree has nothing linked to the Light "
+                     "Output's Surface, so it emits nothing (as in Cycles)")
+        return np.zeros(3)
+    node = source.node
+    if node.type != "EMISSION":
+        warnings.add(f"Light '{name}': its node tree's surface is '{node.name}', not an "
+                     "Emission node; it is baked with its own colour and power")
+        return np.ones(3)
+
+    def constant(socket, what):
+        feed = albedo_nodes._source(socket)
+        if feed is None:
+            return _socket_value(socket)
+        if feed.node.type in ("RGB", "VALUE"):
+            return _socket_value(feed.node.outputs[0])
+        if feed.node.type == "BLACKBODY" and albedo_nodes._source(
+                feed.node.inputs["Temperature"]) is None:
+            return tuple(blackbody(feed.node.inputs["Temperature"].default_value))
+        warnings.add(f"Light '{name}': the {what} of its Emission node comes from "
+                     f"'{feed.node.name}', which the bake cannot follow; the socket's own "
+                     "value is used")
+        return _socket_value(socket)
+
+    color = np.array(constant(node.inputs["Color"], "Color"), np.float64)
+    strength = constant(node.inputs["Strength"], "Strength")[0]
+    return np.maximum(color * strength, 0.0)
+
+
+def blackbody(kelvin):
+    """(3,) linear Rec.709 colour of a black body at ``kelvin``, at luminance 1: the
+    Planckian locus's chromaticity (Kang et al. 2002 cubic fits, 1667-25000 K; clamped
+    to that range) to XYZ with Y = 1, then to Rec.709. Cycles' Blackbody node gives the
+    same within 0.3 % (tests/test_light_nodes.py)."""
+    t = float(np.clip(kelvin, 1667.0, 25000.0))
+    if t <= 4000.0:
+        x = -0.2661239e9 / t ** 3 - 0.2343589e6 / t ** 2 + 0.8776956e3 / t + 0.179910
+    else:
+        x = -3.0258469e9 / t ** 3 + 2.1070379e6 / t ** 2 + 0.2226347e3 / t + 0.240390
+    if t <= 2222.0:
+        y = -1.1063814 * x ** 3 - 1.34811020 * x ** 2 + 2.18555832 * x - 0.20219683
+    elif t <= 4000.0:
+        y = -0.9549476 * x ** 3 - 1.37418593 * x ** 2 + 2.09137015 * x - 0.16748867
+    else:
+        y = 3.0817580 * x ** 3 - 5.87338670 * x ** 2 + 3.75112997 * x - 0.37001483
+    xyz = np.array([x / y, 1.0, (1.0 - x - y) / y])
+    to_rec709 = np.array([[3.2404542, -1.5371385, -0.4985314],
+                          [-0.9692660, 1.8760108, 0.0415560],
+                          [0.0556434, -0.2040259, 1.0572252]])
+    return np.maximum(to_rec709 @ xyz, 0.0)
