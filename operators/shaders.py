@@ -9,7 +9,6 @@ import bpy
 import numpy as np
 
 from ..engine.bake_run import MaterialInfo
-from ..engine.errors import BakeError  # noqa: F401
 
 DEFAULT_ALBEDO = (0.8, 0.8, 0.8)  # what Blender renders an object without material with
 
