@@ -51,7 +51,15 @@ def test_resolution_8192_atlas_texel_maps_gather():
     t0 = time.perf_counter()
     job._read_scene()
     job._build_uvs()
-    job._texel_maps()
+    try:
+        job._texel_maps()
+    except BakeError as refused:
+        # engine/memory.py refuses what would not fit (~18 GB here): a machine whose
+        # other work leaves less cannot run this case (tests/test_memory.py checks the
+        # refusal itself).
+        if "memory" not in str(refused):
+            raise
+        pytest.skip(f"not enough memory free for an 8192² bake now: {refused}")
     t1 = time.perf_counter()
     maps = job.groups[0].maps
     covered = maps.surface_id > 0
