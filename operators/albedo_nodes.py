@@ -12,6 +12,7 @@ node; the caller then bakes the socket's own colour and says so."""
 import numpy as np
 
 from ..engine import albedo_graph
+from .material import _source_skipping_reroutes
 
 RAMP_POINTS = 1025  # a Color Ramp sampled at this many positions, interpolated linearly
 
@@ -28,17 +29,8 @@ class Unsupported(Exception):
 
 def _source(socket):
     """The output socket feeding input ``socket`` (reroutes and muted links skipped), or
-    None."""
-    while socket.is_linked:
-        link = socket.links[0]
-        if getattr(link, "is_muted", False) or not getattr(link, "is_valid", True):
-            return None
-        node = link.from_node
-        if node.bl_idname == "NodeReroute":
-            socket = node.inputs[0]
-            continue
-        return link.from_socket
-    return None
+    None: material.py's walk, muted links counted."""
+    return _source_skipping_reroutes(socket, muted=True)
 
 
 def _const(socket):

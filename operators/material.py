@@ -75,10 +75,14 @@ def _find_output(tree):
     return None
 
 
-def _source_skipping_reroutes(socket):
-    """The output socket that really feeds ``socket`` (an input), or None."""
+def _source_skipping_reroutes(socket, muted=False):
+    """The output socket that really feeds ``socket`` (an input), or None; with
+    ``muted``, a muted or invalid link on the way feeds nothing (what a render sees,
+    albedo_nodes' reading)."""
     while socket is not None and socket.is_linked:
         link = socket.links[0]
+        if muted and (getattr(link, "is_muted", False) or not getattr(link, "is_valid", True)):
+            return None
         if link.from_node.bl_idname == "NodeReroute":
             socket = link.from_node.inputs[0]
             continue
