@@ -2,8 +2,16 @@
 its direct irradiance at surface points (next-event estimation). Pure numpy.
 
 Conventions (docs/physics.md; measured against Cycles by tests/test_bake.py): a point light of power P emits P
-watts isotropically (a radius r > 0 makes it a uniform-radiance sphere, still P in
-total); a spot is that point light masked by Cycles' cone attenuation; an area light
+watts isotropically. A radius r > 0 is Cycles' Soft Falloff (Blender's default) or,
+with Soft Falloff off, a uniform-radiance sphere of radius r. The sphere lights a point
+at distance d outside it exactly as the point light does (P cos / (4 pi d^2)); Soft
+Falloff is Cycles' disk of radius r facing each lit point, of the sphere's radiance
+P / (4 pi^2 r^2), which gives P cos / (4 pi (d^2 + r^2)): the point light's irradiance
+times d^2 / (d^2 + r^2), less light near the lamp and less in all (measured in Cycles
+5.0: a floor 1 m under r = 0.3 reads 0.92 of the point light at its centre, and the
+sphere 1.000; ``soft_falloff_weight``). Neither blocks light: Cycles' rays pass through
+a lamp, so the closed room's indirect light is the same for r = 0 and a sphere of
+r = 0.3 (to 0.04 %, measured). A spot is that point light masked by Cycles' cone attenuation; an area light
 emits P one-sided, Lambertian, towards its local -Z; a sun of strength S gives S W/m^2
 on a plane facing it; an emitting mesh triangle of radiance L emits 2 pi L A (both
 sides). Colour multiplies the flux per RGB channel.
@@ -37,7 +45,8 @@ class Light:
     shines along local -Z). radius: point/spot soft size. spot_size: full cone angle
     (radians). size/size_y: area extents (DISK/ELLIPSE: diameters). spread: an area
     light's full spread angle (radians; pi: a plain Lambertian emitter). angle: sun's
-    full angular diameter (radians).
+    full angular diameter (radians). soft_falloff: a point/spot light's radius is Cycles'
+    Soft Falloff disk (Blender's default, ``use_soft_falloff``) rather than a sphere.
     """
     name: str
     kind: str
@@ -51,6 +60,23 @@ class Light:
     size_y: float = 1.0
     angle: float = 0.0
     spread: float = math.pi
+    soft_falloff: bool = False
+
+
+def soft_r2(light):
+    """r^2 of a point/spot light whose radius is a Soft Falloff disk; 0 for every other
+    light (the photons' first hit is then weighted by ``soft_falloff_weight``)."""
+    if light.kind in ("POINT", "SPOT") and light.soft_falloff and light.radius > 0:
+        return float(light.radius) ** 2
+    return 0.0
+
+
+def soft_falloff_weight(dist_sq, r2):
+    """d^2 / (d^2 + r^2): what Cycles' Soft Falloff disk of radius r delivers at distance
+    d from the lamp, relative to the point light (a source of radiance L subtending a
+    cone of half-angle a, all above the horizon, gives pi L sin^2(a) cos: for the disk
+    facing the point sin^2(a) = r^2 / (d^2 + r^2), for the sphere r^2 / d^2)."""
+    return dist_sq / (dist_sq + r2)
 
 
 @dataclass
@@ -349,9 +375,12 @@ def sample_photons(light, n, rng, scene_center=None, scene_radius=1.0):
     n = int(n)
     flux = np.broadcast_to(emitted_flux(light, scene_center, scene_radius) / max(n, 1), (n, 3)).copy()
     pos, axes = _frame(light)
+    # A Soft Falloff lamp's photons leave its centre (its disk faces whatever it lights;
+    # the photon tracer weights their first hit by soft_falloff_weight).
+    sphere_r = 0.0 if soft_r2(light) else light.radius
     if light.kind == "POINT":
         d = uniform_sphere(n, rng)
-        return _sphere_origins(pos, light.radius, d, rng), d, flux
+        return _sphere_origins(pos, sphere_r, d, rng), d, flux
     if light.kind == "SPOT":
         # Rejection on the cone: directions uniform in the cone, kept with probability
         # att, so every survivor carries the same flux (the attenuation is importance
@@ -369,7 +398,7 @@ def sample_photons(light, n, rng, scene_center=None, scene_radius=1.0):
         cos_t = np.concatenate(kept)[:n]
         u1 = (1 - cos_t) / (1 - c) if c < 1 else np.zeros(n)
         d = _cone_directions(axis, c, u1, rng.random(n))
-        return _sphere_origins(pos, light.radius, d, rng), d, flux
+        return _sphere_origins(pos, sphere_r, d, rng), d, flux
     if light.kind == "AREA":
         origins = _area_points(light, rng.random(n), rng.random(n))
         normal = _area_geometry(light)[3]
@@ -472,7 +501,9 @@ def _blocks(m, samples):
 
 
 def _point_like(light, p, n, visible, rng, samples):
-    """Point / spot light: exact for radius 0, cone sampling of the sphere otherwise."""
+    """Point / spot light: exact for radius 0, otherwise cone sampling of the sphere, or
+    of the Soft Falloff disk facing each point (the cone it subtends: sin a = r /
+    sqrt(d^2 + r^2)), both of radiance P / (4 pi^2 r^2) as in Cycles."""
     pos, axes = _frame(light)
     power = np.asarray(light.color_power, dtype=np.float64)
     to_light = pos - p
@@ -491,24 +522,36 @@ def _point_like(light, p, n, visible, rng, samples):
             vis[active] = visible(p[active], l[active], dist[active])
         return e * vis[:, None]
     r = light.radius
-    # Uniform-radiance sphere: L = P / (4 pi^2 r^2); sample the cone it subtends.
+    soft = soft_r2(light) > 0
+    # Uniform radiance L = P / (4 pi^2 r^2) on the sphere or the disk; sample the cone it
+    # subtends.
     radiance = power / (4 * math.pi ** 2 * r * r)
-    inside = dist <= r
-    sin_a = np.minimum(1.0, r / np.maximum(dist, 1e-300))
+    if soft:
+        inside = dist <= 0.0
+        sin_a = r / np.sqrt(dist * dist + r * r)
+    else:
+        inside = dist <= r
+        sin_a = np.minimum(1.0, r / np.maximum(dist, 1e-300))
     cos_a = np.sqrt(np.maximum(0.0, 1 - sin_a ** 2))
     axis = to_light / np.maximum(dist, 1e-300)[:, None]
     u = _stratified(m, samples, 2, rng)
     idx = np.repeat(np.arange(m), samples)
     d = _cone_directions(axis[idx], np.repeat(cos_a, samples), u[:, :, 0].ravel(), u[:, :, 1].ravel())
     cos = np.einsum("ij,ij->i", d, n[idx])
-    # Distance to the near side of the sphere along d.
     dc = np.einsum("ij,ij->i", d, axis[idx]) * dist[idx]
-    disc = np.maximum(0.0, r * r - (dist[idx] ** 2 - dc ** 2))
-    t = np.maximum(0.0, dc - np.sqrt(disc))
+    if soft:
+        # Distance to the disk through the lamp's centre, facing the point.
+        t = dist[idx] ** 2 / np.maximum(dc, 1e-300)
+    else:
+        # Distance to the near side of the sphere along d.
+        disc = np.maximum(0.0, r * r - (dist[idx] ** 2 - dc ** 2))
+        t = np.maximum(0.0, dc - np.sqrt(disc))
     w = np.maximum(cos, 0.0)
     if light.kind == "SPOT":
-        # Cycles attenuates by the direction from the light centre to the point.
-        w = w * np.repeat(spot_attenuation(light, axis @ axes[:, 2]), samples)
+        # Cycles attenuates each sample by its own direction, from the point it samples
+        # on the sphere or disk to the lit point (kernel/light/spot.h: -ls->D), so the
+        # cone's edge softens with the radius.
+        w = w * spot_attenuation(light, d @ axes[:, 2])
     active = (w > 0) & ~inside[idx]
     vis = np.zeros(w.shape[0], dtype=bool)
     if active.any():

@@ -341,17 +341,32 @@ def _sources(scene, lights, emitters, daylight=None):
         out.extend(daylight.sources(scene))
     for light in lights:
         out.append((light.name, _lights.emitted_flux(light, center, radius),
-                    lambda n, rng, l=light: _lights.sample_photons(l, n, rng, center, radius)))
+                    _LightSampler(light, center, radius)))
     for em in emitters:
         out.append((em.name, _lights.emitter_flux(em),
                     lambda n, rng, e=em: _lights.sample_emitter_photons(e, n, rng, eps)))
     return out
 
 
+class _LightSampler:
+    """A light's photons, ``sampler(n, rng)`` -> (origins, directions, flux);
+    ``soft_r2``: r^2 of a Soft Falloff lamp (lights.soft_r2), whose photons' first hit
+    the tracer weights by lights.soft_falloff_weight; 0 for every other light."""
+
+    def __init__(self, light, center, radius):
+        self.light, self.center, self.radius = light, center, radius
+        self.soft_r2 = _lights.soft_r2(light)
+
+    def __call__(self, n, rng):
+        return _lights.sample_photons(self.light, n, rng, self.center, self.radius)
+
+
 def _emit_chunk(sources, counts, starts, lo, hi, rng):
     """Photons with global indices [lo, hi): each source emits its share of that range,
-    scaled so a source's photons together carry its flux."""
-    o, d, f = [], [], []
+    scaled so a source's photons together carry its flux. Returns (origins, directions,
+    flux, soft_r2): soft_r2 per photon (r^2 of a Soft Falloff lamp, else 0), or None
+    where no photon of the chunk comes from such a lamp."""
+    o, d, f, r2 = [], [], [], []
     for (name, _, sampler), count, start in zip(sources, counts, starts):
         a, b = max(lo, start), min(hi, start + count)
         if b <= a:
@@ -360,42 +375,15 @@ def _emit_chunk(sources, counts, starts, lo, hi, rng):
         o.append(oo)
         d.append(dd)
         f.append(ff * ((b - a) / count))
+        r2.append(np.full(b - a, float(getattr(sampler, "soft_r2", 0.0))))
     if not o:
         z = np.zeros((0, 3))
-        return z, z, z
+        return z, z, z, None
+    r2 = np.concatenate(r2)
+    r2 = r2 if (r2 > 0).any() else None
     if len(o) == 1:
-        return o[0], d[0], f[0]
-    return np.concatenate(o), np.concatenate(d), np.concatenate(f)
-
-
-def light_spheres(lights):
-    """(centre, radius) of every point/spot light with a radius. Cycles' bounce rays end
-    on such a light's sphere (they collect its emission, which the photons already
-    carry, and nothing behind it), so a bounced photon that meets one is absorbed: the
-    sphere takes its share of the indirect light (docs/physics.md; the point light of
-    radius 0.2 in tests/test_bake.py matches Cycles' total to 0.978)."""
-    out = []
-    for light in lights:
-        if light.kind in ("POINT", "SPOT") and light.radius > 0:
-            m = np.asarray(light.matrix_world, dtype=np.float64).reshape(4, 4)
-            out.append((m[:3, 3].copy(), float(light.radius)))
-    return out
-
-
-def _blocked_by_spheres(origins, directions, dist, spheres):
-    """True where the ray meets one of the spheres before distance ``dist``."""
-    blocked = np.zeros(origins.shape[0], dtype=bool)
-    for centre, radius in spheres:
-        oc = origins - centre
-        b = np.einsum("ij,ij->i", oc, directions)
-        c = np.einsum("ij,ij->i", oc, oc) - radius * radius
-        disc = b * b - c
-        ok = disc >= 0
-        root = np.sqrt(np.where(ok, disc, 0.0))
-        t0, t1 = -b - root, -b + root
-        t = np.where(t0 > 0, t0, t1)
-        blocked |= ok & (t > 0) & (t < dist)
-    return blocked
+        return o[0], d[0], f[0], r2
+    return np.concatenate(o), np.concatenate(d), np.concatenate(f), r2
 
 
 def _column_sums(x):
@@ -406,8 +394,10 @@ def _column_sums(x):
 
 
 def _trace_chunk(scene, origins, directions, flux, max_bounces, store_first_hit, rng, deposits,
-                 eps, stats, spheres=(), dir_sink=None, sum_sink=None):
-    """Trace one chunk (``dir_sink``: a photon_dirs.ChunkSink that also gets every
+                 eps, stats, soft_r2=None, dir_sink=None, sum_sink=None):
+    """Trace one chunk (``soft_r2``: per photon, r^2 of the Soft Falloff lamp it left,
+    0 for the others, or None: the first hit's flux is weighted by
+    lights.soft_falloff_weight of its distance; ``dir_sink``: a photon_dirs.ChunkSink that also gets every
     deposit's incoming direction, or None; ``sum_sink``: a directional.ChunkSink that
     gets them too, and with its ``first_hits`` the first hits that are not deposited);
     appends (image, texel indices, flux, in half A) to ``deposits``
@@ -449,8 +439,12 @@ def _trace_chunk(scene, origins, directions, flux, max_bounces, store_first_hit,
         stats["cast_seconds"] += time.perf_counter() - cast_start
         stats["rays"] += origins.shape[0]
         hit = tri >= 0
-        if bounces >= 1 and spheres:
-            hit &= ~_blocked_by_spheres(origins, directions, np.where(hit, dist, np.inf), spheres)
+        if bounces == 0 and soft_r2 is not None:
+            # The photons left the lamp's centre: dist is the distance to it.
+            d2 = np.where(hit, dist, 0.0) ** 2
+            soft = soft_r2 > 0
+            flux = flux * np.where(soft, _lights.soft_falloff_weight(d2, np.where(soft, soft_r2, 1.0)),
+                                   1.0)[:, None]
         p = directions * dist[:, None]
         p += origins
         if not hit.all():
@@ -592,7 +586,7 @@ def _run_chunk(k):
     key = (k,) if not job.get("round_index") else (k, job["round_index"])
     rng = np.random.default_rng(np.random.SeedSequence(int(job["seed"]), spawn_key=key))
     lo, hi = k * CHUNK, min(job["total"], (k + 1) * CHUNK)
-    o, d, f = _emit_chunk(job["sources"], job["counts"], job["starts"], lo, hi, rng)
+    o, d, f, r2 = _emit_chunk(job["sources"], job["counts"], job["starts"], lo, hi, rng)
     account = (job["max_bounces"] + 1, 3)
     deposits, stats = [], {"rays": 0, "deposits": 0, "cast_seconds": 0.0,
                            "deposited_by_bounce": np.zeros(account),
@@ -605,7 +599,7 @@ def _run_chunk(k):
     if job.get("directional"):
         sum_sink = _directional.ChunkSink(first_hits=job["directional"] == 2)
     _trace_chunk(job["scene"], o, d, f, job["max_bounces"], job["store_first_hit"], rng,
-                 deposits, job["eps"], stats, job["spheres"], dir_sink=sink, sum_sink=sum_sink)
+                 deposits, job["eps"], stats, r2, dir_sink=sink, sum_sink=sum_sink)
     packed = _pack_deposits(deposits, job["scene"].image_sizes)
     reduced = photon_sums.reduce_chunk(packed, job["scene"].image_sizes, job["flux_exp"],
                                        job["sq_exp"], _lights.LUMINANCE)
@@ -814,7 +808,7 @@ def trace_chunks(scene, lights, emitters, photons, max_bounces, seed, store_firs
     _WORKER.update(scene=scene, sources=p.sources, counts=p.counts, starts=p.starts,
                    total=p.total, seed=seed, max_bounces=int(max_bounces),
                    store_first_hit=store_first_hit,
-                   eps=EPS_RELATIVE * float(scene.scene_radius), spheres=light_spheres(lights),
+                   eps=EPS_RELATIVE * float(scene.scene_radius),
                    round_index=int(round_index), flux_exp=p.flux_exp, sq_exp=p.sq_exp,
                    directions=int(directions), directional=int(directional))
 

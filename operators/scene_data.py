@@ -428,7 +428,9 @@ def read_lights(view_layer, warnings, portals=False):
             spot_blend=float(getattr(light, "spot_blend", 0.0)),
             shape=shape, size=float(size), size_y=float(size_y),
             angle=float(getattr(light, "angle", 0.0)),
-            spread=float(light.spread) if light.type == "AREA" else np.pi))
+            spread=float(light.spread) if light.type == "AREA" else np.pi,
+            soft_falloff=bool(getattr(light, "use_soft_falloff", True))
+            if light.type in ("POINT", "SPOT") else False))
     return result
 
 

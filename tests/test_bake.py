@@ -20,7 +20,7 @@ from photon_gather.engine.lights import LUMINANCE
 from photon_gather.operators import pipeline
 from photon_gather.operators.properties import to_settings
 from devkit import scenes
-from support.bake_helpers import (area_total, bake_error, closed_room, configure,
+from support.bake_helpers import (area_total, bake_error, closed_room, configure, cycles_agreement,
                                   file_state, lightmap_and_maps,
                                   make_emitter, make_light, room_agreement, select_only,
                                   small_scene)
@@ -146,6 +146,62 @@ def test_light_type_matches_cycles(case):
     # samples has ~10-15 % noise per texel on this indirect-only scene, ours ~5 %; 25 %
     # bounds their sum with room, and a wrong light shape or direction gives > 40 %.
     assert rel_rmse < 0.25, (case, rel_rmse)
+
+
+LAMP_RADIUS_CASES = {
+    # (kind, Soft Falloff, height, lighting): r = 0.3, the lamp 0.4 m under the ceiling
+    # (point) or 0.7 m over the floor (a 2-rad spot, blend 0.3, pointing down).
+    "point_soft_indirect": ("POINT", True, 1.6, "INDIRECT"),
+    "point_soft_full": ("POINT", True, 1.6, "FULL"),
+    "point_sphere_indirect": ("POINT", False, 1.6, "INDIRECT"),
+    "spot_soft_full": ("SPOT", True, 0.7, "FULL"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(LAMP_RADIUS_CASES))
+def test_a_lamp_with_a_radius_lights_the_room_as_cycles(case):
+    """A point or spot light of radius 0.3 m close to a wall, with Soft Falloff (Blender's
+    default: Cycles' disk facing each lit point, P cos / (4 pi (d^2 + r^2))) and without
+    (a sphere: exactly the point light's irradiance outside it), against Cycles per
+    texel. Neither lamp blocks light (Cycles' rays pass through it). Before (the radius
+    baked as a sphere that absorbed bounced photons, the spot attenuated by its centre's
+    direction; this test on the old code), energy / RMSE / the ceiling within 0.6 m of
+    the lamp: soft INDIRECT 0.948 / 10.2 % / 0.845, soft FULL 1.043 / 19.1 % / 1.237,
+    the sphere INDIRECT 0.839 / 18.9 % / 0.753, the spot FULL 1.026 / 38.5 % / 0.714.
+    After: 0.997-0.999, 3.6-10.3 %, 1.000-1.021. Bounds: energy within 2.5 % (both totals'
+    Monte Carlo error below 1 %), the ceiling near the lamp within 6 % (26 interior
+    texels of ~7 % noise each: ~1.5 % on their mean), RMSE below 15 % (Cycles' own noise
+    at 128 samples is most of the 7-10 % here)."""
+    kind, soft, z, lighting = LAMP_RADIUS_CASES[case]
+    objects = closed_room()
+    if kind == "POINT":
+        lamp = make_light("POINT", location=(-0.3, -0.2, z), power=200.0, radius=0.3)
+    else:
+        lamp = make_light("SPOT", location=(-0.3, -0.2, z), power=400.0, radius=0.3,
+                          spot_size=2.0, spot_blend=0.3)
+    lamp.data.use_soft_falloff = soft
+    res = 48
+    configure(resolution=res, uv_source="GENERATE")
+    select_only(objects)
+    assert bpy.ops.photon_gather.unwrap() == {"FINISHED"}
+    passes = ("DIRECT", "INDIRECT") if lighting == "FULL" else ("INDIRECT",)
+    ref, covered = cycles_bake(objects, "PhotonLightmap", res, res, samples=128,
+                               pass_filter=passes, diffuse_bounces=12, max_bounces=12)
+    configure(uv_source="EXISTING", photons=300_000, keep_debug_maps=True,
+              lighting=lighting, seed=1)
+    assert bpy.ops.photon_gather.bake() == {"FINISHED"}
+    ratio, rel_rmse, _ = room_agreement(objects[0], ref, covered)
+    ours, ids, area = lightmap_and_maps(objects[0])
+    position = images_mod.read_pixels(
+        bpy.data.images[objects[0].photon_gather.lightmap.name + "_position"])[..., :3]
+    near = ((ids > 0) & covered & noise_mod.interior_texels(ids) & (position[..., 2] > 1.99)
+            & (np.hypot(position[..., 0] + 0.3, position[..., 1] + 0.2) < 0.6))
+    ceiling, _ = cycles_agreement(ours, ref, near, area)
+    print(f"{case}: energy ratio {ratio:.4f}, RMSE {rel_rmse:.3f}, the ceiling near the "
+          f"lamp {ceiling:.4f} ({int(near.sum())} texels)")
+    assert ratio == pytest.approx(1.0, abs=0.025), case
+    assert ceiling == pytest.approx(1.0, abs=0.06), case
+    assert rel_rmse < 0.15, case
 
 
 def test_full_lighting_matches_cycles_direct_plus_indirect():

@@ -196,6 +196,99 @@ def test_direct_sphere_light_matches_point_formula():
     assert se < 0.01 * P / (4 * math.pi * d * d)  # stratification keeps it useful
 
 
+@pytest.mark.parametrize("tilt_deg", [0.0, 40.0])
+def test_direct_soft_falloff_lamp_is_cycles_disk_facing_the_point(tilt_deg):
+    """Cycles' Soft Falloff (Blender's default for a point light with a radius): a disk of
+    radius r through the lamp, facing the lit point, of radiance P / (4 pi^2 r^2). Its
+    cone (sin^2 a = r^2 / (d^2 + r^2)) lies above the horizon, so E = pi L sin^2(a) cos =
+    P cos / (4 pi (d^2 + r^2)): for r = d half the point light's. Measured in Cycles 5.0
+    (DIRECT bake of a floor 1 m under the lamp, r = 0.3): 0.921 of the point light over
+    the texels within 0.3 m of the centre, where this formula gives 0.917 on axis (the
+    sphere: 1.0000). A plane tilted by 40 degrees checks the cosine."""
+    P, d, r = 30.0, 0.5, 0.5
+    t = math.radians(tilt_deg)
+    light = L.Light("p", "POINT", (P, P, P), matrix_world=rot_x(0, (0, 0, d)), radius=r,
+                    soft_falloff=True)
+    pts = np.zeros((2000, 3))
+    nrm = np.tile([0.0, math.sin(t), math.cos(t)], (2000, 1))
+    e = L.direct_irradiance(light, pts, nrm, always, np.random.default_rng(6), samples=16)
+    exact = P * math.cos(t) / (4 * math.pi * (d * d + r * r))
+    se = _mc_check(e[:, 0], exact)
+    assert se < 0.01 * exact
+    # The shadow rays end on the disk: a blocker between it and the point is seen, the
+    # lamp's far side is not (the disk passes through its centre).
+    seen = []
+    L.direct_irradiance(light, pts[:4], nrm[:4], lambda o, dd, m: seen.append(m) or always(o, dd, m),
+                        np.random.default_rng(0))
+    reach = np.concatenate(seen)
+    assert reach.min() >= d - 1e-12 and reach.max() <= math.hypot(d, r) * 1.001
+
+
+@pytest.mark.parametrize("soft", [True, False])
+def test_direct_spot_with_a_radius_attenuates_each_sample_by_its_own_direction(soft):
+    """Cycles' spot with a radius (kernel/light/spot.h) attenuates each light sample by
+    the direction from the point it samples on the disk or sphere to the lit point, so
+    the cone's edge softens with the radius. Checked at the cone's edge against an
+    independent quadrature of the disk / the visible sphere (a 400 x 400 grid in
+    (cos, azimuth) of the cone the lamp subtends), and against the centre-direction rule
+    it replaced (which reads 0 or full there). Measured in a closed room against Cycles
+    (spot of 2 rad, blend 0.3, r = 0.3, 0.7 m over the floor): the floor's RMSE 11 % with
+    the centre's direction, 4.3 % with the sample's (0 radius: 2.9 %)."""
+    P, h, r = 30.0, 1.0, 0.3
+    size, blend = math.radians(60), 0.1
+    light = L.Light("s", "SPOT", (P, P, P), matrix_world=rot_x(0, (0, 0, h)), radius=r,
+                    spot_size=size, spot_blend=blend, soft_falloff=soft)
+    x = h * math.tan(size / 2)  # the floor point on the cone's edge
+    pts = np.tile([x, 0.0, 0.0], (2000, 1))
+    nrm = np.tile([0.0, 0.0, 1.0], (2000, 1))
+    e = L.direct_irradiance(light, pts, nrm, always, np.random.default_rng(8), samples=16)[:, 0]
+    # Quadrature: radiance L att(-d) cos_receiver over the cone of directions.
+    to = np.array([-x, 0.0, h])
+    dist = np.linalg.norm(to)
+    axis = to / dist
+    sin_a = r / math.hypot(dist, r) if soft else r / dist
+    cos_a = math.sqrt(1 - sin_a ** 2)
+    k = 400
+    c = 1 - (np.arange(k) + 0.5) / k * (1 - cos_a)
+    phi = (np.arange(k) + 0.5) / k * 2 * math.pi
+    C, F = np.meshgrid(c, phi, indexing="ij")
+    S = np.sqrt(1 - C * C)
+    u = np.cross(axis, [0.0, 1.0, 0.0])
+    u /= np.linalg.norm(u)
+    v = np.cross(axis, u)
+    d = (C[..., None] * axis + S[..., None] * (np.cos(F)[..., None] * u + np.sin(F)[..., None] * v))
+    att = cycles_spot_att(d[..., 2], size, blend)  # cos of (sample -> point) to -Z = d.z
+    radiance = P / (4 * math.pi ** 2 * r * r)
+    exact = radiance * 2 * math.pi * (1 - cos_a) * np.mean(att * d[..., 2])
+    _mc_check(e, exact)
+    centre_rule = radiance * 2 * math.pi * (1 - cos_a) * np.mean(d[..., 2]) * \
+        cycles_spot_att(np.array([axis[2]]), size, blend)[0]
+    assert abs(centre_rule - exact) > 0.2 * exact  # the check tells the two rules apart
+
+
+def test_soft_falloff_photons_leave_the_centre_and_carry_the_weight():
+    """A Soft Falloff lamp's photons leave its centre (the disk faces whatever they
+    light); the tracer weights each first hit by d^2 / (d^2 + r^2), which is the
+    irradiance ratio of the disk to the point light at that distance. A sphere lamp's
+    photons leave its surface and carry no weight."""
+    pos = (0.2, -0.1, 1.0)
+    soft = L.Light("p", "POINT", (1.0, 1.0, 1.0), matrix_world=rot_x(0, pos), radius=0.3,
+                   soft_falloff=True)
+    sphere = L.Light("p", "POINT", (1.0, 1.0, 1.0), matrix_world=rot_x(0, pos), radius=0.3)
+    spot = L.Light("s", "SPOT", (1.0, 1.0, 1.0), matrix_world=rot_x(0, pos), radius=0.3,
+                   soft_falloff=True)
+    for light in (soft, spot):
+        o, _, _ = L.sample_photons(light, 500, np.random.default_rng(1))
+        np.testing.assert_allclose(o, np.tile(pos, (500, 1)), atol=1e-12)
+        assert L.soft_r2(light) == pytest.approx(0.09)
+    o, _, _ = L.sample_photons(sphere, 500, np.random.default_rng(1))
+    np.testing.assert_allclose(np.linalg.norm(o - np.array(pos), axis=1), 0.3, atol=1e-12)
+    assert L.soft_r2(sphere) == 0.0
+    assert L.soft_r2(L.Light("p", "POINT", (1, 1, 1), soft_falloff=True)) == 0.0  # r = 0
+    d2 = np.array([0.09, 1.0])
+    np.testing.assert_allclose(L.soft_falloff_weight(d2, 0.09), [0.5, 1 / 1.09], rtol=1e-12)
+
+
 def test_direct_disk_area_light_analytic_and_pi_L_limit():
     # Disk of radius R at height h on axis: E = pi L R^2 / (R^2 + h^2), L = P / (pi A).
     P = 50.0
