@@ -358,3 +358,135 @@ def test_sun_through_a_portal_is_s_a_cos():
     # The 2 degree cone changes the mean cosine by < 1e-4; every portal photon enters,
     # with the disc's 10 % floor: noise ~0.1 %; 1 %.
     np.testing.assert_allclose(flux, 4.0 * WINDOW ** 2 * float(-direction[0]), rtol=0.01)
+
+
+# ------------------------------------------------------------------ Light Path in the World
+
+def _light_path_world(lit_branch="lighting", output="Is Camera Ray", group=False):
+    """set_world's HDRI of one bright patch mixed with black by a Light Path output: the
+    HDRI where ``output`` reads 1 (``lit_branch`` "lighting": the HDRI where it reads 0,
+    the usual "the camera sees a backdrop, the scene is lit by the HDRI"). ``group``: the
+    Light Path node sits inside a node group. Returns the World."""
+    rotation = (0.0, 0.0, math.radians(40))
+    world = set_world(image=patch_hdri(*_patch_direction(rotation)), rotation=rotation)
+    tree = world.node_tree
+    out = next(n for n in tree.nodes if n.type == "OUTPUT_WORLD")
+    hdri = out.inputs["Surface"].links[0].from_node
+    black = tree.nodes.new("ShaderNodeBackground")
+    black.inputs["Color"].default_value = (0.0, 0.0, 0.0, 1.0)
+    mix = tree.nodes.new("ShaderNodeMixShader")
+    first, second = (hdri, black) if lit_branch == "lighting" else (black, hdri)
+    tree.links.new(first.outputs[0], mix.inputs[1])
+    tree.links.new(second.outputs[0], mix.inputs[2])
+    tree.links.new(mix.outputs[0], out.inputs["Surface"])
+    if group:
+        inner = bpy.data.node_groups.new("RayType", "ShaderNodeTree")
+        inner.interface.new_socket("Fac", in_out="OUTPUT", socket_type="NodeSocketFloat")
+        lp = inner.nodes.new("ShaderNodeLightPath")
+        g_out = inner.nodes.new("NodeGroupOutput")
+        inner.links.new(lp.outputs[output], g_out.inputs[0])
+        node = tree.nodes.new("ShaderNodeGroup")
+        node.node_tree = inner
+        tree.links.new(node.outputs[0], mix.inputs[0])
+    else:
+        lp = tree.nodes.new("ShaderNodeLightPath")
+        tree.links.new(lp.outputs[output], mix.inputs[0])
+    return world
+
+
+def _tree_state(tree):
+    return (sorted(n.name for n in tree.nodes),
+            sorted((l.from_node.name, l.from_socket.identifier, l.to_node.name,
+                    l.to_socket.identifier) for l in tree.links))
+
+
+@pytest.mark.parametrize("group", [False, True])
+def test_a_world_mixed_by_light_path_lights_as_cycles_bakes_it(group):
+    """The archviz World: Mix Shader by Light Path "Is Camera Ray", an HDRI for the
+    lighting and a black backdrop for the camera. The World's map is rendered through a
+    camera, where Is Camera Ray reads 1: it used to bake the backdrop's light (here
+    none: "the scene has no light to bake"). While the map is rendered every Light Path
+    output reads what Cycles gives it for the light a diffuse surface receives
+    (scene_data.WORLD_LIGHT_PATH, measured in Cycles 5.0 below), also inside node groups.
+    Against Cycles' INDIRECT bake of the window room with its portal: energy within 2 %
+    (the same bound and noise as test_world_energy_matches_cycles, whose plain HDRI
+    measured 0.999). The World's nodes are as before afterwards."""
+    world = _light_path_world(group=group)
+    objects = window_room()
+    add_portal()
+    ref, covered = unwrap_then_cycles(objects, 64, 256)
+    inner = bpy.data.node_groups.get("RayType")
+    before = _tree_state(world.node_tree), inner and _tree_state(inner)
+    ratio, rmse, job = compare_with_cycles(objects, ref, covered, photons=600_000)
+    print(f"Light Path World (group {group}): energy ratio {ratio:.4f}, RMSE {rmse:.3f}")
+    assert abs(ratio - 1) < 0.02, ratio
+    assert rmse < 0.6, rmse
+    assert (_tree_state(world.node_tree), inner and _tree_state(inner)) == before
+    assert not any("Light Path" in w for w in job.report.warnings)
+
+
+def test_a_world_lit_only_for_the_camera_gives_no_light():
+    """The reverse (the HDRI only where Is Camera Ray is 1): Cycles bakes nothing, so the
+    bake says there is no light, as for a black World."""
+    _light_path_world(lit_branch="camera")
+    objects = window_room()
+    configure(resolution=32, photons=50_000)
+    select_only(objects)
+    with pytest.raises(Exception) as info:
+        run_job(objects=objects)
+    assert "no light to bake" in str(info.value)
+
+
+def test_the_world_light_path_constants_are_cycles():
+    """WORLD_LIGHT_PATH against Cycles: a floor under a World that is white where the
+    output equals the constant (a Math Compare, epsilon 0.5) and black elsewhere bakes
+    white in Cycles' DIRECT bake, and black one unit off; for the Is ... outputs the
+    constant's opposite (1 - c) bakes black. Ray Length is FLT_MAX (greater than 3e38)."""
+    from photon_gather.operators import scene_data
+
+    bm = bmesh.new()
+    bmesh.ops.create_grid(bm, x_segments=1, y_segments=1, size=0.5)
+    plane = scenes._object_from_bmesh("Plane", bm, scenes.make_material("P", 0.5))
+    scenes.uv_unwrap_simple([plane], "UV", 8)
+    world = set_world((1.0, 1.0, 1.0), 1.0)
+    tree = world.node_tree
+    out = next(n for n in tree.nodes if n.type == "OUTPUT_WORLD")
+    white = out.inputs["Surface"].links[0].from_node
+    black = tree.nodes.new("ShaderNodeBackground")
+    black.inputs["Color"].default_value = (0.0, 0.0, 0.0, 1.0)
+    mix = tree.nodes.new("ShaderNodeMixShader")
+    tree.links.new(black.outputs[0], mix.inputs[1])
+    tree.links.new(white.outputs[0], mix.inputs[2])
+    tree.links.new(mix.outputs[0], out.inputs["Surface"])
+    lp = tree.nodes.new("ShaderNodeLightPath")
+    cmp = tree.nodes.new("ShaderNodeMath")
+    cmp.operation = "COMPARE"
+    cmp.inputs[2].default_value = 0.5
+    tree.links.new(cmp.outputs[0], mix.inputs[0])
+
+    def level(output, value, op="COMPARE"):
+        cmp.operation = op
+        tree.links.new(lp.outputs[output], cmp.inputs[0])
+        cmp.inputs[1].default_value = value
+        ref, covered = cycles_bake([plane], "UV", 8, 8, samples=4, pass_filter=("DIRECT",))
+        return float(ref[covered][:, 0].mean())
+
+    for output, c in scene_data.WORLD_LIGHT_PATH.items():
+        assert level(output, c) == pytest.approx(1.0, abs=0.02), output
+        other = 1.0 - c if output.startswith("Is ") else c + 1.0
+        assert level(output, other) == pytest.approx(0.0, abs=1e-6), output
+    assert level("Ray Length", 3e38, op="GREATER_THAN") == pytest.approx(1.0, abs=0.02)
+
+
+def test_a_world_read_by_ray_depth_is_warned():
+    """Ray Depth and Diffuse Depth depend on the bounce the light arrives by (Cycles: 2
+    and 1 for the light that reaches a baked surface directly, more after bounces): the
+    map holds the direct light's, and the report says so."""
+    _light_path_world(output="Ray Depth", lit_branch="camera")  # depth 2 > 1: the HDRI
+    objects = window_room()
+    configure(resolution=32, photons=50_000)
+    select_only(objects)
+    job = run_job(objects=objects)
+    assert any("Light Path node's Ray Depth" in w for w in job.report.warnings), \
+        job.report.warnings
+    assert job.report.photons > 0
