@@ -141,8 +141,12 @@ def _bake(context, by_mesh, table, pend, kind, warnings):
         for mat in materials:
             state.prepare_material(mat, image, _recipe(mat, pend.get(table.index_of(mat)),
                                                        kind))
-        pixels = state.bake([by_mesh[mesh][0].ob for mesh in meshes], image, size,
-                            upper=None if kind == "emission" else 1.0)
+        # Cycles' EMIT bake reads a Light Path node as a camera ray would; the light a
+        # baked surface receives reads what a diffuse ray does.
+        from .albedo_nodes import SURFACE_LIGHT_PATH, LightPathConstants
+        with LightPathConstants([m.node_tree for m in materials], SURFACE_LIGHT_PATH):
+            pixels = state.bake([by_mesh[mesh][0].ob for mesh in meshes], image, size,
+                                upper=None if kind == "emission" else 1.0)
         if kind == "opacity":  # Cycles' colour-to-float: the luminance
             pixels = np.ascontiguousarray(
                 np.clip(pixels @ np.array([0.2126, 0.7152, 0.0722]), 0.0, 1.0), np.float32)

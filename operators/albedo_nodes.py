@@ -16,6 +16,77 @@ from .material import _source_skipping_reroutes
 
 RAMP_POINTS = 1025  # a Color Ramp sampled at this many positions, interpolated linearly
 
+# What a material's Light Path node reads where its surface lights, bounces or stops the
+# light a baked diffuse surface receives: the surface met by a diffuse ray from a baked
+# texel (measured in Cycles 5.0, DIRECT bake of a floor under an emitter mixed by each
+# output: tests/test_albedo_nodes.py). Cycles' EMIT bake, through which the bake lets
+# Cycles evaluate what no graph follows, reads camera values (Is Camera Ray 1), so the
+# graph compiles these outputs as constants and Cycles' evaluations read them too
+# (LightPathConstants). Where Cycles itself mixes two values, the bake takes the
+# bounce ray's: an emitter's Is Diffuse Ray, Is Reflection Ray and Diffuse Depth read 0
+# for Cycles' light sampling and 1 for its bounce rays, which it weights 0.42 / 0.58 in
+# that measurement; a cut-out's Is Shadow Ray reads 1 for shadow rays. Ray Length is
+# not a constant and stays unsupported.
+SURFACE_LIGHT_PATH = {
+    "Is Camera Ray": 0.0, "Is Shadow Ray": 0.0, "Is Diffuse Ray": 1.0, "Is Glossy Ray": 0.0,
+    "Is Singular Ray": 0.0, "Is Reflection Ray": 1.0, "Is Transmission Ray": 0.0,
+    "Is Volume Scatter Ray": 0.0, "Ray Depth": 1.0, "Diffuse Depth": 1.0,
+    "Glossy Depth": 0.0, "Transparent Depth": 0.0, "Transmission Depth": 0.0,
+}
+
+
+def _light_path_links(tree, table, seen):
+    """(tree, link) of every unmuted link from a Light Path output named in ``table``,
+    in ``tree`` and the node groups it uses (each tree once)."""
+    if tree is None or tree.name_full in seen:
+        return []
+    seen.add(tree.name_full)
+    out = [(tree, link) for link in tree.links
+           if link.from_node.type == "LIGHT_PATH" and not link.is_muted
+           and link.from_socket.name in table]
+    for node in tree.nodes:
+        if node.type == "GROUP" and node.node_tree is not None:
+            out.extend(_light_path_links(node.node_tree, table, seen))
+    return out
+
+
+class LightPathConstants:
+    """While open, every Light Path output named in ``table`` in the node ``trees`` (and
+    the groups they use) reads its constant, through a temporary Value node: what Cycles
+    gives it for the light a diffuse surface receives, where Cycles evaluates the nodes
+    through a camera (the World's map) or a bake (albedo_bake). Closing puts every link
+    back and removes those nodes. ``used``: the names in ``watch`` that were linked."""
+
+    def __init__(self, trees, table, watch=()):
+        self.trees, self.table, self.watch = list(trees), table, watch
+        self.swapped = []
+        self.used = []
+
+    def __enter__(self):
+        seen = set()
+        try:
+            for tree in self.trees:
+                for tree_, link in _light_path_links(tree, self.table, seen):
+                    name = link.from_socket.name
+                    source, target = link.from_socket, link.to_socket
+                    value = tree_.nodes.new("ShaderNodeValue")
+                    value.outputs[0].default_value = self.table[name]
+                    self.swapped.append((tree_, source, target, value))
+                    tree_.links.new(value.outputs[0], target)
+                    if name in self.watch and name not in self.used:
+                        self.used.append(name)
+        except Exception:
+            self.__exit__(None, None, None)
+            raise
+        return self
+
+    def __exit__(self, *exc):
+        for tree, source, target, value in reversed(self.swapped):
+            tree.links.new(source, target)
+            tree.nodes.remove(value)
+        self.swapped = []
+        return False
+
 
 class Unsupported(Exception):
     """A node the graph cannot follow; the message names it and says why. ``bakeable``:
@@ -45,6 +116,18 @@ def _const(socket):
 def _input(node, identifier, ctx):
     socket = next(s for s in node.inputs if s.identifier == identifier)
     return _compile(socket, ctx)
+
+
+def socket_constant(socket):
+    """(3,) what feeds input ``socket`` where the graph follows it to a constant (values,
+    math, Light Path outputs ...), else None."""
+    try:
+        graph = compile_socket(socket, lambda image: None)
+    except (Unsupported, StopIteration, KeyError):
+        return None
+    if albedo_graph.attributes(graph) or albedo_graph.uv_maps(graph):
+        return None
+    return albedo_graph.constant_value(graph)
 
 
 def compile_socket(socket, images):
@@ -83,6 +166,17 @@ def _output(out, ctx):
         return _compile(socket, (ctx[0], ctx[1][:-1]))
     if kind in ("RGB", "VALUE"):
         return _const(node.outputs[0])
+    if kind == "LIGHT_FALLOFF":
+        # Quadratic is Strength x d^2 / (d^2 + Smooth): Strength itself at Smooth 0.
+        smooth = next(s for s in node.inputs if s.identifier == "Smooth")
+        if name != "Quadratic" or _source(smooth) is not None or smooth.default_value != 0:
+            raise Unsupported(f"light falloff node '{node.name}' ({out.name}, smooth "
+                              f"{smooth.default_value:g})")
+        return _input(node, "Strength", ctx)
+    if kind == "LIGHT_PATH":
+        if out.name not in SURFACE_LIGHT_PATH:
+            raise Unsupported(f"light path node '{node.name}' ({out.name})")
+        return ("const", (SURFACE_LIGHT_PATH[out.name],) * 3)
     if kind == "VERTEX_COLOR":
         return ("attr", node.layer_name, "color" if name == "Color" else "alpha")
     if kind == "ATTRIBUTE":

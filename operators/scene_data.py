@@ -547,57 +547,6 @@ WORLD_LIGHT_PATH = {
 WORLD_LIGHT_PATH_BY_BOUNCE = ("Ray Depth", "Diffuse Depth")
 
 
-def _light_path_links(tree, seen=None):
-    """(tree, link) of every unmuted link from a Light Path output named in
-    WORLD_LIGHT_PATH, in ``tree`` and the node groups it uses (each group once)."""
-    seen = set() if seen is None else seen
-    if tree is None or tree.name_full in seen:
-        return []
-    seen.add(tree.name_full)
-    out = [(tree, link) for link in tree.links
-           if link.from_node.type == "LIGHT_PATH" and not link.is_muted
-           and link.from_socket.name in WORLD_LIGHT_PATH]
-    for node in tree.nodes:
-        if node.type == "GROUP" and node.node_tree is not None:
-            out.extend(_light_path_links(node.node_tree, seen))
-    return out
-
-
-class world_light_path:
-    """While open, every Light Path output of the World's nodes (WORLD_LIGHT_PATH) reads
-    the constant Cycles gives it for the light a diffuse surface receives, through a
-    temporary Value node; closing puts every link back and removes those nodes.
-    ``by_bounce``: the names of the outputs used whose value depends on the bounce."""
-
-    def __init__(self, world):
-        self.tree = world.node_tree
-        self.swapped = []
-        self.by_bounce = []
-
-    def __enter__(self):
-        try:
-            for tree, link in _light_path_links(self.tree):
-                name = link.from_socket.name
-                source, target = link.from_socket, link.to_socket
-                value = tree.nodes.new("ShaderNodeValue")
-                value.outputs[0].default_value = WORLD_LIGHT_PATH[name]
-                self.swapped.append((tree, source, target, value))
-                tree.links.new(value.outputs[0], target)
-                if name in WORLD_LIGHT_PATH_BY_BOUNCE and name not in self.by_bounce:
-                    self.by_bounce.append(name)
-        except Exception:
-            self.__exit__(None, None, None)
-            raise
-        return self
-
-    def __exit__(self, *exc):
-        for tree, source, target, value in reversed(self.swapped):
-            tree.links.new(source, target)
-            tree.nodes.remove(value)
-        self.swapped = []
-        return False
-
-
 def render_world_map(world, size=WORLD_MAP_SIZE, samples=WORLD_MAP_SAMPLES):
     """The World as Cycles sees it, rendered into a (h, w, 3) equirectangular radiance
     map in Cycles' layout (an equirectangular panoramic camera looking along +X, up +Z, a
@@ -731,11 +680,13 @@ def read_world(scene, warnings):
             if found is not None:
                 env = EnvMap(found[0] * strength, found[1])
     if env is None:
-        with world_light_path(world) as light_path:
+        from .albedo_nodes import LightPathConstants
+        with LightPathConstants([world.node_tree], WORLD_LIGHT_PATH,
+                                WORLD_LIGHT_PATH_BY_BOUNCE) as light_path:
             env = EnvMap(render_world_map(world))
-        if light_path.by_bounce:
+        if light_path.used:
             warnings.add(f"World '{world.name}': its Light Path node's "
-                         f"{' and '.join(light_path.by_bounce)} were read as for the light "
+                         f"{' and '.join(light_path.used)} were read as for the light "
                          "that reaches a surface directly (Cycles gives the light that "
                          "arrives by a bounce another value)")
         warnings.add(f"World '{world.name}': its light was evaluated by Cycles into a "

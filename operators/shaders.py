@@ -243,6 +243,9 @@ def _mixed_emission(material, shader, warnings, pending=None):
 
     def value(socket):
         if albedo_nodes._source(socket) is not None:
+            constant = albedo_nodes.socket_constant(socket)
+            if constant is not None:  # nodes that give a constant (a Light Path output ...)
+                return constant if socket.type == "RGBA" else constant[:1]
             linked.append(socket.node.name)
         return np.array(_socket_value(socket), np.float64)
 
@@ -396,7 +399,12 @@ def _opacity(material, socket, info, warnings, invert=False, pending=None):
     socket's own value, and a warning."""
     from . import albedo_nodes
     source = albedo_nodes._source(socket)
-    value = float(np.clip(socket.default_value, 0.0, 1.0))
+    constant = albedo_nodes.socket_constant(socket) if source is not None else None
+    if constant is not None:  # nodes that give a constant (a Light Path output ...)
+        source = None
+        value = float(np.clip(constant[0], 0.0, 1.0))
+    else:
+        value = float(np.clip(socket.default_value, 0.0, 1.0))
     value = 1.0 - value if invert else value
     if source is None:
         info.opacity *= value  # times a Transparent mix's around it, if any
@@ -545,7 +553,8 @@ class MaterialTable:
 def light_node_factor(name, light, warnings):
     """(3,) what a light's node tree multiplies its power by in Cycles (measured:
     tests/test_light_nodes.py): the Emission node's Strength times its Color (a constant,
-    an RGB node or a Blackbody node of constant temperature); nothing linked to the Light
+    nodes the colour graph folds to one (RGB, Value, Math, Light Falloff's Quadratic at
+    Smooth 0, Light Path ...) or a Blackbody node of constant temperature); nothing linked to the Light
     Output emits nothing. Other nodes: their socket's own value, and a warning. Eevee
     ignores light nodes; the bake follows Cycles."""
     from . import albedo_nodes
@@ -571,8 +580,9 @@ def light_node_factor(name, light, warnings):
         feed = albedo_nodes._source(socket)
         if feed is None:
             return _socket_value(socket)
-        if feed.node.type in ("RGB", "VALUE"):
-            return _socket_value(feed.node.outputs[0])
+        folded = albedo_nodes.socket_constant(socket)  # values, math, Light Falloff ...
+        if folded is not None:
+            return tuple(folded) if socket.type == "RGBA" else (float(folded[0]),)
         if feed.node.type == "BLACKBODY" and albedo_nodes._source(
                 feed.node.inputs["Temperature"]) is None:
             return tuple(blackbody(feed.node.inputs["Temperature"].default_value))

@@ -563,3 +563,172 @@ def test_an_image_placed_by_a_mapping_node_is_sampled_where_cycles_shows_it():
     print(f"mapped image: max |ours - Cycles| {error:.4f}")
     assert np.ptp(ref) > 0.3
     assert error < 0.03, error
+
+
+# ------------------------------------------------------------------ Light Path nodes
+
+def _light_path_emitter(fac_source):
+    """A material: Mix Shader of a black Emission (factor 0) and a white Emission of
+    strength 1 (factor 1), the factor from ``fac_source(tree)`` (an output socket)."""
+    mat, _ = shader_material("LP", "ShaderNodeMixShader")
+    tree = mat.node_tree
+    mix = next(n for n in tree.nodes if n.type == "MIX_SHADER")
+    dark = tree.nodes.new("ShaderNodeEmission")
+    dark.inputs["Color"].default_value = (0.0, 0.0, 0.0, 1.0)
+    lit = tree.nodes.new("ShaderNodeEmission")
+    tree.links.new(dark.outputs[0], mix.inputs[1])
+    tree.links.new(lit.outputs[0], mix.inputs[2])
+    tree.links.new(fac_source(tree), mix.inputs[0])
+    return mat
+
+
+def test_the_surface_light_path_constants_are_cycles():
+    """SURFACE_LIGHT_PATH against Cycles: a floor's DIRECT bake under an emitter that is
+    white where a Light Path output equals the constant (Math Compare, epsilon 0.5) and
+    black elsewhere. Unambiguous outputs: 1 at the constant, 0 one unit off (the Is ...
+    outputs: at 1 - c). Where Cycles mixes its light sampling's value (0) with its bounce
+    rays' (1), the two levels add up to 1 and the constant (the bounce ray's) has the
+    larger share (measured 0.58)."""
+    from photon_gather.operators.albedo_nodes import SURFACE_LIGHT_PATH
+
+    bm = bmesh.new()
+    bmesh.ops.create_grid(bm, x_segments=1, y_segments=1, size=0.5)
+    floor = scenes._object_from_bmesh("Floor", bm, scenes.make_material("F", 0.5))
+    scenes.uv_unwrap_simple([floor], "UV", 8)
+    bpy.context.scene.world = None
+    state = {}
+
+    def fac(tree):
+        state["lp"] = tree.nodes.new("ShaderNodeLightPath")
+        state["cmp"] = cmp = tree.nodes.new("ShaderNodeMath")
+        cmp.operation = "COMPARE"
+        cmp.inputs[2].default_value = 0.5
+        state["tree"] = tree
+        return cmp.outputs[0]
+
+    mat = _light_path_emitter(fac)
+    bm = bmesh.new()
+    bmesh.ops.create_grid(bm, x_segments=1, y_segments=1, size=5.0)
+    bmesh.ops.reverse_faces(bm, faces=bm.faces[:])
+    bmesh.ops.translate(bm, vec=(0, 0, 0.5), verts=bm.verts)
+    scenes._object_from_bmesh("Glow", bm, mat)
+    from devkit.cycles_bake import cycles_bake
+
+    def level(output, value):
+        state["tree"].links.new(state["lp"].outputs[output], state["cmp"].inputs[0])
+        state["cmp"].inputs[1].default_value = value
+        ref, covered = cycles_bake([floor], "UV", 8, 8, samples=16, pass_filter=("DIRECT",),
+                                   diffuse_bounces=0, max_bounces=1)
+        return float(ref[covered][:, 0].mean())
+
+    full = level("Is Camera Ray", 0.0)
+    assert full > 0.5
+    mixed = ("Is Diffuse Ray", "Is Reflection Ray", "Diffuse Depth")
+    for output, c in SURFACE_LIGHT_PATH.items():
+        at = level(output, c) / full
+        if output.startswith("Is "):
+            off = level(output, 1.0 - c) / full
+        else:  # a depth: one more (unambiguous) or the light sampling's 0 (mixed)
+            off = level(output, c - 1.0 if output in mixed else c + 1.0) / full
+        if output in mixed:
+            assert at + off == pytest.approx(1.0, abs=0.03), output
+            assert at > 0.5, (output, at)
+        else:
+            assert at == pytest.approx(1.0, abs=0.02), output
+            assert off == pytest.approx(0.0, abs=1e-6), output
+
+
+def test_a_light_plane_hidden_from_the_camera_lights_as_a_plain_emitter():
+    """The archviz light plane: Mix Shader by Is Camera Ray of an Emission (the light)
+    and a Transparent BSDF (what the camera sees). The Transparent mix is a cut-out whose
+    opacity is the factor; it used to read the socket's 0.5 or Cycles' EMIT bake, which
+    reads Is Camera Ray 1 (fully transparent: the room measured 1.068 of Cycles where
+    the plain emitter bakes 0.981). The graph now reads Light Path outputs as the
+    constants Cycles gives a diffuse ray (Is Camera Ray 0): the plane is the opaque
+    emitter, and the bake is the plain emitter's to the bit."""
+    from support.bake_helpers import closed_room, configure, lightmap_and_maps
+
+    def scene(hidden):
+        scenes.reset()
+        objects = closed_room()
+        mat, em = shader_material("Light", "ShaderNodeEmission")
+        em.inputs["Strength"].default_value = 10.0
+        if hidden:
+            tree = mat.node_tree
+            out = next(n for n in tree.nodes if n.type == "OUTPUT_MATERIAL")
+            mix = tree.nodes.new("ShaderNodeMixShader")
+            tr = tree.nodes.new("ShaderNodeBsdfTransparent")
+            lp = tree.nodes.new("ShaderNodeLightPath")
+            tree.links.new(lp.outputs["Is Camera Ray"], mix.inputs[0])
+            tree.links.new(em.outputs[0], mix.inputs[1])
+            tree.links.new(tr.outputs[0], mix.inputs[2])
+            tree.links.new(mix.outputs[0], out.inputs["Surface"])
+        bm = bmesh.new()
+        bmesh.ops.create_grid(bm, x_segments=1, y_segments=1, size=0.3)
+        bmesh.ops.reverse_faces(bm, faces=bm.faces[:])
+        bmesh.ops.translate(bm, vec=(-0.3, -0.2, 1.7), verts=bm.verts)
+        scenes._object_from_bmesh("Glow", bm, mat)
+        info = shaders.analyse_material(mat, set())
+        configure(resolution=32, photons=100_000, keep_debug_maps=True, seed=2)
+        select_only(objects)
+        job = run_job(objects=objects)
+        return info, lightmap_and_maps(objects[0])[0], job
+
+    info, hidden, job = scene(True)
+    assert info.opacity == 1.0 and info.emission == (10.0, 10.0, 10.0)
+    assert not [w for w in job.report.warnings if "Material" in w], job.report.warnings
+    _, plain, _ = scene(False)
+    np.testing.assert_array_equal(hidden, plain)
+
+
+def test_cycles_evaluations_read_light_path_as_a_diffuse_ray():
+    """What no graph follows goes to Cycles' EMIT bake, which reads a Light Path node as
+    a camera ray. While the bake evaluates, every Light Path output of the materials reads
+    SURFACE_LIGHT_PATH (albedo_nodes.LightPathConstants): an emission of Noise x 4 x
+    (1 - Is Camera Ray) is the emission of Noise x 4 (Cycles evaluates both, the same
+    cells: equal to 1e-6), where it used to read 0. The material's nodes are as before
+    afterwards."""
+    from support.bake_helpers import closed_room, configure, lightmap_and_maps
+
+    def emitter(with_light_path):
+        scenes.reset()
+        objects = closed_room()
+        mat, em = shader_material("Light", "ShaderNodeEmission")
+        tree = mat.node_tree
+        noise = tree.nodes.new("ShaderNodeTexNoise")
+        times = tree.nodes.new("ShaderNodeMath")
+        times.operation = "MULTIPLY"
+        times.inputs[1].default_value = 4.0
+        tree.links.new(noise.outputs["Fac"], times.inputs[0])
+        strength = times.outputs[0]
+        if with_light_path:
+            lp = tree.nodes.new("ShaderNodeLightPath")
+            inv = tree.nodes.new("ShaderNodeMath")
+            inv.operation = "SUBTRACT"
+            inv.inputs[0].default_value = 1.0
+            tree.links.new(lp.outputs["Is Camera Ray"], inv.inputs[1])
+            both = tree.nodes.new("ShaderNodeMath")
+            both.operation = "MULTIPLY"
+            tree.links.new(strength, both.inputs[0])
+            tree.links.new(inv.outputs[0], both.inputs[1])
+            strength = both.outputs[0]
+        tree.links.new(strength, em.inputs["Strength"])
+        bm = bmesh.new()
+        bmesh.ops.create_grid(bm, x_segments=4, y_segments=4, size=0.3)
+        bmesh.ops.reverse_faces(bm, faces=bm.faces[:])
+        bmesh.ops.translate(bm, vec=(-0.3, -0.2, 1.7), verts=bm.verts)
+        glow = scenes._object_from_bmesh("Glow", bm, mat)
+        configure(resolution=32, photons=50_000, seed=2, keep_debug_maps=True)
+        select_only(objects)
+        links = sorted((l.from_node.name, l.to_node.name) for l in tree.links)
+        nodes = sorted(n.name for n in tree.nodes)
+        run_job(objects=objects)
+        assert sorted((l.from_node.name, l.to_node.name) for l in tree.links) == links
+        assert sorted(n.name for n in tree.nodes) == nodes
+        return lightmap_and_maps(objects[0])[0]
+
+    lit, plain = emitter(True), emitter(False)
+    print(f"the room's mean with the Light Path factor {lit.mean():.5f}, without "
+          f"{plain.mean():.5f}")
+    assert plain.mean() > 0
+    np.testing.assert_allclose(lit, plain, rtol=1e-6, atol=1e-9)

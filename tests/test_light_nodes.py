@@ -35,6 +35,20 @@ def _value(tree, v):
     return node.outputs[0]
 
 
+def _times(tree, socket, factor):
+    node = tree.nodes.new("ShaderNodeMath")
+    node.operation = "MULTIPLY"
+    tree.links.new(socket, node.inputs[0])
+    node.inputs[1].default_value = factor
+    return node.outputs[0]
+
+
+def _falloff(tree, strength):
+    node = tree.nodes.new("ShaderNodeLightFalloff")
+    node.inputs["Strength"].default_value = strength
+    return node.outputs["Quadratic"]
+
+
 CASES = {
     "strength 3": lambda t, em: setattr(em.inputs["Strength"], "default_value", 3.0),
     "colour": lambda t, em: setattr(em.inputs["Color"], "default_value", (1.0, 0.5, 0.25, 1.0)),
@@ -42,6 +56,8 @@ CASES = {
     "value node strength": lambda t, em: t.links.new(_value(t, 0.4), em.inputs["Strength"]),
     "blackbody 3000 K": lambda t, em: t.links.new(_blackbody(t, 3000.0), em.inputs["Color"]),
     "blackbody 9000 K": lambda t, em: t.links.new(_blackbody(t, 9000.0), em.inputs["Color"]),
+    "math strength": lambda t, em: t.links.new(_times(t, _value(t, 2.0), 1.5), em.inputs["Strength"]),
+    "light falloff quadratic": lambda t, em: t.links.new(_falloff(t, 2.5), em.inputs["Strength"]),
     "output unlinked": lambda t, em: t.links.remove(
         t.nodes["Light Output"].inputs["Surface"].links[0]),
 }
