@@ -47,6 +47,8 @@ class Light:
     light's full spread angle (radians; pi: a plain Lambertian emitter). angle: sun's
     full angular diameter (radians). soft_falloff: a point/spot light's radius is Cycles'
     Soft Falloff disk (Blender's default, ``use_soft_falloff``) rather than a sphere.
+    shadow: False where the light casts no shadows (Blender's Light > Shadow off): its
+    light reaches every surface its rays cross, as if nothing stood in the way.
     """
     name: str
     kind: str
@@ -61,6 +63,7 @@ class Light:
     angle: float = 0.0
     spread: float = math.pi
     soft_falloff: bool = False
+    shadow: bool = True
 
 
 def soft_r2(light):

@@ -356,6 +356,7 @@ class _LightSampler:
     def __init__(self, light, center, radius):
         self.light, self.center, self.radius = light, center, radius
         self.soft_r2 = _lights.soft_r2(light)
+        self.unshadowed = not light.shadow
 
     def __call__(self, n, rng):
         return _lights.sample_photons(self.light, n, rng, self.center, self.radius)
@@ -364,9 +365,10 @@ class _LightSampler:
 def _emit_chunk(sources, counts, starts, lo, hi, rng):
     """Photons with global indices [lo, hi): each source emits its share of that range,
     scaled so a source's photons together carry its flux. Returns (origins, directions,
-    flux, soft_r2): soft_r2 per photon (r^2 of a Soft Falloff lamp, else 0), or None
-    where no photon of the chunk comes from such a lamp."""
-    o, d, f, r2 = [], [], [], []
+    flux, soft_r2, unshadowed): soft_r2 per photon (r^2 of a Soft Falloff lamp, else 0),
+    or None where no photon of the chunk comes from such a lamp; unshadowed per photon
+    (its light casts no shadows), or None where none does."""
+    o, d, f, r2, free = [], [], [], [], []
     for (name, _, sampler), count, start in zip(sources, counts, starts):
         a, b = max(lo, start), min(hi, start + count)
         if b <= a:
@@ -376,14 +378,68 @@ def _emit_chunk(sources, counts, starts, lo, hi, rng):
         d.append(dd)
         f.append(ff * ((b - a) / count))
         r2.append(np.full(b - a, float(getattr(sampler, "soft_r2", 0.0))))
+        free.append(np.full(b - a, bool(getattr(sampler, "unshadowed", False))))
     if not o:
         z = np.zeros((0, 3))
-        return z, z, z, None
-    r2 = np.concatenate(r2)
+        return z, z, z, None, None
+    r2, free = np.concatenate(r2), np.concatenate(free)
     r2 = r2 if (r2 > 0).any() else None
+    free = free if free.any() else None
     if len(o) == 1:
-        return o[0], d[0], f[0], r2
-    return np.concatenate(o), np.concatenate(d), np.concatenate(f), r2
+        return o[0], d[0], f[0], r2, free
+    return np.concatenate(o), np.concatenate(d), np.concatenate(f), r2, free
+
+
+MAX_CROSSINGS = 64  # surfaces an unshadowed light's photon lights along its line, at most
+
+
+def _through_surfaces(scene, origins, directions, flux, soft_r2, free, eps, stats):
+    """The photons of lights that cast no shadows, one per surface their line crosses:
+    such a light reaches every surface along a ray as if nothing stood before it (Cycles'
+    shadow rays from it are never blocked), so the photon is repeated from just past each
+    hit (up to MAX_CROSSINGS), every copy with the photon's flux; a Soft Falloff weight is
+    applied here from the distance to the lamp (the copies start away from it). Returns
+    (origins, directions, flux, soft_r2, half_a): the other photons first, unchanged,
+    half_a the chunk's even/odd flag of the photon each row came from."""
+    n = origins.shape[0]
+    half = (np.arange(n) % 2) == 0
+    keep = np.flatnonzero(~free)
+    idx = np.flatnonzero(free)
+    cast = _raycast.caster(scene).cast
+    o_cur = origins[idx]
+    d_cur = directions[idx]
+    travelled = np.zeros(idx.size)
+    rows, starts, gone = [], [], []
+    for _ in range(MAX_CROSSINGS):
+        if not idx.size:
+            break
+        tri, dist = cast(o_cur, d_cur)
+        stats["rays"] += idx.size
+        hit = tri >= 0
+        if not hit.any():
+            break
+        idx, o_cur, d_cur, dist, travelled = (idx[hit], o_cur[hit], d_cur[hit], dist[hit],
+                                              travelled[hit])
+        rows.append(idx)
+        starts.append(o_cur)
+        gone.append(travelled + dist)  # the distance from the lamp to this hit
+        o_cur = o_cur + d_cur * (dist + eps)[:, None]
+        travelled = travelled + dist + eps
+    if not rows:
+        return origins[keep], directions[keep], flux[keep], \
+            (None if soft_r2 is None else soft_r2[keep]), half[keep]
+    rows, starts, gone = np.concatenate(rows), np.concatenate(starts), np.concatenate(gone)
+    f_new = flux[rows]
+    if soft_r2 is not None:
+        r2 = soft_r2[rows]
+        soft = r2 > 0
+        f_new = f_new * np.where(soft, _lights.soft_falloff_weight(
+            gone ** 2, np.where(soft, r2, 1.0)), 1.0)[:, None]
+    out_r2 = None if soft_r2 is None else np.concatenate([soft_r2[keep], np.zeros(rows.size)])
+    return (np.concatenate([origins[keep], starts]),
+            np.concatenate([directions[keep], directions[rows]]),
+            np.concatenate([flux[keep], f_new]), out_r2,
+            np.concatenate([half[keep], half[rows]]))
 
 
 def _column_sums(x):
@@ -394,7 +450,7 @@ def _column_sums(x):
 
 
 def _trace_chunk(scene, origins, directions, flux, max_bounces, store_first_hit, rng, deposits,
-                 eps, stats, soft_r2=None, dir_sink=None, sum_sink=None):
+                 eps, stats, soft_r2=None, dir_sink=None, sum_sink=None, half_a=None):
     """Trace one chunk (``soft_r2``: per photon, r^2 of the Soft Falloff lamp it left,
     0 for the others, or None: the first hit's flux is weighted by
     lights.soft_falloff_weight of its distance; ``dir_sink``: a photon_dirs.ChunkSink that also gets every
@@ -412,7 +468,8 @@ def _trace_chunk(scene, origins, directions, flux, max_bounces, store_first_hit,
     origins = np.ascontiguousarray(origins, dtype=np.float64)
     directions = np.ascontiguousarray(directions, dtype=np.float64)
     flux = np.ascontiguousarray(flux, dtype=np.float64)
-    half_a = (np.arange(origins.shape[0]) % 2) == 0
+    if half_a is None:
+        half_a = (np.arange(origins.shape[0]) % 2) == 0
     table = _hit_table(scene)
     tri_image = np.asarray(scene.tri_image)
     single_image = len(scene.image_sizes) == 1
@@ -586,11 +643,15 @@ def _run_chunk(k):
     key = (k,) if not job.get("round_index") else (k, job["round_index"])
     rng = np.random.default_rng(np.random.SeedSequence(int(job["seed"]), spawn_key=key))
     lo, hi = k * CHUNK, min(job["total"], (k + 1) * CHUNK)
-    o, d, f, r2 = _emit_chunk(job["sources"], job["counts"], job["starts"], lo, hi, rng)
+    o, d, f, r2, free = _emit_chunk(job["sources"], job["counts"], job["starts"], lo, hi, rng)
     account = (job["max_bounces"] + 1, 3)
     deposits, stats = [], {"rays": 0, "deposits": 0, "cast_seconds": 0.0,
                            "deposited_by_bounce": np.zeros(account),
                            "reflected_by_bounce": np.zeros(account)}
+    half = None
+    if free is not None:
+        o, d, f, r2, half = _through_surfaces(job["scene"], o, d, f, r2, free, job["eps"],
+                                              stats)
     sink = None
     if job.get("directions"):
         sink = _dirs.ChunkSink(_dirs.chunk_rng(job["seed"], k, job.get("round_index", 0)),
@@ -599,7 +660,8 @@ def _run_chunk(k):
     if job.get("directional"):
         sum_sink = _directional.ChunkSink(first_hits=job["directional"] == 2)
     _trace_chunk(job["scene"], o, d, f, job["max_bounces"], job["store_first_hit"], rng,
-                 deposits, job["eps"], stats, r2, dir_sink=sink, sum_sink=sum_sink)
+                 deposits, job["eps"], stats, r2, dir_sink=sink, sum_sink=sum_sink,
+                 half_a=half)
     packed = _pack_deposits(deposits, job["scene"].image_sizes)
     reduced = photon_sums.reduce_chunk(packed, job["scene"].image_sizes, job["flux_exp"],
                                        job["sq_exp"], _lights.LUMINANCE)
@@ -924,7 +986,9 @@ def direct_lighting(scene, lights, emitters, points, normals, samples, seed):
     key = 0
     for light in lights:
         rng = np.random.default_rng(np.random.SeedSequence(int(seed), spawn_key=(1 << 20, key)))
-        out += _lights.direct_irradiance(light, origins, n, visible, rng, samples)
+        # A light that casts no shadows: nothing stands in its way.
+        sees = visible if light.shadow else (lambda o, d, m: np.ones(len(o), dtype=bool))
+        out += _lights.direct_irradiance(light, origins, n, sees, rng, samples)
         key += 1
     for em in emitters or ():
         rng = np.random.default_rng(np.random.SeedSequence(int(seed), spawn_key=(1 << 20, key)))

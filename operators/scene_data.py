@@ -405,9 +405,6 @@ def read_lights(view_layer, warnings, portals=False):
                              "Visibility), so it lights no diffuse surface in Cycles: it is "
                              "left out of the lightmaps")
             power = power * 0.0
-        elif not getattr(light, "use_shadow", True) and light.energy > 0:
-            warnings.add(f"Light '{ob.name}' casts no shadows in Cycles (its Shadow is off); "
-                         "the bake's light is blocked by geometry as usual")
         size = size_y = 0.0
         shape = "SQUARE"
         if light.type == "AREA":
@@ -430,7 +427,8 @@ def read_lights(view_layer, warnings, portals=False):
             angle=float(getattr(light, "angle", 0.0)),
             spread=float(light.spread) if light.type == "AREA" else np.pi,
             soft_falloff=bool(getattr(light, "use_soft_falloff", True))
-            if light.type in ("POINT", "SPOT") else False))
+            if light.type in ("POINT", "SPOT") else False,
+            shadow=bool(getattr(light, "use_shadow", True))))
     return result
 
 

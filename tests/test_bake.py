@@ -21,7 +21,7 @@ from photon_gather.operators import pipeline
 from photon_gather.operators.properties import to_settings
 from devkit import scenes
 from support.bake_helpers import (area_total, bake_error, closed_room, configure, cycles_agreement,
-                                  file_state, lightmap_and_maps,
+                                  file_state, lightmap_and_maps, run_job,
                                   make_emitter, make_light, room_agreement, select_only,
                                   small_scene)
 from devkit.cycles_bake import cycles_bake
@@ -202,6 +202,59 @@ def test_a_lamp_with_a_radius_lights_the_room_as_cycles(case):
     assert ratio == pytest.approx(1.0, abs=0.025), case
     assert ceiling == pytest.approx(1.0, abs=0.06), case
     assert rel_rmse < 0.15, case
+
+
+@pytest.mark.parametrize("lighting", ["INDIRECT", "FULL"])
+def test_a_light_that_casts_no_shadows_lights_through_everything_as_cycles(lighting):
+    """Light > Shadow off: Cycles' shadow rays from the light are never blocked, so it
+    lights every surface as if nothing stood in the way (the box casts no shadow, the
+    walls behind it are lit, and so is all they reflect). The photons of such a light are
+    repeated from just past every surface their line crosses
+    (photon_tracing._through_surfaces), and the direct term casts no shadow rays for it.
+    A point light right over the box, against Cycles per texel (the floor under the box
+    left out: never seen). Before (the light blocked as usual, with a warning; this test
+    on the old code), energy / RMSE / where the box's shadow would fall: INDIRECT 0.909 /
+    15.4 % / 0.746, FULL 0.906 / 21.8 % / 0.403. After: 0.997 / 10.0 % / 1.000, 0.998 /
+    5.7 % / 1.001. Bounds: energy within 2.5 % (both totals' Monte Carlo error below
+    1 %), RMSE below 15 % (Cycles' own noise at 128 samples ~7-10 %), and the ~50 texels
+    where the box's shadow would fall within 5 % of Cycles (~1.5 % noise on their mean)."""
+    objects = closed_room()
+    lamp = make_light("POINT", location=(0.2, 0.3, 0.9), power=200.0)
+    lamp.data.use_shadow = False
+    res = 48
+    configure(resolution=res, uv_source="GENERATE")
+    select_only(objects)
+    assert bpy.ops.photon_gather.unwrap() == {"FINISHED"}
+    passes = ("DIRECT", "INDIRECT") if lighting == "FULL" else ("INDIRECT",)
+    ref, covered = cycles_bake(objects, "PhotonLightmap", res, res, samples=128,
+                               pass_filter=passes, diffuse_bounces=12, max_bounces=12)
+    configure(uv_source="EXISTING", photons=300_000, keep_debug_maps=True,
+              lighting=lighting, seed=1)
+    select_only(objects)
+    job = run_job(objects=objects)
+    assert not any("Shadow" in w for w in job.report.warnings), job.report.warnings
+    ratio, rel_rmse, _ = room_agreement(objects[0], ref, covered)
+    ours, ids, area = lightmap_and_maps(objects[0])
+    position = images_mod.read_pixels(
+        bpy.data.images[objects[0].photon_gather.lightmap.name + "_position"])[..., :3]
+    # The texels the box would shadow (their line to the lamp crosses it: a slab test
+    # against the box [0.1, 0.7] x [0, 0.6] x [0, 0.6]), the floor under it left out.
+    to = np.array([0.2, 0.3, 0.9]) - position
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t0 = (np.array([0.1, 0.0, 0.0]) - position) / to
+        t1 = (np.array([0.7, 0.6, 0.6]) - position) / to
+    near = np.nanmax(np.minimum(t0, t1), axis=-1)
+    far = np.nanmin(np.maximum(t0, t1), axis=-1)
+    under = ((position[..., 0] > 0.08) & (position[..., 0] < 0.72) & (position[..., 1] > -0.02)
+             & (position[..., 1] < 0.62) & (position[..., 2] < 0.01))
+    beside = ((ids > 0) & covered & noise_mod.interior_texels(ids) & ~under
+              & (near < far) & (far > 0.02) & (near < 0.98))
+    shadow_side, _ = cycles_agreement(ours, ref, beside, area)
+    print(f"no shadows, {lighting}: energy ratio {ratio:.4f}, RMSE {rel_rmse:.3f}, where the "
+          f"box's shadow would fall {shadow_side:.4f} ({int(beside.sum())} texels)")
+    assert ratio == pytest.approx(1.0, abs=0.025)
+    assert rel_rmse < 0.15
+    assert shadow_side == pytest.approx(1.0, abs=0.05)
 
 
 def test_full_lighting_matches_cycles_direct_plus_indirect():

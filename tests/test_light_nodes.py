@@ -165,7 +165,8 @@ def test_a_light_invisible_to_diffuse_rays_lights_nothing_as_in_cycles():
     """Cycles' DIRECT and INDIRECT bakes of the room are 0 with its light invisible to
     diffuse rays (measured: exactly 0): the bake reads the light with no power, says so,
     and a scene lit by nothing else is the 'no light' error naming it. A light with its
-    Shadow off is named in a warning (the bake blocks its light as usual)."""
+    Shadow off is read as one (Light.shadow False, without a warning: the bake lights
+    through everything for it, tests/test_bake.py)."""
     objects = closed_room()
     light = make_light("POINT", location=(0.0, 0.0, 1.5), power=100.0)
     configure(resolution=32, uv_source="GENERATE")
@@ -186,8 +187,8 @@ def test_a_light_invisible_to_diffuse_rays_lights_nothing_as_in_cycles():
     light.visible_diffuse = True
     light.data.use_shadow = False
     warnings = Warnings()
-    scene_data.read_lights(bpy.context.view_layer, warnings)
-    assert any("casts no shadows" in w for w in warnings), list(warnings)
+    (read,) = scene_data.read_lights(bpy.context.view_layer, warnings)
+    assert read.shadow is False and not list(warnings), list(warnings)
 
 
 def test_a_mix_shaders_emission_weighted_by_nodes_is_evaluated_by_cycles():

@@ -270,6 +270,46 @@ def test_plane_texel_flux_matches_point_light_irradiance():
     assert got[5, 2] > got[2, 5]  # brightest near texel (x=2, y=5), under the light
 
 
+@pytest.mark.parametrize("soft", [False, True])
+def test_a_light_without_shadows_reaches_the_plane_through_a_blocker(soft):
+    """A light whose Shadow is off (Light.shadow False) over the plane of the test above,
+    with an opaque square (not baked: image -1) between them covering the plane's
+    middle: every texel's first-hit flux is the unblocked analytic one (the photons are
+    repeated past the blocker, photon_tracing._through_surfaces), within the same
+    binomial bound; with ``soft`` the lamp is a Soft Falloff of radius 0.3, whose weight
+    d^2 / (d^2 + r^2) counts the distance from the lamp, not from the blocker. The same
+    light with its shadow leaves the covered texels dark."""
+    verts = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0],
+                      [0.25, 0.25, 0.3], [0.75, 0.25, 0.3], [0.75, 0.75, 0.3],
+                      [0.25, 0.75, 0.3]], float)
+    faces = np.array([[0, 1, 2], [0, 2, 3], [4, 6, 5], [4, 7, 6]])
+    uv = np.concatenate([verts[faces[:2]][:, :, :2], np.full((2, 3, 2), 0.5)])
+    scene = make_scene(verts, faces, 0.0, image=np.array([0, 0, -1, -1], np.int32),
+                       lm_uv=uv, sizes=[(8, 8)], center=np.array([0.5, 0.5, 0.2]),
+                       radius=1.0)
+    pos = np.array([0.45, 0.55, 0.6])
+    P, r = 12.0, 0.3
+    matrix = tuple(np.block([[np.eye(3), pos[:, None]],
+                             [np.zeros((1, 3)), np.ones((1, 1))]]).reshape(-1))
+    n = 200_000
+    g = (np.arange(512) + 0.5) / 512
+    x, y = np.meshgrid(g, g)
+    d2 = (x - pos[0]) ** 2 + (y - pos[1]) ** 2 + pos[2] ** 2
+    e = P / (4 * math.pi) * pos[2] / d2 ** 1.5 * (d2 / (d2 + r * r) if soft else 1.0)
+    expected = e.reshape(8, 64, 8, 64).sum(axis=(1, 3)) / 512 ** 2
+    for shadow in (False, True):
+        light = L.Light("P", "POINT", (P, P, P), matrix_world=matrix, radius=r if soft else 0.0,
+                        soft_falloff=soft, shadow=shadow)
+        got = pt.trace(scene, [light], [], n, B, 2, store_first_hit=True).flux[0][..., 0]
+        if shadow:
+            assert got[3:5, 3:5].max() < 0.02 * expected[3:5, 3:5].min()
+            continue
+        p_hit = expected / P
+        sigma = P * np.sqrt(p_hit * (1 - p_hit) / n)
+        z = (got - expected) / sigma
+        assert np.abs(z).max() < 4.5, z
+
+
 def test_unbaked_triangles_and_second_image():
     light = L.Light("P", "POINT", (5.0, 5.0, 5.0), matrix_world=(1, 0, 0, 0.5, 0, 1, 0, 0.5, 0, 0, 1, 0.5, 0, 0, 0, 1))
     unbaked = pt.trace(plane_scene(image_index=-1), [light], [], 5000, B, 0, True)
