@@ -262,7 +262,8 @@ def direct_irradiance(run, group):
     covered = maps.surface_id > 0
     direct = photon_tracing.direct_lighting(
         run.tscene, run.lights, run.emitters, maps.position[covered],
-        maps.normal[covered], s.direct_samples, s.seed)
+        maps.normal[covered], s.direct_samples, s.seed,
+        point_objects=_texel_objects(run, group, maps.surface_id[covered]))
     world = getattr(getattr(run, "daylight", None), "world", None)
     if world is not None:
         direct = direct + world_direct(run, world, maps.position[covered], maps.normal[covered])
@@ -271,6 +272,21 @@ def direct_irradiance(run, group):
     if cap is not None:
         direct = np.minimum(direct, cap[:, None])
     return direct
+
+
+def _texel_objects(run, group, surface_ids):
+    """(m,) the trace scene's object index (TraceScene.object_names) of texels of these
+    surface ids (each chart lies on one object), for light linking; None where no light
+    links."""
+    if not any(l.receivers is not None for l in run.lights):
+        return None
+    names = {n: i for i, n in enumerate(run.tscene.object_names or [])}
+    lookup = np.zeros(int(surface_ids.max(initial=0)) + 1, np.int64)
+    for r, ids in zip(group.records, group.chart_ids):
+        ids = np.asarray(ids, np.int64)
+        ids = ids[(ids > 0) & (ids < lookup.size)]
+        lookup[ids] = names.get(r.object_name or r.name, 0)
+    return lookup[surface_ids]
 
 
 def world_direct(run, world, points, normals):

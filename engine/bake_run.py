@@ -51,6 +51,9 @@ class MeshData:
     emission_texture: tuple = None
     # ... and an opacity (an alpha no image texture gives): (h, w) float32 in [0, 1].
     opacity_texture: tuple = None
+    # The Blender object the mesh is (an instance's: the instanced object), which light
+    # linking names; "": ``name``.
+    object_name: str = ""
 
     @property
     def corner_positions(self):
@@ -909,10 +912,13 @@ def build_trace_scene(scene, groups, resolution, scene_center, scene_radius, tra
     for gi, group in enumerate(groups):
         for r, uv, ids in zip(group.records, group.uvs, group.chart_ids):
             group_of[r.name] = (gi, uv, ids)
-    charts = []
+    charts, tri_object, object_names = [], [], {}
     verts, tris, base = [], [], 0
     infos = scene.materials
     for r in scene.records:
+        key = r.object_name or r.name
+        tri_object.append(np.full(len(r.triangles), object_names.setdefault(
+            key, len(object_names)), np.int32))
         corners = r.corner_positions
         geo = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
         length = np.linalg.norm(geo, axis=1, keepdims=True)
@@ -952,6 +958,7 @@ def build_trace_scene(scene, groups, resolution, scene_center, scene_radius, tra
         texel_owner=[g.maps.surface_id for g in groups], tracer=tracer,
         tri_emitting=np.concatenate(emitting),
         tri_passing=_passing(np.concatenate(passing)), cutout=cutout,
+        tri_object=np.concatenate(tri_object), object_names=list(object_names),
         **_coats(infos, np.concatenate(coat)))
 
 

@@ -49,6 +49,9 @@ class Light:
     Soft Falloff disk (Blender's default, ``use_soft_falloff``) rather than a sphere.
     shadow: False where the light casts no shadows (Blender's Light > Shadow off): its
     light reaches every surface its rays cross, as if nothing stood in the way.
+    receivers, blockers: light linking (Blender 4.0+, Cycles): (included object names or
+    None, excluded names), the objects the light lights and the objects that shadow it;
+    None: every object (``link_masks``).
     """
     name: str
     kind: str
@@ -64,6 +67,35 @@ class Light:
     spread: float = math.pi
     soft_falloff: bool = False
     shadow: bool = True
+    receivers: tuple = None
+    blockers: tuple = None
+
+
+def _members(spec, object_names):
+    """(O,) bool: the objects a light linking set holds, as Blender defines it: only
+    included objects named, those; only excluded, all others; both, the included ones
+    less the excluded. None: every object."""
+    names = list(object_names)
+    if spec is None:
+        return np.ones(len(names), dtype=bool)
+    include, exclude = spec
+    exclude = set(exclude or ())
+    if include:
+        include = set(include)
+        return np.array([n in include and n not in exclude for n in names], dtype=bool)
+    return np.array([n not in exclude for n in names], dtype=bool)
+
+
+def link_masks(light, object_names):
+    """(receive, block): (O,) bool over ``object_names``, the objects the light lights
+    and those that stand in its way (none for a light whose Shadow is off); None where
+    it lights and is shadowed by every object (the plain case)."""
+    if light.receivers is None and light.blockers is None and light.shadow:
+        return None
+    receive = _members(light.receivers, object_names)
+    block = _members(light.blockers, object_names) if light.shadow else \
+        np.zeros(len(list(object_names)), dtype=bool)
+    return receive, block
 
 
 def soft_r2(light):

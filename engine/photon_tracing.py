@@ -88,6 +88,10 @@ class TraceScene:
     # diffusely; None: every surface reflects its albedo.
     coats: np.ndarray = None
     tri_coat: np.ndarray = None
+    # (T,) the object of every triangle (an index into object_names), for light linking
+    # (lights.link_masks); None: one object.
+    tri_object: np.ndarray = None
+    object_names: list = None
 
 
 @dataclass
@@ -339,9 +343,10 @@ def _sources(scene, lights, emitters, daylight=None):
     if daylight is not None:
         lights = [l for l in lights if not daylight.handles(l)]
         out.extend(daylight.sources(scene))
+    names = scene.object_names if scene.object_names is not None else [""]
     for light in lights:
         out.append((light.name, _lights.emitted_flux(light, center, radius),
-                    _LightSampler(light, center, radius)))
+                    _LightSampler(light, center, radius, names)))
     for em in emitters:
         out.append((em.name, _lights.emitter_flux(em),
                     lambda n, rng, e=em: _lights.sample_emitter_photons(e, n, rng, eps)))
@@ -353,10 +358,12 @@ class _LightSampler:
     ``soft_r2``: r^2 of a Soft Falloff lamp (lights.soft_r2), whose photons' first hit
     the tracer weights by lights.soft_falloff_weight; 0 for every other light."""
 
-    def __init__(self, light, center, radius):
+    def __init__(self, light, center, radius, object_names=("",)):
         self.light, self.center, self.radius = light, center, radius
         self.soft_r2 = _lights.soft_r2(light)
-        self.unshadowed = not light.shadow
+        # (receive, block) per object where light linking or Shadow off applies
+        # (lights.link_masks): its photons' first line is walked (_first_lines).
+        self.links = _lights.link_masks(light, object_names)
 
     def __call__(self, n, rng):
         return _lights.sample_photons(self.light, n, rng, self.center, self.radius)
@@ -365,10 +372,11 @@ class _LightSampler:
 def _emit_chunk(sources, counts, starts, lo, hi, rng):
     """Photons with global indices [lo, hi): each source emits its share of that range,
     scaled so a source's photons together carry its flux. Returns (origins, directions,
-    flux, soft_r2, unshadowed): soft_r2 per photon (r^2 of a Soft Falloff lamp, else 0),
-    or None where no photon of the chunk comes from such a lamp; unshadowed per photon
-    (its light casts no shadows), or None where none does."""
-    o, d, f, r2, free = [], [], [], [], []
+    flux, soft_r2, links): soft_r2 per photon (r^2 of a Soft Falloff lamp, else 0), or
+    None where no photon of the chunk comes from such a lamp; links: (per photon the
+    index of its light's (receive, block) masks in a list, -1 for a plain light; the
+    list), or None where every photon's light is plain."""
+    o, d, f, r2, link, masks = [], [], [], [], [], []
     for (name, _, sampler), count, start in zip(sources, counts, starts):
         a, b = max(lo, start), min(hi, start + count)
         if b <= a:
@@ -378,33 +386,44 @@ def _emit_chunk(sources, counts, starts, lo, hi, rng):
         d.append(dd)
         f.append(ff * ((b - a) / count))
         r2.append(np.full(b - a, float(getattr(sampler, "soft_r2", 0.0))))
-        free.append(np.full(b - a, bool(getattr(sampler, "unshadowed", False))))
+        masks_of = getattr(sampler, "links", None)
+        if masks_of is not None:
+            masks.append(masks_of)
+        link.append(np.full(b - a, len(masks) - 1 if masks_of is not None else -1, np.int64))
     if not o:
         z = np.zeros((0, 3))
         return z, z, z, None, None
-    r2, free = np.concatenate(r2), np.concatenate(free)
+    r2, link = np.concatenate(r2), np.concatenate(link)
     r2 = r2 if (r2 > 0).any() else None
-    free = free if free.any() else None
+    links = (link, masks) if masks else None
     if len(o) == 1:
-        return o[0], d[0], f[0], r2, free
-    return np.concatenate(o), np.concatenate(d), np.concatenate(f), r2, free
+        return o[0], d[0], f[0], r2, links
+    return np.concatenate(o), np.concatenate(d), np.concatenate(f), r2, links
 
 
-MAX_CROSSINGS = 64  # surfaces an unshadowed light's photon lights along its line, at most
+MAX_CROSSINGS = 64  # surfaces a photon's first line lights (Shadow off, linking), at most
 
 
-def _through_surfaces(scene, origins, directions, flux, soft_r2, free, eps, stats):
-    """The photons of lights that cast no shadows, one per surface their line crosses:
-    such a light reaches every surface along a ray as if nothing stood before it (Cycles'
-    shadow rays from it are never blocked), so the photon is repeated from just past each
-    hit (up to MAX_CROSSINGS), every copy with the photon's flux; a Soft Falloff weight is
-    applied here from the distance to the lamp (the copies start away from it). Returns
-    (origins, directions, flux, soft_r2, half_a): the other photons first, unchanged,
-    half_a the chunk's even/odd flag of the photon each row came from."""
+def _first_lines(scene, origins, directions, flux, soft_r2, links, eps, stats):
+    """The photons of lights with light linking or without shadows, one per surface
+    their first line lights: walking the line from the light, a copy starts just before
+    every hit on an object the light lights (its receivers), and the line ends at the
+    first object that stands in its way (its blockers; none for Shadow off), so a
+    receiver behind objects that do not block is lit, as Cycles' shadow rays see it, and
+    a photon that meets a non-receiver first gives nothing (Cycles lights nothing there).
+    Up to MAX_CROSSINGS hits per line; a Soft Falloff weight is applied here from the
+    distance to the lamp (the copies start away from it). Returns (origins, directions,
+    flux, soft_r2, half_a): the other photons first, unchanged, half_a the chunk's
+    even/odd flag of the photon each row came from."""
+    link, masks = links
     n = origins.shape[0]
     half = (np.arange(n) % 2) == 0
-    keep = np.flatnonzero(~free)
-    idx = np.flatnonzero(free)
+    keep = np.flatnonzero(link < 0)
+    idx = np.flatnonzero(link >= 0)
+    receive = np.stack([m[0] for m in masks])  # (L, O)
+    block = np.stack([m[1] for m in masks])
+    tri_object = scene.tri_object if scene.tri_object is not None else \
+        np.zeros(len(scene.tri_positions), np.int32)
     cast = _raycast.caster(scene).cast
     o_cur = origins[idx]
     d_cur = directions[idx]
@@ -418,11 +437,17 @@ def _through_surfaces(scene, origins, directions, flux, soft_r2, free, eps, stat
         hit = tri >= 0
         if not hit.any():
             break
-        idx, o_cur, d_cur, dist, travelled = (idx[hit], o_cur[hit], d_cur[hit], dist[hit],
-                                              travelled[hit])
-        rows.append(idx)
-        starts.append(o_cur)
-        gone.append(travelled + dist)  # the distance from the lamp to this hit
+        idx, o_cur, d_cur, dist, travelled, tri = (idx[hit], o_cur[hit], d_cur[hit],
+                                                   dist[hit], travelled[hit], tri[hit])
+        obj = tri_object[tri]
+        which = link[idx]
+        lit = receive[which, obj]
+        rows.append(idx[lit])
+        starts.append(o_cur[lit])
+        gone.append((travelled + dist)[lit])  # the distance from the lamp to this hit
+        on = ~block[which, obj]
+        idx, o_cur, d_cur, dist, travelled = idx[on], o_cur[on], d_cur[on], dist[on], \
+            travelled[on]
         o_cur = o_cur + d_cur * (dist + eps)[:, None]
         travelled = travelled + dist + eps
     if not rows:
@@ -643,15 +668,14 @@ def _run_chunk(k):
     key = (k,) if not job.get("round_index") else (k, job["round_index"])
     rng = np.random.default_rng(np.random.SeedSequence(int(job["seed"]), spawn_key=key))
     lo, hi = k * CHUNK, min(job["total"], (k + 1) * CHUNK)
-    o, d, f, r2, free = _emit_chunk(job["sources"], job["counts"], job["starts"], lo, hi, rng)
+    o, d, f, r2, links = _emit_chunk(job["sources"], job["counts"], job["starts"], lo, hi, rng)
     account = (job["max_bounces"] + 1, 3)
     deposits, stats = [], {"rays": 0, "deposits": 0, "cast_seconds": 0.0,
                            "deposited_by_bounce": np.zeros(account),
                            "reflected_by_bounce": np.zeros(account)}
     half = None
-    if free is not None:
-        o, d, f, r2, half = _through_surfaces(job["scene"], o, d, f, r2, free, job["eps"],
-                                              stats)
+    if links is not None:
+        o, d, f, r2, half = _first_lines(job["scene"], o, d, f, r2, links, job["eps"], stats)
     sink = None
     if job.get("directions"):
         sink = _dirs.ChunkSink(_dirs.chunk_rng(job["seed"], k, job.get("round_index", 0)),
@@ -973,10 +997,52 @@ def make_visibility(scene):
     return visible
 
 
-def direct_lighting(scene, lights, emitters, points, normals, samples, seed):
+def make_linked_visibility(scene, block):
+    """make_visibility for a light that only ``block`` ((O,) bool per object) stands in
+    the way of (light linking's blockers; none for Shadow off): the ray walks on
+    through every other object's surfaces (up to MAX_CROSSINGS)."""
+    eps = EPS_RELATIVE * float(scene.scene_radius)
+    big = 1e30
+    cast = _raycast.caster(scene).cast
+    tri_object = scene.tri_object if scene.tri_object is not None else \
+        np.zeros(len(scene.tri_positions), np.int32)
+
+    def visible(origins, directions, max_dist):
+        md = np.minimum(np.broadcast_to(np.asarray(max_dist, np.float64), (len(origins),)), big)
+        reach = md - np.maximum(md * 1e-6, 4 * eps)
+        ok = np.ones(len(origins), dtype=bool)
+        if not block.any():
+            return ok
+        active = np.arange(len(origins))
+        o = np.array(origins, dtype=np.float64)
+        d = np.asarray(directions, dtype=np.float64)
+        travelled = np.zeros(len(origins))
+        for _ in range(MAX_CROSSINGS):
+            if not active.size:
+                break
+            tri, dist = cast(o[active], d[active])
+            hit = (tri >= 0) & (travelled[active] + dist < reach[active])
+            stops = np.zeros(active.size, dtype=bool)
+            stops[hit] = block[tri_object[tri[hit]]]
+            ok[active[stops]] = False
+            on = hit & ~stops
+            step = np.where(on, dist + eps, 0.0)
+            o[active] += d[active] * step[:, None]
+            travelled[active] += step
+            active = active[on]
+        return ok
+
+    return visible
+
+
+def direct_lighting(scene, lights, emitters, points, normals, samples, seed,
+                    point_objects=None):
     """Direct irradiance E (m, 3) in W/m^2 at points (m, 3) on the side of their unit
     normals (m, 3) from all lights and emitters, with shadow rays. Points are pushed
-    eps along their normal first so the shadow rays do not hit their own surface."""
+    eps along their normal first so the shadow rays do not hit their own surface.
+    ``point_objects``: (m,) the object (TraceScene.object_names index) of every point,
+    where a light's light linking names its receivers (a point of another object gets
+    nothing from it); its blockers and Shadow off choose what stops its shadow rays."""
     p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     n = np.asarray(normals, dtype=np.float64).reshape(-1, 3)
     eps = EPS_RELATIVE * float(scene.scene_radius)
@@ -986,9 +1052,17 @@ def direct_lighting(scene, lights, emitters, points, normals, samples, seed):
     key = 0
     for light in lights:
         rng = np.random.default_rng(np.random.SeedSequence(int(seed), spawn_key=(1 << 20, key)))
-        # A light that casts no shadows: nothing stands in its way.
-        sees = visible if light.shadow else (lambda o, d, m: np.ones(len(o), dtype=bool))
-        out += _lights.direct_irradiance(light, origins, n, sees, rng, samples)
+        masks = _lights.link_masks(light, scene.object_names or [""])
+        if masks is None:
+            out += _lights.direct_irradiance(light, origins, n, visible, rng, samples)
+        else:
+            receive, block = masks
+            rows = np.arange(p.shape[0]) if point_objects is None else \
+                np.flatnonzero(receive[np.asarray(point_objects)])
+            if rows.size:
+                out[rows] += _lights.direct_irradiance(
+                    light, origins[rows], n[rows], make_linked_visibility(scene, block),
+                    rng, samples)
         key += 1
     for em in emitters or ():
         rng = np.random.default_rng(np.random.SeedSequence(int(seed), spawn_key=(1 << 20, key)))

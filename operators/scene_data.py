@@ -105,7 +105,7 @@ def _mesh_record(ob, name, mesh, matrix, material_slots, materials, uv_names, me
     return MeshRecord(ob=ob, name=name, positions=positions, triangles=triangles,
                       loops=loops, corner_normals=cn[loops], material=tri_m,
                       n_loops=n_loops, n_polygons=len(mesh.polygons),
-                      uv_layers=uv_layers, mesh_key=mesh_key,
+                      uv_layers=uv_layers, mesh_key=mesh_key, object_name=ob.name,
                       attributes=_graph_attributes(mesh, materials, tri_m, loops, triangles))
 
 
@@ -354,14 +354,41 @@ def visibility_warnings(view_layer, baked, warnings):
         warnings.add(f"Shown in the viewport but disabled in renders: {names(shown)}; they "
                      "cast shadows and give or bounce light in these lightmaps, though the "
                      "render does not show them: hide them while baking")
-    linking = [ob.name for ob in view_layer.objects if ob.type in ("LIGHT", "MESH")
+    linking = [ob.name for ob in view_layer.objects if ob.type == "MESH"
                and ob.visible_get() and getattr(ob, "light_linking", None) is not None
                and (ob.light_linking.receiver_collection is not None
                     or ob.light_linking.blocker_collection is not None)]
     if linking:
-        warnings.add(f"Light linking on {names(linking)}: Cycles lights (or shadows) only "
-                     "the linked collections; the bake's light reaches every object and "
-                     "every object shadows it")
+        warnings.add(f"Light linking on the emitting mesh(es) {names(linking)}: Cycles "
+                     "lights (or shadows) only the linked collections; the bake's light "
+                     "of a mesh reaches every object and every object shadows it (light "
+                     "linking of lights is followed)")
+
+
+def _link_spec(collection):
+    """A light linking collection as lights.Light's (included object names or None,
+    excluded names): its objects and, recursively, its child collections' objects, each
+    with the Include / Exclude state of the entry that brings it in (an object's own
+    entry over its collection's); None without a collection."""
+    if collection is None:
+        return None
+    state = {}
+
+    def walk(col, inherited, seen):
+        if col.name_full in seen:
+            return
+        seen = seen | {col.name_full}
+        for ob, entry in zip(col.objects, col.collection_objects):
+            own = entry.light_linking.link_state if inherited is None else inherited
+            state.setdefault(ob.name, own)
+        for child, entry in zip(col.children, col.collection_children):
+            walk(child, entry.light_linking.link_state if inherited is None else inherited,
+                 seen)
+
+    walk(collection, None, frozenset())
+    include = tuple(sorted(n for n, v in state.items() if v == "INCLUDE"))
+    exclude = tuple(sorted(n for n, v in state.items() if v == "EXCLUDE"))
+    return (include or None, exclude)
 
 
 def _light_color(light):
@@ -392,6 +419,7 @@ def read_lights(view_layer, warnings, portals=False):
         if is_portal(ob.data) != bool(portals):
             continue
         light = ob.data
+        linking = getattr(ob, "light_linking", None)
         matrix = np.array(ob.matrix_world, dtype=np.float64)
         scale = np.linalg.norm(matrix[:3, :3], axis=0)
         rotation = matrix.copy()
@@ -428,7 +456,9 @@ def read_lights(view_layer, warnings, portals=False):
             spread=float(light.spread) if light.type == "AREA" else np.pi,
             soft_falloff=bool(getattr(light, "use_soft_falloff", True))
             if light.type in ("POINT", "SPOT") else False,
-            shadow=bool(getattr(light, "use_shadow", True))))
+            shadow=bool(getattr(light, "use_shadow", True)),
+            receivers=_link_spec(getattr(linking, "receiver_collection", None)),
+            blockers=_link_spec(getattr(linking, "blocker_collection", None))))
     return result
 
 

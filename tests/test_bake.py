@@ -210,7 +210,7 @@ def test_a_light_that_casts_no_shadows_lights_through_everything_as_cycles(light
     lights every surface as if nothing stood in the way (the box casts no shadow, the
     walls behind it are lit, and so is all they reflect). The photons of such a light are
     repeated from just past every surface their line crosses
-    (photon_tracing._through_surfaces), and the direct term casts no shadow rays for it.
+    (photon_tracing._first_lines), and the direct term casts no shadow rays for it.
     A point light right over the box, against Cycles per texel (the floor under the box
     left out: never seen). Before (the light blocked as usual, with a warning; this test
     on the old code), energy / RMSE / where the box's shadow would fall: INDIRECT 0.909 /

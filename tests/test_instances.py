@@ -175,19 +175,90 @@ def test_what_the_viewport_and_the_render_disagree_on_is_named():
     assert not any("viewport" in w for w in job.report.warnings), job.report.warnings
 
 
-def test_light_linking_is_named():
-    """Light linking (Cycles lights only the linked collection): the bake lights every
-    object, and says so, naming the light."""
+LINKING_CASES = ["receivers_include_block", "receivers_exclude_block", "blockers_room_only"]
+
+
+@pytest.mark.parametrize("lighting", ["INDIRECT", "FULL"])
+@pytest.mark.parametrize("case", LINKING_CASES)
+def test_light_linking_lights_and_shadows_what_cycles_does(case, lighting):
+    """Light linking (Blender 4.0+, Cycles) over the closed room and its block, a point
+    light 0.3 m over the block: the receiver collection holds the block, Include (the
+    light lights the block only: the room gets only what the block reflects) or Exclude
+    (everything but the block), or the blocker collection holds the room only (the block
+    casts no shadow). Cycles measured (DIRECT / INDIRECT, 64 samples): Include gives the
+    room no direct light at all, Exclude the block none, and the room-only blockers
+    raise the room's direct light by 16 %. The photons walk their first line
+    (photon_tracing._first_lines: a copy at every receiver, ended by a blocker) and the
+    direct term lights only receivers, its shadow rays stopped only by blockers.
+    Against Cycles per object (the room without the floor under the block, the block
+    without its bottom face: both never seen): energy within 3 % (measured 0.98-1.02;
+    the block reads 0.978 with no linking at all in this near-field setup), RMSE below
+    25 % (the room lit only by the block's bounce is dim and Cycles' 128 samples noisy
+    there, ~47-60 %, and so is the block's INDIRECT light then, ~93 %: those are held to
+    their energy only). Before: the
+    light reached every object and every object shadowed it, with a warning (with
+    Include the room would read the unlinked light's, ~5x Cycles' INDIRECT and ~10x its
+    FULL bake: Cycles' own totals with and without the link)."""
+    from photon_gather.engine import noise as noise_mod
+    from photon_gather.operators import images as images_mod
+    from devkit.cycles_bake import cycles_bake
+    from support.bake_helpers import cycles_agreement, lightmap_and_maps, room_agreement
+
+    room, block = closed_room()
+    light = make_light("POINT", location=(0.2, 0.3, 0.9), power=200.0)
+    configure(resolution=48, uv_source="GENERATE")
+    select_only([room, block])
+    assert bpy.ops.photon_gather.unwrap() == {"FINISHED"}
+    linked = bpy.data.collections.new("Linked")
+    if case.startswith("receivers"):
+        linked.objects.link(block)
+        linked.collection_objects[0].light_linking.link_state = \
+            "INCLUDE" if "include" in case else "EXCLUDE"
+        light.light_linking.receiver_collection = linked
+    else:
+        linked.objects.link(room)
+        light.light_linking.blocker_collection = linked
+    passes = ("DIRECT", "INDIRECT") if lighting == "FULL" else ("INDIRECT",)
+    refs = {ob.name: cycles_bake([ob], "PhotonLightmap", 48, 48, samples=128,
+                                 pass_filter=passes, diffuse_bounces=12, max_bounces=12)
+            for ob in (room, block)}
+    configure(uv_source="EXISTING", photons=300_000, keep_debug_maps=True,
+              lighting=lighting, seed=1)
+    select_only([room, block])
+    job = run_job(objects=[room, block])
+    assert not any("Light linking" in w for w in job.report.warnings), job.report.warnings
+    room_ratio, room_rmse, _ = room_agreement(room, *refs["Room"])
+    ours, ids, area = lightmap_and_maps(block)
+    position = images_mod.read_pixels(
+        bpy.data.images[block.photon_gather.lightmap.name + "_position"])[..., :3]
+    ref, covered = refs["Block"]
+    compared = (ids > 0) & covered & noise_mod.interior_texels(ids) & (position[..., 2] > 0.01)
+    block_ratio, block_rmse = cycles_agreement(ours, ref, compared, area)
+    print(f"{case} {lighting}: room {room_ratio:.4f} / {room_rmse:.3f}, block "
+          f"{block_ratio:.4f} / {block_rmse:.3f}")
+    assert room_ratio == pytest.approx(1.0, abs=0.03)
+    assert block_ratio == pytest.approx(1.0, abs=0.03)
+    include = case == "receivers_include_block"
+    if not include:
+        assert room_rmse < 0.25
+    if not (include and lighting == "INDIRECT"):
+        assert block_rmse < 0.25
+
+
+def test_light_linking_on_an_emitting_mesh_is_named():
+    """Light linking of an emitting mesh is not followed (lights' is): the bake lights
+    every object with its light, and says so, naming the mesh."""
+    from support.bake_helpers import make_emitter
+
     objects = closed_room()
-    light = make_light("POINT", location=(0.0, 0.0, 1.5), power=100.0)
-    receivers = bpy.data.collections.new("Receivers")
-    light.light_linking.receiver_collection = receivers
+    glow = make_emitter(40.0)
+    glow.light_linking.receiver_collection = bpy.data.collections.new("Receivers")
     configure(photons=20_000, resolution=32)
     select_only(objects)
     job = run_job(objects=objects)
-    assert any("Light linking on" in w and f"'{light.name}'" in w
+    assert any("Light linking" in w and f"'{glow.name}'" in w
                for w in job.report.warnings), job.report.warnings
-    light.light_linking.receiver_collection = None
+    glow.light_linking.receiver_collection = None
     job = run_job(objects=objects)
     assert not any("Light linking" in w for w in job.report.warnings)
 

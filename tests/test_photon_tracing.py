@@ -275,7 +275,7 @@ def test_a_light_without_shadows_reaches_the_plane_through_a_blocker(soft):
     """A light whose Shadow is off (Light.shadow False) over the plane of the test above,
     with an opaque square (not baked: image -1) between them covering the plane's
     middle: every texel's first-hit flux is the unblocked analytic one (the photons are
-    repeated past the blocker, photon_tracing._through_surfaces), within the same
+    repeated past the blocker, photon_tracing._first_lines), within the same
     binomial bound; with ``soft`` the lamp is a Soft Falloff of radius 0.3, whose weight
     d^2 / (d^2 + r^2) counts the distance from the lamp, not from the blocker. The same
     light with its shadow leaves the covered texels dark."""
