@@ -278,7 +278,7 @@ def _texel_objects(run, group, surface_ids):
     """(m,) the trace scene's object index (TraceScene.object_names) of texels of these
     surface ids (each chart lies on one object), for light linking; None where no light
     links."""
-    if not any(l.receivers is not None for l in run.lights):
+    if not any(l.receivers is not None for l in list(run.lights) + list(run.emitters or ())):
         return None
     names = {n: i for i, n in enumerate(run.tscene.object_names or [])}
     lookup = np.zeros(int(surface_ids.max(initial=0)) + 1, np.int64)

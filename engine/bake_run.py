@@ -54,6 +54,9 @@ class MeshData:
     # The Blender object the mesh is (an instance's: the instanced object), which light
     # linking names; "": ``name``.
     object_name: str = ""
+    # Its light linking where its material emits (lights.Light's receivers / blockers).
+    receivers: tuple = None
+    blockers: tuple = None
 
     @property
     def corner_positions(self):
@@ -338,7 +341,8 @@ class BakeRun:
             if emitting.any():
                 emitter = lights_mod.MeshEmitter(
                     name=record.name, triangles=record.corner_positions[emitting],
-                    radiance=radiance[emitting])
+                    radiance=radiance[emitting], receivers=record.receivers,
+                    blockers=record.blockers)
                 if lights_mod.luminance(lights_mod.emitter_flux(emitter)) > 0:
                     self.emitters.append(emitter)
         self._prepare_daylight(world)

@@ -117,10 +117,14 @@ def soft_falloff_weight(dist_sq, r2):
 @dataclass
 class MeshEmitter:
     """Emissive mesh triangles: (T, 3, 3) world positions, (T, 3) radiance
-    (emission strength times colour, W/(m^2 sr))."""
+    (emission strength times colour, W/(m^2 sr)); receivers / blockers: the mesh
+    object's light linking, as Light's."""
     name: str
     triangles: np.ndarray
     radiance: np.ndarray
+    receivers: tuple = None
+    blockers: tuple = None
+    shadow = True  # a mesh's light is always shadowed (no Shadow switch)
 
 
 # --------------------------------------------------------------------------- helpers

@@ -348,9 +348,21 @@ def _sources(scene, lights, emitters, daylight=None):
         out.append((light.name, _lights.emitted_flux(light, center, radius),
                     _LightSampler(light, center, radius, names)))
     for em in emitters:
-        out.append((em.name, _lights.emitter_flux(em),
-                    lambda n, rng, e=em: _lights.sample_emitter_photons(e, n, rng, eps)))
+        out.append((em.name, _lights.emitter_flux(em), _EmitterSampler(em, eps, names)))
     return out
+
+
+class _EmitterSampler:
+    """An emitting mesh's photons (lights.sample_emitter_photons); ``links`` as
+    _LightSampler's, from the mesh object's light linking."""
+    soft_r2 = 0.0
+
+    def __init__(self, emitter, eps, object_names=("",)):
+        self.emitter, self.eps = emitter, eps
+        self.links = _lights.link_masks(emitter, object_names)
+
+    def __call__(self, n, rng):
+        return _lights.sample_emitter_photons(self.emitter, n, rng, self.eps)
 
 
 class _LightSampler:
@@ -1066,6 +1078,16 @@ def direct_lighting(scene, lights, emitters, points, normals, samples, seed,
         key += 1
     for em in emitters or ():
         rng = np.random.default_rng(np.random.SeedSequence(int(seed), spawn_key=(1 << 20, key)))
-        out += _lights.emitter_direct_irradiance(em, origins, n, visible, rng, samples)
+        masks = _lights.link_masks(em, scene.object_names or [""])
+        if masks is None:
+            out += _lights.emitter_direct_irradiance(em, origins, n, visible, rng, samples)
+        else:
+            receive, block = masks
+            rows = np.arange(p.shape[0]) if point_objects is None else \
+                np.flatnonzero(receive[np.asarray(point_objects)])
+            if rows.size:
+                out[rows] += _lights.emitter_direct_irradiance(
+                    em, origins[rows], n[rows], make_linked_visibility(scene, block), rng,
+                    samples)
         key += 1
     return out

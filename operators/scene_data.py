@@ -56,6 +56,7 @@ def _mesh_record(ob, name, mesh, matrix, material_slots, materials, uv_names, me
     n_tri = len(mesh.loop_triangles)
     if n_tri == 0:
         return None
+    linking = getattr(ob, "light_linking", None)
     n_vert = len(mesh.vertices)
     co = np.empty(n_vert * 3, dtype=np.float32)
     mesh.vertices.foreach_get("co", co)
@@ -106,6 +107,8 @@ def _mesh_record(ob, name, mesh, matrix, material_slots, materials, uv_names, me
                       loops=loops, corner_normals=cn[loops], material=tri_m,
                       n_loops=n_loops, n_polygons=len(mesh.polygons),
                       uv_layers=uv_layers, mesh_key=mesh_key, object_name=ob.name,
+                      receivers=_link_spec(getattr(linking, "receiver_collection", None)),
+                      blockers=_link_spec(getattr(linking, "blocker_collection", None)),
                       attributes=_graph_attributes(mesh, materials, tri_m, loops, triangles))
 
 
@@ -354,15 +357,6 @@ def visibility_warnings(view_layer, baked, warnings):
         warnings.add(f"Shown in the viewport but disabled in renders: {names(shown)}; they "
                      "cast shadows and give or bounce light in these lightmaps, though the "
                      "render does not show them: hide them while baking")
-    linking = [ob.name for ob in view_layer.objects if ob.type == "MESH"
-               and ob.visible_get() and getattr(ob, "light_linking", None) is not None
-               and (ob.light_linking.receiver_collection is not None
-                    or ob.light_linking.blocker_collection is not None)]
-    if linking:
-        warnings.add(f"Light linking on the emitting mesh(es) {names(linking)}: Cycles "
-                     "lights (or shadows) only the linked collections; the bake's light "
-                     "of a mesh reaches every object and every object shadows it (light "
-                     "linking of lights is followed)")
 
 
 def _link_spec(collection):

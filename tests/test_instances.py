@@ -245,22 +245,53 @@ def test_light_linking_lights_and_shadows_what_cycles_does(case, lighting):
         assert block_rmse < 0.25
 
 
-def test_light_linking_on_an_emitting_mesh_is_named():
-    """Light linking of an emitting mesh is not followed (lights' is): the bake lights
-    every object with its light, and says so, naming the mesh."""
-    from support.bake_helpers import make_emitter
+@pytest.mark.parametrize("state", ["INCLUDE", "EXCLUDE", "NONE"])
+def test_an_emitting_meshs_light_linking_is_followed(state):
+    """An emitting mesh links like a light (Cycles supports it for meshes): the 0.2 m
+    glowing quad under the ceiling with the block Included or Excluded as its receiver,
+    and no linking (NONE) for the baseline. Energy per object against Cycles' FULL bake:
+    the room within 3 %, as above (the dim room of the Include case by energy only), the
+    block within 4 % (it reads 1.025 with no linking at all here, 1.028 / 1.026 with
+    it: the offset is the setup's, not the linking's). Before, with a warning, the mesh
+    lit everything."""
+    from photon_gather.engine import noise as noise_mod
+    from photon_gather.operators import images as images_mod
+    from devkit.cycles_bake import cycles_bake
+    from support.bake_helpers import (cycles_agreement, lightmap_and_maps, make_emitter,
+                                      room_agreement)
 
-    objects = closed_room()
-    glow = make_emitter(40.0)
-    glow.light_linking.receiver_collection = bpy.data.collections.new("Receivers")
-    configure(photons=20_000, resolution=32)
-    select_only(objects)
-    job = run_job(objects=objects)
-    assert any("Light linking" in w and f"'{glow.name}'" in w
-               for w in job.report.warnings), job.report.warnings
-    glow.light_linking.receiver_collection = None
-    job = run_job(objects=objects)
-    assert not any("Light linking" in w for w in job.report.warnings)
+    room, block = closed_room()
+    glow = make_emitter(60.0)
+    configure(resolution=48, uv_source="GENERATE")
+    select_only([room, block])
+    assert bpy.ops.photon_gather.unwrap() == {"FINISHED"}
+    linked = bpy.data.collections.new("Linked")
+    linked.objects.link(block)
+    linked.collection_objects[0].light_linking.link_state = state if state != "NONE" else "INCLUDE"
+    glow.light_linking.receiver_collection = linked if state != "NONE" else None
+    refs = {ob.name: cycles_bake([ob], "PhotonLightmap", 48, 48, samples=128,
+                                 pass_filter=("DIRECT", "INDIRECT"), diffuse_bounces=12,
+                                 max_bounces=12)
+            for ob in (room, block)}
+    configure(uv_source="EXISTING", photons=300_000, keep_debug_maps=True,
+              lighting="FULL", seed=1)
+    select_only([room, block])
+    job = run_job(objects=[room, block])
+    assert not any("Light linking" in w for w in job.report.warnings), job.report.warnings
+    room_ratio, room_rmse, _ = room_agreement(room, *refs["Room"])
+    ours, ids, area = lightmap_and_maps(block)
+    position = images_mod.read_pixels(
+        bpy.data.images[block.photon_gather.lightmap.name + "_position"])[..., :3]
+    ref, covered = refs["Block"]
+    compared = (ids > 0) & covered & noise_mod.interior_texels(ids) & (position[..., 2] > 0.01)
+    block_ratio, block_rmse = cycles_agreement(ours, ref, compared, area)
+    print(f"emitter {state}: room {room_ratio:.4f} / {room_rmse:.3f}, block "
+          f"{block_ratio:.4f} / {block_rmse:.3f}")
+    assert room_ratio == pytest.approx(1.0, abs=0.03)
+    assert block_ratio == pytest.approx(1.0, abs=0.04)
+    assert block_rmse < 0.25
+    if state != "INCLUDE":
+        assert room_rmse < 0.25
 
 
 def test_an_object_invisible_to_diffuse_and_shadow_rays_is_left_out_as_cycles_does():
