@@ -279,6 +279,11 @@ def _image(node, output, ctx):
         raise Unsupported(f"image texture node '{node.name}' feeds its alpha")
     if node.image is None:
         raise Unsupported(f"image texture node '{node.name}' has no image", bakeable=False)
+    if node.image.source == "TILED":
+        # A UDIM image: its pixels here are the first tile's only; Cycles reads every
+        # tile (albedo_bake).
+        raise Unsupported(f"image texture node '{node.name}' reads the UDIM tiles of "
+                          f"'{node.image.name}'")
     pixels = ctx[0](node.image)
     if pixels is None:
         raise Unsupported(f"image '{node.image.name}' of node '{node.name}' has no pixels",

@@ -185,10 +185,12 @@ def _analyse_shader(material, shader, info, warnings, pending):
                 return info
             vector = source.inputs["Vector"]
             placed = vector.links[0].from_node if vector.is_linked else None
-            if (placed is not None and placed.type != "UVMAP") or source.projection != "FLAT":
-                # Placed by a Mapping node, object coordinates, box projection...: what
-                # the tracer samples through a UV layer would be elsewhere; Cycles
-                # evaluates it (the graph refuses it, albedo_bake takes it).
+            if (placed is not None and placed.type != "UVMAP") or source.projection != "FLAT" \
+                    or image.source == "TILED":
+                # Placed by a Mapping node, object coordinates, box projection..., or UDIM
+                # tiles (only the first tile's pixels are read here): what the tracer
+                # samples through a UV layer would be elsewhere; Cycles evaluates it
+                # (the graph refuses it, albedo_bake takes it).
                 _albedo_graph(material, color_socket, info, warnings, pending)
                 return info
             info.texture = _image_array(image)
@@ -333,7 +335,7 @@ def _emission(material, socket, strength_socket, info, warnings, pending=None):
         return
     if colour is not None and colour.node.type == "TEX_IMAGE" and not strength_fed:
         image = colour.node.image
-        if image is not None and image_problem(image) is None:
+        if image is not None and image_problem(image) is None and image.source != "TILED":
             rgb = _linear_rgb(image, np.float32)
             info.emission_texture = np.clip(
                 np.nan_to_num(rgb, nan=0.0, posinf=0.0, neginf=0.0), 0.0, None).astype(np.float32)
@@ -411,7 +413,8 @@ def _opacity(material, socket, info, warnings, invert=False, pending=None):
         return
     node = source.node
     alpha = None
-    if node.type == "TEX_IMAGE" and source.identifier == "Alpha" and node.image is not None:
+    if node.type == "TEX_IMAGE" and source.identifier == "Alpha" and node.image is not None \
+            and node.image.source != "TILED":  # UDIM tiles: Cycles evaluates them
         vector = albedo_nodes._source(node.inputs["Vector"])
         if vector is None or vector.node.type == "UVMAP":
             alpha = _image_alpha(node.image)

@@ -732,3 +732,41 @@ def test_cycles_evaluations_read_light_path_as_a_diffuse_ray():
           f"{plain.mean():.5f}")
     assert plain.mean() > 0
     np.testing.assert_allclose(lit, plain, rtol=1e-6, atol=1e-9)
+
+
+def test_a_udim_image_is_read_on_every_tile_as_cycles_shows_it(tmp_path):
+    """A UDIM image (two tiles, 1001 a gradient, 1002 flat green) on the base colour,
+    the grid's texture UVs spread over both tiles (u in [0, 2]). Only the first tile's
+    pixels reach Python, so the tracer used to sample tile 1001 everywhere (wrapped):
+    the right half's triangles read the gradient instead of green. UDIM images now go to
+    Cycles' evaluation (albedo_bake). Per triangle against Cycles' colour bake within
+    0.03 (as the mapped image; the gradient varies inside each triangle): measured
+    0.017, the old path 0.90."""
+    rng = np.random.default_rng(RNG_SEED)
+    ob = _grid("Tiled", 0, 1, rng)
+    tex = ob.data.uv_layers["TexUV"]
+    for loop in tex.data:
+        loop.uv = (loop.uv[0] * 2.0, loop.uv[1])
+    tex.active_render = True  # what an Image Texture without a Vector input reads
+    gradient = _gradient_image()
+    green = bpy.data.images.new("Green", 32, 32, float_buffer=True)
+    green.pixels.foreach_set(np.tile([0.1, 0.7, 0.2, 1.0], 32 * 32).astype(np.float32))
+    for number, image in ((1001, gradient), (1002, green)):
+        image.filepath_raw = str(tmp_path / f"tex.{number}.exr")
+        image.file_format = "OPEN_EXR"
+        image.save()
+    udim = bpy.data.images.load(str(tmp_path / "tex.1001.exr"))
+    udim.source = "TILED"
+    assert [t.number for t in udim.tiles] == [1001, 1002]
+
+    def build(tree):
+        return _node(tree, "ShaderNodeTexImage", image=udim).outputs["Color"]
+
+    ob.data.materials.append(_material("Tiled", build))
+    job, record, ours = _read(ob)
+    ref = _cycles_means(ob, record, 0.0)
+    error = np.abs(ours - np.clip(ref, 0.0, 1.0)).max()
+    print(f"UDIM image: max |ours - Cycles| {error:.4f}")
+    right = np.abs(ref - np.array([0.1, 0.7, 0.2])).max(axis=1) < 0.02  # the green tile's
+    assert right.sum() >= 8 and (~right).sum() >= 8
+    assert error < 0.03, error
