@@ -279,6 +279,11 @@ def _image(node, output, ctx):
         raise Unsupported(f"image texture node '{node.name}' feeds its alpha")
     if node.image is None:
         raise Unsupported(f"image texture node '{node.name}' has no image", bakeable=False)
+    if node.extension != "REPEAT":
+        # Clip, Extend, Mirror: the tracer samples an image repeated; Cycles evaluates
+        # the others.
+        raise Unsupported(f"image texture node '{node.name}' uses "
+                          f"{node.extension.lower()} extension")
     if node.image.source == "TILED":
         # A UDIM image: its pixels here are the first tile's only; Cycles reads every
         # tile (albedo_bake).

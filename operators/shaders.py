@@ -186,7 +186,7 @@ def _analyse_shader(material, shader, info, warnings, pending):
             vector = source.inputs["Vector"]
             placed = vector.links[0].from_node if vector.is_linked else None
             if (placed is not None and placed.type != "UVMAP") or source.projection != "FLAT" \
-                    or image.source == "TILED":
+                    or image.source == "TILED" or source.extension != "REPEAT":
                 # Placed by a Mapping node, object coordinates, box projection..., or UDIM
                 # tiles (only the first tile's pixels are read here): what the tracer
                 # samples through a UV layer would be elsewhere; Cycles evaluates it
@@ -335,7 +335,8 @@ def _emission(material, socket, strength_socket, info, warnings, pending=None):
         return
     if colour is not None and colour.node.type == "TEX_IMAGE" and not strength_fed:
         image = colour.node.image
-        if image is not None and image_problem(image) is None and image.source != "TILED":
+        if image is not None and image_problem(image) is None and image.source != "TILED" \
+                and colour.node.extension == "REPEAT":
             rgb = _linear_rgb(image, np.float32)
             info.emission_texture = np.clip(
                 np.nan_to_num(rgb, nan=0.0, posinf=0.0, neginf=0.0), 0.0, None).astype(np.float32)
@@ -414,7 +415,8 @@ def _opacity(material, socket, info, warnings, invert=False, pending=None):
     node = source.node
     alpha = None
     if node.type == "TEX_IMAGE" and source.identifier == "Alpha" and node.image is not None \
-            and node.image.source != "TILED":  # UDIM tiles: Cycles evaluates them
+            and node.image.source != "TILED" and node.extension == "REPEAT":
+        # (UDIM tiles, and Clip / Extend / Mirror extensions: Cycles evaluates them)
         vector = albedo_nodes._source(node.inputs["Vector"])
         if vector is None or vector.node.type == "UVMAP":
             alpha = _image_alpha(node.image)

@@ -770,3 +770,32 @@ def test_a_udim_image_is_read_on_every_tile_as_cycles_shows_it(tmp_path):
     right = np.abs(ref - np.array([0.1, 0.7, 0.2])).max(axis=1) < 0.02  # the green tile's
     assert right.sum() >= 8 and (~right).sum() >= 8
     assert error < 0.03, error
+
+
+@pytest.mark.parametrize("extension", ["CLIP", "EXTEND", "MIRROR"])
+def test_an_image_clipped_extended_or_mirrored_is_what_cycles_shows(extension):
+    """An image texture whose Extension is not Repeat (a decal's Clip: black outside the
+    image; Extend: its edge texels; Mirror), on texture UVs spanning [-0.5, 1.5]: the
+    tracer samples images repeated, so such a node goes to Cycles' evaluation. Per
+    triangle against Cycles' colour bake within 0.03 (as the mapped image): measured
+    0.025 / 0.002 / 0.002; the repeated sampling of the old path (this test on it): 1.00
+    / 0.89 / 0.77."""
+    rng = np.random.default_rng(RNG_SEED)
+    ob = _grid("Decal", 0, 1, rng)
+    tex = ob.data.uv_layers["TexUV"]
+    for loop in tex.data:
+        loop.uv = (loop.uv[0] * 2.0 - 0.5, loop.uv[1] * 2.0 - 0.5)
+    tex.active_render = True
+    image = _gradient_image()
+
+    def build(tree):
+        node = _node(tree, "ShaderNodeTexImage", image=image)
+        node.extension = extension
+        return node.outputs["Color"]
+
+    ob.data.materials.append(_material("Decal", build))
+    job, record, ours = _read(ob)
+    ref = _cycles_means(ob, record, 0.0)
+    error = np.abs(ours - np.clip(ref, 0.0, 1.0)).max()
+    print(f"{extension} image: max |ours - Cycles| {error:.4f}")
+    assert error < 0.03, error
