@@ -284,11 +284,12 @@ def _image(node, output, ctx):
         # the others.
         raise Unsupported(f"image texture node '{node.name}' uses "
                           f"{node.extension.lower()} extension")
-    if node.image.source == "TILED":
-        # A UDIM image: its pixels here are the first tile's only; Cycles reads every
-        # tile (albedo_bake).
-        raise Unsupported(f"image texture node '{node.name}' reads the UDIM tiles of "
-                          f"'{node.image.name}'")
+    from .shaders import cycles_reads_better
+    why = cycles_reads_better(node.image)
+    if why:
+        # UDIM tiles (only the first tile's pixels reach Python) or a colour space not
+        # converted here: Cycles evaluates it (albedo_bake).
+        raise Unsupported(f"image texture node '{node.name}' {why}")
     pixels = ctx[0](node.image)
     if pixels is None:
         raise Unsupported(f"image '{node.image.name}' of node '{node.name}' has no pixels",

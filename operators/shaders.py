@@ -55,6 +55,26 @@ def image_problem(image):
             "read permission)")
 
 
+# Colour spaces whose byte pixels this module turns into the bake's linear Rec.709 itself
+# (sRGB decoded, the others as they are); a byte image in any other (ACEScg, Display P3,
+# Rec.2020, ...) is evaluated by Cycles, which converts it (measured: ACEScg read raw was
+# 0.25 off, Display P3 0.34; tests/test_albedo_nodes.py). Float images read as Cycles
+# reads them.
+READ_COLOUR_SPACES = ("sRGB", "sRGB OETF", "Linear Rec.709", "Non-Color", "scene_linear",
+                      "Raw", "Linear")
+
+
+def cycles_reads_better(image):
+    """Why an image's colours must come from Cycles' evaluation rather than its pixels
+    here ('' where they need not): UDIM tiles (only the first tile's pixels reach
+    Python), or a byte image in a colour space outside READ_COLOUR_SPACES."""
+    if image.source == "TILED":
+        return f"reads the UDIM tiles of '{image.name}'"
+    if not image.is_float and image.colorspace_settings.name not in READ_COLOUR_SPACES:
+        return f"reads '{image.name}' in the {image.colorspace_settings.name} colour space"
+    return ""
+
+
 def _linear_rgb(image, dtype):
     """(h, w, 3) linear RGB of ``image`` (a byte sRGB image linearised) as ``dtype``, or
     None when it has no pixels (``image_problem`` says why)."""
@@ -186,11 +206,12 @@ def _analyse_shader(material, shader, info, warnings, pending):
             vector = source.inputs["Vector"]
             placed = vector.links[0].from_node if vector.is_linked else None
             if (placed is not None and placed.type != "UVMAP") or source.projection != "FLAT" \
-                    or image.source == "TILED" or source.extension != "REPEAT":
-                # Placed by a Mapping node, object coordinates, box projection..., or UDIM
-                # tiles (only the first tile's pixels are read here): what the tracer
-                # samples through a UV layer would be elsewhere; Cycles evaluates it
-                # (the graph refuses it, albedo_bake takes it).
+                    or cycles_reads_better(image) or source.extension != "REPEAT":
+                # Placed by a Mapping node, object coordinates, box projection..., UDIM
+                # tiles or a colour space this module does not convert
+                # (cycles_reads_better): what the tracer would sample differs from what
+                # Cycles shows; Cycles evaluates it (the graph refuses it, albedo_bake
+                # takes it).
                 _albedo_graph(material, color_socket, info, warnings, pending)
                 return info
             info.texture = _image_array(image)
@@ -335,8 +356,8 @@ def _emission(material, socket, strength_socket, info, warnings, pending=None):
         return
     if colour is not None and colour.node.type == "TEX_IMAGE" and not strength_fed:
         image = colour.node.image
-        if image is not None and image_problem(image) is None and image.source != "TILED" \
-                and colour.node.extension == "REPEAT":
+        if image is not None and image_problem(image) is None \
+                and not cycles_reads_better(image) and colour.node.extension == "REPEAT":
             rgb = _linear_rgb(image, np.float32)
             info.emission_texture = np.clip(
                 np.nan_to_num(rgb, nan=0.0, posinf=0.0, neginf=0.0), 0.0, None).astype(np.float32)

@@ -799,3 +799,42 @@ def test_an_image_clipped_extended_or_mirrored_is_what_cycles_shows(extension):
     error = np.abs(ours - np.clip(ref, 0.0, 1.0)).max()
     print(f"{extension} image: max |ours - Cycles| {error:.4f}")
     assert error < 0.03, error
+
+
+@pytest.mark.parametrize("space,is_float", [("sRGB", False), ("Linear Rec.709", False),
+                                           ("Non-Color", False), ("ACEScg", False),
+                                           ("Display P3", False), ("Linear Rec.2020", True),
+                                           ("sRGB", True)])
+def test_an_image_in_any_colour_space_bounces_the_colour_cycles_shows(space, is_float):
+    """A base colour image (the gradient, 32 px) in each colour space, byte or float,
+    per triangle against Cycles' colour bake. Byte pixels in sRGB are decoded here and
+    the linear ones read as they are; a byte image in another space (ACEScg, Display P3,
+    ...) used to be read raw, 0.25 and 0.34 off (this test on the old code), and now
+    goes to Cycles' evaluation, which converts it (shaders.cycles_reads_better). Bound
+    0.05: measured 0.020-0.041, the tracer's nearest texel of the gradient against
+    Cycles' linear interpolation."""
+    rng = np.random.default_rng(RNG_SEED)
+    ob = _grid("CS", 0, 1, rng)
+    ob.data.uv_layers["TexUV"].active_render = True
+    image = bpy.data.images.new("CS", 32, 32, float_buffer=is_float)
+    u, v = np.meshgrid((np.arange(32) + 0.5) / 32, (np.arange(32) + 0.5) / 32)
+    rgba = np.stack([0.1 + 0.8 * u, 0.2 + 0.6 * v, 0.9 - 0.7 * u * v, np.ones_like(u)], -1)
+    image.colorspace_settings.name = space  # first: a change regenerates the pixels
+    image.pixels.foreach_set(rgba.astype(np.float32).ravel())
+    image.pack()
+
+    def build(tree):
+        return _node(tree, "ShaderNodeTexImage", image=image).outputs["Color"]
+
+    ob.data.materials.append(_material("CS", build))
+    job, record, ours = _read(ob)
+    info = job.engine.scene.materials[int(record.material[0])]
+    if info.texture is not None:  # sampled at each hit: its mean over each triangle
+        ours = bake_run.triangle_texture_means(
+            info.texture, record.uv_layers["TexUV"][record.loops]) * np.array(info.albedo)
+    ref = _cycles_means(ob, record, 0.0)
+    error = np.abs(ours - np.clip(ref, 0.0, 1.0)).max()
+    print(f"{space} ({'float' if is_float else 'byte'}): max |ours - Cycles| {error:.4f}, "
+          f"{'read here' if info.texture is not None else 'evaluated by Cycles'}")
+    assert (info.texture is None) == (space in ("ACEScg", "Display P3"))
+    assert error < 0.05, error
