@@ -8,9 +8,10 @@ A graph is nested tuples, plain data (no bpy), so it travels with the MaterialIn
 - ``("attr", name, channel)``: a mesh attribute per corner (``MeshData.attributes``,
   (L, 4) RGBA per loop), channel 'color' (RGB), 'alpha', 'fac' (mean of RGB, as Cycles'
   Attribute node) or 'gray' (luminance); missing on a mesh: 0, as Cycles renders it;
-- ``("image", texture, uv_name)``: an image texture's colour (h, w, 3) float32 linear,
-  sampled nearest at the triangle's points through UV layer ``uv_name`` ('' the active
-  render layer), repeated;
+- ``("image", texture, uv_name[, extension])``: an image texture's colour (h, w, 3)
+  float32 linear, sampled nearest at the triangle's points through UV layer ``uv_name``
+  ('' the active render layer), beyond [0, 1] as Blender's Extension says: 'REPEAT' (the
+  default), 'EXTEND' (the edge texels), 'CLIP' (black), 'MIRROR';
 - ``(op, params, *inputs)``: one of ``OPS`` on the inputs' values.
 
 Every value is an (n, 3) array: a float socket carries (v, v, v). Colour-to-float
@@ -293,11 +294,25 @@ def _value(graph, n, weights, data):
         if corners is None:
             return np.zeros((n, 3))
         uv = np.einsum("sc,kcj->ksj", weights, corners).reshape(n, 2)
-        uv = uv - np.floor(uv)
+        extension = graph[3] if len(graph) > 3 else "REPEAT"
+        outside = None
+        if extension == "EXTEND":
+            uv = np.clip(uv, 0.0, 1.0)
+        elif extension == "CLIP":
+            outside = ((uv < 0.0) | (uv > 1.0)).any(axis=1)
+            uv = np.clip(uv, 0.0, 1.0)
+        elif extension == "MIRROR":
+            uv = np.mod(uv, 2.0)
+            uv = np.where(uv > 1.0, 2.0 - uv, uv)
+        else:
+            uv = uv - np.floor(uv)
         h, w = texture.shape[:2]
         x = np.minimum((uv[:, 0] * w).astype(np.int64), w - 1)
         y = np.minimum((uv[:, 1] * h).astype(np.int64), h - 1)
-        return np.asarray(texture[y, x, :3], np.float64)
+        value = np.asarray(texture[y, x, :3], np.float64)
+        if outside is not None:
+            value[outside] = 0.0
+        return value
     return _op(kind, graph[1], [np.asarray(_value(child, n, weights, data), np.float64)
                                 for child in graph[2:]])
 

@@ -279,11 +279,6 @@ def _image(node, output, ctx):
         raise Unsupported(f"image texture node '{node.name}' feeds its alpha")
     if node.image is None:
         raise Unsupported(f"image texture node '{node.name}' has no image", bakeable=False)
-    if node.extension != "REPEAT":
-        # Clip, Extend, Mirror: the tracer samples an image repeated; Cycles evaluates
-        # the others.
-        raise Unsupported(f"image texture node '{node.name}' uses "
-                          f"{node.extension.lower()} extension")
     from .shaders import cycles_reads_better
     why = cycles_reads_better(node.image)
     if why:
@@ -304,7 +299,7 @@ def _image(node, output, ctx):
     if node.projection != "FLAT":
         raise Unsupported(f"image texture node '{node.name}' uses {node.projection.lower()} "
                           "projection")
-    return ("image", pixels, uv_map)
+    return ("image", pixels, uv_map, node.extension)
 
 
 def attribute_corners(mesh, names, loops, triangles):

@@ -776,10 +776,11 @@ def test_a_udim_image_is_read_on_every_tile_as_cycles_shows_it(tmp_path):
 def test_an_image_clipped_extended_or_mirrored_is_what_cycles_shows(extension):
     """An image texture whose Extension is not Repeat (a decal's Clip: black outside the
     image; Extend: its edge texels; Mirror), on texture UVs spanning [-0.5, 1.5]: the
-    tracer samples images repeated, so such a node goes to Cycles' evaluation. Per
-    triangle against Cycles' colour bake within 0.03 (as the mapped image): measured
-    0.025 / 0.002 / 0.002; the repeated sampling of the old path (this test on it): 1.00
-    / 0.89 / 0.77."""
+    tracer samples an image repeated, so such a node is followed by the colour graph,
+    whose image leaf samples with the node's Extension (albedo_graph). Per triangle
+    against Cycles' colour bake within 0.03 (as the mapped image): measured 0.026 /
+    0.002 / 0.003; the repeated sampling of the old path (this test on it): 1.00 / 0.89
+    / 0.77."""
     rng = np.random.default_rng(RNG_SEED)
     ob = _grid("Decal", 0, 1, rng)
     tex = ob.data.uv_layers["TexUV"]
