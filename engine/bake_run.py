@@ -78,6 +78,9 @@ class MaterialInfo:
     # The share of photons that pass straight through (glass): (1 - metallic) *
     # Transmission Weight of a Principled BSDF, tinted by the albedo; the rest reflects.
     transmission: float = 0.0
+    # The share of the bounced light a Translucent BSDF sends through to the other side
+    # (diffusely, into the far hemisphere; albedo_nodes.translucent_share).
+    translucency: float = 0.0
     # A Principled BSDF's dielectric coat (a ggx.coat_table row): a photon arriving at
     # incidence mu reflects albedo (1 - E_avg) + E(mu) (TraceScene.coats). None: no
     # coat (Lambertian).
@@ -910,7 +913,7 @@ def build_trace_scene(scene, groups, resolution, scene_center, scene_radius, tra
     from . import photon_tracing
 
     positions, normals, albedo, texture, texture_uv, image, lm_uv = [], [], [], [], [], [], []
-    emitting, passing, coat = [], [], []
+    emitting, passing, coat, translucent = [], [], [], []
     textures, texture_index = [], {}
     group_of = {}
     for gi, group in enumerate(groups):
@@ -935,6 +938,7 @@ def build_trace_scene(scene, groups, resolution, scene_center, scene_radius, tra
         emitting.append(np.array([max(infos[m].emission) > 0 for m in range(len(infos))],
                                  dtype=bool)[r.material])
         passing.append(np.array([infos[m].transmission for m in range(len(infos))])[r.material])
+        translucent.append(np.array([infos[m].translucency for m in range(len(infos))])[r.material])
         coat.append(np.asarray(r.material, np.int64))
         tex, tuv = _texture_rows(r, infos, lambda i: (i.texture, i.texture_uv_map),
                                  textures, texture_index)
@@ -963,6 +967,7 @@ def build_trace_scene(scene, groups, resolution, scene_center, scene_radius, tra
         tri_emitting=np.concatenate(emitting),
         tri_passing=_passing(np.concatenate(passing)), cutout=cutout,
         tri_object=np.concatenate(tri_object), object_names=list(object_names),
+        tri_translucent=_passing(np.concatenate(translucent)),
         **_coats(infos, np.concatenate(coat)))
 
 

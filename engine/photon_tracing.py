@@ -92,6 +92,10 @@ class TraceScene:
     # (lights.link_masks); None: one object.
     tri_object: np.ndarray = None
     object_names: list = None
+    # (T,) the share of a bounce a Translucent BSDF sends through (MaterialInfo.
+    # translucency): a surviving photon goes on diffusely into the far hemisphere with
+    # that probability; None: every surface reflects.
+    tri_translucent: np.ndarray = None
 
 
 @dataclass
@@ -640,9 +644,19 @@ def _trace_chunk(scene, origins, directions, flux, max_bounces, store_first_hit,
         live = np.flatnonzero(rng.random(tri.shape[0]) < survive_p)
         if not live.size:
             break
-        # Two-sided diffuse: reflect into the hemisphere the photon came from.
+        # Two-sided diffuse: reflect into the hemisphere the photon came from; a
+        # translucent surface sends its share on into the far one.
         side = _rows(n, live)
-        side *= ((cos_in.take(live) < 0) * 2.0 - 1.0)[:, None]
+        facing = (cos_in.take(live) < 0) * 2.0 - 1.0
+        if scene.tri_translucent is not None:
+            share = np.asarray(scene.tri_translucent, np.float64).take(tri.take(live))
+            onward = rng.random(live.size) < share
+            if through is not None:
+                onward &= ~through.take(live)
+            if glossy is not None:
+                onward &= ~glossy.take(live)
+            facing = np.where(onward, -facing, facing)
+        side *= facing[:, None]
         flux = _rows(carried, live)
         flux /= survive_p.take(live)[:, None]
         half_a = half_a.take(live)

@@ -349,7 +349,39 @@ def attribute_corners(mesh, names, loops, triangles):
 # ------------------------------------------------------------------ the surface's colour
 # What each shader contributes to the diffuse colour (the albedo the photons bounce and
 # the lightmap is multiplied by). Shaders that reflect no light diffusely add black.
-COLOUR_SOCKETS = {"BSDF_PRINCIPLED": "Base Color", "BSDF_DIFFUSE": "Color"}
+COLOUR_SOCKETS = {"BSDF_PRINCIPLED": "Base Color", "BSDF_DIFFUSE": "Color",
+                  "BSDF_TRANSLUCENT": "Color"}
+_LUMA = np.array([0.2126, 0.7152, 0.0722])
+
+
+def translucent_share(shader):
+    """The share of the light a surface shader bounces that its Translucent BSDFs send
+    through to the other side (0 without one): each shader's colour luminance, weighted
+    as the Mix / Add Shaders weigh it (factors and colours by their constant value, the
+    socket's own where nodes feed them)."""
+    def walk(node):  # (luminance bounced, of it through)
+        kind = node.type
+        if kind in COLOUR_SOCKETS:
+            socket = node.inputs[COLOUR_SOCKETS[kind]]
+            rgb = socket_constant(socket) if _source(socket) is not None else None
+            lum = float(np.dot(rgb if rgb is not None else socket.default_value[:3], _LUMA))
+            return lum, lum if kind == "BSDF_TRANSLUCENT" else 0.0
+        if kind not in ("MIX_SHADER", "ADD_SHADER"):
+            return 0.0, 0.0
+        parts = []
+        for socket in [s for s in node.inputs if s.type == "SHADER"][:2]:
+            source = _source(socket)
+            parts.append(walk(source.node) if source is not None else (0.0, 0.0))
+        if kind == "ADD_SHADER":
+            return parts[0][0] + parts[1][0], parts[0][1] + parts[1][1]
+        fac_socket = node.inputs["Fac"]
+        fac = socket_constant(fac_socket) if _source(fac_socket) is not None else None
+        fac = float(np.clip(fac[0] if fac is not None else fac_socket.default_value, 0, 1))
+        return ((1 - fac) * parts[0][0] + fac * parts[1][0],
+                (1 - fac) * parts[0][1] + fac * parts[1][1])
+
+    total, through = walk(shader)
+    return float(np.clip(through / total, 0.0, 1.0)) if total > 0 else 0.0
 NO_REFLECTANCE = ("EMISSION", "HOLDOUT", "BSDF_TRANSPARENT", "BACKGROUND")
 
 

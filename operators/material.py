@@ -39,7 +39,8 @@ _ORIG_USE_NODES = "pg_use_nodes"
 _ORIG_CREATED = "pg_created"     # nodes Blender made when we switched use_nodes on
 _UV_MAP = "pg_uv_map"
 
-_SHADERS_WITH_COLOUR = {"ShaderNodeBsdfPrincipled": "Base Color", "ShaderNodeBsdfDiffuse": "Color"}
+_SHADERS_WITH_COLOUR = {"ShaderNodeBsdfPrincipled": "Base Color", "ShaderNodeBsdfDiffuse": "Color",
+                        "ShaderNodeBsdfTranslucent": "Color"}
 _COLOUR = "Colour"  # the name of our nodes that mix a Mix Shader's colours
 
 

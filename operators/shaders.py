@@ -162,6 +162,9 @@ def _analyse_shader(material, shader, info, warnings, pending):
         _principled_transport(material, shader, info, warnings, pending)
     elif shader.type == "BSDF_DIFFUSE":
         color_socket = shader.inputs["Color"]
+    elif shader.type == "BSDF_TRANSLUCENT":
+        color_socket = shader.inputs["Color"]
+        info.translucency = 1.0
     elif shader.type == "EMISSION":
         info.albedo = (0.0, 0.0, 0.0)
         _emission(material, shader.inputs["Color"], shader.inputs["Strength"], info, warnings,
@@ -235,6 +238,7 @@ def _mixed_surface(material, shader, info, warnings, pending):
                      f"{', '.join(repr(n) for n in approximated)} inside '{shader.name}' are "
                      "baked as diffuse surfaces of their colour")
     _albedo_graph(material, recipe, info, warnings, pending)
+    info.translucency = albedo_nodes.translucent_share(shader)
     info.emission = tuple(float(v) for v in _mixed_emission(material, shader, warnings,
                                                             pending))
 

@@ -23,7 +23,7 @@ from devkit import scenes
 from support.bake_helpers import (area_total, bake_error, closed_room, configure, cycles_agreement,
                                   file_state, lightmap_and_maps, run_job,
                                   make_emitter, make_light, room_agreement, select_only,
-                                  small_scene)
+                                  shader_material, small_scene)
 from devkit.cycles_bake import cycles_bake
 
 ROOT = pathlib.Path(photon_gather.__file__).resolve().parent
@@ -255,6 +255,56 @@ def test_a_light_that_casts_no_shadows_lights_through_everything_as_cycles(light
     assert ratio == pytest.approx(1.0, abs=0.025)
     assert rel_rmse < 0.15
     assert shadow_side == pytest.approx(1.0, abs=0.05)
+
+
+@pytest.mark.parametrize("kind", ["translucent", "mix"])
+def test_a_lamp_inside_a_translucent_shade_lights_the_room_as_cycles(kind):
+    """A point light inside the room's block, whose material is a Translucent BSDF (0.7)
+    or a Mix Shader of a Diffuse (0.6) and a Translucent (0.8) BSDF at 0.5 (a lampshade,
+    a curtain, a leaf): Cycles sends the Translucent share of each bounce through,
+    diffusely into the far side, so the room is lit through the block. The photons do
+    the same (TraceScene.tri_translucent: albedo_nodes.translucent_share of the bounce
+    goes on into the far hemisphere). Against Cycles' INDIRECT bake of the room (the
+    floor under the block left out): energy within 3 % and RMSE below 20 % (Cycles' own
+    noise at 256 samples ~10 %): measured 0.996 / 0.990, 13 / 16 %. The block stands 5 cm
+    off the floor: resting on it, its bottom face is the floor's coincident twin, where
+    the light it sends down goes one way in Cycles and another here (+8 % and +12 %, the
+    floor under it left out of the comparison). Before, the Translucent BSDF was a
+    diffuse reflector (with a warning, and in a Mix its share reflected too): the light
+    stayed in the block (this test on the old code: energy 0.000 of Cycles)."""
+    objects = closed_room()
+    block = objects[1]
+    if kind == "translucent":
+        mat, node = shader_material("Shade", "ShaderNodeBsdfTranslucent")
+        node.inputs["Color"].default_value = (0.7, 0.7, 0.7, 1.0)
+    else:
+        mat, mix = shader_material("Shade", "ShaderNodeMixShader")
+        tree = mat.node_tree
+        diffuse = tree.nodes.new("ShaderNodeBsdfDiffuse")
+        diffuse.inputs["Color"].default_value = (0.6, 0.6, 0.6, 1.0)
+        translucent = tree.nodes.new("ShaderNodeBsdfTranslucent")
+        translucent.inputs["Color"].default_value = (0.8, 0.8, 0.8, 1.0)
+        mix.inputs["Fac"].default_value = 0.5
+        tree.links.new(diffuse.outputs[0], mix.inputs[1])
+        tree.links.new(translucent.outputs[0], mix.inputs[2])
+    block.data.materials.clear()
+    block.data.materials.append(mat)
+    block.location.z = 0.05  # off the floor: its bottom face is not the floor's twin
+    make_light("POINT", location=(0.4, 0.3, 0.35), power=200.0)
+    res = 48
+    configure(resolution=res, uv_source="GENERATE")
+    select_only(objects)
+    assert bpy.ops.photon_gather.unwrap() == {"FINISHED"}
+    ref, covered = cycles_bake([objects[0]], "PhotonLightmap", res, res, samples=256,
+                               pass_filter=("INDIRECT",), diffuse_bounces=12, max_bounces=12)
+    configure(uv_source="EXISTING", photons=300_000, keep_debug_maps=True, seed=1)
+    select_only(objects)
+    job = run_job(objects=objects)
+    assert not any("Shade" in w for w in job.report.warnings), job.report.warnings
+    ratio, rel_rmse, _ = room_agreement(objects[0], ref, covered)
+    print(f"{kind} shade: energy ratio {ratio:.4f}, RMSE {rel_rmse:.3f}")
+    assert ratio == pytest.approx(1.0, abs=0.03)
+    assert rel_rmse < 0.20
 
 
 def test_full_lighting_matches_cycles_direct_plus_indirect():
