@@ -1075,33 +1075,18 @@ def direct_lighting(scene, lights, emitters, points, normals, samples, seed,
     origins = p + n * eps
     visible = make_visibility(scene)
     out = np.zeros((p.shape[0], 3))
-    key = 0
-    for light in lights:
+    sources = [(light, _lights.direct_irradiance) for light in lights] + \
+        [(em, _lights.emitter_direct_irradiance) for em in emitters or ()]
+    for key, (source, irradiance) in enumerate(sources):
         rng = np.random.default_rng(np.random.SeedSequence(int(seed), spawn_key=(1 << 20, key)))
-        masks = _lights.link_masks(light, scene.object_names or [""])
+        masks = _lights.link_masks(source, scene.object_names or [""])
         if masks is None:
-            out += _lights.direct_irradiance(light, origins, n, visible, rng, samples)
-        else:
-            receive, block = masks
-            rows = np.arange(p.shape[0]) if point_objects is None else \
-                np.flatnonzero(receive[np.asarray(point_objects)])
-            if rows.size:
-                out[rows] += _lights.direct_irradiance(
-                    light, origins[rows], n[rows], make_linked_visibility(scene, block),
-                    rng, samples)
-        key += 1
-    for em in emitters or ():
-        rng = np.random.default_rng(np.random.SeedSequence(int(seed), spawn_key=(1 << 20, key)))
-        masks = _lights.link_masks(em, scene.object_names or [""])
-        if masks is None:
-            out += _lights.emitter_direct_irradiance(em, origins, n, visible, rng, samples)
-        else:
-            receive, block = masks
-            rows = np.arange(p.shape[0]) if point_objects is None else \
-                np.flatnonzero(receive[np.asarray(point_objects)])
-            if rows.size:
-                out[rows] += _lights.emitter_direct_irradiance(
-                    em, origins[rows], n[rows], make_linked_visibility(scene, block), rng,
-                    samples)
-        key += 1
+            out += irradiance(source, origins, n, visible, rng, samples)
+            continue
+        receive, block = masks
+        rows = np.arange(p.shape[0]) if point_objects is None else \
+            np.flatnonzero(receive[np.asarray(point_objects)])
+        if rows.size:
+            out[rows] += irradiance(source, origins[rows], n[rows],
+                                    make_linked_visibility(scene, block), rng, samples)
     return out

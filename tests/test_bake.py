@@ -21,7 +21,8 @@ from photon_gather.operators import pipeline
 from photon_gather.operators.properties import to_settings
 from devkit import scenes
 from support.bake_helpers import (area_total, bake_error, closed_room, configure, cycles_agreement,
-                                  file_state, lightmap_and_maps, run_job,
+                                  cycles_then_ours, file_state, lightmap_and_maps, run_job,
+                                  texel_positions,
                                   make_emitter, make_light, room_agreement, select_only,
                                   shader_material, small_scene)
 from devkit.cycles_bake import cycles_bake
@@ -166,9 +167,9 @@ def test_a_lamp_with_a_radius_lights_the_room_as_cycles(case):
     texel. Neither lamp blocks light (Cycles' rays pass through it). Before (the radius
     baked as a sphere that absorbed bounced photons, the spot attenuated by its centre's
     direction; this test on the old code), energy / RMSE / the ceiling within 0.6 m of
-    the lamp: soft INDIRECT 0.948 / 10.2 % / 0.845, soft FULL 1.043 / 19.1 % / 1.237,
-    the sphere INDIRECT 0.839 / 18.9 % / 0.753, the spot FULL 1.026 / 38.5 % / 0.714.
-    After: 0.997-0.999, 3.6-10.3 %, 1.000-1.021. Bounds: energy within 2.5 % (both totals'
+    the lamp: soft INDIRECT 0.946 / 10.3 % / 0.845, soft FULL 1.043 / 19.1 % / 1.237,
+    the sphere INDIRECT 0.838 / 19.0 % / 0.753, the spot FULL 1.025 / 35.7 % / 0.714.
+    After: 0.996-1.001, 3.5-10.0 %, 1.000-1.021. Bounds: energy within 2.5 % (both totals'
     Monte Carlo error below 1 %), the ceiling near the lamp within 6 % (26 interior
     texels of ~7 % noise each: ~1.5 % on their mean), RMSE below 15 % (Cycles' own noise
     at 128 samples is most of the 7-10 % here)."""
@@ -180,20 +181,11 @@ def test_a_lamp_with_a_radius_lights_the_room_as_cycles(case):
         lamp = make_light("SPOT", location=(-0.3, -0.2, z), power=400.0, radius=0.3,
                           spot_size=2.0, spot_blend=0.3)
     lamp.data.use_soft_falloff = soft
-    res = 48
-    configure(resolution=res, uv_source="GENERATE")
-    select_only(objects)
-    assert bpy.ops.photon_gather.unwrap() == {"FINISHED"}
-    passes = ("DIRECT", "INDIRECT") if lighting == "FULL" else ("INDIRECT",)
-    ref, covered = cycles_bake(objects, "PhotonLightmap", res, res, samples=128,
-                               pass_filter=passes, diffuse_bounces=12, max_bounces=12)
-    configure(uv_source="EXISTING", photons=300_000, keep_debug_maps=True,
-              lighting=lighting, seed=1)
-    assert bpy.ops.photon_gather.bake() == {"FINISHED"}
+    refs, _ = cycles_then_ours(objects, 48, lighting)
+    ref, covered = refs["Room"]
     ratio, rel_rmse, _ = room_agreement(objects[0], ref, covered)
     ours, ids, area = lightmap_and_maps(objects[0])
-    position = images_mod.read_pixels(
-        bpy.data.images[objects[0].photon_gather.lightmap.name + "_position"])[..., :3]
+    position = texel_positions(objects[0])
     near = ((ids > 0) & covered & noise_mod.interior_texels(ids) & (position[..., 2] > 1.99)
             & (np.hypot(position[..., 0] + 0.3, position[..., 1] + 0.2) < 0.6))
     ceiling, _ = cycles_agreement(ours, ref, near, area)
@@ -213,30 +205,20 @@ def test_a_light_that_casts_no_shadows_lights_through_everything_as_cycles(light
     (photon_tracing._first_lines), and the direct term casts no shadow rays for it.
     A point light right over the box, against Cycles per texel (the floor under the box
     left out: never seen). Before (the light blocked as usual, with a warning; this test
-    on the old code), energy / RMSE / where the box's shadow would fall: INDIRECT 0.909 /
-    15.4 % / 0.746, FULL 0.906 / 21.8 % / 0.403. After: 0.997 / 10.0 % / 1.000, 0.998 /
-    5.7 % / 1.001. Bounds: energy within 2.5 % (both totals' Monte Carlo error below
-    1 %), RMSE below 15 % (Cycles' own noise at 128 samples ~7-10 %), and the ~50 texels
-    where the box's shadow would fall within 5 % of Cycles (~1.5 % noise on their mean)."""
+    on the old code), energy / RMSE / where the box's shadow would fall: INDIRECT 0.915 /
+    14.7 % / 0.753, FULL 0.906 / 22.4 % / 0.330. After: 0.996 / 10.1 % / 0.988, 0.999 /
+    5.3 % / 0.996. Bounds: energy within 2.5 % (both totals' Monte Carlo error below
+    1 %), RMSE below 15 % (Cycles' own noise at 128 samples ~7-10 %), and the 34 texels
+    where the box's shadow would fall within 5 % of Cycles (~2 % noise on their mean)."""
     objects = closed_room()
     lamp = make_light("POINT", location=(0.2, 0.3, 0.9), power=200.0)
     lamp.data.use_shadow = False
-    res = 48
-    configure(resolution=res, uv_source="GENERATE")
-    select_only(objects)
-    assert bpy.ops.photon_gather.unwrap() == {"FINISHED"}
-    passes = ("DIRECT", "INDIRECT") if lighting == "FULL" else ("INDIRECT",)
-    ref, covered = cycles_bake(objects, "PhotonLightmap", res, res, samples=128,
-                               pass_filter=passes, diffuse_bounces=12, max_bounces=12)
-    configure(uv_source="EXISTING", photons=300_000, keep_debug_maps=True,
-              lighting=lighting, seed=1)
-    select_only(objects)
-    job = run_job(objects=objects)
+    refs, job = cycles_then_ours(objects, 48, lighting)
+    ref, covered = refs["Room"]
     assert not any("Shadow" in w for w in job.report.warnings), job.report.warnings
     ratio, rel_rmse, _ = room_agreement(objects[0], ref, covered)
     ours, ids, area = lightmap_and_maps(objects[0])
-    position = images_mod.read_pixels(
-        bpy.data.images[objects[0].photon_gather.lightmap.name + "_position"])[..., :3]
+    position = texel_positions(objects[0])
     # The texels the box would shadow (their line to the lamp crosses it: a slab test
     # against the box [0.1, 0.7] x [0, 0.6] x [0, 0.6]), the floor under it left out.
     to = np.array([0.2, 0.3, 0.9]) - position
@@ -291,15 +273,8 @@ def test_a_lamp_inside_a_translucent_shade_lights_the_room_as_cycles(kind):
     block.data.materials.append(mat)
     block.location.z = 0.05  # off the floor: its bottom face is not the floor's twin
     make_light("POINT", location=(0.4, 0.3, 0.35), power=200.0)
-    res = 48
-    configure(resolution=res, uv_source="GENERATE")
-    select_only(objects)
-    assert bpy.ops.photon_gather.unwrap() == {"FINISHED"}
-    ref, covered = cycles_bake([objects[0]], "PhotonLightmap", res, res, samples=256,
-                               pass_filter=("INDIRECT",), diffuse_bounces=12, max_bounces=12)
-    configure(uv_source="EXISTING", photons=300_000, keep_debug_maps=True, seed=1)
-    select_only(objects)
-    job = run_job(objects=objects)
+    refs, job = cycles_then_ours(objects, 48, "INDIRECT", samples=256)
+    ref, covered = refs["Room"]
     assert not any("Shade" in w for w in job.report.warnings), job.report.warnings
     ratio, rel_rmse, _ = room_agreement(objects[0], ref, covered)
     print(f"{kind} shade: energy ratio {ratio:.4f}, RMSE {rel_rmse:.3f}")

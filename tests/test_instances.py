@@ -175,6 +175,25 @@ def test_what_the_viewport_and_the_render_disagree_on_is_named():
     assert not any("viewport" in w for w in job.report.warnings), job.report.warnings
 
 
+def _room_and_block(room, block, lighting):
+    """(room energy ratio, RMSE, block energy ratio, RMSE) against Cycles (the room
+    without the floor under the block, the block without its bottom face: never
+    seen), after support's cycles_then_ours of both; no light linking warning."""
+    from photon_gather.engine import noise as noise_mod
+    from support.bake_helpers import (cycles_agreement, cycles_then_ours, lightmap_and_maps,
+                                      room_agreement, texel_positions)
+
+    refs, job = cycles_then_ours([room, block], 48, lighting, compared=[room, block])
+    assert not any("Light linking" in w for w in job.report.warnings), job.report.warnings
+    room_ratio, room_rmse, _ = room_agreement(room, *refs["Room"])
+    ours, ids, area = lightmap_and_maps(block)
+    ref, covered = refs["Block"]
+    compared = (ids > 0) & covered & noise_mod.interior_texels(ids) & \
+        (texel_positions(block)[..., 2] > 0.01)
+    block_ratio, block_rmse = cycles_agreement(ours, ref, compared, area)
+    return room_ratio, room_rmse, block_ratio, block_rmse
+
+
 LINKING_CASES = ["receivers_include_block", "receivers_exclude_block", "blockers_room_only"]
 
 
@@ -199,16 +218,8 @@ def test_light_linking_lights_and_shadows_what_cycles_does(case, lighting):
     light reached every object and every object shadowed it, with a warning (with
     Include the room would read the unlinked light's, ~5x Cycles' INDIRECT and ~10x its
     FULL bake: Cycles' own totals with and without the link)."""
-    from photon_gather.engine import noise as noise_mod
-    from photon_gather.operators import images as images_mod
-    from devkit.cycles_bake import cycles_bake
-    from support.bake_helpers import cycles_agreement, lightmap_and_maps, room_agreement
-
     room, block = closed_room()
     light = make_light("POINT", location=(0.2, 0.3, 0.9), power=200.0)
-    configure(resolution=48, uv_source="GENERATE")
-    select_only([room, block])
-    assert bpy.ops.photon_gather.unwrap() == {"FINISHED"}
     linked = bpy.data.collections.new("Linked")
     if case.startswith("receivers"):
         linked.objects.link(block)
@@ -218,22 +229,7 @@ def test_light_linking_lights_and_shadows_what_cycles_does(case, lighting):
     else:
         linked.objects.link(room)
         light.light_linking.blocker_collection = linked
-    passes = ("DIRECT", "INDIRECT") if lighting == "FULL" else ("INDIRECT",)
-    refs = {ob.name: cycles_bake([ob], "PhotonLightmap", 48, 48, samples=128,
-                                 pass_filter=passes, diffuse_bounces=12, max_bounces=12)
-            for ob in (room, block)}
-    configure(uv_source="EXISTING", photons=300_000, keep_debug_maps=True,
-              lighting=lighting, seed=1)
-    select_only([room, block])
-    job = run_job(objects=[room, block])
-    assert not any("Light linking" in w for w in job.report.warnings), job.report.warnings
-    room_ratio, room_rmse, _ = room_agreement(room, *refs["Room"])
-    ours, ids, area = lightmap_and_maps(block)
-    position = images_mod.read_pixels(
-        bpy.data.images[block.photon_gather.lightmap.name + "_position"])[..., :3]
-    ref, covered = refs["Block"]
-    compared = (ids > 0) & covered & noise_mod.interior_texels(ids) & (position[..., 2] > 0.01)
-    block_ratio, block_rmse = cycles_agreement(ours, ref, compared, area)
+    room_ratio, room_rmse, block_ratio, block_rmse = _room_and_block(room, block, lighting)
     print(f"{case} {lighting}: room {room_ratio:.4f} / {room_rmse:.3f}, block "
           f"{block_ratio:.4f} / {block_rmse:.3f}")
     assert room_ratio == pytest.approx(1.0, abs=0.03)
@@ -254,37 +250,15 @@ def test_an_emitting_meshs_light_linking_is_followed(state):
     block within 4 % (it reads 1.025 with no linking at all here, 1.028 / 1.026 with
     it: the offset is the setup's, not the linking's). Before, with a warning, the mesh
     lit everything."""
-    from photon_gather.engine import noise as noise_mod
-    from photon_gather.operators import images as images_mod
-    from devkit.cycles_bake import cycles_bake
-    from support.bake_helpers import (cycles_agreement, lightmap_and_maps, make_emitter,
-                                      room_agreement)
+    from support.bake_helpers import make_emitter
 
     room, block = closed_room()
     glow = make_emitter(60.0)
-    configure(resolution=48, uv_source="GENERATE")
-    select_only([room, block])
-    assert bpy.ops.photon_gather.unwrap() == {"FINISHED"}
     linked = bpy.data.collections.new("Linked")
     linked.objects.link(block)
     linked.collection_objects[0].light_linking.link_state = state if state != "NONE" else "INCLUDE"
     glow.light_linking.receiver_collection = linked if state != "NONE" else None
-    refs = {ob.name: cycles_bake([ob], "PhotonLightmap", 48, 48, samples=128,
-                                 pass_filter=("DIRECT", "INDIRECT"), diffuse_bounces=12,
-                                 max_bounces=12)
-            for ob in (room, block)}
-    configure(uv_source="EXISTING", photons=300_000, keep_debug_maps=True,
-              lighting="FULL", seed=1)
-    select_only([room, block])
-    job = run_job(objects=[room, block])
-    assert not any("Light linking" in w for w in job.report.warnings), job.report.warnings
-    room_ratio, room_rmse, _ = room_agreement(room, *refs["Room"])
-    ours, ids, area = lightmap_and_maps(block)
-    position = images_mod.read_pixels(
-        bpy.data.images[block.photon_gather.lightmap.name + "_position"])[..., :3]
-    ref, covered = refs["Block"]
-    compared = (ids > 0) & covered & noise_mod.interior_texels(ids) & (position[..., 2] > 0.01)
-    block_ratio, block_rmse = cycles_agreement(ours, ref, compared, area)
+    room_ratio, room_rmse, block_ratio, block_rmse = _room_and_block(room, block, "FULL")
     print(f"emitter {state}: room {room_ratio:.4f} / {room_rmse:.3f}, block "
           f"{block_ratio:.4f} / {block_rmse:.3f}")
     assert room_ratio == pytest.approx(1.0, abs=0.03)

@@ -362,6 +362,22 @@ def test_sun_through_a_portal_is_s_a_cos():
 
 # ------------------------------------------------------------------ Light Path in the World
 
+def _mixed_world(world, first_black):
+    """``world`` (set_world's) behind a Mix Shader of its Background and a black one
+    (black as the Mix's first shader where ``first_black``); returns the Mix node."""
+    tree = world.node_tree
+    out = next(n for n in tree.nodes if n.type == "OUTPUT_WORLD")
+    lit = out.inputs["Surface"].links[0].from_node
+    black = tree.nodes.new("ShaderNodeBackground")
+    black.inputs["Color"].default_value = (0.0, 0.0, 0.0, 1.0)
+    mix = tree.nodes.new("ShaderNodeMixShader")
+    first, second = (black, lit) if first_black else (lit, black)
+    tree.links.new(first.outputs[0], mix.inputs[1])
+    tree.links.new(second.outputs[0], mix.inputs[2])
+    tree.links.new(mix.outputs[0], out.inputs["Surface"])
+    return mix
+
+
 def _light_path_world(lit_branch="lighting", output="Is Camera Ray", group=False):
     """set_world's HDRI of one bright patch mixed with black by a Light Path output: the
     HDRI where ``output`` reads 1 (``lit_branch`` "lighting": the HDRI where it reads 0,
@@ -370,15 +386,7 @@ def _light_path_world(lit_branch="lighting", output="Is Camera Ray", group=False
     rotation = (0.0, 0.0, math.radians(40))
     world = set_world(image=patch_hdri(*_patch_direction(rotation)), rotation=rotation)
     tree = world.node_tree
-    out = next(n for n in tree.nodes if n.type == "OUTPUT_WORLD")
-    hdri = out.inputs["Surface"].links[0].from_node
-    black = tree.nodes.new("ShaderNodeBackground")
-    black.inputs["Color"].default_value = (0.0, 0.0, 0.0, 1.0)
-    mix = tree.nodes.new("ShaderNodeMixShader")
-    first, second = (hdri, black) if lit_branch == "lighting" else (black, hdri)
-    tree.links.new(first.outputs[0], mix.inputs[1])
-    tree.links.new(second.outputs[0], mix.inputs[2])
-    tree.links.new(mix.outputs[0], out.inputs["Surface"])
+    mix = _mixed_world(world, first_black=lit_branch != "lighting")
     if group:
         inner = bpy.data.node_groups.new("RayType", "ShaderNodeTree")
         inner.interface.new_socket("Fac", in_out="OUTPUT", socket_type="NodeSocketFloat")
@@ -450,14 +458,7 @@ def test_the_world_light_path_constants_are_cycles():
     scenes.uv_unwrap_simple([plane], "UV", 8)
     world = set_world((1.0, 1.0, 1.0), 1.0)
     tree = world.node_tree
-    out = next(n for n in tree.nodes if n.type == "OUTPUT_WORLD")
-    white = out.inputs["Surface"].links[0].from_node
-    black = tree.nodes.new("ShaderNodeBackground")
-    black.inputs["Color"].default_value = (0.0, 0.0, 0.0, 1.0)
-    mix = tree.nodes.new("ShaderNodeMixShader")
-    tree.links.new(black.outputs[0], mix.inputs[1])
-    tree.links.new(white.outputs[0], mix.inputs[2])
-    tree.links.new(mix.outputs[0], out.inputs["Surface"])
+    mix = _mixed_world(world, first_black=True)
     lp = tree.nodes.new("ShaderNodeLightPath")
     cmp = tree.nodes.new("ShaderNodeMath")
     cmp.operation = "COMPARE"

@@ -157,6 +157,33 @@ def file_state():
     }
 
 
+def cycles_then_ours(objects, res, lighting, compared=None, samples=128, **values):
+    """Our lightmap layout for ``objects`` (res^2, uv_source Generate), Cycles' bake of
+    each of ``compared`` (default: the first object) through it (DIRECT + INDIRECT for
+    lighting FULL, INDIRECT else; 12 bounces), then our bake of ``objects`` through the
+    same layer at ``lighting``, 300k photons, seed 1, debug maps kept, ``values``
+    changed. Returns ({object name: (reference, covered)}, the finished job)."""
+    from devkit.cycles_bake import cycles_bake
+
+    configure(resolution=res, uv_source="GENERATE")
+    select_only(objects)
+    assert bpy.ops.photon_gather.unwrap() == {"FINISHED"}
+    passes = ("DIRECT", "INDIRECT") if lighting == "FULL" else ("INDIRECT",)
+    refs = {ob.name: cycles_bake([ob], "PhotonLightmap", res, res, samples=samples,
+                                 pass_filter=passes, diffuse_bounces=12, max_bounces=12)
+            for ob in (compared or objects[:1])}
+    configure(uv_source="EXISTING", photons=300_000, keep_debug_maps=True,
+              lighting=lighting, seed=1, **values)
+    select_only(objects)
+    return refs, run_job(objects=objects)
+
+
+def texel_positions(ob):
+    """(H, W, 3) the world position of every texel of ``ob``'s lightmap (debug maps kept)."""
+    return images_mod.read_pixels(
+        bpy.data.images[ob.photon_gather.lightmap.name + "_position"])[..., :3]
+
+
 def lightmap_and_maps(ob):
     """The baked lightmap of ``ob`` as (H, W, 3) and the debug surface-id / area maps."""
     image = ob.photon_gather.lightmap
