@@ -1081,12 +1081,38 @@ def direct_lighting(scene, lights, emitters, points, normals, samples, seed,
         rng = np.random.default_rng(np.random.SeedSequence(int(seed), spawn_key=(1 << 20, key)))
         masks = _lights.link_masks(source, scene.object_names or [""])
         if masks is None:
-            out += irradiance(source, origins, n, visible, rng, samples)
+            out += _adaptive(irradiance, source, origins, n, visible, rng, samples)
             continue
         receive, block = masks
         rows = np.arange(p.shape[0]) if point_objects is None else \
             np.flatnonzero(receive[np.asarray(point_objects)])
         if rows.size:
-            out[rows] += irradiance(source, origins[rows], n[rows],
-                                    make_linked_visibility(scene, block), rng, samples)
+            out[rows] += _adaptive(irradiance, source, origins[rows], n[rows],
+                                   make_linked_visibility(scene, block), rng, samples)
+    return out
+
+
+# The direct term's adaptive sampling: two independent estimates of samples / 2 each;
+# where they differ by more than ADAPT_SPREAD of their mean (the estimate of ``samples``
+# then has a relative error of ~ADAPT_SPREAD / 2 or more: next to an emitting mesh, in
+# a penumbra), the point gets ADAPT_FACTOR x samples of its own instead.
+ADAPT_SPREAD = 0.06
+ADAPT_FACTOR = 8
+
+
+def _adaptive(irradiance, source, origins, normals, visible, rng, samples):
+    """``irradiance(source, origins, normals, visible, rng, samples)`` with the direct
+    term's adaptive sampling (ADAPT_SPREAD, ADAPT_FACTOR). The extra estimate replaces
+    the first two (it is independent of them, so choosing where to take it leaves it
+    unbiased); an exact source (a point light: every estimate the same) takes none."""
+    half = max(1, int(samples) // 2)
+    first = irradiance(source, origins, normals, visible, rng, half)
+    second = irradiance(source, origins, normals, visible, rng, half)
+    out = 0.5 * (first + second)
+    lum_a, lum_b = first @ _lights.LUMINANCE, second @ _lights.LUMINANCE
+    mean = 0.5 * (lum_a + lum_b)
+    noisy = np.flatnonzero((mean > 0) & (np.abs(lum_a - lum_b) > ADAPT_SPREAD * mean))
+    if noisy.size:
+        out[noisy] = irradiance(source, origins[noisy], normals[noisy], visible, rng,
+                                half * 2 * ADAPT_FACTOR)
     return out

@@ -282,6 +282,53 @@ def test_a_lamp_inside_a_translucent_shade_lights_the_room_as_cycles(kind):
     assert rel_rmse < 0.20
 
 
+def test_the_direct_term_next_to_an_emitter_samples_where_it_is_noisy():
+    """FULL lighting's direct term next to an emitting panel (0.3 m, strength 10, 0.3 m
+    under the ceiling, both sides emitting) at the default 16 samples, against Cycles'
+    DIRECT bake of 512 samples: each texel takes two estimates of 8 samples, and where
+    they differ by more than 6 % of their mean, 128 samples of its own
+    (photon_tracing._adaptive). The ceiling over the panel (19 texels): RMSE below 10 %
+    and its mean within 5 % (measured 6.6 % and 1.028; 16 plain samples, this test on
+    the old code: 15.7 % and 0.918); the whole room's direct energy within 2 % (1.009)."""
+    import bmesh
+
+    from photon_gather.engine import bake_gather
+
+    objects = closed_room()
+    mat, em = shader_material("Panel", "ShaderNodeEmission")
+    em.inputs["Strength"].default_value = 10.0
+    bm = bmesh.new()
+    bmesh.ops.create_grid(bm, x_segments=1, y_segments=1, size=0.3)
+    bmesh.ops.reverse_faces(bm, faces=bm.faces[:])
+    bmesh.ops.translate(bm, vec=(-0.3, -0.2, 1.7), verts=bm.verts)
+    scenes._object_from_bmesh("Panel", bm, mat)
+    configure(resolution=48, uv_source="GENERATE")
+    select_only(objects)
+    assert bpy.ops.photon_gather.unwrap() == {"FINISHED"}
+    direct_ref, covered = cycles_bake([objects[0]], "PhotonLightmap", 48, 48, samples=512,
+                                      pass_filter=("DIRECT",), diffuse_bounces=12,
+                                      max_bounces=12)
+    # Only the direct term is compared: few photons.
+    configure(uv_source="EXISTING", photons=20_000, keep_debug_maps=True, lighting="FULL",
+              direct_samples=16, seed=1)
+    select_only(objects)
+    job = run_job(objects=objects)
+    ours, ids, area = lightmap_and_maps(objects[0])
+    direct = bake_gather.scatter(job.engine.groups[0]) / math.pi
+    position = texel_positions(objects[0])
+    compared = (ids > 0) & covered & noise_mod.interior_texels(ids)
+    near = compared & (position[..., 2] > 1.99) & \
+        (np.hypot(position[..., 0] + 0.3, position[..., 1] + 0.2) < 0.5)
+    level, rmse = cycles_agreement(direct, direct_ref, near, area)
+    room, _ = cycles_agreement(direct, direct_ref, compared, area)
+    print(f"direct term over the panel: {level:.4f}, RMSE {rmse:.3f} ({int(near.sum())} "
+          f"texels); the room's direct energy {room:.4f}")
+    assert near.sum() >= 12
+    assert rmse < 0.10
+    assert level == pytest.approx(1.0, abs=0.05)
+    assert room == pytest.approx(1.0, abs=0.02)
+
+
 def test_full_lighting_matches_cycles_direct_plus_indirect():
     objects = closed_room()
     make_light("AREA", location=(0.0, 0.0, 1.95), power=200.0, size=0.5)
