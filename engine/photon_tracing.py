@@ -420,6 +420,15 @@ def _emit_chunk(sources, counts, starts, lo, hi, rng):
 MAX_CROSSINGS = 64  # surfaces a photon's first line lights (Shadow off, linking), at most
 
 
+def _soft_weighted(flux, dist, soft_r2):
+    """``flux`` (k, 3) of photons whose first hit lies ``dist`` (k,) from their lamp,
+    times lights.soft_falloff_weight where their lamp is a Soft Falloff one (soft_r2 >
+    0, per photon)."""
+    soft = soft_r2 > 0
+    return flux * np.where(soft, _lights.soft_falloff_weight(
+        dist ** 2, np.where(soft, soft_r2, 1.0)), 1.0)[:, None]
+
+
 def _first_lines(scene, origins, directions, flux, soft_r2, links, eps, stats):
     """The photons of lights with light linking or without shadows, one per surface
     their first line lights: walking the line from the light, a copy starts just before
@@ -470,12 +479,7 @@ def _first_lines(scene, origins, directions, flux, soft_r2, links, eps, stats):
         return origins[keep], directions[keep], flux[keep], \
             (None if soft_r2 is None else soft_r2[keep]), half[keep]
     rows, starts, gone = np.concatenate(rows), np.concatenate(starts), np.concatenate(gone)
-    f_new = flux[rows]
-    if soft_r2 is not None:
-        r2 = soft_r2[rows]
-        soft = r2 > 0
-        f_new = f_new * np.where(soft, _lights.soft_falloff_weight(
-            gone ** 2, np.where(soft, r2, 1.0)), 1.0)[:, None]
+    f_new = flux[rows] if soft_r2 is None else _soft_weighted(flux[rows], gone, soft_r2[rows])
     out_r2 = None if soft_r2 is None else np.concatenate([soft_r2[keep], np.zeros(rows.size)])
     return (np.concatenate([origins[keep], starts]),
             np.concatenate([directions[keep], directions[rows]]),
@@ -539,10 +543,7 @@ def _trace_chunk(scene, origins, directions, flux, max_bounces, store_first_hit,
         hit = tri >= 0
         if bounces == 0 and soft_r2 is not None:
             # The photons left the lamp's centre: dist is the distance to it.
-            d2 = np.where(hit, dist, 0.0) ** 2
-            soft = soft_r2 > 0
-            flux = flux * np.where(soft, _lights.soft_falloff_weight(d2, np.where(soft, soft_r2, 1.0)),
-                                   1.0)[:, None]
+            flux = _soft_weighted(flux, np.where(hit, dist, 0.0), soft_r2)
         p = directions * dist[:, None]
         p += origins
         if not hit.all():

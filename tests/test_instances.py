@@ -247,7 +247,7 @@ def test_an_emitting_meshs_light_linking_is_followed(state):
     glowing quad under the ceiling with the block Included or Excluded as its receiver,
     and no linking (NONE) for the baseline. Energy per object against Cycles' FULL bake:
     the room within 3 %, as above (the dim room of the Include case by energy only), the
-    block within 4 % (it reads 1.025 with no linking at all here, 1.028 / 1.026 with
+    block within 4 % (it reads 1.030 with no linking at all here, 1.019 / 1.026 with
     it: the offset is the setup's, not the linking's). Before, with a warning, the mesh
     lit everything."""
     from support.bake_helpers import make_emitter
