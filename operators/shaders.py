@@ -211,10 +211,11 @@ def _analyse_shader(material, shader, info, warnings, pending):
             if (placed is not None and placed.type != "UVMAP") or source.projection != "FLAT" \
                     or cycles_reads_better(image) or source.extension != "REPEAT":
                 # Placed by a Mapping node, object coordinates, box projection..., UDIM
-                # tiles or a colour space this module does not convert
-                # (cycles_reads_better): what the tracer would sample differs from what
-                # Cycles shows; Cycles evaluates it (the graph refuses it, albedo_bake
-                # takes it).
+                # tiles, a colour space this module does not convert
+                # (cycles_reads_better), or an Extension other than Repeat: what the
+                # tracer would sample per hit differs from what Cycles shows. The
+                # colour graph follows an Extension; the rest it refuses, and Cycles
+                # evaluates it (albedo_bake).
                 _albedo_graph(material, color_socket, info, warnings, pending)
                 return info
             info.texture = _image_array(image)
