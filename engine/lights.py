@@ -23,10 +23,14 @@ scene/light.cpp, Blender 4.x-5.0):
 Cycles evaluates it on the direction in the light's (scaled) frame; we use the
 unscaled frame (an object scale that squashes the cone is ignored).
 """
+import functools
 import math
 from dataclasses import dataclass
+from types import SimpleNamespace
 
 import numpy as np
+
+from . import ies as _ies
 
 LUMINANCE = np.array([0.2126, 0.7152, 0.0722])
 KINDS = ("POINT", "SPOT", "AREA", "SUN")
@@ -51,7 +55,10 @@ class Light:
     light reaches every surface its rays cross, as if nothing stood in the way.
     receivers, blockers: light linking (Blender 4.0+, Cycles): (included object names or
     None, excluded names), the objects the light lights and the objects that shadow it;
-    None: every object (``link_masks``).
+    None: every object (``link_masks``). profile: a point or spot light's IES profile
+    (engine.ies.Profile, Cycles' IES Texture node): its intensity towards a direction w
+    (from the light) is the isotropic light's times the profile's value for w in the
+    light's frame (``profile_factor``); None: isotropic.
     """
     name: str
     kind: str
@@ -69,6 +76,7 @@ class Light:
     shadow: bool = True
     receivers: tuple = None
     blockers: tuple = None
+    profile: object = None  # ies.Profile of a point / spot light's IES Texture node
 
 
 def _members(spec, object_names):
@@ -287,6 +295,48 @@ def spot_attenuation(light, cos_theta):
     return smoothstep((cos_theta - c) * smooth)
 
 
+def profile_factor(light, directions):
+    """(k,) a light's IES profile for unit world directions (k, 3) leaving it; None for
+    a light without one."""
+    if light.profile is None:
+        return None
+    _, axes = _frame(light)
+    return _ies.evaluate(light.profile, np.asarray(directions, np.float64) @ axes)
+
+
+def _profiled(light):
+    return light.profile is not None and light.kind in ("POINT", "SPOT")
+
+
+def _profile_table(light):
+    return _table_of(light.profile, light.kind, float(light.spot_size), float(light.spot_blend))
+
+
+@functools.lru_cache(maxsize=64)
+def _table_of(profile, kind, spot_size, spot_blend):
+    """The profile's photon direction table (times a spot's cone attenuation)."""
+    extra = None
+    if kind == "SPOT":
+        cone = SimpleNamespace(spot_size=spot_size, spot_blend=spot_blend)
+        extra = lambda local: spot_attenuation(cone, -local[:, 2])  # the axis is -Z
+    return _ies.direction_table(profile, extra)
+
+
+@functools.lru_cache(maxsize=64)
+def _area_profile_mean(profile, spread):
+    """The profile's mean over an area light's emission (cosine-weighted about its -Z,
+    times its spread's attenuation): a 512 x 512 stratified quadrature."""
+    k = 512
+    u1, u2 = np.meshgrid((np.arange(k) + 0.5) / k, (np.arange(k) + 0.5) / k, indexing="ij")
+    r, phi = np.sqrt(u1.ravel()), 2 * math.pi * u2.ravel()
+    cos_t = np.sqrt(1.0 - u1.ravel())
+    local = np.stack([r * np.cos(phi), r * np.sin(phi), -cos_t], axis=1)
+    weight = np.ones(local.shape[0])
+    if spread < math.pi:
+        weight = spread_attenuation(SimpleNamespace(spread=spread), r / cos_t)
+    return float((_ies.evaluate(profile, local) * weight).sum() / max(weight.sum(), 1e-300))
+
+
 def spot_fraction(light):
     """Fraction of the isotropic point-light flux a spot lets through:
     (1/2) * integral over cos_theta in [c, 1] of the attenuation."""
@@ -386,6 +436,11 @@ def emitted_flux(light, scene_center=None, scene_radius=1.0):
     """Total flux (3,) in watts the light emits into the scene. SUN: S pi R^2 through
     the disc of radius R = scene_radius perpendicular to the sun, centred on the scene."""
     cp = np.asarray(light.color_power, dtype=np.float64)
+    if _profiled(light):
+        # P/(4 pi) x the profile (x the cone) over the sphere
+        return cp * _profile_table(light).mean
+    if light.profile is not None and light.kind == "AREA":
+        return cp * _area_profile_mean(light.profile, float(light.spread))
     if light.kind == "POINT" or light.kind == "AREA":
         return cp.copy()
     if light.kind == "SPOT":
@@ -417,6 +472,17 @@ def sample_photons(light, n, rng, scene_center=None, scene_radius=1.0):
     # A Soft Falloff lamp's photons leave its centre (its disk faces whatever it lights;
     # the photon tracer weights their first hit by soft_falloff_weight).
     sphere_r = 0.0 if soft_r2(light) else light.radius
+    if _profiled(light):
+        # Directions by the profile's table (times the cone), each photon weighted by
+        # the exact profile over the table's density: P/(4 pi) f(w) / (n p(w)).
+        local, pdf = _ies.sample(_profile_table(light), n, rng)
+        d = local @ axes.T
+        f = _ies.evaluate(light.profile, local)
+        if light.kind == "SPOT":
+            f = f * spot_attenuation(light, -local[:, 2])
+        weight = f / (4 * math.pi * np.maximum(pdf, 1e-300) * max(n, 1))
+        flux = np.asarray(light.color_power, np.float64)[None, :] * weight[:, None]
+        return _sphere_origins(pos, sphere_r, d, rng), d, flux
     if light.kind == "POINT":
         d = uniform_sphere(n, rng)
         return _sphere_origins(pos, sphere_r, d, rng), d, flux
@@ -444,6 +510,11 @@ def sample_photons(light, n, rng, scene_center=None, scene_radius=1.0):
         h = _half_spread(light)
         d = cosine_hemisphere_about(normal, n, rng) if h is None else \
             _spread_directions(normal, n, h, rng)
+        if light.profile is not None:
+            # its radiance times the profile by direction: emitted_flux holds the
+            # profile's mean over the emission, each photon its own direction's share
+            mean = _area_profile_mean(light.profile, float(light.spread))
+            flux = flux * (profile_factor(light, d) / max(mean, 1e-300))[:, None]
         return origins, d, flux
     if light.kind == "SUN":
         centre = np.zeros(3) if scene_center is None else np.asarray(scene_center, dtype=np.float64)
@@ -555,6 +626,8 @@ def _point_like(light, p, n, visible, rng, samples):
         if light.kind == "SPOT":
             # cos to the spot axis (-Z) of the direction light -> point (-l).
             e *= spot_attenuation(light, l @ axes[:, 2])[:, None]
+        if light.profile is not None:
+            e *= profile_factor(light, -l)[:, None]
         active = cos > 0
         vis = np.zeros(m, dtype=bool)
         if active.any():
@@ -591,6 +664,10 @@ def _point_like(light, p, n, visible, rng, samples):
         # on the sphere or disk to the lit point (kernel/light/spot.h: -ls->D), so the
         # cone's edge softens with the radius.
         w = w * spot_attenuation(light, d @ axes[:, 2])
+    if light.profile is not None:
+        # the profile too, by each sample's own direction (Cycles' Normal of a Soft
+        # Falloff disk faces the lit point)
+        w = w * profile_factor(light, -d)
     active = (w > 0) & ~inside[idx]
     vis = np.zeros(w.shape[0], dtype=bool)
     if active.any():
@@ -633,6 +710,8 @@ def _area(light, p, n, visible, rng, samples):
     if _half_spread(light) is not None:
         sin_l = np.sqrt(np.maximum(1.0 - cos_l * cos_l, 0.0))
         w = w * spread_attenuation(light, sin_l / np.maximum(cos_l, 1e-300))
+    if light.profile is not None:
+        w = w * profile_factor(light, -l)
     mean = _unshadowed(visible, p[idx], l, dist, w).reshape(m, samples).mean(axis=1)
     return radiance * (area * mean)[:, None]
 

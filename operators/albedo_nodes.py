@@ -118,11 +118,24 @@ def _input(node, identifier, ctx):
     return _compile(socket, ctx)
 
 
-def socket_constant(socket):
+class _NoImages:
+    """The images callable of a constant fold (no pixels); ``ies_value``: what an IES
+    Texture node's output reads (None: the node stops the fold)."""
+
+    def __init__(self, ies_value=None):
+        self.ies_value = ies_value
+
+    def __call__(self, image):
+        return None
+
+
+def socket_constant(socket, ies_value=None):
     """(3,) what feeds input ``socket`` where the graph follows it to a constant (values,
-    math, Light Path outputs ...), else None."""
+    math, Light Path outputs ...), else None. ``ies_value``: the value an IES Texture
+    node's output stands for (a light's profile is factored out of its tree by folding
+    the tree at two such values: shaders.light_node_factor)."""
     try:
-        graph = compile_socket(socket, lambda image: None)
+        graph = compile_socket(socket, _NoImages(ies_value))
     except (Unsupported, StopIteration, KeyError):
         return None
     if albedo_graph.attributes(graph) or albedo_graph.uv_maps(graph):
@@ -173,6 +186,11 @@ def _output(out, ctx):
             raise Unsupported(f"light falloff node '{node.name}' ({out.name}, smooth "
                               f"{smooth.default_value:g})")
         return _input(node, "Strength", ctx)
+    if kind == "TEX_IES":
+        value = getattr(ctx[0], "ies_value", None)
+        if value is None:
+            raise Unsupported(f"IES texture node '{node.name}' (a direction-dependent light)")
+        return ("const", (float(value),) * 3)
     if kind == "LIGHT_PATH":
         if out.name not in SURFACE_LIGHT_PATH:
             raise Unsupported(f"light path node '{node.name}' ({out.name})")

@@ -9,6 +9,7 @@ import numpy as np
 
 from ..engine.bake_run import MeshData
 from ..engine.errors import BakeError
+from ..engine import ies as ies_mod
 from .shaders import _linear_rgb, light_node_factor
 
 
@@ -418,7 +419,8 @@ def read_lights(view_layer, warnings, portals=False):
         scale = np.linalg.norm(matrix[:3, :3], axis=0)
         rotation = matrix.copy()
         rotation[:3, :3] = matrix[:3, :3] / np.where(scale > 0, scale, 1.0)
-        power = _light_color(light) * light.energy * light_node_factor(ob.name, light, warnings)
+        factor, profile = light_node_factor(ob.name, light, warnings)
+        power = _light_color(light) * light.energy * factor
         if not getattr(ob, "visible_diffuse", True):
             # Cycles: such a light lights no diffuse surface (direct and indirect light
             # of a diffuse bake both 0, measured): it only shows in glossy reflections.
@@ -427,6 +429,12 @@ def read_lights(view_layer, warnings, portals=False):
                              "Visibility), so it lights no diffuse surface in Cycles: it is "
                              "left out of the lightmaps")
             power = power * 0.0
+        if profile is not None and light.type == "SUN":
+            # A sun has one direction, its axis (the profile's nadir in its frame).
+            warnings.add(f"Light '{ob.name}': an IES profile on a sun scales it by the "
+                         "profile's value along its axis")
+            power = power * float(ies_mod.evaluate(profile, np.array([[0.0, 0.0, -1.0]]))[0])
+            profile = None
         size = size_y = 0.0
         shape = "SQUARE"
         if light.type == "AREA":
@@ -451,6 +459,7 @@ def read_lights(view_layer, warnings, portals=False):
             soft_falloff=bool(getattr(light, "use_soft_falloff", True))
             if light.type in ("POINT", "SPOT") else False,
             shadow=bool(getattr(light, "use_shadow", True)),
+            profile=profile,
             receivers=_link_spec(getattr(linking, "receiver_collection", None)),
             blockers=_link_spec(getattr(linking, "blocker_collection", None))))
     return result

@@ -582,16 +582,21 @@ class MaterialTable:
 
 
 def light_node_factor(name, light, warnings):
-    """(3,) what a light's node tree multiplies its power by in Cycles (measured:
-    tests/test_light_nodes.py): the Emission node's Strength times its Color (a constant,
-    nodes the colour graph folds to one (RGB, Value, Math, Light Falloff's Quadratic at
-    Smooth 0, Light Path ...) or a Blackbody node of constant temperature); nothing linked to the Light
-    Output emits nothing. Other nodes: their socket's own value, and a warning. Eevee
+    """((3,), profile): what a light's node tree multiplies its power by in Cycles
+    (measured: tests/test_light_nodes.py), and its IES profile (engine.ies.Profile,
+    the node's Strength folded in) or None. The factor: the Emission node's Strength
+    times its Color (a constant, nodes the colour graph folds to one (RGB, Value, Math,
+    Light Falloff's Quadratic at Smooth 0, Light Path ...) or a Blackbody node of
+    constant temperature); nothing linked to the Light Output emits nothing. An IES
+    Texture node is factored out: the tree is folded with its output at 1 and at 2, and
+    where the emission is proportional to it (Fac into Strength or Color, through Math
+    products) the light's intensity by direction is the profile's
+    (tests/test_ies.py). Other nodes: their socket's own value, and a warning. Eevee
     ignores light nodes; the bake follows Cycles."""
     from . import albedo_nodes
     tree = light.node_tree if getattr(light, "use_nodes", False) else None
     if tree is None:
-        return np.ones(3)
+        return np.ones(3), None
     outputs = [n for n in tree.nodes if n.type == "OUTPUT_LIGHT"]
     active = [n for n in outputs if getattr(n, "is_active_output", True)
               and getattr(n, "target", "ALL") in ("ALL", "CYCLES")]
@@ -600,31 +605,117 @@ def light_node_factor(name, light, warnings):
     if source is None:
         warnings.add(f"Light '{name}': its node tree has nothing linked to the Light "
                      "Output's Surface, so it emits nothing (as in Cycles)")
-        return np.zeros(3)
+        return np.zeros(3), None
     node = source.node
     if node.type != "EMISSION":
         warnings.add(f"Light '{name}': its node tree's surface is '{node.name}', not an "
                      "Emission node; it is baked with its own colour and power")
-        return np.ones(3)
+        return np.ones(3), None
 
-    def constant(socket, what):
+    def constant(socket, what, ies_value=None, quiet=False):
         feed = albedo_nodes._source(socket)
         if feed is None:
             return _socket_value(socket)
-        folded = albedo_nodes.socket_constant(socket)  # values, math, Light Falloff ...
+        folded = albedo_nodes.socket_constant(socket, ies_value)  # values, math, Light Falloff ...
         if folded is not None:
             return tuple(folded) if socket.type == "RGBA" else (float(folded[0]),)
         if feed.node.type == "BLACKBODY" and albedo_nodes._source(
                 feed.node.inputs["Temperature"]) is None:
             return tuple(blackbody(feed.node.inputs["Temperature"].default_value))
-        warnings.add(f"Light '{name}': the {what} of its Emission node comes from "
-                     f"'{feed.node.name}', which the bake cannot follow; the socket's own "
-                     "value is used")
+        if not quiet:
+            warnings.add(f"Light '{name}': the {what} of its Emission node comes from "
+                         f"'{feed.node.name}', which the bake cannot follow; the socket's "
+                         "own value is used")
         return _socket_value(socket)
 
-    color = np.array(constant(node.inputs["Color"], "Color"), np.float64)
-    strength = constant(node.inputs["Strength"], "Strength")[0]
-    return np.maximum(color * strength, 0.0)
+    def factor(ies_value=None, quiet=False):
+        color = np.array(constant(node.inputs["Color"], "Color", ies_value, quiet), np.float64)
+        strength = constant(node.inputs["Strength"], "Strength", ies_value, quiet)[0]
+        return np.maximum(color * strength, 0.0)
+
+    ies_nodes = _ies_nodes(tree)
+    if not ies_nodes:
+        return factor(), None
+    if len(ies_nodes) > 1:
+        warnings.add(f"Light '{name}': its node tree has {len(ies_nodes)} IES Texture "
+                     "nodes; the bake follows one profile per light, so they are left out")
+        return factor(), None
+    ies_node = ies_nodes[0]
+    profile, strength = _read_ies(name, ies_node, warnings)
+    if profile is None:
+        # Cycles lights a profile it cannot read as a uniform 100 (times the node's
+        # Strength; measured: a missing file, an empty or garbled text)
+        return factor(100.0 * strength, True), None
+    one, two, zero = factor(1.0, True), factor(2.0, True), factor(0.0, True)
+    if not (np.allclose(two, 2 * one, rtol=1e-6, atol=1e-12)
+            and np.allclose(zero, 0.0, atol=1e-12)):
+        mean = strength * _ies_mean(profile)
+        warnings.add(f"Light '{name}': its IES Texture node '{ies_node.name}' feeds the "
+                     "emission through nodes that do not scale it (only products of it "
+                     "are followed); the light is baked uniform, at the profile's mean")
+        return factor(mean, True), None
+    return one, profile.scaled(strength)
+
+
+def _ies_mean(profile):
+    from ..engine import ies
+    return ies.direction_table(profile).mean
+
+
+def _ies_nodes(tree, seen=None):
+    """Every IES Texture node of a node tree and the groups it uses (unmuted)."""
+    seen = set() if seen is None else seen
+    if tree is None or tree.name in seen:
+        return []
+    seen.add(tree.name)
+    found = []
+    for n in tree.nodes:
+        if n.mute:
+            continue
+        if n.type == "TEX_IES":
+            found.append(n)
+        elif n.type == "GROUP":
+            found += _ies_nodes(n.node_tree, seen)
+    return found
+
+
+def _read_ies(name, node, warnings):
+    """(engine.ies.Profile or None, the node's Strength) of an IES Texture node; None
+    with a warning that says why where the profile cannot be read."""
+    from . import albedo_nodes
+    from ..engine import ies
+    what = f"Light '{name}': IES Texture node '{node.name}'"
+    socket = node.inputs["Strength"]
+    strength = albedo_nodes.socket_constant(socket) if albedo_nodes._source(socket) else None
+    if strength is None and albedo_nodes._source(socket) is not None:
+        warnings.add(f"{what}: its Strength comes from nodes the bake cannot follow; the "
+                     "socket's own value is used")
+    strength = float(strength[0]) if strength is not None else float(socket.default_value)
+    if albedo_nodes._source(node.inputs["Vector"]) is not None:
+        warnings.add(f"{what}: its Vector input is linked; the bake looks the profile up "
+                     "in the light's own frame (the input's default)")
+    uniform = "; Cycles then lights it uniformly at 100 times the node's Strength, and so does the bake"
+    if node.mode == "INTERNAL":
+        if node.ies is None:
+            warnings.add(f"{what} has no text chosen{uniform}")
+            return None, strength
+        text, where = node.ies.as_string(), f"text '{node.ies.name}'"
+    else:
+        path = bpy.path.abspath(node.filepath)
+        try:
+            with open(path, encoding="latin-1") as fh:
+                text = fh.read()
+        except OSError as exc:
+            warnings.add(f"{what}: its file '{node.filepath}' cannot be read "
+                         f"({exc.strerror or exc}){uniform}")
+            return None, strength
+        where = f"file '{node.filepath}'"
+    try:
+        return ies.parse(text), strength
+    except ies.IESError as exc:
+        warnings.add(f"{what}: its {where} is not a profile the bake can read ({exc})"
+                     f"{uniform}")
+        return None, strength
 
 
 def blackbody(kelvin):
