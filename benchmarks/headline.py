@@ -274,8 +274,17 @@ def floor_masks(bench, texels, compared):
         m[is_floor] = sel
         return m
     others = compared & (texels.labels >= 0) & ~on_floor  # none is under
+    # A resting object's own underside (its texels at the height of its lowest vertex,
+    # which touches the floor): never seen, like the floor under it (Cycles bakes 0).
+    undersides = np.zeros(compared.shape, dtype=bool)
+    for name in bench.extra.get("resting", []):
+        v = world_vertices(by_name[name])
+        if abs(v[:, 2].min() - z0) <= contact:
+            undersides |= (compared & (texels.labels == texels.names.index(name))
+                           & (np.abs(texels.world[..., 2] - v[:, 2].min()) <= 1e-4))
     return {"outside": scatter(outside), "near": scatter(near), "under": scatter(under),
-            "others": others, "footprints": "; ".join(notes) or "none found"}
+            "others": others, "undersides": undersides,
+            "footprints": "; ".join(notes) or "none found"}
 
 
 # --------------------------------------------------------------------------------------
@@ -536,7 +545,8 @@ def run_case(case, cache_dir, fresh_cycles=False, skip_photon_gather=False, prob
         info["floor"] = {"footprints": floor["footprints"],
                          "texels_outside": int(floor["outside"].sum()),
                          "texels_near": int(floor["near"].sum()),
-                         "texels_under": int(floor["under"].sum())}
+                         "texels_under": int(floor["under"].sum()),
+                         "undersides": int(floor["undersides"].sum())}
     if bench.analytic is not None:
         info["analytic"] = {"level": bench.analytic,
                             "reference_over_analytic": round(mean / bench.analytic, 5)}
@@ -550,8 +560,11 @@ def run_case(case, cache_dir, fresh_cycles=False, skip_photon_gather=False, prob
             r["rel_rmse_with_hidden"] = metrics.relative_rmse(
                 values, ref, with_hidden, metrics.reference_noise_var(la, lb, with_hidden))
         # The band around resting objects, where a texel average and a centre sample
-        # differ by definition, is left out of the per-surface figures (it has its own).
-        spread_mask = compared if floor is None else compared & ~floor["near"]
+        # differ by definition, is left out of the per-surface figures (it has its own),
+        # and so are their undersides (never seen: a surface's error is over what can
+        # be seen of it; Cycles bakes them 0).
+        spread_mask = compared if floor is None else \
+            compared & ~floor["near"] & ~floor["undersides"]
         per = metrics.surface_errors(values, ref, texels.labels, spread_mask, la, lb)
         r["surfaces"] = {texels.names[i]: e for i, e in per.items()}
         r["surface_max_over_median"] = metrics.max_over_median(per) if len(per) > 1 else None
@@ -1027,7 +1040,9 @@ def markdown(data):
             lines.append(f"- {info['key']}: footprints {fl['footprints']}; floor texels "
                          f"outside the band {fl['texels_outside']:,}, in it "
                          f"{fl['texels_near']:,}, under the objects {fl['texels_under']:,} "
-                         "(hidden: left out of every figure)")
+                         "(hidden: left out of every figure)"
+                         + (f"; the objects' undersides {fl['undersides']:,} (left out of "
+                            "the per-surface figures)" if "undersides" in fl else ""))
     lines += ["", "## Every run", "",
               "| case | baker | photons / samples | seconds | rel RMSE | raw | energy | "
               "surfaces max/median | floor / others | per surface |",

@@ -8,7 +8,7 @@ import time
 import numpy as np
 
 # Stages timed inside the gather (BakeReport.stage_seconds holds each once).
-NESTED = ("denoise", "noise figure")
+NESTED = ("denoise", "noise figure", "normal maps")
 
 
 def gather(run):
@@ -25,6 +25,8 @@ def gather(run):
         irradiance = gather_surface(run, group) if surface else gather_uv(run, group)
         if group.denoise:
             irradiance = denoise_group(run, group, irradiance)
+        if group.shading is not None:
+            irradiance = bend_indirect(run, group, irradiance)
         if s.lighting == "FULL":
             irradiance[maps.surface_id > 0] += direct_term(run, group)
         group.irradiance = irradiance
@@ -242,6 +244,56 @@ def gather_uv(run, group):
     return result.irradiance.astype(np.float64)
 
 
+def bend_indirect(run, group, irradiance):
+    """The photons' irradiance about the smooth normal scaled to the normal-mapped one
+    (normal_maps.scale_irradiance), by the photons' mean direction at each texel,
+    gathered with the bake's kernel; the uniform model where no directions were
+    collected (the live preview, a farm's tasks)."""
+    from . import directional, normal_maps
+
+    start = time.perf_counter()
+    maps = group.maps
+    bent, mapped = group.shading
+    d = None
+    if group.dir_sums is not None:
+        d = directional.gather_ratio(group.flux, group.dir_sums, maps.surface_id, maps.normal,
+                                     group.valid, _direction_radius(run, group),
+                                     run.settings.normal_threshold)
+    out = normal_maps.scale_irradiance(irradiance, maps.normal, d, bent, mapped)
+    run.timed("normal maps", start)
+    return out
+
+
+def _texel_normals(group, covered):
+    """The covered texels' normals for the direct term: the normal-mapped ones where a
+    material's normal map bends them (group.shading), else the smooth ones."""
+    normals = group.maps.normal
+    if group.shading is not None:
+        bent, mapped = group.shading
+        normals = np.where(mapped[..., None], bent, normals)
+    return normals[covered]
+
+
+def _shadowing_weight(group, covered):
+    """direct_lighting's per-source weight on normal-mapped texels: Cycles' bump
+    shadowing term (normal_maps.shadowing) for the direction towards the source's
+    centre (exact for a point light or a sun, the centre's for an area light or an
+    emitting mesh); None where no texel is normal-mapped."""
+    if group.shading is None:
+        return None
+    from . import lights as lights_mod, normal_maps
+
+    bent, mapped = group.shading
+    rows = mapped[covered]
+    smooth, bent = group.maps.normal[covered][rows], bent[covered][rows]
+
+    def weight(source, points):
+        out = np.ones(points.shape[0])
+        out[rows] = normal_maps.shadowing(smooth, bent, lights_mod.towards(source, points[rows]))
+        return out
+    return weight
+
+
 def direct_term(run, group):
     """FULL lighting: the direct irradiance of every covered texel, computed once (a
     later round of a progressive bake reuses it: it does not change), each texel's
@@ -260,13 +312,15 @@ def direct_irradiance(run, group):
     s = run.settings
     maps = group.maps
     covered = maps.surface_id > 0
+    normals = _texel_normals(group, covered)
     direct = photon_tracing.direct_lighting(
         run.tscene, run.lights, run.emitters, maps.position[covered],
-        maps.normal[covered], s.direct_samples, s.seed,
-        point_objects=_texel_objects(run, group, maps.surface_id[covered]))
+        normals, s.direct_samples, s.seed,
+        point_objects=_texel_objects(run, group, maps.surface_id[covered]),
+        weight=_shadowing_weight(group, covered))
     world = getattr(getattr(run, "daylight", None), "world", None)
     if world is not None:
-        direct = direct + world_direct(run, world, maps.position[covered], maps.normal[covered])
+        direct = direct + world_direct(run, world, maps.position[covered], normals)
     cap = None if world is not None else lights_mod.direct_flux_cap(
         run.lights, run.emitters, run.scene_center, run.scene_radius, maps.area[covered])
     if cap is not None:

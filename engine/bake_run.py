@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from . import bake_gather
+from . import bake_gather, normal_maps
 from .errors import BakeCancelled, BakeError, Warnings
 
 # The bake warns when max_bounces cut more than this share of the light
@@ -57,6 +57,10 @@ class MeshData:
     # Its light linking where its material emits (lights.Light's receivers / blockers).
     receivers: tuple = None
     blockers: tuple = None
+    # Where a material's normal map bends the shading normal (engine/normal_maps.py):
+    # (T, 3, 6) float64 per corner the map's UV, the world MikkTSpace tangent and the
+    # bitangent sign; NaN rows for the triangles of other materials. None: no map.
+    normal_frames: np.ndarray = None
 
     @property
     def corner_positions(self):
@@ -97,6 +101,9 @@ class MaterialInfo:
     opacity: float = 1.0
     opacity_texture: object = None
     opacity_uv_map: str = ""
+    # A tangent-space normal map on the BSDF's Normal (engine/normal_maps.py): (image
+    # (h, w, 3) float32 as stored (Non-Color), UV map name, strength); None: none.
+    normal_map: tuple = None
 
 
 @dataclass
@@ -152,6 +159,8 @@ class AtlasGroup:
     dir_sums: object = None
     first_dir_sums: object = None
     directional: object = None
+    # Normal maps (engine/normal_maps.py): (bent normals (H, W, 3), mapped (H, W)) or None.
+    shading: object = None
     view_direct: object = None  # 'VIEW' with INDIRECT lighting: the direct irradiance per
     #                             covered texel, for the final gather's lookups (computed once)
     final_gathered: object = None  # (H, W) bool: texels whose lobe took the final gather
@@ -541,6 +550,7 @@ class BakeRun:
                 self.gl_warning = group.maps.warning  # reported once, by the gather
             if self.settings.uv_source == "EXISTING":
                 self._warn_touching(group)
+            group.shading = normal_maps.group_shading(group, self.scene.materials, res)
         self.timed("texel maps", start)
         if self._resamples():
             from . import resample
@@ -562,7 +572,8 @@ class BakeRun:
         gathered on the user's layout, as before), not on a farm or in the preview."""
         s = self.settings
         return (self.resample and s.uv_source == "EXISTING" and self.denoiser == "OIDN"
-                and s.specular == "DIFFUSE" and s.directional == "NONE")
+                and s.specular == "DIFFUSE" and s.directional == "NONE"
+                and not any(g.shading is not None for g in self.groups))
 
     def _internal_atlas(self, group, only_coarser=False):
         """The group re-laid in an internal xatlas atlas (``_pack``: the atlas GENERATE
@@ -842,7 +853,8 @@ class BakeRun:
         deposit's direction, 2 the first hits' too (lighting FULL: the direct light)."""
         s = self.settings
         if s.directional == "NONE":
-            return 0
+            # normal maps scale the indirect light by its mean direction
+            return 1 if any(g.shading is not None for g in self.groups) else 0
         return 2 if s.lighting == "FULL" else 1
 
     def _note_first_round(self):
@@ -968,7 +980,35 @@ def build_trace_scene(scene, groups, resolution, scene_center, scene_radius, tra
         tri_passing=_passing(np.concatenate(passing)), cutout=cutout,
         tri_object=np.concatenate(tri_object), object_names=list(object_names),
         tri_translucent=_passing(np.concatenate(translucent)),
+        **_normal_map_rows(scene.records, infos),
         **_coats(infos, np.concatenate(coat)))
+
+
+def _normal_map_rows(records, infos):
+    """TraceScene.tri_normal_map, normal_maps and tri_normal_frames (the frames of
+    MeshData.normal_frames with the corner normals), or nothing where no triangle has a
+    normal map."""
+    if not any(getattr(r, "normal_frames", None) is not None for r in records):
+        return {}
+    rows = [i for i, m in enumerate(infos) if getattr(m, "normal_map", None) is not None]
+    index = np.full(len(infos) + 1, -1, np.int64)
+    index[rows] = np.arange(len(rows))
+    tri_rows, frames = [], []
+    for r in records:
+        t = len(r.triangles)
+        f = np.zeros((t, 3, 9))
+        row = np.full(t, -1, np.int64)
+        nf = getattr(r, "normal_frames", None)
+        if nf is not None:
+            mapped = np.isfinite(nf[:, 0, 0])
+            f[mapped, :, :6] = nf[mapped]
+            f[:, :, 6:9] = r.corner_normals
+            row[mapped] = index[np.asarray(r.material)[mapped]]
+        tri_rows.append(row)
+        frames.append(f)
+    return dict(tri_normal_map=np.concatenate(tri_rows),
+                normal_maps=[(infos[i].normal_map[0], infos[i].normal_map[2]) for i in rows],
+                tri_normal_frames=np.concatenate(frames))
 
 
 def _coats(infos, tri_material):

@@ -187,6 +187,11 @@ def apply_layout(run, meta, arrays):
         group.maps = TexelMaps(**{name: arrays[f"g{gi}_{name}"] for name in _MAP_FIELDS},
                                **info)
         group.valid = arrays[f"g{gi}_valid"]
+        # normal maps: the bent normals from the layout (the merge scales the indirect
+        # light by the uniform model: the tasks collect no photon directions)
+        from . import normal_maps
+        group.shading = normal_maps.group_shading(group, run.scene.materials,
+                                                  group.maps.width)
         groups.append(group)
     run.groups = groups
     run.report.invalid_texels = int(sum(((g.maps.surface_id > 0) & ~g.valid).sum()

@@ -732,6 +732,21 @@ def _sun(light, p, n, visible, rng, samples):
     return strength * lit.reshape(m, -1).mean(axis=1)[:, None]
 
 
+def towards(source, points):
+    """(m, 3) unit directions from ``points`` towards a light or emitting mesh: its
+    centre (a point, spot or area light's position, an emitter's flux-weighted
+    centroid), or towards a sun."""
+    p = np.asarray(points, np.float64).reshape(-1, 3)
+    if isinstance(source, MeshEmitter):
+        tri, rad, area, _ = _emitter_arrays(source)
+        weight = area * (rad @ LUMINANCE)
+        centre = (tri.mean(axis=1) * weight[:, None]).sum(0) / max(weight.sum(), 1e-300)
+        return _normalize(centre - p)
+    if source.kind == "SUN":
+        return np.broadcast_to(-_sun_axis(source), p.shape).copy()
+    return _normalize(_frame(source)[0] - p)
+
+
 def direct_irradiance(light, points, normals, visible, rng, samples=16):
     """Irradiance E (m, 3) in W/m^2 from the light at points, on the side each unit
     normal faces. visible(origins, directions, max_dist) -> bool is the caller's shadow

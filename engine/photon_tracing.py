@@ -96,6 +96,14 @@ class TraceScene:
     # translucency): a surviving photon goes on diffusely into the far hemisphere with
     # that probability; None: every surface reflects.
     tri_translucent: np.ndarray = None
+    # Normal maps (engine/normal_maps.py): (T,) the row of every triangle in
+    # ``normal_maps`` (-1: none), the rows (image (h, w, 3), strength), and per triangle
+    # corner the map's UV, tangent, bitangent sign and smooth normal (T, 3, 9). A photon
+    # reflecting off the front of such a triangle reflects about the bent normal, as
+    # Cycles' diffuse BSDF does; None: every bounce about the geometric normal.
+    tri_normal_map: np.ndarray = None
+    normal_maps: list = None
+    tri_normal_frames: np.ndarray = None
 
 
 @dataclass
@@ -662,6 +670,7 @@ def _trace_chunk(scene, origins, directions, flux, max_bounces, store_first_hit,
         flux /= survive_p.take(live)[:, None]
         half_a = half_a.take(live)
         old_dirs = _rows(directions, live) if through is not None else None
+        incoming = _rows(directions, live) if scene.tri_normal_map is not None else None
         directions = _lights.cosine_hemisphere(side, rng)
         if glossy is not None:
             pick = np.flatnonzero(glossy.take(live))
@@ -672,9 +681,50 @@ def _trace_chunk(scene, origins, directions, flux, max_bounces, store_first_hit,
             if pick.size:  # straight on, from just past the surface
                 directions[pick] = old_dirs[pick]
                 side[pick] = old_dirs[pick]
+        if incoming is not None:
+            _bent_bounce(scene, table, tri.take(live), _rows(p, live), incoming, side,
+                         flux, facing, None if glossy is None else glossy.take(live),
+                         None if through is None else through.take(live))
         origins = side * eps
         origins += _rows(p, live)
         bounces += 1
+
+
+def _bent_bounce(scene, table, tri, p, incoming, side, flux, facing, glossy, through):
+    """The diffuse reflections off the front of normal-mapped triangles, in place: the
+    photon's flux times max(0, N'.w_in) S / (N.w_in), N' the bent normal at the hit
+    (normal_maps.bend), S Cycles' bump shadowing term (normal_maps.shadowing): the
+    surface's radiance is its albedo times that irradiance about N' over pi (Cycles'
+    diffuse BSDF with the bent normal), the same towards every
+    direction, so the new direction stays cosine-distributed about the surface's own
+    normal (the flux through the surface; sampling about N' and dropping what leaves
+    below the surface lost ~3 % of a normal-mapped room's light)."""
+    from . import normal_maps
+
+    rows = np.asarray(scene.tri_normal_map).take(tri)
+    sel = (rows >= 0) & (facing > 0)
+    if glossy is not None:
+        sel &= ~glossy
+    if through is not None:
+        sel &= ~through
+    k = np.flatnonzero(sel)
+    if not k.size:
+        return
+    t = tri.take(k)
+    b0, b1, b2 = _barycentric(table, t, _rows(p, k))
+    frames = np.asarray(scene.tri_normal_frames)[t]
+    at = b0[:, None] * frames[:, 0] + b1[:, None] * frames[:, 1] + b2[:, None] * frames[:, 2]
+    bent = np.empty((k.size, 3))
+    for r in np.unique(rows.take(k)):
+        image, strength = scene.normal_maps[int(r)]
+        m = rows.take(k) == r
+        color = normal_maps.bilinear_repeat(image, at[m, 0:2])
+        bent[m] = normal_maps.bend(at[m, 6:9], at[m, 2:5], frames[m, 0, 5], color, strength)
+    n = _rows(side, k)
+    w_in = -_rows(incoming, k)
+    weight = np.maximum(_dot(bent, w_in), 0.0) * normal_maps.shadowing(at[:, 6:9], bent, w_in) \
+        / np.maximum(_dot(n, w_in), 1e-3)
+    flux[k] *= np.minimum(weight, normal_maps.MAX_RATIO)[:, None]
 
 
 _WORKER = {}  # the trace job, set before the worker processes fork (they inherit it)
@@ -1063,13 +1113,15 @@ def make_linked_visibility(scene, block):
 
 
 def direct_lighting(scene, lights, emitters, points, normals, samples, seed,
-                    point_objects=None):
+                    point_objects=None, weight=None):
     """Direct irradiance E (m, 3) in W/m^2 at points (m, 3) on the side of their unit
     normals (m, 3) from all lights and emitters, with shadow rays. Points are pushed
     eps along their normal first so the shadow rays do not hit their own surface.
     ``point_objects``: (m,) the object (TraceScene.object_names index) of every point,
     where a light's light linking names its receivers (a point of another object gets
-    nothing from it); its blockers and Shadow off choose what stops its shadow rays."""
+    nothing from it); its blockers and Shadow off choose what stops its shadow rays.
+    ``weight(source, points)`` -> (m,): a factor on each source's light per point (the
+    normal maps' shadowing term), or None."""
     p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     n = np.asarray(normals, dtype=np.float64).reshape(-1, 3)
     eps = EPS_RELATIVE * float(scene.scene_radius)
@@ -1081,15 +1133,18 @@ def direct_lighting(scene, lights, emitters, points, normals, samples, seed,
     for key, (source, irradiance) in enumerate(sources):
         rng = np.random.default_rng(np.random.SeedSequence(int(seed), spawn_key=(1 << 20, key)))
         masks = _lights.link_masks(source, scene.object_names or [""])
+        factor = None if weight is None else weight(source, p)
         if masks is None:
-            out += _adaptive(irradiance, source, origins, n, visible, rng, samples)
+            e = _adaptive(irradiance, source, origins, n, visible, rng, samples)
+            out += e if factor is None else e * factor[:, None]
             continue
         receive, block = masks
         rows = np.arange(p.shape[0]) if point_objects is None else \
             np.flatnonzero(receive[np.asarray(point_objects)])
         if rows.size:
-            out[rows] += _adaptive(irradiance, source, origins[rows], n[rows],
-                                   make_linked_visibility(scene, block), rng, samples)
+            e = _adaptive(irradiance, source, origins[rows], n[rows],
+                          make_linked_visibility(scene, block), rng, samples)
+            out[rows] += e if factor is None else e * factor[rows, None]
     return out
 
 

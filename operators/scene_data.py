@@ -37,6 +37,53 @@ def _finite_or_raise(name, array):
                         f"{MAX_COORDINATE:g} m); fix the mesh (or its modifiers) before baking")
 
 
+def _normal_frames(mesh, matrix, materials, tri_m, loops, name):
+    """MeshData.normal_frames: per corner of the triangles whose material has a normal
+    map (MaterialInfo.normal_map) its UV and the world MikkTSpace tangent and bitangent
+    sign of that UV map (Mesh.calc_tangents, what Cycles' normal map node uses); None
+    where no material of the mesh has one."""
+    infos = getattr(materials, "infos", None) or []
+    wanted = {}
+    for m in np.unique(tri_m):
+        spec = getattr(infos[int(m)], "normal_map", None) if 0 <= m < len(infos) else None
+        if spec is not None:
+            wanted.setdefault(spec[1], []).append(int(m))
+    if not wanted:
+        return None
+    frames = np.full(loops.shape + (6,), np.nan)
+    n_loops = len(mesh.loops)
+    render = next((l.name for l in mesh.uv_layers if l.active_render), None)
+    for uv_name, mats in wanted.items():
+        layer = mesh.uv_layers.get(uv_name or render) if (uv_name or render) else None
+        if layer is None:
+            continue  # no such layer: the smooth normal (Cycles has no tangent either)
+        # The UVs first: calc_tangents reallocates the mesh's layers, and a layer read
+        # through an older reference afterwards reads freed memory.
+        uv = np.empty(n_loops * 2, np.float32)
+        layer.uv.foreach_get("vector", uv)
+        layer_name = layer.name
+        del layer
+        try:
+            mesh.calc_tangents(uvmap=layer_name)
+        except RuntimeError:
+            continue  # e.g. a face of more than four corners without triangulation
+        tangent = np.empty(n_loops * 3, np.float32)
+        mesh.loops.foreach_get("tangent", tangent)
+        sign = np.empty(n_loops, np.float32)
+        mesh.loops.foreach_get("bitangent_sign", sign)
+        world = tangent.reshape(-1, 3).astype(np.float64) @ matrix[:3, :3].T
+        length = np.linalg.norm(world, axis=1, keepdims=True)
+        world = np.divide(world, length, out=np.zeros_like(world), where=length > 0)
+        if np.linalg.det(matrix[:3, :3]) < 0:
+            sign = -sign  # mirrored: the bitangent turns with the winding
+        rows = np.isin(tri_m, mats)
+        corner = loops[rows]
+        frames[rows, :, :2] = uv.reshape(-1, 2)[corner]
+        frames[rows, :, 2:5] = world[corner]
+        frames[rows, :, 5] = sign[corner]
+    return frames if np.isfinite(frames[:, 0, 0]).any() else None
+
+
 def read_mesh(ob, depsgraph, materials, uv_names=()):
     """Evaluate ``ob`` (modifiers applied) and read it into a MeshRecord, or None when it
     has no faces."""
@@ -104,8 +151,11 @@ def _mesh_record(ob, name, mesh, matrix, material_slots, materials, uv_names, me
         # the geometric normal would point to the back; Blender flips the winding of such
         # an object, and so does the bake (the corner normals already follow the mirror).
         triangles, loops = triangles[:, [0, 2, 1]], loops[:, [0, 2, 1]]
+    frames = _normal_frames(mesh, matrix, materials, tri_m, loops, name) \
+        if materials is not None else None
     return MeshRecord(ob=ob, name=name, positions=positions, triangles=triangles,
                       loops=loops, corner_normals=cn[loops], material=tri_m,
+                      normal_frames=frames,
                       n_loops=n_loops, n_polygons=len(mesh.polygons),
                       uv_layers=uv_layers, mesh_key=mesh_key, object_name=ob.name,
                       receivers=_link_spec(getattr(linking, "receiver_collection", None)),

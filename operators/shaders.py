@@ -155,6 +155,8 @@ def _has_volume(material):
 def _analyse_shader(material, shader, info, warnings, pending):
     """analyse_material's reading of the surface shader node ``shader`` into ``info``."""
     color_socket = None
+    if shader.type in ("BSDF_PRINCIPLED", "BSDF_DIFFUSE", "BSDF_TRANSLUCENT"):
+        _normal_map(material, shader, info, warnings)
     if shader.type == "BSDF_PRINCIPLED":
         color_socket = shader.inputs["Base Color"]
         _emission(material, shader.inputs["Emission Color"],
@@ -391,6 +393,54 @@ def _emission(material, socket, strength_socket, info, warnings, pending=None):
         return
     info.emission_graph = graph
     info.emission = (1.0, 1.0, 1.0)  # emits: the graph gives each triangle its radiance
+
+
+def _normal_map(material, shader, info, warnings):
+    """MaterialInfo.normal_map from the shader's Normal input: a Normal Map node in
+    Tangent Space fed by an image texture (through its UV Map node, or the render
+    layer), read as Cycles reads it (its colour space). Anything else there (a Bump
+    node, object or world space, procedural colours) is named in a warning and the
+    smooth normal is baked."""
+    from . import albedo_nodes
+    socket = shader.inputs.get("Normal")
+    source = albedo_nodes._source(socket) if socket is not None else None
+    if source is None:
+        return
+    node = source.node
+    what = f"Material '{material.name}'"
+    smooth = "the bake keeps the smooth normal there (Cycles bends it)"
+    if node.type != "NORMAL_MAP" or node.space != "TANGENT":
+        kind = node.type if node.type != "NORMAL_MAP" else f"a Normal Map in {node.space} space"
+        warnings.add(f"{what}: the Normal of '{shader.name}' comes from '{node.name}' "
+                     f"({kind}); only a Normal Map node in Tangent Space on an image "
+                     f"texture is followed, so {smooth}")
+        return
+    color = albedo_nodes._source(node.inputs["Color"])
+    if color is None:
+        return  # a constant colour: the default (0.5, 0.5, 1) bends nothing
+    tex = color.node
+    if tex.type != "TEX_IMAGE" or tex.image is None or color.identifier != "Color":
+        warnings.add(f"{what}: the colour of Normal Map node '{node.name}' comes from "
+                     f"'{tex.name}', not an image texture's Color; {smooth}")
+        return
+    vector = albedo_nodes._source(tex.inputs["Vector"])
+    if vector is not None and (vector.node.type != "UVMAP"
+                               or (vector.node.uv_map or "") != (node.uv_map or "")):
+        warnings.add(f"{what}: the normal map image '{tex.image.name}' is looked up through "
+                     f"'{vector.node.name}', not the Normal Map node's UV map; the bake "
+                     f"reads it through that UV map")
+    problem = image_problem(tex.image)
+    pixels = _linear_rgb(tex.image, np.float32) if problem is None else None
+    if pixels is None:
+        warnings.add(f"{what}: the normal map image '{tex.image.name}' cannot be read"
+                     f"{' (' + problem + ')' if problem else ''}; {smooth}")
+        return
+    strength = node.inputs["Strength"]
+    folded = albedo_nodes.socket_constant(strength) if albedo_nodes._source(strength) else None
+    value = float(folded[0]) if folded is not None else float(strength.default_value)
+    if value <= 0:
+        return
+    info.normal_map = (np.ascontiguousarray(pixels[..., :3], np.float32), node.uv_map or "", value)
 
 
 def _principled_transport(material, shader, info, warnings, pending=None):

@@ -66,6 +66,17 @@ def test_cornell_lightmap_pack_texels_and_floor_footprints():
         d = metrics.convex_polygon_distance(pts, hull)
         assert d.min() >= 1.5 * size * 0.999
     assert math.isfinite(size)
+    # The boxes' undersides (left out of the per-surface figures): exactly each box's
+    # compared texels at z = 0, 0.09 m^2 each to the rounding of a chart to whole texel
+    # centres (3 %, as for the floor above) and less what interior_texels drops of its
+    # border (at most a ring: 40 %).
+    for name in ("ShortBox", "TallBox"):
+        own = compared & (texels.labels == texels.names.index(name))
+        bottom = own & (np.abs(texels.world[..., 2]) <= 1e-6)
+        assert bottom.any() and (masks["undersides"] & own == bottom).all(), name
+        area = (texels.texel_size[bottom] ** 2).sum()
+        assert 0.09 * 0.6 < area <= 0.09 * 1.03, (name, area)
+    assert not (masks["undersides"] & (texels.labels == fi)).any()
 
 
 def _ray_hits_floor(origin, direction, half_x, half_y):

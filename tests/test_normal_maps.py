@@ -1,0 +1,224 @@
+"""Normal maps (engine/normal_maps.py): a tangent-space Normal Map node on the BSDF
+bends each texel's shading normal, and Cycles' DIFFUSE bake gives the irradiance about
+it. The model that scales the photons' irradiance (numpy, against numerical
+integration), and the whole bake against Cycles on a room whose walls carry a strong
+normal map."""
+import math
+
+import bpy
+import numpy as np
+import pytest
+
+from photon_gather.engine import normal_maps
+from photon_gather.engine.errors import Warnings
+from photon_gather.operators import shaders
+from devkit.cycles_bake import cycles_bake
+from support.bake_helpers import (closed_room, configure, make_light, room_agreement, run_job,
+                                  select_only)
+
+pytestmark = pytest.mark.usefixtures("fresh_blender_scene")
+
+
+# ------------------------------------------------------------------ the model (numpy)
+
+def _hemisphere(k=400):
+    """Directions over the upper hemisphere (z > 0) and their solid angles (midpoint
+    rule in cos theta and phi)."""
+    mu = (np.arange(k) + 0.5) / k
+    phi = (np.arange(2 * k) + 0.5) / (2 * k) * 2 * math.pi
+    mm, pp = np.meshgrid(mu, phi, indexing="ij")
+    s = np.sqrt(1 - mm ** 2)
+    w = np.stack([s * np.cos(pp), s * np.sin(pp), mm], -1).reshape(-1, 3)
+    return w, np.full(w.shape[0], (1.0 / k) * (math.pi / k))
+
+
+def _exact(radiance, w, dw, n, bent):
+    """E(bent) / E(n) as Cycles defines it (the bent cosine times its bump shadowing
+    term, normal_maps.shadowing, over the smooth normal's hemisphere) and the
+    flux-weighted mean direction for ``radiance`` (over w)."""
+    e_n = (radiance * np.maximum(w @ n, 0) * dw).sum()
+    s = normal_maps.shadowing(np.broadcast_to(n, w.shape), np.broadcast_to(bent, w.shape), w)
+    e_b = (radiance * np.maximum(w @ bent, 0) * s * dw).sum()
+    d = ((radiance * np.maximum(w @ n, 0) * dw)[:, None] * w).sum(0) / e_n
+    return e_b / e_n, d
+
+
+def _tilted(theta, phi):
+    return np.array([math.sin(theta) * math.cos(phi), math.sin(theta) * math.sin(phi),
+                     math.cos(theta)])
+
+
+def test_the_ratio_is_exact_for_one_distant_light_and_for_uniform_light():
+    """A distant light from w0: E(N') / E(N) = max(0, N'.w0) S(w0) / N.w0 exactly (S the
+    shadowing term); uniform light over the hemisphere: its integral (numerical, 400 x
+    800 cells, against the model's 64 x 128 table interpolated over 181 angles: within
+    1e-3). Normals bent by up to 60 degrees in any azimuth."""
+    n = np.array([0.0, 0.0, 1.0])
+    w, dw = _hemisphere()
+    uniform = np.ones(w.shape[0])
+    rng = np.random.default_rng(2)
+    for _ in range(20):
+        bent = _tilted(rng.uniform(0, math.pi / 3), rng.uniform(0, 2 * math.pi))
+        w0 = _tilted(rng.uniform(0, 1.2), rng.uniform(0, 2 * math.pi))
+        got = normal_maps.ratio(n[None], w0[None], bent[None])[0]
+        s = normal_maps.shadowing(n[None], bent[None], w0[None])[0]
+        assert got == pytest.approx(max(0.0, bent @ w0) * s / (n @ w0), rel=1e-9, abs=1e-12)
+        exact, d = _exact(uniform, w, dw, n, bent)
+        assert np.linalg.norm(d - 2 / 3 * n) < 1e-4
+        assert normal_maps.ratio(n[None], d[None], bent[None])[0] == pytest.approx(exact, abs=1e-3)
+
+
+def test_the_shadowing_term_is_cycles():
+    """Cycles' bump shadowing term (Blender 5.0, Bump Map Correction on): 1 for an
+    unbent normal, 0 for light behind the bent normal, GGX G1 of alpha^2 = tan^2(d) / 8
+    at the light's cosine to the smooth normal otherwise: for a 30 degree bend and light
+    80 degrees off the smooth normal, alpha^2 = 1/24, Lambda = (sqrt(1 + alpha^2
+    tan^2 80) - 1) / 2."""
+    n = np.array([[0.0, 0.0, 1.0]])
+    bent = np.array([[math.sin(math.pi / 6), 0.0, math.cos(math.pi / 6)]])
+    w = np.array([[math.sin(math.radians(80)), 0.0, math.cos(math.radians(80))]])
+    lam = 0.5 * (math.sqrt(1 + (1 / 24) * math.tan(math.radians(80)) ** 2) - 1)
+    assert normal_maps.shadowing(n, bent, w)[0] == pytest.approx(1 / (1 + lam), rel=1e-6)
+    assert normal_maps.shadowing(n, n, w)[0] == 1.0
+    behind = np.array([[-math.sin(math.radians(80)), 0.0, math.cos(math.radians(80))]])
+    assert normal_maps.shadowing(n, bent, behind)[0] == 0.0
+
+
+def test_the_ratio_of_mixed_light_is_close_to_the_exact_one():
+    """Light that is neither: a sky brighter at the zenith (cos^2), a sky plus a sun, a
+    wall-lit hemisphere brighter to one side. The model from the mean direction alone
+    against the exact ratio (Cycles' shadowing term included), normals bent by up to 45
+    degrees, 12 each. Measured: worst 4.6 %, mean 1.3 %, where the smooth normal's value
+    (the bake before) is off by up to 68 %. Bounds: worst 10 %, mean 6 %; the smooth
+    normal's worst above 30 %."""
+    n = np.array([0.0, 0.0, 1.0])
+    w, dw = _hemisphere()
+    skies = {
+        "zenith sky": w[:, 2] ** 2,
+        "sky and sun": 0.3 + 40.0 * (w @ _tilted(0.6, 1.0) > math.cos(0.05)),
+        "one side": 1.0 + 2.0 * np.maximum(w[:, 0], 0.0),
+    }
+    rng = np.random.default_rng(4)
+    errors, smooth = [], []
+    for name, radiance in skies.items():
+        for _ in range(12):
+            bent = _tilted(rng.uniform(0, math.pi / 4), rng.uniform(0, 2 * math.pi))
+            exact, d = _exact(radiance, w, dw, n, bent)
+            got = normal_maps.ratio(n[None], d[None], bent[None])[0]
+            errors.append(abs(got / exact - 1))
+            smooth.append(abs(1 / exact - 1))
+    print(f"model error worst {max(errors):.3f}, mean {np.mean(errors):.3f}; the smooth "
+          f"normal's worst {max(smooth):.3f}")
+    assert max(errors) < 0.10 and np.mean(errors) < 0.06
+    assert max(smooth) > 0.3
+
+
+def test_bend_follows_the_tangent_frame_and_the_strength():
+    """The map's flat colour (0.5, 0.5, 1) bends nothing; (1, 0.5, 0.5) turns the normal
+    onto the tangent, (0.5, 1, 0.5) onto sign x (N x T); strength 0.5 goes half way
+    (before normalising), as Cycles' normal map node."""
+    n = np.array([[0.0, 0.0, 1.0]] * 4)
+    t = np.array([[1.0, 0.0, 0.0]] * 4)
+    colour = np.array([[0.5, 0.5, 1.0], [1.0, 0.5, 0.5], [0.5, 1.0, 0.5], [1.0, 0.5, 0.5]])
+    sign = np.array([1.0, 1.0, -1.0, 1.0])
+    got = normal_maps.bend(n, t, sign, colour, np.array([1.0, 1.0, 1.0, 0.5]))
+    np.testing.assert_allclose(got[0], [0, 0, 1], atol=1e-12)
+    np.testing.assert_allclose(got[1], [1, 0, 0], atol=1e-12)
+    np.testing.assert_allclose(got[2], [0, -1, 0], atol=1e-12)
+    np.testing.assert_allclose(got[3], np.array([0.5, 0, 0.5]) / math.sqrt(0.5), atol=1e-12)
+
+
+# ------------------------------------------------------------------ against Cycles
+
+def _bump_image(size=256, cycles=6, slope=0.6):
+    """A Non-Color tangent-space normal map of sinusoidal ridges along u and v (slopes
+    up to ``slope``: ~31 degrees)."""
+    u = (np.arange(size) + 0.5) / size
+    x, y = np.meshgrid(u, u)
+    k = 2 * math.pi * cycles
+    dx, dy = slope * np.cos(k * x), 0.5 * slope * np.cos(k * y)
+    n = np.stack([-dx, -dy, np.ones_like(dx)], -1)
+    n /= np.linalg.norm(n, axis=-1, keepdims=True)
+    image = bpy.data.images.new("Bumps", size, size, float_buffer=True)
+    image.colorspace_settings.name = "Non-Color"
+    rgba = np.concatenate([n * 0.5 + 0.5, np.ones((size, size, 1))], -1)
+    image.pixels.foreach_set(rgba.astype(np.float32).ravel())
+    return image
+
+
+def _normal_mapped(material, image, uv_map="PhotonLightmap", strength=1.0):
+    tree = material.node_tree
+    bsdf = next(n for n in tree.nodes if n.type in ("BSDF_PRINCIPLED", "BSDF_DIFFUSE"))
+    tex = tree.nodes.new("ShaderNodeTexImage")
+    tex.image = image
+    uv = tree.nodes.new("ShaderNodeUVMap")
+    uv.uv_map = uv_map
+    tree.links.new(uv.outputs["UV"], tex.inputs["Vector"])
+    node = tree.nodes.new("ShaderNodeNormalMap")
+    node.uv_map = uv_map
+    node.inputs["Strength"].default_value = strength
+    tree.links.new(tex.outputs["Color"], node.inputs["Color"])
+    tree.links.new(node.outputs["Normal"], bsdf.inputs["Normal"])
+    return node
+
+
+@pytest.mark.parametrize("lighting", ["INDIRECT", "FULL"])
+def test_a_normal_mapped_room_bakes_as_cycles(lighting):
+    """The closed room (albedo 0.5) whose walls carry the ridged normal map (through the
+    lightmap UVs, ~10 texels a period at 64^2), a point light under the ceiling, against
+    Cycles per texel. The map moves Cycles' room by 0.842 (INDIRECT) / 0.924 (FULL) in
+    energy. Before (the smooth normal baked: the map left out of our bake only),
+    energy / RMSE: INDIRECT 1.173 / 23.5 %, FULL 1.067 / 20.4 %. After: 0.999 / 9.0 %,
+    1.000 / 4.1 %, where the same room without the map bakes 1.001 / 7.8 % and 1.000 /
+    3.9 % (Cycles' own noise at 128 samples is most of that). Bounds: energy within
+    1.5 % (both totals' Monte Carlo error below 0.5 %), RMSE below 12 % / 6 % (the
+    map-free room's plus what the indirect light's model adds, ~1.3 % mean)."""
+    room, block = closed_room()
+    make_light("POINT", location=(-0.3, -0.2, 1.6), power=100.0, radius=0.0)
+    # the lightmap UVs first (the normal map reads them), then the map, then both bakes
+    configure(resolution=64, uv_source="GENERATE")
+    select_only([room, block])
+    assert bpy.ops.photon_gather.unwrap() == {"FINISHED"}
+    _normal_mapped(room.material_slots[0].material, _bump_image())
+    passes = ("DIRECT", "INDIRECT") if lighting == "FULL" else ("INDIRECT",)
+    ref, covered = cycles_bake([room], "PhotonLightmap", 64, 64, samples=128,
+                               pass_filter=passes, diffuse_bounces=12, max_bounces=12)
+    configure(uv_source="EXISTING", photons=300_000, keep_debug_maps=True,
+              lighting=lighting, seed=1)
+    select_only([room, block])
+    job = run_job(objects=[room, block])
+    assert not [w for w in job.report.warnings if "Normal" in w], job.report.warnings
+    ratio, rel_rmse, n = room_agreement(room, ref, covered)
+    print(f"{lighting}: energy ratio {ratio:.4f}, RMSE {rel_rmse:.3f} ({n} texels)")
+    assert ratio == pytest.approx(1.0, abs=0.015)
+    assert rel_rmse < (0.12 if lighting == "INDIRECT" else 0.06)
+
+
+@pytest.mark.parametrize("case", ["bump node", "object space", "procedural colour"])
+def test_a_normal_the_bake_cannot_follow_is_named(case):
+    """A Bump node, a Normal Map in Object space, a Normal Map fed by a procedural
+    texture: the smooth normal is baked and the warning names the material and the
+    node; the material's other readings are unchanged."""
+    room, _ = closed_room()
+    material = room.material_slots[0].material
+    tree = material.node_tree
+    bsdf = next(n for n in tree.nodes if n.type in ("BSDF_PRINCIPLED", "BSDF_DIFFUSE"))
+    if case == "bump node":
+        node = tree.nodes.new("ShaderNodeBump")
+        tree.links.new(tree.nodes.new("ShaderNodeTexNoise").outputs["Fac"], node.inputs["Height"])
+    else:
+        node = tree.nodes.new("ShaderNodeNormalMap")
+        if case == "object space":
+            node.space = "OBJECT"
+            tex = tree.nodes.new("ShaderNodeTexImage")
+            tex.image = _bump_image()
+        else:
+            tex = tree.nodes.new("ShaderNodeTexNoise")
+        tree.links.new(tex.outputs["Color"], node.inputs["Color"])
+    tree.links.new(node.outputs["Normal"], bsdf.inputs["Normal"])
+    warnings = Warnings()
+    table = shaders.MaterialTable(warnings)
+    info = table.infos[table.index(material)]
+    assert info.normal_map is None
+    assert any(material.name in w and node.name in w and "smooth normal" in w
+               for w in warnings), list(warnings)
