@@ -996,7 +996,7 @@ def _normal_map_rows(records, infos):
     tri_rows, frames = [], []
     for r in records:
         t = len(r.triangles)
-        f = np.zeros((t, 3, 9))
+        f = np.zeros((t, 3, 9), np.float32)  # 108 bytes a triangle, every triangle
         row = np.full(t, -1, np.int64)
         nf = getattr(r, "normal_frames", None)
         if nf is not None:

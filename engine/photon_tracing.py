@@ -98,7 +98,7 @@ class TraceScene:
     tri_translucent: np.ndarray = None
     # Normal maps (engine/normal_maps.py): (T,) the row of every triangle in
     # ``normal_maps`` (-1: none), the rows (image (h, w, 3), strength), and per triangle
-    # corner the map's UV, tangent, bitangent sign and smooth normal (T, 3, 9). A photon
+    # corner the map's UV, tangent, bitangent sign and smooth normal (T, 3, 9) float32. A photon
     # reflecting off the front of such a triangle reflects about the bent normal, as
     # Cycles' diffuse BSDF does; None: every bounce about the geometric normal.
     tri_normal_map: np.ndarray = None
@@ -712,7 +712,7 @@ def _bent_bounce(scene, table, tri, p, incoming, side, flux, facing, glossy, thr
         return
     t = tri.take(k)
     b0, b1, b2 = _barycentric(table, t, _rows(p, k))
-    frames = np.asarray(scene.tri_normal_frames)[t]
+    frames = np.asarray(scene.tri_normal_frames)[t].astype(np.float64)
     at = b0[:, None] * frames[:, 0] + b1[:, None] * frames[:, 1] + b2[:, None] * frames[:, 2]
     bent = np.empty((k.size, 3))
     for r in np.unique(rows.take(k)):

@@ -46,7 +46,17 @@ def test_a_bake_that_would_not_fit_changes_nothing(monkeypatch):
 
 
 _PEAK = """
-import resource, sys
+import sys
+
+
+def hwm():
+    # the process's own peak resident set (VmHWM, bytes): ru_maxrss would carry the
+    # forking parent's peak across the exec (a large pytest process read 0 here)
+    with open("/proc/self/status") as fh:
+        line = next(l for l in fh if l.startswith("VmHWM:"))
+    return int(line.split()[1]) * 1024
+
+
 sys.path.insert(0, sys.argv[1] + "/tests"); sys.path.insert(0, sys.argv[1] + "/tools")
 from devkit import load_addon
 load_addon().register()
@@ -58,17 +68,16 @@ objects = closed_room()
 make_light("POINT", location=(-0.3, -0.2, 1.4), power=100.0)
 configure(photons=1_000_000, resolution=1024)
 select_only(objects)
-before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+before = hwm()
 assert bpy.ops.photon_gather.bake() == {"FINISHED"}
-after = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-print("PEAK", (after - before) * 1024)
+print("PEAK", hwm() - before)
 """
 
 
-@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="ru_maxrss in kB: Linux")
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="/proc/self/status: Linux")
 def test_the_model_bounds_a_real_bake(tmp_path):
     """A 1024^2 bake of the closed room in a fresh process (1 M photons): its own peak
-    (ru_maxrss over what importing bpy took) is at most the model's ~694 MB, so the
+    (VmHWM over what importing bpy took) is at most the model's ~694 MB, so the
     check never lets through a bake it underestimates. The peak moves between runs
     (627 MB when the model was measured, 304 MB in a full test run: where the photons
     are traced in worker processes their sums are theirs), so how much room the model
