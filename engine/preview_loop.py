@@ -679,6 +679,10 @@ class GroupInputs:
     # Specular View: the texels' BRDF parameters (gpu_passes.view_gather.TexelParams'
     # fields, a dict: the gather server unpickles plain values), or None (diffuse).
     view_params: dict = None
+    # Normal maps: (bent normals, mapped) as AtlasGroup.shading, or None. The preview
+    # keeps no photon directions, so its texels take the uniform model
+    # (normal_maps.scale_irradiance without directions).
+    shading: tuple = None
 
 
 @dataclass
@@ -1129,6 +1133,9 @@ def refresh(groups, totals, settings, target=None, cache=None, level=None, eye=N
                     reached = upsample(c, reached)
                 cache[("reached", k, lv)] = reached
             levels.append(lv)
+            if g.shading is not None:
+                from . import normal_maps
+                irradiance = normal_maps.scale_irradiance(irradiance, g.normal, None, *g.shading)
             if g.direct is not None:
                 irradiance[covered] += g.direct
             sid = g.surface_id if g.valid is None else np.where(g.valid, g.surface_id, 0)

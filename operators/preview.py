@@ -253,7 +253,7 @@ def engine_inputs(job):
     groups = [preview_loop.GroupInputs(
         area=g.maps.area, surface_id=g.maps.surface_id, normal=g.maps.normal,
         position=g.maps.position, coverage=g.maps.coverage, valid=g.valid, seams=g.seams,
-        objects=g.objects, direct=g.direct,
+        objects=g.objects, direct=g.direct, shading=g.shading,
         view_params=dict(vars(view_gather.group_params(job.engine.scene, g)))
         if view else None) for g in job.groups]
     # Specular View with a baked lobe: the bake's direction reservoirs per texel.

@@ -222,3 +222,42 @@ def test_a_normal_the_bake_cannot_follow_is_named(case):
     assert info.normal_map is None
     assert any(material.name in w and node.name in w and "smooth normal" in w
                for w in warnings), list(warnings)
+
+
+def test_the_live_preview_bends_the_normal_mapped_room_too():
+    """The live preview keeps no photon directions: its texels are scaled by the uniform
+    model, its photons bounce by the map as a bake's do. Its lightmap's level over the
+    room (2 rounds) is the bake's of the same photons within 3 % (measured 1.012: the
+    models differ by ~1 % here, the photons are the same; before the preview scaled its
+    texels at all it read 1.099)."""
+    from photon_gather.operators import preview, images as images_mod
+    from photon_gather.operators.properties import to_settings
+
+    room, block = closed_room()
+    make_light("POINT", location=(-0.3, -0.2, 1.6), power=100.0, radius=0.0)
+    configure(resolution=64, uv_source="GENERATE")
+    select_only([room, block])
+    assert bpy.ops.photon_gather.unwrap() == {"FINISHED"}
+    _normal_mapped(room.material_slots[0].material, _bump_image())
+    from photon_gather.engine import preview_loop
+    configure(uv_source="EXISTING", photons=sum(preview_loop.round_photons(r) for r in range(2)),
+              lighting="INDIRECT", seed=1)
+    select_only([room, block])
+
+    def level(image, maps):
+        rgb = images_mod.read_pixels(image)[..., :3].astype(np.float64)
+        covered = maps.surface_id > 0
+        return (rgb[covered, 0] * maps.area[covered]).sum() / maps.area[covered].sum()
+
+    ctl = preview.Controller(bpy.context, to_settings(bpy.context.scene.photon_gather),
+                             [room, block], use_server=False, limit=2, processes=1)
+    while not ctl.workers.done():
+        ctl.tick()
+    ctl.finish()
+    group = ctl.job.groups[0]
+    assert group.shading is not None and group.shading[1].any()
+    ours = level(room.photon_gather.lightmap, group.maps)
+    job = run_job(objects=[room, block])
+    baked = level(room.photon_gather.lightmap, job.engine.groups[0].maps)
+    print(f"preview level {ours:.4f}, bake {baked:.4f}, ratio {ours / baked:.4f}")
+    assert ours == pytest.approx(baked, rel=0.03)
