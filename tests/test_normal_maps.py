@@ -162,6 +162,19 @@ def _normal_mapped(material, image, uv_map="PhotonLightmap", strength=1.0):
     return node
 
 
+def _ridged_room():
+    """The closed room and its block, a point light under the ceiling, the room's
+    lightmap UVs generated at 64^2 (the normal map reads them) and then the ridged map
+    on the room's material."""
+    room, block = closed_room()
+    make_light("POINT", location=(-0.3, -0.2, 1.6), power=100.0, radius=0.0)
+    configure(resolution=64, uv_source="GENERATE")
+    select_only([room, block])
+    assert bpy.ops.photon_gather.unwrap() == {"FINISHED"}
+    _normal_mapped(room.material_slots[0].material, _bump_image())
+    return room, block
+
+
 @pytest.mark.parametrize("lighting", ["INDIRECT", "FULL"])
 def test_a_normal_mapped_room_bakes_as_cycles(lighting):
     """The closed room (albedo 0.5) whose walls carry the ridged normal map (through the
@@ -173,13 +186,7 @@ def test_a_normal_mapped_room_bakes_as_cycles(lighting):
     3.9 % (Cycles' own noise at 128 samples is most of that). Bounds: energy within
     1.5 % (both totals' Monte Carlo error below 0.5 %), RMSE below 12 % / 6 % (the
     map-free room's plus what the indirect light's model adds, ~1.3 % mean)."""
-    room, block = closed_room()
-    make_light("POINT", location=(-0.3, -0.2, 1.6), power=100.0, radius=0.0)
-    # the lightmap UVs first (the normal map reads them), then the map, then both bakes
-    configure(resolution=64, uv_source="GENERATE")
-    select_only([room, block])
-    assert bpy.ops.photon_gather.unwrap() == {"FINISHED"}
-    _normal_mapped(room.material_slots[0].material, _bump_image())
+    room, block = _ridged_room()
     passes = ("DIRECT", "INDIRECT") if lighting == "FULL" else ("INDIRECT",)
     ref, covered = cycles_bake([room], "PhotonLightmap", 64, 64, samples=128,
                                pass_filter=passes, diffuse_bounces=12, max_bounces=12)
@@ -233,12 +240,7 @@ def test_the_live_preview_bends_the_normal_mapped_room_too():
     from photon_gather.operators import preview, images as images_mod
     from photon_gather.operators.properties import to_settings
 
-    room, block = closed_room()
-    make_light("POINT", location=(-0.3, -0.2, 1.6), power=100.0, radius=0.0)
-    configure(resolution=64, uv_source="GENERATE")
-    select_only([room, block])
-    assert bpy.ops.photon_gather.unwrap() == {"FINISHED"}
-    _normal_mapped(room.material_slots[0].material, _bump_image())
+    room, block = _ridged_room()
     from photon_gather.engine import preview_loop
     configure(uv_source="EXISTING", photons=sum(preview_loop.round_photons(r) for r in range(2)),
               lighting="INDIRECT", seed=1)
