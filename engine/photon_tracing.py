@@ -98,9 +98,10 @@ class TraceScene:
     tri_translucent: np.ndarray = None
     # Normal maps (engine/normal_maps.py): (T,) the row of every triangle in
     # ``normal_maps`` (-1: none), the rows (image (h, w, 3), strength), and per triangle
-    # corner the map's UV, tangent, bitangent sign and smooth normal (T, 3, 9) float32. A photon
-    # reflecting off the front of such a triangle reflects about the bent normal, as
-    # Cycles' diffuse BSDF does; None: every bounce about the geometric normal.
+    # corner the map's UV, tangent, bitangent sign and smooth normal (T, 3, 9) float32.
+    # A photon reflecting off the front of such a triangle carries the irradiance about
+    # the bent normal it stands for (_bent_bounce), as Cycles' diffuse BSDF with that
+    # normal reflects; None: no normal maps.
     tri_normal_map: np.ndarray = None
     normal_maps: list = None
     tri_normal_frames: np.ndarray = None
@@ -695,10 +696,10 @@ def _bent_bounce(scene, table, tri, p, incoming, side, flux, facing, glossy, thr
     photon's flux times max(0, N'.w_in) S / (N.w_in), N' the bent normal at the hit
     (normal_maps.bend), S Cycles' bump shadowing term (normal_maps.shadowing): the
     surface's radiance is its albedo times that irradiance about N' over pi (Cycles'
-    diffuse BSDF with the bent normal), the same towards every
-    direction, so the new direction stays cosine-distributed about the surface's own
-    normal (the flux through the surface; sampling about N' and dropping what leaves
-    below the surface lost ~3 % of a normal-mapped room's light)."""
+    diffuse BSDF with the bent normal), the same towards every direction, so the new
+    direction stays cosine-distributed about the surface's own normal (the flux
+    through the surface; sampling about N' and dropping what leaves below the surface
+    lost ~3 % of a normal-mapped room's light)."""
     from . import normal_maps
 
     rows = np.asarray(scene.tri_normal_map).take(tri)
