@@ -37,11 +37,12 @@ def _finite_or_raise(name, array):
                         f"{MAX_COORDINATE:g} m); fix the mesh (or its modifiers) before baking")
 
 
-def _normal_frames(mesh, matrix, materials, tri_m, loops, name):
+def _normal_frames(mesh, matrix, materials, tri_m, loops, uv_layers):
     """MeshData.normal_frames: per corner of the triangles whose material has a normal
-    map (MaterialInfo.normal_map) its UV and the world MikkTSpace tangent and bitangent
-    sign of that UV map (Mesh.calc_tangents, what Cycles' normal map node uses); None
-    where no material of the mesh has one."""
+    map (MaterialInfo.normal_map) its UV (from ``uv_layers``, the loop UVs already read,
+    '' the render layer) and the world MikkTSpace tangent and bitangent sign of that UV
+    map (Mesh.calc_tangents, what Cycles' normal map node uses); None where no material
+    of the mesh has one."""
     infos = getattr(materials, "infos", None) or []
     wanted = {}
     for m in np.unique(tri_m):
@@ -54,15 +55,12 @@ def _normal_frames(mesh, matrix, materials, tri_m, loops, name):
     n_loops = len(mesh.loops)
     render = next((l.name for l in mesh.uv_layers if l.active_render), None)
     for uv_name, mats in wanted.items():
-        layer = mesh.uv_layers.get(uv_name or render) if (uv_name or render) else None
-        if layer is None:
+        layer_name = uv_name or render
+        uv = uv_layers.get(uv_name)
+        if layer_name is None or uv is None:
             continue  # no such layer: the smooth normal (Cycles has no tangent either)
-        # The UVs first: calc_tangents reallocates the mesh's layers, and a layer read
-        # through an older reference afterwards reads freed memory.
-        uv = np.empty(n_loops * 2, np.float32)
-        layer.uv.foreach_get("vector", uv)
-        layer_name = layer.name
-        del layer
+        # (calc_tangents reallocates the mesh's layers: a UV layer reference taken
+        # before it reads freed memory after it, so the UVs come from uv_layers)
         try:
             mesh.calc_tangents(uvmap=layer_name)
         except RuntimeError:
@@ -78,7 +76,7 @@ def _normal_frames(mesh, matrix, materials, tri_m, loops, name):
             sign = -sign  # mirrored: the bitangent turns with the winding
         rows = np.isin(tri_m, mats)
         corner = loops[rows]
-        frames[rows, :, :2] = uv.reshape(-1, 2)[corner]
+        frames[rows, :, :2] = np.asarray(uv, np.float64).reshape(-1, 2)[corner]
         frames[rows, :, 2:5] = world[corner]
         frames[rows, :, 5] = sign[corner]
     return frames if np.isfinite(frames[:, 0, 0]).any() else None
@@ -151,7 +149,7 @@ def _mesh_record(ob, name, mesh, matrix, material_slots, materials, uv_names, me
         # the geometric normal would point to the back; Blender flips the winding of such
         # an object, and so does the bake (the corner normals already follow the mirror).
         triangles, loops = triangles[:, [0, 2, 1]], loops[:, [0, 2, 1]]
-    frames = _normal_frames(mesh, matrix, materials, tri_m, loops, name) \
+    frames = _normal_frames(mesh, matrix, materials, tri_m, loops, uv_layers) \
         if materials is not None else None
     return MeshRecord(ob=ob, name=name, positions=positions, triangles=triangles,
                       loops=loops, corner_normals=cn[loops], material=tri_m,
