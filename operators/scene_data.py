@@ -37,12 +37,34 @@ def _finite_or_raise(name, array):
                         f"{MAX_COORDINATE:g} m); fix the mesh (or its modifiers) before baking")
 
 
-def _normal_frames(mesh, matrix, materials, tri_m, loops, uv_layers):
+def _triangle_tangents(corners, corner_normals, uv):
+    """(T, 3, 3) world tangents and (T, 3) bitangent signs per triangle corner from each
+    triangle's own positions (T, 3, 3) and UVs (T, 3, 2), made orthogonal to the corner
+    normals: where Mesh.calc_tangents refuses (faces of more than four corners), the
+    tangent frame MikkTSpace gives a flat-mapped face, without its smoothing across
+    faces. Degenerate UVs give no tangent (the smooth normal is kept)."""
+    e1, e2 = corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]
+    d1, d2 = uv[:, 1] - uv[:, 0], uv[:, 2] - uv[:, 0]
+    det = d1[:, 0] * d2[:, 1] - d2[:, 0] * d1[:, 1]
+    ok = np.abs(det) > 1e-20
+    inv = np.where(ok, 1.0 / np.where(ok, det, 1.0), 0.0)[:, None]
+    t = (e1 * d2[:, 1:2] - e2 * d1[:, 1:2]) * inv
+    b = (e2 * d1[:, 0:1] - e1 * d2[:, 0:1]) * inv
+    n = corner_normals
+    tc = t[:, None, :] - n * np.einsum("tk,tck->tc", t, n)[..., None]
+    length = np.linalg.norm(tc, axis=2, keepdims=True)
+    tc = np.divide(tc, length, out=np.zeros_like(tc), where=length > 0)
+    sign = np.where(np.einsum("tck,tk->tc", np.cross(n, tc), b) < 0, -1.0, 1.0)
+    return tc, sign
+
+
+def _normal_frames(mesh, matrix, materials, tri_m, loops, uv_layers, corners, corner_normals):
     """MeshData.normal_frames: per corner of the triangles whose material has a normal
     map (MaterialInfo.normal_map) its UV (from ``uv_layers``, the loop UVs already read,
     '' the render layer) and the world MikkTSpace tangent and bitangent sign of that UV
-    map (Mesh.calc_tangents, what Cycles' normal map node uses); None where no material
-    of the mesh has one."""
+    map (Mesh.calc_tangents, what Cycles' normal map node uses; a mesh with faces of
+    more than four corners, which it refuses, ``_triangle_tangents`` from the world
+    ``corners`` and ``corner_normals``); None where no material of the mesh has one."""
     infos = getattr(materials, "infos", None) or []
     wanted = {}
     for m in np.unique(tri_m):
@@ -61,10 +83,17 @@ def _normal_frames(mesh, matrix, materials, tri_m, loops, uv_layers):
             continue  # no such layer: the smooth normal (Cycles has no tangent either)
         # (calc_tangents reallocates the mesh's layers: a UV layer reference taken
         # before it reads freed memory after it, so the UVs come from uv_layers)
+        rows = np.isin(tri_m, mats)
+        corner = loops[rows]
+        tri_uv = np.asarray(uv, np.float64).reshape(-1, 2)[corner]
+        frames[rows, :, :2] = tri_uv
         try:
             mesh.calc_tangents(uvmap=layer_name)
-        except RuntimeError:
-            continue  # e.g. a face of more than four corners without triangulation
+        except RuntimeError:  # faces of more than four corners
+            tangent, sign = _triangle_tangents(corners[rows], corner_normals[rows], tri_uv)
+            frames[rows, :, 2:5] = tangent
+            frames[rows, :, 5] = sign
+            continue
         tangent = np.empty(n_loops * 3, np.float32)
         mesh.loops.foreach_get("tangent", tangent)
         sign = np.empty(n_loops, np.float32)
@@ -74,9 +103,6 @@ def _normal_frames(mesh, matrix, materials, tri_m, loops, uv_layers):
         world = np.divide(world, length, out=np.zeros_like(world), where=length > 0)
         if np.linalg.det(matrix[:3, :3]) < 0:
             sign = -sign  # mirrored: the bitangent turns with the winding
-        rows = np.isin(tri_m, mats)
-        corner = loops[rows]
-        frames[rows, :, :2] = np.asarray(uv, np.float64).reshape(-1, 2)[corner]
         frames[rows, :, 2:5] = world[corner]
         frames[rows, :, 5] = sign[corner]
     return frames if np.isfinite(frames[:, 0, 0]).any() else None
@@ -149,8 +175,8 @@ def _mesh_record(ob, name, mesh, matrix, material_slots, materials, uv_names, me
         # the geometric normal would point to the back; Blender flips the winding of such
         # an object, and so does the bake (the corner normals already follow the mirror).
         triangles, loops = triangles[:, [0, 2, 1]], loops[:, [0, 2, 1]]
-    frames = _normal_frames(mesh, matrix, materials, tri_m, loops, uv_layers) \
-        if materials is not None else None
+    frames = _normal_frames(mesh, matrix, materials, tri_m, loops, uv_layers,
+                            positions[triangles], cn[loops]) if materials is not None else None
     return MeshRecord(ob=ob, name=name, positions=positions, triangles=triangles,
                       loops=loops, corner_normals=cn[loops], material=tri_m,
                       normal_frames=frames,

@@ -263,3 +263,49 @@ def test_the_live_preview_bends_the_normal_mapped_room_too():
     baked = level(room.photon_gather.lightmap, job.engine.groups[0].maps)
     print(f"preview level {ours:.4f}, bake {baked:.4f}, ratio {ours / baked:.4f}")
     assert ours == pytest.approx(baked, rel=0.03)
+
+
+@pytest.mark.parametrize("mapping", ["u=x v=y", "u=y v=x"])
+def test_a_face_of_many_corners_gets_the_tangent_frame_of_its_uvs(mapping):
+    """Mesh.calc_tangents refuses faces of more than four corners, which Cycles maps
+    all the same: such a mesh takes each triangle's own frame from its positions and
+    UVs (scene_data._triangle_tangents). On a flat floor, as one octagon and as a grid
+    of quads with the same planar UVs (u = x, v = y; or swapped, which mirrors the
+    frame: bitangent sign -1), the frames agree with calc_tangents' (MikkTSpace) to
+    1e-5."""
+    import bmesh
+    from photon_gather.operators import scene_data
+
+    def floor(name, ngon):
+        bm = bmesh.new()
+        uv = bm.loops.layers.uv.new("UV")
+        if ngon:
+            bmesh.ops.create_circle(bm, cap_ends=True, segments=8, radius=1.0)
+        else:
+            bmesh.ops.create_grid(bm, x_segments=4, y_segments=4, size=1.0)
+        for face in bm.faces:
+            for loop in face.loops:
+                x, y = loop.vert.co.x, loop.vert.co.y
+                loop[uv].uv = (x, y) if mapping == "u=x v=y" else (y, x)
+        mesh = bpy.data.meshes.new(name)
+        bm.to_mesh(mesh)
+        ob = bpy.data.objects.new(name, mesh)
+        bpy.context.scene.collection.objects.link(ob)
+        material = bpy.data.materials.new(name)
+        mesh.materials.append(material)
+        _normal_mapped(material, _bump_image(size=8), uv_map="UV")
+        return ob
+
+    table = shaders.MaterialTable(Warnings())
+    frames = {}
+    for name, ngon in (("Octagon", True), ("Quads", False)):
+        ob = floor(name, ngon)
+        depsgraph = bpy.context.evaluated_depsgraph_get()
+        frames[name] = scene_data.read_mesh(ob, depsgraph, table).normal_frames
+    tangent = np.array([1.0, 0.0, 0.0]) if mapping == "u=x v=y" else np.array([0.0, 1.0, 0.0])
+    sign = 1.0 if mapping == "u=x v=y" else -1.0
+    for name, f in frames.items():
+        assert f is not None and np.isfinite(f).all(), name
+        np.testing.assert_allclose(f[:, :, 2:5].reshape(-1, 3), np.broadcast_to(tangent, (f.shape[0] * 3, 3)),
+                                   atol=1e-5, err_msg=name)
+        np.testing.assert_allclose(f[:, :, 5], sign, atol=1e-6, err_msg=name)
