@@ -35,15 +35,14 @@ What the bake does (README, Choices):
 """
 import numpy as np
 
+from .lights import _normalize as _unit  # unit rows, zero rows stay zero
+
 UNIFORM_MEAN = 2.0 / 3.0  # |D| of uniform radiance over a hemisphere, along its normal
 MIN_COS = 0.1             # the directional part's cosine to N, at least (grazing light)
 MAX_RATIO = 4.0           # E(N') / E(N), at most
 DIRECTIONAL_FROM = 0.7    # |D| from which ``ratio`` blends into the one-direction model
 
 
-def _unit(v):
-    n = np.linalg.norm(v, axis=-1, keepdims=True)
-    return np.divide(v, n, out=np.zeros_like(v), where=n > 0)
 
 
 def bilinear_repeat(image, uv):
@@ -191,7 +190,8 @@ def ratio(normal, mean_direction, bent):
     # light concentrated in one direction (|D| towards 1) is the two-part model's
     # alone, exact for a single light at any angle
     share = np.clip((length - DIRECTIONAL_FROM) / (1.0 - DIRECTIONAL_FROM - 0.05), 0.0, 1.0)
-    out = share * _two_part(n, d, m) + (1 - share) * out
+    if share.any():
+        out = share * _two_part(n, d, m) + (1 - share) * out
     return np.clip(out, 0.0, MAX_RATIO)
 
 

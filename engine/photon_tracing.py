@@ -716,9 +716,10 @@ def _bent_bounce(scene, table, tri, p, incoming, side, flux, facing, glossy, thr
     frames = np.asarray(scene.tri_normal_frames)[t].astype(np.float64)
     at = b0[:, None] * frames[:, 0] + b1[:, None] * frames[:, 1] + b2[:, None] * frames[:, 2]
     bent = np.empty((k.size, 3))
-    for r in np.unique(rows.take(k)):
+    rows = rows.take(k)
+    for r in np.unique(rows):
         image, strength = scene.normal_maps[int(r)]
-        m = rows.take(k) == r
+        m = rows == r
         color = normal_maps.bilinear_repeat(image, at[m, 0:2])
         bent[m] = normal_maps.bend(at[m, 6:9], at[m, 2:5], frames[m, 0, 5], color, strength)
     n = _rows(side, k)
