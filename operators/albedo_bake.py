@@ -27,6 +27,10 @@ TEXEL_BUDGET = 4_000_000  # texels of the temporary image at most (a 2048² imag
 CELL_TARGET = 32       # ... and at first this many a cell side (a small mesh: a small image)
 MIN_TEXELS = 256 * 256
 SAMPLES = 4            # Cycles samples per texel (the colour's own pattern inside it)
+# Shading normals (the 'normal' kind) vary within a polygon where colours mostly do not
+# (a Bump node on a wall): larger cells.
+NORMAL_CELL_TARGET = 128
+NORMAL_CELL_MAX = 256
 
 
 class _Pending:
@@ -75,7 +79,9 @@ def bake_pending(context, records, table, warnings):
     was pending)."""
     jobs = [(kind, pend) for kind, pend in (("albedo", table.pending),
                                             ("emission", table.pending_emission),
-                                            ("opacity", table.pending_opacity)) if pend]
+                                            ("opacity", table.pending_opacity),
+                                            ("normal", getattr(table, "pending_normal", {})))
+            if pend]
     if not jobs:
         return 0.0
     start = time.perf_counter()
@@ -89,7 +95,7 @@ def bake_pending(context, records, table, warnings):
                 reason = str(why) if isinstance(why, _Refused) else \
                     f"{type(why).__name__}: {str(why).strip()}"
                 what = {"albedo": "base colours", "emission": "emissions",
-                        "opacity": "transparencies"}[kind]
+                        "opacity": "transparencies", "normal": "shading normals"}[kind]
                 warnings.add(f"The {what} Cycles was to evaluate could not be baked: "
                              f"{reason}")
                 for rs in by_mesh.values():
@@ -99,6 +105,8 @@ def bake_pending(context, records, table, warnings):
                          if getattr(r, field) is None]:
             for m in {int(m) for m in np.unique(r.material)} & set(pend):
                 warnings.add(pend[m].warning)
+        if kind == "normal":
+            _normal_maps(records, table, pend)
     return time.perf_counter() - start
 
 
@@ -125,8 +133,10 @@ def _bake(context, by_mesh, table, pend, kind, warnings):
         cells[mesh] = (polys, total + np.arange(len(polys)))
         total += len(polys)
     side = math.ceil(math.sqrt(total))
-    budget = min(TEXEL_BUDGET, max(MIN_TEXELS, total * CELL_TARGET ** 2))
-    cell = min(CELL_MAX, int(math.sqrt(budget) // side))
+    target, most = (NORMAL_CELL_TARGET, NORMAL_CELL_MAX) if kind == "normal" else \
+        (CELL_TARGET, CELL_MAX)
+    budget = min(TEXEL_BUDGET, max(MIN_TEXELS, total * target ** 2))
+    cell = min(most, int(math.sqrt(budget) // side))
     if cell < CELL_MIN:
         raise _Refused(f"{total - 1:,} polygons use them, more than "
                        f"{(int(math.sqrt(TEXEL_BUDGET)) // CELL_MIN) ** 2:,}")
@@ -134,19 +144,22 @@ def _bake(context, by_mesh, table, pend, kind, warnings):
     state = _State(context)
     try:
         for mesh in meshes:
-            state.add_uv_layer(mesh, _cell_uvs(mesh, *cells[mesh], side, cell))
+            # a NORMAL bake's tangent space is the active UV layer's: the cells' here
+            state.add_uv_layer(mesh, _cell_uvs(mesh, *cells[mesh], side, cell),
+                               make_active=kind == "normal")
         materials = {slot.material for mesh in meshes for r in by_mesh[mesh]
                      for slot in r.ob.material_slots if slot.material is not None}
         image = state.image(size)
         for mat in materials:
-            state.prepare_material(mat, image, _recipe(mat, pend.get(table.index_of(mat)),
-                                                       kind))
+            state.prepare_material(mat, image, None if kind == "normal" else
+                                   _recipe(mat, pend.get(table.index_of(mat)), kind))
         # Cycles' EMIT bake reads a Light Path node as a camera ray would; the light a
         # baked surface receives reads what a diffuse ray does.
         from .albedo_nodes import SURFACE_LIGHT_PATH, LightPathConstants
         with LightPathConstants([m.node_tree for m in materials], SURFACE_LIGHT_PATH):
             pixels = state.bake([by_mesh[mesh][0].ob for mesh in meshes], image, size,
-                                upper=None if kind == "emission" else 1.0)
+                                upper=None if kind == "emission" else 1.0,
+                                bake_type="NORMAL" if kind == "normal" else "EMIT")
         if kind == "opacity":  # Cycles' colour-to-float: the luminance
             pixels = np.ascontiguousarray(
                 np.clip(pixels @ np.array([0.2126, 0.7152, 0.0722]), 0.0, 1.0), np.float32)
@@ -227,6 +240,55 @@ def _cell_uvs(mesh, polys, numbers, side, cell=CELL_MAX):
     return uv
 
 
+def _normal_maps(records, table, pend):
+    """After a 'normal' bake: each pending material whose triangles got a baked normal
+    reads it as a tangent-space normal map (MaterialInfo.normal_map: the cells' image,
+    strength 1: the bake holds the node tree's own strengths) in the cells' layout,
+    whose tangent frames ``_assign`` put in the records' normal_frames."""
+    for r in records:
+        baked = getattr(r, "normal_texture", None)
+        if baked is None:
+            continue
+        for m in {int(m) for m in np.unique(r.material)} & set(pend):
+            table.infos[m].normal_map = (baked[0], UV_NAME, 1.0)
+
+
+def _normal_frames(record, mesh, uv, tris):
+    """record.normal_frames with the rows of ``tris`` in the cells' layout: the corner
+    UVs and the world MikkTSpace tangents and bitangent signs of the temporary layer
+    (what Cycles' NORMAL bake in tangent space used), from the evaluated ``mesh``."""
+    from . import scene_data
+    frames = record.normal_frames
+    if frames is None:
+        frames = np.full((len(record.triangles), 3, 6), np.nan)
+    corner = record.loops[tris]
+    tri_uv = uv[corner].astype(np.float64)
+    frames[tris, :, :2] = tri_uv
+    matrix = np.array(record.ob.matrix_world, np.float64)
+    try:
+        mesh.calc_tangents(uvmap=UV_NAME)
+    except RuntimeError:  # faces of more than four corners
+        tangent, sign = scene_data._triangle_tangents(
+            record.corner_positions[tris], record.corner_normals[tris], tri_uv)
+        frames[tris, :, 2:5] = tangent
+        frames[tris, :, 5] = sign
+        record.normal_frames = frames
+        return
+    n = len(mesh.loops)
+    tangent = np.empty(n * 3, np.float32)
+    mesh.loops.foreach_get("tangent", tangent)
+    sign = np.empty(n, np.float32)
+    mesh.loops.foreach_get("bitangent_sign", sign)
+    world = tangent.reshape(-1, 3).astype(np.float64) @ matrix[:3, :3].T
+    length = np.linalg.norm(world, axis=1, keepdims=True)
+    world = np.divide(world, length, out=np.zeros_like(world), where=length > 0)
+    if np.linalg.det(matrix[:3, :3]) < 0:
+        sign = -sign  # mirrored: the bitangent turns with the winding
+    frames[tris, :, 2:5] = world[corner]
+    frames[tris, :, 5] = sign[corner]
+    record.normal_frames = frames
+
+
 def _assign(record, depsgraph, pixels, pend, kind):
     """record.albedo_texture (or emission_texture, by ``kind``): the baked image and,
     for each triangle of a pending material, its corners in it (the evaluated mesh's
@@ -240,11 +302,13 @@ def _assign(record, depsgraph, pixels, pend, kind):
             return
         uv = np.empty(len(mesh.loops) * 2, np.float32)
         layer.uv.foreach_get("vector", uv)
+        uv = uv.reshape(-1, 2)
+        tris = np.flatnonzero(np.isin(record.material, list(pend)))
+        if kind == "normal":
+            _normal_frames(record, mesh, uv, tris)
     finally:
         ob_eval.to_mesh_clear()
-    uv = uv.reshape(-1, 2)
     corners = np.full((len(record.triangles), 3, 2), np.nan, np.float32)
-    tris = np.flatnonzero(np.isin(record.material, list(pend)))
     corners[tris] = uv[record.loops[tris]]
     setattr(record, kind + "_texture", (pixels, corners))
 
@@ -262,7 +326,7 @@ class _State:
         self.image_ = None
         self.render = None
 
-    def add_uv_layer(self, mesh, uv):
+    def add_uv_layer(self, mesh, uv, make_active=False):
         active = mesh.uv_layers.active.name if mesh.uv_layers.active else None
         render = next((l.name for l in mesh.uv_layers if l.active_render), None)
         layer = mesh.uv_layers.new(name=UV_NAME, do_init=False)
@@ -270,7 +334,9 @@ class _State:
             raise _Refused(f"mesh '{mesh.name}' cannot take another UV layer")
         self.layers.append((mesh, layer.name, active, render))
         layer.uv.foreach_set("vector", np.ascontiguousarray(uv, np.float32).reshape(-1))
-        if active is not None:
+        if make_active:
+            mesh.uv_layers.active = layer
+        elif active is not None:
             mesh.uv_layers.active = mesh.uv_layers[active]
         if render is not None:
             mesh.uv_layers[render].active_render = True
@@ -331,7 +397,7 @@ class _State:
         self.links.append((tree, surface, original))
         tree.links.new(emission.outputs[0], surface)
 
-    def bake(self, objects, image, size, upper=1.0):
+    def bake(self, objects, image, size, upper=1.0, bake_type="EMIT"):
         scene = self.scene
         cycles = getattr(scene, "cycles", None)
         if cycles is None:
@@ -351,9 +417,11 @@ class _State:
             if not bpy.ops.object.bake.poll():
                 raise _Refused("Cycles' bake cannot run here (is an object in Edit Mode?)")
             try:
-                bpy.ops.object.bake(type="EMIT", use_clear=True, margin=2,
+                extra = dict(normal_space="TANGENT", normal_r="POS_X", normal_g="POS_Y",
+                             normal_b="POS_Z") if bake_type == "NORMAL" else {}
+                bpy.ops.object.bake(type=bake_type, use_clear=True, margin=2,
                                     uv_layer=UV_NAME, target="IMAGE_TEXTURES",
-                                    use_selected_to_active=False)
+                                    use_selected_to_active=False, **extra)
             except RuntimeError as error:
                 raise _Refused(f"Cycles' bake failed ({str(error).strip()})") from None
         pixels = np.empty(size * size * 4, np.float32)

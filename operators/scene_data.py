@@ -22,6 +22,10 @@ class MeshRecord(MeshData):
     ob: object = None
     n_loops: int = 0
     n_polygons: int = 0
+    # Where Cycles evaluated the material's shading normal (albedo_bake's 'normal'
+    # kind): (image (h, w, 3), (T, 3, 2) corner UVs); the engine reads it through
+    # ``normal_frames`` (the tangent frames of that layout) and MaterialInfo.normal_map.
+    normal_texture: tuple = None
 
 
 # Blender stores an infinite coordinate as FLT_MAX (3.4e38), which is finite: the bake

@@ -156,7 +156,7 @@ def _analyse_shader(material, shader, info, warnings, pending):
     """analyse_material's reading of the surface shader node ``shader`` into ``info``."""
     color_socket = None
     if shader.type in ("BSDF_PRINCIPLED", "BSDF_DIFFUSE", "BSDF_TRANSLUCENT"):
-        _normal_map(material, shader, info, warnings)
+        _normal_map(material, shader, info, warnings, pending)
     if shader.type == "BSDF_PRINCIPLED":
         color_socket = shader.inputs["Base Color"]
         _emission(material, shader.inputs["Emission Color"],
@@ -395,12 +395,14 @@ def _emission(material, socket, strength_socket, info, warnings, pending=None):
     info.emission = (1.0, 1.0, 1.0)  # emits: the graph gives each triangle its radiance
 
 
-def _normal_map(material, shader, info, warnings):
+def _normal_map(material, shader, info, warnings, pending=None):
     """MaterialInfo.normal_map from the shader's Normal input: a Normal Map node in
     Tangent Space fed by an image texture (through its UV Map node, or the render
     layer), read as Cycles reads it (its colour space). Anything else there (a Bump
-    node, object or world space, procedural colours) is named in a warning and the
-    smooth normal is baked."""
+    node, object or world space, procedural colours) Cycles evaluates itself, where the
+    bake can ask it (``pending``: albedo_bake's 'normal' kind, the material's own NORMAL
+    bake in tangent space of a temporary UV layer); the warning that names it is given
+    only where that fails, and the smooth normal is baked."""
     from . import albedo_nodes
     socket = shader.inputs.get("Normal")
     source = albedo_nodes._source(socket) if socket is not None else None
@@ -409,19 +411,27 @@ def _normal_map(material, shader, info, warnings):
     node = source.node
     what = f"Material '{material.name}'"
     smooth = "the bake keeps the smooth normal there (Cycles bends it)"
+
+    def by_cycles(warning):
+        if pending is not None:
+            from . import albedo_bake
+            pending.append(albedo_bake.pending(material, warning, kind="normal"))
+        else:
+            warnings.add(warning)
+
     if node.type != "NORMAL_MAP" or node.space != "TANGENT":
         kind = node.type if node.type != "NORMAL_MAP" else f"a Normal Map in {node.space} space"
-        warnings.add(f"{what}: the Normal of '{shader.name}' comes from '{node.name}' "
-                     f"({kind}); only a Normal Map node in Tangent Space on an image "
-                     f"texture is followed, so {smooth}")
+        by_cycles(f"{what}: the Normal of '{shader.name}' comes from '{node.name}' "
+                  f"({kind}), which Cycles could not evaluate for the bake; {smooth}")
         return
     color = albedo_nodes._source(node.inputs["Color"])
     if color is None:
         return  # a constant colour: the default (0.5, 0.5, 1) bends nothing
     tex = color.node
     if tex.type != "TEX_IMAGE" or tex.image is None or color.identifier != "Color":
-        warnings.add(f"{what}: the colour of Normal Map node '{node.name}' comes from "
-                     f"'{tex.name}', not an image texture's Color; {smooth}")
+        by_cycles(f"{what}: the colour of Normal Map node '{node.name}' comes from "
+                  f"'{tex.name}', not an image texture's Color, and Cycles could not "
+                  f"evaluate it for the bake; {smooth}")
         return
     vector = albedo_nodes._source(tex.inputs["Vector"])
     if vector is not None and (vector.node.type != "UVMAP"
@@ -606,6 +616,7 @@ class MaterialTable:
         self.pending = {}
         self.pending_emission = {}  # the same for emissions no graph follows
         self.pending_opacity = {}   # ... and for alpha no image texture gives
+        self.pending_normal = {}    # ... and for shading normals no Normal Map image gives
 
     def index_of(self, material):
         """The index of a material already read, or None."""
@@ -620,7 +631,7 @@ class MaterialTable:
                                     self.warnings)
             for p in pend:
                 table = {"albedo": self.pending, "emission": self.pending_emission,
-                         "opacity": self.pending_opacity}[p.kind]
+                         "opacity": self.pending_opacity, "normal": self.pending_normal}[p.kind]
                 table[self._index[key]] = p
             brdf = read_brdf(material, info, self.warnings)
             if self.view:

@@ -201,13 +201,10 @@ def test_a_normal_mapped_room_bakes_as_cycles(lighting):
     assert rel_rmse < (0.12 if lighting == "INDIRECT" else 0.06)
 
 
-@pytest.mark.parametrize("case", ["bump node", "object space", "procedural colour"])
-def test_a_normal_the_bake_cannot_follow_is_named(case):
-    """A Bump node, a Normal Map in Object space, a Normal Map fed by a procedural
-    texture: the smooth normal is baked and the warning names the material and the
-    node; the material's other readings are unchanged."""
-    room, _ = closed_room()
-    material = room.material_slots[0].material
+def _unfollowed_normal(material, case):
+    """Put on ``material``'s BSDF a Normal the adapter does not read itself: a Bump node
+    on a Noise texture, a Normal Map in Object space, a Normal Map fed by a procedural
+    texture. Returns the node on the Normal."""
     tree = material.node_tree
     bsdf = next(n for n in tree.nodes if n.type in ("BSDF_PRINCIPLED", "BSDF_DIFFUSE"))
     if case == "bump node":
@@ -223,12 +220,130 @@ def test_a_normal_the_bake_cannot_follow_is_named(case):
             tex = tree.nodes.new("ShaderNodeTexNoise")
         tree.links.new(tex.outputs["Color"], node.inputs["Color"])
     tree.links.new(node.outputs["Normal"], bsdf.inputs["Normal"])
+    return node
+
+
+@pytest.mark.parametrize("case", ["bump node", "object space", "procedural colour"])
+def test_a_normal_the_adapter_cannot_read_goes_to_cycles(case):
+    """A Bump node, a Normal Map in Object space, a Normal Map fed by a procedural
+    texture: the material is pending for Cycles' NORMAL bake (albedo_bake's 'normal'
+    kind), no warning yet; the warning it keeps names the material and the node and
+    says the smooth normal is baked, for the case Cycles cannot evaluate it (below)."""
+    room, _ = closed_room()
+    material = room.material_slots[0].material
+    node = _unfollowed_normal(material, case)
     warnings = Warnings()
     table = shaders.MaterialTable(warnings)
-    info = table.infos[table.index(material)]
-    assert info.normal_map is None
-    assert any(material.name in w and node.name in w and "smooth normal" in w
-               for w in warnings), list(warnings)
+    index = table.index(material)
+    assert table.infos[index].normal_map is None
+    assert not [w for w in warnings if "ormal" in w], list(warnings)
+    pend = table.pending_normal[index]
+    assert material.name in pend.warning and node.name in pend.warning \
+        and "smooth normal" in pend.warning
+
+
+def test_where_cycles_cannot_evaluate_the_normal_the_warning_names_it():
+    """The room's mesh already holds Blender's 8 UV layers, so the temporary layer of
+    Cycles' NORMAL bake cannot be added: the bake goes on with the smooth normal, and
+    the report says why and names the material and the Bump node; the mesh keeps its
+    layers."""
+    room, block = closed_room()
+    make_light("POINT", location=(-0.3, -0.2, 1.6), power=100.0, radius=0.0)
+    configure(resolution=32, uv_source="GENERATE")
+    select_only([room, block])
+    assert bpy.ops.photon_gather.unwrap() == {"FINISHED"}
+    while len(room.data.uv_layers) < 8:
+        room.data.uv_layers.new(name=f"extra{len(room.data.uv_layers)}")
+    layers = [l.name for l in room.data.uv_layers]
+    node = _unfollowed_normal(room.material_slots[0].material, "bump node")
+    configure(uv_source="EXISTING", photons=20_000, lighting="FULL")
+    select_only([room, block])
+    job = run_job(objects=[room, block])
+    assert any("cannot take another UV layer" in w for w in job.report.warnings), \
+        job.report.warnings
+    assert any("'Room'" in w and node.name in w and "smooth normal" in w
+               for w in job.report.warnings), job.report.warnings
+    assert job.engine.groups[0].shading is None
+    assert [l.name for l in room.data.uv_layers] == layers
+
+
+def test_cycles_normal_bake_gives_the_normal_map_nodes_normals():
+    """The ridged room's normal map read by the adapter (its image through the Normal
+    Map node), and the same map behind a Mix node (factor 0) the adapter does not
+    follow, so Cycles bakes the material's shading normal in tangent space of a
+    temporary cell layout and the bake reads that: the two bent normals per texel agree
+    (measured: median 0.03 degrees, the largest 0.35, where the map tilts them by 25
+    degrees median). Bound: 0.2 degrees median, 1.5 the largest (Cycles' 4 jittered
+    samples per cell texel and the cells' bilinear lookup against the map's own)."""
+    room, block = _ridged_room()
+    configure(uv_source="EXISTING", photons=20_000, keep_debug_maps=True, lighting="FULL",
+              seed=1)
+    select_only([room, block])
+    job = run_job(objects=[room, block])
+    direct, mapped = job.engine.groups[0].shading
+    tree = room.material_slots[0].material.node_tree
+    node = next(n for n in tree.nodes if n.type == "NORMAL_MAP")
+    mix = tree.nodes.new("ShaderNodeMix")
+    mix.data_type = "RGBA"
+    mix.inputs["Factor"].default_value = 0.0
+    tree.links.new(node.inputs["Color"].links[0].from_node.outputs["Color"], mix.inputs["A"])
+    tree.links.new(mix.outputs["Result"], node.inputs["Color"])
+    layers = [l.name for l in room.data.uv_layers]
+    select_only([room, block])
+    job = run_job(objects=[room, block])
+    assert not [w for w in job.report.warnings if "ormal" in w], job.report.warnings
+    baked, mapped_b = job.engine.groups[0].shading
+    assert (mapped_b == mapped).all()
+    cos = np.clip((direct[mapped] * baked[mapped]).sum(-1), -1.0, 1.0)
+    angle = np.degrees(np.arccos(cos))
+    tilt = np.degrees(np.arccos(np.clip((direct[mapped] * job.engine.groups[0].maps.normal[
+        mapped]).sum(-1), -1.0, 1.0)))
+    print(f"angle between the two: median {np.median(angle):.3f}, max {angle.max():.3f} deg; "
+          f"tilt median {np.median(tilt):.1f} deg")
+    assert np.median(tilt) > 10.0  # the map does bend them
+    assert np.median(angle) < 0.2 and angle.max() < 1.5
+    assert [l.name for l in room.data.uv_layers] == layers  # the temporary layer is gone
+
+
+@pytest.mark.parametrize("lighting,distance", [("INDIRECT", 0.4), ("FULL", 0.4),
+                                               ("FULL", 0.15)])
+def test_a_bump_node_bakes_as_cycles(lighting, distance):
+    """The closed room whose walls carry a Bump node on a procedural height (a Wave
+    texture's diagonal bands in object space, ~1 m a period: ~10 texels at 64^2),
+    against Cycles per texel. Cycles' bumped room over its smooth one: 0.709 INDIRECT /
+    0.809 FULL at Distance 0.4, 0.967 FULL at 0.15. Before (the smooth normal, with the
+    warning), energy / RMSE: 1.395 / 43.2 %, 1.220 / 37.7 %, 1.029 / 11.4 %. After:
+    1.001 / 9.1 %, 1.000 / 4.0 %, 1.002 / 4.0 % (the map-free room: ~7.8 % / 3.9 %,
+    Cycles' own noise at 128 samples most of it). Bounds as for the normal map above:
+    energy within 1.5 %, RMSE below 12 % / 6 %."""
+    room, block = closed_room()
+    make_light("POINT", location=(-0.3, -0.2, 1.6), power=100.0, radius=0.0)
+    configure(resolution=64, uv_source="GENERATE")
+    select_only([room, block])
+    assert bpy.ops.photon_gather.unwrap() == {"FINISHED"}
+    tree = room.material_slots[0].material.node_tree
+    bsdf = next(n for n in tree.nodes if n.type in ("BSDF_PRINCIPLED", "BSDF_DIFFUSE"))
+    coords, wave = tree.nodes.new("ShaderNodeTexCoord"), tree.nodes.new("ShaderNodeTexWave")
+    wave.wave_type, wave.bands_direction = "BANDS", "DIAGONAL"
+    wave.inputs["Scale"].default_value = 0.3
+    tree.links.new(coords.outputs["Object"], wave.inputs["Vector"])
+    bump = tree.nodes.new("ShaderNodeBump")
+    bump.inputs["Distance"].default_value = distance
+    tree.links.new(wave.outputs["Fac"], bump.inputs["Height"])
+    tree.links.new(bump.outputs["Normal"], bsdf.inputs["Normal"])
+    passes = ("DIRECT", "INDIRECT") if lighting == "FULL" else ("INDIRECT",)
+    ref, covered = cycles_bake([room], "PhotonLightmap", 64, 64, samples=128,
+                               pass_filter=passes, diffuse_bounces=12, max_bounces=12)
+    configure(uv_source="EXISTING", photons=300_000, keep_debug_maps=True,
+              lighting=lighting, seed=1)
+    select_only([room, block])
+    job = run_job(objects=[room, block])
+    assert not [w for w in job.report.warnings if "ormal" in w], job.report.warnings
+    ratio, rel_rmse, n = room_agreement(room, ref, covered)
+    print(f"{lighting}, distance {distance}: energy ratio {ratio:.4f}, RMSE {rel_rmse:.3f} "
+          f"({n} texels)")
+    assert ratio == pytest.approx(1.0, abs=0.015)
+    assert rel_rmse < (0.12 if lighting == "INDIRECT" else 0.06)
 
 
 def test_the_live_preview_bends_the_normal_mapped_room_too():
