@@ -270,7 +270,9 @@ def _texel_normals(group, covered):
     normals = group.maps.normal
     if group.shading is not None:
         bent, mapped = group.shading
-        normals = np.where(mapped[..., None], bent, normals)
+        if bent.ndim == 3:
+            normals = np.where(mapped[..., None], bent, normals)
+        # sub-texel samples: the smooth normal, _shadowing_weight scales its cosine
     return normals[covered]
 
 
@@ -289,7 +291,11 @@ def _shadowing_weight(group, covered):
 
     def weight(source, points):
         out = np.ones(points.shape[0])
-        out[rows] = normal_maps.shadowing(smooth, bent, lights_mod.towards(source, points[rows]))
+        towards = lights_mod.towards(source, points[rows])
+        if bent.ndim == 2:
+            out[rows] = normal_maps.shadowing(smooth, bent, towards)
+        else:  # sub-texel samples: their mean cosine and shadowing over the smooth cosine
+            out[rows] = normal_maps.cosine_weight(smooth, bent, towards)
         return out
     return weight
 

@@ -79,6 +79,10 @@ class MaterialInfo:
     emission_texture: object = None
     emission_uv_map: str = ""
     brdf: object = None          # view_gather.Brdf for specular 'VIEW'; None = diffuse
+    # The lobe the photons of a DIFFUSE bake reflect through (a metal, a Glossy BSDF:
+    # view_gather.Brdf, ggx.bounce); None: they reflect diffusely (a dielectric's
+    # specular layer is its ``coat``).
+    transport: object = None
     # The share of photons that pass straight through (glass): (1 - metallic) *
     # Transmission Weight of a Principled BSDF, tinted by the albedo; the rest reflects.
     transmission: float = 0.0
@@ -658,10 +662,16 @@ class BakeRun:
         self.report.tracer = tracer
         tscene = build_trace_scene(self.scene, self.groups, self.settings.resolution,
                                    self.scene_center, self.scene_radius, tracer=tracer)
+        from . import ggx
         if self.settings.specular == "VIEW" and self.scene.eye is not None:
             # (Without a camera VIEW bakes E/pi as DIFFUSE does, the same photons.)
-            from . import ggx
             tscene.lobes = ggx.lobe_table([getattr(m, "brdf", None) for m in self.scene.materials])
+        else:
+            # Metals and Glossy BSDFs send the light on where Cycles sends it (their
+            # GGX lobe) in a DIFFUSE bake too; no lobe anywhere: None, nothing to do.
+            tscene.lobes = ggx.lobe_table([getattr(m, "transport", None)
+                                           for m in self.scene.materials])
+        if tscene.lobes is not None:
             tscene.tri_material = np.concatenate(
                 [np.asarray(r.material, np.int64) for r in self.scene.records])
         return tscene

@@ -33,6 +33,8 @@ What the bake does (README, Choices):
   E(N') / pi towards every direction, so the photon leaves cosine-distributed about
   the surface's own normal.
 """
+import math
+
 import numpy as np
 
 from .lights import _normalize as _unit  # unit rows, zero rows stay zero
@@ -199,23 +201,41 @@ def scale_irradiance(irradiance, normal, mean_directions, bent, mapped):
     """``irradiance`` (H, W, 3) about the smooth ``normal`` (H, W, 3) scaled to the bent
     normals ``bent`` (H, W, 3) on the ``mapped`` texels (H, W): per channel c by
     ``ratio`` with that channel's mean direction ``mean_directions`` (H, W, 3, 3) (or
-    None: the uniform model)."""
+    None: the uniform model); ``bent`` (H, W, S, 3): the mean of the S samples'
+    ratios."""
     out = np.array(irradiance, np.float64, copy=True)
     if not mapped.any():
         return out
-    n, m = normal[mapped], bent[mapped]
+    n, m = normal[mapped], np.asarray(bent[mapped], np.float64)
     for c in range(3):
         d = np.zeros_like(n) if mean_directions is None else mean_directions[mapped][:, c, :]
-        out[mapped, c] *= ratio(n, d, m)
+        if m.ndim == 2:
+            out[mapped, c] *= ratio(n, d, m)
+        else:  # sub-texel samples (group_shading): the mean of their ratios
+            out[mapped, c] *= np.mean([ratio(n, d, m[:, s]) for s in range(m.shape[1])],
+                                      axis=0)
     return out
 
 
-def group_shading(group, materials, res):
-    """(bent normals (H, W, 3), mapped (H, W) bool) of a lightmap group's texels where a
+SAMPLE_BUDGET = 300_000  # sub-texel bent normals per image, at most (k x k per texel)
+
+
+def sub_samples(res, budget=SAMPLE_BUDGET):
+    """k: the bent normal is sampled on a k x k grid inside each texel (1 to 4, as many
+    as ``budget`` allows for a res x res image; 1 is the texel's centre only)."""
+    return int(max(1, min(4, math.isqrt(max(budget // max(int(res) ** 2, 1), 1)))))
+
+
+def group_shading(group, materials, res, k=None):
+    """(bent normals, mapped (H, W) bool) of a lightmap group's texels where a
     material's normal map bends them (MaterialInfo.normal_map; the records'
     MeshData.normal_frames), or None where none does. The maps' UVs, tangents and
     bitangent signs are rasterised like the texel maps (the same owners), then each
-    material's map is sampled and bent (``bend``)."""
+    material's map is sampled and bent (``bend``). ``k`` > 1 (default ``sub_samples``):
+    bent normals (H, W, k^2, 3) float32 on a k x k grid of points inside each texel (a
+    sub-point off the texel's chart: the centre's), since Cycles' bake averages the
+    light over the texel and a map's detail finer than a texel (a Bump node on fine
+    noise) darkens it where the mean normal would not; k = 1: (H, W, 3), the centres'."""
     from ..gpu_passes import texel_maps
 
     records = group.records
@@ -236,14 +256,36 @@ def group_shading(group, materials, res):
             tangent[mapped] = frames[mapped, :, 2:5]
         positions.append(code)
         tangents.append(tangent)
-    raster = texel_maps.rasterize(
-        np.concatenate(group.uvs).astype(np.float32), np.concatenate(positions),
-        np.concatenate(tangents), np.concatenate(group.chart_ids).astype(np.int32), res, res)
+    uvs = np.concatenate(group.uvs).astype(np.float32)
+    code_all, tangent_all = np.concatenate(positions), np.concatenate(tangents)
+    charts = np.concatenate(group.chart_ids).astype(np.int32)
     maps = group.maps
+    bent, mapped = _bend_raster(texel_maps.rasterize(uvs, code_all, tangent_all, charts,
+                                                     res, res),
+                                maps.surface_id, maps.normal, materials)
+    if not mapped.any():
+        return None
+    k = sub_samples(res) if k is None else int(k)
+    if k <= 1:
+        return bent, mapped
+    fine = texel_maps.rasterize(uvs, code_all, tangent_all, charts, res * k, res * k)
+    up = lambda a: np.repeat(np.repeat(a, k, axis=0), k, axis=1)  # noqa: E731
+    sub, sub_mapped = _bend_raster(fine, up(maps.surface_id), up(maps.normal), materials)
+    # the same chart as the texel's (its id at the centre), else the centre's normal
+    same = sub_mapped & (fine.surface_id == up(maps.surface_id))
+    sub = np.where(same[..., None], sub, up(bent))
+    h, w = mapped.shape
+    samples = sub.reshape(h, k, w, k, 3).transpose(0, 2, 1, 3, 4).reshape(h, w, k * k, 3)
+    return samples.astype(np.float32), mapped
+
+
+def _bend_raster(raster, surface_id, normal, materials):
+    """(bent (H, W, 3), mapped (H, W)) from a rasterisation of the normal-map codes
+    (group_shading) over texels of ``surface_id`` and smooth ``normal``."""
     code = raster.position[..., 2]
-    covered = (maps.surface_id > 0) & (raster.surface_id > 0)
+    covered = (surface_id > 0) & (raster.surface_id > 0)
     index = np.rint(np.abs(code)).astype(np.int64) - 1
-    bent = np.array(maps.normal, np.float64, copy=True)
+    bent = np.array(normal, np.float64, copy=True)
     mapped = np.zeros(covered.shape, bool)
     for k in np.unique(index[covered & (index >= 0)]):
         info = materials[int(k)] if 0 <= k < len(materials) else None
@@ -253,6 +295,30 @@ def group_shading(group, materials, res):
         image, strength = spec[0], spec[2]
         sel = covered & (index == k)
         color = bilinear_repeat(image, raster.position[sel][:, :2])
-        bent[sel] = bend(maps.normal[sel], raster.normal[sel], np.sign(code[sel]), color, strength)
+        bent[sel] = bend(normal[sel], raster.normal[sel], np.sign(code[sel]), color, strength)
         mapped |= sel
-    return (bent, mapped) if mapped.any() else None
+    return bent, mapped
+
+
+def mean_bent(bent):
+    """The unit mean of sub-texel bent normals (H, W, S, 3), or ``bent`` (H, W, 3)."""
+    if bent.ndim == 3:
+        return bent
+    return _unit(np.asarray(bent, np.float64).mean(axis=2).reshape(-1, 3)).reshape(
+        bent.shape[:2] + (3,))
+
+
+def cosine_weight(smooth, samples, w):
+    """(k,) the mean over sub-texel bent normals ``samples`` (k, S, 3) of max(0, N_s.w)
+    times the shadowing term, over max(N.w) about the ``smooth`` normal (k, 3): what the
+    direct term's cosine about the smooth normal is scaled by (at most MAX_RATIO)."""
+    smooth = np.asarray(smooth, np.float64)
+    w = np.asarray(w, np.float64)
+    total = np.zeros(smooth.shape[0])
+    for s in range(samples.shape[1]):
+        m = np.asarray(samples[:, s], np.float64)
+        total += np.maximum(np.einsum("ij,ij->i", m, w), 0.0) * shadowing(smooth, m, w)
+    cos_n = np.einsum("ij,ij->i", _unit(smooth), w)
+    out = np.divide(total / samples.shape[1], cos_n, out=np.zeros_like(total),
+                    where=cos_n > 1e-6)
+    return np.minimum(out, MAX_RATIO)

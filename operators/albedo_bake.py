@@ -29,8 +29,10 @@ MIN_TEXELS = 256 * 256
 SAMPLES = 4            # Cycles samples per texel (the colour's own pattern inside it)
 # Shading normals (the 'normal' kind) vary within a polygon where colours mostly do not
 # (a Bump node on a wall): larger cells.
-NORMAL_CELL_TARGET = 128
+NORMAL_CELL_TARGET = 256
 NORMAL_CELL_MAX = 256
+NORMAL_SAMPLES = 4
+
 
 
 class _Pending:
@@ -159,7 +161,8 @@ def _bake(context, by_mesh, table, pend, kind, warnings):
         with LightPathConstants([m.node_tree for m in materials], SURFACE_LIGHT_PATH):
             pixels = state.bake([by_mesh[mesh][0].ob for mesh in meshes], image, size,
                                 upper=None if kind == "emission" else 1.0,
-                                bake_type="NORMAL" if kind == "normal" else "EMIT")
+                                bake_type="NORMAL" if kind == "normal" else "EMIT",
+                                samples=NORMAL_SAMPLES if kind == "normal" else None)
         if kind == "opacity":  # Cycles' colour-to-float: the luminance
             pixels = np.ascontiguousarray(
                 np.clip(pixels @ np.array([0.2126, 0.7152, 0.0722]), 0.0, 1.0), np.float32)
@@ -397,7 +400,7 @@ class _State:
         self.links.append((tree, surface, original))
         tree.links.new(emission.outputs[0], surface)
 
-    def bake(self, objects, image, size, upper=1.0, bake_type="EMIT"):
+    def bake(self, objects, image, size, upper=1.0, bake_type="EMIT", samples=None):
         scene = self.scene
         cycles = getattr(scene, "cycles", None)
         if cycles is None:
@@ -407,7 +410,7 @@ class _State:
                        getattr(cycles, "use_adaptive_sampling", False), bake.margin,
                        bake.use_clear, bake.target, bake.use_selected_to_active)
         scene.render.engine = "CYCLES"
-        cycles.samples = SAMPLES
+        cycles.samples = SAMPLES if samples is None else int(samples)
         cycles.use_denoising = False
         if hasattr(cycles, "use_adaptive_sampling"):
             cycles.use_adaptive_sampling = False

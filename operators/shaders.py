@@ -178,6 +178,11 @@ def _analyse_shader(material, shader, info, warnings, pending):
             return _analyse_shader(material, opaque, info, warnings, pending)
         _mixed_surface(material, shader, info, warnings, pending)
         return info
+    elif shader.type in ("BSDF_GLOSSY", "BSDF_ANISOTROPIC"):
+        color_socket = shader.inputs.get("Color")
+        warnings.add(f"Material '{material.name}': photons reflect off glossy shader "
+                     f"'{shader.name}' through its GGX lobe (isotropic, its Roughness "
+                     "as a constant)")
     else:
         color_socket = shader.inputs.get("Color")
         warnings.add(f"Material '{material.name}': shader '{shader.name}' is baked as a "
@@ -470,9 +475,9 @@ def _principled_transport(material, shader, info, warnings, pending=None):
         _opacity(material, alpha, info, warnings, pending=pending)
     if metallic >= 0.5:
         warnings.add(f"Material '{material.name}' is metallic ({metallic:.2g}): photons "
-                     "reflect off it diffusely with its base colour (Cycles: a glossy "
-                     "lobe), and its own lightmap holds the light it receives (Cycles' "
-                     "DIFFUSE bake of a metal is black)")
+                     "reflect off it through its GGX lobe, as in Cycles, and its own "
+                     "lightmap holds the light it receives (Cycles' DIFFUSE bake of a "
+                     "metal is black)")
     if info.transmission > 0:
         warnings.add(f"Material '{material.name}' transmits ({info.transmission:.2g}): "
                      "photons pass straight through it, tinted by its base colour, as "
@@ -602,6 +607,18 @@ def _coat(info, brdf):
                                     brdf.specular_tint)
 
 
+def _transport(brdf, info):
+    """MaterialInfo.transport: the BRDF whose GGX lobe a DIFFUSE bake's photons reflect
+    through (ggx.bounce, as specular 'VIEW' traces them), for a Principled BSDF with
+    Metallic above 0 and a Glossy BSDF; None for the rest (diffuse, with a dielectric's
+    specular layer as its coat) and for glass (it passes photons on)."""
+    if info.transmission > 0:
+        return None
+    if (brdf.kind == "PRINCIPLED" and brdf.metallic > 0) or brdf.kind == "GLOSSY":
+        return brdf
+    return None
+
+
 class MaterialTable:
     """Materials of the scene, each analysed once."""
 
@@ -638,6 +655,8 @@ class MaterialTable:
                 info.brdf = brdf
             else:
                 _coat(info, brdf)
+            # (a VIEW bake without a camera traces as DIFFUSE does: the same lobes)
+            info.transport = _transport(brdf, info)
             self.infos.append(info)
         return self._index[key]
 

@@ -182,7 +182,7 @@ def test_a_normal_mapped_room_bakes_as_cycles(lighting):
     Cycles per texel. The map moves Cycles' room by 0.842 (INDIRECT) / 0.924 (FULL) in
     energy. Before (the smooth normal baked: the map left out of our bake only),
     energy / RMSE: INDIRECT 1.173 / 23.5 %, FULL 1.067 / 20.4 %. After: 0.999 / 9.0 %,
-    1.000 / 4.1 %, where the same room without the map bakes 1.001 / 7.8 % and 1.000 /
+    0.998 / 4.2 % (4 x 4 sub-texel normals; 1.000 / 4.1 % at the texel centres), where the same room without the map bakes 1.001 / 7.8 % and 1.000 /
     3.9 % (Cycles' own noise at 128 samples is most of that). Bounds: energy within
     1.5 % (both totals' Monte Carlo error below 0.5 %), RMSE below 12 % / 6 % (the
     map-free room's plus what the indirect light's model adds, ~1.3 % mean)."""
@@ -297,7 +297,7 @@ def test_cycles_normal_bake_gives_the_normal_map_nodes_normals():
     cos = np.clip((direct[mapped] * baked[mapped]).sum(-1), -1.0, 1.0)
     angle = np.degrees(np.arccos(cos))
     tilt = np.degrees(np.arccos(np.clip((direct[mapped] * job.engine.groups[0].maps.normal[
-        mapped]).sum(-1), -1.0, 1.0)))
+        mapped][:, None]).sum(-1), -1.0, 1.0)))
     print(f"angle between the two: median {np.median(angle):.3f}, max {angle.max():.3f} deg; "
           f"tilt median {np.median(tilt):.1f} deg")
     assert np.median(tilt) > 10.0  # the map does bend them
@@ -424,3 +424,45 @@ def test_a_face_of_many_corners_gets_the_tangent_frame_of_its_uvs(mapping):
         np.testing.assert_allclose(f[:, :, 2:5].reshape(-1, 3), np.broadcast_to(tangent, (f.shape[0] * 3, 3)),
                                    atol=1e-5, err_msg=name)
         np.testing.assert_allclose(f[:, :, 5], sign, atol=1e-6, err_msg=name)
+
+
+def test_a_bump_finer_than_a_texel_is_averaged_over_the_texel():
+    """A Bump node on fine noise (a Noise texture at Scale 40 in object space: features
+    of ~2.5 cm and finer octaves, under the 64^2 room's ~10 cm texels; Distance 0.05):
+    Cycles' bake averages the light over each texel's bent normals, so the bake samples
+    each texel's bent normal on a 4 x 4 grid (normal_maps.group_shading) and averages
+    the direct term's cosine and the indirect model over it. FULL against Cycles:
+    measured RMSE 16 % (35 % from the texel centre's normal alone, 43 % with the
+    smooth normal), energy 1.11 (1.38 smooth). The level is not Cycles': Cycles' own
+    bake of this material depends on its resolution (its Bump node differentiates over
+    the bake texel's footprint: the room reads 0.615 of its smooth self at 64^2, 0.506
+    at 256^2, INDIRECT), and our cells (~0.9 cm) resolve what the bilinear lookup
+    smooths. Asserted: RMSE below 25 %, energy between 0.9 and 1.2 (the smooth normal's
+    1.38 fails both)."""
+    room, block = closed_room()
+    make_light("POINT", location=(-0.3, -0.2, 1.6), power=100.0, radius=0.0)
+    configure(resolution=64, uv_source="GENERATE")
+    select_only([room, block])
+    assert bpy.ops.photon_gather.unwrap() == {"FINISHED"}
+    tree = room.material_slots[0].material.node_tree
+    bsdf = next(n for n in tree.nodes if n.type in ("BSDF_PRINCIPLED", "BSDF_DIFFUSE"))
+    coords, noise = tree.nodes.new("ShaderNodeTexCoord"), tree.nodes.new("ShaderNodeTexNoise")
+    noise.inputs["Scale"].default_value = 40.0
+    tree.links.new(coords.outputs["Object"], noise.inputs["Vector"])
+    bump = tree.nodes.new("ShaderNodeBump")
+    bump.inputs["Distance"].default_value = 0.05
+    tree.links.new(noise.outputs["Fac"], bump.inputs["Height"])
+    tree.links.new(bump.outputs["Normal"], bsdf.inputs["Normal"])
+    ref, covered = cycles_bake([room], "PhotonLightmap", 64, 64, samples=128,
+                               pass_filter=("DIRECT", "INDIRECT"), diffuse_bounces=12,
+                               max_bounces=12)
+    configure(uv_source="EXISTING", photons=300_000, keep_debug_maps=True, lighting="FULL",
+              seed=1)
+    select_only([room, block])
+    job = run_job(objects=[room, block])
+    bent, mapped = job.engine.groups[0].shading
+    assert bent.ndim == 4 and bent.shape[2] == 16
+    ratio, rel_rmse, n = room_agreement(room, ref, covered)
+    print(f"fine bump, FULL: energy ratio {ratio:.4f}, RMSE {rel_rmse:.3f} ({n} texels)")
+    assert 0.9 < ratio < 1.2
+    assert rel_rmse < 0.25

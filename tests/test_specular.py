@@ -704,3 +704,63 @@ def test_view_without_a_camera_or_with_full_lighting_says_so():
     bpy.context.scene.camera = made["Camera"]
     full = bh.run_job(objects, specular="VIEW", lighting="FULL", direct_samples=1)
     assert any("highlights are missing" in w for w in full.report.warnings)
+
+
+@pytest.mark.usefixtures("fresh_blender_scene")
+@pytest.mark.parametrize("lighting,shader", [("INDIRECT", "metal"), ("FULL", "metal"),
+                                             ("INDIRECT", "glossy")])
+def test_a_diffuse_bake_sends_the_light_on_through_a_metals_lobe(lighting, shader):
+    """specular 'DIFFUSE' (the default): photons meeting a metal (Principled, Metallic
+    1, Roughness 0.2) or a Glossy BSDF reflect through its GGX lobe (ggx.bounce, as
+    VIEW traces them), so the closed room around the metal block is lit where Cycles
+    lights it. An area light over the block; the room against Cycles' DIFFUSE bake (two
+    2048-sample references; the floor under the block left out). Measured for the metal: RMSE 4.0 %
+    INDIRECT / 3.0 % FULL against the references' mean (13.0 % / 6.9 % when the photons
+    reflected off it diffusely, before), energy 0.998 both; the Glossy BSDF INDIRECT
+    3.8 % (12.9 % before), energy 1.000.
+    Asserted: energy within 1.5 %, RMSE below 7 % / 4.5 % (the mean reference's own
+    noise, ~2.5 %, included): above
+    what the after-bake measures with room for its photon noise, below the before."""
+    from photon_gather.operators import images as images_mod
+    from photon_gather.engine.noise import interior_texels
+    from devkit.cycles_bake import cycles_bake
+    from support import bake_helpers as bh
+
+    room, block = bh.closed_room()
+    material = block.material_slots[0].material
+    tree = material.node_tree
+    bsdf = next(n for n in tree.nodes if n.type == "BSDF_PRINCIPLED")
+    if shader == "metal":
+        bsdf.inputs["Metallic"].default_value = 1.0
+        bsdf.inputs["Roughness"].default_value = 0.2
+        bsdf.inputs["Base Color"].default_value = (0.95, 0.9, 0.8, 1.0)
+    else:
+        glossy = tree.nodes.new("ShaderNodeBsdfGlossy")
+        glossy.inputs["Roughness"].default_value = 0.2
+        glossy.inputs["Color"].default_value = (0.95, 0.9, 0.8, 1.0)
+        output = next(n for n in tree.nodes if n.type == "OUTPUT_MATERIAL")
+        tree.links.new(glossy.outputs["BSDF"], output.inputs["Surface"])
+    bh.make_light("AREA", location=(-0.4, -0.3, 1.7), power=150.0, size=0.5)
+    bh.configure(resolution=64, uv_source="GENERATE")
+    bh.select_only([room, block])
+    assert _unwrap() == {"FINISHED"}
+    passes = ("DIRECT", "INDIRECT") if lighting == "FULL" else ("INDIRECT",)
+    refs = [cycles_bake([room], "PhotonLightmap", 64, 64, samples=2048, pass_filter=passes,
+                        diffuse_bounces=12, max_bounces=12, seed=s) for s in (0, 1)]
+    bh.configure(uv_source="EXISTING", photons=1_000_000, keep_debug_maps=True,
+                 lighting=lighting, seed=1)
+    bh.select_only([room, block])
+    job = bh.run_job(objects=[room, block])
+    assert any("GGX lobe" in w for w in job.report.warnings), job.report.warnings
+    covered = refs[0][1] & refs[1][1]
+    energy, rmse, n = bh.room_agreement(room, (refs[0][0] + refs[1][0]) / 2, covered)
+    _, noise, _ = bh.room_agreement(room, refs[0][0], covered)
+    print(f"{shader} {lighting}: energy {energy:.4f}, RMSE {rmse:.3f} against the "
+          f"references' mean ({noise:.3f} against one; {n} texels)")
+    assert abs(energy - 1.0) < 0.015
+    assert rmse < (0.07 if lighting == "INDIRECT" else 0.045)
+
+
+def _unwrap():
+    import bpy
+    return bpy.ops.photon_gather.unwrap()
