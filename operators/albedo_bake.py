@@ -267,28 +267,14 @@ def _normal_frames(record, mesh, uv, tris):
     corner = record.loops[tris]
     tri_uv = uv[corner].astype(np.float64)
     frames[tris, :, :2] = tri_uv
-    matrix = np.array(record.ob.matrix_world, np.float64)
-    try:
-        mesh.calc_tangents(uvmap=UV_NAME)
-    except RuntimeError:  # faces of more than four corners
+    tangents = scene_data.loop_tangents(mesh, UV_NAME, np.array(record.ob.matrix_world))
+    if tangents is None:  # faces of more than four corners
         tangent, sign = scene_data._triangle_tangents(
             record.corner_positions[tris], record.corner_normals[tris], tri_uv)
-        frames[tris, :, 2:5] = tangent
-        frames[tris, :, 5] = sign
-        record.normal_frames = frames
-        return
-    n = len(mesh.loops)
-    tangent = np.empty(n * 3, np.float32)
-    mesh.loops.foreach_get("tangent", tangent)
-    sign = np.empty(n, np.float32)
-    mesh.loops.foreach_get("bitangent_sign", sign)
-    world = tangent.reshape(-1, 3).astype(np.float64) @ matrix[:3, :3].T
-    length = np.linalg.norm(world, axis=1, keepdims=True)
-    world = np.divide(world, length, out=np.zeros_like(world), where=length > 0)
-    if np.linalg.det(matrix[:3, :3]) < 0:
-        sign = -sign  # mirrored: the bitangent turns with the winding
-    frames[tris, :, 2:5] = world[corner]
-    frames[tris, :, 5] = sign[corner]
+    else:
+        tangent, sign = tangents[0][corner], tangents[1][corner]
+    frames[tris, :, 2:5] = tangent
+    frames[tris, :, 5] = sign
     record.normal_frames = frames
 
 

@@ -78,7 +78,6 @@ def _normal_frames(mesh, matrix, materials, tri_m, loops, uv_layers, corners, co
     if not wanted:
         return None
     frames = np.full(loops.shape + (6,), np.nan)
-    n_loops = len(mesh.loops)
     render = next((l.name for l in mesh.uv_layers if l.active_render), None)
     for uv_name, mats in wanted.items():
         layer_name = uv_name or render
@@ -91,25 +90,38 @@ def _normal_frames(mesh, matrix, materials, tri_m, loops, uv_layers, corners, co
         corner = loops[rows]
         tri_uv = np.asarray(uv, np.float64).reshape(-1, 2)[corner]
         frames[rows, :, :2] = tri_uv
-        try:
-            mesh.calc_tangents(uvmap=layer_name)
-        except RuntimeError:  # faces of more than four corners
+        tangents = loop_tangents(mesh, layer_name, matrix)
+        if tangents is None:  # faces of more than four corners
             tangent, sign = _triangle_tangents(corners[rows], corner_normals[rows], tri_uv)
             frames[rows, :, 2:5] = tangent
             frames[rows, :, 5] = sign
             continue
-        tangent = np.empty(n_loops * 3, np.float32)
-        mesh.loops.foreach_get("tangent", tangent)
-        sign = np.empty(n_loops, np.float32)
-        mesh.loops.foreach_get("bitangent_sign", sign)
-        world = tangent.reshape(-1, 3).astype(np.float64) @ matrix[:3, :3].T
-        length = np.linalg.norm(world, axis=1, keepdims=True)
-        world = np.divide(world, length, out=np.zeros_like(world), where=length > 0)
-        if np.linalg.det(matrix[:3, :3]) < 0:
-            sign = -sign  # mirrored: the bitangent turns with the winding
-        frames[rows, :, 2:5] = world[corner]
-        frames[rows, :, 5] = sign[corner]
+        frames[rows, :, 2:5] = tangents[0][corner]
+        frames[rows, :, 5] = tangents[1][corner]
     return frames if np.isfinite(frames[:, 0, 0]).any() else None
+
+
+def loop_tangents(mesh, layer_name, matrix):
+    """(world unit tangents (L, 3), bitangent signs (L,)) per loop of ``mesh``: the
+    MikkTSpace frame of UV layer ``layer_name`` (Mesh.calc_tangents), turned into world
+    space by ``matrix`` (a mirroring matrix flips the signs); None where calc_tangents
+    refuses (faces of more than four corners). It reallocates the mesh's layers: take
+    no layer reference across it."""
+    try:
+        mesh.calc_tangents(uvmap=layer_name)
+    except RuntimeError:
+        return None
+    n_loops = len(mesh.loops)
+    tangent = np.empty(n_loops * 3, np.float32)
+    mesh.loops.foreach_get("tangent", tangent)
+    sign = np.empty(n_loops, np.float32)
+    mesh.loops.foreach_get("bitangent_sign", sign)
+    world = tangent.reshape(-1, 3).astype(np.float64) @ np.asarray(matrix)[:3, :3].T
+    length = np.linalg.norm(world, axis=1, keepdims=True)
+    world = np.divide(world, length, out=np.zeros_like(world), where=length > 0)
+    if np.linalg.det(np.asarray(matrix)[:3, :3]) < 0:
+        sign = -sign  # mirrored: the bitangent turns with the winding
+    return world, sign
 
 
 def read_mesh(ob, depsgraph, materials, uv_names=()):

@@ -175,18 +175,9 @@ def _ridged_room():
     return room, block
 
 
-@pytest.mark.parametrize("lighting", ["INDIRECT", "FULL"])
-def test_a_normal_mapped_room_bakes_as_cycles(lighting):
-    """The closed room (albedo 0.5) whose walls carry the ridged normal map (through the
-    lightmap UVs, ~10 texels a period at 64^2), a point light under the ceiling, against
-    Cycles per texel. The map moves Cycles' room by 0.842 (INDIRECT) / 0.924 (FULL) in
-    energy. Before (the smooth normal baked: the map left out of our bake only),
-    energy / RMSE: INDIRECT 1.173 / 23.5 %, FULL 1.067 / 20.4 %. After: 0.999 / 9.0 %,
-    0.998 / 4.2 % (4 x 4 sub-texel normals; 1.000 / 4.1 % at the texel centres), where the same room without the map bakes 1.001 / 7.8 % and 1.000 /
-    3.9 % (Cycles' own noise at 128 samples is most of that). Bounds: energy within
-    1.5 % (both totals' Monte Carlo error below 0.5 %), RMSE below 12 % / 6 % (the
-    map-free room's plus what the indirect light's model adds, ~1.3 % mean)."""
-    room, block = _ridged_room()
+def _against_cycles(room, block, lighting):
+    """(job, room_agreement) of the room against Cycles' 128-sample bake of it
+    (``lighting`` INDIRECT or FULL), our bake at 300k photons, seed 1."""
     passes = ("DIRECT", "INDIRECT") if lighting == "FULL" else ("INDIRECT",)
     ref, covered = cycles_bake([room], "PhotonLightmap", 64, 64, samples=128,
                                pass_filter=passes, diffuse_bounces=12, max_bounces=12)
@@ -194,8 +185,24 @@ def test_a_normal_mapped_room_bakes_as_cycles(lighting):
               lighting=lighting, seed=1)
     select_only([room, block])
     job = run_job(objects=[room, block])
+    return job, room_agreement(room, ref, covered)
+
+
+@pytest.mark.parametrize("lighting", ["INDIRECT", "FULL"])
+def test_a_normal_mapped_room_bakes_as_cycles(lighting):
+    """The closed room (albedo 0.5) whose walls carry the ridged normal map (through the
+    lightmap UVs, ~10 texels a period at 64^2), a point light under the ceiling, against
+    Cycles per texel. The map moves Cycles' room by 0.842 (INDIRECT) / 0.924 (FULL) in
+    energy. Before (the smooth normal baked: the map left out of our bake only),
+    energy / RMSE: INDIRECT 1.173 / 23.5 %, FULL 1.067 / 20.4 %. After: 0.999 / 9.0 %,
+    0.998 / 4.2 % (4 x 4 sub-texel normals; 1.000 / 4.1 % at the texel centres),
+    where the same room without the map bakes 1.001 / 7.8 % and 1.000 / 3.9 %
+    (Cycles' own noise at 128 samples is most of that). Bounds: energy within
+    1.5 % (both totals' Monte Carlo error below 0.5 %), RMSE below 12 % / 6 % (the
+    map-free room's plus what the indirect light's model adds, ~1.3 % mean)."""
+    room, block = _ridged_room()
+    job, (ratio, rel_rmse, n) = _against_cycles(room, block, lighting)
     assert not [w for w in job.report.warnings if "Normal" in w], job.report.warnings
-    ratio, rel_rmse, n = room_agreement(room, ref, covered)
     print(f"{lighting}: energy ratio {ratio:.4f}, RMSE {rel_rmse:.3f} ({n} texels)")
     assert ratio == pytest.approx(1.0, abs=0.015)
     assert rel_rmse < (0.12 if lighting == "INDIRECT" else 0.06)
@@ -305,6 +312,29 @@ def test_cycles_normal_bake_gives_the_normal_map_nodes_normals():
     assert [l.name for l in room.data.uv_layers] == layers  # the temporary layer is gone
 
 
+def _bumped_room(texture, scale, distance):
+    """The closed room, a point light under the ceiling, its lightmap UVs generated at
+    64^2, and on the room's material a Bump node (``distance``) on ``texture`` (Wave:
+    diagonal bands; Noise) at ``scale`` in object space."""
+    room, block = closed_room()
+    make_light("POINT", location=(-0.3, -0.2, 1.6), power=100.0, radius=0.0)
+    configure(resolution=64, uv_source="GENERATE")
+    select_only([room, block])
+    assert bpy.ops.photon_gather.unwrap() == {"FINISHED"}
+    tree = room.material_slots[0].material.node_tree
+    bsdf = next(n for n in tree.nodes if n.type in ("BSDF_PRINCIPLED", "BSDF_DIFFUSE"))
+    coords, height = tree.nodes.new("ShaderNodeTexCoord"), tree.nodes.new(texture)
+    if texture == "ShaderNodeTexWave":
+        height.wave_type, height.bands_direction = "BANDS", "DIAGONAL"
+    height.inputs["Scale"].default_value = scale
+    tree.links.new(coords.outputs["Object"], height.inputs["Vector"])
+    bump = tree.nodes.new("ShaderNodeBump")
+    bump.inputs["Distance"].default_value = distance
+    tree.links.new(height.outputs["Fac"], bump.inputs["Height"])
+    tree.links.new(bump.outputs["Normal"], bsdf.inputs["Normal"])
+    return room, block
+
+
 @pytest.mark.parametrize("lighting,distance", [("INDIRECT", 0.4), ("FULL", 0.4),
                                                ("FULL", 0.15)])
 def test_a_bump_node_bakes_as_cycles(lighting, distance):
@@ -316,30 +346,9 @@ def test_a_bump_node_bakes_as_cycles(lighting, distance):
     1.001 / 9.1 %, 1.000 / 4.0 %, 1.002 / 4.0 % (the map-free room: ~7.8 % / 3.9 %,
     Cycles' own noise at 128 samples most of it). Bounds as for the normal map above:
     energy within 1.5 %, RMSE below 12 % / 6 %."""
-    room, block = closed_room()
-    make_light("POINT", location=(-0.3, -0.2, 1.6), power=100.0, radius=0.0)
-    configure(resolution=64, uv_source="GENERATE")
-    select_only([room, block])
-    assert bpy.ops.photon_gather.unwrap() == {"FINISHED"}
-    tree = room.material_slots[0].material.node_tree
-    bsdf = next(n for n in tree.nodes if n.type in ("BSDF_PRINCIPLED", "BSDF_DIFFUSE"))
-    coords, wave = tree.nodes.new("ShaderNodeTexCoord"), tree.nodes.new("ShaderNodeTexWave")
-    wave.wave_type, wave.bands_direction = "BANDS", "DIAGONAL"
-    wave.inputs["Scale"].default_value = 0.3
-    tree.links.new(coords.outputs["Object"], wave.inputs["Vector"])
-    bump = tree.nodes.new("ShaderNodeBump")
-    bump.inputs["Distance"].default_value = distance
-    tree.links.new(wave.outputs["Fac"], bump.inputs["Height"])
-    tree.links.new(bump.outputs["Normal"], bsdf.inputs["Normal"])
-    passes = ("DIRECT", "INDIRECT") if lighting == "FULL" else ("INDIRECT",)
-    ref, covered = cycles_bake([room], "PhotonLightmap", 64, 64, samples=128,
-                               pass_filter=passes, diffuse_bounces=12, max_bounces=12)
-    configure(uv_source="EXISTING", photons=300_000, keep_debug_maps=True,
-              lighting=lighting, seed=1)
-    select_only([room, block])
-    job = run_job(objects=[room, block])
+    room, block = _bumped_room("ShaderNodeTexWave", 0.3, distance)
+    job, (ratio, rel_rmse, n) = _against_cycles(room, block, lighting)
     assert not [w for w in job.report.warnings if "ormal" in w], job.report.warnings
-    ratio, rel_rmse, n = room_agreement(room, ref, covered)
     print(f"{lighting}, distance {distance}: energy ratio {ratio:.4f}, RMSE {rel_rmse:.3f} "
           f"({n} texels)")
     assert ratio == pytest.approx(1.0, abs=0.015)
@@ -439,30 +448,10 @@ def test_a_bump_finer_than_a_texel_is_averaged_over_the_texel():
     at 256^2, INDIRECT), and our cells (~0.9 cm) resolve what the bilinear lookup
     smooths. Asserted: RMSE below 25 %, energy between 0.9 and 1.2 (the smooth normal's
     1.38 fails both)."""
-    room, block = closed_room()
-    make_light("POINT", location=(-0.3, -0.2, 1.6), power=100.0, radius=0.0)
-    configure(resolution=64, uv_source="GENERATE")
-    select_only([room, block])
-    assert bpy.ops.photon_gather.unwrap() == {"FINISHED"}
-    tree = room.material_slots[0].material.node_tree
-    bsdf = next(n for n in tree.nodes if n.type in ("BSDF_PRINCIPLED", "BSDF_DIFFUSE"))
-    coords, noise = tree.nodes.new("ShaderNodeTexCoord"), tree.nodes.new("ShaderNodeTexNoise")
-    noise.inputs["Scale"].default_value = 40.0
-    tree.links.new(coords.outputs["Object"], noise.inputs["Vector"])
-    bump = tree.nodes.new("ShaderNodeBump")
-    bump.inputs["Distance"].default_value = 0.05
-    tree.links.new(noise.outputs["Fac"], bump.inputs["Height"])
-    tree.links.new(bump.outputs["Normal"], bsdf.inputs["Normal"])
-    ref, covered = cycles_bake([room], "PhotonLightmap", 64, 64, samples=128,
-                               pass_filter=("DIRECT", "INDIRECT"), diffuse_bounces=12,
-                               max_bounces=12)
-    configure(uv_source="EXISTING", photons=300_000, keep_debug_maps=True, lighting="FULL",
-              seed=1)
-    select_only([room, block])
-    job = run_job(objects=[room, block])
+    room, block = _bumped_room("ShaderNodeTexNoise", 40.0, 0.05)
+    job, (ratio, rel_rmse, n) = _against_cycles(room, block, "FULL")
     bent, mapped = job.engine.groups[0].shading
     assert bent.ndim == 4 and bent.shape[2] == 16
-    ratio, rel_rmse, n = room_agreement(room, ref, covered)
     print(f"fine bump, FULL: energy ratio {ratio:.4f}, RMSE {rel_rmse:.3f} ({n} texels)")
     assert 0.9 < ratio < 1.2
     assert rel_rmse < 0.25
