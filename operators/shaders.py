@@ -552,13 +552,53 @@ def _image_alpha(image):
 
 
 def _scalar(shader, name, default, warnings, material):
+    """The shader's input ``name`` as one number: its own value; where it is linked,
+    what the nodes fold to (albedo_nodes.socket_constant: a Value node, Math, ...), or
+    an Image Texture's mean (Cycles' colour-to-float: the luminance; its Alpha's mean),
+    named in a warning since Cycles varies it over the surface; else the socket's own
+    value, warned."""
     socket = shader.inputs.get(name)
     if socket is None:
         return default
     if socket.is_linked:
+        value, image = _linked_scalar(socket)
+        if value is not None:
+            if image is not None:
+                warnings.add(f"Material '{material.name}': its {name} comes from image "
+                             f"'{image}'; the bake uses the image's mean {value:.3g} "
+                             "(Cycles varies it over the surface)")
+            return value
         warnings.add(f"Material '{material.name}': its {name} is linked to a node; the "
                      f"bake uses the socket's own value {socket.default_value:.3g}")
     return float(socket.default_value)
+
+
+def _linked_scalar(socket):
+    """(value, image name or None) of a linked scalar input, or (None, None) where
+    neither the folded graph nor an Image Texture gives one (``_scalar``)."""
+    from . import albedo_nodes
+    folded = albedo_nodes.socket_constant(socket)
+    if folded is not None:
+        folded = np.asarray(folded, np.float64)
+        return float(folded[0] if np.ptp(folded) == 0 else folded @ _LUMINANCE), None
+    source = albedo_nodes._source(socket)
+    node = source.node if source is not None else None
+    if node is None or node.type != "TEX_IMAGE" or node.image is None or \
+            source.identifier not in ("Color", "Alpha") or image_problem(node.image):
+        return None, None
+    image = node.image
+    if source.identifier == "Alpha":
+        if image.channels < 4:
+            return 1.0, image.name
+        w, h = image.size
+        buf = np.empty(w * h * image.channels, np.float32)
+        image.pixels.foreach_get(buf)
+        return float(buf.reshape(-1, image.channels)[:, 3].mean()), image.name
+    rgb = _linear_rgb(image, np.float64)
+    return float(np.nan_to_num(rgb.reshape(-1, 3) @ _LUMINANCE).mean()), image.name
+
+
+_LUMINANCE = np.array([0.2126, 0.7152, 0.0722])
 
 
 def read_brdf(material, info, warnings):

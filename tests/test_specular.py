@@ -764,3 +764,40 @@ def test_a_diffuse_bake_sends_the_light_on_through_a_metals_lobe(lighting, shade
 def _unwrap():
     import bpy
     return bpy.ops.photon_gather.unwrap()
+
+
+@pytest.mark.usefixtures("fresh_blender_scene")
+def test_a_linked_metallic_or_roughness_is_followed_to_its_value():
+    """A Principled BSDF's Metallic from an Image Texture (Non-Color, half 0 and half 1:
+    a metal mask) and Roughness from a Value node (0.25): the BRDF the lobes use has
+    metallic 0.5 (the image's mean, named in a warning: Cycles varies it over the
+    surface) and roughness 0.25 exactly (a folded constant: no warning); before, both
+    were the sockets' own values (0 and 0.5) and the photons met a dielectric."""
+    import bpy
+    from photon_gather.engine.errors import Warnings
+    from photon_gather.operators import shaders
+    from devkit import scenes
+
+    material = scenes.make_material("Mask", 0.8)
+    tree = material.node_tree
+    bsdf = next(n for n in tree.nodes if n.type == "BSDF_PRINCIPLED")
+    image = bpy.data.images.new("MetalMask", 8, 8, float_buffer=True)
+    image.colorspace_settings.name = "Non-Color"
+    pixels = np.ones((8, 8, 4), np.float32)
+    pixels[:, :4, :3] = 0.0
+    image.pixels.foreach_set(pixels.ravel())
+    tex = tree.nodes.new("ShaderNodeTexImage")
+    tex.image = image
+    tree.links.new(tex.outputs["Color"], bsdf.inputs["Metallic"])
+    value = tree.nodes.new("ShaderNodeValue")
+    value.outputs[0].default_value = 0.25
+    tree.links.new(value.outputs[0], bsdf.inputs["Roughness"])
+    warnings = Warnings()
+    table = shaders.MaterialTable(warnings)
+    info = table.infos[table.index(material)]
+    assert info.transport is not None
+    assert info.transport.metallic == pytest.approx(0.5, abs=1e-6)
+    assert info.transport.roughness == pytest.approx(0.25, abs=1e-6)
+    text = " ".join(warnings)
+    assert "Metallic comes from image 'MetalMask'" in text and "0.5" in text, text
+    assert "Roughness" not in text, text
