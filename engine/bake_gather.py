@@ -326,7 +326,8 @@ def direct_irradiance(run, group):
         weight=_shadowing_weight(group, covered))
     world = getattr(getattr(run, "daylight", None), "world", None)
     if world is not None:
-        direct = direct + world_direct(run, world, maps.position[covered], normals)
+        direct = direct + world_direct(run, world, maps.position[covered], normals,
+                                       _bent_cosine(group, covered, normals))
     cap = None if world is not None else lights_mod.direct_flux_cap(
         run.lights, run.emitters, run.scene_center, run.scene_radius, maps.area[covered])
     if cap is not None:
@@ -349,9 +350,32 @@ def _texel_objects(run, group, surface_ids):
     return lookup[surface_ids]
 
 
-def world_direct(run, world, points, normals):
+def _bent_cosine(group, covered, normals):
+    """world_light.environment_irradiance's ``cosine`` for the covered texels (their
+    direct-term ``normals``): about the bent normal(s) with Cycles' shadowing term on
+    normal-mapped texels (normal_maps.bent_cosine), max(0, n.w) elsewhere; None where
+    no texel is normal-mapped."""
+    if group.shading is None:
+        return None
+    from . import normal_maps
+
+    bent, mapped = group.shading
+    rows = mapped[covered]
+    smooth, bent = group.maps.normal[covered], bent[covered]
+
+    def cosine(idx, look):
+        out = np.clip(np.einsum("ij,ij->i", look, normals[idx]), 0.0, None)
+        r = np.flatnonzero(rows[idx])
+        if r.size:
+            t = idx[r]
+            out[r] = normal_maps.bent_cosine(smooth[t], bent[t], look[r])
+        return out
+    return cosine
+
+
+def world_direct(run, world, points, normals, cosine=None):
     """The World's direct irradiance at texel points (``world_light``), shadow rays on
-    the trace scene's BVH."""
+    the trace scene's BVH; ``cosine``: environment_irradiance's (``_bent_cosine``)."""
     from . import photon_tracing, world_light
 
     eps = photon_tracing.EPS_RELATIVE * float(run.tscene.scene_radius)
@@ -359,7 +383,8 @@ def world_direct(run, world, points, normals):
     n = np.asarray(normals, dtype=np.float64)
     return world_light.environment_irradiance(
         world.env, np.asarray(points, dtype=np.float64) + n * eps, n,
-        photon_tracing.make_visibility(run.tscene), rng, run.settings.direct_samples)
+        photon_tracing.make_visibility(run.tscene), rng, run.settings.direct_samples,
+        cosine)
 
 
 def estimate_noise(run):

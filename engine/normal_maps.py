@@ -308,17 +308,26 @@ def mean_bent(bent):
         bent.shape[:2] + (3,))
 
 
+def bent_cosine(smooth, bent, w):
+    """(k,) max(0, N'.w) times the shadowing term about the ``smooth`` normal (k, 3) for
+    light from ``w`` (k, 3): the cosine a bent normal ``bent`` (k, 3) gives Cycles'
+    diffuse closure, or its mean over sub-texel samples ``bent`` (k, S, 3)."""
+    smooth = np.asarray(smooth, np.float64)
+    w = np.asarray(w, np.float64)
+    bent = np.asarray(bent, np.float64)
+    samples = bent[:, None] if bent.ndim == 2 else bent
+    total = np.zeros(smooth.shape[0])
+    for s in range(samples.shape[1]):
+        m = samples[:, s]
+        total += np.maximum(np.einsum("ij,ij->i", m, w), 0.0) * shadowing(smooth, m, w)
+    return total / samples.shape[1]
+
+
 def cosine_weight(smooth, samples, w):
     """(k,) the mean over sub-texel bent normals ``samples`` (k, S, 3) of max(0, N_s.w)
     times the shadowing term, over max(N.w) about the ``smooth`` normal (k, 3): what the
     direct term's cosine about the smooth normal is scaled by (at most MAX_RATIO)."""
-    smooth = np.asarray(smooth, np.float64)
-    w = np.asarray(w, np.float64)
-    total = np.zeros(smooth.shape[0])
-    for s in range(samples.shape[1]):
-        m = np.asarray(samples[:, s], np.float64)
-        total += np.maximum(np.einsum("ij,ij->i", m, w), 0.0) * shadowing(smooth, m, w)
-    cos_n = np.einsum("ij,ij->i", _unit(smooth), w)
-    out = np.divide(total / samples.shape[1], cos_n, out=np.zeros_like(total),
-                    where=cos_n > 1e-6)
+    total = bent_cosine(smooth, samples, w)
+    cos_n = np.einsum("ij,ij->i", _unit(np.asarray(smooth, np.float64)), np.asarray(w))
+    out = np.divide(total, cos_n, out=np.zeros_like(total), where=cos_n > 1e-6)
     return np.minimum(out, MAX_RATIO)

@@ -105,13 +105,17 @@ class EnvMap:
 
     def lookup(self, directions):
         """Radiance (n, 3) towards the world directions (n, 3) (nearest pixel)."""
+        return self.radiance.reshape(-1, 3)[self.pixel_of(directions)]
+
+    def pixel_of(self, directions):
+        """(n,) the flat index of the pixel holding each world direction (n, 3)."""
         m = np.asarray(directions, dtype=np.float64) @ self.rotation.T
         h, w = self.shape
         u = 0.5 - np.arctan2(m[:, 1], m[:, 0]) / (2 * np.pi)
         v = 0.5 + np.arcsin(np.clip(m[:, 2], -1, 1)) / np.pi
         x = np.clip((u * w).astype(np.int64), 0, w - 1)
         y = np.clip((v * h).astype(np.int64), 0, h - 1)
-        return self.radiance[y, x]
+        return y * w + x
 
 
 def uv_of_direction(direction):
@@ -148,6 +152,12 @@ class _PixelSampler:
         r = np.sqrt(np.maximum(0.0, 1 - z * z))
         m = np.stack([r * np.cos(phi), r * np.sin(phi), z], axis=1)
         return m @ self.env.rotation, k, self.prob[k] / self.omega[k]
+
+    def pdf(self, directions):
+        """(pixel index (n,), the solid-angle pdf ``sample`` draws world ``directions``
+        (n, 3) with)."""
+        k = self.env.pixel_of(directions)
+        return k, self.prob[k] / self.omega[k]
 
 
 # --------------------------------------------------------------------------- daylight
@@ -559,10 +569,33 @@ def _learn_grids(daylight, scene, seed, photons):
 
 # --------------------------------------------------------------------------- direct
 
-def environment_irradiance(env, points, normals, visible, rng, samples=16):
-    """Direct irradiance (m, 3) from the World at points on the side of their normals:
-    ``samples`` directions per point from the map (luminance x solid angle), each
-    weighted L cos / pdf where the ray to the sky is unoccluded."""
+MAP_SHARE = (0.125, 0.875)  # environment_irradiance's share of map samples, bounds
+
+
+def map_share(env):
+    """The share of environment_irradiance's directions drawn from the map: 1 - the
+    map's effective solid angle over 4 pi, Omega_eff = (sum L w)^2 / sum L^2 w (4 pi for
+    a uniform sky, a sun's own for a sun on black), within MAP_SHARE: a smooth sky is
+    best sampled by the cosine, a small bright source by the map."""
+    lum = (env.radiance @ _lights.LUMINANCE).reshape(-1)
+    omega = env.solid_angles().reshape(-1)
+    second = float((lum * lum * omega).sum())
+    if second <= 0:
+        return MAP_SHARE[1]
+    effective = float((lum * omega).sum()) ** 2 / second
+    return float(np.clip(1.0 - effective / (4 * math.pi), *MAP_SHARE))
+
+
+def environment_irradiance(env, points, normals, visible, rng, samples=16, cosine=None):
+    """Direct irradiance (m, 3) from the World at points on the side of their normals,
+    by ``samples`` rays a point in two strategies combined by the balance heuristic
+    (Veach's multi-sample MIS, as Cycles combines its BSDF and map sampling): a share
+    ``map_share`` of the directions drawn from the map (luminance x solid angle), the
+    rest cosine-weighted about the normal; each contributes L f / (n_map pdf_map + n_cos pdf_cos) where the ray to
+    the sky is unoccluded, f = max(0, n.w), or ``cosine(idx, look)`` -> (k,) for point
+    ``idx`` towards ``look`` (a normal-mapped texel's: bake_gather._bent_cosine). A
+    smooth sky then costs its cosine samples no variance (the map's alone: 32 % a texel
+    at 16 samples under a uniform World), a sun in the map its map samples."""
     p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     n = np.asarray(normals, dtype=np.float64).reshape(-1, 3)
     m = p.shape[0]
@@ -570,16 +603,28 @@ def environment_irradiance(env, points, normals, visible, rng, samples=16):
     if sampler.total <= 0 or m == 0:
         return np.zeros((m, 3))
     rad = env.radiance.reshape(-1, 3)
+    n_map = max(1, int(round(int(samples) * map_share(env))))
+    n_cos = max(0, int(samples) - n_map)
     out = np.zeros((m, 3))
     for block in _lights._blocks(m, samples):
-        idx = np.repeat(np.arange(block.start, block.stop), samples)
-        look, k, pdf = sampler.sample(idx.size, rng)
-        cos = np.einsum("ij,ij->i", look, n[idx])
-        w = np.clip(cos, 0, None) / pdf
+        count = block.stop - block.start
+        idx_m = np.repeat(np.arange(block.start, block.stop), n_map)
+        look_m, _, _ = sampler.sample(idx_m.size, rng)
+        idx_c = np.repeat(np.arange(block.start, block.stop), n_cos)
+        look_c = _lights.cosine_hemisphere(n[idx_c], rng) if n_cos else np.zeros((0, 3))
+        idx = np.concatenate([idx_m, idx_c])
+        look = np.concatenate([look_m, look_c])
+        k, pdf_m = sampler.pdf(look)
+        cos_n = np.clip(np.einsum("ij,ij->i", look, n[idx]), 0, None)
+        f = cos_n if cosine is None else cosine(idx, look)
+        w = f / (n_map * pdf_m + n_cos * cos_n / np.pi)
         vis = np.zeros(idx.size, dtype=bool)
-        act = w > 0
+        act = (w > 0) & np.isfinite(w)
         if act.any():
             vis[act] = visible(p[idx][act], look[act], np.full(int(act.sum()), np.inf))
-        contrib = rad[k] * (w * vis)[:, None]
-        out[block] = contrib.reshape(-1, samples, 3).mean(axis=1)
+        contrib = rad[k] * np.where(vis, w, 0.0)[:, None]
+        sums = np.zeros((count, 3))
+        for c in range(3):
+            sums[:, c] = np.bincount(idx - block.start, weights=contrib[:, c], minlength=count)
+        out[block] = sums
     return out

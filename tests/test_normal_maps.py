@@ -5,6 +5,8 @@ integration), and the whole bake against Cycles on a room whose walls carry a st
 normal map."""
 import math
 
+import bmesh
+
 import bpy
 import numpy as np
 import pytest
@@ -455,3 +457,53 @@ def test_a_bump_finer_than_a_texel_is_averaged_over_the_texel():
     print(f"fine bump, FULL: energy ratio {ratio:.4f}, RMSE {rel_rmse:.3f} ({n} texels)")
     assert 0.9 < ratio < 1.2
     assert rel_rmse < 0.25
+
+
+@pytest.mark.parametrize("sky", ["uniform", "low sun"])
+def test_the_worlds_direct_light_on_a_normal_map_is_cycles(sky):
+    """An open floor carrying the ridged map under the World alone (lighting FULL: the
+    World's direct term, world_light.environment_irradiance), against Cycles per texel:
+    the cosine about each bent normal with Cycles' shadowing term, and no light from
+    below the floor's own plane (a bent normal faces some of it). ``uniform``: a
+    constant World; ``low sun``: an equirectangular map with a bright patch 20 degrees
+    over the horizon (grazing light, where the shadowing term matters most). 256 World
+    samples a texel, so the sampling noise is small. Measured energy / RMSE: 1.001 /
+    3.4 % and 0.999 / 4.5 %; before (the centre's bent cosine alone, over every
+    direction the map sends, light from below the floor's plane included): 1.041 /
+    10.0 % and 1.053 / 9.3 %. Asserted: within 2 % and below 6 % (Cycles' 64 samples
+    and our 256)."""
+    from devkit import scenes as dscenes
+    from photon_gather.engine.lights import LUMINANCE
+
+    bm = bmesh.new()
+    bmesh.ops.create_grid(bm, x_segments=1, y_segments=1, size=1.0)
+    plane = dscenes._object_from_bmesh("Floor", bm, dscenes.make_material("F", 0.5))
+    if sky == "uniform":
+        dscenes.set_world((1.0, 1.0, 1.0), 1.0)
+    else:
+        h, w = 64, 128
+        image = np.full((h, w, 3), 0.05, np.float32)
+        rows = (np.arange(h) + 0.5) / h * 180.0 - 90.0  # elevation, row 0 at the bottom
+        cols = (np.arange(w) + 0.5) / w * 360.0
+        patch = (np.abs(rows - 20.0) < 6.0)[:, None] & (np.abs(cols - 90.0) < 8.0)[None, :]
+        image[patch] = 40.0
+        dscenes.set_world(image=image)
+    dscenes.uv_unwrap_simple([plane], "UV", 48)
+    _normal_mapped(plane.material_slots[0].material, _bump_image(), uv_map="UV")
+    ref, covered = cycles_bake([plane], "UV", 48, 48, samples=64,
+                               pass_filter=("DIRECT", "INDIRECT"))
+    configure(uv_source="EXISTING", uv_map="UV", resolution=48, photons=50_000,
+              lighting="FULL", keep_debug_maps=True, seed=1, direct_samples=256)
+    select_only([plane])
+    job = run_job(objects=[plane])
+    from photon_gather.operators import images as images_mod
+    ours = images_mod.read_pixels(plane.photon_gather.lightmap)[..., :3].astype(np.float64)
+    maps = job.engine.groups[0].maps
+    from photon_gather.engine.noise import interior_texels
+    m = covered & (maps.surface_id > 0) & interior_texels(maps.surface_id)
+    o, r = ours[m] @ LUMINANCE, ref[m] @ LUMINANCE
+    energy = (o * maps.area[m]).sum() / (r * maps.area[m]).sum()
+    rmse = math.sqrt(np.mean((o - r) ** 2)) / r.mean()
+    print(f"{sky}: energy {energy:.4f}, RMSE {rmse:.3f} ({m.sum()} texels)")
+    assert abs(energy - 1.0) < 0.02
+    assert rmse < 0.06

@@ -491,3 +491,54 @@ def test_a_world_read_by_ray_depth_is_warned():
     assert any("Light Path node's Ray Depth" in w for w in job.report.warnings), \
         job.report.warnings
     assert job.report.photons > 0
+
+
+def test_the_worlds_direct_term_combines_map_and_cosine_sampling():
+    """world_light.environment_irradiance draws a share ``map_share`` of its directions
+    from the map and the rest cosine-weighted, combined by the balance heuristic: (1)
+    the share follows the map, 1/8 for a uniform sky, 7/8 for a small bright patch;
+    (2) unbiased: over 4,000 points on normals tilted 0 / 50 / 80 degrees, under a sky
+    whose radiance rises with elevation plus a sun-like patch, the mean is the pixel
+    quadrature of L max(0, n.w) within 1.5 % (5 sigma of the spread measured here);
+    (3) under a uniform World a plain plane's texels at the default 16 samples scatter
+    by 4.8 % (measured; 32 % with map sampling alone, before): below 8 %."""
+    h, w = 64, 128
+    elevation = (np.arange(h) + 0.5) / h * np.pi - np.pi / 2
+    sky = np.repeat((0.2 + np.clip(np.sin(elevation), 0, None))[:, None], w, axis=1)
+    image = np.repeat(sky[..., None], 3, axis=2)
+    patch = image.copy()
+    patch[40:43, 30:33] = 300.0
+    assert world_light.map_share(world_light.EnvMap(np.ones(3))) == pytest.approx(0.125)
+    bright = np.full((h, w, 3), 1e-4)
+    bright[40:42, 30:32] = 100.0
+    assert world_light.map_share(world_light.EnvMap(bright)) == pytest.approx(0.875)
+    env = world_light.EnvMap(patch)
+    directions = env.pixel_directions().reshape(-1, 3)
+    omega = env.solid_angles().reshape(-1)
+    rng = np.random.default_rng(5)
+    for tilt in (0.0, 50.0, 80.0):
+        t = math.radians(tilt)
+        n = np.array([math.sin(t), 0.0, math.cos(t)])
+        exact = (env.radiance.reshape(-1, 3) * (np.clip(directions @ n, 0, None)
+                                                * omega)[:, None]).sum(axis=0)
+        e = world_light.environment_irradiance(env, np.zeros((4000, 3)), np.tile(n, (4000, 1)),
+                                               lambda o, d, m: np.ones(len(o), bool), rng, 16)
+        sigma = e[:, 0].std() / math.sqrt(e.shape[0]) / exact[0]
+        assert e[:, 0].mean() / exact[0] == pytest.approx(1.0, abs=max(0.015, 5 * sigma)), tilt
+    bm = bmesh.new()
+    bmesh.ops.create_grid(bm, x_segments=1, y_segments=1, size=1.0)
+    plane = scenes._object_from_bmesh("Plane", bm, scenes.make_material("P", 0.5))
+    set_world((1.0, 1.0, 1.0), 1.0)
+    scenes.uv_unwrap_simple([plane], "UV", 32)
+    configure(uv_source="EXISTING", uv_map="UV", resolution=32, photons=20_000,
+              lighting="FULL", keep_debug_maps=True, seed=1)
+    select_only([plane])
+    job = run_job(objects=[plane])
+    ours, ids, _ = lightmap_and_maps(plane)
+    from photon_gather.engine.noise import interior_texels
+    m = (ids > 0) & interior_texels(ids)
+    lum = ours[m] @ LUMINANCE
+    print(f"uniform World, plain plane, 16 samples: mean {lum.mean():.4f} (exact 1), "
+          f"scatter {lum.std() / lum.mean():.3f}")
+    assert lum.mean() == pytest.approx(1.0, abs=0.02)
+    assert lum.std() / lum.mean() < 0.08
