@@ -259,7 +259,8 @@ def bend_indirect(run, group, irradiance):
         d = directional.gather_ratio(group.flux, group.dir_sums, maps.surface_id, maps.normal,
                                      group.valid, _direction_radius(run, group),
                                      run.settings.normal_threshold)
-    out = normal_maps.scale_irradiance(irradiance, maps.normal, d, bent, mapped)
+    out = normal_maps.scale_irradiance(irradiance, maps.normal, d, bent, mapped,
+                                       normal_maps.uncorrected_of(group.shading))
     run.timed("normal maps", start)
     return out
 
@@ -288,16 +289,26 @@ def _shadowing_weight(group, covered):
     bent, mapped = group.shading
     rows = mapped[covered]
     smooth, bent = group.maps.normal[covered][rows], bent[covered][rows]
+    corrected = _corrected_rows(group, covered)
+    corrected = corrected if np.ndim(corrected) == 0 else corrected[rows]
 
     def weight(source, points):
         out = np.ones(points.shape[0])
         towards = lights_mod.towards(source, points[rows])
         if bent.ndim == 2:
-            out[rows] = normal_maps.shadowing(smooth, bent, towards)
+            out[rows] = normal_maps.shadowing(smooth, bent, towards, corrected)
         else:  # sub-texel samples: their mean cosine and shadowing over the smooth cosine
-            out[rows] = normal_maps.cosine_weight(smooth, bent, towards)
+            out[rows] = normal_maps.cosine_weight(smooth, bent, towards, corrected)
         return out
     return weight
+
+
+def _corrected_rows(group, covered):
+    """(m,) per covered texel whether its material's Bump Map Correction is on (True
+    where no material turns it off)."""
+    from . import normal_maps
+    off = normal_maps.uncorrected_of(group.shading)
+    return True if off is None else ~off[covered]
 
 
 def direct_term(run, group):
@@ -362,13 +373,14 @@ def _bent_cosine(group, covered, normals):
     bent, mapped = group.shading
     rows = mapped[covered]
     smooth, bent = group.maps.normal[covered], bent[covered]
+    corrected = np.broadcast_to(_corrected_rows(group, covered), rows.shape)
 
     def cosine(idx, look):
         out = np.clip(np.einsum("ij,ij->i", look, normals[idx]), 0.0, None)
         r = np.flatnonzero(rows[idx])
         if r.size:
             t = idx[r]
-            out[r] = normal_maps.bent_cosine(smooth[t], bent[t], look[r])
+            out[r] = normal_maps.bent_cosine(smooth[t], bent[t], look[r], corrected[t])
         return out
     return cosine
 

@@ -108,6 +108,9 @@ class MaterialInfo:
     # A tangent-space normal map on the BSDF's Normal (engine/normal_maps.py): (image
     # (h, w, 3) float32 as stored (Non-Color), UV map name, strength); None: none.
     normal_map: tuple = None
+    # The material's Bump Map Correction (Cycles' default on): the shadowing term's
+    # softening of light reaching a bent normal (normal_maps.shadowing).
+    bump_correction: bool = True
 
 
 @dataclass
@@ -1017,7 +1020,8 @@ def _normal_map_rows(records, infos):
         tri_rows.append(row)
         frames.append(f)
     return dict(tri_normal_map=np.concatenate(tri_rows),
-                normal_maps=[(infos[i].normal_map[0], infos[i].normal_map[2]) for i in rows],
+                normal_maps=[(infos[i].normal_map[0], infos[i].normal_map[2],
+                              bool(getattr(infos[i], "bump_correction", True))) for i in rows],
                 tri_normal_frames=np.concatenate(frames))
 
 

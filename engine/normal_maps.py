@@ -78,13 +78,15 @@ def bend(normal, tangent, sign, color, strength):
     return np.where((np.linalg.norm(t, axis=1) > 0)[:, None], out, n)
 
 
-def shadowing(smooth, bent, w):
+def shadowing(smooth, bent, w, corrected=True):
     """(k,) Cycles' bump shadowing term of a diffuse closure whose normal a map bent
     (kernel/closure/bsdf.h bump_shadowing_term, Blender 5.0, the material's Bump Map
     Correction on: its default): 0 where the light direction ``w`` and the bent normal
     lie on opposite sides of the ``smooth`` one, else the GGX G1 of roughness alpha^2 =
     tan^2(d) / 8 (d the angle between the two normals, alpha^2 at most 1) at the light's
-    cosine to the smooth normal. Rows (k, 3), unit."""
+    cosine to the smooth normal. Rows (k, 3), unit. ``corrected`` (a bool or (k,)):
+    False where the material's Bump Map Correction is off (Cycles then keeps only the
+    cut: 1 on the lit side)."""
     ns = _unit(np.asarray(smooth, np.float64))
     nb = _unit(np.asarray(bent, np.float64))
     w = np.asarray(w, np.float64)
@@ -99,10 +101,11 @@ def shadowing(smooth, bent, w):
         lam = 0.5 * (np.sqrt(1.0 + alpha2 * tan2_i) - 1.0)
         g = np.where(np.isfinite(lam), 1.0 / (1.0 + lam), 0.0)
     g = np.where((cos_d >= 1.0) | (cos_i >= 1.0), 1.0, np.where(cos_i < 1e-6, 0.0, g))
+    g = np.where(corrected, g, 1.0)
     return np.where(cos_si * cos_sn * cos_ni < 0, 0.0, g)
 
 
-def _basis(k=64, steps=181):
+def _basis(k=64, steps=181, corrected=True):
     """Tables over the bend angle t in [0, pi/2] (``steps`` values) of the integrals over
     the smooth normal's hemisphere of max(0, m.w) S and of (n.w) max(0, m.w) S (S the
     shadowing term), by a k x 2k midpoint rule in cos and azimuth: what uniform and
@@ -118,24 +121,36 @@ def _basis(k=64, steps=181):
     i0, i1 = np.empty(steps), np.empty(steps)
     for j, t in enumerate(ts):
         m = np.broadcast_to([np.sin(t), 0.0, np.cos(t)], w.shape)
-        f = np.maximum(w @ m[0], 0.0) * shadowing(n, m, w) * dw
+        f = np.maximum(w @ m[0], 0.0) * shadowing(n, m, w, corrected) * dw
         i0[j], i1[j] = f.sum(), (f * w[:, 2]).sum()
     return ts, i0, i1
 
 
-_BASIS = []
+_BASIS = {}
 
 
-def _integrals(cos_t):
-    """(I0, I1) of ``_basis`` at the bend angles acos(cos_t), interpolated."""
-    if not _BASIS:
-        _BASIS.append(_basis())
-    ts, i0, i1 = _BASIS[0]
+def _integrals(cos_t, corrected=True):
+    """(I0, I1) of ``_basis`` at the bend angles acos(cos_t), interpolated; the tables
+    without the shadowing term's softening where ``corrected`` (a bool or per row) is
+    False."""
     t = np.arccos(np.clip(cos_t, 0.0, 1.0))
-    return np.interp(t, ts, i0), np.interp(t, ts, i1)
+    out = []
+    for on in (True, False):
+        if np.all(corrected != on):
+            out.append(None)
+            continue
+        if on not in _BASIS:
+            _BASIS[on] = _basis(corrected=on)
+        ts, i0, i1 = _BASIS[on]
+        out.append((np.interp(t, ts, i0), np.interp(t, ts, i1)))
+    if out[1] is None:
+        return out[0]
+    if out[0] is None:
+        return out[1]
+    return (np.where(corrected, out[0][0], out[1][0]), np.where(corrected, out[0][1], out[1][1]))
 
 
-def _two_part(n, d, m):
+def _two_part(n, d, m, corrected=True):
     """E(m) / E(n) of a share beta of the light from one direction w0 and the rest
     uniform over the hemisphere, fitted to the mean direction d (|D - (1 - beta) a N| =
     beta, a = 2/3, the larger root)."""
@@ -147,28 +162,28 @@ def _two_part(n, d, m):
     beta = np.where(np.linalg.norm(d, axis=1) > 0, np.clip(beta, 0.0, 1.0), 0.0)
     w0 = _unit(d - ((1 - beta) * a)[:, None] * n)
     cos_n = np.maximum(np.einsum("ij,ij->i", w0, n), MIN_COS)
-    cos_m = np.maximum(np.einsum("ij,ij->i", w0, m), 0.0) * shadowing(n, m, w0)
-    return beta * cos_m / cos_n + (1 - beta) * _uniform(n, m)
+    cos_m = np.maximum(np.einsum("ij,ij->i", w0, m), 0.0) * shadowing(n, m, w0, corrected)
+    return beta * cos_m / cos_n + (1 - beta) * _uniform(n, m, corrected)
 
 
-def _uniform(n, m):
+def _uniform(n, m, corrected=True):
     """E(m) / E(n) of uniform light over n's hemisphere (Cycles' shadowing included)."""
-    i0, _ = _integrals(np.einsum("ij,ij->i", n, m))
+    i0, _ = _integrals(np.einsum("ij,ij->i", n, m), corrected)
     return i0 / np.pi
 
 
-def _linear(dn, n, m):
+def _linear(dn, n, m, corrected=True):
     """E(m) / E(n) of radiance 1 + k cos(theta) about n over its hemisphere, k fitted to
     the mean direction's normal part dn = (1/3 + k/4) / (1/2 + k/3), between 1/2 (k =
     -1, light from the horizon) and 2/3 (k = 0, uniform), Cycles' shadowing included
     (``_integrals``)."""
     dn = np.clip(dn, 0.5, UNIFORM_MEAN)
     k = (1.0 / 3.0 - dn / 2.0) / (dn / 3.0 - 0.25)
-    i0, i1 = _integrals(np.einsum("ij,ij->i", n, m))
+    i0, i1 = _integrals(np.einsum("ij,ij->i", n, m), corrected)
     return (i0 + k * i1) / (np.pi + k * 2.0 * np.pi / 3.0)
 
 
-def ratio(normal, mean_direction, bent):
+def ratio(normal, mean_direction, bent, corrected=True):
     """(k,) E(bent) / E(normal) for light whose flux-weighted mean incoming direction
     at the surface of unit ``normal`` (k, 3) is ``mean_direction`` (k, 3), |D| <= 1
     (0: unknown, the uniform model). Where D's part along the normal is at least 2/3
@@ -187,32 +202,34 @@ def ratio(normal, mean_direction, bent):
     dn = np.einsum("ij,ij->i", d, n)
     low = (length > 0) & (dn < UNIFORM_MEAN)
     raised = d + np.where(low, UNIFORM_MEAN - dn, 0.0)[:, None] * n
-    out = _two_part(n, raised, m)
-    out = np.where(low, _linear(dn, n, m) + out - _uniform(n, m), out)
+    out = _two_part(n, raised, m, corrected)
+    out = np.where(low, _linear(dn, n, m, corrected) + out - _uniform(n, m, corrected), out)
     # light concentrated in one direction (|D| towards 1) is the two-part model's
     # alone, exact for a single light at any angle
     share = np.clip((length - DIRECTIONAL_FROM) / (1.0 - DIRECTIONAL_FROM - 0.05), 0.0, 1.0)
     if share.any():
-        out = share * _two_part(n, d, m) + (1 - share) * out
+        out = share * _two_part(n, d, m, corrected) + (1 - share) * out
     return np.clip(out, 0.0, MAX_RATIO)
 
 
-def scale_irradiance(irradiance, normal, mean_directions, bent, mapped):
+def scale_irradiance(irradiance, normal, mean_directions, bent, mapped, uncorrected=None):
     """``irradiance`` (H, W, 3) about the smooth ``normal`` (H, W, 3) scaled to the bent
     normals ``bent`` (H, W, 3) on the ``mapped`` texels (H, W): per channel c by
     ``ratio`` with that channel's mean direction ``mean_directions`` (H, W, 3, 3) (or
     None: the uniform model); ``bent`` (H, W, S, 3): the mean of the S samples'
-    ratios."""
+    ratios; ``uncorrected`` (H, W) or None: texels whose material's Bump Map Correction
+    is off."""
     out = np.array(irradiance, np.float64, copy=True)
     if not mapped.any():
         return out
     n, m = normal[mapped], np.asarray(bent[mapped], np.float64)
+    on = True if uncorrected is None else ~np.asarray(uncorrected)[mapped]
     for c in range(3):
         d = np.zeros_like(n) if mean_directions is None else mean_directions[mapped][:, c, :]
         if m.ndim == 2:
-            out[mapped, c] *= ratio(n, d, m)
+            out[mapped, c] *= ratio(n, d, m, on)
         else:  # sub-texel samples (group_shading): the mean of their ratios
-            out[mapped, c] *= np.mean([ratio(n, d, m[:, s]) for s in range(m.shape[1])],
+            out[mapped, c] *= np.mean([ratio(n, d, m[:, s], on) for s in range(m.shape[1])],
                                       axis=0)
     return out
 
@@ -260,14 +277,14 @@ def group_shading(group, materials, res, k=None):
     code_all, tangent_all = np.concatenate(positions), np.concatenate(tangents)
     charts = np.concatenate(group.chart_ids).astype(np.int32)
     maps = group.maps
-    bent, mapped = _bend_raster(texel_maps.rasterize(uvs, code_all, tangent_all, charts,
-                                                     res, res),
-                                maps.surface_id, maps.normal, materials)
+    raster = texel_maps.rasterize(uvs, code_all, tangent_all, charts, res, res)
+    bent, mapped = _bend_raster(raster, maps.surface_id, maps.normal, materials)
     if not mapped.any():
         return None
+    uncorrected = _uncorrected(raster, mapped, materials)
     k = sub_samples(res) if k is None else int(k)
     if k <= 1:
-        return bent, mapped
+        return Shading(bent, mapped, uncorrected)
     fine = texel_maps.rasterize(uvs, code_all, tangent_all, charts, res * k, res * k)
     up = lambda a: np.repeat(np.repeat(a, k, axis=0), k, axis=1)  # noqa: E731
     sub, sub_mapped = _bend_raster(fine, up(maps.surface_id), up(maps.normal), materials)
@@ -276,7 +293,32 @@ def group_shading(group, materials, res, k=None):
     sub = np.where(same[..., None], sub, up(bent))
     h, w = mapped.shape
     samples = sub.reshape(h, k, w, k, 3).transpose(0, 2, 1, 3, 4).reshape(h, w, k * k, 3)
-    return samples.astype(np.float32), mapped
+    return Shading(samples.astype(np.float32), mapped, uncorrected)
+
+
+class Shading(tuple):
+    """AtlasGroup.shading: (bent normals, mapped) as a pair, and ``uncorrected``: (H, W)
+    bool, the mapped texels whose material's Bump Map Correction is off, or None."""
+
+    def __new__(cls, bent, mapped, uncorrected=None):
+        self = tuple.__new__(cls, (bent, mapped))
+        self.uncorrected = uncorrected
+        return self
+
+
+def uncorrected_of(shading):
+    """``Shading.uncorrected`` of a group's shading (None for a plain pair or None)."""
+    return getattr(shading, "uncorrected", None)
+
+
+def _uncorrected(raster, mapped, materials):
+    """(H, W) the mapped texels whose material has Bump Map Correction off, or None."""
+    index = np.rint(np.abs(raster.position[..., 2])).astype(np.int64) - 1
+    off = np.array([not getattr(m, "bump_correction", True) for m in materials] + [False])
+    if not off.any():
+        return None
+    out = mapped & off[np.clip(index, -1, len(materials) - 1)]
+    return out if out.any() else None
 
 
 def _bend_raster(raster, surface_id, normal, materials):
@@ -308,7 +350,7 @@ def mean_bent(bent):
         bent.shape[:2] + (3,))
 
 
-def bent_cosine(smooth, bent, w):
+def bent_cosine(smooth, bent, w, corrected=True):
     """(k,) max(0, N'.w) times the shadowing term about the ``smooth`` normal (k, 3) for
     light from ``w`` (k, 3): the cosine a bent normal ``bent`` (k, 3) gives Cycles'
     diffuse closure, or its mean over sub-texel samples ``bent`` (k, S, 3)."""
@@ -319,15 +361,16 @@ def bent_cosine(smooth, bent, w):
     total = np.zeros(smooth.shape[0])
     for s in range(samples.shape[1]):
         m = samples[:, s]
-        total += np.maximum(np.einsum("ij,ij->i", m, w), 0.0) * shadowing(smooth, m, w)
+        total += np.maximum(np.einsum("ij,ij->i", m, w), 0.0) * shadowing(smooth, m, w,
+                                                                           corrected)
     return total / samples.shape[1]
 
 
-def cosine_weight(smooth, samples, w):
+def cosine_weight(smooth, samples, w, corrected=True):
     """(k,) the mean over sub-texel bent normals ``samples`` (k, S, 3) of max(0, N_s.w)
     times the shadowing term, over max(N.w) about the ``smooth`` normal (k, 3): what the
     direct term's cosine about the smooth normal is scaled by (at most MAX_RATIO)."""
-    total = bent_cosine(smooth, samples, w)
+    total = bent_cosine(smooth, samples, w, corrected)
     cos_n = np.einsum("ij,ij->i", _unit(np.asarray(smooth, np.float64)), np.asarray(w))
     out = np.divide(total, cos_n, out=np.zeros_like(total), where=cos_n > 1e-6)
     return np.minimum(out, MAX_RATIO)

@@ -716,15 +716,19 @@ def _bent_bounce(scene, table, tri, p, incoming, side, flux, facing, glossy, thr
     frames = np.asarray(scene.tri_normal_frames)[t].astype(np.float64)
     at = b0[:, None] * frames[:, 0] + b1[:, None] * frames[:, 1] + b2[:, None] * frames[:, 2]
     bent = np.empty((k.size, 3))
+    corrected = np.ones(k.size, bool)
     rows = rows.take(k)
     for r in np.unique(rows):
-        image, strength = scene.normal_maps[int(r)]
+        image, strength = scene.normal_maps[int(r)][:2]
         m = rows == r
         color = normal_maps.bilinear_repeat(image, at[m, 0:2])
         bent[m] = normal_maps.bend(at[m, 6:9], at[m, 2:5], frames[m, 0, 5], color, strength)
+        corrected[m] = scene.normal_maps[int(r)][2] if len(scene.normal_maps[int(r)]) > 2 \
+            else True
     n = _rows(side, k)
     w_in = -_rows(incoming, k)
-    weight = np.maximum(_dot(bent, w_in), 0.0) * normal_maps.shadowing(at[:, 6:9], bent, w_in) \
+    weight = np.maximum(_dot(bent, w_in), 0.0) \
+        * normal_maps.shadowing(at[:, 6:9], bent, w_in, corrected) \
         / np.maximum(_dot(n, w_in), 1e-3)
     flux[k] *= np.minimum(weight, normal_maps.MAX_RATIO)[:, None]
 

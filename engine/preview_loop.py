@@ -1135,7 +1135,9 @@ def refresh(groups, totals, settings, target=None, cache=None, level=None, eye=N
             levels.append(lv)
             if g.shading is not None:
                 from . import normal_maps
-                irradiance = normal_maps.scale_irradiance(irradiance, g.normal, None, *g.shading)
+                irradiance = normal_maps.scale_irradiance(
+                    irradiance, g.normal, None, *g.shading,
+                    uncorrected=normal_maps.uncorrected_of(g.shading))
             if g.direct is not None:
                 irradiance[covered] += g.direct
             sid = g.surface_id if g.valid is None else np.where(g.valid, g.surface_id, 0)

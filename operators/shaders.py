@@ -124,6 +124,8 @@ def analyse_material(material, warnings, pending=None):
     from .material import original_surface_shader
     shader = original_surface_shader(material)  # behind the add-on's own nodes, if baked
     info = MaterialInfo(material.name, tuple(material.diffuse_color[:3]))
+    info.bump_correction = bool(getattr(getattr(material, "cycles", None),
+                                        "use_bump_map_correction", True))
     volume = _has_volume(material)
     if shader is None:
         # Cycles (measured): a surface without a shader is opaque black; with only a
@@ -409,11 +411,6 @@ def _normal_map(material, shader, info, warnings, pending=None):
     bake in tangent space of a temporary UV layer); the warning that names it is given
     only where that fails, and the smooth normal is baked."""
     from . import albedo_nodes
-    socket = shader.inputs.get("Normal")
-    source = albedo_nodes._source(socket) if socket is not None else None
-    if source is None:
-        return
-    node = source.node
     what = f"Material '{material.name}'"
     smooth = "the bake keeps the smooth normal there (Cycles bends it)"
 
@@ -423,6 +420,32 @@ def _normal_map(material, shader, info, warnings, pending=None):
             pending.append(albedo_bake.pending(material, warning, kind="normal"))
         else:
             warnings.add(warning)
+
+    displacement = _displacement(material)
+    if displacement is not None:
+        method = getattr(material, "displacement_method", "BUMP")
+        if method in ("DISPLACEMENT", "BOTH"):
+            warnings.add(f"{what}: its Displacement moves the surface in Cycles (method "
+                         f"{method.title()}); the bake keeps the undisplaced surface"
+                         + (" and follows the displacement as bump" if method == "BOTH"
+                            else ""))
+        if method in ("BUMP", "BOTH"):
+            # Cycles bumps the shading normal by it (every closure's default Normal):
+            # its NORMAL bake holds that and any Normal input together. The surface's
+            # own normal is then the bumped one, so a closure on it has no bump
+            # shadowing term (measured: the Wave room 0.918 / 0.957 of Cycles with it).
+            normal_in = shader.inputs.get("Normal")
+            if normal_in is None or albedo_nodes._source(normal_in) is None:
+                info.bump_correction = False
+            by_cycles(f"{what}: its Displacement output bumps the shading normal in "
+                      f"Cycles ('{displacement.node.name}'), which Cycles could not "
+                      f"evaluate for the bake; {smooth}")
+            return
+    socket = shader.inputs.get("Normal")
+    source = albedo_nodes._source(socket) if socket is not None else None
+    if source is None:
+        return
+    node = source.node
 
     if node.type != "NORMAL_MAP" or node.space != "TANGENT":
         kind = node.type if node.type != "NORMAL_MAP" else f"a Normal Map in {node.space} space"
@@ -571,6 +594,16 @@ def _scalar(shader, name, default, warnings, material):
         warnings.add(f"Material '{material.name}': its {name} is linked to a node; the "
                      f"bake uses the socket's own value {socket.default_value:.3g}")
     return float(socket.default_value)
+
+
+def _displacement(material):
+    """The output socket feeding the active Material Output's Displacement, or None."""
+    from . import albedo_nodes
+    from .material import _find_output
+    tree = material.node_tree
+    output = _find_output(tree) if tree is not None else None
+    socket = output.inputs.get("Displacement") if output is not None else None
+    return albedo_nodes._source(socket) if socket is not None else None
 
 
 def _linked_scalar(socket):

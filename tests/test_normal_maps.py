@@ -507,3 +507,57 @@ def test_the_worlds_direct_light_on_a_normal_map_is_cycles(sky):
     print(f"{sky}: energy {energy:.4f}, RMSE {rmse:.3f} ({m.sum()} texels)")
     assert abs(energy - 1.0) < 0.02
     assert rmse < 0.06
+
+
+@pytest.mark.parametrize("lighting", ["INDIRECT", "FULL"])
+def test_bump_map_correction_off_bakes_as_cycles(lighting):
+    """The ridged room with its material's Bump Map Correction off
+    (``material.cycles.use_bump_map_correction``): Cycles then keeps light reaching a
+    bent normal at grazing angles (its room reads 1.066 INDIRECT / 1.034 FULL of the
+    corrected one), and so does the bake: the shadowing term's softening is left out
+    of every part (normal_maps.shadowing ``corrected``, the model's tables without it,
+    the photons' bounces, the direct term). Measured energy / RMSE: 0.996 / 9.1 %
+    INDIRECT, 0.997 / 4.3 % FULL; before (baked as if it were on) 0.938 / 11.2 % and
+    0.968 / 5.6 %. Asserted as for the corrected room: energy within 1.5 %, RMSE below
+    12 % / 6 %."""
+    room, block = _ridged_room()
+    room.material_slots[0].material.cycles.use_bump_map_correction = False
+    job, (ratio, rel_rmse, n) = _against_cycles(room, block, lighting)
+    print(f"correction off, {lighting}: energy ratio {ratio:.4f}, RMSE {rel_rmse:.3f} "
+          f"({n} texels)")
+    assert ratio == pytest.approx(1.0, abs=0.015)
+    assert rel_rmse < (0.12 if lighting == "INDIRECT" else 0.06)
+
+
+@pytest.mark.parametrize("lighting", ["INDIRECT", "FULL"])
+def test_a_displacement_output_bumps_the_normal_as_in_cycles(lighting):
+    """The Wave bands' height into a Displacement node (Scale 0.4) on the Material
+    Output's Displacement, the material's method Bump Only (Blender's default): Cycles
+    bumps the surface's own shading normal by it (so no bump shadowing term: the
+    closure's normal is the surface's), and the bake follows it through the same NORMAL
+    bake. Measured energy / RMSE: 0.998 / 9.2 % INDIRECT, 0.998 / 4.3 % FULL (0.918 /
+    0.957 with the shadowing term kept); before (not followed, and not warned either)
+    1.279 / 32 % and 1.168 / 34 %. Asserted as for the Bump node: energy within 1.5 %,
+    RMSE below 12 % / 6 %."""
+    from photon_gather.operators.material import _find_output
+
+    room, block = _bumped_room("ShaderNodeTexWave", 0.3, 0.4)
+    tree = room.material_slots[0].material.node_tree
+    bump = next(n for n in tree.nodes if n.type == "BUMP")
+    height = bump.inputs["Height"].links[0].from_socket
+    bsdf = next(n for n in tree.nodes if n.type in ("BSDF_PRINCIPLED", "BSDF_DIFFUSE"))
+    for link in list(bsdf.inputs["Normal"].links):
+        tree.links.remove(link)
+    tree.nodes.remove(bump)
+    disp = tree.nodes.new("ShaderNodeDisplacement")
+    disp.inputs["Scale"].default_value = 0.4
+    tree.links.new(height, disp.inputs["Height"])
+    tree.links.new(disp.outputs["Displacement"], _find_output(tree).inputs["Displacement"])
+    assert room.material_slots[0].material.displacement_method == "BUMP"
+    job, (ratio, rel_rmse, n) = _against_cycles(room, block, lighting)
+    assert not [w for w in job.report.warnings if "isplacement" in w], job.report.warnings
+    assert job.engine.groups[0].shading is not None
+    print(f"displacement as bump, {lighting}: energy ratio {ratio:.4f}, RMSE {rel_rmse:.3f} "
+          f"({n} texels)")
+    assert ratio == pytest.approx(1.0, abs=0.015)
+    assert rel_rmse < (0.12 if lighting == "INDIRECT" else 0.06)
