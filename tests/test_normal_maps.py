@@ -561,3 +561,20 @@ def test_a_displacement_output_bumps_the_normal_as_in_cycles(lighting):
           f"({n} texels)")
     assert ratio == pytest.approx(1.0, abs=0.015)
     assert rel_rmse < (0.12 if lighting == "INDIRECT" else 0.06)
+
+
+def test_a_bake_through_cycles_normal_bake_is_the_same_twice():
+    """Same seed, same scene, same settings: the same lightmap, bit for bit, where the
+    shading normal comes from Cycles' NORMAL bake (a Bump node on noise): Cycles' bake
+    of the cells is deterministic, so the farm's tasks, each baking it again, agree."""
+    from photon_gather.operators import images as images_mod
+
+    room, block = _bumped_room("ShaderNodeTexNoise", 10.0, 0.02)
+    configure(uv_source="EXISTING", photons=50_000, lighting="FULL", seed=3)
+    images = []
+    for _ in range(2):
+        select_only([room, block])
+        job = run_job(objects=[room, block])
+        assert job.engine.groups[0].shading is not None
+        images.append(images_mod.read_pixels(room.photon_gather.lightmap).copy())
+    assert np.array_equal(images[0], images[1])
