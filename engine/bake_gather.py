@@ -29,6 +29,8 @@ def gather(run):
             irradiance = bend_indirect(run, group, irradiance)
         if s.lighting == "FULL":
             irradiance[maps.surface_id > 0] += direct_term(run, group)
+        if s.specular != "VIEW" or run.scene.eye is None:  # the DIFFUSE quantity
+            irradiance = without_diffuse(run, group, irradiance)
         group.irradiance = irradiance
         if group.layout is not None:
             group.rgba = resampled_image(group, s.chart_padding)
@@ -61,6 +63,32 @@ def gather(run):
     run.timed("noise figure", noise_start)
     # The gather's own seconds: the stages timed inside it are counted once, apart.
     run.timed("gather", start + sum(stages.get(k, 0.0) for k in NESTED) - nested)
+
+
+def without_diffuse(run, group, irradiance):
+    """``irradiance`` with the texels of materials that have no diffuse closure
+    (MaterialInfo.diffuse False: a metal, glass, a Glossy BSDF) at 0: Cycles' DIFFUSE
+    bake of them is black (the light they receive is not a diffuse surface's), and a
+    lightmap times their base colour would make a metal glow."""
+    dark = no_diffuse_texels(run.scene.materials, group)
+    if dark is None:
+        return irradiance
+    out = np.array(irradiance, copy=True)
+    out[dark] = 0.0
+    return out
+
+
+def no_diffuse_texels(materials, group):
+    """(H, W) bool: the texels whose chart's material has no diffuse closure
+    (``without_diffuse``), or None where there are none."""
+    flags = [getattr(m, "diffuse", True) for m in materials]
+    if all(flags):
+        return None
+    from ..gpu_passes import view_gather
+    lut = view_gather.chart_materials(group.records, group.chart_ids)
+    none = np.array([not f for f in flags] + [False])
+    dark = none[np.where(lut >= 0, lut, len(flags))][group.maps.surface_id]
+    return dark if dark.any() else None
 
 
 def _finish_ids(group):
@@ -521,12 +549,17 @@ def warn_black_objects(run, group):
     light at all (normals facing away from every light, a light sealed in a mesh)."""
     sid = group.maps.surface_id
     lit = group.irradiance.max(axis=2) > 0
+    dark = None
+    if run.settings.specular != "VIEW" or run.scene.eye is None:
+        dark = no_diffuse_texels(run.scene.materials, group)  # black by design
     for r, ids in zip(group.records, group.chart_ids):
         mine = np.isin(sid, np.unique(ids))
         if not mine.any():
             run.warnings.add(
                 f"Object '{r.name}' has no lightmap texel (its UV charts are smaller than "
                 "a texel); raise 'resolution' or give it more room in the UV layout")
+        elif dark is not None and not (mine & ~dark).any():
+            continue  # a metal's or glass's own lightmap: black as Cycles bakes it
         elif not lit[mine].any():
             run.warnings.add(
                 f"Object '{r.name}': its lightmap is black (no light reached the side "

@@ -83,6 +83,10 @@ class MaterialInfo:
     # view_gather.Brdf, ggx.bounce); None: they reflect diffusely (a dielectric's
     # specular layer is its ``coat``).
     transport: object = None
+    # False where the surface has no diffuse closure for Cycles' DIFFUSE bake to read (a
+    # Principled BSDF of Metallic 1 or Transmission 1, a Glossy BSDF): its own lightmap
+    # is then black in a DIFFUSE bake, as Cycles bakes it (bake_gather.gather_and_estimate).
+    diffuse: bool = True
     # The share of photons that pass straight through (glass): (1 - metallic) *
     # Transmission Weight of a Principled BSDF, tinted by the albedo; the rest reflects.
     transmission: float = 0.0

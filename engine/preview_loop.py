@@ -683,6 +683,9 @@ class GroupInputs:
     # keeps no photon directions, so its texels take the uniform model
     # (normal_maps.scale_irradiance without directions).
     shading: tuple = None
+    # (H, W) bool: texels kept black (no diffuse closure: bake_gather.no_diffuse_texels),
+    # or None.
+    dark: np.ndarray = None
 
 
 @dataclass
@@ -1140,6 +1143,8 @@ def refresh(groups, totals, settings, target=None, cache=None, level=None, eye=N
                     uncorrected=normal_maps.uncorrected_of(g.shading))
             if g.direct is not None:
                 irradiance[covered] += g.direct
+            if g.dark is not None:
+                irradiance[g.dark] = 0.0
             sid = g.surface_id if g.valid is None else np.where(g.valid, g.surface_id, 0)
             if chain:  # texels no block of their island reaches: dilated
                 sid = np.where(cache[("reached", k, lv)], sid, 0)

@@ -246,7 +246,7 @@ def prepare(context, settings, objects, previous=None, kind=TOPOLOGY):
 def engine_inputs(job):
     """The engine's view of a prepared job: per-group inputs, trace arguments, refresh
     settings."""
-    from ..engine import photon_dirs
+    from ..engine import bake_gather, photon_dirs
     from ..gpu_passes import view_gather
     s = job.settings
     view = s.specular == "VIEW"
@@ -254,6 +254,8 @@ def engine_inputs(job):
         area=g.maps.area, surface_id=g.maps.surface_id, normal=g.maps.normal,
         position=g.maps.position, coverage=g.maps.coverage, valid=g.valid, seams=g.seams,
         objects=g.objects, direct=g.direct, shading=g.shading,
+        dark=None if view and job.engine.scene.eye is not None else
+        bake_gather.no_diffuse_texels(job.engine.scene.materials, g),
         view_params=dict(vars(view_gather.group_params(job.engine.scene, g)))
         if view else None) for g in job.groups]
     # Specular View with a baked lobe: the bake's direction reservoirs per texel.

@@ -182,9 +182,11 @@ def _analyse_shader(material, shader, info, warnings, pending):
         return info
     elif shader.type in ("BSDF_GLOSSY", "BSDF_ANISOTROPIC"):
         color_socket = shader.inputs.get("Color")
+        info.diffuse = False
         warnings.add(f"Material '{material.name}': photons reflect off glossy shader "
                      f"'{shader.name}' through its GGX lobe (isotropic, its Roughness "
-                     "as a constant)")
+                     "as a constant), and its own Specular Diffuse lightmap is black, as "
+                     "Cycles' DIFFUSE bake of it is")
     else:
         color_socket = shader.inputs.get("Color")
         warnings.add(f"Material '{material.name}': shader '{shader.name}' is baked as a "
@@ -493,18 +495,21 @@ def _principled_transport(material, shader, info, warnings, pending=None):
     metallic = value("Metallic") or 0.0
     transmission = value("Transmission Weight") or 0.0
     info.transmission = (1.0 - metallic) * transmission
+    info.diffuse = (1.0 - metallic) * (1.0 - transmission) > 0.0
     alpha = shader.inputs.get("Alpha")
     if alpha is not None:
         _opacity(material, alpha, info, warnings, pending=pending)
     if metallic >= 0.5:
         warnings.add(f"Material '{material.name}' is metallic ({metallic:.2g}): photons "
-                     "reflect off it through its GGX lobe, as in Cycles, and its own "
-                     "lightmap holds the light it receives (Cycles' DIFFUSE bake of a "
-                     "metal is black)")
+                     "reflect off it through its GGX lobe, as in Cycles"
+                     + (", and its own Specular Diffuse lightmap is black, as Cycles' "
+                        "DIFFUSE bake of a metal is" if metallic >= 1.0 else ""))
     if info.transmission > 0:
         warnings.add(f"Material '{material.name}' transmits ({info.transmission:.2g}): "
                      "photons pass straight through it, tinted by its base colour, as "
-                     "through a thin pane (no refraction, no Fresnel reflection)")
+                     "through a thin pane (no refraction, no Fresnel reflection)"
+                     + ("; its own Specular Diffuse lightmap is black, as Cycles' DIFFUSE "
+                        "bake of glass is" if not info.diffuse else ""))
 
 
 def _opacity(material, socket, info, warnings, invert=False, pending=None):

@@ -801,3 +801,41 @@ def test_a_linked_metallic_or_roughness_is_followed_to_its_value():
     text = " ".join(warnings)
     assert "Metallic comes from image 'MetalMask'" in text and "0.5" in text, text
     assert "Roughness" not in text, text
+
+
+@pytest.mark.usefixtures("fresh_blender_scene")
+@pytest.mark.parametrize("metallic", [1.0, 0.5])
+def test_a_metals_own_diffuse_lightmap_is_cycles(metallic):
+    """The block of the closed room baked too: a Principled BSDF of Metallic 1 has no
+    diffuse closure, so Cycles' DIFFUSE bake of it is black, and so is its lightmap now
+    (before: the light it receives, a mean of 0.851 against Cycles' 0, which the
+    material then showed times its base colour: a glowing metal); at Metallic 0.5 the
+    diffuse closure is there and the block holds E/pi as Cycles bakes it (measured
+    0.855 against 0.860; asserted within 3 %: 300k photons and Cycles' 128 samples on
+    the block's six faces)."""
+    from photon_gather.operators import images as images_mod
+    from devkit.cycles_bake import cycles_bake
+    from support import bake_helpers as bh
+
+    room, block = bh.closed_room()
+    bsdf = next(n for n in block.material_slots[0].material.node_tree.nodes
+                if n.type == "BSDF_PRINCIPLED")
+    bsdf.inputs["Metallic"].default_value = metallic
+    bsdf.inputs["Roughness"].default_value = 0.4
+    bh.make_light("POINT", location=(-0.3, -0.2, 1.6), power=100.0, radius=0.0)
+    bh.configure(resolution=64, uv_source="GENERATE", atlas="OBJECT")
+    bh.select_only([room, block])
+    assert _unwrap() == {"FINISHED"}
+    ref, covered = cycles_bake([block], "PhotonLightmap", 64, 64, samples=128,
+                               pass_filter=("INDIRECT",), diffuse_bounces=12, max_bounces=12)
+    bh.configure(uv_source="EXISTING", photons=300_000, seed=1, atlas="OBJECT")
+    bh.select_only([room, block])
+    job = bh.run_job(objects=[room, block])
+    ours = images_mod.read_pixels(block.photon_gather.lightmap)[..., :3].astype(np.float64)
+    m = covered
+    o, r = (ours[m] @ LUMA).mean(), (ref[m] @ LUMA).mean()
+    print(f"metallic {metallic}: block's lightmap mean {o:.4f}, Cycles {r:.4f}")
+    if metallic >= 1.0:
+        assert r < 1e-6 and np.abs(ours[m]).max() == 0.0
+    else:
+        assert r > 0 and o / r == pytest.approx(1.0, abs=0.03)
