@@ -97,7 +97,8 @@ class TraceScene:
     # that probability; None: every surface reflects.
     tri_translucent: np.ndarray = None
     # Normal maps (engine/normal_maps.py): (T,) the row of every triangle in
-    # ``normal_maps`` (-1: none), the rows (image (h, w, 3), strength), and per triangle
+    # ``normal_maps`` (-1: none), the rows (image (h, w, 3), strength, Bump Map
+    # Correction on), and per triangle
     # corner the map's UV, tangent, bitangent sign and smooth normal (T, 3, 9) float32.
     # A photon reflecting off the front of such a triangle carries the irradiance about
     # the bent normal it stands for (_bent_bounce), as Cycles' diffuse BSDF with that
@@ -719,12 +720,10 @@ def _bent_bounce(scene, table, tri, p, incoming, side, flux, facing, glossy, thr
     corrected = np.ones(k.size, bool)
     rows = rows.take(k)
     for r in np.unique(rows):
-        image, strength = scene.normal_maps[int(r)][:2]
+        image, strength, corrected[rows == r] = scene.normal_maps[int(r)]
         m = rows == r
         color = normal_maps.bilinear_repeat(image, at[m, 0:2])
         bent[m] = normal_maps.bend(at[m, 6:9], at[m, 2:5], frames[m, 0, 5], color, strength)
-        corrected[m] = scene.normal_maps[int(r)][2] if len(scene.normal_maps[int(r)]) > 2 \
-            else True
     n = _rows(side, k)
     w_in = -_rows(incoming, k)
     weight = np.maximum(_dot(bent, w_in), 0.0) \
