@@ -342,14 +342,6 @@ def _bend_raster(raster, surface_id, normal, materials):
     return bent, mapped
 
 
-def mean_bent(bent):
-    """The unit mean of sub-texel bent normals (H, W, S, 3), or ``bent`` (H, W, 3)."""
-    if bent.ndim == 3:
-        return bent
-    return _unit(np.asarray(bent, np.float64).mean(axis=2).reshape(-1, 3)).reshape(
-        bent.shape[:2] + (3,))
-
-
 def bent_cosine(smooth, bent, w, corrected=True):
     """(k,) max(0, N'.w) times the shadowing term about the ``smooth`` normal (k, 3) for
     light from ``w`` (k, 3): the cosine a bent normal ``bent`` (k, 3) gives Cycles'

@@ -720,8 +720,8 @@ def _bent_bounce(scene, table, tri, p, incoming, side, flux, facing, glossy, thr
     corrected = np.ones(k.size, bool)
     rows = rows.take(k)
     for r in np.unique(rows):
-        image, strength, corrected[rows == r] = scene.normal_maps[int(r)]
         m = rows == r
+        image, strength, corrected[m] = scene.normal_maps[int(r)]
         color = normal_maps.bilinear_repeat(image, at[m, 0:2])
         bent[m] = normal_maps.bend(at[m, 6:9], at[m, 2:5], frames[m, 0, 5], color, strength)
     n = _rows(side, k)

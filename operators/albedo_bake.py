@@ -82,7 +82,7 @@ def bake_pending(context, records, table, warnings):
     jobs = [(kind, pend) for kind, pend in (("albedo", table.pending),
                                             ("emission", table.pending_emission),
                                             ("opacity", table.pending_opacity),
-                                            ("normal", getattr(table, "pending_normal", {})))
+                                            ("normal", table.pending_normal))
             if pend]
     if not jobs:
         return 0.0

@@ -626,12 +626,7 @@ def _linked_scalar(socket):
         return None, None
     image = node.image
     if source.identifier == "Alpha":
-        if image.channels < 4:
-            return 1.0, image.name
-        w, h = image.size
-        buf = np.empty(w * h * image.channels, np.float32)
-        image.pixels.foreach_get(buf)
-        return float(buf.reshape(-1, image.channels)[:, 3].mean()), image.name
+        return float(_image_alpha(image).mean()), image.name
     rgb = _linear_rgb(image, np.float64)
     return float(np.nan_to_num(rgb.reshape(-1, 3) @ _LUMINANCE).mean()), image.name
 
