@@ -36,7 +36,7 @@ ROUGHNESS = (0.2, 0.5, 1.0)
 BASES = (0.0, 0.5)
 
 
-def _principled_plane(base, roughness, level):
+def _principled_plane(base, roughness, level, inputs=None):
     import bmesh
     import bpy
     from devkit import scenes
@@ -45,6 +45,8 @@ def _principled_plane(base, roughness, level):
     p.inputs["Base Color"].default_value = (base, base, base, 1.0)
     p.inputs["Roughness"].default_value = roughness
     p.inputs["Specular IOR Level"].default_value = level
+    for name, value in (inputs or {}).items():  # e.g. Coat Weight, Diffuse Roughness
+        p.inputs[name].default_value = value
     bm = bmesh.new()
     bmesh.ops.create_grid(bm, x_segments=1, y_segments=1, size=0.5)
     return scenes._object_from_bmesh("ProbePlane", bm, mat)
@@ -73,37 +75,43 @@ def _receiver_box(tile):
     return ob
 
 
-def build_probe(theta, base, roughness, level, tile):
-    """The probe scene in an empty file: (receiver box, plane)."""
+def build_probe(theta, base, roughness, level, tile, inputs=None):
+    """The probe scene in an empty file: (receiver box, plane); ``inputs``: more of the
+    plane's Principled inputs by name."""
     from devkit import scenes
     scenes.reset()
     scenes.set_world(color=(0.0, 0.0, 0.0), strength=0.0)
     box = _receiver_box(tile)
-    plane = _principled_plane(base, roughness, level)
+    plane = _principled_plane(base, roughness, level, inputs)
     sun = scenes.add_light("SUN", location=(0.0, 0.0, 0.0), power=1.0)
     sun.data.angle = 0.0
     sun.rotation_euler = (0.0, math.radians(theta), 0.0)
     return box, plane
 
 
-def _cache_path(cache_dir, theta, base, roughness, level, tile, spp):
-    key = json.dumps([theta, base, roughness, level, tile, spp, HALF, SEEDS])
+def _cache_path(cache_dir, theta, base, roughness, level, tile, spp, inputs=None):
+    key = [theta, base, roughness, level, tile, spp, HALF, SEEDS]
+    if inputs:
+        key.append(sorted(inputs.items()))
+    key = json.dumps(key)
     digest = hashlib.sha1(key.encode()).hexdigest()[:12]
     return pathlib.Path(cache_dir) / f"COAT_probe_{digest}.npz"
 
 
-def cycles_albedo(theta, base, roughness, level, spp=256, tile=24, cache_dir=HERE / "cache"):
-    """(albedo at theta, its standard error, seconds of the two bakes; 0 when cached)."""
+def cycles_albedo(theta, base, roughness, level, spp=256, tile=24, cache_dir=HERE / "cache",
+                  inputs=None):
+    """(albedo at theta, its standard error, seconds of the two bakes; 0 when cached);
+    ``inputs``: more Principled inputs of the plane (build_probe)."""
     import time
     import headline
     import run
     from devkit.cycles_bake import cycles_bake
-    path = _cache_path(cache_dir, theta, base, roughness, level, tile, spp)
+    path = _cache_path(cache_dir, theta, base, roughness, level, tile, spp, inputs)
     if path.is_file():
         d = np.load(path)
         halves, seconds = d["halves"], 0.0
     else:
-        box, _ = build_probe(theta, base, roughness, level, tile)
+        box, _ = build_probe(theta, base, roughness, level, tile, inputs)
         halves, seconds = [], 0.0
         for seed in SEEDS:
             start = time.perf_counter()

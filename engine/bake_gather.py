@@ -362,16 +362,73 @@ def direct_irradiance(run, group):
         run.tscene, run.lights, run.emitters, maps.position[covered],
         normals, s.direct_samples, s.seed,
         point_objects=_texel_objects(run, group, maps.surface_id[covered]),
-        weight=_shadowing_weight(group, covered))
+        weight=_read_weight(_shadowing_weight(group, covered),
+                            _readings(run, group, covered), normals))
     world = getattr(getattr(run, "daylight", None), "world", None)
     if world is not None:
         direct = direct + world_direct(run, world, maps.position[covered], normals,
-                                       _bent_cosine(group, covered, normals))
+                                       _read_cosine(_bent_cosine(group, covered, normals),
+                                                    _readings(run, group, covered), normals))
     cap = None if world is not None else lights_mod.direct_flux_cap(
         run.lights, run.emitters, run.scene_center, run.scene_radius, maps.area[covered])
     if cap is not None:
         direct = np.minimum(direct, cap[:, None])
     return direct
+
+
+def _readings(run, group, covered):
+    """(rows (m,), table (C + 1, 2, 3, N)) for the covered texels: each texel's row of
+    what Cycles' DIFFUSE bake reads of its material's light by incidence (MaterialInfo.
+    reading, an Oren-Nayar base; a row of ones for the rest), as ggx layer rows; None
+    where no material has one."""
+    from . import ggx
+    infos = run.scene.materials
+    if all(getattr(m, "reading", None) is None for m in infos):
+        return None
+    from ..gpu_passes import view_gather
+    table = np.array([ggx.layer_row(1.0 if getattr(m, "reading", None) is None else m.reading,
+                                    0.0) for m in infos] + [ggx.layer_row(1.0, 0.0)])
+    lut = view_gather.chart_materials(group.records, group.chart_ids)
+    rows = np.where(lut >= 0, lut, len(infos))[group.maps.surface_id[covered]]
+    return rows, table
+
+
+def _reading_at(readings, idx, look, normals):
+    """(k, 3): the readings of texels idx (k,) for light from ``look`` (k, 3)."""
+    from . import ggx
+    rows, table = readings
+    mu = np.clip(np.einsum("ij,ij->i", look, normals[idx]), 0.0, 1.0)
+    k, _ = ggx.layer_lookup(table, rows[idx], mu)
+    return k
+
+
+def _read_weight(weight, readings, normals):
+    """direct_lighting's per-source weight with the readings (``_readings``) of the
+    direction towards the source's centre multiplied in (exact for a point light or a
+    sun); ``weight`` unchanged where there are none."""
+    if readings is None:
+        return weight
+    from . import lights as lights_mod
+    every = np.arange(normals.shape[0])
+
+    def read(source, points):
+        towards = lights_mod.towards(source, points)
+        r = _reading_at(readings, every, towards, normals)
+        return r if weight is None else r * np.asarray(weight(source, points))[:, None]
+    return read
+
+
+def _read_cosine(cosine, readings, normals):
+    """world_light.environment_irradiance's ``cosine`` with the readings per sampled
+    direction multiplied in, (k, 3); ``cosine`` unchanged where there are none."""
+    if readings is None:
+        return cosine
+
+    def read(idx, look):
+        base = np.clip(np.einsum("ij,ij->i", look, normals[idx]), 0.0, None) \
+            if cosine is None else cosine(idx, look)
+        return base[:, None] * _reading_at(readings, idx, look, normals)
+    return read
 
 
 def _texel_objects(run, group, surface_ids):

@@ -93,10 +93,16 @@ class MaterialInfo:
     # The share of the bounced light a Translucent BSDF sends through to the other side
     # (diffusely, into the far hemisphere; albedo_nodes.translucent_share).
     translucency: float = 0.0
-    # A Principled BSDF's dielectric coat (a ggx.coat_table row): a photon arriving at
-    # incidence mu reflects albedo (1 - E_avg) + E(mu) (TraceScene.coats). None: no
-    # coat (Lambertian).
+    # A Principled BSDF's layers (a ggx layer row, ggx.principled_layers: its Coat,
+    # specular layer and Oren-Nayar base): a photon arriving at incidence mu reflects
+    # albedo K(mu) + S(mu) (TraceScene.coats). None: Lambertian.
     coat: object = None
+    # Where Cycles' DIFFUSE bake of the surface is not E/pi (an Oren-Nayar base, which it
+    # reads looking along the normal): ggx.oren_nayar_reading, (3, N) the factor on the
+    # light arriving at mu. None: E/pi.
+    reading: object = None
+    # An Oren-Nayar base's ggx.oren_nayar_row (its photons leave along the lobe); None.
+    oren: object = None
     # A base colour from nodes (engine/albedo_graph.py): each triangle's albedo is the
     # graph's mean over it (albedo then only the BRDF's colour); None: ``albedo``.
     albedo_graph: object = None
@@ -1030,16 +1036,32 @@ def _normal_map_rows(records, infos):
 
 
 def _coats(infos, tri_material):
-    """TraceScene.coats and tri_coat: the coat rows of the materials that have one (a
-    Principled coat, MaterialInfo.coat) and each triangle's row (-1: none); none when
-    no material has one (every bounce then as before, Lambertian)."""
+    """TraceScene.coats and tri_coat: the layer rows of the materials that have one (a
+    Principled BSDF's layers, MaterialInfo.coat) and each triangle's row (-1: none),
+    and the same for the readings (MaterialInfo.reading: readings, tri_reading); none
+    where no material has one (every bounce then as before, Lambertian, read as
+    E/pi)."""
+    from . import ggx
+    out = {}
     rows = [i for i, m in enumerate(infos) if getattr(m, "coat", None) is not None]
-    if not rows:
-        return {}
-    index = np.full(len(infos) + 1, -1, np.int64)
-    index[rows] = np.arange(len(rows))
-    return dict(coats=np.array([infos[i].coat for i in rows], dtype=np.float64),
-                tri_coat=index[tri_material])
+    if rows:
+        index = np.full(len(infos) + 1, -1, np.int64)
+        index[rows] = np.arange(len(rows))
+        out.update(coats=np.array([infos[i].coat for i in rows], dtype=np.float64),
+                   tri_coat=index[tri_material])
+    rows = [i for i, m in enumerate(infos) if getattr(m, "reading", None) is not None]
+    if rows:
+        index = np.full(len(infos) + 1, -1, np.int64)
+        index[rows] = np.arange(len(rows))
+        out.update(readings=np.array([ggx.layer_row(infos[i].reading, 0.0) for i in rows]),
+                   tri_reading=index[tri_material])
+    rows = [i for i, m in enumerate(infos) if getattr(m, "oren", None) is not None]
+    if rows:
+        index = np.full(len(infos) + 1, -1, np.int64)
+        index[rows] = np.arange(len(rows))
+        out.update(oren=np.array([infos[i].oren for i in rows], dtype=np.float64),
+                   tri_oren=index[tri_material])
+    return out
 
 
 def _cutout(records, infos):

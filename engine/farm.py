@@ -87,8 +87,10 @@ def scene_fingerprint(scene, lights, emitters, daylight=None):
         h.update(repr((m.name, tuple(m.albedo), tuple(m.emission), m.texture_uv_map)).encode())
         if m.texture is not None:
             h.update(np.ascontiguousarray(m.texture).tobytes())
-        if getattr(m, "coat", None) is not None:
-            h.update(np.ascontiguousarray(m.coat, dtype=np.float64).tobytes())
+        for layer in (getattr(m, "coat", None), getattr(m, "reading", None),
+                      getattr(m, "oren", None)):
+            if layer is not None:
+                h.update(np.ascontiguousarray(layer, dtype=np.float64).tobytes())
     for light in list(lights) + list(emitters):
         for name, value in sorted(vars(light).items()):
             h.update(name.encode())

@@ -281,3 +281,178 @@ def principled_coat(roughness, ior, specular_level, tint=(1.0, 1.0, 1.0)):
     eta = (1.0 + np.sqrt(f0)) / (1.0 - np.sqrt(f0))
     alpha = max(float(roughness) ** 2, 1e-4)
     return coat_table(round(float(eta), 9), round(f0 * tint, 9), round(alpha, 9))
+
+
+# ------------------------------------------------------------------ Principled layers
+# A layer row (MaterialInfo.coat, TraceScene.coats): (2, 3, MU_GRID.size) float64, per
+# colour channel on MU_GRID: [LAYER_K] the factor on the base colour and [LAYER_S] the
+# light the layers above it add, for light arriving at n.l = mu. A photon arriving at mu
+# on a hit of base colour b reflects b K(mu) + S(mu) (photon_tracing._coated), leaving
+# cosine-distributed. Cycles attenuates each lower layer by the albedo of the layers
+# above it seen from the *outgoing* side (``closure_layering_weight``), so the diffuse
+# base's share is the cosine-weighted mean of that attenuation (one number per
+# channel, whatever the incidence) and a specular layer's the attenuation at about its
+# own mirror direction, i.e. at mu (tests/test_coat.py measures both in Cycles).
+LAYER_K, LAYER_S = 0, 1
+
+
+def layer_row(k, s):
+    """A layer row from K and S, each broadcast to (3, MU_GRID.size); read-only."""
+    row = np.empty((2, 3, _N))
+    row[LAYER_K] = np.broadcast_to(np.asarray(k, np.float64).reshape(-1, _N) if np.ndim(k)
+                                   else k, (3, _N))
+    row[LAYER_S] = np.broadcast_to(np.asarray(s, np.float64).reshape(-1, _N) if np.ndim(s)
+                                   else s, (3, _N))
+    row.setflags(write=False)
+    return row
+
+
+def layer_lookup(rows, index, mu):
+    """(K, S), each (k, 3), of the layer rows ``rows[index]`` ((C, 2, 3, N), index (k,))
+    at mu (k,): linear on MU_GRID, clamped to its ends."""
+    x = np.clip(mu * _N - 0.5, 0.0, _N - 1.0)
+    i0 = np.minimum(x.astype(np.int64), _N - 2)
+    t = (x - i0)[:, None]
+    flat = np.ascontiguousarray(np.moveaxis(np.asarray(rows, np.float64), 3, 1)).reshape(-1, 6)
+    i0 += np.asarray(index, np.int64) * _N
+    out = flat.take(i0, axis=0)
+    out *= 1.0 - t
+    out += t * flat.take(i0 + 1, axis=0)
+    return out[:, 0:3], out[:, 3:6]
+
+
+def _cosine_mean(values):
+    """The cosine-weighted mean over the hemisphere, 2 int mu f(mu) dmu, of values on
+    MU_GRID (..., N) (the grid's midpoint rule)."""
+    return (2.0 * values * MU_GRID).mean(axis=-1)
+
+
+def oren_nayar_albedo(sigma):
+    """(E(mu) on MU_GRID, E_avg, a) of Cycles' Oren-Nayar closure of roughness sigma (the
+    Principled BSDF's Diffuse Roughness, the Diffuse BSDF's Roughness): Fujii's improved
+    model, a = 1 / (pi + sigma (pi/2 - 2/3)), b = sigma a, E(mu) = pi a + b G(mu) the
+    single-scattering albedo of white light arriving at mu, and E_avg = pi a +
+    (2 pi - 5.6) / 3 b (``bsdf_oren_nayar_setup``)."""
+    s = float(np.clip(sigma, 0.0, 1.0))
+    a = 1.0 / (np.pi + s * (np.pi / 2.0 - 2.0 / 3.0))
+    b = s * a
+    mu = MU_GRID
+    sin = np.sqrt(1.0 - mu * mu)
+    theta = np.arccos(mu)
+    g = sin * (theta - 2.0 / 3.0 - sin * mu) + 2.0 / 3.0 * (sin / mu) * (1.0 - sin ** 3)
+    return np.pi * a + b * g, np.pi * a + (2.0 * np.pi - 5.6) / 3.0 * b, a
+
+
+def _oren_nayar_ms(rho, e_avg):
+    """pi Ems / (1 - E_avg) per channel: Cycles' energy-compensation colour
+    rho^2 E_avg / ((1 - E_avg)(1 - rho (1 - E_avg)))."""
+    rho = np.clip(np.asarray(rho, np.float64).reshape(3), 0.0, 1.0)
+    return rho * rho * (e_avg / (1.0 - e_avg)) / (1.0 - rho * (1.0 - e_avg))
+
+
+def oren_nayar_bounce(rho, sigma):
+    """(3, N): the factor on the base colour of the light arriving at mu that Cycles'
+    Oren-Nayar closure reflects, E(mu) + rho^2 E_avg / (1 - rho (1 - E_avg)) (1 - E(mu))
+    (its single scattering plus the compensation term, integrated over the outgoing
+    side); rho the base colour (its mean over a texture). 1 where sigma is 0."""
+    e, e_avg, _ = oren_nayar_albedo(sigma)
+    if float(sigma) <= 0.0:
+        return np.ones((3, _N))
+    ms = _oren_nayar_ms(rho, e_avg) * (1.0 - e_avg)
+    return e[None, :] + ms[:, None] * (1.0 - e[None, :])
+
+
+def oren_nayar_reading(rho, sigma):
+    """(3, N): Cycles' DIFFUSE bake of an Oren-Nayar surface over E/pi, for light arriving
+    at mu: the bake looks along the normal (t = 0), so it reads pi a + pi Ems (1 - E(1))
+    (1 - E(mu)) times the irradiance over pi (the base colour cancels against the
+    DIFFUSE colour it divides by). None where sigma is 0 (Lambert: 1)."""
+    if float(sigma) <= 0.0:
+        return None
+    e, e_avg, a = oren_nayar_albedo(sigma)
+    e_normal = np.pi * a  # E(1): G(1) = 0
+    ms = _oren_nayar_ms(rho, e_avg)
+    out = np.pi * a + ms[:, None] * (1.0 - e_normal) * (1.0 - e[None, :])
+    out.setflags(write=False)
+    return out
+
+
+def coat_transmittance(tint, weight, ior):
+    """(3, N): what a coat of Coat Tint ``tint``, Coat Weight ``weight`` and Coat IOR
+    ``ior`` lets through to the layers below, seen from mu (Cycles: tint^(1 / cos of the
+    refracted ray), mixed with 1 by the weight)."""
+    tint = np.clip(np.asarray(tint, np.float64).reshape(-1)[:3], 0.0, None)
+    w = float(np.clip(weight, 0.0, 1.0))
+    cos_t = np.sqrt(1.0 - (1.0 - MU_GRID ** 2) / (max(float(ior), 1.0) ** 2))
+    depth = 1.0 / cos_t
+    return (1.0 - w) + w * np.power(tint[:, None], depth[None, :])
+
+
+def principled_layers(base, roughness, ior, specular_level, specular_tint=(1.0, 1.0, 1.0),
+                      coat_weight=0.0, coat_roughness=0.03, coat_ior=1.5,
+                      coat_tint=(1.0, 1.0, 1.0), diffuse_roughness=0.0):
+    """The layer row of a dielectric Principled BSDF (metallic 0): its Coat over its
+    specular layer over its diffuse base (Lambert, or Oren-Nayar at Diffuse Roughness >
+    0); None where it is a plain Lambertian surface (no coat, Specular IOR Level 0, IOR
+    1, Diffuse Roughness 0), which traces as before.
+
+    Base: K = K_d(mu) (oren_nayar_bounce; 1 for Lambert) times the cosine-weighted mean
+    of the outgoing attenuation (1 - w Ec(mu)) T(mu) (1 - Es(mu)). Specular layer: S +=
+    Es(mu) (1 - w Ec(mu)) T(mu). Coat: S += w Ec(mu). Ec, Es: coat_table's E(mu) of the
+    coat (Coat IOR, Coat Roughness) and of the specular layer (principled_coat); T:
+    coat_transmittance. ``base``: the base colour (RGB; an image's mean)."""
+    spec = principled_coat(roughness, ior, specular_level, specular_tint)
+    w = float(np.clip(coat_weight, 0.0, 1.0))
+    sigma = float(np.clip(diffuse_roughness, 0.0, 1.0))
+    if spec is None and w <= 0.0 and sigma <= 0.0:
+        return None
+    es = np.zeros(_N) if spec is None else np.asarray(spec[COAT_E])
+    if w > 0.0:
+        c_ior = max(float(coat_ior), 1.0)
+        f0 = ((c_ior - 1.0) / (c_ior + 1.0)) ** 2
+        ec = np.zeros(_N) if f0 <= 0.0 else np.asarray(coat_table(
+            round(c_ior, 9), round(f0, 9), round(max(float(coat_roughness) ** 2, 1e-4), 9))[COAT_E])
+        through = (1.0 - w * ec)[None, :] * coat_transmittance(coat_tint, w, c_ior)
+    else:
+        ec = np.zeros(_N)
+        through = np.ones((3, _N))
+    k = oren_nayar_bounce(base, sigma) * _cosine_mean(through * (1.0 - es)[None, :])[:, None]
+    s = es[None, :] * through + (w * ec)[None, :]
+    return layer_row(k, s)
+
+
+def oren_nayar_row(rho, sigma):
+    """TraceScene.oren's row of an Oren-Nayar base: (sigma, pi Ems / (1 - E_avg)... per
+    channel), i.e. [sigma, m_r, m_g, m_b] with m = _oren_nayar_ms (rho its base colour,
+    an image's mean); None where sigma is 0."""
+    if float(sigma) <= 0.0:
+        return None
+    _, e_avg, _ = oren_nayar_albedo(sigma)
+    return np.concatenate([[float(np.clip(sigma, 0.0, 1.0))], _oren_nayar_ms(rho, e_avg)])
+
+
+def _oren_nayar_e(mu, a, b):
+    mu = np.clip(mu, 1e-6, 1.0)
+    sin = np.sqrt(1.0 - mu * mu)
+    g = sin * (np.arccos(mu) - 2.0 / 3.0 - sin * mu) + 2.0 / 3.0 * (sin / mu) * (1.0 - sin ** 3)
+    return np.pi * a + b * g
+
+
+def oren_nayar_redirect(rows, mu_l, mu_v, cos_lv):
+    """(k, 3): the weight that turns a cosine-distributed reflection into Cycles'
+    Oren-Nayar one, for light arriving from l (n.l = mu_l) leaving towards v (n.v = mu_v,
+    l.v = cos_lv), each (k,), on the rows (k, 4) of oren_nayar_row: pi f(v, l) / A(mu_l)
+    with A the closure's albedo at mu_l, so its mean over cosine-distributed v is 1 and
+    the photons' flux is unchanged on average while its direction follows the lobe
+    (more light back towards the source at high roughness)."""
+    sigma = rows[:, 0]
+    a = 1.0 / (np.pi + sigma * (np.pi / 2.0 - 2.0 / 3.0))
+    b = sigma * a
+    e_avg = np.pi * a + (2.0 * np.pi - 5.6) / 3.0 * b
+    t = cos_lv - mu_l * mu_v
+    t = np.where(t > 0.0, t / np.maximum(np.maximum(mu_l, mu_v), 1e-6), t)
+    e_l, e_v = _oren_nayar_e(mu_l, a, b), _oren_nayar_e(mu_v, a, b)
+    ms = rows[:, 1:4]
+    f = (np.pi * (a + b * t))[:, None] + ms * ((1.0 - e_v) * (1.0 - e_l))[:, None]
+    albedo = e_l[:, None] + ms * ((1.0 - e_avg) * (1.0 - e_l))[:, None]
+    return f / np.maximum(albedo, 1e-9)

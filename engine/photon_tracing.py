@@ -82,12 +82,23 @@ class TraceScene:
     # Alpha cutouts (engine/cutout.py's Cutout): every ray passes straight through a
     # triangle where it is transparent; None: every triangle is opaque.
     cutout: object = None
-    # The Principled coat (ggx.coat_table rows, (C, ggx.COAT_COLUMNS)) and tri_coat (T,)
-    # every triangle's row (-1: none). A photon hitting a coated triangle at incidence
-    # mu reflects base (1 - E_avg) + E(mu) (base: the albedo, texture applied),
-    # diffusely; None: every surface reflects its albedo.
+    # The Principled BSDF's layers (ggx layer rows, (C, 2, 3, N): its Coat, specular
+    # layer and Oren-Nayar base, ggx.principled_layers) and tri_coat (T,) every
+    # triangle's row (-1: none). A photon hitting a layered triangle at incidence mu
+    # reflects base K(mu) + S(mu) (base: the albedo, texture applied), diffusely;
+    # None: every surface reflects its albedo.
     coats: np.ndarray = None
     tri_coat: np.ndarray = None
+    # Where Cycles' DIFFUSE bake does not read E/pi (an Oren-Nayar base: it looks along
+    # the normal, ggx.oren_nayar_reading): (R, 3, N) the factor on a deposit arriving at
+    # mu, and tri_reading (T,) every triangle's row (-1: none).
+    readings: np.ndarray = None
+    tri_reading: np.ndarray = None
+    # Oren-Nayar bases (ggx.oren_nayar_row, (O, 4)) and tri_oren (T,) every triangle's
+    # row (-1: none): their diffuse reflections leave along Cycles' lobe
+    # (_oren_redirect) instead of the cosine.
+    oren: np.ndarray = None
+    tri_oren: np.ndarray = None
     # (T,) the object of every triangle (an index into object_names), for light linking
     # (lights.link_masks); None: one object.
     tri_object: np.ndarray = None
@@ -241,11 +252,6 @@ def _hit_table(scene):
     g1 = (d11[:, None] * e0 - d01[:, None] * e1) / den
     g2 = (d00[:, None] * e1 - d01[:, None] * e0) / den
     albedo = np.ascontiguousarray(np.asarray(scene.tri_albedo, dtype=np.float64).reshape(-1, 3))
-    if scene.coats is not None:
-        # The base under a coat gets 1 - E_avg of the light (_coated adds the coat).
-        row = np.asarray(scene.tri_coat)
-        coated = row >= 0
-        albedo[coated] *= 1.0 - np.asarray(scene.coats)[row[coated], _ggx.COAT_AVG][:, None]
     uv = np.asarray(scene.tri_lightmap_uv, dtype=np.float64).reshape(-1, 3, 2)
     table = _HitTable(
         normal=np.ascontiguousarray(np.asarray(scene.tri_normals, dtype=np.float64).reshape(-1, 3)),
@@ -309,16 +315,20 @@ def _albedo(scene, tri, p, table, cos_in=None):
 
 
 def _coated(scene, tri, p, table, cos_in, albedo):
-    """_albedo where some triangles have a Principled coat (TraceScene.coats): the
-    base, texture applied, times 1 - E_avg (in the hit table), plus the coat's E(mu) at
-    the incidence mu = |cos_in| (linear on ggx.MU_GRID); Russian roulette on that."""
+    """_albedo where some triangles have Principled layers (TraceScene.coats): the
+    base, texture applied, times K(mu) plus S(mu) at the incidence mu = |cos_in|
+    (linear on ggx.MU_GRID); Russian roulette on that."""
     if scene.tri_texture is not None and scene.textures:
         albedo, _ = _textured(scene, tri, p, table, albedo)
+    else:
+        albedo = np.array(albedo, dtype=np.float64)
     row = np.asarray(scene.tri_coat).take(tri)
     c = np.flatnonzero(row >= 0)
     if c.size:
-        albedo[c] += _ggx.coat_lookup(np.asarray(scene.coats), row.take(c),
-                                      np.abs(cos_in.take(c)))[:, None]
+        k, s = _ggx.layer_lookup(np.asarray(scene.coats), row.take(c), np.abs(cos_in.take(c)))
+        k *= albedo[c]
+        k += s
+        albedo[c] = k
     survive = np.maximum(np.maximum(albedo[:, 0], albedo[:, 1]), albedo[:, 2])
     return albedo, np.minimum(1.0, survive, out=survive)
 
@@ -578,6 +588,14 @@ def _trace_chunk(scene, origins, directions, flux, max_bounces, store_first_hit,
                 uv = uvt[:, 0:2] + b1[:, None] * uvt[:, 2:4]
                 uv += b2[:, None] * uvt[:, 4:6]
                 fl_dep = _rows(flux, dep)
+                if scene.readings is not None:
+                    # What Cycles' DIFFUSE bake reads of this light (an Oren-Nayar base).
+                    rr = np.asarray(scene.tri_reading).take(tri_dep)
+                    m = np.flatnonzero(rr >= 0)
+                    if m.size:
+                        r, _ = _ggx.layer_lookup(np.asarray(scene.readings), rr.take(m),
+                                                 -cos_in.take(dep).take(m))
+                        fl_dep[m] *= r
                 if cutout is not None:
                     # Only a share a (the opacity) of the photons arriving at a cut-out
                     # surface stop there; weighted 1/a they estimate the irradiance of
@@ -673,7 +691,12 @@ def _trace_chunk(scene, origins, directions, flux, max_bounces, store_first_hit,
         half_a = half_a.take(live)
         old_dirs = _rows(directions, live) if through is not None else None
         incoming = _rows(directions, live) if scene.tri_normal_map is not None else None
+        arriving = _rows(directions, live) if scene.oren is not None else None
         directions = _lights.cosine_hemisphere(side, rng)
+        if arriving is not None:
+            _oren_redirect(scene, tri.take(live), arriving, side, directions, flux,
+                           None if glossy is None else glossy.take(live),
+                           None if through is None else through.take(live))
         if glossy is not None:
             pick = np.flatnonzero(glossy.take(live))
             if pick.size:
@@ -690,6 +713,28 @@ def _trace_chunk(scene, origins, directions, flux, max_bounces, store_first_hit,
         origins = side * eps
         origins += _rows(p, live)
         bounces += 1
+
+
+def _oren_redirect(scene, tri, arriving, side, directions, flux, glossy, through):
+    """The diffuse reflections off Oren-Nayar triangles (TraceScene.oren), in place:
+    the flux of each cosine-sampled direction times ggx.oren_nayar_redirect, so the
+    light leaves as Cycles' lobe sends it (its mean is 1: the bounce's energy stays the
+    layer row's)."""
+    rows = np.asarray(scene.tri_oren).take(tri)
+    keep = rows >= 0
+    if glossy is not None:
+        keep &= ~glossy
+    if through is not None:
+        keep &= ~through
+    k = np.flatnonzero(keep)
+    if not k.size:
+        return
+    l = -_rows(arriving, k)
+    n = _rows(side, k)
+    v = _rows(directions, k)
+    w = _ggx.oren_nayar_redirect(_rows(np.asarray(scene.oren), rows.take(k)),
+                                 np.abs(_dot(l, n)), _dot(v, n), _dot(l, v))
+    flux[k] *= w
 
 
 def _bent_bounce(scene, table, tri, p, incoming, side, flux, facing, glossy, through):
@@ -1125,8 +1170,9 @@ def direct_lighting(scene, lights, emitters, points, normals, samples, seed,
     ``point_objects``: (m,) the object (TraceScene.object_names index) of every point,
     where a light's light linking names its receivers (a point of another object gets
     nothing from it); its blockers and Shadow off choose what stops its shadow rays.
-    ``weight(source, points)`` -> (m,): a factor on each source's light per point (the
-    normal maps' shadowing term), or None."""
+    ``weight(source, points)`` -> (m,) or (m, 3): a factor on each source's light per
+    point (the normal maps' shadowing term, what Cycles' bake reads of an Oren-Nayar
+    surface), or None."""
     p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     n = np.asarray(normals, dtype=np.float64).reshape(-1, 3)
     eps = EPS_RELATIVE * float(scene.scene_radius)
@@ -1141,7 +1187,7 @@ def direct_lighting(scene, lights, emitters, points, normals, samples, seed,
         factor = None if weight is None else weight(source, p)
         if masks is None:
             e = _adaptive(irradiance, source, origins, n, visible, rng, samples)
-            out += e if factor is None else e * factor[:, None]
+            out += e if factor is None else e * _per_channel(factor)
             continue
         receive, block = masks
         rows = np.arange(p.shape[0]) if point_objects is None else \
@@ -1149,8 +1195,14 @@ def direct_lighting(scene, lights, emitters, points, normals, samples, seed,
         if rows.size:
             e = _adaptive(irradiance, source, origins[rows], n[rows],
                           make_linked_visibility(scene, block), rng, samples)
-            out[rows] += e if factor is None else e * factor[rows, None]
+            out[rows] += e if factor is None else e * _per_channel(factor[rows])
     return out
+
+
+def _per_channel(factor):
+    """A direct-term weight (m,) or (m, 3) as (m, 1) or (m, 3)."""
+    factor = np.asarray(factor, np.float64)
+    return factor[:, None] if factor.ndim == 1 else factor
 
 
 # The direct term's adaptive sampling: two independent estimates of samples / 2 each;

@@ -592,7 +592,7 @@ def environment_irradiance(env, points, normals, visible, rng, samples=16, cosin
     (Veach's multi-sample MIS, as Cycles combines its BSDF and map sampling): a share
     ``map_share`` of the directions drawn from the map (luminance x solid angle), the
     rest cosine-weighted about the normal; each contributes L f / (n_map pdf_map + n_cos pdf_cos) where the ray to
-    the sky is unoccluded, f = max(0, n.w), or ``cosine(idx, look)`` -> (k,) for point
+    the sky is unoccluded, f = max(0, n.w), or ``cosine(idx, look)`` -> (k,) or (k, 3) for point
     ``idx`` towards ``look`` (a normal-mapped texel's: bake_gather._bent_cosine). A
     smooth sky then costs its cosine samples no variance (the map's alone: 32 % a texel
     at 16 samples under a uniform World), a sun in the map its map samples."""
@@ -617,12 +617,13 @@ def environment_irradiance(env, points, normals, visible, rng, samples=16, cosin
         k, pdf_m = sampler.pdf(look)
         cos_n = np.clip(np.einsum("ij,ij->i", look, n[idx]), 0, None)
         f = cos_n if cosine is None else cosine(idx, look)
-        w = f / (n_map * pdf_m + n_cos * cos_n / np.pi)
+        f = f[:, None] if np.ndim(f) == 1 else f  # (k, 1), or per channel (k, 3)
+        w = f / (n_map * pdf_m + n_cos * cos_n / np.pi)[:, None]
         vis = np.zeros(idx.size, dtype=bool)
-        act = (w > 0) & np.isfinite(w)
+        act = (w.max(axis=1) > 0) & np.isfinite(w).all(axis=1)
         if act.any():
             vis[act] = visible(p[idx][act], look[act], np.full(int(act.sum()), np.inf))
-        contrib = rad[k] * np.where(vis, w, 0.0)[:, None]
+        contrib = rad[k] * np.where(vis[:, None], w, 0.0)
         sums = np.zeros((count, 3))
         for c in range(3):
             sums[:, c] = np.bincount(idx - block.start, weights=contrib[:, c], minlength=count)

@@ -664,20 +664,68 @@ def read_brdf(material, info, warnings):
     return Brdf("DIFFUSE", color)
 
 
-def _coat(info, brdf):
-    """A Principled BSDF's dielectric specular layer (Specular IOR Level > 0, Blender's
-    default 0.5) reflects light the base colour alone does not: Cycles reflects E(mu)
-    of the light arriving at incidence mu off the layer and attenuates the base by the
-    layer's albedo on the outgoing side, base (1 - E_avg) of any light. The photons of
-    a DIFFUSE bake bounce diffusely with that albedo per hit (MaterialInfo.coat, a
-    ggx.coat_table row; photon_tracing applies it).
-    Metals and glass keep their base colour (they are named in the warnings)."""
+def _coat(info, brdf, material=None, warnings=None):
+    """A Principled BSDF's layers reflect light the base colour alone does not, and
+    an Oren-Nayar base less: Cycles reflects Ec(mu) of the light arriving at incidence
+    mu off its Coat and Es(mu) off its specular layer (Specular IOR Level > 0, Blender's
+    default 0.5), attenuates what lies below by those layers' albedo (and the Coat Tint)
+    on the outgoing side, and its Oren-Nayar base (Diffuse Roughness > 0; a Diffuse
+    BSDF's Roughness) reflects E(mu) plus its compensation term. The photons of a
+    DIFFUSE bake bounce diffusely with that albedo per hit (MaterialInfo.coat, a
+    ggx.principled_layers row; photon_tracing applies it), and an Oren-Nayar surface's
+    own lightmap is what Cycles' DIFFUSE bake reads of it (MaterialInfo.reading,
+    ggx.oren_nayar_reading). Metals and glass keep their base colour (they are named in
+    the warnings); Sheen, Subsurface and Thin Film are named and left out."""
     from ..engine import ggx
 
-    if brdf.kind != "PRINCIPLED" or brdf.metallic > 0 or info.transmission > 0:
+    if info.transmission > 0:
         return
-    info.coat = ggx.principled_coat(brdf.roughness, brdf.ior, brdf.specular_level,
-                                    brdf.specular_tint)
+    shader = None
+    if material is not None:
+        from .material import original_surface_shader
+        shader = original_surface_shader(material)
+    rho = tuple(float(v) for v in brdf.color)
+    if brdf.kind == "DIFFUSE":
+        if shader is None or shader.type != "BSDF_DIFFUSE":
+            return
+        sigma = _scalar(shader, "Roughness", 0.0, warnings, material)
+        if sigma > 0:
+            info.coat = ggx.principled_layers(rho, 1.0, 1.0, 0.0, diffuse_roughness=sigma)
+            info.reading = ggx.oren_nayar_reading(rho, sigma)
+            info.oren = ggx.oren_nayar_row(rho, sigma)
+        return
+    if brdf.kind != "PRINCIPLED" or brdf.metallic > 0:
+        return
+    extra = {}
+    if shader is not None and shader.type == "BSDF_PRINCIPLED":
+        def value(name, default):
+            return _scalar(shader, name, default, warnings, material) \
+                if shader.inputs.get(name) is not None else default
+        tint = shader.inputs.get("Coat Tint")
+        extra = dict(
+            coat_weight=value("Coat Weight", 0.0), coat_roughness=value("Coat Roughness", 0.03),
+            coat_ior=value("Coat IOR", 1.5),
+            coat_tint=tuple(tint.default_value[:3]) if tint is not None else (1.0, 1.0, 1.0),
+            diffuse_roughness=value("Diffuse Roughness", 0.0))
+        if tint is not None and tint.is_linked and extra["coat_weight"] > 0:
+            warnings.add(f"Material '{material.name}': its Coat Tint is linked to a node; "
+                         "the bake uses the socket's own colour")
+        left = [name for name, socket in (("Sheen", "Sheen Weight"),
+                                          ("Subsurface", "Subsurface Weight"),
+                                          ("Thin Film", "Thin Film Thickness"))
+                if shader.inputs.get(socket) is not None
+                and (shader.inputs[socket].is_linked or shader.inputs[socket].default_value > 0)]
+        if left:
+            warnings.add(f"Material '{material.name}': its {', '.join(left)} "
+                         f"{'is' if len(left) == 1 else 'are'} not followed: photons "
+                         "bounce off it as off the base and coat alone (Cycles' bake of "
+                         "it differs by up to ~10 %)")
+    info.coat = ggx.principled_layers(rho, brdf.roughness, brdf.ior, brdf.specular_level,
+                                      brdf.specular_tint, **extra)
+    sigma = float(np.clip(extra.get("diffuse_roughness", 0.0), 0.0, 1.0))
+    if sigma > 0:
+        info.reading = ggx.oren_nayar_reading(rho, sigma)
+        info.oren = ggx.oren_nayar_row(rho, sigma)
 
 
 def _transport(brdf, info):
@@ -727,7 +775,7 @@ class MaterialTable:
             if self.view:
                 info.brdf = brdf
             else:
-                _coat(info, brdf)
+                _coat(info, brdf, material, self.warnings)
             # (a VIEW bake without a camera traces as DIFFUSE does: the same lobes)
             info.transport = _transport(brdf, info)
             self.infos.append(info)

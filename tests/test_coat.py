@@ -76,7 +76,7 @@ SUN = 2.0        # W/m^2 on a plane facing the sun
 RADIUS = 0.75    # the sun's disc (scene radius): covers the 1 x 1 plane's shadow at any angle
 
 
-def _probe_scene(base, roughness, tracer="AUTO", texture=False):
+def _probe_scene(base, roughness, tracer="AUTO", texture=False, layers=None, reading=None):
     """A 1 x 1 m coated plane at z = 0 (not baked) inside a closed 4 m box of albedo 0
     that receives everything it reflects (baked, one texel per triangle), as the
     Cycles probe of benchmarks/coat_albedo.py."""
@@ -88,9 +88,14 @@ def _probe_scene(base, roughness, tracer="AUTO", texture=False):
     scene.tracer = tracer
     scene.tri_albedo[-2:] = 1.0 if texture else base
     scene.tri_image[-2:] = -1
-    scene.coats = np.asarray(ggx.principled_coat(roughness, 1.5, 0.5))[None, :]
+    if layers is None:
+        layers = ggx.principled_layers((base,) * 3, roughness, 1.5, 0.5)
+    scene.coats = np.asarray(layers)[None]
     scene.tri_coat = np.full(len(faces), -1, np.int64)
     scene.tri_coat[-2:] = 0
+    if reading is not None:  # the plane's own reading (it is not baked here: a no-op)
+        scene.readings = np.asarray(ggx.layer_row(reading, 0.0))[None]
+        scene.tri_reading = scene.tri_coat.copy()
     if texture:
         scene.textures = [np.full((2, 2, 3), base, np.float32)]
         scene.tri_texture = np.full(len(faces), -1, np.int32)
@@ -192,7 +197,8 @@ def test_only_a_dielectric_principled_layer_is_a_coat():
         default, scenes.make_material("Lambert", 0.7),
         scenes.make_material("Diffuse", 0.7, shader="DIFFUSE"),
         _principled("Chrome", Metallic=1.0), _principled("Glass", **{"Transmission Weight": 1.0}))}
-    np.testing.assert_array_equal(rows["Default"].coat, ggx.principled_coat(0.5, 1.5, 0.5))
+    np.testing.assert_array_equal(rows["Default"].coat,
+                                  ggx.principled_layers((0.8,) * 3, 0.5, 1.5, 0.5))
     assert rows["Default"].albedo == pytest.approx((0.8, 0.8, 0.8))  # the base, unfolded
     for name in ("Lambert", "Diffuse", "Chrome", "Glass"):
         assert rows[name].coat is None, name
@@ -200,4 +206,188 @@ def test_only_a_dielectric_principled_layer_is_a_coat():
     assert bake_run._coats(lambert, np.array([0, 1, 1])) == {}
     coats = bake_run._coats([rows["Lambert"], rows["Default"]], np.array([0, 1, 1, 0]))
     np.testing.assert_array_equal(coats["tri_coat"], [-1, 0, 0, -1])
-    assert coats["coats"].shape == (1, ggx.COAT_COLUMNS)
+    assert coats["coats"].shape == (1, 2, 3, ggx.MU_GRID.size)
+
+
+# --------------------------------------------------------------------------------------
+# The Coat and the Oren-Nayar base (Diffuse Roughness), session 15
+
+LAYERED = {
+    # name: (Principled inputs beyond base / Roughness 1 / Specular IOR Level 0, layers)
+    "coat": ({"Coat Weight": 1.0, "Coat Roughness": 0.3},
+             dict(coat_weight=1.0, coat_roughness=0.3)),
+    "coat+specular": ({"Coat Weight": 1.0, "Coat Roughness": 0.3, "Specular IOR Level": 0.5},
+                      dict(coat_weight=1.0, coat_roughness=0.3)),
+    "oren-nayar": ({"Diffuse Roughness": 1.0}, dict(diffuse_roughness=1.0)),
+}
+
+
+@pytest.mark.parametrize("case", sorted(LAYERED))
+@pytest.mark.parametrize("base", [0.0, 0.5])
+def test_layered_albedo_per_incidence_matches_cycles(case, base):
+    """The single-bounce albedo of a Principled plane with a Coat (roughness 0.3), a Coat
+    over the specular layer, or an Oren-Nayar base (Diffuse Roughness 1), against
+    Cycles' own (the box probe of benchmarks/coat_albedo.py, two seeds of 256 samples).
+    Before session 15 the bounce ignored the Coat and the Diffuse Roughness: the Coat
+    alone (base 0) reflected nothing instead of Cycles' 0.040-0.155, and the
+    Oren-Nayar plane (base 0.5) reflected 0.5 where Cycles reflects 0.414 at 0 degrees.
+
+    Tolerance: 1.5 % of Cycles' value plus 4 standard errors, as for the specular layer
+    above (the coat's E(mu) is the same table at the coat's IOR and roughness; at 70
+    degrees the model and Cycles differ by 1.7 % of the coat alone, 0.003 absolute, so
+    the base-0 coat cases add 0.004 absolute), at 0, 45 and 70 degrees (at 85 a
+    roughness-0.3 lobe lights few box texels: Cycles' two seeds differ by 0.04)."""
+    inputs, layers = LAYERED[case]
+    level = inputs.get("Specular IOR Level", 0.0)
+    inputs = {k: v for k, v in inputs.items() if k != "Specular IOR Level"}
+    if case == "oren-nayar" and base == 0.0:
+        pytest.skip("a black Oren-Nayar base reflects nothing")
+    coat = _coat_benchmark()
+    row = ggx.principled_layers((base,) * 3, 1.0, 1.5, level, **layers)
+    scene = _probe_scene(base, 1.0, layers=row)
+    for theta in ANGLES[:3]:
+        ref, ref_sd, _ = coat.cycles_albedo(theta, base, 1.0, level, inputs=inputs)
+        ours, sd, _ = _tracer_albedo(scene, theta, 400_000)
+        tol = 0.015 * ref + 4 * math.hypot(sd, ref_sd) + (0.004 if base == 0.0 else 0.0)
+        print(f"{case} base {base} theta {theta:.0f}: ours {ours:.4f} Cycles {ref:.4f}")
+        assert abs(ours - ref) < tol, (case, theta, base, ours, ref, tol)
+
+
+def _own_reading(theta, base, sigma, samples=64):
+    """Cycles' DIFFUSE DIRECT bake of the probe plane (Diffuse Roughness ``sigma``) under
+    the sun at theta, over E/pi = cos(theta)/pi: the factor its bake reads."""
+    from devkit.cycles_bake import cycles_bake
+    coat = _coat_benchmark()
+    _, plane = coat.build_probe(theta, base, 1.0, 0.0, 4, {"Diffuse Roughness": sigma})
+    mesh = plane.data
+    uv = mesh.uv_layers.new(name="Own")
+    for loop in mesh.loops:
+        v = mesh.vertices[loop.vertex_index].co
+        uv.data[loop.index].uv = (v.x + 0.5, v.y + 0.5)
+    rgb, covered = cycles_bake([plane], "Own", 8, 8, samples=samples, pass_filter=("DIRECT",))
+    return float(rgb[covered].mean()) / (math.cos(math.radians(theta)) / math.pi)
+
+
+@pytest.mark.usefixtures("fresh_blender_scene")
+@pytest.mark.parametrize("base,sigma", [(0.5, 1.0), (0.8, 0.5)])
+def test_oren_nayar_reading_matches_cycles_bake(base, sigma):
+    """What Cycles' DIFFUSE bake reads of an Oren-Nayar plane over E/pi (it looks along
+    the normal): 0.844 / 0.832 / 0.805 at 0 / 45 / 70 degrees for base 0.5 and Diffuse
+    Roughness 1, where the bake held 1 before session 15. A sun is exact (no sampling
+    noise in the direct term of a delta light, one texel the same as the next), so the
+    model (ggx.oren_nayar_reading, linear on MU_GRID) must agree within 0.3 %: its
+    interpolation between the 32 grid cosines moves it by < 1e-3."""
+    reading = ggx.oren_nayar_reading((base,) * 3, sigma)
+    for theta in (0.0, 45.0, 70.0):
+        ref = _own_reading(theta, base, sigma)
+        ours = float(np.interp(math.cos(math.radians(theta)), ggx.MU_GRID, reading[0]))
+        print(f"base {base} sigma {sigma} theta {theta:.0f}: ours {ours:.4f} Cycles {ref:.4f}")
+        assert ours == pytest.approx(ref, rel=3e-3), (theta, ours, ref)
+
+
+def test_layers_reduce_to_the_specular_layer_alone():
+    """No Coat, Diffuse Roughness 0: the layer row is the specular layer's model,
+    base (1 - E_avg) + E(mu), exactly; a Lambertian Principled has none."""
+    row = ggx.principled_layers((0.5,) * 3, 0.5, 1.5, 0.5)
+    spec = ggx.principled_coat(0.5, 1.5, 0.5)
+    np.testing.assert_allclose(row[ggx.LAYER_K], 1.0 - spec[ggx.COAT_AVG], rtol=0, atol=2e-3)
+    np.testing.assert_allclose(row[ggx.LAYER_S], np.broadcast_to(spec[ggx.COAT_E], (3, 32)))
+    assert ggx.principled_layers((0.5,) * 3, 1.0, 1.5, 0.0) is None
+
+
+def test_a_white_oren_nayar_base_keeps_all_the_light():
+    """Cycles' compensation term makes a white Oren-Nayar surface reflect everything at
+    every incidence (1e-9: the formula is exact for rho = 1); a grey one less than
+    Lambert's (0.414 at normal incidence for 0.5 at roughness 1)."""
+    k = ggx.oren_nayar_bounce((1.0, 1.0, 1.0), 1.0)
+    np.testing.assert_allclose(k, 1.0, atol=1e-9)
+    assert 0.5 * ggx.oren_nayar_bounce((0.5,) * 3, 1.0)[0, -1] == pytest.approx(0.4138, abs=1e-3)
+
+
+def _layered_room(lighting, setup, samples=256):
+    """The closed room of tests/support (walls Principled, base 0.6), its wall material
+    changed by ``setup(room)``, lit by a 0.5 m area light under the ceiling; Cycles' bake
+    of the room (64 bounces: albedo 0.6 loses < 1e-14 beyond) then ours, 1M photons,
+    48^2, through the same layout. Returns (energy ratio, relative RMSE, warnings)."""
+    from devkit.cycles_bake import cycles_bake
+    from support import bake_helpers as bh
+    room, block = bh.closed_room(albedo=0.6)
+    setup(room)
+    bh.make_light("AREA", location=(-0.3, -0.2, 1.9), power=200.0, size=0.5)
+    objects = [room, block]
+    bh.configure(resolution=48, uv_source="GENERATE")
+    bh.select_only(objects)
+    assert bpy.ops.photon_gather.unwrap() == {"FINISHED"}
+    passes = ("DIRECT", "INDIRECT") if lighting == "FULL" else ("INDIRECT",)
+    ref, covered = cycles_bake([room], "PhotonLightmap", 48, 48, samples=samples,
+                               pass_filter=passes, diffuse_bounces=64, max_bounces=64)
+    bh.configure(uv_source="EXISTING", photons=1_000_000, keep_debug_maps=True,
+                 lighting=lighting, seed=1)
+    bh.select_only(objects)
+    job = bh.run_job(objects=objects)
+    ratio, rmse, n = bh.room_agreement(room, ref, covered)
+    assert n > 400, n
+    return ratio, rmse, set(job.warnings)
+
+
+def _walls(room, **inputs):
+    p = room.data.materials[0].node_tree.nodes["Principled BSDF"]
+    for name, value in inputs.items():
+        p.inputs[name].default_value = value
+
+
+@pytest.mark.usefixtures("fresh_blender_scene")
+@pytest.mark.parametrize("case", ["coat", "oren-nayar", "diffuse-bsdf"])
+def test_layered_room_matches_cycles(case):
+    """A closed room whose walls carry a Coat (Coat Weight 1, Blender's Coat Roughness
+    0.03), an Oren-Nayar base (Diffuse Roughness 1), or a coloured Diffuse BSDF of
+    Roughness 0.7 (FULL), against Cycles. Before session 15 (the walls baked as
+    Lambertian of their base colour, read as E/pi): energy 0.929 / 1.505 / 1.235, RMSE
+    14.0 % / 51.9 % / 24.9 %; now (`/tmp` probe of the same scenes, 2026-12-17): 1.009 /
+    0.995 / 1.001, RMSE 11.9 % / 5.8 % / 2.7 % (the Lambertian room
+    4.8 % INDIRECT, 3.1 % FULL: the Coat's sharp reflections of the lamp are noisy in
+    Cycles' 256 samples and leave our bounce cosine-distributed).
+
+    Tolerance: energy within 2.5 % (issue 9's 2 % plus the photons' and Cycles' noise on
+    474 texels, ~0.5 %); RMSE below 1.5x what was measured (the noise of one seed)."""
+    setups = {
+        "coat": ("INDIRECT", lambda room: _walls(room, **{"Coat Weight": 1.0}), 0.18),
+        "oren-nayar": ("INDIRECT", lambda room: _walls(room, **{"Diffuse Roughness": 1.0}),
+                       0.09),
+        "diffuse-bsdf": ("FULL", _diffuse_bsdf_walls, 0.045),
+    }
+    lighting, setup, rmse_bound = setups[case]
+    ratio, rmse, warnings = _layered_room(lighting, setup)
+    print(f"{case}: energy {ratio:.4f}, RMSE {rmse:.3f}")
+    assert ratio == pytest.approx(1.0, abs=0.025), case
+    assert rmse < rmse_bound, case
+
+
+def _diffuse_bsdf_walls(room):
+    from devkit import scenes
+    mat = scenes.make_material("Wall", (0.8, 0.5, 0.3), "DIFFUSE")
+    next(n for n in mat.node_tree.nodes if n.type == "BSDF_DIFFUSE").inputs["Roughness"] \
+        .default_value = 0.7
+    room.data.materials[0] = mat
+
+
+@pytest.mark.usefixtures("fresh_blender_scene")
+def test_layers_the_bake_does_not_follow_are_named():
+    """Sheen, Subsurface and Thin Film change Cycles' bake (a closed room, walls base 0.6,
+    each at weight 1 / 500 nm: energy 0.90 / 1.10 / 1.09 of Cycles', `/tmp` probe,
+    2026-12-17); the bake names them, once per material, and bakes the rest."""
+    table = shaders.MaterialTable(set())
+    sheen = _principled("Velvet", **{"Sheen Weight": 1.0, "Subsurface Weight": 0.5})
+    film = _principled("Film", **{"Thin Film Thickness": 500.0})
+    plain = _principled("Plain")
+    for m in (sheen, film, plain):
+        table.index(m)
+    text = " | ".join(sorted(table.warnings))
+    assert "'Velvet': its Sheen, Subsurface are not followed" in text, text
+    assert "'Film': its Thin Film is not followed" in text, text
+    assert "'Plain'" not in text, text
+    # The Coat and Diffuse Roughness are followed, not named.
+    coated = _principled("Varnish", **{"Coat Weight": 1.0, "Diffuse Roughness": 0.5})
+    info = table.infos[table.index(coated)]
+    assert info.coat is not None and info.reading is not None and info.oren is not None
+    assert "Varnish" not in " | ".join(table.warnings)
