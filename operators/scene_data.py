@@ -493,66 +493,91 @@ def is_portal(light):
 
 
 def read_lights(view_layer, warnings, portals=False):
-    """Every visible light object as the engine's ``lights.Light``; light portals are
-    left out (they emit nothing), or with ``portals`` only they are read."""
-    from ..engine.lights import Light
-
+    """Every visible light as the engine's ``lights.Light``: the view layer's light
+    objects, then the lights Cycles renders inside instances (a lamp asset's collection
+    instanced by an Empty, particle and Geometry Nodes instances of a light object),
+    named "instancer/light" ("#2", "#3"... for more instances of one), in the
+    depsgraph's order; light portals are left out (they emit nothing), or with
+    ``portals`` only they are read."""
     result = []
     for ob in view_layer.objects:
         if ob.type != "LIGHT" or not ob.visible_get():
             continue
         if is_portal(ob.data) != bool(portals):
             continue
-        light = ob.data
-        linking = getattr(ob, "light_linking", None)
-        matrix = np.array(ob.matrix_world, dtype=np.float64)
-        scale = np.linalg.norm(matrix[:3, :3], axis=0)
-        rotation = matrix.copy()
-        rotation[:3, :3] = matrix[:3, :3] / np.where(scale > 0, scale, 1.0)
-        factor, profile = light_node_factor(ob.name, light, warnings)
-        power = _light_color(light) * light.energy * factor
-        if not getattr(ob, "visible_diffuse", True):
-            # Cycles: such a light lights no diffuse surface (direct and indirect light
-            # of a diffuse bake both 0, measured): it only shows in glossy reflections.
-            if power.max() > 0:
-                warnings.add(f"Light '{ob.name}' is invisible to diffuse rays (Object > "
-                             "Visibility), so it lights no diffuse surface in Cycles: it is "
-                             "left out of the lightmaps")
-            power = power * 0.0
-        if profile is not None and light.type == "SUN":
-            # A sun has one direction, its axis (the profile's nadir in its frame).
-            warnings.add(f"Light '{ob.name}': an IES profile on a sun scales it by the "
-                         "profile's value along its axis")
-            power = power * float(ies_mod.evaluate(profile, np.array([[0.0, 0.0, -1.0]]))[0])
-            profile = None
-        size = size_y = 0.0
-        shape = "SQUARE"
-        if light.type == "AREA":
-            shape = light.shape
-            size = light.size * scale[0]
-            size_y = (light.size_y if shape in ("RECTANGLE", "ELLIPSE") else light.size) * scale[1]
-            if not getattr(light, "normalize", True):
-                area = size * size_y * (np.pi / 4 if shape in ("DISK", "ELLIPSE") else 1.0)
-                power = power * area
-        if light.type == "SPOT" and getattr(light, "use_square", False):
-            warnings.add(f"Light '{ob.name}': square spot cone is baked as a round cone")
-        result.append(Light(
-            name=ob.name, kind=light.type,
-            color_power=tuple(float(v) for v in power),
-            matrix_world=tuple(float(v) for v in rotation.reshape(-1)),
-            radius=float(getattr(light, "shadow_soft_size", 0.0)) if light.type in ("POINT", "SPOT") else 0.0,
-            spot_size=float(getattr(light, "spot_size", 0.0)),
-            spot_blend=float(getattr(light, "spot_blend", 0.0)),
-            shape=shape, size=float(size), size_y=float(size_y),
-            angle=float(getattr(light, "angle", 0.0)),
-            spread=float(light.spread) if light.type == "AREA" else np.pi,
-            soft_falloff=bool(getattr(light, "use_soft_falloff", True))
-            if light.type in ("POINT", "SPOT") else False,
-            shadow=bool(getattr(light, "use_shadow", True)),
-            profile=profile,
-            receivers=_link_spec(getattr(linking, "receiver_collection", None)),
-            blockers=_link_spec(getattr(linking, "blocker_collection", None))))
+        result.append(_light(ob, ob, ob.name, np.array(ob.matrix_world, dtype=np.float64),
+                             warnings))
+    depsgraph = getattr(view_layer, "depsgraph", None)
+    counts = {}
+    for inst in (depsgraph.object_instances if depsgraph is not None else ()):
+        obj = inst.object
+        if not inst.is_instance or obj.type != "LIGHT" or is_portal(obj.data) != bool(portals):
+            continue
+        original = obj.original
+        parent = inst.parent.original if inst.parent is not None else None
+        name = original.name if parent is None else f"{parent.name}/{original.name}"
+        counts[name] = counts.get(name, 0) + 1
+        if counts[name] > 1:
+            name = f"{name}#{counts[name]}"
+        result.append(_light(obj, original, name,
+                             np.array(inst.matrix_world, dtype=np.float64), warnings))
     return result
+
+
+def _light(ob, original, name, matrix, warnings):
+    """``read_lights``' Light of the light object ``ob`` (evaluated or not; its data
+    read from it) placed at ``matrix``; ``original``: the object whose visibility and
+    light linking Cycles follows; ``name``: the Light's name."""
+    from ..engine.lights import Light
+
+    light = ob.data
+    linking = getattr(original, "light_linking", None)
+    scale = np.linalg.norm(matrix[:3, :3], axis=0)
+    rotation = matrix.copy()
+    rotation[:3, :3] = matrix[:3, :3] / np.where(scale > 0, scale, 1.0)
+    factor, profile = light_node_factor(name, light, warnings)
+    power = _light_color(light) * light.energy * factor
+    if not getattr(original, "visible_diffuse", True):
+        # Cycles: such a light lights no diffuse surface (direct and indirect light
+        # of a diffuse bake both 0, measured): it only shows in glossy reflections.
+        if power.max() > 0:
+            warnings.add(f"Light '{name}' is invisible to diffuse rays (Object > "
+                         "Visibility), so it lights no diffuse surface in Cycles: it is "
+                         "left out of the lightmaps")
+        power = power * 0.0
+    if profile is not None and light.type == "SUN":
+        # A sun has one direction, its axis (the profile's nadir in its frame).
+        warnings.add(f"Light '{name}': an IES profile on a sun scales it by the "
+                     "profile's value along its axis")
+        power = power * float(ies_mod.evaluate(profile, np.array([[0.0, 0.0, -1.0]]))[0])
+        profile = None
+    size = size_y = 0.0
+    shape = "SQUARE"
+    if light.type == "AREA":
+        shape = light.shape
+        size = light.size * scale[0]
+        size_y = (light.size_y if shape in ("RECTANGLE", "ELLIPSE") else light.size) * scale[1]
+        if not getattr(light, "normalize", True):
+            area = size * size_y * (np.pi / 4 if shape in ("DISK", "ELLIPSE") else 1.0)
+            power = power * area
+    if light.type == "SPOT" and getattr(light, "use_square", False):
+        warnings.add(f"Light '{name}': square spot cone is baked as a round cone")
+    return Light(
+        name=name, kind=light.type,
+        color_power=tuple(float(v) for v in power),
+        matrix_world=tuple(float(v) for v in rotation.reshape(-1)),
+        radius=float(getattr(light, "shadow_soft_size", 0.0)) if light.type in ("POINT", "SPOT") else 0.0,
+        spot_size=float(getattr(light, "spot_size", 0.0)),
+        spot_blend=float(getattr(light, "spot_blend", 0.0)),
+        shape=shape, size=float(size), size_y=float(size_y),
+        angle=float(getattr(light, "angle", 0.0)),
+        spread=float(light.spread) if light.type == "AREA" else np.pi,
+        soft_falloff=bool(getattr(light, "use_soft_falloff", True))
+        if light.type in ("POINT", "SPOT") else False,
+        shadow=bool(getattr(light, "use_shadow", True)),
+        profile=profile,
+        receivers=_link_spec(getattr(linking, "receiver_collection", None)),
+        blockers=_link_spec(getattr(linking, "blocker_collection", None)))
 
 
 def world_emits(scene):

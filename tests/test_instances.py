@@ -298,3 +298,54 @@ def test_an_object_invisible_to_diffuse_and_shadow_rays_is_left_out_as_cycles_do
     block.visible_diffuse = True
     job = run_job(objects=[room], photons=20_000)
     assert any("'Block'" in w and "shadow rays" in w for w in job.report.warnings)
+
+
+def _lamp_room(instanced):
+    """The closed room lit by two 100 W point lights: placed directly, or as two Empties
+    instancing an excluded collection that holds one lamp (a lamp asset); FULL, the
+    room baked."""
+    scenes.reset()
+    room, block = closed_room(albedo=0.6)
+    spots = [(-0.4, -0.3, 1.5), (0.5, 0.5, 1.6)]
+    if instanced:
+        lamp = make_light("POINT", location=(0.0, 0.0, 0.0), power=100.0)
+        asset = bpy.data.collections.new("LampAsset")
+        bpy.context.scene.collection.children.link(asset)
+        for coll in list(lamp.users_collection):
+            coll.objects.unlink(lamp)
+        asset.objects.link(lamp)
+        bpy.context.view_layer.layer_collection.children["LampAsset"].exclude = True
+        for i, spot in enumerate(spots):
+            empty = bpy.data.objects.new(f"Lamp{i}", None)
+            empty.instance_type = "COLLECTION"
+            empty.instance_collection = asset
+            empty.location = spot
+            bpy.context.scene.collection.objects.link(empty)
+    else:
+        for spot in spots:
+            make_light("POINT", location=spot, power=100.0)
+    configure(photons=100_000, resolution=32, seed=2, lighting="FULL")
+    select_only([room, block])
+    return room, block
+
+
+def test_lights_inside_collection_instances_light_the_bake():
+    """A lamp asset (a collection holding a light, excluded, instanced by Empties) lights
+    Cycles' render and bake as the same lights placed directly do; before session 15 the
+    bake did not see them and refused the scene ("no light to bake"). Now the two
+    instanced lamps are read from the depsgraph's instances, named
+    "instancer/light", and the lightmap is the directly placed lamps' bit for bit (the
+    same lights in the same order: the same photons)."""
+    room, block = _lamp_room(instanced=True)
+    lights = scene_data.read_lights(bpy.context.view_layer, set())
+    assert sorted(l.name for l in lights) == ["Lamp0/PointLight", "Lamp1/PointLight"], \
+        [l.name for l in lights]
+    np.testing.assert_allclose(sorted(np.array(l.matrix_world).reshape(4, 4)[2, 3] for l in lights),
+                               [1.5, 1.6])
+    run_job(objects=[room, block])
+    instanced = images_mod.read_pixels(room.photon_gather.lightmap).copy()
+    room, block = _lamp_room(instanced=False)
+    run_job(objects=[room, block])
+    direct = images_mod.read_pixels(room.photon_gather.lightmap)
+    assert instanced.max() > 0
+    np.testing.assert_array_equal(instanced, direct)
