@@ -388,9 +388,54 @@ def coat_transmittance(tint, weight, ior):
     return (1.0 - w) + w * np.power(tint[:, None], depth[None, :])
 
 
+def _sheen_rows(roughness):
+    """(A_s(mu) on MU_GRID, base factor, s1, R0(mu) on MU_GRID) of a white Sheen of
+    Weight 1 at Sheen Roughness ``roughness``, from the measured tables
+    (engine/sheen_table.py, benchmarks/sheen_table.py): linear in the roughness between
+    its rows, and between its angles linear in mu = cos(theta) of log(value + 1e-4)
+    (the sheen rises about exponentially towards grazing: linear in the value itself
+    overshoots by ~8 % between 60 and 77 degrees), the most grazing angle's value
+    below it."""
+    from . import sheen_table as t
+    r = float(np.clip(roughness, t.ROUGHNESS[0], t.ROUGHNESS[-1]))
+    j = int(np.clip(np.searchsorted(t.ROUGHNESS, r) - 1, 0, len(t.ROUGHNESS) - 2))
+    f = (r - t.ROUGHNESS[j]) / (t.ROUGHNESS[j + 1] - t.ROUGHNESS[j])
+    mu = np.cos(np.radians(np.asarray(t.THETAS)))[::-1]  # increasing
+
+    def lerp(table):
+        row = (1.0 - f) * np.asarray(table[j], np.float64) + f * np.asarray(table[j + 1], np.float64)
+        if np.ndim(row) == 0:
+            return row
+        return np.exp(np.interp(MU_GRID, mu, np.log(row[::-1] + 1e-4))) - 1e-4
+    return lerp(t.ALBEDO), float(lerp(t.BASE)), float(lerp(t.NORMAL)), lerp(t.READING)
+
+
+def sheen_reading(base, weight, roughness, tint=(1.0, 1.0, 1.0), under=None):
+    """(3, N): Cycles' DIFFUSE bake of a surface with a Sheen over E/pi, by incidence
+    mu: the Sheen is a diffuse closure for Cycles' DIFFUSE pass, so the bake reads
+    (b (1 - w m s1) U(mu) + w t s1 R0(mu)) / (b (1 - w m s1) + w t s1) (b the base
+    colour, w the Sheen Weight, t its tint, m the tint's largest channel, s1 the sheen's
+    albedo seen along the normal, R0 what the bake reads of the sheen alone, U the
+    base's own reading: ``under``, 1 for Lambert); None where the Sheen Weight is 0."""
+    w = float(np.clip(weight, 0.0, 1.0))
+    if w <= 0.0:
+        return None
+    _, _, s1, r0 = _sheen_rows(roughness)
+    b = np.clip(np.asarray(base, np.float64).reshape(3), 0.0, 1.0)[:, None]
+    t = np.clip(np.asarray(tint, np.float64).reshape(-1)[:3], 0.0, 1.0)[:, None]
+    u = np.ones((3, _N)) if under is None else np.asarray(under, np.float64)
+    d = b * (1.0 - w * float(t.max()) * s1)
+    top = d * u + w * t * s1 * r0[None, :]
+    bottom = d + w * t * s1
+    out = np.where(bottom > 1e-9, top / np.maximum(bottom, 1e-9), u)
+    out.setflags(write=False)
+    return out
+
+
 def principled_layers(base, roughness, ior, specular_level, specular_tint=(1.0, 1.0, 1.0),
                       coat_weight=0.0, coat_roughness=0.03, coat_ior=1.5,
-                      coat_tint=(1.0, 1.0, 1.0), diffuse_roughness=0.0):
+                      coat_tint=(1.0, 1.0, 1.0), diffuse_roughness=0.0,
+                      sheen_weight=0.0, sheen_roughness=0.5, sheen_tint=(1.0, 1.0, 1.0)):
     """The layer row of a dielectric Principled BSDF (metallic 0): its Coat over its
     specular layer over its diffuse base (Lambert, or Oren-Nayar at Diffuse Roughness >
     0); None where it is a plain Lambertian surface (no coat, Specular IOR Level 0, IOR
@@ -400,11 +445,15 @@ def principled_layers(base, roughness, ior, specular_level, specular_tint=(1.0, 
     of the outgoing attenuation (1 - w Ec(mu)) T(mu) (1 - Es(mu)). Specular layer: S +=
     Es(mu) (1 - w Ec(mu)) T(mu). Coat: S += w Ec(mu). Ec, Es: coat_table's E(mu) of the
     coat (Coat IOR, Coat Roughness) and of the specular layer (principled_coat); T:
-    coat_transmittance. ``base``: the base colour (RGB; an image's mean)."""
+    coat_transmittance. A Sheen above them all (Sheen Weight w_s, tint t_s) adds
+    w_s t_s A_s(mu) and attenuates the rest by 1 - w_s max(t_s) A_s: the base by its
+    measured cosine-weighted mean (engine/sheen_table.py), the layers' S at mu.
+    ``base``: the base colour (RGB; an image's mean)."""
     spec = principled_coat(roughness, ior, specular_level, specular_tint)
     w = float(np.clip(coat_weight, 0.0, 1.0))
     sigma = float(np.clip(diffuse_roughness, 0.0, 1.0))
-    if spec is None and w <= 0.0 and sigma <= 0.0:
+    ws = float(np.clip(sheen_weight, 0.0, 1.0))
+    if spec is None and w <= 0.0 and sigma <= 0.0 and ws <= 0.0:
         return None
     es = np.zeros(_N) if spec is None else np.asarray(spec[COAT_E])
     if w > 0.0:
@@ -418,6 +467,12 @@ def principled_layers(base, roughness, ior, specular_level, specular_tint=(1.0, 
         through = np.ones((3, _N))
     k = oren_nayar_bounce(base, sigma) * _cosine_mean(through * (1.0 - es)[None, :])[:, None]
     s = es[None, :] * through + (w * ec)[None, :]
+    if ws > 0.0:
+        a_s, base_factor, _, _ = _sheen_rows(sheen_roughness)
+        tint = np.clip(np.asarray(sheen_tint, np.float64).reshape(-1)[:3], 0.0, 1.0)
+        m = float(tint.max())
+        k = k * (1.0 - ws * m * (1.0 - base_factor))
+        s = s * (1.0 - ws * m * a_s)[None, :] + ws * tint[:, None] * a_s[None, :]
     return layer_row(k, s)
 
 

@@ -675,7 +675,9 @@ def _coat(info, brdf, material=None, warnings=None):
     ggx.principled_layers row; photon_tracing applies it), and an Oren-Nayar surface's
     own lightmap is what Cycles' DIFFUSE bake reads of it (MaterialInfo.reading,
     ggx.oren_nayar_reading). Metals and glass keep their base colour (they are named in
-    the warnings); Sheen, Subsurface and Thin Film are named and left out."""
+    the warnings); a Sheen is followed from Cycles' measured tables (ggx._sheen_rows),
+    its own share of the DIFFUSE bake's reading too; Subsurface and Thin Film are named
+    and left out."""
     from ..engine import ggx
 
     if info.transmission > 0:
@@ -706,12 +708,16 @@ def _coat(info, brdf, material=None, warnings=None):
             coat_weight=value("Coat Weight", 0.0), coat_roughness=value("Coat Roughness", 0.03),
             coat_ior=value("Coat IOR", 1.5),
             coat_tint=tuple(tint.default_value[:3]) if tint is not None else (1.0, 1.0, 1.0),
-            diffuse_roughness=value("Diffuse Roughness", 0.0))
-        if tint is not None and tint.is_linked and extra["coat_weight"] > 0:
-            warnings.add(f"Material '{material.name}': its Coat Tint is linked to a node; "
-                         "the bake uses the socket's own colour")
-        left = [name for name, socket in (("Sheen", "Sheen Weight"),
-                                          ("Subsurface", "Subsurface Weight"),
+            diffuse_roughness=value("Diffuse Roughness", 0.0),
+            sheen_weight=value("Sheen Weight", 0.0), sheen_roughness=value("Sheen Roughness", 0.5))
+        sheen_tint = shader.inputs.get("Sheen Tint")
+        if sheen_tint is not None:
+            extra["sheen_tint"] = tuple(sheen_tint.default_value[:3])
+        for socket, weight in ((tint, "coat_weight"), (sheen_tint, "sheen_weight")):
+            if socket is not None and socket.is_linked and extra[weight] > 0:
+                warnings.add(f"Material '{material.name}': its {socket.name} is linked to "
+                             "a node; the bake uses the socket's own colour")
+        left = [name for name, socket in (("Subsurface", "Subsurface Weight"),
                                           ("Thin Film", "Thin Film Thickness"))
                 if shader.inputs.get(socket) is not None
                 and (shader.inputs[socket].is_linked or shader.inputs[socket].default_value > 0)]
@@ -726,6 +732,9 @@ def _coat(info, brdf, material=None, warnings=None):
     if sigma > 0:
         info.reading = ggx.oren_nayar_reading(rho, sigma)
         info.oren = ggx.oren_nayar_row(rho, sigma)
+    if extra.get("sheen_weight", 0.0) > 0:
+        info.reading = ggx.sheen_reading(rho, extra["sheen_weight"], extra["sheen_roughness"],
+                                         extra.get("sheen_tint", (1.0, 1.0, 1.0)), info.reading)
 
 
 def _transport(brdf, info):

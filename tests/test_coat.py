@@ -219,6 +219,13 @@ LAYERED = {
     "coat+specular": ({"Coat Weight": 1.0, "Coat Roughness": 0.3, "Specular IOR Level": 0.5},
                       dict(coat_weight=1.0, coat_roughness=0.3)),
     "oren-nayar": ({"Diffuse Roughness": 1.0}, dict(diffuse_roughness=1.0)),
+    # Sheen Roughness 0.33 and 0.62 lie between the measured table's rows (0.05 apart).
+    "sheen": ({"Sheen Weight": 1.0, "Sheen Roughness": 0.33},
+              dict(sheen_weight=1.0, sheen_roughness=0.33)),
+    "sheen+coat": ({"Sheen Weight": 0.7, "Sheen Roughness": 0.62, "Coat Weight": 1.0,
+                    "Coat Roughness": 0.3},
+                   dict(sheen_weight=0.7, sheen_roughness=0.62, coat_weight=1.0,
+                        coat_roughness=0.3)),
 }
 
 
@@ -256,16 +263,9 @@ def test_layered_albedo_per_incidence_matches_cycles(case, base):
 def _own_reading(theta, base, sigma, samples=64):
     """Cycles' DIFFUSE DIRECT bake of the probe plane (Diffuse Roughness ``sigma``) under
     the sun at theta, over E/pi = cos(theta)/pi: the factor its bake reads."""
-    from devkit.cycles_bake import cycles_bake
     coat = _coat_benchmark()
     _, plane = coat.build_probe(theta, base, 1.0, 0.0, 4, {"Diffuse Roughness": sigma})
-    mesh = plane.data
-    uv = mesh.uv_layers.new(name="Own")
-    for loop in mesh.loops:
-        v = mesh.vertices[loop.vertex_index].co
-        uv.data[loop.index].uv = (v.x + 0.5, v.y + 0.5)
-    rgb, covered = cycles_bake([plane], "Own", 8, 8, samples=samples, pass_filter=("DIRECT",))
-    return float(rgb[covered].mean()) / (math.cos(math.radians(theta)) / math.pi)
+    return float(_plane_reading(plane, theta, samples).mean())
 
 
 @pytest.mark.usefixtures("fresh_blender_scene")
@@ -337,14 +337,15 @@ def _walls(room, **inputs):
 
 
 @pytest.mark.usefixtures("fresh_blender_scene")
-@pytest.mark.parametrize("case", ["coat", "oren-nayar", "diffuse-bsdf"])
+@pytest.mark.parametrize("case", ["coat", "oren-nayar", "diffuse-bsdf", "sheen"])
 def test_layered_room_matches_cycles(case):
     """A closed room whose walls carry a Coat (Coat Weight 1, Blender's Coat Roughness
-    0.03), an Oren-Nayar base (Diffuse Roughness 1), or a coloured Diffuse BSDF of
-    Roughness 0.7 (FULL), against Cycles. Before session 15 (the walls baked as
-    Lambertian of their base colour, read as E/pi): energy 0.929 / 1.505 / 1.235, RMSE
-    14.0 % / 51.9 % / 24.9 %; now (`/tmp` probe of the same scenes, 2026-12-17): 1.009 /
-    0.995 / 1.001, RMSE 11.9 % / 5.8 % / 2.7 % (the Lambertian room
+    0.03), an Oren-Nayar base (Diffuse Roughness 1), a coloured Diffuse BSDF of
+    Roughness 0.7 (FULL), or a Sheen (Weight 1, Blender's Roughness 0.5), against
+    Cycles. Before session 15 (the walls baked as Lambertian of their base colour, read
+    as E/pi): energy 0.929 / 1.505 / 1.235 / 0.902, RMSE 14.0 % / 51.9 % / 24.9 % / 11.0 %;
+    now (this test, 2026-12-17): 1.009 / 0.995 / 1.001 / 1.004,
+    RMSE 11.9 % / 5.8 % / 2.7 % / 5.0 % (the Lambertian room
     4.8 % INDIRECT, 3.1 % FULL: the Coat's sharp reflections of the lamp are noisy in
     Cycles' 256 samples and leave our bounce cosine-distributed).
 
@@ -355,6 +356,7 @@ def test_layered_room_matches_cycles(case):
         "oren-nayar": ("INDIRECT", lambda room: _walls(room, **{"Diffuse Roughness": 1.0}),
                        0.09),
         "diffuse-bsdf": ("FULL", _diffuse_bsdf_walls, 0.045),
+        "sheen": ("INDIRECT", lambda room: _walls(room, **{"Sheen Weight": 1.0}), 0.08),
     }
     lighting, setup, rmse_bound = setups[case]
     ratio, rmse, warnings = _layered_room(lighting, setup)
@@ -373,9 +375,10 @@ def _diffuse_bsdf_walls(room):
 
 @pytest.mark.usefixtures("fresh_blender_scene")
 def test_layers_the_bake_does_not_follow_are_named():
-    """Sheen, Subsurface and Thin Film change Cycles' bake (a closed room, walls base 0.6,
-    each at weight 1 / 500 nm: energy 0.90 / 1.10 / 1.09 of Cycles', `/tmp` probe,
-    2026-12-17); the bake names them, once per material, and bakes the rest."""
+    """Subsurface and Thin Film change Cycles' bake (a closed room, walls base 0.6, at
+    weight 1 / 500 nm: energy 1.10 / 1.09 of Cycles', `/tmp` probe, 2026-12-17); the bake
+    names them, once per material, and bakes the rest. The Sheen is followed (not
+    named)."""
     table = shaders.MaterialTable(set())
     sheen = _principled("Velvet", **{"Sheen Weight": 1.0, "Subsurface Weight": 0.5})
     film = _principled("Film", **{"Thin Film Thickness": 500.0})
@@ -383,11 +386,49 @@ def test_layers_the_bake_does_not_follow_are_named():
     for m in (sheen, film, plain):
         table.index(m)
     text = " | ".join(sorted(table.warnings))
-    assert "'Velvet': its Sheen, Subsurface are not followed" in text, text
+    assert "'Velvet': its Subsurface is not followed" in text, text
     assert "'Film': its Thin Film is not followed" in text, text
     assert "'Plain'" not in text, text
     # The Coat and Diffuse Roughness are followed, not named.
-    coated = _principled("Varnish", **{"Coat Weight": 1.0, "Diffuse Roughness": 0.5})
+    coated = _principled("Varnish", **{"Coat Weight": 1.0, "Diffuse Roughness": 0.5,
+                                       "Sheen Weight": 0.3})
     info = table.infos[table.index(coated)]
     assert info.coat is not None and info.reading is not None and info.oren is not None
     assert "Varnish" not in " | ".join(table.warnings)
+
+
+@pytest.mark.usefixtures("fresh_blender_scene")
+def test_sheen_reading_matches_cycles_bake():
+    """Cycles counts the Sheen as a diffuse closure in its DIFFUSE pass, with a colour of
+    its own: the bake of a sheen surface is not E/pi (base 0.5, Sheen Weight 1, Roughness
+    0.5: 0.975 at 0 degrees, 1.012 at 60; the sheen alone 0.32 and 1.33). A tinted sheen
+    at a roughness between the measured table's rows (0.42; Weight 0.8, Tint (1, 0.6,
+    0.3)) over a dark coloured base (0.3, 0.15, 0.05: there the sheen's share of the
+    reading is largest), per channel, against the plane's own
+    Cycles bake: within 1.5 % (the table's roughness and angle interpolation; a sun's
+    direct term has no sampling noise)."""
+    base = (0.3, 0.15, 0.05)
+    inputs = {"Sheen Weight": 0.8, "Sheen Roughness": 0.42, "Sheen Tint": (1.0, 0.6, 0.3, 1.0)}
+    reading = ggx.sheen_reading(base, 0.8, 0.42, (1.0, 0.6, 0.3))
+    for theta in (0.0, 45.0, 70.0):
+        coat = _coat_benchmark()
+        _, plane = coat.build_probe(theta, 0.5, 1.0, 0.0, 4, inputs)
+        plane.data.materials[0].node_tree.nodes["Principled BSDF"].inputs["Base Color"] \
+            .default_value = base + (1.0,)
+        ref = _plane_reading(plane, theta)
+        ours = np.array([np.interp(math.cos(math.radians(theta)), ggx.MU_GRID, reading[c])
+                         for c in range(3)])
+        print(f"sheen theta {theta:.0f}: ours {np.round(ours, 4)} Cycles {np.round(ref, 4)}")
+        np.testing.assert_allclose(ours, ref, rtol=0.015)
+
+
+def _plane_reading(plane, theta, samples=64):
+    """The probe plane's own DIFFUSE DIRECT bake over E/pi, per channel."""
+    from devkit.cycles_bake import cycles_bake
+    mesh = plane.data
+    uv = mesh.uv_layers.new(name="Own")
+    for loop in mesh.loops:
+        v = mesh.vertices[loop.vertex_index].co
+        uv.data[loop.index].uv = (v.x + 0.5, v.y + 0.5)
+    rgb, covered = cycles_bake([plane], "Own", 8, 8, samples=samples, pass_filter=("DIRECT",))
+    return rgb[covered].mean(axis=0).astype(np.float64) / (math.cos(math.radians(theta)) / math.pi)
