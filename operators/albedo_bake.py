@@ -181,11 +181,11 @@ def _recipe(mat, pend, kind):
     surface the photons meet; a pending opacity, its alpha-like input (1 minus it where
     it is the transparent share)."""
     from . import albedo_nodes
-    from .material import original_surface_shader
+    from .material import analysed_surface_shader
     if pend is None or kind == "emission":
         return None
     if kind == "albedo":
-        shader = original_surface_shader(mat)
+        shader = analysed_surface_shader(mat)
         if shader is None:
             raise _Refused(f"material '{mat.name}' changed while it was read")
         return albedo_nodes.surface_recipe(albedo_nodes.opaque_surface(shader), [])

@@ -12,7 +12,7 @@ node; the caller then bakes the socket's own colour and says so."""
 import numpy as np
 
 from ..engine import albedo_graph
-from .material import _source_skipping_reroutes
+from .material import GroupedShader, GroupedSocket, _source_skipping_reroutes
 
 RAMP_POINTS = 1025  # a Color Ramp sampled at this many positions, interpolated linearly
 
@@ -146,6 +146,8 @@ def socket_constant(socket, ies_value=None):
 def compile_socket(socket, images):
     """The albedo_graph of what feeds input ``socket``; ``images`` maps an image to its
     (h, w, 3) linear pixels (a callable returning None where they are missing)."""
+    if isinstance(socket, GroupedSocket):  # inside node groups: their inputs resolve outside
+        return _compile(socket.socket, (images, tuple(socket.groups)))
     return _compile(socket, (images, ()))
 
 
@@ -443,7 +445,11 @@ def surface_recipe(shader, approximated):
         parts = []
         for socket in [s for s in shader.inputs if s.type == "SHADER"][:2]:
             source = _source(socket)
-            parts.append(surface_recipe(source.node, approximated) if source is not None
+            # Inside node groups (a GroupedShader's input): the node feeding it is too.
+            inner = socket.groups if isinstance(socket, GroupedSocket) else ()
+            node = None if source is None else (
+                GroupedShader(source.node, inner) if inner else source.node)
+            parts.append(surface_recipe(node, approximated) if node is not None
                          else ("black",))
         if kind == "ADD_SHADER":
             return ("add", *parts)
@@ -476,6 +482,8 @@ def build_recipe(tree, recipe, new_node):
     kind = recipe[0]
     if kind == "socket":
         source = _source(recipe[1])
+        if source is not None and source.id_data != tree:
+            raise Unsupported(f"the colour is made inside node group '{source.id_data.name}'")
         if source is not None:
             return source, None
         value = recipe[1].default_value

@@ -350,6 +350,103 @@ def original_surface_shader(material):
     return output.inputs["Surface"].links[0].from_node
 
 
+def analysed_surface_shader(material):
+    """``original_surface_shader`` as the bake reads it: a node group on the Surface (an
+    asset library's material wrapped in a group) is looked into, down to the shader
+    node that feeds the group's output (GroupedShader: its inputs that the group's own
+    Group Input feeds are the group node's inputs outside, as Cycles evaluates them).
+    The node itself where it is no group; None where there is no shader."""
+    node = original_surface_shader(material)
+    if node is None or node.type != "GROUP":
+        return node
+    tree = material.node_tree
+    add = _add_shader(tree)
+    surface = add.inputs[0] if add is not None else _find_output(tree).inputs["Surface"]
+    out = _source_skipping_reroutes(surface, muted=True)
+    groups = ()
+    while out is not None and out.node.type == "GROUP" and out.node.node_tree is not None \
+            and len(groups) < 32:
+        inner = [n for n in out.node.node_tree.nodes if n.type == "GROUP_OUTPUT"]
+        output = next((n for n in inner if n.is_active_output), inner[0] if inner else None)
+        socket = next((s for s in output.inputs if s.identifier == out.identifier), None) \
+            if output is not None else None
+        if socket is None:
+            return node
+        groups += (out.node,)
+        out = _source_skipping_reroutes(socket, muted=True)
+        if out is not None and out.node.type == "GROUP_INPUT":
+            return node  # a shader handed in from outside: the group is read as a node
+    if out is None:
+        return None
+    return GroupedShader(out.node, groups)
+
+
+class GroupedSocket:
+    """An input socket inside node groups (``groups``: the group nodes entered to reach
+    it, outermost first): a bpy socket in every other respect."""
+
+    def __init__(self, socket, groups):
+        self._socket = socket
+        self.groups = groups
+
+    def __getattr__(self, name):
+        return getattr(self._socket, name)
+
+    @property
+    def socket(self):
+        return self._socket
+
+
+def group_resolved(socket, groups):
+    """The input that really feeds ``socket`` inside ``groups``: where the group's Group
+    Input feeds it, the group node's own input outside (outwards through nested
+    groups); a GroupedSocket where it stays inside a group, the socket itself at the
+    material's level."""
+    while groups:
+        source = _source_skipping_reroutes(socket, muted=True)
+        if source is None or source.node.type != "GROUP_INPUT":
+            break
+        outer = groups[-1]
+        socket = next((s for s in outer.inputs if s.identifier == source.identifier), None)
+        if socket is None:
+            return None
+        groups = groups[:-1]
+    return GroupedSocket(socket, groups) if groups else socket
+
+
+class _GroupedInputs:
+    def __init__(self, inputs, groups):
+        self._inputs, self._groups = inputs, groups
+
+    def __getitem__(self, key):
+        socket = self._inputs[key]
+        return group_resolved(socket, self._groups)
+
+    def get(self, key, default=None):
+        socket = self._inputs.get(key)
+        return default if socket is None else group_resolved(socket, self._groups)
+
+    def __iter__(self):
+        return (group_resolved(s, self._groups) for s in self._inputs)
+
+    def __len__(self):
+        return len(self._inputs)
+
+
+class GroupedShader:
+    """A shader node inside node groups, as the material renders it
+    (``analysed_surface_shader``): its ``inputs`` resolved through the groups
+    (``group_resolved``); a bpy node in every other respect."""
+
+    def __init__(self, node, groups):
+        self._node = node
+        self.groups = groups
+        self.inputs = _GroupedInputs(node.inputs, groups)
+
+    def __getattr__(self, name):
+        return getattr(self._node, name)
+
+
 def set_object_lightmap_index(ob, k):
     """Which of its material's lightmaps object ``ob`` shows (read by the Attribute node)."""
     ob[INDEX_PROPERTY] = int(k)

@@ -121,8 +121,8 @@ def analyse_material(material, warnings, pending=None):
     the colours Cycles is to evaluate (_albedo_graph)."""
     if material is None:
         return MaterialInfo("(none)", DEFAULT_ALBEDO)
-    from .material import original_surface_shader
-    shader = original_surface_shader(material)  # behind the add-on's own nodes, if baked
+    from .material import analysed_surface_shader
+    shader = analysed_surface_shader(material)  # behind the add-on's own nodes, if baked
     info = MaterialInfo(material.name, tuple(material.diffuse_color[:3]))
     info.bump_correction = bool(getattr(getattr(material, "cycles", None),
                                         "use_bump_map_correction", True))
@@ -339,9 +339,12 @@ def _albedo_graph(material, socket, info, warnings, pending=None):
                    f"follow ({why}); its bounces are baked with {own} "
                    f"{tuple(round(v, 3) for v in info.albedo)}, though the lightmap shows "
                    "the material's colour")
-        if pending is not None and why.bakeable:
+        inside = _inside_group(recipe)
+        if pending is not None and why.bakeable and inside is None:
             pending.append(albedo_bake.pending(material, warning))
         else:
+            if inside is not None:  # Cycles' colour bake cannot link into a group
+                warning += f" (it is made inside node group '{inside}')"
             warnings.add(warning)
         return
     constant = albedo_graph.constant_value(graph)
@@ -349,6 +352,21 @@ def _albedo_graph(material, socket, info, warnings, pending=None):
         info.albedo = tuple(float(v) for v in constant)
     else:
         info.albedo_graph = graph
+
+
+def _inside_group(recipe):
+    """The name of the node group in which a recipe's colour is made (a socket inside a
+    group: material.GroupedSocket), or None at the material's own level."""
+    from .material import GroupedSocket
+    parts = [recipe] if recipe[0] == "socket" else [p for p in recipe[1:] if isinstance(p, tuple)]
+    for part in parts:
+        if part[0] == "socket" and isinstance(part[1], GroupedSocket):
+            return part[1].groups[-1].node_tree.name
+        if part[0] != "socket":
+            found = _inside_group(part)
+            if found is not None:
+                return found
+    return None
 
 
 def _emission(material, socket, strength_socket, info, warnings, pending=None):
@@ -640,12 +658,12 @@ def read_brdf(material, info, warnings):
     the Glossy BSDF's colour and roughness; anything else diffuse of ``info.albedo``. The
     colour is the albedo the tracer uses (an image texture's mean colour)."""
     from ..gpu_passes.view_gather import Brdf
-    from .material import original_surface_shader
+    from .material import analysed_surface_shader
 
     color = tuple(float(v) for v in info.albedo)
     if info.texture is not None:
         color = tuple(float(v) for v in np.asarray(info.texture, np.float64).reshape(-1, 3).mean(axis=0))
-    shader = original_surface_shader(material) if material is not None else None
+    shader = analysed_surface_shader(material) if material is not None else None
     if shader is None:
         return Brdf("DIFFUSE", color)
     if shader.type == "BSDF_PRINCIPLED":
@@ -684,8 +702,8 @@ def _coat(info, brdf, material=None, warnings=None):
         return
     shader = None
     if material is not None:
-        from .material import original_surface_shader
-        shader = original_surface_shader(material)
+        from .material import analysed_surface_shader
+        shader = analysed_surface_shader(material)
     rho = tuple(float(v) for v in brdf.color)
     if brdf.kind == "DIFFUSE":
         if shader is None or shader.type != "BSDF_DIFFUSE":
