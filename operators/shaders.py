@@ -739,11 +739,15 @@ def _coat(info, brdf, material=None, warnings=None):
                                           ("Thin Film", "Thin Film Thickness"))
                 if shader.inputs.get(socket) is not None
                 and (shader.inputs[socket].is_linked or shader.inputs[socket].default_value > 0)]
-        if left:
-            warnings.add(f"Material '{material.name}': its {', '.join(left)} "
-                         f"{'is' if len(left) == 1 else 'are'} not followed: photons "
-                         "bounce off it as off the base and coat alone (Cycles' bake of "
-                         "it differs by up to ~10 %)")
+        if "Subsurface" in left:
+            warnings.add(f"Material '{material.name}': its Subsurface is baked as a "
+                         "diffuse surface of its base colour (the light it sends on agrees "
+                         "with Cycles' within ~1 % on a closed object; its own lightmap "
+                         "lacks the scattering's blur, ~10 % a texel)")
+        if "Thin Film" in left:
+            warnings.add(f"Material '{material.name}': its Thin Film is not followed: "
+                         "photons bounce off it as off the film-less surface (Cycles' "
+                         "bake of a room of such walls differs by ~9 %)")
     info.coat = ggx.principled_layers(rho, brdf.roughness, brdf.ior, brdf.specular_level,
                                       brdf.specular_tint, **extra)
     sigma = float(np.clip(extra.get("diffuse_roughness", 0.0), 0.0, 1.0))

@@ -346,8 +346,8 @@ def test_layered_room_matches_cycles(case):
     as E/pi): energy 0.929 / 1.505 / 1.235 / 0.902, RMSE 14.0 % / 51.9 % / 24.9 % / 11.0 %;
     now (this test, 2026-12-17): 1.009 / 0.995 / 1.001 / 1.004,
     RMSE 11.9 % / 5.8 % / 2.7 % / 5.0 % (the Lambertian room
-    4.8 % INDIRECT, 3.1 % FULL: the Coat's sharp reflections of the lamp are noisy in
-    Cycles' 256 samples and leave our bounce cosine-distributed).
+    4.8 % INDIRECT, 3.1 % FULL; the Coat's RMSE is Cycles' own noise on its sharp
+    reflections of the lamp: two 256-sample Cycles bakes of it differ by 17.6 %).
 
     Tolerance: energy within 2.5 % (issue 9's 2 % plus the photons' and Cycles' noise on
     474 texels, ~0.5 %); RMSE below 1.5x what was measured (the noise of one seed)."""
@@ -375,10 +375,11 @@ def _diffuse_bsdf_walls(room):
 
 @pytest.mark.usefixtures("fresh_blender_scene")
 def test_layers_the_bake_does_not_follow_are_named():
-    """Subsurface and Thin Film change Cycles' bake (a closed room, walls base 0.6, at
-    weight 1 / 500 nm: energy 1.10 / 1.09 of Cycles', `/tmp` probe, 2026-12-17); the bake
-    names them, once per material, and bakes the rest. The Sheen is followed (not
-    named)."""
+    """Subsurface and Thin Film are not followed (a closed room, walls base 0.6, at
+    weight 1 / 500 nm: energy 1.10 / 1.09 of Cycles'; a closed Subsurface block in the
+    Lambertian room: the room within 0.6 %, the block's own lightmap 11 % RMSE; `/tmp`
+    probes, 2026-12-17); the bake names them, once per material, and bakes the rest.
+    The Sheen is followed (not named)."""
     table = shaders.MaterialTable(set())
     sheen = _principled("Velvet", **{"Sheen Weight": 1.0, "Subsurface Weight": 0.5})
     film = _principled("Film", **{"Thin Film Thickness": 500.0})
@@ -386,7 +387,7 @@ def test_layers_the_bake_does_not_follow_are_named():
     for m in (sheen, film, plain):
         table.index(m)
     text = " | ".join(sorted(table.warnings))
-    assert "'Velvet': its Subsurface is not followed" in text, text
+    assert "'Velvet': its Subsurface is baked as a diffuse surface" in text, text
     assert "'Film': its Thin Film is not followed" in text, text
     assert "'Plain'" not in text, text
     # The Coat and Diffuse Roughness are followed, not named.
