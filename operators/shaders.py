@@ -652,6 +652,21 @@ def _linked_scalar(socket):
 _LUMINANCE = np.array([0.2126, 0.7152, 0.0722])
 
 
+def _principled_brdf(shader, color, warnings, material):
+    """The Brdf of a Principled BSDF node of colour ``color``: its metallic, roughness,
+    IOR, specular IOR level and tint."""
+    from ..gpu_passes.view_gather import Brdf
+    tint = shader.inputs.get("Specular Tint")
+    tint = tuple(float(v) for v in tint.default_value[:3]) if tint is not None and \
+        hasattr(tint.default_value, "__len__") else (1.0, 1.0, 1.0)
+    return Brdf("PRINCIPLED", color,
+                metallic=_scalar(shader, "Metallic", 0.0, warnings, material),
+                roughness=_scalar(shader, "Roughness", 0.5, warnings, material),
+                ior=_scalar(shader, "IOR", 1.5, warnings, material),
+                specular_level=_scalar(shader, "Specular IOR Level", 0.5, warnings, material),
+                specular_tint=tint)
+
+
 def read_brdf(material, info, warnings):
     """The material's BRDF for specular 'VIEW' (gpu_passes.view_gather.Brdf): the
     Principled BSDF's base colour, metallic, roughness, IOR, specular IOR level and tint;
@@ -667,15 +682,7 @@ def read_brdf(material, info, warnings):
     if shader is None:
         return Brdf("DIFFUSE", color)
     if shader.type == "BSDF_PRINCIPLED":
-        tint = shader.inputs.get("Specular Tint")
-        tint = tuple(float(v) for v in tint.default_value[:3]) if tint is not None and \
-            hasattr(tint.default_value, "__len__") else (1.0, 1.0, 1.0)
-        return Brdf("PRINCIPLED", color,
-                    metallic=_scalar(shader, "Metallic", 0.0, warnings, material),
-                    roughness=_scalar(shader, "Roughness", 0.5, warnings, material),
-                    ior=_scalar(shader, "IOR", 1.5, warnings, material),
-                    specular_level=_scalar(shader, "Specular IOR Level", 0.5, warnings, material),
-                    specular_tint=tint)
+        return _principled_brdf(shader, color, warnings, material)
     if shader.type in ("BSDF_GLOSSY", "BSDF_ANISOTROPIC"):
         return Brdf("GLOSSY", color,
                     roughness=_scalar(shader, "Roughness", 0.5, warnings, material))
@@ -696,67 +703,177 @@ def _coat(info, brdf, material=None, warnings=None):
     the warnings); a Sheen is followed from Cycles' measured tables (ggx._sheen_rows),
     its own share of the DIFFUSE bake's reading too; Subsurface and Thin Film are named
     and left out."""
-    from ..engine import ggx
-
     if info.transmission > 0:
         return
     shader = None
     if material is not None:
         from .material import analysed_surface_shader
         shader = analysed_surface_shader(material)
-    rho = tuple(float(v) for v in brdf.color)
-    if brdf.kind == "DIFFUSE":
-        if shader is None or shader.type != "BSDF_DIFFUSE":
-            return
+    if shader is None:
+        return
+    if brdf.kind == "PRINCIPLED" and brdf.metallic > 0:
+        return
+    info.coat, info.reading, info.oren = _shader_layers(
+        shader, tuple(float(v) for v in brdf.color), material, warnings)
+
+
+def _shader_layers(shader, rho, material, warnings):
+    """(layer row, reading, Oren-Nayar row) of one surface shader node of base colour
+    ``rho`` (see _coat), each None where it is the plain Lambertian one: a Principled
+    BSDF's layers, a Diffuse BSDF's Oren-Nayar roughness, and a Mix or Add Shader's
+    combination of its two shaders' (below); nothing for other shaders."""
+    from ..engine import ggx
+    kind = shader.type
+    if kind == "BSDF_DIFFUSE":
         sigma = _scalar(shader, "Roughness", 0.0, warnings, material)
-        if sigma > 0:
-            info.coat = ggx.principled_layers(rho, 1.0, 1.0, 0.0, diffuse_roughness=sigma)
-            info.reading = ggx.oren_nayar_reading(rho, sigma)
-            info.oren = ggx.oren_nayar_row(rho, sigma)
-        return
-    if brdf.kind != "PRINCIPLED" or brdf.metallic > 0:
-        return
-    extra = {}
-    if shader is not None and shader.type == "BSDF_PRINCIPLED":
-        def value(name, default):
-            return _scalar(shader, name, default, warnings, material) \
-                if shader.inputs.get(name) is not None else default
-        tint = shader.inputs.get("Coat Tint")
-        extra = dict(
-            coat_weight=value("Coat Weight", 0.0), coat_roughness=value("Coat Roughness", 0.03),
-            coat_ior=value("Coat IOR", 1.5),
-            coat_tint=tuple(tint.default_value[:3]) if tint is not None else (1.0, 1.0, 1.0),
-            diffuse_roughness=value("Diffuse Roughness", 0.0),
-            sheen_weight=value("Sheen Weight", 0.0), sheen_roughness=value("Sheen Roughness", 0.5))
-        sheen_tint = shader.inputs.get("Sheen Tint")
-        if sheen_tint is not None:
-            extra["sheen_tint"] = tuple(sheen_tint.default_value[:3])
-        for socket, weight in ((tint, "coat_weight"), (sheen_tint, "sheen_weight")):
-            if socket is not None and socket.is_linked and extra[weight] > 0:
-                warnings.add(f"Material '{material.name}': its {socket.name} is linked to "
-                             "a node; the bake uses the socket's own colour")
-        left = [name for name, socket in (("Subsurface", "Subsurface Weight"),
-                                          ("Thin Film", "Thin Film Thickness"))
-                if shader.inputs.get(socket) is not None
-                and (shader.inputs[socket].is_linked or shader.inputs[socket].default_value > 0)]
-        if "Subsurface" in left:
-            warnings.add(f"Material '{material.name}': its Subsurface is baked as a "
-                         "diffuse surface of its base colour (the light it sends on agrees "
-                         "with Cycles' within ~1 % on a closed object; its own lightmap "
-                         "lacks the scattering's blur, ~10 % a texel)")
-        if "Thin Film" in left:
-            warnings.add(f"Material '{material.name}': its Thin Film is not followed: "
-                         "photons bounce off it as off the film-less surface (Cycles' "
-                         "bake of a room of such walls differs by ~9 %)")
-    info.coat = ggx.principled_layers(rho, brdf.roughness, brdf.ior, brdf.specular_level,
-                                      brdf.specular_tint, **extra)
-    sigma = float(np.clip(extra.get("diffuse_roughness", 0.0), 0.0, 1.0))
+        if sigma <= 0:
+            return None, None, None
+        return (ggx.principled_layers(rho, 1.0, 1.0, 0.0, diffuse_roughness=sigma),
+                ggx.oren_nayar_reading(rho, sigma), ggx.oren_nayar_row(rho, sigma))
+    if kind in ("MIX_SHADER", "ADD_SHADER"):
+        return _mixed_layers(shader, material, warnings), _mixed_reading(shader, material, warnings), None
+    if kind != "BSDF_PRINCIPLED":
+        return None, None, None
+    if _scalar(shader, "Metallic", 0.0, warnings, material) > 0 or \
+            _scalar(shader, "Transmission Weight", 0.0, warnings, material) > 0:
+        return None, None, None
+    brdf = _principled_brdf(shader, rho, warnings, material)
+
+    def value(name, default):
+        return _scalar(shader, name, default, warnings, material) \
+            if shader.inputs.get(name) is not None else default
+    tint = shader.inputs.get("Coat Tint")
+    extra = dict(
+        coat_weight=value("Coat Weight", 0.0), coat_roughness=value("Coat Roughness", 0.03),
+        coat_ior=value("Coat IOR", 1.5),
+        coat_tint=tuple(tint.default_value[:3]) if tint is not None else (1.0, 1.0, 1.0),
+        diffuse_roughness=value("Diffuse Roughness", 0.0),
+        sheen_weight=value("Sheen Weight", 0.0), sheen_roughness=value("Sheen Roughness", 0.5))
+    sheen_tint = shader.inputs.get("Sheen Tint")
+    if sheen_tint is not None:
+        extra["sheen_tint"] = tuple(sheen_tint.default_value[:3])
+    for socket, weight in ((tint, "coat_weight"), (sheen_tint, "sheen_weight")):
+        if socket is not None and socket.is_linked and extra[weight] > 0:
+            warnings.add(f"Material '{material.name}': its {socket.name} is linked to "
+                         "a node; the bake uses the socket's own colour")
+    left = [name for name, socket in (("Subsurface", "Subsurface Weight"),
+                                      ("Thin Film", "Thin Film Thickness"))
+            if shader.inputs.get(socket) is not None
+            and (shader.inputs[socket].is_linked or shader.inputs[socket].default_value > 0)]
+    if "Subsurface" in left:
+        warnings.add(f"Material '{material.name}': its Subsurface is baked as a "
+                     "diffuse surface of its base colour (the light it sends on agrees "
+                     "with Cycles' within ~1 % on a closed object; its own lightmap "
+                     "lacks the scattering's blur, ~10 % a texel)")
+    if "Thin Film" in left:
+        warnings.add(f"Material '{material.name}': its Thin Film is not followed: "
+                     "photons bounce off it as off the film-less surface (Cycles' "
+                     "bake of a room of such walls differs by ~9 %)")
+    row = ggx.principled_layers(rho, brdf.roughness, brdf.ior, brdf.specular_level,
+                                brdf.specular_tint, **extra)
+    reading = oren = None
+    sigma = float(np.clip(extra["diffuse_roughness"], 0.0, 1.0))
     if sigma > 0:
-        info.reading = ggx.oren_nayar_reading(rho, sigma)
-        info.oren = ggx.oren_nayar_row(rho, sigma)
-    if extra.get("sheen_weight", 0.0) > 0:
-        info.reading = ggx.sheen_reading(rho, extra["sheen_weight"], extra["sheen_roughness"],
-                                         extra.get("sheen_tint", (1.0, 1.0, 1.0)), info.reading)
+        reading = ggx.oren_nayar_reading(rho, sigma)
+        oren = ggx.oren_nayar_row(rho, sigma)
+    if extra["sheen_weight"] > 0:
+        reading = ggx.sheen_reading(rho, extra["sheen_weight"], extra["sheen_roughness"],
+                                    extra.get("sheen_tint", (1.0, 1.0, 1.0)), reading)
+    return row, reading, oren
+
+
+def _mix_branches(shader, material, warnings):
+    """[(weight, node, base colour (3,), whether Cycles' DIFFUSE pass reads it)] of a Mix
+    Shader's two shaders (weights 1 - Fac and Fac; an Add Shader's 1 and 1), Fac as one
+    number (its constant, or an image's mean; 0.5 where neither); each shader's colour
+    its colour socket's constant or image mean, 0.5 where neither."""
+    from . import albedo_nodes
+    from .material import GroupedShader, GroupedSocket
+    if shader.type == "MIX_SHADER":
+        fac_socket = shader.inputs["Fac"]
+        fac = float(fac_socket.default_value)
+        if fac_socket.is_linked:
+            fac, _ = _linked_scalar(fac_socket)
+            fac = 0.5 if fac is None else fac
+        fac = float(np.clip(fac, 0.0, 1.0))
+        weights = (1.0 - fac, fac)
+    else:
+        weights = (1.0, 1.0)
+    out = []
+    for w, socket in zip(weights, [s for s in shader.inputs if s.type == "SHADER"][:2]):
+        source = albedo_nodes._source(socket)
+        if source is None:
+            continue
+        inner = socket.groups if isinstance(socket, GroupedSocket) else ()
+        node = GroupedShader(source.node, inner) if inner else source.node
+        colour_name = albedo_nodes.COLOUR_SOCKETS.get(node.type)
+        colour = node.inputs.get(colour_name) if colour_name else node.inputs.get("Color")
+        rgb = np.full(3, 0.5)
+        if colour is not None and colour.type == "RGBA":
+            folded = albedo_nodes.socket_constant(colour)
+            if folded is not None:
+                rgb = np.asarray(folded, np.float64)
+            elif not colour.is_linked:
+                rgb = np.asarray(colour.default_value[:3], np.float64)
+        reads = node.type in ("BSDF_DIFFUSE", "BSDF_PRINCIPLED", "BSDF_TRANSLUCENT",
+                              "MIX_SHADER", "ADD_SHADER")
+        if node.type == "BSDF_PRINCIPLED" and (
+                _scalar(node, "Metallic", 0.0, warnings, material) >= 1.0
+                or _scalar(node, "Transmission Weight", 0.0, warnings, material) >= 1.0):
+            reads = False
+        out.append((w, node, np.clip(rgb, 0.0, 1.0), reads))
+    return out
+
+
+def _mixed_layers(shader, material, warnings):
+    """A Mix or Add Shader's layer row: its shaders' rows (Lambert: K = 1, S = 0) mixed
+    by their weights, K weighted by each one's base colour too, since the tracer
+    multiplies K into the per-hit mix of the colours: K = sum w_i b_i K_i / sum w_i b_i,
+    S = sum w_i S_i. None where no shader has layers. (A Mix of two default Principled
+    BSDFs, a layered dirt or wear material, lost their specular layers before: a closed
+    room of it read 0.933 of Cycles' energy.)"""
+    from ..engine import ggx
+    parts = []
+    for w, node, rgb, _ in _mix_branches(shader, material, warnings):
+        row, _, _ = _shader_layers(node, tuple(rgb), material, warnings)
+        parts.append((w, rgb, row))
+    if all(row is None for _, _, row in parts):
+        return None
+    num = np.zeros((3, ggx.MU_GRID.size))
+    den = np.zeros((3, 1))
+    s = np.zeros((3, ggx.MU_GRID.size))
+    for w, rgb, row in parts:
+        k = np.ones((3, ggx.MU_GRID.size)) if row is None else row[ggx.LAYER_K]
+        num += w * rgb[:, None] * k
+        den += w * rgb[:, None]
+        if row is not None:
+            s += w * row[ggx.LAYER_S]
+    k = np.where(den > 1e-9, num / np.maximum(den, 1e-9), num / max(len(parts), 1))
+    return ggx.layer_row(k, s)
+
+
+def _mixed_reading(shader, material, warnings):
+    """A Mix or Add Shader's reading (Cycles' DIFFUSE bake over E/pi): the shaders
+    whose diffuse closures the DIFFUSE pass reads, each by its weight times its colour
+    (the closure's weight in the pass's colour): sum w_i b_i R_i / sum w_i b_i (R_i 1 for
+    a Lambertian one); None where none has a reading of its own."""
+    from ..engine import ggx
+    parts = []
+    for w, node, rgb, reads in _mix_branches(shader, material, warnings):
+        if not reads:
+            continue
+        _, reading, _ = _shader_layers(node, tuple(rgb), material, warnings)
+        parts.append((w, rgb, reading))
+    if all(r is None for _, _, r in parts):
+        return None
+    num = np.zeros((3, ggx.MU_GRID.size))
+    den = np.zeros((3, 1))
+    for w, rgb, reading in parts:
+        num += w * rgb[:, None] * (1.0 if reading is None else reading)
+        den += w * rgb[:, None]
+    out = np.where(den > 1e-9, num / np.maximum(den, 1e-9), 1.0)
+    out.setflags(write=False)
+    return out
 
 
 def _transport(brdf, info):

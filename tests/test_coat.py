@@ -337,15 +337,18 @@ def _walls(room, **inputs):
 
 
 @pytest.mark.usefixtures("fresh_blender_scene")
-@pytest.mark.parametrize("case", ["coat", "oren-nayar", "diffuse-bsdf", "sheen"])
+@pytest.mark.parametrize("case", ["coat", "oren-nayar", "diffuse-bsdf", "sheen",
+                                  "mixed-principled"])
 def test_layered_room_matches_cycles(case):
     """A closed room whose walls carry a Coat (Coat Weight 1, Blender's Coat Roughness
     0.03), an Oren-Nayar base (Diffuse Roughness 1), a coloured Diffuse BSDF of
-    Roughness 0.7 (FULL), or a Sheen (Weight 1, Blender's Roughness 0.5), against
-    Cycles. Before session 15 (the walls baked as Lambertian of their base colour, read
-    as E/pi): energy 0.929 / 1.505 / 1.235 / 0.902, RMSE 14.0 % / 51.9 % / 24.9 % / 11.0 %;
-    now (this test, 2026-12-17): 1.009 / 0.995 / 1.001 / 1.004,
-    RMSE 11.9 % / 5.8 % / 2.7 % / 5.0 % (the Lambertian room
+    Roughness 0.7 (FULL), a Sheen (Weight 1, Blender's Roughness 0.5), or a Mix Shader
+    (Fac 0.4) of two default Principled BSDFs (Specular IOR Level 0.5), the second
+    coated, against Cycles. Before session 15 (the walls baked as Lambertian of their
+    base colour, read as E/pi; the mix's layers left out): energy 0.929 / 1.505 / 1.235 /
+    0.902 / 0.894, RMSE 14.0 % / 51.9 % / 24.9 % / 11.0 % / 15.1 %; now (this test,
+    2026-12-17): 1.009 / 0.995 / 1.001 / 1.004 / 1.011, RMSE 11.9 % / 5.8 % / 2.7 % /
+    5.0 % / 10.1 % (the Lambertian room
     4.8 % INDIRECT, 3.1 % FULL; the Coat's RMSE is Cycles' own noise on its sharp
     reflections of the lamp: two 256-sample Cycles bakes of it differ by 17.6 %).
 
@@ -357,6 +360,7 @@ def test_layered_room_matches_cycles(case):
                        0.09),
         "diffuse-bsdf": ("FULL", _diffuse_bsdf_walls, 0.045),
         "sheen": ("INDIRECT", lambda room: _walls(room, **{"Sheen Weight": 1.0}), 0.08),
+        "mixed-principled": ("INDIRECT", _mixed_walls, 0.15),
     }
     lighting, setup, rmse_bound = setups[case]
     ratio, rmse, warnings = _layered_room(lighting, setup)
@@ -433,3 +437,64 @@ def _plane_reading(plane, theta, samples=64):
         uv.data[loop.index].uv = (v.x + 0.5, v.y + 0.5)
     rgb, covered = cycles_bake([plane], "Own", 8, 8, samples=samples, pass_filter=("DIRECT",))
     return rgb[covered].mean(axis=0).astype(np.float64) / (math.cos(math.radians(theta)) / math.pi)
+
+
+def _mixed_walls(room):
+    """The walls a Mix Shader (Fac 0.4) of a default Principled (0.6 grey) and a coated
+    one (0.5, 0.45, 0.4)."""
+    mat = bpy.data.materials.new("TwoLayer")
+    tree = mat.node_tree
+    for node in list(tree.nodes):
+        if node.type != "OUTPUT_MATERIAL":
+            tree.nodes.remove(node)
+    out = next(n for n in tree.nodes if n.type == "OUTPUT_MATERIAL")
+    a, b = tree.nodes.new("ShaderNodeBsdfPrincipled"), tree.nodes.new("ShaderNodeBsdfPrincipled")
+    a.inputs["Base Color"].default_value = (0.6, 0.6, 0.6, 1.0)
+    b.inputs["Base Color"].default_value = (0.5, 0.45, 0.4, 1.0)
+    b.inputs["Coat Weight"].default_value = 1.0
+    mix = tree.nodes.new("ShaderNodeMixShader")
+    mix.inputs["Fac"].default_value = 0.4
+    tree.links.new(a.outputs[0], mix.inputs[1])
+    tree.links.new(b.outputs[0], mix.inputs[2])
+    tree.links.new(mix.outputs[0], out.inputs["Surface"])
+    room.data.materials[0] = mat
+    return mat
+
+
+@pytest.mark.usefixtures("fresh_blender_scene")
+def test_a_mix_of_principled_bsdfs_keeps_their_layers():
+    """A Mix Shader of two identical Principled BSDFs has the single one's layer row
+    (1e-12: K is weighted by equal colours, S by weights summing to 1); a Mix with a
+    Diffuse BSDF at Fac 0.25 has three quarters of the Principled's S, its K between
+    the Principled's and 1, nearer the Principled's as its colour is brighter."""
+    table = shaders.MaterialTable(set())
+
+    def mix(fac, first, second):
+        mat = bpy.data.materials.new("Mixed")
+        tree = mat.node_tree
+        for node in list(tree.nodes):
+            if node.type != "OUTPUT_MATERIAL":
+                tree.nodes.remove(node)
+        out = next(n for n in tree.nodes if n.type == "OUTPUT_MATERIAL")
+        nodes = []
+        for kind, colour in (first, second):
+            node = tree.nodes.new(kind)
+            node.inputs[0].default_value = colour + (1.0,)
+            nodes.append(node)
+        m = tree.nodes.new("ShaderNodeMixShader")
+        m.inputs["Fac"].default_value = fac
+        tree.links.new(nodes[0].outputs[0], m.inputs[1])
+        tree.links.new(nodes[1].outputs[0], m.inputs[2])
+        tree.links.new(m.outputs[0], out.inputs["Surface"])
+        return table.infos[table.index(mat)]
+
+    grey = (0.6, 0.6, 0.6)
+    single = table.infos[table.index(_principled("Single", **{"Base Color": grey + (1.0,)}))]
+    same = mix(0.3, ("ShaderNodeBsdfPrincipled", grey), ("ShaderNodeBsdfPrincipled", grey))
+    np.testing.assert_allclose(same.coat, single.coat, rtol=0, atol=1e-12)
+    half = mix(0.75, ("ShaderNodeBsdfPrincipled", (0.8, 0.8, 0.8)), ("ShaderNodeBsdfDiffuse", (0.4, 0.4, 0.4)))
+    p = ggx.principled_layers((0.8,) * 3, 0.5, 1.5, 0.5)
+    np.testing.assert_allclose(half.coat[ggx.LAYER_S], 0.25 * p[ggx.LAYER_S], atol=1e-12)
+    k = half.coat[ggx.LAYER_K]
+    expected = (0.25 * 0.8 * p[ggx.LAYER_K] + 0.75 * 0.4) / (0.25 * 0.8 + 0.75 * 0.4)
+    np.testing.assert_allclose(k, expected, atol=1e-12)
