@@ -180,6 +180,26 @@ def _analyse_shader(material, shader, info, warnings, pending):
             return _analyse_shader(material, opaque, info, warnings, pending)
         _mixed_surface(material, shader, info, warnings, pending)
         return info
+    elif shader.type in ("BSDF_GLASS", "BSDF_REFRACTION"):
+        # Glass as a Principled BSDF of Transmission 1 is (_principled_transport).
+        color_socket = shader.inputs["Color"]
+        info.transmission = 1.0
+        info.diffuse = False
+        warnings.add(f"Material '{material.name}': photons pass straight through "
+                     f"'{shader.name}', tinted by its colour, as through a thin pane (no "
+                     "refraction, no Fresnel reflection); its own Specular Diffuse "
+                     "lightmap is black, as Cycles' DIFFUSE bake of glass is")
+    elif shader.type == "BSDF_METALLIC":
+        color_socket = shader.inputs["Base Color"]
+        info.diffuse = False
+        warnings.add(f"Material '{material.name}': photons reflect off metal shader "
+                     f"'{shader.name}' through its GGX lobe (its Base Color as the "
+                     "reflectance, isotropic), and its own Specular Diffuse lightmap is "
+                     "black, as Cycles' DIFFUSE bake of a metal is")
+    elif shader.type == "BSDF_SHEEN":
+        # A sheen alone: its albedo and Cycles' reading of it from the measured tables
+        # (_coat: MaterialInfo.coat and reading).
+        color_socket = shader.inputs["Color"]
     elif shader.type in ("BSDF_GLOSSY", "BSDF_ANISOTROPIC"):
         color_socket = shader.inputs.get("Color")
         info.diffuse = False
@@ -686,6 +706,9 @@ def read_brdf(material, info, warnings):
     if shader.type in ("BSDF_GLOSSY", "BSDF_ANISOTROPIC"):
         return Brdf("GLOSSY", color,
                     roughness=_scalar(shader, "Roughness", 0.5, warnings, material))
+    if shader.type == "BSDF_METALLIC":  # a metal: the Principled BSDF's of Metallic 1
+        return Brdf("PRINCIPLED", color, metallic=1.0,
+                    roughness=_scalar(shader, "Roughness", 0.5, warnings, material))
     return Brdf("DIFFUSE", color)
 
 
@@ -732,6 +755,13 @@ def _shader_layers(shader, rho, material, warnings):
                 ggx.oren_nayar_reading(rho, sigma), ggx.oren_nayar_row(rho, sigma))
     if kind in ("MIX_SHADER", "ADD_SHADER"):
         return _mixed_layers(shader, material, warnings), _mixed_reading(shader, material, warnings), None
+    if kind == "BSDF_SHEEN":
+        # No base under it: K = 0, S = the sheen's albedo times its colour.
+        a_s, _, _, r0 = ggx._sheen_rows(_scalar(shader, "Roughness", 0.5, warnings, material))
+        colour = np.clip(np.asarray(rho, np.float64).reshape(3), 0.0, 1.0)
+        reading = np.broadcast_to(r0, (3, ggx.MU_GRID.size)).copy()
+        reading.setflags(write=False)
+        return ggx.layer_row(0.0, colour[:, None] * a_s[None, :]), reading, None
     if kind != "BSDF_PRINCIPLED":
         return None, None, None
     if _scalar(shader, "Metallic", 0.0, warnings, material) > 0 or \
@@ -815,7 +845,7 @@ def _mix_branches(shader, material, warnings):
                 rgb = np.asarray(folded, np.float64)
             elif not colour.is_linked:
                 rgb = np.asarray(colour.default_value[:3], np.float64)
-        reads = node.type in ("BSDF_DIFFUSE", "BSDF_PRINCIPLED", "BSDF_TRANSLUCENT",
+        reads = node.type in ("BSDF_DIFFUSE", "BSDF_PRINCIPLED", "BSDF_TRANSLUCENT", "BSDF_SHEEN",
                               "MIX_SHADER", "ADD_SHADER")
         if node.type == "BSDF_PRINCIPLED" and (
                 _scalar(node, "Metallic", 0.0, warnings, material) >= 1.0
