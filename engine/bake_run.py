@@ -1038,29 +1038,23 @@ def _normal_map_rows(records, infos):
 def _coats(infos, tri_material):
     """TraceScene.coats and tri_coat: the layer rows of the materials that have one (a
     Principled BSDF's layers, MaterialInfo.coat) and each triangle's row (-1: none),
-    and the same for the readings (MaterialInfo.reading: readings, tri_reading); none
-    where no material has one (every bounce then as before, Lambertian, read as
-    E/pi)."""
+    and the same for the readings (MaterialInfo.reading: readings, tri_reading) and the
+    Oren-Nayar rows (MaterialInfo.oren: oren, tri_oren); none where no material has one
+    (every bounce then as before, Lambertian, read as E/pi)."""
     from . import ggx
     out = {}
-    rows = [i for i, m in enumerate(infos) if getattr(m, "coat", None) is not None]
-    if rows:
+    for attr, rows_name, tri_name, as_row in (
+            ("coat", "coats", "tri_coat", None),
+            ("reading", "readings", "tri_reading", lambda r: ggx.layer_row(r, 0.0)),
+            ("oren", "oren", "tri_oren", None)):
+        rows = [i for i, m in enumerate(infos) if getattr(m, attr, None) is not None]
+        if not rows:
+            continue
         index = np.full(len(infos) + 1, -1, np.int64)
         index[rows] = np.arange(len(rows))
-        out.update(coats=np.array([infos[i].coat for i in rows], dtype=np.float64),
-                   tri_coat=index[tri_material])
-    rows = [i for i, m in enumerate(infos) if getattr(m, "reading", None) is not None]
-    if rows:
-        index = np.full(len(infos) + 1, -1, np.int64)
-        index[rows] = np.arange(len(rows))
-        out.update(readings=np.array([ggx.layer_row(infos[i].reading, 0.0) for i in rows]),
-                   tri_reading=index[tri_material])
-    rows = [i for i, m in enumerate(infos) if getattr(m, "oren", None) is not None]
-    if rows:
-        index = np.full(len(infos) + 1, -1, np.int64)
-        index[rows] = np.arange(len(rows))
-        out.update(oren=np.array([infos[i].oren for i in rows], dtype=np.float64),
-                   tri_oren=index[tri_material])
+        values = [getattr(infos[i], attr) for i in rows]
+        out[rows_name] = np.array([as_row(v) if as_row else v for v in values], dtype=np.float64)
+        out[tri_name] = index[tri_material]
     return out
 
 

@@ -180,22 +180,20 @@ def _analyse_shader(material, shader, info, warnings, pending):
             return _analyse_shader(material, opaque, info, warnings, pending)
         _mixed_surface(material, shader, info, warnings, pending)
         return info
-    elif shader.type in ("BSDF_GLASS", "BSDF_REFRACTION"):
-        # Glass as a Principled BSDF of Transmission 1 is (_principled_transport).
-        color_socket = shader.inputs["Color"]
-        info.transmission = 1.0
+    elif shader.type in ("BSDF_GLASS", "BSDF_REFRACTION", "BSDF_METALLIC"):
+        # Glass as a Principled BSDF of Transmission 1 is (_principled_transport), a
+        # metal as one of Metallic 1 (read_brdf: its GGX lobe); no diffuse closure.
+        glass = shader.type != "BSDF_METALLIC"
+        color_socket = shader.inputs["Color" if glass else "Base Color"]
+        info.transmission = 1.0 if glass else 0.0
         info.diffuse = False
-        warnings.add(f"Material '{material.name}': photons pass straight through "
-                     f"'{shader.name}', tinted by its colour, as through a thin pane (no "
-                     "refraction, no Fresnel reflection); its own Specular Diffuse "
-                     "lightmap is black, as Cycles' DIFFUSE bake of glass is")
-    elif shader.type == "BSDF_METALLIC":
-        color_socket = shader.inputs["Base Color"]
-        info.diffuse = False
-        warnings.add(f"Material '{material.name}': photons reflect off metal shader "
-                     f"'{shader.name}' through its GGX lobe (its Base Color as the "
-                     "reflectance, isotropic), and its own Specular Diffuse lightmap is "
-                     "black, as Cycles' DIFFUSE bake of a metal is")
+        does = ("pass straight through it, tinted by its colour, as through a thin pane "
+                "(no refraction, no Fresnel reflection)" if glass else
+                "reflect off it through its GGX lobe (its Base Color as the reflectance, "
+                "isotropic)")
+        warnings.add(f"Material '{material.name}': photons {does}; the own Specular "
+                     f"Diffuse lightmap of '{shader.name}' is black, as Cycles' DIFFUSE "
+                     f"bake of {'glass' if glass else 'a metal'} is")
     elif shader.type == "BSDF_SHEEN":
         # A sheen alone: its albedo and Cycles' reading of it from the measured tables
         # (_coat: MaterialInfo.coat and reading).
@@ -869,17 +867,22 @@ def _mixed_layers(shader, material, warnings):
         parts.append((w, rgb, row))
     if all(row is None for _, _, row in parts):
         return None
+    k = _colour_weighted([(w, rgb, None if row is None else row[ggx.LAYER_K])
+                          for w, rgb, row in parts], 1.0)
+    s = sum(w * row[ggx.LAYER_S] for w, _, row in parts if row is not None)
+    return ggx.layer_row(k, s)
+
+
+def _colour_weighted(parts, fallback):
+    """sum w_i b_i X_i / sum w_i b_i, (3, N), over parts (w, b (3,), X (3, N) or None
+    for 1); ``fallback`` where the colours sum to 0."""
+    from ..engine import ggx
     num = np.zeros((3, ggx.MU_GRID.size))
     den = np.zeros((3, 1))
-    s = np.zeros((3, ggx.MU_GRID.size))
-    for w, rgb, row in parts:
-        k = np.ones((3, ggx.MU_GRID.size)) if row is None else row[ggx.LAYER_K]
-        num += w * rgb[:, None] * k
+    for w, rgb, values in parts:
+        num += w * rgb[:, None] * (1.0 if values is None else values)
         den += w * rgb[:, None]
-        if row is not None:
-            s += w * row[ggx.LAYER_S]
-    k = np.where(den > 1e-9, num / np.maximum(den, 1e-9), num / max(len(parts), 1))
-    return ggx.layer_row(k, s)
+    return np.where(den > 1e-9, num / np.maximum(den, 1e-9), fallback)
 
 
 def _mixed_reading(shader, material, warnings):
@@ -887,7 +890,6 @@ def _mixed_reading(shader, material, warnings):
     whose diffuse closures the DIFFUSE pass reads, each by its weight times its colour
     (the closure's weight in the pass's colour): sum w_i b_i R_i / sum w_i b_i (R_i 1 for
     a Lambertian one); None where none has a reading of its own."""
-    from ..engine import ggx
     parts = []
     for w, node, rgb, reads in _mix_branches(shader, material, warnings):
         if not reads:
@@ -896,12 +898,7 @@ def _mixed_reading(shader, material, warnings):
         parts.append((w, rgb, reading))
     if all(r is None for _, _, r in parts):
         return None
-    num = np.zeros((3, ggx.MU_GRID.size))
-    den = np.zeros((3, 1))
-    for w, rgb, reading in parts:
-        num += w * rgb[:, None] * (1.0 if reading is None else reading)
-        den += w * rgb[:, None]
-    out = np.where(den > 1e-9, num / np.maximum(den, 1e-9), 1.0)
+    out = _colour_weighted(parts, 1.0)
     out.setflags(write=False)
     return out
 

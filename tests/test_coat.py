@@ -442,12 +442,9 @@ def _plane_reading(plane, theta, samples=64):
 def _mixed_walls(room):
     """The walls a Mix Shader (Fac 0.4) of a default Principled (0.6 grey) and a coated
     one (0.5, 0.45, 0.4)."""
-    mat = bpy.data.materials.new("TwoLayer")
+    from support import bake_helpers as bh
+    mat, out = bh.empty_material("TwoLayer")
     tree = mat.node_tree
-    for node in list(tree.nodes):
-        if node.type != "OUTPUT_MATERIAL":
-            tree.nodes.remove(node)
-    out = next(n for n in tree.nodes if n.type == "OUTPUT_MATERIAL")
     a, b = tree.nodes.new("ShaderNodeBsdfPrincipled"), tree.nodes.new("ShaderNodeBsdfPrincipled")
     a.inputs["Base Color"].default_value = (0.6, 0.6, 0.6, 1.0)
     b.inputs["Base Color"].default_value = (0.5, 0.45, 0.4, 1.0)
@@ -470,12 +467,9 @@ def test_a_mix_of_principled_bsdfs_keeps_their_layers():
     table = shaders.MaterialTable(set())
 
     def mix(fac, first, second):
-        mat = bpy.data.materials.new("Mixed")
+        from support import bake_helpers as bh
+        mat, out = bh.empty_material("Mixed")
         tree = mat.node_tree
-        for node in list(tree.nodes):
-            if node.type != "OUTPUT_MATERIAL":
-                tree.nodes.remove(node)
-        out = next(n for n in tree.nodes if n.type == "OUTPUT_MATERIAL")
         nodes = []
         for kind, colour in (first, second):
             node = tree.nodes.new(kind)

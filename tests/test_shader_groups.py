@@ -42,12 +42,8 @@ def _group(name, inner=None):
 
 
 def _grouped_material(name, albedo, varnish, depth=1):
-    mat = bpy.data.materials.new(name)
+    mat, out = bh.empty_material(name)
     tree = mat.node_tree
-    for node in list(tree.nodes):
-        if node.type != "OUTPUT_MATERIAL":
-            tree.nodes.remove(node)
-    out = next(n for n in tree.nodes if n.type == "OUTPUT_MATERIAL")
     group = None
     for level in range(depth):
         group = _group(f"{name}Group{level}", group)

@@ -40,7 +40,7 @@ def _room_with_block(bl_idname, **inputs):
 
 CASES = {
     # name: (node, inputs, energy tolerance, before -> now, warning text)
-    "glass": ("ShaderNodeBsdfGlass", {}, 0.10, "1.133 -> 1.079", "pass straight through"),
+    "glass": ("ShaderNodeBsdfGlass", {}, 0.10, "1.133 -> 1.079", "pass straight through it"),
     "metallic": ("ShaderNodeBsdfMetallic", {"Base Color": (0.9, 0.6, 0.3, 1.0),
                                             "Roughness": 0.3}, 0.025, "0.993 -> 1.014",
                  "through its GGX lobe"),

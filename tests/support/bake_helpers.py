@@ -83,15 +83,21 @@ def make_light(kind, **kw):
     return ob
 
 
-def shader_material(name, shader):
-    """(material, its shader node): a material whose Surface is one new node of type
-    ``shader`` (a bl_idname) and nothing else."""
+def empty_material(name):
+    """(material, its Material Output): a new material with no other node."""
     mat = bpy.data.materials.new(name)
     tree = mat.node_tree
     for node in list(tree.nodes):
         if node.type != "OUTPUT_MATERIAL":
             tree.nodes.remove(node)
-    out = next(n for n in tree.nodes if n.type == "OUTPUT_MATERIAL")
+    return mat, next(n for n in tree.nodes if n.type == "OUTPUT_MATERIAL")
+
+
+def shader_material(name, shader):
+    """(material, its shader node): a material whose Surface is one new node of type
+    ``shader`` (a bl_idname) and nothing else."""
+    mat, out = empty_material(name)
+    tree = mat.node_tree
     node = tree.nodes.new(shader)
     tree.links.new(node.outputs[0], out.inputs["Surface"])
     return mat, node
