@@ -6,6 +6,8 @@ a light's node tree multiplies its power by (``light_node_factor``)."""
 import os
 
 import bpy
+import math
+
 import numpy as np
 
 from ..engine.bake_run import MaterialInfo
@@ -616,6 +618,18 @@ def _image_alpha(image):
 
 
 def _scalar(shader, name, default, warnings, material):
+    """``_read_scalar`` with a value that is not a number (NaN or infinite, which Python
+    can set on a socket) replaced by ``default`` (0 where there is none), warned."""
+    value = _read_scalar(shader, name, default, warnings, material)
+    if value is None or math.isfinite(value):
+        return value
+    fallback = 0.0 if default is None else float(default)
+    warnings.add(f"Material '{getattr(material, 'name', '?')}': its {name} is {value}; the "
+                 f"bake uses {fallback:g}")
+    return fallback
+
+
+def _read_scalar(shader, name, default, warnings, material):
     """The shader's input ``name`` as one number: its own value; where it is linked,
     what the nodes fold to (albedo_nodes.socket_constant: a Value node, Math, ...), or
     an Image Texture's mean (Cycles' colour-to-float: the luminance; its Alpha's mean),

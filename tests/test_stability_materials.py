@@ -141,3 +141,34 @@ def test_black_and_emissive_only_materials():
     assert record("black room, emissive-only light", "INDIRECT exactly 0, FULL finite and lit",
                   "exact", f"indirect max {fmt(indirect.max())}, full max {fmt(full.max())}", ok,
                   see="tests/test_bake.py::test_light_type_matches_cycles[emission]")
+
+
+def test_layer_inputs_that_are_not_numbers_are_replaced_and_named():
+    """Python can set NaN on a socket (Blender's fields refuse it): a Principled wall
+    with NaN Coat Weight, Diffuse Roughness, Sheen Weight and Roughness bakes as the
+    sockets' defaults would (every one named in a warning): a finite lightmap, bit for
+    bit the room's with those defaults (no Coat, no Sheen, Lambert, Roughness 0.5).
+    Before session 15's guard the layer row was NaN."""
+    def room(nan):
+        scenes.reset()
+        objects = closed_room(albedo=0.6)
+        p = next(n for n in objects[0].data.materials[0].node_tree.nodes
+                 if n.type == "BSDF_PRINCIPLED")
+        p.inputs["Specular IOR Level"].default_value = 0.5
+        p.inputs["Roughness"].default_value = 0.5
+        if nan:
+            for name in ("Coat Weight", "Diffuse Roughness", "Sheen Weight", "Roughness"):
+                p.inputs[name].default_value = float("nan")
+        make_emitter(5.0)
+        configure(photons=60_000, resolution=32, seed=4)
+        select_only(objects)
+        job = run_job(objects=objects)
+        rgb = images_mod.read_pixels(objects[0].photon_gather.lightmap)[..., :3]
+        return rgb, job
+    rgb, job = room(True)
+    text = " | ".join(sorted(job.warnings))
+    for name in ("Coat Weight", "Diffuse Roughness", "Sheen Weight", "Roughness"):
+        assert f"its {name} is nan" in text, (name, text)
+    assert np.isfinite(rgb).all() and rgb.max() > 0
+    plain, _ = room(False)
+    np.testing.assert_array_equal(rgb, plain)
