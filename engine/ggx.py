@@ -257,13 +257,14 @@ def coat_fresnel(cos, eta, f0):
     return f0 + (1.0 - f0) * (fresnel_dielectric(cos, eta) - f0_real) / (1.0 - f0_real)
 
 
-def coat_lookup(coats, index, mu):
-    """E(mu) of the coat rows ``coats[index]`` ((C, COAT_COLUMNS), index (k,)) at mu
-    (k,): linear on MU_GRID, clamped to its ends."""
+def coat_lookup(coats, index, mu, columns=None):
+    """E(mu) of the coat rows ``coats[index]`` ((C, COAT_COLUMNS), or (C, columns) whose
+    first MU_GRID.size columns are on MU_GRID; index (k,)) at mu (k,): linear on
+    MU_GRID, clamped to its ends."""
     x = np.clip(mu * _N - 0.5, 0.0, _N - 1.0)
     i0 = np.minimum(x.astype(np.int64), _N - 2)
     t = x - i0
-    i0 += index * COAT_COLUMNS
+    i0 += index * (COAT_COLUMNS if columns is None else int(columns))
     flat = coats.reshape(-1)
     return (1.0 - t) * flat.take(i0) + t * flat.take(i0 + 1)
 
@@ -307,13 +308,15 @@ def layer_row(k, s):
     return row
 
 
-def layer_lookup(rows, index, mu):
+def layer_lookup(rows, index, mu, flat=None):
     """(K, S), each (k, 3), of the layer rows ``rows[index]`` ((C, 2, 3, N), index (k,))
-    at mu (k,): linear on MU_GRID, clamped to its ends."""
+    at mu (k,): linear on MU_GRID, clamped to its ends. ``flat``: the rows as
+    (C x N, 6) already (photon_tracing's hit table keeps them so)."""
     x = np.clip(mu * _N - 0.5, 0.0, _N - 1.0)
     i0 = np.minimum(x.astype(np.int64), _N - 2)
     t = (x - i0)[:, None]
-    flat = np.ascontiguousarray(np.moveaxis(np.asarray(rows, np.float64), 3, 1)).reshape(-1, 6)
+    if flat is None:
+        flat = np.ascontiguousarray(np.moveaxis(np.asarray(rows, np.float64), 3, 1)).reshape(-1, 6)
     i0 += np.asarray(index, np.int64) * _N
     out = flat.take(i0, axis=0)
     out *= 1.0 - t

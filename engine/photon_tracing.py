@@ -224,7 +224,11 @@ class _HitTable:
     triangle's plane, g1 and g2 the dual edge vectors from the edges' Gram matrix);
     survive the roulette survival probability min(1, largest albedo channel) where no
     texture modulates the albedo; uv the lightmap UV of corner 0 and the UV edges to
-    corners 1 and 2 (T, 6)."""
+    corners 1 and 2 (T, 6). Layers (TraceScene.coats): ``albedo`` holds base x K on the
+    triangles whose row's K is the same at every incidence (no Oren-Nayar base: the
+    Principled default), and their grey S is looked up from ``layer_s`` (C, N) alone
+    (``layer_fast`` (C,) marks those rows); ``layer_flat`` is every row as
+    (C x N, 6) for ggx.layer_lookup."""
     normal: np.ndarray
     g1: np.ndarray
     g2: np.ndarray
@@ -232,6 +236,9 @@ class _HitTable:
     albedo: np.ndarray
     survive: np.ndarray
     uv: np.ndarray
+    layer_fast: np.ndarray = None
+    layer_s: np.ndarray = None
+    layer_flat: np.ndarray = None
 
 
 def _hit_table(scene):
@@ -251,7 +258,20 @@ def _hit_table(scene):
     den = np.where(den != 0, den, 1.0)[:, None]
     g1 = (d11[:, None] * e0 - d01[:, None] * e1) / den
     g2 = (d00[:, None] * e1 - d01[:, None] * e0) / den
-    albedo = np.ascontiguousarray(np.asarray(scene.tri_albedo, dtype=np.float64).reshape(-1, 3))
+    # A copy: the scene's own array stays the base colour (a second TraceScene sharing
+    # it, as dataclasses.replace makes, must not scale it twice).
+    albedo = np.array(np.asarray(scene.tri_albedo, dtype=np.float64).reshape(-1, 3))
+    layers = {}
+    if scene.coats is not None:
+        rows = np.asarray(scene.coats, dtype=np.float64)
+        k, s = rows[:, _ggx.LAYER_K], rows[:, _ggx.LAYER_S]
+        fast = (np.ptp(k, axis=2).max(axis=1) == 0) & (np.ptp(s, axis=1).max(axis=1) == 0)
+        row = np.asarray(scene.tri_coat)
+        on = np.flatnonzero(row >= 0)
+        on = on[fast[row[on]]]
+        albedo[on] *= k[row[on], :, 0]
+        layers = dict(layer_fast=fast, layer_s=np.ascontiguousarray(s[:, 0, :]),
+                      layer_flat=np.ascontiguousarray(np.moveaxis(rows, 3, 1)).reshape(-1, 6))
     uv = np.asarray(scene.tri_lightmap_uv, dtype=np.float64).reshape(-1, 3, 2)
     table = _HitTable(
         normal=np.ascontiguousarray(np.asarray(scene.tri_normals, dtype=np.float64).reshape(-1, 3)),
@@ -259,7 +279,7 @@ def _hit_table(scene):
         c=np.ascontiguousarray(np.stack([-_dot(v0, g1), -_dot(v0, g2)], axis=1)),
         albedo=albedo, survive=np.minimum(1.0, albedo.max(axis=1)),
         uv=np.ascontiguousarray(np.concatenate([uv[:, 0], uv[:, 1] - uv[:, 0],
-                                                uv[:, 2] - uv[:, 0]], axis=1)))
+                                                uv[:, 2] - uv[:, 0]], axis=1)), **layers)
     scene.__dict__["_hit_table"] = table
     return table
 
@@ -294,6 +314,9 @@ def _barycentric(table, tri, p):
     return b0, b1, b2
 
 
+_N_MU = _ggx.MU_GRID.size
+
+
 def _texel_index(uv, width, height):
     x = np.minimum(np.maximum(np.floor(uv[:, 0] * width), 0), width - 1).astype(np.int64)
     y = np.minimum(np.maximum(np.floor(uv[:, 1] * height), 0), height - 1).astype(np.int64)
@@ -325,10 +348,20 @@ def _coated(scene, tri, p, table, cos_in, albedo):
     row = np.asarray(scene.tri_coat).take(tri)
     c = np.flatnonzero(row >= 0)
     if c.size:
-        k, s = _ggx.layer_lookup(np.asarray(scene.coats), row.take(c), np.abs(cos_in.take(c)))
-        k *= albedo[c]
-        k += s
-        albedo[c] = k
+        r = row.take(c)
+        fast = table.layer_fast.take(r)
+        if fast.all():  # base x K already in the table: add the grey S at mu
+            albedo[c] += _ggx.coat_lookup(table.layer_s, r, np.abs(cos_in.take(c)), _N_MU)[:, None]
+        else:
+            f = np.flatnonzero(fast)
+            if f.size:
+                albedo[c[f]] += _ggx.coat_lookup(table.layer_s, r[f], np.abs(cos_in.take(c[f])),
+                                                 _N_MU)[:, None]
+            g = np.flatnonzero(~fast)
+            k, s = _ggx.layer_lookup(None, r[g], np.abs(cos_in.take(c[g])), flat=table.layer_flat)
+            k *= albedo[c[g]]
+            k += s
+            albedo[c[g]] = k
     survive = np.maximum(np.maximum(albedo[:, 0], albedo[:, 1]), albedo[:, 2])
     return albedo, np.minimum(1.0, survive, out=survive)
 

@@ -492,3 +492,40 @@ def test_a_mix_of_principled_bsdfs_keeps_their_layers():
     k = half.coat[ggx.LAYER_K]
     expected = (0.25 * 0.8 * p[ggx.LAYER_K] + 0.75 * 0.4) / (0.25 * 0.8 + 0.75 * 0.4)
     np.testing.assert_allclose(k, expected, atol=1e-12)
+
+
+def test_the_hit_table_leaves_the_scenes_albedo_alone():
+    """The hit table folds a layered triangle's K into its own copy of the albedo: the
+    TraceScene's array stays the base colour, so a second TraceScene sharing it
+    (dataclasses.replace, as benchmarks/throughput.py makes one per tracer) traces the
+    same photons. Before session 15 the fold scaled the shared array in place, so each
+    new TraceScene scaled it again (the default Principled room's base 0.6 read 0.530
+    in the second: 0.94 twice)."""
+    import dataclasses
+    scene = _probe_scene(0.5, 0.5)
+    before = np.array(scene.tri_albedo, copy=True)
+    first = _tracer_albedo(scene, 45.0, 50_000)[2]
+    np.testing.assert_array_equal(scene.tri_albedo, before)
+    again = _tracer_albedo(dataclasses.replace(scene), 45.0, 50_000)[2]
+    assert np.array_equal(first.flux[0], again.flux[0])
+    assert np.array_equal(first.deposited_by_bounce, again.deposited_by_bounce)
+
+
+def test_both_lookups_of_a_layer_row_agree():
+    """A Principled default's row (K the same at every incidence, S grey) is looked up
+    the fast way (base x K in the hit table, S alone); an Oren-Nayar or tinted one
+    through ggx.layer_lookup. Both give base K(mu) + S(mu): a plane of each traced with
+    the row forced onto the general path reflects the same photons (1e-12)."""
+    import dataclasses
+    for row in (ggx.principled_layers((0.5,) * 3, 0.5, 1.5, 0.5),
+                ggx.principled_layers((0.5,) * 3, 0.5, 1.5, 0.5, coat_weight=1.0,
+                                      coat_tint=(1.0, 0.7, 0.4))):
+        scene = _probe_scene(0.5, 0.5, layers=row)
+        fast = _tracer_albedo(scene, 60.0, 50_000)[2]
+        slow_scene = dataclasses.replace(scene)
+        table = pt._hit_table(slow_scene)
+        table.albedo[:] = np.asarray(slow_scene.tri_albedo).reshape(-1, 3)
+        table.layer_fast[:] = False
+        slow = _tracer_albedo(slow_scene, 60.0, 50_000)[2]
+        np.testing.assert_allclose(slow.deposited_by_bounce, fast.deposited_by_bounce,
+                                   rtol=1e-12, atol=0)
