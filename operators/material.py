@@ -407,10 +407,10 @@ def group_resolved(socket, groups):
         if source is None or source.node.type != "GROUP_INPUT":
             break
         outer = groups[-1]
-        socket = next((s for s in outer.inputs if s.identifier == source.identifier), None)
-        if socket is None:
-            return None
-        groups = groups[:-1]
+        found = next((s for s in outer.inputs if s.identifier == source.identifier), None)
+        if found is None:  # (an interface out of step with its node): the socket inside
+            break
+        socket, groups = found, groups[:-1]
     return GroupedSocket(socket, groups) if groups else socket
 
 

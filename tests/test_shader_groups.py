@@ -147,3 +147,46 @@ def test_a_procedural_colour_inside_a_group_is_named_and_the_bake_goes_on():
     assert "base colours by Cycles" in job.engine.report.stage_seconds
     assert (len(group.nodes), len(group.links)) == before[:2]
     assert images_mod.read_pixels(room.photon_gather.lightmap).max() > 0
+
+
+def test_a_mix_inside_a_group_reads_as_the_flat_mix():
+    """A group holding a Mix Shader (its Fac from the group's Wear input) of a Principled
+    (Base Color from the group's Albedo) and a coated Principled: the same albedo graph
+    colour and layer row as the same Mix built flat in the material."""
+    def build(tree, fac_out, albedo_out, fac, albedo):
+        a = tree.nodes.new("ShaderNodeBsdfPrincipled")
+        b = tree.nodes.new("ShaderNodeBsdfPrincipled")
+        b.inputs["Coat Weight"].default_value = 1.0
+        b.inputs["Base Color"].default_value = (0.5, 0.45, 0.4, 1.0)
+        mix = tree.nodes.new("ShaderNodeMixShader")
+        if fac_out is None:
+            mix.inputs["Fac"].default_value = fac
+            a.inputs["Base Color"].default_value = albedo + (1.0,)
+        else:
+            tree.links.new(fac_out, mix.inputs["Fac"])
+            tree.links.new(albedo_out, a.inputs["Base Color"])
+        tree.links.new(a.outputs[0], mix.inputs[1])
+        tree.links.new(b.outputs[0], mix.inputs[2])
+        return mix
+    g = bpy.data.node_groups.new("Worn", "ShaderNodeTree")
+    gi, go = g.nodes.new("NodeGroupInput"), g.nodes.new("NodeGroupOutput")
+    g.interface.new_socket("Albedo", in_out="INPUT", socket_type="NodeSocketColor")
+    g.interface.new_socket("Wear", in_out="INPUT", socket_type="NodeSocketFloat")
+    g.interface.new_socket("Shader", in_out="OUTPUT", socket_type="NodeSocketShader")
+    mix = build(g, gi.outputs["Wear"], gi.outputs["Albedo"], None, None)
+    g.links.new(mix.outputs[0], go.inputs["Shader"])
+    grouped, out = bh.empty_material("GroupedMix")
+    node = grouped.node_tree.nodes.new("ShaderNodeGroup")
+    node.node_tree = g
+    node.inputs["Albedo"].default_value = (0.7, 0.6, 0.5, 1.0)
+    node.inputs["Wear"].default_value = 0.3
+    grouped.node_tree.links.new(node.outputs[0], out.inputs["Surface"])
+    flat, out = bh.empty_material("FlatMix")
+    mix = build(flat.node_tree, None, None, 0.3, (0.7, 0.6, 0.5))
+    flat.node_tree.links.new(mix.outputs[0], out.inputs["Surface"])
+    table = shaders.MaterialTable(set())
+    a, b = (table.infos[table.index(m)] for m in (grouped, flat))
+    assert a.coat is not None
+    np.testing.assert_allclose(a.coat, b.coat, rtol=0, atol=1e-12)
+    assert a.albedo == pytest.approx(b.albedo, abs=1e-6)
+    assert not [w for w in table.warnings if "GroupedMix" in w], sorted(table.warnings)
