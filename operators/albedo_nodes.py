@@ -454,7 +454,8 @@ def surface_recipe(shader, approximated):
         if kind == "ADD_SHADER":
             return ("add", *parts)
         return ("mix", shader.inputs["Fac"], *parts)
-    approximated.append(shader.name)  # (a shader group's insides are not looked into)
+    if kind != "BSDF_SHEEN":  # a sheen's bounce is its layer row's (shaders._mixed_layers)
+        approximated.append(shader.name)  # (a shader group's insides are not looked into)
     colour = shader.inputs.get("Color")
     return ("socket", colour) if colour is not None and colour.type == "RGBA" else ("black",)
 

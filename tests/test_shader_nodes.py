@@ -73,3 +73,27 @@ def test_a_shader_node_block_lights_the_room_as_in_cycles(case):
         assert np.abs(rgb[on_block]).max() == 0.0
     else:
         assert "Special" not in text, text
+
+
+def test_a_sheen_bsdf_in_a_mix_keeps_its_albedo_and_is_not_named():
+    """A Mix Shader (Fac 0.5) of a Diffuse BSDF (0.6) and a Sheen BSDF (white, Roughness
+    0.5): the mix's row adds half the sheen's measured albedo per incidence, and the
+    bake does not call the sheen "a diffuse surface of its colour"."""
+    from photon_gather.engine import ggx
+    from photon_gather.operators import shaders
+    mat, out = bh.empty_material("Velvet")
+    tree = mat.node_tree
+    diffuse, sheen = tree.nodes.new("ShaderNodeBsdfDiffuse"), tree.nodes.new("ShaderNodeBsdfSheen")
+    diffuse.inputs["Color"].default_value = (0.6, 0.6, 0.6, 1.0)
+    sheen.inputs["Color"].default_value = (1.0, 1.0, 1.0, 1.0)
+    mix = tree.nodes.new("ShaderNodeMixShader")
+    mix.inputs["Fac"].default_value = 0.5
+    tree.links.new(diffuse.outputs[0], mix.inputs[1])
+    tree.links.new(sheen.outputs[0], mix.inputs[2])
+    tree.links.new(mix.outputs[0], out.inputs["Surface"])
+    table = shaders.MaterialTable(set())
+    info = table.infos[table.index(mat)]
+    a_s = ggx._sheen_rows(0.5)[0]
+    np.testing.assert_allclose(info.coat[ggx.LAYER_S], 0.5 * np.broadcast_to(a_s, (3, 32)),
+                               atol=1e-12)
+    assert not [w for w in table.warnings if "Velvet" in w], sorted(table.warnings)
