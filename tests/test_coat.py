@@ -229,8 +229,8 @@ LAYERED = {
 }
 
 
-@pytest.mark.parametrize("case", sorted(LAYERED))
-@pytest.mark.parametrize("base", [0.0, 0.5])
+@pytest.mark.parametrize("case,base", [(c, b) for c in sorted(LAYERED) for b in (0.0, 0.5)
+                                       if not (c == "oren-nayar" and b == 0.0)])
 def test_layered_albedo_per_incidence_matches_cycles(case, base):
     """The single-bounce albedo of a Principled plane with a Coat (roughness 0.3), a Coat
     over the specular layer, or an Oren-Nayar base (Diffuse Roughness 1), against
@@ -243,12 +243,11 @@ def test_layered_albedo_per_incidence_matches_cycles(case, base):
     above (the coat's E(mu) is the same table at the coat's IOR and roughness; at 70
     degrees the model and Cycles differ by 1.7 % of the coat alone, 0.003 absolute, so
     the base-0 coat cases add 0.004 absolute), at 0, 45 and 70 degrees (at 85 a
-    roughness-0.3 lobe lights few box texels: Cycles' two seeds differ by 0.04)."""
+    roughness-0.3 lobe lights few box texels: Cycles' two seeds differ by 0.04). A black
+    Oren-Nayar base reflects nothing: that case is base 0.5 only."""
     inputs, layers = LAYERED[case]
     level = inputs.get("Specular IOR Level", 0.0)
     inputs = {k: v for k, v in inputs.items() if k != "Specular IOR Level"}
-    if case == "oren-nayar" and base == 0.0:
-        pytest.skip("a black Oren-Nayar base reflects nothing")
     coat = _coat_benchmark()
     row = ggx.principled_layers((base,) * 3, 1.0, 1.5, level, **layers)
     scene = _probe_scene(base, 1.0, layers=row)
