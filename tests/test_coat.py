@@ -308,23 +308,11 @@ def _layered_room(lighting, setup, samples=256):
     changed by ``setup(room)``, lit by a 0.5 m area light under the ceiling; Cycles' bake
     of the room (64 bounces: albedo 0.6 loses < 1e-14 beyond) then ours, 1M photons,
     48^2, through the same layout. Returns (energy ratio, relative RMSE, warnings)."""
-    from devkit.cycles_bake import cycles_bake
     from support import bake_helpers as bh
     room, block = bh.closed_room(albedo=0.6)
     setup(room)
     bh.make_light("AREA", location=(-0.3, -0.2, 1.9), power=200.0, size=0.5)
-    objects = [room, block]
-    bh.configure(resolution=48, uv_source="GENERATE")
-    bh.select_only(objects)
-    assert bpy.ops.photon_gather.unwrap() == {"FINISHED"}
-    passes = ("DIRECT", "INDIRECT") if lighting == "FULL" else ("INDIRECT",)
-    ref, covered = cycles_bake([room], "PhotonLightmap", 48, 48, samples=samples,
-                               pass_filter=passes, diffuse_bounces=64, max_bounces=64)
-    bh.configure(uv_source="EXISTING", photons=1_000_000, keep_debug_maps=True,
-                 lighting=lighting, seed=1)
-    bh.select_only(objects)
-    job = bh.run_job(objects=objects)
-    ratio, rmse, n = bh.room_agreement(room, ref, covered)
+    ratio, rmse, n, job = bh.room_against_cycles(room, [room, block], 48, lighting, samples)
     assert n > 400, n
     return ratio, rmse, set(job.warnings)
 

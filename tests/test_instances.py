@@ -308,19 +308,8 @@ def _lamp_room(instanced):
     room, block = closed_room(albedo=0.6)
     spots = [(-0.4, -0.3, 1.5), (0.5, 0.5, 1.6)]
     if instanced:
-        lamp = make_light("POINT", location=(0.0, 0.0, 0.0), power=100.0)
-        asset = bpy.data.collections.new("LampAsset")
-        bpy.context.scene.collection.children.link(asset)
-        for coll in list(lamp.users_collection):
-            coll.objects.unlink(lamp)
-        asset.objects.link(lamp)
-        bpy.context.view_layer.layer_collection.children["LampAsset"].exclude = True
-        for i, spot in enumerate(spots):
-            empty = bpy.data.objects.new(f"Lamp{i}", None)
-            empty.instance_type = "COLLECTION"
-            empty.instance_collection = asset
-            empty.location = spot
-            bpy.context.scene.collection.objects.link(empty)
+        from support.bake_helpers import instanced_lamps
+        instanced_lamps(make_light("POINT", location=(0.0, 0.0, 0.0), power=100.0), spots)
     else:
         for spot in spots:
             make_light("POINT", location=spot, power=100.0)

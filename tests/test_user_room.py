@@ -63,18 +63,7 @@ def _user_room():
     metal.inputs["Base Color"].default_value = (0.9, 0.7, 0.4, 1.0)
     body = _box("LampBody", brass, (0.15, 0.15, 0.15), (0.6, -0.6, 1.5))
     lamp = bh.make_light("AREA", location=(0.0, 0.0, 0.0), power=120.0, size=0.4)
-    asset = bpy.data.collections.new("LampAsset")
-    bpy.context.scene.collection.children.link(asset)
-    for coll in list(lamp.users_collection):
-        coll.objects.unlink(lamp)
-    asset.objects.link(lamp)
-    bpy.context.view_layer.layer_collection.children["LampAsset"].exclude = True
-    for i, spot in enumerate([(-0.4, -0.3, 1.9), (0.5, 0.4, 1.9)]):
-        empty = bpy.data.objects.new(f"Lamp{i}", None)
-        empty.instance_type = "COLLECTION"
-        empty.instance_collection = asset
-        empty.location = spot
-        bpy.context.scene.collection.objects.link(empty)
+    bh.instanced_lamps(lamp, [(-0.4, -0.3, 1.9), (0.5, 0.4, 1.9)])
     return room, [room, block, table, body, pane]
 
 
@@ -87,19 +76,8 @@ def test_a_room_built_as_users_build_theirs_matches_cycles(lighting):
     directly it read energy 1.267 / 1.384 (FULL / INDIRECT), RMSE 26.8 % / 39.6 %. Now
     (2026-12-17): 0.990 / 0.989, RMSE 6.6 % / 9.2 %. Tolerance: issue 9's 2 % plus the
     noise of 210 compared texels (~0.5 %); RMSE below 1.5x the measured (one seed)."""
-    from devkit.cycles_bake import cycles_bake
     room, objects = _user_room()
-    bh.configure(resolution=64, uv_source="GENERATE")
-    bh.select_only(objects)
-    assert bpy.ops.photon_gather.unwrap() == {"FINISHED"}
-    passes = ("DIRECT", "INDIRECT") if lighting == "FULL" else ("INDIRECT",)
-    ref, covered = cycles_bake([room], "PhotonLightmap", 64, 64, samples=512,
-                               pass_filter=passes, diffuse_bounces=64, max_bounces=64)
-    bh.configure(uv_source="EXISTING", photons=1_000_000, keep_debug_maps=True,
-                 lighting=lighting, seed=1)
-    bh.select_only(objects)
-    job = bh.run_job(objects=objects)
-    ratio, rmse, n = bh.room_agreement(room, ref, covered)
+    ratio, rmse, n, job = bh.room_against_cycles(room, objects, 64, lighting, 512)
     print(f"user room {lighting}: energy {ratio:.4f}, RMSE {rmse:.3f} over {n} texels")
     assert n > 150, n
     assert ratio == pytest.approx(1.0, abs=0.025)

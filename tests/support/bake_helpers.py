@@ -184,6 +184,43 @@ def cycles_then_ours(objects, res, lighting, compared=None, samples=128, **value
     return refs, run_job(objects=objects)
 
 
+def instanced_lamps(lamp, spots):
+    """Move the light object ``lamp`` into an excluded collection 'LampAsset' (a lamp
+    asset) and instance that collection by one Empty per position of ``spots``."""
+    asset = bpy.data.collections.new("LampAsset")
+    bpy.context.scene.collection.children.link(asset)
+    for coll in list(lamp.users_collection):
+        coll.objects.unlink(lamp)
+    asset.objects.link(lamp)
+    bpy.context.view_layer.layer_collection.children["LampAsset"].exclude = True
+    for i, spot in enumerate(spots):
+        empty = bpy.data.objects.new(f"Lamp{i}", None)
+        empty.instance_type = "COLLECTION"
+        empty.instance_collection = asset
+        empty.location = spot
+        bpy.context.scene.collection.objects.link(empty)
+
+
+def room_against_cycles(room, objects, res, lighting, samples, photons=1_000_000):
+    """Generate the layout of ``objects`` (res^2), Cycles' DIFFUSE bake of ``room``
+    through it (64 bounces; DIRECT + INDIRECT for FULL), then ours of ``objects``
+    (``photons``, seed 1, debug maps kept): (energy ratio, RMSE, texels compared, job)
+    of the room by room_agreement."""
+    from devkit.cycles_bake import cycles_bake
+    configure(resolution=res, uv_source="GENERATE")
+    select_only(objects)
+    assert bpy.ops.photon_gather.unwrap() == {"FINISHED"}
+    passes = ("DIRECT", "INDIRECT") if lighting == "FULL" else ("INDIRECT",)
+    ref, covered = cycles_bake([room], "PhotonLightmap", res, res, samples=samples,
+                               pass_filter=passes, diffuse_bounces=64, max_bounces=64)
+    configure(uv_source="EXISTING", photons=photons, keep_debug_maps=True,
+              lighting=lighting, seed=1)
+    select_only(objects)
+    job = run_job(objects=objects)
+    ratio, rmse, n = room_agreement(room, ref, covered)
+    return ratio, rmse, n, job
+
+
 def texel_positions(ob):
     """(H, W, 3) the world position of every texel of ``ob``'s lightmap (debug maps kept)."""
     return images_mod.read_pixels(
