@@ -358,17 +358,18 @@ def direct_irradiance(run, group):
     maps = group.maps
     covered = maps.surface_id > 0
     normals = _texel_normals(group, covered)
+    readings = _readings(run, group, covered)
     direct = photon_tracing.direct_lighting(
         run.tscene, run.lights, run.emitters, maps.position[covered],
         normals, s.direct_samples, s.seed,
         point_objects=_texel_objects(run, group, maps.surface_id[covered]),
         weight=_read_weight(_shadowing_weight(group, covered),
-                            _readings(run, group, covered), normals))
+                            readings, normals))
     world = getattr(getattr(run, "daylight", None), "world", None)
     if world is not None:
         direct = direct + world_direct(run, world, maps.position[covered], normals,
                                        _read_cosine(_bent_cosine(group, covered, normals),
-                                                    _readings(run, group, covered), normals))
+                                                    readings, normals))
     cap = None if world is not None else lights_mod.direct_flux_cap(
         run.lights, run.emitters, run.scene_center, run.scene_radius, maps.area[covered])
     if cap is not None:

@@ -748,18 +748,24 @@ def _trace_chunk(scene, origins, directions, flux, max_bounces, store_first_hit,
         bounces += 1
 
 
+def _diffuse_reflections(selected, glossy, through):
+    """Indices of the ``selected`` surviving photons that reflect diffusely: not
+    through a GGX lobe (``glossy``) nor straight through glass (``through``), each
+    mask None where no photon did so."""
+    if glossy is not None:
+        selected = selected & ~glossy
+    if through is not None:
+        selected = selected & ~through
+    return np.flatnonzero(selected)
+
+
 def _oren_redirect(scene, tri, arriving, side, directions, flux, glossy, through):
     """The diffuse reflections off Oren-Nayar triangles (TraceScene.oren), in place:
     the flux of each cosine-sampled direction times ggx.oren_nayar_redirect, so the
     light leaves as Cycles' lobe sends it (its mean is 1: the bounce's energy stays the
     layer row's)."""
     rows = np.asarray(scene.tri_oren).take(tri)
-    keep = rows >= 0
-    if glossy is not None:
-        keep &= ~glossy
-    if through is not None:
-        keep &= ~through
-    k = np.flatnonzero(keep)
+    k = _diffuse_reflections(rows >= 0, glossy, through)
     if not k.size:
         return
     l = -_rows(arriving, k)
@@ -782,12 +788,7 @@ def _bent_bounce(scene, table, tri, p, incoming, side, flux, facing, glossy, thr
     from . import normal_maps
 
     rows = np.asarray(scene.tri_normal_map).take(tri)
-    sel = (rows >= 0) & (facing > 0)
-    if glossy is not None:
-        sel &= ~glossy
-    if through is not None:
-        sel &= ~through
-    k = np.flatnonzero(sel)
+    k = _diffuse_reflections((rows >= 0) & (facing > 0), glossy, through)
     if not k.size:
         return
     t = tri.take(k)
