@@ -83,6 +83,9 @@ class MaterialInfo:
     # view_gather.Brdf, ggx.bounce); None: they reflect diffusely (a dielectric's
     # specular layer is its ``coat``).
     transport: object = None
+    # A Glossy BSDF inside a Mix / Add Shader (ggx.MixedLobe): its photons take its
+    # lobe, the transport of a DIFFUSE bake; None.
+    mixed_lobe: object = None
     # False where the surface has no diffuse closure for Cycles' DIFFUSE bake to read (a
     # Principled BSDF of Metallic 1 or Transmission 1, a Glossy BSDF): its own lightmap
     # is then black in a DIFFUSE bake, as Cycles bakes it (bake_gather.gather_and_estimate).

@@ -8,6 +8,7 @@ sample l of the lobe f_spec = D G F / (4 n.l n.v) (separable Smith G = G1(v) G1(
 Isotropic alpha (= roughness^2, as Blender). No bpy.
 """
 import functools
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -111,24 +112,53 @@ def energy_scale(alpha, mu, f0, f90):
 
 
 # Columns of a per-material lobe table (``lobe_table``; TraceScene.lobes): F0 rgb, F90
-# rgb, alpha, diffuse scale (1 - metallic), F_d0, F_d90, then E(mu) on MU_GRID and E_avg.
-LOBE_COLUMNS = 10 + MU_GRID.size + 1
+# rgb, alpha, diffuse scale (1 - metallic), F_d0, F_d90, then E(mu) on MU_GRID and E_avg,
+# then the lobe's weight rgb (1 but for a MixedLobe) and the MixedLobe flag (1: the
+# diffuse part is the rest of the hit's albedo, see bounce).
+LOBE_COLUMNS = 10 + MU_GRID.size + 1 + 4
+_E_AVG = 10 + MU_GRID.size
+_WEIGHT = slice(_E_AVG + 1, _E_AVG + 4)
+_REST = _E_AVG + 4
+
+
+@dataclass(frozen=True)
+class MixedLobe:
+    """A Glossy BSDF inside a Mix or Add Shader, for the photons of a DIFFUSE bake
+    (MaterialInfo.transport): ``weight`` (3,) its weight in the mix times its colour
+    (Cycles' closure weight: the Glossy BSDF's Fresnel is 1, its colour the weight),
+    ``roughness`` (alpha = roughness^2), ``multiscatter`` (Multiscatter GGX, the node's
+    default: the lobe's energy is given back, so it reflects the weight whole). The
+    photons take the lobe in proportion to its weight's luminance; the rest of the
+    surface's albedo (the mix's other shaders) reflects diffusely."""
+    weight: tuple
+    roughness: float
+    multiscatter: bool = True
 
 
 def lobe_table(brdfs):
-    """(materials, LOBE_COLUMNS) from the view_gather.Brdf of every material (None =
-    diffuse); None when no material has a lobe."""
-    from ..gpu_passes.view_gather import Brdf, _lobe
+    """(materials, LOBE_COLUMNS) from the view_gather.Brdf (or MixedLobe) of every
+    material (None = diffuse); None when no material has a lobe."""
+    from ..gpu_passes.view_gather import ALPHA_MIN, Brdf, _lobe
 
     rows = []
     for b in brdfs:
+        if isinstance(b, MixedLobe):
+            weight = np.clip(np.asarray(b.weight, np.float64).reshape(3), 0.0, 1.0)
+            alpha = max(float(b.roughness) ** 2, ALPHA_MIN)
+            e_mu, e_avg = directional_albedo(alpha) if b.multiscatter else \
+                (np.ones(MU_GRID.size), 1.0)
+            spec = np.ones(3) if weight.max() > 0 else np.zeros(3)
+            rows.append(np.concatenate([spec, spec, [alpha, 0.0, 0.0, 0.0], e_mu, [e_avg],
+                                        weight, [1.0]]))
+            continue
         b = b if b is not None else Brdf()
         kd, fd0, f0, f90, alpha, spec, fd90 = _lobe(b)
         scale = 0.0 if b.kind == "GLOSSY" else \
             1.0 - float(b.metallic) if b.kind == "PRINCIPLED" else 1.0
         e_mu, e_avg = directional_albedo(float(alpha)) if spec else (np.ones(MU_GRID.size), 1.0)
         rows.append(np.concatenate([f0 if spec else np.zeros(3), f90 if spec else np.zeros(3),
-                                    [alpha, scale, fd0.mean(), fd90.mean()], e_mu, [e_avg]]))
+                                    [alpha, scale, fd0.mean(), fd90.mean()], e_mu, [e_avg],
+                                    np.ones(3), [0.0]]))
     table = np.asarray(rows, dtype=np.float64).reshape(-1, LOBE_COLUMNS)
     if not np.any(table[:, 0:6] > 0):
         return None
@@ -142,17 +172,23 @@ def bounce(lobe, albedo, wi, n, rng):
     LOBE_COLUMNS) rows, ``albedo`` (k, 3) the base colour (texture applied), ``wi`` (k, 3)
     unit direction back toward where the photon came from, ``n`` (k, 3) the normal.
 
-    The lobe is picked with probability q = L(F(n.wi)) / (L(F) + L(kd (1 - F_d))), its
-    sample from the visible normals of wi (reciprocity: the photon's direction plays
-    the eye's), weighted F G1 / q times the energy scale; the diffuse lobe
-    kd (1 - F_d(n.wi)) / (1 - q)."""
+    The lobe is picked with probability q = L(w F(n.wi)) / (L(w F) + L(kd (1 - F_d))),
+    its sample from the visible normals of wi (reciprocity: the photon's direction plays
+    the eye's), weighted w F G1 / q times the energy scale; the diffuse lobe
+    kd (1 - F_d(n.wi)) / (1 - q). w is the row's weight (1, or a MixedLobe's weight);
+    a MixedLobe's diffuse part is the rest of the albedo, max(albedo - w, 0) (the
+    albedo of a mix holds the glossy shader's colour times its weight)."""
     from .lights import LUMINANCE
 
     f0, f90, alpha = lobe[:, 0:3], lobe[:, 3:6], lobe[:, 6]
+    weight = lobe[:, _WEIGHT]
     cos = np.clip(np.einsum("ij,ij->i", n, wi), 0.0, 1.0)
-    spec = schlick(f0, f90, cos) @ LUMINANCE
+    spec = (schlick(f0, f90, cos) * weight) @ LUMINANCE
     fd = schlick(lobe[:, 8:9].repeat(3, 1), lobe[:, 9:10].repeat(3, 1), cos)
     diffuse = albedo * lobe[:, 7:8] * (1.0 - fd)
+    rest = np.flatnonzero(lobe[:, _REST] > 0)
+    if rest.size:
+        diffuse[rest] = np.maximum(albedo[rest] - weight[rest], 0.0)
     total = spec + diffuse @ LUMINANCE
     q = np.divide(spec, total, out=np.zeros_like(spec), where=total > 0)
     glossy = rng.random(q.shape[0]) < q
@@ -164,12 +200,12 @@ def bounce(lobe, albedo, wi, n, rng):
     t = x - i0
     rows = np.arange(q.shape[0])
     e = (1 - t) * lobe[rows, 10 + i0] + t * lobe[rows, 11 + i0]
-    e_avg = lobe[:, -1:]
+    e_avg = lobe[:, _E_AVG:_E_AVG + 1]
     f_avg = f0 + (f90 - f0) / 21.0
     scale = 1.0 + f_avg * e_avg / (1.0 - f_avg * (1.0 - e_avg)) * \
         ((1.0 - e) / np.maximum(e, 1e-6))[:, None]
     factor = np.where(glossy[:, None],
-                      lobe_weight(l, wi, h, n, f0, f90, alpha) * scale
+                      lobe_weight(l, wi, h, n, f0, f90, alpha) * scale * weight
                       / np.maximum(q, 1e-12)[:, None],
                       diffuse / np.maximum(1.0 - q, 1e-12)[:, None])
     return factor, l, glossy

@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from . import allocator
 from . import lights as _lights
 from . import directional as _directional
 from . import ggx as _ggx
@@ -285,7 +286,23 @@ def _hit_table(scene):
 
 
 def _dot(a, b):
-    return np.einsum("ij,ij->i", a, b)
+    """Row-wise dot products of two (k, 3) arrays, column by column (numpy's einsum, and
+    any broadcast over a 3-wide last axis, loops 3 elements at a time: 3-4x slower)."""
+    out = a[:, 0] * b[:, 0]
+    out += a[:, 1] * b[:, 1]
+    out += a[:, 2] * b[:, 2]
+    return out
+
+
+def _scale_rows(a, s, out=None, divide=False):
+    """a * s[:, None] (or a / s[:, None]) of a (k, c) array and a (k,) one, column by
+    column (see _dot); ``out`` may be ``a`` itself."""
+    if out is None:
+        out = np.empty(a.shape)
+    op = np.divide if divide else np.multiply
+    for c in range(a.shape[1]):
+        op(a[:, c], s, out=out[:, c])
+    return out
 
 
 def _rows(a, idx):
@@ -597,7 +614,7 @@ def _trace_chunk(scene, origins, directions, flux, max_bounces, store_first_hit,
         if bounces == 0 and soft_r2 is not None:
             # The photons left the lamp's centre: dist is the distance to it.
             flux = _soft_weighted(flux, np.where(hit, dist, 0.0), soft_r2)
-        p = directions * dist[:, None]
+        p = _scale_rows(directions, dist)
         p += origins
         if not hit.all():
             keep = np.flatnonzero(hit)
@@ -618,8 +635,12 @@ def _trace_chunk(scene, origins, directions, flux, max_bounces, store_first_hit,
                 tri_dep = tri.take(dep)
                 uvt = _rows(table.uv, tri_dep)
                 _, b1, b2 = _barycentric(table, tri_dep, _rows(p, dep))
-                uv = uvt[:, 0:2] + b1[:, None] * uvt[:, 2:4]
-                uv += b2[:, None] * uvt[:, 4:6]
+                uv = np.empty((dep.size, 2))
+                for c in (0, 1):  # uv0 + b1 (uv1 - uv0) + b2 (uv2 - uv0), by column
+                    col = uv[:, c]
+                    np.multiply(b1, uvt[:, 2 + c], out=col)
+                    col += uvt[:, c]
+                    col += b2 * uvt[:, 4 + c]
                 fl_dep = _rows(flux, dep)
                 if scene.readings is not None:
                     # What Cycles' DIFFUSE bake reads of this light (an Oren-Nayar base).
@@ -718,9 +739,9 @@ def _trace_chunk(scene, origins, directions, flux, max_bounces, store_first_hit,
             if glossy is not None:
                 onward &= ~glossy.take(live)
             facing = np.where(onward, -facing, facing)
-        side *= facing[:, None]
+        _scale_rows(side, facing, out=side)
         flux = _rows(carried, live)
-        flux /= survive_p.take(live)[:, None]
+        _scale_rows(flux, survive_p.take(live), out=flux, divide=True)
         half_a = half_a.take(live)
         old_dirs = _rows(directions, live) if through is not None else None
         incoming = _rows(directions, live) if scene.tri_normal_map is not None else None
@@ -1050,6 +1071,7 @@ def trace_chunks(scene, lights, emitters, photons, max_bounces, seed, store_firs
         return out
 
     sums = fresh_sums()
+    allocator.settle()  # a bounce's arrays reuse the heap's pages (forked workers too)
     _hit_table(scene)  # built here once, inherited by the forked workers
     _WORKER.clear()
     _WORKER.update(scene=scene, sources=p.sources, counts=p.counts, starts=p.starts,

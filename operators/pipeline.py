@@ -12,7 +12,7 @@ import time
 
 import numpy as np
 
-from ..engine import bake_run
+from ..engine import allocator, bake_run
 from ..engine.bake_run import AtlasGroup, BakeReport, ENERGY_CUT_WARNING  # noqa: F401
 from ..engine.errors import BakeError
 from . import albedo_bake, scene_data, shaders
@@ -120,6 +120,7 @@ class BakeJob:
         everything already changed is rolled back before the exception propagates."""
         engine = self.engine
         t0 = engine.t0 = time.perf_counter()
+        allocator.settle()  # the stages' numpy temporaries reuse the heap's pages
         try:
             yield 0.0, "Reading the scene"
             self._read_scene()
@@ -145,6 +146,8 @@ class BakeJob:
                                 f"({'; '.join(errors)}), so the file may be partly changed: "
                                 "revert it (File > Revert)") from exc
             raise
+        finally:
+            allocator.release()  # and the free ones go back to the system
         self.report.seconds = time.perf_counter() - t0
         self.report.warnings = list(self.warnings)
         yield 1.0, self.report.summary()

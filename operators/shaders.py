@@ -265,6 +265,13 @@ def _mixed_surface(material, shader, info, warnings, pending):
     from . import albedo_nodes
     approximated = []
     recipe = albedo_nodes.surface_recipe(shader, approximated)
+    info.mixed_lobe, glossy = _mixed_lobe(shader, material, warnings)
+    if glossy is not None:
+        approximated = [name for name in approximated if name != glossy]
+        warnings.add(f"Material '{material.name}': photons reflect off glossy shader "
+                     f"'{glossy}' inside '{shader.name}' through its GGX lobe (isotropic), "
+                     "in proportion to its weight in the mix; the other shaders "
+                     "diffusely")
     if approximated:
         warnings.add(f"Material '{material.name}': shader(s) "
                      f"{', '.join(repr(n) for n in approximated)} inside '{shader.name}' are "
@@ -273,6 +280,66 @@ def _mixed_surface(material, shader, info, warnings, pending):
     info.translucency = albedo_nodes.translucent_share(shader)
     info.emission = tuple(float(v) for v in _mixed_emission(material, shader, warnings,
                                                             pending))
+
+
+def _constant_socket(socket):
+    """(3,) the value of an input that is a constant (its own value, or nodes that fold
+    to one), else None."""
+    from . import albedo_nodes
+    if albedo_nodes._source(socket) is None:
+        value = socket.default_value
+        return np.asarray(value[:3] if socket.type == "RGBA" else [value] * 3, np.float64)
+    folded = albedo_nodes.socket_constant(socket)
+    return None if folded is None else np.asarray(folded, np.float64).reshape(-1)[:3]
+
+
+def _mixed_lobe(shader, material, warnings):
+    """(ggx.MixedLobe, the glossy node's name) of a Mix or Add Shader surface that holds
+    one Glossy BSDF (in nested mixes too) whose colour, roughness and every factor on
+    the way to it are constants: its weight is the product of the factors times its
+    colour, as Cycles weights the closure. (None, None) otherwise: no glossy shader, or
+    more than one, or one whose weight varies over the surface (a Fresnel or Layer
+    Weight factor, a texture), which stays a diffuse surface of its colour (warned by
+    _mixed_surface). A Mix of a Diffuse and a Glossy BSDF (Fac 0.3, roughness 0.15)
+    baked as diffuse of the mixed colour read 24 % RMSE against Cycles (energy right,
+    the light in the wrong places); through the lobe 5 % (tests/test_shader_nodes.py)."""
+    from ..engine import ggx
+    from . import albedo_nodes
+    from .material import GroupedShader, GroupedSocket
+    found = []
+
+    def walk(node, weight):
+        kind = node.type
+        if kind == "BSDF_GLOSSY":  # also the Anisotropic BSDF (Blender 4+)
+            colour = _constant_socket(node.inputs["Color"])
+            rough = _constant_socket(node.inputs["Roughness"])
+            found.append((node, None if colour is None or rough is None or weight is None
+                          else (weight * np.clip(colour, 0.0, 1.0), float(rough[0]))))
+            return
+        if kind not in ("MIX_SHADER", "ADD_SHADER"):
+            return
+        weights = (1.0, 1.0)
+        if kind == "MIX_SHADER":
+            fac = _constant_socket(node.inputs["Fac"])
+            fac = None if fac is None else float(np.clip(fac[0], 0.0, 1.0))
+            weights = (None, None) if fac is None else (1.0 - fac, fac)
+        for w, socket in zip(weights, [x for x in node.inputs if x.type == "SHADER"][:2]):
+            source = albedo_nodes._source(socket)
+            if source is None:
+                continue
+            inner = socket.groups if isinstance(socket, GroupedSocket) else ()
+            child = GroupedShader(source.node, inner) if inner else source.node
+            walk(child, None if w is None or weight is None else weight * w)
+
+    walk(shader, 1.0)
+    if len(found) != 1 or found[0][1] is None:
+        return None, None
+    node, (weight, rough) = found[0]
+    if not weight.max() > 0:
+        return None, None
+    multiscatter = getattr(node, "distribution", "MULTI_GGX") == "MULTI_GGX"
+    return ggx.MixedLobe(tuple(float(v) for v in weight), float(np.clip(rough, 0.0, 1.0)),
+                         multiscatter), node.name
 
 
 def _transparent_mix(material, shader, info, warnings, pending=None):
@@ -926,7 +993,7 @@ def _transport(brdf, info):
         return None
     if (brdf.kind == "PRINCIPLED" and brdf.metallic > 0) or brdf.kind == "GLOSSY":
         return brdf
-    return None
+    return getattr(info, "mixed_lobe", None)  # a Glossy BSDF inside a Mix (ggx.MixedLobe)
 
 
 class MaterialTable:

@@ -97,3 +97,130 @@ def test_a_sheen_bsdf_in_a_mix_keeps_its_albedo_and_is_not_named():
     np.testing.assert_allclose(info.coat[ggx.LAYER_S], 0.5 * np.broadcast_to(a_s, (3, 32)),
                                atol=1e-12)
     assert not [w for w in table.warnings if "Velvet" in w], sorted(table.warnings)
+
+
+# --------------------------------------------------------------------------------------
+# A Glossy BSDF inside a Mix Shader (session 16): the classic Diffuse + Glossy material
+
+def _diffuse_glossy(fac, roughness, glossy=(0.9, 0.9, 0.9), diffuse=(0.6, 0.6, 0.6),
+                    fac_node=None):
+    """A material Mix(Diffuse ``diffuse``, Glossy ``glossy`` of ``roughness``, Fac
+    ``fac``), or the Fac fed by a new node of type ``fac_node``; (material, mix node)."""
+    mat, out = bh.empty_material("DiffuseGlossy")
+    tree = mat.node_tree
+    d, g = tree.nodes.new("ShaderNodeBsdfDiffuse"), tree.nodes.new("ShaderNodeBsdfGlossy")
+    d.inputs["Color"].default_value = (*diffuse, 1.0)
+    g.inputs["Color"].default_value = (*glossy, 1.0)
+    g.inputs["Roughness"].default_value = roughness
+    mix = tree.nodes.new("ShaderNodeMixShader")
+    mix.inputs["Fac"].default_value = fac
+    if fac_node is not None:
+        tree.links.new(tree.nodes.new(fac_node).outputs[0], mix.inputs["Fac"])
+    tree.links.new(d.outputs[0], mix.inputs[1])
+    tree.links.new(g.outputs[0], mix.inputs[2])
+    tree.links.new(mix.outputs[0], out.inputs["Surface"])
+    return mat, mix
+
+
+def test_a_glossy_bsdf_in_a_mix_sends_its_light_through_its_lobe():
+    """The closed room's walls a Mix of a Diffuse (0.6) and a Glossy BSDF (0.9,
+    roughness 0.05), Fac 0.5; INDIRECT at 48^2, 1M photons, against two 1,024-sample
+    Cycles bakes of different seeds (their mean the reference; their difference its own
+    noise, which glossy walls make large: 13.7 % per texel, subtracted in squares). Before
+    (the glossy half a diffuse surface of its colour; 2026-12-17, this scene): energy
+    1.018, our own error 11.9 %; through the lobe: 1.002, 3.7 %. Bounds: the error under
+    7 % (the subtraction's uncertainty, ~±2.5 points at this noise over 474 texels,
+    above the 3.7 % measured; the old 11.9 % fails it), the energy within 1 % (the mean
+    of 474 texels of 13.7 % / sqrt 2 noise: ~0.5 %; the old 1.8 % fails it)."""
+    import math
+    from devkit.cycles_bake import cycles_bake
+    from photon_gather.engine import noise as noise_mod
+    room, block = bh.closed_room(albedo=0.6)
+    room.data.materials[0] = _diffuse_glossy(0.5, 0.05)[0]
+    bh.make_light("AREA", location=(-0.3, -0.2, 1.9), power=150.0, size=0.4)
+    objects = [room, block]
+    bh.configure(resolution=48, uv_source="GENERATE")
+    bh.select_only(objects)
+    assert bpy.ops.photon_gather.unwrap() == {"FINISHED"}
+    refs = [cycles_bake([room], "PhotonLightmap", 48, 48, samples=1024,
+                        pass_filter=("INDIRECT",), diffuse_bounces=64, max_bounces=64,
+                        seed=seed) for seed in (0, 1)]
+    bh.configure(uv_source="EXISTING", photons=1_000_000, keep_debug_maps=True,
+                 lighting="INDIRECT", seed=1)
+    bh.select_only(objects)
+    job = bh.run_job(objects=objects)
+    ratio, rmse, n = bh.room_agreement(room, (refs[0][0] + refs[1][0]) / 2, refs[0][1])
+    _, ids, area = bh.lightmap_and_maps(room)
+    compared = (ids > 0) & refs[0][1] & noise_mod.interior_texels(ids)
+    _, between = bh.cycles_agreement(refs[0][0], refs[1][0], compared, area)
+    own = math.sqrt(max(rmse ** 2 - (between / 2) ** 2, 0.0))
+    print(f"diffuse + glossy room: energy {ratio:.4f}, RMSE {rmse:.3f} against the mean "
+          f"of two Cycles bakes whose own noise is {between / 2:.3f}: ours {own:.3f}")
+    assert n > 400, n
+    assert ratio == pytest.approx(1.0, abs=0.01)
+    assert own < 0.07, own
+    text = " | ".join(sorted(job.warnings))
+    assert "through its GGX lobe" in text and "diffuse surfaces of their colour" not in text
+
+
+def test_the_mixed_lobe_is_read_only_where_its_weight_is_one_number():
+    """The lobe's weight is the product of the factors on the way to the Glossy BSDF
+    times its colour (nested mixes too); a Fac fed by a Fresnel node (its weight varies
+    with the view, which the albedo cannot follow) or two glossy shaders leave the
+    surface diffuse of its colour, named in the warning as before."""
+    from photon_gather.operators import shaders
+    from photon_gather.engine.errors import Warnings
+
+    mat, mix = _diffuse_glossy(0.3, 0.2, glossy=(0.8, 0.6, 0.4))
+    lobe, name = shaders._mixed_lobe(mix, mat, Warnings())
+    assert name == "Glossy BSDF"
+    np.testing.assert_allclose(lobe.weight, (0.24, 0.18, 0.12), atol=1e-6)
+    assert lobe.roughness == pytest.approx(0.2) and lobe.multiscatter
+    # Nested: Mix(Fac 0.5) of the mix above and a Diffuse: the weight halves.
+    tree = mat.node_tree
+    out = next(n for n in tree.nodes if n.type == "OUTPUT_MATERIAL")
+    outer = tree.nodes.new("ShaderNodeMixShader")
+    outer.inputs["Fac"].default_value = 0.5
+    tree.links.new(mix.outputs[0], outer.inputs[1])
+    tree.links.new(tree.nodes.new("ShaderNodeBsdfDiffuse").outputs[0], outer.inputs[2])
+    tree.links.new(outer.outputs[0], out.inputs["Surface"])
+    lobe, _ = shaders._mixed_lobe(outer, mat, Warnings())
+    np.testing.assert_allclose(lobe.weight, (0.12, 0.09, 0.06), atol=1e-6)
+    fresnel, mix = _diffuse_glossy(0.3, 0.2, fac_node="ShaderNodeFresnel")
+    assert shaders._mixed_lobe(mix, fresnel, Warnings()) == (None, None)
+    two, mix = _diffuse_glossy(0.3, 0.2)
+    diffuse = next(n for n in two.node_tree.nodes if n.type == "BSDF_DIFFUSE")
+    two.node_tree.nodes.remove(diffuse)
+    two.node_tree.links.new(two.node_tree.nodes.new("ShaderNodeBsdfGlossy").outputs[0],
+                            mix.inputs[1])
+    assert shaders._mixed_lobe(mix, two, Warnings()) == (None, None)
+    warnings = Warnings()
+    info = shaders.analyse_material(fresnel, warnings)
+    assert info.mixed_lobe is None
+    assert "diffuse surfaces of their colour" in " | ".join(sorted(warnings))
+
+
+def test_a_mixed_lobe_bounce_reflects_the_weight_and_the_rest():
+    """ggx.bounce with a MixedLobe row: the mean reflected flux is the lobe's weight
+    (Multiscatter GGX gives the lobe's lost energy back: F = 1 reflects all) plus the
+    rest of the albedo, diffusely; the lobe is taken with probability L(weight) /
+    L(albedo). 200k photons at 0 / 60 / 85 degrees, roughness 0.05 and 0.7: within 1 %
+    (Monte Carlo noise ~0.3 %; the energy table's interpolation ~0.2 %)."""
+    from photon_gather.engine import ggx
+    from photon_gather.engine.lights import LUMINANCE
+    rng = np.random.default_rng(3)
+    k = 200_000
+    albedo = np.array([0.6, 0.5, 0.4])
+    for roughness in (0.05, 0.7):
+        table = ggx.lobe_table([ggx.MixedLobe((0.3, 0.25, 0.2), roughness)])
+        weight = np.array([0.3, 0.25, 0.2])
+        for deg in (0.0, 60.0, 85.0):
+            t = np.radians(deg)
+            wi = np.tile([np.sin(t), 0.0, np.cos(t)], (k, 1))
+            n = np.tile([0.0, 0.0, 1.0], (k, 1))
+            factor, _, glossy = ggx.bounce(np.repeat(table, k, axis=0),
+                                           np.tile(albedo, (k, 1)), wi, n, rng)
+            np.testing.assert_allclose(factor.mean(axis=0), albedo, rtol=0.01,
+                                       err_msg=f"roughness {roughness}, {deg} deg")
+            assert glossy.mean() == pytest.approx((weight @ LUMINANCE) / (albedo @ LUMINANCE),
+                                                  abs=0.005)

@@ -84,3 +84,22 @@ def test_a_room_built_as_users_build_theirs_matches_cycles(lighting):
     assert rmse < {"FULL": 0.10, "INDIRECT": 0.14}[lighting]
     text = " | ".join(sorted(job.warnings))
     assert "Sofa" not in text and "Varnish" not in text and "'Room'" not in text, text
+
+
+@pytest.mark.parametrize("layout", ["LIGHTMAP_PACK", "SMART"])
+def test_the_user_room_on_the_layouts_users_make(layout):
+    """The same room through a layout made in Blender over all five objects at once
+    (Lightmap Pack, Share Texture Space: one island per face, islands touching; Smart
+    UV Project: islands packed 2 texels apart), 128^2, FULL lighting, 1M photons,
+    against Cycles' 256-sample, 64-bounce bake of that layout. Measured (2026-12-17,
+    session 16): energy 0.9895 / 0.9888, RMSE 7.7 % / 7.8 % over 9.7k / 8.3k texels (the
+    generated layout at 64^2 above: 0.990, 6.6 %): the session-15 materials hold on the
+    layouts users bring. Tolerance as above: issue 9's 2 % plus the compared texels'
+    noise; RMSE below 1.5x the measured (one seed; Cycles' 256 samples are most of it)."""
+    room, objects = _user_room()
+    ratio, rmse, n, job = bh.room_against_cycles(room, objects, 128, "FULL", 256,
+                                                 layout=layout)
+    print(f"user room, {layout}: energy {ratio:.4f}, RMSE {rmse:.3f} over {n} texels")
+    assert n > 4000, n
+    assert ratio == pytest.approx(1.0, abs=0.025)
+    assert rmse < 0.12, rmse

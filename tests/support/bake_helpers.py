@@ -184,6 +184,28 @@ def cycles_then_ours(objects, res, lighting, compared=None, samples=128, **value
     return refs, run_job(objects=objects)
 
 
+def user_layout(objects, method, res, uv_map="PhotonLightmap"):
+    """A lightmap UV layer ``uv_map`` over all ``objects`` together, made by Blender's
+    operators as a user makes one: LIGHTMAP_PACK (UV > Lightmap Pack of every face,
+    Share Texture Space, the operator's default margin) or SMART (Smart UV Project,
+    then Pack Islands 2 texels of ``res`` apart: devkit.scenes.uv_unwrap_simple)."""
+    from devkit import scenes as devkit_scenes
+    if method == "SMART":
+        devkit_scenes.uv_unwrap_simple(objects, uv_map, res)
+        return
+    assert method == "LIGHTMAP_PACK", method
+    for ob in objects:
+        layer = ob.data.uv_layers.get(uv_map) or ob.data.uv_layers.new(name=uv_map)
+        ob.data.uv_layers.active = layer
+    select_only(objects)
+    bpy.ops.object.mode_set(mode="EDIT")
+    try:
+        bpy.ops.mesh.select_all(action="SELECT")
+        bpy.ops.uv.lightmap_pack(PREF_CONTEXT="ALL_FACES", PREF_PACK_IN_ONE=True)
+    finally:
+        bpy.ops.object.mode_set(mode="OBJECT")
+
+
 def instanced_lamps(lamp, spots):
     """Move the light object ``lamp`` into an excluded collection 'LampAsset' (a lamp
     asset) and instance that collection by one Empty per position of ``spots``."""
@@ -201,15 +223,21 @@ def instanced_lamps(lamp, spots):
         bpy.context.scene.collection.objects.link(empty)
 
 
-def room_against_cycles(room, objects, res, lighting, samples, photons=1_000_000):
-    """Generate the layout of ``objects`` (res^2), Cycles' DIFFUSE bake of ``room``
-    through it (64 bounces; DIRECT + INDIRECT for FULL), then ours of ``objects``
-    (``photons``, seed 1, debug maps kept): (energy ratio, RMSE, texels compared, job)
-    of the room by room_agreement."""
+def room_against_cycles(room, objects, res, lighting, samples, photons=1_000_000,
+                        layout="GENERATE"):
+    """The layout of ``objects`` (res^2): generated (``layout`` GENERATE), or made as a
+    user makes one in Blender, all objects in one UV space (LIGHTMAP_PACK: UV >
+    Lightmap Pack, Share Texture Space; SMART: Smart UV Project, islands packed 2 texels
+    apart); Cycles' DIFFUSE bake of ``room`` through it (64 bounces; DIRECT + INDIRECT
+    for FULL), then ours of ``objects`` (``photons``, seed 1, debug maps kept): (energy
+    ratio, RMSE, texels compared, job) of the room by room_agreement."""
     from devkit.cycles_bake import cycles_bake
     configure(resolution=res, uv_source="GENERATE")
     select_only(objects)
-    assert bpy.ops.photon_gather.unwrap() == {"FINISHED"}
+    if layout == "GENERATE":
+        assert bpy.ops.photon_gather.unwrap() == {"FINISHED"}
+    else:
+        user_layout(objects, layout, res)
     passes = ("DIRECT", "INDIRECT") if lighting == "FULL" else ("INDIRECT",)
     ref, covered = cycles_bake([room], "PhotonLightmap", res, res, samples=samples,
                                pass_filter=passes, diffuse_bounces=64, max_bounces=64)
