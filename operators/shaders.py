@@ -304,8 +304,6 @@ def _mixed_lobe(shader, material, warnings):
     baked as diffuse of the mixed colour read 24 % RMSE against Cycles (energy right,
     the light in the wrong places); through the lobe 5 % (tests/test_shader_nodes.py)."""
     from ..engine import ggx
-    from . import albedo_nodes
-    from .material import GroupedShader, GroupedSocket
     found = []
 
     def walk(node, weight):
@@ -323,12 +321,8 @@ def _mixed_lobe(shader, material, warnings):
             fac = _constant_socket(node.inputs["Fac"])
             fac = None if fac is None else float(np.clip(fac[0], 0.0, 1.0))
             weights = (None, None) if fac is None else (1.0 - fac, fac)
-        for w, socket in zip(weights, [x for x in node.inputs if x.type == "SHADER"][:2]):
-            source = albedo_nodes._source(socket)
-            if source is None:
-                continue
-            inner = socket.groups if isinstance(socket, GroupedSocket) else ()
-            child = GroupedShader(source.node, inner) if inner else source.node
+        for k, child in _mix_inputs(node):
+            w = weights[k]
             walk(child, None if w is None or weight is None else weight * w)
 
     walk(shader, 1.0)
@@ -897,7 +891,6 @@ def _mix_branches(shader, material, warnings):
     number (its constant, or an image's mean; 0.5 where neither); each shader's colour
     its colour socket's constant or image mean, 0.5 where neither."""
     from . import albedo_nodes
-    from .material import GroupedShader, GroupedSocket
     if shader.type == "MIX_SHADER":
         fac_socket = shader.inputs["Fac"]
         fac = float(fac_socket.default_value)
@@ -909,12 +902,8 @@ def _mix_branches(shader, material, warnings):
     else:
         weights = (1.0, 1.0)
     out = []
-    for w, socket in zip(weights, [s for s in shader.inputs if s.type == "SHADER"][:2]):
-        source = albedo_nodes._source(socket)
-        if source is None:
-            continue
-        inner = socket.groups if isinstance(socket, GroupedSocket) else ()
-        node = GroupedShader(source.node, inner) if inner else source.node
+    for k, node in _mix_inputs(shader):
+        w = weights[k]
         colour_name = albedo_nodes.COLOUR_SOCKETS.get(node.type)
         colour = node.inputs.get(colour_name) if colour_name else node.inputs.get("Color")
         rgb = np.full(3, 0.5)
@@ -931,6 +920,22 @@ def _mix_branches(shader, material, warnings):
                 or _scalar(node, "Transmission Weight", 0.0, warnings, material) >= 1.0):
             reads = False
         out.append((w, node, np.clip(rgb, 0.0, 1.0), reads))
+    return out
+
+
+def _mix_inputs(shader):
+    """[(0 or 1, node)]: the nodes feeding a Mix or Add Shader's two shader inputs (an
+    empty one left out), inside node groups resolved to the node that feeds them
+    (material.GroupedShader)."""
+    from . import albedo_nodes
+    from .material import GroupedShader, GroupedSocket
+    out = []
+    for k, socket in enumerate([s for s in shader.inputs if s.type == "SHADER"][:2]):
+        source = albedo_nodes._source(socket)
+        if source is None:
+            continue
+        inner = socket.groups if isinstance(socket, GroupedSocket) else ()
+        out.append((k, GroupedShader(source.node, inner) if inner else source.node))
     return out
 
 
