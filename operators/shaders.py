@@ -165,6 +165,9 @@ def _analyse_shader(material, shader, info, warnings, pending):
         color_socket = shader.inputs["Base Color"]
         _emission(material, shader.inputs["Emission Color"],
                   shader.inputs["Emission Strength"], info, warnings, pending)
+        if max(info.emission) > 0:
+            info.emission = tuple(float(v) for v in np.asarray(info.emission)
+                                  * coat_tint_emission(shader, material, warnings))
         _principled_transport(material, shader, info, warnings, pending)
     elif shader.type == "BSDF_DIFFUSE":
         color_socket = shader.inputs["Color"]
@@ -375,7 +378,8 @@ def _mixed_emission(material, shader, warnings, pending=None):
             return value(node.inputs["Color"]) * value(node.inputs["Strength"])[0]
         if kind == "BSDF_PRINCIPLED":
             return value(node.inputs["Emission Color"]) * \
-                value(node.inputs["Emission Strength"])[0]
+                value(node.inputs["Emission Strength"])[0] * \
+                coat_tint_emission(node, material, warnings)
         if kind not in ("MIX_SHADER", "ADD_SHADER"):
             return np.zeros(3)
         parts = []
@@ -501,6 +505,30 @@ def _emission(material, socket, strength_socket, info, warnings, pending=None):
         return
     info.emission_graph = graph
     info.emission = (1.0, 1.0, 1.0)  # emits: the graph gives each triangle its radiance
+
+
+def coat_tint_emission(shader, material, warnings):
+    """(3,) the share of a Principled BSDF's emitted power that leaves through its Coat
+    Tint: Cycles emits under the coat, through a tinted coat as tint^d with d = 1 /
+    cos(theta_t) the path through the coat refracted at Coat IOR, mixed by Coat Weight:
+    (1 - w) + w * the cosine-weighted mean of tint^d over the hemisphere. An untinted
+    coat and a sheen do not dim the emission in Cycles (measured: a 0.5 m panel over a
+    floor, DIRECT, reads 1.000 with Coat Weight 1; the closed room with a sheen-covered
+    emitter 1.001). Tint (0.5, 0.7, 0.9), weight 1, IOR 1.5: 0.453 / 0.665 / 0.886
+    here, Cycles' floor 0.453 / 0.665 / 0.886 (tests/test_coat.py)."""
+    if shader.inputs.get("Coat Tint") is None:
+        return np.ones(3)
+    w = float(np.clip(_scalar(shader, "Coat Weight", 0.0, warnings, material), 0.0, 1.0))
+    tint = np.clip(np.asarray(shader.inputs["Coat Tint"].default_value[:3], np.float64),
+                   0.0, 1.0)
+    if w <= 0 or np.all(tint >= 1.0):
+        return np.ones(3)
+    ior = max(float(_scalar(shader, "Coat IOR", 1.5, warnings, material)), 1.0)
+    mu = (np.arange(256) + 0.5) / 256  # cos(theta) on a midpoint grid
+    cos_t = np.sqrt(1.0 - (1.0 - mu * mu) / (ior * ior))
+    mean = (2.0 * mu[None, :] * np.power(np.maximum(tint, 1e-12)[:, None],
+                                         1.0 / cos_t[None, :])).mean(axis=1)
+    return (1.0 - w) + w * mean
 
 
 def _normal_map(material, shader, info, warnings, pending=None):

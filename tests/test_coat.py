@@ -516,3 +516,82 @@ def test_both_lookups_of_a_layer_row_agree():
         slow = _tracer_albedo(slow_scene, 60.0, 50_000)[2]
         np.testing.assert_allclose(slow.deposited_by_bounce, fast.deposited_by_bounce,
                                    rtol=1e-12, atol=0)
+
+
+# --------------------------------------------------------------------------------------
+# Emission under the coat (session 16)
+
+def _coated_glow(tint, weight):
+    """A Principled emitter (black base, no specular layer, emission 10) under a Coat of
+    ``weight`` tinted ``tint``: (material, its Principled node)."""
+    from devkit import scenes
+    mat = scenes.make_material("CoatedGlow", (0.0, 0.0, 0.0))
+    node = next(n for n in mat.node_tree.nodes if n.type == "BSDF_PRINCIPLED")
+    for name, value in (("Emission Color", (1.0, 1.0, 1.0, 1.0)), ("Emission Strength", 10.0),
+                        ("Specular IOR Level", 0.0), ("Coat Weight", weight),
+                        ("Coat Tint", (*tint, 1.0))):
+        node.inputs[name].default_value = value
+    return mat, node
+
+
+@pytest.mark.usefixtures("fresh_blender_scene")
+def test_a_coat_tint_dims_the_emission_as_cycles_does():
+    """Cycles emits a Principled BSDF's light under its coat: through a Coat Tint it
+    leaves dimmed, as tint^d along its path through the coat; an untinted coat does not
+    dim it. A 0.5 m panel 1 m over a 20 x 20 m floor, Cycles' DIRECT bake of the floor
+    (512 samples, 64^2): the floor's light with the coat over its light without, per
+    channel, against shaders.coat_tint_emission (tint (0.5, 0.7, 0.9) at weight 1 and
+    0.5; untinted at weight 1). Measured: 0.453 / 0.665 / 0.886 against 0.453 / 0.665 /
+    0.886 (weight 1). Tolerance 1.5 %: the floor misses the light leaving within 6
+    degrees of the panel's plane (~1 % of it, the most dimmed) and Cycles' noise over
+    4,096 texels (~0.2 %)."""
+    import bmesh
+    from devkit import scenes
+    from devkit.cycles_bake import cycles_bake
+    from support import bake_helpers as bh
+    from photon_gather.engine.errors import Warnings
+    bm = bmesh.new()
+    bmesh.ops.create_grid(bm, x_segments=1, y_segments=1, size=10.0)
+    floor = scenes._object_from_bmesh("Floor", bm, scenes.make_material("Floor", 0.5))
+    bm = bmesh.new()
+    bmesh.ops.create_grid(bm, x_segments=1, y_segments=1, size=0.25)
+    bmesh.ops.reverse_faces(bm, faces=bm.faces[:])
+    bmesh.ops.translate(bm, vec=(0.0, 0.0, 1.0), verts=bm.verts)
+    mat, node = _coated_glow((1.0, 1.0, 1.0), 0.0)
+    scenes._object_from_bmesh("Glow", bm, mat)
+    bh.configure(resolution=64, uv_source="GENERATE")
+    bh.select_only([floor])
+    assert bpy.ops.photon_gather.unwrap() == {"FINISHED"}
+
+    def floor_light():
+        ref, _ = cycles_bake([floor], "PhotonLightmap", 64, 64, samples=512,
+                             pass_filter=("DIRECT",))
+        return ref.reshape(-1, 3).sum(axis=0)
+
+    bare = floor_light()
+    for tint, weight in (((0.5, 0.7, 0.9), 1.0), ((0.5, 0.7, 0.9), 0.5), ((1.0, 1.0, 1.0), 1.0)):
+        node.inputs["Coat Weight"].default_value = weight
+        node.inputs["Coat Tint"].default_value = (*tint, 1.0)
+        measured = floor_light() / bare
+        model = shaders.coat_tint_emission(node, mat, Warnings())
+        print(f"coat tint {tint} weight {weight}: Cycles {np.round(measured, 3)}, "
+              f"model {np.round(model, 3)}")
+        np.testing.assert_allclose(model, measured, rtol=0.015)
+
+
+@pytest.mark.usefixtures("fresh_blender_scene")
+def test_a_room_lit_by_a_tinted_coated_emitter_matches_cycles():
+    """The closed room lit only by a 0.2 m Principled panel (emission 60) under a Coat
+    tinted (0.5, 0.7, 0.9), INDIRECT, against Cycles (256 samples): the red channel's
+    energy read 2.211 before (the emission untinted; 1/0.453), 1.001 now; within 2 %
+    (issue 9's bound; the plain panel reads 1.000)."""
+    from support import bake_helpers as bh
+    room, block = bh.closed_room(albedo=0.6)
+    glow = bh.make_emitter(1.0)
+    mat, node = _coated_glow((0.5, 0.7, 0.9), 1.0)
+    node.inputs["Emission Strength"].default_value = 60.0
+    glow.data.materials[0] = mat
+    ratio, rmse, n, _ = bh.room_against_cycles(room, [room, block], 48, "INDIRECT", 256)
+    print(f"room lit by a tinted coated panel: energy {ratio:.4f}, RMSE {rmse:.3f}")
+    assert n > 400, n
+    assert ratio == pytest.approx(1.0, abs=0.02)
