@@ -124,13 +124,16 @@ _REST = _E_AVG + 4
 @dataclass(frozen=True)
 class MixedLobe:
     """A Glossy BSDF inside a Mix or Add Shader, for the photons of a DIFFUSE bake
-    (MaterialInfo.transport): ``weight`` (3,) its weight in the mix times its colour
-    (Cycles' closure weight: the Glossy BSDF's Fresnel is 1, its colour the weight),
+    (MaterialInfo.transport): ``weight`` its weight in the mix (the product of the
+    factors on the way to it), ``colour`` (3,) its Color, which is its Fresnel as for a
+    Glossy BSDF alone (view_gather._lobe: F0 = F90 = colour; Multiscatter GGX's energy
+    compensation then tints the light lost between microfacets by it too),
     ``roughness`` (alpha = roughness^2), ``multiscatter`` (Multiscatter GGX, the node's
-    default: the lobe's energy is given back, so it reflects the weight whole). The
-    photons take the lobe in proportion to its weight's luminance; the rest of the
-    surface's albedo (the mix's other shaders) reflects diffusely."""
-    weight: tuple
+    default; else the single-scattering lobe, which loses that light). The photons take
+    the lobe in proportion to the luminance of weight x colour; the rest of the surface's
+    albedo (the mix's other shaders) reflects diffusely."""
+    weight: float
+    colour: tuple
     roughness: float
     multiscatter: bool = True
 
@@ -143,13 +146,13 @@ def lobe_table(brdfs):
     rows = []
     for b in brdfs:
         if isinstance(b, MixedLobe):
-            weight = np.clip(np.asarray(b.weight, np.float64).reshape(3), 0.0, 1.0)
+            colour = np.clip(np.asarray(b.colour, np.float64).reshape(3), 0.0, 1.0)
+            weight = float(np.clip(b.weight, 0.0, 1.0))
             alpha = max(float(b.roughness) ** 2, ALPHA_MIN)
             e_mu, e_avg = directional_albedo(alpha) if b.multiscatter else \
                 (np.ones(MU_GRID.size), 1.0)
-            spec = np.ones(3) if weight.max() > 0 else np.zeros(3)
-            rows.append(np.concatenate([spec, spec, [alpha, 0.0, 0.0, 0.0], e_mu, [e_avg],
-                                        weight, [1.0]]))
+            rows.append(np.concatenate([colour, colour, [alpha, 0.0, 0.0, 0.0], e_mu, [e_avg],
+                                        [weight] * 3, [1.0]]))
             continue
         b = b if b is not None else Brdf()
         kd, fd0, f0, f90, alpha, spec, fd90 = _lobe(b)
@@ -176,8 +179,8 @@ def bounce(lobe, albedo, wi, n, rng):
     its sample from the visible normals of wi (reciprocity: the photon's direction plays
     the eye's), weighted w F G1 / q times the energy scale; the diffuse lobe
     kd (1 - F_d(n.wi)) / (1 - q). w is the row's weight (1, or a MixedLobe's weight);
-    a MixedLobe's diffuse part is the rest of the albedo, max(albedo - w, 0) (the
-    albedo of a mix holds the glossy shader's colour times its weight)."""
+    a MixedLobe's diffuse part is the rest of the albedo, max(albedo - w F0, 0) (the
+    albedo of a mix holds the glossy shader's colour F0 times its weight)."""
     from .lights import LUMINANCE
 
     f0, f90, alpha = lobe[:, 0:3], lobe[:, 3:6], lobe[:, 6]
@@ -188,7 +191,7 @@ def bounce(lobe, albedo, wi, n, rng):
     diffuse = albedo * lobe[:, 7:8] * (1.0 - fd)
     rest = np.flatnonzero(lobe[:, _REST] > 0)
     if rest.size:
-        diffuse[rest] = np.maximum(albedo[rest] - weight[rest], 0.0)
+        diffuse[rest] = np.maximum(albedo[rest] - weight[rest] * f0[rest], 0.0)
     total = spec + diffuse @ LUMINANCE
     q = np.divide(spec, total, out=np.zeros_like(spec), where=total > 0)
     glossy = rng.random(q.shape[0]) < q

@@ -299,8 +299,8 @@ def _constant_socket(socket):
 def _mixed_lobe(shader, material, warnings):
     """(ggx.MixedLobe, the glossy node's name) of a Mix or Add Shader surface that holds
     one Glossy BSDF (in nested mixes too) whose colour, roughness and every factor on
-    the way to it are constants: its weight is the product of the factors times its
-    colour, as Cycles weights the closure. (None, None) otherwise: no glossy shader, or
+    the way to it are constants: its weight is the product of the factors, its colour
+    its Fresnel (as Cycles sets up a Multiscatter GGX glossy closure). (None, None) otherwise: no glossy shader, or
     more than one, or one whose weight varies over the surface (a Fresnel or Layer
     Weight factor, a texture), which stays a diffuse surface of its colour (warned by
     _mixed_surface). A Mix of a Diffuse and a Glossy BSDF (Fac 0.3, roughness 0.15)
@@ -315,7 +315,7 @@ def _mixed_lobe(shader, material, warnings):
             colour = _constant_socket(node.inputs["Color"])
             rough = _constant_socket(node.inputs["Roughness"])
             found.append((node, None if colour is None or rough is None or weight is None
-                          else (weight * np.clip(colour, 0.0, 1.0), float(rough[0]))))
+                          else (weight, np.clip(colour, 0.0, 1.0), float(rough[0]))))
             return
         if kind not in ("MIX_SHADER", "ADD_SHADER"):
             return
@@ -331,12 +331,12 @@ def _mixed_lobe(shader, material, warnings):
     walk(shader, 1.0)
     if len(found) != 1 or found[0][1] is None:
         return None, None
-    node, (weight, rough) = found[0]
-    if not weight.max() > 0:
+    node, (weight, colour, rough) = found[0]
+    if not (weight * colour).max() > 0:
         return None, None
     multiscatter = getattr(node, "distribution", "MULTI_GGX") == "MULTI_GGX"
-    return ggx.MixedLobe(tuple(float(v) for v in weight), float(np.clip(rough, 0.0, 1.0)),
-                         multiscatter), node.name
+    return ggx.MixedLobe(float(weight), tuple(float(v) for v in colour),
+                         float(np.clip(rough, 0.0, 1.0)), multiscatter), node.name
 
 
 def _transparent_mix(material, shader, info, warnings, pending=None):

@@ -174,7 +174,8 @@ def test_the_mixed_lobe_is_read_only_where_its_weight_is_one_number():
     mat, mix = _diffuse_glossy(0.3, 0.2, glossy=(0.8, 0.6, 0.4))
     lobe, name = shaders._mixed_lobe(mix, mat, Warnings())
     assert name == "Glossy BSDF"
-    np.testing.assert_allclose(lobe.weight, (0.24, 0.18, 0.12), atol=1e-6)
+    assert lobe.weight == pytest.approx(0.3)
+    np.testing.assert_allclose(lobe.colour, (0.8, 0.6, 0.4), atol=1e-6)
     assert lobe.roughness == pytest.approx(0.2) and lobe.multiscatter
     # Nested: Mix(Fac 0.5) of the mix above and a Diffuse: the weight halves.
     tree = mat.node_tree
@@ -185,7 +186,7 @@ def test_the_mixed_lobe_is_read_only_where_its_weight_is_one_number():
     tree.links.new(tree.nodes.new("ShaderNodeBsdfDiffuse").outputs[0], outer.inputs[2])
     tree.links.new(outer.outputs[0], out.inputs["Surface"])
     lobe, _ = shaders._mixed_lobe(outer, mat, Warnings())
-    np.testing.assert_allclose(lobe.weight, (0.12, 0.09, 0.06), atol=1e-6)
+    assert lobe.weight == pytest.approx(0.15)
     fresnel, mix = _diffuse_glossy(0.3, 0.2, fac_node="ShaderNodeFresnel")
     assert shaders._mixed_lobe(mix, fresnel, Warnings()) == (None, None)
     two, mix = _diffuse_glossy(0.3, 0.2)
@@ -201,19 +202,22 @@ def test_the_mixed_lobe_is_read_only_where_its_weight_is_one_number():
 
 
 def test_a_mixed_lobe_bounce_reflects_the_weight_and_the_rest():
-    """ggx.bounce with a MixedLobe row: the mean reflected flux is the lobe's weight
-    (Multiscatter GGX gives the lobe's lost energy back: F = 1 reflects all) plus the
-    rest of the albedo, diffusely; the lobe is taken with probability L(weight) /
-    L(albedo). 200k photons at 0 / 60 / 85 degrees, roughness 0.05 and 0.7: within 1 %
-    (Monte Carlo noise ~0.3 %; the energy table's interpolation ~0.2 %)."""
+    """ggx.bounce with a MixedLobe row of a white Glossy BSDF: the mean reflected flux
+    is the lobe's weight (Multiscatter GGX gives the lobe's lost energy back: F = 1
+    reflects all) plus the rest of the albedo, diffusely; the lobe is taken with
+    probability L(weight) / L(albedo). 200k photons at 0 / 60 / 85 degrees, roughness
+    0.05 and 0.7: within 1 % (Monte Carlo noise ~0.3 %; the energy table's
+    interpolation ~0.2 %). A coloured glossy (0.6, 0.5, 0.4) at roughness 0.05 (almost
+    nothing lost between microfacets to tint) reflects weight x colour."""
     from photon_gather.engine import ggx
     from photon_gather.engine.lights import LUMINANCE
     rng = np.random.default_rng(3)
     k = 200_000
     albedo = np.array([0.6, 0.5, 0.4])
-    for roughness in (0.05, 0.7):
-        table = ggx.lobe_table([ggx.MixedLobe((0.3, 0.25, 0.2), roughness)])
-        weight = np.array([0.3, 0.25, 0.2])
+    cases = [(0.05, (1.0, 1.0, 1.0)), (0.7, (1.0, 1.0, 1.0)), (0.05, (0.6, 0.5, 0.4))]
+    for roughness, colour in cases:
+        table = ggx.lobe_table([ggx.MixedLobe(0.25, colour, roughness)])
+        weight = 0.25 * np.asarray(colour)
         for deg in (0.0, 60.0, 85.0):
             t = np.radians(deg)
             wi = np.tile([np.sin(t), 0.0, np.cos(t)], (k, 1))
@@ -221,6 +225,6 @@ def test_a_mixed_lobe_bounce_reflects_the_weight_and_the_rest():
             factor, _, glossy = ggx.bounce(np.repeat(table, k, axis=0),
                                            np.tile(albedo, (k, 1)), wi, n, rng)
             np.testing.assert_allclose(factor.mean(axis=0), albedo, rtol=0.01,
-                                       err_msg=f"roughness {roughness}, {deg} deg")
+                                       err_msg=f"roughness {roughness}, {colour}, {deg} deg")
             assert glossy.mean() == pytest.approx((weight @ LUMINANCE) / (albedo @ LUMINANCE),
                                                   abs=0.005)
