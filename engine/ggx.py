@@ -113,12 +113,12 @@ def energy_scale(alpha, mu, f0, f90):
 
 # Columns of a per-material lobe table (``lobe_table``; TraceScene.lobes): F0 rgb, F90
 # rgb, alpha, diffuse scale (1 - metallic), F_d0, F_d90, then E(mu) on MU_GRID and E_avg,
-# then the lobe's weight rgb (1 but for a MixedLobe) and the MixedLobe flag (1: the
-# diffuse part is the rest of the hit's albedo, see bounce).
-LOBE_COLUMNS = 10 + MU_GRID.size + 1 + 4
+# then the lobe's weight (1 but for a MixedLobe) and the MixedLobe flag (1: the diffuse
+# part is the rest of the hit's albedo, see bounce).
+LOBE_COLUMNS = 10 + MU_GRID.size + 1 + 2
 _E_AVG = 10 + MU_GRID.size
-_WEIGHT = slice(_E_AVG + 1, _E_AVG + 4)
-_REST = _E_AVG + 4
+_WEIGHT = slice(_E_AVG + 1, _E_AVG + 2)
+_REST = _E_AVG + 2
 
 
 @dataclass(frozen=True)
@@ -152,7 +152,7 @@ def lobe_table(brdfs):
             e_mu, e_avg = directional_albedo(alpha) if b.multiscatter else \
                 (np.ones(MU_GRID.size), 1.0)
             rows.append(np.concatenate([colour, colour, [alpha, 0.0, 0.0, 0.0], e_mu, [e_avg],
-                                        [weight] * 3, [1.0]]))
+                                        [weight, 1.0]]))
             continue
         b = b if b is not None else Brdf()
         kd, fd0, f0, f90, alpha, spec, fd90 = _lobe(b)
@@ -161,7 +161,7 @@ def lobe_table(brdfs):
         e_mu, e_avg = directional_albedo(float(alpha)) if spec else (np.ones(MU_GRID.size), 1.0)
         rows.append(np.concatenate([f0 if spec else np.zeros(3), f90 if spec else np.zeros(3),
                                     [alpha, scale, fd0.mean(), fd90.mean()], e_mu, [e_avg],
-                                    np.ones(3), [0.0]]))
+                                    [1.0, 0.0]]))
     table = np.asarray(rows, dtype=np.float64).reshape(-1, LOBE_COLUMNS)
     if not np.any(table[:, 0:6] > 0):
         return None
