@@ -300,12 +300,13 @@ def _mixed_lobe(shader, material, warnings):
     """(ggx.MixedLobe, the glossy node's name) of a Mix or Add Shader surface that holds
     one Glossy BSDF (in nested mixes too) whose colour, roughness and every factor on
     the way to it are constants: its weight is the product of the factors, its colour
-    its Fresnel (as Cycles sets up a Multiscatter GGX glossy closure). (None, None) otherwise: no glossy shader, or
-    more than one, or one whose weight varies over the surface (a Fresnel or Layer
-    Weight factor, a texture), which stays a diffuse surface of its colour (warned by
-    _mixed_surface). A Mix of a Diffuse and a Glossy BSDF (Fac 0.3, roughness 0.15)
-    baked as diffuse of the mixed colour read 24 % RMSE against Cycles (energy right,
-    the light in the wrong places); through the lobe 5 % (tests/test_shader_nodes.py)."""
+    its Fresnel (as Cycles sets up a Multiscatter GGX glossy closure). (None, None)
+    otherwise: no glossy shader, or more than one, or one whose weight varies over the
+    surface (a Fresnel or Layer Weight factor, a texture), which stays a diffuse surface
+    of its colour (warned by _mixed_surface). The closed room with walls Mix(Diffuse
+    0.6, Glossy 0.9, Fac 0.5, roughness 0.05) baked as diffuse of the mixed colour read
+    energy 1.018 and 11.9 % error of our own against Cycles (the light in the wrong
+    places); through the lobe 1.002 and 3.7 % (tests/test_shader_nodes.py)."""
     from ..engine import ggx
     found = []
 
@@ -1026,7 +1027,7 @@ def _transport(brdf, info):
         return None
     if (brdf.kind == "PRINCIPLED" and brdf.metallic > 0) or brdf.kind == "GLOSSY":
         return brdf
-    return getattr(info, "mixed_lobe", None)  # a Glossy BSDF inside a Mix (ggx.MixedLobe)
+    return info.mixed_lobe  # a Glossy BSDF inside a Mix (ggx.MixedLobe), or None
 
 
 class MaterialTable:
