@@ -290,8 +290,7 @@ def _constant_socket(socket):
     to one), else None."""
     from . import albedo_nodes
     if albedo_nodes._source(socket) is None:
-        value = socket.default_value
-        return np.asarray(value[:3] if socket.type == "RGBA" else [value] * 3, np.float64)
+        return np.asarray(_socket_value(socket), np.float64)
     folded = albedo_nodes.socket_constant(socket)
     return None if folded is None else np.asarray(folded, np.float64).reshape(-1)[:3]
 

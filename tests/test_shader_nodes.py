@@ -6,7 +6,6 @@ Sheen BSDF a Lambertian one. Measured here against Cycles in the closed room of
 tests/support with a 0.6 m block of the shader (walls Principled 0.6, area light,
 INDIRECT, 48^2, 1M photons against 256 samples, 64 bounces; the room's own texels
 compared, the floor under the block left out)."""
-import bpy
 import numpy as np
 import pytest
 
@@ -16,24 +15,13 @@ pytestmark = pytest.mark.usefixtures("fresh_blender_scene")
 
 
 def _room_with_block(bl_idname, **inputs):
-    from devkit.cycles_bake import cycles_bake
     room, block = bh.closed_room(albedo=0.6)
     mat, node = bh.shader_material("Special", bl_idname)
     for name, value in inputs.items():
         node.inputs[name].default_value = value
     block.data.materials[0] = mat
     bh.make_light("AREA", location=(-0.3, -0.2, 1.9), power=200.0, size=0.5)
-    objects = [room, block]
-    bh.configure(resolution=48, uv_source="GENERATE")
-    bh.select_only(objects)
-    assert bpy.ops.photon_gather.unwrap() == {"FINISHED"}
-    ref, covered = cycles_bake([room], "PhotonLightmap", 48, 48, samples=256,
-                               pass_filter=("INDIRECT",), diffuse_bounces=64, max_bounces=64)
-    bh.configure(uv_source="EXISTING", photons=1_000_000, keep_debug_maps=True,
-                 lighting="INDIRECT", seed=1)
-    bh.select_only(objects)
-    job = bh.run_job(objects=objects)
-    ratio, rmse, n = bh.room_agreement(room, ref, covered)
+    ratio, rmse, n, job = bh.room_against_cycles(room, [room, block], 48, "INDIRECT", 256)
     assert n > 400, n
     return ratio, rmse, " | ".join(sorted(job.warnings)), block
 
@@ -132,30 +120,13 @@ def test_a_glossy_bsdf_in_a_mix_sends_its_light_through_its_lobe():
     7 % (the subtraction's uncertainty, ~±2.5 points at this noise over 474 texels,
     above the 3.7 % measured; the old 11.9 % fails it), the energy within 1 % (the mean
     of 474 texels of 13.7 % / sqrt 2 noise: ~0.5 %; the old 1.8 % fails it)."""
-    import math
-    from devkit.cycles_bake import cycles_bake
-    from photon_gather.engine import noise as noise_mod
     room, block = bh.closed_room(albedo=0.6)
     room.data.materials[0] = _diffuse_glossy(0.5, 0.05)[0]
     bh.make_light("AREA", location=(-0.3, -0.2, 1.9), power=150.0, size=0.4)
-    objects = [room, block]
-    bh.configure(resolution=48, uv_source="GENERATE")
-    bh.select_only(objects)
-    assert bpy.ops.photon_gather.unwrap() == {"FINISHED"}
-    refs = [cycles_bake([room], "PhotonLightmap", 48, 48, samples=1024,
-                        pass_filter=("INDIRECT",), diffuse_bounces=64, max_bounces=64,
-                        seed=seed) for seed in (0, 1)]
-    bh.configure(uv_source="EXISTING", photons=1_000_000, keep_debug_maps=True,
-                 lighting="INDIRECT", seed=1)
-    bh.select_only(objects)
-    job = bh.run_job(objects=objects)
-    ratio, rmse, n = bh.room_agreement(room, (refs[0][0] + refs[1][0]) / 2, refs[0][1])
-    _, ids, area = bh.lightmap_and_maps(room)
-    compared = (ids > 0) & refs[0][1] & noise_mod.interior_texels(ids)
-    _, between = bh.cycles_agreement(refs[0][0], refs[1][0], compared, area)
-    own = math.sqrt(max(rmse ** 2 - (between / 2) ** 2, 0.0))
+    ratio, rmse, noise, own, n, job = bh.room_own_error(room, [room, block], 48, "INDIRECT",
+                                                        1024)
     print(f"diffuse + glossy room: energy {ratio:.4f}, RMSE {rmse:.3f} against the mean "
-          f"of two Cycles bakes whose own noise is {between / 2:.3f}: ours {own:.3f}")
+          f"of two Cycles bakes whose own noise is {noise:.3f}: ours {own:.3f}")
     assert n > 400, n
     assert ratio == pytest.approx(1.0, abs=0.01)
     assert own < 0.07, own
@@ -165,7 +136,7 @@ def test_a_glossy_bsdf_in_a_mix_sends_its_light_through_its_lobe():
 
 def test_the_mixed_lobe_is_read_only_where_its_weight_is_one_number():
     """The lobe's weight is the product of the factors on the way to the Glossy BSDF
-    times its colour (nested mixes too); a Fac fed by a Fresnel node (its weight varies
+    (nested mixes too), its colour the node's Color; a Fac fed by a Fresnel node (its weight varies
     with the view, which the albedo cannot follow) or two glossy shaders leave the
     surface diffuse of its colour, named in the warning as before."""
     from photon_gather.operators import shaders

@@ -231,6 +231,30 @@ def room_against_cycles(room, objects, res, lighting, samples, photons=1_000_000
     apart); Cycles' DIFFUSE bake of ``room`` through it (64 bounces; DIRECT + INDIRECT
     for FULL), then ours of ``objects`` (``photons``, seed 1, debug maps kept): (energy
     ratio, RMSE, texels compared, job) of the room by room_agreement."""
+    refs, job = _room_bakes(room, objects, res, lighting, samples, photons, layout, (0,))
+    ratio, rmse, n = room_agreement(room, *refs[0])
+    return ratio, rmse, n, job
+
+
+def room_own_error(room, objects, res, lighting, samples, photons=1_000_000):
+    """room_against_cycles (generated layout) against two Cycles bakes, seeds 0 and 1:
+    (energy ratio and RMSE against their mean, Cycles' own noise in that mean (half the
+    RMSE between the two), our own error (the RMSE with that noise subtracted in
+    squares), texels compared, job). For surfaces whose Cycles bakes stay noisy."""
+    from photon_gather.engine import noise as noise_mod
+    refs, job = _room_bakes(room, objects, res, lighting, samples, photons, "GENERATE", (0, 1))
+    (a, covered), (b, _) = refs
+    ratio, rmse, n = room_agreement(room, (a + b) / 2, covered)
+    _, ids, area = lightmap_and_maps(room)
+    _, between = cycles_agreement(a, b, (ids > 0) & covered & noise_mod.interior_texels(ids),
+                                  area)
+    noise = between / 2
+    return ratio, rmse, noise, math.sqrt(max(rmse ** 2 - noise ** 2, 0.0)), n, job
+
+
+def _room_bakes(room, objects, res, lighting, samples, photons, layout, seeds):
+    """([(Cycles' bake of ``room``, covered)] for each seed of ``seeds``, our finished
+    job) through the layout room_against_cycles describes."""
     from devkit.cycles_bake import cycles_bake
     configure(resolution=res, uv_source="GENERATE")
     select_only(objects)
@@ -239,14 +263,13 @@ def room_against_cycles(room, objects, res, lighting, samples, photons=1_000_000
     else:
         user_layout(objects, layout, res)
     passes = ("DIRECT", "INDIRECT") if lighting == "FULL" else ("INDIRECT",)
-    ref, covered = cycles_bake([room], "PhotonLightmap", res, res, samples=samples,
-                               pass_filter=passes, diffuse_bounces=64, max_bounces=64)
+    refs = [cycles_bake([room], "PhotonLightmap", res, res, samples=samples,
+                        pass_filter=passes, diffuse_bounces=64, max_bounces=64, seed=seed)
+            for seed in seeds]
     configure(uv_source="EXISTING", photons=photons, keep_debug_maps=True,
               lighting=lighting, seed=1)
     select_only(objects)
-    job = run_job(objects=objects)
-    ratio, rmse, n = room_agreement(room, ref, covered)
-    return ratio, rmse, n, job
+    return refs, run_job(objects=objects)
 
 
 def texel_positions(ob):
